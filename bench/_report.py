@@ -1,0 +1,37 @@
+"""Shared output of the benchmarks: a readable table, or one JSON object with --json."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    """An argument parser with the common --json flag."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--json", action="store_true", help="print one JSON object of the figures")
+    return p
+
+
+def emit(title: str, figures: dict[str, Any], rows: list[tuple[str, str, str, str]], *,
+         as_json: bool) -> None:
+    """Print ``figures`` as JSON, or ``rows`` (figure, value, target, verdict) as a table."""
+    if as_json:
+        print(json.dumps({"machine": platform.processor() or platform.machine(), **figures}))
+        return
+    table = Table(title=title)
+    for column in ("figure", "value", "target", "verdict"):
+        table.add_column(column)
+    for row in rows:
+        table.add_row(*row)
+    Console().print(table)
+
+
+def verdict(ok: bool) -> str:
+    """'met' or 'MISSED'."""
+    return "met" if ok else "MISSED"

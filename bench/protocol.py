@@ -1,0 +1,137 @@
+"""Records per second through encode -> frame -> deframe -> decode, for a 24-axis cycle mix.
+
+One cycle on the serial link: the host sends SYNC and 6 Commands, the 6
+boards answer with 6 Feedbacks (4 axes each): 13 records, each encoded,
+framed, deframed and decoded once. The baseline measured in the same run is
+the floor: struct pack/unpack + COBS + CRC of the same bytes with no schema,
+no checks and no message objects. Target: >= 100,000 records/s on one core,
+i.e. a 1 kHz cycle under 15 % of a core.
+
+    python bench/protocol.py [--json] [--cycles N]
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from cobs import cobs
+
+from bench._report import emit, parser, verdict
+from protocol import codec, framing, schema
+from protocol.framing import Deframer, encode_frame
+
+TARGET_RECORDS_S = 100_000
+BOARDS, AXES = 6, 4
+
+
+def cycle_messages(k: int) -> tuple[list[schema.Message], list[schema.Message]]:
+    """(host -> boards, boards -> host) messages of cycle ``k``."""
+    down: list[schema.Message] = [schema.Sync(node=0, counter=k & 0xFF)]
+    up: list[schema.Message] = []
+    for node in range(1, BOARDS + 1):
+        down.append(
+            schema.Command(
+                node=node,
+                seq=k & 0xFF,
+                modes=(schema.AxisMode.CURRENT,) * AXES,
+                setpoints=tuple(0.001 * ((k + a) % 900) for a in range(AXES)),
+            )
+        )
+        up.append(
+            schema.Feedback(
+                node=node,
+                sync=k & 0xFF,
+                words=tuple((k * 7 + a) & 0xFFFF for a in range(AXES)),
+                motor_counts=tuple(((k + a) % 60000) - 30000 for a in range(AXES)),
+                currents=tuple(0.001 * ((k - a) % 900) for a in range(AXES)),
+            )
+        )
+    return down, up
+
+
+def run_stack(cycles: int) -> tuple[float, int]:
+    """CPU seconds and records for ``cycles`` through the real stack."""
+    plan = [cycle_messages(k) for k in range(64)]
+    host_rx, board_rx = Deframer(), Deframer()
+    seq_down = seq_up = 0
+    records = 0
+    start = time.process_time()
+    for k in range(cycles):
+        down, up = plan[k & 63]
+        wire = bytearray()
+        for message in down:
+            wire += encode_frame(codec.encode(message), seq_down)
+            seq_down = (seq_down + 1) & 0xFF
+        for record in board_rx.feed(bytes(wire)):
+            codec.decode(record)
+            records += 1
+        wire = bytearray()
+        for message in up:
+            wire += encode_frame(codec.encode(message), seq_up)
+            seq_up = (seq_up + 1) & 0xFF
+        for record in host_rx.feed(bytes(wire)):
+            codec.decode(record)
+            records += 1
+    elapsed = time.process_time() - start
+    assert host_rx.stats["crc_errors"] == board_rx.stats["crc_errors"] == 0
+    return elapsed, records
+
+
+def run_floor(cycles: int) -> tuple[float, int]:
+    """The same bytes with bare struct + COBS + CRC: no schema, checks or objects."""
+    plan = [[codec.encode(m) for m in d + u] for d, u in (cycle_messages(k) for k in range(64))]
+    head = struct.Struct("<BBHB")
+    crc = framing.crc16
+    records = 0
+    start = time.process_time()
+    for k in range(cycles):
+        for record in plan[k & 63]:
+            body = head.pack(0x10, 0, record.can_id, len(record.data)) + record.data
+            encoded = cobs.encode(body + crc(body).to_bytes(2, "big"))
+            frame = cobs.decode(encoded)
+            crc(frame[:-2])
+            head.unpack_from(frame)
+            records += 1
+    return time.process_time() - start, records
+
+
+def main() -> None:
+    p = parser(__doc__ or "")
+    p.add_argument("--cycles", type=int, default=20_000)
+    args = p.parse_args()
+    run_stack(500)  # warm up
+    stack_s, stack_n = run_stack(args.cycles)
+    floor_s, floor_n = run_floor(args.cycles)
+    records_s = stack_n / stack_s
+    cycle_us = stack_s / args.cycles * 1e6
+    core_share = cycle_us * 1e-6 * 1000  # share of one core at a 1 kHz cycle
+    figures = {
+        "records_per_s": round(records_s),
+        "records_per_s_target": TARGET_RECORDS_S,
+        "ratio_to_target": round(records_s / TARGET_RECORDS_S, 2),
+        "cpu_us_per_24_axis_cycle": round(cycle_us, 1),
+        "core_share_at_1khz_pct": round(core_share * 100, 1),
+        "core_share_at_1khz_pct_target": 15.0,
+        "floor_records_per_s": round(floor_n / floor_s),
+        "ratio_to_floor": round(records_s / (floor_n / floor_s), 2),
+        "cycles": args.cycles,
+    }
+    rows = [
+        ("records/s, encode->frame->deframe->decode", f"{records_s:,.0f}", ">= 100,000",
+         verdict(records_s >= TARGET_RECORDS_S)),
+        ("ratio to target", f"{records_s / TARGET_RECORDS_S:.2f}x", ">= 1", ""),
+        ("CPU per 24-axis cycle (13 records)", f"{cycle_us:.1f} us", "", ""),
+        ("core share at 1 kHz", f"{core_share * 100:.1f} %", "< 15 %", verdict(core_share < 0.15)),
+        ("floor (bare struct+COBS+CRC) records/s", f"{floor_n / floor_s:,.0f}", "", ""),
+        ("stack / floor", f"{records_s / (floor_n / floor_s):.2f}", "", ""),
+    ]
+    emit("protocol: 24-axis cycle mix over the serial framing", figures, rows, as_json=args.json)
+
+
+if __name__ == "__main__":
+    main()

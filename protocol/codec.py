@@ -1,0 +1,287 @@
+"""Encode messages to records and decode records to messages, from the schema alone.
+
+How it works: at import, every message class of ``protocol.schema`` is
+compiled into a :class:`Layout`: a ``struct`` format for its scalar fields,
+followed by the per-axis fields field-major (all axes of the first per-axis
+field, then all of the second, ...). Full-layout messages carry an axis-count
+byte right after the scalars; classic messages always carry exactly 4 axis
+slots. ``encode`` scales and range-checks (a value that does not fit raises
+:class:`LocalProtocolError`); ``decode`` checks length, node and enum values
+(a bad record raises :class:`RemoteProtocolError`). The fingerprint is a
+CRC-32 of the canonical description of all messages and parameters.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+from protocol import schema
+from protocol.errors import LocalProtocolError, RemoteProtocolError
+from protocol.ids import BROADCAST_NODE, MAX_NODE, Record
+from protocol.schema import (
+    CLASSIC_AXES,
+    MAX_DATA,
+    MESSAGES,
+    WIRE_TYPES,
+    Layout,
+    Message,
+    Parameter,
+    ParamType,
+    WireField,
+)
+
+
+@dataclass(frozen=True)
+class MessageLayout:
+    """The compiled byte layout of one message class."""
+
+    cls: type[Message]
+    scalars: tuple[tuple[str, WireField], ...]
+    axes_fields: tuple[tuple[str, WireField], ...]
+    head: struct.Struct  # scalar fields (plus the axis-count byte for full layout)
+    variable_axes: bool
+
+    @property
+    def axis_bytes(self) -> int:
+        """Bytes one axis adds."""
+        return sum(struct.calcsize(WIRE_TYPES[w.kind]) for _, w in self.axes_fields)
+
+    def size(self, n_axes: int) -> int:
+        """Data length of this message for a board of ``n_axes`` axes."""
+        return self.head.size + (self.axis_bytes * n_axes if self.axes_fields else 0)
+
+    def axes_struct(self, n_axes: int) -> struct.Struct:
+        """Struct of the per-axis block for ``n_axes`` axes."""
+        fmt = "<" + "".join(f"{n_axes}{WIRE_TYPES[w.kind]}" for _, w in self.axes_fields)
+        return struct.Struct(fmt)
+
+
+def _compile(cls: type[Message]) -> MessageLayout:
+    fields = schema.wire_fields(cls)
+    scalars = tuple((n, w) for n, w in fields if not w.per_axis)
+    axes_fields = tuple((n, w) for n, w in fields if w.per_axis)
+    variable = bool(axes_fields) and cls.LAYOUT is Layout.FULL
+    fmt = "<" + "".join(WIRE_TYPES[w.kind] for _, w in scalars) + ("B" if variable else "")
+    layout = MessageLayout(cls, scalars, axes_fields, struct.Struct(fmt), variable)
+    fixed_axes = CLASSIC_AXES if axes_fields and not variable else 0
+    if layout.size(fixed_axes) > (8 if cls.LAYOUT is not Layout.FULL else MAX_DATA):
+        raise AssertionError(f"{cls.__name__} does not fit its layout")
+    return layout
+
+
+LAYOUTS: dict[type[Message], MessageLayout] = {cls: _compile(cls) for cls in MESSAGES}
+BY_FUNCTION: dict[int, MessageLayout] = {cls.FUNCTION: LAYOUTS[cls] for cls in MESSAGES}
+#: most axes a full-layout message can carry in 64 bytes.
+MAX_FULL_AXES = min(
+    (MAX_DATA - lay.head.size) // lay.axis_bytes for lay in LAYOUTS.values() if lay.variable_axes
+)
+
+
+def _generate(layout: MessageLayout) -> tuple[Any, Any]:
+    """Generate the encode and decode functions of one message class (like dataclasses does).
+
+    Generated code is what makes a 24-axis cycle cheap: one struct call each
+    way and no per-field dispatch.
+    """
+    cls = layout.cls
+    axes_structs = {n: layout.axes_struct(n) for n in range(1, MAX_DATA + 1)}
+    env: dict[str, Any] = {"cls": cls, "head": layout.head, "axes": axes_structs.__getitem__}
+    pack_args = []
+    for n, w in layout.scalars:
+        pack_args.append(_raw_expr(f"m.{n}", w))
+    if layout.variable_axes:
+        pack_args.append("n")
+    axis_args = []
+    for n, w in layout.axes_fields:
+        if w.kind != "f32" and w.scale != 1.0:
+            axis_args.append(f"*[round(v * {1.0 / w.scale!r}) for v in m.{n}]")
+        else:
+            axis_args.append(f"*m.{n}")
+    lines = ["def enc(m):"]
+    if layout.axes_fields:
+        first = layout.axes_fields[0][0]
+        lines.append(f"    n = len(m.{first})")
+        others = [f"len(m.{n}) != n" for n, _ in layout.axes_fields[1:]]
+        if not layout.variable_axes:
+            others.append(f"n != {CLASSIC_AXES}")
+        if others:
+            lines.append(f"    if {' or '.join(others)}:")
+            lines.append("        raise ValueError('per-axis fields of the wrong length')")
+        lines.append(
+            f"    return head.pack({', '.join(pack_args)}) + axes(n).pack({', '.join(axis_args)})"
+        )
+    else:
+        lines.append(f"    return head.pack({', '.join(pack_args)})")
+
+    lines.append("def dec(node, data):")
+    names = [n for n, _ in layout.scalars] + (["n_axes"] if layout.variable_axes else [])
+    targets = ", ".join(names) + ("," if len(names) == 1 else "")
+    lines.append(f"    ({targets}) = head.unpack_from(data)")
+    kwargs = [f"{n}={_value_expr(n, w, env)}" for n, w in layout.scalars]
+    if layout.axes_fields:
+        if not layout.variable_axes:
+            lines.append(f"    n_axes = {CLASSIC_AXES}")
+        size = f"{layout.head.size} + n_axes * {layout.axis_bytes}"
+        lines.append(f"    if n_axes < 1 or len(data) < {size}:")
+        lines.append("        raise IndexError(n_axes)")
+        lines.append(f"    f = axes(n_axes).unpack_from(data, {layout.head.size})")
+        for k, (n, w) in enumerate(layout.axes_fields):
+            column = f"f[{k} * n_axes:{k + 1} * n_axes]"
+            if w.choices is not None:
+                env[f"lookup_{n}"] = {int(e): e for e in w.choices}.__getitem__
+                kwargs.append(f"{n}=tuple(map(lookup_{n}, {column}))")
+            elif w.scale != 1.0:
+                kwargs.append(f"{n}=tuple([r * {w.scale!r} for r in {column}])")
+            else:
+                kwargs.append(f"{n}={column}")
+    lines.append(f"    return cls(node, {', '.join(kwargs)})")
+    exec("\n".join(lines), env)
+    return env["enc"], env["dec"]
+
+
+def _raw_expr(expr: str, w: WireField) -> str:
+    if w.kind != "f32" and w.scale != 1.0:
+        return f"round({expr} * {1.0 / w.scale!r})"
+    return expr
+
+
+def _value_expr(name: str, w: WireField, env: dict[str, Any]) -> str:
+    if w.choices is not None:
+        env[f"choices_{name}"] = w.choices
+        return f"choices_{name}({name})"
+    if w.scale != 1.0:
+        return f"{name} * {w.scale!r}"
+    return name
+
+
+_CODE: dict[type[Message], tuple[Any, Any]] = {cls: _generate(lay) for cls, lay in LAYOUTS.items()}
+_DECODE_BY_FUNCTION: dict[int, tuple[type[Message], Any]] = {
+    cls.FUNCTION: (cls, _CODE[cls][1]) for cls in MESSAGES
+}
+
+
+def encode(message: Message) -> Record:
+    """The record carrying ``message``; raises LocalProtocolError if a value does not fit."""
+    cls = type(message)
+    code = _CODE.get(cls)
+    if code is None:
+        raise LocalProtocolError(f"{cls.__name__} is not a schema message")
+    node = message.node
+    if cls.BROADCAST:
+        if node != BROADCAST_NODE:
+            raise LocalProtocolError(f"{cls.__name__} is broadcast: node must be 0")
+    elif not 1 <= node <= MAX_NODE:
+        raise LocalProtocolError(f"{cls.__name__}: node {node} outside 1..{MAX_NODE}")
+    try:
+        data = code[0](message)
+    except (struct.error, ValueError, OverflowError, TypeError, KeyError) as exc:
+        raise LocalProtocolError(
+            f"{cls.__name__} for node {node}: a value does not fit ({exc})"
+        ) from None
+    if len(data) > MAX_DATA:
+        raise LocalProtocolError(f"{cls.__name__} for node {node}: {len(data)} bytes, over 64")
+    return Record(cls.FUNCTION << 7 | node, data)
+
+
+def decode(record: Record) -> Message:
+    """The message in ``record``; raises RemoteProtocolError if it is not a valid one."""
+    can_id = record.can_id
+    entry = _DECODE_BY_FUNCTION.get((can_id >> 7) & 0xF)
+    if entry is None or not 0 <= can_id <= 0x7FF:
+        raise RemoteProtocolError(f"unknown message id 0x{can_id:03X}")
+    cls, dec = entry
+    node = can_id & 0x7F
+    if (node == BROADCAST_NODE) != cls.BROADCAST:
+        raise RemoteProtocolError(f"{cls.__name__} with node {node} (id 0x{can_id:03X})")
+    try:
+        return dec(node, record.data)
+    except (struct.error, IndexError):
+        raise RemoteProtocolError(
+            f"{cls.__name__} from node {node}: {len(record.data)} bytes is not a valid length"
+        ) from None
+    except (ValueError, KeyError) as exc:  # an enum value the schema does not know
+        raise RemoteProtocolError(
+            f"{cls.__name__} from node {node}: {exc} is not a valid value"
+        ) from None
+
+
+# ---------------------------------------------------------------- parameters
+
+
+def param_to_raw(param: Parameter, value: float) -> int:
+    """The raw 32-bit word of a typed parameter value; LocalProtocolError if out of range."""
+    if not math.isfinite(value) or not param.minimum <= value <= param.maximum:
+        raise LocalProtocolError(
+            f"parameter {param.name}: {value!r} outside {param.minimum:g}..{param.maximum:g}"
+        )
+    if param.type is ParamType.FLOAT:
+        return int.from_bytes(struct.pack("<f", value), "little")
+    return int(value)
+
+
+def param_from_raw(param: Parameter, raw: int) -> float:
+    """The typed value of a raw 32-bit parameter word."""
+    if param.type is ParamType.FLOAT:
+        return float(struct.unpack("<f", raw.to_bytes(4, "little"))[0])
+    if param.type is ParamType.BOOL:
+        return float(bool(raw))
+    return float(raw)
+
+
+# ---------------------------------------------------------------- fingerprint
+
+
+def describe() -> dict[str, Any]:
+    """A canonical, JSON-able description of every message and parameter."""
+    messages = []
+    for cls in MESSAGES:
+        fields = [
+            {
+                "name": n,
+                "kind": w.kind,
+                "scale": w.scale,
+                "unit": w.unit,
+                "per_axis": w.per_axis,
+                "choices": {e.name: int(e) for e in w.choices} if w.choices else None,
+            }
+            for n, w in schema.wire_fields(cls)
+        ]
+        messages.append(
+            {
+                "name": cls.__name__,
+                "function": cls.FUNCTION,
+                "direction": cls.DIRECTION.value,
+                "layout": cls.LAYOUT.value,
+                "broadcast": cls.BROADCAST,
+                "fields": fields,
+            }
+        )
+    params = [
+        {
+            "index": p.index,
+            "name": p.name,
+            "type": p.type.value,
+            "default": p.default,
+            "min": p.minimum,
+            "max": p.maximum,
+            "per_axis": p.per_axis,
+            "writable": p.writable,
+        }
+        for p in schema.PARAMETERS
+    ]
+    fault_bits = {b.name: int(b) for b in schema.FaultBit}
+    return {"messages": messages, "parameters": params, "fault_bits": fault_bits}
+
+
+def _fingerprint() -> int:
+    canonical = json.dumps(describe(), sort_keys=True, separators=(",", ":")).encode()
+    return zlib.crc32(canonical)
+
+
+#: CRC-32 of the canonical schema description; changes whenever any message changes.
+FINGERPRINT: int = _fingerprint()

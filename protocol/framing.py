@@ -1,0 +1,155 @@
+"""Serial framing of records for the USB link to the motor-module bridge.
+
+How it works. One record travels as
+
+    COBS( header | can_id | len | data | crc ) 0x00
+
+* ``header``: 1 byte, protocol version in the upper nibble (``VERSION``),
+  then 1 byte sequence number (8 bits, +1 per frame, per direction);
+* ``can_id``: 2 bytes little-endian, the 11-bit id;
+* ``len``: 1 byte, 0..64, the number of data bytes that follow;
+* ``crc``: CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no
+  final xor; check value 0x29B1 for b"123456789"; crcmod's predefined name
+  ``crc-ccitt-false``, not its ``crc-ccitt``), big-endian, over every byte
+  before it.
+
+COBS removes every zero from the frame, so 0x00 marks frame ends only.
+
+The :class:`Deframer` is a streaming state machine with two states:
+*collecting* (bytes go to a buffer bounded by the longest valid frame) and
+*discarding* (the buffer overflowed: drop everything up to the next 0x00).
+At each 0x00 the buffered frame is decoded and checked in order (COBS,
+minimum length, CRC, version, length field); a failure is counted under
+its reason and the frame dropped. It never raises on any input, and it
+resynchronises at the next delimiter.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Final
+
+import crcmod.predefined
+from cobs import cobs
+
+from protocol.errors import LocalProtocolError
+from protocol.ids import Record
+from protocol.schema import MAX_DATA
+
+#: protocol version carried in every frame header.
+VERSION: Final = 1
+#: the CRC algorithm and its check value (CRC of b"123456789").
+CRC_NAME: Final = "crc-ccitt-false"
+CRC_CHECK: Final = 0x29B1
+crc16 = crcmod.predefined.mkCrcFun(CRC_NAME)
+
+_HEAD = struct.Struct("<BBHB")  # version<<4, seq, can_id, len
+_CRC = struct.Struct(">H")
+MIN_FRAME: Final = _HEAD.size + _CRC.size  # a record with no data
+MAX_FRAME: Final = MIN_FRAME + MAX_DATA
+#: longest COBS encoding of a valid frame (one overhead byte per 254).
+MAX_ENCODED: Final = MAX_FRAME + MAX_FRAME // 254 + 1
+DELIMITER: Final = b"\x00"
+
+
+def encode_frame(record: Record, seq: int) -> bytes:
+    """The bytes on the wire for ``record`` with sequence number ``seq`` (0..255)."""
+    if not 0 <= seq <= 0xFF:
+        raise LocalProtocolError(f"sequence number {seq} outside 0..255")
+    if not 0 <= record.can_id <= 0x7FF:
+        raise LocalProtocolError(f"CAN id 0x{record.can_id:X} is not an 11-bit id")
+    if len(record.data) > MAX_DATA:
+        raise LocalProtocolError(f"record of {len(record.data)} bytes, over {MAX_DATA}")
+    body = _HEAD.pack(VERSION << 4, seq, record.can_id, len(record.data)) + record.data
+    return cobs.encode(body + _CRC.pack(crc16(body))) + DELIMITER
+
+
+#: the counters of a Deframer, all starting at 0.
+COUNTERS: Final = (
+    "frames",  # valid frames returned
+    "bytes",  # bytes fed
+    "crc_errors",  # CRC mismatch
+    "cobs_errors",  # not a valid COBS encoding
+    "truncated",  # shorter than the minimum, or shorter than its length field says
+    "oversize",  # no delimiter within MAX_ENCODED bytes
+    "bad_version",  # header version is not ours
+    "bad_length",  # length field over 64 or longer than the frame holds
+    "seq_gaps",  # frames missing according to the sequence numbers
+    "seq_repeats",  # a sequence number went backwards (duplicate or reordered frame)
+)
+
+
+class Deframer:
+    """Streaming deframer: ``feed(bytes) -> [Record]``, counting and skipping bad frames."""
+
+    def __init__(self) -> None:
+        self._buffer = bytearray()
+        self._discarding = False
+        self._expected_seq: int | None = None
+        self.last_seq: int | None = None
+        self.stats: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+
+    def reset(self) -> None:
+        """Forget any partial frame and the sequence (e.g. after the port reopened)."""
+        self._buffer.clear()
+        self._discarding = False
+        self._expected_seq = None
+
+    def feed(self, data: bytes) -> list[Record]:
+        """Consume ``data``; return the valid records completed by it, in order."""
+        self.stats["bytes"] += len(data)
+        *complete, rest = data.split(DELIMITER)
+        records: list[Record] = []
+        for chunk in complete:
+            if self._discarding:
+                self._discarding = False
+                continue
+            if self._buffer:
+                self._buffer += chunk
+                chunk = bytes(self._buffer)
+                self._buffer.clear()
+            if len(chunk) > MAX_ENCODED:
+                self.stats["oversize"] += 1
+            elif chunk:
+                record = self._decode(chunk)
+                if record is not None:
+                    records.append(record)
+        if rest and not self._discarding:
+            self._buffer += rest
+            if len(self._buffer) > MAX_ENCODED:
+                self.stats["oversize"] += 1
+                self._buffer.clear()
+                self._discarding = True
+        return records
+
+    def _decode(self, encoded: bytes) -> Record | None:
+        stats = self.stats
+        try:
+            frame = cobs.decode(encoded)
+        except cobs.DecodeError:
+            stats["cobs_errors"] += 1
+            return None
+        if len(frame) < MIN_FRAME:
+            stats["truncated"] += 1
+            return None
+        body, crc = frame[:-2], frame[-2:]
+        if crc16(body) != _CRC.unpack(crc)[0]:
+            stats["crc_errors"] += 1
+            return None
+        header, seq, can_id, length = _HEAD.unpack_from(body)
+        if header >> 4 != VERSION:
+            stats["bad_version"] += 1
+            return None
+        if length > MAX_DATA or can_id > 0x7FF or len(body) != _HEAD.size + length:
+            stats["truncated" if len(body) < _HEAD.size + length else "bad_length"] += 1
+            return None
+        if self._expected_seq is not None and seq != self._expected_seq:
+            jump = (seq - self._expected_seq) & 0xFF
+            if jump < 0x80:
+                stats["seq_gaps"] += jump
+            else:
+                stats["seq_repeats"] += 1
+        self._expected_seq = (seq + 1) & 0xFF
+        self.last_seq = seq
+        stats["frames"] += 1
+        return Record(can_id, body[_HEAD.size :])
