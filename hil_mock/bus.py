@@ -1,0 +1,176 @@
+"""Frame timing on the emulated link, so an overloaded bus falls behind like a real one.
+
+How it works. A :class:`Medium` sends one frame at a time. Frames are
+submitted with the time they are ready; when the medium is free, the next
+frame starts: on CAN the ready frame with the lowest id wins arbitration
+(one shared medium for both directions), on the serial bridge each
+direction is its own FIFO medium (USB is full duplex). A frame is delivered
+when its last bit has left. ``advance(t)`` returns every frame delivered by
+time ``t``; frames whose arbitration happened before ``t`` are committed
+(a later, higher-priority frame cannot overtake one already on the wire).
+Busy time is accumulated so the load can be reported.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+from enum import Enum
+
+from protocol import bus_timing, framing
+from protocol.ids import Record
+
+
+class Direction(Enum):
+    """Which way a frame travels."""
+
+    TO_MODULE = "to module"
+    TO_HOST = "to host"
+
+
+class LinkKind(Enum):
+    """The physical link the module is reached by."""
+
+    SERIAL = "serial"
+    CLASSIC = "classic"
+    FD = "fd"
+
+
+#: usable USB full-speed bulk throughput each way; a CDC port ignores its nominal baud.
+USB_FULL_SPEED_BYTES_S = 1.2e6
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Bit rates of the link."""
+
+    kind: LinkKind = LinkKind.SERIAL
+    bitrate: float = 1e6
+    data_bitrate: float = 5e6
+    serial_bytes_s: float = USB_FULL_SPEED_BYTES_S
+
+    def frame_time(self, record: Record) -> float:
+        """Seconds ``record`` occupies the medium (worst-case stuffing on CAN)."""
+        if self.kind is LinkKind.CLASSIC:
+            return bus_timing.classic_time_s(len(record.data), self.bitrate)
+        if self.kind is LinkKind.FD:
+            if len(record.data) <= 8:
+                return bus_timing.classic_time_s(len(record.data), self.bitrate)
+            return bus_timing.fd_time_s(len(record.data), self.bitrate, self.data_bitrate)
+        framed = len(record.data) + framing.MIN_FRAME + 2  # COBS overhead + delimiter
+        return framed / self.serial_bytes_s
+
+
+class Medium:
+    """One wire that carries one frame at a time."""
+
+    #: frames a sender may queue before new ones are dropped (a CAN controller's TX queue).
+    QUEUE_LIMIT = 64
+
+    def __init__(self, timing: Timing, *, arbitrate: bool) -> None:
+        self.timing = timing
+        self.arbitrate = arbitrate
+        self._waiting: list[tuple[float, int, Record, Direction]] = []  # by ready time
+        self._contending: list[tuple[int, int, float, Record, Direction]] = []  # ready now
+        self._in_flight: list[tuple[float, int, Record, Direction]] = []
+        self._free_at = 0.0
+        self._order = 0
+        self.busy_s = 0.0
+        self.frames = 0
+        self.overflows = 0
+
+    def submit(self, record: Record, ready: float, direction: Direction) -> None:
+        """Queue ``record``, ready to send at ``ready`` (dropped if the queue is full)."""
+        if len(self._waiting) + len(self._contending) >= self.QUEUE_LIMIT:
+            self.overflows += 1
+            return
+        self._order += 1
+        heapq.heappush(self._waiting, (ready, self._order, record, direction))
+
+    def backlog(self) -> int:
+        """Frames waiting or on the wire."""
+        return len(self._waiting) + len(self._contending) + len(self._in_flight)
+
+    def _next_start(self) -> float | None:
+        if self._contending:
+            return self._free_at
+        if self._waiting:
+            return max(self._free_at, self._waiting[0][0])
+        return None
+
+    def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
+        """Frames whose transmission ended by ``t``, in delivery order."""
+        while (start := self._next_start()) is not None and start <= t:
+            while self._waiting and self._waiting[0][0] <= start:
+                ready, order, record, direction = heapq.heappop(self._waiting)
+                key = record.can_id if self.arbitrate else 0
+                heapq.heappush(self._contending, (key, order, ready, record, direction))
+            _, order, _, record, direction = heapq.heappop(self._contending)
+            duration = self.timing.frame_time(record)
+            self._free_at = start + duration
+            self.busy_s += duration
+            self.frames += 1
+            heapq.heappush(self._in_flight, (self._free_at, order, record, direction))
+        done: list[tuple[float, Record, Direction]] = []
+        while self._in_flight and self._in_flight[0][0] <= t:
+            when, _, record, direction = heapq.heappop(self._in_flight)
+            done.append((when, record, direction))
+        return done
+
+    def next_delivery(self) -> float | None:
+        """Earliest time something happens on this medium (a delivery or an arbitration)."""
+        start = self._next_start()
+        if self._in_flight:
+            end = self._in_flight[0][0]
+            return end if start is None else min(end, start)
+        return start
+
+
+class Bus:
+    """The link between host and module: one CAN medium, or two serial directions."""
+
+    def __init__(self, timing: Timing) -> None:
+        self.timing = timing
+        if timing.kind is LinkKind.SERIAL:
+            self._media = {
+                Direction.TO_MODULE: Medium(timing, arbitrate=False),
+                Direction.TO_HOST: Medium(timing, arbitrate=False),
+            }
+        else:
+            shared = Medium(timing, arbitrate=True)
+            self._media = {Direction.TO_MODULE: shared, Direction.TO_HOST: shared}
+        self._unique = list({id(m): m for m in self._media.values()}.values())
+
+    def submit(self, record: Record, ready: float, direction: Direction) -> None:
+        """Queue a frame travelling ``direction``."""
+        self._media[direction].submit(record, ready, direction)
+
+    def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
+        """Every frame delivered by ``t``, in time order."""
+        done = [item for medium in self._unique for item in medium.advance(t)]
+        done.sort(key=lambda item: item[0])
+        return done
+
+    def next_delivery(self) -> float | None:
+        """Earliest pending event time on any medium."""
+        times = [t for m in self._unique if (t := m.next_delivery()) is not None]
+        return min(times) if times else None
+
+    def load(self, elapsed_s: float) -> dict[str, float]:
+        """Busy share of each medium over ``elapsed_s`` seconds."""
+        if elapsed_s <= 0:
+            return {}
+        if self.timing.kind is LinkKind.SERIAL:
+            return {
+                "to_module": self._media[Direction.TO_MODULE].busy_s / elapsed_s,
+                "to_host": self._media[Direction.TO_HOST].busy_s / elapsed_s,
+            }
+        return {"can": self._media[Direction.TO_HOST].busy_s / elapsed_s}
+
+    def backlog(self) -> int:
+        """Frames queued or in flight."""
+        return sum(m.backlog() for m in self._unique)
+
+    def overflows(self) -> int:
+        """Frames dropped because a sender's queue was full."""
+        return sum(m.overflows for m in self._unique)

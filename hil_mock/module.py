@@ -1,0 +1,260 @@
+"""The emulated motor module: boards, plant, bridge and bus, as one discrete-event model.
+
+How it works. ``MotorModule`` owns the plant of all axes, one
+:class:`~hil_mock.firmware.BoardFirmware` per board and the :class:`~hil_mock.bus.Bus`.
+Time only moves in ``advance(t)``, which handles every event up to ``t`` in time
+order:
+
+* a **physics tick** every ``physics_dt``: the plant steps with the currents the
+  boards drive, then the board timers run (boot, heartbeat, watchdog);
+* a **SYNC** every ``1 / sync_hz`` when the module is the clock (the bridge on
+  the serial link, a SYNC-producer node on CAN); with ``sync_hz = 0`` the host
+  sends SYNC itself;
+* a **frame delivery** from the bus: to the boards (decoded and handled; every
+  board sees a broadcast), or to the host (returned by ``advance``). On CAN the
+  medium is shared, so the host also sees the SYNC frames on it.
+* a **scheduled action** (fault injection: ``at(t, action)``).
+
+On a SYNC every board samples its axes from the plant and answers after its
+firmware latency; answers queue on the bus, so an overloaded bus falls
+behind the way a real one would. Nothing here reads a clock: lockstep and
+real time differ only in who calls ``advance`` and with which ``t``
+(``hil_mock.server``).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hil_mock.bus import Bus, Direction, LinkKind, Timing
+from hil_mock.firmware import BoardFirmware, BoardIdentity
+from hil_mock.plant import Plant
+from hil_mock.plant_params import PlantParams, load_plant
+from protocol import codec
+from protocol.errors import RemoteProtocolError
+from protocol.ids import Record
+from protocol.schema import Message, Sync
+
+#: a link-level fault hook: given a frame, when it is ready and its direction, return
+#: the (ready time, record) pairs that really go on the wire (none = dropped).
+_NEVER = float("inf")
+LinkFilter = Callable[[Record, float, Direction], list[tuple[float, Record]]]
+
+
+@dataclass(frozen=True)
+class ModuleConfig:
+    """The shape and timing of an emulated module."""
+
+    boards: int = 6
+    axes: int = 4
+    seed: int = 0
+    sync_hz: float = 1000.0
+    link: LinkKind = LinkKind.SERIAL
+    bitrate: float = 1e6
+    data_bitrate: float = 5e6
+    physics_dt: float = 0.0005
+    firmware_latency_s: float = 40e-6
+    plant_file: str | Path | None = None
+
+    @property
+    def n_axes(self) -> int:
+        """Axes of the whole module."""
+        return self.boards * self.axes
+
+
+@dataclass
+class ModuleStats:
+    """What the module counted."""
+
+    bad_frames: int = 0  # frames from the host that were not valid messages
+    syncs: int = 0
+    frames_to_host: int = 0
+    frames_to_module: int = 0
+    dropped: int = 0  # frames removed by the link filter
+
+
+def serial_numbers(seed: int, boards: int) -> list[int]:
+    """Distinct 16-bit board serial numbers, fixed by the seed (a new seed: a new module)."""
+    rng = np.random.default_rng([seed, 0x5E41])
+    return [int(s) for s in rng.choice(np.arange(1, 0x10000), size=boards, replace=False)]
+
+
+@dataclass(order=True)
+class _Action:
+    t: float
+    order: int
+    run: Callable[[MotorModule], None] = field(compare=False)
+
+
+class MotorModule:
+    """Boards + plant + bus, advanced in simulated time."""
+
+    def __init__(self, config: ModuleConfig | None = None,
+                 params: PlantParams | None = None) -> None:
+        self.config = cfg = config or ModuleConfig()
+        self.params = params or load_plant(cfg.plant_file, cfg.seed, cfg.n_axes)
+        if self.params.n_axes != cfg.n_axes:
+            raise ValueError(f"plant has {self.params.n_axes} axes, module {cfg.n_axes}")
+        self.plant = Plant(self.params, seed=cfg.seed)
+        serials = serial_numbers(cfg.seed, cfg.boards)
+        self._currents = np.zeros(cfg.n_axes)  # each board drives its slice (a view)
+        self.boards = [
+            BoardFirmware(
+                BoardIdentity(node=n + 1, serial_number=serials[n], axis_count=cfg.axes,
+                              classic=cfg.link is LinkKind.CLASSIC),
+                drive=self._currents[n * cfg.axes : (n + 1) * cfg.axes],
+            )
+            for n in range(cfg.boards)
+        ]
+        self.bus = Bus(Timing(cfg.link, cfg.bitrate, cfg.data_bitrate))
+        self.t = 0.0
+        self.stats = ModuleStats()
+        self.link_filter: LinkFilter | None = None
+        self.host_listener: Callable[[float, Record], None] | None = None
+        self._next_physics = cfg.physics_dt
+        self._sync_period = 1.0 / cfg.sync_hz if cfg.sync_hz > 0 else 0.0
+        self._next_sync = self._sync_period if self._sync_period else _NEVER
+        self._sync_counter = 0
+        self._actions: list[_Action] = []
+        self._order = itertools.count()
+        self._to_host: list[tuple[float, Record]] = []
+        for board in self.boards:
+            board.power_on(0.0)
+
+    # ------------------------------------------------------------ access
+    def board(self, node: int) -> BoardFirmware:
+        """The board with node id ``node`` (1-based)."""
+        return self.boards[node - 1]
+
+    def axes_of(self, node: int) -> slice:
+        """The module axes driven by board ``node``."""
+        a = self.config.axes
+        return slice((node - 1) * a, node * a)
+
+    def at(self, t: float, action: Callable[[MotorModule], None]) -> None:
+        """Run ``action(module)`` at simulated time ``t`` (fault injection, tests)."""
+        heapq.heappush(self._actions, _Action(t, next(self._order), action))
+
+    def bus_load(self) -> dict[str, float]:
+        """Busy share of the link so far."""
+        return self.bus.load(self.t)
+
+    # ------------------------------------------------------------ host side
+    def receive(self, record: Record, t: float | None = None) -> None:
+        """The host puts ``record`` on the link at time ``t`` (default: now)."""
+        self._submit(record, self.t if t is None else max(t, self.t), Direction.TO_MODULE)
+
+    def advance(self, t: float) -> list[tuple[float, Record]]:
+        """Run every event up to ``t``; return the frames that reached the host, timed."""
+        while True:
+            action_t = self._actions[0].t if self._actions else _NEVER
+            bus_t = self.bus.next_delivery()
+            if bus_t is None:
+                bus_t = _NEVER
+            step = min(self._next_physics, self._next_sync, action_t, bus_t)
+            if step > t:
+                break
+            self.t = step
+            if step == action_t:
+                heapq.heappop(self._actions).run(self)
+            elif step == bus_t:
+                self._deliver(step)
+            elif step == self._next_sync:
+                self._sync(step)
+            else:
+                self._physics(step)
+        self.t = max(self.t, t)
+        out, self._to_host = self._to_host, []
+        return out
+
+    def next_wakeup(self) -> float:
+        """When a real-time server should next call ``advance``: the next SYNC, frame
+        delivery or scheduled action (physics ticks in between are caught up then)."""
+        bus_t = self.bus.next_delivery()
+        action_t = self._actions[0].t if self._actions else _NEVER
+        return min(self._next_sync, action_t, _NEVER if bus_t is None else bus_t)
+
+    # ------------------------------------------------------------ events
+    def _submit(self, record: Record, ready: float, direction: Direction) -> None:
+        if direction is Direction.TO_HOST:
+            self.stats.frames_to_host += 1
+        else:
+            self.stats.frames_to_module += 1
+        frames = [(ready, record)]
+        if self.link_filter is not None:
+            frames = self.link_filter(record, ready, direction)
+            if not frames:
+                self.stats.dropped += 1
+        for when, rec in frames:
+            self.bus.submit(rec, when, direction)
+
+    def _emit(self, messages: list[Message], ready: float) -> None:
+        for message in messages:
+            self._submit(codec.encode(message), ready, Direction.TO_HOST)
+
+    def _physics(self, now: float) -> None:
+        dt = self.config.physics_dt
+        self.plant.step(self._currents, dt)
+        self._next_physics = now + dt
+        for board in self.boards:
+            out = board.tick(now)
+            if out:
+                self._emit(out, now + self.config.firmware_latency_s)
+
+    def _sync(self, now: float) -> None:
+        self._next_sync = now + self._sync_period
+        sync = Sync(node=0, counter=self._sync_counter)
+        self._sync_counter = (self._sync_counter + 1) & 0xFF
+        if self.config.link is LinkKind.SERIAL:
+            # the bridge is the clock: boards see SYNC at once, the host gets a copy
+            self._boards_sample(sync.counter, now)
+            self._submit(codec.encode(sync), now, Direction.TO_HOST)
+        else:
+            # a SYNC-producer node on the shared CAN bus: everyone sees it when delivered
+            self.bus.submit(codec.encode(sync), now, Direction.TO_HOST)
+
+    def _boards_sample(self, counter: int, now: float) -> None:
+        self.stats.syncs += 1
+        sample = self.plant.sample()
+        words = sample.as5040_word.tolist()
+        motor = sample.motor_counts.tolist()
+        amps = sample.current_A.tolist()
+        ready = now + self.config.firmware_latency_s
+        a = self.config.axes
+        for k, board in enumerate(self.boards):
+            axes = slice(k * a, (k + 1) * a)
+            out = board.sample(counter, words[axes], motor[axes], amps[axes], now)
+            if out:
+                self._emit(out, ready)
+
+    def _deliver(self, now: float) -> None:
+        for when, record, direction in self.bus.advance(now):
+            if direction is Direction.TO_HOST:
+                self._to_host.append((when, record))
+                if self.host_listener is not None:
+                    self.host_listener(when, record)
+                if record.can_id == 0x080 and self.config.link is not LinkKind.SERIAL:
+                    self._boards_hear(record, when)  # a SYNC from the producer node
+                continue
+            self._boards_hear(record, when)
+
+    def _boards_hear(self, record: Record, now: float) -> None:
+        try:
+            message = codec.decode(record)
+        except RemoteProtocolError:
+            self.stats.bad_frames += 1
+            return
+        if isinstance(message, Sync):
+            self._boards_sample(message.counter, now)
+            return
+        ready = now + self.config.firmware_latency_s
+        for board in self.boards:
+            out = board.handle(message, now)
+            if out:
+                self._emit(out, ready)
