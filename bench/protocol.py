@@ -17,7 +17,8 @@ import struct
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# run as a script, bench/ would be sys.path[0] and this file would shadow the package
+sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 from cobs import cobs
 

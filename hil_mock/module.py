@@ -58,7 +58,7 @@ class ModuleConfig:
     link: LinkKind = LinkKind.SERIAL
     bitrate: float = 1e6
     data_bitrate: float = 5e6
-    physics_dt: float = 0.0005
+    physics_dt: float = 0.001  # the plant substeps itself; commands apply from the next tick
     firmware_latency_s: float = 40e-6
     plant_file: str | Path | None = None
 
@@ -77,6 +77,7 @@ class ModuleStats:
     frames_to_host: int = 0
     frames_to_module: int = 0
     dropped: int = 0  # frames removed by the link filter
+    bus_errors: int = 0  # CAN frames lost to a bad CRC (fault injection)
 
 
 def serial_numbers(seed: int, boards: int) -> list[int]:
@@ -139,7 +140,7 @@ class MotorModule:
 
     def at(self, t: float, action: Callable[[MotorModule], None]) -> None:
         """Run ``action(module)`` at simulated time ``t`` (fault injection, tests)."""
-        heapq.heappush(self._actions, _Action(t, next(self._order), action))
+        heapq.heappush(self._actions, _Action(max(t, self.t), next(self._order), action))
 
     def bus_load(self) -> dict[str, float]:
         """Busy share of the link so far."""
@@ -165,10 +166,10 @@ class MotorModule:
                 heapq.heappop(self._actions).run(self)
             elif step == bus_t:
                 self._deliver(step)
-            elif step == self._next_sync:
-                self._sync(step)
-            else:
+            elif step == self._next_physics:  # before a SYNC due at the same time
                 self._physics(step)
+            else:
+                self._sync(step)
         self.t = max(self.t, t)
         out, self._to_host = self._to_host, []
         return out

@@ -90,7 +90,12 @@ def _generate(layout: MessageLayout) -> tuple[Any, Any]:
     """
     cls = layout.cls
     axes_structs = {n: layout.axes_struct(n) for n in range(1, MAX_DATA + 1)}
-    env: dict[str, Any] = {"cls": cls, "head": layout.head, "axes": axes_structs.__getitem__}
+    env: dict[str, Any] = {
+        "cls": cls,
+        "new": object.__new__,
+        "head": layout.head,
+        "axes": axes_structs.__getitem__,
+    }
     pack_args = []
     for n, w in layout.scalars:
         pack_args.append(_raw_expr(f"m.{n}", w))
@@ -139,7 +144,11 @@ def _generate(layout: MessageLayout) -> tuple[Any, Any]:
                 kwargs.append(f"{n}=tuple([r * {w.scale!r} for r in {column}])")
             else:
                 kwargs.append(f"{n}={column}")
-    lines.append(f"    return cls(node, {', '.join(kwargs)})")
+    # the fields are already checked: fill the frozen instance without __init__'s setattr calls
+    entries = ", ".join(f"{k.split('=', 1)[0]!r}: {k.split('=', 1)[1]}" for k in kwargs)
+    lines.append("    message = new(cls)")
+    lines.append(f"    message.__dict__.update({{'node': node, {entries}}})")
+    lines.append("    return message")
     exec("\n".join(lines), env)
     return env["enc"], env["dec"]
 

@@ -132,10 +132,10 @@ class Deframer:
         if len(frame) < MIN_FRAME:
             stats["truncated"] += 1
             return None
-        body, crc = frame[:-2], frame[-2:]
-        if crc16(body) != _CRC.unpack(crc)[0]:
+        if crc16(frame):  # the CRC over a frame that ends in its own CRC is 0 (no final xor)
             stats["crc_errors"] += 1
             return None
+        body = frame[:-2]
         header, seq, can_id, length = _HEAD.unpack_from(body)
         if header >> 4 != VERSION:
             stats["bad_version"] += 1

@@ -1,0 +1,368 @@
+"""Closed-loop control bench: the host controller coupled directly to the plant, lockstep 1 kHz.
+
+For plain PID (same gains, no compensation) and ours, on the default plant seed and
+two others:
+
+- sinusoid tracking (0.5 Hz, +-0.3 rad, all 24 axes): RMS and max joint error;
+- 0.2 rad step: settling time to +-1 count, overshoot, hunting amplitude over 2 s
+  after settling;
+- host compute per cycle (24 axes): p50/p99.
+
+Per seed the host first runs a short calibration (``identify``): encoder zero and
+direction come from the plant file (the calibration tool's job, issue 3); Coulomb
+friction per direction, viscous friction, the motor-side gap centre and the
+backlash are *measured* with slow closed-loop ramps, as a technician run would.
+
+    python bench/control.py [--json] [--seeds 0 1 2] [--quick]
+
+This bench may import hil_mock; fo_firmware_host never does.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+# Run as a script, bench/ is sys.path[0] and bench/protocol.py would shadow the package.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)
+
+import argparse
+import json
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
+from fo_firmware_host.control.controller import DEFAULT_GAINS, AxisController, ControllerConfig
+from fo_firmware_host.control.pid import PID, PIDGains
+from hil_mock.plant import Plant
+from hil_mock.plant_params import PlantParams, load_plant
+
+DT = 0.001
+N = 24
+DEG = 180.0 / np.pi
+TARGETS = {
+    "sine_rms_deg": 0.5,
+    "sine_max_deg": 1.5,
+    "sine_rms_ratio_plain_over_ours": 3.0,
+    "step_settling_ms": 150.0,
+    "step_overshoot_pct": 5.0,
+    "step_hunting_amplitude_counts": 1.0,
+    "compute_p50_us": 100.0,
+}
+
+FloatArray = NDArray[np.float64]
+
+
+def decode_words(words: NDArray[np.uint16]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """Vectorised AS5040 verdict (same rules as ``protocol.as5040.decode``)."""
+    w = words.astype(np.int64)
+    counts = (w >> 6) & 0x3FF
+    parity_ok = (np.bitwise_count(words) & 1) == 0
+    ocf = (w >> 5) & 1 == 1
+    cof = (w >> 4) & 1 == 1
+    inc_dec = ((w >> 2) & 1 == 1) & ((w >> 1) & 1 == 1)
+    return counts, parity_ok & ocf & ~cof & ~inc_dec
+
+
+def base_calibration(p: PlantParams) -> AxisCalibration:
+    """What the calibration tool gives without motion: mounting and drive constants."""
+    cal = AxisCalibration()
+    cal.zero_offset_counts[:] = p.enc_offset
+    cal.direction[:] = p.enc_direction
+    cal.motor_counts_per_rad[:] = (
+        p.motor_cpr / (2 * np.pi) * p.gear_ratio * (p.joint_radius / p.capstan_radius)
+    )
+    cal.kt_nm_per_a[:] = p.kt
+    cal.gear_ratio[:] = p.gear_ratio
+    cal.capstan_radius_m[:] = p.capstan_radius
+    return cal.validated()
+
+
+class Loop:
+    """Controller + plant in lockstep; records true joint angles and compute times."""
+
+    def __init__(self, plant: Plant, ctrl: AxisController) -> None:
+        self.plant = plant
+        self.ctrl = ctrl
+        self.t = 0.0
+        self.compute_ns: list[int] = []
+        self.cmd_n = np.zeros(N)
+
+    def run(
+        self, ref: Any, seconds: float, record: bool = True
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Run ``ref(t) -> (pos, vel)`` for ``seconds``; returns (t, q_true, q_ref, cmd)."""
+        steps = round(seconds / DT)
+        ts = np.empty(steps)
+        qs = np.empty((steps, N))
+        rs = np.empty((steps, N))
+        for k in range(steps):
+            s = self.plant.sample()
+            counts, valid = decode_words(s.as5040_word)
+            r, v = ref(self.t)
+            t0 = time.perf_counter_ns()
+            out = self.ctrl.update(counts, valid, s.motor_counts, r, v, DT)
+            t1 = time.perf_counter_ns()
+            if record:
+                self.compute_ns.append(t1 - t0)
+            self.cmd_n = out.tension_n
+            self.plant.step(out.current_a, DT)
+            self.t += DT
+            ts[k] = self.t
+            qs[k] = self.plant.joint_angle
+            rs[k] = r
+        return ts, qs, rs
+
+
+def identify(params: PlantParams, seed: int, config: ControllerConfig) -> AxisCalibration:
+    """Short technician run: slow ramps both ways at two speeds, all axes at once."""
+    cal = base_calibration(params)
+    plant = Plant(params, seed=seed)
+    probe = replace(
+        config, friction_scale=0.0, backlash=replace(config.backlash, k_gap_n_per_rad=0.0)
+    )
+    ctrl = AxisController(cal, probe)
+    loop = Loop(plant, ctrl)
+    stats = {}
+    for speed in (0.1, 0.3):
+        for sgn in (1.0, -1.0):
+            start = loop.t
+            amp = 0.25
+
+            def ref(
+                t: float,
+                start: float = start,
+                sgn: float = sgn,
+                speed: float = speed,
+                amp: float = amp,
+            ) -> Any:
+                pos = min(max(-sgn * amp + sgn * speed * (t - start), -amp), amp)
+                vel = sgn * speed if abs(pos) < amp else 0.0
+                return np.full(N, pos), np.full(N, vel)
+
+            dur = 2 * amp / speed
+            cmds, dels = [], []
+            for k in range(round(dur / DT)):
+                s = plant.sample()
+                counts, valid = decode_words(s.as5040_word)
+                r, v = ref(loop.t)
+                out = ctrl.update(counts, valid, s.motor_counts, r, v, DT)
+                plant.step(out.current_a, DT)
+                loop.t += DT
+                if 0.3 * dur / DT < k < 0.95 * dur / DT:
+                    qm = s.motor_counts / cal.motor_counts_per_rad
+                    cmds.append(out.tension_n)
+                    dels.append(qm - out.angle_rad)
+            stats[(speed, sgn)] = (np.mean(cmds, axis=0), np.mean(dels, axis=0))
+    f_pos = {sp: stats[(sp, 1.0)][0] for sp in (0.1, 0.3)}
+    f_neg = {sp: -stats[(sp, -1.0)][0] for sp in (0.1, 0.3)}
+    b_pos = np.maximum((f_pos[0.3] - f_pos[0.1]) / 0.2, 0.0)
+    b_neg = np.maximum((f_neg[0.3] - f_neg[0.1]) / 0.2, 0.0)
+    cal.viscous_pos_n_s_per_rad[:] = b_pos
+    cal.viscous_neg_n_s_per_rad[:] = b_neg
+    cal.coulomb_pos_n[:] = np.maximum(f_pos[0.1] - 0.1 * b_pos, 0.0)
+    cal.coulomb_neg_n[:] = np.maximum(f_neg[0.1] - 0.1 * b_neg, 0.0)
+    d_pos = stats[(0.1, 1.0)][1]
+    d_neg = stats[(0.1, -1.0)][1]
+    k_loop = 2.0 * params.cable_stiffness.mean() * params.joint_radius.mean()  # nominal N/rad
+    stretch = (cal.coulomb_pos_n + cal.coulomb_neg_n) / k_loop
+    cal.backlash_rad[:] = np.maximum(d_pos - d_neg - stretch, 0.0)
+    centre = 0.5 * (d_pos + d_neg) - 0.5 * (cal.coulomb_pos_n - cal.coulomb_neg_n) / k_loop
+    cal.motor_zero_counts[:] = centre * cal.motor_counts_per_rad
+    return cal.validated()
+
+
+def sine_ref(t: float) -> tuple[FloatArray, FloatArray]:
+    w = 2 * np.pi * 0.5
+    return np.full(N, 0.3 * np.sin(w * t)), np.full(N, 0.3 * w * np.cos(w * t))
+
+
+def run_case(
+    params: PlantParams, seed: int, config: ControllerConfig, cal: AxisCalibration, quick: bool
+) -> dict[str, float]:
+    """Sine and step figures for one controller on one plant."""
+    # sinusoid: fade in over 0.5 s (no start-up transient), score two full periods
+    plant = Plant(params, seed=seed)
+    ctrl = AxisController(cal, config)
+    loop = Loop(plant, ctrl)
+    periods = 2 if quick else 3
+
+    def sine(t: float) -> tuple[FloatArray, FloatArray]:
+        return sine_ref(t)
+
+    loop.run(sine, 2.0, record=False)  # settle into the periodic regime
+    _, q, r = loop.run(sine, 2.0 * periods)
+    err = (q - r) * DEG
+    sine_rms = float(np.sqrt(np.mean(err**2)))
+    sine_max = float(np.max(np.abs(err)))
+    # step: start at rest at 0, step to 0.2 rad
+    plant = Plant(params, seed=seed)
+    ctrl = AxisController(cal, config)
+    loop2 = Loop(plant, ctrl)
+    zero = np.zeros(N)
+    loop2.run(lambda t: (zero, zero), 0.5)
+    tgt = np.full(N, 0.2)
+    ts, q, _ = loop2.run(lambda t: (tgt, zero), 0.6 + 2.0)
+    band = RAD_PER_COUNT
+    outside = np.abs(q - 0.2) > band
+    last_out = np.where(outside.any(axis=0), outside.shape[0] - np.argmax(outside[::-1], axis=0), 0)
+    settle_ms = (last_out) * DT * 1000.0
+    overshoot = np.max((q - 0.2) / 0.2, axis=0) * 100.0
+    idx = np.minimum(last_out, len(ts) - 2000)
+    hunt = np.array([np.ptp(q[i : i + 2000, a]) / RAD_PER_COUNT for a, i in enumerate(idx)])
+    settled = last_out <= len(ts) - 2000
+    comp = np.array(loop.compute_ns + loop2.compute_ns) / 1000.0
+    return {
+        "sine_rms_deg": sine_rms,
+        "sine_max_deg": sine_max,
+        "step_settling_ms": float(np.max(np.where(settled, settle_ms, np.inf))),
+        "step_settling_ms_median": float(np.median(settle_ms)),
+        "step_overshoot_pct": float(np.max(np.maximum(overshoot, 0.0))),
+        "step_hunting_ptp_counts": float(np.max(hunt)),
+        "step_hunting_amplitude_counts": float(np.max(hunt)) / 2.0,
+        "step_unsettled_axes": int(np.sum(~settled)),
+        "compute_p50_us": float(np.percentile(comp, 50)),
+        "compute_p99_us": float(np.percentile(comp, 99)),
+    }
+
+
+class _PyPID:
+    """The same PID law over Python floats, one loop over the axes (speed baseline)."""
+
+    def __init__(self, g: PIDGains) -> None:
+        gb = g.broadcast(N)
+        self.kp, self.ki, self.kd = gb.kp.tolist(), gb.ki.tolist(), gb.kd.tolist()  # type: ignore[union-attr]
+        self.tf, self.tt = gb.tf.tolist(), gb.tt.tolist()  # type: ignore[union-attr]
+        self.w, self.db = gb.vel_weight.tolist(), gb.i_deadband.tolist()  # type: ignore[union-attr]
+        self.i = [0.0] * N
+        self.vf = [0.0] * N
+        self.yp = [0.0] * N
+
+    def update(
+        self,
+        r: list[float],
+        y: list[float],
+        dt: float,
+        v: list[float],
+        ff: list[float],
+        lo: list[float],
+        hi: list[float],
+    ) -> list[float]:
+        out = [0.0] * N
+        for k in range(N):
+            a = self.tf[k] / (self.tf[k] + dt)
+            vf = a * self.vf[k] + (1.0 - a) * (y[k] - self.yp[k]) / dt
+            self.vf[k], self.yp[k] = vf, y[k]
+            e = r[k] - y[k]
+            us = self.kp[k] * e + self.kd[k] * (self.w[k] * v[k] - vf) + ff[k] + self.i[k]
+            u = min(max(us, lo[k]), hi[k])
+            di = self.ki[k] * e * dt if abs(e) > self.db[k] else 0.0
+            self.i[k] = min(max(self.i[k] + di + dt / self.tt[k] * (u - us), lo[k]), hi[k])
+            out[k] = u
+        return out
+
+
+def pid_speed(cycles: int = 20000) -> dict[str, float]:
+    """p50 of one 24-axis PID update: numpy arrays vs a Python loop over floats."""
+    g = DEFAULT_GAINS
+    pid = PID(g, N)
+    rng = np.random.default_rng(0)
+    r, y, v = rng.normal(0, 0.1, N), rng.normal(0, 0.1, N), rng.normal(0, 0.1, N)
+    ff, lo, hi = np.zeros(N), np.full(N, -5.0), np.full(N, 5.0)
+    t_np = []
+    for _ in range(cycles):
+        t0 = time.perf_counter_ns()
+        pid.update(r, y, DT, setpoint_vel=v, feedforward=ff, lo=lo, hi=hi)
+        t_np.append(time.perf_counter_ns() - t0)
+    py = _PyPID(g)
+    rl, yl, vl, fl, ll, hl = (x.tolist() for x in (r, y, v, ff, lo, hi))
+    t_py = []
+    for _ in range(cycles):
+        t0 = time.perf_counter_ns()
+        py.update(rl, yl, DT, vl, fl, ll, hl)
+        t_py.append(time.perf_counter_ns() - t0)
+    return {
+        "pid_numpy_p50_us": float(np.percentile(t_np, 50)) / 1e3,
+        "pid_python_floats_p50_us": float(np.percentile(t_py, 50)) / 1e3,
+    }
+
+
+@dataclass
+class Result:
+    seed: int
+    plain: dict[str, float]
+    ours: dict[str, float]
+
+
+def run(seeds: list[int], quick: bool) -> list[Result]:
+    results = []
+    ours_cfg = ControllerConfig()
+    plain_cfg = ControllerConfig.plain(ours_cfg.gains)
+    for seed in seeds:
+        params = load_plant(seed=seed)
+        cal = identify(params, seed, ours_cfg)
+        plain_cal = base_calibration(params)
+        results.append(
+            Result(
+                seed,
+                run_case(params, seed, plain_cfg, plain_cal, quick),
+                run_case(params, seed, ours_cfg, cal, quick),
+            )
+        )
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--quick", action="store_true", help="shorter sine run")
+    ap.add_argument("--pid-only", action="store_true", help="only time numpy vs Python PID")
+    args = ap.parse_args(argv)
+    speed = pid_speed()
+    if args.pid_only:
+        print(
+            json.dumps(speed) if args.json else "\n".join(f"{k}: {v:.1f}" for k, v in speed.items())
+        )
+        return 0
+    results = run(args.seeds, args.quick)
+    if args.json:
+        out: dict[str, Any] = {"dt_s": DT, "n_axes": N, "targets": TARGETS, **speed, "seeds": {}}
+        for r in results:
+            ratio = r.plain["sine_rms_deg"] / max(r.ours["sine_rms_deg"], 1e-12)
+            out["seeds"][str(r.seed)] = {
+                "plain": r.plain,
+                "ours": {
+                    **{k: {"value": v, "target": TARGETS.get(k)} for k, v in r.ours.items()},
+                    "sine_rms_ratio_plain_over_ours": {
+                        "value": ratio,
+                        "target": TARGETS["sine_rms_ratio_plain_over_ours"],
+                    },
+                },
+            }
+        print(json.dumps(out, indent=1))
+        return 0
+    keys = list(results[0].ours)
+    print(f"control bench: lockstep {1 / DT:.0f} Hz, {N} axes, hil_mock plant")
+    print("PID update alone, p50: " + ", ".join(f"{k} {v:.1f}" for k, v in speed.items()))
+    for r in results:
+        print(f"\nseed {r.seed}")
+        print(f"  {'figure':28s} {'plain PID':>12s} {'ours':>12s}   target")
+        for k in keys:
+            t = TARGETS.get(k)
+            ok = "" if t is None else ("ok" if r.ours[k] <= t else "MISSED")
+            ts = "" if t is None else f"<= {t:g}"
+            print(f"  {k:28s} {r.plain[k]:12.3f} {r.ours[k]:12.3f}   {ts:10s} {ok}")
+        ratio = r.plain["sine_rms_deg"] / max(r.ours["sine_rms_deg"], 1e-12)
+        ok = "ok" if ratio >= 3.0 else "MISSED"
+        print(f"  {'sine rms ratio plain/ours':28s} {'':12s} {ratio:12.2f}   >= 3       {ok}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""The per-cycle composition: counts in, motor currents and per-axis status out.
+
+Per cycle, for all axes at once::
+
+    q        = counts_to_rad(counts)          held at the last valid sample if invalid
+    u_ff     = friction(v_ref) + J * a_ref    feed-forward from the setpoint
+    u_bl     = backlash(demand, q, q_motor)   lost-motion take-up
+    dT       = PID(r, q; v_ref, u_ff + u_bl)  clipped to the tension envelope
+    I        = dT * r_capstan / (kt * gear)   the board's current setpoint (A)
+
+The control effort is the *differential cable tension* ``dT`` (N): it is what
+the tension limits are written in and what the friction and backlash models
+produce. The board takes a motor current; the conversion lives in
+``axis_model`` (``tension_to_current``) and nowhere else. Faulted axes command
+0 A (the loop stays at its mechanical pretension) until cleared.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntFlag
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.control.axis_model import (
+    N_AXES,
+    RAD_PER_COUNT,
+    AxisCalibration,
+    SampleGate,
+    counts_to_rad,
+    motor_counts_to_rad,
+)
+from fo_firmware_host.control.backlash import BacklashCompensator, BacklashParams
+from fo_firmware_host.control.friction import friction_feedforward
+from fo_firmware_host.control.pid import PID, PIDGains
+from fo_firmware_host.control.supervision import TensionSupervisor
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+class AxisStatus(IntFlag):
+    """Per-axis status bits (an axis with no bit set is OK)."""
+
+    OK = 0
+    FROZEN = 1
+    """This cycle's sample was invalid: angle held, integrator frozen."""
+    FAULTED = 2
+    """Too many invalid samples in a row: 0 A until cleared."""
+    SATURATED = 4
+    """Command on the tension envelope this cycle."""
+    SATURATED_LONG = 8
+    """On the envelope for longer than the supervisor allows."""
+
+
+_FROZEN, _FAULTED = int(AxisStatus.FROZEN), int(AxisStatus.FAULTED)
+_SATURATED, _SATURATED_LONG = int(AxisStatus.SATURATED), int(AxisStatus.SATURATED_LONG)
+
+DEFAULT_GAINS = PIDGains(
+    kp=300.0, ki=2000.0, kd=4.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT
+)
+"""Tuned on the default plant, seed 0, with the D term on the motor encoder (docs/control.md)."""
+
+DEFAULT_BACKLASH = BacklashParams(k_gap_n_per_rad=30.0, u_smooth_n=0.2)
+"""Gap take-up tuned on the default plant (higher gains kick at reversal: docs/control.md)."""
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Everything but the calibration: gains and which compensations are on."""
+
+    gains: PIDGains = DEFAULT_GAINS
+    backlash: BacklashParams = DEFAULT_BACKLASH
+    friction_v_smooth: float = 0.02
+    """Velocity scale of the friction feed-forward's smooth sign (rad/s)."""
+    friction_scale: float = 1.0
+    """Fraction of the calibrated friction fed forward (0 disables)."""
+    inertia_scale: float = 1.0
+    """Fraction of the calibrated inertia fed forward (0 disables)."""
+    use_motor_encoder: bool = True
+    """Use motor counts for the backlash take-up (else the model-based pre-load)."""
+    d_on_motor: bool = True
+    """Differentiate the joint-referred motor angle for the D term (needs motor counts)."""
+    fusion_tau_s: float = 0.0
+    """Joint/motor encoder fusion time constant (s); 0 uses the joint encoder alone.
+
+    The loop's angle is ``q_motor - lowpass(q_motor - q_joint)``: the joint encoder
+    sets it below ``1/(2 pi tau)``, the 20x finer motor encoder above. Averaging
+    the (noise-dithered) 10-bit joint readings resolves sub-count errors at rest
+    and keeps one-count flicker (kp * 0.35 deg, near the breakaway force) from
+    kicking the joint out of stiction.
+    """
+    max_invalid: int = 5
+    """Invalid samples in a row that fault an axis."""
+    max_saturated_s: float = 0.25
+    """Time on the tension envelope after which an axis is reported."""
+
+    @classmethod
+    def plain(cls, gains: PIDGains = DEFAULT_GAINS) -> ControllerConfig:
+        """Plain PID with the same gains: no feed-forward, no compensation.
+
+        What a user of simple-pid gets: derivative on measurement only (no
+        setpoint velocity), no integrator dead band, no friction, inertia or
+        backlash terms. The derivative filter and back-calculation stay, so
+        the comparison isolates the compensation.
+        """
+        return cls(
+            gains=gains.with_(vel_weight=0.0, i_deadband=0.0),
+            backlash=BacklashParams(),
+            friction_scale=0.0,
+            inertia_scale=0.0,
+            use_motor_encoder=False,
+            d_on_motor=False,
+            fusion_tau_s=0.0,
+        )
+
+
+@dataclass
+class ControlOutput:
+    """One cycle's result for all axes."""
+
+    current_a: FloatArray
+    """Motor current setpoints (A): what goes to the boards."""
+    tension_n: FloatArray
+    """The same command as differential cable tension (N)."""
+    status: NDArray[np.uint8]
+    """``AxisStatus`` bits per axis."""
+    angle_rad: FloatArray
+    """The joint angle the loop used (held where frozen)."""
+
+
+class AxisController:
+    """Per-axis joint-angle control of the whole module, one ``update`` per SYNC."""
+
+    def __init__(
+        self,
+        cal: AxisCalibration | None = None,
+        config: ControllerConfig | None = None,
+    ) -> None:
+        self.cal = (cal or AxisCalibration()).validated()
+        self.config = config or ControllerConfig()
+        n = self.cal.zero_offset_counts.shape[0]
+        self.pid = PID(self.config.gains, n)
+        self.gate = SampleGate(self.config.max_invalid, n)
+        self.backlash = BacklashCompensator(self.cal.backlash_rad, self.config.backlash)
+        self.supervisor = TensionSupervisor(self.cal, self.config.max_saturated_s)
+        self._core = np.zeros(n)
+        self._defl: FloatArray | None = None
+        self._amp_per_n = 1.0 / self.cal.newton_per_amp
+        self._zeros = np.zeros(n)
+        bp = self.config.backlash
+        self._backlash_on = bool(np.any(bp.k_gap_n_per_rad) or np.any(bp.preload_n))
+
+    def set_gains(self, gains: PIDGains) -> None:
+        """Change gains without a bump in the output."""
+        self.pid.set_gains(gains)
+
+    def set_enabled(self, enabled: BoolArray) -> None:
+        """Enable/disable axes; enabling is bumpless (continues from 0 N)."""
+        self.pid.set_enabled(enabled, 0.0)
+
+    def clear_faults(self, axes: BoolArray | None = None) -> None:
+        """Clear latched axis faults; cleared axes restart with a fresh integrator."""
+        mask = np.ones(self._core.shape, dtype=bool) if axes is None else np.asarray(axes, bool)
+        was = self.gate.faulted & mask
+        self.gate.clear(mask)
+        self.pid.reset(was)
+
+    def update(
+        self,
+        measured_counts: NDArray[np.integer],
+        valid_mask: BoolArray,
+        motor_counts: NDArray[np.integer] | None,
+        setpoint_rad: FloatArray,
+        setpoint_vel: FloatArray,
+        dt: float,
+        setpoint_acc: FloatArray | None = None,
+    ) -> ControlOutput:
+        """One control cycle for all axes."""
+        cal, cfg = self.cal, self.config
+        q, frozen = self.gate.update(counts_to_rad(measured_counts, cal), valid_mask)
+        faulted = self.gate.faulted
+        ff = self._zeros
+        if cfg.friction_scale != 0.0:
+            ff = friction_feedforward(setpoint_vel, cal, cfg.friction_v_smooth, cfg.friction_scale)
+        if setpoint_acc is not None and cfg.inertia_scale != 0.0:
+            ff = ff + cfg.inertia_scale * cal.inertia_n_s2_per_rad * setpoint_acc
+        qm = None
+        if cfg.use_motor_encoder and motor_counts is not None:
+            qm = motor_counts_to_rad(motor_counts, cal)
+        q_loop = q
+        if qm is not None and cfg.fusion_tau_s > 0.0:
+            d = qm - q
+            if self._defl is None:
+                self._defl = d
+            else:
+                a = dt / (cfg.fusion_tau_s + dt)
+                self._defl = np.where(frozen, self._defl, self._defl + a * (d - self._defl))
+            q_loop = qm - self._defl
+        bl = self._zeros
+        if self._backlash_on:
+            bl = self.backlash.update(self._core + ff, q, qm, setpoint_vel, dt)
+        sup = self.supervisor
+        u = self.pid.update(
+            setpoint_rad,
+            q_loop,
+            dt,
+            setpoint_vel=setpoint_vel,
+            feedforward=ff + bl,
+            lo=sup.lo,
+            hi=sup.hi,
+            freeze=frozen | faulted,
+            rate_source=qm if cfg.d_on_motor else None,
+        )
+        if faulted.any():
+            u = np.where(faulted, 0.0, u)
+        u = sup.apply(u, dt)
+        self._core = u - bl - ff
+        status = (
+            frozen * _FROZEN
+            + faulted * _FAULTED
+            + sup.saturated * _SATURATED
+            + sup.saturated_long * _SATURATED_LONG
+        ).astype(np.uint8)
+        # == tension_to_current(u, cal), with the constant cached
+        return ControlOutput(u * self._amp_per_n, u, status, q)
+
+
+__all__ = [
+    "DEFAULT_GAINS",
+    "N_AXES",
+    "AxisController",
+    "AxisStatus",
+    "ControlOutput",
+    "ControllerConfig",
+]

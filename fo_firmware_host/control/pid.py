@@ -1,0 +1,191 @@
+"""PID over all axes at once (numpy arrays, one element per axis).
+
+Law, per axis, at each sample k (e = r - y)::
+
+    v_f  = a * v_f + (1 - a) * (y_k - y_{k-1}) / dt     a = tf / (tf + dt)
+    u*   = kp * e + I + kd * (w * r_dot - v_f) + u_ff
+    u    = clip(u*, lo, hi)
+    I   += ki * e * dt  [only where |e| > i_deadband and not frozen]
+           + (dt / tt) * (u - u*)                            (back-calculation)
+
+- **Derivative on measurement**, first-order filtered (``tf``): a setpoint step
+  never reaches the D term. The setpoint *velocity* ``r_dot`` (given by the
+  trajectory generator, never differentiated here) enters with weight ``w``
+  (``vel_weight``; 0 gives the plain derivative-on-measurement PID).
+- **Anti-windup: back-calculation**, not conditional integration. The
+  saturation that matters is applied to the *sum* of PID and feed-forward
+  against per-cycle tension limits that move with the calibration; feeding
+  the applied output back makes the integrator track whatever limit actually
+  bit, with a tunable unwind time ``tt``, and leaves it untouched when no limit
+  is hit. Conditional integration would freeze the integrator at whatever
+  value it had when saturation began, which is wrong once the limit or the
+  feed-forward changes. The integrator is also hard-clamped to ``[lo, hi]``.
+  A small *conditional* part remains on purpose: no integration inside the
+  error dead band ``i_deadband`` (sub-count errors cannot be measured, and
+  integrating them against Coulomb friction is what makes a stick-slip limit
+  cycle), and none on frozen axes (invalid sample).
+- **Bumpless**: while an axis is disabled its output is the manual value and
+  the integrator is back-solved so that enabling continues from it; a gain
+  change re-solves the integrator so the output does not jump.
+- **Speed**: one 24-axis update costs ~29 us with numpy; the same law as a
+  Python loop over floats measured 26..48 us on the same (shared, noisy)
+  machine (``python bench/control.py --pid-only``). For the PID alone it is a
+  draw; numpy wins for the whole cycle (friction tanh, gating, status: the
+  per-axis Python cost multiplies, the numpy cost per extra op is ~1 us) and
+  keeps the laws readable as array expressions, so numpy it is.
+
+Pure: no I/O, no clock; time comes in as ``dt``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class PIDGains:
+    """Gains per axis (arrays, or scalars broadcast to all axes). Effort unit: N."""
+
+    kp: FloatArray | float
+    """Proportional gain (N/rad)."""
+    ki: FloatArray | float
+    """Integral gain (N/(rad*s))."""
+    kd: FloatArray | float
+    """Derivative gain (N*s/rad)."""
+    tf: FloatArray | float = 0.002
+    """Derivative filter time constant (s)."""
+    tt: FloatArray | float = 0.02
+    """Back-calculation tracking time constant (s)."""
+    vel_weight: FloatArray | float = 0.0
+    """Weight of the setpoint velocity in the D term (0: pure derivative on measurement)."""
+    i_deadband: FloatArray | float = 0.0
+    """No integration while |error| <= this (rad)."""
+
+    def broadcast(self, n: int) -> PIDGains:
+        """The same gains as float arrays of length ``n``."""
+        return PIDGains(
+            **{
+                k: np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)).copy()
+                for k, v in self.__dict__.items()
+            }
+        )
+
+    def with_(self, **changes: FloatArray | float) -> PIDGains:
+        """A copy with some gains changed."""
+        return replace(self, **changes)
+
+
+class PID:
+    """Vectorised PID with filtered derivative on measurement and back-calculation."""
+
+    def __init__(self, gains: PIDGains, n_axes: int = 24) -> None:
+        self.n = n_axes
+        self.gains = gains.broadcast(n_axes)
+        self.integral = np.zeros(n_axes)
+        self.vel_f = np.zeros(n_axes)
+        self.y_prev = np.zeros(n_axes)
+        self.started = np.zeros(n_axes, dtype=bool)
+        self.enabled = np.ones(n_axes, dtype=bool)
+        self.manual = np.zeros(n_axes)
+        self.saturated = np.zeros(n_axes, dtype=bool)
+        self.output = np.zeros(n_axes)
+        self._e = np.zeros(n_axes)
+        self._rdot = np.zeros(n_axes)
+        self._zeros = np.zeros(n_axes)
+        self._all_started = False
+        self._all_enabled = True
+
+    # -- configuration ---------------------------------------------------------------
+
+    def set_gains(self, gains: PIDGains) -> None:
+        """Change gains bumplessly: the integrator absorbs the jump of the P and D terms."""
+        new = gains.broadcast(self.n)
+        old = self.gains
+        before = old.kp * self._e + old.kd * (old.vel_weight * self._rdot - self.vel_f)
+        after = new.kp * self._e + new.kd * (new.vel_weight * self._rdot - self.vel_f)
+        self.integral = np.where(self.started, self.integral + before - after, self.integral)
+        self.gains = new
+
+    def set_enabled(self, enabled: BoolArray, manual: FloatArray | float = 0.0) -> None:
+        """Enable/disable axes; disabled axes output ``manual`` and track it bumplessly."""
+        self.enabled = np.asarray(enabled, dtype=bool).copy()
+        self._all_enabled = bool(self.enabled.all())
+        self.manual = np.broadcast_to(np.asarray(manual, dtype=np.float64), (self.n,)).copy()
+
+    def reset(self, axes: BoolArray | None = None) -> None:
+        """Forget the state (integrator, derivative filter) of some or all axes."""
+        mask = np.ones(self.n, dtype=bool) if axes is None else np.asarray(axes, dtype=bool)
+        self.integral[mask] = 0.0
+        self.vel_f[mask] = 0.0
+        self.started[mask] = False
+        self._all_started = bool(self.started.all())
+
+    # -- the law -----------------------------------------------------------------------
+
+    def update(
+        self,
+        setpoint: FloatArray,
+        measurement: FloatArray,
+        dt: float,
+        *,
+        setpoint_vel: FloatArray | None = None,
+        feedforward: FloatArray | None = None,
+        lo: FloatArray | float = -np.inf,
+        hi: FloatArray | float = np.inf,
+        freeze: BoolArray | None = None,
+        rate_source: FloatArray | None = None,
+    ) -> FloatArray:
+        """One sample for all axes; returns the saturated output (effort units).
+
+        ``freeze`` marks axes whose measurement is not to be trusted this cycle
+        (held sample): their integrator and derivative filter do not move.
+        ``rate_source`` is the signal the D term differentiates when it is not
+        ``measurement`` itself (e.g. the joint-referred motor angle, which
+        resolves 20x finer than the joint encoder); same units (rad).
+        """
+        g = self.gains
+        y = measurement if rate_source is None else rate_source
+        if not self._all_started:  # first sample: no derivative kick
+            self.y_prev = np.where(self.started, self.y_prev, y)
+            self.started[:] = True
+            self._all_started = True
+        a = g.tf / (g.tf + dt)
+        vel_f = a * self.vel_f + ((1.0 - a) / dt) * (y - self.y_prev)
+        frz = np.zeros(self.n, dtype=bool) if freeze is None else freeze
+        frozen = bool(frz.any())
+        if frozen:
+            vel_f = np.where(frz, self.vel_f, vel_f)
+        self.vel_f = vel_f
+        self.y_prev = y
+        e = setpoint - measurement
+        rdot = self._zeros if setpoint_vel is None else setpoint_vel
+        pd = g.kp * e + g.kd * (g.vel_weight * rdot - vel_f)
+        if feedforward is not None:
+            pd = pd + feedforward
+        u_star = pd + self.integral
+        u = np.minimum(np.maximum(u_star, lo), hi)
+        if not self._all_enabled:
+            u = np.where(self.enabled, u, self.manual)
+        # integrator: conditional dead band and freeze, then back-calculation
+        di = (g.ki * dt) * e * (np.abs(e) > g.i_deadband)
+        if frozen:
+            di = np.where(frz, 0.0, di)
+        integral = self.integral + di + (dt / g.tt) * (u - u_star)
+        integral = np.minimum(np.maximum(integral, lo), hi)
+        if not self._all_enabled:
+            # disabled axes: back-solve so that enabling continues from the manual output
+            integral = np.where(self.enabled, integral, self.manual - pd)
+            self.saturated = self.enabled & (u != u_star)
+        else:
+            self.saturated = u != u_star
+        self.integral = integral
+        self.output = u
+        self._e = e
+        self._rdot = rdot
+        return u

@@ -1,0 +1,1 @@
+"""Data files of hil_mock (the default plant file); a package so it is installed."""

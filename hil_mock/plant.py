@@ -1,0 +1,517 @@
+"""Physics of N Bowden-cable axes (motor, gearbox, pull-pull cable loop, joint, encoders).
+
+How it works
+------------
+Every axis is two bodies in cable coordinates (metres of cable):
+``u`` = cable at the motor drum (motor shaft angle * r_drum / gear ratio, minus any
+cable slip on the drum) and
+``z`` = cable at the joint pulley (joint angle * r_joint). Pure numpy over the axes;
+no I/O, no clock: ``step(current_cmd, dt)`` advances the simulated time by ``dt``.
+
+* Current loop: first order with the board's bandwidth towards the command, clipped
+  to the current limit and to what the supply can drive against the back-EMF:
+  ``di/dt = 2 pi f_bw (clip(i_cmd, (-V - k_t w)/R, (V - k_t w)/R) - i)`` (exact
+  exponential update per substep).
+* Motor: ``M_m du'' = (k_t/G) i - dT - c_m du' - F_gear sign(du')`` with
+  ``G = r_drum/N``, ``M_m = J_rotor/G^2``; the gearbox Coulomb term is a velocity-level
+  (stick exactly at rest) friction.
+* Cable loop: stretch ``x = u - z``; backlash is a dead zone of half-width
+  ``b r_j / 2`` (``xe = x - clip(x, -b r_j/2, b r_j/2)``); each cable carries
+  ``T_A = max(0, T0 + k xe)``, ``T_B = max(0, T0 - k xe)`` plus a stretch-rate damping
+  ``c_c`` while out of the dead zone. Net tension at the drum ``dT = T_A - T_B + F_d``.
+* Sheath friction, capstan law ``T_out = T_in exp(-mu theta)``, lumped at the joint
+  end: moving ``+`` the joint gets ``F+ = T_A e^-s - T_B e^s``, moving ``-`` it gets
+  ``F- = T_A e^s - T_B e^-s`` (``s = mu theta = -ln(1 - friction_frac)``; at rest
+  ``s`` is ``stiction_ratio`` times larger). Velocity-level Coulomb (time-stepping
+  Karnopp): the joint stays exactly at rest while the force needed to hold it lies in
+  ``[F+, F-]`` (static); otherwise it slides with the kinetic force. Hence the
+  friction grows with tension (pretension and load), and stick-slip is real.
+  Viscous sheath and bearing drag act on ``z'``.
+* Joint: ``M_j dz'' = F_cable - c_z dz' + tau_ext/r_j - F_stop``, ``M_j = J/r_j^2``;
+  hard stops at ``|q| = joint_limit`` are stiff spring-dampers treated by backward
+  Euler, engaged when the step would end beyond the stop, so their stiffness never
+  limits the step and a collision never gains energy.
+* Integrator: semi-implicit (symplectic) Euler with ``ceil(dt/h_max)`` substeps, where
+  ``h_max`` keeps ``omega_cable h <= 0.65`` for the stiffest axis (stability needs < 2;
+  the cable mode's frequency is then 1.8 % high) and the explicit damping small: one
+  substep per 1 ms for the defaults, more for stiffer files, stable for any ``dt``. It
+  conserves ``discrete_energy()`` exactly for a lossless linear cable (no drift).
+* Read-outs at the sampling instant (``sample()``): AS5040 word (10 bit, mounting
+  offset, direction, 0.12 deg rms transition noise, status bits from the field
+  strength, even parity), incremental motor encoder counts, and the measured motor
+  current (noise, ADC quantisation).
+
+Plant faults (``magnet_loss``, ``parity_errors``, ``stuck_motor``, ``cable_slip``) are
+methods; each is recorded in ``fault_log`` and passed to ``on_fault`` if set.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hil_mock._as5040 import encode_words
+from hil_mock.plant_params import PlantParams
+
+FloatArray = NDArray[np.float64]
+Axes = int | Sequence[int] | None
+
+COUNTS_PER_REV = 1024
+# parity of the 10 angle bits once shifted into bits 15..6 (bit 0 of the word)
+_PARITY10 = (np.bitwise_count(np.arange(COUNTS_PER_REV, dtype=np.uint16)) & 1).astype(np.uint16)
+_CPR_JOINT = COUNTS_PER_REV / (2.0 * math.pi)
+_OMEGA_H_MAX = 0.65  # max omega*h of the cable mode per substep (stability limit is 2)
+
+# AS5040 field strength bands [mT] (data sheet: in range 45..75 mT). Our simplified,
+# static reading of the MagINC/MagDEC indicator: weak -> MagDEC, strong -> MagINC,
+# far out of range -> both (and LIN); nearly no magnet -> COF too (angle invalid).
+FIELD_OK_LO, FIELD_OK_HI = 45.0, 75.0
+FIELD_RED_LO, FIELD_RED_HI = 25.0, 135.0
+FIELD_COF_LO = 10.0
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """One plant-level fault injected (or cleared) at simulated time ``t``."""
+
+    t: float
+    kind: str
+    axes: tuple[int, ...]
+    detail: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """What a board reads on SYNC: per axis AS5040 word, motor counts, motor current."""
+
+    as5040_word: NDArray[np.uint16]
+    motor_counts: NDArray[np.int64]
+    current_A: FloatArray
+
+
+class Plant:
+    """N axes of motor + Bowden cable + joint + encoders, stepped with a given ``dt``."""
+
+    def __init__(
+        self,
+        params: PlantParams,
+        seed: int = 0,
+        on_fault: Callable[[FaultEvent], None] | None = None,
+    ) -> None:
+        p = params
+        self.params = p
+        self.n_axes = p.n_axes
+        self.on_fault = on_fault
+        self.fault_log: list[FaultEvent] = []
+        self._seed = seed
+
+        # cable-coordinate constants
+        self._G = p.capstan_radius / p.gear_ratio  # m of cable per motor rad
+        self._Mm = p.rotor_inertia / self._G**2
+        self._kF = p.kt / self._G
+        self._cm = p.motor_viscous / self._G**2
+        self._Fgear = p.gear_friction / p.capstan_radius
+        self._rj = p.joint_radius
+        self._Mj = p.joint_inertia / p.joint_radius**2
+        self._cz = p.sheath_viscous + p.joint_damping / p.joint_radius**2
+        self._Kstop = p.stop_stiffness / p.joint_radius**2
+        self._Cstop = p.stop_damping / p.joint_radius**2
+        self._zlim = p.joint_limit * p.joint_radius
+        self._hb = 0.5 * p.backlash * p.joint_radius
+        s_k = -np.log1p(-p.friction_frac)
+        self._ek = np.exp(s_k)
+        self._es = np.exp(s_k * p.stiction_ratio)
+        self._k = p.cable_stiffness
+        self._T0 = p.pretension
+        self._cc = p.cable_damping
+        self._sigma_counts = p.enc_noise * _CPR_JOINT
+        self._motor_cpr_per_m = p.motor_cpr / (2.0 * math.pi) / self._G
+        self._enc_offset = p.enc_offset
+        self._enc_gain = p.enc_direction * _CPR_JOINT / p.joint_radius
+        self._inoise = p.current_noise
+        self._has_lsb = p.current_lsb > 0.0
+        self._lsb = p.current_lsb
+        self._inv_lsb = 1.0 / np.where(self._has_lsb, p.current_lsb, 1.0)
+
+        # fast path: the supply clamp only matters when a motor runs faster than where
+        # its headroom falls below the current limit
+        w_fast = (p.supply_v - p.resistance * p.current_limit) / p.kt
+        self._vfast = 0.9 * np.maximum(w_fast, 0.0) * self._G
+        inv_m = 1.0 / self._Mm + 1.0 / self._Mj
+        omega = np.sqrt(2.0 * self._k * inv_m)
+        damp = (2.0 * self._cc + self._cm + self._cz) * inv_m  # explicit damping rate
+        h_damp = 0.5 / np.maximum(damp, 1e-12)
+        self.h_max = float(min(np.min(_OMEGA_H_MAX / omega), np.min(h_damp)))
+        self._h_cache: tuple[float, dict[str, FloatArray]] | None = None
+        self._h_last = self.h_max
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Power-on state: at rest at ``initial_angle``, cable centred, no faults, t = 0."""
+        n = self.n_axes
+        p = self.params
+        self.t = 0.0
+        self._rng = np.random.default_rng(self._seed)
+        self._i = np.zeros(n)
+        self._z = p.initial_angle * self._rj
+        self._vz = np.zeros(n)
+        self._u = self._z.copy()
+        self._vu = np.zeros(n)
+        self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
+        self._u0 = self._u.copy()  # incremental motor encoder zero
+        self._fext = np.zeros(n)
+        self._free = np.ones(n)  # 0.0 where the motor is stuck
+        self._field = p.field_mT.copy()
+        self._parity_p = np.zeros(n)
+        self._any_parity = False
+        self._refresh_status()
+        self.fault_log.clear()
+
+    def _vec(self, value: ArrayLike) -> FloatArray:
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim == 0:
+            return np.full(self.n_axes, float(arr))
+        if arr.shape != (self.n_axes,):
+            raise ValueError(f"expected {self.n_axes} values, got shape {arr.shape}")
+        return arr
+
+    def _constants(self, h: float) -> dict[str, FloatArray]:
+        """Per-substep coefficient arrays for step length ``h`` (cached)."""
+        if self._h_cache is not None and self._h_cache[0] == h:
+            return self._h_cache[1]
+        p = self.params
+        a_h = 2.0 * math.pi * p.current_bw * h
+        alpha = -np.expm1(-a_h)  # exact first-order update over h
+        g_m = h / self._Mm
+        g_j = h / self._Mj
+        ek, es = self._ek, self._es
+        c = {
+            "keep_i": 1.0 - alpha,
+            "avg_i": alpha / a_h,  # mean of the exponential over the substep
+            "emf_r": p.kt / (self._G * p.resistance),
+            "vs_r": p.supply_v / p.resistance,
+            "gkF": g_m * self._kF,
+            "g_m": g_m,
+            "keep_vu": 1.0 - g_m * self._cm,
+            "fg": g_m * self._Fgear,
+            "g_j": g_j,
+            "keep_vz": 1.0 - g_j * self._cz,
+            "gK": g_j * self._Kstop,
+            "inv_den": 1.0 / (1.0 + g_j * (self._Cstop + h * self._Kstop)),
+            # friction widths per N of T_A / T_B, as velocity impulses
+            "k1": g_j * (1.0 - 1.0 / ek),
+            "k2": g_j * (ek - 1.0),
+            "s1": g_j * (1.0 - 1.0 / es),
+            "s2": g_j * (es - 1.0),
+        }
+        self._h_cache = (h, c)
+        return c
+
+    # ------------------------------------------------------------------ dynamics
+    def step(self, current_cmd_A: ArrayLike, dt: float) -> None:
+        """Advance by ``dt`` seconds with the commanded motor currents held constant."""
+        if not dt > 0.0:
+            raise ValueError("dt must be > 0")
+        p = self.params
+        lim = p.current_limit
+        cmd = np.minimum(np.maximum(self._vec(current_cmd_A), -lim), lim)
+        n_sub = max(1, math.ceil(dt / self.h_max - 1e-9))
+        h = dt / n_sub
+        c = self._constants(h)
+        keep_i, avg_i, emf_r, vs_r = c["keep_i"], c["avg_i"], c["emf_r"], c["vs_r"]
+        gkF, g_m, keep_vu, fg = c["gkF"], c["g_m"], c["keep_vu"], c["fg"]
+        g_j, keep_vz, gK, inv_den = c["g_j"], c["keep_vz"], c["gK"], c["inv_den"]
+        k1, k2, s1, s2 = c["k1"], c["k2"], c["s1"], c["s2"]
+        hb, nhb, k, T0, cc2 = self._hb, -self._hb, self._k, self._T0, 2.0 * self._cc
+        zl, nzl, free, fast = self._zlim, -self._zlim, self._free, self._vfast
+        nfg = -fg
+        gfext = g_j * self._fext
+        i, u, vu, z, vz = self._i, self._u, self._vu, self._z, self._vz
+        for _ in range(n_sub):
+            # current loop; the supply clamps it against the back-EMF only at high speed
+            tgt = cmd
+            if (np.abs(vu) > fast).any():
+                e = vu * emf_r
+                tgt = np.minimum(np.maximum(cmd, -vs_r - e), vs_r - e)
+            di = i - tgt
+            i_mean = tgt + di * avg_i
+            i = tgt + di * keep_i
+            # cable loop (u: cable at the drum): dead zone, pretension, slack, damping
+            x = u - z
+            xe = x - np.minimum(np.maximum(x, nhb), hb)
+            kx = k * xe
+            ta = np.maximum(T0 + kx, 0.0)
+            tb = np.maximum(T0 - kx, 0.0)
+            dtn = ta - tb + (cc2 * (vu - vz)) * (xe != 0.0)
+            # motor side, gearbox Coulomb friction at velocity level
+            au = vu * keep_vu + gkF * i_mean - g_m * dtn
+            vu = (au - np.minimum(np.maximum(au, nfg), fg)) * free
+            # joint side: trial velocity without sheath friction; a hard stop is engaged
+            # when the step would end beyond it (backward Euler in position and speed)
+            v0 = vz * keep_vz + gfext + g_j * dtn
+            hit = None
+            if (np.abs(z) + h * np.abs(v0) > zl).any():  # some step may end past a stop
+                zp = z + h * v0
+                over = np.sign(zp - np.minimum(np.maximum(zp, nzl), zl))
+                hit = over != 0.0
+                v0 = v0 - gK * (z - over * zl) * hit
+            # capstan friction: kinetic band [-wn, wp], static band while at rest
+            wp = ta * k1 + tb * k2
+            wn = ta * k2 + tb * k1
+            vk = v0 - np.minimum(np.maximum(v0, -wn), wp)
+            rest = vz == 0.0
+            if rest.any():
+                hold = rest & (v0 <= ta * s1 + tb * s2) & (v0 >= -(ta * s2 + tb * s1))
+                vk = np.where(hold, 0.0, vk)
+            vz = vk if hit is None else np.where(hit, vk * inv_den, vk)
+            u = u + h * vu
+            z = z + h * vz
+        self._i, self._u, self._vu, self._z, self._vz = i, u, vu, z, vz
+        self._h_last = h
+        self.t += dt
+
+    def set_state(
+        self,
+        joint_angle: ArrayLike | None = None,
+        joint_velocity: ArrayLike | None = None,
+        drum_angle_at_joint: ArrayLike | None = None,
+        motor_velocity: ArrayLike | None = None,
+        current: ArrayLike | None = None,
+    ) -> None:
+        """Place the plant in a given state (tests, scenario set-up); angles in rad."""
+        if joint_angle is not None:
+            self._z = self._vec(joint_angle) * self._rj
+        if joint_velocity is not None:
+            self._vz = self._vec(joint_velocity) * self._rj
+        if drum_angle_at_joint is not None:
+            self._u = self._vec(drum_angle_at_joint) * self._rj - self._slip
+        if motor_velocity is not None:
+            self._vu = self._vec(motor_velocity) * self._G * self._free
+        if current is not None:
+            self._i = self._vec(current).copy()
+
+    def set_external_torque(self, torque_Nm: ArrayLike) -> None:
+        """Torque applied to the joints from outside (a finger, a load), N m, held."""
+        self._fext = self._vec(torque_Nm) / self._rj
+
+    # ------------------------------------------------------------------ truth read-outs
+    @property
+    def joint_angle(self) -> FloatArray:
+        """True joint angles [rad]."""
+        return self._z / self._rj
+
+    @property
+    def joint_velocity(self) -> FloatArray:
+        """True joint velocities [rad/s]."""
+        return self._vz / self._rj
+
+    @property
+    def motor_angle(self) -> FloatArray:
+        """True motor shaft angles [rad] (before the gearbox)."""
+        return (self._u + self._slip) / self._G
+
+    @property
+    def motor_velocity(self) -> FloatArray:
+        """True motor shaft speeds [rad/s]."""
+        return self._vu / self._G
+
+    @property
+    def drum_angle_at_joint(self) -> FloatArray:
+        """Motor drum position expressed as a joint angle [rad]: cable at the drum / r_joint."""
+        return (self._u + self._slip) / self._rj
+
+    @property
+    def current(self) -> FloatArray:
+        """True motor currents [A]."""
+        return self._i.copy()
+
+    def cable_tensions(self) -> tuple[FloatArray, FloatArray]:
+        """Spring tensions (T_A, T_B) of the two cables at the drum [N]."""
+        x = self._u - self._z
+        kx = self._k * (x - np.clip(x, -self._hb, self._hb))
+        return np.maximum(self._T0 + kx, 0.0), np.maximum(self._T0 - kx, 0.0)
+
+    def net_tension(self) -> FloatArray:
+        """Net spring tension T_A - T_B at the drum [N] (what moves the joint)."""
+        ta, tb = self.cable_tensions()
+        return ta - tb
+
+    def energy(self) -> FloatArray:
+        """Mechanical energy per axis [J]: kinetic + cable springs + hard-stop springs."""
+        ta, tb = self.cable_tensions()
+        k = self._k
+        spring = 0.5 * (ta**2 + tb**2 - 2.0 * self._T0**2) / k
+        pen = self._z - np.clip(self._z, -self._zlim, self._zlim)
+        out: FloatArray = (
+            0.5 * self._Mm * self._vu**2
+            + 0.5 * self._Mj * self._vz**2
+            + spring
+            + 0.5 * self._Kstop * pen**2
+        )
+        return out
+
+    def discrete_energy(self) -> FloatArray:
+        """The energy the integrator conserves for a lossless linear cable [J].
+
+        Symplectic Euler keeps ``E - (h/2) v . grad V`` exactly constant for a linear
+        spring (``E`` itself oscillates by O(omega h)); with losses it must not grow.
+        """
+        corr = 0.5 * self._h_last * (self._vu - self._vz) * self.net_tension()
+        out: FloatArray = self.energy() - corr
+        return out
+
+    def breakaway_tension(self) -> FloatArray:
+        """Net drum tension at which a resting, unloaded joint starts to slide [N].
+
+        From ``F+ = 0`` with ``T_A,B = T0 +- dT/2`` (both cables taut):
+        ``dT = 2 T0 tanh(s_static)``, capped at the slack limit.
+        """
+        s = np.log(self._es)
+        return np.asarray(2.0 * self._T0 * np.tanh(s), dtype=np.float64)
+
+    # ------------------------------------------------------------------ sensors
+    def motor_counts(self) -> NDArray[np.int64]:
+        """Incremental motor encoder counts since power-on (or ``zero_motor_counter``)."""
+        drum = self._u + self._slip - self._u0
+        return np.floor(drum * self._motor_cpr_per_m).astype(np.int64)
+
+    def zero_motor_counter(self, axes: Axes = None) -> None:
+        """Restart the incremental motor encoders at 0 (what a board reset does)."""
+        idx = self._axes(axes)
+        self._u0[idx] = self._u[idx] + self._slip[idx]
+
+    def measured_current(self) -> FloatArray:
+        """Motor current as the board's ADC reads it [A]: noise, then quantisation."""
+        return self._adc(self._i + self._inoise * self._rng.standard_normal(self.n_axes))
+
+    def _adc(self, raw: FloatArray) -> FloatArray:
+        return np.where(self._has_lsb, np.round(raw * self._inv_lsb) * self._lsb, raw)
+
+    def _refresh_status(self) -> None:
+        """Recompute the cached AS5040 status bits from the field strength."""
+        b = self._field
+        red = (b < FIELD_RED_LO) | (b > FIELD_RED_HI)
+        self._cof = b < FIELD_COF_LO
+        self._lin = red
+        self._mag_inc = (b > FIELD_OK_HI) | red
+        self._mag_dec = (b < FIELD_OK_LO) | red
+        ones = np.ones(self.n_axes, dtype=np.bool_)
+        zero = np.zeros(self.n_axes, dtype=np.int64)
+        # status part of the word with its parity (the angle bits are 0 here)
+        self._status_word = encode_words(
+            zero, ones, self._cof, self._lin, self._mag_inc, self._mag_dec
+        )
+        self._any_cof = bool(self._cof.any())
+
+    def as5040_counts(self, noise: FloatArray | None = None) -> NDArray[np.int64]:
+        """AS5040 angle counts 0..1023 now (garbage where the CORDIC overflows)."""
+        if noise is None:
+            noise = self._rng.standard_normal(self.n_axes)
+        raw = self._enc_offset + self._z * self._enc_gain + self._sigma_counts * noise
+        counts = np.floor(raw).astype(np.int64) & 0x3FF
+        if self._any_cof:
+            garbage = self._rng.integers(0, COUNTS_PER_REV, size=self.n_axes)
+            counts = np.where(self._cof, garbage, counts)
+        return counts
+
+    def as5040_status(self) -> dict[str, NDArray[np.bool_]]:
+        """AS5040 status bits (ocf, cof, lin, mag_inc, mag_dec) as the chips report them."""
+        return {
+            "ocf": np.ones(self.n_axes, dtype=np.bool_),
+            "cof": self._cof.copy(),
+            "lin": self._lin.copy(),
+            "mag_inc": self._mag_inc.copy(),
+            "mag_dec": self._mag_dec.copy(),
+        }
+
+    def _words(self, counts: NDArray[np.int64]) -> NDArray[np.uint16]:
+        words: NDArray[np.uint16] = (counts.astype(np.uint16) << np.uint16(6)) | (
+            self._status_word ^ _PARITY10[counts]
+        )
+        if self._any_parity:
+            flip = self._rng.random(self.n_axes) < self._parity_p
+            words = words ^ flip.astype(np.uint16)
+        return words
+
+    def as5040_words(self) -> NDArray[np.uint16]:
+        """Raw 16-bit AS5040 words now (status bits, even parity, parity faults)."""
+        return self._words(self.as5040_counts())
+
+    def sample(self) -> Sample:
+        """Everything a board samples on SYNC, at the current simulated time."""
+        n = self.n_axes
+        noise = self._rng.standard_normal(2 * n)
+        words = self._words(self.as5040_counts(noise[:n]))
+        current = self._adc(self._i + self._inoise * noise[n:])
+        return Sample(words, self.motor_counts(), current)
+
+    # ------------------------------------------------------------------ faults
+    def _axes(self, axes: Axes) -> NDArray[np.intp]:
+        if axes is None:
+            return np.arange(self.n_axes)
+        idx = np.atleast_1d(np.asarray(axes, dtype=np.intp))
+        if idx.size and (idx.min() < 0 or idx.max() >= self.n_axes):
+            raise IndexError(f"axis out of range 0..{self.n_axes - 1}: {axes!r}")
+        return idx
+
+    def _log(self, kind: str, idx: NDArray[np.intp], **detail: float) -> None:
+        event = FaultEvent(self.t, kind, tuple(int(a) for a in idx), dict(detail))
+        self.fault_log.append(event)
+        if self.on_fault is not None:
+            self.on_fault(event)
+
+    def magnet_loss(self, axes: Axes = None, lost: bool = True) -> None:
+        """Encoder magnet gone (field ~0: COF, LIN, MagINC+MagDEC set, garbage angles)."""
+        idx = self._axes(axes)
+        self._field[idx] = 0.0 if lost else self.params.field_mT[idx]
+        self._refresh_status()
+        self._log("magnet_loss" if lost else "magnet_restored", idx)
+
+    def set_field_strength(self, axes: Axes, field_mT: float) -> None:
+        """Magnet field seen by the AS5040 [mT] (a loose or misplaced magnet)."""
+        idx = self._axes(axes)
+        self._field[idx] = field_mT
+        self._refresh_status()
+        self._log("field_strength", idx, field_mT=field_mT)
+
+    def parity_errors(self, axes: Axes = None, probability: float = 1.0) -> None:
+        """Flip the parity bit of each AS5040 word with ``probability`` (0 ends it)."""
+        idx = self._axes(axes)
+        self._parity_p[idx] = probability
+        self._any_parity = bool(self._parity_p.any())
+        self._log("parity_errors", idx, probability=probability)
+
+    def stuck_motor(self, axes: Axes = None, stuck: bool = True) -> None:
+        """Motor shaft seized (or freed): it stops dead; the current still flows."""
+        idx = self._axes(axes)
+        self._free[idx] = 0.0 if stuck else 1.0
+        if stuck:
+            self._vu[idx] = 0.0
+        self._log("stuck_motor" if stuck else "motor_freed", idx)
+
+    def cable_slip(self, axes: Axes, delta_rad: float) -> None:
+        """Cable slips on the drum by ``delta_rad`` of joint angle: an offset jump.
+
+        Afterwards the joint sits ``delta_rad`` lower (for a positive slip) relative to
+        the motor; the stretch changes at once and the loop settles to the new offset.
+        """
+        idx = self._axes(axes)
+        d = delta_rad * self._rj[idx]
+        self._slip[idx] += d  # the drum keeps its angle ...
+        self._u[idx] -= d  # ... while the cable on it moves back
+        self._log("cable_slip", idx, delta_rad=delta_rad)
+
+    def clear_faults(self, axes: Axes = None) -> None:
+        """End magnet loss, field changes, parity errors and stuck motors (slips stay)."""
+        idx = self._axes(axes)
+        self._field[idx] = self.params.field_mT[idx]
+        self._parity_p[idx] = 0.0
+        self._any_parity = bool(self._parity_p.any())
+        self._free[idx] = 1.0
+        self._refresh_status()
+        self._log("clear", idx)

@@ -1,0 +1,123 @@
+"""Laws of the vectorised PID."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fo_firmware_host.control.pid import PID, PIDGains
+
+N = 24
+DT = 0.001
+
+
+def _pid(**kw: float) -> PID:
+    base: dict[str, float] = {"kp": 100.0, "ki": 1000.0, "kd": 2.0, "tf": 0.002, "tt": 0.01}
+    base.update(kw)
+    return PID(PIDGains(**base), N)
+
+
+def test_derivative_ignores_setpoint_steps() -> None:
+    pid = _pid(ki=0.0)
+    y = np.zeros(N)
+    u0 = pid.update(np.zeros(N), y, DT).copy()
+    u1 = pid.update(np.full(N, 0.2), y, DT)
+    # a setpoint step reaches the output through P only: no derivative kick
+    np.testing.assert_allclose(u1 - u0, 100.0 * 0.2)
+
+
+def test_derivative_acts_on_measurement() -> None:
+    pid = _pid(ki=0.0, kp=0.0)
+    pid.update(np.zeros(N), np.zeros(N), DT)
+    u = pid.update(np.zeros(N), np.full(N, 0.001), DT)
+    assert np.all(u < 0.0)  # opposes the motion
+
+
+def test_first_sample_has_no_derivative_kick() -> None:
+    pid = _pid(ki=0.0, kp=0.0)
+    u = pid.update(np.zeros(N), np.full(N, 0.3), DT)
+    np.testing.assert_allclose(u, 0.0)
+
+
+def _windup_run(tt: float) -> tuple[float, int]:
+    """Saturated plant for 1 s, then the error reverses: integrator peak and recovery cycles."""
+    pid = _pid(kd=0.0, tt=tt)
+    y = np.zeros(N)
+    peak = 0.0
+    for _ in range(1000):  # plant stuck: error 0.1 rad, output limited to 1 N
+        pid.update(np.full(N, 0.1), y, DT, lo=-1.0, hi=1.0)
+        peak = max(peak, float(np.max(np.abs(pid.integral))))
+    cycles = 0
+    while pid.update(np.full(N, -0.001), y, DT, lo=-1.0, hi=1.0)[0] > 0.0:
+        cycles += 1
+        if cycles > 100_000:
+            break
+    return peak, cycles
+
+
+def test_anti_windup_engages() -> None:
+    peak_bc, recover_bc = _windup_run(tt=0.01)
+    peak_off, recover_off = _windup_run(tt=1e12)  # back-calculation effectively off
+    assert peak_bc <= 1.0 + 1e-9  # tracks the limit
+    assert peak_off >= 1.0 - 1e-9  # hard clamp only
+    assert recover_bc < 20
+    assert recover_bc < recover_off
+
+
+def test_output_limits_respected_per_axis() -> None:
+    pid = _pid()
+    rng = np.random.default_rng(1)
+    lo = -rng.uniform(0.5, 3.0, N)
+    hi = rng.uniform(0.5, 3.0, N)
+    for _ in range(200):
+        u = pid.update(rng.normal(0, 1, N), rng.normal(0, 1, N), DT, lo=lo, hi=hi)
+        assert np.all(u >= lo) and np.all(u <= hi)
+    assert pid.saturated.any()
+
+
+def test_bumpless_enable() -> None:
+    pid = _pid()
+    pid.set_enabled(np.zeros(N, dtype=bool), manual=0.7)
+    r, y = np.full(N, 0.05), np.zeros(N)
+    for _ in range(50):
+        u = pid.update(r, y, DT)
+        np.testing.assert_allclose(u, 0.7)
+    pid.set_enabled(np.ones(N, dtype=bool))
+    u = pid.update(r, y, DT)
+    # continues from the manual output (only one cycle of integration apart)
+    np.testing.assert_allclose(u, 0.7, atol=1000.0 * 0.05 * DT + 1e-9)
+
+
+def test_bumpless_gain_change() -> None:
+    pid = _pid()
+    r = np.full(N, 0.05)
+    y = np.zeros(N)
+    for _ in range(20):
+        before = pid.update(r, y, DT).copy()
+    pid.set_gains(PIDGains(kp=400.0, ki=1000.0, kd=8.0, tf=0.002, tt=0.01))
+    after = pid.update(r, y, DT)
+    np.testing.assert_allclose(after, before, atol=1000.0 * 0.05 * DT + 1e-9)
+    # but the new gains are in force: a measurement change now costs 400 N/rad
+    nxt = pid.update(r, y + 0.001, DT)
+    assert np.all(after - nxt > 0.3)
+
+
+def test_freeze_holds_integrator_and_derivative() -> None:
+    pid = _pid()
+    freeze = np.zeros(N, dtype=bool)
+    freeze[3] = True
+    pid.update(np.zeros(N), np.zeros(N), DT)
+    i0 = pid.integral.copy()
+    for k in range(10):
+        pid.update(np.full(N, 0.1), np.full(N, 0.001 * k), DT, freeze=freeze)
+    assert pid.integral[3] == i0[3]
+    assert pid.vel_f[3] == 0.0
+    assert pid.integral[0] > i0[0]
+
+
+def test_integrator_dead_band() -> None:
+    pid = _pid(i_deadband=0.01)
+    for _ in range(100):
+        pid.update(np.full(N, 0.005), np.zeros(N), DT)
+    np.testing.assert_allclose(pid.integral, 0.0)
+    pid.update(np.full(N, 0.02), np.zeros(N), DT)
+    assert np.all(pid.integral > 0.0)
