@@ -1,0 +1,751 @@
+"""The local API protocol: JSON lines, parsed into typed requests (pure, no I/O).
+
+How it works: a client sends one JSON object per line, ``{"op": ..., "id": ...,
+fields}``; :func:`parse_request` turns the line into one frozen request
+dataclass (see :data:`OPS`) or raises :class:`ApiError` with a stable
+:class:`ErrorCode` and a one-line message. The daemon answers every request
+with exactly one line::
+
+    {"id": 7, "ok": true, "result": {...}}
+    {"id": 7, "ok": false, "error": {"code": "outside-limits", "message": "..."}}
+
+and streams telemetry to subscribers as ``{"event": "telemetry", "seq": n,
+"dropped": k, "data": {...}}`` (``dropped``: events this client missed because
+it read too slowly).
+
+What is refused here, before anything reaches the daemon: lines that are not
+one UTF-8 JSON object, duplicate keys, unknown ops, missing or unknown
+fields, wrong types (``true`` is not a number), NaN and infinities (the
+literals ``NaN``/``Infinity`` and overflowing numbers like ``1e999``), values
+out of range, and joint targets outside :class:`RequestLimits`. The daemon
+checks table entries it resolves by name with the same
+:func:`check_joint_targets`, so nothing outside the joint limits and no NaN
+reaches a motor.
+
+Motion ownership (:class:`MotionOwnership`): the client whose motion request
+was accepted owns the motion while it runs; another client's motion request
+is refused with ``busy`` unless it carries ``"takeover": true``. Stopping
+(disable, estop) is never owned: any client may stop the display.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING, Any, Final
+
+from fo_firmware_host.table_spec import KINDS
+from protocol.errors import FOError
+
+if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
+
+MAX_LINE: Final = 65_536
+"""Longest request line in bytes (the server closes a client that exceeds it)."""
+MAX_ID_LEN: Final = 64
+MAX_NAME_LEN: Final = 200
+MAX_DURATION_S: Final = 600.0
+MAX_DWELL_S: Final = 3600.0
+MAX_PLAY_SHAPES: Final = 1000
+MAX_SUBSCRIBE_HZ: Final = 100.0
+GAIN_RANGES: Final[dict[str, tuple[float, float]]] = {
+    "kp": (0.0, 1e5),  # N/rad
+    "ki": (0.0, 1e7),  # N/(rad s)
+    "kd": (0.0, 1e3),  # N s/rad
+}
+SURFACE_PARAM_MAX: Final = 1e4
+"""|A|, |B| (1/m) and |rho| (1/m) accepted in a surface target."""
+
+RequestId = int | str | None
+
+
+class ErrorCode(enum.Enum):
+    """Stable error codes of the API (the ``code`` of an error reply)."""
+
+    MALFORMED = "malformed"
+    """Not one UTF-8 JSON object per line, a duplicate key, or a line too long."""
+    UNKNOWN_OP = "unknown-op"
+    MISSING_FIELD = "missing-field"
+    UNKNOWN_FIELD = "unknown-field"
+    CONFLICTING_FIELDS = "conflicting-fields"
+    """Fields that exclude each other (e.g. two targets in one goto-shape)."""
+    BAD_TYPE = "bad-type"
+    NOT_FINITE = "not-finite"
+    """NaN or an infinity where a number is expected."""
+    OUT_OF_RANGE = "out-of-range"
+    OUTSIDE_LIMITS = "outside-limits"
+    """A joint target outside the joint limits."""
+    BAD_STATE = "bad-state"
+    """Not allowed in the daemon's current state (e.g. enable while in fault)."""
+    BUSY = "busy"
+    """Another client owns the running motion (send ``takeover``)."""
+    NOT_FOUND = "not-found"
+    """No such table, shape or table entry."""
+    UNAUTHORIZED = "unauthorized"
+    """A TCP client that has not sent the right token."""
+    RATE_LIMITED = "rate-limited"
+    """stream-shapes faster than the configured rate."""
+    OVERLOADED = "overloaded"
+    """The daemon cannot keep up with this client."""
+    INTERNAL = "internal"
+
+
+class ApiError(FOError):
+    """A request refused with a code and a one-line message."""
+
+    def __init__(self, code: ErrorCode, message: str, request_id: RequestId = None) -> None:
+        super().__init__(f"{code.value}: {message}")
+        self.code = code
+        self.message = message
+        self.request_id = request_id
+
+    def reply(self) -> dict[str, Any]:
+        """The error reply object."""
+        return error_reply(self.request_id, self.code, self.message)
+
+
+# ---------------------------------------------------------------------------- requests
+
+
+@dataclass(frozen=True, kw_only=True)
+class Request:
+    """Base of every request: ``id`` is echoed in the reply."""
+
+    id: RequestId = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Status(Request):
+    """The daemon's state, reason, module, loop figures and loaded table."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Enable(Request):
+    """IDLE -> ENABLED: hold the current pose (bumpless)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Disable(Request):
+    """ENABLED -> IDLE: ramp the motors off; stops any motion."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Estop(Request):
+    """Motors off at once (on the wire within 2 cycles); latched until clear-fault."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClearFault(Request):
+    """FAULT/ESTOP -> CHECKING -> IDLE (never back to ENABLED by itself)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Auth(Request):
+    """First request on a TCP connection: the configured token."""
+
+    token: str = field(repr=False)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoadTable(Request):
+    """Load a table file (a file name inside the configured table directory)."""
+
+    table: str
+
+
+@dataclass(frozen=True)
+class SurfaceTarget:
+    """A wanted surface, resolved by the daemon from the loaded table's grid."""
+
+    kind: str
+    params: tuple[tuple[str, float], ...]
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.params)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotionRequest(Request):
+    """A request that moves the display (owned; see :class:`MotionOwnership`)."""
+
+    takeover: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
+class GotoShape(MotionRequest):
+    """Move to one target, all axes arriving together, within the velocity/acceleration limits.
+
+    Exactly one of ``shape`` (entry name in the loaded table), ``entry``
+    (its index), ``angles`` (24 joint angles, rad, axis order) or
+    ``surface``. ``duration_s`` None: as fast as the limits allow; a shorter
+    duration than the limits allow is stretched (the reply says by how much).
+    """
+
+    shape: str | None = None
+    entry: int | None = None
+    angles: tuple[float, ...] | None = None
+    surface: SurfaceTarget | None = None
+    duration_s: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Play(MotionRequest):
+    """Play table entries in order, ``dwell_s`` at each, optionally looping."""
+
+    shapes: tuple[str, ...]
+    dwell_s: float = 1.0
+    duration_s: float | None = None
+    loop: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
+class StreamShapes(MotionRequest):
+    """One target of a stream (send up to the configured rate, 100 Hz).
+
+    The daemon tracks the newest target through its velocity/acceleration
+    limits; the stream ends (the display holds) when the owner stops sending
+    for a while, disconnects, or another motion takes over.
+    """
+
+    shape: str | None = None
+    angles: tuple[float, ...] | None = None
+    surface: SurfaceTarget | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetGains(MotionRequest):
+    """Change PID gains (scalars for all axes, or one value per axis), bumplessly."""
+
+    kp: float | tuple[float, ...] | None = None
+    ki: float | tuple[float, ...] | None = None
+    kd: float | tuple[float, ...] | None = None
+    axes: tuple[int, ...] | None = None
+    """Restrict to these axes (None: all)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Subscribe(Request):
+    """Stream telemetry events to this client at ``rate_hz`` (<= 100)."""
+
+    rate_hz: float = 20.0
+
+
+@dataclass(frozen=True, kw_only=True)
+class Unsubscribe(Request):
+    """Stop this client's telemetry stream."""
+
+
+AnyRequest = (
+    Status | Enable | Disable | Estop | ClearFault | Auth | LoadTable | GotoShape | Play
+    | StreamShapes | SetGains | Subscribe | Unsubscribe
+)
+
+#: op name -> request class.
+OPS: Final[dict[str, type[Request]]] = {
+    "status": Status,
+    "enable": Enable,
+    "disable": Disable,
+    "estop": Estop,
+    "clear-fault": ClearFault,
+    "auth": Auth,
+    "load-table": LoadTable,
+    "goto-shape": GotoShape,
+    "play": Play,
+    "stream-shapes": StreamShapes,
+    "set-gains": SetGains,
+    "subscribe": Subscribe,
+    "unsubscribe": Unsubscribe,
+}
+OP_OF: Final[dict[type[Request], str]] = {cls: op for op, cls in OPS.items()}
+
+
+# ---------------------------------------------------------------------------- limits
+
+
+@dataclass(frozen=True)
+class RequestLimits:
+    """What a request may ask for: per-axis joint limits (rad) and the module size."""
+
+    joint_lo: tuple[float, ...]
+    joint_hi: tuple[float, ...]
+
+    @classmethod
+    def symmetric(cls, limit_rad: float | Sequence[float], n_axes: int = 24) -> RequestLimits:
+        """|q| <= limit for every axis (a scalar or one value per axis)."""
+        lim = [float(limit_rad)] * n_axes if isinstance(limit_rad, (int, float)) else [
+            float(x) for x in limit_rad
+        ]
+        if len(lim) != n_axes or any(not math.isfinite(x) or x <= 0 for x in lim):
+            raise ValueError(f"joint limits must be {n_axes} positive finite numbers")
+        return cls(tuple(-x for x in lim), tuple(lim))
+
+    @property
+    def n_axes(self) -> int:
+        return len(self.joint_hi)
+
+
+def check_joint_targets(values: Sequence[float] | NDArray[np.floating], limits: RequestLimits,
+                        request_id: RequestId = None, what: str = "angles") -> tuple[float, ...]:
+    """``values`` as floats if they are finite and inside the limits; else :class:`ApiError`."""
+    if len(values) != limits.n_axes:
+        raise ApiError(ErrorCode.OUT_OF_RANGE,
+                       f"{what}: expected {limits.n_axes} joint angles, got {len(values)}",
+                       request_id)
+    out = []
+    for axis, (v, lo, hi) in enumerate(zip(values, limits.joint_lo, limits.joint_hi, strict=True)):
+        x = float(v)
+        if not math.isfinite(x):
+            raise ApiError(ErrorCode.NOT_FINITE, f"{what}[{axis}]: {x} is not finite", request_id)
+        if not lo <= x <= hi:
+            raise ApiError(ErrorCode.OUTSIDE_LIMITS,
+                           f"{what}[{axis}]: {x:.6g} rad outside the joint limits "
+                           f"[{lo:.6g}, {hi:.6g}]", request_id)
+        out.append(x)
+    return tuple(out)
+
+
+# ---------------------------------------------------------------------------- parsing
+
+
+class _Refuse(ValueError):
+    def __init__(self, code: ErrorCode, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _no_constant(name: str) -> Any:
+    raise _Refuse(ErrorCode.NOT_FINITE, f"{name} is not allowed (numbers must be finite)")
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise _Refuse(ErrorCode.MALFORMED, f"duplicate key {k!r}")
+        out[k] = v
+    return out
+
+
+def decode_line(line: bytes | str) -> dict[str, Any]:
+    """One JSON object from one line; :class:`ApiError` (malformed / not-finite) otherwise."""
+    if len(line) > MAX_LINE:
+        raise ApiError(ErrorCode.MALFORMED, f"line longer than {MAX_LINE} bytes")
+    if isinstance(line, bytes):
+        try:
+            line = line.decode("utf-8")
+        except UnicodeDecodeError:
+            raise ApiError(ErrorCode.MALFORMED, "line is not UTF-8") from None
+    try:
+        obj = json.loads(line, parse_constant=_no_constant, object_pairs_hook=_no_duplicates)
+    except _Refuse as exc:
+        raise ApiError(exc.code, str(exc)) from None
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise ApiError(ErrorCode.MALFORMED, f"not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise ApiError(ErrorCode.MALFORMED, f"expected a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+class _Fields:
+    """The fields of one request object, consumed one by one; leftovers are refused."""
+
+    def __init__(self, obj: dict[str, Any], rid: RequestId, op: str) -> None:
+        self.obj, self.rid, self.op = obj, rid, op
+
+    def fail(self, code: ErrorCode, name: str, message: str) -> ApiError:
+        return ApiError(code, f"{self.op}.{name}: {message}", self.rid)
+
+    def take(self, name: str, required: bool = False) -> Any:
+        if name not in self.obj:
+            if required:
+                raise ApiError(ErrorCode.MISSING_FIELD, f"{self.op}: missing field {name!r}",
+                               self.rid)
+            return None
+        value = self.obj.pop(name)
+        if value is None and required:
+            raise self.fail(ErrorCode.BAD_TYPE, name, "must not be null")
+        return value
+
+    def number(self, name: str, lo: float, hi: float, *, required: bool = False,
+               default: float | None = None, lo_open: bool = False) -> float | None:
+        value = self.take(name, required)
+        if value is None:
+            return default
+        return self.check_number(name, value, lo, hi, lo_open=lo_open)
+
+    def check_number(self, name: str, value: Any, lo: float, hi: float, *,
+                     lo_open: bool = False) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(ErrorCode.BAD_TYPE, name, f"expected a number, got {_kind(value)}")
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.fail(ErrorCode.NOT_FINITE, name, f"{x} is not finite")
+        if (x <= lo if lo_open else x < lo) or x > hi:
+            opening = "(" if lo_open else "["
+            raise self.fail(ErrorCode.OUT_OF_RANGE, name, f"{x:g} outside {opening}{lo:g}, {hi:g}]")
+        return x
+
+    def integer(self, name: str, lo: int, hi: int, *, required: bool = False) -> int | None:
+        value = self.take(name, required)
+        if value is None:
+            return None
+        return self.check_integer(name, value, lo, hi)
+
+    def check_integer(self, name: str, value: Any, lo: int, hi: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(ErrorCode.BAD_TYPE, name, f"expected an integer, got {_kind(value)}")
+        if not lo <= value <= hi:
+            raise self.fail(ErrorCode.OUT_OF_RANGE, name, f"{value} outside [{lo}, {hi}]")
+        return value
+
+    def string(self, name: str, *, required: bool = False) -> str | None:
+        value = self.take(name, required)
+        if value is None:
+            return None
+        if not isinstance(value, str):
+            raise self.fail(ErrorCode.BAD_TYPE, name, f"expected a string, got {_kind(value)}")
+        if not value or len(value) > MAX_NAME_LEN:
+            raise self.fail(ErrorCode.OUT_OF_RANGE, name,
+                            f"length {len(value)} outside [1, {MAX_NAME_LEN}]")
+        return value
+
+    def boolean(self, name: str, default: bool) -> bool:
+        value = self.take(name)
+        if value is None:
+            return default
+        if not isinstance(value, bool):
+            raise self.fail(ErrorCode.BAD_TYPE, name, f"expected true or false, got {_kind(value)}")
+        return value
+
+    def array(self, name: str, *, required: bool = False, max_len: int = 1000) -> list[Any] | None:
+        value = self.take(name, required)
+        if value is None:
+            return None
+        if not isinstance(value, list):
+            raise self.fail(ErrorCode.BAD_TYPE, name, f"expected a list, got {_kind(value)}")
+        if len(value) > max_len:
+            raise self.fail(ErrorCode.OUT_OF_RANGE, name, f"{len(value)} items, at most {max_len}")
+        return value
+
+    def done(self) -> None:
+        if self.obj:
+            extra = sorted(self.obj)[0]
+            raise ApiError(ErrorCode.UNKNOWN_FIELD, f"{self.op}: unknown field {extra!r}", self.rid)
+
+
+def _kind(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    names: dict[type, str] = {dict: "an object", list: "a list", str: "a string"}
+    return names.get(type(value), repr(value))
+
+
+def _angles(f: _Fields, limits: RequestLimits) -> tuple[float, ...] | None:
+    raw = f.array("angles", max_len=limits.n_axes)
+    if raw is None:
+        return None
+    for i, v in enumerate(raw):
+        f.check_number(f"angles[{i}]", v, -math.inf, math.inf)
+    return check_joint_targets(raw, limits, f.rid, f"{f.op}.angles")
+
+
+def _surface(f: _Fields) -> SurfaceTarget | None:
+    raw = f.take("surface")
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        raise f.fail(ErrorCode.BAD_TYPE, "surface", f"expected an object, got {_kind(raw)}")
+    raw = dict(raw)
+    kind = raw.pop("kind", None)
+    if kind not in KINDS:
+        raise f.fail(ErrorCode.OUT_OF_RANGE, "surface.kind",
+                     f"expected one of {', '.join(KINDS)}, got {kind!r}")
+    params = []
+    for name in KINDS[kind]:
+        if name not in raw:
+            raise ApiError(ErrorCode.MISSING_FIELD, f"{f.op}.surface: {kind} needs {name!r}",
+                           f.rid)
+        x = f.check_number(f"surface.{name}", raw.pop(name), -SURFACE_PARAM_MAX, SURFACE_PARAM_MAX)
+        params.append((name, x))
+    if raw:
+        raise ApiError(ErrorCode.UNKNOWN_FIELD,
+                       f"{f.op}.surface: unknown field {sorted(raw)[0]!r}", f.rid)
+    return SurfaceTarget(kind, tuple(params))
+
+
+def _one_target(f: _Fields, **targets: Any) -> None:
+    given = [k for k, v in targets.items() if v is not None]
+    if len(given) != 1:
+        names = " | ".join(targets)
+        what = "none" if not given else " and ".join(given)
+        code = ErrorCode.MISSING_FIELD if not given else ErrorCode.CONFLICTING_FIELDS
+        raise ApiError(code, f"{f.op}: give exactly one of {names} (got {what})", f.rid)
+
+
+def _gain(f: _Fields, name: str, n_axes: int) -> float | tuple[float, ...] | None:
+    lo, hi = GAIN_RANGES[name]
+    value = f.take(name)
+    if value is None:
+        return None
+    if isinstance(value, list):
+        if len(value) != n_axes:
+            raise f.fail(ErrorCode.OUT_OF_RANGE, name,
+                         f"expected {n_axes} values, got {len(value)}")
+        return tuple(f.check_number(f"{name}[{i}]", v, lo, hi) for i, v in enumerate(value))
+    return f.check_number(name, value, lo, hi)
+
+
+def _parse_fields(cls: type[Request], f: _Fields, limits: RequestLimits) -> Request:
+    rid = f.rid
+    if cls in (Status, Enable, Disable, Estop, ClearFault, Unsubscribe):
+        return cls(id=rid)
+    if cls is Auth:
+        token = f.take("token", required=True)
+        if not isinstance(token, str):
+            raise f.fail(ErrorCode.BAD_TYPE, "token", f"expected a string, got {_kind(token)}")
+        return Auth(id=rid, token=token)
+    if cls is LoadTable:
+        name = f.string("table", required=True)
+        assert name is not None
+        if "/" in name or "\\" in name or name in (".", "..") or "\x00" in name:
+            raise f.fail(ErrorCode.OUT_OF_RANGE, "table",
+                         f"{name!r} must be a file name inside the table directory")
+        return LoadTable(id=rid, table=name)
+    if cls is Subscribe:
+        rate = f.number("rate_hz", 0.0, MAX_SUBSCRIBE_HZ, default=20.0, lo_open=True)
+        assert rate is not None
+        return Subscribe(id=rid, rate_hz=rate)
+    takeover = f.boolean("takeover", False)
+    if cls is GotoShape:
+        shape = f.string("shape")
+        entry = f.integer("entry", 0, 1_000_000)
+        angles = _angles(f, limits)
+        surface = _surface(f)
+        _one_target(f, shape=shape, entry=entry, angles=angles, surface=surface)
+        duration = f.number("duration_s", 0.0, MAX_DURATION_S)
+        return GotoShape(id=rid, takeover=takeover, shape=shape, entry=entry, angles=angles,
+                         surface=surface, duration_s=duration)
+    if cls is StreamShapes:
+        shape = f.string("shape")
+        angles = _angles(f, limits)
+        surface = _surface(f)
+        _one_target(f, shape=shape, angles=angles, surface=surface)
+        return StreamShapes(id=rid, takeover=takeover, shape=shape, angles=angles,
+                            surface=surface)
+    if cls is Play:
+        raw = f.array("shapes", required=True, max_len=MAX_PLAY_SHAPES)
+        assert raw is not None
+        if not raw:
+            raise f.fail(ErrorCode.OUT_OF_RANGE, "shapes", "must name at least one shape")
+        names = []
+        for i, v in enumerate(raw):
+            if not isinstance(v, str) or not v or len(v) > MAX_NAME_LEN:
+                raise f.fail(ErrorCode.BAD_TYPE, f"shapes[{i}]",
+                             f"expected a shape name, got {_kind(v)}")
+            names.append(v)
+        dwell = f.number("dwell_s", 0.0, MAX_DWELL_S, default=1.0)
+        duration = f.number("duration_s", 0.0, MAX_DURATION_S)
+        loop = f.boolean("loop", False)
+        assert dwell is not None
+        return Play(id=rid, takeover=takeover, shapes=tuple(names), dwell_s=dwell,
+                    duration_s=duration, loop=loop)
+    if cls is SetGains:
+        n = limits.n_axes
+        kp, ki, kd = (_gain(f, g, n) for g in ("kp", "ki", "kd"))
+        if kp is None and ki is None and kd is None:
+            raise ApiError(ErrorCode.MISSING_FIELD, "set-gains: give at least one of kp, ki, kd",
+                           rid)
+        raw_axes = f.array("axes", max_len=n)
+        axes = None
+        if raw_axes is not None:
+            if not raw_axes:
+                raise f.fail(ErrorCode.OUT_OF_RANGE, "axes", "must list at least one axis")
+            axes = tuple(f.check_integer(f"axes[{i}]", a, 0, n - 1) for i, a in enumerate(raw_axes))
+            if len(set(axes)) != len(axes):
+                raise f.fail(ErrorCode.OUT_OF_RANGE, "axes", "lists an axis twice")
+            if any(isinstance(g, tuple) for g in (kp, ki, kd)):
+                raise f.fail(ErrorCode.CONFLICTING_FIELDS, "axes",
+                             "per-axis gain lists already name every axis")
+        return SetGains(id=rid, takeover=takeover, kp=kp, ki=ki, kd=kd, axes=axes)
+    raise AssertionError(f"no parser for {cls.__name__}")  # pragma: no cover
+
+
+def parse_request(line: bytes | str | Mapping[str, Any], limits: RequestLimits) -> AnyRequest:
+    """One typed request from one line (or a decoded object); :class:`ApiError` if refused."""
+    obj = dict(line) if isinstance(line, Mapping) else decode_line(line)
+    rid = obj.pop("id", None)
+    if rid is not None and (
+        isinstance(rid, bool)
+        or not isinstance(rid, (int, str))
+        or (isinstance(rid, str) and len(rid) > MAX_ID_LEN)
+        or (isinstance(rid, int) and abs(rid) >= 2**53)
+    ):
+        raise ApiError(ErrorCode.BAD_TYPE,
+                       f"id must be an integer or a string of <= {MAX_ID_LEN} characters")
+    op = obj.pop("op", None)
+    if op is None:
+        raise ApiError(ErrorCode.MISSING_FIELD, "missing field 'op'", rid)
+    if not isinstance(op, str):
+        raise ApiError(ErrorCode.BAD_TYPE, f"op must be a string, got {_kind(op)}", rid)
+    cls = OPS.get(op)
+    if cls is None:
+        raise ApiError(ErrorCode.UNKNOWN_OP,
+                       f"unknown op {op[:40]!r} (one of {', '.join(OPS)})", rid)
+    f = _Fields(obj, rid, op)
+    request = _parse_fields(cls, f, limits)
+    f.done()
+    return request  # type: ignore[return-value]
+
+
+def request_to_json(request: Request) -> dict[str, Any]:
+    """The wire object of a request (what a client sends; the inverse of :func:`parse_request`)."""
+    out: dict[str, Any] = {"op": OP_OF[type(request)]}
+    for fl in fields(request):
+        value = getattr(request, fl.name)
+        if value is None or (fl.name == "takeover" and value is False):
+            continue
+        if isinstance(value, SurfaceTarget):
+            value = {"kind": value.kind, **value.as_dict()}
+        elif isinstance(value, tuple):
+            value = list(value)
+        out[fl.name] = value
+    return out
+
+
+# ---------------------------------------------------------------------------- replies
+
+
+def ok_reply(request_id: RequestId, result: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The success reply object."""
+    return {"id": request_id, "ok": True, "result": dict(result or {})}
+
+
+def error_reply(request_id: RequestId, code: ErrorCode, message: str) -> dict[str, Any]:
+    """The error reply object."""
+    return {"id": request_id, "ok": False, "error": {"code": code.value, "message": message}}
+
+
+def telemetry_event(seq: int, dropped: int, data: Mapping[str, Any]) -> dict[str, Any]:
+    """A telemetry event object."""
+    return {"event": "telemetry", "seq": seq, "dropped": dropped, "data": data}
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy scalars/arrays as Python values and non-finite floats as null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (str, int, bool)) or value is None:
+        return value
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, enum.Enum):
+        return jsonable(value.value)
+    tolist: Callable[[], Any] | None = getattr(value, "tolist", None)  # numpy arrays and scalars
+    if tolist is not None:
+        return jsonable(tolist())
+    return str(value)
+
+
+def encode_message(obj: Mapping[str, Any]) -> bytes:
+    """One JSON line (strict JSON: NaN/inf become null)."""
+    return json.dumps(jsonable(obj), allow_nan=False, separators=(",", ":")).encode() + b"\n"
+
+
+# ---------------------------------------------------------------------------- ownership, rate
+
+
+class MotionOwnership:
+    """Who owns the running motion; a pure record the server consults before dispatching."""
+
+    def __init__(self) -> None:
+        self.owner: int | None = None
+
+    def check(self, client: int, request: Request, motion_active: bool) -> None:
+        """Raise ``busy`` if ``request`` would seize another client's running motion."""
+        if not isinstance(request, MotionRequest):
+            return
+        if motion_active and self.owner is not None and self.owner != client and not (
+            request.takeover
+        ):
+            raise ApiError(ErrorCode.BUSY,
+                           f"client {self.owner} owns the running motion; send "
+                           f'"takeover": true to take it over', request.id)
+
+    def granted(self, client: int, request: Request) -> int | None:
+        """Record that ``client``'s motion request was accepted; return the previous owner."""
+        if not isinstance(request, MotionRequest) or isinstance(request, SetGains):
+            return None
+        previous, self.owner = self.owner, client
+        return previous if previous != client else None
+
+    def release(self, client: int) -> bool:
+        """``client`` is gone: it no longer owns anything. True if it was the owner."""
+        if self.owner == client:
+            self.owner = None
+            return True
+        return False
+
+
+class RateLimiter:
+    """Token bucket: ``rate_hz`` sustained, ``burst`` back to back (jitter tolerant)."""
+
+    def __init__(self, rate_hz: float, burst: float = 10.0) -> None:
+        self.rate = rate_hz
+        self.burst = burst
+        self.tokens = burst
+        self.last: float | None = None
+
+    def allow(self, now: float) -> bool:
+        """True if a request at time ``now`` (s, monotonic) is within the rate."""
+        if self.last is not None:
+            self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+        self.last = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+__all__ = [
+    "MAX_LINE",
+    "OPS",
+    "AnyRequest",
+    "ApiError",
+    "Auth",
+    "ClearFault",
+    "Disable",
+    "Enable",
+    "ErrorCode",
+    "Estop",
+    "GotoShape",
+    "LoadTable",
+    "MotionOwnership",
+    "MotionRequest",
+    "Play",
+    "RateLimiter",
+    "Request",
+    "RequestLimits",
+    "SetGains",
+    "Status",
+    "StreamShapes",
+    "Subscribe",
+    "SurfaceTarget",
+    "Unsubscribe",
+    "check_joint_targets",
+    "decode_line",
+    "encode_message",
+    "error_reply",
+    "jsonable",
+    "ok_reply",
+    "parse_request",
+    "request_to_json",
+    "telemetry_event",
+]

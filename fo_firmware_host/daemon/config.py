@@ -1,0 +1,405 @@
+"""The daemon's TOML configuration (`fo daemon --config FILE`), validated on load.
+
+Every key is optional except where noted; the defaults below are the
+documented ones (``fo_firmware_host/data/daemon.example.toml`` lists them
+all). Relative paths are taken relative to the config file's directory.
+Unknown keys are refused (a typo must not silently fall back to a default),
+and every refusal is one :class:`~protocol.errors.FileFormatError` line
+naming the file and the key::
+
+    version = 1                      # config format version (only 1)
+    link = "emu://"                  # link URL (protocol.link_url)
+    calibration = ""                 # calibration file; "" = nominal (uncalibrated)
+    tables = "tables"                # directory of .fot lookup tables
+    table = ""                       # table loaded at start (file name in `tables`)
+
+    [module]      boards = 6, axes_per_board = 4, first_node = 1
+    [limits]      joint_rad = 0.436, velocity_rad_s = 2.0,
+                  acceleration_rad_s2 = 20.0, tension_max_n = 10.0, stream_hz = 100.0
+    [control]     rate_hz = 1000, late_fault_cycles = 10, silent_board_cycles = 20
+    [api]         socket = default_socket_path(), mode = 0o660, group = "",
+                  client_queue = 256
+    [api.tcp]     host = "127.0.0.1", port = 7878, token_file = "" | token = ""
+    [telemetry]   enabled = true, directory = "telemetry", chunk_cycles = 60000,
+                  max_bytes = 2_000_000_000, queue_cycles = 16384
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY
+from protocol.errors import FileFormatError, LinkURLError
+from protocol.link_url import EmuLink, parse_link
+
+CONFIG_VERSION = 1
+N_AXES = 24
+"""Axes the kinematics and the control core are written for."""
+MIN_TOKEN_LEN = 16
+
+
+def default_socket_path() -> Path:
+    """``$FO_SOCKET``, else ``$XDG_RUNTIME_DIR/fo/daemon.sock``, else ``/tmp/fo-<uid>/...``."""
+    env = os.environ.get("FO_SOCKET")
+    if env:
+        return Path(env)
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime:
+        return Path(runtime) / "fo" / "daemon.sock"
+    return Path(f"/tmp/fo-{os.getuid()}") / "daemon.sock"
+
+
+@dataclass(frozen=True)
+class ModuleLayout:
+    """The motor module: ``boards`` boards of ``axes_per_board`` axes, node ids from ``first_node``.
+
+    Board ``k`` (0-based) has node id ``first_node + k`` and drives axes
+    ``k * axes_per_board ... + axes_per_board - 1`` (DESIGN.md section 5).
+    """
+
+    boards: int = 6
+    axes_per_board: int = 4
+    first_node: int = 1
+
+    @property
+    def n_axes(self) -> int:
+        return self.boards * self.axes_per_board
+
+    @property
+    def nodes(self) -> tuple[int, ...]:
+        """Node ids of the boards, in axis order."""
+        return tuple(range(self.first_node, self.first_node + self.boards))
+
+    def axes_of(self, node: int) -> range:
+        """Axes driven by board ``node``."""
+        k = node - self.first_node
+        if not 0 <= k < self.boards:
+            raise KeyError(f"no board with node id {node}")
+        return range(k * self.axes_per_board, (k + 1) * self.axes_per_board)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Motion limits the daemon enforces on every target, on top of the calibration's."""
+
+    joint_rad: float = DEFAULT_GEOMETRY.alpha_max
+    """|q| <= this for every actuated joint (never above the geometry's limit)."""
+    velocity_rad_s: float = 2.0
+    acceleration_rad_s2: float = 20.0
+    tension_max_n: float = 10.0
+    """Cap on either cable's tension (the calibration's own maximum also applies)."""
+    stream_hz: float = 100.0
+    """Highest sustained rate of stream-shapes requests per client."""
+
+
+@dataclass(frozen=True)
+class ControlSettings:
+    """The loop: its expected rate and the overrun/silence thresholds that fault it."""
+
+    rate_hz: float = 1000.0
+    """SYNC rate the module is asked for (the loop is paced by it)."""
+    late_fault_cycles: int = 10
+    """Consecutive late cycles (command not sent before the next SYNC) that fault."""
+    silent_board_cycles: int = 20
+    """Consecutive cycles without a board's feedback that fault (below its 50 ms watchdog)."""
+
+
+@dataclass(frozen=True)
+class TcpListener:
+    """The optional TCP listener: loopback only, every connection authenticates with the token."""
+
+    host: str = "127.0.0.1"
+    port: int = 7878
+    token: str = field(default="", repr=False)
+
+
+@dataclass(frozen=True)
+class ApiSettings:
+    """The local API: a Unix socket, and optionally a loopback TCP listener."""
+
+    socket: Path = field(default_factory=default_socket_path)
+    mode: int = 0o660
+    group: str = ""
+    """Group given to the socket file ("" = the daemon's own)."""
+    client_queue: int = 256
+    """Messages queued per client before telemetry is dropped (counted) for it."""
+    tcp: TcpListener | None = None
+
+
+@dataclass(frozen=True)
+class TelemetrySettings:
+    """Per-cycle recording to a rotating set of .npy chunks."""
+
+    enabled: bool = True
+    directory: Path = Path("telemetry")
+    chunk_cycles: int = 60_000
+    """Records per chunk file (60 s at 1 kHz)."""
+    max_bytes: int = 2_000_000_000
+    """Oldest chunks are deleted once the set is larger than this."""
+    queue_cycles: int = 16_384
+    """Records the loop may queue ahead of the writer before it drops (counted)."""
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The whole configuration; :func:`load_config` builds it from a file."""
+
+    link: str = "emu://"
+    module: ModuleLayout = ModuleLayout()
+    calibration: Path | None = None
+    tables: Path = Path("tables")
+    table: str = ""
+    limits: Limits = Limits()
+    control: ControlSettings = ControlSettings()
+    api: ApiSettings = field(default_factory=ApiSettings)
+    telemetry: TelemetrySettings = TelemetrySettings()
+    source: Path | None = None
+    """The file this was loaded from (None for the built-in defaults)."""
+
+    def with_link(self, url: str) -> DaemonConfig:
+        """A copy with another link URL (`fo daemon --link`), checked like the file's."""
+        _check_link(url, self.module, self.source or "<command line>")
+        return replace(self, link=url)
+
+
+class _Section:
+    """Typed access to one TOML table; every read key is consumed, leftovers are refused."""
+
+    def __init__(self, path: object, name: str, data: Any) -> None:
+        self.path, self.name = path, name
+        if not isinstance(data, dict):
+            raise self.error("", "must be a table")
+        self.data = dict(data)
+
+    def key(self, key: str) -> str:
+        return f"{self.name}.{key}" if self.name else key
+
+    def error(self, key: str, reason: str) -> FileFormatError:
+        where = f"[{self.name}] " if self.name and not key else ""
+        what = f"{self.key(key)}: " if key else ""
+        return FileFormatError(self.path, f"{where}{what}{reason}")
+
+    def section(self, key: str) -> _Section | None:
+        raw = self.data.pop(key, None)
+        return None if raw is None else _Section(self.path, self.key(key), raw)
+
+    def number(self, key: str, default: float, lo: float, hi: float, *, lo_open: bool = False,
+               integer: bool = False) -> Any:
+        raw = self.data.pop(key, None)
+        if raw is None:
+            return default
+        kind = "an integer" if integer else "a number"
+        if isinstance(raw, bool) or not isinstance(raw, int if integer else (int, float)):
+            raise self.error(key, f"must be {kind}, got {raw!r}")
+        if not math.isfinite(raw):
+            raise self.error(key, f"must be finite, got {raw!r}")
+        below = raw <= lo if lo_open else raw < lo
+        if below or raw > hi:
+            opening = "(" if lo_open else "["
+            raise self.error(key, f"{raw:g} outside {opening}{lo:g}, {hi:g}]")
+        return int(raw) if integer else float(raw)
+
+    def string(self, key: str, default: str) -> str:
+        raw = self.data.pop(key, None)
+        if raw is None:
+            return default
+        if not isinstance(raw, str):
+            raise self.error(key, f"must be a string, got {raw!r}")
+        return raw
+
+    def boolean(self, key: str, default: bool) -> bool:
+        raw = self.data.pop(key, None)
+        if raw is None:
+            return default
+        if not isinstance(raw, bool):
+            raise self.error(key, f"must be true or false, got {raw!r}")
+        return raw
+
+    def done(self) -> None:
+        if self.data:
+            key = sorted(self.data)[0]
+            raise self.error(key, "unknown key")
+
+
+def _resolve(base: Path, raw: str) -> Path:
+    p = Path(raw).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+def _check_link(url: str, module: ModuleLayout, path: object) -> None:
+    try:
+        spec = parse_link(url)
+    except LinkURLError as exc:
+        raise FileFormatError(path, f"link: {exc}") from None
+    if isinstance(spec, EmuLink) and (spec.boards, spec.axes) != (
+        module.boards,
+        module.axes_per_board,
+    ):
+        raise FileFormatError(
+            path,
+            f"link: emulated module has {spec.boards}x{spec.axes} axes but [module] says "
+            f"{module.boards}x{module.axes_per_board}",
+        )
+
+
+def _mode(sec: _Section, key: str, default: int) -> int:
+    raw = sec.data.pop(key, None)
+    if raw is None:
+        return default
+    if isinstance(raw, str):
+        try:
+            raw = int(raw, 8)
+        except ValueError:
+            raise sec.error(key, f"{raw!r} is not an octal mode like \"0660\"") from None
+    if isinstance(raw, bool) or not isinstance(raw, int):
+        raise sec.error(key, f"must be an octal mode (0o660 or \"0660\"), got {raw!r}")
+    if raw & ~0o770 or (raw & 0o600) != 0o600:
+        raise sec.error(key, f"0o{raw:o}: must give the owner rw and others nothing "
+                        "(0o600..0o660)")
+    return raw
+
+
+def _tcp(sec: _Section, base: Path) -> TcpListener:
+    host = sec.string("host", "127.0.0.1")
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        raise sec.error("host", f"{host!r} is not an IP address (use 127.0.0.1 or ::1)") from None
+    if not loopback:
+        raise sec.error("host", f"{host} is not a loopback address: the API is local only")
+    port = sec.number("port", 7878, 1, 65535, integer=True)
+    token = sec.string("token", "")
+    token_file = sec.string("token_file", "")
+    if token and token_file:
+        raise sec.error("token", "give token or token_file, not both")
+    if token_file:
+        tpath = _resolve(base, token_file)
+        try:
+            token = tpath.read_text().strip()
+        except OSError as exc:
+            raise sec.error("token_file", f"cannot read {tpath}: {exc.strerror or exc}") from None
+    if len(token) < MIN_TOKEN_LEN:
+        raise sec.error("token", f"a TCP listener needs a token of >= {MIN_TOKEN_LEN} characters")
+    sec.done()
+    return TcpListener(host, port, token)
+
+
+def parse_config(data: dict[str, Any], path: object = "<config>",
+                 base: Path | None = None) -> DaemonConfig:
+    """Validate parsed TOML ``data``; relative paths are resolved against ``base``."""
+    base = base if base is not None else Path.cwd()
+    top = _Section(path, "", data)
+    version = top.number("version", CONFIG_VERSION, 0, 1 << 31, integer=True)
+    if version != CONFIG_VERSION:
+        raise top.error("version",
+                        f"{version} is not supported (this daemon reads {CONFIG_VERSION})")
+
+    module = ModuleLayout()
+    if (sec := top.section("module")) is not None:
+        module = ModuleLayout(
+            sec.number("boards", 6, 1, 127, integer=True),
+            sec.number("axes_per_board", 4, 1, 10, integer=True),
+            sec.number("first_node", 1, 1, 127, integer=True),
+        )
+        if module.first_node + module.boards - 1 > 127:
+            raise sec.error("first_node", "node ids must stay within 1..127")
+        if module.n_axes != N_AXES:
+            raise sec.error("boards", f"{module.boards} boards x {module.axes_per_board} axes = "
+                            f"{module.n_axes}, the FO has {N_AXES} actuated joints")
+        sec.done()
+
+    link = top.string("link", "emu://")
+    _check_link(link, module, path)
+    cal_raw = top.string("calibration", "")
+    calibration = _resolve(base, cal_raw) if cal_raw else None
+    tables = _resolve(base, top.string("tables", "tables"))
+    table = top.string("table", "")
+    if table and (Path(table).name != table or table in (".", "..")):
+        raise top.error("table", f"{table!r} must be a file name inside `tables`")
+
+    limits = Limits()
+    if (sec := top.section("limits")) is not None:
+        jmax = DEFAULT_GEOMETRY.alpha_max
+        limits = Limits(
+            sec.number("joint_rad", jmax, 0.0, jmax, lo_open=True),
+            sec.number("velocity_rad_s", 2.0, 0.0, 50.0, lo_open=True),
+            sec.number("acceleration_rad_s2", 20.0, 0.0, 5000.0, lo_open=True),
+            sec.number("tension_max_n", 10.0, 0.0, 50.0, lo_open=True),
+            sec.number("stream_hz", 100.0, 0.0, 100.0, lo_open=True),
+        )
+        sec.done()
+
+    control = ControlSettings()
+    if (sec := top.section("control")) is not None:
+        control = ControlSettings(
+            sec.number("rate_hz", 1000.0, 10.0, 2000.0),
+            sec.number("late_fault_cycles", 10, 1, 10_000, integer=True),
+            sec.number("silent_board_cycles", 20, 1, 10_000, integer=True),
+        )
+        sec.done()
+        if control.silent_board_cycles / control.rate_hz >= 0.05:
+            raise sec.error("silent_board_cycles", f"{control.silent_board_cycles} cycles at "
+                            f"{control.rate_hz:g} Hz is not below the boards' 50 ms watchdog")
+
+    api = ApiSettings()
+    if (sec := top.section("api")) is not None:
+        raw_socket = sec.string("socket", "")
+        socket = _resolve(base, raw_socket) if raw_socket else default_socket_path()
+        mode = _mode(sec, "mode", 0o660)
+        group = sec.string("group", "")
+        queue = sec.number("client_queue", 256, 16, 65536, integer=True)
+        tcp_sec = sec.section("tcp")
+        tcp = _tcp(tcp_sec, base) if tcp_sec is not None else None
+        sec.done()
+        api = ApiSettings(socket, mode, group, queue, tcp)
+
+    telemetry = TelemetrySettings(directory=base / "telemetry")
+    if (sec := top.section("telemetry")) is not None:
+        telemetry = TelemetrySettings(
+            sec.boolean("enabled", True),
+            _resolve(base, sec.string("directory", "telemetry")),
+            sec.number("chunk_cycles", 60_000, 100, 10_000_000, integer=True),
+            sec.number("max_bytes", 2_000_000_000, 1_000_000, 1 << 50, integer=True),
+            sec.number("queue_cycles", 16_384, 64, 10_000_000, integer=True),
+        )
+        sec.done()
+
+    top.done()
+    return DaemonConfig(link, module, calibration, tables, table, limits, control, api, telemetry)
+
+
+def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
+    """Read and validate a config file; :class:`FileFormatError` (one line) if refused."""
+    p = Path(path)
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise FileFormatError(p, f"cannot read config: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise FileFormatError(p, "config is not UTF-8 text") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise FileFormatError(p, f"not valid TOML: {exc}") from None
+    return replace(parse_config(data, p, p.resolve().parent), source=p)
+
+
+__all__ = [
+    "CONFIG_VERSION",
+    "ApiSettings",
+    "ControlSettings",
+    "DaemonConfig",
+    "Limits",
+    "ModuleLayout",
+    "TcpListener",
+    "TelemetrySettings",
+    "default_socket_path",
+    "load_config",
+    "parse_config",
+]

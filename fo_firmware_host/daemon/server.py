@@ -1,0 +1,455 @@
+"""The local API server: asyncio glue around :mod:`fo_firmware_host.daemon.api`.
+
+How it works: each client connection gets a reader (one JSON line at a time:
+parse -> checks -> :meth:`DaemonHandler.handle` -> one reply) and a writer
+draining a bounded per-client queue. Replies wait for room in the queue (a
+client that does not read stalls only itself); telemetry events never wait:
+when a subscriber's queue is full the event is dropped and counted, and the
+count rides in the next event's ``dropped`` field. The server itself answers
+``auth``, ``subscribe`` and ``unsubscribe``, rate-limits ``stream-shapes``,
+and refuses a motion request that would seize another client's running
+motion (``busy``) unless it says ``takeover``.
+
+Listeners: a Unix socket (mode from the config, 0660 by default, created
+with a restrictive umask so it is never more open than that, optionally
+given a group); and only when configured a TCP listener on a loopback
+address, where the first request must be ``auth`` with the token.
+
+The daemon loop feeds subscribers with :meth:`ApiServer.publish`, called
+once per cycle; it builds the event only when a subscriber is due.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import grp
+import hmac
+import json
+import logging
+import os
+import socket
+import stat
+import struct
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final, Protocol
+
+from fo_firmware_host.daemon import api
+from fo_firmware_host.daemon.api import AnyRequest, ApiError, ErrorCode
+from fo_firmware_host.daemon.config import ApiSettings, TcpListener
+from protocol.errors import FOError
+
+log = logging.getLogger("fo.daemon.api")
+
+MAX_CLIENTS: Final = 64
+CLOSE_TIMEOUT_S: Final = 2.0
+
+
+class ServerError(FOError):
+    """The API server cannot start (socket path taken, bad group, ...)."""
+
+
+@dataclass(frozen=True)
+class ClientInfo:
+    """Who sent a request."""
+
+    id: int
+    transport: str
+    """"unix" or "tcp"."""
+    peer: str
+    """``uid=1000 pid=4242`` (Unix, from SO_PEERCRED) or ``127.0.0.1:50312`` (TCP)."""
+
+
+class DaemonHandler(Protocol):
+    """What the daemon implements for the server.
+
+    ``handle`` gets every request except auth/subscribe/unsubscribe, already
+    validated (targets inside the joint limits, no NaN) and ownership-checked.
+    It returns the reply's ``result`` object or raises :class:`ApiError`
+    (any other :class:`FOError` becomes ``bad-state``, anything else
+    ``internal``). It must not block the event loop: it records the intent
+    and lets the control loop act on its next cycle. ``estop`` must take
+    effect on the next command the loop sends (never behind a lock or a
+    queue); motion requests are served one at a time (an asyncio lock), every
+    other request concurrently.
+    """
+
+    async def handle(self, client: ClientInfo, request: AnyRequest) -> Mapping[str, Any]:
+        """Serve one request; return the ``result`` object."""
+        ...
+
+    def motion_active(self) -> bool:
+        """True while a goto/play/stream motion is running (ownership applies only then)."""
+        ...
+
+    def client_gone(self, client: ClientInfo) -> None:
+        """``client`` disconnected (end its stream, if it had one)."""
+        ...
+
+
+class _Client:
+    def __init__(self, info: ClientInfo, writer: asyncio.StreamWriter, queue_len: int,
+                 stream_hz: float, authed: bool) -> None:
+        self.info = info
+        self.writer = writer
+        self.queue: asyncio.Queue[bytes | None] = asyncio.Queue(queue_len)
+        self.authed = authed
+        self.limiter = api.RateLimiter(stream_hz, burst=max(2.0, stream_hz / 10.0))
+        self.period: float | None = None
+        self.next_due = 0.0
+        self.seq = 0
+        self.dropped = 0
+
+    def offer(self, line: bytes) -> bool:
+        """Queue a telemetry line without waiting; count it as dropped if there is no room."""
+        try:
+            self.queue.put_nowait(line)
+        except asyncio.QueueFull:
+            self.dropped += 1
+            return False
+        return True
+
+
+def _peer_unix(writer: asyncio.StreamWriter) -> str:
+    sock = writer.get_extra_info("socket")
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+        pid, uid, _gid = struct.unpack("3i", raw)
+    except (OSError, AttributeError):
+        return "unix"
+    return f"uid={uid} pid={pid}"
+
+
+def _bind_unix(path: Path, mode: int, group: str) -> socket.socket:
+    """A listening Unix socket at ``path`` that is never more open than ``mode``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        pass
+    else:
+        if not stat.S_ISSOCK(st.st_mode):
+            raise ServerError(f"{path}: exists and is not a socket; not replacing it")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        probe.settimeout(1.0)
+        try:
+            probe.connect(str(path))
+        except OSError:
+            path.unlink()  # stale: nobody listens
+        else:
+            raise ServerError(f"{path}: another daemon is listening on it")
+        finally:
+            probe.close()
+    gid = -1
+    if group:
+        try:
+            gid = grp.getgrnam(group).gr_gid
+        except KeyError:
+            raise ServerError(f"api.group: no group named {group!r}") from None
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    old = os.umask(0o777 & ~mode)
+    try:
+        sock.bind(str(path))
+    except OSError as exc:
+        sock.close()
+        raise ServerError(f"{path}: cannot bind: {exc.strerror or exc}") from None
+    finally:
+        os.umask(old)
+    try:
+        if gid != -1:
+            os.chown(path, -1, gid)
+        os.chmod(path, mode)
+        sock.listen(MAX_CLIENTS)
+    except OSError as exc:
+        sock.close()
+        path.unlink(missing_ok=True)
+        raise ServerError(f"{path}: {exc.strerror or exc}") from None
+    sock.setblocking(False)
+    return sock
+
+
+class ApiServer:
+    """The API listeners and their clients, dispatching to a :class:`DaemonHandler`."""
+
+    def __init__(self, handler: DaemonHandler, settings: ApiSettings,
+                 limits: api.RequestLimits, *, stream_hz: float = 100.0) -> None:
+        self.handler = handler
+        self.settings = settings
+        self.limits = limits
+        self.stream_hz = stream_hz
+        self.ownership = api.MotionOwnership()
+        self.clients: dict[int, _Client] = {}
+        self.telemetry_dropped = 0
+        """Telemetry events dropped over all clients (slow readers)."""
+        self._servers: list[asyncio.AbstractServer] = []
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._next_id = 1
+        self._motion_lock = asyncio.Lock()
+        self._socket_ino: int | None = None
+        self.tcp_port: int | None = None
+        """The TCP port actually bound (when a listener is configured; port 0 picks one)."""
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def start(self) -> None:
+        """Bind the listeners (Unix socket, and the loopback TCP listener if configured)."""
+        s = self.settings
+        sock = _bind_unix(s.socket, s.mode, s.group)
+        self._socket_ino = os.stat(s.socket).st_ino
+        self._servers.append(
+            await asyncio.start_unix_server(self._on_unix, sock=sock, limit=api.MAX_LINE + 2)
+        )
+        log.info("API on %s (mode 0o%o)", s.socket, s.mode)
+        if s.tcp is not None:
+            await self._start_tcp(s.tcp)
+
+    async def _start_tcp(self, tcp: TcpListener) -> None:
+        try:
+            server = await asyncio.start_server(self._on_tcp, host=tcp.host, port=tcp.port,
+                                                limit=api.MAX_LINE + 2)
+        except OSError as exc:
+            raise ServerError(f"api.tcp {tcp.host}:{tcp.port}: {exc.strerror or exc}") from None
+        self._servers.append(server)
+        self.tcp_port = server.sockets[0].getsockname()[1]
+        log.info("API also on tcp %s:%d (token required)", tcp.host, self.tcp_port)
+
+    async def close(self) -> None:
+        """Stop listening, say goodbye to every client, remove the socket file."""
+        for server in self._servers:
+            server.close()
+        for client in list(self.clients.values()):
+            with contextlib.suppress(asyncio.QueueFull):
+                client.queue.put_nowait(None)
+            client.writer.close()
+        tasks = list(self._tasks)
+        if tasks:
+            _done, pending = await asyncio.wait(tasks, timeout=CLOSE_TIMEOUT_S)
+            for task in pending:
+                task.cancel()
+            if pending:
+                await asyncio.wait(pending, timeout=CLOSE_TIMEOUT_S)
+        for server in self._servers:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(server.wait_closed(), CLOSE_TIMEOUT_S)
+        self._servers.clear()
+        path = self.settings.socket
+        with contextlib.suppress(OSError):
+            if self._socket_ino is not None and os.stat(path).st_ino == self._socket_ino:
+                path.unlink()
+        self._socket_ino = None
+
+    async def __aenter__(self) -> ApiServer:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    # ------------------------------------------------------------------ telemetry
+
+    def publish(self, now: float, build: Callable[[], Mapping[str, Any]]) -> int:
+        """Offer one telemetry snapshot to every due subscriber; return how many got it.
+
+        ``now`` is the loop's clock (s); ``build`` makes the event's ``data``
+        and is called only when at least one subscriber is due. Never blocks;
+        call it from the event loop's thread.
+        """
+        due = [c for c in self.clients.values() if c.period is not None and now >= c.next_due]
+        if not due:
+            return 0
+        data = json.dumps(api.jsonable(build()), allow_nan=False, separators=(",", ":"))
+        sent = 0
+        for c in due:
+            assert c.period is not None
+            c.next_due = max(c.next_due + c.period, now)
+            c.seq += 1
+            line = f'{{"event":"telemetry","seq":{c.seq},"dropped":{c.dropped},"data":{data}}}\n'
+            if c.offer(line.encode()):
+                sent += 1
+            else:
+                self.telemetry_dropped += 1
+        return sent
+
+    def notify(self, client_id: int, event: str, **fields: Any) -> bool:
+        """Send one event line to a client without waiting (False if it could not be queued)."""
+        client = self.clients.get(client_id)
+        if client is None:
+            return False
+        return client.offer(api.encode_message({"event": event, **fields}))
+
+    @property
+    def subscribers(self) -> int:
+        return sum(1 for c in self.clients.values() if c.period is not None)
+
+    def stats(self) -> dict[str, Any]:
+        """The server's own figures (merged into the status reply)."""
+        return {
+            "clients": len(self.clients),
+            "subscribers": self.subscribers,
+            "motion_owner": self.ownership.owner,
+            "telemetry_events_dropped": self.telemetry_dropped,
+        }
+
+    # ------------------------------------------------------------------ clients
+
+    async def _on_unix(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await self._serve(reader, writer, "unix", _peer_unix(writer), authed=True)
+
+    async def _on_tcp(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        peer = writer.get_extra_info("peername")
+        where = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
+        await self._serve(reader, writer, "tcp", where, authed=False)
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                     transport: str, peer: str, *, authed: bool) -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        self._tasks.add(task)
+        info = ClientInfo(self._next_id, transport, peer)
+        self._next_id += 1
+        client = _Client(info, writer, self.settings.client_queue, self.stream_hz, authed)
+        if len(self.clients) >= MAX_CLIENTS:
+            log.warning("refused client %d (%s): %d clients already", info.id, peer, MAX_CLIENTS)
+            writer.write(api.encode_message(api.error_reply(
+                None, ErrorCode.OVERLOADED, f"too many clients ({MAX_CLIENTS})")))
+            with contextlib.suppress(OSError):
+                await asyncio.wait_for(writer.drain(), CLOSE_TIMEOUT_S)
+            writer.close()
+            self._tasks.discard(task)
+            return
+        self.clients[info.id] = client
+        log.info("client %d connected (%s %s)", info.id, transport, peer)
+        sender = asyncio.create_task(self._send(client))
+        try:
+            await self._read(client, reader)
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            del self.clients[info.id]
+            if self.ownership.release(info.id):
+                log.info("client %d gone while owning the motion", info.id)
+            try:
+                self.handler.client_gone(info)
+            except Exception:
+                log.exception("client_gone(%d) failed", info.id)
+            with contextlib.suppress(asyncio.QueueFull):
+                client.queue.put_nowait(None)
+            try:
+                await asyncio.wait_for(sender, CLOSE_TIMEOUT_S)
+            except (TimeoutError, asyncio.CancelledError, OSError, ConnectionError):
+                sender.cancel()
+            writer.close()
+            log.info("client %d disconnected", info.id)
+            self._tasks.discard(task)
+
+    async def _send(self, client: _Client) -> None:
+        writer = client.writer
+        while True:
+            line = await client.queue.get()
+            if line is None:
+                break
+            writer.write(line)
+            try:
+                await writer.drain()
+            except (ConnectionError, OSError):
+                break
+        with contextlib.suppress(ConnectionError, OSError):
+            if writer.can_write_eof():
+                writer.write_eof()
+
+    async def _reply(self, client: _Client, reply: Mapping[str, Any]) -> None:
+        await client.queue.put(api.encode_message(reply))
+
+    async def _read(self, client: _Client, reader: asyncio.StreamReader) -> None:
+        while True:
+            try:
+                line = await reader.readline()
+            except (ValueError, asyncio.LimitOverrunError):
+                await self._reply(client, api.error_reply(
+                    None, ErrorCode.MALFORMED, f"line longer than {api.MAX_LINE} bytes; closing"))
+                return
+            if not line:
+                return
+            if not line.strip():
+                continue
+            keep_open = await self._one(client, line)
+            if not keep_open:
+                return
+
+    async def _one(self, client: _Client, line: bytes) -> bool:
+        """Serve one line; False to close the connection."""
+        try:
+            request = api.parse_request(line, self.limits)
+        except ApiError as exc:
+            await self._reply(client, exc.reply())
+            return True
+        if isinstance(request, api.Auth):
+            return await self._auth(client, request)
+        if not client.authed:
+            await self._reply(client, api.error_reply(
+                request.id, ErrorCode.UNAUTHORIZED, "send auth with the token first"))
+            return True
+        try:
+            result = await self._dispatch(client, request)
+        except ApiError as exc:
+            await self._reply(client, api.error_reply(request.id, exc.code, exc.message))
+        except FOError as exc:
+            await self._reply(client, api.error_reply(request.id, ErrorCode.BAD_STATE, str(exc)))
+        except Exception as exc:
+            log.exception("request %r from client %d failed", request, client.info.id)
+            await self._reply(client, api.error_reply(
+                request.id, ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"))
+        else:
+            await self._reply(client, api.ok_reply(request.id, result))
+        return True
+
+    async def _auth(self, client: _Client, request: api.Auth) -> bool:
+        if client.info.transport == "unix":
+            await self._reply(client, api.ok_reply(request.id, {"auth": "not needed here"}))
+            return True
+        tcp = self.settings.tcp
+        token = tcp.token if tcp is not None else ""
+        if token and hmac.compare_digest(request.token.encode(), token.encode()):
+            client.authed = True
+            await self._reply(client, api.ok_reply(request.id, {"auth": "ok"}))
+            return True
+        log.warning("client %d (%s): wrong token", client.info.id, client.info.peer)
+        await asyncio.sleep(0.2)  # slow down guessing
+        await self._reply(client, api.error_reply(request.id, ErrorCode.UNAUTHORIZED,
+                                                  "wrong token; closing"))
+        return False
+
+    async def _dispatch(self, client: _Client, request: AnyRequest) -> Mapping[str, Any]:
+        cid = client.info.id
+        if isinstance(request, api.Subscribe):
+            client.period = 1.0 / request.rate_hz
+            client.next_due = 0.0
+            return {"subscribed": True, "rate_hz": request.rate_hz}
+        if isinstance(request, api.Unsubscribe):
+            was = client.period is not None
+            client.period = None
+            return {"subscribed": False, "was_subscribed": was}
+        if isinstance(request, api.StreamShapes) and not client.limiter.allow(
+            asyncio.get_running_loop().time()
+        ):
+            raise ApiError(ErrorCode.RATE_LIMITED,
+                           f"stream-shapes faster than {self.stream_hz:g} Hz", request.id)
+        if isinstance(request, api.MotionRequest):
+            # check, serve and record ownership as one step (two clients cannot both claim)
+            async with self._motion_lock:
+                self.ownership.check(cid, request, self.handler.motion_active())
+                result = dict(await self.handler.handle(client.info, request))
+                previous = self.ownership.granted(cid, request)
+            if previous is not None:
+                log.info("client %d took over the motion from client %d", cid, previous)
+                self.notify(previous, "motion-taken-over", by=cid)
+            return result
+        result = dict(await self.handler.handle(client.info, request))
+        if isinstance(request, api.Status):
+            result.setdefault("api", self.stats())
+        return result
+
+
+__all__ = ["ApiServer", "ClientInfo", "DaemonHandler", "ServerError"]

@@ -1,0 +1,255 @@
+"""API protocol: every request parsed, every refusal with its code, ownership, rate limit."""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fo_firmware_host.daemon import api
+from fo_firmware_host.daemon.api import ApiError, ErrorCode
+
+LIMITS = api.RequestLimits.symmetric(0.436)
+ZERO = [0.0] * 24
+
+
+def parse(obj: Any) -> api.Request:
+    line = obj if isinstance(obj, (str, bytes)) else json.dumps(obj)
+    return api.parse_request(line, LIMITS)
+
+
+def refused(obj: Any) -> ApiError:
+    with pytest.raises(ApiError) as info:
+        parse(obj)
+    return info.value
+
+
+@pytest.mark.parametrize(
+    ("obj", "expected"),
+    [
+        ({"op": "status"}, api.Status()),
+        ({"op": "status", "id": 3}, api.Status(id=3)),
+        ({"op": "enable", "id": "a"}, api.Enable(id="a")),
+        ({"op": "disable"}, api.Disable()),
+        ({"op": "estop"}, api.Estop()),
+        ({"op": "clear-fault"}, api.ClearFault()),
+        ({"op": "auth", "token": "t"}, api.Auth(token="t")),
+        ({"op": "load-table", "table": "paper.fot"}, api.LoadTable(table="paper.fot")),
+        ({"op": "goto-shape", "shape": "bowl"}, api.GotoShape(shape="bowl")),
+        ({"op": "goto-shape", "entry": 3, "duration_s": 2}, api.GotoShape(entry=3, duration_s=2.0)),
+        ({"op": "goto-shape", "angles": ZERO, "takeover": True},
+         api.GotoShape(angles=tuple(ZERO), takeover=True)),
+        ({"op": "goto-shape", "surface": {"kind": "sphere", "rho": -3}},
+         api.GotoShape(surface=api.SurfaceTarget("sphere", (("rho", -3.0),)))),
+        ({"op": "goto-shape", "surface": {"kind": "paraboloid", "B": 2, "A": 4}},
+         api.GotoShape(surface=api.SurfaceTarget("paraboloid", (("A", 4.0), ("B", 2.0))))),
+        ({"op": "play", "shapes": ["a", "b"]}, api.Play(shapes=("a", "b"))),
+        ({"op": "play", "shapes": ["a"], "dwell_s": 0, "duration_s": 1.5, "loop": True},
+         api.Play(shapes=("a",), dwell_s=0.0, duration_s=1.5, loop=True)),
+        ({"op": "stream-shapes", "angles": [0.1] * 24},
+         api.StreamShapes(angles=(0.1,) * 24)),
+        ({"op": "stream-shapes", "shape": "x"}, api.StreamShapes(shape="x")),
+        ({"op": "stream-shapes", "surface": {"kind": "cylinder", "rho": 5}},
+         api.StreamShapes(surface=api.SurfaceTarget("cylinder", (("rho", 5.0),)))),
+        ({"op": "set-gains", "kp": 300}, api.SetGains(kp=300.0)),
+        ({"op": "set-gains", "ki": [1.0] * 24, "kd": 2},
+         api.SetGains(ki=(1.0,) * 24, kd=2.0)),
+        ({"op": "set-gains", "kp": 10, "axes": [0, 5]}, api.SetGains(kp=10.0, axes=(0, 5))),
+        ({"op": "subscribe"}, api.Subscribe(rate_hz=20.0)),
+        ({"op": "subscribe", "rate_hz": 100}, api.Subscribe(rate_hz=100.0)),
+        ({"op": "unsubscribe"}, api.Unsubscribe()),
+    ],
+)
+def test_parsed(obj: dict[str, Any], expected: api.Request) -> None:
+    got = parse(obj)
+    assert got == expected
+    assert type(got) is type(expected)
+    # the client-side encoder is the inverse of the parser
+    assert parse(api.request_to_json(got)) == got if not isinstance(got, api.Auth) else True
+
+
+def test_every_op_is_covered() -> None:
+    assert set(api.OPS) == {"status", "enable", "disable", "estop", "clear-fault", "auth",
+                            "load-table", "goto-shape", "play", "stream-shapes", "set-gains",
+                            "subscribe", "unsubscribe"}
+
+
+@pytest.mark.parametrize(
+    ("line", "code"),
+    [
+        ("{", ErrorCode.MALFORMED),
+        ("", ErrorCode.MALFORMED),
+        ("[1, 2]", ErrorCode.MALFORMED),
+        ('"status"', ErrorCode.MALFORMED),
+        (b"\xff\xfe", ErrorCode.MALFORMED),
+        ('{"op": "status", "op": "estop"}', ErrorCode.MALFORMED),
+        ("x" * (api.MAX_LINE + 1), ErrorCode.MALFORMED),
+        ('{"op": "goto-shape", "angles": [NaN' + ", 0" * 23 + "]}", ErrorCode.NOT_FINITE),
+        ('{"op": "goto-shape", "angles": [Infinity' + ", 0" * 23 + "]}", ErrorCode.NOT_FINITE),
+        ('{"op": "goto-shape", "angles": [-Infinity' + ", 0" * 23 + "]}", ErrorCode.NOT_FINITE),
+        ('{"op": "goto-shape", "angles": [1e999' + ", 0" * 23 + "]}", ErrorCode.NOT_FINITE),
+        ('{"op": "goto-shape", "shape": "a", "duration_s": 1e999}', ErrorCode.NOT_FINITE),
+        ('{"op": "set-gains", "kp": NaN}', ErrorCode.NOT_FINITE),
+        ('{"op": "subscribe", "rate_hz": -Infinity}', ErrorCode.NOT_FINITE),
+    ],
+)
+def test_malformed_and_non_finite_lines(line: str | bytes, code: ErrorCode) -> None:
+    assert refused(line).code is code
+
+
+def angles_with(axis: int, value: Any) -> list[Any]:
+    a: list[Any] = [0.0] * 24
+    a[axis] = value
+    return a
+
+
+@pytest.mark.parametrize(
+    ("obj", "code", "fragment"),
+    [
+        ({}, ErrorCode.MISSING_FIELD, "'op'"),
+        ({"op": 3}, ErrorCode.BAD_TYPE, "op must be a string"),
+        ({"op": "fly"}, ErrorCode.UNKNOWN_OP, "unknown op 'fly'"),
+        ({"op": "status", "id": True}, ErrorCode.BAD_TYPE, "id must be"),
+        ({"op": "status", "id": [1]}, ErrorCode.BAD_TYPE, "id must be"),
+        ({"op": "status", "id": "x" * 65}, ErrorCode.BAD_TYPE, "id must be"),
+        ({"op": "status", "verbose": True}, ErrorCode.UNKNOWN_FIELD, "unknown field 'verbose'"),
+        ({"op": "estop", "takeover": True}, ErrorCode.UNKNOWN_FIELD, "'takeover'"),
+        ({"op": "auth"}, ErrorCode.MISSING_FIELD, "'token'"),
+        ({"op": "auth", "token": 5}, ErrorCode.BAD_TYPE, "token"),
+        ({"op": "load-table"}, ErrorCode.MISSING_FIELD, "'table'"),
+        ({"op": "load-table", "table": "../etc/passwd"}, ErrorCode.OUT_OF_RANGE, "file name"),
+        ({"op": "load-table", "table": "/etc/passwd"}, ErrorCode.OUT_OF_RANGE, "file name"),
+        ({"op": "load-table", "table": ".."}, ErrorCode.OUT_OF_RANGE, "file name"),
+        ({"op": "load-table", "table": ""}, ErrorCode.OUT_OF_RANGE, "length 0"),
+        ({"op": "load-table", "table": 7}, ErrorCode.BAD_TYPE, "expected a string"),
+        ({"op": "goto-shape"}, ErrorCode.MISSING_FIELD, "exactly one of"),
+        ({"op": "goto-shape", "shape": None}, ErrorCode.MISSING_FIELD, "exactly one of"),
+        ({"op": "goto-shape", "shape": "a", "entry": 1}, ErrorCode.CONFLICTING_FIELDS,
+         "got shape and entry"),
+        ({"op": "goto-shape", "shape": "a", "speed": 1}, ErrorCode.UNKNOWN_FIELD, "'speed'"),
+        ({"op": "goto-shape", "entry": -1}, ErrorCode.OUT_OF_RANGE, "entry"),
+        ({"op": "goto-shape", "entry": 1.5}, ErrorCode.BAD_TYPE, "expected an integer"),
+        ({"op": "goto-shape", "entry": True}, ErrorCode.BAD_TYPE, "expected an integer"),
+        ({"op": "goto-shape", "shape": "a", "duration_s": -1}, ErrorCode.OUT_OF_RANGE,
+         "duration_s"),
+        ({"op": "goto-shape", "shape": "a", "duration_s": 601}, ErrorCode.OUT_OF_RANGE,
+         "duration_s"),
+        ({"op": "goto-shape", "shape": "a", "duration_s": "2"}, ErrorCode.BAD_TYPE,
+         "expected a number"),
+        ({"op": "goto-shape", "shape": "a", "takeover": 1}, ErrorCode.BAD_TYPE, "true or false"),
+        ({"op": "goto-shape", "angles": [0.0] * 23}, ErrorCode.OUT_OF_RANGE,
+         "expected 24 joint angles, got 23"),
+        ({"op": "goto-shape", "angles": [0.0] * 25}, ErrorCode.OUT_OF_RANGE, "at most 24"),
+        ({"op": "goto-shape", "angles": "0,0"}, ErrorCode.BAD_TYPE, "expected a list"),
+        ({"op": "goto-shape", "angles": angles_with(5, 0.437)}, ErrorCode.OUTSIDE_LIMITS,
+         "angles[5]: 0.437 rad outside the joint limits"),
+        ({"op": "goto-shape", "angles": angles_with(23, -0.5)}, ErrorCode.OUTSIDE_LIMITS,
+         "angles[23]"),
+        ({"op": "goto-shape", "angles": angles_with(0, 1e300)}, ErrorCode.OUTSIDE_LIMITS,
+         "angles[0]"),
+        ({"op": "goto-shape", "angles": angles_with(2, None)}, ErrorCode.BAD_TYPE, "angles[2]"),
+        ({"op": "goto-shape", "angles": angles_with(2, "0")}, ErrorCode.BAD_TYPE, "angles[2]"),
+        ({"op": "goto-shape", "angles": angles_with(2, False)}, ErrorCode.BAD_TYPE, "angles[2]"),
+        ({"op": "goto-shape", "surface": "sphere"}, ErrorCode.BAD_TYPE, "expected an object"),
+        ({"op": "goto-shape", "surface": {"kind": "torus"}}, ErrorCode.OUT_OF_RANGE,
+         "surface.kind"),
+        ({"op": "goto-shape", "surface": {"kind": "sphere"}}, ErrorCode.MISSING_FIELD, "'rho'"),
+        ({"op": "goto-shape", "surface": {"kind": "sphere", "rho": 1, "A": 2}},
+         ErrorCode.UNKNOWN_FIELD, "'A'"),
+        ({"op": "goto-shape", "surface": {"kind": "sphere", "rho": 1e5}},
+         ErrorCode.OUT_OF_RANGE, "surface.rho"),
+        ({"op": "play"}, ErrorCode.MISSING_FIELD, "'shapes'"),
+        ({"op": "play", "shapes": []}, ErrorCode.OUT_OF_RANGE, "at least one"),
+        ({"op": "play", "shapes": ["a", 3]}, ErrorCode.BAD_TYPE, "shapes[1]"),
+        ({"op": "play", "shapes": ["a"] * 1001}, ErrorCode.OUT_OF_RANGE, "at most 1000"),
+        ({"op": "play", "shapes": ["a"], "dwell_s": -0.1}, ErrorCode.OUT_OF_RANGE, "dwell_s"),
+        ({"op": "play", "shapes": ["a"], "loop": "yes"}, ErrorCode.BAD_TYPE, "loop"),
+        ({"op": "stream-shapes"}, ErrorCode.MISSING_FIELD, "exactly one of"),
+        ({"op": "stream-shapes", "angles": angles_with(7, 0.44)}, ErrorCode.OUTSIDE_LIMITS,
+         "angles[7]"),
+        ({"op": "stream-shapes", "shape": "a", "duration_s": 1}, ErrorCode.UNKNOWN_FIELD,
+         "'duration_s'"),
+        ({"op": "set-gains"}, ErrorCode.MISSING_FIELD, "at least one of kp, ki, kd"),
+        ({"op": "set-gains", "kp": -1}, ErrorCode.OUT_OF_RANGE, "kp"),
+        ({"op": "set-gains", "kd": 1e4}, ErrorCode.OUT_OF_RANGE, "kd"),
+        ({"op": "set-gains", "kp": [1.0] * 23}, ErrorCode.OUT_OF_RANGE, "expected 24 values"),
+        ({"op": "set-gains", "ki": [1.0] * 23 + [-1.0]}, ErrorCode.OUT_OF_RANGE, "ki[23]"),
+        ({"op": "set-gains", "kp": 1, "axes": [24]}, ErrorCode.OUT_OF_RANGE, "axes[0]"),
+        ({"op": "set-gains", "kp": 1, "axes": [1, 1]}, ErrorCode.OUT_OF_RANGE, "twice"),
+        ({"op": "set-gains", "kp": 1, "axes": []}, ErrorCode.OUT_OF_RANGE, "at least one"),
+        ({"op": "set-gains", "kp": [1.0] * 24, "axes": [1]}, ErrorCode.CONFLICTING_FIELDS,
+         "axes"),
+        ({"op": "subscribe", "rate_hz": 0}, ErrorCode.OUT_OF_RANGE, "rate_hz"),
+        ({"op": "subscribe", "rate_hz": 101}, ErrorCode.OUT_OF_RANGE, "rate_hz"),
+    ],
+)
+def test_refused_with_code(obj: dict[str, Any], code: ErrorCode, fragment: str) -> None:
+    obj = {**obj, "id": obj.get("id", 42)}
+    err = refused(obj)
+    assert err.code is code, err
+    assert fragment in err.message
+    reply = err.reply()
+    assert reply["ok"] is False and reply["error"]["code"] == code.value
+    if not isinstance(obj.get("id"), (bool, list)) and obj["id"] == 42:
+        assert reply["id"] == 42  # the id is echoed whenever it was readable
+
+
+def test_per_axis_limits() -> None:
+    limits = api.RequestLimits.symmetric([0.1] * 12 + [0.3] * 12)
+    ok = api.check_joint_targets([0.1] * 12 + [0.3] * 12, limits)
+    assert ok[0] == 0.1
+    with pytest.raises(ApiError) as info:
+        api.check_joint_targets([0.2] * 24, limits)
+    assert info.value.code is ErrorCode.OUTSIDE_LIMITS and "[0]" in info.value.message
+    with pytest.raises(ApiError) as info:
+        api.check_joint_targets(np.full(24, np.nan), limits)
+    assert info.value.code is ErrorCode.NOT_FINITE
+    with pytest.raises(ValueError):
+        api.RequestLimits.symmetric([0.1] * 23)
+
+
+def test_encode_message_is_strict_json() -> None:
+    line = api.encode_message({"a": math.nan, "b": np.float32(1.5), "c": np.arange(3),
+                               "d": (math.inf, 1), "e": ErrorCode.BUSY})
+    assert line.endswith(b"\n")
+    assert json.loads(line) == {"a": None, "b": 1.5, "c": [0, 1, 2], "d": [None, 1],
+                                "e": "busy"}
+
+
+def test_motion_ownership() -> None:
+    own = api.MotionOwnership()
+    goto = api.GotoShape(shape="a", id=1)
+    own.check(1, goto, motion_active=False)
+    assert own.granted(1, goto) is None and own.owner == 1
+    own.check(1, goto, motion_active=True)  # the owner may re-target
+    own.check(2, api.Status(), motion_active=True)  # non-motion requests are free
+    own.check(2, api.Estop(), motion_active=True)
+    own.check(2, api.Disable(), motion_active=True)
+    for request in (api.GotoShape(shape="b", id=9), api.Play(shapes=("a",)),
+                    api.StreamShapes(shape="a"), api.SetGains(kp=1.0)):
+        with pytest.raises(ApiError) as info:
+            own.check(2, request, motion_active=True)
+        assert info.value.code is ErrorCode.BUSY and "takeover" in info.value.message
+    assert info.value.request_id is None
+    own.check(2, goto, motion_active=False)  # motion finished: free to claim
+    take = api.StreamShapes(shape="b", takeover=True)
+    own.check(2, take, motion_active=True)
+    assert own.granted(2, take) == 1 and own.owner == 2
+    assert own.granted(2, api.SetGains(kp=1.0)) is None and own.owner == 2
+    assert not own.release(1)
+    assert own.release(2) and own.owner is None
+
+
+def test_rate_limiter_allows_jitter_refuses_flood() -> None:
+    rl = api.RateLimiter(100.0, burst=10.0)
+    t = 0.0
+    # 100 Hz with +-4 ms jitter: all allowed
+    for i in range(1000):
+        t = i * 0.01 + (0.004 if i % 2 else -0.004)
+        assert rl.allow(t)
+    # a flood at 1 kHz: about 100/s get through
+    allowed = sum(rl.allow(t + 1 + i * 0.001) for i in range(1000))
+    assert 95 <= allowed <= 115

@@ -1,0 +1,156 @@
+"""Daemon config: defaults, the example file, and one-line refusals naming the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fo_firmware_host.daemon.config import (
+    DaemonConfig,
+    default_socket_path,
+    load_config,
+)
+from protocol.errors import FileFormatError
+
+EXAMPLE = Path(__file__).parents[2] / "fo_firmware_host" / "data" / "daemon.example.toml"
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "daemon.toml"
+    p.write_text(text)
+    return p
+
+
+def test_empty_file_gives_defaults(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, ""))
+    assert cfg.link == "emu://"
+    assert cfg.module.n_axes == 24 and cfg.module.nodes == (1, 2, 3, 4, 5, 6)
+    assert list(cfg.module.axes_of(3)) == [8, 9, 10, 11]
+    assert cfg.calibration is None
+    assert cfg.tables == tmp_path.resolve() / "tables"
+    assert cfg.telemetry.directory == tmp_path.resolve() / "telemetry"
+    assert cfg.api.mode == 0o660 and cfg.api.tcp is None
+    assert cfg.api.socket == default_socket_path()
+    assert cfg.limits.joint_rad == pytest.approx(0.436)
+    assert cfg.control.rate_hz == 1000.0
+    assert cfg.source == tmp_path / "daemon.toml"
+
+
+def test_example_file_loads() -> None:
+    cfg = load_config(EXAMPLE)
+    assert cfg.link.startswith("serial://")
+    assert cfg.api.socket == Path("/run/fo/daemon.sock")
+    assert cfg.api.mode == 0o660
+
+
+def test_full_file(tmp_path: Path) -> None:
+    (tmp_path / "tok").write_text("0123456789abcdef0123\n")
+    cfg = load_config(write(tmp_path, """
+version = 1
+link = "emu://?boards=6&axes=4&seed=3"
+calibration = "cal.toml"
+tables = "/srv/tables"
+table = "paper.fot"
+[module]
+boards = 6
+axes_per_board = 4
+[limits]
+joint_rad = 0.4
+velocity_rad_s = 1.5
+[control]
+rate_hz = 500
+silent_board_cycles = 10
+[api]
+socket = "run/fo.sock"
+mode = 0o600
+client_queue = 64
+[api.tcp]
+host = "::1"
+port = 7000
+token_file = "tok"
+[telemetry]
+enabled = false
+chunk_cycles = 1000
+"""))
+    assert cfg.calibration == tmp_path.resolve() / "cal.toml"
+    assert cfg.tables == Path("/srv/tables") and cfg.table == "paper.fot"
+    assert cfg.limits.joint_rad == 0.4 and cfg.limits.velocity_rad_s == 1.5
+    assert cfg.control.rate_hz == 500.0
+    assert cfg.api.socket == tmp_path.resolve() / "run" / "fo.sock"
+    assert cfg.api.mode == 0o600 and cfg.api.client_queue == 64
+    assert cfg.api.tcp is not None and cfg.api.tcp.token == "0123456789abcdef0123"
+    assert "0123456789" not in repr(cfg)  # the token is not printed
+    assert not cfg.telemetry.enabled and cfg.telemetry.chunk_cycles == 1000
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("link = ", "not valid TOML"),
+        ("version = 2", "version: 2 is not supported"),
+        ("lnk = 'emu://'", "lnk: unknown key"),
+        ("link = 'ftp://x'", "link: link 'ftp://x': unknown scheme"),
+        ("link = 'emu://?boards=3'", "emulated module has 3x4 axes"),
+        ("link = 5", "link: must be a string"),
+        ("[module]\nboards = 5", "module.boards: 5 boards x 4 axes = 20"),
+        ("[module]\nboards = 'six'", "module.boards: must be an integer"),
+        ("[module]\nbords = 6", "module.bords: unknown key"),
+        ("[limits]\njoint_rad = 0.6", "limits.joint_rad: 0.6 outside (0, 0.436]"),
+        ("[limits]\nvelocity_rad_s = -1.0", "limits.velocity_rad_s: -1 outside (0, 50]"),
+        ("[limits]\nvelocity_rad_s = nan", "limits.velocity_rad_s: must be finite"),
+        ("[limits]\nacceleration_rad_s2 = inf", "must be finite"),
+        ("[limits]\ntension_max_n = true", "limits.tension_max_n: must be a number"),
+        ("[limits]\nstream_hz = 200.0", "limits.stream_hz: 200 outside (0, 100]"),
+        ("[control]\nrate_hz = 5", "control.rate_hz: 5 outside [10, 2000]"),
+        ("[control]\nsilent_board_cycles = 60", "not below the boards' 50 ms watchdog"),
+        ("[api]\nmode = 0o666", "api.mode: 0o666: must give the owner rw and others nothing"),
+        ("[api]\nmode = 'rw'", "api.mode: 'rw' is not an octal mode"),
+        ("[api]\nmode = 0o400", "api.mode"),
+        ("[api.tcp]\nhost = '0.0.0.0'\ntoken = '0123456789abcdefXX'", "not a loopback address"),
+        ("[api.tcp]\nhost = 'localhost'\ntoken = '0123456789abcdefXX'", "not an IP address"),
+        ("[api.tcp]\nport = 7000", "needs a token of >= 16 characters"),
+        ("[api.tcp]\ntoken = 'short'", "needs a token"),
+        ("[api.tcp]\ntoken_file = 'missing'", "api.tcp.token_file: cannot read"),
+        ("[api.tcp]\ntoken = '0123456789abcdefXX'\nport = 70000", "api.tcp.port: 70000 outside"),
+        ("[telemetry]\nenabled = 1", "telemetry.enabled: must be true or false"),
+        ("[telemetry]\nchunk_cycles = 10", "telemetry.chunk_cycles: 10 outside"),
+        ("table = '../x.fot'", "table: '../x.fot' must be a file name"),
+        ("module = 3", "[module] must be a table"),
+    ],
+)
+def test_refusals_are_one_line_naming_file_and_key(tmp_path: Path, text: str,
+                                                   fragment: str) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(FileFormatError) as info:
+        load_config(path)
+    message = str(info.value)
+    assert fragment in message
+    assert message.startswith(str(path))
+    assert "\n" not in message.strip() or "TOML" in message
+
+
+def test_unreadable_and_binary(tmp_path: Path) -> None:
+    with pytest.raises(FileFormatError, match="cannot read config"):
+        load_config(tmp_path / "nope.toml")
+    p = tmp_path / "bin.toml"
+    p.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(FileFormatError, match="not UTF-8"):
+        load_config(p)
+
+
+def test_with_link_checks_the_url() -> None:
+    cfg = DaemonConfig()
+    assert cfg.with_link("emu://?seed=4").link == "emu://?seed=4"
+    with pytest.raises(FileFormatError, match="unknown scheme"):
+        cfg.with_link("bogus://")
+
+
+def test_default_socket_path_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("FO_SOCKET", str(tmp_path / "s.sock"))
+    assert default_socket_path() == tmp_path / "s.sock"
+    monkeypatch.delenv("FO_SOCKET")
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    assert default_socket_path() == tmp_path / "fo" / "daemon.sock"
+    monkeypatch.delenv("XDG_RUNTIME_DIR")
+    assert str(default_socket_path()).startswith("/tmp/fo-")

@@ -1,0 +1,175 @@
+"""Telemetry: round trip, one-line load, rotation, retention, drops counted, flush on close."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fo_firmware_host.daemon import telemetry as tm
+from fo_firmware_host.daemon.state import State
+from protocol import as5040
+from protocol.errors import FileFormatError
+
+N = 24
+
+
+def append(w: tm.TelemetryWriter, i: int) -> bool:
+    return w.append(
+        time=1000.0 + i * 1e-3, cycle=i, late=i % 7 == 0, state=tm.STATE_CODE[State.ENABLED],
+        faults=i & 3, latency_us=100.0 + i % 10,
+        setpoint=np.full(N, i * 1e-4), angle=np.full(N, i * 1e-4 - 1e-5),
+        tension=np.arange(N, dtype=float), current=np.full(N, 0.1),
+        encoder=np.full(N, as5040.encode(i % 1024), np.uint16), verdict=np.zeros(N, np.uint8),
+        status=np.zeros(N, np.uint8),
+    )
+
+
+def test_round_trip_every_cycle_present(tmp_path: Path) -> None:
+    w = tm.TelemetryWriter(tmp_path, chunk_records=1000, queue_records=8192,
+                           flush_interval_s=0.05).start()
+    for i in range(5000):
+        assert append(w, i)
+    summary = w.close()
+    assert (summary.records, summary.dropped, summary.chunks) == (5000, 0, 5)
+
+    t = tm.load_telemetry(tmp_path)  # the one line a user writes
+    assert t.shape == (5000,) and t.dtype == tm.record_dtype(N)
+    assert np.array_equal(t["cycle"], np.arange(5000))
+    assert t["angle"].shape == (5000, N)
+    assert t["setpoint"][1234, 5] == pytest.approx(0.1234, rel=1e-6)
+    assert t["late"].sum() == len(range(0, 5000, 7))
+    assert tm.STATE_CODES[t["state"][0]] is State.ENABLED
+    assert as5040.decode(int(t["encoder"][77, 0])).counts == 77
+    assert t["board_faults"].shape == (5000, 6) and np.isnan(t["measured_current"]).all()
+    # every chunk is a plain .npy file
+    files = tm.chunks(tmp_path)
+    assert len(files) == 5 and all(np.load(f).shape == (1000,) for f in files)
+    meta = json.loads((tmp_path / f"{summary.run}.json").read_text())
+    assert meta["records"] == 5000 and meta["dropped"] == 0
+    # pandas-ready columns
+    cols = tm.flat_columns(t)
+    assert "angle_23" in cols and cols["angle_23"].shape == (5000,)
+    assert tm.runs(tmp_path) == [summary.run]
+    assert tm.load_telemetry(tmp_path, run="latest").shape == (5000,)
+
+
+def test_drops_are_counted_when_the_queue_is_full(tmp_path: Path) -> None:
+    w = tm.TelemetryWriter(tmp_path, queue_records=64, flush_interval_s=60.0)
+    # not started: nothing drains, so the queue fills deterministically
+    w.directory.mkdir(exist_ok=True)
+    accepted = [append(w, i) for i in range(100)]
+    assert sum(accepted) == 64 and w.dropped == 36 and w.queued == 64
+    w.start()
+    assert w.flush(timeout=10.0)
+    assert append(w, 100)  # room again
+    summary = w.close()
+    assert summary.dropped == 36 and summary.records == 65
+    t = tm.load_telemetry(tmp_path)
+    assert list(t["cycle"]) == [*range(64), 100]  # the gap is visible in the cycle counter
+
+
+def test_flush_on_close_and_live_chunk_is_valid(tmp_path: Path) -> None:
+    w = tm.TelemetryWriter(tmp_path, chunk_records=10_000, flush_interval_s=60.0).start()
+    for i in range(123):
+        append(w, i)
+    assert w.flush(timeout=10.0)
+    # while running, the open chunk is already a valid .npy with every row so far
+    (live,) = tm.chunks(tmp_path)
+    assert np.load(live).shape == (123,)
+    for i in range(123, 200):
+        append(w, i)
+    w.close()  # drains what the flush interval would not have written yet
+    assert tm.load_telemetry(tmp_path).shape == (200,)
+    assert w.close() is w.summary  # idempotent
+
+
+def test_retention_deletes_oldest_chunks(tmp_path: Path) -> None:
+    itemsize = tm.record_dtype(N).itemsize
+    w = tm.TelemetryWriter(tmp_path, chunk_records=100, max_bytes=int(3.5 * 100 * itemsize),
+                           flush_interval_s=0.05).start()
+    for i in range(1000):
+        assert append(w, i)
+    summary = w.close()
+    t = tm.load_telemetry(tmp_path)
+    assert summary.deleted_chunks >= 6
+    assert t["cycle"][-1] == 999 and np.all(np.diff(t["cycle"]) == 1)
+    assert len(tm.chunks(tmp_path)) <= 4
+
+
+def test_truncated_chunk_yields_its_complete_rows(tmp_path: Path) -> None:
+    w = tm.TelemetryWriter(tmp_path, flush_interval_s=0.05).start()
+    for i in range(50):
+        append(w, i)
+    w.close()
+    (path,) = tm.chunks(tmp_path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - tm.record_dtype(N).itemsize * 10 - 7])
+    assert tm.header_count(path) == 50
+    t = tm.load_telemetry(tmp_path)
+    assert list(t["cycle"]) == list(range(39))
+
+
+def test_two_runs_and_bad_files(tmp_path: Path) -> None:
+    for _ in range(2):
+        with tm.TelemetryWriter(tmp_path, flush_interval_s=0.05) as w:
+            for i in range(10):
+                append(w, i)
+    assert len(tm.runs(tmp_path)) == 2
+    assert tm.load_telemetry(tmp_path).shape == (20,)
+    assert tm.load_telemetry(tmp_path, run="latest").shape == (10,)
+    (tmp_path / "junk-000001.npy").write_bytes(b"not numpy")
+    with pytest.raises(FileFormatError, match="not a telemetry chunk"):
+        tm.load_telemetry(tmp_path)
+    with pytest.raises(FileFormatError, match="no such telemetry directory"):
+        tm.load_telemetry(tmp_path / "nope")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert tm.load_telemetry(empty).shape == (0,)
+
+
+def test_append_from_another_thread_while_writing(tmp_path: Path) -> None:
+    w = tm.TelemetryWriter(tmp_path, chunk_records=500, queue_records=256,
+                           flush_interval_s=0.01).start()
+    results: list[bool] = []
+
+    def produce() -> None:
+        for i in range(3000):
+            results.append(append(w, i))
+
+    t = threading.Thread(target=produce)
+    t.start()
+    t.join(30.0)
+    summary = w.close()
+    assert not t.is_alive()
+    ok = sum(results)
+    assert summary.records == ok and summary.dropped == 3000 - ok
+    data = tm.load_telemetry(tmp_path)
+    assert len(data) == ok and np.all(np.diff(data["cycle"].astype(np.int64)) > 0)
+
+
+def test_verdicts_match_the_protocol_codec() -> None:
+    words = np.arange(65536)
+    ref = np.array([tm.VERDICTS.index(as5040.decode(int(w)).reason) for w in words])
+    assert np.array_equal(tm.as5040_verdicts(words), ref)
+
+
+def test_event_data_and_last_record(tmp_path: Path) -> None:
+    w = tm.TelemetryWriter(tmp_path)
+    assert w.last_record() is None
+    assert tm.event_data(None, {"state": "idle"}) == {"state": "idle"}
+    append(w, 5)
+    rec = w.last_record()
+    assert rec is not None and int(rec["cycle"]) == 5
+    data = tm.event_data(rec, {"loop_hz": 999.5, "late_cycles": 2})
+    assert data["state"] == "enabled" and data["cycle"] == 5 and data["loop_hz"] == 999.5
+    assert data["fault_names"] == ["LINK_LOST"]  # faults = 5 & 3 = 1
+    assert data["board_faults"] == [0] * 6 and data["missing_boards"] == 0
+    assert all(math.isnan(x) for x in data["axes"]["measured_current"])
+    assert data["axes"]["verdict"][0] == "ok"
+    assert data["axes"]["error"][0] == pytest.approx(1e-5, rel=1e-3)
+    assert len(data["axes"]["tension"]) == N
