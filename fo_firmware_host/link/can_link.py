@@ -1,0 +1,148 @@
+"""The CAN link through python-can (any interface: socketcan, pcan, kvaser, slcan, virtual).
+
+How it works: a ``can.Notifier`` bound to the event loop (``loop=``) feeds a
+listener that queues each frame, with its arrival time, in the link's
+bounded inbox (on an fd-capable bus the loop watches the fd; otherwise the
+Notifier's thread hands frames over with ``call_soon_threadsafe``). Frames
+longer than 8 bytes go out as CAN FD (padded to a valid FD length).
+
+python-can's loop mode can lose reader errors: an exception in its fd
+callback is only logged by the loop, and a dying reader thread leaves the
+listener waiting forever. So the Notifier here routes fd-callback errors to
+the listeners' ``on_error`` too, the listener fails the inbox, and every
+receive also checks the Notifier's ``exception`` slot and thread: a dead
+reader always surfaces as :class:`~fo_firmware_host.errors.LinkLost`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Sequence
+from typing import Any
+
+from fo_firmware_host.errors import LinkLost, LinkTimeout
+from fo_firmware_host.link.base import Link, Received
+from protocol import bus_timing
+from protocol.ids import Record
+from protocol.link_url import CanLink
+
+
+def _notifier_class() -> Any:
+    import can
+
+    class GuardedNotifier(can.Notifier):
+        """A Notifier whose fd-reader errors reach the listeners instead of the loop's log."""
+
+        def _on_message_available(self, bus: Any) -> None:
+            try:
+                super()._on_message_available(bus)
+            except Exception as exc:  # route to on_error, never swallow
+                self.exception = exc
+                self._on_error(exc)
+
+    return GuardedNotifier
+
+
+class _Listener:
+    """Queues frames in the adapter's inbox; an error fails the inbox."""
+
+    def __init__(self, adapter: CanAdapter, loop: asyncio.AbstractEventLoop) -> None:
+        self._adapter = adapter
+        self._loop = loop
+
+    def __call__(self, msg: Any) -> None:
+        self.on_message_received(msg)
+
+    def on_message_received(self, msg: Any) -> None:
+        adapter = self._adapter
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            adapter.error_frames += 1
+            return
+        data = bytes(msg.data)
+        adapter.stats.bytes_rx += len(data)
+        adapter.inbox.put(self._loop.time(), Record(msg.arbitration_id, data))
+
+    def on_error(self, exc: Exception) -> None:
+        self._adapter.inbox.fail(exc)
+
+    def stop(self) -> None:
+        """Listener protocol (nothing to release)."""
+
+
+class CanAdapter(Link):
+    """A python-can bus carrying one record per frame."""
+
+    def __init__(self, spec: CanLink) -> None:
+        super().__init__()
+        self.spec = spec
+        self.url = spec.url()
+        self.classic = not spec.fd
+        self.error_frames = 0
+        self._bus: Any = None
+        self._notifier: Any = None
+
+    async def open(self) -> CanAdapter:
+        """Open the bus and start the Notifier (LinkLost if the interface refuses)."""
+        import can
+
+        spec = self.spec
+        kwargs: dict[str, Any] = {"interface": spec.interface, "channel": spec.channel}
+        if spec.interface != "virtual":
+            kwargs["bitrate"] = spec.bitrate
+            if spec.fd:
+                kwargs.update(fd=True, data_bitrate=spec.data_bitrate)
+        try:
+            self._bus = can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            raise LinkLost(f"{self.url}: cannot open the bus: {exc}") from None
+        loop = asyncio.get_running_loop()
+        self._notifier = _notifier_class()(self._bus, [_Listener(self, loop)], timeout=0.05,
+                                            loop=loop)
+        return self
+
+    def _check_reader(self) -> None:
+        notifier = self._notifier
+        if notifier is None:
+            raise LinkLost(f"{self.url}: bus not open")
+        if notifier.exception is not None and self.inbox.fault is None:
+            self.inbox.fail(notifier.exception)
+        for reader in notifier._readers:
+            if hasattr(reader, "is_alive") and not reader.is_alive() and not notifier._stopped:
+                self.inbox.fail(RuntimeError("python-can reader thread died"))
+
+    async def recv(self, deadline: float) -> Received | None:
+        self._check_reader()
+        return await self.inbox.get(deadline)
+
+    async def send(self, records: Sequence[Record]) -> None:
+        import can
+
+        self._check_reader()
+        if self.inbox.fault is not None and not len(self.inbox):
+            raise LinkLost(f"{self.url}: link lost: {self.inbox.fault}")
+        bus = self._bus
+        for record in records:
+            data = record.data
+            fd = len(data) > 8
+            if fd:
+                data = data + bytes(bus_timing.fd_length(len(data)) - len(data))
+            msg = can.Message(arbitration_id=record.can_id, data=data, is_extended_id=False,
+                              is_fd=fd, bitrate_switch=fd)
+            try:
+                bus.send(msg, timeout=0.005)
+            except can.CanOperationError as exc:
+                self.stats.tx_errors += 1
+                raise LinkTimeout(f"{self.url}: send failed: {exc}") from None
+            except can.CanError as exc:
+                self.stats.tx_errors += 1
+                raise LinkLost(f"{self.url}: send failed: {exc}") from None
+            self.stats.frames_tx += 1
+            self.stats.bytes_tx += len(data)
+
+    async def close(self) -> None:
+        notifier, self._notifier = self._notifier, None
+        if notifier is not None:
+            notifier.stop(timeout=0.5)
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            bus.shutdown()

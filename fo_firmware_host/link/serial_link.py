@@ -1,0 +1,162 @@
+"""The serial link (USB CDC to the motor-module bridge, or a pty) through pyserial.
+
+How it works: pyserial opens and configures the port (raw, non-blocking);
+the event loop watches its file descriptor (``loop.add_reader``) and the
+callback reads whatever is waiting, feeds the pure
+:class:`~protocol.framing.Deframer` and queues the records with their arrival
+time. Nothing blocks: writes go straight to the descriptor, a partial write
+parks the rest behind ``loop.add_writer``. A read error or end of file (the
+port vanished, the pty's other side closed) fails the inbox, which turns
+into :class:`~fo_firmware_host.errors.LinkLost` at the next receive;
+``reopen()`` polls the device path until it is back.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+from collections.abc import Sequence
+
+from fo_firmware_host.errors import LinkLost, LinkTimeout
+from fo_firmware_host.link.base import Link
+from protocol import framing
+from protocol.ids import Record
+from protocol.link_url import SerialLink
+
+#: bytes we let pile up unwritten before calling the port stalled.
+TX_LIMIT = 256 * 1024
+
+
+class SerialAdapter(Link):
+    """A serial port carrying COBS + CRC framed records."""
+
+    def __init__(self, spec: SerialLink) -> None:
+        super().__init__()
+        self.spec = spec
+        self.url = spec.url()
+        self._port: object | None = None
+        self._fd = -1
+        self._deframer = framing.Deframer()
+        self.stats.deframer.append(self._deframer.stats)
+        self._seq = 0
+        self._pending = bytearray()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    # ------------------------------------------------------------ open / close
+    def _open(self) -> None:
+        import serial
+
+        try:
+            port = serial.Serial(self.spec.path, self.spec.baud, timeout=0, write_timeout=0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkLost(f"{self.url}: cannot open {self.spec.path}: {exc}") from None
+        self._port = port
+        self._fd = port.fileno()
+        os.set_blocking(self._fd, False)
+        self._loop = asyncio.get_running_loop()
+        self._loop.add_reader(self._fd, self._on_readable)
+
+    def _release(self) -> None:
+        if self._fd >= 0 and self._loop is not None:
+            self._loop.remove_reader(self._fd)
+            self._loop.remove_writer(self._fd)
+        self._fd = -1
+        self._pending.clear()
+        port, self._port = self._port, None
+        if port is not None:
+            with contextlib.suppress(OSError):
+                port.close()  # type: ignore[attr-defined]
+
+    async def open(self) -> SerialAdapter:
+        """Open the port (LinkLost if it cannot be opened)."""
+        self._open()
+        return self
+
+    async def reopen(self, timeout: float) -> None:
+        """Close, then retry opening the same path every 20 ms until ``timeout`` s passed."""
+        self._release()
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            try:
+                self._open()
+                break
+            except LinkLost:
+                if loop.time() >= deadline:
+                    raise
+                await asyncio.sleep(0.02)
+        self._deframer = framing.Deframer()  # a fresh stream: partial frame and seq forgotten
+        self.stats.deframer.append(self._deframer.stats)
+        self.inbox.clear_fault()
+        self.stats.reconnects += 1
+
+    async def close(self) -> None:
+        self._release()
+
+    # ------------------------------------------------------------ reading
+    def _lost(self, why: BaseException) -> None:
+        self._release()
+        self.inbox.fail(why)
+
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self._fd, 65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            self._lost(exc)
+            return
+        if not data:
+            self._lost(EOFError(f"{self.spec.path}: end of file (port closed)"))
+            return
+        assert self._loop is not None
+        t = self._loop.time()
+        self.stats.bytes_rx += len(data)
+        put = self.inbox.put
+        for record in self._deframer.feed(data):
+            put(t, record)
+
+    # ------------------------------------------------------------ writing
+    async def send(self, records: Sequence[Record]) -> None:
+        if self._fd < 0:
+            fault = self.inbox.fault
+            raise LinkLost(f"{self.url}: port not open" + (f" ({fault})" if fault else ""))
+        parts = []
+        seq = self._seq
+        for record in records:
+            parts.append(framing.encode_frame(record, seq))
+            seq = (seq + 1) & 0xFF
+        self._seq = seq
+        data = b"".join(parts)
+        self.stats.frames_tx += len(records)
+        self.stats.bytes_tx += len(data)
+        if self._pending:
+            self._pending += data
+            if len(self._pending) > TX_LIMIT:
+                self.stats.tx_errors += 1
+                raise LinkTimeout(f"{self.url}: output stalled ({len(self._pending)} bytes unsent)")
+            return
+        self._write(data)
+
+    def _write(self, data: bytes) -> None:
+        try:
+            n = os.write(self._fd, data)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError as exc:
+            self.stats.tx_errors += 1
+            self._lost(exc)
+            raise LinkLost(f"{self.url}: write failed: {exc}") from None
+        if n < len(data):
+            self._pending += data[n:]
+            assert self._loop is not None
+            self._loop.add_writer(self._fd, self._on_writable)
+
+    def _on_writable(self) -> None:
+        data = bytes(self._pending)
+        self._pending.clear()
+        assert self._loop is not None
+        self._loop.remove_writer(self._fd)
+        with contextlib.suppress(LinkLost):
+            self._write(data)

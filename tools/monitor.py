@@ -1,0 +1,277 @@
+"""`fo monitor`: a live decoded view of a link's traffic, a raw-frame recorder and a replayer.
+
+    fo monitor serial:///dev/ttyACM0                 one line per message
+    fo monitor can://virtual/fo --json --board 3     JSON lines, board 3 only
+    fo monitor emu:// --type feedback --type heartbeat --log run.asc
+    fo monitor --replay run.asc                      decode a recording
+
+``--log FILE`` records every raw frame received (before the filters) through
+python-can's writers, chosen by suffix (``.log`` candump, ``.asc``, ``.blf``,
+``.csv``, ...), flushed after each frame so a killed monitor loses nothing
+already received (``.blf`` writes compressed containers: it is complete
+only when the monitor ends normally, e.g. on Ctrl-C or SIGTERM). Statistics
+are printed on exit (stderr; with ``--json`` a last ``{"summary": ...}`` line).
+``emu://`` runs the emulated module in real time unless ``realtime=0``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import enum
+import json
+import sys
+from collections import Counter
+from collections.abc import Iterator
+from typing import Any, TextIO
+
+from protocol import codec, schema
+from protocol.errors import FileFormatError, FOError, RemoteProtocolError
+from protocol.ids import Record
+
+MESSAGE_NAMES = {cls.__name__.lower(): cls for cls in schema.MESSAGES}
+
+
+def _value(value: Any) -> Any:
+    if isinstance(value, enum.Enum):
+        return value.name
+    if isinstance(value, tuple):
+        return [_value(v) for v in value]
+    if isinstance(value, float):
+        return round(value, 6)
+    return value
+
+
+def describe(t: float, record: Record) -> dict[str, Any]:
+    """One record as a JSON-able dict: time, id, node, type and decoded fields (or error)."""
+    out: dict[str, Any] = {"t": round(t, 6), "id": record.can_id, "node": record.node}
+    try:
+        message = codec.decode(record)
+    except RemoteProtocolError as exc:
+        out.update(type=None, data=record.data.hex(), error=str(exc))
+        return out
+    out["type"] = type(message).__name__
+    for f in dataclasses.fields(message):
+        if f.name != "node":
+            out[f.name] = _value(getattr(message, f.name))
+    return out
+
+
+def format_line(entry: dict[str, Any]) -> str:
+    """The text line of a :func:`describe` entry."""
+    head = f"{entry['t']:12.6f}  0x{entry['id']:03X}  node {entry['node']:3d}  "
+    if entry["type"] is None:
+        return head + f"?? {entry['data']}  ({entry['error']})"
+    fields = []
+    for key, value in entry.items():
+        if key in ("t", "id", "node", "type"):
+            continue
+        text = ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
+        if key == "words":
+            text = ",".join(f"{v:04X}" for v in value)
+        fields.append(f"{key}={text}")
+    return head + f"{entry['type']:<16} " + " ".join(fields)
+
+
+class Filter:
+    """Which records to show: by board (node) and message type."""
+
+    def __init__(self, boards: list[int] | None, types: list[str] | None) -> None:
+        self.boards = set(boards) if boards else None
+        self.functions: set[int] | None = None
+        if types:
+            self.functions = set()
+            for name in types:
+                cls = MESSAGE_NAMES.get(name.lower())
+                if cls is None:
+                    raise FOError(f"unknown message type {name!r} (one of "
+                                  f"{', '.join(sorted(MESSAGE_NAMES))})")
+                self.functions.add(cls.FUNCTION)
+
+    def __call__(self, record: Record) -> bool:
+        if self.boards is not None and record.node not in self.boards:
+            return False
+        return self.functions is None or record.function in self.functions
+
+
+class Printer:
+    """Prints records (filtered) as text or JSON lines and counts them."""
+
+    def __init__(self, out: TextIO, *, as_json: bool, keep: Filter) -> None:
+        self.out = out
+        self.as_json = as_json
+        self.keep = keep
+        self.counts: Counter[str] = Counter()
+        self.shown = 0
+
+    def __call__(self, t: float, record: Record) -> None:
+        if not self.keep(record):
+            return
+        entry = describe(t, record)
+        self.counts[entry["type"] or "undecodable"] += 1
+        self.shown += 1
+        self.out.write((json.dumps(entry) if self.as_json else format_line(entry)) + "\n")
+        self.out.flush()
+
+
+class Recorder:
+    """Raw frames to a python-can log file (format by suffix), flushed frame by frame."""
+
+    def __init__(self, path: str, channel: str = "fo") -> None:
+        import can
+
+        try:
+            self._writer = can.Logger(path)
+        except ValueError as exc:
+            raise FileFormatError(path, f"cannot record: {exc}") from None
+        except OSError as exc:
+            raise FileFormatError(path, f"cannot record: {exc.strerror or exc}") from None
+        self._message = can.Message
+        self._channel = channel
+        self.frames = 0
+
+    def __call__(self, timestamp: float, record: Record) -> None:
+        fd = len(record.data) > 8
+        self._writer.on_message_received(self._message(
+            timestamp=timestamp, arbitration_id=record.can_id, data=record.data,
+            is_extended_id=False, is_fd=fd, bitrate_switch=fd, is_rx=True,
+            channel=self._channel))
+        self.frames += 1
+        file = getattr(self._writer, "file", None)
+        if file is not None and not file.closed:
+            file.flush()
+
+    def close(self) -> None:
+        self._writer.stop()
+
+
+def replay(path: str) -> Iterator[tuple[float, Record]]:
+    """The frames of a python-can recording (any format its LogReader reads)."""
+    import can
+
+    try:
+        reader = can.LogReader(path)
+    except (ValueError, OSError) as exc:
+        raise FileFormatError(path, f"cannot read recording: {exc}") from None
+    for msg in reader:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            continue
+        yield msg.timestamp, Record(msg.arbitration_id, bytes(msg.data))
+
+
+def _summary(printer: Printer, stats: dict[str, Any] | None, recorded: int | None
+             ) -> dict[str, Any]:
+    out: dict[str, Any] = {"shown": printer.shown, "by_type": dict(printer.counts)}
+    if recorded is not None:
+        out["recorded"] = recorded
+    if stats is not None:
+        out["link"] = stats
+    return out
+
+
+def _print_summary(summary: dict[str, Any], *, as_json: bool, out: TextIO) -> None:
+    if as_json:
+        out.write(json.dumps({"summary": summary}) + "\n")
+        return
+    err = sys.stderr
+    by_type = ", ".join(f"{k} {v}" for k, v in sorted(summary["by_type"].items())) or "none"
+    print(f"fo monitor: {summary['shown']} messages shown ({by_type})", file=err)
+    link = summary.get("link")
+    if link:
+        keys = ("frames_rx", "frames_tx", "crc_errors", "seq_gaps", "decode_errors",
+                "rx_overflows")
+        print("fo monitor: link " + ", ".join(f"{k} {link.get(k, 0)}" for k in keys), file=err)
+    if "recorded" in summary:
+        print(f"fo monitor: {summary['recorded']} frames recorded", file=err)
+
+
+async def monitor(url: str, printer: Printer, *, count: int | None = None,
+                  duration: float | None = None, log: str | None = None) -> dict[str, Any]:
+    """Watch ``url`` until ``count`` messages shown, ``duration`` s passed or SIGINT/SIGTERM."""
+    import asyncio
+    import signal
+    import time
+
+    from fo_firmware_host.link import open_link
+    from protocol.link_url import EmuLink, parse_link
+
+    spec = parse_link(url)
+    options: dict[str, Any] = {}
+    if isinstance(spec, EmuLink):
+        options["realtime"] = spec.options.get("realtime", "1").lower() in ("1", "true", "yes")
+    recorder = Recorder(log) if log else None
+    link = await open_link(spec, **options)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    handled = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+            handled.append(sig)
+        except (RuntimeError, ValueError):  # not the main thread
+            pass
+    t_link0, t_wall0 = link.now(), time.time()
+    end = None if duration is None else t_link0 + duration
+    try:
+        while not stop.is_set():
+            now = link.now()
+            if end is not None and now >= end:
+                break
+            item = await link.recv(min(now + 0.1, end) if end is not None else now + 0.1)
+            if item is None:
+                continue
+            t, record = item
+            if recorder is not None:
+                recorder(t_wall0 + (t - t_link0), record)
+            printer(t, record)
+            if count is not None and printer.shown >= count:
+                break
+    finally:
+        for sig in handled:
+            loop.remove_signal_handler(sig)
+        await link.close()
+        if recorder is not None:
+            recorder.close()
+    return _summary(printer, link.stats.as_dict(), recorder.frames if recorder else None)
+
+
+def run(args: argparse.Namespace) -> int:
+    """The `fo monitor` command."""
+    import asyncio
+
+    printer = Printer(sys.stdout, as_json=args.json, keep=Filter(args.board, args.type))
+    if args.replay:
+        if args.link:
+            raise FOError("give a LINK or --replay FILE, not both")
+        for t, record in replay(args.replay):
+            printer(t, record)
+            if args.count is not None and printer.shown >= args.count:
+                break
+        summary = _summary(printer, None, None)
+    else:
+        if not args.link:
+            raise FOError("give a LINK (serial://..., can://..., emu://) or --replay FILE")
+        try:
+            summary = asyncio.run(monitor(args.link, printer, count=args.count,
+                                          duration=args.duration, log=args.log))
+        except KeyboardInterrupt:
+            return 130
+    _print_summary(summary, as_json=args.json, out=sys.stdout)
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Add `fo monitor`."""
+    p = subparsers.add_parser("monitor", help="watch, record or replay a link's traffic",
+                              description=(__doc__ or "").split("\n\n")[0])
+    p.add_argument("link", nargs="?", help="link URL (serial://, can://, emu://)")
+    p.add_argument("--replay", metavar="FILE", help="decode a recording instead of a link")
+    p.add_argument("--json", action="store_true", help="one JSON object per message")
+    p.add_argument("--board", type=int, action="append", metavar="N",
+                   help="only board N (repeatable)")
+    p.add_argument("--type", action="append", metavar="NAME",
+                   help="only messages of this type, e.g. feedback, heartbeat (repeatable)")
+    p.add_argument("--log", metavar="FILE", help="record raw frames (.log, .asc, .blf, ...)")
+    p.add_argument("--count", type=int, metavar="N", help="stop after N messages shown")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.set_defaults(func=run)
