@@ -3,7 +3,7 @@
     serial:///dev/ttyACM0?baud=2000000
     can://socketcan/can0?bitrate=1000000&fd=1&data_bitrate=5000000
     can://virtual/fo
-    emu://?boards=6&axes=4&seed=7&faults=SPEC&plant=FILE&sync_hz=1000
+    emu://?boards=6&axes=4&seed=7&link=serial|classic|fd&faults=SPEC&plant=FILE&sync_hz=1000
 
 A malformed URL raises :class:`~protocol.errors.LinkURLError` with one line
 naming the bad part.
@@ -122,7 +122,7 @@ def parse_link(url: str) -> LinkSpec:
             _int(url, query, "seed", 0, 0, 2**63 - 1),
             {},
         )
-        allowed = {"faults", "plant", "sync_hz", "bitrate", "realtime", "fd"}
+        allowed = {"faults", "plant", "sync_hz", "bitrate", "realtime", "fd", "link"}
         unknown = set(query) - allowed
         if unknown:
             raise LinkURLError(f"link {url!r}: unknown emu option {sorted(unknown)[0]!r}")

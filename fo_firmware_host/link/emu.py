@@ -167,7 +167,13 @@ def module_config(spec: EmuLink) -> Any:
         raise LinkURLError(f"link {spec.url()!r}: {exc}") from None
     if sync_hz < 0:
         raise LinkURLError(f"link {spec.url()!r}: sync_hz must be >= 0")
-    kind = LinkKind.FD if fd else LinkKind.CLASSIC if bitrate else LinkKind.SERIAL
+    named = opts.get("link")
+    if named is not None:
+        if named not in ("serial", "classic", "fd"):
+            raise LinkURLError(f"link {spec.url()!r}: link={named!r} is not serial, classic or fd")
+        kind = LinkKind(named)
+    else:  # older URLs: fd=1 means CAN FD, a bitrate alone classic CAN
+        kind = LinkKind.FD if fd else LinkKind.CLASSIC if bitrate else LinkKind.SERIAL
     return ModuleConfig(boards=spec.boards, axes=spec.axes, seed=spec.seed, sync_hz=sync_hz,
                         link=kind, bitrate=bitrate or 1e6, plant_file=opts.get("plant"))
 
