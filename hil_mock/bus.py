@@ -8,12 +8,15 @@ direction is its own FIFO medium (USB is full duplex). A frame is delivered
 when its last bit has left. ``advance(t)`` returns every frame delivered by
 time ``t``; frames whose arbitration happened before ``t`` are committed
 (a later, higher-priority frame cannot overtake one already on the wire).
-Busy time is accumulated so the load can be reported.
+Busy time is accumulated so the load can be reported. Each medium keeps the
+time of its next event (``next_event``) up to date, so the module's event
+loop asks it in O(1).
 """
 
 from __future__ import annotations
 
 import heapq
+from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
@@ -35,6 +38,8 @@ class LinkKind(Enum):
     CLASSIC = "classic"
     FD = "fd"
 
+
+_NEVER = float("inf")
 
 #: usable USB full-speed bulk throughput each way; a CDC port ignores its nominal baud.
 USB_FULL_SPEED_BYTES_S = 1.2e6
@@ -72,12 +77,15 @@ class Medium:
         self.arbitrate = arbitrate
         self._waiting: list[tuple[float, int, Record, Direction]] = []  # by ready time
         self._contending: list[tuple[int, int, float, Record, Direction]] = []  # ready now
-        self._in_flight: list[tuple[float, int, Record, Direction]] = []
+        self._in_flight: deque[tuple[float, Record, Direction]] = deque()  # ends in order
         self._free_at = 0.0
         self._order = 0
+        self._times: dict[int, float] = {}  # frame time by data length
         self.busy_s = 0.0
         self.frames = 0
         self.overflows = 0
+        #: earliest time something happens here (an arbitration or a delivery).
+        self.next_event = _NEVER
 
     def submit(self, record: Record, ready: float, direction: Direction) -> None:
         """Queue ``record``, ready to send at ``ready`` (dropped if the queue is full)."""
@@ -86,6 +94,9 @@ class Medium:
             return
         self._order += 1
         heapq.heappush(self._waiting, (ready, self._order, record, direction))
+        start = ready if ready > self._free_at else self._free_at
+        if start < self.next_event:
+            self.next_event = start
 
     def backlog(self) -> int:
         """Frames waiting or on the wire."""
@@ -98,32 +109,54 @@ class Medium:
             return max(self._free_at, self._waiting[0][0])
         return None
 
+    def _update(self) -> None:
+        start = self._next_start()
+        end = self._in_flight[0][0] if self._in_flight else _NEVER
+        self.next_event = end if start is None or end < start else start
+
+    def _frame_time(self, record: Record) -> float:
+        n = len(record.data)
+        duration = self._times.get(n)
+        if duration is None:
+            duration = self._times[n] = self.timing.frame_time(record)
+        return duration
+
     def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
         """Frames whose transmission ended by ``t``, in delivery order."""
-        while (start := self._next_start()) is not None and start <= t:
-            while self._waiting and self._waiting[0][0] <= start:
-                ready, order, record, direction = heapq.heappop(self._waiting)
-                key = record.can_id if self.arbitrate else 0
-                heapq.heappush(self._contending, (key, order, ready, record, direction))
-            _, order, _, record, direction = heapq.heappop(self._contending)
-            duration = self.timing.frame_time(record)
+        if self.next_event > t:
+            return []
+        waiting, contending, flight = self._waiting, self._contending, self._in_flight
+        pop, push = heapq.heappop, heapq.heappush
+        while True:
+            if contending:
+                start = self._free_at
+            elif waiting:
+                start = max(self._free_at, waiting[0][0])
+            else:
+                break
+            if start > t:
+                break
+            if self.arbitrate:  # every frame ready by now contends; the lowest id wins
+                while waiting and waiting[0][0] <= start:
+                    ready, order, record, direction = pop(waiting)
+                    push(contending, (record.can_id, order, ready, record, direction))
+                _, _, _, record, direction = pop(contending)
+            else:  # FIFO by ready time
+                _, _, record, direction = pop(waiting)
+            duration = self._frame_time(record)
             self._free_at = start + duration
             self.busy_s += duration
             self.frames += 1
-            heapq.heappush(self._in_flight, (self._free_at, order, record, direction))
+            flight.append((self._free_at, record, direction))
         done: list[tuple[float, Record, Direction]] = []
-        while self._in_flight and self._in_flight[0][0] <= t:
-            when, _, record, direction = heapq.heappop(self._in_flight)
-            done.append((when, record, direction))
+        while flight and flight[0][0] <= t:
+            done.append(flight.popleft())
+        self._update()
         return done
 
     def next_delivery(self) -> float | None:
         """Earliest time something happens on this medium (a delivery or an arbitration)."""
-        start = self._next_start()
-        if self._in_flight:
-            end = self._in_flight[0][0]
-            return end if start is None else min(end, start)
-        return start
+        return None if self.next_event == _NEVER else self.next_event
 
 
 class Bus:
@@ -147,14 +180,26 @@ class Bus:
 
     def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
         """Every frame delivered by ``t``, in time order."""
-        done = [item for medium in self._unique for item in medium.advance(t)]
-        done.sort(key=lambda item: item[0])
+        done: list[tuple[float, Record, Direction]] = []
+        for medium in self._unique:
+            if medium.next_event <= t:
+                done += medium.advance(t)
+        if len(done) > 1:
+            done.sort(key=lambda item: item[0])
         return done
 
+    def next_event(self) -> float:
+        """Earliest pending event time on any medium (inf if none)."""
+        unique = self._unique
+        if len(unique) == 1:
+            return unique[0].next_event
+        a, b = unique[0].next_event, unique[1].next_event
+        return a if a < b else b
+
     def next_delivery(self) -> float | None:
-        """Earliest pending event time on any medium."""
-        times = [t for m in self._unique if (t := m.next_delivery()) is not None]
-        return min(times) if times else None
+        """Earliest pending event time on any medium (None if none)."""
+        t = self.next_event()
+        return None if t == _NEVER else t
 
     def load(self, elapsed_s: float) -> dict[str, float]:
         """Busy share of each medium over ``elapsed_s`` seconds."""

@@ -78,6 +78,8 @@ OVER_CURRENT_MARGIN = 1.25
 ENCODER_INVALID_SAMPLES = 5
 #: share of the current limit above which a motor that does not turn counts as stuck.
 STUCK_SHARE = 0.8
+#: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
+_VALID_WORD = bytes(as5040.is_valid(w) for w in range(0x10000))
 #: parameters that may change only outside OPERATIONAL.
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider"})
 
@@ -127,6 +129,10 @@ class BoardFirmware:
         self._last_motor: list[int] = [0] * n
         self.board_params: dict[str, float] = {}
         self.axis_params: dict[str, NDArray[np.float64]] = {}
+        self._limits: list[float] = []
+        self._stuck_s: list[float] = []
+        self._quiet_a = 0.0  # below this current no axis can be over-current or stuck
+        self._supervising = False  # some over-current or stuck timer is running
         self._load_defaults()
 
     # ------------------------------------------------------------ parameters
@@ -143,6 +149,12 @@ class BoardFirmware:
             fingerprint=ident.fingerprint,
             axis_count=ident.axis_count,
         )
+        self._refresh_axis_cache()
+
+    def _refresh_axis_cache(self) -> None:
+        self._limits = self.axis_params["current_limit_a"].tolist()
+        self._stuck_s = [ms / 1000.0 for ms in self.axis_params["stuck_timeout_ms"].tolist()]
+        self._quiet_a = STUCK_SHARE * min(self._limits)
 
     def _param(self, name: str) -> float:
         return self.board_params[name]
@@ -166,10 +178,14 @@ class BoardFirmware:
         self._motors_off()
 
     def _reset_supervision(self) -> None:
+        self._invalid_run = [0] * self.n_axes
+        self._reset_supervision_timers()
+
+    def _reset_supervision_timers(self) -> None:
         n = self.n_axes
         self._over_current = [0] * n
-        self._invalid_run = [0] * n
         self._stuck_since = [None] * n
+        self._supervising = False
 
     def _motors_off(self) -> None:
         self.modes = [_OFF] * self.n_axes
@@ -240,8 +256,12 @@ class BoardFirmware:
             if now - self._last_command_at > timeout:
                 late_ms = int((now - self._last_command_at) * 1000)
                 out += self._raise(FaultBit.WATCHDOG, now, detail=late_ms)
-        if now >= self._next_heartbeat:
+        due = self._next_heartbeat
+        if now >= due - 1e-9:  # periodic: keep the period, do not slip by a tick each beat
             out.append(self._heartbeat(now))
+            period = self._param("heartbeat_period_ms") / 1000.0
+            if now - due < period:
+                self._next_heartbeat = due + period
         return out
 
     def handle(self, message: Message, now: float) -> list[Message]:
@@ -295,9 +315,8 @@ class BoardFirmware:
         self._last_command_at = now
         if modes is not None and list(modes) != self.modes:
             out += self._set_modes(modes, now)
-        limit = self.axis_params["current_limit_a"]
         self.setpoints = [min(max(sp, -lim), lim)
-                          for sp, lim in zip(setpoints, limit.tolist(), strict=True)]
+                          for sp, lim in zip(setpoints, self._limits, strict=True)]
         self._update_drive()
         return out
 
@@ -342,6 +361,7 @@ class BoardFirmware:
             return self._reply(index, axis, ParamError.OUT_OF_RANGE)
         if param.per_axis:
             self.axis_params[param.name][axis] = value
+            self._refresh_axis_cache()
             if param.name == "axis_enable" and not value:
                 self.modes[axis] = _OFF
                 self._update_drive()
@@ -364,9 +384,14 @@ class BoardFirmware:
         """The readings at SYNC ``counter``: feedback frames plus any faults they raise."""
         if not self.powered or self.state is _BOOTING or self.state is _STOPPED:
             return []
-        out = self._supervise(words, motor_counts, currents, now)
-        motor16 = tuple(((c + 0x8000) & 0xFFFF) - 0x8000 for c in motor_counts)
-        amps = tuple(min(max(c, -32.0), 32.0) for c in currents)
+        peak = max(map(abs, currents))
+        out = self._supervise(words, motor_counts, currents, peak, now)
+        if min(motor_counts) >= -0x8000 and max(motor_counts) <= 0x7FFF:
+            motor16 = tuple(motor_counts)
+        else:  # 16-bit counters wrap
+            motor16 = tuple([((c + 0x8000) & 0xFFFF) - 0x8000 for c in motor_counts])
+        amps = (tuple(currents) if peak <= 32.0
+                else tuple([min(max(c, -32.0), 32.0) for c in currents]))
         word_tuple = tuple(words)
         if not self.identity.classic:
             out.append(Feedback(node=self.node, sync=counter, words=word_tuple,
@@ -379,19 +404,28 @@ class BoardFirmware:
         return out
 
     def _supervise(self, words: list[int], motor_counts: list[int], currents: list[float],
-                   now: float) -> list[Message]:
+                   peak: float, now: float) -> list[Message]:
         out: list[Message] = []
         runs = self._invalid_run
+        valid = _VALID_WORD
         for a, word in enumerate(words):
-            runs[a] = 0 if as5040.is_valid(word) else runs[a] + 1
+            if valid[word]:
+                runs[a] = 0
+                continue
+            runs[a] += 1
             if runs[a] >= ENCODER_INVALID_SAMPLES:
                 out += self._raise(FaultBit.ENCODER_INVALID, now, axis=a)
         last = self._last_motor
-        self._last_motor = list(motor_counts)
+        self._last_motor = motor_counts
         if self.state is not _OPERATIONAL:
             return out
-        limits = self.axis_params["current_limit_a"].tolist()
-        stuck_s = self.axis_params["stuck_timeout_ms"].tolist()
+        if peak <= self._quiet_a:  # the common case: nothing can be over-current or stuck
+            if self._supervising:
+                self._reset_supervision_timers()
+            return out
+        self._supervising = True
+        limits = self._limits
+        stuck_s = self._stuck_s
         for a, (amps, limit) in enumerate(zip(currents, limits, strict=True)):
             if abs(amps) > limit * OVER_CURRENT_MARGIN:
                 self._over_current[a] += 1
@@ -408,7 +442,7 @@ class BoardFirmware:
             since = self._stuck_since[a]
             if since is None:
                 self._stuck_since[a] = now
-            elif now - since >= stuck_s[a] / 1000.0:
+            elif now - since >= stuck_s[a]:
                 out += self._raise(FaultBit.MOTOR_STUCK, now, axis=a)
         return out
 

@@ -118,9 +118,13 @@ class MotorModule:
         self.stats = ModuleStats()
         self.link_filter: LinkFilter | None = None
         self.host_listener: Callable[[float, Record], None] | None = None
+        # event times are k * period (no drift from repeated addition)
+        self._physics_k = 1
         self._next_physics = cfg.physics_dt
         self._sync_period = 1.0 / cfg.sync_hz if cfg.sync_hz > 0 else 0.0
+        self._sync_k = 1
         self._next_sync = self._sync_period if self._sync_period else _NEVER
+        self._by_node = {board.node: board for board in self.boards}
         self._sync_counter = 0
         self._actions: list[_Action] = []
         self._order = itertools.count()
@@ -153,17 +157,23 @@ class MotorModule:
 
     def advance(self, t: float) -> list[tuple[float, Record]]:
         """Run every event up to ``t``; return the frames that reached the host, timed."""
+        bus_next = self.bus.next_event
+        actions = self._actions
         while True:
-            action_t = self._actions[0].t if self._actions else _NEVER
-            bus_t = self.bus.next_delivery()
-            if bus_t is None:
-                bus_t = _NEVER
-            step = min(self._next_physics, self._next_sync, action_t, bus_t)
+            action_t = actions[0].t if actions else _NEVER
+            bus_t = bus_next()
+            step = self._next_physics
+            if self._next_sync < step:
+                step = self._next_sync
+            if action_t < step:
+                step = action_t
+            if bus_t < step:
+                step = bus_t
             if step > t:
                 break
             self.t = step
             if step == action_t:
-                heapq.heappop(self._actions).run(self)
+                heapq.heappop(actions).run(self)
             elif step == bus_t:
                 self._deliver(step)
             elif step == self._next_physics:  # before a SYNC due at the same time
@@ -174,12 +184,16 @@ class MotorModule:
         out, self._to_host = self._to_host, []
         return out
 
+    @property
+    def next_sync(self) -> float:
+        """Simulated time of the next SYNC the module emits (inf when the host is the clock)."""
+        return self._next_sync
+
     def next_wakeup(self) -> float:
         """When a real-time server should next call ``advance``: the next SYNC, frame
         delivery or scheduled action (physics ticks in between are caught up then)."""
-        bus_t = self.bus.next_delivery()
         action_t = self._actions[0].t if self._actions else _NEVER
-        return min(self._next_sync, action_t, _NEVER if bus_t is None else bus_t)
+        return min(self._next_sync, action_t, self.bus.next_event())
 
     # ------------------------------------------------------------ events
     def _submit(self, record: Record, ready: float, direction: Direction) -> None:
@@ -202,14 +216,16 @@ class MotorModule:
     def _physics(self, now: float) -> None:
         dt = self.config.physics_dt
         self.plant.step(self._currents, dt)
-        self._next_physics = now + dt
+        self._physics_k += 1
+        self._next_physics = self._physics_k * dt
         for board in self.boards:
             out = board.tick(now)
             if out:
                 self._emit(out, now + self.config.firmware_latency_s)
 
     def _sync(self, now: float) -> None:
-        self._next_sync = now + self._sync_period
+        self._sync_k += 1
+        self._next_sync = self._sync_k * self._sync_period
         sync = Sync(node=0, counter=self._sync_counter)
         self._sync_counter = (self._sync_counter + 1) & 0xFF
         if self.config.link is LinkKind.SERIAL:
@@ -255,7 +271,12 @@ class MotorModule:
             self._boards_sample(message.counter, now)
             return
         ready = now + self.config.firmware_latency_s
-        for board in self.boards:
+        if record.can_id & 0x7F:  # addressed to one board: only it listens
+            board = self._by_node.get(record.can_id & 0x7F)
+            targets = [board] if board is not None else []
+        else:
+            targets = self.boards
+        for board in targets:
             out = board.handle(message, now)
             if out:
                 self._emit(out, ready)

@@ -403,7 +403,7 @@ PARAMETERS: tuple[Parameter, ...] = (
               "period of the heartbeat message"),
     Parameter(0x03, "slow_divider", ParamType.UINT, 8, 1, 255, "SYNC",
               "classic CAN: motor counts and currents every N-th SYNC"),
-    Parameter(0x10, "current_limit_a", ParamType.FLOAT, 1.5, 0.0, 3.0, "A",
+    Parameter(0x10, "current_limit_a", ParamType.FLOAT, 1.0, 0.0, 3.0, "A",
               "motor current limit; measured current above it latches OVER_CURRENT",
               per_axis=True),
     Parameter(0x11, "axis_enable", ParamType.BOOL, 1, 0, 1, "",

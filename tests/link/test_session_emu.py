@@ -18,7 +18,7 @@ from hil_mock.bus import LinkKind
 from hil_mock.module import ModuleConfig
 from protocol import as5040
 from protocol.errors import LocalProtocolError
-from protocol.schema import AxisMode, BoardState, FaultBit, ParamError
+from protocol.schema import PARAMETERS_BY_NAME, AxisMode, BoardState, FaultBit, ParamError
 from tests.link.conftest import emu_session, hold, module
 
 
@@ -157,7 +157,8 @@ async def test_parameter_writes_refused_by_the_board(session: ModuleSession) -> 
     with pytest.raises(LocalProtocolError, match="needs an axis"):
         await session.read_param(1, "current_limit_a")
     params = await session.list_params(4)
-    assert params["axis_count"] == 4 and params["current_limit_a"] == [1.5] * 4
+    limit = PARAMETERS_BY_NAME["current_limit_a"].default
+    assert params["axis_count"] == 4 and params["current_limit_a"] == [limit] * 4
 
 
 async def test_classic_can_layout_slow_frames() -> None:

@@ -1,0 +1,197 @@
+"""The emulated motor module: lockstep speed and real-time SYNC jitter / CPU share.
+
+Lockstep: 6 boards / 24 axes at 1 kHz SYNC on the serial link, a scripted host
+answering every SYNC with pre-encoded commands; simulated seconds per wall
+second (target >= 5x real time on one core). The plant's share (``Plant.step``
++ ``Plant.sample``, measured alone in the same run) is printed beside it.
+
+Real time: ``fo emulate --serial`` in a subprocess at 1 kHz SYNC; this process
+is a simple host on the pty (answers each SYNC with 6 commands) and stamps the
+arrival of every SYNC frame. Figures: the emulator's CPU share (utime+stime
+from /proc over the window) and the SYNC period jitter p50/p99/max (|period -
+1 ms|) seen by the host. Targets: < 40 % of one core, p99 jitter < 300 us.
+The baseline, measured in the same run, is the same server paced by asyncio
+``call_at`` instead of the timerfd.
+
+    python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3]
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np
+import serial
+
+from bench._report import emit, parser, verdict
+from hil_mock.module import ModuleConfig, MotorModule
+from hil_mock.server import Lockstep, ScriptedHost
+from protocol import codec
+from protocol.framing import Deframer, encode_frame
+from protocol.schema import AxisMode, Command, Nmt, NmtCommand
+
+TARGET_SPEED = 5.0
+TARGET_CPU = 0.40
+TARGET_P99_US = 300.0
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ---------------------------------------------------------------- lockstep
+
+
+def lockstep_speed(seconds: float, repeats: int = 3) -> dict[str, float]:
+    """Best simulated seconds per wall second over ``repeats`` runs, and the plant's share."""
+    best = 0.0
+    for _ in range(repeats):
+        module = MotorModule(ModuleConfig(boards=6, axes=4, sync_hz=1000.0))
+        host = ScriptedHost(module, 0.2)
+        step = Lockstep(module)
+        step.run_until(0.03)
+        host.start()
+        start = time.perf_counter()
+        step.step(seconds)
+        wall = time.perf_counter() - start
+        best = max(best, seconds / wall)
+        assert host.syncs > 0.99 * seconds * 1000
+    # the plant alone, the same calls per simulated second
+    module = MotorModule(ModuleConfig())
+    plant = module.plant
+    currents = np.full(24, 0.2)
+    n = 1000
+    start = time.perf_counter()
+    for _ in range(n):
+        plant.step(currents, module.config.physics_dt)
+        plant.sample()
+    plant_s = (time.perf_counter() - start) / n * 1000  # wall s per simulated s
+    return {"lockstep_speed_x": best, "plant_wall_s_per_sim_s": plant_s,
+            "plant_share": plant_s * best, "module_wall_s_per_sim_s": 1 / best - plant_s}
+
+
+# ---------------------------------------------------------------- real time
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def real_time(seconds: float, clock: str, warmup: float = 1.0) -> dict[str, float]:
+    """Serve over a pty in a subprocess; a simple host measures SYNC jitter; CPU share."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--clock", clock,
+         "--sync-hz", "1000"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        if not select.select([proc.stdout], [], [], 30.0)[0]:
+            raise RuntimeError("fo emulate did not start")
+        info = json.loads(proc.stdout.readline())
+        port = serial.Serial(info["link"][len("serial://"):], timeout=0)
+        fd = port.fileno()
+        deframer = Deframer()
+        commands = [[encode_frame(codec.encode(Command(node=n, seq=s, modes=(AxisMode.CURRENT,) * 4,
+                                                       setpoints=(0.1,) * 4)), 0)
+                     for n in range(1, 7)] for s in range(256)]
+        tx_seq = 0
+        os.write(fd, encode_frame(codec.encode(Nmt(node=0, command=NmtCommand.START, target=0)),
+                                  tx_seq))
+        arrivals: list[float] = []
+        cmd_seq = 0
+        write_drops = 0
+        begin = time.monotonic()
+        measure_from = begin + warmup
+        cpu0 = None
+        end = measure_from + seconds
+        while (now := time.monotonic()) < end:
+            if cpu0 is None and now >= measure_from:
+                cpu0, wall0 = _cpu_s(proc.pid), now
+            if not select.select([fd], [], [], 0.1)[0]:
+                continue
+            stamp = time.monotonic()
+            data = os.read(fd, 65536)
+            for record in deframer.feed(data):
+                if record.can_id != 0x080:
+                    continue
+                if stamp >= measure_from:
+                    arrivals.append(stamp)
+                wire = b"".join(commands[cmd_seq])
+                cmd_seq = (cmd_seq + 1) & 0xFF
+                try:
+                    os.write(fd, wire)
+                except BlockingIOError:  # the emulator fell behind reading: drop this tick
+                    write_drops += 1
+        assert cpu0 is not None
+        cpu = (_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0)
+        port.close()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    periods = np.diff(np.asarray(arrivals))
+    jitter = np.abs(periods - 1e-3) * 1e6
+    return {
+        "cpu_share": cpu,
+        "syncs_per_s": len(arrivals) / seconds,
+        "jitter_p50_us": float(np.percentile(jitter, 50)),
+        "jitter_p99_us": float(np.percentile(jitter, 99)),
+        "jitter_max_us": float(jitter.max()),
+        "crc_errors": float(deframer.stats["crc_errors"]),
+        "host_write_drops": float(write_drops),
+    }
+
+
+def main() -> None:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=60.0, help="real-time window per clock")
+    p.add_argument("--lockstep-seconds", type=float, default=3.0, help="simulated seconds")
+    p.add_argument("--no-baseline", action="store_true", help="skip the asyncio-clock run")
+    args = p.parse_args()
+    speed = lockstep_speed(args.lockstep_seconds)
+    rt = real_time(args.seconds, "timerfd")
+    base = None if args.no_baseline else real_time(args.seconds, "asyncio")
+    figures: dict[str, Any] = {
+        **speed, "lockstep_target_x": TARGET_SPEED,
+        **{f"rt_{k}": v for k, v in rt.items()},
+        "rt_cpu_target": TARGET_CPU, "rt_jitter_p99_target_us": TARGET_P99_US,
+        "rt_seconds": args.seconds,
+    }
+    if base is not None:
+        figures.update({f"baseline_asyncio_{k}": v for k, v in base.items()})
+        figures["jitter_p99_ratio_baseline"] = base["jitter_p99_us"] / rt["jitter_p99_us"]
+    rows = [
+        ("lockstep speed (sim s / wall s)", f"{speed['lockstep_speed_x']:.2f}x",
+         f">= {TARGET_SPEED:g}x", verdict(speed["lockstep_speed_x"] >= TARGET_SPEED)),
+        ("  plant step+sample share", f"{speed['plant_share']:.0%}",
+         "-", f"{speed['plant_wall_s_per_sim_s'] * 1e3:.0f} ms per sim s"),
+        ("real time CPU share (emulator)", f"{rt['cpu_share']:.0%}", f"< {TARGET_CPU:.0%}",
+         verdict(rt["cpu_share"] < TARGET_CPU)),
+        ("SYNC rate at the host", f"{rt['syncs_per_s']:.0f}/s", "1000/s", ""),
+        ("SYNC jitter p50", f"{rt['jitter_p50_us']:.0f} us", "-", ""),
+        ("SYNC jitter p99", f"{rt['jitter_p99_us']:.0f} us", f"< {TARGET_P99_US:g} us",
+         verdict(rt["jitter_p99_us"] < TARGET_P99_US)),
+        ("SYNC jitter max", f"{rt['jitter_max_us']:.0f} us", "-", ""),
+    ]
+    if base is not None:
+        rows += [
+            ("baseline asyncio clock: p50/p99/max",
+             f"{base['jitter_p50_us']:.0f}/{base['jitter_p99_us']:.0f}/"
+             f"{base['jitter_max_us']:.0f} us", "-",
+             f"p99 ratio {figures['jitter_p99_ratio_baseline']:.1f}x"),
+            ("baseline asyncio clock: CPU share", f"{base['cpu_share']:.0%}", "-", ""),
+        ]
+    emit("hil_mock emulator", figures, rows, as_json=args.json)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,778 @@
+"""Thin edges that expose a :class:`~hil_mock.module.MotorModule` to a host.
+
+Public API (everything else is internal):
+
+* ``Lockstep(module)``: no clock; the test is the clock.
+  ``send(*msgs_or_records)`` puts frames on the link now, ``step(dt)`` /
+  ``run_until(t)`` advance simulated time and return ``[(t, Record)]`` that
+  reached the host, ``messages(dt)`` the same decoded. Deterministic for a seed.
+* ``TimerFd``: a Linux timerfd on CLOCK_MONOTONIC (ctypes), armed with
+  absolute ``time.monotonic()`` deadlines; ``fileno()`` for ``loop.add_reader``.
+* ``RealTimeDriver(module, send)``: maps simulated time to CLOCK_MONOTONIC
+  (``t_sim = monotonic() - t0``), wakes at ``module.next_wakeup()`` (timerfd,
+  or ``clock="asyncio"``: ``loop.call_at``, the baseline) and hands every
+  frame that reached the host to ``send([(t, Record)])``; ``receive(records)``
+  is the host's input.
+* ``open_pty() -> (master_fd, slave_fd, path)``: a raw-mode pseudo-terminal;
+  pyserial opens ``path`` like a real port.
+* ``async serve_serial(module, *, stop, injector=None, on_ready=None, clock="timerfd")``:
+  serve on a new pty until ``stop`` is set; ``on_ready(url)`` gets
+  ``"serial:///dev/pts/N"``. Frames are ``protocol.framing`` COBS frames with
+  one 8-bit sequence number per direction.
+* ``async serve_can(module, *, interface, channel, stop, fd=False, ...)``: serve
+  on a python-can bus (``virtual``: in-process only; ``udp_multicast`` crosses
+  processes). Records over 8 bytes go as CAN FD frames.
+* ``EmulatorThread(config, link="serial" | CanLink, faults=None)``: the server
+  in a background thread for in-process tests: ``with EmulatorThread(cfg) as emu:
+  emu.url``; ``emu.call(fn)`` runs ``fn(module)`` in the server thread.
+* ``InProcessLink(module)``: real-time, in-process, no bytes: ``await start()``,
+  ``send(record)``, ``await recv(timeout) -> (t, Record) | None``, ``close()``
+  (what ``emu://?realtime=1`` needs).
+
+Every await here is bounded; SIGTERM/SIGINT end ``run_server`` cleanly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import errno
+import os
+import signal
+import struct
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterable
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, TypeVar
+
+from hil_mock.bus import Direction, LinkKind
+from hil_mock.module import ModuleConfig, MotorModule
+from protocol import bus_timing, codec
+from protocol.errors import FOError
+from protocol.framing import Deframer, encode_frame
+from protocol.ids import Record
+from protocol.link_url import CanLink
+from protocol.schema import (
+    CLASSIC_AXES,
+    AxisMode,
+    AxisModes,
+    Command,
+    CommandSetpoints,
+    Message,
+    Nmt,
+    NmtCommand,
+    Sync,
+)
+
+if TYPE_CHECKING:
+    from hil_mock.faults import FaultInjector
+
+T = TypeVar("T")
+_SYNC_ID = Sync.FUNCTION << 7
+Frames = list[tuple[float, Record]]
+#: a byte-level fault hook: (framed bytes, direction) -> bytes really sent.
+ByteHook = Callable[[bytes, Direction], bytes]
+
+
+class ServerError(FOError):
+    """The emulator could not serve (no pty, no timerfd, bad CAN interface)."""
+
+
+# ---------------------------------------------------------------- lockstep
+
+
+class Lockstep:
+    """Drive a module in simulated time: nothing reads a clock."""
+
+    def __init__(self, module: MotorModule) -> None:
+        self.module = module
+
+    @property
+    def t(self) -> float:
+        """Simulated time now [s]."""
+        return self.module.t
+
+    def send(self, *items: Message | Record, t: float | None = None) -> None:
+        """Put messages (encoded here) or records on the link at ``t`` (default: now)."""
+        for item in items:
+            record = item if isinstance(item, Record) else codec.encode(item)
+            self.module.receive(record, t)
+
+    def step(self, dt: float) -> Frames:
+        """Advance ``dt`` seconds; the frames that reached the host meanwhile."""
+        return self.module.advance(self.module.t + dt)
+
+    def run_until(self, t: float) -> Frames:
+        """Advance to simulated time ``t``."""
+        return self.module.advance(t)
+
+    def messages(self, dt: float) -> list[tuple[float, Message]]:
+        """``step(dt)``, decoded (frames that do not decode are skipped)."""
+        out = []
+        for when, record in self.step(dt):
+            with contextlib.suppress(FOError):
+                out.append((when, codec.decode(record)))
+        return out
+
+
+class ScriptedHost:
+    """A minimal host for lockstep runs: answers every SYNC with pre-encoded commands.
+
+    ``start()`` sends NMT start (and the axis modes on classic CAN); from then
+    on each SYNC the host sees is answered ``latency_s`` later with one command
+    per board (``setpoints`` A on every axis, or per module axis).
+    """
+
+    def __init__(self, module: MotorModule, setpoints: float | list[float] = 0.0, *,
+                 latency_s: float = 100e-6) -> None:
+        self.module = module
+        self.latency_s = latency_s
+        self.classic = module.config.link is LinkKind.CLASSIC
+        self.syncs = 0
+        self.answering = True
+        self._seq = 0
+        self._cache: list[list[Record]] = []
+        self.set_setpoints(setpoints)
+        module.host_listener = self._on_frame
+
+    def set_setpoints(self, setpoints: float | list[float]) -> None:
+        """New setpoints (A) from the next SYNC on."""
+        cfg = self.module.config
+        values = ([float(setpoints)] * cfg.n_axes if isinstance(setpoints, int | float)
+                  else list(setpoints))
+        per_board = [tuple(values[(n - 1) * cfg.axes: n * cfg.axes])
+                     for n in range(1, cfg.boards + 1)]
+        modes = (AxisMode.CURRENT,) * cfg.axes
+        if self.classic:
+            one = [codec.encode(CommandSetpoints(node=n, setpoints=sp))
+                   for n, sp in enumerate(per_board, 1)]
+            self._cache = [one] * 256
+        else:
+            self._cache = [[codec.encode(Command(node=n, seq=s, modes=modes, setpoints=sp))
+                            for n, sp in enumerate(per_board, 1)] for s in range(256)]
+
+    def start(self) -> None:
+        """Send NMT start to every board (and CURRENT modes on classic CAN)."""
+        self.module.receive(codec.encode(Nmt(node=0, command=NmtCommand.START, target=0)))
+        if self.classic:
+            modes = (AxisMode.CURRENT,) * CLASSIC_AXES
+            for n in range(1, self.module.config.boards + 1):
+                self.module.receive(codec.encode(AxisModes(node=n, modes=modes)))
+
+    def _on_frame(self, t: float, record: Record) -> None:
+        if record.can_id != _SYNC_ID or not self.answering:
+            return
+        self.syncs += 1
+        ready = t + self.latency_s
+        receive = self.module.receive
+        for cmd in self._cache[self._seq]:
+            receive(cmd, ready)
+        self._seq = (self._seq + 1) & 0xFF
+
+
+# ---------------------------------------------------------------- timerfd
+
+_CLOCK_MONOTONIC = 1
+_TFD_NONBLOCK = os.O_NONBLOCK
+_TFD_CLOEXEC = os.O_CLOEXEC
+_TFD_TIMER_ABSTIME = 1
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+_libc: ctypes.CDLL | None = None
+
+
+def _lib() -> ctypes.CDLL:
+    global _libc
+    if _libc is None:
+        lib = ctypes.CDLL(None, use_errno=True)
+        lib.timerfd_create.argtypes = [ctypes.c_int, ctypes.c_int]
+        lib.timerfd_create.restype = ctypes.c_int
+        lib.timerfd_settime.argtypes = [ctypes.c_int, ctypes.c_int,
+                                        ctypes.POINTER(_Itimerspec), ctypes.c_void_p]
+        lib.timerfd_settime.restype = ctypes.c_int
+        _libc = lib
+    return _libc
+
+
+class TimerFd:
+    """A one-shot Linux timerfd on CLOCK_MONOTONIC, armed with absolute deadlines."""
+
+    def __init__(self) -> None:
+        try:
+            lib = _lib()
+            fd = lib.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
+        except (OSError, AttributeError) as exc:
+            raise ServerError(f"no timerfd on this system ({exc})") from None
+        if fd < 0:
+            raise ServerError(f"timerfd_create failed: {os.strerror(ctypes.get_errno())}")
+        self._fd = fd
+        self._spec = _Itimerspec()
+        self._settime = lib.timerfd_settime
+        self._ref = ctypes.byref(self._spec)
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def arm(self, deadline: float) -> None:
+        """Fire once at ``deadline`` (``time.monotonic()`` seconds; past = at once)."""
+        sec = int(deadline)
+        nsec = int((deadline - sec) * 1e9)
+        if sec <= 0 and nsec <= 0:
+            sec, nsec = 0, 1  # zero would disarm
+        value = self._spec.it_value
+        value.tv_sec, value.tv_nsec = sec, nsec
+        if self._settime(self._fd, _TFD_TIMER_ABSTIME, self._ref, None) != 0:
+            raise ServerError(f"timerfd_settime failed: {os.strerror(ctypes.get_errno())}")
+
+    def read(self) -> int:
+        """Expirations since the last read (0 if it has not fired)."""
+        try:
+            return int(struct.unpack("Q", os.read(self._fd, 8))[0])
+        except BlockingIOError:
+            return 0
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+# ---------------------------------------------------------------- real time
+
+
+@dataclass
+class DriverStats:
+    """What a real-time driver counted."""
+
+    wakeups: int = 0
+    frames_out: int = 0
+    frames_in: int = 0
+    max_lateness_s: float = 0.0  # how late advance ran after the event it woke for
+
+
+class RealTimeDriver:
+    """Advance a module against CLOCK_MONOTONIC; wake for ``module.next_wakeup()``.
+
+    The module is a discrete-event model: whenever ``advance`` runs, it handles
+    every event in simulated-time order, so waking late never changes what
+    happens, only when frames reach the host. Hence wake-ups other than a
+    SYNC are batched at least ``batch_s`` apart (like USB, which moves bulk
+    data in 1 ms frames anyway); a SYNC is always woken for on time.
+    ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
+    even when no SYNC is due (``sync_hz = 0``: the host is the clock).
+    """
+
+    def __init__(self, module: MotorModule, send: Callable[[Frames], None], *,
+                 clock: str = "timerfd", max_idle_s: float = 0.005,
+                 batch_s: float = 0.00025) -> None:
+        if clock not in ("timerfd", "asyncio"):
+            raise ServerError(f"unknown clock {clock!r} (timerfd or asyncio)")
+        self.module = module
+        self._send = send
+        self.clock = clock
+        self.max_idle_s = max_idle_s
+        self.batch_s = batch_s
+        self._last_wake = 0.0
+        self.t0 = time.monotonic() - module.t
+        self.stats = DriverStats()
+        self._timer: TimerFd | None = None
+        self._handle: asyncio.TimerHandle | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._target = 0.0
+
+    def now(self) -> float:
+        """Simulated time that corresponds to now."""
+        return time.monotonic() - self.t0
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Start waking on ``loop``."""
+        self._loop = loop
+        self.t0 = time.monotonic() - self.module.t
+        if self.clock == "timerfd":
+            self._timer = TimerFd()
+            loop.add_reader(self._timer.fileno(), self._on_timer)
+        self._arm()
+
+    def stop(self) -> None:
+        """Stop waking (idempotent)."""
+        if self._timer is not None and self._loop is not None:
+            self._loop.remove_reader(self._timer.fileno())
+            self._timer.close()
+            self._timer = None
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+
+    def receive(self, records: Iterable[Record]) -> None:
+        """Frames from the host, arriving now."""
+        now = self.now()
+        self._pump(now)
+        for record in records:
+            self.stats.frames_in += 1
+            self.module.receive(record, now)
+        self._arm()
+
+    def pump(self) -> None:
+        """Advance to now, send what reached the host, re-arm."""
+        self._pump(self.now())
+        self._arm()
+
+    def _pump(self, now: float) -> None:
+        out = self.module.advance(now)
+        if out:
+            self.stats.frames_out += len(out)
+            self._send(out)
+
+    def _on_timer(self) -> None:
+        if self._timer is not None:
+            self._timer.read()
+        self._wake()
+
+    def _wake(self) -> None:
+        self._handle = None
+        self.stats.wakeups += 1
+        now = self.now()
+        self._last_wake = now
+        late = now - self._target
+        if late > self.stats.max_lateness_s:
+            self.stats.max_lateness_s = late
+        self._pump(now)
+        self._arm()
+
+    def _arm(self) -> None:
+        module = self.module
+        batched = max(module.next_wakeup(), self._last_wake + self.batch_s)
+        target = min(batched, module.next_sync, module.t + self.max_idle_s)
+        self._target = target
+        deadline = self.t0 + target
+        if self._timer is not None:
+            self._timer.arm(deadline)
+        elif self._loop is not None:
+            if self._handle is not None:
+                self._handle.cancel()
+            self._handle = self._loop.call_at(deadline - time.monotonic() + self._loop.time(),
+                                              self._wake)
+
+
+# ---------------------------------------------------------------- serial over a pty
+
+
+def open_pty() -> tuple[int, int, str]:
+    """A pseudo-terminal in raw mode: (master fd, slave fd, slave path).
+
+    The server keeps the slave open so a client closing it does not hang up
+    the master; pyserial flushes stale input when it opens the port.
+    """
+    try:
+        master, slave = os.openpty()
+    except OSError as exc:
+        raise ServerError(f"cannot open a pseudo-terminal: {exc}") from None
+    tty.setraw(slave)
+    tty.setraw(master)
+    os.set_blocking(master, False)
+    return master, slave, os.ttyname(slave)
+
+
+class SerialEdge:
+    """Bytes of a pty master <-> a real-time driver, COBS-framed both ways."""
+
+    #: bytes buffered for a slow reader before new output is dropped.
+    PENDING_LIMIT = 256 * 1024
+
+    def __init__(self, master_fd: int, driver_factory: Callable[[Callable[[Frames], None]],
+                                                                RealTimeDriver],
+                 byte_hook: ByteHook | None = None) -> None:
+        self.fd = master_fd
+        self.deframer = Deframer()
+        self.byte_hook = byte_hook
+        self._seq = 0
+        self._pending = bytearray()
+        self._writer = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.dropped_bytes = 0
+        self.driver = driver_factory(self.send)
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        loop.add_reader(self.fd, self._on_readable)
+        self.driver.start(loop)
+
+    def stop(self) -> None:
+        self.driver.stop()
+        if self._loop is not None:
+            self._loop.remove_reader(self.fd)
+            if self._writer:
+                self._loop.remove_writer(self.fd)
+            self._writer = False
+
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self.fd, 65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:  # EIO: no slave open (cannot happen while we hold it)
+            if exc.errno != errno.EIO:
+                raise
+            return
+        if self.byte_hook is not None:
+            data = self.byte_hook(data, Direction.TO_MODULE)
+        records = self.deframer.feed(data)
+        if records:
+            self.driver.receive(records)
+
+    def send(self, frames: Frames) -> None:
+        """Frame and write what reached the host."""
+        hook = self.byte_hook
+        chunks = []
+        seq = self._seq
+        for _, record in frames:
+            wire = encode_frame(record, seq)
+            seq = (seq + 1) & 0xFF
+            chunks.append(hook(wire, Direction.TO_HOST) if hook is not None else wire)
+        self._seq = seq
+        data = b"".join(chunks)
+        if self._pending:
+            self._queue(data)
+            return
+        try:
+            n = os.write(self.fd, data)
+        except BlockingIOError:
+            n = 0
+        except OSError as exc:
+            if exc.errno != errno.EIO:
+                raise
+            n = len(data)  # nobody listening
+        if n < len(data):
+            self._queue(data[n:])
+
+    def _queue(self, data: bytes) -> None:
+        if len(self._pending) + len(data) > self.PENDING_LIMIT:
+            self.dropped_bytes += len(data)
+            return
+        self._pending += data
+        if not self._writer and self._loop is not None:
+            self._loop.add_writer(self.fd, self._flush)
+            self._writer = True
+
+    def _flush(self) -> None:
+        try:
+            n = os.write(self.fd, self._pending)
+        except BlockingIOError:
+            return
+        del self._pending[:n]
+        if not self._pending and self._loop is not None:
+            self._loop.remove_writer(self.fd)
+            self._writer = False
+
+
+async def _wait(stop: asyncio.Event, duration: float | None, check: Callable[[], None]) -> None:
+    """Wait for ``stop`` (or ``duration``), waking each second to run ``check``."""
+    loop = asyncio.get_running_loop()
+    end = None if duration is None else loop.time() + duration
+    while not stop.is_set():
+        left = 1.0 if end is None else min(1.0, end - loop.time())
+        if left <= 0:
+            return
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), timeout=left)
+        check()
+
+
+def _byte_hook(injector: FaultInjector | None) -> ByteHook | None:
+    return injector.attach_byte_edge() if injector is not None else None
+
+
+async def serve_serial(module: MotorModule, *, stop: asyncio.Event,
+                       injector: FaultInjector | None = None,
+                       on_ready: Callable[[str], None] | None = None,
+                       clock: str = "timerfd", duration: float | None = None,
+                       pty: tuple[int, int, str] | None = None) -> SerialEdge:
+    """Serve ``module`` on a pseudo-terminal until ``stop`` is set (or ``duration`` ends)."""
+    master, slave, path = pty or open_pty()
+    loop = asyncio.get_running_loop()
+    edge = SerialEdge(master, lambda send: RealTimeDriver(module, send, clock=clock),
+                      _byte_hook(injector))
+    edge.start(loop)
+    try:
+        if on_ready is not None:
+            on_ready(f"serial://{path}")
+        await _wait(stop, duration, lambda: None)
+    finally:
+        edge.stop()
+        if pty is None:
+            os.close(master)
+            os.close(slave)
+    return edge
+
+
+# ---------------------------------------------------------------- python-can
+
+
+class CanEdge:
+    """A python-can bus <-> a real-time driver."""
+
+    def __init__(self, bus: Any, module: MotorModule, *, fd: bool, clock: str = "timerfd"
+                 ) -> None:
+        self.bus = bus
+        self.fd = fd
+        self.tx_errors = 0
+        self.driver = RealTimeDriver(module, self.send, clock=clock)
+        self._notifier: Any = None
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        import can
+
+        self._notifier = can.Notifier(self.bus, [self._on_message], timeout=0.1, loop=loop)
+        self.driver.start(loop)
+
+    def stop(self) -> None:
+        self.driver.stop()
+        if self._notifier is not None:
+            self._notifier.stop(timeout=1.0)
+            self._notifier = None
+
+    def check(self) -> None:
+        """Raise if the reader thread died."""
+        if self._notifier is not None and self._notifier.exception is not None:
+            raise ServerError(f"CAN reader failed: {self._notifier.exception}")
+
+    def _on_message(self, msg: Any) -> None:
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
+            return
+        self.driver.receive([Record(msg.arbitration_id, bytes(msg.data))])
+
+    def send(self, frames: Frames) -> None:
+        import can
+
+        for _, record in frames:
+            data = record.data
+            is_fd = self.fd and len(data) > 8
+            if is_fd:
+                data = data + bytes(bus_timing.fd_length(len(data)) - len(data))
+            msg = can.Message(arbitration_id=record.can_id, data=data, is_extended_id=False,
+                              is_fd=is_fd, bitrate_switch=is_fd)
+            try:
+                self.bus.send(msg, timeout=0.001)
+            except can.CanError:
+                self.tx_errors += 1
+
+
+def open_can(interface: str, channel: str, *, fd: bool = False, bitrate: int = 1_000_000,
+             data_bitrate: int = 5_000_000) -> Any:
+    """A python-can bus (``receive_own_messages=False``); ServerError if it cannot open."""
+    try:
+        import can
+
+        kwargs: dict[str, Any] = {"receive_own_messages": False}
+        if interface != "virtual":
+            kwargs.update(bitrate=bitrate, fd=fd)
+            if fd:
+                kwargs["data_bitrate"] = data_bitrate
+        return can.Bus(interface=interface, channel=channel, **kwargs)
+    except Exception as exc:  # python-can raises many kinds
+        raise ServerError(f"cannot open CAN bus {interface}/{channel}: {exc}") from None
+
+
+async def serve_can(module: MotorModule, *, interface: str, channel: str, stop: asyncio.Event,
+                    fd: bool = False, bitrate: int = 1_000_000, data_bitrate: int = 5_000_000,
+                    on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
+                    duration: float | None = None) -> CanEdge:
+    """Serve ``module`` on a python-can bus until ``stop`` is set (or ``duration`` ends)."""
+    bus = open_can(interface, channel, fd=fd, bitrate=bitrate, data_bitrate=data_bitrate)
+    edge = CanEdge(bus, module, fd=fd, clock=clock)
+    try:
+        edge.start(asyncio.get_running_loop())
+        if on_ready is not None:
+            on_ready(CanLink(interface, channel, bitrate, fd, data_bitrate).url())
+        await _wait(stop, duration, edge.check)
+    finally:
+        edge.stop()
+        bus.shutdown()
+    return edge
+
+
+# ---------------------------------------------------------------- whole server
+
+
+async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event,
+                injector: FaultInjector | None = None,
+                on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
+                duration: float | None = None) -> None:
+    """Serve on ``"serial"`` (a new pty) or a :class:`CanLink`, until ``stop``."""
+    if isinstance(link, CanLink):
+        if injector is not None:
+            injector.install()
+        await serve_can(module, interface=link.interface, channel=link.channel, stop=stop,
+                        fd=link.fd, bitrate=link.bitrate, data_bitrate=link.data_bitrate,
+                        on_ready=on_ready, clock=clock, duration=duration)
+    elif link == "serial":
+        if injector is not None:
+            injector.install()
+        await serve_serial(module, stop=stop, injector=injector, on_ready=on_ready,
+                           clock=clock, duration=duration)
+    else:
+        raise ServerError(f"unknown link {link!r} (serial or a CanLink)")
+
+
+def run_server(module: MotorModule, link: str | CanLink, *,
+               injector: FaultInjector | None = None,
+               on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
+               duration: float | None = None) -> None:
+    """Run ``serve`` in a new event loop until SIGTERM/SIGINT (or ``duration``)."""
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        try:
+            await serve(module, link, stop=stop, injector=injector, on_ready=on_ready,
+                        clock=clock, duration=duration)
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.remove_signal_handler(sig)
+
+    asyncio.run(main())
+
+
+# ---------------------------------------------------------------- in-process helpers
+
+
+@dataclass
+class _ThreadState:
+    loop: asyncio.AbstractEventLoop | None = None
+    stop: asyncio.Event | None = None
+    url: str | None = None
+    error: BaseException | None = None
+    ready: threading.Event = field(default_factory=threading.Event)
+
+
+class EmulatorThread:
+    """The server in a background thread (in-process tests): ``with EmulatorThread(...) as e``."""
+
+    def __init__(self, config: ModuleConfig | None = None, link: str | CanLink = "serial", *,
+                 faults: str | None = None, module: MotorModule | None = None,
+                 clock: str = "timerfd") -> None:
+        self.module = module or MotorModule(config or ModuleConfig())
+        self.link = link
+        self.clock = clock
+        self.injector: FaultInjector | None = None
+        if faults:
+            from hil_mock.faults import FaultInjector
+
+            self.injector = FaultInjector(self.module, faults)
+        self._state = _ThreadState()
+        self._thread = threading.Thread(target=self._run, name="hil_mock-server", daemon=True)
+
+    @property
+    def url(self) -> str:
+        """The link URL the host opens."""
+        assert self._state.url is not None, "not started"
+        return self._state.url
+
+    def start(self, timeout: float = 10.0) -> EmulatorThread:
+        """Start serving; return once the link is open."""
+        self._thread.start()
+        if not self._state.ready.wait(timeout):
+            raise ServerError("emulator thread did not start in time")
+        if self._state.error is not None:
+            raise ServerError(f"emulator failed to start: {self._state.error}")
+        return self
+
+    def call(self, fn: Callable[[MotorModule], T], timeout: float = 5.0) -> T:
+        """Run ``fn(module)`` in the server thread (the module is not thread-safe)."""
+        loop = self._state.loop
+        assert loop is not None, "not started"
+        future: Future[T] = Future()
+
+        def run() -> None:
+            try:
+                future.set_result(fn(self.module))
+            except BaseException as exc:
+                future.set_exception(exc)
+
+        loop.call_soon_threadsafe(run)
+        return future.result(timeout)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop serving and join the thread."""
+        state = self._state
+        if state.loop is not None and state.stop is not None and not state.loop.is_closed():
+            with contextlib.suppress(RuntimeError):
+                state.loop.call_soon_threadsafe(state.stop.set)
+        self._thread.join(timeout)
+
+    def __enter__(self) -> EmulatorThread:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        state = self._state
+
+        def ready(url: str) -> None:
+            state.url = url
+            state.ready.set()
+
+        async def main() -> None:
+            state.loop = asyncio.get_running_loop()
+            state.stop = asyncio.Event()
+            await serve(self.module, self.link, stop=state.stop, injector=self.injector,
+                        on_ready=ready, clock=self.clock)
+
+        try:
+            asyncio.run(main())
+        except BaseException as exc:
+            state.error = exc
+        finally:
+            state.ready.set()
+
+
+class InProcessLink:
+    """A real-time in-process link to a module (no bytes): records in, timed records out."""
+
+    def __init__(self, module: MotorModule, *, clock: str = "timerfd",
+                 queue_limit: int = 100_000) -> None:
+        self.module = module
+        self._queue: asyncio.Queue[tuple[float, Record]] = asyncio.Queue(queue_limit)
+        self.dropped = 0
+        self.driver = RealTimeDriver(module, self._put, clock=clock)
+
+    def _put(self, frames: Frames) -> None:
+        for item in frames:
+            try:
+                self._queue.put_nowait(item)
+            except asyncio.QueueFull:
+                self.dropped += 1
+
+    async def start(self) -> None:
+        """Start the clock on the running loop."""
+        self.driver.start(asyncio.get_running_loop())
+
+    def send(self, *records: Record) -> None:
+        """The host puts records on the link now."""
+        self.driver.receive(records)
+
+    async def recv(self, timeout: float) -> tuple[float, Record] | None:
+        """The next frame that reached the host, or None after ``timeout`` seconds."""
+        try:
+            return await asyncio.wait_for(self._queue.get(), timeout)
+        except TimeoutError:
+            return None
+
+    def close(self) -> None:
+        """Stop the clock."""
+        self.driver.stop()

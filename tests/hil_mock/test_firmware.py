@@ -1,0 +1,388 @@
+"""The board firmware state machine, table driven: lifecycle, parameters, watchdog, feedback."""
+
+from __future__ import annotations
+
+import struct
+
+import pytest
+
+from hil_mock.firmware import BoardFirmware, BoardIdentity
+from protocol import as5040, codec, lifecycle
+from protocol.lifecycle import Event
+from protocol.schema import (
+    BOARD_AXIS,
+    PARAMETERS_BY_NAME,
+    AxisMode,
+    AxisModes,
+    BoardState,
+    BootUp,
+    Command,
+    CommandSetpoints,
+    FaultBit,
+    FaultEvent,
+    Feedback,
+    FeedbackAngles,
+    FeedbackCurrent,
+    FeedbackMotor,
+    Heartbeat,
+    Message,
+    Nmt,
+    NmtCommand,
+    ParamError,
+    ParamRead,
+    ParamReply,
+    ParamWrite,
+    Sync,
+)
+
+NODE = 2
+BOOT = BoardFirmware.BOOT_TIME_S
+S = BoardState
+CURRENT = (AxisMode.CURRENT,) * 4
+WORDS = [as5040.encode(100 + a) for a in range(4)]
+
+
+def board(classic: bool = False) -> BoardFirmware:
+    fw = BoardFirmware(BoardIdentity(node=NODE, serial_number=0x1234, classic=classic))
+    fw.power_on(0.0)
+    return fw
+
+
+def booted(classic: bool = False) -> BoardFirmware:
+    fw = board(classic)
+    fw.tick(BOOT)
+    assert fw.state is S.PRE_OPERATIONAL
+    return fw
+
+
+def nmt(command: NmtCommand, target: int = 0) -> Nmt:
+    return Nmt(node=0, command=command, target=target)
+
+
+def command(seq: int, amps: float = 0.2) -> Command:
+    return Command(node=NODE, seq=seq & 0xFF, modes=CURRENT, setpoints=(amps,) * 4)
+
+
+def in_state(state: BoardState) -> tuple[BoardFirmware, float]:
+    """A booted board brought into ``state``; returns it and the time now."""
+    fw = booted()
+    now = BOOT + 0.001
+    if state in (S.OPERATIONAL, S.FAULT):
+        fw.handle(nmt(NmtCommand.START), now)
+    if state is S.STOPPED:
+        fw.handle(nmt(NmtCommand.STOP), now)
+    if state is S.FAULT:
+        now += 0.2
+        fw.tick(now)  # no command: the watchdog trips
+    assert fw.state is state
+    return fw, now
+
+
+def float_raw(value: float) -> int:
+    return int.from_bytes(struct.pack("<f", value), "little")
+
+
+# ------------------------------------------------------------ boot and heartbeat
+
+
+def test_boot_announces_fingerprint_then_heartbeats() -> None:
+    fw = board()
+    assert fw.state is S.BOOTING
+    assert fw.tick(BOOT / 2) == []
+    assert fw.handle(nmt(NmtCommand.START), BOOT / 2) == []  # deaf while booting
+    out = fw.tick(BOOT)
+    boot = out[0]
+    assert isinstance(boot, BootUp)
+    assert (boot.node, boot.fingerprint, boot.serial_number, boot.axis_count) == (
+        NODE, codec.FINGERPRINT, 0x1234, 4)
+    assert isinstance(out[1], Heartbeat) and out[1].state is S.PRE_OPERATIONAL
+    beats = [m for k in range(1, 1001) for m in fw.tick(BOOT + k * 0.001)
+             if isinstance(m, Heartbeat)]
+    assert len(beats) == 10  # every heartbeat_period_ms = 100 ms
+    assert beats[-1].uptime_ms == pytest.approx(1000, abs=2)
+    for msg in [boot, *beats]:
+        assert codec.decode(codec.encode(msg)) == msg
+
+
+# ------------------------------------------------------------ lifecycle table
+
+NMT_CASES = [
+    (state, cmd)
+    for state in (S.PRE_OPERATIONAL, S.OPERATIONAL, S.STOPPED, S.FAULT)
+    for cmd in NmtCommand
+]
+
+
+@pytest.mark.parametrize(("state", "cmd"), NMT_CASES,
+                         ids=[f"{s.name}-{c.name}" for s, c in NMT_CASES])
+def test_nmt_follows_the_lifecycle_table(state: BoardState, cmd: NmtCommand) -> None:
+    fw, now = in_state(state)
+    out = fw.handle(nmt(cmd), now)
+    event = lifecycle.NMT_EVENTS[cmd]
+    after = lifecycle.try_next(state, event)
+    expected = state if after is None else after  # BOOTING is 0: no `or`
+    assert fw.state is expected
+    if expected is not state and event is not Event.RESET:
+        assert any(isinstance(m, Heartbeat) and m.state is expected for m in out)
+    if event is Event.RESET:
+        assert fw.fault_word == 0
+        assert isinstance(fw.tick(now + BOOT)[0], BootUp)  # boots again
+    if state is S.FAULT and event is not Event.CLEAR_FAULT and event is not Event.RESET:
+        assert fw.fault_word & (1 << FaultBit.WATCHDOG)  # still latched
+
+
+def test_nmt_for_another_board_is_ignored() -> None:
+    fw, now = in_state(S.PRE_OPERATIONAL)
+    assert fw.handle(nmt(NmtCommand.START, target=NODE + 1), now) == []
+    assert fw.state is S.PRE_OPERATIONAL
+    fw.handle(nmt(NmtCommand.START, target=NODE), now)
+    assert fw.state is S.OPERATIONAL
+
+
+def test_motors_are_driven_only_when_operational() -> None:
+    fw, now = in_state(S.OPERATIONAL)
+    fw.handle(command(0, 0.5), now)
+    assert fw.currents_out().tolist() == [0.5] * 4
+    fw.handle(nmt(NmtCommand.STOP), now)
+    assert fw.currents_out().tolist() == [0.0] * 4
+    assert fw.handle(command(1, 0.5), now) == []
+    assert fw.currents_out().tolist() == [0.0] * 4
+
+
+def test_setpoints_are_clamped_to_the_current_limit() -> None:
+    fw, now = in_state(S.OPERATIONAL)
+    fw.handle(command(0, 2.5), now)
+    limit = PARAMETERS_BY_NAME["current_limit_a"].default
+    assert fw.currents_out().tolist() == [limit] * 4
+
+
+# ------------------------------------------------------------ parameters
+
+
+def _p(name: str) -> int:
+    return PARAMETERS_BY_NAME[name].index
+
+
+PARAM_CASES: list[tuple[str, BoardState, Message, ParamError]] = [
+    ("unknown read", S.PRE_OPERATIONAL, ParamRead(node=NODE, index=0x7777, axis=BOARD_AXIS),
+     ParamError.UNKNOWN_PARAMETER),
+    ("unknown write", S.PRE_OPERATIONAL,
+     ParamWrite(node=NODE, index=0x7777, axis=BOARD_AXIS, value=1), ParamError.UNKNOWN_PARAMETER),
+    ("below range", S.PRE_OPERATIONAL,
+     ParamWrite(node=NODE, index=_p("watchdog_timeout_ms"), axis=BOARD_AXIS, value=2),
+     ParamError.OUT_OF_RANGE),
+    ("above range float", S.PRE_OPERATIONAL,
+     ParamWrite(node=NODE, index=_p("current_limit_a"), axis=1, value=float_raw(9.0)),
+     ParamError.OUT_OF_RANGE),
+    ("nan", S.PRE_OPERATIONAL,
+     ParamWrite(node=NODE, index=_p("current_limit_a"), axis=1, value=0x7FC00000),
+     ParamError.OUT_OF_RANGE),
+    ("read only", S.PRE_OPERATIONAL,
+     ParamWrite(node=NODE, index=_p("serial_number"), axis=BOARD_AXIS, value=7),
+     ParamError.READ_ONLY),
+    ("bad axis per-axis", S.PRE_OPERATIONAL,
+     ParamRead(node=NODE, index=_p("current_limit_a"), axis=4), ParamError.BAD_AXIS),
+    ("bad axis board param", S.PRE_OPERATIONAL,
+     ParamRead(node=NODE, index=_p("watchdog_timeout_ms"), axis=0), ParamError.BAD_AXIS),
+    ("wrong state", S.OPERATIONAL,
+     ParamWrite(node=NODE, index=_p("watchdog_timeout_ms"), axis=BOARD_AXIS, value=100),
+     ParamError.WRONG_STATE),
+    ("write ok", S.PRE_OPERATIONAL,
+     ParamWrite(node=NODE, index=_p("current_limit_a"), axis=3, value=float_raw(1.0)),
+     ParamError.OK),
+    ("write ok operational", S.OPERATIONAL,
+     ParamWrite(node=NODE, index=_p("current_limit_a"), axis=0, value=float_raw(0.5)),
+     ParamError.OK),
+    ("read ok", S.STOPPED, ParamRead(node=NODE, index=_p("fingerprint"), axis=BOARD_AXIS),
+     ParamError.OK),
+]
+
+
+@pytest.mark.parametrize(("state", "request_", "error"), [c[1:] for c in PARAM_CASES],
+                         ids=[c[0] for c in PARAM_CASES])
+def test_parameter_replies(state: BoardState, request_: Message, error: ParamError) -> None:
+    fw, now = in_state(state)
+    out = fw.handle(request_, now)
+    assert len(out) == 1
+    reply = out[0]
+    assert isinstance(reply, ParamReply)
+    assert reply.error is error
+    assert (reply.index, reply.axis) == (request_.index, request_.axis)  # type: ignore[attr-defined]
+    if error is ParamError.OK and isinstance(request_, ParamWrite):
+        assert reply.value == request_.value
+        again = fw.handle(ParamRead(node=NODE, index=request_.index, axis=request_.axis), now)
+        assert again == [reply]
+    if isinstance(request_, ParamRead) and error is ParamError.OK:
+        assert reply.value == codec.FINGERPRINT
+
+
+def test_parameters_return_to_defaults_on_reset() -> None:
+    fw, now = in_state(S.PRE_OPERATIONAL)
+    idx = _p("heartbeat_period_ms")
+    fw.handle(ParamWrite(node=NODE, index=idx, axis=BOARD_AXIS, value=500), now)
+    fw.handle(nmt(NmtCommand.RESET), now)
+    fw.tick(now + BOOT)
+    reply = fw.handle(ParamRead(node=NODE, index=idx, axis=BOARD_AXIS), now + BOOT)[0]
+    assert isinstance(reply, ParamReply) and reply.value == 100
+
+
+# ------------------------------------------------------------ watchdog
+
+
+def _run_until_trip(fw: BoardFirmware, start: float, feed: list[Message]
+                    ) -> tuple[float, list[Message]]:
+    """Tick every 1 ms from ``start``, handling ``feed`` each tick, until FAULT (max 1 s)."""
+    for k in range(1, 1000):
+        now = start + k * 0.001
+        for msg in feed:
+            fw.handle(msg, now)
+        out = fw.tick(now)
+        if fw.state is S.FAULT:
+            return now, out
+    raise AssertionError("watchdog never tripped")
+
+
+def test_watchdog_trips_within_timeout_and_stays_latched() -> None:
+    fw, now = in_state(S.OPERATIONAL)
+    for k in range(100):  # commands every 10 ms keep it alive for 1 s
+        now += 0.010
+        fw.handle(command(k), now)
+        assert not fw.tick(now) or fw.state is S.OPERATIONAL
+    last_command = now
+    assert fw.state is S.OPERATIONAL and fw.fault_word == 0
+    tripped, out = _run_until_trip(fw, now, [])
+    timeout = 0.050
+    assert last_command + timeout - 1e-9 <= tripped <= last_command + timeout + 0.0011
+    event = next(m for m in out if isinstance(m, FaultEvent))
+    assert event.bit == FaultBit.WATCHDOG and event.fault_word == 1 << FaultBit.WATCHDOG
+    assert fw.currents_out().tolist() == [0.0] * 4
+    # latched: commands, start and time do not clear it
+    for k in range(50):
+        fw.handle(command(100 + k), tripped + k * 0.01)
+        fw.handle(nmt(NmtCommand.START), tripped + k * 0.01)
+        fw.tick(tripped + k * 0.01)
+    assert fw.state is S.FAULT and fw.fault_word & 1 << FaultBit.WATCHDOG
+    assert fw.currents_out().tolist() == [0.0] * 4
+    out = fw.handle(nmt(NmtCommand.CLEAR_FAULT), tripped + 1.0)
+    assert fw.state is S.PRE_OPERATIONAL and fw.fault_word == 0
+    assert isinstance(out[-1], Heartbeat) and out[-1].fault_word == 0
+
+
+def test_watchdog_timeout_is_the_parameter() -> None:
+    fw, now = in_state(S.PRE_OPERATIONAL)
+    fw.handle(ParamWrite(node=NODE, index=_p("watchdog_timeout_ms"), axis=BOARD_AXIS,
+                         value=20), now)
+    fw.handle(nmt(NmtCommand.START), now)
+    tripped, _ = _run_until_trip(fw, now, [])
+    assert now + 0.020 - 1e-9 <= tripped <= now + 0.0211
+
+
+@pytest.mark.parametrize("feed", [
+    [ParamRead(node=NODE, index=1, axis=BOARD_AXIS)],
+    [Sync(node=0, counter=1)],
+    [AxisModes(node=NODE, modes=CURRENT)],
+    [Command(node=NODE + 1, seq=0, modes=CURRENT, setpoints=(0.1,) * 4)],  # another board's
+], ids=["param-read", "sync", "axis-modes", "other-board"])
+def test_only_commands_feed_the_watchdog(feed: list[Message]) -> None:
+    fw, now = in_state(S.OPERATIONAL)
+    tripped, _ = _run_until_trip(fw, now, feed)
+    assert tripped <= now + 0.0511
+
+
+def test_classic_setpoints_feed_the_watchdog() -> None:
+    fw = booted(classic=True)
+    now = BOOT + 0.001
+    fw.handle(nmt(NmtCommand.START), now)
+    fw.handle(AxisModes(node=NODE, modes=CURRENT), now)
+    for k in range(1, 500):
+        fw.handle(CommandSetpoints(node=NODE, setpoints=(0.1, 0.2, 0.3, 0.4)), now + k * 0.001)
+        fw.tick(now + k * 0.001)
+    assert fw.state is S.OPERATIONAL
+    assert fw.currents_out().tolist() == pytest.approx([0.1, 0.2, 0.3, 0.4])
+
+
+def test_sequence_jump_is_a_warning() -> None:
+    fw, now = in_state(S.OPERATIONAL)
+    fw.handle(command(0), now)
+    out = fw.handle(command(5), now)
+    assert [m.bit for m in out if isinstance(m, FaultEvent)] == [FaultBit.SEQUENCE]
+    assert fw.state is S.OPERATIONAL
+    assert fw.handle(command(5), now) == []  # a duplicate is ignored
+
+
+# ------------------------------------------------------------ feedback on SYNC
+
+
+def _sample(fw: BoardFirmware, counter: int, now: float) -> list[Message]:
+    return fw.sample(counter, WORDS, [10, -20, 30, 70000], [0.1, -0.2, 0.0, 0.05], now)
+
+
+@pytest.mark.parametrize("state", [S.PRE_OPERATIONAL, S.OPERATIONAL])
+def test_full_layout_feedback_every_sync(state: BoardState) -> None:
+    fw, now = in_state(state)
+    out = _sample(fw, 7, now)
+    assert len(out) == 1
+    fb = out[0]
+    assert isinstance(fb, Feedback)
+    assert fb.sync == 7 and list(fb.words) == WORDS
+    assert fb.motor_counts == (10, -20, 30, 70000 - 65536)  # 16-bit wrap
+    assert codec.decode(codec.encode(fb)) == fb
+
+
+def test_no_feedback_when_stopped() -> None:
+    fw, now = in_state(S.STOPPED)
+    assert _sample(fw, 1, now) == []
+
+
+def test_classic_layout_sends_slow_frames_every_divider() -> None:
+    fw = booted(classic=True)
+    now = BOOT + 0.001
+    fw.handle(ParamWrite(node=NODE, index=_p("slow_divider"), axis=BOARD_AXIS, value=4), now)
+    kinds = [[type(m) for m in _sample(fw, c, now + c * 0.001)] for c in range(12)]
+    for c, got in enumerate(kinds):
+        expected = [FeedbackAngles] + ([FeedbackMotor, FeedbackCurrent] if c % 4 == 0 else [])
+        assert got == expected, c
+    for msg in _sample(fw, 0, now):
+        record = codec.encode(msg)
+        assert len(record.data) <= 8
+        assert codec.decode(record) == msg
+
+
+def test_invalid_encoder_words_raise_a_warning_once() -> None:
+    fw, now = in_state(S.OPERATIONAL)
+    bad = [WORDS[0] ^ 1, *WORDS[1:]]  # parity error on axis 0
+    events = []
+    for c in range(20):
+        fw.handle(command(c), now + c * 0.001)
+        events += [m for m in fw.sample(c, bad, [0] * 4, [0.0] * 4, now + c * 0.001)
+                   if isinstance(m, FaultEvent)]
+    assert [(e.bit, e.axis) for e in events] == [(FaultBit.ENCODER_INVALID, 0)]
+    assert fw.state is S.OPERATIONAL  # a warning, not a stop
+
+
+def test_over_current_stops_the_board() -> None:
+    fw, now = in_state(S.OPERATIONAL)
+    out: list[Message] = []
+    for c in range(5):
+        fw.handle(command(c, 1.0), now + c * 0.001)
+        out += fw.sample(c, WORDS, [c] * 4, [1.0, 2.5, 0.0, 0.0], now + c * 0.001)
+    events = [m for m in out if isinstance(m, FaultEvent)]
+    assert [(e.bit, e.axis, e.detail) for e in events] == [(FaultBit.OVER_CURRENT, 1, 2500)]
+    assert fw.state is S.FAULT
+
+
+def test_brown_out_latches_after_boot() -> None:
+    fw = BoardFirmware(BoardIdentity(node=NODE, serial_number=1))
+    fw.power_on(0.0, brown_out=True)
+    out = fw.tick(BOOT)
+    assert isinstance(out[0], BootUp)
+    assert any(isinstance(m, FaultEvent) and m.bit == FaultBit.BROWN_OUT for m in out)
+    assert fw.state is S.FAULT
+
+
+def test_powered_off_board_is_silent() -> None:
+    fw, now = in_state(S.OPERATIONAL)
+    fw.power_off()
+    assert fw.tick(now + 1.0) == []
+    assert fw.handle(nmt(NmtCommand.STOP), now) == []
+    assert _sample(fw, 0, now) == []

@@ -1,0 +1,300 @@
+"""The real-time edges: timerfd clock, `fo emulate` over a pty (another process), python-can."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+import uuid
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import serial
+
+from hil_mock.bus import LinkKind
+from hil_mock.module import ModuleConfig, MotorModule
+from hil_mock.server import EmulatorThread, InProcessLink, ServerError, TimerFd
+from protocol import codec
+from protocol.errors import FOError
+from protocol.framing import Deframer, encode_frame
+from protocol.ids import Record
+from protocol.link_url import CanLink, parse_link
+from protocol.schema import (
+    AxisMode,
+    AxisModes,
+    BoardState,
+    BootUp,
+    Command,
+    CommandSetpoints,
+    Feedback,
+    FeedbackAngles,
+    Heartbeat,
+    Message,
+    Nmt,
+    NmtCommand,
+    Sync,
+)
+from tools.cli import main
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_timerfd_fires_at_an_absolute_deadline() -> None:
+    timer = TimerFd()
+    try:
+        start = time.monotonic()
+        timer.arm(start + 0.02)
+        assert timer.read() == 0
+        ready, _, _ = select.select([timer.fileno()], [], [], 2.0)
+        assert ready
+        assert timer.read() == 1
+        assert 0.019 <= time.monotonic() - start < 1.0
+        timer.arm(time.monotonic() - 1.0)  # a deadline in the past fires at once
+        assert select.select([timer.fileno()], [], [], 1.0)[0]
+    finally:
+        timer.close()
+
+
+# ------------------------------------------------------------ pyserial in another process
+
+
+class Client:
+    """A tiny host over pyserial: deframes, decodes, counts."""
+
+    def __init__(self, path: str) -> None:
+        self.port = serial.Serial(path, timeout=0.05)
+        self.deframer = Deframer()
+        self.seq = 0
+        self.cmd_seq = 0
+
+    def read(self, seconds: float, on_sync: bool = False) -> list[Message]:
+        end = time.monotonic() + seconds
+        out: list[Message] = []
+        while time.monotonic() < end:
+            for record in self.deframer.feed(self.port.read(8192)):
+                message = codec.decode(record)
+                out.append(message)
+                if on_sync and isinstance(message, Sync):
+                    self.commands(0.4)
+        return out
+
+    def send(self, *messages: Message) -> None:
+        wire = b""
+        for m in messages:
+            wire += encode_frame(codec.encode(m), self.seq)
+            self.seq = (self.seq + 1) & 0xFF
+        self.port.write(wire)
+
+    def commands(self, amps: float) -> None:
+        self.send(*(Command(node=n, seq=self.cmd_seq, modes=(AxisMode.CURRENT,) * 4,
+                            setpoints=(amps,) * 4) for n in range(1, 7)))
+        self.cmd_seq = (self.cmd_seq + 1) & 0xFF
+
+
+def _first_line(proc: subprocess.Popen[str], timeout: float) -> str:
+    assert proc.stdout is not None
+    ready, _, _ = select.select([proc.stdout], [], [], timeout)
+    if not ready:
+        raise AssertionError("fo emulate printed nothing in time")
+    return proc.stdout.readline()
+
+
+@pytest.fixture
+def emulator(tmp_path: Path):
+    truth = tmp_path / "truth.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--seed", "5",
+         "--truth", str(truth)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        info = json.loads(_first_line(proc, 30.0))
+        yield info, truth
+    finally:
+        proc.terminate()
+        try:
+            assert proc.wait(10) == 0  # SIGTERM ends serving cleanly
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(5)
+
+
+def test_pyserial_client_in_another_process(emulator) -> None:
+    info, truth = emulator
+    assert info["boards"] == 6 and info["axes"] == 4 and info["seed"] == 5
+    assert len(set(info["serials"])) == 6
+    link = parse_link(info["link"])
+    client = Client(link.path)  # type: ignore[union-attr]
+    got = client.read(0.5)
+    kinds = Counter(type(m).__name__ for m in got)
+    assert kinds["Sync"] > 100 and kinds["Feedback"] > 600 and kinds["Heartbeat"] >= 6
+    boots = [m for m in got if isinstance(m, BootUp)]
+    for boot in boots:  # the boots may be over before we opened the port
+        assert boot.fingerprint == codec.FINGERPRINT
+    assert client.deframer.stats["crc_errors"] == 0
+    first = {m.node: m.motor_counts for m in got if isinstance(m, Feedback)}
+
+    client.send(Nmt(node=0, command=NmtCommand.START, target=0))
+    got = client.read(0.6, on_sync=True)
+    # every board went OPERATIONAL (on a loaded machine a late client may trip a watchdog
+    # afterwards, which is the board doing its job: do not assert the last state)
+    running = {m.node for m in got if isinstance(m, Heartbeat)
+               and m.state is BoardState.OPERATIONAL}
+    assert running == {1, 2, 3, 4, 5, 6}
+    last = {m.node: m.motor_counts for m in got if isinstance(m, Feedback)}
+    moved = [abs(a - b) for n in first for a, b in zip(last[n], first[n], strict=True)]
+    assert min(moved) > 50  # every motor turned
+    client.port.close()
+    doc = json.loads(truth.read_text())
+    assert doc["n_axes"] == 24 and len(doc["axes"]) == 24
+
+
+# ------------------------------------------------------------ in-process servers
+
+
+def test_emulator_thread_serial_with_corrupt_bytes() -> None:
+    config = ModuleConfig(boards=2)
+    with EmulatorThread(config, faults="corrupt.up=0.05") as emu:
+        path = parse_link(emu.url).path  # type: ignore[union-attr]
+        port = serial.Serial(path, timeout=0.05)
+        deframer = Deframer()
+        records: list[Record] = []
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            records += deframer.feed(port.read(8192))
+        port.close()
+        counts = emu.call(lambda m: emu.injector.counts["corrupt"])  # type: ignore[union-attr]
+    bad = sum(deframer.stats[k] for k in ("crc_errors", "cobs_errors", "truncated",
+                                          "bad_length"))
+    assert len(records) > 300
+    assert counts > 0 and bad > 0
+
+
+def _can_bus(channel: str):
+    can = pytest.importorskip("can")
+    return can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+
+
+def _can_messages(bus, seconds: float) -> list[Message]:
+    out: list[Message] = []
+    end = time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        msg = bus.recv(timeout=min(left, 0.1))
+        if msg is not None:
+            out.append(codec.decode(Record(msg.arbitration_id, bytes(msg.data))))
+    return out
+
+
+def test_python_can_virtual_classic_answers() -> None:
+    import can
+
+    channel = f"fo-{uuid.uuid4().hex[:8]}"
+    client = _can_bus(channel)
+    config = ModuleConfig(boards=2, link=LinkKind.CLASSIC, sync_hz=200.0)
+    try:
+        with EmulatorThread(config, CanLink("virtual", channel)) as emu:
+            assert emu.url.startswith("can://virtual/")
+            got = _can_messages(client, 0.3)
+            assert any(isinstance(m, Sync) for m in got)
+            assert any(isinstance(m, FeedbackAngles) for m in got)
+            for m in (Nmt(node=0, command=NmtCommand.START, target=0),
+                      AxisModes(node=1, modes=(AxisMode.CURRENT,) * 4)):
+                r = codec.encode(m)
+                client.send(can.Message(arbitration_id=r.can_id, data=r.data,
+                                        is_extended_id=False))
+            setpoints = codec.encode(CommandSetpoints(node=1, setpoints=(0.3,) * 4))
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end:
+                client.send(can.Message(arbitration_id=setpoints.can_id,
+                                        data=setpoints.data, is_extended_id=False))
+                time.sleep(0.005)
+            currents = emu.call(lambda m: m.boards[0].currents_out().tolist())
+            states = emu.call(lambda m: [b.state for b in m.boards])
+        assert currents == pytest.approx([0.3] * 4)
+        assert states[0] is BoardState.OPERATIONAL
+    finally:
+        client.shutdown()
+
+
+def test_python_can_virtual_fd_sends_fd_frames() -> None:
+    channel = f"fo-{uuid.uuid4().hex[:8]}"
+    client = _can_bus(channel)
+    config = ModuleConfig(boards=2, link=LinkKind.FD, sync_hz=200.0)
+    try:
+        with EmulatorThread(config, CanLink("virtual", channel, fd=True)):
+            end = time.monotonic() + 0.3
+            fd_frames = 0
+            while time.monotonic() < end:
+                msg = client.recv(timeout=0.1)
+                if msg is not None and msg.is_fd:
+                    fd_frames += 1
+                    fb = codec.decode(Record(msg.arbitration_id, bytes(msg.data)))
+                    assert isinstance(fb, Feedback) and len(fb.words) == 4
+        assert fd_frames > 10
+    finally:
+        client.shutdown()
+
+
+async def test_in_process_link_real_time() -> None:
+    module = MotorModule(ModuleConfig(boards=1))
+    link = InProcessLink(module)
+    await link.start()
+    try:
+        got: list[tuple[float, Message]] = []
+        end = time.monotonic() + 0.2
+        while time.monotonic() < end:
+            item = await link.recv(0.1)
+            if item is not None:
+                got.append((item[0], codec.decode(item[1])))
+        syncs = [t for t, m in got if isinstance(m, Sync)]
+        assert len(syncs) > 50  # generous: 1 kHz for 0.2 s
+        assert any(isinstance(m, BootUp) for _, m in got)
+        link.send(codec.encode(Nmt(node=0, command=NmtCommand.START, target=0)))
+        await asyncio.sleep(0.02)
+        assert module.boards[0].state is BoardState.OPERATIONAL
+    finally:
+        link.close()
+
+
+# ------------------------------------------------------------ the command line
+
+
+def test_emulate_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["emulate", "--serial", "--faults", "drop=2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "'drop=2'" in err
+    assert main(["emulate", "--can", "virtual"]) == 2
+    assert "INTERFACE/CHANNEL" in capsys.readouterr().err
+    assert main(["emulate", "--serial", "--plant", "/nonexistent/plant.toml"]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_emulate_for_a_duration_in_process(tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    truth = tmp_path / "t.json"
+    assert main(["emulate", "--serial", "--json", "--boards", "2", "--duration", "0.2",
+                 "--truth", str(truth), "--stats"]) == 0
+    captured = capsys.readouterr()
+    info = json.loads(captured.out.splitlines()[0])
+    assert info["link"].startswith("serial:///dev/")
+    assert json.loads(truth.read_text())["n_axes"] == 8
+    stats = json.loads(captured.err.strip().splitlines()[-1])["stats"]
+    assert stats["syncs"] > 50
+
+
+def test_server_errors_are_fo_errors() -> None:
+    assert issubclass(ServerError, FOError)
+    with pytest.raises(ServerError):
+        EmulatorThread(ModuleConfig(boards=1), link="bogus").start(timeout=5)
+
+
+@pytest.mark.skipif(not os.path.exists("/sys/class/net/vcan0"), reason="no SocketCAN vcan0")
+def test_socketcan_vcan0() -> None:  # pragma: no cover - CI has no SocketCAN
+    with EmulatorThread(ModuleConfig(boards=1, link=LinkKind.CLASSIC),
+                        CanLink("socketcan", "vcan0")) as emu:
+        assert emu.url.startswith("can://socketcan/vcan0")

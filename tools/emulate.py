@@ -1,0 +1,111 @@
+"""`fo emulate`: serve the emulated motor module (hil_mock) on a pty or a python-can bus.
+
+    fo emulate --serial [--json]               a pseudo-terminal; prints its path
+    fo emulate --can virtual/fo [--fd]         a python-can bus (interface/channel)
+
+Serves until SIGTERM or SIGINT. With ``--json`` the first line on stdout is
+one JSON object: ``{"link": "serial:///dev/pts/N", "boards": 6, "axes": 4,
+"seed": 0, "serials": [...]}``. Heavy imports happen inside the command so
+that every other `fo` command stays quick to start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from protocol.errors import FOError
+
+
+class EmulateError(FOError):
+    """`fo emulate` was given options it cannot serve."""
+
+
+def _run(args: argparse.Namespace) -> int:
+    from hil_mock.bus import LinkKind
+    from hil_mock.faults import FaultInjector
+    from hil_mock.module import ModuleConfig, MotorModule, serial_numbers
+    from hil_mock.server import run_server
+    from hil_mock.truth import write_truth_json
+    from protocol.link_url import CanLink
+
+    if args.boards < 1 or args.boards > 127:
+        raise EmulateError(f"--boards {args.boards} outside 1..127")
+    if args.axes < 1 or args.axes > 10:
+        raise EmulateError(f"--axes {args.axes} outside 1..10")
+    if args.sync_hz < 0:
+        raise EmulateError(f"--sync-hz {args.sync_hz} is negative")
+    link: str | CanLink
+    if args.can:
+        interface, slash, channel = args.can.partition("/")
+        if not slash or not interface or not channel:
+            raise EmulateError(f"--can {args.can!r}: expected INTERFACE/CHANNEL (virtual/fo)")
+        kind = LinkKind.FD if args.fd else LinkKind.CLASSIC
+        if kind is LinkKind.CLASSIC and args.axes != 4:
+            raise EmulateError("classic CAN boards have 4 axes (use --fd for other counts)")
+        link = CanLink(interface, channel, args.bitrate, args.fd, args.data_bitrate)
+    else:
+        kind = LinkKind.SERIAL
+        link = "serial"
+    config = ModuleConfig(boards=args.boards, axes=args.axes, seed=args.seed,
+                          sync_hz=args.sync_hz, link=kind, bitrate=args.bitrate,
+                          data_bitrate=args.data_bitrate, plant_file=args.plant)
+    try:
+        module = MotorModule(config)
+    except ValueError as exc:
+        raise EmulateError(str(exc)) from None
+    injector = FaultInjector(module, args.faults) if args.faults else None
+    if args.truth:
+        write_truth_json(args.truth, module.params)
+
+    def ready(url: str) -> None:
+        if args.json:
+            info: dict[str, Any] = {"link": url, "boards": args.boards, "axes": args.axes,
+                                    "seed": args.seed,
+                                    "serials": serial_numbers(args.seed, args.boards),
+                                    "sync_hz": args.sync_hz, "pid": _pid()}
+            print(json.dumps(info), flush=True)
+        else:
+            print(f"emulating {args.boards} boards x {args.axes} axes on {url}", flush=True)
+
+    run_server(module, link, injector=injector, on_ready=ready, clock=args.clock,
+               duration=args.duration)
+    if args.stats:
+        figures = {"syncs": module.stats.syncs, "bus_load": module.bus_load(),
+                   "faults": dict(injector.counts) if injector else {}}
+        print(json.dumps({"stats": figures}), file=sys.stderr, flush=True)
+    return 0
+
+
+def _pid() -> int:
+    import os
+
+    return os.getpid()
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `fo emulate`."""
+    p = subparsers.add_parser("emulate", help="serve the emulated motor module (hil_mock)")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--serial", action="store_true", help="serve on a new pseudo-terminal")
+    where.add_argument("--can", metavar="IFACE/CHANNEL",
+                       help="serve on a python-can bus, e.g. virtual/fo")
+    p.add_argument("--json", action="store_true", help="print the link as one JSON line")
+    p.add_argument("--plant", metavar="FILE", help="plant file (TOML) over the defaults")
+    p.add_argument("--seed", type=int, default=0, help="seed of the module (default 0)")
+    p.add_argument("--boards", type=int, default=6, help="motor-driver boards (default 6)")
+    p.add_argument("--axes", type=int, default=4, help="axes per board (default 4)")
+    p.add_argument("--faults", metavar="SPEC", help="fault spec or .toml/.json file")
+    p.add_argument("--sync-hz", type=float, default=1000.0,
+                   help="SYNC rate the module emits (0: the host sends SYNC)")
+    p.add_argument("--bitrate", type=int, default=1_000_000, help="CAN (nominal) bit rate")
+    p.add_argument("--data-bitrate", type=int, default=5_000_000, help="CAN FD data bit rate")
+    p.add_argument("--fd", action="store_true", help="CAN FD (full layout) instead of classic")
+    p.add_argument("--truth", metavar="FILE", help="write the plant ground truth JSON at start")
+    p.add_argument("--clock", choices=("timerfd", "asyncio"), default="timerfd",
+                   help=argparse.SUPPRESS)  # asyncio: the benchmark's baseline
+    p.add_argument("--duration", type=float, default=None, help="stop after SECONDS")
+    p.add_argument("--stats", action="store_true", help="print counters on stderr at exit")
+    p.set_defaults(func=_run)
