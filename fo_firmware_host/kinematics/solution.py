@@ -41,8 +41,8 @@ class IKSolution:
     iterations: int = 0
     active_limits: tuple[str, ...] = field(default_factory=tuple)
     # warm re-solve state (added by the solver; defaults keep older constructors valid)
-    mode: str = ""  # smooth piece the optimum lies on: smooth, pos0 (d=0), ori0 (a=0), both0
-    lam_g: FloatArray | None = field(default=None, repr=False, compare=False)  # constraint multipliers
+    mode: str = ""  # piece of the optimum: smooth, pos0 (d=0), ori0 (a=0), both0
+    lam_g: FloatArray | None = field(default=None, repr=False, compare=False)  # multipliers
 
     @property
     def dm_mm(self) -> float:

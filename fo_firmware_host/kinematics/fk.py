@@ -1,0 +1,256 @@
+"""Forward kinematics: the 24 actuated angles (what the encoders read) -> the FO's real shape.
+
+The passive joints (rod roll tau and length l of every link) follow from the
+loop closure: 6 equations per loop (:func:`.transforms.loop_residuals_24`),
+24 for 24 unknowns on the 9-node mesh. We solve them by Newton's method with
+exact casadi Jacobians, warm-started from the last solution (the daemon calls
+this every cycle with a pose close to the previous one). Near the flat pose
+the closure is singular (rank 20, DESIGN.md section 5); the step then falls
+back to least squares, and a pose that does not close, or closes only outside
+the joint limits, raises :class:`FKError`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.errors import FOError
+
+from .geometry import DEFAULT_GEOMETRY, LENGTH, TAU, Geometry, active_limits, limit_violation
+from .mesh import FO9, Mesh
+from .symbolic import kinematics_functions
+from .transforms import node_normals, surface_points
+
+FloatArray = NDArray[np.float64]
+
+TOL_M = 1e-12  # loop closure reached (max |residual|, m and rad)
+LIMIT_TOL = 1e-9  # joint-limit slack accepted (rad, m)
+
+
+class FKError(FOError):
+    """The actuated angles admit no closed pose within the joint limits."""
+
+
+@dataclass(frozen=True)
+class FKResult:
+    """A closed pose: joints, node frames, surface points and normals (base frame)."""
+
+    q: FloatArray  # (4, n_links): alpha, beta, tau, l
+    frames: FloatArray  # (n_nodes, 4, 4)
+    nodes: FloatArray  # (n_nodes, 3) surface points ps (eq. 8), m
+    normals: FloatArray  # (n_nodes, 3) node z axes r_i
+    loop_residual_m: float  # max |entry| of the 48 loop equations
+    iterations: int
+    time_s: float
+
+    @property
+    def alpha(self) -> FloatArray:
+        return self.q[0]
+
+    @property
+    def beta(self) -> FloatArray:
+        return self.q[1]
+
+    @property
+    def tau(self) -> FloatArray:
+        return self.q[2]
+
+    @property
+    def l(self) -> FloatArray:  # noqa: E743
+        return self.q[3]
+
+    @property
+    def actuated(self) -> FloatArray:
+        """The actuated angles in axis order (alpha, beta of link 0, then link 1, ...)."""
+        return actuated_of(self.q)
+
+
+def actuated_of(q: FloatArray) -> FloatArray:
+    """Axis-ordered actuated angles of a joint array ``(4, n)``: axis 2k alpha, 2k+1 beta."""
+    out = np.empty(2 * q.shape[1])
+    out[0::2], out[1::2] = q[0], q[1]
+    return out
+
+
+def pose_of(q: FloatArray, mesh: Mesh = FO9, geom: Geometry = DEFAULT_GEOMETRY) -> FKResult:
+    """Frames, surface points and normals of a joint array (no solving; residual reported)."""
+    fns = kinematics_functions(mesh, geom)
+    flat = np.ascontiguousarray(q, dtype=float).reshape(-1)
+    frames = np.array(fns["frames"](flat)).reshape(mesh.n_nodes, 4, 4)
+    res = float(np.max(np.abs(np.array(fns["res48"](flat)))))
+    return FKResult(
+        q.copy(), frames, surface_points(frames, geom), node_normals(frames), res, 0, 0.0
+    )
+
+
+def _passive_start(warm: FKResult | FloatArray | None, n: int, geom: Geometry) -> FloatArray:
+    if warm is None:
+        return np.concatenate([np.zeros(n), np.full(n, geom.l_mid)])
+    arr = warm.q if isinstance(warm, FKResult) else np.asarray(warm, float)
+    if arr.shape == (4, n):
+        return np.concatenate([arr[TAU], arr[LENGTH]])
+    if arr.shape == (2 * n,):
+        return arr.astype(float).copy()
+    raise ValueError(
+        f"warm start must be an FKResult, a (4, {n}) joint array or {2 * n} passive values"
+    )
+
+
+def _newton(
+    fns: dict[str, Any], q: FloatArray, n: int, max_iter: int
+) -> tuple[FloatArray, float, int]:
+    """Newton on the passive rows of q (in place on a copy); returns q, max residual, iterations."""
+    q = q.copy()
+    cols = slice(2 * n, 4 * n)
+    fun = fns["passive24"]
+    scale = np.concatenate([np.ones(n), np.full(n, 1e-2)])  # rods weighted in cm
+    r_dm, J_dm = fun(q)
+    r = np.array(r_dm).ravel()
+    err = float(np.max(np.abs(r)))
+    it = 0
+    while err > TOL_M and it < max_iter:
+        it += 1
+        J = np.array(J_dm)
+        # minimum-norm step: stays well defined where the closure is singular (optimal IK
+        # poses often are: e.g. rods on a limit with an in-plane stretch left unobserved)
+        step = np.linalg.lstsq(J * scale, -r, rcond=1e-9)[0] * scale
+        t = 1.0
+        norm0 = float(np.linalg.norm(r))
+        while True:  # backtracking on the residual norm
+            trial = q.copy()
+            trial[cols] += t * step
+            r_dm, J_dm = fun(trial)
+            r_new = np.array(r_dm).ravel()
+            if np.linalg.norm(r_new) < norm0:
+                break
+            t *= 0.5
+            if t < 1e-3:  # no descent: give up from this start
+                return q, err, it
+        q, r = trial, r_new
+        err = float(np.max(np.abs(r)))
+    return q, err, it
+
+
+def _bounded_closure(
+    fns: dict[str, Any], q: FloatArray, n: int, geom: Geometry
+) -> FloatArray | None:
+    """Cold fallback: bounded least squares on the passive joints (scipy TRF), then Newton."""
+    from scipy.optimize import least_squares
+
+    lo, hi = geom.bounds(n)
+    x = q.copy()
+    x[2 * n :] = np.concatenate([np.zeros(n), np.full(n, geom.l_mid)])
+    cols = slice(2 * n, 4 * n)
+
+    def fun(p: FloatArray) -> FloatArray:
+        x[cols] = p
+        return np.asarray(fns["res24"](x)).ravel()
+
+    def jac(p: FloatArray) -> FloatArray:
+        x[cols] = p
+        return np.asarray(fns["passive24"](x)[1])
+
+    bounds = (np.concatenate([lo[2], lo[3]]), np.concatenate([hi[2], hi[3]]))
+    res = least_squares(
+        fun, x[cols], jac=jac, bounds=bounds, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15
+    )
+    x[cols] = res.x
+    sol, err, _ = _newton(fns, x, n, 10)
+    cand = sol.reshape(4, n)
+    return cand if err <= 1e-9 and limit_violation(cand, geom) <= LIMIT_TOL else None
+
+
+def forward(
+    actuated24: FloatArray,
+    warm: FKResult | FloatArray | None = None,
+    mesh: Mesh = FO9,
+    geom: Geometry = DEFAULT_GEOMETRY,
+    max_iter: int = 30,
+) -> FKResult:
+    """Solve the passive joints for the actuated angles (axis order) and return the pose.
+
+    ``warm`` is the previous result (or passive values ``[tau; l]`` or a joint
+    array); without it the solve starts from tau = 0, l = mid-range. Raises
+    :class:`FKError` when the loops do not close or close only outside the limits.
+    """
+    t0 = time.perf_counter()
+    n = mesh.n_links
+    act = np.asarray(actuated24, dtype=float).reshape(-1)
+    if act.shape != (2 * n,):
+        raise FKError(f"forward kinematics needs {2 * n} actuated angles, got {act.size}")
+    fns = kinematics_functions(mesh, geom)
+    q = np.empty(4 * n)
+    q[:n], q[n : 2 * n] = act[0::2], act[1::2]
+    starts = [_passive_start(warm, n, geom)] if warm is not None else []
+    # cold starts: tau = 0 and the rods at a few lengths
+    for frac in (0.5, 0.2, 0.8, 0.05, 0.95):
+        starts.append(
+            np.concatenate([np.zeros(n), np.full(n, geom.l_min + frac * (geom.l_max - geom.l_min))])
+        )
+    iters = 0
+    qsol: FloatArray | None = None
+    closed_outside: FloatArray | None = None
+    err_min = np.inf
+    for p0 in starts:
+        q[2 * n :] = p0
+        sol, err, it = _newton(fns, q, n, max_iter)
+        iters += it
+        err_min = min(err_min, err)
+        if err > 1e-9:
+            continue
+        cand = sol.reshape(4, n)
+        if limit_violation(cand, geom) <= LIMIT_TOL:
+            qsol = cand
+            break
+        closed_outside = cand if closed_outside is None else closed_outside
+    if qsol is None:
+        qsol = _bounded_closure(fns, q, n, geom)
+    if qsol is None:
+        if closed_outside is None:
+            raise FKError(
+                f"no closed pose for these actuated angles"
+                f" (loop residual {err_min:.2e} after {iters} iterations)"
+            )
+        over = limit_violation(closed_outside, geom)
+        names = ", ".join(active_limits(closed_outside, geom, tol=0.0)) or "a joint limit"
+        raise FKError(f"the only closed pose found violates {names} by {over:.3g}")
+    res = pose_of(qsol, mesh, geom)
+    return FKResult(
+        res.q,
+        res.frames,
+        res.nodes,
+        res.normals,
+        res.loop_residual_m,
+        iters,
+        time.perf_counter() - t0,
+    )
+
+
+def close(
+    q: FloatArray, mesh: Mesh = FO9, geom: Geometry = DEFAULT_GEOMETRY, max_iter: int = 50
+) -> FloatArray:
+    """Project a joint array onto the loop closure by minimum-norm Gauss-Newton over all joints.
+
+    Lengths are weighted in centimetres so that the step spreads over angles and
+    rods alike. Raises :class:`FKError` if the loops do not close.
+    """
+    fns = kinematics_functions(mesh, geom)
+    n = mesh.n_links
+    scale = np.concatenate([np.ones(3 * n), np.full(n, 1e-2)])
+    x = np.asarray(q, float).reshape(-1).copy()
+    err = np.inf
+    for _ in range(max_iter):
+        r = np.array(fns["res24"](x)).ravel()
+        err = float(np.max(np.abs(r)))
+        if err <= TOL_M:
+            break
+        J = np.array(fns["jac24"](x)) * scale
+        x -= scale * np.linalg.lstsq(J, r, rcond=1e-10)[0]
+    if err > 1e-9:
+        raise FKError(f"could not close the loops (residual {err:.2e})")
+    return x.reshape(4, n)

@@ -1,0 +1,85 @@
+"""Geometry constants of the FO's basic element (DESIGN.md section 5), in one place.
+
+Every length is in metres, every angle in radians. The joint vector ``q`` used
+throughout the kinematics has shape ``(4, n_links)``: rows alpha, beta
+(actuated axial bearings), tau (rod roll) and l (rod length), columns in link
+order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+#: Row of each joint kind in ``q``.
+ALPHA, BETA, TAU, LENGTH = 0, 1, 2, 3
+JOINT_NAMES: tuple[str, str, str, str] = ("alpha", "beta", "tau", "l")
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The basic element: bearing offset, bearing height, node size and joint limits."""
+
+    e: float = 3e-3  # bearing offset from the node centre along the link, m
+    zb: float = 0.0  # bearing height above the node centre, m
+    h: float = 22e-3  # node height, m (surface point ps = pc + h/2 along z)
+    w: float = 18e-3  # node width, m (drawing only)
+    alpha_max: float = 0.436  # |alpha| limit, rad
+    beta_max: float = 0.436  # |beta| limit, rad
+    tau_max: float = 0.524  # |tau| limit, rad
+    l_min: float = 22e-3  # rod length limits, m
+    l_max: float = 37e-3
+
+    @property
+    def l_mid(self) -> float:
+        """Mid-range rod length, m."""
+        return 0.5 * (self.l_min + self.l_max)
+
+    @property
+    def spacing(self) -> float:
+        """Nominal node distance of the flat mesh (mid-range rod plus two offsets), m."""
+        return self.l_mid + 2.0 * self.e
+
+    def bounds(self, n_links: int) -> tuple[FloatArray, FloatArray]:
+        """Lower and upper joint limits, each of shape ``(4, n_links)``."""
+        hi = np.array([self.alpha_max, self.beta_max, self.tau_max, self.l_max])
+        lo = np.array([-self.alpha_max, -self.beta_max, -self.tau_max, self.l_min])
+        return (np.repeat(lo[:, None], n_links, axis=1), np.repeat(hi[:, None], n_links, axis=1))
+
+    def as_dict(self) -> dict[str, float]:
+        """The constants as a plain dict (for table headers and JSON)."""
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+DEFAULT_GEOMETRY = Geometry()
+
+
+def flat_pose(n_links: int, geom: Geometry = DEFAULT_GEOMETRY) -> FloatArray:
+    """The flat pose: all angles zero, every rod at mid length (closes every grid loop)."""
+    q = np.zeros((4, n_links))
+    q[LENGTH] = geom.l_mid
+    return q
+
+
+def limit_violation(q: FloatArray, geom: Geometry = DEFAULT_GEOMETRY) -> float:
+    """Largest violation of a joint limit (0 inside), in the joint's own unit."""
+    lo, hi = geom.bounds(q.shape[1])
+    return float(max(np.max(lo - q), np.max(q - hi), 0.0))
+
+
+def active_limits(
+    q: FloatArray, geom: Geometry = DEFAULT_GEOMETRY, tol: float = 1e-7
+) -> tuple[str, ...]:
+    """Names such as ``alpha[3]=max`` of the limits a pose sits on (within ``tol``)."""
+    lo, hi = geom.bounds(q.shape[1])
+    scale = np.array([1.0, 1.0, 1.0, 1e-3])[:, None]  # lengths judged in mm
+    out: list[str] = []
+    for row, col in zip(*np.nonzero((q - lo) / scale <= tol), strict=True):
+        out.append(f"{JOINT_NAMES[row]}[{col}]=min")
+    for row, col in zip(*np.nonzero((hi - q) / scale <= tol), strict=True):
+        out.append(f"{JOINT_NAMES[row]}[{col}]=max")
+    return tuple(sorted(out))

@@ -1,0 +1,488 @@
+"""Inverse kinematics of eq. 13: a wanted surface -> joint values (cold solve and warm re-solve).
+
+How it works
+------------
+The problem is min F = ko Fo/(pi/2) + kp Fp/1m over the 48 joints and the base
+yaw psi, subject to the loop closure (24 independent equations) and the 96
+joint limits (:mod:`.problem` holds the casadi expressions; IPOPT solves them
+with exact Hessians). Three things make it hard, and each has its answer:
+
+1. *Non-smooth norms.* Fp = |d| and Fo = |a| have kinks exactly where optima
+   like to sit (Fp = 0 is typical for small ko). We smooth each norm as
+   sqrt(|v|^2 + eps^2) - eps and continue eps down (two stages), then
+   *polish*: the exact optimum lies in one of the smooth pieces ``smooth``
+   (both norms > 0), ``pos0`` (d = 0 as constraints), ``ori0`` (a = 0) or
+   ``both0``; each piece is a smooth problem, solved from the continuation
+   result, and the best point by the true F wins.
+2. *The singular flat pose* (constraint Jacobian rank 20 of 24). No start sits
+   there: every start bends each link by half the change of the surface slope
+   along it (α = β), then is projected onto the loop closure.
+3. *Yaw branches.* Minima branch on the base yaw; we start at psi = 0, 45 and
+   90 degrees and keep the best.
+
+The result is projected onto the closure once more (Newton, free joints
+only), clipped into the limits, and evaluated independently in numpy: F, the
+48 loop equations, the limits. ``ko = 0`` has a whole manifold of optima
+(d = 0 leaves 16 DoF); we return the lexicographic one: among the poses with
+d = 0, the one of least Fo.
+
+Warm re-solve (:func:`resolve`) keeps the previous solution's piece and its
+active limits and runs Newton on the KKT equations of that smooth piece from
+the previous point and multipliers (a few ~0.2 ms iterations). It checks the
+result (limits, multiplier signs, and for a kink piece the subgradient
+condition |lambda| <= weight that keeps the kink optimal) and falls back to an
+IPOPT solve from the previous point when any check fails.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol.errors import FOError
+
+from .geometry import DEFAULT_GEOMETRY, Geometry, active_limits, flat_pose, limit_violation
+from .mesh import FO9, Mesh
+from .problem import OBJ_SCALE, Problem, pack, parameters, problem_for, unpack
+from .solution import IKSolution
+from .surfaces import Surface
+from .symbolic import kinematics_functions
+from .transforms import node_normals, surface_points
+
+FloatArray = NDArray[np.float64]
+
+YAW_STARTS_DEG: tuple[float, ...] = (0.0, 45.0, 90.0)
+EPS_STAGES: tuple[tuple[float, float], ...] = ((1e-4, 1e-3),)  # continuation stages (m, rad)
+EPS_POLISH = (1e-12, 1e-10)
+KINK_P = 2e-5  # Fp below this (m) after continuation: try the d = 0 piece
+KINK_O = 2e-4  # Fo below this (rad): try the a = 0 piece
+CLOSURE_TOL = 1e-12
+
+
+class IKError(FOError):
+    """The inverse kinematics found no closed pose within the limits."""
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """True (unsmoothed) figures of one pose, computed in numpy."""
+
+    q: FloatArray
+    yaw: float
+    nodes: FloatArray
+    normals: FloatArray
+    d: FloatArray
+    a: FloatArray
+    Fp: float
+    Fo: float
+    F: float
+    loop_residual_m: float
+    limit_violation: float
+
+
+def evaluate(
+    q: FloatArray, yaw: float, surface: Surface, ko: float, kp: float, mesh: Mesh, geom: Geometry
+) -> Evaluation:
+    """Errors of eq. 9-13 for the joint array ``q`` and base yaw ``yaw``."""
+    fns = kinematics_functions(mesh, geom)
+    flat = q.reshape(-1)
+    frames = np.array(fns["frames"](flat)).reshape(mesh.n_nodes, 4, 4)
+    ps, r = surface_points(frames, geom), node_normals(frames)
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    pw, rw = ps @ rz.T, r @ rz.T
+    d = surface.height(pw[1:, 0], pw[1:, 1]) - pw[1:, 2]
+    n = surface.normal(pw[1:, 0], pw[1:, 1])
+    a = np.arctan2(np.linalg.norm(np.cross(rw[1:], n), axis=1), np.sum(rw[1:] * n, axis=1))
+    fp, fo = float(np.linalg.norm(d)), float(np.linalg.norm(a))
+    res = float(np.max(np.abs(np.array(fns["res48"](flat)))))
+    return Evaluation(
+        q, yaw, ps, r, d, a, fp, fo, ko * fo / (np.pi / 2) + kp * fp, res, limit_violation(q, geom)
+    )
+
+
+def initial_guess(surface: Surface, yaw: float, mesh: Mesh, geom: Geometry) -> FloatArray:
+    """A closed start away from the flat pose: each link bends by the surface's slope change."""
+    q = flat_pose(mesh.n_links, geom)
+    pts = mesh.grid.astype(float) * geom.spacing
+    c, s = np.cos(yaw), np.sin(yaw)
+    world = pts @ np.array([[c, -s], [s, c]]).T
+    fx, fy = surface.gradient(world[:, 0], world[:, 1])
+    grad_base = np.stack([c * fx + s * fy, -s * fx + c * fy], axis=1)  # gradient in base axes
+    i, j = mesh.links[:, 0], mesh.links[:, 1]
+    u = np.stack([np.cos(mesh.psi), np.sin(mesh.psi)], axis=1)
+    theta_i = -np.arctan(np.sum(grad_base[i] * u, axis=1))
+    theta_j = -np.arctan(np.sum(grad_base[j] * u, axis=1))
+    bend = np.nan_to_num(0.5 * (theta_j - theta_i))
+    q[0] = q[1] = np.clip(bend, -0.9 * geom.alpha_max, 0.9 * geom.alpha_max)
+    try:
+        from .fk import close
+
+        q = close(q, mesh, geom)
+    except FOError:
+        pass
+    lo, hi = geom.bounds(mesh.n_links)
+    return np.clip(q, lo, hi)
+
+
+def _ipopt(
+    prob: Problem, mode: str, x0: FloatArray, p: FloatArray, lam_g: FloatArray | None = None
+) -> dict[str, Any]:
+    solver = prob.solver(mode)
+    n_g = prob.n_g(mode)
+    args: dict[str, Any] = {
+        "x0": x0,
+        "p": p,
+        "lbx": prob.lbx,
+        "ubx": prob.ubx,
+        "lbg": np.zeros(n_g),
+        "ubg": np.zeros(n_g),
+    }
+    if lam_g is not None and lam_g.size == n_g:
+        args["lam_g0"] = lam_g
+    out = solver(**args)
+    stats = solver.stats()
+    return {
+        "x": np.array(out["x"]).ravel(),
+        "lam_g": np.array(out["lam_g"]).ravel(),
+        "lam_x": np.array(out["lam_x"]).ravel(),
+        "ok": bool(stats["success"]) or stats["return_status"] == "Solved_To_Acceptable_Level",
+        "status": str(stats["return_status"]),
+        "iters": int(stats["iter_count"]),
+    }
+
+
+def _slsqp(
+    prob: Problem, mode: str, x0: FloatArray, p: FloatArray, lam_g: FloatArray | None = None
+) -> dict[str, Any]:
+    """The baseline backend: scipy SLSQP on the same problem, exact casadi first derivatives."""
+    from scipy.optimize import minimize
+
+    fn = prob.first_order(mode)
+    cache: dict[bytes, list[Any]] = {}
+
+    def ev(x: FloatArray) -> list[Any]:
+        k = x.tobytes()
+        if k not in cache:
+            cache.clear()
+            cache[k] = [np.asarray(v) for v in fn(x, p)]
+        return cache[k]
+
+    bounds = [
+        (lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+        for lo, hi in zip(prob.lbx, prob.ubx, strict=True)
+    ]
+    cons = {"type": "eq", "fun": lambda x: ev(x)[2].ravel(), "jac": lambda x: ev(x)[3]}
+    res = minimize(
+        lambda x: float(ev(x)[0].item()),
+        x0,
+        jac=lambda x: ev(x)[1].ravel(),
+        method="SLSQP",
+        bounds=bounds,
+        constraints=[cons],
+        options={"maxiter": 500, "ftol": 1e-12},
+    )
+    n_g = prob.n_g(mode)
+    return {
+        "x": np.asarray(res.x),
+        "lam_g": np.zeros(n_g),
+        "lam_x": np.zeros(prob.n_x),
+        "ok": bool(res.success),
+        "status": f"SLSQP: {res.message}",
+        "iters": int(res.nit),
+    }
+
+
+_BACKENDS = {"ipopt": _ipopt, "slsqp": _slsqp}
+
+
+def _finish_closure(q: FloatArray, mesh: Mesh, geom: Geometry) -> FloatArray:
+    """Newton projection of q onto the closure over the joints not at a limit, then clip."""
+    fns = kinematics_functions(mesh, geom)
+    lo, hi = geom.bounds(mesh.n_links)
+    x = np.clip(q, lo, hi).reshape(-1).copy()
+    span = (hi - lo).reshape(-1)
+    free = ((x - lo.reshape(-1)) > 1e-9 * span) & ((hi.reshape(-1) - x) > 1e-9 * span)
+    scale = np.concatenate([np.ones(3 * mesh.n_links), np.full(mesh.n_links, 1e-2)])[free]
+    for _ in range(6):
+        r = np.array(fns["res24"](x)).ravel()
+        if np.max(np.abs(r)) <= CLOSURE_TOL:
+            break
+        J = np.array(fns["jac24"](x))[:, free] * scale
+        x[free] -= scale * np.linalg.lstsq(J, r, rcond=1e-12)[0]
+    return np.clip(x.reshape(q.shape), lo, hi)
+
+
+@dataclass
+class _Candidate:
+    ev: Evaluation
+    mode: str
+    x: FloatArray
+    lam_g: FloatArray
+    lam_x: FloatArray
+    iters: int
+    status: str
+
+    def feasible(self) -> bool:
+        return bool(
+            self.ev.loop_residual_m <= 1e-9
+            and self.ev.limit_violation <= 1e-9
+            and np.isfinite(self.ev.F)
+        )
+
+
+def _candidate(
+    prob: Problem, out: dict[str, Any], mode: str, surface: Surface, ko: float, kp: float
+) -> _Candidate:
+    mesh, geom = prob.mesh, prob.geom
+    q, yaw = unpack(out["x"], mesh.n_links)
+    q = _finish_closure(q, mesh, geom)
+    ev = evaluate(q, yaw, surface, ko, kp, mesh, geom)
+    return _Candidate(ev, mode, out["x"], out["lam_g"], out["lam_x"], out["iters"], out["status"])
+
+
+LEX_TOL_M = 1e-9  # ko = 0: positions this close count as exact, then least Fo wins
+
+
+def _best(cands: list[_Candidate], ko: float) -> _Candidate:
+    ok = [c for c in cands if c.feasible()]
+    pool = ok or cands
+
+    def key(c: _Candidate) -> tuple[float, float]:
+        f = c.ev.F if np.isfinite(c.ev.F) else np.inf
+        if ko == 0.0:  # lexicographic: exact positions first, then the least orientation error
+            return (0.0, c.ev.Fo) if c.ev.Fp <= LEX_TOL_M else (1.0, f)
+        return (f, c.ev.loop_residual_m)
+
+    return min(pool, key=key)
+
+
+def _polish(
+    prob: Problem, start: _Candidate, surface: Surface, ko: float, kp: float, backend: str = "ipopt"
+) -> list[_Candidate]:
+    """Solve the smooth pieces of the exact problem from a continuation result.
+
+    The kink pieces (d = 0, a = 0) are always tried: their optimum is feasible
+    for the exact problem, and the best point by the true F wins. The plain
+    piece is only polished where both norms are clearly off their kinks (it
+    wanders otherwise).
+    """
+    ev = start.ev
+    eps_p, eps_o = EPS_STAGES[-1]
+    modes = ["pos0"]
+    if ko > 0.0:
+        modes.append("ori0")
+    if ev.Fp > 10 * eps_p and (ev.Fo > 10 * eps_o or ko == 0.0):
+        modes.append("smooth")
+    if ev.Fp < KINK_P and ev.Fo < KINK_O:
+        modes.append("both0")
+    out = []
+    for mode in modes:
+        # ko = 0: the lexicographic optimum (least Fo among the d = 0 poses)
+        ko_obj = 1.0 if (mode == "pos0" and ko == 0.0) else ko
+        p = parameters(surface, ko_obj, kp, *EPS_POLISH)
+        res = _BACKENDS[backend](prob, mode, start.x, p)
+        out.append(_candidate(prob, res, mode, surface, ko, kp))
+    return out
+
+
+def _solution(
+    best: _Candidate, ko: float, kp: float, t0: float, iters: int, geom: Geometry
+) -> IKSolution:
+    ev = best.ev
+    ok = best.feasible()
+    status = best.status if ok else f"infeasible ({best.status}; loop {ev.loop_residual_m:.1e} m)"
+    return IKSolution(
+        alpha=ev.q[0].copy(),
+        beta=ev.q[1].copy(),
+        tau=ev.q[2].copy(),
+        l=ev.q[3].copy(),
+        yaw=float(np.arctan2(np.sin(ev.yaw), np.cos(ev.yaw))),
+        nodes=ev.nodes,
+        normals=ev.normals,
+        d=ev.d,
+        a=ev.a,
+        F=ev.F,
+        Fp=ev.Fp,
+        Fo=ev.Fo,
+        ko=float(ko),
+        kp=float(kp),
+        loop_residual_m=ev.loop_residual_m,
+        converged=bool(ok),
+        status=status,
+        time_s=time.perf_counter() - t0,
+        iterations=iters,
+        active_limits=active_limits(ev.q, geom),
+        mode=best.mode,
+        lam_g=best.lam_g,
+    )
+
+
+def solve(
+    surface: Surface,
+    ko: float,
+    kp: float = 1.0,
+    *,
+    mesh: Mesh = FO9,
+    geom: Geometry = DEFAULT_GEOMETRY,
+    yaw_starts_deg: tuple[float, ...] = YAW_STARTS_DEG,
+    backend: str = "ipopt",
+) -> IKSolution:
+    """Cold solve of eq. 13 for ``surface`` (multi-start over yaw, continuation, polish).
+
+    ``backend`` "ipopt" (casadi, exact Hessians) or "slsqp" (scipy, the measured baseline).
+    """
+    t0 = time.perf_counter()
+    if ko < 0 or kp < 0 or (ko == 0 and kp == 0):
+        raise IKError(f"weights must be >= 0 and not both zero (ko={ko}, kp={kp})")
+    prob = problem_for(mesh, surface, geom)
+    iters = 0
+    branches: list[_Candidate] = []
+    for yaw_deg in yaw_starts_deg:
+        yaw = float(np.radians(yaw_deg))
+        x = pack(initial_guess(surface, yaw, mesh, geom), yaw)
+        res: dict[str, Any] = {}
+        for eps_p, eps_o in EPS_STAGES:
+            res = _BACKENDS[backend](prob, "smooth", x, parameters(surface, ko, kp, eps_p, eps_o))
+            iters += res["iters"]
+            x = res["x"]
+        branches.append(_candidate(prob, res, "smooth", surface, ko, kp))
+    # polish the distinct branches within 50 % of the best one
+    ranked = sorted(branches, key=lambda c: c.ev.F if np.isfinite(c.ev.F) else np.inf)
+    f_best = ranked[0].ev.F
+    cands = list(branches)
+    done: list[float] = []
+    for c in ranked:
+        if not 1.5 * f_best + 1e-12 >= c.ev.F or any(
+            abs(c.ev.F - f) <= 1e-6 * f + 1e-12 for f in done
+        ):
+            continue
+        done.append(c.ev.F)
+        polished = _polish(prob, c, surface, ko, kp, backend)
+        iters += sum(p.iters for p in polished)
+        cands += polished
+    best = _best(cands, ko)
+    return _solution(best, ko, kp, t0, iters, geom)
+
+
+def _kkt_newton(
+    fn: Any,
+    x: FloatArray,
+    lam: FloatArray,
+    p: FloatArray,
+    fixed: NDArray[np.bool_],
+    max_iter: int = 8,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, int, bool]:
+    """Newton on the KKT system of one smooth piece with the ``fixed`` variables held.
+
+    Returns x, lam, grad f, jac g (at the result), iterations, converged.
+    """
+    free = ~fixed
+    n_f = int(free.sum())
+    x, lam = x.copy(), lam.copy()
+    for it in range(1, max_iter + 1):
+        grad, g, J, H = (np.asarray(v) for v in fn(x, p, lam))
+        grad, g = grad.ravel(), g.ravel()
+        stat = grad[free] + J[:, free].T @ lam
+        if it > 1 and np.max(np.abs(g)) < 1e-10 and np.max(np.abs(stat)) < 1e-9:
+            return x, lam, grad, J, it - 1, True
+        m = g.size
+        K = np.zeros((n_f + m, n_f + m))
+        K[:n_f, :n_f] = H[np.ix_(free, free)]
+        K[:n_f, n_f:] = J[:, free].T
+        K[n_f:, :n_f] = J[:, free]
+        try:
+            sol = np.linalg.solve(K, -np.concatenate([grad[free], g]))
+        except np.linalg.LinAlgError:
+            return x, lam, grad, J, it, False
+        x[free] += sol[:n_f]
+        lam = sol[n_f:]
+    grad, g, J, _ = (np.asarray(v) for v in fn(x, p, lam))
+    return x, lam, grad.ravel(), J, max_iter, bool(np.max(np.abs(g)) < 1e-8)
+
+
+def _kink_ok(prob: Problem, mode: str, lam: FloatArray, ko: float, kp: float) -> bool:
+    """Subgradient check: the kink piece stays optimal while |lambda| <= the norm's weight."""
+    n_loop = 6 * len(prob.mesh.loops)
+    n_nodes = prob.mesh.n_nodes - 1
+    ok = True
+    if mode in ("pos0", "both0"):
+        lam_d = lam[n_loop : n_loop + n_nodes] * 1e3  # constraint is 1e3 d
+        ok &= (mode == "pos0" and ko == 0) or bool(
+            np.linalg.norm(lam_d) <= OBJ_SCALE * kp * (1 + 1e-6)
+        )
+    if mode in ("ori0", "both0"):
+        lam_o = lam[-2 * n_nodes :]
+        ok &= bool(np.linalg.norm(lam_o) <= OBJ_SCALE * ko / (np.pi / 2) * (1 + 1e-6))
+    return ok
+
+
+def resolve(
+    previous: IKSolution,
+    surface: Surface,
+    *,
+    mesh: Mesh = FO9,
+    geom: Geometry = DEFAULT_GEOMETRY,
+) -> IKSolution:
+    """Warm re-solve for a slightly changed ``surface`` from ``previous`` (control-rate path)."""
+    t0 = time.perf_counter()
+    ko, kp = previous.ko, previous.kp
+    prob = problem_for(mesh, surface, geom)
+    mode = previous.mode or "smooth"
+    q_prev = np.stack([previous.alpha, previous.beta, previous.tau, previous.l])
+    x0 = pack(q_prev, previous.yaw)
+    ko_obj = 1.0 if (mode == "pos0" and ko == 0.0) else ko
+    p = parameters(surface, ko_obj, kp, *EPS_POLISH)
+    lam0 = (
+        previous.lam_g
+        if previous.lam_g is not None and previous.lam_g.size == prob.n_g(mode)
+        else None
+    )
+    span = np.where(np.isfinite(prob.ubx - prob.lbx), prob.ubx - prob.lbx, 1.0)
+    at_lo = (x0 - prob.lbx) <= 1e-6 * span
+    at_hi = (prob.ubx - x0) <= 1e-6 * span
+    x0 = np.where(at_lo, prob.lbx, np.where(at_hi, prob.ubx, x0))
+    if lam0 is not None:
+        fn = prob.kkt(mode)
+        total = 0
+        for _ in range(4):  # primal active-set rounds
+            x, lam, grad, J, it, conv = _kkt_newton(fn, x0, lam0, p, at_lo | at_hi)
+            total += it
+            if not conv:
+                break
+            lam_x = -(grad + J.T @ lam)  # bound multipliers (IPOPT sign: > 0 at an upper bound)
+            below, above = x < prob.lbx - 1e-12, x > prob.ubx + 1e-12
+            wrong_lo, wrong_hi = at_lo & (lam_x > 1e-9), at_hi & (lam_x < -1e-9)
+            if below.any() or above.any() or wrong_lo.any() or wrong_hi.any():
+                at_lo = (at_lo | below) & ~wrong_lo
+                at_hi = (at_hi | above) & ~wrong_hi
+                x0 = np.where(at_lo, prob.lbx, np.where(at_hi, prob.ubx, x0))
+                continue
+            if not _kink_ok(prob, mode, lam, ko, kp):
+                break
+            out = {
+                "x": x,
+                "lam_g": lam,
+                "lam_x": lam_x,
+                "iters": total,
+                "status": "Solve_Succeeded",
+            }
+            cand = _candidate(prob, out, mode, surface, ko, kp)
+            if cand.feasible():
+                sol = _solution(cand, ko, kp, t0, total, geom)
+                return replace(sol, status="warm Newton")
+            break
+        x0 = pack(q_prev, previous.yaw)
+    # fallback: IPOPT from the previous point, in the previous piece and the smooth one
+    cands = []
+    for m in dict.fromkeys([mode, "smooth"]):
+        ko_m = 1.0 if (m == "pos0" and ko == 0.0) else ko
+        res = _ipopt(prob, m, x0, parameters(surface, ko_m, kp, *EPS_POLISH))
+        cands.append(_candidate(prob, res, m, surface, ko, kp))
+    best = _best(cands, ko)
+    sol = _solution(best, ko, kp, t0, sum(c.iters for c in cands), geom)
+    return replace(sol, status=f"warm IPOPT ({sol.status})")
