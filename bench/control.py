@@ -1,4 +1,4 @@
-"""Closed-loop control bench: the host controller coupled directly to the plant, lockstep 1 kHz.
+"""Closed-loop control bench: lockstep 1 kHz, through the wire (default) or direct to the plant.
 
 For plain PID (same gains, no compensation) and ours, on the default plant seed and
 two others:
@@ -8,12 +8,21 @@ two others:
   after settling;
 - host compute per cycle (24 axes): p50/p99.
 
-Per seed the host first runs a short calibration (``identify``): encoder zero and
+Default: **through the wire**. ``fo_firmware_host.control.loop.ControlLoop`` over a
+``ModuleSession`` on ``emu://?seed=S`` (the emulated module in lockstep: the real
+framing, session, board firmware and watchdog; the same plant file and seed).
+``--direct``: the controller coupled directly to ``hil_mock.plant.Plant`` (no wire),
+the colleague's original bench. Compute per cycle: through the wire, the loop's
+own work per tick (decode + control law + commands, ``ControlLoop.stats.compute``);
+direct, ``AxisController.update`` alone.
+
+Per seed the host first runs a short calibration (``identify``, always direct: it
+stands in for the calibration tool's run): encoder zero and
 direction come from the plant file (the calibration tool's job, issue 3); Coulomb
 friction per direction, viscous friction, the motor-side gap centre and the
 backlash are *measured* with slow closed-loop ramps, as a technician run would.
 
-    python bench/control.py [--json] [--seeds 0 1 2] [--quick]
+    python bench/control.py [--json] [--seeds 0 1 2] [--quick] [--direct]
 
 This bench may import hil_mock; fo_firmware_host never does.
 """
@@ -28,6 +37,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
 import argparse
+import asyncio
 import json
 import time
 from dataclasses import dataclass, replace
@@ -38,7 +48,10 @@ from numpy.typing import NDArray
 
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
 from fo_firmware_host.control.controller import DEFAULT_GAINS, AxisController, ControllerConfig
+from fo_firmware_host.control.loop import ControlLoop
 from fo_firmware_host.control.pid import PID, PIDGains
+from fo_firmware_host.link.emu import EmuAdapter
+from fo_firmware_host.session import ModuleSession
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
 
@@ -119,6 +132,54 @@ class Loop:
         return ts, qs, rs
 
 
+class WireLoop:
+    """ControlLoop -> ModuleSession -> emu:// (lockstep); true angles from the emulated plant."""
+
+    def __init__(self, loop: ControlLoop) -> None:
+        self.loop = loop
+        link = loop.session.link
+        assert isinstance(link, EmuAdapter)
+        self.plant = link.module.plant
+        self.t = 0.0
+
+    @classmethod
+    async def open(cls, seed: int, ctrl: AxisController) -> WireLoop:
+        session = await ModuleSession.open(f"emu://?seed={seed}", boards=range(1, 7))
+        loop = ControlLoop(session, ctrl)
+        await loop.start()
+        return cls(loop)
+
+    async def run(
+        self, ref: Any, seconds: float, record: bool = True
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        steps = round(seconds / DT)
+        ts = np.empty(steps)
+        qs = np.empty((steps, N))
+        rs = np.empty((steps, N))
+        loop, plant = self.loop, self.plant
+        comp = loop.stats.compute
+        for k in range(steps):
+            r, v = ref(self.t)
+            n0 = comp.count
+            tick = await loop.tick(r, v)
+            if not record:
+                comp.count = n0  # keep only the scored cycles
+            if tick.late or tick.missing_boards or tick.safe:
+                raise RuntimeError(f"bench loop disturbed at t={tick.t:.3f}: {tick}")
+            self.t += DT
+            ts[k] = self.t
+            qs[k] = plant.joint_angle
+            rs[k] = r
+        return ts, qs, rs
+
+    def compute_us(self) -> FloatArray:
+        return self.loop.stats.compute.samples() * 1e6
+
+    async def close(self) -> None:
+        await self.loop.stop()
+        await self.loop.session.close()
+
+
 def identify(params: PlantParams, seed: int, config: ControllerConfig) -> AxisCalibration:
     """Short technician run: slow ramps both ways at two speeds, all axes at once."""
     cal = base_calibration(params)
@@ -182,6 +243,26 @@ def sine_ref(t: float) -> tuple[FloatArray, FloatArray]:
     return np.full(N, 0.3 * np.sin(w * t)), np.full(N, 0.3 * w * np.cos(w * t))
 
 
+def step_figures(ts: FloatArray, q: FloatArray) -> dict[str, float]:
+    """Settling to +-1 count (worst and median axis), overshoot, hunting over 2 s after."""
+    band = RAD_PER_COUNT
+    outside = np.abs(q - 0.2) > band
+    last_out = np.where(outside.any(axis=0), outside.shape[0] - np.argmax(outside[::-1], axis=0), 0)
+    settle_ms = (last_out) * DT * 1000.0
+    overshoot = np.max((q - 0.2) / 0.2, axis=0) * 100.0
+    idx = np.minimum(last_out, len(ts) - 2000)
+    hunt = np.array([np.ptp(q[i : i + 2000, a]) / RAD_PER_COUNT for a, i in enumerate(idx)])
+    settled = last_out <= len(ts) - 2000
+    return {
+        "step_settling_ms": float(np.max(np.where(settled, settle_ms, np.inf))),
+        "step_settling_ms_median": float(np.median(settle_ms)),
+        "step_overshoot_pct": float(np.max(np.maximum(overshoot, 0.0))),
+        "step_hunting_ptp_counts": float(np.max(hunt)),
+        "step_hunting_amplitude_counts": float(np.max(hunt)) / 2.0,
+        "step_unsettled_axes": int(np.sum(~settled)),
+    }
+
+
 def run_case(
     params: PlantParams, seed: int, config: ControllerConfig, cal: AxisCalibration, quick: bool
 ) -> dict[str, float]:
@@ -208,24 +289,42 @@ def run_case(
     loop2.run(lambda t: (zero, zero), 0.5)
     tgt = np.full(N, 0.2)
     ts, q, _ = loop2.run(lambda t: (tgt, zero), 0.6 + 2.0)
-    band = RAD_PER_COUNT
-    outside = np.abs(q - 0.2) > band
-    last_out = np.where(outside.any(axis=0), outside.shape[0] - np.argmax(outside[::-1], axis=0), 0)
-    settle_ms = (last_out) * DT * 1000.0
-    overshoot = np.max((q - 0.2) / 0.2, axis=0) * 100.0
-    idx = np.minimum(last_out, len(ts) - 2000)
-    hunt = np.array([np.ptp(q[i : i + 2000, a]) / RAD_PER_COUNT for a, i in enumerate(idx)])
-    settled = last_out <= len(ts) - 2000
     comp = np.array(loop.compute_ns + loop2.compute_ns) / 1000.0
     return {
         "sine_rms_deg": sine_rms,
         "sine_max_deg": sine_max,
-        "step_settling_ms": float(np.max(np.where(settled, settle_ms, np.inf))),
-        "step_settling_ms_median": float(np.median(settle_ms)),
-        "step_overshoot_pct": float(np.max(np.maximum(overshoot, 0.0))),
-        "step_hunting_ptp_counts": float(np.max(hunt)),
-        "step_hunting_amplitude_counts": float(np.max(hunt)) / 2.0,
-        "step_unsettled_axes": int(np.sum(~settled)),
+        **step_figures(ts, q),
+        "compute_p50_us": float(np.percentile(comp, 50)),
+        "compute_p99_us": float(np.percentile(comp, 99)),
+    }
+
+
+async def run_case_wire(
+    params: PlantParams, seed: int, config: ControllerConfig, cal: AxisCalibration, quick: bool
+) -> dict[str, float]:
+    """``run_case`` through the wire: same references, same scoring."""
+    periods = 2 if quick else 3
+    loop = await WireLoop.open(seed, AxisController(cal, config))
+    try:
+        await loop.run(sine_ref, 2.0, record=False)
+        _, q, r = await loop.run(sine_ref, 2.0 * periods)
+        comp = list(loop.compute_us())
+    finally:
+        await loop.close()
+    err = (q - r) * DEG
+    zero = np.zeros(N)
+    tgt = np.full(N, 0.2)
+    loop2 = await WireLoop.open(seed, AxisController(cal, config))
+    try:
+        await loop2.run(lambda t: (zero, zero), 0.5)
+        ts, q, _ = await loop2.run(lambda t: (tgt, zero), 0.6 + 2.0)
+        comp += list(loop2.compute_us())
+    finally:
+        await loop2.close()
+    return {
+        "sine_rms_deg": float(np.sqrt(np.mean(err**2))),
+        "sine_max_deg": float(np.max(np.abs(err))),
+        **step_figures(ts, q),
         "compute_p50_us": float(np.percentile(comp, 50)),
         "compute_p99_us": float(np.percentile(comp, 99)),
     }
@@ -299,7 +398,7 @@ class Result:
     ours: dict[str, float]
 
 
-def run(seeds: list[int], quick: bool) -> list[Result]:
+def run(seeds: list[int], quick: bool, direct: bool = False) -> list[Result]:
     results = []
     ours_cfg = ControllerConfig()
     plain_cfg = ControllerConfig.plain(ours_cfg.gains)
@@ -307,13 +406,13 @@ def run(seeds: list[int], quick: bool) -> list[Result]:
         params = load_plant(seed=seed)
         cal = identify(params, seed, ours_cfg)
         plain_cal = base_calibration(params)
-        results.append(
-            Result(
-                seed,
-                run_case(params, seed, plain_cfg, plain_cal, quick),
-                run_case(params, seed, ours_cfg, cal, quick),
-            )
-        )
+        if direct:
+            plain = run_case(params, seed, plain_cfg, plain_cal, quick)
+            ours = run_case(params, seed, ours_cfg, cal, quick)
+        else:
+            plain = asyncio.run(run_case_wire(params, seed, plain_cfg, plain_cal, quick))
+            ours = asyncio.run(run_case_wire(params, seed, ours_cfg, cal, quick))
+        results.append(Result(seed, plain, ours))
     return results
 
 
@@ -323,6 +422,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--quick", action="store_true", help="shorter sine run")
     ap.add_argument("--pid-only", action="store_true", help="only time numpy vs Python PID")
+    ap.add_argument("--direct", action="store_true",
+                    help="couple the controller directly to the plant (no wire, no firmware)")
     args = ap.parse_args(argv)
     speed = pid_speed()
     if args.pid_only:
@@ -330,9 +431,13 @@ def main(argv: list[str] | None = None) -> int:
             json.dumps(speed) if args.json else "\n".join(f"{k}: {v:.1f}" for k, v in speed.items())
         )
         return 0
-    results = run(args.seeds, args.quick)
+    t0 = time.perf_counter()
+    results = run(args.seeds, args.quick, args.direct)
+    wall = time.perf_counter() - t0
+    mode = "direct to hil_mock.plant" if args.direct else "through the wire (emu:// lockstep)"
     if args.json:
-        out: dict[str, Any] = {"dt_s": DT, "n_axes": N, "targets": TARGETS, **speed, "seeds": {}}
+        out: dict[str, Any] = {"mode": mode, "wall_s": round(wall, 1), "dt_s": DT, "n_axes": N,
+                               "targets": TARGETS, **speed, "seeds": {}}
         for r in results:
             ratio = r.plain["sine_rms_deg"] / max(r.ours["sine_rms_deg"], 1e-12)
             out["seeds"][str(r.seed)] = {
@@ -348,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(out, indent=1))
         return 0
     keys = list(results[0].ours)
-    print(f"control bench: lockstep {1 / DT:.0f} Hz, {N} axes, hil_mock plant")
+    print(f"control bench: lockstep {1 / DT:.0f} Hz, {N} axes, {mode}, {wall:.0f} s wall")
     print("PID update alone, p50: " + ", ".join(f"{k} {v:.1f}" for k, v in speed.items()))
     for r in results:
         print(f"\nseed {r.seed}")

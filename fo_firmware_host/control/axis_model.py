@@ -142,7 +142,9 @@ def rad_to_counts(angle_rad: FloatArray, cal: AxisCalibration) -> IntArray:
     return np.floor(raw).astype(np.int64) % AS5040_COUNTS
 
 
-def motor_counts_to_rad(motor_counts: NDArray[np.integer], cal: AxisCalibration) -> FloatArray:
+def motor_counts_to_rad(
+    motor_counts: NDArray[np.integer] | FloatArray, cal: AxisCalibration
+) -> FloatArray:
     """Motor encoder counts (unwrapped) -> joint-referred motor angle (rad)."""
     return (np.asarray(motor_counts, dtype=np.float64) - cal.motor_zero_counts) / (
         cal.motor_counts_per_rad
@@ -164,15 +166,28 @@ class SampleGate:
         self.has_sample = np.zeros(n_axes, dtype=bool)
         self.invalid_run = np.zeros(n_axes, dtype=np.int64)
         self.faulted = np.zeros(n_axes, dtype=bool)
+        self._any_run = False
+        self._all_sampled = False
 
     def update(self, angle_rad: FloatArray, valid: BoolArray) -> tuple[FloatArray, BoolArray]:
         """Return ``(angle, frozen)``: the angle to use, and which axes are frozen this cycle."""
         valid = np.asarray(valid, dtype=bool)
-        np.copyto(self.held, angle_rad, where=valid)
+        if valid.all():  # the common case: a handful of numpy calls fewer
+            self.held = np.array(angle_rad, dtype=np.float64)
+            if self._any_run:
+                self.invalid_run[:] = 0
+                self._any_run = False
+            if not self._all_sampled:
+                self.has_sample[:] = True
+                self._all_sampled = True
+            return self.held, ~valid
+        # a new array each cycle (never mutated): what we return stays what it was
+        self.held = np.where(valid, angle_rad, self.held)
         self.has_sample |= valid
         self.invalid_run = np.where(valid, 0, self.invalid_run + 1)
+        self._any_run = True
         self.faulted |= self.invalid_run >= self.max_invalid
-        return self.held.copy(), ~valid
+        return self.held, ~valid
 
     def clear(self, axes: BoolArray | None = None) -> None:
         """Clear latched faults (all axes, or where ``axes`` is True)."""

@@ -63,6 +63,7 @@ class BacklashCompensator:
 
     def __init__(self, backlash_rad: FloatArray, params: BacklashParams) -> None:
         self.half = 0.5 * np.asarray(backlash_rad, dtype=np.float64)
+        self.full = 2.0 * self.half
         self.params = params
         self.s_lag = np.zeros_like(self.half)
 
@@ -89,5 +90,7 @@ class BacklashCompensator:
             return p.preload_n * pulse
         sigma = np.tanh(np.asarray(demand_n) / p.u_smooth_n)
         delta = motor_rad - joint_rad
-        gap = np.clip(self.half - np.where(sigma >= 0.0, delta, -delta), 0.0, 2.0 * self.half)
+        # clip(half - sign(sigma) * delta, 0, 2 half); minimum/maximum: np.clip costs more
+        toward = delta * np.copysign(1.0, sigma)
+        gap = np.minimum(np.maximum(self.half - toward, 0.0), self.full)
         return p.k_gap_n_per_rad * sigma * gap

@@ -52,6 +52,10 @@ class AxisStatus(IntFlag):
     """Command on the tension envelope this cycle."""
     SATURATED_LONG = 8
     """On the envelope for longer than the supervisor allows."""
+    STALE = 16
+    """Set by the loop: the board's feedback was missing, its last sample was reused."""
+    OFF = 32
+    """Set by the loop: motor commanded off (module in the safe state, or board faulted)."""
 
 
 _FROZEN, _FAULTED = int(AxisStatus.FROZEN), int(AxisStatus.FAULTED)
@@ -160,6 +164,17 @@ class AxisController:
         """Enable/disable axes; enabling is bumpless (continues from 0 N)."""
         self.pid.set_enabled(enabled, 0.0)
 
+    def reset(self) -> None:
+        """Forget the dynamic state (integrators, filters, timers), not latched faults.
+
+        For a (re)start: the next ``update`` continues from 0 N without a derivative kick.
+        """
+        self.pid.reset()
+        self.backlash.s_lag[:] = 0.0
+        self.supervisor.saturated_s[:] = 0.0
+        self._core[:] = 0.0
+        self._defl = None
+
     def clear_faults(self, axes: BoolArray | None = None) -> None:
         """Clear latched axis faults; cleared axes restart with a fresh integrator."""
         mask = np.ones(self._core.shape, dtype=bool) if axes is None else np.asarray(axes, bool)
@@ -171,7 +186,7 @@ class AxisController:
         self,
         measured_counts: NDArray[np.integer],
         valid_mask: BoolArray,
-        motor_counts: NDArray[np.integer] | None,
+        motor_counts: NDArray[np.integer] | FloatArray | None,
         setpoint_rad: FloatArray,
         setpoint_vel: FloatArray,
         dt: float,
@@ -217,12 +232,15 @@ class AxisController:
             u = np.where(faulted, 0.0, u)
         u = sup.apply(u, dt)
         self._core = u - bl - ff
-        status = (
-            frozen * _FROZEN
-            + faulted * _FAULTED
-            + sup.saturated * _SATURATED
-            + sup.saturated_long * _SATURATED_LONG
-        ).astype(np.uint8)
+        if frozen.any() or faulted.any() or sup.saturated.any():
+            status = (
+                frozen * _FROZEN
+                + faulted * _FAULTED
+                + sup.saturated * _SATURATED
+                + sup.saturated_long * _SATURATED_LONG
+            ).astype(np.uint8)
+        else:  # all OK: skip the arithmetic (saturated_long implies saturated)
+            status = np.zeros(self._core.shape, dtype=np.uint8)
         # == tension_to_current(u, cal), with the constant cached
         return ControlOutput(u * self._amp_per_n, u, status, q)
 

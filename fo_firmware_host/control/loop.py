@@ -1,0 +1,465 @@
+"""The SYNC-paced control loop: the module's feedback in, the 24 axes' commands out.
+
+    session = await ModuleSession.open("emu://", boards=range(1, 7))
+    loop = ControlLoop(session, AxisController(cal))
+    await loop.start()                      # NMT start, first feedback, setpoint := measured
+    while running:
+        tick = await loop.tick(r, v)        # one SYNC
+    await loop.stop()                       # motors off on the wire, then NMT stop
+
+The async glue around the pure :class:`~fo_firmware_host.control.controller.AxisController`
+(httpcore's shape: a few lines of I/O around a core with none). Pacing is the
+module's SYNC (DESIGN.md section 3): ``tick`` sends the commands computed at
+the previous tick, waits inside ``session.cycle`` for the next SYNC and its
+feedback, then computes the next commands at once, so they are ready to go
+out the moment the caller ticks again. Nothing runs in the background: only
+``tick`` feeds the boards' watchdogs, so a host that stops ticking lets them
+latch (the intended failure mode).
+
+Axis order is the module's: board ``n`` (node id, 1-based) drives axes
+``(n - 1) * k .. (n - 1) * k + k - 1`` with ``k`` axes per board. Units:
+setpoints in joint rad (velocity rad/s, acceleration rad/s^2), commands in A.
+Classic CAN carries the motor counts only every ``slow_divider``-th SYNC;
+in between the loop extrapolates the motor angle from the joint angle
+(the loop bears, so the motor moves with the joint), keeping the D term on
+one signal. Motor counters are unwrapped from their 16 bits here.
+
+Missing feedback. A board whose feedback did not arrive for a SYNC has its
+last sample reused (``AxisStatus.STALE``) for at most ``max_stale_cycles``
+cycles in a row. One more and the board is **faulted**; so is a board that
+reports the FAULT state (a stopping fault: watchdog, over-current, stuck
+motor, brown-out), reboots, or goes offline. A faulted board drops the
+**whole module to the safe state**: every axis is commanded ``AxisMode.OFF``
+(``AxisStatus.OFF``; the faulted board's axes also ``FAULTED``), and the
+loop keeps sending those OFF commands every tick, so the healthy boards'
+watchdogs stay fed and the state is explicit, not a watchdog trip. The
+module is one surface: driving 20 joints while 4 hang limp deforms the shape
+in ways nobody asked for, and the daemon's reaction (report, stop the
+player) is simpler from a single state. The safe state latches until
+:meth:`ControlLoop.clear_faults`. Warnings that do not stop a board (the
+firmware's ENCODER_INVALID) are reported in ``board_faults`` only; the
+host's own verdict on each sample faults just that axis (0 A, OFF).
+
+Statistics (``stats``): cycles, late ticks (our commands went out after the
+next SYNC, or SYNCs were skipped), stale board-cycles, faulted boards; the
+host latency histogram (link clock: last feedback -> commands sent, from the
+session) and the compute time per tick (wall clock: decode, control law,
+commands).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.control.axis_model import counts_to_rad
+from fo_firmware_host.control.controller import AxisController, AxisStatus
+from fo_firmware_host.errors import BoardMissing
+from fo_firmware_host.link import Histogram
+from fo_firmware_host.session import BoardCommand, BoardFeedback, CycleResult, ModuleSession
+from protocol import as5040
+from protocol.schema import AxisMode, BoardState, FaultBit
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+_WORDS = np.arange(0x10000, dtype=np.int64)
+#: AS5040 word -> angle counts, and -> verdict (the rule of ``protocol.as5040.is_valid``).
+_COUNTS_LUT = (_WORDS >> 6) & 0x3FF
+_PARITY_OK = (np.bitwise_count(_WORDS.astype(np.uint16)) & 1) == 0
+_VALID_LUT = _PARITY_OK & np.isin(_WORDS & 0x36, (0x20, 0x24, 0x22))
+assert all(bool(_VALID_LUT[w]) == as5040.is_valid(w) for w in (0, 0x20, 0x21, 0x26, 0x8024))
+
+_STALE, _OFF, _FAULTED = int(AxisStatus.STALE), int(AxisStatus.OFF), int(AxisStatus.FAULTED)
+_FAULTED_BIT = np.uint8(_FAULTED)
+
+
+@dataclass(frozen=True)
+class LoopTick:
+    """What one SYNC brought and what the loop will answer with."""
+
+    t: float
+    """Time of this cycle's SYNC (link clock: simulated time on a lockstep emulator)."""
+    cycle: int
+    """Ticks since :meth:`ControlLoop.start` (1 for the first tick)."""
+    measured_rad: FloatArray
+    """Joint angles the loop used (held where a sample was invalid or stale)."""
+    setpoint_rad: FloatArray
+    """The setpoint the next commands were computed for."""
+    tension_n: FloatArray
+    """Next commands as differential cable tension (N); 0 where off."""
+    current_a: FloatArray
+    """Next commands as motor current (A): what goes on the wire at the next tick."""
+    status: NDArray[np.uint8]
+    """``AxisStatus`` bits per axis."""
+    valid: BoolArray
+    """Per axis: the AS5040 verdict of the sample used."""
+    missing_boards: frozenset[int]
+    """Boards whose feedback did not arrive for this SYNC."""
+    board_faults: Mapping[int, frozenset[FaultBit]]
+    """Latched fault bits of every board that has any (warnings included)."""
+    late: bool
+    """The previous commands went out after this SYNC, or SYNCs were skipped."""
+
+    @property
+    def safe(self) -> bool:
+        """The module is in the safe state (every motor off)."""
+        return bool(np.all(self.status & _OFF))
+
+
+@dataclass
+class LoopStats:
+    """What the loop counted since it was built."""
+
+    cycles: int = 0
+    late: int = 0
+    """Ticks whose commands missed their SYNC (or that skipped SYNCs)."""
+    stale: int = 0
+    """Board-cycles answered with a reused sample."""
+    skipped_syncs: int = 0
+    board_faults: int = 0
+    """Boards faulted by the loop (silent, FAULT state, rebooted, offline)."""
+    safe_entries: int = 0
+    latency: Histogram = field(default_factory=lambda: Histogram(1 << 16))
+    """Link clock, last feedback -> commands sent (from the session)."""
+    compute: Histogram = field(default_factory=lambda: Histogram(1 << 16))
+    """Wall clock per tick: decode + control law + commands."""
+
+    def as_dict(self) -> dict[str, object]:
+        """Counters plus latency/compute summaries (microseconds)."""
+        return {
+            "cycles": self.cycles, "late": self.late, "stale": self.stale,
+            "skipped_syncs": self.skipped_syncs, "board_faults": self.board_faults,
+            "safe_entries": self.safe_entries,
+            "latency": self.latency.summary(), "compute": self.compute.summary(),
+        }
+
+
+class ControlLoop:
+    """The module's control loop, one :meth:`tick` per SYNC."""
+
+    def __init__(self, session: ModuleSession, controller: AxisController, *,
+                 max_stale_cycles: int = 3) -> None:
+        if max_stale_cycles < 0:
+            raise ValueError("max_stale_cycles must be >= 0")
+        self.session = session
+        self.controller = controller
+        self.max_stale_cycles = max_stale_cycles
+        cal = controller.cal
+        n = cal.zero_offset_counts.shape[0]
+        self.n_axes = n
+        nodes = sorted(session.expected or session.nodes())
+        if not nodes:
+            raise BoardMissing(0, "no boards to control")
+        per = {node: session.boards[node].axis_count if node in session.boards else None
+               for node in nodes}
+        k = next((c for c in per.values() if c), None) or session.axes_per_board or 4
+        for node, count in per.items():
+            if count not in (None, k):
+                raise ValueError(f"board {node}: {count} axes, the others {k}")
+            if node * k > n:
+                raise ValueError(f"board {node} drives axes beyond the controller's {n}")
+        self.nodes: list[int] = nodes
+        self.axes_per_board = k
+        self._slices = [slice((node - 1) * k, node * k) for node in nodes]
+        #: module axes that some board drives (the others stay at 0 A, status OFF).
+        self.driven = np.zeros(n, dtype=bool)
+        for sl in self._slices:
+            self.driven[sl] = True
+        self._all_driven = bool(self.driven.all())
+        self._contiguous = nodes == list(range(1, len(nodes) + 1)) and len(nodes) * k == n
+        self.stats = LoopStats()
+        self.measured_rad = np.zeros(n)
+        self.setpoint_rad = np.zeros(n)
+        self.setpoint_vel = np.zeros(n)
+        self.status = np.zeros(n, dtype=np.uint8)
+        self.valid = np.zeros(n, dtype=bool)
+        self.safe = True  # until started
+        self.faulted_boards: set[int] = set()
+        self._words = np.zeros(n, dtype=np.int64)
+        self._motor_raw = np.zeros(n, dtype=np.int64)
+        self._motor = np.zeros(n, dtype=np.float64)  # unwrapped counts
+        self._motor_rate = np.zeros(n)  # counts per cycle, between the last two samples
+        self._since_motor = np.zeros(n, dtype=np.int64)  # cycles since the last motor counts
+        self._motor_all_fresh = False
+        self._motor_seen = np.zeros(n, dtype=bool)
+        self._have_motor = False
+        self._stale = [0] * len(nodes)
+        self._pending: list[BoardCommand] = self.safe_commands()
+        self._zeros = np.zeros(n)
+        self._off_modes = (AxisMode.OFF,) * k
+        self._on_modes = (AxisMode.CURRENT,) * k
+        self._cycle = 0
+        self._period = session.sync_period or 0.001
+
+    # ------------------------------------------------------------ commands
+    def safe_commands(self) -> list[BoardCommand]:
+        """Every motor off (still a valid command: it feeds the watchdogs)."""
+        k = self.axes_per_board
+        off = (AxisMode.OFF,) * k
+        return [BoardCommand(node, (0.0,) * k, off) for node in self._sendable()]
+
+    def _sendable(self) -> list[int]:
+        """Boards that take commands now (OPERATIONAL in the session's view): a FAULT or
+        PRE_OPERATIONAL board ignores them, and would see a gap in the sequence numbers."""
+        boards = self.session.boards
+        return [n for n in self.nodes if n in boards and boards[n].identified
+                and boards[n].state is BoardState.OPERATIONAL]
+
+    def _commands(self, current_a: FloatArray, off: BoolArray | None) -> list[BoardCommand]:
+        amps = current_a.tolist()
+        boards = self.session.boards
+        out = []
+        for node, sl in zip(self.nodes, self._slices, strict=True):
+            view = boards.get(node)
+            if view is None or not view.identified or view.state is not BoardState.OPERATIONAL:
+                continue
+            if off is not None and off[sl].any():
+                modes = tuple(AxisMode.OFF if o else AxisMode.CURRENT for o in off[sl])
+            else:
+                modes = self._on_modes
+            out.append(BoardCommand(node, tuple(amps[sl]), modes))
+        return out
+
+    # ------------------------------------------------------------ lifecycle
+    async def start(self) -> None:
+        """NMT start, first feedback, bumpless: setpoint := measured; computes the first
+        commands (sent by the first :meth:`tick`). Raises BoardMissing if a board does not
+        answer within a few cycles."""
+        session = self.session
+        await session.start(self.nodes)
+        self.controller.reset()
+        self._stale = [0] * len(self.nodes)
+        self.faulted_boards.clear()
+        self._reset_motor()
+        self._cycle = 0
+        result = await session.cycle()  # watchdog runs: no commands yet, it allows 50 ms
+        for _ in range(self.max_stale_cycles + 2):
+            if not result.missing:
+                break
+            result = await session.cycle(self.safe_commands())
+        if result.missing:
+            node = min(result.missing)
+            raise BoardMissing(node, "no feedback after NMT start")
+        self._period = session.sync_period or self._period
+        self._decode(result)
+        q = counts_to_rad(_COUNTS_LUT[self._words], self.controller.cal)
+        self.measured_rad = np.where(self.valid, q, 0.0)
+        self.setpoint_rad = self.measured_rad.copy()
+        self.setpoint_vel = self._zeros
+        self.safe = False
+        self._compute(result, None, self._period)
+
+    async def tick(self, setpoint_rad: FloatArray | None = None,
+                   setpoint_vel: FloatArray | None = None,
+                   setpoint_acc: FloatArray | None = None) -> LoopTick:
+        """One SYNC: send the commands computed last tick, await this cycle's feedback,
+        compute the next commands. ``setpoint_rad`` None holds the current setpoint (at
+        rest); a setpoint without ``setpoint_vel`` is taken as at rest (feed a trajectory
+        generator's velocity for the feed-forward). Setpoints are clamped to the joint
+        range."""
+        if setpoint_rad is not None:
+            lim = self.controller.cal.joint_limit_rad
+            self.setpoint_rad = np.minimum(np.maximum(setpoint_rad, -lim), lim)
+            self.setpoint_vel = self._zeros if setpoint_vel is None else np.asarray(
+                setpoint_vel, dtype=np.float64)
+        elif setpoint_vel is None:
+            self.setpoint_vel = self._zeros
+        session = self.session
+        late_before = session.stats.late_commands
+        boards = session.boards
+        pending = [c for c in self._pending if boards[c.node].state is BoardState.OPERATIONAL]
+        result = await session.cycle(pending)
+        late = result.skipped > 0 or session.stats.late_commands > late_before
+        stats = self.stats
+        stats.cycles += 1
+        self._cycle += 1
+        if late:
+            stats.late += 1
+        stats.skipped_syncs += result.skipped
+        if result.latency_s is not None:
+            stats.latency.add(result.latency_s)
+        return self._compute(result, setpoint_acc, self._period * (1 + result.skipped),
+                             late=late)
+
+    async def stop(self) -> None:
+        """Motors off on the wire, then NMT stop (boards that still answer)."""
+        session = self.session
+        self.safe = True
+        self._pending = self.safe_commands()
+        await session.send_commands(self._pending)
+        alive = [n for n in self.nodes if n in session.boards and session.boards[n].usable
+                 and n not in self.faulted_boards]
+        if alive:
+            await session.stop(alive)
+
+    async def clear_faults(self) -> None:
+        """Leave the safe state: clear the boards' latched faults (NMT CLEAR_FAULT), start
+        the boards that are not OPERATIONAL, clear the axes' faults and restart bumplessly
+        (setpoint := measured). The commands go out from the tick after next."""
+        session = self.session
+        nodes = [n for n in self.nodes if n in session.boards and session.boards[n].usable]
+        faulty = [n for n in nodes if session.boards[n].fault_word
+                  or session.boards[n].state is BoardState.FAULT]
+        if faulty:
+            await session.clear_faults(faulty)
+        idle = [n for n in nodes if session.boards[n].state is not BoardState.OPERATIONAL]
+        if idle:
+            await session.start(idle)
+        self.controller.clear_faults()
+        self.controller.reset()
+        self.faulted_boards.clear()
+        self._stale = [0] * len(self.nodes)
+        self._reset_motor()
+        self.setpoint_rad = self.measured_rad.copy()
+        self.setpoint_vel = self._zeros
+        self.safe = False
+
+    # ------------------------------------------------------------ the cycle
+    def _decode(self, result: CycleResult) -> None:
+        """This cycle's words and motor counts into the loop's arrays (stale boards: kept)."""
+        fb = result.feedback
+        words, stale = self._words, self._stale
+        if self._contiguous and len(fb) == len(self.nodes):
+            ordered = [fb[n] for n in self.nodes]
+            words[:] = [w for f in ordered for w in f.words]
+            if all(f.motor_counts is not None for f in ordered):
+                self._merge_motor(np.array([c for f in ordered for c in f.motor_counts or ()]),
+                                  None)
+            else:
+                self._merge_boards_motor(fb)
+            for i in range(len(stale)):
+                stale[i] = 0
+        else:
+            for i, (node, sl) in enumerate(zip(self.nodes, self._slices, strict=True)):
+                f = fb.get(node)
+                if f is None:
+                    stale[i] += 1
+                    continue
+                stale[i] = 0
+                words[sl] = f.words
+            self._merge_boards_motor(fb)
+        self.valid = _VALID_LUT[words] & self.driven
+
+    def _reset_motor(self) -> None:
+        self._have_motor = self._motor_all_fresh = False
+        self._motor_seen[:] = False
+
+    def _merge_boards_motor(self, fb: Mapping[int, BoardFeedback]) -> None:
+        fresh = np.zeros(self.n_axes, dtype=bool)
+        raw = self._motor_raw.copy()
+        for node, sl in zip(self.nodes, self._slices, strict=True):
+            f = fb.get(node)
+            if f is not None and f.motor_counts is not None:
+                raw[sl] = f.motor_counts
+                fresh[sl] = True
+        self._merge_motor(raw, fresh)
+
+    def _merge_motor(self, raw: NDArray[np.int64], fresh: BoolArray | None) -> None:
+        """Motor counts (16-bit, wrapping) -> unwrapped, with a per-axis rate for the
+        cycles where none come (classic CAN between slow frames, a late frame).
+        ``fresh`` None: every axis got new counts."""
+        if fresh is not None and not fresh.any():
+            self._since_motor += 1
+            self._motor_all_fresh = False
+            return
+        if not self._have_motor:  # gather a first sample of every axis
+            got = np.ones(self.n_axes, dtype=bool) if fresh is None else fresh
+            first = got & ~self._motor_seen
+            self._motor = np.where(first, raw, self._motor)
+            self._motor_raw = np.where(first, raw, self._motor_raw)
+            self._motor_seen |= got
+            if not self._motor_seen[self.driven].all():
+                return
+            self._motor_rate = np.zeros(self.n_axes)
+            self._since_motor = np.zeros(self.n_axes, dtype=np.int64)
+            self._have_motor = True
+        step = ((raw - self._motor_raw + 0x8000) & 0xFFFF) - 0x8000
+        if fresh is None:
+            self._motor = self._motor + step
+            if self._motor_all_fresh:  # the common case: one cycle since the last counts
+                self._motor_rate = step.astype(np.float64)
+            else:
+                self._motor_rate = step / (self._since_motor + 1)
+                self._since_motor = np.zeros(self.n_axes, dtype=np.int64)
+            self._motor_all_fresh = True
+        else:
+            self._motor = self._motor + step  # step is 0 where not fresh
+            self._motor_rate = np.where(fresh, step / (self._since_motor + 1), self._motor_rate)
+            self._since_motor = np.where(fresh, 0, self._since_motor + 1)
+            self._motor_all_fresh = bool(fresh.all())
+        self._motor_raw = raw
+
+    def _board_check(self, result: CycleResult) -> None:
+        """Fault the boards that cannot be driven; any faulted board: the safe state."""
+        boards = self.session.boards
+        for i, node in enumerate(self.nodes):
+            if node in self.faulted_boards:
+                continue
+            view = boards.get(node)
+            if (self._stale[i] > self.max_stale_cycles or view is None or not view.usable
+                    or view.state is BoardState.FAULT or node in result.rebooted
+                    or node in result.offline):
+                self.faulted_boards.add(node)
+                self.stats.board_faults += 1
+        if self.faulted_boards and not self.safe:
+            self.safe = True
+            self.stats.safe_entries += 1
+
+    def _compute(self, result: CycleResult, setpoint_acc: FloatArray | None, dt: float, *,
+                 late: bool = False) -> LoopTick:
+        t0 = time.perf_counter_ns()
+        if self._cycle:
+            self._decode(result)
+        n_stale = sum(1 for s in self._stale if s)
+        if n_stale or result.rebooted or result.offline or result.faults:
+            self.stats.stale += n_stale
+            self._board_check(result)
+        ctrl = self.controller
+        counts = _COUNTS_LUT[self._words]
+        if self.safe:
+            q = counts_to_rad(counts, ctrl.cal)
+            self.measured_rad = np.where(self.valid, q, self.measured_rad)
+            status = np.full(self.n_axes, _OFF, dtype=np.uint8)
+            current = tension = self._zeros
+            self._pending = self.safe_commands()
+        else:
+            motor = None
+            if self._have_motor:
+                motor = self._motor
+                if not self._motor_all_fresh:  # extrapolate at the last rate
+                    motor = motor + self._motor_rate * self._since_motor
+            out = ctrl.update(counts, self.valid, motor, self.setpoint_rad, self.setpoint_vel,
+                              dt, setpoint_acc)
+            self.measured_rad = out.angle_rad
+            status, current, tension = out.status, out.current_a, out.tension_n
+            off = None
+            if ctrl.gate.faulted.any():
+                off = ctrl.gate.faulted
+            self._pending = self._commands(current, off)
+        if not self._all_driven:
+            status = np.where(self.driven, status, _OFF).astype(np.uint8)
+        if self.faulted_boards:
+            status = status.copy()
+            for node, sl in zip(self.nodes, self._slices, strict=True):
+                if node in self.faulted_boards:
+                    status[sl] |= _FAULTED_BIT
+        if n_stale:
+            status = status.copy()
+            for i, sl in enumerate(self._slices):
+                if self._stale[i]:
+                    status[sl] |= np.uint8(_STALE)
+        self.status = status
+        self.stats.compute.add((time.perf_counter_ns() - t0) * 1e-9)
+        return LoopTick(
+            t=result.t_sync, cycle=self._cycle, measured_rad=self.measured_rad,
+            setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
+            status=status, valid=self.valid, missing_boards=result.missing,
+            board_faults=result.faults, late=late)
+
+
+__all__ = ["ControlLoop", "LoopStats", "LoopTick"]
