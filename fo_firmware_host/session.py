@@ -98,6 +98,11 @@ SUPPORTED_FIRMWARE_MAJOR = frozenset({1})
 _REPORTING = frozenset({BoardState.PRE_OPERATIONAL, BoardState.OPERATIONAL, BoardState.FAULT})
 _OK = ParamError.OK
 _SLOW_DEFAULT = int(PARAMETERS_BY_NAME["slow_divider"].default)
+#: the per-cycle records, encoded from field values (no message objects: codec.encoder)
+_ENCODE_COMMAND = codec.encoder(Command)
+_ENCODE_SETPOINTS = codec.encoder(CommandSetpoints)
+#: the host's SYNC record of each counter value, encoded once (records are immutable)
+_SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
 
 
 def decode_faults(word: int) -> frozenset[FaultBit]:
@@ -128,7 +133,7 @@ class BoardCommand:
 def make_command(node: int, setpoints: Sequence[float],
                  modes: Sequence[AxisMode] | AxisMode = AxisMode.CURRENT) -> BoardCommand:
     """A command for board ``node`` (pure: nothing is sent)."""
-    sp = tuple(float(v) for v in setpoints)
+    sp = tuple(map(float, setpoints))
     md = (modes,) * len(sp) if isinstance(modes, AxisMode) else tuple(modes)
     if len(md) != len(sp):
         raise LocalProtocolError(f"board {node}: {len(md)} modes for {len(sp)} setpoints")
@@ -725,12 +730,11 @@ class ModuleSession:
                 if self._modes_sent.get(node) != cmd.modes:
                     records.append(codec.encode(AxisModes(node=node, modes=cmd.modes)))
                     self._modes_sent[node] = cmd.modes
-                records.append(codec.encode(CommandSetpoints(node=node, setpoints=cmd.setpoints)))
+                records.append(_ENCODE_SETPOINTS(node, cmd.setpoints))
             else:
                 seq = self._seq.get(node, 0)
                 self._seq[node] = (seq + 1) & 0xFF
-                records.append(codec.encode(Command(node=node, seq=seq, modes=cmd.modes,
-                                                    setpoints=cmd.setpoints)))
+                records.append(_ENCODE_COMMAND(node, seq, cmd.modes, cmd.setpoints))
         return records
 
     def _restore_records(self) -> list[Record]:
@@ -756,7 +760,7 @@ class ModuleSession:
         if self.host_sync:
             counter = self._host_counter
             self._host_counter = (counter + 1) & 0xFF
-            records.append(codec.encode(Sync(node=0, counter=counter)))
+            records.append(_SYNC_RECORDS[counter])
         if records:
             await self.link.send(records)
         now = self.link.now()

@@ -125,13 +125,19 @@ class Medium:
         """Frames whose transmission ended by ``t``, in delivery order."""
         if self.next_event > t:
             return []
+        # hot path (called once per frame event): locals, no helper calls, and the frame time
+        # cached by length; the logic is _next_start / _frame_time / _update, inlined.
         waiting, contending, flight = self._waiting, self._contending, self._in_flight
         pop, push = heapq.heappop, heapq.heappush
+        times = self._times
+        free_at = self._free_at
         while True:
             if contending:
-                start = self._free_at
+                start = free_at
             elif waiting:
-                start = max(self._free_at, waiting[0][0])
+                start = waiting[0][0]
+                if start < free_at:
+                    start = free_at
             else:
                 break
             if start > t:
@@ -143,20 +149,40 @@ class Medium:
                 _, _, _, record, direction = pop(contending)
             else:  # FIFO by ready time
                 _, _, record, direction = pop(waiting)
-            duration = self._frame_time(record)
-            self._free_at = start + duration
+            duration = times.get(len(record.data))
+            if duration is None:
+                duration = self._frame_time(record)
+            free_at = start + duration
             self.busy_s += duration
             self.frames += 1
-            flight.append((self._free_at, record, direction))
-        done: list[tuple[float, Record, Direction]] = []
-        while flight and flight[0][0] <= t:
-            done.append(flight.popleft())
-        self._update()
+            flight.append((free_at, record, direction))
+        self._free_at = free_at
+        if flight and flight[0][0] <= t:
+            done = [flight.popleft()]
+            while flight and flight[0][0] <= t:
+                done.append(flight.popleft())
+        else:
+            done = []
+        # next event: the next start or the next delivery, whichever comes first
+        if contending:
+            start = free_at
+        elif waiting:
+            start = waiting[0][0]
+            if start < free_at:
+                start = free_at
+        else:
+            start = _NEVER
+        end = flight[0][0] if flight else _NEVER
+        self.next_event = end if end < start else start
         return done
 
     def next_delivery(self) -> float | None:
         """Earliest time something happens on this medium (a delivery or an arbitration)."""
         return None if self.next_event == _NEVER else self.next_event
+
+
+def _end_time(item: tuple[float, Record, Direction]) -> float:
+    return item[0]
 
 
 class Bus:
@@ -165,35 +191,44 @@ class Bus:
     def __init__(self, timing: Timing) -> None:
         self.timing = timing
         if timing.kind is LinkKind.SERIAL:
-            self._media = {
-                Direction.TO_MODULE: Medium(timing, arbitrate=False),
-                Direction.TO_HOST: Medium(timing, arbitrate=False),
-            }
+            self._to_module = Medium(timing, arbitrate=False)
+            self._to_host = Medium(timing, arbitrate=False)
         else:
-            shared = Medium(timing, arbitrate=True)
-            self._media = {Direction.TO_MODULE: shared, Direction.TO_HOST: shared}
+            self._to_module = self._to_host = Medium(timing, arbitrate=True)
+        self._media = {Direction.TO_MODULE: self._to_module, Direction.TO_HOST: self._to_host}
         self._unique = list({id(m): m for m in self._media.values()}.values())
+        #: the distinct media (one on CAN; to module, then to host on serial): the module's
+        #: event loop reads their ``next_event`` directly.
+        self.media: tuple[Medium, ...] = tuple(self._unique)
 
     def submit(self, record: Record, ready: float, direction: Direction) -> None:
         """Queue a frame travelling ``direction``."""
-        self._media[direction].submit(record, ready, direction)
+        # an ``is`` test instead of self._media[direction]: Enum.__hash__ is Python code and
+        # this runs once per frame
+        medium = self._to_host if direction is Direction.TO_HOST else self._to_module
+        medium.submit(record, ready, direction)
 
     def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
         """Every frame delivered by ``t``, in time order."""
-        done: list[tuple[float, Record, Direction]] = []
-        for medium in self._unique:
-            if medium.next_event <= t:
-                done += medium.advance(t)
-        if len(done) > 1:
-            done.sort(key=lambda item: item[0])
+        media = self.media
+        first = media[0]
+        done = first.advance(t) if first.next_event <= t else []
+        if len(media) > 1 and media[1].next_event <= t:
+            more = media[1].advance(t)
+            if more:
+                if done:  # each list is in time order already: a stable merge
+                    done += more
+                    done.sort(key=_end_time)
+                else:
+                    done = more
         return done
 
     def next_event(self) -> float:
         """Earliest pending event time on any medium (inf if none)."""
-        unique = self._unique
-        if len(unique) == 1:
-            return unique[0].next_event
-        a, b = unique[0].next_event, unique[1].next_event
+        media = self.media
+        if len(media) == 1:
+            return media[0].next_event
+        a, b = media[0].next_event, media[1].next_event
         return a if a < b else b
 
     def next_delivery(self) -> float | None:

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from protocol import as5040, codec, lifecycle
 from protocol.codec import param_from_raw, param_to_raw
 from protocol.errors import LocalProtocolError
+from protocol.ids import Record
 from protocol.lifecycle import Event
 from protocol.schema import (
     BOARD_AXIS,
@@ -80,6 +81,11 @@ ENCODER_INVALID_SAMPLES = 5
 STUCK_SHARE = 0.8
 #: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
 _VALID_WORD = bytes(as5040.is_valid(w) for w in range(0x10000))
+#: feedback encoders from field values (no message objects): see ``codec.encoder``.
+_ENCODE_FEEDBACK = codec.encoder(Feedback)
+_ENCODE_ANGLES = codec.encoder(FeedbackAngles)
+_ENCODE_MOTOR = codec.encoder(FeedbackMotor)
+_ENCODE_CURRENT = codec.encoder(FeedbackCurrent)
 #: parameters that may change only outside OPERATIONAL.
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider"})
 
@@ -122,6 +128,7 @@ class BoardFirmware:
         #: the currents the power stage drives (A); the module may pass a view of its array.
         self.drive = drive if drive is not None else np.zeros(n)
         self.modes: list[int] = [_OFF] * n
+        self._all_current = [_CURRENT] * n
         self.setpoints: list[float] = [0.0] * n
         self._over_current = [0] * n
         self._invalid_run = [0] * n
@@ -130,6 +137,7 @@ class BoardFirmware:
         self.board_params: dict[str, float] = {}
         self.axis_params: dict[str, NDArray[np.float64]] = {}
         self._limits: list[float] = []
+        self._limit_min = 0.0
         self._stuck_s: list[float] = []
         self._quiet_a = 0.0  # below this current no axis can be over-current or stuck
         self._supervising = False  # some over-current or stuck timer is running
@@ -153,6 +161,7 @@ class BoardFirmware:
 
     def _refresh_axis_cache(self) -> None:
         self._limits = self.axis_params["current_limit_a"].tolist()
+        self._limit_min = min(self._limits)  # setpoints within it need no clamping
         self._stuck_s = [ms / 1000.0 for ms in self.axis_params["stuck_timeout_ms"].tolist()]
         self._quiet_a = STUCK_SHARE * min(self._limits)
 
@@ -194,8 +203,11 @@ class BoardFirmware:
 
     def _update_drive(self) -> None:
         if self.powered and self.state is _OPERATIONAL:
-            self.drive[:] = [sp if m == _CURRENT else 0.0
-                             for m, sp in zip(self.modes, self.setpoints, strict=True)]
+            if self.modes == self._all_current:  # the usual case: every axis driven
+                self.drive[:] = self.setpoints
+            else:
+                self.drive[:] = [sp if m == _CURRENT else 0.0
+                                 for m, sp in zip(self.modes, self.setpoints, strict=True)]
         else:
             self.drive[:] = 0.0
 
@@ -206,6 +218,7 @@ class BoardFirmware:
         self.state = after
         if after is BoardState.OPERATIONAL:
             self._last_command_at = now  # the watchdog starts on entering OPERATIONAL
+            self._cmd_seq = None  # a new run of commands: any first sequence number is fine
         if not lifecycle.motors_allowed(after):
             self._motors_off()
         return [self._heartbeat(now)]
@@ -315,8 +328,11 @@ class BoardFirmware:
         self._last_command_at = now
         if modes is not None and list(modes) != self.modes:
             out += self._set_modes(modes, now)
-        self.setpoints = [min(max(sp, -lim), lim)
-                          for sp, lim in zip(setpoints, self._limits, strict=True)]
+        if max(map(abs, setpoints)) <= self._limit_min:  # nothing to clamp (the usual case)
+            self.setpoints = list(setpoints)
+        else:
+            self.setpoints = [min(max(sp, -lim), lim)
+                              for sp, lim in zip(setpoints, self._limits, strict=True)]
         self._update_drive()
         return out
 
@@ -382,26 +398,61 @@ class BoardFirmware:
         now: float,
     ) -> list[Message]:
         """The readings at SYNC ``counter``: feedback frames plus any faults they raise."""
-        if not self.powered or self.state is _BOOTING or self.state is _STOPPED:
+        readings = self._readings(words, motor_counts, currents, now)
+        if readings is None:
             return []
-        peak = max(map(abs, currents))
-        out = self._supervise(words, motor_counts, currents, peak, now)
-        if min(motor_counts) >= -0x8000 and max(motor_counts) <= 0x7FFF:
-            motor16 = tuple(motor_counts)
-        else:  # 16-bit counters wrap
-            motor16 = tuple([((c + 0x8000) & 0xFFFF) - 0x8000 for c in motor_counts])
-        amps = (tuple(currents) if peak <= 32.0
-                else tuple([min(max(c, -32.0), 32.0) for c in currents]))
+        out, motor16, amps = readings
         word_tuple = tuple(words)
         if not self.identity.classic:
             out.append(Feedback(node=self.node, sync=counter, words=word_tuple,
-                                motor_counts=motor16, currents=amps))
+                                motor_counts=tuple(motor16), currents=tuple(amps)))
             return out
         out.append(FeedbackAngles(node=self.node, words=word_tuple))
         if counter % int(self.board_params["slow_divider"]) == 0:
-            out.append(FeedbackMotor(node=self.node, motor_counts=motor16))
-            out.append(FeedbackCurrent(node=self.node, currents=amps))
+            out.append(FeedbackMotor(node=self.node, motor_counts=tuple(motor16)))
+            out.append(FeedbackCurrent(node=self.node, currents=tuple(amps)))
         return out
+
+    def sample_records(
+        self,
+        counter: int,
+        words: list[int],
+        motor_counts: list[int],
+        currents: list[float],
+        now: float,
+    ) -> list[Record]:
+        """``sample``, encoded: the records of the messages it returns (the same bytes and
+        board state), with the feedback packed straight from the readings instead of
+        through message objects (the module calls this once per board and SYNC)."""
+        readings = self._readings(words, motor_counts, currents, now)
+        if readings is None:
+            return []
+        events, motor16, amps = readings
+        out = [codec.encode(m) for m in events] if events else []
+        node = self.node
+        if not self.identity.classic:
+            out.append(_ENCODE_FEEDBACK(node, counter, words, motor16, amps))
+            return out
+        out.append(_ENCODE_ANGLES(node, words))
+        if counter % int(self.board_params["slow_divider"]) == 0:
+            out.append(_ENCODE_MOTOR(node, motor16))
+            out.append(_ENCODE_CURRENT(node, amps))
+        return out
+
+    def _readings(self, words: list[int], motor_counts: list[int], currents: list[float],
+                  now: float) -> tuple[list[Message], list[int], list[float]] | None:
+        """What ``sample`` reports: (fault events raised, 16-bit motor counts, currents
+        clamped to the wire range); None when the board does not answer SYNC."""
+        if not self.powered or self.state is _BOOTING or self.state is _STOPPED:
+            return None
+        peak = max(map(abs, currents))
+        out = self._supervise(words, motor_counts, currents, peak, now)
+        if min(motor_counts) >= -0x8000 and max(motor_counts) <= 0x7FFF:
+            motor16 = motor_counts
+        else:  # 16-bit counters wrap
+            motor16 = [((c + 0x8000) & 0xFFFF) - 0x8000 for c in motor_counts]
+        amps = currents if peak <= 32.0 else [min(max(c, -32.0), 32.0) for c in currents]
+        return out, motor16, amps
 
     def _supervise(self, words: list[int], motor_counts: list[int], currents: list[float],
                    peak: float, now: float) -> list[Message]:

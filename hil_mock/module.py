@@ -45,6 +45,9 @@ from protocol.schema import Message, Sync
 #: the (ready time, record) pairs that really go on the wire (none = dropped).
 _NEVER = float("inf")
 LinkFilter = Callable[[Record, float, Direction], list[tuple[float, Record]]]
+_SYNC_ID = Sync.FUNCTION << 7
+#: the SYNC record of each counter value, encoded once (records are immutable).
+_SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
 
 
 @dataclass(frozen=True)
@@ -157,16 +160,23 @@ class MotorModule:
 
     def advance(self, t: float) -> list[tuple[float, Record]]:
         """Run every event up to ``t``; return the frames that reached the host, timed."""
-        bus_next = self.bus.next_event
         actions = self._actions
+        # the loop runs once per event (~16 per simulated ms): the bus media's next_event is
+        # read directly (one medium on CAN, two on serial) instead of through method calls
+        media = self.bus.media
+        first = media[0]
+        second = media[1] if len(media) > 1 else first
         while True:
-            action_t = actions[0].t if actions else _NEVER
-            bus_t = bus_next()
             step = self._next_physics
-            if self._next_sync < step:
-                step = self._next_sync
+            sync_t = self._next_sync
+            if sync_t < step:
+                step = sync_t
+            action_t = actions[0].t if actions else _NEVER
             if action_t < step:
                 step = action_t
+            bus_t = first.next_event
+            if second.next_event < bus_t:
+                bus_t = second.next_event
             if bus_t < step:
                 step = bus_t
             if step > t:
@@ -180,7 +190,8 @@ class MotorModule:
                 self._physics(step)
             else:
                 self._sync(step)
-        self.t = max(self.t, t)
+        if t > self.t:
+            self.t = t
         out, self._to_host = self._to_host, []
         return out
 
@@ -201,17 +212,22 @@ class MotorModule:
             self.stats.frames_to_host += 1
         else:
             self.stats.frames_to_module += 1
-        frames = [(ready, record)]
-        if self.link_filter is not None:
-            frames = self.link_filter(record, ready, direction)
-            if not frames:
-                self.stats.dropped += 1
+        if self.link_filter is None:
+            self.bus.submit(record, ready, direction)
+            return
+        frames = self.link_filter(record, ready, direction)
+        if not frames:
+            self.stats.dropped += 1
         for when, rec in frames:
             self.bus.submit(rec, when, direction)
 
     def _emit(self, messages: list[Message], ready: float) -> None:
         for message in messages:
             self._submit(codec.encode(message), ready, Direction.TO_HOST)
+
+    def _emit_records(self, records: list[Record], ready: float) -> None:
+        for record in records:
+            self._submit(record, ready, Direction.TO_HOST)
 
     def _physics(self, now: float) -> None:
         dt = self.config.physics_dt
@@ -226,15 +242,16 @@ class MotorModule:
     def _sync(self, now: float) -> None:
         self._sync_k += 1
         self._next_sync = self._sync_k * self._sync_period
-        sync = Sync(node=0, counter=self._sync_counter)
-        self._sync_counter = (self._sync_counter + 1) & 0xFF
+        counter = self._sync_counter
+        self._sync_counter = (counter + 1) & 0xFF
+        record = _SYNC_RECORDS[counter]
         if self.config.link is LinkKind.SERIAL:
             # the bridge is the clock: boards see SYNC at once, the host gets a copy
-            self._boards_sample(sync.counter, now)
-            self._submit(codec.encode(sync), now, Direction.TO_HOST)
+            self._boards_sample(counter, now)
+            self._submit(record, now, Direction.TO_HOST)
         else:
             # a SYNC-producer node on the shared CAN bus: everyone sees it when delivered
-            self.bus.submit(codec.encode(sync), now, Direction.TO_HOST)
+            self.bus.submit(record, now, Direction.TO_HOST)
 
     def _boards_sample(self, counter: int, now: float) -> None:
         self.stats.syncs += 1
@@ -244,19 +261,22 @@ class MotorModule:
         amps = sample.current_A.tolist()
         ready = now + self.config.firmware_latency_s
         a = self.config.axes
-        for k, board in enumerate(self.boards):
-            axes = slice(k * a, (k + 1) * a)
-            out = board.sample(counter, words[axes], motor[axes], amps[axes], now)
+        lo = 0
+        for board in self.boards:  # sample_records: sample() already encoded (no objects)
+            hi = lo + a
+            out = board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now)
+            lo = hi
             if out:
-                self._emit(out, ready)
+                self._emit_records(out, ready)
 
     def _deliver(self, now: float) -> None:
+        to_host = Direction.TO_HOST
         for when, record, direction in self.bus.advance(now):
-            if direction is Direction.TO_HOST:
+            if direction is to_host:
                 self._to_host.append((when, record))
                 if self.host_listener is not None:
                     self.host_listener(when, record)
-                if record.can_id == 0x080 and self.config.link is not LinkKind.SERIAL:
+                if record.can_id == _SYNC_ID and self.config.link is not LinkKind.SERIAL:
                     self._boards_hear(record, when)  # a SYNC from the producer node
                 continue
             self._boards_hear(record, when)
@@ -271,12 +291,15 @@ class MotorModule:
             self._boards_sample(message.counter, now)
             return
         ready = now + self.config.firmware_latency_s
-        if record.can_id & 0x7F:  # addressed to one board: only it listens
-            board = self._by_node.get(record.can_id & 0x7F)
-            targets = [board] if board is not None else []
-        else:
-            targets = self.boards
-        for board in targets:
+        node = record.can_id & 0x7F
+        if node:  # addressed to one board: only it listens
+            board = self._by_node.get(node)
+            if board is not None:
+                out = board.handle(message, now)
+                if out:
+                    self._emit(out, ready)
+            return
+        for board in self.boards:
             out = board.handle(message, now)
             if out:
                 self._emit(out, ready)

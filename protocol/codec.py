@@ -17,6 +17,7 @@ import json
 import math
 import struct
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,7 +83,7 @@ MAX_FULL_AXES = min(
 )
 
 
-def _generate(layout: MessageLayout) -> tuple[Any, Any]:
+def _generate(layout: MessageLayout) -> tuple[Any, Any, Any]:
     """Generate the encode and decode functions of one message class (like dataclasses does).
 
     Generated code is what makes a 24-axis cycle cheap: one struct call each
@@ -107,21 +108,33 @@ def _generate(layout: MessageLayout) -> tuple[Any, Any]:
             axis_args.append(f"*[round(v * {1.0 / w.scale!r}) for v in m.{n}]")
         else:
             axis_args.append(f"*m.{n}")
-    lines = ["def enc(m):"]
-    if layout.axes_fields:
-        first = layout.axes_fields[0][0]
-        lines.append(f"    n = len(m.{first})")
-        others = [f"len(m.{n}) != n" for n, _ in layout.axes_fields[1:]]
-        if not layout.variable_axes:
-            others.append(f"n != {CLASSIC_AXES}")
-        if others:
-            lines.append(f"    if {' or '.join(others)}:")
-            lines.append("        raise ValueError('per-axis fields of the wrong length')")
-        lines.append(
-            f"    return head.pack({', '.join(pack_args)}) + axes(n).pack({', '.join(axis_args)})"
-        )
-    else:
-        lines.append(f"    return head.pack({', '.join(pack_args)})")
+    # enc(m) packs a message's fields; pack(<fields>) the same from the field values
+    params = [n for n, _ in layout.scalars] + [n for n, _ in layout.axes_fields]
+    lines = []
+    for head_line, prefix in (("def enc(m):", "m."), (f"def pack({', '.join(params)}):", "")):
+        lines.append(head_line)
+        pack_args = [_raw_expr(f"{prefix}{n}", w) for n, w in layout.scalars]
+        if layout.variable_axes:
+            pack_args.append("n")
+        axis_args = []
+        for n, w in layout.axes_fields:
+            if w.kind != "f32" and w.scale != 1.0:
+                axis_args.append(f"*[round(v * {1.0 / w.scale!r}) for v in {prefix}{n}]")
+            else:
+                axis_args.append(f"*{prefix}{n}")
+        if layout.axes_fields:
+            first = layout.axes_fields[0][0]
+            lines.append(f"    n = len({prefix}{first})")
+            others = [f"len({prefix}{n}) != n" for n, _ in layout.axes_fields[1:]]
+            if not layout.variable_axes:
+                others.append(f"n != {CLASSIC_AXES}")
+            if others:
+                lines.append(f"    if {' or '.join(others)}:")
+                lines.append("        raise ValueError('per-axis fields of the wrong length')")
+            lines.append(f"    return head.pack({', '.join(pack_args)})"
+                         f" + axes(n).pack({', '.join(axis_args)})")
+        else:
+            lines.append(f"    return head.pack({', '.join(pack_args)})")
 
     lines.append("def dec(node, data):")
     names = [n for n, _ in layout.scalars] + (["n_axes"] if layout.variable_axes else [])
@@ -141,7 +154,9 @@ def _generate(layout: MessageLayout) -> tuple[Any, Any]:
                 env[f"lookup_{n}"] = {int(e): e for e in w.choices}.__getitem__
                 kwargs.append(f"{n}=tuple(map(lookup_{n}, {column}))")
             elif w.scale != 1.0:
-                kwargs.append(f"{n}=tuple([r * {w.scale!r} for r in {column}])")
+                # float.__mul__ mapped in C: the same products as r * scale, no listcomp frame
+                env[f"scale_{n}"] = float(w.scale).__mul__
+                kwargs.append(f"{n}=tuple(map(scale_{n}, {column}))")
             else:
                 kwargs.append(f"{n}={column}")
     # the fields are already checked: fill the frozen instance without __init__'s setattr calls
@@ -150,7 +165,7 @@ def _generate(layout: MessageLayout) -> tuple[Any, Any]:
     lines.append(f"    message.__dict__.update({{'node': node, {entries}}})")
     lines.append("    return message")
     exec("\n".join(lines), env)
-    return env["enc"], env["dec"]
+    return env["enc"], env["dec"], env["pack"]
 
 
 def _raw_expr(expr: str, w: WireField) -> str:
@@ -168,33 +183,76 @@ def _value_expr(name: str, w: WireField, env: dict[str, Any]) -> str:
     return name
 
 
-_CODE: dict[type[Message], tuple[Any, Any]] = {cls: _generate(lay) for cls, lay in LAYOUTS.items()}
+_CODE: dict[type[Message], tuple[Any, Any, Any]] = {
+    cls: _generate(lay) for cls, lay in LAYOUTS.items()
+}
 _DECODE_BY_FUNCTION: dict[int, tuple[type[Message], Any]] = {
     cls.FUNCTION: (cls, _CODE[cls][1]) for cls in MESSAGES
+}
+
+
+#: per class, what ``encode`` needs in one lookup: (enc, id of node 0, broadcast).
+_ENCODE: dict[type[Message], tuple[Any, int, bool]] = {
+    cls: (code[0], cls.FUNCTION << 7, cls.BROADCAST) for cls, code in _CODE.items()
 }
 
 
 def encode(message: Message) -> Record:
     """The record carrying ``message``; raises LocalProtocolError if a value does not fit."""
     cls = type(message)
-    code = _CODE.get(cls)
-    if code is None:
+    entry = _ENCODE.get(cls)
+    if entry is None:
         raise LocalProtocolError(f"{cls.__name__} is not a schema message")
+    enc, base, broadcast = entry
     node = message.node
-    if cls.BROADCAST:
+    if broadcast:
         if node != BROADCAST_NODE:
             raise LocalProtocolError(f"{cls.__name__} is broadcast: node must be 0")
     elif not 1 <= node <= MAX_NODE:
         raise LocalProtocolError(f"{cls.__name__}: node {node} outside 1..{MAX_NODE}")
     try:
-        data = code[0](message)
+        data = enc(message)
     except (struct.error, ValueError, OverflowError, TypeError, KeyError) as exc:
         raise LocalProtocolError(
             f"{cls.__name__} for node {node}: a value does not fit ({exc})"
         ) from None
     if len(data) > MAX_DATA:
         raise LocalProtocolError(f"{cls.__name__} for node {node}: {len(data)} bytes, over 64")
-    return Record(cls.FUNCTION << 7 | node, data)
+    return Record(base | node, data)
+
+
+def encoder(cls: type[Message]) -> Callable[..., Record]:
+    """A function ``(node, *fields) -> Record`` encoding ``cls`` straight from field values.
+
+    ``encoder(Feedback)(node, sync, words, motor_counts, currents)`` returns what
+    ``encode(Feedback(node=node, sync=sync, ...))`` returns, with the same checks and
+    errors, without building the message object first (fields in declaration order;
+    per-axis fields as any sequences). For hot paths: the emulated boards' feedback
+    and the host's commands, once per board and cycle.
+    """
+    code = _CODE.get(cls)
+    if code is None:
+        raise LocalProtocolError(f"{cls.__name__} is not a schema message")
+    pack = code[2]
+    name, base, broadcast = cls.__name__, cls.FUNCTION << 7, cls.BROADCAST
+
+    def encode_fields(node: int, *fields: Any) -> Record:
+        if broadcast:
+            if node != BROADCAST_NODE:
+                raise LocalProtocolError(f"{name} is broadcast: node must be 0")
+        elif not 1 <= node <= MAX_NODE:
+            raise LocalProtocolError(f"{name}: node {node} outside 1..{MAX_NODE}")
+        try:
+            data = pack(*fields)
+        except (struct.error, ValueError, OverflowError, TypeError, KeyError) as exc:
+            raise LocalProtocolError(
+                f"{name} for node {node}: a value does not fit ({exc})") from None
+        if len(data) > MAX_DATA:
+            raise LocalProtocolError(f"{name} for node {node}: {len(data)} bytes, over 64")
+        return Record(base | node, data)
+
+    encode_fields.__name__ = f"encode_{name}"
+    return encode_fields
 
 
 def decode(record: Record) -> Message:

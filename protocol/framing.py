@@ -45,6 +45,9 @@ crc16 = crcmod.predefined.mkCrcFun(CRC_NAME)
 
 _HEAD = struct.Struct("<BBHB")  # version<<4, seq, can_id, len
 _CRC = struct.Struct(">H")
+_HEAD_SIZE: Final = _HEAD.size
+_CRC_SIZE: Final = _CRC.size
+_VERSION_BYTE: Final = VERSION << 4
 MIN_FRAME: Final = _HEAD.size + _CRC.size  # a record with no data
 MAX_FRAME: Final = MIN_FRAME + MAX_DATA
 #: longest COBS encoding of a valid frame (one overhead byte per 254).
@@ -56,11 +59,13 @@ def encode_frame(record: Record, seq: int) -> bytes:
     """The bytes on the wire for ``record`` with sequence number ``seq`` (0..255)."""
     if not 0 <= seq <= 0xFF:
         raise LocalProtocolError(f"sequence number {seq} outside 0..255")
-    if not 0 <= record.can_id <= 0x7FF:
-        raise LocalProtocolError(f"CAN id 0x{record.can_id:X} is not an 11-bit id")
-    if len(record.data) > MAX_DATA:
-        raise LocalProtocolError(f"record of {len(record.data)} bytes, over {MAX_DATA}")
-    body = _HEAD.pack(VERSION << 4, seq, record.can_id, len(record.data)) + record.data
+    can_id, data = record.can_id, record.data
+    if not 0 <= can_id <= 0x7FF:
+        raise LocalProtocolError(f"CAN id 0x{can_id:X} is not an 11-bit id")
+    n = len(data)
+    if n > MAX_DATA:
+        raise LocalProtocolError(f"record of {n} bytes, over {MAX_DATA}")
+    body = _HEAD.pack(_VERSION_BYTE, seq, can_id, n) + data
     return cobs.encode(body + _CRC.pack(crc16(body))) + DELIMITER
 
 
@@ -135,13 +140,14 @@ class Deframer:
         if crc16(frame):  # the CRC over a frame that ends in its own CRC is 0 (no final xor)
             stats["crc_errors"] += 1
             return None
-        body = frame[:-2]
-        header, seq, can_id, length = _HEAD.unpack_from(body)
+        # read the header from the frame itself (no copy of the body); size = len(body)
+        header, seq, can_id, length = _HEAD.unpack_from(frame)
         if header >> 4 != VERSION:
             stats["bad_version"] += 1
             return None
-        if length > MAX_DATA or can_id > 0x7FF or len(body) != _HEAD.size + length:
-            stats["truncated" if len(body) < _HEAD.size + length else "bad_length"] += 1
+        size = len(frame) - _CRC_SIZE
+        if length > MAX_DATA or can_id > 0x7FF or size != _HEAD_SIZE + length:
+            stats["truncated" if size < _HEAD_SIZE + length else "bad_length"] += 1
             return None
         if self._expected_seq is not None and seq != self._expected_seq:
             jump = (seq - self._expected_seq) & 0xFF
@@ -152,4 +158,4 @@ class Deframer:
         self._expected_seq = (seq + 1) & 0xFF
         self.last_seq = seq
         stats["frames"] += 1
-        return Record(can_id, body[_HEAD.size :])
+        return Record(can_id, frame[_HEAD_SIZE:size])
