@@ -655,16 +655,12 @@ class ModuleSession:
         targets = sorted(nodes) if nodes is not None else self.nodes()
         for n in targets:
             self._usable(n)
-        event = lifecycle.NMT_EVENTS[command]
         everyone = nodes is None
         records = [codec.encode(Nmt(node=0, command=command, target=0 if everyone else n))
                    for n in ([0] if everyone else targets)]
         async with self._lock:
             await self.link.send(records)
-            for n in targets:
-                view = self.boards[n]
-                if view.state is not None:
-                    view.state = lifecycle.try_next(view.state, event) or view.state
+            # the view moves when the board's heartbeat confirms the new state, not before
             if until is None:
                 return
             deadline = self.link.now() + timeout
