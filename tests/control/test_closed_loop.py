@@ -12,7 +12,8 @@ from collections.abc import AsyncIterator
 import numpy as np
 import pytest
 
-from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
+from bench.control import base_calibration
+from fo_firmware_host.control.axis_model import RAD_PER_COUNT
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.control.loop import ControlLoop, LoopTick
 from fo_firmware_host.control.supervision import differential_limit
@@ -20,25 +21,10 @@ from fo_firmware_host.control.trajectory import SyncTrapezoid
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.module import MotorModule
-from hil_mock.plant_params import PlantParams
 from protocol.schema import AxisMode, BoardState, FaultBit
 
 N = 24
 FAULTED, OFF, STALE = int(AxisStatus.FAULTED), int(AxisStatus.OFF), int(AxisStatus.STALE)
-
-
-def calibration(p: PlantParams) -> AxisCalibration:
-    """Mounting and drive constants (the calibration tool's output without motion)."""
-    cal = AxisCalibration()
-    cal.zero_offset_counts[:] = p.enc_offset
-    cal.direction[:] = p.enc_direction
-    cal.motor_counts_per_rad[:] = (
-        p.motor_cpr / (2 * np.pi) * p.gear_ratio * (p.joint_radius / p.capstan_radius)
-    )
-    cal.kt_nm_per_a[:] = p.kt
-    cal.gear_ratio[:] = p.gear_ratio
-    cal.capstan_radius_m[:] = p.capstan_radius
-    return cal.validated()
 
 
 def emulated(session: ModuleSession) -> MotorModule:
@@ -48,7 +34,7 @@ def emulated(session: ModuleSession) -> MotorModule:
 
 async def make_loop(url: str = "emu://?seed=1", **kw: int) -> ControlLoop:
     session = await ModuleSession.open(url, boards=range(1, 7))
-    cal = calibration(emulated(session).params)
+    cal = base_calibration(emulated(session).params)
     return ControlLoop(session, AxisController(cal), **kw)
 
 
