@@ -1,0 +1,213 @@
+"""Soak: the daemon driving the emulated module in real time over a pty serial link at 1 kHz.
+
+Setup: ``fo emulate --serial --json --seed S`` in its own process (real time,
+SYNC at 1 kHz, COBS/CRC framing over a pseudo-terminal), the daemon in this
+process (shipped calibration and table, telemetry on, live shape at 25 Hz),
+enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
+``--seconds`` (default 600 = 10 minutes). Figures:
+
+- cycles run vs SYNCs expected; **missed** (SYNCs the loop skipped) and **late**
+  cycles (commands out after the next SYNC), as a fraction of the cycles;
+  target: missed + late <= 0.1 %;
+- no fault: the daemon must still be enabled at the end (and its reason);
+- loop CPU: the daemon process's CPU time over the run (loop + telemetry writer
+  thread + API; the live-shape worker process is counted separately), per cycle
+  and as a share of one core; the loop's own compute per tick (p50/p99) and
+  host latency (last feedback -> commands sent, p50/p99); the emulator's CPU;
+- achieved loop rate as a ratio to the 1 kHz target (the USB serial budget,
+  DESIGN.md section 2, allows > 1 kHz for ~300 bytes each way);
+- telemetry: records written vs cycles, dropped.
+
+Baseline in the same run: the first ``--baseline`` seconds idle (motors off,
+the same loop), so the ratio of CPU per cycle playing/idle is printed.
+
+    python bench/soak.py [--json] [--seconds 600] [--seed 1]
+
+The machine this runs on may be shared: the figures say how loaded it was
+(``loadavg``).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)
+
+import asyncio
+import os
+import resource
+import tempfile
+import time
+from typing import Any
+
+from bench._report import emit, parser, verdict
+from fo_firmware_host.daemon import api
+from fo_firmware_host.daemon.server import ClientInfo
+from fo_firmware_host.daemon.service import Daemon
+from fo_firmware_host.daemon.state import State
+from protocol.errors import FOError
+from tests.daemon.service_harness import make_config
+from tools.demo import _start_emulator, _stop
+
+CLIENT = ClientInfo(1, "bench", "bench")
+TARGET_FRACTION = 0.001
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def _soak(link: str, seconds: float, baseline: float, tmp: Path) -> dict[str, Any]:
+    cfg = make_config(tmp, link)
+    daemon = Daemon(cfg, shape_hz=25.0, online_correction=False)
+    task = asyncio.create_task(daemon.run())
+    out: dict[str, Any] = {}
+    try:
+        await asyncio.wait_for(daemon.ready.wait(), 60)
+        deadline = time.monotonic() + 60
+        while daemon.sm.state is not State.IDLE:
+            if task.done():
+                task.result()
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"not idle: {daemon.sm.state.value} ({daemon.sm.reason})")
+            await asyncio.sleep(0.05)
+        loop = daemon.loop
+        assert loop is not None and daemon.index is not None
+
+        def snap() -> tuple[float, float, int, int, int]:
+            s = (daemon.loop or loop).stats  # the first loop's counters if the link dropped
+            return time.monotonic(), _cpu_s(), s.cycles, s.late, s.skipped_syncs
+
+        b0 = snap()
+        await asyncio.sleep(baseline)
+        b1 = snap()
+        names = daemon.index.table.names()
+        try:
+            await daemon.handle(CLIENT, api.Enable())
+            await daemon.handle(CLIENT, api.Play(shapes=tuple(names), dwell_s=0.5, loop=True))
+        except FOError as exc:  # faulted while idle (e.g. a watchdog): measure the loop anyway
+            out["enable_error"] = str(exc)
+        p0 = snap()
+        end = time.monotonic() + seconds
+        fault_after = None
+        while time.monotonic() < end:  # the full time even after a fault: the loop goes on
+            if fault_after is None and daemon.sm.state is not State.ENABLED:
+                fault_after = time.monotonic() - p0[0]
+            await asyncio.sleep(0.2)
+        p1 = snap()
+        out["fault_after_s"] = fault_after
+        st = daemon.status()
+        out["state_at_end"] = st["state"]
+        out["reason_at_end"] = st["reason"]
+        out["loop"] = st["loop"]
+        out["link"] = st["module"]["link"] if "module" in st else {}
+        out["telemetry"] = st.get("telemetry", {})
+        out["shape"] = {k: st["shape"][k] for k in ("compute_ms", "node_err_mm")} \
+            if st.get("shape") else None
+        out["idle"] = {"wall_s": b1[0] - b0[0], "cycles": b1[2] - b0[2],
+                       "cpu_s": b1[1] - b0[1], "late": b1[3] - b0[3],
+                       "missed": b1[4] - b0[4]}
+        out["play"] = {"wall_s": p1[0] - p0[0], "cycles": p1[2] - p0[2],
+                       "cpu_s": p1[1] - p0[1], "late": p1[3] - p0[3],
+                       "missed": p1[4] - p0[4]}
+    finally:
+        daemon.request_stop()
+        await asyncio.wait_for(task, 60)
+    tel = daemon.telemetry
+    if tel is not None and tel.summary is not None:
+        out["telemetry_summary"] = {"records": tel.summary.records,
+                                    "dropped": tel.summary.dropped}
+    return out
+
+
+def main() -> int:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=600.0, help="playing time (default 600)")
+    p.add_argument("--baseline", type=float, default=10.0, help="idle seconds first")
+    p.add_argument("--seed", type=int, default=1)
+    args = p.parse_args()
+    load0 = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
+        tmp = Path(tmpdir)
+        emu, info = _start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log")
+        emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
+        t0 = time.monotonic()
+        try:
+            res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp))
+        finally:
+            emu_cpu = (_proc_cpu_s(emu.pid) or 0.0) - emu_cpu0
+            wall = time.monotonic() - t0
+            _stop(emu)
+    play, idle = res["play"], res["idle"]
+    cycles = max(play["cycles"], 1)
+    expected = play["cycles"] + play["missed"]
+    bad = play["late"] + play["missed"]
+    frac = bad / max(expected, 1)
+    cpu_cycle_us = play["cpu_s"] / cycles * 1e6
+    idle_cycle_us = idle["cpu_s"] / max(idle["cycles"], 1) * 1e6
+    loop_hz = play["cycles"] / max(play["wall_s"], 1e-9)
+    no_fault = res["state_at_end"] == "enabled"
+    figures = {
+        "seconds": play["wall_s"], "seed": args.seed, "link": info["link"],
+        "cycles": play["cycles"], "syncs_expected": expected,
+        "late_cycles": play["late"], "missed_cycles": play["missed"],
+        "missed_or_late_fraction": frac, "missed_or_late_target": TARGET_FRACTION,
+        "no_fault": no_fault, "state_at_end": res["state_at_end"],
+        "reason_at_end": res["reason_at_end"], "enable_error": res.get("enable_error"),
+        "fault_after_s": res.get("fault_after_s"),
+        "loop_hz": loop_hz, "loop_rate_ratio_to_1khz": loop_hz / 1000.0,
+        "daemon_cpu_per_cycle_us": cpu_cycle_us,
+        "daemon_cpu_share_of_core": play["cpu_s"] / max(play["wall_s"], 1e-9),
+        "idle_cpu_per_cycle_us": idle_cycle_us,
+        "cpu_ratio_play_to_idle": cpu_cycle_us / max(idle_cycle_us, 1e-9),
+        "idle_late_cycles": idle["late"], "idle_missed_cycles": idle["missed"],
+        "loop_compute": res["loop"].get("compute"), "host_latency": res["loop"].get("latency"),
+        "emulator_cpu_share_of_core": emu_cpu / max(wall, 1e-9),
+        "link_crc_errors": res["link"].get("crc_errors"),
+        "link_missing_feedback": res["link"].get("missing_feedback"),
+        "telemetry": res.get("telemetry_summary"),
+        "live_shape": res.get("shape"),
+        "loadavg_before": load0, "loadavg_after": os.getloadavg(),
+    }
+    ok = frac <= TARGET_FRACTION and no_fault
+    comp = figures["loop_compute"] or {}
+    lat = figures["host_latency"] or {}
+    rows = [
+        ("cycles / SYNCs expected", f"{play['cycles']} / {expected}", "-", "-"),
+        ("missed + late", f"{play['missed']} + {play['late']} = {frac * 100:.3f} %", "<= 0.1 %",
+         verdict(frac <= TARGET_FRACTION)),
+        ("state at end", f"{res['state_at_end']} ({res['reason_at_end']})"
+         + (f", after {res['fault_after_s']:.1f} s" if res.get("fault_after_s") else ""),
+         "enabled, no fault", verdict(no_fault)),
+        ("loop rate", f"{loop_hz:.1f} Hz ({loop_hz / 1000:.3f} of 1 kHz)", "1 kHz", "-"),
+        ("daemon CPU per cycle (playing / idle)",
+         f"{cpu_cycle_us:.0f} / {idle_cycle_us:.0f} us ({figures['cpu_ratio_play_to_idle']:.2f}x)",
+         "-", "-"),
+        ("daemon CPU, share of one core", f"{figures['daemon_cpu_share_of_core'] * 100:.0f} %",
+         "-", "-"),
+        ("loop compute per tick p50 / p99", f"{comp.get('p50_us')} / {comp.get('p99_us')} us",
+         "-", "-"),
+        ("host latency p50 / p99", f"{lat.get('p50_us')} / {lat.get('p99_us')} us", "-", "-"),
+        ("emulator CPU, share of one core", f"{figures['emulator_cpu_share_of_core'] * 100:.0f} %",
+         "-", "-"),
+        ("telemetry records / dropped", f"{figures['telemetry']}", "none dropped", "-"),
+        ("load average before / after", f"{load0[0]:.2f} / {os.getloadavg()[0]:.2f}", "-", "-"),
+    ]
+    emit(f"soak: {play['wall_s']:.0f} s real time over {info['link']} at 1 kHz", figures, rows,
+         as_json=args.json)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+"""`fo daemon` as a process: SIGTERM ramps down, motors off, telemetry flushed, exit 0."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fo_firmware_host.control.controller import AxisStatus
+from fo_firmware_host.daemon.client import ApiClient
+from fo_firmware_host.daemon.state import State
+from fo_firmware_host.daemon.telemetry import STATE_CODE, load_telemetry
+from tools.demo import data_dir, shipped_calibration
+
+pytestmark = pytest.mark.timeout(90)
+OFF = int(AxisStatus.OFF)
+
+
+def _wait_state(sock: Path, proc: subprocess.Popen[bytes], want: str, timeout: float = 40.0
+                ) -> ApiClient:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"fo daemon exited with {proc.returncode}"
+        if sock.exists():
+            try:
+                client = ApiClient(sock, timeout=10.0).connect()
+                if client.request("status")["state"] == want:
+                    return client
+                client.close()
+            except OSError:
+                pass
+        time.sleep(0.1)
+    raise AssertionError(f"daemon not {want} within {timeout} s")
+
+
+def test_sigterm_flushes_telemetry_and_leaves_motors_off(tmp_path: Path) -> None:
+    sock, tel = tmp_path / "fo.sock", tmp_path / "telemetry"
+    log = (tmp_path / "daemon.log").open("w")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "daemon", "--link", "emu://?seed=1",
+         "--socket", str(sock), "--tables", str(data_dir()), "--table", "demo_shapes.fot",
+         "--calibration", str(shipped_calibration(1)), "--telemetry", str(tel),
+         "--shape-hz", "0", "--no-correction"], stdout=log, stderr=subprocess.STDOUT)
+    try:
+        client = _wait_state(sock, proc, "idle")
+        client.request("enable")
+        client.request("goto-shape", shape="bowl", duration_s=5.0)  # still moving at SIGTERM
+        time.sleep(0.5)
+        st = client.request("status")
+        assert st["state"] == "enabled" and st["motion"]["moving"]
+        client.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        log.close()
+    assert not sock.exists()  # the server closed and removed its socket
+    summaries = list(tel.glob("fo-*.json"))
+    assert len(summaries) == 1
+    summary = json.loads(summaries[0].read_text())
+    t = load_telemetry(tel)
+    assert summary["dropped"] == 0 and summary["records"] == len(t) > 100
+    assert np.all(np.diff(t["cycle"].astype(np.int64)) == 1)
+    tail = t[-3:]  # the last cycles on the wire: every motor off
+    assert np.all(tail["status"] & OFF) and np.all(tail["current"] == 0)
+    driving = t["state"] == STATE_CODE[State.ENABLED]
+    assert driving.any() and np.any(t["current"][driving] != 0)
+    # the ramp: the setpoint came to rest before the motors went off
+    last_on = np.flatnonzero(driving)[-1]
+    v = np.diff(t["setpoint"][last_on - 2:last_on + 1].astype(np.float64), axis=0)
+    assert np.max(np.abs(v)) < 1e-4
+    text = (tmp_path / "daemon.log").read_text()
+    assert "stopped" in text and "Traceback" not in text
