@@ -104,6 +104,10 @@ class LoopTick:
     """Latched fault bits of every board that has any (warnings included)."""
     late: bool
     """The previous commands went out after this SYNC, or SYNCs were skipped."""
+    words: NDArray[np.int64]
+    """The raw AS5040 words of this cycle (held where a board was stale)."""
+    latency_s: float | None
+    """Link clock, last feedback of the previous cycle -> its commands sent."""
 
     @property
     def safe(self) -> bool:
@@ -286,11 +290,16 @@ class ControlLoop:
         return self._compute(result, setpoint_acc, self._period * (1 + result.skipped),
                              late=late)
 
+    def enter_safe(self) -> None:
+        """Every motor off from the very next send (e-stop): replaces the computed commands.
+        Latched until :meth:`clear_faults`."""
+        self.safe = True
+        self._pending = self.safe_commands()
+
     async def stop(self) -> None:
         """Motors off on the wire, then NMT stop (boards that still answer)."""
         session = self.session
-        self.safe = True
-        self._pending = self.safe_commands()
+        self.enter_safe()
         await session.send_commands(self._pending)
         alive = [n for n in self.nodes if n in session.boards and session.boards[n].usable
                  and n not in self.faulted_boards]
@@ -459,7 +468,8 @@ class ControlLoop:
             t=result.t_sync, cycle=self._cycle, measured_rad=self.measured_rad,
             setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
             status=status, valid=self.valid, missing_boards=result.missing,
-            board_faults=result.faults, late=late)
+            board_faults=result.faults, late=late, words=self._words.copy(),
+            latency_s=result.latency_s)
 
 
 __all__ = ["ControlLoop", "LoopStats", "LoopTick"]

@@ -223,7 +223,6 @@ class Daemon:
         self.estop_latency_cycles: list[int] = []
         self._estop_pending: int | None = None
         self.links_lost = 0
-        self._words_zero = np.zeros(cfg.module.n_axes, np.int64)
 
     # ------------------------------------------------------------------ setup
     def _prepare_calibration(self, cal: AxisCalibration) -> AxisCalibration:
@@ -425,12 +424,7 @@ class Daemon:
         loop = self.loop
         if loop is None:
             return
-        enter = getattr(loop, "enter_safe", None)
-        if callable(enter):
-            enter()
-            return
-        loop.safe = True
-        loop._pending = loop.safe_commands()
+        loop.enter_safe()
 
     async def _cycle(self) -> None:
         loop = self.loop
@@ -466,6 +460,7 @@ class Daemon:
         self._publish(tick)
         self._live(tick)
         await asyncio.sleep(0)  # let the API in (a lockstep link never waits for real)
+        time.sleep(0)  # and let worker threads take the GIL (table loads, telemetry)
 
     def _supervise(self, tick: LoopTick) -> None:
         loop = self.loop
@@ -840,24 +835,17 @@ class Daemon:
                                                target, self._warm)
 
     # ------------------------------------------------------------------ telemetry
-    def _words(self) -> NDArray[np.int64]:
-        loop = self.loop
-        words = getattr(loop, "words", None)
-        if words is None:
-            words = getattr(loop, "_words", None)
-        return self._words_zero if words is None else words
-
     def _record_tick(self, tick: LoopTick) -> None:
         session = self.session
         assert session is not None
-        words = self._words()
+        words = tick.words
         nodes = self.cfg.module.nodes
         missing = 0
         for node in tick.missing_boards:
             missing |= 1 << (node - self.cfg.module.first_node)
         board_faults = np.array([session.boards[n].fault_word if n in session.boards else 0
                                  for n in nodes], np.uint16)
-        latency = getattr(tick, "latency_s", None)
+        latency = tick.latency_s
         rec: dict[str, Any] = {
             "time": time.time(), "cycle": tick.cycle, "setpoint": tick.setpoint_rad,
             "angle": tick.measured_rad, "tension": tick.tension_n, "current": tick.current_a,
