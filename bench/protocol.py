@@ -20,11 +20,11 @@ import time
 # run as a script, bench/ would be sys.path[0] and this file would shadow the package
 sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-from cobs import cobs
+from cobs import cobs  # noqa: E402
 
-from bench._report import emit, parser, verdict
-from protocol import codec, framing, schema
-from protocol.framing import Deframer, encode_frame
+from bench._report import emit, parser, verdict  # noqa: E402
+from protocol import codec, framing, schema  # noqa: E402
+from protocol.framing import Deframer, encode_frame  # noqa: E402
 
 TARGET_RECORDS_S = 100_000
 BOARDS, AXES = 6, 4
