@@ -12,7 +12,7 @@ NoMotion) and every other axis pass; module time of the whole run (target
 
     python bench/calibrate.py [--json] [--seeds 5 6 7] [--axes 0-23] [--parallel N]
 
-Wall time: ~1 ms per SYNC here, so ~2-3 min per seed for 24 axes. This bench may
+Wall time: ~1 ms per SYNC here, so ~1.5-3 min per seed for 24 axes. This bench may
 import hil_mock and tests; fo_firmware_host never does.
 """
 

@@ -300,7 +300,12 @@ class ZeroFit:
     span_error_counts: float = 0.0
     """Stops: measured stop-to-stop span minus the expected one (counts)."""
     stiffness_n_per_rad: float = math.nan
-    """Stops: loop stiffness from the force ramp against the stops (N/rad; NaN: none)."""
+    """Stops: loop stiffness from the probe on the stops (N/rad; NaN: none)."""
+    slide_force_n: float = math.nan
+    """Stops: median push force while the joint slid towards the stops (N; NaN: none):
+    sheath + gearbox friction at the push speed, which sizes the sweeps."""
+    gear_friction_n: float = math.nan
+    """Stops: the gearbox's Coulomb friction from the probe (N; NaN: none)."""
 
 
 def _valid_counts(d: Words, axis: int, min_valid: float = 0.8) -> IntArray | FitError:
@@ -387,6 +392,93 @@ def stop_stiffness(
     return float(np.std(pf[sel]) / np.std(pm[sel]))
 
 
+def probe_stiffness(
+    trace: Trace,
+    axis: int,
+    newton_per_amp: float,
+    nominal_counts_per_rad: float,
+    probe_low_n: float,
+    stop_compliance_rad_per_n: float = 0.0,
+    tolerance_n: float = 0.03,
+) -> float:
+    """Loop stiffness (N/rad) from the stiffness probe on a stop (NaN: no probe in the trace)."""
+    return probe_fit(
+        trace,
+        axis,
+        newton_per_amp,
+        nominal_counts_per_rad,
+        probe_low_n,
+        stop_compliance_rad_per_n,
+        tolerance_n,
+    )[0]
+
+
+def probe_fit(
+    trace: Trace,
+    axis: int,
+    newton_per_amp: float,
+    nominal_counts_per_rad: float,
+    probe_low_n: float,
+    stop_compliance_rad_per_n: float = 0.0,
+    tolerance_n: float = 0.03,
+) -> tuple[float, float]:
+    """(loop stiffness N/rad, gearbox friction N) from the probe on a stop (NaN, NaN: none).
+
+    With the joint pinned on the stop, the push force is swept slowly between a low
+    and a high level (both cables taut): whole up-and-down ramps, from the first to
+    the last time the command sits at the low level after the stall. The motor side
+    obeys ``F = K x + c + F_g sgn(v)`` while it moves (``x`` the joint-referred
+    motor travel, ``F_g`` the gearbox's Coulomb friction); while it sticks, ``F``
+    may lie anywhere in ``K x + c +- F_g``, so those samples are left out and the
+    moving ones fitted by ordinary least squares (the motor encoder resolves
+    0.04 N of stretch; the force noise is in the regressand, where it does not bias
+    the slope; the selection is by the motor's motion and the command's timing,
+    never by the noisy force). The stop itself yields a little
+    (``stop_compliance_rad_per_n`` of joint angle per N of drum tension, in
+    series with the cable): it is taken out. The ``sgn(v)`` coefficient is the
+    gearbox friction ``F_g``, measured here with hundreds of moving samples (the
+    sweeps' gap crossings are short, and the motor accelerates in them).
+    """
+    nan = (math.nan, math.nan)
+    fc = np.abs(trace.command_a[:, axis]) * newton_per_amp
+    at_low = np.flatnonzero(np.abs(fc - probe_low_n) <= tolerance_n)
+    if at_low.size < 2:
+        return nan
+    # the probe starts from the stall force (the top of the trace's command)
+    stalled = np.flatnonzero(fc[: at_low[-1]] >= float(np.max(fc)) - tolerance_n)
+    if stalled.size == 0:
+        return nan
+    at_low = at_low[at_low > stalled[-1]]
+    if at_low.size < 2 or at_low[-1] - at_low[0] < 20:
+        return nan
+    k0, k1 = int(at_low[0]), int(at_low[-1]) + 1
+    d = decode_words(trace.words[k0:k1])
+    good = d.valid[:, axis]
+    if good.mean() < 0.9:
+        return nan
+    pinned = unwrap_counts(d.counts[good, axis])
+    if np.percentile(pinned, 99) - np.percentile(pinned, 1) > 2.0:
+        return nan  # the joint left the stop (flicker of the chip is +-1 count)
+    f_s = np.sign(np.median(trace.command_a[k0:k1, axis])) or 1.0
+    m = unwrap_motor(trace.motor_counts[:, axis]) / nominal_counts_per_rad
+    m_s = np.sign(np.corrcoef(m[k0:k1], fc[k0:k1])[0, 1]) or 1.0
+    half = max(1, round(0.001 / max(trace.dt, 1e-6)))
+    v = derivative(m_s * m, trace.dt, half)[k0:k1]
+    x = m_s * (m[k0:k1] - m[k0])
+    force = f_s * trace.current_a[k0:k1, axis] * newton_per_amp
+    moving = np.abs(v) > 0.5 / (nominal_counts_per_rad * 2 * half * trace.dt)
+    if moving.sum() < 20 or np.ptp(x[moving]) <= 0:
+        return nan
+    if np.corrcoef(x[moving], force[moving])[0, 1] < 0.9:
+        return nan
+    a = np.column_stack([x, np.ones_like(x), np.sign(v)])[moving]
+    coef, *_ = np.linalg.lstsq(a, force[moving], rcond=None)
+    k, friction = float(coef[0]), float(coef[2])
+    if not k > 0 or k * stop_compliance_rad_per_n >= 0.5:
+        return nan
+    return k / (1.0 - k * stop_compliance_rad_per_n), friction
+
+
 def fit_zero_stops(
     push_pos: Trace,
     push_neg: Trace,
@@ -396,6 +488,8 @@ def fit_zero_stops(
     span_tolerance: float = 0.1,
     newton_per_amp: float = 19.0,
     nominal_counts_per_rad: float = 3716.0,
+    probe_low_n: float = math.nan,
+    stop_compliance_rad_per_n: float = 0.0,
 ) -> ZeroFit | FitError:
     """Zero and direction from pushes against the + and - stops (known at +-stop_angle).
 
@@ -405,6 +499,7 @@ def fit_zero_stops(
     ``span_tolerance`` (relative), else the joint stalled short of a stop.
     """
     ends = []
+    slides: list[float] = []
     for trace in (push_pos, push_neg):
         d = decode_words(trace.words)
         settled = _settled_counts(d, axis, window)
@@ -423,6 +518,7 @@ def fit_zero_stops(
                 axis, "neither the motor nor the joint moved when pushed (stuck motor?)"
             )
         ends.append((mean, std))
+        slides.append(_slide_force(trace, d, axis, newton_per_amp))
     (m_pos, s_pos), (m_neg, s_neg) = ends
     span = float(wrap_counts(m_pos - m_neg))
     expected = 2.0 * stop_angle_rad * COUNTS_PER_RAD
@@ -433,11 +529,23 @@ def fit_zero_stops(
         )
     direction = 1 if span > 0 else -1
     offset = (m_neg + 0.5 + 0.5 * span) % COUNTS
-    stiff = [
-        stop_stiffness(t, axis, newton_per_amp, nominal_counts_per_rad)
+    probes = [
+        probe_fit(
+            t, axis, newton_per_amp, nominal_counts_per_rad, probe_low_n, stop_compliance_rad_per_n
+        )
+        if math.isfinite(probe_low_n)
+        else (math.nan, math.nan)
         for t in (push_pos, push_neg)
     ]
+    stiff = [k for k, _ in probes]
+    gear = [g for _, g in probes if math.isfinite(g)]
     finite = [k for k in stiff if math.isfinite(k)]
+    if not finite:  # no probe (older recordings): the ramp onto the stops
+        stiff = [
+            stop_stiffness(t, axis, newton_per_amp, nominal_counts_per_rad)
+            for t in (push_pos, push_neg)
+        ]
+        finite = [k for k in stiff if math.isfinite(k)]
     return ZeroFit(
         axis,
         "stops",
@@ -447,7 +555,24 @@ def fit_zero_stops(
         direction=direction,
         span_error_counts=abs(span) - expected,
         stiffness_n_per_rad=float(np.mean(finite)) if finite else math.nan,
+        slide_force_n=float(np.nanmean(slides)) if np.isfinite(slides).any() else math.nan,
+        gear_friction_n=float(np.mean(gear)) if gear else math.nan,
     )
+
+
+def _slide_force(trace: Trace, d: Words, axis: int, newton_per_amp: float) -> float:
+    """Median |force| while the joint slides at more than half its top speed (NaN: never)."""
+    good = d.valid[:, axis]
+    if good.sum() < 20:
+        return math.nan
+    idx = np.flatnonzero(good)
+    joint = np.interp(np.arange(trace.n_samples), idx, unwrap_counts(d.counts[good, axis]))
+    v = np.abs(derivative(joint, trace.dt, max(1, round(0.01 / max(trace.dt, 1e-6)))))
+    top = float(np.percentile(v, 90))
+    sel = good & (v > 0.5 * top)
+    if top <= 0 or sel.sum() < 10:
+        return math.nan
+    return float(np.median(np.abs(trace.current_a[sel, axis]))) * newton_per_amp
 
 
 # ----------------------------------------------------------------------------- direction
@@ -477,8 +602,12 @@ def _moved(trace: Trace, d: Words, axis: int) -> tuple[float, float, bool]:
     if good.sum() >= 2:
         c = unwrap_counts(d.counts[good, axis])
         joint = float(np.median(c[-10:]) - np.median(c[:10]))
+    # the motor's largest excursion, not its end: once a push ends, the cable's windup
+    # springs the unpowered motor back (by more than the push moved it, on a stiff
+    # high-friction axis), which would read as motion the wrong way
     mc = unwrap_motor(trace.motor_counts[:, axis])
-    motor = float(mc[-1] - mc[0]) if mc.size else 0.0
+    travel = mc - mc[0] if mc.size else np.zeros(1)
+    motor = float(travel[int(np.argmax(np.abs(travel)))])
     return joint, motor, bool(good.mean() > 0.8) if good.size else False
 
 
@@ -621,6 +750,7 @@ def fit_cable(
     nominal_counts_per_rad: float,
     stiffness_n_per_rad: float = math.nan,
     limits: CableLimits | None = None,
+    drive_friction_n: float = math.nan,
 ) -> CableFit | FitError:
     """Fit backlash, stiffness and friction from motor-servoed reversal sweeps of ``axis``.
 
@@ -633,6 +763,14 @@ def fit_cable(
     loaded samples ``motor = m0 + R (q + s b/2 + T/K)`` gives the ratio ``R`` and the
     centre ``m0``; the sliding phases give ``|T| = Fc + b_v |v|`` per direction, and
     the peak tension before each breakaway the static friction.
+
+    ``stiffness_n_per_rad`` and ``drive_friction_n`` (the stiffness probe's, from the
+    zero step) replace the sweeps' own estimates when given: the hysteresis of a
+    sweep is the backlash plus the windup ``(T_up - T_down)/K``, so an error ``dK``
+    or ``dF_g`` moves the backlash by ``~2 T dK/K^2`` or ``2 dF_g/K``, which for a
+    0.5 deg gap is several % per % of ``K`` or per 0.01 N of ``F_g``; the gap
+    crossings (a few dozen samples of an accelerating motor) read ``F_g`` up to
+    0.07 N high, the probe within 0.02 N.
     """
     lim = limits or CableLimits()
     dt = trace.dt
@@ -662,7 +800,8 @@ def fit_cable(
     # the gearbox friction is measured in the gap (motor moving, cable slack) and
     # removed from T, then the fit is repeated.
     known_k = math.isfinite(stiffness_n_per_rad) and stiffness_n_per_rad > 0
-    drive_friction = 0.0
+    known_f = math.isfinite(drive_friction_n)
+    drive_friction = drive_friction_n if known_f else 0.0
     scale = float(np.percentile(np.abs(smooth(force, 2 * win)), 90))
     coef = np.zeros(4)
     loaded = np.zeros(trace.n_samples, dtype=bool)
@@ -686,7 +825,7 @@ def fit_cable(
             return InconsistentSweeps(axis, "motor and joint moved against each other")
         defl = (mc - m0 - ratio * q) / ratio
         gap = (np.abs(defl) < 0.6 * abs(half_b / ratio)) & (np.abs(vm) > v_move) & ~loaded
-        if gap.sum() >= 10:
+        if not known_f and gap.sum() >= 10:
             drive_friction = float(np.median(force[gap] * np.sign(vm[gap])))
     m0, ratio, half_b, comp = coef
     backlash = float(2.0 * half_b / ratio)

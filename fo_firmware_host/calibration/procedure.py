@@ -11,7 +11,8 @@ Steps (``all`` runs them in this order)::
 
     check      all axes at rest, a burst of AS5040 words judged per axis
     direction  per axis: a slow push each way (current ramped until it moves)
-    zero       per axis: push to the + stop, then the - stop ("stops"), or the jig
+    zero       per axis: push to the + stop, then the - stop ("stops", each ending in a
+               stiffness probe pinned on the stop), or the jig
     cable      per axis: motor-servoed reversal sweeps around joint 0
     verify     per axis: the control core holds 0 and steps +-0.1 rad with the result
 
@@ -62,6 +63,8 @@ STEPS = ("check", "direction", "zero", "cable", "verify")
 _NOMINAL = AxisCalibration()
 NOMINAL_NEWTON_PER_AMP = float(_NOMINAL.newton_per_amp[0])
 NOMINAL_COUNTS_PER_RAD = float(_NOMINAL.motor_counts_per_rad[0])
+NOMINAL_STIFFNESS = 150.0
+"""Loop stiffness (N/rad) of the nominal cable, where the probe gave none."""
 
 
 # ----------------------------------------------------------------------------- interface
@@ -128,11 +131,33 @@ class ProcedureConfig:
     """Joint-referred motor speed of the pushes to the stops."""
     push_rate_n_s: float = 40.0
     """How fast a push's force grows while the axis does not move (N/s)."""
+    probe_force_n: tuple[float, float] = (1.0, 4.4)
+    """Stiffness probe on each stop (zero step): the force is swept between these
+    levels (N) with the joint pinned on the stop; both cables stay taut below
+    ``2 T0`` (>= 5.1 N for the module's pretension), so the slope is the loop
+    stiffness the sweeps' windup needs."""
+    probe_rate_n_s: float = 30.0
+    """How fast the probe's force changes (N/s): slow against the ~40 Hz motor mode."""
+    probe_cycles: int = 1
+    """Up-and-down ramps of the probe per stop (0: no probe)."""
+    stop_compliance_rad_per_n: float = 1.2e-4
+    """Give of a stop under the probe (joint rad per N of drum tension), in series
+    with the cable: the design's 50 N m/rad stop at the 6 mm joint pulley."""
     direction_move_rad: float = 0.15
     """A direction push ends once the joint moved 5 counts, or the motor this far
     (joint-referred; more than the largest backlash, so a joint that does not follow
     is a fault)."""
     sweep_amplitude_rad: float = 0.15
+    """Motor-side amplitude of the sweeps when the axis' friction is not known."""
+    sweep_joint_travel_rad: float = 0.08
+    """Joint travel wanted each way of the centre once the motor has taken up the
+    lost motion: the motor amplitude is this plus ``sweep_lost_motion_rad`` plus
+    the friction's windup and servo lag (``F (1/K + 1/kp)``, from the stop pushes'
+    sliding force and the probe's stiffness), so a high-friction, wide-gap axis is
+    swept as far as a light one."""
+    sweep_lost_motion_rad: float = 0.035
+    """Allowance for half the widest backlash (4 deg)."""
+    sweep_amplitude_max_rad: float = 0.25
     sweep_speeds_rad_s: tuple[float, ...] = (0.5, 1.0)
     servo_kp_n_per_rad: float = 120.0
     servo_kd_n_s_per_rad: float = 0.6
@@ -259,6 +284,9 @@ class Push:
         self.msign = np.zeros(n)
         self.c0: FloatArray | None = None
         self.joint_counts = 5.0
+        self.probe = (
+            stiffness_probe_profile(cfg, dt) if until == "stall" else np.zeros(0, dtype=np.float64)
+        )
 
     def bind(self, axes: Sequence[int]) -> Push:
         """Remember which columns are driven."""
@@ -295,16 +323,59 @@ class Push:
             self.still = np.where(stalled, self.still + 1, 0)
             self.done |= self.still >= max(1, round(0.08 / self.dt))
         self.after = np.where(self.done, self.after + 1, 0)
-        if np.all(self.after > self.hold):
+        if np.all(self.after > self.hold + self.probe.size):
             return None
         if self.until == "moved":
             force = np.where(self.done, 0.0, force)
+        elif self.probe.size:
+            # pinned on the stop: the stiffness probe, then held at its last level
+            k = np.clip(self.after - 1, 0, self.probe.size - 1)
+            force = np.where(self.done, self.probe[k], force)
         return np.asarray(self.sign * force / self.napa)
 
 
-def _sweep_profile(cfg: ProcedureConfig, dt: float) -> tuple[FloatArray, FloatArray]:
+def stiffness_probe_profile(cfg: ProcedureConfig, dt: float) -> FloatArray:
+    """Force (N) of the stiffness probe on a stop, one value per cycle.
+
+    From the stall force (the clip) down to the low level, then ``probe_cycles``
+    times up to the high level and down again (the push then holds the low level:
+    the joint stays pinned on the stop). Empty when ``probe_cycles`` is 0.
+    """
+    limit = cfg.current_limit_a * cfg.newton_per_amp
+    lo, hi = cfg.probe_force_n
+    if cfg.probe_cycles <= 0 or not 0.0 < lo < hi < limit:
+        return np.zeros(0, dtype=np.float64)
+    step = cfg.probe_rate_n_s * dt
+    points = [limit, lo] + [hi, lo] * cfg.probe_cycles
+    out: list[FloatArray] = []
+    for a, b in itertools.pairwise(points):
+        n = max(1, math.ceil(abs(b - a) / step))
+        out.append(np.linspace(a, b, n + 1)[1:])
+    return np.concatenate(out)
+
+
+def sweep_amplitude(
+    cfg: ProcedureConfig, slide_force_n: float, stiffness_n_per_rad: float
+) -> float:
+    """Motor-side sweep amplitude (rad) for an axis sliding at ``slide_force_n``.
+
+    The motor must take up half the gap, the cable's windup ``F/K`` and the servo's
+    lag ``F/kp`` before the joint moves, then move it ``sweep_joint_travel_rad``.
+    NaN inputs (unknown friction): ``sweep_amplitude_rad``.
+    """
+    k = stiffness_n_per_rad if math.isfinite(stiffness_n_per_rad) else NOMINAL_STIFFNESS
+    if not (math.isfinite(slide_force_n) and slide_force_n > 0 and k > 0):
+        return cfg.sweep_amplitude_rad
+    lag = slide_force_n * (1.0 / k + 1.0 / cfg.servo_kp_n_per_rad)
+    a = cfg.sweep_joint_travel_rad + cfg.sweep_lost_motion_rad + lag
+    return float(min(a, cfg.sweep_amplitude_max_rad))
+
+
+def _sweep_profile(
+    cfg: ProcedureConfig, dt: float, amplitude: float | None = None
+) -> tuple[FloatArray, FloatArray]:
     """Reference (offset from centre, velocity) of the reversal sweeps, smooth corners."""
-    a = cfg.sweep_amplitude_rad
+    a = cfg.sweep_amplitude_rad if amplitude is None else amplitude
     pos, vel = [0.0], [0.0]
     corner = 0.05  # s of velocity blend at each reversal
     for v in cfg.sweep_speeds_rad_s:
@@ -339,7 +410,10 @@ class Sweep:
     """Motor-side PD servo (joint-referred motor angle) through a precomputed reference.
 
     First it brings the joint to angle 0 (using the zero found so far), then runs the
-    reversal sweeps around the motor position that put it there.
+    reversal sweeps around the motor position that put it there. ``slide_force`` and
+    ``stiffness`` (per axis, from the zero step) size the amplitude
+    (:func:`sweep_amplitude`; the group's largest); without them it is
+    ``sweep_amplitude_rad``.
     """
 
     def __init__(
@@ -350,6 +424,8 @@ class Sweep:
         zero: Sequence[float],
         direction: Sequence[int],
         motor_sign: Sequence[int],
+        slide_force: Sequence[float] | None = None,
+        stiffness: Sequence[float] | None = None,
     ) -> None:
         self.axes = list(axes)
         self.cfg = cfg
@@ -357,7 +433,12 @@ class Sweep:
         self.zero = np.asarray(zero, dtype=np.float64)
         self.direction = np.asarray(direction, dtype=np.float64)
         self.msign = np.asarray(motor_sign, dtype=np.float64)
-        self.ref, self.vref = _sweep_profile(cfg, dt)
+        amp = cfg.sweep_amplitude_rad
+        if slide_force is not None:
+            ks = list(stiffness) if stiffness is not None else [math.nan] * len(slide_force)
+            amp = max(sweep_amplitude(cfg, f, k) for f, k in zip(slide_force, ks, strict=True))
+        self.amplitude = amp
+        self.ref, self.vref = _sweep_profile(cfg, dt, amp)
         self.k = -1
         self.centre: FloatArray | None = None
         self.approach: FloatArray | None = None
@@ -383,9 +464,10 @@ class Sweep:
         self.vf += (np.clip((qm - self.prev) / self.dt, -50, 50) - self.vf) * 0.3
         self.prev = qm
         if self.centre is None:
-            # bring the joint to 0: the motor reference walks towards where it should be
+            # bring the joint to 0: the motor reference walks while the joint is off 0
+            # (integrating: it keeps going until the servo's pull breaks the joint free)
             step = 2.0 * self.approach_speed * self.dt
-            gap = np.clip(qm - q - self.approach, -step, step)
+            gap = np.clip(-q * self.dt / 0.05, -step, step)
             self.approach = self.approach + gap
             ref, vref = self.approach, gap / self.dt
             self.settle = np.where(np.abs(q) < 0.01, self.settle + 1, 0)
@@ -521,6 +603,8 @@ def fit_zero_records(
             cfg.stop_angle_rad,
             newton_per_amp=cfg.newton_per_amp,
             nominal_counts_per_rad=cfg.nominal_counts_per_rad,
+            probe_low_n=cfg.probe_force_n[0] if cfg.probe_cycles > 0 else math.nan,
+            stop_compliance_rad_per_n=cfg.stop_compliance_rad_per_n,
         )
         d = axes[axis].direction
         if isinstance(z, ZeroFit) and isinstance(d, DirectionFit) and z.direction != d.direction:
@@ -546,6 +630,7 @@ def fit_cable_records(
                 cfg.newton_per_amp,
                 cfg.nominal_counts_per_rad,
                 z.stiffness_n_per_rad,
+                drive_friction_n=z.gear_friction_n,
             )
 
 
@@ -764,6 +849,8 @@ class Procedure:
                 [r.zero.offset_counts for r in res if isinstance(r.zero, ZeroFit)],
                 [r.direction.direction for r in res if isinstance(r.direction, DirectionFit)],
                 [r.direction.motor_sign for r in res if isinstance(r.direction, DirectionFit)],
+                [r.zero.slide_force_n for r in res if isinstance(r.zero, ZeroFit)],
+                [r.zero.stiffness_n_per_rad for r in res if isinstance(r.zero, ZeroFit)],
             )
             seconds = law.ref.size * self.io.dt + 2.0
             trace = await self._drive(group, law, seconds)

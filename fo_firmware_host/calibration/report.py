@@ -54,6 +54,7 @@ def axis_verdict(r: AxisResults) -> dict[str, Any]:
         out["zero_offset_counts"] = _num(r.zero.offset_counts)
         out["zero_method"] = r.zero.method
         out["stop_stiffness_n_per_rad"] = _num(r.zero.stiffness_n_per_rad)
+        out["slide_force_n"] = _num(r.zero.slide_force_n)
     if isinstance(r.cable, CableFit):
         c = r.cable
         out.update(

@@ -1,8 +1,9 @@
 """`fo calibrate` end to end through the real wire (``emu://``, lockstep) against ground truth.
 
-A full 24-axis ``all`` through the wire takes ~2 min of wall time here, so the tests
-calibrate a subset (``--axes``: the first two axes plus the two faulty ones); the
-bench (``bench/calibrate.py``) runs every axis of several seeds.
+A full 24-axis ``all`` through the wire takes ~3 min of wall time here, so the tests
+calibrate a subset (``--axes``: one healthy axis per seed plus the two faulty ones;
+on seed 6 the high-friction, wide-gap axis 9 that once failed the sweep); the bench
+(``bench/calibrate.py``) runs every axis of several seeds.
 """
 
 from __future__ import annotations
@@ -25,8 +26,7 @@ from tests.calibration._truth import errors
 from tools.calibrate import parse_axes
 from tools.cli import main
 
-AXES = "0,1,4,13"
-HEALTHY = (0, 1)
+HEALTHY = {5: (0,), 6: (9,)}
 FAULTS = "faults=magnet_loss=4@0,stuck=13@0"
 
 
@@ -44,25 +44,27 @@ def calibrated(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
     seed = request.param
     tmp = tmp_path_factory.mktemp(f"cli{seed}")
     url = f"emu://?seed={seed}&{FAULTS}"
-    rc, out, err = fo("calibrate", "all", "--yes", "--json", "--link", url, "--axes", AXES,
+    axes = ",".join(str(a) for a in sorted({*HEALTHY[seed], 4, 13}))
+    rc, out, err = fo("calibrate", "all", "--yes", "--json", "--link", url, "--axes", axes,
                       "--record", str(tmp / "rec"), "-o", str(tmp / "cal.json"))
     report = json.loads(out.strip().splitlines()[-1])
-    return {"seed": seed, "url": url, "tmp": tmp, "rc": rc, "err": err, "report": report}
+    return {"seed": seed, "url": url, "tmp": tmp, "rc": rc, "err": err, "report": report,
+            "axes": axes}
 
 
 def test_all_calibrates_within_targets_and_flags_faulty_axes(calibrated: dict) -> None:
     report, seed = calibrated["report"], calibrated["seed"]
     assert calibrated["rc"] == 1  # some axis failed: named in the table
     verdicts = {v["axis"]: v for v in report["axes"]}
-    assert sorted(verdicts) == parse_axes(AXES)
+    assert sorted(verdicts) == parse_axes(calibrated["axes"])
     assert verdicts[4]["error"] == "MagnetMissing" and verdicts[4]["failed_step"] == "check"
     assert verdicts[13]["error"] == "NoMotion" and verdicts[13]["failed_step"] == "direction"
-    assert all(verdicts[a]["passed"] for a in HEALTHY), report["axes"]
+    assert all(verdicts[a]["passed"] for a in HEALTHY[seed]), report["axes"]
     assert "MagnetMissing" in calibrated["err"] and "pass" in calibrated["err"]
     assert report["device"] and report["created"] and report["boards"]
     cal = read_calibration(calibrated["tmp"] / "cal.json")
     truth = truth_json(load_plant(None, seed, 24))["axes"]
-    for a in HEALTHY:
+    for a in HEALTHY[seed]:
         e = cal.axes[a]
         got = errors(truth[a], e.zero_offset_counts, e.direction, e.backlash_rad,
                      0.5 * (e.coulomb_pos_n + e.coulomb_neg_n))
@@ -93,7 +95,7 @@ def test_verify_accepts_own_file_and_refuses_another_module(calibrated: dict) ->
         pytest.skip("once is enough")
     # same module (same seed: the same serials and plant): the closed-loop check passes
     rc, out, err = fo("calibrate", "verify", "--yes", "--quiet", "--json", "--link",
-                      calibrated["url"], "--axes", "0,1", "-o", str(tmp / "cal.json"))
+                      calibrated["url"], "--axes", "0", "-o", str(tmp / "cal.json"))
     assert rc == 0, err
     assert all(v["passed"] for v in json.loads(out.strip().splitlines()[-1])["axes"])
     rc, out, err = fo("calibrate", "verify", "--yes", "--link", "emu://?seed=7",

@@ -70,8 +70,22 @@ def swept(request: pytest.FixtureRequest) -> dict[str, object]:
     s_pos, s_neg = _pushes(io, "stall")
     p = io.plant.params
     dirs = [fits.fit_direction(d_pos, d_neg, a) for a in ALL]
-    zeros = [fits.fit_zero_stops(s_pos, s_neg, a, CFG.stop_angle_rad) for a in ALL]
+    zeros = [
+        fits.fit_zero_stops(
+            s_pos,
+            s_neg,
+            a,
+            CFG.stop_angle_rad,
+            newton_per_amp=CFG.newton_per_amp,
+            nominal_counts_per_rad=CFG.nominal_counts_per_rad,
+            probe_low_n=CFG.probe_force_n[0],
+            stop_compliance_rad_per_n=CFG.stop_compliance_rad_per_n,
+        )
+        for a in ALL
+    ]
     ok = [a for a in ALL if a not in (6, 9)]
+    ok_zeros = [z for a, z in enumerate(zeros) if a in ok and isinstance(z, fits.ZeroFit)]
+    assert len(ok_zeros) == len(ok), zeros
     law = Sweep(
         CFG,
         io.dt,
@@ -79,6 +93,8 @@ def swept(request: pytest.FixtureRequest) -> dict[str, object]:
         [p.enc_offset[a] for a in ok],
         [int(p.enc_direction[a]) for a in ok],
         [1] * len(ok),
+        [z.slide_force_n for z in ok_zeros],
+        [z.stiffness_n_per_rad for z in ok_zeros],
     )
     sweep = io.run(ok, law, law.ref.size + 2000)
     return {
@@ -131,12 +147,26 @@ def test_zero_from_stops_within_one_count(swept: dict) -> None:
         assert z.direction == truth[a]["direction"]
 
 
-def test_cable_backlash_and_coulomb_within_targets(swept: dict) -> None:
-    if swept["seed"] == 2:
-        pytest.xfail(
-            "known: seed 2 axis 22 (0.62 deg backlash) measures -28 %: the stiffness "
-            "from the stops is ~15 % off and small gaps feel it most"
+def test_stiffness_probe_within_three_percent(swept: dict) -> None:
+    """The probe on the stops gives the loop stiffness the windup needs (truth: 2 k r_j,
+    in N of *measured* force, i.e. scaled by the nominal over the true N/A)."""
+    truth, zeros = swept["truth"], swept["zeros"]
+    for a, z in enumerate(zeros):
+        if a in (6, 9):
+            continue
+        assert isinstance(z, fits.ZeroFit), z
+        k_true = (
+            truth[a]["joint_stiffness_Nm_per_rad"]
+            / truth[a]["params"]["joint_radius_mm"]
+            * 1e3
+            * CFG.newton_per_amp
+            / truth[a]["tension_per_A_N"]
         )
+        assert abs(z.stiffness_n_per_rad / k_true - 1.0) <= 0.03, (a, z.stiffness_n_per_rad, k_true)
+        assert z.slide_force_n > 0.5 * truth[a]["sliding_tension_N"], (a, z.slide_force_n)
+
+
+def test_cable_backlash_and_coulomb_within_targets(swept: dict) -> None:
     truth, zeros, sweep = swept["truth"], swept["zeros"], swept["sweep"]
     worst = {"backlash_rel": 0.0, "coulomb_rel": 0.0}
     for a in ALL:
@@ -153,6 +183,7 @@ def test_cable_backlash_and_coulomb_within_targets(swept: dict) -> None:
             CFG.newton_per_amp,
             CFG.nominal_counts_per_rad,
             z.stiffness_n_per_rad,
+            drive_friction_n=z.gear_friction_n,
         )
         assert isinstance(c, fits.CableFit), c
         e = errors(

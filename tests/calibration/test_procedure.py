@@ -22,6 +22,7 @@ from fo_firmware_host.calibration.procedure import (
     fit_recording,
 )
 from fo_firmware_host.calibration.record import Recorder, load_recording
+from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
 from protocol.errors import FileFormatError
 from tests.calibration._truth import errors
@@ -30,7 +31,24 @@ from tests.calibration.plant_io import PlantIO
 FAULTY = {4: "magnet", 13: "stuck"}
 
 
-def run_all(seed: int, cfg: ProcedureConfig, record: Path | None = None) -> tuple:
+def hardest_axes(seed: int, n_small: int = 2, n_heavy: int = 2) -> list[int]:
+    """The faulty axes plus the seed's hardest healthy ones for the cable fits: the
+    smallest gaps (the windup dwarfs them, so the stiffness error shows most) and the
+    largest breakaway x gap (the sweep must take up the most lost motion); axis 0 as
+    an ordinary one. A full 24-axis ``all`` of every seed runs in bench/calibrate.py."""
+    truth = truth_json(load_plant(None, seed, 24))["axes"]
+    healthy = [a for a in range(24) if a not in FAULTY]
+    small = sorted(healthy, key=lambda a: truth[a]["backlash_deg"])[:n_small]
+    heavy = sorted(
+        (a for a in healthy if a not in small),
+        key=lambda a: -truth[a]["backlash_deg"] * truth[a]["breakaway_tension_N"],
+    )[:n_heavy]
+    return sorted({0, *FAULTY, *small, *heavy})
+
+
+def run_all(
+    seed: int, cfg: ProcedureConfig, record: Path | None = None, axes: list[int] | None = None
+) -> tuple:
     io = PlantIO.seeded(seed)
     io.plant.magnet_loss(4)
     io.plant.stuck_motor(13)
@@ -46,21 +64,23 @@ def run_all(seed: int, cfg: ProcedureConfig, record: Path | None = None) -> tupl
             config=cfg.to_json(),
         )
     proc = Procedure(io, cfg, rec)
-    run = asyncio.run(proc.all())
+    run = asyncio.run(proc.all(axes))
     return io, run, boards
 
 
 @pytest.fixture(scope="module", params=[5, 6])
 def calibrated(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """``all`` on a fresh module (one axis at a time), axis 4 magnet lost, 13 stuck."""
+    """``all`` on a fresh module (one axis at a time), axis 4 magnet lost, 13 stuck, on
+    the seed's hardest axes (``hardest_axes``)."""
     seed = request.param
     tmp = tmp_path_factory.mktemp(f"seed{seed}")
     cfg = ProcedureConfig()
-    io, run, boards = run_all(seed, cfg, tmp / "rec")
+    axes = hardest_axes(seed)
+    io, run, boards = run_all(seed, cfg, tmp / "rec", axes)
     truth = truth_json(io.plant.params)["axes"]
     rows = {}
     for r in run.axes:
-        if r.axis in FAULTY or not isinstance(r.cable, fits.CableFit):
+        if r.axis in FAULTY or r.axis not in axes or not isinstance(r.cable, fits.CableFit):
             continue
         assert isinstance(r.zero, fits.ZeroFit) and isinstance(r.direction, fits.DirectionFit)
         rows[r.axis] = errors(
@@ -75,7 +95,7 @@ def calibrated(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
         for k in ("zero_counts", "backlash_rel", "coulomb_rel")
     }
     print(
-        f"\nseed {seed}: module time {run.module_time_s:.1f} s "
+        f"\nseed {seed} axes {axes}: module time {run.module_time_s:.1f} s "
         f"{ {k: round(v, 1) for k, v in run.step_time_s.items()} }; worst |zero| "
         f"{worst['zero_counts']:.2f} counts, backlash {worst['backlash_rel']:.1%}, "
         f"Coulomb {worst['coulomb_rel']:.1%}; failed: "
@@ -87,52 +107,39 @@ def calibrated(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
         "run": run,
         "boards": boards,
         "cfg": cfg,
+        "axes": axes,
         "rows": rows,
         "tmp": tmp,
     }
 
 
-def _open_issue(calibrated: dict) -> None:
-    if calibrated["seed"] == 6 and not calibrated["run"].axes[9].ok:
-        pytest.xfail(
-            "open: seed 6 axis 9 (3.6 N breakaway, 3.7 deg backlash) sweeps only "
-            "0.037 rad and fails NoMotion; see the report"
-        )
-
-
 def test_all_faults_named_others_calibrated(calibrated: dict) -> None:
-    run, io, cfg = calibrated["run"], calibrated["io"], calibrated["cfg"]
-    assert isinstance(run.axes[4].failure(), fits.MagnetMissing)
-    assert isinstance(run.axes[13].failure(), fits.NoMotion)
-    _open_issue(calibrated)
+    run, io, cfg, axes = calibrated["run"], calibrated["io"], calibrated["cfg"], calibrated["axes"]
     assert isinstance(run.axes[4].failure(), fits.MagnetMissing)
     assert isinstance(run.axes[13].failure(), fits.NoMotion)
     assert io.peak_current_a <= cfg.current_limit_a + 1e-9
     assert io.stops >= 1
-    assert run.module_time_s < 180.0
+    # module time per axis driven, scaled to the 24-axis run (the bench measures it)
+    per_axis = (run.module_time_s - run.step_time_s["check"]) / (len(axes) - len(FAULTY))
+    assert run.step_time_s["check"] + 22 * per_axis < 180.0
     bad = [str(r.failure()) for r in run.axes if r.axis not in FAULTY and not r.ok]
     assert not bad
 
 
 def test_all_zero_and_direction_within_targets(calibrated: dict) -> None:
     rows = calibrated["rows"]
+    assert len(rows) == len(calibrated["axes"]) - len(FAULTY)
     assert all(e["direction_ok"] == 1.0 for e in rows.values())
     assert max(abs(e["zero_counts"]) for e in rows.values()) <= 1.0
-    _open_issue(calibrated)
-    assert len(rows) == 22
-    assert all(e["direction_ok"] == 1.0 for e in rows.values())
-    assert max(abs(e["zero_counts"]) for e in rows.values()) <= 1.0
+    run = calibrated["run"]
+    for a in rows:  # the motor sign too (the sweeps drive by it)
+        assert run.axes[a].direction.motor_sign == 1
 
 
 def test_all_coulomb_within_target(calibrated: dict) -> None:
     assert max(abs(e["coulomb_rel"]) for e in calibrated["rows"].values()) <= 0.20
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known: one or two small/large-gap axes per seed miss "
-    "+-15 % (stiffness from the stops ~15 % off); see docs/calibration.md",
-)
 def test_all_backlash_within_target(calibrated: dict) -> None:
     worst = {
         a: e["backlash_rel"] for a, e in calibrated["rows"].items() if abs(e["backlash_rel"]) > 0.15
@@ -147,8 +154,7 @@ def test_all_file_and_refit(calibrated: dict) -> None:
     write_calibration(path, cal)
     back = read_calibration(path)
     assert not back.usable[4] and not back.usable[13]
-    _open_issue(calibrated)
-    assert back.usable.sum() == 22
+    assert back.usable.sum() == len(calibrated["axes"]) - len(FAULTY)
     ac = to_axis_calibration(back)
     assert math.isclose(ac.zero_offset_counts[0], run.axes[0].zero.offset_counts)
     refit = fit_recording(load_recording(tmp / "rec"))
