@@ -460,7 +460,8 @@ class Daemon:
         self._publish(tick)
         self._live(tick)
         await asyncio.sleep(0)  # let the API in (a lockstep link never waits for real)
-        time.sleep(0)  # and let worker threads take the GIL (table loads, telemetry)
+        if self.session is not None and self.session.link.lockstep:
+            time.sleep(0)  # and let worker threads take the GIL (table loads, telemetry)
 
     def _supervise(self, tick: LoopTick) -> None:
         loop = self.loop

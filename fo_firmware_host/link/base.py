@@ -197,6 +197,8 @@ class Link(abc.ABC):
     classic: bool = False
     #: the URL the link was opened with.
     url: str = ""
+    #: True when the link's clock is simulated and never waits for real time (emu://).
+    lockstep: bool = False
 
     def __init__(self) -> None:
         self.stats = LinkStats()

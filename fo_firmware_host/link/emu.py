@@ -58,6 +58,7 @@ class EmuAdapter(Link):
         self.injector: FaultInjector | None = None
         self.url = url
         self.realtime = realtime
+        self.lockstep = not realtime
         self.classic = module.config.link is LinkKind.CLASSIC
         self._framed = module.config.link is LinkKind.SERIAL
         self.byte_filter = byte_filter
