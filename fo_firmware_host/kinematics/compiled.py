@@ -15,6 +15,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,17 +28,22 @@ def cache_dir() -> Path:
     return Path(root) if root else Path.home() / ".cache" / "formable-object" / "casadi"
 
 
-def _source(fn: Any) -> tuple[str, str]:
+def _generated(name: str, generate: Callable[[str], Any]) -> tuple[str, str]:
+    """The C code ``generate(name)`` writes (casadi writes to the working directory) and its
+    hash."""
     with tempfile.TemporaryDirectory() as tmp:
-        name = f"{fn.name()}.c"
         cwd = os.getcwd()
         os.chdir(tmp)
         try:
-            fn.generate(name)
+            generate(name)
         finally:
             os.chdir(cwd)
         code = (Path(tmp) / name).read_text()
     return code, hashlib.sha256(code.encode()).hexdigest()[:20]
+
+
+def _source(fn: Any) -> tuple[str, str]:
+    return _generated(f"{fn.name()}.c", fn.generate)
 
 
 def _path(fn: Any, digest: str) -> Path:
@@ -77,16 +83,7 @@ def precompile(fn: Any, opt: str = "-O1") -> Any:
 
 
 def _nlp_source(solver: Any) -> tuple[str, str]:
-    with tempfile.TemporaryDirectory() as tmp:
-        name = f"{solver.name()}_nlp.c"
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            solver.generate_dependencies(name)
-        finally:
-            os.chdir(cwd)
-        code = (Path(tmp) / name).read_text()
-    return code, hashlib.sha256(code.encode()).hexdigest()[:20]
+    return _generated(f"{solver.name()}_nlp.c", solver.generate_dependencies)
 
 
 def nlp_library(solver: Any, build: bool, opt: str = "-O1") -> str | None:
