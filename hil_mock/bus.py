@@ -41,8 +41,6 @@ class LinkKind(Enum):
 
 _NEVER = float("inf")
 
-#: usable USB full-speed bulk throughput each way; a CDC port ignores its nominal baud.
-USB_FULL_SPEED_BYTES_S = 1.2e6
 
 
 @dataclass(frozen=True)
@@ -52,7 +50,7 @@ class Timing:
     kind: LinkKind = LinkKind.SERIAL
     bitrate: float = 1e6
     data_bitrate: float = 5e6
-    serial_bytes_s: float = USB_FULL_SPEED_BYTES_S
+    serial_bytes_s: float = bus_timing.USB_FULL_SPEED_BYTES_S
 
     def frame_time(self, record: Record) -> float:
         """Seconds ``record`` occupies the medium (worst-case stuffing on CAN)."""

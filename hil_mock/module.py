@@ -140,11 +140,6 @@ class MotorModule:
         """The board with node id ``node`` (1-based)."""
         return self.boards[node - 1]
 
-    def axes_of(self, node: int) -> slice:
-        """The module axes driven by board ``node``."""
-        a = self.config.axes
-        return slice((node - 1) * a, node * a)
-
     def at(self, t: float, action: Callable[[MotorModule], None]) -> None:
         """Run ``action(module)`` at simulated time ``t`` (fault injection, tests)."""
         heapq.heappush(self._actions, _Action(max(t, self.t), next(self._order), action))

@@ -1,4 +1,4 @@
-"""Time a frame takes on the wire: classic CAN, CAN FD and the serial bridge.
+"""Time a frame takes on the wire: classic CAN, CAN FD and the USB serial bridge.
 
 Pure arithmetic, shared by the emulator's bus model, the docs' budget table
 and the link benchmark's ratios. Classic CAN with an 11-bit id carries
@@ -9,6 +9,9 @@ CRC with its fixed stuff bits) at the data rate.
 """
 
 from __future__ import annotations
+
+#: usable USB full-speed bulk throughput each way; a CDC port ignores its nominal baud.
+USB_FULL_SPEED_BYTES_S = 1.2e6
 
 #: data lengths a CAN FD frame can have.
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
@@ -48,8 +51,3 @@ def fd_time_s(
     data_bits = dynamic + fixed + (fixed + 3) // 4 + ((dynamic - 1) // 4 if worst_case else 0)
     arb_stuff = (arbitration - 1) // 4 if worst_case else 0
     return (arbitration + arb_stuff + tail) / bitrate + data_bits / data_bitrate
-
-
-def serial_time_s(n_bytes: int, baud: float) -> float:
-    """Seconds ``n_bytes`` take on a UART at ``baud`` (8N1: 10 bits a byte)."""
-    return n_bytes * 10 / baud

@@ -97,17 +97,6 @@ def _generate(layout: MessageLayout) -> tuple[Any, Any, Any]:
         "head": layout.head,
         "axes": axes_structs.__getitem__,
     }
-    pack_args = []
-    for n, w in layout.scalars:
-        pack_args.append(_raw_expr(f"m.{n}", w))
-    if layout.variable_axes:
-        pack_args.append("n")
-    axis_args = []
-    for n, w in layout.axes_fields:
-        if w.kind != "f32" and w.scale != 1.0:
-            axis_args.append(f"*[round(v * {1.0 / w.scale!r}) for v in m.{n}]")
-        else:
-            axis_args.append(f"*m.{n}")
     # enc(m) packs a message's fields; pack(<fields>) the same from the field values
     params = [n for n, _ in layout.scalars] + [n for n, _ in layout.axes_fields]
     lines = []

@@ -7,7 +7,8 @@ committed page differs from what this module generates.
 from __future__ import annotations
 
 from protocol import as5040, bus_timing, codec, framing, lifecycle, schema
-from protocol.schema import CLASSIC_AXES, Layout
+from protocol.ids import Record
+from protocol.schema import CLASSIC_AXES
 
 
 def _fields(cls: type[schema.Message]) -> str:
@@ -34,10 +35,6 @@ def _size(cls: type[schema.Message]) -> str:
     return str(layout.size(CLASSIC_AXES if layout.axes_fields else 0))
 
 
-#: usable USB full-speed bulk throughput, each direction (DESIGN.md budget table).
-USB_FULL_SPEED_BYTES_S = 1.2e6
-
-
 def budget_rows(boards: int = 6) -> list[tuple[str, int, float, float]]:
     """(link, frames per cycle, bus time per cycle s, cycle limit Hz at 100 %) for the module."""
     sizes = {cls: codec.LAYOUTS[cls].size(CLASSIC_AXES) for cls in schema.MESSAGES}
@@ -52,7 +49,7 @@ def budget_rows(boards: int = 6) -> list[tuple[str, int, float, float]]:
     t_fd = sum(bus_timing.fd_time_s(n) for n in full)
     up = sum(len(framing.encode_frame(_dummy(n), 0)) for n in [sizes[schema.Feedback]] * boards)
     down = sum(len(framing.encode_frame(_dummy(n), 0)) for n in full) - up
-    t_serial = max(up, down) / USB_FULL_SPEED_BYTES_S
+    t_serial = max(up, down) / bus_timing.USB_FULL_SPEED_BYTES_S
     return [
         ("classic CAN 1 Mbit/s, fast path only", len(classic_fast), t_fast, 1 / t_fast),
         (
@@ -66,8 +63,8 @@ def budget_rows(boards: int = 6) -> list[tuple[str, int, float, float]]:
     ]
 
 
-def _dummy(n: int) -> codec.Record:
-    return codec.Record(0x7FF, bytes(n))
+def _dummy(n: int) -> Record:
+    return Record(0x7FF, bytes(n))
 
 
 def render() -> str:
@@ -157,5 +154,3 @@ def render() -> str:
     out.append("")
     return "\n".join(out)
 
-
-__all__ = ["Layout", "budget_rows", "render"]
