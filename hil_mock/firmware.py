@@ -38,6 +38,7 @@ from protocol.schema import (
     CLASSIC_AXES,
     PARAMETERS,
     PARAMETERS_BY_INDEX,
+    STOPPING_FAULTS,
     AxisMode,
     AxisModes,
     BoardState,
@@ -66,11 +67,6 @@ _OPERATIONAL = BoardState.OPERATIONAL
 _BOOTING = BoardState.BOOTING
 _STOPPED = BoardState.STOPPED
 
-#: faults that stop the motors and latch the board in FAULT.
-STOPPING_FAULTS = frozenset(
-    {FaultBit.WATCHDOG, FaultBit.OVER_CURRENT, FaultBit.MOTOR_STUCK, FaultBit.BROWN_OUT,
-     FaultBit.INTERNAL}
-)
 #: consecutive over-limit current samples that latch OVER_CURRENT.
 OVER_CURRENT_SAMPLES = 3
 #: measured current above this share of the limit counts as over-current.

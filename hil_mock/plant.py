@@ -54,8 +54,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hil_mock._as5040 import encode_words
 from hil_mock.plant_params import PlantParams
+from protocol.as5040 import encode_words
 
 FloatArray = NDArray[np.float64]
 Axes = int | Sequence[int] | None

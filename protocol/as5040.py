@@ -8,12 +8,19 @@ and MagDEC (which together mean the field is out of range). LIN alone is a
 warning (the field is at the edge of its linear range); MagINC or MagDEC
 alone only says the magnet moves. The boards forward the raw word; the host
 decodes and judges it here.
+
+Two forms of the same rule: per word (:func:`decode`, :func:`is_valid`) and
+per array of words (:func:`encode_words`, :func:`counts_of`, :func:`valid_of`,
+:func:`verdicts_of`, lookup tables over all 65,536 words built once at import).
 """
 
 from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
 
 COUNTS = 1024
 #: joint radians per count.
@@ -95,3 +102,59 @@ def is_valid(word: int) -> bool:
     """Fast check of a raw word's verdict (same rule as :func:`decode`)."""
     word &= 0xFFFF
     return (word.bit_count() & 1) == 0 and (word & 0x36) in (0x20, 0x24, 0x22)
+
+
+#: verdict codes used by the array API, in :class:`Reason` order (code 0 is OK).
+VERDICTS: tuple[Reason, ...] = tuple(Reason)
+
+Words = NDArray[np.uint16]
+
+
+def encode_words(
+    counts: NDArray[np.integer],
+    ocf: NDArray[np.bool_],
+    cof: NDArray[np.bool_],
+    lin: NDArray[np.bool_],
+    mag_inc: NDArray[np.bool_],
+    mag_dec: NDArray[np.bool_],
+) -> Words:
+    """Raw words (with even parity) for arrays of counts (wrapped to 0..1023) and status bits."""
+    word = (counts.astype(np.uint16) & np.uint16(0x3FF)) << np.uint16(6)
+    word |= ocf.astype(np.uint16) << np.uint16(5)
+    word |= cof.astype(np.uint16) << np.uint16(4)
+    word |= lin.astype(np.uint16) << np.uint16(3)
+    word |= mag_inc.astype(np.uint16) << np.uint16(2)
+    word |= mag_dec.astype(np.uint16) << np.uint16(1)
+    word |= (np.bitwise_count(word) & np.uint8(1)).astype(np.uint16)
+    return word
+
+
+def _verdict_table() -> NDArray[np.uint8]:
+    w = np.arange(0x10000, dtype=np.uint32).astype(np.uint16)
+    code = np.zeros(w.shape, np.uint8)
+    code[(w & 0x06) == 0x06] = VERDICTS.index(Reason.FIELD_OUT_OF_RANGE)
+    code[(w & 0x10) != 0] = VERDICTS.index(Reason.CORDIC_OVERFLOW)
+    code[(w & 0x20) == 0] = VERDICTS.index(Reason.OFFSET_UNFINISHED)
+    code[(np.bitwise_count(w) & 1) != 0] = VERDICTS.index(Reason.PARITY)
+    return code
+
+
+_VERDICT_LUT = _verdict_table()
+_VALID_LUT = _VERDICT_LUT == 0
+_VERDICT_LUT.setflags(write=False)
+_VALID_LUT.setflags(write=False)
+
+
+def counts_of(words: NDArray[np.integer]) -> NDArray[np.int64]:
+    """The angle counts (0..1023) of each raw word."""
+    return (np.asarray(words).astype(np.int64) & 0xFFFF) >> 6
+
+
+def valid_of(words: NDArray[np.integer]) -> NDArray[np.bool_]:
+    """True where a raw word's sample can be trusted (same rule as :func:`decode`)."""
+    return _VALID_LUT[np.asarray(words).astype(np.uint16)]
+
+
+def verdicts_of(words: NDArray[np.integer]) -> NDArray[np.uint8]:
+    """The :data:`VERDICTS` code of each raw word."""
+    return _VERDICT_LUT[np.asarray(words).astype(np.uint16)]

@@ -149,6 +149,15 @@ class FaultBit(enum.IntEnum):
     INTERNAL = 15  # anything else
 
 
+#: faults that stop a board's motors and latch it in FAULT until an explicit clear.
+STOPPING_FAULTS: frozenset[FaultBit] = frozenset(
+    {FaultBit.WATCHDOG, FaultBit.OVER_CURRENT, FaultBit.MOTOR_STUCK, FaultBit.BROWN_OUT,
+     FaultBit.INTERNAL}
+)
+#: faults that latch their bit until a clear while motion goes on (the board keeps running).
+WARNING_FAULTS: frozenset[FaultBit] = frozenset(FaultBit) - STOPPING_FAULTS
+
+
 class ParamError(enum.IntEnum):
     """Error codes in a parameter reply."""
 

@@ -71,17 +71,12 @@ from fo_firmware_host.session import (
     make_off,
 )
 from protocol.errors import FOError
-from protocol.schema import BoardState, FaultBit
+from protocol.schema import STOPPING_FAULTS, BoardState
 
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-#: fault bits that stop a board's motors (the rest are warnings).
-STOPPING_FAULTS = frozenset(
-    {FaultBit.WATCHDOG, FaultBit.OVER_CURRENT, FaultBit.MOTOR_STUCK, FaultBit.BROWN_OUT,
-     FaultBit.INTERNAL}
-)
 
 
 class FeedbackMissing(BoardError):

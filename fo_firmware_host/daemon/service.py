@@ -82,14 +82,14 @@ from fo_firmware_host.daemon.state import (
 from fo_firmware_host.daemon.telemetry import (
     STATE_CODE,
     TelemetryWriter,
-    as5040_verdicts,
     event_data,
     record_dtype,
 )
 from fo_firmware_host.errors import BoardError, LinkError, LinkLost, LinkTimeout
 from fo_firmware_host.session import ModuleSession
+from protocol import as5040
 from protocol.errors import FileFormatError, FOError
-from protocol.schema import FaultBit
+from protocol.schema import STOPPING_FAULTS
 
 log = logging.getLogger("fo.daemon")
 
@@ -105,11 +105,8 @@ STATUS_CACHE_S = 0.5
 RECONNECT_S = 0.5
 LINK_TIMEOUTS = 3
 """Consecutive SYNC timeouts (each 5 SYNC periods, >= 20 ms) that mean the link is lost."""
-#: board fault bits that are warnings (the board keeps running): not a daemon fault.
-WARNING_BITS = frozenset({FaultBit.ENCODER_INVALID})
 _SAT_LONG = np.uint8(int(AxisStatus.SATURATED_LONG))
 #: AS5040 word -> telemetry verdict code (one lookup per cycle instead of the bit logic).
-_VERDICT_LUT = as5040_verdicts(np.arange(0x10000, dtype=np.uint32).astype(np.uint16))
 
 
 def recent_summary(hist: Any, last: int = 2048) -> dict[str, Any]:
@@ -476,7 +473,7 @@ class Daemon:
             view = session.boards.get(node)
             label = view.label() if view is not None else f"board {node}"
             bits = view.faults if view is not None else frozenset()
-            stopping = sorted(b.name for b in bits if b not in WARNING_BITS)
+            stopping = sorted(b.name for b in bits if b in STOPPING_FAULTS)
             if stopping:
                 self._fault(FaultFlag.BOARD_FAULT, f"{label}: fault {', '.join(stopping)}")
             elif view is None or not view.online or node in tick.missing_boards:
@@ -487,7 +484,7 @@ class Daemon:
                 self._fault(FaultFlag.BOARD_FAULT, f"{label}: rebooted or not operational")
             return
         for node, bits in tick.board_faults.items():
-            stopping = sorted(b.name for b in bits if b not in WARNING_BITS)
+            stopping = sorted(b.name for b in bits if b in STOPPING_FAULTS)
             if stopping:
                 view = session.boards.get(node)
                 label = view.label() if view is not None else f"board {node}"
@@ -850,7 +847,7 @@ class Daemon:
         rec: dict[str, Any] = {
             "time": time.time(), "cycle": tick.cycle, "setpoint": tick.setpoint_rad,
             "angle": tick.measured_rad, "tension": tick.tension_n, "current": tick.current_a,
-            "encoder": words, "verdict": _VERDICT_LUT[words], "status": tick.status,
+            "encoder": words, "verdict": as5040.verdicts_of(words), "status": tick.status,
             "late": tick.late, "state": STATE_CODE[self.sm.state], "faults": int(self.faults),
             "missing": missing,
             "latency_us": float("nan") if latency is None else latency * 1e6,

@@ -30,7 +30,7 @@ board k gave no feedback this cycle), latency_us (last feedback -> command
 sent), board_faults (each board's latched fault word); per axis setpoint,
 angle (rad), tension (N, commanded), current (A, commanded),
 measured_current (A, NaN when not reported this cycle), encoder (raw AS5040
-word), verdict (:data:`VERDICTS` index, 0 = valid) and status
+word), verdict (:data:`protocol.as5040.VERDICTS` index, 0 = valid) and status
 (``AxisStatus`` bits).
 """
 
@@ -48,11 +48,10 @@ from pathlib import Path
 from typing import Any, BinaryIO, Final
 
 import numpy as np
-from numpy.typing import NDArray
 
 from fo_firmware_host.daemon.state import FaultFlag, State
 from fo_firmware_host.files import atomic_write
-from protocol.as5040 import Reason
+from protocol.as5040 import VERDICTS
 from protocol.errors import FileFormatError
 
 log = logging.getLogger("fo.daemon.telemetry")
@@ -61,7 +60,6 @@ log = logging.getLogger("fo.daemon.telemetry")
 STATE_CODES: Final[tuple[State, ...]] = tuple(State)
 STATE_CODE: Final[dict[State, int]] = {s: i for i, s in enumerate(STATE_CODES)}
 #: ``verdict`` field code -> AS5040 verdict (0 = valid).
-VERDICTS: Final[tuple[Reason, ...]] = tuple(Reason)
 
 SUFFIX: Final = ".npy"
 _MAGIC: Final = b"\x93NUMPY\x01\x00"
@@ -88,23 +86,6 @@ def record_dtype(n_axes: int = 24, n_boards: int = 6) -> np.dtype[Any]:
         ("verdict", "u1", (n_axes,)),
         ("status", "u1", (n_axes,)),
     ])
-
-
-def as5040_verdicts(words: NDArray[np.integer]) -> NDArray[np.uint8]:
-    """The :data:`VERDICTS` code of each raw AS5040 word (vectorised ``as5040.decode``)."""
-    w = np.asarray(words).astype(np.uint16)
-    parity = np.bitwise_count(w) & 1 if hasattr(np, "bitwise_count") else (
-        np.unpackbits(w.view(np.uint8).reshape(*w.shape, 2), axis=-1).sum(-1) & 1
-    )
-    ocf = (w & 0x20) != 0
-    cof = (w & 0x10) != 0
-    field = (w & 0x06) == 0x06
-    out = np.zeros(w.shape, np.uint8)
-    out = np.where(field, VERDICTS.index(Reason.FIELD_OUT_OF_RANGE), out)
-    out = np.where(cof, VERDICTS.index(Reason.CORDIC_OVERFLOW), out)
-    out = np.where(~ocf, VERDICTS.index(Reason.OFFSET_UNFINISHED), out)
-    out = np.where(parity != 0, VERDICTS.index(Reason.PARITY), out)
-    return out.astype(np.uint8)
 
 
 # ---------------------------------------------------------------------------- .npy header
@@ -506,10 +487,8 @@ def header_count(path: str | os.PathLike[str]) -> int:
 __all__ = [
     "STATE_CODE",
     "STATE_CODES",
-    "VERDICTS",
     "TelemetrySummary",
     "TelemetryWriter",
-    "as5040_verdicts",
     "chunks",
     "event_data",
     "flat_columns",

@@ -154,8 +154,8 @@ def test_append_from_another_thread_while_writing(tmp_path: Path) -> None:
 
 def test_verdicts_match_the_protocol_codec() -> None:
     words = np.arange(65536)
-    ref = np.array([tm.VERDICTS.index(as5040.decode(int(w)).reason) for w in words])
-    assert np.array_equal(tm.as5040_verdicts(words), ref)
+    ref = np.array([as5040.VERDICTS.index(as5040.decode(int(w)).reason) for w in words])
+    assert np.array_equal(as5040.verdicts_of(words), ref)
 
 
 def test_event_data_and_last_record(tmp_path: Path) -> None:

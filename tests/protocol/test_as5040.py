@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -58,3 +59,23 @@ def test_fast_check_agrees_with_decode_on_every_word() -> None:
 def test_counts_out_of_range_refused() -> None:
     with pytest.raises(ValueError):
         as5040.encode(1024)
+
+
+def test_array_api_matches_the_per_word_rule_on_every_word() -> None:
+    words = np.arange(0x10000, dtype=np.uint32).astype(np.uint16)
+    ref_valid = np.array([as5040.is_valid(int(w)) for w in words])
+    ref_codes = np.array([as5040.VERDICTS.index(as5040.decode(int(w)).reason) for w in words])
+    assert np.array_equal(as5040.valid_of(words), ref_valid)
+    assert np.array_equal(as5040.verdicts_of(words), ref_codes)
+    assert np.array_equal(as5040.counts_of(words), words.astype(np.int64) >> 6)
+
+
+def test_encode_words_matches_encode() -> None:
+    rng = np.random.default_rng(3)
+    counts = rng.integers(0, 1024, 500)
+    bits = rng.integers(0, 2, (5, 500)).astype(bool)
+    words = as5040.encode_words(counts, *bits)
+    for i in range(500):
+        ocf, cof, lin, inc, dec = (bool(b[i]) for b in bits)
+        assert int(words[i]) == as5040.encode(int(counts[i]), ocf=ocf, cof=cof, lin=lin,
+                                              mag_inc=inc, mag_dec=dec)

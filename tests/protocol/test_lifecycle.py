@@ -48,3 +48,11 @@ def test_no_path_from_fault_to_motion_without_clear() -> None:
 
 def test_every_nmt_command_maps_to_an_event() -> None:
     assert set(lifecycle.NMT_EVENTS) == set(NmtCommand)
+
+
+def test_every_fault_bit_is_either_stopping_or_a_warning() -> None:
+    from protocol.schema import STOPPING_FAULTS, WARNING_FAULTS, FaultBit
+
+    assert frozenset(FaultBit) == STOPPING_FAULTS | WARNING_FAULTS
+    assert not STOPPING_FAULTS & WARNING_FAULTS
+    assert {FaultBit.SEQUENCE, FaultBit.COMMAND_INVALID, FaultBit.ENCODER_INVALID} == WARNING_FAULTS

@@ -1,0 +1,96 @@
+"""Real-time set-up: refusals are one line each and nothing else changes; grants are real."""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fo_firmware_host.realtime import (
+    GcGuard,
+    RealtimeRequest,
+    add_arguments,
+    apply_realtime,
+    request_from_args,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_refused_parts_are_one_line_each_and_work_goes_on() -> None:
+    grant = apply_realtime(RealtimeRequest(policy="fifo", priority=500, cpus=(999,)))
+    assert not grant.granted
+    assert grant.scheduler is None and grant.cpus is None
+    assert len(grant.refused) == 2
+    assert "priority 500" in grant.refused[0] and "\n" not in grant.refused[0]
+    assert "[999]" in grant.refused[1]
+    json.dumps(grant.as_dict(), allow_nan=False)
+
+
+def test_empty_request_asks_for_nothing() -> None:
+    assert RealtimeRequest().empty
+    grant = apply_realtime(RealtimeRequest())
+    assert grant.granted and grant.scheduler is None and not grant.memory_locked
+
+
+def test_full_request_in_a_child_process() -> None:
+    """SCHED_FIFO as root is granted (or refused with a reason where it is not)."""
+    code = (
+        "import json, os\n"
+        "from fo_firmware_host.realtime import RealtimeRequest, apply_realtime\n"
+        "g = apply_realtime(RealtimeRequest.full(priority=5, cpus=(0,)))\n"
+        "print(json.dumps({'grant': g.as_dict(), 'policy': os.sched_getscheduler(0),"
+        " 'cpus': sorted(os.sched_getaffinity(0))}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30, check=True)
+    report = json.loads(out.stdout)
+    grant = report["grant"]
+    if grant["scheduler"] is not None:
+        assert grant["scheduler"] == "fifo:5"
+        assert report["policy"] == 1  # SCHED_FIFO
+    else:
+        assert any("SCHED_FIFO" in line for line in grant["refused"])
+    assert report["cpus"] == [0]
+    assert grant["gc_frozen"] is True
+
+
+def test_gc_guard_keeps_collection_out_until_idle() -> None:
+    guard = GcGuard(full_every=2)
+    try:
+        guard.arm()
+        assert not gc.isenabled()
+        guard.idle()
+        guard.idle()
+        assert guard.collections == 2
+    finally:
+        guard.disarm()
+        gc.unfreeze()
+    assert gc.isenabled()
+
+
+@pytest.mark.parametrize("argv, policy, cpus", [
+    ([], None, None),
+    (["--realtime"], "fifo", None),
+    (["--rt-policy", "rr", "--cpus", "1,0"], "rr", (0, 1)),
+])
+def test_arguments(argv: list[str], policy: str | None, cpus: tuple[int, ...] | None) -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    request = request_from_args(parser.parse_args(argv))
+    assert request.policy == policy and request.cpus == cpus
+    assert request.lock_memory == (policy is not None)
+
+
+@pytest.mark.parametrize("argv", [["--rt-priority", "0"], ["--rt-priority", "x"],
+                                  ["--cpus", "a"], ["--cpus", "-1"]])
+def test_bad_arguments_are_usage_errors(argv: list[str]) -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    with pytest.raises(SystemExit):
+        parser.parse_args(argv)
