@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 from typing import Any
 
 from rich.console import Console
 from rich.table import Table
+
+from fo_firmware_host import strict_json
 
 
 def parser(description: str) -> argparse.ArgumentParser:
@@ -22,7 +23,7 @@ def emit(title: str, figures: dict[str, Any], rows: list[tuple[str, str, str, st
          as_json: bool) -> None:
     """Print ``figures`` as JSON, or ``rows`` (figure, value, target, verdict) as a table."""
     if as_json:
-        print(json.dumps({"machine": platform.processor() or platform.machine(), **figures}))
+        print(strict_json.dumps({"machine": platform.processor() or platform.machine(), **figures}))
         return
     table = Table(title=title)
     for column in ("figure", "value", "target", "verdict"):

@@ -38,7 +38,6 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import argparse
 import asyncio
-import json
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -46,6 +45,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fo_firmware_host import strict_json
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
 from fo_firmware_host.control.controller import DEFAULT_GAINS, AxisController, ControllerConfig
 from fo_firmware_host.control.loop import ControlLoop
@@ -428,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
     speed = pid_speed()
     if args.pid_only:
         print(
-            json.dumps(speed) if args.json else "\n".join(f"{k}: {v:.1f}" for k, v in speed.items())
+            strict_json.dumps(speed) if args.json
+            else "\n".join(f"{k}: {v:.1f}" for k, v in speed.items())
         )
         return 0
     t0 = time.perf_counter()
@@ -450,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
                     },
                 },
             }
-        print(json.dumps(out, indent=1))
+        print(strict_json.dumps(out, indent=1))
         return 0
     keys = list(results[0].ours)
     print(f"control bench: lockstep {1 / DT:.0f} Hz, {N} axes, {mode}, {wall:.0f} s wall")

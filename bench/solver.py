@@ -9,7 +9,6 @@ warm start, the 25-node design-1 (s = 2) cold solve and (unless --quick) Table 4
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -20,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from fo_firmware_host import strict_json
 from fo_firmware_host.kinematics import paper
 from fo_firmware_host.kinematics.fk import forward
 from fo_firmware_host.kinematics.ik import resolve, solve
@@ -164,7 +164,7 @@ def main() -> int:
     args = ap.parse_args()
     out = bench(args.quick, not args.no_compile)
     if args.json:
-        print(json.dumps(out))
+        print(strict_json.dumps(out))
         return 0
     print(
         f"{'ko':>5} {'A':>3} {'B':>3} {'F':>10} {'F paper':>9} {'F slsqp':>10} {'t[s]':>6}"

@@ -20,7 +20,6 @@ Exit codes: 0 every selected axis passed, 1 some axis failed (named in the table
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import threading
@@ -29,6 +28,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from fo_firmware_host import strict_json
 from protocol.errors import FOError
 
 if TYPE_CHECKING:
@@ -324,7 +324,7 @@ def _write_outputs(args: argparse.Namespace, console: Any, report: dict[str, Any
     out = Path(args.output)
     had = out.with_name(out.name + "~").exists()
     name = report_name([(b["node"], b["serial"]) for b in report["boards"]], report["created"])
-    atomic_write(out.parent / name, (json.dumps(report, indent=1) + "\n").encode())
+    atomic_write(out.parent / name, (strict_json.dumps(report, indent=1) + "\n").encode())
     if cal_bytes is not None:
         kept = f" (earlier file kept as {out.name}~)" if had else ""
         console.print(f"calibration written to {out}{kept}")
@@ -335,7 +335,7 @@ def _finish(args: argparse.Namespace, console: Any, title: str, report: dict[str
     console.print(f"module time {report['module_time_s']:.1f} s; "
                   f"{report['axes_passed']}/{len(report['axes'])} axes passed")
     if args.json:
-        print(json.dumps(report))
+        print(strict_json.dumps(report))
     return 0 if not report["axes_failed"] else 1
 
 

@@ -1,48 +1,89 @@
 """The `fo` command: one entry point, one module per subcommand.
 
-How it works: every module in the `tools` package that defines
-``register(subparsers)`` adds its subcommand(s); the parser it registers sets
-``func`` (a callable taking the parsed namespace and returning an exit code).
-Errors derived from :class:`protocol.errors.FOError` are shown as one line on
-stderr (exit code 2), never as a traceback.
+How it works: :data:`COMMANDS` names every subcommand, the module that
+implements it and its one-line help. Only the module of the subcommand being
+run is imported (``fo --help`` imports none), so start-up does not pay for
+numpy, cantools or casadi a command does not use; the others appear in the
+parser as stubs carrying their help line. A module's ``register(subparsers)``
+adds its full parser, which sets ``func`` (a callable taking the parsed
+namespace and returning an exit code). Errors derived from
+:class:`protocol.errors.FOError` are shown as one line on stderr (exit code 2),
+never as a traceback; so is a missing command (``fo`` alone prints the help).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import pkgutil
 import sys
 from collections.abc import Sequence
 
-import tools
 from protocol.errors import FOError
 
+COMMANDS: dict[str, tuple[str, str]] = {
+    "calibrate": ("tools.calibrate",
+                  "calibrate a motor module (zero, direction, backlash, friction)"),
+    "ctl": ("tools.ctl", "talk to a running fo daemon (local API)"),
+    "daemon": ("tools.daemon", "drive the motor module and serve the local API"),
+    "dbc": ("tools.dbc", "export the wire schema as a DBC file"),
+    "demo": ("tools.demo", "run the whole system on the emulated module"),
+    "emulate": ("tools.emulate", "serve the emulated motor module (hil_mock)"),
+    "monitor": ("tools.monitor", "watch, record or replay a link's traffic"),
+    "protocol": ("tools.protocol_ref", "show the wire schema or write its docs page"),
+    "solve": ("tools.solve", "offline inverse kinematics: shapes, the paper's tables"),
+}
+"""subcommand -> (module defining ``register(subparsers)``, help line shown by ``fo --help``)."""
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full `fo` parser with every subcommand module registered."""
+
+class _Version(argparse.Action):
+    """``--version``: the installed distribution's version, looked up only when asked."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="print the version and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: object, option_string: str | None = None) -> None:
+        from importlib import metadata
+
+        try:
+            version = metadata.version("formable-object")
+        except metadata.PackageNotFoundError:
+            version = "unknown (not installed)"
+        print(f"fo {version}")
+        parser.exit()
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The `fo` parser; with ``only``, just that subcommand's module is imported and registered."""
     parser = argparse.ArgumentParser(
         prog="fo", description="Formable Object host stack: emulator, daemon and tools."
     )
+    parser.add_argument("--version", action=_Version)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(tools.__path__), key=lambda m: m.name):
-        if info.name.startswith("_") or info.name == "cli":
-            continue
-        module = importlib.import_module(f"tools.{info.name}")
-        register = getattr(module, "register", None)
-        if register is not None:
-            register(subparsers)
+    for name, (module, help_text) in COMMANDS.items():
+        if only is None or name == only:
+            importlib.import_module(module).register(subparsers)
+        else:
+            subparsers.add_parser(name, help=help_text)
     return parser
+
+
+def _command_of(argv: Sequence[str]) -> str:
+    """The subcommand named in ``argv`` (its first word that is not an option); "" if none."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in COMMANDS else ""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run `fo` with ``argv``; return the process exit code."""
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     func = getattr(args, "func", None)
     if func is None:
-        parser.print_help()
-        return 1
+        parser.print_help(sys.stderr)
+        return 2
     try:
         return int(func(args) or 0)
     except FOError as exc:

@@ -20,12 +20,13 @@ Heavy imports (rich, the client) happen inside the commands.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from fo_firmware_host import strict_json
 
 if TYPE_CHECKING:
     from fo_firmware_host.daemon.client import ApiClient
@@ -84,7 +85,7 @@ def _client(args: argparse.Namespace) -> ApiClient:
 
 def _print_result(args: argparse.Namespace, op: str, result: dict[str, Any]) -> None:
     if args.json:
-        print(json.dumps({"ok": True, "op": op, "result": result}))
+        print(strict_json.dumps({"ok": True, "op": op, "result": result}))
         return
     if op == "status":
         _print_status(result)
@@ -94,7 +95,8 @@ def _print_result(args: argparse.Namespace, op: str, result: dict[str, Any]) -> 
         return
     print(f"{op}: ok")
     for key, value in result.items():
-        print(f"  {key}: {value if not isinstance(value, (dict, list)) else json.dumps(value)}")
+        shown = strict_json.dumps(value) if isinstance(value, (dict, list)) else value
+        print(f"  {key}: {shown}")
 
 
 def _print_status(result: dict[str, Any]) -> None:
@@ -119,8 +121,8 @@ def _one(args: argparse.Namespace, op: str, **fields: Any) -> int:
             result = client.request(op, **fields)
         except ApiError as exc:
             if args.json:
-                print(json.dumps({"ok": False, "op": op,
-                                  "error": {"code": exc.code.value, "message": exc.message}}))
+                error = {"code": exc.code.value, "message": exc.message}
+                print(strict_json.dumps({"ok": False, "op": op, "error": error}))
                 return 2
             raise
     _print_result(args, op, result)
@@ -191,8 +193,8 @@ def _stream(args: argparse.Namespace) -> int:
     if source is not sys.stdin:
         source.close()
     if args.json:
-        print(json.dumps({"ok": errors == 0, "op": "stream-shapes", "sent": sent,
-                          "errors": errors}))
+        print(strict_json.dumps({"ok": errors == 0, "op": "stream-shapes", "sent": sent,
+                                 "errors": errors}))
     else:
         print(f"stream-shapes: {sent} sent, {errors} refused")
     return 0 if errors == 0 else 2
@@ -202,7 +204,7 @@ def _subscribe(args: argparse.Namespace) -> int:
     with _client(args) as client:
         client.request("subscribe", rate_hz=args.rate)
         for n, event in enumerate(client.events(timeout=args.timeout), 1):
-            print(json.dumps(event), flush=True)
+            print(strict_json.dumps(event), flush=True)
             if args.count and n >= args.count:
                 break
     return 0

@@ -47,6 +47,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from fo_firmware_host import strict_json
 from protocol.errors import FOError
 
 DEMO_SEED = 1
@@ -471,7 +472,7 @@ def _run(args: argparse.Namespace) -> int:
     summary["wall_s"] = time.monotonic() - t_start
     failed = any(r.get("failed") for r in results)
     if args.json:
-        print(json.dumps(summary))
+        print(strict_json.dumps(summary))
         return 1 if failed else 0
     from rich.console import Console
     from rich.table import Table

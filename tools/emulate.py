@@ -12,10 +12,10 @@ that every other `fo` command stays quick to start.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
+from fo_firmware_host import strict_json
 from protocol.errors import FOError
 
 
@@ -66,7 +66,7 @@ def _run(args: argparse.Namespace) -> int:
                                     "seed": args.seed,
                                     "serials": serial_numbers(args.seed, args.boards),
                                     "sync_hz": args.sync_hz, "pid": _pid()}
-            print(json.dumps(info), flush=True)
+            print(strict_json.dumps(info), flush=True)
         else:
             print(f"emulating {args.boards} boards x {args.axes} axes on {url}", flush=True)
 
@@ -75,7 +75,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.stats:
         figures = {"syncs": module.stats.syncs, "bus_load": module.bus_load(),
                    "faults": dict(injector.counts) if injector else {}}
-        print(json.dumps({"stats": figures}), file=sys.stderr, flush=True)
+        print(strict_json.dumps({"stats": figures}), file=sys.stderr, flush=True)
     return 0
 
 

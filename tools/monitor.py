@@ -19,12 +19,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import enum
-import json
 import sys
 from collections import Counter
 from collections.abc import Iterator
 from typing import Any, TextIO
 
+from fo_firmware_host import strict_json
 from protocol import codec, schema
 from protocol.errors import FileFormatError, FOError, RemoteProtocolError
 from protocol.ids import Record
@@ -110,7 +110,7 @@ class Printer:
         entry = describe(t, record)
         self.counts[entry["type"] or "undecodable"] += 1
         self.shown += 1
-        self.out.write((json.dumps(entry) if self.as_json else format_line(entry)) + "\n")
+        self.out.write((strict_json.dumps(entry) if self.as_json else format_line(entry)) + "\n")
         self.out.flush()
 
 
@@ -171,7 +171,7 @@ def _summary(printer: Printer, stats: dict[str, Any] | None, recorded: int | Non
 
 def _print_summary(summary: dict[str, Any], *, as_json: bool, out: TextIO) -> None:
     if as_json:
-        out.write(json.dumps({"summary": summary}) + "\n")
+        out.write(strict_json.dumps({"summary": summary}) + "\n")
         return
     err = sys.stderr
     by_type = ", ".join(f"{k} {v}" for k, v in sorted(summary["by_type"].items())) or "none"

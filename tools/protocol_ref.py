@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
 
+from fo_firmware_host import strict_json
 from fo_firmware_host.files import atomic_write
 from protocol import codec, reference, schema
 
@@ -19,7 +19,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"wrote {args.docs}")
         return 0
     if args.json:
-        print(json.dumps({"fingerprint": codec.FINGERPRINT, **codec.describe()}))
+        print(strict_json.dumps({"fingerprint": codec.FINGERPRINT, **codec.describe()}))
         return 0
     table = Table(title=f"FO wire schema, fingerprint 0x{codec.FINGERPRINT:08X}")
     for column in ("fn", "message", "direction", "layout", "fields"):

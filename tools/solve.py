@@ -10,12 +10,12 @@ Sub-subcommands, each a small function registered in :func:`register`:
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
 import numpy as np
 
+from fo_firmware_host import strict_json
 from fo_firmware_host.kinematics.solution import IKSolution
 from fo_firmware_host.kinematics.surfaces import Cylinder, Paraboloid, Sphere, Surface
 from protocol.errors import FOError
@@ -103,7 +103,7 @@ def cmd_shape(args: argparse.Namespace) -> int:
     surface = surface_from_args(args)
     sol = solve(surface, args.ko, args.kp)
     if args.json:
-        print(json.dumps(solution_json(sol, surface)))
+        print(strict_json.dumps(solution_json(sol, surface)))
     else:
         print_solution(sol, surface)
     return 0 if sol.converged else 1
@@ -151,7 +151,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
                 for c in curves
             ],
         }
-        print(json.dumps(out))
+        print(strict_json.dumps(out))
         return 0
     print("Table 3 (ours | paper)")
     print(

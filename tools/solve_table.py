@@ -14,7 +14,6 @@ This module registers nothing by itself: `tools/solve.py` calls
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing
 import os
 import statistics
@@ -28,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from fo_firmware_host import strict_json
 from fo_firmware_host.kinematics.solution import IKSolution
 from fo_firmware_host.table_spec import ShapeSpec, load_spec
 from fo_firmware_host.tables import Table, failed_solution, make_table, write_table
@@ -196,7 +196,7 @@ def run_table(args: argparse.Namespace, solver: Solver = solve_shape) -> int:
         plot_table(table, args.plot)
     summary = summarize(table, wall, args, out)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(strict_json.dumps(summary, indent=2))
     else:
         _print_human(table, summary)
     return 1 if summary["errors"] else 0

@@ -33,10 +33,12 @@ from __future__ import annotations
 import enum
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any, Final
 
+from fo_firmware_host import strict_json
+from fo_firmware_host.strict_json import jsonable
 from fo_firmware_host.table_spec import KINDS
 from protocol.errors import FOError
 
@@ -636,27 +638,9 @@ def telemetry_event(seq: int, dropped: int, data: Mapping[str, Any]) -> dict[str
     return {"event": "telemetry", "seq": seq, "dropped": dropped, "data": data}
 
 
-def jsonable(value: Any) -> Any:
-    """``value`` with numpy scalars/arrays as Python values and non-finite floats as null."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, (str, int, bool)) or value is None:
-        return value
-    if isinstance(value, Mapping):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, enum.Enum):
-        return jsonable(value.value)
-    tolist: Callable[[], Any] | None = getattr(value, "tolist", None)  # numpy arrays and scalars
-    if tolist is not None:
-        return jsonable(tolist())
-    return str(value)
-
-
 def encode_message(obj: Mapping[str, Any]) -> bytes:
     """One JSON line (strict JSON: NaN/inf become null)."""
-    return json.dumps(jsonable(obj), allow_nan=False, separators=(",", ":")).encode() + b"\n"
+    return strict_json.dumps(obj, separators=(",", ":")).encode() + b"\n"
 
 
 # ---------------------------------------------------------------------------- ownership, rate

@@ -25,17 +25,12 @@ from pathlib import Path
 from typing import Any
 
 from fo_firmware_host.daemon.api import ApiError, ErrorCode
+from fo_firmware_host.daemon.paths import default_socket_path
 from protocol.errors import FOError
 
 
 class ClientError(FOError):
     """The daemon could not be reached, or the connection broke."""
-
-
-def _default_socket() -> Path:
-    from fo_firmware_host.daemon.config import default_socket_path
-
-    return default_socket_path()
 
 
 class ApiClient:
@@ -60,7 +55,7 @@ class ApiClient:
     def where(self) -> str:
         if self.tcp is not None:
             return f"tcp {self.tcp[0]}:{self.tcp[1]}"
-        return str(self.socket_path or _default_socket())
+        return str(self.socket_path or default_socket_path())
 
     def connect(self) -> ApiClient:
         """Open the connection (and authenticate on TCP)."""
@@ -70,7 +65,7 @@ class ApiClient:
             if self.tcp is not None:
                 sock = socket.create_connection(self.tcp, timeout=self.timeout)
             else:
-                path = self.socket_path or _default_socket()
+                path = self.socket_path or default_socket_path()
                 self.socket_path = path
                 sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
                 sock.settimeout(self.timeout)

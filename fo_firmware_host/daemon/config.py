@@ -34,6 +34,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from fo_firmware_host.daemon.paths import default_socket_path
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY
 from protocol.errors import FileFormatError, LinkURLError
 from protocol.link_url import EmuLink, parse_link
@@ -42,17 +43,6 @@ CONFIG_VERSION = 1
 N_AXES = 24
 """Axes the kinematics and the control core are written for."""
 MIN_TOKEN_LEN = 16
-
-
-def default_socket_path() -> Path:
-    """``$FO_SOCKET``, else ``$XDG_RUNTIME_DIR/fo/daemon.sock``, else ``/tmp/fo-<uid>/...``."""
-    env = os.environ.get("FO_SOCKET")
-    if env:
-        return Path(env)
-    runtime = os.environ.get("XDG_RUNTIME_DIR")
-    if runtime:
-        return Path(runtime) / "fo" / "daemon.sock"
-    return Path(f"/tmp/fo-{os.getuid()}") / "daemon.sock"
 
 
 @dataclass(frozen=True)
