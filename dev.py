@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Set up the project in ./.venv (when missing or stale) and run its main job or its tests.
 
-    python3 dev.py demo   # the whole system on the emulated motor module
-    python3 dev.py test   # lint, type-check and the full test suite
+    python3 dev.py demo   # the whole system on the emulated motor module (extra: plot)
+    python3 dev.py test   # lint, type-check and the full test suite (every extra)
 
 Needs only Python >= 3.11 and its venv module. Extra arguments after the
 command go to `fo demo` or to pytest.
@@ -28,17 +28,32 @@ def _run(*cmd: str | Path) -> None:
     subprocess.run([str(c) for c in cmd], cwd=ROOT, check=True)
 
 
-def ensure_venv() -> None:
-    """Create .venv and install the project with its test extras, once per pyproject change."""
-    wanted = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
-    if STAMP.exists() and STAMP.read_text() == wanted and (BIN / "fo").exists():
+EXTRAS = {"demo": ("plot",), "test": ("test",)}
+"""The pip extras each command installs (pyproject.toml; ``test`` includes every other)."""
+
+
+def ensure_venv(extras: tuple[str, ...]) -> None:
+    """Create .venv and install the project with ``extras``, once per pyproject change.
+
+    The stamp records the pyproject hash and the extras installed so far, so
+    ``dev.py test`` after ``dev.py demo`` adds the test extras, and the reverse
+    installs nothing.
+    """
+    digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
+    done: set[str] = set()
+    if STAMP.exists() and (BIN / "fo").exists():
+        old_digest, _, old_extras = STAMP.read_text().partition("\n")
+        if old_digest == digest:
+            done = set(filter(None, old_extras.split(",")))
+    wanted = done | set(extras)
+    if "test" in done or wanted == done:
         return
     if not (BIN / "python").exists():
         print(f"creating virtual environment in {VENV}", flush=True)
         venv.EnvBuilder(with_pip=True).create(VENV)
     _run(BIN / "python", "-m", "pip", "install", "--quiet", "--upgrade", "pip")
-    _run(BIN / "python", "-m", "pip", "install", "--quiet", "-e", ".[test]")
-    STAMP.write_text(wanted)
+    _run(BIN / "python", "-m", "pip", "install", "--quiet", "-e", f".[{','.join(sorted(wanted))}]")
+    STAMP.write_text(digest + "\n" + ",".join(sorted(wanted)))
 
 
 def main(argv: list[str]) -> int:
@@ -48,8 +63,8 @@ def main(argv: list[str]) -> int:
     if not argv or argv[0] not in ("demo", "test"):
         print(__doc__)
         return 2
-    ensure_venv()
     command, rest = argv[0], argv[1:]
+    ensure_venv(EXTRAS[command])
     try:
         if command == "demo":
             _run(BIN / "fo", "demo", *rest)

@@ -75,3 +75,13 @@ class ParamRefused(BoardError):
 
 class BoardSchemaMismatch(BoardRefused, SchemaMismatch):
     """The board runs firmware built with a different schema fingerprint."""
+
+
+class MissingExtra(HostError):
+    """A command needs an optional part of the install (a pip extra) that is not installed."""
+
+    def __init__(self, module: str, extra: str) -> None:
+        super().__init__(f"{module} is not installed: this needs the [{extra}] extra "
+                         f"(pip install 'formable-object[{extra}]')")
+        self.module = module
+        self.extra = extra

@@ -26,11 +26,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib import colormaps
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import Normalize
-from matplotlib.figure import Figure
-from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+from fo_firmware_host.extras import requires_extra
+
+with requires_extra("plot"):
+    from matplotlib import colormaps
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY, Geometry
 from fo_firmware_host.kinematics.solution import FloatArray, IKSolution

@@ -296,11 +296,14 @@ def _play_once(client: Any, label: str, request: dict[str, Any]) -> dict[str, An
 
 
 def _plot(results: list[dict[str, Any]], path: Path) -> Path:
-    import matplotlib
+    from fo_firmware_host.extras import requires_extra
 
-    matplotlib.use("Agg")
+    with requires_extra("plot"):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from matplotlib.figure import Figure
     import numpy as np
-    from matplotlib.figure import Figure
 
     from fo_firmware_host.table_spec import ShapeSpec
     from fo_firmware_host.tables import read_table

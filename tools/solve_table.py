@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from fo_firmware_host import strict_json
+from fo_firmware_host.extras import requires_extra
 from fo_firmware_host.kinematics.solution import IKSolution
 from fo_firmware_host.table_spec import ShapeSpec, load_spec
 from fo_firmware_host.tables import Table, failed_solution, make_table, write_table
@@ -115,11 +116,9 @@ def _solve_dask(shapes: Sequence[ShapeSpec], scheduler: str, solver: Solver,
                 done: Callable[[int, IKSolution], None], timeout_s: float) -> None:
     if not scheduler.startswith(_SCHEMES):
         raise TableSolveError(f"--scheduler {scheduler!r}: expected tcp://HOST:PORT")
-    try:
+    with requires_extra("cluster"):
         from distributed import Client
         from distributed import as_completed as dask_completed
-    except ImportError as exc:  # pragma: no cover - dask is a dependency
-        raise TableSolveError("--scheduler needs dask[distributed] installed") from exc
     try:
         client = Client(scheduler, timeout=f"{timeout_s}s", set_as_default=False)
     except (OSError, TimeoutError) as exc:

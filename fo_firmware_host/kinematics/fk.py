@@ -140,7 +140,10 @@ def _bounded_closure(
     fns: dict[str, Any], q: FloatArray, n: int, geom: Geometry
 ) -> FloatArray | None:
     """Cold fallback: bounded least squares on the passive joints (scipy TRF), then Newton."""
-    from scipy.optimize import least_squares
+    from fo_firmware_host.extras import requires_extra
+
+    with requires_extra("scipy"):
+        from scipy.optimize import least_squares
 
     lo, hi = geom.bounds(n)
     x = q.copy()

@@ -160,7 +160,10 @@ def _slsqp(
     prob: Problem, mode: str, x0: FloatArray, p: FloatArray, lam_g: FloatArray | None = None
 ) -> dict[str, Any]:
     """The baseline backend: scipy SLSQP on the same problem, exact casadi first derivatives."""
-    from scipy.optimize import minimize
+    from fo_firmware_host.extras import requires_extra
+
+    with requires_extra("scipy"):
+        from scipy.optimize import minimize
 
     fn = prob.first_order(mode)
     cache: dict[bytes, list[Any]] = {}
