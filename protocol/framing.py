@@ -2,10 +2,12 @@
 
 How it works. One record travels as
 
-    COBS( header | can_id | len | data | crc ) 0x00
+    COBS( version | seq | can_id | len | data | crc ) 0x00
 
-* ``header``: 1 byte, protocol version in the upper nibble (``VERSION``),
-  then 1 byte sequence number (8 bits, +1 per frame, per direction);
+(the byte table and a worked example are in docs/protocol.md, "Serial framing")
+
+* ``version``: 1 byte, ``VERSION << 4`` (0x10; the lower nibble is ignored);
+* ``seq``: 1 byte sequence number, +1 per frame, counted by each sender;
 * ``can_id``: 2 bytes little-endian, the 11-bit id;
 * ``len``: 1 byte, 0..64, the number of data bytes that follow;
 * ``crc``: CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no
