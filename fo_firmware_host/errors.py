@@ -6,12 +6,23 @@
         |   +-- LinkLost          the port or bus went away, or its reader died
         |   +-- LinkTimeout       nothing arrived before a deadline
         +-- BoardError            one board (``node``, optional ``axis``)
-            +-- BoardRefused      wrong firmware version or axis count
-            |   +-- BoardSchemaMismatch  wrong schema fingerprint (also a SchemaMismatch)
-            +-- BoardMissing      expected but never heard (or silent too long)
-            +-- BoardTimeout      a board did not answer a request in time
-            +-- BoardStateError   a board is not in the state an operation needs
-            +-- ParamRefused      the board answered a parameter request with an error code
+        |   +-- BoardRefused      wrong firmware version or axis count
+        |   |   +-- BoardSchemaMismatch  wrong schema fingerprint (also a SchemaMismatch)
+        |   +-- BoardMissing      expected but never heard (or silent too long)
+        |   +-- BoardTimeout      a board did not answer a request in time
+        |   +-- BoardStateError   a board is not in the state an operation needs
+        |   +-- ParamRefused      the board answered a parameter request with an error code
+        |   +-- FeedbackMissing   calibration.session_io: feedback missing too many SYNCs
+        |   +-- BoardFaulted      calibration.session_io: a stopping fault, reboot or silence
+        +-- CalibrationAborted    calibration.session_io: the operator or a signal stopped it
+        +-- MissingExtra          an optional part of the install (pip extra) is missing
+        +-- FKError               kinematics.fk: no closed pose for these actuated angles
+        +-- IKError               kinematics.ik: no closed pose within the limits
+        +-- DaemonError           daemon.service: the daemon cannot start
+        +-- TransitionRefused     daemon.state: an event the state table does not allow
+        +-- ApiError              daemon.api: a request refused with a code and a message
+        +-- ApiServerError        daemon.server: the API server cannot start (socket, group)
+        +-- ClientError           daemon.client: the daemon unreachable, or the connection broke
 
 Messages are one line and name the board (node and serial number when known).
 """

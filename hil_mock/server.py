@@ -78,7 +78,7 @@ Frames = list[tuple[float, Record]]
 ByteHook = Callable[[bytes, Direction], bytes]
 
 
-class ServerError(FOError):
+class EmulatorError(FOError):
     """The emulator could not serve (no pty, no timerfd, bad CAN interface)."""
 
 
@@ -214,9 +214,9 @@ class TimerFd:
             lib = _lib()
             fd = lib.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
         except (OSError, AttributeError) as exc:
-            raise ServerError(f"no timerfd on this system ({exc})") from None
+            raise EmulatorError(f"no timerfd on this system ({exc})") from None
         if fd < 0:
-            raise ServerError(f"timerfd_create failed: {os.strerror(ctypes.get_errno())}")
+            raise EmulatorError(f"timerfd_create failed: {os.strerror(ctypes.get_errno())}")
         self._fd = fd
         self._spec = _Itimerspec()
         self._settime = lib.timerfd_settime
@@ -234,7 +234,7 @@ class TimerFd:
         value = self._spec.it_value
         value.tv_sec, value.tv_nsec = sec, nsec
         if self._settime(self._fd, _TFD_TIMER_ABSTIME, self._ref, None) != 0:
-            raise ServerError(f"timerfd_settime failed: {os.strerror(ctypes.get_errno())}")
+            raise EmulatorError(f"timerfd_settime failed: {os.strerror(ctypes.get_errno())}")
 
     def read(self) -> int:
         """Expirations since the last read (0 if it has not fired)."""
@@ -278,7 +278,7 @@ class RealTimeDriver:
                  clock: str = "timerfd", max_idle_s: float = 0.005,
                  batch_s: float = 0.00025) -> None:
         if clock not in ("timerfd", "asyncio"):
-            raise ServerError(f"unknown clock {clock!r} (timerfd or asyncio)")
+            raise EmulatorError(f"unknown clock {clock!r} (timerfd or asyncio)")
         self.module = module
         self._send = send
         self.clock = clock
@@ -378,7 +378,7 @@ def open_pty() -> tuple[int, int, str]:
     try:
         master, slave = os.openpty()
     except OSError as exc:
-        raise ServerError(f"cannot open a pseudo-terminal: {exc}") from None
+        raise EmulatorError(f"cannot open a pseudo-terminal: {exc}") from None
     tty.setraw(slave)
     tty.setraw(master)
     os.set_blocking(master, False)
@@ -546,7 +546,7 @@ class CanEdge:
     def check(self) -> None:
         """Raise if the reader thread died."""
         if self._notifier is not None and self._notifier.exception is not None:
-            raise ServerError(f"CAN reader failed: {self._notifier.exception}")
+            raise EmulatorError(f"CAN reader failed: {self._notifier.exception}")
 
     def _on_message(self, msg: Any) -> None:
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
@@ -571,7 +571,7 @@ class CanEdge:
 
 def open_can(interface: str, channel: str, *, fd: bool = False, bitrate: int = 1_000_000,
              data_bitrate: int = 5_000_000) -> Any:
-    """A python-can bus (``receive_own_messages=False``); ServerError if it cannot open."""
+    """A python-can bus (``receive_own_messages=False``); EmulatorError if it cannot open."""
     try:
         import can
 
@@ -582,7 +582,7 @@ def open_can(interface: str, channel: str, *, fd: bool = False, bitrate: int = 1
                 kwargs["data_bitrate"] = data_bitrate
         return can.Bus(interface=interface, channel=channel, **kwargs)
     except Exception as exc:  # python-can raises many kinds
-        raise ServerError(f"cannot open CAN bus {interface}/{channel}: {exc}") from None
+        raise EmulatorError(f"cannot open CAN bus {interface}/{channel}: {exc}") from None
 
 
 async def serve_can(module: MotorModule, *, interface: str, channel: str, stop: asyncio.Event,
@@ -623,7 +623,7 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
         await serve_serial(module, stop=stop, injector=injector, on_ready=on_ready,
                            clock=clock, duration=duration)
     else:
-        raise ServerError(f"unknown link {link!r} (serial or a CanLink)")
+        raise EmulatorError(f"unknown link {link!r} (serial or a CanLink)")
 
 
 def run_server(module: MotorModule, link: str | CanLink, *,
@@ -686,9 +686,9 @@ class EmulatorThread:
         """Start serving; return once the link is open."""
         self._thread.start()
         if not self._state.ready.wait(timeout):
-            raise ServerError("emulator thread did not start in time")
+            raise EmulatorError("emulator thread did not start in time")
         if self._state.error is not None:
-            raise ServerError(f"emulator failed to start: {self._state.error}")
+            raise EmulatorError(f"emulator failed to start: {self._state.error}")
         return self
 
     def call(self, fn: Callable[[MotorModule], T], timeout: float = 5.0) -> T:

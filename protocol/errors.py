@@ -1,4 +1,4 @@
-"""The exception tree of the whole stack (one root, drawn here).
+"""The exception tree of the whole stack (one root, drawn here and in fo_firmware_host.errors).
 
     FOError                      root: everything the stack raises on purpose
     +-- ProtocolError            the wire
@@ -7,10 +7,20 @@
     |       +-- SchemaMismatch   peer runs a different schema fingerprint
     +-- FileFormatError          a user file (table, calibration, plant, config) is refused
     +-- LinkURLError             a malformed link URL
+    +-- HostError                the host stack: its tree is drawn in fo_firmware_host.errors
+    +-- FaultSpecError           hil_mock.faults: a fault spec (string or file) is malformed
+    +-- EmulatorError            hil_mock.server: the emulator cannot serve (pty, timerfd, CAN)
+    +-- CalibrateError           tools.calibrate: `fo calibrate` cannot do what it was asked
+    +-- DemoError                tools.demo: a demo process did not start or answer
+    +-- EmulateError             tools.emulate: `fo emulate` options it cannot serve
+    +-- SolveError               tools.solve: a `fo solve` request that cannot be served
+    +-- TableSolveError          tools.solve_table: cluster unreachable, worker pool died
 
-Host-side errors (transport faults naming board and axis) derive from FOError
-in ``fo_firmware_host.errors``. Messages are one line and name the file,
-board or axis concerned.
+The classes live beside the code that raises them where moving them would only
+add imports (hil_mock may import protocol alone, so its errors derive from
+FOError directly); tests/host/test_error_tree.py checks that every FOError
+subclass is drawn here or in fo_firmware_host.errors, under its real parent.
+Messages are one line and name the file, board or axis concerned.
 """
 
 from __future__ import annotations

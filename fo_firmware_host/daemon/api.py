@@ -38,9 +38,9 @@ from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any, Final
 
 from fo_firmware_host import strict_json
+from fo_firmware_host.errors import HostError
 from fo_firmware_host.strict_json import jsonable
 from fo_firmware_host.table_spec import KINDS
-from protocol.errors import FOError
 
 if TYPE_CHECKING:
     import numpy as np
@@ -96,7 +96,7 @@ class ErrorCode(enum.Enum):
     INTERNAL = "internal"
 
 
-class ApiError(FOError):
+class ApiError(HostError):
     """A request refused with a code and a one-line message."""
 
     def __init__(self, code: ErrorCode, message: str, request_id: RequestId = None) -> None:

@@ -26,10 +26,10 @@ from typing import Any
 
 from fo_firmware_host.daemon.api import ApiError, ErrorCode
 from fo_firmware_host.daemon.paths import default_socket_path
-from protocol.errors import FOError
+from fo_firmware_host.errors import HostError
 
 
-class ClientError(FOError):
+class ClientError(HostError):
     """The daemon could not be reached, or the connection broke."""
 
 

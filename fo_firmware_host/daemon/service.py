@@ -85,7 +85,7 @@ from fo_firmware_host.daemon.telemetry import (
     event_data,
     record_dtype,
 )
-from fo_firmware_host.errors import BoardError, LinkError, LinkLost, LinkTimeout
+from fo_firmware_host.errors import BoardError, HostError, LinkError, LinkLost, LinkTimeout
 from fo_firmware_host.session import ModuleSession
 from protocol import as5040
 from protocol.errors import FileFormatError, FOError
@@ -148,7 +148,7 @@ def loop_figures(stats: Any) -> dict[str, Any]:
             "compute": recent_summary(stats.compute)}
 
 
-class DaemonError(FOError):
+class DaemonError(HostError):
     """The daemon cannot start (configuration, calibration or table refused)."""
 
 

@@ -32,7 +32,7 @@ import logging
 from dataclasses import dataclass
 from typing import Final
 
-from protocol.errors import FOError
+from fo_firmware_host.errors import HostError
 
 log = logging.getLogger("fo.daemon.state")
 
@@ -93,7 +93,7 @@ class FaultFlag(enum.IntFlag):
     """An e-stop was requested."""
 
 
-class TransitionRefused(FOError):
+class TransitionRefused(HostError):
     """An event the table does not allow in the current state."""
 
     def __init__(self, state: State, event: Event) -> None:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.errors import FOError
+from fo_firmware_host.errors import HostError
 
 from .geometry import DEFAULT_GEOMETRY, LENGTH, TAU, Geometry, active_limits, limit_violation
 from .mesh import FO9, Mesh
@@ -32,7 +32,7 @@ TOL_M = 1e-12  # loop closure reached (max |residual|, m and rad)
 LIMIT_TOL = 1e-9  # joint-limit slack accepted (rad, m)
 
 
-class FKError(FOError):
+class FKError(HostError):
     """The actuated angles admit no closed pose within the joint limits."""
 
 

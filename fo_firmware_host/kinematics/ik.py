@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fo_firmware_host.errors import HostError
 from protocol.errors import FOError
 
 from .geometry import DEFAULT_GEOMETRY, Geometry, active_limits, flat_pose, limit_violation
@@ -63,7 +64,7 @@ KINK_O = 2e-4  # Fo below this (rad): try the a = 0 piece
 CLOSURE_TOL = 1e-12
 
 
-class IKError(FOError):
+class IKError(HostError):
     """The inverse kinematics found no closed pose within the limits."""
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from fo_firmware_host.daemon.config import ApiSettings, TcpListener
-from fo_firmware_host.daemon.server import ApiServer, ServerError
+from fo_firmware_host.daemon.server import ApiServer, ApiServerError
 from tests.daemon.conftest import LIMITS, WAIT_S, FakeHandler, LineClient
 
 TOKEN = "0123456789abcdef-token"
@@ -173,11 +173,11 @@ async def test_stale_socket_replaced_live_socket_and_plain_file_refused(
         c = await LineClient.unix(settings.socket)
         assert (await c.call({"op": "status"}))["ok"]
         await c.close()
-        with pytest.raises(ServerError, match="another daemon is listening"):
+        with pytest.raises(ApiServerError, match="another daemon is listening"):
             await ApiServer(FakeHandler(), settings, LIMITS).start()
     plain = settings.socket.with_name("plain")
     plain.write_text("keep me")
-    with pytest.raises(ServerError, match="not a socket"):
+    with pytest.raises(ApiServerError, match="not a socket"):
         await ApiServer(handler, replace(settings, socket=plain), LIMITS).start()
     assert plain.read_text() == "keep me"
 

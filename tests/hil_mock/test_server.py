@@ -18,7 +18,7 @@ import serial
 
 from hil_mock.bus import LinkKind
 from hil_mock.module import ModuleConfig, MotorModule
-from hil_mock.server import EmulatorThread, InProcessLink, ServerError, TimerFd
+from hil_mock.server import EmulatorError, EmulatorThread, InProcessLink, TimerFd
 from protocol import codec
 from protocol.errors import FOError
 from protocol.framing import Deframer, encode_frame
@@ -288,8 +288,8 @@ def test_emulate_for_a_duration_in_process(tmp_path: Path,
 
 
 def test_server_errors_are_fo_errors() -> None:
-    assert issubclass(ServerError, FOError)
-    with pytest.raises(ServerError):
+    assert issubclass(EmulatorError, FOError)
+    with pytest.raises(EmulatorError):
         EmulatorThread(ModuleConfig(boards=1), link="bogus").start(timeout=5)
 
 
