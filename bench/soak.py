@@ -15,7 +15,7 @@ enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
   and as a share of one core; the loop's own compute per tick (p50/p99) and
   host latency (last feedback -> commands sent, p50/p99); the emulator's CPU;
 - achieved loop rate as a ratio to the 1 kHz target (the USB serial budget,
-  DESIGN.md section 2, allows > 1 kHz for ~300 bytes each way);
+  docs/protocol.md, allows > 1 kHz for ~300 bytes each way);
 - telemetry: records written vs cycles, dropped.
 
 Baseline in the same run: the first ``--baseline`` seconds idle (motors off,

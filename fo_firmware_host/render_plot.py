@@ -12,7 +12,7 @@
 - :func:`plot_table`: the sweeps a table holds (or its first shape).
 
 Frames: the solver's node points are in the base frame; the wanted surface
-is evaluated at Rz(yaw) p (DESIGN.md section 5), so everything is drawn in
+is evaluated at Rz(yaw) p (docs/kinematics.md), so everything is drawn in
 that world frame. The figures are drawn with matplotlib's Agg canvas
 directly (no global backend switch; safe in worker threads).
 """

@@ -63,7 +63,7 @@ SUFFIX = ".fot"
 _PREFIX = struct.Struct("<8sHHIQ")
 _CRC = struct.Struct("<I")
 
-#: Links in DESIGN.md section 5 order, directed inner -> outer (1-based node ids).
+#: Links in docs/kinematics.md order, directed inner -> outer (1-based node ids).
 LINKS: tuple[tuple[int, int], ...] = (
     (1, 2), (1, 4), (1, 6), (1, 8), (2, 3), (2, 9),
     (4, 3), (4, 5), (6, 5), (6, 7), (8, 7), (8, 9),

@@ -90,7 +90,7 @@ class AxisCalibration:
     tension_max_n: FloatArray = field(default_factory=partial(_full, 10.0))
     """Maximum tension either cable may carry (the paper's 10 N counterforce)."""
     joint_limit_rad: FloatArray = field(default_factory=partial(_full, 0.436))
-    """Symmetric joint range |q| <= limit (DESIGN.md section 5)."""
+    """Symmetric joint range |q| <= limit (docs/kinematics.md)."""
 
     def validated(self) -> AxisCalibration:
         """Return self after checking every field's shape and the physical ranges."""

@@ -50,7 +50,7 @@ class ModuleLayout:
     """The motor module: ``boards`` boards of ``axes_per_board`` axes, node ids from ``first_node``.
 
     Board ``k`` (0-based) has node id ``first_node + k`` and drives axes
-    ``k * axes_per_board ... + axes_per_board - 1`` (DESIGN.md section 5).
+    ``k * axes_per_board ... + axes_per_board - 1`` (docs/kinematics.md).
     """
 
     boards: int = 6

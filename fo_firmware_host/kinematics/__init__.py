@@ -1,1 +1,1 @@
-"""Kinematics of the Formable Object: mesh, forward and inverse kinematics (DESIGN.md section 5)."""
+"""Kinematics of the Formable Object: mesh, forward and inverse kinematics (docs/kinematics.md)."""

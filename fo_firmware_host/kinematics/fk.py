@@ -5,7 +5,7 @@ loop closure: 6 equations per loop (:func:`.transforms.loop_residuals_24`),
 24 for 24 unknowns on the 9-node mesh. We solve them by Newton's method with
 exact casadi Jacobians, warm-started from the last solution (the daemon calls
 this every cycle with a pose close to the previous one). Near the flat pose
-the closure is singular (rank 20, DESIGN.md section 5); the step then falls
+the closure is singular (rank 20, docs/kinematics.md); the step then falls
 back to least squares, and a pose that does not close, or closes only outside
 the joint limits, raises :class:`FKError`.
 """

@@ -1,4 +1,4 @@
-"""Geometry constants of the FO's basic element (DESIGN.md section 5), in one place.
+"""Geometry constants of the FO's basic element (docs/kinematics.md), in one place.
 
 Every length is in metres, every angle in radians. The joint vector ``q`` used
 throughout the kinematics has shape ``(4, n_links)``: rows alpha, beta

@@ -18,8 +18,8 @@ design 2 are only a drawing (ring k sits at radius k node spacings); its
 resolution falls with every ring, as the paper says.
 
 Numbering: node 0 is the base; then ring by ring, each ring counter-clockwise
-from the +x axis, so for s = 1 nodes 0..8 are DESIGN.md's nodes 1..9. Links
-are sorted by (inner node, outer node), which for s = 1 is DESIGN.md's order;
+from the +x axis, so for s = 1 nodes 0..8 are docs/kinematics.md's nodes 1..9. Links
+are sorted by (inner node, outer node), which for s = 1 is docs/kinematics.md's order;
 axis 2k is link k's alpha and 2k+1 its beta.
 """
 
@@ -216,7 +216,7 @@ def _build(name: str, design: int, s: int, edges: set[frozenset[tuple[int, int]]
         start = nodes.index(min(nodes))
         nodes = nodes[start:] + nodes[:start]
         nxt, prv = points[nodes[1]], points[nodes[-1]]
-        # DESIGN.md's loops (eq. 4-7) leave the first node along x when they can
+        # the paper's loops (eq. 4-7, docs/kinematics.md) leave the first node along x when they can
         if points[nodes[0]][1] != nxt[1] and points[nodes[0]][1] == prv[1]:
             nodes = [nodes[0], *nodes[:0:-1]]
         cyc = [*nodes, nodes[0]]

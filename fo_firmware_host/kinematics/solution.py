@@ -14,7 +14,7 @@ FloatArray = NDArray[np.float64]
 class IKSolution:
     """Joint values, predicted node poses and errors for one wanted surface.
 
-    Joint arrays are in link order (DESIGN.md section 5), radians and metres.
+    Joint arrays are in link order (docs/kinematics.md), radians and metres.
     ``nodes`` are the 9 node surface points ps (eq. 8) in the base frame, metres;
     ``normals`` the node z axes r_i; ``d`` (m) and ``a`` (rad) the errors of
     nodes 2..9 (eq. 9, and eq. 10 read as atan2(|r x n|, r.n)).

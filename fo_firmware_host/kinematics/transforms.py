@@ -1,6 +1,6 @@
 """Link transforms, loop closure and node poses in numpy (the reference implementation).
 
-Conventions (DESIGN.md section 5): the pose of node j in node i for link i -> j is
+Conventions (docs/kinematics.md): the pose of node j in node i for link i -> j is
 
     iTj = Rz(psi_u) T(e,0,zb) Ry(alpha) Rx(tau) T(l,0,0) Ry(beta) T(e,0,-zb) Rz(-psi_u)
 

@@ -33,7 +33,7 @@ def nominal(n_axes: int = 4) -> PlantParams:
 
 
 def decode(words: np.ndarray) -> dict[str, np.ndarray]:
-    """Independent AS5040 decoder (DESIGN.md section 2)."""
+    """Independent AS5040 decoder (docs/protocol.md)."""
     w = words.astype(np.int64)
     parity = np.array([bin(int(x)).count("1") % 2 for x in w])
     return {

@@ -1,4 +1,4 @@
-"""Mesh generation: the Grubler-Kutzbach counts of eq. 1-3 and the conventions of DESIGN.md."""
+"""Mesh generation: the Grubler-Kutzbach counts of eq. 1-3 and docs/kinematics.md's conventions."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def test_counts_match_paper(design: int, s: int) -> None:
 
 
 def test_fo9_numbering_matches_design() -> None:
-    # DESIGN.md section 5, 1-based: 1 -> 2,4,6,8; 2 -> 3,9; 4 -> 3,5; 6 -> 5,7; 8 -> 7,9
+    # docs/kinematics.md, 1-based: 1 -> 2,4,6,8; 2 -> 3,9; 4 -> 3,5; 6 -> 5,7; 8 -> 7,9
     expected = [
         (1, 2),
         (1, 4),

@@ -41,4 +41,4 @@ def test_classic_budget_matches_design() -> None:
     rows = {name: (frames, hz) for name, frames, _, hz in reference.budget_rows()}
     frames, hz = rows["classic CAN 1 Mbit/s, fast path only"]
     assert frames == 13  # one SYNC, one feedback and one command frame per board
-    assert 540 <= hz <= 600  # DESIGN.md: ~570 Hz at 100 % load
+    assert 540 <= hz <= 600  # docs/protocol.md, bus budget: ~570 Hz at 100 % load
