@@ -182,10 +182,12 @@ class LoadedCable:
 
     @property
     def backlash_rad(self) -> float:
+        """The gap ``b`` in joint rad."""
         return float(2.0 * self.half_b / self.ratio)
 
     @property
     def stiffness_n_per_rad(self) -> float:
+        """``K = R / comp`` (inf when the fit found no compliance)."""
         return float(self.ratio / self.comp) if self.comp > 0 else math.inf
 
     def offset(self, sig: SweepSignals, a: int, b: int) -> float:
