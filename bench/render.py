@@ -48,19 +48,28 @@ from fo_firmware_host.daemon.live import measure
 from fo_firmware_host.daemon.server import ClientInfo
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import State
-from tests.daemon.service_harness import make_config, sim_sleep
-from tools.demo import shipped_calibration
+from fo_firmware_host.emulated import daemon_config, shipped_calibration
 
 NODE_TOL_MM = 1.0
 NORMAL_TOL_DEG = 1.0
 SAMPLE_S = 0.005
 CLIENT = ClientInfo(1, "bench", "bench")
+WAIT_S = 20.0
+
+
+async def _sim_sleep(daemon: Daemon, seconds: float) -> None:
+    """Wait ``seconds`` of the daemon's (simulated) clock, at most WAIT_S of wall time."""
+    t0, deadline = daemon.now, time.monotonic() + WAIT_S
+    while daemon.now < t0 + seconds:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the loop did not advance {seconds:g} s within {WAIT_S:g} s")
+        await asyncio.sleep(0.001)
 
 
 async def _shape(daemon: Daemon, truth: Any, name: str, hold: float) -> dict[str, Any]:
     reply = await daemon.handle(CLIENT, api.GotoShape(shape=name))
     t0 = daemon.now
-    target = daemon.player.motion.target
+    target = daemon.motion.player.motion.target
     assert target is not None and target.solution is not None
     samples: list[tuple[float, float, float, float, float]] = []
     while daemon.now < t0 + reply["duration_s"] + hold:
@@ -75,7 +84,7 @@ async def _shape(daemon: Daemon, truth: Any, name: str, hold: float) -> dict[str
                         enc.normal_err_deg if enc and enc.normal_err_deg is not None else np.nan))
         if daemon.sm.state is not State.ENABLED:
             raise RuntimeError(f"{name}: daemon left enabled: {daemon.sm.reason}")
-        await sim_sleep(daemon, max(0.0, t_next - daemon.now))
+        await _sim_sleep(daemon, max(0.0, t_next - daemon.now))
     arr = np.array(samples)
     inside = (arr[:, 1] <= NODE_TOL_MM) & (arr[:, 2] <= NORMAL_TOL_DEG)
     settle = None
@@ -106,8 +115,8 @@ async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: boo
     from hil_mock.truth import Truth
 
     with tempfile.TemporaryDirectory(prefix="fo-render-") as tmp:
-        cfg = make_config(Path(tmp), f"emu://?seed={seed}",
-                          calibration=shipped_calibration(seed) if calibrated else None)
+        cfg = daemon_config(Path(tmp), f"emu://?seed={seed}",
+                            calibration=shipped_calibration(seed) if calibrated else None)
         daemon = Daemon(cfg, shape_hz=0.0, online_correction=False)
         task = asyncio.create_task(daemon.run())
         try:
@@ -117,9 +126,9 @@ async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: boo
                     task.result()
                 await asyncio.sleep(0.01)
             await daemon.handle(CLIENT, api.Enable())
-            assert daemon.session is not None and daemon.index is not None
+            assert daemon.session is not None and daemon.motion.index is not None
             truth = Truth(daemon.session.link.module.plant)  # type: ignore[attr-defined]
-            names = shapes or daemon.index.table.names()
+            names = shapes or daemon.motion.index.table.names()
             out = []
             for name in names:
                 try:

@@ -21,7 +21,15 @@ enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
 Baseline in the same run: the first ``--baseline`` seconds idle (motors off,
 the same loop), so the ratio of CPU per cycle playing/idle is printed.
 
-    python bench/soak.py [--json] [--seconds 600] [--seed 1]
+``--hog`` runs a CPU-bound process at normal priority for the whole soak (a
+stand-in for the VR program on the lab PC); ``--realtime`` asks for the
+real-time set-up (SCHED_FIFO, memory locked, GC out of the cycle) for the
+daemon's loop and, when ``fo emulate`` has the flag, for the emulator; the
+JSON says what was granted (``realtime_granted``). Targets (10-minute soak
+with ``--hog``): missed + late <= 0.1 % with ``--realtime``, <= 1 % without;
+no fault either way.
+
+    python bench/soak.py [--json] [--seconds 600] [--seed 1] [--hog] [--realtime]
 
 The machine this runs on may be shared: the figures say how loaded it was
 (``loadavg``).
@@ -38,6 +46,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import asyncio
 import os
 import resource
+import subprocess
 import tempfile
 import time
 from typing import Any
@@ -47,12 +56,42 @@ from fo_firmware_host.daemon import api
 from fo_firmware_host.daemon.server import ClientInfo
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import State
+from fo_firmware_host.daemon.workers import die_with_parent
+from fo_firmware_host.emulated import daemon_config, fo_command, start_emulator, stop_process
+from fo_firmware_host.realtime import RealtimeRequest
 from protocol.errors import FOError
-from tests.daemon.service_harness import make_config
-from tools.demo import _start_emulator, _stop
 
 CLIENT = ClientInfo(1, "bench", "bench")
-TARGET_FRACTION = 0.001
+TARGET_REALTIME = 0.001
+TARGET_NORMAL = 0.01
+HOG = "while True: pass"
+
+
+def _start_hog() -> subprocess.Popen[bytes]:
+    """One CPU-bound process at normal priority (dies with this one)."""
+    return subprocess.Popen([sys.executable, "-c", HOG], preexec_fn=die_with_parent)
+
+
+def _emulator_realtime(pid: int, has_flag: bool) -> str:
+    """How the emulator got its real-time scheduling: its own flag, or set here from outside.
+
+    An emulator without ``--realtime`` (older tree) gets SCHED_FIFO for its
+    main thread from this process (it blocks on a timerfd between wakeups).
+    """
+    if has_flag:
+        return "fo emulate --realtime"
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(20))
+    except OSError as exc:
+        return f"refused: {exc.strerror}"
+    return "SCHED_FIFO 20 set by the bench"
+
+
+def _emulator_has_realtime() -> bool:
+    """True when this tree's `fo emulate` takes --realtime (an older one does not)."""
+    out = subprocess.run(fo_command("emulate", "--help"), capture_output=True, text=True,
+                         timeout=60, check=False)
+    return "--realtime" in out.stdout
 
 
 def _cpu_s() -> float:
@@ -68,9 +107,11 @@ def _proc_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def _soak(link: str, seconds: float, baseline: float, tmp: Path) -> dict[str, Any]:
-    cfg = make_config(tmp, link)
-    daemon = Daemon(cfg, shape_hz=25.0, online_correction=False)
+async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime: bool
+                ) -> dict[str, Any]:
+    cfg = daemon_config(tmp, link)
+    request = RealtimeRequest.full() if realtime else RealtimeRequest()
+    daemon = Daemon(cfg, shape_hz=25.0, online_correction=False, realtime=request)
     task = asyncio.create_task(daemon.run())
     out: dict[str, Any] = {}
     try:
@@ -83,7 +124,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path) -> dict[s
                 raise RuntimeError(f"not idle: {daemon.sm.state.value} ({daemon.sm.reason})")
             await asyncio.sleep(0.05)
         loop = daemon.loop
-        assert loop is not None and daemon.index is not None
+        assert loop is not None and daemon.motion.index is not None
 
         def snap() -> tuple[float, float, int, int, int]:
             s = (daemon.loop or loop).stats  # the first loop's counters if the link dropped
@@ -92,7 +133,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path) -> dict[s
         b0 = snap()
         await asyncio.sleep(baseline)
         b1 = snap()
-        names = daemon.index.table.names()
+        names = daemon.motion.index.table.names()
         try:
             await daemon.handle(CLIENT, api.Enable())
             await daemon.handle(CLIENT, api.Play(shapes=tuple(names), dwell_s=0.5, loop=True))
@@ -108,6 +149,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path) -> dict[s
         p1 = snap()
         out["fault_after_s"] = fault_after
         st = daemon.status()
+        out["realtime"] = st["realtime"]
         out["state_at_end"] = st["state"]
         out["reason_at_end"] = st["reason"]
         out["loop"] = st["loop"]
@@ -136,19 +178,34 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=600.0, help="playing time (default 600)")
     p.add_argument("--baseline", type=float, default=10.0, help="idle seconds first")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--hog", action="store_true",
+                   help="a CPU-bound process at normal priority for the whole soak")
+    p.add_argument("--realtime", action="store_true",
+                   help="SCHED_FIFO, memory lock and GC set-up for the daemon and the emulator")
     args = p.parse_args()
     load0 = os.getloadavg()
-    with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
-        tmp = Path(tmpdir)
-        emu, info = _start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log")
-        emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
-        t0 = time.monotonic()
-        try:
-            res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp))
-        finally:
-            emu_cpu = (_proc_cpu_s(emu.pid) or 0.0) - emu_cpu0
-            wall = time.monotonic() - t0
-            _stop(emu)
+    emu_realtime = args.realtime and _emulator_has_realtime()
+    hog = _start_hog() if args.hog else None
+    try:
+        with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
+            tmp = Path(tmpdir)
+            emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
+                                       extra=["--realtime"] if emu_realtime else [])
+            emu_rt = _emulator_realtime(emu.pid, emu_realtime) if args.realtime else None
+            emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
+            t0 = time.monotonic()
+            try:
+                res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp,
+                                        args.realtime))
+            finally:
+                emu_cpu = (_proc_cpu_s(emu.pid) or 0.0) - emu_cpu0
+                wall = time.monotonic() - t0
+                stop_process(emu)
+    finally:
+        stop_process(hog, timeout=2.0)
+    target = TARGET_REALTIME if args.realtime else TARGET_NORMAL
+    grant = res.get("realtime")
+    realtime_granted = bool(grant and grant["granted"]) if args.realtime else None
     play, idle = res["play"], res["idle"]
     cycles = max(play["cycles"], 1)
     expected = play["cycles"] + play["missed"]
@@ -162,7 +219,9 @@ def main() -> int:
         "seconds": play["wall_s"], "seed": args.seed, "link": info["link"],
         "cycles": play["cycles"], "syncs_expected": expected,
         "late_cycles": play["late"], "missed_cycles": play["missed"],
-        "missed_or_late_fraction": frac, "missed_or_late_target": TARGET_FRACTION,
+        "missed_or_late_fraction": frac, "missed_or_late_target": target,
+        "realtime": args.realtime, "realtime_granted": realtime_granted,
+        "realtime_grant": grant, "emulator_realtime": emu_rt, "hog": args.hog,
         "no_fault": no_fault, "state_at_end": res["state_at_end"],
         "reason_at_end": res["reason_at_end"], "enable_error": res.get("enable_error"),
         "fault_after_s": res.get("fault_after_s"),
@@ -180,13 +239,13 @@ def main() -> int:
         "live_shape": res.get("shape"),
         "loadavg_before": load0, "loadavg_after": os.getloadavg(),
     }
-    ok = frac <= TARGET_FRACTION and no_fault
+    ok = frac <= target and no_fault
     comp = figures["loop_compute"] or {}
     lat = figures["host_latency"] or {}
     rows = [
         ("cycles / SYNCs expected", f"{play['cycles']} / {expected}", "-", "-"),
-        ("missed + late", f"{play['missed']} + {play['late']} = {frac * 100:.3f} %", "<= 0.1 %",
-         verdict(frac <= TARGET_FRACTION)),
+        ("missed + late", f"{play['missed']} + {play['late']} = {frac * 100:.3f} %",
+         f"<= {target * 100:g} %", verdict(frac <= target)),
         ("state at end", f"{res['state_at_end']} ({res['reason_at_end']})"
          + (f", after {res['fault_after_s']:.1f} s" if res.get("fault_after_s") else ""),
          "enabled, no fault", verdict(no_fault)),
@@ -203,6 +262,9 @@ def main() -> int:
          "-", "-"),
         ("telemetry records / dropped", f"{figures['telemetry']}", "none dropped", "-"),
         ("load average before / after", f"{load0[0]:.2f} / {os.getloadavg()[0]:.2f}", "-", "-"),
+        ("hog / realtime (granted)", f"{args.hog} / {args.realtime} ({realtime_granted}"
+         + ("" if not grant or not grant["refused"] else "; " + "; ".join(grant["refused"]))
+         + f"), emulator realtime: {emu_rt}", "-", "-"),
     ]
     emit(f"soak: {play['wall_s']:.0f} s real time over {info['link']} at 1 kHz", figures, rows,
          as_json=args.json)

@@ -33,9 +33,9 @@ from __future__ import annotations
 import enum
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING, Any, Final, Generic, TypeVar
 
 from fo_firmware_host.table_spec import KINDS
 from protocol.errors import FOError
@@ -109,6 +109,11 @@ class ApiError(FOError):
 
 
 # ---------------------------------------------------------------------------- requests
+#
+# Each request class carries its own field parser (``parse``) and is named once
+# in :data:`OPS`; the daemon registers one handler per class in a
+# :class:`Handlers` table (the server answers :data:`SERVER_OPS` itself), so a
+# new request is one class here plus one handler there.
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -116,6 +121,11 @@ class Request:
     """Base of every request: ``id`` is echoed in the reply."""
 
     id: RequestId = None
+
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> Request:
+        """The request from its fields (a request without fields by default)."""
+        return cls(id=f.rid)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -149,12 +159,28 @@ class Auth(Request):
 
     token: str = field(repr=False)
 
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> Auth:
+        token = f.take("token", required=True)
+        if not isinstance(token, str):
+            raise f.fail(ErrorCode.BAD_TYPE, "token", f"expected a string, got {_kind(token)}")
+        return cls(id=f.rid, token=token)
+
 
 @dataclass(frozen=True, kw_only=True)
 class LoadTable(Request):
     """Load a table file (a file name inside the configured table directory)."""
 
     table: str
+
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> LoadTable:
+        name = f.string("table", required=True)
+        assert name is not None
+        if "/" in name or "\\" in name or name in (".", "..") or "\x00" in name:
+            raise f.fail(ErrorCode.OUT_OF_RANGE, "table",
+                         f"{name!r} must be a file name inside the table directory")
+        return cls(id=f.rid, table=name)
 
 
 @dataclass(frozen=True)
@@ -191,15 +217,51 @@ class GotoShape(MotionRequest):
     surface: SurfaceTarget | None = None
     duration_s: float | None = None
 
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> GotoShape:
+        takeover = f.boolean("takeover", False)
+        shape = f.string("shape")
+        entry = f.integer("entry", 0, 1_000_000)
+        angles = _angles(f, limits)
+        surface = _surface(f)
+        _one_target(f, shape=shape, entry=entry, angles=angles, surface=surface)
+        duration = f.number("duration_s", 0.0, MAX_DURATION_S)
+        return cls(id=f.rid, takeover=takeover, shape=shape, entry=entry, angles=angles,
+                   surface=surface, duration_s=duration)
+
 
 @dataclass(frozen=True, kw_only=True)
 class Play(MotionRequest):
-    """Play table entries in order, ``dwell_s`` at each, optionally looping."""
+    """Play table entries in order, ``dwell_s`` at each, optionally looping.
+
+    The play outlives the client that asked for it (like ``goto-shape``); a
+    new motion, disable or e-stop ends it.
+    """
 
     shapes: tuple[str, ...]
     dwell_s: float = 1.0
     duration_s: float | None = None
     loop: bool = False
+
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> Play:
+        takeover = f.boolean("takeover", False)
+        raw = f.array("shapes", required=True, max_len=MAX_PLAY_SHAPES)
+        assert raw is not None
+        if not raw:
+            raise f.fail(ErrorCode.OUT_OF_RANGE, "shapes", "must name at least one shape")
+        names = []
+        for i, v in enumerate(raw):
+            if not isinstance(v, str) or not v or len(v) > MAX_NAME_LEN:
+                raise f.fail(ErrorCode.BAD_TYPE, f"shapes[{i}]",
+                             f"expected a shape name, got {_kind(v)}")
+            names.append(v)
+        dwell = f.number("dwell_s", 0.0, MAX_DWELL_S, default=1.0)
+        duration = f.number("duration_s", 0.0, MAX_DURATION_S)
+        loop = f.boolean("loop", False)
+        assert dwell is not None
+        return cls(id=f.rid, takeover=takeover, shapes=tuple(names), dwell_s=dwell,
+                   duration_s=duration, loop=loop)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -215,6 +277,15 @@ class StreamShapes(MotionRequest):
     angles: tuple[float, ...] | None = None
     surface: SurfaceTarget | None = None
 
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> StreamShapes:
+        takeover = f.boolean("takeover", False)
+        shape = f.string("shape")
+        angles = _angles(f, limits)
+        surface = _surface(f)
+        _one_target(f, shape=shape, angles=angles, surface=surface)
+        return cls(id=f.rid, takeover=takeover, shape=shape, angles=angles, surface=surface)
+
 
 @dataclass(frozen=True, kw_only=True)
 class SetGains(MotionRequest):
@@ -226,12 +297,39 @@ class SetGains(MotionRequest):
     axes: tuple[int, ...] | None = None
     """Restrict to these axes (None: all)."""
 
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> SetGains:
+        takeover = f.boolean("takeover", False)
+        n = limits.n_axes
+        kp, ki, kd = (_gain(f, g, n) for g in ("kp", "ki", "kd"))
+        if kp is None and ki is None and kd is None:
+            raise ApiError(ErrorCode.MISSING_FIELD, "set-gains: give at least one of kp, ki, kd",
+                           f.rid)
+        raw_axes = f.array("axes", max_len=n)
+        axes = None
+        if raw_axes is not None:
+            if not raw_axes:
+                raise f.fail(ErrorCode.OUT_OF_RANGE, "axes", "must list at least one axis")
+            axes = tuple(f.check_integer(f"axes[{i}]", a, 0, n - 1) for i, a in enumerate(raw_axes))
+            if len(set(axes)) != len(axes):
+                raise f.fail(ErrorCode.OUT_OF_RANGE, "axes", "lists an axis twice")
+            if any(isinstance(g, tuple) for g in (kp, ki, kd)):
+                raise f.fail(ErrorCode.CONFLICTING_FIELDS, "axes",
+                             "per-axis gain lists already name every axis")
+        return cls(id=f.rid, takeover=takeover, kp=kp, ki=ki, kd=kd, axes=axes)
+
 
 @dataclass(frozen=True, kw_only=True)
 class Subscribe(Request):
     """Stream telemetry events to this client at ``rate_hz`` (<= 100)."""
 
     rate_hz: float = 20.0
+
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> Subscribe:
+        rate = f.number("rate_hz", 0.0, MAX_SUBSCRIBE_HZ, default=20.0, lo_open=True)
+        assert rate is not None
+        return cls(id=f.rid, rate_hz=rate)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -261,6 +359,53 @@ OPS: Final[dict[str, type[Request]]] = {
     "unsubscribe": Unsubscribe,
 }
 OP_OF: Final[dict[type[Request], str]] = {cls: op for op, cls in OPS.items()}
+SERVER_OPS: Final[frozenset[type[Request]]] = frozenset({Auth, Subscribe, Unsubscribe})
+"""Requests the API server answers itself; the daemon handles every other op."""
+
+Ctx = TypeVar("Ctx")
+R = TypeVar("R", bound=Request)
+Reply = Awaitable[Mapping[str, Any]]
+Handler = Callable[[Ctx, Any, Any], Reply]
+
+
+class Handlers(Generic[Ctx]):
+    """One handler per request class: the daemon's side of :data:`OPS` (one switch).
+
+        HANDLERS = Handlers[Daemon]()
+
+        @HANDLERS.serves(Status)
+        async def status(daemon, client, request): ...
+    """
+
+    def __init__(self) -> None:
+        self._table: dict[type[Request], Handler[Ctx]] = {}
+
+    def serves(self, cls: type[R]
+               ) -> Callable[[Callable[[Ctx, Any, R], Reply]], Callable[[Ctx, Any, R], Reply]]:
+        """Register the decorated coroutine function as the handler of ``cls``."""
+        if cls not in OP_OF:
+            raise ValueError(f"{cls.__name__} is not a request of OPS")
+
+        def register(fn: Callable[[Ctx, Any, R], Reply]) -> Callable[[Ctx, Any, R], Reply]:
+            if cls in self._table:
+                raise ValueError(f"{cls.__name__} has a handler already")
+            self._table[cls] = fn
+            return fn
+
+        return register
+
+    def missing(self) -> set[str]:
+        """Ops that neither the server nor a registered handler answers."""
+        return {op for op, cls in OPS.items() if cls not in self._table and cls not in SERVER_OPS}
+
+    async def serve(self, ctx: Ctx, client: Any, request: Request) -> Mapping[str, Any]:
+        """Run the handler of ``request``'s class (``unknown-op`` if none)."""
+        fn = self._table.get(type(request))
+        if fn is None:
+            raise ApiError(ErrorCode.UNKNOWN_OP,
+                           f"{OP_OF.get(type(request), type(request).__name__)} is not served "
+                           "here", request.id)
+        return await fn(ctx, client, request)
 
 
 # ---------------------------------------------------------------------------- limits
@@ -501,81 +646,6 @@ def _gain(f: _Fields, name: str, n_axes: int) -> float | tuple[float, ...] | Non
     return f.check_number(name, value, lo, hi)
 
 
-def _parse_fields(cls: type[Request], f: _Fields, limits: RequestLimits) -> Request:
-    rid = f.rid
-    if cls in (Status, Enable, Disable, Estop, ClearFault, Unsubscribe):
-        return cls(id=rid)
-    if cls is Auth:
-        token = f.take("token", required=True)
-        if not isinstance(token, str):
-            raise f.fail(ErrorCode.BAD_TYPE, "token", f"expected a string, got {_kind(token)}")
-        return Auth(id=rid, token=token)
-    if cls is LoadTable:
-        name = f.string("table", required=True)
-        assert name is not None
-        if "/" in name or "\\" in name or name in (".", "..") or "\x00" in name:
-            raise f.fail(ErrorCode.OUT_OF_RANGE, "table",
-                         f"{name!r} must be a file name inside the table directory")
-        return LoadTable(id=rid, table=name)
-    if cls is Subscribe:
-        rate = f.number("rate_hz", 0.0, MAX_SUBSCRIBE_HZ, default=20.0, lo_open=True)
-        assert rate is not None
-        return Subscribe(id=rid, rate_hz=rate)
-    takeover = f.boolean("takeover", False)
-    if cls is GotoShape:
-        shape = f.string("shape")
-        entry = f.integer("entry", 0, 1_000_000)
-        angles = _angles(f, limits)
-        surface = _surface(f)
-        _one_target(f, shape=shape, entry=entry, angles=angles, surface=surface)
-        duration = f.number("duration_s", 0.0, MAX_DURATION_S)
-        return GotoShape(id=rid, takeover=takeover, shape=shape, entry=entry, angles=angles,
-                         surface=surface, duration_s=duration)
-    if cls is StreamShapes:
-        shape = f.string("shape")
-        angles = _angles(f, limits)
-        surface = _surface(f)
-        _one_target(f, shape=shape, angles=angles, surface=surface)
-        return StreamShapes(id=rid, takeover=takeover, shape=shape, angles=angles,
-                            surface=surface)
-    if cls is Play:
-        raw = f.array("shapes", required=True, max_len=MAX_PLAY_SHAPES)
-        assert raw is not None
-        if not raw:
-            raise f.fail(ErrorCode.OUT_OF_RANGE, "shapes", "must name at least one shape")
-        names = []
-        for i, v in enumerate(raw):
-            if not isinstance(v, str) or not v or len(v) > MAX_NAME_LEN:
-                raise f.fail(ErrorCode.BAD_TYPE, f"shapes[{i}]",
-                             f"expected a shape name, got {_kind(v)}")
-            names.append(v)
-        dwell = f.number("dwell_s", 0.0, MAX_DWELL_S, default=1.0)
-        duration = f.number("duration_s", 0.0, MAX_DURATION_S)
-        loop = f.boolean("loop", False)
-        assert dwell is not None
-        return Play(id=rid, takeover=takeover, shapes=tuple(names), dwell_s=dwell,
-                    duration_s=duration, loop=loop)
-    if cls is SetGains:
-        n = limits.n_axes
-        kp, ki, kd = (_gain(f, g, n) for g in ("kp", "ki", "kd"))
-        if kp is None and ki is None and kd is None:
-            raise ApiError(ErrorCode.MISSING_FIELD, "set-gains: give at least one of kp, ki, kd",
-                           rid)
-        raw_axes = f.array("axes", max_len=n)
-        axes = None
-        if raw_axes is not None:
-            if not raw_axes:
-                raise f.fail(ErrorCode.OUT_OF_RANGE, "axes", "must list at least one axis")
-            axes = tuple(f.check_integer(f"axes[{i}]", a, 0, n - 1) for i, a in enumerate(raw_axes))
-            if len(set(axes)) != len(axes):
-                raise f.fail(ErrorCode.OUT_OF_RANGE, "axes", "lists an axis twice")
-            if any(isinstance(g, tuple) for g in (kp, ki, kd)):
-                raise f.fail(ErrorCode.CONFLICTING_FIELDS, "axes",
-                             "per-axis gain lists already name every axis")
-        return SetGains(id=rid, takeover=takeover, kp=kp, ki=ki, kd=kd, axes=axes)
-    raise AssertionError(f"no parser for {cls.__name__}")  # pragma: no cover
-
-
 def parse_request(line: bytes | str | Mapping[str, Any], limits: RequestLimits) -> AnyRequest:
     """One typed request from one line (or a decoded object); :class:`ApiError` if refused."""
     obj = dict(line) if isinstance(line, Mapping) else decode_line(line)
@@ -598,7 +668,7 @@ def parse_request(line: bytes | str | Mapping[str, Any], limits: RequestLimits) 
         raise ApiError(ErrorCode.UNKNOWN_OP,
                        f"unknown op {op[:40]!r} (one of {', '.join(OPS)})", rid)
     f = _Fields(obj, rid, op)
-    request = _parse_fields(cls, f, limits)
+    request = cls.parse(f, limits)
     f.done()
     return request  # type: ignore[return-value]
 
@@ -717,6 +787,7 @@ class RateLimiter:
 __all__ = [
     "MAX_LINE",
     "OPS",
+    "SERVER_OPS",
     "AnyRequest",
     "ApiError",
     "Auth",
@@ -726,6 +797,7 @@ __all__ = [
     "ErrorCode",
     "Estop",
     "GotoShape",
+    "Handlers",
     "LoadTable",
     "MotionOwnership",
     "MotionRequest",

@@ -22,6 +22,8 @@ naming the file and the key::
     [api.tcp]     host = "127.0.0.1", port = 7878, token_file = "" | token = ""
     [telemetry]   enabled = true, directory = "telemetry", chunk_cycles = 60000,
                   max_bytes = 2_000_000_000, queue_cycles = 16384
+    [realtime]    policy = "" | "fifo" | "rr", priority = 20, cpus = [],
+                  lock_memory = false, gc = false     (opt-in; refusals are warnings)
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY
+from fo_firmware_host.realtime import RealtimeRequest
 from protocol.errors import FileFormatError, LinkURLError
 from protocol.link_url import EmuLink, parse_link
 
@@ -147,6 +150,26 @@ class TelemetrySettings:
 
 
 @dataclass(frozen=True)
+class RealtimeSettings:
+    """Opt-in real-time set-up of the loop's thread (:mod:`fo_firmware_host.realtime`)."""
+
+    policy: str = ""
+    """"" (normal scheduling), "fifo" or "rr"."""
+    priority: int = 20
+    cpus: tuple[int, ...] | None = None
+    """CPU affinity (None: any CPU)."""
+    lock_memory: bool = False
+    gc: bool = False
+    """Keep the garbage collector out of the cycle (frozen after start-up, run in the slack)."""
+
+    def request(self) -> RealtimeRequest:
+        """What to ask the system for."""
+        policy = self.policy if self.policy in ("fifo", "rr") else None
+        return RealtimeRequest(policy=policy, priority=self.priority,  # type: ignore[arg-type]
+                               cpus=self.cpus, lock_memory=self.lock_memory, freeze_gc=self.gc)
+
+
+@dataclass(frozen=True)
 class DaemonConfig:
     """The whole configuration; :func:`load_config` builds it from a file."""
 
@@ -159,6 +182,7 @@ class DaemonConfig:
     control: ControlSettings = ControlSettings()
     api: ApiSettings = field(default_factory=ApiSettings)
     telemetry: TelemetrySettings = TelemetrySettings()
+    realtime: RealtimeSettings = RealtimeSettings()
     source: Path | None = None
     """The file this was loaded from (None for the built-in defaults)."""
 
@@ -370,8 +394,31 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
         )
         sec.done()
 
+    realtime = RealtimeSettings()
+    if (sec := top.section("realtime")) is not None:
+        realtime = _realtime(sec)
+
     top.done()
-    return DaemonConfig(link, module, calibration, tables, table, limits, control, api, telemetry)
+    return DaemonConfig(link, module, calibration, tables, table, limits, control, api, telemetry,
+                        realtime)
+
+
+def _realtime(sec: _Section) -> RealtimeSettings:
+    policy = sec.string("policy", "")
+    if policy not in ("", "fifo", "rr"):
+        raise sec.error("policy", f"{policy!r}: expected \"fifo\", \"rr\" or \"\" (normal)")
+    priority = sec.number("priority", 20, 1, 99, integer=True)
+    raw = sec.data.pop("cpus", None)
+    cpus = None
+    if raw is not None:
+        if not isinstance(raw, list) or any(isinstance(c, bool) or not isinstance(c, int)
+                                            or c < 0 for c in raw):
+            raise sec.error("cpus", f"must be a list of CPU numbers like [1], got {raw!r}")
+        cpus = tuple(sorted(set(raw))) or None
+    out = RealtimeSettings(policy, priority, cpus, sec.boolean("lock_memory", False),
+                           sec.boolean("gc", False))
+    sec.done()
+    return out
 
 
 def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
@@ -397,6 +444,7 @@ __all__ = [
     "DaemonConfig",
     "Limits",
     "ModuleLayout",
+    "RealtimeSettings",
     "TcpListener",
     "TelemetrySettings",
     "default_socket_path",

@@ -56,13 +56,20 @@ class Histogram:
         counts = np.histogram(self.samples(), bins=[0.0, *edges, np.inf])[0]
         return [(edge, int(c)) for edge, c in zip([*edges, np.inf], counts, strict=True)]
 
-    def summary(self) -> dict[str, Any]:
-        """Count and p50/p99/max in microseconds."""
+    def summary(self, last: int | None = None) -> dict[str, Any]:
+        """Count and p50/p99/max in microseconds (of the newest ``last`` samples if given).
+
+        ``last`` keeps the cost in tens of microseconds (the whole ring takes ms).
+        """
         data = self.samples()
         if not len(data):
             return {"count": 0}
+        out: dict[str, Any] = {"count": self.count}
+        if last is not None and last < len(data):
+            data = data[np.arange(self.count - last, self.count) % len(data)]
+            out["window"] = last
         p50, p99 = np.percentile(data, [50, 99])
-        return {"count": self.count, "p50_us": round(float(p50) * 1e6, 1),
+        return {**out, "p50_us": round(float(p50) * 1e6, 1),
                 "p99_us": round(float(p99) * 1e6, 1), "max_us": round(float(data.max()) * 1e6, 1)}
 
 
@@ -109,8 +116,8 @@ class LinkStats:
         """Serial frames missing according to the frame sequence numbers."""
         return self.framing().get("seq_gaps", 0)
 
-    def as_dict(self) -> dict[str, Any]:
-        """Every counter and the two latency summaries, JSON-able."""
+    def as_dict(self, last: int | None = None) -> dict[str, Any]:
+        """Every counter and the two latency summaries (see :meth:`Histogram.summary`)."""
         out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
@@ -121,8 +128,8 @@ class LinkStats:
             out["framing"] = framing
             out["crc_errors"] = framing.get("crc_errors", 0)
             out["seq_gaps"] = framing.get("seq_gaps", 0)
-        out["sync_to_feedback"] = self.sync_to_feedback.summary()
-        out["feedback_to_command"] = self.feedback_to_command.summary()
+        out["sync_to_feedback"] = self.sync_to_feedback.summary(last)
+        out["feedback_to_command"] = self.feedback_to_command.summary(last)
         return out
 
 

@@ -4,29 +4,18 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
-from fo_firmware_host.daemon.config import ApiSettings, DaemonConfig, Limits, TelemetrySettings
+from fo_firmware_host.daemon.config import DaemonConfig
 from fo_firmware_host.daemon.service import Daemon
+from fo_firmware_host.emulated import daemon_config
 from tests.daemon.conftest import LineClient
-from tools.demo import data_dir, shipped_calibration
 
 SEED = 1
 WAIT_S = 20.0
-
-
-def make_config(tmp: Path, link: str = f"emu://?seed={SEED}", **changes: Any) -> DaemonConfig:
-    cfg = DaemonConfig(link=link, calibration=shipped_calibration(SEED), tables=data_dir(),
-                       table="demo_shapes.fot", api=ApiSettings(socket=tmp / "fo.sock"),
-                       telemetry=TelemetrySettings(directory=tmp / "telemetry"))
-    limits = changes.pop("limits", None)
-    if limits:
-        cfg = dataclasses.replace(cfg, limits=dataclasses.replace(Limits(), **limits))
-    return dataclasses.replace(cfg, **changes)
 
 
 async def wait_until(pred: Callable[[], Any], timeout: float = WAIT_S, what: str = "") -> Any:
@@ -51,7 +40,7 @@ async def running(tmp: Path, *, link: str = f"emu://?seed={SEED}", shape_hz: flo
                   online_correction: bool = False, cfg: DaemonConfig | None = None,
                   **changes: Any) -> AsyncIterator[tuple[Daemon, LineClient]]:
     """A Daemon in idle and a connected API client; stopped (bounded) on exit."""
-    config = cfg or make_config(tmp, link, **changes)
+    config = cfg or daemon_config(tmp, link, **changes)
     daemon = Daemon(config, shape_hz=shape_hz, online_correction=online_correction)
     task = asyncio.create_task(daemon.run())
     client: LineClient | None = None

@@ -9,8 +9,8 @@ import pytest
 
 from fo_firmware_host.daemon.api import ApiError, RequestLimits, SurfaceTarget
 from fo_firmware_host.daemon.player import ShapeIndex, ShapePlayer, Target
+from fo_firmware_host.emulated import data_dir
 from fo_firmware_host.tables import Table, TableEntry, failed_solution, read_table
-from tools.demo import data_dir
 
 LIM = np.full(24, 0.436)
 VMAX, AMAX = 2.0, 20.0

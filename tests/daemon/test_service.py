@@ -21,19 +21,18 @@ from fo_firmware_host.control.controller import AxisStatus
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import FaultFlag, State
 from fo_firmware_host.daemon.telemetry import STATE_CODE, load_telemetry
+from fo_firmware_host.emulated import daemon_config, data_dir
 from fo_firmware_host.tables import read_table
 from protocol import codec
 from protocol.schema import AxisMode, Command, FaultBit
 from tests.daemon.conftest import LineClient
 from tests.daemon.service_harness import (
     error,
-    make_config,
     ok,
     running,
     sim_sleep,
     wait_until,
 )
-from tools.demo import data_dir
 
 pytestmark = pytest.mark.timeout(90)
 OFF = int(AxisStatus.OFF)
@@ -88,11 +87,11 @@ async def test_corrupt_table_is_refused(tmp_path: Path) -> None:
     data = bytearray(good.read_bytes())
     data[200] ^= 0x01
     (tables / "bad.fot").write_bytes(bytes(data))
-    cfg = make_config(tmp_path, tables=tables, table="good.fot")
+    cfg = daemon_config(tmp_path, tables=tables, table="good.fot")
     async with running(tmp_path, cfg=cfg) as (daemon, c):
         reply = await c.call({"op": "load-table", "table": "bad.fot"})
         assert reply["error"]["code"] == "bad-state" and "CRC" in reply["error"]["message"]
-        assert daemon.index is not None and daemon.index.name == "good.fot"  # kept
+        assert daemon.motion.index is not None and daemon.motion.index.name == "good.fot"  # kept
 
 
 async def test_ownership_and_takeover(tmp_path: Path) -> None:
@@ -117,15 +116,15 @@ async def test_goto_tracks_the_table_entry(tmp_path: Path) -> None:
         r = await ok(c, op="goto-shape", shape="bowl")
         await sim_sleep(daemon, r["duration_s"] + 0.4)
         tick = daemon.last_tick
-        assert tick is not None and not daemon.player.moving(daemon.now)
+        assert tick is not None and not daemon.motion.player.moving(daemon.now)
         want = entry_angles("bowl")
         np.testing.assert_allclose(tick.setpoint_rad, want, atol=1e-9)
         assert np.max(np.abs(tick.measured_rad - want)) < np.radians(1.5)
-        st = await wait_until(lambda: daemon.shape is not None and daemon.shape.ok
-                              and daemon.shape.target == "bowl", what="a live shape")
+        st = await wait_until(lambda: daemon.live.report is not None and daemon.live.report.ok
+                              and daemon.live.report.target == "bowl", what="a live shape")
         assert st
-        assert daemon.shape is not None and daemon.shape.node_err_mm is not None
-        assert daemon.shape.node_err_mm < 2.0 and daemon.shape.dm_mm is not None
+        assert daemon.live.report is not None and daemon.live.report.node_err_mm is not None
+        assert daemon.live.report.node_err_mm < 2.0 and daemon.live.report.dm_mm is not None
 
 
 async def test_stream_holds_after_idle_timeout(tmp_path: Path) -> None:
@@ -135,7 +134,7 @@ async def test_stream_holds_after_idle_timeout(tmp_path: Path) -> None:
             await ok(c, op="stream-shapes", surface={"kind": "sphere", "rho": rho})
             await sim_sleep(daemon, 0.02)
         assert daemon.motion_active()
-        await sim_sleep(daemon, daemon.player.stream_idle_s + 0.3)
+        await sim_sleep(daemon, daemon.motion.player.stream_idle_s + 0.3)
         assert not daemon.motion_active()
         assert daemon.sm.state is State.ENABLED  # holding, not off
         p1 = daemon.last_tick.setpoint_rad.copy()  # type: ignore[union-attr]

@@ -16,7 +16,7 @@ from fo_firmware_host.control.controller import AxisStatus
 from fo_firmware_host.daemon.client import ApiClient
 from fo_firmware_host.daemon.state import State
 from fo_firmware_host.daemon.telemetry import STATE_CODE, load_telemetry
-from tools.demo import data_dir, shipped_calibration
+from fo_firmware_host.emulated import data_dir, shipped_calibration
 
 pytestmark = pytest.mark.timeout(90)
 OFF = int(AxisStatus.OFF)

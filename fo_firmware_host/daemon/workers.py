@@ -1,0 +1,160 @@
+"""The daemon's worker processes: the live shape and the online re-solver.
+
+How it works: the kinematics must not hold the loop's GIL, so each job runs
+in a one-process pool of its own (:func:`start_pool`: ``spawn``, safe beside
+the telemetry thread). Pools start before the loop does (spawning blocks)
+and are warmed up once. Every worker dies with the daemon: its initializer
+asks Linux for ``PR_SET_PDEATHSIG`` = SIGKILL (and exits at once if the
+daemon is already gone), so a SIGKILL of the daemon leaves no process
+behind; the multiprocessing resource tracker exits once its last writer is
+gone. The loop never waits for a worker: :class:`LiveShape` submits a job
+when one is due and takes the answer on a later cycle.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import ctypes
+import logging
+import multiprocessing
+import os
+import signal
+import sys
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.daemon.live import SettleTracker, ShapeReport, measure, warm_up
+from fo_firmware_host.daemon.player import Target
+
+log = logging.getLogger("fo.daemon")
+
+FloatArray = NDArray[np.float64]
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """Ask Linux to SIGKILL this process when its parent dies (nothing elsewhere).
+
+    Safe as a ``preexec_fn`` and as a pool initializer: one system call.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+
+
+def _init_worker(parent: int) -> None:
+    die_with_parent()
+    if os.getppid() != parent:  # the daemon died before the request took effect
+        os._exit(0)
+
+
+def start_pool() -> concurrent.futures.ProcessPoolExecutor:
+    """A one-process pool whose worker dies with this process."""
+    return concurrent.futures.ProcessPoolExecutor(
+        1, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+        initargs=(os.getpid(),))
+
+
+async def started_pool() -> concurrent.futures.ProcessPoolExecutor:
+    """:func:`start_pool`, with the kinematics loaded in the worker (awaited, at start-up)."""
+    pool = start_pool()
+    await asyncio.wrap_future(pool.submit(warm_up))
+    return pool
+
+
+def _resolve_online(seed: Any, shape: Any) -> Any:
+    """Warm re-solve of ``shape`` from ``seed`` (runs in the worker process)."""
+    from fo_firmware_host.kinematics import ik
+
+    return ik.resolve(seed, shape.surface())
+
+
+class LiveShape:
+    """The measured pose every ``1/shape_hz`` s of loop time, and the settle time of a goto."""
+
+    def __init__(self, shape_hz: float) -> None:
+        self.shape_hz = shape_hz
+        self.pool: concurrent.futures.Executor | None = None
+        self.report: ShapeReport | None = None
+        """The newest measurement."""
+        self.settle = SettleTracker()
+        self._future: concurrent.futures.Future[ShapeReport] | None = None
+        self._target: Target | None = None
+        self._serial = 0
+        self._due = 0.0
+        self._warm: FloatArray | None = None
+
+    async def start(self) -> None:
+        if self.shape_hz > 0:
+            self.pool = await started_pool()
+
+    def step(self, t: float, measured: FloatArray, target: Target | None, serial: int) -> None:
+        """Take a finished measurement; submit the next one when due (never waits)."""
+        fut = self._future
+        if fut is not None and fut.done():
+            self._future = None
+            try:
+                report = fut.result()
+            except Exception as exc:
+                log.warning("live shape failed: %s", exc)
+            else:
+                self.report = report
+                self._warm = report.q if report.ok else None
+                self.settle.update(report, self._serial)
+        if self.pool is None or self._future is not None or t < self._due:
+            return
+        self._due = t + 1.0 / self.shape_hz
+        if target is not self._target:
+            self._target = target
+            self._warm = None
+        self._serial = serial
+        self._future = self.pool.submit(measure, t, measured.copy(), target, self._warm)
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = None
+
+
+class Resolver:
+    """Online warm re-solves of interpolated surface targets (seconds when IPOPT runs)."""
+
+    def __init__(self) -> None:
+        self.pool: concurrent.futures.Executor | None = None
+        self._future: concurrent.futures.Future[Any] | None = None
+        self._for: tuple[int, Target] | None = None
+
+    async def start(self) -> None:
+        self.pool = await started_pool()
+
+    def submit(self, serial: int, target: Target) -> None:
+        """Re-solve ``target`` of motion ``serial`` (one at a time; others are skipped)."""
+        if (self.pool is None or target.seed is None or target.shape is None
+                or self._future is not None):
+            return
+        self._future = self.pool.submit(_resolve_online, target.seed, target.shape)
+        self._for = (serial, target)
+
+    def poll(self) -> tuple[int, Target, Any] | None:
+        """(serial, target, solution) once a re-solve is done; None before (or if it failed)."""
+        fut, job = self._future, self._for
+        if fut is None or not fut.done() or job is None:
+            return None
+        self._future = self._for = None
+        try:
+            return (*job, fut.result())
+        except Exception as exc:  # a failed re-solve keeps the interpolated target
+            log.info("online re-solve of %s failed: %s", job[1].label, exc)
+            return None
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = None
+
+
+__all__ = ["LiveShape", "Resolver", "die_with_parent", "start_pool", "started_pool"]

@@ -1,0 +1,198 @@
+"""The emulated motor module as benches, tests and the demo use it (public helpers).
+
+    proc, info = start_emulator(seed=1, truth=tmp / "truth.json", log=tmp / "emulate.log")
+    cal = calibration_from_truth(read_truth(tmp / "truth.json"), info["serials"])
+    cfg = daemon_config(tmp, info["link"])          # shipped calibration and table
+    ...
+    stop_process(proc)
+
+The emulator runs as its own process, ``python -m tools.cli emulate --serial
+--json ...`` (real time over a pty, as in the lab); its first stdout line is
+the JSON ``info`` (link URL, boards, axes, serials). The ground truth comes
+from the JSON file that ``fo emulate --truth FILE`` writes, never from
+importing the emulator (``fo_firmware_host`` does not import ``hil_mock``).
+See docs/daemon.md ("Running it on the emulated module").
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+from protocol.errors import FOError
+
+if TYPE_CHECKING:
+    from fo_firmware_host.calibration.file import Calibration
+    from fo_firmware_host.daemon.config import DaemonConfig
+
+DEMO_SEED = 1
+"""The seed whose shipped calibration (made from the emulator's truth) ships with the package."""
+DEMO_TABLE = "demo_shapes.fot"
+START_TIMEOUT_S = 30.0
+
+
+class EmulatorError(FOError):
+    """The emulator process did not start or did not print its link."""
+
+
+def data_dir() -> Path:
+    """The package's data directory (shipped tables, calibrations, example config)."""
+    import fo_firmware_host.data
+
+    return Path(fo_firmware_host.data.__file__).resolve().parent
+
+
+def shipped_calibration(seed: int = DEMO_SEED) -> Path:
+    """The calibration file made from the seed's emulator truth (only seed 1 ships)."""
+    return data_dir() / f"demo_calibration_seed{seed}.json"
+
+
+def fo_command(*args: str) -> list[str]:
+    """The argv of an ``fo`` subcommand run with this interpreter."""
+    return [sys.executable, "-m", "tools.cli", *args]
+
+
+def read_truth(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The ground truth JSON written by ``fo emulate --truth FILE``."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise EmulatorError(f"{p}: cannot read the emulator's truth: {exc}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("axes"), list):
+        raise EmulatorError(f"{p}: not an emulator truth file (no 'axes' list)")
+    return data
+
+
+def calibration_from_truth(truth: dict[str, Any], serials: Sequence[int]) -> Calibration:
+    """A calibration file's content from the emulator's ground truth (``fo emulate --truth``).
+
+    What a perfect `fo calibrate` run would find: zero offsets, directions,
+    backlash, the sliding friction as Coulomb force, the drive constants.
+    """
+    from fo_firmware_host.calibration.file import AxisEntry, Calibration, Drive
+
+    axes = []
+    for a in truth["axes"]:
+        p = a["params"]
+        r_joint, r_drum = p["joint_radius_mm"] * 1e-3, p["capstan_radius_mm"] * 1e-3
+        axes.append(AxisEntry(
+            int(a["axis"]),
+            zero_offset_counts=float(a["zero_offset_counts"]) % 1024.0,
+            direction=int(a["direction"]),
+            motor_sign=1,
+            motor_counts_per_rad=p["motor_encoder_cpr"] / (2 * math.pi) * p["gear_ratio"]
+            * r_joint / r_drum,
+            backlash_rad=math.radians(a["backlash_deg"]),
+            coulomb_pos_n=float(a["sliding_tension_N"]),
+            coulomb_neg_n=float(a["sliding_tension_N"]),
+            drive=Drive(kt_nm_per_a=p["motor_kt_Nm_per_A"], gear_ratio=p["gear_ratio"],
+                        capstan_radius_m=r_drum, pretension_n=float(a["pretension_N"])),
+            quality={"source_truth": 1.0},
+        ))
+    boards = tuple((n + 1, int(s)) for n, s in enumerate(serials))
+    return Calibration(boards, tuple(axes), "emulator-truth", "2026-01-01T00:00:00Z")
+
+
+def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float = 1000.0,
+                   extra: Sequence[str] = (), timeout: float = START_TIMEOUT_S
+                   ) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+    """``fo emulate --serial --json`` in its own process; its info line once it serves.
+
+    ``extra`` is appended to the command line (``--faults ...``, ``--realtime``).
+    The process dies with its parent (Linux ``PR_SET_PDEATHSIG``).
+    """
+    from fo_firmware_host.daemon.workers import die_with_parent
+
+    cmd = fo_command("emulate", "--serial", "--json", "--seed", str(seed), "--truth", str(truth),
+                     "--sync-hz", f"{sync_hz:g}", *extra)
+    with log.open("w") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
+                                preexec_fn=die_with_parent)
+    assert proc.stdout is not None
+    info = _first_line(proc, proc.stdout, timeout)
+    if info is None:
+        stop_process(proc)
+        raise EmulatorError(f"fo emulate exited with {proc.returncode} or printed no link "
+                            f"within {timeout:g} s (see {log})")
+    return proc, info
+
+
+def _first_line(proc: subprocess.Popen[str], out: IO[str], timeout: float
+                ) -> dict[str, Any] | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        ready, _, _ = select.select([out], [], [], 0.2)
+        if ready:
+            line = out.readline()  # the emulator prints one whole line, flushed
+            if not line:
+                return None
+            try:
+                info = json.loads(line)
+            except ValueError:
+                return None
+            return info if isinstance(info, dict) else None
+    return None
+
+
+def stop_process(proc: subprocess.Popen[Any] | None, timeout: float = 15.0) -> int | None:
+    """SIGTERM, wait up to ``timeout`` s, then SIGKILL; the exit code (None if no process)."""
+    if proc is None:
+        return None
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return proc.returncode
+
+
+def daemon_config(tmp: Path, link: str = f"emu://?seed={DEMO_SEED}", **changes: Any
+                  ) -> DaemonConfig:
+    """A daemon config on ``link`` with the shipped calibration and table, files in ``tmp``.
+
+    ``limits={...}`` changes single limits; every other keyword replaces a field.
+    """
+    from fo_firmware_host.daemon.config import (
+        ApiSettings,
+        DaemonConfig,
+        Limits,
+        TelemetrySettings,
+    )
+
+    cfg = DaemonConfig(link=link, calibration=shipped_calibration(DEMO_SEED), tables=data_dir(),
+                       table=DEMO_TABLE, api=ApiSettings(socket=tmp / "fo.sock"),
+                       telemetry=TelemetrySettings(directory=tmp / "telemetry"))
+    limits = changes.pop("limits", None)
+    if limits:
+        cfg = dataclasses.replace(cfg, limits=dataclasses.replace(Limits(), **limits))
+    return dataclasses.replace(cfg, **changes)
+
+
+__all__ = [
+    "DEMO_SEED",
+    "DEMO_TABLE",
+    "EmulatorError",
+    "calibration_from_truth",
+    "daemon_config",
+    "data_dir",
+    "fo_command",
+    "read_truth",
+    "shipped_calibration",
+    "start_emulator",
+    "stop_process",
+]
