@@ -117,12 +117,14 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
     try:
         await asyncio.wait_for(daemon.ready.wait(), 60)
         deadline = time.monotonic() + 60
-        while daemon.sm.state is not State.IDLE:
+        while daemon.sm.state not in (State.IDLE, State.FAULT) or daemon.loop is None:
             if task.done():
                 task.result()
             if time.monotonic() > deadline:
                 raise RuntimeError(f"not idle: {daemon.sm.state.value} ({daemon.sm.reason})")
             await asyncio.sleep(0.05)
+        if daemon.sm.state is State.FAULT:  # reported (enable_error), the loop measured anyway
+            out["fault_before_enable"] = daemon.sm.reason
         loop = daemon.loop
         assert loop is not None and daemon.motion.index is not None
 
@@ -225,6 +227,7 @@ def main() -> int:
         "no_fault": no_fault, "state_at_end": res["state_at_end"],
         "reason_at_end": res["reason_at_end"], "enable_error": res.get("enable_error"),
         "fault_after_s": res.get("fault_after_s"),
+        "fault_before_enable": res.get("fault_before_enable"),
         "loop_hz": loop_hz, "loop_rate_ratio_to_1khz": loop_hz / 1000.0,
         "daemon_cpu_per_cycle_us": cpu_cycle_us,
         "daemon_cpu_share_of_core": play["cpu_s"] / max(play["wall_s"], 1e-9),

@@ -2,11 +2,13 @@
 
     fo daemon --config /etc/fo/daemon.toml            the configured link
     fo daemon --config daemon.toml --link emu://       the emulated module, in process
-    fo daemon --link serial:///dev/pts/5 --socket /tmp/fo.sock --tables DIR --table T.fot
+    fo daemon --link serial:///dev/pts/5 --socket /tmp/fo/daemon.sock --tables DIR --table T.fot
+    fo daemon --config daemon.toml --realtime --cpus 1  SCHED_FIFO, memory locked, GC out of
+                                                       the cycle (over the config's [realtime])
 
 Logs go to stderr (journald-friendly). SIGTERM stops cleanly (ramp down,
-motors off, telemetry flushed, exit 0); SIGHUP reloads the table. Heavy
-imports happen inside the command.
+motors off, telemetry flushed, exit 0); SIGHUP reloads the table; SIGUSR1 is
+an e-stop. Heavy imports happen inside the command.
 """
 
 from __future__ import annotations
@@ -53,12 +55,18 @@ def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
+    from fo_firmware_host.realtime import request_from_args
+
     cfg = _config(args)
-    return run_daemon(cfg, shape_hz=args.shape_hz, online_correction=not args.no_correction)
+    realtime = request_from_args(args)
+    return run_daemon(cfg, shape_hz=args.shape_hz, online_correction=not args.no_correction,
+                      realtime=None if realtime.empty else realtime)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `fo daemon`."""
+    from fo_firmware_host.realtime import add_arguments
+
     p = subparsers.add_parser("daemon", help="drive the motor module and serve the local API")
     p.add_argument("--config", metavar="FILE", help="daemon TOML config (default: built-in)")
     p.add_argument("--link", metavar="URL", help="link URL over the config's (e.g. emu://)")
@@ -73,4 +81,5 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-correction", action="store_true",
                    help="no online warm re-solve of interpolated surface targets")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_arguments(p)
     p.set_defaults(func=_run)

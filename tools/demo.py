@@ -1,109 +1,79 @@
 """`fo demo`: the whole system on the emulated motor module, in real time over a pty.
 
-    fo demo [--seed 1] [--out DIR] [--shapes flat,bowl,...] [--calibrate] [--json]
+    fo demo [--seed 1] [--out DIR] [--shapes flat,bowl,...] [--shipped-calibration]
+            [--lockstep] [--json]
 
 What it does, step by step (each step prints one line):
 
 1. starts the emulated module in real time on a pseudo-terminal serial link
    (a subprocess: ``fo emulate --serial --json --seed S --truth FILE``);
-2. picks the calibration: with ``--calibrate`` and a `fo calibrate` command
-   installed, runs its procedure against the module (minutes of module time);
-   otherwise the shipped calibration file matched to the demo seed
-   (``fo_firmware_host/data/demo_calibration_seed<S>.json``, made from the
-   emulator's ``--truth`` output by :func:`calibration_from_truth`; the output
-   says which, and how far the file is from this run's truth);
+2. calibrates it: ``fo calibrate all --yes`` over the same link, in real time,
+   writing ``DIR/calibration.json`` (``"calibration": "measured"``); with
+   ``--shipped-calibration`` the file made from the seed-1 emulator's ground
+   truth is used instead (``"shipped"``); the line says how far the file's
+   zero offsets are from this run's truth;
 3. starts the daemon (a subprocess: ``fo daemon --config DIR/daemon.toml``)
-   with the shipped pre-solved table ``fo_firmware_host/data/demo_shapes.fot``
-   (solving takes ~0.4-30 s per shape, so it ships; the daemon checks its CRC
-   and geometry);
+   on that file, with the shipped pre-solved table
+   ``fo_firmware_host/data/demo_shapes.fot``;
 4. enables it and plays the paper's shapes one by one (``goto-shape``), plus
    one surface between two grid entries (interpolated, then corrected online
    by the solver's warm re-solve), and an e-stop at the end;
 5. prints per shape the solver's (wanted) dm and am, the measured ones (the
    live shape: forward kinematics of the encoder angles), the measured pose's
-   deviation from the solver's predicted pose, and the settle time (goto ->
-   nodes within 1 mm and normals within 1 deg of the predicted pose);
-6. writes ``DIR/demo_shapes.png``: wanted surface, predicted and measured
-   nodes, for every shape; stops the daemon (SIGTERM: exit 0, motors off,
-   telemetry flushed) and the emulator.
+   deviation from the solver's predicted pose, and the settle time;
+6. writes ``DIR/demo_shapes.png``, stops the daemon (SIGTERM: exit 0) and the
+   emulator.
 
-The emulator and the daemon are separate processes (as in the lab), so the
-demo's own plotting never disturbs the 1 kHz loop. Under two minutes on a
-2-core machine (about 30-40 s).
+Nothing is hidden: a fault (at start or during a shape) is never cleared by
+the demo; it ends the run, is listed in the summary (``faults``) and makes
+the exit code 1. ``--json`` prints one summary object: ``wall_s``,
+``calibration``, ``faults``, ``late_fraction`` (late + skipped cycles over
+the cycles expected) and ``shapes`` (each ``name``, ``node_err_mm``,
+``normal_err_deg``, ``settle_s``). ``--lockstep`` runs the module inside the
+daemon (and the calibration) in simulated time (``emu://``), for an
+overloaded machine; the output says so.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
-import select
-import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
+from fo_firmware_host.emulated import (
+    DEMO_SEED,
+    calibration_from_truth,
+    data_dir,
+    fo_command,
+    read_truth,
+    shipped_calibration,
+    start_emulator,
+    stop_process,
+)
 from protocol.errors import FOError
 
-DEMO_SEED = 1
 DEMO_SHAPES = ("flat", "bowl", "dome", "trough", "ridge", "saddle",
                "paraboloid_A4_B2_ko0.1_kp1")
 DEMO_SURFACE = {"kind": "sphere", "rho": 2.25}
 """A sphere between the table's grid entries rho = 1.5 and 3 (interpolated, corrected online)."""
 SETTLE_TIMEOUT_S = 5.0
 HOLD_SAMPLES_S = 0.6
+CALIBRATE_TIMEOUT_S = 600.0
+NODE_TOL_MM = 1.0
+NORMAL_TOL_DEG = 1.0
 
 
 class DemoError(FOError):
     """The demo could not run (a process did not start or answer)."""
 
 
-def data_dir() -> Path:
-    import fo_firmware_host.data
-
-    return Path(fo_firmware_host.data.__file__).resolve().parent
-
-
-def shipped_calibration(seed: int) -> Path:
-    return data_dir() / f"demo_calibration_seed{seed}.json"
-
-
-def calibration_from_truth(truth: dict[str, Any], serials: list[int]) -> Any:
-    """A calibration file's content from the emulator's ground truth (``fo emulate --truth``).
-
-    What a perfect `fo calibrate` run would find: zero offsets, directions,
-    backlash, the sliding friction as Coulomb force, the drive constants.
-    """
-    from fo_firmware_host.calibration.file import AxisEntry, Calibration, Drive
-
-    axes = []
-    for a in truth["axes"]:
-        p = a["params"]
-        r_joint, r_drum = p["joint_radius_mm"] * 1e-3, p["capstan_radius_mm"] * 1e-3
-        axes.append(AxisEntry(
-            int(a["axis"]),
-            zero_offset_counts=float(a["zero_offset_counts"]) % 1024.0,
-            direction=int(a["direction"]),
-            motor_sign=1,
-            motor_counts_per_rad=p["motor_encoder_cpr"] / (2 * math.pi) * p["gear_ratio"]
-            * r_joint / r_drum,
-            backlash_rad=math.radians(a["backlash_deg"]),
-            coulomb_pos_n=float(a["sliding_tension_N"]),
-            coulomb_neg_n=float(a["sliding_tension_N"]),
-            drive=Drive(kt_nm_per_a=p["motor_kt_Nm_per_A"], gear_ratio=p["gear_ratio"],
-                        capstan_radius_m=r_drum, pretension_n=float(a["pretension_N"])),
-            quality={"source_truth": 1.0},
-        ))
-    boards = tuple((n + 1, int(s)) for n, s in enumerate(serials))
-    return Calibration(boards, tuple(axes), "emulator-truth", "2026-01-01T00:00:00Z")
-
-
-def _fo(*args: str) -> list[str]:
-    return [sys.executable, "-m", "tools.cli", *args]
+class _Faulted(DemoError):
+    """The daemon left enabled during a shape (its reason is the message)."""
 
 
 def _say(args: argparse.Namespace, text: str) -> None:
@@ -111,51 +81,38 @@ def _say(args: argparse.Namespace, text: str) -> None:
         print(text, flush=True)
 
 
-def _start_emulator(seed: int, truth: Path, log: Path, sync_hz: float = 1000.0
-                    ) -> tuple[subprocess.Popen[str], dict[str, Any]]:
-    proc = subprocess.Popen(_fo("emulate", "--serial", "--json", "--seed", str(seed),
-                                "--truth", str(truth), "--sync-hz", f"{sync_hz:g}"),
-                            stdout=subprocess.PIPE, stderr=log.open("w"), text=True)
-    assert proc.stdout is not None
-    deadline = time.monotonic() + 30.0
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise DemoError(f"fo emulate exited with {proc.returncode} (see {log})")
-        ready, _, _ = select.select([proc.stdout], [], [], 0.2)
-        if ready:
-            line = proc.stdout.readline()  # the emulator prints one whole line, flushed
-            if line:
-                return proc, json.loads(line)
-    proc.kill()
-    raise DemoError("fo emulate did not print its link within 30 s")
-
-
-def _calibrate(args: argparse.Namespace, out: Path, info: dict[str, Any], truth: Path
-               ) -> tuple[Path, str]:
-    import importlib.util
-
-    if args.calibrate and importlib.util.find_spec("tools.calibrate") is not None:
-        target = out / "calibration.json"
-        cmd = _fo("calibrate", "all", "--yes", "--link", info["link"], "-o", str(target))
-        _say(args, "calibration: running `" + " ".join(cmd[3:]) + "` (minutes of module time)")
-        rc = subprocess.run(cmd, check=False, timeout=600).returncode
-        if rc == 0 and target.exists():
-            return target, "fo calibrate all (run now)"
-        _say(args, f"calibration: fo calibrate failed (exit {rc}); using the shipped file")
-    elif args.calibrate:
-        _say(args, "calibration: no `fo calibrate` installed; using the shipped file")
+def _zero_difference(cal_path: Path, truth: dict[str, Any]) -> float:
+    """Largest zero-offset difference (counts) between a calibration file and the truth."""
     from fo_firmware_host.calibration.file import read_calibration
 
-    path = shipped_calibration(args.seed)
-    if not path.exists():
-        raise DemoError(f"no shipped calibration for seed {args.seed} ({path.name}); use "
-                        f"--seed {DEMO_SEED} or --calibrate")
-    cal = read_calibration(path)
-    want = json.loads(truth.read_text())
-    dz = max(abs(((e.zero_offset_counts - a["zero_offset_counts"]) + 512) % 1024 - 512)
-             for e, a in zip(cal.axes, want["axes"], strict=True))
-    return path, (f"shipped file {path.name} (from the seed-{args.seed} emulator's --truth; "
-                  f"max zero-offset difference to this run's truth {dz:.3g} counts)")
+    cal = read_calibration(cal_path)
+    return max(abs(((e.zero_offset_counts - a["zero_offset_counts"]) + 512) % 1024 - 512)
+               for e, a in zip(cal.axes, truth["axes"], strict=True))
+
+
+def _calibrate(args: argparse.Namespace, out: Path, link: str) -> Path:
+    """``fo calibrate all --yes`` on ``link``, or the shipped file; the file's path."""
+    if args.shipped_calibration:
+        path = shipped_calibration(args.seed)
+        if not path.exists():
+            raise DemoError(f"no shipped calibration for seed {args.seed} ({path.name}); use "
+                            f"--seed {DEMO_SEED} or calibrate (drop --shipped-calibration)")
+        return path
+    target, log = out / "calibration.json", out / "calibrate.log"
+    cmd = fo_command("calibrate", "all", "--yes", "--link", link, "-o", str(target))
+    _say(args, "calibration: `fo " + " ".join(cmd[3:]) + "`")
+    with log.open("w") as fh:
+        try:
+            rc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False,
+                                timeout=CALIBRATE_TIMEOUT_S).returncode
+        except subprocess.TimeoutExpired:
+            raise DemoError(f"fo calibrate did not finish within {CALIBRATE_TIMEOUT_S:g} s "
+                            f"(see {log})") from None
+    if rc != 0 or not target.exists():
+        last = log.read_text().strip().splitlines()[-1:] or ["(no output)"]
+        raise DemoError(f"fo calibrate all failed (exit {rc}): {last[0]} (see {log}); "
+                        "--shipped-calibration runs on the shipped file instead")
+    return target
 
 
 def _write_config(out: Path, link: str, cal: Path, sync_hz: float) -> Path:
@@ -175,75 +132,35 @@ def _write_config(out: Path, link: str, cal: Path, sync_hz: float) -> Path:
     return cfg
 
 
-def _wait_idle(client_factory: Any, proc: subprocess.Popen[bytes], sock: Path,
-               log: Path) -> Any:
+def _wait_checked(proc: subprocess.Popen[bytes], sock: Path, log: Path) -> tuple[Any, str]:
+    """A client once the daemon is past its checks: (client, state idle / fault / estop)."""
+    from fo_firmware_host.daemon.client import ApiClient
+
     deadline = time.monotonic() + 60.0
     last = ""
-    faults = 0
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise DemoError(f"fo daemon exited with {proc.returncode}; its log: {log}")
         if sock.exists():
             try:
-                client = client_factory(sock).connect()
+                client = ApiClient(sock, timeout=10.0).connect()
                 status = client.request("status")
             except (OSError, FOError) as exc:
                 last = str(exc)
             else:
-                if status["state"] == "idle":
-                    return client
-                if status["state"] in ("fault", "estop"):
-                    faults += 1
-                    if faults > 5:
-                        raise DemoError(f"the daemon faulted at start: {status['reason']}; "
-                                        f"its log: {log}")
-                    print(f"daemon: FAULT at start ({status['reason']}); clear-fault",
-                          flush=True)
-                    with contextlib.suppress(FOError):
-                        client.request("clear-fault")
+                if status["state"] in ("idle", "fault", "estop"):
+                    return client, status["state"]
                 last = f"{status['state']}: {status['reason']}"
                 client.close()
         time.sleep(0.2)
     raise DemoError(f"the daemon did not reach idle within 60 s ({last}); its log: {log}")
 
 
-class _Faulted(DemoError):
-    """The daemon left enabled during a shape (its reason is the message)."""
-
-
-def _play(client: Any, label: str, request: dict[str, Any], args: argparse.Namespace,
-          retries: int = 2) -> dict[str, Any]:
-    """One shape; after a fault: report it, clear-fault, enable and try again (bounded)."""
-    faults: list[str] = []
-    for _attempt in range(retries + 1):
-        try:
-            r = _play_once(client, label, request)
-        except _Faulted as exc:
-            faults.append(str(exc))
-            _say(args, f"  {label}: FAULT ({exc}); clear-fault, enable, retry")
-            _recover(client)
-            continue
-        r["faults"] = faults
-        return r
-    return {"shape": label, "failed": True, "faults": faults, "settle_s": None,
-            "predicted_dm_mm": None, "predicted_am_deg": None, "dm_mm": None, "am_deg": None,
-            "node_err_mm": None, "normal_err_deg": None, "note": "faulted"}
-
-
-def _recover(client: Any, timeout: float = 5.0) -> None:
-    """clear-fault until idle (a fault may latch again during the check), then enable."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        state = client.request("status")["state"]
-        if state == "idle":
-            with contextlib.suppress(FOError):
-                client.request("enable")
-            if client.request("status")["state"] == "enabled":
-                return
-        elif state in ("fault", "estop"):
-            with contextlib.suppress(FOError):
-                client.request("clear-fault")
-        time.sleep(0.2)
+def _late_fraction(loop: dict[str, Any]) -> float | None:
+    expected = int(loop.get("cycles", 0)) + int(loop.get("skipped_syncs", 0))
+    if not expected:
+        return None
+    return (int(loop.get("late", 0)) + int(loop.get("skipped_syncs", 0))) / expected
 
 
 def _play_once(client: Any, label: str, request: dict[str, Any]) -> dict[str, Any]:
@@ -351,16 +268,6 @@ def _fmt(x: float | None, digits: int = 2) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def _stop(proc: subprocess.Popen[Any] | None, timeout: float = 15.0) -> int | None:
-    if proc is None or proc.poll() is not None:
-        return None if proc is None else proc.returncode
-    proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.wait(5)
-
 
 def _make_calibration(args: argparse.Namespace) -> int:
     """Write the shipped calibration for ``--seed`` from a `fo emulate --truth` run."""
@@ -368,158 +275,196 @@ def _make_calibration(args: argparse.Namespace) -> int:
 
     with tempfile.TemporaryDirectory(prefix="fo-demo-cal-") as tmp:
         truth = Path(tmp) / "truth.json"
-        emu, info = _start_emulator(args.seed, truth, Path(tmp) / "emulate.log")
+        emu, info = start_emulator(args.seed, truth, Path(tmp) / "emulate.log")
         try:
-            cal = calibration_from_truth(json.loads(truth.read_text()), info["serials"])
+            cal = calibration_from_truth(read_truth(truth), info["serials"])
         finally:
-            _stop(emu)
+            stop_process(emu)
     path = Path(args.make_calibration)
     write_calibration(path, cal)
     print(f"wrote {path} (seed {args.seed}, boards {info['serials']})")
     return 0
 
 
-def _run(args: argparse.Namespace) -> int:
-    from fo_firmware_host.daemon.client import ApiClient
+def _module(args: argparse.Namespace, out: Path) -> tuple[subprocess.Popen[str] | None, str]:
+    """The emulated module: (its process or None in lockstep, its link URL)."""
+    truth = out / "truth.json"
+    if args.lockstep:  # the emulated module inside each process, simulated time
+        from hil_mock.plant_params import load_plant
+        from hil_mock.truth import write_truth_json
 
-    if args.make_calibration:
-        return _make_calibration(args)
+        write_truth_json(truth, load_plant(seed=args.seed))
+        _say(args, f"emulator: seed {args.seed}, inside each process, LOCKSTEP (simulated "
+                   f"time, not real time), SYNC {args.sync_hz:g} Hz")
+        return None, f"emu://?seed={args.seed}&sync_hz={args.sync_hz:g}"
+    emu, info = start_emulator(args.seed, truth, out / "emulate.log", sync_hz=args.sync_hz)
+    _say(args, f"emulator: seed {args.seed}, {info['boards']} boards x {info['axes']} axes, "
+               f"real time, SYNC {info.get('sync_hz', 1000):g} Hz, on {info['link']}")
+    return emu, str(info["link"])
 
-    t_start = time.monotonic()
-    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fo-demo-"))
-    out.mkdir(parents=True, exist_ok=True)
-    emu: subprocess.Popen[str] | None = None
-    daemon: subprocess.Popen[bytes] | None = None
-    client: Any = None
+
+def _shapes(args: argparse.Namespace, client: Any, faults: list[str]) -> list[dict[str, Any]]:
+    """Play every shape until the first fault (which ends the run)."""
+    names = [s for s in args.shapes.split(",") if s] if args.shapes else list(DEMO_SHAPES)
+    plays = [(name, {"shape": name}) for name in names]
+    plays.append((f"sphere rho={DEMO_SURFACE['rho']:g} (interpolated)",
+                  {"surface": DEMO_SURFACE}))
+    results = []
+    for label, request in plays:
+        try:
+            r = _play_once(client, label, request)
+        except _Faulted as exc:
+            faults.append(f"{label}: {exc}")
+            _say(args, f"  {label:<28} FAULT: {exc} (not cleared; the demo stops)")
+            break
+        results.append(r)
+        _say(args, f"  {label:<28} measured dm {_fmt(r['dm_mm'])} mm, am {_fmt(r['am_deg'])} "
+                   f"deg; node err {_fmt(r['node_err_mm'])} mm, normal err "
+                   f"{_fmt(r['normal_err_deg'])} deg; settle {_fmt(r['settle_s'])} s")
+    return results
+
+
+def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
+           summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """The daemon on ``cal``: enable, the shapes, e-stop; its figures into ``summary``."""
+    cfg = _write_config(out, link, cal, args.sync_hz)
+    log = out / "daemon.log"
+    faults: list[str] = summary["faults"]
     results: list[dict[str, Any]] = []
-    summary: dict[str, Any] = {"out": str(out), "seed": args.seed}
-    try:
-        truth = out / "truth.json"
-        if args.lockstep:  # the emulated module inside the daemon, simulated time
-            from hil_mock.module import serial_numbers
-            from hil_mock.plant_params import load_plant
-            from hil_mock.truth import write_truth_json
-
-            write_truth_json(truth, load_plant(seed=args.seed))
-            info = {"link": f"emu://?seed={args.seed}&sync_hz={args.sync_hz:g}", "boards": 6,
-                    "axes": 4, "serials": serial_numbers(args.seed, 6), "sync_hz": args.sync_hz}
-            _say(args, f"emulator: seed {args.seed}, in the daemon's process, LOCKSTEP "
-                       f"(simulated time, not real time), SYNC {args.sync_hz:g} Hz")
-        else:
-            emu, info = _start_emulator(args.seed, truth, out / "emulate.log", args.sync_hz)
-            _say(args, f"emulator: seed {args.seed}, {info['boards']} boards x {info['axes']} "
-                       f"axes, real time, SYNC {info.get('sync_hz', 1000):g} Hz, on "
-                       f"{info['link']}")
-        cal, how = _calibrate(args, out, info, truth)
-        _say(args, f"calibration: {how}")
-        summary["calibration"] = how
-        cfg = _write_config(out, info["link"], cal, args.sync_hz)
-        log = out / "daemon.log"
-        daemon = subprocess.Popen(_fo("daemon", "--config", str(cfg)), stdout=log.open("w"),
+    with log.open("w") as fh:
+        daemon = subprocess.Popen(fo_command("daemon", "--config", str(cfg)), stdout=fh,
                                   stderr=subprocess.STDOUT)
-        client = _wait_idle(lambda p: ApiClient(p, timeout=10.0), daemon, out / "daemon.sock",
-                            log)
+    client = None
+    try:
+        client, state = _wait_checked(daemon, out / "daemon.sock", log)
         status = client.request("status")
         table = status["table"]
         _say(args, f"daemon: {status['state']} ({status['reason']}); table {table['table']}: "
                    f"{table['playable']} of {table['entries']} entries playable; "
                    f"telemetry in {out / 'telemetry'}")
-        _recover(client, timeout=20.0)  # enable (clearing a fault that latched meanwhile)
-        if client.request("status")["state"] != "enabled":
-            raise DemoError("the daemon would not stay enabled (faults at start; see "
-                            f"{log})")
-        _say(args, "daemon: enabled (holding the measured pose)")
-        shapes = [s for s in args.shapes.split(",") if s] if args.shapes else list(DEMO_SHAPES)
-        for name in shapes:
-            r = _play(client, name, {"shape": name}, args)
-            results.append(r)
-            if r.get("failed"):
-                _say(args, f"  {name:<28} FAILED after {len(r['faults'])} faults")
-                continue
-            _say(args, f"  {name:<28} measured dm {_fmt(r['dm_mm'])} mm, am "
-                       f"{_fmt(r['am_deg'])} deg; settle {_fmt(r['settle_s'])} s")
-        label = f"sphere rho={DEMO_SURFACE['rho']:g} (interpolated)"
-        r = _play(client, label, {"surface": DEMO_SURFACE}, args)
-        results.append(r)
-        if not r.get("failed"):
-                _say(args, f"  {label:<28} measured dm {_fmt(r['dm_mm'])} mm, am "
-                       f"{_fmt(r['am_deg'])} deg ({r['note']})")
+        if state != "idle":
+            faults.append(f"at start: {status['reason']}")
+        else:
+            try:
+                client.request("enable")
+            except FOError as exc:
+                faults.append(f"enable: {exc}")
+        if not faults:
+            _say(args, "daemon: enabled (holding the measured pose)")
+            results = _shapes(args, client, faults)
+        st = client.request("status")
+        loop = st.get("loop") or {}
+        summary["late_fraction"] = _late_fraction(loop)
+        summary["loop"] = {k: loop.get(k) for k in ("cycles", "late", "skipped_syncs", "stale",
+                                                    "latency", "compute", "loop_hz")}
         client.request("estop")
         st = client.request("status")
-        summary["estop"] = {"state": st["state"], "reason": st["reason"],
-                            "latency_cycles": st["estop_latency_cycles"]}
-        summary["loop"] = {k: st["loop"][k] for k in ("cycles", "late", "stale", "latency",
-                                                      "compute", "loop_hz")}
-        _say(args, f"e-stop: {st['state']} ({st['reason']}); OFF commands sent "
-                   f"{st['estop_latency_cycles']} cycle(s) after the request")
-        client.close()
-        client = None
-        rc = _stop(daemon)
-        daemon = None
-        summary["daemon_exit"] = rc
-        played = [r for r in results if not r.get("failed")]
-        if played:
-            summary["png"] = str(_plot(played, out / "demo_shapes.png"))
+        summary["estop"] = {"state": st["state"], "latency_cycles": st["estop_latency_cycles"]}
+        _say(args, f"e-stop: {st['state']}; OFF commands sent {st['estop_latency_cycles']} "
+                   "cycle(s) after the request")
     finally:
         if client is not None:
-            with contextlib.suppress(Exception):
-                client.close()
-        _stop(daemon)
-        _stop(emu)
-    summary["shapes"] = [{k: v for k, v in r.items() if k not in ("last", "target")}
-                         for r in results]
+            client.close()
+        summary["daemon_exit"] = stop_process(daemon)
+    return results
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.make_calibration:
+        return _make_calibration(args)
+    t_start = time.monotonic()
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fo-demo-"))
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict[str, Any] = {
+        "out": str(out), "seed": args.seed, "real_time": not args.lockstep,
+        "calibration": "shipped" if args.shipped_calibration else "measured",
+        "faults": [], "late_fraction": None, "shapes": []}
+    emu = None
+    results: list[dict[str, Any]] = []
+    try:
+        emu, link = _module(args, out)
+        cal = _calibrate(args, out, link)
+        dz = _zero_difference(cal, read_truth(out / "truth.json"))
+        summary["calibration_file"] = str(cal)
+        summary["zero_offset_error_counts"] = dz
+        _say(args, f"calibration: {summary['calibration']}, {cal} (zero offsets within "
+                   f"{dz:.3g} counts of this module's truth)")
+        results = _drive(args, out, link, cal, summary)
+    finally:
+        stop_process(emu)
+    if results:
+        try:
+            summary["png"] = str(_plot(results, out / "demo_shapes.png"))
+        except ImportError as exc:
+            _say(args, f"no picture: {exc} (pip install the [plot] extra)")
+    summary["shapes"] = [_shape_summary(r) for r in results]
     summary["wall_s"] = time.monotonic() - t_start
-    failed = any(r.get("failed") for r in results)
+    failed = bool(summary["faults"]) or summary.get("daemon_exit") != 0
+    summary["ok"] = not failed
     if args.json:
-        print(json.dumps(summary))
-        return 1 if failed else 0
+        print(json.dumps(summary, allow_nan=False))
+    else:
+        _print_table(args, summary, results)
+    return 1 if failed else 0
+
+
+def _shape_summary(r: dict[str, Any]) -> dict[str, Any]:
+    within = (r["node_err_mm"] is not None and r["normal_err_deg"] is not None
+              and r["node_err_mm"] <= NODE_TOL_MM and r["normal_err_deg"] <= NORMAL_TOL_DEG)
+    return {"name": r["shape"], "node_err_mm": r["node_err_mm"],
+            "normal_err_deg": r["normal_err_deg"], "settle_s": r["settle_s"],
+            "dm_mm": r["dm_mm"], "am_deg": r["am_deg"],
+            "predicted_dm_mm": r["predicted_dm_mm"], "predicted_am_deg": r["predicted_am_deg"],
+            "within_tolerance": within if r["node_err_mm"] is not None else None,
+            "note": r["note"]}
+
+
+def _print_table(args: argparse.Namespace, summary: dict[str, Any],
+                 results: list[dict[str, Any]]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table_out = Table(title=f"fo demo, seed {args.seed}: wanted (solver) vs measured "
-                            "(live shape from the encoders)")
+    table_out = Table(title=f"fo demo, seed {args.seed} ({summary['calibration']} calibration): "
+                            "wanted (solver) vs measured (live shape from the encoders)")
     for col in ("shape", "wanted dm mm", "wanted am deg", "measured dm mm", "measured am deg",
                 "node err mm", "normal err deg", "settle s"):
         table_out.add_column(col)
     for r in results:
-        if r.get("failed"):
-            table_out.add_row(r["shape"], "FAILED", "", "", "", "", "", "")
-            continue
         table_out.add_row(r["shape"], _fmt(r["predicted_dm_mm"]), _fmt(r["predicted_am_deg"]),
                           _fmt(r["dm_mm"]), _fmt(r["am_deg"]), _fmt(r["node_err_mm"]),
                           _fmt(r["normal_err_deg"]), _fmt(r["settle_s"]))
     console = Console()
     console.print(table_out)
-    loop = summary.get("loop", {})
+    loop = summary.get("loop") or {}
+    late = summary["late_fraction"]
     console.print(f"loop: {loop.get('cycles')} cycles, {loop.get('late')} late, "
+                  f"{loop.get('skipped_syncs')} skipped ("
+                  f"{'-' if late is None else f'{late * 100:.2f} %'}), "
                   f"{_fmt(loop.get('loop_hz'), 1)} Hz; node err / normal err: measured pose vs "
-                  "the solver's predicted pose (tolerance 1 mm / 1 deg); settle: goto -> inside "
-                  "that tolerance")
-    faults = [f for r in results for f in r.get("faults", [])]
-    if faults:
-        console.print(f"[bold red]{len(faults)} fault(s) during the demo[/] (cleared and "
-                      f"retried): " + "; ".join(faults))
+                  f"the solver's predicted pose (tolerance {NODE_TOL_MM:g} mm / "
+                  f"{NORMAL_TOL_DEG:g} deg)")
+    if summary["faults"]:
+        console.print(f"[bold red]{len(summary['faults'])} fault(s), not cleared:[/] "
+                      + "; ".join(summary["faults"]))
     console.print(f"daemon exit code {summary.get('daemon_exit')}; picture: {summary.get('png')}; "
                   f"wall time {summary['wall_s']:.1f} s")
-    return 1 if failed else 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `fo demo`."""
     parser = subparsers.add_parser("demo", help="run the whole system on the emulated module")
     parser.add_argument("--seed", type=int, default=DEMO_SEED,
-                        help=f"emulated module seed (default {DEMO_SEED}: the shipped "
-                             "calibration matches it)")
+                        help=f"emulated module seed (default {DEMO_SEED})")
     parser.add_argument("--out", metavar="DIR", help="output directory (default: a temp dir)")
     parser.add_argument("--shapes", metavar="A,B,...", help="table shapes to play")
-    parser.add_argument("--calibrate", action="store_true",
-                        help="run `fo calibrate all` first (if installed) instead of the "
-                             "shipped calibration")
+    parser.add_argument("--shipped-calibration", action="store_true",
+                        help="skip `fo calibrate`: drive on the shipped file made from the "
+                             f"seed-{DEMO_SEED} emulator's ground truth")
     parser.add_argument("--sync-hz", type=float, default=1000.0,
                         help="SYNC (control loop) rate of the emulated module (default 1000)")
     parser.add_argument("--lockstep", action="store_true",
-                        help="run the emulated module inside the daemon in simulated time "
-                             "(emu://) instead of real time on a pty: for an overloaded machine")
+                        help="the emulated module in simulated time (emu://) inside the "
+                             "calibration and the daemon, instead of real time on a pty")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--make-calibration", metavar="FILE", help=argparse.SUPPRESS)
     parser.set_defaults(func=_run)

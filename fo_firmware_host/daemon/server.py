@@ -10,10 +10,18 @@ count rides in the next event's ``dropped`` field. The server itself answers
 and refuses a motion request that would seize another client's running
 motion (``busy``) unless it says ``takeover``.
 
+E-stop cannot be locked out: beyond :data:`MAX_CLIENTS` the server still
+accepts up to :data:`ESTOP_SLOTS` connections that may send one request
+within :data:`ESTOP_SLOT_S`; an ``estop`` is served, anything else gets
+``overloaded`` and the connection closes (so idle connections cannot hold
+the reserved slots either).
+
 Listeners: a Unix socket (mode from the config, 0660 by default, created
 with a restrictive umask so it is never more open than that, optionally
-given a group); and only when configured a TCP listener on a loopback
-address, where the first request must be ``auth`` with the token.
+given a group) in a directory that must belong to the daemon's user and be
+closed to others (created 0700 when missing); and only when configured a
+TCP listener on a loopback address, where the first request must be
+``auth`` with the token.
 
 The daemon loop feeds subscribers with :meth:`ApiServer.publish`, called
 once per cycle; it builds the event only when a subscriber is due.
@@ -44,6 +52,10 @@ from protocol.errors import FOError
 log = logging.getLogger("fo.daemon.api")
 
 MAX_CLIENTS: Final = 64
+ESTOP_SLOTS: Final = 8
+"""Connections accepted beyond MAX_CLIENTS for one e-stop each."""
+ESTOP_SLOT_S: Final = 2.0
+"""How long a reserved-slot connection may take to send its request."""
 CLOSE_TIMEOUT_S: Final = 2.0
 
 
@@ -122,9 +134,27 @@ def _peer_unix(writer: asyncio.StreamWriter) -> str:
     return f"uid={uid} pid={pid}"
 
 
+def check_socket_dir(directory: Path) -> None:
+    """Create ``directory`` 0700 if missing; refuse one not ours or writable by others."""
+    try:
+        directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+        st = directory.stat()
+    except OSError as exc:
+        raise ServerError(f"{directory}: cannot create the socket directory: "
+                          f"{exc.strerror or exc}") from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise ServerError(f"{directory}: not a directory")
+    if st.st_uid != os.geteuid():
+        raise ServerError(f"{directory}: socket directory owned by uid {st.st_uid}, not by the "
+                          f"daemon's user (uid {os.geteuid()}); refusing to bind there")
+    if st.st_mode & stat.S_IWOTH:
+        raise ServerError(f"{directory}: socket directory writable by others "
+                          f"(mode 0o{stat.S_IMODE(st.st_mode):o}); refusing to bind there")
+
+
 def _bind_unix(path: Path, mode: int, group: str) -> socket.socket:
     """A listening Unix socket at ``path`` that is never more open than ``mode``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    check_socket_dir(path.parent)
     try:
         st = path.lstat()
     except FileNotFoundError:
@@ -186,6 +216,7 @@ class ApiServer:
         self._servers: list[asyncio.AbstractServer] = []
         self._tasks: set[asyncio.Task[None]] = set()
         self._next_id = 1
+        self._estop_slots = 0
         self._motion_lock = asyncio.Lock()
         self._socket_ino: int | None = None
         self.tcp_port: int | None = None
@@ -311,13 +342,11 @@ class ApiServer:
         self._next_id += 1
         client = _Client(info, writer, self.settings.client_queue, self.stream_hz, authed)
         if len(self.clients) >= MAX_CLIENTS:
-            log.warning("refused client %d (%s): %d clients already", info.id, peer, MAX_CLIENTS)
-            writer.write(api.encode_message(api.error_reply(
-                None, ErrorCode.OVERLOADED, f"too many clients ({MAX_CLIENTS})")))
-            with contextlib.suppress(OSError):
-                await asyncio.wait_for(writer.drain(), CLOSE_TIMEOUT_S)
-            writer.close()
-            self._tasks.discard(task)
+            try:
+                await self._estop_only(client, reader)
+            finally:
+                writer.close()
+                self._tasks.discard(task)
             return
         self.clients[info.id] = client
         log.info("client %d connected (%s %s)", info.id, transport, peer)
@@ -343,6 +372,31 @@ class ApiServer:
             writer.close()
             log.info("client %d disconnected", info.id)
             self._tasks.discard(task)
+
+    async def _estop_only(self, client: _Client, reader: asyncio.StreamReader) -> None:
+        """A connection beyond the limit: one e-stop is served, anything else refused."""
+        info, writer = client.info, client.writer
+        refusal = f"too many clients ({MAX_CLIENTS}); only estop is served"
+        reply: Mapping[str, Any] = api.error_reply(None, ErrorCode.OVERLOADED, refusal)
+        if self._estop_slots < ESTOP_SLOTS:
+            self._estop_slots += 1
+            try:
+                line = await asyncio.wait_for(reader.readline(), ESTOP_SLOT_S)
+                request = api.parse_request(line, self.limits)
+                if isinstance(request, api.Estop) and client.authed:
+                    log.warning("client %d (%s): e-stop on a reserved slot", info.id, info.peer)
+                    reply = api.ok_reply(request.id, await self.handler.handle(info, request))
+                else:
+                    reply = api.error_reply(request.id, ErrorCode.OVERLOADED, refusal)
+            except (TimeoutError, ValueError, ConnectionError, asyncio.IncompleteReadError,
+                    asyncio.LimitOverrunError, ApiError):
+                pass
+            finally:
+                self._estop_slots -= 1
+        log.warning("client %d (%s): %d clients already", info.id, info.peer, MAX_CLIENTS)
+        writer.write(api.encode_message(reply))
+        with contextlib.suppress(OSError, TimeoutError):
+            await asyncio.wait_for(writer.drain(), CLOSE_TIMEOUT_S)
 
     async def _send(self, client: _Client) -> None:
         writer = client.writer
@@ -452,4 +506,5 @@ class ApiServer:
         return result
 
 
-__all__ = ["ApiServer", "ClientInfo", "DaemonHandler", "ServerError"]
+__all__ = ["ESTOP_SLOTS", "MAX_CLIENTS", "ApiServer", "ClientInfo", "DaemonHandler",
+           "ServerError", "check_socket_dir"]

@@ -154,3 +154,34 @@ def test_default_socket_path_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path
     assert default_socket_path() == tmp_path / "fo" / "daemon.sock"
     monkeypatch.delenv("XDG_RUNTIME_DIR")
     assert str(default_socket_path()).startswith("/tmp/fo-")
+
+
+def test_realtime_section(tmp_path: Path) -> None:
+    from fo_firmware_host.realtime import RealtimeRequest
+
+    assert load_config(write(tmp_path, "")).realtime.request().empty
+    assert load_config(EXAMPLE).realtime.request().empty  # opt-in
+    cfg = load_config(write(tmp_path, """
+[realtime]
+policy = "rr"
+priority = 30
+cpus = [1, 0, 1]
+lock_memory = true
+gc = true
+"""))
+    assert cfg.realtime.request() == RealtimeRequest(policy="rr", priority=30, cpus=(0, 1),
+                                                     lock_memory=True, freeze_gc=True)
+
+
+@pytest.mark.parametrize(("text", "words"), [
+    ('policy = "idle"', "realtime.policy: 'idle'"),
+    ("priority = 0", "realtime.priority: 0 outside [1, 99]"),
+    ("cpus = [-1]", "realtime.cpus: must be a list"),
+    ('cpus = "1"', "realtime.cpus: must be a list"),
+    ("gc = 1", "realtime.gc: must be true or false"),
+    ("nice = 5", "realtime.nice: unknown key"),
+])
+def test_realtime_refusals(tmp_path: Path, text: str, words: str) -> None:
+    with pytest.raises(FileFormatError, match=r"daemon\.toml") as info:
+        load_config(write(tmp_path, f"[realtime]\n{text}\n"))
+    assert words in str(info.value)

@@ -226,3 +226,44 @@ async def test_close_with_clients_connected_is_bounded(handler: FakeHandler,
         await c.close()
     assert sorted(handler.gone) == [1, 2, 3]
     assert not Path(settings.socket).exists()
+
+
+async def test_socket_directory_refused_unless_private(tmp_path: Path,
+                                                       handler: FakeHandler) -> None:
+    made = tmp_path / "new" / "fo"
+    async with ApiServer(handler, ApiSettings(socket=made / "fo.sock"), LIMITS):
+        assert stat.S_IMODE(made.stat().st_mode) == 0o700  # created closed to others
+    open_dir = tmp_path / "open"
+    open_dir.mkdir()
+    open_dir.chmod(0o777)
+    with pytest.raises(ServerError, match="writable by others"):
+        await ApiServer(handler, ApiSettings(socket=open_dir / "fo.sock"), LIMITS).start()
+    if os.geteuid() == 0:  # only root can hand a directory to another user
+        foreign = tmp_path / "foreign"
+        foreign.mkdir(mode=0o700)
+        os.chown(foreign, 12345, -1)
+        with pytest.raises(ServerError, match="owned by uid 12345"):
+            await ApiServer(handler, ApiSettings(socket=foreign / "fo.sock"), LIMITS).start()
+    assert not (open_dir / "fo.sock").exists()
+
+
+async def test_estop_gets_through_at_the_client_limit(handler: FakeHandler,
+                                                      settings: ApiSettings) -> None:
+    from fo_firmware_host.daemon.server import MAX_CLIENTS
+
+    async with ApiServer(handler, settings, LIMITS) as server:
+        idle = [await LineClient.unix(settings.socket) for _ in range(MAX_CLIENTS)]
+        try:
+            await wait_until(lambda: len(server.clients) == MAX_CLIENTS, "the limit reached")
+            late = await LineClient.unix(settings.socket)
+            r = await late.call({"op": "status", "id": 1})  # not served beyond the limit
+            assert r["error"]["code"] == "overloaded" and "only estop" in r["error"]["message"]
+            await late.close()
+            stop = await LineClient.unix(settings.socket)
+            r = await stop.call({"op": "estop", "id": 2})
+            assert r["ok"] and r["id"] == 2
+            await stop.close()
+            assert [type(req).__name__ for _, req in handler.requests] == ["Estop"]
+        finally:
+            for c in idle:
+                await c.close()

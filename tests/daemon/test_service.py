@@ -290,3 +290,68 @@ async def test_telemetry_holds_every_cycle(tmp_path: Path) -> None:
     stopped = t[t["state"] == STATE_CODE[State.ESTOP]][2:]
     assert len(stopped) and np.all(stopped["current"] == 0) and np.all(stopped["status"] & OFF)
     assert np.all(t["verdict"][t["state"] == STATE_CODE[State.ENABLED]] == 0)
+
+
+def test_every_op_has_one_handler() -> None:
+    from fo_firmware_host.daemon.handlers import HANDLERS
+
+    assert HANDLERS.missing() == set()
+
+
+async def test_play_loop_outlives_its_client(tmp_path: Path) -> None:
+    async with running(tmp_path) as (daemon, c):
+        await enabled(c)
+        player = await LineClient.unix(daemon.cfg.api.socket)
+        await ok(player, op="play", shapes=["bowl", "flat"], dwell_s=0.05, loop=True)
+        await player.close()  # like `fo ctl play ... --loop`: the client exits at once
+        await wait_until(lambda: daemon.motion_client is None, what="the client gone")
+        await sim_sleep(daemon, 1.0)
+        assert daemon.motion.player.motion.kind == "play" and daemon.motion_active()
+        st = await ok(c, op="status")
+        assert st["motion"]["kind"] == "play"
+
+
+async def test_stream_stops_with_its_client(tmp_path: Path) -> None:
+    async with running(tmp_path) as (daemon, c):
+        await enabled(c)
+        streamer = await LineClient.unix(daemon.cfg.api.socket)
+        await ok(streamer, op="stream-shapes", shape="bowl")
+        await streamer.close()
+        await wait_until(lambda: daemon.motion_client is None, what="the client gone")
+        await sim_sleep(daemon, 0.05)
+        assert daemon.motion.player.motion.kind != "stream"
+        assert daemon.sm.state is State.ENABLED  # holding
+
+
+async def test_realtime_grant_and_refusals_in_status(tmp_path: Path,
+                                                     caplog: pytest.LogCaptureFixture) -> None:
+    import gc
+    import os
+
+    from fo_firmware_host.realtime import RealtimeRequest
+
+    cpus = tuple(sorted(os.sched_getaffinity(0)))
+    cfg = daemon_config(tmp_path)
+    caplog.set_level("WARNING", logger="fo.daemon")
+    # no scheduling policy here: a lockstep loop never blocks, it must not run SCHED_FIFO
+    for request, refused in ((RealtimeRequest(cpus=cpus, freeze_gc=True), 0),
+                             (RealtimeRequest(cpus=(4095,)), 1)):
+        caplog.clear()
+        daemon = Daemon(cfg, shape_hz=0.0, online_correction=False, realtime=request)
+        task = asyncio.create_task(daemon.run())
+        try:
+            await wait_until(lambda d=daemon: d.realtime_grant is not None, what="the grant")
+            st = daemon.status()["realtime"]
+            assert len(st["refused"]) == refused and st["granted"] is (refused == 0)
+            if refused:
+                assert "CPU affinity [4095] refused" in st["refused"][0]
+                lines = [r.getMessage() for r in caplog.records if "realtime:" in r.getMessage()
+                         and r.levelname == "WARNING"]
+                assert lines == ["realtime: " + st["refused"][0]]  # one line, and on it goes
+            else:
+                assert st["cpus"] == list(cpus) and st["gc_frozen"] and not gc.isenabled()
+                await wait_until(lambda d=daemon: d.gc.collections > 10, what="gc in the slack")
+        finally:
+            daemon.request_stop()
+            await asyncio.wait_for(task, 20)
+        assert gc.isenabled()

@@ -1,8 +1,9 @@
-"""`fo daemon` as a process: SIGTERM ramps down, motors off, telemetry flushed, exit 0."""
+"""`fo daemon` as a process: SIGTERM ramps down (exit 0), SIGUSR1 e-stops, SIGKILL orphans none."""
 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -79,3 +80,82 @@ def test_sigterm_flushes_telemetry_and_leaves_motors_off(tmp_path: Path) -> None
     assert np.max(np.abs(v)) < 1e-4
     text = (tmp_path / "daemon.log").read_text()
     assert "stopped" in text and "Traceback" not in text
+
+
+def _daemon(tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
+    log = (tmp_path / "daemon.log").open("w")
+    return subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "daemon", "--link", "emu://?seed=1",
+         "--socket", str(tmp_path / "fo.sock"), "--tables", str(data_dir()),
+         "--table", "demo_shapes.fot", "--calibration", str(shipped_calibration(1)),
+         "--no-telemetry", *extra], stdout=log, stderr=subprocess.STDOUT)
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (from /proc)."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                parents[int(entry.name)] = int(_stat(int(entry.name))[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        kids = {c for c, pp in parents.items() if pp == p}
+        todo.extend(kids - out)
+        out |= kids
+    return out
+
+
+def _stat(pid: int) -> list[str]:
+    """State and parent of ``pid`` (fields 3 and 4 of /proc/PID/stat)."""
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[:2]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return _stat(pid)[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def test_sigusr1_is_an_estop(tmp_path: Path) -> None:
+    proc = _daemon(tmp_path, "--shape-hz", "0", "--no-correction")
+    try:
+        client = _wait_state(tmp_path / "fo.sock", proc, "idle")
+        client.request("enable")
+        assert client.request("status")["state"] == "enabled"
+        proc.send_signal(signal.SIGUSR1)
+        deadline = time.monotonic() + 10.0
+        while client.request("status")["state"] != "estop" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        st = client.request("status")
+        assert st["state"] == "estop" and "SIGUSR1" in st["reason"]
+        client.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+
+
+def test_sigkill_leaves_no_child_behind(tmp_path: Path) -> None:
+    proc = _daemon(tmp_path, "--shape-hz", "25")  # live shape and re-solver workers
+    try:
+        _wait_state(tmp_path / "fo.sock", proc, "idle").close()
+        children = _descendants(proc.pid)
+        assert len(children) >= 2, children  # the two workers (and the resource tracker)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + 20.0
+        while any(_alive(c) for c in children) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [c for c in children if _alive(c)]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
