@@ -4,7 +4,7 @@
     fo ctl load-table FILE.fot
     fo ctl goto-shape (SHAPE | --entry N | --angles A,B,... | --surface KIND:K=V,...)
                       [--duration S] [--takeover]
-    fo ctl play SHAPE... [--dwell S] [--duration S] [--loop] [--takeover]
+    fo ctl play SHAPE... [--dwell S] [--duration S] [--loop] [--takeover]   runs on after exit
     fo ctl stream-shapes [FILE|-] [--rate HZ] [--takeover]   each line: a shape or 24 angles
     fo ctl set-gains [--kp X] [--ki X] [--kd X] [--axes 0,1,...] [--takeover]
     fo ctl subscribe [--rate HZ] [--count N]                  telemetry events as JSON lines
@@ -373,11 +373,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--takeover", action="store_true", default=False,
                    help="take the motion over from another client")
 
-    p = add("play", _play, "play shapes in order")
+    p = add("play", _play, "play shapes in order (the play outlives this command)")
     p.add_argument("shapes", nargs="+")
     p.add_argument("--dwell", type=float, default=None, help="time at each shape, s")
     p.add_argument("--duration", type=float, default=None, help="each move's duration, s")
-    p.add_argument("--loop", action="store_true", default=False)
+    p.add_argument("--loop", action="store_true", default=False,
+                   help="loop until another motion, disable or estop")
     p.add_argument("--takeover", action="store_true", default=False)
 
     p = add("stream-shapes", _stream, "stream targets from a file or stdin",

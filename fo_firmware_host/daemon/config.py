@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY
-from fo_firmware_host.realtime import RealtimeRequest
+from fo_firmware_host.realtime import Policy, RealtimeRequest
 from protocol.errors import FileFormatError, LinkURLError
 from protocol.link_url import EmuLink, parse_link
 
@@ -153,8 +153,8 @@ class TelemetrySettings:
 class RealtimeSettings:
     """Opt-in real-time set-up of the loop's thread (:mod:`fo_firmware_host.realtime`)."""
 
-    policy: str = ""
-    """"" (normal scheduling), "fifo" or "rr"."""
+    policy: Policy | None = None
+    """None (normal scheduling), "fifo" or "rr"."""
     priority: int = 20
     cpus: tuple[int, ...] | None = None
     """CPU affinity (None: any CPU)."""
@@ -164,9 +164,8 @@ class RealtimeSettings:
 
     def request(self) -> RealtimeRequest:
         """What to ask the system for."""
-        policy = self.policy if self.policy in ("fifo", "rr") else None
-        return RealtimeRequest(policy=policy, priority=self.priority,  # type: ignore[arg-type]
-                               cpus=self.cpus, lock_memory=self.lock_memory, freeze_gc=self.gc)
+        return RealtimeRequest(policy=self.policy, priority=self.priority, cpus=self.cpus,
+                               lock_memory=self.lock_memory, freeze_gc=self.gc)
 
 
 @dataclass(frozen=True)
@@ -404,9 +403,10 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
 
 
 def _realtime(sec: _Section) -> RealtimeSettings:
-    policy = sec.string("policy", "")
-    if policy not in ("", "fifo", "rr"):
-        raise sec.error("policy", f"{policy!r}: expected \"fifo\", \"rr\" or \"\" (normal)")
+    raw_policy = sec.string("policy", "")
+    if raw_policy not in ("", "fifo", "rr"):
+        raise sec.error("policy", f"{raw_policy!r}: expected \"fifo\", \"rr\" or \"\" (normal)")
+    policy: Policy | None = "fifo" if raw_policy == "fifo" else "rr" if raw_policy == "rr" else None
     priority = sec.number("priority", 20, 1, 99, integer=True)
     raw = sec.data.pop("cpus", None)
     cpus = None

@@ -40,14 +40,22 @@ def _wait_state(sock: Path, proc: subprocess.Popen[bytes], want: str, timeout: f
     raise AssertionError(f"daemon not {want} within {timeout} s")
 
 
+def _daemon(tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
+    """`fo daemon` on the lockstep emulated module (``--no-telemetry`` unless ``extra``
+    names a directory); its output in ``tmp_path/daemon.log``."""
+    if "--telemetry" not in extra:
+        extra = ("--no-telemetry", *extra)
+    with (tmp_path / "daemon.log").open("w") as log:
+        return subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", "daemon", "--link", "emu://?seed=1",
+             "--socket", str(tmp_path / "fo.sock"), "--tables", str(data_dir()),
+             "--table", "demo_shapes.fot", "--calibration", str(shipped_calibration(1)),
+             *extra], stdout=log, stderr=subprocess.STDOUT)
+
+
 def test_sigterm_flushes_telemetry_and_leaves_motors_off(tmp_path: Path) -> None:
     sock, tel = tmp_path / "fo.sock", tmp_path / "telemetry"
-    log = (tmp_path / "daemon.log").open("w")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "daemon", "--link", "emu://?seed=1",
-         "--socket", str(sock), "--tables", str(data_dir()), "--table", "demo_shapes.fot",
-         "--calibration", str(shipped_calibration(1)), "--telemetry", str(tel),
-         "--shape-hz", "0", "--no-correction"], stdout=log, stderr=subprocess.STDOUT)
+    proc = _daemon(tmp_path, "--telemetry", str(tel), "--shape-hz", "0", "--no-correction")
     try:
         client = _wait_state(sock, proc, "idle")
         client.request("enable")
@@ -62,7 +70,6 @@ def test_sigterm_flushes_telemetry_and_leaves_motors_off(tmp_path: Path) -> None
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
-        log.close()
     assert not sock.exists()  # the server closed and removed its socket
     summaries = list(tel.glob("fo-*.json"))
     assert len(summaries) == 1
@@ -80,15 +87,6 @@ def test_sigterm_flushes_telemetry_and_leaves_motors_off(tmp_path: Path) -> None
     assert np.max(np.abs(v)) < 1e-4
     text = (tmp_path / "daemon.log").read_text()
     assert "stopped" in text and "Traceback" not in text
-
-
-def _daemon(tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
-    log = (tmp_path / "daemon.log").open("w")
-    return subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "daemon", "--link", "emu://?seed=1",
-         "--socket", str(tmp_path / "fo.sock"), "--tables", str(data_dir()),
-         "--table", "demo_shapes.fot", "--calibration", str(shipped_calibration(1)),
-         "--no-telemetry", *extra], stdout=log, stderr=subprocess.STDOUT)
 
 
 def _descendants(pid: int) -> set[int]:
