@@ -1,7 +1,7 @@
 """`fo demo`: the whole system on the emulated motor module, in real time over a pty.
 
     fo demo [--seed 1] [--out DIR] [--shapes flat,bowl,...] [--shipped-calibration]
-            [--lockstep] [--json]
+            [--lockstep] [--faults SPEC] [--json]
 
 What it does, step by step (each step prints one line):
 
@@ -296,8 +296,10 @@ def _module(args: argparse.Namespace, out: Path) -> tuple[subprocess.Popen[str] 
         write_truth_json(truth, load_plant(seed=args.seed))
         _say(args, f"emulator: seed {args.seed}, inside each process, LOCKSTEP (simulated "
                    f"time, not real time), SYNC {args.sync_hz:g} Hz")
-        return None, f"emu://?seed={args.seed}&sync_hz={args.sync_hz:g}"
-    emu, info = start_emulator(args.seed, truth, out / "emulate.log", sync_hz=args.sync_hz)
+        faults = f"&faults={args.faults}" if args.faults else ""
+        return None, f"emu://?seed={args.seed}&sync_hz={args.sync_hz:g}{faults}"
+    emu, info = start_emulator(args.seed, truth, out / "emulate.log", sync_hz=args.sync_hz,
+                               extra=["--faults", args.faults] if args.faults else [])
     _say(args, f"emulator: seed {args.seed}, {info['boards']} boards x {info['axes']} axes, "
                f"real time, SYNC {info.get('sync_hz', 1000):g} Hz, on {info['link']}")
     return emu, str(info["link"])
@@ -465,6 +467,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--lockstep", action="store_true",
                         help="the emulated module in simulated time (emu://) inside the "
                              "calibration and the daemon, instead of real time on a pty")
+    parser.add_argument("--faults", metavar="SPEC",
+                        help="inject emulator faults (as `fo emulate --faults`), e.g. "
+                             "'silence=3@2-9': see how a fault is reported")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--make-calibration", metavar="FILE", help=argparse.SUPPRESS)
     parser.set_defaults(func=_run)
