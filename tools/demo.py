@@ -7,7 +7,7 @@ What it does, step by step (each step prints one line):
 
 1. starts the emulated module in real time on a pseudo-terminal serial link
    (a subprocess: ``fo emulate --serial --json --seed S --truth FILE``);
-2. calibrates it: ``fo calibrate all --yes`` over the same link, in real time,
+2. calibrates it: ``fo calibrate all --yes --parallel 4`` over the same link, in real time,
    writing ``DIR/calibration.json`` (``"calibration": "measured"``); with
    ``--shipped-calibration`` the file made from the seed-1 emulator's ground
    truth is used instead (``"shipped"``); the line says how far the file's
@@ -99,7 +99,8 @@ def _calibrate(args: argparse.Namespace, out: Path, link: str) -> Path:
                             f"--seed {DEMO_SEED} or calibrate (drop --shipped-calibration)")
         return path
     target, log = out / "calibration.json", out / "calibrate.log"
-    cmd = fo_command("calibrate", "all", "--yes", "--link", link, "-o", str(target))
+    cmd = fo_command("calibrate", "all", "--yes", "--parallel", "4", "--link", link, "-o",
+                     str(target))
     _say(args, "calibration: `fo " + " ".join(cmd[3:]) + "`")
     with log.open("w") as fh:
         try:

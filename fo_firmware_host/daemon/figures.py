@@ -7,7 +7,9 @@ between two cycles instead of the milliseconds a full-ring percentile takes.
 :class:`TickRecorder` turns each loop tick into one telemetry record (to the
 writer thread when telemetry is on, and kept as the newest record for the
 telemetry events). :class:`RateWindow` gives the loop rate over the last
-second of ticks. See docs/daemon.md ("Status").
+second of ticks. :class:`StatusReport` builds the ``status`` reply and the
+module figures of the telemetry events from the daemon's parts; its costly
+part (percentiles, board list, table) is cached for :data:`STATUS_CACHE_S`.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import collections
 import dataclasses
 import time
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,8 +31,13 @@ from protocol import as5040
 from .config import ModuleLayout
 from .state import FaultFlag, State
 
+if TYPE_CHECKING:
+    from .service import Daemon
+
 RECENT = 2048
 """Samples the status percentiles look at (the newest ~2 s at 1 kHz)."""
+STATUS_CACHE_S = 0.5
+"""The costly parts of a status reply (percentiles, boards, table) are this fresh."""
 LINK_ERRORS = ("crc_errors", "decode_errors", "rx_overflows", "tx_errors", "timeouts",
                "missing_feedback")
 
@@ -123,5 +130,84 @@ class TickRecorder:
         return row[0]
 
 
-__all__ = ["RECENT", "RateWindow", "TickRecorder", "board_list", "link_errors",
-           "link_figures", "loop_figures"]
+class StatusReport:
+    """The ``status`` reply and the module figures of telemetry events, from a daemon."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.daemon = daemon
+        self._cache: tuple[float, Any, dict[str, Any]] | None = None
+
+    def forget(self) -> None:
+        """Drop the cached part (the table changed)."""
+        self._cache = None
+
+    def status(self) -> dict[str, Any]:
+        """State, reason, limits, module, loop figures, table, motion, live shape, grant."""
+        d = self.daemon
+        out: dict[str, Any] = d.state_result()
+        out["link"] = d.cfg.link
+        out["calibration"] = d.calibration_source
+        out["time"] = d.now
+        out["limits"] = {"joint_rad": d.motion.joint_limit.tolist(),
+                         "velocity_rad_s": d.cfg.limits.velocity_rad_s,
+                         "acceleration_rad_s2": d.cfg.limits.acceleration_rad_s2,
+                         "tension_max_n": float(np.max(d.axis_cal.tension_max_n))}
+        now = time.monotonic()
+        cached = self._cache
+        if cached is not None and now - cached[0] < STATUS_CACHE_S and cached[1] is d.session:
+            out.update(cached[2])
+        else:
+            heavy = self._heavy()
+            out.update(heavy)
+            self._cache = (now, d.session, heavy)
+        out["estop_latency_cycles"] = list(d.estop_latency_cycles[-10:])
+        out["links_lost"] = d.links_lost
+        out["motion"] = d.motion.player.describe(d.now)
+        out["settle"] = d.live.settle.as_dict()
+        report = d.live.report
+        out["shape"] = report.as_dict() if report is not None else None
+        out["shape_hz"] = d.live.shape_hz
+        grant = d.realtime_grant
+        out["realtime"] = grant.as_dict() if grant is not None else None
+        tel = d.telemetry
+        if tel is not None:
+            out["telemetry"] = {"run": tel.run, "records": tel.written, "queued": tel.queued,
+                                "dropped": tel.dropped}
+        return out
+
+    def _heavy(self) -> dict[str, Any]:
+        d = self.daemon
+        loop, session = d.loop, d.session
+        out: dict[str, Any] = {}
+        if session is not None:
+            out["module"] = {"boards": board_list(session.boards),
+                             "link": link_figures(session.stats)}
+        if loop is not None:
+            out["loop"] = {**loop_figures(loop.stats), "loop_hz": d.recorder.rate.hz(),
+                           "late_run": d.supervisor.late_run,
+                           "faulted_boards": sorted(loop.faulted_boards), "safe": loop.safe}
+        index = d.motion.index
+        out["table"] = index.summary() if index is not None else None
+        return out
+
+    def module(self) -> dict[str, Any]:
+        """The module-level figures of a telemetry event (what `fo ctl watch` shows)."""
+        d = self.daemon
+        loop, session = d.loop, d.session
+        out: dict[str, Any] = {
+            "state": d.sm.state.value, "reason": d.sm.reason,
+            "loop_hz": d.recorder.rate.hz(),
+            "late_cycles": loop.stats.late if loop is not None else 0,
+            "link_errors": link_errors(link_figures(session.stats)) if session else 0,
+            "telemetry_dropped": d.telemetry.dropped if d.telemetry is not None else 0,
+            "motion": d.motion.player.describe(d.now),
+        }
+        report = d.live.report
+        if report is not None:
+            out["shape"] = {k: v for k, v in report.as_dict().items()
+                            if k not in ("nodes_mm", "joints")}
+        return out
+
+
+__all__ = ["RECENT", "STATUS_CACHE_S", "RateWindow", "StatusReport", "TickRecorder",
+           "board_list", "link_errors", "link_figures", "loop_figures"]

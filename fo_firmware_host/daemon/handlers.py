@@ -75,7 +75,7 @@ async def clear_fault(daemon: Daemon, client: ClientInfo, request: api.ClearFaul
 @HANDLERS.serves(api.LoadTable)
 async def load_table(daemon: Daemon, client: ClientInfo, request: api.LoadTable) -> Result:
     summary = await daemon.motion.load_table(request.table, request.id)
-    daemon.forget_status()
+    daemon.report.forget()
     return summary
 
 

@@ -59,13 +59,7 @@ from fo_firmware_host.control.loop import ControlLoop, LoopTick
 from fo_firmware_host.daemon import api
 from fo_firmware_host.daemon.api import ApiError, ErrorCode
 from fo_firmware_host.daemon.config import DaemonConfig
-from fo_firmware_host.daemon.figures import (
-    TickRecorder,
-    board_list,
-    link_errors,
-    link_figures,
-    loop_figures,
-)
+from fo_firmware_host.daemon.figures import StatusReport, TickRecorder
 from fo_firmware_host.daemon.handlers import HANDLERS, INTENT_TIMEOUT_S
 from fo_firmware_host.daemon.motion import RAMP_S, MotionControl
 from fo_firmware_host.daemon.server import ApiServer, ClientInfo
@@ -88,8 +82,6 @@ log = logging.getLogger("fo.daemon")
 
 SHAPE_HZ = 25.0
 """Default live-shape rate (forward kinematics of the measured angles), Hz."""
-STATUS_CACHE_S = 0.5
-"""The costly parts of a status reply (percentiles, boards, table) are this fresh."""
 RECONNECT_S = 0.5
 LINK_TIMEOUTS = 3
 """Consecutive SYNC timeouts (each 5 SYNC periods, >= 20 ms) that mean the link is lost."""
@@ -143,7 +135,7 @@ class Daemon:
         """Set once the API listens and the first connection attempt is over."""
         self._intents: list[tuple[str, asyncio.Future[dict[str, Any]]]] = []
         self._timeouts = 0
-        self._status_cache: tuple[float, Any, dict[str, Any]] | None = None
+        self.report = StatusReport(self)
         self.estop_latency_cycles: list[int] = []
         self._estop_pending: int | None = None
         self.links_lost = 0
@@ -496,7 +488,7 @@ class Daemon:
 
     async def _reload(self) -> dict[str, Any]:
         result = await self.motion.reload()
-        self.forget_status()
+        self.report.forget()
         return result
 
     # ------------------------------------------------------------------ DaemonHandler
@@ -520,80 +512,16 @@ class Daemon:
         if server is None or not server.subscribers:
             return
         server.publish(time.monotonic(), lambda: event_data(self.recorder.last_record(),
-                                                              self._module_figures()))
-
-    def _module_figures(self) -> dict[str, Any]:
-        loop, session = self.loop, self.session
-        out: dict[str, Any] = {
-            "state": self.sm.state.value, "reason": self.sm.reason,
-            "loop_hz": self.recorder.rate.hz(),
-            "late_cycles": loop.stats.late if loop is not None else 0,
-            "link_errors": link_errors(link_figures(session.stats)) if session else 0,
-            "telemetry_dropped": self.telemetry.dropped if self.telemetry is not None else 0,
-            "motion": self.motion.player.describe(self.now),
-        }
-        report = self.live.report
-        if report is not None:
-            out["shape"] = {k: v for k, v in report.as_dict().items()
-                            if k not in ("nodes_mm", "joints")}
-        return out
+                                                              self.report.module()))
 
     def state_result(self) -> dict[str, Any]:
         """State, reason and the latched fault flags (the answer of state changes)."""
         return {"state": self.sm.state.value, "reason": self.sm.reason,
                 "faults": [f.name for f in FaultFlag if f and self.faults & f]}
 
-    def forget_status(self) -> None:
-        """Drop the cached heavy part of the status (the table changed)."""
-        self._status_cache = None
-
     def status(self) -> dict[str, Any]:
-        """The status reply: state, reason, module, loop figures, table, motion, live shape."""
-        out: dict[str, Any] = self.state_result()
-        out["link"] = self.cfg.link
-        out["calibration"] = self.calibration_source
-        out["time"] = self.now
-        out["limits"] = {"joint_rad": self.motion.joint_limit.tolist(),
-                         "velocity_rad_s": self.cfg.limits.velocity_rad_s,
-                         "acceleration_rad_s2": self.cfg.limits.acceleration_rad_s2,
-                         "tension_max_n": float(np.max(self.axis_cal.tension_max_n))}
-        now = time.monotonic()
-        cached = self._status_cache
-        if cached is not None and now - cached[0] < STATUS_CACHE_S and cached[1] is self.session:
-            out.update(cached[2])
-        else:
-            heavy = self._status_heavy()
-            out.update(heavy)
-            self._status_cache = (now, self.session, heavy)
-        out["estop_latency_cycles"] = list(self.estop_latency_cycles[-10:])
-        out["links_lost"] = self.links_lost
-        out["motion"] = self.motion.player.describe(self.now)
-        out["settle"] = self.live.settle.as_dict()
-        report = self.live.report
-        out["shape"] = report.as_dict() if report is not None else None
-        out["shape_hz"] = self.live.shape_hz
-        grant = self.realtime_grant
-        out["realtime"] = grant.as_dict() if grant is not None else None
-        if self.telemetry is not None:
-            out["telemetry"] = {"run": self.telemetry.run, "records": self.telemetry.written,
-                                "queued": self.telemetry.queued,
-                                "dropped": self.telemetry.dropped}
-        return out
-
-    def _status_heavy(self) -> dict[str, Any]:
-        """The parts of the status that cost (percentiles, board list): cached 0.5 s."""
-        loop, session = self.loop, self.session
-        out: dict[str, Any] = {}
-        if session is not None:
-            out["module"] = {"boards": board_list(session.boards),
-                             "link": link_figures(session.stats)}
-        if loop is not None:
-            out["loop"] = {**loop_figures(loop.stats), "loop_hz": self.recorder.rate.hz(),
-                           "late_run": self.supervisor.late_run,
-                           "faulted_boards": sorted(loop.faulted_boards), "safe": loop.safe}
-        index = self.motion.index
-        out["table"] = index.summary() if index is not None else None
-        return out
+        """The status reply (see :class:`~.figures.StatusReport`)."""
+        return self.report.status()
 
     # ------------------------------------------------------------------ shutdown
     async def _shutdown(self) -> None:

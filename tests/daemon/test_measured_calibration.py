@@ -1,6 +1,6 @@
 """The daemon on a calibration file written by `fo calibrate all` (not made from the truth).
 
-`fo calibrate all --yes` runs as its own process on the lockstep emulated module
+`fo calibrate all --yes --parallel 4` runs as its own process on the lockstep emulated module
 (``emu://?seed=1``, simulated time); the daemon then drives another instance of the
 same seed on the file it wrote and must track a table entry as it does on the
 truth-made file.
@@ -26,9 +26,9 @@ pytestmark = pytest.mark.timeout(900)
 @pytest.fixture(scope="module")
 def measured(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("calibrate") / "calibration.json"
-    run = subprocess.run(fo_command("calibrate", "all", "--yes", "--link", "emu://?seed=1",
-                                    "-o", str(out)), cwd=REPO, capture_output=True, text=True,
-                         timeout=800, check=False)
+    cmd = fo_command("calibrate", "all", "--yes", "--parallel", "4", "--link", "emu://?seed=1",
+                     "-o", str(out))
+    run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=800, check=False)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     return out
 
