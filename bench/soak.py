@@ -53,6 +53,7 @@ from typing import Any
 
 from bench._report import emit, parser, verdict
 from fo_firmware_host.daemon import api
+from fo_firmware_host.daemon.figures import loop_figures
 from fo_firmware_host.daemon.server import ClientInfo
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import State
@@ -154,7 +155,8 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
         out["realtime"] = st["realtime"]
         out["state_at_end"] = st["state"]
         out["reason_at_end"] = st["reason"]
-        out["loop"] = st["loop"]
+        # the first loop's figures if the link dropped (no loop in the status then)
+        out["loop"] = st.get("loop") or loop_figures(loop.stats)
         out["link"] = st["module"]["link"] if "module" in st else {}
         out["telemetry"] = st.get("telemetry", {})
         out["shape"] = {k: st["shape"][k] for k in ("compute_ms", "node_err_mm")} \
@@ -199,6 +201,13 @@ def main() -> int:
             try:
                 res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp,
                                         args.realtime))
+            except RuntimeError as exc:  # never got going (e.g. no boards heard on a busy box)
+                emit("soak: did not start", {"error": str(exc), "hog": args.hog,
+                                             "realtime": args.realtime, "no_fault": False,
+                                             "loadavg_before": load0,
+                                             "loadavg_after": os.getloadavg()},
+                     [("error", str(exc), "-", "MISSED")], as_json=args.json)
+                return 1
             finally:
                 emu_cpu = (_proc_cpu_s(emu.pid) or 0.0) - emu_cpu0
                 wall = time.monotonic() - t0
