@@ -47,6 +47,7 @@ from typing import Any, Final, Protocol
 from fo_firmware_host.daemon import api
 from fo_firmware_host.daemon.api import AnyRequest, ApiError, ErrorCode
 from fo_firmware_host.daemon.config import ApiSettings, TcpListener
+from fo_firmware_host.errors import HostError
 from protocol.errors import FOError
 
 log = logging.getLogger("fo.daemon.api")
@@ -59,7 +60,7 @@ ESTOP_SLOT_S: Final = 2.0
 CLOSE_TIMEOUT_S: Final = 2.0
 
 
-class ServerError(FOError):
+class ApiServerError(HostError):
     """The API server cannot start (socket path taken, bad group, ...)."""
 
 
@@ -140,15 +141,15 @@ def check_socket_dir(directory: Path) -> None:
         directory.mkdir(mode=0o700, parents=True, exist_ok=True)
         st = directory.stat()
     except OSError as exc:
-        raise ServerError(f"{directory}: cannot create the socket directory: "
+        raise ApiServerError(f"{directory}: cannot create the socket directory: "
                           f"{exc.strerror or exc}") from None
     if not stat.S_ISDIR(st.st_mode):
-        raise ServerError(f"{directory}: not a directory")
+        raise ApiServerError(f"{directory}: not a directory")
     if st.st_uid != os.geteuid():
-        raise ServerError(f"{directory}: socket directory owned by uid {st.st_uid}, not by the "
+        raise ApiServerError(f"{directory}: socket directory owned by uid {st.st_uid}, not by the "
                           f"daemon's user (uid {os.geteuid()}); refusing to bind there")
     if st.st_mode & stat.S_IWOTH:
-        raise ServerError(f"{directory}: socket directory writable by others "
+        raise ApiServerError(f"{directory}: socket directory writable by others "
                           f"(mode 0o{stat.S_IMODE(st.st_mode):o}); refusing to bind there")
 
 
@@ -161,7 +162,7 @@ def _bind_unix(path: Path, mode: int, group: str) -> socket.socket:
         pass
     else:
         if not stat.S_ISSOCK(st.st_mode):
-            raise ServerError(f"{path}: exists and is not a socket; not replacing it")
+            raise ApiServerError(f"{path}: exists and is not a socket; not replacing it")
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         probe.settimeout(1.0)
         try:
@@ -169,7 +170,7 @@ def _bind_unix(path: Path, mode: int, group: str) -> socket.socket:
         except OSError:
             path.unlink()  # stale: nobody listens
         else:
-            raise ServerError(f"{path}: another daemon is listening on it")
+            raise ApiServerError(f"{path}: another daemon is listening on it")
         finally:
             probe.close()
     gid = -1
@@ -177,14 +178,14 @@ def _bind_unix(path: Path, mode: int, group: str) -> socket.socket:
         try:
             gid = grp.getgrnam(group).gr_gid
         except KeyError:
-            raise ServerError(f"api.group: no group named {group!r}") from None
+            raise ApiServerError(f"api.group: no group named {group!r}") from None
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     old = os.umask(0o777 & ~mode)
     try:
         sock.bind(str(path))
     except OSError as exc:
         sock.close()
-        raise ServerError(f"{path}: cannot bind: {exc.strerror or exc}") from None
+        raise ApiServerError(f"{path}: cannot bind: {exc.strerror or exc}") from None
     finally:
         os.umask(old)
     try:
@@ -195,7 +196,7 @@ def _bind_unix(path: Path, mode: int, group: str) -> socket.socket:
     except OSError as exc:
         sock.close()
         path.unlink(missing_ok=True)
-        raise ServerError(f"{path}: {exc.strerror or exc}") from None
+        raise ApiServerError(f"{path}: {exc.strerror or exc}") from None
     sock.setblocking(False)
     return sock
 
@@ -241,7 +242,7 @@ class ApiServer:
             server = await asyncio.start_server(self._on_tcp, host=tcp.host, port=tcp.port,
                                                 limit=api.MAX_LINE + 2)
         except OSError as exc:
-            raise ServerError(f"api.tcp {tcp.host}:{tcp.port}: {exc.strerror or exc}") from None
+            raise ApiServerError(f"api.tcp {tcp.host}:{tcp.port}: {exc.strerror or exc}") from None
         self._servers.append(server)
         self.tcp_port = server.sockets[0].getsockname()[1]
         log.info("API also on tcp %s:%d (token required)", tcp.host, self.tcp_port)
@@ -506,5 +507,5 @@ class ApiServer:
         return result
 
 
-__all__ = ["ESTOP_SLOTS", "MAX_CLIENTS", "ApiServer", "ClientInfo", "DaemonHandler",
-           "ServerError", "check_socket_dir"]
+__all__ = ["ESTOP_SLOTS", "MAX_CLIENTS", "ApiServer", "ApiServerError", "ClientInfo",
+           "DaemonHandler", "check_socket_dir"]

@@ -73,7 +73,7 @@ from fo_firmware_host.daemon.state import (
 from fo_firmware_host.daemon.supervisor import Fault, Supervisor
 from fo_firmware_host.daemon.telemetry import TelemetryWriter, event_data
 from fo_firmware_host.daemon.workers import LiveShape
-from fo_firmware_host.errors import BoardError, LinkError, LinkLost, LinkTimeout
+from fo_firmware_host.errors import BoardError, HostError, LinkError, LinkLost, LinkTimeout
 from fo_firmware_host.realtime import GcGuard, RealtimeGrant, RealtimeRequest, apply_realtime
 from fo_firmware_host.session import ModuleSession
 from protocol.errors import FileFormatError, FOError
@@ -88,7 +88,7 @@ LINK_TIMEOUTS = 3
 _SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1)
 
 
-class DaemonError(FOError):
+class DaemonError(HostError):
     """The daemon cannot start (configuration, calibration or table refused)."""
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from fo_firmware_host.daemon.config import ApiSettings, TcpListener
-from fo_firmware_host.daemon.server import ApiServer, ServerError
+from fo_firmware_host.daemon.server import ApiServer, ApiServerError
 from tests.daemon.conftest import LIMITS, WAIT_S, FakeHandler, LineClient
 
 TOKEN = "0123456789abcdef-token"
@@ -173,11 +173,11 @@ async def test_stale_socket_replaced_live_socket_and_plain_file_refused(
         c = await LineClient.unix(settings.socket)
         assert (await c.call({"op": "status"}))["ok"]
         await c.close()
-        with pytest.raises(ServerError, match="another daemon is listening"):
+        with pytest.raises(ApiServerError, match="another daemon is listening"):
             await ApiServer(FakeHandler(), settings, LIMITS).start()
     plain = settings.socket.with_name("plain")
     plain.write_text("keep me")
-    with pytest.raises(ServerError, match="not a socket"):
+    with pytest.raises(ApiServerError, match="not a socket"):
         await ApiServer(handler, replace(settings, socket=plain), LIMITS).start()
     assert plain.read_text() == "keep me"
 
@@ -236,13 +236,13 @@ async def test_socket_directory_refused_unless_private(tmp_path: Path,
     open_dir = tmp_path / "open"
     open_dir.mkdir()
     open_dir.chmod(0o777)
-    with pytest.raises(ServerError, match="writable by others"):
+    with pytest.raises(ApiServerError, match="writable by others"):
         await ApiServer(handler, ApiSettings(socket=open_dir / "fo.sock"), LIMITS).start()
     if os.geteuid() == 0:  # only root can hand a directory to another user
         foreign = tmp_path / "foreign"
         foreign.mkdir(mode=0o700)
         os.chown(foreign, 12345, -1)
-        with pytest.raises(ServerError, match="owned by uid 12345"):
+        with pytest.raises(ApiServerError, match="owned by uid 12345"):
             await ApiServer(handler, ApiSettings(socket=foreign / "fo.sock"), LIMITS).start()
     assert not (open_dir / "fo.sock").exists()
 
