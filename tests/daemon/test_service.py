@@ -355,3 +355,26 @@ async def test_realtime_grant_and_refusals_in_status(tmp_path: Path,
             daemon.request_stop()
             await asyncio.wait_for(task, 20)
         assert gc.isenabled()
+
+
+async def test_estop_gets_through_with_every_client_slot_taken(tmp_path: Path) -> None:
+    from fo_firmware_host.daemon.server import MAX_CLIENTS
+
+    async with running(tmp_path) as (daemon, c):
+        await enabled(c)
+        assert daemon.server is not None
+        idle = [await LineClient.unix(daemon.cfg.api.socket) for _ in range(MAX_CLIENTS - 1)]
+        try:
+            await wait_until(lambda: len(daemon.server.clients) == MAX_CLIENTS,  # type: ignore[union-attr]
+                             what="the client limit")
+            late = await LineClient.unix(daemon.cfg.api.socket)
+            assert await error(late, op="enable") == "overloaded"  # only estop gets through
+            await late.close()
+            stop = await LineClient.unix(daemon.cfg.api.socket)
+            assert (await ok(stop, op="estop"))["state"] == "estop"
+            await stop.close()
+            await sim_sleep(daemon, 0.01)
+            assert daemon.sm.state is State.ESTOP and daemon.loop is not None and daemon.loop.safe
+        finally:
+            for client in idle:
+                await client.close()
