@@ -21,19 +21,18 @@ from fo_firmware_host.control.controller import AxisStatus
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import FaultFlag, State
 from fo_firmware_host.daemon.telemetry import STATE_CODE, load_telemetry
+from fo_firmware_host.emulated import daemon_config, data_dir
 from fo_firmware_host.tables import read_table
 from protocol import codec
 from protocol.schema import AxisMode, Command, FaultBit
 from tests.daemon.conftest import LineClient
 from tests.daemon.service_harness import (
     error,
-    make_config,
     ok,
     running,
     sim_sleep,
     wait_until,
 )
-from tools.demo import data_dir
 
 pytestmark = pytest.mark.timeout(90)
 OFF = int(AxisStatus.OFF)
@@ -88,11 +87,11 @@ async def test_corrupt_table_is_refused(tmp_path: Path) -> None:
     data = bytearray(good.read_bytes())
     data[200] ^= 0x01
     (tables / "bad.fot").write_bytes(bytes(data))
-    cfg = make_config(tmp_path, tables=tables, table="good.fot")
+    cfg = daemon_config(tmp_path, tables=tables, table="good.fot")
     async with running(tmp_path, cfg=cfg) as (daemon, c):
         reply = await c.call({"op": "load-table", "table": "bad.fot"})
         assert reply["error"]["code"] == "bad-state" and "CRC" in reply["error"]["message"]
-        assert daemon.index is not None and daemon.index.name == "good.fot"  # kept
+        assert daemon.motion.index is not None and daemon.motion.index.name == "good.fot"  # kept
 
 
 async def test_ownership_and_takeover(tmp_path: Path) -> None:
@@ -117,15 +116,15 @@ async def test_goto_tracks_the_table_entry(tmp_path: Path) -> None:
         r = await ok(c, op="goto-shape", shape="bowl")
         await sim_sleep(daemon, r["duration_s"] + 0.4)
         tick = daemon.last_tick
-        assert tick is not None and not daemon.player.moving(daemon.now)
+        assert tick is not None and not daemon.motion.player.moving(daemon.now)
         want = entry_angles("bowl")
         np.testing.assert_allclose(tick.setpoint_rad, want, atol=1e-9)
         assert np.max(np.abs(tick.measured_rad - want)) < np.radians(1.5)
-        st = await wait_until(lambda: daemon.shape is not None and daemon.shape.ok
-                              and daemon.shape.target == "bowl", what="a live shape")
+        st = await wait_until(lambda: daemon.live.report is not None and daemon.live.report.ok
+                              and daemon.live.report.target == "bowl", what="a live shape")
         assert st
-        assert daemon.shape is not None and daemon.shape.node_err_mm is not None
-        assert daemon.shape.node_err_mm < 2.0 and daemon.shape.dm_mm is not None
+        assert daemon.live.report is not None and daemon.live.report.node_err_mm is not None
+        assert daemon.live.report.node_err_mm < 2.0 and daemon.live.report.dm_mm is not None
 
 
 async def test_stream_holds_after_idle_timeout(tmp_path: Path) -> None:
@@ -135,7 +134,7 @@ async def test_stream_holds_after_idle_timeout(tmp_path: Path) -> None:
             await ok(c, op="stream-shapes", surface={"kind": "sphere", "rho": rho})
             await sim_sleep(daemon, 0.02)
         assert daemon.motion_active()
-        await sim_sleep(daemon, daemon.player.stream_idle_s + 0.3)
+        await sim_sleep(daemon, daemon.motion.player.stream_idle_s + 0.3)
         assert not daemon.motion_active()
         assert daemon.sm.state is State.ENABLED  # holding, not off
         p1 = daemon.last_tick.setpoint_rad.copy()  # type: ignore[union-attr]
@@ -291,3 +290,91 @@ async def test_telemetry_holds_every_cycle(tmp_path: Path) -> None:
     stopped = t[t["state"] == STATE_CODE[State.ESTOP]][2:]
     assert len(stopped) and np.all(stopped["current"] == 0) and np.all(stopped["status"] & OFF)
     assert np.all(t["verdict"][t["state"] == STATE_CODE[State.ENABLED]] == 0)
+
+
+def test_every_op_has_one_handler() -> None:
+    from fo_firmware_host.daemon.handlers import HANDLERS
+
+    assert HANDLERS.missing() == set()
+
+
+async def test_play_loop_outlives_its_client(tmp_path: Path) -> None:
+    async with running(tmp_path) as (daemon, c):
+        await enabled(c)
+        player = await LineClient.unix(daemon.cfg.api.socket)
+        await ok(player, op="play", shapes=["bowl", "flat"], dwell_s=0.05, loop=True)
+        await player.close()  # like `fo ctl play ... --loop`: the client exits at once
+        await wait_until(lambda: daemon.motion_client is None, what="the client gone")
+        await sim_sleep(daemon, 1.0)
+        assert daemon.motion.player.motion.kind == "play" and daemon.motion_active()
+        st = await ok(c, op="status")
+        assert st["motion"]["kind"] == "play"
+
+
+async def test_stream_stops_with_its_client(tmp_path: Path) -> None:
+    async with running(tmp_path) as (daemon, c):
+        await enabled(c)
+        streamer = await LineClient.unix(daemon.cfg.api.socket)
+        await ok(streamer, op="stream-shapes", shape="bowl")
+        await streamer.close()
+        await wait_until(lambda: daemon.motion_client is None, what="the client gone")
+        await sim_sleep(daemon, 0.05)
+        assert daemon.motion.player.motion.kind != "stream"
+        assert daemon.sm.state is State.ENABLED  # holding
+
+
+async def test_realtime_grant_and_refusals_in_status(tmp_path: Path,
+                                                     caplog: pytest.LogCaptureFixture) -> None:
+    import gc
+    import os
+
+    from fo_firmware_host.realtime import RealtimeRequest
+
+    cpus = tuple(sorted(os.sched_getaffinity(0)))
+    cfg = daemon_config(tmp_path)
+    caplog.set_level("WARNING", logger="fo.daemon")
+    # no scheduling policy here: a lockstep loop never blocks, it must not run SCHED_FIFO
+    for request, refused in ((RealtimeRequest(cpus=cpus, freeze_gc=True), 0),
+                             (RealtimeRequest(cpus=(4095,)), 1)):
+        caplog.clear()
+        daemon = Daemon(cfg, shape_hz=0.0, online_correction=False, realtime=request)
+        task = asyncio.create_task(daemon.run())
+        try:
+            await wait_until(lambda d=daemon: d.realtime_grant is not None, what="the grant")
+            st = daemon.status()["realtime"]
+            assert len(st["refused"]) == refused and st["granted"] is (refused == 0)
+            if refused:
+                assert "CPU affinity [4095] refused" in st["refused"][0]
+                lines = [r.getMessage() for r in caplog.records if "realtime:" in r.getMessage()
+                         and r.levelname == "WARNING"]
+                assert lines == ["realtime: " + st["refused"][0]]  # one line, and on it goes
+            else:
+                assert st["cpus"] == list(cpus) and st["gc_frozen"] and not gc.isenabled()
+                await wait_until(lambda d=daemon: d.gc.collections > 10, what="gc in the slack")
+        finally:
+            daemon.request_stop()
+            await asyncio.wait_for(task, 20)
+        assert gc.isenabled()
+
+
+async def test_estop_gets_through_with_every_client_slot_taken(tmp_path: Path) -> None:
+    from fo_firmware_host.daemon.server import MAX_CLIENTS
+
+    async with running(tmp_path) as (daemon, c):
+        await enabled(c)
+        assert daemon.server is not None
+        idle = [await LineClient.unix(daemon.cfg.api.socket) for _ in range(MAX_CLIENTS - 1)]
+        try:
+            await wait_until(lambda: len(daemon.server.clients) == MAX_CLIENTS,  # type: ignore[union-attr]
+                             what="the client limit")
+            late = await LineClient.unix(daemon.cfg.api.socket)
+            assert await error(late, op="enable") == "overloaded"  # only estop gets through
+            await late.close()
+            stop = await LineClient.unix(daemon.cfg.api.socket)
+            assert (await ok(stop, op="estop"))["state"] == "estop"
+            await stop.close()
+            await sim_sleep(daemon, 0.01)
+            assert daemon.sm.state is State.ESTOP and daemon.loop is not None and daemon.loop.safe
+        finally:
+            for client in idle:
+                await client.close()
