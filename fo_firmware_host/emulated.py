@@ -30,7 +30,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from protocol.errors import FOError
+from fo_firmware_host.errors import HostError
 
 if TYPE_CHECKING:
     from fo_firmware_host.calibration.file import Calibration
@@ -42,7 +42,7 @@ DEMO_TABLE = "demo_shapes.fot"
 START_TIMEOUT_S = 30.0
 
 
-class EmulatorError(FOError):
+class EmulatorProcessError(HostError):
     """The emulator process did not start or did not print its link."""
 
 
@@ -69,9 +69,9 @@ def read_truth(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         data = json.loads(p.read_text())
     except (OSError, ValueError) as exc:
-        raise EmulatorError(f"{p}: cannot read the emulator's truth: {exc}") from None
+        raise EmulatorProcessError(f"{p}: cannot read the emulator's truth: {exc}") from None
     if not isinstance(data, dict) or not isinstance(data.get("axes"), list):
-        raise EmulatorError(f"{p}: not an emulator truth file (no 'axes' list)")
+        raise EmulatorProcessError(f"{p}: not an emulator truth file (no 'axes' list)")
     return data
 
 
@@ -124,7 +124,7 @@ def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float = 1000.0
     info = _first_line(proc, proc.stdout, timeout)
     if info is None:
         stop_process(proc)
-        raise EmulatorError(f"fo emulate exited with {proc.returncode} or printed no link "
+        raise EmulatorProcessError(f"fo emulate exited with {proc.returncode} or printed no link "
                             f"within {timeout:g} s (see {log})")
     return proc, info
 
@@ -186,7 +186,7 @@ def daemon_config(tmp: Path, link: str = f"emu://?seed={DEMO_SEED}", **changes: 
 __all__ = [
     "DEMO_SEED",
     "DEMO_TABLE",
-    "EmulatorError",
+    "EmulatorProcessError",
     "calibration_from_truth",
     "daemon_config",
     "data_dir",

@@ -23,6 +23,7 @@
         +-- ApiError              daemon.api: a request refused with a code and a message
         +-- ApiServerError        daemon.server: the API server cannot start (socket, group)
         +-- ClientError           daemon.client: the daemon unreachable, or the connection broke
+        +-- EmulatorProcessError  emulated: an `fo emulate` process did not start or print its link
 
 Messages are one line and name the board (node and serial number when known).
 """
