@@ -10,7 +10,11 @@ time ``t``; frames whose arbitration happened before ``t`` are committed
 (a later, higher-priority frame cannot overtake one already on the wire).
 Busy time is accumulated so the load can be reported. Each medium keeps the
 time of its next event (``next_event``) up to date, so the module's event
-loop asks it in O(1).
+loop asks it in O(1). On CAN that is the next arbitration or delivery; a FIFO
+medium has no arbitration to wait for, so its only events are deliveries: a
+waiting frame is committed at ``advance`` once its start has passed (no frame
+submitted later can be ready before a start that has already passed, so the
+order is the same as if it had been committed at its start).
 """
 
 from __future__ import annotations
@@ -85,32 +89,30 @@ class Medium:
         #: earliest time something happens here (an arbitration or a delivery).
         self.next_event = _NEVER
 
-    def submit(self, record: Record, ready: float, direction: Direction) -> None:
-        """Queue ``record``, ready to send at ``ready`` (dropped if the queue is full)."""
+    def submit(self, record: Record, ready: float, direction: Direction,
+               now: float | None = None) -> None:
+        """Queue ``record``, ready to send at ``ready`` (dropped if the queue is full).
+
+        ``now`` (the sender's time) lets a FIFO medium that is advanced lazily first start
+        the frames whose turn has come, so only frames still waiting count against the queue.
+        """
         if len(self._waiting) + len(self._contending) >= self.QUEUE_LIMIT:
-            self.overflows += 1
-            return
+            if now is not None and not self.arbitrate:
+                self._start_until(now)
+            if len(self._waiting) + len(self._contending) >= self.QUEUE_LIMIT:
+                self.overflows += 1
+                return
         self._order += 1
         heapq.heappush(self._waiting, (ready, self._order, record, direction))
         start = ready if ready > self._free_at else self._free_at
+        if not self.arbitrate:  # FIFO: the next event is this frame's delivery at the earliest
+            start += self._frame_time(record)
         if start < self.next_event:
             self.next_event = start
 
     def backlog(self) -> int:
         """Frames waiting or on the wire."""
         return len(self._waiting) + len(self._contending) + len(self._in_flight)
-
-    def _next_start(self) -> float | None:
-        if self._contending:
-            return self._free_at
-        if self._waiting:
-            return max(self._free_at, self._waiting[0][0])
-        return None
-
-    def _update(self) -> None:
-        start = self._next_start()
-        end = self._in_flight[0][0] if self._in_flight else _NEVER
-        self.next_event = end if start is None or end < start else start
 
     def _frame_time(self, record: Record) -> float:
         n = len(record.data)
@@ -119,12 +121,8 @@ class Medium:
             duration = self._times[n] = self.timing.frame_time(record)
         return duration
 
-    def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
-        """Frames whose transmission ended by ``t``, in delivery order."""
-        if self.next_event > t:
-            return []
-        # hot path (called once per frame event): locals, no helper calls, and the frame time
-        # cached by length; the logic is _next_start / _frame_time / _update, inlined.
+    def _start_until(self, t: float) -> None:
+        """Put on the wire, in turn, every frame whose transmission starts by ``t``."""
         waiting, contending, flight = self._waiting, self._contending, self._in_flight
         pop, push = heapq.heappop, heapq.heappush
         times = self._times
@@ -155,19 +153,33 @@ class Medium:
             self.frames += 1
             flight.append((free_at, record, direction))
         self._free_at = free_at
+
+    def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
+        """Frames whose transmission ended by ``t``, in delivery order."""
+        if self.next_event > t:
+            return []
+        # hot path (called once per frame event): locals, and the frame time cached by length
+        self._start_until(t)
+        waiting, contending, flight = self._waiting, self._contending, self._in_flight
+        times = self._times
+        free_at = self._free_at
         if flight and flight[0][0] <= t:
             done = [flight.popleft()]
             while flight and flight[0][0] <= t:
                 done.append(flight.popleft())
         else:
             done = []
-        # next event: the next start or the next delivery, whichever comes first
+        # next event: the next start (FIFO: that frame's delivery) or the next delivery
         if contending:
             start = free_at
         elif waiting:
-            start = waiting[0][0]
+            head = waiting[0]
+            start = head[0]
             if start < free_at:
                 start = free_at
+            if not self.arbitrate:
+                duration = times.get(len(head[2].data))
+                start += self._frame_time(head[2]) if duration is None else duration
         else:
             start = _NEVER
         end = flight[0][0] if flight else _NEVER
@@ -198,6 +210,10 @@ class Bus:
         #: the distinct media (one on CAN; to module, then to host on serial): the module's
         #: event loop reads their ``next_event`` directly.
         self.media: tuple[Medium, ...] = tuple(self._unique)
+
+    def medium(self, direction: Direction) -> Medium:
+        """The medium that carries frames travelling ``direction``."""
+        return self._to_host if direction is Direction.TO_HOST else self._to_module
 
     def submit(self, record: Record, ready: float, direction: Direction) -> None:
         """Queue a frame travelling ``direction``."""

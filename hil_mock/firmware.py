@@ -8,10 +8,18 @@ How it works. The board is driven by three calls, each given the time:
   encoder and current readings of its axes at a SYNC (the module calls it
   right after a SYNC reached the board); returns the feedback frames and
   any fault event the readings raise (over-current, stuck motor);
+  ``sample_records`` is the same, encoded (the module's hot path, which can
+  hand it the feedback's per-axis bytes packed for all boards at once by
+  :class:`FeedbackBlock`);
 * ``tick(now) -> [Message]``: timers: boot completion, heartbeat, watchdog.
 
 ``currents_out()`` is what the power stage drives into the motors: zero
 unless the board is OPERATIONAL and the axis is in CURRENT mode.
+
+A motor counts as stuck (MOTOR_STUCK after ``stuck_timeout_ms``) while it
+is driven and its encoder has not moved although its current is above
+``STUCK_SHARE`` of the limit or its setpoint swung by more than
+``STUCK_SWING_A`` since the encoder last moved (see docs/emulator.md).
 
 The lifecycle is ``protocol.lifecycle``'s transition table. Faults in
 ``STOPPING_FAULTS`` (watchdog, over-current, stuck motor, brown-out) move the
@@ -39,6 +47,7 @@ from protocol.schema import (
     PARAMETERS,
     PARAMETERS_BY_INDEX,
     STOPPING_FAULTS,
+    WIRE_TYPES,
     AxisMode,
     AxisModes,
     BoardState,
@@ -75,6 +84,12 @@ OVER_CURRENT_MARGIN = 1.25
 ENCODER_INVALID_SAMPLES = 5
 #: share of the current limit above which a motor that does not turn counts as stuck.
 STUCK_SHARE = 0.8
+#: swing of an axis's current setpoint (A) with no motor-encoder count that counts as stuck.
+#: A free motor cannot do that: 50 mA is 0.95 N of net cable tension, over twice the
+#: gearbox's Coulomb friction (~0.2 N at the cable), so it stretches the cable loop
+#: (2 x 12.5 kN/m) by ~20 um, ~13 motor counts; a holding motor's setpoint wanders by a
+#: few mA. The share-of-limit rule alone never fires in the host's range (<= ~0.25 A).
+STUCK_SWING_A = 0.05
 #: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
 _VALID_WORD = bytes(as5040.is_valid(w) for w in range(0x10000))
 #: feedback encoders from field values (no message objects): see ``codec.encoder``.
@@ -82,8 +97,56 @@ _ENCODE_FEEDBACK = codec.encoder(Feedback)
 _ENCODE_ANGLES = codec.encoder(FeedbackAngles)
 _ENCODE_MOTOR = codec.encoder(FeedbackMotor)
 _ENCODE_CURRENT = codec.encoder(FeedbackCurrent)
+_FEEDBACK_LAYOUT = codec.LAYOUTS[Feedback]
+_FEEDBACK_HEAD = _FEEDBACK_LAYOUT.head.pack  # (sync, axis count)
 #: parameters that may change only outside OPERATIONAL.
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider"})
+
+
+def _wire_readings(motor_counts: list[int], currents: list[float]
+                   ) -> tuple[list[int], list[float]]:
+    """Readings as the feedback carries them: 16-bit motor counters wrap, currents clamp
+    to the wire's +-32 A."""
+    if min(motor_counts) >= -0x8000 and max(motor_counts) <= 0x7FFF:
+        motor16 = motor_counts
+    else:
+        motor16 = [((c + 0x8000) & 0xFFFF) - 0x8000 for c in motor_counts]
+    if max(map(abs, currents)) <= 32.0:
+        return motor16, currents
+    return motor16, [min(max(c, -32.0), 32.0) for c in currents]
+
+
+class FeedbackBlock:
+    """The per-axis bytes of every board's ``Feedback`` at one SYNC, packed with numpy.
+
+    ``pack(words, motor_counts, currents)`` takes the whole module's readings and
+    returns ``boards * stride`` bytes; board ``k``'s slice ``[k*stride:(k+1)*stride]``
+    is what ``codec.encode(Feedback(...))`` puts after its header (the same wrapping,
+    clamping and rounding as :func:`_wire_readings` and the codec), so the boards
+    need not pack their feedback one by one. Field types and scales come from the
+    schema.
+    """
+
+    def __init__(self, boards: int, axes: int) -> None:
+        fields = dict(_FEEDBACK_LAYOUT.axes_fields)
+        assert tuple(fields) == ("words", "motor_counts", "currents"), "Feedback changed"
+        self._dtypes = [np.dtype("<" + WIRE_TYPES[w.kind]) for w in fields.values()]
+        self._scale = 1.0 / fields["currents"].scale
+        self._block = np.empty((boards, 3, axes), dtype="<u2")
+        self.stride = 3 * axes * 2
+
+    def pack(self, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
+             currents: NDArray[np.float64]) -> bytes:
+        """The per-axis feedback bytes of all boards, board after board."""
+        block = self._block
+        boards, _, axes = block.shape
+        w_t, m_t, c_t = self._dtypes
+        motor16 = ((motor_counts + 0x8000) & 0xFFFF) - 0x8000
+        amps = np.rint(np.minimum(np.maximum(currents, -32.0), 32.0) * self._scale)
+        block[:, 0, :] = words.astype(w_t).reshape(boards, axes)
+        block[:, 1, :] = motor16.astype(m_t).view(block.dtype).reshape(boards, axes)
+        block[:, 2, :] = amps.astype(c_t).view(block.dtype).reshape(boards, axes)
+        return block.tobytes()
 
 
 @dataclass(frozen=True)
@@ -110,6 +173,7 @@ class BoardFirmware:
             )
         self.identity = identity
         self.node = identity.node
+        self._feedback_id = Feedback.FUNCTION << 7 | identity.node
         self.n_axes = identity.axis_count
         self.state = BoardState.BOOTING
         self.fault_word = 0
@@ -130,13 +194,15 @@ class BoardFirmware:
         self._invalid_run = [0] * n
         self._stuck_since: list[float | None] = [None] * n
         self._last_motor: list[int] = [0] * n
+        self._swing_lo: list[float] = [0.0] * n  # setpoint range since the motor last moved
+        self._swing_hi: list[float] = [0.0] * n
         self.board_params: dict[str, float] = {}
         self.axis_params: dict[str, NDArray[np.float64]] = {}
         self._limits: list[float] = []
         self._limit_min = 0.0
         self._stuck_s: list[float] = []
-        self._quiet_a = 0.0  # below this current no axis can be over-current or stuck
         self._supervising = False  # some over-current or stuck timer is running
+        self._invalid_any = False  # some axis has a run of invalid encoder words
         self._load_defaults()
 
     # ------------------------------------------------------------ parameters
@@ -159,7 +225,6 @@ class BoardFirmware:
         self._limits = self.axis_params["current_limit_a"].tolist()
         self._limit_min = min(self._limits)  # setpoints within it need no clamping
         self._stuck_s = [ms / 1000.0 for ms in self.axis_params["stuck_timeout_ms"].tolist()]
-        self._quiet_a = STUCK_SHARE * min(self._limits)
 
     def _param(self, name: str) -> float:
         return self.board_params[name]
@@ -184,12 +249,12 @@ class BoardFirmware:
 
     def _reset_supervision(self) -> None:
         self._invalid_run = [0] * self.n_axes
-        self._reset_supervision_timers()
-
-    def _reset_supervision_timers(self) -> None:
+        self._invalid_any = False
         n = self.n_axes
         self._over_current = [0] * n
         self._stuck_since = [None] * n
+        self._swing_lo = list(self.setpoints)
+        self._swing_hi = list(self.setpoints)
         self._supervising = False
 
     def _motors_off(self) -> None:
@@ -394,10 +459,10 @@ class BoardFirmware:
         now: float,
     ) -> list[Message]:
         """The readings at SYNC ``counter``: feedback frames plus any faults they raise."""
-        readings = self._readings(words, motor_counts, currents, now)
-        if readings is None:
+        if not self._answers_sync():
             return []
-        out, motor16, amps = readings
+        out = self._supervise(words, motor_counts, currents, now)
+        motor16, amps = _wire_readings(motor_counts, currents)
         word_tuple = tuple(words)
         if not self.identity.classic:
             out.append(Feedback(node=self.node, sync=counter, words=word_tuple,
@@ -416,81 +481,92 @@ class BoardFirmware:
         motor_counts: list[int],
         currents: list[float],
         now: float,
+        axes_bytes: bytes | None = None,
     ) -> list[Record]:
         """``sample``, encoded: the records of the messages it returns (the same bytes and
         board state), with the feedback packed straight from the readings instead of
-        through message objects (the module calls this once per board and SYNC)."""
-        readings = self._readings(words, motor_counts, currents, now)
-        if readings is None:
+        through message objects (the module calls this once per board and SYNC).
+        ``axes_bytes``: this board's slice of :meth:`FeedbackBlock.pack` (full layout)."""
+        if not self._answers_sync():
             return []
-        events, motor16, amps = readings
+        events = self._supervise(words, motor_counts, currents, now)
         out = [codec.encode(m) for m in events] if events else []
         node = self.node
         if not self.identity.classic:
-            out.append(_ENCODE_FEEDBACK(node, counter, words, motor16, amps))
+            if axes_bytes is not None:
+                out.append(Record(self._feedback_id, _FEEDBACK_HEAD(counter, self.n_axes)
+                                  + axes_bytes))
+            else:
+                motor16, amps = _wire_readings(motor_counts, currents)
+                out.append(_ENCODE_FEEDBACK(node, counter, words, motor16, amps))
             return out
+        motor16, amps = _wire_readings(motor_counts, currents)
         out.append(_ENCODE_ANGLES(node, words))
         if counter % int(self.board_params["slow_divider"]) == 0:
             out.append(_ENCODE_MOTOR(node, motor16))
             out.append(_ENCODE_CURRENT(node, amps))
         return out
 
-    def _readings(self, words: list[int], motor_counts: list[int], currents: list[float],
-                  now: float) -> tuple[list[Message], list[int], list[float]] | None:
-        """What ``sample`` reports: (fault events raised, 16-bit motor counts, currents
-        clamped to the wire range); None when the board does not answer SYNC."""
-        if not self.powered or self.state is _BOOTING or self.state is _STOPPED:
-            return None
-        peak = max(map(abs, currents))
-        out = self._supervise(words, motor_counts, currents, peak, now)
-        if min(motor_counts) >= -0x8000 and max(motor_counts) <= 0x7FFF:
-            motor16 = motor_counts
-        else:  # 16-bit counters wrap
-            motor16 = [((c + 0x8000) & 0xFFFF) - 0x8000 for c in motor_counts]
-        amps = currents if peak <= 32.0 else [min(max(c, -32.0), 32.0) for c in currents]
-        return out, motor16, amps
+    def _answers_sync(self) -> bool:
+        state = self.state
+        return self.powered and state is not _BOOTING and state is not _STOPPED
 
     def _supervise(self, words: list[int], motor_counts: list[int], currents: list[float],
-                   peak: float, now: float) -> list[Message]:
+                   now: float) -> list[Message]:
+        """Faults the readings raise: invalid encoder words, over-current, stuck motor."""
         out: list[Message] = []
-        runs = self._invalid_run
         valid = _VALID_WORD
-        for a, word in enumerate(words):
-            if valid[word]:
-                runs[a] = 0
-                continue
-            runs[a] += 1
-            if runs[a] >= ENCODER_INVALID_SAMPLES:
-                out += self._raise(FaultBit.ENCODER_INVALID, now, axis=a)
+        if self._invalid_any or not all(map(valid.__getitem__, words)):
+            runs = self._invalid_run
+            for a, word in enumerate(words):
+                if valid[word]:
+                    runs[a] = 0
+                    continue
+                runs[a] += 1
+                if runs[a] >= ENCODER_INVALID_SAMPLES:
+                    out += self._raise(FaultBit.ENCODER_INVALID, now, axis=a)
+            self._invalid_any = any(runs)
         last = self._last_motor
         self._last_motor = motor_counts
         if self.state is not _OPERATIONAL:
             return out
-        if peak <= self._quiet_a:  # the common case: nothing can be over-current or stuck
-            if self._supervising:
-                self._reset_supervision_timers()
-            return out
-        self._supervising = True
-        limits = self._limits
-        stuck_s = self._stuck_s
-        for a, (amps, limit) in enumerate(zip(currents, limits, strict=True)):
+        if motor_counts == last and not self._supervising and self.setpoints == self._swing_lo \
+                and self.setpoints == self._swing_hi and max(map(abs, currents)) <= \
+                STUCK_SHARE * self._limit_min:
+            return out  # holding still at a steady setpoint: nothing can be stuck or over
+        supervising = False
+        limits, stuck_s, modes, setpoints = self._limits, self._stuck_s, self.modes, self.setpoints
+        lo, hi, since_all, over = self._swing_lo, self._swing_hi, self._stuck_since, \
+            self._over_current
+        for a, amps in enumerate(currents):
+            limit = limits[a]
             if abs(amps) > limit * OVER_CURRENT_MARGIN:
-                self._over_current[a] += 1
-                if self._over_current[a] >= OVER_CURRENT_SAMPLES:
+                supervising = True
+                over[a] += 1
+                if over[a] >= OVER_CURRENT_SAMPLES:
                     out += self._raise(FaultBit.OVER_CURRENT, now, axis=a,
                                        detail=int(amps * 1000))
             else:
-                self._over_current[a] = 0
-            pushing = (self.modes[a] == _CURRENT and abs(amps) > STUCK_SHARE * limit
-                       and motor_counts[a] == last[a])
-            if not pushing:
-                self._stuck_since[a] = None
+                over[a] = 0
+            sp = setpoints[a]
+            if motor_counts[a] != last[a] or modes[a] != _CURRENT:
+                lo[a] = hi[a] = sp
+                since_all[a] = None
                 continue
-            since = self._stuck_since[a]
+            if sp < lo[a]:
+                lo[a] = sp
+            elif sp > hi[a]:
+                hi[a] = sp
+            if not (hi[a] - lo[a] > STUCK_SWING_A or abs(amps) > STUCK_SHARE * limit):
+                since_all[a] = None
+                continue
+            supervising = True
+            since = since_all[a]
             if since is None:
-                self._stuck_since[a] = now
+                since_all[a] = now
             elif now - since >= stuck_s[a]:
                 out += self._raise(FaultBit.MOTOR_STUCK, now, axis=a)
+        self._supervising = supervising
         return out
 
     # ------------------------------------------------------------ outputs

@@ -12,7 +12,11 @@ order:
   sends SYNC itself;
 * a **frame delivery** from the bus: to the boards (decoded and handled; every
   board sees a broadcast), or to the host (returned by ``advance``). On CAN the
-  medium is shared, so the host also sees the SYNC frames on it.
+  medium is shared, so the host also sees the SYNC frames on it. On the serial
+  link the direction to the host is a medium of its own that nothing in the
+  module reads, so its deliveries are not events: that medium is advanced once,
+  at the end of ``advance`` (the same frames at the same times, without ~7 loop
+  turns per SYNC), unless a ``host_listener`` must see each frame as it lands;
 * a **scheduled action** (fault injection: ``at(t, action)``).
 
 On a SYNC every board samples its axes from the plant and answers after its
@@ -33,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from hil_mock.bus import Bus, Direction, LinkKind, Timing
-from hil_mock.firmware import BoardFirmware, BoardIdentity
+from hil_mock.firmware import BoardFirmware, BoardIdentity, FeedbackBlock
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
 from protocol import codec
@@ -47,7 +51,7 @@ _NEVER = float("inf")
 LinkFilter = Callable[[Record, float, Direction], list[tuple[float, Record]]]
 _SYNC_ID = Sync.FUNCTION << 7
 #: the SYNC record of each counter value, encoded once (records are immutable).
-_SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
+SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
 
 
 @dataclass(frozen=True)
@@ -117,10 +121,16 @@ class MotorModule:
             for n in range(cfg.boards)
         ]
         self.bus = Bus(Timing(cfg.link, cfg.bitrate, cfg.data_bitrate))
+        self._to_module_medium = self.bus.medium(Direction.TO_MODULE)
+        self._to_host_medium = self.bus.medium(Direction.TO_HOST)
         self.t = 0.0
         self.stats = ModuleStats()
         self.link_filter: LinkFilter | None = None
+        #: called with (delivery time, record) for every frame as it reaches the host
+        #: (makes host-bound deliveries events: slower; ScriptedHost on CAN uses it).
         self.host_listener: Callable[[float, Record], None] | None = None
+        #: called with the time of every SYNC the serial bridge emits (ScriptedHost).
+        self.sync_listener: Callable[[float], None] | None = None
         # event times are k * period (no drift from repeated addition)
         self._physics_k = 1
         self._next_physics = cfg.physics_dt
@@ -128,6 +138,8 @@ class MotorModule:
         self._sync_k = 1
         self._next_sync = self._sync_period if self._sync_period else _NEVER
         self._by_node = {board.node: board for board in self.boards}
+        self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
+                                if cfg.link is not LinkKind.CLASSIC else None)
         self._sync_counter = 0
         self._actions: list[_Action] = []
         self._order = itertools.count()
@@ -156,11 +168,12 @@ class MotorModule:
     def advance(self, t: float) -> list[tuple[float, Record]]:
         """Run every event up to ``t``; return the frames that reached the host, timed."""
         actions = self._actions
-        # the loop runs once per event (~16 per simulated ms): the bus media's next_event is
-        # read directly (one medium on CAN, two on serial) instead of through method calls
+        # the loop runs once per event (~8 per simulated ms on serial): the bus media's
+        # next_event is read directly instead of through method calls
         media = self.bus.media
-        first = media[0]
-        second = media[1] if len(media) > 1 else first
+        first = media[0]  # on serial: the medium to the module
+        lazy = len(media) > 1 and self.host_listener is None
+        second = first if lazy else media[-1]
         while True:
             step = self._next_physics
             sync_t = self._next_sync
@@ -180,13 +193,15 @@ class MotorModule:
             if step == action_t:
                 heapq.heappop(actions).run(self)
             elif step == bus_t:
-                self._deliver(step)
+                self._deliver(step, lazy)
             elif step == self._next_physics:  # before a SYNC due at the same time
                 self._physics(step)
             else:
                 self._sync(step)
         if t > self.t:
             self.t = t
+        if lazy and media[1].next_event <= t:
+            self._to_host += [(when, record) for when, record, _ in media[1].advance(t)]
         out, self._to_host = self._to_host, []
         return out
 
@@ -203,18 +218,21 @@ class MotorModule:
 
     # ------------------------------------------------------------ events
     def _submit(self, record: Record, ready: float, direction: Direction) -> None:
+        stats = self.stats
         if direction is Direction.TO_HOST:
-            self.stats.frames_to_host += 1
+            stats.frames_to_host += 1
+            medium = self._to_host_medium
         else:
-            self.stats.frames_to_module += 1
+            stats.frames_to_module += 1
+            medium = self._to_module_medium
         if self.link_filter is None:
-            self.bus.submit(record, ready, direction)
+            medium.submit(record, ready, direction, self.t)
             return
         frames = self.link_filter(record, ready, direction)
         if not frames:
-            self.stats.dropped += 1
+            stats.dropped += 1
         for when, rec in frames:
-            self.bus.submit(rec, when, direction)
+            medium.submit(rec, when, direction, self.t)
 
     def _emit(self, messages: list[Message], ready: float) -> None:
         for message in messages:
@@ -239,11 +257,13 @@ class MotorModule:
         self._next_sync = self._sync_k * self._sync_period
         counter = self._sync_counter
         self._sync_counter = (counter + 1) & 0xFF
-        record = _SYNC_RECORDS[counter]
+        record = SYNC_RECORDS[counter]
         if self.config.link is LinkKind.SERIAL:
             # the bridge is the clock: boards see SYNC at once, the host gets a copy
             self._boards_sample(counter, now)
             self._submit(record, now, Direction.TO_HOST)
+            if self.sync_listener is not None:
+                self.sync_listener(now)
         else:
             # a SYNC-producer node on the shared CAN bus: everyone sees it when delivered
             self.bus.submit(record, now, Direction.TO_HOST)
@@ -251,20 +271,29 @@ class MotorModule:
     def _boards_sample(self, counter: int, now: float) -> None:
         self.stats.syncs += 1
         sample = self.plant.sample()
-        words = sample.as5040_word.tolist()
-        motor = sample.motor_counts.tolist()
-        amps = sample.current_A.tolist()
+        words_a, motor_a, amps_a = sample.as5040_word, sample.motor_counts, sample.current_A
+        words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
+        block = self._feedback_block
+        packed = block.pack(words_a, motor_a, amps_a) if block is not None else None
+        stride = block.stride if block is not None else 0
         ready = now + self.config.firmware_latency_s
         a = self.config.axes
         lo = 0
+        at = 0
         for board in self.boards:  # sample_records: sample() already encoded (no objects)
             hi = lo + a
-            out = board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now)
+            out = board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
+                                       packed[at:at + stride] if packed is not None else None)
             lo = hi
+            at += stride
             if out:
                 self._emit_records(out, ready)
 
-    def _deliver(self, now: float) -> None:
+    def _deliver(self, now: float, lazy: bool) -> None:
+        if lazy:  # serial, host-bound frames collected at the end of advance
+            for when, record, _ in self._to_module_medium.advance(now):
+                self._boards_hear(record, when)
+            return
         to_host = Direction.TO_HOST
         for when, record, direction in self.bus.advance(now):
             if direction is to_host:

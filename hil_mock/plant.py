@@ -63,6 +63,8 @@ Axes = int | Sequence[int] | None
 COUNTS_PER_REV = 1024
 # parity of the 10 angle bits once shifted into bits 15..6 (bit 0 of the word)
 _PARITY10 = (np.bitwise_count(np.arange(COUNTS_PER_REV, dtype=np.uint16)) & 1).astype(np.uint16)
+# angle part of the word by count: bits 15..6 and their parity in bit 0 (XOR the status in)
+_ANGLE_WORD = (np.arange(COUNTS_PER_REV, dtype=np.uint16) << np.uint16(6)) | _PARITY10
 _CPR_JOINT = COUNTS_PER_REV / (2.0 * math.pi)
 _OMEGA_H_MAX = 0.65  # max omega*h of the cable mode per substep (stability limit is 2)
 
@@ -134,6 +136,7 @@ class Plant:
         self._enc_gain = p.enc_direction * _CPR_JOINT / p.joint_radius
         self._inoise = p.current_noise
         self._has_lsb = p.current_lsb > 0.0
+        self._all_lsb = bool(self._has_lsb.all())
         self._lsb = p.current_lsb
         self._inv_lsb = 1.0 / np.where(self._has_lsb, p.current_lsb, 1.0)
 
@@ -146,7 +149,10 @@ class Plant:
         damp = (2.0 * self._cc + self._cm + self._cz) * inv_m  # explicit damping rate
         h_damp = 0.5 / np.maximum(damp, 1e-12)
         self.h_max = float(min(np.min(_OMEGA_H_MAX / omega), np.min(h_damp)))
-        self._h_cache: tuple[float, dict[str, FloatArray]] | None = None
+        self._h_cache: tuple[float, tuple[FloatArray, ...]] | None = None
+        self._limit = p.current_limit
+        #: the bytes of an all-False mask over the axes (masks are tested by bytes)
+        self._no_axis = bytes(self.n_axes)
         self._h_last = self.h_max
         self.reset()
 
@@ -180,8 +186,9 @@ class Plant:
             raise ValueError(f"expected {self.n_axes} values, got shape {arr.shape}")
         return arr
 
-    def _constants(self, h: float) -> dict[str, FloatArray]:
-        """Per-substep coefficient arrays for step length ``h`` (cached)."""
+    def _constants(self, h: float) -> tuple[FloatArray, ...]:
+        """Per-substep coefficient arrays for step length ``h`` (cached), in the order
+        ``step`` unpacks them."""
         if self._h_cache is not None and self._h_cache[0] == h:
             return self._h_cache[1]
         p = self.params
@@ -190,25 +197,27 @@ class Plant:
         g_m = h / self._Mm
         g_j = h / self._Mj
         ek, es = self._ek, self._es
-        c = {
-            "keep_i": 1.0 - alpha,
-            "avg_i": alpha / a_h,  # mean of the exponential over the substep
-            "emf_r": p.kt / (self._G * p.resistance),
-            "vs_r": p.supply_v / p.resistance,
-            "gkF": g_m * self._kF,
-            "g_m": g_m,
-            "keep_vu": 1.0 - g_m * self._cm,
-            "fg": g_m * self._Fgear,
-            "g_j": g_j,
-            "keep_vz": 1.0 - g_j * self._cz,
-            "gK": g_j * self._Kstop,
-            "inv_den": 1.0 / (1.0 + g_j * (self._Cstop + h * self._Kstop)),
+        fg = g_m * self._Fgear
+        c = (
+            1.0 - alpha,  # keep_i
+            alpha / a_h,  # avg_i: mean of the exponential over the substep
+            p.kt / (self._G * p.resistance),  # emf_r
+            p.supply_v / p.resistance,  # vs_r
+            g_m * self._kF,  # gkF
+            g_m,
+            1.0 - g_m * self._cm,  # keep_vu
+            fg,
+            g_j,
+            1.0 - g_j * self._cz,  # keep_vz
+            g_j * self._Kstop,  # gK
+            1.0 / (1.0 + g_j * (self._Cstop + h * self._Kstop)),  # inv_den
             # friction widths per N of T_A / T_B, as velocity impulses
-            "k1": g_j * (1.0 - 1.0 / ek),
-            "k2": g_j * (ek - 1.0),
-            "s1": g_j * (1.0 - 1.0 / es),
-            "s2": g_j * (es - 1.0),
-        }
+            g_j * (1.0 - 1.0 / ek),  # k1
+            g_j * (ek - 1.0),  # k2
+            g_j * (1.0 - 1.0 / es),  # s1
+            g_j * (es - 1.0),  # s2
+            -fg,
+        )
         self._h_cache = (h, c)
         return c
 
@@ -217,58 +226,60 @@ class Plant:
         """Advance by ``dt`` seconds with the commanded motor currents held constant."""
         if not dt > 0.0:
             raise ValueError("dt must be > 0")
-        p = self.params
-        lim = p.current_limit
-        cmd = np.minimum(np.maximum(self._vec(current_cmd_A), -lim), lim)
+        # hot path (once per physics tick): every numpy call costs ~0.5 us on 24 axes, a
+        # reduction like ``mask.any()`` ~2 us; so masks are tested through their bytes
+        # (``_any``) and the per-substep constants come from one cached tuple
+        lim = self._limit
+        cmd = current_cmd_A if type(current_cmd_A) is np.ndarray and current_cmd_A.shape == (
+            self.n_axes,) else self._vec(current_cmd_A)
+        cmd = np.minimum(np.maximum(cmd, -lim), lim)
         n_sub = max(1, math.ceil(dt / self.h_max - 1e-9))
         h = dt / n_sub
-        c = self._constants(h)
-        keep_i, avg_i, emf_r, vs_r = c["keep_i"], c["avg_i"], c["emf_r"], c["vs_r"]
-        gkF, g_m, keep_vu, fg = c["gkF"], c["g_m"], c["keep_vu"], c["fg"]
-        g_j, keep_vz, gK, inv_den = c["g_j"], c["keep_vz"], c["gK"], c["inv_den"]
-        k1, k2, s1, s2 = c["k1"], c["k2"], c["s1"], c["s2"]
+        (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK, inv_den,
+         k1, k2, s1, s2, nfg) = self._constants(h)
         hb, nhb, k, T0, cc2 = self._hb, -self._hb, self._k, self._T0, 2.0 * self._cc
         zl, nzl, free, fast = self._zlim, -self._zlim, self._free, self._vfast
-        nfg = -fg
         gfext = g_j * self._fext
+        none = self._no_axis
+        maximum, minimum, absolute, where = np.maximum, np.minimum, np.abs, np.where
         i, u, vu, z, vz = self._i, self._u, self._vu, self._z, self._vz
         for _ in range(n_sub):
             # current loop; the supply clamps it against the back-EMF only at high speed
             tgt = cmd
-            if (np.abs(vu) > fast).any():
+            if (absolute(vu) > fast).tobytes() != none:
                 e = vu * emf_r
-                tgt = np.minimum(np.maximum(cmd, -vs_r - e), vs_r - e)
+                tgt = minimum(maximum(cmd, -vs_r - e), vs_r - e)
             di = i - tgt
             i_mean = tgt + di * avg_i
             i = tgt + di * keep_i
             # cable loop (u: cable at the drum): dead zone, pretension, slack, damping
             x = u - z
-            xe = x - np.minimum(np.maximum(x, nhb), hb)
+            xe = x - minimum(maximum(x, nhb), hb)
             kx = k * xe
-            ta = np.maximum(T0 + kx, 0.0)
-            tb = np.maximum(T0 - kx, 0.0)
+            ta = maximum(T0 + kx, 0.0)
+            tb = maximum(T0 - kx, 0.0)
             dtn = ta - tb + (cc2 * (vu - vz)) * (xe != 0.0)
             # motor side, gearbox Coulomb friction at velocity level
             au = vu * keep_vu + gkF * i_mean - g_m * dtn
-            vu = (au - np.minimum(np.maximum(au, nfg), fg)) * free
+            vu = (au - minimum(maximum(au, nfg), fg)) * free
             # joint side: trial velocity without sheath friction; a hard stop is engaged
             # when the step would end beyond it (backward Euler in position and speed)
             v0 = vz * keep_vz + gfext + g_j * dtn
             hit = None
-            if (np.abs(z) + h * np.abs(v0) > zl).any():  # some step may end past a stop
+            if (absolute(z) + h * absolute(v0) > zl).tobytes() != none:  # may end past a stop
                 zp = z + h * v0
-                over = np.sign(zp - np.minimum(np.maximum(zp, nzl), zl))
+                over = np.sign(zp - minimum(maximum(zp, nzl), zl))
                 hit = over != 0.0
                 v0 = v0 - gK * (z - over * zl) * hit
             # capstan friction: kinetic band [-wn, wp], static band while at rest
             wp = ta * k1 + tb * k2
             wn = ta * k2 + tb * k1
-            vk = v0 - np.minimum(np.maximum(v0, -wn), wp)
+            vk = v0 - minimum(maximum(v0, -wn), wp)
             rest = vz == 0.0
-            if rest.any():
+            if rest.tobytes() != none:
                 hold = rest & (v0 <= ta * s1 + tb * s2) & (v0 >= -(ta * s2 + tb * s1))
-                vk = np.where(hold, 0.0, vk)
-            vz = vk if hit is None else np.where(hit, vk * inv_den, vk)
+                vk = where(hold, 0.0, vk)
+            vz = vk if hit is None else where(hit, vk * inv_den, vk)
             u = u + h * vu
             z = z + h * vz
         self._i, self._u, self._vu, self._z, self._vz = i, u, vu, z, vz
@@ -390,6 +401,9 @@ class Plant:
         return self._adc(self._i + self._inoise * self._rng.standard_normal(self.n_axes))
 
     def _adc(self, raw: FloatArray) -> FloatArray:
+        if self._all_lsb:  # the usual case: every axis quantised
+            out: FloatArray = np.round(raw * self._inv_lsb) * self._lsb
+            return out
         return np.where(self._has_lsb, np.round(raw * self._inv_lsb) * self._lsb, raw)
 
     def _refresh_status(self) -> None:
@@ -430,9 +444,7 @@ class Plant:
         }
 
     def _words(self, counts: NDArray[np.int64]) -> NDArray[np.uint16]:
-        words: NDArray[np.uint16] = (counts.astype(np.uint16) << np.uint16(6)) | (
-            self._status_word ^ _PARITY10[counts]
-        )
+        words: NDArray[np.uint16] = _ANGLE_WORD[counts] ^ self._status_word
         if self._any_parity:
             flip = self._rng.random(self.n_axes) < self._parity_p
             words = words ^ flip.astype(np.uint16)

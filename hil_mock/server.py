@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from hil_mock.bus import Direction, LinkKind
-from hil_mock.module import ModuleConfig, MotorModule
+from hil_mock.module import SYNC_RECORDS, ModuleConfig, MotorModule
 from protocol import bus_timing, codec
 from protocol.errors import FOError
 from protocol.framing import Deframer, encode_frame
@@ -123,8 +123,12 @@ class ScriptedHost:
     """A minimal host for lockstep runs: answers every SYNC with pre-encoded commands.
 
     ``start()`` sends NMT start (and the axis modes on classic CAN); from then
-    on each SYNC the host sees is answered ``latency_s`` later with one command
-    per board (``setpoints`` A on every axis, or per module axis).
+    on each SYNC is answered ``latency_s`` after it reached the host with one
+    command per board (``setpoints`` A on every axis, or per module axis). On
+    CAN that is when the SYNC frame is delivered on the shared bus; on the
+    serial link, when the bridge's copy would land on an idle link (the SYNC
+    time plus its frame time), so the module need not make every host-bound
+    delivery an event.
     """
 
     def __init__(self, module: MotorModule, setpoints: float | list[float] = 0.0, *,
@@ -137,7 +141,11 @@ class ScriptedHost:
         self._seq = 0
         self._cache: list[list[Record]] = []
         self.set_setpoints(setpoints)
-        module.host_listener = self._on_frame
+        if module.config.link is LinkKind.SERIAL:
+            self._sync_flight = module.bus.timing.frame_time(SYNC_RECORDS[0])
+            module.sync_listener = self._on_sync
+        else:
+            module.host_listener = self._on_frame
 
     def set_setpoints(self, setpoints: float | list[float]) -> None:
         """New setpoints (A) from the next SYNC on."""
@@ -163,8 +171,15 @@ class ScriptedHost:
             for n in range(1, self.module.config.boards + 1):
                 self.module.receive(codec.encode(AxisModes(node=n, modes=modes)))
 
+    def _on_sync(self, t: float) -> None:
+        self._answer(t + self._sync_flight)
+
     def _on_frame(self, t: float, record: Record) -> None:
-        if record.can_id != _SYNC_ID or not self.answering:
+        if record.can_id == _SYNC_ID:
+            self._answer(t)
+
+    def _answer(self, t: float) -> None:
+        if not self.answering:
             return
         self.syncs += 1
         ready = t + self.latency_s

@@ -271,6 +271,38 @@ def test_stuck_motor_freezes_counts_and_latches_motor_stuck() -> None:
     assert module.board(1).state is BoardState.FAULT
 
 
+def _ramp(spec: str | None) -> tuple[MotorModule, list[tuple[float, Message]]]:
+    """One board at the default 1 A limit; the host ramps axis 2 from 0.05 A to 0.2 A over
+    0.3 s (the current range the host really commands) and holds; stuck timeout 0.2 s."""
+    module = MotorModule(ModuleConfig(boards=1, seed=3))
+    host = ScriptedHost(module, 0.05)
+    step = Lockstep(module)
+    out = step.messages(START)
+    stuck_ms = PARAMETERS_BY_NAME["stuck_timeout_ms"].index
+    step.send(ParamWrite(node=1, index=stuck_ms, axis=2, value=200))
+    host.start()
+    if spec:
+        FaultInjector(module, spec)
+    for k in range(60):
+        amps = 0.05 + 0.15 * min(k / 30, 1.0)
+        host.set_setpoints([0.05, 0.05, amps, 0.05])
+        out += step.messages(0.01)
+    return module, out
+
+
+def test_stuck_motor_is_detected_in_the_hosts_current_range() -> None:
+    module, out = _ramp("stuck=2@0")
+    events = [(e.bit, e.axis) for _, e in of(out, FaultEvent)]  # type: ignore[attr-defined]
+    assert events == [(FaultBit.MOTOR_STUCK, 2)]  # far below 80 % of the 1 A limit
+    assert module.board(1).state is BoardState.FAULT
+
+
+def test_a_free_motor_ramping_or_holding_is_not_stuck() -> None:
+    module, out = _ramp(None)
+    assert of(out, FaultEvent) == []
+    assert module.board(1).state is BoardState.OPERATIONAL
+
+
 def test_slip_shifts_the_joint_against_the_motor() -> None:
     _, _base_inj, base = run(None, until=0.4)
     _, inj, slipped = run("slip=2:0.1@0.1", until=0.4)
