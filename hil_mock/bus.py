@@ -106,7 +106,8 @@ class Medium:
         heapq.heappush(self._waiting, (ready, self._order, record, direction))
         start = ready if ready > self._free_at else self._free_at
         if not self.arbitrate:  # FIFO: the next event is this frame's delivery at the earliest
-            start += self._frame_time(record)
+            duration = self._times.get(len(record.data))
+            start += self._frame_time(record) if duration is None else duration
         if start < self.next_event:
             self.next_event = start
 

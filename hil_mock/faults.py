@@ -30,6 +30,10 @@ Grammar (a comma-separated list of ``key=value`` items; keys may repeat)::
 
     seed=N                      seed of the injector's random draws
 
+At a running emulator's control socket (``hil_mock.control``) board and plant
+faults may leave out ``@when``: they start now and last until ``clear``
+(``reset=3``, ``magnet_loss=5``, ``silence=2``); ``parse_spec(spec, now=True)``.
+
 Example: ``drop=0.01,corrupt=0.01,delay=0.002@0.05,reset=3@2.0,slip=2:0.05@1.0``.
 
 A file (``.toml`` or ``.json``) holds the same keys at top level, each value a
@@ -45,6 +49,9 @@ turns them into actions: link faults become rules of the module's
 ``link_filter`` (and, on the serial server, of the byte hook that corrupts
 real framed bytes); board and plant faults are scheduled with
 ``module.at``. Each fault that happens is appended to ``log`` (ground truth).
+On the serial link a frame to the host is dropped by the byte hook, after the
+edge gave it its sequence number, so the host's deframer sees the gap as a real
+lossy link shows it; ``clear()`` ends every fault at once.
 """
 
 from __future__ import annotations
@@ -164,7 +171,7 @@ def _targets(item: str, text: str, what: str, lo: int) -> tuple[int, ...]:
     return tuple(range(a, b + 1))
 
 
-def _parse_item(item: str) -> Fault:
+def _parse_item(item: str, now: bool = False) -> Fault:
     key, eq, value = item.partition("=")
     key, value = key.strip(), value.strip()
     if not eq or not value:
@@ -197,11 +204,14 @@ def _parse_item(item: str) -> Fault:
         prob = _probability(item, p) if colon else 1.0
         return Fault(kind, value=delay, probability=prob, start=start, end=end,
                      direction=direction, text=item)
-    if when_text is None:
-        raise _bad(item, "needs a time @T")
+    immediate = when_text is None
+    if immediate:
+        if not now:
+            raise _bad(item, "needs a time @T")
+        when_text = "0"  # from now until cleared
     if kind in BOARD_KINDS:
         boards = _targets(item, body, "board", 1)
-        window = {"reset": False, "silence": True}.get(kind)
+        window = {"reset": False, "silence": None if immediate else True}.get(kind)
         start, end = _when(item, when_text, window=window)
         if kind == "brownout" and end == _NEVER:
             end = start + BROWNOUT_S
@@ -222,14 +232,15 @@ def _parse_item(item: str) -> Fault:
     return Fault(kind, axes, probability=prob, start=start, end=end, text=item)
 
 
-def parse_spec(spec: str) -> list[Fault]:
-    """Parse a spec string (or the path of a .toml / .json spec file)."""
+def parse_spec(spec: str, *, now: bool = False) -> list[Fault]:
+    """Parse a spec string (or the path of a .toml / .json spec file); ``now``: board
+    and plant faults without ``@when`` start at once (the control socket's form)."""
     text = spec.strip()
     if text.endswith((".toml", ".json")) or Path(text).is_file():
         return parse_file(text)
     if not text:
         return []
-    return [_parse_item(item.strip()) for item in text.split(",") if item.strip()]
+    return [_parse_item(item.strip(), now) for item in text.split(",") if item.strip()]
 
 
 def parse_file(path: str | Path) -> list[Fault]:
@@ -293,13 +304,16 @@ class FaultInjector:
         self.log: list[FaultRecord] = []
         self.counts: Counter[str] = Counter()
         self.faults: list[Fault] = []
+        self._generation = 0  # bumped by clear(): scheduled starts of older faults lapse
         if spec:
             self.inject(spec)
 
     # ------------------------------------------------------------ public
-    def inject(self, spec: str | list[Fault], *, at: float | None = None) -> list[Fault]:
-        """Parse (if needed) and schedule ``spec``; its times count from ``at`` (default now)."""
-        faults = parse_spec(spec) if isinstance(spec, str) else list(spec)
+    def inject(self, spec: str | list[Fault], *, at: float | None = None, now: bool = False
+               ) -> list[Fault]:
+        """Parse (if needed) and schedule ``spec``; its times count from ``at`` (default now).
+        ``now``: board and plant faults without ``@when`` start at once."""
+        faults = parse_spec(spec, now=now) if isinstance(spec, str) else list(spec)
         base = self.module.t if at is None else at
         self._validate(faults)
         for fault in faults:
@@ -312,6 +326,19 @@ class FaultInjector:
         self.faults += faults
         self.install()
         return faults
+
+    def clear(self) -> None:
+        """End every fault now: link rules and silences go, magnet loss, parity errors and
+        stuck motors end (a slip stays: the cable has moved), a board without power gets it
+        back, and faults scheduled for later never start."""
+        self._rules.clear()
+        self._generation += 1
+        module = self.module
+        module.plant.clear_faults()
+        for board in module.boards:
+            if not board.powered:
+                board.power_on(module.t, brown_out=True)
+        self.record(module.t, "clear", "all")
 
     def install(self) -> None:
         """Make this injector the module's link filter (when it has link rules)."""
@@ -342,6 +369,15 @@ class FaultInjector:
             if f.kind in PLANT_KINDS and f.targets and max(f.targets) >= cfg.n_axes:
                 raise _bad(f.text, f"no axis {max(f.targets)} (module has 0..{cfg.n_axes - 1})")
 
+    def _at(self, t: float, action: Callable[[MotorModule], None]) -> None:
+        """Schedule the start of a fault: it lapses if ``clear()`` comes first."""
+        generation = self._generation
+
+        def run(m: MotorModule) -> None:
+            if generation == self._generation:
+                action(m)
+        self.module.at(t, run)
+
     def _schedule(self, f: Fault, base: float) -> None:
         start, end = base + f.start, base + f.end
         module = self.module
@@ -355,15 +391,14 @@ class FaultInjector:
         if f.kind == "silence":
             self._rules.append(_LinkRule("silence", 1.0, 0.0, start, end, Direction.TO_HOST,
                                          frozenset(boards)))
-            module.at(start, lambda m: self.record(m.t, "silence", f"board {what}",
-                                                   until=end))
+            self._at(start, lambda m: self.record(m.t, "silence", f"board {what}", until=end))
             return
         if f.kind == "reset":
             def reset(m: MotorModule) -> None:
                 for node in boards:
                     m.board(node).power_on(m.t)
                 self.record(m.t, "reset", f"board {what}")
-            module.at(start, reset)
+            self._at(start, reset)
             return
         if f.kind == "brownout":
             def off(m: MotorModule) -> None:
@@ -373,9 +408,10 @@ class FaultInjector:
 
             def on(m: MotorModule) -> None:
                 for node in boards:
-                    m.board(node).power_on(m.t, brown_out=True)
+                    if not m.board(node).powered:  # (clear() may have restored it)
+                        m.board(node).power_on(m.t, brown_out=True)
                 self.record(m.t, "power_restored", f"board {what}")
-            module.at(start, off)
+            self._at(start, off)
             module.at(end, on)
             return
         target = f"axis {what}"
@@ -383,7 +419,7 @@ class FaultInjector:
             def slip(m: MotorModule) -> None:
                 m.plant.cable_slip(axes, f.value)
                 self.record(m.t, "slip", target, delta_rad=f.value)
-            module.at(start, slip)
+            self._at(start, slip)
             return
         begin, finish = self._plant_actions(f.kind, axes, f.probability)
 
@@ -394,7 +430,7 @@ class FaultInjector:
         def run_finish(m: MotorModule) -> None:
             finish(m)
             self.record(m.t, f"{f.kind}_end", target)
-        module.at(start, run_begin)
+        self._at(start, run_begin)
         if end != _NEVER:
             module.at(end, run_finish)
 
@@ -429,6 +465,8 @@ class FaultInjector:
             if rng() >= rule.probability:
                 continue
             if kind == "drop":
+                if self._edge_drops(direction):
+                    continue  # the byte hook drops it, after its sequence number
                 self.record(ready, "drop", f"id 0x{record.can_id:03X}",
                             up=float(direction is Direction.TO_HOST))
                 return []
@@ -465,8 +503,21 @@ class FaultInjector:
         return [r for r in self._rules if r.kind == kind and r.start <= t < r.end
                 and (r.direction is None or r.direction is direction)]
 
+    def _edge_drops(self, direction: Direction) -> bool:
+        """Whether the byte hook, not the link filter, drops frames going ``direction``: on
+        the serial link, frames to the host (one frame per call, numbered already)."""
+        return (self._byte_edge and direction is Direction.TO_HOST
+                and self.module.config.link is LinkKind.SERIAL)
+
     def _corrupt_bytes(self, data: bytes, direction: Direction) -> bytes:
-        """The serial byte hook: flip one bit per frame with the corrupt probability."""
+        """The serial byte hook: drop a framed frame to the host with the drop probability
+        (its sequence number is spent: the host sees a gap), flip one bit per frame with the
+        corrupt probability."""
+        if data and self._edge_drops(direction):
+            for rule in self._active("drop", direction):
+                if self._rng.random() < rule.probability:
+                    self.record(self.module.t, "drop", "frame", up=1.0, seq_spent=1.0)
+                    return b""
         rules = self._active("corrupt", direction)
         if not rules or not data:
             return data

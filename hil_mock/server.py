@@ -69,6 +69,7 @@ from protocol.schema import (
 )
 
 if TYPE_CHECKING:
+    from hil_mock.control import Control
     from hil_mock.faults import FaultInjector
 
 T = TypeVar("T")
@@ -286,12 +287,23 @@ class RealTimeDriver:
     SYNC are batched at least ``batch_s`` apart (like USB, which moves bulk
     data in 1 ms frames anyway); a SYNC is always woken for on time.
     ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
-    even when no SYNC is due (``sync_hz = 0``: the host is the clock).
+    even when no SYNC is due (``sync_hz = 0``: the host is the clock). A wake-up
+    that finds the module behind by more than ``MAX_CATCH_UP_S`` catches up that
+    much and wakes again at once, so other callbacks interleave.
+    ``idle`` (e.g. ``fo_firmware_host.realtime.GcGuard.idle``, passed in by the
+    tool: this package imports only ``protocol``) runs after a wake-up that
+    leaves at least ``IDLE_SLACK_S`` before the next one, at most every
+    ``IDLE_EVERY_S``: where the garbage collector can run without delaying a SYNC.
     """
+
+    IDLE_SLACK_S = 0.0002
+    IDLE_EVERY_S = 0.005
+    #: most simulated time one wake-up advances (the rest on the next, at once).
+    MAX_CATCH_UP_S = 0.02
 
     def __init__(self, module: MotorModule, send: Callable[[Frames], None], *,
                  clock: str = "timerfd", max_idle_s: float = 0.005,
-                 batch_s: float = 0.00025) -> None:
+                 batch_s: float = 0.00025, idle: Callable[[], None] | None = None) -> None:
         if clock not in ("timerfd", "asyncio"):
             raise ServerError(f"unknown clock {clock!r} (timerfd or asyncio)")
         self.module = module
@@ -306,6 +318,8 @@ class RealTimeDriver:
         self._handle: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._target = 0.0
+        self._idle = idle
+        self._idle_at = 0.0
 
     def now(self) -> float:
         """Simulated time that corresponds to now."""
@@ -345,7 +359,9 @@ class RealTimeDriver:
         self._arm()
 
     def _pump(self, now: float) -> None:
-        out = self.module.advance(now)
+        # an overloaded machine: catch up in slices, so the loop's other callbacks (the
+        # host's bytes, the control socket) still run between them
+        out = self.module.advance(min(now, self.module.t + self.MAX_CATCH_UP_S))
         if out:
             self.stats.frames_out += len(out)
             self._send(out)
@@ -365,6 +381,10 @@ class RealTimeDriver:
             self.stats.max_lateness_s = late
         self._pump(now)
         self._arm()
+        if self._idle is not None and now >= self._idle_at and \
+                self._target - self.now() >= self.IDLE_SLACK_S:
+            self._idle_at = now + self.IDLE_EVERY_S
+            self._idle()
 
     def _arm(self) -> None:
         module = self.module
@@ -513,11 +533,12 @@ async def serve_serial(module: MotorModule, *, stop: asyncio.Event,
                        injector: FaultInjector | None = None,
                        on_ready: Callable[[str], None] | None = None,
                        clock: str = "timerfd", duration: float | None = None,
-                       pty: tuple[int, int, str] | None = None) -> SerialEdge:
+                       pty: tuple[int, int, str] | None = None,
+                       idle: Callable[[], None] | None = None) -> SerialEdge:
     """Serve ``module`` on a pseudo-terminal until ``stop`` is set (or ``duration`` ends)."""
     master, slave, path = pty or open_pty()
     loop = asyncio.get_running_loop()
-    edge = SerialEdge(master, lambda send: RealTimeDriver(module, send, clock=clock),
+    edge = SerialEdge(master, lambda send: RealTimeDriver(module, send, clock=clock, idle=idle),
                       _byte_hook(injector))
     edge.start(loop)
     try:
@@ -538,12 +559,12 @@ async def serve_serial(module: MotorModule, *, stop: asyncio.Event,
 class CanEdge:
     """A python-can bus <-> a real-time driver."""
 
-    def __init__(self, bus: Any, module: MotorModule, *, fd: bool, clock: str = "timerfd"
-                 ) -> None:
+    def __init__(self, bus: Any, module: MotorModule, *, fd: bool, clock: str = "timerfd",
+                 idle: Callable[[], None] | None = None) -> None:
         self.bus = bus
         self.fd = fd
         self.tx_errors = 0
-        self.driver = RealTimeDriver(module, self.send, clock=clock)
+        self.driver = RealTimeDriver(module, self.send, clock=clock, idle=idle)
         self._notifier: Any = None
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -603,10 +624,11 @@ def open_can(interface: str, channel: str, *, fd: bool = False, bitrate: int = 1
 async def serve_can(module: MotorModule, *, interface: str, channel: str, stop: asyncio.Event,
                     fd: bool = False, bitrate: int = 1_000_000, data_bitrate: int = 5_000_000,
                     on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
-                    duration: float | None = None) -> CanEdge:
+                    duration: float | None = None, idle: Callable[[], None] | None = None
+                    ) -> CanEdge:
     """Serve ``module`` on a python-can bus until ``stop`` is set (or ``duration`` ends)."""
     bus = open_can(interface, channel, fd=fd, bitrate=bitrate, data_bitrate=data_bitrate)
-    edge = CanEdge(bus, module, fd=fd, clock=clock)
+    edge = CanEdge(bus, module, fd=fd, clock=clock, idle=idle)
     try:
         edge.start(asyncio.get_running_loop())
         if on_ready is not None:
@@ -624,19 +646,19 @@ async def serve_can(module: MotorModule, *, interface: str, channel: str, stop: 
 async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event,
                 injector: FaultInjector | None = None,
                 on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
-                duration: float | None = None) -> None:
+                duration: float | None = None, idle: Callable[[], None] | None = None) -> None:
     """Serve on ``"serial"`` (a new pty) or a :class:`CanLink`, until ``stop``."""
     if isinstance(link, CanLink):
         if injector is not None:
             injector.install()
         await serve_can(module, interface=link.interface, channel=link.channel, stop=stop,
                         fd=link.fd, bitrate=link.bitrate, data_bitrate=link.data_bitrate,
-                        on_ready=on_ready, clock=clock, duration=duration)
+                        on_ready=on_ready, clock=clock, duration=duration, idle=idle)
     elif link == "serial":
         if injector is not None:
             injector.install()
         await serve_serial(module, stop=stop, injector=injector, on_ready=on_ready,
-                           clock=clock, duration=duration)
+                           clock=clock, duration=duration, idle=idle)
     else:
         raise ServerError(f"unknown link {link!r} (serial or a CanLink)")
 
@@ -644,20 +666,44 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
 def run_server(module: MotorModule, link: str | CanLink, *,
                injector: FaultInjector | None = None,
                on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
-               duration: float | None = None) -> None:
-    """Run ``serve`` in a new event loop until SIGTERM/SIGINT (or ``duration``)."""
+               duration: float | None = None, idle: Callable[[], None] | None = None,
+               control_path: str | None = None, control: Control | None = None) -> None:
+    """Run ``serve`` in a new event loop until SIGTERM/SIGINT (or ``duration``).
+
+    ``idle``: see :class:`RealTimeDriver`. ``control_path``: also listen for control
+    requests there (``hil_mock.control``; ``control`` or a new one with ``injector``),
+    from before ``on_ready`` until the end; the socket file is removed at exit.
+    """
+    if control_path is not None and control is None:
+        from hil_mock.control import Control
+        from hil_mock.faults import FaultInjector
+
+        injector = injector or FaultInjector(module)
+        control = Control(module, injector)
+    elif control is not None and injector is None:
+        injector = control.injector
 
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)
+        listener = None
         try:
+            if control_path is not None and control is not None:
+                from hil_mock.control import serve_control
+
+                listener = await serve_control(control_path, control)
             await serve(module, link, stop=stop, injector=injector, on_ready=on_ready,
-                        clock=clock, duration=duration)
+                        clock=clock, duration=duration, idle=idle)
         finally:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
+            if listener is not None:
+                from hil_mock.control import remove_socket
+
+                listener.close()
+                remove_socket(control_path or "")
 
     asyncio.run(main())
 

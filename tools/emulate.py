@@ -2,11 +2,17 @@
 
     fo emulate --serial [--json]               a pseudo-terminal; prints its path
     fo emulate --can virtual/fo [--fd]         a python-can bus (interface/channel)
+    fo emulate ... --control PATH              steer it while it runs (hil_mock.control)
+    fo emulate ... --realtime [--cpus 1]       SCHED_FIFO, memory locked, GC out of the tick
+    fo emulate-ctl PATH CMD...                 one control request: drop=0.01, reset=3,
+                                               clear, truth, log 5, help
 
 Serves until SIGTERM or SIGINT. With ``--json`` the first line on stdout is
 one JSON object: ``{"link": "serial:///dev/pts/N", "boards": 6, "axes": 4,
-"seed": 0, "serials": [...]}``. Heavy imports happen inside the command so
-that every other `fo` command stays quick to start.
+"seed": 0, "serials": [...], "control": PATH|null, "realtime": {...}}``. Each
+real-time part the system refuses is one warning line on stderr; serving goes
+on. Heavy imports happen inside the command so that every other `fo` command
+stays quick to start.
 """
 
 from __future__ import annotations
@@ -59,24 +65,57 @@ def _run(args: argparse.Namespace) -> int:
     injector = FaultInjector(module, args.faults) if args.faults else None
     if args.truth:
         write_truth_json(args.truth, module.params)
+    grant, guard = _realtime(args)
 
     def ready(url: str) -> None:
         if args.json:
             info: dict[str, Any] = {"link": url, "boards": args.boards, "axes": args.axes,
                                     "seed": args.seed,
                                     "serials": serial_numbers(args.seed, args.boards),
-                                    "sync_hz": args.sync_hz, "pid": _pid()}
+                                    "sync_hz": args.sync_hz, "pid": _pid(),
+                                    "control": args.control,
+                                    "realtime": grant.as_dict() if grant else None}
             print(json.dumps(info), flush=True)
         else:
             print(f"emulating {args.boards} boards x {args.axes} axes on {url}", flush=True)
 
     run_server(module, link, injector=injector, on_ready=ready, clock=args.clock,
-               duration=args.duration)
+               duration=args.duration, idle=guard.idle if guard else None,
+               control_path=args.control)
     if args.stats:
         figures = {"syncs": module.stats.syncs, "bus_load": module.bus_load(),
                    "faults": dict(injector.counts) if injector else {}}
         print(json.dumps({"stats": figures}), file=sys.stderr, flush=True)
     return 0
+
+
+def _realtime(args: argparse.Namespace) -> tuple[Any, Any]:
+    """Apply ``--realtime`` & co. after start-up: (grant or None, armed GcGuard or None)."""
+    from fo_firmware_host import realtime
+
+    request = realtime.request_from_args(args)
+    if request.empty:
+        return None, None
+    guard = realtime.GcGuard() if request.freeze_gc else None
+    grant = realtime.apply_realtime(request, gc_guard=guard)
+    for line in grant.refused:
+        print(f"fo emulate: warning: {line}", file=sys.stderr, flush=True)
+    return grant, guard
+
+
+def _ctl(args: argparse.Namespace) -> int:
+    from hil_mock.control import ControlClient
+
+    if not 0 < args.timeout < 3600:  # NaN fails too
+        raise EmulateError(f"--timeout {args.timeout} outside 0..3600 s")
+    with ControlClient(args.path, timeout=args.timeout) as client:
+        answer = client.request(" ".join(args.request))
+    if args.json or not answer.get("ok"):
+        print(json.dumps(answer), file=sys.stdout if answer.get("ok") else sys.stderr)
+    else:
+        body = {k: v for k, v in answer.items() if k != "ok"}
+        print(json.dumps(body, indent=1) if body else "ok")
+    return 0 if answer.get("ok") else 1
 
 
 def _pid() -> int:
@@ -108,4 +147,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=argparse.SUPPRESS)  # asyncio: the benchmark's baseline
     p.add_argument("--duration", type=float, default=None, help="stop after SECONDS")
     p.add_argument("--stats", action="store_true", help="print counters on stderr at exit")
+    p.add_argument("--control", metavar="PATH",
+                   help="listen for control requests on this Unix socket (fo emulate-ctl)")
+    from fo_firmware_host import realtime
+
+    realtime.add_arguments(p)
     p.set_defaults(func=_run)
+
+    c = subparsers.add_parser("emulate-ctl", help="steer a running `fo emulate --control PATH`")
+    c.add_argument("path", metavar="PATH", help="the emulator's control socket")
+    c.add_argument("request", nargs="+", metavar="CMD",
+                   help="a request: a fault spec (drop=0.01, reset=3, magnet_loss=5, "
+                        "silence=2), clear, truth, params, log [N], help")
+    c.add_argument("--json", action="store_true", help="print the answer as one JSON line")
+    c.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (default 5)")
+    c.set_defaults(func=_ctl)

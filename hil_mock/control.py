@@ -1,0 +1,268 @@
+"""Steering a running emulator: the control commands, their socket and a small client.
+
+How it works. A line protocol over a Unix socket (``fo emulate --control PATH``):
+each request is one line of text, ``COMMAND [ARGUMENTS]``, and each answer one
+line of JSON, ``{"ok": true, ...}`` or ``{"ok": false, "error": "..."}``. A line
+that holds a ``=`` and no command word is a fault spec (``drop=0.01``), so the
+grammar of ``--faults`` works as it is. The full list is in docs/emulator.md.
+
+* :class:`Control` is the pure core: ``handle(line) -> dict``. Commands live in
+  one table (``Control.commands``, name -> handler); a new command (a scenario,
+  e.g. a virtual fingertip) is one handler added with :meth:`Control.register`.
+  It runs in the server's event loop, so it may touch the module freely.
+* :func:`serve_control` is the asyncio edge (``asyncio.start_unix_server``):
+  lines in, answers out, bounded line length, the socket file removed at the end.
+* :class:`ControlClient` is the blocking client (``fo emulate-ctl``, tests):
+  ``request(line) -> dict``, every wait bounded by its timeout.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import socket
+import stat
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from hil_mock.faults import FaultInjector
+from hil_mock.module import MotorModule
+from protocol.errors import FOError
+
+#: longest request line accepted (bytes).
+MAX_LINE = 64 * 1024
+
+Handler = Callable[["Control", str], dict[str, Any]]
+
+
+class ControlError(FOError):
+    """A control request that cannot be carried out (bad command, no emulator there)."""
+
+
+def _finite(values: Any) -> list[float | None]:
+    """Floats for JSON: non-finite values become null (strict JSON has no NaN)."""
+    return [float(v) if math.isfinite(v) else None for v in values]
+
+
+class Control:
+    """The control commands of one emulated module: ``handle(line) -> answer``."""
+
+    def __init__(self, module: MotorModule, injector: FaultInjector | None = None) -> None:
+        self.module = module
+        self.injector = injector or FaultInjector(module)
+        self.commands: dict[str, tuple[Handler, str]] = {}
+        self.register("fault", _fault, "fault SPEC: inject faults now (the --faults grammar; "
+                      "board and plant faults without @T start at once)")
+        self.register("clear", _clear, "clear: end every fault now")
+        self.register("truth", _truth, "truth: the module's true state (plant, boards, faults)")
+        self.register("params", _params, "params: the plant's ground-truth parameters")
+        self.register("log", _log, "log [N]: the last N fault records (default 20)")
+        self.register("help", _help, "help: the commands")
+
+    def register(self, name: str, handler: Handler, usage: str) -> None:
+        """Add (or replace) command ``name``; ``handler(control, argument_text) -> dict``
+        raises :class:`ControlError` (or ``FOError``, ``ValueError``) for a bad request."""
+        self.commands[name] = (handler, usage)
+
+    def handle(self, line: str) -> dict[str, Any]:
+        """One request line -> its answer (never raises for a bad request)."""
+        text = line.strip()
+        if not text:
+            return {"ok": False, "error": "empty request (try: help)"}
+        word, _, rest = text.partition(" ")
+        if word not in self.commands and "=" in word:
+            word, rest = "fault", text
+        entry = self.commands.get(word)
+        if entry is None:
+            return {"ok": False, "error": f"unknown command {word!r} (try: help)"}
+        try:
+            answer = entry[0](self, rest.strip())
+        except (FOError, ValueError) as exc:
+            return {"ok": False, "error": str(exc)}
+        return {"ok": True, **answer}
+
+
+def _fault(control: Control, spec: str) -> dict[str, Any]:
+    if not spec:
+        raise ControlError("fault needs a spec, e.g. drop=0.01 or reset=3")
+    faults = control.injector.inject(spec, now=True)
+    return {"t": control.module.t, "injected": [f.text for f in faults]}
+
+
+def _clear(control: Control, _: str) -> dict[str, Any]:
+    control.injector.clear()
+    return {"t": control.module.t}
+
+
+def _truth(control: Control, _: str) -> dict[str, Any]:
+    module = control.module
+    plant = module.plant
+    return {
+        "t": module.t,
+        "joint_angle_rad": _finite(plant.joint_angle),
+        "joint_velocity_rad_s": _finite(plant.joint_velocity),
+        "motor_angle_rad": _finite(plant.motor_angle),
+        "current_A": _finite(plant.current),
+        "net_tension_N": _finite(plant.net_tension()),
+        "boards": [{"node": b.node, "state": b.state.name, "powered": b.powered,
+                    "fault_word": b.fault_word} for b in module.boards],
+        "faults": dict(control.injector.counts),
+        "stats": vars(module.stats),
+    }
+
+
+def _params(control: Control, _: str) -> dict[str, Any]:
+    from hil_mock.truth import truth_json
+
+    return {"truth": truth_json(control.module.params)}
+
+
+def _log(control: Control, arg: str) -> dict[str, Any]:
+    try:
+        n = int(arg) if arg else 20
+    except ValueError:
+        raise ControlError(f"log takes a count, not {arg!r}") from None
+    if n < 0:
+        raise ControlError(f"log count {n} is negative")
+    log = control.injector.log_json()
+    return {"log": log[-n:] if n else []}
+
+
+def _help(control: Control, _: str) -> dict[str, Any]:
+    return {"commands": {name: usage for name, (_, usage) in control.commands.items()}}
+
+
+# ---------------------------------------------------------------- socket edge
+
+
+def _claim_socket_path(path: Path) -> None:
+    """Remove a stale socket at ``path`` (no one answers); refuse anything else there."""
+    try:
+        mode = path.lstat().st_mode
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(mode):
+        raise ControlError(f"control socket {path}: exists and is not a socket")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.settimeout(0.5)
+        probe.connect(str(path))
+    except OSError:
+        path.unlink(missing_ok=True)  # stale: nobody listens
+        return
+    finally:
+        probe.close()
+    raise ControlError(f"control socket {path}: another emulator is listening there")
+
+
+async def serve_control(path: str | Path, control: Control) -> asyncio.AbstractServer:
+    """Listen on the Unix socket ``path``; each line gets ``control.handle``'s answer.
+
+    Close the returned server and call :func:`remove_socket` when done.
+    """
+    target = Path(path)
+    _claim_socket_path(target)
+
+    async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while True:
+                try:
+                    line = await reader.readline()
+                except (ValueError, asyncio.LimitOverrunError):  # over MAX_LINE
+                    answer: dict[str, Any] = {"ok": False,
+                                              "error": f"request over {MAX_LINE} bytes"}
+                    writer.write(json.dumps(answer).encode() + b"\n")
+                    break
+                if not line:
+                    break
+                try:
+                    answer = control.handle(line.decode("utf-8"))
+                except UnicodeDecodeError:
+                    answer = {"ok": False, "error": "request is not UTF-8 text"}
+                writer.write(json.dumps(answer, allow_nan=False).encode() + b"\n")
+                await writer.drain()
+        except (ConnectionError, BrokenPipeError):
+            pass
+        finally:
+            writer.close()
+            with contextlib.suppress(ConnectionError, BrokenPipeError):
+                await writer.wait_closed()
+
+    try:
+        server = await asyncio.start_unix_server(client, path=str(target), limit=MAX_LINE)
+    except OSError as exc:
+        raise ControlError(f"control socket {target}: {exc.strerror or exc}") from None
+    os.chmod(target, 0o600)
+    return server
+
+
+def remove_socket(path: str | Path) -> None:
+    """Remove the control socket file (idempotent)."""
+    with contextlib.suppress(OSError):
+        if stat.S_ISSOCK(Path(path).lstat().st_mode):
+            Path(path).unlink()
+
+
+# ---------------------------------------------------------------- client
+
+
+class ControlClient:
+    """A blocking client of a running emulator's control socket."""
+
+    def __init__(self, path: str | Path, timeout: float = 5.0) -> None:
+        self.path = str(path)
+        self.timeout = timeout
+        self._sock: socket.socket | None = None
+        self._buffer = b""
+
+    def __enter__(self) -> ControlClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _connect(self) -> socket.socket:
+        if self._sock is None:
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            sock.settimeout(self.timeout)
+            try:
+                sock.connect(self.path)
+            except OSError as exc:
+                sock.close()
+                raise ControlError(f"control socket {self.path}: {exc.strerror or exc}"
+                                   ) from None
+            self._sock = sock
+        return self._sock
+
+    def request(self, line: str) -> dict[str, Any]:
+        """Send one request line, return its answer (ControlError on a dead socket)."""
+        if "\n" in line:
+            raise ControlError("a request is one line")
+        sock = self._connect()
+        try:
+            sock.sendall(line.encode("utf-8") + b"\n")
+            while b"\n" not in self._buffer:
+                chunk = sock.recv(65536)
+                if not chunk:
+                    raise ControlError(f"control socket {self.path}: closed by the emulator")
+                self._buffer += chunk
+        except TimeoutError:
+            self.close()
+            raise ControlError(f"control socket {self.path}: no answer in {self.timeout:g} s"
+                               ) from None
+        except OSError as exc:
+            self.close()
+            raise ControlError(f"control socket {self.path}: {exc.strerror or exc}") from None
+        answer, _, self._buffer = self._buffer.partition(b"\n")
+        result: dict[str, Any] = json.loads(answer)
+        return result
+
+    def close(self) -> None:
+        """Close the connection (idempotent)."""
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
