@@ -31,6 +31,7 @@ import math
 import tempfile
 import time
 from typing import Any
+from urllib.parse import quote
 
 from bench._report import emit, parser, verdict
 from fo_firmware_host.calibration.file import read_calibration
@@ -44,10 +45,12 @@ FAULTS = {4: ("magnet_loss", "MagnetMissing"), 13: ("stuck", "NoMotion")}
 TARGETS = {"zero_counts": 1.0, "backlash_rel": 0.15, "coulomb_rel": 0.20, "module_time_s": 180.0}
 
 
-def run_seed(seed: int, axes: list[int], parallel: int) -> dict[str, Any]:
+def run_seed(seed: int, axes: list[int], parallel: int, plant: str | None = None
+             ) -> dict[str, Any]:
     """One ``fo calibrate all`` run and its errors against truth."""
     faults = ",".join(f"{kind}={a}@0" for a, (kind, _) in FAULTS.items() if a in axes)
-    url = f"emu://?seed={seed}" + (f"&faults={faults}" if faults else "")
+    url = f"emu://?seed={seed}" + (f"&faults={faults}" if faults else "") + (
+        f"&plant={quote(plant)}" if plant else "")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "cal.json"
         argv = ["calibrate", "all", "--yes", "--quiet", "--json", "--link", url, "-o", str(out),
@@ -61,7 +64,7 @@ def run_seed(seed: int, axes: list[int], parallel: int) -> dict[str, Any]:
             raise SystemExit(f"seed {seed}: fo calibrate exited {rc}")
         report = json.loads(buf.getvalue().strip().splitlines()[-1])
         cal = read_calibration(out)
-    truth = truth_json(load_plant(None, seed, cal.axes.__len__()))["axes"]
+    truth = truth_json(load_plant(plant, seed, cal.axes.__len__()))["axes"]
     rows: dict[int, dict[str, float]] = {}
     failed: dict[int, str] = {}
     for v in report["axes"]:
@@ -101,8 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[5, 6, 7])
     p.add_argument("--axes", type=parse_axes, default=list(range(24)))
     p.add_argument("--parallel", type=int, default=1)
+    p.add_argument("--seed", type=int, help="one seed (instead of --seeds)")
+    p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     args = p.parse_args(argv)
-    seeds = [run_seed(s, args.axes, args.parallel) for s in args.seeds]
+    chosen = [args.seed] if args.seed is not None else args.seeds
+    seeds = [run_seed(s, args.axes, args.parallel, args.plant) for s in chosen]
     rows: list[tuple[str, str, str, str]] = []
     ok_all = True
     for s in seeds:

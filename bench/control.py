@@ -42,6 +42,7 @@ import json
 import time
 from dataclasses import dataclass, replace
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,6 +58,8 @@ from hil_mock.plant_params import PlantParams, load_plant
 
 DT = 0.001
 N = 24
+#: ``--plant FILE``: the emulator's plant file (None: the defaults).
+PLANT_FILE: str | None = None
 DEG = 180.0 / np.pi
 TARGETS = {
     "sine_rms_deg": 0.5,
@@ -144,7 +147,8 @@ class WireLoop:
 
     @classmethod
     async def open(cls, seed: int, ctrl: AxisController) -> WireLoop:
-        session = await ModuleSession.open(f"emu://?seed={seed}", boards=range(1, 7))
+        plant = f"&plant={quote(PLANT_FILE)}" if PLANT_FILE else ""
+        session = await ModuleSession.open(f"emu://?seed={seed}{plant}", boards=range(1, 7))
         loop = ControlLoop(session, ctrl)
         await loop.start()
         return cls(loop)
@@ -403,7 +407,7 @@ def run(seeds: list[int], quick: bool, direct: bool = False) -> list[Result]:
     ours_cfg = ControllerConfig()
     plain_cfg = ControllerConfig.plain(ours_cfg.gains)
     for seed in seeds:
-        params = load_plant(seed=seed)
+        params = load_plant(PLANT_FILE, seed=seed)
         cal = identify(params, seed, ours_cfg)
         plain_cal = base_calibration(params)
         if direct:
@@ -420,11 +424,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--seed", type=int, help="one seed (instead of --seeds)")
+    ap.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     ap.add_argument("--quick", action="store_true", help="shorter sine run")
     ap.add_argument("--pid-only", action="store_true", help="only time numpy vs Python PID")
     ap.add_argument("--direct", action="store_true",
                     help="couple the controller directly to the plant (no wire, no firmware)")
     args = ap.parse_args(argv)
+    global PLANT_FILE
+    PLANT_FILE = args.plant
+    seeds = [args.seed] if args.seed is not None else args.seeds
     speed = pid_speed()
     if args.pid_only:
         print(
@@ -432,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0
     t0 = time.perf_counter()
-    results = run(args.seeds, args.quick, args.direct)
+    results = run(seeds, args.quick, args.direct)
     wall = time.perf_counter() - t0
     mode = "direct to hil_mock.plant" if args.direct else "through the wire (emu:// lockstep)"
     if args.json:

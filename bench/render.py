@@ -101,12 +101,15 @@ async def _shape(daemon: Daemon, truth: Any, name: str, hold: float) -> dict[str
     }
 
 
-async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: bool
-               ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: bool,
+               plant: str | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    from urllib.parse import quote
+
     from hil_mock.truth import Truth
 
     with tempfile.TemporaryDirectory(prefix="fo-render-") as tmp:
-        cfg = make_config(Path(tmp), f"emu://?seed={seed}",
+        url = f"emu://?seed={seed}" + (f"&plant={quote(plant)}" if plant else "")
+        cfg = make_config(Path(tmp), url,
                           calibration=shipped_calibration(seed) if calibrated else None)
         daemon = Daemon(cfg, shape_hz=0.0, online_correction=False)
         task = asyncio.create_task(daemon.run())
@@ -137,6 +140,7 @@ async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: boo
 def main() -> int:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     p.add_argument("--hold", type=float, default=1.0, help="hold after each move, s")
     p.add_argument("--shapes", help="comma-separated table shapes (default: all)")
     p.add_argument("--baseline", action="store_true",
@@ -144,7 +148,7 @@ def main() -> int:
     args = p.parse_args()
     shapes = args.shapes.split(",") if args.shapes else None
     t0 = time.monotonic()
-    results, loop = asyncio.run(_run(args.seed, args.hold, shapes, True))
+    results, loop = asyncio.run(_run(args.seed, args.hold, shapes, True, args.plant))
     figures: dict[str, Any] = {
         "seed": args.seed, "mode": "lockstep emu:// 1 kHz, true joint angles",
         "node_tol_mm": NODE_TOL_MM, "normal_tol_deg": NORMAL_TOL_DEG,
@@ -158,7 +162,7 @@ def main() -> int:
         "loop": loop,
     }
     if args.baseline:
-        base, _ = asyncio.run(_run(args.seed, args.hold, shapes, False))
+        base, _ = asyncio.run(_run(args.seed, args.hold, shapes, False, args.plant))
         figures["baseline_uncalibrated"] = base
     figures["wall_s"] = time.monotonic() - t0
     rows = []

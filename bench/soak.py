@@ -136,11 +136,13 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=600.0, help="playing time (default 600)")
     p.add_argument("--baseline", type=float, default=10.0, help="idle seconds first")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     args = p.parse_args()
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
         tmp = Path(tmpdir)
-        emu, info = _start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log")
+        emu, info = _start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
+                                    plant=args.plant)
         emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
         t0 = time.monotonic()
         try:

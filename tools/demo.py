@@ -111,10 +111,11 @@ def _say(args: argparse.Namespace, text: str) -> None:
         print(text, flush=True)
 
 
-def _start_emulator(seed: int, truth: Path, log: Path, sync_hz: float = 1000.0
-                    ) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+def _start_emulator(seed: int, truth: Path, log: Path, sync_hz: float = 1000.0,
+                    plant: str | None = None) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+    extra = ("--plant", plant) if plant else ()
     proc = subprocess.Popen(_fo("emulate", "--serial", "--json", "--seed", str(seed),
-                                "--truth", str(truth), "--sync-hz", f"{sync_hz:g}"),
+                                "--truth", str(truth), "--sync-hz", f"{sync_hz:g}", *extra),
                             stdout=subprocess.PIPE, stderr=log.open("w"), text=True)
     assert proc.stdout is not None
     deadline = time.monotonic() + 30.0

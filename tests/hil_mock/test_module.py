@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import itertools
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -88,3 +92,45 @@ def test_commands_move_the_plant() -> None:
     step.step(0.1)
     assert all(b.fault_word for b in module.boards)
     assert module.boards[0].currents_out().tolist() == [0.0] * 4
+
+
+_TRACE = """
+import hashlib, sys
+from hil_mock.bus import LinkKind
+from hil_mock.faults import FaultInjector
+from hil_mock.module import ModuleConfig, MotorModule
+from hil_mock.server import Lockstep, ScriptedHost
+link = LinkKind(sys.argv[1])
+module = MotorModule(ModuleConfig(seed=int(sys.argv[2]), link=link,
+                                  sync_hz=1000.0 if link is LinkKind.SERIAL else 400.0))
+host = ScriptedHost(module, [0.01 * a for a in range(24)])
+step = Lockstep(module)
+step.run_until(0.03)
+host.start()
+FaultInjector(module, "drop=0.02,corrupt=0.02,duplicate=0.01,delay=0.001:0.05,"
+                      "parity=3:0.5@0.05,reset=2@0.1,magnet_loss=5@0.15,stuck=7@0.1")
+digest = hashlib.sha256()
+for t, record in step.step(0.4):
+    digest.update(repr((t, record.can_id, record.data)).encode())
+for state in (module.plant.joint_angle, module.plant.motor_angle, module.plant.current):
+    digest.update(state.tobytes())
+print(digest.hexdigest())
+"""
+
+
+@pytest.mark.parametrize("link", ["serial", "fd"])
+def test_lockstep_is_bit_for_bit_reproducible_across_processes(link: str) -> None:
+    """Two runs of 6 boards x 4 axes with faults, in two processes with different hash
+    seeds: every frame, time stamp and the plant's final state agree exactly."""
+    root = Path(__file__).resolve().parents[2]
+
+    def run(seed: int, hash_seed: str) -> str:
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed, "PYTHONPATH": str(root)}
+        done = subprocess.run([sys.executable, "-c", _TRACE, link, str(seed)], cwd=root,
+                              env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        return done.stdout.strip()
+
+    first, again, other = run(7, "1"), run(7, "2"), run(8, "1")
+    assert len(first) == 64 and first == again
+    assert other != first
