@@ -2,18 +2,20 @@
 
 Lockstep: 6 boards / 24 axes at 1 kHz SYNC on the serial link, a scripted host
 answering every SYNC with pre-encoded commands; simulated seconds per wall
-second (target >= 5x real time on one core). The plant's share (``Plant.step``
+second (target >= 10x real time on one core). The plant's share (``Plant.step``
 + ``Plant.sample``, measured alone in the same run) is printed beside it.
 
 Real time: ``fo emulate --serial`` in a subprocess at 1 kHz SYNC; this process
 is a simple host on the pty (answers each SYNC with 6 commands) and stamps the
 arrival of every SYNC frame. Figures: the emulator's CPU share (utime+stime
 from /proc over the window) and the SYNC period jitter p50/p99/max (|period -
-1 ms|) seen by the host. Targets: < 40 % of one core, p99 jitter < 300 us.
-The baseline, measured in the same run, is the same server paced by asyncio
-``call_at`` instead of the timerfd.
+1 ms|) seen by the host. Targets: <= 20 % of one core, p99 jitter <= 200 us
+(<= 50 us with ``--realtime``: ``fo emulate --realtime`` and this host both
+ask for SCHED_FIFO, locked memory and the GC kept out of the loop; what was
+granted or refused is printed). The baseline, measured in the same run, is the
+same server paced by asyncio ``call_at`` instead of the timerfd.
 
-    python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3]
+    python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3] [--realtime]
 """
 
 from __future__ import annotations
@@ -38,9 +40,10 @@ from protocol import codec
 from protocol.framing import Deframer, encode_frame
 from protocol.schema import AxisMode, Command, Nmt, NmtCommand
 
-TARGET_SPEED = 5.0
-TARGET_CPU = 0.40
-TARGET_P99_US = 300.0
+TARGET_SPEED = 10.0
+TARGET_CPU = 0.20
+TARGET_P99_US = 200.0
+TARGET_P99_RT_US = 50.0
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -84,11 +87,13 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def real_time(seconds: float, clock: str, warmup: float = 1.0) -> dict[str, float]:
+def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = False
+              ) -> dict[str, Any]:
     """Serve over a pty in a subprocess; a simple host measures SYNC jitter; CPU share."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--clock", clock,
-         "--sync-hz", "1000"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+         "--sync-hz", "1000", *(["--realtime"] if realtime else [])], cwd=ROOT,
+        stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
         if not select.select([proc.stdout], [], [], 30.0)[0]:
@@ -148,6 +153,7 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0) -> dict[str, floa
         "jitter_max_us": float(jitter.max()),
         "crc_errors": float(deframer.stats["crc_errors"]),
         "host_write_drops": float(write_drops),
+        "emulator_realtime": info.get("realtime"),
     }
 
 
@@ -156,30 +162,37 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=60.0, help="real-time window per clock")
     p.add_argument("--lockstep-seconds", type=float, default=3.0, help="simulated seconds")
     p.add_argument("--no-baseline", action="store_true", help="skip the asyncio-clock run")
+    p.add_argument("--realtime", action="store_true",
+                   help="SCHED_FIFO, locked memory, GC out of the loop: emulator and this host")
     args = p.parse_args()
     speed = lockstep_speed(args.lockstep_seconds)
-    rt = real_time(args.seconds, "timerfd")
+    host_grant = _host_realtime() if args.realtime else None
+    rt = real_time(args.seconds, "timerfd", realtime=args.realtime)
     base = None if args.no_baseline else real_time(args.seconds, "asyncio")
+    p99_target = TARGET_P99_RT_US if args.realtime else TARGET_P99_US
     figures: dict[str, Any] = {
         **speed, "lockstep_target_x": TARGET_SPEED,
         **{f"rt_{k}": v for k, v in rt.items()},
-        "rt_cpu_target": TARGET_CPU, "rt_jitter_p99_target_us": TARGET_P99_US,
-        "rt_seconds": args.seconds,
+        "rt_cpu_target": TARGET_CPU, "rt_jitter_p99_target_us": p99_target,
+        "rt_seconds": args.seconds, "realtime_requested": args.realtime,
+        "host_realtime": host_grant, "load_average_1m": os.getloadavg()[0],
     }
     if base is not None:
         figures.update({f"baseline_asyncio_{k}": v for k, v in base.items()})
         figures["jitter_p99_ratio_baseline"] = base["jitter_p99_us"] / rt["jitter_p99_us"]
     rows = [
+        ("load average (1 min) at the end", f"{figures['load_average_1m']:.2f}", "-",
+         f"{os.cpu_count()} cores"),
         ("lockstep speed (sim s / wall s)", f"{speed['lockstep_speed_x']:.2f}x",
          f">= {TARGET_SPEED:g}x", verdict(speed["lockstep_speed_x"] >= TARGET_SPEED)),
         ("  plant step+sample share", f"{speed['plant_share']:.0%}",
          "-", f"{speed['plant_wall_s_per_sim_s'] * 1e3:.0f} ms per sim s"),
-        ("real time CPU share (emulator)", f"{rt['cpu_share']:.0%}", f"< {TARGET_CPU:.0%}",
-         verdict(rt["cpu_share"] < TARGET_CPU)),
+        ("real time CPU share (emulator)", f"{rt['cpu_share']:.0%}", f"<= {TARGET_CPU:.0%}",
+         verdict(rt["cpu_share"] <= TARGET_CPU)),
         ("SYNC rate at the host", f"{rt['syncs_per_s']:.0f}/s", "1000/s", ""),
         ("SYNC jitter p50", f"{rt['jitter_p50_us']:.0f} us", "-", ""),
-        ("SYNC jitter p99", f"{rt['jitter_p99_us']:.0f} us", f"< {TARGET_P99_US:g} us",
-         verdict(rt["jitter_p99_us"] < TARGET_P99_US)),
+        ("SYNC jitter p99", f"{rt['jitter_p99_us']:.0f} us", f"<= {p99_target:g} us",
+         verdict(rt["jitter_p99_us"] <= p99_target)),
         ("SYNC jitter max", f"{rt['jitter_max_us']:.0f} us", "-", ""),
     ]
     if base is not None:
@@ -190,7 +203,30 @@ def main() -> None:
              f"p99 ratio {figures['jitter_p99_ratio_baseline']:.1f}x"),
             ("baseline asyncio clock: CPU share", f"{base['cpu_share']:.0%}", "-", ""),
         ]
+    if args.realtime:
+        rows += [("real-time set-up: emulator", _grant_text(rt["emulator_realtime"]), "-", ""),
+                 ("real-time set-up: bench host", _grant_text(host_grant), "-", "")]
     emit("hil_mock emulator", figures, rows, as_json=args.json)
+
+
+def _host_realtime() -> dict[str, Any]:
+    """This process (the measuring host) asks for the same real-time set-up."""
+    from fo_firmware_host.realtime import GcGuard, RealtimeRequest, apply_realtime
+
+    grant = apply_realtime(RealtimeRequest.full(), gc_guard=GcGuard())
+    for line in grant.refused:
+        print(f"bench/emulator.py: warning: {line}", file=sys.stderr)
+    return grant.as_dict()
+
+
+def _grant_text(grant: dict[str, Any] | None) -> str:
+    if grant is None:
+        return "none reported"
+    got = [f"scheduler {grant['scheduler']}" if grant["scheduler"] else None,
+           "memory locked" if grant["memory_locked"] else None,
+           "GC out of the loop" if grant["gc_frozen"] else None]
+    text = "granted: " + ", ".join(g for g in got if g) if any(got) else "granted: nothing"
+    return text + "".join(f"; refused: {r}" for r in grant["refused"])
 
 
 if __name__ == "__main__":

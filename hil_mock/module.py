@@ -216,6 +216,16 @@ class MotorModule:
         action_t = self._actions[0].t if self._actions else _NEVER
         return min(self._next_sync, action_t, self.bus.next_event())
 
+    def next_host_wakeup(self) -> float:
+        """``next_wakeup`` for a real-time server that only must be on time for the host:
+        on the serial link with the bridge as the clock, a frame reaching the boards is not
+        a reason to wake (it is handled at the next SYNC, in simulated-time order, with the
+        same result; only an answer it causes reaches the host up to one SYNC later)."""
+        if self.config.link is not LinkKind.SERIAL or not self._sync_period:
+            return self.next_wakeup()
+        action_t = self._actions[0].t if self._actions else _NEVER
+        return min(self._next_sync, action_t, self._to_host_medium.next_event)
+
     # ------------------------------------------------------------ events
     def _submit(self, record: Record, ready: float, direction: Direction) -> None:
         stats = self.stats

@@ -388,7 +388,7 @@ class RealTimeDriver:
 
     def _arm(self) -> None:
         module = self.module
-        batched = max(module.next_wakeup(), self._last_wake + self.batch_s)
+        batched = max(module.next_host_wakeup(), self._last_wake + self.batch_s)
         target = min(batched, module.next_sync, module.t + self.max_idle_s)
         self._target = target
         deadline = self.t0 + target
