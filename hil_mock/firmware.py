@@ -130,23 +130,22 @@ class FeedbackBlock:
     def __init__(self, boards: int, axes: int) -> None:
         fields = dict(_FEEDBACK_LAYOUT.axes_fields)
         assert tuple(fields) == ("words", "motor_counts", "currents"), "Feedback changed"
-        self._dtypes = [np.dtype("<" + WIRE_TYPES[w.kind]) for w in fields.values()]
+        sizes = {np.dtype(WIRE_TYPES[w.kind]).itemsize for w in fields.values()}
+        assert sizes == {2}, "Feedback fields are no longer 16-bit"
         self._scale = 1.0 / fields["currents"].scale
-        self._block = np.empty((boards, 3, axes), dtype="<u2")
+        # all three fields as int64 rows; the cast to 16 bits wraps (two's complement)
+        self._rows = np.empty((3, boards * axes), dtype=np.int64)
+        self._by_board = self._rows.reshape(3, boards, axes).transpose(1, 0, 2)
         self.stride = 3 * axes * 2
 
     def pack(self, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
              currents: NDArray[np.float64]) -> bytes:
         """The per-axis feedback bytes of all boards, board after board."""
-        block = self._block
-        boards, _, axes = block.shape
-        w_t, m_t, c_t = self._dtypes
-        motor16 = ((motor_counts + 0x8000) & 0xFFFF) - 0x8000
-        amps = np.rint(np.minimum(np.maximum(currents, -32.0), 32.0) * self._scale)
-        block[:, 0, :] = words.astype(w_t).reshape(boards, axes)
-        block[:, 1, :] = motor16.astype(m_t).view(block.dtype).reshape(boards, axes)
-        block[:, 2, :] = amps.astype(c_t).view(block.dtype).reshape(boards, axes)
-        return block.tobytes()
+        rows = self._rows
+        rows[0] = words
+        rows[1] = motor_counts  # wraps to 16 bits in the cast below, like the firmware's
+        rows[2] = np.rint(np.minimum(np.maximum(currents, -32.0), 32.0) * self._scale)
+        return self._by_board.astype("<u2").tobytes()
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,10 @@ order:
   turns per SYNC), unless a ``host_listener`` must see each frame as it lands;
 * a **scheduled action** (fault injection: ``at(t, action)``).
 
+On serial, frames to the boards delivered before the next tick, SYNC or action
+are handled in one turn, each at its own delivery time (the boards only answer
+towards the host, so nothing they do can change those deliveries).
+
 On a SYNC every board samples its axes from the plant and answers after its
 firmware latency; answers queue on the bus, so an overloaded bus falls
 behind the way a real one would. Nothing here reads a clock: lockstep and
@@ -30,6 +34,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -193,7 +198,13 @@ class MotorModule:
             if step == action_t:
                 heapq.heappop(actions).run(self)
             elif step == bus_t:
-                self._deliver(step, lazy)
+                if lazy:  # every frame to the boards before the next other event, at once
+                    limit = self._next_physics if self._next_physics < sync_t else sync_t
+                    if action_t <= limit:
+                        limit = math.nextafter(action_t, -_NEVER)
+                    self._deliver(limit if limit < t else t, lazy)
+                else:
+                    self._deliver(step, lazy)
             elif step == self._next_physics:  # before a SYNC due at the same time
                 self._physics(step)
             else:
@@ -249,6 +260,12 @@ class MotorModule:
             self._submit(codec.encode(message), ready, Direction.TO_HOST)
 
     def _emit_records(self, records: list[Record], ready: float) -> None:
+        if self.link_filter is None:  # the usual case: straight onto the medium
+            self.stats.frames_to_host += len(records)
+            submit, to_host, now = self._to_host_medium.submit, Direction.TO_HOST, self.t
+            for record in records:
+                submit(record, ready, to_host, now)
+            return
         for record in records:
             self._submit(record, ready, Direction.TO_HOST)
 
@@ -290,14 +307,15 @@ class MotorModule:
         a = self.config.axes
         lo = 0
         at = 0
+        out: list[Record] = []
         for board in self.boards:  # sample_records: sample() already encoded (no objects)
             hi = lo + a
-            out = board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
-                                       packed[at:at + stride] if packed is not None else None)
+            out += board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
+                                        packed[at:at + stride] if packed is not None else None)
             lo = hi
             at += stride
-            if out:
-                self._emit_records(out, ready)
+        if out:
+            self._emit_records(out, ready)
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance

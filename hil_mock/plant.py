@@ -151,6 +151,7 @@ class Plant:
         self.h_max = float(min(np.min(_OMEGA_H_MAX / omega), np.min(h_damp)))
         self._h_cache: tuple[float, tuple[FloatArray, ...]] | None = None
         self._limit = p.current_limit
+        self._neg_limit = -p.current_limit
         #: the bytes of an all-False mask over the axes (masks are tested by bytes)
         self._no_axis = bytes(self.n_axes)
         self._h_last = self.h_max
@@ -218,6 +219,7 @@ class Plant:
             g_j * (es - 1.0),  # s2
             -fg,
         )
+        c = (*c, -c[12], -c[13], -c[14], -c[15])  # -k1, -k2, -s1, -s2
         self._h_cache = (h, c)
         return c
 
@@ -232,11 +234,11 @@ class Plant:
         lim = self._limit
         cmd = current_cmd_A if type(current_cmd_A) is np.ndarray and current_cmd_A.shape == (
             self.n_axes,) else self._vec(current_cmd_A)
-        cmd = np.minimum(np.maximum(cmd, -lim), lim)
+        cmd = np.minimum(np.maximum(cmd, self._neg_limit), lim)
         n_sub = max(1, math.ceil(dt / self.h_max - 1e-9))
         h = dt / n_sub
         (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK, inv_den,
-         k1, k2, s1, s2, nfg) = self._constants(h)
+         k1, k2, s1, s2, nfg, nk1, nk2, ns1, ns2) = self._constants(h)
         hb, nhb, k, T0, cc2 = self._hb, -self._hb, self._k, self._T0, 2.0 * self._cc
         zl, nzl, free, fast = self._zlim, -self._zlim, self._free, self._vfast
         gfext = g_j * self._fext
@@ -273,11 +275,10 @@ class Plant:
                 v0 = v0 - gK * (z - over * zl) * hit
             # capstan friction: kinetic band [-wn, wp], static band while at rest
             wp = ta * k1 + tb * k2
-            wn = ta * k2 + tb * k1
-            vk = v0 - minimum(maximum(v0, -wn), wp)
+            vk = v0 - minimum(maximum(v0, ta * nk2 + tb * nk1), wp)  # nk = -k: -wn exactly
             rest = vz == 0.0
             if rest.tobytes() != none:
-                hold = rest & (v0 <= ta * s1 + tb * s2) & (v0 >= -(ta * s2 + tb * s1))
+                hold = rest & (v0 <= ta * s1 + tb * s2) & (v0 >= ta * ns2 + tb * ns1)
                 vk = where(hold, 0.0, vk)
             vz = vk if hit is None else where(hit, vk * inv_den, vk)
             u = u + h * vu
