@@ -199,7 +199,10 @@ class Plant:
         g_j = h / self._Mj
         ek, es = self._ek, self._es
         fg = g_m * self._Fgear
-        c = (
+        # friction widths per N of T_A / T_B, as velocity impulses
+        k1, k2 = g_j * (1.0 - 1.0 / ek), g_j * (ek - 1.0)
+        s1, s2 = g_j * (1.0 - 1.0 / es), g_j * (es - 1.0)
+        c: tuple[FloatArray, ...] = (
             1.0 - alpha,  # keep_i
             alpha / a_h,  # avg_i: mean of the exponential over the substep
             p.kt / (self._G * p.resistance),  # emf_r
@@ -212,14 +215,9 @@ class Plant:
             1.0 - g_j * self._cz,  # keep_vz
             g_j * self._Kstop,  # gK
             1.0 / (1.0 + g_j * (self._Cstop + h * self._Kstop)),  # inv_den
-            # friction widths per N of T_A / T_B, as velocity impulses
-            g_j * (1.0 - 1.0 / ek),  # k1
-            g_j * (ek - 1.0),  # k2
-            g_j * (1.0 - 1.0 / es),  # s1
-            g_j * (es - 1.0),  # s2
-            -fg,
+            k1, k2, s1, s2,
+            -fg, -k1, -k2, -s1, -s2,  # negated once here, not in every substep
         )
-        c = (*c, -c[12], -c[13], -c[14], -c[15])  # -k1, -k2, -s1, -s2
         self._h_cache = (h, c)
         return c
 
