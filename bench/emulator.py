@@ -121,7 +121,10 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
             if not select.select([fd], [], [], 0.1)[0]:
                 continue
             stamp = time.monotonic()
-            data = os.read(fd, 65536)
+            try:
+                data = os.read(fd, 65536)
+            except BlockingIOError:  # a spurious wake-up
+                continue
             for record in deframer.feed(data):
                 if record.can_id != 0x080:
                     continue

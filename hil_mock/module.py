@@ -227,15 +227,22 @@ class MotorModule:
         action_t = self._actions[0].t if self._actions else _NEVER
         return min(self._next_sync, action_t, self.bus.next_event())
 
+    @property
+    def host_paced(self) -> bool:
+        """True on the serial link with the bridge as the clock: only frames reaching the
+        host need a real-time server to be on time (see ``next_host_wakeup``)."""
+        return self.config.link is LinkKind.SERIAL and self._sync_period > 0
+
     def next_host_wakeup(self) -> float:
-        """``next_wakeup`` for a real-time server that only must be on time for the host:
-        on the serial link with the bridge as the clock, a frame reaching the boards is not
-        a reason to wake (it is handled at the next SYNC, in simulated-time order, with the
-        same result; only an answer it causes reaches the host up to one SYNC later)."""
-        if self.config.link is not LinkKind.SERIAL or not self._sync_period:
+        """``next_wakeup`` for a real-time server that only must be on time for the host.
+        When ``host_paced``, neither a frame reaching the boards nor the SYNC itself is a
+        reason to wake: the next frame delivery to the host or scheduled action (the rest is
+        handled at the next wake-up, in simulated-time order, with the same result; an
+        answer a frame to the boards causes reaches the host up to one SYNC later)."""
+        if not self.host_paced:
             return self.next_wakeup()
         action_t = self._actions[0].t if self._actions else _NEVER
-        return min(self._next_sync, action_t, self._to_host_medium.next_event)
+        return min(action_t, self._to_host_medium.next_event)
 
     # ------------------------------------------------------------ events
     def _submit(self, record: Record, ready: float, direction: Direction) -> None:

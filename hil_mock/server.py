@@ -285,7 +285,10 @@ class RealTimeDriver:
     every event in simulated-time order, so waking late never changes what
     happens, only when frames reach the host. Hence wake-ups other than a
     SYNC are batched at least ``batch_s`` apart (like USB, which moves bulk
-    data in 1 ms frames anyway); a SYNC is always woken for on time.
+    data in 1 ms frames anyway); a SYNC is woken for on time, on serial
+    ``batch_s`` after it: its copy and the boards' answers then go out together
+    at a fixed offset, and frames to the boards wait for that wake-up
+    (``MotorModule.next_host_wakeup``).
     ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
     even when no SYNC is due (``sync_hz = 0``: the host is the clock). A wake-up
     that finds the module behind by more than ``MAX_CATCH_UP_S`` catches up that
@@ -389,7 +392,8 @@ class RealTimeDriver:
     def _arm(self) -> None:
         module = self.module
         batched = max(module.next_host_wakeup(), self._last_wake + self.batch_s)
-        target = min(batched, module.next_sync, module.t + self.max_idle_s)
+        sync_lag = self.batch_s if module.host_paced else 0.0
+        target = min(batched, module.next_sync + sync_lag, module.t + self.max_idle_s)
         self._target = target
         deadline = self.t0 + target
         if self._timer is not None:
