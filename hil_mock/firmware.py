@@ -17,9 +17,10 @@ How it works. The board is driven by three calls, each given the time:
 unless the board is OPERATIONAL and the axis is in CURRENT mode.
 
 A motor counts as stuck (MOTOR_STUCK after ``stuck_timeout_ms``) while it
-is driven and its encoder has not moved although its current is above
-``STUCK_SHARE`` of the limit or its setpoint swung by more than
-``STUCK_SWING_A`` since the encoder last moved (see docs/emulator.md).
+is driven (|setpoint| >= ``STUCK_SWING_A``) and its encoder has not moved
+although its current is above ``STUCK_SHARE`` of the limit or its setpoint
+swung by more than ``STUCK_SWING_A`` since the encoder last moved or the
+drive began (see docs/emulator.md).
 
 The lifecycle is ``protocol.lifecycle``'s transition table. Faults in
 ``STOPPING_FAULTS`` (watchdog, over-current, stuck motor, brown-out) move the
@@ -84,8 +85,8 @@ OVER_CURRENT_MARGIN = 1.25
 ENCODER_INVALID_SAMPLES = 5
 #: share of the current limit above which a motor that does not turn counts as stuck.
 STUCK_SHARE = 0.8
-#: swing of an axis's current setpoint (A) with no motor-encoder count that counts as stuck.
-#: A free motor cannot do that: 50 mA is 0.95 N of net cable tension, over twice the
+#: swing of an axis's current setpoint (A) with no motor-encoder count that counts as stuck,
+#: while it is driven (|setpoint| at least this much throughout). A free motor cannot do that: 50 mA is 0.95 N of net cable tension, over twice the
 #: gearbox's Coulomb friction (~0.2 N at the cable), so it stretches the cable loop
 #: (2 x 12.5 kN/m) by ~20 um, ~13 motor counts; a holding motor's setpoint wanders by a
 #: few mA. The share-of-limit rule alone never fires in the host's range (<= ~0.25 A).
@@ -548,7 +549,8 @@ class BoardFirmware:
             else:
                 over[a] = 0
             sp = setpoints[a]
-            if motor_counts[a] != last[a] or modes[a] != _CURRENT:
+            if motor_counts[a] != last[a] or modes[a] != _CURRENT or -STUCK_SWING_A < sp < \
+                    STUCK_SWING_A:  # moved, or not driven: a new window
                 lo[a] = hi[a] = sp
                 since_all[a] = None
                 continue
