@@ -86,10 +86,11 @@ ENCODER_INVALID_SAMPLES = 5
 #: share of the current limit above which a motor that does not turn counts as stuck.
 STUCK_SHARE = 0.8
 #: swing of an axis's current setpoint (A) with no motor-encoder count that counts as stuck,
-#: while it is driven (|setpoint| at least this much throughout). A free motor cannot do that: 50 mA is 0.95 N of net cable tension, over twice the
-#: gearbox's Coulomb friction (~0.2 N at the cable), so it stretches the cable loop
-#: (2 x 12.5 kN/m) by ~20 um, ~13 motor counts; a holding motor's setpoint wanders by a
-#: few mA. The share-of-limit rule alone never fires in the host's range (<= ~0.25 A).
+#: while it is driven (|setpoint| at least this much throughout). A free motor cannot do
+#: that: 50 mA is 0.95 N of net cable tension, over twice the gearbox's Coulomb friction
+#: (~0.2 N at the cable), so it stretches the cable loop (2 x 12.5 kN/m) by ~20 um, ~13
+#: motor counts; a holding motor's setpoint wanders by a few mA. The share-of-limit rule
+#: alone never fires in the host's range (<= ~0.25 A).
 STUCK_SWING_A = 0.05
 #: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
 _VALID_WORD = bytes(as5040.is_valid(w) for w in range(0x10000))
