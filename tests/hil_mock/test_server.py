@@ -298,3 +298,19 @@ def test_socketcan_vcan0() -> None:  # pragma: no cover - CI has no SocketCAN
     with EmulatorThread(ModuleConfig(boards=1, link=LinkKind.CLASSIC),
                         CanLink("socketcan", "vcan0")) as emu:
         assert emu.url.startswith("can://socketcan/vcan0")
+
+
+def test_emulate_realtime_refusal_is_one_warning_and_serving_goes_on() -> None:
+    """A CPU the machine does not have: refused with one stderr line, the rest granted
+    (or refused line by line), and the emulator serves and exits 0."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--boards", "1",
+         "--realtime", "--cpus", str(os.cpu_count() or 1), "--duration", "0.5"],  # past the last
+        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout.splitlines()[0])
+    grant = info["realtime"]
+    warnings = [line for line in proc.stderr.splitlines() if "warning" in line]
+    assert len(warnings) == len(grant["refused"]) >= 1
+    assert any("CPU affinity" in line for line in warnings)
+    assert grant["gc_frozen"] is True
