@@ -357,3 +357,25 @@ def test_parameter_write_through_the_link_takes_effect() -> None:
     # the beat already scheduled comes first, then one every 20 ms
     assert 7 <= len(of(out, Heartbeat, after=START + 0.15)) <= 9  # 150 ms / 20 ms
     assert not of(out, FeedbackAngles)  # serial boards use the full layout
+
+
+async def test_serial_drops_show_as_sequence_gaps_at_the_host() -> None:
+    """``emu://`` serial in lockstep: every frame the injector drops towards the host was
+    numbered first, so the host's link counts exactly that many sequence gaps."""
+    from fo_firmware_host.link.emu import open_emu
+    from protocol.link_url import EmuLink, parse_link
+
+    spec = parse_link("emu://?boards=2&seed=3&faults=drop.up=0.05")
+    assert isinstance(spec, EmuLink)
+    link = await open_emu(spec)
+    injector = link.injector
+    assert injector is not None
+    got = 0
+    while link.now() < 0.3:
+        if await link.recv(link.now() + 0.01) is not None:
+            got += 1
+    await link.close()
+    drops = injector.counts["drop"]
+    assert got > 500 and drops > 10
+    assert link.stats.seq_gaps == drops  # seen as gaps, not as silently missing frames
+    assert link.stats.crc_errors == 0
