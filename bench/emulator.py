@@ -51,18 +51,20 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def lockstep_speed(seconds: float, repeats: int = 3) -> dict[str, float]:
-    """Best simulated seconds per wall second over ``repeats`` runs, and the plant's share."""
-    best = 0.0
+    """Best simulated seconds per wall second (and per CPU second of this process, which a
+    loaded machine disturbs less) over ``repeats`` runs, and the plant's share."""
+    best = best_cpu = 0.0
     for _ in range(repeats):
         module = MotorModule(ModuleConfig(boards=6, axes=4, sync_hz=1000.0))
         host = ScriptedHost(module, 0.2)
         step = Lockstep(module)
         step.run_until(0.03)
         host.start()
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         step.step(seconds)
         wall = time.perf_counter() - start
         best = max(best, seconds / wall)
+        best_cpu = max(best_cpu, seconds / (time.process_time() - cpu))
         assert host.syncs > 0.99 * seconds * 1000
     # the plant alone, the same calls per simulated second
     module = MotorModule(ModuleConfig())
@@ -74,7 +76,8 @@ def lockstep_speed(seconds: float, repeats: int = 3) -> dict[str, float]:
         plant.step(currents, module.config.physics_dt)
         plant.sample()
     plant_s = (time.perf_counter() - start) / n * 1000  # wall s per simulated s
-    return {"lockstep_speed_x": best, "plant_wall_s_per_sim_s": plant_s,
+    return {"lockstep_speed_x": best, "lockstep_cpu_speed_x": best_cpu,
+            "plant_wall_s_per_sim_s": plant_s,
             "plant_share": plant_s * best, "module_wall_s_per_sim_s": 1 / best - plant_s}
 
 
@@ -188,6 +191,8 @@ def main() -> None:
          f"{os.cpu_count()} cores"),
         ("lockstep speed (sim s / wall s)", f"{speed['lockstep_speed_x']:.2f}x",
          f">= {TARGET_SPEED:g}x", verdict(speed["lockstep_speed_x"] >= TARGET_SPEED)),
+        ("lockstep speed (sim s / CPU s)", f"{speed['lockstep_cpu_speed_x']:.2f}x",
+         f">= {TARGET_SPEED:g}x", verdict(speed["lockstep_cpu_speed_x"] >= TARGET_SPEED)),
         ("  plant step+sample share", f"{speed['plant_share']:.0%}",
          "-", f"{speed['plant_wall_s_per_sim_s'] * 1e3:.0f} ms per sim s"),
         ("real time CPU share (emulator)", f"{rt['cpu_share']:.0%}", f"<= {TARGET_CPU:.0%}",

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import select
 import subprocess
 import sys
 import time
@@ -21,6 +20,7 @@ from protocol import as5040, codec
 from protocol.framing import Deframer
 from protocol.link_url import parse_link
 from protocol.schema import BootUp, Feedback, Message
+from tests.hil_mock._emulate import emulate
 
 ROOT = Path(__file__).resolve().parents[2]
 START = 0.03
@@ -122,31 +122,11 @@ def test_a_new_command_is_one_handler() -> None:
 # ------------------------------------------------------------ another process
 
 
-def _line(proc: subprocess.Popen[str], timeout: float) -> str:
-    assert proc.stdout is not None
-    if not select.select([proc.stdout], [], [], timeout)[0]:
-        raise AssertionError("fo emulate printed nothing in time")
-    return proc.stdout.readline()
-
-
 @pytest.fixture
 def controlled(tmp_path: Path):
     sock = tmp_path / "emu.sock"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--boards", "3",
-         "--control", str(sock)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True)
-    try:
-        info = json.loads(_line(proc, 30.0))
+    with emulate("--boards", "3", "--control", str(sock)) as info:
         yield info, sock
-    finally:
-        proc.terminate()
-        try:
-            assert proc.wait(10) == 0
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
     assert not sock.exists()  # removed at exit
 
 

@@ -39,6 +39,7 @@ from protocol.schema import (
     NmtCommand,
     Sync,
 )
+from tests.hil_mock._emulate import emulate
 from tools.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -96,32 +97,11 @@ class Client:
         self.cmd_seq = (self.cmd_seq + 1) & 0xFF
 
 
-def _first_line(proc: subprocess.Popen[str], timeout: float) -> str:
-    assert proc.stdout is not None
-    ready, _, _ = select.select([proc.stdout], [], [], timeout)
-    if not ready:
-        raise AssertionError("fo emulate printed nothing in time")
-    return proc.stdout.readline()
-
-
 @pytest.fixture
 def emulator(tmp_path: Path):
     truth = tmp_path / "truth.json"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--seed", "5",
-         "--truth", str(truth)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        info = json.loads(_first_line(proc, 30.0))
+    with emulate("--seed", "5", "--truth", str(truth)) as info:
         yield info, truth
-    finally:
-        proc.terminate()
-        try:
-            assert proc.wait(10) == 0  # SIGTERM ends serving cleanly
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait(5)
 
 
 def test_pyserial_client_in_another_process(emulator) -> None:
