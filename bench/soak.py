@@ -186,6 +186,7 @@ def main() -> int:
                    help="a CPU-bound process at normal priority for the whole soak")
     p.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO, memory lock and GC set-up for the daemon and the emulator")
+    p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     args = p.parse_args()
     load0 = os.getloadavg()
     emu_realtime = args.realtime and _emulator_has_realtime()
@@ -194,7 +195,8 @@ def main() -> int:
         with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
             tmp = Path(tmpdir)
             emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
-                                       extra=["--realtime"] if emu_realtime else [])
+                                       extra=(["--realtime"] if emu_realtime else [])
+                                       + (["--plant", args.plant] if args.plant else []))
             emu_rt = _emulator_realtime(emu.pid, emu_realtime) if args.realtime else None
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
             t0 = time.monotonic()

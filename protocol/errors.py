@@ -10,6 +10,7 @@
     +-- HostError                the host stack: its tree is drawn in fo_firmware_host.errors
     +-- FaultSpecError           hil_mock.faults: a fault spec (string or file) is malformed
     +-- EmulatorError            hil_mock.server: the emulator cannot serve (pty, timerfd, CAN)
+    +-- ControlError             hil_mock.control: a bad request on the emulator's control socket
     +-- CalibrateError           tools.calibrate: `fo calibrate` cannot do what it was asked
     +-- DemoError                tools.demo: a demo process did not start or answer
     +-- EmulateError             tools.emulate: `fo emulate` options it cannot serve

@@ -271,6 +271,38 @@ def test_stuck_motor_freezes_counts_and_latches_motor_stuck() -> None:
     assert module.board(1).state is BoardState.FAULT
 
 
+def _ramp(spec: str | None) -> tuple[MotorModule, list[tuple[float, Message]]]:
+    """One board at the default 1 A limit; the host ramps axis 2 from 0.05 A to 0.2 A over
+    0.3 s (the current range the host really commands) and holds; stuck timeout 0.2 s."""
+    module = MotorModule(ModuleConfig(boards=1, seed=3))
+    host = ScriptedHost(module, 0.05)
+    step = Lockstep(module)
+    out = step.messages(START)
+    stuck_ms = PARAMETERS_BY_NAME["stuck_timeout_ms"].index
+    step.send(ParamWrite(node=1, index=stuck_ms, axis=2, value=200))
+    host.start()
+    if spec:
+        FaultInjector(module, spec)
+    for k in range(60):
+        amps = 0.05 + 0.15 * min(k / 30, 1.0)
+        host.set_setpoints([0.05, 0.05, amps, 0.05])
+        out += step.messages(0.01)
+    return module, out
+
+
+def test_stuck_motor_is_detected_in_the_hosts_current_range() -> None:
+    module, out = _ramp("stuck=2@0")
+    events = [(e.bit, e.axis) for _, e in of(out, FaultEvent)]  # type: ignore[attr-defined]
+    assert events == [(FaultBit.MOTOR_STUCK, 2)]  # far below 80 % of the 1 A limit
+    assert module.board(1).state is BoardState.FAULT
+
+
+def test_a_free_motor_ramping_or_holding_is_not_stuck() -> None:
+    module, out = _ramp(None)
+    assert of(out, FaultEvent) == []
+    assert module.board(1).state is BoardState.OPERATIONAL
+
+
 def test_slip_shifts_the_joint_against_the_motor() -> None:
     _, _base_inj, base = run(None, until=0.4)
     _, inj, slipped = run("slip=2:0.1@0.1", until=0.4)
@@ -325,3 +357,25 @@ def test_parameter_write_through_the_link_takes_effect() -> None:
     # the beat already scheduled comes first, then one every 20 ms
     assert 7 <= len(of(out, Heartbeat, after=START + 0.15)) <= 9  # 150 ms / 20 ms
     assert not of(out, FeedbackAngles)  # serial boards use the full layout
+
+
+async def test_serial_drops_show_as_sequence_gaps_at_the_host() -> None:
+    """``emu://`` serial in lockstep: every frame the injector drops towards the host was
+    numbered first, so the host's link counts exactly that many sequence gaps."""
+    from fo_firmware_host.link.emu import open_emu
+    from protocol.link_url import EmuLink, parse_link
+
+    spec = parse_link("emu://?boards=2&seed=3&faults=drop.up=0.05")
+    assert isinstance(spec, EmuLink)
+    link = await open_emu(spec)
+    injector = link.injector
+    assert injector is not None
+    got = 0
+    while link.now() < 0.3:
+        if await link.recv(link.now() + 0.01) is not None:
+            got += 1
+    await link.close()
+    drops = injector.counts["drop"]
+    assert got > 500 and drops > 10
+    assert link.stats.seq_gaps == drops  # seen as gaps, not as silently missing frames
+    assert link.stats.crc_errors == 0
