@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dbc": ("tools.dbc", "export the wire schema as a DBC file"),
     "demo": ("tools.demo", "run the whole system on the emulated module"),
     "emulate": ("tools.emulate", "serve the emulated motor module (hil_mock)"),
+    "emulate-ctl": ("tools.emulate_ctl", "steer a running `fo emulate --control PATH`"),
     "monitor": ("tools.monitor", "watch, record or replay a link's traffic"),
     "protocol": ("tools.protocol_ref", "show the wire schema or write its docs page"),
     "solve": ("tools.solve", "offline inverse kinematics: shapes, the paper's tables"),

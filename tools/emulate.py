@@ -103,21 +103,6 @@ def _realtime(args: argparse.Namespace) -> tuple[Any, Any]:
     return grant, guard
 
 
-def _ctl(args: argparse.Namespace) -> int:
-    from hil_mock.control import ControlClient
-
-    if not 0 < args.timeout < 3600:  # NaN fails too
-        raise EmulateError(f"--timeout {args.timeout} outside 0..3600 s")
-    with ControlClient(args.path, timeout=args.timeout) as client:
-        answer = client.request(" ".join(args.request))
-    if args.json or not answer.get("ok"):
-        print(strict_json.dumps(answer), file=sys.stdout if answer.get("ok") else sys.stderr)
-    else:
-        body = {k: v for k, v in answer.items() if k != "ok"}
-        print(strict_json.dumps(body, indent=1) if body else "ok")
-    return 0 if answer.get("ok") else 1
-
-
 def _pid() -> int:
     import os
 
@@ -153,12 +138,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     realtime.add_arguments(p)
     p.set_defaults(func=_run)
-
-    c = subparsers.add_parser("emulate-ctl", help="steer a running `fo emulate --control PATH`")
-    c.add_argument("path", metavar="PATH", help="the emulator's control socket")
-    c.add_argument("request", nargs="+", metavar="CMD",
-                   help="a request: a fault spec (drop=0.01, reset=3, magnet_loss=5, "
-                        "silence=2), clear, truth, params, log [N], help")
-    c.add_argument("--json", action="store_true", help="print the answer as one JSON line")
-    c.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (default 5)")
-    c.set_defaults(func=_ctl)
