@@ -6,11 +6,13 @@
     emu://?boards=6&axes=4&seed=7&link=serial|classic|fd&faults=SPEC&plant=FILE&sync_hz=1000
 
 A malformed URL raises :class:`~protocol.errors.LinkURLError` with one line
-naming the bad part.
+naming the bad part: an unknown, repeated or unparseable option (booleans are
+0 or 1; numbers finite and in range) is refused, never guessed at.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl, urlsplit
 
@@ -59,6 +61,10 @@ class EmuLink:
 
 LinkSpec = SerialLink | CanLink | EmuLink
 
+MAX_SYNC_HZ = 10_000.0
+"""Fastest SYNC an emulated module is asked to emit (10x the nominal 1 kHz)."""
+_EMU_LINKS = ("serial", "classic", "fd")
+
 
 def _int(url: str, query: dict[str, str], key: str, default: int, lo: int, hi: int) -> int:
     raw = query.pop(key, None)
@@ -74,10 +80,34 @@ def _int(url: str, query: dict[str, str], key: str, default: int, lo: int, hi: i
 
 
 def _bool(url: str, query: dict[str, str], key: str) -> bool:
-    raw = query.pop(key, "0").lower()
-    if raw not in ("0", "1", "true", "false", "yes", "no"):
+    raw = query.pop(key, "0")
+    if raw not in ("0", "1"):
         raise LinkURLError(f"link {url!r}: {key}={raw!r} is not a boolean (0 or 1)")
-    return raw in ("1", "true", "yes")
+    return raw == "1"
+
+
+def _sync_hz(url: str, raw: str) -> None:
+    try:
+        value = float(raw)
+    except ValueError:
+        raise LinkURLError(f"link {url!r}: sync_hz={raw!r} is not a number") from None
+    if not (value == 0 or 1 <= value <= MAX_SYNC_HZ):  # also refuses nan
+        raise LinkURLError(f"link {url!r}: sync_hz={raw} outside 0 or 1..{MAX_SYNC_HZ:g}")
+
+
+def _check_emu_options(url: str, options: dict[str, str]) -> None:
+    """Refuse an emu:// option value its consumer could not use (values stay strings)."""
+    probe = dict(options)
+    for key in ("realtime", "fd"):
+        _bool(url, probe, key)
+    _int(url, probe, "bitrate", 0, 10_000, 1_000_000)
+    if "sync_hz" in probe:
+        _sync_hz(url, probe["sync_hz"])
+    if probe.get("link", "serial") not in _EMU_LINKS:
+        raise LinkURLError(f"link {url!r}: link={probe['link']!r} is not serial, classic or fd")
+    for key in ("faults", "plant"):
+        if probe.get(key) == "":
+            raise LinkURLError(f"link {url!r}: {key}= is empty")
 
 
 def parse_link(url: str) -> LinkSpec:
@@ -91,6 +121,9 @@ def parse_link(url: str) -> LinkSpec:
         pairs = parse_qsl(parts.query, keep_blank_values=True, strict_parsing=bool(parts.query))
     except ValueError:
         raise LinkURLError(f"link {url!r}: malformed query {parts.query!r}") from None
+    twice = [key for key, n in Counter(key for key, _ in pairs).items() if n > 1]
+    if twice:
+        raise LinkURLError(f"link {url!r}: option {twice[0]!r} given more than once")
     query = dict(pairs)
     spec: LinkSpec
     if parts.scheme == "serial":
@@ -126,6 +159,7 @@ def parse_link(url: str) -> LinkSpec:
         unknown = set(query) - allowed
         if unknown:
             raise LinkURLError(f"link {url!r}: unknown emu option {sorted(unknown)[0]!r}")
+        _check_emu_options(url, query)
         return EmuLink(spec.boards, spec.axes, spec.seed, query)
     if query:
         raise LinkURLError(f"link {url!r}: unknown option {sorted(query)[0]!r}")

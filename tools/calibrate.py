@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from protocol.errors import FOError
+from tools._args import count, input_dir, link_url, output_dir, output_file
 
 if TYPE_CHECKING:
     from fo_firmware_host.calibration.file import Calibration
@@ -455,7 +456,7 @@ def _fit_command(args: argparse.Namespace) -> int:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("-o", "--output", type=Path, default=Path(DEFAULT_FILE),
+    p.add_argument("-o", "--output", type=output_file, default=Path(DEFAULT_FILE),
                    help=f"calibration file (default {DEFAULT_FILE})")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     p.add_argument("--dry-run", action="store_true", help="write nothing")
@@ -478,14 +479,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     }
     for name in STEP_COMMANDS:
         p = steps.add_parser(name, help=helps[name])
-        p.add_argument("--link", required=True, help="module link URL (emu://?seed=5, ...)")
+        p.add_argument("--link", type=link_url, required=True,
+                       help="module link URL (emu://?seed=5, ...)")
         _common(p)
         p.add_argument("--yes", "-y", action="store_true", help="no questions (unattended)")
-        p.add_argument("--record", type=Path, default=None, metavar="DIR",
+        p.add_argument("--record", type=output_dir, default=None, metavar="DIR",
                        help="keep every sample in DIR (for `fo calibrate fit DIR`)")
         p.add_argument("--axes", type=parse_axes, default=None, metavar="LIST",
                        help="only these axes, e.g. 0,3,8-11 (default all)")
-        p.add_argument("--parallel", type=int, default=1, metavar="N",
+        p.add_argument("--parallel", type=count(1), default=1, metavar="N",
                        help="axes driven at once (default 1)")
         p.add_argument("--zero", choices=("stops", "jig"), default="stops",
                        help="zero method: automatic stops (default) or the flat jig")
@@ -493,6 +495,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="clear latched board faults before starting")
         p.set_defaults(func=_step_command)
     p = steps.add_parser("fit", help="rerun the fits on a recording (--record DIR)")
-    p.add_argument("dir", type=Path, help="recording directory")
+    p.add_argument("dir", type=input_dir, help="recording directory")
     _common(p)
     p.set_defaults(func=_fit_command)

@@ -17,11 +17,12 @@ from collections.abc import Sequence
 
 import tools
 from protocol.errors import FOError
+from tools._args import OneLineParser
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full `fo` parser with every subcommand module registered."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="fo", description="Formable Object host stack: emulator, daemon and tools."
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -46,6 +47,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(func(args) or 0)
     except FOError as exc:
+        print(f"fo {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file or device the checks could not foresee (disk full, EIO)
         print(f"fo {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -27,15 +27,14 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from tools._args import count, finite, input_file, input_file_or_stdin
+
 if TYPE_CHECKING:
     from fo_firmware_host.daemon.client import ApiClient
 
 
 def _floats(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.replace(",", " ").split()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a list of numbers: {text!r}") from None
+    return [finite()(x) for x in text.replace(",", " ").split()]
 
 
 def _ints(text: str) -> list[int]:
@@ -53,10 +52,7 @@ def _surface(text: str) -> dict[str, Any]:
         key, eq, value = part.partition("=")
         if not eq:
             raise argparse.ArgumentTypeError(f"expected KEY=VALUE in {text!r}")
-        try:
-            out[key.strip()] = float(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{key}={value!r} is not a number") from None
+        out[key.strip()] = finite()(value)
     return out
 
 
@@ -330,11 +326,12 @@ def _add_common(p: argparse.ArgumentParser, *, suppress: bool) -> None:
                    help="the daemon's Unix socket (default: $FO_SOCKET or the default path)")
     p.add_argument("--tcp", type=_tcp, default=default(None), metavar="HOST:PORT",
                    help="use the loopback TCP listener instead of the socket")
-    p.add_argument("--token-file", type=Path, default=default(None),
+    p.add_argument("--token-file", type=input_file, default=default(None),
                    help="file holding the TCP listener's token")
     p.add_argument("--json", action="store_true", default=default(False),
                    help="print the reply as one JSON object")
-    p.add_argument("--timeout", type=float, default=default(5.0), help="reply timeout, s")
+    p.add_argument("--timeout", type=finite(0, 86_400, lo_open=True), default=default(5.0),
+                   help="reply timeout, s")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -364,26 +361,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             aliases=("goto",))
     target = p.add_mutually_exclusive_group(required=True)
     target.add_argument("shape", nargs="?", default=None, help="shape name in the loaded table")
-    target.add_argument("--entry", type=int, default=None, help="table entry index")
+    target.add_argument("--entry", type=count(0), default=None, help="table entry index")
     target.add_argument("--angles", type=_floats, default=None,
                         help="24 joint angles, rad, comma or space separated")
     target.add_argument("--surface", type=_surface, default=None,
                         help="KIND:K=V,... e.g. sphere:rho=3 or paraboloid:A=4,B=2")
-    p.add_argument("--duration", type=float, default=None, help="move duration, s")
+    p.add_argument("--duration", type=finite(0), default=None, help="move duration, s")
     p.add_argument("--takeover", action="store_true", default=False,
                    help="take the motion over from another client")
 
     p = add("play", _play, "play shapes in order")
     p.add_argument("shapes", nargs="+")
-    p.add_argument("--dwell", type=float, default=None, help="time at each shape, s")
-    p.add_argument("--duration", type=float, default=None, help="each move's duration, s")
+    p.add_argument("--dwell", type=finite(0), default=None, help="time at each shape, s")
+    p.add_argument("--duration", type=finite(0), default=None, help="each move's duration, s")
     p.add_argument("--loop", action="store_true", default=False)
     p.add_argument("--takeover", action="store_true", default=False)
 
     p = add("stream-shapes", _stream, "stream targets from a file or stdin",
             aliases=("stream",))
-    p.add_argument("file", nargs="?", default=None, help="file of targets (default: stdin)")
-    p.add_argument("--rate", type=float, default=50.0, help="targets per second (<= 100)")
+    p.add_argument("file", nargs="?", type=input_file_or_stdin, default=None,
+                   help="file of targets (default: stdin)")
+    p.add_argument("--rate", type=finite(0, lo_open=True), default=50.0,
+                   help="targets per second (<= 100)")
     p.add_argument("--takeover", action="store_true", default=False)
 
     p = add("set-gains", _set_gains, "change PID gains (one value, or 24)")
@@ -394,12 +393,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--takeover", action="store_true", default=False)
 
     p = add("subscribe", _subscribe, "print telemetry events as JSON lines")
-    p.add_argument("--rate", type=float, default=10.0, help="events per second (<= 100)")
-    p.add_argument("--count", type=int, default=0, help="stop after N events (0: never)")
+    p.add_argument("--rate", type=finite(0, lo_open=True), default=10.0,
+                   help="events per second (<= 100)")
+    p.add_argument("--count", type=count(0), default=0, help="stop after N events (0: never)")
 
     p = add("watch", _watch, "live view: per-axis setpoint, angle, error, tension, faults")
-    p.add_argument("--rate", type=float, default=10.0, help="refresh rate, Hz (<= 100)")
-    p.add_argument("--count", type=int, default=0, help="stop after N events (0: never)")
+    p.add_argument("--rate", type=finite(0, lo_open=True), default=10.0,
+                   help="refresh rate, Hz (<= 100)")
+    p.add_argument("--count", type=count(0), default=0, help="stop after N events (0: never)")
 
 
 

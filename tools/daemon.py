@@ -18,6 +18,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from tools._args import finite, input_dir, input_file, link_url, output_dir, socket_path
+
 if TYPE_CHECKING:
     from fo_firmware_host.daemon.config import DaemonConfig
 
@@ -60,15 +62,20 @@ def _run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `fo daemon`."""
     p = subparsers.add_parser("daemon", help="drive the motor module and serve the local API")
-    p.add_argument("--config", metavar="FILE", help="daemon TOML config (default: built-in)")
-    p.add_argument("--link", metavar="URL", help="link URL over the config's (e.g. emu://)")
-    p.add_argument("--socket", metavar="PATH", help="API socket over the config's")
-    p.add_argument("--tables", metavar="DIR", help="table directory over the config's")
+    p.add_argument("--config", type=input_file, metavar="FILE",
+                   help="daemon TOML config (default: built-in)")
+    p.add_argument("--link", type=link_url, metavar="URL", help="link URL over the config's (e.g. emu://)")
+    p.add_argument("--socket", type=socket_path, metavar="PATH",
+                   help="API socket over the config's")
+    p.add_argument("--tables", type=input_dir, metavar="DIR",
+                   help="table directory over the config's")
     p.add_argument("--table", metavar="FILE.fot", help="table to load at start")
-    p.add_argument("--calibration", metavar="FILE", help="calibration file over the config's")
-    p.add_argument("--telemetry", metavar="DIR", help="telemetry directory over the config's")
+    p.add_argument("--calibration", type=input_file, metavar="FILE",
+                   help="calibration file over the config's")
+    p.add_argument("--telemetry", type=output_dir, metavar="DIR",
+                   help="telemetry directory over the config's")
     p.add_argument("--no-telemetry", action="store_true", help="record no telemetry")
-    p.add_argument("--shape-hz", type=float, default=25.0,
+    p.add_argument("--shape-hz", type=finite(0.1, 1000, or_zero=True), default=25.0,
                    help="live-shape (forward kinematics) rate, Hz; 0 disables (default 25)")
     p.add_argument("--no-correction", action="store_true",
                    help="no online warm re-solve of interpolated surface targets")

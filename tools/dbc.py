@@ -22,6 +22,7 @@ from protocol import codec, schema
 from protocol.bus_timing import fd_length
 from protocol.ids import make_id
 from protocol.schema import CLASSIC_AXES, WIRE_TYPES
+from tools._args import MAX_AXES, count, output_file
 
 HOST, BOARD = "host", "board"
 
@@ -108,7 +109,9 @@ def _run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `fo dbc`."""
     parser = subparsers.add_parser("dbc", help="export the wire schema as a DBC file")
-    parser.add_argument("-o", "--output", help="write to FILE (default: stdout)")
-    parser.add_argument("--boards", type=int, default=6, help="board nodes to export (default 6)")
-    parser.add_argument("--axes", type=int, default=4, help="axes per full-layout message")
+    parser.add_argument("-o", "--output", type=output_file, help="write to FILE (default: stdout)")
+    parser.add_argument("--boards", type=count(1, 127), default=6,
+                        help="board nodes to export (default 6)")
+    parser.add_argument("--axes", type=count(1, MAX_AXES), default=4,
+                        help="axes per full-layout message")
     parser.set_defaults(func=_run)

@@ -48,6 +48,8 @@ from pathlib import Path
 from typing import Any
 
 from protocol.errors import FOError
+from protocol.link_url import MAX_SYNC_HZ
+from tools._args import count, finite, output_dir, output_file
 
 DEMO_SEED = 1
 DEMO_SHAPES = ("flat", "bowl", "dome", "trough", "ridge", "saddle",
@@ -507,19 +509,21 @@ def _run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `fo demo`."""
     parser = subparsers.add_parser("demo", help="run the whole system on the emulated module")
-    parser.add_argument("--seed", type=int, default=DEMO_SEED,
+    parser.add_argument("--seed", type=count(0, 2**63 - 1), default=DEMO_SEED,
                         help=f"emulated module seed (default {DEMO_SEED}: the shipped "
                              "calibration matches it)")
-    parser.add_argument("--out", metavar="DIR", help="output directory (default: a temp dir)")
+    parser.add_argument("--out", type=output_dir, metavar="DIR",
+                        help="output directory (default: a temp dir)")
     parser.add_argument("--shapes", metavar="A,B,...", help="table shapes to play")
     parser.add_argument("--calibrate", action="store_true",
                         help="run `fo calibrate all` first (if installed) instead of the "
                              "shipped calibration")
-    parser.add_argument("--sync-hz", type=float, default=1000.0,
+    parser.add_argument("--sync-hz", type=finite(1, MAX_SYNC_HZ), default=1000.0,
                         help="SYNC (control loop) rate of the emulated module (default 1000)")
     parser.add_argument("--lockstep", action="store_true",
                         help="run the emulated module inside the daemon in simulated time "
                              "(emu://) instead of real time on a pty: for an overloaded machine")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
-    parser.add_argument("--make-calibration", metavar="FILE", help=argparse.SUPPRESS)
+    parser.add_argument("--make-calibration", type=output_file, metavar="FILE",
+                        help=argparse.SUPPRESS)
     parser.set_defaults(func=_run)

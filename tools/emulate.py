@@ -17,6 +17,8 @@ import sys
 from typing import Any
 
 from protocol.errors import FOError
+from protocol.link_url import MAX_SYNC_HZ
+from tools._args import MAX_AXES, MAX_SECONDS, count, finite, input_file, output_file
 
 
 class EmulateError(FOError):
@@ -93,19 +95,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     where.add_argument("--can", metavar="IFACE/CHANNEL",
                        help="serve on a python-can bus, e.g. virtual/fo")
     p.add_argument("--json", action="store_true", help="print the link as one JSON line")
-    p.add_argument("--plant", metavar="FILE", help="plant file (TOML) over the defaults")
-    p.add_argument("--seed", type=int, default=0, help="seed of the module (default 0)")
-    p.add_argument("--boards", type=int, default=6, help="motor-driver boards (default 6)")
-    p.add_argument("--axes", type=int, default=4, help="axes per board (default 4)")
+    p.add_argument("--plant", type=input_file, metavar="FILE",
+                   help="plant file (TOML) over the defaults")
+    p.add_argument("--seed", type=count(0, 2**63 - 1), default=0,
+                   help="seed of the module (default 0)")
+    p.add_argument("--boards", type=count(1, 127), default=6,
+                   help="motor-driver boards (default 6)")
+    p.add_argument("--axes", type=count(1, MAX_AXES), default=4, help="axes per board (default 4)")
     p.add_argument("--faults", metavar="SPEC", help="fault spec or .toml/.json file")
-    p.add_argument("--sync-hz", type=float, default=1000.0,
+    p.add_argument("--sync-hz", type=finite(1, MAX_SYNC_HZ, or_zero=True), default=1000.0,
                    help="SYNC rate the module emits (0: the host sends SYNC)")
-    p.add_argument("--bitrate", type=int, default=1_000_000, help="CAN (nominal) bit rate")
-    p.add_argument("--data-bitrate", type=int, default=5_000_000, help="CAN FD data bit rate")
+    p.add_argument("--bitrate", type=count(10_000, 1_000_000), default=1_000_000,
+                   help="CAN (nominal) bit rate")
+    p.add_argument("--data-bitrate", type=count(1_000_000, 12_000_000), default=5_000_000,
+                   help="CAN FD data bit rate")
     p.add_argument("--fd", action="store_true", help="CAN FD (full layout) instead of classic")
-    p.add_argument("--truth", metavar="FILE", help="write the plant ground truth JSON at start")
+    p.add_argument("--truth", type=output_file, metavar="FILE",
+                   help="write the plant ground truth JSON at start")
     p.add_argument("--clock", choices=("timerfd", "asyncio"), default="timerfd",
                    help=argparse.SUPPRESS)  # asyncio: the benchmark's baseline
-    p.add_argument("--duration", type=float, default=None, help="stop after SECONDS")
+    p.add_argument("--duration", type=finite(0, MAX_SECONDS, lo_open=True), default=None,
+                   help="stop after SECONDS")
     p.add_argument("--stats", action="store_true", help="print counters on stderr at exit")
     p.set_defaults(func=_run)

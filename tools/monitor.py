@@ -28,6 +28,7 @@ from typing import Any, TextIO
 from protocol import codec, schema
 from protocol.errors import FileFormatError, FOError, RemoteProtocolError
 from protocol.ids import Record
+from tools._args import MAX_SECONDS, count, finite, input_file, link_url, output_file
 
 MESSAGE_NAMES = {cls.__name__.lower(): cls for cls in schema.MESSAGES}
 
@@ -264,14 +265,17 @@ def register(subparsers: Any) -> None:
     """Add `fo monitor`."""
     p = subparsers.add_parser("monitor", help="watch, record or replay a link's traffic",
                               description=(__doc__ or "").split("\n\n")[0])
-    p.add_argument("link", nargs="?", help="link URL (serial://, can://, emu://)")
-    p.add_argument("--replay", metavar="FILE", help="decode a recording instead of a link")
+    p.add_argument("link", nargs="?", type=link_url, help="link URL (serial://, can://, emu://)")
+    p.add_argument("--replay", type=input_file, metavar="FILE",
+                   help="decode a recording instead of a link")
     p.add_argument("--json", action="store_true", help="one JSON object per message")
-    p.add_argument("--board", type=int, action="append", metavar="N",
+    p.add_argument("--board", type=count(1, 127), action="append", metavar="N",
                    help="only board N (repeatable)")
     p.add_argument("--type", action="append", metavar="NAME",
                    help="only messages of this type, e.g. feedback, heartbeat (repeatable)")
-    p.add_argument("--log", metavar="FILE", help="record raw frames (.log, .asc, .blf, ...)")
-    p.add_argument("--count", type=int, metavar="N", help="stop after N messages shown")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--log", type=output_file, metavar="FILE",
+                   help="record raw frames (.log, .asc, .blf, ...)")
+    p.add_argument("--count", type=count(1), metavar="N", help="stop after N messages shown")
+    p.add_argument("--duration", type=finite(0, MAX_SECONDS, lo_open=True), metavar="S",
+                   help="stop after S seconds")
     p.set_defaults(func=run)

@@ -11,6 +11,7 @@ from rich.table import Table
 
 from fo_firmware_host.files import atomic_write
 from protocol import codec, reference, schema
+from tools._args import output_file
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -38,6 +39,7 @@ def _run(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `fo protocol`."""
     parser = subparsers.add_parser("protocol", help="show the wire schema or write its docs page")
-    parser.add_argument("--docs", metavar="FILE", help="write the Markdown reference page to FILE")
+    parser.add_argument("--docs", type=output_file, metavar="FILE",
+                        help="write the Markdown reference page to FILE")
     parser.add_argument("--json", action="store_true", help="print the schema as JSON")
     parser.set_defaults(func=_run)

@@ -19,6 +19,7 @@ import numpy as np
 from fo_firmware_host.kinematics.solution import IKSolution
 from fo_firmware_host.kinematics.surfaces import Cylinder, Paraboloid, Sphere, Surface
 from protocol.errors import FOError
+from tools._args import MAX_CURVATURE, MAX_WEIGHT, finite
 
 
 class SolveError(FOError):
@@ -191,18 +192,22 @@ def register_shape(sub: Any) -> None:
     group.add_argument(
         "--paraboloid",
         nargs=2,
-        type=float,
+        type=finite(-MAX_CURVATURE, MAX_CURVATURE),
         metavar=("A", "B"),
         help="z = A x^2 + B y^2 + h/2 (1/m)",
     )
     group.add_argument(
-        "--sphere", type=float, metavar="RHO", help="exact sphere, curvature 1/m (> 0 bowl)"
+        "--sphere", type=finite(-MAX_CURVATURE, MAX_CURVATURE), metavar="RHO",
+        help="exact sphere, curvature 1/m (> 0 bowl)"
     )
     group.add_argument(
-        "--cylinder", type=float, metavar="RHO", help="exact cylinder about y, curvature 1/m"
+        "--cylinder", type=finite(-MAX_CURVATURE, MAX_CURVATURE), metavar="RHO",
+        help="exact cylinder about y, curvature 1/m"
     )
-    p.add_argument("--ko", type=float, default=0.01, help="orientation weight (default 0.01)")
-    p.add_argument("--kp", type=float, default=1.0, help="position weight (default 1)")
+    p.add_argument("--ko", type=finite(0, MAX_WEIGHT), default=0.01,
+                   help="orientation weight (default 0.01)")
+    p.add_argument("--kp", type=finite(0, MAX_WEIGHT, lo_open=True), default=1.0,
+                   help="position weight (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_shape)
 

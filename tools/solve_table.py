@@ -32,6 +32,7 @@ from fo_firmware_host.kinematics.solution import IKSolution
 from fo_firmware_host.table_spec import ShapeSpec, load_spec
 from fo_firmware_host.tables import Table, failed_solution, make_table, write_table
 from protocol.errors import FOError
+from tools._args import count, input_file, output_file
 
 Solver = Callable[[ShapeSpec], IKSolution]
 _SCHEMES = ("tcp://", "tls://", "inproc://", "ucx://", "ws://", "wss://")
@@ -143,14 +144,14 @@ def add_table_parser(solve_subparsers: Any) -> argparse.ArgumentParser:
         "table", help="solve a spec file's shapes into a .fot lookup table",
         description="Solve every shape of a TOML spec file (see fo_firmware_host.table_spec) "
                     "and write a .fot lookup table.")
-    p.add_argument("spec", type=Path, help="TOML spec file (shapes, parameters, weights)")
-    p.add_argument("-o", "--output", type=Path, required=True, metavar="OUT.fot",
+    p.add_argument("spec", type=input_file, help="TOML spec file (shapes, parameters, weights)")
+    p.add_argument("-o", "--output", type=output_file, required=True, metavar="OUT.fot",
                    help="table file to write (atomically)")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
+    p.add_argument("--workers", type=count(1, 1024), default=None, metavar="N",
                    help="local solver processes (default: the CPUs available)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="solve on this Dask distributed cluster instead of local processes")
-    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png",
+    p.add_argument("--plot", type=output_file, default=None, metavar="FILE.png",
                    help="also draw the table's curvature sweeps (or its first shape)")
     p.add_argument("--json", action="store_true", help="print one JSON summary object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

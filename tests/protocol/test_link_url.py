@@ -43,3 +43,34 @@ def test_bad_urls_name_the_bad_part(url: str, names: str) -> None:
 def test_urls_print_back() -> None:
     for url in ("serial:///dev/ttyACM0?baud=115200", "can://virtual/fo?bitrate=1000000"):
         assert parse_link(parse_link(url).url()) == parse_link(url)
+
+
+@pytest.mark.parametrize(
+    ("url", "names"),
+    [
+        ("emu://?seed=1&seed=2", "'seed' given more than once"),
+        ("serial:///dev/ttyS0?baud=9600&baud=9600", "'baud' given more than once"),
+        ("emu://?realtime=yes", "realtime='yes'"),
+        ("emu://?realtime=", "realtime=''"),
+        ("can://virtual/fo?fd=true", "fd='true'"),
+        ("emu://?sync_hz=nan", "sync_hz=nan"),
+        ("emu://?sync_hz=1e9", "sync_hz=1e9"),
+        ("emu://?sync_hz=fast", "sync_hz='fast'"),
+        ("emu://?bitrate=5", "bitrate=5"),
+        ("emu://?link=usb", "link='usb'"),
+        ("emu://?faults=", "faults= is empty"),
+        ("emu://?seed=-1", "seed=-1"),
+        ("emu://?seed=", "seed=''"),
+    ],
+)
+def test_repeated_or_unparseable_options_are_refused(url: str, names: str) -> None:
+    with pytest.raises(LinkURLError, match=names.replace("?", r"\?")) as info:
+        parse_link(url)
+    assert "\n" not in str(info.value)
+
+
+def test_good_emu_options_pass_through_as_strings() -> None:
+    spec = parse_link("emu://?seed=3&realtime=1&sync_hz=500&link=fd&bitrate=500000")
+    assert isinstance(spec, EmuLink)
+    assert spec.options == {"realtime": "1", "sync_hz": "500", "link": "fd", "bitrate": "500000"}
+    assert parse_link("emu://?sync_hz=0") == EmuLink(options={"sync_hz": "0"})

@@ -1,0 +1,200 @@
+"""Argument types shared by the `fo` subcommands: numbers and paths checked at parse time.
+
+Every number a command takes is finite and in range, and every path is checked
+before any work starts (an hour of solving is never lost to a bad ``-o``).
+Each type is a callable for ``add_argument(type=...)`` that returns the value
+or raises ``argparse.ArgumentTypeError`` with a short reason; argparse names
+the option, and :class:`OneLineParser` prints it as one line::
+
+    fo solve shape: error: argument --sphere: 'nan' is not a finite number
+
+Path checks probe the file system the way the write will use it (a temporary
+file that vanishes on close), so they hold for root too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import NoReturn
+
+from protocol.errors import LinkURLError
+from protocol.link_url import parse_link
+from protocol.schema import PARAMETERS_BY_NAME
+
+#: longest Unix socket path (sun_path is 108 bytes with its NUL)
+MAX_SOCKET_PATH = 107
+MAX_AXES = int(PARAMETERS_BY_NAME["axis_count"].maximum)
+"""Most axes one board can have (the ``axis_count`` parameter's range)."""
+MAX_CURVATURE = 1e4
+"""Largest |curvature| (1/m) of a target surface, as the daemon's API accepts."""
+MAX_WEIGHT = 1e6
+"""Largest weight of a term in the solver's cost."""
+MAX_SECONDS = 1e7
+"""Longest duration a command runs for (about 4 months: longer is a typo)."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line on stderr (exit 2), no usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _bounds(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
+    return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+
+def finite(lo: float = -math.inf, hi: float = math.inf, *, lo_open: bool = False,
+           hi_open: bool = False, or_zero: bool = False) -> Callable[[str], float]:
+    """A float type: finite, in ``[lo, hi]`` (open ends on request), or exactly 0 with
+    ``or_zero`` (an option where 0 means off)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        if or_zero and value == 0:
+            return 0.0
+        if lo > value or value > hi or (lo_open and value == lo) or (hi_open and value == hi):
+            zero = "0 or " if or_zero else ""
+            raise argparse.ArgumentTypeError(
+                f"{text} is outside {zero}{_bounds(lo, hi, lo_open, hi_open)}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def count(lo: int = 0, hi: int | None = None) -> Callable[[str], int]:
+    """An integer type in ``lo..hi`` (no upper bound with ``hi=None``)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < lo or (hi is not None and value > hi):
+            span = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+            raise argparse.ArgumentTypeError(f"{text} is outside {span}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _probe_dir(directory: Path, what: str) -> None:
+    """Raise unless a file can be created in ``directory`` (tried, then gone)."""
+    try:
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(
+            f"{what} {directory}: cannot write there ({exc.strerror or exc})") from None
+
+
+def _existing_ancestor(path: Path) -> Path:
+    for parent in path.absolute().parents:
+        if parent.exists():
+            return parent
+    return Path("/")
+
+
+def output_file(text: str) -> Path:
+    """A file to (re)write: not a directory or device, in an existing writable directory."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} is a directory (expected a file name)")
+    if path.exists() and not path.is_file():
+        raise argparse.ArgumentTypeError(f"{path} is not a regular file")
+    parent = path.absolute().parent
+    if not parent.is_dir():
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise argparse.ArgumentTypeError(f"{path}: directory {parent} {what}")
+    _probe_dir(parent, "directory")
+    return path
+
+
+def output_dir(text: str) -> Path:
+    """A directory to write into: existing and writable, or creatable."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    path = Path(text)
+    if path.exists():
+        if not path.is_dir():
+            raise argparse.ArgumentTypeError(f"{path} exists and is not a directory")
+        _probe_dir(path, "directory")
+        return path
+    ancestor = _existing_ancestor(path)
+    if not ancestor.is_dir():
+        raise argparse.ArgumentTypeError(f"{path}: {ancestor} is not a directory")
+    _probe_dir(ancestor, "cannot create it:")
+    return path
+
+
+def input_file(text: str) -> Path:
+    """An existing readable file (``-`` is not accepted: say the file)."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} is a directory (expected a file)")
+    try:
+        with path.open("rb"):
+            pass
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{path}: {exc.strerror or exc}") from None
+    return path
+
+
+def input_file_or_stdin(text: str) -> Path | None:
+    """:func:`input_file`, or None for ``-`` (standard input)."""
+    return None if text == "-" else input_file(text)
+
+
+def input_dir(text: str) -> Path:
+    """An existing readable directory."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    path = Path(text)
+    if not path.is_dir():
+        what = "is not a directory" if path.exists() else "does not exist"
+        raise argparse.ArgumentTypeError(f"{path} {what}")
+    if not os.access(path, os.R_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{path}: cannot read the directory")
+    return path
+
+
+def link_url(text: str) -> str:
+    """A link URL that :func:`protocol.link_url.parse_link` accepts (returned as given)."""
+    try:
+        parse_link(text)
+    except LinkURLError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def socket_path(text: str) -> Path:
+    """A Unix socket to create: short enough, not a directory, in a creatable place."""
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    path = Path(text)
+    if len(os.fsencode(path.absolute())) > MAX_SOCKET_PATH:
+        raise argparse.ArgumentTypeError(
+            f"{path}: longer than a Unix socket path may be ({MAX_SOCKET_PATH} bytes)")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} is a directory (expected a socket path)")
+    parent = path.absolute().parent
+    output_dir(str(parent))
+    return path
+
+
