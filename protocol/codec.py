@@ -17,7 +17,7 @@ import json
 import math
 import struct
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -202,12 +202,32 @@ def encode(message: Message) -> Record:
     try:
         data = enc(message)
     except (struct.error, ValueError, OverflowError, TypeError, KeyError) as exc:
-        raise LocalProtocolError(
-            f"{cls.__name__} for node {node}: a value does not fit ({exc})"
-        ) from None
+        names = [n for n, _ in LAYOUTS[cls].scalars + LAYOUTS[cls].axes_fields]
+        raise _unfit(cls.__name__, node, names, [getattr(message, n) for n in names],
+                     exc) from None
     if len(data) > MAX_DATA:
         raise LocalProtocolError(f"{cls.__name__} for node {node}: {len(data)} bytes, over 64")
     return Record(base | node, data)
+
+
+def _unfit(name: str, node: int, names: list[str], values: Sequence[Any],
+           exc: Exception) -> LocalProtocolError:
+    """The error of a message that did not encode, naming a non-finite field (and axis).
+
+    Only on the error path: the hot path pays nothing (``round`` already refuses
+    NaN and infinity).
+    """
+    for field, value in zip(names, values, strict=False):
+        per_axis = not isinstance(value, str) and hasattr(value, "__len__")
+        for axis, v in enumerate(value if per_axis else (value,)):
+            try:
+                finite = math.isfinite(v)
+            except TypeError:
+                continue
+            if not finite:
+                where = f"{field}[{axis}] (axis {axis} of the board)" if per_axis else field
+                return LocalProtocolError(f"{name} for board {node}: {where} = {v} is not finite")
+    return LocalProtocolError(f"{name} for board {node}: a value does not fit ({exc})")
 
 
 def encoder(cls: type[Message]) -> Callable[..., Record]:
@@ -224,6 +244,7 @@ def encoder(cls: type[Message]) -> Callable[..., Record]:
         raise LocalProtocolError(f"{cls.__name__} is not a schema message")
     pack = code[2]
     name, base, broadcast = cls.__name__, cls.FUNCTION << 7, cls.BROADCAST
+    names = [n for n, _ in LAYOUTS[cls].scalars + LAYOUTS[cls].axes_fields]
 
     def encode_fields(node: int, *fields: Any) -> Record:
         if broadcast:
@@ -234,8 +255,7 @@ def encoder(cls: type[Message]) -> Callable[..., Record]:
         try:
             data = pack(*fields)
         except (struct.error, ValueError, OverflowError, TypeError, KeyError) as exc:
-            raise LocalProtocolError(
-                f"{name} for node {node}: a value does not fit ({exc})") from None
+            raise _unfit(name, node, names, fields, exc) from None
         if len(data) > MAX_DATA:
             raise LocalProtocolError(f"{name} for node {node}: {len(data)} bytes, over 64")
         return Record(base | node, data)

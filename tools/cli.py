@@ -39,7 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run `fo` with ``argv``; return the process exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0), or an option refused in one line (2)
+        return int(exc.code or 0)
     func = getattr(args, "func", None)
     if func is None:
         parser.print_help()

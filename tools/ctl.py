@@ -63,10 +63,7 @@ def _gain(text: str) -> float | list[float]:
 
 def _tcp(text: str) -> tuple[str, int]:
     host, _, port = text.rpartition(":")
-    try:
-        return host or "127.0.0.1", int(port)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
+    return host or "127.0.0.1", count(1, 65535)(port)
 
 
 def _client(args: argparse.Namespace) -> ApiClient:

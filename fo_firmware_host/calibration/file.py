@@ -172,7 +172,19 @@ _AXIS_NUMBERS: dict[str, tuple[float, float]] = {
     "viscous_pos_n_s_per_rad": (0.0, 1e3),
     "viscous_neg_n_s_per_rad": (0.0, 1e3),
 }
+#: plausible physical ranges [lo, hi] of the drive constants (those of the plant model,
+#: docs/plant.md); a file that passes its CRC is still refused outside them
+_DRIVE_NUMBERS: dict[str, tuple[float, float]] = {
+    "kt_nm_per_a": (1e-4, 1.0),
+    "gear_ratio": (1.0, 1000.0),
+    "capstan_radius_m": (5e-4, 0.1),
+    "pretension_n": (0.0, 1000.0),
+    "tension_floor_n": (0.0, 1000.0),
+    "tension_max_n": (0.0, 1000.0),
+    "joint_limit_rad": (0.01, math.pi / 2),
+}
 _DRIVE_KEYS = tuple(f.name for f in fields(Drive))
+assert set(_DRIVE_KEYS) == set(_DRIVE_NUMBERS)
 
 
 def _validate_doc(doc: Any) -> str:
@@ -223,13 +235,12 @@ def _validate_doc(doc: Any) -> str:
         drive = a.get("drive")
         if not isinstance(drive, dict) or set(drive) != set(_DRIVE_KEYS):
             return f"{where}.drive: expected the keys {', '.join(_DRIVE_KEYS)}"
-        for key in _DRIVE_KEYS:
-            if not _is_num(drive[key]) or drive[key] < 0:
-                return f"{where}.drive.{key}: must be a number >= 0"
+        for key, (lo, hi) in _DRIVE_NUMBERS.items():
+            v = drive[key]
+            if not _is_num(v) or not lo <= v <= hi:
+                return f"{where}.drive.{key}: {v!r} is not a number in [{lo:g}, {hi:g}]"
         if not drive["tension_floor_n"] < drive["pretension_n"] < drive["tension_max_n"]:
             return f"{where}.drive: need tension_floor_n < pretension_n < tension_max_n"
-        if drive["kt_nm_per_a"] <= 0 or drive["capstan_radius_m"] <= 0:
-            return f"{where}.drive: kt_nm_per_a and capstan_radius_m must be > 0"
         quality = a.get("quality")
         if not isinstance(quality, dict) or not all(
             isinstance(k, str) and _is_num(v) for k, v in quality.items()

@@ -183,6 +183,8 @@ class ControlLoop:
         self.status = np.zeros(n, dtype=np.uint8)
         self.valid = np.zeros(n, dtype=bool)
         self.safe = True  # until started
+        self.nonfinite_axes: NDArray[np.intp] = np.zeros(0, dtype=np.intp)
+        """Axes whose computed current was NaN or infinite (the loop went safe for them)."""
         self.faulted_boards: set[int] = set()
         self._words = np.zeros(n, dtype=np.int64)
         self._motor_raw = np.zeros(n, dtype=np.int64)
@@ -449,7 +451,13 @@ class ControlLoop:
             off = None
             if ctrl.gate.faulted.any():
                 off = ctrl.gate.faulted
-            self._pending = self._commands(current, off)
+            if np.isfinite(current).all():
+                self._pending = self._commands(current, off)
+            else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
+                self.nonfinite_axes = np.flatnonzero(~np.isfinite(current))
+                self.enter_safe()
+                self.stats.safe_entries += 1
+                current = tension = self._zeros
         if not self._all_driven:
             status = np.where(self.driven, status, _OFF).astype(np.uint8)
         if self.faulted_boards:
