@@ -2,6 +2,7 @@
 its own ``fo`` process, counted.
 
     python bench/hostile.py [--json] [--repo DIR] [--baseline DIR] [--timeout S] [--jobs N]
+                            [--only TEXT] [--list]
 
 ``--repo`` is the tree whose ``fo`` is run (default: this one), ``--baseline``
 a second tree run in the same sweep (e.g. a checkout of main) for a before/after
@@ -94,9 +95,10 @@ def with_children_gone(pgid: int) -> None:
         os.killpg(pgid, signal.SIGKILL)
 
 
-def sweep(repo: Path, timeout_s: float, jobs: int) -> list[Result]:
+def sweep(repo: Path, timeout_s: float, jobs: int, only: str = "") -> list[Result]:
+    cases = [c for c in CASES if only in c.name]
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        return list(pool.map(lambda c: run_case(c, repo, timeout_s), CASES))
+        return list(pool.map(lambda c: run_case(c, repo, timeout_s), cases))
 
 
 def counts(results: list[Result]) -> dict[str, int]:
@@ -112,13 +114,14 @@ def main() -> None:
     p.add_argument("--timeout", type=float, default=10.0, help="seconds before a case is stopped")
     p.add_argument("--jobs", type=int, default=2, help="cases run at once")
     p.add_argument("--list", action="store_true", help="print every case that is not clear")
+    p.add_argument("--only", default="", metavar="TEXT", help="only the cases containing TEXT")
     args = p.parse_args()
     t0 = time.monotonic()
-    results = sweep(args.repo.resolve(), args.timeout, args.jobs)
+    results = sweep(args.repo.resolve(), args.timeout, args.jobs, args.only)
     figures: dict[str, object] = {"repo": str(args.repo), **counts(results)}
     base: dict[str, int] | None = None
     if args.baseline is not None:
-        base_results = sweep(args.baseline.resolve(), args.timeout, args.jobs)
+        base_results = sweep(args.baseline.resolve(), args.timeout, args.jobs, args.only)
         base = counts(base_results)
         figures["baseline"] = {"repo": str(args.baseline), **base}
         if args.list:

@@ -10,13 +10,15 @@ accepted, data lost). Placeholders in an argv, filled by :func:`make_sandbox`:
     {missing}  a path under a directory that does not exist
     {spec}     a valid one-shape table spec (so only the bad option is wrong)
     {long}     a socket path longer than a Unix socket allows
+    {fifo}     a named pipe: a path that is not a regular file (like /dev/full, but
+               in the sandbox: unfixed code run as root replaces what it is given)
 
-``/proc/...`` stands for a directory nobody (root included) can write in, and
-``/dev/full`` for a device that is not a regular file.
+``/proc/...`` stands for a directory nobody (root included) can write in.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,23 +57,23 @@ CASES: list[Case] = [
     *_cases("--kp", "solve shape --sphere 3", "nan", "0", "-1"),
     # fo solve table
     *_cases("spec", "solve table", "{missing}", "{dir}", "", suffix="-o {dir}/new.fot"),
-    *_cases("--output", "solve table {spec} -o", "{dir}", "/dev/full", "{missing}",
+    *_cases("--output", "solve table {spec} -o", "{dir}", "{fifo}", "{missing}",
             "/proc/new.fot", ""),
     *_cases("--workers", "solve table {spec} -o {dir}/new.fot", "0", "-3", "nan"),
     *_cases("--plot", "solve table {spec} -o {dir}/new.fot", "{dir}", "{missing}"),
     # fo dbc
     *_cases("--axes", "dbc", "99", "0", "-1", "nan"),
     *_cases("--boards", "dbc", "0", "200", "-1"),
-    *_cases("--output", "dbc -o", "{dir}", "/dev/full", "{missing}", "/proc/fo.dbc", ""),
+    *_cases("--output", "dbc -o", "{dir}", "{fifo}", "{missing}", "/proc/fo.dbc", ""),
     # fo protocol
-    *_cases("--docs", "protocol", "{dir}", "/dev/full", "{missing}", "/proc/protocol.md"),
+    *_cases("--docs", "protocol", "{dir}", "{fifo}", "{missing}", "/proc/protocol.md"),
     # fo emulate
     *_cases("--sync-hz", "emulate --serial", "1e9", "nan", "inf", "-1", "0.001"),
     *_cases("--duration", "emulate --serial", *DURATIONS),
     *_cases("--boards", "emulate --serial", "0", "128", "nan"),
     *_cases("--axes", "emulate --serial", "0", "11"),
     *_cases("--seed", "emulate --serial", "-1", "1e3"),
-    *_cases("--truth", "emulate --serial --duration 1", "{dir}", "{missing}", "/dev/full"),
+    *_cases("--truth", "emulate --serial --duration 1", "{dir}", "{missing}", "{fifo}"),
     *_cases("--plant", "emulate --serial --duration 1", "{missing}", "{dir}"),
     *_cases("--bitrate", "emulate --can virtual/fo --duration 1", "0", "-1", "1e12"),
     *_cases("--data-bitrate", "emulate --can virtual/fo --fd --duration 1", "0"),
@@ -80,6 +82,8 @@ CASES: list[Case] = [
     *_cases("--duration", "monitor emu://", *DURATIONS),
     *_cases("--board", "monitor emu:// --count 1", "0", "-1"),
     *_cases("--replay", "monitor", "{missing}", "{dir}"),
+    *_cases("--plant", "emulate --serial --duration 1", "{fifo}"),
+    *_cases("--config", "daemon --link emu://", "{fifo}"),
     *_cases("--log", "monitor emu:// --count 1", "{dir}", "{missing}"),
     *_cases("link", "monitor --count 1", "emu://?seed=1&seed=2", "emu://?realtime=yes",
             "emu://?sync_hz=nan", "emu://?seed=-1", "emu://?axes=99"),
@@ -115,11 +119,12 @@ CASES: list[Case] = [
     # fo demo
     *_cases("--seed", "demo", "-1"),
     *_cases("--sync-hz", "demo", "nan", "0", "-5", "1e9"),
-    *_cases("--out", "demo", "{file}", "/proc/demo", "/dev/full"),
+    *_cases("--out", "demo", "{file}", "/proc/demo", "{fifo}"),
     # fo calibrate
-    *_cases("--output", "calibrate all --link emu:// -y -o", "{dir}", "/dev/full", "{missing}"),
-    *_cases("--parallel", "calibrate all --link emu:// -y --parallel", "0", "-1", "nan"),
-    *_cases("--record", "calibrate all --link emu:// -y --record", "{file}"),
+    *_cases("--output", "calibrate all --link emu:// -y --axes 0 -o", "{dir}", "{fifo}",
+            "{missing}"),
+    *_cases("--parallel", "calibrate all --link emu:// -y --axes 0 --parallel", "0", "-1", "nan"),
+    *_cases("--record", "calibrate all --link emu:// -y --axes 0 --record", "{file}"),
     *_cases("--link", "calibrate check -y --link", "emu://?seed=1&seed=2",
             "emu://?realtime=yes", "serial://relative"),
     *_cases("dir", "calibrate fit", "{missing}", "{file}"),
@@ -143,12 +148,14 @@ def make_sandbox(root: Path) -> dict[str, str]:
     (root / "adir" / "inside.txt").write_bytes(KEPT)
     (root / "kept.txt").write_bytes(KEPT)
     (root / "spec.toml").write_text(SPEC)
+    os.mkfifo(root / "pipe")
     return {
         "dir": str(root / "adir"),
         "file": str(root / "kept.txt"),
         "missing": str(root / "no" / "such" / "file"),
         "spec": str(root / "spec.toml"),
         "long": str(root / ("s" * 120) / "daemon.sock"),
+        "fifo": str(root / "pipe"),
     }
 
 
@@ -158,6 +165,6 @@ def fill(case: Case, values: dict[str, str]) -> list[str]:
 
 
 def snapshot(root: Path) -> dict[str, bytes | None]:
-    """Every path under ``root`` and its content (None for a directory)."""
-    return {str(p.relative_to(root)): (None if p.is_dir() else p.read_bytes())
+    """Every path under ``root`` and its content (None unless a regular file)."""
+    return {str(p.relative_to(root)): (p.read_bytes() if p.is_file() else None)
             for p in sorted(root.rglob("*"))}

@@ -141,24 +141,30 @@ def output_dir(text: str) -> Path:
     return path
 
 
-def input_file(text: str) -> Path:
-    """An existing readable file (``-`` is not accepted: say the file)."""
+def _readable(text: str) -> Path:
     if not text:
         raise argparse.ArgumentTypeError("empty path")
     path = Path(text)
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{path} is a directory (expected a file)")
-    try:
-        with path.open("rb"):
-            pass
+    try:  # non-blocking: a named pipe with no writer yet must not hang the check
+        os.close(os.open(path, os.O_RDONLY | os.O_NONBLOCK))
     except OSError as exc:
         raise argparse.ArgumentTypeError(f"{path}: {exc.strerror or exc}") from None
     return path
 
 
-def input_file_or_stdin(text: str) -> Path | None:
-    """:func:`input_file`, or None for ``-`` (standard input)."""
-    return None if text == "-" else input_file(text)
+def input_file(text: str) -> Path:
+    """An existing readable regular file (not a pipe or device, which could block the read)."""
+    path = _readable(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{path} is not a regular file")
+    return path
+
+
+def input_stream(text: str) -> Path | None:
+    """A readable file or pipe (``<(command)``, a FIFO), or None for ``-`` (standard input)."""
+    return None if text == "-" else _readable(text)
 
 
 def input_dir(text: str) -> Path:

@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from tools._args import count, finite, input_file, input_file_or_stdin
+from tools._args import count, finite, input_file, input_stream
 
 if TYPE_CHECKING:
     from fo_firmware_host.daemon.client import ApiClient
@@ -376,7 +376,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = add("stream-shapes", _stream, "stream targets from a file or stdin",
             aliases=("stream",))
-    p.add_argument("file", nargs="?", type=input_file_or_stdin, default=None,
+    p.add_argument("file", nargs="?", type=input_stream, default=None,
                    help="file of targets (default: stdin)")
     p.add_argument("--rate", type=finite(0, lo_open=True), default=50.0,
                    help="targets per second (<= 100)")
