@@ -90,28 +90,25 @@ def count(lo: int = 0, hi: int | None = None) -> Callable[[str], int]:
     return parse
 
 
-def _probe_dir(directory: Path, what: str) -> None:
+def _path(text: str) -> Path:
+    if not text:
+        raise argparse.ArgumentTypeError("empty path")
+    return Path(text)
+
+
+def _probe_dir(path: Path, directory: Path) -> None:
     """Raise unless a file can be created in ``directory`` (tried, then gone)."""
     try:
         with tempfile.TemporaryFile(dir=directory):
             pass
     except OSError as exc:
         raise argparse.ArgumentTypeError(
-            f"{what} {directory}: cannot write there ({exc.strerror or exc})") from None
-
-
-def _existing_ancestor(path: Path) -> Path:
-    for parent in path.absolute().parents:
-        if parent.exists():
-            return parent
-    return Path("/")
+            f"{path}: cannot write in {directory} ({exc.strerror or exc})") from None
 
 
 def output_file(text: str) -> Path:
     """A file to (re)write: not a directory or device, in an existing writable directory."""
-    if not text:
-        raise argparse.ArgumentTypeError("empty path")
-    path = Path(text)
+    path = _path(text)
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{path} is a directory (expected a file name)")
     if path.exists() and not path.is_file():
@@ -120,31 +117,24 @@ def output_file(text: str) -> Path:
     if not parent.is_dir():
         what = "is not a directory" if parent.exists() else "does not exist"
         raise argparse.ArgumentTypeError(f"{path}: directory {parent} {what}")
-    _probe_dir(parent, "directory")
+    _probe_dir(path, parent)
     return path
 
 
 def output_dir(text: str) -> Path:
     """A directory to write into: existing and writable, or creatable."""
-    if not text:
-        raise argparse.ArgumentTypeError("empty path")
-    path = Path(text)
-    if path.exists():
-        if not path.is_dir():
-            raise argparse.ArgumentTypeError(f"{path} exists and is not a directory")
-        _probe_dir(path, "directory")
-        return path
-    ancestor = _existing_ancestor(path)
-    if not ancestor.is_dir():
-        raise argparse.ArgumentTypeError(f"{path}: {ancestor} is not a directory")
-    _probe_dir(ancestor, "cannot create it:")
+    path = _path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} exists and is not a directory")
+    nearest = next(p for p in (path.absolute(), *path.absolute().parents) if p.exists())
+    if not nearest.is_dir():
+        raise argparse.ArgumentTypeError(f"{path}: {nearest} is not a directory")
+    _probe_dir(path, nearest)
     return path
 
 
 def _readable(text: str) -> Path:
-    if not text:
-        raise argparse.ArgumentTypeError("empty path")
-    path = Path(text)
+    path = _path(text)
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{path} is a directory (expected a file)")
     try:  # non-blocking: a named pipe with no writer yet must not hang the check
@@ -169,9 +159,7 @@ def input_stream(text: str) -> Path | None:
 
 def input_dir(text: str) -> Path:
     """An existing readable directory."""
-    if not text:
-        raise argparse.ArgumentTypeError("empty path")
-    path = Path(text)
+    path = _path(text)
     if not path.is_dir():
         what = "is not a directory" if path.exists() else "does not exist"
         raise argparse.ArgumentTypeError(f"{path} {what}")
@@ -191,9 +179,7 @@ def link_url(text: str) -> str:
 
 def socket_path(text: str) -> Path:
     """A Unix socket to create: short enough, not a directory, in a creatable place."""
-    if not text:
-        raise argparse.ArgumentTypeError("empty path")
-    path = Path(text)
+    path = _path(text)
     if len(os.fsencode(path.absolute())) > MAX_SOCKET_PATH:
         raise argparse.ArgumentTypeError(
             f"{path}: longer than a Unix socket path may be ({MAX_SOCKET_PATH} bytes)")
