@@ -45,14 +45,10 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def _bounds(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
-    return f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-
-
 def finite(lo: float = -math.inf, hi: float = math.inf, *, lo_open: bool = False,
-           hi_open: bool = False, or_zero: bool = False) -> Callable[[str], float]:
-    """A float type: finite, in ``[lo, hi]`` (open ends on request), or exactly 0 with
-    ``or_zero`` (an option where 0 means off)."""
+           or_zero: bool = False) -> Callable[[str], float]:
+    """A float type: finite, in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``), or exactly 0
+    with ``or_zero`` (an option where 0 means off)."""
 
     def parse(text: str) -> float:
         try:
@@ -63,10 +59,10 @@ def finite(lo: float = -math.inf, hi: float = math.inf, *, lo_open: bool = False
             raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
         if or_zero and value == 0:
             return 0.0
-        if lo > value or value > hi or (lo_open and value == lo) or (hi_open and value == hi):
+        if lo > value or value > hi or (lo_open and value == lo):
             zero = "0 or " if or_zero else ""
             raise argparse.ArgumentTypeError(
-                f"{text} is outside {zero}{_bounds(lo, hi, lo_open, hi_open)}")
+                f"{text} is outside {zero}{'(' if lo_open else '['}{lo:g}, {hi:g}]")
         return value
 
     parse.__name__ = "number"
