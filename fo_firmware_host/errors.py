@@ -24,6 +24,7 @@
         +-- ApiServerError        daemon.server: the API server cannot start (socket, group)
         +-- ClientError           daemon.client: the daemon unreachable, or the connection broke
         +-- EmulatorProcessError  emulated: an `fo emulate` process did not start or print its link
+        +-- WriteError            files: a file could not be written atomically (also an OSError)
 
 Messages are one line and name the board (node and serial number when known).
 """

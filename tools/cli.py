@@ -19,6 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from protocol.errors import FOError
+from tools._args import OneLineParser
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("tools.calibrate",
@@ -57,7 +58,7 @@ class _Version(argparse.Action):
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The `fo` parser; with ``only``, just that subcommand's module is imported and registered."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="fo", description="Formable Object host stack: emulator, daemon and tools."
     )
     parser.add_argument("--version", action=_Version)
@@ -80,7 +81,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run `fo` with ``argv``; return the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(_command_of(argv))
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0), or an option refused in one line (2)
+        return int(exc.code or 0)
     func = getattr(args, "func", None)
     if func is None:
         parser.print_help(sys.stderr)
@@ -88,6 +92,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(func(args) or 0)
     except FOError as exc:
+        print(f"fo {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file or device the checks could not foresee (disk full, EIO)
         print(f"fo {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

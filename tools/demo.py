@@ -57,6 +57,8 @@ from fo_firmware_host.emulated import (
     stop_process,
 )
 from protocol.errors import FOError
+from protocol.link_url import MAX_SYNC_HZ
+from tools._args import count, finite, output_dir, output_file
 
 DEMO_SHAPES = ("flat", "bowl", "dome", "trough", "ridge", "saddle",
                "paraboloid_A4_B2_ko0.1_kp1")
@@ -460,14 +462,15 @@ def _print_table(args: argparse.Namespace, summary: dict[str, Any],
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `fo demo`."""
     parser = subparsers.add_parser("demo", help="run the whole system on the emulated module")
-    parser.add_argument("--seed", type=int, default=DEMO_SEED,
+    parser.add_argument("--seed", type=count(0, 2**63 - 1), default=DEMO_SEED,
                         help=f"emulated module seed (default {DEMO_SEED})")
-    parser.add_argument("--out", metavar="DIR", help="output directory (default: a temp dir)")
+    parser.add_argument("--out", type=output_dir, metavar="DIR",
+                        help="output directory (default: a temp dir)")
     parser.add_argument("--shapes", metavar="A,B,...", help="table shapes to play")
     parser.add_argument("--shipped-calibration", action="store_true",
                         help="skip `fo calibrate`: drive on the shipped file made from the "
                              f"seed-{DEMO_SEED} emulator's ground truth")
-    parser.add_argument("--sync-hz", type=float, default=1000.0,
+    parser.add_argument("--sync-hz", type=finite(1, MAX_SYNC_HZ), default=1000.0,
                         help="SYNC (control loop) rate of the emulated module (default 1000)")
     parser.add_argument("--lockstep", action="store_true",
                         help="the emulated module in simulated time (emu://) inside the "
@@ -476,5 +479,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="inject emulator faults (as `fo emulate --faults`), e.g. "
                              "'silence=3@2-9': see how a fault is reported")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
-    parser.add_argument("--make-calibration", metavar="FILE", help=argparse.SUPPRESS)
+    parser.add_argument("--make-calibration", type=output_file, metavar="FILE",
+                        help=argparse.SUPPRESS)
     parser.set_defaults(func=_run)
