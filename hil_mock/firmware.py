@@ -83,7 +83,9 @@ _ENCODE_ANGLES = codec.encoder(FeedbackAngles)
 _ENCODE_MOTOR = codec.encoder(FeedbackMotor)
 _ENCODE_CURRENT = codec.encoder(FeedbackCurrent)
 #: parameters that may change only outside OPERATIONAL.
-_LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider"})
+_LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider", "store_parameters"})
+#: what ``store_parameters`` keeps across a reset (the board's flash in real firmware).
+_SAVED_PARAMS = tuple(p for p in PARAMETERS if p.writable and p.name != "store_parameters")
 
 
 @dataclass(frozen=True)
@@ -137,6 +139,7 @@ class BoardFirmware:
         self._stuck_s: list[float] = []
         self._quiet_a = 0.0  # below this current no axis can be over-current or stuck
         self._supervising = False  # some over-current or stuck timer is running
+        self.saved: dict[str, float | NDArray[np.float64]] | None = None  # survives power_on
         self._load_defaults()
 
     # ------------------------------------------------------------ parameters
@@ -153,6 +156,12 @@ class BoardFirmware:
             fingerprint=ident.fingerprint,
             axis_count=ident.axis_count,
         )
+        for name, value in (self.saved or {}).items():
+            if isinstance(value, np.ndarray):
+                self.axis_params[name] = value.copy()
+            else:
+                self.board_params[name] = value
+        self.board_params["store_parameters"] = float(self.saved is not None)
         self._refresh_axis_cache()
 
     def _refresh_axis_cache(self) -> None:
@@ -166,7 +175,8 @@ class BoardFirmware:
 
     # ------------------------------------------------------------ lifecycle
     def power_on(self, now: float, *, brown_out: bool = False) -> None:
-        """(Re)start the board: BOOTING, parameters back to defaults, motors off."""
+        """(Re)start the board: BOOTING, parameters back to defaults (or the saved set),
+        motors off."""
         self.powered = True
         self.state = BoardState.BOOTING
         self.fault_word = 0
@@ -371,7 +381,9 @@ class BoardFirmware:
         value = param_from_raw(param, raw)
         if not param.minimum <= value <= param.maximum:  # NaN fails too
             return self._reply(index, axis, ParamError.OUT_OF_RANGE)
-        if param.per_axis:
+        if param.name == "store_parameters":
+            self._store(bool(value))
+        elif param.per_axis:
             self.axis_params[param.name][axis] = value
             self._refresh_axis_cache()
             if param.name == "axis_enable" and not value:
@@ -380,6 +392,13 @@ class BoardFirmware:
         else:
             self.board_params[param.name] = value
         return self._read(index, axis)
+
+    def _store(self, keep: bool) -> None:
+        """Save the writable values now in force (or forget the saved set)."""
+        self.saved = {p.name: (self.axis_params[p.name].copy() if p.per_axis
+                               else self.board_params[p.name]) for p in _SAVED_PARAMS
+                      } if keep else None
+        self.board_params["store_parameters"] = float(keep)
 
     def _reply(self, index: int, axis: int, error: ParamError, value: int = 0) -> ParamReply:
         return ParamReply(node=self.node, index=index, axis=axis, error=error, value=value)

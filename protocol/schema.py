@@ -428,6 +428,10 @@ PARAMETERS: tuple[Parameter, ...] = (
               "schema fingerprint", writable=False),
     Parameter(0x23, "axis_count", ParamType.UINT, 4, 1, 10, "",
               "axes this board drives", writable=False),
+    Parameter(0x30, "store_parameters", ParamType.BOOL, 0, 0, 1, "",
+              "write 1: the writable values now in force survive reset and power-on; "
+              "write 0: forget them (defaults at the next boot); reads 1 while a saved "
+              "set is in force (like CANopen 0x1010)"),
 )
 
 PARAMETERS_BY_INDEX: dict[int, Parameter] = {p.index: p for p in PARAMETERS}

@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("tools.demo", "run the whole system on the emulated module"),
     "emulate": ("tools.emulate", "serve the emulated motor module (hil_mock)"),
     "monitor": ("tools.monitor", "watch, record or replay a link's traffic"),
+    "params": ("tools.params", "read, write and save board parameters"),
     "protocol": ("tools.protocol_ref", "show the wire schema or write its docs page"),
     "solve": ("tools.solve", "offline inverse kinematics: shapes, the paper's tables"),
 }
