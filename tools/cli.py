@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "params": ("tools.params", "read, write and save board parameters"),
     "protocol": ("tools.protocol_ref", "show the wire schema or write its docs page"),
     "solve": ("tools.solve", "offline inverse kinematics: shapes, the paper's tables"),
+    "telemetry": ("tools.telemetry", "summarize, plot or export recorded telemetry"),
 }
 """subcommand -> (module defining ``register(subparsers)``, help line shown by ``fo --help``)."""
 

@@ -108,6 +108,8 @@ class LoopTick:
     """The raw AS5040 words of this cycle (held where a board was stale)."""
     latency_s: float | None
     """Link clock, last feedback of the previous cycle -> its commands sent."""
+    measured_current_a: FloatArray
+    """Motor currents the boards measured this cycle (A); NaN where none came."""
 
     @property
     def safe(self) -> bool:
@@ -469,7 +471,15 @@ class ControlLoop:
             setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
             status=status, valid=self.valid, missing_boards=result.missing,
             board_faults=result.faults, late=late, words=self._words.copy(),
-            latency_s=result.latency_s)
+            latency_s=result.latency_s, measured_current_a=self._measured_currents(result))
+
+    def _measured_currents(self, result: CycleResult) -> FloatArray:
+        out = np.full(self.n_axes, np.nan)
+        for node, sl in zip(self.nodes, self._slices, strict=True):
+            f = result.feedback.get(node)
+            if f is not None and f.currents is not None:
+                out[sl] = f.currents
+        return out
 
 
 __all__ = ["ControlLoop", "LoopStats", "LoopTick"]

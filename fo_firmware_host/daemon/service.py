@@ -847,6 +847,7 @@ class Daemon:
         rec: dict[str, Any] = {
             "time": time.time(), "cycle": tick.cycle, "setpoint": tick.setpoint_rad,
             "angle": tick.measured_rad, "tension": tick.tension_n, "current": tick.current_a,
+            "measured_current": tick.measured_current_a,
             "encoder": words, "verdict": as5040.verdicts_of(words), "status": tick.status,
             "late": tick.late, "state": STATE_CODE[self.sm.state], "faults": int(self.faults),
             "missing": missing,
