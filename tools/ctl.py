@@ -20,6 +20,7 @@ Heavy imports (rich, the client) happen inside the commands.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -203,10 +204,14 @@ def _stream(args: argparse.Namespace) -> int:
 def _subscribe(args: argparse.Namespace) -> int:
     with _client(args) as client:
         client.request("subscribe", rate_hz=args.rate)
-        for n, event in enumerate(client.events(timeout=args.timeout), 1):
-            print(strict_json.dumps(event), flush=True)
-            if args.count and n >= args.count:
-                break
+        try:
+            for n, event in enumerate(client.events(timeout=args.timeout), 1):
+                print(strict_json.dumps(event), flush=True)
+                if args.count and n >= args.count:
+                    break
+        except BrokenPipeError:  # `fo ctl subscribe | head`: the reader has had enough
+            # stdout is gone: point it at /dev/null so the interpreter's final flush is quiet
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 

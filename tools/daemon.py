@@ -47,12 +47,21 @@ def _config(args: argparse.Namespace) -> DaemonConfig:
     return cfg
 
 
+def setup_logging(verbose: bool) -> None:
+    """Log lines on stderr; with the journald priority prefix when stderr is the journal."""
+    from fo_firmware_host.systemd import JournalFormatter, stderr_is_journal
+
+    handler = logging.StreamHandler(sys.stderr)
+    form = "%(levelname)s %(name)s: %(message)s"
+    handler.setFormatter(JournalFormatter(form) if stderr_is_journal() else
+                         logging.Formatter(form))
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, handlers=[handler])
+
+
 def _run(args: argparse.Namespace) -> int:
     from fo_firmware_host.daemon.service import run_daemon
 
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
+    setup_logging(args.verbose)
     cfg = _config(args)
     return run_daemon(cfg, shape_hz=args.shape_hz, online_correction=not args.no_correction)
 

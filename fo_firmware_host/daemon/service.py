@@ -87,6 +87,7 @@ from fo_firmware_host.daemon.telemetry import (
 )
 from fo_firmware_host.errors import BoardError, HostError, LinkError, LinkLost, LinkTimeout
 from fo_firmware_host.session import ModuleSession
+from fo_firmware_host.systemd import Notifier
 from protocol import as5040
 from protocol.errors import FileFormatError, FOError
 from protocol.schema import STOPPING_FAULTS
@@ -198,6 +199,7 @@ class Daemon:
         self.last_tick: LoopTick | None = None
         self.stopping = asyncio.Event()
         self.ready = asyncio.Event()
+        self.notify = Notifier()  # systemd: READY, STOPPING, watchdog pings (docs/daemon.md)
         """Set once the API listens and the first connection attempt is over."""
         self._intents: list[tuple[str, asyncio.Future[dict[str, Any]]]] = []
         self._late_run = 0
@@ -307,15 +309,18 @@ class Daemon:
 
     async def _main(self) -> None:
         while not self.stopping.is_set():
+            self.notify.watchdog()  # every cycle (rate-limited): a stalled loop is restarted
             if self.loop is None:
                 if self.sm.state in (State.CONNECTING, State.CHECKING):
                     await self._connect()
                     self.ready.set()
+                    self.notify.ready(self.sm.state.value)
                     if self.loop is None:
                         await self._run_intents_offline()  # answer clear-fault & co. now
                         await self._sleep(RECONNECT_S)
                 else:
                     self.ready.set()
+                    self.notify.ready(self.sm.state.value)
                     await self._run_intents_offline()
                     await self._sleep(0.05)
                 continue
@@ -960,6 +965,7 @@ class Daemon:
     # ------------------------------------------------------------------ shutdown
     async def _shutdown(self) -> None:
         """Ramp down, motors off, NMT stop, flush telemetry, close the server."""
+        self.notify.stopping()
         loop = self.loop
         try:
             if loop is not None and self.sm.state is State.ENABLED:
