@@ -9,7 +9,7 @@ most every half watchdog period, so a control loop that stops cycling stops
 the pings and systemd restarts the service. :class:`JournalFormatter` puts
 the ``<N>`` syslog priority in front of each log line when stderr is the
 journal (``$JOURNAL_STREAM`` names stderr's device and inode), so
-``journalctl -p warning`` finds the warnings. See docs/daemon.md.
+``journalctl -p warning`` finds the warnings. See docs/technician.md.
 """
 
 from __future__ import annotations

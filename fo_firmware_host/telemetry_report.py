@@ -8,7 +8,7 @@ spreads the per-axis fields into scalar columns (``angle_0 .. angle_23``) and
 names the states, so pandas, polars and DuckDB read :func:`export`'s file
 directly (Parquet through pyarrow, the ``parquet`` extra, or CSV with no
 dependency). :func:`plot` draws angles, setpoints, tensions and errors over
-time with faults marked (matplotlib, the ``plot`` extra). See docs/daemon.md.
+time with faults marked (matplotlib, the ``plot`` extra). See docs/technician.md.
 """
 
 from __future__ import annotations

@@ -199,7 +199,7 @@ class Daemon:
         self.last_tick: LoopTick | None = None
         self.stopping = asyncio.Event()
         self.ready = asyncio.Event()
-        self.notify = Notifier()  # systemd: READY, STOPPING, watchdog pings (docs/daemon.md)
+        self.notify = Notifier()  # systemd: READY, STOPPING, watchdog (docs/technician.md)
         """Set once the API listens and the first connection attempt is over."""
         self._intents: list[tuple[str, asyncio.Future[dict[str, Any]]]] = []
         self._late_run = 0
