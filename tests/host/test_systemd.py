@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import configparser
 import logging
+import os
 import re
 import shutil
 import socket
@@ -118,8 +119,6 @@ def test_journal_priority_prefixes(tmp_path: Path) -> None:
     assert line(logging.WARNING).startswith("<4>") and line(logging.INFO).startswith("<6>")
     assert line(logging.DEBUG).startswith("<7>") and line(logging.CRITICAL).startswith("<2>")
     with open(tmp_path / "stream", "w") as fh:
-        import os
-
         st = os.fstat(fh.fileno())
         assert stderr_is_journal(fh, {"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"})
         assert not stderr_is_journal(fh, {"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino + 1}"})

@@ -17,6 +17,7 @@ from fo_firmware_host.errors import ParamRefused
 from fo_firmware_host.session import ModuleSession
 from hil_mock.firmware import BoardFirmware, BoardIdentity
 from protocol import codec
+from protocol.errors import LocalProtocolError
 from protocol.schema import BOARD_AXIS, PARAMETERS_BY_NAME, ParamError, ParamRead, ParamWrite
 from tests.link.conftest import emu_session
 from tools import params
@@ -96,7 +97,7 @@ async def test_refusals_name_the_parameter_board_and_axis() -> None:
         await s.start()
         with pytest.raises(ParamRefused, match="WRONG_STATE"):  # no flash write while moving
             await params.run(s, _args("save", board=2))
-        with pytest.raises(Exception, match=r"board 2: axis 7 outside 0\.\.3"):
+        with pytest.raises(LocalProtocolError, match=r"board 2: axis 7 outside 0\.\.3"):
             await params.run(s, _args("get", "current_limit_a", board=2, axis=7))
     finally:
         await s.close()
