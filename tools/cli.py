@@ -31,8 +31,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "emulate": ("tools.emulate", "serve the emulated motor module (hil_mock)"),
     "emulate-ctl": ("tools.emulate_ctl", "steer a running `fo emulate --control PATH`"),
     "monitor": ("tools.monitor", "watch, record or replay a link's traffic"),
+    "params": ("tools.params", "read, write and save board parameters"),
     "protocol": ("tools.protocol_ref", "show the wire schema or write its docs page"),
     "solve": ("tools.solve", "offline inverse kinematics: shapes, the paper's tables"),
+    "telemetry": ("tools.telemetry", "summarize, plot or export recorded telemetry"),
 }
 """subcommand -> (module defining ``register(subparsers)``, help line shown by ``fo --help``)."""
 

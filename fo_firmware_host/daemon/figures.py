@@ -107,7 +107,8 @@ class TickRecorder:
         rec: dict[str, Any] = {
             "time": time.time(), "cycle": tick.cycle, "setpoint": tick.setpoint_rad,
             "angle": tick.measured_rad, "tension": tick.tension_n, "current": tick.current_a,
-            "encoder": words, "verdict": as5040.verdicts_of(words), "status": tick.status,
+            "measured_current": tick.measured_current_a, "encoder": words,
+            "verdict": as5040.verdicts_of(words), "status": tick.status,
             "late": tick.late, "state": STATE_CODE[state], "faults": int(faults),
             "missing": missing,
             "latency_us": float("nan") if latency is None else latency * 1e6,

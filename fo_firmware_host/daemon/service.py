@@ -76,6 +76,7 @@ from fo_firmware_host.daemon.workers import LiveShape
 from fo_firmware_host.errors import BoardError, HostError, LinkError, LinkLost, LinkTimeout
 from fo_firmware_host.realtime import GcGuard, RealtimeGrant, RealtimeRequest, apply_realtime
 from fo_firmware_host.session import ModuleSession
+from fo_firmware_host.systemd import Notifier
 from protocol.errors import FileFormatError, FOError
 
 log = logging.getLogger("fo.daemon")
@@ -132,6 +133,7 @@ class Daemon:
         self.last_tick: LoopTick | None = None
         self.stopping = asyncio.Event()
         self.ready = asyncio.Event()
+        self.notify = Notifier()  # systemd: READY, STOPPING, watchdog (docs/technician.md)
         """Set once the API listens and the first connection attempt is over."""
         self._intents: list[tuple[str, asyncio.Future[dict[str, Any]]]] = []
         self._timeouts = 0
@@ -228,15 +230,18 @@ class Daemon:
 
     async def _main(self) -> None:
         while not self.stopping.is_set():
+            self.notify.watchdog()  # every cycle (rate-limited): a stalled loop is restarted
             if self.loop is None:
                 if self.sm.state in (State.CONNECTING, State.CHECKING):
                     await self._connect()
                     self.ready.set()
+                    self.notify.ready(self.sm.state.value)
                     if self.loop is None:
                         await self._run_intents_offline()  # answer clear-fault & co. now
                         await self._sleep(RECONNECT_S)
                 else:
                     self.ready.set()
+                    self.notify.ready(self.sm.state.value)
                     await self._run_intents_offline()
                     await self._sleep(0.05)
                 continue
@@ -526,6 +531,7 @@ class Daemon:
     # ------------------------------------------------------------------ shutdown
     async def _shutdown(self) -> None:
         """Ramp down, motors off, NMT stop, flush telemetry, close the server."""
+        self.notify.stopping()
         self.gc.disarm()
         player = self.motion.player
         try:
