@@ -610,7 +610,7 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
                 injector: FaultInjector | None = None,
                 on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
                 duration: float | None = None) -> None:
-    """Serve on ``"serial"`` (a new pty) or a :class:`CanLink`, until ``stop``."""
+    """Serve on ``"serial"``, ``"slcan"`` (a new pty each) or a :class:`CanLink`, until ``stop``."""
     if isinstance(link, CanLink):
         if injector is not None:
             injector.install()
@@ -622,8 +622,14 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
             injector.install()
         await serve_serial(module, stop=stop, injector=injector, on_ready=on_ready,
                            clock=clock, duration=duration)
+    elif link == "slcan":  # the CAN bus behind an SLCAN adapter on a pty (hil_mock/slcan.py)
+        from hil_mock.slcan import serve_slcan
+
+        if injector is not None:
+            injector.install()
+        await serve_slcan(module, stop=stop, on_ready=on_ready, clock=clock, duration=duration)
     else:
-        raise ServerError(f"unknown link {link!r} (serial or a CanLink)")
+        raise ServerError(f"unknown link {link!r} (serial, slcan or a CanLink)")
 
 
 def run_server(module: MotorModule, link: str | CanLink, *,

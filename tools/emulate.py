@@ -2,6 +2,7 @@
 
     fo emulate --serial [--json]               a pseudo-terminal; prints its path
     fo emulate --can virtual/fo [--fd]         a python-can bus (interface/channel)
+    fo emulate --slcan [--fd]                  an SLCAN adapter on a pty (can://slcan/dev/pts/N)
 
 Serves until SIGTERM or SIGINT. With ``--json`` the first line on stdout is
 one JSON object: ``{"link": "serial:///dev/pts/N", "boards": 6, "axes": 4,
@@ -14,9 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from protocol.errors import FOError
+
+if TYPE_CHECKING:
+    from protocol.link_url import CanLink
 
 
 class EmulateError(FOError):
@@ -29,7 +33,6 @@ def _run(args: argparse.Namespace) -> int:
     from hil_mock.module import ModuleConfig, MotorModule, serial_numbers
     from hil_mock.server import run_server
     from hil_mock.truth import write_truth_json
-    from protocol.link_url import CanLink
 
     if args.boards < 1 or args.boards > 127:
         raise EmulateError(f"--boards {args.boards} outside 1..127")
@@ -38,14 +41,11 @@ def _run(args: argparse.Namespace) -> int:
     if args.sync_hz < 0:
         raise EmulateError(f"--sync-hz {args.sync_hz} is negative")
     link: str | CanLink
-    if args.can:
-        interface, slash, channel = args.can.partition("/")
-        if not slash or not interface or not channel:
-            raise EmulateError(f"--can {args.can!r}: expected INTERFACE/CHANNEL (virtual/fo)")
+    if args.can or args.slcan:
         kind = LinkKind.FD if args.fd else LinkKind.CLASSIC
         if kind is LinkKind.CLASSIC and args.axes != 4:
             raise EmulateError("classic CAN boards have 4 axes (use --fd for other counts)")
-        link = CanLink(interface, channel, args.bitrate, args.fd, args.data_bitrate)
+        link = "slcan" if args.slcan else _can_link(args)
     else:
         kind = LinkKind.SERIAL
         link = "serial"
@@ -79,6 +79,18 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _can_link(args: argparse.Namespace) -> CanLink:
+    from protocol.link_url import CanLink
+
+    interface, slash, channel = args.can.partition("/")
+    if not slash or not interface or not channel:
+        raise EmulateError(f"--can {args.can!r}: expected INTERFACE/CHANNEL (virtual/fo)")
+    if interface == "virtual":
+        print("fo emulate: note: python-can's virtual bus exists only inside this process; "
+              "to reach the module from another process use --slcan", file=sys.stderr)
+    return CanLink(interface, channel, args.bitrate, args.fd, args.data_bitrate)
+
+
 def _pid() -> int:
     import os
 
@@ -90,6 +102,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("emulate", help="serve the emulated motor module (hil_mock)")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--serial", action="store_true", help="serve on a new pseudo-terminal")
+    where.add_argument("--slcan", action="store_true",
+                       help="serve the CAN bus as an SLCAN adapter on a new pseudo-terminal")
     where.add_argument("--can", metavar="IFACE/CHANNEL",
                        help="serve on a python-can bus, e.g. virtual/fo")
     p.add_argument("--json", action="store_true", help="print the link as one JSON line")

@@ -43,6 +43,18 @@ def _notifier_class() -> Any:
     return GuardedNotifier
 
 
+def serial_channel(channel: str) -> str:
+    """The serial port of a serial-backed interface's URL channel (docs/link.md, "SLCAN").
+
+    ``can://slcan/dev/ttyACM0`` names ``/dev/ttyACM0``: a channel that holds a
+    ``/`` is a path from the root; ``COM8`` and pyserial URLs (``socket://...``)
+    pass unchanged.
+    """
+    if "/" in channel and "://" not in channel and not channel.startswith("/"):
+        return "/" + channel
+    return channel
+
+
 class _Listener:
     """Queues frames in the adapter's inbox; an error fails the inbox."""
 
@@ -80,6 +92,8 @@ class CanAdapter(Link):
         self.error_frames = 0
         self._bus: Any = None
         self._notifier: Any = None
+        # a serial adapter's write can stall for a scheduling hiccup: allow it more than 5 ms
+        self._send_timeout = 0.1 if spec.interface == "slcan" else 0.005
 
     async def open(self) -> CanAdapter:
         """Open the bus and start the Notifier (LinkLost if the interface refuses)."""
@@ -91,6 +105,8 @@ class CanAdapter(Link):
             kwargs["bitrate"] = spec.bitrate
             if spec.fd:
                 kwargs.update(fd=True, data_bitrate=spec.data_bitrate)
+        if spec.interface == "slcan":
+            kwargs.update(channel=serial_channel(spec.channel), sleep_after_open=0.0)
         try:
             self._bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
@@ -129,7 +145,7 @@ class CanAdapter(Link):
             msg = can.Message(arbitration_id=record.can_id, data=data, is_extended_id=False,
                               is_fd=fd, bitrate_switch=fd)
             try:
-                bus.send(msg, timeout=0.005)
+                bus.send(msg, timeout=self._send_timeout)
             except can.CanOperationError as exc:
                 self.stats.tx_errors += 1
                 raise LinkTimeout(f"{self.url}: send failed: {exc}") from None
