@@ -82,11 +82,15 @@ _HEX = frozenset("0123456789abcdefABCDEF")
 
 
 def btr_bitrate(btr0: int, btr1: int, clock: float = 8e6) -> int:
-    """The bit rate an SJA1000 BTR0/BTR1 pair gives at ``clock`` Hz (the ``s`` command)."""
+    """The bit rate of an SJA1000 BTR0/BTR1 pair (the ``s`` command).
+
+    ``clock`` is the time-quantum clock before the prescaler: 8 MHz, the
+    SJA1000's 16 MHz crystal halved, as python-can's ``BitTiming`` counts it.
+    """
     brp = (btr0 & 0x3F) + 1
     tseg1 = (btr1 & 0x0F) + 1
     tseg2 = ((btr1 >> 4) & 0x07) + 1
-    return round(clock / (2 * brp * (1 + tseg1 + tseg2)))
+    return round(clock / (brp * (1 + tseg1 + tseg2)))
 
 
 def frame_line(record: Record, *, timestamp_ms: int | None = None) -> bytes:

@@ -28,7 +28,10 @@ from typing import Any, TextIO
 from protocol import codec, schema
 from protocol.errors import FileFormatError, FOError, RemoteProtocolError
 from protocol.ids import Record
+from protocol.link_url import CanLink, EmuLink, LinkSpec, parse_link
 
+#: seconds without a frame before the monitor says why the link may be silent.
+SILENCE_S = 2.0
 MESSAGE_NAMES = {cls.__name__.lower(): cls for cls in schema.MESSAGES}
 
 
@@ -145,6 +148,19 @@ class Recorder:
         self._writer.stop()
 
 
+def silence_hint(spec: LinkSpec, seconds: float) -> str:
+    """Why a link may have stayed silent for ``seconds`` (one line)."""
+    head = f"nothing received on {spec.url()} in {seconds:g} s: "
+    if isinstance(spec, CanLink) and spec.interface == "virtual":
+        return head + ("python-can's virtual bus exists only inside one process; serve the "
+                       "module with `fo emulate --slcan` and monitor the can://slcan/... link "
+                       "it prints")
+    if isinstance(spec, CanLink):
+        return head + (f"is the adapter on the bus and the bus at this bit rate "
+                       f"({spec.bitrate} bit/s)?")
+    return head + "is the module powered and connected?"
+
+
 def replay(path: str) -> Iterator[tuple[float, Record]]:
     """The frames of a python-can recording (any format its LogReader reads)."""
     import can
@@ -193,7 +209,6 @@ async def monitor(url: str, printer: Printer, *, count: int | None = None,
     import time
 
     from fo_firmware_host.link import open_link
-    from protocol.link_url import EmuLink, parse_link
 
     spec = parse_link(url)
     options: dict[str, Any] = {}
@@ -212,14 +227,19 @@ async def monitor(url: str, printer: Printer, *, count: int | None = None,
             pass
     t_link0, t_wall0 = link.now(), time.time()
     end = None if duration is None else t_link0 + duration
+    heard = False
     try:
         while not stop.is_set():
             now = link.now()
             if end is not None and now >= end:
                 break
+            if not heard and now - t_link0 >= SILENCE_S:
+                heard = True
+                print(f"fo monitor: {silence_hint(spec, SILENCE_S)}", file=sys.stderr)
             item = await link.recv(min(now + 0.1, end) if end is not None else now + 0.1)
             if item is None:
                 continue
+            heard = True
             t, record = item
             if recorder is not None:
                 recorder(t_wall0 + (t - t_link0), record)

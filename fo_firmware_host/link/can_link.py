@@ -161,4 +161,9 @@ class CanAdapter(Link):
             notifier.stop(timeout=0.5)
         bus, self._bus = self._bus, None
         if bus is not None:
-            bus.shutdown()
+            import can
+
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError):  # the adapter is already gone (unplugged)
+                pass
