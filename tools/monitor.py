@@ -7,7 +7,8 @@
 
 ``--log FILE`` records every raw frame received (before the filters) through
 python-can's writers, chosen by suffix (``.log`` candump, ``.asc``, ``.blf``,
-``.csv``, ...), flushed after each frame so a killed monitor loses nothing
+``.mf4`` with asammdf; ``.trc``, ``.csv`` and ``.db`` only on classic CAN, since
+they cannot hold CAN FD frames), flushed after each frame so a killed monitor loses nothing
 already received (``.blf`` writes compressed containers: it is complete
 only when the monitor ends normally, e.g. on Ctrl-C or SIGTERM). Statistics
 are printed on exit (stderr; with ``--json`` a last ``{"summary": ...}`` line).
@@ -26,6 +27,7 @@ from collections.abc import Iterator
 from typing import Any, TextIO
 
 from protocol import codec, schema
+from protocol.bus_timing import fd_length
 from protocol.errors import FileFormatError, FOError, RemoteProtocolError
 from protocol.ids import Record
 from protocol.link_url import CanLink, EmuLink, LinkSpec, parse_link
@@ -117,8 +119,47 @@ class Printer:
         self.out.flush()
 
 
+#: python-can's log formats (by suffix) that it reads back, and whether they hold CAN FD.
+LOG_FORMATS = {".log": True, ".asc": True, ".blf": True, ".mf4": True,
+               ".trc": False, ".csv": False, ".db": False}
+
+
+def carries_fd(spec: LinkSpec) -> bool:
+    """Whether frames over 8 bytes cross the link (CAN FD, or the serial bridge's records)."""
+    if isinstance(spec, CanLink):
+        return spec.fd
+    if isinstance(spec, EmuLink):
+        from fo_firmware_host.link.emu import module_config
+        from hil_mock.bus import LinkKind
+
+        return bool(module_config(spec).link is not LinkKind.CLASSIC)
+    return True
+
+
+def check_log_format(path: str, *, fd: bool) -> None:
+    """Refuse (FileFormatError, one line) a log format that cannot hold the link's frames."""
+    import importlib.util
+
+    name = path.lower().removesuffix(".gz")
+    suffix = name[name.rfind("."):] if "." in name.rsplit("/", 1)[-1] else ""
+    if suffix not in LOG_FORMATS:
+        raise FileFormatError(path, f"cannot record: {suffix or 'no suffix'} is not a format "
+                              f"python-can reads back (use {', '.join(LOG_FORMATS)})")
+    if fd and not LOG_FORMATS[suffix]:
+        raise FileFormatError(path, f"cannot record: {suffix} cannot hold the CAN FD frames of "
+                              "this link (python-can would drop them); use .log, .asc or .blf")
+    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        raise FileFormatError(path, "cannot record: .mf4 needs the asammdf package "
+                              "(pip install asammdf), or use .log, .asc or .blf")
+
+
 class Recorder:
-    """Raw frames to a python-can log file (format by suffix), flushed frame by frame."""
+    """Raw frames to a python-can log file (format by suffix), flushed frame by frame.
+
+    A frame over 8 bytes is written as CAN FD, padded with zeros to the next
+    legal CAN FD length as a controller pads it on the wire (decoders ignore
+    the padding).
+    """
 
     def __init__(self, path: str, channel: str = "fo") -> None:
         import can
@@ -134,9 +175,12 @@ class Recorder:
         self.frames = 0
 
     def __call__(self, timestamp: float, record: Record) -> None:
-        fd = len(record.data) > 8
+        data = record.data
+        fd = len(data) > 8
+        if fd:
+            data = data + bytes(fd_length(len(data)) - len(data))
         self._writer.on_message_received(self._message(
-            timestamp=timestamp, arbitration_id=record.can_id, data=record.data,
+            timestamp=timestamp, arbitration_id=record.can_id, data=data,
             is_extended_id=False, is_fd=fd, bitrate_switch=fd, is_rx=True,
             channel=self._channel))
         self.frames += 1
@@ -214,6 +258,8 @@ async def monitor(url: str, printer: Printer, *, count: int | None = None,
     options: dict[str, Any] = {}
     if isinstance(spec, EmuLink):
         options["realtime"] = spec.options.get("realtime", "1").lower() in ("1", "true", "yes")
+    if log:
+        check_log_format(log, fd=carries_fd(spec))
     recorder = Recorder(log) if log else None
     link = await open_link(spec, **options)
     stop = asyncio.Event()

@@ -17,6 +17,7 @@ reader always surfaces as :class:`~fo_firmware_host.errors.LinkLost`.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -163,7 +164,5 @@ class CanAdapter(Link):
         if bus is not None:
             import can
 
-            try:
+            with contextlib.suppress(can.CanError, OSError):  # an adapter already unplugged
                 bus.shutdown()
-            except (can.CanError, OSError):  # the adapter is already gone (unplugged)
-                pass

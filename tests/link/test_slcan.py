@@ -216,7 +216,7 @@ async def test_an_unplugged_adapter_is_link_lost() -> None:
 
 
 def test_an_unplugged_adapter_stops_fo_monitor_with_one_line() -> None:
-    with emulator("--sync-hz", "100", "--duration", "1.5") as (proc, url):
+    with emulator("--sync-hz", "100", "--duration", "1.5") as (_, url):  # then it exits
         done = fo("monitor", url, "--duration", "8", "--json")
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()

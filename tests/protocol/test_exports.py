@@ -1,36 +1,12 @@
-"""The derived artefacts: the DBC (checked by cantools as an independent decoder) and docs."""
+"""The derived artefacts: the docs page and the budget table (the DBC: test_dbc.py)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import cantools
-from hypothesis import given, settings
-
-from protocol import codec, reference, schema
-from protocol.bus_timing import fd_length
-from tests.protocol.strategies import any_message
-from tools.dbc import dbc_text
+from protocol import reference
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"
-DB = cantools.database.load_string(dbc_text(boards=127, axes=4), database_format="dbc")
-
-
-@settings(max_examples=300)
-@given(any_message)
-def test_cantools_decodes_our_frames_to_the_same_values(message: schema.Message) -> None:
-    layout = codec.LAYOUTS[type(message)]
-    if layout.variable_axes and len(getattr(message, layout.axes_fields[0][0])) != 4:
-        return  # the DBC describes 4-axis boards
-    record = codec.encode(message)
-    frame = DB.get_message_by_frame_id(record.can_id)
-    data = record.data + bytes(fd_length(len(record.data)) - len(record.data))
-    decoded = frame.decode(data, decode_choices=False, scaling=True)
-    for name, w in schema.wire_fields(type(message)):
-        values = getattr(message, name) if w.per_axis else (getattr(message, name),)
-        keys = [f"{name}_{i}" for i in range(len(values))] if w.per_axis else [name]
-        for key, value in zip(keys, values, strict=True):
-            assert abs(float(decoded[key]) - float(value)) <= 1e-6 * max(1.0, abs(value)), key
 
 
 def test_docs_page_is_current() -> None:
