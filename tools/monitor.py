@@ -4,6 +4,7 @@
     fo monitor can://virtual/fo --json --board 3     JSON lines, board 3 only
     fo monitor emu:// --type feedback --type heartbeat --log run.asc
     fo monitor --replay run.asc                      decode a recording
+    fo monitor can://slcan/dev/pts/3 --top           a live table, one row per CAN id
 
 ``--log FILE`` records every raw frame received (before the filters) through
 python-can's writers, chosen by suffix (``.log`` candump, ``.asc``, ``.blf``,
@@ -62,11 +63,10 @@ def describe(t: float, record: Record) -> dict[str, Any]:
     return out
 
 
-def format_line(entry: dict[str, Any]) -> str:
-    """The text line of a :func:`describe` entry."""
-    head = f"{entry['t']:12.6f}  0x{entry['id']:03X}  node {entry['node']:3d}  "
+def fields_text(entry: dict[str, Any]) -> str:
+    """The decoded fields of a :func:`describe` entry as ``key=value`` text (or the error)."""
     if entry["type"] is None:
-        return head + f"?? {entry['data']}  ({entry['error']})"
+        return f"{entry['data']}  ({entry['error']})"
     fields = []
     for key, value in entry.items():
         if key in ("t", "id", "node", "type"):
@@ -75,7 +75,15 @@ def format_line(entry: dict[str, Any]) -> str:
         if key == "words":
             text = ",".join(f"{v:04X}" for v in value)
         fields.append(f"{key}={text}")
-    return head + f"{entry['type']:<16} " + " ".join(fields)
+    return " ".join(fields)
+
+
+def format_line(entry: dict[str, Any]) -> str:
+    """The text line of a :func:`describe` entry."""
+    head = f"{entry['t']:12.6f}  0x{entry['id']:03X}  node {entry['node']:3d}  "
+    if entry["type"] is None:
+        return head + "?? " + fields_text(entry)
+    return head + f"{entry['type']:<16} " + fields_text(entry)
 
 
 class Filter:
@@ -117,6 +125,9 @@ class Printer:
         self.shown += 1
         self.out.write((json.dumps(entry) if self.as_json else format_line(entry)) + "\n")
         self.out.flush()
+
+    def idle(self, now: float) -> None:
+        """Called after every receive, with the link's time (a live view redraws here)."""
 
 
 #: python-can's log formats (by suffix) that it reads back, and whether they hold CAN FD.
@@ -283,6 +294,7 @@ async def monitor(url: str, printer: Printer, *, count: int | None = None,
                 heard = True
                 print(f"fo monitor: {silence_hint(spec, SILENCE_S)}", file=sys.stderr)
             item = await link.recv(min(now + 0.1, end) if end is not None else now + 0.1)
+            printer.idle(link.now())
             if item is None:
                 continue
             heard = True
@@ -305,7 +317,12 @@ def run(args: argparse.Namespace) -> int:
     """The `fo monitor` command."""
     import asyncio
 
-    printer = Printer(sys.stdout, as_json=args.json, keep=Filter(args.board, args.type))
+    keep = Filter(args.board, args.type)
+    if args.top:
+        if args.replay or not args.link:
+            raise FOError("--top watches a LINK (not --replay)")
+        return _run_top(args, keep)
+    printer = Printer(sys.stdout, as_json=args.json, keep=keep)
     if args.replay:
         if args.link:
             raise FOError("give a LINK or --replay FILE, not both")
@@ -326,6 +343,25 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_top(args: argparse.Namespace, keep: Filter) -> int:
+    """``--top``: the live per-id table until Ctrl-C, ``--count`` or ``--duration``."""
+    import asyncio
+
+    from tools._top import LiveTop
+
+    top = LiveTop(sys.stdout, keep=keep, title=f"fo monitor {args.link}")
+    try:
+        with top:
+            summary = asyncio.run(monitor(args.link, top, count=args.count,
+                                          duration=args.duration, log=args.log))
+    except KeyboardInterrupt:
+        return 130
+    if args.json:
+        summary["top"] = [row.as_dict() for row in top.model.rows(top.now)]
+    _print_summary(summary, as_json=args.json, out=sys.stdout)
+    return 0
+
+
 def register(subparsers: Any) -> None:
     """Add `fo monitor`."""
     p = subparsers.add_parser("monitor", help="watch, record or replay a link's traffic",
@@ -333,6 +369,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("link", nargs="?", help="link URL (serial://, can://, emu://)")
     p.add_argument("--replay", metavar="FILE", help="decode a recording instead of a link")
     p.add_argument("--json", action="store_true", help="one JSON object per message")
+    p.add_argument("--top", action="store_true",
+                   help="a live table, one row per CAN id: rate, last value, counters")
     p.add_argument("--board", type=int, action="append", metavar="N",
                    help="only board N (repeatable)")
     p.add_argument("--type", action="append", metavar="NAME",
