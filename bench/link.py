@@ -12,13 +12,17 @@ SYNC skipped). Links:
   ``virtual`` bus, which only works inside one process, so it runs in a
   thread of the bench process (sharing the GIL with the host: a handicap a
   real bus does not have); ratios to the budget rows of
-  ``protocol.reference.budget_rows()``.
+  ``protocol.reference.budget_rows()``;
+* slcan: classic CAN 1 Mbit/s behind an SLCAN adapter, ``fo emulate --slcan``
+  in its own process on a pty, reached through python-can's own ``slcan``
+  interface (the ASCII lines cross the pty at USB full-speed cost); ratio to
+  the classic limit, host latency p50/p99 at its highest sustained step.
 
 Host latency (last feedback -> commands sent) p50/p99 is taken at the serial
 1 kHz step (target p99 < 300 us). Targets: >= 1 kHz over serial, >= 80 % of
-the classic-CAN limit.
+the classic-CAN limit (virtual bus and slcan).
 
-    python bench/link.py [--json] [--seconds S] [--quick]
+    python bench/link.py [--json] [--seconds S] [--quick] [--only serial,classic,fd,slcan]
 """
 
 from __future__ import annotations
@@ -82,10 +86,10 @@ async def measure(url: str, rate: float, seconds: float) -> dict[str, Any]:
         await s.close()
 
 
-def serial_server(rate: float) -> tuple[subprocess.Popen[str], str]:
-    """``fo emulate --serial`` in its own process; (process, link URL)."""
+def serial_server(rate: float, link: str = "--serial") -> tuple[subprocess.Popen[str], str]:
+    """``fo emulate --serial`` (or ``link``: ``--slcan``) in its own process; (process, URL)."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json",
+        [sys.executable, "-m", "tools.cli", "emulate", link, "--json",
          "--sync-hz", str(rate)],
         stdout=subprocess.PIPE, text=True,
         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -93,12 +97,12 @@ def serial_server(rate: float) -> tuple[subprocess.Popen[str], str]:
     line = proc.stdout.readline()
     if not line:
         proc.kill()
-        raise RuntimeError("fo emulate --serial did not start")
+        raise RuntimeError(f"fo emulate {link} did not start")
     return proc, json.loads(line)["link"]
 
 
-async def run_serial(rate: float, seconds: float) -> dict[str, Any]:
-    proc, url = serial_server(rate)
+async def run_serial(rate: float, seconds: float, link: str = "--serial") -> dict[str, Any]:
+    proc, url = serial_server(rate, link)
     try:
         return await measure(url, rate, seconds)
     finally:
@@ -133,21 +137,31 @@ async def sweep(name: str, rates: list[float], run: Any) -> tuple[float, list[di
     return best, runs
 
 
-async def main_async(seconds: float, quick: bool) -> dict[str, Any]:
+async def main_async(seconds: float, quick: bool, only: set[str]) -> dict[str, Any]:
     rows = budget_rows()
     classic_limit, fd_limit, serial_limit = rows[1][3], rows[2][3], rows[3][3]
     fractions = [0.5, 0.8, 0.9, 0.95] if quick else [0.5, 0.7, 0.8, 0.85, 0.9, 0.95]
     serial_rates = [500.0, 1000.0, 1500.0] if quick else [500.0, 1000.0, 1500.0, 2000.0,
                                                           2500.0, 3000.0]
-    serial_best, serial_runs = await sweep("serial", serial_rates,
-                                           lambda r: run_serial(r, seconds))
+
+    async def sweep_if(name: str, rates: list[float], run: Any
+                       ) -> tuple[float, list[dict[str, Any]]]:
+        return await sweep(name, rates, run) if name in only else (0.0, [])
+
+    serial_best, serial_runs = await sweep_if("serial", serial_rates,
+                                              lambda r: run_serial(r, seconds))
     counter = iter(range(1000))
-    classic_best, classic_runs = await sweep(
+    classic_best, classic_runs = await sweep_if(
         "classic", [round(f * classic_limit) for f in fractions],
         lambda r: run_can(r, seconds, fd=False, channel=f"bench-c{next(counter)}"))
-    fd_best, fd_runs = await sweep(
+    fd_best, fd_runs = await sweep_if(
         "fd", [round(f * fd_limit) for f in fractions],
         lambda r: run_can(r, seconds, fd=True, channel=f"bench-f{next(counter)}"))
+    slcan_fractions = [0.3, 0.5, 0.8] if quick else [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
+    slcan_best, slcan_runs = await sweep_if(
+        "slcan", [round(f * classic_limit) for f in slcan_fractions],
+        lambda r: run_serial(r, seconds, "--slcan"))
+    at_best = next((r for r in slcan_runs if r.get("rate_hz") == slcan_best), None)
     at_1k = next((r for r in serial_runs if r["rate_hz"] == 1000.0 and "error" not in r), None)
     p50 = at_1k["latency_p50_us"] if at_1k else None
     p99 = at_1k["latency_p99_us"] if at_1k else None
@@ -163,11 +177,19 @@ async def main_async(seconds: float, quick: bool) -> dict[str, Any]:
         "fd_sustained_hz": fd_best,
         "fd_limit_hz": round(fd_limit),
         "fd_ratio_to_limit": round(fd_best / fd_limit, 3),
+        "slcan_sustained_hz": slcan_best,
+        "slcan_ratio_to_limit": round(slcan_best / classic_limit, 3),
+        "slcan_ratio_to_limit_target": TARGET_CLASSIC_RATIO,
+        "slcan_ratio_to_virtual_classic": (round(slcan_best / classic_best, 3)
+                                           if classic_best else None),
+        "slcan_latency_p50_us": at_best["latency_p50_us"] if at_best else None,
+        "slcan_latency_p99_us": at_best["latency_p99_us"] if at_best else None,
         "latency_p50_us": p50,
         "latency_p99_us": p99,
         "latency_p99_us_target": TARGET_P99_US,
         "seconds_per_step": seconds,
-        "runs": {"serial": serial_runs, "classic": classic_runs, "fd": fd_runs},
+        "runs": {"serial": serial_runs, "classic": classic_runs, "fd": fd_runs,
+                 "slcan": slcan_runs},
     }
 
 
@@ -175,8 +197,10 @@ def main() -> None:
     p = parser(__doc__ or "")
     p.add_argument("--seconds", type=float, default=2.0, help="measured seconds per rate step")
     p.add_argument("--quick", action="store_true", help="fewer rate steps")
+    p.add_argument("--only", default="serial,classic,fd,slcan",
+                   help="links to run, comma-separated (default: all)")
     args = p.parse_args()
-    fig = asyncio.run(main_async(args.seconds, args.quick))
+    fig = asyncio.run(main_async(args.seconds, args.quick, set(args.only.split(","))))
     p99 = fig["latency_p99_us"]
     rows = [
         ("serial (pty) sustained cycle rate", f"{fig['serial_sustained_hz']:.0f} Hz",
@@ -188,6 +212,13 @@ def main() -> None:
          f" of {fig['classic_limit_hz']} Hz", ">= 0.80",
          verdict(fig["classic_ratio_to_limit"] >= TARGET_CLASSIC_RATIO)),
         ("CAN FD 1/5 Mbit/s sustained", f"{fig['fd_sustained_hz']:.0f} Hz", "", ""),
+        ("classic CAN over slcan (pty, other process)", f"{fig['slcan_sustained_hz']:.0f} Hz",
+         "", ""),
+        ("  ratio to classic limit", f"{fig['slcan_ratio_to_limit']:.2f}"
+         f" of {fig['classic_limit_hz']} Hz", ">= 0.80",
+         verdict(fig["slcan_ratio_to_limit"] >= TARGET_CLASSIC_RATIO)),
+        ("  host latency p50 / p99 (slcan, best step)",
+         f"{fig['slcan_latency_p50_us']} / {fig['slcan_latency_p99_us']} us", "", ""),
         ("  ratio to FD limit", f"{fig['fd_ratio_to_limit']:.2f} of {fig['fd_limit_hz']} Hz",
          "", ""),
         ("host latency feedback->command p50 (serial 1 kHz)", f"{fig['latency_p50_us']} us",

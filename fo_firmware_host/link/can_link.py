@@ -35,8 +35,13 @@ def _notifier_class() -> Any:
         """A Notifier whose fd-reader errors reach the listeners instead of the loop's log."""
 
         def _on_message_available(self, bus: Any) -> None:
+            buffered = getattr(bus, "has_buffered_line", None)
             try:
                 super()._on_message_available(bus)
+                for _ in range(64):  # lines a buffered reader holds (the fd does not show them)
+                    if buffered is None or not buffered():
+                        break
+                    super()._on_message_available(bus)
             except Exception as exc:  # route to on_error, never swallow
                 self.exception = exc
                 self._on_error(exc)
@@ -109,7 +114,13 @@ class CanAdapter(Link):
         if spec.interface == "slcan":
             kwargs.update(channel=serial_channel(spec.channel), sleep_after_open=0.0)
         try:
-            self._bus = can.Bus(**kwargs)
+            if spec.interface == "slcan":
+                from fo_firmware_host.link.slcan_reader import BufferedSlcanBus
+
+                del kwargs["interface"]
+                self._bus = BufferedSlcanBus(**kwargs)
+            else:
+                self._bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
             raise LinkLost(f"{self.url}: cannot open the bus: {exc}") from None
         loop = asyncio.get_running_loop()

@@ -216,12 +216,23 @@ async def test_an_unplugged_adapter_is_link_lost() -> None:
 
 
 def test_an_unplugged_adapter_stops_fo_monitor_with_one_line() -> None:
-    with emulator("--sync-hz", "100", "--duration", "1.5") as (_, url):  # then it exits
-        done = fo("monitor", url, "--duration", "8", "--json")
-    assert done.returncode == 2, done.stderr
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("fo monitor: error:"), done.stderr
-    assert done.stdout.count("\n") > 10  # it saw traffic before the adapter went
+    with emulator("--sync-hz", "100") as (proc, url):
+        watcher = subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", "monitor", url, "--duration", "30"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT)})
+        try:
+            for _ in range(10):  # it sees traffic before the adapter goes
+                _readline(watcher, 20.0)
+            proc.kill()  # the adapter is pulled out
+            _, err = watcher.communicate(timeout=20)
+        finally:
+            if watcher.poll() is None:
+                watcher.kill()
+                watcher.wait(5)
+    assert watcher.returncode == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fo monitor: error:"), err
 
 
 async def test_a_wrong_bit_rate_hears_no_board() -> None:
