@@ -1,7 +1,7 @@
 """An SLCAN (LAWICEL ASCII) USB-CAN adapter in front of the emulated bus, served on a pty.
 
-The protocol CANable- and USBtin-class adapters speak (docs/emulator.md, "SLCAN
-adapter"): the host writes ``\\r``-terminated ASCII commands to a serial port,
+The protocol CANable- and USBtin-class adapters speak (docs/link.md, "SLCAN
+adapters"): the host writes ``\\r``-terminated ASCII commands to a serial port,
 the adapter answers ``\\r`` (OK) or ``\\a`` (BELL, error) and writes every frame
 it sees on the bus as one line.
 
@@ -54,7 +54,7 @@ from dataclasses import dataclass
 
 from hil_mock.bus import LinkKind
 from hil_mock.module import MotorModule
-from hil_mock.server import RealTimeDriver, ServerError, _wait, open_pty
+from hil_mock.server import RealTimeDriver, SerialEdge, ServerError, _wait, open_pty
 from protocol import bus_timing
 from protocol.ids import Record
 from protocol.link_url import CanLink
@@ -304,8 +304,13 @@ class UsbPipe:
         return self.free_at
 
 
-class SlcanEdge:
-    """A pty master <-> an :class:`SlcanAdapter` <-> a module on a real-time driver."""
+class SlcanEdge(SerialEdge):
+    """A pty master <-> an :class:`SlcanAdapter` <-> a module on a real-time driver.
+
+    The pty plumbing (reader, bounded write queue) is the serial edge's; what
+    crosses it is ASCII lines instead of COBS frames, each released once its
+    USB transfer has ended.
+    """
 
     #: bytes of lines waiting for a host that does not read before lines are dropped.
     PENDING_LIMIT = 16 * 1024
@@ -314,34 +319,19 @@ class SlcanEdge:
                  serial: str = "FO01") -> None:
         cfg = module.config
         fd_bus = cfg.link is LinkKind.FD
-        self.fd = master_fd
         self.module = module
         self.adapter = SlcanAdapter(bus_bitrate=int(cfg.bitrate), serial=serial,
                                     bus_data_bitrate=int(cfg.data_bitrate) if fd_bus else None)
         self.up = UsbPipe()  # adapter -> host
         self.down = UsbPipe()  # host -> adapter
-        self.driver = RealTimeDriver(module, self._to_host, clock=clock)
-        self._pending: deque[tuple[float, bytes]] = deque()  # (USB arrival, line)
-        self._pending_bytes = 0
-        self._unwritten = bytearray()  # lines the pty would not take yet
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self._lines: deque[tuple[float, bytes]] = deque()  # (end of USB transfer, line)
         self._timer: asyncio.TimerHandle | None = None
-        self._writer = False
-
-    def start(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._loop = loop
-        loop.add_reader(self.fd, self._on_readable)
-        self.driver.start(loop)
+        super().__init__(master_fd, lambda send: RealTimeDriver(module, send, clock=clock))
 
     def stop(self) -> None:
-        self.driver.stop()
         if self._timer is not None:
             self._timer.cancel()
-        if self._loop is not None:
-            self._loop.remove_reader(self.fd)
-            if self._writer:
-                self._loop.remove_writer(self.fd)
-                self._writer = False
+        super().stop()
 
     def _on_readable(self) -> None:
         try:
@@ -355,31 +345,25 @@ class SlcanEdge:
         was_open = self.adapter.is_open
         reply, frames = self.adapter.feed(data)
         if was_open and not self.adapter.is_open:  # closed: lines in flight are gone
+            self._lines.clear()
             self._pending.clear()
-            self._pending_bytes = 0
-        now = self.driver.now()
-        arrived = self.down.push(now, len(data))  # the command bytes cross USB first
+        arrived = self.down.push(self.driver.now(), len(data))  # the bytes cross USB first
         if frames:
             self.driver.pump()  # the module at now, so a frame can be queued at ``arrived``
             for record in frames:
                 self.module.receive(record, arrived)
             self.driver.pump()
         if reply:
-            self._queue(self.up.push(arrived, len(reply)), reply)
+            self._lines.append((self.up.push(arrived, len(reply)), reply))
+            self._release()
 
-    def _to_host(self, frames: list[tuple[float, Record]]) -> None:
-        adapter, up = self.adapter, self.up
+    def send(self, frames: list[tuple[float, Record]]) -> None:
+        """The frames the adapter saw on the bus, as lines to the host."""
+        adapter, up, lines = self.adapter, self.up, self._lines
         for t, record in frames:
             line = adapter.to_host(record, t)
             if line:
-                self._queue(up.push(t, len(line)), line)
-
-    def _queue(self, t_arrival: float, line: bytes) -> None:
-        if self._pending_bytes + len(self._unwritten) + len(line) > self.PENDING_LIMIT:
-            self.adapter.overrun()
-            return
-        self._pending.append((t_arrival, line))
-        self._pending_bytes += len(line)
+                lines.append((up.push(t, len(line)), line))
         self._release()
 
     def _on_timer(self) -> None:
@@ -389,45 +373,18 @@ class SlcanEdge:
     def _release(self) -> None:
         """Write the lines whose USB transfer has ended; wake for the next one."""
         now = self.driver.now()
-        pending = self._pending
+        lines = self._lines
         out = []
-        while pending and pending[0][0] <= now:
-            _, line = pending.popleft()
-            self._pending_bytes -= len(line)
-            out.append(line)
+        while lines and lines[0][0] <= now:
+            out.append(lines.popleft()[1])
         if out:
-            self._write(b"".join(out))
-        if pending and self._timer is None and self._loop is not None:
-            self._timer = self._loop.call_at(
-                self._loop.time() + pending[0][0] - now, self._on_timer)
-
-    def _write(self, data: bytes) -> None:
-        if self._unwritten:
-            self._unwritten += data
-            return
-        try:
-            n = os.write(self.fd, data)
-        except BlockingIOError:
-            n = 0
-        except OSError as exc:
-            if exc.errno != errno.EIO:
-                raise
-            n = len(data)  # nobody listening
-        if n < len(data):
-            self._unwritten += data[n:]
-            if not self._writer and self._loop is not None:
-                self._loop.add_writer(self.fd, self._flush)
-                self._writer = True
-
-    def _flush(self) -> None:
-        try:
-            n = os.write(self.fd, self._unwritten)
-        except BlockingIOError:
-            return
-        del self._unwritten[:n]
-        if not self._unwritten and self._loop is not None:
-            self._loop.remove_writer(self.fd)
-            self._writer = False
+            dropped = self.dropped_bytes
+            self._queue(b"".join(out))
+            if self.dropped_bytes != dropped:
+                self.adapter.overrun()
+        if lines and self._timer is None and self._loop is not None:
+            self._timer = self._loop.call_at(self._loop.time() + lines[0][0] - now,
+                                             self._on_timer)
 
 
 def slcan_url(path: str, module: MotorModule) -> str:

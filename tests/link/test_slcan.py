@@ -244,3 +244,6 @@ async def test_a_wrong_bit_rate_hears_no_board() -> None:
         done = fo("monitor", wrong, "--duration", "2.5")
         assert done.returncode == 0 and done.stdout == ""
         assert "bit rate" in done.stderr  # the silence is explained
+        unknown = fo("monitor", url.replace("bitrate=1000000", "bitrate=300000"))
+        lines = unknown.stderr.strip().splitlines()  # no S code for it: python-can refuses
+        assert unknown.returncode == 2 and len(lines) == 1 and "Invalid bitrate" in lines[0]
