@@ -36,12 +36,16 @@ def _notifier_class() -> Any:
 
         def _on_message_available(self, bus: Any) -> None:
             buffered = getattr(bus, "has_buffered_line", None)
+            if self._stopped:
+                return
             try:
                 super()._on_message_available(bus)
                 for _ in range(64):  # lines a buffered reader holds (the fd does not show them)
                     if buffered is None or not buffered():
-                        break
+                        return
                     super()._on_message_available(bus)
+                if self._loop is not None:  # more lines: after the loop's other work
+                    self._loop.call_soon(self._on_message_available, bus)
             except Exception as exc:  # route to on_error, never swallow
                 self.exception = exc
                 self._on_error(exc)
@@ -50,7 +54,7 @@ def _notifier_class() -> Any:
 
 
 def serial_channel(channel: str) -> str:
-    """The serial port of a serial-backed interface's URL channel (docs/link.md, "SLCAN").
+    """The serial port of a serial-backed interface's URL channel (docs/link.md, SLCAN).
 
     ``can://slcan/dev/ttyACM0`` names ``/dev/ttyACM0``: a channel that holds a
     ``/`` is a path from the root; ``COM8`` and pyserial URLs (``socket://...``)
