@@ -107,7 +107,12 @@ async def run_serial(rate: float, seconds: float, link: str = "--serial") -> dic
         return await measure(url, rate, seconds)
     finally:
         proc.terminate()
-        proc.wait(5)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:  # a loaded machine: do not let one step end the run
+            print(f"  fo emulate {link} did not stop in 10 s: killed", file=sys.stderr)
+            proc.kill()
+            proc.wait(5)
 
 
 async def run_can(rate: float, seconds: float, *, fd: bool, channel: str) -> dict[str, Any]:
