@@ -7,7 +7,7 @@ sliding window ``(now - window_s, now]`` (1 s) over the window (over the time
 since its first frame while that is shorter), so a silent id falls to 0 Hz. A message
 with a cycle counter (``Sync.counter``, ``Feedback.sync``, ``Command.seq``)
 also counts its gaps: a step other than +1 (mod 256) means frames were lost.
-:func:`render` turns rows into a rich Table; the monitor shows it in a rich
+:func:`render` turns rows into fixed-width rich Text; the monitor shows it in a rich
 ``Live`` refreshed in place.
 """
 
@@ -113,29 +113,40 @@ class TopModel:
         return out
 
 
+#: the columns of the table: (header, width; negative = left-aligned).
+COLUMNS = (("id", 6), ("node", 4), ("type", -16), ("count", 9), ("rate Hz", 8), ("len", 3),
+           ("age s", 7), ("err", 5), ("gaps", 5), ("last value", -1))
+
+
+def _line(cells: tuple[str, ...]) -> str:
+    return " ".join(cell.ljust(-w) if w < 0 else cell.rjust(w)
+                    for cell, (_, w) in zip(cells, COLUMNS, strict=True)).rstrip()
+
+
 def render(rows: list[Row], *, title: str = "") -> Any:
-    """A rich Table of ``rows``."""
-    from rich.table import Table
+    """``rows`` as a rich Text table of fixed-width lines (a rich Table costs ~1 ms a row)."""
+    from rich.text import Text
 
-    table = Table(title=title or None, expand=False)
-    for name, justify in (("id", "right"), ("node", "right"), ("type", "left"),
-                          ("count", "right"), ("rate Hz", "right"), ("len", "right"),
-                          ("age s", "right"), ("err", "right"), ("gaps", "right"),
-                          ("last value", "left")):
-        table.add_column(name, justify=justify, no_wrap=name != "last value")  # type: ignore[arg-type]
+    text = Text(no_wrap=True, overflow="ellipsis")
+    if title:
+        text.append(title + "\n", style="bold")
+    text.append(_line(tuple(name for name, _ in COLUMNS)) + "\n", style="bold reverse")
     for r in rows:
-        table.add_row(f"0x{r.can_id:03X}", str(r.node), r.name, str(r.count),
-                      f"{r.rate_hz:.1f}", str(r.length), f"{r.age_s:.2f}", str(r.errors),
-                      str(r.gaps), r.value)
-    return table
-
+        style = "red" if r.errors or r.gaps else ""
+        text.append(_line((f"0x{r.can_id:03X}", str(r.node), r.name, str(r.count),
+                           f"{r.rate_hz:.1f}", str(r.length), f"{r.age_s:.2f}", str(r.errors),
+                           str(r.gaps), r.value)) + "\n", style=style)
+    text.rstrip()
+    return text
 
 
 class LiveTop(Printer):
     """The monitor's sink for ``--top``: frames into a :class:`TopModel`, a rich Live table.
 
-    Use as a context manager around the monitor; ``idle(now)`` redraws at most
-    every ``refresh_s`` seconds (the monitor calls it after every receive).
+    Use as a context manager around the monitor. ``idle(now)`` (the monitor
+    calls it after every receive) takes a snapshot of the rows at most every
+    ``refresh_s`` seconds; rich's refresh thread draws the latest snapshot, so
+    a slow terminal never holds up the link's reader.
     """
 
     def __init__(self, out: TextIO, *, keep: Filter, title: str = "",
@@ -145,7 +156,8 @@ class LiveTop(Printer):
         self.title = title
         self.refresh_s = refresh_s
         self.now = 0.0
-        self._drawn = float("-inf")
+        self._taken = float("-inf")
+        self._rows: list[Row] = []  # the snapshot drawn (replaced whole, never mutated)
         self._live: Any = None
 
     def __call__(self, t: float, record: Record) -> None:
@@ -158,28 +170,28 @@ class LiveTop(Printer):
 
     def idle(self, now: float) -> None:
         self.now = max(self.now, now)
-        if self._live is not None and now - self._drawn >= self.refresh_s:
-            self._drawn = now
-            self._live.update(self.table(), refresh=True)
+        if now - self._taken >= self.refresh_s:
+            self._taken = now
+            self._rows = self.model.rows(self.now)
 
     def table(self) -> Any:
-        """The table now."""
-        return render(self.model.rows(self.now), title=self.title)
+        """The table of the latest snapshot."""
+        return render(self._rows, title=self.title)
 
     def __enter__(self) -> LiveTop:
         from rich.console import Console
         from rich.live import Live
 
         width = None if self.out.isatty() else 160  # a file or pipe: room for the values
-        self._live = Live(self.table(), console=Console(file=self.out, width=width),
-                          auto_refresh=False)
+        self._live = Live(console=Console(file=self.out, width=width), get_renderable=self.table,
+                          refresh_per_second=1 / self.refresh_s)
         self._live.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
         live, self._live = self._live, None
         if live is not None:
-            live.update(self.table(), refresh=True)
-            live.stop()
+            self._rows = self.model.rows(self.now)
+            live.stop()  # draws the last snapshot once more
             if not self.out.isatty():
                 self.out.write("\n")
