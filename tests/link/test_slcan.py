@@ -117,10 +117,11 @@ def test_the_url_channel_is_a_device_path() -> None:
 
 
 def _readline(proc: subprocess.Popen[str], timeout: float) -> str:
+    """The next stdout line of ``proc`` (bounded: a loaded machine starts Python slowly)."""
     assert proc.stdout is not None
     ready, _, _ = select.select([proc.stdout], [], [], timeout)
     if not ready:
-        raise AssertionError(f"fo emulate printed nothing in {timeout} s")
+        raise AssertionError(f"{' '.join(map(str, proc.args))} printed nothing in {timeout} s")
     return proc.stdout.readline()
 
 
@@ -132,7 +133,7 @@ def emulator(*args: str) -> Iterator[tuple[subprocess.Popen[str], str]]:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
         env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
-        line = _readline(proc, 20.0)
+        line = _readline(proc, 60.0)
         yield proc, json.loads(line)["link"]
     finally:
         proc.terminate()
@@ -223,7 +224,7 @@ def test_an_unplugged_adapter_stops_fo_monitor_with_one_line() -> None:
             env={**os.environ, "PYTHONPATH": str(ROOT)})
         try:
             for _ in range(10):  # it sees traffic before the adapter goes
-                _readline(watcher, 20.0)
+                _readline(watcher, 60.0)
             proc.kill()  # the adapter is pulled out
             _, err = watcher.communicate(timeout=20)
         finally:
