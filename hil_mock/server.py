@@ -629,7 +629,7 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
             injector.install()
         await serve_slcan(module, stop=stop, on_ready=on_ready, clock=clock, duration=duration)
     else:
-        raise ServerError(f"unknown link {link!r} (serial, slcan or a CanLink)")
+        raise ServerError(f"unknown link {link!r} (serial or a CanLink)")
 
 
 def run_server(module: MotorModule, link: str | CanLink, *,

@@ -54,7 +54,7 @@ from dataclasses import dataclass
 
 from hil_mock.bus import LinkKind
 from hil_mock.module import MotorModule
-from hil_mock.server import RealTimeDriver, SerialEdge, ServerError, _wait, open_pty
+from hil_mock.server import RealTimeDriver, SerialEdge, _wait, open_pty
 from protocol import bus_timing
 from protocol.ids import Record
 from protocol.link_url import CanLink
@@ -399,8 +399,8 @@ async def serve_slcan(module: MotorModule, *, stop: asyncio.Event,
                       duration: float | None = None,
                       pty: tuple[int, int, str] | None = None) -> SlcanEdge:
     """Serve ``module``'s CAN bus as an SLCAN adapter on a new pty until ``stop`` is set."""
-    if module.config.link is LinkKind.SERIAL:
-        raise ServerError("an SLCAN adapter needs a CAN module (link classic or fd)")
+    if module.config.link is LinkKind.SERIAL:  # a caller's mistake: fo emulate never does it
+        raise ValueError("an SLCAN adapter needs a CAN module (link classic or fd)")
     master, slave, path = pty or open_pty()
     edge = SlcanEdge(master, module, clock=clock, serial=f"{module.config.seed % 0x10000:04X}")
     edge.start(asyncio.get_running_loop())
