@@ -153,23 +153,25 @@ class CanAdapter(Link):
         if self.inbox.fault is not None and not len(self.inbox):
             raise LinkLost(f"{self.url}: link lost: {self.inbox.fault}")
         bus = self._bus
-        for record in records:
-            data = record.data
-            fd = len(data) > 8
-            if fd:
-                data = data + bytes(bus_timing.fd_length(len(data)) - len(data))
-            msg = can.Message(arbitration_id=record.can_id, data=data, is_extended_id=False,
-                              is_fd=fd, bitrate_switch=fd)
-            try:
-                bus.send(msg, timeout=self._send_timeout)
-            except can.CanOperationError as exc:
-                self.stats.tx_errors += 1
-                raise LinkTimeout(f"{self.url}: send failed: {exc}") from None
-            except can.CanError as exc:
-                self.stats.tx_errors += 1
-                raise LinkLost(f"{self.url}: send failed: {exc}") from None
-            self.stats.frames_tx += 1
-            self.stats.bytes_tx += len(data)
+        batch = getattr(bus, "batch", contextlib.nullcontext)  # one write per call (slcan)
+        try:
+            with batch():
+                for record in records:
+                    data = record.data
+                    fd = len(data) > 8
+                    if fd:
+                        data = data + bytes(bus_timing.fd_length(len(data)) - len(data))
+                    msg = can.Message(arbitration_id=record.can_id, data=data,
+                                      is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+                    bus.send(msg, timeout=self._send_timeout)
+                    self.stats.frames_tx += 1
+                    self.stats.bytes_tx += len(data)
+        except can.CanOperationError as exc:
+            self.stats.tx_errors += 1
+            raise LinkTimeout(f"{self.url}: send failed: {exc}") from None
+        except can.CanError as exc:
+            self.stats.tx_errors += 1
+            raise LinkLost(f"{self.url}: send failed: {exc}") from None
 
     async def close(self) -> None:
         notifier, self._notifier = self._notifier, None
