@@ -16,7 +16,8 @@ SYNC skipped). Links:
 * slcan: classic CAN 1 Mbit/s behind an SLCAN adapter, ``fo emulate --slcan``
   in its own process on a pty, reached through python-can's own ``slcan``
   interface (the ASCII lines cross the pty at USB full-speed cost); ratio to
-  the classic limit, host latency p50/p99 at its highest sustained step.
+  the classic limit, host latency p50/p99 at its highest sustained step (else
+  its lowest step that ran).
 
 Host latency (last feedback -> commands sent) p50/p99 is taken at the serial
 1 kHz step (target p99 < 300 us). Targets: >= 1 kHz over serial, >= 80 % of
@@ -166,7 +167,8 @@ async def main_async(seconds: float, quick: bool, only: set[str]) -> dict[str, A
     slcan_best, slcan_runs = await sweep_if(
         "slcan", [round(f * classic_limit) for f in slcan_fractions],
         lambda r: run_serial(r, seconds, "--slcan"))
-    at_best = next((r for r in slcan_runs if r.get("rate_hz") == slcan_best), None)
+    at_best = next((r for r in slcan_runs if r.get("rate_hz") == slcan_best),  # else the first
+                   next((r for r in slcan_runs if "error" not in r), None))   # step that ran
     at_1k = next((r for r in serial_runs if r["rate_hz"] == 1000.0 and "error" not in r), None)
     p50 = at_1k["latency_p50_us"] if at_1k else None
     p99 = at_1k["latency_p99_us"] if at_1k else None
