@@ -5,6 +5,9 @@ from __future__ import annotations
 import importlib.util
 import io
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import can
@@ -119,3 +122,12 @@ def test_live_top_filters_like_the_line_view() -> None:
         top.idle(1.0)
     assert [r.node for r in top.model.rows(1.0)] == [3] and top.shown == 1
     assert "0x203" in out.getvalue() and "0x201" not in out.getvalue()
+
+
+def test_fo_emulate_says_virtual_is_in_process_only() -> None:
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, "-m", "tools.cli", "emulate", "--can", "virtual/fo-x",
+                           "--duration", "0.3"], capture_output=True, text=True, cwd=root,
+                          timeout=60, env={**os.environ, "PYTHONPATH": str(root)})
+    assert done.returncode == 0, done.stderr
+    assert "only inside this process" in done.stderr and "--slcan" in done.stderr
