@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import cantools
@@ -25,8 +26,9 @@ def expected_signals(message: schema.Message) -> dict[str, float]:
         value = getattr(message, name)
         if type(message) in PARAM_MESSAGES and name == "value":
             param = schema.PARAMETERS_BY_INDEX.get(message.index)  # type: ignore[attr-defined]
-            if param is not None:
-                out[param.name] = codec.param_from_raw(param, value)
+            if param is not None:  # a float's bits as the float; integers and bools raw
+                float_param = param.type is schema.ParamType.FLOAT
+                out[param.name] = codec.param_from_raw(param, value) if float_param else value
         elif name == "words":
             for axis, word in enumerate(value):
                 out[f"angle_{axis}"] = (word >> 6) * 360 / as5040.COUNTS
@@ -54,7 +56,11 @@ def test_cantools_decodes_our_frames_to_the_same_values(message: schema.Message)
     data = record.data + bytes(fd_length(len(record.data)) - len(record.data))
     decoded = frame.decode(data, decode_choices=False, scaling=True)
     for key, value in expected_signals(message).items():
-        assert abs(float(decoded[key]) - value) <= 1e-6 * max(1.0, abs(value)), key
+        got = float(decoded[key])
+        if math.isnan(value):  # a float parameter's raw bits can be a NaN
+            assert math.isnan(got), key
+        else:
+            assert got == value or abs(got - value) <= 1e-6 * max(1.0, abs(value)), key
 
 
 def test_fd_frames_keep_their_format_and_length_through_a_file(tmp_path: Path) -> None:
