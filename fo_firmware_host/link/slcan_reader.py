@@ -4,13 +4,14 @@ python-can 4.6.1's ``slcanBus._read`` takes its serial port one byte per call
 (a select and a read per byte): about 2,000 frames/s on an idle machine here
 and a fifth of that under load, below what a 1 Mbit/s bus carries (python-can
 issue #2027; the fix, PR #2028, is merged upstream but not yet released).
-:class:`BufferedSlcanBus` replaces only ``_read``: it takes every byte
-waiting in one call and hands out one line at a time. Commands, parsing and
-sending stay python-can's. Lines already read wait in the buffer, where the
-port's fd no longer shows them, so :meth:`has_buffered_line` lets the link's
-Notifier drain them. ``with bus.batch():`` gathers the lines python-can's
-``send`` writes into one write and one drain (python-can writes and drains
-each frame: six system calls a cycle that a loaded machine can each preempt).
+:class:`BufferedSlcanBus` overrides two methods. ``_read`` takes every byte
+waiting in one call and hands out one line at a time; lines already read wait
+in a queue, where the port's fd no longer shows them, so
+:meth:`has_buffered_line` lets the link's Notifier drain them. ``_write``
+gathers lines inside ``with bus.batch():`` so that a cycle's frames go out in
+one write and one drain (python-can writes and drains each frame: system calls
+that a loaded machine can each preempt). Commands, parsing and the line
+formats stay python-can's.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ _LINE = re.compile(rb"[^\r\a]*[\r\a]")
 
 
 class BufferedSlcanBus(slcanBus):
-    """``slcanBus`` reading every waiting byte at once."""
+    """``slcanBus`` reading every waiting byte at once, writing a batch at once."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         self._lines: deque[str] = deque()  # whole lines read, not yet handed out
