@@ -123,9 +123,15 @@ class CanAdapter(Link):
 
                 del kwargs["interface"]
                 self._bus = BufferedSlcanBus(**kwargs)
+                if spec.fd:  # python-can sets only the nominal rate: send the data rate (Yn)
+                    self._bus.set_bitrate(spec.bitrate, spec.data_bitrate)
             else:
                 self._bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
+            bus, self._bus = self._bus, None
+            if bus is not None:  # opened, then refused a setting
+                with contextlib.suppress(can.CanError, OSError):
+                    bus.shutdown()
             raise LinkLost(f"{self.url}: cannot open the bus: {exc}") from None
         loop = asyncio.get_running_loop()
         self._notifier = _notifier_class()(self._bus, [_Listener(self, loop)], timeout=0.05,

@@ -248,3 +248,6 @@ async def test_a_wrong_bit_rate_hears_no_board() -> None:
         unknown = fo("monitor", url.replace("bitrate=1000000", "bitrate=300000"))
         lines = unknown.stderr.strip().splitlines()  # no S code for it: python-can refuses
         assert unknown.returncode == 2 and len(lines) == 1 and "Invalid bitrate" in lines[0]
+        fd = fo("monitor", url + "&fd=1&data_bitrate=4000000")  # python-can knows Y2 and Y5
+        lines = fd.stderr.strip().splitlines()
+        assert fd.returncode == 2 and len(lines) == 1 and "Invalid data bitrate" in lines[0]
