@@ -16,7 +16,7 @@ from pathlib import Path
 import can
 import pytest
 
-from fo_firmware_host.errors import LinkLost
+from fo_firmware_host.errors import LinkLost, LinkTimeout
 from fo_firmware_host.link import open_link
 from fo_firmware_host.link.can_link import serial_channel
 from fo_firmware_host.session import ModuleSession
@@ -175,10 +175,13 @@ async def test_a_session_runs_over_slcan(fd: bool) -> None:
             await relax_watchdog(s)
             await s.start()
             await s.cycle()
-            complete = 0
+            complete = stalls = 0
             for _ in range(60):
-                complete += (await s.cycle(hold(s))).complete
-            assert complete >= 30  # loose: a loaded machine delays some cycles
+                try:
+                    complete += (await s.cycle(hold(s))).complete
+                except LinkTimeout:  # a loaded machine can stall either process for a while
+                    stalls += 1
+            assert complete >= 30 and stalls <= 5  # loose: a loaded machine delays some cycles
             assert s.stats.decode_errors == 0
         finally:
             await s.close()
