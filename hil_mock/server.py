@@ -651,7 +651,7 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
                 injector: FaultInjector | None = None,
                 on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
                 duration: float | None = None, idle: Callable[[], None] | None = None) -> None:
-    """Serve on ``"serial"`` (a new pty) or a :class:`CanLink`, until ``stop``."""
+    """Serve on ``"serial"``, ``"slcan"`` (a new pty each) or a :class:`CanLink`, until ``stop``."""
     if isinstance(link, CanLink):
         if injector is not None:
             injector.install()
@@ -663,6 +663,13 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
             injector.install()
         await serve_serial(module, stop=stop, injector=injector, on_ready=on_ready,
                            clock=clock, duration=duration, idle=idle)
+    elif link == "slcan":  # the CAN bus behind an SLCAN adapter on a pty (hil_mock/slcan.py)
+        from hil_mock.slcan import serve_slcan
+
+        if injector is not None:
+            injector.install()
+        await serve_slcan(module, stop=stop, on_ready=on_ready, clock=clock, duration=duration,
+                          idle=idle)
     else:
         raise EmulatorError(f"unknown link {link!r} (serial or a CanLink)")
 

@@ -4,10 +4,12 @@
     fo monitor can://virtual/fo --json --board 3     JSON lines, board 3 only
     fo monitor emu:// --type feedback --type heartbeat --log run.asc
     fo monitor --replay run.asc                      decode a recording
+    fo monitor can://slcan/dev/pts/3 --top           a live table, one row per CAN id
 
 ``--log FILE`` records every raw frame received (before the filters) through
 python-can's writers, chosen by suffix (``.log`` candump, ``.asc``, ``.blf``,
-``.csv``, ...), flushed after each frame so a killed monitor loses nothing
+``.mf4`` with asammdf; ``.trc``, ``.csv`` and ``.db`` only on classic CAN, since
+they cannot hold CAN FD frames), flushed after each frame so a killed monitor loses nothing
 already received (``.blf`` writes compressed containers: it is complete
 only when the monitor ends normally, e.g. on Ctrl-C or SIGTERM). Statistics
 are printed on exit (stderr; with ``--json`` a last ``{"summary": ...}`` line).
@@ -22,14 +24,19 @@ import enum
 import sys
 from collections import Counter
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any, TextIO
 
 from fo_firmware_host import strict_json
 from protocol import codec, schema
+from protocol.bus_timing import fd_length
 from protocol.errors import FileFormatError, FOError, RemoteProtocolError
 from protocol.ids import Record
+from protocol.link_url import CanLink, EmuLink, LinkSpec, parse_link
 from tools._args import MAX_SECONDS, count, finite, input_file, link_url, output_file
 
+#: seconds without a frame before the monitor says why the link may be silent.
+SILENCE_S = 2.0
 MESSAGE_NAMES = {cls.__name__.lower(): cls for cls in schema.MESSAGES}
 
 
@@ -58,11 +65,10 @@ def describe(t: float, record: Record) -> dict[str, Any]:
     return out
 
 
-def format_line(entry: dict[str, Any]) -> str:
-    """The text line of a :func:`describe` entry."""
-    head = f"{entry['t']:12.6f}  0x{entry['id']:03X}  node {entry['node']:3d}  "
+def fields_text(entry: dict[str, Any]) -> str:
+    """The decoded fields of a :func:`describe` entry as ``key=value`` text (or the error)."""
     if entry["type"] is None:
-        return head + f"?? {entry['data']}  ({entry['error']})"
+        return f"{entry['data']}  ({entry['error']})"
     fields = []
     for key, value in entry.items():
         if key in ("t", "id", "node", "type"):
@@ -71,7 +77,15 @@ def format_line(entry: dict[str, Any]) -> str:
         if key == "words":
             text = ",".join(f"{v:04X}" for v in value)
         fields.append(f"{key}={text}")
-    return head + f"{entry['type']:<16} " + " ".join(fields)
+    return " ".join(fields)
+
+
+def format_line(entry: dict[str, Any]) -> str:
+    """The text line of a :func:`describe` entry."""
+    head = f"{entry['t']:12.6f}  0x{entry['id']:03X}  node {entry['node']:3d}  "
+    if entry["type"] is None:
+        return head + "?? " + fields_text(entry)
+    return head + f"{entry['type']:<16} " + fields_text(entry)
 
 
 class Filter:
@@ -114,9 +128,51 @@ class Printer:
         self.out.write((strict_json.dumps(entry) if self.as_json else format_line(entry)) + "\n")
         self.out.flush()
 
+    def idle(self, now: float) -> None:
+        """Called after every receive, with the link's time (a live view redraws here)."""
+
+
+#: python-can's log formats (by suffix) that it reads back, and whether they hold CAN FD.
+LOG_FORMATS = {".log": True, ".asc": True, ".blf": True, ".mf4": True,
+               ".trc": False, ".csv": False, ".db": False}
+
+
+def carries_fd(spec: LinkSpec) -> bool:
+    """Whether frames over 8 bytes cross the link (CAN FD, or the serial bridge's records)."""
+    if isinstance(spec, CanLink):
+        return spec.fd
+    if isinstance(spec, EmuLink):
+        from fo_firmware_host.link.emu import module_config
+        from hil_mock.bus import LinkKind
+
+        return bool(module_config(spec).link is not LinkKind.CLASSIC)
+    return True
+
+
+def check_log_format(path: str | Path, *, fd: bool) -> None:
+    """Refuse (FileFormatError, one line) a log format that cannot hold the link's frames."""
+    import importlib.util
+
+    name = str(path).lower().removesuffix(".gz")
+    suffix = name[name.rfind("."):] if "." in name.rsplit("/", 1)[-1] else ""
+    if suffix not in LOG_FORMATS:
+        raise FileFormatError(path, f"cannot record: {suffix or 'no suffix'} is not a format "
+                              f"python-can reads back (use {', '.join(LOG_FORMATS)})")
+    if fd and not LOG_FORMATS[suffix]:
+        raise FileFormatError(path, f"cannot record: {suffix} cannot hold the CAN FD frames of "
+                              "this link (python-can would drop them); use .log, .asc or .blf")
+    if suffix == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        raise FileFormatError(path, "cannot record: .mf4 needs the asammdf package "
+                              "(pip install asammdf), or use .log, .asc or .blf")
+
 
 class Recorder:
-    """Raw frames to a python-can log file (format by suffix), flushed frame by frame."""
+    """Raw frames to a python-can log file (format by suffix), flushed frame by frame.
+
+    A frame over 8 bytes is written as CAN FD, padded with zeros to the next
+    legal CAN FD length as a controller pads it on the wire (decoders ignore
+    the padding).
+    """
 
     def __init__(self, path: str, channel: str = "fo") -> None:
         import can
@@ -132,9 +188,12 @@ class Recorder:
         self.frames = 0
 
     def __call__(self, timestamp: float, record: Record) -> None:
-        fd = len(record.data) > 8
+        data = record.data
+        fd = len(data) > 8
+        if fd:
+            data = data + bytes(fd_length(len(data)) - len(data))
         self._writer.on_message_received(self._message(
-            timestamp=timestamp, arbitration_id=record.can_id, data=record.data,
+            timestamp=timestamp, arbitration_id=record.can_id, data=data,
             is_extended_id=False, is_fd=fd, bitrate_switch=fd, is_rx=True,
             channel=self._channel))
         self.frames += 1
@@ -144,6 +203,19 @@ class Recorder:
 
     def close(self) -> None:
         self._writer.stop()
+
+
+def silence_hint(spec: LinkSpec, seconds: float) -> str:
+    """Why a link may have stayed silent for ``seconds`` (one line)."""
+    head = f"nothing received on {spec.url()} in {seconds:g} s: "
+    if isinstance(spec, CanLink) and spec.interface == "virtual":
+        return head + ("python-can's virtual bus exists only inside one process; serve the "
+                       "module with `fo emulate --slcan` and monitor the can://slcan/... link "
+                       "it prints")
+    if isinstance(spec, CanLink):
+        return head + (f"is the adapter on the bus and the bus at this bit rate "
+                       f"({spec.bitrate} bit/s)?")
+    return head + "is the module powered and connected?"
 
 
 def replay(path: str) -> Iterator[tuple[float, Record]]:
@@ -194,12 +266,13 @@ async def monitor(url: str, printer: Printer, *, count: int | None = None,
     import time
 
     from fo_firmware_host.link import open_link
-    from protocol.link_url import EmuLink, parse_link
 
     spec = parse_link(url)
     options: dict[str, Any] = {}
     if isinstance(spec, EmuLink):
         options["realtime"] = spec.options.get("realtime", "1").lower() in ("1", "true", "yes")
+    if log:
+        check_log_format(log, fd=carries_fd(spec))
     recorder = Recorder(log) if log else None
     link = await open_link(spec, **options)
     stop = asyncio.Event()
@@ -213,14 +286,20 @@ async def monitor(url: str, printer: Printer, *, count: int | None = None,
             pass
     t_link0, t_wall0 = link.now(), time.time()
     end = None if duration is None else t_link0 + duration
+    heard = False
     try:
         while not stop.is_set():
             now = link.now()
             if end is not None and now >= end:
                 break
+            if not heard and now - t_link0 >= SILENCE_S:
+                heard = True
+                print(f"fo monitor: {silence_hint(spec, SILENCE_S)}", file=sys.stderr)
             item = await link.recv(min(now + 0.1, end) if end is not None else now + 0.1)
+            printer.idle(link.now())
             if item is None:
                 continue
+            heard = True
             t, record = item
             if recorder is not None:
                 recorder(t_wall0 + (t - t_link0), record)
@@ -240,7 +319,12 @@ def run(args: argparse.Namespace) -> int:
     """The `fo monitor` command."""
     import asyncio
 
-    printer = Printer(sys.stdout, as_json=args.json, keep=Filter(args.board, args.type))
+    keep = Filter(args.board, args.type)
+    if args.top:
+        if args.replay or not args.link:
+            raise FOError("--top watches a LINK (not --replay)")
+        return _run_top(args, keep)
+    printer = Printer(sys.stdout, as_json=args.json, keep=keep)
     if args.replay:
         if args.link:
             raise FOError("give a LINK or --replay FILE, not both")
@@ -261,6 +345,25 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_top(args: argparse.Namespace, keep: Filter) -> int:
+    """``--top``: the live per-id table until Ctrl-C, ``--count`` or ``--duration``."""
+    import asyncio
+
+    from tools._top import LiveTop
+
+    top = LiveTop(sys.stdout, keep=keep, title=f"fo monitor {args.link}")
+    try:
+        with top:
+            summary = asyncio.run(monitor(args.link, top, count=args.count,
+                                          duration=args.duration, log=args.log))
+    except KeyboardInterrupt:
+        return 130
+    if args.json:
+        summary["top"] = [row.as_dict() for row in top.model.rows(top.now)]
+    _print_summary(summary, as_json=args.json, out=sys.stdout)
+    return 0
+
+
 def register(subparsers: Any) -> None:
     """Add `fo monitor`."""
     p = subparsers.add_parser("monitor", help="watch, record or replay a link's traffic",
@@ -269,6 +372,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--replay", type=input_file, metavar="FILE",
                    help="decode a recording instead of a link")
     p.add_argument("--json", action="store_true", help="one JSON object per message")
+    p.add_argument("--top", action="store_true",
+                   help="a live table, one row per CAN id: rate, last value, counters")
     p.add_argument("--board", type=count(1, 127), action="append", metavar="N",
                    help="only board N (repeatable)")
     p.add_argument("--type", action="append", metavar="NAME",

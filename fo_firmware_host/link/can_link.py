@@ -17,6 +17,7 @@ reader always surfaces as :class:`~fo_firmware_host.errors.LinkLost`.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -34,13 +35,34 @@ def _notifier_class() -> Any:
         """A Notifier whose fd-reader errors reach the listeners instead of the loop's log."""
 
         def _on_message_available(self, bus: Any) -> None:
+            buffered = getattr(bus, "has_buffered_line", None)
+            if self._stopped:
+                return
             try:
                 super()._on_message_available(bus)
+                for _ in range(64):  # lines a buffered reader holds (the fd does not show them)
+                    if buffered is None or not buffered():
+                        return
+                    super()._on_message_available(bus)
+                if self._loop is not None:  # more lines: after the loop's other work
+                    self._loop.call_soon(self._on_message_available, bus)
             except Exception as exc:  # route to on_error, never swallow
                 self.exception = exc
                 self._on_error(exc)
 
     return GuardedNotifier
+
+
+def serial_channel(channel: str) -> str:
+    """The serial port of a serial-backed interface's URL channel (docs/link.md, SLCAN).
+
+    ``can://slcan/dev/ttyACM0`` names ``/dev/ttyACM0``: a channel that holds a
+    ``/`` is a path from the root; ``COM8`` and pyserial URLs (``socket://...``)
+    pass unchanged.
+    """
+    if "/" in channel and "://" not in channel and not channel.startswith("/"):
+        return "/" + channel
+    return channel
 
 
 class _Listener:
@@ -80,6 +102,8 @@ class CanAdapter(Link):
         self.error_frames = 0
         self._bus: Any = None
         self._notifier: Any = None
+        # a serial adapter's write can stall for a scheduling hiccup: allow it more than 5 ms
+        self._send_timeout = 0.1 if spec.interface == "slcan" else 0.005
 
     async def open(self) -> CanAdapter:
         """Open the bus and start the Notifier (LinkLost if the interface refuses)."""
@@ -91,9 +115,23 @@ class CanAdapter(Link):
             kwargs["bitrate"] = spec.bitrate
             if spec.fd:
                 kwargs.update(fd=True, data_bitrate=spec.data_bitrate)
+        if spec.interface == "slcan":
+            kwargs.update(channel=serial_channel(spec.channel), sleep_after_open=0.0)
         try:
-            self._bus = can.Bus(**kwargs)
+            if spec.interface == "slcan":
+                from fo_firmware_host.link.slcan_reader import BufferedSlcanBus
+
+                del kwargs["interface"]
+                self._bus = BufferedSlcanBus(**kwargs)
+                if spec.fd:  # python-can sets only the nominal rate: send the data rate (Yn)
+                    self._bus.set_bitrate(spec.bitrate, spec.data_bitrate)
+            else:
+                self._bus = can.Bus(**kwargs)
         except (can.CanError, OSError, ValueError, ImportError) as exc:
+            bus, self._bus = self._bus, None
+            if bus is not None:  # opened, then refused a setting
+                with contextlib.suppress(can.CanError, OSError):
+                    bus.shutdown()
             raise LinkLost(f"{self.url}: cannot open the bus: {exc}") from None
         loop = asyncio.get_running_loop()
         self._notifier = _notifier_class()(self._bus, [_Listener(self, loop)], timeout=0.05,
@@ -121,23 +159,25 @@ class CanAdapter(Link):
         if self.inbox.fault is not None and not len(self.inbox):
             raise LinkLost(f"{self.url}: link lost: {self.inbox.fault}")
         bus = self._bus
-        for record in records:
-            data = record.data
-            fd = len(data) > 8
-            if fd:
-                data = data + bytes(bus_timing.fd_length(len(data)) - len(data))
-            msg = can.Message(arbitration_id=record.can_id, data=data, is_extended_id=False,
-                              is_fd=fd, bitrate_switch=fd)
-            try:
-                bus.send(msg, timeout=0.005)
-            except can.CanOperationError as exc:
-                self.stats.tx_errors += 1
-                raise LinkTimeout(f"{self.url}: send failed: {exc}") from None
-            except can.CanError as exc:
-                self.stats.tx_errors += 1
-                raise LinkLost(f"{self.url}: send failed: {exc}") from None
-            self.stats.frames_tx += 1
-            self.stats.bytes_tx += len(data)
+        batch = getattr(bus, "batch", contextlib.nullcontext)  # one write per call (slcan)
+        try:
+            with batch():
+                for record in records:
+                    data = record.data
+                    fd = len(data) > 8
+                    if fd:
+                        data = data + bytes(bus_timing.fd_length(len(data)) - len(data))
+                    msg = can.Message(arbitration_id=record.can_id, data=data,
+                                      is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+                    bus.send(msg, timeout=self._send_timeout)
+                    self.stats.frames_tx += 1
+                    self.stats.bytes_tx += len(data)
+        except can.CanOperationError as exc:
+            self.stats.tx_errors += 1
+            raise LinkTimeout(f"{self.url}: send failed: {exc}") from None
+        except can.CanError as exc:
+            self.stats.tx_errors += 1
+            raise LinkLost(f"{self.url}: send failed: {exc}") from None
 
     async def close(self) -> None:
         notifier, self._notifier = self._notifier, None
@@ -145,4 +185,7 @@ class CanAdapter(Link):
             notifier.stop(timeout=0.5)
         bus, self._bus = self._bus, None
         if bus is not None:
-            bus.shutdown()
+            import can
+
+            with contextlib.suppress(can.CanError, OSError):  # an adapter already unplugged
+                bus.shutdown()
