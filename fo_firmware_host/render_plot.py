@@ -14,7 +14,11 @@
 Frames: the solver's node points are in the base frame; the wanted surface
 is evaluated at Rz(yaw) p (DESIGN.md section 5), so everything is drawn in
 that world frame. The figures are drawn with matplotlib's Agg canvas
-directly (no global backend switch; safe in worker threads).
+directly (no global backend switch; safe in worker threads); matplotlib is
+imported only when a picture is drawn (it is an optional extra).
+
+"Rendered" is :func:`fo_firmware_host.kinematics.paper.rendered`: the paper's
+error limits and the pose physically there (docs/kinematics.md).
 """
 
 from __future__ import annotations
@@ -23,17 +27,15 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib import colormaps
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.colors import Normalize
-from matplotlib.figure import Figure
-from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY, Geometry
 from fo_firmware_host.kinematics.solution import FloatArray, IKSolution
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 #: The paper's Table 4 maximum curvatures (1/m). We read its "concave" as our
 #: bowl (rho > 0: node centres lie on a flatter parallel curve, as the paper
@@ -43,13 +45,15 @@ PAPER_RHO_MAX: dict[str, dict[str, float]] = {
     "cylinder": {"bowl": 25.0, "dome": 16.67},
 }
 DM_LIMIT_MM = 1.0
-AM_LIMIT_DEG = 10.0
+AM_LIMIT_DEG = 10.0  # the limits drawn (paper.RENDER_D_MM / RENDER_A_DEG)
 _BOX_FACES = ((0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7))
 
 
-def rendered(sol: IKSolution, dm_mm: float = DM_LIMIT_MM, am_deg: float = AM_LIMIT_DEG) -> bool:
-    """The paper's criterion: converged, all position errors < 1 mm and angles < 10 deg."""
-    return bool(sol.converged and sol.dm_mm < dm_mm and sol.am_deg < am_deg)
+def rendered(sol: IKSolution) -> bool:
+    """Errors within the paper's limits and the pose physically there (in the domain, clear)."""
+    from fo_firmware_host.kinematics.paper import rendered as _rendered
+
+    return _rendered(sol)
 
 
 def max_rendered(points: Sequence[tuple[float, IKSolution]], sign: int) -> float | None:
@@ -85,6 +89,10 @@ def _draw_fo(ax: Any, sol: IKSolution, surface: Any, geom: Geometry, *,
              extent: float | None = None, centre: FloatArray | None = None,
              labels: bool = True, err_max_mm: float = 5.0, only: int | None = None) -> None:
     """Surface mesh plus node boxes on a 3D axes (world frame, mm)."""
+    from matplotlib import colormaps
+    from matplotlib.colors import Normalize
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
     ok = bool(np.all(np.isfinite(sol.alpha)))
     frames = node_frames_world(sol, geom) if ok else None
     span = extent if extent is not None else geom.spacing + geom.w
@@ -133,7 +141,15 @@ def _describe(sol: IKSolution) -> str:
             f"loop residual {sol.loop_residual_m:.1e} m  ({sol.status})")
 
 
+def _figure(**kwargs: Any) -> Figure:
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
+
+
 def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
@@ -145,7 +161,9 @@ def plot_solution(solution: IKSolution, surface: Any, path: str | os.PathLike[st
                   title: str | None = None, zoom_node: int = 8,
                   geom: Geometry = DEFAULT_GEOMETRY) -> Path:
     """Fig. 7: the FO's nodes over the wanted surface, and a zoom into ``zoom_node``; a PNG."""
-    fig = Figure(figsize=(11, 5.2))
+    from matplotlib import colormaps
+
+    fig = _figure(figsize=(11, 5.2))
     fig.subplots_adjust(left=0.0, right=0.9, bottom=0.08, top=0.9, wspace=0.05)
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     _draw_fo(ax, solution, surface, geom)
@@ -174,6 +192,7 @@ def plot_solution(solution: IKSolution, surface: Any, path: str | os.PathLike[st
 
 def _mappable(cmap: Any, vmax: float) -> Any:
     from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
 
     return ScalarMappable(Normalize(0.0, vmax), cmap)
 
@@ -189,7 +208,7 @@ def plot_sweep(sweeps: Mapping[str, Sequence[tuple[float, IKSolution]]],
     kinds = [k for k in ("sphere", "cylinder") if sweeps.get(k)]
     if not kinds:
         raise ValueError("no sphere or cylinder sweep to draw")
-    fig = Figure(figsize=(15, 4.2 * len(kinds) + 0.4))
+    fig = _figure(figsize=(15, 4.2 * len(kinds) + 0.4))
     for row, kind in enumerate(kinds):
         pts = sorted(sweeps[kind], key=lambda t: t[0])
         rho = np.array([r for r, _ in pts])
@@ -233,8 +252,8 @@ def plot_sweep(sweeps: Mapping[str, Sequence[tuple[float, IKSolution]]],
             paper_txt = f" (paper {ref[side]:g})" if side in ref else ""
             ax3.set_title(f"{kind} {side}: rho max {r:g} 1/m{paper_txt}\n"
                           f"dm {sol.dm_mm:.2f} mm, am {sol.am_deg:.1f} deg", fontsize=8)
-    fig.suptitle(title or "maximum rendered curvature (|d| < 1 mm, a < 10 deg), "
-                 "like the paper's Figs. 8-11", fontsize=11)
+    fig.suptitle(title or "maximum rendered curvature (|d| < 1 mm, a < 10 deg, in the domain, "
+                 "bodies clear), like the paper's Figs. 8-11", fontsize=11)
     height = 4.2 * len(kinds) + 0.4
     fig.subplots_adjust(left=0.05, right=0.98, top=1 - 0.85 / height, bottom=0.45 / height,
                         wspace=0.3, hspace=0.35)
@@ -244,13 +263,17 @@ def plot_sweep(sweeps: Mapping[str, Sequence[tuple[float, IKSolution]]],
 def plot_table(table: Any, path: str | os.PathLike[str]) -> Path:
     """The curvature sweeps a `tables.Table` holds, else its first shape.
 
-    Per kind, the (ko, kp) with the most sphere/cylinder entries is swept.
+    Per kind, the (ko, kp) with the most sphere/cylinder entries is swept; every
+    entry is checked for domain and clearance first (tables do not store them).
     """
+    from fo_firmware_host.kinematics.ik import check
+
     groups: dict[tuple[str, float, float], list[tuple[float, IKSolution]]] = {}
     for e in table:
         if e.shape.kind in ("sphere", "cylinder"):
             key = (e.shape.kind, e.shape.ko, e.shape.kp)
-            groups.setdefault(key, []).append((e.shape.param_dict["rho"], e.solution))
+            sol = check(e.solution, e.shape.surface()) if e.ok else e.solution
+            groups.setdefault(key, []).append((e.shape.param_dict["rho"], sol))
     sweeps: dict[str, list[tuple[float, IKSolution]]] = {}
     for (kind, _, _), pts in sorted(groups.items(), key=lambda kv: -len(kv[1])):
         if kind not in sweeps and len(pts) >= 2:

@@ -2,8 +2,9 @@
 
 Sub-subcommands, each a small function registered in :func:`register`:
 
-- ``fo solve shape --paraboloid A B | --sphere RHO | --cylinder RHO [--ko K] [--kp K] [--json]``
-- ``fo solve paper [--json] [--skip-table4]``
+- ``fo solve shape --paraboloid A B | --sphere RHO | --cylinder RHO [--ko K] [--kp K] [--json]
+  [--plot FILE.png]``
+- ``fo solve paper [--json] [--skip-table4] [--plot FILE.png]``
 - ``fo solve table ...``: :func:`tools.solve_table.add_table_parser` (when present).
 """
 
@@ -11,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -42,12 +45,26 @@ def world_nodes(sol: IKSolution) -> np.ndarray:
     return np.asarray(sol.nodes @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T)
 
 
+def _finite(x: float) -> float | None:
+    """``x``, or None where strict JSON has no number (NaN, infinity)."""
+    return x if math.isfinite(x) else None
+
+
 def solution_json(sol: IKSolution, surface: Surface | None = None) -> dict[str, Any]:
     """The JSON object of one solution (lists in link order; radians and metres)."""
+    from fo_firmware_host.kinematics.paper import rendered, why_not
+
     out: dict[str, Any] = {}
     if surface is not None:
         out["surface"] = surface.describe()
     out.update(
+        rendered=rendered(sol),
+        not_rendered_because=why_not(sol),
+        in_domain=sol.in_domain,
+        domain_margin=_finite(sol.domain_margin),
+        min_clearance_mm=_finite(sol.min_clearance_mm),
+        closest_bodies=sol.clearance_between,
+        binding=list(sol.binding),
         F=sol.F,
         Fp=sol.Fp,
         Fo=sol.Fo,
@@ -88,6 +105,13 @@ def print_solution(sol: IKSolution, surface: Surface) -> None:
     )
     print(f"  status: {sol.status} (piece {sol.mode}){'' if sol.converged else '  NOT CONVERGED'}")
     print(f"  active limits: {', '.join(sol.active_limits) or 'none'}")
+    print(
+        f"  domain margin {sol.domain_margin:.3g} ({'in' if sol.in_domain else 'OUTSIDE'} the"
+        f" domain), least clearance {sol.min_clearance_mm:.2f} mm ({sol.clearance_between})"
+    )
+    from fo_firmware_host.kinematics.paper import why_not
+
+    print(f"  rendered: {why_not(sol) or 'yes'}  (binding: {', '.join(sol.binding) or 'none'})")
     print("  link   alpha[deg]  beta[deg]  tau[deg]   l[mm]")
     for k in range(sol.alpha.size):
         print(
@@ -97,15 +121,23 @@ def print_solution(sol: IKSolution, surface: Surface) -> None:
 
 
 def cmd_shape(args: argparse.Namespace) -> int:
-    """fo solve shape."""
+    """fo solve shape: ``time_s`` is the solve alone, ``wall_s`` the command (load included)."""
+    t0 = time.perf_counter()
     from fo_firmware_host.kinematics.ik import solve
 
     surface = surface_from_args(args)
     sol = solve(surface, args.ko, args.kp)
+    if args.plot:
+        from fo_firmware_host.render_plot import plot_solution
+
+        plot_solution(sol, surface, args.plot)
     if args.json:
-        print(json.dumps(solution_json(sol, surface)))
+        out = solution_json(sol, surface)
+        out["wall_s"] = time.perf_counter() - t0
+        print(json.dumps(out, allow_nan=False))
     else:
         print_solution(sol, surface)
+        print(f"  wall {time.perf_counter() - t0:.3f} s (solve {sol.time_s:.3f} s)")
     return 0 if sol.converged else 1
 
 
@@ -133,6 +165,8 @@ def cmd_paper(args: argparse.Namespace) -> int:
             }
         )
     curves = [] if args.skip_table4 else paper.table4()
+    if args.plot:
+        _plot_paper(curves, args.plot)
     if args.json:
         out = {
             "table3": rows,
@@ -145,13 +179,16 @@ def cmd_paper(args: argparse.Namespace) -> int:
                     "paper_rho_max_per_m": paper.PAPER_TABLE4[(c.kind, c.side)],
                     "dm_mm": c.solution.dm_mm,
                     "am_deg": c.solution.am_deg,
+                    "min_clearance_mm": _finite(c.solution.min_clearance_mm),
+                    "domain_margin": _finite(c.solution.domain_margin),
+                    "binding": c.binding,
                     "solves": c.solves,
                     "time_s": c.time_s,
                 }
                 for c in curves
             ],
         }
-        print(json.dumps(out))
+        print(json.dumps(out, allow_nan=False))
         return 0
     print("Table 3 (ours | paper)")
     print(
@@ -169,20 +206,38 @@ def cmd_paper(args: argparse.Namespace) -> int:
         )
     if curves:
         print(
-            "\nTable 4: largest rendered curvature rho_max [1/m] (ko=0.05; |d| < 1 mm, a < 10 deg)"
+            "\nTable 4: largest rendered curvature rho_max [1/m] (ko=0.05; |d| < 1 mm, a < 10 deg,"
+            " in the domain, bodies clear)"
         )
         print(
             f"{'shape':>9} {'ours':>6} ({'paper name':>10}) {'paper':>7} {'ratio':>6}"
-            f" {'time[s]':>8}"
+            f" {'time[s]':>8}  binding limit past rho_max"
         )
         for c in curves:
             ref_rho = paper.PAPER_TABLE4[(c.kind, c.side)]
             print(
                 f"{c.kind:>9} {c.side:>4} {c.rho_max:7.2f} ({paper.PAPER_NAME[c.side]:>10})"
-                f" {ref_rho:7.2f} {c.rho_max / ref_rho:6.2f} {c.time_s:8.1f}"
+                f" {ref_rho:7.2f} {c.rho_max / ref_rho:6.2f} {c.time_s:8.1f}  {c.binding}"
             )
         print("bowl = centre of curvature above (rho > 0) = the paper's 'concave'; dome = 'convex'")
     return 0
+
+
+def _plot_paper(curves: list[Any], path: str) -> None:
+    """Figs. 8-11 from the Table 4 sweeps, or Fig. 7 (A = B = 4, ko = 0.1) without them."""
+    from fo_firmware_host import render_plot
+
+    if curves:
+        sweeps: dict[str, list[Any]] = {}
+        for c in curves:
+            sweeps.setdefault(c.kind, []).extend(c.points)
+        render_plot.plot_sweep(sweeps, path)
+        return
+    from fo_firmware_host.kinematics.ik import solve
+
+    surface = Paraboloid(4.0, 4.0)
+    render_plot.plot_solution(solve(surface, 0.1), surface, path,
+                              title="paper Fig. 7(c): A = B = 4, ko = 0.1")
 
 
 def register_shape(sub: Any) -> None:
@@ -204,6 +259,7 @@ def register_shape(sub: Any) -> None:
     p.add_argument("--ko", type=float, default=0.01, help="orientation weight (default 0.01)")
     p.add_argument("--kp", type=float, default=1.0, help="position weight (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the solved FO over the surface")
     p.set_defaults(func=cmd_shape)
 
 
@@ -212,6 +268,10 @@ def register_paper(sub: Any) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
         "--skip-table4", action="store_true", help="only Table 3 (Table 4 takes a few minutes)"
+    )
+    p.add_argument(
+        "--plot", metavar="FILE.png",
+        help="draw Figs. 8-11 from the Table 4 sweeps (Fig. 7 with --skip-table4)",
     )
     p.set_defaults(func=cmd_paper)
 

@@ -1,106 +1,251 @@
-"""Optional native compilation of casadi functions, cached on disk by the hash of their C code.
+"""Native (gcc) compilation of casadi functions, cached on disk: the solver's instant start.
 
-casadi's SX virtual machine evaluates the KKT function of the warm re-solve in
-~0.7 ms; compiled with ``gcc -O1`` it takes ~0.1 ms, which is what brings the
-re-solve under 2 ms. Compiling costs ~20 s once per function and machine, so it
-never happens implicitly: :func:`precompile` does it (the daemon and the bench
-call it at start-up), :func:`load` only picks up what is already cached.
-Cache directory: ``$FO_CACHE_DIR`` or ``~/.cache/formable-object/casadi``.
+How it works
+------------
+A library is named by a *key*: a hash of everything its code depends on (the
+package and casadi versions, the source of this package's kinematics modules,
+and what the caller adds: geometry, mesh, surface family, mode, solver
+options, compiler flags). A stale library simply has another key and is never
+loaded; the new one is built on first use. Building generates the C code
+with casadi into a temporary directory and lets gcc write a temporary file
+*inside the cache directory*, which is then renamed onto its final name
+(``os.replace``, atomic): two processes building at once each write a
+complete library and the last rename wins; no reader ever sees half a file.
+Several libraries build in parallel (one gcc per CPU).
+
+Loaded libraries are called through ctypes (:class:`NativeFunction`, about
+1 us per call instead of casadi's ~50 us Python call), or handed to casadi
+(``nlpsol`` of a library, ``external``).
+
+Cache directory: ``$FO_CACHE_DIR``, else ``$XDG_CACHE_HOME/formable-object/casadi``,
+else ``~/.cache/formable-object/casadi``. ``FO_NO_JIT=1`` (or no gcc) disables
+compilation: the callers then fall back to casadi's virtual machine (same
+results, slower start and slower calls). See docs/kinematics.md.
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
+import importlib.metadata
+import json
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+CFLAGS: tuple[str, ...] = ("-fPIC", "-shared", "-O1")
+#: Meshes up to this many nodes are compiled (the 9-node FO); larger research meshes run on
+#: casadi's VM: their libraries take many minutes to compile.
+NATIVE_MAX_NODES = 9
 
 
 def cache_dir() -> Path:
-    """Where compiled functions live."""
+    """Where compiled libraries live (FO_CACHE_DIR, XDG_CACHE_HOME, ~/.cache)."""
     root = os.environ.get("FO_CACHE_DIR")
-    return Path(root) if root else Path.home() / ".cache" / "formable-object" / "casadi"
+    if root:
+        return Path(root)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg else Path.home() / ".cache"
+    return base / "formable-object" / "casadi"
 
 
-def _generated(name: str, generate: Callable[[str], Any]) -> tuple[str, str]:
-    """The C code ``generate(name)`` writes (casadi writes to the working directory) and its
-    hash."""
+def available(n_nodes: int = 0) -> bool:
+    """Whether a C compiler is on the path, compilation is not disabled (FO_NO_JIT=1) and a
+    mesh of ``n_nodes`` is small enough to be compiled."""
+    return (shutil.which("gcc") is not None and os.environ.get("FO_NO_JIT", "") != "1"
+            and n_nodes <= NATIVE_MAX_NODES)
+
+
+@lru_cache(maxsize=1)
+def source_digest() -> str:
+    """Hash of the kinematics modules' source, the package and casadi versions."""
+    try:
+        version = importlib.metadata.version("formable-object")
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree
+        version = "source"
+    h = hashlib.sha256(f"{version}|{ca.CasadiMeta.version()}|{' '.join(CFLAGS)}".encode())
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def key(*parts: Any) -> str:
+    """A short digest of ``parts`` (JSON-able) and :func:`source_digest`."""
+    text = json.dumps(parts, sort_keys=True, default=str) + source_digest()
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def library_path(stem: str, digest: str) -> Path:
+    """Cache path of the library ``stem`` with key ``digest``."""
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in stem)
+    return cache_dir() / f"{safe}_{digest}.so"
+
+
+Writer = Callable[[Path], None]  # writes the C code of one library to the given file
+
+
+def build(jobs: Sequence[tuple[Path, Writer]], *, what: str = "") -> float:
+    """Build the missing libraries of ``jobs`` in parallel; returns the seconds it took (0 if none).
+
+    Says on stderr that it builds and how long it took. Raises ``RuntimeError``
+    with gcc's first error line when a compilation fails.
+    """
+    todo = [(path, write) for path, write in jobs if not path.exists()]
+    if not todo:
+        return 0.0
+    t0 = time.perf_counter()
+    print(f"fo: building the compiled solver for {what or 'casadi functions'}"
+          f" ({len(todo)} libraries) in {cache_dir()} ...", file=sys.stderr, flush=True)
+    cache_dir().mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            generate(name)
-        finally:
-            os.chdir(cwd)
-        code = (Path(tmp) / name).read_text()
-    return code, hashlib.sha256(code.encode()).hexdigest()[:20]
+        cmds: list[tuple[Path, Path, list[str]]] = []
+        for k, (path, write) in enumerate(todo):
+            src = Path(tmp) / f"lib{k}.c"
+            write(src)
+            out = path.with_name(f".{path.name}.{os.getpid()}.{k}.tmp")
+            cmds.append((path, out, ["gcc", *CFLAGS, str(src), "-o", str(out)]))
+        _run_parallel(cmds)
+    took = time.perf_counter() - t0
+    print(f"fo: built in {took:.1f} s (cached for the next run)", file=sys.stderr, flush=True)
+    return took
 
 
-def _source(fn: Any) -> tuple[str, str]:
-    return _generated(f"{fn.name()}.c", fn.generate)
+def _run_parallel(cmds: list[tuple[Path, Path, list[str]]]) -> None:
+    width = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+    pending = list(cmds)
+    running: list[tuple[Path, Path, subprocess.Popen[bytes]]] = []
+    failed = ""
+    while pending or running:
+        while pending and len(running) < width:
+            path, out, cmd = pending.pop(0)
+            running.append((path, out, subprocess.Popen(cmd, stderr=subprocess.PIPE)))
+        path, out, proc = running.pop(0)
+        _, err = proc.communicate()
+        if proc.returncode != 0:
+            failed = failed or (err.decode(errors="replace").strip().splitlines() or ["?"])[0]
+            out.unlink(missing_ok=True)
+        else:
+            os.replace(out, path)  # atomic: a half-written library is never loaded
+    if failed:
+        raise RuntimeError(f"gcc failed building the solver library: {failed}")
 
 
-def _path(fn: Any, digest: str) -> Path:
-    return cache_dir() / f"{fn.name()}_{digest}.so"
+def write_functions(functions: Sequence[Any]) -> Writer:
+    """A writer of one C file holding the casadi ``functions`` (their own names)."""
+
+    def write(path: Path) -> None:
+        cg = ca.CodeGenerator(path.name, {"with_header": False})
+        for fn in functions:
+            cg.add(fn)
+        _generate_in(path.parent, lambda: cg.generate())
+
+    return write
 
 
-def available() -> bool:
-    """Whether a C compiler is on the path and compilation is not disabled (FO_NO_JIT=1)."""
-    return shutil.which("gcc") is not None and os.environ.get("FO_NO_JIT", "") != "1"
+def write_nlp(solver: Any) -> Writer:
+    """A writer of the NLP functions of an IPOPT ``solver`` (what ``nlpsol`` of a library
+    loads)."""
+
+    def write(path: Path) -> None:
+        _generate_in(path.parent, lambda: solver.generate_dependencies(path.name))
+
+    return write
 
 
-def load(fn: Any) -> Any:
-    """The compiled twin of ``fn`` if cached, else ``fn`` itself."""
-    if os.environ.get("FO_NO_JIT", "") == "1":
-        return fn
-    _, digest = _source(fn)
-    path = _path(fn, digest)
-    return ca.external(fn.name(), str(path)) if path.exists() else fn
+def _generate_in(directory: Path, generate: Callable[[], Any]) -> None:
+    """Run ``generate`` inside ``directory`` (casadi writes to the working directory)."""
+    cwd = os.getcwd()
+    os.chdir(directory)
+    try:
+        generate()
+    finally:
+        os.chdir(cwd)
 
 
-def precompile(fn: Any, opt: str = "-O1") -> Any:
-    """Compile ``fn`` (if not cached) and return the compiled twin; ``fn`` when impossible."""
-    if not available():
-        return fn
-    code, digest = _source(fn)
-    path = _path(fn, digest)
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        out = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        with tempfile.TemporaryDirectory() as tmp:
-            src = Path(tmp) / f"{fn.name()}.c"
-            src.write_text(code)
-            cmd = ["gcc", "-fPIC", "-shared", opt, str(src), "-o", str(out)]
-            subprocess.run(cmd, check=True, capture_output=True)
-        os.replace(out, path)  # atomic: a half-written library is never loaded
-    return ca.external(fn.name(), str(path))
+_P = ctypes.POINTER(ctypes.c_double)
+_I = ctypes.POINTER(ctypes.c_longlong)
 
 
-def _nlp_source(solver: Any) -> tuple[str, str]:
-    return _generated(f"{solver.name()}_nlp.c", solver.generate_dependencies)
+def _pattern(ptr: Any) -> tuple[int, int, NDArray[np.int64], NDArray[np.int64]]:
+    """(nrow, ncol, colind, row) of a casadi sparsity array (dense ones come compressed)."""
+    nrow, ncol = int(ptr[0]), int(ptr[1])
+    if ptr[2] == 1:  # compressed dense pattern {nrow, ncol, 1}
+        colind = np.arange(ncol + 1, dtype=np.int64) * nrow
+        row = np.tile(np.arange(nrow, dtype=np.int64), ncol)
+        return nrow, ncol, colind, row
+    colind = np.array([ptr[2 + k] for k in range(ncol + 1)], dtype=np.int64)
+    nnz = int(colind[-1])
+    row = np.array([ptr[3 + ncol + k] for k in range(nnz)], dtype=np.int64)
+    return nrow, ncol, colind, row
 
 
-def nlp_library(solver: Any, build: bool, opt: str = "-O1") -> str | None:
-    """Path of the compiled NLP functions of ``solver``: built if ``build``, else only if cached."""
-    if os.environ.get("FO_NO_JIT", "") == "1" or (build and not available()):
-        return None
-    code, digest = _nlp_source(solver)
-    path = cache_dir() / f"{solver.name()}_nlp_{digest}.so"
-    if not path.exists():
-        if not build:
-            return None
-        path.parent.mkdir(parents=True, exist_ok=True)
-        out = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        with tempfile.TemporaryDirectory() as tmp:
-            src = Path(tmp) / "nlp.c"
-            src.write_text(code)
-            cmd = ["gcc", "-fPIC", "-shared", opt, str(src), "-o", str(out)]
-            subprocess.run(cmd, check=True, capture_output=True)
-        os.replace(out, path)
-    return str(path)
+class NativeFunction:
+    """A compiled casadi function called through ctypes with preallocated buffers.
+
+    ``f(*inputs)`` copies the inputs (dense vectors) into its buffers, runs the
+    native code and returns the list of output buffers (nonzeros, casadi's
+    column-major order): read them before the next call. :meth:`dense` gives an
+    output as a dense matrix. Not thread-safe: one instance per thread.
+    """
+
+    def __init__(self, path: Path | str, name: str) -> None:
+        lib = ctypes.CDLL(str(path))
+        self.name = name
+        self._fn = getattr(lib, name)
+        self._fn.restype = ctypes.c_int
+        for suffix, restype in (("n_in", ctypes.c_longlong), ("n_out", ctypes.c_longlong),
+                                ("sparsity_in", _I), ("sparsity_out", _I)):
+            getattr(lib, f"{name}_{suffix}").restype = restype
+        n_in, n_out = int(getattr(lib, f"{name}_n_in")()), int(getattr(lib, f"{name}_n_out")())
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        getattr(lib, f"{name}_work")(*[ctypes.byref(s) for s in sizes])
+        sz_arg, sz_res, sz_iw, sz_w = (max(int(s.value), 1) for s in sizes)
+        self.in_patterns = [_pattern(getattr(lib, f"{name}_sparsity_in")(i)) for i in range(n_in)]
+        self.out_patterns = [_pattern(getattr(lib, f"{name}_sparsity_out")(i))
+                             for i in range(n_out)]
+        self.inputs = [np.zeros(int(p[2][-1])) for p in self.in_patterns]
+        self.outputs = [np.zeros(int(p[2][-1])) for p in self.out_patterns]
+        self._iw = np.zeros(sz_iw, dtype=np.int64)
+        self._w = np.zeros(sz_w)
+        ptrs_in = [b.ctypes.data_as(_P) for b in self.inputs]
+        ptrs_out = [b.ctypes.data_as(_P) for b in self.outputs]
+        self._arg = (_P * max(sz_arg, n_in))(*ptrs_in)
+        self._res = (_P * max(sz_res, n_out))(*ptrs_out)
+        self._iw_p, self._w_p = self._iw.ctypes.data_as(_I), self._w.ctypes.data_as(_P)
+        self._lib = lib  # keep the library loaded
+        self._dense: dict[int, tuple[FloatArray, NDArray[np.int64]]] = {}
+
+    def __call__(self, *args: Any) -> list[FloatArray]:
+        for buf, a in zip(self.inputs, args, strict=True):
+            buf[:] = a
+        if self._fn(self._arg, self._res, self._iw_p, self._w_p, 0):
+            raise RuntimeError(f"native {self.name} failed")
+        return self.outputs
+
+    def dense(self, i: int) -> FloatArray:
+        """Output ``i`` of the last call as a dense (nrow, ncol) array (a reused buffer)."""
+        if i not in self._dense:
+            nrow, ncol, colind, row = self.out_patterns[i]
+            col = np.repeat(np.arange(ncol), np.diff(colind))
+            self._dense[i] = (np.zeros((nrow, ncol)), row * ncol + col)
+        out, flat = self._dense[i]
+        out.reshape(-1)[flat] = self.outputs[i]
+        return out
+
+
+def load_functions(path: Path, names: Sequence[str]) -> dict[str, NativeFunction]:
+    """The named functions of one cached library."""
+    return {n: NativeFunction(path, n) for n in names}

@@ -45,11 +45,12 @@ from numpy.typing import NDArray
 
 from protocol.errors import FOError
 
+from . import bodies
 from .geometry import DEFAULT_GEOMETRY, Geometry, active_limits, flat_pose, limit_violation
 from .mesh import FO9, Mesh
-from .problem import OBJ_SCALE, Problem, pack, parameters, problem_for, unpack
+from .problem import KKT, OBJ_SCALE, Problem, pack, parameters, problem_for, unpack
 from .solution import IKSolution
-from .surfaces import Surface
+from .surfaces import DOMAIN_MARGIN, Surface
 from .symbolic import kinematics_functions
 from .transforms import node_normals, surface_points
 
@@ -73,6 +74,7 @@ class Evaluation:
 
     q: FloatArray
     yaw: float
+    frames: FloatArray  # (N, 4, 4) node frames, base frame
     nodes: FloatArray
     normals: FloatArray
     d: FloatArray
@@ -82,6 +84,11 @@ class Evaluation:
     F: float
     loop_residual_m: float
     limit_violation: float
+    domain: FloatArray  # (N-1,) 1 - rho^2 s per node (inf: the surface has no domain)
+
+    @property
+    def domain_margin(self) -> float:
+        return float(np.min(self.domain)) if self.domain.size else float("inf")
 
 
 def evaluate(
@@ -100,9 +107,22 @@ def evaluate(
     a = np.arctan2(np.linalg.norm(np.cross(rw[1:], n), axis=1), np.sum(rw[1:] * n, axis=1))
     fp, fo = float(np.linalg.norm(d)), float(np.linalg.norm(a))
     res = float(np.max(np.abs(np.array(fns["res48"](flat)))))
+    dom = np.asarray(surface.domain(pw[1:, 0], pw[1:, 1]), dtype=float)
     return Evaluation(
-        q, yaw, ps, r, d, a, fp, fo, ko * fo / (np.pi / 2) + kp * fp, res, limit_violation(q, geom)
+        q, yaw, frames, ps, r, d, a, fp, fo, ko * fo / (np.pi / 2) + kp * fp, res,
+        limit_violation(q, geom), dom,
     )
+
+
+def check(
+    sol: IKSolution, surface: Surface, mesh: Mesh = FO9, geom: Geometry = DEFAULT_GEOMETRY
+) -> IKSolution:
+    """``sol`` with its physical checks filled in: domain margin and body clearance."""
+    q = np.stack([sol.alpha, sol.beta, sol.tau, sol.l])
+    ev = evaluate(q, sol.yaw, surface, sol.ko, sol.kp, mesh, geom)
+    c = bodies.clearance(ev.frames, mesh, geom)
+    return replace(sol, domain_margin=ev.domain_margin, min_clearance_mm=c.min_mm,
+                   clearance_between=c.between)
 
 
 def initial_guess(surface: Surface, yaw: float, mesh: Mesh, geom: Geometry) -> FloatArray:
@@ -134,13 +154,14 @@ def _ipopt(
 ) -> dict[str, Any]:
     solver = prob.solver(mode)
     n_g = prob.n_g(mode)
+    lbg, ubg = prob.g_bounds(mode)
     args: dict[str, Any] = {
         "x0": x0,
         "p": p,
         "lbx": prob.lbx,
         "ubx": prob.ubx,
-        "lbg": np.zeros(n_g),
-        "ubg": np.zeros(n_g),
+        "lbg": lbg,
+        "ubg": ubg,
     }
     if lam_g is not None and lam_g.size == n_g:
         args["lam_g0"] = lam_g
@@ -176,14 +197,19 @@ def _slsqp(
         (lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
         for lo, hi in zip(prob.lbx, prob.ubx, strict=True)
     ]
-    cons = {"type": "eq", "fun": lambda x: ev(x)[2].ravel(), "jac": lambda x: ev(x)[3]}
+    n_eq = prob.n_g(mode) - prob.n_dom
+    cons = [
+        {"type": "eq", "fun": lambda x: ev(x)[2].ravel()[:n_eq], "jac": lambda x: ev(x)[3][:n_eq]},
+        {"type": "ineq", "fun": lambda x: ev(x)[2].ravel()[n_eq:] - DOMAIN_MARGIN,
+         "jac": lambda x: ev(x)[3][n_eq:]},
+    ][: 2 if prob.n_dom else 1]
     res = minimize(
         lambda x: float(ev(x)[0].item()),
         x0,
         jac=lambda x: ev(x)[1].ravel(),
         method="SLSQP",
         bounds=bounds,
-        constraints=[cons],
+        constraints=cons,
         options={"maxiter": 500, "ftol": 1e-12},
     )
     n_g = prob.n_g(mode)
@@ -227,12 +253,20 @@ class _Candidate:
     iters: int
     status: str
 
+    _clearance: bodies.Clearance | None = None
+
     def feasible(self) -> bool:
         return bool(
             self.ev.loop_residual_m <= 1e-9
             and self.ev.limit_violation <= 1e-9
+            and self.ev.domain_margin >= DOMAIN_MARGIN * (1.0 - 1e-6)
             and np.isfinite(self.ev.F)
         )
+
+    def clearance(self, mesh: Mesh, geom: Geometry) -> bodies.Clearance:
+        if self._clearance is None:
+            self._clearance = bodies.clearance(self.ev.frames, mesh, geom)
+        return self._clearance
 
 
 def _candidate(
@@ -248,9 +282,15 @@ def _candidate(
 LEX_TOL_M = 1e-9  # ko = 0: positions this close count as exact, then least Fo wins
 
 
-def _best(cands: list[_Candidate], ko: float) -> _Candidate:
+def _best(
+    cands: list[_Candidate], ko: float, bodies_of: tuple[Mesh, Geometry] | None = None
+) -> _Candidate:
+    """The best feasible candidate by F; with ``bodies_of`` a collision-free one first."""
     ok = [c for c in cands if c.feasible()]
     pool = ok or cands
+    if bodies_of is not None and ok:
+        clear = [c for c in ok if c.clearance(*bodies_of).clear]
+        pool = clear or ok
 
     def key(c: _Candidate) -> tuple[float, float]:
         f = c.ev.F if np.isfinite(c.ev.F) else np.inf
@@ -291,10 +331,18 @@ def _polish(
 
 
 def _solution(
-    best: _Candidate, ko: float, kp: float, t0: float, iters: int, geom: Geometry
+    best: _Candidate,
+    ko: float,
+    kp: float,
+    t0: float,
+    iters: int,
+    geom: Geometry,
+    mesh: Mesh | None = None,
 ) -> IKSolution:
+    """The solution of a candidate; with ``mesh`` its bodies are checked for clearance."""
     ev = best.ev
     ok = best.feasible()
+    c = best.clearance(mesh, geom) if mesh is not None else None
     status = best.status if ok else f"infeasible ({best.status}; loop {ev.loop_residual_m:.1e} m)"
     return IKSolution(
         alpha=ev.q[0].copy(),
@@ -319,6 +367,9 @@ def _solution(
         active_limits=active_limits(ev.q, geom),
         mode=best.mode,
         lam_g=best.lam_g,
+        domain_margin=ev.domain_margin,
+        min_clearance_mm=c.min_mm if c is not None else float("nan"),
+        clearance_between=c.between if c is not None else "",
     )
 
 
@@ -335,11 +386,15 @@ def solve(
     """Cold solve of eq. 13 for ``surface`` (multi-start over yaw, continuation, polish).
 
     ``backend`` "ipopt" (casadi, exact Hessians) or "slsqp" (scipy, the measured baseline).
+    Among the feasible candidates a collision-free one wins over a colliding one.
+    ``time_s`` of the result is the solve alone (loading or building the compiled
+    problem is not counted: see :meth:`.problem.Problem.load`).
     """
-    t0 = time.perf_counter()
     if ko < 0 or kp < 0 or (ko == 0 and kp == 0):
         raise IKError(f"weights must be >= 0 and not both zero (ko={ko}, kp={kp})")
     prob = problem_for(mesh, surface, geom)
+    prob.load()
+    t0 = time.perf_counter()
     iters = 0
     branches: list[_Candidate] = []
     for yaw_deg in yaw_starts_deg:
@@ -365,49 +420,89 @@ def solve(
         polished = _polish(prob, c, surface, ko, kp, backend)
         iters += sum(p.iters for p in polished)
         cands += polished
-    best = _best(cands, ko)
-    return _solution(best, ko, kp, t0, iters, geom)
+    best = _best(cands, ko, (mesh, geom))
+    return _solution(best, ko, kp, t0, iters, geom, mesh)
 
 
-def _kkt_newton(
-    fn: Any,
-    x: FloatArray,
-    lam: FloatArray,
-    p: FloatArray,
-    fixed: NDArray[np.bool_],
-    max_iter: int = 8,
+@dataclass
+class _Piece:
+    """The Newton system of one smooth piece at fixed active set: which variables sit on a
+    bound, which constraint rows hold as equalities, and their targets."""
+
+    prob: Problem
+    mode: str
+    p: FloatArray
+    at_lo: NDArray[np.bool_]
+    at_hi: NDArray[np.bool_]
+    rows: NDArray[np.bool_]  # equalities, plus the domain rows that are active
+    target: FloatArray  # right-hand side of each row (0, or DOMAIN_MARGIN)
+
+    @property
+    def fixed(self) -> NDArray[np.bool_]:
+        return self.at_lo | self.at_hi
+
+    def hold(self, x: FloatArray) -> FloatArray:
+        """``x`` with the fixed variables put on their bounds."""
+        return np.where(self.at_lo, self.prob.lbx, np.where(self.at_hi, self.prob.ubx, x))
+
+
+def _piece(
+    prob: Problem, mode: str, p: FloatArray, x: FloatArray, lam: FloatArray
+) -> _Piece:
+    """The active set a previous point (x, lam) implies: variables on a bound are held, domain
+    rows with a (negative, lower-bound) multiplier are active."""
+    span = np.where(np.isfinite(prob.ubx - prob.lbx), prob.ubx - prob.lbx, 1.0)
+    at_lo = (x - prob.lbx) <= 1e-6 * span
+    at_hi = (prob.ubx - x) <= 1e-6 * span
+    lbg, _ = prob.g_bounds(mode)
+    rows = np.ones(lbg.size, dtype=bool)
+    n_eq = lbg.size - prob.n_dom
+    rows[n_eq:] = lam[n_eq:] < -1e-12
+    return _Piece(prob, mode, p, at_lo, at_hi, rows, lbg)
+
+
+def _newton(
+    kkt: KKT, piece: _Piece, x: FloatArray, lam: FloatArray, max_iter: int
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, int, bool]:
-    """Newton on the KKT system of one smooth piece with the ``fixed`` variables held.
+    """Newton on the KKT equations of ``piece``: returns x, lam, grad f, jac g (of the last
+    evaluation), iterations and whether it converged.
 
-    Returns x, lam, grad f, jac g (at the result), iterations, converged.
+    A step shorter than 1e-10 ends the iteration without another evaluation: Newton
+    converges quadratically, the residual after it is far below the tolerances.
     """
-    free = ~fixed
+    free = ~piece.fixed
+    rows = piece.rows
     n_f = int(free.sum())
-    x, lam = x.copy(), lam.copy()
+    x, lam = piece.hold(x), np.where(rows, lam, 0.0)
+    grad = J = np.zeros(0)
     for it in range(1, max_iter + 1):
-        grad, g, J, H = (np.asarray(v) for v in fn(x, p, lam))
-        grad, g = grad.ravel(), g.ravel()
-        stat = grad[free] + J[:, free].T @ lam
-        if it > 1 and np.max(np.abs(g)) < 1e-10 and np.max(np.abs(stat)) < 1e-9:
+        grad, g, J, H = kkt(x, piece.p, lam)
+        Ja = J[rows][:, free]
+        ga = g[rows] - piece.target[rows]
+        stat = grad[free] + Ja.T @ lam[rows]
+        if np.max(np.abs(ga)) < 1e-10 and np.max(np.abs(stat)) < 1e-9:
             return x, lam, grad, J, it - 1, True
-        m = g.size
+        m = Ja.shape[0]
         K = np.zeros((n_f + m, n_f + m))
         K[:n_f, :n_f] = H[np.ix_(free, free)]
-        K[:n_f, n_f:] = J[:, free].T
-        K[n_f:, :n_f] = J[:, free]
+        K[:n_f, n_f:] = Ja.T
+        K[n_f:, :n_f] = Ja
         try:
-            sol = np.linalg.solve(K, -np.concatenate([grad[free], g]))
+            sol = np.linalg.solve(K, -np.concatenate([grad[free], ga]))
         except np.linalg.LinAlgError:
             return x, lam, grad, J, it, False
+        x = x.copy()
         x[free] += sol[:n_f]
-        lam = sol[n_f:]
-    grad, g, J, _ = (np.asarray(v) for v in fn(x, p, lam))
-    return x, lam, grad.ravel(), J, max_iter, bool(np.max(np.abs(g)) < 1e-8)
+        lam = np.zeros_like(lam)
+        lam[rows] = sol[n_f:]
+        if np.max(np.abs(sol[:n_f])) < 1e-10:
+            return x, lam, grad, J, it, True
+    return x, lam, grad, J, max_iter, False
 
 
 def _kink_ok(prob: Problem, mode: str, lam: FloatArray, ko: float, kp: float) -> bool:
     """Subgradient check: the kink piece stays optimal while |lambda| <= the norm's weight."""
-    n_loop = 6 * len(prob.mesh.loops)
+    n_loop = prob.n_loop
     n_nodes = prob.mesh.n_nodes - 1
     ok = True
     if mode in ("pos0", "both0"):
@@ -416,9 +511,26 @@ def _kink_ok(prob: Problem, mode: str, lam: FloatArray, ko: float, kp: float) ->
             np.linalg.norm(lam_d) <= OBJ_SCALE * kp * (1 + 1e-6)
         )
     if mode in ("ori0", "both0"):
-        lam_o = lam[-2 * n_nodes :]
+        start = n_loop + (n_nodes if mode == "both0" else 0)
+        lam_o = lam[start : start + 2 * n_nodes]
         ok &= bool(np.linalg.norm(lam_o) <= OBJ_SCALE * ko / (np.pi / 2) * (1 + 1e-6))
     return ok
+
+
+def _warm_start(
+    previous: IKSolution, surface: Surface, mesh: Mesh, geom: Geometry
+) -> tuple[Problem, str, FloatArray, FloatArray, FloatArray | None]:
+    """(problem, mode, x0, p, multipliers or None) of a warm start from ``previous``."""
+    prob = problem_for(mesh, surface, geom)
+    prob.load()
+    mode = previous.mode or "smooth"
+    q_prev = np.stack([previous.alpha, previous.beta, previous.tau, previous.l])
+    x0 = pack(q_prev, previous.yaw)
+    ko_obj = 1.0 if (mode == "pos0" and previous.ko == 0.0) else previous.ko
+    p = parameters(surface, ko_obj, previous.kp, *EPS_POLISH)
+    lam = previous.lam_g
+    lam0 = lam if lam is not None and lam.size == prob.n_g(mode) else None
+    return prob, mode, x0, p, lam0
 
 
 def resolve(
@@ -427,62 +539,126 @@ def resolve(
     *,
     mesh: Mesh = FO9,
     geom: Geometry = DEFAULT_GEOMETRY,
+    check_bodies: bool = True,
 ) -> IKSolution:
-    """Warm re-solve for a slightly changed ``surface`` from ``previous`` (control-rate path)."""
+    """Warm re-solve for a slightly changed ``surface`` from ``previous``.
+
+    Newton on the previous piece's KKT equations with primal active-set rounds
+    (variables leaving their bounds are fixed, those whose bound multiplier has the
+    wrong sign released; likewise the domain rows), then the subgradient check of a
+    kink piece; IPOPT from the previous point when any check fails. ``check_bodies``
+    adds the clearance check of the result (~1-2 ms).
+    """
+    prob, mode, x0, p, lam0 = _warm_start(previous, surface, mesh, geom)
     t0 = time.perf_counter()
     ko, kp = previous.ko, previous.kp
-    prob = problem_for(mesh, surface, geom)
-    mode = previous.mode or "smooth"
-    q_prev = np.stack([previous.alpha, previous.beta, previous.tau, previous.l])
-    x0 = pack(q_prev, previous.yaw)
-    ko_obj = 1.0 if (mode == "pos0" and ko == 0.0) else ko
-    p = parameters(surface, ko_obj, kp, *EPS_POLISH)
-    lam0 = (
-        previous.lam_g
-        if previous.lam_g is not None and previous.lam_g.size == prob.n_g(mode)
-        else None
-    )
-    span = np.where(np.isfinite(prob.ubx - prob.lbx), prob.ubx - prob.lbx, 1.0)
-    at_lo = (x0 - prob.lbx) <= 1e-6 * span
-    at_hi = (prob.ubx - x0) <= 1e-6 * span
-    x0 = np.where(at_lo, prob.lbx, np.where(at_hi, prob.ubx, x0))
+    body_mesh = mesh if check_bodies else None
     if lam0 is not None:
-        fn = prob.kkt(mode)
+        kkt = prob.kkt(mode)
+        piece = _piece(prob, mode, p, x0, lam0)
+        n_eq = piece.rows.size - prob.n_dom
         total = 0
-        for _ in range(4):  # primal active-set rounds
-            x, lam, grad, J, it, conv = _kkt_newton(fn, x0, lam0, p, at_lo | at_hi)
+        for _ in range(4):  # active-set rounds
+            x, lam, grad, J, it, conv = _newton(kkt, piece, x0, lam0, 8)
             total += it
             if not conv:
                 break
             lam_x = -(grad + J.T @ lam)  # bound multipliers (IPOPT sign: > 0 at an upper bound)
             below, above = x < prob.lbx - 1e-12, x > prob.ubx + 1e-12
-            wrong_lo, wrong_hi = at_lo & (lam_x > 1e-9), at_hi & (lam_x < -1e-9)
-            if below.any() or above.any() or wrong_lo.any() or wrong_hi.any():
-                at_lo = (at_lo | below) & ~wrong_lo
-                at_hi = (at_hi | above) & ~wrong_hi
-                x0 = np.where(at_lo, prob.lbx, np.where(at_hi, prob.ubx, x0))
+            wrong_lo, wrong_hi = piece.at_lo & (lam_x > 1e-9), piece.at_hi & (lam_x < -1e-9)
+            q, yaw = unpack(x, mesh.n_links)
+            ev = evaluate(q, yaw, surface, ko, kp, mesh, geom)
+            dom_rows = piece.rows[n_eq:]
+            enter = ~dom_rows & (ev.domain < DOMAIN_MARGIN * (1 - 1e-9))
+            leave = dom_rows & (lam[n_eq:] > 1e-12)
+            if below.any() or above.any() or wrong_lo.any() or wrong_hi.any() or enter.any() \
+                    or leave.any():
+                piece.at_lo = (piece.at_lo | below) & ~wrong_lo
+                piece.at_hi = (piece.at_hi | above) & ~wrong_hi
+                piece.rows[n_eq:] = (dom_rows | enter) & ~leave
                 continue
             if not _kink_ok(prob, mode, lam, ko, kp):
                 break
-            out = {
-                "x": x,
-                "lam_g": lam,
-                "lam_x": lam_x,
-                "iters": total,
-                "status": "Solve_Succeeded",
-            }
-            cand = _candidate(prob, out, mode, surface, ko, kp)
+            cand = _Candidate(ev, mode, x, lam, lam_x, total, "Solve_Succeeded")
+            if ev.loop_residual_m > 1e-9:  # (rare) finish the closure like a cold solve
+                cand = _candidate(prob, {"x": x, "lam_g": lam, "lam_x": lam_x, "iters": total,
+                                         "status": "Solve_Succeeded"}, mode, surface, ko, kp)
             if cand.feasible():
-                sol = _solution(cand, ko, kp, t0, total, geom)
+                sol = _solution(cand, ko, kp, t0, total, geom, body_mesh)
                 return replace(sol, status="warm Newton")
             break
-        x0 = pack(q_prev, previous.yaw)
     # fallback: IPOPT from the previous point, in the previous piece and the smooth one
     cands = []
     for m in dict.fromkeys([mode, "smooth"]):
         ko_m = 1.0 if (m == "pos0" and ko == 0.0) else ko
         res = _ipopt(prob, m, x0, parameters(surface, ko_m, kp, *EPS_POLISH))
         cands.append(_candidate(prob, res, m, surface, ko, kp))
-    best = _best(cands, ko)
-    sol = _solution(best, ko, kp, t0, sum(c.iters for c in cands), geom)
+    best = _best(cands, ko, (mesh, geom) if check_bodies else None)
+    sol = _solution(best, ko, kp, t0, sum(c.iters for c in cands), geom, body_mesh)
     return replace(sol, status=f"warm IPOPT ({sol.status})")
+
+
+def _multipliers(kkt: KKT, piece: _Piece, x: FloatArray) -> FloatArray:
+    """Least-squares constraint multipliers at ``x`` (stationarity on the free variables)."""
+    lam = np.zeros(piece.rows.size)
+    grad, _, J, _ = kkt(x, piece.p, lam)
+    free = ~piece.fixed
+    lam[piece.rows] = -np.linalg.lstsq(J[piece.rows][:, free].T, grad[free], rcond=None)[0]
+    return lam
+
+
+def _project_closure(q: FloatArray, fixed: NDArray[np.bool_], mesh: Mesh, geom: Geometry,
+                     iters: int = 2) -> FloatArray:
+    """Minimum-norm Gauss-Newton steps back onto the loop closure over the free joints."""
+    fns = kinematics_functions(mesh, geom)
+    x = q.reshape(-1).copy()
+    free = ~fixed[:-1]
+    scale = np.concatenate([np.ones(3 * mesh.n_links), np.full(mesh.n_links, 1e-2)])[free]
+    for _ in range(iters):
+        r = fns["res24"](x).ravel()
+        if np.max(np.abs(r)) <= CLOSURE_TOL:
+            break
+        J = fns["jac24"](x)[:, free] * scale
+        try:
+            step = J.T @ np.linalg.solve(J @ J.T, r)
+        except np.linalg.LinAlgError:  # singular closure (near the flat pose)
+            step = np.linalg.lstsq(J, r, rcond=1e-12)[0]
+        x[free] -= scale * step
+    return x.reshape(q.shape)
+
+
+def dk_step(
+    previous: IKSolution,
+    surface: Surface,
+    *,
+    mesh: Mesh = FO9,
+    geom: Geometry = DEFAULT_GEOMETRY,
+) -> IKSolution:
+    """One differential-kinematics step: the joints for a slightly changed ``surface``.
+
+    Pure and of fixed cost (for a loop calling it at hundreds of Hz): one Newton step
+    of the previous piece's KKT equations at the new surface parameters (the first-order
+    update of the optimum: its Jacobian is the sensitivity of the optimality conditions),
+    the joints clipped into their limits, then two minimum-norm Gauss-Newton steps back
+    onto the loop closure. The result carries the predicted errors d, a, F of the new
+    pose, its multipliers for the next step, ``converged`` = closed and inside the
+    limits and the domain, status "dk step". No clearance check, no fallback: call
+    :func:`resolve` when the surface moved far or ``converged`` is False.
+    """
+    prob, mode, x0, p, lam0 = _warm_start(previous, surface, mesh, geom)
+    t0 = time.perf_counter()
+    kkt = prob.kkt(mode)
+    lbg, _ = prob.g_bounds(mode)
+    if lam0 is None:
+        lam0 = _multipliers(kkt, _piece(prob, mode, p, x0, np.zeros(lbg.size)), x0)
+    piece = _piece(prob, mode, p, x0, lam0)
+    x, lam, _, _, it, _ = _newton(kkt, piece, x0, lam0, 1)
+    x = np.clip(x, prob.lbx, prob.ubx)
+    span = np.where(np.isfinite(prob.ubx - prob.lbx), prob.ubx - prob.lbx, 1.0)
+    fixed = ((x - prob.lbx) <= 1e-9 * span) | ((prob.ubx - x) <= 1e-9 * span)
+    q, yaw = unpack(x, mesh.n_links)
+    q = _project_closure(q, fixed, mesh, geom)
+    x = pack(q, yaw)
+    ev = evaluate(q, yaw, surface, previous.ko, previous.kp, mesh, geom)
+    cand = _Candidate(ev, mode, x, lam, np.zeros(prob.n_x), it, "dk step")
+    return replace(_solution(cand, previous.ko, previous.kp, t0, it, geom), status="dk step")

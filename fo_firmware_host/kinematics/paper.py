@@ -1,5 +1,11 @@
 """The paper's Tables 3 and 4 (figures as printed) and the functions that rerun them.
 
+"Rendered" (Table 4): the paper's error limits (every |d| < 1 mm, a < 10 deg)
+*and* physically there: every surface point inside the real surface's domain
+with the margin, and no two bodies closer than the clearance
+(docs/kinematics.md, "Rendered"). Each Table 4 entry names the limit that
+stops it: what fails at the first curvature past rho_max.
+
 Table 4 naming: the paper calls one column "concave" and the other "convex"
 and argues (section 4.1) that "concave" renders better because the node
 centres then lie on a parallel curve of *smaller* curvature. The node centres
@@ -16,9 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .bodies import CLEARANCE
 from .ik import resolve, solve
 from .solution import IKSolution
-from .surfaces import Cylinder, Paraboloid, Sphere, Surface
+from .surfaces import DOMAIN_MARGIN, Cylinder, Paraboloid, Sphere, Surface
 
 TABLE3_CASES: tuple[tuple[float, float], ...] = ((4.0, 2.0), (4.0, -2.0), (4.0, 4.0), (8.0, 2.0))
 TABLE3_KO: tuple[float, ...] = (0.0, 0.01, 0.1)
@@ -137,9 +144,40 @@ RENDER_D_MM = 1.0
 RENDER_A_DEG = 10.0
 
 
-def rendered(sol: IKSolution) -> bool:
+def errors_ok(sol: IKSolution) -> bool:
     """The paper's criterion: every position error < 1 mm and orientation error < 10 deg."""
     return sol.converged and sol.dm_mm < RENDER_D_MM and sol.am_deg < RENDER_A_DEG
+
+
+def rendered(sol: IKSolution) -> bool:
+    """The paper's error criterion, and the pose physically there (in the domain, clear)."""
+    return errors_ok(sol) and sol.in_domain and sol.clear
+
+
+def why_not(sol: IKSolution) -> str:
+    """The limit that keeps ``sol`` from being rendered ("" if it is rendered).
+
+    "collision: ..." (bodies closer than the clearance), else, when the errors are too
+    large, the constraints that hold the pose there: "joint limit: ...", "domain: ..."
+    (a surface point on the domain margin), or "kinematics" (none active: the loops
+    alone); "no closed pose" when the solver found none.
+    """
+    if not sol.converged:
+        return f"no closed pose ({sol.status})"
+    if not sol.clear:
+        return (f"collision: {sol.clearance_between} at {sol.min_clearance_mm:.2f} mm"
+                f" (< {CLEARANCE * 1e3:g} mm)")
+    if not sol.in_domain:
+        return f"domain: margin {sol.domain_margin:.3g} < {DOMAIN_MARGIN:g}"
+    if errors_ok(sol):
+        return ""
+    err = f"dm {sol.dm_mm:.2f} mm, am {sol.am_deg:.1f} deg"
+    kinds = []
+    if sol.active_limits:
+        kinds.append("joint limit: " + ", ".join(sol.active_limits))
+    if "domain" in sol.binding:
+        kinds.append(f"domain: margin {sol.domain_margin:.3g}")
+    return "; ".join(kinds) + f" ({err})" if kinds else f"kinematics ({err})"
 
 
 def table3(
@@ -159,6 +197,8 @@ class CurvatureResult:
     solution: IKSolution  # at rho_max
     solves: int
     time_s: float
+    binding: str = ""  # why_not() at the first curvature past rho_max
+    points: tuple[tuple[float, IKSolution], ...] = ()  # every (signed rho, solution) tried
 
 
 def _make(kind: str) -> Callable[[float], Surface]:
@@ -168,43 +208,54 @@ def _make(kind: str) -> Callable[[float], Surface]:
 def max_curvature(
     kind: str, side: str, ko: float = TABLE4_KO, step: float | None = None, bisect: int = 6
 ) -> CurvatureResult:
-    """Sweep |rho| up by continuation (warm re-solves) until not rendered, then bisect."""
+    """Sweep |rho| up by continuation (warm re-solves) until not rendered, then bisect.
+
+    A warm re-solve that is not rendered is retried cold (all yaw branches, a
+    collision-free candidate first).
+    """
     t0 = time.perf_counter()
     make = _make(kind)
     sign = 1.0 if side == "bowl" else -1.0
     step = step if step is not None else (2.0 if kind == "cylinder" else 0.25)
+    points: list[tuple[float, IKSolution]] = []
+
+    def attempt(rho: float, warm: IKSolution | None) -> IKSolution:
+        surface = make(sign * rho)
+        sol = resolve(warm, surface) if warm is not None else solve(surface, ko)
+        if warm is not None and not rendered(sol):
+            sol = solve(surface, ko)
+        points.append((sign * rho, sol))
+        return sol
+
     rho = step
-    sol = solve(make(sign * rho), ko)
-    solves = 1
+    sol = attempt(rho, None)
     good: tuple[float, IKSolution] | None = (rho, sol) if rendered(sol) else None
-    bad = None if good else rho
+    bad: tuple[float, IKSolution] | None = None if good else (rho, sol)
     while good is not None and bad is None and rho < 400 * step:
         rho += step
-        nxt = resolve(good[1], make(sign * rho))
-        solves += 1
-        if not rendered(nxt):
-            nxt = solve(make(sign * rho), ko)
-            solves += 1
+        nxt = attempt(rho, good[1])
         if rendered(nxt):
             good = (rho, nxt)
         else:
-            bad = rho
+            bad = (rho, nxt)
+    solves = len(points)
     if good is None:
-        return CurvatureResult(kind, side, 0.0, sol, solves, time.perf_counter() - t0)
-    lo, hi = good[0], bad if bad is not None else good[0]
-    best = good[1]
-    for _ in range(bisect if bad is not None else 0):
-        mid = 0.5 * (lo + hi)
-        s = resolve(best, make(sign * mid))
-        solves += 1
-        if not rendered(s):
-            s = solve(make(sign * mid), ko)
-            solves += 1
+        assert bad is not None
+        return CurvatureResult(kind, side, 0.0, sol, solves, time.perf_counter() - t0,
+                               why_not(bad[1]), tuple(points))
+    lo, best = good
+    hi = bad
+    for _ in range(bisect if hi is not None else 0):
+        assert hi is not None
+        mid = 0.5 * (lo + hi[0])
+        s = attempt(mid, best)
         if rendered(s):
             lo, best = mid, s
         else:
-            hi = mid
-    return CurvatureResult(kind, side, float(lo), best, solves, time.perf_counter() - t0)
+            hi = (mid, s)
+    binding = why_not(hi[1]) if hi is not None else "none up to the sweep's end"
+    return CurvatureResult(kind, side, float(lo), best, len(points), time.perf_counter() - t0,
+                           binding, tuple(points))
 
 
 def table4(ko: float = TABLE4_KO) -> list[CurvatureResult]:

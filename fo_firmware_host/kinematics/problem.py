@@ -15,12 +15,24 @@ params; ko; kp; eps_p; eps_o]``. Four *modes* share the expressions:
 The modes ``pos0`` / ``ori0`` are where the exact optimum of the non-smooth
 problem lives when Fp or Fo vanish there; on them the remaining norm is
 smooth. Loop positions are constrained in mm and d in mm (scaling only).
+
+Constraint vector of every mode: ``[loops (=0); the mode's equations (=0);
+domain (>= DOMAIN_MARGIN)]``; the domain rows (one per node 2..N, only for
+surfaces with a domain: sphere, cylinder) keep every surface point inside the
+real surface with a margin (docs/kinematics.md, "Rendered").
+
+Instant start: :meth:`Problem.load` loads the natively compiled solvers of all
+four modes from the cache (:mod:`.compiled`), building them on first use; the
+expressions are only built when something has to be compiled (or when no
+compiler is available).
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -30,8 +42,8 @@ from numpy.typing import NDArray
 from . import compiled
 from .geometry import DEFAULT_GEOMETRY, Geometry
 from .mesh import Mesh
-from .surfaces import Surface
-from .symbolic import link_transforms, loop_residuals_24, node_frames
+from .surfaces import DOMAIN_MARGIN, Surface
+from .symbolic import kinematics_jobs, link_transforms, loop_residuals_24, node_frames
 
 FloatArray = NDArray[np.float64]
 
@@ -59,6 +71,7 @@ class Expressions:
     d: Any  # (N-1,) position errors, m
     a2: Any  # (N-1,) squared orientation errors, rad^2
     ortho: Any  # 2 (N-1): surface normal's x, y in the node frames
+    dom: Any  # (N-1,) domain margins 1 - rho^2 s (empty for surfaces defined everywhere)
     f_smooth: Any
     f_pos0: Any
     f_ori0: Any
@@ -79,13 +92,15 @@ def build_expressions(
     links = link_transforms(q, mesh, geom)
     loops = loop_residuals_24(q, mesh, geom, pos_scale=1e3, T=links)
     frames = node_frames(q, mesh, geom, T=links)
-    d, a2, ortho = [], [], []
+    d, a2, ortho, dom = [], [], [], []
     for T in frames[1:]:
         R, pc = T[:3, :3], T[:3, 3]
         ps = pc + 0.5 * geom.h * R[:, 2]
         xw, yw = cpsi * ps[0] - spsi * ps[1], spsi * ps[0] + cpsi * ps[1]
         z, fx, fy = surface.symbolic(xw, yw, sp)
         d.append(z - ps[2])
+        if surface.family_domain:
+            dom.append(surface.symbolic_domain(xw, yw, sp))
         nx_w, ny_w = -fx, -fy
         inv = 1.0 / ca.sqrt(fx**2 + fy**2 + 1.0)
         nb = ca.vertcat(cpsi * nx_w + spsi * ny_w, -spsi * nx_w + cpsi * ny_w, 1.0) * inv
@@ -104,6 +119,7 @@ def build_expressions(
         d=cse(dv),
         a2=cse(a2v),
         ortho=cse(ca.vertcat(*ortho)),
+        dom=cse(ca.vertcat(*dom)) if dom else sym(0, 1),
         f_smooth=cse(OBJ_SCALE * (w_o * fo + kp * fp)),
         f_pos0=cse(OBJ_SCALE * w_o * fo),
         f_ori0=cse(OBJ_SCALE * kp * fp),
@@ -111,16 +127,21 @@ def build_expressions(
 
 
 def mode_parts(ex: Expressions, mode: str) -> tuple[Any, Any]:
-    """(objective, equality constraints) of one mode."""
+    """(objective, constraints) of one mode: loops, the mode's equations, domain rows."""
     if mode == "smooth":
-        return ex.f_smooth, ex.loops
+        return ex.f_smooth, ca.vertcat(ex.loops, ex.dom)
     if mode == "pos0":
-        return ex.f_pos0, ca.vertcat(ex.loops, 1e3 * ex.d)
+        return ex.f_pos0, ca.vertcat(ex.loops, 1e3 * ex.d, ex.dom)
     if mode == "ori0":
-        return ex.f_ori0, ca.vertcat(ex.loops, ex.ortho)
+        return ex.f_ori0, ca.vertcat(ex.loops, ex.ortho, ex.dom)
     if mode == "both0":
-        return 0 * ex.f_smooth, ca.vertcat(ex.loops, 1e3 * ex.d, ex.ortho)
+        return 0 * ex.f_smooth, ca.vertcat(ex.loops, 1e3 * ex.d, ex.ortho, ex.dom)
     raise ValueError(f"unknown mode {mode!r}")
+
+
+def n_mode_equations(mode: str, n_free_nodes: int) -> int:
+    """Equations a mode adds after the loops (d = 0: one per node; a = 0: two per node)."""
+    return {"smooth": 0, "pos0": 1, "ori0": 2, "both0": 3}[mode] * n_free_nodes
 
 
 IPOPT_OPTIONS: dict[str, Any] = {
@@ -135,82 +156,174 @@ IPOPT_OPTIONS: dict[str, Any] = {
 }
 
 
+#: Families whose compiled problem can be cached across processes (FunctionSurface
+#: families are named after a Python object and cannot).
+CACHED_FAMILIES = ("quadric",)
+
+
+class KKT:
+    """(x, p, lam) -> (grad f, g, jac g, Hessian of the Lagrangian) of one mode, dense numpy.
+
+    Native (ctypes on the cached NLP library: the functions IPOPT itself uses) or
+    casadi's virtual machine as the fallback.
+    """
+
+    def __init__(self, library: Path | None, casadi_fn: Any = None) -> None:
+        self.native = library is not None
+        if library is not None:
+            fns = compiled.load_functions(library, ("nlp_grad_f", "nlp_jac_g", "nlp_hess_l"))
+            self._gf, self._jg, self._hl = fns["nlp_grad_f"], fns["nlp_jac_g"], fns["nlp_hess_l"]
+        self._fn = casadi_fn
+
+    def __call__(
+        self, x: FloatArray, p: FloatArray, lam: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        if not self.native:
+            grad, g, J, H = (np.asarray(v) for v in self._fn(x, p, lam))
+            return grad.ravel(), g.ravel(), J, H
+        grad = self._gf(x, p)[1].copy()
+        g = self._jg(x, p)[0].copy()
+        J = self._jg.dense(1).copy()
+        self._hl(x, p, 1.0, lam)
+        U = self._hl.dense(0)  # upper triangle
+        H = U + U.T
+        H[np.diag_indices_from(H)] -= np.diag(U)
+        return grad, g, J, H
+
+
 @dataclass
 class Problem:
-    """Compiled solvers and evaluation functions of one (mesh, surface family, geometry)."""
+    """Solvers and KKT functions of one (mesh, surface family, geometry).
+
+    :meth:`load` (called by the solvers) loads them from the compiled cache, building it on
+    first use; ``build_s`` is how long that took in this process (0 when cached).
+    """
 
     mesh: Mesh
     geom: Geometry
     family: str
-    symbolic_kind: str
-    exprs: Expressions
+    rep: Surface  # a member of the family (its parameters go in at solve time)
     lbx: FloatArray
     ubx: FloatArray
+    build_s: float = 0.0
+    _exprs: Expressions | None = None
     _solvers: dict[str, Any] = field(default_factory=dict)
-    _kkt: dict[str, Any] = field(default_factory=dict)
+    _kkt: dict[str, KKT] = field(default_factory=dict)
+    _first: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_x(self) -> int:
         return 4 * self.mesh.n_links + 1
 
-    def _nlpsol(self, mode: str, build: bool) -> Any:
+    @property
+    def n_loop(self) -> int:
+        return 6 * len(self.mesh.loops)
+
+    @property
+    def n_dom(self) -> int:
+        """Domain rows (one per node 2..N for families with a domain)."""
+        return self.mesh.n_nodes - 1 if self.rep.family_domain else 0
+
+    def n_g(self, mode: str) -> int:
+        return self.n_loop + n_mode_equations(mode, self.mesh.n_nodes - 1) + self.n_dom
+
+    def g_bounds(self, mode: str) -> tuple[FloatArray, FloatArray]:
+        """(lbg, ubg): equalities at 0, domain rows >= DOMAIN_MARGIN."""
+        n_eq = self.n_g(mode) - self.n_dom
+        lbg = np.concatenate([np.zeros(n_eq), np.full(self.n_dom, DOMAIN_MARGIN)])
+        ubg = np.concatenate([np.zeros(n_eq), np.full(self.n_dom, np.inf)])
+        return lbg, ubg
+
+    @property
+    def exprs(self) -> Expressions:
+        """The symbolic problem (built on first use: only needed to compile or without gcc)."""
+        if self._exprs is None:
+            try:
+                self._exprs = build_expressions(self.mesh, self.rep, self.geom, ca.SX)
+            except TypeError:
+                self._exprs = build_expressions(self.mesh, self.rep, self.geom, ca.MX)
+        return self._exprs
+
+    @property
+    def cacheable(self) -> bool:
+        return self.family in CACHED_FAMILIES and compiled.available(self.mesh.n_nodes)
+
+    def library(self, mode: str) -> Path:
+        """Cache path of the compiled NLP functions of ``mode``."""
+        digest = compiled.key("ik", _mesh_key(self.mesh), self.family, mode,
+                              self.geom.as_dict(), IPOPT_OPTIONS)
+        return compiled.library_path(f"fo_ik_{self.mesh.name}_{self.family}_{mode}", digest)
+
+    def _casadi_solver(self, mode: str) -> Any:
         f, g = mode_parts(self.exprs, mode)
         nlp = {"x": self.exprs.x, "p": self.exprs.p, "f": f, "g": g}
         opts = dict(IPOPT_OPTIONS)
-        if self.symbolic_kind == "MX":
+        if isinstance(self.exprs.x, ca.MX):
             opts["ipopt.hessian_approximation"] = "limited-memory"
-            return ca.nlpsol(f"ik_{mode}", "ipopt", nlp, opts)
-        name = f"fo_ik_{self.mesh.name}_{self.family}_{mode}".replace(":", "_")
-        solver = ca.nlpsol(name, "ipopt", nlp, opts)
-        lib = compiled.nlp_library(solver, build)
-        return ca.nlpsol(name, "ipopt", lib, opts) if lib else solver
+        return ca.nlpsol(f"ik_{mode}", "ipopt", nlp, opts)
+
+    def load(self) -> float:
+        """Load every mode's solver and KKT function (building the cache on first use).
+
+        Returns the build time in seconds (0 when everything was cached or loaded).
+        """
+        if self._solvers:
+            return 0.0
+        if self.cacheable:
+            def writer(mode: str) -> compiled.Writer:
+                return lambda path: compiled.write_nlp(self._casadi_solver(mode))(path)
+
+            jobs = [(self.library(m), writer(m)) for m in MODES]
+            jobs += kinematics_jobs(self.mesh, self.geom)
+            what = f"{self.mesh.name} / {self.family}"
+            try:
+                self.build_s = compiled.build(jobs, what=what)
+            except RuntimeError as exc:  # no working compiler: casadi's VM below
+                print(f"fo: {exc}; solving uncompiled", file=sys.stderr)
+            else:
+                for m in MODES:
+                    lib = self.library(m)
+                    self._solvers[m] = ca.nlpsol(f"ik_{m}", "ipopt", str(lib), IPOPT_OPTIONS)
+                    self._kkt[m] = KKT(lib)
+                return self.build_s
+        for m in MODES:
+            self._solvers[m] = self._casadi_solver(m)
+            self._kkt[m] = KKT(None, self.kkt_function(m))
+        return self.build_s
 
     def solver(self, mode: str) -> Any:
-        """The IPOPT solver of one mode (built on first use; native functions if cached)."""
-        if mode not in self._solvers:
-            self._solvers[mode] = self._nlpsol(mode, build=False)
+        """The IPOPT solver of one mode."""
+        self.load()
         return self._solvers[mode]
 
-    def kkt_functions(self, mode: str) -> Any:
-        """casadi function (x, p, lam) -> (grad f, g, jac g, hess L) for KKT Newton steps."""
-        if mode not in self._kkt:
-            f, g = mode_parts(self.exprs, mode)
-            x, p = self.exprs.x, self.exprs.p
-            lam = type(x).sym("lam", g.shape[0])
-            lag = f + ca.dot(lam, g)
-            grad = ca.gradient(f, x)
-            hess = ca.hessian(lag, x)[0]
-            name = f"fo_kkt_{self.mesh.name}_{self.family}_{mode}".replace(":", "_")
-            self._kkt[mode] = ca.Function(name, [x, p, lam], [grad, g, ca.jacobian(g, x), hess])
+    def kkt(self, mode: str) -> KKT:
+        """The KKT function of one mode (native when the compiled cache is in use)."""
+        self.load()
         return self._kkt[mode]
+
+    def kkt_function(self, mode: str) -> Any:
+        """casadi function (x, p, lam) -> (grad f, g, jac g, hess L) (the uncompiled fallback)."""
+        f, g = mode_parts(self.exprs, mode)
+        x, p = self.exprs.x, self.exprs.p
+        lam = type(x).sym("lam", g.shape[0])
+        lag = f + ca.dot(lam, g)
+        hess = ca.hessian(lag, x)[0]
+        return ca.Function(f"fo_kkt_{mode}", [x, p, lam], [ca.gradient(f, x), g,
+                                                           ca.jacobian(g, x), hess])
 
     def first_order(self, mode: str) -> Any:
         """casadi function (x, p) -> (f, grad f, g, jac g) of one mode (for scipy baselines)."""
-        key = f"first:{mode}"
-        if key not in self._kkt:
+        if mode not in self._first:
             f, g = mode_parts(self.exprs, mode)
             x, p = self.exprs.x, self.exprs.p
-            self._kkt[key] = ca.Function(
+            self._first[mode] = ca.Function(
                 f"fo_first_{mode}", [x, p], [f, ca.gradient(f, x), g, ca.jacobian(g, x)]
             )
-        return self._kkt[key]
+        return self._first[mode]
 
-    def kkt(self, mode: str) -> Any:
-        """The KKT function of one mode, natively compiled when a compiled twin is cached."""
-        key = f"native:{mode}"
-        if key not in self._kkt:
-            self._kkt[key] = compiled.load(self.kkt_functions(mode))
-        return self._kkt[key]
 
-    def precompile(self, modes: tuple[str, ...] = MODES) -> None:
-        """Compile the KKT and NLP functions of ``modes`` (slow, once per machine)."""
-        for mode in modes:
-            self._kkt[f"native:{mode}"] = compiled.precompile(self.kkt_functions(mode))
-            if self.symbolic_kind == "SX":
-                self._solvers[mode] = self._nlpsol(mode, build=True)
-
-    def n_g(self, mode: str) -> int:
-        return int(mode_parts(self.exprs, mode)[1].shape[0])
+def _mesh_key(mesh: Mesh) -> tuple[Any, ...]:
+    return (mesh.name, mesh.links.tolist(), mesh.loops, mesh.tree)
 
 
 def _bounds(mesh: Mesh, geom: Geometry) -> tuple[FloatArray, FloatArray]:
@@ -223,13 +336,7 @@ def _bounds(mesh: Mesh, geom: Geometry) -> tuple[FloatArray, FloatArray]:
 @lru_cache(maxsize=32)
 def _problem(mesh: Mesh, family: str, surface: Surface, geom: Geometry) -> Problem:
     lbx, ubx = _bounds(mesh, geom)
-    try:
-        ex = build_expressions(mesh, surface, geom, ca.SX)
-        kind = "SX"
-    except TypeError:
-        ex = build_expressions(mesh, surface, geom, ca.MX)
-        kind = "MX"
-    return Problem(mesh, geom, family, kind, ex, lbx, ubx)
+    return Problem(mesh, geom, family, surface, lbx, ubx)
 
 
 _FAMILY_REP: dict[str, Surface] = {}

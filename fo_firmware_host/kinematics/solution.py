@@ -7,6 +7,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from .bodies import CLEARANCE
+from .surfaces import DOMAIN_MARGIN
+
 FloatArray = NDArray[np.float64]
 
 
@@ -43,6 +46,33 @@ class IKSolution:
     # warm re-solve state (added by the solver; defaults keep older constructors valid)
     mode: str = ""  # piece of the optimum: smooth, pos0 (d=0), ori0 (a=0), both0
     lam_g: FloatArray | None = field(default=None, repr=False, compare=False)  # multipliers
+    # physical checks (docs/kinematics.md, "Rendered"); NaN = not checked (e.g. read from a
+    # table: `kinematics.ik.check` fills them in)
+    domain_margin: float = float("nan")  # least 1 - rho^2 s over the nodes (inf: no domain)
+    min_clearance_mm: float = float("nan")  # least gap between bodies (< 0: interpenetrate)
+    clearance_between: str = ""  # the closest bodies, e.g. "nodes 2-3"
+
+    @property
+    def in_domain(self) -> bool:
+        """Every node's surface point inside the real surface with the margin (False: unchecked)."""
+        return bool(self.domain_margin >= DOMAIN_MARGIN * (1.0 - 1e-6))
+
+    @property
+    def clear(self) -> bool:
+        """No two bodies closer than the clearance (False: unchecked)."""
+        return bool(self.min_clearance_mm >= CLEARANCE * 1e3 * (1.0 - 1e-6))
+
+    @property
+    def binding(self) -> tuple[str, ...]:
+        """The kinds of limit the pose sits on: "joint limit", "domain", "collision"."""
+        out = []
+        if self.active_limits:
+            out.append("joint limit")
+        if self.domain_margin <= DOMAIN_MARGIN * (1.0 + 1e-4):
+            out.append("domain")
+        if self.min_clearance_mm < CLEARANCE * 1e3 * (1.0 - 1e-6):
+            out.append("collision")
+        return tuple(out)
 
     @property
     def dm_mm(self) -> float:

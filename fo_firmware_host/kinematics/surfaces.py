@@ -13,6 +13,12 @@ as parameters so one compiled problem serves a whole family (``family``,
   not exist: numpy gives NaN; the symbolic form is continued (the root is
   clamped) only so that an optimiser can step back.
 - :class:`FunctionSurface`: any f with its gradient, as Python callables.
+
+The paraboloid, sphere and cylinder share one symbolic family, ``quadric``:
+z = z0 + A x^2 + B y^2 + rho s / (1 + sqrt(1 - rho^2 s)), s = cx x^2 + cy y^2,
+parameters ``[A, B, rho, cx, cy, z0]``; so one compiled problem (built once per
+machine, :mod:`.compiled`) serves every shape of the paper. Its domain rows
+1 - rho^2 s are identically 1 for a paraboloid.
 """
 
 from __future__ import annotations
@@ -32,6 +38,11 @@ from .geometry import DEFAULT_GEOMETRY
 FloatArray = NDArray[np.float64]
 Z0 = 0.5 * DEFAULT_GEOMETRY.h  # node 1's top surface sits at h/2
 _CLAMP = 1e-6  # smallest root argument of the symbolic sphere / cylinder
+#: A node's surface point counts as inside a sphere's / cylinder's domain when the root
+#: argument 1 - rho^2 s (= cos^2 of the surface's tilt there) is at least this: tilt <= 84.3
+#: deg, 10^4 times the clamp above, so the clamp is never active at a solution
+#: (docs/kinematics.md, "Rendered").
+DOMAIN_MARGIN = 0.01
 
 
 class Surface(ABC):
@@ -60,6 +71,20 @@ class Surface(ABC):
         """The member of this family with parameters ``p``."""
         raise NotImplementedError(f"{type(self).__name__} has no parameters")
 
+    #: whether the surface exists only on part of the plane (then :meth:`domain` matters)
+    has_domain: bool = False
+    #: whether the family's symbolic form has domain rows (:meth:`symbolic_domain`)
+    family_domain: bool = False
+
+    def domain(self, x: FloatArray, y: FloatArray) -> FloatArray:
+        """How far inside the domain (x, y) lies: >= DOMAIN_MARGIN counts as inside; inf if the
+        surface is defined everywhere."""
+        return np.full(np.broadcast(np.asarray(x), np.asarray(y)).shape, np.inf)
+
+    def symbolic_domain(self, x: Any, y: Any, p: Any) -> Any:
+        """casadi form of :meth:`domain` (for families with ``family_domain``)."""
+        raise NotImplementedError(f"{type(self).__name__} is defined everywhere")
+
     def normal(self, x: FloatArray, y: FloatArray) -> FloatArray:
         """Unit normal (-fx, -fy, 1) / norm, shape ``x.shape + (3,)``."""
         fx, fy = self.gradient(np.asarray(x, float), np.asarray(y, float))
@@ -71,20 +96,37 @@ class Surface(ABC):
         return repr(self)
 
 
+class _QuadricFamily(Surface):
+    """The shared symbolic family of :class:`Paraboloid`, :class:`Sphere` and :class:`Cylinder`."""
+
+    family = "quadric"
+    family_domain = True
+
+    def symbolic(self, x: Any, y: Any, p: Any) -> tuple[Any, Any, Any]:
+        A, B, rho, cx, cy, z0 = (p[k] for k in range(6))
+        s = cx * x**2 + cy * y**2
+        root = ca.sqrt(ca.fmax(1.0 - rho**2 * s, _CLAMP))
+        k = rho / root
+        z = z0 + A * x**2 + B * y**2 + rho * s / (1.0 + root)
+        return z, 2 * A * x + k * cx * x, 2 * B * y + k * cy * y
+
+    def symbolic_domain(self, x: Any, y: Any, p: Any) -> Any:
+        return 1.0 - p[2] ** 2 * (p[3] * x**2 + p[4] * y**2)
+
+
 @dataclass(frozen=True)
-class Paraboloid(Surface):
+class Paraboloid(_QuadricFamily):
     """z = A x^2 + B y^2 + z0 (A, B in 1/m; positive values bend the surface up)."""
 
     A: float
     B: float
     z0: float = Z0
-    family: str = field(default="paraboloid", init=False, repr=False)
 
     def params(self) -> FloatArray:
-        return np.array([self.A, self.B, self.z0])
+        return np.array([self.A, self.B, 0.0, 0.0, 0.0, self.z0])
 
     def with_params(self, p: FloatArray) -> Paraboloid:
-        return Paraboloid(float(p[0]), float(p[1]), float(p[2]))
+        return Paraboloid(float(p[0]), float(p[1]), float(p[5]))
 
     def height(self, x: FloatArray, y: FloatArray) -> FloatArray:
         return np.asarray(self.A * x**2 + self.B * y**2 + self.z0)
@@ -92,29 +134,31 @@ class Paraboloid(Surface):
     def gradient(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
         return np.asarray(2 * self.A * x), np.asarray(2 * self.B * y)
 
-    def symbolic(self, x: Any, y: Any, p: Any) -> tuple[Any, Any, Any]:
-        return p[0] * x**2 + p[1] * y**2 + p[2], 2 * p[0] * x, 2 * p[1] * y
-
     def describe(self) -> str:
         return f"paraboloid A={self.A:g} B={self.B:g} 1/m"
 
 
 @dataclass(frozen=True)
-class _Quadric(Surface):
+class _Quadric(_QuadricFamily):
     """Exact sphere or cylinder of signed curvature rho (1/m) through (0, 0, z0)."""
 
     rho: float
     z0: float = Z0
     _cyl: bool = field(default=False, init=False, repr=False)
+    has_domain = True
 
     def params(self) -> FloatArray:
-        return np.array([self.rho, self.z0])
+        return np.array([0.0, 0.0, self.rho, 1.0, 0.0 if self._cyl else 1.0, self.z0])
 
     def with_params(self, p: FloatArray) -> _Quadric:
-        return type(self)(float(p[0]), float(p[1]))
+        return type(self)(float(p[2]), float(p[5]))
 
     def _s(self, x: Any, y: Any) -> Any:
         return x**2 if self._cyl else x**2 + y**2
+
+    def domain(self, x: FloatArray, y: FloatArray) -> FloatArray:
+        """The root argument 1 - rho^2 s (cos^2 of the surface's tilt; < 0 outside)."""
+        return np.asarray(1.0 - self.rho**2 * self._s(np.asarray(x, float), np.asarray(y, float)))
 
     def height(self, x: FloatArray, y: FloatArray) -> FloatArray:
         s = self._s(np.asarray(x, float), np.asarray(y, float))
@@ -128,13 +172,6 @@ class _Quadric(Surface):
             k = self.rho / np.sqrt(1.0 - self.rho**2 * self._s(x, y))
         return k * x, (np.zeros_like(y) if self._cyl else k * y) + 0.0 * k
 
-    def symbolic(self, x: Any, y: Any, p: Any) -> tuple[Any, Any, Any]:
-        rho, z0 = p[0], p[1]
-        s = self._s(x, y)
-        root = ca.sqrt(ca.fmax(1.0 - rho**2 * s, _CLAMP))
-        k = rho / root
-        return z0 + rho * s / (1.0 + root), k * x, (0.0 * y if self._cyl else k * y)
-
     def describe(self) -> str:
         kind = "cylinder" if self._cyl else "sphere"
         shape = "bowl" if self.rho > 0 else "dome" if self.rho < 0 else "flat"
@@ -145,15 +182,12 @@ class _Quadric(Surface):
 class Sphere(_Quadric):
     """Exact sphere z = z0 + rho s / (1 + sqrt(1 - rho^2 s)), s = x^2 + y^2."""
 
-    family: str = field(default="sphere", init=False, repr=False)
-
 
 @dataclass(frozen=True)
 class Cylinder(_Quadric):
     """Exact cylinder about the y axis: as :class:`Sphere` with s = x^2."""
 
     _cyl: bool = field(default=True, init=False, repr=False)
-    family: str = field(default="cylinder", init=False, repr=False)
 
 
 @dataclass(frozen=True, eq=False)

@@ -8,11 +8,13 @@ Works on casadi SX or MX symbols alike. ``q`` is a casadi column of length
 from __future__ import annotations
 
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
+from . import compiled
 from .geometry import DEFAULT_GEOMETRY, Geometry
 from .mesh import Mesh
 
@@ -129,16 +131,68 @@ def node_frames(
     return [by_path[path] for path in mesh.tree]
 
 
-@lru_cache(maxsize=16)
-def kinematics_functions(mesh: Mesh, geom: Geometry = DEFAULT_GEOMETRY) -> dict[str, Any]:
-    """casadi functions of q: res24, jac24, passive24, res48 and frames (4N x 4 stack)."""
+_KIN_NAMES = ("res24", "jac24", "passive24", "res48", "frames")
+
+
+def _kinematics_casadi(mesh: Mesh, geom: Geometry) -> dict[str, Any]:
     q = ca.SX.sym("q", 4 * mesh.n_links)
     r24 = loop_residuals_24(q, mesh, geom)
     frames = ca.vertcat(*node_frames(q, mesh, geom))
-    return {
-        "res24": ca.Function("res24", [q], [r24]),
-        "jac24": ca.Function("jac24", [q], [ca.jacobian(r24, q)]),
-        "passive24": ca.Function("passive24", [q], [r24, ca.jacobian(r24, q[2 * mesh.n_links :])]),
-        "res48": ca.Function("res48", [q], [loop_residuals_48(q, mesh, geom)]),
-        "frames": ca.Function("frames", [q], [frames]),
+    outs = {
+        "res24": [r24],
+        "jac24": [ca.jacobian(r24, q)],
+        "passive24": [r24, ca.jacobian(r24, q[2 * mesh.n_links :])],
+        "res48": [loop_residuals_48(q, mesh, geom)],
+        "frames": [frames],
     }
+    return {k: ca.Function(f"fo_kin_{k}", [q], v) for k, v in outs.items()}
+
+
+def _kinematics_library(mesh: Mesh, geom: Geometry) -> Path:
+    digest = compiled.key("kin", mesh.name, mesh.links.tolist(), mesh.loops, mesh.tree,
+                          geom.as_dict())
+    return compiled.library_path(f"fo_kin_{mesh.name}", digest)
+
+
+def kinematics_jobs(mesh: Mesh, geom: Geometry) -> list[tuple[Path, compiled.Writer]]:
+    """The compile job of the kinematics library (for a batch build with the solvers)."""
+    if not compiled.available(mesh.n_nodes):
+        return []
+
+    def write(path: Path) -> None:
+        compiled.write_functions(list(_kinematics_casadi(mesh, geom).values()))(path)
+
+    return [(_kinematics_library(mesh, geom), write)]
+
+
+class _Dense:
+    """A kinematics function returning dense numpy arrays (one, or a tuple for several)."""
+
+    def __init__(self, native: compiled.NativeFunction | None, fn: Any) -> None:
+        self._native, self._fn = native, fn
+
+    def __call__(self, q: Any) -> Any:
+        if self._native is None:
+            out = self._fn(q)
+            return tuple(np.asarray(v) for v in out) if isinstance(out, tuple) else np.asarray(out)
+        self._native(q)
+        outs = [self._native.dense(i).copy() for i in range(len(self._native.outputs))]
+        return outs[0] if len(outs) == 1 else tuple(outs)
+
+
+@lru_cache(maxsize=16)
+def kinematics_functions(mesh: Mesh, geom: Geometry = DEFAULT_GEOMETRY) -> dict[str, Any]:
+    """Functions of q returning numpy arrays: res24, jac24, passive24 (res24 and the passive
+    Jacobian), res48 and frames (4N x 4 stack); native from the compiled cache (built on
+    first use), casadi's VM without a compiler."""
+    jobs = kinematics_jobs(mesh, geom)
+    path: Path | None = None
+    if jobs:
+        try:
+            compiled.build(jobs, what=f"{mesh.name} kinematics")
+            path = jobs[0][0]
+        except RuntimeError:
+            path = None
+    if path is not None:
+        return {k: _Dense(compiled.NativeFunction(path, f"fo_kin_{k}"), None) for k in _KIN_NAMES}
+    return {k: _Dense(None, f) for k, f in _kinematics_casadi(mesh, geom).items()}

@@ -26,7 +26,8 @@ def flat_solution(ko: float = 0.1, kp: float = 1.0) -> IKSolution:
     return IKSolution(alpha=q[0], beta=q[1], tau=q[2], l=q[3], yaw=0.0, nodes=nodes,
                       normals=normals, d=np.zeros(8), a=np.zeros(8), F=0.0, Fp=0.0, Fo=0.0,
                       ko=ko, kp=kp, loop_residual_m=0.0, converged=True, status="ok",
-                      time_s=0.0, iterations=0)
+                      time_s=0.0, iterations=0, domain_margin=float("inf"),
+                      min_clearance_mm=(g.spacing - g.w) * 1e3, clearance_between="nodes 1-2")
 
 
 def perturbed_solution(seed: int, ko: float = 0.1, kp: float = 1.0) -> IKSolution:

@@ -61,6 +61,8 @@ def test_max_rendered_is_contiguous_from_flat() -> None:
     assert max_rendered(pts, +1) == 1  # 3 is under the limit again, but 2 is not
     assert max_rendered(pts, -1) == 2
     assert not rendered(dataclasses.replace(pts[3][1], converged=False))
+    assert not rendered(dataclasses.replace(pts[3][1], min_clearance_mm=-0.2))  # collision
+    assert not rendered(dataclasses.replace(pts[3][1], domain_margin=0.0))  # on the edge
 
 
 def test_plot_sweep_and_table(tmp_path: Path) -> None:
