@@ -172,6 +172,11 @@ def run_table(args: argparse.Namespace, solver: Solver = solve_shape) -> int:
 
     spec = load_spec(args.spec)
     shapes = spec.shapes
+    if solver is solve_shape and shapes:  # build the compiled cache once, not in every worker
+        from fo_firmware_host.kinematics.mesh import FO9
+        from fo_firmware_host.kinematics.problem import problem_for
+
+        problem_for(FO9, shapes[0].surface()).load()
     err = Console(stderr=True)
     progress = Progress(TextColumn("solving"), BarColumn(), MofNCompleteColumn(),
                         TimeElapsedColumn(), TimeRemainingColumn(),

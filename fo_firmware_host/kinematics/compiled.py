@@ -3,8 +3,8 @@
 How it works
 ------------
 A library is named by a *key*: a hash of everything its code depends on (the
-package and casadi versions, the source of this package's kinematics modules,
-and what the caller adds: geometry, mesh, surface family, mode, solver
+package and casadi versions, the source of the kinematics modules that build
+the expressions, and what the caller adds: geometry, mesh, surface family, mode, solver
 options, compiler flags). A stale library simply has another key and is never
 loaded; the new one is built on first use. Building generates the C code
 with casadi into a temporary directory and lets gcc write a temporary file
@@ -68,17 +68,21 @@ def available(n_nodes: int = 0) -> bool:
             and n_nodes <= NATIVE_MAX_NODES)
 
 
+#: The modules whose source determines the generated code (the expressions).
+CODE_MODULES = ("geometry.py", "mesh.py", "problem.py", "surfaces.py", "symbolic.py")
+
+
 @lru_cache(maxsize=1)
 def source_digest() -> str:
-    """Hash of the kinematics modules' source, the package and casadi versions."""
+    """Hash of the source of :data:`CODE_MODULES`, the package and casadi versions."""
     try:
         version = importlib.metadata.version("formable-object")
     except importlib.metadata.PackageNotFoundError:  # run from a source tree
         version = "source"
     h = hashlib.sha256(f"{version}|{ca.CasadiMeta.version()}|{' '.join(CFLAGS)}".encode())
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(path.name.encode())
-        h.update(path.read_bytes())
+    for name in CODE_MODULES:
+        h.update(name.encode())
+        h.update((Path(__file__).parent / name).read_bytes())
     return h.hexdigest()
 
 

@@ -110,22 +110,29 @@ def _newton(
     fun = fns["passive24"]
     scale = np.concatenate([np.ones(n), np.full(n, 1e-2)])  # rods weighted in cm
     r_dm, J_dm = fun(q)
-    r = np.array(r_dm).ravel()
+    r = np.asarray(r_dm).ravel()
     err = float(np.max(np.abs(r)))
     it = 0
     while err > TOL_M and it < max_iter:
         it += 1
-        J = np.array(J_dm)
-        # minimum-norm step: stays well defined where the closure is singular (optimal IK
-        # poses often are: e.g. rods on a limit with an in-plane stretch left unobserved)
-        step = np.linalg.lstsq(J * scale, -r, rcond=1e-9)[0] * scale
+        Js = np.asarray(J_dm) * scale
+        # Newton step by LU; where the closure is (nearly) singular the minimum-norm step
+        # instead (optimal IK poses often are: e.g. rods on a limit with an in-plane stretch
+        # left unobserved), recognised by a failed LU or a step far beyond the residual
+        try:
+            step = np.linalg.solve(Js, -r)
+        except np.linalg.LinAlgError:
+            step = np.full_like(r, np.inf)
+        if not np.max(np.abs(step)) <= 1e6 * err:
+            step = np.linalg.lstsq(Js, -r, rcond=1e-9)[0]
+        step = step * scale
         t = 1.0
         norm0 = float(np.linalg.norm(r))
         while True:  # backtracking on the residual norm
             trial = q.copy()
             trial[cols] += t * step
             r_dm, J_dm = fun(trial)
-            r_new = np.array(r_dm).ravel()
+            r_new = np.asarray(r_dm).ravel()
             if np.linalg.norm(r_new) < norm0:
                 break
             t *= 0.5

@@ -52,7 +52,7 @@ from .problem import KKT, OBJ_SCALE, Problem, pack, parameters, problem_for, unp
 from .solution import IKSolution
 from .surfaces import DOMAIN_MARGIN, Surface
 from .symbolic import kinematics_functions
-from .transforms import node_normals, surface_points
+from .transforms import node_frames, node_normals, rot, surface_points
 
 FloatArray = NDArray[np.float64]
 
@@ -117,11 +117,14 @@ def evaluate(
 def check(
     sol: IKSolution, surface: Surface, mesh: Mesh = FO9, geom: Geometry = DEFAULT_GEOMETRY
 ) -> IKSolution:
-    """``sol`` with its physical checks filled in: domain margin and body clearance."""
+    """``sol`` with its physical checks filled in: domain margin and body clearance (numpy
+    reference kinematics: any geometry, nothing to compile)."""
     q = np.stack([sol.alpha, sol.beta, sol.tau, sol.l])
-    ev = evaluate(q, sol.yaw, surface, sol.ko, sol.kp, mesh, geom)
-    c = bodies.clearance(ev.frames, mesh, geom)
-    return replace(sol, domain_margin=ev.domain_margin, min_clearance_mm=c.min_mm,
+    frames = node_frames(q, mesh, geom)
+    pw = surface_points(frames, geom)[1:] @ rot(2, sol.yaw)[:3, :3].T
+    dom = np.asarray(surface.domain(pw[:, 0], pw[:, 1]), dtype=float)
+    c = bodies.clearance(frames, mesh, geom)
+    return replace(sol, domain_margin=float(np.min(dom)), min_clearance_mm=c.min_mm,
                    clearance_between=c.between)
 
 
@@ -436,6 +439,7 @@ class _Piece:
     at_hi: NDArray[np.bool_]
     rows: NDArray[np.bool_]  # equalities, plus the domain rows that are active
     target: FloatArray  # right-hand side of each row (0, or DOMAIN_MARGIN)
+    ineq: NDArray[np.bool_]  # the domain rows (inequalities)
 
     @property
     def fixed(self) -> NDArray[np.bool_]:
@@ -457,8 +461,8 @@ def _piece(
     lbg, _ = prob.g_bounds(mode)
     rows = np.ones(lbg.size, dtype=bool)
     n_eq = lbg.size - prob.n_dom
-    rows[n_eq:] = lam[n_eq:] < -1e-12
-    return _Piece(prob, mode, p, at_lo, at_hi, rows, lbg)
+    rows[n_eq:] = lam[n_eq:] < -1e-9
+    return _Piece(prob, mode, p, at_lo, at_hi, rows, lbg, np.arange(lbg.size) >= n_eq)
 
 
 def _newton(
@@ -471,12 +475,13 @@ def _newton(
     converges quadratically, the residual after it is far below the tolerances.
     """
     free = ~piece.fixed
-    rows = piece.rows
     n_f = int(free.sum())
-    x, lam = piece.hold(x), np.where(rows, lam, 0.0)
+    x, lam = piece.hold(x), np.where(piece.rows, lam, 0.0)
     grad = J = np.zeros(0)
     for it in range(1, max_iter + 1):
         grad, g, J, H = kkt(x, piece.p, lam)
+        # an inequality row clearly off its bound holds no multiplier, whatever it had
+        rows = piece.rows & ~(piece.ineq & (g - piece.target > 1e-6))
         Ja = J[rows][:, free]
         ga = g[rows] - piece.target[rows]
         stat = grad[free] + Ja.T @ lam[rows]

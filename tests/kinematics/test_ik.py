@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from fo_firmware_host.kinematics.fk import forward
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY as G
 from fo_firmware_host.kinematics.geometry import limit_violation
-from fo_firmware_host.kinematics.ik import IKError, evaluate, resolve, solve
+from fo_firmware_host.kinematics.ik import IKError, check, evaluate, resolve, solve
 from fo_firmware_host.kinematics.mesh import FO9
-from fo_firmware_host.kinematics.paper import PAPER_TABLE3
+from fo_firmware_host.kinematics.paper import PAPER_TABLE3, rendered, why_not
 from fo_firmware_host.kinematics.solution import IKSolution
-from fo_firmware_host.kinematics.surfaces import Cylinder, Paraboloid, Surface
+from fo_firmware_host.kinematics.surfaces import (
+    DOMAIN_MARGIN,
+    Cylinder,
+    Paraboloid,
+    Sphere,
+    Surface,
+)
 from fo_firmware_host.kinematics.transforms import loop_residual_m
 
 
@@ -80,3 +88,50 @@ def test_warm_resolve_reaches_cold_solution() -> None:
 def test_bad_weights_refused() -> None:
     with pytest.raises(IKError):
         solve(Paraboloid(4.0, 2.0), 0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    "surface",
+    [Paraboloid(5.3, -1.7), Sphere(-2.6), Cylinder(31.0)],
+    ids=["paraboloid", "sphere-dome", "cylinder-bowl"],
+)
+def test_hidden_shape_matches_a_thorough_multistart(surface: Surface) -> None:
+    # shapes the solver was not tuned on: the 3-start pipeline reaches the F of 24 yaw starts
+    ko = 0.05
+    sol = _solve(surface, ko)
+    _check_feasible(sol)
+    reference = solve(surface, ko, yaw_starts_deg=tuple(float(y) for y in range(0, 360, 15)))
+    assert sol.F <= reference.F * (1 + 1e-6) + 1e-12
+
+
+def test_solution_stays_inside_the_domain() -> None:
+    # 69.8 1/m: before the domain rows two corner nodes sat on the cylinder's vertical tangent
+    surface = Cylinder(69.8)
+    sol = _solve(surface, 0.05)
+    _check_feasible(sol)
+    assert sol.in_domain and sol.domain_margin >= DOMAIN_MARGIN * (1 - 1e-6)
+    assert "domain" in sol.binding  # the margin holds it: the errors grow instead
+    assert not rendered(sol) and "domain: margin" in why_not(sol)
+
+
+def test_verdict_refuses_a_node_on_the_domain_edge() -> None:
+    sol = _solve(Cylinder(10.0), 0.05)
+    assert rendered(sol)
+    # the same pose against the cylinder whose edge passes through the outermost surface point
+    c, s = np.cos(sol.yaw), np.sin(sol.yaw)
+    x_out = np.max(np.abs(c * sol.nodes[:, 0] - s * sol.nodes[:, 1]))
+    edge = check(sol, Cylinder(1.0 / x_out))
+    assert edge.domain_margin == pytest.approx(0.0, abs=1e-9)
+    assert not edge.in_domain and not rendered(edge)
+
+
+def test_verdict_refuses_two_colliding_nodes() -> None:
+    # closed poses inside the joint limits rarely collide with the paper's 18 mm nodes; with
+    # 40 mm wide nodes the flat pose's neighbours (35.5 mm apart) interpenetrate by 4.5 mm
+    flat = Paraboloid(0.0, 0.0)
+    sol = _solve(flat, 0.05)
+    assert rendered(sol) and sol.min_clearance_mm == pytest.approx(17.5, abs=1e-6)
+    wide = check(sol, flat, geom=replace(G, w=0.040))
+    assert wide.min_clearance_mm == pytest.approx(-4.5, abs=1e-6)
+    assert not wide.clear and "collision" in wide.binding
+    assert not rendered(wide) and why_not(wide).startswith("collision: nodes 1-")
