@@ -12,6 +12,8 @@ an in-run baseline for each:
   previous point), forward kinematics from a warm start (baseline: from a cold start);
 - the differential-kinematics step: its rate and its error against a full re-solve
   over sweeps of paraboloids, spheres and cylinders (baseline: the warm re-solve);
+- wall times (``perf_counter``) and, for the fast paths, CPU times (``process_time``:
+  what the code costs when the machine is shared and the process is preempted);
 - unless ``--quick``, Table 4 under the "physically there" rule, with the binding limit
   of every entry, beside the paper and the figures before the rule.
 """
@@ -121,13 +123,15 @@ def fresh_start(out: dict[str, Any], cold_cache: bool) -> None:
 
 def warm(out: dict[str, Any]) -> None:
     """Warm re-solves after 1 % steps of A from the ko = 0.01 / 0.1 Table 3 solutions."""
-    t_newton, t_checked, t_ipopt, newton, gaps = [], [], [], 0, []
+    t_newton, c_newton, t_checked, t_ipopt, newton, gaps = [], [], [], [], 0, []
     for ko in (0.01, 0.1):
         for A, B in paper.TABLE3_CASES:
             prev = solve(Paraboloid(A, B), ko)
             for k in range(1, 6):
                 surf = Paraboloid(A * (1 + 0.01 * k), B)
+                c = time.process_time()
                 sol = resolve(prev, surf, check_bodies=False)
+                c_newton.append(time.process_time() - c)
                 t_newton.append(sol.time_s)
                 newton += sol.status == "warm Newton"
                 t_checked.append(resolve(prev, surf).time_s)
@@ -143,6 +147,8 @@ def warm(out: dict[str, Any]) -> None:
                 prev = sol
     out["warm_resolve_median_ms"] = _ms(t_newton)
     out["warm_resolve_median_ms_target"] = 1.0
+    out["warm_resolve_cpu_median_ms"] = _ms(c_newton)
+    out["warm_resolve_cpu_median_ms_target"] = 1.0
     out["warm_resolve_p90_ms"] = 1e3 * float(np.percentile(t_newton, 90))
     out["warm_resolve_with_body_check_median_ms"] = _ms(t_checked)
     out["warm_resolve_newton_fraction"] = newton / len(t_newton)
@@ -152,18 +158,20 @@ def warm(out: dict[str, Any]) -> None:
 
 
 def fk(out: dict[str, Any]) -> None:
-    """FK from a warm start along a trajectory of closed poses (A: 4 -> 4.4, ko = 0.01)."""
+    """FK from a warm start (the previous cycle's result) along a trajectory of closed poses
+    (A: 4 -> 4.4 in 0.1 % steps, ko = 0.01)."""
     poses = [solve(Paraboloid(4.0, 2.0), 0.01)]
     for k in range(1, 100):
         poses.append(resolve(poses[-1], Paraboloid(4.0 * (1 + 0.001 * k), 2.0),
                              check_bodies=False))
     prev = forward(poses[0].actuated,
                    warm=np.stack([poses[0].alpha, poses[0].beta, poses[0].tau, poses[0].l]))
-    times, cold_times, err = [], [], 0.0
+    times, cpu, cold_times, err = [], [], [], 0.0
     for k, pose in enumerate(poses[1:]):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         prev = forward(pose.actuated, warm=prev)
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
         err = max(err, float(np.max(np.abs(prev.nodes - pose.nodes))))
         if k % 10 == 0:
             t = time.perf_counter()
@@ -172,6 +180,8 @@ def fk(out: dict[str, Any]) -> None:
             cold_times.append(time.perf_counter() - t)
     out["fk_warm_median_ms"] = _ms(times)
     out["fk_warm_median_ms_target"] = 0.5
+    out["fk_warm_cpu_median_ms"] = _ms(cpu)
+    out["fk_warm_cpu_median_ms_target"] = 0.5
     out["fk_vs_ik_nodes_max_m"] = err
     out["fk_cold_median_ms"] = _ms(cold_times)
     out["fk_warm_speedup_vs_cold"] = _ms(cold_times) / _ms(times)
@@ -190,7 +200,7 @@ def _sweeps() -> list[tuple[str, list[Surface], float]]:
 
 def dk(out: dict[str, Any]) -> None:
     """DK steps along sweeps, each compared with a full warm re-solve at the same surface."""
-    step_t, resolve_t = [], []
+    step_t, step_cpu, resolve_t = [], [], []
     node_err, f_rel, closure, fails = 0.0, 0.0, 0.0, 0
     per_sweep = []
     for name, surfaces, ko in _sweeps():
@@ -198,9 +208,10 @@ def dk(out: dict[str, Any]) -> None:
         exact = state
         s_node, s_f = 0.0, 0.0
         for surf in surfaces[1:]:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             state = dk_step(state, surf)
             step_t.append(time.perf_counter() - t)
+            step_cpu.append(time.process_time() - c)
             exact = resolve(exact, surf, check_bodies=False)
             resolve_t.append(exact.time_s)
             fails += int(not state.converged)
@@ -215,6 +226,8 @@ def dk(out: dict[str, Any]) -> None:
     out["dk_step_median_ms"] = _ms(step_t)
     out["dk_step_rate_hz"] = rate
     out["dk_step_rate_hz_target"] = 1000.0
+    out["dk_step_cpu_rate_hz"] = 1.0 / statistics.median(step_cpu)
+    out["dk_step_cpu_rate_hz_target"] = 1000.0
     out["dk_step_p99_ms"] = 1e3 * float(np.percentile(step_t, 99))
     out["dk_vs_resolve_node_err_max_mm"] = 1e3 * node_err
     out["dk_vs_resolve_F_rel_err_max"] = f_rel

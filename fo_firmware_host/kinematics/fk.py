@@ -13,6 +13,7 @@ the joint limits, raises :class:`FKError`.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -193,17 +194,19 @@ def forward(
     fns = kinematics_functions(mesh, geom)
     q = np.empty(4 * n)
     q[:n], q[n : 2 * n] = act[0::2], act[1::2]
-    starts = [_passive_start(warm, n, geom)] if warm is not None else []
-    # cold starts: tau = 0 and the rods at a few lengths
-    for frac in (0.5, 0.2, 0.8, 0.05, 0.95):
-        starts.append(
-            np.concatenate([np.zeros(n), np.full(n, geom.l_min + frac * (geom.l_max - geom.l_min))])
-        )
+
+    def starts() -> Iterator[FloatArray]:
+        if warm is not None:
+            yield _passive_start(warm, n, geom)
+        for frac in (0.5, 0.2, 0.8, 0.05, 0.95):  # cold: tau = 0, the rods at a few lengths
+            yield np.concatenate(
+                [np.zeros(n), np.full(n, geom.l_min + frac * (geom.l_max - geom.l_min))])
+
     iters = 0
     qsol: FloatArray | None = None
     closed_outside: FloatArray | None = None
     err_min = np.inf
-    for p0 in starts:
+    for p0 in starts():
         q[2 * n :] = p0
         sol, err, it = _newton(fns, q, n, max_iter)
         iters += it

@@ -98,18 +98,22 @@ def evaluate(
     fns = kinematics_functions(mesh, geom)
     flat = q.reshape(-1)
     frames = np.array(fns["frames"](flat)).reshape(mesh.n_nodes, 4, 4)
-    ps, r = surface_points(frames, geom), node_normals(frames)
+    ps, normals = surface_points(frames, geom), node_normals(frames)
     c, s = np.cos(yaw), np.sin(yaw)
     rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    pw, rw = ps @ rz.T, r @ rz.T
-    d = surface.height(pw[1:, 0], pw[1:, 1]) - pw[1:, 2]
-    n = surface.normal(pw[1:, 0], pw[1:, 1])
-    a = np.arctan2(np.linalg.norm(np.cross(rw[1:], n), axis=1), np.sum(rw[1:] * n, axis=1))
+    pw, rw = ps @ rz.T, normals @ rz.T
+    x, y = pw[1:, 0], pw[1:, 1]
+    d = surface.height(x, y) - pw[1:, 2]
+    fx, fy = surface.gradient(x, y)
+    r = rw[1:]
+    # angle between r and the normal (-fx, -fy, 1): atan2(|r x n|, r . n), unnormalised n
+    cx, cy, cz = -fy * r[:, 2] - r[:, 1], r[:, 0] + fx * r[:, 2], -r[:, 0] * fy + r[:, 1] * fx
+    a = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), r[:, 2] - fx * r[:, 0] - fy * r[:, 1])
     fp, fo = float(np.linalg.norm(d)), float(np.linalg.norm(a))
     res = float(np.max(np.abs(np.array(fns["res48"](flat)))))
-    dom = np.asarray(surface.domain(pw[1:, 0], pw[1:, 1]), dtype=float)
+    dom = np.asarray(surface.domain(x, y), dtype=float)
     return Evaluation(
-        q, yaw, frames, ps, r, d, a, fp, fo, ko * fo / (np.pi / 2) + kp * fp, res,
+        q, yaw, frames, ps, normals, d, a, fp, fo, ko * fo / (np.pi / 2) + kp * fp, res,
         limit_violation(q, geom), dom,
     )
 
@@ -471,36 +475,39 @@ def _newton(
     """Newton on the KKT equations of ``piece``: returns x, lam, grad f, jac g (of the last
     evaluation), iterations and whether it converged.
 
-    A step shorter than 1e-10 ends the iteration without another evaluation: Newton
-    converges quadratically, the residual after it is far below the tolerances.
+    A step shorter than 1e-8 ends the iteration without another evaluation: Newton
+    converges quadratically, the residual after it is far below the tolerances. The
+    Hessian is evaluated only where a step is taken.
     """
     free = ~piece.fixed
     n_f = int(free.sum())
+    idx = np.flatnonzero(free)
     x, lam = piece.hold(x), np.where(piece.rows, lam, 0.0)
     grad = J = np.zeros(0)
     for it in range(1, max_iter + 1):
-        grad, g, J, H = kkt(x, piece.p, lam)
+        grad, g, J = kkt.first(x, piece.p)
         # an inequality row clearly off its bound holds no multiplier, whatever it had
         rows = piece.rows & ~(piece.ineq & (g - piece.target > 1e-6))
-        Ja = J[rows][:, free]
+        Ja = J[rows][:, idx]
         ga = g[rows] - piece.target[rows]
-        stat = grad[free] + Ja.T @ lam[rows]
+        stat = grad[idx] + Ja.T @ lam[rows]
         if np.max(np.abs(ga)) < 1e-10 and np.max(np.abs(stat)) < 1e-9:
             return x, lam, grad, J, it - 1, True
+        H = kkt.hessian(x, piece.p, lam)
         m = Ja.shape[0]
         K = np.zeros((n_f + m, n_f + m))
-        K[:n_f, :n_f] = H[np.ix_(free, free)]
+        K[:n_f, :n_f] = H[idx][:, idx]
         K[:n_f, n_f:] = Ja.T
         K[n_f:, :n_f] = Ja
         try:
-            sol = np.linalg.solve(K, -np.concatenate([grad[free], ga]))
+            sol = np.linalg.solve(K, -np.concatenate([grad[idx], ga]))
         except np.linalg.LinAlgError:
             return x, lam, grad, J, it, False
         x = x.copy()
-        x[free] += sol[:n_f]
+        x[idx] += sol[:n_f]
         lam = np.zeros_like(lam)
         lam[rows] = sol[n_f:]
-        if np.max(np.abs(sol[:n_f])) < 1e-10:
+        if np.max(np.abs(sol[:n_f])) < 1e-8:
             return x, lam, grad, J, it, True
     return x, lam, grad, J, max_iter, False
 

@@ -178,17 +178,27 @@ class KKT:
     def __call__(
         self, x: FloatArray, p: FloatArray, lam: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        grad, g, J = self.first(x, p)
+        return grad, g, J, self.hessian(x, p, lam)
+
+    def first(self, x: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(grad f, g, jac g) alone (what a convergence test needs)."""
         if not self.native:
-            grad, g, J, H = (np.asarray(v) for v in self._fn(x, p, lam))
-            return grad.ravel(), g.ravel(), J, H
+            grad, g, J, _ = (np.asarray(v) for v in self._fn(x, p, np.zeros(self._fn.size1_in(2))))
+            return grad.ravel(), g.ravel(), J
         grad = self._gf(x, p)[1].copy()
         g = self._jg(x, p)[0].copy()
-        J = self._jg.dense(1).copy()
+        return grad, g, self._jg.dense(1).copy()
+
+    def hessian(self, x: FloatArray, p: FloatArray, lam: FloatArray) -> FloatArray:
+        """Hessian of the Lagrangian f + lam . g."""
+        if not self.native:
+            return np.asarray(self._fn(x, p, lam)[3])
         self._hl(x, p, 1.0, lam)
         U = self._hl.dense(0)  # upper triangle
         H = U + U.T
-        H[np.diag_indices_from(H)] -= np.diag(U)
-        return grad, g, J, H
+        H.flat[:: H.shape[0] + 1] *= 0.5
+        return H
 
 
 @dataclass
