@@ -162,6 +162,8 @@ def cmd_paper(args: argparse.Namespace) -> int:
                 "loop_residual_m": sol.loop_residual_m,
                 "converged": sol.converged,
                 "piece": sol.mode,
+                "binding": list(sol.binding),
+                "min_clearance_mm": _finite(sol.min_clearance_mm),
             }
         )
     curves = [] if args.skip_table4 else paper.table4()
