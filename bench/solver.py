@@ -24,6 +24,7 @@ import contextlib
 import json
 import math
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -55,17 +56,21 @@ def _ms(values: list[float]) -> float:
     return 1e3 * statistics.median(values)
 
 
-def _fresh_wall(env_extra: dict[str, str], runs: int = 3) -> tuple[float, float]:
-    """Median wall time of a fresh ``fo solve shape`` process, and its reported time_s."""
+def _fresh_wall(env_extra: dict[str, str], runs: int = 3) -> tuple[float, float, float]:
+    """Median wall time of a fresh ``fo solve shape`` process, its CPU time (user + system)
+    and its reported time_s."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), **env_extra}
-    walls, solves = [], []
+    walls, cpus, solves = [], [], []
     for _ in range(runs):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
         out = subprocess.run([sys.executable, *FRESH_CMD], cwd=ROOT, env=env, check=True,
                              capture_output=True, text=True, timeout=1800)
         walls.append(time.perf_counter() - t)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
         solves.append(float(json.loads(out.stdout)["time_s"]))
-    return statistics.median(walls), statistics.median(solves)
+    return statistics.median(walls), statistics.median(cpus), statistics.median(solves)
 
 
 def table3(out: dict[str, Any]) -> None:
@@ -108,15 +113,17 @@ def fresh_start(out: dict[str, Any], cold_cache: bool) -> None:
             subprocess.run([sys.executable, *FRESH_CMD], cwd=ROOT, env=env, check=True,
                            capture_output=True, timeout=3600)
             out["first_run_build_wall_s"] = time.perf_counter() - t
-    wall, solve_s = _fresh_wall({})
+    wall, cpu, solve_s = _fresh_wall({})
     out["fresh_process_wall_s"] = wall
     out["fresh_process_wall_s_target"] = 0.5
+    out["fresh_process_cpu_s"] = cpu
+    out["fresh_process_cpu_s_target"] = 0.5
     out["fresh_process_solve_time_s"] = solve_s
     t = time.perf_counter()
     subprocess.run([sys.executable, "-c", "import tools.cli"], cwd=ROOT, check=True,
                    env={**os.environ, "PYTHONPATH": str(ROOT)})
     out["fresh_process_cli_import_wall_s"] = time.perf_counter() - t
-    wall_vm, _ = _fresh_wall({"FO_NO_JIT": "1"}, runs=1)
+    wall_vm, _, _ = _fresh_wall({"FO_NO_JIT": "1"}, runs=1)
     out["fresh_process_wall_uncompiled_s"] = wall_vm
     out["fresh_process_speedup_vs_uncompiled"] = wall_vm / wall
 
@@ -201,7 +208,7 @@ def _sweeps() -> list[tuple[str, list[Surface], float]]:
 def dk(out: dict[str, Any]) -> None:
     """DK steps along sweeps, each compared with a full warm re-solve at the same surface."""
     step_t, step_cpu, resolve_t = [], [], []
-    node_err, f_rel, closure, fails = 0.0, 0.0, 0.0, 0
+    node_err, node_err_unique, f_rel, closure, fails = 0.0, 0.0, 0.0, 0.0, 0
     per_sweep = []
     for name, surfaces, ko in _sweeps():
         state = solve(surfaces[0], ko)
@@ -216,11 +223,13 @@ def dk(out: dict[str, Any]) -> None:
             resolve_t.append(exact.time_s)
             fails += int(not state.converged)
             s_node = max(s_node, float(np.max(np.linalg.norm(state.nodes - exact.nodes, axis=1))))
-            s_f = max(s_f, abs(state.F - exact.F) / max(exact.F, 1e-12))
+            s_f = max(s_f, abs(state.F - exact.F))
             closure = max(closure, state.loop_residual_m)
         node_err, f_rel = max(node_err, s_node), max(f_rel, s_f)
-        per_sweep.append({"sweep": name, "ko": ko, "node_err_max_mm": 1e3 * s_node,
-                          "F_rel_err_max": s_f})
+        if state.mode != "both0":  # both0 (d = a = 0) has a manifold of optima: nodes differ
+            node_err_unique = max(node_err_unique, s_node)
+        per_sweep.append({"sweep": name, "ko": ko, "piece": state.mode,
+                          "node_err_max_mm": 1e3 * s_node, "F_abs_err_max": s_f})
     rate = 1.0 / statistics.median(step_t)
     out["dk_sweeps"] = per_sweep
     out["dk_step_median_ms"] = _ms(step_t)
@@ -230,7 +239,8 @@ def dk(out: dict[str, Any]) -> None:
     out["dk_step_cpu_rate_hz_target"] = 1000.0
     out["dk_step_p99_ms"] = 1e3 * float(np.percentile(step_t, 99))
     out["dk_vs_resolve_node_err_max_mm"] = 1e3 * node_err
-    out["dk_vs_resolve_F_rel_err_max"] = f_rel
+    out["dk_vs_resolve_node_err_max_mm_unique_optima"] = 1e3 * node_err_unique
+    out["dk_vs_resolve_F_abs_err_max"] = f_rel  # (F of eq. 13; both0: F = 0 on a manifold)
     out["dk_loop_residual_max_m"] = closure
     out["dk_loop_residual_max_m_target"] = 1e-9
     out["dk_steps_not_converged"] = fails
@@ -282,8 +292,8 @@ def _rows(out: dict[str, Any]) -> list[tuple[str, str, str, str]]:
                      f"paper {r['F_paper']:.3g} ({r['t_paper_s']:g} s)",
                      f"slsqp {r['F_scipy_slsqp']:.4g} ({r['t_scipy_slsqp_s']:.2f} s)"))
     for r in out.get("dk_sweeps", []):
-        rows.append((f"dk sweep {r['sweep']} (ko {r['ko']:g})",
-                     f"node {r['node_err_max_mm']:.3g} mm", f"F rel {r['F_rel_err_max']:.2g}", ""))
+        rows.append((f"dk sweep {r['sweep']} (ko {r['ko']:g}, {r['piece']})",
+                     f"node {r['node_err_max_mm']:.3g} mm", f"|dF| {r['F_abs_err_max']:.2g}", ""))
     for c in out.get("table4", []):
         rows.append((f"table4 {c['kind']} {c['side']} ({c['paper_name']})",
                      f"{c['rho_max_per_m']:.2f} 1/m",

@@ -613,7 +613,7 @@ def resolve(
 def _multipliers(kkt: KKT, piece: _Piece, x: FloatArray) -> FloatArray:
     """Least-squares constraint multipliers at ``x`` (stationarity on the free variables)."""
     lam = np.zeros(piece.rows.size)
-    grad, _, J, _ = kkt(x, piece.p, lam)
+    grad, _, J = kkt.first(x, piece.p)
     free = ~piece.fixed
     lam[piece.rows] = -np.linalg.lstsq(J[piece.rows][:, free].T, grad[free], rcond=None)[0]
     return lam
