@@ -493,16 +493,26 @@ def _newton(
         stat = grad[idx] + Ja.T @ lam[rows]
         if np.max(np.abs(ga)) < 1e-10 and np.max(np.abs(stat)) < 1e-9:
             return x, lam, grad, J, it - 1, True
+        if piece.mode == "both0":  # no objective: the nearest point of the equations'
+            # solution manifold (minimum-norm Gauss-Newton), multipliers 0
+            step = -np.linalg.lstsq(Ja, ga, rcond=1e-12)[0]
+            x = x.copy()
+            x[idx] += step
+            lam = np.zeros_like(lam)
+            if np.max(np.abs(step)) < 1e-8:
+                return x, lam, grad, J, it, True
+            continue
         H = kkt.hessian(x, piece.p, lam)
         m = Ja.shape[0]
         K = np.zeros((n_f + m, n_f + m))
         K[:n_f, :n_f] = H[idx][:, idx]
         K[:n_f, n_f:] = Ja.T
         K[n_f:, :n_f] = Ja
+        rhs = -np.concatenate([grad[idx], ga])
         try:
-            sol = np.linalg.solve(K, -np.concatenate([grad[idx], ga]))
-        except np.linalg.LinAlgError:
-            return x, lam, grad, J, it, False
+            sol = np.linalg.solve(K, rhs)
+        except np.linalg.LinAlgError:  # redundant rows (e.g. rods on a limit): least squares
+            sol = np.linalg.lstsq(K, rhs, rcond=1e-12)[0]
         x = x.copy()
         x[idx] += sol[:n_f]
         lam = np.zeros_like(lam)
