@@ -135,3 +135,18 @@ def test_verdict_refuses_two_colliding_nodes() -> None:
     assert wide.min_clearance_mm == pytest.approx(-4.5, abs=1e-6)
     assert not wide.clear and "collision" in wide.binding
     assert not rendered(wide) and why_not(wide).startswith("collision: nodes 1-")
+
+
+@pytest.mark.parametrize(
+    ("first", "changed"),
+    [(Sphere(2.0), Sphere(2.02)), (Cylinder(-10.0), Cylinder(-10.1))],
+    ids=["sphere-rods-on-limit", "cylinder-exact-both0"],
+)
+def test_warm_resolve_stays_on_newton(first: Surface, changed: Surface) -> None:
+    # rods on their limit (a singular KKT matrix) and the exact piece (no objective) are
+    # re-solved by Newton, not by the 50x slower IPOPT fallback
+    warm = resolve(_solve(first, 0.05), changed)
+    _SURF[id(warm)] = changed
+    _check_feasible(warm)
+    assert warm.status == "warm Newton"
+    assert warm.F <= solve(changed, 0.05).F * (1 + 1e-6) + 1e-9
