@@ -48,6 +48,9 @@ def die_with_parent() -> None:
 
 def _init_worker(parent: int) -> None:
     die_with_parent()
+    # A worker never spends minutes of CPU beside the loop building the compiled solver:
+    # it uses the cache when present, else casadi's VM (docs/kinematics.md, "Instant start").
+    os.environ["FO_NO_BUILD"] = "1"
     if os.getppid() != parent:  # the daemon died before the request took effect
         os._exit(0)
 
