@@ -1,0 +1,553 @@
+"""The module core: the host's view of one motor module, fed records, with no I/O and no clock.
+
+    core = ModuleCore(stats, classic=False)
+    core.receive(t, record)                # every record the link delivered, with its time
+    if core.has_sync():
+        cycle = core.open_cycle()          # the newest SYNC; older ones count as skipped
+        ...receive more until core.cycle_done(cycle) or a deadline...
+        result = core.close_cycle(cycle, now)
+
+How it works (h11's shape: the caller owns the I/O and the clock, the core only
+takes values and returns values; docs/link.md, "Session"):
+
+* **receive** decodes a record and dispatches it by message type. Heartbeats and
+  BootUps move each :class:`BoardView` along ``protocol.lifecycle`` (the board's
+  report wins; a jump the table does not allow is an event). A BootUp or a falling
+  uptime from a known board means it rebooted: it is marked for re-initialisation
+  (parameters this session wrote are restored with the next commands, classic axis
+  modes re-sent). Fault words are decoded into
+  :class:`FaultBit` names.
+* **SYNC slots**: a SYNC (or feedback naming a SYNC counter not seen: the SYNC copy
+  was lost) opens a slot that collects every board's feedback frames for it. The
+  8-bit counter is unwrapped into ``index`` (SYNCs since the start), with the
+  arrival time as a coarse hint across gaps longer than the ring. A cycle takes the
+  newest slot; the caller collects until :meth:`cycle_done` or its deadline; the
+  slot becomes a :class:`CycleResult`.
+* **SYNC period**: configured, or measured as the slope of arrival time over
+  ``index`` since the first SYNC (a long baseline: bursts of records that share
+  one read average out).
+* **parameters**: :meth:`expect` registers a (node, index, axis) key; the matching
+  ParamReply is kept for :meth:`reply`. A refused reply nobody waits for (a restore
+  write) is an event.
+* **commands**: :meth:`encode_commands` numbers them per board and adds classic
+  CAN's AxisModes when they change.
+"""
+
+from __future__ import annotations
+
+import collections
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from fo_firmware_host.link import LinkStats
+from fo_firmware_host.module.values import (
+    BoardCommand,
+    BoardFeedback,
+    BoardView,
+    CycleResult,
+    SessionEvent,
+    decode_faults,
+)
+from protocol import codec, lifecycle
+from protocol.errors import RemoteProtocolError
+from protocol.ids import Record
+from protocol.lifecycle import Event
+from protocol.schema import (
+    BOARD_AXIS,
+    CLASSIC_AXES,
+    PARAMETERS_BY_INDEX,
+    AxisMode,
+    AxisModes,
+    BoardState,
+    BootUp,
+    Command,
+    CommandSetpoints,
+    FaultBit,
+    FaultEvent,
+    Feedback,
+    FeedbackAngles,
+    FeedbackCurrent,
+    FeedbackMotor,
+    Heartbeat,
+    Message,
+    ParamError,
+    ParamReply,
+    ParamWrite,
+    Sync,
+)
+
+#: firmware major versions this host drives (``firmware_version >> 4``).
+SUPPORTED_FIRMWARE_MAJOR = frozenset({1})
+#: states in which a board answers SYNC with feedback.
+REPORTING = frozenset({BoardState.PRE_OPERATIONAL, BoardState.OPERATIONAL, BoardState.FAULT})
+_OK = ParamError.OK
+#: the per-cycle records, encoded from field values (no message objects: codec.encoder)
+_ENCODE_COMMAND = codec.encoder(Command)
+_ENCODE_SETPOINTS = codec.encoder(CommandSetpoints)
+#: the host's SYNC record of each counter value, encoded once (records are immutable)
+_SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
+#: SYNC slots kept open at most (older ones are dropped: their cycle is over)
+_MAX_SLOTS = 8
+
+ParamKey = tuple[int, int, int]
+
+
+def _newer(counter: int, than: int | None) -> bool:
+    """Whether 8-bit SYNC ``counter`` comes after ``than`` (half the ring ahead)."""
+    return than is None or 0 < (counter - than) & 0xFF < 0x80
+
+
+@dataclass
+class _Partial:
+    """Feedback frames of one board for one SYNC, as they arrive."""
+
+    t: float
+    words: tuple[int, ...] | None = None
+    motor_counts: tuple[int, ...] | None = None
+    currents: tuple[float, ...] | None = None
+
+
+@dataclass
+class _SyncSlot:
+    """A SYNC counter seen (or inferred) and the feedback collected for it."""
+
+    counter: int
+    t: float
+    index: int
+    inferred: bool = False
+    boards: dict[int, _Partial] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class OpenCycle:
+    """A cycle being collected: its SYNC slot, the boards expected, the SYNCs skipped."""
+
+    slot: _SyncSlot
+    expected: tuple[BoardView, ...]
+    skipped: int
+
+
+class ModuleCore:
+    """The host's view of one motor module: fed ``receive(t, record)``, asked for cycles."""
+
+    def __init__(self, stats: LinkStats, *, classic: bool = False,
+                 expected: Iterable[int] | None = None, axes_per_board: int | None = None,
+                 silence_timeout: float = 0.35, sync_period: float | None = None) -> None:
+        self.stats = stats
+        self.classic = classic
+        self.expected: frozenset[int] | None = frozenset(expected) if expected is not None \
+            else None
+        self.axes_per_board = axes_per_board
+        self.silence_timeout = silence_timeout
+        self.sync_configured = bool(sync_period)
+        self.sync_period: float | None = sync_period or None
+        self.boards: dict[int, BoardView] = {}
+        self.events: collections.deque[SessionEvent] = collections.deque(maxlen=1000)
+        self.on_event: Callable[[SessionEvent], None] | None = None
+        self.host_counter = 0
+        self._slots: collections.OrderedDict[int, _SyncSlot] = collections.OrderedDict()
+        self._consumed: int | None = None
+        self._behind = False
+        self._last: tuple[int, int, float] | None = None  # newest (counter, index, t)
+        self._first_sync: tuple[int, float] | None = None  # (index, t) of the first SYNC
+        self._seq: dict[int, int] = {}
+        self._modes_sent: dict[int, tuple[AxisMode, ...]] = {}
+        self._written: dict[ParamKey, int] = {}
+        self._waiting: dict[ParamKey, ParamReply | None] = {}
+        self._late: set[int] = set()
+        self._rebooted: set[int] = set()
+        self._restore: set[int] = set()
+        self._last_feedback_t: float | None = None
+        self._last_latency: float | None = None
+        self._handlers: dict[type[Message], Callable[[float, Any], None]] = {
+            Sync: self._on_sync,
+            Feedback: self._on_feedback,
+            FeedbackAngles: self._on_angles,
+            FeedbackMotor: self._on_motor,
+            FeedbackCurrent: self._on_current,
+            Heartbeat: self._on_heartbeat,
+            BootUp: self._on_bootup,
+            FaultEvent: self._on_fault_event,
+            ParamReply: self._on_param_reply,
+        }
+
+    # ------------------------------------------------------------ views
+    def nodes(self) -> list[int]:
+        """Usable boards, in node order."""
+        return sorted(n for n, b in self.boards.items() if b.usable)
+
+    def view(self, node: int) -> BoardView:
+        """The view of ``node`` (made if new)."""
+        view = self.boards.get(node)
+        if view is None:
+            view = self.boards[node] = BoardView(node)
+        return view
+
+    @property
+    def seen_sync(self) -> bool:
+        """A SYNC (or feedback naming one) has been seen."""
+        return bool(self._slots) or self._consumed is not None
+
+    def forget(self) -> None:
+        """Forget every board and SYNC (after the link was reopened)."""
+        self.boards.clear()
+        self._slots.clear()
+        self._consumed = None
+        self._last = None
+        self._modes_sent.clear()
+        self._seq.clear()
+        self._waiting.clear()
+        self._last_feedback_t = None
+
+    def settle(self) -> None:
+        """End of discovery: what happened so far is not a reboot to report or restore."""
+        self._restore.clear()
+        self._rebooted.clear()
+
+    def _event(self, t: float, node: int, kind: str, text: str) -> None:
+        event = SessionEvent(t, node, kind, text)
+        self.events.append(event)
+        if self.on_event is not None:
+            self.on_event(event)
+
+    def check_silence(self, now: float) -> None:
+        """Boards not heard for ``silence_timeout`` go offline (an event each)."""
+        for view in self.boards.values():
+            if view.online and now - view.last_heard > self.silence_timeout:
+                view.online = False
+                self._event(now, view.node, "lost",
+                            f"{view.label()}: silent for {self.silence_timeout * 1000:.0f} ms")
+
+    # ------------------------------------------------------------ receive
+    def receive(self, t: float, record: Record) -> None:
+        """Take one record that arrived at ``t`` (link clock)."""
+        try:
+            message = codec.decode(record)
+        except RemoteProtocolError:
+            self.stats.decode_errors += 1
+            return
+        handler = self._handlers.get(type(message))
+        if handler is not None:
+            handler(t, message)
+
+    def _heard(self, t: float, node: int) -> BoardView:
+        view = self.view(node)
+        view.last_heard = t
+        if not view.online:
+            view.online = True
+            if view.identified:
+                self._event(t, node, "back", f"{view.label()}: heard again")
+        return view
+
+    def _on_sync(self, t: float, msg: Sync) -> None:
+        self._slot(msg.counter, t, inferred=False)
+
+    def _index(self, counter: int, t: float) -> int:
+        """``counter`` unwrapped against the newest SYNC seen (time hints whole rings)."""
+        if self._last is None:
+            return 0
+        last_counter, last_index, last_t = self._last
+        step = ((counter - last_counter + 0x80) & 0xFF) - 0x80
+        if step > 0 and self.sync_period:
+            rings = round(((t - last_t) / self.sync_period - step) / 256)
+            step += 256 * max(0, rings)
+        return last_index + step
+
+    def _slot(self, counter: int, t: float, *, inferred: bool) -> _SyncSlot | None:
+        """The slot of SYNC ``counter`` (made if new); None if it is already consumed."""
+        slot = self._slots.get(counter)
+        if slot is not None:
+            if slot.inferred and not inferred:  # the real SYNC came after its feedback
+                slot.t, slot.inferred = min(t, slot.t), False
+                self._measure(slot.index, slot.t)
+            return slot
+        if not _newer(counter, self._consumed):
+            return None
+        index = self._index(counter, t)
+        if self._last is None or index > self._last[1]:
+            self._last = (counter, index, t)
+        slot = self._slots[counter] = _SyncSlot(counter, t, index, inferred)
+        if not inferred:
+            self._measure(index, t)
+        while len(self._slots) > _MAX_SLOTS:
+            self._slots.popitem(last=False)
+        return slot
+
+    def _measure(self, index: int, t: float) -> None:
+        if self.sync_configured:
+            return
+        if self._first_sync is None:
+            self._first_sync = (index, t)
+            return
+        i0, t0 = self._first_sync
+        if index - i0 >= 4 and t > t0:
+            self.sync_period = (t - t0) / (index - i0)
+
+    def _partial(self, t: float, node: int, counter: int | None) -> _Partial | None:
+        view = self._heard(t, node)
+        if not view.identified:
+            return None
+        if counter is None:  # classic: belongs to the newest SYNC seen
+            found = next(reversed(self._slots.values())) if self._slots else None
+        else:
+            found = self._slot(counter, t, inferred=True)
+        if found is None:  # its cycle is over
+            self._late.add(node)
+            self.stats.late_feedback += 1
+            return None
+        part = found.boards.get(node)
+        if part is None:
+            part = found.boards[node] = _Partial(t)
+        part.t = t
+        return part
+
+    def _on_feedback(self, t: float, msg: Feedback) -> None:
+        part = self._partial(t, msg.node, msg.sync)
+        if part is not None:
+            part.words, part.motor_counts, part.currents = msg.words, msg.motor_counts, msg.currents
+
+    def _on_angles(self, t: float, msg: FeedbackAngles) -> None:
+        part = self._partial(t, msg.node, None)
+        if part is not None:
+            part.words = msg.words
+
+    def _on_motor(self, t: float, msg: FeedbackMotor) -> None:
+        part = self._partial(t, msg.node, None)
+        if part is not None:
+            part.motor_counts = msg.motor_counts
+
+    def _on_current(self, t: float, msg: FeedbackCurrent) -> None:
+        part = self._partial(t, msg.node, None)
+        if part is not None:
+            part.currents = msg.currents
+
+    def _rebooted_board(self, t: float, view: BoardView, what: str) -> None:
+        view.reboots += 1
+        self._rebooted.add(view.node)
+        self._restore.add(view.node)
+        self._modes_sent.pop(view.node, None)
+        self._event(t, view.node, "rebooted", f"{view.label()}: {what}")
+
+    def _on_bootup(self, t: float, msg: BootUp) -> None:
+        view = self._heard(t, msg.node)
+        known = view.fingerprint is not None or view.refused is not None
+        changed = known and (view.serial_number != msg.serial_number)
+        view.serial_number, view.firmware_version = msg.serial_number, msg.firmware_version
+        view.axis_count, view.fingerprint = msg.axis_count, msg.fingerprint
+        view.uptime_ms, view.fault_word = 0, 0
+        view.state = lifecycle.next_state(lifecycle.next_state(
+            view.state or BoardState.BOOTING, Event.RESET), Event.BOOT_DONE)
+        view.refused = self._refusal(view)
+        if view.refused is not None:
+            self._event(t, msg.node, "refused", f"board {msg.node}: {view.refused}")
+            return
+        if known:
+            what = "replaced by another board" if changed else "rebooted"
+            self._rebooted_board(t, view, f"{what}; re-initialising")
+        else:
+            self._event(t, msg.node, "found",
+                        f"{view.label()}: firmware {msg.firmware_version >> 4}."
+                        f"{msg.firmware_version & 0xF}, {msg.axis_count} axes")
+
+    def _refusal(self, view: BoardView) -> str | None:
+        """Why this host cannot drive the board (naming its serial number), or None."""
+        label = f"serial {view.serial_number}"
+        if view.fingerprint != codec.FINGERPRINT:
+            return (f"{label}: schema fingerprint 0x{view.fingerprint or 0:08X} differs from the"
+                    f" host's 0x{codec.FINGERPRINT:08X} (firmware and host built from different"
+                    " schemas)")
+        major = (view.firmware_version or 0) >> 4
+        if major not in SUPPORTED_FIRMWARE_MAJOR:
+            return (f"{label}: firmware major version {major} not supported (host drives"
+                    f" {sorted(SUPPORTED_FIRMWARE_MAJOR)})")
+        if self.axes_per_board is not None and view.axis_count != self.axes_per_board:
+            return f"{label}: {view.axis_count} axes, the host expects {self.axes_per_board}"
+        if self.classic and view.axis_count != CLASSIC_AXES:
+            return f"{label}: {view.axis_count} axes cannot use the classic CAN layout"
+        return None
+
+    def _on_heartbeat(self, t: float, msg: Heartbeat) -> None:
+        view = self._heard(t, msg.node)
+        if not view.identified:
+            view.state, view.fault_word = msg.state, msg.fault_word
+            return
+        if view.uptime_ms is not None and msg.uptime_ms + 50 < view.uptime_ms:
+            # uptime went back and its BootUp was lost: a reboot all the same
+            self._rebooted_board(t, view, "uptime fell, rebooted")
+        elif view.state is not None and msg.state is not view.state and not any(
+            lifecycle.try_next(view.state, e) is msg.state for e in Event
+        ):
+            self._event(t, msg.node, "state",
+                        f"{view.label()}: {view.state.name} -> {msg.state.name} is not a"
+                        " lifecycle transition")
+        view.uptime_ms = msg.uptime_ms
+        new_bits = decode_faults(msg.fault_word & ~view.fault_word)
+        if new_bits:
+            self._event(t, msg.node, "fault", f"{view.label()}: fault "
+                        + ", ".join(sorted(b.name for b in new_bits)))
+        view.state, view.fault_word = msg.state, msg.fault_word
+
+    def _on_fault_event(self, t: float, msg: FaultEvent) -> None:
+        view = self._heard(t, msg.node)
+        try:
+            name = FaultBit(msg.bit).name
+        except ValueError:
+            name = f"bit {msg.bit}"
+        axis = "" if msg.axis == BOARD_AXIS else f" axis {msg.axis}"
+        self._event(t, msg.node, "fault", f"{view.label()}{axis}: {name} (detail {msg.detail})")
+        view.fault_word = msg.fault_word
+
+    def _on_param_reply(self, t: float, msg: ParamReply) -> None:
+        view = self._heard(t, msg.node)
+        key = (msg.node, msg.index, msg.axis)
+        if key in self._waiting and self._waiting[key] is None:
+            self._waiting[key] = msg
+            return
+        if msg.error is not _OK:  # a restore write (nobody waits for it) was refused
+            param = PARAMETERS_BY_INDEX.get(msg.index)
+            name = param.name if param else f"0x{msg.index:02X}"
+            self._event(t, msg.node, "param", f"{view.label()}: restoring {name} refused:"
+                        f" {msg.error.name}")
+
+    # ------------------------------------------------------------ parameters
+    def expect(self, key: ParamKey) -> None:
+        """Wait for the reply to the request ``key`` = (node, index, axis)."""
+        self._waiting[key] = None
+
+    def reply(self, key: ParamKey) -> ParamReply | None:
+        """The reply to ``key`` once it came (the key is then forgotten)."""
+        reply = self._waiting.get(key)
+        if reply is not None:
+            del self._waiting[key]
+        return reply
+
+    def give_up(self, key: ParamKey) -> None:
+        """Stop waiting for ``key`` (timed out)."""
+        self._waiting.pop(key, None)
+
+    def written(self, key: ParamKey, raw: int) -> None:
+        """A parameter this session set: restored after the board reboots."""
+        self._written[key] = raw
+
+    # ------------------------------------------------------------ commands
+    def commands_late(self) -> bool:
+        """A SYNC newer than the last cycle's came before the commands answering it."""
+        return self._consumed is not None and not self._behind and any(
+            not s.inferred for s in self._slots.values())
+
+    def encode_commands(self, commands: Iterable[BoardCommand]) -> list[Record]:
+        """The records of one tick's commands (plus restore writes after a reboot).
+        Raises KeyError for a board never identified (the caller checks first)."""
+        records: list[Record] = []
+        classic = self.classic
+        for cmd in commands:
+            node = cmd.node
+            if classic:
+                if self._modes_sent.get(node) != cmd.modes:
+                    records.append(codec.encode(AxisModes(node=node, modes=cmd.modes)))
+                    self._modes_sent[node] = cmd.modes
+                records.append(_ENCODE_SETPOINTS(node, cmd.setpoints))
+            else:
+                seq = self._seq.get(node, 0)
+                self._seq[node] = (seq + 1) & 0xFF
+                records.append(_ENCODE_COMMAND(node, seq, cmd.modes, cmd.setpoints))
+        if self._restore:
+            records += [codec.encode(ParamWrite(node=n, index=i, axis=a, value=raw))
+                        for (n, i, a), raw in self._written.items() if n in self._restore]
+            self._restore.clear()
+        return records
+
+    def host_sync(self, t: float) -> Record:
+        """The next SYNC record when the host is the clock (its slot opens at ``t``)."""
+        counter = self.host_counter
+        self.host_counter = (counter + 1) & 0xFF
+        self._slot(counter, t, inferred=False)
+        return _SYNC_RECORDS[counter]
+
+    def sent(self, now: float) -> float | None:
+        """Commands went out at ``now``: the latency from the last feedback (None: none)."""
+        latency = None
+        if self._last_feedback_t is not None:
+            latency = now - self._last_feedback_t
+            self.stats.feedback_to_command.add(latency)
+            self._last_feedback_t = None
+        self._last_latency = latency
+        return latency
+
+    def nothing_sent(self) -> None:
+        """A tick without records (no latency to report for the next result)."""
+        self._last_latency = None
+
+    # ------------------------------------------------------------ cycles
+    def has_sync(self) -> bool:
+        """A SYNC slot is open (a cycle can begin)."""
+        return bool(self._slots)
+
+    def open_cycle(self) -> OpenCycle:
+        """Begin the cycle of the newest SYNC (the older open ones count as skipped)."""
+        skipped = len(self._slots) - 1 if self._consumed is not None else 0
+        counter, slot = self._slots.popitem(last=True)
+        self._slots.clear()
+        if self._consumed is not None:
+            skipped = max(skipped, ((counter - self._consumed) & 0xFF) - 1)
+        self.stats.sync_missed += skipped
+        self._consumed = counter
+        self._slots[counter] = slot  # keep collecting into it
+        expected = self.expected
+        views = tuple(v for v in self.boards.values() if v.usable and v.state in REPORTING
+                      and (expected is None or v.node in expected))
+        return OpenCycle(slot, views, skipped)
+
+    def cycle_done(self, cycle: OpenCycle) -> bool:
+        """Every expected board's feedback is in, or the next SYNC came."""
+        if len(self._slots) > 1:
+            return True
+        boards, counter, classic = cycle.slot.boards, cycle.slot.counter, self.classic
+        for v in cycle.expected:
+            part = boards.get(v.node)
+            if part is None or part.words is None:
+                return False
+            if classic and counter % v.slow_divider == 0 and (
+                    part.motor_counts is None or part.currents is None):
+                return False
+        return True
+
+    def feedback_deadline(self, cycle: OpenCycle, timeout: float | None) -> float:
+        """When to stop collecting (0.8 SYNC period after the SYNC, or ``timeout``)."""
+        period = self.sync_period
+        fb_timeout = timeout or (max(0.8 * period, 0.0005) if period else 0.01)
+        return cycle.slot.t + fb_timeout
+
+    def close_cycle(self, cycle: OpenCycle, now: float) -> CycleResult:
+        """The result of ``cycle`` as collected by ``now`` (link clock)."""
+        stats, slot = self.stats, cycle.slot
+        counter = slot.counter
+        self._slots.pop(counter, None)
+        self._behind = bool(self._slots)  # collection ended by the next SYNC
+        feedback = {n: BoardFeedback(n, counter, p.t, p.words, p.motor_counts, p.currents)
+                    for n, p in slot.boards.items() if p.words is not None}
+        missing = frozenset(v.node for v in cycle.expected if v.node not in feedback)
+        stats.missing_feedback += len(missing)
+        stats.cycles += 1
+        sync_to_fb = None
+        if feedback:
+            last = max(f.t for f in feedback.values())
+            self._last_feedback_t = last
+            if not slot.inferred:
+                sync_to_fb = last - slot.t
+                stats.sync_to_feedback.add(sync_to_fb)
+        self.check_silence(now)
+        late, self._late = frozenset(self._late), set()
+        rebooted, self._rebooted = frozenset(self._rebooted), set()
+        return CycleResult(
+            sync=counter, t_sync=slot.t, feedback=feedback, missing=missing, late=late,
+            offline=frozenset(n for n, v in self.boards.items()
+                              if not v.online and v.identified),
+            rebooted=rebooted,
+            faults={n: v.faults for n, v in self.boards.items() if v.fault_word},
+            sync_inferred=slot.inferred, skipped=cycle.skipped, latency_s=self._last_latency,
+            sync_to_feedback_s=sync_to_fb, index=slot.index)
+
+
+__all__ = ["REPORTING", "SUPPORTED_FIRMWARE_MAJOR", "ModuleCore", "OpenCycle"]

@@ -1,0 +1,162 @@
+"""The values the module core takes and gives: commands, feedback, cycle results, board views.
+
+All pure and immutable except :class:`BoardView`, the core's live view of one board
+(docs/link.md, "Session").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+from protocol import as5040
+from protocol.errors import LocalProtocolError
+from protocol.schema import PARAMETERS_BY_NAME, AxisMode, BoardState, FaultBit
+
+_SLOW_DEFAULT = int(PARAMETERS_BY_NAME["slow_divider"].default)
+_NAMED_BITS = sum(1 << int(b) for b in FaultBit)
+
+
+def decode_faults(word: int) -> frozenset[FaultBit]:
+    """The named bits of a fault word (bits the schema does not name count as INTERNAL)."""
+    bits = {b for b in FaultBit if word >> int(b) & 1}
+    if word & ~_NAMED_BITS:
+        bits.add(FaultBit.INTERNAL)
+    return frozenset(bits)
+
+
+# ---------------------------------------------------------------- commands
+
+
+@dataclass(frozen=True, slots=True)
+class BoardCommand:
+    """One board's part of a control tick: a mode and a current setpoint (A) per axis."""
+
+    node: int
+    setpoints: tuple[float, ...]
+    modes: tuple[AxisMode, ...]
+
+
+def make_command(node: int, setpoints: Sequence[float],
+                 modes: Sequence[AxisMode] | AxisMode = AxisMode.CURRENT) -> BoardCommand:
+    """A command for board ``node`` (pure: nothing is sent)."""
+    sp = tuple(map(float, setpoints))
+    md = (modes,) * len(sp) if isinstance(modes, AxisMode) else tuple(modes)
+    if len(md) != len(sp):
+        raise LocalProtocolError(f"board {node}: {len(md)} modes for {len(sp)} setpoints")
+    return BoardCommand(node, sp, md)
+
+
+def make_off(node: int, n_axes: int) -> BoardCommand:
+    """A command that keeps board ``node``'s motors unpowered (still feeds the watchdog)."""
+    return BoardCommand(node, (0.0,) * n_axes, (AxisMode.OFF,) * n_axes)
+
+
+# ---------------------------------------------------------------- results
+
+
+@dataclass(frozen=True, slots=True)
+class BoardFeedback:
+    """One board's feedback for one SYNC (classic CAN: counts/currents only on slow cycles)."""
+
+    node: int
+    sync: int
+    t: float  # arrival of the last frame, link clock
+    words: tuple[int, ...]
+    motor_counts: tuple[int, ...] | None
+    currents: tuple[float, ...] | None
+
+    def samples(self) -> tuple[as5040.Sample, ...]:
+        """The AS5040 words decoded and judged."""
+        return tuple(as5040.decode(w) for w in self.words)
+
+    def valid(self) -> tuple[bool, ...]:
+        """Per axis: whether the AS5040 sample can be trusted."""
+        return tuple(as5040.is_valid(w) for w in self.words)
+
+
+@dataclass(frozen=True, slots=True)
+class CycleResult:
+    """What one control tick brought back.
+
+    ``feedback`` holds every board that answered this SYNC; ``missing`` the
+    expected boards that did not by the deadline; ``late`` boards whose
+    feedback for an earlier SYNC came after its deadline (during this
+    cycle); ``offline`` boards silent for too long; ``rebooted`` boards that
+    restarted since the last cycle (re-initialised, now PRE_OPERATIONAL);
+    ``faults`` the latched fault bits of every board that has any.
+    ``latency_s`` is last feedback of the previous cycle -> this call's
+    commands sent; ``sync_to_feedback_s`` this SYNC -> its last feedback.
+    ``t_sync`` is when the SYNC *arrived* (several can arrive in one read);
+    ``index`` counts SYNCs since the session began (the 8-bit counter
+    unwrapped): ``index * period`` is the module's own time stamp of the sample.
+    """
+
+    sync: int
+    t_sync: float
+    feedback: Mapping[int, BoardFeedback]
+    missing: frozenset[int]
+    late: frozenset[int]
+    offline: frozenset[int]
+    rebooted: frozenset[int]
+    faults: Mapping[int, frozenset[FaultBit]]
+    sync_inferred: bool
+    skipped: int  # SYNCs between the previous cycle's and this one
+    latency_s: float | None
+    sync_to_feedback_s: float | None
+    index: int = 0
+
+    @property
+    def complete(self) -> bool:
+        """Every expected board answered in time."""
+        return not self.missing
+
+
+@dataclass
+class BoardView:
+    """The host's view of one board."""
+
+    node: int
+    serial_number: int | None = None
+    firmware_version: int | None = None
+    axis_count: int | None = None
+    fingerprint: int | None = None
+    state: BoardState | None = None
+    fault_word: int = 0
+    uptime_ms: int | None = None
+    last_heard: float = -math.inf
+    online: bool = False
+    refused: str | None = None
+    reboots: int = 0
+    slow_divider: int = _SLOW_DEFAULT
+
+    @property
+    def faults(self) -> frozenset[FaultBit]:
+        """Latched fault bits, by name."""
+        return decode_faults(self.fault_word)
+
+    @property
+    def identified(self) -> bool:
+        """A BootUp was seen and accepted."""
+        return self.fingerprint is not None and self.refused is None
+
+    @property
+    def usable(self) -> bool:
+        """Online, identified and not refused: the session drives it."""
+        return self.online and self.identified
+
+    def label(self) -> str:
+        """``board 3 (serial 4711)``."""
+        serial = f" (serial {self.serial_number})" if self.serial_number is not None else ""
+        return f"board {self.node}{serial}"
+
+
+@dataclass(frozen=True, slots=True)
+class SessionEvent:
+    """Something the session noticed (board found, refused, lost, rebooted, fault, ...)."""
+
+    t: float
+    node: int
+    kind: str
+    text: str
