@@ -5,7 +5,7 @@
     await io.close()
 
 How it works. The procedure's current laws are pure callables; this adapter
-paces them by the module's SYNC (DESIGN.md section 3): one ``session.cycle``
+paces them by the module's SYNC (docs/calibration.md, "On the wire"): one ``session.cycle``
 per SYNC, which sends the commands computed from the previous feedback and
 returns the next one, and at most one law call per SYNC. Nothing runs in the
 background.
@@ -16,9 +16,14 @@ background.
   sends off-commands and returns them to PRE_OPERATIONAL; ``read_samples``
   listens in PRE_OPERATIONAL and sends nothing (a board that is not
   OPERATIONAL ignores commands and would see a gap in their sequence numbers).
-* **Motor counts** come as 16-bit counters; they are unwrapped here to int64,
-  continuously over the whole session (across steps, so a trace never starts
-  with a jump), from the first sample on.
+* **Samples** are decoded by the module core's stage
+  (``fo_firmware_host.module.arrays``): words held per board, motor counts
+  unwrapped from 16 bits to int64 continuously over the whole session (across
+  steps, so a trace never starts with a jump), and every sample stamped with
+  the module's own time: SYNC index x SYNC period, never its arrival time (over
+  a pty one read often carries several cycles, which would share a time stamp).
+  On a real-time link the period is measured over at least ``prime_s`` of
+  SYNCs before anything moves, then fixed for the run.
 * **Classic CAN** carries the motor counts and currents only every
   ``slow_divider``-th SYNC. Decision: the law runs at the *slow rate*. It is
   called once per full sample (every board has brought fresh motor counts:
@@ -37,12 +42,14 @@ background.
   ``max_missing`` SYNCs in a row: the law is not called and the last command
   is held (nothing is recorded: a trace holds only real samples). One more
   and every motor is stopped and :class:`FeedbackMissing` raised.
-* **Board faults.** A board in FAULT, with a stopping fault bit (watchdog,
-  over-current, stuck motor, brown-out, internal), rebooted or offline: every
-  motor is stopped, then :class:`BoardFaulted` raised, naming the board and
-  the bits. ENCODER_INVALID is only a warning (a magnet-less axis raises it,
-  and the fits name that axis ``MagnetMissing`` while the others go on); the
-  warnings seen are kept in :attr:`warnings` for the report.
+* **Board faults** (the core's verdict, ``fo_firmware_host.module.health``). A
+  board in FAULT, with a stopping fault bit (watchdog, over-current, stuck
+  motor, brown-out, internal), rebooted or offline: every motor is stopped,
+  then :class:`BoardFaulted` raised, naming the board and the bits. Warning
+  bits (ENCODER_INVALID, COMMAND_INVALID, SEQUENCE) do not stop the run (a
+  magnet-less axis raises ENCODER_INVALID, and the fits name that axis
+  ``MagnetMissing`` while the others go on); the warnings seen are kept in
+  :attr:`warnings` for the report.
 * **Abort.** :attr:`abort` (an :class:`AbortSwitch`: SIGINT, an abort key) is
   looked at every SYNC; when set, every motor is stopped at once and
   :class:`CalibrationAborted` raised. ``stop_all`` puts off-commands on the
@@ -63,6 +70,8 @@ from numpy.typing import NDArray
 from fo_firmware_host.calibration.procedure import CurrentLaw, Row
 from fo_firmware_host.calibration.record import Trace
 from fo_firmware_host.errors import BoardError, BoardMissing, HostError
+from fo_firmware_host.module.arrays import FeedbackArrays
+from fo_firmware_host.module.health import Health, board_health
 from fo_firmware_host.session import (
     BoardCommand,
     CycleResult,
@@ -117,15 +126,11 @@ class IOStats:
     warnings: set[tuple[int, str]] = field(default_factory=set)
 
 
-def _s16(values: Sequence[int]) -> NDArray[np.int64]:
-    return (np.asarray(values, dtype=np.int64) + 0x8000) % 0x10000 - 0x8000
-
-
 class SessionIO:
     """:class:`~fo_firmware_host.calibration.procedure.ModuleIO` over a ``ModuleSession``."""
 
     def __init__(self, session: ModuleSession, *, max_missing: int = 3,
-                 abort: AbortSwitch | None = None) -> None:
+                 abort: AbortSwitch | None = None, prime_s: float = 0.5) -> None:
         nodes = sorted(session.expected or session.nodes())
         if not nodes:
             raise BoardMissing(0, "no boards answered")
@@ -147,14 +152,11 @@ class SessionIO:
         self._sync_dt = float(period)
         div = max(session.boards[n].slow_divider for n in nodes) if self.classic else 1
         self.slow_divider = int(div)
-        self._words = np.zeros(self._n, dtype=np.uint16)
-        self._raw16 = np.zeros(self._n, dtype=np.int64)
-        self._motor = np.zeros(self._n, dtype=np.int64)
-        self._current = np.zeros(self._n)
-        self._seen_motor = False
-        self._unwrapping: set[int] = set()
+        # a simulated clock stamps arrivals exactly: nothing to average out
+        self._measure_period = not (session.core.sync_configured or session.link.lockstep)
+        self._prime_s = prime_s
+        self.arrays = FeedbackArrays(nodes, k, self._n, self._sync_dt, currents=True)
         self._fresh: set[int] = set()
-        self._missing_run = dict.fromkeys(nodes, 0)
         self._operational = False
         self._restore_limits: list[tuple[int, int, float]] = []
         self.closed = False
@@ -206,15 +208,23 @@ class SessionIO:
         return io
 
     async def _prime(self) -> None:
-        """Listen until a full sample came (motor counts known): the unwrapping starts there."""
-        for _ in range(4 * self.slow_divider + self.max_missing + 2):
+        """Listen until a full sample came (motor counts known: the unwrapping starts there)
+        and, unless configured, the SYNC period was measured over ``prime_s``; fix it."""
+        first: int | None = None
+        span = math.ceil(self._prime_s / self._sync_dt) if self._measure_period else 0
+        full = False
+        for _ in range(4 * self.slow_divider + self.max_missing + 2 + span):
             result = await self.session.cycle()
+            full = (self._take(result) and self.arrays.have_motor) or full
             problem = self._judge(result)
             if problem is not None:
                 raise problem
-            if self._take(result) and self._seen_motor:
-                return
-        raise FeedbackMissing(min(self.nodes), "no complete feedback after connecting")
+            first = result.index if first is None else first
+            if full and result.index - first >= span:
+                break
+        if not full:
+            raise FeedbackMissing(min(self.nodes), "no complete feedback after connecting")
+        self._sync_dt = self.arrays.period = float(self.session.sync_period or self._sync_dt)
 
     async def close(self) -> None:
         """Motors off, boards back to PRE_OPERATIONAL, board limits restored, link closed."""
@@ -261,8 +271,9 @@ class SessionIO:
             result = await self._cycle(())
             if result is None:
                 continue
-            rows.append((result.t_sync, self._words.copy(), self._motor.copy(),
-                         self._current.copy()))
+            arrays = self.arrays
+            rows.append((arrays.t, arrays.words.astype(np.uint16), arrays.motor.copy(),
+                         arrays.current.copy()))
         return Trace.from_rows([r[0] for r in rows], [r[1] for r in rows],
                                [r[2] for r in rows], [r[3] for r in rows], [zeros] * len(rows))
 
@@ -284,12 +295,13 @@ class SessionIO:
                 result = await self._cycle(pending)
                 if result is None:  # a board missed this SYNC, or a classic fast SYNC
                     continue
+                arrays = self.arrays
                 if t0 is None:
-                    t0 = result.t_sync
-                row = Row(result.t_sync, self._words.copy(), self._motor.copy(),
-                          self._current.copy())
+                    t0 = arrays.t
+                row = Row(arrays.t, arrays.words.astype(np.uint16), arrays.motor.copy(),
+                          arrays.current.copy())
                 self.stats.law_calls += 1
-                out = law(result.t_sync - t0, row)
+                out = law(arrays.t - t0, row)
                 if out is None:
                     break
                 command = np.zeros(self._n)
@@ -345,71 +357,41 @@ class SessionIO:
                                      "every motor stopped")
         result = await self.session.cycle(commands if self._operational else ())
         self.stats.syncs += 1
+        full = self._take(result)
         problem = self._judge(result)
         if problem is not None:
             await self.stop_all()
             raise problem
-        full = self._take(result)
         if result.missing or (self._operational and not full):
             return None
         return result
 
     def _judge(self, result: CycleResult) -> FOError | None:
         """The named error of a board fault or of too much missing feedback (None: fine)."""
-        boards = self.session.boards
-        for n in self.nodes:
+        boards, stale = self.session.boards, self.arrays.stale
+        self.stats.missing += len(result.missing)
+        for i, n in enumerate(self.nodes):
             view = boards.get(n)
-            bits = result.faults.get(n, frozenset())
-            stopping = bits & STOPPING_FAULTS
-            for b in bits - STOPPING_FAULTS:
+            verdict = board_health(result, view, n, stale=stale[i], max_stale=self.max_missing)
+            for b in verdict.warnings:
                 self.stats.warnings.add((n, b.name))
-            why = ""
-            if n in result.rebooted:
-                why = "rebooted"
-            elif n in result.offline:
-                why = "went offline"
-            elif stopping:
-                why = "latched " + ", ".join(sorted(b.name for b in stopping))
-            elif view is not None and view.state is BoardState.FAULT:
-                why = "in FAULT (" + (", ".join(sorted(b.name for b in bits)) or "no bits") + ")"
-            if why:
-                label = view.label() if view is not None else f"board {n}"
-                return BoardFaulted(n, f"{label} {why}; every motor stopped")
-            if n in result.missing:
-                self.stats.missing += 1
-                self._missing_run[n] += 1
-                if self._missing_run[n] > self.max_missing:
-                    return FeedbackMissing(n, f"no feedback for {self._missing_run[n]} SYNCs "
-                                              "in a row; every motor stopped")
-            else:
-                self._missing_run[n] = 0
+            if not verdict.stops:
+                continue
+            if verdict.health is Health.SILENT and n not in result.offline and \
+                    view is not None and view.usable:
+                return FeedbackMissing(n, f"{verdict.reason}; every motor stopped")
+            label = view.label() if view is not None else f"board {n}"
+            return BoardFaulted(n, f"{label} {verdict.reason}; every motor stopped")
         return None
 
     def _take(self, result: CycleResult) -> bool:
         """Fold a result into the latest sample; True once every board has brought fresh
         motor counts since the last full sample (every SYNC on CAN FD and serial; on
         classic CAN a slow frame that arrived one SYNC late still completes the set)."""
-        for n, fb in result.feedback.items():
-            sl = self._slices.get(n)
-            if sl is None:
-                continue
-            self._words[sl] = fb.words[: self.k]
-            if fb.currents is not None:
-                self._current[sl] = fb.currents[: self.k]
-            if fb.motor_counts is None:
-                continue
-            raw = _s16(fb.motor_counts[: self.k])
-            if n in self._unwrapping:
-                delta = (raw - self._raw16[sl] + 0x8000) % 0x10000 - 0x8000
-                self._motor[sl] += delta
-            else:
-                self._motor[sl] = raw
-                self._unwrapping.add(n)
-            self._raw16[sl] = raw
-            self._fresh.add(n)
+        self.arrays.take(result)
+        self._fresh.update(n for n, fb in result.feedback.items() if fb.motor_counts is not None)
         if self._fresh.issuperset(self.nodes):
             self._fresh.clear()
-            self._seen_motor = True
             return True
         return False
 

@@ -9,7 +9,7 @@
 
 The async glue around the pure :class:`~fo_firmware_host.control.controller.AxisController`
 (httpcore's shape: a few lines of I/O around a core with none). Pacing is the
-module's SYNC (DESIGN.md section 3): ``tick`` sends the commands computed at
+module's SYNC (docs/control.md): ``tick`` sends the commands computed at
 the previous tick, waits inside ``session.cycle`` for the next SYNC and its
 feedback, then computes the next commands at once, so they are ready to go
 out the moment the caller ticks again. Nothing runs in the background: only
@@ -22,13 +22,15 @@ setpoints in joint rad (velocity rad/s, acceleration rad/s^2), commands in A.
 Classic CAN carries the motor counts only every ``slow_divider``-th SYNC;
 in between the loop extrapolates the motor angle from the joint angle
 (the loop bears, so the motor moves with the joint), keeping the D term on
-one signal. Motor counters are unwrapped from their 16 bits here.
+one signal. Decoding, validity, 16-bit unwrapping and staleness are the
+module core's stages (``fo_firmware_host.module.arrays``), the board verdict
+its ``health`` (docs/link.md).
 
 Missing feedback. A board whose feedback did not arrive for a SYNC has its
 last sample reused (``AxisStatus.STALE``) for at most ``max_stale_cycles``
 cycles in a row. One more and the board is **faulted**; so is a board that
-reports the FAULT state (a stopping fault: watchdog, over-current, stuck
-motor, brown-out), reboots, or goes offline. A faulted board drops the
+reports the FAULT state or latches a stopping fault (watchdog, over-current,
+stuck motor, brown-out, internal), reboots, or goes offline. A faulted board drops the
 **whole module to the safe state**: every axis is commanded ``AxisMode.OFF``
 (``AxisStatus.OFF``; the faulted board's axes also ``FAULTED``), and the
 loop keeps sending those OFF commands every tick, so the healthy boards'
@@ -36,8 +38,8 @@ watchdogs stay fed and the state is explicit, not a watchdog trip. The
 module is one surface: driving 20 joints while 4 hang limp deforms the shape
 in ways nobody asked for, and the daemon's reaction (report, stop the
 player) is simpler from a single state. The safe state latches until
-:meth:`ControlLoop.clear_faults`. Warnings that do not stop a board (the
-firmware's ENCODER_INVALID) are reported in ``board_faults`` only; the
+:meth:`ControlLoop.clear_faults`. Warnings that do not stop a board
+(ENCODER_INVALID, COMMAND_INVALID, SEQUENCE) are reported in ``board_faults`` only; the
 host's own verdict on each sample faults just that axis (0 A, OFF).
 
 Statistics (``stats``): cycles, late ticks (our commands went out after the
@@ -60,19 +62,13 @@ from fo_firmware_host.control.axis_model import counts_to_rad
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.errors import BoardMissing
 from fo_firmware_host.link import Histogram
-from fo_firmware_host.session import BoardCommand, BoardFeedback, CycleResult, ModuleSession
-from protocol import as5040
+from fo_firmware_host.module.arrays import FeedbackArrays
+from fo_firmware_host.module.health import board_health
+from fo_firmware_host.session import BoardCommand, CycleResult, ModuleSession
 from protocol.schema import AxisMode, BoardState, FaultBit
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
-
-_WORDS = np.arange(0x10000, dtype=np.int64)
-#: AS5040 word -> angle counts, and -> verdict (the rule of ``protocol.as5040.is_valid``).
-_COUNTS_LUT = (_WORDS >> 6) & 0x3FF
-_PARITY_OK = (np.bitwise_count(_WORDS.astype(np.uint16)) & 1) == 0
-_VALID_LUT = _PARITY_OK & np.isin(_WORDS & 0x36, (0x20, 0x24, 0x22))
-assert all(bool(_VALID_LUT[w]) == as5040.is_valid(w) for w in (0, 0x20, 0x21, 0x26, 0x8024))
 
 _STALE, _OFF, _FAULTED = int(AxisStatus.STALE), int(AxisStatus.OFF), int(AxisStatus.FAULTED)
 _FAULTED_BIT = np.uint8(_FAULTED)
@@ -169,13 +165,11 @@ class ControlLoop:
                 raise ValueError(f"board {node} drives axes beyond the controller's {n}")
         self.nodes: list[int] = nodes
         self.axes_per_board = k
-        self._slices = [slice((node - 1) * k, node * k) for node in nodes]
+        self.arrays = FeedbackArrays(nodes, k, n, session.sync_period or 0.001)
+        self._slices = self.arrays.slices
         #: module axes that some board drives (the others stay at 0 A, status OFF).
-        self.driven = np.zeros(n, dtype=bool)
-        for sl in self._slices:
-            self.driven[sl] = True
+        self.driven = self.arrays.driven
         self._all_driven = bool(self.driven.all())
-        self._contiguous = nodes == list(range(1, len(nodes) + 1)) and len(nodes) * k == n
         self.stats = LoopStats()
         self.measured_rad = np.zeros(n)
         self.setpoint_rad = np.zeros(n)
@@ -184,15 +178,6 @@ class ControlLoop:
         self.valid = np.zeros(n, dtype=bool)
         self.safe = True  # until started
         self.faulted_boards: set[int] = set()
-        self._words = np.zeros(n, dtype=np.int64)
-        self._motor_raw = np.zeros(n, dtype=np.int64)
-        self._motor = np.zeros(n, dtype=np.float64)  # unwrapped counts
-        self._motor_rate = np.zeros(n)  # counts per cycle, between the last two samples
-        self._since_motor = np.zeros(n, dtype=np.int64)  # cycles since the last motor counts
-        self._motor_all_fresh = False
-        self._motor_seen = np.zeros(n, dtype=bool)
-        self._have_motor = False
-        self._stale = [0] * len(nodes)
         self._pending: list[BoardCommand] = self.safe_commands()
         self._zeros = np.zeros(n)
         self._off_modes = (AxisMode.OFF,) * k
@@ -237,9 +222,8 @@ class ControlLoop:
         session = self.session
         await session.start(self.nodes)
         self.controller.reset()
-        self._stale = [0] * len(self.nodes)
+        self.arrays.reset()
         self.faulted_boards.clear()
-        self._reset_motor()
         self._cycle = 0
         result = await session.cycle()  # watchdog runs: no commands yet, it allows 50 ms
         for _ in range(self.max_stale_cycles + 2):
@@ -250,8 +234,9 @@ class ControlLoop:
             node = min(result.missing)
             raise BoardMissing(node, "no feedback after NMT start")
         self._period = session.sync_period or self._period
+        self.arrays.period = self._period
         self._decode(result)
-        q = counts_to_rad(_COUNTS_LUT[self._words], self.controller.cal)
+        q = counts_to_rad(self.arrays.counts(), self.controller.cal)
         self.measured_rad = np.where(self.valid, q, 0.0)
         self.setpoint_rad = self.measured_rad.copy()
         self.setpoint_vel = self._zeros
@@ -322,8 +307,7 @@ class ControlLoop:
         self.controller.clear_faults()
         self.controller.reset()
         self.faulted_boards.clear()
-        self._stale = [0] * len(self.nodes)
-        self._reset_motor()
+        self.arrays.reset()
         self.setpoint_rad = self.measured_rad.copy()
         self.setpoint_vel = self._zeros
         self.safe = False
@@ -331,88 +315,18 @@ class ControlLoop:
     # ------------------------------------------------------------ the cycle
     def _decode(self, result: CycleResult) -> None:
         """This cycle's words and motor counts into the loop's arrays (stale boards: kept)."""
-        fb = result.feedback
-        words, stale = self._words, self._stale
-        if self._contiguous and len(fb) == len(self.nodes):
-            ordered = [fb[n] for n in self.nodes]
-            words[:] = [w for f in ordered for w in f.words]
-            if all(f.motor_counts is not None for f in ordered):
-                self._merge_motor(np.array([c for f in ordered for c in f.motor_counts or ()]),
-                                  None)
-            else:
-                self._merge_boards_motor(fb)
-            for i in range(len(stale)):
-                stale[i] = 0
-        else:
-            for i, (node, sl) in enumerate(zip(self.nodes, self._slices, strict=True)):
-                f = fb.get(node)
-                if f is None:
-                    stale[i] += 1
-                    continue
-                stale[i] = 0
-                words[sl] = f.words
-            self._merge_boards_motor(fb)
-        self.valid = _VALID_LUT[words] & self.driven
-
-    def _reset_motor(self) -> None:
-        self._have_motor = self._motor_all_fresh = False
-        self._motor_seen[:] = False
-
-    def _merge_boards_motor(self, fb: Mapping[int, BoardFeedback]) -> None:
-        fresh = np.zeros(self.n_axes, dtype=bool)
-        raw = self._motor_raw.copy()
-        for node, sl in zip(self.nodes, self._slices, strict=True):
-            f = fb.get(node)
-            if f is not None and f.motor_counts is not None:
-                raw[sl] = f.motor_counts
-                fresh[sl] = True
-        self._merge_motor(raw, fresh)
-
-    def _merge_motor(self, raw: NDArray[np.int64], fresh: BoolArray | None) -> None:
-        """Motor counts (16-bit, wrapping) -> unwrapped, with a per-axis rate for the
-        cycles where none come (classic CAN between slow frames, a late frame).
-        ``fresh`` None: every axis got new counts."""
-        if fresh is not None and not fresh.any():
-            self._since_motor += 1
-            self._motor_all_fresh = False
-            return
-        if not self._have_motor:  # gather a first sample of every axis
-            got = np.ones(self.n_axes, dtype=bool) if fresh is None else fresh
-            first = got & ~self._motor_seen
-            self._motor = np.where(first, raw, self._motor)
-            self._motor_raw = np.where(first, raw, self._motor_raw)
-            self._motor_seen |= got
-            if not self._motor_seen[self.driven].all():
-                return
-            self._motor_rate = np.zeros(self.n_axes)
-            self._since_motor = np.zeros(self.n_axes, dtype=np.int64)
-            self._have_motor = True
-        step = ((raw - self._motor_raw + 0x8000) & 0xFFFF) - 0x8000
-        if fresh is None:
-            self._motor = self._motor + step
-            if self._motor_all_fresh:  # the common case: one cycle since the last counts
-                self._motor_rate = step.astype(np.float64)
-            else:
-                self._motor_rate = step / (self._since_motor + 1)
-                self._since_motor = np.zeros(self.n_axes, dtype=np.int64)
-            self._motor_all_fresh = True
-        else:
-            self._motor = self._motor + step  # step is 0 where not fresh
-            self._motor_rate = np.where(fresh, step / (self._since_motor + 1), self._motor_rate)
-            self._since_motor = np.where(fresh, 0, self._since_motor + 1)
-            self._motor_all_fresh = bool(fresh.all())
-        self._motor_raw = raw
+        self.arrays.take(result)
+        self.valid = self.arrays.valid
 
     def _board_check(self, result: CycleResult) -> None:
         """Fault the boards that cannot be driven; any faulted board: the safe state."""
-        boards = self.session.boards
+        boards, stale = self.session.boards, self.arrays.stale
         for i, node in enumerate(self.nodes):
             if node in self.faulted_boards:
                 continue
-            view = boards.get(node)
-            if (self._stale[i] > self.max_stale_cycles or view is None or not view.usable
-                    or view.state is BoardState.FAULT or node in result.rebooted
-                    or node in result.offline):
+            verdict = board_health(result, boards.get(node), node, stale=stale[i],
+                                   max_stale=self.max_stale_cycles)
+            if verdict.stops:
                 self.faulted_boards.add(node)
                 self.stats.board_faults += 1
         if self.faulted_boards and not self.safe:
@@ -424,12 +338,13 @@ class ControlLoop:
         t0 = time.perf_counter_ns()
         if self._cycle:
             self._decode(result)
-        n_stale = sum(1 for s in self._stale if s)
+        arrays = self.arrays
+        n_stale = sum(1 for s in arrays.stale if s)
         if n_stale or result.rebooted or result.offline or result.faults:
             self.stats.stale += n_stale
             self._board_check(result)
         ctrl = self.controller
-        counts = _COUNTS_LUT[self._words]
+        counts = arrays.counts()
         if self.safe:
             q = counts_to_rad(counts, ctrl.cal)
             self.measured_rad = np.where(self.valid, q, self.measured_rad)
@@ -437,11 +352,11 @@ class ControlLoop:
             current = tension = self._zeros
             self._pending = self.safe_commands()
         else:
-            motor = None
-            if self._have_motor:
-                motor = self._motor
-                if not self._motor_all_fresh:  # extrapolate at the last rate
-                    motor = motor + self._motor_rate * self._since_motor
+            motor: NDArray[np.int64] | FloatArray | None = None
+            if arrays.have_motor:
+                motor = arrays.motor
+                if not arrays.motor_all_fresh:  # extrapolate at the last rate
+                    motor = motor + arrays.motor_rate * arrays.motor_age
             out = ctrl.update(counts, self.valid, motor, self.setpoint_rad, self.setpoint_vel,
                               dt, setpoint_acc)
             self.measured_rad = out.angle_rad
@@ -460,7 +375,7 @@ class ControlLoop:
         if n_stale:
             status = status.copy()
             for i, sl in enumerate(self._slices):
-                if self._stale[i]:
+                if arrays.stale[i]:
                     status[sl] |= np.uint8(_STALE)
         self.status = status
         self.stats.compute.add((time.perf_counter_ns() - t0) * 1e-9)
@@ -468,7 +383,7 @@ class ControlLoop:
             t=result.t_sync, cycle=self._cycle, measured_rad=self.measured_rad,
             setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
             status=status, valid=self.valid, missing_boards=result.missing,
-            board_faults=result.faults, late=late, words=self._words.copy(),
+            board_faults=result.faults, late=late, words=arrays.words.copy(),
             latency_s=result.latency_s)
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -16,28 +15,7 @@ from fo_firmware_host.calibration.session_io import (
     FeedbackMissing,
     SessionIO,
 )
-from fo_firmware_host.session import BoardFeedback, CycleResult
 from protocol.schema import AxisMode
-
-
-def _result(counts: list[int], sync: int = 0) -> CycleResult:
-    fb = {1: BoardFeedback(1, sync, 0.0, (0,) * 4, tuple(counts), (0.0,) * 4)}
-    return CycleResult(sync, 0.0, fb, frozenset(), frozenset(), frozenset(), frozenset(), {},
-                       False, 0, None, None)
-
-
-def test_motor_counts_unwrapped_across_16_bits() -> None:
-    board = SimpleNamespace(axis_count=4, slow_divider=8, state=None, serial_number=1)
-    session: Any = SimpleNamespace(expected=None, nodes=lambda: [1], boards={1: board},
-                                   classic=False, sync_period=0.001, axes_per_board=4)
-    io = SessionIO(session)
-    path = [32000, 32767, -32768, -30000, 32700, 0]
-    for c in path:
-        io._take(_result([c, -c, 0, 0]))
-    assert io._motor.dtype == np.int64
-    expected = np.cumsum(np.diff(np.unwrap(np.array(path, float), period=65536.0)))[-1] + 32000
-    assert io._motor[0] == int(expected)
-    assert io._motor[1] == -int(expected)
 
 
 def run(coro: Any) -> Any:

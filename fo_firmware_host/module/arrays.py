@@ -1,0 +1,164 @@
+"""Cycle results into per-axis arrays: the one decoding stage of the loop and of calibration.
+
+    arrays = FeedbackArrays(nodes=[1, 2, 3, 4, 5, 6], axes_per_board=4, n_axes=24,
+                            period=session.sync_period)
+    arrays.take(result)            # every CycleResult, in order
+    arrays.words, arrays.valid, arrays.motor, arrays.stale, arrays.t
+
+How it works. Board ``n`` (node id, 1-based) fills axes ``(n - 1) k .. n k - 1``.
+A board without feedback this cycle keeps its last words (held) and its
+``stale`` count (cycles in a row) grows; it drops to 0 when it answers.
+Validity is ``protocol.as5040.valid_of`` of the words, False on axes no board
+drives. Motor counts come as 16-bit counters: they are unwrapped into int64
+from a first sample of every driven axis on (``have_motor``); between fresh
+counts (classic CAN carries them every ``slow_divider``-th SYNC, or a frame was
+late) ``motor_age`` counts the cycles since the last ones and ``motor_rate`` is
+the counts per cycle between the last two, so a consumer can extrapolate.
+The time stamp ``t`` is the module's own: the SYNC index (the 8-bit counter
+unwrapped by the core) times the SYNC period, never the arrival time (one
+read often carries several cycles; docs/link.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.module.values import BoardFeedback, CycleResult
+from protocol import as5040
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+
+def unwrap16(previous: IntArray, raw: IntArray) -> IntArray:
+    """The signed step from 16-bit counter ``previous`` to ``raw`` (shortest way round)."""
+    return ((raw - previous + 0x8000) & 0xFFFF) - 0x8000
+
+
+class FeedbackArrays:
+    """Per-axis arrays of the latest feedback, updated in place by :meth:`take`."""
+
+    def __init__(self, nodes: Sequence[int], axes_per_board: int, n_axes: int, period: float,
+                 *, currents: bool = False) -> None:
+        """``currents``: also hold the measured currents (calibration records them)."""
+        k = axes_per_board
+        self.nodes = list(nodes)
+        self.axes_per_board = k
+        self.n_axes = n_axes
+        self.period = period
+        self.slices = [slice((node - 1) * k, node * k) for node in self.nodes]
+        #: axes some board drives
+        self.driven = np.zeros(n_axes, dtype=bool)
+        for sl in self.slices:
+            self.driven[sl] = True
+        self._contiguous = self.nodes == list(range(1, len(self.nodes) + 1)) and \
+            len(self.nodes) * k == n_axes
+        self._currents = currents
+        self.t = 0.0
+        self.index = 0
+        self.words = np.zeros(n_axes, dtype=np.int64)
+        self.valid = np.zeros(n_axes, dtype=bool)
+        self.stale = [0] * len(self.nodes)
+        self.current = np.zeros(n_axes)
+        self.motor = np.zeros(n_axes, dtype=np.int64)
+        self.motor_rate = np.zeros(n_axes)
+        self.motor_age = np.zeros(n_axes, dtype=np.int64)
+        self.motor_all_fresh = False
+        self.have_motor = False
+        self._raw = np.zeros(n_axes, dtype=np.int64)
+        self._seen = np.zeros(n_axes, dtype=bool)
+
+    def stamp(self, result: CycleResult) -> float:
+        """Module time of ``result`` (s): its SYNC index times the period."""
+        return result.index * self.period
+
+    def counts(self) -> IntArray:
+        """Angle counts (0..1023) of the words held."""
+        return as5040.counts_of(self.words)
+
+    def reset(self) -> None:
+        """No board stale; the motor unwrapping starts again from the next first samples."""
+        self.stale[:] = [0] * len(self.stale)
+        self.have_motor = self.motor_all_fresh = False
+        self._seen[:] = False
+
+    def take(self, result: CycleResult) -> None:
+        """Fold one cycle's feedback into the arrays."""
+        self.index = result.index
+        self.t = result.index * self.period
+        fb = result.feedback
+        words, stale = self.words, self.stale
+        if self._contiguous and len(fb) == len(self.nodes):
+            ordered = [fb[n] for n in self.nodes]
+            words[:] = [w for f in ordered for w in f.words]
+            if self._currents and all(f.currents is not None for f in ordered):
+                self.current[:] = [c for f in ordered for c in f.currents or ()]
+            if all(f.motor_counts is not None for f in ordered):
+                self._merge_motor(np.array([c for f in ordered for c in f.motor_counts or ()]),
+                                  None)
+            else:
+                self._merge_boards_motor(fb)
+            for i in range(len(stale)):
+                stale[i] = 0
+        else:
+            for i, (node, sl) in enumerate(zip(self.nodes, self.slices, strict=True)):
+                f = fb.get(node)
+                if f is None:
+                    stale[i] += 1
+                    continue
+                stale[i] = 0
+                words[sl] = f.words
+                if self._currents and f.currents is not None:
+                    self.current[sl] = f.currents
+            self._merge_boards_motor(fb)
+        self.valid = as5040.valid_of(words) & self.driven
+
+    def _merge_boards_motor(self, fb: Mapping[int, BoardFeedback]) -> None:
+        fresh = np.zeros(self.n_axes, dtype=bool)
+        raw = self._raw.copy()
+        for node, sl in zip(self.nodes, self.slices, strict=True):
+            f = fb.get(node)
+            if f is not None and f.motor_counts is not None:
+                raw[sl] = f.motor_counts
+                fresh[sl] = True
+        self._merge_motor(raw, fresh)
+
+    def _merge_motor(self, raw: IntArray, fresh: BoolArray | None) -> None:
+        """Motor counts (16-bit, wrapping) -> unwrapped, with a per-axis rate for the
+        cycles where none come. ``fresh`` None: every axis got new counts."""
+        if fresh is not None and not fresh.any():
+            self.motor_age += 1
+            self.motor_all_fresh = False
+            return
+        if not self.have_motor:  # gather a first sample of every axis
+            got = np.ones(self.n_axes, dtype=bool) if fresh is None else fresh
+            first = got & ~self._seen
+            self.motor = np.where(first, raw, self.motor)
+            self._raw = np.where(first, raw, self._raw)
+            self._seen |= got
+            if not self._seen[self.driven].all():
+                return
+            self.motor_rate = np.zeros(self.n_axes)
+            self.motor_age = np.zeros(self.n_axes, dtype=np.int64)
+            self.have_motor = True
+        step = unwrap16(self._raw, raw)
+        self.motor = self.motor + step  # step is 0 where not fresh
+        if fresh is None:
+            if self.motor_all_fresh:  # the common case: one cycle since the last counts
+                self.motor_rate = step.astype(np.float64)
+            else:
+                self.motor_rate = step / (self.motor_age + 1)
+                self.motor_age = np.zeros(self.n_axes, dtype=np.int64)
+            self.motor_all_fresh = True
+        else:
+            self.motor_rate = np.where(fresh, step / (self.motor_age + 1), self.motor_rate)
+            self.motor_age = np.where(fresh, 0, self.motor_age + 1)
+            self.motor_all_fresh = bool(fresh.all())
+        self._raw = raw
+
+
+__all__ = ["FeedbackArrays", "unwrap16"]
