@@ -23,9 +23,9 @@ takes values and returns values; docs/link.md, "Session"):
   arrival time as a coarse hint across gaps longer than the ring. A cycle takes the
   newest slot; the caller collects until :meth:`cycle_done` or its deadline; the
   slot becomes a :class:`CycleResult`.
-* **SYNC period**: configured, or measured as the slope of arrival time over
-  ``index`` since the first SYNC (a long baseline: bursts of records that share
-  one read average out).
+* **SYNC period**: configured, or measured as arrival time elapsed over SYNCs
+  counted, summed over every gap too short to hide a counter wrap (a long
+  baseline: bursts of records that share one read average out).
 * **parameters**: :meth:`expect` registers a (node, index, axis) key; the matching
   ParamReply is kept for :meth:`reply`. A refused reply nobody waits for (a restore
   write) is an event.
@@ -89,6 +89,9 @@ _ENCODE_SETPOINTS = codec.encoder(CommandSetpoints)
 _SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
 #: SYNC slots kept open at most (older ones are dropped: their cycle is over)
 _MAX_SLOTS = 8
+#: gaps between SYNCs shorter than this cannot hide a wrap of the 8-bit counter (above
+#: 0.4 ms per SYNC): they measure the period; longer ones are unwrapped with its help
+_SHORT_GAP_S = 0.1
 
 ParamKey = tuple[int, int, int]
 
@@ -150,7 +153,9 @@ class ModuleCore:
         self._consumed: int | None = None
         self._behind = False
         self._last: tuple[int, int, float] | None = None  # newest (counter, index, t)
-        self._first_sync: tuple[int, float] | None = None  # (index, t) of the first SYNC
+        self._last_sync: tuple[int, float] | None = None  # (index, t) of the newest SYNC
+        self._period_sum = [0, 0.0]  # SYNCs counted, seconds elapsed (short gaps only)
+        self._after_gap = False
         self._seq: dict[int, int] = {}
         self._modes_sent: dict[int, tuple[AxisMode, ...]] = {}
         self._written: dict[ParamKey, int] = {}
@@ -249,7 +254,7 @@ class ModuleCore:
             return 0
         last_counter, last_index, last_t = self._last
         step = ((counter - last_counter + 0x80) & 0xFF) - 0x80
-        if step > 0 and self.sync_period:
+        if step > 0 and self.sync_period and t - last_t > _SHORT_GAP_S:
             rings = round(((t - last_t) / self.sync_period - step) / 256)
             step += 256 * max(0, rings)
         return last_index + step
@@ -275,14 +280,29 @@ class ModuleCore:
         return slot
 
     def _measure(self, index: int, t: float) -> None:
+        """Add the SYNC at (``index``, ``t``) to the period estimate: arrival time over SYNCs
+        counted, summed across gaps short enough that the 8-bit counter cannot have
+        wrapped (a long baseline: a late read's gap and the burst it then brings
+        balance out). After a longer gap (not counted) the burst of queued SYNCs that
+        follows is not counted either, up to the first one that took real time."""
         if self.sync_configured:
             return
-        if self._first_sync is None:
-            self._first_sync = (index, t)
+        last = self._last_sync
+        self._last_sync = (index, t)
+        if last is None or index <= last[0]:
             return
-        i0, t0 = self._first_sync
-        if index - i0 >= 4 and t > t0:
-            self.sync_period = (t - t0) / (index - i0)
+        dt = t - last[1]
+        if dt > _SHORT_GAP_S:
+            self._after_gap = True
+            return
+        if self._after_gap:
+            if dt < 0.5 * (self.sync_period or 0.0005) * (index - last[0]):
+                return
+            self._after_gap = False
+        self._period_sum[0] += index - last[0]
+        self._period_sum[1] += dt
+        if self._period_sum[0] >= 4 and self._period_sum[1] > 0:
+            self.sync_period = self._period_sum[1] / self._period_sum[0]
 
     def _partial(self, t: float, node: int, counter: int | None) -> _Partial | None:
         view = self._heard(t, node)

@@ -1,0 +1,251 @@
+"""The module core fed records directly (no link, no emulator), as h11's tests feed bytes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fo_firmware_host.link import LinkStats
+from fo_firmware_host.module.arrays import FeedbackArrays
+from fo_firmware_host.module.core import ModuleCore
+from fo_firmware_host.module.health import Health, board_health
+from fo_firmware_host.module.values import CycleResult, make_command
+from protocol import as5040, codec
+from protocol.ids import Record
+from protocol.schema import (
+    BOARD_AXIS,
+    PARAMETERS_BY_NAME,
+    STOPPING_FAULTS,
+    WARNING_FAULTS,
+    BoardState,
+    BootUp,
+    Command,
+    FaultBit,
+    Feedback,
+    Heartbeat,
+    Message,
+    ParamError,
+    ParamReply,
+    ParamWrite,
+    Sync,
+)
+
+GOOD = int(as5040.encode(512))  # a valid AS5040 word, angle 512
+
+
+def rec(message: Message) -> Record:
+    return codec.encode(message)
+
+
+def boot(node: int, serial: int = 100, fingerprint: int = codec.FINGERPRINT) -> Record:
+    return rec(BootUp(node=node, fingerprint=fingerprint, serial_number=serial + node,
+                      firmware_version=0x10, axis_count=4))
+
+
+def beat(node: int, state: BoardState, fault_word: int = 0, uptime_ms: int = 1000) -> Record:
+    return rec(Heartbeat(node=node, state=state, fault_word=fault_word, uptime_ms=uptime_ms,
+                         cmd_seq=0))
+
+
+def feedback(node: int, sync: int, motor: tuple[int, ...] = (0, 0, 0, 0),
+             word: int = GOOD) -> Record:
+    return rec(Feedback(node=node, sync=sync, words=(word,) * 4, motor_counts=motor,
+                        currents=(0.0,) * 4))
+
+
+def connected(nodes: tuple[int, ...] = (1, 2), t: float = 0.0) -> ModuleCore:
+    core = ModuleCore(LinkStats(), expected=nodes)
+    for n in nodes:
+        core.receive(t, boot(n))
+        core.receive(t, beat(n, BoardState.PRE_OPERATIONAL))
+    core.settle()
+    return core
+
+
+def one_cycle(core: ModuleCore, counter: int, t: float, nodes: tuple[int, ...] = (1, 2),
+              motor: tuple[int, ...] = (0, 0, 0, 0)) -> CycleResult:
+    core.receive(t, rec(Sync(node=0, counter=counter)))
+    for n in nodes:
+        core.receive(t + 0.0002, feedback(n, counter, motor))
+    cycle = core.open_cycle()
+    assert core.cycle_done(cycle)
+    return core.close_cycle(cycle, t + 0.0003)
+
+
+def test_bootup_finds_and_refuses_boards() -> None:
+    core = ModuleCore(LinkStats())
+    core.receive(0.0, boot(1))
+    core.receive(0.0, boot(2, fingerprint=0x1234))
+    assert core.nodes() == [1]
+    view = core.boards[1]
+    assert view.state is BoardState.PRE_OPERATIONAL and view.axis_count == 4
+    assert view.serial_number == 101 and view.usable
+    assert "fingerprint 0x00001234" in (core.boards[2].refused or "")
+    assert [e.kind for e in core.events] == ["found", "refused"]
+
+
+def test_heartbeat_faults_are_named_and_latched_until_cleared() -> None:
+    core = connected((1,))
+    word = 1 << FaultBit.SEQUENCE | 1 << 9  # an unnamed bit counts as INTERNAL
+    core.receive(0.1, beat(1, BoardState.OPERATIONAL, word))
+    assert core.boards[1].faults == {FaultBit.SEQUENCE, FaultBit.INTERNAL}
+    assert core.events[-1].kind == "fault" and "SEQUENCE" in core.events[-1].text
+
+
+def test_sync_and_feedback_make_one_cycle_result() -> None:
+    core = connected()
+    result = one_cycle(core, 7, 1.0)
+    assert result.sync == 7 and result.complete and not result.sync_inferred
+    assert set(result.feedback) == {1, 2} and result.feedback[1].words == (GOOD,) * 4
+    assert result.sync_to_feedback_s == pytest.approx(0.0002)
+
+
+def test_missing_board_and_late_feedback() -> None:
+    core = connected()
+    core.receive(1.0, rec(Sync(node=0, counter=1)))
+    core.receive(1.0002, feedback(1, 1))
+    cycle = core.open_cycle()
+    assert not core.cycle_done(cycle)  # board 2 still owed: the caller waits to its deadline
+    result = core.close_cycle(cycle, 1.0008)
+    assert result.missing == {2} and not result.complete
+    core.receive(1.0009, feedback(2, 1))  # too late for its cycle
+    nxt = one_cycle(core, 2, 1.001)
+    assert nxt.late == {2} and core.stats.late_feedback == 1
+
+
+def test_lost_sync_inferred_from_feedback_and_skips_counted() -> None:
+    core = connected()
+    one_cycle(core, 254, 1.0)
+    for n in (1, 2):  # SYNC 255's copy lost, 0 came: feedback proves 255 happened
+        core.receive(1.001, feedback(n, 255))
+    core.receive(1.002, rec(Sync(node=0, counter=0)))
+    cycle = core.open_cycle()
+    result = core.close_cycle(cycle, 1.0021)
+    assert result.sync == 0 and result.skipped == 1 and core.stats.sync_missed == 1
+
+
+def test_counter_unwrapped_and_period_measured_through_bursts() -> None:
+    """Records that arrive in one read share a time stamp: the index and the period come
+    from the SYNC counter, so module time still increases by one period per SYNC."""
+    core = connected()
+    arrays = FeedbackArrays([1, 2], 4, 8, 0.001)
+    stamps = []
+    t = 0.0
+    for k in range(1, 1001):
+        if k % 5 == 0:  # every 5th read carries 5 cycles at once
+            t = k * 0.001
+        result = one_cycle(core, k & 0xFF, t)
+        arrays.take(result)
+        stamps.append(arrays.t)
+        assert result.index == k - 1
+    assert core.sync_period == pytest.approx(0.001, rel=0.01)
+    assert np.all(np.diff(stamps) == pytest.approx(0.001))
+
+
+def test_gap_longer_than_the_counter_ring_is_unwrapped_by_time() -> None:
+    core = connected()
+    for k in range(50):
+        one_cycle(core, k, k * 0.001)
+    result = one_cycle(core, 50 + 3, (49 + 256 + 4) * 0.001)  # a 259-SYNC gap
+    assert result.index == 49 + 256 + 4
+
+
+def test_parameter_reply_matched_by_key_and_unasked_refusal_is_an_event() -> None:
+    core = connected((1,))
+    param = PARAMETERS_BY_NAME["current_limit_a"]
+    key = (1, param.index, 2)
+    core.expect(key)
+    core.receive(0.1, rec(ParamReply(node=1, index=param.index, axis=3, error=ParamError.OK,
+                                     value=0)))
+    assert core.reply(key) is None  # another axis: not this request
+    core.receive(0.1, rec(ParamReply(node=1, index=param.index, axis=2, error=ParamError.OK,
+                                     value=5)))
+    reply = core.reply(key)
+    assert reply is not None and reply.value == 5 and core.reply(key) is None
+    core.receive(0.2, rec(ParamReply(node=1, index=param.index, axis=BOARD_AXIS,
+                                     error=ParamError.READ_ONLY, value=0)))
+    assert core.events[-1].kind == "param" and "READ_ONLY" in core.events[-1].text
+
+
+def test_reboot_is_reported_once_and_written_parameters_restored() -> None:
+    core = connected((1,))
+    core.written((1, 0x10, 0), 1234)
+    core.receive(0.5, boot(1))
+    result = one_cycle(core, 1, 0.6, nodes=(1,))
+    assert result.rebooted == {1} and core.boards[1].reboots == 1
+    records = core.encode_commands([make_command(1, [0.0] * 4)])
+    writes = [codec.decode(r) for r in records if isinstance(codec.decode(r), ParamWrite)]
+    assert writes == [ParamWrite(node=1, index=0x10, axis=0, value=1234)]
+    assert not one_cycle(core, 2, 0.601, nodes=(1,)).rebooted
+    assert all(not isinstance(codec.decode(r), ParamWrite)
+               for r in core.encode_commands([make_command(1, [0.0] * 4)]))
+
+
+def test_commands_numbered_per_board() -> None:
+    core = connected()
+    seqs = []
+    for _ in range(3):
+        for r in core.encode_commands([make_command(1, [0.1] * 4), make_command(2, [0.0] * 4)]):
+            msg = codec.decode(r)
+            assert isinstance(msg, Command)
+            seqs.append((msg.node, msg.seq))
+    assert seqs == [(1, 0), (2, 0), (1, 1), (2, 1), (1, 2), (2, 2)]
+
+
+def test_silent_board_goes_offline() -> None:
+    core = connected()
+    for k in range(1, 500):
+        t = k * 0.001
+        core.receive(t, rec(Sync(node=0, counter=k & 0xFF)))
+        core.receive(t, feedback(1, k & 0xFF))
+        result = core.close_cycle(core.open_cycle(), t + 0.0008)
+    assert result.offline == {2} and not core.boards[2].online
+    assert board_health(result, core.boards[2], 2).health is Health.SILENT
+
+
+@pytest.mark.parametrize("bit", sorted(FaultBit))
+def test_health_of_every_fault_bit(bit: FaultBit) -> None:
+    """A latched warning (SEQUENCE, COMMAND_INVALID, ENCODER_INVALID) lets motion go on;
+    every stopping fault stops it."""
+    core = connected((1,))
+    state = BoardState.FAULT if bit in STOPPING_FAULTS else BoardState.OPERATIONAL
+    core.receive(0.1, beat(1, state, 1 << int(bit)))
+    verdict = board_health(one_cycle(core, 1, 0.2, nodes=(1,)), core.boards[1], 1)
+    if bit in WARNING_FAULTS:
+        assert verdict.health is Health.WARNING and not verdict.stops
+        assert verdict.warnings == {bit}
+    else:
+        assert verdict.health is Health.STOPPING and verdict.stops
+        assert bit.name in verdict.reason
+
+
+def test_health_rebooted_and_stale() -> None:
+    core = connected((1,))
+    result = one_cycle(core, 1, 0.1, nodes=(1,))
+    view = core.boards[1]
+    assert board_health(result, view, 1, stale=3, max_stale=3).health is Health.OK
+    verdict = board_health(result, view, 1, stale=4, max_stale=3)
+    assert verdict.health is Health.SILENT and "4 SYNCs" in verdict.reason
+    core.receive(0.2, boot(1))
+    rebooted = one_cycle(core, 2, 0.3, nodes=(1,))
+    assert board_health(rebooted, core.boards[1], 1).health is Health.REBOOTED
+
+
+def test_arrays_unwrap_motor_counts_across_16_bits_and_hold_stale_boards() -> None:
+    core = connected()
+    arrays = FeedbackArrays([1, 2], 4, 8, 0.001)
+    path = [32000, 32767, -32768, -30000, 32700, 0]
+    for k, c in enumerate(path):
+        mirrored = (-c + 0x8000) % 0x10000 - 0x8000  # -c on the 16-bit ring
+        arrays.take(one_cycle(core, k, k * 0.001, motor=(c, mirrored, 0, 0)))
+    expected = 32000 + int(np.sum(np.diff(np.unwrap(np.array(path, float), period=65536.0))))
+    assert arrays.motor.dtype == np.int64
+    assert arrays.motor[0] == expected and arrays.motor[1] == -expected
+    assert arrays.have_motor and arrays.valid.all() and (arrays.counts() == 512).all()
+    # board 2 silent one cycle: its words held, stale 1; board 1 answers with a bad word
+    core.receive(0.01, rec(Sync(node=0, counter=9)))
+    core.receive(0.0101, feedback(1, 9, word=GOOD ^ 1))  # parity broken
+    arrays.take(core.close_cycle(core.open_cycle(), 0.0109))
+    assert arrays.stale == [0, 1]
+    assert not arrays.valid[:4].any() and arrays.valid[4:].all()
+    assert arrays.motor_age[4:].tolist() == [1] * 4 and arrays.motor_age[:4].tolist() == [0] * 4
