@@ -1,18 +1,21 @@
 """Calibration bench: ``fo calibrate all --yes`` through the wire against the emulator's truth.
 
-Per seed: the real command (``tools.cli.main``) on ``emu://?seed=S`` in lockstep
-(framing, session, board firmware, watchdog), axis 4 with its magnet gone and
-axis 13's motor stuck from t = 0 (``faults=``); then the written calibration
-file compared with ``hil_mock.truth.truth_json`` of the same plant, with the
-colleague's comparison (``tests/calibration/_truth.errors``): zero error
-(counts, wrapped), direction right, backlash and Coulomb (mean of +/-) relative
-errors; the faulty axes must be flagged with the right error (MagnetMissing,
-NoMotion) and every other axis pass; module time of the whole run (target
-< 180 s for 24 axes). Printed per seed; ``--json`` one object.
+Per seed: the real command (``tools.cli.main``), by default **in real time over a
+pty** to a separate ``fo emulate --serial --seed S`` process (timerfd clock, 1 kHz
+SYNC; ``--realtime`` runs both under SCHED_FIFO where granted), or with
+``--lockstep`` on ``emu://?seed=S`` (simulated time). Axis 4 has its magnet gone
+and axis 13's motor is stuck from t = 0 (``--faults``). The written calibration
+file is compared with ``hil_mock.truth.truth_json`` of the same plant
+(``tests/calibration/_truth.errors``): zero error (counts, wrapped), direction
+right, backlash and Coulomb (mean of +/-) relative errors, per axis and the worst;
+the faulty axes must be flagged with the right error (MagnetMissing, NoMotion) and
+every other axis pass; module time of the whole run (target <= 60 s for 24 axes,
+axes of different boards driven at once: ``--parallel``, default 6).
 
     python bench/calibrate.py [--json] [--seeds 5 6 7] [--axes 0-23] [--parallel N]
+                              [--lockstep] [--realtime] [--per-axis]
 
-Wall time: ~1 ms per SYNC here, so ~1.5-3 min per seed for 24 axes. This bench may
+Real-time figures depend on the machine's load (printed with them). This bench may
 import hil_mock and tests; fo_firmware_host never does.
 """
 
@@ -28,6 +31,7 @@ import contextlib
 import io
 import json
 import math
+import os
 import tempfile
 import time
 from typing import Any
@@ -37,21 +41,27 @@ from fo_firmware_host.calibration.file import read_calibration
 from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
 from tests.calibration._truth import errors
+from tests.calibration.emulated import emulator_process
 from tools.calibrate import parse_axes
 from tools.cli import main as fo_main
 
 FAULTS = {4: ("magnet_loss", "MagnetMissing"), 13: ("stuck", "NoMotion")}
-TARGETS = {"zero_counts": 1.0, "backlash_rel": 0.15, "coulomb_rel": 0.20, "module_time_s": 180.0}
+TARGETS = {"zero_counts": 1.0, "backlash_rel": 0.15, "coulomb_rel": 0.20, "module_time_s": 60.0}
 
 
-def run_seed(seed: int, axes: list[int], parallel: int) -> dict[str, Any]:
+def run_seed(seed: int, axes: list[int], parallel: int, *, lockstep: bool,
+             realtime: bool) -> dict[str, Any]:
     """One ``fo calibrate all`` run and its errors against truth."""
     faults = ",".join(f"{kind}={a}@0" for a, (kind, _) in FAULTS.items() if a in axes)
-    url = f"emu://?seed={seed}" + (f"&faults={faults}" if faults else "")
-    with tempfile.TemporaryDirectory() as tmp:
+    with contextlib.ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
+        if lockstep:
+            url = f"emu://?seed={seed}" + (f"&faults={faults}" if faults else "")
+        else:
+            url = stack.enter_context(emulator_process(seed, faults or None, realtime=realtime))
         out = Path(tmp) / "cal.json"
         argv = ["calibrate", "all", "--yes", "--quiet", "--json", "--link", url, "-o", str(out),
                 "--axes", ",".join(map(str, axes)), "--parallel", str(parallel)]
+        argv += ["--realtime"] if realtime else []
         buf = io.StringIO()
         t0 = time.perf_counter()
         with contextlib.redirect_stdout(buf):
@@ -100,9 +110,15 @@ def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[5, 6, 7])
     p.add_argument("--axes", type=parse_axes, default=list(range(24)))
-    p.add_argument("--parallel", type=int, default=1)
+    p.add_argument("--parallel", type=int, default=6, help="axes driven at once (default 6)")
+    p.add_argument("--lockstep", action="store_true", help="emu:// on simulated time")
+    p.add_argument("--realtime", action="store_true",
+                   help="host and emulator under SCHED_FIFO (where granted)")
+    p.add_argument("--per-axis", action="store_true", help="a row per axis in the table")
     args = p.parse_args(argv)
-    seeds = [run_seed(s, args.axes, args.parallel) for s in args.seeds]
+    load_before = os.getloadavg()
+    seeds = [run_seed(s, args.axes, args.parallel, lockstep=args.lockstep,
+                      realtime=args.realtime) for s in args.seeds]
     rows: list[tuple[str, str, str, str]] = []
     ok_all = True
     for s in seeds:
@@ -122,16 +138,27 @@ def main(argv: list[str] | None = None) -> int:
              "yes" if s["faulty_flagged"] else "NO", "named error", s["faulty_flagged"]),
             (f"seed {n} healthy axes failed", str(s["healthy_failed"] or "none"), "none",
              not s["healthy_failed"]),
-            (f"seed {n} module time ({s['axes']} axes)",
-             f"{s['module_time_s']:.1f} s (wall {s['wall_s']:.0f} s)", "< 180 s",
-             s["module_time_s"] < TARGETS["module_time_s"]),
+            (f"seed {n} module time ({s['axes']} axes, --parallel {args.parallel})",
+             f"{s['module_time_s']:.1f} s (wall {s['wall_s']:.0f} s)", "<= 60 s",
+             s["module_time_s"] <= TARGETS["module_time_s"]),
         ]
         for name, value, target, ok in checks:
             ok_all &= bool(ok)
             rows.append((name, value, target, verdict(bool(ok))))
-    figures = {"seeds": seeds, "targets": TARGETS, "all_met": ok_all}
-    emit("fo calibrate all vs hil_mock truth (through the wire, lockstep)", figures, rows,
-         as_json=args.json)
+        if args.per_axis:
+            for a, r in sorted(s["per_axis"].items()):
+                rows.append((f"seed {n} axis {a:2d}",
+                             f"zero {r['zero_counts']:+.2f} counts, direction "
+                             f"{'ok' if r['direction_ok'] else 'WRONG'}, backlash "
+                             f"{100 * r['backlash_rel']:+.1f} %, Coulomb "
+                             f"{100 * r['coulomb_rel']:+.1f} %", "", ""))
+    mode = "lockstep (emu://, simulated time)" if args.lockstep else \
+        "real time over a pty to fo emulate" + (" (SCHED_FIFO)" if args.realtime else "")
+    figures = {"mode": mode, "parallel": args.parallel, "seeds": seeds, "targets": TARGETS,
+               "load_avg_1min_before": load_before[0], "load_avg_1min_after": os.getloadavg()[0],
+               "all_met": ok_all}
+    emit(f"fo calibrate all vs hil_mock truth ({mode}; load {load_before[0]:.1f})", figures,
+         rows, as_json=args.json)
     return 0
 
 

@@ -5,6 +5,7 @@
     fo calibrate check|direction|zero|cable --link URL ...   one step (and what it needs)
     fo calibrate verify --link URL [-o FILE]                 check an existing file
     fo calibrate fit DIR [-o FILE]                           rerun the fits on a recording
+    ... [--realtime] [--rt-policy fifo|rr] [--rt-priority N] [--cpus LIST]   opt-in RT set-up
 
 Steps alone run what they need first: ``direction`` after ``check``, ``zero`` after
 ``direction``, ``cable`` after ``zero``. ``cable`` and ``all`` write the calibration
@@ -29,6 +30,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from fo_firmware_host import realtime
 from protocol.errors import FOError
 
 if TYPE_CHECKING:
@@ -367,7 +369,8 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
                      "joint. Keep hands clear; q/Esc or Ctrl-C stops all motors. Continue? [y/N]",
                      pause)
         io = await SessionIO.open(args.link, board_current_limit_a=1.4 * cfg.current_limit_a,
-                                  clear_faults=args.clear_faults, abort=switch)
+                                  clear_faults=args.clear_faults, abort=switch,
+                                  gc_guard=args.gc_guard)
         try:
             boards = await io.board_serials()
             if args.axes is not None and max(args.axes) >= io.n_axes:
@@ -421,7 +424,14 @@ def _step_command(args: argparse.Namespace) -> int:
     import asyncio
 
     console = _console(args)
-    return asyncio.run(_calibrate(args, console))
+    args.gc_guard = realtime.GcGuard()
+    grant = realtime.apply_realtime(realtime.request_from_args(args), gc_guard=args.gc_guard)
+    for line in grant.refused:
+        print(f"fo calibrate: warning: {line}", file=sys.stderr)
+    try:
+        return asyncio.run(_calibrate(args, console))
+    finally:
+        args.gc_guard.disarm()
 
 
 def _fit_command(args: argparse.Namespace) -> int:
@@ -491,6 +501,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="zero method: automatic stops (default) or the flat jig")
         p.add_argument("--clear-faults", action="store_true",
                        help="clear latched board faults before starting")
+        realtime.add_arguments(p)
         p.set_defaults(func=_step_command)
     p = steps.add_parser("fit", help="rerun the fits on a recording (--record DIR)")
     p.add_argument("dir", type=Path, help="recording directory")

@@ -97,6 +97,11 @@ class ModuleIO(Protocol):
         """Cycle period (s)."""
         ...
 
+    @property
+    def axes_per_board(self) -> int:
+        """Axes each board drives (board ``n`` drives axes ``(n - 1) k .. n k - 1``)."""
+        ...
+
     async def board_serials(self) -> list[tuple[int, int]]:
         """(node, serial number) of every board."""
         ...
@@ -719,9 +724,13 @@ Progress = Callable[[str, int, int], None]
 """``progress(step, done, total)``."""
 
 
-def _groups(axes: Sequence[int], size: int) -> list[list[int]]:
+def _groups(axes: Sequence[int], size: int, per_board: int) -> list[list[int]]:
+    """Groups of at most ``size`` axes driven together; with ``size`` > 1 taken across the
+    boards (axis ``j`` of every board, then ``j + 1``), so a group spreads its current over
+    several boards' drivers and never puts two joints of one link in motion at once."""
     size = max(1, size)
-    return [list(axes[i : i + size]) for i in range(0, len(axes), size)]
+    order = list(axes) if size == 1 else sorted(axes, key=lambda a: (a % per_board, a))
+    return [order[i : i + size] for i in range(0, len(order), size)]
 
 
 class Procedure:
@@ -783,7 +792,7 @@ class Procedure:
         """Small push each way per axis group."""
         todo = self.usable(axes)
         recs: list[StepRecord] = []
-        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once)):
+        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once, self.io.axes_per_board)):
             for sign, tag in ((1.0, "pos"), (-1.0, "neg")):
                 law = Push(len(group), sign, self.cfg, self.io.dt, "moved").bind(group)
                 trace = await self._drive(group, law, 1.0)
@@ -811,7 +820,7 @@ class Procedure:
             recs.append(rec)
         else:
             seconds = 2.0 * self.cfg.stop_angle_rad / self.cfg.push_speed_rad_s + 1.5
-            for i, group in enumerate(_groups(todo, self.cfg.axes_at_once)):
+            for i, group in enumerate(_groups(todo, self.cfg.axes_at_once, self.io.axes_per_board)):
                 for sign, tag in ((1.0, "pos"), (-1.0, "neg")):
                     law = Push(len(group), sign, self.cfg, self.io.dt, "stall").bind(group)
                     trace = await self._drive(group, law, seconds)
@@ -840,7 +849,7 @@ class Procedure:
             and isinstance(self.run.axes[a].direction, DirectionFit)
         ]
         recs: list[StepRecord] = []
-        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once)):
+        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once, self.io.axes_per_board)):
             res = [self.run.axes[a] for a in group]
             law = Sweep(
                 self.cfg,
@@ -865,7 +874,7 @@ class Procedure:
         todo = [a for a in self.usable(axes) if isinstance(self.run.axes[a].cable, CableFit)]
         cal = axis_calibration(self.run.axes, self.cfg)
         recs: list[StepRecord] = []
-        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once)):
+        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once, self.io.axes_per_board)):
             law = Hold(self.cfg, self.io.dt, group, cal, self.io.n_axes)
             seconds = verify_schedule(self.cfg)[-1][0] + 0.5
             trace = await self._drive(group, law, seconds)

@@ -72,6 +72,7 @@ from fo_firmware_host.calibration.record import Trace
 from fo_firmware_host.errors import BoardError, BoardMissing, HostError
 from fo_firmware_host.module.arrays import FeedbackArrays
 from fo_firmware_host.module.health import Health, board_health
+from fo_firmware_host.realtime import GcGuard
 from fo_firmware_host.session import (
     BoardCommand,
     CycleResult,
@@ -159,6 +160,7 @@ class SessionIO:
         self._fresh: set[int] = set()
         self._operational = False
         self._restore_limits: list[tuple[int, int, float]] = []
+        self.gc_guard: GcGuard | None = None
         self.closed = False
 
     # ------------------------------------------------------------ opening / closing
@@ -167,14 +169,15 @@ class SessionIO:
                    board_current_limit_a: float | None = None,
                    slow_divider: int | None = None, clear_faults: bool = False,
                    abort: AbortSwitch | None = None, max_missing: int = 3,
-                   **session_options: Any) -> SessionIO:
+                   gc_guard: GcGuard | None = None, **session_options: Any) -> SessionIO:
         """Open ``url``, connect, check the boards, leave them PRE_OPERATIONAL.
 
         ``board_current_limit_a``: written to every axis' ``current_limit_a`` as a second
         line behind the procedure's own clip (the earlier values are restored by
         :meth:`close`). ``slow_divider``: classic CAN only, written to every board.
         ``clear_faults``: clear latched faults first (otherwise a board in FAULT is
-        refused with :class:`BoardFaulted`)."""
+        refused with :class:`BoardFaulted`). ``gc_guard``: collects garbage between steps
+        (boards idle), never inside one."""
         session = await ModuleSession.open(url, connect_timeout=connect_timeout,
                                            **session_options)
         try:
@@ -194,6 +197,7 @@ class SessionIO:
                 for n in nodes:
                     await session.write_param(n, "slow_divider", slow_divider)
             io = cls(session, abort=abort, max_missing=max_missing)
+            io.gc_guard = gc_guard
             if board_current_limit_a is not None:
                 for n in nodes:
                     for a in range(io.k):
@@ -246,6 +250,11 @@ class SessionIO:
     def n_axes(self) -> int:
         """Axes of the module (axes per board x highest node)."""
         return self._n
+
+    @property
+    def axes_per_board(self) -> int:
+        """Axes each board drives."""
+        return self.k
 
     @property
     def dt(self) -> float:
@@ -348,6 +357,8 @@ class SessionIO:
         if self._operational:
             self._operational = False
             await self.session.enter_pre_operational(self.nodes)
+            if self.gc_guard is not None:
+                self.gc_guard.idle()
 
     async def _cycle(self, commands: Iterable[BoardCommand]) -> CycleResult | None:
         """One SYNC: abort check, send, judge; the result if it brought a full sample."""

@@ -96,11 +96,6 @@ _SHORT_GAP_S = 0.1
 ParamKey = tuple[int, int, int]
 
 
-def _newer(counter: int, than: int | None) -> bool:
-    """Whether 8-bit SYNC ``counter`` comes after ``than`` (half the ring ahead)."""
-    return than is None or 0 < (counter - than) & 0xFF < 0x80
-
-
 @dataclass
 class _Partial:
     """Feedback frames of one board for one SYNC, as they arrive."""
@@ -150,7 +145,7 @@ class ModuleCore:
         self.on_event: Callable[[SessionEvent], None] | None = None
         self.host_counter = 0
         self._slots: collections.OrderedDict[int, _SyncSlot] = collections.OrderedDict()
-        self._consumed: int | None = None
+        self._consumed: int | None = None  # index of the last SYNC a cycle took
         self._behind = False
         self._last: tuple[int, int, float] | None = None  # newest (counter, index, t)
         self._last_sync: tuple[int, float] | None = None  # (index, t) of the newest SYNC
@@ -249,27 +244,33 @@ class ModuleCore:
         self._slot(msg.counter, t, inferred=False)
 
     def _index(self, counter: int, t: float) -> int:
-        """``counter`` unwrapped against the newest SYNC seen (time hints whole rings)."""
+        """``counter`` unwrapped against the newest SYNC seen: the nearest way round after a
+        short gap; after a long one (the host did not read for a while, SYNCs queued or
+        lost) the arrival time says how many whole rings passed."""
         if self._last is None:
             return 0
         last_counter, last_index, last_t = self._last
         step = ((counter - last_counter + 0x80) & 0xFF) - 0x80
-        if step > 0 and self.sync_period and t - last_t > _SHORT_GAP_S:
-            rings = round(((t - last_t) / self.sync_period - step) / 256)
-            step += 256 * max(0, rings)
+        if self.sync_period and t - last_t > _SHORT_GAP_S:
+            ahead = (counter - last_counter) & 0xFF
+            rings = round(((t - last_t) / self.sync_period - ahead) / 256)
+            step = ahead + 256 * max(0, rings)
         return last_index + step
 
     def _slot(self, counter: int, t: float, *, inferred: bool) -> _SyncSlot | None:
         """The slot of SYNC ``counter`` (made if new); None if it is already consumed."""
         slot = self._slots.get(counter)
+        if slot is not None and t - slot.t > _SHORT_GAP_S:  # a whole ring ago: a new SYNC
+            del self._slots[counter]
+            slot = None
         if slot is not None:
             if slot.inferred and not inferred:  # the real SYNC came after its feedback
                 slot.t, slot.inferred = min(t, slot.t), False
                 self._measure(slot.index, slot.t)
             return slot
-        if not _newer(counter, self._consumed):
-            return None
         index = self._index(counter, t)
+        if self._consumed is not None and index <= self._consumed:
+            return None
         if self._last is None or index > self._last[1]:
             self._last = (counter, index, t)
         slot = self._slots[counter] = _SyncSlot(counter, t, index, inferred)
@@ -510,9 +511,9 @@ class ModuleCore:
         counter, slot = self._slots.popitem(last=True)
         self._slots.clear()
         if self._consumed is not None:
-            skipped = max(skipped, ((counter - self._consumed) & 0xFF) - 1)
+            skipped = max(skipped, slot.index - self._consumed - 1)
         self.stats.sync_missed += skipped
-        self._consumed = counter
+        self._consumed = slot.index
         self._slots[counter] = slot  # keep collecting into it
         expected = self.expected
         views = tuple(v for v in self.boards.values() if v.usable and v.state in REPORTING

@@ -48,6 +48,10 @@ class PlantIO:
         return self.plant.n_axes
 
     @property
+    def axes_per_board(self) -> int:
+        return 4
+
+    @property
     def dt(self) -> float:
         return self._dt
 

@@ -249,3 +249,13 @@ def test_arrays_unwrap_motor_counts_across_16_bits_and_hold_stale_boards() -> No
     assert arrays.stale == [0, 1]
     assert not arrays.valid[:4].any() and arrays.valid[4:].all()
     assert arrays.motor_age[4:].tolist() == [1] * 4 and arrays.motor_age[:4].tolist() == [0] * 4
+
+
+def test_sync_after_a_long_pause_is_new_whatever_its_counter() -> None:
+    """The host did not read for 0.3 s (fits running): the counter moved 300 ahead, which
+    on the 8-bit ring looks 44 *behind*; the arrival time says it is new."""
+    core = connected()
+    for k in range(10):
+        one_cycle(core, k, k * 0.001)
+    result = one_cycle(core, (9 + 300) & 0xFF, 0.009 + 0.300)
+    assert result.index == 9 + 300 and result.skipped == 299
