@@ -178,6 +178,9 @@ class SessionIO:
         ``clear_faults``: clear latched faults first (otherwise a board in FAULT is
         refused with :class:`BoardFaulted`). ``gc_guard``: collects garbage between steps
         (boards idle), never inside one."""
+        # a real-time link may pause a few tens of ms on a busy machine: the boards'
+        # watchdogs (50 ms) judge that; no SYNC for 0.1 s means the link is gone
+        session_options.setdefault("sync_timeout", 0.1)
         session = await ModuleSession.open(url, connect_timeout=connect_timeout,
                                            **session_options)
         try:
