@@ -495,8 +495,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="keep every sample in DIR (for `fo calibrate fit DIR`)")
         p.add_argument("--axes", type=parse_axes, default=None, metavar="LIST",
                        help="only these axes, e.g. 0,3,8-11 (default all)")
-        p.add_argument("--parallel", type=int, default=1, metavar="N",
-                       help="axes driven at once (default 1)")
+        p.add_argument("--parallel", type=int, default=6, metavar="N",
+                       help="axes driven at once, at most one per board (default 6; 1: one "
+                       "axis at a time)")
         p.add_argument("--zero", choices=("stops", "jig"), default="stops",
                        help="zero method: automatic stops (default) or the flat jig")
         p.add_argument("--clear-faults", action="store_true",

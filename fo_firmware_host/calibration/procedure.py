@@ -56,6 +56,7 @@ from fo_firmware_host.calibration.fits import (
 )
 from fo_firmware_host.calibration.record import Recorder, Recording, StepRecord, Trace
 from fo_firmware_host.control.axis_model import AxisCalibration
+from protocol import as5040
 
 FloatArray = NDArray[np.float64]
 STEPS = ("check", "direction", "zero", "cable", "verify")
@@ -248,7 +249,7 @@ class Run:
 
 # ----------------------------------------------------------------------------- laws
 def _counts(row: Row, axes: Sequence[int]) -> FloatArray:
-    return np.asarray(row.words[list(axes)] >> 6, dtype=np.float64)
+    return as5040.counts_of(row.words[list(axes)]).astype(np.float64)
 
 
 class Push:
@@ -519,20 +520,19 @@ class Hold:
         self.n_axes = n_axes
         self.schedule = verify_schedule(cfg)
         self.limit = cfg.current_limit_a
+        self.t_prev: float | None = None
 
     def __call__(self, t: float, row: Row) -> FloatArray | None:
         sp = verify_setpoint(self.schedule, t)
         if sp is None:
             return None
-        words = row.words
-        counts = (words >> 6).astype(np.int64)
-        status = words & 0x36
-        valid = ((np.bitwise_count(words) & 1) == 0) & (
-            (status == 0x20) | (status == 0x24) | (status == 0x22)
-        )
+        # the time since the last call: a SYNC skipped on a busy real-time link counts
+        dt = self.dt if self.t_prev is None else max(self.dt, row.t - self.t_prev)
+        self.t_prev = row.t
         setp = np.zeros(self.n_axes)
         setp[self.axes] = sp
-        out = self.ctl.update(counts, valid, row.motor_counts, setp, np.zeros(self.n_axes), self.dt)
+        out = self.ctl.update(as5040.counts_of(row.words), as5040.valid_of(row.words),
+                              row.motor_counts, setp, np.zeros(self.n_axes), dt)
         return np.asarray(np.clip(out.current_a[self.axes], -self.limit, self.limit))
 
 
@@ -725,12 +725,24 @@ Progress = Callable[[str, int, int], None]
 
 
 def _groups(axes: Sequence[int], size: int, per_board: int) -> list[list[int]]:
-    """Groups of at most ``size`` axes driven together; with ``size`` > 1 taken across the
-    boards (axis ``j`` of every board, then ``j + 1``), so a group spreads its current over
-    several boards' drivers and never puts two joints of one link in motion at once."""
+    """Groups of at most ``size`` axes driven together, at most one axis per board (the
+    boards' drivers share the work, two joints of one link never move at once); axis
+    ``j`` of every board goes together where it can."""
     size = max(1, size)
-    order = list(axes) if size == 1 else sorted(axes, key=lambda a: (a % per_board, a))
-    return [order[i : i + size] for i in range(0, len(order), size)]
+    if size == 1:
+        return [[a] for a in axes]
+    left = sorted(axes, key=lambda a: (a % per_board, a))
+    out: list[list[int]] = []
+    while left:
+        group: list[int] = []
+        boards: set[int] = set()
+        for a in left:
+            if len(group) < size and a // per_board not in boards:
+                group.append(a)
+                boards.add(a // per_board)
+        left = [a for a in left if a not in group]
+        out.append(group)
+    return out
 
 
 class Procedure:
