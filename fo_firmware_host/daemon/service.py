@@ -466,8 +466,8 @@ class Daemon:
         assert loop is not None and session is not None
         ctl = self.cfg.control
         self._late_run = self._late_run + 1 if tick.late else 0
-        if self.sm.latched:
-            return
+        if self.sm.latched or self.sm.state is State.CHECKING:
+            return  # CHECKING: a clear-fault's check (queued) clears the loop's faults first
         if loop.faulted_boards:
             node = min(loop.faulted_boards)
             view = session.boards.get(node)

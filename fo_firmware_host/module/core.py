@@ -19,10 +19,11 @@ takes values and returns values; docs/link.md, "Session"):
   :class:`FaultBit` names.
 * **SYNC slots**: a SYNC (or feedback naming a SYNC counter not seen: the SYNC copy
   was lost) opens a slot that collects every board's feedback frames for it. The
-  8-bit counter is unwrapped into ``index`` (SYNCs since the start), with the
-  arrival time as a coarse hint across gaps longer than the ring. A cycle takes the
-  newest slot; the caller collects until :meth:`cycle_done` or its deadline; the
-  slot becomes a :class:`CycleResult`.
+  8-bit counter is unwrapped into ``index`` (SYNCs since the start): a SYNC record
+  is always ahead of the newest one (the link keeps order; after a pause of the
+  host, nearest-way-round would call it older and drop it), feedback the nearest
+  way round. A cycle takes the newest slot; the caller collects until
+  :meth:`cycle_done` or its deadline; the slot becomes a :class:`CycleResult`.
 * **SYNC period**: configured, or measured as arrival time elapsed over SYNCs
   counted, summed over every gap too short to hide a counter wrap (a long
   baseline: bursts of records that share one read average out).
@@ -89,8 +90,8 @@ _ENCODE_SETPOINTS = codec.encoder(CommandSetpoints)
 _SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
 #: SYNC slots kept open at most (older ones are dropped: their cycle is over)
 _MAX_SLOTS = 8
-#: gaps between SYNCs shorter than this cannot hide a wrap of the 8-bit counter (above
-#: 0.4 ms per SYNC): they measure the period; longer ones are unwrapped with its help
+#: gaps between SYNCs longer than this may hide whole rings of the 8-bit counter (at
+#: 0.4 ms per SYNC or more): they do not measure the period
 _SHORT_GAP_S = 0.1
 
 ParamKey = tuple[int, int, int]
@@ -243,19 +244,18 @@ class ModuleCore:
     def _on_sync(self, t: float, msg: Sync) -> None:
         self._slot(msg.counter, t, inferred=False)
 
-    def _index(self, counter: int, t: float) -> int:
-        """``counter`` unwrapped against the newest SYNC seen: the nearest way round after a
-        short gap; after a long one (the host did not read for a while, SYNCs queued or
-        lost) the arrival time says how many whole rings passed."""
+    def _index(self, counter: int, *, inferred: bool) -> int:
+        """``counter`` unwrapped against the newest SYNC seen. A SYNC record comes after
+        every SYNC before it (the link keeps order), so it is that many steps *ahead* on
+        the ring, however long the host did not read or how many were lost on the way
+        (fewer than 256); feedback naming a counter may be for a slightly older SYNC,
+        so it is taken the nearest way round."""
         if self._last is None:
             return 0
-        last_counter, last_index, last_t = self._last
-        step = ((counter - last_counter + 0x80) & 0xFF) - 0x80
-        if self.sync_period and t - last_t > _SHORT_GAP_S:
-            ahead = (counter - last_counter) & 0xFF
-            rings = round(((t - last_t) / self.sync_period - ahead) / 256)
-            step = ahead + 256 * max(0, rings)
-        return last_index + step
+        last_counter, last_index, _ = self._last
+        if inferred:
+            return last_index + ((counter - last_counter + 0x80) & 0xFF) - 0x80
+        return last_index + ((counter - last_counter) & 0xFF)
 
     def _slot(self, counter: int, t: float, *, inferred: bool) -> _SyncSlot | None:
         """The slot of SYNC ``counter`` (made if new); None if it is already consumed."""
@@ -268,7 +268,7 @@ class ModuleCore:
                 slot.t, slot.inferred = min(t, slot.t), False
                 self._measure(slot.index, slot.t)
             return slot
-        index = self._index(counter, t)
+        index = self._index(counter, inferred=inferred)
         if self._consumed is not None and index <= self._consumed:
             return None
         if self._last is None or index > self._last[1]:
@@ -282,25 +282,29 @@ class ModuleCore:
 
     def _measure(self, index: int, t: float) -> None:
         """Add the SYNC at (``index``, ``t``) to the period estimate: arrival time over SYNCs
-        counted, summed across gaps short enough that the 8-bit counter cannot have
-        wrapped (a long baseline: a late read's gap and the burst it then brings
-        balance out). After a longer gap (not counted) the burst of queued SYNCs that
-        follows is not counted either, up to the first one that took real time."""
+        counted, summed over consecutive SYNCs (a long baseline: a late read's gap and
+        the burst it then brings balance out). Not counted: a gap long enough to hide
+        whole rings, the burst of queued SYNCs that follows it (up to the first one that
+        took real time), and a jump of the counter that took no time (SYNCs lost inside
+        a burst)."""
         if self.sync_configured:
             return
         last = self._last_sync
         self._last_sync = (index, t)
         if last is None or index <= last[0]:
             return
-        dt = t - last[1]
+        step, dt = index - last[0], t - last[1]
         if dt > _SHORT_GAP_S:
             self._after_gap = True
             return
+        quick = dt < 0.5 * (self.sync_period or 0.0005) * step
         if self._after_gap:
-            if dt < 0.5 * (self.sync_period or 0.0005) * (index - last[0]):
+            if quick:
                 return
             self._after_gap = False
-        self._period_sum[0] += index - last[0]
+        if quick and step > 1:
+            return
+        self._period_sum[0] += step
         self._period_sum[1] += dt
         if self._period_sum[0] >= 4 and self._period_sum[1] > 0:
             self.sync_period = self._period_sum[1] / self._period_sum[0]

@@ -142,14 +142,6 @@ def test_counter_unwrapped_and_period_measured_through_bursts() -> None:
     assert np.all(np.diff(stamps) == pytest.approx(0.001))
 
 
-def test_gap_longer_than_the_counter_ring_is_unwrapped_by_time() -> None:
-    core = connected()
-    for k in range(50):
-        one_cycle(core, k, k * 0.001)
-    result = one_cycle(core, 50 + 3, (49 + 256 + 4) * 0.001)  # a 259-SYNC gap
-    assert result.index == 49 + 256 + 4
-
-
 def test_parameter_reply_matched_by_key_and_unasked_refusal_is_an_event() -> None:
     core = connected((1,))
     param = PARAMETERS_BY_NAME["current_limit_a"]
@@ -251,11 +243,13 @@ def test_arrays_unwrap_motor_counts_across_16_bits_and_hold_stale_boards() -> No
     assert arrays.motor_age[4:].tolist() == [1] * 4 and arrays.motor_age[:4].tolist() == [0] * 4
 
 
-def test_sync_after_a_long_pause_is_new_whatever_its_counter() -> None:
-    """The host did not read for 0.3 s (fits running): the counter moved 300 ahead, which
-    on the 8-bit ring looks 44 *behind*; the arrival time says it is new."""
+def test_sync_after_a_pause_is_new_whatever_its_counter() -> None:
+    """The host did not read for a while and 200 SYNCs were lost on the way: on the 8-bit
+    ring 200 ahead looks 56 *behind*, but a SYNC record always comes after the last."""
     core = connected()
     for k in range(10):
         one_cycle(core, k, k * 0.001)
-    result = one_cycle(core, (9 + 300) & 0xFF, 0.009 + 0.300)
-    assert result.index == 9 + 300 and result.skipped == 299
+    result = one_cycle(core, 9 + 200, 0.300)
+    assert result.index == 9 + 200 and result.skipped == 199
+    core.receive(0.3002, feedback(1, 9 + 199))  # feedback: the nearest way round, so late
+    assert core.stats.late_feedback == 1
