@@ -22,7 +22,7 @@ import pytest
 from fo_firmware_host.calibration.file import read_calibration, to_axis_calibration
 from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
-from tests.calibration._truth import errors
+from tests.calibration._truth import assert_within_targets
 from tools.calibrate import parse_axes
 from tools.cli import main
 
@@ -65,13 +65,7 @@ def test_all_calibrates_within_targets_and_flags_faulty_axes(calibrated: dict) -
     cal = read_calibration(calibrated["tmp"] / "cal.json")
     truth = truth_json(load_plant(None, seed, 24))["axes"]
     for a in HEALTHY[seed]:
-        e = cal.axes[a]
-        got = errors(truth[a], e.zero_offset_counts, e.direction, e.backlash_rad,
-                     0.5 * (e.coulomb_pos_n + e.coulomb_neg_n))
-        assert abs(got["zero_counts"]) <= 1.0, (a, got)
-        assert got["direction_ok"] == 1.0, (a, got)
-        assert abs(got["backlash_rel"]) <= 0.15, (a, got)
-        assert abs(got["coulomb_rel"]) <= 0.20, (a, got)
+        assert_within_targets(truth[a], cal.axes[a])
     assert not cal.usable[4] and not cal.usable[13] and not cal.usable[2]
     assert "MagnetMissing" in cal.axes[4].reason
     to_axis_calibration(cal)  # the controller accepts it

@@ -18,7 +18,7 @@ from typing import Any
 from fo_firmware_host.calibration.file import read_calibration
 from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
-from tests.calibration._truth import errors
+from tests.calibration._truth import assert_within_targets
 from tests.calibration.emulated import ROOT, emulator_process
 
 SEED = 5
@@ -46,13 +46,7 @@ def test_all_over_a_pty_to_fo_emulate_within_targets(tmp_path: Path) -> None:
     cal = read_calibration(tmp_path / "cal.json")
     truth = truth_json(load_plant(None, SEED, len(cal.axes)))["axes"]
     for a in AXES:
-        e = cal.axes[a]
-        got = errors(truth[a], e.zero_offset_counts, e.direction, e.backlash_rad,
-                     0.5 * (e.coulomb_pos_n + e.coulomb_neg_n))
-        assert abs(got["zero_counts"]) <= 1.0, (a, got)
-        assert got["direction_ok"] == 1.0, (a, got)
-        assert abs(got["backlash_rel"]) <= 0.15, (a, got)
-        assert abs(got["coulomb_rel"]) <= 0.20, (a, got)
+        assert_within_targets(truth[a], cal.axes[a])
 
 
 def test_check_and_direction_on_emu_realtime(tmp_path: Path) -> None:

@@ -7,6 +7,7 @@ firmware judges: a command whose sequence number jumps, one with 3 setpoints for
 
 from __future__ import annotations
 
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 import numpy as np
@@ -30,8 +31,9 @@ WARNINGS: dict[FaultBit, Record] = {
 }
 
 
-def inject_once(session: ModuleSession, record: Record, after: int) -> None:
-    """Put ``record`` on the wire before the ``after``-th cycle that carries commands."""
+def before_cycle(session: ModuleSession, after: int, action: Callable[[], Awaitable[Any]]
+                 ) -> None:
+    """Run ``action`` once, before the ``after``-th cycle that carries commands."""
     real = session.cycle
     count = 0
 
@@ -40,28 +42,27 @@ def inject_once(session: ModuleSession, record: Record, after: int) -> None:
         commands = list(commands)
         count += bool(commands)
         if count == after:
-            await session.link.send([record])
+            await action()
         return await real(commands)
 
     session.cycle = cycle  # type: ignore[method-assign]
+
+
+def inject_once(session: ModuleSession, record: Record, after: int) -> None:
+    """Put ``record`` on the wire before the ``after``-th commanding cycle."""
+    before_cycle(session, after, lambda: session.link.send([record]))
 
 
 def starve_once(session: ModuleSession, after: int, cycles: int = 80) -> None:
-    """From the ``after``-th commanding cycle, send nothing for ``cycles`` SYNCs (the host
-    went silent: the boards' watchdogs trip)."""
+    """Before the ``after``-th commanding cycle, send nothing for ``cycles`` SYNCs (the
+    host went silent: the boards' watchdogs trip)."""
     real = session.cycle
-    count = 0
 
-    async def cycle(commands: Any = ()) -> Any:
-        nonlocal count
-        commands = list(commands)
-        count += bool(commands)
-        if count == after:
-            for _ in range(cycles):
-                await real(())
-        return await real(commands)
+    async def silent() -> None:
+        for _ in range(cycles):
+            await real(())
 
-    session.cycle = cycle  # type: ignore[method-assign]
+    before_cycle(session, after, silent)
 
 
 async def make_loop() -> ControlLoop:
