@@ -5,7 +5,7 @@
     await io.close()
 
 How it works. The procedure's current laws are pure callables; this adapter
-paces them by the module's SYNC (docs/calibration.md, "On the wire"): one ``session.cycle``
+paces them by the module's SYNC (docs/link.md, "Session"): one ``session.cycle``
 per SYNC, which sends the commands computed from the previous feedback and
 returns the next one, and at most one law call per SYNC. Nothing runs in the
 background.

@@ -9,7 +9,7 @@
 
 The async glue around the pure :class:`~fo_firmware_host.control.controller.AxisController`
 (httpcore's shape: a few lines of I/O around a core with none). Pacing is the
-module's SYNC (docs/control.md): ``tick`` sends the commands computed at
+module's SYNC (docs/link.md, "Session"): ``tick`` sends the commands computed at
 the previous tick, waits inside ``session.cycle`` for the next SYNC and its
 feedback, then computes the next commands at once, so they are ready to go
 out the moment the caller ticks again. Nothing runs in the background: only

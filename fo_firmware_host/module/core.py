@@ -462,8 +462,8 @@ class ModuleCore:
             not s.inferred for s in self._slots.values())
 
     def encode_commands(self, commands: Iterable[BoardCommand]) -> list[Record]:
-        """The records of one tick's commands (plus restore writes after a reboot).
-        Raises KeyError for a board never identified (the caller checks first)."""
+        """The records of one tick's commands (plus restore writes after a reboot); the
+        caller checks first that every board was identified."""
         records: list[Record] = []
         classic = self.classic
         for cmd in commands:
