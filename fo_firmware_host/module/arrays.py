@@ -8,12 +8,13 @@
 How it works. Board ``n`` (node id, 1-based) fills axes ``(n - 1) k .. n k - 1``.
 A board without feedback this cycle keeps its last words (held) and its
 ``stale`` count (cycles in a row) grows; it drops to 0 when it answers.
-Validity is ``protocol.as5040.valid_of`` of the words, False on axes no board
-drives. Motor counts come as 16-bit counters: they are unwrapped into int64
-from a first sample of every driven axis on (``have_motor``); between fresh
-counts (classic CAN carries them every ``slow_divider``-th SYNC, or a frame was
-late) ``motor_age`` counts the cycles since the last ones and ``motor_rate`` is
-the counts per cycle between the last two, so a consumer can extrapolate.
+Validity is ``protocol.as5040.valid_of`` of the words (tabulated once for all
+65536 words), False on axes no board drives. Motor counts come as 16-bit
+counters: they are unwrapped into int64 from a first sample of every driven
+axis on (``have_motor``); between fresh counts (classic CAN carries them every
+``slow_divider``-th SYNC, or a frame was late) ``motor_age`` counts the cycles
+since the last ones and ``motor_rate`` is the counts per cycle between the last
+two, so a consumer can extrapolate.
 The time stamp ``t`` is the module's own: the SYNC index (the 8-bit counter
 unwrapped by the core) times the SYNC period, never the arrival time (one
 read often carries several cycles; docs/link.md).
@@ -32,6 +33,12 @@ from protocol import as5040
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+
+#: ``protocol.as5040``'s verdict and counts of every 16-bit word, looked up by the
+#: int64 words held here (the array API's own conversions cost ~5 us a call per cycle)
+_ALL_WORDS = np.arange(0x10000, dtype=np.int64)
+_VALID = as5040.valid_of(_ALL_WORDS)
+_COUNTS = as5040.counts_of(_ALL_WORDS)
 
 
 def unwrap16(previous: IntArray, raw: IntArray) -> IntArray:
@@ -78,7 +85,7 @@ class FeedbackArrays:
 
     def counts(self) -> IntArray:
         """Angle counts (0..1023) of the words held."""
-        return as5040.counts_of(self.words)
+        return _COUNTS[self.words]
 
     def reset(self) -> None:
         """No board stale; the motor unwrapping starts again from the next first samples."""
@@ -115,7 +122,7 @@ class FeedbackArrays:
                 if self._currents and f.currents is not None:
                     self.current[sl] = f.currents
             self._merge_boards_motor(fb)
-        self.valid = as5040.valid_of(words) & self.driven
+        self.valid = _VALID[words] & self.driven
 
     def _merge_boards_motor(self, fb: Mapping[int, BoardFeedback]) -> None:
         fresh = np.zeros(self.n_axes, dtype=bool)
