@@ -25,8 +25,9 @@ import select
 import signal
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -124,9 +125,27 @@ def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float = 1000.0
     info = _first_line(proc, proc.stdout, timeout)
     if info is None:
         stop_process(proc)
-        raise EmulatorProcessError(f"fo emulate exited with {proc.returncode} or printed no link "
-                            f"within {timeout:g} s (see {log})")
+        raise EmulatorProcessError(f"fo emulate exited with {proc.returncode} or printed no "
+                                   f"link within {timeout:g} s (see {log})")
     return proc, info
+
+
+@contextlib.contextmanager
+def emulator_process(seed: int, faults: str | None = None, *, plant: str | None = None,
+                     realtime: bool = False) -> Iterator[str]:
+    """``fo emulate --serial`` for the length of a ``with`` block; yields its link URL.
+
+    ``realtime``: the emulator asks for SCHED_FIFO & co. (``fo emulate --realtime``).
+    """
+    extra = [*(["--faults", faults] if faults else []), *(["--plant", plant] if plant else []),
+             *(["--realtime"] if realtime else [])]
+    with tempfile.TemporaryDirectory(prefix="fo-emulate-") as tmp:
+        proc, info = start_emulator(seed, Path(tmp) / "truth.json", Path(tmp) / "emulate.log",
+                                    extra=extra)
+        try:
+            yield str(info["link"])
+        finally:
+            stop_process(proc)
 
 
 def _first_line(proc: subprocess.Popen[str], out: IO[str], timeout: float
@@ -190,6 +209,7 @@ __all__ = [
     "calibration_from_truth",
     "daemon_config",
     "data_dir",
+    "emulator_process",
     "fo_command",
     "read_truth",
     "shipped_calibration",

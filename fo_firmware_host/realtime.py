@@ -17,9 +17,11 @@ Used by ``fo daemon``, ``fo emulate`` and ``fo calibrate`` (their
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import gc
 import os
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -122,6 +124,22 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None
         (gc_guard or GcGuard()).arm()
         frozen = True
     return RealtimeGrant(scheduler, cpus, locked, frozen, tuple(refused))
+
+
+@contextlib.contextmanager
+def fifo_while(priority: int = 20) -> Iterator[bool]:
+    """SCHED_FIFO for the calling thread inside the block (True where granted), and its
+    old policy back after: for short real-time runs inside a longer process (tests)."""
+    try:
+        old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, _POLICIES["fifo"], os.sched_param(priority))
+    except (OSError, AttributeError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, old_policy, old_param)
 
 
 def _reason(exc: BaseException) -> str:

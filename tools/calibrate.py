@@ -5,6 +5,7 @@
     fo calibrate check|direction|zero|cable --link URL ...   one step (and what it needs)
     fo calibrate verify --link URL [-o FILE]                 check an existing file
     fo calibrate fit DIR [-o FILE]                           rerun the fits on a recording
+    ... [--realtime] [--rt-policy fifo|rr] [--rt-priority N] [--cpus LIST]   opt-in RT set-up
 
 Steps alone run what they need first: ``direction`` after ``check``, ``zero`` after
 ``direction``, ``cable`` after ``zero``. ``cable`` and ``all`` write the calibration
@@ -28,7 +29,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from fo_firmware_host import strict_json
+from fo_firmware_host import realtime, strict_json
 from protocol.errors import FOError
 from tools._args import count, input_dir, link_url, output_dir, output_file
 
@@ -368,7 +369,8 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
                      "joint. Keep hands clear; q/Esc or Ctrl-C stops all motors. Continue? [y/N]",
                      pause)
         io = await SessionIO.open(args.link, board_current_limit_a=1.4 * cfg.current_limit_a,
-                                  clear_faults=args.clear_faults, abort=switch)
+                                  clear_faults=args.clear_faults, abort=switch,
+                                  gc_guard=args.gc_guard)
         try:
             boards = await io.board_serials()
             if args.axes is not None and max(args.axes) >= io.n_axes:
@@ -422,7 +424,14 @@ def _step_command(args: argparse.Namespace) -> int:
     import asyncio
 
     console = _console(args)
-    return asyncio.run(_calibrate(args, console))
+    args.gc_guard = realtime.GcGuard()
+    grant = realtime.apply_realtime(realtime.request_from_args(args), gc_guard=args.gc_guard)
+    for line in grant.refused:
+        print(f"fo calibrate: warning: {line}", file=sys.stderr)
+    try:
+        return asyncio.run(_calibrate(args, console))
+    finally:
+        args.gc_guard.disarm()
 
 
 def _fit_command(args: argparse.Namespace) -> int:
@@ -487,12 +496,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="keep every sample in DIR (for `fo calibrate fit DIR`)")
         p.add_argument("--axes", type=parse_axes, default=None, metavar="LIST",
                        help="only these axes, e.g. 0,3,8-11 (default all)")
-        p.add_argument("--parallel", type=count(1), default=1, metavar="N",
-                       help="axes driven at once (default 1)")
+        p.add_argument("--parallel", type=count(1), default=6, metavar="N",
+                       help="axes driven at once, at most one per board (default 6; 1: one "
+                       "axis at a time)")
         p.add_argument("--zero", choices=("stops", "jig"), default="stops",
                        help="zero method: automatic stops (default) or the flat jig")
         p.add_argument("--clear-faults", action="store_true",
                        help="clear latched board faults before starting")
+        realtime.add_arguments(p)
         p.set_defaults(func=_step_command)
     p = steps.add_parser("fit", help="rerun the fits on a recording (--record DIR)")
     p.add_argument("dir", type=input_dir, help="recording directory")

@@ -56,6 +56,7 @@ from fo_firmware_host.calibration.fits import (
 )
 from fo_firmware_host.calibration.record import Recorder, Recording, StepRecord, Trace
 from fo_firmware_host.control.axis_model import AxisCalibration
+from protocol import as5040
 
 FloatArray = NDArray[np.float64]
 STEPS = ("check", "direction", "zero", "cable", "verify")
@@ -95,6 +96,11 @@ class ModuleIO(Protocol):
     @property
     def dt(self) -> float:
         """Cycle period (s)."""
+        ...
+
+    @property
+    def axes_per_board(self) -> int:
+        """Axes each board drives (board ``n`` drives axes ``(n - 1) k .. n k - 1``)."""
         ...
 
     async def board_serials(self) -> list[tuple[int, int]]:
@@ -243,7 +249,7 @@ class Run:
 
 # ----------------------------------------------------------------------------- laws
 def _counts(row: Row, axes: Sequence[int]) -> FloatArray:
-    return np.asarray(row.words[list(axes)] >> 6, dtype=np.float64)
+    return as5040.counts_of(row.words[list(axes)]).astype(np.float64)
 
 
 class Push:
@@ -514,20 +520,19 @@ class Hold:
         self.n_axes = n_axes
         self.schedule = verify_schedule(cfg)
         self.limit = cfg.current_limit_a
+        self.t_prev: float | None = None
 
     def __call__(self, t: float, row: Row) -> FloatArray | None:
         sp = verify_setpoint(self.schedule, t)
         if sp is None:
             return None
-        words = row.words
-        counts = (words >> 6).astype(np.int64)
-        status = words & 0x36
-        valid = ((np.bitwise_count(words) & 1) == 0) & (
-            (status == 0x20) | (status == 0x24) | (status == 0x22)
-        )
+        # the time since the last call: a SYNC skipped on a busy real-time link counts
+        dt = self.dt if self.t_prev is None else max(self.dt, row.t - self.t_prev)
+        self.t_prev = row.t
         setp = np.zeros(self.n_axes)
         setp[self.axes] = sp
-        out = self.ctl.update(counts, valid, row.motor_counts, setp, np.zeros(self.n_axes), self.dt)
+        out = self.ctl.update(as5040.counts_of(row.words), as5040.valid_of(row.words),
+                              row.motor_counts, setp, np.zeros(self.n_axes), dt)
         return np.asarray(np.clip(out.current_a[self.axes], -self.limit, self.limit))
 
 
@@ -719,9 +724,25 @@ Progress = Callable[[str, int, int], None]
 """``progress(step, done, total)``."""
 
 
-def _groups(axes: Sequence[int], size: int) -> list[list[int]]:
+def _groups(axes: Sequence[int], size: int, per_board: int) -> list[list[int]]:
+    """Groups of at most ``size`` axes driven together, at most one axis per board (the
+    boards' drivers share the work, two joints of one link never move at once); axis
+    ``j`` of every board goes together where it can."""
     size = max(1, size)
-    return [list(axes[i : i + size]) for i in range(0, len(axes), size)]
+    if size == 1:
+        return [[a] for a in axes]
+    left = sorted(axes, key=lambda a: (a % per_board, a))
+    out: list[list[int]] = []
+    while left:
+        group: list[int] = []
+        boards: set[int] = set()
+        for a in left:
+            if len(group) < size and a // per_board not in boards:
+                group.append(a)
+                boards.add(a // per_board)
+        left = [a for a in left if a not in group]
+        out.append(group)
+    return out
 
 
 class Procedure:
@@ -783,7 +804,7 @@ class Procedure:
         """Small push each way per axis group."""
         todo = self.usable(axes)
         recs: list[StepRecord] = []
-        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once)):
+        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once, self.io.axes_per_board)):
             for sign, tag in ((1.0, "pos"), (-1.0, "neg")):
                 law = Push(len(group), sign, self.cfg, self.io.dt, "moved").bind(group)
                 trace = await self._drive(group, law, 1.0)
@@ -811,7 +832,7 @@ class Procedure:
             recs.append(rec)
         else:
             seconds = 2.0 * self.cfg.stop_angle_rad / self.cfg.push_speed_rad_s + 1.5
-            for i, group in enumerate(_groups(todo, self.cfg.axes_at_once)):
+            for i, group in enumerate(_groups(todo, self.cfg.axes_at_once, self.io.axes_per_board)):
                 for sign, tag in ((1.0, "pos"), (-1.0, "neg")):
                     law = Push(len(group), sign, self.cfg, self.io.dt, "stall").bind(group)
                     trace = await self._drive(group, law, seconds)
@@ -840,7 +861,7 @@ class Procedure:
             and isinstance(self.run.axes[a].direction, DirectionFit)
         ]
         recs: list[StepRecord] = []
-        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once)):
+        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once, self.io.axes_per_board)):
             res = [self.run.axes[a] for a in group]
             law = Sweep(
                 self.cfg,
@@ -865,7 +886,7 @@ class Procedure:
         todo = [a for a in self.usable(axes) if isinstance(self.run.axes[a].cable, CableFit)]
         cal = axis_calibration(self.run.axes, self.cfg)
         recs: list[StepRecord] = []
-        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once)):
+        for i, group in enumerate(_groups(todo, self.cfg.axes_at_once, self.io.axes_per_board)):
             law = Hold(self.cfg, self.io.dt, group, cal, self.io.n_axes)
             seconds = verify_schedule(self.cfg)[-1][0] + 0.5
             trace = await self._drive(group, law, seconds)

@@ -388,7 +388,9 @@ class Daemon:
         fault = self.supervisor.observe(
             tick, faulted_boards=loop.faulted_boards, boards=session.boards,
             encoder_faulted=loop.controller.gate.faulted,
-            enabled=self.sm.state is State.ENABLED, latched=self.sm.latched)
+            enabled=self.sm.state is State.ENABLED,
+            # CHECKING: the check a clear-fault queued runs before the loop is judged again
+            latched=self.sm.latched or self.sm.state is State.CHECKING)
         if fault is not None:
             self._fault(fault)
 
