@@ -16,6 +16,14 @@ Grammar (a comma-separated list of ``key=value`` items; keys may repeat)::
       duplicate=P[@when]        send a frame twice with probability P
       delay=S[:P][@when]        hold a frame S seconds (with probability P, default 1)
 
+    timing faults (per SYNC period; the control bench's jitter case):
+      stall=S0[-S1]:P[@when]    on a share P of SYNCs the host's reception stalls for S
+                                (uniform in S0..S1): every frame to the host ready before
+                                SYNC + S arrives then, in order (a host descheduled, a USB
+                                latency spike). Serial link: on CAN the SYNC is not held
+      sync_skip=P[@when]        the SYNC producer misses a beat with probability P: no
+                                SYNC, no sampling; its counter still advances
+
     board faults (B = node id 1..N, a range B0-B1, or "all"):
       reset=B@T                 the board reboots (BootUp again, motors off)
       brownout=B@T[-T1]         supply lost at T, back at T1 (default T + 5 ms):
@@ -65,9 +73,10 @@ from protocol.framing import Deframer, encode_frame
 from protocol.ids import Record
 
 LINK_KINDS = ("drop", "corrupt", "duplicate", "delay")
+TIMING_KINDS = ("stall", "sync_skip")
 BOARD_KINDS = ("reset", "brownout", "silence")
 PLANT_KINDS = ("magnet_loss", "parity", "stuck", "slip")
-KINDS = (*LINK_KINDS, *BOARD_KINDS, *PLANT_KINDS, "seed")
+KINDS = (*LINK_KINDS, *TIMING_KINDS, *BOARD_KINDS, *PLANT_KINDS, "seed")
 #: default outage of a brown-out without an end time.
 BROWNOUT_S = 0.005
 #: gap between a frame and its duplicate.
@@ -88,7 +97,8 @@ class Fault:
 
     kind: str
     targets: tuple[int, ...] = ()  # boards (node ids) or axes; () = "all"
-    value: float = 0.0  # probability, delay seconds, or slip radians
+    value: float = 0.0  # probability, delay seconds (stall: the shortest), or slip radians
+    value_max: float = 0.0  # stall: the longest hold (s)
     probability: float = 1.0
     start: float = 0.0
     end: float = _NEVER
@@ -197,6 +207,22 @@ def _parse_item(item: str) -> Fault:
         prob = _probability(item, p) if colon else 1.0
         return Fault(kind, value=delay, probability=prob, start=start, end=end,
                      direction=direction, text=item)
+    if kind == "sync_skip":
+        start, end = _when(item, when_text)
+        share = _probability(item, body)
+        return Fault(kind, value=share, probability=share, start=start, end=end, text=item)
+    if kind == "stall":
+        span, colon, share_text = body.partition(":")
+        if not colon:
+            raise _bad(item, "stall needs S0[-S1]:P")
+        lo_text, dash, hi_text = span.partition("-")
+        lo = _float(item, lo_text, "a stall in seconds")
+        hi = _float(item, hi_text, "a stall in seconds") if dash else lo
+        if lo < 0 or hi < lo:
+            raise _bad(item, f"stall {span} is not S0 <= S1, both >= 0")
+        start, end = _when(item, when_text)
+        return Fault(kind, value=lo, value_max=hi, probability=_probability(item, share_text),
+                     start=start, end=end, text=item)
     if when_text is None:
         raise _bad(item, "needs a time @T")
     if kind in BOARD_KINDS:
@@ -271,6 +297,7 @@ class _LinkRule:
     end: float
     direction: Direction | None
     nodes: frozenset[int] = frozenset()  # silence: boards whose frames are lost
+    value_max: float = 0.0  # stall: the longest hold
 
 
 class FaultInjector:
@@ -293,6 +320,8 @@ class FaultInjector:
         self.log: list[FaultRecord] = []
         self.counts: Counter[str] = Counter()
         self.faults: list[Fault] = []
+        self._timing: list[_LinkRule] = []  # stall and sync_skip, drawn once per SYNC
+        self._hold_until = -_NEVER  # stall: frames to the host wait until then
         if spec:
             self.inject(spec)
 
@@ -315,8 +344,10 @@ class FaultInjector:
 
     def install(self) -> None:
         """Make this injector the module's link filter (when it has link rules)."""
-        if self._rules:
+        if self._rules or self._timing:
             self.module.link_filter = self._filter
+        if self._timing:
+            self.module.sync_gate = self._sync_gate
 
     def attach_byte_edge(self) -> Callable[[bytes, Direction], bytes]:
         """The serial server's byte hook: from now on corruption flips real bytes."""
@@ -345,6 +376,10 @@ class FaultInjector:
     def _schedule(self, f: Fault, base: float) -> None:
         start, end = base + f.start, base + f.end
         module = self.module
+        if f.kind in TIMING_KINDS:
+            self._timing.append(_LinkRule(f.kind, f.probability, f.value, start, end,
+                                          Direction.TO_HOST, value_max=f.value_max))
+            return
         if f.kind in LINK_KINDS:
             self._rules.append(_LinkRule(f.kind, f.probability, f.value, start, end,
                                          f.direction))
@@ -410,9 +445,26 @@ class FaultInjector:
         return (lambda m: m.plant.stuck_motor(axes),
                 lambda m: m.plant.stuck_motor(axes, stuck=False))
 
+    # ------------------------------------------------------------ timing faults
+    def _sync_gate(self, now: float) -> bool:
+        """The module's SYNC hook: draw this period's skip and stall."""
+        rng = self._rng
+        for rule in self._timing:
+            if not rule.start <= now < rule.end or rng.random() >= rule.probability:
+                continue
+            if rule.kind == "sync_skip":
+                self.record(now, "sync_skip", "sync")
+                return False
+            hold = rng.uniform(rule.value, rule.value_max)
+            self._hold_until = max(self._hold_until, now + hold)
+            self.record(now, "stall", "host", seconds=hold)
+        return True
+
     # ------------------------------------------------------------ link faults
     def _filter(self, record: Record, ready: float, direction: Direction
                 ) -> list[tuple[float, Record]]:
+        if direction is Direction.TO_HOST and ready < self._hold_until:
+            ready = self._hold_until
         frames = [(ready, record)]
         rng = self._rng.random
         for rule in self._rules:

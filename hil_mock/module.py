@@ -121,6 +121,9 @@ class MotorModule:
         self.stats = ModuleStats()
         self.link_filter: LinkFilter | None = None
         self.host_listener: Callable[[float, Record], None] | None = None
+        #: fault hook, called at each SYNC the module is due to emit: False skips it (a
+        #: missed beat: no SYNC, no sampling; the counter still advances).
+        self.sync_gate: Callable[[float], bool] | None = None
         # event times are k * period (no drift from repeated addition)
         self._physics_k = 1
         self._next_physics = cfg.physics_dt
@@ -239,6 +242,8 @@ class MotorModule:
         self._next_sync = self._sync_k * self._sync_period
         counter = self._sync_counter
         self._sync_counter = (counter + 1) & 0xFF
+        if self.sync_gate is not None and not self.sync_gate(now):
+            return
         record = _SYNC_RECORDS[counter]
         if self.config.link is LinkKind.SERIAL:
             # the bridge is the clock: boards see SYNC at once, the host gets a copy

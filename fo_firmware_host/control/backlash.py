@@ -26,7 +26,7 @@ Two compensations, both smooth (no sign functions of noisy signals, no steps):
    a first-order lagged copy of itself; their difference is a smooth pulse on
    each reversal (zero at rest and in steady motion)::
 
-       u_bl = preload_n * (s - s_lag)       s_lag' = (s - s_lag) / tau
+       u_bl = preload_n * (s - s_lag)       s_lag' = (s - s_lag) / tau  (exact for any dt)
 
    ``preload_n * 2 * tau`` is the impulse that carries the motor across the
    gap (size it from ``b`` and the reflected motor inertia).
@@ -83,7 +83,7 @@ class BacklashCompensator:
         """
         p = self.params
         s = np.tanh(np.asarray(setpoint_vel) / p.v_smooth)
-        a = dt / (p.preload_tau_s + dt)
+        a = 1.0 - np.exp(-dt / np.asarray(p.preload_tau_s))  # exact for any dt
         pulse = s - self.s_lag
         self.s_lag = self.s_lag + a * pulse
         if motor_rad is None:

@@ -34,7 +34,7 @@ from fo_firmware_host.control.axis_model import (
 from fo_firmware_host.control.backlash import BacklashCompensator, BacklashParams
 from fo_firmware_host.control.friction import friction_feedforward
 from fo_firmware_host.control.pid import PID, PIDGains
-from fo_firmware_host.control.supervision import TensionSupervisor
+from fo_firmware_host.control.supervision import StuckConfig, StuckDetector, TensionSupervisor
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -56,10 +56,13 @@ class AxisStatus(IntFlag):
     """Set by the loop: the board's feedback was missing, its last sample was reused."""
     OFF = 32
     """Set by the loop: motor commanded off (module in the safe state, or board faulted)."""
+    STUCK = 64
+    """The motor does not follow its command (seized): 0 A, latched until cleared."""
 
 
 _FROZEN, _FAULTED = int(AxisStatus.FROZEN), int(AxisStatus.FAULTED)
 _SATURATED, _SATURATED_LONG = int(AxisStatus.SATURATED), int(AxisStatus.SATURATED_LONG)
+_STUCK = int(AxisStatus.STUCK)
 
 DEFAULT_GAINS = PIDGains(
     kp=300.0, ki=2000.0, kd=4.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT
@@ -99,6 +102,10 @@ class ControllerConfig:
     """Invalid samples in a row that fault an axis."""
     max_saturated_s: float = 0.25
     """Time on the tension envelope after which an axis is reported."""
+    max_slew_n_per_s: float = np.inf
+    """Rate limit of the tension command (N per second of true time; inf: none)."""
+    stuck: StuckConfig | None = StuckConfig()
+    """Seized-motor detection (needs motor counts); None disables it."""
 
     @classmethod
     def plain(cls, gains: PIDGains = DEFAULT_GAINS) -> ControllerConfig:
@@ -149,12 +156,14 @@ class AxisController:
         self.gate = SampleGate(self.config.max_invalid, n)
         self.backlash = BacklashCompensator(self.cal.backlash_rad, self.config.backlash)
         self.supervisor = TensionSupervisor(self.cal, self.config.max_saturated_s)
+        self.stuck = StuckDetector(n, self.config.stuck)
         self._core = np.zeros(n)
         self._defl: FloatArray | None = None
         self._amp_per_n = 1.0 / self.cal.newton_per_amp
         self._zeros = np.zeros(n)
         bp = self.config.backlash
         self._backlash_on = bool(np.any(bp.k_gap_n_per_rad) or np.any(bp.preload_n))
+        self._slew_inf = not np.isfinite(self.config.max_slew_n_per_s)
 
     def set_gains(self, gains: PIDGains) -> None:
         """Change gains without a bump in the output."""
@@ -172,14 +181,16 @@ class AxisController:
         self.pid.reset()
         self.backlash.s_lag[:] = 0.0
         self.supervisor.saturated_s[:] = 0.0
+        self.stuck.reset()
         self._core[:] = 0.0
         self._defl = None
 
     def clear_faults(self, axes: BoolArray | None = None) -> None:
         """Clear latched axis faults; cleared axes restart with a fresh integrator."""
         mask = np.ones(self._core.shape, dtype=bool) if axes is None else np.asarray(axes, bool)
-        was = self.gate.faulted & mask
+        was = (self.gate.faulted | self.stuck.stuck) & mask
         self.gate.clear(mask)
+        self.stuck.clear(mask)
         self.pid.reset(was)
 
     def update(
@@ -195,7 +206,8 @@ class AxisController:
         """One control cycle for all axes."""
         cal, cfg = self.cal, self.config
         q, frozen = self.gate.update(counts_to_rad(measured_counts, cal), valid_mask)
-        faulted = self.gate.faulted
+        stuck = self.stuck.stuck
+        faulted = self.gate.faulted | stuck if stuck.any() else self.gate.faulted
         ff = self._zeros
         if cfg.friction_scale != 0.0:
             ff = friction_feedforward(setpoint_vel, cal, cfg.friction_v_smooth, cfg.friction_scale)
@@ -210,7 +222,7 @@ class AxisController:
             if self._defl is None:
                 self._defl = d
             else:
-                a = dt / (cfg.fusion_tau_s + dt)
+                a = 1.0 - np.exp(-dt / cfg.fusion_tau_s)  # exact for any dt
                 self._defl = np.where(frozen, self._defl, self._defl + a * (d - self._defl))
             q_loop = qm - self._defl
         bl = self._zeros
@@ -227,17 +239,21 @@ class AxisController:
             hi=sup.hi,
             freeze=frozen | faulted,
             rate_source=qm if cfg.d_on_motor else None,
+            max_step=None if self._slew_inf else cfg.max_slew_n_per_s * dt,
         )
         if faulted.any():
             u = np.where(faulted, 0.0, u)
         u = sup.apply(u, dt)
         self._core = u - bl - ff
-        if frozen.any() or faulted.any() or sup.saturated.any():
+        if qm is not None and cfg.stuck is not None:
+            stuck = self.stuck.update(qm, u, setpoint_rad - q, dt, ~(frozen | faulted))
+        if frozen.any() or faulted.any() or sup.saturated.any() or stuck.any():
             status = (
                 frozen * _FROZEN
                 + faulted * _FAULTED
                 + sup.saturated * _SATURATED
                 + sup.saturated_long * _SATURATED_LONG
+                + stuck * _STUCK
             ).astype(np.uint8)
         else:  # all OK: skip the arithmetic (saturated_long implies saturated)
             status = np.zeros(self._core.shape, dtype=np.uint8)

@@ -51,13 +51,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host.control.axis_model import counts_to_rad
 from fo_firmware_host.control.controller import AxisController, AxisStatus
+from fo_firmware_host.control.pacing import Pacing
 from fo_firmware_host.errors import BoardMissing
 from fo_firmware_host.link import Histogram
 from fo_firmware_host.session import BoardCommand, BoardFeedback, CycleResult, ModuleSession
@@ -83,7 +84,8 @@ class LoopTick:
     """What one SYNC brought and what the loop will answer with."""
 
     t: float
-    """Time of this cycle's SYNC (link clock: simulated time on a lockstep emulator)."""
+    """Time of this cycle's SYNC: the first SYNC's link time plus SYNC periods counted
+    since (never an arrival time; simulated time on a lockstep emulator)."""
     cycle: int
     """Ticks since :meth:`ControlLoop.start` (1 for the first tick)."""
     measured_rad: FloatArray
@@ -108,6 +110,10 @@ class LoopTick:
     """The raw AS5040 words of this cycle (held where a board was stale)."""
     latency_s: float | None
     """Link clock, last feedback of the previous cycle -> its commands sent."""
+    dt_s: float = 0.0
+    """The interval the law used: SYNC periods since the last tick, from the counter."""
+    divider: int = 1
+    """The law ran every ``divider``-th SYNC (``ControlLoop.pacing``)."""
 
     @property
     def safe(self) -> bool:
@@ -125,6 +131,7 @@ class LoopStats:
     stale: int = 0
     """Board-cycles answered with a reused sample."""
     skipped_syncs: int = 0
+    """SYNCs passed over beyond those the pacing divider intends."""
     board_faults: int = 0
     """Boards faulted by the loop (silent, FAULT state, rebooted, offline)."""
     safe_entries: int = 0
@@ -147,7 +154,7 @@ class ControlLoop:
     """The module's control loop, one :meth:`tick` per SYNC."""
 
     def __init__(self, session: ModuleSession, controller: AxisController, *,
-                 max_stale_cycles: int = 3) -> None:
+                 max_stale_cycles: int = 3, pacing: Pacing | None = None) -> None:
         if max_stale_cycles < 0:
             raise ValueError("max_stale_cycles must be >= 0")
         self.session = session
@@ -199,6 +206,13 @@ class ControlLoop:
         self._on_modes = (AxisMode.CURRENT,) * k
         self._cycle = 0
         self._period = session.sync_period or 0.001
+        # control_md "Jitter" and "Pacing": time from the SYNC counter, the law's rate
+        self.pacing = pacing or Pacing()
+        self.fault: str | None = None
+        """Why the loop itself entered the safe state (seized motor, overrun), latched."""
+        self._t = 0.0
+        self._sync = 0
+        self._restarted = True
 
     # ------------------------------------------------------------ commands
     def safe_commands(self) -> list[BoardCommand]:
@@ -250,6 +264,7 @@ class ControlLoop:
             node = min(result.missing)
             raise BoardMissing(node, "no feedback after NMT start")
         self._period = session.sync_period or self._period
+        self._t, self._sync, self._restarted = result.t_sync, result.sync, True
         self._decode(result)
         q = counts_to_rad(_COUNTS_LUT[self._words], self.controller.cal)
         self.measured_rad = np.where(self.valid, q, 0.0)
@@ -277,18 +292,39 @@ class ControlLoop:
         late_before = session.stats.late_commands
         boards = session.boards
         pending = [c for c in self._pending if boards[c.node].state is BoardState.OPERATIONAL]
-        result = await session.cycle(pending)
-        late = result.skipped > 0 or session.stats.late_commands > late_before
+        divider = self.pacing.divider
+        result, periods = await self._next_law_sync(pending, divider)
+        late = periods > divider or session.stats.late_commands > late_before
         stats = self.stats
         stats.cycles += 1
         self._cycle += 1
         if late:
             stats.late += 1
-        stats.skipped_syncs += result.skipped
+        stats.skipped_syncs += max(periods - divider, 0)
         if result.latency_s is not None:
             stats.latency.add(result.latency_s)
-        return self._compute(result, setpoint_acc, self._period * (1 + result.skipped),
-                             late=late)
+        dt = self._period * periods
+        self._t += dt
+        if not self._restarted:  # the first tick after a (re)start spans the NMT exchange
+            self.pacing.observe(late, dt)
+        self._restarted = False
+        return self._compute(result, setpoint_acc, dt, late=late)
+
+    async def _next_law_sync(self, pending: list[BoardCommand], divider: int
+                             ) -> tuple[CycleResult, int]:
+        """Send ``pending``, wait for the SYNC ``divider`` periods on (or later, if
+        late); board events of the SYNCs passed over are merged into its result.
+        Returns it and the SYNC periods since the last tick (from the counter)."""
+        session = self.session
+        result = await session.cycle(pending)
+        while (result.sync - self._sync - 1) % 256 + 1 < divider and not (
+                result.rebooted or result.offline):
+            nxt = await session.next_feedback()
+            result = replace(nxt, rebooted=result.rebooted | nxt.rebooted,
+                             late=result.late | nxt.late)
+        periods = (result.sync - self._sync - 1) % 256 + 1
+        self._sync = result.sync
+        return result, periods
 
     def enter_safe(self) -> None:
         """Every motor off from the very next send (e-stop): replaces the computed commands.
@@ -321,6 +357,9 @@ class ControlLoop:
             await session.start(idle)
         self.controller.clear_faults()
         self.controller.reset()
+        self.pacing.reset()
+        self.fault = None
+        self._restarted = True
         self.faulted_boards.clear()
         self._stale = [0] * len(self.nodes)
         self._reset_motor()
@@ -450,6 +489,11 @@ class ControlLoop:
             if ctrl.gate.faulted.any():
                 off = ctrl.gate.faulted
             self._pending = self._commands(current, off)
+            reason = self.pacing.fault or self._stuck_reason(out.tension_n)
+            if reason is not None:  # the loop's own faults: every motor off, latched
+                self.fault = reason
+                self.enter_safe()
+                self.stats.safe_entries += 1
         if not self._all_driven:
             status = np.where(self.driven, status, _OFF).astype(np.uint8)
         if self.faulted_boards:
@@ -465,11 +509,22 @@ class ControlLoop:
         self.status = status
         self.stats.compute.add((time.perf_counter_ns() - t0) * 1e-9)
         return LoopTick(
-            t=result.t_sync, cycle=self._cycle, measured_rad=self.measured_rad,
+            t=self._t, cycle=self._cycle, measured_rad=self.measured_rad,
             setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
             status=status, valid=self.valid, missing_boards=result.missing,
             board_faults=result.faults, late=late, words=self._words.copy(),
-            latency_s=result.latency_s)
+            latency_s=result.latency_s, dt_s=dt, divider=self.pacing.divider)
+
+    def _stuck_reason(self, tension_n: FloatArray) -> str | None:
+        """The first axis the controller found seized, as one line (None: none)."""
+        stuck = self.controller.stuck.stuck
+        if not stuck.any():
+            return None
+        axis = int(np.flatnonzero(stuck)[0])
+        k = self.axes_per_board
+        err = float(self.setpoint_rad[axis] - self.measured_rad[axis]) * 180.0 / np.pi
+        return (f"axis {axis} (board {axis // k + 1} axis {axis % k}): motor stuck: it does"
+                f" not follow its command (joint error {err:+.1f} deg)")
 
 
 __all__ = ["ControlLoop", "LoopStats", "LoopTick"]

@@ -1,13 +1,23 @@
 """PID over all axes at once (numpy arrays, one element per axis).
 
-Law, per axis, at each sample k (e = r - y)::
+Law, per axis, at each sample k (e = r - y, ``dt`` the true interval since the last
+sample: SYNC periods counted by the loop, never arrival times)::
 
-    v_f  = a * v_f + (1 - a) * (y_k - y_{k-1}) / dt     a = tf / (tf + dt)
-    u*   = kp * e + I + kd * (w * r_dot - v_f) + u_ff
-    u    = clip(u*, lo, hi)
+    v_f  = a * v_f + (1 - a) * (y_k - y_{k-1}) / dt     a = exp(-dt / tf)
+    u*   = kp * e + I + g_d * kd * (w * r_dot - v_f) + u_ff,   g_d = min(1, dt_d / dt)
+    u    = clip(u*, lo, hi, u_prev -+ max_step)
     I   += ki * e * dt  [only where |e| > i_deadband and not frozen]
-           + (dt / tt) * (u - u*)                            (back-calculation)
+           + (1 - exp(-dt / tt)) * (u - u*)                  (back-calculation)
 
+- **Variable dt** (docs/control.md, "Jitter"). Every term uses the true interval:
+  the derivative filter is the exact discretisation of ``tf`` for that interval
+  (the velocity is a difference over ``dt``), the integrator integrates ``dt``,
+  the back-calculation relaxes by ``1 - exp(-dt/tt)`` (never more than the whole
+  excess, however long the gap). The D term's weight ``g_d`` falls as ``dt_d/dt``
+  once the interval exceeds ``dt_d`` (``kd_full_dt``): its command is a force
+  held until the next sample, and the impulse ``kd * v * dt`` it gives the
+  motor's inertia must stay below what reverses it (``kd dt / m < 2``), so a
+  lower rate gets less damping per second, not an unstable kick.
 - **Derivative on measurement**, first-order filtered (``tf``): a setpoint step
   never reaches the D term. The setpoint *velocity* ``r_dot`` (given by the
   trajectory generator, never differentiated here) enters with weight ``w``
@@ -24,6 +34,9 @@ Law, per axis, at each sample k (e = r - y)::
   error dead band ``i_deadband`` (sub-count errors cannot be measured, and
   integrating them against Coulomb friction is what makes a stick-slip limit
   cycle), and none on frozen axes (invalid sample).
+- **Rate limit** (``max_step``, given per sample by the caller as a rate times
+  the true ``dt``): the output moves at most that far from the last one; the
+  back-calculation sees it like any other limit.
 - **Bumpless**: while an axis is disabled its output is the manual value and
   the integrator is back-solved so that enabling continues from it; a gain
   change re-solves the integrator so the output does not jump.
@@ -66,6 +79,8 @@ class PIDGains:
     """Weight of the setpoint velocity in the D term (0: pure derivative on measurement)."""
     i_deadband: FloatArray | float = 0.0
     """No integration while |error| <= this (rad)."""
+    kd_full_dt: FloatArray | float = np.inf
+    """Sample interval (s) up to which ``kd`` acts in full; longer ones scale D by it / dt."""
 
     def broadcast(self, n: int) -> PIDGains:
         """The same gains as float arrays of length ``n``."""
@@ -87,6 +102,7 @@ class PID:
     def __init__(self, gains: PIDGains, n_axes: int = 24) -> None:
         self.n = n_axes
         self.gains = gains.broadcast(n_axes)
+        self._kd_full_dt_min = float(np.min(self.gains.kd_full_dt))
         self.integral = np.zeros(n_axes)
         self.vel_f = np.zeros(n_axes)
         self.y_prev = np.zeros(n_axes)
@@ -111,6 +127,7 @@ class PID:
         after = new.kp * self._e + new.kd * (new.vel_weight * self._rdot - self.vel_f)
         self.integral = np.where(self.started, self.integral + before - after, self.integral)
         self.gains = new
+        self._kd_full_dt_min = float(np.min(new.kd_full_dt))
 
     def set_enabled(self, enabled: BoolArray, manual: FloatArray | float = 0.0) -> None:
         """Enable/disable axes; disabled axes output ``manual`` and track it bumplessly."""
@@ -140,6 +157,7 @@ class PID:
         hi: FloatArray | float = np.inf,
         freeze: BoolArray | None = None,
         rate_source: FloatArray | None = None,
+        max_step: FloatArray | float | None = None,
     ) -> FloatArray:
         """One sample for all axes; returns the saturated output (effort units).
 
@@ -148,6 +166,7 @@ class PID:
         ``rate_source`` is the signal the D term differentiates when it is not
         ``measurement`` itself (e.g. the joint-referred motor angle, which
         resolves 20x finer than the joint encoder); same units (rad).
+        ``max_step`` bounds ``|u - u_prev|`` for this sample (a rate limit times ``dt``).
         """
         g = self.gains
         y = measurement if rate_source is None else rate_source
@@ -155,7 +174,7 @@ class PID:
             self.y_prev = np.where(self.started, self.y_prev, y)
             self.started[:] = True
             self._all_started = True
-        a = g.tf / (g.tf + dt)
+        a = np.exp(-dt / g.tf)
         vel_f = a * self.vel_f + ((1.0 - a) / dt) * (y - self.y_prev)
         frz = np.zeros(self.n, dtype=bool) if freeze is None else freeze
         frozen = bool(frz.any())
@@ -165,18 +184,21 @@ class PID:
         self.y_prev = y
         e = setpoint - measurement
         rdot = self._zeros if setpoint_vel is None else setpoint_vel
-        pd = g.kp * e + g.kd * (g.vel_weight * rdot - vel_f)
+        kd = g.kd if dt <= self._kd_full_dt_min else g.kd * np.minimum(1.0, g.kd_full_dt / dt)
+        pd = g.kp * e + kd * (g.vel_weight * rdot - vel_f)
         if feedforward is not None:
             pd = pd + feedforward
         u_star = pd + self.integral
         u = np.minimum(np.maximum(u_star, lo), hi)
+        if max_step is not None:
+            u = np.minimum(np.maximum(u, self.output - max_step), self.output + max_step)
         if not self._all_enabled:
             u = np.where(self.enabled, u, self.manual)
         # integrator: conditional dead band and freeze, then back-calculation
         di = (g.ki * dt) * e * (np.abs(e) > g.i_deadband)
         if frozen:
             di = np.where(frz, 0.0, di)
-        integral = self.integral + di + (dt / g.tt) * (u - u_star)
+        integral = self.integral + di + (1.0 - np.exp(-dt / g.tt)) * (u - u_star)
         integral = np.minimum(np.maximum(integral, lo), hi)
         if not self._all_enabled:
             # disabled axes: back-solve so that enabling continues from the manual output

@@ -10,14 +10,30 @@ command symmetrically::
 (with the defaults 3 N, 0.5 N, 10 N: |dT| <= 5 N). An axis whose command sits on
 that bound for longer than ``max_saturated_s`` in a row is reported
 (``saturated_long``); the command is still clipped, never passed through.
+
+``StuckDetector`` finds a seized motor from what the host already has: tracking
+error, its own tension command and the motor encoder (docs/control.md, "Seized
+motor"). A free motor follows its command: a change of ``dF`` in the drive
+force moves it by at least the cable stretch ``dF / k_loop`` (~7 mrad per N
+here) whatever the joint does, held or not (only the gearbox's ~0.2 N of
+stiction is absorbed without motion). So per axis, from the last moment the
+motor moved (by ``motion_rad``) the detector keeps the command then; an axis is
+**stuck** once, for ``confirm_s`` in a row, the motor has not moved although
+the command has swung ``min_swing_n`` away from that value and the joint
+lags its setpoint by more than ``min_error_rad``. A user holding a joint, a
+joint on its stop or a motor in the backlash gap all move the motor when the
+command changes, and are not reported; a command pinned on the envelope since
+before the seizure is (``saturated_long``) instead.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
-from fo_firmware_host.control.axis_model import AxisCalibration
+from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -64,3 +80,60 @@ class TensionSupervisor:
         self.saturated_s = np.where(self.saturated, self.saturated_s + dt, 0.0)
         self.saturated_long = self.saturated_s > self.max_saturated_s
         return clipped
+
+
+@dataclass(frozen=True)
+class StuckConfig:
+    """Thresholds of the seized-motor detector (joint-referred units)."""
+
+    min_error_rad: float = 4 * RAD_PER_COUNT
+    """Tracking error above which a motionless motor is suspect (4 AS5040 counts)."""
+    min_swing_n: float = 1.0
+    """Command change, since the motor last moved, that a free motor must follow (N)."""
+    motion_rad: float = 0.002
+    """Motor motion (joint-referred) that counts as moving (~7 counts of a 3716/rad encoder)."""
+    confirm_s: float = 0.1
+    """How long the condition must hold in a row."""
+
+
+class StuckDetector:
+    """Latches the axes whose motor does not follow the command (see the module doc)."""
+
+    def __init__(self, n_axes: int, config: StuckConfig | None = None) -> None:
+        self.config = config or StuckConfig()
+        self.stuck = np.zeros(n_axes, dtype=bool)
+        """Latched until :meth:`clear`."""
+        self.suspect_s = np.zeros(n_axes)
+        self._motor_ref: FloatArray | None = None
+        self._command_ref = np.zeros(n_axes)
+
+    def update(self, motor_rad: FloatArray, command_n: FloatArray, error_rad: FloatArray,
+               dt: float, watch: BoolArray) -> BoolArray:
+        """One sample: joint-referred motor angle, the command applied, setpoint - joint
+        angle, the true interval; ``watch`` marks the axes to judge (driven, not faulted).
+        Returns the latched mask."""
+        cfg = self.config
+        if self._motor_ref is None:
+            self._motor_ref = motor_rad.copy()
+            self._command_ref = command_n.copy()
+            return self.stuck
+        moved = (np.abs(motor_rad - self._motor_ref) > cfg.motion_rad) | ~watch
+        if moved.any():
+            self._motor_ref = np.where(moved, motor_rad, self._motor_ref)
+            self._command_ref = np.where(moved, command_n, self._command_ref)
+        suspect = (~moved & (np.abs(error_rad) > cfg.min_error_rad)
+                   & (np.abs(command_n - self._command_ref) >= cfg.min_swing_n))
+        self.suspect_s = np.where(suspect, self.suspect_s + dt, 0.0)
+        self.stuck |= self.suspect_s >= cfg.confirm_s
+        return self.stuck
+
+    def reset(self) -> None:
+        """Forget the references (a restart), not the latched axes."""
+        self._motor_ref = None
+        self.suspect_s[:] = 0.0
+
+    def clear(self, axes: BoolArray | None = None) -> None:
+        """Clear latched axes (all by default)."""
+        mask = np.ones(self.stuck.shape, dtype=bool) if axes is None else axes
+        self.stuck &= ~mask
+        self.suspect_s[mask] = 0.0
