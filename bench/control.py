@@ -141,10 +141,12 @@ class WireLoop:
         assert isinstance(link, EmuAdapter)
         self.plant = link.module.plant
         self.t = 0.0
+        self.dt = DT * loop.pacing.divider  # a fixed divider (the bench's rate cases)
 
     @classmethod
-    async def open(cls, seed: int, ctrl: AxisController) -> WireLoop:
-        session = await ModuleSession.open(f"emu://?seed={seed}", boards=range(1, 7))
+    async def open(cls, seed: int, ctrl: AxisController, faults: str = "") -> WireLoop:
+        url = f"emu://?seed={seed}" + (f"&faults={faults}" if faults else "")
+        session = await ModuleSession.open(url, boards=range(1, 7))
         loop = ControlLoop(session, ctrl)
         await loop.start()
         return cls(loop)
@@ -152,11 +154,11 @@ class WireLoop:
     async def run(
         self, ref: Any, seconds: float, record: bool = True
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        steps = round(seconds / DT)
+        loop, plant = self.loop, self.plant
+        steps = round(seconds / self.dt)
         ts = np.empty(steps)
         qs = np.empty((steps, N))
         rs = np.empty((steps, N))
-        loop, plant = self.loop, self.plant
         comp = loop.stats.compute
         for k in range(steps):
             r, v = ref(self.t)
@@ -166,11 +168,50 @@ class WireLoop:
                 comp.count = n0  # keep only the scored cycles
             if tick.late or tick.missing_boards or tick.safe:
                 raise RuntimeError(f"bench loop disturbed at t={tick.t:.3f}: {tick}")
-            self.t += DT
+            self.t += tick.dt_s
             ts[k] = self.t
             qs[k] = plant.joint_angle
             rs[k] = r
         return ts, qs, rs
+
+    async def run_jitter(self, ref: Any, seconds: float, skip_s: float, counter_time: bool
+                         ) -> dict[str, float]:
+        """Run ``ref`` under timing faults, scored on ground truth at the module's time.
+
+        The setpoint's time base is the loop's SYNC-counter time (``tick.t``) or, as the
+        current bench and daemon do it, one period per tick (``counter_time`` False).
+        Nothing may disturb the run but the timing faults: a safe state or a board
+        fault is reported, not raised.
+        """
+        loop, plant = self.loop, self.plant
+        link = loop.session.link
+        assert isinstance(link, EmuAdapter)
+        module = link.module
+        t0 = loop.session.link.now()
+        tau = 0.0
+        errs, hi, lo = [], 0.0, np.inf
+        steps = round(seconds / DT)
+        for _ in range(steps):
+            r, v = ref(tau)
+            tick = await loop.tick(r, v)
+            tau = tick.t - t0 if counter_time else tau + DT
+            if module.t - t0 < skip_s:
+                continue
+            rt, _ = ref(module.t - t0)
+            errs.append(plant.joint_angle - rt)
+            ta, tb = plant.cable_tensions()
+            hi = max(hi, float(ta.max()), float(tb.max()))
+            lo = min(lo, float(ta.min()), float(tb.min()))
+        err = np.array(errs) * DEG
+        s = loop.stats
+        return {
+            "sine_rms_deg": float(np.sqrt(np.mean(err**2))),
+            "sine_max_deg": float(np.max(np.abs(err))),
+            "cable_max_n": hi, "cable_min_n": lo,
+            "safe_entries": s.safe_entries, "board_faults": s.board_faults,
+            "late_ticks": s.late, "skipped_syncs": s.skipped_syncs,
+            "pacing_degradations": loop.pacing.degradations,
+        }
 
     def compute_us(self) -> FloatArray:
         return self.loop.stats.compute.samples() * 1e6
@@ -243,16 +284,18 @@ def sine_ref(t: float) -> tuple[FloatArray, FloatArray]:
     return np.full(N, 0.3 * np.sin(w * t)), np.full(N, 0.3 * w * np.cos(w * t))
 
 
-def step_figures(ts: FloatArray, q: FloatArray) -> dict[str, float]:
-    """Settling to +-1 count (worst and median axis), overshoot, hunting over 2 s after."""
+def step_figures(ts: FloatArray, q: FloatArray, dt: float = DT) -> dict[str, float]:
+    """Settling to +-1 count (worst and median axis), overshoot, hunting over 2 s after
+    (samples ``dt`` apart)."""
     band = RAD_PER_COUNT
+    hold = round(2.0 / dt)
     outside = np.abs(q - 0.2) > band
     last_out = np.where(outside.any(axis=0), outside.shape[0] - np.argmax(outside[::-1], axis=0), 0)
-    settle_ms = (last_out) * DT * 1000.0
+    settle_ms = (last_out) * dt * 1000.0
     overshoot = np.max((q - 0.2) / 0.2, axis=0) * 100.0
-    idx = np.minimum(last_out, len(ts) - 2000)
-    hunt = np.array([np.ptp(q[i : i + 2000, a]) / RAD_PER_COUNT for a, i in enumerate(idx)])
-    settled = last_out <= len(ts) - 2000
+    idx = np.minimum(last_out, len(ts) - hold)
+    hunt = np.array([np.ptp(q[i : i + hold, a]) / RAD_PER_COUNT for a, i in enumerate(idx)])
+    settled = last_out <= len(ts) - hold
     return {
         "step_settling_ms": float(np.max(np.where(settled, settle_ms, np.inf))),
         "step_settling_ms_median": float(np.median(settle_ms)),
@@ -324,7 +367,7 @@ async def run_case_wire(
     return {
         "sine_rms_deg": float(np.sqrt(np.mean(err**2))),
         "sine_max_deg": float(np.max(np.abs(err))),
-        **step_figures(ts, q),
+        **step_figures(ts, q, loop2.dt),
         "compute_p50_us": float(np.percentile(comp, 50)),
         "compute_p99_us": float(np.percentile(comp, 99)),
     }
@@ -391,6 +434,42 @@ def pid_speed(cycles: int = 20000) -> dict[str, float]:
     }
 
 
+JITTER_FAULTS = "stall=0.001-0.003:0.05,sync_skip=0.01"
+"""Timing faults of the jitter case: 1..3 ms host stalls on 5 % of SYNCs, 1 % skipped."""
+JITTER_TARGETS = {"sine_rms_deg": 0.5, "safe_entries": 0, "board_faults": 0,
+                  "cable_max_n": 10.0}
+CURRENT_LAW = ControllerConfig(gains=DEFAULT_GAINS.with_(
+    tf=DT / float(np.log(1.0 + DT / 0.002)), full_rate_dt=np.inf))
+"""The law before the jitter work: no gain schedule, and its backward-Euler 2 ms filter
+(identical at 1 kHz to the exact filter with this tf)."""
+
+
+async def run_jitter_case(seed: int, config: ControllerConfig, cal: AxisCalibration,
+                          counter_time: bool, seconds: float) -> dict[str, float]:
+    """The sine under ``JITTER_FAULTS`` through the wire, scored on ground truth."""
+    loop = await WireLoop.open(seed, AxisController(cal, config), JITTER_FAULTS)
+    try:
+        return await loop.run_jitter(sine_ref, seconds, 1.0, counter_time)
+    finally:
+        await loop.close()
+
+
+def run_jitter(seeds: list[int], quick: bool) -> dict[str, Any]:
+    """Current law (setpoint time: one period per tick) against ours (SYNC-counter time)
+    under the same timing faults, per seed."""
+    out: dict[str, Any] = {}
+    seconds = 4.0 if quick else 7.0
+    for seed in seeds:
+        params = load_plant(seed=seed)
+        cal = identify(params, seed, ControllerConfig())
+        current = asyncio.run(run_jitter_case(seed, CURRENT_LAW, cal, False, seconds))
+        ours = asyncio.run(run_jitter_case(seed, ControllerConfig(), cal, True, seconds))
+        out[str(seed)] = {"current": current, "ours": {
+            k: {"value": v, "target": JITTER_TARGETS.get(k)} for k, v in ours.items()},
+            "sine_rms_ratio_current_over_ours": current["sine_rms_deg"] / ours["sine_rms_deg"]}
+    return out
+
+
 @dataclass
 class Result:
     seed: int
@@ -424,7 +503,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pid-only", action="store_true", help="only time numpy vs Python PID")
     ap.add_argument("--direct", action="store_true",
                     help="couple the controller directly to the plant (no wire, no firmware)")
+    ap.add_argument("--jitter", action="store_true",
+                    help=f"only the jitter case: the sine under faults {JITTER_FAULTS}")
     args = ap.parse_args(argv)
+    if args.jitter:
+        t0 = time.perf_counter()
+        jit = run_jitter(args.seeds, args.quick)
+        wall = time.perf_counter() - t0
+        if args.json:
+            print(json.dumps({"mode": "through the wire (emu:// lockstep), timing faults",
+                              "faults": JITTER_FAULTS, "wall_s": round(wall, 1),
+                              "targets": JITTER_TARGETS, "seeds": jit}, indent=1))
+            return 0
+        print(f"control bench, jitter case: faults {JITTER_FAULTS}, {wall:.0f} s wall")
+        for seed, r in jit.items():
+            print(f"\nseed {seed}")
+            print(f"  {'figure':22s} {'current law':>12s} {'ours':>12s}   target")
+            for k, cur in r["current"].items():
+                v, t = r["ours"][k]["value"], r["ours"][k]["target"]
+                ok = "" if t is None else ("ok" if v <= t else "MISSED")
+                print(f"  {k:22s} {cur:12.3f} {v:12.3f}   {'' if t is None else t:<8} {ok}")
+            print(f"  {'rms ratio current/ours':22s} {r['sine_rms_ratio_current_over_ours']:25.2f}")
+        return 0
     speed = pid_speed()
     if args.pid_only:
         print(

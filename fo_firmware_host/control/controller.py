@@ -65,7 +65,8 @@ _SATURATED, _SATURATED_LONG = int(AxisStatus.SATURATED), int(AxisStatus.SATURATE
 _STUCK = int(AxisStatus.STUCK)
 
 DEFAULT_GAINS = PIDGains(
-    kp=300.0, ki=2000.0, kd=4.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT
+    kp=300.0, ki=2000.0, kd=4.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
+    full_rate_dt=0.0011,
 )
 """Tuned on the default plant, seed 0, with the D term on the motor encoder (docs/control.md)."""
 

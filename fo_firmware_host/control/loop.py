@@ -59,6 +59,7 @@ from numpy.typing import NDArray
 from fo_firmware_host.control.axis_model import counts_to_rad
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.control.pacing import Pacing
+from fo_firmware_host.control.sync_clock import SyncClock
 from fo_firmware_host.errors import BoardMissing
 from fo_firmware_host.link import Histogram
 from fo_firmware_host.session import BoardCommand, BoardFeedback, CycleResult, ModuleSession
@@ -210,7 +211,7 @@ class ControlLoop:
         self.pacing = pacing or Pacing()
         self.fault: str | None = None
         """Why the loop itself entered the safe state (seized motor, overrun), latched."""
-        self._t = 0.0
+        self._clock = SyncClock(self._period, 0.0)
         self._sync = 0
         self._restarted = True
 
@@ -264,7 +265,8 @@ class ControlLoop:
             node = min(result.missing)
             raise BoardMissing(node, "no feedback after NMT start")
         self._period = session.sync_period or self._period
-        self._t, self._sync, self._restarted = result.t_sync, result.sync, True
+        self._clock = SyncClock(self._period, result.t_sync)
+        self._sync, self._restarted = result.sync, True
         self._decode(result)
         q = counts_to_rad(_COUNTS_LUT[self._words], self.controller.cal)
         self.measured_rad = np.where(self.valid, q, 0.0)
@@ -290,11 +292,13 @@ class ControlLoop:
             self.setpoint_vel = self._zeros
         session = self.session
         late_before = session.stats.late_commands
+        age = session.link.now() - self._clock.now  # our commands for the last SYNC go now
         boards = session.boards
         pending = [c for c in self._pending if boards[c.node].state is BoardState.OPERATIONAL]
         divider = self.pacing.divider
         result, periods = await self._next_law_sync(pending, divider)
-        late = periods > divider or session.stats.late_commands > late_before
+        late = (periods > divider or age > divider * self._clock.period_s
+                or session.stats.late_commands > late_before)
         stats = self.stats
         stats.cycles += 1
         self._cycle += 1
@@ -303,22 +307,28 @@ class ControlLoop:
         stats.skipped_syncs += max(periods - divider, 0)
         if result.latency_s is not None:
             stats.latency.add(result.latency_s)
-        dt = self._period * periods
-        self._t += dt
+        t = self._clock.advance(periods, result.t_sync)
+        dt = self._clock.period_s * periods
         if not self._restarted:  # the first tick after a (re)start spans the NMT exchange
             self.pacing.observe(late, dt)
         self._restarted = False
-        return self._compute(result, setpoint_acc, dt, late=late)
+        return self._compute(result, setpoint_acc, dt, late=late, t=t)
 
     async def _next_law_sync(self, pending: list[BoardCommand], divider: int
                              ) -> tuple[CycleResult, int]:
         """Send ``pending``, wait for the SYNC ``divider`` periods on (or later, if
-        late); board events of the SYNCs passed over are merged into its result.
-        Returns it and the SYNC periods since the last tick (from the counter)."""
-        session = self.session
+        late: a sample older than a period is passed over for the next one, so commands
+        are never computed from stale feedback); board events of the SYNCs passed over
+        are merged into its result. Returns it and the SYNC periods since the last tick
+        (from the counter)."""
+        session, clock = self.session, self._clock
         result = await session.cycle(pending)
-        while (result.sync - self._sync - 1) % 256 + 1 < divider and not (
-                result.rebooted or result.offline):
+        for _ in range(255):
+            periods = (result.sync - self._sync - 1) % 256 + 1
+            if result.rebooted or result.offline or (periods >= divider and (
+                    session.link.now() - clock.now - periods * clock.period_s
+                    <= clock.period_s)):  # behind (a stall): catch up to the newest SYNC
+                break
             nxt = await session.next_feedback()
             result = replace(nxt, rebooted=result.rebooted | nxt.rebooted,
                              late=result.late | nxt.late)
@@ -459,7 +469,7 @@ class ControlLoop:
             self.stats.safe_entries += 1
 
     def _compute(self, result: CycleResult, setpoint_acc: FloatArray | None, dt: float, *,
-                 late: bool = False) -> LoopTick:
+                 late: bool = False, t: float | None = None) -> LoopTick:
         t0 = time.perf_counter_ns()
         if self._cycle:
             self._decode(result)
@@ -509,7 +519,7 @@ class ControlLoop:
         self.status = status
         self.stats.compute.add((time.perf_counter_ns() - t0) * 1e-9)
         return LoopTick(
-            t=self._t, cycle=self._cycle, measured_rad=self.measured_rad,
+            t=result.t_sync if t is None else t, cycle=self._cycle, measured_rad=self.measured_rad,
             setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
             status=status, valid=self.valid, missing_boards=result.missing,
             board_faults=result.faults, late=late, words=self._words.copy(),

@@ -9,7 +9,7 @@ counter). A small state machine decides::
     late share over the last `window` ticks >= degrade_share
         and divider < max_divider           -> divider *= 2      (degradation)
         and divider == max_divider          -> fault "cannot keep up"
-    no late tick for `recover_s` of time
+    late share over the last `recover_s` <= recover_share
         and divider > 1                     -> divider //= 2     (recovery)
     command gap > watchdog_s - min_margin_s -> fault "watchdog margin"
 
@@ -30,14 +30,18 @@ from dataclasses import dataclass
 class PacingConfig:
     """Thresholds of the overrun policy."""
 
-    max_divider: int = 4
-    """Lowest rate: the law every ``max_divider``-th SYNC (a power of two)."""
-    window: int = 50
+    max_divider: int = 2
+    """Lowest rate: the law every ``max_divider``-th SYNC (a power of two). The tuned law
+    is stable at half rate with its gain schedule, not at a quarter (docs/control.md)."""
+    window: int = 20
     """Ticks over which the late share is judged."""
-    degrade_share: float = 0.2
-    """Late share of a full window that halves the rate (or faults at the lowest)."""
+    degrade_share: float = 0.5
+    """Late share of a full window that halves the rate (or faults at the lowest). A
+    3 ms stall makes up to 3 ticks late while the loop catches up: jitter, not overload."""
     recover_s: float = 2.0
-    """Time without a late tick after which the rate doubles again."""
+    """Span over which a lower rate is judged for recovery."""
+    recover_share: float = 0.1
+    """Late share over ``recover_s`` at or below which the rate doubles again."""
     watchdog_s: float = 0.05
     """The boards' watchdog timeout."""
     min_margin_s: float = 0.025
@@ -88,7 +92,9 @@ class Pacing:
         self.fault: str | None = None
         self.min_margin_s = self.config.watchdog_s
         self._late: deque[bool] = deque(maxlen=self.config.window)
-        self._clean_s = 0.0
+        self._span_s = 0.0  # recovery: time, ticks and late ticks at this rate
+        self._span_ticks = 0
+        self._span_late = 0
 
     def observe(self, late: bool, gap_s: float) -> int:
         """One tick: was it late, and how long the boards went between commands (s).
@@ -104,7 +110,9 @@ class Pacing:
             return self.divider
         window = self._late
         window.append(late)
-        self._clean_s = 0.0 if late else self._clean_s + gap_s
+        self._span_s += gap_s
+        self._span_ticks += 1
+        self._span_late += late
         if len(window) == window.maxlen and sum(window) >= cfg.degrade_share * len(window):
             if self.divider >= cfg.max_divider:
                 self.fault = (f"loop overrun: {sum(window)} of {len(window)} ticks late at"
@@ -112,21 +120,25 @@ class Pacing:
                 return self.divider
             self.divider *= 2
             self.degradations += 1
-            window.clear()
-            self._clean_s = 0.0
-        elif self.divider > 1 and self._clean_s >= cfg.recover_s:
-            self.divider //= 2
-            self.recoveries += 1
-            window.clear()
-            self._clean_s = 0.0
+            self._restart_window()
+        elif self._span_s >= cfg.recover_s:
+            if self.divider > 1 and self._span_late <= cfg.recover_share * self._span_ticks:
+                self.divider //= 2
+                self.recoveries += 1
+                self._restart_window()
+            else:
+                self._span_s, self._span_ticks, self._span_late = 0.0, 0, 0
         return self.divider
+
+    def _restart_window(self) -> None:
+        self._late.clear()
+        self._span_s, self._span_ticks, self._span_late = 0.0, 0, 0
 
     def reset(self) -> None:
         """Clear a latched fault and go back to the full rate (counters are kept)."""
         self.fault = None
         self.divider = 1
-        self._late.clear()
-        self._clean_s = 0.0
+        self._restart_window()
         self.min_margin_s = self.config.watchdog_s
 
     @property

@@ -4,7 +4,7 @@ Law, per axis, at each sample k (e = r - y, ``dt`` the true interval since the l
 sample: SYNC periods counted by the loop, never arrival times)::
 
     v_f  = a * v_f + (1 - a) * (y_k - y_{k-1}) / dt     a = exp(-dt / tf)
-    u*   = kp * e + I + g_d * kd * (w * r_dot - v_f) + u_ff,   g_d = min(1, dt_d / dt)
+    u*   = kp' * e + I + kd' * (w * r_dot - v_f) + u_ff    (gains scheduled by dt, below)
     u    = clip(u*, lo, hi, u_prev -+ max_step)
     I   += ki * e * dt  [only where |e| > i_deadband and not frozen]
            + (1 - exp(-dt / tt)) * (u - u*)                  (back-calculation)
@@ -13,11 +13,12 @@ sample: SYNC periods counted by the loop, never arrival times)::
   the derivative filter is the exact discretisation of ``tf`` for that interval
   (the velocity is a difference over ``dt``), the integrator integrates ``dt``,
   the back-calculation relaxes by ``1 - exp(-dt/tt)`` (never more than the whole
-  excess, however long the gap). The D term's weight ``g_d`` falls as ``dt_d/dt``
-  once the interval exceeds ``dt_d`` (``kd_full_dt``): its command is a force
-  held until the next sample, and the impulse ``kd * v * dt`` it gives the
-  motor's inertia must stay below what reverses it (``kd dt / m < 2``), so a
-  lower rate gets less damping per second, not an unstable kick.
+  excess, however long the gap). Past ``full_rate_dt`` the gains are scheduled
+  with ``f = full_rate_dt / dt``: ``kd' = kd f`` (its command is a force held
+  until the next sample, and the impulse ``kd v dt`` it gives the motor's
+  inertia must stay below what reverses it, ``kd dt / m < 2``: at 1 kHz the
+  tuned kd is at ~1.9 of that), ``kp' = kp (1 + 2 f) / 3`` and ``ki' = ki f``
+  (measured at half rate: docs/control.md, "Pacing").
 - **Derivative on measurement**, first-order filtered (``tf``): a setpoint step
   never reaches the D term. The setpoint *velocity* ``r_dot`` (given by the
   trajectory generator, never differentiated here) enters with weight ``w``
@@ -79,8 +80,9 @@ class PIDGains:
     """Weight of the setpoint velocity in the D term (0: pure derivative on measurement)."""
     i_deadband: FloatArray | float = 0.0
     """No integration while |error| <= this (rad)."""
-    kd_full_dt: FloatArray | float = np.inf
-    """Sample interval (s) up to which ``kd`` acts in full; longer ones scale D by it / dt."""
+    full_rate_dt: FloatArray | float = np.inf
+    """Sample interval (s) up to which the gains act in full. Longer ones (``g = it / dt``
+    < 1) schedule the gains: ``kd * g``, ``kp * (1 + 2 g) / 3``, ``ki * g``."""
 
     def broadcast(self, n: int) -> PIDGains:
         """The same gains as float arrays of length ``n``."""
@@ -102,7 +104,7 @@ class PID:
     def __init__(self, gains: PIDGains, n_axes: int = 24) -> None:
         self.n = n_axes
         self.gains = gains.broadcast(n_axes)
-        self._kd_full_dt_min = float(np.min(self.gains.kd_full_dt))
+        self._full_rate_dt_min = float(np.min(self.gains.full_rate_dt))
         self.integral = np.zeros(n_axes)
         self.vel_f = np.zeros(n_axes)
         self.y_prev = np.zeros(n_axes)
@@ -127,7 +129,7 @@ class PID:
         after = new.kp * self._e + new.kd * (new.vel_weight * self._rdot - self.vel_f)
         self.integral = np.where(self.started, self.integral + before - after, self.integral)
         self.gains = new
-        self._kd_full_dt_min = float(np.min(new.kd_full_dt))
+        self._full_rate_dt_min = float(np.min(new.full_rate_dt))
 
     def set_enabled(self, enabled: BoolArray, manual: FloatArray | float = 0.0) -> None:
         """Enable/disable axes; disabled axes output ``manual`` and track it bumplessly."""
@@ -184,8 +186,11 @@ class PID:
         self.y_prev = y
         e = setpoint - measurement
         rdot = self._zeros if setpoint_vel is None else setpoint_vel
-        kd = g.kd if dt <= self._kd_full_dt_min else g.kd * np.minimum(1.0, g.kd_full_dt / dt)
-        pd = g.kp * e + kd * (g.vel_weight * rdot - vel_f)
+        kp, ki, kd = g.kp, g.ki, g.kd
+        if dt > self._full_rate_dt_min:
+            f = np.minimum(1.0, g.full_rate_dt / dt)
+            kp, ki, kd = kp * (1.0 + 2.0 * f) / 3.0, ki * f, kd * f
+        pd = kp * e + kd * (g.vel_weight * rdot - vel_f)
         if feedforward is not None:
             pd = pd + feedforward
         u_star = pd + self.integral
@@ -195,7 +200,7 @@ class PID:
         if not self._all_enabled:
             u = np.where(self.enabled, u, self.manual)
         # integrator: conditional dead band and freeze, then back-calculation
-        di = (g.ki * dt) * e * (np.abs(e) > g.i_deadband)
+        di = (ki * dt) * e * (np.abs(e) > g.i_deadband)
         if frozen:
             di = np.where(frz, 0.0, di)
         integral = self.integral + di + (1.0 - np.exp(-dt / g.tt)) * (u - u_star)
