@@ -49,6 +49,7 @@ from numpy.typing import NDArray
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
 from fo_firmware_host.control.controller import DEFAULT_GAINS, AxisController, ControllerConfig
 from fo_firmware_host.control.loop import ControlLoop
+from fo_firmware_host.control.pacing import Pacing, PacingConfig
 from fo_firmware_host.control.pid import PID, PIDGains
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
@@ -144,10 +145,11 @@ class WireLoop:
         self.dt = DT * loop.pacing.divider  # a fixed divider (the bench's rate cases)
 
     @classmethod
-    async def open(cls, seed: int, ctrl: AxisController, faults: str = "") -> WireLoop:
+    async def open(cls, seed: int, ctrl: AxisController, faults: str = "",
+                   pacing: Pacing | None = None) -> WireLoop:
         url = f"emu://?seed={seed}" + (f"&faults={faults}" if faults else "")
         session = await ModuleSession.open(url, boards=range(1, 7))
-        loop = ControlLoop(session, ctrl)
+        loop = ControlLoop(session, ctrl, pacing=pacing)
         await loop.start()
         return cls(loop)
 
@@ -179,7 +181,8 @@ class WireLoop:
         """Run ``ref`` under timing faults, scored on ground truth at the module's time.
 
         The setpoint's time base is the loop's SYNC-counter time (``tick.t``) or, as the
-        current bench and daemon do it, one period per tick (``counter_time`` False).
+        daemon did before, the link time the SYNC's feedback arrived (``counter_time``
+        False).
         Nothing may disturb the run but the timing faults: a safe state or a board
         fault is reported, not raised.
         """
@@ -194,7 +197,7 @@ class WireLoop:
         for _ in range(steps):
             r, v = ref(tau)
             tick = await loop.tick(r, v)
-            tau = tick.t - t0 if counter_time else tau + DT
+            tau = (tick.t if counter_time else link.now()) - t0
             if module.t - t0 < skip_s:
                 continue
             rt, _ = ref(module.t - t0)
@@ -445,9 +448,10 @@ CURRENT_LAW = ControllerConfig(gains=DEFAULT_GAINS.with_(
 
 
 async def run_jitter_case(seed: int, config: ControllerConfig, cal: AxisCalibration,
-                          counter_time: bool, seconds: float) -> dict[str, float]:
+                          counter_time: bool, seconds: float,
+                          pacing: Pacing | None = None) -> dict[str, float]:
     """The sine under ``JITTER_FAULTS`` through the wire, scored on ground truth."""
-    loop = await WireLoop.open(seed, AxisController(cal, config), JITTER_FAULTS)
+    loop = await WireLoop.open(seed, AxisController(cal, config), JITTER_FAULTS, pacing)
     try:
         return await loop.run_jitter(sine_ref, seconds, 1.0, counter_time)
     finally:
@@ -455,14 +459,15 @@ async def run_jitter_case(seed: int, config: ControllerConfig, cal: AxisCalibrat
 
 
 def run_jitter(seeds: list[int], quick: bool) -> dict[str, Any]:
-    """Current law (setpoint time: one period per tick) against ours (SYNC-counter time)
-    under the same timing faults, per seed."""
+    """Current law (setpoint time: arrival; no rate change) against ours (SYNC-counter
+    time, pacing) under the same timing faults, per seed."""
     out: dict[str, Any] = {}
     seconds = 4.0 if quick else 7.0
     for seed in seeds:
         params = load_plant(seed=seed)
         cal = identify(params, seed, ControllerConfig())
-        current = asyncio.run(run_jitter_case(seed, CURRENT_LAW, cal, False, seconds))
+        current = asyncio.run(run_jitter_case(seed, CURRENT_LAW, cal, False, seconds,
+                                              Pacing(PacingConfig(max_divider=1))))
         ours = asyncio.run(run_jitter_case(seed, ControllerConfig(), cal, True, seconds))
         out[str(seed)] = {"current": current, "ours": {
             k: {"value": v, "target": JITTER_TARGETS.get(k)} for k, v in ours.items()},

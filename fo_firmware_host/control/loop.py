@@ -78,6 +78,8 @@ assert all(bool(_VALID_LUT[w]) == as5040.is_valid(w) for w in (0, 0x20, 0x21, 0x
 
 _STALE, _OFF, _FAULTED = int(AxisStatus.STALE), int(AxisStatus.OFF), int(AxisStatus.FAULTED)
 _FAULTED_BIT = np.uint8(_FAULTED)
+#: most SYNCs passed over to catch up after a stall (the watchdogs wait meanwhile).
+_CATCH_UP = 3
 
 
 @dataclass(frozen=True)
@@ -207,7 +209,7 @@ class ControlLoop:
         self._on_modes = (AxisMode.CURRENT,) * k
         self._cycle = 0
         self._period = session.sync_period or 0.001
-        # control_md "Jitter" and "Pacing": time from the SYNC counter, the law's rate
+        # docs/control.md, "Jitter" and "Pacing": time from the SYNC counter, the law's rate
         self.pacing = pacing or Pacing()
         self.fault: str | None = None
         """Why the loop itself entered the safe state (seized motor, overrun), latched."""
@@ -323,12 +325,12 @@ class ControlLoop:
         (from the counter)."""
         session, clock = self.session, self._clock
         result = await session.cycle(pending)
-        for _ in range(255):
+        while True:
             periods = (result.sync - self._sync - 1) % 256 + 1
-            if result.rebooted or result.offline or (periods >= divider and (
-                    session.link.now() - clock.now - periods * clock.period_s
-                    <= clock.period_s)):  # behind (a stall): catch up to the newest SYNC
-                break
+            if result.rebooted or result.offline or periods >= divider + _CATCH_UP or (
+                    periods >= divider and session.link.now() - clock.now
+                    - periods * clock.period_s <= clock.period_s):
+                break  # else behind (a stall): catch up, a few SYNCs at most
             nxt = await session.next_feedback()
             result = replace(nxt, rebooted=result.rebooted | nxt.rebooted,
                              late=result.late | nxt.late)

@@ -8,10 +8,10 @@ least-delayed arrivals:
 
 - the arrivals are cut into windows of ``window`` periods; in each, the SYNC
   that arrived earliest relative to the line (smallest ``a - k P``) is kept;
-- when a window closes, ``P`` is the slope from the first window's point to the
-  latest one: a baseline that grows with the run, so ``P`` converges to the
-  module's own period, clock drift included; the line then passes through the
-  latest point;
+- when a window closes, ``P`` is the slope from the first window's point (for
+  the first window: from the first SYNC) to the latest one: a baseline that
+  grows with the run, so ``P`` converges to the module's own period, clock
+  drift included; the line then passes through the latest point;
 - in between, an arrival below the line lowers it (a delay cannot be negative).
 
 A configured period (the session was told the SYNC rate) is kept as it is; only
@@ -33,6 +33,7 @@ class SyncClock:
         self.window = window
         self.k = 0
         self._offset = t_first
+        self._start = (0, t_first)
         self._first: tuple[int, float] | None = None  # the first window's earliest (k, a)
         self._best: tuple[int, float] = (0, t_first)  # this window's earliest
         self._window_end = window
@@ -49,11 +50,11 @@ class SyncClock:
             self._offset = arrival_s - k * p
         if k >= self._window_end:
             bk, ba = self._best
+            fk, fa = self._start if self._first is None else self._first
+            if not self.fixed_period and bk > fk:  # the first window: from the first SYNC
+                self.period_s = (ba - fa) / (bk - fk)
             if self._first is None:
                 self._first = self._best
-            elif not self.fixed_period and bk > self._first[0]:
-                fk, fa = self._first
-                self.period_s = (ba - fa) / (bk - fk)
             self._offset = ba - bk * self.period_s
             self._window_end = k + self.window
         return self._offset + k * self.period_s
