@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -187,6 +188,28 @@ def test_delay_holds_frames() -> None:
     assert len(common) > 30
     shifts = [second[s] - first[s] for s in common]
     assert all(s == pytest.approx(0.002, abs=1e-4) for s in shifts)
+
+
+def test_sync_skip_loses_beats_and_the_counter_moves_on() -> None:
+    _, inj, out = run("sync_skip=0.2", until=0.2)
+    assert inj is not None and inj.counts["sync_skip"] > 10
+    syncs = [m.sync for _, m in of(out, Feedback, node=1, after=START + 0.002)]  # type: ignore[attr-defined]
+    gaps = [(b - a) & 0xFF for a, b in itertools.pairwise(syncs)]
+    assert set(gaps) <= set(range(1, 8)) and gaps.count(2) > 5  # a lost beat: a gap of 2
+    assert sum(g - 1 for g in gaps) == pytest.approx(inj.counts["sync_skip"], abs=2)
+
+
+def test_stall_holds_frames_to_the_host_in_order() -> None:
+    _, inj, out = run("stall=0.001-0.003:0.1", until=0.2)
+    assert inj is not None and inj.counts["stall"] > 5
+    fb = of(out, Feedback, node=1, after=START + 0.002)
+    times = [t for t, _ in fb]
+    syncs = [m.sync for _, m in fb]  # type: ignore[attr-defined]
+    assert times == sorted(times) and len(set(syncs)) == len(syncs)  # in order, none lost
+    held = [b - a for a, b in itertools.pairwise(times) if b - a > 0.0015]
+    assert held and max(held) <= 0.0031 + 0.001  # a stall of at most 3 ms
+    with pytest.raises(FaultSpecError, match="stall"):
+        parse_spec("stall=0.003-0.001:0.1")
 
 
 # ------------------------------------------------------------ board faults
