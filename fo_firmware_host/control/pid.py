@@ -81,8 +81,8 @@ class PIDGains:
     i_deadband: FloatArray | float = 0.0
     """No integration while |error| <= this (rad)."""
     full_rate_dt: FloatArray | float = np.inf
-    """Sample interval (s) up to which the gains act in full. Longer ones (``g = it / dt``
-    < 1) schedule the gains: ``kd * g``, ``kp * (1 + 2 g) / 3``, ``ki * g``."""
+    """Sample interval (s) up to which the gains act in full. Longer ones (``f = it / dt``
+    < 1) schedule the gains: ``kd * f``, ``kp * (1 + 2 f) / 3``, ``ki * f``."""
 
     def broadcast(self, n: int) -> PIDGains:
         """The same gains as float arrays of length ``n``."""

@@ -121,3 +121,31 @@ def test_integrator_dead_band() -> None:
     np.testing.assert_allclose(pid.integral, 0.0)
     pid.update(np.full(N, 0.02), np.zeros(N), DT)
     assert np.all(pid.integral > 0.0)
+
+
+def test_a_skipped_sample_keeps_the_velocity_estimate() -> None:
+    """A ramp sampled with one 2 ms gap: the filtered velocity stays the ramp's slope."""
+    pid = _pid(kp=0.0, ki=0.0, kd=1.0)
+    t = 0.0
+    for dt in [DT] * 50 + [2 * DT] + [DT] * 3:
+        t += dt
+        u = pid.update(np.zeros(N), np.full(N, 0.5 * t), dt)
+    np.testing.assert_allclose(pid.vel_f, 0.5, rtol=1e-6)
+    np.testing.assert_allclose(u, -0.5, rtol=1e-6)
+
+
+def test_gains_are_scheduled_past_full_rate_dt() -> None:
+    g = PIDGains(kp=300.0, ki=0.0, kd=4.0, full_rate_dt=0.001)
+    for dt, kp, kd in ((0.001, 300.0, 4.0), (0.002, 200.0, 2.0)):
+        pid = PID(g, N)
+        pid.update(np.zeros(N), np.zeros(N), dt)
+        u = pid.update(np.full(N, 0.01), np.full(N, 0.001 * dt / 0.001), dt)
+        e, v = 0.01 - 0.001 * dt / 0.001, 0.001 / 0.001 * (1 - np.exp(-dt / 0.002))
+        np.testing.assert_allclose(u, kp * e - kd * v, rtol=1e-9)
+
+
+def test_rate_limit_bounds_each_step() -> None:
+    pid = _pid(kd=0.0)
+    out = [pid.update(np.full(N, 1.0), np.zeros(N), DT, max_step=0.5)[0] for _ in range(20)]
+    assert out[0] == 0.5 and np.all(np.diff(out) <= 0.5 + 1e-12)
+    assert max(out) >= 10.0  # it gets there, one step at a time
