@@ -17,13 +17,17 @@ motor"). A free motor follows its command: a change of ``dF`` in the drive
 force moves it by at least the cable stretch ``dF / k_loop`` (~7 mrad per N
 here) whatever the joint does, held or not (only the gearbox's ~0.2 N of
 stiction is absorbed without motion). So per axis, from the last moment the
-motor moved (by ``motion_rad``) the detector keeps the command then; an axis is
-**stuck** once, for ``confirm_s`` in a row, the motor has not moved although
-the command has swung ``min_swing_n`` away from that value and the joint
-lags its setpoint by more than ``min_error_rad``. A user holding a joint, a
-joint on its stop or a motor in the backlash gap all move the motor when the
-command changes, and are not reported; a command pinned on the envelope since
-before the seizure is (``saturated_long``) instead.
+motor moved (by ``motion_rad``) the detector keeps the range the command
+(low-passed over ``command_tau_s``, about the cable mode's response) has
+covered since; an axis is **stuck** once, for ``confirm_s`` in a row, the
+motor has not moved although that range spans ``min_swing_n`` and the joint
+lags its setpoint by more than ``min_error_rad``. (A single reference command
+instead of the range misfired: taken while a chattering command was at one
+bound, or while the motor still coasted, it "swung" without the drive force
+changing.) A user holding a joint, a joint on its stop or a motor in the
+backlash gap all move the motor when the command changes, and are not
+reported; a command pinned on the envelope since before the seizure is
+(``saturated_long``) instead.
 """
 
 from __future__ import annotations
@@ -88,12 +92,16 @@ class StuckConfig:
 
     min_error_rad: float = 4 * RAD_PER_COUNT
     """Tracking error above which a motionless motor is suspect (4 AS5040 counts)."""
-    min_swing_n: float = 1.0
+    min_swing_n: float = 1.5
     """Command change, since the motor last moved, that a free motor must follow (N)."""
-    motion_rad: float = 0.002
-    """Motor motion (joint-referred) that counts as moving (~7 counts of a 3716/rad encoder)."""
+    motion_rad: float = 0.0006
+    """Motor motion (joint-referred) that counts as moving (~2 counts of a 3716/rad encoder).
+    Small on purpose: a motor coasting to rest must still count as moving."""
     confirm_s: float = 0.1
     """How long the condition must hold in a row."""
+    command_tau_s: float = 0.005
+    """Low-pass of the command judged, ~the cable mode's response time: a one-sample
+    spike of the command does not move the motor, a sustained change does."""
 
 
 class StuckDetector:
@@ -105,7 +113,9 @@ class StuckDetector:
         """Latched until :meth:`clear`."""
         self.suspect_s = np.zeros(n_axes)
         self._motor_ref: FloatArray | None = None
-        self._command_ref = np.zeros(n_axes)
+        self._lo = np.zeros(n_axes)  # the command's range since the motor last moved
+        self._command_f = np.zeros(n_axes)
+        self._hi = np.zeros(n_axes)
 
     def update(self, motor_rad: FloatArray, command_n: FloatArray, error_rad: FloatArray,
                dt: float, watch: BoolArray) -> BoolArray:
@@ -115,14 +125,18 @@ class StuckDetector:
         cfg = self.config
         if self._motor_ref is None:
             self._motor_ref = motor_rad.copy()
-            self._command_ref = command_n.copy()
+            self._lo, self._hi = command_n.copy(), command_n.copy()
+            self._command_f = command_n.copy()
             return self.stuck
+        a = 1.0 - np.exp(-dt / cfg.command_tau_s)
+        command_n = self._command_f = self._command_f + a * (command_n - self._command_f)
         moved = (np.abs(motor_rad - self._motor_ref) > cfg.motion_rad) | ~watch
         if moved.any():
             self._motor_ref = np.where(moved, motor_rad, self._motor_ref)
-            self._command_ref = np.where(moved, command_n, self._command_ref)
+        self._lo = np.where(moved, command_n, np.minimum(self._lo, command_n))
+        self._hi = np.where(moved, command_n, np.maximum(self._hi, command_n))
         suspect = (~moved & (np.abs(error_rad) > cfg.min_error_rad)
-                   & (np.abs(command_n - self._command_ref) >= cfg.min_swing_n))
+                   & (self._hi - self._lo >= cfg.min_swing_n))
         self.suspect_s = np.where(suspect, self.suspect_s + dt, 0.0)
         self.stuck |= self.suspect_s >= cfg.confirm_s
         return self.stuck
