@@ -23,6 +23,12 @@ friction per direction, viscous friction, the motor-side gap centre and the
 backlash are *measured* with slow closed-loop ramps, as a technician run would.
 
     python bench/control.py [--json] [--seeds 0 1 2] [--quick] [--direct]
+    python bench/control.py --jitter [--json] [--seeds 0 1 2]
+
+``--jitter``: the sine through the wire under timing faults (``JITTER_FAULTS``: 1..3 ms
+host stalls on 5 % of SYNCs, 1 % skipped SYNCs), scored on the plant's true angle; the
+law as it was (setpoint on arrival time, no rate change) against ours in the same run
+(docs/control.md, "Jitter").
 
 This bench may import hil_mock; fo_firmware_host never does.
 """
@@ -182,15 +188,14 @@ class WireLoop:
 
         The setpoint's time base is the loop's SYNC-counter time (``tick.t``) or, as the
         daemon did before, the link time the SYNC's feedback arrived (``counter_time``
-        False).
-        Nothing may disturb the run but the timing faults: a safe state or a board
+        False). Nothing may disturb the run but the timing faults: a safe state or a board
         fault is reported, not raised.
         """
         loop, plant = self.loop, self.plant
         link = loop.session.link
         assert isinstance(link, EmuAdapter)
         module = link.module
-        t0 = loop.session.link.now()
+        t0 = link.now()
         tau = 0.0
         errs, hi, lo = [], 0.0, np.inf
         steps = round(seconds / DT)
