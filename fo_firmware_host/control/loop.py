@@ -53,13 +53,15 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host.control.axis_model import counts_to_rad
 from fo_firmware_host.control.controller import AxisController, AxisStatus
+from fo_firmware_host.control.pacing import Pacing
+from fo_firmware_host.control.sync_clock import SyncClock
 from fo_firmware_host.errors import BoardMissing
 from fo_firmware_host.link import Histogram
 from fo_firmware_host.module.arrays import FeedbackArrays
@@ -72,6 +74,8 @@ BoolArray = NDArray[np.bool_]
 
 _STALE, _OFF, _FAULTED = int(AxisStatus.STALE), int(AxisStatus.OFF), int(AxisStatus.FAULTED)
 _FAULTED_BIT = np.uint8(_FAULTED)
+#: most SYNCs passed over to catch up after a stall (the watchdogs wait meanwhile).
+_CATCH_UP = 3
 
 
 @dataclass(frozen=True)
@@ -79,7 +83,8 @@ class LoopTick:
     """What one SYNC brought and what the loop will answer with."""
 
     t: float
-    """Time of this cycle's SYNC (link clock: simulated time on a lockstep emulator)."""
+    """Time of this cycle's SYNC: the first SYNC's link time plus SYNC periods counted
+    since (never an arrival time; simulated time on a lockstep emulator)."""
     cycle: int
     """Ticks since :meth:`ControlLoop.start` (1 for the first tick)."""
     measured_rad: FloatArray
@@ -106,6 +111,10 @@ class LoopTick:
     """Link clock, last feedback of the previous cycle -> its commands sent."""
     measured_current_a: FloatArray
     """Motor currents the boards measured this cycle (A); NaN where none came."""
+    dt_s: float = 0.0
+    """The interval the law used: SYNC periods since the last tick, from the counter."""
+    divider: int = 1
+    """The law ran every ``divider``-th SYNC (``ControlLoop.pacing``)."""
 
     @property
     def safe(self) -> bool:
@@ -123,6 +132,7 @@ class LoopStats:
     stale: int = 0
     """Board-cycles answered with a reused sample."""
     skipped_syncs: int = 0
+    """SYNCs passed over beyond those the pacing divider intends."""
     board_faults: int = 0
     """Boards faulted by the loop (silent, FAULT state, rebooted, offline)."""
     safe_entries: int = 0
@@ -145,7 +155,7 @@ class ControlLoop:
     """The module's control loop, one :meth:`tick` per SYNC."""
 
     def __init__(self, session: ModuleSession, controller: AxisController, *,
-                 max_stale_cycles: int = 3) -> None:
+                 max_stale_cycles: int = 3, pacing: Pacing | None = None) -> None:
         if max_stale_cycles < 0:
             raise ValueError("max_stale_cycles must be >= 0")
         self.session = session
@@ -188,6 +198,13 @@ class ControlLoop:
         self._on_modes = (AxisMode.CURRENT,) * k
         self._cycle = 0
         self._period = session.sync_period or 0.001
+        # docs/control.md, "Jitter" and "Pacing": time from the SYNC counter, the law's rate
+        self.pacing = pacing or Pacing()
+        self.fault: str | None = None
+        """Why the loop itself entered the safe state (seized motor, overrun), latched."""
+        self._clock = SyncClock(self._period, 0.0)
+        self._sync = 0
+        self._restarted = True
 
     # ------------------------------------------------------------ commands
     def safe_commands(self) -> list[BoardCommand]:
@@ -239,6 +256,8 @@ class ControlLoop:
             raise BoardMissing(node, "no feedback after NMT start")
         self._period = session.sync_period or self._period
         self.arrays.period = self._period
+        self._clock = SyncClock(self._period, result.t_sync)
+        self._sync, self._restarted = result.sync, True
         self._decode(result)
         q = counts_to_rad(self.arrays.counts(), self.controller.cal)
         self.measured_rad = np.where(self.valid, q, 0.0)
@@ -264,20 +283,49 @@ class ControlLoop:
             self.setpoint_vel = self._zeros
         session = self.session
         late_before = session.stats.late_commands
+        age = session.link.now() - self._clock.now  # our commands for the last SYNC go now
         boards = session.boards
         pending = [c for c in self._pending if boards[c.node].state is BoardState.OPERATIONAL]
-        result = await session.cycle(pending)
-        late = result.skipped > 0 or session.stats.late_commands > late_before
+        divider = self.pacing.divider
+        result, periods = await self._next_law_sync(pending, divider)
+        late = (periods > divider or age > divider * self._clock.period_s
+                or session.stats.late_commands > late_before)
         stats = self.stats
         stats.cycles += 1
         self._cycle += 1
         if late:
             stats.late += 1
-        stats.skipped_syncs += result.skipped
+        stats.skipped_syncs += max(periods - divider, 0)
         if result.latency_s is not None:
             stats.latency.add(result.latency_s)
-        return self._compute(result, setpoint_acc, self._period * (1 + result.skipped),
-                             late=late)
+        t = self._clock.advance(periods, result.t_sync)
+        dt = self._clock.period_s * periods
+        if not self._restarted:  # the first tick after a (re)start spans the NMT exchange
+            self.pacing.observe(late, dt)
+        self._restarted = False
+        return self._compute(result, setpoint_acc, dt, late=late, t=t)
+
+    async def _next_law_sync(self, pending: list[BoardCommand], divider: int
+                             ) -> tuple[CycleResult, int]:
+        """Send ``pending``, wait for the SYNC ``divider`` periods on (or later, if
+        late: a sample older than a period is passed over for the next one, so commands
+        are never computed from stale feedback); board events of the SYNCs passed over
+        are merged into its result. Returns it and the SYNC periods since the last tick
+        (from the counter)."""
+        session, clock = self.session, self._clock
+        result = await session.cycle(pending)
+        while True:
+            periods = (result.sync - self._sync - 1) % 256 + 1
+            if result.rebooted or result.offline or periods >= divider + _CATCH_UP or (
+                    periods >= divider and session.link.now() - clock.now
+                    - periods * clock.period_s <= clock.period_s):
+                break  # else behind (a stall): catch up, a few SYNCs at most
+            nxt = await session.next_feedback()
+            result = replace(nxt, rebooted=result.rebooted | nxt.rebooted,
+                             late=result.late | nxt.late)
+        periods = (result.sync - self._sync - 1) % 256 + 1
+        self._sync = result.sync
+        return result, periods
 
     def enter_safe(self) -> None:
         """Every motor off from the very next send (e-stop): replaces the computed commands.
@@ -310,6 +358,9 @@ class ControlLoop:
             await session.start(idle)
         self.controller.clear_faults()
         self.controller.reset()
+        self.pacing.reset()
+        self.fault = None
+        self._restarted = True
         self.faulted_boards.clear()
         self.arrays.reset()
         self.setpoint_rad = self.measured_rad.copy()
@@ -338,7 +389,7 @@ class ControlLoop:
             self.stats.safe_entries += 1
 
     def _compute(self, result: CycleResult, setpoint_acc: FloatArray | None, dt: float, *,
-                 late: bool = False) -> LoopTick:
+                 late: bool = False, t: float | None = None) -> LoopTick:
         t0 = time.perf_counter_ns()
         if self._cycle:
             self._decode(result)
@@ -375,6 +426,11 @@ class ControlLoop:
                 self.enter_safe()
                 self.stats.safe_entries += 1
                 current = tension = self._zeros
+            reason = self.pacing.fault or self._stuck_reason(out.tension_n)
+            if reason is not None:  # the loop's own faults: every motor off, latched
+                self.fault = reason
+                self.enter_safe()
+                self.stats.safe_entries += 1
         if not self._all_driven:
             status = np.where(self.driven, status, _OFF).astype(np.uint8)
         if self.faulted_boards:
@@ -390,11 +446,12 @@ class ControlLoop:
         self.status = status
         self.stats.compute.add((time.perf_counter_ns() - t0) * 1e-9)
         return LoopTick(
-            t=result.t_sync, cycle=self._cycle, measured_rad=self.measured_rad,
+            t=result.t_sync if t is None else t, cycle=self._cycle, measured_rad=self.measured_rad,
             setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
             status=status, valid=self.valid, missing_boards=result.missing,
             board_faults=result.faults, late=late, words=arrays.words.copy(),
-            latency_s=result.latency_s, measured_current_a=self._measured_currents(result))
+            latency_s=result.latency_s, measured_current_a=self._measured_currents(result),
+            dt_s=dt, divider=self.pacing.divider)
 
     def _measured_currents(self, result: CycleResult) -> FloatArray:
         out = np.full(self.n_axes, np.nan)
@@ -403,6 +460,17 @@ class ControlLoop:
             if f is not None and f.currents is not None:
                 out[sl] = f.currents
         return out
+
+    def _stuck_reason(self, tension_n: FloatArray) -> str | None:
+        """The first axis the controller found seized, as one line (None: none)."""
+        stuck = self.controller.stuck.stuck
+        if not stuck.any():
+            return None
+        axis = int(np.flatnonzero(stuck)[0])
+        k = self.axes_per_board
+        err = float(self.setpoint_rad[axis] - self.measured_rad[axis]) * 180.0 / np.pi
+        return (f"axis {axis} (board {axis // k + 1} axis {axis % k}): motor stuck: it does"
+                f" not follow its command (joint error {err:+.1f} deg)")
 
 
 __all__ = ["ControlLoop", "LoopStats", "LoopTick"]

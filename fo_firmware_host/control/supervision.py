@@ -10,14 +10,34 @@ command symmetrically::
 (with the defaults 3 N, 0.5 N, 10 N: |dT| <= 5 N). An axis whose command sits on
 that bound for longer than ``max_saturated_s`` in a row is reported
 (``saturated_long``); the command is still clipped, never passed through.
+
+``StuckDetector`` finds a seized motor from what the host already has: tracking
+error, its own tension command and the motor encoder (docs/control.md, "Seized
+motor"). A free motor follows its command: a change of ``dF`` in the drive
+force moves it by at least the cable stretch ``dF / k_loop`` (~7 mrad per N
+here) whatever the joint does, held or not (only the gearbox's ~0.2 N of
+stiction is absorbed without motion). So per axis, from the last moment the
+motor moved (by ``motion_rad``) the detector keeps the range the command
+(low-passed over ``command_tau_s``, about the cable mode's response) has
+covered since; an axis is **stuck** once, for ``confirm_s`` in a row, the
+motor has not moved although that range spans ``min_swing_n`` and the joint
+lags its setpoint by more than ``min_error_rad``. (A single reference command
+instead of the range misfired: taken while a chattering command was at one
+bound, or while the motor still coasted, it "swung" without the drive force
+changing.) A user holding a joint, a joint on its stop or a motor in the
+backlash gap all move the motor when the command changes, and are not
+reported; a command pinned on the envelope since before the seizure is
+(``saturated_long``) instead.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
-from fo_firmware_host.control.axis_model import AxisCalibration
+from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -64,3 +84,70 @@ class TensionSupervisor:
         self.saturated_s = np.where(self.saturated, self.saturated_s + dt, 0.0)
         self.saturated_long = self.saturated_s > self.max_saturated_s
         return clipped
+
+
+@dataclass(frozen=True)
+class StuckConfig:
+    """Thresholds of the seized-motor detector (joint-referred units)."""
+
+    min_error_rad: float = 4 * RAD_PER_COUNT
+    """Tracking error above which a motionless motor is suspect (4 AS5040 counts)."""
+    min_swing_n: float = 1.5
+    """Command change, since the motor last moved, that a free motor must follow (N)."""
+    motion_rad: float = 0.0006
+    """Motor motion (joint-referred) that counts as moving (~2 counts of a 3716/rad encoder).
+    Small on purpose: a motor coasting to rest must still count as moving."""
+    confirm_s: float = 0.1
+    """How long the condition must hold in a row."""
+    command_tau_s: float = 0.005
+    """Low-pass of the command judged, ~the cable mode's response time: a one-sample
+    spike of the command does not move the motor, a sustained change does."""
+
+
+class StuckDetector:
+    """Latches the axes whose motor does not follow the command (see the module doc)."""
+
+    def __init__(self, n_axes: int, config: StuckConfig | None = None) -> None:
+        self.config = config or StuckConfig()
+        self.stuck = np.zeros(n_axes, dtype=bool)
+        """Latched until :meth:`clear`."""
+        self.suspect_s = np.zeros(n_axes)
+        self._motor_ref: FloatArray | None = None
+        self._lo = np.zeros(n_axes)  # the command's range since the motor last moved
+        self._command_f = np.zeros(n_axes)
+        self._hi = np.zeros(n_axes)
+
+    def update(self, motor_rad: FloatArray, command_n: FloatArray, error_rad: FloatArray,
+               dt: float, watch: BoolArray) -> BoolArray:
+        """One sample: joint-referred motor angle, the command applied, setpoint - joint
+        angle, the true interval; ``watch`` marks the axes to judge (driven, not faulted).
+        Returns the latched mask."""
+        cfg = self.config
+        if self._motor_ref is None:
+            self._motor_ref = motor_rad.copy()
+            self._lo, self._hi = command_n.copy(), command_n.copy()
+            self._command_f = command_n.copy()
+            return self.stuck
+        a = 1.0 - np.exp(-dt / cfg.command_tau_s)
+        command_n = self._command_f = self._command_f + a * (command_n - self._command_f)
+        moved = (np.abs(motor_rad - self._motor_ref) > cfg.motion_rad) | ~watch
+        if moved.any():
+            self._motor_ref = np.where(moved, motor_rad, self._motor_ref)
+        self._lo = np.where(moved, command_n, np.minimum(self._lo, command_n))
+        self._hi = np.where(moved, command_n, np.maximum(self._hi, command_n))
+        suspect = (~moved & (np.abs(error_rad) > cfg.min_error_rad)
+                   & (self._hi - self._lo >= cfg.min_swing_n))
+        self.suspect_s = np.where(suspect, self.suspect_s + dt, 0.0)
+        self.stuck |= self.suspect_s >= cfg.confirm_s
+        return self.stuck
+
+    def reset(self) -> None:
+        """Forget the references (a restart), not the latched axes."""
+        self._motor_ref = None
+        self.suspect_s[:] = 0.0
+
+    def clear(self, axes: BoolArray | None = None) -> None:
+        """Clear latched axes (all by default)."""
+        mask = np.ones(self.stuck.shape, dtype=bool) if axes is None else axes
+        self.stuck &= ~mask
+        self.suspect_s[mask] = 0.0

@@ -387,7 +387,7 @@ class Daemon:
         assert loop is not None and session is not None
         fault = self.supervisor.observe(
             tick, faulted_boards=loop.faulted_boards, boards=session.boards,
-            encoder_faulted=loop.controller.gate.faulted,
+            encoder_faulted=loop.controller.gate.faulted, loop_fault=loop.fault,
             enabled=self.sm.state is State.ENABLED,
             # CHECKING: the check a clear-fault queued runs before the loop is judged again
             latched=self.sm.latched or self.sm.state is State.CHECKING)

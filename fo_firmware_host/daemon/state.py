@@ -91,6 +91,8 @@ class FaultFlag(enum.IntFlag):
     """Boards, fingerprints or calibration did not match at check time."""
     ESTOP = 128
     """An e-stop was requested."""
+    LOOP_FAULT = 256
+    """The control loop stopped itself: a seized motor, or lateness its pacing could not absorb."""
 
 
 class TransitionRefused(HostError):

@@ -80,13 +80,16 @@ class Supervisor:
 
     def observe(self, tick: LoopTick, *, faulted_boards: frozenset[int] | set[int],
                 boards: Mapping[int, BoardHealth], encoder_faulted: NDArray[np.bool_],
-                enabled: bool, latched: bool) -> Fault | None:
-        """The fault ``tick`` means, or None."""
+                enabled: bool, latched: bool, loop_fault: str | None = None) -> Fault | None:
+        """The fault ``tick`` means, or None; ``loop_fault``: why the loop itself went safe
+        (``ControlLoop.fault``: a seized motor, an overrun its pacing could not absorb)."""
         self.late_run = self.late_run + 1 if tick.late else 0
         if latched:
             return None
         if faulted_boards:
             return self._faulted_board(min(faulted_boards), tick, boards)
+        if loop_fault is not None:
+            return Fault(FaultFlag.LOOP_FAULT, loop_fault)
         for node, bits in tick.board_faults.items():
             stopping = stopping_bits(bits)
             if stopping:

@@ -1,0 +1,113 @@
+"""`fo daemon` in real time over a pty to a separate `fo emulate` process.
+
+The user flows a lab sees: idle, enable, goto, e-stop, clear; and a board that
+reboots mid-run is seen as a fault, and one `clear-fault` brings the module
+back (it once faulted again after every clear over a pty, never in lockstep).
+Waits are bounded and generous: a loaded 2-core machine runs late, and these
+tests judge states, not timings.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fo_firmware_host.daemon.client import ApiClient
+from fo_firmware_host.emulated import data_dir, emulator_process, shipped_calibration
+
+pytestmark = pytest.mark.timeout(150)
+SEED = 1  # the shipped calibration's module
+
+
+def _daemon(tmp_path: Path, link: str) -> subprocess.Popen[bytes]:
+    with (tmp_path / "daemon.log").open("w") as log:
+        return subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", "daemon", "--link", link,
+             "--socket", str(tmp_path / "fo.sock"), "--tables", str(data_dir()),
+             "--table", "demo_shapes.fot", "--calibration", str(shipped_calibration(SEED)),
+             "--no-telemetry", "--shape-hz", "0", "--no-correction"],
+            stdout=log, stderr=subprocess.STDOUT)
+
+
+def _status(sock: Path) -> dict[str, Any] | None:
+    try:
+        with ApiClient(sock, timeout=10.0).connect() as client:
+            return client.request("status")
+    except OSError:
+        return None
+
+
+def _wait(sock: Path, proc: subprocess.Popen[bytes], want: set[str], timeout: float
+          ) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    seen = None
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, f"fo daemon exited with {proc.returncode}"
+        st = _status(sock) if sock.exists() else None
+        if st is not None:
+            seen = st
+            if st["state"] in want:
+                return st
+        time.sleep(0.1)
+    raise AssertionError(f"daemon not {sorted(want)} within {timeout} s; last status "
+                         f"{seen and (seen['state'], seen.get('reason'))}")
+
+
+def _request(sock: Path, op: str, **params: Any) -> dict[str, Any]:
+    with ApiClient(sock, timeout=10.0).connect() as client:
+        return client.request(op, **params)
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def test_enable_goto_estop_clear_over_a_pty(tmp_path: Path) -> None:
+    sock = tmp_path / "fo.sock"
+    with emulator_process(SEED) as link:
+        proc = _daemon(tmp_path, link)
+        try:
+            _wait(sock, proc, {"idle"}, 60)
+            _request(sock, "enable")
+            _wait(sock, proc, {"enabled"}, 20)
+            _request(sock, "goto-shape", shape="bowl", duration_s=1.0)
+            time.sleep(1.5)
+            _request(sock, "estop")
+            st = _wait(sock, proc, {"estop"}, 10)
+            assert st["state"] == "estop"
+            _request(sock, "clear-fault")
+            _wait(sock, proc, {"idle"}, 30)
+        finally:
+            _stop(proc)
+    assert proc.returncode == 0, (tmp_path / "daemon.log").read_text()[-2000:]
+
+
+def test_board_reset_is_a_fault_and_one_clear_recovers_over_a_pty(tmp_path: Path) -> None:
+    sock = tmp_path / "fo.sock"
+    with emulator_process(SEED, "reset=3@8") as link:
+        proc = _daemon(tmp_path, link)
+        try:
+            _wait(sock, proc, {"idle"}, 60)
+            _request(sock, "enable")
+            st = _wait(sock, proc, {"fault"}, 40)  # board 3 reboots at 8 s of module time
+            assert "board 3" in str(st.get("reason")), st.get("reason")
+            _request(sock, "clear-fault")
+            st = _wait(sock, proc, {"idle"}, 30)
+            boards = {b["node"]: b for b in st["module"]["boards"]}
+            assert boards[3]["state"] == "operational"
+            assert all(not b["faults"] for b in boards.values()), boards
+            _request(sock, "enable")
+            _wait(sock, proc, {"enabled"}, 20)
+        finally:
+            _stop(proc)
