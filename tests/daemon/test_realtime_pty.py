@@ -3,8 +3,9 @@
 The user flows a lab sees: idle, enable, goto, e-stop, clear; and a board that
 reboots mid-run is seen as a fault, and one `clear-fault` brings the module
 back (it once faulted again after every clear over a pty, never in lockstep).
-Waits are bounded and generous: a loaded 2-core machine runs late, and these
-tests judge states, not timings.
+Both processes ask for SCHED_FIFO (`--realtime`, as a lab would run them; refused
+gracefully where not allowed). Waits are bounded and generous: a loaded 2-core
+machine runs late, and these tests judge states, not timings.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def _daemon(tmp_path: Path, link: str) -> subprocess.Popen[bytes]:
             [sys.executable, "-m", "tools.cli", "daemon", "--link", link,
              "--socket", str(tmp_path / "fo.sock"), "--tables", str(data_dir()),
              "--table", "demo_shapes.fot", "--calibration", str(shipped_calibration(SEED)),
-             "--no-telemetry", "--shape-hz", "0", "--no-correction"],
+             "--no-telemetry", "--shape-hz", "0", "--no-correction", "--realtime"],
             stdout=log, stderr=subprocess.STDOUT)
 
 
@@ -75,7 +76,7 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
 
 def test_enable_goto_estop_clear_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
-    with emulator_process(SEED) as link:
+    with emulator_process(SEED, realtime=True) as link:
         proc = _daemon(tmp_path, link)
         try:
             _wait(sock, proc, {"idle"}, 60)
@@ -95,7 +96,7 @@ def test_enable_goto_estop_clear_over_a_pty(tmp_path: Path) -> None:
 
 def test_board_reset_is_a_fault_and_one_clear_recovers_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
-    with emulator_process(SEED, "reset=3@8") as link:
+    with emulator_process(SEED, "reset=3@8", realtime=True) as link:
         proc = _daemon(tmp_path, link)
         try:
             _wait(sock, proc, {"idle"}, 60)
