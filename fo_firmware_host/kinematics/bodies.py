@@ -46,7 +46,7 @@ class Clearance:
     """The least signed distance between bodies of a pose (negative: they interpenetrate)."""
 
     min_m: float
-    between: str  # e.g. "nodes 2-3" or "rod 1-2 / node 4" (docs/kinematics.md's 1-based node numbers)
+    between: str  # e.g. "nodes 2-3" or "rod 1-2 / node 4" (1-based, as docs/kinematics.md)
     clear: bool  # min_m >= CLEARANCE
 
     @property
