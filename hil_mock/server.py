@@ -456,14 +456,20 @@ class SerialEdge:
                 self._loop.remove_writer(self.fd)
             self._writer = False
 
-    def _on_readable(self) -> None:
+    def _read(self) -> bytes:
+        """What the host wrote (b"" when nothing is there)."""
         try:
-            data = os.read(self.fd, 65536)
+            return os.read(self.fd, 65536)
         except (BlockingIOError, InterruptedError):
-            return
+            return b""
         except OSError as exc:  # EIO: no slave open (cannot happen while we hold it)
             if exc.errno != errno.EIO:
                 raise
+            return b""
+
+    def _on_readable(self) -> None:
+        data = self._read()
+        if not data:
             return
         if self.byte_hook is not None:
             data = self.byte_hook(data, Direction.TO_MODULE)

@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import errno
 import os
 from collections import deque
 from collections.abc import Callable
@@ -335,13 +334,8 @@ class SlcanEdge(SerialEdge):
         super().stop()
 
     def _on_readable(self) -> None:
-        try:
-            data = os.read(self.fd, 65536)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:  # EIO: no slave open (cannot happen while we hold it)
-            if exc.errno != errno.EIO:
-                raise
+        data = self._read()
+        if not data:
             return
         was_open = self.adapter.is_open
         reply, frames = self.adapter.feed(data)
