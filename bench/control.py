@@ -58,6 +58,7 @@ from fo_firmware_host.control.controller import DEFAULT_GAINS, AxisController, C
 from fo_firmware_host.control.loop import ControlLoop
 from fo_firmware_host.control.pacing import Pacing, PacingConfig
 from fo_firmware_host.control.pid import PID, PIDGains
+from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.plant import Plant
@@ -90,20 +91,6 @@ def decode_words(words: NDArray[np.uint16]) -> tuple[NDArray[np.int64], NDArray[
     cof = (w >> 4) & 1 == 1
     inc_dec = ((w >> 2) & 1 == 1) & ((w >> 1) & 1 == 1)
     return counts, parity_ok & ocf & ~cof & ~inc_dec
-
-
-def base_calibration(p: PlantParams) -> AxisCalibration:
-    """What the calibration tool gives without motion: mounting and drive constants."""
-    cal = AxisCalibration()
-    cal.zero_offset_counts[:] = p.enc_offset
-    cal.direction[:] = p.enc_direction
-    cal.motor_counts_per_rad[:] = (
-        p.motor_cpr / (2 * np.pi) * p.gear_ratio * (p.joint_radius / p.capstan_radius)
-    )
-    cal.kt_nm_per_a[:] = p.kt
-    cal.gear_ratio[:] = p.gear_ratio
-    cal.capstan_radius_m[:] = p.capstan_radius
-    return cal.validated()
 
 
 class Loop:

@@ -29,12 +29,13 @@ import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any, Protocol
 
 from fo_firmware_host.errors import HostError
 
 if TYPE_CHECKING:
     from fo_firmware_host.calibration.file import Calibration
+    from fo_firmware_host.control.axis_model import AxisCalibration
     from fo_firmware_host.daemon.config import DaemonConfig
 
 DEMO_SEED = 1
@@ -74,6 +75,38 @@ def read_truth(path: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(data, dict) or not isinstance(data.get("axes"), list):
         raise EmulatorProcessError(f"{p}: not an emulator truth file (no 'axes' list)")
     return data
+
+
+class PlantConstants(Protocol):
+    """The ground-truth arrays (one value per axis) :func:`base_calibration` reads: the
+    shape of ``hil_mock.plant_params.PlantParams``, named here without importing it."""
+
+    enc_offset: Any
+    enc_direction: Any
+    motor_cpr: Any
+    gear_ratio: Any
+    joint_radius: Any
+    capstan_radius: Any
+    kt: Any
+
+
+def base_calibration(p: PlantConstants) -> AxisCalibration:
+    """What the calibration tool gives without motion (mounting and drive constants),
+    straight from an in-process emulator's truth: for lockstep control tests and benches."""
+    import numpy as np
+
+    from fo_firmware_host.control.axis_model import AxisCalibration
+
+    cal = AxisCalibration()
+    cal.zero_offset_counts[:] = p.enc_offset
+    cal.direction[:] = p.enc_direction
+    cal.motor_counts_per_rad[:] = (
+        p.motor_cpr / (2 * np.pi) * p.gear_ratio * (p.joint_radius / p.capstan_radius)
+    )
+    cal.kt_nm_per_a[:] = p.kt
+    cal.gear_ratio[:] = p.gear_ratio
+    cal.capstan_radius_m[:] = p.capstan_radius
+    return cal.validated()
 
 
 def calibration_from_truth(truth: dict[str, Any], serials: Sequence[int]) -> Calibration:

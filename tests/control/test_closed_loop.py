@@ -12,12 +12,12 @@ from collections.abc import AsyncIterator
 import numpy as np
 import pytest
 
-from bench.control import base_calibration
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.control.loop import ControlLoop, LoopTick
 from fo_firmware_host.control.supervision import differential_limit
 from fo_firmware_host.control.trajectory import SyncTrapezoid
+from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.module import MotorModule

@@ -6,9 +6,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from bench.control import base_calibration
 from fo_firmware_host.control.controller import AxisController
 from fo_firmware_host.control.loop import ControlLoop
+from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.session import ModuleSession
 from tests.control.test_closed_loop import emulated
 

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.control import base_calibration, sine_ref
+from bench.control import sine_ref
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.control.loop import ControlLoop
+from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.module import MotorModule

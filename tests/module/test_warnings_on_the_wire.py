@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bench.control import base_calibration
 from fo_firmware_host.calibration.session_io import BoardFaulted, SessionIO
 from fo_firmware_host.control.controller import AxisController
 from fo_firmware_host.control.loop import ControlLoop
+from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from protocol import codec
