@@ -38,7 +38,7 @@ def tick(*, late: bool = False, board_faults: dict[int, frozenset[FaultBit]] | N
          missing: frozenset[int] = frozenset(), status: int = 0) -> LoopTick:
     z = np.zeros(N)
     return LoopTick(0.0, 1, z, z, z, z, np.full(N, status, np.uint8), np.ones(N, bool), missing,
-                    board_faults or {}, late, np.zeros(N, np.int64), None)
+                    board_faults or {}, late, np.zeros(N, np.int64), None, np.full(N, np.nan))
 
 
 def supervisor(late_fault_cycles: int = 10) -> Supervisor:

@@ -23,11 +23,13 @@ def test_missing_module_names_the_extra() -> None:
                               "(pip install 'formable-object[plot]')")
 
 
-def test_plots_without_matplotlib(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_plots_without_matplotlib(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # what an install without [plot] sees
     monkeypatch.delitem(sys.modules, "fo_firmware_host.render_plot", raising=False)
+    render_plot = importlib.import_module("fo_firmware_host.render_plot")  # imports lazily
     with pytest.raises(MissingExtra, match=r"^matplotlib is not installed.*\[plot\]"):
-        importlib.import_module("fo_firmware_host.render_plot")
+        render_plot.plot_solution(None, None, tmp_path / "x.png")  # type: ignore[arg-type]
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_cluster_without_dask_is_one_line(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
