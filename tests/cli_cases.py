@@ -128,6 +128,15 @@ CASES: list[Case] = [
     *_cases("--link", "calibrate check -y --link", "emu://?seed=1&seed=2",
             "emu://?realtime=yes", "serial://relative"),
     *_cases("dir", "calibrate fit", "{missing}", "{file}"),
+    # fo params, fo telemetry, fo emulate-ctl
+    *_cases("--board", "params list emu://", "0", "128", "nan"),
+    *_cases("--axis", "params get emu:// current_limit_a", "-1", "x"),
+    *_cases("--timeout", "params list emu://", *DURATIONS),
+    *_cases("link", "params list", "emu://?seed=1&seed=2", "emu://?realtime=yes"),
+    *_cases("DIR", "telemetry", "{missing}", "{file}"),
+    *_cases("--plot", "telemetry {dir}", "{dir}", "{missing}", "/proc/t.png"),
+    *_cases("--export", "telemetry {dir}", "{dir}", "{fifo}", "{missing}"),
+    *_cases("--timeout", "emulate-ctl {dir}/ctl.sock", *DURATIONS, suffix="help"),
 ]
 
 SPEC = """version = 1

@@ -10,14 +10,12 @@ import argparse
 import sys
 
 from fo_firmware_host import strict_json
-from tools.emulate import EmulateError
+from tools._args import finite
 
 
 def _ctl(args: argparse.Namespace) -> int:
     from hil_mock.control import ControlClient
 
-    if not 0 < args.timeout < 3600:  # NaN fails too
-        raise EmulateError(f"--timeout {args.timeout} outside 0..3600 s")
     with ControlClient(args.path, timeout=args.timeout) as client:
         answer = client.request(" ".join(args.request))
     if args.json or not answer.get("ok"):
@@ -37,5 +35,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="a request: a fault spec (drop=0.01, reset=3, magnet_loss=5, "
                         "silence=2), clear, truth, params, log [N], help")
     c.add_argument("--json", action="store_true", help="print the answer as one JSON line")
-    c.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (default 5)")
+    c.add_argument("--timeout", type=finite(0, 3600, lo_open=True), default=5.0,
+                   help="seconds to wait (default 5)")
     c.set_defaults(func=_ctl)

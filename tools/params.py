@@ -30,6 +30,7 @@ from fo_firmware_host import strict_json
 from protocol.codec import param_to_raw
 from protocol.errors import LocalProtocolError
 from protocol.schema import PARAMETERS, PARAMETERS_BY_NAME, Parameter, ParamType
+from tools._args import count, finite, link_url
 
 _TRUE = {"1": 1.0, "true": 1.0, "yes": 1.0, "on": 1.0,
          "0": 0.0, "false": 0.0, "no": 0.0, "off": 0.0}
@@ -184,19 +185,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               ("set", "write one parameter (range-checked first)"),
                               ("save", "persist the values in force on the board")):
         a = actions.add_parser(action, help=help_text)
-        a.add_argument("link", metavar="LINK", help="module link URL (serial:///dev/ttyACM0, "
-                       "can://..., emu://)")
+        a.add_argument("link", type=link_url, metavar="LINK",
+                       help="module link URL (serial:///dev/ttyACM0, can://..., emu://)")
         if action in ("get", "set"):
             a.add_argument("name", metavar="NAME", help="parameter name (fo params list)")
         if action == "set":
             a.add_argument("value", metavar="VALUE", help="new value, in the parameter's unit")
             a.add_argument("--save", action="store_true",
                            help="then persist the values in force on the board (as save)")
-        a.add_argument("--board", type=int, metavar="N", help="only board N (default: all)")
+        a.add_argument("--board", type=count(1, 127), metavar="N",
+                       help="only board N (default: all)")
         if action != "save":
-            a.add_argument("--axis", type=int, metavar="A",
+            a.add_argument("--axis", type=count(0, 63), metavar="A",
                            help="only axis A of a per-axis parameter (default: all)")
-        a.add_argument("--timeout", type=float, default=2.0, metavar="S",
+        a.add_argument("--timeout", type=finite(0, 3600, lo_open=True), default=2.0,
+                       metavar="S",
                        help="seconds to wait for the boards at connect (default 2)")
         a.add_argument("--json", action="store_true", help="one strict-JSON object")
         a.set_defaults(func=_command, axis=None, save=False)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from fo_firmware_host import strict_json
+from tools._args import input_dir, output_file
 
 
 def _axes(text: str) -> list[int]:
@@ -109,12 +110,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``fo telemetry`` to the `fo` parser."""
     p = subparsers.add_parser("telemetry", help="summarize, plot or export recorded telemetry",
                               description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("directory", metavar="DIR", help="the daemon's telemetry directory")
+    p.add_argument("directory", type=input_dir, metavar="DIR",
+                   help="the daemon's telemetry directory")
     p.add_argument("--run", default="latest",
                    help="run name, 'latest' (default) or 'all' (one layout)")
     p.add_argument("--axes", type=_axes, metavar="LIST",
                    help="axes to show and plot, e.g. 0-3,7 (default: all)")
-    p.add_argument("--plot", metavar="OUT.png", help="write a picture (plot extra)")
-    p.add_argument("--export", metavar="OUT", help="write flat columns: .parquet or .csv")
+    p.add_argument("--plot", type=output_file, metavar="OUT.png",
+                   help="write a picture (plot extra)")
+    p.add_argument("--export", type=output_file, metavar="OUT",
+                   help="write flat columns: .parquet or .csv")
     p.add_argument("--json", action="store_true", help="the summary as one strict-JSON object")
     p.set_defaults(func=_command)

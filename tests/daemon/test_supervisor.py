@@ -48,9 +48,10 @@ def supervisor(late_fault_cycles: int = 10) -> Supervisor:
 
 def observe(sup: Supervisor, t: LoopTick, *, faulted: frozenset[int] = frozenset(),
             boards: dict[int, Board] | None = None, encoder: np.ndarray = NO_FAULT,
-            enabled: bool = True, latched: bool = False) -> tuple[FaultFlag, str] | None:
+            enabled: bool = True, latched: bool = False, loop_fault: str | None = None
+            ) -> tuple[FaultFlag, str] | None:
     fault = sup.observe(t, faulted_boards=faulted, boards=boards or {}, encoder_faulted=encoder,
-                        enabled=enabled, latched=latched)
+                        enabled=enabled, latched=latched, loop_fault=loop_fault)
     return None if fault is None else (fault.flag, fault.reason)
 
 
@@ -98,6 +99,16 @@ def test_overrun_counts_a_run_of_late_cycles() -> None:
                                              "loop overrun: 3 late cycles in a row")
     assert observe(sup, tick(late=True), latched=True) is None  # the first reason stays
     assert sup.late_run == 4
+
+
+def test_the_loops_own_fault_is_a_daemon_fault() -> None:
+    """A seized motor (or lateness the loop's pacing cannot absorb) stops the loop; the
+    daemon reports it, naming the axis, even when idle, and not once latched."""
+    reason = "axis 7 (board 2 axis 3): motor stuck: it does not follow its command"
+    sup = supervisor()
+    assert observe(sup, tick(), loop_fault=reason, enabled=False) == (FaultFlag.LOOP_FAULT,
+                                                                      reason)
+    assert observe(sup, tick(), loop_fault=reason, latched=True) is None
 
 
 async def _latch(daemon: object, bit: FaultBit, node: int = 3) -> None:

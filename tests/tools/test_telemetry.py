@@ -93,7 +93,7 @@ def test_plot_writes_a_png(recorded: Path, tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("argv", "message"), [
-    (["/nonexistent/tele"], "/nonexistent/tele: no such telemetry directory"),
+    (["/nonexistent/tele"], "/nonexistent/tele does not exist"),
     (["{dir}", "--run", "nope"], "no run 'nope' (runs: "),
     (["{dir}", "--export", "{tmp}/x.xlsx"], "export to .parquet or .csv, not '.xlsx'"),
     (["{dir}", "--axes", "30"], "--axes: the records have axes 0..23"),
