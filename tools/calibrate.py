@@ -291,7 +291,8 @@ async def verify_file(io: SessionIO, proc: Procedure, cal: Calibration, axes: li
     """The closed-loop check of an existing calibration; returns the axes checked."""
     from fo_firmware_host.calibration.file import to_axis_calibration
     from fo_firmware_host.calibration.fits import FitError
-    from fo_firmware_host.calibration.procedure import Hold, fit_verify, verify_schedule
+    from fo_firmware_host.calibration.laws import Hold, verify_schedule
+    from fo_firmware_host.calibration.procedure import fit_verify
     from fo_firmware_host.calibration.record import StepRecord
 
     ac = to_axis_calibration(cal)

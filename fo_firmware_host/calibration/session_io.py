@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fo_firmware_host.calibration.procedure import CurrentLaw, Row
+from fo_firmware_host.calibration.config import CurrentLaw, Row
 from fo_firmware_host.calibration.record import Trace
 from fo_firmware_host.errors import BoardError, BoardMissing, HostError
 from fo_firmware_host.module.arrays import FeedbackArrays
@@ -128,7 +128,7 @@ class IOStats:
 
 
 class SessionIO:
-    """:class:`~fo_firmware_host.calibration.procedure.ModuleIO` over a ``ModuleSession``."""
+    """:class:`~fo_firmware_host.calibration.config.ModuleIO` over a ``ModuleSession``."""
 
     def __init__(self, session: ModuleSession, *, max_missing: int = 3,
                  abort: AbortSwitch | None = None, prime_s: float = 0.5) -> None:

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fo_firmware_host.calibration.procedure import CurrentLaw, Row
+from fo_firmware_host.calibration.config import CurrentLaw, Row
 from fo_firmware_host.calibration.record import Trace
 from hil_mock.module import serial_numbers
 from hil_mock.plant import Plant

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from fo_firmware_host.calibration import fits
-from fo_firmware_host.calibration.procedure import ProcedureConfig, Push, Sweep
+from fo_firmware_host.calibration.config import ProcedureConfig
+from fo_firmware_host.calibration.laws import Push, Sweep
 from fo_firmware_host.calibration.record import Trace
 from hil_mock.plant import Plant
 from hil_mock.plant_params import load_plant

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fo_firmware_host.calibration.procedure import Row
+from fo_firmware_host.calibration.config import Row
 from fo_firmware_host.calibration.session_io import (
     BoardFaulted,
     CalibrationAborted,

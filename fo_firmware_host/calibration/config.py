@@ -1,0 +1,152 @@
+"""What a calibration run is configured with, and what it talks to: the procedure's
+settings (:class:`ProcedureConfig`), one cycle's sample (:class:`Row`) and the
+module interface (:class:`ModuleIO`) the steps are written against
+(docs/calibration.md)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.calibration.record import Trace
+from fo_firmware_host.control.axis_model import AxisCalibration
+
+FloatArray = NDArray[np.float64]
+
+_NOMINAL = AxisCalibration()
+NOMINAL_NEWTON_PER_AMP = float(_NOMINAL.newton_per_amp[0])
+NOMINAL_COUNTS_PER_RAD = float(_NOMINAL.motor_counts_per_rad[0])
+NOMINAL_STIFFNESS = 150.0
+"""Loop stiffness (N/rad) of the nominal cable, where the probe gave none."""
+
+
+# ----------------------------------------------------------------------------- interface
+@dataclass(frozen=True, eq=False)
+class Row:
+    """One cycle's feedback, all axes: what a current law sees."""
+
+    t: float
+    words: NDArray[np.uint16]
+    motor_counts: NDArray[np.int64]
+    current_a: FloatArray
+
+
+CurrentLaw = Callable[[float, Row], FloatArray | None]
+"""``law(t, row)``: currents (A) for the driven axes this cycle, or None to end the drive.
+
+``t`` is module time since the drive started; ``row`` the latest feedback."""
+
+
+class ModuleIO(Protocol):
+    """What the procedure needs from a motor module (link session or emulator)."""
+
+    @property
+    def n_axes(self) -> int:
+        """Axes of the module."""
+        ...
+
+    @property
+    def dt(self) -> float:
+        """Cycle period (s)."""
+        ...
+
+    @property
+    def axes_per_board(self) -> int:
+        """Axes each board drives (board ``n`` drives axes ``(n - 1) k .. n k - 1``)."""
+        ...
+
+    async def board_serials(self) -> list[tuple[int, int]]:
+        """(node, serial number) of every board."""
+        ...
+
+    async def read_samples(self, n: int) -> Trace:
+        """``n`` cycles with every motor at 0 A (motor counts unwrapped, int64)."""
+        ...
+
+    async def drive(self, axes: Sequence[int], law: CurrentLaw, seconds: float) -> Trace:
+        """Run ``law`` on ``axes`` (others at 0 A) for at most ``seconds``; all columns recorded."""
+        ...
+
+    async def stop_all(self) -> None:
+        """Every motor to 0 A at once."""
+        ...
+
+
+# ----------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class ProcedureConfig:
+    """Settings of a calibration run (recorded with it)."""
+
+    current_limit_a: float = 0.35
+    """Hard clip of every command (A); 0.35 A is ~6.7 N, over the worst breakaway."""
+    axes_at_once: int = 1
+    """Axes driven together (1 = one at a time)."""
+    check_samples: int = 200
+    zero_method: str = "stops"
+    """"stops" (automatic) or "jig" (FO on the flat jig, technician confirms)."""
+    stop_angle_rad: float = 0.436
+    push_speed_rad_s: float = 2.0
+    """Joint-referred motor speed of the pushes to the stops."""
+    push_rate_n_s: float = 40.0
+    """How fast a push's force grows while the axis does not move (N/s)."""
+    probe_force_n: tuple[float, float] = (1.0, 4.4)
+    """Stiffness probe on each stop (zero step): the force is swept between these
+    levels (N) with the joint pinned on the stop; both cables stay taut below
+    ``2 T0`` (>= 5.1 N for the module's pretension), so the slope is the loop
+    stiffness the sweeps' windup needs."""
+    probe_rate_n_s: float = 30.0
+    """How fast the probe's force changes (N/s): slow against the ~40 Hz motor mode."""
+    probe_cycles: int = 1
+    """Up-and-down ramps of the probe per stop (0: no probe)."""
+    stop_compliance_rad_per_n: float = 1.2e-4
+    """Give of a stop under the probe (joint rad per N of drum tension), in series
+    with the cable: the design's 50 N m/rad stop at the 6 mm joint pulley."""
+    direction_move_rad: float = 0.15
+    """A direction push ends once the joint moved 5 counts, or the motor this far
+    (joint-referred; more than the largest backlash, so a joint that does not follow
+    is a fault)."""
+    sweep_amplitude_rad: float = 0.15
+    """Motor-side amplitude of the sweeps when the axis' friction is not known."""
+    sweep_joint_travel_rad: float = 0.08
+    """Joint travel wanted each way of the centre once the motor has taken up the
+    lost motion: the motor amplitude is this plus ``sweep_lost_motion_rad`` plus
+    the friction's windup and servo lag (``F (1/K + 1/kp)``, from the stop pushes'
+    sliding force and the probe's stiffness), so a high-friction, wide-gap axis is
+    swept as far as a light one."""
+    sweep_lost_motion_rad: float = 0.035
+    """Allowance for half the widest backlash (4 deg)."""
+    sweep_amplitude_max_rad: float = 0.25
+    sweep_speeds_rad_s: tuple[float, ...] = (0.5, 1.0)
+    servo_kp_n_per_rad: float = 120.0
+    servo_kd_n_s_per_rad: float = 0.6
+    verify_step_rad: float = 0.1
+    verify_hold_s: float = 0.15
+    verify_tolerance_rad: float = 0.035
+    """A gross-error check (wrong sign, runaway, limit cycle), not the loop's accuracy."""
+    verify_gains: tuple[float, float, float] = (150.0, 1.0, 800.0)
+    """(kp N/rad, kd N s/rad, ki N/(rad s)) of the control core during verify: softer
+    than its defaults, which limit-cycle with one cycle of transport delay."""
+    newton_per_amp: float = NOMINAL_NEWTON_PER_AMP
+    nominal_counts_per_rad: float = NOMINAL_COUNTS_PER_RAD
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain values, for the recording index."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> ProcedureConfig:
+        """Inverse of ``to_json`` (unknown keys ignored)."""
+        kwargs: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name in doc:
+                v = doc[f.name]
+                kwargs[f.name] = tuple(v) if isinstance(v, list) else v
+        return cls(**kwargs)

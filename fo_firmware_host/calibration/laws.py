@@ -1,0 +1,331 @@
+"""The current laws the calibration steps drive with, one per kind of motion.
+
+How they work: a law is called once per cycle with the new :class:`Row` and returns
+the currents (A) for the driven axes, or ``None`` when its motion is done. Each is
+pure state over the rows it has seen: :class:`Push` servoes the motor speed
+magnitude with a force growing from 0 (sign-agnostic), :class:`Sweep` runs the
+reversal sweeps of the cable step, :class:`Hold` holds a joint setpoint through
+the control core (verify). Every output is clipped to the run's current limit.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.calibration.config import NOMINAL_STIFFNESS, ProcedureConfig, Row
+from fo_firmware_host.calibration.fits import (
+    COUNTS_PER_RAD,
+)
+from fo_firmware_host.control.axis_model import AxisCalibration
+from protocol import as5040
+
+FloatArray = NDArray[np.float64]
+
+
+def _counts(row: Row, axes: Sequence[int]) -> FloatArray:
+    return as5040.counts_of(row.words[list(axes)]).astype(np.float64)
+
+
+class Push:
+    """Sign-agnostic slow push: servo the motor *speed magnitude*, force grows from 0.
+
+    ``until="moved"`` ends (after a short coast at 0 A) once the motor has moved
+    ``move_rad``; ``until="stall"`` ends ``hold`` cycles after the axis stalled at
+    the force limit (a stop), still pushing so the trace ends at rest on the stop.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        sign: float,
+        cfg: ProcedureConfig,
+        dt: float,
+        until: str,
+        speed: float | None = None,
+    ) -> None:
+        self.sign = np.full(n, float(sign))
+        self.limit = cfg.current_limit_a * cfg.newton_per_amp
+        self.speed = speed if speed is not None else cfg.push_speed_rad_s
+        self.rate = cfg.push_rate_n_s
+        self.r0 = cfg.nominal_counts_per_rad
+        self.move = cfg.direction_move_rad
+        self.napa = cfg.newton_per_amp
+        self.dt = dt
+        self.until = until
+        self.hold = max(1, round(0.06 / dt))
+        self.lag = max(1, round(0.01 / dt))
+        self.m_i = np.zeros(n)
+        self.hist: list[NDArray[np.int64]] = []
+        self.start: NDArray[np.int64] | None = None
+        self.done = np.zeros(n, dtype=bool)
+        self.after = np.zeros(n, dtype=np.int64)
+        self.still = np.zeros(n, dtype=np.int64)
+        self.axes: list[int] = []
+        self.msign = np.zeros(n)
+        self.c0: FloatArray | None = None
+        self.joint_counts = 5.0
+        self.probe = (
+            stiffness_probe_profile(cfg, dt) if until == "stall" else np.zeros(0, dtype=np.float64)
+        )
+
+    def bind(self, axes: Sequence[int]) -> Push:
+        """Remember which columns are driven."""
+        self.axes = list(axes)
+        return self
+
+    def __call__(self, t: float, row: Row) -> FloatArray | None:
+        mc = row.motor_counts[self.axes].astype(np.int64)
+        if self.start is None:
+            self.start = mc.copy()
+        self.hist.append(mc)
+        if len(self.hist) > self.lag + 1:
+            self.hist.pop(0)
+        travel = mc - self.start
+        # the motor's sign is learnt from its first real motion (sign-agnostic push)
+        self.msign = np.where(
+            (self.msign == 0) & (np.abs(travel) > 0.005 * self.r0), np.sign(travel), self.msign
+        )
+        vel = (mc - self.hist[0]) / (self.r0 * self.dt * max(1, len(self.hist) - 1))
+        speed = np.where(self.msign == 0, np.abs(vel), self.msign * vel)
+        err = self.speed - speed
+        gain = np.clip(err / self.speed, -2.0, 1.0)
+        self.m_i = np.clip(self.m_i + self.rate * self.dt * gain, 0.0, self.limit)
+        force = np.clip(self.m_i + 2.0 * np.minimum(err, 0.0), 0.0, self.limit)
+        moved = np.abs(travel) / self.r0
+        counts = _counts(row, self.axes)
+        if self.c0 is None:
+            self.c0 = counts
+        joint = np.abs((counts - self.c0 + 512.0) % 1024.0 - 512.0)
+        if self.until == "moved":
+            self.done |= (moved >= self.move) | (joint >= self.joint_counts)
+        else:
+            stalled = (speed < 0.05 * self.speed) & (self.m_i >= 0.95 * self.limit)
+            self.still = np.where(stalled, self.still + 1, 0)
+            self.done |= self.still >= max(1, round(0.08 / self.dt))
+        self.after = np.where(self.done, self.after + 1, 0)
+        if np.all(self.after > self.hold + self.probe.size):
+            return None
+        if self.until == "moved":
+            force = np.where(self.done, 0.0, force)
+        elif self.probe.size:
+            # pinned on the stop: the stiffness probe, then held at its last level
+            k = np.clip(self.after - 1, 0, self.probe.size - 1)
+            force = np.where(self.done, self.probe[k], force)
+        return np.asarray(self.sign * force / self.napa)
+
+
+def stiffness_probe_profile(cfg: ProcedureConfig, dt: float) -> FloatArray:
+    """Force (N) of the stiffness probe on a stop, one value per cycle.
+
+    From the stall force (the clip) down to the low level, then ``probe_cycles``
+    times up to the high level and down again (the push then holds the low level:
+    the joint stays pinned on the stop). Empty when ``probe_cycles`` is 0.
+    """
+    limit = cfg.current_limit_a * cfg.newton_per_amp
+    lo, hi = cfg.probe_force_n
+    if cfg.probe_cycles <= 0 or not 0.0 < lo < hi < limit:
+        return np.zeros(0, dtype=np.float64)
+    step = cfg.probe_rate_n_s * dt
+    points = [limit, lo] + [hi, lo] * cfg.probe_cycles
+    out: list[FloatArray] = []
+    for a, b in itertools.pairwise(points):
+        n = max(1, math.ceil(abs(b - a) / step))
+        out.append(np.linspace(a, b, n + 1)[1:])
+    return np.concatenate(out)
+
+
+def sweep_amplitude(
+    cfg: ProcedureConfig, slide_force_n: float, stiffness_n_per_rad: float
+) -> float:
+    """Motor-side sweep amplitude (rad) for an axis sliding at ``slide_force_n``.
+
+    The motor must take up half the gap, the cable's windup ``F/K`` and the servo's
+    lag ``F/kp`` before the joint moves, then move it ``sweep_joint_travel_rad``.
+    NaN inputs (unknown friction): ``sweep_amplitude_rad``.
+    """
+    k = stiffness_n_per_rad if math.isfinite(stiffness_n_per_rad) else NOMINAL_STIFFNESS
+    if not (math.isfinite(slide_force_n) and slide_force_n > 0 and k > 0):
+        return cfg.sweep_amplitude_rad
+    lag = slide_force_n * (1.0 / k + 1.0 / cfg.servo_kp_n_per_rad)
+    a = cfg.sweep_joint_travel_rad + cfg.sweep_lost_motion_rad + lag
+    return float(min(a, cfg.sweep_amplitude_max_rad))
+
+
+def _sweep_profile(
+    cfg: ProcedureConfig, dt: float, amplitude: float | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Reference (offset from centre, velocity) of the reversal sweeps, smooth corners."""
+    a = cfg.sweep_amplitude_rad if amplitude is None else amplitude
+    pos, vel = [0.0], [0.0]
+    corner = 0.05  # s of velocity blend at each reversal
+    for v in cfg.sweep_speeds_rad_s:
+        for target in (a, -a):
+            p = pos[-1]
+            direction = 1.0 if target > p else -1.0
+            v_now = vel[-1]
+            while (target - p) * direction > 0:
+                v_now += (direction * v - v_now) * min(1.0, dt / corner)
+                step = v_now * dt
+                if (target - p - step) * direction < 0:
+                    step = target - p
+                p += step
+                pos.append(p)
+                vel.append(v_now)
+            vel[-1] = 0.0
+    # back to the centre, slowly
+    p = pos[-1]
+    v0 = min(cfg.sweep_speeds_rad_s)
+    while abs(p) > 1e-9:
+        step = math.copysign(min(abs(p), v0 * dt), -p)
+        p += step
+        pos.append(p)
+        vel.append(step / dt)
+    settle = round(0.1 / dt)
+    pos += [0.0] * settle
+    vel += [0.0] * settle
+    return np.asarray(pos), np.asarray(vel)
+
+
+class Sweep:
+    """Motor-side PD servo (joint-referred motor angle) through a precomputed reference.
+
+    First it brings the joint to angle 0 (using the zero found so far), then runs the
+    reversal sweeps around the motor position that put it there. ``slide_force`` and
+    ``stiffness`` (per axis, from the zero step) size the amplitude
+    (:func:`sweep_amplitude`; the group's largest); without them it is
+    ``sweep_amplitude_rad``.
+    """
+
+    def __init__(
+        self,
+        cfg: ProcedureConfig,
+        dt: float,
+        axes: Sequence[int],
+        zero: Sequence[float],
+        direction: Sequence[int],
+        motor_sign: Sequence[int],
+        slide_force: Sequence[float] | None = None,
+        stiffness: Sequence[float] | None = None,
+    ) -> None:
+        self.axes = list(axes)
+        self.cfg = cfg
+        self.dt = dt
+        self.zero = np.asarray(zero, dtype=np.float64)
+        self.direction = np.asarray(direction, dtype=np.float64)
+        self.msign = np.asarray(motor_sign, dtype=np.float64)
+        amp = cfg.sweep_amplitude_rad
+        if slide_force is not None:
+            ks = list(stiffness) if stiffness is not None else [math.nan] * len(slide_force)
+            amp = max(sweep_amplitude(cfg, f, k) for f, k in zip(slide_force, ks, strict=True))
+        self.amplitude = amp
+        self.ref, self.vref = _sweep_profile(cfg, dt, amp)
+        self.k = -1
+        self.centre: FloatArray | None = None
+        self.approach: FloatArray | None = None
+        self.vf = np.zeros(len(self.axes))
+        self.prev: FloatArray | None = None
+        self.limit = cfg.current_limit_a * cfg.newton_per_amp
+        self.approach_speed = min(cfg.sweep_speeds_rad_s)
+        self.approach_timeout = 1.5
+        self.settle = np.zeros(len(self.axes))
+
+    def _qm(self, row: Row) -> FloatArray:
+        mc = row.motor_counts[self.axes].astype(np.float64)
+        return np.asarray(self.msign * mc / self.cfg.nominal_counts_per_rad)
+
+    def __call__(self, t: float, row: Row) -> FloatArray | None:
+        qm = self._qm(row)
+        c = _counts(row, self.axes) + 0.5 - self.zero
+        q = self.direction * ((c + 512.0) % 1024.0 - 512.0) / COUNTS_PER_RAD
+        if self.prev is None:
+            self.prev = qm
+            self.approach = qm.copy()
+        assert self.approach is not None
+        self.vf += (np.clip((qm - self.prev) / self.dt, -50, 50) - self.vf) * 0.3
+        self.prev = qm
+        if self.centre is None:
+            # bring the joint to 0: the motor reference walks while the joint is off 0
+            # (integrating: it keeps going until the servo's pull breaks the joint free)
+            step = 2.0 * self.approach_speed * self.dt
+            gap = np.clip(-q * self.dt / 0.05, -step, step)
+            self.approach = self.approach + gap
+            ref, vref = self.approach, gap / self.dt
+            self.settle = np.where(np.abs(q) < 0.01, self.settle + 1, 0)
+            if np.all(self.settle >= 5) or t > self.approach_timeout:
+                self.centre = self.approach.copy()
+        else:
+            self.k += 1
+            if self.k >= self.ref.size:
+                return None
+            ref = self.centre + self.ref[self.k]
+            vref = np.full(len(self.axes), self.vref[self.k])
+        force = self.cfg.servo_kp_n_per_rad * (ref - qm) + self.cfg.servo_kd_n_s_per_rad * (
+            vref - self.vf
+        )
+        force = np.clip(force, -self.limit, self.limit)
+        return np.asarray(self.msign * force / self.cfg.newton_per_amp)
+
+
+class Hold:
+    """The control core (``AxisController``) with the new calibration: hold 0, step +-."""
+
+    def __init__(
+        self,
+        cfg: ProcedureConfig,
+        dt: float,
+        axes: Sequence[int],
+        cal: AxisCalibration,
+        n_axes: int,
+    ) -> None:
+        from fo_firmware_host.control.controller import (
+            DEFAULT_GAINS,
+            AxisController,
+            ControllerConfig,
+        )
+
+        self.axes = list(axes)
+        self.dt = dt
+        kp, kd, ki = cfg.verify_gains
+        gains = DEFAULT_GAINS.with_(kp=kp, kd=kd, ki=ki)
+        self.ctl = AxisController(cal, ControllerConfig(gains=gains))
+        mask = np.zeros(n_axes, dtype=bool)
+        mask[self.axes] = True
+        self.ctl.set_enabled(mask)
+        self.n_axes = n_axes
+        self.schedule = verify_schedule(cfg)
+        self.limit = cfg.current_limit_a
+        self.t_prev: float | None = None
+
+    def __call__(self, t: float, row: Row) -> FloatArray | None:
+        sp = verify_setpoint(self.schedule, t)
+        if sp is None:
+            return None
+        # the time since the last call: a SYNC skipped on a busy real-time link counts
+        dt = self.dt if self.t_prev is None else max(self.dt, row.t - self.t_prev)
+        self.t_prev = row.t
+        setp = np.zeros(self.n_axes)
+        setp[self.axes] = sp
+        out = self.ctl.update(as5040.counts_of(row.words), as5040.valid_of(row.words),
+                              row.motor_counts, setp, np.zeros(self.n_axes), dt)
+        return np.asarray(np.clip(out.current_a[self.axes], -self.limit, self.limit))
+
+
+def verify_schedule(cfg: ProcedureConfig) -> list[tuple[float, float]]:
+    """(start time, setpoint rad) of the verify holds; the last entry is the end time."""
+    s, h = cfg.verify_step_rad, cfg.verify_hold_s
+    points = [0.0, s, 0.0, -s, 0.0]
+    return [(i * h, p) for i, p in enumerate(points)] + [(len(points) * h, math.nan)]
+
+
+def verify_setpoint(schedule: list[tuple[float, float]], t: float) -> float | None:
+    """The setpoint at time ``t`` of the schedule (None after its end)."""
+    value: float | None = None
+    for start, sp in schedule:
+        if t >= start:
+            value = None if math.isnan(sp) else sp
+    return value
