@@ -12,11 +12,11 @@ the faulty axes must be flagged with the right error (MagnetMissing, NoMotion) a
 every other axis pass; module time of the whole run (target <= 60 s for 24 axes,
 axes of different boards driven at once: ``--parallel``, default 6).
 
-    python bench/calibrate.py [--json] [--seeds 5 6 7] [--axes 0-23] [--parallel N]
+    python bench/calibrate.py [--json] [--seeds 5 6 7] [--axes 0 5 13] [--parallel N]
                               [--lockstep] [--realtime] [--per-axis]
 
-Real-time figures depend on the machine's load (printed with them). This bench may
-import hil_mock and tests; fo_firmware_host never does.
+Real-time figures depend on the machine's load (printed with them). `fo calibrate`
+runs in its own process, as a technician runs it; the truth comes from hil_mock.
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
 import contextlib
-import io
 import json
 import math
 import os
+import subprocess
 import tempfile
 import time
 from typing import Any
@@ -40,11 +40,11 @@ from urllib.parse import quote
 from bench._report import emit, parser, verdict
 from fo_firmware_host.calibration.file import read_calibration
 from fo_firmware_host.emulated import emulator_process
+from fo_firmware_host.emulated import truth_errors as errors
 from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
-from tests.calibration._truth import errors
-from tools.calibrate import parse_axes
-from tools.cli import main as fo_main
+
+ROOT = Path(__file__).resolve().parent.parent
 
 FAULTS = {4: ("magnet_loss", "MagnetMissing"), 13: ("stuck", "NoMotion")}
 TARGETS = {"zero_counts": 1.0, "backlash_rel": 0.15, "coulomb_rel": 0.20, "module_time_s": 60.0}
@@ -65,14 +65,14 @@ def run_seed(seed: int, axes: list[int], parallel: int, *, lockstep: bool,
         argv = ["calibrate", "all", "--yes", "--quiet", "--json", "--link", url, "-o", str(out),
                 "--axes", ",".join(map(str, axes)), "--parallel", str(parallel)]
         argv += ["--realtime"] if realtime else []
-        buf = io.StringIO()
         t0 = time.perf_counter()
-        with contextlib.redirect_stdout(buf):
-            rc = fo_main(argv)
+        proc = subprocess.run([sys.executable, "-m", "tools.cli", *argv], cwd=ROOT,
+                              capture_output=True, text=True, timeout=1800, check=False)
         wall = time.perf_counter() - t0
+        rc = proc.returncode
         if rc not in (0, 1):
             raise SystemExit(f"seed {seed}: fo calibrate exited {rc}")
-        report = json.loads(buf.getvalue().strip().splitlines()[-1])
+        report = json.loads(proc.stdout.strip().splitlines()[-1])
         cal = read_calibration(out)
     truth = truth_json(load_plant(plant, seed, cal.axes.__len__()))["axes"]
     rows: dict[int, dict[str, float]] = {}
@@ -112,7 +112,8 @@ def run_seed(seed: int, axes: list[int], parallel: int, *, lockstep: bool,
 def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[5, 6, 7])
-    p.add_argument("--axes", type=parse_axes, default=list(range(24)))
+    p.add_argument("--axes", type=int, nargs="+", default=list(range(24)), metavar="A",
+                   help="axes to calibrate (default all 24)")
     p.add_argument("--parallel", type=int, default=6, help="axes driven at once (default 6)")
     p.add_argument("--lockstep", action="store_true", help="emu:// on simulated time")
     p.add_argument("--realtime", action="store_true",

@@ -109,6 +109,20 @@ def base_calibration(p: PlantConstants) -> AxisCalibration:
     return cal.validated()
 
 
+def truth_errors(truth: dict[str, Any], zero: float, direction: int, backlash: float,
+                 coulomb: float) -> dict[str, float]:
+    """A calibrated axis against its truth (one ``axes`` entry of ``fo emulate --truth``):
+    zero error (counts), direction ok (1/0), backlash and Coulomb relative errors."""
+    from fo_firmware_host.calibration.fits import wrap_counts
+
+    return {
+        "zero_counts": float(wrap_counts(zero - truth["zero_offset_counts"])),
+        "direction_ok": float(direction == truth["direction"]),
+        "backlash_rel": backlash / math.radians(truth["backlash_deg"]) - 1.0,
+        "coulomb_rel": coulomb / truth["sliding_tension_N"] - 1.0,
+    }
+
+
 def calibration_from_truth(truth: dict[str, Any], serials: Sequence[int]) -> Calibration:
     """A calibration file's content from the emulator's ground truth (``fo emulate --truth``).
 
@@ -248,4 +262,5 @@ __all__ = [
     "shipped_calibration",
     "start_emulator",
     "stop_process",
+    "truth_errors",
 ]

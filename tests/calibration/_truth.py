@@ -2,22 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
-from fo_firmware_host.calibration.fits import wrap_counts
-
-
-def errors(
-    truth: dict[str, Any], zero: float, direction: int, backlash: float, coulomb: float
-) -> dict[str, float]:
-    """Zero error (counts), direction ok (1/0), backlash and Coulomb relative errors."""
-    return {
-        "zero_counts": float(wrap_counts(zero - truth["zero_offset_counts"])),
-        "direction_ok": float(direction == truth["direction"]),
-        "backlash_rel": backlash / math.radians(truth["backlash_deg"]) - 1.0,
-        "coulomb_rel": coulomb / truth["sliding_tension_N"] - 1.0,
-    }
+from fo_firmware_host.emulated import truth_errors as errors
 
 
 def assert_within_targets(truth: dict[str, Any], entry: Any) -> None:
@@ -29,3 +16,6 @@ def assert_within_targets(truth: dict[str, Any], entry: Any) -> None:
     assert got["direction_ok"] == 1.0, got
     assert abs(got["backlash_rel"]) <= 0.15, got
     assert abs(got["coulomb_rel"]) <= 0.20, got
+
+
+__all__ = ["assert_within_targets", "errors"]
