@@ -98,7 +98,8 @@ class ControlSettings:
     rate_hz: float = 1000.0
     """SYNC rate the module is asked for (the loop is paced by it)."""
     late_fault_cycles: int = 10
-    """Consecutive late cycles (command not sent before the next SYNC) that fault."""
+    """Consecutive late cycles at a lowered rate that fault (at full rate the loop's pacing
+    halves the rate first: docs/control.md, "Pacing")."""
     silent_board_cycles: int = 20
     """Consecutive cycles without a board's feedback that fault (below its 50 ms watchdog)."""
 

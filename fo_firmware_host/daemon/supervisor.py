@@ -83,7 +83,10 @@ class Supervisor:
                 enabled: bool, latched: bool, loop_fault: str | None = None) -> Fault | None:
         """The fault ``tick`` means, or None; ``loop_fault``: why the loop itself went safe
         (``ControlLoop.fault``: a seized motor, an overrun its pacing could not absorb)."""
-        self.late_run = self.late_run + 1 if tick.late else 0
+        # at full rate lateness is the loop's pacing to absorb (it halves the rate first,
+        # and faults itself when it cannot: ``loop_fault``); a run of late ticks at a
+        # lowered rate is the daemon's overrun (docs/control.md, "Pacing")
+        self.late_run = self.late_run + 1 if tick.late and tick.divider > 1 else 0
         if latched:
             return None
         if faulted_boards:

@@ -249,8 +249,8 @@ async def test_overrun_faults(tmp_path: Path) -> None:
         assert loop is not None
         orig = loop.tick
 
-        async def late_tick(*args: Any, **kw: Any) -> Any:  # the host missing every SYNC
-            return dataclasses.replace(await orig(*args, **kw), late=True)
+        async def late_tick(*args: Any, **kw: Any) -> Any:  # missing every SYNC at half rate
+            return dataclasses.replace(await orig(*args, **kw), late=True, divider=2)
 
         loop.tick = late_tick  # type: ignore[method-assign]
         st = await _expect_fault(daemon, c, FaultFlag.OVERRUN, "late cycles")

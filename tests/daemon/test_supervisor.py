@@ -35,10 +35,11 @@ class Board:
 
 
 def tick(*, late: bool = False, board_faults: dict[int, frozenset[FaultBit]] | None = None,
-         missing: frozenset[int] = frozenset(), status: int = 0) -> LoopTick:
+         missing: frozenset[int] = frozenset(), status: int = 0, divider: int = 1) -> LoopTick:
     z = np.zeros(N)
     return LoopTick(0.0, 1, z, z, z, z, np.full(N, status, np.uint8), np.ones(N, bool), missing,
-                    board_faults or {}, late, np.zeros(N, np.int64), None, np.full(N, np.nan))
+                    board_faults or {}, late, np.zeros(N, np.int64), None, np.full(N, np.nan),
+                    divider=divider)
 
 
 def supervisor(late_fault_cycles: int = 10) -> Supervisor:
@@ -88,16 +89,19 @@ def test_axis_faults_only_while_enabled() -> None:
     assert observe(sup, sat)[0] is FaultFlag.OVER_TENSION  # type: ignore[index]
 
 
-def test_overrun_counts_a_run_of_late_cycles() -> None:
+def test_overrun_counts_a_run_of_late_cycles_at_a_lowered_rate() -> None:
     sup = supervisor(late_fault_cycles=3)
-    assert observe(sup, tick(late=True)) is None
-    assert observe(sup, tick(late=True)) is None
-    assert observe(sup, tick()) is None  # the run is broken
-    assert observe(sup, tick(late=True)) is None
-    assert observe(sup, tick(late=True)) is None
-    assert observe(sup, tick(late=True)) == (FaultFlag.OVERRUN,
-                                             "loop overrun: 3 late cycles in a row")
-    assert observe(sup, tick(late=True), latched=True) is None  # the first reason stays
+    for _ in range(10):  # full rate: the loop's pacing halves the rate first
+        assert observe(sup, tick(late=True)) is None
+    half = {"late": True, "divider": 2}
+    assert observe(sup, tick(**half)) is None
+    assert observe(sup, tick(**half)) is None
+    assert observe(sup, tick(divider=2)) is None  # the run is broken
+    assert observe(sup, tick(**half)) is None
+    assert observe(sup, tick(**half)) is None
+    assert observe(sup, tick(**half)) == (FaultFlag.OVERRUN,
+                                          "loop overrun: 3 late cycles in a row")
+    assert observe(sup, tick(**half), latched=True) is None  # the first reason stays
     assert sup.late_run == 4
 
 
