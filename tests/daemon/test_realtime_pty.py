@@ -104,11 +104,13 @@ def test_board_reset_is_a_fault_and_one_clear_recovers_over_a_pty(tmp_path: Path
             st = _wait(sock, proc, {"fault"}, 40)  # board 3 reboots at 8 s of module time
             assert "board 3" in str(st.get("reason")), st.get("reason")
             _request(sock, "clear-fault")
-            st = _wait(sock, proc, {"idle"}, 30)
-            boards = {b["node"]: b for b in st["module"]["boards"]}
-            assert boards[3]["state"] == "operational"
-            assert all(not b["faults"] for b in boards.values()), boards
+            _wait(sock, proc, {"idle"}, 30)
             _request(sock, "enable")
             _wait(sock, proc, {"enabled"}, 20)
+            time.sleep(1.0)  # driving again, board 3 included: no new fault
+            st = _wait(sock, proc, {"enabled"}, 5)
+            boards = {b["node"]: b for b in st["module"]["boards"]}
+            assert boards[3]["state"] == "operational", boards[3]
+            assert all(not b["faults"] for b in boards.values()), boards
         finally:
             _stop(proc)
