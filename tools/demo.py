@@ -103,7 +103,7 @@ def _calibrate(args: argparse.Namespace, out: Path, link: str) -> Path:
         return path
     target, log = out / "calibration.json", out / "calibrate.log"
     cmd = fo_command("calibrate", "all", "--yes", "--parallel", "4", "--link", link, "-o",
-                     str(target))
+                     str(target), *_realtime_flag(args))
     _say(args, "calibration: `fo " + " ".join(cmd[3:]) + "`")
     with log.open("w") as fh:
         try:
@@ -119,7 +119,12 @@ def _calibrate(args: argparse.Namespace, out: Path, link: str) -> Path:
     return target
 
 
-def _write_config(out: Path, link: str, cal: Path, sync_hz: float) -> Path:
+def _realtime_flag(args: argparse.Namespace) -> list[str]:
+    """``--realtime`` for the real-time processes unless the demo runs without it."""
+    return [] if args.no_realtime or args.lockstep else ["--realtime"]
+
+
+def _write_config(out: Path, link: str, cal: Path, sync_hz: float, realtime: bool) -> Path:
     cfg = out / "daemon.toml"
     silent = max(1, min(20, int(0.045 * sync_hz)))  # below the boards' 50 ms watchdog
     cfg.write_text(
@@ -132,7 +137,9 @@ def _write_config(out: Path, link: str, cal: Path, sync_hz: float) -> Path:
         "[api]\n"
         f"socket = {json.dumps(str(out / 'daemon.sock'))}\n\n"
         "[telemetry]\n"
-        f"directory = {json.dumps(str(out / 'telemetry'))}\n")
+        f"directory = {json.dumps(str(out / 'telemetry'))}\n"
+        + ('\n[realtime]\npolicy = "fifo"\npriority = 20\nlock_memory = true\ngc = true\n'
+           if realtime else ""))
     return cfg
 
 
@@ -306,7 +313,8 @@ def _module(args: argparse.Namespace, out: Path) -> tuple[subprocess.Popen[str] 
         faults = f"&faults={args.faults}" if args.faults else ""
         return None, f"emu://?seed={args.seed}&sync_hz={args.sync_hz:g}{faults}"
     emu, info = start_emulator(args.seed, truth, out / "emulate.log", sync_hz=args.sync_hz,
-                               extra=["--faults", args.faults] if args.faults else [])
+                               extra=(["--faults", args.faults] if args.faults else [])
+                               + _realtime_flag(args))
     _say(args, f"emulator: seed {args.seed}, {info['boards']} boards x {info['axes']} axes, "
                f"real time, SYNC {info.get('sync_hz', 1000):g} Hz, on {info['link']}")
     return emu, str(info["link"])
@@ -336,7 +344,7 @@ def _shapes(args: argparse.Namespace, client: Any, faults: list[str]) -> list[di
 def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
            summary: dict[str, Any]) -> list[dict[str, Any]]:
     """The daemon on ``cal``: enable, the shapes, e-stop; its figures into ``summary``."""
-    cfg = _write_config(out, link, cal, args.sync_hz)
+    cfg = _write_config(out, link, cal, args.sync_hz, bool(_realtime_flag(args)))
     log = out / "daemon.log"
     faults: list[str] = summary["faults"]
     results: list[dict[str, Any]] = []
@@ -475,6 +483,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--lockstep", action="store_true",
                         help="the emulated module in simulated time (emu://) inside the "
                              "calibration and the daemon, instead of real time on a pty")
+    parser.add_argument("--no-realtime", action="store_true",
+                        help="do not ask for SCHED_FIFO (by default the emulator, the "
+                             "calibration and the daemon ask; a refusal is one warning line)")
     parser.add_argument("--faults", metavar="SPEC",
                         help="inject emulator faults (as `fo emulate --faults`), e.g. "
                              "'silence=3@2-9': see how a fault is reported")
