@@ -302,8 +302,8 @@ def _watch(args: argparse.Namespace) -> int:
                       refresh_per_second=max(1.0, min(args.rate, 20.0)), transient=False) as live:
                 while True:
                     for event in client.events(timeout=0.5):
-                        if event.get("event") == "telemetry":
-                            data = event.get("data")
+                        if event.get("method") == "telemetry":
+                            data = (event.get("params") or {}).get("data")
                             last = time.monotonic()
                             n += 1
                             break

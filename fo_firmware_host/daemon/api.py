@@ -1,16 +1,22 @@
-"""The local API protocol: JSON lines, parsed into typed requests (pure, no I/O).
+"""The daemon's API protocol: JSON-RPC 2.0, parsed into typed requests (pure, no I/O).
 
-How it works: a client sends one JSON object per line, ``{"op": ..., "id": ...,
-fields}``; :func:`parse_request` turns the line into one frozen request
-dataclass (see :data:`OPS`) or raises :class:`ApiError` with a stable
-:class:`ErrorCode` and a one-line message. The daemon answers every request
-with exactly one line::
+How it works: a client sends one JSON-RPC 2.0 request object per message (a
+line on the Unix socket and TCP, a text frame on the WebSocket; docs/daemon.md),
+``{"jsonrpc": "2.0", "method": ..., "params": {fields}, "id": ...}``;
+:func:`parse_request` turns it into one frozen request dataclass (see
+:data:`OPS`) or raises :class:`ApiError` with a stable :class:`ErrorCode` and
+a one-line message. The daemon answers every request that has an ``id`` with
+exactly one message (a request without ``id`` is a notification: served,
+never answered)::
 
-    {"id": 7, "ok": true, "result": {...}}
-    {"id": 7, "ok": false, "error": {"code": "outside-limits", "message": "..."}}
+    {"jsonrpc": "2.0", "id": 7, "result": {...}}
+    {"jsonrpc": "2.0", "id": 7, "error": {"code": -32602, "message": "...",
+                                          "data": {"code": "outside-limits"}}}
 
-and streams telemetry to subscribers as ``{"event": "telemetry", "seq": n,
-"dropped": k, "data": {...}}`` (``dropped``: events this client missed because
+``error.code`` is the JSON-RPC integer (:data:`RPC_CODES`), ``error.data.code``
+the daemon's own :class:`ErrorCode`. Telemetry reaches subscribers as the
+notification ``{"jsonrpc": "2.0", "method": "telemetry", "params": {"seq": n,
+"dropped": k, "data": {...}}}`` (``dropped``: events this client missed because
 it read too slowly).
 
 What is refused here, before anything reaches the daemon: lines that are not
@@ -34,7 +40,7 @@ import enum
 import json
 import math
 from collections.abc import Awaitable, Callable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import TYPE_CHECKING, Any, Final, Generic, TypeVar
 
 from fo_firmware_host import strict_json
@@ -70,6 +76,8 @@ class ErrorCode(enum.Enum):
 
     MALFORMED = "malformed"
     """Not one UTF-8 JSON object per line, a duplicate key, or a line too long."""
+    INVALID_REQUEST = "invalid-request"
+    """A JSON object that is not a JSON-RPC 2.0 request (jsonrpc, method, params, id)."""
     UNKNOWN_OP = "unknown-op"
     MISSING_FIELD = "missing-field"
     UNKNOWN_FIELD = "unknown-field"
@@ -94,6 +102,29 @@ class ErrorCode(enum.Enum):
     OVERLOADED = "overloaded"
     """The daemon cannot keep up with this client."""
     INTERNAL = "internal"
+
+
+_INVALID_PARAMS: Final = -32602
+RPC_CODES: Final[dict[ErrorCode, int]] = {
+    ErrorCode.MALFORMED: -32700,  # JSON-RPC "parse error"
+    ErrorCode.INVALID_REQUEST: -32600,
+    ErrorCode.UNKNOWN_OP: -32601,  # "method not found"
+    ErrorCode.MISSING_FIELD: _INVALID_PARAMS,
+    ErrorCode.UNKNOWN_FIELD: _INVALID_PARAMS,
+    ErrorCode.CONFLICTING_FIELDS: _INVALID_PARAMS,
+    ErrorCode.BAD_TYPE: _INVALID_PARAMS,
+    ErrorCode.NOT_FINITE: _INVALID_PARAMS,
+    ErrorCode.OUT_OF_RANGE: _INVALID_PARAMS,
+    ErrorCode.OUTSIDE_LIMITS: _INVALID_PARAMS,
+    ErrorCode.INTERNAL: -32603,
+    ErrorCode.BAD_STATE: -32000,  # the daemon's own, in JSON-RPC's server-error range
+    ErrorCode.BUSY: -32001,
+    ErrorCode.NOT_FOUND: -32002,
+    ErrorCode.UNAUTHORIZED: -32003,
+    ErrorCode.RATE_LIMITED: -32004,
+    ErrorCode.OVERLOADED: -32005,
+}
+"""The JSON-RPC ``error.code`` of each :class:`ErrorCode` (``error.data.code`` names it)."""
 
 
 class ApiError(HostError):
@@ -123,6 +154,8 @@ class Request:
     """Base of every request: ``id`` is echoed in the reply."""
 
     id: RequestId = None
+    wants_reply: bool = field(default=True, compare=False, repr=False)
+    """False for a JSON-RPC notification (no ``id`` member): served, never answered."""
 
     @classmethod
     def parse(cls, f: _Fields, limits: RequestLimits) -> Request:
@@ -648,9 +681,11 @@ def _gain(f: _Fields, name: str, n_axes: int) -> float | tuple[float, ...] | Non
     return f.check_number(name, value, lo, hi)
 
 
-def parse_request(line: bytes | str | Mapping[str, Any], limits: RequestLimits) -> AnyRequest:
-    """One typed request from one line (or a decoded object); :class:`ApiError` if refused."""
-    obj = dict(line) if isinstance(line, Mapping) else decode_line(line)
+def parse_request(message: bytes | str | Mapping[str, Any], limits: RequestLimits
+                  ) -> AnyRequest:
+    """One typed request from one JSON-RPC message (or its object); :class:`ApiError` if not."""
+    obj = dict(message) if isinstance(message, Mapping) else decode_line(message)
+    notification = "id" not in obj
     rid = obj.pop("id", None)
     if rid is not None and (
         isinstance(rid, bool)
@@ -658,59 +693,110 @@ def parse_request(line: bytes | str | Mapping[str, Any], limits: RequestLimits) 
         or (isinstance(rid, str) and len(rid) > MAX_ID_LEN)
         or (isinstance(rid, int) and abs(rid) >= 2**53)
     ):
-        raise ApiError(ErrorCode.BAD_TYPE,
+        raise ApiError(ErrorCode.INVALID_REQUEST,
                        f"id must be an integer or a string of <= {MAX_ID_LEN} characters")
-    op = obj.pop("op", None)
+    if obj.pop("jsonrpc", None) != "2.0":
+        raise ApiError(ErrorCode.INVALID_REQUEST, 'expected "jsonrpc": "2.0"', rid)
+    op = obj.pop("method", None)
     if op is None:
-        raise ApiError(ErrorCode.MISSING_FIELD, "missing field 'op'", rid)
+        raise ApiError(ErrorCode.INVALID_REQUEST, "missing member 'method'", rid)
     if not isinstance(op, str):
-        raise ApiError(ErrorCode.BAD_TYPE, f"op must be a string, got {_kind(op)}", rid)
+        raise ApiError(ErrorCode.INVALID_REQUEST, f"method must be a string, got {_kind(op)}",
+                       rid)
+    params = obj.pop("params", {})
+    if not isinstance(params, dict):
+        raise ApiError(ErrorCode.INVALID_REQUEST,
+                       f"params must be an object (named fields), got {_kind(params)}", rid)
+    if obj:
+        raise ApiError(ErrorCode.INVALID_REQUEST,
+                       f"unknown member {sorted(obj)[0]!r} (fields go in params)", rid)
     cls = OPS.get(op)
     if cls is None:
         raise ApiError(ErrorCode.UNKNOWN_OP,
-                       f"unknown op {op[:40]!r} (one of {', '.join(OPS)})", rid)
-    f = _Fields(obj, rid, op)
+                       f"unknown method {op[:40]!r} (one of {', '.join(OPS)})", rid)
+    f = _Fields(dict(params), rid, op)
     request = cls.parse(f, limits)
     f.done()
+    if notification:
+        request = replace(request, wants_reply=False)
     return request  # type: ignore[return-value]
 
 
 def request_to_json(request: Request) -> dict[str, Any]:
-    """The wire object of a request (what a client sends; the inverse of :func:`parse_request`)."""
-    out: dict[str, Any] = {"op": OP_OF[type(request)]}
+    """The JSON-RPC object of a request (what a client sends; inverse of :func:`parse_request`)."""
+    params: dict[str, Any] = {}
     for fl in fields(request):
         value = getattr(request, fl.name)
-        if value is None or (fl.name == "takeover" and value is False):
+        if fl.name in ("id", "wants_reply") or value is None or (
+            fl.name == "takeover" and value is False
+        ):
             continue
         if isinstance(value, SurfaceTarget):
             value = {"kind": value.kind, **value.as_dict()}
         elif isinstance(value, tuple):
             value = list(value)
-        out[fl.name] = value
+        params[fl.name] = value
+    out = rpc_request(OP_OF[type(request)], params)
+    if request.wants_reply:
+        out["id"] = request.id
     return out
 
 
-# ---------------------------------------------------------------------------- replies
+# ---------------------------------------------------------------------------- messages
+
+
+def rpc_request(method: str, params: Mapping[str, Any] | None = None,
+                request_id: RequestId = None) -> dict[str, Any]:
+    """A JSON-RPC request object; without ``request_id`` a notification (no reply)."""
+    out: dict[str, Any] = {"jsonrpc": "2.0", "method": method}
+    if params:
+        out["params"] = dict(params)
+    if request_id is not None:
+        out["id"] = request_id
+    return out
 
 
 def ok_reply(request_id: RequestId, result: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The success reply object."""
-    return {"id": request_id, "ok": True, "result": dict(result or {})}
+    return {"jsonrpc": "2.0", "id": request_id, "result": dict(result or {})}
 
 
 def error_reply(request_id: RequestId, code: ErrorCode, message: str) -> dict[str, Any]:
-    """The error reply object."""
-    return {"id": request_id, "ok": False, "error": {"code": code.value, "message": message}}
+    """The error reply object (JSON-RPC integer ``code``; ours in ``data.code``)."""
+    return {"jsonrpc": "2.0", "id": request_id,
+            "error": {"code": RPC_CODES[code], "message": message, "data": {"code": code.value}}}
+
+
+def error_code_of(reply: Mapping[str, Any]) -> ErrorCode | None:
+    """The :class:`ErrorCode` of an error reply (``internal`` if unreadable); None for a result."""
+    err = reply.get("error")
+    if err is None:
+        return None
+    data = err.get("data") if isinstance(err, dict) else None
+    try:
+        return ErrorCode(data.get("code") if isinstance(data, dict) else None)
+    except ValueError:
+        return ErrorCode.INTERNAL
+
+
+def notification(method: str, **params: Any) -> dict[str, Any]:
+    """An event from the daemon: a JSON-RPC notification (no ``id``)."""
+    return {"jsonrpc": "2.0", "method": method, "params": params}
 
 
 def telemetry_event(seq: int, dropped: int, data: Mapping[str, Any]) -> dict[str, Any]:
     """A telemetry event object."""
-    return {"event": "telemetry", "seq": seq, "dropped": dropped, "data": data}
+    return notification("telemetry", seq=seq, dropped=dropped, data=data)
+
+
+def encode_text(obj: Mapping[str, Any]) -> str:
+    """One message as compact strict JSON (NaN/inf become null), no newline (a WebSocket frame)."""
+    return strict_json.dumps(obj, separators=(",", ":"))
 
 
 def encode_message(obj: Mapping[str, Any]) -> bytes:
     """One JSON line (strict JSON: NaN/inf become null)."""
-    return strict_json.dumps(obj, separators=(",", ":")).encode() + b"\n"
+    return encode_text(obj).encode() + b"\n"
 
 
 # ---------------------------------------------------------------------------- ownership, rate
@@ -771,6 +857,7 @@ class RateLimiter:
 __all__ = [
     "MAX_LINE",
     "OPS",
+    "RPC_CODES",
     "SERVER_OPS",
     "AnyRequest",
     "ApiError",
@@ -798,10 +885,14 @@ __all__ = [
     "check_joint_targets",
     "decode_line",
     "encode_message",
+    "encode_text",
+    "error_code_of",
     "error_reply",
     "jsonable",
+    "notification",
     "ok_reply",
     "parse_request",
     "request_to_json",
+    "rpc_request",
     "telemetry_event",
 ]

@@ -4,8 +4,8 @@
         fo.request("enable")
         fo.request("goto-shape", shape="bowl", duration_s=2.0)
         fo.request("subscribe", rate_hz=10)
-        for event in fo.events(timeout=1.0):     # telemetry events, until timeout
-            print(event["data"]["state"])
+        for event in fo.events(timeout=1.0):     # telemetry notifications, until timeout
+            print(event["params"]["data"]["state"])
 
 Every wait is bounded by ``timeout``. An error reply raises
 :class:`~fo_firmware_host.daemon.api.ApiError` with its code; a daemon that
@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from fo_firmware_host.daemon.api import ApiError, ErrorCode
+from fo_firmware_host.daemon.api import ApiError, error_code_of, rpc_request
 from fo_firmware_host.daemon.paths import default_socket_path
 from fo_firmware_host.errors import HostError
 
@@ -127,7 +127,9 @@ class ApiClient:
             obj = json.loads(line)
         except json.JSONDecodeError:
             raise ClientError(f"{self.where}: sent a line that is not JSON") from None
-        return obj if isinstance(obj, dict) else {"event": "unknown", "data": obj}
+        if not isinstance(obj, dict):
+            raise ClientError(f"{self.where}: sent a message that is not a JSON object")
+        return obj
 
     def reply(self, request_id: Any, timeout: float | None = None) -> dict[str, Any]:
         """Wait (bounded) for the reply to ``request_id``; queue events seen meanwhile."""
@@ -136,34 +138,36 @@ class ApiClient:
             msg = self._line(deadline)
             if msg is None:
                 raise ClientError(f"{self.where}: no reply within {self.timeout:g} s")
-            if "event" in msg:
+            if "id" not in msg:
                 self.pending_events.append(msg)
                 continue
             if msg.get("id") == request_id or msg.get("id") is None:
                 return msg
 
-    def call(self, op: str, **fields: Any) -> dict[str, Any]:
-        """Send one request and return its whole reply object (``ok`` true or false)."""
+    def call(self, method: str, **params: Any) -> dict[str, Any]:
+        """Send one JSON-RPC request and return its whole reply (``result`` or ``error``)."""
         rid = self._next_id
         self._next_id += 1
-        self.send({"op": op, "id": rid, **{k: v for k, v in fields.items() if v is not None}})
+        self.send(rpc_request(method, {k: v for k, v in params.items() if v is not None}, rid))
         return self.reply(rid)
 
-    def request(self, op: str, **fields: Any) -> dict[str, Any]:
+    def notify(self, method: str, **params: Any) -> None:
+        """Send one JSON-RPC notification (served, never answered unless refused)."""
+        self.send(rpc_request(method, {k: v for k, v in params.items() if v is not None}))
+
+    def request(self, method: str, **params: Any) -> dict[str, Any]:
         """Send one request and return its ``result``; :class:`ApiError` on an error reply."""
-        msg = self.call(op, **fields)
-        if msg.get("ok"):
+        msg = self.call(method, **params)
+        code = error_code_of(msg)
+        if code is None:
             result = msg.get("result", {})
             return result if isinstance(result, dict) else {"result": result}
-        err = msg.get("error") or {}
-        try:
-            code = ErrorCode(err.get("code"))
-        except ValueError:
-            code = ErrorCode.INTERNAL
-        raise ApiError(code, str(err.get("message", "error")), msg.get("id"))
+        err = msg.get("error")
+        message = err.get("message", "error") if isinstance(err, dict) else "error"
+        raise ApiError(code, str(message), msg.get("id"))
 
     def events(self, timeout: float = 1.0) -> Iterator[dict[str, Any]]:
-        """Yield events until none arrives for ``timeout`` seconds."""
+        """Yield events (notifications) until none arrives for ``timeout`` seconds."""
         while True:
             if self.pending_events:
                 yield self.pending_events.popleft()
@@ -171,7 +175,7 @@ class ApiClient:
             msg = self._line(time.monotonic() + timeout)
             if msg is None:
                 return
-            if "event" in msg:
+            if "id" not in msg:
                 yield msg
 
 

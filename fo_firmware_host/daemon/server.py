@@ -1,9 +1,13 @@
 """The local API server: asyncio glue around :mod:`fo_firmware_host.daemon.api`.
 
-How it works: each client connection gets a reader (one JSON line at a time:
-parse -> checks -> :meth:`DaemonHandler.handle` -> one reply) and a writer
-draining a bounded per-client queue. Replies wait for room in the queue (a
-client that does not read stalls only itself); telemetry events never wait:
+How it works: each client connection gets a reader (one JSON-RPC message at
+a time: parse -> checks -> :meth:`DaemonHandler.handle` -> one reply, none for
+a notification) and a writer draining a bounded per-client queue. The reader
+and writer are the transport's (JSON lines here, WebSocket frames in
+:mod:`.web`); :meth:`ApiServer.serve_message` and everything after it is
+shared, so both transports get the same replies, codes and ownership rules.
+Replies wait for room in the queue (a socket client that does not read stalls
+only itself; a WebSocket client is dropped instead); telemetry events never wait:
 when a subscriber's queue is full the event is dropped and counted, and the
 count rides in the next event's ``dropped`` field. The server itself answers
 ``auth``, ``subscribe`` and ``unsubscribe``, rate-limits ``stream-shapes``,
@@ -39,7 +43,7 @@ import os
 import socket
 import stat
 import struct
-from collections.abc import Callable, Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final, Protocol
@@ -102,27 +106,41 @@ class DaemonHandler(Protocol):
         ...
 
 
-class _Client:
-    def __init__(self, info: ClientInfo, writer: asyncio.StreamWriter, queue_len: int,
-                 stream_hz: float, authed: bool) -> None:
+class Connection:
+    """One connection, whatever its transport: a bounded queue of outgoing messages."""
+
+    def __init__(self, info: ClientInfo, queue_len: int, stream_hz: float, authed: bool,
+                 *, drop_when_full: Callable[[], None] | None = None) -> None:
         self.info = info
-        self.writer = writer
-        self.queue: asyncio.Queue[bytes | None] = asyncio.Queue(queue_len)
+        self.queue: asyncio.Queue[str | None] = asyncio.Queue(queue_len)
         self.authed = authed
         self.limiter = api.RateLimiter(stream_hz, burst=max(2.0, stream_hz / 10.0))
         self.period: float | None = None
         self.next_due = 0.0
         self.seq = 0
         self.dropped = 0
+        self.drop_when_full = drop_when_full
+        """Set for a client that must be dropped, not waited for, when its queue is full."""
 
-    def offer(self, line: bytes) -> bool:
-        """Queue a telemetry line without waiting; count it as dropped if there is no room."""
+    def offer(self, message: str) -> bool:
+        """Queue a message without waiting; if there is no room count it as dropped."""
         try:
-            self.queue.put_nowait(line)
+            self.queue.put_nowait(message)
         except asyncio.QueueFull:
             self.dropped += 1
+            if self.drop_when_full is not None:
+                log.warning("client %d (%s) stopped reading; dropping it", self.info.id,
+                            self.info.peer)
+                self.drop_when_full()
             return False
         return True
+
+    async def put(self, message: str) -> None:
+        """Queue a reply: wait for room (a stalled client stalls only itself), or drop it."""
+        if self.drop_when_full is not None:
+            self.offer(message)
+        else:
+            await self.queue.put(message)
 
 
 def _peer_unix(writer: asyncio.StreamWriter) -> str:
@@ -211,15 +229,19 @@ class ApiServer:
         self.limits = limits
         self.stream_hz = stream_hz
         self.ownership = api.MotionOwnership()
-        self.clients: dict[int, _Client] = {}
+        self.clients: dict[int, Connection] = {}
         self.telemetry_dropped = 0
         """Telemetry events dropped over all clients (slow readers)."""
         self._servers: list[asyncio.AbstractServer] = []
         self._tasks: set[asyncio.Task[None]] = set()
         self._next_id = 1
         self._estop_slots = 0
+        self._writers: dict[int, asyncio.StreamWriter] = {}
+        """The socket clients' writers (closed by :meth:`close`)."""
         self._motion_lock = asyncio.Lock()
         self._socket_ino: int | None = None
+        self.tokens: dict[str, str] = {"tcp": settings.tcp.token} if settings.tcp else {}
+        """The token a transport's clients authenticate with (none: not needed there)."""
         self.tcp_port: int | None = None
         """The TCP port actually bound (when a listener is configured; port 0 picks one)."""
 
@@ -254,7 +276,8 @@ class ApiServer:
         for client in list(self.clients.values()):
             with contextlib.suppress(asyncio.QueueFull):
                 client.queue.put_nowait(None)
-            client.writer.close()
+            if (writer := self._writers.get(client.info.id)) is not None:
+                writer.close()
         tasks = list(self._tasks)
         if tasks:
             _done, pending = await asyncio.wait(tasks, timeout=CLOSE_TIMEOUT_S)
@@ -297,19 +320,20 @@ class ApiServer:
             assert c.period is not None
             c.next_due = max(c.next_due + c.period, now)
             c.seq += 1
-            line = f'{{"event":"telemetry","seq":{c.seq},"dropped":{c.dropped},"data":{data}}}\n'
-            if c.offer(line.encode()):
+            line = (f'{{"jsonrpc":"2.0","method":"telemetry","params":{{"seq":{c.seq},'
+                    f'"dropped":{c.dropped},"data":{data}}}}}')
+            if c.offer(line):
                 sent += 1
             else:
                 self.telemetry_dropped += 1
         return sent
 
     def notify(self, client_id: int, event: str, **fields: Any) -> bool:
-        """Send one event line to a client without waiting (False if it could not be queued)."""
+        """Send one notification to a client without waiting (False if it could not be queued)."""
         client = self.clients.get(client_id)
         if client is None:
             return False
-        return client.offer(api.encode_message({"event": event, **fields}))
+        return client.offer(api.encode_text(api.notification(event, **fields)))
 
     @property
     def subscribers(self) -> int:
@@ -334,56 +358,91 @@ class ApiServer:
         where = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
         await self._serve(reader, writer, "tcp", where, authed=False)
 
+    def new_client(self, transport: str, peer: str, *, authed: bool, queue_len: int | None = None,
+                   drop_when_full: Callable[[], None] | None = None) -> Connection:
+        """A client for a new connection (not yet counted: see :meth:`attach`)."""
+        info = ClientInfo(self._next_id, transport, peer)
+        self._next_id += 1
+        return Connection(info, queue_len or self.settings.client_queue, self.stream_hz, authed,
+                       drop_when_full=drop_when_full)
+
+    @property
+    def full(self) -> bool:
+        """True when a new connection gets only the reserved e-stop slot."""
+        return len(self.clients) >= MAX_CLIENTS
+
+    def attach(self, client: Connection) -> None:
+        """Count ``client`` as connected (subscriptions, notifications, ownership)."""
+        self.clients[client.info.id] = client
+        log.info("client %d connected (%s %s)", client.info.id, client.info.transport,
+                 client.info.peer)
+
+    def detach(self, client: Connection) -> None:
+        """``client`` is gone: release its motion, tell the handler, end its sender."""
+        info = client.info
+        self.clients.pop(info.id, None)
+        if self.ownership.release(info.id):
+            log.info("client %d gone while owning the motion", info.id)
+        try:
+            self.handler.client_gone(info)
+        except Exception:
+            log.exception("client_gone(%d) failed", info.id)
+        with contextlib.suppress(asyncio.QueueFull):
+            client.queue.put_nowait(None)
+        log.info("client %d disconnected", info.id)
+
+    def track(self, task: asyncio.Task[Any]) -> None:
+        """A connection task that :meth:`close` waits for."""
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
                      transport: str, peer: str, *, authed: bool) -> None:
         task = asyncio.current_task()
         assert task is not None
-        self._tasks.add(task)
-        info = ClientInfo(self._next_id, transport, peer)
-        self._next_id += 1
-        client = _Client(info, writer, self.settings.client_queue, self.stream_hz, authed)
-        if len(self.clients) >= MAX_CLIENTS:
+        self.track(task)
+        client = self.new_client(transport, peer, authed=authed)
+        if self.full:
             try:
-                await self._estop_only(client, reader)
+                await self._estop_only(client, reader, writer)
             finally:
                 writer.close()
-                self._tasks.discard(task)
             return
-        self.clients[info.id] = client
-        log.info("client %d connected (%s %s)", info.id, transport, peer)
-        sender = asyncio.create_task(self._send(client))
+        self._writers[client.info.id] = writer
+        self.attach(client)
+        sender = asyncio.create_task(self._send(client, writer))
         try:
             await self._read(client, reader)
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
         finally:
-            del self.clients[info.id]
-            if self.ownership.release(info.id):
-                log.info("client %d gone while owning the motion", info.id)
-            try:
-                self.handler.client_gone(info)
-            except Exception:
-                log.exception("client_gone(%d) failed", info.id)
-            with contextlib.suppress(asyncio.QueueFull):
-                client.queue.put_nowait(None)
+            self.detach(client)
+            self._writers.pop(client.info.id, None)
             try:
                 await asyncio.wait_for(sender, CLOSE_TIMEOUT_S)
             except (TimeoutError, asyncio.CancelledError, OSError, ConnectionError):
                 sender.cancel()
             writer.close()
-            log.info("client %d disconnected", info.id)
-            self._tasks.discard(task)
 
-    async def _estop_only(self, client: _Client, reader: asyncio.StreamReader) -> None:
+    async def _estop_only(self, client: Connection, reader: asyncio.StreamReader,
+                          writer: asyncio.StreamWriter) -> None:
         """A connection beyond the limit: one e-stop is served, anything else refused."""
-        info, writer = client.info, client.writer
+        reply = await self.estop_slot(client, reader.readline)
+        writer.write(api.encode_text(reply).encode() + b"\n")
+        with contextlib.suppress(OSError, TimeoutError):
+            await asyncio.wait_for(writer.drain(), CLOSE_TIMEOUT_S)
+
+    async def estop_slot(self, client: Connection,
+                         receive: Callable[[], Awaitable[bytes | str]]) -> Mapping[str, Any]:
+        """The reply on a reserved slot: one e-stop (``receive``d within ESTOP_SLOT_S) is served."""
+        info = client.info
         refusal = f"too many clients ({MAX_CLIENTS}); only estop is served"
         reply: Mapping[str, Any] = api.error_reply(None, ErrorCode.OVERLOADED, refusal)
         if self._estop_slots < ESTOP_SLOTS:
             self._estop_slots += 1
             try:
-                line = await asyncio.wait_for(reader.readline(), ESTOP_SLOT_S)
-                request = api.parse_request(line, self.limits)
+                message = await asyncio.wait_for(receive(), ESTOP_SLOT_S)
+                request = api.parse_request(message, self.limits)
                 if isinstance(request, api.Estop) and client.authed:
                     log.warning("client %d (%s): e-stop on a reserved slot", info.id, info.peer)
                     reply = api.ok_reply(request.id, await self.handler.handle(info, request))
@@ -395,17 +454,14 @@ class ApiServer:
             finally:
                 self._estop_slots -= 1
         log.warning("client %d (%s): %d clients already", info.id, info.peer, MAX_CLIENTS)
-        writer.write(api.encode_message(reply))
-        with contextlib.suppress(OSError, TimeoutError):
-            await asyncio.wait_for(writer.drain(), CLOSE_TIMEOUT_S)
+        return reply
 
-    async def _send(self, client: _Client) -> None:
-        writer = client.writer
+    async def _send(self, client: Connection, writer: asyncio.StreamWriter) -> None:
         while True:
-            line = await client.queue.get()
-            if line is None:
+            message = await client.queue.get()
+            if message is None:
                 break
-            writer.write(line)
+            writer.write(message.encode() + b"\n")
             try:
                 await writer.drain()
             except (ConnectionError, OSError):
@@ -414,10 +470,10 @@ class ApiServer:
             if writer.can_write_eof():
                 writer.write_eof()
 
-    async def _reply(self, client: _Client, reply: Mapping[str, Any]) -> None:
-        await client.queue.put(api.encode_message(reply))
+    async def _reply(self, client: Connection, reply: Mapping[str, Any]) -> None:
+        await client.put(api.encode_text(reply))
 
-    async def _read(self, client: _Client, reader: asyncio.StreamReader) -> None:
+    async def _read(self, client: Connection, reader: asyncio.StreamReader) -> None:
         while True:
             try:
                 line = await reader.readline()
@@ -429,14 +485,14 @@ class ApiServer:
                 return
             if not line.strip():
                 continue
-            keep_open = await self._one(client, line)
+            keep_open = await self.serve_message(client, line)
             if not keep_open:
                 return
 
-    async def _one(self, client: _Client, line: bytes) -> bool:
-        """Serve one line; False to close the connection."""
+    async def serve_message(self, client: Connection, message: bytes | str) -> bool:
+        """Serve one request message (any transport); False to close the connection."""
         try:
-            request = api.parse_request(line, self.limits)
+            request = api.parse_request(message, self.limits)
         except ApiError as exc:
             await self._reply(client, exc.reply())
             return True
@@ -457,15 +513,15 @@ class ApiServer:
             await self._reply(client, api.error_reply(
                 request.id, ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"))
         else:
-            await self._reply(client, api.ok_reply(request.id, result))
+            if request.wants_reply:
+                await self._reply(client, api.ok_reply(request.id, result))
         return True
 
-    async def _auth(self, client: _Client, request: api.Auth) -> bool:
-        if client.info.transport == "unix":
+    async def _auth(self, client: Connection, request: api.Auth) -> bool:
+        token = self.tokens.get(client.info.transport, "")
+        if client.authed and not token:
             await self._reply(client, api.ok_reply(request.id, {"auth": "not needed here"}))
             return True
-        tcp = self.settings.tcp
-        token = tcp.token if tcp is not None else ""
         if token and hmac.compare_digest(request.token.encode(), token.encode()):
             client.authed = True
             await self._reply(client, api.ok_reply(request.id, {"auth": "ok"}))
@@ -476,7 +532,7 @@ class ApiServer:
                                                   "wrong token; closing"))
         return False
 
-    async def _dispatch(self, client: _Client, request: AnyRequest) -> Mapping[str, Any]:
+    async def _dispatch(self, client: Connection, request: AnyRequest) -> Mapping[str, Any]:
         cid = client.info.id
         if isinstance(request, api.Subscribe):
             client.period = 1.0 / request.rate_hz
@@ -507,5 +563,5 @@ class ApiServer:
         return result
 
 
-__all__ = ["ESTOP_SLOTS", "MAX_CLIENTS", "ApiServer", "ApiServerError", "ClientInfo",
+__all__ = ["ESTOP_SLOTS", "MAX_CLIENTS", "ApiServer", "ApiServerError", "ClientInfo", "Connection",
            "DaemonHandler", "check_socket_dir"]

@@ -59,6 +59,11 @@ class FakeHandler:
         self.gone.append(client.id)
 
 
+def rpc(method: Any, params: dict[str, Any] | None = None, id: Any = None) -> dict[str, Any]:
+    """A JSON-RPC 2.0 request that wants a reply (``"id": null`` unless given)."""
+    return {"jsonrpc": "2.0", "method": method, "params": params or {}, "id": id}
+
+
 class LineClient:
     """An asyncio JSON-lines client with bounded waits."""
 
@@ -91,7 +96,7 @@ class LineClient:
         while True:
             msg = await self.read()
             assert msg is not None, "connection closed before a reply"
-            if "event" in msg:
+            if "id" not in msg:  # a notification (event)
                 self.events.append(msg)
                 continue
             return msg

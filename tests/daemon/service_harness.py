@@ -12,7 +12,7 @@ from typing import Any
 from fo_firmware_host.daemon.config import DaemonConfig
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.emulated import daemon_config
-from tests.daemon.conftest import LineClient
+from tests.daemon.conftest import LineClient, rpc
 
 SEED = 1
 WAIT_S = 20.0
@@ -59,13 +59,13 @@ async def running(tmp: Path, *, link: str = f"emu://?seed={SEED}", shape_hz: flo
         await asyncio.wait_for(task, WAIT_S)
 
 
-async def ok(client: LineClient, **request: Any) -> dict[str, Any]:
-    reply = await client.call(request)
-    assert reply["ok"], reply
+async def ok(client: LineClient, op: str, **params: Any) -> dict[str, Any]:
+    reply = await client.call(rpc(op, params))
+    assert "result" in reply, reply
     return reply["result"]
 
 
-async def error(client: LineClient, **request: Any) -> str:
-    reply = await client.call(request)
-    assert not reply["ok"], reply
-    return str(reply["error"]["code"])
+async def error(client: LineClient, op: str, **params: Any) -> str:
+    reply = await client.call(rpc(op, params))
+    assert "error" in reply, reply
+    return str(reply["error"]["data"]["code"])

@@ -11,9 +11,11 @@ import pytest
 
 from fo_firmware_host.daemon import api
 from fo_firmware_host.daemon.api import ApiError, ErrorCode
+from tests.daemon.conftest import rpc
 
 LIMITS = api.RequestLimits.symmetric(0.436)
 ZERO = [0.0] * 24
+RPC_GOTO = '{"jsonrpc": "2.0", "method": "goto-shape", "params": '
 
 
 def parse(obj: Any) -> api.Request:
@@ -30,37 +32,37 @@ def refused(obj: Any) -> ApiError:
 @pytest.mark.parametrize(
     ("obj", "expected"),
     [
-        ({"op": "status"}, api.Status()),
-        ({"op": "status", "id": 3}, api.Status(id=3)),
-        ({"op": "enable", "id": "a"}, api.Enable(id="a")),
-        ({"op": "disable"}, api.Disable()),
-        ({"op": "estop"}, api.Estop()),
-        ({"op": "clear-fault"}, api.ClearFault()),
-        ({"op": "auth", "token": "t"}, api.Auth(token="t")),
-        ({"op": "load-table", "table": "paper.fot"}, api.LoadTable(table="paper.fot")),
-        ({"op": "goto-shape", "shape": "bowl"}, api.GotoShape(shape="bowl")),
-        ({"op": "goto-shape", "entry": 3, "duration_s": 2}, api.GotoShape(entry=3, duration_s=2.0)),
-        ({"op": "goto-shape", "angles": ZERO, "takeover": True},
+        (rpc("status"), api.Status()),
+        (rpc("status", {}, id=3), api.Status(id=3)),
+        (rpc("enable", {}, id="a"), api.Enable(id="a")),
+        (rpc("disable"), api.Disable()),
+        (rpc("estop"), api.Estop()),
+        (rpc("clear-fault"), api.ClearFault()),
+        (rpc("auth", {"token": "t"}), api.Auth(token="t")),
+        (rpc("load-table", {"table": "paper.fot"}), api.LoadTable(table="paper.fot")),
+        (rpc("goto-shape", {"shape": "bowl"}), api.GotoShape(shape="bowl")),
+        (rpc("goto-shape", {"entry": 3, "duration_s": 2}), api.GotoShape(entry=3, duration_s=2.0)),
+        (rpc("goto-shape", {"angles": ZERO, "takeover": True}),
          api.GotoShape(angles=tuple(ZERO), takeover=True)),
-        ({"op": "goto-shape", "surface": {"kind": "sphere", "rho": -3}},
+        (rpc("goto-shape", {"surface": {"kind": "sphere", "rho": -3}}),
          api.GotoShape(surface=api.SurfaceTarget("sphere", (("rho", -3.0),)))),
-        ({"op": "goto-shape", "surface": {"kind": "paraboloid", "B": 2, "A": 4}},
+        (rpc("goto-shape", {"surface": {"kind": "paraboloid", "B": 2, "A": 4}}),
          api.GotoShape(surface=api.SurfaceTarget("paraboloid", (("A", 4.0), ("B", 2.0))))),
-        ({"op": "play", "shapes": ["a", "b"]}, api.Play(shapes=("a", "b"))),
-        ({"op": "play", "shapes": ["a"], "dwell_s": 0, "duration_s": 1.5, "loop": True},
+        (rpc("play", {"shapes": ["a", "b"]}), api.Play(shapes=("a", "b"))),
+        (rpc("play", {"shapes": ["a"], "dwell_s": 0, "duration_s": 1.5, "loop": True}),
          api.Play(shapes=("a",), dwell_s=0.0, duration_s=1.5, loop=True)),
-        ({"op": "stream-shapes", "angles": [0.1] * 24},
+        (rpc("stream-shapes", {"angles": [0.1] * 24}),
          api.StreamShapes(angles=(0.1,) * 24)),
-        ({"op": "stream-shapes", "shape": "x"}, api.StreamShapes(shape="x")),
-        ({"op": "stream-shapes", "surface": {"kind": "cylinder", "rho": 5}},
+        (rpc("stream-shapes", {"shape": "x"}), api.StreamShapes(shape="x")),
+        (rpc("stream-shapes", {"surface": {"kind": "cylinder", "rho": 5}}),
          api.StreamShapes(surface=api.SurfaceTarget("cylinder", (("rho", 5.0),)))),
-        ({"op": "set-gains", "kp": 300}, api.SetGains(kp=300.0)),
-        ({"op": "set-gains", "ki": [1.0] * 24, "kd": 2},
+        (rpc("set-gains", {"kp": 300}), api.SetGains(kp=300.0)),
+        (rpc("set-gains", {"ki": [1.0] * 24, "kd": 2}),
          api.SetGains(ki=(1.0,) * 24, kd=2.0)),
-        ({"op": "set-gains", "kp": 10, "axes": [0, 5]}, api.SetGains(kp=10.0, axes=(0, 5))),
-        ({"op": "subscribe"}, api.Subscribe(rate_hz=20.0)),
-        ({"op": "subscribe", "rate_hz": 100}, api.Subscribe(rate_hz=100.0)),
-        ({"op": "unsubscribe"}, api.Unsubscribe()),
+        (rpc("set-gains", {"kp": 10, "axes": [0, 5]}), api.SetGains(kp=10.0, axes=(0, 5))),
+        (rpc("subscribe"), api.Subscribe(rate_hz=20.0)),
+        (rpc("subscribe", {"rate_hz": 100}), api.Subscribe(rate_hz=100.0)),
+        (rpc("unsubscribe"), api.Unsubscribe()),
     ],
 )
 def test_parsed(obj: dict[str, Any], expected: api.Request) -> None:
@@ -85,15 +87,16 @@ def test_every_op_is_covered() -> None:
         ("[1, 2]", ErrorCode.MALFORMED),
         ('"status"', ErrorCode.MALFORMED),
         (b"\xff\xfe", ErrorCode.MALFORMED),
-        ('{"op": "status", "op": "estop"}', ErrorCode.MALFORMED),
+        ('{"jsonrpc": "2.0", "method": "status", "method": "estop"}', ErrorCode.MALFORMED),
         ("x" * (api.MAX_LINE + 1), ErrorCode.MALFORMED),
-        ('{"op": "goto-shape", "angles": [NaN' + ", 0" * 23 + "]}", ErrorCode.NOT_FINITE),
-        ('{"op": "goto-shape", "angles": [Infinity' + ", 0" * 23 + "]}", ErrorCode.NOT_FINITE),
-        ('{"op": "goto-shape", "angles": [-Infinity' + ", 0" * 23 + "]}", ErrorCode.NOT_FINITE),
-        ('{"op": "goto-shape", "angles": [1e999' + ", 0" * 23 + "]}", ErrorCode.NOT_FINITE),
-        ('{"op": "goto-shape", "shape": "a", "duration_s": 1e999}', ErrorCode.NOT_FINITE),
-        ('{"op": "set-gains", "kp": NaN}', ErrorCode.NOT_FINITE),
-        ('{"op": "subscribe", "rate_hz": -Infinity}', ErrorCode.NOT_FINITE),
+        (RPC_GOTO + '{"angles": [NaN' + ", 0" * 23 + "]}}", ErrorCode.NOT_FINITE),
+        (RPC_GOTO + '{"angles": [Infinity' + ", 0" * 23 + "]}}", ErrorCode.NOT_FINITE),
+        (RPC_GOTO + '{"angles": [-Infinity' + ", 0" * 23 + "]}}", ErrorCode.NOT_FINITE),
+        (RPC_GOTO + '{"angles": [1e999' + ", 0" * 23 + "]}}", ErrorCode.NOT_FINITE),
+        (RPC_GOTO + '{"shape": "a", "duration_s": 1e999}}', ErrorCode.NOT_FINITE),
+        ('{"jsonrpc": "2.0", "method": "set-gains", "params": {"kp": NaN}}', ErrorCode.NOT_FINITE),
+        ('{"jsonrpc": "2.0", "method": "subscribe", "params": {"rate_hz": -Infinity}}',
+         ErrorCode.NOT_FINITE),
     ],
 )
 def test_malformed_and_non_finite_lines(line: str | bytes, code: ErrorCode) -> None:
@@ -109,81 +112,86 @@ def angles_with(axis: int, value: Any) -> list[Any]:
 @pytest.mark.parametrize(
     ("obj", "code", "fragment"),
     [
-        ({}, ErrorCode.MISSING_FIELD, "'op'"),
-        ({"op": 3}, ErrorCode.BAD_TYPE, "op must be a string"),
-        ({"op": "fly"}, ErrorCode.UNKNOWN_OP, "unknown op 'fly'"),
-        ({"op": "status", "id": True}, ErrorCode.BAD_TYPE, "id must be"),
-        ({"op": "status", "id": [1]}, ErrorCode.BAD_TYPE, "id must be"),
-        ({"op": "status", "id": "x" * 65}, ErrorCode.BAD_TYPE, "id must be"),
-        ({"op": "status", "verbose": True}, ErrorCode.UNKNOWN_FIELD, "unknown field 'verbose'"),
-        ({"op": "estop", "takeover": True}, ErrorCode.UNKNOWN_FIELD, "'takeover'"),
-        ({"op": "auth"}, ErrorCode.MISSING_FIELD, "'token'"),
-        ({"op": "auth", "token": 5}, ErrorCode.BAD_TYPE, "token"),
-        ({"op": "load-table"}, ErrorCode.MISSING_FIELD, "'table'"),
-        ({"op": "load-table", "table": "../etc/passwd"}, ErrorCode.OUT_OF_RANGE, "file name"),
-        ({"op": "load-table", "table": "/etc/passwd"}, ErrorCode.OUT_OF_RANGE, "file name"),
-        ({"op": "load-table", "table": ".."}, ErrorCode.OUT_OF_RANGE, "file name"),
-        ({"op": "load-table", "table": ""}, ErrorCode.OUT_OF_RANGE, "length 0"),
-        ({"op": "load-table", "table": 7}, ErrorCode.BAD_TYPE, "expected a string"),
-        ({"op": "goto-shape"}, ErrorCode.MISSING_FIELD, "exactly one of"),
-        ({"op": "goto-shape", "shape": None}, ErrorCode.MISSING_FIELD, "exactly one of"),
-        ({"op": "goto-shape", "shape": "a", "entry": 1}, ErrorCode.CONFLICTING_FIELDS,
+        ({}, ErrorCode.INVALID_REQUEST, '"jsonrpc": "2.0"'),
+        ({"jsonrpc": "1.0", "method": "status"}, ErrorCode.INVALID_REQUEST, '"jsonrpc": "2.0"'),
+        ({"jsonrpc": "2.0"}, ErrorCode.INVALID_REQUEST, "'method'"),
+        ({"op": "status"}, ErrorCode.INVALID_REQUEST, '"jsonrpc": "2.0"'),
+        (rpc(3), ErrorCode.INVALID_REQUEST, "method must be a string"),
+        ({**rpc("status"), "params": [1]}, ErrorCode.INVALID_REQUEST, "params must be an object"),
+        ({**rpc("status"), "shape": "a"}, ErrorCode.INVALID_REQUEST, "'shape' (fields go in"),
+        (rpc("fly"), ErrorCode.UNKNOWN_OP, "unknown method 'fly'"),
+        (rpc("status", {}, id=True), ErrorCode.INVALID_REQUEST, "id must be"),
+        (rpc("status", {}, id=[1]), ErrorCode.INVALID_REQUEST, "id must be"),
+        (rpc("status", {}, id="x" * 65), ErrorCode.INVALID_REQUEST, "id must be"),
+        (rpc("status", {"verbose": True}), ErrorCode.UNKNOWN_FIELD, "unknown field 'verbose'"),
+        (rpc("estop", {"takeover": True}), ErrorCode.UNKNOWN_FIELD, "'takeover'"),
+        (rpc("auth"), ErrorCode.MISSING_FIELD, "'token'"),
+        (rpc("auth", {"token": 5}), ErrorCode.BAD_TYPE, "token"),
+        (rpc("load-table"), ErrorCode.MISSING_FIELD, "'table'"),
+        (rpc("load-table", {"table": "../etc/passwd"}), ErrorCode.OUT_OF_RANGE, "file name"),
+        (rpc("load-table", {"table": "/etc/passwd"}), ErrorCode.OUT_OF_RANGE, "file name"),
+        (rpc("load-table", {"table": ".."}), ErrorCode.OUT_OF_RANGE, "file name"),
+        (rpc("load-table", {"table": ""}), ErrorCode.OUT_OF_RANGE, "length 0"),
+        (rpc("load-table", {"table": 7}), ErrorCode.BAD_TYPE, "expected a string"),
+        (rpc("goto-shape"), ErrorCode.MISSING_FIELD, "exactly one of"),
+        (rpc("goto-shape", {"shape": None}), ErrorCode.MISSING_FIELD, "exactly one of"),
+        (rpc("goto-shape", {"shape": "a", "entry": 1}), ErrorCode.CONFLICTING_FIELDS,
          "got shape and entry"),
-        ({"op": "goto-shape", "shape": "a", "speed": 1}, ErrorCode.UNKNOWN_FIELD, "'speed'"),
-        ({"op": "goto-shape", "entry": -1}, ErrorCode.OUT_OF_RANGE, "entry"),
-        ({"op": "goto-shape", "entry": 1.5}, ErrorCode.BAD_TYPE, "expected an integer"),
-        ({"op": "goto-shape", "entry": True}, ErrorCode.BAD_TYPE, "expected an integer"),
-        ({"op": "goto-shape", "shape": "a", "duration_s": -1}, ErrorCode.OUT_OF_RANGE,
+        (rpc("goto-shape", {"shape": "a", "speed": 1}), ErrorCode.UNKNOWN_FIELD, "'speed'"),
+        (rpc("goto-shape", {"entry": -1}), ErrorCode.OUT_OF_RANGE, "entry"),
+        (rpc("goto-shape", {"entry": 1.5}), ErrorCode.BAD_TYPE, "expected an integer"),
+        (rpc("goto-shape", {"entry": True}), ErrorCode.BAD_TYPE, "expected an integer"),
+        (rpc("goto-shape", {"shape": "a", "duration_s": -1}), ErrorCode.OUT_OF_RANGE,
          "duration_s"),
-        ({"op": "goto-shape", "shape": "a", "duration_s": 601}, ErrorCode.OUT_OF_RANGE,
+        (rpc("goto-shape", {"shape": "a", "duration_s": 601}), ErrorCode.OUT_OF_RANGE,
          "duration_s"),
-        ({"op": "goto-shape", "shape": "a", "duration_s": "2"}, ErrorCode.BAD_TYPE,
+        (rpc("goto-shape", {"shape": "a", "duration_s": "2"}), ErrorCode.BAD_TYPE,
          "expected a number"),
-        ({"op": "goto-shape", "shape": "a", "takeover": 1}, ErrorCode.BAD_TYPE, "true or false"),
-        ({"op": "goto-shape", "angles": [0.0] * 23}, ErrorCode.OUT_OF_RANGE,
+        (rpc("goto-shape", {"shape": "a", "takeover": 1}), ErrorCode.BAD_TYPE, "true or false"),
+        (rpc("goto-shape", {"angles": [0.0] * 23}), ErrorCode.OUT_OF_RANGE,
          "expected 24 joint angles, got 23"),
-        ({"op": "goto-shape", "angles": [0.0] * 25}, ErrorCode.OUT_OF_RANGE, "at most 24"),
-        ({"op": "goto-shape", "angles": "0,0"}, ErrorCode.BAD_TYPE, "expected a list"),
-        ({"op": "goto-shape", "angles": angles_with(5, 0.437)}, ErrorCode.OUTSIDE_LIMITS,
+        (rpc("goto-shape", {"angles": [0.0] * 25}), ErrorCode.OUT_OF_RANGE, "at most 24"),
+        (rpc("goto-shape", {"angles": "0,0"}), ErrorCode.BAD_TYPE, "expected a list"),
+        (rpc("goto-shape", {"angles": angles_with(5, 0.437)}), ErrorCode.OUTSIDE_LIMITS,
          "angles[5]: 0.437 rad outside the joint limits"),
-        ({"op": "goto-shape", "angles": angles_with(23, -0.5)}, ErrorCode.OUTSIDE_LIMITS,
+        (rpc("goto-shape", {"angles": angles_with(23, -0.5)}), ErrorCode.OUTSIDE_LIMITS,
          "angles[23]"),
-        ({"op": "goto-shape", "angles": angles_with(0, 1e300)}, ErrorCode.OUTSIDE_LIMITS,
+        (rpc("goto-shape", {"angles": angles_with(0, 1e300)}), ErrorCode.OUTSIDE_LIMITS,
          "angles[0]"),
-        ({"op": "goto-shape", "angles": angles_with(2, None)}, ErrorCode.BAD_TYPE, "angles[2]"),
-        ({"op": "goto-shape", "angles": angles_with(2, "0")}, ErrorCode.BAD_TYPE, "angles[2]"),
-        ({"op": "goto-shape", "angles": angles_with(2, False)}, ErrorCode.BAD_TYPE, "angles[2]"),
-        ({"op": "goto-shape", "surface": "sphere"}, ErrorCode.BAD_TYPE, "expected an object"),
-        ({"op": "goto-shape", "surface": {"kind": "torus"}}, ErrorCode.OUT_OF_RANGE,
+        (rpc("goto-shape", {"angles": angles_with(2, None)}), ErrorCode.BAD_TYPE, "angles[2]"),
+        (rpc("goto-shape", {"angles": angles_with(2, "0")}), ErrorCode.BAD_TYPE, "angles[2]"),
+        (rpc("goto-shape", {"angles": angles_with(2, False)}), ErrorCode.BAD_TYPE, "angles[2]"),
+        (rpc("goto-shape", {"surface": "sphere"}), ErrorCode.BAD_TYPE, "expected an object"),
+        (rpc("goto-shape", {"surface": {"kind": "torus"}}), ErrorCode.OUT_OF_RANGE,
          "surface.kind"),
-        ({"op": "goto-shape", "surface": {"kind": "sphere"}}, ErrorCode.MISSING_FIELD, "'rho'"),
-        ({"op": "goto-shape", "surface": {"kind": "sphere", "rho": 1, "A": 2}},
+        (rpc("goto-shape", {"surface": {"kind": "sphere"}}), ErrorCode.MISSING_FIELD, "'rho'"),
+        (rpc("goto-shape", {"surface": {"kind": "sphere", "rho": 1, "A": 2}}),
          ErrorCode.UNKNOWN_FIELD, "'A'"),
-        ({"op": "goto-shape", "surface": {"kind": "sphere", "rho": 1e5}},
+        (rpc("goto-shape", {"surface": {"kind": "sphere", "rho": 1e5}}),
          ErrorCode.OUT_OF_RANGE, "surface.rho"),
-        ({"op": "play"}, ErrorCode.MISSING_FIELD, "'shapes'"),
-        ({"op": "play", "shapes": []}, ErrorCode.OUT_OF_RANGE, "at least one"),
-        ({"op": "play", "shapes": ["a", 3]}, ErrorCode.BAD_TYPE, "shapes[1]"),
-        ({"op": "play", "shapes": ["a"] * 1001}, ErrorCode.OUT_OF_RANGE, "at most 1000"),
-        ({"op": "play", "shapes": ["a"], "dwell_s": -0.1}, ErrorCode.OUT_OF_RANGE, "dwell_s"),
-        ({"op": "play", "shapes": ["a"], "loop": "yes"}, ErrorCode.BAD_TYPE, "loop"),
-        ({"op": "stream-shapes"}, ErrorCode.MISSING_FIELD, "exactly one of"),
-        ({"op": "stream-shapes", "angles": angles_with(7, 0.44)}, ErrorCode.OUTSIDE_LIMITS,
+        (rpc("play"), ErrorCode.MISSING_FIELD, "'shapes'"),
+        (rpc("play", {"shapes": []}), ErrorCode.OUT_OF_RANGE, "at least one"),
+        (rpc("play", {"shapes": ["a", 3]}), ErrorCode.BAD_TYPE, "shapes[1]"),
+        (rpc("play", {"shapes": ["a"] * 1001}), ErrorCode.OUT_OF_RANGE, "at most 1000"),
+        (rpc("play", {"shapes": ["a"], "dwell_s": -0.1}), ErrorCode.OUT_OF_RANGE, "dwell_s"),
+        (rpc("play", {"shapes": ["a"], "loop": "yes"}), ErrorCode.BAD_TYPE, "loop"),
+        (rpc("stream-shapes"), ErrorCode.MISSING_FIELD, "exactly one of"),
+        (rpc("stream-shapes", {"angles": angles_with(7, 0.44)}), ErrorCode.OUTSIDE_LIMITS,
          "angles[7]"),
-        ({"op": "stream-shapes", "shape": "a", "duration_s": 1}, ErrorCode.UNKNOWN_FIELD,
+        (rpc("stream-shapes", {"shape": "a", "duration_s": 1}), ErrorCode.UNKNOWN_FIELD,
          "'duration_s'"),
-        ({"op": "set-gains"}, ErrorCode.MISSING_FIELD, "at least one of kp, ki, kd"),
-        ({"op": "set-gains", "kp": -1}, ErrorCode.OUT_OF_RANGE, "kp"),
-        ({"op": "set-gains", "kd": 1e4}, ErrorCode.OUT_OF_RANGE, "kd"),
-        ({"op": "set-gains", "kp": [1.0] * 23}, ErrorCode.OUT_OF_RANGE, "expected 24 values"),
-        ({"op": "set-gains", "ki": [1.0] * 23 + [-1.0]}, ErrorCode.OUT_OF_RANGE, "ki[23]"),
-        ({"op": "set-gains", "kp": 1, "axes": [24]}, ErrorCode.OUT_OF_RANGE, "axes[0]"),
-        ({"op": "set-gains", "kp": 1, "axes": [1, 1]}, ErrorCode.OUT_OF_RANGE, "twice"),
-        ({"op": "set-gains", "kp": 1, "axes": []}, ErrorCode.OUT_OF_RANGE, "at least one"),
-        ({"op": "set-gains", "kp": [1.0] * 24, "axes": [1]}, ErrorCode.CONFLICTING_FIELDS,
+        (rpc("set-gains"), ErrorCode.MISSING_FIELD, "at least one of kp, ki, kd"),
+        (rpc("set-gains", {"kp": -1}), ErrorCode.OUT_OF_RANGE, "kp"),
+        (rpc("set-gains", {"kd": 1e4}), ErrorCode.OUT_OF_RANGE, "kd"),
+        (rpc("set-gains", {"kp": [1.0] * 23}), ErrorCode.OUT_OF_RANGE, "expected 24 values"),
+        (rpc("set-gains", {"ki": [1.0] * 23 + [-1.0]}), ErrorCode.OUT_OF_RANGE, "ki[23]"),
+        (rpc("set-gains", {"kp": 1, "axes": [24]}), ErrorCode.OUT_OF_RANGE, "axes[0]"),
+        (rpc("set-gains", {"kp": 1, "axes": [1, 1]}), ErrorCode.OUT_OF_RANGE, "twice"),
+        (rpc("set-gains", {"kp": 1, "axes": []}), ErrorCode.OUT_OF_RANGE, "at least one"),
+        (rpc("set-gains", {"kp": [1.0] * 24, "axes": [1]}), ErrorCode.CONFLICTING_FIELDS,
          "axes"),
-        ({"op": "subscribe", "rate_hz": 0}, ErrorCode.OUT_OF_RANGE, "rate_hz"),
-        ({"op": "subscribe", "rate_hz": 101}, ErrorCode.OUT_OF_RANGE, "rate_hz"),
+        (rpc("subscribe", {"rate_hz": 0}), ErrorCode.OUT_OF_RANGE, "rate_hz"),
+        (rpc("subscribe", {"rate_hz": 101}), ErrorCode.OUT_OF_RANGE, "rate_hz"),
     ],
 )
 def test_refused_with_code(obj: dict[str, Any], code: ErrorCode, fragment: str) -> None:
@@ -192,7 +200,7 @@ def test_refused_with_code(obj: dict[str, Any], code: ErrorCode, fragment: str) 
     assert err.code is code, err
     assert fragment in err.message
     reply = err.reply()
-    assert reply["ok"] is False and reply["error"]["code"] == code.value
+    assert ("result" in reply) is False and reply["error"]["data"]["code"] == code.value
     if not isinstance(obj.get("id"), (bool, list)) and obj["id"] == 42:
         assert reply["id"] == 42  # the id is echoed whenever it was readable
 
@@ -253,3 +261,22 @@ def test_rate_limiter_allows_jitter_refuses_flood() -> None:
     # a flood at 1 kHz: about 100/s get through
     allowed = sum(rl.allow(t + 1 + i * 0.001) for i in range(1000))
     assert 95 <= allowed <= 115
+
+
+def test_notification_is_served_without_reply_and_codes_are_json_rpc() -> None:
+    note = parse({"jsonrpc": "2.0", "method": "stream-shapes", "params": {"shape": "a"}})
+    assert note == api.StreamShapes(shape="a") and not note.wants_reply
+    assert "id" not in api.request_to_json(note)
+    null_id = parse({"jsonrpc": "2.0", "method": "status", "id": None})
+    assert null_id.wants_reply and api.request_to_json(null_id)["id"] is None
+    assert parse({"jsonrpc": "2.0", "method": "status", "id": 1}) == api.Status(id=1)
+    # every code has a JSON-RPC integer: the reserved ones where JSON-RPC names the case
+    assert set(api.RPC_CODES) == set(ErrorCode)
+    assert api.RPC_CODES[ErrorCode.MALFORMED] == -32700
+    assert api.RPC_CODES[ErrorCode.UNKNOWN_OP] == -32601
+    assert api.RPC_CODES[ErrorCode.OUTSIDE_LIMITS] == -32602
+    own = [c for c in api.RPC_CODES.values() if -32099 <= c <= -32000]
+    assert len(own) == len(set(own))  # the daemon's own codes are told apart by number
+    reply = api.error_reply(3, ErrorCode.BUSY, "x")
+    assert api.error_code_of(reply) is ErrorCode.BUSY
+    assert api.error_code_of(api.ok_reply(3, {})) is None

@@ -125,4 +125,4 @@ async def test_ctl_against_server(tmp_path: Path, capsys: pytest.CaptureFixture[
         feeder = asyncio.create_task(feed())
         events = await asyncio.to_thread(client_session)
         feeder.cancel()
-        assert events and all(e["event"] == "telemetry" for e in events)
+        assert events and all(e["method"] == "telemetry" for e in events)

@@ -14,7 +14,7 @@ import pytest
 
 from fo_firmware_host.daemon.config import ApiSettings, TcpListener
 from fo_firmware_host.daemon.server import ApiServer, ApiServerError
-from tests.daemon.conftest import LIMITS, WAIT_S, FakeHandler, LineClient
+from tests.daemon.conftest import LIMITS, WAIT_S, FakeHandler, LineClient, rpc
 
 TOKEN = "0123456789abcdef-token"
 
@@ -34,28 +34,30 @@ async def test_socket_mode_requests_and_errors(handler: FakeHandler,
         assert stat.S_ISSOCK(st.st_mode)
         assert stat.S_IMODE(st.st_mode) == 0o660
         c = await LineClient.unix(settings.socket)
-        status = await c.call({"op": "status", "id": 1})
-        assert status["ok"] and status["id"] == 1
+        status = await c.call(rpc("status", {}, id=1))
+        assert "result" in status and status["id"] == 1
         assert status["result"]["state"] == "idle"
         assert status["result"]["api"]["clients"] == 1
         # malformed line: an error, the connection stays usable
         await c.send_raw(b"{not json\n")
         err = await c.reply()
-        assert err == {"id": None, "ok": False, "error": {"code": "malformed",
-                                                          "message": err["error"]["message"]}}
+        assert err == {"jsonrpc": "2.0", "id": None,
+                       "error": {"code": -32700, "message": err["error"]["message"],
+                                 "data": {"code": "malformed"}}}
         await c.send_raw(b"\n   \n")  # blank lines are ignored
-        nan = await c.call({"op": "goto-shape", "id": 2, "angles": [0.0] * 23 + [0.5]})
-        assert nan["error"]["code"] == "outside-limits" and nan["id"] == 2
-        await c.send_raw(b'{"op": "set-gains", "id": 3, "kp": NaN}\n')
-        assert (await c.reply())["error"]["code"] == "not-finite"
+        nan = await c.call(rpc("goto-shape", {"angles": [0.0] * 23 + [0.5]}, id=2))
+        assert nan["error"]["data"]["code"] == "outside-limits" and nan["id"] == 2
+        await c.send_raw(b'{"jsonrpc": "2.0", "method": "set-gains", "id": 3, '
+                         b'"params": {"kp": NaN}}\n')
+        assert (await c.reply())["error"]["data"]["code"] == "not-finite"
         # handler refusals: ApiError keeps its code, FOError -> bad-state, else internal
-        r = await c.call({"op": "load-table", "id": 4, "table": "missing.fot"})
-        assert r["error"]["code"] == "not-found" and r["id"] == 4
-        r = await c.call({"op": "load-table", "id": 5, "table": "boom.fot"})
-        assert r["error"]["code"] == "internal" and "disk on fire" in r["error"]["message"]
-        assert (await c.call({"op": "enable", "id": 6}))["ok"]
-        r = await c.call({"op": "enable", "id": 7})
-        assert r["error"]["code"] == "bad-state" and "not allowed" in r["error"]["message"]
+        r = await c.call(rpc("load-table", {"table": "missing.fot"}, id=4))
+        assert r["error"]["data"]["code"] == "not-found" and r["id"] == 4
+        r = await c.call(rpc("load-table", {"table": "boom.fot"}, id=5))
+        assert r["error"]["data"]["code"] == "internal" and "disk on fire" in r["error"]["message"]
+        assert "result" in (await c.call(rpc("enable", {}, id=6)))
+        r = await c.call(rpc("enable", {}, id=7))
+        assert r["error"]["data"]["code"] == "bad-state" and "not allowed" in r["error"]["message"]
         # nothing invalid reached the handler
         ops = [type(req).__name__ for _, req in handler.requests]
         assert ops == ["Status", "LoadTable", "LoadTable", "Enable", "Enable"]
@@ -71,7 +73,7 @@ async def test_overlong_line_closes_the_connection(handler: FakeHandler,
         c = await LineClient.unix(settings.socket)
         await c.send_raw(b"x" * 70_000 + b"\n")
         err = await c.reply()
-        assert err["error"]["code"] == "malformed"
+        assert err["error"]["data"]["code"] == "malformed"
         assert await c.read() is None  # closed
         await c.close()
 
@@ -81,30 +83,30 @@ async def test_motion_ownership_and_takeover(handler: FakeHandler,
     async with ApiServer(handler, settings, LIMITS) as server:
         a = await LineClient.unix(settings.socket)
         b = await LineClient.unix(settings.socket)
-        assert (await a.call({"op": "goto-shape", "id": 1, "shape": "bowl"}))["ok"]
+        assert "result" in (await a.call(rpc("goto-shape", {"shape": "bowl"}, id=1)))
         assert server.ownership.owner == 1
-        r = await b.call({"op": "goto-shape", "id": 1, "shape": "dome"})
-        assert r["error"]["code"] == "busy"
-        r = await b.call({"op": "stream-shapes", "id": 2, "shape": "dome"})
-        assert r["error"]["code"] == "busy"
-        r = await b.call({"op": "set-gains", "id": 3, "kp": 10})
-        assert r["error"]["code"] == "busy"
-        assert (await b.call({"op": "status", "id": 4}))["ok"]  # status is never owned
-        assert (await a.call({"op": "goto-shape", "id": 2, "shape": "saddle"}))["ok"]
-        r = await b.call({"op": "stream-shapes", "id": 5, "shape": "dome", "takeover": True})
-        assert r["ok"] and server.ownership.owner == 2
+        r = await b.call(rpc("goto-shape", {"shape": "dome"}, id=1))
+        assert r["error"]["data"]["code"] == "busy"
+        r = await b.call(rpc("stream-shapes", {"shape": "dome"}, id=2))
+        assert r["error"]["data"]["code"] == "busy"
+        r = await b.call(rpc("set-gains", {"kp": 10}, id=3))
+        assert r["error"]["data"]["code"] == "busy"
+        assert "result" in (await b.call(rpc("status", {}, id=4)))  # status is never owned
+        assert "result" in (await a.call(rpc("goto-shape", {"shape": "saddle"}, id=2)))
+        r = await b.call(rpc("stream-shapes", {"shape": "dome", "takeover": True}, id=5))
+        assert "result" in r and server.ownership.owner == 2
         event = await a.read()
-        assert event == {"event": "motion-taken-over", "by": 2}
-        r = await a.call({"op": "goto-shape", "id": 3, "shape": "bowl"})
-        assert r["error"]["code"] == "busy"
+        assert event == {"jsonrpc": "2.0", "method": "motion-taken-over", "params": {"by": 2}}
+        r = await a.call(rpc("goto-shape", {"shape": "bowl"}, id=3))
+        assert r["error"]["data"]["code"] == "busy"
         # anyone may stop the display
-        assert (await a.call({"op": "disable", "id": 4}))["ok"]
+        assert "result" in (await a.call(rpc("disable", {}, id=4)))
         # motion over: a may claim without takeover
-        assert (await a.call({"op": "goto-shape", "id": 5, "shape": "bowl"}))["ok"]
+        assert "result" in (await a.call(rpc("goto-shape", {"shape": "bowl"}, id=5)))
         assert server.ownership.owner == 1
         await a.close()
         await wait_until(lambda: server.ownership.owner is None, "owner released")
-        assert (await b.call({"op": "goto-shape", "id": 6, "shape": "bowl"}))["ok"]
+        assert "result" in (await b.call(rpc("goto-shape", {"shape": "bowl"}, id=6)))
         await b.close()
     assert sorted(handler.gone) == [1, 2]
 
@@ -121,15 +123,17 @@ async def test_telemetry_subscription_and_drop_counting(handler: FakeHandler,
             return {"state": "enabled", "cycle": builds, "x": float("nan")}
 
         assert server.publish(0.0, build) == 0 and builds == 0  # no subscriber: not built
-        r = await c.call({"op": "subscribe", "id": 1, "rate_hz": 100})
+        r = await c.call(rpc("subscribe", {"rate_hz": 100}, id=1))
         assert r["result"] == {"subscribed": True, "rate_hz": 100.0}
         # 1 kHz publishing, 100 Hz subscriber: every 10th cycle is sent
         sent = sum(server.publish(i * 0.001, build) for i in range(100))
         assert sent == 10 and builds == 10
         events = [await c.read() for _ in range(10)]
-        assert [e["seq"] for e in events if e] == list(range(1, 11))
-        assert all(e and e["event"] == "telemetry" and e["dropped"] == 0 for e in events)
-        assert events[0] and events[0]["data"]["x"] is None  # NaN -> null
+        assert all(e and e["method"] == "telemetry" and "id" not in e for e in events)
+        params = [e["params"] for e in events if e]
+        assert [p["seq"] for p in params] == list(range(1, 11))
+        assert all(p["dropped"] == 0 for p in params)
+        assert params[0]["data"]["x"] is None  # NaN -> null
         # a client that does not read: its queue (16) fills, the rest is dropped and counted
         for i in range(100, 200):
             server.publish(i * 0.01, build)
@@ -142,9 +146,9 @@ async def test_telemetry_subscription_and_drop_counting(handler: FakeHandler,
             got.append(msg)
         server.publish(10.0, build)
         last = await c.read()
-        assert last and last["dropped"] == dropped
-        assert last["seq"] == 10 + 100 + 1  # seq counts offered events, gaps show drops
-        r = await c.call({"op": "unsubscribe", "id": 2})
+        assert last and last["params"]["dropped"] == dropped
+        assert last["params"]["seq"] == 10 + 100 + 1  # seq counts offered events, gaps show drops
+        r = await c.call(rpc("unsubscribe", {}, id=2))
         assert r["result"]["was_subscribed"] is True
         assert server.publish(20.0, build) == 0
         await c.close()
@@ -154,9 +158,9 @@ async def test_stream_rate_limit(handler: FakeHandler, settings: ApiSettings) ->
     async with ApiServer(handler, settings, LIMITS, stream_hz=1.0):
         c = await LineClient.unix(settings.socket)
         for i in range(10):
-            await c.send({"op": "stream-shapes", "id": i, "shape": "a"})
+            await c.send(rpc("stream-shapes", {"shape": "a"}, id=i))
         replies = [await c.reply() for _ in range(10)]
-        codes = [r["error"]["code"] if not r["ok"] else "ok" for r in replies]
+        codes = [r["error"]["data"]["code"] if "error" in r else "ok" for r in replies]
         assert codes.count("ok") >= 1
         assert "rate-limited" in codes
         await c.close()
@@ -171,7 +175,7 @@ async def test_stale_socket_replaced_live_socket_and_plain_file_refused(
     stale.close()  # leaves the file, nobody listening
     async with ApiServer(handler, settings, LIMITS):
         c = await LineClient.unix(settings.socket)
-        assert (await c.call({"op": "status"}))["ok"]
+        assert "result" in (await c.call(rpc("status")))
         await c.close()
         with pytest.raises(ApiServerError, match="another daemon is listening"):
             await ApiServer(FakeHandler(), settings, LIMITS).start()
@@ -194,20 +198,20 @@ async def test_tcp_listener_needs_the_token(handler: FakeHandler, settings: ApiS
     async with ApiServer(handler, cfg, LIMITS) as server:
         assert server.tcp_port
         c = await LineClient.tcp(server.tcp_port)
-        r = await c.call({"op": "status", "id": 1})
-        assert r["error"]["code"] == "unauthorized"
-        assert (await c.call({"op": "auth", "id": 2, "token": TOKEN}))["ok"]
-        assert (await c.call({"op": "status", "id": 3}))["ok"]
+        r = await c.call(rpc("status", {}, id=1))
+        assert r["error"]["data"]["code"] == "unauthorized"
+        assert "result" in (await c.call(rpc("auth", {"token": TOKEN}, id=2)))
+        assert "result" in (await c.call(rpc("status", {}, id=3)))
         await c.close()
         bad = await LineClient.tcp(server.tcp_port)
-        r = await bad.call({"op": "auth", "id": 1, "token": "guess"})
-        assert r["error"]["code"] == "unauthorized"
+        r = await bad.call(rpc("auth", {"token": "guess"}, id=1))
+        assert r["error"]["data"]["code"] == "unauthorized"
         assert await bad.read() is None
         await bad.close()
         # the Unix socket needs no token
         u = await LineClient.unix(settings.socket)
-        assert (await u.call({"op": "status"}))["ok"]
-        assert (await u.call({"op": "auth", "token": "anything"}))["ok"]
+        assert "result" in (await u.call(rpc("status")))
+        assert "result" in (await u.call(rpc("auth", {"token": "anything"})))
         await u.close()
     assert [type(req).__name__ for _, req in handler.requests] == ["Status", "Status"]
 
@@ -218,11 +222,11 @@ async def test_close_with_clients_connected_is_bounded(handler: FakeHandler,
     await server.start()
     clients = [await LineClient.unix(settings.socket) for _ in range(3)]
     for c in clients:
-        assert (await c.call({"op": "subscribe", "rate_hz": 50}))["ok"]
+        assert "result" in (await c.call(rpc("subscribe", {"rate_hz": 50})))
     await asyncio.wait_for(server.close(), WAIT_S * 2)
     for c in clients:
         while (msg := await c.read()) is not None:
-            assert "event" in msg
+            assert msg["method"] == "telemetry"
         await c.close()
     assert sorted(handler.gone) == [1, 2, 3]
     assert not Path(settings.socket).exists()
@@ -256,14 +260,29 @@ async def test_estop_gets_through_at_the_client_limit(handler: FakeHandler,
         try:
             await wait_until(lambda: len(server.clients) == MAX_CLIENTS, "the limit reached")
             late = await LineClient.unix(settings.socket)
-            r = await late.call({"op": "status", "id": 1})  # not served beyond the limit
-            assert r["error"]["code"] == "overloaded" and "only estop" in r["error"]["message"]
+            r = await late.call(rpc("status", {}, id=1))  # not served beyond the limit
+            assert r["error"]["data"]["code"] == "overloaded"
+            assert "only estop" in r["error"]["message"]
             await late.close()
             stop = await LineClient.unix(settings.socket)
-            r = await stop.call({"op": "estop", "id": 2})
-            assert r["ok"] and r["id"] == 2
+            r = await stop.call(rpc("estop", {}, id=2))
+            assert "result" in r and r["id"] == 2
             await stop.close()
             assert [type(req).__name__ for _, req in handler.requests] == ["Estop"]
         finally:
             for c in idle:
                 await c.close()
+
+
+async def test_notifications_get_no_reply_but_errors_are_reported(
+    handler: FakeHandler, settings: ApiSettings
+) -> None:
+    async with ApiServer(handler, settings, LIMITS):
+        c = await LineClient.unix(settings.socket)
+        await c.send({"jsonrpc": "2.0", "method": "status"})  # a notification: served, silent
+        await c.send({"jsonrpc": "2.0", "method": "goto-shape", "params": {"shape": 3}})
+        r = await c.reply()  # the refusal of the second (its id was absent: null)
+        assert r["id"] is None and r["error"]["data"]["code"] == "bad-type"
+        assert (await c.call(rpc("status", {}, id=9)))["id"] == 9  # nothing else came between
+        assert [type(req).__name__ for _, req in handler.requests] == ["Status", "Status"]
+        await c.close()

@@ -25,7 +25,7 @@ from fo_firmware_host.emulated import daemon_config, data_dir
 from fo_firmware_host.tables import read_table
 from protocol import codec
 from protocol.schema import AxisMode, Command, FaultBit
-from tests.daemon.conftest import LineClient
+from tests.daemon.conftest import LineClient, rpc
 from tests.daemon.service_harness import (
     error,
     ok,
@@ -89,8 +89,8 @@ async def test_corrupt_table_is_refused(tmp_path: Path) -> None:
     (tables / "bad.fot").write_bytes(bytes(data))
     cfg = daemon_config(tmp_path, tables=tables, table="good.fot")
     async with running(tmp_path, cfg=cfg) as (daemon, c):
-        reply = await c.call({"op": "load-table", "table": "bad.fot"})
-        assert reply["error"]["code"] == "bad-state" and "CRC" in reply["error"]["message"]
+        reply = await c.call(rpc("load-table", {"table": "bad.fot"}))
+        assert reply["error"]["data"]["code"] == "bad-state" and "CRC" in reply["error"]["message"]
         assert daemon.motion.index is not None and daemon.motion.index.name == "good.fot"  # kept
 
 
@@ -104,7 +104,7 @@ async def test_ownership_and_takeover(tmp_path: Path) -> None:
             assert await error(c2, op="goto-shape", shape="dome") == "busy"
             await ok(c2, op="goto-shape", shape="dome", takeover=True)
             msg = await c1.read()
-            assert msg is not None and msg.get("event") == "motion-taken-over"
+            assert msg is not None and msg.get("method") == "motion-taken-over"
             await ok(c2, op="estop")  # any client may stop
         finally:
             await c2.close()
