@@ -3,6 +3,7 @@
     plot     matplotlib: pictures (``fo solve ... --plot``, the demo's picture)
     cluster  dask[distributed]: ``fo solve table --scheduler tcp://...``
     scipy    scipy: the FK bounded fallback and the SLSQP solver baseline
+    web      aiohttp: ``fo daemon --web`` (the live page and the WebSocket API)
 
 The core (link, control, daemon, calibration, IK with casadi) needs none of them.
 """

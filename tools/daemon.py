@@ -5,6 +5,7 @@
     fo daemon --link serial:///dev/pts/5 --socket /tmp/fo/daemon.sock --tables DIR --table T.fot
     fo daemon --config daemon.toml --realtime --cpus 1  SCHED_FIFO, memory locked, GC out of
                                                        the cycle (over the config's [realtime])
+    fo daemon --link emu:// --web 127.0.0.1:8080       plus the live page and the WebSocket API
 
 Logs go to stderr (journald-friendly). SIGTERM stops cleanly (ramp down,
 motors off, telemetry flushed, exit 0); SIGHUP reloads the table; SIGUSR1 is
@@ -24,11 +25,23 @@ if TYPE_CHECKING:
     from fo_firmware_host.daemon.config import DaemonConfig
 
 
+def _listen(text: str) -> str:
+    from fo_firmware_host.daemon.config import parse_listen
+
+    try:
+        parse_listen(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def _config(args: argparse.Namespace) -> DaemonConfig:
     from fo_firmware_host.daemon.config import (
         DaemonConfig,
         TelemetrySettings,
+        WebSettings,
         load_config,
+        parse_listen,
     )
 
     cfg = load_config(args.config) if args.config else DaemonConfig()
@@ -46,6 +59,12 @@ def _config(args: argparse.Namespace) -> DaemonConfig:
         cfg = replace(cfg, telemetry=replace(cfg.telemetry, directory=Path(args.telemetry)))
     if args.no_telemetry:
         cfg = replace(cfg, telemetry=TelemetrySettings(enabled=False))
+    if args.web:
+        host, port = parse_listen(args.web)
+        web = replace(cfg.web or WebSettings(), host=host, port=port)
+        if (why := web.check()) is not None:
+            raise SystemExit(f"fo daemon --web {args.web}: {why}")
+        cfg = replace(cfg, web=web)
     return cfg
 
 
@@ -76,6 +95,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--calibration", metavar="FILE", help="calibration file over the config's")
     p.add_argument("--telemetry", metavar="DIR", help="telemetry directory over the config's")
     p.add_argument("--no-telemetry", action="store_true", help="record no telemetry")
+    p.add_argument("--web", metavar="HOST:PORT", type=_listen,
+                   help="serve the live page and the WebSocket API there (over [web] listen; "
+                        "a non-loopback HOST needs the config's [web] token)")
     p.add_argument("--shape-hz", type=float, default=25.0,
                    help="live-shape (forward kinematics) rate, Hz; 0 disables (default 25)")
     p.add_argument("--no-correction", action="store_true",

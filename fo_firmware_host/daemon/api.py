@@ -372,9 +372,14 @@ class Unsubscribe(Request):
     """Stop this client's telemetry stream."""
 
 
+@dataclass(frozen=True, kw_only=True)
+class View(Request):
+    """What the 3D view draws: wanted surface, predicted and measured node poses, shape list."""
+
+
 AnyRequest = (
     Status | Enable | Disable | Estop | ClearFault | Auth | LoadTable | GotoShape | Play
-    | StreamShapes | SetGains | Subscribe | Unsubscribe
+    | StreamShapes | SetGains | Subscribe | Unsubscribe | View
 )
 
 #: op name -> request class.
@@ -392,6 +397,7 @@ OPS: Final[dict[str, type[Request]]] = {
     "set-gains": SetGains,
     "subscribe": Subscribe,
     "unsubscribe": Unsubscribe,
+    "view": View,
 }
 OP_OF: Final[dict[type[Request], str]] = {cls: op for op, cls in OPS.items()}
 SERVER_OPS: Final[frozenset[type[Request]]] = frozenset({Auth, Subscribe, Unsubscribe})
@@ -882,6 +888,7 @@ __all__ = [
     "Subscribe",
     "SurfaceTarget",
     "Unsubscribe",
+    "View",
     "check_joint_targets",
     "decode_line",
     "encode_message",

@@ -24,6 +24,8 @@ naming the file and the key::
                   max_bytes = 2_000_000_000, queue_cycles = 16384
     [realtime]    policy = "" | "fifo" | "rr", priority = 20, cpus = [],
                   lock_memory = false, gc = false     (opt-in; refusals are warnings)
+    [web]         listen = "127.0.0.1:8080", token_file = "" | token = "", client_queue = 64
+                  (absent: no web server; a token is required unless listen is loopback)
 """
 
 from __future__ import annotations
@@ -126,6 +128,53 @@ class ApiSettings:
 
 
 @dataclass(frozen=True)
+class WebSettings:
+    """The web page and WebSocket API (``[web]`` or ``fo daemon --web HOST:PORT``)."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+    token: str = field(default="", repr=False)
+    """Required whenever ``host`` is not a loopback address ("" = none: loopback only)."""
+    client_queue: int = 64
+    """Messages queued per WebSocket client; a client that lets it fill is dropped."""
+
+    @property
+    def loopback(self) -> bool:
+        return is_loopback(self.host)
+
+    def check(self) -> str | None:
+        """Why these settings are refused (None: fine)."""
+        if not self.loopback and len(self.token) < MIN_TOKEN_LEN:
+            return (f"{self.host} is not a loopback address: the web server then needs a token "
+                    f"of >= {MIN_TOKEN_LEN} characters ([web] token or token_file)")
+        return None
+
+
+def is_loopback(host: str) -> bool:
+    """True for a loopback IP address or ``localhost``."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:8080`` for IPv6) -> (host, port); ValueError with the reason."""
+    host, sep, port_s = text.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not sep or not host or not port_s.isdigit() or not 0 <= int(port_s) <= 65535:
+        raise ValueError(f"{text!r} is not HOST:PORT (e.g. 127.0.0.1:8080; port 0..65535)")
+    if host != "localhost":
+        try:
+            ipaddress.ip_address(host)
+        except ValueError:
+            raise ValueError(f"{host!r} is not an IP address (or localhost)") from None
+    return host, int(port_s)
+
+
+@dataclass(frozen=True)
 class TelemetrySettings:
     """Per-cycle recording to a rotating set of .npy chunks."""
 
@@ -172,6 +221,8 @@ class DaemonConfig:
     api: ApiSettings = field(default_factory=ApiSettings)
     telemetry: TelemetrySettings = TelemetrySettings()
     realtime: RealtimeSettings = RealtimeSettings()
+    web: WebSettings | None = None
+    """None: no web server (the default)."""
     source: Path | None = None
     """The file this was loaded from (None for the built-in defaults)."""
 
@@ -278,15 +329,7 @@ def _mode(sec: _Section, key: str, default: int) -> int:
     return raw
 
 
-def _tcp(sec: _Section, base: Path) -> TcpListener:
-    host = sec.string("host", "127.0.0.1")
-    try:
-        loopback = ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        raise sec.error("host", f"{host!r} is not an IP address (use 127.0.0.1 or ::1)") from None
-    if not loopback:
-        raise sec.error("host", f"{host} is not a loopback address: the API is local only")
-    port = sec.number("port", 7878, 1, 65535, integer=True)
+def _token(sec: _Section, base: Path) -> str:
     token = sec.string("token", "")
     token_file = sec.string("token_file", "")
     if token and token_file:
@@ -297,6 +340,34 @@ def _tcp(sec: _Section, base: Path) -> TcpListener:
             token = tpath.read_text().strip()
         except OSError as exc:
             raise sec.error("token_file", f"cannot read {tpath}: {exc.strerror or exc}") from None
+    if token and len(token) < MIN_TOKEN_LEN:
+        raise sec.error("token", f"needs a token of >= {MIN_TOKEN_LEN} characters")
+    return token
+
+
+def _web(sec: _Section, base: Path) -> WebSettings:
+    try:
+        host, port = parse_listen(sec.string("listen", "127.0.0.1:8080"))
+    except ValueError as exc:
+        raise sec.error("listen", str(exc)) from None
+    web = WebSettings(host, port, _token(sec, base),
+                      sec.number("client_queue", 64, 4, 65536, integer=True))
+    if (why := web.check()) is not None:
+        raise sec.error("listen", why)
+    sec.done()
+    return web
+
+
+def _tcp(sec: _Section, base: Path) -> TcpListener:
+    host = sec.string("host", "127.0.0.1")
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        raise sec.error("host", f"{host!r} is not an IP address (use 127.0.0.1 or ::1)") from None
+    if not loopback:
+        raise sec.error("host", f"{host} is not a loopback address: the API is local only")
+    port = sec.number("port", 7878, 1, 65535, integer=True)
+    token = _token(sec, base)
     if len(token) < MIN_TOKEN_LEN:
         raise sec.error("token", f"a TCP listener needs a token of >= {MIN_TOKEN_LEN} characters")
     sec.done()
@@ -387,9 +458,11 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
     if (sec := top.section("realtime")) is not None:
         realtime = _realtime(sec)
 
+    web = _web(sec, base) if (sec := top.section("web")) is not None else None
+
     top.done()
     return DaemonConfig(link, module, calibration, tables, table, limits, control, api, telemetry,
-                        realtime)
+                        realtime, web)
 
 
 def _realtime(sec: _Section) -> RealtimeSettings:
@@ -437,7 +510,10 @@ __all__ = [
     "RealtimeSettings",
     "TcpListener",
     "TelemetrySettings",
+    "WebSettings",
     "default_socket_path",
+    "is_loopback",
     "load_config",
     "parse_config",
+    "parse_listen",
 ]

@@ -136,4 +136,44 @@ async def stream_shapes(daemon: Daemon, client: ClientInfo, request: api.StreamS
     return result
 
 
-__all__ = ["HANDLERS", "INTENT_TIMEOUT_S"]
+VIEW_GRID = 13
+"""Surface samples per side in the ``view`` reply."""
+
+
+@HANDLERS.serves(api.View)
+async def view(daemon: Daemon, client: ClientInfo, request: api.View) -> Result:
+    motion = daemon.motion.player.motion
+    target = motion.target
+    index = daemon.motion.index
+    report = daemon.live.report
+    predicted = target.solution.nodes if target is not None and target.solution else None
+    measured = report.nodes if report is not None and report.ok else None
+    out: dict[str, Any] = {
+        "state": daemon.sm.state.value,
+        "motion": motion.kind,
+        "target": target.label if target is not None else None,
+        "shapes": index.table.names() if index is not None else [],
+        "predicted": None if predicted is None else np.asarray(predicted).tolist(),
+        "measured": None if measured is None else np.asarray(measured).tolist(),
+        "surface": None,
+    }
+    nodes = predicted if predicted is not None else measured
+    if target is not None and target.shape is not None and nodes is not None:
+        out["surface"] = surface_grid(target.shape.surface(), np.asarray(nodes))
+    return out
+
+
+def surface_grid(surface: Any, nodes: np.ndarray, n: int = VIEW_GRID) -> dict[str, Any]:
+    """The wanted surface sampled over the nodes' footprint (m), its height offset fitted to
+    the nodes (the view draws its shape; the errors are in ``status.shape``)."""
+    lo, hi = nodes[:, :2].min(axis=0), nodes[:, :2].max(axis=0)
+    pad = 0.15 * (hi - lo)
+    xs = np.linspace(lo[0] - pad[0], hi[0] + pad[0], n)
+    ys = np.linspace(lo[1] - pad[1], hi[1] + pad[1], n)
+    gx, gy = np.meshgrid(xs, ys)
+    z = np.asarray(surface.height(gx, gy), dtype=np.float64)
+    offset = float(np.mean(nodes[:, 2] - surface.height(nodes[:, 0], nodes[:, 1])))
+    return {"x": xs.tolist(), "y": ys.tolist(), "z": (z + offset).tolist()}
+
+
+__all__ = ["HANDLERS", "INTENT_TIMEOUT_S", "surface_grid"]

@@ -121,6 +121,7 @@ class Connection:
         self.dropped = 0
         self.drop_when_full = drop_when_full
         """Set for a client that must be dropped, not waited for, when its queue is full."""
+        self.dropping = False
 
     def offer(self, message: str) -> bool:
         """Queue a message without waiting; if there is no room count it as dropped."""
@@ -128,9 +129,10 @@ class Connection:
             self.queue.put_nowait(message)
         except asyncio.QueueFull:
             self.dropped += 1
-            if self.drop_when_full is not None:
+            if self.drop_when_full is not None and not self.dropping:
                 log.warning("client %d (%s) stopped reading; dropping it", self.info.id,
                             self.info.peer)
+                self.dropping = True
                 self.drop_when_full()
             return False
         return True

@@ -49,7 +49,7 @@ import signal
 import time
 from collections.abc import Mapping
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -77,6 +77,9 @@ from fo_firmware_host.errors import BoardError, HostError, LinkError, LinkLost, 
 from fo_firmware_host.realtime import GcGuard, RealtimeGrant, RealtimeRequest, apply_realtime
 from fo_firmware_host.session import ModuleSession
 from protocol.errors import FileFormatError, FOError
+
+if TYPE_CHECKING:
+    from fo_firmware_host.daemon.web import WebServer
 
 log = logging.getLogger("fo.daemon")
 
@@ -123,6 +126,8 @@ class Daemon:
         self.supervisor = Supervisor(cfg.control, max_invalid=self.controller_config.max_invalid,
                                      max_saturated_s=self.controller_config.max_saturated_s)
         self.server: ApiServer | None = None
+        self.web: WebServer | None = None
+        """The web page and WebSocket API (when ``[web]`` or ``--web`` asks for it)."""
         self.telemetry: TelemetryWriter | None = None
         self.recorder = TickRecorder(cfg.module, None)
         self.session: ModuleSession | None = None
@@ -186,6 +191,15 @@ class Daemon:
         self.server = ApiServer(self, self.cfg.api, self.motion.request_limits,
                                 stream_hz=self.cfg.limits.stream_hz)
         await self.server.start()
+        if self.cfg.web is not None:
+            from fo_firmware_host.daemon.web import WebServer
+
+            try:
+                self.web = WebServer(self.server, self.cfg.web)
+                await self.web.start()
+            except BaseException:
+                await self.server.close()
+                raise
         tel = self.cfg.telemetry
         if tel.enabled:
             self.telemetry = TelemetryWriter(
@@ -549,6 +563,8 @@ class Daemon:
         self._intents.clear()
         if self.telemetry is not None:
             await asyncio.get_running_loop().run_in_executor(None, self.telemetry.close)
+        if self.web is not None:
+            await self.web.close()
         if self.server is not None:
             await self.server.close()
         if self.session is not None:

@@ -63,6 +63,7 @@ def refused(obj: Any) -> ApiError:
         (rpc("subscribe"), api.Subscribe(rate_hz=20.0)),
         (rpc("subscribe", {"rate_hz": 100}), api.Subscribe(rate_hz=100.0)),
         (rpc("unsubscribe"), api.Unsubscribe()),
+        (rpc("view"), api.View()),
     ],
 )
 def test_parsed(obj: dict[str, Any], expected: api.Request) -> None:
@@ -76,7 +77,7 @@ def test_parsed(obj: dict[str, Any], expected: api.Request) -> None:
 def test_every_op_is_covered() -> None:
     assert set(api.OPS) == {"status", "enable", "disable", "estop", "clear-fault", "auth",
                             "load-table", "goto-shape", "play", "stream-shapes", "set-gains",
-                            "subscribe", "unsubscribe"}
+                            "subscribe", "unsubscribe", "view"}
 
 
 @pytest.mark.parametrize(
