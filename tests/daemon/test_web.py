@@ -276,3 +276,26 @@ async def test_streaming_targets_at_100_hz_to_the_daemon(tmp_path: Path) -> None
             assert daemon.sm.state is State.ENABLED
         finally:
             await ws.close()
+
+
+async def test_view_has_the_surface_and_both_poses(tmp_path: Path) -> None:
+    import numpy as np
+
+    from tests.daemon.service_harness import ok, running, sim_sleep, wait_until
+
+    async with running(tmp_path, shape_hz=25.0) as (daemon, c):
+        empty = await ok(c, "view")
+        assert empty["target"] is None and empty["surface"] is None and "bowl" in empty["shapes"]
+        await ok(c, "enable")
+        await ok(c, "goto-shape", shape="bowl", duration_s=0.3)
+        await sim_sleep(daemon, 0.6)
+        await wait_until(lambda: daemon.live.report is not None and daemon.live.report.ok,
+                         what="a live-shape measurement")
+        v = await ok(c, "view")
+        assert v["target"] == "bowl" and v["motion"] == "hold"
+        predicted, measured = np.asarray(v["predicted"]), np.asarray(v["measured"])
+        assert predicted.shape == measured.shape == (9, 3)
+        assert np.abs(predicted - measured).max() < 0.005  # settled: within 5 mm
+        z = np.asarray(v["surface"]["z"])
+        assert z.shape == (len(v["surface"]["y"]), len(v["surface"]["x"]))
+        assert np.ptp(z) > 1e-3  # a bowl, not a plane
