@@ -19,7 +19,8 @@ Figures per phase (0 subscribers, then ``--subscribers``):
   0-subscriber phase's (the baseline, measured in the same run);
 - events the subscribers received vs expected, targets refused.
 
-    python bench/web.py [--json] [--seconds 5] [--subscribers 100] [--sub-hz 20]
+    python bench/web.py [--json] [--seconds 5] [--subscribers 100] [--sub-hz 20] [--realtime]
+                        [--link emu://]
 
 The machine may be shared: the figures say how loaded it was (``loadavg``).
 """
@@ -34,6 +35,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import subprocess
@@ -52,6 +54,8 @@ from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import State
 from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import daemon_config, start_emulator, stop_process
+from fo_firmware_host.realtime import RealtimeRequest
+from protocol.errors import FOError
 
 CLIENT = ClientInfo(1, "bench", "bench")
 STREAM_HZ = 100.0
@@ -65,11 +69,12 @@ TARGET_COMPUTE_RATIO = 2.0
 # ---------------------------------------------------------------------------- clients process
 
 
-async def _clients(url: str, subscribers: int, sub_hz: float, seconds: float) -> dict[str, Any]:
+async def _clients(url: str, subscribers: int, sub_hz: float, seconds: float) -> None:
+    """The clients process: prints its figures as one JSON line and exits."""
     import aiohttp
 
     async with aiohttp.ClientSession() as session:
-        subs = [await session.ws_connect(url) for _ in range(subscribers)]
+        subs = list(await asyncio.gather(*(session.ws_connect(url) for _ in range(subscribers))))
         counts = [0] * subscribers
         for ws in subs:
             await ws.send_str(json.dumps(api.rpc_request("subscribe", {"rate_hz": sub_hz}, 1)))
@@ -79,7 +84,8 @@ async def _clients(url: str, subscribers: int, sub_hz: float, seconds: float) ->
                 if msg.type is aiohttp.WSMsgType.TEXT and '"telemetry"' in msg.data:
                     counts[i] += 1
 
-        readers = [asyncio.create_task(read(i, ws)) for i, ws in enumerate(subs)]
+        tasks = [asyncio.create_task(read(i, ws)) for i, ws in enumerate(subs)]
+        print(f"clients: {subscribers} subscribed", file=sys.stderr, flush=True)
         streamer = await session.ws_connect(url)
         refused: list[str] = []
 
@@ -88,7 +94,7 @@ async def _clients(url: str, subscribers: int, sub_hz: float, seconds: float) ->
                 if msg.type is aiohttp.WSMsgType.TEXT and '"error"' in msg.data:
                     refused.append(msg.data[:200])
 
-        reply_task = asyncio.create_task(replies())
+        tasks.append(asyncio.create_task(replies()))
         await asyncio.sleep(0.5)  # subscriptions in force
         c0 = sum(counts)
         sent: list[float] = []
@@ -101,14 +107,15 @@ async def _clients(url: str, subscribers: int, sub_hz: float, seconds: float) ->
             await streamer.send_str(json.dumps(api.rpc_request("stream-shapes", {"angles": q})))
             await asyncio.sleep(max(0.0, t0 + (i + 1) / STREAM_HZ - time.monotonic()))
         wall = time.monotonic() - t0
+        print(f"clients: {n} targets sent in {wall:.1f} s", file=sys.stderr, flush=True)
         await asyncio.sleep(0.3)
         got = sum(counts) - c0
-        for task in [*readers, reply_task]:
-            task.cancel()
-        for ws in [*subs, streamer]:
-            await ws.close()
-    return {"sent_t": sent, "refused": refused, "events": got,
-            "events_expected": int(subscribers * sub_hz * wall), "wall_s": wall}
+        res = {"sent_t": sent, "refused": refused, "events": got,
+               "events_expected": int(subscribers * sub_hz * wall), "wall_s": wall}
+        print(json.dumps(res), flush=True)
+        # the figures are out; closing 100 sockets politely can stall: leave without teardown
+        del tasks
+        os._exit(0)
 
 
 # ---------------------------------------------------------------------------- daemon side
@@ -153,8 +160,24 @@ def _percentiles_ms(values: list[float]) -> dict[str, float | None]:
             "max_ms": float(a.max())}
 
 
+async def _enabled(daemon: Daemon) -> None:
+    """Enabled again if a fault (e.g. a board watchdog on a loaded machine) latched."""
+    deadline = time.monotonic() + 60
+    while daemon.sm.state is not State.ENABLED:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"cannot enable: {daemon.sm.state.value} ({daemon.sm.reason})")
+        with contextlib.suppress(FOError):
+            if daemon.sm.latched:
+                await daemon.handle(CLIENT, api.ClearFault())
+            elif daemon.sm.state is State.IDLE:
+                await daemon.handle(CLIENT, api.Enable())
+        await asyncio.sleep(0.2)
+
+
 async def _phase(daemon: Daemon, clock: WireClock, url: str, subscribers: int, sub_hz: float,
                  seconds: float) -> dict[str, Any]:
+    await _enabled(daemon)
+    state0 = daemon.sm.state.value
     loop = clock.loop  # the first loop's counters even if the link dropped meanwhile
     clock.wire_t.clear()
     cmd = [sys.executable, str(Path(__file__).resolve()), "--clients", url,
@@ -186,15 +209,20 @@ async def _phase(daemon: Daemon, clock: WireClock, url: str, subscribers: int, s
         "compute_p99_us": compute.get("p99_us"),
         "events": res["events"],
         "events_expected": res["events_expected"],
-        "state": daemon.sm.state.value,
-        "reason": daemon.sm.reason,
+        "state_before": state0,
+        "state_after": daemon.sm.state.value,
+        "reason_after": daemon.sm.reason,
     }
 
 
-async def _bench(link: str, tmp: Path, seconds: float, subscribers: int, sub_hz: float
-                 ) -> dict[str, Any]:
-    cfg = replace(daemon_config(tmp, link), web=WebSettings(port=0, client_queue=256))
-    daemon = Daemon(cfg, shape_hz=0.0, online_correction=False)
+async def _bench(link: str, tmp: Path, seconds: float, subscribers: int, sub_hz: float,
+                 realtime: bool) -> dict[str, Any]:
+    cfg = daemon_config(tmp, link)
+    # late cycles are counted, not faulted on: a loaded machine must not end the measurement
+    cfg = replace(cfg, web=WebSettings(port=0, client_queue=256),
+                  control=replace(cfg.control, late_fault_cycles=10_000))
+    daemon = Daemon(cfg, shape_hz=0.0, online_correction=False,
+                    realtime=RealtimeRequest.full() if realtime else RealtimeRequest())
     task = asyncio.create_task(daemon.run())
     try:
         await asyncio.wait_for(daemon.ready.wait(), 60)
@@ -205,7 +233,7 @@ async def _bench(link: str, tmp: Path, seconds: float, subscribers: int, sub_hz:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"not idle: {daemon.sm.state.value} ({daemon.sm.reason})")
             await asyncio.sleep(0.05)
-        await daemon.handle(CLIENT, api.Enable())
+        await _enabled(daemon)
         assert daemon.web is not None
         url = f"ws://127.0.0.1:{daemon.web.port}/ws"
         clock = WireClock(daemon)
@@ -223,21 +251,32 @@ def main() -> int:
     p.add_argument("--subscribers", type=int, default=100)
     p.add_argument("--sub-hz", type=float, default=20.0, help="each subscriber's rate")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--link", metavar="URL", default="",
+                   help="instead of the real-time emulator over a pty, e.g. emu:// (lockstep, "
+                        "in process: as fast as the loop runs)")
+    p.add_argument("--realtime", action="store_true",
+                   help="SCHED_FIFO, memory lock and GC set-up for the daemon and the emulator")
     p.add_argument("--clients", metavar="URL", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.clients:
-        res = asyncio.run(_clients(args.clients, args.subscribers, args.sub_hz, args.seconds))
-        print(json.dumps(res))
-        return 0
+        asyncio.run(_clients(args.clients, args.subscribers, args.sub_hz, args.seconds))
+        return 1  # not reached: _clients exits
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="fo-web-") as tmpdir:
         tmp = Path(tmpdir)
-        emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log")
-        try:
-            res = asyncio.run(_bench(info["link"], tmp, args.seconds,
-                                     args.subscribers, args.sub_hz))
-        finally:
-            stop_process(emu)
+        if args.link:
+            res = asyncio.run(_bench(args.link, tmp, args.seconds, args.subscribers,
+                                     args.sub_hz, args.realtime))
+        else:
+            emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log")
+            if args.realtime:  # the emulator blocks on a timerfd between SYNCs
+                with contextlib.suppress(OSError):
+                    os.sched_setscheduler(emu.pid, os.SCHED_FIFO, os.sched_param(20))
+            try:
+                res = asyncio.run(_bench(info["link"], tmp, args.seconds,
+                                         args.subscribers, args.sub_hz, args.realtime))
+            finally:
+                stop_process(emu)
     b, s = res["baseline"], res["subscribed"]
     lat99 = s["latency"]["p99_ms"]
     ratio = (s["compute_p99_us"] / b["compute_p99_us"]

@@ -368,10 +368,10 @@ class ApiServer:
         return Connection(info, queue_len or self.settings.client_queue, self.stream_hz, authed,
                        drop_when_full=drop_when_full)
 
-    @property
-    def full(self) -> bool:
-        """True when a new connection gets only the reserved e-stop slot."""
-        return len(self.clients) >= MAX_CLIENTS
+    def full(self, transports: tuple[str, ...] = ("unix", "tcp"), limit: int = MAX_CLIENTS
+             ) -> bool:
+        """True when a new connection over ``transports`` gets only the reserved e-stop slot."""
+        return sum(c.info.transport in transports for c in self.clients.values()) >= limit
 
     def attach(self, client: Connection) -> None:
         """Count ``client`` as connected (subscriptions, notifications, ownership)."""
@@ -404,7 +404,7 @@ class ApiServer:
         assert task is not None
         self.track(task)
         client = self.new_client(transport, peer, authed=authed)
-        if self.full:
+        if self.full():
             try:
                 await self._estop_only(client, reader, writer)
             finally:

@@ -42,6 +42,8 @@ with requires_extra("web"):
 log = logging.getLogger("fo.daemon.web")
 
 STATIC_DIR: Final = Path(__file__).with_name("static")
+MAX_WEB_CLIENTS: Final = 256
+"""WebSocket clients served at once (beyond: the reserved e-stop slots, as on the socket)."""
 
 
 class WebServer:
@@ -129,7 +131,7 @@ class WebServer:
         task = asyncio.current_task()
         if task is not None:
             self.api.track(task)
-        if self.api.full:
+        if self.api.full(("ws",), MAX_WEB_CLIENTS):
             reply = await self.api.estop_slot(client, lambda: self._next_text(ws))
             with contextlib.suppress(ConnectionError, RuntimeError):
                 await ws.send_str(api.encode_text(reply))
@@ -178,4 +180,4 @@ class WebServer:
                 return
 
 
-__all__ = ["STATIC_DIR", "WebServer"]
+__all__ = ["MAX_WEB_CLIENTS", "STATIC_DIR", "WebServer"]
