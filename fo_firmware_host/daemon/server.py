@@ -39,6 +39,7 @@ import grp
 import hmac
 import json
 import logging
+import math
 import os
 import socket
 import stat
@@ -320,7 +321,9 @@ class ApiServer:
         sent = 0
         for c in due:
             assert c.period is not None
-            c.next_due = max(c.next_due + c.period, now)
+            # on the rate's own time grid: subscribers at one rate are due in the same cycle,
+            # so one event is built for all of them
+            c.next_due = (math.floor(now / c.period + 1e-6) + 1) * c.period
             c.seq += 1
             line = (f'{{"jsonrpc":"2.0","method":"telemetry","params":{{"seq":{c.seq},'
                     f'"dropped":{c.dropped},"data":{data}}}}}')

@@ -286,3 +286,25 @@ async def test_notifications_get_no_reply_but_errors_are_reported(
         assert (await c.call(rpc("status", {}, id=9)))["id"] == 9  # nothing else came between
         assert [type(req).__name__ for _, req in handler.requests] == ["Status", "Status"]
         await c.close()
+
+
+async def test_subscribers_at_one_rate_share_one_event(handler: FakeHandler,
+                                                       settings: ApiSettings) -> None:
+    async with ApiServer(handler, settings, LIMITS) as server:
+        a, b = await LineClient.unix(settings.socket), await LineClient.unix(settings.socket)
+        builds = 0
+
+        def build() -> dict[str, object]:
+            nonlocal builds
+            builds += 1
+            return {"state": "idle"}
+
+        assert "result" in await a.call(rpc("subscribe", {"rate_hz": 100}, id=1))
+        server.publish(0.0033, build)  # a's first event, off the 10 ms grid
+        assert "result" in await b.call(rpc("subscribe", {"rate_hz": 100}, id=1))
+        builds = 0
+        sent = sum(server.publish(0.0034 + i * 0.001, build) for i in range(100))
+        # b's first event at once, then both on the 10 ms grid: one build serves both
+        assert sent == 1 + 10 + 10 and builds == 11
+        await a.close()
+        await b.close()
