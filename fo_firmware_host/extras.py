@@ -4,6 +4,7 @@
     cluster  dask[distributed]: ``fo solve table --scheduler tcp://...``
     scipy    scipy: the FK bounded fallback and the SLSQP solver baseline
     parquet  pyarrow: ``fo telemetry --export *.parquet``
+    web      aiohttp: ``fo daemon --web`` (the live page and the WebSocket API)
 
 The core (link, control, daemon, calibration, IK with casadi) needs none of them.
 """
