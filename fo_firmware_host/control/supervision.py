@@ -99,6 +99,9 @@ class StuckConfig:
     Small on purpose: a motor coasting to rest must still count as moving."""
     confirm_s: float = 0.1
     """How long the condition must hold in a row."""
+    every: int = 4
+    """Judge every ``every``-th sample (with the summed interval): a seizure takes
+    ``confirm_s``, so 4 ms steps lose nothing and keep the 1 kHz cycle cheap."""
     command_tau_s: float = 0.005
     """Low-pass of the command judged, ~the cable mode's response time: a one-sample
     spike of the command does not move the motor, a sustained change does."""
@@ -116,6 +119,8 @@ class StuckDetector:
         self._lo = np.zeros(n_axes)  # the command's range since the motor last moved
         self._command_f = np.zeros(n_axes)
         self._hi = np.zeros(n_axes)
+        self._skipped = 0
+        self._dt = 0.0
 
     def update(self, motor_rad: FloatArray, command_n: FloatArray, error_rad: FloatArray,
                dt: float, watch: BoolArray) -> BoolArray:
@@ -123,6 +128,11 @@ class StuckDetector:
         angle, the true interval; ``watch`` marks the axes to judge (driven, not faulted).
         Returns the latched mask."""
         cfg = self.config
+        self._dt += dt
+        self._skipped += 1
+        if self._skipped < cfg.every:
+            return self.stuck
+        dt, self._dt, self._skipped = self._dt, 0.0, 0
         if self._motor_ref is None:
             self._motor_ref = motor_rad.copy()
             self._lo, self._hi = command_n.copy(), command_n.copy()
@@ -145,6 +155,7 @@ class StuckDetector:
         """Forget the references (a restart), not the latched axes."""
         self._motor_ref = None
         self.suspect_s[:] = 0.0
+        self._skipped, self._dt = 0, 0.0
 
     def clear(self, axes: BoolArray | None = None) -> None:
         """Clear latched axes (all by default)."""
