@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 
 from fo_firmware_host.daemon.client import ApiClient
-from fo_firmware_host.emulated import data_dir, shipped_calibration
+from fo_firmware_host.emulated import data_dir, shipped_calibration, stop_process
 
 pytest.importorskip("aiohttp", reason="the web extra (aiohttp) is not installed")
 webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
@@ -68,12 +68,7 @@ def daemon(tmp_path: Path) -> Iterator[tuple[str, ApiClient]]:
         yield page, client
         client.close()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        stop_process(proc, timeout=30)
 
 
 def _state(client: ApiClient) -> str | None:

@@ -19,7 +19,12 @@ from typing import Any
 import pytest
 
 from fo_firmware_host.daemon.client import ApiClient
-from fo_firmware_host.emulated import data_dir, emulator_process, shipped_calibration
+from fo_firmware_host.emulated import (
+    data_dir,
+    emulator_process,
+    shipped_calibration,
+    stop_process,
+)
 
 pytestmark = pytest.mark.timeout(150)
 SEED = 1  # the shipped calibration's module
@@ -64,16 +69,6 @@ def _request(sock: Path, op: str, **params: Any) -> dict[str, Any]:
         return client.request(op, **params)
 
 
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
-
-
 def test_enable_goto_estop_clear_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
     with emulator_process(SEED, realtime=True) as link:
@@ -90,7 +85,7 @@ def test_enable_goto_estop_clear_over_a_pty(tmp_path: Path) -> None:
             _request(sock, "clear-fault")
             _wait(sock, proc, {"idle"}, 30)
         finally:
-            _stop(proc)
+            stop_process(proc, timeout=30)
     assert proc.returncode == 0, (tmp_path / "daemon.log").read_text()[-2000:]
 
 
@@ -113,4 +108,4 @@ def test_board_reset_is_a_fault_and_one_clear_recovers_over_a_pty(tmp_path: Path
             assert boards[3]["state"] == "operational", boards[3]
             assert all(not b["faults"] for b in boards.values()), boards
         finally:
-            _stop(proc)
+            stop_process(proc, timeout=30)
