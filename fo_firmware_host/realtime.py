@@ -132,8 +132,8 @@ def fifo_while(priority: int = 20) -> Iterator[bool]:
     old policy back after: for short real-time runs inside a longer process (tests)."""
     try:
         old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, _POLICIES["fifo"], os.sched_param(priority))
-    except (OSError, AttributeError):
+        _set_scheduler("fifo", priority)
+    except (OSError, ValueError, AttributeError):
         yield False
         return
     try:

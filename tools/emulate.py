@@ -42,12 +42,6 @@ def _run(args: argparse.Namespace) -> int:
     from hil_mock.server import run_server
     from hil_mock.truth import write_truth_json
 
-    if args.boards < 1 or args.boards > 127:
-        raise EmulateError(f"--boards {args.boards} outside 1..127")
-    if args.axes < 1 or args.axes > 10:
-        raise EmulateError(f"--axes {args.axes} outside 1..10")
-    if args.sync_hz < 0:
-        raise EmulateError(f"--sync-hz {args.sync_hz} is negative")
     link: str | CanLink
     if args.can or args.slcan:
         kind = LinkKind.FD if args.fd else LinkKind.CLASSIC
