@@ -73,7 +73,8 @@ async def _clients(url: str, subscribers: int, sub_hz: float, seconds: float) ->
     """The clients process: prints its figures as one JSON line and exits."""
     import aiohttp
 
-    async with aiohttp.ClientSession() as session:
+    # aiohttp's connector allows 100 connections by default: subscribers + streamer need more
+    async with aiohttp.ClientSession(connector=aiohttp.TCPConnector(limit=0)) as session:
         subs = list(await asyncio.gather(*(session.ws_connect(url) for _ in range(subscribers))))
         counts = [0] * subscribers
         for ws in subs:

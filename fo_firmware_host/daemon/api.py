@@ -16,8 +16,9 @@ never answered)::
 ``error.code`` is the JSON-RPC integer (:data:`RPC_CODES`), ``error.data.code``
 the daemon's own :class:`ErrorCode`. Telemetry reaches subscribers as the
 notification ``{"jsonrpc": "2.0", "method": "telemetry", "params": {"seq": n,
-"dropped": k, "data": {...}}}`` (``dropped``: events this client missed because
-it read too slowly).
+"data": {...}}}`` (``seq`` counts the events of the subscription's rate, the same
+bytes for every subscriber at that rate: a gap means this client missed events
+because it read too slowly).
 
 What is refused here, before anything reaches the daemon: lines that are not
 one UTF-8 JSON object, duplicate keys, unknown ops, missing or unknown
@@ -790,9 +791,9 @@ def notification(method: str, **params: Any) -> dict[str, Any]:
     return {"jsonrpc": "2.0", "method": method, "params": params}
 
 
-def telemetry_event(seq: int, dropped: int, data: Mapping[str, Any]) -> dict[str, Any]:
-    """A telemetry event object."""
-    return notification("telemetry", seq=seq, dropped=dropped, data=data)
+def telemetry_event(seq: int, data: Mapping[str, Any]) -> dict[str, Any]:
+    """A telemetry event object (``seq`` counts the events of its rate: a gap is a miss)."""
+    return notification("telemetry", seq=seq, data=data)
 
 
 def encode_text(obj: Mapping[str, Any]) -> str:

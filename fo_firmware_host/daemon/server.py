@@ -7,9 +7,7 @@ and writer are the transport's (JSON lines here, WebSocket frames in
 :mod:`.web`); :meth:`ApiServer.serve_message` and everything after it is
 shared, so both transports get the same replies, codes and ownership rules.
 Replies wait for room in the queue (a socket client that does not read stalls
-only itself; a WebSocket client is dropped instead); telemetry events never wait:
-when a subscriber's queue is full the event is dropped and counted, and the
-count rides in the next event's ``dropped`` field. The server itself answers
+only itself; a WebSocket client is dropped instead). The server itself answers
 ``auth``, ``subscribe`` and ``unsubscribe``, rate-limits ``stream-shapes``,
 and refuses a motion request that would seize another client's running
 motion (``busy``) unless it says ``takeover``.
@@ -27,8 +25,17 @@ closed to others (created 0700 when missing); and only when configured a
 TCP listener on a loopback address, where the first request must be
 ``auth`` with the token.
 
-The daemon loop feeds subscribers with :meth:`ApiServer.publish`, called
-once per cycle; it builds the event only when a subscriber is due.
+Telemetry fan-out: subscribers are grouped by rate (:class:`Subscription`).
+The loop calls :meth:`ApiServer.publish_soon` every cycle: a look at each
+rate's next due time, nothing per subscriber. When a rate is due, the event is
+built and JSON-encoded once, framed once per transport (a line, a WebSocket
+text frame) and the same bytes are written straight to every subscriber's
+transport (no queue, no task per client); this runs two event-loop turns
+later, i.e. once the loop task has sent its next commands and waits for the
+feedback. Events never wait: a subscriber whose transport holds more than
+:data:`SEND_BUFFER_LIMIT` unsent bytes misses the event (counted; a gap in
+the rate's ``seq`` shows it), and a client marked ``drop_when_full`` (the
+WebSocket) is dropped instead of buffered.
 """
 
 from __future__ import annotations
@@ -63,6 +70,8 @@ ESTOP_SLOTS: Final = 8
 ESTOP_SLOT_S: Final = 2.0
 """How long a reserved-slot connection may take to send its request."""
 CLOSE_TIMEOUT_S: Final = 2.0
+SEND_BUFFER_LIMIT: Final = 256 * 1024
+"""Unsent bytes a client's transport may hold before it misses telemetry events (or is dropped)."""
 
 
 class ApiServerError(HostError):
@@ -107,35 +116,61 @@ class DaemonHandler(Protocol):
         ...
 
 
+def line_frame(payload: bytes) -> bytes:
+    """A message as the socket sends it: one JSON line."""
+    return payload + b"\n"
+
+
+Framer = Callable[[bytes], bytes]
+"""A transport's framing of one encoded message (``line_frame``, a WebSocket text frame)."""
+
+
 class Connection:
-    """One connection, whatever its transport: a bounded queue of outgoing messages."""
+    """One connection, whatever its transport: a bounded reply queue; events written directly."""
 
     def __init__(self, info: ClientInfo, queue_len: int, stream_hz: float, authed: bool,
-                 *, drop_when_full: Callable[[], None] | None = None) -> None:
+                 *, transport: asyncio.WriteTransport | None = None, frame: Framer = line_frame,
+                 drop_when_full: Callable[[], None] | None = None) -> None:
         self.info = info
         self.queue: asyncio.Queue[str | None] = asyncio.Queue(queue_len)
         self.authed = authed
         self.limiter = api.RateLimiter(stream_hz, burst=max(2.0, stream_hz / 10.0))
-        self.period: float | None = None
-        self.next_due = 0.0
-        self.seq = 0
+        self.rate_hz: float | None = None
+        """The telemetry subscription's rate (None: not subscribed)."""
+        self.transport = transport
+        """Where telemetry events are written (None: this client gets none)."""
+        self.frame = frame
         self.dropped = 0
         self.drop_when_full = drop_when_full
-        """Set for a client that must be dropped, not waited for, when its queue is full."""
+        """Set for a client that must be dropped, not waited for, when it cannot keep up."""
         self.dropping = False
+
+    def _full(self) -> None:
+        self.dropped += 1
+        if self.drop_when_full is not None and not self.dropping:
+            log.warning("client %d (%s) stopped reading; dropping it", self.info.id,
+                        self.info.peer)
+            self.dropping = True
+            self.drop_when_full()
 
     def offer(self, message: str) -> bool:
         """Queue a message without waiting; if there is no room count it as dropped."""
         try:
             self.queue.put_nowait(message)
         except asyncio.QueueFull:
-            self.dropped += 1
-            if self.drop_when_full is not None and not self.dropping:
-                log.warning("client %d (%s) stopped reading; dropping it", self.info.id,
-                            self.info.peer)
-                self.dropping = True
-                self.drop_when_full()
+            self._full()
             return False
+        return True
+
+    def send_event(self, framed: bytes) -> bool:
+        """Write one framed event to the transport now, unless its buffer is over the limit."""
+        transport = self.transport
+        if transport is None or transport.is_closing() or self.dropping:
+            return False
+        if transport.get_write_buffer_size() > SEND_BUFFER_LIMIT:
+            self._full()
+            return False
+        transport.write(framed)
         return True
 
     async def put(self, message: str) -> None:
@@ -144,6 +179,28 @@ class Connection:
             self.offer(message)
         else:
             await self.queue.put(message)
+
+
+class Subscription:
+    """The subscribers at one rate: one event per tick of the rate, the same bytes for all."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.next_due = 0.0
+        self.seq = 0
+        """Events published at this rate (a subscriber that sees a gap missed events)."""
+        self.members: dict[int, Connection] = {}
+
+    def due(self, now: float) -> bool:
+        """True when this rate's next event is due at ``now``."""
+        return now >= self.next_due
+
+    def advance(self, now: float) -> int:
+        """Count one event at ``now``; the next is due on the rate's own time grid."""
+        # subscribers at one rate share the grid: one event is built for all of them
+        self.next_due = (math.floor(now / self.period + 1e-6) + 1) * self.period
+        self.seq += 1
+        return self.seq
 
 
 def _peer_unix(writer: asyncio.StreamWriter) -> str:
@@ -235,6 +292,10 @@ class ApiServer:
         self.clients: dict[int, Connection] = {}
         self.telemetry_dropped = 0
         """Telemetry events dropped over all clients (slow readers)."""
+        self._rates: dict[float, Subscription] = {}
+        self._next_due = math.inf
+        """The earliest rate's next due time (inf: no subscriber)."""
+        self._publish_pending = False
         self._servers: list[asyncio.AbstractServer] = []
         self._tasks: set[asyncio.Task[None]] = set()
         self._next_id = 1
@@ -307,31 +368,52 @@ class ApiServer:
 
     # ------------------------------------------------------------------ telemetry
 
-    def publish(self, now: float, build: Callable[[], Mapping[str, Any]]) -> int:
-        """Offer one telemetry snapshot to every due subscriber; return how many got it.
+    def publish_soon(self, now: float, build: Callable[[], Mapping[str, Any]]) -> bool:
+        """The loop's call, once per cycle: if a rate is due at ``now``, :meth:`publish`
+        after the loop task's next send (two event-loop turns on). True if scheduled.
 
-        ``now`` is the loop's clock (s); ``build`` makes the event's ``data``
-        and is called only when at least one subscriber is due. Never blocks;
-        call it from the event loop's thread.
+        Costs a look at each subscription rate: nothing per subscriber.
         """
-        due = [c for c in self.clients.values() if c.period is not None and now >= c.next_due]
+        if now < self._next_due or self._publish_pending:
+            return False
+        self._publish_pending = True
+        # turn 1 is the cycle's own yield, before the next tick sends; turn 2 runs while the
+        # loop task waits for the feedback of that send
+        loop = asyncio.get_running_loop()
+        loop.call_soon(loop.call_soon, self._publish_later, now, build)
+        return True
+
+    def _publish_later(self, now: float, build: Callable[[], Mapping[str, Any]]) -> None:
+        self._publish_pending = False
+        self.publish(now, build)
+
+    def publish(self, now: float, build: Callable[[], Mapping[str, Any]]) -> int:
+        """Write one telemetry event to the subscribers of every rate due at ``now``; return
+        how many got it. ``build`` makes the event's ``data``: called once, only when a rate
+        is due. Never blocks; call it from the event loop's thread.
+        """
+        due = [s for s in self._rates.values() if s.due(now)]
         if not due:
             return 0
         data = json.dumps(api.jsonable(build()), allow_nan=False, separators=(",", ":"))
         sent = 0
-        for c in due:
-            assert c.period is not None
-            # on the rate's own time grid: subscribers at one rate are due in the same cycle,
-            # so one event is built for all of them
-            c.next_due = (math.floor(now / c.period + 1e-6) + 1) * c.period
-            c.seq += 1
-            line = (f'{{"jsonrpc":"2.0","method":"telemetry","params":{{"seq":{c.seq},'
-                    f'"dropped":{c.dropped},"data":{data}}}}}')
-            if c.offer(line):
-                sent += 1
-            else:
-                self.telemetry_dropped += 1
+        for sub in due:
+            seq = sub.advance(now)
+            payload = (f'{{"jsonrpc":"2.0","method":"telemetry","params":{{"seq":{seq},'
+                       f'"data":{data}}}}}').encode()
+            framed: dict[Framer, bytes] = {}
+            for c in list(sub.members.values()):
+                if (out := framed.get(c.frame)) is None:
+                    out = framed[c.frame] = c.frame(payload)
+                if c.send_event(out):
+                    sent += 1
+                else:
+                    self.telemetry_dropped += 1
+        self._update_due()
         return sent
+
+    def _update_due(self) -> None:
+        self._next_due = min((s.next_due for s in self._rates.values()), default=math.inf)
 
     def notify(self, client_id: int, event: str, **fields: Any) -> bool:
         """Send one notification to a client without waiting (False if it could not be queued)."""
@@ -342,7 +424,19 @@ class ApiServer:
 
     @property
     def subscribers(self) -> int:
-        return sum(1 for c in self.clients.values() if c.period is not None)
+        return sum(len(s.members) for s in self._rates.values())
+
+    def subscribe(self, client: Connection, rate_hz: float | None) -> None:
+        """Move ``client`` to the subscription at ``rate_hz`` (None: unsubscribe)."""
+        old = client.rate_hz
+        if old is not None and (sub := self._rates.get(old)) is not None:
+            sub.members.pop(client.info.id, None)
+            if not sub.members:
+                del self._rates[old]
+        client.rate_hz = rate_hz
+        if rate_hz is not None:
+            self._rates.setdefault(rate_hz, Subscription(rate_hz)).members[client.info.id] = client
+        self._update_due()
 
     def stats(self) -> dict[str, Any]:
         """The server's own figures (merged into the status reply)."""
@@ -364,12 +458,14 @@ class ApiServer:
         await self._serve(reader, writer, "tcp", where, authed=False)
 
     def new_client(self, transport: str, peer: str, *, authed: bool, queue_len: int | None = None,
+                   events: asyncio.WriteTransport | None = None, frame: Framer = line_frame,
                    drop_when_full: Callable[[], None] | None = None) -> Connection:
-        """A client for a new connection (not yet counted: see :meth:`attach`)."""
+        """A client for a new connection (not yet counted: see :meth:`attach`); telemetry
+        events go to ``events`` framed by ``frame``."""
         info = ClientInfo(self._next_id, transport, peer)
         self._next_id += 1
         return Connection(info, queue_len or self.settings.client_queue, self.stream_hz, authed,
-                       drop_when_full=drop_when_full)
+                          transport=events, frame=frame, drop_when_full=drop_when_full)
 
     def full(self, transports: tuple[str, ...] = ("unix", "tcp"), limit: int = MAX_CLIENTS
              ) -> bool:
@@ -386,6 +482,7 @@ class ApiServer:
         """``client`` is gone: release its motion, tell the handler, end its sender."""
         info = client.info
         self.clients.pop(info.id, None)
+        self.subscribe(client, None)
         if self.ownership.release(info.id):
             log.info("client %d gone while owning the motion", info.id)
         try:
@@ -406,7 +503,7 @@ class ApiServer:
         task = asyncio.current_task()
         assert task is not None
         self.track(task)
-        client = self.new_client(transport, peer, authed=authed)
+        client = self.new_client(transport, peer, authed=authed, events=writer.transport)
         if self.full():
             try:
                 await self._estop_only(client, reader, writer)
@@ -540,12 +637,11 @@ class ApiServer:
     async def _dispatch(self, client: Connection, request: AnyRequest) -> Mapping[str, Any]:
         cid = client.info.id
         if isinstance(request, api.Subscribe):
-            client.period = 1.0 / request.rate_hz
-            client.next_due = 0.0
+            self.subscribe(client, request.rate_hz)
             return {"subscribed": True, "rate_hz": request.rate_hz}
         if isinstance(request, api.Unsubscribe):
-            was = client.period is not None
-            client.period = None
+            was = client.rate_hz is not None
+            self.subscribe(client, None)
             return {"subscribed": False, "was_subscribed": was}
         if isinstance(request, api.StreamShapes) and not client.limiter.allow(
             asyncio.get_running_loop().time()
@@ -568,5 +664,6 @@ class ApiServer:
         return result
 
 
-__all__ = ["ESTOP_SLOTS", "MAX_CLIENTS", "ApiServer", "ApiServerError", "ClientInfo", "Connection",
-           "DaemonHandler", "check_socket_dir"]
+__all__ = ["ESTOP_SLOTS", "MAX_CLIENTS", "SEND_BUFFER_LIMIT", "ApiServer", "ApiServerError",
+           "ClientInfo", "Connection", "DaemonHandler", "Framer", "Subscription",
+           "check_socket_dir", "line_frame"]

@@ -530,10 +530,11 @@ class Daemon:
     # ------------------------------------------------------------------ status
     def _publish(self) -> None:
         server = self.server
-        if server is None or not server.subscribers:
-            return
-        server.publish(time.monotonic(), lambda: event_data(self.recorder.last_record(),
-                                                              self.report.module()))
+        if server is not None:  # the event is built and sent after the next commands are out
+            server.publish_soon(time.monotonic(), self._event_data)
+
+    def _event_data(self) -> dict[str, Any]:
+        return event_data(self.recorder.last_record(), self.report.module())
 
     def state_result(self) -> dict[str, Any]:
         """State, reason and the latched fault flags (the answer of state changes)."""

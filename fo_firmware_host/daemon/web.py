@@ -12,7 +12,13 @@ transport only:
   frame over :data:`~fo_firmware_host.daemon.api.MAX_LINE` bytes closes the
   connection (WebSocket close code 1009);
 - a client that stops reading is dropped, not waited for: when its bounded
-  queue (``[web] client_queue``) is full the connection is aborted;
+  reply queue (``[web] client_queue``) is full, or its transport holds more
+  than :data:`~fo_firmware_host.daemon.server.SEND_BUFFER_LIMIT` unsent bytes
+  when a telemetry event is due, the connection is aborted;
+- telemetry events are written to the transport as ready-made text frames
+  (:func:`ws_text_frame`, built once per event for every WebSocket
+  subscriber; the server's fan-out, :mod:`.server`), beside aiohttp's own
+  writes: each is one whole-frame ``transport.write``, so they never interleave;
 - authentication: on a loopback listener without a token every client is
   trusted like a Unix-socket client; with a token, the client gives it as
   ``/ws?token=...`` or sends ``auth`` first (like the TCP listener).
@@ -27,6 +33,7 @@ import asyncio
 import contextlib
 import hmac
 import logging
+import struct
 from pathlib import Path
 from typing import Final
 
@@ -44,6 +51,18 @@ log = logging.getLogger("fo.daemon.web")
 STATIC_DIR: Final = Path(__file__).with_name("static")
 MAX_WEB_CLIENTS: Final = 256
 """WebSocket clients served at once (beyond: the reserved e-stop slots, as on the socket)."""
+
+
+def ws_text_frame(payload: bytes) -> bytes:
+    """One unmasked, final WebSocket text frame (RFC 6455 section 5.2: server to client)."""
+    n = len(payload)
+    if n < 126:
+        header = struct.pack("!BB", 0x81, n)
+    elif n < 1 << 16:
+        header = struct.pack("!BBH", 0x81, 126, n)
+    else:
+        header = struct.pack("!BBQ", 0x81, 127, n)
+    return header + payload
 
 
 class WebServer:
@@ -127,7 +146,8 @@ class WebServer:
                 transport.abort()
 
         client = self.api.new_client("ws", str(request.remote), authed=authed,
-                                     queue_len=self.settings.client_queue, drop_when_full=drop)
+                                     queue_len=self.settings.client_queue, events=transport,
+                                     frame=ws_text_frame, drop_when_full=drop)
         task = asyncio.current_task()
         if task is not None:
             self.api.track(task)
@@ -180,4 +200,4 @@ class WebServer:
                 return
 
 
-__all__ = ["MAX_WEB_CLIENTS", "STATIC_DIR", "WebServer"]
+__all__ = ["MAX_WEB_CLIENTS", "STATIC_DIR", "WebServer", "ws_text_frame"]

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from fo_firmware_host.daemon.config import ApiSettings, TcpListener
-from fo_firmware_host.daemon.server import ApiServer, ApiServerError
+from fo_firmware_host.daemon.server import SEND_BUFFER_LIMIT, ApiServer, ApiServerError
 from tests.daemon.conftest import LIMITS, WAIT_S, FakeHandler, LineClient, rpc
 
 TOKEN = "0123456789abcdef-token"
@@ -132,22 +132,25 @@ async def test_telemetry_subscription_and_drop_counting(handler: FakeHandler,
         assert all(e and e["method"] == "telemetry" and "id" not in e for e in events)
         params = [e["params"] for e in events if e]
         assert [p["seq"] for p in params] == list(range(1, 11))
-        assert all(p["dropped"] == 0 for p in params)
         assert params[0]["data"]["x"] is None  # NaN -> null
-        # a client that does not read: its queue (16) fills, the rest is dropped and counted
+        # a client that does not read: once its transport holds SEND_BUFFER_LIMIT bytes the
+        # events are dropped and counted, never queued without bound
+        blob = {"blob": "x" * 20_000}
         for i in range(100, 200):
-            server.publish(i * 0.01, build)
-        assert server.telemetry_dropped > 0
+            server.publish(i * 0.01, lambda: blob)
         dropped = server.telemetry_dropped
-        got: list[dict[str, object]] = []
-        while len(got) < 16:
+        assert dropped > 0
+        assert server.clients[1].transport.get_write_buffer_size() <= SEND_BUFFER_LIMIT + 30_000
+        seqs: list[int] = []
+        while len(seqs) < 100 - dropped:
             msg = await c.read()
-            assert msg is not None
-            got.append(msg)
+            assert msg is not None and msg["method"] == "telemetry"
+            seqs.append(msg["params"]["seq"])
+        assert seqs == list(range(11, 11 + len(seqs)))  # in order; then the gap
         server.publish(10.0, build)
         last = await c.read()
-        assert last and last["params"]["dropped"] == dropped
-        assert last["params"]["seq"] == 10 + 100 + 1  # seq counts offered events, gaps show drops
+        assert last and last["params"]["seq"] == 10 + 100 + 1  # the rate's count: gaps show drops
+        assert last["params"]["seq"] - seqs[-1] - 1 == dropped
         r = await c.call(rpc("unsubscribe", {}, id=2))
         assert r["result"]["was_subscribed"] is True
         assert server.publish(20.0, build) == 0
@@ -304,7 +307,10 @@ async def test_subscribers_at_one_rate_share_one_event(handler: FakeHandler,
         assert "result" in await b.call(rpc("subscribe", {"rate_hz": 100}, id=1))
         builds = 0
         sent = sum(server.publish(0.0034 + i * 0.001, build) for i in range(100))
-        # b's first event at once, then both on the 10 ms grid: one build serves both
-        assert sent == 1 + 10 + 10 and builds == 11
+        # b joins the rate's 10 ms grid: one build, the same bytes, for both
+        assert sent == 10 + 10 and builds == 10
+        first = [await c.read() for c in (a, b) for _ in range(2)]
+        assert [e["params"]["seq"] for e in first if e] == [1, 2, 2, 3]
+        assert first[1] == first[2]
         await a.close()
         await b.close()

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from fo_firmware_host.daemon.config import ApiSettings, WebSettings, parse_config
-from fo_firmware_host.daemon.server import ApiServer, ApiServerError
+from fo_firmware_host.daemon.server import SEND_BUFFER_LIMIT, ApiServer, ApiServerError
 from protocol.errors import FileFormatError
 from tests.daemon.conftest import LIMITS, WAIT_S, FakeHandler, LineClient, rpc
 
@@ -174,6 +174,12 @@ async def test_subscription_at_a_chosen_rate(servers: tuple[ApiServer, WebServer
         events = [await ws.read() for _ in range(10)]
         assert [e["params"]["seq"] for e in events if e and e["method"] == "telemetry"] == list(
             range(1, 11))
+        # the fan-out frames events itself: every length encoding reaches the client intact
+        for i, n in enumerate((100, 1_000, 70_000)):
+            assert api_server.publish(1.0 + i, lambda n=n: {"blob": "x" * n}) == 1
+            event = await ws.read()
+            assert event and event["params"]["seq"] == 11 + i
+            assert event["params"]["data"]["blob"] == "x" * n
     finally:
         await ws.close()
 
@@ -198,6 +204,9 @@ async def test_a_client_that_stops_reading_is_dropped(
         # the slow client never reads: the socket buffers fill, then its queue (4), then it goes
         for i in range(3000):
             api_server.publish(i * 0.01, lambda: big)
+            for c in api_server.clients.values():  # bounded while it lasts
+                assert c.transport is not None
+                assert c.transport.get_write_buffer_size() <= SEND_BUFFER_LIMIT + 25_000
             await asyncio.sleep(0.001)
             if len(api_server.clients) < 2:
                 break
