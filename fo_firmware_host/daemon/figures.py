@@ -47,9 +47,10 @@ def link_figures(stats: LinkStats) -> dict[str, Any]:
     return stats.as_dict(last=RECENT)
 
 
-def link_errors(figures: Mapping[str, Any]) -> int:
-    """Sum of the error counters of :func:`link_figures`."""
-    return sum(int(figures.get(k, 0)) for k in LINK_ERRORS)
+def link_errors(stats: LinkStats) -> int:
+    """Sum of the link's error counters (no latency summaries: cheap for every telemetry event;
+    :func:`link_figures` takes a millisecond)."""
+    return sum(int(getattr(stats, k)) for k in LINK_ERRORS)
 
 
 def loop_figures(stats: LoopStats) -> dict[str, Any]:
@@ -199,7 +200,7 @@ class StatusReport:
             "state": d.sm.state.value, "reason": d.sm.reason,
             "loop_hz": d.recorder.rate.hz(),
             "late_cycles": loop.stats.late if loop is not None else 0,
-            "link_errors": link_errors(link_figures(session.stats)) if session else 0,
+            "link_errors": link_errors(session.stats) if session else 0,
             "telemetry_dropped": d.telemetry.dropped if d.telemetry is not None else 0,
             "motion": d.motion.player.describe(d.now),
         }
