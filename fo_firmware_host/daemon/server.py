@@ -30,12 +30,13 @@ The loop calls :meth:`ApiServer.publish_soon` every cycle: a look at each
 rate's next due time, nothing per subscriber. When a rate is due, the event is
 built and JSON-encoded once, framed once per transport (a line, a WebSocket
 text frame) and the same bytes are written straight to every subscriber's
-transport (no queue, no task per client); this runs two event-loop turns
-later, i.e. once the loop task has sent its next commands and waits for the
-feedback. Events never wait: a subscriber whose transport holds more than
-:data:`SEND_BUFFER_LIMIT` unsent bytes misses the event (counted; a gap in
-the rate's ``seq`` shows it), and a client marked ``drop_when_full`` (the
-WebSocket) is dropped instead of buffered.
+transport (no queue, no task per client), :data:`FANOUT_CHUNK` subscribers
+per event-loop turn; this starts two turns later, i.e. once the loop task has
+sent its next commands and waits for the feedback. Events never wait: a
+subscriber whose transport holds more than :data:`SEND_BUFFER_LIMIT` unsent
+bytes misses the event (counted; a gap in the rate's ``seq`` shows it), and a
+client marked ``drop_when_full`` (the WebSocket) is dropped instead of
+buffered.
 """
 
 from __future__ import annotations
@@ -72,6 +73,8 @@ ESTOP_SLOT_S: Final = 2.0
 CLOSE_TIMEOUT_S: Final = 2.0
 SEND_BUFFER_LIMIT: Final = 256 * 1024
 """Unsent bytes a client's transport may hold before it misses telemetry events (or is dropped)."""
+FANOUT_CHUNK: Final = 32
+"""Subscribers written to in one event-loop turn (the rest in the next turns)."""
 
 
 class ApiServerError(HostError):
@@ -389,27 +392,38 @@ class ApiServer:
 
     def publish(self, now: float, build: Callable[[], Mapping[str, Any]]) -> int:
         """Write one telemetry event to the subscribers of every rate due at ``now``; return
-        how many got it. ``build`` makes the event's ``data``: called once, only when a rate
+        how many got it at once (beyond :data:`FANOUT_CHUNK` subscribers the rest follow in the
+        next loop turns). ``build`` makes the event's ``data``: called once, only when a rate
         is due. Never blocks; call it from the event loop's thread.
         """
         due = [s for s in self._rates.values() if s.due(now)]
         if not due:
             return 0
         data = json.dumps(api.jsonable(build()), allow_nan=False, separators=(",", ":"))
-        sent = 0
+        writes: list[tuple[Connection, bytes]] = []
         for sub in due:
             seq = sub.advance(now)
             payload = (f'{{"jsonrpc":"2.0","method":"telemetry","params":{{"seq":{seq},'
                        f'"data":{data}}}}}').encode()
             framed: dict[Framer, bytes] = {}
-            for c in list(sub.members.values()):
+            for c in sub.members.values():
                 if (out := framed.get(c.frame)) is None:
                     out = framed[c.frame] = c.frame(payload)
-                if c.send_event(out):
-                    sent += 1
-                else:
-                    self.telemetry_dropped += 1
+                writes.append((c, out))
         self._update_due()
+        return self._write_events(writes)
+
+    def _write_events(self, writes: list[tuple[Connection, bytes]]) -> int:
+        """Write the first :data:`FANOUT_CHUNK` events now, the rest in the next loop turns
+        (the loop task is never held up by more than one chunk); return how many succeeded."""
+        sent = 0
+        for c, out in writes[:FANOUT_CHUNK]:
+            if c.send_event(out):
+                sent += 1
+            else:
+                self.telemetry_dropped += 1
+        if len(writes) > FANOUT_CHUNK:
+            asyncio.get_running_loop().call_soon(self._write_events, writes[FANOUT_CHUNK:])
         return sent
 
     def _update_due(self) -> None:
@@ -664,6 +678,6 @@ class ApiServer:
         return result
 
 
-__all__ = ["ESTOP_SLOTS", "MAX_CLIENTS", "SEND_BUFFER_LIMIT", "ApiServer", "ApiServerError",
-           "ClientInfo", "Connection", "DaemonHandler", "Framer", "Subscription",
+__all__ = ["ESTOP_SLOTS", "FANOUT_CHUNK", "MAX_CLIENTS", "SEND_BUFFER_LIMIT", "ApiServer",
+           "ApiServerError", "ClientInfo", "Connection", "DaemonHandler", "Framer", "Subscription",
            "check_socket_dir", "line_frame"]

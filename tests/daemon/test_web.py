@@ -11,7 +11,12 @@ from typing import Any
 import pytest
 
 from fo_firmware_host.daemon.config import ApiSettings, WebSettings, parse_config
-from fo_firmware_host.daemon.server import SEND_BUFFER_LIMIT, ApiServer, ApiServerError
+from fo_firmware_host.daemon.server import (
+    FANOUT_CHUNK,
+    SEND_BUFFER_LIMIT,
+    ApiServer,
+    ApiServerError,
+)
 from protocol.errors import FileFormatError
 from tests.daemon.conftest import LIMITS, WAIT_S, FakeHandler, LineClient, rpc
 
@@ -182,6 +187,43 @@ async def test_subscription_at_a_chosen_rate(servers: tuple[ApiServer, WebServer
             assert event["params"]["data"]["blob"] == "x" * n
     finally:
         await ws.close()
+
+
+async def test_one_event_per_rate_tick_for_every_subscriber_after_the_cycle(
+    servers: tuple[ApiServer, WebServer], settings: ApiSettings
+) -> None:
+    """The loop's per-cycle call does nothing per subscriber; the event is built once and the
+    same bytes reach socket and WebSocket subscribers alike, after the loop's turn."""
+    api_server, web = servers
+    n = FANOUT_CHUNK + 8  # more than one turn's writes
+    socks = [await LineClient.unix(settings.socket) for _ in range(n // 2)]
+    wss = [await WsClient.connect(ws_url(web)) for _ in range(n - n // 2)]
+    builds = 0
+
+    def build() -> dict[str, object]:
+        nonlocal builds
+        builds += 1
+        return {"state": "enabled", "cycle": builds}
+
+    try:
+        for c in [*socks, *wss]:
+            assert "result" in await c.call(rpc("subscribe", {"rate_hz": 20}, id=1))
+        assert api_server.subscribers == n
+        assert api_server.publish_soon(0.0, build)  # due: scheduled, not done in the cycle
+        assert builds == 0
+        for i in range(1, 50):  # the next 49 cycles of a 1 kHz loop: not due, nothing done
+            assert not api_server.publish_soon(i * 0.001, build)
+        await asyncio.sleep(0.05)
+        assert builds == 1
+        texts = [await asyncio.wait_for(s.reader.readline(), WAIT_S) for s in socks]
+        frames = [await asyncio.wait_for(w.ws.receive(), WAIT_S) for w in wss]
+        assert len(set(texts)) == 1 and {f.data.encode() + b"\n" for f in frames} == set(texts)
+        assert json.loads(texts[0])["params"] == {"seq": 1, "data": {"state": "enabled",
+                                                                     "cycle": 1}}
+        assert api_server.publish_soon(0.05, build)  # the next tick of the 20 Hz grid
+    finally:
+        for c in [*socks, *wss]:
+            await c.close()
 
 
 async def test_a_client_that_stops_reading_is_dropped(
