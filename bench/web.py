@@ -22,9 +22,10 @@ computed at the previous tick, so a target is on the wire at the first send
 after the tick that used it), p50/p99 in ms, target p99 <= 20 ms (two 100 Hz
 periods); **loop compute** per tick (p50/p99, us) and **late cycles**
 (fraction), target <= 1 %; events the subscribers received vs expected;
-targets refused. The must-hold comparison is phase 5 against phase 4 (late
-fraction <= 1 %, compute p99 <= 2x) and phase 2 against phase 1 (the web
-server's own cost), all in the same run.
+targets refused; the slack work's cost on the loop's thread (the fan-out's
+first turn, the event's build, a ``view``). The must-hold comparison is
+phase 5 against phase 4 (late fraction <= 1 %, compute p99 <= 2x) and phase 2
+against phase 1 (the web server's own cost), all in the same run.
 
     python bench/web.py [--json] [--seconds 5] [--subscribers 100] [--sub-hz 20] [--realtime]
                         [--link emu://]
@@ -225,8 +226,8 @@ class ClientProcess:
 
 
 class SlackTimer:
-    """Wall time the daemon's loop spends on the fan-out (``publish``; of it, building the
-    event's data) and on ``view`` requests."""
+    """Wall time the daemon's loop spends on the fan-out's first turn (``publish``: build,
+    encode, the first FANOUT_CHUNK writes; of it, building the event's data) and on ``view``."""
 
     def __init__(self, daemon: Daemon) -> None:
         assert daemon.server is not None
