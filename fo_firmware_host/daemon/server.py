@@ -128,11 +128,21 @@ Framer = Callable[[bytes], bytes]
 """A transport's framing of one encoded message (``line_frame``, a WebSocket text frame)."""
 
 
+class EventSink(Protocol):
+    """Where a client's telemetry events are written (an asyncio transport is one)."""
+
+    def write(self, data: bytes) -> None: ...
+
+    def is_closing(self) -> bool: ...
+
+    def get_write_buffer_size(self) -> int: ...
+
+
 class Connection:
     """One connection, whatever its transport: a bounded reply queue; events written directly."""
 
     def __init__(self, info: ClientInfo, queue_len: int, stream_hz: float, authed: bool,
-                 *, transport: asyncio.WriteTransport | None = None, frame: Framer = line_frame,
+                 *, transport: EventSink | None = None, frame: Framer = line_frame,
                  drop_when_full: Callable[[], None] | None = None) -> None:
         self.info = info
         self.queue: asyncio.Queue[str | None] = asyncio.Queue(queue_len)
@@ -472,7 +482,7 @@ class ApiServer:
         await self._serve(reader, writer, "tcp", where, authed=False)
 
     def new_client(self, transport: str, peer: str, *, authed: bool, queue_len: int | None = None,
-                   events: asyncio.WriteTransport | None = None, frame: Framer = line_frame,
+                   events: EventSink | None = None, frame: Framer = line_frame,
                    drop_when_full: Callable[[], None] | None = None) -> Connection:
         """A client for a new connection (not yet counted: see :meth:`attach`); telemetry
         events go to ``events`` framed by ``frame``."""
@@ -679,5 +689,5 @@ class ApiServer:
 
 
 __all__ = ["ESTOP_SLOTS", "FANOUT_CHUNK", "MAX_CLIENTS", "SEND_BUFFER_LIMIT", "ApiServer",
-           "ApiServerError", "ClientInfo", "Connection", "DaemonHandler", "Framer", "Subscription",
-           "check_socket_dir", "line_frame"]
+           "ApiServerError", "ClientInfo", "Connection", "DaemonHandler", "EventSink", "Framer",
+           "Subscription", "check_socket_dir", "line_frame"]

@@ -65,6 +65,23 @@ def ws_text_frame(payload: bytes) -> bytes:
     return header + payload
 
 
+class _Frames:
+    """A WebSocket's transport as the fan-out writes to it: closed once aiohttp closes the
+    WebSocket (no data frame may follow the close frame)."""
+
+    def __init__(self, ws: web.WebSocketResponse, transport: asyncio.Transport) -> None:
+        self.ws, self.transport = ws, transport
+
+    def write(self, data: bytes) -> None:
+        self.transport.write(data)
+
+    def is_closing(self) -> bool:
+        return self.ws.closed or self.transport.is_closing()
+
+    def get_write_buffer_size(self) -> int:
+        return self.transport.get_write_buffer_size()
+
+
 class WebServer:
     """The HTTP listener: the page, its static files and ``/ws`` for :class:`ApiServer`."""
 
@@ -146,7 +163,8 @@ class WebServer:
                 transport.abort()
 
         client = self.api.new_client("ws", str(request.remote), authed=authed,
-                                     queue_len=self.settings.client_queue, events=transport,
+                                     queue_len=self.settings.client_queue,
+                                     events=None if transport is None else _Frames(ws, transport),
                                      frame=ws_text_frame, drop_when_full=drop)
         task = asyncio.current_task()
         if task is not None:
