@@ -119,6 +119,16 @@ class DaemonHandler(Protocol):
         ...
 
 
+def _event_json(data: Mapping[str, Any]) -> str:
+    """An event's data as compact strict JSON: plain json first (an event is mostly lists of
+    Python floats: half the time of the strict walk), the strict walk when it holds NaN or
+    numpy values (json refuses both)."""
+    try:
+        return json.dumps(data, allow_nan=False, separators=(",", ":"))
+    except (TypeError, ValueError):
+        return api.encode_text(data)
+
+
 def line_frame(payload: bytes) -> bytes:
     """A message as the socket sends it: one JSON line."""
     return payload + b"\n"
@@ -409,7 +419,7 @@ class ApiServer:
         due = [s for s in self._rates.values() if s.due(now)]
         if not due:
             return 0
-        data = json.dumps(api.jsonable(build()), allow_nan=False, separators=(",", ":"))
+        data = _event_json(build())
         writes: list[tuple[Connection, bytes]] = []
         for sub in due:
             seq = sub.advance(now)
