@@ -124,7 +124,7 @@ class ApiSettings:
     group: str = ""
     """Group given to the socket file ("" = the daemon's own)."""
     client_queue: int = 256
-    """Messages queued per client before telemetry is dropped (counted) for it."""
+    """Replies queued per client (a client that lets it fill waits for room)."""
     tcp: TcpListener | None = None
 
 
