@@ -163,13 +163,11 @@ class Connection:
         self.transport = transport
         """Where telemetry events are written (None: this client gets none)."""
         self.frame = frame
-        self.dropped = 0
         self.drop_when_full = drop_when_full
         """Set for a client that must be dropped, not waited for, when it cannot keep up."""
         self.dropping = False
 
     def _full(self) -> None:
-        self.dropped += 1
         if self.drop_when_full is not None and not self.dropping:
             log.warning("client %d (%s) stopped reading; dropping it", self.info.id,
                         self.info.peer)
@@ -177,7 +175,8 @@ class Connection:
             self.drop_when_full()
 
     def offer(self, message: str) -> bool:
-        """Queue a message without waiting; if there is no room count it as dropped."""
+        """Queue a message without waiting; False if there is no room (then a client marked
+        ``drop_when_full`` is dropped)."""
         try:
             self.queue.put_nowait(message)
         except asyncio.QueueFull:
