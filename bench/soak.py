@@ -16,7 +16,12 @@ enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
   host latency (last feedback -> commands sent, p50/p99); the emulator's CPU;
 - achieved loop rate as a ratio to the 1 kHz target (the USB serial budget,
   docs/protocol.md, allows > 1 kHz for ~300 bytes each way);
-- telemetry: records written vs cycles, dropped.
+- telemetry: records written vs cycles, dropped;
+- where the daemon's CPU goes (``cpu_breakdown_us_per_cycle``, us per law cycle):
+  the daemon cycle's parts (``daemon.sections``: intents, motion/player,
+  supervise, telemetry record, API publish, live shape, API turn), the law
+  (loop compute p50), the session pump and event loop (the main thread's CPU
+  beyond those) and the other threads (telemetry writer).
 
 Baseline in the same run: the first ``--baseline`` seconds idle (motors off,
 the same loop), so the ratio of CPU per cycle playing/idle is printed.
@@ -100,12 +105,19 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _proc_cpu_s(pid: int) -> float | None:
+def _proc_cpu_s(pid: int, task: int | None = None) -> float | None:
+    """CPU time of process ``pid`` (or of its thread ``task``) from /proc, s."""
+    path = f"/proc/{pid}/stat" if task is None else f"/proc/{pid}/task/{task}/stat"
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        fields = Path(path).read_text().rsplit(")", 1)[1].split()
     except OSError:
         return None
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _main_thread_cpu_s() -> float:
+    """This process's main thread (the event loop: session, loop, API, telemetry records)."""
+    return _proc_cpu_s(os.getpid(), os.getpid()) or 0.0
 
 
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime: bool
@@ -129,9 +141,10 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
         loop = daemon.loop
         assert loop is not None and daemon.motion.index is not None
 
-        def snap() -> tuple[float, float, int, int, int]:
+        def snap() -> tuple[float, float, int, int, int, float]:
             s = (daemon.loop or loop).stats  # the first loop's counters if the link dropped
-            return time.monotonic(), _cpu_s(), s.cycles, s.late, s.skipped_syncs
+            return (time.monotonic(), _cpu_s(), s.cycles, s.late, s.skipped_syncs,
+                    _main_thread_cpu_s())
 
         b0 = snap()
         await asyncio.sleep(baseline)
@@ -142,6 +155,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
             await daemon.handle(CLIENT, api.Play(shapes=tuple(names), dwell_s=0.5, loop=True))
         except FOError as exc:  # faulted while idle (e.g. a watchdog): measure the loop anyway
             out["enable_error"] = str(exc)
+        daemon.sections.reset()
         p0 = snap()
         end = time.monotonic() + seconds
         fault_after = None
@@ -150,6 +164,8 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
                 fault_after = time.monotonic() - p0[0]
             await asyncio.sleep(0.2)
         p1 = snap()
+        out["sections_us"] = daemon.sections.as_dict()
+        out["sections_cycles"] = daemon.sections.cycles
         out["fault_after_s"] = fault_after
         st = daemon.status()
         out["realtime"] = st["realtime"]
@@ -166,7 +182,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
                        "missed": b1[4] - b0[4]}
         out["play"] = {"wall_s": p1[0] - p0[0], "cycles": p1[2] - p0[2],
                        "cpu_s": p1[1] - p0[1], "late": p1[3] - p0[3],
-                       "missed": p1[4] - p0[4]}
+                       "missed": p1[4] - p0[4], "main_cpu_s": p1[5] - p0[5]}
     finally:
         daemon.request_stop()
         await asyncio.wait_for(task, 60)
@@ -175,6 +191,22 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
         out["telemetry_summary"] = {"records": tel.summary.records,
                                     "dropped": tel.summary.dropped}
     return out
+
+
+def _breakdown(play: dict[str, Any], sections: dict[str, float], compute: dict[str, Any]
+               ) -> dict[str, float]:
+    """Daemon CPU per law cycle by part (us): the main thread's parts from the cycle's
+    sections (wall time; ``tick`` minus the law is the session pump plus the SYNC wait,
+    so the session's CPU is what the main thread spent beyond every other part), the
+    law (loop compute p50) and the other threads (telemetry writer, executors)."""
+    cycles = max(play["cycles"], 1)
+    main = play["main_cpu_s"] / cycles * 1e6
+    law = float(compute.get("p50_us") or 0.0)
+    parts = {k: v for k, v in sections.items() if k != "tick"}
+    return {"total": play["cpu_s"] / cycles * 1e6, "main_thread": main,
+            "other_threads": (play["cpu_s"] - play["main_cpu_s"]) / cycles * 1e6,
+            "law": law, **parts,
+            "session_and_event_loop": max(main - law - sum(parts.values()), 0.0)}
 
 
 def main() -> int:
@@ -228,6 +260,7 @@ def main() -> int:
     idle_cycle_us = idle["cpu_s"] / max(idle["cycles"], 1) * 1e6
     loop_hz = play["cycles"] / max(play["wall_s"], 1e-9)
     no_fault = res["state_at_end"] == "enabled"
+    breakdown = _breakdown(play, res["sections_us"], res["loop"].get("compute") or {})
     figures = {
         "seconds": play["wall_s"], "seed": args.seed, "link": info["link"],
         "cycles": play["cycles"], "syncs_expected": expected,
@@ -245,6 +278,7 @@ def main() -> int:
         "idle_cpu_per_cycle_us": idle_cycle_us,
         "cpu_ratio_play_to_idle": cpu_cycle_us / max(idle_cycle_us, 1e-9),
         "idle_late_cycles": idle["late"], "idle_missed_cycles": idle["missed"],
+        "cpu_breakdown_us_per_cycle": breakdown, "daemon_sections_us": res["sections_us"],
         "loop_compute": res["loop"].get("compute"), "host_latency": res["loop"].get("latency"),
         "emulator_cpu_share_of_core": emu_cpu / max(wall, 1e-9),
         "link_crc_errors": res["link"].get("crc_errors"),
@@ -269,6 +303,8 @@ def main() -> int:
          "-", "-"),
         ("daemon CPU, share of one core", f"{figures['daemon_cpu_share_of_core'] * 100:.0f} %",
          "-", "-"),
+        ("daemon CPU by part (us per cycle)",
+         ", ".join(f"{k} {v:.0f}" for k, v in breakdown.items()), "-", "-"),
         ("loop compute per tick p50 / p99", f"{comp.get('p50_us')} / {comp.get('p99_us')} us",
          "-", "-"),
         ("host latency p50 / p99", f"{lat.get('p50_us')} / {lat.get('p99_us')} us", "-", "-"),

@@ -174,9 +174,11 @@ class ModuleSession:
         """Hand records to the core until ``done()`` or ``deadline`` (link clock)."""
         link, receive = self.link, self.core.receive
         while not done():
-            item = await link.recv(deadline)
+            item = link.recv_nowait()  # what one read brought, without an await per record
             if item is None:
-                return done()
+                item = await link.recv(deadline)
+                if item is None:
+                    return done()
             receive(*item)
         return True
 
@@ -315,13 +317,16 @@ class ModuleSession:
                         lambda v: v.reboots > before[v.node], timeout)
 
     # ------------------------------------------------------------ cycle
-    async def send_commands(self, commands: Iterable[BoardCommand] = ()) -> float | None:
-        """Send one tick of commands (and the SYNC when the host is the clock); return the
+    async def send_commands(self, commands: Iterable[BoardCommand] = (), *, sync: bool = True
+                            ) -> float | None:
+        """Send one tick of commands (and the SYNC when the host is the clock, unless
+        ``sync`` is False: an extra send inside a cycle, such as an e-stop's); return the
         latency from the last feedback to now (None before any feedback)."""
         async with self._lock:
-            return await self._send_commands(commands)
+            return await self._send_commands(commands, sync=sync)
 
-    async def _send_commands(self, commands: Iterable[BoardCommand]) -> float | None:
+    async def _send_commands(self, commands: Iterable[BoardCommand], *, sync: bool = True
+                             ) -> float | None:
         self._drain()
         core = self.core
         if core.commands_late():
@@ -333,7 +338,7 @@ class ModuleSession:
             if view is None or not view.identified:
                 self._usable(cmd.node)
         records = core.encode_commands(commands)
-        if self.host_sync:
+        if self.host_sync and sync:
             records.append(core.host_sync(self.link.now()))
         if not records:
             core.nothing_sent()

@@ -9,10 +9,12 @@
 
 The async glue around the pure :class:`~fo_firmware_host.control.controller.AxisController`
 (httpcore's shape: a few lines of I/O around a core with none). Pacing is the
-module's SYNC (docs/link.md, "Session"): ``tick`` sends the commands computed at
-the previous tick, waits inside ``session.cycle`` for the next SYNC and its
-feedback, then computes the next commands at once, so they are ready to go
-out the moment the caller ticks again. Nothing runs in the background: only
+module's SYNC (docs/link.md, "Session"): ``tick`` waits for the next SYNC and
+its feedback, computes the commands and sends them at once, before it returns:
+host latency (last feedback -> commands) is the law's compute, not whatever
+the caller does between ticks (telemetry, API, live shape). An e-stop between
+two ticks replaces the commands and the next tick sends the OFF commands
+first, before it waits. Nothing runs in the background: only
 ``tick`` feeds the boards' watchdogs, so a host that stops ticking lets them
 latch (the intended failure mode).
 
@@ -104,17 +106,19 @@ class LoopTick:
     board_faults: Mapping[int, frozenset[FaultBit]]
     """Latched fault bits of every board that has any (warnings included)."""
     late: bool
-    """The previous commands went out after this SYNC, or SYNCs were skipped."""
+    """This tick's commands went out after the next law SYNC, or SYNCs were skipped."""
     words: NDArray[np.int64]
     """The raw AS5040 words of this cycle (held where a board was stale)."""
     latency_s: float | None
-    """Link clock, last feedback of the previous cycle -> its commands sent."""
+    """Link clock, this cycle's last feedback -> its commands sent."""
     measured_current_a: FloatArray
     """Motor currents the boards measured this cycle (A); NaN where none came."""
     dt_s: float = 0.0
     """The interval the law used: SYNC periods since the last tick, from the counter."""
     divider: int = 1
     """The law ran every ``divider``-th SYNC (``ControlLoop.pacing``)."""
+    degradations: int = 0
+    """Times the pacing policy halved the rate since the loop was built."""
 
     @property
     def safe(self) -> bool:
@@ -193,6 +197,8 @@ class ControlLoop:
         """Axes whose computed current was NaN or infinite (the loop went safe for them)."""
         self.faulted_boards: set[int] = set()
         self._pending: list[BoardCommand] = self.safe_commands()
+        self._unsent = False
+        """``_pending`` replaced since the last send (an e-stop): the next tick sends it first."""
         self._zeros = np.zeros(n)
         self._off_modes = (AxisMode.OFF,) * k
         self._on_modes = (AxisMode.CURRENT,) * k
@@ -265,15 +271,16 @@ class ControlLoop:
         self.setpoint_vel = self._zeros
         self.safe = False
         self._compute(result, None, self._period)
+        await self._send()
 
     async def tick(self, setpoint_rad: FloatArray | None = None,
                    setpoint_vel: FloatArray | None = None,
                    setpoint_acc: FloatArray | None = None) -> LoopTick:
-        """One SYNC: send the commands computed last tick, await this cycle's feedback,
-        compute the next commands. ``setpoint_rad`` None holds the current setpoint (at
-        rest); a setpoint without ``setpoint_vel`` is taken as at rest (feed a trajectory
-        generator's velocity for the feed-forward). Setpoints are clamped to the joint
-        range."""
+        """One law SYNC: await its feedback, compute the commands and send them at once.
+        ``setpoint_rad`` None holds the current setpoint (at rest); a setpoint without
+        ``setpoint_vel`` is taken as at rest (feed a trajectory generator's velocity for
+        the feed-forward). Setpoints are clamped to the joint range. This is the loop's
+        one target input (the daemon's player, a stream or a render mode feed it)."""
         if setpoint_rad is not None:
             lim = self.controller.cal.joint_limit_rad
             self.setpoint_rad = np.minimum(np.maximum(setpoint_rad, -lim), lim)
@@ -282,38 +289,51 @@ class ControlLoop:
         elif setpoint_vel is None:
             self.setpoint_vel = self._zeros
         session = self.session
-        late_before = session.stats.late_commands
-        age = session.link.now() - self._clock.now  # our commands for the last SYNC go now
-        boards = session.boards
-        pending = [c for c in self._pending if boards[c.node].state is BoardState.OPERATIONAL]
+        if self._unsent:  # an e-stop since the last send: OFF on the wire now
+            await self._send(sync=False)
         divider = self.pacing.divider
-        result, periods = await self._next_law_sync(pending, divider)
-        late = (periods > divider or age > divider * self._clock.period_s
+        result, periods = await self._next_law_sync(divider)
+        t = self._clock.advance(periods, result.t_sync)
+        dt = self._clock.period_s * periods
+        self._cycle += 1
+        current, tension = self._compute(result, setpoint_acc, dt)
+        late_before = session.stats.late_commands
+        latency = await self._send()
+        late = (periods > divider or session.link.now() - t > divider * self._clock.period_s
                 or session.stats.late_commands > late_before)
         stats = self.stats
         stats.cycles += 1
-        self._cycle += 1
         if late:
             stats.late += 1
         stats.skipped_syncs += max(periods - divider, 0)
-        if result.latency_s is not None:
-            stats.latency.add(result.latency_s)
-        t = self._clock.advance(periods, result.t_sync)
-        dt = self._clock.period_s * periods
+        if latency is not None:
+            stats.latency.add(latency)
         if not self._restarted:  # the first tick after a (re)start spans the NMT exchange
             self.pacing.observe(late, dt)
         self._restarted = False
-        return self._compute(result, setpoint_acc, dt, late=late, t=t)
+        return LoopTick(
+            t=t, cycle=self._cycle, measured_rad=self.measured_rad,
+            setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
+            status=self.status, valid=self.valid, missing_boards=result.missing,
+            board_faults=result.faults, late=late, words=self.arrays.words.copy(),
+            latency_s=latency, measured_current_a=self._measured_currents(result),
+            dt_s=dt, divider=divider, degradations=self.pacing.degradations)
 
-    async def _next_law_sync(self, pending: list[BoardCommand], divider: int
-                             ) -> tuple[CycleResult, int]:
-        """Send ``pending``, wait for the SYNC ``divider`` periods on (or later, if
-        late: a sample older than a period is passed over for the next one, so commands
-        are never computed from stale feedback); board events of the SYNCs passed over
-        are merged into its result. Returns it and the SYNC periods since the last tick
-        (from the counter)."""
+    async def _send(self, *, sync: bool = True) -> float | None:
+        """The commands computed last (or the safe ones) to the boards that take them now;
+        the latency from the last feedback (None: none)."""
+        boards = self.session.boards
+        pending = [c for c in self._pending if boards[c.node].state is BoardState.OPERATIONAL]
+        self._unsent = False
+        return await self.session.send_commands(pending, sync=sync)
+
+    async def _next_law_sync(self, divider: int) -> tuple[CycleResult, int]:
+        """Wait for the SYNC ``divider`` periods on (or later, if late: a sample older
+        than a period is passed over for the next one, so commands are never computed
+        from stale feedback); board events of the SYNCs passed over are merged into its
+        result. Returns it and the SYNC periods since the last tick (from the counter)."""
         session, clock = self.session, self._clock
-        result = await session.cycle(pending)
+        result = await session.next_feedback()
         while True:
             periods = (result.sync - self._sync - 1) % 256 + 1
             if result.rebooted or result.offline or periods >= divider + _CATCH_UP or (
@@ -332,12 +352,13 @@ class ControlLoop:
         Latched until :meth:`clear_faults`."""
         self.safe = True
         self._pending = self.safe_commands()
+        self._unsent = True
 
     async def stop(self) -> None:
         """Motors off on the wire, then NMT stop (boards that still answer)."""
         session = self.session
         self.enter_safe()
-        await session.send_commands(self._pending)
+        await self._send(sync=False)
         alive = [n for n in self.nodes if n in session.boards and session.boards[n].usable
                  and n not in self.faulted_boards]
         if alive:
@@ -388,8 +409,10 @@ class ControlLoop:
             self.safe = True
             self.stats.safe_entries += 1
 
-    def _compute(self, result: CycleResult, setpoint_acc: FloatArray | None, dt: float, *,
-                 late: bool = False, t: float | None = None) -> LoopTick:
+    def _compute(self, result: CycleResult, setpoint_acc: FloatArray | None, dt: float
+                 ) -> tuple[FloatArray, FloatArray]:
+        """Decode ``result``, run the law (or hold the safe state), set the commands to
+        send; returns the commanded currents (A) and tensions (N)."""
         t0 = time.perf_counter_ns()
         if self._cycle:
             self._decode(result)
@@ -445,13 +468,7 @@ class ControlLoop:
                     status[sl] |= np.uint8(_STALE)
         self.status = status
         self.stats.compute.add((time.perf_counter_ns() - t0) * 1e-9)
-        return LoopTick(
-            t=result.t_sync if t is None else t, cycle=self._cycle, measured_rad=self.measured_rad,
-            setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
-            status=status, valid=self.valid, missing_boards=result.missing,
-            board_faults=result.faults, late=late, words=arrays.words.copy(),
-            latency_s=result.latency_s, measured_current_a=self._measured_currents(result),
-            dt_s=dt, divider=self.pacing.divider)
+        return current, tension
 
     def _measured_currents(self, result: CycleResult) -> FloatArray:
         out = np.full(self.n_axes, np.nan)

@@ -112,6 +112,7 @@ class TickRecorder:
             "late": tick.late, "state": STATE_CODE[state], "faults": int(faults),
             "missing": missing,
             "latency_us": float("nan") if latency is None else latency * 1e6,
+            "divider": tick.divider, "degradations": tick.degradations,
             "board_faults": board_faults,
         }
         self._record = rec
@@ -143,7 +144,8 @@ class StatusReport:
         self._cache = None
 
     def status(self) -> dict[str, Any]:
-        """State, reason, limits, module, loop figures, table, motion, live shape, grant."""
+        """State, reason, limits, module, loop figures, pacing (the overrun policy's
+        divider and counts), table, motion, live shape, grant."""
         d = self.daemon
         out: dict[str, Any] = d.state_result()
         out["link"] = d.cfg.link
@@ -168,6 +170,8 @@ class StatusReport:
         report = d.live.report
         out["shape"] = report.as_dict() if report is not None else None
         out["shape_hz"] = d.live.shape_hz
+        loop = d.loop
+        out["pacing"] = loop.pacing.status.as_dict() if loop is not None else None
         grant = d.realtime_grant
         out["realtime"] = grant.as_dict() if grant is not None else None
         tel = d.telemetry
@@ -186,6 +190,7 @@ class StatusReport:
         if loop is not None:
             out["loop"] = {**loop_figures(loop.stats), "loop_hz": d.recorder.rate.hz(),
                            "late_run": d.supervisor.late_run,
+                           "sections_us": d.sections.as_dict(),
                            "faulted_boards": sorted(loop.faulted_boards), "safe": loop.safe}
         index = d.motion.index
         out["table"] = index.summary() if index is not None else None

@@ -9,10 +9,10 @@ fingerprints, calibration serials -> IDLE), then per cycle (``_cycle``)
 
 1. apply the intents the API queued (enable, clear-fault, reload): they need
    the session, so only this task runs them;
-2. ``ControlLoop.tick``: send the commands computed last cycle, wait for this
-   SYNC's feedback, compute the next commands for the motion's setpoint
-   (ENABLED, :mod:`.motion`) or hold the safe state (every other state: all
-   motors OFF);
+2. ``ControlLoop.tick``: wait for this SYNC's feedback, compute the commands
+   for the motion's setpoint (ENABLED, :mod:`.motion`) or hold the safe state
+   (every other state: all motors OFF) and send them at once, so nothing
+   below adds to the host latency;
 3. the tick goes to the pure :class:`~.supervisor.Supervisor`; a fault it
    returns latches FAULT with its reason and puts the loop in the safe state
    at once; a lost link (LINK_LOST) comes as an exception;
@@ -21,10 +21,13 @@ fingerprints, calibration serials -> IDLE), then per cycle (``_cycle``)
 6. the slack: the garbage collector's turn when ``[realtime] gc`` is on
    (never inside the cycle), then the API's turn.
 
+Each part's wall time is summed (:mod:`.sections`: status ``loop.sections_us``).
+
 API requests run on the same event loop between two cycles, one handler per
 request (:mod:`.handlers`). ``estop`` puts the loop in the safe state *inside*
-the request (the commands already computed for the next send are replaced by
-OFF commands): on the wire within one cycle of the request, two at most. It
+the request (the loop's commands are replaced by OFF commands, which the next
+tick sends before it waits for its SYNC): on the wire within one cycle of the
+request, two at most. It
 cannot be locked out: the server keeps reserved slots for it when the client
 limit is reached, and SIGUSR1 is a second way. Nothing re-enables the motors
 except a client's ``enable`` from IDLE.
@@ -62,6 +65,7 @@ from fo_firmware_host.daemon.config import DaemonConfig
 from fo_firmware_host.daemon.figures import StatusReport, TickRecorder
 from fo_firmware_host.daemon.handlers import HANDLERS, INTENT_TIMEOUT_S
 from fo_firmware_host.daemon.motion import RAMP_S, MotionControl
+from fo_firmware_host.daemon.sections import CycleSections
 from fo_firmware_host.daemon.server import ApiServer, ClientInfo
 from fo_firmware_host.daemon.state import (
     Event,
@@ -143,6 +147,8 @@ class Daemon:
         self._intents: list[tuple[str, asyncio.Future[dict[str, Any]]]] = []
         self._timeouts = 0
         self.report = StatusReport(self)
+        self.sections = CycleSections()
+        """Wall time per part of the cycle (status ``loop.sections_us``, bench/soak.py)."""
         self.estop_latency_cycles: list[int] = []
         self._estop_pending: int | None = None
         self.links_lost = 0
@@ -364,37 +370,47 @@ class Daemon:
     async def _cycle(self) -> None:
         loop = self.loop
         assert loop is not None
+        sections = self.sections
+        sections.start()
         if self._intents:
             await self._run_intents()
             if self.loop is None:
                 return
+        sections.lap("intents")
         if self.sm.state is not State.ENABLED and not loop.safe:
             self.force_safe()
+        setpoint: tuple[Any, ...] = ()
         if self.sm.state is State.ENABLED:
             self._ramp_step()
         if self.sm.state is State.ENABLED:
             period = (self.session.sync_period if self.session is not None else None) or (
                 1.0 / self.cfg.control.rate_hz)
-            tick = await loop.tick(*self.motion.setpoint(self.now + period, loop.setpoint_rad))
-        else:
-            tick = await loop.tick()
+            setpoint = self.motion.setpoint(self.now + period, loop.setpoint_rad)
+        sections.lap("motion")
+        tick = await loop.tick(*setpoint)
+        sections.lap("tick")
         self.now = tick.t
         self.last_tick = tick
         if self._estop_pending is not None:
             self.estop_latency_cycles.append(tick.cycle - self._estop_pending)
             self._estop_pending = None
         self._supervise(tick)
+        sections.lap("supervise")
         session = self.session
         boards = session.boards if session is not None else {}
         self.recorder.record(tick, boards, self.sm.state, self.faults)
+        sections.lap("telemetry")
         self._publish()
+        sections.lap("publish")
         self.motion.correct(self.now)
         motion = self.motion.player.motion
         self.live.step(tick.t, tick.measured_rad, motion.target, motion.serial)
         self.gc.idle()  # the commands are out: the slack until the next SYNC
+        sections.lap("live_shape")
         await asyncio.sleep(0)  # let the API in (a lockstep link never waits for real)
         if session is not None and session.link.lockstep:
             time.sleep(0)  # and let worker threads take the GIL (table loads, telemetry)
+        sections.lap("api")
 
     def _supervise(self, tick: LoopTick) -> None:
         loop, session = self.loop, self.session

@@ -27,7 +27,9 @@ Fields (see :func:`record_dtype`): time (unix s), cycle (loop counter), late
 (command missed the next SYNC), state (:data:`STATE_CODES`), faults
 (:class:`~fo_firmware_host.daemon.state.FaultFlag` bits), missing (bit k:
 board k gave no feedback this cycle), latency_us (last feedback -> command
-sent), board_faults (each board's latched fault word); per axis setpoint,
+sent), divider (the law ran every ``divider``-th SYNC: the overrun policy's
+rate, docs/control.md "Pacing"), degradations (times the policy halved the
+rate so far), board_faults (each board's latched fault word); per axis setpoint,
 angle (rad), tension (N, commanded), current (A, commanded),
 measured_current (A, NaN when not reported this cycle), encoder (raw AS5040
 word), verdict (:data:`protocol.as5040.VERDICTS` index, 0 = valid) and status
@@ -76,6 +78,8 @@ def record_dtype(n_axes: int = 24, n_boards: int = 6) -> np.dtype[Any]:
         ("faults", "<u4"),
         ("missing", "<u8"),
         ("latency_us", "<f4"),
+        ("divider", "u1"),
+        ("degradations", "<u4"),
         ("board_faults", "<u2", (n_boards,)),
         ("setpoint", "<f4", (n_axes,)),
         ("angle", "<f4", (n_axes,)),
@@ -319,8 +323,8 @@ class TelemetryWriter:
     def append(self, *, time: float, cycle: int, setpoint: Any, angle: Any, tension: Any,
                current: Any, encoder: Any, verdict: Any, status: Any, late: bool = False,
                state: int = 0, faults: int = 0, missing: int = 0,
-               latency_us: float = float("nan"), board_faults: Any = None,
-               measured_current: Any = None) -> bool:
+               latency_us: float = float("nan"), divider: int = 1, degradations: int = 0,
+               board_faults: Any = None, measured_current: Any = None) -> bool:
         """Queue one cycle's record; False (and counted in :attr:`dropped`) if the queue is full.
 
         Call from one thread (the loop's). Arrays are copied; the caller may reuse them.
@@ -331,7 +335,7 @@ class TelemetryWriter:
                 return False
             slot = self._head % len(self._ring)
         self._ring[slot] = (
-            time, cycle, late, state, faults, missing, latency_us,
+            time, cycle, late, state, faults, missing, latency_us, divider, degradations,
             self._no_faults if board_faults is None else board_faults,
             setpoint, angle, tension, current,
             self._no_current if measured_current is None else measured_current,

@@ -6,6 +6,7 @@ All pure and immutable except :class:`BoardView`, the core's live view of one bo
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -18,8 +19,11 @@ _SLOW_DEFAULT = int(PARAMETERS_BY_NAME["slow_divider"].default)
 _NAMED_BITS = sum(1 << int(b) for b in FaultBit)
 
 
+@functools.lru_cache(maxsize=256)
 def decode_faults(word: int) -> frozenset[FaultBit]:
-    """The named bits of a fault word (bits the schema does not name count as INTERNAL)."""
+    """The named bits of a fault word (bits the schema does not name count as INTERNAL).
+
+    Cached: the module core asks for every board with a latched word every cycle."""
     bits = {b for b in FaultBit if word >> int(b) & 1}
     if word & ~_NAMED_BITS:
         bits.add(FaultBit.INTERNAL)

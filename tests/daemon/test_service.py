@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from fo_firmware_host.control.controller import AxisStatus
+from fo_firmware_host.daemon.sections import SECTIONS
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import FaultFlag, State
 from fo_firmware_host.daemon.telemetry import STATE_CODE, load_telemetry
@@ -378,3 +379,24 @@ async def test_estop_gets_through_with_every_client_slot_taken(tmp_path: Path) -
         finally:
             for client in idle:
                 await client.close()
+
+
+async def test_status_and_telemetry_show_the_pacing_state(tmp_path: Path) -> None:
+    async with running(tmp_path) as (daemon, c):
+        await sim_sleep(daemon, 0.05)
+        st = await ok(c, op="status")
+        assert st["pacing"]["divider"] == 1 and st["pacing"]["degradations"] == 0
+        assert set(st["loop"]["sections_us"]) == set(SECTIONS)
+        assert st["loop"]["sections_us"]["tick"] > 0
+        loop = daemon.loop
+        assert loop is not None
+        for _ in range(loop.pacing.config.window):  # a window of late ticks: half rate
+            loop.pacing.observe(True, 0.001)
+        await sim_sleep(daemon, 0.05)
+        st = await ok(c, op="status")
+        assert st["pacing"]["divider"] == 2 and st["pacing"]["degradations"] == 1
+        rec = daemon.recorder.last_record()
+        assert rec is not None and rec["divider"] == 2 and rec["degradations"] == 1
+    rows = load_telemetry(tmp_path / "telemetry")
+    assert set(np.unique(rows["divider"])) == {1, 2}
+    assert rows["degradations"][-1] == 1

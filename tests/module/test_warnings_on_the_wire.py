@@ -33,19 +33,29 @@ WARNINGS: dict[FaultBit, Record] = {
 
 def before_cycle(session: ModuleSession, after: int, action: Callable[[], Awaitable[Any]]
                  ) -> None:
-    """Run ``action`` once, before the ``after``-th cycle that carries commands."""
-    real = session.cycle
+    """Run ``action`` once, before the ``after``-th send that carries commands (the loop
+    sends with ``send_commands``, calibration with ``cycle``)."""
+    real_cycle, real_send = session.cycle, session.send_commands
     count = 0
 
-    async def cycle(commands: Any = ()) -> Any:
+    async def due(commands: list[Any]) -> None:
         nonlocal count
-        commands = list(commands)
         count += bool(commands)
         if count == after:
             await action()
-        return await real(commands)
+
+    async def cycle(commands: Any = ()) -> Any:
+        commands = list(commands)
+        await due(commands)
+        return await real_cycle(commands)
+
+    async def send(commands: Any = (), *, sync: bool = True) -> Any:
+        commands = list(commands)
+        await due(commands)
+        return await real_send(commands, sync=sync)
 
     session.cycle = cycle  # type: ignore[method-assign]
+    session.send_commands = send  # type: ignore[method-assign]
 
 
 def inject_once(session: ModuleSession, record: Record, after: int) -> None:

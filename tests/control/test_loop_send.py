@@ -1,0 +1,69 @@
+"""The loop sends a tick's commands inside the tick: the caller's work between ticks
+(telemetry, API, live shape) never adds to the host latency; an e-stop between two ticks
+is on the wire before the next tick waits for its SYNC."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fo_firmware_host.control.controller import AxisController
+from fo_firmware_host.control.loop import ControlLoop
+from fo_firmware_host.emulated import base_calibration
+from fo_firmware_host.session import ModuleSession
+from protocol.schema import AxisMode
+from tests.control.test_closed_loop import emulated
+
+
+async def test_each_tick_sends_its_commands_after_its_feedback_before_returning() -> None:
+    session = await ModuleSession.open("emu://?seed=1", boards=range(1, 7))
+    try:
+        loop = ControlLoop(session, AxisController(base_calibration(emulated(session).params)))
+        await loop.start()
+        events: list[str] = []
+        feedback, send = session.next_feedback, session.send_commands
+
+        async def logged_feedback():  # type: ignore[no-untyped-def]
+            events.append("feedback")
+            return await feedback()
+
+        async def logged_send(commands=(), *, sync=True):  # type: ignore[no-untyped-def]
+            events.append("send")
+            return await send(commands, sync=sync)
+
+        session.next_feedback = logged_feedback  # type: ignore[method-assign]
+        session.send_commands = logged_send  # type: ignore[method-assign]
+        for _ in range(10):
+            events.clear()
+            tick = await loop.tick(np.full(24, 0.02))
+            # what the caller does next (telemetry, API, live shape) is after the send
+            assert events == ["feedback", "send"]
+            assert tick.latency_s is not None
+            assert tick.latency_s == session.stats.feedback_to_command.samples()[-1]
+    finally:
+        await session.close()
+
+
+async def test_estop_between_ticks_goes_out_before_the_next_sync() -> None:
+    session = await ModuleSession.open("emu://?seed=1", boards=range(1, 7))
+    try:
+        loop = ControlLoop(session, AxisController(base_calibration(emulated(session).params)))
+        await loop.start()
+        for _ in range(5):
+            await loop.tick(np.full(24, 0.05))
+        sent: list[tuple[int, bool]] = []  # (SYNCs seen so far, every motor OFF)
+        orig = session.send_commands
+
+        async def send(commands=(), *, sync=True):  # type: ignore[no-untyped-def]
+            cmds = list(commands)
+            sent.append((session.stats.cycles,
+                         all(m is AxisMode.OFF for c in cmds for m in c.modes)))
+            return await orig(cmds, sync=sync)
+
+        session.send_commands = send  # type: ignore[method-assign]
+        cycles_at_estop = session.stats.cycles
+        loop.enter_safe()
+        await loop.tick(np.full(24, 0.05))
+        assert sent[0] == (cycles_at_estop, True)  # OFF, before this tick's SYNC
+        assert all(off for _, off in sent)
+    finally:
+        await session.close()
