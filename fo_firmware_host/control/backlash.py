@@ -66,6 +66,8 @@ class BacklashCompensator:
         self.full = 2.0 * self.half
         self.params = params
         self.s_lag = np.zeros_like(self.half)
+        self._dt = -1.0
+        self._a: FloatArray | float = 0.0
 
     def update(
         self,
@@ -83,7 +85,10 @@ class BacklashCompensator:
         """
         p = self.params
         s = np.tanh(np.asarray(setpoint_vel) / p.v_smooth)
-        a = 1.0 - np.exp(-dt / np.asarray(p.preload_tau_s))  # exact for any dt
+        if dt != self._dt:  # exact for any dt; cached, dt rarely changes
+            self._dt = dt
+            self._a = 1.0 - np.exp(-dt / np.asarray(p.preload_tau_s))
+        a = self._a
         pulse = s - self.s_lag
         self.s_lag = self.s_lag + a * pulse
         if motor_rad is None:

@@ -208,7 +208,7 @@ class AxisController:
         cal, cfg = self.cal, self.config
         q, frozen = self.gate.update(counts_to_rad(measured_counts, cal), valid_mask)
         stuck = self.stuck.stuck
-        faulted = self.gate.faulted | stuck if stuck.any() else self.gate.faulted
+        faulted = self.gate.faulted | stuck if np.count_nonzero(stuck) else self.gate.faulted
         ff = self._zeros
         if cfg.friction_scale != 0.0:
             ff = friction_feedforward(setpoint_vel, cal, cfg.friction_v_smooth, cfg.friction_scale)
@@ -242,13 +242,16 @@ class AxisController:
             rate_source=qm if cfg.d_on_motor else None,
             max_step=None if self._slew_inf else cfg.max_slew_n_per_s * dt,
         )
-        if faulted.any():
+        any_faulted = np.count_nonzero(faulted)
+        if any_faulted:
             u = np.where(faulted, 0.0, u)
         u = sup.apply(u, dt)
         self._core = u - bl - ff
         if qm is not None and cfg.stuck is not None:
             stuck = self.stuck.update(qm, u, setpoint_rad - q, dt, ~(frozen | faulted))
-        if frozen.any() or faulted.any() or sup.saturated.any() or stuck.any():
+        # np.count_nonzero: ~0.5 us on 24 booleans, ndarray.any() ~2.5 us (x4 per cycle)
+        if (np.count_nonzero(frozen) or any_faulted or np.count_nonzero(sup.saturated)
+                or np.count_nonzero(stuck)):
             status = (
                 frozen * _FROZEN
                 + faulted * _FAULTED

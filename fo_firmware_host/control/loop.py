@@ -440,9 +440,9 @@ class ControlLoop:
             self.measured_rad = out.angle_rad
             status, current, tension = out.status, out.current_a, out.tension_n
             off = None
-            if ctrl.gate.faulted.any():
+            if np.count_nonzero(ctrl.gate.faulted):
                 off = ctrl.gate.faulted
-            if np.isfinite(current).all():
+            if np.count_nonzero(np.isfinite(current)) == current.size:
                 self._pending = self._commands(current, off)
             else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
                 self.nonfinite_axes = np.flatnonzero(~np.isfinite(current))
@@ -481,7 +481,7 @@ class ControlLoop:
     def _stuck_reason(self, tension_n: FloatArray) -> str | None:
         """The first axis the controller found seized, as one line (None: none)."""
         stuck = self.controller.stuck.stuck
-        if not stuck.any():
+        if not np.count_nonzero(stuck):
             return None
         axis = int(np.flatnonzero(stuck)[0])
         k = self.axes_per_board

@@ -118,6 +118,8 @@ class PID:
         self._zeros = np.zeros(n_axes)
         self._all_started = False
         self._all_enabled = True
+        self._dt = -1.0  # no interval yet: _a, _b are computed at the first update
+        self._a = self._b = self._zeros
 
     # -- configuration ---------------------------------------------------------------
 
@@ -129,6 +131,7 @@ class PID:
         after = new.kp * self._e + new.kd * (new.vel_weight * self._rdot - self.vel_f)
         self.integral = np.where(self.started, self.integral + before - after, self.integral)
         self.gains = new
+        self._dt = -1.0  # the cached factors depend on tf, tt
         self._full_rate_dt_min = float(np.min(new.full_rate_dt))
 
     def set_enabled(self, enabled: BoolArray, manual: FloatArray | float = 0.0) -> None:
@@ -176,10 +179,14 @@ class PID:
             self.y_prev = np.where(self.started, self.y_prev, y)
             self.started[:] = True
             self._all_started = True
-        a = np.exp(-dt / g.tf)
+        if dt != self._dt:  # the filter and tracking factors of this interval (cached)
+            self._dt = dt
+            self._a = np.exp(-dt / g.tf)
+            self._b = 1.0 - np.exp(-dt / g.tt)
+        a = self._a
         vel_f = a * self.vel_f + ((1.0 - a) / dt) * (y - self.y_prev)
         frz = np.zeros(self.n, dtype=bool) if freeze is None else freeze
-        frozen = bool(frz.any())
+        frozen = bool(np.count_nonzero(frz))
         if frozen:
             vel_f = np.where(frz, self.vel_f, vel_f)
         self.vel_f = vel_f
@@ -203,7 +210,7 @@ class PID:
         di = (ki * dt) * e * (np.abs(e) > g.i_deadband)
         if frozen:
             di = np.where(frz, 0.0, di)
-        integral = self.integral + di + (1.0 - np.exp(-dt / g.tt)) * (u - u_star)
+        integral = self.integral + di + self._b * (u - u_star)
         integral = np.minimum(np.maximum(integral, lo), hi)
         if not self._all_enabled:
             # disabled axes: back-solve so that enabling continues from the manual output
