@@ -19,7 +19,8 @@ fingerprints, calibration serials -> IDLE), then per cycle (``_cycle``)
 4. one telemetry record (:mod:`.figures`) and, when due, a telemetry event;
 5. the live shape and online re-solves in worker processes (:mod:`.workers`);
 6. the slack: the garbage collector's turn when ``[realtime] gc`` is on
-   (never inside the cycle), then the API's turn.
+   (never inside the cycle), then, on a lockstep link, the API's turn (a
+   real-time link's waits for feedback give the API its turns).
 
 Each part's wall time is summed (:mod:`.sections`: status ``loop.sections_us``).
 
@@ -407,8 +408,10 @@ class Daemon:
         self.live.step(tick.t, tick.measured_rad, motion.target, motion.serial)
         self.gc.idle()  # the commands are out: the slack until the next SYNC
         sections.lap("live_shape")
-        await asyncio.sleep(0)  # let the API in (a lockstep link never waits for real)
-        if session is not None and session.link.lockstep:
+        if session is None or session.link.lockstep:
+            # let the API in: a lockstep link never waits for real (a real-time one yields
+            # to the API in every wait for its feedback, so an extra turn costs ~20 us)
+            await asyncio.sleep(0)
             time.sleep(0)  # and let worker threads take the GIL (table loads, telemetry)
         sections.lap("api")
 
