@@ -67,3 +67,24 @@ async def test_estop_between_ticks_goes_out_before_the_next_sync() -> None:
         assert all(off for _, off in sent)
     finally:
         await session.close()
+
+
+async def test_host_as_the_clock_sends_one_sync_per_tick_estop_included() -> None:
+    session = await ModuleSession.open("emu://?seed=1&sync_hz=0", boards=range(1, 7))
+    try:
+        assert session.host_sync
+        loop = ControlLoop(session, AxisController(base_calibration(emulated(session).params)))
+        await loop.start()
+        first = session.core.host_counter
+        dts = set()
+        for i in range(20):
+            if i == 10:
+                loop.enter_safe()  # its extra send carries no SYNC
+            tick = await loop.tick(np.full(24, 0.02))
+            assert not tick.missing_boards
+            dts.add(tick.dt_s)
+        assert (session.core.host_counter - first) % 256 == 20
+        assert len(dts) == 1  # one SYNC period per tick: no SYNC skipped or sent twice
+        assert tick.safe
+    finally:
+        await session.close()
