@@ -367,7 +367,7 @@ class ControlLoop:
     async def clear_faults(self) -> None:
         """Leave the safe state: clear the boards' latched faults (NMT CLEAR_FAULT), start
         the boards that are not OPERATIONAL, clear the axes' faults and restart bumplessly
-        (setpoint := measured). The commands go out from the tick after next."""
+        (setpoint := measured). The next tick computes and sends the commands."""
         session = self.session
         nodes = [n for n in self.nodes if n in session.boards and session.boards[n].usable]
         faulty = [n for n in nodes if session.boards[n].fault_word
