@@ -26,10 +26,14 @@ import os
 import socket
 import stat
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hil_mock.faults import FaultInjector
+from hil_mock.fingertip import DEFAULT_SPEED, MAX_FORCE, Fingertip
 from hil_mock.module import MotorModule
 from protocol.errors import FOError
 
@@ -61,7 +65,27 @@ class Control:
         self.register("truth", _truth, "truth: the module's true state (plant, boards, faults)")
         self.register("params", _params, "params: the plant's ground-truth parameters")
         self.register("log", _log, "log [N]: the last N fault records (default 20)")
+        self.register("finger", _finger, f"finger {FINGER_USAGE}: the virtual fingertip "
+                      "(force on a node along its normal, or the sphere moved in mm)")
         self.register("help", _help, "help: the commands")
+        self._finger: Fingertip | None = None
+
+        #: record the fingertip's track (``fo emulate --truth FILE``)
+        self.record_finger = False
+
+    @property
+    def finger(self) -> Fingertip:
+        """The module's virtual fingertip (made and hooked into the physics on first use)."""
+        if self._finger is None:
+            self._finger = Fingertip(self.module.plant)
+            self._finger.recording = self.record_finger
+            self.module.physics_step = self._finger.step
+        return self._finger
+
+    @property
+    def used_finger(self) -> Fingertip | None:
+        """The fingertip if a command has used it, else None."""
+        return self._finger
 
     def register(self, name: str, handler: Handler, usage: str) -> None:
         """Add (or replace) command ``name``; ``handler(control, argument_text) -> dict``
@@ -98,10 +122,85 @@ def _clear(control: Control, _: str) -> dict[str, Any]:
     return {"t": control.module.t}
 
 
+#: the grammar of ``finger`` (docs/emulator.md)
+FINGER_USAGE = ("off | press node=N force=F [hz=H] [ramp=S] | "
+                "move x=X y=Y z=Z [speed=V]")
+_FINGER_KEYS = {"press": ({"node", "force"}, {"hz", "ramp"}),
+                "move": ({"x", "y", "z"}, {"speed"}), "off": (set(), set())}
+
+
+@dataclass(frozen=True)
+class FingerCommand:
+    """One parsed ``finger`` request: ``action`` and its ``key=value`` numbers."""
+
+    action: str
+    values: dict[str, float]
+
+    def apply(self, finger: Fingertip, now: float) -> None:
+        """Carry the command out on ``finger`` at module time ``now``."""
+        v = self.values
+        if self.action == "off":
+            finger.off(now)
+        elif self.action == "press":
+            finger.press(int(v["node"]), v["force"], v.get("hz", 0.0), v.get("ramp", 0.0), now)
+        else:
+            target = np.array([v["x"], v["y"], v["z"]]) * 1e-3
+            finger.move(target, v.get("speed", DEFAULT_SPEED * 1e3) * 1e-3, now)
+
+
+def parse_finger(text: str) -> FingerCommand:
+    """``off`` / ``press ...`` / ``move ...`` -> a :class:`FingerCommand` (ValueError if bad)."""
+    words = text.split()
+    if not words or words[0] not in _FINGER_KEYS:
+        raise ControlError(f"finger {text!r}: expected {FINGER_USAGE}")
+    action, items = words[0], words[1:]
+    need, optional = _FINGER_KEYS[action]
+    values: dict[str, float] = {}
+    for item in items:
+        key, eq, raw = item.partition("=")
+        if not eq or key not in need | optional:
+            allowed = " ".join(sorted(need | optional)) or "nothing"
+            raise ControlError(f"finger {action}: unknown item {item!r} (takes {allowed})")
+        if key in values:
+            raise ControlError(f"finger {action}: {key}= given twice")
+        try:
+            number = float(raw)
+        except ValueError:
+            raise ControlError(f"finger {action}: {key}={raw!r} is not a number") from None
+        if not math.isfinite(number):
+            raise ControlError(f"finger {action}: {key}={raw} is not finite")
+        values[key] = number
+    missing = sorted(need - values.keys())
+    if missing:
+        raise ControlError(f"finger {action}: missing {', '.join(k + '=' for k in missing)}")
+    if action == "press":
+        node = values["node"]
+        if node != int(node) or not 1 <= node <= 8:
+            raise ControlError(f"finger press: node={node:g}: the free nodes are 1..8 "
+                               f"(0 is the fixed base)")
+        if not 0.0 <= values["force"] <= MAX_FORCE:
+            raise ControlError(f"finger press: force={values['force']:g} outside "
+                               f"0..{MAX_FORCE:g} N")
+        for key in ("hz", "ramp"):
+            if values.get(key, 0.0) < 0.0:
+                raise ControlError(f"finger press: {key}={values[key]:g} is negative")
+    if action == "move" and values.get("speed", 1.0) <= 0.0:
+        raise ControlError(f"finger move: speed={values['speed']:g} must be > 0 mm/s")
+    return FingerCommand(action, values)
+
+
+def _finger(control: Control, arg: str) -> dict[str, Any]:
+    command = parse_finger(arg)
+    command.apply(control.finger, control.module.t)
+    return {"t": control.module.t, "finger": control.finger.truth()}
+
+
 def _truth(control: Control, _: str) -> dict[str, Any]:
     module = control.module
     plant = module.plant
+    finger = control.used_finger
     return {
+        "finger": finger.truth() if finger is not None else Fingertip.idle_truth(),
         "t": module.t,
         "joint_angle_rad": _finite(plant.joint_angle),
         "joint_velocity_rad_s": _finite(plant.joint_velocity),

@@ -136,6 +136,9 @@ class MotorModule:
         self.host_listener: Callable[[float, Record], None] | None = None
         #: called with the time of every SYNC the serial bridge emits (ScriptedHost).
         self.sync_listener: Callable[[float], None] | None = None
+        #: replaces ``plant.step`` for each physics tick when set: ``(currents, dt, start)``
+        #: (the virtual fingertip substeps the plant in contact; hil_mock.fingertip).
+        self.physics_step: Callable[[np.ndarray, float, float], None] | None = None
         #: fault hook, called at each SYNC the module is due to emit: False skips it (a
         #: missed beat: no SYNC, no sampling; the counter still advances).
         self.sync_gate: Callable[[float], bool] | None = None
@@ -281,7 +284,10 @@ class MotorModule:
 
     def _physics(self, now: float) -> None:
         dt = self.config.physics_dt
-        self.plant.step(self._currents, dt)
+        if self.physics_step is None:
+            self.plant.step(self._currents, dt)
+        else:
+            self.physics_step(self._currents, dt, now - dt)
         self._physics_k += 1
         self._next_physics = self._physics_k * dt
         for board in self.boards:

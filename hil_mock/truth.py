@@ -3,7 +3,8 @@
 ``Truth(plant)`` reads the true joint angles, the true encoder offsets and directions,
 the plant parameters and the plant fault log; ``truth_json(params)`` is the per-axis
 ground truth ``fo emulate --truth FILE`` writes at start (``write_truth_json`` writes
-it atomically).
+it atomically). When the virtual fingertip was used, the file is written again at exit
+with a ``"finger"`` section: its recorded track (``Fingertip.track_json``).
 """
 
 from __future__ import annotations
@@ -63,13 +64,18 @@ def truth_json(params: PlantParams) -> dict[str, Any]:
     }
 
 
-def write_truth_json(path: str | Path, params: PlantParams) -> None:
-    """Write ``truth_json(params)`` to ``path`` atomically (write, fsync, rename)."""
+def write_truth_json(path: str | Path, params: PlantParams,
+                     finger: dict[str, Any] | None = None) -> None:
+    """Write ``truth_json(params)`` (plus the fingertip's track as ``"finger"``, if given)
+    to ``path`` atomically (write, fsync, rename)."""
     target = Path(path)
+    doc = truth_json(params)
+    if finger is not None:
+        doc["finger"] = finger
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(truth_json(params), fh, indent=1)
+            json.dump(doc, fh, indent=1, allow_nan=False)
             fh.write("\n")
             fh.flush()
             os.fsync(fh.fileno())

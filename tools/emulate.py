@@ -3,6 +3,7 @@
     fo emulate --serial [--json]               a pseudo-terminal; prints its path
     fo emulate --can virtual/fo [--fd]         a python-can bus (interface/channel)
     fo emulate ... --control PATH              steer it while it runs (hil_mock.control)
+    fo emulate ... --scenario FILE             timed control lines (TOML [[step]] t, command)
     fo emulate ... --realtime [--cpus 1]       SCHED_FIFO, memory locked, GC out of the tick
     fo emulate-ctl PATH CMD...                 one control request: drop=0.01, reset=3,
                                                clear, truth, log 5, help
@@ -59,6 +60,15 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise EmulateError(str(exc)) from None
     injector = FaultInjector(module, args.faults) if args.faults else None
+    control = None
+    if args.control or args.scenario:
+        from hil_mock.control import Control
+        from hil_mock.scenario import load_scenario, schedule
+
+        control = Control(module, injector or FaultInjector(module))
+        control.record_finger = bool(args.truth)
+        if args.scenario:
+            schedule(load_scenario(args.scenario, set(control.commands)), control)
     if args.truth:
         write_truth_json(args.truth, module.params)
     grant, guard = _realtime(args)
@@ -77,7 +87,10 @@ def _run(args: argparse.Namespace) -> int:
 
     run_server(module, link, injector=injector, on_ready=ready, clock=args.clock,
                duration=args.duration, idle=guard.idle if guard else None,
-               control_path=args.control)
+               control_path=args.control, control=control)
+    finger = control.used_finger if control is not None else None
+    if args.truth and finger is not None:  # again, with the fingertip's track
+        write_truth_json(args.truth, module.params, finger=finger.track_json())
     if args.stats:
         figures = {"syncs": module.stats.syncs, "bus_load": module.bus_load(),
                    "faults": dict(injector.counts) if injector else {}}
@@ -151,6 +164,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stats", action="store_true", help="print counters on stderr at exit")
     p.add_argument("--control", metavar="PATH",
                    help="listen for control requests on this Unix socket (fo emulate-ctl)")
+    p.add_argument("--scenario", type=input_file, metavar="FILE",
+                   help="run timed control lines from a TOML file ([[step]] t, command)")
     from fo_firmware_host import realtime
 
     realtime.add_arguments(p)
