@@ -25,7 +25,7 @@ move linearly with the joint angles (``p = p0 + J (q - q0)``).
 The penalty spring is much stiffer than the joints behind a node (~1 g of joint
 inertia reflected to a node): one force per 1 ms physics tick would be unstable, so in
 contact the tick is cut into substeps short enough for the contact mode
-(``omega h <= 0.5``), each with its own force. Nothing here draws random numbers or
+(``omega h <= 1``), each with its own force. Nothing here draws random numbers or
 reads a clock: a lockstep run stays reproducible.
 """
 
@@ -58,7 +58,8 @@ MAX_RECORDS = 100_000  # track rows kept (the oldest go first)
 #: columns of the recorded track (``--truth FILE``'s "finger" section)
 TRACK_COLUMNS = ("t", "mode", "x_mm", "y_mm", "z_mm", "fx_N", "fy_N", "fz_N", "node",
                  "indentation_mm")
-_OMEGA_H = 0.5
+_OMEGA_H = 1.0  # omega h of the stiffest contact per substep (stability needs < 2)
+_MARGIN = 0.5e-3  # substeps start this close to a node [m]
 _TOP = np.array([0.0, 0.0, 0.5 * NODE_HEIGHT])  # surface point in a node's frame
 _HALF_W = 0.5 * NODE_WIDTH
 _UP = np.array([0.0, 0.0, 1.0])
@@ -143,9 +144,8 @@ class Fingertip:
         self._mechanism = Mechanism()
         self._pose: Pose | None = None
         self._pose_t = -math.inf
-        self._surface = np.zeros((N_NODES, 3))
-        self._omega = 0.0
-        self._press_cache: tuple[tuple[int, int], FloatArray, FloatArray] | None = None
+        self._omega = np.zeros(N_NODES)
+        self._press_cache: tuple[Pose, int, FloatArray, FloatArray] | None = None
         self._inv_inertia = 1.0 / plant.params.joint_inertia
         #: when True, a row of the finger's state every RECORD_DT while it is on
         self.recording = False
@@ -191,15 +191,14 @@ class Fingertip:
     # ------------------------------------------------------------ physics
     def _current_pose(self, now: float) -> Pose:
         if self._pose is None or now - self._pose_t >= self.pose_dt - 1e-12:
-            cold = 8 if self._pose is None else 0
-            pose = self._pose = self._mechanism.pose(self.plant.joint_angle, iterations=cold)
+            cold = 20 if self._pose is None else 0
+            pose = self._pose = self._mechanism.pose(self.plant.joint_angle, cold=cold)
             self._pose_t = now
-            self._surface = pose.surface
             # the fastest contact mode: a node's effective mass along z from the joint
             # inertias behind it, on the penalty spring and damper
             jz = pose.d_centre[:, 2, :]
-            inv_mass = float(np.max((jz * jz) @ self._inv_inertia))
-            self._omega = math.sqrt(self.stiffness * inv_mass) + self.damping * inv_mass
+            inv_mass = (jz * jz) @ self._inv_inertia
+            self._omega = np.sqrt(self.stiffness * inv_mass) + self.damping * inv_mass
         return self._pose
 
     def step(self, currents: FloatArray, dt: float, now: float) -> None:
@@ -241,7 +240,8 @@ class Fingertip:
 
     def _press(self, pose: Pose, mode: Press, t: float) -> Contact:
         jac, top0 = self._press_geometry(pose, mode.node)
-        normal = pose.rot[mode.node][:, 2]  # held between pose refreshes
+        normal = pose.normals[mode.node]  # held between pose refreshes
+        normal = normal / np.linalg.norm(normal)
         top = top0 + jac @ (self.plant.joint_angle - pose.actuated)
         magnitude = mode.magnitude(t)
         force = -magnitude * normal
@@ -251,20 +251,15 @@ class Fingertip:
 
     def _press_geometry(self, pose: Pose, node: int) -> tuple[FloatArray, FloatArray]:
         """Jacobian and position of ``node``'s surface point, once per pose."""
-        key = (id(pose), node)
-        if self._press_cache is None or self._press_cache[0] != key:
-            self._press_cache = (key, pose.point_jacobian(node, _TOP), pose.point(node, _TOP))
-        return self._press_cache[1], self._press_cache[2]
+        cache = self._press_cache
+        if cache is None or cache[0] is not pose or cache[1] != node:
+            cache = self._press_cache = (pose, node, pose.point_jacobian(node, _TOP),
+                                         pose.point(node, _TOP))
+        return cache[2], cache[3]
 
     def _penalty(self, pose: Pose, centre: FloatArray, velocity: FloatArray) -> Contact:
-        q = self.plant.joint_angle
-        dq = q - pose.actuated
-        # the sphere in every node's frame (origins to first order in dq)
-        origins = pose.centre + pose.d_centre @ dq
-        local = np.einsum("nji,nj->ni", pose.rot, centre - origins)
-        reach = self.radius + _HALF_W
-        near = np.flatnonzero((local[:, 2] < 0.5 * NODE_HEIGHT + self.radius)
-                              & (np.abs(local[:, 0]) < reach) & (np.abs(local[:, 1]) < reach))
+        local = self._local(pose, centre, self.plant.joint_angle)
+        near = np.flatnonzero(self._gaps(local) < 0.0)
         total = np.zeros(3)
         if near.size == 0:
             return Contact(total, None, 0.0, _NO_TORQUE)
@@ -298,12 +293,30 @@ class Fingertip:
         return Contact(total, best, deepest, torque)
 
     def _substeps(self, pose: Pose, mode: Move, now: float, dt: float) -> int:
-        """Substeps that keep a contact stable (1 while the sphere is clear of every node)."""
-        centre = mode.position(now + dt)
-        near = np.linalg.norm(self._surface - centre, axis=1) < self.radius + NODE_WIDTH
-        if not near.any() and self.contact.node is None:
+        """Substeps that keep the contacts this tick may make stable (1 when clear)."""
+        reach = float(np.linalg.norm(mode.velocity(now))) * dt + _MARGIN
+        local = self._local(pose, mode.position(now + dt), self.plant.joint_angle)
+        near = self._gaps(local) < reach
+        if self.contact.node is not None:
+            near[self.contact.node] = True
+        if not near.any():
             return 1
-        return min(MAX_SUBSTEPS, max(1, math.ceil(self._omega * dt / _OMEGA_H)))
+        omega = float(np.max(self._omega[near]))
+        return min(MAX_SUBSTEPS, max(1, math.ceil(omega * dt / _OMEGA_H)))
+
+    def _local(self, pose: Pose, centre: FloatArray, q: FloatArray) -> FloatArray:
+        """The sphere's centre in every node's frame, (9, 3) (origins to first order)."""
+        origins = pose.centre + pose.d_centre @ (q - pose.actuated)
+        out: FloatArray = np.einsum("nji,nj->ni", pose.rot, centre - origins)
+        return out
+
+    def _gaps(self, local: FloatArray) -> FloatArray:
+        """Distance from the sphere to each node's top face (negative: overlap), (9,)."""
+        over = np.maximum(np.abs(local[:, :2]) - _HALF_W, 0.0)
+        above = local[:, 2] - 0.5 * NODE_HEIGHT
+        out: FloatArray = np.sqrt((over**2).sum(axis=1) + np.maximum(above, 0.0) ** 2) \
+            - self.radius
+        return np.where((above < 0.0) & (over.sum(axis=1) == 0.0), above - self.radius, out)
 
     # ------------------------------------------------------------ truth
     def truth(self) -> dict[str, Any]:
@@ -326,4 +339,5 @@ def _truth(mode: str, position: FloatArray, c: Contact) -> dict[str, Any]:
         "force_norm_N": float(np.linalg.norm(c.force)),
         "node": c.node,
         "indentation_mm": c.indentation * 1e3,
+        "torque_Nm": [float(v) for v in c.torque],
     }

@@ -15,17 +15,26 @@ the paper's dimensions and the project's conventions (docs/kinematics.md) are co
 * Link i -> j: ``Rz(psi) T(e,0,zb) Ry(alpha) Rx(tau) T(l,0,0) Ry(beta) T(e,0,-zb)
   Rz(-psi)``, composed here as rotation + translation (never 4x4 chains), batched
   over a leading axis of joint sets.
-* Closure: 8 links form a spanning tree from the base (:data:`TREE_PARENT`); each of
+* Closure: 8 links form a spanning tree from the base (:data:`TREE_LINK`); each of
   the other 4 (:data:`CUT_LINKS`) must land on its outer node's tree pose: 6
   residuals each (position, vee of the rotation's skew part), 24 for the 24 passive
   joints (rod roll tau and length l). The plant's 24 joints are independent axes, so
-  the measured angles seldom close exactly; the passive joints are the damped
-  least-squares (Levenberg-Marquardt) fit, warm-started from the last one.
-* Statics (virtual work): with actuated ``qa`` and passive ``qp`` and the closure
-  ``c(qa, qp) = 0``, a node point ``p`` moves by ``dp = (dp/dqa + dp/dqp S) dqa`` with
-  ``S = -Cp^+ Ca``; a force ``F`` there loads the joints with ``tau = J^T F``. Every
-  derivative is a central finite difference of this module's own pose function,
-  evaluated as one batch of 97 joint sets.
+  their angles seldom close exactly (a press deflects them as no closed mesh could),
+  and the passive joints alone cannot always make up for it (out of the plane they
+  do nothing). So the pose is the closed pose nearest to the angles: minimum-norm
+  Gauss-Newton over all 48 joints (rods weighted in cm), warm-started from the last
+  passive joints; ``Pose.shift`` says how far the angles had to move.
+* Statics (virtual work): a force ``F`` at a point ``p`` of node n loads the joints
+  with ``tau = J^T F``, ``J = dp/dqa`` along the tree path from the base to n with the
+  passive joints held (the rods neither roll nor slide under the load). Why the tree
+  and not the closure-constrained ``dp/dqa + dp/dqp S``, ``S = -Cp^+ Ca``: the
+  emulated axes are independent bodies (the plant has no loop constraint to carry a
+  share of the load), and ``Cp`` is singular at the flat pose (rank 19 of 24 here) and
+  ill-conditioned near it, where ``S`` turns a 1 N press into torques that throw the
+  joints about. So a press loads exactly the actuated joints between the base and the
+  node (a corner: its radial link and its tree link, :data:`TREE_LINK`).
+* Derivatives: each link's own is a central finite difference of :func:`link_poses`;
+  a joint of link k turns every body beyond it, ``dT_b = (T_in dL T_out^-1) T_b``.
 """
 
 from __future__ import annotations
@@ -174,11 +183,10 @@ def flat_passive() -> FloatArray:
 
 #: finite-difference step per joint row (rad for the angles, m for the rods)
 _FD_STEP = np.array([1e-6, 1e-6, 1e-6, 1e-8])
-#: rods weighted in cm in the least-squares closure (as angles in rad)
-_PASSIVE_SCALE = np.concatenate([np.ones(N_LINKS), np.full(N_LINKS, 1e-2)])
-#: Tikhonov weight of the passive fit towards the flat pose (scaled units: rad, cm)
-_DAMPING = 1e-3
-_FLAT = np.concatenate([np.zeros(N_LINKS), np.full(N_LINKS, ROD_MID)])
+#: rods weighted in cm (as angles in rad) in the minimum-norm closure steps
+_SCALE = np.concatenate([np.full(2 * N_LINKS, 0.1), np.ones(N_LINKS), np.full(N_LINKS, 1e-2)])
+#: relative singular-value cut of those steps (the flat pose is singular)
+_RCOND = 1e-6
 #: joint index v = row * 12 + link of the axis angles (axis order) and of tau, l
 _ACT = np.empty(N_AXES, dtype=np.intp)
 _ACT[0::2], _ACT[1::2] = np.arange(N_LINKS), N_LINKS + np.arange(N_LINKS)
@@ -235,6 +243,7 @@ class Pose:
     rot: FloatArray  # (9, 3, 3) node frames
     centre: FloatArray  # (9, 3) node centre points
     residual: float  # largest |closure residual| left (m / rad)
+    shift: float  # how far the closed pose moved the axis angles [rad]
     d_rot: FloatArray  # (9, 3, 3, 24) derivative of each frame along the closure
     d_centre: FloatArray  # (9, 3, 24)
 
@@ -270,42 +279,63 @@ class Pose:
 class Mechanism:
     """Pose and statics of the mesh, warm-started from the previous call."""
 
-    def __init__(self, iterations: int = 2) -> None:
-        self.iterations = iterations
+    def __init__(self) -> None:
         self._passive = flat_passive()
 
     def reset(self) -> None:
         """Forget the warm start (the next call starts from the flat pose)."""
         self._passive = flat_passive()
 
-    def pose(self, actuated: FloatArray, iterations: int = 0) -> Pose:
-        """The pose at the 24 axis angles [rad], with its derivatives.
+    def pose(self, actuated: FloatArray, cold: int = 0) -> Pose:
+        """The closed pose nearest to the 24 axis angles [rad], with its tree statics.
 
-        One evaluation at the last passive joints, corrected by one damped Gauss-Newton
-        step to first order (what a caller at a few hundred Hz needs: the angles move
-        little between calls); ``iterations`` full steps first (a cold start).
+        One minimum-norm Gauss-Newton step over all 48 joints from the angles and the
+        last passive joints (enough for a caller at tens of Hz: the angles move little
+        between calls), the frames corrected to first order by it. ``cold`` > 0: first
+        up to ``cold`` Gauss-Newton steps on the passive joints alone, from the flat pose
+        (the angles' own closure, where there is one), else as many steps over all.
         """
         act = np.asarray(actuated, dtype=np.float64)
         if act.shape != (N_AXES,):
             raise ValueError(f"the mesh has {N_AXES} axes, got {act.shape}")
-        passive = self._passive
-        for it in range(iterations + 1):
-            rot, pos, d_rot, d_pos = pose_derivatives(joint_array(act, passive))
-            res = closure_residual(rot, pos)
-            jac = closure_jacobian(rot, pos, d_rot, d_pos)
-            cp = jac[:, _PAS] * _PASSIVE_SCALE
-            lhs = cp.T @ cp + _DAMPING**2 * np.eye(2 * N_LINKS)
-            pull = (passive - _FLAT) / _PASSIVE_SCALE
-            step = -_PASSIVE_SCALE * np.linalg.solve(lhs, cp.T @ res + _DAMPING**2 * pull)
-            if it < iterations:
-                passive = passive + step
-        self._passive = passive + step
-        rot = rot + np.tensordot(step, d_rot[_PAS], (0, 0))
-        pos = pos + np.tensordot(step, d_pos[_PAS], (0, 0))
-        left = float(np.max(np.abs(res + jac[:, _PAS] @ step)))
-        # S = dqp/dqa of the damped fit: passive motion per actuated motion
-        sens = -_PASSIVE_SCALE[:, None] * np.linalg.solve(lhs, cp.T @ jac[:, _ACT])
-        d_rot_q = np.moveaxis(d_rot[_ACT] + np.tensordot(sens, d_rot[_PAS], (0, 0)), 0, -1)
-        d_pos_q = np.moveaxis(d_pos[_ACT] + np.tensordot(sens, d_pos[_PAS], (0, 0)), 0, -1)
+        x = np.empty(4 * N_LINKS)
+        x[_ACT], x[_PAS] = act, flat_passive() if cold else self._passive
+        if cold:
+            start = x
+            x, closed = _converge(start, cold, _PAS)
+            if not closed:
+                x, _ = _converge(start, cold, slice(None))
+        rot, pos, d_rot, d_pos, res, jac, step = _closure_step(x, slice(None))
+        self._passive = x[_PAS] + step[_PAS]
+        rot = rot + np.tensordot(step, d_rot, (0, 0))
+        pos = pos + np.tensordot(step, d_pos, (0, 0))
+        left = float(np.max(np.abs(res + jac @ step)))
+        shift = float(np.max(np.abs(x[_ACT] + step[_ACT] - act)))
+        d_rot_q = np.moveaxis(d_rot[_ACT, :N_NODES], 0, -1)
+        d_pos_q = np.moveaxis(d_pos[_ACT, :N_NODES], 0, -1)
         return Pose(act.copy(), self._passive.copy(), rot[:N_NODES], pos[:N_NODES], left,
-                    d_rot_q[:N_NODES], d_pos_q[:N_NODES])
+                    shift, d_rot_q, d_pos_q)
+
+
+
+def _converge(x: FloatArray, steps: int, cols: slice | NDArray[np.intp]
+              ) -> tuple[FloatArray, bool]:
+    """Up to ``steps`` closure steps over ``cols``: the joints, and whether they close."""
+    for _ in range(steps):
+        step = _closure_step(x, cols)
+        if not np.max(np.abs(step[4])) > 1e-12:
+            return x, True
+        x = x + step[6]
+    return x, bool(np.max(np.abs(_closure_step(x, cols)[4])) <= 1e-12)
+
+
+def _closure_step(x: FloatArray, cols: slice | NDArray[np.intp]) -> tuple[FloatArray, ...]:
+    """Poses and derivatives at the joints ``x`` (48, v = row*12 + link), the residual,
+    its Jacobian and the weighted minimum-norm Gauss-Newton step over ``cols``."""
+    rot, pos, d_rot, d_pos = pose_derivatives(x.reshape(4, N_LINKS))
+    res = closure_residual(rot, pos)
+    jac = closure_jacobian(rot, pos, d_rot, d_pos)
+    step = np.zeros(4 * N_LINKS)
+    scale = _SCALE[cols]
+    step[cols] = -scale * np.linalg.lstsq(jac[:, cols] * scale, res, rcond=_RCOND)[0]
+    return rot, pos, d_rot, d_pos, res, jac, step
