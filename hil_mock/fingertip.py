@@ -292,6 +292,12 @@ class Fingertip:
             deepest = max(deepest, depth)
         return Contact(total, best, deepest, torque)
 
+    def touch(self, centre: FloatArray) -> Contact:
+        """The penalty contact of the sphere at rest at ``centre`` (m) with the mesh as
+        the plant holds it now (nothing is applied)."""
+        pose = self._current_pose(self.plant.t)
+        return self._penalty(pose, np.asarray(centre, dtype=np.float64), np.zeros(3))
+
     def _substeps(self, pose: Pose, mode: Move, now: float, dt: float) -> int:
         """Substeps that keep the contacts this tick may make stable (1 when clear)."""
         reach = float(np.linalg.norm(mode.velocity(now))) * dt + _MARGIN

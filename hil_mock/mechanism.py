@@ -152,6 +152,13 @@ def _bodies(lr: FloatArray, lp: FloatArray) -> tuple[FloatArray, FloatArray]:
     return rot, pos
 
 
+def node_frames(q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Node frames along the tree for a joint array ``(4, 12)``: rotations (9, 3, 3) and
+    centre points (9, 3), module frame [m] (no closure: the joints as given)."""
+    rot, pos = _bodies(*link_poses(np.asarray(q, dtype=np.float64)))
+    return rot[:N_NODES], pos[:N_NODES]
+
+
 def _vee(e: FloatArray) -> FloatArray:
     """vee((E - E^T) / 2), batched."""
     return 0.5 * np.stack([e[..., 2, 1] - e[..., 1, 2], e[..., 0, 2] - e[..., 2, 0],

@@ -75,6 +75,7 @@ CASES: list[Case] = [
     *_cases("--seed", "emulate --serial", "-1", "1e3"),
     *_cases("--truth", "emulate --serial --duration 1", "{dir}", "{missing}", "{fifo}"),
     *_cases("--plant", "emulate --serial --duration 1", "{missing}", "{dir}"),
+    *_cases("--scenario", "emulate --serial --duration 1", "{missing}", "{dir}"),
     *_cases("--bitrate", "emulate --can virtual/fo --duration 1", "0", "-1", "1e12"),
     *_cases("--data-bitrate", "emulate --can virtual/fo --fd --duration 1", "0"),
     # fo monitor

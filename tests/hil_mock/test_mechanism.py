@@ -1,0 +1,106 @@
+"""The emulator's own mechanism model: the flat pose, agreement with the host's
+kinematics at closed poses, and its statics checked by virtual work."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fo_firmware_host.kinematics import fk
+from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY, flat_pose
+from fo_firmware_host.kinematics.mesh import FO9
+from hil_mock import mechanism as mech
+from hil_mock.mechanism import Mechanism
+
+TOP = np.array([0.0, 0.0, 0.5 * mech.NODE_HEIGHT])
+
+
+def closed_pose(kind: str) -> np.ndarray:
+    """A closed joint array from the host's closure (the two sides share no code)."""
+    q0 = flat_pose(12)
+    if kind == "dome":
+        q0[0] += 0.2
+        q0[1] += 0.2
+    else:
+        rng = np.random.default_rng(1)
+        q0[0] += 0.15 * np.sign(rng.standard_normal(12))
+        q0[1] += 0.1 * rng.standard_normal(12)
+    return fk.close(q0)
+
+
+def test_shared_constants_and_numbering_match_the_host() -> None:
+    g = DEFAULT_GEOMETRY
+    ours = (mech.BEARING_OFFSET, mech.BEARING_HEIGHT, mech.NODE_HEIGHT, mech.NODE_WIDTH)
+    assert ours == (g.e, g.zb, g.h, g.w)
+    assert abs(mech.ROD_MID - g.l_mid) < 1e-15
+    assert [tuple(link) for link in FO9.links.tolist()] == list(mech.LINKS)
+    assert np.array_equal(FO9.grid, mech.GRID)
+    # the statics' load path is the host's spanning tree too
+    assert [path[-1][0] if path else None for path in FO9.tree] == list(mech.TREE_LINK)
+
+
+def test_flat_pose_is_the_grid() -> None:
+    pose = Mechanism().pose(np.zeros(24), cold=5)
+    spacing = mech.ROD_MID + 2 * mech.BEARING_OFFSET
+    expected = np.column_stack([mech.GRID * spacing, np.full(9, 0.5 * mech.NODE_HEIGHT)])
+    assert np.allclose(pose.surface, expected, atol=1e-12)
+    assert np.allclose(pose.normals, [0.0, 0.0, 1.0], atol=1e-12)
+    assert pose.residual == 0.0 and pose.shift == 0.0
+
+
+@pytest.mark.parametrize("kind", ["dome", "mixed"])
+def test_closed_poses_agree_with_the_host_kinematics(kind: str) -> None:
+    q = closed_pose(kind)
+    host = fk.pose_of(q)
+    pose = Mechanism().pose(fk.actuated_of(q), cold=30)
+    assert pose.residual < 1e-12 and pose.shift < 1e-9
+    assert np.abs(pose.surface - host.nodes).max() < 1e-6
+    assert np.abs(pose.normals - host.normals).max() < 1e-9
+
+
+def test_warm_calls_track_moving_angles() -> None:
+    q = closed_pose("dome")
+    mechanism = Mechanism()
+    mechanism.pose(np.zeros(24), cold=5)
+    for frac in np.linspace(0.1, 1.0, 10):  # a shape change over 10 refreshes
+        pose = mechanism.pose(frac * fk.actuated_of(q))
+    for _ in range(5):
+        pose = mechanism.pose(fk.actuated_of(q))
+    assert np.abs(pose.surface - fk.pose_of(q).nodes).max() < 1e-5
+
+
+def test_flat_pose_jacobian_is_the_lever_arms() -> None:
+    pose = Mechanism().pose(np.zeros(24), cold=5)
+    jac = pose.point_jacobian(1, TOP)  # node +x on link 0: axis 0 alpha, axis 1 beta
+    e, h, rod = mech.BEARING_OFFSET, mech.NODE_HEIGHT, mech.ROD_MID
+    assert jac[:, 0] == pytest.approx([h / 2, 0.0, -(rod + e)], abs=1e-9)
+    assert jac[:, 1] == pytest.approx([h / 2, 0.0, -e], abs=1e-9)
+    assert np.abs(jac[:, 2:]).max() < 1e-12  # no other axis carries node 1
+    # pressing down (F along -z) bends the link down: positive alpha and beta torques
+    tau = pose.torques(1, TOP, np.array([0.0, 0.0, -1.0]))
+    assert tau[0] == pytest.approx(rod + e) and tau[1] == pytest.approx(e)
+
+
+@pytest.mark.parametrize("node", [2, 4, 8])
+def test_torques_are_virtual_work(node: int) -> None:
+    """tau = J^T F equals the derivative of the work F . p(q) (central differences of the
+    node frames, the passive joints held) at a bent pose, at a point off the node centre."""
+    q = closed_pose("mixed")
+    pose = Mechanism().pose(fk.actuated_of(q), cold=30)
+    point = np.array([0.004, -0.006, 0.5 * mech.NODE_HEIGHT])
+    force = np.array([0.7, -1.1, -2.3])
+    tau = pose.torques(node, point, force)
+    h = 1e-6
+    qa = mech.joint_array(pose.actuated, pose.passive)
+    work = []
+    for axis in range(24):
+        row, link = axis % 2, axis // 2
+        sides = []
+        for sign in (1.0, -1.0):
+            qs = qa.copy()
+            qs[row, link] += sign * h
+            rot, centre = mech.node_frames(qs)
+            sides.append(force @ (centre[node] + rot[node] @ point))
+        work.append((sides[0] - sides[1]) / (2 * h))
+    assert np.allclose(tau, work, rtol=1e-6, atol=1e-9)
+    assert np.count_nonzero(np.abs(tau) > 1e-9) == 4  # the two links of the tree path
