@@ -7,8 +7,9 @@ that holds a ``=`` and no command word is a fault spec (``drop=0.01``), so the
 grammar of ``--faults`` works as it is. The full list is in docs/emulator.md.
 
 * :class:`Control` is the pure core: ``handle(line) -> dict``. Commands live in
-  one table (``Control.commands``, name -> handler); a new command (a scenario,
-  e.g. a virtual fingertip) is one handler added with :meth:`Control.register`.
+  one table (``Control.commands``, name -> handler); a new command is one handler
+  added with :meth:`Control.register` (``finger``, the virtual fingertip, is one:
+  :func:`parse_finger` is its grammar, ``Control.finger`` the finger it steers).
   It runs in the server's event loop, so it may touch the module freely.
 * :func:`serve_control` is the asyncio edge (``asyncio.start_unix_server``):
   lines in, answers out, bounded line length, the socket file removed at the end.
