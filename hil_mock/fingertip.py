@@ -19,8 +19,9 @@ modes, switched by :meth:`Fingertip.press`, :meth:`Fingertip.move`, :meth:`Finge
 The statics come from :class:`hil_mock.mechanism.Mechanism` (the emulator's own
 model): a force ``F`` at a point of node n loads the joints with ``tau = J^T F``,
 handed to the plant through ``Plant.set_external_torque``. The pose and its Jacobian
-are refreshed every ``pose_dt`` (20 ms) while the finger is on; in between, node points
-move linearly with the joint angles (``p = p0 + J (q - q0)``).
+are refreshed every ``pose_dt`` (20 ms) while the finger is on (every 200 ms while a
+moving sphere is over 10 mm from every node); in between, node points move linearly
+with the joint angles (``p = p0 + J (q - q0)``).
 
 The penalty spring is much stiffer than the joints behind a node (~1 g of joint
 inertia reflected to a node): one force per 1 ms physics tick would be unstable, so in
@@ -60,6 +61,8 @@ TRACK_COLUMNS = ("t", "mode", "x_mm", "y_mm", "z_mm", "fx_N", "fy_N", "fz_N", "n
                  "indentation_mm")
 _OMEGA_H = 1.0  # omega h of the stiffest contact per substep (stability needs < 2)
 _MARGIN = 0.5e-3  # substeps start this close to a node [m]
+_FAR = 10e-3  # this far from every node, the pose is refreshed only every _FAR_POSE_DT
+_FAR_POSE_DT = 0.2
 _TOP = np.array([0.0, 0.0, 0.5 * NODE_HEIGHT])  # surface point in a node's frame
 _HALF_W = 0.5 * NODE_WIDTH
 _UP = np.array([0.0, 0.0, 1.0])
@@ -145,6 +148,7 @@ class Fingertip:
         self._pose: Pose | None = None
         self._pose_t = -math.inf
         self._omega = np.zeros(N_NODES)
+        self._gap = 0.0  # the sphere's distance to the nearest node top at the last tick
         self._press_cache: tuple[Pose, int, FloatArray, FloatArray] | None = None
         self._inv_inertia = 1.0 / plant.params.joint_inertia
         #: when True, a row of the finger's state every RECORD_DT while it is on
@@ -189,8 +193,8 @@ class Fingertip:
             self._record(now)
 
     # ------------------------------------------------------------ physics
-    def _current_pose(self, now: float) -> Pose:
-        if self._pose is None or now - self._pose_t >= self.pose_dt - 1e-12:
+    def _current_pose(self, now: float, max_age: float) -> Pose:
+        if self._pose is None or now - self._pose_t >= max_age - 1e-12:
             cold = 20 if self._pose is None else 0
             pose = self._pose = self._mechanism.pose(self.plant.joint_angle, cold=cold)
             self._pose_t = now
@@ -207,14 +211,20 @@ class Fingertip:
         if mode is None:
             self.plant.step(currents, dt)
             return
-        pose = self._current_pose(now)
+        far = isinstance(mode, Move) and self._gap > _FAR
+        pose = self._current_pose(now, _FAR_POSE_DT if far else self.pose_dt)
         if isinstance(mode, Press):
             self.contact = self._press(pose, mode, now + dt)
             self.plant.set_external_torque(self.contact.torque)
             self.plant.step(currents, dt)
         else:
             n_sub = self._substeps(pose, mode, now, dt)
-            h = dt / n_sub
+            if n_sub == 0:  # clear of every node
+                if self.contact.node is not None:
+                    self.contact = Contact(np.zeros(3), None, 0.0, _NO_TORQUE)
+                    self.plant.set_external_torque(0.0)
+                self.plant.step(currents, dt)
+            h = dt / max(n_sub, 1)
             for k in range(n_sub):
                 t = now + k * h
                 self.position = mode.position(t)
@@ -295,18 +305,20 @@ class Fingertip:
     def touch(self, centre: FloatArray) -> Contact:
         """The penalty contact of the sphere at rest at ``centre`` (m) with the mesh as
         the plant holds it now (nothing is applied)."""
-        pose = self._current_pose(self.plant.t)
+        pose = self._current_pose(self.plant.t, self.pose_dt)
         return self._penalty(pose, np.asarray(centre, dtype=np.float64), np.zeros(3))
 
     def _substeps(self, pose: Pose, mode: Move, now: float, dt: float) -> int:
-        """Substeps that keep the contacts this tick may make stable (1 when clear)."""
-        reach = float(np.linalg.norm(mode.velocity(now))) * dt + _MARGIN
-        local = self._local(pose, mode.position(now + dt), self.plant.joint_angle)
-        near = self._gaps(local) < reach
+        """Substeps that keep the contacts this tick may make stable (0: clear of every
+        node, no contact to compute)."""
+        reach = mode.speed * dt + _MARGIN
+        gaps = self._gaps(self._local(pose, mode.position(now + dt), self.plant.joint_angle))
+        self._gap = float(gaps.min())
+        near = gaps < reach
         if self.contact.node is not None:
             near[self.contact.node] = True
         if not near.any():
-            return 1
+            return 0
         omega = float(np.max(self._omega[near]))
         return min(MAX_SUBSTEPS, max(1, math.ceil(omega * dt / _OMEGA_H)))
 

@@ -66,6 +66,7 @@ def _run(args: argparse.Namespace) -> int:
         from hil_mock.scenario import load_scenario, schedule
 
         control = Control(module, injector or FaultInjector(module))
+        injector = control.injector
         control.record_finger = bool(args.truth)
         if args.scenario:
             schedule(load_scenario(args.scenario, set(control.commands)), control)
