@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from hil_mock.faults import FaultInjector
-from hil_mock.fingertip import DEFAULT_SPEED, MAX_FORCE, Fingertip
+from hil_mock.fingertip import DEFAULT_SPEED, Fingertip, check_press, check_speed
 from hil_mock.module import MotorModule
 from protocol.errors import FOError
 
@@ -174,19 +174,14 @@ def parse_finger(text: str) -> FingerCommand:
     missing = sorted(need - values.keys())
     if missing:
         raise ControlError(f"finger {action}: missing {', '.join(k + '=' for k in missing)}")
-    if action == "press":
-        node = values["node"]
-        if node != int(node) or not 1 <= node <= 8:
-            raise ControlError(f"finger press: node={node:g}: the free nodes are 1..8 "
-                               f"(0 is the fixed base)")
-        if not 0.0 <= values["force"] <= MAX_FORCE:
-            raise ControlError(f"finger press: force={values['force']:g} outside "
-                               f"0..{MAX_FORCE:g} N")
-        for key in ("hz", "ramp"):
-            if values.get(key, 0.0) < 0.0:
-                raise ControlError(f"finger press: {key}={values[key]:g} is negative")
-    if action == "move" and values.get("speed", 1.0) <= 0.0:
-        raise ControlError(f"finger move: speed={values['speed']:g} must be > 0 mm/s")
+    try:
+        if action == "press":
+            check_press(values["node"], values["force"], values.get("hz", 0.0),
+                        values.get("ramp", 0.0))
+        elif action == "move":
+            check_speed(values.get("speed", 1.0))
+    except ValueError as exc:
+        raise ControlError(f"finger {action}: {exc}") from None
     return FingerCommand(action, values)
 
 

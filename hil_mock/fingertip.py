@@ -68,6 +68,24 @@ _HALF_W = 0.5 * NODE_WIDTH
 _UP = np.array([0.0, 0.0, 1.0])
 
 
+def check_press(node: float, force: float, hz: float, ramp: float) -> None:
+    """ValueError (one line, ``key=value`` named) unless these make a press."""
+    if node != int(node) or not 1 <= node < N_NODES:
+        raise ValueError(f"node={node:g}: the free nodes are 1..{N_NODES - 1} "
+                         f"(0 is the fixed base)")
+    if not 0.0 <= force <= MAX_FORCE:
+        raise ValueError(f"force={force:g} outside 0..{MAX_FORCE:g} N")
+    for key, value in (("hz", hz), ("ramp", ramp)):
+        if not value >= 0.0:
+            raise ValueError(f"{key}={value:g} is negative")
+
+
+def check_speed(speed: float) -> None:
+    """ValueError unless ``speed`` can carry a move (> 0)."""
+    if not speed > 0.0:
+        raise ValueError(f"speed={speed:g} must be > 0")
+
+
 @dataclass(frozen=True)
 class Press:
     """Force mode: ``force`` N on ``node`` (1..8), ``hz`` (0: ramp over ``ramp`` s)."""
@@ -164,23 +182,16 @@ class Fingertip:
 
     def press(self, node: int, force: float, hz: float = 0.0, ramp: float = 0.0,
               now: float = 0.0) -> None:
-        """Force mode on ``node`` (1..8) from ``now``."""
-        if not 1 <= node < N_NODES:
-            raise ValueError(f"node {node}: the free nodes are 1..{N_NODES - 1} "
-                             f"(0 is the fixed base)")
-        if not 0.0 <= force <= MAX_FORCE:
-            raise ValueError(f"force {force:g} N outside 0..{MAX_FORCE:g} N")
-        if not hz >= 0.0 or not ramp >= 0.0:
-            raise ValueError("hz and ramp must be >= 0")
-        self.mode = Press(node, float(force), float(hz), float(ramp), now)
+        """Force mode on ``node`` (1..8) from ``now`` (ValueError: see :func:`check_press`)."""
+        check_press(node, force, hz, ramp)
+        self.mode = Press(int(node), float(force), float(hz), float(ramp), now)
 
     def move(self, target: FloatArray, speed: float = DEFAULT_SPEED, now: float = 0.0) -> None:
         """Position mode: go to ``target`` (m, module frame) at ``speed`` (m/s) from ``now``."""
         goal = np.asarray(target, dtype=np.float64)
         if goal.shape != (3,) or not np.isfinite(goal).all():
             raise ValueError("a move needs a finite x, y, z")
-        if not speed > 0.0:
-            raise ValueError(f"speed {speed:g} must be > 0")
+        check_speed(speed)
         self.mode = Move(self.position.copy(), goal, float(speed), now)
 
     def off(self, now: float = 0.0) -> None:
