@@ -25,14 +25,15 @@ the paper's dimensions and the project's conventions (docs/kinematics.md) are co
   Gauss-Newton over all 48 joints (rods weighted in cm), warm-started from the last
   passive joints; ``Pose.shift`` says how far the angles had to move.
 * Statics (virtual work): a force ``F`` at a point ``p`` of node n loads the joints
-  with ``tau = J^T F``, ``J = dp/dqa`` along the tree path from the base to n with the
-  passive joints held (the rods neither roll nor slide under the load). Why the tree
-  and not the closure-constrained ``dp/dqa + dp/dqp S``, ``S = -Cp^+ Ca``: the
-  emulated axes are independent bodies (the plant has no loop constraint to carry a
-  share of the load), and ``Cp`` is singular at the flat pose (rank 19 of 24 here) and
-  ill-conditioned near it, where ``S`` turns a 1 N press into torques that throw the
-  joints about. So a press loads exactly the actuated joints between the base and the
-  node (a corner: its radial link and its tree link, :data:`TREE_LINK`).
+  with ``tau = J^T F``, ``J = dp/dqa`` along n's load paths with the passive joints
+  held (the rods neither roll nor slide under the load): an edge node's path is its
+  link from the base; a corner's two paths (via either edge node, the tree link and
+  its cut link) share the load half and half, ``p = (p_tree + p_cut) / 2``, so the
+  statics keep the mesh's mirror symmetry (:func:`statics_frames`). Why not the
+  closure-constrained ``dp/dqa + dp/dqp S``, ``S = -Cp^+ Ca``: the emulated axes are
+  independent bodies (the plant has no loop constraint to carry a share of the load),
+  and ``Cp`` is singular at the flat pose (rank 19 of 24 here) and ill-conditioned
+  near it, where ``S`` turned a 1 N press into torques that threw the joints about.
 * Derivatives: each link's own is a central finite difference of :func:`link_poses`;
   a joint of link k turns every body beyond it, ``dT_b = (T_in dL T_out^-1) T_b``.
 """
@@ -131,6 +132,9 @@ def _paths() -> NDArray[np.bool_]:
 _MOVES48 = np.tile(_paths(), (4, 1))  # by joint v = row * 12 + link
 _INNER = np.array([i for i, _ in LINKS])
 _CUT_OUTER = np.array([LINKS[k][1] for k in CUT_LINKS])
+#: the corners (each reached by a tree link and a cut link) and their cut bodies
+_CORNERS = _CUT_OUTER
+_CUT_BODIES = N_NODES + np.arange(len(CUT_LINKS))
 
 
 def _bodies(lr: FloatArray, lp: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -152,11 +156,21 @@ def _bodies(lr: FloatArray, lp: FloatArray) -> tuple[FloatArray, FloatArray]:
     return rot, pos
 
 
-def node_frames(q: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Node frames along the tree for a joint array ``(4, 12)``: rotations (9, 3, 3) and
-    centre points (9, 3), module frame [m] (no closure: the joints as given)."""
-    rot, pos = _bodies(*link_poses(np.asarray(q, dtype=np.float64)))
-    return rot[:N_NODES], pos[:N_NODES]
+def _load_paths(rot: FloatArray, pos: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Bodies' poses (or their derivatives) -> the nodes' statics poses: a corner's is
+    the mean of its two paths (the tree's and its cut link's), every other node's the
+    tree's."""
+    r, p = rot[..., :N_NODES, :, :].copy(), pos[..., :N_NODES, :].copy()
+    r[..., _CORNERS, :, :] = 0.5 * (r[..., _CORNERS, :, :] + rot[..., _CUT_BODIES, :, :])
+    p[..., _CORNERS, :] = 0.5 * (p[..., _CORNERS, :] + pos[..., _CUT_BODIES, :])
+    return r, p
+
+
+def statics_frames(q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The frames whose derivatives the statics use, for a joint array ``(4, 12)``:
+    rotations (9, 3, 3) and centre points (9, 3), module frame [m]; each node along the
+    tree, each corner the mean of its two paths (no closure: the joints as given)."""
+    return _load_paths(*_bodies(*link_poses(np.asarray(q, dtype=np.float64))))
 
 
 def _vee(e: FloatArray) -> FloatArray:
@@ -318,10 +332,9 @@ class Mechanism:
         pos = pos + np.tensordot(step, d_pos, (0, 0))
         left = float(np.max(np.abs(res + jac @ step)))
         shift = float(np.max(np.abs(x[_ACT] + step[_ACT] - act)))
-        d_rot_q = np.moveaxis(d_rot[_ACT, :N_NODES], 0, -1)
-        d_pos_q = np.moveaxis(d_pos[_ACT, :N_NODES], 0, -1)
+        d_rot_q, d_pos_q = _load_paths(d_rot[_ACT], d_pos[_ACT])  # (24 axes, 9, ...)
         return Pose(act.copy(), self._passive.copy(), rot[:N_NODES], pos[:N_NODES], left,
-                    shift, d_rot_q, d_pos_q)
+                    shift, np.moveaxis(d_rot_q, 0, -1), np.moveaxis(d_pos_q, 0, -1))
 
 
 

@@ -78,12 +78,12 @@ def test_force_profiles() -> None:
 # ------------------------------------------------------------ the plant responds
 
 
-@pytest.mark.parametrize(("node", "axes"), [(1, (0, 1)), (2, (0, 1, 8, 9)),
+@pytest.mark.parametrize(("node", "axes"), [(1, (0, 1)), (2, (0, 1, 8, 9, 2, 3, 12, 13)),
                                             (7, (6, 7))])
 def test_a_pressed_node_deflects_its_joints_downwards(node: int, axes: tuple[int, ...]
                                                       ) -> None:
     """Positive alpha/beta bend a link down (docs/kinematics.md): a press on a node bends
-    the links of its tree path down, and no other joint moves."""
+    the links of its load paths down (a corner's two), and no other joint moves."""
     module, control = held_module()
     assert control.handle(f"finger press node={node} force=3 ramp=0.1")["ok"]
     module.advance(0.6)
@@ -115,7 +115,7 @@ def test_move_mode_force_follows_the_penalty_contact() -> None:
     # at rest the damper is idle: force = stiffness x indentation
     assert finger["force_norm_N"] == pytest.approx(
         STIFFNESS * finger["indentation_mm"] * 1e-3, rel=0.02)
-    assert module.plant.joint_angle[14] > 0.0  # link 3 -> 4 (node 4's tree link) bent down
+    assert module.plant.joint_angle[[14, 16]].min() > 0.0  # links 3 -> 4, 5 -> 4 bent down
 
 
 # ------------------------------------------------------------ commands and scenarios

@@ -84,7 +84,8 @@ def test_flat_pose_jacobian_is_the_lever_arms() -> None:
 @pytest.mark.parametrize("node", [2, 4, 8])
 def test_torques_are_virtual_work(node: int) -> None:
     """tau = J^T F equals the derivative of the work F . p(q) (central differences of the
-    node frames, the passive joints held) at a bent pose, at a point off the node centre."""
+    statics frames, the passive joints held) at a bent pose, at a point off the node
+    centre; a corner shares its load between its two paths."""
     q = closed_pose("mixed")
     pose = Mechanism().pose(fk.actuated_of(q), cold=30)
     point = np.array([0.004, -0.006, 0.5 * mech.NODE_HEIGHT])
@@ -99,8 +100,8 @@ def test_torques_are_virtual_work(node: int) -> None:
         for sign in (1.0, -1.0):
             qs = qa.copy()
             qs[row, link] += sign * h
-            rot, centre = mech.node_frames(qs)
+            rot, centre = mech.statics_frames(qs)
             sides.append(force @ (centre[node] + rot[node] @ point))
         work.append((sides[0] - sides[1]) / (2 * h))
     assert np.allclose(tau, work, rtol=1e-6, atol=1e-9)
-    assert np.count_nonzero(np.abs(tau) > 1e-9) == 4  # the two links of the tree path
+    assert np.count_nonzero(np.abs(tau) > 1e-9) == 8  # both paths: 4 links, 8 axes
