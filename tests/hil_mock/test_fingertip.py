@@ -118,6 +118,36 @@ def test_move_mode_force_follows_the_penalty_contact() -> None:
     assert module.plant.joint_angle[[14, 16]].min() > 0.0  # links 3 -> 4, 5 -> 4 bent down
 
 
+async def test_the_host_loop_holds_a_light_press_and_pulls_against_it() -> None:
+    """The host's own control loop (emu://, lockstep) holding the flat pose: a 0.5 N
+    press on node 1 deflects link 0 by a fraction of a degree, and the motor of its
+    alpha axis pulls back up (negative current) while the rest stay as they were."""
+    from fo_firmware_host.control.controller import AxisController
+    from fo_firmware_host.control.loop import ControlLoop
+    from fo_firmware_host.emulated import base_calibration
+    from fo_firmware_host.session import ModuleSession
+
+    session = await ModuleSession.open("emu://?seed=1", boards=range(1, 7))
+    try:
+        module = session.link.module  # type: ignore[attr-defined]
+        loop = ControlLoop(session, AxisController(base_calibration(module.params)))
+        await loop.start()
+        control = Control(module)
+        flat = np.zeros(24)
+        for _ in range(300):
+            await loop.tick(flat)
+        before = module.plant.current.copy()
+        assert control.handle("finger press node=1 force=0.5 ramp=0.2")["ok"]
+        for _ in range(1200):
+            await loop.tick(flat)
+        assert loop.fault is None
+        assert 0.0 < module.plant.joint_angle[0] < np.radians(0.5)
+        assert module.plant.current[0] < before[0] - 0.05  # pulling the link back up
+        assert control.handle("truth")["finger"]["force_norm_N"] == pytest.approx(0.5)
+    finally:
+        await session.close()
+
+
 # ------------------------------------------------------------ commands and scenarios
 
 
