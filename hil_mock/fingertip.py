@@ -23,7 +23,7 @@ are refreshed every ``pose_dt`` (20 ms) while the finger is on (every 200 ms whi
 moving sphere is over 10 mm from every node); in between, node points move linearly
 with the joint angles (``p = p0 + J (q - q0)``).
 
-The penalty spring is much stiffer than the joints behind a node (~1 g of joint
+The penalty spring is much stiffer than the joints behind a node (a few grams of joint
 inertia reflected to a node): one force per 1 ms physics tick would be unstable, so in
 contact the tick is cut into substeps short enough for the contact mode
 (``omega h <= 1``), each with its own force. Nothing here draws random numbers or
@@ -175,11 +175,6 @@ class Fingertip:
         self._next_record = 0.0
 
     # ------------------------------------------------------------ commands
-    @property
-    def active(self) -> bool:
-        """True while the finger is pressing or moving (or still touching)."""
-        return self.mode is not None
-
     def press(self, node: int, force: float, hz: float = 0.0, ramp: float = 0.0,
               now: float = 0.0) -> None:
         """Force mode on ``node`` (1..8) from ``now`` (ValueError: see :func:`check_press`)."""
@@ -343,8 +338,7 @@ class Fingertip:
         """Distance from the sphere to each node's top face (negative: overlap), (9,)."""
         over = np.maximum(np.abs(local[:, :2]) - _HALF_W, 0.0)
         above = local[:, 2] - 0.5 * NODE_HEIGHT
-        out: FloatArray = np.sqrt((over**2).sum(axis=1) + np.maximum(above, 0.0) ** 2) \
-            - self.radius
+        out: FloatArray = np.sqrt((over**2).sum(axis=1) + above**2) - self.radius
         return np.where((above < 0.0) & (over.sum(axis=1) == 0.0), above - self.radius, out)
 
     # ------------------------------------------------------------ truth

@@ -22,8 +22,9 @@ the paper's dimensions and the project's conventions (docs/kinematics.md) are co
   their angles seldom close exactly (a press deflects them as no closed mesh could),
   and the passive joints alone cannot always make up for it (out of the plane they
   do nothing). So the pose is the closed pose nearest to the angles: minimum-norm
-  Gauss-Newton over all 48 joints (rods weighted in cm), warm-started from the last
-  passive joints; ``Pose.shift`` says how far the angles had to move.
+  Gauss-Newton over all 48 joints (the angles weighted 10x stiffer than the rods' roll,
+  lengths in cm), warm-started from the last passive joints; a cold start first tries
+  the passive joints alone. ``Pose.shift`` says how far the angles had to move.
 * Statics (virtual work): a force ``F`` at a point ``p`` of node n loads the joints
   with ``tau = J^T F``, ``J = dp/dqa`` along n's load paths with the passive joints
   held (the rods neither roll nor slide under the load): an edge node's path is its
@@ -204,7 +205,8 @@ def flat_passive() -> FloatArray:
 
 #: finite-difference step per joint row (rad for the angles, m for the rods)
 _FD_STEP = np.array([1e-6, 1e-6, 1e-6, 1e-8])
-#: rods weighted in cm (as angles in rad) in the minimum-norm closure steps
+#: column weights of the minimum-norm closure steps: the axis angles 10x stiffer than
+#: the rods' roll (rad), the rods' length in cm
 _SCALE = np.concatenate([np.full(2 * N_LINKS, 0.1), np.ones(N_LINKS), np.full(N_LINKS, 1e-2)])
 #: relative singular-value cut of those steps (the flat pose is singular)
 _RCOND = 1e-6
@@ -301,10 +303,6 @@ class Mechanism:
     """Pose and statics of the mesh, warm-started from the previous call."""
 
     def __init__(self) -> None:
-        self._passive = flat_passive()
-
-    def reset(self) -> None:
-        """Forget the warm start (the next call starts from the flat pose)."""
         self._passive = flat_passive()
 
     def pose(self, actuated: FloatArray, cold: int = 0) -> Pose:
