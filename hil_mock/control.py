@@ -150,7 +150,8 @@ class FingerCommand:
 
 
 def parse_finger(text: str) -> FingerCommand:
-    """``off`` / ``press ...`` / ``move ...`` -> a :class:`FingerCommand` (ValueError if bad)."""
+    """``off`` / ``press ...`` / ``move ...`` -> a :class:`FingerCommand` (ControlError,
+    one line, if bad)."""
     words = text.split()
     if not words or words[0] not in _FINGER_KEYS:
         raise ControlError(f"finger {text!r}: expected {FINGER_USAGE}")
