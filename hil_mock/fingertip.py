@@ -18,22 +18,26 @@ modes, switched by :meth:`Fingertip.press`, :meth:`Fingertip.move`, :meth:`Finge
 
 The statics come from :class:`hil_mock.mechanism.Mechanism` (the emulator's own
 model): a force ``F`` at a point of node n loads the joints with ``tau = J^T F``,
-handed to the plant through ``Plant.set_external_torque``. The pose and its Jacobian
-are refreshed every ``pose_dt`` (20 ms) while the finger is on (every 200 ms while a
-moving sphere is over 10 mm from every node); in between, node points move linearly
-with the joint angles (``p = p0 + J (q - q0)``).
+handed to the plant through ``Plant.set_external_torque``. The rods' roll and length
+are fitted to the joint angles when the finger comes on (from off) and held while it
+is on; the pose and its Jacobian are refreshed every ``pose_dt`` (20 ms) (every
+200 ms while a moving sphere is over 10 mm from every node); in between, node points
+move linearly with the joint angles (``p = p0 + J (q - q0)``).
 
 The penalty spring is much stiffer than the joints behind a node (a few grams of joint
-inertia reflected to a node): one force per 1 ms physics tick would be unstable, so in
-contact the tick is cut into substeps short enough for the contact mode
-(``omega h <= 1``), each with its own force. Nothing here draws random numbers or
-reads a clock: a lockstep run stays reproducible.
+inertia reflected to a node): an explicit force held over a 1 ms physics tick would be
+unstable (``omega dt`` ~ 2..5). So the force for each tick is implicit (backward Euler
+of the spring and damper against the node's effective mass, the plant's other forces on
+the node estimated from its last tick, :meth:`Fingertip._contact`): one plant step per
+tick, stable for any stiffness, exactly ``k d`` at rest. Nothing here draws random
+numbers or reads a clock: a lockstep run stays reproducible.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,14 +57,11 @@ DEFAULT_SPEED = 10e-3  # move speed [m/s]
 #: where the sphere waits before its first move: 40 mm above the base node's top
 PARK = np.array([0.0, 0.0, 0.5 * NODE_HEIGHT + 40e-3])
 MAX_FORCE = 20.0  # largest force a press may ask for [N]
-MAX_SUBSTEPS = 32
 RECORD_DT = 0.01  # track row interval while recording [s]
 MAX_RECORDS = 100_000  # track rows kept (the oldest go first)
 #: columns of the recorded track (``--truth FILE``'s "finger" section)
 TRACK_COLUMNS = ("t", "mode", "x_mm", "y_mm", "z_mm", "fx_N", "fy_N", "fz_N", "node",
                  "indentation_mm")
-_OMEGA_H = 1.0  # omega h of the stiffest contact per substep (stability needs < 2)
-_MARGIN = 0.5e-3  # substeps start this close to a node [m]
 _FAR = 10e-3  # this far from every node, the pose is refreshed only every _FAR_POSE_DT
 _FAR_POSE_DT = 0.2
 _TOP = np.array([0.0, 0.0, 0.5 * NODE_HEIGHT])  # surface point in a node's frame
@@ -165,8 +166,10 @@ class Fingertip:
         self._mechanism = Mechanism()
         self._pose: Pose | None = None
         self._pose_t = -math.inf
-        self._omega = np.zeros(N_NODES)
         self._gap = 0.0  # the sphere's distance to the nearest node top at the last tick
+        self._touching = np.zeros(N_NODES, dtype=np.bool_)
+        self._v_prev = np.zeros(N_NODES)
+        self._f_prev = np.zeros(N_NODES)
         self._press_cache: tuple[Pose, int, FloatArray, FloatArray] | None = None
         self._inv_inertia = 1.0 / plant.params.joint_inertia
         #: when True, a row of the finger's state every RECORD_DT while it is on
@@ -201,14 +204,10 @@ class Fingertip:
     # ------------------------------------------------------------ physics
     def _current_pose(self, now: float, max_age: float) -> Pose:
         if self._pose is None or now - self._pose_t >= max_age - 1e-12:
-            cold = 20 if self._pose is None else 0
-            pose = self._pose = self._mechanism.pose(self.plant.joint_angle, cold=cold)
+            if self._pose is None:  # just on: the rods fitted to the angles now
+                self._mechanism.fit(self.plant.joint_angle)
+            self._pose = self._mechanism.pose(self.plant.joint_angle)
             self._pose_t = now
-            # the fastest contact mode: a node's effective mass along z from the joint
-            # inertias behind it, on the penalty spring and damper
-            jz = pose.d_centre[:, 2, :]
-            inv_mass = (jz * jz) @ self._inv_inertia
-            self._omega = np.sqrt(self.stiffness * inv_mass) + self.damping * inv_mass
         return self._pose
 
     def step(self, currents: FloatArray, dt: float, now: float) -> None:
@@ -224,20 +223,10 @@ class Fingertip:
             self.plant.set_external_torque(self.contact.torque)
             self.plant.step(currents, dt)
         else:
-            n_sub = self._substeps(pose, mode, now, dt)
-            if n_sub == 0:  # clear of every node
-                if self.contact.node is not None:
-                    self.contact = Contact(np.zeros(3), None, 0.0, _NO_TORQUE)
-                    self.plant.set_external_torque(0.0)
-                self.plant.step(currents, dt)
-            h = dt / max(n_sub, 1)
-            for k in range(n_sub):
-                t = now + k * h
-                self.position = mode.position(t)
-                self.contact = self._penalty(pose, self.position, mode.velocity(t))
-                self.plant.set_external_torque(self.contact.torque)
-                self.plant.step(currents, h)
             self.position = mode.position(now + dt)
+            self.contact = self._contact(pose, self.position, mode.velocity(now), dt)
+            self.plant.set_external_torque(self.contact.torque)
+            self.plant.step(currents, dt)
         if self.recording and now + dt >= self._next_record:
             self._record(now + dt)
 
@@ -273,16 +262,15 @@ class Fingertip:
                                          pose.point(node, _TOP))
         return cache[2], cache[3]
 
-    def _penalty(self, pose: Pose, centre: FloatArray, velocity: FloatArray) -> Contact:
+    def _touches(self, pose: Pose, centre: FloatArray
+                 ) -> Iterator[tuple[int, float, FloatArray, FloatArray]]:
+        """``(node, depth, push, jac)`` for each node top the sphere overlaps: ``push``
+        the unit direction the finger pushes the node (module frame), ``jac`` the (3, 24)
+        Jacobian of the contact point."""
         local = self._local(pose, centre, self.plant.joint_angle)
-        near = np.flatnonzero(self._gaps(local) < 0.0)
-        total = np.zeros(3)
-        if near.size == 0:
-            return Contact(total, None, 0.0, _NO_TORQUE)
-        qd = self.plant.joint_velocity
-        torque = np.zeros(N_AXES)
-        best, best_f, deepest = None, 0.0, 0.0
-        for node in near.tolist():
+        gaps = self._gaps(local)
+        self._gap = float(gaps.min())
+        for node in np.flatnonzero(gaps < 0.0).tolist():
             x, y, z = local[node]
             closest = np.array([min(max(x, -_HALF_W), _HALF_W), min(max(y, -_HALF_W), _HALF_W),
                                 0.5 * NODE_HEIGHT])
@@ -290,43 +278,57 @@ class Fingertip:
             dist = float(np.linalg.norm(gap))
             if z < 0.5 * NODE_HEIGHT and closest[0] == x and closest[1] == y:
                 depth, out = self.radius + 0.5 * NODE_HEIGHT - z, _UP  # centre below the top
-            elif dist < self.radius:
-                depth, out = self.radius - dist, gap / max(dist, 1e-12)
             else:
+                depth, out = self.radius - dist, gap / max(dist, 1e-12)
+            yield node, depth, -(pose.rot[node] @ out), pose.point_jacobian(node, closest)
+
+    def _contact(self, pose: Pose, centre: FloatArray, velocity: FloatArray, dt: float
+                 ) -> Contact:
+        """The contact force over the coming tick of ``dt`` (0: at rest, explicitly).
+
+        Implicit penalty (backward Euler of the spring and damper against the node's
+        effective mass ``m`` along the push, from the joint inertias behind it), with
+        the node's other forces ``F_o`` estimated from its last tick:
+        ``f = (k d + a (w - v) - g F_o) / (1 + g)``, ``a = k dt + c``, ``g = a dt / m``,
+        ``v``/``w`` the node's and the sphere's speeds along the push. At rest
+        (``F_o = -f``) it is ``k d`` exactly; for any stiffness it is stable.
+        """
+        k, c = self.stiffness, self.damping
+        a = k * dt + c
+        qd = self.plant.joint_velocity
+        total, torque = np.zeros(3), np.zeros(N_AXES)
+        touching = np.zeros(N_NODES, dtype=np.bool_)
+        best, best_f, deepest = None, 0.0, 0.0
+        for node, depth, push, jac in self._touches(pose, centre):
+            ju = push @ jac
+            g = a * dt * float((ju * ju) @ self._inv_inertia)  # a dt / m (0 on the base)
+            v = float(ju @ qd)
+            g_other = 0.0  # g F_o, F_o = m dv/dt - f_prev: what the rest did last tick
+            if self._touching[node]:
+                g_other = a * (v - self._v_prev[node]) - g * self._f_prev[node]
+            f = max((k * depth + a * (float(push @ velocity) - v) - g_other) / (1.0 + g), 0.0)
+            touching[node] = True
+            self._v_prev[node], self._f_prev[node] = v, f
+            if f == 0.0:
                 continue
-            normal = pose.rot[node] @ out  # from the node towards the sphere
-            jac = pose.point_jacobian(node, closest)
-            rate = float(normal @ (jac @ qd - velocity))  # d(depth)/dt
-            f = self.stiffness * depth + self.damping * rate
-            if f <= 0.0:
-                continue
-            force = -f * normal
+            force = f * push
             total += force
             torque += jac.T @ force
             if f > best_f:
                 best, best_f = node, f
             deepest = max(deepest, depth)
+        self._touching = touching
         return Contact(total, best, deepest, torque)
 
     def touch(self, centre: FloatArray) -> Contact:
         """The penalty contact of the sphere at rest at ``centre`` (m) with the mesh as
-        the plant holds it now (nothing is applied)."""
+        the plant holds it now (nothing is applied, nothing remembered)."""
         pose = self._current_pose(self.plant.t, self.pose_dt)
-        return self._penalty(pose, np.asarray(centre, dtype=np.float64), np.zeros(3))
-
-    def _substeps(self, pose: Pose, mode: Move, now: float, dt: float) -> int:
-        """Substeps that keep the contacts this tick may make stable (0: clear of every
-        node, no contact to compute)."""
-        reach = mode.speed * dt + _MARGIN
-        gaps = self._gaps(self._local(pose, mode.position(now + dt), self.plant.joint_angle))
-        self._gap = float(gaps.min())
-        near = gaps < reach
-        if self.contact.node is not None:
-            near[self.contact.node] = True
-        if not near.any():
-            return 0
-        omega = float(np.max(self._omega[near]))
-        return min(MAX_SUBSTEPS, max(1, math.ceil(omega * dt / _OMEGA_H)))
+        saved = self._touching, self._v_prev.copy(), self._f_prev.copy()
+        try:
+            return self._contact(pose, np.asarray(centre, dtype=np.float64), np.zeros(3), 0.0)
+        finally:
+            self._touching, self._v_prev, self._f_prev = saved
 
     def _local(self, pose: Pose, centre: FloatArray, q: FloatArray) -> FloatArray:
         """The sphere's centre in every node's frame, (9, 3) (origins to first order)."""

@@ -21,10 +21,15 @@ the paper's dimensions and the project's conventions (docs/kinematics.md) are co
   joints (rod roll tau and length l). The plant's 24 joints are independent axes, so
   their angles seldom close exactly (a press deflects them as no closed mesh could),
   and the passive joints alone cannot always make up for it (out of the plane they
-  do nothing). So the pose is the closed pose nearest to the angles: minimum-norm
-  Gauss-Newton over all 48 joints (the angles weighted 10x stiffer than the rods' roll,
-  lengths in cm), warm-started from the last passive joints; a cold start first tries
-  the passive joints alone. ``Pose.shift`` says how far the angles had to move.
+  do nothing). So the rods' roll and length come from a fit (:meth:`Mechanism.fit`:
+  the angles' own closure on the passive joints alone where there is one, else the
+  closed pose nearest to the angles, minimum-norm Gauss-Newton over all 48 joints with
+  the angles weighted 10x stiffer than the rods' roll and lengths in cm), made when
+  asked (the fingertip: when it comes on) and then held: the frames are taken at the
+  angles as they are with those rods, a function of the angles alone. (A fit that
+  kept chasing the closure under a press made the mesh creep: the contact point's
+  lever on beta grew by half in 0.8 s, until that joint slipped.)
+  ``Pose.residual`` says how far from closed the angles are.
 * Statics (virtual work): a force ``F`` at a point ``p`` of node n loads the joints
   with ``tau = J^T F``, ``J = dp/dqa`` along n's load paths with the passive joints
   held (the rods neither roll nor slide under the load): an edge node's path is its
@@ -265,8 +270,7 @@ class Pose:
     passive: FloatArray  # (24,) tau of links 0..11, then l
     rot: FloatArray  # (9, 3, 3) node frames
     centre: FloatArray  # (9, 3) node centre points
-    residual: float  # largest |closure residual| left (m / rad)
-    shift: float  # how far the closed pose moved the axis angles [rad]
+    residual: float  # largest |closure residual| at these joints (m / rad)
     d_rot: FloatArray  # (9, 3, 3, 24) derivative of each frame along the closure
     d_centre: FloatArray  # (9, 3, 24)
 
@@ -300,40 +304,43 @@ class Pose:
 
 
 class Mechanism:
-    """Pose and statics of the mesh, warm-started from the previous call."""
+    """Pose and statics of the mesh with the rods' roll and length of the last :meth:`fit`."""
 
     def __init__(self) -> None:
-        self._passive = flat_passive()
+        #: tau of links 0..11, then l [rad, m]: the flat pose until fitted
+        self.passive = flat_passive()
 
-    def pose(self, actuated: FloatArray, cold: int = 0) -> Pose:
-        """The closed pose nearest to the 24 axis angles [rad], with its tree statics.
-
-        One minimum-norm Gauss-Newton step over all 48 joints from the angles and the
-        last passive joints (enough for a caller at tens of Hz: the angles move little
-        between calls), the frames corrected to first order by it. ``cold`` > 0: first
-        up to ``cold`` Gauss-Newton steps on the passive joints alone, from the flat pose
-        (the angles' own closure, where there is one), else as many steps over all.
-        """
-        act = np.asarray(actuated, dtype=np.float64)
-        if act.shape != (N_AXES,):
-            raise ValueError(f"the mesh has {N_AXES} axes, got {act.shape}")
+    def fit(self, actuated: FloatArray, steps: int = 20) -> float:
+        """Fit the rods' roll and length to the 24 axis angles [rad]; returns the closure
+        residual left (m / rad). Up to ``steps`` Gauss-Newton steps on the passive joints
+        alone from the flat pose (the angles' own closure, where there is one), else as
+        many minimum-norm steps over all 48 joints (the closed pose nearest to them)."""
         x = np.empty(4 * N_LINKS)
-        x[_ACT], x[_PAS] = act, flat_passive() if cold else self._passive
-        if cold:
-            start = x
-            x, closed = _converge(start, cold, _PAS)
-            if not closed:
-                x, _ = _converge(start, cold, slice(None))
-        rot, pos, d_rot, d_pos, res, jac, step = _closure_step(x, slice(None))
-        self._passive = x[_PAS] + step[_PAS]
-        rot = rot + np.tensordot(step, d_rot, (0, 0))
-        pos = pos + np.tensordot(step, d_pos, (0, 0))
-        left = float(np.max(np.abs(res + jac @ step)))
-        shift = float(np.max(np.abs(x[_ACT] + step[_ACT] - act)))
-        d_rot_q, d_pos_q = _load_paths(d_rot[_ACT], d_pos[_ACT])  # (24 axes, 9, ...)
-        return Pose(act.copy(), self._passive.copy(), rot[:N_NODES], pos[:N_NODES], left,
-                    shift, np.moveaxis(d_rot_q, 0, -1), np.moveaxis(d_pos_q, 0, -1))
+        x[_ACT], x[_PAS] = _axis_angles(actuated), flat_passive()
+        fit, closed = _converge(x, steps, _PAS)
+        if not closed:
+            fit, _ = _converge(x, steps, slice(None))
+        self.passive = fit[_PAS].copy()
+        x[_PAS] = self.passive
+        return float(np.max(np.abs(_closure_step(x, _PAS)[4])))
 
+    def pose(self, actuated: FloatArray) -> Pose:
+        """The mesh at the 24 axis angles [rad] as they are, with the fitted rods: the
+        frames and statics Jacobians of :func:`statics_frames`."""
+        act = _axis_angles(actuated)
+        rot, pos, d_rot, d_pos = pose_derivatives(joint_array(act, self.passive))
+        res = float(np.max(np.abs(closure_residual(rot, pos))))
+        rot, pos = _load_paths(rot, pos)
+        d_rot_q, d_pos_q = _load_paths(d_rot[_ACT], d_pos[_ACT])  # (24 axes, 9, ...)
+        return Pose(act.copy(), self.passive.copy(), rot, pos, res,
+                    np.moveaxis(d_rot_q, 0, -1), np.moveaxis(d_pos_q, 0, -1))
+
+
+def _axis_angles(actuated: FloatArray) -> FloatArray:
+    act = np.asarray(actuated, dtype=np.float64)
+    if act.shape != (N_AXES,):
+        raise ValueError(f"the mesh has {N_AXES} axes, got {act.shape}")
+    return act
 
 
 def _converge(x: FloatArray, steps: int, cols: slice | NDArray[np.intp]

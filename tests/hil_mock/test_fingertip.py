@@ -134,15 +134,22 @@ async def test_the_host_loop_holds_a_light_press_and_pulls_against_it() -> None:
         await loop.start()
         control = Control(module)
         flat = np.zeros(24)
-        for _ in range(300):
-            await loop.tick(flat)
-        before = module.plant.current.copy()
+
+        async def mean_current(ticks: int) -> np.ndarray:
+            total = np.zeros(24)
+            for _ in range(ticks):
+                await loop.tick(flat)
+                total += module.plant.current
+            return total / ticks
+
+        before = await mean_current(300)
         assert control.handle("finger press node=1 force=0.5 ramp=0.2")["ok"]
-        for _ in range(1200):
+        for _ in range(900):
             await loop.tick(flat)
+        after = await mean_current(300)
         assert loop.fault is None
         assert 0.0 < module.plant.joint_angle[0] < np.radians(0.5)
-        assert module.plant.current[0] < before[0] - 0.05  # pulling the link back up
+        assert after[0] < before[0] - 0.05  # pulling the link back up (~0.14 A needed)
         assert control.handle("truth")["finger"]["force_norm_N"] == pytest.approx(0.5)
     finally:
         await session.close()

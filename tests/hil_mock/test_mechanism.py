@@ -40,37 +40,47 @@ def test_shared_constants_and_numbering_match_the_host() -> None:
 
 
 def test_flat_pose_is_the_grid() -> None:
-    pose = Mechanism().pose(np.zeros(24), cold=5)
+    pose = Mechanism().pose(np.zeros(24))
     spacing = mech.ROD_MID + 2 * mech.BEARING_OFFSET
     expected = np.column_stack([mech.GRID * spacing, np.full(9, 0.5 * mech.NODE_HEIGHT)])
     assert np.allclose(pose.surface, expected, atol=1e-12)
     assert np.allclose(pose.normals, [0.0, 0.0, 1.0], atol=1e-12)
-    assert pose.residual == 0.0 and pose.shift == 0.0
+    assert pose.residual == 0.0
 
 
 @pytest.mark.parametrize("kind", ["dome", "mixed"])
 def test_closed_poses_agree_with_the_host_kinematics(kind: str) -> None:
     q = closed_pose(kind)
     host = fk.pose_of(q)
-    pose = Mechanism().pose(fk.actuated_of(q), cold=30)
-    assert pose.residual < 1e-12 and pose.shift < 1e-9
+    mechanism = Mechanism()
+    assert mechanism.fit(fk.actuated_of(q), 30) < 1e-12
+    pose = mechanism.pose(fk.actuated_of(q))
+    assert pose.residual < 1e-12
     assert np.abs(pose.surface - host.nodes).max() < 1e-6
     assert np.abs(pose.normals - host.normals).max() < 1e-9
 
 
-def test_warm_calls_track_moving_angles() -> None:
-    q = closed_pose("dome")
+def test_the_fitted_rods_are_held_so_the_pose_is_a_function_of_the_angles() -> None:
+    """Under a press the plant's angles stop closing; the frames then follow the angles
+    with the rods as fitted, the same on every call (no creep)."""
+    act = fk.actuated_of(closed_pose("dome"))
     mechanism = Mechanism()
-    mechanism.pose(np.zeros(24), cold=5)
-    for frac in np.linspace(0.1, 1.0, 10):  # a shape change over 10 refreshes
-        pose = mechanism.pose(frac * fk.actuated_of(q))
+    mechanism.fit(act)
+    bent = act.copy()
+    bent[0] += 0.05  # link 0 bent down alone, as a press on node 1 does
+    first = mechanism.pose(bent)
     for _ in range(5):
-        pose = mechanism.pose(fk.actuated_of(q))
-    assert np.abs(pose.surface - fk.pose_of(q).nodes).max() < 1e-5
+        again = mechanism.pose(bent)
+    assert np.array_equal(first.centre, again.centre)
+    assert np.array_equal(first.d_centre, again.d_centre)
+    _, centre = mech.statics_frames(mech.joint_array(bent, mechanism.passive))
+    assert np.allclose(first.centre, centre, rtol=0.0, atol=1e-15)
+    assert first.residual > 1e-3  # these angles do not close
+    assert first.surface[1, 2] < mechanism.pose(act).surface[1, 2] - 1e-3  # node 1 went down
 
 
 def test_flat_pose_jacobian_is_the_lever_arms() -> None:
-    pose = Mechanism().pose(np.zeros(24), cold=5)
+    pose = Mechanism().pose(np.zeros(24))
     jac = pose.point_jacobian(1, TOP)  # node +x on link 0: axis 0 alpha, axis 1 beta
     e, h, rod = mech.BEARING_OFFSET, mech.NODE_HEIGHT, mech.ROD_MID
     assert jac[:, 0] == pytest.approx([h / 2, 0.0, -(rod + e)], abs=1e-9)
@@ -87,7 +97,9 @@ def test_torques_are_virtual_work(node: int) -> None:
     statics frames, the passive joints held) at a bent pose, at a point off the node
     centre; a corner shares its load between its two paths."""
     q = closed_pose("mixed")
-    pose = Mechanism().pose(fk.actuated_of(q), cold=30)
+    mechanism = Mechanism()
+    mechanism.fit(fk.actuated_of(q), 30)
+    pose = mechanism.pose(fk.actuated_of(q))
     point = np.array([0.004, -0.006, 0.5 * mech.NODE_HEIGHT])
     force = np.array([0.7, -1.1, -2.3])
     tau = pose.torques(node, point, force)
