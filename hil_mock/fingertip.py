@@ -304,7 +304,7 @@ class Fingertip:
             g = a * dt * float((ju * ju) @ self._inv_inertia)  # a dt / m (0 on the base)
             v = float(ju @ qd)
             g_other = 0.0  # g F_o, F_o = m dv/dt - f_prev: what the rest did last tick
-            if self._touching[node]:
+            if self._touching[node] and dt > 0.0:
                 g_other = a * (v - self._v_prev[node]) - g * self._f_prev[node]
             f = max((k * depth + a * (float(push @ velocity) - v) - g_other) / (1.0 + g), 0.0)
             touching[node] = True
