@@ -60,7 +60,7 @@ def _run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise EmulateError(str(exc)) from None
     injector = FaultInjector(module, args.faults) if args.faults else None
-    control = None
+    control = scenario = None
     if args.control or args.scenario:
         from hil_mock.control import Control
         from hil_mock.scenario import load_scenario, schedule
@@ -69,7 +69,8 @@ def _run(args: argparse.Namespace) -> int:
         injector = control.injector
         control.record_finger = bool(args.truth)
         if args.scenario:
-            schedule(load_scenario(args.scenario, set(control.commands)), control)
+            scenario = load_scenario(args.scenario, set(control.commands))
+            schedule(scenario, control)
     if args.truth:
         write_truth_json(args.truth, module.params)
     grant, guard = _realtime(args)
@@ -89,6 +90,9 @@ def _run(args: argparse.Namespace) -> int:
     run_server(module, link, injector=injector, on_ready=ready, clock=args.clock,
                duration=args.duration, idle=guard.idle if guard else None,
                control_path=args.control, control=control)
+    for failed in scenario.failures if scenario is not None else ():
+        print(f"fo emulate: warning: scenario step t={failed['t']:g} {failed['command']!r}: "
+              f"{failed['error']}", file=sys.stderr, flush=True)
     finger = control.used_finger if control is not None else None
     if args.truth and finger is not None:  # again, with the fingertip's track
         write_truth_json(args.truth, module.params, finger=finger.track_json())

@@ -318,3 +318,14 @@ def test_fo_emulate_bad_scenario_is_one_line(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=90)
     assert done.returncode != 0 and done.stderr.count("\n") == 1
     assert f"scenario {path}: step 1 (t=1): finger press: node=12" in done.stderr
+
+
+def test_fo_emulate_warns_of_a_scenario_step_that_failed(tmp_path: Path) -> None:
+    path = tmp_path / "late.toml"
+    path.write_text('[[step]]\nt = 0.1\ncommand = "reset=9"\n')  # only the module knows
+    done = subprocess.run([sys.executable, "-m", "tools.cli", "emulate", "--serial",
+                           "--scenario", str(path), "--duration", "0.5"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=90)
+    assert done.returncode == 0
+    assert done.stderr == ("fo emulate: warning: scenario step t=0.1 'reset=9': fault spec "
+                           "item 'reset=9': no board 9 (module has 1..6)\n")
