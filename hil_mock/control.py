@@ -7,8 +7,9 @@ that holds a ``=`` and no command word is a fault spec (``drop=0.01``), so the
 grammar of ``--faults`` works as it is. The full list is in docs/emulator.md.
 
 * :class:`Control` is the pure core: ``handle(line) -> dict``. Commands live in
-  one table (``Control.commands``, name -> handler); a new command (a scenario,
-  e.g. a virtual fingertip) is one handler added with :meth:`Control.register`.
+  one table (``Control.commands``, name -> handler); a new command is one handler
+  added with :meth:`Control.register` (``finger``, the virtual fingertip, is one:
+  :func:`parse_finger` is its grammar, ``Control.finger`` the finger it steers).
   It runs in the server's event loop, so it may touch the module freely.
 * :func:`serve_control` is the asyncio edge (``asyncio.start_unix_server``):
   lines in, answers out, bounded line length, the socket file removed at the end.
@@ -26,10 +27,14 @@ import os
 import socket
 import stat
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from hil_mock.faults import FaultInjector
+from hil_mock.fingertip import DEFAULT_SPEED, Fingertip, check_press, check_speed
 from hil_mock.module import MotorModule
 from protocol.errors import FOError
 
@@ -61,7 +66,27 @@ class Control:
         self.register("truth", _truth, "truth: the module's true state (plant, boards, faults)")
         self.register("params", _params, "params: the plant's ground-truth parameters")
         self.register("log", _log, "log [N]: the last N fault records (default 20)")
+        self.register("finger", _finger, f"finger {FINGER_USAGE}: the virtual fingertip "
+                      "(force on a node along its normal, or the sphere moved in mm)")
         self.register("help", _help, "help: the commands")
+        self._finger: Fingertip | None = None
+
+        #: record the fingertip's track (``fo emulate --truth FILE``)
+        self.record_finger = False
+
+    @property
+    def finger(self) -> Fingertip:
+        """The module's virtual fingertip (made and hooked into the physics on first use)."""
+        if self._finger is None:
+            self._finger = Fingertip(self.module.plant)
+            self._finger.recording = self.record_finger
+            self.module.physics_step = self._finger.step
+        return self._finger
+
+    @property
+    def used_finger(self) -> Fingertip | None:
+        """The fingertip if a command has used it, else None."""
+        return self._finger
 
     def register(self, name: str, handler: Handler, usage: str) -> None:
         """Add (or replace) command ``name``; ``handler(control, argument_text) -> dict``
@@ -98,10 +123,81 @@ def _clear(control: Control, _: str) -> dict[str, Any]:
     return {"t": control.module.t}
 
 
+#: the grammar of ``finger`` (docs/emulator.md)
+FINGER_USAGE = ("off | press node=N force=F [hz=H] [ramp=S] | "
+                "move x=X y=Y z=Z [speed=V]")
+_FINGER_KEYS = {"press": ({"node", "force"}, {"hz", "ramp"}),
+                "move": ({"x", "y", "z"}, {"speed"}), "off": (set(), set())}
+
+
+@dataclass(frozen=True)
+class FingerCommand:
+    """One parsed ``finger`` request: ``action`` and its ``key=value`` numbers."""
+
+    action: str
+    values: dict[str, float]
+
+    def apply(self, finger: Fingertip, now: float) -> None:
+        """Carry the command out on ``finger`` at module time ``now``."""
+        v = self.values
+        if self.action == "off":
+            finger.off(now)
+        elif self.action == "press":
+            finger.press(int(v["node"]), v["force"], v.get("hz", 0.0), v.get("ramp", 0.0), now)
+        else:
+            target = np.array([v["x"], v["y"], v["z"]]) * 1e-3
+            finger.move(target, v.get("speed", DEFAULT_SPEED * 1e3) * 1e-3, now)
+
+
+def parse_finger(text: str) -> FingerCommand:
+    """``off`` / ``press ...`` / ``move ...`` -> a :class:`FingerCommand` (ControlError,
+    one line, if bad)."""
+    words = text.split()
+    if not words or words[0] not in _FINGER_KEYS:
+        raise ControlError(f"finger {text!r}: expected {FINGER_USAGE}")
+    action, items = words[0], words[1:]
+    need, optional = _FINGER_KEYS[action]
+    values: dict[str, float] = {}
+    for item in items:
+        key, eq, raw = item.partition("=")
+        if not eq or key not in need | optional:
+            allowed = " ".join(sorted(need | optional)) or "nothing"
+            raise ControlError(f"finger {action}: unknown item {item!r} (takes {allowed})")
+        if key in values:
+            raise ControlError(f"finger {action}: {key}= given twice")
+        try:
+            number = float(raw)
+        except ValueError:
+            raise ControlError(f"finger {action}: {key}={raw!r} is not a number") from None
+        if not math.isfinite(number):
+            raise ControlError(f"finger {action}: {key}={raw} is not finite")
+        values[key] = number
+    missing = sorted(need - values.keys())
+    if missing:
+        raise ControlError(f"finger {action}: missing {', '.join(k + '=' for k in missing)}")
+    try:
+        if action == "press":
+            check_press(values["node"], values["force"], values.get("hz", 0.0),
+                        values.get("ramp", 0.0))
+        elif action == "move":
+            check_speed(values.get("speed", 1.0))
+    except ValueError as exc:
+        raise ControlError(f"finger {action}: {exc}") from None
+    return FingerCommand(action, values)
+
+
+def _finger(control: Control, arg: str) -> dict[str, Any]:
+    command = parse_finger(arg)
+    command.apply(control.finger, control.module.t)
+    return {"t": control.module.t, "finger": control.finger.truth()}
+
+
 def _truth(control: Control, _: str) -> dict[str, Any]:
     module = control.module
     plant = module.plant
+    finger = control.used_finger
     return {
+        "finger": finger.truth() if finger is not None else Fingertip.idle_truth(),
         "t": module.t,
         "joint_angle_rad": _finite(plant.joint_angle),
         "joint_velocity_rad_s": _finite(plant.joint_velocity),
