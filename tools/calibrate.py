@@ -10,7 +10,9 @@
 Steps alone run what they need first: ``direction`` after ``check``, ``zero`` after
 ``direction``, ``cable`` after ``zero``. ``cable`` and ``all`` write the calibration
 file (atomically, the earlier one kept as ``FILE~``; nothing with ``--dry-run``) and a
-JSON report ``fo-calibrate-<serials>-<time>.json`` beside it; ``verify`` loads FILE,
+JSON report ``fo-calibrate-<serials>-<time>.json`` beside it. With ``--axes`` and an
+existing FILE, every step but ``verify`` merges: the named axes are renewed, the rest
+kept, and the table lists what changed (``calibration.merge``); ``verify`` loads FILE,
 refuses it if it was made for another module, and runs the closed-loop check.
 Motion is asked for first (``--yes`` skips the questions; the jig zero needs the FO
 on the jig); q / Esc or Ctrl-C stops every motor at once and exits 2 with one line.
@@ -35,6 +37,7 @@ from tools._args import count, input_dir, link_url, output_dir, output_file
 
 if TYPE_CHECKING:
     from fo_firmware_host.calibration.file import Calibration
+    from fo_firmware_host.calibration.merge import Change
     from fo_firmware_host.calibration.procedure import Procedure, Run
     from fo_firmware_host.calibration.session_io import AbortSwitch, SessionIO
 
@@ -230,6 +233,27 @@ def print_table(console: Any, title: str, verdicts: list[dict[str, Any]]) -> Non
     console.print(table)
 
 
+def _show(value: Any) -> str:
+    return value if isinstance(value, str) else f"{value:.4g}"
+
+
+def print_changes(console: Any, path: str, axes: list[int], changed: list[Change]) -> None:
+    """What merging the run into ``path`` changed, per axis and value, and by how much."""
+    from rich.table import Table
+
+    table = Table(title=f"merged into {path}: axes {', '.join(map(str, axes))} renewed, "
+                  "the others kept")
+    for col in ("axis", "value", "old", "new", "change"):
+        table.add_column(col)
+    for c in changed:
+        delta = c.delta
+        table.add_row(str(c.axis), c.key, _show(c.old), _show(c.new),
+                      "-" if delta is None else f"{delta:+.4g}")
+    if not changed:
+        table.add_row("-", "nothing changed", "", "", "")
+    console.print(table)
+
+
 @contextmanager
 def _progress(console: Any, enabled: bool) -> Iterator[Callable[[str, int, int], None]]:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
@@ -342,8 +366,25 @@ def _finish(args: argparse.Namespace, console: Any, title: str, report: dict[str
     return 0 if not report["axes_failed"] else 1
 
 
+@contextmanager
+def _merge_refusal() -> Iterator[None]:
+    """A file the run cannot be merged into: one line naming the option (nothing moved)."""
+    from protocol.errors import FileFormatError
+
+    try:
+        yield
+    except FileFormatError as exc:
+        raise CalibrateError(f"--output: cannot merge --axes into {exc}") from exc
+
+
 async def _calibrate(args: argparse.Namespace, console: Any) -> int:
-    from fo_firmware_host.calibration.file import write_calibration
+    from fo_firmware_host.calibration.file import read_calibration, write_calibration
+    from fo_firmware_host.calibration.merge import (
+        MERGE_STEPS,
+        changes,
+        check_mergeable,
+        merge_axes,
+    )
     from fo_firmware_host.calibration.procedure import (
         Procedure,
         ProcedureConfig,
@@ -361,6 +402,10 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
     keys = sys.stdin.isatty() and not args.yes
     created = _now()
     version = tool_version()
+    base = None  # the file the run is merged into (--axes and an existing file)
+    if args.axes is not None and args.command_step in MERGE_STEPS and Path(args.output).exists():
+        with _merge_refusal():
+            base = read_calibration(args.output)
     with abort_handlers(switch, keys) as pause:
         if args.command_step != "check":
             what = ("runs the closed-loop check (small steps) on" if args.command_step == "verify"
@@ -376,6 +421,9 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
             boards = await io.board_serials()
             if args.axes is not None and max(args.axes) >= io.n_axes:
                 raise CalibrateError(f"--axes: the module has axes 0..{io.n_axes - 1}")
+            if base is not None:
+                with _merge_refusal():
+                    check_mergeable(base, boards, io.n_axes)
             existing = (await load_for(io, Path(args.output))
                         if args.command_step == "verify" else None)
             recorder = None
@@ -404,18 +452,26 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
         finally:
             await io.close()
     run = proc.run
-    writes = args.command_step in ("cable", "all")
+    writes = args.command_step in ("cable", "all") or base is not None
     cal_bytes = None
-    if writes:
+    changed: list[Change] = []
+    if base is not None:
+        cal = merge_axes(base, run.axes, chosen, args.command_step, created, version)
+        changed = changes(base, cal, chosen)
+    elif writes:
         cal = build_calibration(run.axes, boards, created, version)
+    if writes:
         cal_bytes = write_calibration(args.output, cal, dry_run=args.dry_run)
     report = run_report(
         args.command_step, run, chosen, boards, link=args.link, created=created,
         tool_version=version, calibration_file=str(args.output) if writes or
         args.command_step == "verify" else None,
         written=writes and not args.dry_run,
-        extra={"board_warnings": warnings, "zero_method": cfg.zero_method},
+        extra={"board_warnings": warnings, "zero_method": cfg.zero_method,
+               "merged": base is not None, "changes": [c.to_json() for c in changed]},
     )
+    if base is not None:
+        print_changes(console, str(args.output), chosen, changed)
     if writes or args.command_step == "verify":
         _write_outputs(args, console, report, cal_bytes)
     return _finish(args, console, f"fo calibrate {args.command_step}", report)
