@@ -163,6 +163,7 @@ class StatusReport:
             self._cache = (now, d.session, heavy)
         out["estop_latency_cycles"] = list(d.estop_latency_cycles[-10:])
         out["links_lost"] = d.links_lost
+        out["startup_check"] = d.startup.as_dict() if d.startup is not None else None
         out["motion"] = d.motion.player.describe(d.now)
         out["settle"] = d.live.settle.as_dict()
         report = d.live.report

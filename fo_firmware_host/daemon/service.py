@@ -56,7 +56,7 @@ import numpy as np
 from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.controller import AxisController, ControllerConfig
 from fo_firmware_host.control.loop import ControlLoop, LoopTick
-from fo_firmware_host.daemon import api
+from fo_firmware_host.daemon import api, startup_check
 from fo_firmware_host.daemon.api import ApiError, ErrorCode
 from fo_firmware_host.daemon.config import DaemonConfig
 from fo_firmware_host.daemon.figures import StatusReport, TickRecorder
@@ -146,6 +146,8 @@ class Daemon:
         self.estop_latency_cycles: list[int] = []
         self._estop_pending: int | None = None
         self.links_lost = 0
+        self.startup: startup_check.StartupReport | None = None
+        """The last start-up check (at connect and after each clear-fault)."""
 
     # ------------------------------------------------------------------ setup
     def _prepare_calibration(self, cal: AxisCalibration) -> AxisCalibration:
@@ -304,6 +306,8 @@ class Daemon:
             loop = ControlLoop(session, AxisController(self.axis_cal, self.controller_config),
                                max_stale_cycles=max(0, cfg.control.silent_board_cycles - 1))
             await loop.start()
+            loop.enter_safe()
+            problem = await self._look_at_rest(loop)
         except (LinkError, BoardError) as exc:
             await self._drop_link(f"start failed: {exc}")
             self.sm.try_handle(Event.LINK_LOST, f"start failed: {exc}")
@@ -311,8 +315,20 @@ class Daemon:
         self.loop = loop
         self.force_safe()
         self.supervisor.reset()
-        if self.sm.state is State.CHECKING:
+        if problem:
+            self._fault(Fault(FaultFlag.CHECK_FAILED, problem), Event.CHECK_FAILED)
+        elif self.sm.state is State.CHECKING:
             self.sm.handle(Event.CHECK_OK, "boards, fingerprints and calibration checked")
+
+    async def _look_at_rest(self, loop: ControlLoop) -> str:
+        """The start-up check (:mod:`.startup_check`), motors off: '' or why it refuses."""
+        report = await startup_check.look(loop)
+        self.startup = report
+        for finding in report.findings:
+            log.log(logging.ERROR if finding.severity == "refuse" else logging.WARNING,
+                    "start-up check: %s", finding.line)
+        refused = report.refusals
+        return "check failed: " + "; ".join(f.line for f in refused) if refused else ""
 
     def _check_module(self, session: ModuleSession) -> str:
         """'' if the module is the one configured and calibrated for, else the reason."""
@@ -496,7 +512,7 @@ class Daemon:
                 return self.state_result()
             await loop.clear_faults()
             self.force_safe()
-            problem = self._check_module(loop.session)
+            problem = self._check_module(loop.session) or await self._look_at_rest(loop)
             if problem:
                 self._fault(Fault(FaultFlag.CHECK_FAILED, problem), Event.CHECK_FAILED)
             else:
