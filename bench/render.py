@@ -24,7 +24,12 @@ predicted pose, for every shape. Baseline in the same run: the same figures
 with the nominal (uncalibrated) parameters, on a module whose encoders happen to
 read close to nominal (``--baseline``), to show what calibration buys.
 
-    python bench/render.py [--json] [--seed 1] [--hold 1.0] [--shapes a,b]
+``--degraded``: the same shapes three times with ``degraded = "allow"``: all axes
+healthy (the in-run baseline), one joint encoder lost (axis 5's magnet, 0.5 s of
+module time, after enable) and two (axes 5 and 14): the shape error of a module
+running one and two axes on their motor encoders (docs/technician.md).
+
+    python bench/render.py [--json] [--seed 1] [--hold 1.0] [--shapes a,b] [--degraded]
 """
 
 from __future__ import annotations
@@ -110,16 +115,27 @@ async def _shape(daemon: Daemon, truth: Any, name: str, hold: float) -> dict[str
     }
 
 
+DEGRADED_SCENARIOS = {"healthy": (), "one degraded": (5,), "two degraded": (5, 14)}
+DEGRADED_AT_S = 0.5
+
+
 async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: bool,
-               plant: str | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+               plant: str | None = None, degraded: tuple[int, ...] | None = None
+               ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    from dataclasses import replace
     from urllib.parse import quote
 
+    from fo_firmware_host.daemon.config import ControlSettings
     from hil_mock.truth import Truth
 
     with tempfile.TemporaryDirectory(prefix="fo-render-") as tmp:
         url = f"emu://?seed={seed}" + (f"&plant={quote(plant)}" if plant else "")
-        cfg = daemon_config(Path(tmp), url,
-                            calibration=shipped_calibration(seed) if calibrated else None)
+        if degraded:
+            url += "&faults=" + ",".join(f"magnet_loss={a}@{DEGRADED_AT_S}" for a in degraded)
+        control = ControlSettings(degraded="allow" if degraded is not None else "stop")
+        cfg = replace(daemon_config(Path(tmp), url,
+                                    calibration=shipped_calibration(seed) if calibrated
+                                    else None), control=control)
         daemon = Daemon(cfg, shape_hz=0.0, online_correction=False)
         task = asyncio.create_task(daemon.run())
         try:
@@ -140,10 +156,40 @@ async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: boo
                     out.append({"shape": name, "ok": False, "error": str(exc)})
                     break
             loop = daemon.loop.stats.as_dict() if daemon.loop is not None else {}
+            if daemon.loop is not None and daemon.loop.degraded is not None:
+                loop["degraded"] = daemon.loop.degraded.as_dict()
         finally:
             daemon.request_stop()
             await asyncio.wait_for(task, 30)
     return out, loop
+
+
+def _degraded(args: Any, shapes: list[str] | None, rows: list[tuple[str, ...]]
+              ) -> dict[str, Any]:
+    """Shape error with 0 (in-run baseline), 1 and 2 axes running on their motor encoders."""
+    out: dict[str, Any] = {"at_s": DEGRADED_AT_S, "rows": []}
+    base = None
+    for name, axes in DEGRADED_SCENARIOS.items():
+        results, loop = asyncio.run(_run(args.seed, args.hold, shapes, True, args.plant, axes))
+        done = [r for r in results if "error" not in r]
+        node = max((r["node_err_mm"] for r in done), default=float("inf"))
+        normal = max((r["normal_err_deg"] for r in done), default=float("inf"))
+        fig = {"axes": list(axes), "degraded_axes": loop.get("degraded", {}).get("axes", []),
+               "expected_error_rad": loop.get("degraded", {}).get("expected_error_rad", []),
+               "node_err_mm_max": node, "normal_err_deg_max": normal,
+               "node_err_mm_mean": float(np.mean([r["node_err_mm"] for r in done]))
+               if done else None,
+               "shapes_rendered": sum(bool(r.get("ok")) for r in results),
+               "shapes": len(results), "errors": [r["error"] for r in results if "error" in r]}
+        if base is None:
+            base = fig
+        fig["node_err_ratio_to_healthy"] = node / base["node_err_mm_max"]
+        out[name] = fig
+        out["rows"].append((f"{name} (axes {list(axes) or '-'}): worst node / normal err",
+                            f"{node:.3f} mm / {normal:.3f} deg "
+                            f"(x{fig['node_err_ratio_to_healthy']:.2f} of healthy)",
+                            "<= 1 mm / 1 deg", verdict(fig["shapes_rendered"] == len(results))))
+    return out
 
 
 def main() -> int:
@@ -154,6 +200,8 @@ def main() -> int:
     p.add_argument("--shapes", help="comma-separated table shapes (default: all)")
     p.add_argument("--baseline", action="store_true",
                    help="also run with the nominal parameters (uncalibrated)")
+    p.add_argument("--degraded", action="store_true",
+                   help="also run with one and two joint encoders lost (degraded = allow)")
     args = p.parse_args()
     shapes = args.shapes.split(",") if args.shapes else None
     t0 = time.monotonic()
@@ -173,8 +221,10 @@ def main() -> int:
     if args.baseline:
         base, _ = asyncio.run(_run(args.seed, args.hold, shapes, False, args.plant))
         figures["baseline_uncalibrated"] = base
-    figures["wall_s"] = time.monotonic() - t0
     rows = []
+    if args.degraded:
+        figures["degraded"] = _degraded(args, shapes, rows)
+    figures["wall_s"] = time.monotonic() - t0
     for r in results:
         if "error" in r:
             rows.append((r["shape"], r["error"], "", "MISSED"))
@@ -196,6 +246,8 @@ def main() -> int:
             rows.append((f"baseline nominal cal, {r['shape']}",
                          r.get("error") or f"{r['node_err_mm']:.2f} mm / "
                          f"{r['normal_err_deg']:.2f} deg", "-", "-"))
+    if args.degraded:
+        rows.extend(figures["degraded"].pop("rows"))
     emit("rendered accuracy after calibration (bench/render.py)", figures, rows,
          as_json=args.json)
     return 0 if figures["all_rendered"] else 1

@@ -374,6 +374,7 @@ def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
         summary["late_fraction"] = _late_fraction(loop)
         summary["loop"] = {k: loop.get(k) for k in ("cycles", "late", "skipped_syncs", "stale",
                                                     "latency", "compute", "loop_hz")}
+        summary["degraded"] = st.get("degraded")
         client.request("estop")
         st = client.request("status")
         summary["estop"] = {"state": st["state"], "latency_cycles": st["estop_latency_cycles"]}
@@ -460,6 +461,12 @@ def _print_table(args: argparse.Namespace, summary: dict[str, Any],
                   f"{_fmt(loop.get('loop_hz'), 1)} Hz; node err / normal err: measured pose vs "
                   f"the solver's predicted pose (tolerance {NODE_TOL_MM:g} mm / "
                   f"{NORMAL_TOL_DEG:g} deg)")
+    degraded = summary.get("degraded") or {}
+    if degraded.get("axes"):
+        console.print("[yellow]degraded[/] (joint encoder failed, on the motor encoder): "
+                      + ", ".join(f"axis {a} (expected +-{math.degrees(e):.2f} deg)" for a, e
+                                  in zip(degraded["axes"], degraded["expected_error_rad"],
+                                         strict=True)))
     if summary["faults"]:
         console.print(f"[bold red]{len(summary['faults'])} fault(s), not cleared:[/] "
                       + "; ".join(summary["faults"]))

@@ -58,6 +58,9 @@ class AxisStatus(IntFlag):
     """Set by the loop: motor commanded off (module in the safe state, or board faulted)."""
     STUCK = 64
     """The motor does not follow its command (seized): 0 A, latched until cleared."""
+    DEGRADED = 128
+    """Set by the loop: the joint encoder failed, the axis runs on its motor encoder
+    (``control.degraded``)."""
 
 
 _FROZEN, _FAULTED = int(AxisStatus.FROZEN), int(AxisStatus.FAULTED)
@@ -196,7 +199,7 @@ class AxisController:
 
     def update(
         self,
-        measured_counts: NDArray[np.integer],
+        measured_counts: NDArray[np.integer] | FloatArray,
         valid_mask: BoolArray,
         motor_counts: NDArray[np.integer] | FloatArray | None,
         setpoint_rad: FloatArray,

@@ -60,6 +60,7 @@ from numpy.typing import NDArray
 
 from fo_firmware_host.control.axis_model import counts_to_rad
 from fo_firmware_host.control.controller import AxisController, AxisStatus
+from fo_firmware_host.control.degraded import DegradedAxes
 from fo_firmware_host.control.pacing import Pacing
 from fo_firmware_host.control.sync_clock import SyncClock
 from fo_firmware_host.errors import BoardMissing
@@ -73,6 +74,7 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 _STALE, _OFF, _FAULTED = int(AxisStatus.STALE), int(AxisStatus.OFF), int(AxisStatus.FAULTED)
+_DEGRADED = np.uint8(int(AxisStatus.DEGRADED))
 _FAULTED_BIT = np.uint8(_FAULTED)
 #: most SYNCs passed over to catch up after a stall (the watchdogs wait meanwhile).
 _CATCH_UP = 3
@@ -155,7 +157,8 @@ class ControlLoop:
     """The module's control loop, one :meth:`tick` per SYNC."""
 
     def __init__(self, session: ModuleSession, controller: AxisController, *,
-                 max_stale_cycles: int = 3, pacing: Pacing | None = None) -> None:
+                 max_stale_cycles: int = 3, pacing: Pacing | None = None,
+                 degraded: DegradedAxes | None = None) -> None:
         if max_stale_cycles < 0:
             raise ValueError("max_stale_cycles must be >= 0")
         self.session = session
@@ -205,6 +208,8 @@ class ControlLoop:
         self._clock = SyncClock(self._period, 0.0)
         self._sync = 0
         self._restarted = True
+        self.degraded = degraded
+        """Degraded mode (None: off): failed joint encoders replaced by the motor's."""
 
     # ------------------------------------------------------------ commands
     def safe_commands(self) -> list[BoardCommand]:
@@ -358,6 +363,8 @@ class ControlLoop:
             await session.start(idle)
         self.controller.clear_faults()
         self.controller.reset()
+        if self.degraded is not None:
+            self.degraded.clear()
         self.pacing.reset()
         self.fault = None
         self._restarted = True
@@ -399,7 +406,7 @@ class ControlLoop:
             self.stats.stale += n_stale
             self._board_check(result)
         ctrl = self.controller
-        counts = arrays.counts()
+        counts: NDArray[np.int64] | FloatArray = arrays.counts()
         if self.safe:
             q = counts_to_rad(counts, ctrl.cal)
             self.measured_rad = np.where(self.valid, q, self.measured_rad)
@@ -412,10 +419,17 @@ class ControlLoop:
                 motor = arrays.motor
                 if not arrays.motor_all_fresh:  # extrapolate at the last rate
                     motor = motor + arrays.motor_rate * arrays.motor_age
-            out = ctrl.update(counts, self.valid, motor, self.setpoint_rad, self.setpoint_vel,
+            valid = self.valid
+            if self.degraded is not None and motor is not None:  # the measurement, substituted
+                if result.rebooted:
+                    self.degraded.forget(result.rebooted, self.axes_per_board)
+                counts, valid = self.degraded.substitute(counts, valid, motor)
+            out = ctrl.update(counts, valid, motor, self.setpoint_rad, self.setpoint_vel,
                               dt, setpoint_acc)
             self.measured_rad = out.angle_rad
             status, current, tension = out.status, out.current_a, out.tension_n
+            if self.degraded is not None and self.degraded.degraded.any():
+                status = status | self.degraded.degraded * _DEGRADED
             off = None
             if ctrl.gate.faulted.any():
                 off = ctrl.gate.faulted

@@ -16,7 +16,9 @@ naming the file and the key::
     [module]      boards = 6, axes_per_board = 4, first_node = 1
     [limits]      joint_rad = 0.436, velocity_rad_s = 2.0,
                   acceleration_rad_s2 = 20.0, tension_max_n = 10.0, stream_hz = 100.0
-    [control]     rate_hz = 1000, late_fault_cycles = 10, silent_board_cycles = 20
+    [control]     rate_hz = 1000, late_fault_cycles = 10, silent_board_cycles = 20,
+                  degraded = "stop" | "allow"   (a failed joint encoder: fault, or run
+                  the axis on its motor encoder: docs/technician.md)
     [api]         socket = default_socket_path(), mode = 0o660, group = "",
                   client_queue = 256
     [api.tcp]     host = "127.0.0.1", port = 7878, token_file = "" | token = ""
@@ -93,6 +95,9 @@ class Limits:
     """Highest sustained rate of stream-shapes requests per client."""
 
 
+DEGRADED_POLICIES = ("stop", "allow")
+
+
 @dataclass(frozen=True)
 class ControlSettings:
     """The loop: its expected rate and the overrun/silence thresholds that fault it."""
@@ -104,6 +109,9 @@ class ControlSettings:
     halves the rate first: docs/control.md, "Pacing")."""
     silent_board_cycles: int = 20
     """Consecutive cycles without a board's feedback that fault (below its 50 ms watchdog)."""
+    degraded: str = "stop"
+    """A failed joint encoder: "stop" faults the module, "allow" runs that axis on its motor
+    encoder (``control.degraded``) and reports it degraded."""
 
 
 @dataclass(frozen=True)
@@ -426,7 +434,11 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
             sec.number("rate_hz", 1000.0, 10.0, 2000.0),
             sec.number("late_fault_cycles", 10, 1, 10_000, integer=True),
             sec.number("silent_board_cycles", 20, 1, 10_000, integer=True),
+            sec.string("degraded", "stop"),
         )
+        if control.degraded not in DEGRADED_POLICIES:
+            raise sec.error("degraded", f"must be one of {', '.join(DEGRADED_POLICIES)}, got "
+                            f"{control.degraded!r}")
         sec.done()
         if control.silent_board_cycles / control.rate_hz >= 0.05:
             raise sec.error("silent_board_cycles", f"{control.silent_board_cycles} cycles at "

@@ -164,6 +164,9 @@ class StatusReport:
         out["estop_latency_cycles"] = list(d.estop_latency_cycles[-10:])
         out["links_lost"] = d.links_lost
         out["startup_check"] = d.startup.as_dict() if d.startup is not None else None
+        degraded = d.loop.degraded if d.loop is not None else None
+        out["degraded"] = {"policy": d.cfg.control.degraded,
+                           **(degraded.as_dict() if degraded is not None else {"axes": []})}
         out["motion"] = d.motion.player.describe(d.now)
         out["settle"] = d.live.settle.as_dict()
         report = d.live.report
@@ -203,6 +206,8 @@ class StatusReport:
             "link_errors": link_errors(link_figures(session.stats)) if session else 0,
             "telemetry_dropped": d.telemetry.dropped if d.telemetry is not None else 0,
             "motion": d.motion.player.describe(d.now),
+            "degraded_axes": (np.flatnonzero(loop.degraded.degraded).tolist()
+                              if loop is not None and loop.degraded is not None else []),
         }
         report = d.live.report
         if report is not None:

@@ -55,6 +55,7 @@ import numpy as np
 
 from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.controller import AxisController, ControllerConfig
+from fo_firmware_host.control.degraded import DegradedAxes
 from fo_firmware_host.control.loop import ControlLoop, LoopTick
 from fo_firmware_host.daemon import api, startup_check
 from fo_firmware_host.daemon.api import ApiError, ErrorCode
@@ -303,8 +304,11 @@ class Daemon:
                 self.session = None
                 self._fault(Fault(FaultFlag.CHECK_FAILED, problem), Event.CHECK_FAILED)
                 return
+            degraded = (DegradedAxes(self.axis_cal, self.controller_config.max_invalid)
+                        if cfg.control.degraded == "allow" else None)
             loop = ControlLoop(session, AxisController(self.axis_cal, self.controller_config),
-                               max_stale_cycles=max(0, cfg.control.silent_board_cycles - 1))
+                               max_stale_cycles=max(0, cfg.control.silent_board_cycles - 1),
+                               degraded=degraded)
             await loop.start()
             loop.enter_safe()
             problem = await self._look_at_rest(loop)
@@ -423,6 +427,10 @@ class Daemon:
             latched=self.sm.latched or self.sm.state is State.CHECKING)
         if fault is not None:
             self._fault(fault)
+        if loop.degraded is not None and loop.degraded.degraded.any():
+            for a, err in loop.degraded.announce():
+                log.warning("axis %d: joint encoder failed, the axis runs degraded on its motor "
+                            "encoder (expected accuracy +-%.2f deg)", a, np.degrees(err))
 
     def _fault(self, fault: Fault, event: Event = Event.FAULT) -> None:
         """Latch FAULT with the fault's reason; motors OFF from the next send; the motion ends."""

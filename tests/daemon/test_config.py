@@ -185,3 +185,14 @@ def test_realtime_refusals(tmp_path: Path, text: str, words: str) -> None:
     with pytest.raises(FileFormatError, match=r"daemon\.toml") as info:
         load_config(write(tmp_path, f"[realtime]\n{text}\n"))
     assert words in str(info.value)
+
+
+def test_degraded_policy_is_stop_unless_allowed(tmp_path: Path) -> None:
+    path = tmp_path / "d.toml"
+    path.write_text('version = 1\n[control]\ndegraded = "allow"\n')
+    assert load_config(path).control.degraded == "allow"
+    path.write_text("version = 1\n")
+    assert load_config(path).control.degraded == "stop"
+    path.write_text('version = 1\n[control]\ndegraded = "sometimes"\n')
+    with pytest.raises(FileFormatError, match=r"control\.degraded: must be one of stop, allow"):
+        load_config(path)
