@@ -22,6 +22,7 @@
         +-- TransitionRefused     daemon.state: an event the state table does not allow
         +-- ApiError              daemon.api: a request refused with a code and a message
         +-- ApiServerError        daemon.server: the API server cannot start (socket, group)
+        +-- TapError              daemon.tap: the frame tap cannot start (log file, socket)
         +-- ClientError           daemon.client: the daemon unreachable, or the connection broke
         +-- EmulatorProcessError  emulated: an `fo emulate` process did not start or print its link
         +-- WriteError            files: a file could not be written atomically (also an OSError)

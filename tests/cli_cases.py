@@ -131,6 +131,7 @@ CASES: list[Case] = [
     *_cases("--output", "calibrate check --link emu:// -y --axes 0 -o", "{file}"),
     *_cases("--output", "calibrate cable --link emu:// -y --axes 0 -o", "{file}"),
     *_cases("--axes", "calibrate zero --link emu:// -y --axes", "24", "x", suffix="-o {file}"),
+    *_cases("--daemon", "monitor --daemon", "{missing}", "{dir}", "{long}"),
     # fo params, fo telemetry, fo emulate-ctl
     *_cases("--board", "params list emu://", "0", "128", "nan"),
     *_cases("--axis", "params get emu:// current_limit_a", "-1", "x"),

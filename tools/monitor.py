@@ -5,6 +5,7 @@
     fo monitor emu:// --type feedback --type heartbeat --log run.asc
     fo monitor --replay run.asc                      decode a recording
     fo monitor can://slcan/dev/pts/3 --top           a live table, one row per CAN id
+    fo monitor --daemon [TAP_SOCKET]                 what a running daemon sends and receives
 
 ``--log FILE`` records every raw frame received (before the filters) through
 python-can's writers, chosen by suffix (``.log`` candump, ``.asc``, ``.blf``,
@@ -14,6 +15,9 @@ already received (``.blf`` writes compressed containers: it is complete
 only when the monitor ends normally, e.g. on Ctrl-C or SIGTERM). Statistics
 are printed on exit (stderr; with ``--json`` a last ``{"summary": ...}`` line).
 ``emu://`` runs the emulated module in real time unless ``realtime=0``.
+``--daemon`` reads the tap of a running `fo daemon` (its ``[tap]`` section:
+``tap.sock`` beside the API socket unless given) instead of opening the port the
+daemon holds: both directions, times in Unix time (docs/technician.md).
 """
 
 from __future__ import annotations
@@ -33,7 +37,15 @@ from protocol.bus_timing import fd_length
 from protocol.errors import FileFormatError, FOError, RemoteProtocolError
 from protocol.ids import Record
 from protocol.link_url import CanLink, EmuLink, LinkSpec, parse_link
-from tools._args import MAX_SECONDS, count, finite, input_file, link_url, output_file
+from tools._args import (
+    MAX_SECONDS,
+    count,
+    finite,
+    input_file,
+    link_url,
+    output_file,
+    socket_path,
+)
 
 #: seconds without a frame before the monitor says why the link may be silent.
 SILENCE_S = 2.0
@@ -315,11 +327,77 @@ async def monitor(url: str, printer: Printer, *, count: int | None = None,
     return _summary(printer, link.stats.as_dict(), recorder.frames if recorder else None)
 
 
+def watch_daemon(path: Path, printer: Printer, *, count: int | None = None,
+                 duration: float | None = None, log: str | None = None) -> dict[str, Any]:
+    """Print a running daemon's tap until ``count`` shown, ``duration`` s or Ctrl-C."""
+    import selectors
+    import socket
+    import time
+
+    from fo_firmware_host.daemon.tap import parse_candump_line
+
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        sock.connect(str(path))
+    except OSError as exc:
+        sock.close()
+        raise FOError(f"--daemon: no tap at {path} ({exc.strerror or exc}); does the daemon's "
+                      "config have a [tap] section?") from None
+    if log:
+        check_log_format(log, fd=True)
+    recorder = Recorder(log) if log else None
+    sel = selectors.DefaultSelector()
+    sel.register(sock, selectors.EVENT_READ)
+    end = None if duration is None else time.monotonic() + duration
+    rest, frames, ended = b"", 0, False
+    try:
+        while not ended and (end is None or time.monotonic() < end):
+            if not sel.select(0.1):
+                continue
+            chunk = sock.recv(1 << 16)
+            if not chunk:
+                print("fo monitor: the daemon closed the tap", file=sys.stderr)
+                break
+            *lines, rest = (rest + chunk).split(b"\n")
+            for line in lines:
+                parsed = parse_candump_line(line.decode("ascii", "replace"))
+                if parsed is None:
+                    continue
+                frames += 1
+                t, record, _rx = parsed
+                if recorder is not None:
+                    recorder(t, record)
+                printer(t, record)
+                if count is not None and printer.shown >= count:
+                    ended = True
+                    break
+    finally:
+        sel.close()
+        sock.close()
+        if recorder is not None:
+            recorder.close()
+    return {**_summary(printer, None, recorder.frames if recorder else None),
+            "tap_frames": frames}
+
+
 def run(args: argparse.Namespace) -> int:
     """The `fo monitor` command."""
     import asyncio
 
     keep = Filter(args.board, args.type)
+    if args.daemon is not None:
+        if args.link or args.replay or args.top:
+            raise FOError("--daemon reads a running daemon's tap: no LINK, --replay or --top")
+        from fo_firmware_host.daemon.paths import default_socket_path
+
+        path = args.daemon or default_socket_path().with_name("tap.sock")
+        try:
+            summary = watch_daemon(path, Printer(sys.stdout, as_json=args.json, keep=keep),
+                                   count=args.count, duration=args.duration, log=args.log)
+        except KeyboardInterrupt:
+            return 130
+        _print_summary(summary, as_json=args.json, out=sys.stdout)
+        return 0
     if args.top:
         if args.replay or not args.link:
             raise FOError("--top watches a LINK (not --replay)")
@@ -371,6 +449,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("link", nargs="?", type=link_url, help="link URL (serial://, can://, emu://)")
     p.add_argument("--replay", type=input_file, metavar="FILE",
                    help="decode a recording instead of a link")
+    p.add_argument("--daemon", nargs="?", const="", type=socket_path, metavar="TAP_SOCKET",
+                   help="a running daemon's traffic, from its tap (default tap.sock beside "
+                   "the default API socket)")
     p.add_argument("--json", action="store_true", help="one JSON object per message")
     p.add_argument("--top", action="store_true",
                    help="a live table, one row per CAN id: rate, last value, counters")

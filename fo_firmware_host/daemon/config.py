@@ -26,6 +26,9 @@ naming the file and the key::
                   max_bytes = 2_000_000_000, queue_cycles = 16384
     [realtime]    policy = "" | "fifo" | "rr", priority = 20, cpus = [],
                   lock_memory = false, gc = false     (opt-in; refusals are warnings)
+    [tap]         socket = "" (tap.sock beside the API socket), log = "" | "frames.log" |
+                  "frames.blf", log_max_bytes = 50_000_000, queue_frames = 65536
+                  (absent: no tap; docs/technician.md)
     [web]         listen = "127.0.0.1:8080", token_file = "" | token = "", client_queue = 64
                   (absent: no web server; a token is required unless listen is loopback)
 """
@@ -41,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from fo_firmware_host.daemon.paths import default_socket_path
+from fo_firmware_host.daemon.tap import LOG_SUFFIXES
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY
 from fo_firmware_host.realtime import Policy, RealtimeRequest
 from protocol.errors import FileFormatError, LinkURLError
@@ -217,6 +221,19 @@ class RealtimeSettings:
 
 
 @dataclass(frozen=True)
+class TapSettings:
+    """The frame tap (``daemon/tap.py``): its socket and its rotating log."""
+
+    socket: Path | None = None
+    """None: ``tap.sock`` beside the API socket."""
+    log: Path | None = None
+    """A .log (candump) or .blf file, rotated; None: no log."""
+    log_max_bytes: int = 50_000_000
+    queue_frames: int = 65_536
+    """Frames queued ahead of the writer thread before it drops (counted)."""
+
+
+@dataclass(frozen=True)
 class DaemonConfig:
     """The whole configuration; :func:`load_config` builds it from a file."""
 
@@ -234,6 +251,8 @@ class DaemonConfig:
     """None: no web server (the default)."""
     source: Path | None = None
     """The file this was loaded from (None for the built-in defaults)."""
+    tap: TapSettings | None = None
+    """None: no frame tap (the default)."""
 
     def with_link(self, url: str) -> DaemonConfig:
         """A copy with another link URL (`fo daemon --link`), checked like the file's."""
@@ -473,9 +492,20 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
 
     web = _web(sec, base) if (sec := top.section("web")) is not None else None
 
+    tap = None
+    if (sec := top.section("tap")) is not None:
+        raw_socket, raw_log = sec.string("socket", ""), sec.string("log", "")
+        tap = TapSettings(_resolve(base, raw_socket) if raw_socket else None,
+                          _resolve(base, raw_log) if raw_log else None,
+                          sec.number("log_max_bytes", 50_000_000, 10_000, 1 << 40, integer=True),
+                          sec.number("queue_frames", 65_536, 1024, 1 << 24, integer=True))
+        if tap.log is not None and tap.log.suffix.lower() not in LOG_SUFFIXES:
+            raise sec.error("log", f"{raw_log!r}: use a .log (candump) or .blf file")
+        sec.done()
+
     top.done()
     return DaemonConfig(link, module, calibration, tables, table, limits, control, api, telemetry,
-                        realtime, web)
+                        realtime, web, tap=tap)
 
 
 def _realtime(sec: _Section) -> RealtimeSettings:

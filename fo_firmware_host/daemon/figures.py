@@ -164,6 +164,7 @@ class StatusReport:
         out["estop_latency_cycles"] = list(d.estop_latency_cycles[-10:])
         out["links_lost"] = d.links_lost
         out["startup_check"] = d.startup.as_dict() if d.startup is not None else None
+        out["tap"] = d.tap.as_dict() if d.tap is not None else None
         degraded = d.loop.degraded if d.loop is not None else None
         out["degraded"] = {"policy": d.cfg.control.degraded,
                            **(degraded.as_dict() if degraded is not None else {"axes": []})}

@@ -72,6 +72,7 @@ from fo_firmware_host.daemon.state import (
     TransitionRefused,
 )
 from fo_firmware_host.daemon.supervisor import Fault, Supervisor
+from fo_firmware_host.daemon.tap import FrameTap
 from fo_firmware_host.daemon.telemetry import TelemetryWriter, event_data
 from fo_firmware_host.daemon.workers import LiveShape
 from fo_firmware_host.errors import BoardError, HostError, LinkError, LinkLost, LinkTimeout
@@ -147,6 +148,8 @@ class Daemon:
         self.estop_latency_cycles: list[int] = []
         self._estop_pending: int | None = None
         self.links_lost = 0
+        self.tap: FrameTap | None = None
+        """The frame tap (``[tap]``: daemon/tap.py), None without one."""
         self.startup: startup_check.StartupReport | None = None
         """The last start-up check (at connect and after each clear-fault)."""
 
@@ -218,6 +221,12 @@ class Daemon:
             aio.add_signal_handler(signal.SIGHUP, self.request_reload)
             aio.add_signal_handler(signal.SIGUSR1, lambda: self.estop("e-stop by SIGUSR1"))
         try:
+            tap = self.cfg.tap
+            if tap is not None:  # the frame tap (its socket, its log, a writer thread)
+                self.tap = FrameTap(
+                    socket_path=tap.socket or self.cfg.api.socket.with_name("tap.sock"),
+                    log_path=tap.log, log_max_bytes=tap.log_max_bytes,
+                    queue_frames=tap.queue_frames, socket_mode=self.cfg.api.mode).start()
             # worker processes before the loop: spawning blocks
             await self.live.start()
             if self.online_correction:
@@ -296,6 +305,8 @@ class Daemon:
             self._fault(Fault(FaultFlag.CHECK_FAILED, f"check failed: {exc}"))
             return
         self.session = session
+        if self.tap is not None:
+            self.tap.attach(session.link)
         self.sm.try_handle(Event.LINK_UP, f"link up on {cfg.link}")
         try:
             problem = self._check_module(session)
@@ -602,6 +613,8 @@ class Daemon:
         if self.session is not None:
             with contextlib.suppress(Exception):
                 await self.session.link.close()
+        if self.tap is not None:
+            self.tap.close()
         self.loop = None
         self.session = None
         self.live.close()

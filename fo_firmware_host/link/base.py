@@ -9,6 +9,11 @@ emulator) and returns None on timeout: every wait is bounded. A reader that
 dies calls :meth:`Inbox.fail`; the next ``recv`` (once the frames already
 queued are taken) raises :class:`~fo_firmware_host.errors.LinkLost`, so a
 dead reader stops motion instead of hanging it.
+
+A frame observer (:data:`FrameHook`, the daemon's tap: ``daemon/tap.py``) may be set
+with :meth:`Link.set_tap`: it is called with ``(t, record, rx)`` for every record the
+inbox takes (rx) and every record :meth:`Link.send` puts on the link (tx, before the
+adapter's ``_send``). Unset, a record costs one ``is None`` test.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import collections
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -27,6 +32,8 @@ from protocol.ids import Record
 
 #: a received record and the time it arrived, on the link's clock.
 Received = tuple[float, Record]
+#: a frame observer: (link time, record, True if received / False if sent); must not block.
+FrameHook = Callable[[float, Record, bool], None]
 
 
 class Histogram:
@@ -142,6 +149,7 @@ class Inbox:
         self._stats = stats
         self._waiter: asyncio.Future[None] | None = None
         self.fault: BaseException | None = None
+        self.tap: FrameHook | None = None
 
     def __len__(self) -> int:
         return len(self._items)
@@ -153,6 +161,8 @@ class Inbox:
             self._stats.rx_overflows += 1
         self._items.append((t, record))
         self._stats.frames_rx += 1
+        if self.tap is not None:
+            self.tap(t, record, True)
         self._wake()
 
     def fail(self, exc: BaseException) -> None:
@@ -210,14 +220,28 @@ class Link(abc.ABC):
     def __init__(self) -> None:
         self.stats = LinkStats()
         self.inbox = Inbox(self.stats)
+        self.tap: FrameHook | None = None
+
+    def set_tap(self, tap: FrameHook | None) -> None:
+        """Observe every record received and sent (None: stop)."""
+        self.tap = self.inbox.tap = tap
 
     def now(self) -> float:
         """The link's clock (seconds): event-loop time, or simulated time in lockstep."""
         return asyncio.get_running_loop().time()
 
-    @abc.abstractmethod
     async def send(self, records: Sequence[Record]) -> None:
         """Put ``records`` on the link, in order (bounded; LinkLost when the link is gone)."""
+        tap = self.tap
+        if tap is not None:
+            t = self.now()
+            for record in records:
+                tap(t, record, False)
+        await self._send(records)
+
+    @abc.abstractmethod
+    async def _send(self, records: Sequence[Record]) -> None:
+        """The adapter's send (see :meth:`send`)."""
 
     async def recv(self, deadline: float) -> Received | None:
         """The next record and its arrival time, or None once ``deadline`` (``now()``) passed."""

@@ -152,7 +152,7 @@ class CanAdapter(Link):
         self._check_reader()
         return await self.inbox.get(deadline)
 
-    async def send(self, records: Sequence[Record]) -> None:
+    async def _send(self, records: Sequence[Record]) -> None:
         import can
 
         self._check_reader()

@@ -124,7 +124,7 @@ class EmuAdapter(Link):
             self._step_to(max(wake, module.t))
 
     # ------------------------------------------------------------ host -> module
-    async def send(self, records: Sequence[Record]) -> None:
+    async def _send(self, records: Sequence[Record]) -> None:
         if self._closed:
             raise LinkLost(f"{self.url}: link closed")
         now = self.now()

@@ -118,7 +118,7 @@ class SerialAdapter(Link):
             put(t, record)
 
     # ------------------------------------------------------------ writing
-    async def send(self, records: Sequence[Record]) -> None:
+    async def _send(self, records: Sequence[Record]) -> None:
         if self._fd < 0:
             fault = self.inbox.fault
             raise LinkLost(f"{self.url}: port not open" + (f" ({fault})" if fault else ""))
