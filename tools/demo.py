@@ -124,7 +124,8 @@ def _realtime_flag(args: argparse.Namespace) -> list[str]:
     return [] if args.no_realtime or args.lockstep else ["--realtime"]
 
 
-def _write_config(out: Path, link: str, cal: Path, sync_hz: float, realtime: bool) -> Path:
+def _write_config(out: Path, link: str, cal: Path, sync_hz: float, realtime: bool,
+                  degraded: str = "stop") -> Path:
     cfg = out / "daemon.toml"
     silent = max(1, min(20, int(0.045 * sync_hz)))  # below the boards' 50 ms watchdog
     cfg.write_text(
@@ -133,7 +134,8 @@ def _write_config(out: Path, link: str, cal: Path, sync_hz: float, realtime: boo
         f"calibration = {json.dumps(str(cal))}\n"
         f"tables = {json.dumps(str(data_dir()))}\n"
         'table = "demo_shapes.fot"\n\n'
-        f"[control]\nrate_hz = {sync_hz:g}\nsilent_board_cycles = {silent}\n\n"
+        f"[control]\nrate_hz = {sync_hz:g}\nsilent_board_cycles = {silent}\n"
+        f"degraded = {json.dumps(degraded)}\n\n"
         "[api]\n"
         f"socket = {json.dumps(str(out / 'daemon.sock'))}\n\n"
         "[telemetry]\n"
@@ -219,7 +221,8 @@ def _play_once(client: Any, label: str, request: dict[str, Any]) -> dict[str, An
             "dm_mm": worst("dm_mm"), "am_deg": worst("am_deg"),
             "node_err_mm": worst("node_err_mm"), "normal_err_deg": worst("normal_err_deg"),
             "settle_s": settle, "samples": len(samples), "last": samples[-1],
-            "note": status["motion"].get("note", "")}
+            "note": status["motion"].get("note", ""),
+            "degraded_axes": status.get("degraded", {}).get("axes", [])}
 
 
 def _plot(results: list[dict[str, Any]], path: Path) -> Path:
@@ -344,7 +347,8 @@ def _shapes(args: argparse.Namespace, client: Any, faults: list[str]) -> list[di
 def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
            summary: dict[str, Any]) -> list[dict[str, Any]]:
     """The daemon on ``cal``: enable, the shapes, e-stop; its figures into ``summary``."""
-    cfg = _write_config(out, link, cal, args.sync_hz, bool(_realtime_flag(args)))
+    cfg = _write_config(out, link, cal, args.sync_hz, bool(_realtime_flag(args)),
+                        args.degraded)
     log = out / "daemon.log"
     faults: list[str] = summary["faults"]
     results: list[dict[str, Any]] = []
@@ -434,7 +438,7 @@ def _shape_summary(r: dict[str, Any]) -> dict[str, Any]:
             "dm_mm": r["dm_mm"], "am_deg": r["am_deg"],
             "predicted_dm_mm": r["predicted_dm_mm"], "predicted_am_deg": r["predicted_am_deg"],
             "within_tolerance": within if r["node_err_mm"] is not None else None,
-            "note": r["note"]}
+            "note": r["note"], "degraded_axes": r["degraded_axes"]}
 
 
 def _print_table(args: argparse.Namespace, summary: dict[str, Any],
@@ -445,12 +449,13 @@ def _print_table(args: argparse.Namespace, summary: dict[str, Any],
     table_out = Table(title=f"fo demo, seed {args.seed} ({summary['calibration']} calibration): "
                             "wanted (solver) vs measured (live shape from the encoders)")
     for col in ("shape", "wanted dm mm", "wanted am deg", "measured dm mm", "measured am deg",
-                "node err mm", "normal err deg", "settle s"):
+                "node err mm", "normal err deg", "settle s", "degraded axes"):
         table_out.add_column(col)
     for r in results:
         table_out.add_row(r["shape"], _fmt(r["predicted_dm_mm"]), _fmt(r["predicted_am_deg"]),
                           _fmt(r["dm_mm"]), _fmt(r["am_deg"]), _fmt(r["node_err_mm"]),
-                          _fmt(r["normal_err_deg"]), _fmt(r["settle_s"]))
+                          _fmt(r["normal_err_deg"]), _fmt(r["settle_s"]),
+                          ",".join(map(str, r["degraded_axes"])) or "-")
     console = Console()
     console.print(table_out)
     loop = summary.get("loop") or {}
@@ -496,6 +501,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--faults", metavar="SPEC",
                         help="inject emulator faults (as `fo emulate --faults`), e.g. "
                              "'silence=3@2-9': see how a fault is reported")
+    parser.add_argument("--degraded", choices=("stop", "allow"), default="stop",
+                        help="the daemon's [control] degraded: a failed joint encoder stops "
+                             "(default) or runs on the motor encoder, e.g. with --faults "
+                             "magnet_loss=5@6")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--make-calibration", type=output_file, metavar="FILE",
                         help=argparse.SUPPRESS)
