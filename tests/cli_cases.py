@@ -120,6 +120,7 @@ CASES: list[Case] = [
     *_cases("--seed", "demo", "-1"),
     *_cases("--sync-hz", "demo", "nan", "0", "-5", "1e9"),
     *_cases("--out", "demo", "{file}", "/proc/demo", "{fifo}"),
+    *_cases("--degraded", "demo", "sometimes", ""),
     # fo calibrate
     *_cases("--output", "calibrate all --link emu:// -y --axes 0 -o", "{dir}", "{fifo}",
             "{missing}"),
