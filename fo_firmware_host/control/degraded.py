@@ -4,7 +4,8 @@ How it works. :meth:`DegradedAxes.substitute` is a pure substitution applied whe
 loop takes its measurement, before the controller sees it: joint counts, their AS5040
 verdicts and the motor counts in; joint counts and verdicts out (all axes at once).
 
-- **Learning** (joint good, axis not degraded): the motor angle
+- **Learning** (joint good, axis not degraded; every :data:`LEARN_EVERY`-th cycle while
+  every joint is good, and the cycle before a failure): the motor angle
   ``m = (motor - ref) / counts_per_rad`` must hold the joint within the cable loop's
   lost motion, ``|q - m| <= b / 2`` (``b`` the calibrated backlash). ``ref`` moves only
   when the joint shows it outside that band (a set-membership estimate, the backlash
@@ -44,7 +45,12 @@ from fo_firmware_host.control.axis_model import (
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+Counts = NDArray[np.int64] | FloatArray
+"""Joint or motor counts: integers from the boards, floats where extrapolated or made here."""
 _WRAP = 65536.0
+LEARN_EVERY = 4
+"""Healthy cycles per learning step (the last one is learnt when a joint fails): the
+reference moves only at reversals, and a 1 kHz loop saves ~3/4 of its cost."""
 
 
 class DegradedAxes:
@@ -66,29 +72,44 @@ class DegradedAxes:
         self.substituted = np.zeros(n, dtype=bool)
         """This cycle's substituted axes."""
         self._announced = np.zeros(n, dtype=bool)
+        self._any_degraded = False
+        self._any_run = False
+        self._all_learned = False
+        self._tick = 0
+        self._last: tuple[Counts, Counts] | None = None
 
-    def _motor_rad(self, motor: NDArray[np.integer] | FloatArray) -> FloatArray:
+    def _motor_rad(self, motor: Counts) -> FloatArray:
         d = (np.asarray(motor, dtype=np.float64) - self.ref + _WRAP / 2) % _WRAP - _WRAP / 2
         return d / self.cal.motor_counts_per_rad
 
-    def substitute(self, counts: NDArray[np.integer] | FloatArray, valid: BoolArray,
-                   motor: NDArray[np.integer] | FloatArray) -> tuple[FloatArray, BoolArray]:
+    def substitute(self, counts: Counts, valid: BoolArray,
+                   motor: Counts
+                   ) -> tuple[Counts, BoolArray]:
         """This cycle's (counts, valid) with failed joints replaced by the motor model."""
-        good = valid & ~self.degraded
-        q = counts_to_rad(counts, self.cal)
-        if good.all():  # the common case: learning only
-            self._learn(q, motor, good)
-            self.substituted[:] = False
-            if self.run.any():
+        if not self._any_degraded and valid.all():  # the common case: learning only
+            self._last = (counts, motor)  # the loop's arrays are new each cycle: no copy
+            self._tick += 1
+            if self._tick >= LEARN_EVERY or not self._all_learned:
+                self._tick = 0
+                self._learn(counts, motor, None)
+            if self._any_run:
                 self.run[:] = 0
-            return np.asarray(counts, dtype=np.float64), valid
-        self._learn(q, motor, good)
+                self.substituted[:] = False
+                self._any_run = False
+            return counts, valid
+        if self._last is not None:  # the last all-good cycle, not learnt yet
+            self._learn(*self._last, None)
+            self._last = None
+        good = valid & ~self.degraded
+        self._learn(counts, motor, good)
         use = ~good & self.learned
         self.substituted = use
         self.run = np.where(use, self.run + 1, 0)
+        self._any_run = True
         self.degraded |= self.run >= self.after
+        self._any_degraded = bool(self.degraded.any())
         if not use.any():
-            return np.asarray(counts, dtype=np.float64), valid
+            return counts, valid
         m = self._motor_rad(motor)
         self.joint = np.where(use, np.clip(self.joint, m - self.half_gap, m + self.half_gap),
                               self.joint)
@@ -96,19 +117,26 @@ class DegradedAxes:
         synth = (cal.zero_offset_counts + cal.direction * self.joint / RAD_PER_COUNT - 0.5) % 1024
         return np.where(use, synth, counts), valid | use
 
-    def _learn(self, q: FloatArray, motor: NDArray[np.integer] | FloatArray, good: BoolArray
-               ) -> None:
+    def _learn(self, counts: Counts,
+               motor: Counts, good: BoolArray | None) -> None:
+        """The reference and the play state from a sample (``good`` None: every axis)."""
+        q = counts_to_rad(counts, self.cal)
         cpr = self.cal.motor_counts_per_rad
         motor_f = np.asarray(motor, dtype=np.float64)
-        first = good & ~self.learned
-        if first.any():  # centred in the gap: off by b/2 at most until the first motion
+        if not self._all_learned:  # centred in the gap: off by b/2 at most until it moves
+            first = ~self.learned if good is None else good & ~self.learned
             self.ref = np.where(first, motor_f - q * cpr, self.ref)
             self.learned |= first
-        m = self._motor_rad(motor_f)
-        # joint outside [m - b/2, m + b/2]: move ref just enough to put it on the band's edge
-        over = np.clip(q - m, -self.half_gap, self.half_gap) - (q - m)
-        self.ref = np.where(good, self.ref + over * cpr, self.ref)
-        self.joint = np.where(good, q, self.joint)
+            self._all_learned = bool(self.learned.all())
+        d = q - (motor_f - self.ref) / cpr  # within a fold: ref follows the motor when good
+        # outside [m - b/2, m + b/2]: move ref just enough to put the joint on the band's edge
+        over = (np.clip(d, -self.half_gap, self.half_gap) - d) * cpr
+        if good is None:
+            self.ref = self.ref + over
+            self.joint = q
+        else:
+            self.ref = np.where(good, self.ref + over, self.ref)
+            self.joint = np.where(good, q, self.joint)
 
     def expected_error_rad(self) -> FloatArray:
         """Per axis, the accuracy to expect when degraded (rad; see the module doc)."""
@@ -131,11 +159,14 @@ class DegradedAxes:
         """Drop the learned reference of the axes of ``nodes`` (rebooted: new motor counts)."""
         board = np.arange(self.learned.shape[0]) // axes_per_board + 1
         self.learned &= ~np.isin(board, list(nodes))
+        self._all_learned = bool(self.learned.all())
+        self._last = None
 
     def clear(self) -> None:
         """Clear the latched degraded flags (the next failure is judged afresh)."""
         self.degraded[:] = False
         self._announced[:] = False
+        self._any_degraded = False
         self.run[:] = 0
 
 

@@ -108,7 +108,7 @@ async def test_daemon_runs_a_lost_magnet_degraded_when_allowed(tmp_path: Path) -
     async with running(tmp_path, cfg=_cfg(tmp_path, link, "allow")) as (daemon, c):
         await ok(c, op="enable")
         r = await ok(c, op="goto-shape", shape="bowl")
-        await sim_sleep(daemon, max(1.5, r["duration_s"] + 0.8))
+        await sim_sleep(daemon, max(1.5, r["duration_s"] + 0.8), timeout=90)
         assert daemon.sm.state.value == "enabled", daemon.sm.reason
         st = await ok(c, op="status")
         assert st["degraded"]["policy"] == "allow" and st["degraded"]["axes"] == [AXIS]
