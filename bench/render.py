@@ -143,6 +143,8 @@ async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: boo
             while daemon.sm.state is not State.IDLE:
                 if task.done():
                     task.result()
+                if daemon.sm.state is State.FAULT:
+                    raise RuntimeError(f"the daemon did not start: {daemon.sm.reason}")
                 await asyncio.sleep(0.01)
             await daemon.handle(CLIENT, api.Enable())
             assert daemon.session is not None and daemon.motion.index is not None

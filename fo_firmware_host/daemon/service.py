@@ -337,7 +337,7 @@ class Daemon:
 
     async def _look_at_rest(self, loop: ControlLoop) -> str:
         """The start-up check (:mod:`.startup_check`), motors off: '' or why it refuses."""
-        report = await startup_check.look(loop)
+        report = await startup_check.look(loop, calibrated=self.calibration_source != "nominal")
         self.startup = report
         for finding in report.findings:
             log.log(logging.ERROR if finding.severity == "refuse" else logging.WARNING,

@@ -15,7 +15,8 @@ over each axis:
   :data:`MARGIN_RAD`: the stops give a little). Outside it **refuses**: the zero no
   longer fits (a magnet or encoder moved, a swapped cable, another module's file with
   the right serials); within :data:`EDGE_RAD` of the travel's end it **warns** (a joint
-  resting on its stop is unusual with the motors off).
+  resting on its stop is unusual with the motors off). Without a calibration file (the
+  nominal values) nothing was calibrated to disagree with: outside the travel warns.
 
 One line per axis (:attr:`Finding.line`), naming board and axis; the daemon logs the
 warnings and faults CHECK_FAILED with the refusals.
@@ -99,8 +100,12 @@ def _encoder_findings(c: EncoderCheck) -> tuple[str, str] | None:
 
 
 def judge(words: NDArray[np.integer], cal: AxisCalibration, axes_per_board: int,
-          driven: NDArray[np.bool_] | None = None) -> StartupReport:
-    """Judge ``words`` (cycles x axes, raw AS5040 words at rest) against ``cal``."""
+          driven: NDArray[np.bool_] | None = None, *, calibrated: bool = True
+          ) -> StartupReport:
+    """Judge ``words`` (cycles x axes, raw AS5040 words at rest) against ``cal``.
+
+    ``calibrated`` False (the daemon runs on the nominal values, no file): an angle
+    outside the travel only warns, since nothing was calibrated to disagree with."""
     words = np.atleast_2d(np.asarray(words))
     checks = fit_encoder_check(words)
     findings: list[Finding] = []
@@ -118,7 +123,10 @@ def judge(words: NDArray[np.integer], cal: AxisCalibration, axes_per_board: int,
             continue
         lim = float(cal.joint_limit_rad[a])
         deg = math.degrees(q)
-        if abs(q) > lim + MARGIN_RAD:
+        if abs(q) > lim + MARGIN_RAD and not calibrated:
+            findings.append(Finding(*where, "warn", f"reads {deg:+.1f} deg at rest through the "
+                                    "nominal zero (no calibration file): calibrate the module"))
+        elif abs(q) > lim + MARGIN_RAD:
             findings.append(Finding(*where, "refuse", f"reads {deg:+.1f} deg at rest, outside "
                                     f"its travel of +-{math.degrees(lim):.1f} deg: the "
                                     "calibration's zero does not fit this module (encoder or "
@@ -130,12 +138,14 @@ def judge(words: NDArray[np.integer], cal: AxisCalibration, axes_per_board: int,
     return StartupReport(tuple(findings), tuple(float(x) for x in rest), int(words.shape[0]))
 
 
-async def look(loop: ControlLoop, cycles: int = CHECK_CYCLES) -> StartupReport:
+async def look(loop: ControlLoop, cycles: int = CHECK_CYCLES, *, calibrated: bool = True
+               ) -> StartupReport:
     """``cycles`` SYNCs of the (safe, motors off) loop's words, judged against its calibration."""
     words = np.empty((cycles, loop.n_axes), dtype=np.int64)
     for i in range(cycles):
         words[i] = (await loop.tick()).words
-    return judge(words, loop.controller.cal, loop.axes_per_board, loop.driven)
+    return judge(words, loop.controller.cal, loop.axes_per_board, loop.driven,
+                 calibrated=calibrated)
 
 
 __all__ = ["CHECK_CYCLES", "EDGE_RAD", "MARGIN_RAD", "Finding", "StartupReport", "judge", "look"]

@@ -123,3 +123,12 @@ def test_lost_magnet_refused_in_real_time_over_a_pty(tmp_path: Path) -> None:
     text = (tmp_path / "daemon.log").read_text()
     lines = [ln for ln in text.splitlines() if "start-up check" in ln]
     assert len(lines) == 1 and "axis 13" in lines[0], text[-2000:]
+
+
+def test_without_a_calibration_file_a_far_joint_only_warns() -> None:
+    cal = AxisCalibration()
+    angles = np.zeros(24)
+    angles[7] = math.radians(40.0)
+    report = judge(words_at(angles, cal), cal, 4, calibrated=False)
+    assert report.refusals == [] and [f.axis for f in report.warnings] == [7]
+    assert "nominal zero (no calibration file)" in report.warnings[0].line
