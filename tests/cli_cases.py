@@ -121,6 +121,7 @@ CASES: list[Case] = [
     *_cases("--seed", "demo", "-1"),
     *_cases("--sync-hz", "demo", "nan", "0", "-5", "1e9"),
     *_cases("--out", "demo", "{file}", "/proc/demo", "{fifo}"),
+    *_cases("--degraded", "demo", "sometimes", ""),
     # fo calibrate
     *_cases("--output", "calibrate all --link emu:// -y --axes 0 -o", "{dir}", "{fifo}",
             "{missing}"),
@@ -129,6 +130,10 @@ CASES: list[Case] = [
     *_cases("--link", "calibrate check -y --link", "emu://?seed=1&seed=2",
             "emu://?realtime=yes", "serial://relative"),
     *_cases("dir", "calibrate fit", "{missing}", "{file}"),
+    *_cases("--output", "calibrate check --link emu:// -y --axes 0 -o", "{file}"),
+    *_cases("--output", "calibrate cable --link emu:// -y --axes 0 -o", "{file}"),
+    *_cases("--axes", "calibrate zero --link emu:// -y --axes", "24", "x", suffix="-o {file}"),
+    *_cases("--daemon", "monitor --daemon", "{missing}", "{dir}", "{long}"),
     # fo params, fo telemetry, fo emulate-ctl
     *_cases("--board", "params list emu://", "0", "128", "nan"),
     *_cases("--axis", "params get emu:// current_limit_a", "-1", "x"),

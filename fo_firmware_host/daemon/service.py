@@ -59,8 +59,9 @@ import numpy as np
 
 from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.controller import AxisController, ControllerConfig
+from fo_firmware_host.control.degraded import DegradedAxes
 from fo_firmware_host.control.loop import ControlLoop, LoopTick
-from fo_firmware_host.daemon import api
+from fo_firmware_host.daemon import api, startup_check
 from fo_firmware_host.daemon.api import ApiError, ErrorCode
 from fo_firmware_host.daemon.config import DaemonConfig
 from fo_firmware_host.daemon.figures import StatusReport, TickRecorder
@@ -76,6 +77,7 @@ from fo_firmware_host.daemon.state import (
     TransitionRefused,
 )
 from fo_firmware_host.daemon.supervisor import Fault, Supervisor
+from fo_firmware_host.daemon.tap import FrameTap
 from fo_firmware_host.daemon.telemetry import TelemetryWriter, event_data
 from fo_firmware_host.daemon.workers import LiveShape
 from fo_firmware_host.errors import BoardError, HostError, LinkError, LinkLost, LinkTimeout
@@ -153,6 +155,10 @@ class Daemon:
         self.estop_latency_cycles: list[int] = []
         self._estop_pending: int | None = None
         self.links_lost = 0
+        self.tap: FrameTap | None = None
+        """The frame tap (``[tap]``: daemon/tap.py), None without one."""
+        self.startup: startup_check.StartupReport | None = None
+        """The last start-up check (at connect and after each clear-fault)."""
 
     # ------------------------------------------------------------------ setup
     def _prepare_calibration(self, cal: AxisCalibration) -> AxisCalibration:
@@ -222,6 +228,12 @@ class Daemon:
             aio.add_signal_handler(signal.SIGHUP, self.request_reload)
             aio.add_signal_handler(signal.SIGUSR1, lambda: self.estop("e-stop by SIGUSR1"))
         try:
+            tap = self.cfg.tap
+            if tap is not None:  # the frame tap (its socket, its log, a writer thread)
+                self.tap = FrameTap(
+                    socket_path=tap.socket or self.cfg.api.socket.with_name("tap.sock"),
+                    log_path=tap.log, log_max_bytes=tap.log_max_bytes,
+                    queue_frames=tap.queue_frames, socket_mode=self.cfg.api.mode).start()
             # worker processes before the loop: spawning blocks
             await self.live.start()
             if self.online_correction:
@@ -300,6 +312,8 @@ class Daemon:
             self._fault(Fault(FaultFlag.CHECK_FAILED, f"check failed: {exc}"))
             return
         self.session = session
+        if self.tap is not None:
+            self.tap.attach(session.link)
         self.sm.try_handle(Event.LINK_UP, f"link up on {cfg.link}")
         try:
             problem = self._check_module(session)
@@ -308,9 +322,14 @@ class Daemon:
                 self.session = None
                 self._fault(Fault(FaultFlag.CHECK_FAILED, problem), Event.CHECK_FAILED)
                 return
+            degraded = (DegradedAxes(self.axis_cal, self.controller_config.max_invalid)
+                        if cfg.control.degraded == "allow" else None)
             loop = ControlLoop(session, AxisController(self.axis_cal, self.controller_config),
-                               max_stale_cycles=max(0, cfg.control.silent_board_cycles - 1))
+                               max_stale_cycles=max(0, cfg.control.silent_board_cycles - 1),
+                               degraded=degraded)
             await loop.start()
+            loop.enter_safe()
+            problem = await self._look_at_rest(loop)
         except (LinkError, BoardError) as exc:
             await self._drop_link(f"start failed: {exc}")
             self.sm.try_handle(Event.LINK_LOST, f"start failed: {exc}")
@@ -318,8 +337,20 @@ class Daemon:
         self.loop = loop
         self.force_safe()
         self.supervisor.reset()
-        if self.sm.state is State.CHECKING:
+        if problem:
+            self._fault(Fault(FaultFlag.CHECK_FAILED, problem), Event.CHECK_FAILED)
+        elif self.sm.state is State.CHECKING:
             self.sm.handle(Event.CHECK_OK, "boards, fingerprints and calibration checked")
+
+    async def _look_at_rest(self, loop: ControlLoop) -> str:
+        """The start-up check (:mod:`.startup_check`), motors off: '' or why it refuses."""
+        report = await startup_check.look(loop, calibrated=self.calibration_source != "nominal")
+        self.startup = report
+        for finding in report.findings:
+            log.log(logging.ERROR if finding.severity == "refuse" else logging.WARNING,
+                    "start-up check: %s", finding.line)
+        refused = report.refusals
+        return "check failed: " + "; ".join(f.line for f in refused) if refused else ""
 
     def _check_module(self, session: ModuleSession) -> str:
         """'' if the module is the one configured and calibrated for, else the reason."""
@@ -426,6 +457,10 @@ class Daemon:
             latched=self.sm.latched or self.sm.state is State.CHECKING)
         if fault is not None:
             self._fault(fault)
+        if loop.degraded is not None and loop.degraded.degraded.any():
+            for a, err in loop.degraded.announce():
+                log.warning("axis %d: joint encoder failed, the axis runs degraded on its motor "
+                            "encoder (expected accuracy +-%.2f deg)", a, np.degrees(err))
 
     def _fault(self, fault: Fault, event: Event = Event.FAULT) -> None:
         """Latch FAULT with the fault's reason; motors OFF from the next send; the motion ends."""
@@ -515,7 +550,7 @@ class Daemon:
                 return self.state_result()
             await loop.clear_faults()
             self.force_safe()
-            problem = self._check_module(loop.session)
+            problem = self._check_module(loop.session) or await self._look_at_rest(loop)
             if problem:
                 self._fault(Fault(FaultFlag.CHECK_FAILED, problem), Event.CHECK_FAILED)
             else:
@@ -598,6 +633,8 @@ class Daemon:
         if self.session is not None:
             with contextlib.suppress(Exception):
                 await self.session.link.close()
+        if self.tap is not None:
+            self.tap.close()
         self.loop = None
         self.session = None
         self.live.close()
