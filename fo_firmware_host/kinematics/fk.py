@@ -12,9 +12,11 @@ the joint limits, raises :class:`FKError`.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -31,6 +33,7 @@ FloatArray = NDArray[np.float64]
 
 TOL_M = 1e-12  # loop closure reached (max |residual|, m and rad)
 LIMIT_TOL = 1e-9  # joint-limit slack accepted (rad, m)
+CHORD_BELOW = 1e-9  # residual below which a singular closure's pseudo-inverse is reused
 
 
 class FKError(HostError):
@@ -80,13 +83,17 @@ def actuated_of(q: FloatArray) -> FloatArray:
 
 def pose_of(q: FloatArray, mesh: Mesh = FO9, geom: Geometry = DEFAULT_GEOMETRY) -> FKResult:
     """Frames, surface points and normals of a joint array (no solving; residual reported)."""
-    fns = kinematics_functions(mesh, geom)
-    flat = np.ascontiguousarray(q, dtype=float).reshape(-1)
-    frames = np.array(fns["frames"](flat)).reshape(mesh.n_nodes, 4, 4)
-    res = float(np.max(np.abs(np.array(fns["res48"](flat)))))
-    return FKResult(
-        q.copy(), frames, surface_points(frames, geom), node_normals(frames), res, 0, 0.0
-    )
+    return _pose(kinematics_functions(mesh, geom), np.array(q, dtype=float), geom, 0, 0.0)
+
+
+def _pose(fns: dict[str, Any], q: FloatArray, geom: Geometry, iterations: int,
+          time_s: float) -> FKResult:
+    """The FKResult of the joint array ``q`` (kept, not copied)."""
+    flat = q.reshape(-1)
+    frames = fns["frames"](flat).reshape(-1, 4, 4)
+    res = float(np.abs(fns["res48"](flat)).max())
+    return FKResult(q, frames, surface_points(frames, geom), node_normals(frames), res,
+                    iterations, time_s)
 
 
 def _passive_start(warm: FKResult | FloatArray | None, n: int, geom: Geometry) -> FloatArray:
@@ -102,45 +109,80 @@ def _passive_start(warm: FKResult | FloatArray | None, n: int, geom: Geometry) -
     )
 
 
+def _pinv(J: FloatArray) -> FloatArray:
+    """Pseudo-inverse of a (nearly) singular square Jacobian, singular values below 1e-9 of
+    the largest cut (what least squares with rcond = 1e-9 solves with)."""
+    U, sv, Vt = np.linalg.svd(J)
+    keep = sv > 1e-9 * sv[0]
+    return (Vt[keep].T / sv[keep]) @ U[:, keep].T
+
+
+@lru_cache(maxsize=8)
+def _passive_scale(n: int) -> FloatArray:
+    """Column scale of the passive Jacobian [tau; l]: rods weighted in cm."""
+    return np.concatenate([np.ones(n), np.full(n, 1e-2)])
+
+
+def _lu_step(J: FloatArray, r: FloatArray, err: float) -> FloatArray | None:
+    """The Newton step -J^-1 r by LU, or None where J is (nearly) singular: a failed LU or a
+    step far beyond the residual."""
+    try:
+        step = np.asarray(np.linalg.solve(J, -r), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        return None
+    return step if np.abs(step).max() <= 1e6 * err else None
+
+
 def _newton(
     fns: dict[str, Any], q: FloatArray, n: int, max_iter: int
 ) -> tuple[FloatArray, float, int]:
-    """Newton on the passive rows of q (in place on a copy); returns q, max residual, iterations."""
+    """Newton on the passive rows of q (in place on a copy); returns q, max residual, iterations.
+
+    The step is by LU; where the closure is (nearly) singular (optimal IK poses often are:
+    e.g. rods on a limit with an in-plane stretch left unobserved), recognised by a failed
+    LU or a step far beyond the residual, it is the minimum-norm step instead, for the rest
+    of the call. Its pseudo-inverse is reused while the residual is below
+    :data:`CHORD_BELOW` (a chord step: the Jacobian hardly moves over the last steps), and
+    derived anew where such a step does not descend.
+    """
     q = q.copy()
-    cols = slice(2 * n, 4 * n)
     fun = fns["passive24"]
-    scale = np.concatenate([np.ones(n), np.full(n, 1e-2)])  # rods weighted in cm
-    r_dm, J_dm = fun(q)
-    r = np.asarray(r_dm).ravel()
-    err = float(np.max(np.abs(r)))
+    scale = _passive_scale(n)
+    r, J = fun(q)
+    r = r.ravel()
+    err = float(np.abs(r).max())
     it = 0
+    singular = False
+    pinv: FloatArray | None = None
+    fresh = False  # whether pinv is of the current point's Jacobian
     while err > TOL_M and it < max_iter:
         it += 1
-        Js = np.asarray(J_dm) * scale
-        # Newton step by LU; where the closure is (nearly) singular the minimum-norm step
-        # instead (optimal IK poses often are: e.g. rods on a limit with an in-plane stretch
-        # left unobserved), recognised by a failed LU or a step far beyond the residual
-        try:
-            step = np.linalg.solve(Js, -r)
-        except np.linalg.LinAlgError:
-            step = np.full_like(r, np.inf)
-        if not np.max(np.abs(step)) <= 1e6 * err:
-            step = np.linalg.lstsq(Js, -r, rcond=1e-9)[0]
+        step = None if singular else _lu_step(J * scale, r, err)
+        if step is None:
+            singular = True
+            if pinv is None or err > CHORD_BELOW:
+                pinv, fresh = _pinv(J * scale), True
+            step = -(pinv @ r)
         step = step * scale
         t = 1.0
-        norm0 = float(np.linalg.norm(r))
+        norm0 = math.sqrt(r @ r)
         while True:  # backtracking on the residual norm
             trial = q.copy()
-            trial[cols] += t * step
-            r_dm, J_dm = fun(trial)
-            r_new = np.asarray(r_dm).ravel()
-            if np.linalg.norm(r_new) < norm0:
+            trial[2 * n :] += t * step
+            r_new, J_new = fun(trial)
+            r_new = r_new.ravel()
+            if math.sqrt(r_new @ r_new) < norm0:
                 break
             t *= 0.5
-            if t < 1e-3:  # no descent: give up from this start
+            if t < 1e-3:
+                break
+        if t < 1e-3:  # no descent: give up from this start (after a stale chord: derive again)
+            if not singular or fresh:
                 return q, err, it
-        q, r = trial, r_new
-        err = float(np.max(np.abs(r)))
+            pinv = None
+            continue
+        q, r, J, fresh = trial, r_new, J_new, False
+        err = float(np.abs(r).max())
     return q, err, it
 
 
@@ -232,16 +274,7 @@ def forward(
         over = limit_violation(closed_outside, geom)
         names = ", ".join(active_limits(closed_outside, geom, tol=0.0)) or "a joint limit"
         raise FKError(f"the only closed pose found violates {names} by {over:.3g}")
-    res = pose_of(qsol, mesh, geom)
-    return FKResult(
-        res.q,
-        res.frames,
-        res.nodes,
-        res.normals,
-        res.loop_residual_m,
-        iters,
-        time.perf_counter() - t0,
-    )
+    return _pose(fns, qsol, geom, iters, time.perf_counter() - t0)
 
 
 def close(

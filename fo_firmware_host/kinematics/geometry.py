@@ -9,6 +9,7 @@ order.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -65,21 +66,31 @@ def flat_pose(n_links: int, geom: Geometry = DEFAULT_GEOMETRY) -> FloatArray:
     return q
 
 
+@lru_cache(maxsize=16)
+def limits(geom: Geometry, n_links: int) -> tuple[FloatArray, FloatArray]:
+    """``geom.bounds(n_links)``, computed once and read-only (for the hot paths)."""
+    lo, hi = geom.bounds(n_links)
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
+
+
 def limit_violation(q: FloatArray, geom: Geometry = DEFAULT_GEOMETRY) -> float:
     """Largest violation of a joint limit (0 inside), in the joint's own unit."""
-    lo, hi = geom.bounds(q.shape[1])
-    return float(max(np.max(lo - q), np.max(q - hi), 0.0))
+    lo, hi = limits(geom, q.shape[1])
+    return float(max((lo - q).max(), (q - hi).max(), 0.0))
 
 
 def active_limits(
     q: FloatArray, geom: Geometry = DEFAULT_GEOMETRY, tol: float = 1e-7
 ) -> tuple[str, ...]:
     """Names such as ``alpha[3]=max`` of the limits a pose sits on (within ``tol``)."""
-    lo, hi = geom.bounds(q.shape[1])
-    scale = np.array([1.0, 1.0, 1.0, 1e-3])[:, None]  # lengths judged in mm
+    lo, hi = limits(geom, q.shape[1])
     out: list[str] = []
-    for row, col in zip(*np.nonzero((q - lo) / scale <= tol), strict=True):
+    for row, col in zip(*np.nonzero((q - lo) <= tol * _JUDGED_IN), strict=True):
         out.append(f"{JOINT_NAMES[row]}[{col}]=min")
-    for row, col in zip(*np.nonzero((hi - q) / scale <= tol), strict=True):
+    for row, col in zip(*np.nonzero((hi - q) <= tol * _JUDGED_IN), strict=True):
         out.append(f"{JOINT_NAMES[row]}[{col}]=max")
     return tuple(sorted(out))
+
+
+_JUDGED_IN = np.array([1.0, 1.0, 1.0, 1e-3])[:, None]  # active limits: lengths judged in mm

@@ -36,6 +36,7 @@ IPOPT solve from the previous point when any check fails.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -98,20 +99,19 @@ def evaluate(
     """Errors of eq. 9-13 for the joint array ``q`` and base yaw ``yaw``."""
     fns = kinematics_functions(mesh, geom)
     flat = q.reshape(-1)
-    frames = np.array(fns["frames"](flat)).reshape(mesh.n_nodes, 4, 4)
+    frames = fns["frames"](flat).reshape(mesh.n_nodes, 4, 4)
     ps, normals = surface_points(frames, geom), node_normals(frames)
-    c, s = np.cos(yaw), np.sin(yaw)
-    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    pw, rw = ps @ rz.T, normals @ rz.T
-    x, y = pw[1:, 0], pw[1:, 1]
-    d = surface.height(x, y) - pw[1:, 2]
+    c, s = math.cos(yaw), math.sin(yaw)
+    x, y = c * ps[1:, 0] - s * ps[1:, 1], s * ps[1:, 0] + c * ps[1:, 1]  # Rz(yaw) p
+    d = surface.height(x, y) - ps[1:, 2]
     fx, fy = surface.gradient(x, y)
-    r = rw[1:]
+    r0, r1, r2 = c * normals[1:, 0] - s * normals[1:, 1], s * normals[1:, 0] + c * normals[1:, 1], \
+        normals[1:, 2]
     # angle between r and the normal (-fx, -fy, 1): atan2(|r x n|, r . n), unnormalised n
-    cx, cy, cz = -fy * r[:, 2] - r[:, 1], r[:, 0] + fx * r[:, 2], -r[:, 0] * fy + r[:, 1] * fx
-    a = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), r[:, 2] - fx * r[:, 0] - fy * r[:, 1])
-    fp, fo = float(np.linalg.norm(d)), float(np.linalg.norm(a))
-    res = float(np.max(np.abs(np.array(fns["res48"](flat)))))
+    cx, cy, cz = -fy * r2 - r1, r0 + fx * r2, -r0 * fy + r1 * fx
+    a = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), r2 - fx * r0 - fy * r1)
+    fp, fo = math.sqrt(d @ d), math.sqrt(a @ a)
+    res = float(np.abs(fns["res48"](flat)).max())
     dom = np.asarray(surface.domain(x, y), dtype=float)
     return Evaluation(
         q, yaw, frames, ps, normals, d, a, fp, fo, ko * fo / (np.pi / 2) + kp * fp, res,
@@ -349,12 +349,14 @@ def _solution(
     iters: int,
     geom: Geometry,
     mesh: Mesh | None = None,
+    status: str = "{}",
 ) -> IKSolution:
-    """The solution of a candidate; with ``mesh`` its bodies are checked for clearance."""
+    """The solution of a candidate; with ``mesh`` its bodies are checked for clearance.
+    ``status`` is a format string around the candidate's own status."""
     ev = best.ev
     ok = best.feasible()
     c = best.clearance(mesh, geom) if mesh is not None else None
-    status = best.status if ok else f"infeasible ({best.status}; loop {ev.loop_residual_m:.1e} m)"
+    own = best.status if ok else f"infeasible ({best.status}; loop {ev.loop_residual_m:.1e} m)"
     return IKSolution(
         alpha=ev.q[0].copy(),
         beta=ev.q[1].copy(),
@@ -372,7 +374,7 @@ def _solution(
         kp=float(kp),
         loop_residual_m=ev.loop_residual_m,
         converged=bool(ok),
-        status=status,
+        status=status.format(own),
         time_s=time.perf_counter() - t0,
         iterations=iters,
         active_limits=active_limits(ev.q, geom),
@@ -447,7 +449,7 @@ class _Piece:
     at_hi: NDArray[np.bool_]
     rows: NDArray[np.bool_]  # equalities, plus the domain rows that are active
     target: FloatArray  # right-hand side of each row (0, or DOMAIN_MARGIN)
-    ineq: NDArray[np.bool_]  # the domain rows (inequalities)
+    n_eq: int  # rows before the domain rows (inequalities)
 
     @property
     def fixed(self) -> NDArray[np.bool_]:
@@ -463,14 +465,44 @@ def _piece(
 ) -> _Piece:
     """The active set a previous point (x, lam) implies: variables on a bound are held, domain
     rows with a (negative, lower-bound) multiplier are active."""
-    span = np.where(np.isfinite(prob.ubx - prob.lbx), prob.ubx - prob.lbx, 1.0)
-    at_lo = (x - prob.lbx) <= 1e-6 * span
-    at_hi = (prob.ubx - x) <= 1e-6 * span
+    at_lo = (x - prob.lbx) <= 1e-6 * prob.span
+    at_hi = (prob.ubx - x) <= 1e-6 * prob.span
     lbg, _ = prob.g_bounds(mode)
-    rows = np.ones(lbg.size, dtype=bool)
     n_eq = lbg.size - prob.n_dom
+    rows = np.ones(lbg.size, dtype=bool)
     rows[n_eq:] = lam[n_eq:] < -1e-9
-    return _Piece(prob, mode, p, at_lo, at_hi, rows, lbg, np.arange(lbg.size) >= n_eq)
+    return _Piece(prob, mode, p, at_lo, at_hi, rows, lbg, n_eq)
+
+
+def _solve_kkt(K: FloatArray, rhs: FloatArray) -> FloatArray:
+    """The solution of the KKT system ``K sol = rhs`` (LU); where K is singular, the
+    least-squares one. An unknown whose row and column of K are zero (a variable the
+    problem does not depend on, e.g. the yaw of a sphere) is left out and gets 0: the
+    minimum-norm answer for it, without the 10x dearer least squares on the whole system."""
+    try:
+        return np.asarray(np.linalg.solve(K, rhs), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        pass
+    live = K.any(axis=0) | K.any(axis=1)
+    sol = np.zeros_like(rhs)
+    if not live.all():
+        try:
+            sol[live] = np.linalg.solve(K[np.ix_(live, live)], rhs[live])
+            return sol
+        except np.linalg.LinAlgError:
+            pass
+    sol[live] = np.linalg.lstsq(K[np.ix_(live, live)], rhs[live], rcond=1e-12)[0]
+    return sol
+
+
+def _min_norm_step(J: FloatArray, r: FloatArray) -> FloatArray:
+    """The minimum-norm solution of ``J step = r`` (J wide): J^T (J J^T)^-1 r, by least squares
+    where the rows are dependent."""
+    try:
+        step = J.T @ np.linalg.solve(J @ J.T, r)
+    except np.linalg.LinAlgError:  # dependent rows (e.g. the closure near the flat pose)
+        step = np.linalg.lstsq(J, r, rcond=1e-12)[0]
+    return np.asarray(step, dtype=np.float64)
 
 
 def _newton(
@@ -483,45 +515,39 @@ def _newton(
     converges quadratically, the residual after it is far below the tolerances. The
     Hessian is evaluated only where a step is taken.
     """
-    free = ~piece.fixed
-    n_f = int(free.sum())
-    idx = np.flatnonzero(free)
+    idx = np.flatnonzero(~piece.fixed)
+    n_f = idx.size
+    free_block = np.ix_(idx, idx)
+    ineq = np.arange(piece.rows.size) >= piece.n_eq
     x, lam = piece.hold(x), np.where(piece.rows, lam, 0.0)
     grad = J = np.zeros(0)
     for it in range(1, max_iter + 1):
         grad, g, J = kkt.first(x, piece.p)
         # an inequality row clearly off its bound holds no multiplier, whatever it had
-        rows = piece.rows & ~(piece.ineq & (g - piece.target > 1e-6))
-        Ja = J[rows][:, idx]
-        ga = g[rows] - piece.target[rows]
-        stat = grad[idx] + Ja.T @ lam[rows]
-        if np.max(np.abs(ga)) < 1e-10 and np.max(np.abs(stat)) < 1e-9:
+        ridx = np.flatnonzero(piece.rows & ~(ineq & (g - piece.target > 1e-6)))
+        Ja = J[np.ix_(ridx, idx)]
+        ga = g[ridx] - piece.target[ridx]
+        grad_f = grad[idx]
+        if np.abs(ga).max() < 1e-10 and np.abs(grad_f + lam[ridx] @ Ja).max() < 1e-9:
             return x, lam, grad, J, it - 1, True
         if piece.mode == "both0":  # no objective: the nearest point of the equations'
-            # solution manifold (minimum-norm Gauss-Newton), multipliers 0
+            # solution manifold (minimum-norm Gauss-Newton; its rows are often dependent, and
+            # more than the variables), multipliers 0
             step = -np.linalg.lstsq(Ja, ga, rcond=1e-12)[0]
-            x = x.copy()
-            x[idx] += step
             lam = np.zeros_like(lam)
-            if np.max(np.abs(step)) < 1e-8:
-                return x, lam, grad, J, it, True
-            continue
-        H = kkt.hessian(x, piece.p, lam)
-        m = Ja.shape[0]
-        K = np.zeros((n_f + m, n_f + m))
-        K[:n_f, :n_f] = H[idx][:, idx]
-        K[:n_f, n_f:] = Ja.T
-        K[n_f:, :n_f] = Ja
-        rhs = -np.concatenate([grad[idx], ga])
-        try:
-            sol = np.linalg.solve(K, rhs)
-        except np.linalg.LinAlgError:  # redundant rows (e.g. rods on a limit): least squares
-            sol = np.linalg.lstsq(K, rhs, rcond=1e-12)[0]
+        else:
+            m = ridx.size
+            K = np.zeros((n_f + m, n_f + m))
+            K[:n_f, :n_f] = kkt.hessian(x, piece.p, lam)[free_block]
+            K[:n_f, n_f:] = Ja.T
+            K[n_f:, :n_f] = Ja
+            sol = _solve_kkt(K, -np.concatenate((grad_f, ga)))
+            step = sol[:n_f]
+            lam = np.zeros_like(lam)
+            lam[ridx] = sol[n_f:]
         x = x.copy()
-        x[idx] += sol[:n_f]
-        lam = np.zeros_like(lam)
-        lam[rows] = sol[n_f:]
-        if np.max(np.abs(sol[:n_f])) < 1e-8:
+        x[idx] += step
+        if np.abs(step).max() < 1e-8:
             return x, lam, grad, J, it, True
     return x, lam, grad, J, max_iter, False
 
@@ -610,8 +636,7 @@ def resolve(
                 cand = _candidate(prob, {"x": x, "lam_g": lam, "lam_x": lam_x, "iters": total,
                                          "status": "Solve_Succeeded"}, mode, surface, ko, kp)
             if cand.feasible():
-                sol = _solution(cand, ko, kp, t0, total, geom, body_mesh)
-                return replace(sol, status="warm Newton")
+                return _solution(cand, ko, kp, t0, total, geom, body_mesh, "warm Newton")
             break
     # fallback: IPOPT from the previous point, in the previous piece and the smooth one
     cands = []
@@ -620,8 +645,8 @@ def resolve(
         res = _ipopt(prob, m, x0, parameters(surface, ko_m, kp, *EPS_POLISH))
         cands.append(_candidate(prob, res, m, surface, ko, kp))
     best = _best(cands, ko, (mesh, geom) if check_bodies else None)
-    sol = _solution(best, ko, kp, t0, sum(c.iters for c in cands), geom, body_mesh)
-    return replace(sol, status=f"warm IPOPT ({sol.status})")
+    return _solution(best, ko, kp, t0, sum(c.iters for c in cands), geom, body_mesh,
+                     "warm IPOPT ({})")
 
 
 def _multipliers(kkt: KKT, piece: _Piece, x: FloatArray) -> FloatArray:
@@ -645,11 +670,7 @@ def _project_closure(q: FloatArray, fixed: NDArray[np.bool_], mesh: Mesh, geom: 
         if np.max(np.abs(r)) <= CLOSURE_TOL:
             break
         J = fns["jac24"](x)[:, free] * scale
-        try:
-            step = J.T @ np.linalg.solve(J @ J.T, r)
-        except np.linalg.LinAlgError:  # singular closure (near the flat pose)
-            step = np.linalg.lstsq(J, r, rcond=1e-12)[0]
-        x[free] -= scale * step
+        x[free] -= scale * _min_norm_step(J, r)
     return x.reshape(q.shape)
 
 
@@ -680,11 +701,10 @@ def dk_step(
     piece = _piece(prob, mode, p, x0, lam0)
     x, lam, _, _, it, _ = _newton(kkt, piece, x0, lam0, 1)
     x = np.clip(x, prob.lbx, prob.ubx)
-    span = np.where(np.isfinite(prob.ubx - prob.lbx), prob.ubx - prob.lbx, 1.0)
-    fixed = ((x - prob.lbx) <= 1e-9 * span) | ((prob.ubx - x) <= 1e-9 * span)
+    fixed = ((x - prob.lbx) <= 1e-9 * prob.span) | ((prob.ubx - x) <= 1e-9 * prob.span)
     q, yaw = unpack(x, mesh.n_links)
     q = _project_closure(q, fixed, mesh, geom)
     x = pack(q, yaw)
     ev = evaluate(q, yaw, surface, previous.ko, previous.kp, mesh, geom)
     cand = _Candidate(ev, mode, x, lam, np.zeros(prob.n_x), it, "dk step")
-    return replace(_solution(cand, previous.ko, previous.kp, t0, it, geom), status="dk step")
+    return _solution(cand, previous.ko, previous.kp, t0, it, geom, status="dk step")

@@ -41,6 +41,7 @@ from numpy.typing import NDArray
 
 from . import compiled
 from .geometry import DEFAULT_GEOMETRY, Geometry
+from .kkt import KKT
 from .mesh import Mesh
 from .surfaces import DOMAIN_MARGIN, Surface
 from .symbolic import kinematics_jobs, link_transforms, loop_residuals_24, node_frames
@@ -161,47 +162,7 @@ IPOPT_OPTIONS: dict[str, Any] = {
 CACHED_FAMILIES = ("quadric",)
 
 
-class KKT:
-    """(x, p, lam) -> (grad f, g, jac g, Hessian of the Lagrangian) of one mode, dense numpy.
-
-    Native (ctypes on the cached NLP library: the functions IPOPT itself uses) or
-    casadi's virtual machine as the fallback.
-    """
-
-    def __init__(self, library: Path | None, casadi_fn: Any = None) -> None:
-        self.native = library is not None
-        if library is not None:
-            fns = compiled.load_functions(library, ("nlp_grad_f", "nlp_jac_g", "nlp_hess_l"))
-            self._gf, self._jg, self._hl = fns["nlp_grad_f"], fns["nlp_jac_g"], fns["nlp_hess_l"]
-        self._fn = casadi_fn
-
-    def __call__(
-        self, x: FloatArray, p: FloatArray, lam: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        grad, g, J = self.first(x, p)
-        return grad, g, J, self.hessian(x, p, lam)
-
-    def first(self, x: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(grad f, g, jac g) alone (what a convergence test needs)."""
-        if not self.native:
-            grad, g, J, _ = (np.asarray(v) for v in self._fn(x, p, np.zeros(self._fn.size1_in(2))))
-            return grad.ravel(), g.ravel(), J
-        grad = self._gf(x, p)[1].copy()
-        g = self._jg(x, p)[0].copy()
-        return grad, g, self._jg.dense(1).copy()
-
-    def hessian(self, x: FloatArray, p: FloatArray, lam: FloatArray) -> FloatArray:
-        """Hessian of the Lagrangian f + lam . g."""
-        if not self.native:
-            return np.asarray(self._fn(x, p, lam)[3])
-        self._hl(x, p, 1.0, lam)
-        U = self._hl.dense(0)  # upper triangle
-        H = U + U.T
-        H.flat[:: H.shape[0] + 1] *= 0.5
-        return H
-
-
-@dataclass
+@dataclass(eq=False)
 class Problem:
     """Solvers and KKT functions of one (mesh, surface family, geometry).
 
@@ -215,11 +176,13 @@ class Problem:
     rep: Surface  # a member of the family (its parameters go in at solve time)
     lbx: FloatArray
     ubx: FloatArray
+    span: FloatArray  # ubx - lbx, 1 where unbounded (the scale of "on a bound")
     build_s: float = 0.0
     _exprs: Expressions | None = None
     _solvers: dict[str, Any] = field(default_factory=dict)
     _kkt: dict[str, KKT] = field(default_factory=dict)
     _first: dict[str, Any] = field(default_factory=dict)
+    _g_bounds: dict[str, tuple[FloatArray, FloatArray]] = field(default_factory=dict)
 
     @property
     def n_x(self) -> int:
@@ -238,11 +201,14 @@ class Problem:
         return self.n_loop + n_mode_equations(mode, self.mesh.n_nodes - 1) + self.n_dom
 
     def g_bounds(self, mode: str) -> tuple[FloatArray, FloatArray]:
-        """(lbg, ubg): equalities at 0, domain rows >= DOMAIN_MARGIN."""
-        n_eq = self.n_g(mode) - self.n_dom
-        lbg = np.concatenate([np.zeros(n_eq), np.full(self.n_dom, DOMAIN_MARGIN)])
-        ubg = np.concatenate([np.zeros(n_eq), np.full(self.n_dom, np.inf)])
-        return lbg, ubg
+        """(lbg, ubg), read-only: equalities at 0, domain rows >= DOMAIN_MARGIN."""
+        if mode not in self._g_bounds:
+            n_eq = self.n_g(mode) - self.n_dom
+            lbg = np.concatenate([np.zeros(n_eq), np.full(self.n_dom, DOMAIN_MARGIN)])
+            ubg = np.concatenate([np.zeros(n_eq), np.full(self.n_dom, np.inf)])
+            lbg.flags.writeable = ubg.flags.writeable = False
+            self._g_bounds[mode] = (lbg, ubg)
+        return self._g_bounds[mode]
 
     @property
     def exprs(self) -> Expressions:
@@ -346,7 +312,8 @@ def _bounds(mesh: Mesh, geom: Geometry) -> tuple[FloatArray, FloatArray]:
 @lru_cache(maxsize=32)
 def _problem(mesh: Mesh, family: str, surface: Surface, geom: Geometry) -> Problem:
     lbx, ubx = _bounds(mesh, geom)
-    return Problem(mesh, geom, family, surface, lbx, ubx)
+    span = np.where(np.isfinite(ubx - lbx), ubx - lbx, 1.0)
+    return Problem(mesh, geom, family, surface, lbx, ubx, span)
 
 
 _FAMILY_REP: dict[str, Surface] = {}
