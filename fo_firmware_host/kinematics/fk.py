@@ -24,7 +24,15 @@ from numpy.typing import NDArray
 
 from fo_firmware_host.errors import HostError
 
-from .geometry import DEFAULT_GEOMETRY, LENGTH, TAU, Geometry, active_limits, limit_violation
+from .geometry import (
+    DEFAULT_GEOMETRY,
+    LENGTH,
+    TAU,
+    Geometry,
+    active_limits,
+    limit_violation,
+    limits,
+)
 from .mesh import FO9, Mesh
 from .symbolic import kinematics_functions
 from .transforms import node_normals, surface_points
@@ -33,6 +41,7 @@ FloatArray = NDArray[np.float64]
 
 TOL_M = 1e-12  # loop closure reached (max |residual|, m and rad)
 LIMIT_TOL = 1e-9  # joint-limit slack accepted (rad, m)
+SLIDE_MAX = 1e-5  # passive joints this far past a limit are slid back (m, rad)
 CHORD_BELOW = 1e-9  # residual below which a singular closure's pseudo-inverse is reused
 
 
@@ -186,6 +195,34 @@ def _newton(
     return q, err, it
 
 
+def _slide_into_limits(fns: dict[str, Any], q: FloatArray, n: int, geom: Geometry) -> FloatArray:
+    """A closed pose whose passive joints overshoot a limit by at most :data:`SLIDE_MAX`,
+    moved back onto the limit along the closure's null space, or ``q`` unchanged.
+
+    Where the closure is singular (rods on their limit in optimal IK poses), the actuated
+    angles leave a direction of the passive joints free, and a minimum-norm Newton step
+    from a pose on the limit drifts along it, just past the limit. Moving along that
+    direction keeps the loops closed to first order; Newton re-closes the second-order
+    rest. Without this the warm start is refused and a cold start finds another pose.
+    """
+    lo, hi = limits(geom, n)
+    p = q[2:].reshape(-1)
+    over = np.clip(p, lo[2:].reshape(-1), hi[2:].reshape(-1)) - p  # the change wanted
+    bad = over != 0.0
+    if not bad.any() or np.abs(over).max() > SLIDE_MAX:
+        return q
+    scale = _passive_scale(n)
+    _, J = fns["passive24"](q.reshape(-1))
+    _, sv, Vt = np.linalg.svd(J * scale)
+    null = Vt[sv <= 1e-9 * sv[0]].T * scale[:, None]  # free directions of the passive joints
+    if not null.size:
+        return q
+    moved = q.copy()
+    moved[2:] += (null @ np.linalg.lstsq(null[bad], over[bad], rcond=None)[0]).reshape(2, n)
+    sol, err, _ = _newton(fns, moved.reshape(-1), n, 5)
+    return sol.reshape(4, n) if err <= 1e-9 else q
+
+
 def _bounded_closure(
     fns: dict[str, Any], q: FloatArray, n: int, geom: Geometry
 ) -> FloatArray | None:
@@ -259,6 +296,8 @@ def forward(
         if err > 1e-9:
             continue
         cand = sol.reshape(4, n)
+        if limit_violation(cand, geom) > LIMIT_TOL:
+            cand = _slide_into_limits(fns, cand, n, geom)
         if limit_violation(cand, geom) <= LIMIT_TOL:
             qsol = cand
             break

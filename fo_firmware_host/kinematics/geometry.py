@@ -85,12 +85,21 @@ def active_limits(
 ) -> tuple[str, ...]:
     """Names such as ``alpha[3]=max`` of the limits a pose sits on (within ``tol``)."""
     lo, hi = limits(geom, q.shape[1])
-    out: list[str] = []
-    for row, col in zip(*np.nonzero((q - lo) <= tol * _JUDGED_IN), strict=True):
-        out.append(f"{JOINT_NAMES[row]}[{col}]=min")
-    for row, col in zip(*np.nonzero((hi - q) <= tol * _JUDGED_IN), strict=True):
-        out.append(f"{JOINT_NAMES[row]}[{col}]=max")
-    return tuple(sorted(out))
+    at_lo, at_hi = (q - lo) <= tol * _JUDGED_IN, (hi - q) <= tol * _JUDGED_IN
+    if not (at_lo.any() or at_hi.any()):
+        return ()
+    names_lo, names_hi = _limit_names(q.shape[1])
+    return tuple(sorted(names_lo[at_lo].tolist() + names_hi[at_hi].tolist()))
 
 
 _JUDGED_IN = np.array([1.0, 1.0, 1.0, 1e-3])[:, None]  # active limits: lengths judged in mm
+
+
+@lru_cache(maxsize=8)
+def _limit_names(n_links: int) -> tuple[NDArray[np.object_], NDArray[np.object_]]:
+    """The names ``alpha[3]=min`` / ``...=max`` of every limit, shape ``(4, n_links)`` each."""
+    def names(end: str) -> NDArray[np.object_]:
+        return np.array([[f"{name}[{col}]={end}" for col in range(n_links)]
+                         for name in JOINT_NAMES], dtype=object)
+
+    return names("min"), names("max")

@@ -64,6 +64,7 @@ EPS_POLISH = (1e-12, 1e-10)
 KINK_P = 2e-5  # Fp below this (m) after continuation: try the d = 0 piece
 KINK_O = 2e-4  # Fo below this (rad): try the a = 0 piece
 CLOSURE_TOL = 1e-12
+STALE_HESSIAN_BELOW = 1e-4  # warm Newton: after a step shorter than this, keep the Hessian
 
 
 class IKError(HostError):
@@ -513,19 +514,28 @@ def _newton(
 
     A step shorter than 1e-8 ends the iteration without another evaluation: Newton
     converges quadratically, the residual after it is far below the tolerances. The
-    Hessian is evaluated only where a step is taken.
+    Hessian is evaluated only where a step is taken, and not again after a step shorter
+    than :data:`STALE_HESSIAN_BELOW` (the last step of a warm re-solve, ~1e-10): the
+    Hessian has moved by that much, the next step's error is of the order of their
+    product, as small as Newton's own. The gradient and the Jacobian are always fresh.
     """
     idx = np.flatnonzero(~piece.fixed)
-    n_f = idx.size
-    free_block = np.ix_(idx, idx)
-    ineq = np.arange(piece.rows.size) >= piece.n_eq
+    n_f, n_x = idx.size, piece.fixed.size
+    h_free = (idx[:, None] * n_x + idx).ravel()  # flat indices of the free block of H
+    active_ineq = piece.rows & (np.arange(piece.rows.size) >= piece.n_eq)
+    ridx = np.flatnonzero(piece.rows)
+    j_rows = (ridx[:, None] * n_x + idx).ravel()  # ... and of J's active rows, free columns
     x, lam = piece.hold(x), np.where(piece.rows, lam, 0.0)
     grad = J = np.zeros(0)
+    H: FloatArray = np.zeros((n_f, n_f))
+    last_step = np.inf
     for it in range(1, max_iter + 1):
         grad, g, J = kkt.first(x, piece.p)
-        # an inequality row clearly off its bound holds no multiplier, whatever it had
-        ridx = np.flatnonzero(piece.rows & ~(ineq & (g - piece.target > 1e-6)))
-        Ja = J[np.ix_(ridx, idx)]
+        if active_ineq.any():  # an inequality row clearly off its bound holds no multiplier
+            ridx = np.flatnonzero(piece.rows & ~(active_ineq & (g - piece.target > 1e-6)))
+            j_rows = (ridx[:, None] * n_x + idx).ravel()
+        m = ridx.size
+        Ja = J.take(j_rows).reshape(m, n_f)
         ga = g[ridx] - piece.target[ridx]
         grad_f = grad[idx]
         if np.abs(ga).max() < 1e-10 and np.abs(grad_f + lam[ridx] @ Ja).max() < 1e-9:
@@ -536,9 +546,10 @@ def _newton(
             step = -np.linalg.lstsq(Ja, ga, rcond=1e-12)[0]
             lam = np.zeros_like(lam)
         else:
-            m = ridx.size
+            if last_step >= STALE_HESSIAN_BELOW:
+                H = kkt.hessian(x, piece.p, lam).take(h_free).reshape(n_f, n_f)
             K = np.zeros((n_f + m, n_f + m))
-            K[:n_f, :n_f] = kkt.hessian(x, piece.p, lam)[free_block]
+            K[:n_f, :n_f] = H
             K[:n_f, n_f:] = Ja.T
             K[n_f:, :n_f] = Ja
             sol = _solve_kkt(K, -np.concatenate((grad_f, ga)))
@@ -547,7 +558,8 @@ def _newton(
             lam[ridx] = sol[n_f:]
         x = x.copy()
         x[idx] += step
-        if np.abs(step).max() < 1e-8:
+        last_step = float(np.abs(step).max())
+        if last_step < 1e-8:
             return x, lam, grad, J, it, True
     return x, lam, grad, J, max_iter, False
 

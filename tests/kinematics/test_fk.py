@@ -61,6 +61,22 @@ def test_warm_start_tracks_small_motion() -> None:
     np.testing.assert_allclose(res.q, q2, atol=1e-9)
 
 
+def test_warm_start_holds_a_singular_pose_with_rods_on_their_limit() -> None:
+    # ko = 0.01, A = 4, B = 2: 8 rods at l_min and a singular closure (a free in-plane
+    # stretch). The minimum-norm Newton step drifts just past l_min; the pose must be slid
+    # back along the free direction, not refused for a cold start that lands 7.5 mm away.
+    from fo_firmware_host.kinematics.ik import resolve, solve
+    from fo_firmware_host.kinematics.surfaces import Paraboloid
+
+    first = solve(Paraboloid(4.0, 2.0), 0.01)
+    assert sum(name.startswith("l[") for name in first.active_limits) == 8
+    moved = resolve(first, Paraboloid(4.004, 2.0), check_bodies=False)
+    warm = np.stack([first.alpha, first.beta, first.tau, first.l])
+    res = forward(moved.actuated, warm=warm)
+    assert res.iterations <= 3 and limit_violation(res.q) <= 1e-9
+    np.testing.assert_allclose(res.nodes, moved.nodes, atol=1e-9)
+
+
 def test_impossible_angles_fail_clearly() -> None:
     with pytest.raises(FKError, match=r"limit|closed"):
         forward(np.full(24, 0.6))  # beyond the bearing limits
