@@ -6,7 +6,8 @@ an in-run baseline for each:
 - Table 3 quality and cold-solve times against the paper and scipy SLSQP on the
   same problem and pipeline;
 - a fresh process solving a 9-node shape (``fo solve shape``), wall, with the
-  compiled cache (baseline: the same with ``FO_NO_JIT=1``, casadi's VM); with
+  compiled cache and Python's bytecode cache, as installed (baseline: the same with
+  ``FO_NO_JIT=1``, casadi's VM; and once without the bytecode cache); with
   ``--cold-cache`` also the first build into an empty cache directory;
 - the warm re-solve after 1 % changes of A (baseline: IPOPT warm-started from the
   previous point), forward kinematics from a warm start (baseline: from a cold start);
@@ -56,10 +57,23 @@ def _ms(values: list[float]) -> float:
     return 1e3 * statistics.median(values)
 
 
-def _fresh_wall(env_extra: dict[str, str], runs: int = 3) -> tuple[float, float, float]:
-    """Median wall time of a fresh ``fo solve shape`` process, its CPU time (user + system)
-    and its reported time_s."""
+def _child_env(env_extra: dict[str, str], bytecode: bool = True) -> dict[str, str]:
+    """The environment of a fresh process: this tree first on the path; with ``bytecode``
+    Python may write and use its bytecode cache (__pycache__), like an installed package
+    (pip compiles at install), whatever PYTHONDONTWRITEBYTECODE says here."""
     env = {**os.environ, "PYTHONPATH": str(ROOT), **env_extra}
+    if bytecode:
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
+def _fresh_wall(env_extra: dict[str, str], runs: int = 3,
+                bytecode: bool = True) -> tuple[float, float, float]:
+    """Median wall time of a fresh ``fo solve shape`` process, its CPU time (user + system)
+    and its reported time_s (after one untimed run that caches the bytecode)."""
+    env = _child_env(env_extra, bytecode)
+    subprocess.run([sys.executable, *FRESH_CMD], cwd=ROOT, env=env, check=True,
+                   capture_output=True, timeout=1800)
     walls, cpus, solves = [], [], []
     for _ in range(runs):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -119,9 +133,10 @@ def fresh_start(out: dict[str, Any], cold_cache: bool) -> None:
     out["fresh_process_cpu_s"] = cpu
     out["fresh_process_cpu_s_target"] = 0.5
     out["fresh_process_solve_time_s"] = solve_s
+    out["fresh_process_wall_no_bytecode_cache_s"] = _fresh_wall({}, 1, bytecode=False)[0]
     t = time.perf_counter()
     subprocess.run([sys.executable, "-c", "import tools.cli"], cwd=ROOT, check=True,
-                   env={**os.environ, "PYTHONPATH": str(ROOT)})
+                   env=_child_env({}))
     out["fresh_process_cli_import_wall_s"] = time.perf_counter() - t
     wall_vm, _, _ = _fresh_wall({"FO_NO_JIT": "1"}, runs=1)
     out["fresh_process_wall_uncompiled_s"] = wall_vm

@@ -127,9 +127,15 @@ def _pinv(J: FloatArray) -> FloatArray:
 
 
 @lru_cache(maxsize=8)
+def joint_scale(n_links: int) -> FloatArray:
+    """Column scale of closure Jacobians over the joints (alpha, beta, tau, l): rods weighted
+    in cm, so that a step spreads over angles and rods alike."""
+    return np.concatenate([np.ones(3 * n_links), np.full(n_links, 1e-2)])
+
+
 def _passive_scale(n: int) -> FloatArray:
-    """Column scale of the passive Jacobian [tau; l]: rods weighted in cm."""
-    return np.concatenate([np.ones(n), np.full(n, 1e-2)])
+    """The same over the passive joints [tau; l]."""
+    return joint_scale(n)[2 * n :]
 
 
 def _lu_step(J: FloatArray, r: FloatArray, err: float) -> FloatArray | None:
@@ -326,7 +332,7 @@ def close(
     """
     fns = kinematics_functions(mesh, geom)
     n = mesh.n_links
-    scale = np.concatenate([np.ones(3 * n), np.full(n, 1e-2)])
+    scale = joint_scale(n)
     x = np.asarray(q, float).reshape(-1).copy()
     err = np.inf
     for _ in range(max_iter):

@@ -48,6 +48,7 @@ from fo_firmware_host.errors import HostError
 from protocol.errors import FOError
 
 from . import bodies
+from .fk import joint_scale
 from .geometry import DEFAULT_GEOMETRY, Geometry, active_limits, flat_pose, limit_violation
 from .mesh import FO9, Mesh
 from .problem import KKT, OBJ_SCALE, Problem, pack, parameters, problem_for, unpack
@@ -245,7 +246,7 @@ def _finish_closure(q: FloatArray, mesh: Mesh, geom: Geometry) -> FloatArray:
     x = np.clip(q, lo, hi).reshape(-1).copy()
     span = (hi - lo).reshape(-1)
     free = ((x - lo.reshape(-1)) > 1e-9 * span) & ((hi.reshape(-1) - x) > 1e-9 * span)
-    scale = np.concatenate([np.ones(3 * mesh.n_links), np.full(mesh.n_links, 1e-2)])[free]
+    scale = joint_scale(mesh.n_links)[free]
     for _ in range(6):
         r = np.array(fns["res24"](x)).ravel()
         if np.max(np.abs(r)) <= CLOSURE_TOL:
@@ -675,15 +676,16 @@ def _project_closure(q: FloatArray, fixed: NDArray[np.bool_], mesh: Mesh, geom: 
     """Minimum-norm Gauss-Newton steps back onto the loop closure over the free joints."""
     fns = kinematics_functions(mesh, geom)
     x = q.reshape(-1).copy()
-    free = ~fixed[:-1]
-    scale = np.concatenate([np.ones(3 * mesh.n_links), np.full(mesh.n_links, 1e-2)])[free]
+    free = np.flatnonzero(~fixed[:-1])
+    scale = joint_scale(mesh.n_links)[free]
     for _ in range(iters):
         r = fns["res24"](x).ravel()
-        if np.max(np.abs(r)) <= CLOSURE_TOL:
+        if np.abs(r).max() <= CLOSURE_TOL:
             break
-        J = fns["jac24"](x)[:, free] * scale
+        J = fns["jac24"](x).take(free, axis=1) * scale
         x[free] -= scale * _min_norm_step(J, r)
     return x.reshape(q.shape)
+
 
 
 def dk_step(
