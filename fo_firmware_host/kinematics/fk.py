@@ -41,7 +41,7 @@ FloatArray = NDArray[np.float64]
 
 TOL_M = 1e-12  # loop closure reached (max |residual|, m and rad)
 LIMIT_TOL = 1e-9  # joint-limit slack accepted (rad, m)
-SLIDE_MAX = 1e-5  # passive joints this far past a limit are slid back (m, rad)
+SLIDE_MAX = 1e-5  # a singular step carrying joints this far past a limit keeps them on it
 CHORD_BELOW = 1e-9  # residual below which a singular closure's pseudo-inverse is reused
 
 
@@ -118,12 +118,26 @@ def _passive_start(warm: FKResult | FloatArray | None, n: int, geom: Geometry) -
     )
 
 
-def _pinv(J: FloatArray) -> FloatArray:
+def _pinv(J: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Pseudo-inverse of a (nearly) singular square Jacobian, singular values below 1e-9 of
-    the largest cut (what least squares with rcond = 1e-9 solves with)."""
+    the largest cut (what least squares with rcond = 1e-9 solves with), and the basis of
+    the directions cut (its null space, one column each)."""
     U, sv, Vt = np.linalg.svd(J)
     keep = sv > 1e-9 * sv[0]
-    return (Vt[keep].T / sv[keep]) @ U[:, keep].T
+    return (Vt[keep].T / sv[keep]) @ U[:, keep].T, Vt[~keep].T
+
+
+def _hold_limits(p: FloatArray, step: FloatArray, null: FloatArray, lo: FloatArray,
+                 hi: FloatArray) -> FloatArray:
+    """``step`` of the passive joints ``p``, plus the move along the free directions
+    ``null`` that puts back onto their limit the joints it would carry past it by at most
+    :data:`SLIDE_MAX` (the loops stay closed to first order)."""
+    new = p + step
+    over = np.clip(new, lo, hi) - new
+    bad = over != 0.0
+    if not bad.any() or not null.size or np.abs(over).max() > SLIDE_MAX:
+        return step
+    return step + null @ np.linalg.lstsq(null[bad], over[bad], rcond=None)[0]
 
 
 @lru_cache(maxsize=8)
@@ -149,7 +163,7 @@ def _lu_step(J: FloatArray, r: FloatArray, err: float) -> FloatArray | None:
 
 
 def _newton(
-    fns: dict[str, Any], q: FloatArray, n: int, max_iter: int
+    fns: dict[str, Any], q: FloatArray, n: int, geom: Geometry, max_iter: int
 ) -> tuple[FloatArray, float, int]:
     """Newton on the passive rows of q (in place on a copy); returns q, max residual, iterations.
 
@@ -159,16 +173,26 @@ def _newton(
     of the call. Its pseudo-inverse is reused while the residual is below
     :data:`CHORD_BELOW` (a chord step: the Jacobian hardly moves over the last steps), and
     derived anew where such a step does not descend.
+
+    **Singular poses on a limit.** Optimal IK poses have rods on l_min and a singular
+    closure: the actuated angles leave a direction of the passive joints free, and a
+    minimum-norm step from such a pose drifts along it just past the limit. The step then
+    moves along the free directions as well, to keep those joints on their limit
+    (:func:`_hold_limits`); without it the warm start is refused and a cold start finds
+    another closed pose, millimetres away.
     """
     q = q.copy()
     fun = fns["passive24"]
     scale = _passive_scale(n)
+    lo, hi = limits(geom, n)
+    p_lo, p_hi = lo[2:].reshape(-1), hi[2:].reshape(-1)
     r, J = fun(q)
     r = r.ravel()
     err = float(np.abs(r).max())
     it = 0
     singular = False
     pinv: FloatArray | None = None
+    null = np.zeros((2 * n, 0))  # free directions of the passive joints (scaled)
     fresh = False  # whether pinv is of the current point's Jacobian
     while err > TOL_M and it < max_iter:
         it += 1
@@ -176,9 +200,11 @@ def _newton(
         if step is None:
             singular = True
             if pinv is None or err > CHORD_BELOW:
-                pinv, fresh = _pinv(J * scale), True
+                (pinv, null), fresh = _pinv(J * scale), True
             step = -(pinv @ r)
         step = step * scale
+        if singular:
+            step = _hold_limits(q[2 * n :], step, null * scale[:, None], p_lo, p_hi)
         t = 1.0
         norm0 = math.sqrt(r @ r)
         while True:  # backtracking on the residual norm
@@ -199,34 +225,6 @@ def _newton(
         q, r, J, fresh = trial, r_new, J_new, False
         err = float(np.abs(r).max())
     return q, err, it
-
-
-def _slide_into_limits(fns: dict[str, Any], q: FloatArray, n: int, geom: Geometry) -> FloatArray:
-    """A closed pose whose passive joints overshoot a limit by at most :data:`SLIDE_MAX`,
-    moved back onto the limit along the closure's null space, or ``q`` unchanged.
-
-    Where the closure is singular (rods on their limit in optimal IK poses), the actuated
-    angles leave a direction of the passive joints free, and a minimum-norm Newton step
-    from a pose on the limit drifts along it, just past the limit. Moving along that
-    direction keeps the loops closed to first order; Newton re-closes the second-order
-    rest. Without this the warm start is refused and a cold start finds another pose.
-    """
-    lo, hi = limits(geom, n)
-    p = q[2:].reshape(-1)
-    over = np.clip(p, lo[2:].reshape(-1), hi[2:].reshape(-1)) - p  # the change wanted
-    bad = over != 0.0
-    if not bad.any() or np.abs(over).max() > SLIDE_MAX:
-        return q
-    scale = _passive_scale(n)
-    _, J = fns["passive24"](q.reshape(-1))
-    _, sv, Vt = np.linalg.svd(J * scale)
-    null = Vt[sv <= 1e-9 * sv[0]].T * scale[:, None]  # free directions of the passive joints
-    if not null.size:
-        return q
-    moved = q.copy()
-    moved[2:] += (null @ np.linalg.lstsq(null[bad], over[bad], rcond=None)[0]).reshape(2, n)
-    sol, err, _ = _newton(fns, moved.reshape(-1), n, 5)
-    return sol.reshape(4, n) if err <= 1e-9 else q
 
 
 def _bounded_closure(
@@ -256,7 +254,7 @@ def _bounded_closure(
         fun, x[cols], jac=jac, bounds=bounds, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15
     )
     x[cols] = res.x
-    sol, err, _ = _newton(fns, x, n, 10)
+    sol, err, _ = _newton(fns, x, n, geom, 10)
     cand = sol.reshape(4, n)
     return cand if err <= 1e-9 and limit_violation(cand, geom) <= LIMIT_TOL else None
 
@@ -296,14 +294,12 @@ def forward(
     err_min = np.inf
     for p0 in starts():
         q[2 * n :] = p0
-        sol, err, it = _newton(fns, q, n, max_iter)
+        sol, err, it = _newton(fns, q, n, geom, max_iter)
         iters += it
         err_min = min(err_min, err)
         if err > 1e-9:
             continue
         cand = sol.reshape(4, n)
-        if limit_violation(cand, geom) > LIMIT_TOL:
-            cand = _slide_into_limits(fns, cand, n, geom)
         if limit_violation(cand, geom) <= LIMIT_TOL:
             qsol = cand
             break
