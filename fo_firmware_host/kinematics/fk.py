@@ -4,10 +4,12 @@ The passive joints (rod roll tau and length l of every link) follow from the
 loop closure: 6 equations per loop (:func:`.transforms.loop_residuals_24`),
 24 for 24 unknowns on the 9-node mesh. We solve them by Newton's method with
 exact casadi Jacobians, warm-started from the last solution (the daemon calls
-this every cycle with a pose close to the previous one). Near the flat pose
-the closure is singular (rank 20, docs/kinematics.md); the step then falls
-back to least squares, and a pose that does not close, or closes only outside
-the joint limits, raises :class:`FKError`.
+this every cycle with a pose close to the previous one). Where the closure is
+singular (near the flat pose, rank 20; optimal IK poses with rods on a limit)
+the step is the minimum-norm one, and it keeps joints on a limit they would
+just overshoot by moving along the free directions (docs/kinematics.md). A
+pose that does not close, or closes only outside the joint limits, raises
+:class:`FKError`.
 """
 
 from __future__ import annotations
