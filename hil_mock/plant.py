@@ -152,6 +152,21 @@ class Plant:
         self._h_cache: tuple[float, tuple[FloatArray, ...]] | None = None
         self._limit = p.current_limit
         self._neg_limit = -p.current_limit
+        # the two cables of every axis as the rows of (2, n) arrays: row 0 cable A (stretch
+        # x = u - z), row 1 cable B (stretch -x); the dead zone is symmetric, so row 1's
+        # numbers are exactly row 0's negated and one numpy call serves both cables
+        n = self.n_axes
+        self._hb2 = np.stack([self._hb, self._hb])
+        self._nhb2 = -self._hb2
+        self._k2 = np.stack([self._k, self._k])
+        self._T02 = np.stack([self._T0, self._T0])
+        self._zero2 = np.zeros((2, n))
+        self._zero = np.zeros(n)
+        self._cc2 = 2.0 * self._cc
+        self._x2 = np.empty((2, n))  # scratch: stretch of cable A, of cable B
+        self._t2 = np.empty((2, n))  # scratch: tensions T_A, T_B
+        self._w2 = np.empty((2, n))  # scratch: friction band, upper and lower bound
+        self._w2b = np.empty((2, n))
         #: the bytes of an all-False mask over the axes (masks are tested by bytes)
         self._no_axis = bytes(self.n_axes)
         self._h_last = self.h_max
@@ -211,12 +226,16 @@ class Plant:
             g_m,
             1.0 - g_m * self._cm,  # keep_vu
             fg,
+            -fg,  # negated once here, not in every substep
             g_j,
             1.0 - g_j * self._cz,  # keep_vz
             g_j * self._Kstop,  # gK
             1.0 / (1.0 + g_j * (self._Cstop + h * self._Kstop)),  # inv_den
-            k1, k2, s1, s2,
-            -fg, -k1, -k2, -s1, -s2,  # negated once here, not in every substep
+            # friction bands as rows (upper, lower) = T * (a) + T[::-1] * (b): upper =
+            # T_A k1 + T_B k2, lower = -(T_A k2 + T_B k1) (kinetic; s1, s2 static)
+            np.stack([k1, -k1]), np.stack([k2, -k2]),
+            np.stack([s1, -s1]), np.stack([s2, -s2]),
+            np.full(self.n_axes, h),  # h as an array: a Python float operand costs more
         )
         self._h_cache = (h, c)
         return c
@@ -235,13 +254,17 @@ class Plant:
         cmd = np.minimum(np.maximum(cmd, self._neg_limit), lim)
         n_sub = max(1, math.ceil(dt / self.h_max - 1e-9))
         h = dt / n_sub
-        (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK, inv_den,
-         k1, k2, s1, s2, nfg, nk1, nk2, ns1, ns2) = self._constants(h)
-        hb, nhb, k, T0, cc2 = self._hb, -self._hb, self._k, self._T0, 2.0 * self._cc
-        zl, nzl, free, fast = self._zlim, -self._zlim, self._free, self._vfast
+        (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, nfg, g_j, keep_vz, gK, inv_den,
+         kin_a, kin_b, sta_a, sta_b, hs) = self._constants(h)
+        hb2, nhb2, k2, T02, zero2, zero = (self._hb2, self._nhb2, self._k2, self._T02,
+                                           self._zero2, self._zero)
+        cc2, zl, nzl, free, fast = self._cc2, self._zlim, -self._zlim, self._free, self._vfast
+        x2, t2, w2, w2b = self._x2, self._t2, self._w2, self._w2b
+        x_a, x_b, ta, tb, t_rev, w_hi, w_lo = x2[0], x2[1], t2[0], t2[1], t2[::-1], w2[0], w2[1]
         gfext = g_j * self._fext
         none = self._no_axis
         maximum, minimum, absolute, where = np.maximum, np.minimum, np.abs, np.where
+        subtract, multiply, add = np.subtract, np.multiply, np.add
         i, u, vu, z, vz = self._i, self._u, self._vu, self._z, self._vz
         for _ in range(n_sub):
             # current loop; the supply clamps it against the back-EMF only at high speed
@@ -252,13 +275,13 @@ class Plant:
             di = i - tgt
             i_mean = tgt + di * avg_i
             i = tgt + di * keep_i
-            # cable loop (u: cable at the drum): dead zone, pretension, slack, damping
-            x = u - z
-            xe = x - minimum(maximum(x, nhb), hb)
-            kx = k * xe
-            ta = maximum(T0 + kx, 0.0)
-            tb = maximum(T0 - kx, 0.0)
-            dtn = ta - tb + (cc2 * (vu - vz)) * (xe != 0.0)
+            # cable loop (u: cable at the drum): dead zone, pretension, slack, damping; both
+            # cables at once (rows: stretch x = u - z of cable A, -x of cable B)
+            subtract(u, z, x_a)
+            subtract(z, u, x_b)
+            xe2 = x2 - minimum(maximum(x2, nhb2), hb2)
+            maximum(T02 + k2 * xe2, zero2, t2)
+            dtn = ta - tb + (cc2 * (vu - vz)) * (xe2[0] != zero)
             # motor side, gearbox Coulomb friction at velocity level
             au = vu * keep_vu + gkF * i_mean - g_m * dtn
             vu = (au - minimum(maximum(au, nfg), fg)) * free
@@ -266,21 +289,21 @@ class Plant:
             # when the step would end beyond it (backward Euler in position and speed)
             v0 = vz * keep_vz + gfext + g_j * dtn
             hit = None
-            if (absolute(z) + h * absolute(v0) > zl).tobytes() != none:  # may end past a stop
-                zp = z + h * v0
+            if (absolute(z) + hs * absolute(v0) > zl).tobytes() != none:  # may end past a stop
+                zp = z + hs * v0
                 over = np.sign(zp - minimum(maximum(zp, nzl), zl))
                 hit = over != 0.0
                 v0 = v0 - gK * (z - over * zl) * hit
-            # capstan friction: kinetic band [-wn, wp], static band while at rest
-            wp = ta * k1 + tb * k2
-            vk = v0 - minimum(maximum(v0, ta * nk2 + tb * nk1), wp)  # nk = -k: -wn exactly
-            rest = vz == 0.0
+            # capstan friction: kinetic band [lower, upper], static band while at rest
+            add(multiply(t2, kin_a, w2), multiply(t_rev, kin_b, w2b), w2)
+            vk = v0 - minimum(maximum(v0, w_lo), w_hi)
+            rest = vz == zero
             if rest.tobytes() != none:
-                hold = rest & (v0 <= ta * s1 + tb * s2) & (v0 >= ta * ns2 + tb * ns1)
-                vk = where(hold, 0.0, vk)
+                add(multiply(t2, sta_a, w2), multiply(t_rev, sta_b, w2b), w2)
+                np.copyto(vk, 0.0, where=rest & (v0 <= w_hi) & (v0 >= w_lo))
             vz = vk if hit is None else where(hit, vk * inv_den, vk)
-            u = u + h * vu
-            z = z + h * vz
+            u = u + hs * vu
+            z = z + hs * vz
         self._i, self._u, self._vu, self._z, self._vz = i, u, vu, z, vz
         self._h_last = h
         self.t += dt
