@@ -128,6 +128,7 @@ class Medium:
         pop, push = heapq.heappop, heapq.heappush
         times = self._times
         free_at = self._free_at
+        busy_s, frames = self.busy_s, self.frames  # counted in locals, stored once
         while True:
             if contending:
                 start = free_at
@@ -150,10 +151,11 @@ class Medium:
             if duration is None:
                 duration = self._frame_time(record)
             free_at = start + duration
-            self.busy_s += duration
-            self.frames += 1
+            busy_s += duration
+            frames += 1
             flight.append((free_at, record, direction))
         self._free_at = free_at
+        self.busy_s, self.frames = busy_s, frames
 
     def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
         """Frames whose transmission ended by ``t``, in delivery order."""
