@@ -321,6 +321,7 @@ class RealTimeDriver:
         self._handle: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._target = 0.0
+        self._armed: float | None = None  # the deadline the timer is set for, while pending
         self._idle = idle
         self._idle_at = 0.0
 
@@ -335,6 +336,7 @@ class RealTimeDriver:
         if self.clock == "timerfd":
             self._timer = TimerFd()
             loop.add_reader(self._timer.fileno(), self._on_timer)
+        self._armed = None
         self._arm()
 
     def stop(self) -> None:
@@ -346,6 +348,7 @@ class RealTimeDriver:
         if self._handle is not None:
             self._handle.cancel()
             self._handle = None
+        self._armed = None
 
     def receive(self, records: Iterable[Record]) -> None:
         """Frames from the host, arriving now."""
@@ -376,6 +379,7 @@ class RealTimeDriver:
 
     def _wake(self) -> None:
         self._handle = None
+        self._armed = None  # a one-shot timer: fired, so disarmed
         self.stats.wakeups += 1
         now = self.now()
         self._last_wake = now
@@ -396,6 +400,9 @@ class RealTimeDriver:
         target = min(batched, module.next_sync + sync_lag, module.t + self.max_idle_s)
         self._target = target
         deadline = self.t0 + target
+        if deadline == self._armed:  # still pending for the same instant (host bytes came)
+            return
+        self._armed = deadline
         if self._timer is not None:
             self._timer.arm(deadline)
         elif self._loop is not None:
