@@ -3,7 +3,9 @@
 Lockstep: 6 boards / 24 axes at 1 kHz SYNC on the serial link, a scripted host
 answering every SYNC with pre-encoded commands; simulated seconds per wall
 second (target >= 10x real time on one core). The plant's share (``Plant.step``
-+ ``Plant.sample``, measured alone in the same run) is printed beside it.
++ ``Plant.sample``, measured alone in the same run) is printed beside it, and the
+breakdown of the CPU time by part (plant, module, firmware, bus, codec, host) from one
+run under cProfile.
 
 Real time: ``fo emulate --serial`` in a subprocess at 1 kHz SYNC; this process
 is a simple host on the pty (answers each SYNC with 6 commands) and stamps the
@@ -20,8 +22,10 @@ same server paced by asyncio ``call_at`` instead of the timerfd.
 
 from __future__ import annotations
 
+import cProfile
 import json
 import os
+import pstats
 import select
 import subprocess
 import sys
@@ -79,6 +83,60 @@ def lockstep_speed(seconds: float, repeats: int = 3) -> dict[str, float]:
     return {"lockstep_speed_x": best, "lockstep_cpu_speed_x": best_cpu,
             "plant_wall_s_per_sim_s": plant_s,
             "plant_share": plant_s * best, "module_wall_s_per_sim_s": 1 / best - plant_s}
+
+
+#: where the lockstep time goes: (label, source file) in the breakdown's order; what no
+#: file names (the run loop, numpy's own Python code, the stdlib) is "other".
+PARTS = (("plant (physics, sensors)", "hil_mock/plant.py"),
+         ("module (events, SYNC, sampling)", "hil_mock/module.py"),
+         ("firmware (boards)", "hil_mock/firmware.py"),
+         ("bus (frame timing)", "hil_mock/bus.py"),
+         ("codec (decode, encode)", "protocol/codec.py"),
+         ("scripted host + lockstep", "hil_mock/server.py"))
+
+
+def lockstep_breakdown(seconds: float) -> dict[str, float]:
+    """Share of the lockstep run's CPU time by source file, from one run under cProfile.
+
+    Each Python function's own time counts for its file. Code without a file of its own
+    (C functions: numpy, struct, heapq; code generated at import: the codec's encoders
+    and decoders, dataclass ``__init__``) counts for the files that called it, split by
+    the time of each call edge. cProfile's cost per call inflates the parts that make many
+    small Python calls, so the shares are a guide to where the time goes, not exact."""
+    module = MotorModule(ModuleConfig(boards=6, axes=4, sync_hz=1000.0))
+    host = ScriptedHost(module, 0.2)
+    step = Lockstep(module)
+    step.run_until(0.03)
+    host.start()
+    profile = cProfile.Profile()
+    profile.runcall(step.step, seconds)
+    stats: Any = pstats.Stats(profile).stats  # {(file, line, name): (cc, nc, tt, ct, callers)}
+    labels = [label for label, _ in PARTS] + ["other"]
+    resolved: dict[Any, dict[str, float]] = {}
+
+    def owners(func: Any, depth: int = 0) -> dict[str, float]:
+        """Which parts ``func``'s time belongs to, as weights summing to 1."""
+        if func in resolved:
+            return resolved[func]
+        file = func[0].replace(os.sep, "/")
+        callers = stats[func][4] if func in stats else {}
+        out = dict.fromkeys(labels, 0.0)
+        if not file.startswith(("<", "~")) or not callers or depth > 20:
+            out[next((label for label, src in PARTS if file.endswith(src)), "other")] = 1.0
+        else:
+            edges = sum(edge[2] for edge in callers.values()) or 1.0
+            for caller, edge in callers.items():
+                for label, w in owners(caller, depth + 1).items():
+                    out[label] += w * edge[2] / edges
+        resolved[func] = out
+        return out
+
+    shares = dict.fromkeys(labels, 0.0)
+    for func, (_, _, own, _, _) in stats.items():
+        for label, w in owners(func).items():
+            shares[label] += own * w
+    total = sum(shares.values()) or 1.0
+    return {label: value / total for label, value in shares.items()}
 
 
 # ---------------------------------------------------------------- real time
@@ -172,6 +230,7 @@ def main() -> None:
                    help="SCHED_FIFO, locked memory, GC out of the loop: emulator and this host")
     args = p.parse_args()
     speed = lockstep_speed(args.lockstep_seconds)
+    breakdown = lockstep_breakdown(min(args.lockstep_seconds, 1.0))
     host_grant = _host_realtime() if args.realtime else None
     rt = real_time(args.seconds, "timerfd", realtime=args.realtime)
     base = None if args.no_baseline else real_time(args.seconds, "asyncio")
@@ -182,6 +241,7 @@ def main() -> None:
         "rt_cpu_target": TARGET_CPU, "rt_jitter_p99_target_us": p99_target,
         "rt_seconds": args.seconds, "realtime_requested": args.realtime,
         "host_realtime": host_grant, "load_average_1m": os.getloadavg()[0],
+        "lockstep_breakdown_share": breakdown,
     }
     if base is not None:
         figures.update({f"baseline_asyncio_{k}": v for k, v in base.items()})
@@ -195,6 +255,9 @@ def main() -> None:
          f">= {TARGET_SPEED:g}x", verdict(speed["lockstep_cpu_speed_x"] >= TARGET_SPEED)),
         ("  plant step+sample share", f"{speed['plant_share']:.0%}",
          "-", f"{speed['plant_wall_s_per_sim_s'] * 1e3:.0f} ms per sim s"),
+        *[(f"  share (cProfile): {label}", f"{share:.0%}", "-",
+           f"{share / speed['lockstep_cpu_speed_x'] * 1e3:.0f} ms CPU per sim s")
+          for label, share in breakdown.items()],
         ("real time CPU share (emulator)", f"{rt['cpu_share']:.0%}", f"<= {TARGET_CPU:.0%}",
          verdict(rt["cpu_share"] <= TARGET_CPU)),
         ("SYNC rate at the host", f"{rt['syncs_per_s']:.0f}/s", "1000/s", ""),
