@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hil_mock import plant_native
 from hil_mock.plant_params import PlantParams
 from protocol.as5040 import encode_words
 
@@ -103,7 +104,11 @@ class Plant:
         params: PlantParams,
         seed: int = 0,
         on_fault: Callable[[FaultEvent], None] | None = None,
+        *,
+        native: bool = True,
     ) -> None:
+        """``native``: step with the compiled kernel where it can be had
+        (:mod:`hil_mock.plant_native`; the same results as numpy, faster)."""
         p = params
         self.params = p
         self.n_axes = p.n_axes
@@ -167,6 +172,18 @@ class Plant:
         self._t2 = np.empty((2, n))  # scratch: tensions T_A, T_B
         self._w2 = np.empty((2, n))  # scratch: friction band, upper and lower bound
         self._w2b = np.empty((2, n))
+        # the dynamic state, one block (rows: plant_native.STATE_ROWS) the compiled kernel
+        # steps in place; _i, _u, _vu, _z, _vz are views of its rows, always written in place
+        self._state = np.zeros((len(plant_native.STATE_ROWS), n))
+        self._i, self._u, self._vu, self._z, self._vz = self._state
+        self._cmd = np.zeros(n)  # the kernel's copy of the commanded currents
+        self._fext = np.zeros(n)
+        self._free = np.ones(n)  # 0.0 where the motor is stuck
+        self._kernel = plant_native.load() if native else None
+        #: the kernel's arrays (state, commands, free, external force), never reallocated
+        self._addresses = tuple(int(a.ctypes.data)
+                                for a in (self._state, self._cmd, self._free, self._fext))
+        self._kernel_h: tuple[float, FloatArray] | None = None
         #: the bytes of an all-False mask over the axes (masks are tested by bytes)
         self._no_axis = bytes(self.n_axes)
         self._h_last = self.h_max
@@ -179,15 +196,13 @@ class Plant:
         p = self.params
         self.t = 0.0
         self._rng = np.random.default_rng(self._seed)
-        self._i = np.zeros(n)
-        self._z = p.initial_angle * self._rj
-        self._vz = np.zeros(n)
-        self._u = self._z.copy()
-        self._vu = np.zeros(n)
+        self._state[:] = 0.0
+        self._z[:] = p.initial_angle * self._rj
+        self._u[:] = self._z
         self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
         self._u0 = self._u.copy()  # incremental motor encoder zero
-        self._fext = np.zeros(n)
-        self._free = np.ones(n)  # 0.0 where the motor is stuck
+        self._fext[:] = 0.0
+        self._free[:] = 1.0
         self._field = p.field_mT.copy()
         self._parity_p = np.zeros(n)
         self._any_parity = False
@@ -245,15 +260,36 @@ class Plant:
         """Advance by ``dt`` seconds with the commanded motor currents held constant."""
         if not dt > 0.0:
             raise ValueError("dt must be > 0")
-        # hot path (once per physics tick): every numpy call costs ~0.5 us on 24 axes, a
-        # reduction like ``mask.any()`` ~2 us; so masks are tested through their bytes
-        # (``_any``) and the per-substep constants come from one cached tuple
-        lim = self._limit
         cmd = current_cmd_A if type(current_cmd_A) is np.ndarray and current_cmd_A.shape == (
             self.n_axes,) else self._vec(current_cmd_A)
-        cmd = np.minimum(np.maximum(cmd, self._neg_limit), lim)
         n_sub = max(1, math.ceil(dt / self.h_max - 1e-9))
         h = dt / n_sub
+        if self._kernel is not None:
+            np.copyto(self._cmd, cmd)
+            self._kernel(self.n_axes, n_sub, h, self._kernel_constants(h), *self._addresses)
+        else:
+            self._numpy_step(cmd, n_sub, h)
+        self._h_last = h
+        self.t += dt
+
+    def _kernel_constants(self, h: float) -> int:
+        """Address of the compiled kernel's constant table for step length ``h`` (cached)."""
+        if self._kernel_h is None or self._kernel_h[0] != h:
+            (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, _, g_j, keep_vz, gK, inv_den,
+             kin_a, kin_b, sta_a, sta_b, _) = self._constants(h)
+            rows = (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK,
+                    inv_den, kin_a[0], kin_b[0], sta_a[0], sta_b[0], self._hb, self._k,
+                    self._T0, self._cc2, self._zlim, self._vfast, self._limit)
+            assert len(rows) == len(plant_native.CONSTANT_ROWS)
+            table = np.ascontiguousarray(np.stack(np.broadcast_arrays(*rows)), dtype=np.float64)
+            self._kernel_h = (h, table)
+        return int(self._kernel_h[1].ctypes.data)
+
+    def _numpy_step(self, cmd: FloatArray, n_sub: int, h: float) -> None:
+        """The substeps in numpy (where the compiled kernel is not available)."""
+        # every numpy call costs ~0.5 us on 24 axes, a reduction like ``mask.any()`` ~2 us;
+        # so masks are tested through their bytes and the constants come from one tuple
+        cmd = np.minimum(np.maximum(cmd, self._neg_limit), self._limit)
         (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, nfg, g_j, keep_vz, gK, inv_den,
          kin_a, kin_b, sta_a, sta_b, hs) = self._constants(h)
         hb2, nhb2, k2, T02, zero2, zero = (self._hb2, self._nhb2, self._k2, self._T02,
@@ -269,7 +305,7 @@ class Plant:
         for _ in range(n_sub):
             # current loop; the supply clamps it against the back-EMF only at high speed
             tgt = cmd
-            if (absolute(vu) > fast).tobytes() != none:
+            if (absolute(vu) >= fast).tobytes() != none:  # >=: fast is 0 for a weak supply
                 e = vu * emf_r
                 tgt = minimum(maximum(cmd, -vs_r - e), vs_r - e)
             di = i - tgt
@@ -304,9 +340,7 @@ class Plant:
             vz = vk if hit is None else where(hit, vk * inv_den, vk)
             u = u + hs * vu
             z = z + hs * vz
-        self._i, self._u, self._vu, self._z, self._vz = i, u, vu, z, vz
-        self._h_last = h
-        self.t += dt
+        self._state[...] = (i, u, vu, z, vz)
 
     def set_state(
         self,
@@ -318,19 +352,19 @@ class Plant:
     ) -> None:
         """Place the plant in a given state (tests, scenario set-up); angles in rad."""
         if joint_angle is not None:
-            self._z = self._vec(joint_angle) * self._rj
+            self._z[:] = self._vec(joint_angle) * self._rj
         if joint_velocity is not None:
-            self._vz = self._vec(joint_velocity) * self._rj
+            self._vz[:] = self._vec(joint_velocity) * self._rj
         if drum_angle_at_joint is not None:
-            self._u = self._vec(drum_angle_at_joint) * self._rj - self._slip
+            self._u[:] = self._vec(drum_angle_at_joint) * self._rj - self._slip
         if motor_velocity is not None:
-            self._vu = self._vec(motor_velocity) * self._G * self._free
+            self._vu[:] = self._vec(motor_velocity) * self._G * self._free
         if current is not None:
-            self._i = self._vec(current).copy()
+            self._i[:] = self._vec(current)
 
     def set_external_torque(self, torque_Nm: ArrayLike) -> None:
         """Torque applied to the joints from outside (a finger, a load), N m, held."""
-        self._fext = self._vec(torque_Nm) / self._rj
+        self._fext[:] = self._vec(torque_Nm) / self._rj
 
     # ------------------------------------------------------------------ truth read-outs
     @property

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -555,3 +556,56 @@ def test_truth_json_roundtrip(tmp_path: Path) -> None:
     np.testing.assert_array_equal(truth.offsets_counts(), params.enc_offset)
     np.testing.assert_array_equal(truth.directions(), params.enc_direction.astype(int))
     np.testing.assert_array_equal(truth.joint_angles(), plant.joint_angle)
+
+
+# ---------------------------------------------------------------- compiled kernel
+
+
+@pytest.mark.parametrize("variant", ["spread", "stiff_weak_supply"])
+def test_compiled_kernel_steps_bit_for_bit_like_numpy(variant: str) -> None:
+    """The compiled substep loop (hil_mock.plant_native) and the numpy one give the same
+    bits through rest, stick-slip, hard stops, the supply clamp, substeps, a seized motor,
+    a slip, an external torque and a set state."""
+    from hil_mock import plant_native
+
+    if plant_native.load() is None:
+        pytest.skip("no compiled plant kernel here (no gcc, or FO_NO_JIT=1)")
+    params = load_plant(None, seed=3, n_axes=24)
+    if variant == "stiff_weak_supply":  # several substeps per ms; back-EMF clamps the drive
+        params = dataclasses.replace(params, cable_stiffness=params.cable_stiffness * 6.0,
+                                     supply_v=params.supply_v * 0.15)
+    native, plain = Plant(params, seed=1), Plant(params, seed=1, native=False)
+    assert native._kernel is not None and plain._kernel is None
+    rng = np.random.default_rng(4)
+    for k in range(3000):
+        if k == 400:
+            for p in (native, plain):
+                p.stuck_motor([2, 9])
+        if k == 900:
+            for p in (native, plain):
+                p.cable_slip([5], 0.05)
+                p.set_external_torque(rng.uniform(-0.02, 0.02, 24) if p is native else
+                                      native._fext * native._rj)
+        if k == 1500:
+            for p in (native, plain):
+                p.clear_faults()
+                p.set_state(joint_velocity=np.linspace(-3.0, 3.0, 24))
+        amps = (0.0 if k < 100 else 0.05 * math.sin(k * 0.003) if k < 1000
+                else 1.5 * math.copysign(1.0, math.sin(k * 0.01)) + rng.normal(0, 0.1, 24))
+        for p in (native, plain):
+            p.step(np.broadcast_to(amps, 24).copy(), DT)
+        assert native._state.tobytes() == plain._state.tobytes(), f"step {k}"
+    assert np.any(np.abs(native.joint_angle) >= params.joint_limit * 0.999)  # stops were hit
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_weak_supply_limits_the_current_at_standstill(native: bool) -> None:
+    """A supply that cannot drive the current limit into the winding (V/R below it) caps
+    the current at V/R even with the shaft at rest (seized, no back-EMF)."""
+    params = nominal()
+    params = dataclasses.replace(params, supply_v=0.5 * params.resistance * params.current_limit)
+    plant = Plant(params, native=native)
+    plant.stuck_motor()
+    for _ in range(200):
+        plant.step(params.current_limit, DT)
+    assert np.allclose(plant.current, params.supply_v / params.resistance, rtol=1e-6)

@@ -1,0 +1,160 @@
+"""The plant's substep loop compiled with gcc, cached on disk, called through ctypes.
+
+How it works
+------------
+:data:`SOURCE` is the C twin of the numpy loop in :meth:`hil_mock.plant.Plant.step`:
+the same operations in the same order per axis, in IEEE double precision, with
+``-ffp-contract=off`` (no fused multiply-add) and no fast-math, and ``max``/``min``
+written as the comparisons numpy's ``maximum``/``minimum`` make for numbers, so both
+give the same bits (``tests/hil_mock/test_plant.py`` steps them side by side). One
+call steps every axis: about a microsecond instead of ~60 numpy calls on 24-element
+arrays (``docs/emulator.md``, "Measured").
+
+The library is named by a hash of the source and the flags (a changed source is a new
+file, never a stale one). It is built on first use: gcc writes a temporary file inside
+the cache directory, which is renamed onto the final name (atomic: two processes
+building at once each write a whole library, the last rename wins). Cache directory:
+``$FO_CACHE_DIR/hil_mock``, else ``$XDG_CACHE_HOME/formable-object/hil_mock``, else
+``~/.cache/formable-object/hil_mock``. ``FO_NO_JIT=1``, no gcc, or a failed build:
+:func:`load` returns None and the plant steps with numpy (same results, slower).
+``FO_NO_BUILD=1``: the cached library is used when it is there, never built.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Callable
+from functools import lru_cache
+from pathlib import Path
+
+CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
+#: rows of the per-axis constant table the kernel reads (``Plant._kernel_table``).
+CONSTANT_ROWS = ("keep_i", "avg_i", "emf_r", "vs_r", "gkF", "g_m", "keep_vu", "fg", "g_j",
+                 "keep_vz", "gK", "inv_den", "k1", "k2", "s1", "s2", "hb", "k", "T0", "cc2",
+                 "zl", "fast", "limit")
+#: rows of the state block: current, cable at the drum and its speed, cable at the joint
+#: and its speed.
+STATE_ROWS = ("i", "u", "vu", "z", "vz")
+
+SOURCE = r"""
+/* Plant substeps for n axes: see hil_mock/plant.py (Plant.step) for the physics. */
+#define MAX(a, b) ((b) > (a) ? (b) : (a))
+#define MIN(a, b) ((b) < (a) ? (b) : (a))
+
+void fo_plant_step(long n, long n_sub, double h, const double *K, double *S,
+                   const double *cmd, const double *freev, const double *fext)
+{
+    for (long a = 0; a < n; a++) {
+        const double keep_i = K[0 * n + a], avg_i = K[1 * n + a], emf_r = K[2 * n + a],
+            vs_r = K[3 * n + a], gkF = K[4 * n + a], g_m = K[5 * n + a],
+            keep_vu = K[6 * n + a], fg = K[7 * n + a], g_j = K[8 * n + a],
+            keep_vz = K[9 * n + a], gK = K[10 * n + a], inv_den = K[11 * n + a],
+            k1 = K[12 * n + a], k2 = K[13 * n + a], s1 = K[14 * n + a], s2 = K[15 * n + a],
+            hb = K[16 * n + a], k = K[17 * n + a], T0 = K[18 * n + a], cc2 = K[19 * n + a],
+            zl = K[20 * n + a], fast = K[21 * n + a], lim = K[22 * n + a];
+        const double c = MIN(MAX(cmd[a], -lim), lim);
+        const double fr = freev[a], gfext = g_j * fext[a];
+        double i = S[a], u = S[n + a], vu = S[2 * n + a], z = S[3 * n + a], vz = S[4 * n + a];
+        for (long s = 0; s < n_sub; s++) {
+            double tgt = c;
+            if ((vu < 0 ? -vu : vu) >= fast) {  /* the supply clamp against the back-EMF */
+                const double e = vu * emf_r;
+                tgt = MIN(MAX(c, -vs_r - e), vs_r - e);
+            }
+            const double di = i - tgt;
+            const double i_mean = tgt + di * avg_i;
+            i = tgt + di * keep_i;
+            const double x = u - z;
+            const double xe = x - MIN(MAX(x, -hb), hb);
+            const double kx = k * xe;
+            double ta = T0 + kx, tb = T0 - kx;
+            if (ta < 0.0) ta = 0.0;
+            if (tb < 0.0) tb = 0.0;
+            double dtn = ta - tb;
+            if (xe != 0.0) dtn = dtn + cc2 * (vu - vz);
+            const double au = vu * keep_vu + gkF * i_mean - g_m * dtn;
+            vu = (au - MIN(MAX(au, -fg), fg)) * fr;
+            double v0 = vz * keep_vz + gfext + g_j * dtn;
+            int hit = 0;
+            if ((z < 0 ? -z : z) + h * (v0 < 0 ? -v0 : v0) > zl) {
+                const double zp = z + h * v0;
+                const double beyond = zp - MIN(MAX(zp, -zl), zl);
+                if (beyond != 0.0) {
+                    hit = 1;
+                    v0 = v0 - gK * (z - (beyond > 0.0 ? zl : -zl));
+                }
+            }
+            double vk = v0 - MIN(MAX(v0, ta * -k2 + tb * -k1), ta * k1 + tb * k2);
+            if (vz == 0.0 && ta * -s2 + tb * -s1 <= v0 && v0 <= ta * s1 + tb * s2) vk = 0.0;
+            vz = hit ? vk * inv_den : vk;
+            u = u + h * vu;
+            z = z + h * vz;
+        }
+        S[a] = i; S[n + a] = u; S[2 * n + a] = vu; S[3 * n + a] = z; S[4 * n + a] = vz;
+    }
+}
+"""
+
+#: ``kernel(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``
+Kernel = Callable[[int, int, float, int, int, int, int, int], None]
+
+
+def cache_dir() -> Path:
+    """Where the compiled kernel lives (FO_CACHE_DIR, XDG_CACHE_HOME, ~/.cache)."""
+    root = os.environ.get("FO_CACHE_DIR")
+    if root:
+        return Path(root) / "hil_mock"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg else Path.home() / ".cache"
+    return base / "formable-object" / "hil_mock"
+
+
+def library_path() -> Path:
+    """The library's file: named by a hash of the source and the flags."""
+    key = hashlib.sha256((SOURCE + " ".join(CFLAGS)).encode()).hexdigest()[:16]
+    return cache_dir() / f"plant_{key}.so"
+
+
+def build(path: Path) -> None:
+    """Compile the kernel to ``path`` (atomically); OSError or CalledProcessError on failure."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "plant.c"
+        src.write_text(SOURCE)
+        fd, out = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        os.close(fd)
+        try:
+            subprocess.run(["gcc", *CFLAGS, str(src), "-o", out], check=True,
+                           capture_output=True, timeout=120)
+            os.replace(out, path)
+        finally:
+            Path(out).unlink(missing_ok=True)
+
+
+@lru_cache(maxsize=1)
+def load() -> Kernel | None:
+    """The compiled kernel, built on first use; None where it cannot be had (see top)."""
+    if os.environ.get("FO_NO_JIT", "") == "1":
+        return None
+    path = library_path()
+    if not path.exists():
+        if os.environ.get("FO_NO_BUILD", "") == "1" or shutil.which("gcc") is None:
+            return None
+        try:
+            build(path)
+        except (OSError, subprocess.SubprocessError):
+            return None
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError:
+        return None
+    fn = lib.fo_plant_step
+    fn.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, *[ctypes.c_void_p] * 5]
+    fn.restype = None
+    kernel: Kernel = fn
+    return kernel
