@@ -179,10 +179,27 @@ class Plant:
         self._cmd = np.zeros(n)  # the kernel's copy of the commanded currents
         self._fext = np.zeros(n)
         self._free = np.ones(n)  # 0.0 where the motor is stuck
-        self._kernel = plant_native.load() if native else None
+        compiled = plant_native.load() if native else None
+        self._kernel: plant_native.Kernel | None = compiled[0] if compiled else None
+        self._sampler: plant_native.Sampler | None = compiled[1] if compiled else None
         #: the kernel's arrays (state, commands, free, external force), never reallocated
         self._addresses = tuple(int(a.ctypes.data)
                                 for a in (self._state, self._cmd, self._free, self._fext))
+        self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
+        self._u0 = np.zeros(n)  # incremental motor encoder zero
+        self._status_word = np.zeros(n, dtype=np.uint16)  # AS5040 status bits + parity
+        sensors = (self._enc_offset, self._enc_gain, self._sigma_counts, self._inoise,
+                   self._inv_lsb, self._lsb, self._motor_cpr_per_m)
+        assert len(sensors) == len(plant_native.SENSOR_ROWS)
+        self._sensors = np.ascontiguousarray(np.stack(np.broadcast_arrays(*sensors)),
+                                             dtype=np.float64)
+        self._noise = np.empty(2 * n)
+        self._out_words = np.empty(n, dtype=np.uint16)
+        self._out_counts = np.empty(n, dtype=np.int64)
+        self._out_current = np.empty(n)
+        self._sample_args = (n, *(int(a.ctypes.data) for a in (
+            self._sensors, self._state, self._slip, self._u0, self._status_word, _ANGLE_WORD,
+            self._noise, self._out_words, self._out_counts, self._out_current)))
         self._kernel_h: tuple[float, FloatArray] | None = None
         #: the bytes of an all-False mask over the axes (masks are tested by bytes)
         self._no_axis = bytes(self.n_axes)
@@ -199,8 +216,8 @@ class Plant:
         self._state[:] = 0.0
         self._z[:] = p.initial_angle * self._rj
         self._u[:] = self._z
-        self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
-        self._u0 = self._u.copy()  # incremental motor encoder zero
+        self._slip[:] = 0.0
+        self._u0[:] = self._u
         self._fext[:] = 0.0
         self._free[:] = 1.0
         self._field = p.field_mT.copy()
@@ -473,7 +490,7 @@ class Plant:
         ones = np.ones(self.n_axes, dtype=np.bool_)
         zero = np.zeros(self.n_axes, dtype=np.int64)
         # status part of the word with its parity (the angle bits are 0 here)
-        self._status_word = encode_words(
+        self._status_word[:] = encode_words(
             zero, ones, self._cof, self._lin, self._mag_inc, self._mag_dec
         )
         self._any_cof = bool(self._cof.any())
@@ -513,6 +530,12 @@ class Plant:
     def sample(self) -> Sample:
         """Everything a board samples on SYNC, at the current simulated time."""
         n = self.n_axes
+        if self._sampler is not None and self._all_lsb and not (self._any_cof or
+                                                                self._any_parity):
+            self._rng.standard_normal(out=self._noise)
+            self._sampler(*self._sample_args)
+            return Sample(self._out_words.copy(), self._out_counts.copy(),
+                          self._out_current.copy())
         noise = self._rng.standard_normal(2 * n)
         words = self._words(self.as5040_counts(noise[:n]))
         current = self._adc(self._i + self._inoise * noise[n:])

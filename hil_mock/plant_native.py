@@ -41,8 +41,15 @@ CONSTANT_ROWS = ("keep_i", "avg_i", "emf_r", "vs_r", "gkF", "g_m", "keep_vu", "f
 #: and its speed.
 STATE_ROWS = ("i", "u", "vu", "z", "vz")
 
+#: rows of the sensor constant table (``Plant._sensor_table``).
+SENSOR_ROWS = ("enc_offset", "enc_gain", "sigma_counts", "current_noise", "inv_lsb", "lsb",
+               "motor_cpr_per_m")
+
 SOURCE = r"""
-/* Plant substeps for n axes: see hil_mock/plant.py (Plant.step) for the physics. */
+/* Plant substeps and SYNC read-outs for n axes: see hil_mock/plant.py (Plant.step,
+   Plant.sample) for the physics and the sensors. */
+#include <math.h>
+#include <stdint.h>
 #define MAX(a, b) ((b) > (a) ? (b) : (a))
 #define MIN(a, b) ((b) < (a) ? (b) : (a))
 
@@ -98,10 +105,28 @@ void fo_plant_step(long n, long n_sub, double h, const double *K, double *S,
         S[a] = i; S[n + a] = u; S[2 * n + a] = vu; S[3 * n + a] = z; S[4 * n + a] = vz;
     }
 }
+
+/* AS5040 words, motor counts and measured currents (no magnet loss, no parity fault,
+   every axis quantised): noise[0..n) the encoders', noise[n..2n) the currents'. */
+void fo_plant_sample(long n, const double *C, const double *S, const double *slip,
+                     const double *u0, const uint16_t *status, const uint16_t *angle_word,
+                     const double *noise, uint16_t *words, int64_t *counts, double *current)
+{
+    for (long a = 0; a < n; a++) {
+        const double raw = C[a] + S[3 * n + a] * C[n + a] + C[2 * n + a] * noise[a];
+        words[a] = angle_word[(int64_t)floor(raw) & 0x3FF] ^ status[a];
+        current[a] = nearbyint((S[a] + C[3 * n + a] * noise[n + a]) * C[4 * n + a])
+            * C[5 * n + a];
+        counts[a] = (int64_t)floor((S[n + a] + slip[a] - u0[a]) * C[6 * n + a]);
+    }
+}
 """
 
-#: ``kernel(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``
+#: ``step(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``
 Kernel = Callable[[int, int, float, int, int, int, int, int], None]
+#: ``sample(n, sensors_ptr, state_ptr, slip_ptr, u0_ptr, status_ptr, angle_word_ptr,
+#: noise_ptr, words_ptr, counts_ptr, current_ptr)``
+Sampler = Callable[[int, int, int, int, int, int, int, int, int, int, int], None]
 
 
 def cache_dir() -> Path:
@@ -129,7 +154,7 @@ def build(path: Path) -> None:
         fd, out = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
         os.close(fd)
         try:
-            subprocess.run(["gcc", *CFLAGS, str(src), "-o", out], check=True,
+            subprocess.run(["gcc", *CFLAGS, str(src), "-o", out, "-lm"], check=True,
                            capture_output=True, timeout=120)
             os.replace(out, path)
         finally:
@@ -137,8 +162,9 @@ def build(path: Path) -> None:
 
 
 @lru_cache(maxsize=1)
-def load() -> Kernel | None:
-    """The compiled kernel, built on first use; None where it cannot be had (see top)."""
+def load() -> tuple[Kernel, Sampler] | None:
+    """The compiled step and sample functions, built on first use; None where they cannot
+    be had (see top)."""
     if os.environ.get("FO_NO_JIT", "") == "1":
         return None
     path = library_path()
@@ -153,8 +179,11 @@ def load() -> Kernel | None:
         lib = ctypes.CDLL(str(path))
     except OSError:
         return None
-    fn = lib.fo_plant_step
-    fn.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, *[ctypes.c_void_p] * 5]
-    fn.restype = None
-    kernel: Kernel = fn
-    return kernel
+    step = lib.fo_plant_step
+    step.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, *[ctypes.c_void_p] * 5]
+    step.restype = None
+    sample = lib.fo_plant_sample
+    sample.argtypes = [ctypes.c_long, *[ctypes.c_void_p] * 10]
+    sample.restype = None
+    functions: tuple[Kernel, Sampler] = (step, sample)
+    return functions

@@ -563,9 +563,10 @@ def test_truth_json_roundtrip(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("variant", ["spread", "stiff_weak_supply"])
 def test_compiled_kernel_steps_bit_for_bit_like_numpy(variant: str) -> None:
-    """The compiled substep loop (hil_mock.plant_native) and the numpy one give the same
-    bits through rest, stick-slip, hard stops, the supply clamp, substeps, a seized motor,
-    a slip, an external torque and a set state."""
+    """The compiled substep loop and SYNC read-outs (hil_mock.plant_native) and the numpy
+    ones give the same bits through rest, stick-slip, hard stops, the supply clamp,
+    substeps, a seized motor, a slip, an external torque, a set state and a magnet loss
+    (read out by numpy meanwhile: the random streams stay in step)."""
     from hil_mock import plant_native
 
     if plant_native.load() is None:
@@ -575,12 +576,15 @@ def test_compiled_kernel_steps_bit_for_bit_like_numpy(variant: str) -> None:
         params = dataclasses.replace(params, cable_stiffness=params.cable_stiffness * 6.0,
                                      supply_v=params.supply_v * 0.15)
     native, plain = Plant(params, seed=1), Plant(params, seed=1, native=False)
-    assert native._kernel is not None and plain._kernel is None
+    assert native._kernel is not None and plain._kernel is None and plain._sampler is None
     rng = np.random.default_rng(4)
     for k in range(3000):
         if k == 400:
             for p in (native, plain):
                 p.stuck_motor([2, 9])
+        if k == 600:
+            for p in (native, plain):
+                p.magnet_loss([11])
         if k == 900:
             for p in (native, plain):
                 p.cable_slip([5], 0.05)
@@ -595,6 +599,10 @@ def test_compiled_kernel_steps_bit_for_bit_like_numpy(variant: str) -> None:
         for p in (native, plain):
             p.step(np.broadcast_to(amps, 24).copy(), DT)
         assert native._state.tobytes() == plain._state.tobytes(), f"step {k}"
+        if k % 3 == 0:
+            a, b = native.sample(), plain.sample()
+            for field in ("as5040_word", "motor_counts", "current_A"):
+                assert getattr(a, field).tobytes() == getattr(b, field).tobytes(), (k, field)
     assert np.any(np.abs(native.joint_angle) >= params.joint_limit * 0.999)  # stops were hit
 
 
