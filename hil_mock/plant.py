@@ -200,7 +200,7 @@ class Plant:
         self._sample_args = (n, *(int(a.ctypes.data) for a in (
             self._sensors, self._state, self._slip, self._u0, self._status_word, _ANGLE_WORD,
             self._noise, self._out_words, self._out_counts, self._out_current)))
-        self._kernel_h: tuple[float, FloatArray] | None = None
+        self._kernel_h: tuple[float, FloatArray, int] | None = None
         #: the bytes of an all-False mask over the axes (masks are tested by bytes)
         self._no_axis = bytes(self.n_axes)
         self._h_last = self.h_max
@@ -291,16 +291,19 @@ class Plant:
 
     def _kernel_constants(self, h: float) -> int:
         """Address of the compiled kernel's constant table for step length ``h`` (cached)."""
-        if self._kernel_h is None or self._kernel_h[0] != h:
-            (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, _, g_j, keep_vz, gK, inv_den,
-             kin_a, kin_b, sta_a, sta_b, _) = self._constants(h)
-            rows = (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK,
-                    inv_den, kin_a[0], kin_b[0], sta_a[0], sta_b[0], self._hb, self._k,
-                    self._T0, self._cc2, self._zlim, self._vfast, self._limit)
-            assert len(rows) == len(plant_native.CONSTANT_ROWS)
-            table = np.ascontiguousarray(np.stack(np.broadcast_arrays(*rows)), dtype=np.float64)
-            self._kernel_h = (h, table)
-        return int(self._kernel_h[1].ctypes.data)
+        cached = self._kernel_h
+        if cached is not None and cached[0] == h:
+            return cached[2]
+        (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, _, g_j, keep_vz, gK, inv_den,
+         kin_a, kin_b, sta_a, sta_b, _) = self._constants(h)
+        rows = (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK,
+                inv_den, kin_a[0], kin_b[0], sta_a[0], sta_b[0], self._hb, self._k,
+                self._T0, self._cc2, self._zlim, self._vfast, self._limit)
+        assert len(rows) == len(plant_native.CONSTANT_ROWS)
+        table = np.ascontiguousarray(np.stack(np.broadcast_arrays(*rows)), dtype=np.float64)
+        address = int(table.ctypes.data)
+        self._kernel_h = (h, table, address)  # the table is kept alive with its address
+        return address
 
     def _numpy_step(self, cmd: FloatArray, n_sub: int, h: float) -> None:
         """The substeps in numpy (where the compiled kernel is not available)."""
