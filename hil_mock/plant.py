@@ -173,7 +173,9 @@ class Plant:
         self._w2 = np.empty((2, n))  # scratch: friction band, upper and lower bound
         self._w2b = np.empty((2, n))
         # the dynamic state, one block (rows: plant_native.STATE_ROWS) the compiled kernel
-        # steps in place; _i, _u, _vu, _z, _vz are views of its rows, always written in place
+        # steps in place; _i, _u, _vu, _z, _vz are views of its rows. The compiled functions
+        # hold the addresses of these arrays and of _cmd, _free, _fext, _slip, _u0 and
+        # _status_word: write them in place (``a[...] = v``), never rebind them
         self._state = np.zeros((len(plant_native.STATE_ROWS), n))
         self._i, self._u, self._vu, self._z, self._vz = self._state
         self._cmd = np.zeros(n)  # the kernel's copy of the commanded currents
