@@ -18,6 +18,7 @@ granted or refused is printed). The baseline, measured in the same run, is the
 same server paced by asyncio ``call_at`` instead of the timerfd.
 
     python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3] [--realtime]
+                             [--rt-priority 20]
 """
 
 from __future__ import annotations
@@ -148,12 +149,13 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = False
-              ) -> dict[str, Any]:
+def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = False,
+              priority: int = 20) -> dict[str, Any]:
     """Serve over a pty in a subprocess; a simple host measures SYNC jitter; CPU share."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--clock", clock,
-         "--sync-hz", "1000", *(["--realtime"] if realtime else [])], cwd=ROOT,
+         "--sync-hz", "1000",
+         *(["--realtime", "--rt-priority", str(priority)] if realtime else [])], cwd=ROOT,
         stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
@@ -228,11 +230,14 @@ def main() -> None:
     p.add_argument("--no-baseline", action="store_true", help="skip the asyncio-clock run")
     p.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO, locked memory, GC out of the loop: emulator and this host")
+    p.add_argument("--rt-priority", type=int, default=20,
+                   help="SCHED_FIFO priority of both with --realtime (above other real-time "
+                        "jobs on a shared machine)")
     args = p.parse_args()
     speed = lockstep_speed(args.lockstep_seconds)
     breakdown = lockstep_breakdown(min(args.lockstep_seconds, 1.0))
-    host_grant = _host_realtime() if args.realtime else None
-    rt = real_time(args.seconds, "timerfd", realtime=args.realtime)
+    host_grant = _host_realtime(args.rt_priority) if args.realtime else None
+    rt = real_time(args.seconds, "timerfd", realtime=args.realtime, priority=args.rt_priority)
     base = None if args.no_baseline else real_time(args.seconds, "asyncio")
     p99_target = TARGET_P99_RT_US if args.realtime else TARGET_P99_US
     figures: dict[str, Any] = {
@@ -280,11 +285,11 @@ def main() -> None:
     emit("hil_mock emulator", figures, rows, as_json=args.json)
 
 
-def _host_realtime() -> dict[str, Any]:
+def _host_realtime(priority: int) -> dict[str, Any]:
     """This process (the measuring host) asks for the same real-time set-up."""
     from fo_firmware_host.realtime import GcGuard, RealtimeRequest, apply_realtime
 
-    grant = apply_realtime(RealtimeRequest.full(), gc_guard=GcGuard())
+    grant = apply_realtime(RealtimeRequest.full(priority), gc_guard=GcGuard())
     for line in grant.refused:
         print(f"bench/emulator.py: warning: {line}", file=sys.stderr)
     return grant.as_dict()
