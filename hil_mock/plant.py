@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hil_mock import plant_native
 from hil_mock.plant_params import PlantParams
 from protocol.as5040 import encode_words
 
@@ -103,7 +104,11 @@ class Plant:
         params: PlantParams,
         seed: int = 0,
         on_fault: Callable[[FaultEvent], None] | None = None,
+        *,
+        native: bool = True,
     ) -> None:
+        """``native``: step with the compiled kernel where it can be had
+        (:mod:`hil_mock.plant_native`; the same results as numpy, faster)."""
         p = params
         self.params = p
         self.n_axes = p.n_axes
@@ -152,6 +157,52 @@ class Plant:
         self._h_cache: tuple[float, tuple[FloatArray, ...]] | None = None
         self._limit = p.current_limit
         self._neg_limit = -p.current_limit
+        # the two cables of every axis as the rows of (2, n) arrays: row 0 cable A (stretch
+        # x = u - z), row 1 cable B (stretch -x); the dead zone is symmetric, so row 1's
+        # numbers are exactly row 0's negated and one numpy call serves both cables
+        n = self.n_axes
+        self._hb2 = np.stack([self._hb, self._hb])
+        self._nhb2 = -self._hb2
+        self._k2 = np.stack([self._k, self._k])
+        self._T02 = np.stack([self._T0, self._T0])
+        self._zero2 = np.zeros((2, n))
+        self._zero = np.zeros(n)
+        self._cc2 = 2.0 * self._cc
+        self._x2 = np.empty((2, n))  # scratch: stretch of cable A, of cable B
+        self._t2 = np.empty((2, n))  # scratch: tensions T_A, T_B
+        self._w2 = np.empty((2, n))  # scratch: friction band, upper and lower bound
+        self._w2b = np.empty((2, n))
+        # the dynamic state, one block (rows: plant_native.STATE_ROWS) the compiled kernel
+        # steps in place; _i, _u, _vu, _z, _vz are views of its rows. The compiled functions
+        # hold the addresses of these arrays and of _cmd, _free, _fext, _slip, _u0 and
+        # _status_word: write them in place (``a[...] = v``), never rebind them
+        self._state = np.zeros((len(plant_native.STATE_ROWS), n))
+        self._i, self._u, self._vu, self._z, self._vz = self._state
+        self._cmd = np.zeros(n)  # the kernel's copy of the commanded currents
+        self._fext = np.zeros(n)
+        self._free = np.ones(n)  # 0.0 where the motor is stuck
+        compiled = plant_native.load() if native else None
+        self._kernel: plant_native.Kernel | None = compiled[0] if compiled else None
+        self._sampler: plant_native.Sampler | None = compiled[1] if compiled else None
+        #: the kernel's arrays (state, commands, free, external force), never reallocated
+        self._addresses = tuple(int(a.ctypes.data)
+                                for a in (self._state, self._cmd, self._free, self._fext))
+        self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
+        self._u0 = np.zeros(n)  # incremental motor encoder zero
+        self._status_word = np.zeros(n, dtype=np.uint16)  # AS5040 status bits + parity
+        sensors = (self._enc_offset, self._enc_gain, self._sigma_counts, self._inoise,
+                   self._inv_lsb, self._lsb, self._motor_cpr_per_m)
+        assert len(sensors) == len(plant_native.SENSOR_ROWS)
+        self._sensors = np.ascontiguousarray(np.stack(np.broadcast_arrays(*sensors)),
+                                             dtype=np.float64)
+        self._noise = np.empty(2 * n)
+        self._out_words = np.empty(n, dtype=np.uint16)
+        self._out_counts = np.empty(n, dtype=np.int64)
+        self._out_current = np.empty(n)
+        self._sample_args = (n, *(int(a.ctypes.data) for a in (
+            self._sensors, self._state, self._slip, self._u0, self._status_word, _ANGLE_WORD,
+            self._noise, self._out_words, self._out_counts, self._out_current)))
+        self._kernel_h: tuple[float, FloatArray, int] | None = None
         #: the bytes of an all-False mask over the axes (masks are tested by bytes)
         self._no_axis = bytes(self.n_axes)
         self._h_last = self.h_max
@@ -164,15 +215,13 @@ class Plant:
         p = self.params
         self.t = 0.0
         self._rng = np.random.default_rng(self._seed)
-        self._i = np.zeros(n)
-        self._z = p.initial_angle * self._rj
-        self._vz = np.zeros(n)
-        self._u = self._z.copy()
-        self._vu = np.zeros(n)
-        self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
-        self._u0 = self._u.copy()  # incremental motor encoder zero
-        self._fext = np.zeros(n)
-        self._free = np.ones(n)  # 0.0 where the motor is stuck
+        self._state[:] = 0.0
+        self._z[:] = p.initial_angle * self._rj
+        self._u[:] = self._z
+        self._slip[:] = 0.0
+        self._u0[:] = self._u
+        self._fext[:] = 0.0
+        self._free[:] = 1.0
         self._field = p.field_mT.copy()
         self._parity_p = np.zeros(n)
         self._any_parity = False
@@ -211,12 +260,16 @@ class Plant:
             g_m,
             1.0 - g_m * self._cm,  # keep_vu
             fg,
+            -fg,  # negated once here, not in every substep
             g_j,
             1.0 - g_j * self._cz,  # keep_vz
             g_j * self._Kstop,  # gK
             1.0 / (1.0 + g_j * (self._Cstop + h * self._Kstop)),  # inv_den
-            k1, k2, s1, s2,
-            -fg, -k1, -k2, -s1, -s2,  # negated once here, not in every substep
+            # friction bands as rows (upper, lower) = T * (a) + T[::-1] * (b): upper =
+            # T_A k1 + T_B k2, lower = -(T_A k2 + T_B k1) (kinetic; s1, s2 static)
+            np.stack([k1, -k1]), np.stack([k2, -k2]),
+            np.stack([s1, -s1]), np.stack([s2, -s2]),
+            np.full(self.n_axes, h),  # h as an array: a Python float operand costs more
         )
         self._h_cache = (h, c)
         return c
@@ -226,39 +279,67 @@ class Plant:
         """Advance by ``dt`` seconds with the commanded motor currents held constant."""
         if not dt > 0.0:
             raise ValueError("dt must be > 0")
-        # hot path (once per physics tick): every numpy call costs ~0.5 us on 24 axes, a
-        # reduction like ``mask.any()`` ~2 us; so masks are tested through their bytes
-        # (``_any``) and the per-substep constants come from one cached tuple
-        lim = self._limit
         cmd = current_cmd_A if type(current_cmd_A) is np.ndarray and current_cmd_A.shape == (
             self.n_axes,) else self._vec(current_cmd_A)
-        cmd = np.minimum(np.maximum(cmd, self._neg_limit), lim)
         n_sub = max(1, math.ceil(dt / self.h_max - 1e-9))
         h = dt / n_sub
-        (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK, inv_den,
-         k1, k2, s1, s2, nfg, nk1, nk2, ns1, ns2) = self._constants(h)
-        hb, nhb, k, T0, cc2 = self._hb, -self._hb, self._k, self._T0, 2.0 * self._cc
-        zl, nzl, free, fast = self._zlim, -self._zlim, self._free, self._vfast
+        if self._kernel is not None:
+            np.copyto(self._cmd, cmd)
+            self._kernel(self.n_axes, n_sub, h, self._kernel_constants(h), *self._addresses)
+        else:
+            self._numpy_step(cmd, n_sub, h)
+        self._h_last = h
+        self.t += dt
+
+    def _kernel_constants(self, h: float) -> int:
+        """Address of the compiled kernel's constant table for step length ``h`` (cached)."""
+        cached = self._kernel_h
+        if cached is not None and cached[0] == h:
+            return cached[2]
+        (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, _, g_j, keep_vz, gK, inv_den,
+         kin_a, kin_b, sta_a, sta_b, _) = self._constants(h)
+        rows = (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK,
+                inv_den, kin_a[0], kin_b[0], sta_a[0], sta_b[0], self._hb, self._k,
+                self._T0, self._cc2, self._zlim, self._vfast, self._limit)
+        assert len(rows) == len(plant_native.CONSTANT_ROWS)
+        table = np.ascontiguousarray(np.stack(np.broadcast_arrays(*rows)), dtype=np.float64)
+        address = int(table.ctypes.data)
+        self._kernel_h = (h, table, address)  # the table is kept alive with its address
+        return address
+
+    def _numpy_step(self, cmd: FloatArray, n_sub: int, h: float) -> None:
+        """The substeps in numpy (where the compiled kernel is not available)."""
+        # every numpy call costs ~0.5 us on 24 axes, a reduction like ``mask.any()`` ~2 us;
+        # so masks are tested through their bytes and the constants come from one tuple
+        cmd = np.minimum(np.maximum(cmd, self._neg_limit), self._limit)
+        (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, nfg, g_j, keep_vz, gK, inv_den,
+         kin_a, kin_b, sta_a, sta_b, hs) = self._constants(h)
+        hb2, nhb2, k2, T02, zero2, zero = (self._hb2, self._nhb2, self._k2, self._T02,
+                                           self._zero2, self._zero)
+        cc2, zl, nzl, free, fast = self._cc2, self._zlim, -self._zlim, self._free, self._vfast
+        x2, t2, w2, w2b = self._x2, self._t2, self._w2, self._w2b
+        x_a, x_b, ta, tb, t_rev, w_hi, w_lo = x2[0], x2[1], t2[0], t2[1], t2[::-1], w2[0], w2[1]
         gfext = g_j * self._fext
         none = self._no_axis
         maximum, minimum, absolute, where = np.maximum, np.minimum, np.abs, np.where
+        subtract, multiply, add = np.subtract, np.multiply, np.add
         i, u, vu, z, vz = self._i, self._u, self._vu, self._z, self._vz
         for _ in range(n_sub):
             # current loop; the supply clamps it against the back-EMF only at high speed
             tgt = cmd
-            if (absolute(vu) > fast).tobytes() != none:
+            if (absolute(vu) >= fast).tobytes() != none:  # >=: fast is 0 for a weak supply
                 e = vu * emf_r
                 tgt = minimum(maximum(cmd, -vs_r - e), vs_r - e)
             di = i - tgt
             i_mean = tgt + di * avg_i
             i = tgt + di * keep_i
-            # cable loop (u: cable at the drum): dead zone, pretension, slack, damping
-            x = u - z
-            xe = x - minimum(maximum(x, nhb), hb)
-            kx = k * xe
-            ta = maximum(T0 + kx, 0.0)
-            tb = maximum(T0 - kx, 0.0)
-            dtn = ta - tb + (cc2 * (vu - vz)) * (xe != 0.0)
+            # cable loop (u: cable at the drum): dead zone, pretension, slack, damping; both
+            # cables at once (rows: stretch x = u - z of cable A, -x of cable B)
+            subtract(u, z, x_a)
+            subtract(z, u, x_b)
+            xe2 = x2 - minimum(maximum(x2, nhb2), hb2)
+            maximum(T02 + k2 * xe2, zero2, t2)
+            dtn = ta - tb + (cc2 * (vu - vz)) * (xe2[0] != zero)
             # motor side, gearbox Coulomb friction at velocity level
             au = vu * keep_vu + gkF * i_mean - g_m * dtn
             vu = (au - minimum(maximum(au, nfg), fg)) * free
@@ -266,24 +347,22 @@ class Plant:
             # when the step would end beyond it (backward Euler in position and speed)
             v0 = vz * keep_vz + gfext + g_j * dtn
             hit = None
-            if (absolute(z) + h * absolute(v0) > zl).tobytes() != none:  # may end past a stop
-                zp = z + h * v0
+            if (absolute(z) + hs * absolute(v0) > zl).tobytes() != none:  # may end past a stop
+                zp = z + hs * v0
                 over = np.sign(zp - minimum(maximum(zp, nzl), zl))
                 hit = over != 0.0
                 v0 = v0 - gK * (z - over * zl) * hit
-            # capstan friction: kinetic band [-wn, wp], static band while at rest
-            wp = ta * k1 + tb * k2
-            vk = v0 - minimum(maximum(v0, ta * nk2 + tb * nk1), wp)  # nk = -k: -wn exactly
-            rest = vz == 0.0
+            # capstan friction: kinetic band [lower, upper], static band while at rest
+            add(multiply(t2, kin_a, w2), multiply(t_rev, kin_b, w2b), w2)
+            vk = v0 - minimum(maximum(v0, w_lo), w_hi)
+            rest = vz == zero
             if rest.tobytes() != none:
-                hold = rest & (v0 <= ta * s1 + tb * s2) & (v0 >= ta * ns2 + tb * ns1)
-                vk = where(hold, 0.0, vk)
+                add(multiply(t2, sta_a, w2), multiply(t_rev, sta_b, w2b), w2)
+                np.copyto(vk, 0.0, where=rest & (v0 <= w_hi) & (v0 >= w_lo))
             vz = vk if hit is None else where(hit, vk * inv_den, vk)
-            u = u + h * vu
-            z = z + h * vz
-        self._i, self._u, self._vu, self._z, self._vz = i, u, vu, z, vz
-        self._h_last = h
-        self.t += dt
+            u = u + hs * vu
+            z = z + hs * vz
+        self._state[...] = (i, u, vu, z, vz)
 
     def set_state(
         self,
@@ -295,19 +374,19 @@ class Plant:
     ) -> None:
         """Place the plant in a given state (tests, scenario set-up); angles in rad."""
         if joint_angle is not None:
-            self._z = self._vec(joint_angle) * self._rj
+            self._z[:] = self._vec(joint_angle) * self._rj
         if joint_velocity is not None:
-            self._vz = self._vec(joint_velocity) * self._rj
+            self._vz[:] = self._vec(joint_velocity) * self._rj
         if drum_angle_at_joint is not None:
-            self._u = self._vec(drum_angle_at_joint) * self._rj - self._slip
+            self._u[:] = self._vec(drum_angle_at_joint) * self._rj - self._slip
         if motor_velocity is not None:
-            self._vu = self._vec(motor_velocity) * self._G * self._free
+            self._vu[:] = self._vec(motor_velocity) * self._G * self._free
         if current is not None:
-            self._i = self._vec(current).copy()
+            self._i[:] = self._vec(current)
 
     def set_external_torque(self, torque_Nm: ArrayLike) -> None:
         """Torque applied to the joints from outside (a finger, a load), N m, held."""
-        self._fext = self._vec(torque_Nm) / self._rj
+        self._fext[:] = self._vec(torque_Nm) / self._rj
 
     # ------------------------------------------------------------------ truth read-outs
     @property
@@ -416,7 +495,7 @@ class Plant:
         ones = np.ones(self.n_axes, dtype=np.bool_)
         zero = np.zeros(self.n_axes, dtype=np.int64)
         # status part of the word with its parity (the angle bits are 0 here)
-        self._status_word = encode_words(
+        self._status_word[:] = encode_words(
             zero, ones, self._cof, self._lin, self._mag_inc, self._mag_dec
         )
         self._any_cof = bool(self._cof.any())
@@ -456,6 +535,12 @@ class Plant:
     def sample(self) -> Sample:
         """Everything a board samples on SYNC, at the current simulated time."""
         n = self.n_axes
+        if self._sampler is not None and self._all_lsb and not (self._any_cof or
+                                                                self._any_parity):
+            self._rng.standard_normal(out=self._noise)
+            self._sampler(*self._sample_args)
+            return Sample(self._out_words.copy(), self._out_counts.copy(),
+                          self._out_current.copy())
         noise = self._rng.standard_normal(2 * n)
         words = self._words(self.as5040_counts(noise[:n]))
         current = self._adc(self._i + self._inoise * noise[n:])
