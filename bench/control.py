@@ -23,7 +23,19 @@ friction per direction, viscous friction, the motor-side gap centre and the
 backlash are *measured* with slow closed-loop ramps, as a technician run would.
 
     python bench/control.py [--json] [--seeds 0 1 2] [--quick] [--direct]
+    python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2]
+    python bench/control.py --slcan [--seconds 20] [--json] [--seed 0]
     python bench/control.py --jitter [--json] [--seeds 0 1 2]
+
+``--link classic``: the module on classic CAN at 1 Mbit/s (``emu://?link=classic``, the
+classic layout and the bus's bit timing), SYNC at ``protocol.schema.CLASSIC_SYNC_HZ``
+(the highest rate the bus carries for 24 axes: docs/link.md, "Bus budget"), the law
+``ControllerConfig.classic()``; the rate it ran at is printed with its ratio to the
+bus limit. ``--slcan``: the same law in real time over classic CAN behind
+``fo emulate --slcan`` in its own process (python-can's slcan interface over a pty):
+the rate achieved, late and skipped cycles, host latency, and the sine's tracking
+error as the joint encoders measure it (the plant's true angle is in the other
+process; the 10-bit counts add ~0.1 deg RMS of quantisation).
 
 ``--jitter``: the sine through the wire under timing faults (``JITTER_FAULTS``: 1..3 ms
 host stalls on 5 % of SYNCs, 1 % skipped SYNCs), scored on the plant's true angle; the
@@ -44,6 +56,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import argparse
 import asyncio
+import os
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -63,11 +76,17 @@ from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
+from protocol.reference import budget_rows
+from protocol.schema import CLASSIC_SYNC_HZ
 
 DT = 0.001
 N = 24
 #: ``--plant FILE``: the emulator's plant file (None: the defaults).
 PLANT_FILE: str | None = None
+#: ``--link``: the emulated module's link (``serial``: the bridge; ``classic``: CAN 2.0).
+LINK = "serial"
+#: ``--sync-hz``: the module's SYNC rate, the loop's rate through the wire.
+SYNC_HZ = 1000.0
 DEG = 180.0 / np.pi
 TARGETS = {
     "sine_rms_deg": 0.5,
@@ -138,12 +157,14 @@ class WireLoop:
         assert isinstance(link, EmuAdapter)
         self.plant = link.module.plant
         self.t = 0.0
-        self.dt = DT * loop.pacing.divider  # a fixed divider (the bench's rate cases)
+        period = loop.session.sync_period or DT
+        self.dt = period * loop.pacing.divider  # a fixed divider (the bench's rate cases)
 
     @classmethod
     async def open(cls, seed: int, ctrl: AxisController, faults: str = "",
                    pacing: Pacing | None = None) -> WireLoop:
-        url = f"emu://?seed={seed}" + (f"&faults={faults}" if faults else "") + (
+        url = f"emu://?seed={seed}&link={LINK}&sync_hz={SYNC_HZ:g}" + (
+            f"&faults={faults}" if faults else "") + (
             f"&plant={quote(PLANT_FILE)}" if PLANT_FILE else "")
         session = await ModuleSession.open(url, boards=range(1, 7))
         loop = ControlLoop(session, ctrl, pacing=pacing)
@@ -471,6 +492,60 @@ def run_jitter(seeds: list[int], quick: bool) -> dict[str, Any]:
     return out
 
 
+async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool
+                         ) -> dict[str, Any]:
+    """The sine in real time over ``fo emulate --slcan`` (its own process): the rate run,
+    lateness, host latency and the tracking error the joint encoders measure."""
+    from fo_firmware_host.emulated import emulator_process
+    from fo_firmware_host.realtime import RealtimeRequest, apply_realtime
+
+    grant = apply_realtime(RealtimeRequest.full()) if realtime else None
+    with emulator_process(seed, link="slcan", sync_hz=SYNC_HZ, realtime=realtime) as url:
+        session = await ModuleSession.open(url, boards=range(1, 7), sync_hz=SYNC_HZ,
+                                           connect_timeout=3.0)
+        loop = ControlLoop(session, AxisController(cal, ours_config()))
+        try:
+            await loop.start()
+            t0: float | None = None
+            tau = 0.0  # the last SYNC's time since the first
+            errs: list[FloatArray] = []
+            ticks = late = 0
+            wall0 = time.perf_counter()
+            while True:
+                r, v = sine_ref(tau)
+                tick = await loop.tick(r, v)
+                if tick.safe:
+                    raise RuntimeError(f"slcan run: the loop went safe at t={tick.t:.3f}")
+                t0 = tick.t if t0 is None else t0
+                tau = tick.t - t0
+                if tau >= seconds + 2.0:
+                    break
+                if tau < 2.0:  # settle into the periodic regime
+                    wall0 = time.perf_counter()
+                    continue
+                ticks += 1
+                late += tick.late
+                # the measured angle of this SYNC against the setpoint at its time
+                errs.append(tick.measured_rad - sine_ref(tau)[0])
+            wall = time.perf_counter() - wall0
+            stats = session.stats.as_dict()
+        finally:
+            await loop.stop()
+            await session.close()
+    err = np.array(errs) * DEG
+    lat = stats["feedback_to_command"]
+    return {
+        "link": "can://slcan (fo emulate --slcan, own process)",
+        "sync_hz": SYNC_HZ, "loop_hz": ticks / wall, "wall_s": wall,
+        "late_fraction": late / max(ticks, 1),
+        "skipped_syncs": loop.stats.skipped_syncs, "safe_entries": loop.stats.safe_entries,
+        "latency_p50_us": lat["p50_us"], "latency_p99_us": lat["p99_us"],
+        "measured_rms_deg": float(np.sqrt(np.mean(err**2))),
+        "measured_max_deg": float(np.max(np.abs(err))),
+        "realtime_granted": None if grant is None else grant.granted,
+    }
+
+
 @dataclass
 class Result:
     seed: int
@@ -478,13 +553,18 @@ class Result:
     ours: dict[str, float]
 
 
+def ours_config() -> ControllerConfig:
+    """Our law for the bench's link: the classic CAN one on ``--link classic``."""
+    return ControllerConfig.classic() if LINK == "classic" else ControllerConfig()
+
+
 def run(seeds: list[int], quick: bool, direct: bool = False) -> list[Result]:
     results = []
-    ours_cfg = ControllerConfig()
+    ours_cfg = ours_config()
     plain_cfg = ControllerConfig.plain(ours_cfg.gains)
     for seed in seeds:
         params = load_plant(PLANT_FILE, seed=seed)
-        cal = identify(params, seed, ours_cfg)
+        cal = identify(params, seed, ControllerConfig())  # the calibration run, any link
         plain_cal = base_calibration(params)
         if direct:
             plain = run_case(params, seed, plain_cfg, plain_cal, quick)
@@ -508,10 +588,39 @@ def main(argv: list[str] | None = None) -> int:
                     help="couple the controller directly to the plant (no wire, no firmware)")
     ap.add_argument("--jitter", action="store_true",
                     help=f"only the jitter case: the sine under faults {JITTER_FAULTS}")
+    ap.add_argument("--link", choices=("serial", "classic"), default="serial",
+                    help="the emulated module's link through the wire (default serial)")
+    ap.add_argument("--sync-hz", type=float,
+                    help=f"SYNC rate (default 1000; {CLASSIC_SYNC_HZ:.4g} on classic CAN)")
+    ap.add_argument("--slcan", action="store_true",
+                    help="only the sine in real time over `fo emulate --slcan` (classic CAN)")
+    ap.add_argument("--seconds", type=float, default=20.0, help="--slcan: scored seconds")
+    ap.add_argument("--realtime", action="store_true",
+                    help="--slcan: SCHED_FIFO for the bench and the emulator where granted")
     args = ap.parse_args(argv)
-    global PLANT_FILE
+    global PLANT_FILE, LINK, SYNC_HZ
     PLANT_FILE = args.plant
+    LINK = "classic" if args.slcan else args.link
+    SYNC_HZ = args.sync_hz or (CLASSIC_SYNC_HZ if LINK == "classic" else 1000.0)
     seeds = [args.seed] if args.seed is not None else args.seeds
+    rate = {"link": LINK, "sync_hz": SYNC_HZ}
+    if LINK == "classic":  # the rate against what the bus can carry for 24 axes
+        limit = budget_rows()[1][3]
+        rate |= {"classic_limit_hz": limit, "rate_ratio_to_limit": SYNC_HZ / limit}
+    if args.slcan:
+        seed = seeds[0]
+        params = load_plant(PLANT_FILE, seed=seed)
+        cal = identify(params, seed, ControllerConfig())
+        fig = asyncio.run(run_slcan_case(seed, cal, args.seconds, args.realtime))
+        out_rt = {**rate, "seed": seed, "load_avg": os.getloadavg(), **fig,
+                  "loop_ratio_to_sync": fig["loop_hz"] / SYNC_HZ}
+        if args.json:
+            print(strict_json.dumps(out_rt, indent=1))
+        else:
+            print(f"control bench, real time over slcan: seed {seed}, SYNC {SYNC_HZ:.1f} Hz")
+            for k, v in out_rt.items():
+                print(f"  {k:24s} {v}")
+        return 0
     if args.jitter:
         t0 = time.perf_counter()
         jit = run_jitter(seeds, args.quick)
@@ -543,8 +652,8 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     mode = "direct to hil_mock.plant" if args.direct else "through the wire (emu:// lockstep)"
     if args.json:
-        out: dict[str, Any] = {"mode": mode, "wall_s": round(wall, 1), "dt_s": DT, "n_axes": N,
-                               "targets": TARGETS, **speed, "seeds": {}}
+        out: dict[str, Any] = {"mode": mode, "wall_s": round(wall, 1), "dt_s": 1.0 / SYNC_HZ,
+                               "n_axes": N, **rate, "targets": TARGETS, **speed, "seeds": {}}
         for r in results:
             ratio = r.plain["sine_rms_deg"] / max(r.ours["sine_rms_deg"], 1e-12)
             out["seeds"][str(r.seed)] = {
@@ -560,7 +669,10 @@ def main(argv: list[str] | None = None) -> int:
         print(strict_json.dumps(out, indent=1))
         return 0
     keys = list(results[0].ours)
-    print(f"control bench: lockstep {1 / DT:.0f} Hz, {N} axes, {mode}, {wall:.0f} s wall")
+    ratio = f" ({rate['rate_ratio_to_limit']:.2f} of the bus limit " \
+        f"{rate['classic_limit_hz']:.0f} Hz)" if LINK == "classic" else ""
+    print(f"control bench: lockstep {SYNC_HZ:.1f} Hz{ratio} on {LINK}, {N} axes, {mode}, "
+          f"{wall:.0f} s wall")
     print("PID update alone, p50: " + ", ".join(f"{k} {v:.1f}" for k, v in speed.items()))
     for r in results:
         print(f"\nseed {r.seed}")

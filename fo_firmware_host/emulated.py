@@ -154,16 +154,20 @@ def calibration_from_truth(truth: dict[str, Any], serials: Sequence[int]) -> Cal
 
 
 def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float = 1000.0,
-                   extra: Sequence[str] = (), timeout: float = START_TIMEOUT_S
-                   ) -> tuple[subprocess.Popen[str], dict[str, Any]]:
+                   extra: Sequence[str] = (), timeout: float = START_TIMEOUT_S,
+                   link: str = "serial") -> tuple[subprocess.Popen[str], dict[str, Any]]:
     """``fo emulate --serial --json`` in its own process; its info line once it serves.
 
     ``extra`` is appended to the command line (``--faults ...``, ``--realtime``).
-    The process dies with its parent (Linux ``PR_SET_PDEATHSIG``).
+    ``link``: ``serial`` (the bridge on a pty) or ``slcan`` (classic CAN behind an SLCAN
+    adapter on a pty, ``can://slcan/dev/pts/N``). The process dies with its parent
+    (Linux ``PR_SET_PDEATHSIG``).
     """
     from fo_firmware_host.daemon.workers import die_with_parent
 
-    cmd = fo_command("emulate", "--serial", "--json", "--seed", str(seed), "--truth", str(truth),
+    if link not in ("serial", "slcan"):
+        raise ValueError(f"link {link!r} is not serial or slcan")
+    cmd = fo_command("emulate", f"--{link}", "--json", "--seed", str(seed), "--truth", str(truth),
                      "--sync-hz", f"{sync_hz:g}", *extra)
     with log.open("w") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
@@ -179,8 +183,10 @@ def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float = 1000.0
 
 @contextlib.contextmanager
 def emulator_process(seed: int, faults: str | None = None, *, plant: str | None = None,
-                     realtime: bool = False) -> Iterator[str]:
-    """``fo emulate --serial`` for the length of a ``with`` block; yields its link URL.
+                     realtime: bool = False, link: str = "serial", sync_hz: float = 1000.0
+                     ) -> Iterator[str]:
+    """``fo emulate --serial`` (``link="slcan"``: ``--slcan``) for the length of a ``with``
+    block; yields its link URL.
 
     ``realtime``: the emulator asks for SCHED_FIFO & co. (``fo emulate --realtime``).
     """
@@ -188,7 +194,7 @@ def emulator_process(seed: int, faults: str | None = None, *, plant: str | None 
              *(["--realtime"] if realtime else [])]
     with tempfile.TemporaryDirectory(prefix="fo-emulate-") as tmp:
         proc, info = start_emulator(seed, Path(tmp) / "truth.json", Path(tmp) / "emulate.log",
-                                    extra=extra)
+                                    extra=extra, link=link, sync_hz=sync_hz)
         try:
             yield str(info["link"])
         finally:

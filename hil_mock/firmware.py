@@ -69,6 +69,7 @@ from protocol.schema import (
     ParamReply,
     ParamWrite,
     Sync,
+    slow_due,
 )
 
 _OFF = int(AxisMode.OFF)
@@ -489,8 +490,8 @@ class BoardFirmware:
                                 motor_counts=tuple(motor16), currents=tuple(amps)))
             return out
         out.append(FeedbackAngles(node=self.node, words=word_tuple))
-        if counter % int(self.board_params["slow_divider"]) == 0:
-            out.append(FeedbackMotor(node=self.node, motor_counts=tuple(motor16)))
+        out.append(FeedbackMotor(node=self.node, motor_counts=tuple(motor16)))
+        if self._slow_due(counter):
             out.append(FeedbackCurrent(node=self.node, currents=tuple(amps)))
         return out
 
@@ -522,10 +523,16 @@ class BoardFirmware:
             return out
         motor16, amps = _wire_readings(motor_counts, currents)
         out.append(_ENCODE_ANGLES(node, words))
-        if counter % int(self.board_params["slow_divider"]) == 0:
-            out.append(_ENCODE_MOTOR(node, motor16))
+        out.append(_ENCODE_MOTOR(node, motor16))
+        if self._slow_due(counter):
             out.append(_ENCODE_CURRENT(node, amps))
         return out
+
+    def _slow_due(self, counter: int) -> bool:
+        """Classic CAN: this board's currents go with SYNC ``counter`` (every
+        ``slow_divider``-th, staggered by node so that the boards' slow frames fall on
+        different SYNCs: ``protocol.schema.slow_due``)."""
+        return slow_due(counter, self.node, int(self.board_params["slow_divider"]))
 
     def _answers_sync(self) -> bool:
         state = self.state

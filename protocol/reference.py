@@ -40,11 +40,10 @@ def budget_rows(boards: int = 6) -> list[tuple[str, int, float, float]]:
     sizes = {cls: codec.LAYOUTS[cls].size(CLASSIC_AXES) for cls in schema.MESSAGES}
     sync = sizes[schema.Sync]
     slow_div = int(schema.PARAMETERS_BY_NAME["slow_divider"].default)
-    classic_fast = [sync] + [sizes[schema.FeedbackAngles]] * boards + [
-        sizes[schema.CommandSetpoints]
-    ] * boards
+    classic_fast = [sync] + [sizes[schema.FeedbackAngles], sizes[schema.FeedbackMotor]] * boards \
+        + [sizes[schema.CommandSetpoints]] * boards
     t_fast = sum(bus_timing.classic_time_s(n) for n in classic_fast)
-    t_slow = 2 * boards * bus_timing.classic_time_s(8) / slow_div
+    t_slow = boards * bus_timing.classic_time_s(sizes[schema.FeedbackCurrent]) / slow_div
     full = [sync] + [sizes[schema.Feedback]] * boards + [sizes[schema.Command]] * boards
     t_fd = sum(bus_timing.fd_time_s(n) for n in full)
     up = sum(len(framing.encode_frame(_dummy(n), 0)) for n in [sizes[schema.Feedback]] * boards)
@@ -53,7 +52,7 @@ def budget_rows(boards: int = 6) -> list[tuple[str, int, float, float]]:
     return [
         ("classic CAN 1 Mbit/s, fast path only", len(classic_fast), t_fast, 1 / t_fast),
         (
-            f"classic CAN 1 Mbit/s, + slow frames every {slow_div} SYNCs",
+            f"classic CAN 1 Mbit/s, + currents every {slow_div} SYNCs",
             len(classic_fast),
             t_fast + t_slow,
             1 / (t_fast + t_slow),

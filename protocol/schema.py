@@ -13,10 +13,12 @@ Two layouts share one schema:
   ``Feedback`` and one ``Command`` record per board and cycle, carrying every
   axis of the board (a leading axis-count byte, then the per-axis fields).
 * **classic** (CAN 2.0, 8 data bytes): the fast path is one
-  ``FeedbackAngles`` frame (4 raw AS5040 words) and one ``CommandSetpoints``
-  frame per board and cycle, 13 frames for a 24-axis cycle with the SYNC;
-  the slow data (``FeedbackMotor`` and ``FeedbackCurrent``) are sent every
-  ``slow_divider``-th SYNC, and the axis modes (``AxisModes``) on change.
+  ``FeedbackAngles`` frame (4 raw AS5040 words), one ``FeedbackMotor`` frame
+  (4 motor counts: the control law differentiates them every cycle) and one
+  ``CommandSetpoints`` frame per board and cycle, 19 frames for a 24-axis
+  cycle with the SYNC (the bus budget: docs/link.md); the measured currents
+  (``FeedbackCurrent``) are sent every ``slow_divider``-th SYNC, staggered by
+  node (:func:`slow_due`), and the axis modes (``AxisModes``) on change.
 
 All multi-byte fields are little-endian. Scaled fields are stored as
 integers: physical value = raw * scale.
@@ -102,6 +104,18 @@ class Layout(enum.Enum):
 
 #: axis slots of every classic-layout per-axis message.
 CLASSIC_AXES = 4
+#: SYNC rate of a 6-board module on classic CAN at 1 Mbit/s (Hz): a 3 ms cycle holds the
+#: 2.6 ms of frames at worst-case stuffing plus the host's turnaround (docs/link.md,
+#: "Bus budget").
+CLASSIC_SYNC_HZ = 1000.0 / 3.0
+
+
+def slow_due(counter: int, node: int, divider: int) -> bool:
+    """Classic CAN: board ``node`` sends its slow frame (``FeedbackCurrent``) with SYNC
+    ``counter`` (8-bit). Every ``divider``-th SYNC, staggered by node, so that the boards'
+    slow frames fall on different SYNCs and no cycle carries more than
+    ``ceil(boards / divider)`` of them (docs/link.md, "Bus budget")."""
+    return (counter - node) % divider == 0
 #: largest data field of a record (CAN FD).
 MAX_DATA = 64
 
@@ -254,7 +268,7 @@ class FeedbackAngles(Message):
 
 @dataclass(frozen=True)
 class FeedbackMotor(Message):
-    """Classic CAN slow feedback: motor-side encoder counts, every slow_divider SYNCs."""
+    """Classic CAN fast feedback: the 4 motor-side encoder counts, every SYNC."""
 
     FUNCTION = 0x5
     DIRECTION = Direction.BOARD_TO_HOST
@@ -411,7 +425,7 @@ PARAMETERS: tuple[Parameter, ...] = (
     Parameter(0x02, "heartbeat_period_ms", ParamType.UINT, 100, 10, 5000, "ms",
               "period of the heartbeat message"),
     Parameter(0x03, "slow_divider", ParamType.UINT, 8, 1, 255, "SYNC",
-              "classic CAN: motor counts and currents every N-th SYNC"),
+              "classic CAN: measured currents every N-th SYNC"),
     Parameter(0x10, "current_limit_a", ParamType.FLOAT, 1.0, 0.0, 3.0, "A",
               "motor current limit; measured current above it latches OVER_CURRENT",
               per_axis=True),

@@ -48,7 +48,7 @@ PARAM_MESSAGES = (schema.ParamRead, schema.ParamWrite, schema.ParamReply)
 #: cyclic messages: their period in SYNC periods (a parameter name: that parameter's default).
 CYCLES: dict[type[schema.Message], int | str] = {
     schema.Sync: 1, schema.Feedback: 1, schema.FeedbackAngles: 1, schema.Command: 1,
-    schema.CommandSetpoints: 1, schema.FeedbackMotor: "slow_divider",
+    schema.CommandSetpoints: 1, schema.FeedbackMotor: 1,
     schema.FeedbackCurrent: "slow_divider",
 }
 

@@ -1,12 +1,15 @@
 """`fo demo`: the whole system on the emulated motor module, in real time over a pty.
 
     fo demo [--seed 1] [--out DIR] [--shapes flat,bowl,...] [--shipped-calibration]
-            [--lockstep] [--faults SPEC] [--json]
+            [--link serial|can] [--lockstep] [--faults SPEC] [--json]
 
 What it does, step by step (each step prints one line):
 
 1. starts the emulated module in real time on a pseudo-terminal serial link
-   (a subprocess: ``fo emulate --serial --json --seed S --truth FILE``);
+   (a subprocess: ``fo emulate --serial --json --seed S --truth FILE``); with
+   ``--link can`` on classic CAN behind an SLCAN adapter on a pty
+   (``fo emulate --slcan``, SYNC at ``protocol.schema.CLASSIC_SYNC_HZ``), which
+   the calibration and the daemon open as ``can://slcan/dev/pts/N``;
 2. calibrates it: ``fo calibrate all --yes --parallel 4`` over the same link, in real time,
    writing ``DIR/calibration.json`` (``"calibration": "measured"``); with
    ``--shipped-calibration`` the file made from the seed-1 emulator's ground
@@ -58,6 +61,7 @@ from fo_firmware_host.emulated import (
 )
 from protocol.errors import FOError
 from protocol.link_url import MAX_SYNC_HZ
+from protocol.schema import CLASSIC_SYNC_HZ
 from tools._args import count, finite, output_dir, output_file
 
 DEMO_SHAPES = ("flat", "bowl", "dome", "trough", "ridge", "saddle",
@@ -311,10 +315,12 @@ def _module(args: argparse.Namespace, out: Path) -> tuple[subprocess.Popen[str] 
         _say(args, f"emulator: seed {args.seed}, inside each process, LOCKSTEP (simulated "
                    f"time, not real time), SYNC {args.sync_hz:g} Hz")
         faults = f"&faults={args.faults}" if args.faults else ""
-        return None, f"emu://?seed={args.seed}&sync_hz={args.sync_hz:g}{faults}"
+        kind = "&link=classic" if args.link == "can" else ""
+        return None, f"emu://?seed={args.seed}&sync_hz={args.sync_hz:g}{kind}{faults}"
     emu, info = start_emulator(args.seed, truth, out / "emulate.log", sync_hz=args.sync_hz,
                                extra=(["--faults", args.faults] if args.faults else [])
-                               + _realtime_flag(args))
+                               + _realtime_flag(args),
+                               link="slcan" if args.link == "can" else "serial")
     _say(args, f"emulator: seed {args.seed}, {info['boards']} boards x {info['axes']} axes, "
                f"real time, SYNC {info.get('sync_hz', 1000):g} Hz, on {info['link']}")
     return emu, str(info["link"])
@@ -389,6 +395,8 @@ def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
 def _run(args: argparse.Namespace) -> int:
     if args.make_calibration:
         return _make_calibration(args)
+    if args.sync_hz is None:  # classic CAN cannot carry 1 kHz (docs/link.md, "Bus budget")
+        args.sync_hz = CLASSIC_SYNC_HZ if args.link == "can" else 1000.0
     t_start = time.monotonic()
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fo-demo-"))
     out.mkdir(parents=True, exist_ok=True)
@@ -478,8 +486,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--shipped-calibration", action="store_true",
                         help="skip `fo calibrate`: drive on the shipped file made from the "
                              f"seed-{DEMO_SEED} emulator's ground truth")
-    parser.add_argument("--sync-hz", type=finite(1, MAX_SYNC_HZ), default=1000.0,
-                        help="SYNC (control loop) rate of the emulated module (default 1000)")
+    parser.add_argument("--link", choices=("serial", "can"), default="serial",
+                        help="serial: the USB bridge on a pty (default); can: classic CAN "
+                             "at 1 Mbit/s behind an SLCAN adapter on a pty "
+                             "(`fo emulate --slcan`)")
+    parser.add_argument("--sync-hz", type=finite(1, MAX_SYNC_HZ), default=None,
+                        help="SYNC (control loop) rate of the emulated module (default 1000, "
+                             f"{CLASSIC_SYNC_HZ:.4g} with --link can)")
     parser.add_argument("--lockstep", action="store_true",
                         help="the emulated module in simulated time (emu://) inside the "
                              "calibration and the daemon, instead of real time on a pty")

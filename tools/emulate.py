@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 from fo_firmware_host import strict_json
 from protocol.errors import FOError
 from protocol.link_url import MAX_SYNC_HZ
+from protocol.schema import CLASSIC_SYNC_HZ
 from tools._args import MAX_AXES, MAX_SECONDS, count, finite, input_file, output_file
 
 if TYPE_CHECKING:
@@ -51,6 +52,8 @@ def _run(args: argparse.Namespace) -> int:
     else:
         kind = LinkKind.SERIAL
         link = "serial"
+    if args.sync_hz is None:  # classic CAN cannot carry 1 kHz (docs/link.md, "Bus budget")
+        args.sync_hz = CLASSIC_SYNC_HZ if kind is LinkKind.CLASSIC else 1000.0
     config = ModuleConfig(boards=args.boards, axes=args.axes, seed=args.seed,
                           sync_hz=args.sync_hz, link=kind, bitrate=args.bitrate,
                           data_bitrate=args.data_bitrate, plant_file=args.plant)
@@ -135,8 +138,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="motor-driver boards (default 6)")
     p.add_argument("--axes", type=count(1, MAX_AXES), default=4, help="axes per board (default 4)")
     p.add_argument("--faults", metavar="SPEC", help="fault spec or .toml/.json file")
-    p.add_argument("--sync-hz", type=finite(1, MAX_SYNC_HZ, or_zero=True), default=1000.0,
-                   help="SYNC rate the module emits (0: the host sends SYNC)")
+    p.add_argument("--sync-hz", type=finite(1, MAX_SYNC_HZ, or_zero=True), default=None,
+                   help="SYNC rate the module emits (0: the host sends SYNC; default 1000, "
+                        f"{CLASSIC_SYNC_HZ:.4g} on classic CAN)")
     p.add_argument("--bitrate", type=count(10_000, 1_000_000), default=1_000_000,
                    help="CAN (nominal) bit rate")
     p.add_argument("--data-bitrate", type=count(1_000_000, 12_000_000), default=5_000_000,

@@ -232,9 +232,12 @@ def replay(path: str) -> Iterator[tuple[float, Record]]:
         yield msg.timestamp, Record(msg.arbitration_id, bytes(msg.data))
 
 
-def _summary(printer: Printer, stats: dict[str, Any] | None, recorded: int | None
-             ) -> dict[str, Any]:
+def _summary(printer: Printer, stats: dict[str, Any] | None, recorded: int | None,
+             seconds: float | None = None) -> dict[str, Any]:
     out: dict[str, Any] = {"shown": printer.shown, "by_type": dict(printer.counts)}
+    if seconds is not None:  # watched on a link: how fast it decoded
+        out["seconds"] = round(seconds, 3)
+        out["per_s"] = round(printer.shown / seconds, 1) if seconds > 0 else None
     if recorded is not None:
         out["recorded"] = recorded
     if stats is not None:
@@ -248,7 +251,8 @@ def _print_summary(summary: dict[str, Any], *, as_json: bool, out: TextIO) -> No
         return
     err = sys.stderr
     by_type = ", ".join(f"{k} {v}" for k, v in sorted(summary["by_type"].items())) or "none"
-    print(f"fo monitor: {summary['shown']} messages shown ({by_type})", file=err)
+    rate = f", {summary['per_s']:g}/s" if summary.get("per_s") is not None else ""
+    print(f"fo monitor: {summary['shown']} messages shown{rate} ({by_type})", file=err)
     link = summary.get("link")
     if link:
         keys = ("frames_rx", "frames_tx", "crc_errors", "seq_gaps", "decode_errors",
@@ -309,10 +313,12 @@ async def monitor(url: str, printer: Printer, *, count: int | None = None,
     finally:
         for sig in handled:
             loop.remove_signal_handler(sig)
+        t_last = link.now()
         await link.close()
         if recorder is not None:
             recorder.close()
-    return _summary(printer, link.stats.as_dict(), recorder.frames if recorder else None)
+    return _summary(printer, link.stats.as_dict(), recorder.frames if recorder else None,
+                    t_last - t_link0)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,20 +24,12 @@ background.
   a pty one read often carries several cycles, which would share a time stamp).
   On a real-time link the period is measured over at least ``prime_s`` of
   SYNCs before anything moves, then fixed for the run.
-* **Classic CAN** carries the motor counts and currents only every
-  ``slow_divider``-th SYNC. Decision: the law runs at the *slow rate*. It is
-  called once per full sample (every board has brought fresh motor counts:
-  a slow frame that arrives one SYNC late still completes the set; currents
-  are folded in as they come), its command is re-sent on the SYNCs in
-  between (they feed the watchdogs), and :attr:`dt` is ``slow_divider`` SYNC periods, so
-  the laws' integrators and the fits see a module with a slower but true
-  cycle. Holding the last counts and calling the law every SYNC was rejected:
-  stair-stepped motor counts wreck the speed estimates of the pushes and the
-  D term of the sweep servo, and the recorded traces would hold repeated
-  values the fits would take for stiction. ``read_samples`` (motors at 0 A)
-  keeps every SYNC's words with the last counts and currents held. Pass
-  ``slow_divider=`` to :meth:`SessionIO.open` to lower the divider on the
-  boards (parameter write) where the bus carries it.
+* **Classic CAN** carries the motor counts every SYNC (as CAN FD and serial do)
+  and the measured currents only every ``slow_divider``-th SYNC, staggered by
+  board (``protocol.schema.slow_due``). The law runs every SYNC, as on the other
+  links (``dt`` is the SYNC period); each board's last currents are held until its
+  next slow frame. The currents only enter the records (the laws servo on the
+  motor counts), so the traces hold them stair-stepped at the slow rate.
 * **Missing feedback.** A board that misses a SYNC is tolerated for
   ``max_missing`` SYNCs in a row: the law is not called and the last command
   is held (nothing is recorded: a trace holds only real samples). One more
@@ -152,7 +144,7 @@ class SessionIO:
         period = session.sync_period or 0.001
         self._sync_dt = float(period)
         div = max(session.boards[n].slow_divider for n in nodes) if self.classic else 1
-        self.slow_divider = int(div)
+        self.slow_divider = int(div)  # SYNCs between a board's currents (classic CAN)
         # a simulated clock stamps arrivals exactly: nothing to average out
         self._measure_period = not (session.core.sync_configured or session.link.lockstep)
         self._prime_s = prime_s
@@ -261,8 +253,8 @@ class SessionIO:
 
     @property
     def dt(self) -> float:
-        """Period of the law's cycle (s): the SYNC period, times slow_divider on classic CAN."""
-        return self._sync_dt * self.slow_divider
+        """Period of the law's cycle (s): the SYNC period."""
+        return self._sync_dt
 
     @property
     def warnings(self) -> set[tuple[int, str]]:
@@ -274,8 +266,8 @@ class SessionIO:
         return [(n, int(self.session.boards[n].serial_number or 0)) for n in self.nodes]
 
     async def read_samples(self, n: int) -> Trace:
-        """``n`` SYNCs with the boards PRE_OPERATIONAL (motors off): every SYNC's words kept,
-        motor counts and currents held between classic CAN's slow SYNCs."""
+        """``n`` SYNCs with the boards PRE_OPERATIONAL (motors off): every SYNC's words and motor
+        counts kept, currents held between classic CAN's slow SYNCs."""
         await self._idle()
         rows: list[tuple[float, NDArray[np.uint16], NDArray[np.int64], FloatArray]] = []
         zeros = np.zeros(self._n)
@@ -400,8 +392,8 @@ class SessionIO:
 
     def _take(self, result: CycleResult) -> bool:
         """Fold a result into the latest sample; True once every board has brought fresh
-        motor counts since the last full sample (every SYNC on CAN FD and serial; on
-        classic CAN a slow frame that arrived one SYNC late still completes the set)."""
+        motor counts since the last full sample (every SYNC; a frame that arrived one
+        SYNC late still completes the set)."""
         self.arrays.take(result)
         self._fresh.update(n for n, fb in result.feedback.items() if fb.motor_counts is not None)
         if self._fresh.issuperset(self.nodes):

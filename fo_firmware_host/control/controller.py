@@ -73,6 +73,16 @@ DEFAULT_GAINS = PIDGains(
 DEFAULT_BACKLASH = BacklashParams(k_gap_n_per_rad=30.0, u_smooth_n=0.2)
 """Gap take-up tuned on the default plant (higher gains kick at reversal: docs/control.md)."""
 
+CLASSIC_GAINS = PIDGains(
+    kp=30.0, ki=400.0, kd=0.4, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
+    i_zone=0.08,
+)
+"""Tuned for classic CAN (docs/control.md, "Classic CAN"): a 3 ms cycle whose commands take
+effect ~2 ms after the sample (12 feedback frames go first), so the D term on the motor
+encoder must stay low (kd * delay / motor mass well below 1) and kp with it (damping ratio
+~0.6 on the joint + motor mass); the integrator works only within 0.08 rad of the setpoint
+(a low-kp law's step transient would wind it up into overshoot)."""
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -107,6 +117,12 @@ class ControllerConfig:
     """Rate limit of the tension command (N per second of true time; inf: none)."""
     stuck: StuckConfig | None = StuckConfig()
     """Seized-motor detection (needs motor counts); None disables it."""
+
+    @classmethod
+    def classic(cls) -> ControllerConfig:
+        """The law for classic CAN's 3 ms cycle: :data:`CLASSIC_GAINS`, no gap take-up
+        (its kick at reversal is what a delayed, low-gain loop cannot absorb)."""
+        return cls(gains=CLASSIC_GAINS, backlash=BacklashParams())
 
     @classmethod
     def plain(cls, gains: PIDGains = DEFAULT_GAINS) -> ControllerConfig:
@@ -263,6 +279,7 @@ class AxisController:
 
 
 __all__ = [
+    "CLASSIC_GAINS",
     "DEFAULT_GAINS",
     "N_AXES",
     "AxisController",

@@ -80,9 +80,19 @@ class PIDGains:
     """Weight of the setpoint velocity in the D term (0: pure derivative on measurement)."""
     i_deadband: FloatArray | float = 0.0
     """No integration while |error| <= this (rad)."""
+    i_zone: FloatArray | float = np.inf
+    """No integration while |error| > this (rad) and the axis closes it faster than
+    ``i_zone_speed``: a step's transient is for the P and D terms (an integrator wound up
+    by it would overshoot); an axis that stalls out there (friction) integrates."""
+    i_zone_speed: FloatArray | float = 0.05
+    """Rate (rad/s) of the D term's signal towards the setpoint above which an axis outside
+    ``i_zone`` counts as closing the error on its own."""
     full_rate_dt: FloatArray | float = np.inf
     """Sample interval (s) up to which the gains act in full. Longer ones (``f = it / dt``
     < 1) schedule the gains: ``kd * f``, ``kp * (1 + 2 f) / 3``, ``ki * f``."""
+    lead_s: FloatArray | float = 0.0
+    """Transport delay (s) from the sample to the command taking effect that the law
+    compensates: the P and D terms see the measurement and its rate extrapolated by it."""
 
     def broadcast(self, n: int) -> PIDGains:
         """The same gains as float arrays of length ``n``."""
@@ -105,6 +115,7 @@ class PID:
         self.n = n_axes
         self.gains = gains.broadcast(n_axes)
         self._full_rate_dt_min = float(np.min(self.gains.full_rate_dt))
+        self._lead = bool(np.any(self.gains.lead_s))
         self.integral = np.zeros(n_axes)
         self.vel_f = np.zeros(n_axes)
         self.y_prev = np.zeros(n_axes)
@@ -130,6 +141,7 @@ class PID:
         self.integral = np.where(self.started, self.integral + before - after, self.integral)
         self.gains = new
         self._full_rate_dt_min = float(np.min(new.full_rate_dt))
+        self._lead = bool(np.any(new.lead_s))
 
     def set_enabled(self, enabled: BoolArray, manual: FloatArray | float = 0.0) -> None:
         """Enable/disable axes; disabled axes output ``manual`` and track it bumplessly."""
@@ -182,15 +194,21 @@ class PID:
         frozen = bool(frz.any())
         if frozen:
             vel_f = np.where(frz, self.vel_f, vel_f)
-        self.vel_f = vel_f
-        self.y_prev = y
+        vel_d = vel_f
         e = setpoint - measurement
         rdot = self._zeros if setpoint_vel is None else setpoint_vel
+        if self._lead:  # the state when the command takes effect, not when it was sampled
+            vel_d = vel_f + (g.lead_s / dt) * (vel_f - self.vel_f)
+            e_p = e + g.lead_s * (rdot - vel_f)
+        else:
+            e_p = e
+        self.vel_f = vel_f
+        self.y_prev = y
         kp, ki, kd = g.kp, g.ki, g.kd
         if dt > self._full_rate_dt_min:
             f = np.minimum(1.0, g.full_rate_dt / dt)
             kp, ki, kd = kp * (1.0 + 2.0 * f) / 3.0, ki * f, kd * f
-        pd = kp * e + kd * (g.vel_weight * rdot - vel_f)
+        pd = kp * e_p + kd * (g.vel_weight * rdot - vel_d)
         if feedforward is not None:
             pd = pd + feedforward
         u_star = pd + self.integral
@@ -200,7 +218,9 @@ class PID:
         if not self._all_enabled:
             u = np.where(self.enabled, u, self.manual)
         # integrator: conditional dead band and freeze, then back-calculation
-        di = (ki * dt) * e * (np.abs(e) > g.i_deadband)
+        abs_e = np.abs(e)
+        closing = (abs_e > g.i_zone) & (np.copysign(vel_f, e) > g.i_zone_speed)
+        di = (ki * dt) * e * ((abs_e > g.i_deadband) & ~closing)
         if frozen:
             di = np.where(frz, 0.0, di)
         integral = self.integral + di + (1.0 - np.exp(-dt / g.tt)) * (u - u_star)

@@ -109,6 +109,7 @@ class Daemon:
         self.sm = StateMachine()
         self.faults = FaultFlag.NONE
         self.controller_config = controller_config or ControllerConfig()
+        self._controller_given = controller_config is not None
         self.link_options = dict(link_options or {})
         self.connect_timeout = connect_timeout
         self.install_signals = install_signals
@@ -301,7 +302,9 @@ class Daemon:
                 self.session = None
                 self._fault(Fault(FaultFlag.CHECK_FAILED, problem), Event.CHECK_FAILED)
                 return
-            loop = ControlLoop(session, AxisController(self.axis_cal, self.controller_config),
+            law = self.controller_config if self._controller_given or not session.classic \
+                else ControllerConfig.classic()  # classic CAN's slower, delayed cycle
+            loop = ControlLoop(session, AxisController(self.axis_cal, law),
                                max_stale_cycles=max(0, cfg.control.silent_board_cycles - 1))
             await loop.start()
         except (LinkError, BoardError) as exc:

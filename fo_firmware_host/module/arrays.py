@@ -11,10 +11,11 @@ A board without feedback this cycle keeps its last words (held) and its
 Validity is ``protocol.as5040.valid_of`` of the words (tabulated once for all
 65536 words), False on axes no board drives. Motor counts come as 16-bit
 counters: they are unwrapped into int64 from a first sample of every driven
-axis on (``have_motor``); between fresh counts (classic CAN carries them every
-``slow_divider``-th SYNC, or a frame was late) ``motor_age`` counts the cycles
-since the last ones and ``motor_rate`` is the counts per cycle between the last
-two, so a consumer can extrapolate.
+axis on (``have_motor``); between fresh counts (a frame was late) ``motor_age``
+counts the cycles since the last ones and ``motor_rate`` is the counts per cycle
+between the last two, so a consumer can extrapolate. Currents (``currents=True``)
+are held per board between the frames that bring them (classic CAN: every
+``slow_divider``-th SYNC, staggered by board).
 The time stamp ``t`` is the module's own: the SYNC index (the 8-bit counter
 unwrapped by the core) times the SYNC period, never the arrival time (one
 read often carries several cycles; docs/link.md).
@@ -102,8 +103,13 @@ class FeedbackArrays:
         if self._contiguous and len(fb) == len(self.nodes):
             ordered = [fb[n] for n in self.nodes]
             words[:] = [w for f in ordered for w in f.words]
-            if self._currents and all(f.currents is not None for f in ordered):
-                self.current[:] = [c for f in ordered for c in f.currents or ()]
+            if self._currents:
+                if all(f.currents is not None for f in ordered):
+                    self.current[:] = [c for f in ordered for c in f.currents or ()]
+                else:  # classic CAN: each board's currents on its own slow SYNCs
+                    for board, sl in zip(ordered, self.slices, strict=True):
+                        if board.currents is not None:
+                            self.current[sl] = board.currents
             if all(f.motor_counts is not None for f in ordered):
                 self._merge_motor(np.array([c for f in ordered for c in f.motor_counts or ()]),
                                   None)

@@ -76,6 +76,7 @@ from protocol.schema import (
     ParamReply,
     ParamWrite,
     Sync,
+    slow_due,
 )
 
 #: firmware major versions this host drives (``firmware_version >> 4``).
@@ -533,8 +534,8 @@ class ModuleCore:
             part = boards.get(v.node)
             if part is None or part.words is None:
                 return False
-            if classic and counter % v.slow_divider == 0 and (
-                    part.motor_counts is None or part.currents is None):
+            if classic and (part.motor_counts is None or (
+                    slow_due(counter, v.node, v.slow_divider) and part.currents is None)):
                 return False
         return True
 

@@ -102,11 +102,11 @@ def test_board_faults_and_silence_are_named_errors() -> None:
            "board 3: no feedback for 4 SYNCs"))
 
 
-def test_classic_can_runs_the_law_at_the_slow_rate() -> None:
+def test_classic_can_runs_the_law_every_sync_currents_held() -> None:
     async def go() -> None:
-        io = await _open("emu://?seed=3&link=classic&sync_hz=400")
+        io = await _open("emu://?seed=3&link=classic&sync_hz=50")
         assert io.classic and io.slow_divider == 8
-        assert io.dt == pytest.approx(8 / 400, rel=0.01)
+        assert io.dt == pytest.approx(1 / 50, rel=0.01)
         calls: list[Row] = []
 
         def law(t: float, row: Row) -> np.ndarray:
@@ -116,7 +116,9 @@ def test_classic_can_runs_the_law_at_the_slow_rate() -> None:
         trace = await io.drive([0], law, 0.4)
         assert 18 <= len(calls) <= 21
         assert np.allclose(np.diff(trace.t), io.dt, rtol=0.05)
-        rest = await io.read_samples(16)  # at rest: every SYNC, counts held between
+        held = np.diff(trace.current_a[:, 0]) == 0.0  # board 1's currents: every 8th SYNC
+        assert held.sum() >= 0.75 * len(held) - 1
+        rest = await io.read_samples(16)  # at rest: every SYNC
         assert rest.n_samples == 16
         await io.close()
 

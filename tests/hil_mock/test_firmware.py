@@ -334,13 +334,14 @@ def test_no_feedback_when_stopped() -> None:
     assert _sample(fw, 1, now) == []
 
 
-def test_classic_layout_sends_slow_frames_every_divider() -> None:
+def test_classic_layout_sends_motor_counts_every_sync_currents_every_divider() -> None:
     fw = booted(classic=True)
     now = BOOT + 0.001
     fw.handle(ParamWrite(node=NODE, index=_p("slow_divider"), axis=BOARD_AXIS, value=4), now)
     kinds = [[type(m) for m in _sample(fw, c, now + c * 0.001)] for c in range(12)]
     for c, got in enumerate(kinds):
-        expected = [FeedbackAngles] + ([FeedbackMotor, FeedbackCurrent] if c % 4 == 0 else [])
+        due = (c - NODE) % 4 == 0  # every 4th SYNC, staggered by node (schema.slow_due)
+        expected = [FeedbackAngles, FeedbackMotor] + ([FeedbackCurrent] if due else [])
         assert got == expected, c
     for msg in _sample(fw, 0, now):
         record = codec.encode(msg)

@@ -172,9 +172,9 @@ async def test_classic_can_layout_slow_frames() -> None:
         result = await s.cycle(hold(s, 0.1))
         assert result.complete
         fb = result.feedback[1]
-        if fb.motor_counts is not None:
+        assert fb.motor_counts is not None  # every SYNC: the law differentiates them
+        if fb.currents is not None:
             slow += 1
-            assert fb.currents is not None
     assert slow == 8  # every slow_divider-th SYNC
     assert not result.faults
 

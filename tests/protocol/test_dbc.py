@@ -102,7 +102,8 @@ def test_angles_in_degrees_cycle_times_and_one_node_per_board() -> None:
     assert [n.name for n in db.nodes] == ["host"] + [f"board_{n}" for n in range(1, 7)]
     assert db.get_message_by_name("FeedbackAngles_5").senders == ["board_5"]
     cycles = {m.name: m.cycle_time for m in db.messages}
-    assert cycles["Sync"] == 1 and cycles["FeedbackMotor_1"] == 8
+    assert cycles["Sync"] == 1 and cycles["FeedbackMotor_1"] == 1
+    assert cycles["FeedbackCurrent_1"] == 8
     assert cycles["Heartbeat_1"] == 100 and cycles["ParamWrite_1"] is None
     assert build_database(sync_hz=500).get_message_by_name("Sync").cycle_time == 2
 

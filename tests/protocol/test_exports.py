@@ -16,5 +16,6 @@ def test_docs_page_is_current() -> None:
 def test_classic_budget_matches_design() -> None:
     rows = {name: (frames, hz) for name, frames, _, hz in reference.budget_rows()}
     frames, hz = rows["classic CAN 1 Mbit/s, fast path only"]
-    assert frames == 13  # one SYNC, one feedback and one command frame per board
-    assert 540 <= hz <= 600  # docs/protocol.md, bus budget: ~570 Hz at 100 % load
+    # one SYNC, two feedback frames (words, motor counts) and one command frame per board
+    assert frames == 19
+    assert 395 <= hz <= 405  # docs/link.md, bus budget: 2495 us a cycle at worst-case stuffing

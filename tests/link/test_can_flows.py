@@ -1,0 +1,99 @@
+"""Every user flow over CAN: `fo calibrate`, the daemon and `fo monitor` over classic CAN
+behind `fo emulate --slcan` in another process, in real time; `fo monitor` over a
+serial pty to a separate `fo emulate --serial` (issue 12.7).
+
+Real time across processes on a shared 2-core machine: the runs ask for SCHED_FIFO
+where they can, assertions are targets and counts with margins, never timings, and
+every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+import pytest
+
+from fo_firmware_host.calibration.file import read_calibration
+from fo_firmware_host.emulated import emulator_process
+from hil_mock.plant_params import load_plant
+from hil_mock.truth import truth_json
+from protocol.schema import CLASSIC_SYNC_HZ
+from tests.calibration._truth import assert_within_targets
+from tools.dbc import build_database
+
+ROOT = Path(__file__).resolve().parents[2]
+SEED = 5
+AXES = (0, 5)  # boards 1 and 2, driven at once
+
+
+def fo(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    """`fo ARGS` in its own process."""
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def last_json(text: str) -> dict[str, Any]:
+    lines = text.strip().splitlines()
+    return json.loads(lines[-1]) if lines and lines[-1].startswith("{") else {}
+
+
+def test_calibrate_all_over_slcan_within_targets(tmp_path: Path) -> None:
+    out = tmp_path / "cal.json"
+    with emulator_process(SEED, realtime=True, link="slcan", sync_hz=CLASSIC_SYNC_HZ) as link:
+        assert link.startswith("can://slcan/")
+        done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--realtime", "--link", link,
+                  "--axes", ",".join(map(str, AXES)), "--parallel", "2", "-o", str(out))
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = last_json(done.stdout)
+    assert [v["axis"] for v in report["axes"] if v["passed"]] == list(AXES)
+    cal = read_calibration(out)
+    truth = truth_json(load_plant(None, SEED, len(cal.axes)))["axes"]
+    for a in AXES:
+        assert_within_targets(truth[a], cal.axes[a])
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_monitor_over_slcan_writes_logs_python_can_and_cantools_decode(
+        tmp_path: Path, suffix: str) -> None:
+    log = tmp_path / f"bus{suffix}"
+    with emulator_process(SEED, link="slcan", sync_hz=100.0) as link:
+        done = fo("monitor", link, "--json", "--duration", "1.5", "--log", str(log),
+                  timeout=120.0)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = last_json(done.stdout)["summary"]
+    assert summary["recorded"] >= 100 and summary["link"]["decode_errors"] == 0
+    frames = [m for m in can.LogReader(str(log)) if not m.is_error_frame]
+    assert len(frames) == summary["recorded"]  # every frame the monitor saw is in the log
+    db = cantools.database.Database()
+    db.add_dbc_string(build_database(boards=6).as_dbc_string())
+    names: set[str] = set()
+    for m in frames:
+        assert not m.is_fd and m.dlc <= 8  # classic CAN on the wire
+        message = db.get_message_by_frame_id(m.arbitration_id)
+        decoded = message.decode(bytes(m.data))
+        names.add(message.name)
+        if message.name == "FeedbackAngles_1":
+            assert 0.0 <= decoded["angle_0"] < 360.0  # degrees, not raw words
+    assert {"Sync", "FeedbackAngles_1", "FeedbackMotor_6", "Heartbeat_3"} <= names
+
+
+def test_monitor_over_a_serial_pty_to_fo_emulate() -> None:
+    """Issue 12.7: every frame decoded, none dropped (loose counts: a loaded machine)."""
+    with emulator_process(SEED, sync_hz=200.0) as link:
+        done = fo("monitor", link, "--json", "--duration", "2", timeout=120.0)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = last_json(done.stdout)["summary"]
+    by_type = summary["by_type"]
+    assert by_type.get("Sync", 0) >= 100 and by_type.get("Feedback", 0) >= 6 * 100
+    stats = summary["link"]
+    assert stats["crc_errors"] == 0 and stats["decode_errors"] == 0
+    assert stats["seq_gaps"] == 0 and stats["rx_overflows"] == 0
+    assert summary["per_s"] > 0 and summary["seconds"] >= 1.5
