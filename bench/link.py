@@ -19,11 +19,18 @@ SYNC skipped). Links:
   the classic limit, host latency p50/p99 at its highest sustained step (else
   its lowest step that ran).
 
+* monitor: ``fo monitor LINK --json`` in its own process on ``fo emulate --serial``
+  (1 kHz, another process; issue 12.7): messages decoded and printed per second,
+  their share of what the module sent, and the drops (CRC, sequence gaps,
+  undecodable records, inbox overflows).
+
 Host latency (last feedback -> commands sent) p50/p99 is taken at the serial
 1 kHz step (target p99 < 300 us). Targets: >= 1 kHz over serial, >= 80 % of
-the classic-CAN limit (virtual bus and slcan).
+the classic-CAN limit (virtual bus and slcan; the limit is the classic layout's
+19 frames a cycle, docs/link.md "Bus budget").
 
-    python bench/link.py [--json] [--seconds S] [--quick] [--only serial,classic,fd,slcan]
+    python bench/link.py [--json] [--seconds S] [--quick]
+                         [--only serial,classic,fd,slcan,monitor]
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -143,6 +151,31 @@ async def sweep(name: str, rates: list[float], run: Any) -> tuple[float, list[di
     return best, runs
 
 
+def run_monitor(seconds: float, rate: float = 1000.0) -> dict[str, Any]:
+    """``fo monitor`` (its own process, every message printed as JSON) on ``fo emulate
+    --serial`` (another): messages decoded per second against what the module sent."""
+    proc, url = serial_server(rate)
+    try:
+        with tempfile.TemporaryFile("w+") as out:
+            subprocess.run([sys.executable, "-m", "tools.cli", "monitor", url, "--json",
+                            "--duration", str(seconds)], stdout=out, check=True,
+                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                           timeout=seconds + 60)
+            out.seek(0)
+            last = out.readlines()[-1]
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    summary = json.loads(last)["summary"]
+    link = summary["link"]
+    # at rate Hz the module sends a SYNC and 6 Feedback records per cycle + heartbeats
+    sent = rate * 7 * summary["seconds"] + 60 * summary["seconds"]
+    return {"rate_hz": rate, "seconds": summary["seconds"], "decoded_per_s": summary["per_s"],
+            "decoded_share": summary["shown"] / sent,
+            "dropped": {k: link.get(k, 0) for k in ("crc_errors", "seq_gaps", "decode_errors",
+                                                   "rx_overflows")}}
+
+
 async def main_async(seconds: float, quick: bool, only: set[str]) -> dict[str, Any]:
     rows = budget_rows()
     classic_limit, fd_limit, serial_limit = rows[1][3], rows[2][3], rows[3][3]
@@ -169,6 +202,7 @@ async def main_async(seconds: float, quick: bool, only: set[str]) -> dict[str, A
         lambda r: run_serial(r, seconds, "--slcan"))
     at_best = next((r for r in slcan_runs if r.get("rate_hz") == slcan_best),  # else the first
                    next((r for r in slcan_runs if "error" not in r), None))   # step that ran
+    monitor = run_monitor(max(seconds, 2.0)) if "monitor" in only else None
     at_1k = next((r for r in serial_runs if r["rate_hz"] == 1000.0 and "error" not in r), None)
     p50 = at_1k["latency_p50_us"] if at_1k else None
     p99 = at_1k["latency_p99_us"] if at_1k else None
@@ -194,6 +228,7 @@ async def main_async(seconds: float, quick: bool, only: set[str]) -> dict[str, A
         "latency_p50_us": p50,
         "latency_p99_us": p99,
         "latency_p99_us_target": TARGET_P99_US,
+        "monitor_serial_1khz": monitor,
         "seconds_per_step": seconds,
         "runs": {"serial": serial_runs, "classic": classic_runs, "fd": fd_runs,
                  "slcan": slcan_runs},
@@ -204,7 +239,7 @@ def main() -> None:
     p = parser(__doc__ or "")
     p.add_argument("--seconds", type=float, default=2.0, help="measured seconds per rate step")
     p.add_argument("--quick", action="store_true", help="fewer rate steps")
-    p.add_argument("--only", default="serial,classic,fd,slcan",
+    p.add_argument("--only", default="serial,classic,fd,slcan,monitor",
                    help="links to run, comma-separated (default: all)")
     args = p.parse_args()
     fig = asyncio.run(main_async(args.seconds, args.quick, set(args.only.split(","))))
@@ -233,6 +268,14 @@ def main() -> None:
         ("host latency feedback->command p99 (serial 1 kHz)", f"{p99} us", "< 300 us",
          verdict(p99 is not None and p99 < TARGET_P99_US)),
     ]
+    mon = fig["monitor_serial_1khz"]
+    if mon is not None:
+        rows.append(("fo monitor on fo emulate --serial 1 kHz: decoded",
+                     f"{mon['decoded_per_s']:.0f} msg/s ({mon['decoded_share']:.3f} of sent)",
+                     "", ""))
+        rows.append(("  dropped (crc, seq gaps, undecodable, overflow)",
+                     " / ".join(str(v) for v in mon["dropped"].values()), "0",
+                     verdict(not any(mon["dropped"].values()))))
     emit("link: 24-axis cycles against the emulated module, real time", fig, rows,
          as_json=args.json)
 

@@ -372,6 +372,8 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
         io = await SessionIO.open(args.link, board_current_limit_a=1.4 * cfg.current_limit_a,
                                   clear_faults=args.clear_faults, abort=switch,
                                   gc_guard=args.gc_guard)
+        if io.classic:
+            cfg = cfg.for_classic_can()
         try:
             boards = await io.board_serials()
             if args.axes is not None and max(args.axes) >= io.n_axes:

@@ -6,7 +6,7 @@ module interface (:class:`ModuleIO`) the steps are written against
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -77,6 +77,11 @@ class ModuleIO(Protocol):
 
 
 # ----------------------------------------------------------------------------- config
+#: (kp N/rad, kd N s/rad) of the sweep servo on classic CAN (on the motor angle: the
+#: motor's own mass sets how much delayed damping it takes).
+CLASSIC_SERVO = (40.0, 0.3)
+
+
 @dataclass(frozen=True)
 class ProcedureConfig:
     """Settings of a calibration run (recorded with it)."""
@@ -132,6 +137,16 @@ class ProcedureConfig:
     than its defaults, which limit-cycle with one cycle of transport delay."""
     newton_per_amp: float = NOMINAL_NEWTON_PER_AMP
     nominal_counts_per_rad: float = NOMINAL_COUNTS_PER_RAD
+
+    def for_classic_can(self) -> ProcedureConfig:
+        """The servo and verify gains for classic CAN's 3 ms cycle, whose commands act ~2 ms
+        after the sample (docs/control.md, "Classic CAN"): the defaults limit-cycle there."""
+        from fo_firmware_host.control.controller import CLASSIC_GAINS
+
+        g = CLASSIC_GAINS
+        return replace(self, servo_kp_n_per_rad=CLASSIC_SERVO[0],
+                       servo_kd_n_s_per_rad=CLASSIC_SERVO[1],
+                       verify_gains=(float(g.kp), float(g.kd), float(g.ki)))
 
     def to_json(self) -> dict[str, Any]:
         """Plain values, for the recording index."""

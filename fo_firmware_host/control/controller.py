@@ -74,14 +74,15 @@ DEFAULT_BACKLASH = BacklashParams(k_gap_n_per_rad=30.0, u_smooth_n=0.2)
 """Gap take-up tuned on the default plant (higher gains kick at reversal: docs/control.md)."""
 
 CLASSIC_GAINS = PIDGains(
-    kp=30.0, ki=400.0, kd=0.4, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
-    i_zone=0.08,
+    kp=45.0, ki=800.0, kd=0.5, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
+    i_zone=0.03,
 )
 """Tuned for classic CAN (docs/control.md, "Classic CAN"): a 3 ms cycle whose commands take
 effect ~2 ms after the sample (12 feedback frames go first), so the D term on the motor
-encoder must stay low (kd * delay / motor mass well below 1) and kp with it (damping ratio
-~0.6 on the joint + motor mass); the integrator works only within 0.08 rad of the setpoint
-(a low-kp law's step transient would wind it up into overshoot)."""
+encoder must stay low (kd * delay / motor mass ~0.5: the motor's own mode rings above it)
+and kp with it (damping ratio ~0.7 on the joint + motor mass); outside 0.03 rad the
+integrator waits while the axis closes the error itself (a step's transient would wind it
+up into overshoot), and integrates once friction stalls it."""
 
 
 @dataclass(frozen=True)
