@@ -119,6 +119,7 @@ CASES: list[Case] = [
     # fo demo
     *_cases("--seed", "demo", "-1"),
     *_cases("--sync-hz", "demo", "nan", "0", "-5", "1e9"),
+    *_cases("--link", "demo", "ftp", "slcan"),
     *_cases("--out", "demo", "{file}", "/proc/demo", "{fifo}"),
     # fo calibrate
     *_cases("--output", "calibrate all --link emu:// -y --axes 0 -o", "{dir}", "{fifo}",

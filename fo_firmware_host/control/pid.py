@@ -6,7 +6,8 @@ sample: SYNC periods counted by the loop, never arrival times)::
     v_f  = a * v_f + (1 - a) * (y_k - y_{k-1}) / dt     a = exp(-dt / tf)
     u*   = kp' * e + I + kd' * (w * r_dot - v_f) + u_ff    (gains scheduled by dt, below)
     u    = clip(u*, lo, hi, u_prev -+ max_step)
-    I   += ki * e * dt  [only where |e| > i_deadband and not frozen]
+    I   += ki * e * dt  [only where |e| > i_deadband, not frozen, and not (|e| > i_zone
+                         while the axis closes the error faster than i_zone_speed)]
            + (1 - exp(-dt / tt)) * (u - u*)                  (back-calculation)
 
 - **Variable dt** (docs/control.md, "Jitter"). Every term uses the true interval:
@@ -90,9 +91,6 @@ class PIDGains:
     full_rate_dt: FloatArray | float = np.inf
     """Sample interval (s) up to which the gains act in full. Longer ones (``f = it / dt``
     < 1) schedule the gains: ``kd * f``, ``kp * (1 + 2 f) / 3``, ``ki * f``."""
-    lead_s: FloatArray | float = 0.0
-    """Transport delay (s) from the sample to the command taking effect that the law
-    compensates: the P and D terms see the measurement and its rate extrapolated by it."""
 
     def broadcast(self, n: int) -> PIDGains:
         """The same gains as float arrays of length ``n``."""
@@ -115,7 +113,6 @@ class PID:
         self.n = n_axes
         self.gains = gains.broadcast(n_axes)
         self._full_rate_dt_min = float(np.min(self.gains.full_rate_dt))
-        self._lead = bool(np.any(self.gains.lead_s))
         self.integral = np.zeros(n_axes)
         self.vel_f = np.zeros(n_axes)
         self.y_prev = np.zeros(n_axes)
@@ -141,7 +138,6 @@ class PID:
         self.integral = np.where(self.started, self.integral + before - after, self.integral)
         self.gains = new
         self._full_rate_dt_min = float(np.min(new.full_rate_dt))
-        self._lead = bool(np.any(new.lead_s))
 
     def set_enabled(self, enabled: BoolArray, manual: FloatArray | float = 0.0) -> None:
         """Enable/disable axes; disabled axes output ``manual`` and track it bumplessly."""
@@ -194,21 +190,15 @@ class PID:
         frozen = bool(frz.any())
         if frozen:
             vel_f = np.where(frz, self.vel_f, vel_f)
-        vel_d = vel_f
-        e = setpoint - measurement
-        rdot = self._zeros if setpoint_vel is None else setpoint_vel
-        if self._lead:  # the state when the command takes effect, not when it was sampled
-            vel_d = vel_f + (g.lead_s / dt) * (vel_f - self.vel_f)
-            e_p = e + g.lead_s * (rdot - vel_f)
-        else:
-            e_p = e
         self.vel_f = vel_f
         self.y_prev = y
+        e = setpoint - measurement
+        rdot = self._zeros if setpoint_vel is None else setpoint_vel
         kp, ki, kd = g.kp, g.ki, g.kd
         if dt > self._full_rate_dt_min:
             f = np.minimum(1.0, g.full_rate_dt / dt)
             kp, ki, kd = kp * (1.0 + 2.0 * f) / 3.0, ki * f, kd * f
-        pd = kp * e_p + kd * (g.vel_weight * rdot - vel_d)
+        pd = kp * e + kd * (g.vel_weight * rdot - vel_f)
         if feedforward is not None:
             pd = pd + feedforward
         u_star = pd + self.integral

@@ -149,3 +149,28 @@ def test_rate_limit_bounds_each_step() -> None:
     out = [pid.update(np.full(N, 1.0), np.zeros(N), DT, max_step=0.5)[0] for _ in range(20)]
     assert out[0] == 0.5 and np.all(np.diff(out) <= 0.5 + 1e-12)
     assert max(out) >= 10.0  # it gets there, one step at a time
+
+
+def test_integrator_zone_waits_while_the_axis_closes_the_error() -> None:
+    """Outside ``i_zone`` an axis moving towards the setpoint does not wind the integrator
+    up; one that friction stalls there integrates; inside the zone it always does."""
+    pid = _pid(kp=0.0, kd=0.0, i_zone=0.03)
+    target = np.full(N, 0.2)
+    y = np.zeros(N)
+    pid.update(target, y, DT)
+    before = pid.integral.copy()
+    closing = y.copy()
+    for _ in range(5):  # 1 rad/s towards the setpoint, 0.2 rad away
+        closing = closing + 1.0 * DT
+        pid.update(target, closing, DT)
+    np.testing.assert_allclose(pid.integral, before)
+    for _ in range(20):  # stalled there: integrates once the filtered rate has decayed
+        pid.update(target, closing, DT)
+    assert np.all(pid.integral > before + 0.5)
+    near = _pid(kp=0.0, kd=0.0, i_zone=0.03)
+    y = np.full(N, 0.18)
+    near.update(target, y, DT)
+    for _ in range(5):  # inside the zone: integrates while closing too
+        y = y + 1.0 * DT
+        near.update(target, y, DT)
+    assert np.all(near.integral > 0.0)

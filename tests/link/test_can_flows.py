@@ -13,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -20,16 +21,23 @@ import can
 import cantools
 import pytest
 
-from fo_firmware_host.emulated import emulator_process
+from fo_firmware_host.emulated import (
+    data_dir,
+    emulator_process,
+    shipped_calibration,
+    stop_process,
+)
 from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
 from protocol.schema import CLASSIC_SYNC_HZ
 from tests.calibration._truth import errors
+from tests.daemon.test_realtime_pty import _request, _wait
 from tools.dbc import build_database
 
 ROOT = Path(__file__).resolve().parents[2]
 SEED = 5
 AXES = (0, 5)  # boards 1 and 2, driven at once
+DAEMON_SEED = 1  # the shipped calibration's module
 
 
 def fo(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
@@ -101,3 +109,38 @@ def test_monitor_over_a_serial_pty_to_fo_emulate() -> None:
     assert stats["crc_errors"] == 0 and stats["decode_errors"] == 0
     assert stats["seq_gaps"] == 0 and stats["rx_overflows"] == 0
     assert summary["per_s"] > 0 and summary["seconds"] >= 1.5
+
+
+def test_daemon_over_slcan_enable_goto_estop_clear(tmp_path: Path) -> None:
+    """`fo daemon` on classic CAN (the classic law, 333 Hz) behind `fo emulate --slcan`."""
+    sock = tmp_path / "fo.sock"
+    with emulator_process(DAEMON_SEED, realtime=True, link="slcan",
+                          sync_hz=CLASSIC_SYNC_HZ) as link:
+        cfg = tmp_path / "daemon.toml"
+        cfg.write_text(
+            "version = 1\n"
+            f"link = {json.dumps(link)}\n"
+            f"calibration = {json.dumps(str(shipped_calibration(DAEMON_SEED)))}\n"
+            f"tables = {json.dumps(str(data_dir()))}\n"
+            'table = "demo_shapes.fot"\n\n'
+            f"[control]\nrate_hz = {CLASSIC_SYNC_HZ:.6f}\nsilent_board_cycles = 12\n\n"
+            f"[api]\nsocket = {json.dumps(str(sock))}\n")
+        with (tmp_path / "daemon.log").open("w") as log:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "tools.cli", "daemon", "--config", str(cfg),
+                 "--no-telemetry", "--shape-hz", "0", "--no-correction", "--realtime"],
+                stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                env={**os.environ, "PYTHONPATH": str(ROOT)})
+        try:
+            _wait(sock, proc, {"idle"}, 60)
+            _request(sock, "enable")
+            _wait(sock, proc, {"enabled"}, 20)
+            _request(sock, "goto-shape", shape="bowl", duration_s=1.0)
+            time.sleep(1.5)
+            _request(sock, "estop")
+            assert _wait(sock, proc, {"estop"}, 10)["state"] == "estop"
+            _request(sock, "clear-fault")
+            _wait(sock, proc, {"idle"}, 30)
+        finally:
+            stop_process(proc, timeout=30)
+    assert proc.returncode == 0, (tmp_path / "daemon.log").read_text()[-2000:]
