@@ -47,6 +47,10 @@ _NEEDS = {
     "all": ("check", "direction", "zero", "cable", "verify"),
 }
 DEFAULT_FILE = "calibration.json"
+#: classic CAN: the boards send their currents every 2nd SYNC while calibrating (restored
+#: after; 3 frames a cycle more, 2.9 ms of the 3 ms at worst-case stuffing): the friction
+#: fits take the measured current, and held for 8 SYNCs it biased them by up to +34 %.
+CLASSIC_CURRENTS_DIVIDER = 2
 
 
 class CalibrateError(FOError):
@@ -370,6 +374,7 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
                      "joint. Keep hands clear; q/Esc or Ctrl-C stops all motors. Continue? [y/N]",
                      pause)
         io = await SessionIO.open(args.link, board_current_limit_a=1.4 * cfg.current_limit_a,
+                                  slow_divider=CLASSIC_CURRENTS_DIVIDER,
                                   clear_faults=args.clear_faults, abort=switch,
                                   gc_guard=args.gc_guard)
         if io.classic:

@@ -80,6 +80,8 @@ class ModuleIO(Protocol):
 #: (kp N/rad, kd N s/rad) of the sweep servo on classic CAN (on the motor angle: the
 #: motor's own mass sets how much delayed damping it takes).
 CLASSIC_SERVO = (40.0, 0.3)
+#: verify's hold per setpoint on classic CAN (s): its law settles in 0.2..0.5 s.
+CLASSIC_VERIFY_HOLD_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,9 @@ class ProcedureConfig:
     verify_gains: tuple[float, float, float] = (150.0, 1.0, 800.0)
     """(kp N/rad, kd N s/rad, ki N/(rad s)) of the control core during verify: softer
     than its defaults, which limit-cycle with one cycle of transport delay."""
+    classic_can: bool = False
+    """The link is classic CAN: verify runs ``ControllerConfig.classic()`` (set by
+    :meth:`for_classic_can`)."""
     newton_per_amp: float = NOMINAL_NEWTON_PER_AMP
     nominal_counts_per_rad: float = NOMINAL_COUNTS_PER_RAD
 
@@ -146,7 +151,8 @@ class ProcedureConfig:
         g = CLASSIC_GAINS
         return replace(self, servo_kp_n_per_rad=CLASSIC_SERVO[0],
                        servo_kd_n_s_per_rad=CLASSIC_SERVO[1],
-                       verify_gains=(float(g.kp), float(g.kd), float(g.ki)))
+                       verify_gains=(float(g.kp), float(g.kd), float(g.ki)),
+                       verify_hold_s=CLASSIC_VERIFY_HOLD_S, classic_can=True)
 
     def to_json(self) -> dict[str, Any]:
         """Plain values, for the recording index."""

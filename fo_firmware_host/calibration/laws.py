@@ -13,6 +13,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -282,17 +283,14 @@ class Hold:
         cal: AxisCalibration,
         n_axes: int,
     ) -> None:
-        from fo_firmware_host.control.controller import (
-            DEFAULT_GAINS,
-            AxisController,
-            ControllerConfig,
-        )
+        from fo_firmware_host.control.controller import AxisController, ControllerConfig
 
         self.axes = list(axes)
         self.dt = dt
         kp, kd, ki = cfg.verify_gains
-        gains = DEFAULT_GAINS.with_(kp=kp, kd=kd, ki=ki)
-        self.ctl = AxisController(cal, ControllerConfig(gains=gains))
+        base = ControllerConfig.classic() if cfg.classic_can else ControllerConfig()
+        law = replace(base, gains=base.gains.with_(kp=kp, kd=kd, ki=ki))
+        self.ctl = AxisController(cal, law)
         mask = np.zeros(n_axes, dtype=bool)
         mask[self.axes] = True
         self.ctl.set_enabled(mask)

@@ -151,7 +151,8 @@ class SessionIO:
         self.arrays = FeedbackArrays(nodes, k, self._n, self._sync_dt, currents=True)
         self._fresh: set[int] = set()
         self._operational = False
-        self._restore_limits: list[tuple[int, int, float]] = []
+        #: (node, parameter, axis, value) to write back on close
+        self._restore: list[tuple[int, str, int | None, float]] = []
         self.gc_guard: GcGuard | None = None
         self.closed = False
 
@@ -166,7 +167,8 @@ class SessionIO:
 
         ``board_current_limit_a``: written to every axis' ``current_limit_a`` as a second
         line behind the procedure's own clip (the earlier values are restored by
-        :meth:`close`). ``slow_divider``: classic CAN only, written to every board.
+        :meth:`close`). ``slow_divider``: classic CAN only, written to every board (and
+        restored by :meth:`close`).
         ``clear_faults``: clear latched faults first (otherwise a board in FAULT is
         refused with :class:`BoardFaulted`). ``gc_guard``: collects garbage between steps
         (boards idle), never inside one."""
@@ -188,10 +190,14 @@ class SessionIO:
                 raise BoardFaulted(n, f"{view.label()} is faulted ({bits}): clear the faults "
                                       "first (--clear-faults)")
             await session.enter_pre_operational(nodes)
+            restore: list[tuple[int, str, int | None, float]] = []
             if slow_divider is not None and session.classic:
                 for n in nodes:
+                    restore.append((n, "slow_divider", None,
+                                    await session.read_param(n, "slow_divider")))
                     await session.write_param(n, "slow_divider", slow_divider)
             io = cls(session, abort=abort, max_missing=max_missing)
+            io._restore = restore
             io.gc_guard = gc_guard
             if board_current_limit_a is not None:
                 for n in nodes:
@@ -199,7 +205,7 @@ class SessionIO:
                         before = await session.read_param(n, "current_limit_a", a)
                         await session.write_param(n, "current_limit_a", board_current_limit_a,
                                                   a)
-                        io._restore_limits.append((n, a, before))
+                        io._restore.append((n, "current_limit_a", a, before))
             await io._prime()
         except BaseException:
             await session.link.close()
@@ -233,8 +239,8 @@ class SessionIO:
         try:
             await self.stop_all()
             await self._idle()
-            for n, a, value in self._restore_limits:
-                await self.session.write_param(n, "current_limit_a", value, a)
+            for n, name, a, value in self._restore:
+                await self.session.write_param(n, name, value, a)
         except FOError as exc:  # the link may be gone: the watchdogs do the rest
             log.warning("calibration close: %s", exc)
         finally:

@@ -21,6 +21,7 @@ import can
 import cantools
 import pytest
 
+from fo_firmware_host.calibration.file import read_calibration
 from fo_firmware_host.emulated import (
     data_dir,
     emulator_process,
@@ -30,7 +31,7 @@ from fo_firmware_host.emulated import (
 from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
 from protocol.schema import CLASSIC_SYNC_HZ
-from tests.calibration._truth import errors
+from tests.calibration._truth import assert_within_targets, errors
 from tests.daemon.test_realtime_pty import _request, _wait
 from tools.dbc import build_database
 
@@ -54,22 +55,36 @@ def last_json(text: str) -> dict[str, Any]:
 
 def test_calibrate_zero_over_slcan_within_targets(tmp_path: Path) -> None:
     """Encoder check, direction and zero over classic CAN in real time: zero within 1 count,
-    directions right (the cable step's fit is not yet within its targets on classic CAN:
-    docs/calibration.md)."""
+    directions right (the cable step is within its targets on classic CAN in lockstep, not
+    yet in real time over slcan: docs/calibration.md)."""
     out = tmp_path / "cal.json"  # the zero step reports its values; it writes no file
     with emulator_process(SEED, realtime=True, link="slcan", sync_hz=CLASSIC_SYNC_HZ) as link:
         assert link.startswith("can://slcan/")
         done = fo("calibrate", "zero", "--yes", "--quiet", "--json", "--realtime", "--link",
                   link, "--axes", ",".join(map(str, AXES)), "--parallel", "2", "-o", str(out))
-    assert done.returncode == 0, done.stderr[-2000:]
     report = last_json(done.stdout)
-    verdicts = {v["axis"]: v for v in report["axes"]}
+    verdicts = {v["axis"]: v for v in report.get("axes", [])}
+    assert done.returncode == 0, (done.stderr[-2000:], [
+        (a, v["failed_step"], v["error"], v["reason"]) for a, v in verdicts.items()])
     assert [a for a, v in verdicts.items() if v["passed"]] == list(AXES)
     truth = truth_json(load_plant(None, SEED, 24))["axes"]
     for a in AXES:
         got = errors(truth[a], verdicts[a]["zero_offset_counts"], verdicts[a]["direction"],
                      0.0, 0.0)  # this step measures neither backlash nor friction
         assert abs(got["zero_counts"]) <= 1.0 and got["direction_ok"] == 1.0, (a, got)
+
+
+def test_calibrate_all_on_classic_can_lockstep_within_targets(tmp_path: Path) -> None:
+    """The whole procedure on the classic layout and bus timing, simulated time."""
+    out = tmp_path / "cal.json"
+    link = f"emu://?seed={SEED}&link=classic&sync_hz={CLASSIC_SYNC_HZ:.6f}"
+    done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--link", link,
+              "--axes", ",".join(map(str, AXES)), "--parallel", "2", "-o", str(out))
+    assert done.returncode == 0, done.stderr[-2000:]
+    cal = read_calibration(out)
+    truth = truth_json(load_plant(None, SEED, len(cal.axes)))["axes"]
+    for a in AXES:
+        assert_within_targets(truth[a], cal.axes[a])
 
 
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
