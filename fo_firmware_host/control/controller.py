@@ -74,13 +74,15 @@ DEFAULT_BACKLASH = BacklashParams(k_gap_n_per_rad=30.0, u_smooth_n=0.2)
 """Gap take-up tuned on the default plant (higher gains kick at reversal: docs/control.md)."""
 
 CLASSIC_GAINS = PIDGains(
-    kp=45.0, ki=800.0, kd=0.5, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
-    i_zone=0.03,
+    kp=30.0, ki=400.0, kd=0.4, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
+    i_zone=0.03, full_rate_dt=0.0034,
 )
 """Tuned for classic CAN (docs/control.md, "Classic CAN"): a 3 ms cycle whose commands take
 effect ~2 ms after the sample (12 feedback frames go first), so the D term on the motor
-encoder must stay low (kd * delay / motor mass ~0.5: the motor's own mode rings above it)
-and kp with it (damping ratio ~0.7 on the joint + motor mass); outside 0.03 rad the
+encoder must stay low (kd * delay / motor mass ~0.5: the motor's own mode rings above it;
+over slcan in real time the pty, the ASCII lines and the host add 1..3 ms, hence kd 0.4,
+not the 0.5 that lockstep alone would take) and kp with it (damping ratio ~0.7 on the
+joint + motor mass); gains scheduled past the 3 ms SYNC period (pacing); outside 0.03 rad the
 integrator waits while the axis closes the error itself (a step's transient would wind it
 up into overshoot), and integrates once friction stalls it."""
 
