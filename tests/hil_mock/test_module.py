@@ -14,7 +14,15 @@ from hil_mock.bus import LinkKind
 from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.server import Lockstep, ScriptedHost
 from protocol import codec
-from protocol.schema import Feedback, FeedbackAngles, Heartbeat, Message, Sync
+from protocol.schema import (
+    CLASSIC_SYNC_HZ,
+    Feedback,
+    FeedbackAngles,
+    FeedbackMotor,
+    Heartbeat,
+    Message,
+    Sync,
+)
 
 
 def cycle(link: LinkKind, *, sync_hz: float = 1000.0, seconds: float = 0.3
@@ -39,12 +47,14 @@ def test_classic_can_at_1khz_with_6_boards_saturates() -> None:
     assert not [m for _, m in out if isinstance(m, Heartbeat)]  # lowest priority starves
 
 
-def test_classic_can_at_400hz_keeps_up() -> None:
-    module, out = cycle(LinkKind.CLASSIC, sync_hz=400.0)
+def test_classic_can_at_its_sync_rate_keeps_up() -> None:
+    module, out = cycle(LinkKind.CLASSIC, sync_hz=CLASSIC_SYNC_HZ)
     syncs = [m for _, m in out if isinstance(m, Sync)]
     angles = [m for _, m in out if isinstance(m, FeedbackAngles)]
-    assert len(angles) >= 6 * (len(syncs) - 1)
-    assert 0.5 < module.bus_load()["can"] < 0.85  # the design table's ~70 % at 400 Hz
+    motor = [m for _, m in out if isinstance(m, FeedbackMotor)]
+    assert len(angles) >= 6 * (len(syncs) - 1) and len(motor) >= 6 * (len(syncs) - 1)
+    # docs/link.md, "Bus budget": 87 % at worst-case stuffing once the boards answer
+    assert 0.6 < module.bus_load()["can"] < 0.95
     assert module.bus.overflows() == 0
 
 
