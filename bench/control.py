@@ -56,6 +56,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import argparse
 import asyncio
+import contextlib
 import os
 import time
 from dataclasses import dataclass, replace
@@ -76,6 +77,7 @@ from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
+from protocol.errors import FOError
 from protocol.reference import budget_rows
 from protocol.schema import CLASSIC_SYNC_HZ
 
@@ -511,11 +513,17 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
             errs: list[FloatArray] = []
             ticks = late = 0
             wall0 = time.perf_counter()
+            stopped = None
             while True:
                 r, v = sine_ref(tau)
-                tick = await loop.tick(r, v)
+                try:
+                    tick = await loop.tick(r, v)
+                except FOError as exc:  # a real-time run can lose the module: report it
+                    stopped = str(exc)
+                    break
                 if tick.safe:
-                    raise RuntimeError(f"slcan run: the loop went safe at t={tick.t:.3f}")
+                    stopped = f"the loop went safe at t={tick.t - (t0 or tick.t):.3f} s"
+                    break
                 t0 = tick.t if t0 is None else t0
                 tau = tick.t - t0
                 if tau >= seconds + 2.0:
@@ -530,9 +538,10 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
             wall = time.perf_counter() - wall0
             stats = session.stats.as_dict()
         finally:
-            await loop.stop()
+            with contextlib.suppress(FOError):  # the boards' watchdogs stop the rest
+                await loop.stop()
             await session.close()
-    err = np.array(errs) * DEG
+    err = np.array(errs) * DEG if errs else np.full(1, np.nan)
     lat = stats["feedback_to_command"]
     return {
         "link": "can://slcan (fo emulate --slcan, own process)",
@@ -543,6 +552,7 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
         "measured_rms_deg": float(np.sqrt(np.mean(err**2))),
         "measured_max_deg": float(np.max(np.abs(err))),
         "realtime_granted": None if grant is None else grant.granted,
+        "stopped": stopped,
     }
 
 

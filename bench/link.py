@@ -168,10 +168,10 @@ def run_monitor(seconds: float, rate: float = 1000.0) -> dict[str, Any]:
         proc.wait(10)
     summary = json.loads(last)["summary"]
     link = summary["link"]
-    # at rate Hz the module sends a SYNC and 6 Feedback records per cycle + heartbeats
-    sent = rate * 7 * summary["seconds"] + 60 * summary["seconds"]
+    # at rate Hz the module sends a SYNC and 6 Feedback records per cycle, plus heartbeats
+    # (the first read also drains what the pty held before the monitor opened it)
     return {"rate_hz": rate, "seconds": summary["seconds"], "decoded_per_s": summary["per_s"],
-            "decoded_share": summary["shown"] / sent,
+            "module_sends_per_s": rate * 7 + 60,
             "dropped": {k: link.get(k, 0) for k in ("crc_errors", "seq_gaps", "decode_errors",
                                                    "rx_overflows")}}
 
@@ -271,7 +271,8 @@ def main() -> None:
     mon = fig["monitor_serial_1khz"]
     if mon is not None:
         rows.append(("fo monitor on fo emulate --serial 1 kHz: decoded",
-                     f"{mon['decoded_per_s']:.0f} msg/s ({mon['decoded_share']:.3f} of sent)",
+                     f"{mon['decoded_per_s']:.0f} msg/s (module sends "
+                     f"{mon['module_sends_per_s']:.0f})",
                      "", ""))
         rows.append(("  dropped (crc, seq gaps, undecodable, overflow)",
                      " / ".join(str(v) for v in mon["dropped"].values()), "0",
