@@ -120,6 +120,7 @@ CASES: list[Case] = [
     # fo demo
     *_cases("--seed", "demo", "-1"),
     *_cases("--sync-hz", "demo", "nan", "0", "-5", "1e9"),
+    *_cases("--link", "demo", "ftp", "slcan"),
     *_cases("--out", "demo", "{file}", "/proc/demo", "{fifo}"),
     *_cases("--degraded", "demo", "sometimes", ""),
     # fo calibrate

@@ -6,7 +6,7 @@ module interface (:class:`ModuleIO`) the steps are written against
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -77,6 +77,13 @@ class ModuleIO(Protocol):
 
 
 # ----------------------------------------------------------------------------- config
+#: (kp N/rad, kd N s/rad) of the sweep servo on classic CAN (on the motor angle: the
+#: motor's own mass sets how much delayed damping it takes).
+CLASSIC_SERVO = (40.0, 0.3)
+#: verify's hold per setpoint on classic CAN (s): its law settles in 0.2..0.5 s.
+CLASSIC_VERIFY_HOLD_S = 0.5
+
+
 @dataclass(frozen=True)
 class ProcedureConfig:
     """Settings of a calibration run (recorded with it)."""
@@ -130,8 +137,22 @@ class ProcedureConfig:
     verify_gains: tuple[float, float, float] = (150.0, 1.0, 800.0)
     """(kp N/rad, kd N s/rad, ki N/(rad s)) of the control core during verify: softer
     than its defaults, which limit-cycle with one cycle of transport delay."""
+    classic_can: bool = False
+    """The link is classic CAN: verify runs ``ControllerConfig.classic()`` (set by
+    :meth:`for_classic_can`)."""
     newton_per_amp: float = NOMINAL_NEWTON_PER_AMP
     nominal_counts_per_rad: float = NOMINAL_COUNTS_PER_RAD
+
+    def for_classic_can(self) -> ProcedureConfig:
+        """The servo and verify gains for classic CAN's 3 ms cycle, whose commands act ~2 ms
+        after the sample (docs/control.md, "Classic CAN"): the defaults limit-cycle there."""
+        from fo_firmware_host.control.controller import CLASSIC_GAINS
+
+        g = CLASSIC_GAINS
+        return replace(self, servo_kp_n_per_rad=CLASSIC_SERVO[0],
+                       servo_kd_n_s_per_rad=CLASSIC_SERVO[1],
+                       verify_gains=(float(g.kp), float(g.kd), float(g.ki)),
+                       verify_hold_s=CLASSIC_VERIFY_HOLD_S, classic_can=True)
 
     def to_json(self) -> dict[str, Any]:
         """Plain values, for the recording index."""

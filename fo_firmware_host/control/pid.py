@@ -6,7 +6,8 @@ sample: SYNC periods counted by the loop, never arrival times)::
     v_f  = a * v_f + (1 - a) * (y_k - y_{k-1}) / dt     a = exp(-dt / tf)
     u*   = kp' * e + I + kd' * (w * r_dot - v_f) + u_ff    (gains scheduled by dt, below)
     u    = clip(u*, lo, hi, u_prev -+ max_step)
-    I   += ki * e * dt  [only where |e| > i_deadband and not frozen]
+    I   += ki * e * dt  [only where |e| > i_deadband, not frozen, and not (|e| > i_zone
+                         while the axis closes the error faster than i_zone_speed)]
            + (1 - exp(-dt / tt)) * (u - u*)                  (back-calculation)
 
 - **Variable dt** (docs/control.md, "Jitter"). Every term uses the true interval:
@@ -80,6 +81,13 @@ class PIDGains:
     """Weight of the setpoint velocity in the D term (0: pure derivative on measurement)."""
     i_deadband: FloatArray | float = 0.0
     """No integration while |error| <= this (rad)."""
+    i_zone: FloatArray | float = np.inf
+    """No integration while |error| > this (rad) and the axis closes it faster than
+    ``i_zone_speed``: a step's transient is for the P and D terms (an integrator wound up
+    by it would overshoot); an axis that stalls out there (friction) integrates."""
+    i_zone_speed: FloatArray | float = 0.05
+    """Rate (rad/s) of the D term's signal towards the setpoint above which an axis outside
+    ``i_zone`` counts as closing the error on its own."""
     full_rate_dt: FloatArray | float = np.inf
     """Sample interval (s) up to which the gains act in full. Longer ones (``f = it / dt``
     < 1) schedule the gains: ``kd * f``, ``kp * (1 + 2 f) / 3``, ``ki * f``."""
@@ -207,7 +215,9 @@ class PID:
         if not self._all_enabled:
             u = np.where(self.enabled, u, self.manual)
         # integrator: conditional dead band and freeze, then back-calculation
-        di = (ki * dt) * e * (np.abs(e) > g.i_deadband)
+        abs_e = np.abs(e)
+        closing = (abs_e > g.i_zone) & (np.copysign(vel_f, e) > g.i_zone_speed)
+        di = (ki * dt) * e * ((abs_e > g.i_deadband) & ~closing)
         if frozen:
             di = np.where(frz, 0.0, di)
         integral = self.integral + di + self._b * (u - u_star)

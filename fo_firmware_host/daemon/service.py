@@ -116,6 +116,7 @@ class Daemon:
         self.sm = StateMachine()
         self.faults = FaultFlag.NONE
         self.controller_config = controller_config or ControllerConfig()
+        self._controller_given = controller_config is not None
         self.link_options = dict(link_options or {})
         self.connect_timeout = connect_timeout
         self.install_signals = install_signals
@@ -324,7 +325,9 @@ class Daemon:
                 return
             degraded = (DegradedAxes(self.axis_cal, self.controller_config.max_invalid)
                         if cfg.control.degraded == "allow" else None)
-            loop = ControlLoop(session, AxisController(self.axis_cal, self.controller_config),
+            law = self.controller_config if self._controller_given or not session.classic \
+                else ControllerConfig.classic()  # classic CAN's slower, delayed cycle
+            loop = ControlLoop(session, AxisController(self.axis_cal, law),
                                max_stale_cycles=max(0, cfg.control.silent_board_cycles - 1),
                                degraded=degraded)
             await loop.start()
