@@ -338,7 +338,7 @@ class Plant:
             subtract(u, z, x_a)
             subtract(z, u, x_b)
             xe2 = x2 - minimum(maximum(x2, nhb2), hb2)
-            maximum(T02 + k2 * xe2, zero2, t2)
+            maximum(T02 + k2 * xe2, zero2, out=t2)
             dtn = ta - tb + (cc2 * (vu - vz)) * (xe2[0] != zero)
             # motor side, gearbox Coulomb friction at velocity level
             au = vu * keep_vu + gkF * i_mean - g_m * dtn
