@@ -1,0 +1,1 @@
+"""Compliant shapes from the motor currents: force estimation and admittance rendering."""

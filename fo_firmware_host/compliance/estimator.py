@@ -1,0 +1,90 @@
+"""Sensorless joint-torque estimation: external bearing torques from the motor currents.
+
+How it works
+------------
+Per axis, the joint sees the net cable tension ``dT`` the motor pulls (current times
+the calibrated N/A, ``axis_model.current_to_tension``), less the sheath friction,
+plus the external torque ``tau_ext / r_j``. Quasi-statically (the joints move slowly
+under a hand; inertia terms are < 1 % of the signal at 2 Hz)
+
+    tau_ext = -r_j (dT - Fc(v) - b v)
+
+with the calibrated Coulomb ``Fc`` and viscous ``b`` friction, its direction from a
+smooth sign of the *setpoint* velocity ``v`` (the motion the loop drives; the measured
+one is one AS5040 count per cycle of noise, 6 rad/s, and would flip the friction
+term at random). At rest the sheath friction is static and lies anywhere in
+``[-Fc-, Fc+]``: the estimate takes the band's centre, so its error there is bounded
+by the band (docs/compliance.md shows the figure). ``tare()`` removes the no-contact
+bias (the tension the loop holds against stiction at the start pose).
+
+The measured current is low-passed (``tau_s``) against its ADC noise. Pure:
+``update`` takes one cycle's samples and ``dt``; no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.control.axis_model import AxisCalibration, current_to_tension
+from fo_firmware_host.control.friction import friction_feedforward
+
+FloatArray = NDArray[np.float64]
+
+JOINT_RADIUS_M = 6e-3
+"""Joint pulley radius (the design's 6 mm, docs/plant.md): N of cable tension -> N m."""
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Filter and friction-model settings of :class:`TorqueEstimator`."""
+
+    tau_s: float = 0.01
+    """Low-pass time constant of the measured current (s)."""
+    v_smooth: float = 0.02
+    """Velocity scale of the friction's smooth sign (rad/s)."""
+    friction_scale: float = 1.0
+    """Fraction of the calibrated friction taken off (0: none)."""
+    joint_radius_m: float = JOINT_RADIUS_M
+
+
+class TorqueEstimator:
+    """Per-cycle estimate of the 24 external bearing torques (N m, +: towards +angle)."""
+
+    def __init__(self, cal: AxisCalibration, config: EstimatorConfig = EstimatorConfig()
+                 ) -> None:
+        self.cal = cal
+        self.config = config
+        n = cal.kt_nm_per_a.shape[0]
+        self.tension_n = np.zeros(n)
+        self.bias_n = np.zeros(n)
+        self.torque_nm = np.zeros(n)
+        self._started = False
+
+    def update(self, current_a: FloatArray, velocity_ref: FloatArray, dt: float) -> FloatArray:
+        """Take one cycle's measured currents (A; NaN where none came: the last value
+        stays) and the setpoint velocity (rad/s); the torque estimate (N m)."""
+        cfg = self.config
+        cur = np.asarray(current_a, dtype=np.float64)
+        tension = np.where(np.isfinite(cur), current_to_tension(np.nan_to_num(cur), self.cal),
+                           self.tension_n)
+        if not self._started:
+            self.tension_n = tension
+            self._started = True
+        else:
+            k = min(1.0, dt / cfg.tau_s) if dt > 0 else 0.0
+            self.tension_n = self.tension_n + k * (tension - self.tension_n)
+        friction = friction_feedforward(np.asarray(velocity_ref, dtype=np.float64), self.cal,
+                                        cfg.v_smooth, cfg.friction_scale)
+        self.torque_nm = -cfg.joint_radius_m * (self.tension_n - self.bias_n - friction)
+        return self.torque_nm
+
+    def tare(self) -> None:
+        """Take the present tension as the no-contact bias (call with nothing touching)."""
+        self.bias_n = self.tension_n.copy()
+        self.torque_nm = np.zeros_like(self.torque_nm)
+
+
+__all__ = ["JOINT_RADIUS_M", "EstimatorConfig", "TorqueEstimator"]

@@ -1,0 +1,164 @@
+"""Compliant rendering: the per-cycle composition estimator -> contact -> object -> targets.
+
+How it works
+------------
+Around the rigid shape's solve (actuated targets ``a0``, :mod:`.statics` of that pose)
+each cycle:
+
+1. :class:`~.estimator.TorqueEstimator`: measured currents -> external bearing torques;
+2. :class:`~.contact.ContactSolver`: torques -> pressed node and force; axes whose
+   command sits on the tension envelope are left out of the fit (their torque is only
+   a bound);
+3. :class:`~.admittance.Admittance`: press force -> indentation ``delta``;
+4. targets ``a = a0 + D_n delta``: ``D_n`` (24 per node, precomputed) is the
+   differential-kinematics step of the dented surface: node ``n`` moves ``delta``
+   along its inward normal, its neighbours by a Gaussian share of it (``spread_m``),
+   solved in least squares through the closure-consistent Jacobian and projected
+   onto the actuated motions the loops admit. The step costs one 24-vector update,
+   so the targets are re-solved every cycle.
+
+Faults fall back to the rigid shape (``delta`` relaxes to 0, ``fault`` names why): an
+estimate that is not finite, more than ``max_saturated`` axes on the envelope for
+``saturated_cycles`` cycles in a row, a force above ``max_force_n``. A fault latches until :meth:`CompliantRenderer.clear`.
+The dent follows the contact solver's node once that node has won ``switch_cycles``
+cycles in a row (the first contact at once). Pure: ``step`` takes one cycle's samples, no clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
+from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolver
+from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
+from fo_firmware_host.compliance.statics import NodeStatics
+from fo_firmware_host.control.axis_model import AxisCalibration
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """How the renderer judges contact and faults."""
+
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    contact_threshold_n: float = 0.25
+    spread_m: float = 0.012
+    max_force_n: float = 8.0
+    max_saturated: int = 6
+    saturated_cycles: int = 50
+    switch_cycles: int = 20
+
+
+def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
+    """``D`` (n_nodes, 24): actuated change per metre of indentation at each node."""
+    pts, nrm = statics.points, statics.normals
+    pinv = np.linalg.pinv(statics.jacobian, rcond=1e-6)
+    out = np.zeros((pts.shape[0], statics.jacobian.shape[1]))
+    for n in nodes:
+        w = np.exp(-np.sum((pts - pts[n]) ** 2, axis=1) / (2.0 * spread_m**2))
+        w[0] = 0.0  # the base node does not move
+        dp = -(w[:, None] * nrm).reshape(-1)
+        out[n] = statics.feasible @ (pinv @ dp)
+    return out
+
+
+@dataclass(frozen=True)
+class RenderState:
+    """What one cycle rendered (published in status and telemetry)."""
+
+    contact: Contact
+    node: int | None
+    indent_m: float
+    fault: str
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {**self.contact.as_dict(), "render_node": self.node,
+                "indent_mm": self.indent_m * 1e3, "fault": self.fault or None}
+
+
+class CompliantRenderer:
+    """Joint targets of a compliant object around a rigid solve, one cycle at a time."""
+
+    def __init__(self, rigid_rad: FloatArray, statics: NodeStatics, spec: ObjectSpec,
+                 cal: AxisCalibration, config: RenderConfig = RenderConfig()) -> None:
+        self.rigid = np.asarray(rigid_rad, dtype=np.float64).copy()
+        self.config = config
+        self.spec = spec
+        self.estimator = TorqueEstimator(cal, config.estimator)
+        self.solver = ContactSolver(statics, config.contact_threshold_n)
+        self.dents = dent_steps(statics, config.spread_m, self.solver.nodes)
+        self.admittance = Admittance(spec)
+        self.node: int | None = None
+        self.fault = ""
+        self._other = 0
+        self._sat_run = 0
+        self.state = RenderState(NO_CONTACT, None, 0.0, "")
+
+    def tare(self) -> None:
+        """Nothing touches now: the estimator's no-contact bias."""
+        self.estimator.tare()
+
+    def clear(self) -> None:
+        """Clear a latched estimation fault (the object renders again)."""
+        self.fault = ""
+
+    def _judge(self, tau: FloatArray, saturated: NDArray[np.bool_]) -> str:
+        if not np.all(np.isfinite(tau)):
+            return "force estimate not finite"
+        n_sat = int(np.count_nonzero(saturated))
+        self._sat_run = self._sat_run + 1 if n_sat > self.config.max_saturated else 0
+        if self._sat_run >= self.config.saturated_cycles:
+            return f"{n_sat} axes on the tension envelope for {self._sat_run} cycles"
+        return ""
+
+    def _pick(self, contact: Contact) -> None:
+        """Follow the contact solver's node once it has won ``switch_cycles`` in a row;
+        the dent stays on the last node while it relaxes."""
+        if contact.node == self.node or contact.node is None:
+            self._other = 0
+            if contact.node is None and self.admittance.delta <= 0.0:
+                self.node = None
+            return
+        self._other += 1
+        if self.node is None or self._other >= self.config.switch_cycles:
+            self._other = 0
+            self.node = contact.node
+
+    def step(self, current_a: FloatArray, velocity_ref: FloatArray, saturated: NDArray[np.bool_],
+             dt: float) -> FloatArray:
+        """One cycle: measured currents (A), the loop's setpoint velocity (rad/s), the axes
+        on the tension envelope, ``dt`` (s); the joint targets (rad, axis order)."""
+        tau = self.estimator.update(current_a, velocity_ref, dt)
+        fault = self.fault or self._judge(tau, saturated)
+        contact = NO_CONTACT
+        if not fault:
+            contact = self.solver.solve(np.where(saturated, 0.0, tau))
+            self._pick(contact)
+            force = 0.0
+            if self.node is not None and contact.node is not None:
+                keep = ~saturated
+                f = np.linalg.lstsq(self.solver.statics.node_jacobian(self.node).T[keep],
+                                    tau[keep], rcond=None)[0]
+                force = -float(f @ self.solver.statics.normals[self.node])
+                if force > self.config.max_force_n:
+                    fault = f"force estimate {force:.1f} N above {self.config.max_force_n} N"
+            if not fault:
+                self.admittance.step(force, dt)
+        if fault:
+            self.fault = fault
+            self.admittance.relax(dt)
+        node, delta = self.node, self.admittance.delta
+        self.state = RenderState(contact, node, delta, self.fault)
+        if node is None or delta <= 0.0:
+            return self.rigid.copy()
+        out: FloatArray = self.rigid + self.dents[node] * delta
+        return out
+
+
+__all__ = ["CompliantRenderer", "RenderConfig", "RenderState", "dent_steps"]
