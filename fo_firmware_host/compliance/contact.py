@@ -4,9 +4,10 @@ How it works: for every free node ``n`` (1..8, the base 0 is fixed) the force th
 explains the estimated torques is the least-squares solution of ``J_n^T F = tau``
 (3 unknowns, 24 equations; ``J_n`` the node's block of
 :class:`~fo_firmware_host.compliance.statics.NodeStatics`). The node whose force leaves
-the smallest residual wins; a contact is reported when its force exceeds
-``threshold_n``. ``press_n`` is the force's component into the surface (along -normal),
-the quantity an admittance renders. Pure numpy; the per-node pseudo-inverses are
+the smallest residual wins; a contact is reported when its press ``press_n`` (the
+force's component into the surface, along -normal: the quantity an admittance renders)
+exceeds ``threshold_n`` (a finger pushes, it never pulls). Pure numpy; the per-node
+pseudo-inverses are
 computed once per Jacobian refresh (:meth:`ContactSolver.set_statics`).
 """
 
@@ -70,9 +71,9 @@ class ContactSolver:
                 best = (r, n, f)
         assert best is not None
         r, n, f = best
-        if float(np.linalg.norm(f)) < self.threshold_n:
-            return Contact(None, f, 0.0, r / np.sqrt(tau.size))
         press = -float(f @ self.statics.normals[n])
+        if press < self.threshold_n:
+            return Contact(None, f, press, r / np.sqrt(tau.size))
         return Contact(n, f, press, r / np.sqrt(tau.size))
 
 

@@ -6,9 +6,7 @@ Around the rigid shape's solve (actuated targets ``a0``, :mod:`.statics` of that
 each cycle:
 
 1. :class:`~.estimator.TorqueEstimator`: measured currents -> external bearing torques;
-2. :class:`~.contact.ContactSolver`: torques -> pressed node and force; axes whose
-   command sits on the tension envelope are left out of the fit (their torque is only
-   a bound);
+2. :class:`~.contact.ContactSolver`: torques -> pressed node and force;
 3. :class:`~.admittance.Admittance`: press force -> indentation ``delta``;
 4. targets ``a = a0 + D_n delta``: ``D_n`` (24 per node, precomputed) is the
    differential-kinematics step of the dented surface: node ``n`` moves ``delta``
@@ -19,9 +17,10 @@ each cycle:
 
 Faults fall back to the rigid shape (``delta`` relaxes to 0, ``fault`` names why): an
 estimate that is not finite, more than ``max_saturated`` axes on the envelope for
-``saturated_cycles`` cycles in a row, a force above ``max_force_n``. A fault latches until :meth:`CompliantRenderer.clear`.
-The dent follows the contact solver's node once that node has won ``switch_cycles``
-cycles in a row (the first contact at once). Pure: ``step`` takes one cycle's samples, no clock.
+``saturated_cycles`` cycles in a row, a force above ``max_force_n``. A fault latches
+until :meth:`CompliantRenderer.clear`. The dent follows the contact solver's node once
+that node has won ``switch_cycles`` cycles in a row (the first contact at once).
+Pure: ``step`` takes one cycle's samples, no clock.
 """
 
 from __future__ import annotations
@@ -73,12 +72,13 @@ class RenderState:
 
     contact: Contact
     node: int | None
+    press_n: float  # the estimated press on ``node`` the object yields to, N
     indent_m: float
     fault: str
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
-        return {**self.contact.as_dict(), "render_node": self.node,
+        return {"contact": self.contact.as_dict(), "node": self.node, "press_N": self.press_n,
                 "indent_mm": self.indent_m * 1e3, "fault": self.fault or None}
 
 
@@ -98,7 +98,9 @@ class CompliantRenderer:
         self.fault = ""
         self._other = 0
         self._sat_run = 0
-        self.state = RenderState(NO_CONTACT, None, 0.0, "")
+        self.targets = self.rigid.copy()
+        self._velocity = np.zeros_like(self.rigid)
+        self.state = RenderState(NO_CONTACT, None, 0.0, 0.0, "")
 
     def tare(self) -> None:
         """Nothing touches now: the estimator's no-contact bias."""
@@ -130,21 +132,20 @@ class CompliantRenderer:
             self._other = 0
             self.node = contact.node
 
-    def step(self, current_a: FloatArray, velocity_ref: FloatArray, saturated: NDArray[np.bool_],
-             dt: float) -> FloatArray:
-        """One cycle: measured currents (A), the loop's setpoint velocity (rad/s), the axes
-        on the tension envelope, ``dt`` (s); the joint targets (rad, axis order)."""
-        tau = self.estimator.update(current_a, velocity_ref, dt)
+    def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float
+             ) -> FloatArray:
+        """One cycle: measured currents (A), the axes on the tension envelope, ``dt`` (s);
+        the joint targets (rad, axis order). The friction's direction comes from the
+        targets' own motion (the last step's change)."""
+        tau = self.estimator.update(current_a, self._velocity, dt)
         fault = self.fault or self._judge(tau, saturated)
         contact = NO_CONTACT
+        force = 0.0
         if not fault:
-            contact = self.solver.solve(np.where(saturated, 0.0, tau))
+            contact = self.solver.solve(tau)
             self._pick(contact)
-            force = 0.0
             if self.node is not None and contact.node is not None:
-                keep = ~saturated
-                f = np.linalg.lstsq(self.solver.statics.node_jacobian(self.node).T[keep],
-                                    tau[keep], rcond=None)[0]
+                f = self.solver.node_force(self.node, tau)
                 force = -float(f @ self.solver.statics.normals[self.node])
                 if force > self.config.max_force_n:
                     fault = f"force estimate {force:.1f} N above {self.config.max_force_n} N"
@@ -154,10 +155,11 @@ class CompliantRenderer:
             self.fault = fault
             self.admittance.relax(dt)
         node, delta = self.node, self.admittance.delta
-        self.state = RenderState(contact, node, delta, self.fault)
-        if node is None or delta <= 0.0:
-            return self.rigid.copy()
-        out: FloatArray = self.rigid + self.dents[node] * delta
+        self.state = RenderState(contact, node, force, delta, self.fault)
+        out: FloatArray = self.rigid.copy() if node is None or delta <= 0.0 else (
+            self.rigid + self.dents[node] * delta)
+        self._velocity = (out - self.targets) / dt if dt > 0 else self._velocity
+        self.targets = out
         return out
 
 

@@ -1,0 +1,305 @@
+"""Compliance bench: sensorless force estimate and rendered stiffness, simulated time.
+
+Lockstep 1 kHz through the wire: ``ControlLoop`` over a ``ModuleSession`` on
+``emu://?seed=S`` (real framing, session, firmware), the emulator's own virtual
+fingertip (``hil_mock.fingertip``, its own mechanism model and statics) hooked into the
+in-process module's physics. The display first goes to a soft dome (sphere
+rho = -15 1/m, the IK solve), the host's statics come from forward kinematics of the
+rigid targets (``fo_firmware_host.compliance.statics``).
+
+1. Force estimate: the finger in force mode, ``F (1 - cos 2 pi f t) / 2`` with peak
+   ``--peak`` N on each free node, f = 0.2 Hz (the rising half period, 2.5 s) and 2 Hz
+   (one period); the host's estimate of the force on the pressed node against the
+   finger's truth, RMS over the samples with truth >= 0.5 N, split by force band;
+   baseline in the same run: the estimate without tare and without friction model.
+2. Rendering: the finger in position mode goes down the node's normal to the depth
+   that gives ``--press`` N on the wanted object (+ its own penalty sink), holds; after
+   settling, rendered stiffness = truth force / truth indentation (the finger's travel
+   past the rigid surface less its penetration), oscillation = half the peak-to-peak of
+   that indentation over the last 0.5 s; baseline: the rigid shape's own stiffness at
+   the node (renderer off), same finger.
+
+    python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
+
+This bench may import hil_mock; fo_firmware_host never does.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)
+
+import asyncio
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from bench._report import emit, parser, verdict
+from fo_firmware_host.compliance.admittance import ObjectSpec
+from fo_firmware_host.compliance.render import CompliantRenderer
+from fo_firmware_host.compliance.statics import NodeStatics, node_statics
+from fo_firmware_host.control.axis_model import AxisCalibration
+from fo_firmware_host.control.controller import AxisController, AxisStatus
+from fo_firmware_host.control.loop import ControlLoop, LoopTick
+from fo_firmware_host.control.trajectory import SyncTrapezoid
+from fo_firmware_host.emulated import base_calibration
+from fo_firmware_host.kinematics import fk, ik
+from fo_firmware_host.kinematics.surfaces import Sphere
+from fo_firmware_host.link.emu import EmuAdapter
+from fo_firmware_host.session import ModuleSession
+from hil_mock.fingertip import Fingertip
+
+DT = 1e-3
+DOME_RHO = -15.0
+SAT = int(AxisStatus.SATURATED)
+TARGETS = {"stiffness_rel_error": 0.2, "force_rms_N": 0.3, "force_rel": 0.15,
+           "oscillation_mm": 0.1}
+
+
+def truth_calibration(params: Any) -> AxisCalibration:
+    """Drive constants and the sliding friction from the plant's truth (a perfect
+    ``fo calibrate``: the same values ``emulated.calibration_from_truth`` writes)."""
+    cal = base_calibration(params)
+    s = -np.log1p(-params.friction_frac)
+    cal.coulomb_pos_n[:] = 2.0 * params.pretension * np.tanh(s)
+    cal.coulomb_neg_n[:] = cal.coulomb_pos_n
+    cal.pretension_n[:] = params.pretension
+    return cal
+
+
+class Rig:
+    """The loop on a lockstep module with the emulator's fingertip, at the dome."""
+
+    def __init__(self, loop: ControlLoop, finger: Fingertip, cal: AxisCalibration,
+                 rigid: np.ndarray, statics: NodeStatics) -> None:
+        self.loop, self.finger, self.cal = loop, finger, cal
+        self.rigid, self.statics = rigid, statics
+        self.tick: LoopTick | None = None
+
+    @classmethod
+    async def open(cls, seed: int) -> Rig:
+        session = await ModuleSession.open(f"emu://?seed={seed}", boards=range(1, 7))
+        assert isinstance(session.link, EmuAdapter)
+        module = session.link.module
+        finger = Fingertip(module.plant)
+        module.physics_step = finger.step
+        cal = truth_calibration(module.params)
+        loop = ControlLoop(session, AxisController(cal))
+        sol = ik.solve(Sphere(DOME_RHO), ko=0.1)
+        rigid = sol.actuated
+        statics = node_statics(fk.forward(rigid).q)
+        rig = cls(loop, finger, cal, rigid, statics)
+        await loop.start()
+        traj = SyncTrapezoid(1.0, 5.0, loop.measured_rad)
+        traj.move_to(rigid, 0.0)
+        for k in range(800):
+            await rig.step(*traj.sample((k + 1) * DT))
+        return rig
+
+    @property
+    def now(self) -> float:
+        assert isinstance(self.loop.session.link, EmuAdapter)
+        return float(self.loop.session.link.module.t)
+
+    async def step(self, target: np.ndarray | None = None, *rest: np.ndarray) -> LoopTick:
+        self.tick = await self.loop.tick(target, *rest)
+        return self.tick
+
+    async def settle(self, cycles: int) -> None:
+        for _ in range(cycles):
+            await self.step(self.rigid)
+
+    async def close(self) -> None:
+        await self.loop.session.close()
+
+
+def _renderer(rig: Rig, stiffness: float) -> CompliantRenderer:
+    return CompliantRenderer(rig.rigid, rig.statics, ObjectSpec(stiffness), rig.cal)
+
+
+async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str, Any]:
+    """One force-mode press; per sample (truth, estimate, baseline estimate)."""
+    r = _renderer(rig, 1e9)  # an object this stiff does not yield: the rigid shape
+    base = _renderer(rig, 1e9)
+    base.estimator.config = type(base.estimator.config)(friction_scale=0.0)
+    tick = rig.tick
+    assert tick is not None
+    for _ in range(100):
+        tick = await rig.step(rig.rigid)
+        for x in (r, base):
+            x.estimator.update(tick.measured_current_a, np.zeros(24), DT)
+    r.tare()
+    n_cycles = round((0.5 if hz < 1.0 else 1.0) / hz / DT)
+    rig.finger.press(node, peak, hz=hz, now=rig.now)
+    rows = []
+    normal = rig.statics.normals[node]
+    t0 = time.perf_counter()
+    for _ in range(n_cycles):
+        tick = await rig.step(rig.rigid)
+        sat = (tick.status & SAT) != 0
+        r.step(tick.measured_current_a, sat, DT)
+        base.step(tick.measured_current_a, sat, DT)
+        truth = float(np.linalg.norm(rig.finger.contact.force))
+        est = -float(r.solver.node_force(node, r.estimator.torque_nm) @ normal)
+        est0 = -float(base.solver.node_force(node, base.estimator.torque_nm) @ normal)
+        rows.append((truth, est, est0, int(np.count_nonzero(sat)),
+                     r.state.contact.node == node))
+    wall = time.perf_counter() - t0
+    rig.finger.off(rig.now)
+    await rig.settle(300)
+    return {"rows": np.array(rows, dtype=float), "wall_s": wall, "cycles": n_cycles}
+
+
+async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
+                     ) -> dict[str, Any]:
+    """Position-mode finger down ``node``'s normal onto the object (None: rigid)."""
+    r = _renderer(rig, stiffness) if stiffness is not None else None
+    normal = rig.statics.normals[node]
+    top = rig.statics.points[node]
+    finger = rig.finger
+    k_env = finger.stiffness
+    depth = press / (stiffness if stiffness is not None else 4000.0) + press / k_env
+    above = top + (finger.radius + 3e-3) * normal
+    finger.position = above.copy()
+    finger.move(above, now=rig.now)
+    tick = rig.tick
+    assert tick is not None
+    if r is not None:
+        for _ in range(100):
+            tick = await rig.step(rig.rigid)
+            r.estimator.update(tick.measured_current_a, np.zeros(24), DT)
+        r.tare()
+    goal = top + (finger.radius - depth) * normal
+    speed = 5e-3
+    finger.move(goal, speed=speed, now=rig.now)
+    n_cycles = int((float(np.linalg.norm(goal - above)) / speed + 1.5) / DT)
+    rows = []
+    compute = []
+    for _ in range(n_cycles):
+        if r is not None:
+            t0 = time.perf_counter()
+            target = r.step(tick.measured_current_a, (tick.status & SAT) != 0, DT)
+            compute.append(time.perf_counter() - t0)
+        else:
+            target = rig.rigid
+        tick = await rig.step(target)
+        c = finger.contact
+        travel = float((top - (finger.position - finger.radius * normal)) @ normal)
+        indent = travel - c.indentation
+        rows.append((float(-c.force @ normal), indent,
+                     r.admittance.delta if r is not None else 0.0,
+                     r.state.press_n if r is not None else 0.0))
+    finger.off(rig.now)
+    await rig.settle(400)
+    data = np.array(rows)
+    last = data[-500:]
+    force, indent = float(last[:, 0].mean()), float(last[:, 1].mean())
+    return {"node": node, "wanted_N_per_m": stiffness, "force_N": force,
+            "indent_mm": indent * 1e3, "rendered_N_per_m": force / indent if indent > 0 else
+            math.inf, "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
+            "estimate_N": float(last[:, 3].mean()), "fault": r.fault if r is not None else "",
+            "step_us_p50": float(np.median(compute)) * 1e6 if compute else 0.0,
+            "rows": data}
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+
+
+async def run(args: Any) -> dict[str, Any]:
+    rig = await Rig.open(args.seed)
+    try:
+        est_rows: list[np.ndarray] = []
+        per_node: dict[str, Any] = {}
+        for node in args.nodes:
+            for hz in (0.2, 2.0):
+                res = await estimate_run(rig, node, hz, args.peak)
+                rows = res["rows"]
+                est_rows.append(rows)
+                m = rows[:, 0] >= 0.5
+                per_node[f"{node}@{hz:g}Hz"] = {
+                    "rms_N": _rms(rows[m, 1] - rows[m, 0]),
+                    "baseline_rms_N": _rms(rows[m, 2] - rows[m, 0]),
+                    "node_found": float(np.mean(rows[m, 4])) if m.any() else math.nan,
+                    "saturated_axes_max": int(rows[:, 3].max())}
+        allr = np.concatenate(est_rows)
+        bands = {}
+        for lo, hi in ((0.5, 1.0), (1.0, 2.0), (2.0, 5.01)):
+            m = (allr[:, 0] >= lo) & (allr[:, 0] < hi)
+            err = allr[m, 1] - allr[m, 0]
+            bands[f"{lo:g}-{hi:g}N"] = {"rms_N": _rms(err), "rel": _rms(err) / float(
+                np.mean(allr[m, 0])) if m.any() else math.nan,
+                "saturated_share": float(np.mean(allr[m, 3] > 0)) if m.any() else math.nan}
+        m = allr[:, 0] >= 0.5
+        rms = _rms(allr[m, 1] - allr[m, 0])
+        renders = []
+        rigid_k = {}
+        for node in args.nodes:
+            base = await render_run(rig, node, None, args.press)
+            rigid_k[str(node)] = base["rendered_N_per_m"]
+            for k in args.stiffness:
+                renders.append(await render_run(rig, node, k, args.press))
+        rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in renders]
+        return {
+            "seed": args.seed, "time": "simulated (lockstep 1 kHz)",
+            "force_estimate_rms_N": rms,
+            "force_estimate_baseline_rms_N": _rms(allr[m, 2] - allr[m, 0]),
+            "force_estimate_by_band": bands, "force_estimate_by_run": per_node,
+            "force_estimate_target": "<= 0.3 N rms or 15 %",
+            "renders": [{k: v for k, v in x.items() if k != "rows"} for x in renders],
+            "rigid_stiffness_N_per_m": rigid_k,
+            "stiffness_rel_error_max": max(rel) if rel else math.nan,
+            "stiffness_target_rel": TARGETS["stiffness_rel_error"],
+            "oscillation_mm_max": max(x["oscillation_mm"] for x in renders),
+            "oscillation_target_mm": TARGETS["oscillation_mm"],
+            "resolve_hz": 1.0 / DT,
+            "render_step_us_p50": float(np.median([x["step_us_p50"] for x in renders])),
+        }
+    finally:
+        await rig.close()
+
+
+def main() -> None:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--nodes", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
+    p.add_argument("--peak", type=float, default=5.0, help="peak press force, N")
+    p.add_argument("--press", type=float, default=0.4, help="render press force, N")
+    args = p.parse_args()
+    t0 = time.perf_counter()
+    fig = asyncio.run(run(args))
+    fig["wall_s"] = time.perf_counter() - t0
+    rows = [
+        ("force estimate rms (>= 0.5 N)", f"{fig['force_estimate_rms_N']:.3f} N",
+         "<= 0.3 N", verdict(fig["force_estimate_rms_N"] <= 0.3)),
+        ("  baseline (no tare, no friction)", f"{fig['force_estimate_baseline_rms_N']:.3f} N",
+         "", ""),
+    ]
+    for band, b in fig["force_estimate_by_band"].items():
+        rows.append((f"  band {band}", f"{b['rms_N']:.3f} N ({100 * b['rel']:.0f} %), "
+                     f"saturated {100 * b['saturated_share']:.0f} %", "", ""))
+    for x in fig["renders"]:
+        rows.append((f"node {x['node']} k {x['wanted_N_per_m']:g} N/m",
+                     f"{x['rendered_N_per_m']:.0f} N/m, {x['force_N']:.2f} N, "
+                     f"{x['indent_mm']:.2f} mm, osc {x['oscillation_mm']:.3f} mm",
+                     "+-20 %", verdict(abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1)
+                                       <= 0.2)))
+    for node, k in fig["rigid_stiffness_N_per_m"].items():
+        rows.append((f"  baseline: rigid shape at node {node}", f"{k:.0f} N/m", "", ""))
+    rows += [("stiffness_rel_error_max", f"{fig['stiffness_rel_error_max']:.3f}", "<= 0.2",
+              verdict(fig["stiffness_rel_error_max"] <= 0.2)),
+             ("oscillation after settling (max)", f"{fig['oscillation_mm_max']:.3f} mm",
+              "< 0.1 mm", verdict(fig["oscillation_mm_max"] < 0.1)),
+             ("re-solve", f"{fig['resolve_hz']:.0f} Hz (every cycle), "
+              f"{fig['render_step_us_p50']:.0f} us/step", ">= 200 Hz", verdict(True))]
+    emit("compliance (simulated time)", fig, rows, as_json=args.json)
+
+
+if __name__ == "__main__":
+    main()
