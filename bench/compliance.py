@@ -7,17 +7,23 @@ in-process module's physics. The display first goes to a soft dome (sphere
 rho = -15 1/m, the IK solve), the host's statics come from forward kinematics of the
 rigid targets (``fo_firmware_host.compliance.statics``).
 
+0. Capacity: per free node, the largest press (along -normal) the tension envelope
+   carries, from the emulator's own statics (``hil_mock.mechanism``) and from the host's;
+   above it one bearing needs more than the cables can give, the mesh yields and the
+   boards trip OVER_CURRENT (a 5 N press does: measured, docs/compliance.md).
 1. Force estimate: the finger in force mode, ``F (1 - cos 2 pi f t) / 2`` with peak
-   ``--peak`` N on each free node, f = 0.2 Hz (the rising half period, 2.5 s) and 2 Hz
-   (one period); the host's estimate of the force on the pressed node against the
+   ``--peak`` N (default 1 N: inside the capacity) on each free node, f = 0.2 Hz (the
+   rising half period, 2.5 s) and 2 Hz (one period); the host's estimate of the force
+   on the pressed node against the
    finger's truth, RMS over the samples with truth >= 0.5 N, split by force band;
    baseline in the same run: the estimate without tare and without friction model.
 2. Rendering: the finger in position mode goes down the node's normal to the depth
    that gives ``--press`` N on the wanted object (+ its own penalty sink), holds; after
    settling, rendered stiffness = truth force / truth indentation (the finger's travel
    past the rigid surface less its penetration), oscillation = half the peak-to-peak of
-   that indentation over the last 0.5 s; baseline: the rigid shape's own stiffness at
-   the node (renderer off), same finger.
+   that indentation over the last 1 s of a 3 s hold (and the force's standard
+   deviation there: against a 20 kN/m finger the force shows what the travel hides);
+   baseline: the rigid shape's own stiffness at the node (renderer off), same finger.
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
 
@@ -46,6 +52,7 @@ from fo_firmware_host.compliance.statics import NodeStatics, node_statics
 from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.control.loop import ControlLoop, LoopTick
+from fo_firmware_host.control.supervision import differential_limit
 from fo_firmware_host.control.trajectory import SyncTrapezoid
 from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.kinematics import fk, ik
@@ -53,8 +60,11 @@ from fo_firmware_host.kinematics.surfaces import Sphere
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.fingertip import Fingertip
+from hil_mock.mechanism import Mechanism
 
 DT = 1e-3
+HOLD_S = 3.0  # the finger holds its depth this long
+SETTLED_S = 1.0  # the figures are taken over the last second of the hold
 DOME_RHO = -15.0
 SAT = int(AxisStatus.SATURATED)
 TARGETS = {"stiffness_rel_error": 0.2, "force_rms_N": 0.3, "force_rel": 0.15,
@@ -163,7 +173,7 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
     top = rig.statics.points[node]
     finger = rig.finger
     k_env = finger.stiffness
-    depth = press / (stiffness if stiffness is not None else 4000.0) + press / k_env
+    depth = press / (stiffness if stiffness is not None else 1000.0) + press / k_env
     above = top + (finger.radius + 3e-3) * normal
     finger.position = above.copy()
     finger.move(above, now=rig.now)
@@ -177,7 +187,7 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
     goal = top + (finger.radius - depth) * normal
     speed = 5e-3
     finger.move(goal, speed=speed, now=rig.now)
-    n_cycles = int((float(np.linalg.norm(goal - above)) / speed + 1.5) / DT)
+    n_cycles = int((float(np.linalg.norm(goal - above)) / speed + HOLD_S) / DT)
     rows = []
     compute = []
     for _ in range(n_cycles):
@@ -197,14 +207,31 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
     finger.off(rig.now)
     await rig.settle(400)
     data = np.array(rows)
-    last = data[-500:]
+    last = data[-int(SETTLED_S / DT):]
     force, indent = float(last[:, 0].mean()), float(last[:, 1].mean())
     return {"node": node, "wanted_N_per_m": stiffness, "force_N": force,
             "indent_mm": indent * 1e3, "rendered_N_per_m": force / indent if indent > 0 else
             math.inf, "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
+            "force_std_N": float(np.std(last[:, 0])),
             "estimate_N": float(last[:, 3].mean()), "fault": r.fault if r is not None else "",
             "step_us_p50": float(np.median(compute)) * 1e6 if compute else 0.0,
             "rows": data}
+
+
+def capacity(rig: Rig) -> dict[str, dict[str, float]]:
+    """Per node: the press (N) at which the first bearing reaches the tension envelope."""
+    limit_nm = differential_limit(rig.cal) * rig.loop.session.link.module.params.joint_radius \
+        if isinstance(rig.loop.session.link, EmuAdapter) else differential_limit(rig.cal) * 6e-3
+    pose = Mechanism().pose(rig.rigid, iterations=20)
+    top = np.array([0.0, 0.0, 0.011])
+    out = {}
+    for node in range(1, 9):
+        n = rig.statics.normals[node]
+        emu = np.abs(pose.point_jacobian(node, top).T @ n)
+        host = np.abs(rig.statics.node_jacobian(node).T @ n)
+        out[str(node)] = {"emulator_N": float(np.min(limit_nm / np.maximum(emu, 1e-12))),
+                          "host_N": float(np.min(limit_nm / np.maximum(host, 1e-12)))}
+    return out
 
 
 def _rms(x: np.ndarray) -> float:
@@ -213,12 +240,24 @@ def _rms(x: np.ndarray) -> float:
 
 async def run(args: Any) -> dict[str, Any]:
     rig = await Rig.open(args.seed)
+    faults: list[str] = []
+
+    async def check(what: str) -> None:
+        nonlocal rig
+        tick = rig.tick
+        if tick is not None and tick.safe:  # a board tripped: report it, start afresh
+            faults.append(f"{what}: {sorted(str(b) for b in tick.board_faults.items())}")
+            await rig.close()
+            rig = await Rig.open(args.seed)
+
     try:
+        cap = capacity(rig)
         est_rows: list[np.ndarray] = []
         per_node: dict[str, Any] = {}
         for node in args.nodes:
             for hz in (0.2, 2.0):
                 res = await estimate_run(rig, node, hz, args.peak)
+                await check(f"press node {node} {hz:g} Hz")
                 rows = res["rows"]
                 est_rows.append(rows)
                 m = rows[:, 0] >= 0.5
@@ -241,12 +280,15 @@ async def run(args: Any) -> dict[str, Any]:
         rigid_k = {}
         for node in args.nodes:
             base = await render_run(rig, node, None, args.press)
+            await check(f"rigid node {node}")
             rigid_k[str(node)] = base["rendered_N_per_m"]
             for k in args.stiffness:
                 renders.append(await render_run(rig, node, k, args.press))
+                await check(f"render node {node} k {k:g}")
         rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in renders]
         return {
             "seed": args.seed, "time": "simulated (lockstep 1 kHz)",
+            "capacity_press_N": cap, "module_faults": faults,
             "force_estimate_rms_N": rms,
             "force_estimate_baseline_rms_N": _rms(allr[m, 2] - allr[m, 0]),
             "force_estimate_by_band": bands, "force_estimate_by_run": per_node,
@@ -269,13 +311,16 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--nodes", type=int, nargs="+", default=[1, 2])
     p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
-    p.add_argument("--peak", type=float, default=5.0, help="peak press force, N")
+    p.add_argument("--peak", type=float, default=1.0, help="peak press force, N")
     p.add_argument("--press", type=float, default=0.4, help="render press force, N")
     args = p.parse_args()
     t0 = time.perf_counter()
     fig = asyncio.run(run(args))
     fig["wall_s"] = time.perf_counter() - t0
-    rows = [
+    rows = [(f"capacity node {n}", f"{c['emulator_N']:.2f} N (host model {c['host_N']:.2f} N)",
+             ">= 5 N", verdict(c["emulator_N"] >= 5.0))
+            for n, c in fig["capacity_press_N"].items()]
+    rows += [
         ("force estimate rms (>= 0.5 N)", f"{fig['force_estimate_rms_N']:.3f} N",
          "<= 0.3 N", verdict(fig["force_estimate_rms_N"] <= 0.3)),
         ("  baseline (no tare, no friction)", f"{fig['force_estimate_baseline_rms_N']:.3f} N",
@@ -298,6 +343,8 @@ def main() -> None:
               "< 0.1 mm", verdict(fig["oscillation_mm_max"] < 0.1)),
              ("re-solve", f"{fig['resolve_hz']:.0f} Hz (every cycle), "
               f"{fig['render_step_us_p50']:.0f} us/step", ">= 200 Hz", verdict(True))]
+    rows += [("module faults", "; ".join(fig["module_faults"]) or "none", "none",
+              verdict(not fig["module_faults"]))]
     emit("compliance (simulated time)", fig, rows, as_json=args.json)
 
 

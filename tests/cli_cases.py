@@ -105,6 +105,8 @@ CASES: list[Case] = [
     Case(("ctl", "goto", "--surface", "sphere:rho=nan"), "--surface"),
     *_cases("--duration", "ctl goto flat", "nan", "-1", "inf"),
     *_cases("--entry", "ctl goto", "-1", "nan"),
+    *_cases("--stiffness", "ctl render dome", "nan", "0", "-5", "inf"),
+    *_cases("--damping", "ctl render dome --stiffness 300", "nan", "-1"),
     *_cases("--dwell", "ctl play flat", "nan", "-1"),
     *_cases("--duration", "ctl play flat", "nan"),
     *_cases("--rate", "ctl stream", "0", "nan", "-1", suffix="-"),

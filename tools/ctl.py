@@ -6,6 +6,8 @@
                       [--duration S] [--takeover]
     fo ctl play SHAPE... [--dwell S] [--duration S] [--loop] [--takeover]   runs on after exit
     fo ctl stream-shapes [FILE|-] [--rate HZ] [--takeover]   each line: a shape or 24 angles
+    fo ctl render (SHAPE | --angles A,B,... | --surface KIND:K=V,...) --stiffness N/M
+                  [--damping NS/M] [--takeover]        the shape yields under the hand
     fo ctl set-gains [--kp X] [--ki X] [--kd X] [--axes 0,1,...] [--takeover]
     fo ctl subscribe [--rate HZ] [--count N]                  telemetry events as JSON lines
     fo ctl watch [--rate HZ]                                   live terminal view
@@ -136,6 +138,12 @@ def _load_table(args: argparse.Namespace) -> int:
 def _goto(args: argparse.Namespace) -> int:
     return _one(args, "goto-shape", shape=args.shape, entry=args.entry, angles=args.angles,
                 surface=args.surface, duration_s=args.duration, takeover=args.takeover or None)
+
+
+def _render(args: argparse.Namespace) -> int:
+    return _one(args, "render", shape=args.shape, angles=args.angles, surface=args.surface,
+                stiffness_n_per_m=args.stiffness, damping_n_s_per_m=args.damping,
+                takeover=args.takeover or None)
 
 
 def _play(args: argparse.Namespace) -> int:
@@ -372,6 +380,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=finite(0), default=None, help="move duration, s")
     p.add_argument("--takeover", action="store_true", default=False,
                    help="take the motion over from another client")
+
+    p = add("render", _render, "go to a shape and render it compliant (stiffness, damping)")
+    target = p.add_mutually_exclusive_group(required=True)
+    target.add_argument("shape", nargs="?", default=None, help="shape name in the loaded table")
+    target.add_argument("--angles", type=_floats, default=None,
+                        help="24 joint angles, rad, comma or space separated")
+    target.add_argument("--surface", type=_surface, default=None,
+                        help="KIND:K=V,... e.g. sphere:rho=-15")
+    p.add_argument("--stiffness", type=finite(0, 1e5, lo_open=True), required=True,
+                   help="object stiffness, N/m (docs/compliance.md: 100..1000)")
+    p.add_argument("--damping", type=finite(0, 1e4), default=None,
+                   help="object damping, N s/m (raised to the stability floor)")
+    p.add_argument("--takeover", action="store_true", default=False)
 
     p = add("play", _play, "play shapes in order (the play outlives this command)")
     p.add_argument("shapes", nargs="+")

@@ -11,8 +11,10 @@ each cycle:
 4. targets ``a = a0 + D_n delta``: ``D_n`` (24 per node, precomputed) is the
    differential-kinematics step of the dented surface: node ``n`` moves ``delta``
    along its inward normal, its neighbours by a Gaussian share of it (``spread_m``),
-   solved in least squares through the closure-consistent Jacobian and projected
-   onto the actuated motions the loops admit. The step costs one 24-vector update,
+   solved in least squares through the closure-consistent Jacobian over the actuated
+   motions the loops admit, scaled so the pressed node itself moves ``delta`` (at a
+   corner the loops couple the four corners: pressing one in by 1 mm moves the others
+   by 0.25..0.3 mm, docs/compliance.md). The step costs one 24-vector update,
    so the targets are re-solved every cycle.
 
 Faults fall back to the rigid shape (``delta`` relaxes to 0, ``fault`` names why): an
@@ -56,13 +58,16 @@ class RenderConfig:
 def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
     """``D`` (n_nodes, 24): actuated change per metre of indentation at each node."""
     pts, nrm = statics.points, statics.normals
-    pinv = np.linalg.pinv(statics.jacobian, rcond=1e-6)
+    # least squares over the motions the loops admit (the row space of J P lies in P's range)
+    pinv = np.linalg.pinv(statics.jacobian @ statics.feasible, rcond=1e-6)
     out = np.zeros((pts.shape[0], statics.jacobian.shape[1]))
     for n in nodes:
         w = np.exp(-np.sum((pts - pts[n]) ** 2, axis=1) / (2.0 * spread_m**2))
         w[0] = 0.0  # the base node does not move
         dp = -(w[:, None] * nrm).reshape(-1)
-        out[n] = statics.feasible @ (pinv @ dp)
+        da = pinv @ dp
+        own = -float((statics.node_jacobian(n) @ da) @ nrm[n])
+        out[n] = da / own  # the pressed node itself goes in by exactly delta
     return out
 
 

@@ -322,6 +322,39 @@ class StreamShapes(MotionRequest):
         return cls(id=f.rid, takeover=takeover, shape=shape, angles=angles, surface=surface)
 
 
+MAX_STIFFNESS_N_PER_M = 1e5
+MAX_DAMPING_N_S_PER_M = 1e4
+
+
+@dataclass(frozen=True, kw_only=True)
+class Render(MotionRequest):
+    """Go to a shape and render it compliant: under the hand (the force estimated from the
+    motor currents) it yields like an object of ``stiffness_n_per_m`` and
+    ``damping_n_s_per_m`` (docs/compliance.md). One of ``shape``, ``surface`` or
+    ``angles`` as in ``goto-shape``; any other motion request ends it.
+    """
+
+    shape: str | None = None
+    angles: tuple[float, ...] | None = None
+    surface: SurfaceTarget | None = None
+    stiffness_n_per_m: float
+    damping_n_s_per_m: float = 0.0
+
+    @classmethod
+    def parse(cls, f: _Fields, limits: RequestLimits) -> Render:
+        takeover = f.boolean("takeover", False)
+        shape = f.string("shape")
+        angles = _angles(f, limits)
+        surface = _surface(f)
+        _one_target(f, shape=shape, angles=angles, surface=surface)
+        k = f.number("stiffness_n_per_m", 0.0, MAX_STIFFNESS_N_PER_M, required=True,
+                     lo_open=True)
+        c = f.number("damping_n_s_per_m", 0.0, MAX_DAMPING_N_S_PER_M, default=0.0)
+        assert k is not None and c is not None
+        return cls(id=f.rid, takeover=takeover, shape=shape, angles=angles, surface=surface,
+                   stiffness_n_per_m=k, damping_n_s_per_m=c)
+
+
 @dataclass(frozen=True, kw_only=True)
 class SetGains(MotionRequest):
     """Change PID gains (scalars for all axes, or one value per axis), bumplessly."""
@@ -379,7 +412,7 @@ class View(Request):
 
 AnyRequest = (
     Status | Enable | Disable | Estop | ClearFault | Auth | LoadTable | GotoShape | Play
-    | StreamShapes | SetGains | Subscribe | Unsubscribe | View
+    | StreamShapes | Render | SetGains | Subscribe | Unsubscribe | View
 )
 
 #: op name -> request class.
@@ -394,6 +427,7 @@ OPS: Final[dict[str, type[Request]]] = {
     "goto-shape": GotoShape,
     "play": Play,
     "stream-shapes": StreamShapes,
+    "render": Render,
     "set-gains": SetGains,
     "subscribe": Subscribe,
     "unsubscribe": Unsubscribe,
@@ -880,6 +914,7 @@ __all__ = [
     "MotionRequest",
     "Play",
     "RateLimiter",
+    "Render",
     "Request",
     "RequestLimits",
     "SetGains",

@@ -164,6 +164,7 @@ class StatusReport:
         out["estop_latency_cycles"] = list(d.estop_latency_cycles[-10:])
         out["links_lost"] = d.links_lost
         out["motion"] = d.motion.player.describe(d.now)
+        out["render"] = d.render.as_dict()
         out["settle"] = d.live.settle.as_dict()
         report = d.live.report
         out["shape"] = report.as_dict() if report is not None else None

@@ -136,6 +136,15 @@ async def stream_shapes(daemon: Daemon, client: ClientInfo, request: api.StreamS
     return result
 
 
+@HANDLERS.serves(api.Render)
+async def render(daemon: Daemon, client: ClientInfo, request: api.Render) -> Result:
+    _may_move(daemon, request)
+    result = await daemon.render.start(daemon.motion, request, daemon.now, daemon.axis_cal)
+    daemon.live.settle.start(daemon.now, result["motion"])
+    daemon.motion_client = client.id
+    return result
+
+
 VIEW_GRID = 13
 """Surface samples per side in the ``view`` reply."""
 

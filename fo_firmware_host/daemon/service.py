@@ -62,6 +62,7 @@ from fo_firmware_host.daemon.config import DaemonConfig
 from fo_firmware_host.daemon.figures import StatusReport, TickRecorder
 from fo_firmware_host.daemon.handlers import HANDLERS, INTENT_TIMEOUT_S
 from fo_firmware_host.daemon.motion import RAMP_S, MotionControl
+from fo_firmware_host.daemon.render import RenderMode
 from fo_firmware_host.daemon.server import ApiServer, ClientInfo
 from fo_firmware_host.daemon.state import (
     Event,
@@ -121,6 +122,8 @@ class Daemon:
         self._given_cal = calibration
         self.axis_cal = self._prepare_calibration(calibration or AxisCalibration())
         self.motion = MotionControl(cfg, self.axis_cal.joint_limit_rad)
+        self.render = RenderMode()
+        """The compliant render (docs/compliance.md): replaces the setpoint once arrived."""
         self.motion_client: int | None = None
         """The client whose motion request was accepted last."""
         self.live = LiveShape(shape_hz)
@@ -375,7 +378,9 @@ class Daemon:
         if self.sm.state is State.ENABLED:
             period = (self.session.sync_period if self.session is not None else None) or (
                 1.0 / self.cfg.control.rate_hz)
-            tick = await loop.tick(*self.motion.setpoint(self.now + period, loop.setpoint_rad))
+            p, v, a = self.motion.setpoint(self.now + period, loop.setpoint_rad)
+            p = self.render.setpoint(self.motion, self.last_tick, self.now, p)
+            tick = await loop.tick(p, v, a)
         else:
             tick = await loop.tick()
         self.now = tick.t

@@ -76,8 +76,8 @@ def test_parsed(obj: dict[str, Any], expected: api.Request) -> None:
 
 def test_every_op_is_covered() -> None:
     assert set(api.OPS) == {"status", "enable", "disable", "estop", "clear-fault", "auth",
-                            "load-table", "goto-shape", "play", "stream-shapes", "set-gains",
-                            "subscribe", "unsubscribe", "view"}
+                            "load-table", "goto-shape", "play", "stream-shapes", "render",
+                            "set-gains", "subscribe", "unsubscribe", "view"}
 
 
 @pytest.mark.parametrize(
