@@ -53,7 +53,7 @@ def test_estimator_takes_off_the_friction_of_the_motion() -> None:
 
 
 def test_admittance_settles_at_force_over_stiffness() -> None:
-    adm = Admittance(ObjectSpec(300.0, 5.0))
+    adm = Admittance(ObjectSpec(300.0, 30.0, min_damping_n_s_per_m=30.0))  # tau 0.1 s
     for _ in range(2000):
         adm.step(0.6, 1e-3)
     assert adm.delta == pytest.approx(0.6 / 300.0, rel=1e-3)  # 10 time constants
@@ -79,7 +79,8 @@ def test_admittance_refuses_a_bad_stiffness() -> None:
 
 def _renderer(dome: tuple[np.ndarray, NodeStatics], k: float = 300.0) -> CompliantRenderer:
     rigid, st = dome
-    return CompliantRenderer(rigid, st, ObjectSpec(k), AxisCalibration())
+    return CompliantRenderer(rigid, st, ObjectSpec(k, min_damping_n_s_per_m=30.0),
+                             AxisCalibration())
 
 
 def _press_current(st: NodeStatics, node: int, force_n: float) -> np.ndarray:
