@@ -26,6 +26,10 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    baseline: the rigid shape's own stiffness at the node (renderer off), same finger.
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
+                               [--peak 1] [--press 0.4]
+
+The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
+about 3-5 ms of CPU per simulated ms: node 1 alone takes ~4 min on a loaded machine.
 
 This bench may import hil_mock; fo_firmware_host never does.
 """
@@ -309,7 +313,8 @@ async def run(args: Any) -> dict[str, Any]:
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--nodes", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--nodes", type=int, nargs="+", default=[1],
+                   help="free nodes 1..8 (each adds ~1.5 min on a loaded machine)")
     p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
     p.add_argument("--peak", type=float, default=1.0, help="peak press force, N")
     p.add_argument("--press", type=float, default=0.4, help="render press force, N")
