@@ -50,96 +50,19 @@ from typing import Any
 import numpy as np
 
 from bench._report import emit, parser, verdict
-from fo_firmware_host.compliance.admittance import ObjectSpec
-from fo_firmware_host.compliance.render import CompliantRenderer
-from fo_firmware_host.compliance.statics import NodeStatics, node_statics
-from fo_firmware_host.control.axis_model import AxisCalibration
-from fo_firmware_host.control.controller import AxisController, AxisStatus
-from fo_firmware_host.control.loop import ControlLoop, LoopTick
 from fo_firmware_host.control.supervision import differential_limit
-from fo_firmware_host.control.trajectory import SyncTrapezoid
-from fo_firmware_host.emulated import base_calibration
-from fo_firmware_host.kinematics import fk, ik
-from fo_firmware_host.kinematics.surfaces import Sphere
 from fo_firmware_host.link.emu import EmuAdapter
-from fo_firmware_host.session import ModuleSession
-from hil_mock.fingertip import Fingertip
 from hil_mock.mechanism import Mechanism
+from tools.touch import DT, SAT, Rig, render_run, renderer
 
-DT = 1e-3
-HOLD_S = 3.0  # the finger holds its depth this long
-SETTLED_S = 1.0  # the figures are taken over the last second of the hold
-DOME_RHO = -15.0
-SAT = int(AxisStatus.SATURATED)
 TARGETS = {"stiffness_rel_error": 0.2, "force_rms_N": 0.3, "force_rel": 0.15,
            "oscillation_mm": 0.1}
 
 
-def truth_calibration(params: Any) -> AxisCalibration:
-    """Drive constants and the sliding friction from the plant's truth (a perfect
-    ``fo calibrate``: the same values ``emulated.calibration_from_truth`` writes)."""
-    cal = base_calibration(params)
-    s = -np.log1p(-params.friction_frac)
-    cal.coulomb_pos_n[:] = 2.0 * params.pretension * np.tanh(s)
-    cal.coulomb_neg_n[:] = cal.coulomb_pos_n
-    cal.pretension_n[:] = params.pretension
-    return cal
-
-
-class Rig:
-    """The loop on a lockstep module with the emulator's fingertip, at the dome."""
-
-    def __init__(self, loop: ControlLoop, finger: Fingertip, cal: AxisCalibration,
-                 rigid: np.ndarray, statics: NodeStatics) -> None:
-        self.loop, self.finger, self.cal = loop, finger, cal
-        self.rigid, self.statics = rigid, statics
-        self.tick: LoopTick | None = None
-
-    @classmethod
-    async def open(cls, seed: int) -> Rig:
-        session = await ModuleSession.open(f"emu://?seed={seed}", boards=range(1, 7))
-        assert isinstance(session.link, EmuAdapter)
-        module = session.link.module
-        finger = Fingertip(module.plant)
-        module.physics_step = finger.step
-        cal = truth_calibration(module.params)
-        loop = ControlLoop(session, AxisController(cal))
-        sol = ik.solve(Sphere(DOME_RHO), ko=0.1)
-        rigid = sol.actuated
-        statics = node_statics(fk.forward(rigid).q)
-        rig = cls(loop, finger, cal, rigid, statics)
-        await loop.start()
-        traj = SyncTrapezoid(1.0, 5.0, loop.measured_rad)
-        traj.move_to(rigid, 0.0)
-        for k in range(800):
-            await rig.step(*traj.sample((k + 1) * DT))
-        return rig
-
-    @property
-    def now(self) -> float:
-        assert isinstance(self.loop.session.link, EmuAdapter)
-        return float(self.loop.session.link.module.t)
-
-    async def step(self, target: np.ndarray | None = None, *rest: np.ndarray) -> LoopTick:
-        self.tick = await self.loop.tick(target, *rest)
-        return self.tick
-
-    async def settle(self, cycles: int) -> None:
-        for _ in range(cycles):
-            await self.step(self.rigid)
-
-    async def close(self) -> None:
-        await self.loop.session.close()
-
-
-def _renderer(rig: Rig, stiffness: float) -> CompliantRenderer:
-    return CompliantRenderer(rig.rigid, rig.statics, ObjectSpec(stiffness), rig.cal)
-
-
 async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str, Any]:
     """One force-mode press; per sample (truth, estimate, baseline estimate)."""
-    r = _renderer(rig, 1e9)  # an object this stiff does not yield: the rigid shape
-    base = _renderer(rig, 1e9)
+    r = renderer(rig, 1e9)  # an object this stiff does not yield: the rigid shape
+    base = renderer(rig, 1e9)
     base.estimator.config = type(base.estimator.config)(friction_scale=0.0)
     tick = rig.tick
     assert tick is not None
@@ -167,59 +90,6 @@ async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str,
     rig.finger.off(rig.now)
     await rig.settle(300)
     return {"rows": np.array(rows, dtype=float), "wall_s": wall, "cycles": n_cycles}
-
-
-async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
-                     ) -> dict[str, Any]:
-    """Position-mode finger down ``node``'s normal onto the object (None: rigid)."""
-    r = _renderer(rig, stiffness) if stiffness is not None else None
-    normal = rig.statics.normals[node]
-    top = rig.statics.points[node]
-    finger = rig.finger
-    k_env = finger.stiffness
-    depth = press / (stiffness if stiffness is not None else 1000.0) + press / k_env
-    above = top + (finger.radius + 3e-3) * normal
-    finger.position = above.copy()
-    finger.move(above, now=rig.now)
-    tick = rig.tick
-    assert tick is not None
-    if r is not None:
-        for _ in range(100):
-            tick = await rig.step(rig.rigid)
-            r.estimator.update(tick.measured_current_a, np.zeros(24), DT)
-        r.tare()
-    goal = top + (finger.radius - depth) * normal
-    speed = 5e-3
-    finger.move(goal, speed=speed, now=rig.now)
-    n_cycles = int((float(np.linalg.norm(goal - above)) / speed + HOLD_S) / DT)
-    rows = []
-    compute = []
-    for _ in range(n_cycles):
-        if r is not None:
-            t0 = time.perf_counter()
-            target = r.step(tick.measured_current_a, (tick.status & SAT) != 0, DT)
-            compute.append(time.perf_counter() - t0)
-        else:
-            target = rig.rigid
-        tick = await rig.step(target)
-        c = finger.contact
-        travel = float((top - (finger.position - finger.radius * normal)) @ normal)
-        indent = travel - c.indentation
-        rows.append((float(-c.force @ normal), indent,
-                     r.admittance.delta if r is not None else 0.0,
-                     r.state.press_n if r is not None else 0.0))
-    finger.off(rig.now)
-    await rig.settle(400)
-    data = np.array(rows)
-    last = data[-int(SETTLED_S / DT):]
-    force, indent = float(last[:, 0].mean()), float(last[:, 1].mean())
-    return {"node": node, "wanted_N_per_m": stiffness, "force_N": force,
-            "indent_mm": indent * 1e3, "rendered_N_per_m": force / indent if indent > 0 else
-            math.inf, "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
-            "force_std_N": float(np.std(last[:, 0])),
-            "estimate_N": float(last[:, 3].mean()), "fault": r.fault if r is not None else "",
-            "step_us_p50": float(np.median(compute)) * 1e6 if compute else 0.0,
-            "rows": data}
 
 
 def capacity(rig: Rig) -> dict[str, dict[str, float]]:

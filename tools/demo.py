@@ -2,6 +2,7 @@
 
     fo demo [--seed 1] [--out DIR] [--shapes flat,bowl,...] [--shipped-calibration]
             [--lockstep] [--faults SPEC] [--json]
+    fo demo --touch [--stiffness 300] [--seed 1] [--out DIR] [--json]   (tools/touch.py)
 
 What it does, step by step (each step prints one line):
 
@@ -387,6 +388,10 @@ def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.touch:
+        from tools.touch import run_touch
+
+        return run_touch(args)
     if args.make_calibration:
         return _make_calibration(args)
     t_start = time.monotonic()
@@ -490,6 +495,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="inject emulator faults (as `fo emulate --faults`), e.g. "
                              "'silence=3@2-9': see how a fault is reported")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
+    parser.add_argument("--touch", action="store_true",
+                        help="the fingertip presses a compliant dome (simulated time): "
+                             "rendered against wanted stiffness, DIR/touch.png")
+    parser.add_argument("--stiffness", type=finite(0, 1e5, lo_open=True), default=300.0,
+                        help="--touch: the dome's wanted stiffness, N/m (default 300)")
     parser.add_argument("--make-calibration", type=output_file, metavar="FILE",
                         help=argparse.SUPPRESS)
     parser.set_defaults(func=_run)

@@ -203,6 +203,7 @@ class StatusReport:
             "link_errors": link_errors(link_figures(session.stats)) if session else 0,
             "telemetry_dropped": d.telemetry.dropped if d.telemetry is not None else 0,
             "motion": d.motion.player.describe(d.now),
+            "render": d.render.as_dict(),
         }
         report = d.live.report
         if report is not None:

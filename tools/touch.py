@@ -1,0 +1,233 @@
+"""`fo demo --touch`: the emulator's fingertip presses a soft dome the host renders compliant.
+
+    fo demo --touch [--stiffness 300] [--seed 1] [--out DIR] [--json]
+
+Simulated time (lockstep 1 kHz through the wire: ``ControlLoop`` over a
+``ModuleSession`` on ``emu://?seed=S``), the emulator's own virtual fingertip
+(``hil_mock.fingertip``) hooked into the in-process module's physics. The display goes to
+a dome (sphere rho = -15 1/m, a cold IK solve); the host renders it with the wanted
+stiffness (``fo_firmware_host.compliance``); the finger, in position mode, goes down
+node 1's normal to the depth that gives 0.4 N on the wanted object and holds. It prints
+the wanted and the rendered stiffness (truth force over truth indentation, settled) and
+writes ``DIR/touch.png``: force against indentation, wanted and rendered. The rig
+(:class:`Rig`, :func:`render_run`) is shared with ``bench/compliance.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fo_firmware_host import strict_json
+from fo_firmware_host.compliance.admittance import ObjectSpec
+from fo_firmware_host.compliance.render import CompliantRenderer
+from fo_firmware_host.compliance.statics import NodeStatics, node_statics
+from fo_firmware_host.control.axis_model import AxisCalibration
+from fo_firmware_host.control.controller import AxisController, AxisStatus
+from fo_firmware_host.control.loop import ControlLoop, LoopTick
+from fo_firmware_host.control.trajectory import SyncTrapezoid
+from fo_firmware_host.emulated import base_calibration
+from fo_firmware_host.kinematics import fk, ik
+from fo_firmware_host.kinematics.surfaces import Sphere
+from fo_firmware_host.link.emu import EmuAdapter
+from fo_firmware_host.session import ModuleSession
+from hil_mock.fingertip import Fingertip
+
+DT = 1e-3
+HOLD_S = 3.0  # the finger holds its depth this long
+SETTLED_S = 1.0  # the figures are taken over the last second of the hold
+DOME_RHO = -15.0
+SAT = int(AxisStatus.SATURATED)
+TOUCH_NODE = 1
+TOUCH_PRESS_N = 0.4
+
+
+def truth_calibration(params: Any) -> AxisCalibration:
+    """Drive constants and the sliding friction from the plant's truth (a perfect
+    ``fo calibrate``: the same values ``emulated.calibration_from_truth`` writes)."""
+    cal = base_calibration(params)
+    s = -np.log1p(-params.friction_frac)
+    cal.coulomb_pos_n[:] = 2.0 * params.pretension * np.tanh(s)
+    cal.coulomb_neg_n[:] = cal.coulomb_pos_n
+    cal.pretension_n[:] = params.pretension
+    return cal
+
+
+class Rig:
+    """The loop on a lockstep module with the emulator's fingertip, at the dome."""
+
+    def __init__(self, loop: ControlLoop, finger: Fingertip, cal: AxisCalibration,
+                 rigid: np.ndarray, statics: NodeStatics) -> None:
+        self.loop, self.finger, self.cal = loop, finger, cal
+        self.rigid, self.statics = rigid, statics
+        self.tick: LoopTick | None = None
+
+    @classmethod
+    async def open(cls, seed: int) -> Rig:
+        session = await ModuleSession.open(f"emu://?seed={seed}", boards=range(1, 7))
+        assert isinstance(session.link, EmuAdapter)
+        module = session.link.module
+        finger = Fingertip(module.plant)
+        module.physics_step = finger.step
+        cal = truth_calibration(module.params)
+        loop = ControlLoop(session, AxisController(cal))
+        sol = ik.solve(Sphere(DOME_RHO), ko=0.1)
+        rigid = sol.actuated
+        statics = node_statics(fk.forward(rigid).q)
+        rig = cls(loop, finger, cal, rigid, statics)
+        await loop.start()
+        traj = SyncTrapezoid(1.0, 5.0, loop.measured_rad)
+        traj.move_to(rigid, 0.0)
+        for k in range(800):
+            await rig.step(*traj.sample((k + 1) * DT))
+        return rig
+
+    @property
+    def now(self) -> float:
+        assert isinstance(self.loop.session.link, EmuAdapter)
+        return float(self.loop.session.link.module.t)
+
+    async def step(self, target: np.ndarray | None = None, *rest: np.ndarray) -> LoopTick:
+        self.tick = await self.loop.tick(target, *rest)
+        return self.tick
+
+    async def settle(self, cycles: int) -> None:
+        for _ in range(cycles):
+            await self.step(self.rigid)
+
+    async def close(self) -> None:
+        await self.loop.session.close()
+
+
+def renderer(rig: Rig, stiffness: float) -> CompliantRenderer:
+    """A renderer of ``stiffness`` around the rig's dome."""
+    return CompliantRenderer(rig.rigid, rig.statics, ObjectSpec(stiffness), rig.cal)
+
+
+async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
+                     ) -> dict[str, Any]:
+    """Position-mode finger down ``node``'s normal onto the object (None: rigid)."""
+    r = renderer(rig, stiffness) if stiffness is not None else None
+    normal = rig.statics.normals[node]
+    top = rig.statics.points[node]
+    finger = rig.finger
+    k_env = finger.stiffness
+    depth = press / (stiffness if stiffness is not None else 1000.0) + press / k_env
+    above = top + (finger.radius + 3e-3) * normal
+    finger.position = above.copy()
+    finger.move(above, now=rig.now)
+    tick = rig.tick
+    assert tick is not None
+    if r is not None:
+        for _ in range(100):
+            tick = await rig.step(rig.rigid)
+            r.estimator.update(tick.measured_current_a, np.zeros(24), DT)
+        r.tare()
+    goal = top + (finger.radius - depth) * normal
+    speed = 5e-3
+    finger.move(goal, speed=speed, now=rig.now)
+    n_cycles = int((float(np.linalg.norm(goal - above)) / speed + HOLD_S) / DT)
+    rows = []
+    compute = []
+    for _ in range(n_cycles):
+        if r is not None:
+            t0 = time.perf_counter()
+            target = r.step(tick.measured_current_a, (tick.status & SAT) != 0, DT)
+            compute.append(time.perf_counter() - t0)
+        else:
+            target = rig.rigid
+        tick = await rig.step(target)
+        c = finger.contact
+        travel = float((top - (finger.position - finger.radius * normal)) @ normal)
+        indent = travel - c.indentation
+        rows.append((float(-c.force @ normal), indent,
+                     r.admittance.delta if r is not None else 0.0,
+                     r.state.press_n if r is not None else 0.0))
+    finger.off(rig.now)
+    await rig.settle(400)
+    data = np.array(rows)
+    last = data[-int(SETTLED_S / DT):]
+    force, indent = float(last[:, 0].mean()), float(last[:, 1].mean())
+    return {"node": node, "wanted_N_per_m": stiffness, "force_N": force,
+            "indent_mm": indent * 1e3, "rendered_N_per_m": force / indent if indent > 0 else
+            math.inf, "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
+            "force_std_N": float(np.std(last[:, 0])),
+            "estimate_N": float(last[:, 3].mean()), "fault": r.fault if r is not None else "",
+            "step_us_p50": float(np.median(compute)) * 1e6 if compute else 0.0,
+            "rows": data}
+
+
+def _plot(run: dict[str, Any], path: Path) -> Path:
+    from fo_firmware_host.extras import requires_extra
+
+    with requires_extra("plot"):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from matplotlib.figure import Figure
+    rows = run["rows"]
+    fig = Figure(figsize=(6.0, 4.5))
+    ax = fig.add_subplot(1, 1, 1)
+    indent = rows[:, 1] * 1e3
+    ax.plot(indent, rows[:, 0], color="crimson", lw=0.8, label="rendered (truth force)")
+    d = np.linspace(0.0, max(float(indent.max()), 1e-3), 20)
+    k = run["wanted_N_per_m"]
+    ax.plot(d, k * d * 1e-3, "k--", label=f"wanted {k:g} N/m")
+    kr = run["rendered_N_per_m"]
+    ax.plot(d, kr * d * 1e-3, color="tab:blue", lw=1.2,
+            label=f"rendered {kr:.0f} N/m (settled)")
+    ax.set_xlabel("indentation (mm)")
+    ax.set_ylabel("force (N)")
+    ax.set_xlim(left=0.0)
+    ax.set_ylim(bottom=0.0)
+    ax.legend(fontsize=8)
+    ax.set_title(f"fo demo --touch: node {run['node']} of a dome, finger in position mode",
+                 fontsize=10)
+    fig.savefig(path, dpi=90)
+    return path
+
+
+async def _touch(seed: int, stiffness: float) -> dict[str, Any]:
+    rig = await Rig.open(seed)
+    try:
+        return await render_run(rig, TOUCH_NODE, stiffness, TOUCH_PRESS_N)
+    finally:
+        await rig.close()
+
+
+def run_touch(args: argparse.Namespace) -> int:
+    """``fo demo --touch``: print rendered against wanted stiffness, write the picture."""
+    t0 = time.monotonic()
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fo-touch-"))
+    out.mkdir(parents=True, exist_ok=True)
+    result = asyncio.run(_touch(args.seed, args.stiffness))
+    summary = {k: v for k, v in result.items() if k != "rows"}
+    summary["time"] = "simulated (lockstep 1 kHz)"
+    summary["rel_error"] = result["rendered_N_per_m"] / args.stiffness - 1.0
+    try:
+        summary["png"] = str(_plot(result, out / "touch.png"))
+    except ImportError as exc:
+        summary["png"] = None
+        if not args.json:
+            print(f"no picture: {exc} (pip install the [plot] extra)")
+    summary["wall_s"] = time.monotonic() - t0
+    if args.json:
+        print(strict_json.dumps(summary))
+    else:
+        print(f"touch: node {summary['node']} of a dome (simulated time), wanted "
+              f"{args.stiffness:g} N/m, rendered {summary['rendered_N_per_m']:.0f} N/m "
+              f"({100 * summary['rel_error']:+.0f} %): {summary['force_N']:.2f} N at "
+              f"{summary['indent_mm']:.2f} mm, oscillation {summary['oscillation_mm']:.3f} mm")
+        if summary["png"]:
+            print(f"picture: {summary['png']}")
+    return 0 if math.isfinite(summary["rendered_N_per_m"]) and not summary["fault"] else 1
+
+
+__all__ = ["DOME_RHO", "DT", "Rig", "render_run", "run_touch", "truth_calibration"]
