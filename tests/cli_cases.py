@@ -120,6 +120,7 @@ CASES: list[Case] = [
     *_cases("--rate", "ctl watch", "inf"),
     # fo demo
     *_cases("--seed", "demo", "-1"),
+    *_cases("--stiffness", "demo --touch", "nan", "0", "-1", "inf"),
     *_cases("--sync-hz", "demo", "nan", "0", "-5", "1e9"),
     *_cases("--out", "demo", "{file}", "/proc/demo", "{fifo}"),
     # fo calibrate
