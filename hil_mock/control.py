@@ -7,8 +7,9 @@ that holds a ``=`` and no command word is a fault spec (``drop=0.01``), so the
 grammar of ``--faults`` works as it is. The full list is in docs/emulator.md.
 
 * :class:`Control` is the pure core: ``handle(line) -> dict``. Commands live in
-  one table (``Control.commands``, name -> handler); a new command (a scenario,
-  e.g. a virtual fingertip) is one handler added with :meth:`Control.register`.
+  one table (``Control.commands``, name -> handler); a new command is one handler
+  added with :meth:`Control.register` (``finger``, the virtual fingertip, is one:
+  :func:`parse_finger` is its grammar, ``Control.finger`` the finger it steers).
   It runs in the server's event loop, so it may touch the module freely.
 * :func:`serve_control` is the asyncio edge (``asyncio.start_unix_server``):
   lines in, answers out, bounded line length, the socket file removed at the end.
@@ -33,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from hil_mock.faults import FaultInjector
-from hil_mock.fingertip import DEFAULT_SPEED, MAX_FORCE, Fingertip
+from hil_mock.fingertip import DEFAULT_SPEED, Fingertip, check_press, check_speed
 from hil_mock.module import MotorModule
 from protocol.errors import FOError
 
@@ -149,7 +150,8 @@ class FingerCommand:
 
 
 def parse_finger(text: str) -> FingerCommand:
-    """``off`` / ``press ...`` / ``move ...`` -> a :class:`FingerCommand` (ValueError if bad)."""
+    """``off`` / ``press ...`` / ``move ...`` -> a :class:`FingerCommand` (ControlError,
+    one line, if bad)."""
     words = text.split()
     if not words or words[0] not in _FINGER_KEYS:
         raise ControlError(f"finger {text!r}: expected {FINGER_USAGE}")
@@ -173,19 +175,14 @@ def parse_finger(text: str) -> FingerCommand:
     missing = sorted(need - values.keys())
     if missing:
         raise ControlError(f"finger {action}: missing {', '.join(k + '=' for k in missing)}")
-    if action == "press":
-        node = values["node"]
-        if node != int(node) or not 1 <= node <= 8:
-            raise ControlError(f"finger press: node={node:g}: the free nodes are 1..8 "
-                               f"(0 is the fixed base)")
-        if not 0.0 <= values["force"] <= MAX_FORCE:
-            raise ControlError(f"finger press: force={values['force']:g} outside "
-                               f"0..{MAX_FORCE:g} N")
-        for key in ("hz", "ramp"):
-            if values.get(key, 0.0) < 0.0:
-                raise ControlError(f"finger press: {key}={values[key]:g} is negative")
-    if action == "move" and values.get("speed", 1.0) <= 0.0:
-        raise ControlError(f"finger move: speed={values['speed']:g} must be > 0 mm/s")
+    try:
+        if action == "press":
+            check_press(values["node"], values["force"], values.get("hz", 0.0),
+                        values.get("ramp", 0.0))
+        elif action == "move":
+            check_speed(values.get("speed", 1.0))
+    except ValueError as exc:
+        raise ControlError(f"finger {action}: {exc}") from None
     return FingerCommand(action, values)
 
 

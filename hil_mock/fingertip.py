@@ -18,21 +18,26 @@ modes, switched by :meth:`Fingertip.press`, :meth:`Fingertip.move`, :meth:`Finge
 
 The statics come from :class:`hil_mock.mechanism.Mechanism` (the emulator's own
 model): a force ``F`` at a point of node n loads the joints with ``tau = J^T F``,
-handed to the plant through ``Plant.set_external_torque``. The pose and its Jacobian
-are refreshed every ``pose_dt`` (20 ms) while the finger is on; in between, node points
+handed to the plant through ``Plant.set_external_torque``. The rods' roll and length
+are fitted to the joint angles when the finger comes on (from off) and held while it
+is on; the pose and its Jacobian are refreshed every ``pose_dt`` (20 ms) (every
+200 ms while a moving sphere is over 10 mm from every node); in between, node points
 move linearly with the joint angles (``p = p0 + J (q - q0)``).
 
-The penalty spring is much stiffer than the joints behind a node (~1 g of joint
-inertia reflected to a node): one force per 1 ms physics tick would be unstable, so in
-contact the tick is cut into substeps short enough for the contact mode
-(``omega h <= 0.5``), each with its own force. Nothing here draws random numbers or
-reads a clock: a lockstep run stays reproducible.
+The penalty spring is much stiffer than the joints behind a node (a few grams of joint
+inertia reflected to a node): an explicit force held over a 1 ms physics tick would be
+unstable (``omega dt`` ~ 2..5). So the force for each tick is implicit (backward Euler
+of the spring and damper against the node's effective mass, the plant's other forces on
+the node estimated from its last tick, :meth:`Fingertip._contact`): one plant step per
+tick, stable for any stiffness, exactly ``k d`` at rest. Nothing here draws random
+numbers or reads a clock: a lockstep run stays reproducible.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,16 +57,34 @@ DEFAULT_SPEED = 10e-3  # move speed [m/s]
 #: where the sphere waits before its first move: 40 mm above the base node's top
 PARK = np.array([0.0, 0.0, 0.5 * NODE_HEIGHT + 40e-3])
 MAX_FORCE = 20.0  # largest force a press may ask for [N]
-MAX_SUBSTEPS = 32
 RECORD_DT = 0.01  # track row interval while recording [s]
 MAX_RECORDS = 100_000  # track rows kept (the oldest go first)
 #: columns of the recorded track (``--truth FILE``'s "finger" section)
 TRACK_COLUMNS = ("t", "mode", "x_mm", "y_mm", "z_mm", "fx_N", "fy_N", "fz_N", "node",
                  "indentation_mm")
-_OMEGA_H = 0.5
+_FAR = 10e-3  # this far from every node, the pose is refreshed only every _FAR_POSE_DT
+_FAR_POSE_DT = 0.2
 _TOP = np.array([0.0, 0.0, 0.5 * NODE_HEIGHT])  # surface point in a node's frame
 _HALF_W = 0.5 * NODE_WIDTH
 _UP = np.array([0.0, 0.0, 1.0])
+
+
+def check_press(node: float, force: float, hz: float, ramp: float) -> None:
+    """ValueError (one line, ``key=value`` named) unless these make a press."""
+    if node != int(node) or not 1 <= node < N_NODES:
+        raise ValueError(f"node={node:g}: the free nodes are 1..{N_NODES - 1} "
+                         f"(0 is the fixed base)")
+    if not 0.0 <= force <= MAX_FORCE:
+        raise ValueError(f"force={force:g} outside 0..{MAX_FORCE:g} N")
+    for key, value in (("hz", hz), ("ramp", ramp)):
+        if not value >= 0.0:
+            raise ValueError(f"{key}={value:g} is negative")
+
+
+def check_speed(speed: float) -> None:
+    """ValueError unless ``speed`` can carry a move (> 0)."""
+    if not speed > 0.0:
+        raise ValueError(f"speed={speed:g} must be > 0")
 
 
 @dataclass(frozen=True)
@@ -143,9 +166,11 @@ class Fingertip:
         self._mechanism = Mechanism()
         self._pose: Pose | None = None
         self._pose_t = -math.inf
-        self._surface = np.zeros((N_NODES, 3))
-        self._omega = 0.0
-        self._press_cache: tuple[tuple[int, int], FloatArray, FloatArray] | None = None
+        self._gap = 0.0  # the sphere's distance to the nearest node top at the last tick
+        self._touching = np.zeros(N_NODES, dtype=np.bool_)
+        self._v_prev = np.zeros(N_NODES)
+        self._f_prev = np.zeros(N_NODES)
+        self._press_cache: tuple[Pose, int, FloatArray, FloatArray] | None = None
         self._inv_inertia = 1.0 / plant.params.joint_inertia
         #: when True, a row of the finger's state every RECORD_DT while it is on
         self.recording = False
@@ -153,30 +178,18 @@ class Fingertip:
         self._next_record = 0.0
 
     # ------------------------------------------------------------ commands
-    @property
-    def active(self) -> bool:
-        """True while the finger is pressing or moving (or still touching)."""
-        return self.mode is not None
-
     def press(self, node: int, force: float, hz: float = 0.0, ramp: float = 0.0,
               now: float = 0.0) -> None:
-        """Force mode on ``node`` (1..8) from ``now``."""
-        if not 1 <= node < N_NODES:
-            raise ValueError(f"node {node}: the free nodes are 1..{N_NODES - 1} "
-                             f"(0 is the fixed base)")
-        if not 0.0 <= force <= MAX_FORCE:
-            raise ValueError(f"force {force:g} N outside 0..{MAX_FORCE:g} N")
-        if not hz >= 0.0 or not ramp >= 0.0:
-            raise ValueError("hz and ramp must be >= 0")
-        self.mode = Press(node, float(force), float(hz), float(ramp), now)
+        """Force mode on ``node`` (1..8) from ``now`` (ValueError: see :func:`check_press`)."""
+        check_press(node, force, hz, ramp)
+        self.mode = Press(int(node), float(force), float(hz), float(ramp), now)
 
     def move(self, target: FloatArray, speed: float = DEFAULT_SPEED, now: float = 0.0) -> None:
         """Position mode: go to ``target`` (m, module frame) at ``speed`` (m/s) from ``now``."""
         goal = np.asarray(target, dtype=np.float64)
         if goal.shape != (3,) or not np.isfinite(goal).all():
             raise ValueError("a move needs a finite x, y, z")
-        if not speed > 0.0:
-            raise ValueError(f"speed {speed:g} must be > 0")
+        check_speed(speed)
         self.mode = Move(self.position.copy(), goal, float(speed), now)
 
     def off(self, now: float = 0.0) -> None:
@@ -189,17 +202,12 @@ class Fingertip:
             self._record(now)
 
     # ------------------------------------------------------------ physics
-    def _current_pose(self, now: float) -> Pose:
-        if self._pose is None or now - self._pose_t >= self.pose_dt - 1e-12:
-            cold = 8 if self._pose is None else 0
-            pose = self._pose = self._mechanism.pose(self.plant.joint_angle, iterations=cold)
+    def _current_pose(self, now: float, max_age: float) -> Pose:
+        if self._pose is None or now - self._pose_t >= max_age - 1e-12:
+            if self._pose is None:  # just on: the rods fitted to the angles now
+                self._mechanism.fit(self.plant.joint_angle)
+            self._pose = self._mechanism.pose(self.plant.joint_angle)
             self._pose_t = now
-            self._surface = pose.surface
-            # the fastest contact mode: a node's effective mass along z from the joint
-            # inertias behind it, on the penalty spring and damper
-            jz = pose.d_centre[:, 2, :]
-            inv_mass = float(np.max((jz * jz) @ self._inv_inertia))
-            self._omega = math.sqrt(self.stiffness * inv_mass) + self.damping * inv_mass
         return self._pose
 
     def step(self, currents: FloatArray, dt: float, now: float) -> None:
@@ -208,21 +216,17 @@ class Fingertip:
         if mode is None:
             self.plant.step(currents, dt)
             return
-        pose = self._current_pose(now)
+        far = isinstance(mode, Move) and self._gap > _FAR
+        pose = self._current_pose(now, _FAR_POSE_DT if far else self.pose_dt)
         if isinstance(mode, Press):
             self.contact = self._press(pose, mode, now + dt)
             self.plant.set_external_torque(self.contact.torque)
             self.plant.step(currents, dt)
         else:
-            n_sub = self._substeps(pose, mode, now, dt)
-            h = dt / n_sub
-            for k in range(n_sub):
-                t = now + k * h
-                self.position = mode.position(t)
-                self.contact = self._penalty(pose, self.position, mode.velocity(t))
-                self.plant.set_external_torque(self.contact.torque)
-                self.plant.step(currents, h)
             self.position = mode.position(now + dt)
+            self.contact = self._contact(pose, self.position, mode.velocity(now), dt)
+            self.plant.set_external_torque(self.contact.torque)
+            self.plant.step(currents, dt)
         if self.recording and now + dt >= self._next_record:
             self._record(now + dt)
 
@@ -241,7 +245,8 @@ class Fingertip:
 
     def _press(self, pose: Pose, mode: Press, t: float) -> Contact:
         jac, top0 = self._press_geometry(pose, mode.node)
-        normal = pose.rot[mode.node][:, 2]  # held between pose refreshes
+        normal = pose.normals[mode.node]  # held between pose refreshes
+        normal = normal / np.linalg.norm(normal)
         top = top0 + jac @ (self.plant.joint_angle - pose.actuated)
         magnitude = mode.magnitude(t)
         force = -magnitude * normal
@@ -251,27 +256,21 @@ class Fingertip:
 
     def _press_geometry(self, pose: Pose, node: int) -> tuple[FloatArray, FloatArray]:
         """Jacobian and position of ``node``'s surface point, once per pose."""
-        key = (id(pose), node)
-        if self._press_cache is None or self._press_cache[0] != key:
-            self._press_cache = (key, pose.point_jacobian(node, _TOP), pose.point(node, _TOP))
-        return self._press_cache[1], self._press_cache[2]
+        cache = self._press_cache
+        if cache is None or cache[0] is not pose or cache[1] != node:
+            cache = self._press_cache = (pose, node, pose.point_jacobian(node, _TOP),
+                                         pose.point(node, _TOP))
+        return cache[2], cache[3]
 
-    def _penalty(self, pose: Pose, centre: FloatArray, velocity: FloatArray) -> Contact:
-        q = self.plant.joint_angle
-        dq = q - pose.actuated
-        # the sphere in every node's frame (origins to first order in dq)
-        origins = pose.centre + pose.d_centre @ dq
-        local = np.einsum("nji,nj->ni", pose.rot, centre - origins)
-        reach = self.radius + _HALF_W
-        near = np.flatnonzero((local[:, 2] < 0.5 * NODE_HEIGHT + self.radius)
-                              & (np.abs(local[:, 0]) < reach) & (np.abs(local[:, 1]) < reach))
-        total = np.zeros(3)
-        if near.size == 0:
-            return Contact(total, None, 0.0, _NO_TORQUE)
-        qd = self.plant.joint_velocity
-        torque = np.zeros(N_AXES)
-        best, best_f, deepest = None, 0.0, 0.0
-        for node in near.tolist():
+    def _touches(self, pose: Pose, centre: FloatArray
+                 ) -> Iterator[tuple[int, float, FloatArray, FloatArray]]:
+        """``(node, depth, push, jac)`` for each node top the sphere overlaps: ``push``
+        the unit direction the finger pushes the node (module frame), ``jac`` the (3, 24)
+        Jacobian of the contact point."""
+        local = self._local(pose, centre, self.plant.joint_angle)
+        gaps = self._gaps(local)
+        self._gap = float(gaps.min())
+        for node in np.flatnonzero(gaps < 0.0).tolist():
             x, y, z = local[node]
             closest = np.array([min(max(x, -_HALF_W), _HALF_W), min(max(y, -_HALF_W), _HALF_W),
                                 0.5 * NODE_HEIGHT])
@@ -279,31 +278,70 @@ class Fingertip:
             dist = float(np.linalg.norm(gap))
             if z < 0.5 * NODE_HEIGHT and closest[0] == x and closest[1] == y:
                 depth, out = self.radius + 0.5 * NODE_HEIGHT - z, _UP  # centre below the top
-            elif dist < self.radius:
-                depth, out = self.radius - dist, gap / max(dist, 1e-12)
             else:
+                depth, out = self.radius - dist, gap / max(dist, 1e-12)
+            yield node, depth, -(pose.rot[node] @ out), pose.point_jacobian(node, closest)
+
+    def _contact(self, pose: Pose, centre: FloatArray, velocity: FloatArray, dt: float
+                 ) -> Contact:
+        """The contact force over the coming tick of ``dt`` (0: at rest, explicitly).
+
+        Implicit penalty (backward Euler of the spring and damper against the node's
+        effective mass ``m`` along the push, from the joint inertias behind it), with
+        the node's other forces ``F_o`` estimated from its last tick:
+        ``f = (k d + a (w - v) - g F_o) / (1 + g)``, ``a = k dt + c``, ``g = a dt / m``,
+        ``v``/``w`` the node's and the sphere's speeds along the push. At rest
+        (``F_o = -f``) it is ``k d`` exactly; for any stiffness it is stable.
+        """
+        k, c = self.stiffness, self.damping
+        a = k * dt + c
+        qd = self.plant.joint_velocity
+        total, torque = np.zeros(3), np.zeros(N_AXES)
+        touching = np.zeros(N_NODES, dtype=np.bool_)
+        best, best_f, deepest = None, 0.0, 0.0
+        for node, depth, push, jac in self._touches(pose, centre):
+            ju = push @ jac
+            g = a * dt * float((ju * ju) @ self._inv_inertia)  # a dt / m (0 on the base)
+            v = float(ju @ qd)
+            g_other = 0.0  # g F_o, F_o = m dv/dt - f_prev: what the rest did last tick
+            if self._touching[node] and dt > 0.0:
+                g_other = a * (v - self._v_prev[node]) - g * self._f_prev[node]
+            f = max((k * depth + a * (float(push @ velocity) - v) - g_other) / (1.0 + g), 0.0)
+            touching[node] = True
+            self._v_prev[node], self._f_prev[node] = v, f
+            if f == 0.0:
                 continue
-            normal = pose.rot[node] @ out  # from the node towards the sphere
-            jac = pose.point_jacobian(node, closest)
-            rate = float(normal @ (jac @ qd - velocity))  # d(depth)/dt
-            f = self.stiffness * depth + self.damping * rate
-            if f <= 0.0:
-                continue
-            force = -f * normal
+            force = f * push
             total += force
             torque += jac.T @ force
             if f > best_f:
                 best, best_f = node, f
             deepest = max(deepest, depth)
+        self._touching = touching
         return Contact(total, best, deepest, torque)
 
-    def _substeps(self, pose: Pose, mode: Move, now: float, dt: float) -> int:
-        """Substeps that keep a contact stable (1 while the sphere is clear of every node)."""
-        centre = mode.position(now + dt)
-        near = np.linalg.norm(self._surface - centre, axis=1) < self.radius + NODE_WIDTH
-        if not near.any() and self.contact.node is None:
-            return 1
-        return min(MAX_SUBSTEPS, max(1, math.ceil(self._omega * dt / _OMEGA_H)))
+    def touch(self, centre: FloatArray) -> Contact:
+        """The penalty contact of the sphere at rest at ``centre`` (m) with the mesh as
+        the plant holds it now (nothing is applied, nothing remembered)."""
+        pose = self._current_pose(self.plant.t, self.pose_dt)
+        saved = self._touching, self._v_prev.copy(), self._f_prev.copy()
+        try:
+            return self._contact(pose, np.asarray(centre, dtype=np.float64), np.zeros(3), 0.0)
+        finally:
+            self._touching, self._v_prev, self._f_prev = saved
+
+    def _local(self, pose: Pose, centre: FloatArray, q: FloatArray) -> FloatArray:
+        """The sphere's centre in every node's frame, (9, 3) (origins to first order)."""
+        origins = pose.centre + pose.d_centre @ (q - pose.actuated)
+        out: FloatArray = np.einsum("nji,nj->ni", pose.rot, centre - origins)
+        return out
+
+    def _gaps(self, local: FloatArray) -> FloatArray:
+        """Distance from the sphere to each node's top face (negative: overlap), (9,)."""
+        over = np.maximum(np.abs(local[:, :2]) - _HALF_W, 0.0)
+        above = local[:, 2] - 0.5 * NODE_HEIGHT
+        out: FloatArray = np.sqrt((over**2).sum(axis=1) + above**2) - self.radius
+        return np.where((above < 0.0) & (over.sum(axis=1) == 0.0), above - self.radius, out)
 
     # ------------------------------------------------------------ truth
     def truth(self) -> dict[str, Any]:
@@ -326,4 +364,5 @@ def _truth(mode: str, position: FloatArray, c: Contact) -> dict[str, Any]:
         "force_norm_N": float(np.linalg.norm(c.force)),
         "node": c.node,
         "indentation_mm": c.indentation * 1e3,
+        "torque_Nm": [float(v) for v in c.torque],
     }

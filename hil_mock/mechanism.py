@@ -15,17 +15,33 @@ the paper's dimensions and the project's conventions (docs/kinematics.md) are co
 * Link i -> j: ``Rz(psi) T(e,0,zb) Ry(alpha) Rx(tau) T(l,0,0) Ry(beta) T(e,0,-zb)
   Rz(-psi)``, composed here as rotation + translation (never 4x4 chains), batched
   over a leading axis of joint sets.
-* Closure: 8 links form a spanning tree from the base (:data:`TREE_PARENT`); each of
+* Closure: 8 links form a spanning tree from the base (:data:`TREE_LINK`); each of
   the other 4 (:data:`CUT_LINKS`) must land on its outer node's tree pose: 6
   residuals each (position, vee of the rotation's skew part), 24 for the 24 passive
   joints (rod roll tau and length l). The plant's 24 joints are independent axes, so
-  the measured angles seldom close exactly; the passive joints are the damped
-  least-squares (Levenberg-Marquardt) fit, warm-started from the last one.
-* Statics (virtual work): with actuated ``qa`` and passive ``qp`` and the closure
-  ``c(qa, qp) = 0``, a node point ``p`` moves by ``dp = (dp/dqa + dp/dqp S) dqa`` with
-  ``S = -Cp^+ Ca``; a force ``F`` there loads the joints with ``tau = J^T F``. Every
-  derivative is a central finite difference of this module's own pose function,
-  evaluated as one batch of 97 joint sets.
+  their angles seldom close exactly (a press deflects them as no closed mesh could),
+  and the passive joints alone cannot always make up for it (out of the plane they
+  do nothing). So the rods' roll and length come from a fit (:meth:`Mechanism.fit`:
+  the angles' own closure on the passive joints alone where there is one, else the
+  closed pose nearest to the angles, minimum-norm Gauss-Newton over all 48 joints with
+  the angles weighted 10x stiffer than the rods' roll and lengths in cm), made when
+  asked (the fingertip: when it comes on) and then held: the frames are taken at the
+  angles as they are with those rods, a function of the angles alone. (A fit that
+  kept chasing the closure under a press made the mesh creep: the contact point's
+  lever on beta grew by half in 0.8 s, until that joint slipped.)
+  ``Pose.residual`` says how far from closed the angles are.
+* Statics (virtual work): a force ``F`` at a point ``p`` of node n loads the joints
+  with ``tau = J^T F``, ``J = dp/dqa`` along n's load paths with the passive joints
+  held (the rods neither roll nor slide under the load): an edge node's path is its
+  link from the base; a corner's two paths (via either edge node, the tree link and
+  its cut link) share the load half and half, ``p = (p_tree + p_cut) / 2``, so the
+  statics keep the mesh's mirror symmetry (:func:`statics_frames`). Why not the
+  closure-constrained ``dp/dqa + dp/dqp S``, ``S = -Cp^+ Ca``: the emulated axes are
+  independent bodies (the plant has no loop constraint to carry a share of the load),
+  and ``Cp`` is singular at the flat pose (rank 19 of 24 here) and ill-conditioned
+  near it, where ``S`` turned a 1 N press into torques that threw the joints about.
+* Derivatives: each link's own is a central finite difference of :func:`link_poses`;
+  a joint of link k turns every body beyond it, ``dT_b = (T_in dL T_out^-1) T_b``.
 """
 
 from __future__ import annotations
@@ -122,6 +138,9 @@ def _paths() -> NDArray[np.bool_]:
 _MOVES48 = np.tile(_paths(), (4, 1))  # by joint v = row * 12 + link
 _INNER = np.array([i for i, _ in LINKS])
 _CUT_OUTER = np.array([LINKS[k][1] for k in CUT_LINKS])
+#: the corners (each reached by a tree link and a cut link) and their cut bodies
+_CORNERS = _CUT_OUTER
+_CUT_BODIES = N_NODES + np.arange(len(CUT_LINKS))
 
 
 def _bodies(lr: FloatArray, lp: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -141,6 +160,23 @@ def _bodies(lr: FloatArray, lp: FloatArray) -> tuple[FloatArray, FloatArray]:
         rot[N_NODES + c] = rot[inner] @ lr[k]
         pos[N_NODES + c] = pos[inner] + rot[inner] @ lp[k]
     return rot, pos
+
+
+def _load_paths(rot: FloatArray, pos: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Bodies' poses (or their derivatives) -> the nodes' statics poses: a corner's is
+    the mean of its two paths (the tree's and its cut link's), every other node's the
+    tree's."""
+    r, p = rot[..., :N_NODES, :, :].copy(), pos[..., :N_NODES, :].copy()
+    r[..., _CORNERS, :, :] = 0.5 * (r[..., _CORNERS, :, :] + rot[..., _CUT_BODIES, :, :])
+    p[..., _CORNERS, :] = 0.5 * (p[..., _CORNERS, :] + pos[..., _CUT_BODIES, :])
+    return r, p
+
+
+def statics_frames(q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The frames whose derivatives the statics use, for a joint array ``(4, 12)``:
+    rotations (9, 3, 3) and centre points (9, 3), module frame [m]; each node along the
+    tree, each corner the mean of its two paths (no closure: the joints as given)."""
+    return _load_paths(*_bodies(*link_poses(np.asarray(q, dtype=np.float64))))
 
 
 def _vee(e: FloatArray) -> FloatArray:
@@ -174,11 +210,11 @@ def flat_passive() -> FloatArray:
 
 #: finite-difference step per joint row (rad for the angles, m for the rods)
 _FD_STEP = np.array([1e-6, 1e-6, 1e-6, 1e-8])
-#: rods weighted in cm in the least-squares closure (as angles in rad)
-_PASSIVE_SCALE = np.concatenate([np.ones(N_LINKS), np.full(N_LINKS, 1e-2)])
-#: Tikhonov weight of the passive fit towards the flat pose (scaled units: rad, cm)
-_DAMPING = 1e-3
-_FLAT = np.concatenate([np.zeros(N_LINKS), np.full(N_LINKS, ROD_MID)])
+#: column weights of the minimum-norm closure steps: the axis angles 10x stiffer than
+#: the rods' roll (rad), the rods' length in cm
+_SCALE = np.concatenate([np.full(2 * N_LINKS, 0.1), np.ones(N_LINKS), np.full(N_LINKS, 1e-2)])
+#: relative singular-value cut of those steps (the flat pose is singular)
+_RCOND = 1e-6
 #: joint index v = row * 12 + link of the axis angles (axis order) and of tau, l
 _ACT = np.empty(N_AXES, dtype=np.intp)
 _ACT[0::2], _ACT[1::2] = np.arange(N_LINKS), N_LINKS + np.arange(N_LINKS)
@@ -234,7 +270,7 @@ class Pose:
     passive: FloatArray  # (24,) tau of links 0..11, then l
     rot: FloatArray  # (9, 3, 3) node frames
     centre: FloatArray  # (9, 3) node centre points
-    residual: float  # largest |closure residual| left (m / rad)
+    residual: float  # largest |closure residual| at these joints (m / rad)
     d_rot: FloatArray  # (9, 3, 3, 24) derivative of each frame along the closure
     d_centre: FloatArray  # (9, 3, 24)
 
@@ -268,44 +304,63 @@ class Pose:
 
 
 class Mechanism:
-    """Pose and statics of the mesh, warm-started from the previous call."""
+    """Pose and statics of the mesh with the rods' roll and length of the last :meth:`fit`."""
 
-    def __init__(self, iterations: int = 2) -> None:
-        self.iterations = iterations
-        self._passive = flat_passive()
+    def __init__(self) -> None:
+        #: tau of links 0..11, then l [rad, m]: the flat pose until fitted
+        self.passive = flat_passive()
 
-    def reset(self) -> None:
-        """Forget the warm start (the next call starts from the flat pose)."""
-        self._passive = flat_passive()
+    def fit(self, actuated: FloatArray, steps: int = 20) -> float:
+        """Fit the rods' roll and length to the 24 axis angles [rad]; returns the closure
+        residual left (m / rad). Up to ``steps`` Gauss-Newton steps on the passive joints
+        alone from the flat pose (the angles' own closure, where there is one), else as
+        many minimum-norm steps over all 48 joints (the closed pose nearest to them)."""
+        x = np.empty(4 * N_LINKS)
+        x[_ACT], x[_PAS] = _axis_angles(actuated), flat_passive()
+        fit, closed = _converge(x, steps, _PAS)
+        if not closed:
+            fit, _ = _converge(x, steps, slice(None))
+        self.passive = fit[_PAS].copy()
+        x[_PAS] = self.passive
+        return float(np.max(np.abs(_closure_step(x, _PAS)[4])))
 
-    def pose(self, actuated: FloatArray, iterations: int = 0) -> Pose:
-        """The pose at the 24 axis angles [rad], with its derivatives.
+    def pose(self, actuated: FloatArray) -> Pose:
+        """The mesh at the 24 axis angles [rad] as they are, with the fitted rods: the
+        frames and statics Jacobians of :func:`statics_frames`."""
+        act = _axis_angles(actuated)
+        rot, pos, d_rot, d_pos = pose_derivatives(joint_array(act, self.passive))
+        res = float(np.max(np.abs(closure_residual(rot, pos))))
+        rot, pos = _load_paths(rot, pos)
+        d_rot_q, d_pos_q = _load_paths(d_rot[_ACT], d_pos[_ACT])  # (24 axes, 9, ...)
+        return Pose(act.copy(), self.passive.copy(), rot, pos, res,
+                    np.moveaxis(d_rot_q, 0, -1), np.moveaxis(d_pos_q, 0, -1))
 
-        One evaluation at the last passive joints, corrected by one damped Gauss-Newton
-        step to first order (what a caller at a few hundred Hz needs: the angles move
-        little between calls); ``iterations`` full steps first (a cold start).
-        """
-        act = np.asarray(actuated, dtype=np.float64)
-        if act.shape != (N_AXES,):
-            raise ValueError(f"the mesh has {N_AXES} axes, got {act.shape}")
-        passive = self._passive
-        for it in range(iterations + 1):
-            rot, pos, d_rot, d_pos = pose_derivatives(joint_array(act, passive))
-            res = closure_residual(rot, pos)
-            jac = closure_jacobian(rot, pos, d_rot, d_pos)
-            cp = jac[:, _PAS] * _PASSIVE_SCALE
-            lhs = cp.T @ cp + _DAMPING**2 * np.eye(2 * N_LINKS)
-            pull = (passive - _FLAT) / _PASSIVE_SCALE
-            step = -_PASSIVE_SCALE * np.linalg.solve(lhs, cp.T @ res + _DAMPING**2 * pull)
-            if it < iterations:
-                passive = passive + step
-        self._passive = passive + step
-        rot = rot + np.tensordot(step, d_rot[_PAS], (0, 0))
-        pos = pos + np.tensordot(step, d_pos[_PAS], (0, 0))
-        left = float(np.max(np.abs(res + jac[:, _PAS] @ step)))
-        # S = dqp/dqa of the damped fit: passive motion per actuated motion
-        sens = -_PASSIVE_SCALE[:, None] * np.linalg.solve(lhs, cp.T @ jac[:, _ACT])
-        d_rot_q = np.moveaxis(d_rot[_ACT] + np.tensordot(sens, d_rot[_PAS], (0, 0)), 0, -1)
-        d_pos_q = np.moveaxis(d_pos[_ACT] + np.tensordot(sens, d_pos[_PAS], (0, 0)), 0, -1)
-        return Pose(act.copy(), self._passive.copy(), rot[:N_NODES], pos[:N_NODES], left,
-                    d_rot_q[:N_NODES], d_pos_q[:N_NODES])
+
+def _axis_angles(actuated: FloatArray) -> FloatArray:
+    act = np.asarray(actuated, dtype=np.float64)
+    if act.shape != (N_AXES,):
+        raise ValueError(f"the mesh has {N_AXES} axes, got {act.shape}")
+    return act
+
+
+def _converge(x: FloatArray, steps: int, cols: slice | NDArray[np.intp]
+              ) -> tuple[FloatArray, bool]:
+    """Up to ``steps`` closure steps over ``cols``: the joints, and whether they close."""
+    for _ in range(steps):
+        step = _closure_step(x, cols)
+        if not np.max(np.abs(step[4])) > 1e-12:
+            return x, True
+        x = x + step[6]
+    return x, bool(np.max(np.abs(_closure_step(x, cols)[4])) <= 1e-12)
+
+
+def _closure_step(x: FloatArray, cols: slice | NDArray[np.intp]) -> tuple[FloatArray, ...]:
+    """Poses and derivatives at the joints ``x`` (48, v = row*12 + link), the residual,
+    its Jacobian and the weighted minimum-norm Gauss-Newton step over ``cols``."""
+    rot, pos, d_rot, d_pos = pose_derivatives(x.reshape(4, N_LINKS))
+    res = closure_residual(rot, pos)
+    jac = closure_jacobian(rot, pos, d_rot, d_pos)
+    step = np.zeros(4 * N_LINKS)
+    scale = _SCALE[cols]
+    step[cols] = -scale * np.linalg.lstsq(jac[:, cols] * scale, res, rcond=_RCOND)[0]
+    return rot, pos, d_rot, d_pos, res, jac, step
