@@ -96,7 +96,9 @@ def capacity(rig: Rig) -> dict[str, dict[str, float]]:
     """Per node: the press (N) at which the first bearing reaches the tension envelope."""
     limit_nm = differential_limit(rig.cal) * rig.loop.session.link.module.params.joint_radius \
         if isinstance(rig.loop.session.link, EmuAdapter) else differential_limit(rig.cal) * 6e-3
-    pose = Mechanism().pose(rig.rigid, iterations=20)
+    mech = Mechanism()
+    mech.fit(rig.rigid)
+    pose = mech.pose(rig.rigid)
     top = np.array([0.0, 0.0, 0.011])
     out = {}
     for node in range(1, 9):
