@@ -60,6 +60,11 @@ def truth_calibration(params: Any) -> AxisCalibration:
     return cal
 
 
+def dome_targets() -> np.ndarray:
+    """The 24 actuated angles of the test dome (a cold IK solve of sphere DOME_RHO)."""
+    return ik.solve(Sphere(DOME_RHO), ko=0.1).actuated
+
+
 class Rig:
     """The loop on a lockstep module with the emulator's fingertip, at the dome."""
 
@@ -78,8 +83,7 @@ class Rig:
         module.physics_step = finger.step
         cal = truth_calibration(module.params)
         loop = ControlLoop(session, AxisController(cal))
-        sol = ik.solve(Sphere(DOME_RHO), ko=0.1)
-        rigid = sol.actuated
+        rigid = dome_targets()
         statics = node_statics(fk.forward(rigid).q)
         rig = cls(loop, finger, cal, rigid, statics)
         await loop.start()
@@ -113,7 +117,9 @@ def renderer(rig: Rig, stiffness: float) -> CompliantRenderer:
 
 async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
                      ) -> dict[str, Any]:
-    """Position-mode finger down ``node``'s normal onto the object (None: rigid)."""
+    """Position-mode finger down ``node``'s normal onto the object (None: rigid): from
+    the first contact ``press / k`` deeper (plus the finger's own penalty sink), held
+    ``HOLD_S``; the indentation is the travel since first contact less the sink."""
     r = renderer(rig, stiffness) if stiffness is not None else None
     normal = rig.statics.normals[node]
     top = rig.statics.points[node]
@@ -130,13 +136,16 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
             tick = await rig.step(rig.rigid)
             r.estimator.update(tick.measured_current_a, np.zeros(24), DT)
         r.tare()
-    goal = top + (finger.radius - depth) * normal
+    # down the normal until the sphere touches (the mesh need not sit at its rigid pose:
+    # a press before can leave it a few tenths of a mm off, inside the loop's dead band),
+    # then ``depth`` further from that first contact
     speed = 5e-3
-    finger.move(goal, speed=speed, now=rig.now)
-    n_cycles = int((float(np.linalg.norm(goal - above)) / speed + HOLD_S) / DT)
+    finger.move(top + (finger.radius - 5e-3) * normal, speed=speed, now=rig.now)
+    first: np.ndarray | None = None
+    n_hold = int(HOLD_S / DT)
     rows = []
     compute = []
-    for _ in range(n_cycles):
+    for _ in range(int((8e-3 / speed + HOLD_S) / DT)):
         if r is not None:
             t0 = time.perf_counter()
             target = r.step(tick.measured_current_a, (tick.status & SAT) != 0, DT)
@@ -145,14 +154,20 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
             target = rig.rigid
         tick = await rig.step(target)
         c = finger.contact
-        travel = float((top - (finger.position - finger.radius * normal)) @ normal)
-        indent = travel - c.indentation
+        if first is None:
+            if c.node is None:
+                continue
+            first = finger.position.copy()
+            finger.move(first - depth * normal, speed=speed, now=rig.now)
+        indent = float((first - finger.position) @ normal) - c.indentation
         rows.append((float(-c.force @ normal), indent,
                      r.admittance.delta if r is not None else 0.0,
                      r.state.press_n if r is not None else 0.0))
+        if len(rows) >= depth / speed / DT + n_hold:
+            break
     finger.off(rig.now)
     await rig.settle(400)
-    data = np.array(rows)
+    data = np.array(rows) if rows else np.zeros((1, 4))
     last = data[-int(SETTLED_S / DT):]
     force, indent = float(last[:, 0].mean()), float(last[:, 1].mean())
     return {"node": node, "wanted_N_per_m": stiffness, "force_N": force,
