@@ -27,12 +27,6 @@ rigid targets (``fo_firmware_host.compliance.statics``).
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
                                [--peak 1] [--press 0.4]
-    python bench/compliance.py --realtime [--json] [--nodes 1 2] [--peak 0.8]
-
-``--realtime``: the force estimate (part 1) in real time instead: ``fo emulate --serial
---control PATH --realtime`` in its own process, the loop over the pty under SCHED_FIFO,
-the finger driven through the control socket (``finger press ...``) and its truth polled
-there every ~10 ms; estimate and truth are paired by host clock (a few ms of skew).
 
 The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
 about 3-5 ms of CPU per simulated ms: node 1 alone takes ~4 min on a loaded machine.
@@ -96,108 +90,6 @@ async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str,
     rig.finger.off(rig.now)
     await rig.settle(300)
     return {"rows": np.array(rows, dtype=float), "wall_s": wall, "cycles": n_cycles}
-
-
-async def realtime_estimate(seed: int, nodes: list[int], peak: float) -> dict[str, Any]:
-    """Part 1 in real time over a pty (see the module doc)."""
-    import tempfile
-
-    from fo_firmware_host.calibration.file import to_axis_calibration
-    from fo_firmware_host.compliance.admittance import ObjectSpec
-    from fo_firmware_host.compliance.render import CompliantRenderer
-    from fo_firmware_host.compliance.statics import node_statics
-    from fo_firmware_host.control.controller import AxisController
-    from fo_firmware_host.control.loop import ControlLoop
-    from fo_firmware_host.control.trajectory import SyncTrapezoid
-    from fo_firmware_host.emulated import (
-        calibration_from_truth,
-        read_truth,
-        start_emulator,
-        stop_process,
-    )
-    from fo_firmware_host.kinematics import fk
-    from fo_firmware_host.realtime import fifo_while
-    from fo_firmware_host.session import ModuleSession
-    from hil_mock.control import ControlClient
-    from tools.touch import dome_targets
-
-    with tempfile.TemporaryDirectory(prefix="fo-compliance-") as tmp:
-        sock = Path(tmp) / "emu.sock"
-        proc, info = start_emulator(seed, Path(tmp) / "truth.json", Path(tmp) / "emu.log",
-                                    extra=["--control", str(sock), "--realtime"])
-        try:
-            cal = to_axis_calibration(calibration_from_truth(
-                read_truth(Path(tmp) / "truth.json"), info["serials"]))
-            rigid = dome_targets()
-            statics = node_statics(fk.forward(rigid).q)
-            with fifo_while() as fifo:
-                session = await ModuleSession.open(str(info["link"]), boards=range(1, 7))
-                loop = ControlLoop(session, AxisController(cal))
-                client = ControlClient(sock)
-                try:
-                    await loop.start()
-                    traj = SyncTrapezoid(1.0, 5.0, loop.measured_rad)
-                    t0 = time.monotonic()
-                    traj.move_to(rigid, 0.0)
-                    while time.monotonic() - t0 < 1.0:
-                        await loop.tick(*traj.sample(time.monotonic() - t0))
-                    runs = {}
-                    late0 = loop.stats.late
-                    for node in nodes:
-                        for hz in (0.2, 2.0):
-                            runs[f"{node}@{hz:g}Hz"] = await _rt_press(
-                                loop, client, CompliantRenderer(rigid, statics, ObjectSpec(1e9),
-                                                                cal), node, hz, peak, rigid)
-                    late = loop.stats.late - late0
-                    cycles = loop.stats.cycles
-                finally:
-                    await session.close()
-                    client.close()
-        finally:
-            stop_process(proc)
-    allr = np.concatenate([r for r in runs.values()])
-    m = allr[:, 0] >= 0.5
-    return {"realtime_force_estimate_rms_N": _rms(allr[m, 1] - allr[m, 0]),
-            "realtime_by_run": {k: _rms(v[v[:, 0] >= 0.5, 1] - v[v[:, 0] >= 0.5, 0])
-                                for k, v in runs.items()},
-            "realtime_sched_fifo": fifo, "realtime_late_cycles": late,
-            "realtime_cycles": cycles}
-
-
-async def _rt_press(loop: Any, client: Any, r: Any, node: int, hz: float, peak: float,
-                    rigid: np.ndarray) -> np.ndarray:
-    """One force-mode press in real time: rows (truth, estimate) paired by host clock."""
-    est: list[tuple[float, float]] = []
-    normal = r.solver.statics.normals[node]
-    for _ in range(100):
-        tick = await loop.tick(rigid)
-        r.estimator.update(tick.measured_current_a, np.zeros(24), tick.dt_s or DT)
-    r.tare()
-    await asyncio.to_thread(client.request, f"finger press node={node} force={peak} hz={hz}")
-    duration = (0.5 if hz < 1.0 else 1.0) / hz
-    truth: list[tuple[float, float]] = []
-    done = False
-
-    async def poll() -> None:
-        while not done:
-            answer = await asyncio.to_thread(client.request, "truth")
-            truth.append((time.monotonic(), float(answer["finger"]["force_norm_N"])))
-            await asyncio.sleep(0.01)
-
-    task = asyncio.create_task(poll())
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < duration:
-        tick = await loop.tick(rigid)
-        tau = r.estimator.update(tick.measured_current_a, np.zeros(24), tick.dt_s or DT)
-        est.append((time.monotonic(), -float(r.solver.node_force(node, tau) @ normal)))
-    done = True
-    await task
-    await asyncio.to_thread(client.request, "finger off")
-    for _ in range(300):
-        await loop.tick(rigid)
-    e = np.array(est)
-    t = np.array(truth)
-    return np.column_stack([t[:, 1], np.interp(t[:, 0], e[:, 0], e[:, 1])])
 
 
 def capacity(rig: Rig) -> dict[str, dict[str, float]]:
@@ -298,20 +190,8 @@ def main() -> None:
     p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
     p.add_argument("--peak", type=float, default=1.0, help="peak press force, N")
     p.add_argument("--press", type=float, default=0.4, help="render press force, N")
-    p.add_argument("--realtime", action="store_true",
-                   help="the force estimate in real time over a pty instead")
     args = p.parse_args()
     t0 = time.perf_counter()
-    if args.realtime:
-        rt = asyncio.run(realtime_estimate(args.seed, args.nodes, args.peak))
-        rt["wall_s"] = time.perf_counter() - t0
-        emit("compliance (real time over a pty)", rt, [
-            ("force estimate rms (>= 0.5 N)", f"{rt['realtime_force_estimate_rms_N']:.3f} N",
-             "<= 0.3 N", verdict(rt["realtime_force_estimate_rms_N"] <= 0.3)),
-            *((f"  {k}", f"{v:.3f} N", "", "") for k, v in rt["realtime_by_run"].items()),
-            ("late cycles", f"{rt['realtime_late_cycles']} of {rt['realtime_cycles']}, "
-             f"SCHED_FIFO {rt['realtime_sched_fifo']}", "", "")], as_json=args.json)
-        return
     fig = asyncio.run(run(args))
     fig["wall_s"] = time.perf_counter() - t0
     rows = [(f"capacity node {n}", f"{c['emulator_N']:.2f} N (host model {c['host_N']:.2f} N)",
