@@ -2,6 +2,7 @@
 
     fo demo [--seed 1] [--out DIR] [--shapes flat,bowl,...] [--shipped-calibration]
             [--link serial|can] [--lockstep] [--faults SPEC] [--json]
+    fo demo --touch [--stiffness 300] [--seed 1] [--out DIR] [--json]   (tools/touch.py)
 
 What it does, step by step (each step prints one line):
 
@@ -398,6 +399,10 @@ def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.touch:
+        from tools.touch import run_touch
+
+        return run_touch(args)
     if args.make_calibration:
         return _make_calibration(args)
     if args.sync_hz is None:  # classic CAN cannot carry 1 kHz (docs/link.md, "Bus budget")
@@ -519,6 +524,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(default) or runs on the motor encoder, e.g. with --faults "
                              "magnet_loss=5@6")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
+    parser.add_argument("--touch", action="store_true",
+                        help="the fingertip presses a compliant dome (simulated time): "
+                             "rendered against wanted stiffness, DIR/touch.png")
+    parser.add_argument("--stiffness", type=finite(0, 1e5, lo_open=True), default=300.0,
+                        help="--touch: the dome's wanted stiffness, N/m (default 300)")
     parser.add_argument("--make-calibration", type=output_file, metavar="FILE",
                         help=argparse.SUPPRESS)
     parser.set_defaults(func=_run)

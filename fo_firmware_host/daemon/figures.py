@@ -172,6 +172,7 @@ class StatusReport:
         out["degraded"] = {"policy": d.cfg.control.degraded,
                            **(degraded.as_dict() if degraded is not None else {"axes": []})}
         out["motion"] = d.motion.player.describe(d.now)
+        out["render"] = d.render.as_dict()
         out["settle"] = d.live.settle.as_dict()
         report = d.live.report
         out["shape"] = report.as_dict() if report is not None else None
@@ -215,6 +216,7 @@ class StatusReport:
             "motion": d.motion.player.describe(d.now),
             "degraded_axes": (np.flatnonzero(loop.degraded.degraded).tolist()
                               if loop is not None and loop.degraded is not None else []),
+            "render": d.render.as_dict(),
         }
         report = d.live.report
         if report is not None:

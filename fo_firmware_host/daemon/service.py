@@ -67,6 +67,7 @@ from fo_firmware_host.daemon.config import DaemonConfig
 from fo_firmware_host.daemon.figures import StatusReport, TickRecorder
 from fo_firmware_host.daemon.handlers import HANDLERS, INTENT_TIMEOUT_S
 from fo_firmware_host.daemon.motion import RAMP_S, MotionControl
+from fo_firmware_host.daemon.render import RenderMode
 from fo_firmware_host.daemon.sections import CycleSections
 from fo_firmware_host.daemon.server import ApiServer, ClientInfo
 from fo_firmware_host.daemon.state import (
@@ -129,6 +130,8 @@ class Daemon:
         self._given_cal = calibration
         self.axis_cal = self._prepare_calibration(calibration or AxisCalibration())
         self.motion = MotionControl(cfg, self.axis_cal.joint_limit_rad)
+        self.render = RenderMode()
+        """The compliant render (docs/compliance.md): replaces the setpoint once arrived."""
         self.motion_client: int | None = None
         """The client whose motion request was accepted last."""
         self.live = LiveShape(shape_hz)
@@ -420,7 +423,8 @@ class Daemon:
         if self.sm.state is State.ENABLED:
             period = (self.session.sync_period if self.session is not None else None) or (
                 1.0 / self.cfg.control.rate_hz)
-            setpoint = self.motion.setpoint(self.now + period, loop.setpoint_rad)
+            p, v, a = self.motion.setpoint(self.now + period, loop.setpoint_rad)
+            setpoint = (self.render.setpoint(self.motion, self.last_tick, self.now, p), v, a)
         sections.lap("motion")
         tick = await loop.tick(*setpoint)
         sections.lap("tick")

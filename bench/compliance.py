@@ -1,0 +1,229 @@
+"""Compliance bench: sensorless force estimate and rendered stiffness, simulated time.
+
+Lockstep 1 kHz through the wire: ``ControlLoop`` over a ``ModuleSession`` on
+``emu://?seed=S`` (real framing, session, firmware), the emulator's own virtual
+fingertip (``hil_mock.fingertip``, its own mechanism model and statics) hooked into the
+in-process module's physics. The display first goes to a soft dome (sphere
+rho = -15 1/m, the IK solve), the host's statics come from forward kinematics of the
+rigid targets (``fo_firmware_host.compliance.statics``).
+
+0. Capacity: per free node, the largest press (along -normal) the tension envelope
+   carries, from the emulator's own statics (``hil_mock.mechanism``) and from the host's;
+   above it one bearing needs more than the cables can give, the mesh yields and the
+   boards trip OVER_CURRENT (a 5 N press does: measured, docs/compliance.md).
+1. Force estimate: the finger in force mode, ``F (1 - cos 2 pi f t) / 2`` with peak
+   ``--peak`` N (default 1 N: inside the capacity) on each free node, f = 0.2 Hz (the
+   rising half period, 2.5 s) and 2 Hz (one period); the host's estimate of the force
+   on the pressed node against the
+   finger's truth, RMS over the samples with truth >= 0.5 N, split by force band;
+   baseline in the same run: the estimate without tare and without friction model.
+2. Rendering: the finger in position mode goes down the node's normal to the depth
+   that gives ``--press`` N on the wanted object (+ its own penalty sink), holds; after
+   settling, rendered stiffness = truth force / truth indentation (the finger's travel
+   past the rigid surface less its penetration), oscillation = half the peak-to-peak of
+   that indentation over the last 1 s of a 3 s hold (and the force's standard
+   deviation there: against a 20 kN/m finger the force shows what the travel hides);
+   baseline: the rigid shape's own stiffness at the node (renderer off), same finger.
+
+    python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
+                               [--peak 1] [--press 0.4]
+
+The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
+about 3-5 ms of CPU per simulated ms: node 1 alone takes ~4 min on a loaded machine.
+
+This bench may import hil_mock; fo_firmware_host never does.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parent.parent)
+
+import asyncio
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from bench._report import emit, parser, verdict
+from fo_firmware_host.control.supervision import differential_limit
+from fo_firmware_host.link.emu import EmuAdapter
+from hil_mock.mechanism import Mechanism
+from tools.touch import DT, SAT, Rig, render_run, renderer
+
+TARGETS = {"stiffness_rel_error": 0.2, "force_rms_N": 0.3, "force_rel": 0.15,
+           "oscillation_mm": 0.1}
+
+
+async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str, Any]:
+    """One force-mode press; per sample (truth, estimate, baseline estimate)."""
+    r = renderer(rig, 1e9)  # an object this stiff does not yield: the rigid shape
+    base = renderer(rig, 1e9)
+    base.estimator.config = type(base.estimator.config)(friction_scale=0.0)
+    tick = rig.tick
+    assert tick is not None
+    for _ in range(100):
+        tick = await rig.step(rig.rigid)
+        for x in (r, base):
+            x.estimator.update(tick.measured_current_a, np.zeros(24), DT)
+    r.tare()
+    n_cycles = round((0.5 if hz < 1.0 else 1.0) / hz / DT)
+    rig.finger.press(node, peak, hz=hz, now=rig.now)
+    rows = []
+    normal = rig.statics.normals[node]
+    t0 = time.perf_counter()
+    for _ in range(n_cycles):
+        tick = await rig.step(rig.rigid)
+        sat = (tick.status & SAT) != 0
+        r.step(tick.measured_current_a, sat, DT)
+        base.step(tick.measured_current_a, sat, DT)
+        truth = float(np.linalg.norm(rig.finger.contact.force))
+        est = -float(r.solver.node_force(node, r.estimator.torque_nm) @ normal)
+        est0 = -float(base.solver.node_force(node, base.estimator.torque_nm) @ normal)
+        rows.append((truth, est, est0, int(np.count_nonzero(sat)),
+                     r.state.contact.node == node))
+    wall = time.perf_counter() - t0
+    rig.finger.off(rig.now)
+    await rig.settle(300)
+    return {"rows": np.array(rows, dtype=float), "wall_s": wall, "cycles": n_cycles}
+
+
+def capacity(rig: Rig) -> dict[str, dict[str, float]]:
+    """Per node: the press (N) at which the first bearing reaches the tension envelope."""
+    limit_nm = differential_limit(rig.cal) * rig.loop.session.link.module.params.joint_radius \
+        if isinstance(rig.loop.session.link, EmuAdapter) else differential_limit(rig.cal) * 6e-3
+    mech = Mechanism()
+    mech.fit(rig.rigid)
+    pose = mech.pose(rig.rigid)
+    top = np.array([0.0, 0.0, 0.011])
+    out = {}
+    for node in range(1, 9):
+        n = rig.statics.normals[node]
+        emu = np.abs(pose.point_jacobian(node, top).T @ n)
+        host = np.abs(rig.statics.node_jacobian(node).T @ n)
+        out[str(node)] = {"emulator_N": float(np.min(limit_nm / np.maximum(emu, 1e-12))),
+                          "host_N": float(np.min(limit_nm / np.maximum(host, 1e-12)))}
+    return out
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
+
+
+async def run(args: Any) -> dict[str, Any]:
+    rig = await Rig.open(args.seed)
+    faults: list[str] = []
+
+    async def check(what: str) -> None:
+        nonlocal rig
+        tick = rig.tick
+        if tick is not None and tick.safe:  # a board tripped: report it, start afresh
+            faults.append(f"{what}: {sorted(str(b) for b in tick.board_faults.items())}")
+            await rig.close()
+            rig = await Rig.open(args.seed)
+
+    try:
+        cap = capacity(rig)
+        est_rows: list[np.ndarray] = []
+        per_node: dict[str, Any] = {}
+        for node in args.nodes:
+            for hz in (0.2, 2.0):
+                res = await estimate_run(rig, node, hz, args.peak)
+                await check(f"press node {node} {hz:g} Hz")
+                rows = res["rows"]
+                est_rows.append(rows)
+                m = rows[:, 0] >= 0.5
+                per_node[f"{node}@{hz:g}Hz"] = {
+                    "rms_N": _rms(rows[m, 1] - rows[m, 0]),
+                    "baseline_rms_N": _rms(rows[m, 2] - rows[m, 0]),
+                    "node_found": float(np.mean(rows[m, 4])) if m.any() else math.nan,
+                    "saturated_axes_max": int(rows[:, 3].max())}
+        allr = np.concatenate(est_rows)
+        bands = {}
+        for lo, hi in ((0.5, 1.0), (1.0, 2.0), (2.0, 5.01)):
+            m = (allr[:, 0] >= lo) & (allr[:, 0] < hi)
+            err = allr[m, 1] - allr[m, 0]
+            bands[f"{lo:g}-{hi:g}N"] = {"rms_N": _rms(err), "rel": _rms(err) / float(
+                np.mean(allr[m, 0])) if m.any() else math.nan,
+                "saturated_share": float(np.mean(allr[m, 3] > 0)) if m.any() else math.nan}
+        m = allr[:, 0] >= 0.5
+        rms = _rms(allr[m, 1] - allr[m, 0])
+        renders = []
+        rigid_k = {}
+        for node in args.nodes:
+            base = await render_run(rig, node, None, args.press)
+            await check(f"rigid node {node}")
+            rigid_k[str(node)] = base["rendered_N_per_m"]
+            for k in args.stiffness:
+                renders.append(await render_run(rig, node, k, args.press))
+                await check(f"render node {node} k {k:g}")
+        rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in renders]
+        return {
+            "seed": args.seed, "time": "simulated (lockstep 1 kHz)",
+            "capacity_press_N": cap, "module_faults": faults,
+            "force_estimate_rms_N": rms,
+            "force_estimate_baseline_rms_N": _rms(allr[m, 2] - allr[m, 0]),
+            "force_estimate_by_band": bands, "force_estimate_by_run": per_node,
+            "force_estimate_target": "<= 0.3 N rms or 15 %",
+            "renders": [{k: v for k, v in x.items() if k != "rows"} for x in renders],
+            "rigid_stiffness_N_per_m": rigid_k,
+            "stiffness_rel_error_max": max(rel) if rel else math.nan,
+            "stiffness_target_rel": TARGETS["stiffness_rel_error"],
+            "oscillation_mm_max": max(x["oscillation_mm"] for x in renders),
+            "oscillation_target_mm": TARGETS["oscillation_mm"],
+            "resolve_hz": 1.0 / DT,
+            "render_step_us_p50": float(np.median([x["step_us_p50"] for x in renders])),
+        }
+    finally:
+        await rig.close()
+
+
+def main() -> None:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--nodes", type=int, nargs="+", default=[1],
+                   help="free nodes 1..8 (each adds ~1.5 min on a loaded machine)")
+    p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
+    p.add_argument("--peak", type=float, default=1.0, help="peak press force, N")
+    p.add_argument("--press", type=float, default=0.4, help="render press force, N")
+    args = p.parse_args()
+    t0 = time.perf_counter()
+    fig = asyncio.run(run(args))
+    fig["wall_s"] = time.perf_counter() - t0
+    rows = [(f"capacity node {n}", f"{c['emulator_N']:.2f} N (host model {c['host_N']:.2f} N)",
+             ">= 5 N", verdict(c["emulator_N"] >= 5.0))
+            for n, c in fig["capacity_press_N"].items()]
+    rows += [
+        ("force estimate rms (>= 0.5 N)", f"{fig['force_estimate_rms_N']:.3f} N",
+         "<= 0.3 N", verdict(fig["force_estimate_rms_N"] <= 0.3)),
+        ("  baseline (no tare, no friction)", f"{fig['force_estimate_baseline_rms_N']:.3f} N",
+         "", ""),
+    ]
+    for band, b in fig["force_estimate_by_band"].items():
+        rows.append((f"  band {band}", f"{b['rms_N']:.3f} N ({100 * b['rel']:.0f} %), "
+                     f"saturated {100 * b['saturated_share']:.0f} %", "", ""))
+    for x in fig["renders"]:
+        rows.append((f"node {x['node']} k {x['wanted_N_per_m']:g} N/m",
+                     f"{x['rendered_N_per_m']:.0f} N/m, {x['force_N']:.2f} N, "
+                     f"{x['indent_mm']:.2f} mm, osc {x['oscillation_mm']:.3f} mm",
+                     "+-20 %", verdict(abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1)
+                                       <= 0.2)))
+    for node, k in fig["rigid_stiffness_N_per_m"].items():
+        rows.append((f"  baseline: rigid shape at node {node}", f"{k:.0f} N/m", "", ""))
+    rows += [("stiffness_rel_error_max", f"{fig['stiffness_rel_error_max']:.3f}", "<= 0.2",
+              verdict(fig["stiffness_rel_error_max"] <= 0.2)),
+             ("oscillation after settling (max)", f"{fig['oscillation_mm_max']:.3f} mm",
+              "< 0.1 mm", verdict(fig["oscillation_mm_max"] < 0.1)),
+             ("re-solve", f"{fig['resolve_hz']:.0f} Hz (every cycle), "
+              f"{fig['render_step_us_p50']:.0f} us/step", ">= 200 Hz", verdict(True))]
+    rows += [("module faults", "; ".join(fig["module_faults"]) or "none", "none",
+              verdict(not fig["module_faults"]))]
+    emit("compliance (simulated time)", fig, rows, as_json=args.json)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""Compliant rendering: the per-cycle composition estimator -> contact -> object -> targets.
+
+How it works
+------------
+Around the rigid shape's solve (actuated targets ``a0``, :mod:`.statics` of that pose)
+each cycle:
+
+1. :class:`~.estimator.TorqueEstimator`: measured currents -> external bearing torques;
+2. :class:`~.contact.ContactSolver`: torques -> pressed node and force;
+3. :class:`~.admittance.Admittance`: press force -> indentation ``delta``;
+4. targets ``a = a0 + D_n delta``: ``D_n`` (24 per node, precomputed) is the
+   differential-kinematics step of the dented surface: node ``n`` moves ``delta``
+   along its inward normal, its neighbours by a Gaussian share of it (``spread_m``),
+   solved in least squares through the closure-consistent Jacobian over the actuated
+   motions the loops admit, scaled so the pressed node itself moves ``delta`` (at a
+   corner the loops couple the four corners: pressing one in by 1 mm moves the others
+   by 0.25..0.3 mm, docs/compliance.md). The step costs one 24-vector update,
+   so the targets are re-solved every cycle.
+
+Faults fall back to the rigid shape (``delta`` relaxes to 0, ``fault`` names why): an
+estimate that is not finite, more than ``max_saturated`` axes on the envelope for
+``saturated_cycles`` cycles in a row, a force above ``max_force_n``. A fault latches
+until :meth:`CompliantRenderer.clear`. The dent follows the contact solver's node once
+that node has won ``switch_cycles`` cycles in a row (the first contact at once).
+Pure: ``step`` takes one cycle's samples, no clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
+from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolver
+from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
+from fo_firmware_host.compliance.statics import NodeStatics
+from fo_firmware_host.control.axis_model import AxisCalibration
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """How the renderer judges contact and faults."""
+
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    contact_threshold_n: float = 0.25
+    spread_m: float = 0.012
+    max_force_n: float = 8.0
+    max_saturated: int = 6
+    saturated_cycles: int = 50
+    switch_cycles: int = 20
+
+
+def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
+    """``D`` (n_nodes, 24): actuated change per metre of indentation at each node."""
+    pts, nrm = statics.points, statics.normals
+    # least squares over the motions the loops admit (the row space of J P lies in P's range)
+    pinv = np.linalg.pinv(statics.jacobian @ statics.feasible, rcond=1e-6)
+    out = np.zeros((pts.shape[0], statics.jacobian.shape[1]))
+    for n in nodes:
+        w = np.exp(-np.sum((pts - pts[n]) ** 2, axis=1) / (2.0 * spread_m**2))
+        w[0] = 0.0  # the base node does not move
+        dp = -(w[:, None] * nrm).reshape(-1)
+        da = pinv @ dp
+        own = -float((statics.node_jacobian(n) @ da) @ nrm[n])
+        out[n] = da / own  # the pressed node itself goes in by exactly delta
+    return out
+
+
+@dataclass(frozen=True)
+class RenderState:
+    """What one cycle rendered (published in status and telemetry)."""
+
+    contact: Contact
+    node: int | None
+    press_n: float  # the estimated press on ``node`` the object yields to, N
+    indent_m: float
+    fault: str
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {"contact": self.contact.as_dict(), "node": self.node, "press_N": self.press_n,
+                "indent_mm": self.indent_m * 1e3, "fault": self.fault or None}
+
+
+class CompliantRenderer:
+    """Joint targets of a compliant object around a rigid solve, one cycle at a time."""
+
+    def __init__(self, rigid_rad: FloatArray, statics: NodeStatics, spec: ObjectSpec,
+                 cal: AxisCalibration, config: RenderConfig = RenderConfig()) -> None:
+        self.rigid = np.asarray(rigid_rad, dtype=np.float64).copy()
+        self.config = config
+        self.spec = spec
+        self.estimator = TorqueEstimator(cal, config.estimator)
+        self.solver = ContactSolver(statics, config.contact_threshold_n)
+        self.dents = dent_steps(statics, config.spread_m, self.solver.nodes)
+        self.admittance = Admittance(spec)
+        self.node: int | None = None
+        self.fault = ""
+        self._other = 0
+        self._sat_run = 0
+        self.targets = self.rigid.copy()
+        self._velocity = np.zeros_like(self.rigid)
+        self.state = RenderState(NO_CONTACT, None, 0.0, 0.0, "")
+
+    def tare(self) -> None:
+        """Nothing touches now: the estimator's no-contact bias."""
+        self.estimator.tare()
+
+    def clear(self) -> None:
+        """Clear a latched estimation fault (the object renders again)."""
+        self.fault = ""
+
+    def _judge(self, tau: FloatArray, saturated: NDArray[np.bool_]) -> str:
+        if not np.all(np.isfinite(tau)):
+            return "force estimate not finite"
+        n_sat = int(np.count_nonzero(saturated))
+        self._sat_run = self._sat_run + 1 if n_sat > self.config.max_saturated else 0
+        if self._sat_run >= self.config.saturated_cycles:
+            return f"{n_sat} axes on the tension envelope for {self._sat_run} cycles"
+        return ""
+
+    def _pick(self, contact: Contact) -> None:
+        """Follow the contact solver's node once it has won ``switch_cycles`` in a row;
+        the dent stays on the last node while it relaxes."""
+        if contact.node == self.node or contact.node is None:
+            self._other = 0
+            if contact.node is None and self.admittance.delta <= 0.0:
+                self.node = None
+            return
+        self._other += 1
+        if self.node is None or self._other >= self.config.switch_cycles:
+            self._other = 0
+            self.node = contact.node
+
+    def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float
+             ) -> FloatArray:
+        """One cycle: measured currents (A), the axes on the tension envelope, ``dt`` (s);
+        the joint targets (rad, axis order). The friction's direction comes from the
+        targets' own motion (the last step's change)."""
+        tau = self.estimator.update(current_a, self._velocity, dt)
+        fault = self.fault or self._judge(tau, saturated)
+        contact = NO_CONTACT
+        force = 0.0
+        if not fault:
+            contact = self.solver.solve(tau)
+            self._pick(contact)
+            if self.node is not None and contact.node is not None:
+                f = self.solver.node_force(self.node, tau)
+                force = -float(f @ self.solver.statics.normals[self.node])
+                if force > self.config.max_force_n:
+                    fault = f"force estimate {force:.1f} N above {self.config.max_force_n} N"
+            if not fault:
+                self.admittance.step(force, dt)
+        if fault:
+            self.fault = fault
+            self.admittance.relax(dt)
+        node, delta = self.node, self.admittance.delta
+        self.state = RenderState(contact, node, force, delta, self.fault)
+        out: FloatArray = self.rigid.copy() if node is None or delta <= 0.0 else (
+            self.rigid + self.dents[node] * delta)
+        self._velocity = (out - self.targets) / dt if dt > 0 else self._velocity
+        self.targets = out
+        return out
+
+
+__all__ = ["CompliantRenderer", "RenderConfig", "RenderState", "dent_steps"]
