@@ -8,6 +8,15 @@ no checks and no message objects. Target: >= 100,000 records/s on one core,
 i.e. a 1 kHz cycle under 15 % of a core.
 
     python bench/protocol.py [--json] [--cycles N]
+
+``--pump``: the session pump's CPU per 1 kHz cycle instead, on one second of
+recorded emulator wire bytes replayed through the host's serial read path
+(bench/_pump.py); ``--against DIR`` runs the same replay on another checkout
+(e.g. a worktree of main) in the same run, side by side. Target: the pump
+(replay less the harness's pty traffic) within the 200 us per cycle the
+whole daemon may spend (issue 12).
+
+    python bench/protocol.py --pump [--json] [--against DIR]
 """
 
 from __future__ import annotations
@@ -15,18 +24,22 @@ from __future__ import annotations
 import os
 import struct
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 # run as a script, bench/ would be sys.path[0] and this file would shadow the package
 sys.path[0] = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 from cobs import cobs  # noqa: E402
 
+from bench import _pump  # noqa: E402
 from bench._report import emit, parser, verdict  # noqa: E402
 from protocol import codec, framing, schema  # noqa: E402
 from protocol.framing import Deframer, encode_frame  # noqa: E402
 
 TARGET_RECORDS_S = 100_000
+TARGET_PUMP_US = 200.0
 BOARDS, AXES = 6, 4
 
 
@@ -101,10 +114,48 @@ def run_floor(cycles: int) -> tuple[float, int]:
     return time.process_time() - start, records
 
 
+def pump_main(against: str | None, as_json: bool) -> None:
+    """The ``--pump`` case: replay and stage figures (and another checkout's, side by side)."""
+    recording = _pump.record(1000)
+    runs = {"this": _pump.measure(recording)}
+    if against:
+        with tempfile.TemporaryDirectory() as tmp:
+            runs["against"] = _pump.measure_against(against, recording, Path(tmp))
+    figures: dict[str, object] = {"cycles": len(recording["periods"]) - _pump.WARMUP,
+                                  "pump_us_target": TARGET_PUMP_US}
+    rows = []
+    for name, run in runs.items():
+        replay = run["replay"]
+        pump_us = replay["cycle_us"] - replay["harness_us"]
+        figures[name] = {"pump_us_per_cycle": round(pump_us, 1),
+                         "replay_us_per_cycle": round(replay["cycle_us"], 1),
+                         "harness_us_per_cycle": round(replay["harness_us"], 1),
+                         "stages_us_per_cycle": {k: round(v, 1)
+                                                 for k, v in run["stages"].items()}}
+        label = "this checkout" if name == "this" else against
+        rows.append((f"{label}: pump CPU per cycle (replay - harness)", f"{pump_us:.1f} us",
+                     f"<= {TARGET_PUMP_US:.0f} us (daemon)", verdict(pump_us <= TARGET_PUMP_US)))
+        rows.append((f"{label}: harness pty traffic", f"{replay['harness_us']:.1f} us", "", ""))
+        rows += [(f"{label}: stage {k} alone", f"{v:.1f} us", "", "")
+                 for k, v in run["stages"].items()]
+    if against:
+        this, base = (runs[k]["replay"] for k in ("this", "against"))
+        ratio = (this["cycle_us"] - this["harness_us"]) / (base["cycle_us"] - base["harness_us"])
+        figures["ratio_to_against"] = round(ratio, 2)
+        rows.append(("this / against", f"{ratio:.2f}", "", ""))
+    emit("protocol: session pump CPU per 24-axis cycle (recorded wire bytes, real pty)",
+         figures, rows, as_json=as_json)
+
+
 def main() -> None:
     p = parser(__doc__ or "")
     p.add_argument("--cycles", type=int, default=20_000)
+    p.add_argument("--pump", action="store_true", help="the session pump case")
+    p.add_argument("--against", metavar="DIR", help="--pump: also replay on this checkout")
     args = p.parse_args()
+    if args.pump:
+        pump_main(args.against, args.json)
+        return
     run_stack(500)  # warm up
     stack_s, stack_n = run_stack(args.cycles)
     floor_s, floor_n = run_floor(args.cycles)
