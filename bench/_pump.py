@@ -121,6 +121,9 @@ async def _replay(prefix: bytes, periods: list[bytes]) -> dict[str, float]:
         try:
             os.write(master, prefix)  # after the open: pyserial flushes stale input
             await session.connect(1.0)
+            await asyncio.sleep(0.2)  # the rest of the prefix read, and all its SYNCs taken:
+            while len(link.inbox) or session.core.has_sync():  # from now on one read a period
+                await session.next_feedback()
             arrays = FeedbackArrays(session.nodes(), AXES, BOARDS * AXES, PERIOD)
             commands = [make_command(n, [0.05] * AXES) for n in session.nodes()]
             complete = 0
@@ -227,6 +230,20 @@ def _stages_once(prefix: bytes, periods: list[bytes]) -> dict[str, float]:
 def measure(recording: dict[str, Any]) -> dict[str, Any]:
     """Replay and stage figures of this checkout on ``recording``."""
     return {"replay": replay(recording), "stages": stages(recording)}
+
+
+def least(runs: dict[str, dict[str, dict[str, float]]], name: str,
+          run: dict[str, dict[str, float]]) -> None:
+    """Keep in ``runs[name]`` the least of each figure so far."""
+    kept = runs.setdefault(name, {})
+    for part, figures in run.items():
+        if part == "replay":  # the replay's figures belong together: its run of least CPU
+            if "replay" not in kept or figures["cycle_us"] < kept["replay"]["cycle_us"]:
+                kept["replay"] = dict(figures)
+            continue
+        old = kept.setdefault(part, dict(figures))
+        for key, value in figures.items():
+            old[key] = min(old[key], value)
 
 
 def measure_against(checkout: str, recording: dict[str, Any], tmp: Path) -> dict[str, Any]:

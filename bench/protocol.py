@@ -114,14 +114,18 @@ def run_floor(cycles: int) -> tuple[float, int]:
     return time.process_time() - start, records
 
 
-def pump_main(against: str | None, as_json: bool) -> None:
+def pump_main(against: str | None, rounds: int, as_json: bool) -> None:
     """The ``--pump`` case: replay and stage figures (and another checkout's, side by side)."""
     recording = _pump.record(1000)
-    runs = {"this": _pump.measure(recording)}
-    if against:
-        with tempfile.TemporaryDirectory() as tmp:
-            runs["against"] = _pump.measure_against(against, recording, Path(tmp))
+    runs: dict[str, dict[str, dict[str, float]]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(rounds):  # interleaved, the least CPU of each: load moves both alike
+            _pump.least(runs, "this", _pump.measure(recording))
+            if against:
+                _pump.least(runs, "against", _pump.measure_against(against, recording,
+                                                                   Path(tmp)))
     figures: dict[str, object] = {"cycles": len(recording["periods"]) - _pump.WARMUP,
+                                  "rounds": rounds,
                                   "pump_us_target": TARGET_PUMP_US}
     rows = []
     for name, run in runs.items():
@@ -152,9 +156,10 @@ def main() -> None:
     p.add_argument("--cycles", type=int, default=20_000)
     p.add_argument("--pump", action="store_true", help="the session pump case")
     p.add_argument("--against", metavar="DIR", help="--pump: also replay on this checkout")
+    p.add_argument("--rounds", type=int, default=3, help="--pump: interleaved rounds")
     args = p.parse_args()
     if args.pump:
-        pump_main(args.against, args.json)
+        pump_main(args.against, args.rounds, args.json)
         return
     run_stack(500)  # warm up
     stack_s, stack_n = run_stack(args.cycles)

@@ -29,6 +29,7 @@ and :meth:`reconnect` brings the session back (docs/link.md).
 from __future__ import annotations
 
 import asyncio
+import functools
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -365,7 +366,7 @@ class ModuleSession:
         cycle = core.open_cycle()
         if not core.cycle_done(cycle):
             deadline = core.feedback_deadline(cycle, self._feedback_timeout)
-            if not await self._pump_until(lambda: core.cycle_done(cycle), deadline):
+            if not await self._pump_until(functools.partial(core.cycle_done, cycle), deadline):
                 link.stats.timeouts += 1
         return core.close_cycle(cycle, link.now())
 

@@ -83,7 +83,7 @@ MAX_FULL_AXES = min(
 )
 
 
-def _generate(layout: MessageLayout) -> tuple[Any, Any, Any]:
+def _generate(layout: MessageLayout) -> tuple[Any, Any, Any, Any]:
     """Generate the encode and decode functions of one message class (like dataclasses does).
 
     Generated code is what makes a 24-axis cycle cheap: one struct call each
@@ -150,11 +150,17 @@ def _generate(layout: MessageLayout) -> tuple[Any, Any, Any]:
                 kwargs.append(f"{n}={column}")
     # the fields are already checked: fill the frozen instance without __init__'s setattr calls
     entries = ", ".join(f"{k.split('=', 1)[0]!r}: {k.split('=', 1)[1]}" for k in kwargs)
+    body = lines[lines.index("def dec(node, data):") + 1:]
     lines.append("    message = new(cls)")
     lines.append(f"    message.__dict__.update({{'node': node, {entries}}})")
     lines.append("    return message")
+    # unpack(node, data): the same fields as a tuple (node first), no message object
+    lines.append("def unpack(node, data):")
+    lines += body
+    values = ", ".join(k.split("=", 1)[1] for k in kwargs)
+    lines.append(f"    return (node, {values})")
     exec("\n".join(lines), env)
-    return env["enc"], env["dec"], env["pack"]
+    return env["enc"], env["dec"], env["pack"], env["unpack"]
 
 
 def _raw_expr(expr: str, w: WireField) -> str:
@@ -172,7 +178,7 @@ def _value_expr(name: str, w: WireField, env: dict[str, Any]) -> str:
     return name
 
 
-_CODE: dict[type[Message], tuple[Any, Any, Any]] = {
+_CODE: dict[type[Message], tuple[Any, Any, Any, Any]] = {
     cls: _generate(lay) for cls, lay in LAYOUTS.items()
 }
 _DECODE_BY_FUNCTION: dict[int, tuple[type[Message], Any]] = {
@@ -271,19 +277,49 @@ def decode(record: Record) -> Message:
     if entry is None or not 0 <= can_id <= 0x7FF:
         raise RemoteProtocolError(f"unknown message id 0x{can_id:03X}")
     cls, dec = entry
+    return _checked(cls, dec, can_id, record.data)
+
+
+def _checked(cls: type[Message], dec: Callable[[int, bytes], Any], can_id: int,
+             data: bytes) -> Any:
+    """``dec(node, data)`` for a record of ``cls``, its errors as RemoteProtocolError."""
     node = can_id & 0x7F
     if (node == BROADCAST_NODE) != cls.BROADCAST:
         raise RemoteProtocolError(f"{cls.__name__} with node {node} (id 0x{can_id:03X})")
     try:
-        return dec(node, record.data)
+        return dec(node, data)
     except (struct.error, IndexError):
         raise RemoteProtocolError(
-            f"{cls.__name__} from node {node}: {len(record.data)} bytes is not a valid length"
+            f"{cls.__name__} from node {node}: {len(data)} bytes is not a valid length"
         ) from None
     except (ValueError, KeyError) as exc:  # an enum value the schema does not know
         raise RemoteProtocolError(
             f"{cls.__name__} from node {node}: {exc} is not a valid value"
         ) from None
+
+
+def decoder(cls: type[Message]) -> Callable[[Record], tuple[Any, ...]]:
+    """A function ``record -> (node, *fields)`` decoding a record of ``cls`` to its field
+    values, with ``decode``'s checks and errors, without building the message object
+    (fields in declaration order; per-axis fields as tuples). For hot paths: the host's
+    SYNC and feedback, once per board and cycle. A record of another class raises."""
+    unpack = _CODE[cls][3]
+    function, broadcast = cls.FUNCTION, cls.BROADCAST
+
+    def decode_fields(record: Record) -> tuple[Any, ...]:
+        can_id = record.can_id
+        if can_id >> 7 != function:
+            raise RemoteProtocolError(f"id 0x{can_id:03X} is not a {cls.__name__}")
+        node = can_id & 0x7F
+        if (node == BROADCAST_NODE) == broadcast:
+            try:
+                return unpack(node, record.data)
+            except (struct.error, IndexError, ValueError, KeyError):
+                pass
+        return _checked(cls, unpack, can_id, record.data)  # raises the error of decode
+
+    decode_fields.__name__ = f"decode_{cls.__name__}"
+    return decode_fields
 
 
 # ---------------------------------------------------------------- parameters

@@ -103,61 +103,68 @@ class Deframer:
         self._expected_seq = None
 
     def feed(self, data: bytes) -> list[Record]:
-        """Consume ``data``; return the valid records completed by it, in order."""
-        self.stats["bytes"] += len(data)
+        """Consume ``data``; return the valid records completed by it, in order.
+
+        One pass over a whole read: split at the delimiters, then per frame the C
+        paths of cobs and crcmod and one header unpack (no call per frame)."""
+        stats = self.stats
+        stats["bytes"] += len(data)
         *complete, rest = data.split(DELIMITER)
         records: list[Record] = []
-        for chunk in complete:
-            if self._discarding:
-                self._discarding = False
-                continue
-            if self._buffer:
-                self._buffer += chunk
-                chunk = bytes(self._buffer)
-                self._buffer.clear()
-            if len(chunk) > MAX_ENCODED:
-                self.stats["oversize"] += 1
-            elif chunk:
-                record = self._decode(chunk)
-                if record is not None:
-                    records.append(record)
+        if complete:
+            buffer = self._buffer
+            decode, crc, head = cobs.decode, crc16, _HEAD.unpack_from
+            expected = self._expected_seq
+            frames = 0
+            for chunk in complete:
+                if self._discarding:
+                    self._discarding = False
+                    continue
+                if buffer:
+                    buffer += chunk
+                    chunk = bytes(buffer)
+                    buffer.clear()
+                n = len(chunk)
+                if n > MAX_ENCODED:
+                    stats["oversize"] += 1
+                    continue
+                if not n:
+                    continue
+                try:
+                    frame = decode(chunk)
+                except cobs.DecodeError:
+                    stats["cobs_errors"] += 1
+                    continue
+                size = len(frame) - _CRC_SIZE
+                if size < _HEAD_SIZE:
+                    stats["truncated"] += 1
+                    continue
+                if crc(frame):  # the CRC over a frame ending in its own CRC is 0 (no xor)
+                    stats["crc_errors"] += 1
+                    continue
+                header, seq, can_id, length = head(frame)
+                if header >> 4 != VERSION:
+                    stats["bad_version"] += 1
+                    continue
+                if length > MAX_DATA or can_id > 0x7FF or size != _HEAD_SIZE + length:
+                    stats["truncated" if size < _HEAD_SIZE + length else "bad_length"] += 1
+                    continue
+                if expected is not None and seq != expected:
+                    jump = (seq - expected) & 0xFF
+                    if jump < 0x80:
+                        stats["seq_gaps"] += jump
+                    else:
+                        stats["seq_repeats"] += 1
+                expected = (seq + 1) & 0xFF
+                self.last_seq = seq
+                frames += 1
+                records.append(Record(can_id, frame[_HEAD_SIZE:size]))
+            self._expected_seq = expected
+            stats["frames"] += frames
         if rest and not self._discarding:
             self._buffer += rest
             if len(self._buffer) > MAX_ENCODED:
-                self.stats["oversize"] += 1
+                stats["oversize"] += 1
                 self._buffer.clear()
                 self._discarding = True
         return records
-
-    def _decode(self, encoded: bytes) -> Record | None:
-        stats = self.stats
-        try:
-            frame = cobs.decode(encoded)
-        except cobs.DecodeError:
-            stats["cobs_errors"] += 1
-            return None
-        if len(frame) < MIN_FRAME:
-            stats["truncated"] += 1
-            return None
-        if crc16(frame):  # the CRC over a frame that ends in its own CRC is 0 (no final xor)
-            stats["crc_errors"] += 1
-            return None
-        # read the header from the frame itself (no copy of the body); size = len(body)
-        header, seq, can_id, length = _HEAD.unpack_from(frame)
-        if header >> 4 != VERSION:
-            stats["bad_version"] += 1
-            return None
-        size = len(frame) - _CRC_SIZE
-        if length > MAX_DATA or can_id > 0x7FF or size != _HEAD_SIZE + length:
-            stats["truncated" if size < _HEAD_SIZE + length else "bad_length"] += 1
-            return None
-        if self._expected_seq is not None and seq != self._expected_seq:
-            jump = (seq - self._expected_seq) & 0xFF
-            if jump < 0x80:
-                stats["seq_gaps"] += jump
-            else:
-                stats["seq_repeats"] += 1
-        self._expected_seq = (seq + 1) & 0xFF
-        self.last_seq = seq
-        stats["frames"] += 1
-        return Record(can_id, frame[_HEAD_SIZE:size])

@@ -86,6 +86,9 @@ _OK = ParamError.OK
 #: the per-cycle records, encoded from field values (no message objects: codec.encoder)
 _ENCODE_COMMAND = codec.encoder(Command)
 _ENCODE_SETPOINTS = codec.encoder(CommandSetpoints)
+#: the per-cycle records the host receives, decoded to field tuples (no message objects)
+_DECODE_SYNC = codec.decoder(Sync)
+_DECODE_FEEDBACK = codec.decoder(Feedback)
 #: the host's SYNC record of each counter value, encoded once (records are immutable)
 _SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
 #: SYNC slots kept open at most (older ones are dropped: their cycle is over)
@@ -97,9 +100,10 @@ _SHORT_GAP_S = 0.1
 ParamKey = tuple[int, int, int]
 
 
-@dataclass
+@dataclass(slots=True)
 class _Partial:
-    """Feedback frames of one board for one SYNC, as they arrive."""
+    """Classic CAN: the feedback frames of one board for one SYNC, as they arrive (a
+    full-layout Feedback is one frame: it is kept as its :class:`BoardFeedback`)."""
 
     t: float
     words: tuple[int, ...] | None = None
@@ -115,7 +119,7 @@ class _SyncSlot:
     t: float
     index: int
     inferred: bool = False
-    boards: dict[int, _Partial] = field(default_factory=dict)
+    boards: dict[int, _Partial | BoardFeedback] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,9 +165,13 @@ class ModuleCore:
         self._restore: set[int] = set()
         self._last_feedback_t: float | None = None
         self._last_latency: float | None = None
+        #: by function code, the records decoded to field tuples: (decoder, handler)
+        self._fast: dict[int, tuple[Callable[[Record], tuple[Any, ...]],
+                                    Callable[..., None]]] = {
+            Sync.FUNCTION: (_DECODE_SYNC, self._on_sync),
+            Feedback.FUNCTION: (_DECODE_FEEDBACK, self._on_feedback),
+        }
         self._handlers: dict[type[Message], Callable[[float, Any], None]] = {
-            Sync: self._on_sync,
-            Feedback: self._on_feedback,
             FeedbackAngles: self._on_angles,
             FeedbackMotor: self._on_motor,
             FeedbackCurrent: self._on_current,
@@ -223,7 +231,11 @@ class ModuleCore:
     # ------------------------------------------------------------ receive
     def receive(self, t: float, record: Record) -> None:
         """Take one record that arrived at ``t`` (link clock)."""
+        fast = self._fast.get(record.can_id >> 7)
         try:
+            if fast is not None:  # SYNC and Feedback: field tuples, no message objects
+                fast[1](t, *fast[0](record))
+                return
             message = codec.decode(record)
         except RemoteProtocolError:
             self.stats.decode_errors += 1
@@ -241,8 +253,8 @@ class ModuleCore:
                 self._event(t, node, "back", f"{view.label()}: heard again")
         return view
 
-    def _on_sync(self, t: float, msg: Sync) -> None:
-        self._slot(msg.counter, t, inferred=False)
+    def _on_sync(self, t: float, node: int, counter: int) -> None:
+        self._slot(counter, t, inferred=False)
 
     def _index(self, counter: int, *, inferred: bool) -> int:
         """``counter`` unwrapped against the newest SYNC seen. A SYNC record comes after
@@ -309,7 +321,9 @@ class ModuleCore:
         if self._period_sum[0] >= 4 and self._period_sum[1] > 0:
             self.sync_period = self._period_sum[1] / self._period_sum[0]
 
-    def _partial(self, t: float, node: int, counter: int | None) -> _Partial | None:
+    def _slot_of(self, t: float, node: int, counter: int | None) -> _SyncSlot | None:
+        """The slot a board's feedback naming ``counter`` (classic: None) belongs to;
+        None if the board is not identified or the slot's cycle is over (late)."""
         view = self._heard(t, node)
         if not view.identified:
             return None
@@ -320,30 +334,45 @@ class ModuleCore:
         if found is None:  # its cycle is over
             self._late.add(node)
             self.stats.late_feedback += 1
+        return found
+
+    def _partial(self, t: float, node: int) -> _Partial | None:
+        found = self._slot_of(t, node, None)
+        if found is None:
             return None
         part = found.boards.get(node)
-        if part is None:
+        if not isinstance(part, _Partial):
             part = found.boards[node] = _Partial(t)
         part.t = t
         return part
 
-    def _on_feedback(self, t: float, msg: Feedback) -> None:
-        part = self._partial(t, msg.node, msg.sync)
-        if part is not None:
-            part.words, part.motor_counts, part.currents = msg.words, msg.motor_counts, msg.currents
+    def _on_feedback(self, t: float, node: int, sync: int, words: tuple[int, ...],
+                     motor_counts: tuple[int, ...], currents: tuple[float, ...]) -> None:
+        view = self.boards.get(node)
+        slot = self._slots.get(sync)
+        if (view is not None and view.online and view.fingerprint is not None
+                and view.refused is None and slot is not None and t - slot.t <= _SHORT_GAP_S):
+            # the common case, what _slot_of does for it: an online board, an open slot
+            view.last_heard = t
+            slot.boards[node] = BoardFeedback(node, sync, t, words, motor_counts, currents)
+            return
+        found = self._slot_of(t, node, sync)
+        if found is not None:
+            found.boards[node] = BoardFeedback(node, found.counter, t, words, motor_counts,
+                                               currents)
 
     def _on_angles(self, t: float, msg: FeedbackAngles) -> None:
-        part = self._partial(t, msg.node, None)
+        part = self._partial(t, msg.node)
         if part is not None:
             part.words = msg.words
 
     def _on_motor(self, t: float, msg: FeedbackMotor) -> None:
-        part = self._partial(t, msg.node, None)
+        part = self._partial(t, msg.node)
         if part is not None:
             part.motor_counts = msg.motor_counts
 
     def _on_current(self, t: float, msg: FeedbackCurrent) -> None:
-        part = self._partial(t, msg.node, None)
+        part = self._partial(t, msg.node)
         if part is not None:
             part.currents = msg.currents
 
@@ -529,6 +558,8 @@ class ModuleCore:
         if len(self._slots) > 1:
             return True
         boards, counter, classic = cycle.slot.boards, cycle.slot.counter, self.classic
+        if len(boards) < len(cycle.expected):  # some expected board has not answered
+            return False
         for v in cycle.expected:
             part = boards.get(v.node)
             if part is None or part.words is None:
@@ -550,7 +581,8 @@ class ModuleCore:
         counter = slot.counter
         self._slots.pop(counter, None)
         self._behind = bool(self._slots)  # collection ended by the next SYNC
-        feedback = {n: BoardFeedback(n, counter, p.t, p.words, p.motor_counts, p.currents)
+        feedback = {n: p if isinstance(p, BoardFeedback) else
+                    BoardFeedback(n, counter, p.t, p.words, p.motor_counts, p.currents)
                     for n, p in slot.boards.items() if p.words is not None}
         missing = frozenset(v.node for v in cycle.expected if v.node not in feedback)
         stats.missing_feedback += len(missing)

@@ -140,3 +140,27 @@ def test_parameter_values_round_trip_and_ranges() -> None:
         codec.param_to_raw(limit, 3.5)
     with pytest.raises(LocalProtocolError):
         codec.param_to_raw(limit, math.inf)
+
+
+@given(any_message)
+def test_decoder_gives_the_fields_decode_gives(message: schema.Message) -> None:
+    record = codec.encode(message)
+    decoded = codec.decode(record)
+    fields = codec.decoder(type(message))(record)
+    names = ["node", *(n for n, _ in schema.wire_fields(type(message)))]
+    assert fields == tuple(getattr(decoded, n) for n in names)
+
+
+def test_decoder_refuses_what_decode_refuses_with_the_same_error() -> None:
+    feedback = codec.encode(_golden_messages()["feedback"])
+    decode_feedback = codec.decoder(schema.Feedback)
+    bad = [Record(feedback.can_id, feedback.data[:-1]),  # a length no axis count gives
+           Record(feedback.can_id & ~0x7F, feedback.data)]  # feedback from node 0
+    for record in bad:
+        with pytest.raises(RemoteProtocolError) as expected:
+            codec.decode(record)
+        with pytest.raises(RemoteProtocolError) as got:
+            decode_feedback(record)
+        assert str(got.value) == str(expected.value)
+    with pytest.raises(RemoteProtocolError, match="is not a Feedback"):
+        decode_feedback(codec.encode(schema.Sync(node=0, counter=1)))

@@ -164,3 +164,14 @@ def test_duplicates_count_as_repeats_not_gaps() -> None:
     assert len(deframer.feed(frame + frame)) == 2
     assert deframer.stats["seq_repeats"] == 1
     assert deframer.stats["seq_gaps"] == 0
+
+
+def test_crc_and_cobs_run_their_c_code() -> None:
+    """The deframer's per-frame work is in C: crcmod's extension and cobs's."""
+    import sys
+    import types
+
+    from cobs import cobs
+
+    assert sys.modules["crcmod.crcmod"]._usingExtension
+    assert isinstance(cobs.decode, types.BuiltinFunctionType)
