@@ -213,10 +213,17 @@ def _stages_once(prefix: bytes, periods: list[bytes]) -> dict[str, float]:
     out["arrays"] = _timed(lambda: [arrays.take(r) for r in results], n)
     commands = [make_command(node, [0.05] * AXES) for node in range(1, BOARDS + 1)]
 
+    batch = getattr(framing, "encode_frames", None)  # one pass per send (absent on older
+    # checkouts: a frame at a time, as their serial link does)
+
     def encode() -> None:
         seq = 0
         for _ in range(n):
-            for record in session_core.encode_commands(commands):
+            records = session_core.encode_commands(commands)
+            if batch is not None:
+                seq = batch(records, seq)[1]
+                continue
+            for record in records:
                 framing.encode_frame(record, seq)
                 seq = (seq + 1) & 0xFF
 

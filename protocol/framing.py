@@ -29,6 +29,7 @@ resynchronises at the next delimiter.
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterable
 from typing import Final
 
 import crcmod.predefined
@@ -59,16 +60,29 @@ DELIMITER: Final = b"\x00"
 
 def encode_frame(record: Record, seq: int) -> bytes:
     """The bytes on the wire for ``record`` with sequence number ``seq`` (0..255)."""
+    return encode_frames((record,), seq)[0]
+
+
+def encode_frames(records: Iterable[Record], seq: int) -> tuple[bytes, int]:
+    """The bytes on the wire for ``records`` in order, numbered from ``seq`` (0..255), and
+    the sequence number after them; LocalProtocolError (nothing returned) if one does not
+    fit. One pass for a whole send (the host's tick of commands)."""
     if not 0 <= seq <= 0xFF:
         raise LocalProtocolError(f"sequence number {seq} outside 0..255")
-    can_id, data = record.can_id, record.data
-    if not 0 <= can_id <= 0x7FF:
-        raise LocalProtocolError(f"CAN id 0x{can_id:X} is not an 11-bit id")
-    n = len(data)
-    if n > MAX_DATA:
-        raise LocalProtocolError(f"record of {n} bytes, over {MAX_DATA}")
-    body = _HEAD.pack(_VERSION_BYTE, seq, can_id, n) + data
-    return cobs.encode(body + _CRC.pack(crc16(body))) + DELIMITER
+    parts = []
+    pack, crc, encode = _HEAD.pack, crc16, cobs.encode
+    for record in records:
+        can_id, data = record.can_id, record.data
+        if not 0 <= can_id <= 0x7FF:
+            raise LocalProtocolError(f"CAN id 0x{can_id:X} is not an 11-bit id")
+        n = len(data)
+        if n > MAX_DATA:
+            raise LocalProtocolError(f"record of {n} bytes, over {MAX_DATA}")
+        body = pack(_VERSION_BYTE, seq, can_id, n) + data
+        parts.append(encode(body + crc(body).to_bytes(2, "big")))
+        seq = (seq + 1) & 0xFF
+    parts.append(b"")
+    return DELIMITER.join(parts), seq
 
 
 #: the counters of a Deframer, all starting at 0.

@@ -121,13 +121,7 @@ class SerialAdapter(Link):
         if self._fd < 0:
             fault = self.inbox.fault
             raise LinkLost(f"{self.url}: port not open" + (f" ({fault})" if fault else ""))
-        parts = []
-        seq = self._seq
-        for record in records:
-            parts.append(framing.encode_frame(record, seq))
-            seq = (seq + 1) & 0xFF
-        self._seq = seq
-        data = b"".join(parts)
+        data, self._seq = framing.encode_frames(records, self._seq)
         self.stats.frames_tx += len(records)
         self.stats.bytes_tx += len(data)
         if self._pending:
