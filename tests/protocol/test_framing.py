@@ -175,3 +175,11 @@ def test_crc_and_cobs_run_their_c_code() -> None:
 
     assert sys.modules["crcmod.crcmod"]._usingExtension
     assert isinstance(cobs.decode, types.BuiltinFunctionType)
+
+
+@given(st.lists(records, max_size=8), st.integers(0, 0xFF))
+def test_encode_frames_is_encode_frame_of_each(batch: list[Record], seq: int) -> None:
+    data, after = framing.encode_frames(batch, seq)
+    assert data == b"".join(encode_frame(r, (seq + i) & 0xFF) for i, r in enumerate(batch))
+    assert after == (seq + len(batch)) & 0xFF
+    assert Deframer().feed(data) == batch
