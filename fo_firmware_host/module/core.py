@@ -111,7 +111,7 @@ class _Partial:
     currents: tuple[float, ...] | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class _SyncSlot:
     """A SYNC counter seen (or inferred) and the feedback collected for it."""
 
