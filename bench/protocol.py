@@ -12,9 +12,9 @@ i.e. a 1 kHz cycle under 15 % of a core.
 ``--pump``: the session pump's CPU per 1 kHz cycle instead, on one second of
 recorded emulator wire bytes replayed through the host's serial read path
 (bench/_pump.py); ``--against DIR`` runs the same replay on another checkout
-(e.g. a worktree of main) in the same run, side by side. Target: the pump
-(replay less the harness's pty traffic) within the 200 us per cycle the
-whole daemon may spend (issue 12).
+(e.g. a worktree of main) in the same run, side by side. The pump (replay
+less the harness's pty traffic) is a part of the 200 us per cycle the whole
+daemon may spend (issue 12): no verdict is printed for it alone.
 
     python bench/protocol.py --pump [--json] [--against DIR]
 """
@@ -39,7 +39,7 @@ from protocol import codec, framing, schema  # noqa: E402
 from protocol.framing import Deframer, encode_frame  # noqa: E402
 
 TARGET_RECORDS_S = 100_000
-TARGET_PUMP_US = 200.0
+TARGET_DAEMON_US = 200.0
 BOARDS, AXES = 6, 4
 
 
@@ -126,7 +126,7 @@ def pump_main(against: str | None, rounds: int, as_json: bool) -> None:
                                                                    Path(tmp)))
     figures: dict[str, object] = {"cycles": len(recording["periods"]) - _pump.WARMUP,
                                   "rounds": rounds,
-                                  "pump_us_target": TARGET_PUMP_US}
+                                  "daemon_us_target": TARGET_DAEMON_US}
     rows = []
     for name, run in runs.items():
         replay = run["replay"]
@@ -137,8 +137,9 @@ def pump_main(against: str | None, rounds: int, as_json: bool) -> None:
                          "stages_us_per_cycle": {k: round(v, 1)
                                                  for k, v in run["stages"].items()}}
         label = "this checkout" if name == "this" else against
+        # no verdict: the target is the whole daemon's cycle, of which the pump is a part
         rows.append((f"{label}: pump CPU per cycle (replay - harness)", f"{pump_us:.1f} us",
-                     f"<= {TARGET_PUMP_US:.0f} us (daemon)", verdict(pump_us <= TARGET_PUMP_US)))
+                     f"daemon total <= {TARGET_DAEMON_US:.0f} us", ""))
         rows.append((f"{label}: harness pty traffic", f"{replay['harness_us']:.1f} us", "", ""))
         rows += [(f"{label}: stage {k} alone", f"{v:.1f} us", "", "")
                  for k, v in run["stages"].items()]
