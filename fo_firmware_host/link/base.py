@@ -155,23 +155,6 @@ class Inbox:
         self._stats.frames_rx += 1
         self._wake()
 
-    def put_all(self, t: float, records: Sequence[Record]) -> None:
-        """Queue the records of one read, all arrived at ``t``, with one wake-up; the same
-        queue and counters as :meth:`put` of each in turn."""
-        if not records:
-            return
-        items, stats = self._items, self._stats
-        stats.frames_rx += len(records)
-        over = len(items) + len(records) - self._limit
-        if over > 0:  # what put() would drop one by one: the oldest, then our first
-            stats.rx_overflows += over
-            old = min(over, len(items))
-            for _ in range(old):
-                items.popleft()
-            records = records[over - old:]
-        items.extend([(t, r) for r in records])
-        self._wake()
-
     def fail(self, exc: BaseException) -> None:
         """The reader died: later waits raise LinkLost."""
         if self.fault is None:

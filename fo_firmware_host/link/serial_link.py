@@ -4,9 +4,8 @@ How it works: pyserial opens and configures the port (raw, non-blocking);
 the event loop watches its file descriptor (``loop.add_reader``) and the
 callback reads whatever is waiting, feeds the pure
 :class:`~protocol.framing.Deframer` and queues the records with their arrival
-time (one wake-up of the waiting session per read, not per record). Nothing
-blocks: writes go straight to the descriptor, a partial write parks the rest
-behind ``loop.add_writer``. A read error or end of file (the
+time. Nothing blocks: writes go straight to the descriptor, a partial write
+parks the rest behind ``loop.add_writer``. A read error or end of file (the
 port vanished, the pty's other side closed) fails the inbox, which turns
 into :class:`~fo_firmware_host.errors.LinkLost` at the next receive;
 ``reopen()`` polls the device path until it is back.
@@ -114,7 +113,9 @@ class SerialAdapter(Link):
         assert self._loop is not None
         t = self._loop.time()
         self.stats.bytes_rx += len(data)
-        self.inbox.put_all(t, self._deframer.feed(data))
+        put = self.inbox.put
+        for record in self._deframer.feed(data):
+            put(t, record)
 
     # ------------------------------------------------------------ writing
     async def send(self, records: Sequence[Record]) -> None:
