@@ -32,7 +32,7 @@ from fo_firmware_host.control.axis_model import (
     motor_counts_to_rad,
 )
 from fo_firmware_host.control.backlash import BacklashCompensator, BacklashParams
-from fo_firmware_host.control.friction import friction_feedforward
+from fo_firmware_host.control.friction import friction_feedforward, stall_compensation
 from fo_firmware_host.control.pid import PID, PIDGains
 from fo_firmware_host.control.supervision import StuckConfig, StuckDetector, TensionSupervisor
 
@@ -123,12 +123,21 @@ class ControllerConfig:
     """Rate limit of the tension command (N per second of true time; inf: none)."""
     stuck: StuckConfig | None = StuckConfig()
     """Seized-motor detection (needs motor counts); None disables it."""
+    stall_scale: float = 0.0
+    """Fraction of the calibrated Coulomb force pushed towards the joint error while the
+    setpoint rests (``friction.stall_compensation``; 0 disables)."""
+    stall_band_rad: tuple[float, float] = (1.5 * RAD_PER_COUNT, 4.0 * RAD_PER_COUNT)
+    """Error range over which that push ramps from 0 to full."""
+    stall_v_rest: float = 0.05
+    """Setpoint speed (rad/s) at which that push has faded out."""
 
     @classmethod
     def classic(cls) -> ControllerConfig:
         """The law for classic CAN's 3 ms cycle: :data:`CLASSIC_GAINS`, no gap take-up
-        (its kick at reversal is what a delayed, low-gain loop cannot absorb)."""
-        return cls(gains=CLASSIC_GAINS, backlash=BacklashParams())
+        (its kick at reversal is what a delayed, low-gain loop cannot absorb), and 1.5x
+        the Coulomb force pushed towards errors past 1.5..4 counts while the setpoint
+        rests (kp 30 alone stalls 5..17 counts short: docs/control.md, "Classic CAN")."""
+        return cls(gains=CLASSIC_GAINS, backlash=BacklashParams(), stall_scale=1.5)
 
     @classmethod
     def plain(cls, gains: PIDGains = DEFAULT_GAINS) -> ControllerConfig:
@@ -236,6 +245,12 @@ class AxisController:
             ff = friction_feedforward(setpoint_vel, cal, cfg.friction_v_smooth, cfg.friction_scale)
         if setpoint_acc is not None and cfg.inertia_scale != 0.0:
             ff = ff + cfg.inertia_scale * cal.inertia_n_s2_per_rad * setpoint_acc
+        if cfg.stall_scale != 0.0:
+            lo_e, hi_e = cfg.stall_band_rad
+            ff = ff + stall_compensation(
+                setpoint_rad - q, setpoint_vel, cal, cfg.gains.kp, e_lo=lo_e, e_hi=hi_e,
+                v_rest=cfg.stall_v_rest, scale=cfg.stall_scale,
+            )
         qm = None
         if cfg.use_motor_encoder and motor_counts is not None:
             qm = motor_counts_to_rad(motor_counts, cal)

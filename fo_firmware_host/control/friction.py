@@ -43,3 +43,33 @@ def friction_feedforward(
     )
     b = np.where(v > 0.0, cal.viscous_pos_n_s_per_rad, cal.viscous_neg_n_s_per_rad)
     return scale * (fc * s + b * v)
+
+
+def stall_compensation(
+    error: FloatArray,
+    setpoint_vel: FloatArray,
+    cal: AxisCalibration,
+    kp: FloatArray | float,
+    *,
+    e_lo: float,
+    e_hi: float,
+    v_rest: float,
+    scale: float = 1.0,
+) -> FloatArray:
+    """Coulomb friction (N) pushed towards the error while the setpoint is at rest.
+
+    A low-gain loop stalls where ``kp * e`` meets the Coulomb force, many counts short
+    (classic CAN: kp 30 N/rad against 1..3 N is 5..17 counts); this term carries it to
+    the last counts: it tops ``kp * e`` up to ``scale * Fc(sign e) * ramp(|e|; e_lo..e_hi)``
+    towards the error (0 below ``e_lo``, where the integrator finishes, so no stick-slip
+    from a sign flip at the setpoint; nothing where ``kp * e`` is already larger, so no
+    extra drive in a fast approach), faded out as ``1 - |v_ref| / v_rest`` while the
+    setpoint moves (the velocity feed-forward covers that). ``error`` in rad,
+    velocities in rad/s.
+    """
+    e = np.asarray(error, dtype=np.float64)
+    fc = np.where(e > 0.0, cal.coulomb_pos_n, cal.coulomb_neg_n)
+    ramp = np.clip((np.abs(e) - e_lo) / (e_hi - e_lo), 0.0, 1.0)
+    rest = np.maximum(0.0, 1.0 - np.abs(setpoint_vel) / v_rest)
+    push = np.maximum(0.0, scale * fc * ramp - np.abs(kp * e))
+    return np.sign(e) * push * rest

@@ -98,3 +98,28 @@ def test_plain_config_keeps_gains_and_drops_compensation() -> None:
     plain = ControllerConfig.plain(GAINS)
     assert plain.gains.kp == GAINS.kp and plain.gains.vel_weight == 0.0
     assert plain.friction_scale == 0.0 and plain.inertia_scale == 0.0
+
+
+def test_classic_law_pushes_a_stalled_axis_past_friction_and_serial_does_not() -> None:
+    cal = _cal()
+    cal.coulomb_pos_n[:] = cal.coulomb_neg_n[:] = 2.0
+    target = np.zeros(N)
+    target[:12] = 8 * RAD_PER_COUNT  # 8 counts short (kp 30: 1.5 N, under the 2 N)
+    target[12:] = -8 * RAD_PER_COUNT
+    counts = rad_to_counts(np.zeros(N), cal)
+    zero = np.zeros(N)
+
+    def first_tension(cfg: ControllerConfig, setpoint_vel: np.ndarray = zero) -> np.ndarray:
+        ctrl = AxisController(cal, cfg)
+        return ctrl.update(counts, np.ones(N, bool), zero, target, setpoint_vel, 0.003).tension_n
+
+    assert ControllerConfig().stall_scale == 0.0  # serial / FD law unchanged
+    classic = ControllerConfig.classic()
+    pushed = first_tension(classic)
+    np.testing.assert_allclose(pushed, 1.5 * 2.0 * np.sign(target), rtol=1e-6)
+    no_push = first_tension(ControllerConfig(gains=classic.gains, backlash=classic.backlash))
+    assert np.all(np.abs(no_push) < 1.6)
+    # a moving setpoint: the velocity feed-forward's job (and the D term's), no push
+    moving = first_tension(classic, np.full(N, 0.1) * np.sign(target))
+    ff = 2.0 * np.tanh(0.1 / classic.friction_v_smooth) + float(classic.gains.kd) * 0.1
+    np.testing.assert_allclose(moving - no_push, np.sign(target) * ff, rtol=1e-6)

@@ -49,3 +49,24 @@ def test_per_axis_parameters() -> None:
     cal.viscous_pos_n_s_per_rad[5] = 0.0
     u = friction_feedforward(np.full(24, 1.0), cal)
     assert u[5] == 0.0 and u[4] > 0.0
+
+
+def test_stall_push_tops_the_p_term_up_to_the_coulomb_force() -> None:
+    from fo_firmware_host.control.friction import stall_compensation
+
+    cal, kp = _cal(), 2.0
+    band = {"e_lo": 0.01, "e_hi": 0.04, "v_rest": 0.05}
+    rest = np.zeros(24)
+    e = np.full(24, 0.05)  # past the band: the push plus kp e make scale * Fc
+    np.testing.assert_allclose(stall_compensation(e, rest, cal, kp, **band, scale=1.5) + kp * e,
+                               1.5 * 0.5)
+    np.testing.assert_allclose(stall_compensation(-e, rest, cal, kp, **band, scale=1.5) - kp * e,
+                               -1.5 * 0.8)  # direction-dependent Coulomb force
+    # inside e_lo nothing (the integrator finishes), and kp e above the force adds nothing
+    np.testing.assert_allclose(stall_compensation(np.full(24, 0.009), rest, cal, kp, **band), 0)
+    np.testing.assert_allclose(stall_compensation(e, rest, cal, 100.0, **band), 0.0)
+    # halfway through the band, half the force; a moving setpoint fades it out
+    half = stall_compensation(np.full(24, 0.025), rest, cal, 0.0, **band)
+    np.testing.assert_allclose(half, 0.25)
+    moving = stall_compensation(e, np.full(24, 0.05), cal, kp, e_lo=0.01, e_hi=0.04, v_rest=0.05)
+    np.testing.assert_allclose(moving, 0.0)
