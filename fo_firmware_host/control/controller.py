@@ -4,6 +4,7 @@ Per cycle, for all axes at once::
 
     q        = counts_to_rad(counts)          held at the last valid sample if invalid
     u_ff     = friction(v_ref) + J * a_ref    feed-forward from the setpoint
+               [+ stall push towards r - q]   classic CAN only (friction.stall_compensation)
     u_bl     = backlash(demand, q, q_motor)   lost-motion take-up
     dT       = PID(r, q; v_ref, u_ff + u_bl)  clipped to the tension envelope
     I        = dT * r_capstan / (kt * gear)   the board's current setpoint (A)
