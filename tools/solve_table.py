@@ -14,28 +14,29 @@ This module registers nothing by itself: `tools/solve.py` calls
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import os
-import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fo_firmware_host import strict_json
 from fo_firmware_host.extras import requires_extra
-from fo_firmware_host.kinematics.solution import IKSolution
-from fo_firmware_host.table_spec import ShapeSpec, load_spec
-from fo_firmware_host.tables import Table, failed_solution, make_table, write_table
 from protocol.errors import FOError
 from tools._args import count, input_file, output_file
 
-Solver = Callable[[ShapeSpec], IKSolution]
+# What only running a table needs is imported where it runs: building the `fo solve`
+# parser (every `fo solve shape`) imports this module, a fresh process should not pay for
+# process pools and table files.
+if TYPE_CHECKING:
+    from fo_firmware_host.kinematics.solution import IKSolution
+    from fo_firmware_host.table_spec import ShapeSpec
+    from fo_firmware_host.tables import Table
+
+Solver = Callable[["ShapeSpec"], "IKSolution"]
 _SCHEMES = ("tcp://", "tls://", "inproc://", "ucx://", "ws://", "wss://")
 
 
@@ -52,6 +53,8 @@ def solve_shape(spec: ShapeSpec) -> IKSolution:
 
 def _safe_solve(solver: Solver, spec: ShapeSpec) -> IKSolution:
     """Run ``solver`` on ``spec``; an exception becomes a failed solution, not a lost task."""
+    from fo_firmware_host.tables import failed_solution
+
     t0 = time.perf_counter()
     try:
         return solver(spec)
@@ -102,6 +105,10 @@ def _solve_pool(shapes: Sequence[ShapeSpec], n: int, solver: Solver,
                 done: Callable[[int, IKSolution], None]) -> None:
     # forkserver: workers start from a clean process, not a fork of one that
     # may hold threads (the progress bar, a Dask client) mid-lock.
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
     methods = multiprocessing.get_all_start_methods()
     ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
     try:
@@ -170,6 +177,9 @@ def run_table(args: argparse.Namespace, solver: Solver = solve_shape) -> int:
         TimeRemainingColumn,
     )
 
+    from fo_firmware_host.table_spec import load_spec
+    from fo_firmware_host.tables import make_table, write_table
+
     spec = load_spec(args.spec)
     shapes = spec.shapes
     if solver is solve_shape and shapes:  # build the compiled cache once, not in every worker
@@ -209,6 +219,8 @@ def run_table(args: argparse.Namespace, solver: Solver = solve_shape) -> int:
 
 def summarize(table: Table, wall_s: float, args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """The `--json` summary of a solved table."""
+    import statistics
+
     sols = [e.solution for e in table]
     times = [s.time_s for s in sols]
     finite = [s for s in sols if np.isfinite(s.F)]
