@@ -610,7 +610,8 @@ def resolve(
 
     Newton on the previous piece's KKT equations with primal active-set rounds
     (variables leaving their bounds are fixed, those whose bound multiplier has the
-    wrong sign released; likewise the domain rows), then the subgradient check of a
+    wrong sign released; likewise the domain rows; each round from the last one's point),
+    then the subgradient check of a
     kink piece; IPOPT from the previous point when any check fails. ``check_bodies``
     adds the clearance check of the result (~1-2 ms).
     """
@@ -623,8 +624,9 @@ def resolve(
         piece = _piece(prob, mode, p, x0, lam0)
         n_eq = piece.rows.size - prob.n_dom
         total = 0
-        for _ in range(4):  # active-set rounds
-            x, lam, grad, J, it, conv = _newton(kkt, piece, x0, lam0, 8)
+        start, lam_start = x0, lam0
+        for _ in range(4):  # active-set rounds, each from the last one's point
+            x, lam, grad, J, it, conv = _newton(kkt, piece, start, lam_start, 8)
             total += it
             if not conv:
                 break
@@ -641,6 +643,7 @@ def resolve(
                 piece.at_lo = (piece.at_lo | below) & ~wrong_lo
                 piece.at_hi = (piece.at_hi | above) & ~wrong_hi
                 piece.rows[n_eq:] = (dom_rows | enter) & ~leave
+                start, lam_start = x, lam
                 continue
             if not _kink_ok(prob, mode, lam, ko, kp):
                 break

@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from fo_firmware_host.kinematics import ik
 from fo_firmware_host.kinematics.fk import forward
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY as G
 from fo_firmware_host.kinematics.geometry import limit_violation
@@ -150,3 +151,18 @@ def test_warm_resolve_stays_on_newton(first: Surface, changed: Surface) -> None:
     _check_feasible(warm)
     assert warm.status == "warm Newton"
     assert warm.F <= solve(changed, 0.05).F * (1 + 1e-6) + 1e-9
+
+
+def test_warm_resolve_through_an_active_set_change() -> None:
+    # a 1 % step that moves joints onto or off their limits: Newton's active-set rounds (each
+    # from the last round's point) reach the optimum IPOPT finds from the same start
+    first = _solve(Paraboloid(4.0, 4.0), 0.01)
+    changed = Paraboloid(4.04, 4.0)
+    warm = resolve(first, changed)
+    _SURF[id(warm)] = changed
+    _check_feasible(warm)
+    assert warm.active_limits != first.active_limits
+    assert warm.status == "warm Newton"
+    prob, mode, x0, p, _ = ik._warm_start(first, changed, FO9, G)
+    ref = ik._candidate(prob, ik._ipopt(prob, mode, x0, p), mode, changed, 0.01, 1.0)
+    assert ref.feasible() and pytest.approx(ref.ev.F, rel=1e-6) == warm.F
