@@ -53,7 +53,7 @@ from hil_mock.bus import Direction, LinkKind
 from hil_mock.module import SYNC_RECORDS, ModuleConfig, MotorModule
 from protocol import bus_timing, codec
 from protocol.errors import FOError
-from protocol.framing import Deframer, encode_frame
+from protocol.framing import Deframer, encode_frame, encode_frames
 from protocol.ids import Record
 from protocol.link_url import CanLink
 from protocol.schema import (
@@ -351,13 +351,25 @@ class RealTimeDriver:
         self._armed = None
 
     def receive(self, records: Iterable[Record]) -> None:
-        """Frames from the host, arriving now."""
+        """Frames from the host, arriving now.
+
+        When ``module.host_paced`` they are only queued (at now, the module's clock may be
+        behind): a frame to the boards is no reason to wake (``next_host_wakeup``), so the
+        next wake-up handles them in time order, without an advance and a re-arm per read.
+        """
         now = self.now()
-        self._pump(now)
+        module = self.module
+        paced = module.host_paced
+        if not paced:
+            self._pump(now)
+        receive = module.receive
+        n = 0
         for record in records:
-            self.stats.frames_in += 1
-            self.module.receive(record, now)
-        self._arm()
+            n += 1
+            receive(record, now)
+        self.stats.frames_in += n
+        if not paced:
+            self._arm()
 
     def pump(self) -> None:
         """Advance to now, send what reached the host, re-arm."""
@@ -485,16 +497,18 @@ class SerialEdge:
             self.driver.receive(records)
 
     def send(self, frames: Frames) -> None:
-        """Frame and write what reached the host."""
+        """Frame and write what reached the host (all of them in one write)."""
         hook = self.byte_hook
-        chunks = []
         seq = self._seq
-        for _, record in frames:
-            wire = encode_frame(record, seq)
-            seq = (seq + 1) & 0xFF
-            chunks.append(hook(wire, Direction.TO_HOST) if hook is not None else wire)
+        if hook is None:
+            data, seq = encode_frames([record for _, record in frames], seq)
+        else:  # the byte-level faults see each frame
+            chunks = []
+            for _, record in frames:
+                chunks.append(hook(encode_frame(record, seq), Direction.TO_HOST))
+                seq = (seq + 1) & 0xFF
+            data = b"".join(chunks)
         self._seq = seq
-        data = b"".join(chunks)
         if self._pending:
             self._queue(data)
             return
