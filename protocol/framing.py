@@ -45,6 +45,9 @@ VERSION: Final = 1
 CRC_NAME: Final = "crc-ccitt-false"
 CRC_CHECK: Final = 0x29B1
 crc16 = crcmod.predefined.mkCrcFun(CRC_NAME)
+# crc16 is crcmod's Python wrapper ``crcfun(data, crc=init, table=t, fun=f)`` around its C
+# function ``f`` (pure Python if the extension is not built): the encoder calls ``f`` itself.
+_CRC_INIT, _CRC_TABLE, _crc16_c = crc16.__defaults__
 
 _HEAD = struct.Struct("<BBHB")  # version<<4, seq, can_id, len
 _CRC = struct.Struct(">H")
@@ -70,7 +73,8 @@ def encode_frames(records: Iterable[Record], seq: int) -> tuple[bytes, int]:
     if not 0 <= seq <= 0xFF:
         raise LocalProtocolError(f"sequence number {seq} outside 0..255")
     parts = []
-    pack, crc, encode = _HEAD.pack, crc16, cobs.encode
+    pack, crc, encode = _HEAD.pack, _crc16_c, cobs.encode
+    init, table = _CRC_INIT, _CRC_TABLE
     for record in records:
         can_id, data = record.can_id, record.data
         if not 0 <= can_id <= 0x7FF:
@@ -79,7 +83,7 @@ def encode_frames(records: Iterable[Record], seq: int) -> tuple[bytes, int]:
         if n > MAX_DATA:
             raise LocalProtocolError(f"record of {n} bytes, over {MAX_DATA}")
         body = pack(_VERSION_BYTE, seq, can_id, n) + data
-        parts.append(encode(body + crc(body).to_bytes(2, "big")))
+        parts.append(encode(body + crc(body, init, table).to_bytes(2, "big")))
         seq = (seq + 1) & 0xFF
     parts.append(b"")
     return DELIMITER.join(parts), seq
