@@ -31,15 +31,21 @@ the paper's dimensions and the project's conventions (docs/kinematics.md) are co
   lever on beta grew by half in 0.8 s, until that joint slipped.)
   ``Pose.residual`` says how far from closed the angles are.
 * Statics (virtual work): a force ``F`` at a point ``p`` of node n loads the joints
-  with ``tau = J^T F``, ``J = dp/dqa`` along n's load paths with the passive joints
-  held (the rods neither roll nor slide under the load): an edge node's path is its
-  link from the base; a corner's two paths (via either edge node, the tree link and
-  its cut link) share the load half and half, ``p = (p_tree + p_cut) / 2``, so the
-  statics keep the mesh's mirror symmetry (:func:`statics_frames`). Why not the
-  closure-constrained ``dp/dqa + dp/dqp S``, ``S = -Cp^+ Ca``: the emulated axes are
-  independent bodies (the plant has no loop constraint to carry a share of the load),
-  and ``Cp`` is singular at the flat pose (rank 19 of 24 here) and ill-conditioned
-  near it, where ``S`` turned a 1 N press into torques that threw the joints about.
+  with ``tau = J^T F``, ``J = dp/dqa + dp/dqp S`` the motion of ``p`` per axis angle
+  with the passive joints following as the loops make them, ``S = -Cp^+ Ca``
+  (:attr:`Mechanism.passive_follow`, taken where the rods are fitted and held with
+  them). This is the real mesh's statics: its rods telescope and roll freely, so they
+  carry no generalised force, and a press is shared by the closed loops (Lagrange:
+  ``tau_a = -(dp/dqa^T F + Ca^T lam)``, ``Cp^T lam = -dp/dqp^T F``). The plant's 24
+  axes are independent bodies with no loop to carry that share, so the share is put on
+  them here. (Until round 2 the passive joints were held and a corner's load split half
+  and half over its two paths: that reads a corner press at 0.41 of the loops' torque
+  on its bearings and made the host's estimate of a corner 2x low.) ``Cp`` is rank
+  deficient (the flat pose: 19 of 24; the symmetric dome: 23) and ill-conditioned near
+  it: the least-norm pseudo-inverse leaves the loops' indeterminate internal preload
+  at zero, and modes held with under 1 % of the best lever are cut
+  (:data:`_FOLLOW_RCOND`). A corner's frame is still the mean of its two paths' (the
+  plant's angles do not close under a press; :func:`statics_frames`).
 * Derivatives: each link's own is a central finite difference of :func:`link_poses`;
   a joint of link k turns every body beyond it, ``dT_b = (T_in dL T_out^-1) T_b``.
 """
@@ -215,6 +221,11 @@ _FD_STEP = np.array([1e-6, 1e-6, 1e-6, 1e-8])
 _SCALE = np.concatenate([np.full(2 * N_LINKS, 0.1), np.ones(N_LINKS), np.full(N_LINKS, 1e-2)])
 #: relative singular-value cut of those steps (the flat pose is singular)
 _RCOND = 1e-6
+#: relative singular-value cut of the loops' passive motion: modes the loops hold with
+#: under 1 % of their best lever are left free (the real rods' and joints' compliance
+#: takes them; the least-squares load on them grows as 1 / sigma and threw the plant's
+#: joints about near the flat pose). The dome's weakest mode is at 2.3 %.
+_FOLLOW_RCOND = 1e-2
 #: joint index v = row * 12 + link of the axis angles (axis order) and of tau, l
 _ACT = np.empty(N_AXES, dtype=np.intp)
 _ACT[0::2], _ACT[1::2] = np.arange(N_LINKS), N_LINKS + np.arange(N_LINKS)
@@ -309,6 +320,9 @@ class Mechanism:
     def __init__(self) -> None:
         #: tau of links 0..11, then l [rad, m]: the flat pose until fitted
         self.passive = flat_passive()
+        #: (24 passive, 24 axes): how the loops move the passive joints per axis angle
+        #: (``-Cp^+ Ca``), taken where the rods were fitted and held with them
+        self.passive_follow = _passive_follow(np.zeros(N_AXES), self.passive)
 
     def fit(self, actuated: FloatArray, steps: int = 20) -> float:
         """Fit the rods' roll and length to the 24 axis angles [rad]; returns the closure
@@ -322,6 +336,7 @@ class Mechanism:
             fit, _ = _converge(x, steps, slice(None))
         self.passive = fit[_PAS].copy()
         x[_PAS] = self.passive
+        self.passive_follow = _passive_follow(x[_ACT], self.passive)
         return float(np.max(np.abs(_closure_step(x, _PAS)[4])))
 
     def pose(self, actuated: FloatArray) -> Pose:
@@ -331,9 +346,20 @@ class Mechanism:
         rot, pos, d_rot, d_pos = pose_derivatives(joint_array(act, self.passive))
         res = float(np.max(np.abs(closure_residual(rot, pos))))
         rot, pos = _load_paths(rot, pos)
-        d_rot_q, d_pos_q = _load_paths(d_rot[_ACT], d_pos[_ACT])  # (24 axes, 9, ...)
+        follow = self.passive_follow
+        d_rot_q, d_pos_q = _load_paths(  # (24 axes, 9, ...): the loops' passive motion too
+            d_rot[_ACT] + np.einsum("pa,p...->a...", follow, d_rot[_PAS]),
+            d_pos[_ACT] + np.einsum("pa,p...->a...", follow, d_pos[_PAS]))
         return Pose(act.copy(), self.passive.copy(), rot, pos, res,
                     np.moveaxis(d_rot_q, 0, -1), np.moveaxis(d_pos_q, 0, -1))
+
+
+def _passive_follow(actuated: FloatArray, passive: FloatArray) -> FloatArray:
+    """``-Cp^+ Ca`` (24 x 24) at these joints: the passive motion that keeps the loops
+    closed under an actuated one (least squares, least norm: SI units, unweighted)."""
+    jac = closure_jacobian(*pose_derivatives(joint_array(actuated, passive)))
+    out: FloatArray = -np.linalg.pinv(jac[:, _PAS], rcond=_FOLLOW_RCOND) @ jac[:, _ACT]
+    return out
 
 
 def _axis_angles(actuated: FloatArray) -> FloatArray:

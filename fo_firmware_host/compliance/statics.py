@@ -97,7 +97,9 @@ def node_statics(q: FloatArray, mesh: Mesh = FO9, geom: Geometry = DEFAULT_GEOME
     # actuated motions the closure admits: R_a da in the range of R_p
     gap = dR[:, act] - dR[:, pas] @ (rp_pinv @ dR[:, act])
     _, s, vt = np.linalg.svd(gap)
-    rows = vt[: int(np.sum(s > 1e-9 * max(float(s[0]), 1e-300)))]
+    # relative to R_a: where R_p has full rank the gap is round-off and nothing is cut
+    scale = max(float(np.linalg.norm(dR[:, act], 2)), 1e-300)
+    rows = vt[: int(np.sum(s > 1e-9 * scale))]
     feasible = np.eye(act.size) - rows.T @ rows
     return NodeStatics(pts.reshape(-1, 3), nrm.reshape(-1, 3), jac, feasible)
 

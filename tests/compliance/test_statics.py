@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from fo_firmware_host.compliance.statics import NodeStatics, actuated_columns
-from fo_firmware_host.kinematics import fk
+from fo_firmware_host.compliance.statics import NodeStatics, actuated_columns, node_statics
+from fo_firmware_host.kinematics import fk, ik
 from fo_firmware_host.kinematics.mesh import FO9
+from fo_firmware_host.kinematics.surfaces import Sphere
 from fo_firmware_host.kinematics.symbolic import kinematics_functions
 from hil_mock.mechanism import Mechanism, Pose
+from tests.compliance.conftest import DOME_RHO
 
 TOP = np.array([0.0, 0.0, 0.011])  # a node's surface point in its frame (h/2)
 
@@ -28,19 +31,27 @@ def test_points_and_normals_agree_with_the_emulator(dome: tuple[np.ndarray, Node
     assert np.abs(pose.normals - st.normals).max() < 0.02
 
 
-def test_edge_press_torques_agree_with_the_emulator(dome: tuple[np.ndarray, NodeStatics]
-                                                    ) -> None:
-    """tau = J^T F on the edge nodes within 20 % (the emulator loads an edge node's own
-    link only, passive joints held; the host's J lets the loops carry their share).
-    Corners differ by design (docs/compliance.md): the emulator halves the load over
-    two paths, the loop closure does not."""
-    rigid, st = dome
+@pytest.mark.parametrize("rho", [DOME_RHO, 10.0])
+def test_press_torques_agree_with_the_emulator_on_every_node(
+        rho: float, dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """tau = J^T F of a normal press, host against emulator, on the soft dome and a
+    bowl: both let the closed loops share the load (the emulator's passive joints follow
+    the loops). Within 10 % on every node, corners included; exactly equal off the
+    loops' indeterminate internal preload (the over-actuated combination, which the
+    contact solver projects away)."""
+    if rho == DOME_RHO:
+        rigid, st = dome
+    else:
+        rigid = ik.solve(Sphere(rho), ko=0.1).actuated
+        st = node_statics(fk.forward(rigid).q)
     pose = emulator_pose(rigid)
-    for node in (1, 3, 5, 7):
+    for node in range(1, 9):
         force = -st.normals[node]
         ours = st.torques(node, force)
         theirs = pose.point_jacobian(node, TOP).T @ force
-        assert np.linalg.norm(ours - theirs) <= 0.2 * np.linalg.norm(theirs), node
+        assert np.linalg.norm(ours - theirs) <= 0.1 * np.linalg.norm(theirs), node
+        assert np.linalg.norm(st.feasible @ (ours - theirs)) <= 1e-3 * np.linalg.norm(
+            theirs), node
 
 
 def test_feasible_motions_keep_the_loops_closed(dome: tuple[np.ndarray, NodeStatics]) -> None:

@@ -82,15 +82,18 @@ def test_force_profiles() -> None:
                                             (7, (6, 7))])
 def test_a_pressed_node_deflects_its_joints_downwards(node: int, axes: tuple[int, ...]
                                                       ) -> None:
-    """Positive alpha/beta bend a link down (docs/kinematics.md): a press on a node bends
-    the links of its load paths down (a corner's two), and no other joint moves."""
+    """Positive alpha/beta bend a link down (docs/kinematics.md): a press on an edge node
+    bends its own link down and no other joint moves (at the flat pose no loop shares an
+    edge node's normal load); a press on a corner bends the links of its two paths down,
+    and the loops share it with the other links too."""
     module, control = held_module()
     assert control.handle(f"finger press node={node} force=3 ramp=0.1")["ok"]
     module.advance(0.6)
     angle = module.plant.joint_angle
     others = [a for a in range(24) if a not in axes]
     assert all(angle[a] > np.radians(0.5) for a in axes[::2])  # the alphas: bent down
-    assert np.abs(angle[others]).max() == 0.0
+    if len(axes) == 2:
+        assert np.abs(angle[others]).max() == 0.0
     finger = control.handle("truth")["finger"]
     assert finger["mode"] == "press" and finger["node"] == node
     assert finger["force_norm_N"] == pytest.approx(3.0)

@@ -85,18 +85,21 @@ def test_flat_pose_jacobian_is_the_lever_arms() -> None:
     e, h, rod = mech.BEARING_OFFSET, mech.NODE_HEIGHT, mech.ROD_MID
     assert jac[:, 0] == pytest.approx([h / 2, 0.0, -(rod + e)], abs=1e-9)
     assert jac[:, 1] == pytest.approx([h / 2, 0.0, -e], abs=1e-9)
-    assert np.abs(jac[:, 2:]).max() < 1e-12  # no other axis carries node 1
+    # out of the plane only link 0 carries node 1 (in the plane the loops' rods slide)
+    assert np.abs(jac[2, 2:]).max() < 1e-12
     # pressing down (F along -z) bends the link down: positive alpha and beta torques
     tau = pose.torques(1, TOP, np.array([0.0, 0.0, -1.0]))
     assert tau[0] == pytest.approx(rod + e) and tau[1] == pytest.approx(e)
+    assert np.abs(tau[2:]).max() < 1e-12
 
 
-@pytest.mark.parametrize("node", [2, 4, 8])
-def test_torques_are_virtual_work(node: int) -> None:
+@pytest.mark.parametrize("node", [1, 2, 4, 8])
+def test_torques_are_virtual_work_along_the_loops(node: int) -> None:
     """tau = J^T F equals the derivative of the work F . p(q) (central differences of the
-    statics frames, the passive joints held) at a bent pose, at a point off the node
-    centre; a corner shares its load between its two paths."""
-    q = closed_pose("mixed")
+    statics frames) along an axis angle with the passive joints following it as the
+    loops make them (``passive_follow``); at a closed dome, at a point off the node
+    centre."""
+    q = closed_pose("dome")
     mechanism = Mechanism()
     mechanism.fit(fk.actuated_of(q), 30)
     pose = mechanism.pose(fk.actuated_of(q))
@@ -104,16 +107,14 @@ def test_torques_are_virtual_work(node: int) -> None:
     force = np.array([0.7, -1.1, -2.3])
     tau = pose.torques(node, point, force)
     h = 1e-6
-    qa = mech.joint_array(pose.actuated, pose.passive)
     work = []
     for axis in range(24):
-        row, link = axis % 2, axis // 2
         sides = []
         for sign in (1.0, -1.0):
-            qs = qa.copy()
-            qs[row, link] += sign * h
+            act = pose.actuated.copy()
+            act[axis] += sign * h
+            qs = mech.joint_array(act, pose.passive + sign * h * mechanism.passive_follow[:, axis])
             rot, centre = mech.statics_frames(qs)
             sides.append(force @ (centre[node] + rot[node] @ point))
         work.append((sides[0] - sides[1]) / (2 * h))
     assert np.allclose(tau, work, rtol=1e-6, atol=1e-9)
-    assert np.count_nonzero(np.abs(tau) > 1e-9) == 8  # both paths: 4 links, 8 axes
