@@ -3,11 +3,7 @@
 How it works: for every free node ``n`` (1..8, the base 0 is fixed) the force that best
 explains the estimated torques is the least-squares solution of ``J_n^T F = tau``
 (3 unknowns, 24 equations; ``J_n`` the node's block of
-:class:`~fo_firmware_host.compliance.statics.NodeStatics`), fitted in the feasible
-subspace (``NodeStatics.feasible``): the torques along the over-actuated combination
-are an internal preload of the loops (the bearings fighting each other, the loops'
-statically indeterminate share of a press) that no node force determines, so both
-sides are projected off it. The node whose force leaves
+:class:`~fo_firmware_host.compliance.statics.NodeStatics`). The node whose force leaves
 the smallest residual wins; a contact is reported when its press ``press_n`` (the
 force's component into the surface, along -normal: the quantity an admittance renders)
 exceeds ``threshold_n`` (a finger pushes, it never pulls). Pure numpy; the per-node
@@ -57,22 +53,20 @@ class ContactSolver:
     def set_statics(self, statics: NodeStatics) -> None:
         """A new pose: refresh the per-node pseudo-inverses."""
         self.statics = statics
-        self._maps = [statics.feasible @ statics.node_jacobian(n).T for n in self.nodes]
-        self._pinv = [np.linalg.pinv(m) for m in self._maps]
+        self._pinv = [np.linalg.pinv(statics.node_jacobian(n).T) for n in self.nodes]
 
     def node_force(self, node: int, torque_nm: FloatArray) -> FloatArray:
         """Least-squares force (N, base frame) on ``node`` explaining ``torque_nm``."""
-        out: FloatArray = self._pinv[self.nodes.index(node)] @ (self.statics.feasible
-                                                                  @ torque_nm)
+        out: FloatArray = self._pinv[self.nodes.index(node)] @ torque_nm
         return out
 
     def solve(self, torque_nm: FloatArray) -> Contact:
         """The contact that best explains ``torque_nm`` (N m, axis order)."""
-        tau = self.statics.feasible @ np.asarray(torque_nm, dtype=np.float64)
+        tau = np.asarray(torque_nm, dtype=np.float64)
         best: tuple[float, int, FloatArray] | None = None
-        for n, jt, pinv in zip(self.nodes, self._maps, self._pinv, strict=True):
+        for n, pinv in zip(self.nodes, self._pinv, strict=True):
             f = pinv @ tau
-            r = float(np.linalg.norm(jt @ f - tau))
+            r = float(np.linalg.norm(self.statics.node_jacobian(n).T @ f - tau))
             if best is None or r < best[0]:
                 best = (r, n, f)
         assert best is not None

@@ -1,4 +1,4 @@
-"""The pure cores: torque estimator, contact solver, admittance, renderer (no emulator)."""
+"""The pure cores: torque estimator, admittance, renderer (no emulator)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
-from fo_firmware_host.compliance.contact import ContactSolver
 from fo_firmware_host.compliance.estimator import JOINT_RADIUS_M, TorqueEstimator
 from fo_firmware_host.compliance.render import CompliantRenderer
 from fo_firmware_host.compliance.statics import NodeStatics
@@ -87,23 +86,6 @@ def _renderer(dome: tuple[np.ndarray, NodeStatics], k: float = 300.0) -> Complia
 def _press_current(st: NodeStatics, node: int, force_n: float) -> np.ndarray:
     tau = st.torques(node, -force_n * st.normals[node])
     return tension_to_current(-tau / JOINT_RADIUS_M, AxisCalibration())
-
-
-@pytest.mark.parametrize("node", [1, 2])
-def test_contact_ignores_the_loops_internal_preload(
-        node: int, dome: tuple[np.ndarray, NodeStatics]) -> None:
-    """Torques along the over-actuated combination (the bearings fighting each other
-    through the loops) are no node force: the press is found unchanged under them."""
-    _, st = dome
-    solver = ContactSolver(st)
-    press = st.torques(node, -0.7 * st.normals[node])
-    preload = np.eye(N) - st.feasible  # the combination the loops fix
-    assert np.linalg.matrix_rank(preload, tol=1e-6) == 1
-    fight = preload @ np.ones(N)
-    fight *= 3.0 * np.linalg.norm(press) / np.linalg.norm(fight)
-    for tau in (press, press + fight):
-        contact = solver.solve(tau)
-        assert contact.node == node and contact.press_n == pytest.approx(0.7, rel=1e-6)
 
 
 def test_renderer_yields_under_a_press(dome: tuple[np.ndarray, NodeStatics]) -> None:

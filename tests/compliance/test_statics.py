@@ -7,6 +7,7 @@ import pytest
 
 from fo_firmware_host.compliance.statics import NodeStatics, actuated_columns, node_statics
 from fo_firmware_host.kinematics import fk, ik
+from fo_firmware_host.kinematics.geometry import flat_pose
 from fo_firmware_host.kinematics.mesh import FO9
 from fo_firmware_host.kinematics.surfaces import Sphere
 from fo_firmware_host.kinematics.symbolic import kinematics_functions
@@ -36,9 +37,9 @@ def test_press_torques_agree_with_the_emulator_on_every_node(
         rho: float, dome: tuple[np.ndarray, NodeStatics]) -> None:
     """tau = J^T F of a normal press, host against emulator, on the soft dome and a
     bowl: both let the closed loops share the load (the emulator's passive joints follow
-    the loops). Within 10 % on every node, corners included; exactly equal off the
-    loops' indeterminate internal preload (the over-actuated combination, which the
-    contact solver projects away)."""
+    the loops). Within 10 % on every node, corners included; equal to round-off off
+    the loops' indeterminate internal preload (the over-actuated combination, where
+    the two least-norm choices differ)."""
     if rho == DOME_RHO:
         rigid, st = dome
     else:
@@ -68,3 +69,14 @@ def test_feasible_motions_keep_the_loops_closed(dome: tuple[np.ndarray, NodeStat
         gap[name] = np.linalg.norm(closure[:, act] @ step + closure[:, pas] @ passive)
     assert gap["feasible"] < 1e-9
     assert gap["raw"] > 1e-3
+
+
+def test_every_motion_is_feasible_where_the_passive_joints_have_full_rank() -> None:
+    """Off the symmetric dome R_p can have full rank (here its weakest mode is at 3e-4 of
+    the strongest): nothing is over-actuated and the projector is the identity."""
+    rng = np.random.default_rng(1)
+    q0 = flat_pose(12)
+    q0[0] += 0.15 * np.sign(rng.standard_normal(12))
+    q0[1] += 0.1 * rng.standard_normal(12)
+    st = node_statics(fk.close(q0))
+    assert np.allclose(st.feasible, np.eye(24), atol=1e-9)
