@@ -32,6 +32,8 @@ from .config import ModuleLayout
 from .state import FaultFlag, State
 
 if TYPE_CHECKING:
+    from fo_firmware_host.compliance.render import RenderState
+
     from .service import Daemon
 
 RECENT = 2048
@@ -96,8 +98,8 @@ class TickRecorder:
         self._record: dict[str, Any] | None = None
 
     def record(self, tick: LoopTick, boards: Mapping[int, BoardView], state: State,
-               faults: FaultFlag) -> None:
-        """One record for ``tick``."""
+               faults: FaultFlag, render: RenderState | None = None) -> None:
+        """One record for ``tick`` (``render``: the compliant render's cycle, if any)."""
         missing = 0
         for node in tick.missing_boards:
             missing |= 1 << (node - self.layout.first_node)
@@ -116,6 +118,10 @@ class TickRecorder:
             "divider": tick.divider, "degradations": tick.degradations,
             "board_faults": board_faults,
         }
+        if render is not None:
+            rec.update(contact_node=render.contact.node or 0,
+                       contact_force=render.contact.force_n, press=render.press_n,
+                       indent=render.indent_m)
         self._record = rec
         self.rate.add(tick.t, tick.cycle)
         if self.telemetry is not None:
@@ -128,6 +134,8 @@ class TickRecorder:
         if self._record is None:
             return None
         row = np.zeros(1, record_dtype(self.layout.n_axes, self.layout.boards))
+        for key in ("contact_force", "press", "indent"):  # not rendering: NaN, as on disk
+            row[key] = np.nan
         for key, value in self._record.items():
             row[key] = value
         return row[0]

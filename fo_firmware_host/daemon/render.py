@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host.compliance.admittance import ObjectSpec
-from fo_firmware_host.compliance.render import CompliantRenderer
+from fo_firmware_host.compliance.render import CompliantRenderer, RenderState
 from fo_firmware_host.compliance.statics import node_statics
 from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.controller import AxisStatus
@@ -109,6 +109,12 @@ class RenderMode:
         self.step_s += time.perf_counter() - t0
         self.steps += 1
         return np.clip(out, -motion.joint_limit, motion.joint_limit)
+
+    @property
+    def rendered(self) -> RenderState | None:
+        """The last cycle's render state once rendering (for telemetry), else None."""
+        r = self.renderer
+        return r.state if r is not None and self.tare_left == 0 and self.steps else None
 
     def as_dict(self) -> dict[str, Any] | None:
         """``status.render``: what is rendered and the last cycle's contact (None: off)."""

@@ -437,7 +437,7 @@ class Daemon:
         sections.lap("supervise")
         session = self.session
         boards = session.boards if session is not None else {}
-        self.recorder.record(tick, boards, self.sm.state, self.faults)
+        self.recorder.record(tick, boards, self.sm.state, self.faults, self.render.rendered)
         sections.lap("telemetry")
         self._publish()
         sections.lap("publish")

@@ -33,7 +33,10 @@ rate so far), board_faults (each board's latched fault word); per axis setpoint,
 angle (rad), tension (N, commanded), current (A, commanded),
 measured_current (A, NaN when not reported this cycle), encoder (raw AS5040
 word), verdict (:data:`protocol.as5040.VERDICTS` index, 0 = valid) and status
-(``AxisStatus`` bits).
+(``AxisStatus`` bits); the compliant render's sensorless estimate
+(docs/compliance.md), each cycle it renders: contact_node (1..8, 0 = no contact or not
+rendering), contact_force (N, base frame, the force fitted on that node), press (N, the
+press the object yields to) and indent (m); NaN when not rendering.
 """
 
 from __future__ import annotations
@@ -89,6 +92,10 @@ def record_dtype(n_axes: int = 24, n_boards: int = 6) -> np.dtype[Any]:
         ("encoder", "<u2", (n_axes,)),
         ("verdict", "u1", (n_axes,)),
         ("status", "u1", (n_axes,)),
+        ("contact_node", "u1"),
+        ("contact_force", "<f4", (3,)),
+        ("press", "<f4"),
+        ("indent", "<f4"),
     ])
 
 
@@ -282,6 +289,7 @@ class TelemetryWriter:
         self.dtype = record_dtype(n_axes, n_boards)
         self._no_faults = np.zeros(n_boards, np.uint16)
         self._no_current = np.full(n_axes, np.nan, np.float32)
+        self._no_force = np.full(3, np.nan, np.float32)
         self.chunk_records = chunk_records
         self.max_bytes = max_bytes
         self.flush_interval_s = flush_interval_s
@@ -324,7 +332,9 @@ class TelemetryWriter:
                current: Any, encoder: Any, verdict: Any, status: Any, late: bool = False,
                state: int = 0, faults: int = 0, missing: int = 0,
                latency_us: float = float("nan"), divider: int = 1, degradations: int = 0,
-               board_faults: Any = None, measured_current: Any = None) -> bool:
+               board_faults: Any = None, measured_current: Any = None,
+               contact_node: int = 0, contact_force: Any = None, press: float = float("nan"),
+               indent: float = float("nan")) -> bool:
         """Queue one cycle's record; False (and counted in :attr:`dropped`) if the queue is full.
 
         Call from one thread (the loop's). Arrays are copied; the caller may reuse them.
@@ -339,7 +349,8 @@ class TelemetryWriter:
             self._no_faults if board_faults is None else board_faults,
             setpoint, angle, tension, current,
             self._no_current if measured_current is None else measured_current,
-            encoder, verdict, status,
+            encoder, verdict, status, contact_node,
+            self._no_force if contact_force is None else contact_force, press, indent,
         )
         with self._lock:
             self._head += 1

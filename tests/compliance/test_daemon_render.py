@@ -44,8 +44,14 @@ async def test_render_yields_under_a_press_and_ends_with_the_next_motion(
         assert st["indent_mm"] > 0.5, st  # 0.5 N on 300 N/m would be 1.7 mm
         assert daemon.last_tick is not None
         assert np.abs(daemon.last_tick.setpoint_rad - rigid).max() > 1e-3  # yielded
+        rec = daemon.recorder.last_record()  # the estimate is in the telemetry, each cycle
+        assert rec is not None and rec["contact_node"] == 1, rec
+        assert rec["press"] == pytest.approx(st["press_N"], abs=0.1)
+        assert rec["indent"] > 0.5e-3 and np.isfinite(rec["contact_force"]).all()
         finger.off(daemon.now)
         await ok(c, "goto-shape", shape="flat")
         assert daemon.render.as_dict() is None or not daemon.render.active
         await sim_sleep(daemon, 0.05)
         assert not daemon.render.active
+        rec = daemon.recorder.last_record()
+        assert rec is not None and rec["contact_node"] == 0 and np.isnan(rec["press"])

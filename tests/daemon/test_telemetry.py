@@ -46,6 +46,9 @@ def test_round_trip_every_cycle_present(tmp_path: Path) -> None:
     assert tm.STATE_CODES[t["state"][0]] is State.ENABLED
     assert as5040.decode(int(t["encoder"][77, 0])).counts == 77
     assert t["board_faults"].shape == (5000, 6) and np.isnan(t["measured_current"]).all()
+    # not rendering: no contact, no estimate
+    assert not t["contact_node"].any() and np.isnan(t["press"]).all()
+    assert t["contact_force"].shape == (5000, 3) and np.isnan(t["contact_force"]).all()
     # every chunk is a plain .npy file
     files = tm.chunks(tmp_path)
     assert len(files) == 5 and all(np.load(f).shape == (1000,) for f in files)
