@@ -327,10 +327,14 @@ class Mechanism:
     def fit(self, actuated: FloatArray, steps: int = 20) -> float:
         """Fit the rods' roll and length to the 24 axis angles [rad]; returns the closure
         residual left (m / rad). Up to ``steps`` Gauss-Newton steps on the passive joints
-        alone from the flat pose (the angles' own closure, where there is one), else as
-        many minimum-norm steps over all 48 joints (the closed pose nearest to them)."""
+        alone from the last fit (the flat pose at first: the angles' own closure, where
+        there is one), else as many minimum-norm steps over all 48 joints (the closed
+        pose nearest to them). Starting from the last fit keeps the rods where they
+        were along the mesh's one unheld "breathing" mode: refitted from the flat pose
+        after a press, they could land millimetres away and the fingertip missed the
+        node it was sent to."""
         x = np.empty(4 * N_LINKS)
-        x[_ACT], x[_PAS] = _axis_angles(actuated), flat_passive()
+        x[_ACT], x[_PAS] = _axis_angles(actuated), self.passive
         fit, closed = _converge(x, steps, _PAS)
         if not closed:
             fit, _ = _converge(x, steps, slice(None))
