@@ -269,27 +269,26 @@ class SlackTimer:
 
 
 class WireClock:
-    """Wraps the session's ``cycle``: when the commands computed for target i left."""
+    """Wraps the session's ``send_commands``: when the commands computed for target i left."""
 
     def __init__(self, daemon: Daemon) -> None:
         self.daemon = daemon
         assert daemon.loop is not None
         self.loop = daemon.loop
         self.wire_t: dict[int, float] = {}
-        self._in_force: int | None = None
         assert daemon.session is not None
         session = daemon.session
-        original = session.cycle
+        original = session.send_commands
 
-        async def cycle(commands: Any = ()) -> Any:
-            now = time.monotonic()
-            # the commands sent now were computed at the previous tick, for what was in force then
-            if self._in_force is not None and self._in_force not in self.wire_t:
-                self.wire_t[self._in_force] = now
-            self._in_force = self._marker()
-            return await original(commands)
+        async def send_commands(*args: Any, **kwargs: Any) -> Any:
+            # the loop sends what it computed this tick, for the target in force now
+            i = self._marker()
+            out = await original(*args, **kwargs)
+            if i is not None and i not in self.wire_t:
+                self.wire_t[i] = time.monotonic()
+            return out
 
-        session.cycle = cycle  # type: ignore[method-assign]
+        session.send_commands = send_commands  # type: ignore[method-assign]
 
     def _marker(self) -> int | None:
         target = self.daemon.motion.player.motion.target
