@@ -9,10 +9,7 @@ the default ``"stop"`` the same fault stops the module; a stuck motor stops it e
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,14 +21,12 @@ from fo_firmware_host.control.degraded import DegradedAxes
 from fo_firmware_host.daemon.config import ControlSettings, DaemonConfig
 from fo_firmware_host.emulated import (
     daemon_config,
-    data_dir,
     emulator_process,
-    shipped_calibration,
     stop_process,
 )
 from hil_mock.truth import Truth
 from tests.daemon.service_harness import ok, running, sim_sleep, wait_until
-from tests.daemon.test_realtime_pty import _request, _wait
+from tests.daemon.test_realtime_pty import _daemon_config, _request, _wait
 
 AXIS = 5
 CPR = 3716.0
@@ -149,18 +144,7 @@ async def test_a_stuck_motor_stops_even_when_degraded_is_allowed(tmp_path: Path)
 def test_lost_magnet_runs_degraded_in_real_time_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
     with emulator_process(1, f"magnet_loss={AXIS}@8", realtime=True) as link:
-        config = tmp_path / "daemon.toml"
-        config.write_text(
-            f"version = 1\nlink = {json.dumps(link)}\n"
-            f"calibration = {json.dumps(str(shipped_calibration()))}\n"
-            f"tables = {json.dumps(str(data_dir()))}\ntable = \"demo_shapes.fot\"\n"
-            f"[control]\ndegraded = \"allow\"\n[api]\nsocket = {json.dumps(str(sock))}\n"
-            "[telemetry]\nenabled = false\n")
-        with (tmp_path / "daemon.log").open("w") as log:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "tools.cli", "daemon", "--config", str(config),
-                 "--shape-hz", "0", "--no-correction", "--realtime"],
-                stdout=log, stderr=subprocess.STDOUT)
+        proc = _daemon_config(tmp_path, link, "[control]\ndegraded = \"allow\"\n")
         try:
             _wait(sock, proc, {"idle"}, 60)
             _request(sock, "enable")

@@ -10,6 +10,7 @@ machine runs late, and these tests judge states, not timings.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -37,6 +38,23 @@ def _daemon(tmp_path: Path, link: str) -> subprocess.Popen[bytes]:
              "--socket", str(tmp_path / "fo.sock"), "--tables", str(data_dir()),
              "--table", "demo_shapes.fot", "--calibration", str(shipped_calibration(SEED)),
              "--no-telemetry", "--shape-hz", "0", "--no-correction", "--realtime"],
+            stdout=log, stderr=subprocess.STDOUT)
+
+
+def _daemon_config(tmp_path: Path, link: str, extra: str) -> subprocess.Popen[bytes]:
+    """A daemon process on a config file: the shipped calibration and table, the socket
+    ``tmp_path/fo.sock``, telemetry off, then ``extra`` (more TOML sections)."""
+    config = tmp_path / "daemon.toml"
+    config.write_text(
+        f"version = 1\nlink = {json.dumps(link)}\n"
+        f"calibration = {json.dumps(str(shipped_calibration()))}\n"
+        f"tables = {json.dumps(str(data_dir()))}\ntable = \"demo_shapes.fot\"\n"
+        f"[api]\nsocket = {json.dumps(str(tmp_path / 'fo.sock'))}\n"
+        f"[telemetry]\nenabled = false\n{extra}")
+    with (tmp_path / "daemon.log").open("w") as log:
+        return subprocess.Popen(
+            [sys.executable, "-m", "tools.cli", "daemon", "--config", str(config),
+             "--shape-hz", "0", "--no-correction", "--realtime"],
             stdout=log, stderr=subprocess.STDOUT)
 
 

@@ -23,9 +23,7 @@ from fo_firmware_host.daemon.config import TapSettings, load_config
 from fo_firmware_host.daemon.tap import FrameTap, candump_line, parse_candump_line
 from fo_firmware_host.emulated import (
     daemon_config,
-    data_dir,
     emulator_process,
-    shipped_calibration,
     stop_process,
 )
 from protocol import codec
@@ -33,7 +31,7 @@ from protocol.errors import FileFormatError
 from protocol.ids import Record
 from tests.calibration.test_realtime import ROOT
 from tests.daemon.service_harness import ok, running, sim_sleep
-from tests.daemon.test_realtime_pty import _wait
+from tests.daemon.test_realtime_pty import _daemon_config, _wait
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -122,17 +120,7 @@ def test_fo_monitor_daemon_in_real_time_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
     tap_sock = tmp_path / "tap.sock"
     with emulator_process(1, realtime=True) as link:
-        config = tmp_path / "daemon.toml"
-        config.write_text(
-            f"version = 1\nlink = {json.dumps(link)}\n"
-            f"calibration = {json.dumps(str(shipped_calibration()))}\n"
-            f"tables = {json.dumps(str(data_dir()))}\n[api]\nsocket = {json.dumps(str(sock))}\n"
-            f"[telemetry]\nenabled = false\n[tap]\nlog = \"frames.log\"\n")
-        with (tmp_path / "daemon.log").open("w") as log:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "tools.cli", "daemon", "--config", str(config),
-                 "--shape-hz", "0", "--no-correction", "--realtime"],
-                stdout=log, stderr=subprocess.STDOUT)
+        proc = _daemon_config(tmp_path, link, "[tap]\nlog = \"frames.log\"\n")
         try:
             _wait(sock, proc, {"idle"}, 60)
             mon = subprocess.run(
