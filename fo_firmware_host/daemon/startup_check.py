@@ -39,6 +39,9 @@ if TYPE_CHECKING:
 
 CHECK_CYCLES = 100
 """SYNCs looked at (0.1 s at 1 kHz): enough for the rates of fit_encoder_check."""
+REST_LOOKS = 10
+"""Windows of CHECK_CYCLES looked at before a refusal stands: after an e-stop from motion
+the joints still settle with the motors off, which reads as encoder noise at first."""
 MARGIN_RAD = math.radians(2.0)
 """How far past its limit a joint may read at rest before the zero is judged wrong."""
 EDGE_RAD = math.radians(1.0)
@@ -92,7 +95,7 @@ class StartupReport:
 
 def _encoder_findings(c: EncoderCheck) -> tuple[str, str] | None:
     if c.error is not None:
-        return "refuse", f"joint encoder {c.reason} at rest"
+        return "refuse", f"joint encoder {c.reason}"
     seen = [f"{name} in {getattr(c, key):.1%}" for key, name in _WARN_FLAGS if getattr(c, key) > 0]
     if seen:
         return "warn", "joint encoder: " + ", ".join(seen) + " of the samples at rest"
@@ -138,14 +141,22 @@ def judge(words: NDArray[np.integer], cal: AxisCalibration, axes_per_board: int,
     return StartupReport(tuple(findings), tuple(float(x) for x in rest), int(words.shape[0]))
 
 
-async def look(loop: ControlLoop, cycles: int = CHECK_CYCLES, *, calibrated: bool = True
-               ) -> StartupReport:
-    """``cycles`` SYNCs of the (safe, motors off) loop's words, judged against its calibration."""
+async def look(loop: ControlLoop, cycles: int = CHECK_CYCLES, *, calibrated: bool = True,
+               looks: int = REST_LOOKS) -> StartupReport:
+    """``cycles`` SYNCs of the (safe, motors off) loop's words, judged against its calibration;
+    a window with refusals is looked at again, up to ``looks`` windows, so that joints still
+    settling (after an e-stop from motion) are judged once at rest. A lasting fault is
+    refused after ``looks`` windows."""
     words = np.empty((cycles, loop.n_axes), dtype=np.int64)
-    for i in range(cycles):
-        words[i] = (await loop.tick()).words
-    return judge(words, loop.controller.cal, loop.axes_per_board, loop.driven,
-                 calibrated=calibrated)
+    for _ in range(looks):
+        for i in range(cycles):
+            words[i] = (await loop.tick()).words
+        report = judge(words, loop.controller.cal, loop.axes_per_board, loop.driven,
+                       calibrated=calibrated)
+        if not report.refusals:
+            break
+    return report
 
 
-__all__ = ["CHECK_CYCLES", "EDGE_RAD", "MARGIN_RAD", "Finding", "StartupReport", "judge", "look"]
+__all__ = ["CHECK_CYCLES", "EDGE_RAD", "MARGIN_RAD", "REST_LOOKS", "Finding", "StartupReport",
+           "judge", "look"]
