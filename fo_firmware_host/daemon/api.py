@@ -316,10 +316,7 @@ class StreamShapes(MotionRequest):
     @classmethod
     def parse(cls, f: _Fields, limits: RequestLimits) -> StreamShapes:
         takeover = f.boolean("takeover", False)
-        shape = f.string("shape")
-        angles = _angles(f, limits)
-        surface = _surface(f)
-        _one_target(f, shape=shape, angles=angles, surface=surface)
+        shape, angles, surface = _shape_target(f, limits)
         return cls(id=f.rid, takeover=takeover, shape=shape, angles=angles, surface=surface)
 
 
@@ -344,10 +341,7 @@ class Render(MotionRequest):
     @classmethod
     def parse(cls, f: _Fields, limits: RequestLimits) -> Render:
         takeover = f.boolean("takeover", False)
-        shape = f.string("shape")
-        angles = _angles(f, limits)
-        surface = _surface(f)
-        _one_target(f, shape=shape, angles=angles, surface=surface)
+        shape, angles, surface = _shape_target(f, limits)
         k = f.number("stiffness_n_per_m", 0.0, MAX_STIFFNESS_N_PER_M, required=True,
                      lo_open=True)
         c = f.number("damping_n_s_per_m", 0.0, MAX_DAMPING_N_S_PER_M, default=0.0)
@@ -698,6 +692,14 @@ def _surface(f: _Fields) -> SurfaceTarget | None:
         raise ApiError(ErrorCode.UNKNOWN_FIELD,
                        f"{f.op}.surface: unknown field {sorted(raw)[0]!r}", f.rid)
     return SurfaceTarget(kind, tuple(params))
+
+
+def _shape_target(f: _Fields, limits: RequestLimits
+                  ) -> tuple[str | None, tuple[float, ...] | None, SurfaceTarget | None]:
+    """Exactly one of ``shape``, ``angles`` or ``surface`` (stream-shapes, render)."""
+    shape, angles, surface = f.string("shape"), _angles(f, limits), _surface(f)
+    _one_target(f, shape=shape, angles=angles, surface=surface)
+    return shape, angles, surface
 
 
 def _one_target(f: _Fields, **targets: Any) -> None:
