@@ -162,6 +162,11 @@ class DegradedAxes:
         self._all_learned = bool(self.learned.all())
         self._last = None
 
+    @property
+    def any_degraded(self) -> bool:
+        """True while at least one axis runs on its motor encoder."""
+        return self._any_degraded
+
     def clear(self) -> None:
         """Clear the latched degraded flags (the next failure is judged afresh)."""
         self.degraded[:] = False

@@ -451,7 +451,7 @@ class ControlLoop:
                               dt, setpoint_acc)
             self.measured_rad = out.angle_rad
             status, current, tension = out.status, out.current_a, out.tension_n
-            if self.degraded is not None and self.degraded.degraded.any():
+            if self.degraded is not None and self.degraded.any_degraded:
                 status = status | self.degraded.degraded * _DEGRADED
             off = None
             if np.count_nonzero(ctrl.gate.faulted):

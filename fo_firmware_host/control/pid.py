@@ -113,6 +113,7 @@ class PID:
         self.n = n_axes
         self.gains = gains.broadcast(n_axes)
         self._full_rate_dt_min = float(np.min(self.gains.full_rate_dt))
+        self._i_zone_on = bool(np.isfinite(self.gains.i_zone).any())
         self.integral = np.zeros(n_axes)
         self.vel_f = np.zeros(n_axes)
         self.y_prev = np.zeros(n_axes)
@@ -141,6 +142,7 @@ class PID:
         self.gains = new
         self._dt = -1.0  # the cached factors depend on tf, tt
         self._full_rate_dt_min = float(np.min(new.full_rate_dt))
+        self._i_zone_on = bool(np.isfinite(new.i_zone).any())
 
     def set_enabled(self, enabled: BoolArray, manual: FloatArray | float = 0.0) -> None:
         """Enable/disable axes; disabled axes output ``manual`` and track it bumplessly."""
@@ -216,8 +218,10 @@ class PID:
             u = np.where(self.enabled, u, self.manual)
         # integrator: conditional dead band and freeze, then back-calculation
         abs_e = np.abs(e)
-        closing = (abs_e > g.i_zone) & (np.copysign(vel_f, e) > g.i_zone_speed)
-        di = (ki * dt) * e * ((abs_e > g.i_deadband) & ~closing)
+        grow = abs_e > g.i_deadband
+        if self._i_zone_on:  # far out and closing fast: the integrator waits
+            grow &= ~((abs_e > g.i_zone) & (np.copysign(vel_f, e) > g.i_zone_speed))
+        di = (ki * dt) * e * grow
         if frozen:
             di = np.where(frz, 0.0, di)
         integral = self.integral + di + self._b * (u - u_star)

@@ -108,7 +108,7 @@ class RenderMode:
         out = r.step(tick.measured_current_a, (tick.status & _SAT) != 0, dt)
         self.step_s += time.perf_counter() - t0
         self.steps += 1
-        return np.clip(out, -motion.joint_limit, motion.joint_limit)
+        return out  # the loop clamps every setpoint to the joint range
 
     @property
     def rendered(self) -> RenderState | None:

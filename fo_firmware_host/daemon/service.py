@@ -464,7 +464,7 @@ class Daemon:
             latched=self.sm.latched or self.sm.state is State.CHECKING)
         if fault is not None:
             self._fault(fault)
-        if loop.degraded is not None and loop.degraded.degraded.any():
+        if loop.degraded is not None and loop.degraded.any_degraded:
             for a, err in loop.degraded.announce():
                 log.warning("axis %d: joint encoder failed, the axis runs degraded on its motor "
                             "encoder (expected accuracy +-%.2f deg)", a, np.degrees(err))
