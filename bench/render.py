@@ -122,7 +122,6 @@ DEGRADED_AT_S = 0.5
 async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: bool,
                plant: str | None = None, degraded: tuple[int, ...] | None = None
                ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    from dataclasses import replace
     from urllib.parse import quote
 
     from fo_firmware_host.daemon.config import ControlSettings
@@ -133,9 +132,8 @@ async def _run(seed: int, hold: float, shapes: list[str] | None, calibrated: boo
         if degraded:
             url += "&faults=" + ",".join(f"magnet_loss={a}@{DEGRADED_AT_S}" for a in degraded)
         control = ControlSettings(degraded="allow" if degraded is not None else "stop")
-        cfg = replace(daemon_config(Path(tmp), url,
-                                    calibration=shipped_calibration(seed) if calibrated
-                                    else None), control=control)
+        cfg = daemon_config(Path(tmp), url, control=control,
+                            calibration=shipped_calibration(seed) if calibrated else None)
         daemon = Daemon(cfg, shape_hz=0.0, online_correction=False)
         task = asyncio.create_task(daemon.run())
         try:

@@ -78,9 +78,8 @@ class Control:
     def finger(self) -> Fingertip:
         """The module's virtual fingertip (made and hooked into the physics on first use)."""
         if self._finger is None:
-            self._finger = Fingertip(self.module.plant)
+            self._finger = Fingertip.attach(self.module)
             self._finger.recording = self.record_finger
-            self.module.physics_step = self._finger.step
         return self._finger
 
     @property

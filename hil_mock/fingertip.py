@@ -39,13 +39,16 @@ import math
 from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from hil_mock.mechanism import N_AXES, N_NODES, NODE_HEIGHT, NODE_WIDTH, Mechanism, Pose
 from hil_mock.plant import Plant
+
+if TYPE_CHECKING:
+    from hil_mock.module import MotorModule
 
 FloatArray = NDArray[np.float64]
 
@@ -149,6 +152,13 @@ _NO_TORQUE = np.zeros(N_AXES)
 
 class Fingertip:
     """The virtual finger of one module's plant (off until told otherwise)."""
+
+    @classmethod
+    def attach(cls, module: MotorModule) -> Fingertip:
+        """A fingertip on ``module``'s plant, hooked into its physics step."""
+        finger = cls(module.plant)
+        module.physics_step = finger.step
+        return finger
 
     def __init__(self, plant: Plant, *, radius: float = RADIUS, stiffness: float = STIFFNESS,
                  damping: float = DAMPING, pose_dt: float = POSE_DT) -> None:

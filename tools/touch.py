@@ -79,8 +79,7 @@ class Rig:
         session = await ModuleSession.open(f"emu://?seed={seed}", boards=range(1, 7))
         assert isinstance(session.link, EmuAdapter)
         module = session.link.module
-        finger = Fingertip(module.plant)
-        module.physics_step = finger.step
+        finger = Fingertip.attach(module)
         cal = truth_calibration(module.params)
         loop = ControlLoop(session, AxisController(cal))
         rigid = dome_targets()

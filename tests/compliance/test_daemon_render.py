@@ -19,10 +19,7 @@ pytestmark = pytest.mark.timeout(180)
 def finger_of(daemon: Daemon) -> Fingertip:
     """The emulator's virtual fingertip, hooked into the in-process module's physics."""
     assert daemon.session is not None and isinstance(daemon.session.link, EmuAdapter)
-    module = daemon.session.link.module
-    finger = Fingertip(module.plant)
-    module.physics_step = finger.step
-    return finger
+    return Fingertip.attach(daemon.session.link.module)
 
 
 async def test_render_yields_under_a_press_and_ends_with_the_next_motion(

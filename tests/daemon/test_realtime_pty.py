@@ -31,14 +31,20 @@ pytestmark = pytest.mark.timeout(150)
 SEED = 1  # the shipped calibration's module
 
 
-def _daemon(tmp_path: Path, link: str) -> subprocess.Popen[bytes]:
+def _spawn(tmp_path: Path, *args: str) -> subprocess.Popen[bytes]:
+    """`fo daemon ARGS` (no live shape or corrections, real-time set-up), logging to
+    ``tmp_path/daemon.log``."""
     with (tmp_path / "daemon.log").open("w") as log:
         return subprocess.Popen(
-            [sys.executable, "-m", "tools.cli", "daemon", "--link", link,
-             "--socket", str(tmp_path / "fo.sock"), "--tables", str(data_dir()),
-             "--table", "demo_shapes.fot", "--calibration", str(shipped_calibration(SEED)),
-             "--no-telemetry", "--shape-hz", "0", "--no-correction", "--realtime"],
+            [sys.executable, "-m", "tools.cli", "daemon", *args,
+             "--shape-hz", "0", "--no-correction", "--realtime"],
             stdout=log, stderr=subprocess.STDOUT)
+
+
+def _daemon(tmp_path: Path, link: str) -> subprocess.Popen[bytes]:
+    return _spawn(tmp_path, "--link", link, "--socket", str(tmp_path / "fo.sock"),
+                  "--tables", str(data_dir()), "--table", "demo_shapes.fot",
+                  "--calibration", str(shipped_calibration(SEED)), "--no-telemetry")
 
 
 def _daemon_config(tmp_path: Path, link: str, extra: str) -> subprocess.Popen[bytes]:
@@ -51,11 +57,7 @@ def _daemon_config(tmp_path: Path, link: str, extra: str) -> subprocess.Popen[by
         f"tables = {json.dumps(str(data_dir()))}\ntable = \"demo_shapes.fot\"\n"
         f"[api]\nsocket = {json.dumps(str(tmp_path / 'fo.sock'))}\n"
         f"[telemetry]\nenabled = false\n{extra}")
-    with (tmp_path / "daemon.log").open("w") as log:
-        return subprocess.Popen(
-            [sys.executable, "-m", "tools.cli", "daemon", "--config", str(config),
-             "--shape-hz", "0", "--no-correction", "--realtime"],
-            stdout=log, stderr=subprocess.STDOUT)
+    return _spawn(tmp_path, "--config", str(config))
 
 
 def _status(sock: Path) -> dict[str, Any] | None:

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,14 +20,13 @@ from fo_firmware_host.control.axis_model import AxisCalibration, rad_to_counts
 from fo_firmware_host.daemon.startup_check import judge
 from fo_firmware_host.emulated import (
     daemon_config,
-    data_dir,
     emulator_process,
     shipped_calibration,
     stop_process,
 )
 from protocol import as5040
 from tests.daemon.service_harness import error, ok, running
-from tests.daemon.test_realtime_pty import _request, _wait
+from tests.daemon.test_realtime_pty import _daemon, _request, _wait
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -106,12 +103,7 @@ async def test_daemon_reports_a_clean_check_in_status(tmp_path: Path) -> None:
 def test_lost_magnet_refused_in_real_time_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
     with emulator_process(1, "magnet_loss=13@0", realtime=True) as link:
-        log = (tmp_path / "daemon.log").open("w")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "tools.cli", "daemon", "--link", link, "--socket", str(sock),
-             "--tables", str(data_dir()), "--table", "demo_shapes.fot", "--calibration",
-             str(shipped_calibration()), "--no-telemetry", "--shape-hz", "0",
-             "--no-correction", "--realtime"], stdout=log, stderr=subprocess.STDOUT)
+        proc = _daemon(tmp_path, link)
         try:
             st = _wait(sock, proc, {"fault", "idle"}, 60)
             assert st["state"] == "fault", st["reason"]
@@ -119,7 +111,6 @@ def test_lost_magnet_refused_in_real_time_over_a_pty(tmp_path: Path) -> None:
             assert json.dumps(_request(sock, "status")["startup_check"]).count("axis 13") == 1
         finally:
             stop_process(proc, timeout=30)
-            log.close()
     text = (tmp_path / "daemon.log").read_text()
     lines = [ln for ln in text.splitlines() if "start-up check" in ln]
     assert len(lines) == 1 and "axis 13" in lines[0], text[-2000:]

@@ -8,7 +8,6 @@ process) and real time (a daemon process over a pty to a separate `fo emulate`).
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import io
 import json
 import subprocess
@@ -68,7 +67,7 @@ def _log_frames(paths: list[Path]) -> list[can.Message]:
 @pytest.mark.parametrize("suffix", [".log", ".blf"])
 async def test_daemon_keeps_a_rotating_log_python_can_reads(tmp_path: Path, suffix: str) -> None:
     tap = TapSettings(log=tmp_path / "logs" / f"frames{suffix}", log_max_bytes=100_000)
-    cfg = dataclasses.replace(daemon_config(tmp_path), tap=tap)
+    cfg = daemon_config(tmp_path, tap=tap)
     async with running(tmp_path, cfg=cfg) as (daemon, c):
         await ok(c, op="enable")
         await sim_sleep(daemon, 1.0)
@@ -89,7 +88,7 @@ async def test_daemon_keeps_a_rotating_log_python_can_reads(tmp_path: Path, suff
 
 async def test_tap_socket_streams_both_directions(tmp_path: Path) -> None:
     sock_path = tmp_path / "tap.sock"
-    cfg = dataclasses.replace(daemon_config(tmp_path), tap=TapSettings(socket=sock_path))
+    cfg = daemon_config(tmp_path, tap=TapSettings(socket=sock_path))
     async with running(tmp_path, cfg=cfg) as (_, c):
         reader, writer = await asyncio.open_unix_connection(str(sock_path))
         await ok(c, op="enable")
