@@ -10,6 +10,17 @@ and automatic collection is turned off; the cyclic loop then calls
 :meth:`GcGuard.idle` where it has slack, which collects the youngest
 generation only, so no collection ever lands inside a cycle.
 
+Bytes on a pty or a USB serial port reach the reader through the kernel's
+unbound workqueue (``tty_flip_buffer_push`` runs ``flush_to_ldisc`` in a
+``kworker/u*`` thread at normal priority), so a CPU-bound program delays a
+real-time reader by milliseconds however high the reader's own priority:
+measured here with three busy processes, pty latency p99.9 3.9 ms and max 6.8 ms,
+against 0.17 ms / 0.48 ms with those workers at SCHED_FIFO (docs/daemon.md,
+"real-time set-up"). :class:`KernelWorkers` (``kernel_workers`` in the
+request) raises them to SCHED_FIFO while the process runs, looks again every
+few seconds for workers the kernel started since, and puts the ones it raised
+back to normal scheduling when the process exits.
+
 Used by ``fo daemon``, ``fo emulate`` and ``fo calibrate`` (their
 ``--realtime`` flags, see :func:`add_arguments`) and by ``bench/soak.py``.
 """
@@ -17,13 +28,16 @@ Used by ``fo daemon``, ``fo emulate`` and ``fo calibrate`` (their
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import ctypes
 import gc
 import os
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 Policy = Literal["fifo", "rr"]
 _POLICIES: dict[str, int] = {"fifo": getattr(os, "SCHED_FIFO", 1), "rr": getattr(os, "SCHED_RR", 2)}
@@ -39,18 +53,26 @@ class RealtimeRequest:
     cpus: tuple[int, ...] | None = None
     lock_memory: bool = False
     freeze_gc: bool = False
+    kernel_workers: int | None = None
+    """SCHED_FIFO priority for the kernel's tty-delivering workers (None: leave them)."""
 
     @property
     def empty(self) -> bool:
         """True when nothing is asked for."""
         return (self.policy is None and self.cpus is None and not self.lock_memory
-                and not self.freeze_gc)
+                and not self.freeze_gc and self.kernel_workers is None)
 
     @classmethod
     def full(cls, priority: int = 20, cpus: tuple[int, ...] | None = None) -> RealtimeRequest:
-        """SCHED_FIFO at ``priority``, memory locked, GC kept out of the loop."""
+        """SCHED_FIFO at ``priority``, memory locked, GC kept out of the loop, the kernel's
+        tty workers raised (:data:`KERNEL_WORKER_PRIORITY`)."""
         return cls(policy="fifo", priority=priority, cpus=cpus, lock_memory=True,
-                   freeze_gc=True)
+                   freeze_gc=True, kernel_workers=KERNEL_WORKER_PRIORITY)
+
+
+#: SCHED_FIFO priority given to the kernel's unbound workers: above every normally
+#: scheduled program (the VR program), below the loops they feed.
+KERNEL_WORKER_PRIORITY = 1
 
 
 @dataclass(frozen=True)
@@ -61,6 +83,7 @@ class RealtimeGrant:
     cpus: tuple[int, ...] | None = None
     memory_locked: bool = False
     gc_frozen: bool = False
+    kernel_workers: str | None = None
     refused: tuple[str, ...] = field(default=())
 
     @property
@@ -123,7 +146,93 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None
     if request.freeze_gc:
         (gc_guard or GcGuard()).arm()
         frozen = True
-    return RealtimeGrant(scheduler, cpus, locked, frozen, tuple(refused))
+    workers = None
+    if request.kernel_workers is not None:
+        try:
+            raised = KernelWorkers.start(request.kernel_workers)
+            workers = f"fifo:{request.kernel_workers} ({raised} threads)"
+        except (OSError, ValueError, AttributeError) as exc:
+            refused.append(f"kernel tty workers at SCHED_FIFO {request.kernel_workers} "
+                           f"refused: {_reason(exc)}")
+    return RealtimeGrant(scheduler, cpus, locked, frozen, workers, tuple(refused))
+
+
+class KernelWorkers:
+    """The kernel's unbound workqueue threads (``kworker/u*``) at SCHED_FIFO, process-wide.
+
+    :meth:`start` raises the ones running now (raising ``OSError`` when the first is
+    refused, e.g. without CAP_SYS_NICE) and starts a thread, at normal priority, that
+    raises new ones every :attr:`RESCAN_S`; at exit the raised ones still at that
+    priority go back to SCHED_OTHER.
+    """
+
+    RESCAN_S = 2.0
+    _KTHREADD_CHILDREN = "/proc/2/task/2/children"
+    _lock: ClassVar[threading.Lock] = threading.Lock()
+    _priority: ClassVar[int | None] = None
+    _raised: ClassVar[set[int]] = set()
+
+    @classmethod
+    def start(cls, priority: int) -> int:
+        """Raise the workers to ``priority`` (once per process); how many run raised."""
+        with cls._lock:
+            if cls._priority is None:
+                cls._raise(priority, strict=True)
+                cls._priority = priority
+                threading.Thread(target=cls._rescan, name="kernel-workers",
+                                 daemon=True).start()
+                atexit.register(cls.restore)
+            return len(cls._raised)
+
+    @classmethod
+    def restore(cls) -> None:
+        """Put the workers this process raised back to normal scheduling."""
+        with cls._lock:
+            for tid in cls._raised:
+                with contextlib.suppress(OSError):
+                    if os.sched_getscheduler(tid) == _POLICIES["fifo"]:
+                        os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            cls._raised.clear()
+            cls._priority = None
+
+    @classmethod
+    def _raise(cls, priority: int, *, strict: bool = False) -> None:
+        param = os.sched_param(priority)
+        for tid in _unbound_workers():
+            try:
+                if os.sched_getscheduler(tid) != _POLICIES["fifo"]:
+                    os.sched_setscheduler(tid, _POLICIES["fifo"], param)
+                    cls._raised.add(tid)
+            except ProcessLookupError:
+                continue  # a worker that just exited
+            except OSError:
+                if strict:
+                    raise
+
+    @classmethod
+    def _rescan(cls) -> None:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        while True:
+            time.sleep(cls.RESCAN_S)
+            with cls._lock:
+                if cls._priority is None:
+                    return
+                cls._raise(cls._priority)
+
+
+def _unbound_workers() -> list[int]:
+    with open(KernelWorkers._KTHREADD_CHILDREN) as f:
+        children = f.read().split()
+    out = []
+    for pid in children:
+        try:
+            with open(f"/proc/{pid}/comm") as f:
+                if f.read().startswith("kworker/u"):
+                    out.append(int(pid))
+        except OSError:
+            continue
+    return out
 
 
 @contextlib.contextmanager
@@ -196,13 +305,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="real-time priority 1..99 (default 20)")
     group.add_argument("--cpus", type=_cpu_list, default=None,
                        help="CPU affinity, e.g. 1 or 0,1")
+    group.add_argument("--no-rt-kernel-workers", dest="rt_kernel_workers",
+                       action="store_false",
+                       help="with --realtime: leave the kernel's tty workers at normal "
+                            "priority")
 
 
 def request_from_args(args: argparse.Namespace) -> RealtimeRequest:
     """The request that the options of :func:`add_arguments` describe."""
     if args.realtime or args.rt_policy:
         return RealtimeRequest(policy=args.rt_policy or "fifo", priority=args.rt_priority,
-                               cpus=args.cpus, lock_memory=True, freeze_gc=True)
+                               cpus=args.cpus, lock_memory=True, freeze_gc=True,
+                               kernel_workers=KERNEL_WORKER_PRIORITY
+                               if args.rt_kernel_workers else None)
     return RealtimeRequest(cpus=args.cpus)
 
 

@@ -146,6 +146,7 @@ def _write_config(out: Path, link: str, cal: Path, sync_hz: float, realtime: boo
         "[telemetry]\n"
         f"directory = {json.dumps(str(out / 'telemetry'))}\n"
         + ('\n[realtime]\npolicy = "fifo"\npriority = 20\nlock_memory = true\ngc = true\n'
+           'kernel_workers = true\n'
            if realtime else ""))
     return cfg
 

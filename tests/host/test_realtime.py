@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -85,6 +86,42 @@ def test_arguments(argv: list[str], policy: str | None, cpus: tuple[int, ...] | 
     request = request_from_args(parser.parse_args(argv))
     assert request.policy == policy and request.cpus == cpus
     assert request.lock_memory == (policy is not None)
+    assert (request.kernel_workers is not None) == (policy is not None)
+
+
+def test_no_kernel_workers_flag() -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    request = request_from_args(parser.parse_args(["--realtime", "--no-rt-kernel-workers"]))
+    assert request.policy == "fifo" and request.kernel_workers is None
+
+
+def test_kernel_workers_raised_while_the_process_runs_and_put_back_at_exit() -> None:
+    """A child raises the kernel's kworker/u* threads to SCHED_FIFO 1 and exits; they are
+    SCHED_FIFO while it runs and back to normal scheduling after (or refused, one line)."""
+    code = (
+        "import json, os, sys\n"
+        "from fo_firmware_host.realtime import RealtimeRequest, _unbound_workers, apply_realtime\n"
+        "g = apply_realtime(RealtimeRequest(kernel_workers=1))\n"
+        "tids = _unbound_workers()\n"
+        "print(json.dumps({'grant': g.as_dict(), 'tids': tids,"
+        " 'fifo': [os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids]}))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30, check=True)
+    report = json.loads(out.stdout)
+    grant = report["grant"]
+    if grant["kernel_workers"] is None:
+        assert len(grant["refused"]) == 1 and "kernel tty workers" in grant["refused"][0]
+        return
+    assert report["tids"] and all(report["fifo"])
+    still_there = []
+    for tid in report["tids"]:
+        try:
+            still_there.append(os.sched_getscheduler(tid))
+        except ProcessLookupError:
+            continue
+    assert still_there and all(policy != os.SCHED_FIFO for policy in still_there)
 
 
 @pytest.mark.parametrize("argv", [["--rt-priority", "0"], ["--rt-priority", "x"],
