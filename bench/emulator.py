@@ -7,15 +7,20 @@ second (target >= 10x real time on one core). The plant's share (``Plant.step``
 breakdown of the CPU time by part (plant, module, firmware, bus, codec, host) from one
 run under cProfile.
 
-Real time: ``fo emulate --serial`` in a subprocess at 1 kHz SYNC; this process
-is a simple host on the pty (answers each SYNC with 6 commands) and stamps the
-arrival of every SYNC frame. Figures: the emulator's CPU share (utime+stime
-from /proc over the window) and the SYNC period jitter p50/p99/max (|period -
-1 ms|) seen by the host. Targets: <= 20 % of one core, p99 jitter <= 200 us
-(<= 50 us with ``--realtime``: ``fo emulate --realtime`` and this host both
-ask for SCHED_FIFO, locked memory and the GC kept out of the loop; what was
-granted or refused is printed). The baseline, measured in the same run, is the
-same server paced by asyncio ``call_at`` instead of the timerfd.
+Real time: ``fo emulate --serial --stats`` in a subprocess at 1 kHz SYNC; this
+process is a simple host on the pty (answers each SYNC with 6 commands) and
+stamps the arrival of every SYNC frame. Figures: the emulator's CPU share
+(utime+stime from /proc over the window), the SYNC period jitter p50/p99/max
+(|period - 1 ms|) seen by the host, and the emulator's own share of it: how late
+after their instant it handed each SYNC's frames to the pty (its ``--stats``,
+the whole run). Targets: <= 20 % of one core, p99 jitter <= 200 us (<= 50 us
+with ``--realtime``). With ``--realtime`` the emulator asks for SCHED_FIFO at
+``--rt-priority``, locked memory, the GC kept out of the loop and the kernel's tty
+workers raised; this host, the instrument, asks for SCHED_FIFO one priority
+above (so it is never the one that waits when both want a CPU), locked memory
+and the GC out of its loop, and its children do not inherit its policy; what each
+got is printed. The baseline, measured in the same run, is the same server
+paced by asyncio ``call_at`` instead of the timerfd.
 
     python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3] [--realtime]
                              [--rt-priority 20]
@@ -44,6 +49,7 @@ from hil_mock.server import Lockstep, ScriptedHost
 from protocol import codec
 from protocol.framing import Deframer, encode_frame
 from protocol.schema import AxisMode, Command, Nmt, NmtCommand
+from tools.emulate import grant_text
 
 TARGET_SPEED = 10.0
 TARGET_CPU = 0.20
@@ -153,10 +159,11 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
               priority: int = 20) -> dict[str, Any]:
     """Serve over a pty in a subprocess; a simple host measures SYNC jitter; CPU share."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--clock", clock,
-         "--sync-hz", "1000",
+        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--stats",
+         "--clock", clock, "--sync-hz", "1000",
          *(["--realtime", "--rt-priority", str(priority)] if realtime else [])], cwd=ROOT,
-        stdout=subprocess.PIPE, text=True)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    stats: dict[str, Any] = {}
     try:
         assert proc.stdout is not None
         if not select.select([proc.stdout], [], [], 30.0)[0]:
@@ -205,10 +212,15 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
     finally:
         proc.terminate()
         try:
-            proc.wait(10)
+            _, err = proc.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
-            proc.wait(5)
+            _, err = proc.communicate(timeout=5)
+        for line in err.splitlines():
+            if line.startswith('{"stats"'):
+                stats = json.loads(line)["stats"]
+            elif line.strip():
+                print(line, file=sys.stderr)  # the emulator's warnings
     periods = np.diff(np.asarray(arrivals))
     jitter = np.abs(periods - 1e-3) * 1e6
     return {
@@ -220,6 +232,8 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         "crc_errors": float(deframer.stats["crc_errors"]),
         "host_write_drops": float(write_drops),
         "emulator_realtime": info.get("realtime"),
+        "emulator_sync_write_late": stats.get("sync_write_late"),
+        "emulator_sync_hold": stats.get("sync_hold"),
     }
 
 
@@ -231,14 +245,16 @@ def main() -> None:
     p.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO, locked memory, GC out of the loop: emulator and this host")
     p.add_argument("--rt-priority", type=int, default=20,
-                   help="SCHED_FIFO priority of both with --realtime (above other real-time "
-                        "jobs on a shared machine)")
+                   help="SCHED_FIFO priority of the emulator with --realtime (this host runs "
+                        "one above; above other real-time jobs on a shared machine)")
     args = p.parse_args()
     speed = lockstep_speed(args.lockstep_seconds)
     breakdown = lockstep_breakdown(min(args.lockstep_seconds, 1.0))
-    host_grant = _host_realtime(args.rt_priority) if args.realtime else None
+    host_grant = _host_realtime(min(args.rt_priority + 1, 99)) if args.realtime else None
     rt = real_time(args.seconds, "timerfd", realtime=args.realtime, priority=args.rt_priority)
-    base = None if args.no_baseline else real_time(args.seconds, "asyncio")
+    base = None if args.no_baseline else real_time(args.seconds, "asyncio",
+                                                   realtime=args.realtime,
+                                                   priority=args.rt_priority)
     p99_target = TARGET_P99_RT_US if args.realtime else TARGET_P99_US
     figures: dict[str, Any] = {
         **speed, "lockstep_target_x": TARGET_SPEED,
@@ -270,6 +286,9 @@ def main() -> None:
         ("SYNC jitter p99", f"{rt['jitter_p99_us']:.0f} us", f"<= {p99_target:g} us",
          verdict(rt["jitter_p99_us"] <= p99_target)),
         ("SYNC jitter max", f"{rt['jitter_max_us']:.0f} us", "-", ""),
+        ("  emulator's share: SYNC write lateness p50/p99/max",
+         _late_text(rt["emulator_sync_write_late"]), "-",
+         "held to its instant" if rt["emulator_sync_hold"] else "written when advanced"),
     ]
     if base is not None:
         rows += [
@@ -278,31 +297,36 @@ def main() -> None:
              f"{base['jitter_max_us']:.0f} us", "-",
              f"p99 ratio {figures['jitter_p99_ratio_baseline']:.1f}x"),
             ("baseline asyncio clock: CPU share", f"{base['cpu_share']:.0%}", "-", ""),
+            ("baseline asyncio clock: SYNC write lateness p50/p99/max",
+             _late_text(base["emulator_sync_write_late"]), "-", ""),
         ]
     if args.realtime:
-        rows += [("real-time set-up: emulator", _grant_text(rt["emulator_realtime"]), "-", ""),
-                 ("real-time set-up: bench host", _grant_text(host_grant), "-", "")]
+        rows += [("real-time set-up: emulator", grant_text(rt["emulator_realtime"]), "-", ""),
+                 ("real-time set-up: bench host", grant_text(host_grant), "-", "")]
     emit("hil_mock emulator", figures, rows, as_json=args.json)
 
 
 def _host_realtime(priority: int) -> dict[str, Any]:
-    """This process (the measuring host) asks for the same real-time set-up."""
+    """This process, the instrument, at SCHED_FIFO ``priority`` (memory locked, GC out of the
+    loop); the emulators it starts do not inherit the policy (SCHED_RESET_ON_FORK: each asks
+    for its own). The kernel's tty workers are the emulator's to raise: a second process
+    rescanning them would only add its thread to this one."""
     from fo_firmware_host.realtime import GcGuard, RealtimeRequest, apply_realtime
 
-    grant = apply_realtime(RealtimeRequest.full(priority), gc_guard=GcGuard())
+    grant = apply_realtime(RealtimeRequest(policy="fifo", priority=priority, lock_memory=True,
+                                           freeze_gc=True), gc_guard=GcGuard())
+    if grant.scheduler is not None:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                              os.sched_param(priority))
     for line in grant.refused:
         print(f"bench/emulator.py: warning: {line}", file=sys.stderr)
     return grant.as_dict()
 
 
-def _grant_text(grant: dict[str, Any] | None) -> str:
-    if grant is None:
-        return "none reported"
-    got = [f"scheduler {grant['scheduler']}" if grant["scheduler"] else None,
-           "memory locked" if grant["memory_locked"] else None,
-           "GC out of the loop" if grant["gc_frozen"] else None]
-    text = "granted: " + ", ".join(g for g in got if g) if any(got) else "granted: nothing"
-    return text + "".join(f"; refused: {r}" for r in grant["refused"])
+def _late_text(late: dict[str, float] | None) -> str:
+    if late is None:
+        return "not reported"
+    return f"{late['p50_us']:.0f}/{late['p99_us']:.0f}/{late['max_us']:.0f} us"
 
 
 if __name__ == "__main__":

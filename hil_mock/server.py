@@ -12,10 +12,13 @@ Public API (everything else is internal):
   (``t_sim = monotonic() - t0``), wakes at ``module.next_wakeup()`` (timerfd,
   or ``clock="asyncio"``: ``loop.call_at``, the baseline) and hands every
   frame that reached the host to ``send([(t, Record)])``; ``receive(records)``
-  is the host's input.
+  is the host's input. ``hold=True``: a SYNC's frames written at a fixed instant
+  after it (under a real-time policy). ``stats``: counters and the SYNC write lateness.
+* ``Sleeper().until(deadline)``: a blocking sleep to an absolute ``time.monotonic()``.
 * ``open_pty() -> (master_fd, slave_fd, path)``: a raw-mode pseudo-terminal;
   pyserial opens ``path`` like a real port.
-* ``async serve_serial(module, *, stop, injector=None, on_ready=None, clock="timerfd")``:
+* ``async serve_serial(module, *, stop, injector=None, on_ready=None, clock="timerfd",
+  hold=False)``:
   serve on a new pty until ``stop`` is set; ``on_ready(url)`` gets
   ``"serial:///dev/pts/N"``. Frames are ``protocol.framing`` COBS frames with
   one 8-bit sequence number per direction.
@@ -47,7 +50,7 @@ import tty
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 from hil_mock.bus import Direction, LinkKind
 from hil_mock.module import SYNC_RECORDS, ModuleConfig, MotorModule
@@ -195,7 +198,7 @@ class ScriptedHost:
 _CLOCK_MONOTONIC = 1
 _TFD_NONBLOCK = os.O_NONBLOCK
 _TFD_CLOEXEC = os.O_CLOEXEC
-_TFD_TIMER_ABSTIME = 1
+_TIMER_ABSTIME = 1  # the same flag for timerfd_settime and clock_nanosleep
 
 
 class _Timespec(ctypes.Structure):
@@ -218,6 +221,9 @@ def _lib() -> ctypes.CDLL:
         lib.timerfd_settime.argtypes = [ctypes.c_int, ctypes.c_int,
                                         ctypes.POINTER(_Itimerspec), ctypes.c_void_p]
         lib.timerfd_settime.restype = ctypes.c_int
+        lib.clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int,
+                                        ctypes.POINTER(_Timespec), ctypes.c_void_p]
+        lib.clock_nanosleep.restype = ctypes.c_int
         _libc = lib
     return _libc
 
@@ -249,7 +255,7 @@ class TimerFd:
             sec, nsec = 0, 1  # zero would disarm
         value = self._spec.it_value
         value.tv_sec, value.tv_nsec = sec, nsec
-        if self._settime(self._fd, _TFD_TIMER_ABSTIME, self._ref, None) != 0:
+        if self._settime(self._fd, _TIMER_ABSTIME, self._ref, None) != 0:
             raise EmulatorError(f"timerfd_settime failed: {os.strerror(ctypes.get_errno())}")
 
     def read(self) -> int:
@@ -265,17 +271,71 @@ class TimerFd:
             self._fd = -1
 
 
+class Sleeper:
+    """Blocking sleeps to absolute ``time.monotonic()`` instants (``clock_nanosleep``,
+    TIMER_ABSTIME): no event-loop turn between the wake-up and the caller's next line."""
+
+    def __init__(self) -> None:
+        lib = _lib()
+        self._sleep = lib.clock_nanosleep
+        self._spec = _Timespec()
+        self._ref = ctypes.byref(self._spec)
+
+    def until(self, deadline: float) -> None:
+        """Return at ``deadline`` (at once when it has passed)."""
+        sec = int(deadline)
+        self._spec.tv_sec, self._spec.tv_nsec = sec, int((deadline - sec) * 1e9)
+        while self._sleep(_CLOCK_MONOTONIC, _TIMER_ABSTIME, self._ref, None) == errno.EINTR:
+            pass
+
+
 # ---------------------------------------------------------------- real time
 
 
 @dataclass
 class DriverStats:
-    """What a real-time driver counted."""
+    """What a real-time driver counted.
+
+    On a host-paced link each SYNC's frames are due at one instant (the SYNC plus
+    ``batch_s``); how late they were handed to the link after it is kept in
+    :attr:`SYNC_LATE_BUCKET_S` buckets (the last one: that much or more), so the
+    emulator's own share of the SYNC jitter a host sees can be told from the rest
+    (the pty, the host's wake-up).
+    """
+
+    SYNC_LATE_BUCKET_S: ClassVar[float] = 10e-6
+    SYNC_LATE_BUCKETS: ClassVar[int] = 2000
 
     wakeups: int = 0
     frames_out: int = 0
     frames_in: int = 0
     max_lateness_s: float = 0.0  # how late advance ran after the event it woke for
+    sync_late: list[int] = field(default_factory=lambda: [0] * DriverStats.SYNC_LATE_BUCKETS)
+    sync_late_max_s: float = 0.0
+
+    def add_sync_late(self, late: float) -> None:
+        """Count one SYNC's frames handed over ``late`` seconds after their instant."""
+        if late > self.sync_late_max_s:
+            self.sync_late_max_s = late
+        bucket = int(late / self.SYNC_LATE_BUCKET_S) if late > 0 else 0
+        self.sync_late[bucket if bucket < self.SYNC_LATE_BUCKETS else -1] += 1
+
+    def sync_lateness(self) -> dict[str, float] | None:
+        """``{"n", "p50_us", "p99_us", "p999_us", "max_us"}`` of the SYNC write lateness
+        (percentiles to the bucket's upper edge), or None when no SYNC was written."""
+        n = sum(self.sync_late)
+        if n == 0:
+            return None
+        out: dict[str, float] = {"n": float(n)}
+        for name, q in (("p50_us", 0.5), ("p99_us", 0.99), ("p999_us", 0.999)):
+            seen = 0
+            for bucket, count in enumerate(self.sync_late):
+                seen += count
+                if seen >= q * n:
+                    out[name] = (bucket + 1) * self.SYNC_LATE_BUCKET_S * 1e6
+                    break
+        out["max_us"] = self.sync_late_max_s * 1e6
+        return out
 
 
 class RealTimeDriver:
@@ -289,6 +349,15 @@ class RealTimeDriver:
     ``batch_s`` after it: its copy and the boards' answers then go out together
     at a fixed offset, and frames to the boards wait for that wake-up
     (``MotorModule.next_host_wakeup``).
+    ``hold`` (serial over a pty, under a real-time policy) makes that offset exact:
+    the driver wakes at the SYNC itself, advances the module ``batch_s`` ahead of the
+    clock (frames from the host in that window count from then on; none are due
+    there, the host answers a SYNC after it sees it), then sleeps to that instant
+    (:class:`Sleeper`) and hands the frames over. The write so no longer depends on
+    how late the wake-up ran or how long the advance took, as long as both fit in
+    ``batch_s``. It costs a second wake-up per SYNC: prompt under SCHED_FIFO, but
+    under a loaded fair scheduler each one can be late by milliseconds, so the
+    tool asks for it only when the real-time policy was granted.
     ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
     even when no SYNC is due (``sync_hz = 0``: the host is the clock). A wake-up
     that finds the module behind by more than ``MAX_CATCH_UP_S`` catches up that
@@ -306,7 +375,8 @@ class RealTimeDriver:
 
     def __init__(self, module: MotorModule, send: Callable[[Frames], None], *,
                  clock: str = "timerfd", max_idle_s: float = 0.005,
-                 batch_s: float = 0.00025, idle: Callable[[], None] | None = None) -> None:
+                 batch_s: float = 0.00025, idle: Callable[[], None] | None = None,
+                 hold: bool = False) -> None:
         if clock not in ("timerfd", "asyncio"):
             raise EmulatorError(f"unknown clock {clock!r} (timerfd or asyncio)")
         self.module = module
@@ -324,6 +394,8 @@ class RealTimeDriver:
         self._armed: float | None = None  # the deadline the timer is set for, while pending
         self._idle = idle
         self._idle_at = 0.0
+        self._sleeper = Sleeper() if hold else None
+        self._sync_due: float | None = None  # the wake-up pending is a SYNC's: due then
 
     def now(self) -> float:
         """Simulated time that corresponds to now."""
@@ -376,13 +448,21 @@ class RealTimeDriver:
         self._pump(self.now())
         self._arm()
 
-    def _pump(self, now: float) -> None:
+    def _pump(self, now: float, due: float | None = None, hold: bool = False) -> None:
+        """Advance to ``now`` (simulated) and send; ``due``: the instant a SYNC's frames
+        are due at (counted in the stats), slept to first when ``hold``."""
         # an overloaded machine: catch up in slices, so the loop's other callbacks (the
         # host's bytes, the control socket) still run between them
-        out = self.module.advance(min(now, self.module.t + self.MAX_CATCH_UP_S))
-        if out:
-            self.stats.frames_out += len(out)
-            self._send(out)
+        until = min(now, self.module.t + self.MAX_CATCH_UP_S)
+        out = self.module.advance(until)
+        if not out:
+            return
+        if due is not None and until >= due:
+            if hold and self._sleeper is not None:
+                self._sleeper.until(self.t0 + due)
+            self.stats.add_sync_late(self.now() - due)
+        self.stats.frames_out += len(out)
+        self._send(out)
 
     def _on_timer(self) -> None:
         if self._timer is not None:
@@ -394,11 +474,16 @@ class RealTimeDriver:
         self._armed = None  # a one-shot timer: fired, so disarmed
         self.stats.wakeups += 1
         now = self.now()
-        self._last_wake = now
         late = now - self._target
         if late > self.stats.max_lateness_s:
             self.stats.max_lateness_s = late
-        self._pump(now)
+        due = self._sync_due
+        if due is not None and self._sleeper is not None and due > now:
+            self._last_wake = due
+            self._pump(due, due, hold=True)
+        else:
+            self._last_wake = now
+            self._pump(now, due)
         self._arm()
         if self._idle is not None and now >= self._idle_at and \
                 self._target - self.now() >= self.IDLE_SLACK_S:
@@ -408,8 +493,14 @@ class RealTimeDriver:
     def _arm(self) -> None:
         module = self.module
         batched = max(module.next_host_wakeup(), self._last_wake + self.batch_s)
-        sync_lag = self.batch_s if module.host_paced else 0.0
-        target = min(batched, module.next_sync + sync_lag, module.t + self.max_idle_s)
+        sync_t = module.next_sync
+        held = self._sleeper is not None and module.host_paced
+        if module.host_paced and not held:
+            sync_t += self.batch_s
+        target = min(batched, sync_t, module.t + self.max_idle_s)
+        self._sync_due = None
+        if module.host_paced and target == sync_t:
+            self._sync_due = sync_t + self.batch_s if held else sync_t
         self._target = target
         deadline = self.t0 + target
         if deadline == self._armed:  # still pending for the same instant (host bytes came)
@@ -565,11 +656,14 @@ async def serve_serial(module: MotorModule, *, stop: asyncio.Event,
                        on_ready: Callable[[str], None] | None = None,
                        clock: str = "timerfd", duration: float | None = None,
                        pty: tuple[int, int, str] | None = None,
-                       idle: Callable[[], None] | None = None) -> SerialEdge:
-    """Serve ``module`` on a pseudo-terminal until ``stop`` is set (or ``duration`` ends)."""
+                       idle: Callable[[], None] | None = None, hold: bool = False
+                       ) -> SerialEdge:
+    """Serve ``module`` on a pseudo-terminal until ``stop`` is set (or ``duration`` ends);
+    ``hold``: each SYNC's frames written at their instant (see :class:`RealTimeDriver`)."""
     master, slave, path = pty or open_pty()
     loop = asyncio.get_running_loop()
-    edge = SerialEdge(master, lambda send: RealTimeDriver(module, send, clock=clock, idle=idle),
+    edge = SerialEdge(master, lambda send: RealTimeDriver(module, send, clock=clock, idle=idle,
+                                                          hold=hold),
                       _byte_hook(injector))
     edge.start(loop)
     try:
@@ -677,38 +771,45 @@ async def serve_can(module: MotorModule, *, interface: str, channel: str, stop: 
 async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event,
                 injector: FaultInjector | None = None,
                 on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
-                duration: float | None = None, idle: Callable[[], None] | None = None) -> None:
-    """Serve on ``"serial"``, ``"slcan"`` (a new pty each) or a :class:`CanLink`, until ``stop``."""
+                duration: float | None = None, idle: Callable[[], None] | None = None,
+                hold: bool = False) -> DriverStats:
+    """Serve on ``"serial"``, ``"slcan"`` (a new pty each) or a :class:`CanLink`, until ``stop``;
+    the driver's counters at the end. ``hold``: see :func:`serve_serial` (serial only)."""
+    edge: SerialEdge | CanEdge
     if isinstance(link, CanLink):
         if injector is not None:
             injector.install()
-        await serve_can(module, interface=link.interface, channel=link.channel, stop=stop,
-                        fd=link.fd, bitrate=link.bitrate, data_bitrate=link.data_bitrate,
-                        on_ready=on_ready, clock=clock, duration=duration, idle=idle)
+        edge = await serve_can(module, interface=link.interface, channel=link.channel,
+                               stop=stop, fd=link.fd, bitrate=link.bitrate,
+                               data_bitrate=link.data_bitrate, on_ready=on_ready, clock=clock,
+                               duration=duration, idle=idle)
     elif link == "serial":
         if injector is not None:
             injector.install()
-        await serve_serial(module, stop=stop, injector=injector, on_ready=on_ready,
-                           clock=clock, duration=duration, idle=idle)
+        edge = await serve_serial(module, stop=stop, injector=injector, on_ready=on_ready,
+                                  clock=clock, duration=duration, idle=idle, hold=hold)
     elif link == "slcan":  # the CAN bus behind an SLCAN adapter on a pty (hil_mock/slcan.py)
         from hil_mock.slcan import serve_slcan
 
         if injector is not None:
             injector.install()
-        await serve_slcan(module, stop=stop, on_ready=on_ready, clock=clock, duration=duration,
-                          idle=idle)
+        edge = await serve_slcan(module, stop=stop, on_ready=on_ready, clock=clock,
+                                 duration=duration, idle=idle)
     else:
         raise EmulatorError(f"unknown link {link!r} (serial or a CanLink)")
+    return edge.driver.stats
 
 
 def run_server(module: MotorModule, link: str | CanLink, *,
                injector: FaultInjector | None = None,
                on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
                duration: float | None = None, idle: Callable[[], None] | None = None,
-               control_path: str | None = None, control: Control | None = None) -> None:
-    """Run ``serve`` in a new event loop until SIGTERM/SIGINT (or ``duration``).
+               hold: bool = False, control_path: str | None = None,
+               control: Control | None = None) -> DriverStats:
+    """Run ``serve`` in a new event loop until SIGTERM/SIGINT (or ``duration``); the
+    driver's counters at the end.
 
-    ``idle``: see :class:`RealTimeDriver`. ``control_path``: also listen for control
+    ``idle``, ``hold``: see :class:`RealTimeDriver`. ``control_path``: also listen for control
     requests there (``hil_mock.control``; ``control`` or a new one with ``injector``),
     from before ``on_ready`` until the end; the socket file is removed at exit.
     """
@@ -721,7 +822,7 @@ def run_server(module: MotorModule, link: str | CanLink, *,
     elif control is not None and injector is None:
         injector = control.injector
 
-    async def main() -> None:
+    async def main() -> DriverStats:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -732,8 +833,8 @@ def run_server(module: MotorModule, link: str | CanLink, *,
                 from hil_mock.control import serve_control
 
                 listener = await serve_control(control_path, control)
-            await serve(module, link, stop=stop, injector=injector, on_ready=on_ready,
-                        clock=clock, duration=duration, idle=idle)
+            return await serve(module, link, stop=stop, injector=injector, on_ready=on_ready,
+                               clock=clock, duration=duration, idle=idle, hold=hold)
         finally:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
@@ -743,7 +844,7 @@ def run_server(module: MotorModule, link: str | CanLink, *,
                 listener.close()
                 remove_socket(control_path or "")
 
-    asyncio.run(main())
+    return asyncio.run(main())
 
 
 # ---------------------------------------------------------------- in-process helpers

@@ -13,8 +13,12 @@ Serves until SIGTERM or SIGINT. With ``--json`` the first line on stdout is
 one JSON object: ``{"link": "serial:///dev/pts/N", "boards": 6, "axes": 4,
 "seed": 0, "serials": [...], "control": PATH|null, "realtime": {...}}``. Each
 real-time part the system refuses is one warning line on stderr; serving goes
-on. Heavy imports happen inside the command so that every other `fo` command
-stays quick to start.
+on; without ``--json`` a second line says what ``--realtime`` got (``real-time
+set-up: granted: scheduler fifo:20, ...``). Under a granted real-time policy
+each SYNC's frames are written at a fixed instant after it
+(``hil_mock.server.RealTimeDriver``, ``hold``); ``--stats`` reports how late they
+went out (``sync_write_late``). Heavy imports happen inside the command so that
+every other `fo` command stays quick to start.
 """
 
 from __future__ import annotations
@@ -89,10 +93,14 @@ def _run(args: argparse.Namespace) -> int:
             print(strict_json.dumps(info), flush=True)
         else:
             print(f"emulating {args.boards} boards x {args.axes} axes on {url}", flush=True)
+            if grant is not None:
+                print(f"real-time set-up: {grant_text(grant.as_dict())}", flush=True)
 
-    run_server(module, link, injector=injector, on_ready=ready, clock=args.clock,
-               duration=args.duration, idle=guard.idle if guard else None,
-               control_path=args.control, control=control)
+    # a SYNC's frames at a fixed instant costs a second wake-up: only when it is prompt
+    hold = grant is not None and grant.scheduler is not None
+    driver = run_server(module, link, injector=injector, on_ready=ready, clock=args.clock,
+                        duration=args.duration, idle=guard.idle if guard else None, hold=hold,
+                        control_path=args.control, control=control)
     for failed in scenario.failures if scenario is not None else ():
         print(f"fo emulate: warning: scenario step t={failed['t']:g} {failed['command']!r}: "
               f"{failed['error']}", file=sys.stderr, flush=True)
@@ -101,7 +109,8 @@ def _run(args: argparse.Namespace) -> int:
         write_truth_json(args.truth, module.params, finger=finger.track_json())
     if args.stats:
         figures = {"syncs": module.stats.syncs, "bus_load": module.bus_load(),
-                   "faults": dict(injector.counts) if injector else {}}
+                   "faults": dict(injector.counts) if injector else {},
+                   "sync_write_late": driver.sync_lateness(), "sync_hold": hold}
         print(strict_json.dumps({"stats": figures}), file=sys.stderr, flush=True)
     return 0
 
@@ -118,6 +127,20 @@ def _realtime(args: argparse.Namespace) -> tuple[Any, Any]:
     for line in grant.refused:
         print(f"fo emulate: warning: {line}", file=sys.stderr, flush=True)
     return grant, guard
+
+
+def grant_text(grant: dict[str, Any] | None) -> str:
+    """One line for a ``RealtimeGrant.as_dict()``: what was granted, then each refusal."""
+    if grant is None:
+        return "none reported"
+    got = [f"scheduler {grant['scheduler']}" if grant["scheduler"] else None,
+           f"CPUs {grant['cpus']}" if grant["cpus"] else None,
+           "memory locked" if grant["memory_locked"] else None,
+           "GC out of the loop" if grant["gc_frozen"] else None,
+           f"kernel tty workers {grant['kernel_workers']}" if grant.get("kernel_workers")
+           else None]
+    text = "granted: " + (", ".join(g for g in got if g) or "nothing")
+    return text + "".join(f"; refused: {r}" for r in grant["refused"])
 
 
 def _can_link(args: argparse.Namespace) -> CanLink:

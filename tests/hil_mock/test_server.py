@@ -16,9 +16,19 @@ from pathlib import Path
 import pytest
 import serial
 
+from fo_firmware_host.realtime import fifo_while
 from hil_mock.bus import LinkKind
 from hil_mock.module import ModuleConfig, MotorModule
-from hil_mock.server import EmulatorError, EmulatorThread, InProcessLink, TimerFd
+from hil_mock.server import (
+    DriverStats,
+    EmulatorError,
+    EmulatorThread,
+    Frames,
+    InProcessLink,
+    RealTimeDriver,
+    Sleeper,
+    TimerFd,
+)
 from protocol import codec
 from protocol.errors import FOError
 from protocol.framing import Deframer, encode_frame
@@ -59,6 +69,61 @@ def test_timerfd_fires_at_an_absolute_deadline() -> None:
         assert select.select([timer.fileno()], [], [], 1.0)[0]
     finally:
         timer.close()
+
+
+def test_sleeper_returns_at_an_absolute_deadline_not_before() -> None:
+    sleeper = Sleeper()
+    for _ in range(20):
+        deadline = time.monotonic() + 0.002
+        sleeper.until(deadline)
+        assert time.monotonic() >= deadline
+    start = time.monotonic()
+    sleeper.until(start - 1.0)  # passed: at once
+    assert time.monotonic() - start < 0.5
+
+
+def test_sync_lateness_percentiles_from_the_buckets() -> None:
+    stats = DriverStats()
+    assert stats.sync_lateness() is None
+    for late in [5e-6] * 98 + [0.00042, 1.0]:  # one past the last bucket
+        stats.add_sync_late(late)
+    stats.add_sync_late(-1e-7)  # a hair early (float rounding): the first bucket
+    got = stats.sync_lateness()
+    assert got is not None and got["n"] == 101
+    assert got["p50_us"] == pytest.approx(10.0)
+    assert got["p99_us"] == pytest.approx(430.0)  # 100th of 101: the 0.42 ms one
+    assert got["p999_us"] == pytest.approx(20_000.0)  # the overflow bucket's edge
+    assert got["max_us"] == pytest.approx(1e6)
+
+
+@pytest.mark.parametrize("hold", [True, False])
+async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None:
+    """Held: the driver wakes at the SYNC, advances the module exactly ``batch_s`` past it
+    and writes then, never before; not held: it advances to whenever it woke."""
+    module = MotorModule(ModuleConfig(boards=2))
+    period = 1.0 / module.config.sync_hz
+    sent: list[tuple[float, float, Frames]] = []  # (wall clock, module.t, frames)
+    driver = RealTimeDriver(module, lambda frames: sent.append(
+        (time.monotonic(), module.t, frames)), hold=hold)
+    with fifo_while(20):  # as `fo emulate --realtime` runs it (or the wake-ups lag under load)
+        driver.start(asyncio.get_running_loop())
+        try:
+            await asyncio.sleep(0.2)
+        finally:
+            driver.stop()
+    with_sync = [(wall, t, frames) for wall, t, frames in sent
+                 if any(record.can_id == Sync.FUNCTION << 7 for _, record in frames)]
+    assert len(with_sync) > 50  # generous: 1 kHz for 0.2 s
+    exact = 0
+    for wall, t, frames in with_sync:
+        sync_t = next(when for when, record in frames if record.can_id == Sync.FUNCTION << 7)
+        due = round(sync_t / period) * period + driver.batch_s  # the SYNC, then batch_s
+        assert t >= due - 1e-9 and wall >= driver.t0 + due - 1e-9  # never before its instant
+        exact += t == pytest.approx(due, abs=1e-9)
+    # held: advanced to the instant itself (unless the wake-up came later than it)
+    assert (exact > 0) is hold
+    late = driver.stats.sync_lateness()
+    assert late is not None and late["n"] >= len(with_sync) - 1
 
 
 # ------------------------------------------------------------ pyserial in another process
@@ -294,3 +359,18 @@ def test_emulate_realtime_refusal_is_one_warning_and_serving_goes_on() -> None:
     assert len(warnings) == len(grant["refused"]) >= 1
     assert any("CPU affinity" in line for line in warnings)
     assert grant["gc_frozen"] is True
+
+
+def test_emulate_realtime_says_what_it_got_and_holds_the_sync_when_granted() -> None:
+    """Without --json: one line of what --realtime got; --stats: the SYNC write lateness,
+    held to its instant exactly when the real-time policy was granted."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--boards", "1",
+         "--realtime", "--duration", "0.5", "--stats"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    setup = [line for line in proc.stdout.splitlines() if line.startswith("real-time set-up:")]
+    assert len(setup) == 1 and "GC out of the loop" in setup[0]
+    stats = json.loads(proc.stderr.strip().splitlines()[-1])["stats"]
+    assert stats["sync_hold"] is ("scheduler fifo:20" in setup[0])
+    assert stats["sync_write_late"]["n"] > 100
