@@ -298,12 +298,12 @@ class DriverStats:
 
     On a host-paced link each SYNC's frames are due at one instant (the SYNC plus
     ``batch_s``); how late they were handed to the link after it is kept in
-    :attr:`SYNC_LATE_BUCKET_S` buckets (the last one: that much or more), so the
+    :attr:`SYNC_LATE_BUCKET_US` buckets (the last one: that much or more), so the
     emulator's own share of the SYNC jitter a host sees can be told from the rest
     (the pty, the host's wake-up).
     """
 
-    SYNC_LATE_BUCKET_S: ClassVar[float] = 10e-6
+    SYNC_LATE_BUCKET_US: ClassVar[int] = 10
     SYNC_LATE_BUCKETS: ClassVar[int] = 2000
 
     wakeups: int = 0
@@ -317,7 +317,7 @@ class DriverStats:
         """Count one SYNC's frames handed over ``late`` seconds after their instant."""
         if late > self.sync_late_max_s:
             self.sync_late_max_s = late
-        bucket = int(late / self.SYNC_LATE_BUCKET_S) if late > 0 else 0
+        bucket = int(late * 1e6) // self.SYNC_LATE_BUCKET_US if late > 0 else 0
         self.sync_late[bucket if bucket < self.SYNC_LATE_BUCKETS else -1] += 1
 
     def sync_lateness(self) -> dict[str, float] | None:
@@ -332,7 +332,7 @@ class DriverStats:
             for bucket, count in enumerate(self.sync_late):
                 seen += count
                 if seen >= q * n:
-                    out[name] = (bucket + 1) * self.SYNC_LATE_BUCKET_S * 1e6
+                    out[name] = float((bucket + 1) * self.SYNC_LATE_BUCKET_US)
                     break
         out["max_us"] = self.sync_late_max_s * 1e6
         return out
