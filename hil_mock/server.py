@@ -355,9 +355,11 @@ class RealTimeDriver:
     there, the host answers a SYNC after it sees it), then sleeps to that instant
     (:class:`Sleeper`) and hands the frames over. The write so no longer depends on
     how late the wake-up ran or how long the advance took, as long as both fit in
-    ``batch_s``. It costs a second wake-up per SYNC: prompt under SCHED_FIFO, but
-    under a loaded fair scheduler each one can be late by milliseconds, so the
-    tool asks for it only when the real-time policy was granted.
+    ``batch_s``; to keep that advance short, the host's frames are taken by the
+    boards when they are read (:meth:`_settle`), not at the SYNC. It costs a second
+    wake-up per SYNC: prompt under SCHED_FIFO, but under a loaded fair scheduler each
+    one can be late by milliseconds, so the tool asks for it only when the real-time
+    policy was granted.
     ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
     even when no SYNC is due (``sync_hz = 0``: the host is the clock). A wake-up
     that finds the module behind by more than ``MAX_CATCH_UP_S`` catches up that
@@ -427,7 +429,8 @@ class RealTimeDriver:
 
         When ``module.host_paced`` they are only queued (at now, the module's clock may be
         behind): a frame to the boards is no reason to wake (``next_host_wakeup``), so the
-        next wake-up handles them in time order, without an advance and a re-arm per read.
+        next wake-up handles them in time order, without a re-arm per read; held, the
+        boards take them at once (:meth:`_settle`).
         """
         now = self.now()
         module = self.module
@@ -435,13 +438,33 @@ class RealTimeDriver:
         if not paced:
             self._pump(now)
         receive = module.receive
-        n = 0
+        records = list(records)
         for record in records:
-            n += 1
             receive(record, now)
-        self.stats.frames_in += n
+        self.stats.frames_in += len(records)
         if not paced:
             self._arm()
+        elif self._sleeper is not None:
+            self._settle(now, records)
+
+    def _settle(self, now: float, records: list[Record]) -> None:
+        """Held: advance to when the host's frames have crossed the link, so the boards
+        take them now and the next SYNC's wake-up has less to do before its instant.
+
+        That end is counted from now or the module's clock, whichever is later, so it is
+        never past the true one (the link may still be busy before them): a frame the host
+        sends meanwhile is counted from there, which is when the link would start it anyway.
+        Never up to the next SYNC; frames that reach the host meanwhile go out at once
+        (early by at most that transfer time)."""
+        module = self.module
+        frame_time = module.bus.timing.frame_time
+        end = max(now, module.t) + sum(frame_time(record) for record in records)
+        if end >= module.next_sync:
+            return
+        out = module.advance(end)
+        if out:
+            self.stats.frames_out += len(out)
+            self._send(out)
 
     def pump(self) -> None:
         """Advance to now, send what reached the host, re-arm."""

@@ -126,6 +126,30 @@ async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None
     assert late is not None and late["n"] >= len(with_sync) - 1
 
 
+@pytest.mark.parametrize("hold", [True, False])
+async def test_held_driver_hands_the_hosts_frames_to_the_boards_at_once(hold: bool) -> None:
+    """Held, a frame from the host reaches its board when it has crossed the link, not at the
+    next SYNC's wake-up (whose advance must fit before its instant); not held it waits."""
+    module = MotorModule(ModuleConfig(boards=2))
+    driver = RealTimeDriver(module, lambda frames: None, hold=hold)
+    start = codec.encode(Nmt(node=0, command=NmtCommand.START, target=1))  # board 1 only
+    with fifo_while(20):
+        driver.start(asyncio.get_running_loop())
+        try:
+            await asyncio.sleep(0.05)  # booted: pre-operational
+            assert module.boards[0].state is BoardState.PRE_OPERATIONAL
+            for _ in range(200):  # a moment well clear of the next SYNC
+                if module.next_sync - max(driver.now(), module.t) > 0.0003:
+                    break
+                await asyncio.sleep(0.0001)
+            driver.receive([start])
+            state = module.boards[0].state
+        finally:
+            driver.stop()
+    assert (state is BoardState.OPERATIONAL) is hold
+    assert module.boards[1].state is BoardState.PRE_OPERATIONAL
+
+
 # ------------------------------------------------------------ pyserial in another process
 
 
