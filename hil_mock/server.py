@@ -398,6 +398,7 @@ class RealTimeDriver:
         self._idle_at = 0.0
         self._sleeper = Sleeper() if hold else None
         self._sync_due: float | None = None  # the wake-up pending is a SYNC's: due then
+        self._frame_times: dict[int, float] = {}  # to the boards, by data length (_settle)
 
     def now(self) -> float:
         """Simulated time that corresponds to now."""
@@ -457,8 +458,13 @@ class RealTimeDriver:
         Never up to the next SYNC; frames that reach the host meanwhile go out at once
         (early by at most that transfer time)."""
         module = self.module
-        frame_time = module.bus.timing.frame_time
-        end = max(now, module.t) + sum(frame_time(record) for record in records)
+        times = self._frame_times
+        end = now if now > module.t else module.t
+        for record in records:
+            duration = times.get(len(record.data))
+            if duration is None:
+                duration = times[len(record.data)] = module.bus.timing.frame_time(record)
+            end += duration
         if end >= module.next_sync:
             return
         out = module.advance(end)
