@@ -81,9 +81,10 @@ class TorqueEstimator:
         self.torque_nm = -cfg.joint_radius_m * (self.tension_n - self.bias_n - friction)
         return self.torque_nm
 
-    def tare(self) -> None:
-        """Take the present tension as the no-contact bias (call with nothing touching)."""
-        self.bias_n = self.tension_n.copy()
+    def tare(self, bias_n: FloatArray | None = None) -> None:
+        """Take ``bias_n`` (N per axis; default: the present tension) as the no-contact
+        bias (call with nothing touching; :mod:`.tare` says when the joints rest)."""
+        self.bias_n = (self.tension_n if bias_n is None else np.asarray(bias_n, float)).copy()
         self.torque_nm = np.zeros_like(self.torque_nm)
 
 

@@ -107,9 +107,9 @@ class CompliantRenderer:
         self._velocity = np.zeros_like(self.rigid)
         self.state = RenderState(NO_CONTACT, None, 0.0, 0.0, "")
 
-    def tare(self) -> None:
-        """Nothing touches now: the estimator's no-contact bias."""
-        self.estimator.tare()
+    def tare(self, bias_n: FloatArray | None = None) -> None:
+        """Nothing touches now: the estimator's no-contact bias (see its ``tare``)."""
+        self.estimator.tare(bias_n)
 
     def clear(self) -> None:
         """Clear a latched estimation fault (the object renders again)."""

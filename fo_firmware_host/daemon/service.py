@@ -68,6 +68,7 @@ from fo_firmware_host.daemon.figures import StatusReport, TickRecorder
 from fo_firmware_host.daemon.handlers import HANDLERS, INTENT_TIMEOUT_S
 from fo_firmware_host.daemon.motion import RAMP_S, MotionControl
 from fo_firmware_host.daemon.render import RenderMode
+from fo_firmware_host.daemon.render import warm_up as render_warm_up
 from fo_firmware_host.daemon.sections import CycleSections
 from fo_firmware_host.daemon.server import ApiServer, ClientInfo
 from fo_firmware_host.daemon.state import (
@@ -244,6 +245,8 @@ class Daemon:
                 await self.motion.resolver.start()
             if self.cfg.table:
                 await self.motion.load_table(self.cfg.table, None)
+            if not self.realtime.empty:  # a first render must not stall the loop
+                render_warm_up(self.axis_cal)
             self._apply_realtime()
             await self._main()
         finally:

@@ -11,6 +11,7 @@ from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
 from fo_firmware_host.compliance.estimator import JOINT_RADIUS_M, TorqueEstimator
 from fo_firmware_host.compliance.render import CompliantRenderer
 from fo_firmware_host.compliance.statics import NodeStatics
+from fo_firmware_host.compliance.tare import RestTare, TareConfig
 from fo_firmware_host.control.axis_model import AxisCalibration, tension_to_current
 
 N = 24
@@ -38,6 +39,30 @@ def test_estimator_tare_and_missing_samples() -> None:
     current[3] = np.nan  # this board's sample did not come: its last value stays
     tau = est.update(current, np.zeros(N), 1e-3)
     assert np.allclose(tau, 0.0, atol=1e-12)
+
+
+def test_tare_waits_for_the_tensions_to_rest_and_takes_their_mean() -> None:
+    tare = RestTare(TareConfig(window_s=0.1, drift_n=0.25, calm_windows=2))
+    rng = np.random.default_rng(0)
+    bias = None
+    t = 0.0
+    while bias is None:  # an integrator unwinding: 2 N decaying with tau 0.3 s, noise
+        settle = 2.0 * np.exp(-t / 0.3)
+        bias = tare.update(np.full(N, 1.0 + settle) + 0.4 * rng.standard_normal(N), 1e-3)
+        t += 1e-3
+    assert tare.rested
+    assert t > 0.6  # a tare 0.1 s after arrival would have kept ~1.4 N of the drift
+    assert np.abs(bias - 1.0).max() < 0.35
+
+
+def test_tare_gives_up_waiting_after_max_wait() -> None:
+    tare = RestTare(TareConfig(window_s=0.1, max_wait_s=1.0))
+    bias = None
+    t = 0.0
+    while bias is None:  # a limit cycle: never at rest
+        bias = tare.update(np.full(N, np.sin(2 * np.pi * 2.0 * t)), 1e-3)
+        t += 1e-3
+    assert not tare.rested and 1.0 <= t < 1.15
 
 
 def test_estimator_takes_off_the_friction_of_the_motion() -> None:

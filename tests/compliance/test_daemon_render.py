@@ -37,6 +37,7 @@ async def test_render_yields_under_a_press_and_ends_with_the_next_motion(
         finger.press(1, 0.5, ramp=0.2, now=daemon.now)
         await sim_sleep(daemon, 1.0, timeout=90.0)
         st = (await ok(c, "status"))["render"]
+        assert st["tared_at_rest"], st  # the bias taken once the tensions stopped drifting
         assert st["node"] == 1 and st["press_N"] > 0.25, st
         assert st["indent_mm"] > 0.5, st  # 0.5 N on 300 N/m would be 1.7 mm
         assert daemon.last_tick is not None

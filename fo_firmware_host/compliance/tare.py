@@ -1,0 +1,76 @@
+"""Tare at rest: the force estimator's no-contact bias, taken once the joints have settled.
+
+How it works
+------------
+When a goto arrives the position loops keep working for about a second: the
+integrators unwind against the sheath's stiction, and the motor tensions drift by up to
+~2 N per axis in the first 0.1 s (measured on the emulated module, docs/compliance.md),
+the size of a 0.4 N press's signal on its most loaded bearing. A bias taken then reads
+that drift as a press, on some node. :class:`RestTare` averages the cable tension over
+windows of ``window_s`` of loop time; once ``calm_windows`` window means in a row each
+differ from the one before by at most ``drift_n`` on every axis, the mesh rests and the
+last window's mean is the bias (a mean over a window, not one low-passed sample: the
+tension's cycle-to-cycle noise is ~0.4 N). After ``max_wait_s`` it takes the last
+window all the same, and says so (``rested`` False). Pure: one cycle's tension and
+``dt`` in, no clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TareConfig:
+    """When the joints count as resting."""
+
+    window_s: float = 0.1
+    """Loop time averaged into one window mean (s)."""
+    drift_n: float = 0.25
+    """Largest change of a window mean from the one before, on any axis (N)."""
+    calm_windows: int = 2
+    """Window means in a row within ``drift_n`` of their predecessor."""
+    max_wait_s: float = 3.0
+    """Tare after this long even if the tensions never settle (s)."""
+
+
+class RestTare:
+    """Window means of the tension until they stop drifting; then the bias."""
+
+    def __init__(self, config: TareConfig = TareConfig()) -> None:
+        self.config = config
+        self.waited_s = 0.0
+        self.rested = False
+        self.drift_n = float("nan")
+        """The last window mean's largest change from the one before (N)."""
+        self._sum: FloatArray | None = None
+        self._span_s = 0.0
+        self._last: FloatArray | None = None
+        self._calm = 0
+
+    def update(self, tension_n: FloatArray, dt: float) -> FloatArray | None:
+        """One cycle's tension (N per axis) over ``dt`` s; the bias once resting (or
+        after ``max_wait_s``), else None."""
+        cfg = self.config
+        t = np.asarray(tension_n, dtype=np.float64)
+        self._sum = t * dt if self._sum is None else self._sum + t * dt
+        self._span_s += dt
+        self.waited_s += dt
+        if self._span_s < cfg.window_s:
+            return None
+        mean = self._sum / self._span_s
+        self._sum, self._span_s = None, 0.0
+        if self._last is not None:
+            self.drift_n = float(np.max(np.abs(mean - self._last)))
+            self._calm = self._calm + 1 if self.drift_n <= cfg.drift_n else 0
+        self._last = mean
+        self.rested = self._calm >= cfg.calm_windows
+        return mean if self.rested or self.waited_s >= cfg.max_wait_s else None
+
+
+__all__ = ["RestTare", "TareConfig"]
