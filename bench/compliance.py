@@ -44,16 +44,32 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import asyncio
 import math
+import os
+import tempfile
 import time
 from typing import Any
 
 import numpy as np
 
 from bench._report import emit, parser, verdict
+from fo_firmware_host.compliance.statics import node_statics
 from fo_firmware_host.control.supervision import differential_limit
+from fo_firmware_host.emulated import DEMO_SEED
+from fo_firmware_host.kinematics import fk
 from fo_firmware_host.link.emu import EmuAdapter
+from hil_mock.fingertip import PARK
 from hil_mock.mechanism import Mechanism
-from tools.touch import DT, SAT, Rig, render_run, renderer
+from tools.touch import (
+    DT,
+    HOLD_S,
+    SAT,
+    SETTLED_S,
+    RealtimeRig,
+    Rig,
+    dome_targets,
+    render_run,
+    renderer,
+)
 
 TARGETS = {"stiffness_rel_error": 0.2, "force_rms_N": 0.3, "force_rel": 0.15,
            "oscillation_mm": 0.1}
@@ -182,6 +198,177 @@ async def run(args: Any) -> dict[str, Any]:
         await rig.close()
 
 
+def _press_rt(rig: RealtimeRig, node: int, hz: float, peak: float) -> np.ndarray:
+    """One force-mode press in real time: rows (truth N, estimate N, node found, wall s)."""
+    span = (0.5 if hz < 1.0 else 1.0) / hz
+    rig.finger(f"press node={node} force={peak:g} hz={hz:g}")
+    rows = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < span:
+        truth, st = rig.sample()
+        contact = (st.get("render") or {}).get("contact") or {}
+        found = contact.get("node") == node
+        rows.append((truth["force_norm_N"], contact.get("press_N", 0.0) if found else 0.0,
+                     found, time.monotonic() - t0))
+    rig.finger("off")
+    time.sleep(0.5)
+    return np.array(rows, dtype=float)
+
+
+def _render_rt(rig: RealtimeRig, statics: Any, rigid: np.ndarray, node: int, k: float,
+               press: float) -> dict[str, Any]:
+    """The finger in position mode down ``node``'s normal onto the object rendered with
+    ``k`` (as :func:`tools.touch.render_run`, polled through the control socket)."""
+    st = rig.render(rigid, k)
+    normal, top = statics.normals[node], statics.points[node]
+    radius, sink_k = 8e-3, 20e3  # hil_mock.fingertip.RADIUS, STIFFNESS
+    depth = press / k + press / sink_k
+
+    def go(p: np.ndarray, speed_mm_s: float) -> None:
+        x, y, z = p * 1e3
+        rig.finger(f"move x={x:.4f} y={y:.4f} z={z:.4f} speed={speed_mm_s:g}")
+
+    above = top + (radius + 3e-3) * normal
+    go(above, 50.0)
+    time.sleep(np.linalg.norm(above - PARK) / 50e-3 + 0.3)
+    go(top + (radius - 5e-3) * normal, 5.0)
+    first = None
+    deadline = time.monotonic() + 3.0
+    while first is None and time.monotonic() < deadline:
+        truth = rig.sample()[0]
+        if truth["node"] is not None:
+            first = np.array(truth["pos_mm"]) * 1e-3
+    if first is None:
+        rig.finger("off")
+        return {"node": node, "wanted_N_per_m": k, "contact": False}
+    go(first - depth * normal, 5.0)
+    rows, steps = [], []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < depth / 5e-3 + HOLD_S:
+        truth, st = rig.sample()
+        pos = np.array(truth["pos_mm"]) * 1e-3
+        force = -float(np.array(truth["force_N"]) @ normal)
+        indent = float((first - pos) @ normal) - truth["indentation_mm"] * 1e-3
+        rows.append((time.monotonic() - t0, force, indent))
+        steps.append((st.get("render") or {}).get("step_us"))
+    render = st.get("render") or {}
+    rig.finger("off")
+    data = np.array(rows)
+    last = data[data[:, 0] >= data[-1, 0] - SETTLED_S]
+    f, d = float(last[:, 1].mean()), float(last[:, 2].mean())
+    return {"node": node, "wanted_N_per_m": k, "contact": True, "force_N": f,
+            "indent_mm": d * 1e3, "rendered_N_per_m": f / d if d > 0 else math.inf,
+            "oscillation_mm": float(np.ptp(last[:, 2])) * 0.5e3,
+            "force_std_N": float(np.std(last[:, 1])), "samples_settled": len(last),
+            "fault": render.get("fault"), "estimate_N": render.get("press_N"),
+            "step_us": render.get("step_us"), "tared_at_rest": st["render"]["tared_at_rest"]}
+
+
+def _loop_figures(tmp: Path) -> dict[str, Any]:
+    """From the daemon's telemetry: rate, late share, axes on the tension envelope."""
+    from fo_firmware_host.daemon.telemetry import load_telemetry
+
+    t = load_telemetry(tmp / "telemetry")
+    t = t[t["state"] == 3] if len(t) else t  # enabled
+    if not len(t):
+        return {}
+    sat = (t["status"] & SAT) != 0
+    return {"loop_hz": 1.0 / float(np.median(np.diff(t["time"]))),  # law ticks (re-solves)
+            "late_share": float(t["late"].mean()), "half_rate_share": float(
+                (t["divider"] > 1).mean()), "axes_on_envelope_share": float(sat.mean()),
+            "cycles_over_6_axes_on_envelope_share": float((sat.sum(axis=1) > 6).mean()),
+            "tension_std_N": float(np.std(t["tension"], axis=0).mean())}
+
+
+def run_realtime(args: Any) -> dict[str, Any]:
+    """Part 1 and 2 in real time, through separate processes (:class:`RealtimeRig`)."""
+    if args.seed != DEMO_SEED:
+        raise SystemExit(f"--realtime runs the shipped calibration's module: --seed {DEMO_SEED}")
+    rigid = dome_targets()
+    statics = node_statics(fk.forward(rigid).q)
+    with tempfile.TemporaryDirectory(prefix="fo-compliance-rt-") as name:
+        tmp = Path(name)
+        rig = RealtimeRig(tmp)
+        try:
+            rig.start()
+            per_run: dict[str, Any] = {}
+            est_rows = []
+            faults: list[str] = []
+
+            def check(what: str) -> None:  # a fault is reported, cleared explicitly
+                reason = rig.recover()
+                if reason is not None:
+                    faults.append(f"{what}: {reason}")
+
+            for node in args.nodes:
+                for hz in (0.2, 2.0):
+                    st = rig.render(rigid, 1e5)  # an object this stiff barely yields
+                    rows = _press_rt(rig, node, hz, args.peak)
+                    m = rows[:, 0] >= 0.5
+                    est_rows.append(rows)
+                    render = rig.status().get("render") or {}
+                    per_run[f"{node}@{hz:g}Hz"] = {
+                        "rms_N": _rms(rows[m, 1] - rows[m, 0]),
+                        "node_found": float(np.mean(rows[m, 2])) if m.any() else math.nan,
+                        "samples": int(m.sum()), "sample_hz": len(rows) / rows[-1, 3],
+                        "tared_at_rest": st["render"]["tared_at_rest"],
+                        "render_fault": render.get("fault")}
+                    check(f"press node {node} {hz:g} Hz")
+            allr = np.concatenate(est_rows)
+            m = allr[:, 0] >= 0.5
+            renders = []
+            for node in args.nodes:
+                for k in args.stiffness:
+                    renders.append(_render_rt(rig, statics, rigid, node, k, args.press))
+                    check(f"render node {node} k {k:g}")
+        finally:
+            rig.close()
+        loop = _loop_figures(tmp)
+    done = [x for x in renders if x["contact"]]
+    rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in done]
+    return {
+        "seed": args.seed, "time": "real time (fo emulate --realtime and fo daemon "
+        "--realtime over a pty, SCHED_FIFO)", "load_average": list(os.getloadavg()),
+        "force_estimate_rms_N": _rms(allr[m, 1] - allr[m, 0]),
+        "force_estimate_node_found": float(np.mean(allr[m, 2])) if m.any() else math.nan,
+        "force_estimate_by_run": per_run, "force_estimate_target": "<= 0.3 N rms or 15 %",
+        "renders": renders,
+        "stiffness_rel_error_max": max(rel) if rel else math.nan,
+        "stiffness_target_rel": TARGETS["stiffness_rel_error"],
+        "oscillation_mm_max": max((x["oscillation_mm"] for x in done), default=math.nan),
+        "oscillation_target_mm": TARGETS["oscillation_mm"],
+        "resolve_hz": loop.get("loop_hz", math.nan),
+        "loop": loop, "daemon_faults": faults,
+    }
+
+
+def _realtime_rows(fig: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    rows = [("force estimate rms (>= 0.5 N)", f"{fig['force_estimate_rms_N']:.3f} N, node "
+             f"found {100 * fig['force_estimate_node_found']:.0f} %", "<= 0.3 N",
+             verdict(fig["force_estimate_rms_N"] <= 0.3))]
+    for run, r in fig["force_estimate_by_run"].items():
+        rows.append((f"  press {run}", f"{r['rms_N']:.3f} N, found {100 * r['node_found']:.0f} %"
+                     f", fault {r['render_fault'] or 'none'}", "", ""))
+    for x in fig["renders"]:
+        text = (f"{x['rendered_N_per_m']:.0f} N/m, {x['force_N']:.2f} N, {x['indent_mm']:.2f} "
+                f"mm, osc {x['oscillation_mm']:.3f} mm, fault {x['fault'] or 'none'}"
+                if x["contact"] else "no contact")
+        rows.append((f"node {x['node']} k {x['wanted_N_per_m']:g} N/m", text, "+-20 %", ""))
+    loop = fig["loop"]
+    rows += [("stiffness_rel_error_max", f"{fig['stiffness_rel_error_max']:.3f}", "<= 0.2",
+              verdict(fig["stiffness_rel_error_max"] <= 0.2)),
+             ("re-solve (loop rate)", f"{fig['resolve_hz']:.0f} Hz", ">= 200 Hz",
+              verdict(fig["resolve_hz"] >= 200.0)),
+             ("loop: late, half rate", f"{100 * loop.get('late_share', math.nan):.1f} %, "
+              f"{100 * loop.get('half_rate_share', math.nan):.0f} %", "", ""),
+             ("loop: axes on the tension envelope",
+              f"{100 * loop.get('axes_on_envelope_share', math.nan):.0f} % of axis-cycles",
+              "", ""),
+             ("daemon faults", "; ".join(fig["daemon_faults"]) or "none", "none",
+              verdict(not fig["daemon_faults"]))]
+    return rows
+
+
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=1)
@@ -190,8 +377,17 @@ def main() -> None:
     p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
     p.add_argument("--peak", type=float, default=1.0, help="peak press force, N")
     p.add_argument("--press", type=float, default=0.4, help="render press force, N")
+    p.add_argument("--realtime", action="store_true",
+                   help="real time: fo emulate and fo daemon as processes over a pty "
+                        "(SCHED_FIFO), the daemon's render API, the finger through the "
+                        "emulator's control socket")
     args = p.parse_args()
     t0 = time.perf_counter()
+    if args.realtime:
+        fig = run_realtime(args)
+        fig["wall_s"] = time.perf_counter() - t0
+        emit("compliance (real time)", fig, _realtime_rows(fig), as_json=args.json)
+        return
     fig = asyncio.run(run(args))
     fig["wall_s"] = time.perf_counter() - t0
     rows = [(f"capacity node {n}", f"{c['emulator_N']:.2f} N (host model {c['host_N']:.2f} N)",

@@ -74,6 +74,9 @@ def _run(args: argparse.Namespace) -> int:
         if args.scenario:
             scenario = load_scenario(args.scenario, set(control.commands))
             schedule(scenario, control)
+        from hil_mock.fingertip import warm_up
+
+        warm_up()  # before the real-time set-up: a first finger command must not stall SYNC
     if args.truth:
         write_truth_json(args.truth, module.params)
     grant, guard = _realtime(args)

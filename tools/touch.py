@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -33,7 +34,7 @@ from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.control.loop import ControlLoop, LoopTick
 from fo_firmware_host.control.trajectory import SyncTrapezoid
-from fo_firmware_host.emulated import base_calibration
+from fo_firmware_host.emulated import DEMO_SEED, base_calibration, fo_command
 from fo_firmware_host.kinematics import fk, ik
 from fo_firmware_host.kinematics.surfaces import Sphere
 from fo_firmware_host.link.emu import EmuAdapter
@@ -178,6 +179,112 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
             "rows": data}
 
 
+class RealtimeRig:
+    """Real time, as in the lab: ``fo emulate --serial --control SOCK --realtime`` and
+    ``fo daemon --realtime`` (the shipped calibration of seed 1) in their own processes
+    over a pty; the display renders through the daemon's ``render`` API, the finger is
+    steered and read through the emulator's control socket (``finger ...``, ``truth``).
+    Blocking clients: :meth:`sample` takes one (truth, status) pair, a few ms apart."""
+
+    def __init__(self, tmp: Path) -> None:
+        from fo_firmware_host.emulated import start_emulator
+
+        self.tmp = tmp
+        self.daemon: subprocess.Popen[bytes] | None = None
+        self.emulator, info = start_emulator(
+            DEMO_SEED, tmp / "truth.json", tmp / "emulate.log",
+            extra=["--control", str(tmp / "emu.sock"), "--realtime"])
+        self.link = str(info["link"])
+
+    def start(self, timeout: float = 60.0) -> RealtimeRig:
+        """Start the daemon on the emulator's link; idle, then enabled."""
+        from fo_firmware_host.daemon.client import ApiClient
+        from fo_firmware_host.emulated import data_dir, shipped_calibration
+        from hil_mock.control import ControlClient
+
+        with (self.tmp / "daemon.log").open("w") as log:
+            self.daemon = subprocess.Popen(
+                fo_command("daemon", "--link", self.link, "--socket", str(self.tmp / "fo.sock"),
+                           "--tables", str(data_dir()), "--calibration",
+                           str(shipped_calibration(DEMO_SEED)), "--telemetry",
+                           str(self.tmp / "telemetry"), "--shape-hz", "0", "--no-correction",
+                           "--realtime"), stdout=log, stderr=subprocess.STDOUT)
+        self.ctl = ControlClient(self.tmp / "emu.sock")
+        deadline = time.monotonic() + timeout
+        while not (self.tmp / "fo.sock").exists():
+            self._alive()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no daemon API within {timeout:g} s ({self.tmp})")
+            time.sleep(0.1)
+        self.api = ApiClient(self.tmp / "fo.sock", timeout=10.0).connect()
+        self.wait(lambda st: st["state"] == "idle", timeout, "idle")
+        self.api.request("enable")
+        self.wait(lambda st: st["state"] == "enabled", 20.0, "enabled")
+        return self
+
+    def _alive(self) -> None:
+        for name, proc in (("fo emulate", self.emulator), ("fo daemon", self.daemon)):
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with {proc.returncode} (logs in {self.tmp})")
+
+    def status(self) -> dict[str, Any]:
+        """The daemon's ``status``."""
+        return self.api.request("status")
+
+    def wait(self, done: Any, timeout: float, what: str) -> dict[str, Any]:
+        """Poll ``status`` until ``done(status)``; TimeoutError naming ``what``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self._alive()
+            st = self.status()
+            if done(st):
+                return st
+            if st["state"] == "fault" or time.monotonic() > deadline:
+                raise TimeoutError(f"not {what} within {timeout:g} s: state {st['state']} "
+                                   f"({st.get('reason')}), render {st.get('render')}")
+            time.sleep(0.05)
+
+    def recover(self) -> str | None:
+        """A faulted daemon: its reason, after ``clear-fault`` and ``enable`` (None: none)."""
+        st = self.status()
+        if st["state"] != "fault":
+            return None
+        self.api.request("clear-fault")
+        self.wait(lambda s: s["state"] == "idle", 30.0, "idle after clear-fault")
+        self.api.request("enable")
+        self.wait(lambda s: s["state"] == "enabled", 20.0, "enabled")
+        return str(st.get("reason"))
+
+    def render(self, angles: np.ndarray, stiffness: float, timeout: float = 30.0
+               ) -> dict[str, Any]:
+        """Render ``angles`` with ``stiffness``; the status once rendering (tared)."""
+        self.api.request("render", angles=angles.tolist(), stiffness_n_per_m=stiffness)
+        return self.wait(lambda st: (st.get("render") or {}).get("phase") == "rendering",
+                         timeout, "rendering")
+
+    def finger(self, command: str) -> dict[str, Any]:
+        """One ``finger ...`` control line; its answer (ValueError if refused)."""
+        answer = self.ctl.request(f"finger {command}")
+        if not answer.get("ok"):
+            raise ValueError(f"finger {command}: {answer.get('error')}")
+        return answer
+
+    def sample(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(the emulator's finger truth, the daemon's status), taken one after the other."""
+        truth = self.ctl.request("truth")["finger"]
+        return truth, self.status()
+
+    def close(self) -> None:
+        """Stop both processes (the daemon first)."""
+        from fo_firmware_host.emulated import stop_process
+
+        for client in ("api", "ctl"):
+            if hasattr(self, client):
+                getattr(self, client).close()
+        stop_process(self.daemon, timeout=20)
+        stop_process(self.emulator, timeout=20)
+
+
 def _plot(run: dict[str, Any], path: Path) -> Path:
     from fo_firmware_host.extras import requires_extra
 
@@ -244,4 +351,5 @@ def run_touch(args: argparse.Namespace) -> int:
     return 0 if math.isfinite(summary["rendered_N_per_m"]) and not summary["fault"] else 1
 
 
-__all__ = ["DOME_RHO", "DT", "Rig", "render_run", "run_touch", "truth_calibration"]
+__all__ = ["DOME_RHO", "DT", "RealtimeRig", "Rig", "render_run", "run_touch",
+           "truth_calibration"]
