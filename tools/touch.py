@@ -10,7 +10,9 @@ stiffness (``fo_firmware_host.compliance``); the finger, in position mode, goes 
 node 1's normal to the depth that gives 0.4 N on the wanted object and holds. It prints
 the wanted and the rendered stiffness (truth force over truth indentation, settled) and
 writes ``DIR/touch.png``: force against indentation, wanted and rendered. The rig
-(:class:`Rig`, :func:`render_run`) is shared with ``bench/compliance.py``.
+(:class:`Rig`, :func:`render_run`) is shared with ``bench/compliance.py``; its real-time
+counterpart (:class:`RealtimeRig`: separate emulator and daemon processes over a pty)
+with ``bench/compliance.py --realtime`` and the real-time render test.
 """
 
 from __future__ import annotations

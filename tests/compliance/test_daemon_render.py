@@ -29,8 +29,10 @@ async def test_render_yields_under_a_press_and_ends_with_the_next_motion(
         await ok(c, op="enable")
         r = await ok(c, "render", angles=dome[0].tolist(), stiffness_n_per_m=300.0)
         assert r["render"]["stiffness_n_per_m"] == 300.0
+        # the tare waits for the joints to rest (~1 s of simulated time): a generous wall
+        # bound, the lockstep daemon runs slower than real time on a loaded machine
         await wait_until(lambda: (daemon.render.as_dict() or {}).get("phase") == "rendering",
-                         what="the render to start")
+                         timeout=90.0, what="the render to start")
         finger = finger_of(daemon)
         rigid = daemon.render.renderer.rigid.copy() if daemon.render.renderer else None
         assert rigid is not None
