@@ -1,4 +1,4 @@
-"""Compliance bench: sensorless force estimate and rendered stiffness, simulated time.
+"""Compliance bench: sensorless force estimate and rendered stiffness (simulated or real time).
 
 Lockstep 1 kHz through the wire: ``ControlLoop`` over a ``ModuleSession`` on
 ``emu://?seed=S`` (real framing, session, firmware), the emulator's own virtual
@@ -13,7 +13,8 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    boards trip OVER_CURRENT (a 5 N press does: measured, docs/compliance.md).
 1. Force estimate: the finger in force mode, ``F (1 - cos 2 pi f t) / 2`` with peak
    ``--peak`` N (default 1 N: inside the capacity) on each free node, f = 0.2 Hz (the
-   rising half period, 2.5 s) and 2 Hz (one period); the host's estimate of the force
+   rising half period, 2.5 s) and 2 Hz (one period), tared once the joints rest
+   (``compliance.tare``, as the daemon does); the host's estimate of the force
    on the pressed node against the
    finger's truth, RMS over the samples with truth >= 0.5 N, split by force band;
    baseline in the same run: the estimate without tare and without friction model.
@@ -26,7 +27,16 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    baseline: the rigid shape's own stiffness at the node (renderer off), same finger.
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
-                               [--peak 1] [--press 0.4]
+                               [--peak 1] [--press 0.4] [--realtime]
+
+``--realtime``: parts 1 and 2 in real time, as in the lab (``tools.touch.RealtimeRig``):
+``fo emulate --serial --control SOCK --realtime`` and ``fo daemon --realtime`` as their own
+processes over a pty, the daemon's ``render`` API (part 1 on an object of 1e5 N/m, a fresh
+render and tare before each press), the finger steered and read through the emulator's
+control socket (each sample a ``truth`` and a ``status`` a few ms apart; the estimate is
+the contact solver's press when it names the pressed node, else 0), the loop's figures
+(rate, late share, axes on the tension envelope) from the daemon's telemetry. A daemon
+fault is reported and cleared explicitly. Seed 1 only (the shipped calibration).
 
 The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
 about 3-5 ms of CPU per simulated ms: node 1 alone takes ~4 min on a loaded machine.
@@ -80,13 +90,7 @@ async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str,
     r = renderer(rig, 1e9)  # an object this stiff does not yield: the rigid shape
     base = renderer(rig, 1e9)
     base.estimator.config = type(base.estimator.config)(friction_scale=0.0)
-    tick = rig.tick
-    assert tick is not None
-    for _ in range(100):
-        tick = await rig.step(rig.rigid)
-        for x in (r, base):
-            x.estimator.update(tick.measured_current_a, np.zeros(24), DT)
-    r.tare()
+    rested = await rig.tare(r)  # the baseline is never tared
     n_cycles = round((0.5 if hz < 1.0 else 1.0) / hz / DT)
     rig.finger.press(node, peak, hz=hz, now=rig.now)
     rows = []
@@ -105,7 +109,8 @@ async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str,
     wall = time.perf_counter() - t0
     rig.finger.off(rig.now)
     await rig.settle(300)
-    return {"rows": np.array(rows, dtype=float), "wall_s": wall, "cycles": n_cycles}
+    return {"rows": np.array(rows, dtype=float), "wall_s": wall, "cycles": n_cycles,
+            "tared_at_rest": rested}
 
 
 def capacity(rig: Rig) -> dict[str, dict[str, float]]:
@@ -157,7 +162,8 @@ async def run(args: Any) -> dict[str, Any]:
                     "rms_N": _rms(rows[m, 1] - rows[m, 0]),
                     "baseline_rms_N": _rms(rows[m, 2] - rows[m, 0]),
                     "node_found": float(np.mean(rows[m, 4])) if m.any() else math.nan,
-                    "saturated_axes_max": int(rows[:, 3].max())}
+                    "saturated_axes_max": int(rows[:, 3].max()),
+                    "tared_at_rest": res["tared_at_rest"]}
         allr = np.concatenate(est_rows)
         bands = {}
         for lo, hi in ((0.5, 1.0), (1.0, 2.0), (2.0, 5.01)):

@@ -32,6 +32,7 @@ from fo_firmware_host import strict_json
 from fo_firmware_host.compliance.admittance import ObjectSpec
 from fo_firmware_host.compliance.render import CompliantRenderer
 from fo_firmware_host.compliance.statics import NodeStatics, node_statics
+from fo_firmware_host.compliance.tare import RestTare
 from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.control.loop import ControlLoop, LoopTick
@@ -108,6 +109,18 @@ class Rig:
         for _ in range(cycles):
             await self.step(self.rigid)
 
+    async def tare(self, r: CompliantRenderer) -> bool:
+        """Hold the rigid shape until the joints rest (``RestTare``, as the daemon does),
+        then tare ``r`` with that bias; whether they rested (else 3 s passed)."""
+        tare = RestTare()
+        while True:
+            tick = await self.step(self.rigid)
+            r.estimator.update(tick.measured_current_a, np.zeros(24), DT)
+            bias = tare.update(r.estimator.tension_n, DT)
+            if bias is not None:
+                r.tare(bias)
+                return tare.rested
+
     async def close(self) -> None:
         await self.loop.session.close()
 
@@ -131,13 +144,10 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
     above = top + (finger.radius + 3e-3) * normal
     finger.position = above.copy()
     finger.move(above, now=rig.now)
+    if r is not None:
+        await rig.tare(r)
     tick = rig.tick
     assert tick is not None
-    if r is not None:
-        for _ in range(100):
-            tick = await rig.step(rig.rigid)
-            r.estimator.update(tick.measured_current_a, np.zeros(24), DT)
-        r.tare()
     # down the normal until the sphere touches (the mesh need not sit at its rigid pose:
     # a press before can leave it a few tenths of a mm off, inside the loop's dead band),
     # then ``depth`` further from that first contact
