@@ -67,7 +67,7 @@ from fo_firmware_host.control.supervision import differential_limit
 from fo_firmware_host.emulated import DEMO_SEED
 from fo_firmware_host.kinematics import fk
 from fo_firmware_host.link.emu import EmuAdapter
-from hil_mock.fingertip import PARK
+from hil_mock.fingertip import PARK, RADIUS, STIFFNESS
 from hil_mock.mechanism import Mechanism
 from tools.touch import (
     DT,
@@ -227,17 +227,16 @@ def _render_rt(rig: RealtimeRig, statics: Any, rigid: np.ndarray, node: int, k: 
     ``k`` (as :func:`tools.touch.render_run`, polled through the control socket)."""
     st = rig.render(rigid, k)
     normal, top = statics.normals[node], statics.points[node]
-    radius, sink_k = 8e-3, 20e3  # hil_mock.fingertip.RADIUS, STIFFNESS
-    depth = press / k + press / sink_k
+    depth = press / k + press / STIFFNESS
 
     def go(p: np.ndarray, speed_mm_s: float) -> None:
         x, y, z = p * 1e3
         rig.finger(f"move x={x:.4f} y={y:.4f} z={z:.4f} speed={speed_mm_s:g}")
 
-    above = top + (radius + 3e-3) * normal
+    above = top + (RADIUS + 3e-3) * normal
     go(above, 50.0)
     time.sleep(np.linalg.norm(above - PARK) / 50e-3 + 0.3)
-    go(top + (radius - 5e-3) * normal, 5.0)
+    go(top + (RADIUS - 5e-3) * normal, 5.0)
     first = None
     deadline = time.monotonic() + 3.0
     while first is None and time.monotonic() < deadline:
@@ -248,7 +247,7 @@ def _render_rt(rig: RealtimeRig, statics: Any, rigid: np.ndarray, node: int, k: 
         rig.finger("off")
         return {"node": node, "wanted_N_per_m": k, "contact": False}
     go(first - depth * normal, 5.0)
-    rows, steps = [], []
+    rows = []
     t0 = time.monotonic()
     while time.monotonic() - t0 < depth / 5e-3 + HOLD_S:
         truth, st = rig.sample()
@@ -256,7 +255,6 @@ def _render_rt(rig: RealtimeRig, statics: Any, rigid: np.ndarray, node: int, k: 
         force = -float(np.array(truth["force_N"]) @ normal)
         indent = float((first - pos) @ normal) - truth["indentation_mm"] * 1e-3
         rows.append((time.monotonic() - t0, force, indent))
-        steps.append((st.get("render") or {}).get("step_us"))
     render = st.get("render") or {}
     rig.finger("off")
     data = np.array(rows)

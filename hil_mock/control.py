@@ -282,6 +282,10 @@ async def serve_control(path: str | Path, control: Control) -> asyncio.AbstractS
                 await writer.drain()
         except (ConnectionError, BrokenPipeError):
             pass
+        except asyncio.CancelledError:
+            # the emulator stops with this client connected: end quietly (Python 3.11's
+            # stream callback logs a cancelled handler as an "Exception in callback")
+            pass
         finally:
             writer.close()
             with contextlib.suppress(ConnectionError, BrokenPipeError):

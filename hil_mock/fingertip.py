@@ -91,11 +91,11 @@ def check_speed(speed: float) -> None:
 
 
 def warm_up() -> None:
-    """Fit and pose a throw-away mechanism once: the first use of LAPACK's paths costs
-    15-90 ms in a real-time emulator (SCHED_FIFO, memory locked: every first touch of a
-    page is a fault), and the first ``finger`` command held the SYNC back that long,
-    over the host's three 20 ms timeouts (measured: link lost). ``fo emulate`` calls it
-    before its real-time set-up when it takes control commands."""
+    """Fit and pose a throw-away mechanism once: in a fresh real-time emulator (SCHED_FIFO,
+    memory locked) the first fit, LAPACK's first calls, took 16-105 ms, and the first
+    ``finger`` command held the SYNC back that long, once over the host's three 20 ms
+    timeouts (measured: link lost). ``fo emulate`` calls it before its real-time set-up
+    when it takes control commands."""
     mech = Mechanism()
     mech.fit(np.zeros(N_AXES))
     mech.pose(np.zeros(N_AXES)).point_jacobian(1, _TOP)
