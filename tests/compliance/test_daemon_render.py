@@ -29,14 +29,17 @@ async def test_render_yields_under_a_press_and_ends_with_the_next_motion(
         await ok(c, op="enable")
         r = await ok(c, "render", angles=dome[0].tolist(), stiffness_n_per_m=300.0)
         assert r["render"]["stiffness_n_per_m"] == 300.0
+        # the tare waits for the joints to rest (~1 s of simulated time): a generous wall
+        # bound, the lockstep daemon runs slower than real time on a loaded machine
         await wait_until(lambda: (daemon.render.as_dict() or {}).get("phase") == "rendering",
-                         what="the render to start")
+                         timeout=90.0, what="the render to start")
         finger = finger_of(daemon)
         rigid = daemon.render.renderer.rigid.copy() if daemon.render.renderer else None
         assert rigid is not None
         finger.press(1, 0.5, ramp=0.2, now=daemon.now)
         await sim_sleep(daemon, 1.0, timeout=90.0)
         st = (await ok(c, "status"))["render"]
+        assert st["tared_at_rest"], st  # the bias taken once the tensions stopped drifting
         assert st["node"] == 1 and st["press_N"] > 0.25, st
         assert st["indent_mm"] > 0.5, st  # 0.5 N on 300 N/m would be 1.7 mm
         assert daemon.last_tick is not None
