@@ -5,6 +5,8 @@ Per cycle, for all axes at once::
     q        = counts_to_rad(counts)          held at the last valid sample if invalid
     u_ff     = friction(v_ref) + J * a_ref    feed-forward from the setpoint
                [+ stall push towards r - q]   classic CAN only (friction.stall_compensation)
+               [+ breakaway ramp at rest]     classic CAN only (control.breakaway; at rest
+                                              inside the band the PID sees the averaged q)
     u_bl     = backlash(demand, q, q_motor)   lost-motion take-up
     dT       = PID(r, q; v_ref, u_ff + u_bl)  clipped to the tension envelope
     I        = dT * r_capstan / (kt * gear)   the board's current setpoint (A)
@@ -33,6 +35,7 @@ from fo_firmware_host.control.axis_model import (
     motor_counts_to_rad,
 )
 from fo_firmware_host.control.backlash import BacklashCompensator, BacklashParams
+from fo_firmware_host.control.breakaway import BreakawayConfig, BreakawayRamp
 from fo_firmware_host.control.friction import friction_feedforward, stall_compensation
 from fo_firmware_host.control.pid import PID, PIDGains
 from fo_firmware_host.control.supervision import StuckConfig, StuckDetector, TensionSupervisor
@@ -131,14 +134,18 @@ class ControllerConfig:
     """Error range over which that push ramps from 0 to full."""
     stall_v_rest: float = 0.05
     """Setpoint speed (rad/s) at which that push has faded out."""
+    breakaway: BreakawayConfig | None = None
+    """The breakaway ramp for stalled axes at rest (``control.breakaway``); None: off."""
 
     @classmethod
     def classic(cls) -> ControllerConfig:
         """The law for classic CAN's 3 ms cycle: :data:`CLASSIC_GAINS`, no gap take-up
         (its kick at reversal is what a delayed, low-gain loop cannot absorb), and 1.5x
         the Coulomb force pushed towards errors past 1.5..4 counts while the setpoint
-        rests (kp 30 alone stalls 5..17 counts short: docs/control.md, "Classic CAN")."""
-        return cls(gains=CLASSIC_GAINS, backlash=BacklashParams(), stall_scale=1.5)
+        rests (kp 30 alone stalls 5..17 counts short: docs/control.md, "Classic CAN"),
+        and the breakaway ramp for the last counts at rest (``control.breakaway``)."""
+        return cls(gains=CLASSIC_GAINS, backlash=BacklashParams(), stall_scale=1.5,
+                   breakaway=BreakawayConfig())
 
     @classmethod
     def plain(cls, gains: PIDGains = DEFAULT_GAINS) -> ControllerConfig:
@@ -190,6 +197,8 @@ class AxisController:
         self.backlash = BacklashCompensator(self.cal.backlash_rad, self.config.backlash)
         self.supervisor = TensionSupervisor(self.cal, self.config.max_saturated_s)
         self.stuck = StuckDetector(n, self.config.stuck)
+        bc = self.config.breakaway
+        self.breakaway = None if bc is None else BreakawayRamp(n, bc)
         self._core = np.zeros(n)
         self._defl: FloatArray | None = None
         self._amp_per_n = 1.0 / self.cal.newton_per_amp
@@ -215,6 +224,8 @@ class AxisController:
         self.backlash.s_lag[:] = 0.0
         self.supervisor.saturated_s[:] = 0.0
         self.stuck.reset()
+        if self.breakaway is not None:
+            self.breakaway.reset()
         self._core[:] = 0.0
         self._defl = None
 
@@ -264,6 +275,10 @@ class AxisController:
                 a = 1.0 - np.exp(-dt / cfg.fusion_tau_s)  # exact for any dt
                 self._defl = np.where(frozen, self._defl, self._defl + a * (d - self._defl))
             q_loop = qm - self._defl
+        if self.breakaway is not None:  # classic CAN: the last counts at rest
+            ff = ff + self.breakaway.update(
+                setpoint_rad - q, self.pid.vel_f, self._core, setpoint_vel, frozen, cal, dt)
+            q_loop = self.breakaway.loop_angle(q_loop, setpoint_rad)
         bl = self._zeros
         if self._backlash_on:
             bl = self.backlash.update(self._core + ff, q, qm, setpoint_vel, dt)
