@@ -24,6 +24,7 @@ backlash are *measured* with slow closed-loop ramps, as a technician run would.
 
     python bench/control.py [--json] [--seeds 0 1 2] [--quick] [--direct]
     python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2]
+    python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
     python bench/control.py --slcan [--seconds 20] [--json] [--seed 0]
     python bench/control.py --jitter [--json] [--seeds 0 1 2]
 
@@ -36,6 +37,10 @@ bus limit. ``--slcan``: the same law in real time over classic CAN behind
 the rate achieved, late and skipped cycles, host latency, and the sine's tracking
 error as the joint encoders measure it (the plant's true angle is in the other
 process; the 10-bit counts add ~0.1 deg RMS of quantisation).
+
+``--law classic`` on ``--link serial --sync-hz 333.3``: the classic law at classic CAN's
+rate without its transport delay (the serial bridge's ~0.3 ms): what an ideal predictor
+over that delay could give the same law at best (docs/control.md, "Classic CAN").
 
 ``--jitter``: the sine through the wire under timing faults (``JITTER_FAULTS``: 1..3 ms
 host stalls on 5 % of SYNCs, 1 % skipped SYNCs), scored on the plant's true angle; the
@@ -87,6 +92,8 @@ N = 24
 PLANT_FILE: str | None = None
 #: ``--link``: the emulated module's link (``serial``: the bridge; ``classic``: CAN 2.0).
 LINK = "serial"
+#: ``--law``: the controller law (``auto``: the classic CAN one on ``--link classic``).
+LAW = "auto"
 #: ``--sync-hz``: the module's SYNC rate, the loop's rate through the wire.
 SYNC_HZ = 1000.0
 DEG = 180.0 / np.pi
@@ -564,8 +571,10 @@ class Result:
 
 
 def ours_config() -> ControllerConfig:
-    """Our law for the bench's link: the classic CAN one on ``--link classic``."""
-    return ControllerConfig.classic() if LINK == "classic" else ControllerConfig()
+    """Our law for the bench's link: the classic CAN one on ``--link classic`` (or with
+    ``--law classic`` on any link: the law without classic CAN's transport delay)."""
+    classic = LAW == "classic" or (LAW == "auto" and LINK == "classic")
+    return ControllerConfig.classic() if classic else ControllerConfig()
 
 
 def run(seeds: list[int], quick: bool, direct: bool = False) -> list[Result]:
@@ -600,6 +609,8 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"only the jitter case: the sine under faults {JITTER_FAULTS}")
     ap.add_argument("--link", choices=("serial", "classic"), default="serial",
                     help="the emulated module's link through the wire (default serial)")
+    ap.add_argument("--law", choices=("auto", "default", "classic"), default="auto",
+                    help="our law: auto (classic CAN's on --link classic), default, classic")
     ap.add_argument("--sync-hz", type=float,
                     help=f"SYNC rate (default 1000; {CLASSIC_SYNC_HZ:.4g} on classic CAN)")
     ap.add_argument("--slcan", action="store_true",
@@ -608,12 +619,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realtime", action="store_true",
                     help="--slcan: SCHED_FIFO for the bench and the emulator where granted")
     args = ap.parse_args(argv)
-    global PLANT_FILE, LINK, SYNC_HZ
+    global PLANT_FILE, LINK, SYNC_HZ, LAW
     PLANT_FILE = args.plant
     LINK = "classic" if args.slcan else args.link
+    LAW = args.law
     SYNC_HZ = args.sync_hz or (CLASSIC_SYNC_HZ if LINK == "classic" else 1000.0)
     seeds = [args.seed] if args.seed is not None else args.seeds
-    rate = {"link": LINK, "sync_hz": SYNC_HZ}
+    rate = {"link": LINK, "sync_hz": SYNC_HZ, "law": LAW}
     if LINK == "classic":  # the rate against what the bus can carry for 24 axes
         limit = budget_rows()[1][3]
         rate |= {"classic_limit_hz": limit, "rate_ratio_to_limit": SYNC_HZ / limit}

@@ -32,6 +32,7 @@ Units: rad, rad/s, N.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,19 +88,22 @@ class BreakawayRamp:
         self.push = np.zeros(n_axes)
         self.e_avg = np.zeros(n_axes)
         self.e_slow = np.zeros(n_axes)
-        self._best = np.full(n_axes, np.inf)
-        self._quiet = np.zeros(n_axes)
         self.active = np.zeros(n_axes, dtype=bool)
         self.hold = np.zeros(n_axes, dtype=bool)
+        self._best = np.full(n_axes, np.inf)
+        self._quiet = np.zeros(n_axes)
         self._started = False
+        self._dt = -1.0  # the factors of this interval are computed at the first update
+        self._k_avg = self._k_slow = self._keep = 0.0
 
     def reset(self) -> None:
         """Forget the state (a restart)."""
-        self.push[:] = 0.0
-        self._best[:] = np.inf
-        self._quiet[:] = 0.0
-        self.active[:] = False
-        self.hold[:] = False
+        n = self.push.shape[0]
+        self.push = np.zeros(n)
+        self.active = np.zeros(n, dtype=bool)
+        self.hold = np.zeros(n, dtype=bool)
+        self._best = np.full(n, np.inf)
+        self._quiet = np.zeros(n)
         self._started = False
 
     def update(self, error: FloatArray, velocity: FloatArray, core: FloatArray,
@@ -110,30 +114,45 @@ class BreakawayRamp:
         force of the last cycle (N: PID without feed-forward); ``frozen`` axes (invalid
         sample) keep their push."""
         c = self.config
+        if dt != self._dt:  # the averages' and the release's factors (cached)
+            self._dt = dt
+            self._k_avg = -math.expm1(-dt / c.tau_avg)
+            self._k_slow = -math.expm1(-dt / c.tau_start)
+            self._keep = math.exp(-dt / c.tau_release)
         if not self._started:
             self.e_avg = np.array(error, dtype=np.float64)
             self.e_slow = self.e_avg.copy()
             self._started = True
         else:
-            self.e_avg = self.e_avg + (1.0 - np.exp(-dt / c.tau_avg)) * (error - self.e_avg)
-        ea = self.e_avg
+            self.e_avg = self.e_avg + self._k_avg * (error - self.e_avg)
+            self.e_slow = self.e_slow + self._k_slow * (error - self.e_slow)
         ae = np.abs(error)
+        rest = np.abs(setpoint_vel) < c.v_rest
+        if not np.count_nonzero(rest):  # tracking (the common case): only the release
+            self.active = self.hold = rest
+            self._best = ae
+            self._quiet = np.zeros(self.push.shape[0])
+            return self._release(self.push, rest, frozen)
+        ea = self.e_avg
+        aea = np.abs(ea)
         sgn = np.sign(ea)
+        towards = error * sgn  # > 0: the reading is short of the setpoint, on ea's side
         closing = velocity * sgn
         sliding = closing > c.v_move
-        self.e_slow = self.e_slow + (1.0 - np.exp(-dt / c.tau_start)) * (error - self.e_slow)
         # hysteresis: a ramp starts when both averages are past e_start, goes on past e_on
-        short = np.where(self.active, np.abs(ea) > c.e_on,
-                         (np.abs(ea) > c.e_start) & (np.abs(self.e_slow) > c.e_start))
-        need = (short & (ae > c.e_on) & (error * sgn > 0.0)
-                & (np.abs(setpoint_vel) < c.v_rest)
-                & ~(sliding & (error * sgn - c.t_lead * closing < c.e_on)))
+        short = np.where(self.active, aea > c.e_on,
+                         (aea > c.e_start) & (np.abs(self.e_slow) > c.e_start))
+        need = (short & (towards > c.e_on) & rest
+                & ~(sliding & (towards - c.t_lead * closing < c.e_on)))
         self.active = need
-        self.hold = (np.abs(setpoint_vel) < c.v_rest) & ~need & (np.abs(ea) < c.e_start)
-        fc = np.where(sgn > 0.0, cal.coulomb_pos_n, cal.coulomb_neg_n)
+        self.hold = rest & ~need & (aea < c.e_start)
         progress = ae < self._best - c.progress
         self._best = np.where(need & ~progress, self._best, ae)
         self._quiet = np.where(progress | ~need, 0.0, self._quiet + dt)
+        before = self.push
+        if not np.count_nonzero(need):
+            return self._release(before, need, frozen)
+        fc = np.where(sgn > 0.0, cal.coulomb_pos_n, cal.coulomb_neg_n)
         p = self.push
         stalled = need & (self._quiet >= c.t_quiet) & (np.abs(velocity) < c.v_move)
         # a new stall, or a reversal: the push tops the loop's own force up to ``start``
@@ -141,9 +160,18 @@ class BreakawayRamp:
         p = np.where(fresh, sgn * np.maximum(c.start * fc - core * sgn, 0.0), p)
         ramp = stalled & ~fresh
         p = np.where(ramp, sgn * np.minimum(np.abs(p) + c.rate * fc * dt, c.cap * fc), p)
-        p = np.where(need, p, p * np.exp(-dt / c.tau_release))
+        return self._release(before, need, frozen, p)
+
+    def _release(self, before: FloatArray, need: BoolArray, frozen: BoolArray,
+                 p: FloatArray | None = None) -> FloatArray:
+        """The push ``p`` (default: as it was) decayed where it is not needed; frozen axes
+        keep theirs from ``before`` this cycle."""
+        p = before if p is None else p
+        if p is before and not np.count_nonzero(p):
+            return p  # nothing to release
+        p = np.where(need, p, p * self._keep)
         if np.count_nonzero(frozen):
-            p = np.where(frozen, self.push, p)
+            p = np.where(frozen, before, p)
         self.push = p
         return p
 
