@@ -13,7 +13,11 @@ every other axis pass; module time of the whole run (target <= 60 s for 24 axes,
 axes of different boards driven at once: ``--parallel``, default 6).
 
     python bench/calibrate.py [--json] [--seeds 5 6 7] [--axes 0 5 13] [--parallel N]
-                              [--lockstep] [--realtime] [--per-axis]
+                              [--lockstep] [--realtime [--rt-priority N]] [--slcan] [--per-axis]
+
+``--slcan``: classic CAN at 1 Mbit/s (its 333 Hz SYNC, the classic feedback layout),
+behind ``fo emulate --slcan``'s SLCAN adapter on a pty (``--lockstep``:
+``emu://?link=classic``); the module's SYNC rate is the link's own, read by the tool.
 
 Real-time figures depend on the machine's load (printed with them). `fo calibrate`
 runs in its own process, as a technician runs it; the truth comes from hil_mock.
@@ -51,20 +55,25 @@ TARGETS = {"zero_counts": 1.0, "backlash_rel": 0.15, "coulomb_rel": 0.20, "modul
 
 
 def run_seed(seed: int, axes: list[int], parallel: int, *, lockstep: bool,
-             realtime: bool, plant: str | None = None) -> dict[str, Any]:
-    """One ``fo calibrate all`` run and its errors against truth."""
+             realtime: bool, plant: str | None = None, slcan: bool = False,
+             rt_priority: int | None = None) -> dict[str, Any]:
+    """One ``fo calibrate all`` run and its errors against truth (``slcan``: classic CAN,
+    behind ``fo emulate --slcan`` in real time, ``emu://?link=classic`` in lockstep)."""
     faults = ",".join(f"{kind}={a}@0" for a, (kind, _) in FAULTS.items() if a in axes)
+    priority = ["--rt-priority", str(rt_priority)] if realtime and rt_priority else []
     with contextlib.ExitStack() as stack, tempfile.TemporaryDirectory() as tmp:
         if lockstep:
-            url = f"emu://?seed={seed}" + (f"&faults={faults}" if faults else "") + (
+            url = f"emu://?seed={seed}" + ("&link=classic" if slcan else "") + (
+                f"&faults={faults}" if faults else "") + (
                 f"&plant={quote(plant)}" if plant else "")
         else:
-            url = stack.enter_context(emulator_process(seed, faults or None, plant=plant,
-                                                       realtime=realtime))
+            url = stack.enter_context(emulator_process(
+                seed, faults or None, plant=plant, realtime=realtime,
+                link="slcan" if slcan else "serial", extra=priority))
         out = Path(tmp) / "cal.json"
         argv = ["calibrate", "all", "--yes", "--quiet", "--json", "--link", url, "-o", str(out),
                 "--axes", ",".join(map(str, axes)), "--parallel", str(parallel)]
-        argv += ["--realtime"] if realtime else []
+        argv += ["--realtime", *priority] if realtime else []
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "tools.cli", *argv], cwd=ROOT,
                               capture_output=True, text=True, timeout=1800, check=False)
@@ -118,6 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lockstep", action="store_true", help="emu:// on simulated time")
     p.add_argument("--realtime", action="store_true",
                    help="host and emulator under SCHED_FIFO (where granted)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="their SCHED_FIFO priority (default fo's own)")
+    p.add_argument("--slcan", action="store_true",
+                   help="classic CAN: behind fo emulate --slcan (lockstep: emu://?link=classic)")
     p.add_argument("--per-axis", action="store_true", help="a row per axis in the table")
     p.add_argument("--seed", type=int, help="one seed (instead of --seeds)")
     p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
@@ -125,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     load_before = os.getloadavg()
     chosen = [args.seed] if args.seed is not None else args.seeds
     seeds = [run_seed(s, args.axes, args.parallel, lockstep=args.lockstep,
-                      realtime=args.realtime, plant=args.plant) for s in chosen]
+                      realtime=args.realtime, plant=args.plant, slcan=args.slcan,
+                      rt_priority=args.rt_priority) for s in chosen]
     rows: list[tuple[str, str, str, str]] = []
     ok_all = True
     for s in seeds:
@@ -159,8 +173,10 @@ def main(argv: list[str] | None = None) -> int:
                              f"{'ok' if r['direction_ok'] else 'WRONG'}, backlash "
                              f"{100 * r['backlash_rel']:+.1f} %, Coulomb "
                              f"{100 * r['coulomb_rel']:+.1f} %", "", ""))
-    mode = "lockstep (emu://, simulated time)" if args.lockstep else \
-        "real time over a pty to fo emulate" + (" (SCHED_FIFO)" if args.realtime else "")
+    link = "classic CAN" if args.slcan else "serial"
+    mode = f"lockstep (emu://, {link}, simulated time)" if args.lockstep else \
+        ("real time over slcan (classic CAN 1 Mbit/s) to fo emulate --slcan" if args.slcan
+         else "real time over a pty to fo emulate") + (" (SCHED_FIFO)" if args.realtime else "")
     figures = {"mode": mode, "parallel": args.parallel, "seeds": seeds, "targets": TARGETS,
                "load_avg_1min_before": load_before[0], "load_avg_1min_after": os.getloadavg()[0],
                "all_met": ok_all}

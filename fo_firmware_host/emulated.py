@@ -153,22 +153,24 @@ def calibration_from_truth(truth: dict[str, Any], serials: Sequence[int]) -> Cal
     return Calibration(boards, tuple(axes), "emulator-truth", "2026-01-01T00:00:00Z")
 
 
-def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float = 1000.0,
+def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float | None = None,
                    extra: Sequence[str] = (), timeout: float = START_TIMEOUT_S,
                    link: str = "serial") -> tuple[subprocess.Popen[str], dict[str, Any]]:
     """``fo emulate --serial --json`` in its own process; its info line once it serves.
 
     ``extra`` is appended to the command line (``--faults ...``, ``--realtime``).
     ``link``: ``serial`` (the bridge on a pty) or ``slcan`` (classic CAN behind an SLCAN
-    adapter on a pty, ``can://slcan/dev/pts/N``). The process dies with its parent
-    (Linux ``PR_SET_PDEATHSIG``).
+    adapter on a pty, ``can://slcan/dev/pts/N``). ``sync_hz`` None: the emulator's own
+    rate for the link (1 kHz, ``CLASSIC_SYNC_HZ`` on classic CAN). The process dies with
+    its parent (Linux ``PR_SET_PDEATHSIG``).
     """
     from fo_firmware_host.daemon.workers import die_with_parent
 
     if link not in ("serial", "slcan"):
         raise ValueError(f"link {link!r} is not serial or slcan")
+    rate = () if sync_hz is None else ("--sync-hz", f"{sync_hz:g}")
     cmd = fo_command("emulate", f"--{link}", "--json", "--seed", str(seed), "--truth", str(truth),
-                     "--sync-hz", f"{sync_hz:g}", *extra)
+                     *rate, *extra)
     with log.open("w") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
                                 preexec_fn=die_with_parent)
@@ -183,15 +185,16 @@ def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float = 1000.0
 
 @contextlib.contextmanager
 def emulator_process(seed: int, faults: str | None = None, *, plant: str | None = None,
-                     realtime: bool = False, link: str = "serial", sync_hz: float = 1000.0
-                     ) -> Iterator[str]:
+                     realtime: bool = False, link: str = "serial", sync_hz: float | None = None,
+                     extra: Sequence[str] = ()) -> Iterator[str]:
     """``fo emulate --serial`` (``link="slcan"``: ``--slcan``) for the length of a ``with``
     block; yields its link URL.
 
-    ``realtime``: the emulator asks for SCHED_FIFO & co. (``fo emulate --realtime``).
+    ``realtime``: the emulator asks for SCHED_FIFO & co. (``fo emulate --realtime``);
+    ``sync_hz`` None: the link's own rate; ``extra``: more options (``--rt-priority 30``).
     """
     extra = [*(["--faults", faults] if faults else []), *(["--plant", plant] if plant else []),
-             *(["--realtime"] if realtime else [])]
+             *(["--realtime"] if realtime else []), *extra]
     with tempfile.TemporaryDirectory(prefix="fo-emulate-") as tmp:
         proc, info = start_emulator(seed, Path(tmp) / "truth.json", Path(tmp) / "emulate.log",
                                     extra=extra, link=link, sync_hz=sync_hz)

@@ -456,6 +456,7 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
                                     cfg.zero_method, before_zero)
                     chosen = args.axes if args.axes is not None else list(range(io.n_axes))
             warnings = sorted(f"board {n}: {bit}" for n, bit in io.warnings)
+            sync_hz = 1.0 / io.dt
         finally:
             await io.close()
     run = proc.run
@@ -474,7 +475,7 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
         tool_version=version, calibration_file=str(args.output) if writes or
         args.command_step == "verify" else None,
         written=writes and not args.dry_run,
-        extra={"board_warnings": warnings, "zero_method": cfg.zero_method,
+        extra={"board_warnings": warnings, "zero_method": cfg.zero_method, "sync_hz": sync_hz,
                "merged": base is not None, "changes": [c.to_json() for c in changed]},
     )
     if base is not None:

@@ -77,9 +77,15 @@ class ModuleIO(Protocol):
 
 
 # ----------------------------------------------------------------------------- config
-#: (kp N/rad, kd N s/rad) of the sweep servo on classic CAN (on the motor angle: the
-#: motor's own mass sets how much delayed damping it takes).
-CLASSIC_SERVO = (40.0, 0.3)
+#: (kp N/rad, kd N s/rad, friction feedforward share) of the sweep servo on classic CAN.
+#: On the motor angle, the motor's own mass (~2.2 g joint-referred) sets how much gain a
+#: delayed loop takes: with a 3 ms cycle and 2..5 ms from sample to motor a free motor
+#: (crossing the backlash) under kp 40, kd 0.3 oscillates, growing 3..14 % a cycle (the
+#: serial gains, kp 120, 27..36 %); kp 15, kd 0.2 decays up to 4.5 ms (a linear model of
+#: the motor mass and the delay; the gearbox friction damps the rest). So soft a servo
+#: lags the sliding friction by F / kp (0.2 rad for 3 N): 80 % of the zero step's sliding
+#: force is fed forward in the reference's direction, and the P term holds the rest.
+CLASSIC_SERVO = (15.0, 0.2, 0.8)
 #: verify's hold per setpoint on classic CAN (s): its law settles in 0.2..0.5 s.
 CLASSIC_VERIFY_HOLD_S = 0.5
 
@@ -130,6 +136,9 @@ class ProcedureConfig:
     sweep_speeds_rad_s: tuple[float, ...] = (0.5, 1.0)
     servo_kp_n_per_rad: float = 120.0
     servo_kd_n_s_per_rad: float = 0.6
+    servo_friction_ff: float = 0.0
+    """Share of the axis' sliding force (zero step) the sweep servo adds ahead of its
+    reference's motion, so a servo soft enough for a slow, delayed link still tracks."""
     verify_step_rad: float = 0.1
     verify_hold_s: float = 0.15
     verify_tolerance_rad: float = 0.035
@@ -149,8 +158,8 @@ class ProcedureConfig:
         from fo_firmware_host.control.controller import CLASSIC_GAINS
 
         g = CLASSIC_GAINS
-        return replace(self, servo_kp_n_per_rad=CLASSIC_SERVO[0],
-                       servo_kd_n_s_per_rad=CLASSIC_SERVO[1],
+        kp, kd, ff = CLASSIC_SERVO
+        return replace(self, servo_kp_n_per_rad=kp, servo_kd_n_s_per_rad=kd, servo_friction_ff=ff,
                        verify_gains=(float(g.kp), float(g.kd), float(g.ki)),
                        verify_hold_s=CLASSIC_VERIFY_HOLD_S, classic_can=True)
 

@@ -152,7 +152,8 @@ def sweep_amplitude(
     k = stiffness_n_per_rad if math.isfinite(stiffness_n_per_rad) else NOMINAL_STIFFNESS
     if not (math.isfinite(slide_force_n) and slide_force_n > 0 and k > 0):
         return cfg.sweep_amplitude_rad
-    lag = slide_force_n * (1.0 / k + 1.0 / cfg.servo_kp_n_per_rad)
+    servo_share = 1.0 - cfg.servo_friction_ff  # what the feedforward leaves to the P term
+    lag = slide_force_n * (1.0 / k + servo_share / cfg.servo_kp_n_per_rad)
     a = cfg.sweep_joint_travel_rad + cfg.sweep_lost_motion_rad + lag
     return float(min(a, cfg.sweep_amplitude_max_rad))
 
@@ -192,6 +193,12 @@ def _sweep_profile(
     return np.asarray(pos), np.asarray(vel)
 
 
+def velocity_filter_alpha(dt: float) -> float:
+    """Per-cycle weight of the sweep servo's motor-speed filter: a time constant of 2.8 ms
+    whatever the cycle (0.3 at 1 kHz), so a slower link does not add filter lag."""
+    return 1.0 - 0.7 ** (dt / 1e-3)
+
+
 class Sweep:
     """Motor-side PD servo (joint-referred motor angle) through a precomputed reference.
 
@@ -224,6 +231,10 @@ class Sweep:
             ks = list(stiffness) if stiffness is not None else [math.nan] * len(slide_force)
             amp = max(sweep_amplitude(cfg, f, k) for f, k in zip(slide_force, ks, strict=True))
         self.amplitude = amp
+        ff = np.asarray(slide_force if slide_force is not None else [math.nan] * len(self.axes),
+                        dtype=np.float64)
+        self.ff = cfg.servo_friction_ff * np.where(np.isfinite(ff), ff, 0.0)
+        self.alpha = velocity_filter_alpha(dt)
         self.ref, self.vref = _sweep_profile(cfg, dt, amp)
         self.k = -1
         self.centre: FloatArray | None = None
@@ -247,7 +258,7 @@ class Sweep:
             self.prev = qm
             self.approach = qm.copy()
         assert self.approach is not None
-        self.vf += (np.clip((qm - self.prev) / self.dt, -50, 50) - self.vf) * 0.3
+        self.vf += (np.clip((qm - self.prev) / self.dt, -50, 50) - self.vf) * self.alpha
         self.prev = qm
         if self.centre is None:
             # bring the joint to 0: the motor reference walks while the joint is off 0
@@ -268,6 +279,9 @@ class Sweep:
         force = self.cfg.servo_kp_n_per_rad * (ref - qm) + self.cfg.servo_kd_n_s_per_rad * (
             vref - self.vf
         )
+        # the sliding friction ahead of the motion (faded in and out with the reference's
+        # speed): a soft servo then tracks without the large lag its P term alone would need
+        force += self.ff * np.clip(vref / self.approach_speed, -1.0, 1.0)
         force = np.clip(force, -self.limit, self.limit)
         return np.asarray(self.msign * force / self.cfg.newton_per_amp)
 

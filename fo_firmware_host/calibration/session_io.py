@@ -145,7 +145,8 @@ class SessionIO:
         self._sync_dt = float(period)
         div = max(session.boards[n].slow_divider for n in nodes) if self.classic else 1
         self.slow_divider = int(div)  # SYNCs between a board's currents (classic CAN)
-        # a simulated clock stamps arrivals exactly: nothing to average out
+        # a simulated clock stamps arrivals exactly: the core's first estimate (4 SYNCs) is
+        # the period; a real-time link is measured over ``prime_s``
         self._measure_period = not (session.core.sync_configured or session.link.lockstep)
         self._prime_s = prime_s
         self.arrays = FeedbackArrays(nodes, k, self._n, self._sync_dt, currents=True)
@@ -214,18 +215,20 @@ class SessionIO:
 
     async def _prime(self) -> None:
         """Listen until a full sample came (motor counts known: the unwrapping starts there)
-        and, unless configured, the SYNC period was measured over ``prime_s``; fix it."""
+        and, unless configured, the SYNC period was measured (over ``prime_s`` in real
+        time); fix it. The law's cycle is the module's SYNC period, never assumed."""
         first: int | None = None
         span = math.ceil(self._prime_s / self._sync_dt) if self._measure_period else 0
         full = False
-        for _ in range(4 * self.slow_divider + self.max_missing + 2 + span):
+        for _ in range(4 * self.slow_divider + self.max_missing + 8 + span):
             result = await self.session.cycle()
             full = (self._take(result) and self.arrays.have_motor) or full
             problem = self._judge(result)
             if problem is not None:
                 raise problem
             first = result.index if first is None else first
-            if full and result.index - first >= span:
+            waited = result.index - first
+            if full and waited >= span and (self.session.sync_period or waited >= 8):
                 break
         if not full:
             raise FeedbackMissing(min(self.nodes), "no complete feedback after connecting")

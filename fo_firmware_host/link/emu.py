@@ -36,6 +36,7 @@ from protocol import framing
 from protocol.errors import LinkURLError
 from protocol.ids import Record
 from protocol.link_url import EmuLink
+from protocol.schema import CLASSIC_SYNC_HZ
 
 if TYPE_CHECKING:
     from hil_mock.faults import FaultInjector
@@ -161,13 +162,10 @@ def module_config(spec: EmuLink) -> Any:
 
     opts = dict(spec.options)
     try:
-        sync_hz = float(opts.get("sync_hz", "1000"))
         fd = opts.get("fd", "0").lower() in ("1", "true", "yes")
         bitrate = float(opts["bitrate"]) if "bitrate" in opts else None
     except ValueError as exc:
         raise LinkURLError(f"link {spec.url()!r}: {exc}") from None
-    if sync_hz < 0:
-        raise LinkURLError(f"link {spec.url()!r}: sync_hz must be >= 0")
     named = opts.get("link")
     if named is not None:
         if named not in ("serial", "classic", "fd"):
@@ -175,6 +173,14 @@ def module_config(spec: EmuLink) -> Any:
         kind = LinkKind(named)
     else:  # older URLs: fd=1 means CAN FD, a bitrate alone classic CAN
         kind = LinkKind.FD if fd else LinkKind.CLASSIC if bitrate else LinkKind.SERIAL
+    # classic CAN cannot carry 1 kHz for 24 axes (docs/link.md, "Bus budget")
+    default_hz = CLASSIC_SYNC_HZ if kind is LinkKind.CLASSIC else 1000.0
+    try:
+        sync_hz = float(opts["sync_hz"]) if "sync_hz" in opts else default_hz
+    except ValueError as exc:
+        raise LinkURLError(f"link {spec.url()!r}: {exc}") from None
+    if sync_hz < 0:
+        raise LinkURLError(f"link {spec.url()!r}: sync_hz must be >= 0")
     return ModuleConfig(boards=spec.boards, axes=spec.axes, seed=spec.seed, sync_hz=sync_hz,
                         link=kind, bitrate=bitrate or 1e6, plant_file=opts.get("plant"))
 

@@ -13,6 +13,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -26,12 +27,13 @@ from fo_firmware_host.emulated import (
     data_dir,
     emulator_process,
     shipped_calibration,
+    start_emulator,
     stop_process,
 )
 from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
 from protocol.schema import CLASSIC_SYNC_HZ
-from tests.calibration._truth import assert_within_targets, errors
+from tests.calibration._truth import assert_within_targets
 from tests.daemon.test_realtime_pty import _request, _wait
 from tools.dbc import build_database
 
@@ -53,38 +55,41 @@ def last_json(text: str) -> dict[str, Any]:
     return json.loads(lines[-1]) if lines and lines[-1].startswith("{") else {}
 
 
-def test_calibrate_zero_over_slcan_within_targets(tmp_path: Path) -> None:
-    """Encoder check, direction and zero over classic CAN in real time: zero within 1 count,
-    directions right (the cable step is within its targets on classic CAN in lockstep, not
-    yet in real time over slcan: docs/calibration.md)."""
-    out = tmp_path / "cal.json"  # the zero step reports its values; it writes no file
-    with emulator_process(SEED, realtime=True, link="slcan", sync_hz=CLASSIC_SYNC_HZ) as link:
+def test_calibrate_all_over_slcan_within_targets(tmp_path: Path) -> None:
+    """`fo calibrate all` over classic CAN in real time, behind `fo emulate --slcan` in
+    another process, at the module's own SYNC rate (no rate given anywhere): every target
+    met (zero within 1 count, directions right, backlash 15 %, Coulomb 20 %)."""
+    out = tmp_path / "cal.json"
+    with emulator_process(SEED, realtime=True, link="slcan") as link:
         assert link.startswith("can://slcan/")
-        done = fo("calibrate", "zero", "--yes", "--quiet", "--json", "--realtime", "--link",
+        done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--realtime", "--link",
                   link, "--axes", ",".join(map(str, AXES)), "--parallel", "2", "-o", str(out))
     report = last_json(done.stdout)
     verdicts = {v["axis"]: v for v in report.get("axes", [])}
     assert done.returncode == 0, (done.stderr[-2000:], [
         (a, v["failed_step"], v["error"], v["reason"]) for a, v in verdicts.items()])
     assert [a for a, v in verdicts.items() if v["passed"]] == list(AXES)
-    truth = truth_json(load_plant(None, SEED, 24))["axes"]
-    for a in AXES:
-        got = errors(truth[a], verdicts[a]["zero_offset_counts"], verdicts[a]["direction"],
-                     0.0, 0.0)  # this step measures neither backlash nor friction
-        assert abs(got["zero_counts"]) <= 1.0 and got["direction_ok"] == 1.0, (a, got)
-
-
-def test_calibrate_all_on_classic_can_lockstep_within_targets(tmp_path: Path) -> None:
-    """The whole procedure on the classic layout and bus timing, simulated time."""
-    out = tmp_path / "cal.json"
-    link = f"emu://?seed={SEED}&link=classic&sync_hz={CLASSIC_SYNC_HZ:.6f}"
-    done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--link", link,
-              "--axes", ",".join(map(str, AXES)), "--parallel", "2", "-o", str(out))
-    assert done.returncode == 0, done.stderr[-2000:]
     cal = read_calibration(out)
     truth = truth_json(load_plant(None, SEED, len(cal.axes)))["axes"]
     for a in AXES:
         assert_within_targets(truth[a], cal.axes[a])
+
+
+def test_calibrate_all_on_classic_can_lockstep_within_targets(tmp_path: Path) -> None:
+    """The whole procedure on the classic layout and bus timing, simulated time, the SYNC
+    rate the link's own (``emu://?link=classic``: 333 Hz, read by the tool). Seed 0's axes
+    0, 6 and 7 failed the cable step when its servo was tuned for 1 kHz."""
+    out = tmp_path / "cal.json"
+    for seed, axes in ((SEED, AXES), (0, (0, 6, 7))):
+        done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--link",
+                  f"emu://?seed={seed}&link=classic", "--axes", ",".join(map(str, axes)),
+                  "--parallel", "3", "-o", str(out))
+        assert done.returncode == 0, done.stderr[-2000:]
+        assert last_json(done.stdout)["sync_hz"] == pytest.approx(CLASSIC_SYNC_HZ, rel=0.01)
+        cal = read_calibration(out)
+        truth = truth_json(load_plant(None, seed, len(cal.axes)))["axes"]
+        for a in axes:
+            assert_within_targets(truth[a], cal.axes[a])
 
 
 @pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
@@ -159,3 +164,39 @@ def test_daemon_over_slcan_enable_goto_estop_clear(tmp_path: Path) -> None:
         finally:
             stop_process(proc, timeout=30)
     assert proc.returncode == 0, (tmp_path / "daemon.log").read_text()[-2000:]
+
+
+def test_calibrate_over_a_bad_adapter_is_one_line_and_stops() -> None:
+    """Must hold (issue 14): no such port, a bit rate the bus does not run at, and the
+    adapter unplugged mid-run each end `fo calibrate` with exit 2 and one line; the
+    unplugged run stops mid-motion (the boards' watchdogs stop the motors)."""
+    missing = fo("calibrate", "check", "--yes", "--link",
+                 "can://slcan/dev/pts/nonexistent?bitrate=1000000", timeout=60.0)
+    lines = missing.stderr.strip().splitlines()
+    assert missing.returncode == 2 and len(lines) == 1, missing.stderr
+    assert "cannot open the bus" in lines[0]
+    with emulator_process(SEED, realtime=True, link="slcan") as link:
+        wrong = fo("calibrate", "check", "--yes", "--link",
+                   link.replace("bitrate=1000000", "bitrate=500000"), timeout=60.0)
+    lines = wrong.stderr.strip().splitlines()
+    assert wrong.returncode == 2 and len(lines) == 1 and "not heard" in lines[0], wrong.stderr
+    with tempfile.TemporaryDirectory() as tmp:
+        truth = Path(tmp) / "truth.json"
+        emu, info = start_emulator(SEED, truth, Path(tmp) / "emulate.log", link="slcan",
+                                   extra=["--realtime"])
+        try:
+            run = subprocess.Popen(
+                [sys.executable, "-m", "tools.cli", "calibrate", "all", "--yes", "--quiet",
+                 "--realtime", "--link", str(info["link"]), "--axes", "0", "-o",
+                 str(Path(tmp) / "cal.json")], cwd=ROOT, stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+            time.sleep(4.0)  # connected and moving (the run takes ~10 s of module time)
+            assert run.poll() is None, run.communicate()[1][-2000:]
+            emu.kill()  # the adapter is pulled out
+            _, err = run.communicate(timeout=30)
+        finally:
+            stop_process(emu)
+    lines = err.strip().splitlines()
+    assert run.returncode == 2, err
+    assert len(lines) == 1 and lines[0].startswith("fo calibrate: error:"), err
+    assert not (Path(tmp) / "cal.json").exists()  # nothing half-written
