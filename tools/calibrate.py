@@ -457,8 +457,10 @@ async def _calibrate(args: argparse.Namespace, console: Any) -> int:
                     chosen = args.axes if args.axes is not None else list(range(io.n_axes))
             warnings = sorted(f"board {n}: {bit}" for n, bit in io.warnings)
             sync_hz = 1.0 / io.dt
-        finally:
-            await io.close()
+        except BaseException:
+            await io.close(after_error=True)
+            raise
+        await io.close()
     run = proc.run
     writes = args.command_step in ("cable", "all") or base is not None
     cal_bytes = None

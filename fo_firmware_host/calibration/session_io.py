@@ -61,7 +61,7 @@ from numpy.typing import NDArray
 
 from fo_firmware_host.calibration.config import CurrentLaw, Row
 from fo_firmware_host.calibration.record import Trace
-from fo_firmware_host.errors import BoardError, BoardMissing, HostError
+from fo_firmware_host.errors import BoardError, BoardMissing, HostError, LinkLost
 from fo_firmware_host.module.arrays import FeedbackArrays
 from fo_firmware_host.module.health import Health, board_health
 from fo_firmware_host.realtime import GcGuard
@@ -126,7 +126,8 @@ class SessionIO:
                  abort: AbortSwitch | None = None, prime_s: float = 0.5) -> None:
         nodes = sorted(session.expected or session.nodes())
         if not nodes:
-            raise BoardMissing(0, "no boards answered")
+            raise BoardMissing(0, "no boards answered (is the module on, and a CAN adapter at "
+                                  "the bus's bit rate?)")
         counts = {session.boards[n].axis_count for n in nodes if n in session.boards}
         counts.discard(None)
         if len(counts) > 1:
@@ -156,6 +157,7 @@ class SessionIO:
         self._restore: list[tuple[int, str, int | None, float]] = []
         self.gc_guard: GcGuard | None = None
         self.closed = False
+        self._quiet = False  # closing after an error: no second line (close)
 
     # ------------------------------------------------------------ opening / closing
     @classmethod
@@ -234,18 +236,24 @@ class SessionIO:
             raise FeedbackMissing(min(self.nodes), "no complete feedback after connecting")
         self._sync_dt = self.arrays.period = float(self.session.sync_period or self._sync_dt)
 
-    async def close(self) -> None:
-        """Motors off, boards back to PRE_OPERATIONAL, board limits restored, link closed."""
+    async def close(self, *, after_error: bool = False) -> None:
+        """Motors off, boards back to PRE_OPERATIONAL, board limits restored, link closed.
+
+        ``after_error``: the run is ending with an error the user is shown; what closing
+        then meets (the same dead link, a faulted board) is logged at debug level only,
+        so the user sees one line."""
         if self.closed:
             return
         self.closed = True
+        self._quiet = after_error
         try:
             await self.stop_all()
             await self._idle()
             for n, name, a, value in self._restore:
                 await self.session.write_param(n, name, value, a)
         except FOError as exc:  # the link may be gone: the watchdogs do the rest
-            log.warning("calibration close: %s", exc)
+            log.log(logging.DEBUG if after_error else logging.WARNING,
+                    "calibration close: %s", exc)
         finally:
             await self.session.link.close()
 
@@ -339,8 +347,10 @@ class SessionIO:
             offs = self._offs()
             if offs:
                 await self.session.send_commands(offs)
-        except FOError as exc:
-            log.warning("stop_all: %s (the boards' watchdogs stop the motors)", exc)
+        except FOError as exc:  # a lost link is the error the run ends with: said once
+            quiet = self._quiet or isinstance(exc, LinkLost)
+            log.log(logging.DEBUG if quiet else logging.WARNING,
+                    "stop_all: %s (the boards' watchdogs stop the motors)", exc)
 
     # ------------------------------------------------------------ internals
     def _offs(self) -> list[BoardCommand]:

@@ -79,8 +79,8 @@ def test_calibrate_all_on_classic_can_lockstep_within_targets(tmp_path: Path) ->
     """The whole procedure on the classic layout and bus timing, simulated time, the SYNC
     rate the link's own (``emu://?link=classic``: 333 Hz, read by the tool). Seed 0's axes
     0, 6 and 7 failed the cable step when its servo was tuned for 1 kHz."""
-    out = tmp_path / "cal.json"
     for seed, axes in ((SEED, AXES), (0, (0, 6, 7))):
+        out = tmp_path / f"cal{seed}.json"
         done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--link",
                   f"emu://?seed={seed}&link=classic", "--axes", ",".join(map(str, axes)),
                   "--parallel", "3", "-o", str(out))
@@ -179,7 +179,8 @@ def test_calibrate_over_a_bad_adapter_is_one_line_and_stops() -> None:
         wrong = fo("calibrate", "check", "--yes", "--link",
                    link.replace("bitrate=1000000", "bitrate=500000"), timeout=60.0)
     lines = wrong.stderr.strip().splitlines()
-    assert wrong.returncode == 2 and len(lines) == 1 and "not heard" in lines[0], wrong.stderr
+    assert wrong.returncode == 2 and len(lines) == 1, wrong.stderr
+    assert "no boards answered" in lines[0] and "bit rate" in lines[0]
     with tempfile.TemporaryDirectory() as tmp:
         truth = Path(tmp) / "truth.json"
         emu, info = start_emulator(SEED, truth, Path(tmp) / "emulate.log", link="slcan",
@@ -196,7 +197,7 @@ def test_calibrate_over_a_bad_adapter_is_one_line_and_stops() -> None:
             _, err = run.communicate(timeout=30)
         finally:
             stop_process(emu)
+        assert not (Path(tmp) / "cal.json").exists()  # nothing half-written
     lines = err.strip().splitlines()
     assert run.returncode == 2, err
     assert len(lines) == 1 and lines[0].startswith("fo calibrate: error:"), err
-    assert not (Path(tmp) / "cal.json").exists()  # nothing half-written
