@@ -80,7 +80,9 @@ def run_seed(seed: int, axes: list[int], parallel: int, *, lockstep: bool,
         wall = time.perf_counter() - t0
         rc = proc.returncode
         if rc not in (0, 1):
-            raise SystemExit(f"seed {seed}: fo calibrate exited {rc}")
+            # the run ended with an error (a latched fault, a lost link): its line is the figure
+            return {"seed": seed, "error": (proc.stderr.strip().splitlines() or ["?"])[-1],
+                    "wall_s": wall}
         report = json.loads(proc.stdout.strip().splitlines()[-1])
         cal = read_calibration(out)
     truth = truth_json(load_plant(plant, seed, cal.axes.__len__()))["axes"]
@@ -144,6 +146,10 @@ def main(argv: list[str] | None = None) -> int:
     ok_all = True
     for s in seeds:
         n = s["seed"]
+        if "error" in s:
+            ok_all = False
+            rows.append((f"seed {n} run", s["error"], "no error", verdict(False)))
+            continue
         checks = [
             (f"seed {n} zero error max", f"{s['zero_err_max_counts']:.2f} counts", "<= 1",
              s["zero_err_max_counts"] <= TARGETS["zero_counts"]),

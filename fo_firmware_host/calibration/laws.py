@@ -269,7 +269,9 @@ class Sweep:
             ref, vref = self.approach, gap / self.dt
             self.settle = np.where(np.abs(q) < 0.01, self.settle + 1, 0)
             if np.all(self.settle >= 5) or t > self.approach_timeout:
-                self.centre = self.approach.copy()
+                # the motor where the joint is at 0, not the reference that pulled it there
+                # (ahead of it by the friction over kp: a soft servo's sweep went off-centre)
+                self.centre = qm.copy()
         else:
             self.k += 1
             if self.k >= self.ref.size:
