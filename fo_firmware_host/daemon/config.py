@@ -16,8 +16,7 @@ naming the file and the key::
     [module]      boards = 6, axes_per_board = 4, first_node = 1
     [limits]      joint_rad = 0.436, velocity_rad_s = 2.0,
                   acceleration_rad_s2 = 20.0, tension_max_n = 10.0, stream_hz = 100.0
-    [control]     rate_hz = (the module's, measured), late_fault_cycles = 10,
-                  silent_board_cycles = 20,
+    [control]     rate_hz = 1000, late_fault_cycles = 10, silent_board_cycles = 20,
                   degraded = "stop" | "allow"   (a failed joint encoder: fault, or run
                   the axis on its motor encoder: docs/technician.md)
     [api]         socket = default_socket_path(), mode = 0o660, group = "",
@@ -108,9 +107,8 @@ DEGRADED_POLICIES = ("stop", "allow")
 class ControlSettings:
     """The loop: its expected rate and the overrun/silence thresholds that fault it."""
 
-    rate_hz: float | None = None
-    """The module's SYNC rate, if known (the loop is paced by the SYNCs); None: measured
-    from them at connect (1 kHz on serial, 333 Hz on classic CAN: never assumed)."""
+    rate_hz: float = 1000.0
+    """SYNC rate the module is asked for (the loop is paced by it)."""
     late_fault_cycles: int = 10
     """Consecutive late cycles at a lowered rate that fault (at full rate the loop's pacing
     halves the rate first: docs/control.md, "Pacing")."""
@@ -288,8 +286,7 @@ class _Section:
         raw = self.data.pop(key, None)
         return None if raw is None else _Section(self.path, self.key(key), raw)
 
-    def number(self, key: str, default: float | None, lo: float, hi: float, *,
-               lo_open: bool = False,
+    def number(self, key: str, default: float, lo: float, hi: float, *, lo_open: bool = False,
                integer: bool = False) -> Any:
         raw = self.data.pop(key, None)
         if raw is None:
@@ -458,7 +455,7 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
     control = ControlSettings()
     if (sec := top.section("control")) is not None:
         control = ControlSettings(
-            sec.number("rate_hz", None, 10.0, 2000.0),
+            sec.number("rate_hz", 1000.0, 10.0, 2000.0),
             sec.number("late_fault_cycles", 10, 1, 10_000, integer=True),
             sec.number("silent_board_cycles", 20, 1, 10_000, integer=True),
             sec.string("degraded", "stop"),
@@ -467,10 +464,9 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
             raise sec.error("degraded", f"must be one of {', '.join(DEGRADED_POLICIES)}, got "
                             f"{control.degraded!r}")
         sec.done()
-        rate = control.rate_hz or 1000.0  # measured: at most the 1 kHz of the fastest link
-        if control.silent_board_cycles / rate >= 0.05:
+        if control.silent_board_cycles / control.rate_hz >= 0.05:
             raise sec.error("silent_board_cycles", f"{control.silent_board_cycles} cycles at "
-                            f"{rate:g} Hz is not below the boards' 50 ms watchdog")
+                            f"{control.rate_hz:g} Hz is not below the boards' 50 ms watchdog")
 
     api = ApiSettings()
     if (sec := top.section("api")) is not None:

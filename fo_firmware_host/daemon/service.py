@@ -421,9 +421,8 @@ class Daemon:
         if self.sm.state is State.ENABLED:
             self._ramp_step()
         if self.sm.state is State.ENABLED:
-            rate = self.cfg.control.rate_hz
             period = (self.session.sync_period if self.session is not None else None) or (
-                1.0 / rate if rate else 1e-3)
+                1.0 / self.cfg.control.rate_hz)
             p, v, a = self.motion.setpoint(self.now + period, loop.setpoint_rad)
             setpoint = (self.render.setpoint(self.motion, self.last_tick, self.now, p), v, a)
         sections.lap("motion")

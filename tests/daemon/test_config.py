@@ -33,7 +33,7 @@ def test_empty_file_gives_defaults(tmp_path: Path) -> None:
     assert cfg.api.mode == 0o660 and cfg.api.tcp is None
     assert cfg.api.socket == default_socket_path()
     assert cfg.limits.joint_rad == pytest.approx(0.436)
-    assert cfg.control.rate_hz is None  # the module's, measured at connect
+    assert cfg.control.rate_hz == 1000.0
     assert cfg.source == tmp_path / "daemon.toml"
 
 
