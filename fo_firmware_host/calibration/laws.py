@@ -206,7 +206,8 @@ class Sweep:
     reversal sweeps around the motor position that put it there. ``slide_force`` and
     ``stiffness`` (per axis, from the zero step) size the amplitude
     (:func:`sweep_amplitude`; the group's largest); without them it is
-    ``sweep_amplitude_rad``.
+    ``sweep_amplitude_rad``. ``servo_friction_ff`` of ``slide_force`` is fed forward in
+    the reference's direction (classic CAN's soft servo, ``config.CLASSIC_SERVO``).
     """
 
     def __init__(
