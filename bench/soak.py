@@ -28,9 +28,11 @@ the same loop), so the ratio of CPU per cycle playing/idle is printed.
 
 ``--hog`` runs a CPU-bound process at normal priority for the whole soak (a
 stand-in for the VR program on the lab PC); ``--realtime`` asks for the
-real-time set-up (SCHED_FIFO, memory locked, GC out of the cycle) for the
-daemon's loop and, when ``fo emulate`` has the flag, for the emulator; the
-JSON says what was granted (``realtime_granted``). Targets (10-minute soak
+real-time set-up (SCHED_FIFO, memory locked, GC out of the cycle, the other
+threads at SCHED_FIFO 1) for the daemon's loop and for the emulator, placed by
+:func:`fo_firmware_host.realtime.placement` (emulator on the first CPU one
+priority above the loop, the loop on the last; ``--no-pin``: both float); the
+JSON says what was granted (``realtime_granted``, ``placement``). Targets (10-minute soak
 with ``--hog``): missed + late <= 0.1 % with ``--realtime``, <= 1 % without;
 no fault either way.
 
@@ -56,20 +58,23 @@ import tempfile
 import time
 from typing import Any
 
+import numpy as np
+
 from bench._report import emit, parser, verdict
 from fo_firmware_host.daemon import api
-from fo_firmware_host.daemon.figures import loop_figures
 from fo_firmware_host.daemon.server import ClientInfo
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import State
 from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import daemon_config, fo_command, start_emulator, stop_process
-from fo_firmware_host.realtime import RealtimeRequest
+from fo_firmware_host.realtime import Placement, RealtimeRequest, placement
 from protocol.errors import FOError
 
 CLIENT = ClientInfo(1, "bench", "bench")
 TARGET_REALTIME = 0.001
 TARGET_NORMAL = 0.01
+TARGET_COMPUTE_P50_US = 100.0
+TARGET_LATENCY_P99_US = 300.0
 HOG = "while True: pass"
 
 
@@ -78,19 +83,19 @@ def _start_hog() -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-c", HOG], preexec_fn=die_with_parent)
 
 
-def _emulator_realtime(pid: int, has_flag: bool) -> str:
+def _emulator_realtime(pid: int, has_flag: bool, place: Placement) -> str:
     """How the emulator got its real-time scheduling: its own flag, or set here from outside.
 
     An emulator without ``--realtime`` (older tree) gets SCHED_FIFO for its
     main thread from this process (it blocks on a timerfd between wakeups).
     """
     if has_flag:
-        return "fo emulate --realtime"
+        return "fo emulate " + " ".join(place.emulator_args())
     try:
-        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(20))
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(place.emulator_priority))
     except OSError as exc:
         return f"refused: {exc.strerror}"
-    return "SCHED_FIFO 20 set by the bench"
+    return f"SCHED_FIFO {place.emulator_priority} set by the bench"
 
 
 def _emulator_has_realtime() -> bool:
@@ -120,10 +125,66 @@ def _main_thread_cpu_s() -> float:
     return _proc_cpu_s(os.getpid(), os.getpid()) or 0.0
 
 
-async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime: bool
-                ) -> dict[str, Any]:
+class PlaySamples:
+    """The loop's compute and host-latency samples over the whole playing time.
+
+    The status reply summarises the newest 2048 ticks only: after a fault those are
+    safe-state ticks (no law: ~1/3 of its compute), which once made the compute of a
+    faulted run look 3x faster. Polled every few hundred ms (the loop's rings hold
+    65536), compute is kept only where the law ran (enabled and not in the safe state
+    at both ends of the poll interval), latency over every playing tick.
+    """
+
+    def __init__(self, loop: Any) -> None:
+        self.law: list[np.ndarray] = []
+        self.safe: list[np.ndarray] = []
+        self.latency: list[np.ndarray] = []
+        self._follow(loop)
+
+    def _follow(self, loop: Any) -> None:
+        self._loop = loop
+        self._compute_n = loop.stats.compute.count
+        self._latency_n = loop.stats.latency.count
+        self._law_ran = False
+
+    @staticmethod
+    def _since(hist: Any, start: int) -> np.ndarray:
+        data = hist.samples()  # the ring: sample i sits at i % its length
+        return data[np.arange(start, hist.count) % max(len(data), 1)].copy()
+
+    def poll(self, loop: Any, law_runs: bool) -> None:
+        """Take the samples since the last poll; ``law_runs``: enabled, not safe, now."""
+        if loop is not self._loop:  # the link dropped and a new loop began: follow it
+            self._follow(loop)
+            return
+        stats = loop.stats
+        compute = self._since(stats.compute, self._compute_n)
+        (self.law if law_runs and self._law_ran else self.safe).append(compute)
+        self.latency.append(self._since(stats.latency, self._latency_n))
+        self._compute_n, self._latency_n = stats.compute.count, stats.latency.count
+        self._law_ran = law_runs
+
+    @staticmethod
+    def summary(parts: list[np.ndarray]) -> dict[str, Any]:
+        """count and p50 / p99 / p99.9 / max in us."""
+        data = np.concatenate(parts) if parts else np.zeros(0)
+        if not len(data):
+            return {"count": 0}
+        p50, p99, p999 = np.percentile(data, [50, 99, 99.9]) * 1e6
+        return {"count": len(data), "p50_us": round(float(p50), 1),
+                "p99_us": round(float(p99), 1), "p99_9_us": round(float(p999), 1),
+                "max_us": round(float(data.max()) * 1e6, 1)}
+
+    def figures(self) -> dict[str, Any]:
+        return {"compute_law": self.summary(self.law), "compute_safe": self.summary(self.safe),
+                "latency": self.summary(self.latency)}
+
+
+async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
+                place: Placement | None) -> dict[str, Any]:
     cfg = daemon_config(tmp, link)
-    request = RealtimeRequest.full() if realtime else RealtimeRequest()
+    request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place \
+        else RealtimeRequest()
     daemon = Daemon(cfg, shape_hz=25.0, online_correction=False, realtime=request)
     task = asyncio.create_task(daemon.run())
     out: dict[str, Any] = {}
@@ -159,11 +220,20 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
         p0 = snap()
         end = time.monotonic() + seconds
         fault_after = None
+        samples = PlaySamples(loop)
+
+        def law_runs() -> bool:
+            return daemon.sm.state is State.ENABLED and daemon.loop is not None \
+                and not daemon.loop.safe
+
+        samples.poll(loop, law_runs())
         while time.monotonic() < end:  # the full time even after a fault: the loop goes on
             if fault_after is None and daemon.sm.state is not State.ENABLED:
                 fault_after = time.monotonic() - p0[0]
             await asyncio.sleep(0.2)
+            samples.poll(daemon.loop or loop, law_runs())
         p1 = snap()
+        out["play_samples"] = samples.figures()
         out["sections_us"] = daemon.sections.as_dict()
         out["sections_cycles"] = daemon.sections.cycles
         out["fault_after_s"] = fault_after
@@ -171,8 +241,6 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path, realtime:
         out["realtime"] = st["realtime"]
         out["state_at_end"] = st["state"]
         out["reason_at_end"] = st["reason"]
-        # the first loop's figures if the link dropped (no loop in the status then)
-        out["loop"] = st.get("loop") or loop_figures(loop.stats)
         out["link"] = st["module"]["link"] if "module" in st else {}
         out["telemetry"] = st.get("telemetry", {})
         out["shape"] = {k: st["shape"][k] for k in ("compute_ms", "node_err_mm")} \
@@ -218,23 +286,26 @@ def main() -> int:
                    help="a CPU-bound process at normal priority for the whole soak")
     p.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO, memory lock and GC set-up for the daemon and the emulator")
+    p.add_argument("--no-pin", dest="pin", action="store_false",
+                   help="with --realtime: leave the emulator and the daemon unpinned")
     p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     args = p.parse_args()
     load0 = os.getloadavg()
-    emu_realtime = args.realtime and _emulator_has_realtime()
+    place = placement(pin=args.pin) if args.realtime else None
+    emu_realtime = place is not None and _emulator_has_realtime()
     hog = _start_hog() if args.hog else None
     try:
         with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
             tmp = Path(tmpdir)
             emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
-                                       extra=(["--realtime"] if emu_realtime else [])
+                                       extra=(place.emulator_args() if place and emu_realtime
+                                              else [])
                                        + (["--plant", args.plant] if args.plant else []))
-            emu_rt = _emulator_realtime(emu.pid, emu_realtime) if args.realtime else None
+            emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if place else None
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
             t0 = time.monotonic()
             try:
-                res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp,
-                                        args.realtime))
+                res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp, place))
             except RuntimeError as exc:  # never got going (e.g. no boards heard on a busy box)
                 emit("soak: did not start", {"error": str(exc), "hog": args.hog,
                                              "realtime": args.realtime, "no_fault": False,
@@ -260,7 +331,8 @@ def main() -> int:
     idle_cycle_us = idle["cpu_s"] / max(idle["cycles"], 1) * 1e6
     loop_hz = play["cycles"] / max(play["wall_s"], 1e-9)
     no_fault = res["state_at_end"] == "enabled"
-    breakdown = _breakdown(play, res["sections_us"], res["loop"].get("compute") or {})
+    play_samples = res["play_samples"]
+    breakdown = _breakdown(play, res["sections_us"], play_samples["compute_law"])
     figures = {
         "seconds": play["wall_s"], "seed": args.seed, "link": info["link"],
         "cycles": play["cycles"], "syncs_expected": expected,
@@ -268,6 +340,7 @@ def main() -> int:
         "missed_or_late_fraction": frac, "missed_or_late_target": target,
         "realtime": args.realtime, "realtime_granted": realtime_granted,
         "realtime_grant": grant, "emulator_realtime": emu_rt, "hog": args.hog,
+        "placement": place.as_dict() if place else None,
         "no_fault": no_fault, "state_at_end": res["state_at_end"],
         "reason_at_end": res["reason_at_end"], "enable_error": res.get("enable_error"),
         "fault_after_s": res.get("fault_after_s"),
@@ -279,7 +352,9 @@ def main() -> int:
         "cpu_ratio_play_to_idle": cpu_cycle_us / max(idle_cycle_us, 1e-9),
         "idle_late_cycles": idle["late"], "idle_missed_cycles": idle["missed"],
         "cpu_breakdown_us_per_cycle": breakdown, "daemon_sections_us": res["sections_us"],
-        "loop_compute": res["loop"].get("compute"), "host_latency": res["loop"].get("latency"),
+        "loop_compute": play_samples["compute_law"],
+        "loop_compute_safe_state": play_samples["compute_safe"],
+        "host_latency": play_samples["latency"],
         "emulator_cpu_share_of_core": emu_cpu / max(wall, 1e-9),
         "link_crc_errors": res["link"].get("crc_errors"),
         "link_missing_feedback": res["link"].get("missing_feedback"),
@@ -305,9 +380,15 @@ def main() -> int:
          "-", "-"),
         ("daemon CPU by part (us per cycle)",
          ", ".join(f"{k} {v:.0f}" for k, v in breakdown.items()), "-", "-"),
-        ("loop compute per tick p50 / p99", f"{comp.get('p50_us')} / {comp.get('p99_us')} us",
-         "-", "-"),
-        ("host latency p50 / p99", f"{lat.get('p50_us')} / {lat.get('p99_us')} us", "-", "-"),
+        ("loop compute per law tick p50 / p99 (safe state p50)",
+         f"{comp.get('p50_us')} / {comp.get('p99_us')} us "
+         f"({figures['loop_compute_safe_state'].get('p50_us')} us)",
+         f"p50 <= {TARGET_COMPUTE_P50_US:g} us",
+         verdict(comp.get("p50_us") is not None and comp["p50_us"] <= TARGET_COMPUTE_P50_US)),
+        ("host latency p50 / p99 / p99.9",
+         f"{lat.get('p50_us')} / {lat.get('p99_us')} / {lat.get('p99_9_us')} us",
+         f"p99 <= {TARGET_LATENCY_P99_US:g} us",
+         verdict(lat.get("p99_us") is not None and lat["p99_us"] <= TARGET_LATENCY_P99_US)),
         ("emulator CPU, share of one core", f"{figures['emulator_cpu_share_of_core'] * 100:.0f} %",
          "-", "-"),
         ("telemetry records / dropped", f"{figures['telemetry']}", "none dropped", "-"),

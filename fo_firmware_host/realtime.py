@@ -21,6 +21,23 @@ request) raises them to SCHED_FIFO while the process runs, looks again every
 few seconds for workers the kernel started since, and puts the ones it raised
 back to normal scheduling when the process exits.
 
+The process's other threads (``other_threads``: the telemetry and tap writers,
+executor and process-pool threads, the workers' rescan thread) share the loop's
+GIL. One of them at normal priority, preempted by a CPU-bound program while it
+holds the GIL, stalls the real-time loop until the scheduler gives it the CPU
+back (priority inversion: a 1 kHz SCHED_FIFO thread beside a 25 Hz helper doing
+0.3 ms of Python, one hog: 2.4-8.3 % of wake-ups over 1 ms late, p99 4-81 ms;
+0.0-0.6 % with the helper at SCHED_FIFO 1). :func:`apply_realtime` raises
+every other thread of the process to SCHED_FIFO ``other_threads`` (below the
+loop, above every normal program) and sets the interpreter's switch interval to
+``switch_interval_s``: how long the loop waits for a running GIL holder before
+it asks for the GIL (Python's default, 5 ms, is five cycles). Threads started
+later inherit their creator's policy.
+
+:func:`placement` says where the emulator (the hardware's stand-in) and the
+daemon's loop run when both share one machine (``bench/soak.py``, ``fo demo``):
+each pinned to a CPU of its own, the emulator one priority above the loop.
+
 Used by ``fo daemon``, ``fo emulate`` and ``fo calibrate`` (their
 ``--realtime`` flags, see :func:`add_arguments`) and by ``bench/soak.py``.
 """
@@ -33,10 +50,11 @@ import contextlib
 import ctypes
 import gc
 import os
+import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, ClassVar, Literal
 
 Policy = Literal["fifo", "rr"]
@@ -55,24 +73,36 @@ class RealtimeRequest:
     freeze_gc: bool = False
     kernel_workers: int | None = None
     """SCHED_FIFO priority for the kernel's tty-delivering workers (None: leave them)."""
+    other_threads: int | None = None
+    """SCHED_FIFO priority for the process's other threads, which share the GIL (None:
+    leave them)."""
+    switch_interval_s: float | None = None
+    """The interpreter's GIL switch interval (None: leave it)."""
 
     @property
     def empty(self) -> bool:
         """True when nothing is asked for."""
         return (self.policy is None and self.cpus is None and not self.lock_memory
-                and not self.freeze_gc and self.kernel_workers is None)
+                and not self.freeze_gc and self.kernel_workers is None
+                and self.other_threads is None and self.switch_interval_s is None)
 
     @classmethod
     def full(cls, priority: int = 20, cpus: tuple[int, ...] | None = None) -> RealtimeRequest:
         """SCHED_FIFO at ``priority``, memory locked, GC kept out of the loop, the kernel's
-        tty workers raised (:data:`KERNEL_WORKER_PRIORITY`)."""
+        tty workers raised (:data:`KERNEL_WORKER_PRIORITY`), the other threads too
+        (:data:`OTHER_THREADS_PRIORITY`, :data:`SWITCH_INTERVAL_S`)."""
         return cls(policy="fifo", priority=priority, cpus=cpus, lock_memory=True,
-                   freeze_gc=True, kernel_workers=KERNEL_WORKER_PRIORITY)
+                   freeze_gc=True, kernel_workers=KERNEL_WORKER_PRIORITY,
+                   other_threads=OTHER_THREADS_PRIORITY, switch_interval_s=SWITCH_INTERVAL_S)
 
 
 #: SCHED_FIFO priority given to the kernel's unbound workers: above every normally
 #: scheduled program (the VR program), below the loops they feed.
 KERNEL_WORKER_PRIORITY = 1
+#: SCHED_FIFO priority of a real-time process's other threads (they share its GIL).
+OTHER_THREADS_PRIORITY = 1
+#: GIL switch interval of a real-time process, s (Python's default: 0.005).
+SWITCH_INTERVAL_S = 0.0002
 
 
 @dataclass(frozen=True)
@@ -84,6 +114,8 @@ class RealtimeGrant:
     memory_locked: bool = False
     gc_frozen: bool = False
     kernel_workers: str | None = None
+    other_threads: str | None = None
+    switch_interval_s: float | None = None
     refused: tuple[str, ...] = field(default=())
 
     @property
@@ -94,7 +126,7 @@ class RealtimeGrant:
     def as_dict(self) -> dict[str, Any]:
         """Strict-JSON form for status and ``--json`` reports."""
         out = asdict(self)
-        out["cpus"] = list(self.cpus) if self.cpus is not None else None
+        out["cpus"] = _listed(self.cpus)
         out["refused"] = list(self.refused)
         out["granted"] = self.granted
         return out
@@ -146,24 +178,51 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None
     if request.freeze_gc:
         (gc_guard or GcGuard()).arm()
         frozen = True
-    workers = None
+    workers = threads = None
     if request.kernel_workers is not None:
         try:
-            raised = KernelWorkers.start(request.kernel_workers)
+            raised = KernelWorkers.start(request.kernel_workers, request.other_threads)
             workers = f"fifo:{request.kernel_workers} ({raised} threads)"
         except (OSError, ValueError, AttributeError) as exc:
             refused.append(f"kernel tty workers at SCHED_FIFO {request.kernel_workers} "
                            f"refused: {_reason(exc)}")
-    return RealtimeGrant(scheduler, cpus, locked, frozen, workers, tuple(refused))
+    if request.other_threads is not None:
+        try:
+            raised = _raise_other_threads(request.other_threads)
+            threads = f"fifo:{request.other_threads} ({raised} threads)"
+        except (OSError, ValueError, AttributeError) as exc:
+            refused.append(f"the process's other threads at SCHED_FIFO "
+                           f"{request.other_threads} refused: {_reason(exc)}")
+    if request.switch_interval_s is not None:
+        sys.setswitchinterval(request.switch_interval_s)
+    return RealtimeGrant(scheduler, cpus, locked, frozen, workers, threads,
+                         request.switch_interval_s, tuple(refused))
+
+
+def _raise_other_threads(priority: int) -> int:
+    """Every thread of this process but the caller to SCHED_FIFO ``priority``; how many
+    (``OSError`` when one is refused)."""
+    me, param, raised = threading.get_native_id(), os.sched_param(priority), 0
+    for name in os.listdir("/proc/self/task"):
+        tid = int(name)
+        if tid == me:
+            continue
+        try:
+            os.sched_setscheduler(tid, _POLICIES["fifo"], param)
+        except ProcessLookupError:
+            continue  # a thread that just ended
+        raised += 1
+    return raised
 
 
 class KernelWorkers:
     """The kernel's unbound workqueue threads (``kworker/u*``) at SCHED_FIFO, process-wide.
 
     :meth:`start` raises the ones running now (raising ``OSError`` when the first is
-    refused, e.g. without CAP_SYS_NICE) and starts a thread, at normal priority, that
-    raises new ones every :attr:`RESCAN_S`; at exit the raised ones still at that
-    priority go back to SCHED_OTHER.
+    refused, e.g. without CAP_SYS_NICE) and starts a thread (at normal priority, or
+    SCHED_FIFO ``thread_priority``: it shares the caller's GIL) that raises new ones
+    every :attr:`RESCAN_S`; at exit the raised ones still at that priority go back to
+    SCHED_OTHER.
     """
 
     RESCAN_S = 2.0
@@ -173,14 +232,14 @@ class KernelWorkers:
     _raised: ClassVar[set[int]] = set()
 
     @classmethod
-    def start(cls, priority: int) -> int:
+    def start(cls, priority: int, thread_priority: int | None = None) -> int:
         """Raise the workers to ``priority`` (once per process); how many run raised."""
         with cls._lock:
             if cls._priority is None:
                 cls._raise(priority, strict=True)
                 cls._priority = priority
-                threading.Thread(target=cls._rescan, name="kernel-workers",
-                                 daemon=True).start()
+                threading.Thread(target=cls._rescan, args=(thread_priority,),
+                                 name="kernel-workers", daemon=True).start()
                 atexit.register(cls.restore)
             return len(cls._raised)
 
@@ -210,9 +269,12 @@ class KernelWorkers:
                     raise
 
     @classmethod
-    def _rescan(cls) -> None:
+    def _rescan(cls, thread_priority: int | None) -> None:
         with contextlib.suppress(OSError, AttributeError):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            if thread_priority is None:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            else:
+                os.sched_setscheduler(0, _POLICIES["fifo"], os.sched_param(thread_priority))
         while True:
             time.sleep(cls.RESCAN_S)
             with cls._lock:
@@ -233,6 +295,49 @@ def _unbound_workers() -> list[int]:
         except OSError:
             continue
     return out
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where the emulator and the daemon's loop run when both share one machine."""
+
+    emulator_cpus: tuple[int, ...] | None
+    loop_cpus: tuple[int, ...] | None
+    emulator_priority: int
+    loop_priority: int
+
+    def emulator_args(self) -> list[str]:
+        """``fo emulate`` options for this placement."""
+        return _args(self.emulator_priority, self.emulator_cpus)
+
+    def loop_args(self) -> list[str]:
+        """``fo daemon`` / ``fo calibrate`` options for this placement."""
+        return _args(self.loop_priority, self.loop_cpus)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Strict-JSON form for reports."""
+        return {"emulator_cpus": _listed(self.emulator_cpus), "loop_cpus": _listed(self.loop_cpus),
+                "emulator_priority": self.emulator_priority, "loop_priority": self.loop_priority}
+
+
+def placement(priority: int = 20, *, pin: bool = True) -> Placement:
+    """The emulator on the first CPU this process may use, one priority above the loop
+    (it stands for the hardware, which nothing on the host preempts); the loop on the
+    last CPU. Unpinned with ``pin`` False or a single CPU. Measured on 2 cores with a
+    hog (docs/daemon.md, "Real-time set-up"): steadier than both floating."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if not pin or len(cpus) < 2:
+        return Placement(None, None, priority + 1, priority)
+    return Placement((cpus[0],), (cpus[-1],), priority + 1, priority)
+
+
+def _args(priority: int, cpus: tuple[int, ...] | None) -> list[str]:
+    out = ["--realtime", "--rt-priority", str(priority)]
+    return out + (["--cpus", ",".join(map(str, cpus))] if cpus is not None else [])
+
+
+def _listed(cpus: tuple[int, ...] | None) -> list[int] | None:
+    return list(cpus) if cpus is not None else None
 
 
 @contextlib.contextmanager
@@ -298,7 +403,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The shared ``--realtime`` / ``--rt-*`` / ``--cpus`` options of a command."""
     group = parser.add_argument_group("real-time set-up (opt-in; refusals are warnings)")
     group.add_argument("--realtime", action="store_true",
-                       help="SCHED_FIFO, memory locked, GC kept out of the loop")
+                       help="SCHED_FIFO, memory locked, GC kept out of the loop, the "
+                            "process's other threads at SCHED_FIFO 1")
     group.add_argument("--rt-policy", choices=sorted(_POLICIES), default=None,
                        help="scheduling policy (implies --realtime)")
     group.add_argument("--rt-priority", type=_priority, default=20,
@@ -314,10 +420,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def request_from_args(args: argparse.Namespace) -> RealtimeRequest:
     """The request that the options of :func:`add_arguments` describe."""
     if args.realtime or args.rt_policy:
-        return RealtimeRequest(policy=args.rt_policy or "fifo", priority=args.rt_priority,
-                               cpus=args.cpus, lock_memory=True, freeze_gc=True,
-                               kernel_workers=KERNEL_WORKER_PRIORITY
-                               if args.rt_kernel_workers else None)
+        full = RealtimeRequest.full(args.rt_priority, args.cpus)
+        return replace(full, policy=args.rt_policy or "fifo",
+                       kernel_workers=full.kernel_workers if args.rt_kernel_workers else None)
     return RealtimeRequest(cpus=args.cpus)
 
 

@@ -60,6 +60,7 @@ from fo_firmware_host.emulated import (
     start_emulator,
     stop_process,
 )
+from fo_firmware_host.realtime import Placement, placement
 from protocol.errors import FOError
 from protocol.link_url import MAX_SYNC_HZ
 from protocol.schema import CLASSIC_SYNC_HZ
@@ -108,7 +109,7 @@ def _calibrate(args: argparse.Namespace, out: Path, link: str) -> Path:
         return path
     target, log = out / "calibration.json", out / "calibrate.log"
     cmd = fo_command("calibrate", "all", "--yes", "--parallel", "4", "--link", link, "-o",
-                     str(target), *_realtime_flag(args))
+                     str(target), *_loop_flags(args))
     _say(args, "calibration: `fo " + " ".join(cmd[3:]) + "`")
     with log.open("w") as fh:
         try:
@@ -124,12 +125,29 @@ def _calibrate(args: argparse.Namespace, out: Path, link: str) -> Path:
     return target
 
 
-def _realtime_flag(args: argparse.Namespace) -> list[str]:
-    """``--realtime`` for the real-time processes unless the demo runs without it."""
-    return [] if args.no_realtime or args.lockstep else ["--realtime"]
+def _placement(args: argparse.Namespace) -> Placement | None:
+    """Where the real-time processes run (emulator and loop on CPUs of their own, the
+    emulator one priority above), None when the demo runs without real time."""
+    return None if args.no_realtime or args.lockstep else placement(pin=args.pin)
 
 
-def _write_config(out: Path, link: str, cal: Path, sync_hz: float, realtime: bool,
+def _loop_flags(args: argparse.Namespace) -> list[str]:
+    """The real-time options of the loop's processes (``fo calibrate``)."""
+    place = _placement(args)
+    return place.loop_args() if place is not None else []
+
+
+def _realtime_section(place: Placement | None) -> str:
+    """The daemon config's ``[realtime]`` for ``place`` ('' without real time)."""
+    if place is None:
+        return ""
+    cpus = list(place.loop_cpus) if place.loop_cpus is not None else []
+    return (f'\n[realtime]\npolicy = "fifo"\npriority = {place.loop_priority}\n'
+            f"cpus = {cpus}\nlock_memory = true\ngc = true\nkernel_workers = true\n"
+            "threads = true\n")
+
+
+def _write_config(out: Path, link: str, cal: Path, sync_hz: float, place: Placement | None,
                   degraded: str = "stop") -> Path:
     cfg = out / "daemon.toml"
     silent = max(1, min(20, int(0.045 * sync_hz)))  # below the boards' 50 ms watchdog
@@ -145,9 +163,7 @@ def _write_config(out: Path, link: str, cal: Path, sync_hz: float, realtime: boo
         f"socket = {json.dumps(str(out / 'daemon.sock'))}\n\n"
         "[telemetry]\n"
         f"directory = {json.dumps(str(out / 'telemetry'))}\n"
-        + ('\n[realtime]\npolicy = "fifo"\npriority = 20\nlock_memory = true\ngc = true\n'
-           'kernel_workers = true\n'
-           if realtime else ""))
+        + _realtime_section(place))
     return cfg
 
 
@@ -322,9 +338,10 @@ def _module(args: argparse.Namespace, out: Path) -> tuple[subprocess.Popen[str] 
         faults = f"&faults={args.faults}" if args.faults else ""
         kind = "&link=classic" if args.link == "can" else ""
         return None, f"emu://?seed={args.seed}&sync_hz={args.sync_hz:g}{kind}{faults}"
+    place = _placement(args)
     emu, info = start_emulator(args.seed, truth, out / "emulate.log", sync_hz=args.sync_hz,
                                extra=(["--faults", args.faults] if args.faults else [])
-                               + _realtime_flag(args),
+                               + (place.emulator_args() if place is not None else []),
                                link="slcan" if args.link == "can" else "serial")
     _say(args, f"emulator: seed {args.seed}, {info['boards']} boards x {info['axes']} axes, "
                f"real time, SYNC {info.get('sync_hz', 1000):g} Hz, on {info['link']}")
@@ -355,8 +372,7 @@ def _shapes(args: argparse.Namespace, client: Any, faults: list[str]) -> list[di
 def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
            summary: dict[str, Any]) -> list[dict[str, Any]]:
     """The daemon on ``cal``: enable, the shapes, e-stop; its figures into ``summary``."""
-    cfg = _write_config(out, link, cal, args.sync_hz, bool(_realtime_flag(args)),
-                        args.degraded)
+    cfg = _write_config(out, link, cal, args.sync_hz, _placement(args), args.degraded)
     log = out / "daemon.log"
     faults: list[str] = summary["faults"]
     results: list[dict[str, Any]] = []
@@ -517,6 +533,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-realtime", action="store_true",
                         help="do not ask for SCHED_FIFO (by default the emulator, the "
                              "calibration and the daemon ask; a refusal is one warning line)")
+    parser.add_argument("--no-pin", dest="pin", action="store_false",
+                        help="real time without pinning (by default the emulator runs on "
+                             "the first CPU one priority above the daemon, which runs on "
+                             "the last)")
     parser.add_argument("--faults", metavar="SPEC",
                         help="inject emulator faults (as `fo emulate --faults`), e.g. "
                              "'silence=3@2-9': see how a fault is reported")

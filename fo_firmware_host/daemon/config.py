@@ -25,7 +25,7 @@ naming the file and the key::
     [telemetry]   enabled = true, directory = "telemetry", chunk_cycles = 60000,
                   max_bytes = 2_000_000_000, queue_cycles = 16384
     [realtime]    policy = "" | "fifo" | "rr", priority = 20, cpus = [],
-                  lock_memory = false, gc = false, kernel_workers = false
+                  lock_memory = false, gc = false, kernel_workers = false, threads = false
                   (opt-in; refusals are warnings)
     [tap]         socket = "" (tap.sock beside the API socket), log = "" | "frames.log" |
                   "frames.blf", log_max_bytes = 50_000_000, queue_frames = 65536
@@ -47,7 +47,13 @@ from typing import Any
 from fo_firmware_host.daemon.paths import default_socket_path
 from fo_firmware_host.daemon.tap import LOG_SUFFIXES
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY
-from fo_firmware_host.realtime import KERNEL_WORKER_PRIORITY, Policy, RealtimeRequest
+from fo_firmware_host.realtime import (
+    KERNEL_WORKER_PRIORITY,
+    OTHER_THREADS_PRIORITY,
+    SWITCH_INTERVAL_S,
+    Policy,
+    RealtimeRequest,
+)
 from protocol.errors import FileFormatError, LinkURLError
 from protocol.link_url import EmuLink, parse_link
 
@@ -216,13 +222,18 @@ class RealtimeSettings:
     """Keep the garbage collector out of the cycle (frozen after start-up, run in the slack)."""
     kernel_workers: bool = False
     """Raise the kernel's tty-delivering workers to SCHED_FIFO while the daemon runs."""
+    threads: bool = False
+    """The daemon's other threads (they share the loop's GIL) at SCHED_FIFO 1, and a short
+    GIL switch interval."""
 
     def request(self) -> RealtimeRequest:
         """What to ask the system for."""
         return RealtimeRequest(policy=self.policy, priority=self.priority, cpus=self.cpus,
                                lock_memory=self.lock_memory, freeze_gc=self.gc,
                                kernel_workers=KERNEL_WORKER_PRIORITY
-                               if self.kernel_workers else None)
+                               if self.kernel_workers else None,
+                               other_threads=OTHER_THREADS_PRIORITY if self.threads else None,
+                               switch_interval_s=SWITCH_INTERVAL_S if self.threads else None)
 
 
 @dataclass(frozen=True)
@@ -527,7 +538,8 @@ def _realtime(sec: _Section) -> RealtimeSettings:
             raise sec.error("cpus", f"must be a list of CPU numbers like [1], got {raw!r}")
         cpus = tuple(sorted(set(raw))) or None
     out = RealtimeSettings(policy, priority, cpus, sec.boolean("lock_memory", False),
-                           sec.boolean("gc", False), sec.boolean("kernel_workers", False))
+                           sec.boolean("gc", False), sec.boolean("kernel_workers", False),
+                           sec.boolean("threads", False))
     sec.done()
     return out
 

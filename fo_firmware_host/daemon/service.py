@@ -197,8 +197,9 @@ class Daemon:
         grant = apply_realtime(self.realtime, gc_guard=self.gc)
         for line in grant.refused:
             log.warning("realtime: %s", line)
-        log.info("realtime: scheduler %s, cpus %s, memory locked %s, gc frozen %s",
-                 grant.scheduler, grant.cpus, grant.memory_locked, grant.gc_frozen)
+        log.info("realtime: scheduler %s, cpus %s, memory locked %s, gc frozen %s, other "
+                 "threads %s", grant.scheduler, grant.cpus, grant.memory_locked,
+                 grant.gc_frozen, grant.other_threads)
         self.realtime_grant = grant
 
     # ------------------------------------------------------------------ run

@@ -12,11 +12,14 @@ from pathlib import Path
 
 import pytest
 
+from fo_firmware_host.daemon.config import RealtimeSettings
 from fo_firmware_host.realtime import (
+    OTHER_THREADS_PRIORITY,
     GcGuard,
     RealtimeRequest,
     add_arguments,
     apply_realtime,
+    placement,
     request_from_args,
 )
 
@@ -87,6 +90,60 @@ def test_arguments(argv: list[str], policy: str | None, cpus: tuple[int, ...] | 
     assert request.policy == policy and request.cpus == cpus
     assert request.lock_memory == (policy is not None)
     assert (request.kernel_workers is not None) == (policy is not None)
+    assert (request.other_threads is not None) == (policy is not None)
+    assert (request.switch_interval_s is not None) == (policy is not None)
+
+
+def test_config_threads_key_asks_for_the_other_threads() -> None:
+    assert RealtimeSettings().request().other_threads is None
+    request = RealtimeSettings(policy="fifo", threads=True).request()
+    assert request.other_threads == OTHER_THREADS_PRIORITY
+    assert request.switch_interval_s is not None and request.switch_interval_s < 0.005
+
+
+def test_other_threads_share_the_gil_so_they_go_real_time_too() -> None:
+    """In a child: a thread started before the set-up is SCHED_FIFO 3 after it, the caller
+    keeps its own policy, the switch interval is the one asked for (or one refusal line)."""
+    code = (
+        "import json, os, sys, threading\n"
+        "from fo_firmware_host.realtime import RealtimeRequest, apply_realtime\n"
+        "ev = threading.Event()\n"
+        "t = threading.Thread(target=ev.wait, daemon=True)\n"
+        "t.start()\n"
+        "g = apply_realtime(RealtimeRequest(other_threads=3, switch_interval_s=0.0002))\n"
+        "print(json.dumps({'grant': g.as_dict(), 'me': os.sched_getscheduler(0),"
+        " 'other': os.sched_getscheduler(t.native_id),"
+        " 'other_prio': os.sched_getparam(t.native_id).sched_priority,"
+        " 'switch': sys.getswitchinterval()}))\n"
+        "ev.set()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30, check=True)
+    report = json.loads(out.stdout)
+    grant = report["grant"]
+    assert report["switch"] == pytest.approx(0.0002)
+    assert grant["switch_interval_s"] == pytest.approx(0.0002)
+    assert report["me"] == os.SCHED_OTHER
+    if grant["other_threads"] is None:
+        assert len(grant["refused"]) == 1 and "other threads" in grant["refused"][0]
+        return
+    assert grant["other_threads"] == "fifo:3 (1 threads)"
+    assert report["other"] == os.SCHED_FIFO and report["other_prio"] == 3
+
+
+def test_placement_gives_the_emulator_a_cpu_and_a_priority_above_the_loop() -> None:
+    cpus = sorted(os.sched_getaffinity(0))
+    place = placement(20)
+    assert (place.emulator_priority, place.loop_priority) == (21, 20)
+    if len(cpus) >= 2:
+        assert place.emulator_cpus == (cpus[0],) and place.loop_cpus == (cpus[-1],)
+        assert place.emulator_args() == ["--realtime", "--rt-priority", "21",
+                                         "--cpus", str(cpus[0])]
+    else:
+        assert place.emulator_cpus is None and place.loop_cpus is None
+    loose = placement(20, pin=False)
+    assert loose.loop_cpus is None and loose.loop_args() == ["--realtime", "--rt-priority", "20"]
+    json.dumps(place.as_dict(), allow_nan=False)
 
 
 def test_no_kernel_workers_flag() -> None:
