@@ -78,7 +78,7 @@ TARGET_LATENCY_P99_US = 300.0
 HOG = "while True: pass"
 
 
-def _start_hog() -> subprocess.Popen[bytes]:
+def start_hog() -> subprocess.Popen[bytes]:
     """One CPU-bound process at normal priority (dies with this one)."""
     return subprocess.Popen([sys.executable, "-c", HOG], preexec_fn=die_with_parent)
 
@@ -293,7 +293,7 @@ def main() -> int:
     load0 = os.getloadavg()
     place = placement(pin=args.pin) if args.realtime else None
     emu_realtime = place is not None and _emulator_has_realtime()
-    hog = _start_hog() if args.hog else None
+    hog = start_hog() if args.hog else None
     try:
         with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
             tmp = Path(tmpdir)

@@ -8,7 +8,11 @@ asks Linux for ``PR_SET_PDEATHSIG`` = SIGKILL (and exits at once if the
 daemon is already gone), so a SIGKILL of the daemon leaves no process
 behind; the multiprocessing resource tracker exits once its last writer is
 gone. The loop never waits for a worker: :class:`LiveShape` submits a job
-when one is due and takes the answer on a later cycle.
+when one is due and takes the answer on a later cycle. Workers run at
+:data:`WORKER_NICE` (what any user may ask for): without real-time scheduling
+the loop shares the CPUs with them by weight, and a live shape takes 10-30 ms
+of CPU 25 times a second (a quarter to three quarters of a core), so at the
+same nice level they would take the loop's share whenever the CPUs are busy.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ log = logging.getLogger("fo.daemon")
 
 FloatArray = NDArray[np.float64]
 _PR_SET_PDEATHSIG = 1
+WORKER_NICE = 10
+"""Niceness added to the worker processes (background work beside the loop)."""
 
 
 def die_with_parent() -> None:
@@ -48,6 +54,7 @@ def die_with_parent() -> None:
 
 def _init_worker(parent: int) -> None:
     die_with_parent()
+    os.nice(WORKER_NICE)
     # A worker never spends minutes of CPU beside the loop building the compiled solver:
     # it uses the cache when present, else casadi's VM (docs/kinematics.md, "Instant start").
     os.environ["FO_NO_BUILD"] = "1"
@@ -160,4 +167,5 @@ class Resolver:
             self.pool = None
 
 
-__all__ = ["LiveShape", "Resolver", "die_with_parent", "start_pool", "started_pool"]
+__all__ = ["WORKER_NICE", "LiveShape", "Resolver", "die_with_parent", "start_pool",
+           "started_pool"]
