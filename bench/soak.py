@@ -286,12 +286,15 @@ def main() -> int:
                    help="a CPU-bound process at normal priority for the whole soak")
     p.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO, memory lock and GC set-up for the daemon and the emulator")
+    p.add_argument("--rt-priority", type=int, default=20,
+                   help="with --realtime: the loop's SCHED_FIFO priority (the emulator's is one "
+                        "above; default 20)")
     p.add_argument("--no-pin", dest="pin", action="store_false",
                    help="with --realtime: leave the emulator and the daemon unpinned")
     p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     args = p.parse_args()
     load0 = os.getloadavg()
-    place = placement(pin=args.pin) if args.realtime else None
+    place = placement(args.rt_priority, pin=args.pin) if args.realtime else None
     emu_realtime = place is not None and _emulator_has_realtime()
     hog = start_hog() if args.hog else None
     try:
