@@ -155,13 +155,17 @@ def test_no_kernel_workers_flag() -> None:
 
 def test_kernel_workers_raised_while_the_process_runs_and_put_back_at_exit() -> None:
     """A child raises the kernel's kworker/u* threads to SCHED_FIFO 1 and exits; they are
-    SCHED_FIFO while it runs and back to normal scheduling after (or refused, one line)."""
+    SCHED_FIFO while it runs and the ones it raised are back to normal scheduling after (or
+    refused, one line). Workers another real-time process raised are not the child's to
+    put back (a shared machine)."""
     code = (
         "import json, os, sys\n"
-        "from fo_firmware_host.realtime import RealtimeRequest, _unbound_workers, apply_realtime\n"
+        "from fo_firmware_host.realtime import (KernelWorkers, RealtimeRequest,"
+        " _unbound_workers, apply_realtime)\n"
         "g = apply_realtime(RealtimeRequest(kernel_workers=1))\n"
         "tids = _unbound_workers()\n"
         "print(json.dumps({'grant': g.as_dict(), 'tids': tids,"
+        " 'raised': sorted(KernelWorkers._raised),"
         " 'fifo': [os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids]}))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
@@ -172,13 +176,14 @@ def test_kernel_workers_raised_while_the_process_runs_and_put_back_at_exit() -> 
         assert len(grant["refused"]) == 1 and "kernel tty workers" in grant["refused"][0]
         return
     assert report["tids"] and all(report["fifo"])
+    assert set(report["raised"]) <= set(report["tids"])
     still_there = []
-    for tid in report["tids"]:
+    for tid in report["raised"]:
         try:
             still_there.append(os.sched_getscheduler(tid))
         except ProcessLookupError:
             continue
-    assert still_there and all(policy != os.SCHED_FIFO for policy in still_there)
+    assert all(policy != os.SCHED_FIFO for policy in still_there)
 
 
 @pytest.mark.parametrize("argv", [["--rt-priority", "0"], ["--rt-priority", "x"],
