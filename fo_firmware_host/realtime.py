@@ -48,7 +48,9 @@ import argparse
 import atexit
 import contextlib
 import ctypes
+import fcntl
 import gc
+import json
 import os
 import sys
 import threading
@@ -216,16 +218,23 @@ def _raise_other_threads(priority: int) -> int:
 
 
 class KernelWorkers:
-    """The kernel's unbound workqueue threads (``kworker/u*``) at SCHED_FIFO, process-wide.
+    """The kernel's unbound workqueue threads (``kworker/u*``) at SCHED_FIFO, machine-wide.
 
     :meth:`start` raises the ones running now (raising ``OSError`` when the first is
     refused, e.g. without CAP_SYS_NICE) and starts a thread (at normal priority, or
     SCHED_FIFO ``thread_priority``: it shares the caller's GIL) that raises new ones
-    every :attr:`RESCAN_S`; at exit the raised ones still at that priority go back to
-    SCHED_OTHER.
+    every :attr:`RESCAN_S`. The workers are one machine-wide setting shared by every
+    real-time process (the emulator and the daemon both ask), so the processes that
+    hold it are listed in :attr:`HOLDERS` with the workers they raised: at exit a
+    process leaves the list, and the last live one puts every listed worker back to
+    SCHED_OTHER. (Before, each put back its own at exit and left the others' loop
+    with normal-priority tty delivery until their next rescan: watched during a
+    soak on a shared machine, 0.4-1.2 s windows with 4-5 of the workers back at
+    normal priority.)
     """
 
     RESCAN_S = 2.0
+    HOLDERS = "/dev/shm/fo-kernel-workers.json"
     _KTHREADD_CHILDREN = "/proc/2/task/2/children"
     _lock: ClassVar[threading.Lock] = threading.Lock()
     _priority: ClassVar[int | None] = None
@@ -233,11 +242,13 @@ class KernelWorkers:
 
     @classmethod
     def start(cls, priority: int, thread_priority: int | None = None) -> int:
-        """Raise the workers to ``priority`` (once per process); how many run raised."""
+        """Raise the workers to ``priority`` (once per process); how many this process
+        raised."""
         with cls._lock:
             if cls._priority is None:
                 cls._raise(priority, strict=True)
                 cls._priority = priority
+                cls._share(add=True)
                 threading.Thread(target=cls._rescan, args=(thread_priority,),
                                  name="kernel-workers", daemon=True).start()
                 atexit.register(cls.restore)
@@ -245,14 +256,46 @@ class KernelWorkers:
 
     @classmethod
     def restore(cls) -> None:
-        """Put the workers this process raised back to normal scheduling."""
+        """Leave the holders; the last one puts the listed workers back to normal
+        scheduling."""
         with cls._lock:
-            for tid in cls._raised:
-                with contextlib.suppress(OSError):
-                    if os.sched_getscheduler(tid) == _POLICIES["fifo"]:
-                        os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            if cls._priority is None:
+                return
+            others, listed = cls._share(add=False)
+            if not others:
+                for tid in listed | cls._raised:
+                    with contextlib.suppress(OSError):
+                        if os.sched_getscheduler(tid) == _POLICIES["fifo"]:
+                            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
             cls._raised.clear()
             cls._priority = None
+
+    @classmethod
+    def _share(cls, *, add: bool) -> tuple[set[int], set[int]]:
+        """Under the holders file's lock: this process in (``add``) or out, dead holders
+        pruned, this process's raised workers listed; (the other live holders, the
+        listed workers). Without the file: (none, none)."""
+        try:
+            fd = os.open(cls.HOLDERS, os.O_RDWR | os.O_CREAT, 0o600)
+        except OSError:
+            return set(), set()
+        with os.fdopen(fd, "r+") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)  # released when the file closes
+            try:
+                state = json.loads(f.read() or "{}")
+                holders = {int(p) for p in state.get("holders", [])}
+                listed = {int(t) for t in state.get("raised", [])}
+            except (ValueError, TypeError, AttributeError):
+                holders, listed = set(), set()
+            me = os.getpid()
+            others = {p for p in holders if p != me and _alive(p)}
+            listed |= cls._raised
+            mine = {me} if add else set()
+            f.seek(0)
+            f.truncate()
+            f.write(json.dumps({"holders": sorted(others | mine),
+                                "raised": sorted(listed) if others or add else []}))
+        return others, listed
 
     @classmethod
     def _raise(cls, priority: int, *, strict: bool = False) -> None:
@@ -280,7 +323,20 @@ class KernelWorkers:
             with cls._lock:
                 if cls._priority is None:
                     return
+                before = len(cls._raised)
                 cls._raise(cls._priority)
+                if len(cls._raised) > before:
+                    cls._share(add=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _unbound_workers() -> list[int]:

@@ -153,23 +153,39 @@ def test_no_kernel_workers_flag() -> None:
     assert request.policy == "fifo" and request.kernel_workers is None
 
 
-def test_kernel_workers_raised_while_the_process_runs_and_put_back_at_exit() -> None:
+_HOLDER = (
+    "import json, os, sys\n"
+    "from fo_firmware_host.realtime import (KernelWorkers, RealtimeRequest,"
+    " _unbound_workers, apply_realtime)\n"
+    "KernelWorkers.HOLDERS = sys.argv[1]\n"
+    "g = apply_realtime(RealtimeRequest(kernel_workers=1))\n"
+    "tids = _unbound_workers()\n"
+    "print(json.dumps({'grant': g.as_dict(), 'tids': tids,"
+    " 'raised': sorted(KernelWorkers._raised),"
+    " 'fifo': [os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids]}), flush=True)\n"
+    "sys.stdin.readline()\n"
+)
+
+
+def _fifo_now(tids: list[int]) -> list[bool]:
+    out = []
+    for tid in tids:
+        try:
+            out.append(os.sched_getscheduler(tid) == os.SCHED_FIFO)
+        except ProcessLookupError:
+            continue
+    return out
+
+
+def test_kernel_workers_raised_while_the_process_runs_and_put_back_at_exit(tmp_path: Path
+                                                                          ) -> None:
     """A child raises the kernel's kworker/u* threads to SCHED_FIFO 1 and exits; they are
     SCHED_FIFO while it runs and the ones it raised are back to normal scheduling after (or
     refused, one line). Workers another real-time process raised are not the child's to
     put back (a shared machine)."""
-    code = (
-        "import json, os, sys\n"
-        "from fo_firmware_host.realtime import (KernelWorkers, RealtimeRequest,"
-        " _unbound_workers, apply_realtime)\n"
-        "g = apply_realtime(RealtimeRequest(kernel_workers=1))\n"
-        "tids = _unbound_workers()\n"
-        "print(json.dumps({'grant': g.as_dict(), 'tids': tids,"
-        " 'raised': sorted(KernelWorkers._raised),"
-        " 'fifo': [os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids]}))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                         text=True, timeout=30, check=True)
+    out = subprocess.run([sys.executable, "-c", _HOLDER, str(tmp_path / "holders.json")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=30, check=True,
+                         input="\n")
     report = json.loads(out.stdout)
     grant = report["grant"]
     if grant["kernel_workers"] is None:
@@ -177,13 +193,44 @@ def test_kernel_workers_raised_while_the_process_runs_and_put_back_at_exit() -> 
         return
     assert report["tids"] and all(report["fifo"])
     assert set(report["raised"]) <= set(report["tids"])
-    still_there = []
-    for tid in report["raised"]:
-        try:
-            still_there.append(os.sched_getscheduler(tid))
-        except ProcessLookupError:
-            continue
-    assert all(policy != os.SCHED_FIFO for policy in still_there)
+    assert not any(_fifo_now(report["raised"]))
+
+
+def test_kernel_workers_stay_raised_until_the_last_holder_exits(tmp_path: Path) -> None:
+    """Two real-time processes (the emulator, then the daemon): when the one that raised
+    the workers exits first they stay raised for the other; the last one out puts back
+    every worker either raised."""
+    holders = str(tmp_path / "holders.json")
+    procs = [subprocess.Popen([sys.executable, "-c", _HOLDER, holders], cwd=ROOT,
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    try:
+        reports = []
+        for proc in procs:  # one after the other: the first raises, the second finds them
+            assert proc.stdout is not None
+            reports.append(json.loads(proc.stdout.readline()))
+        if reports[0]["grant"]["kernel_workers"] is None:
+            pytest.skip("kernel workers refused: " + "; ".join(reports[0]["grant"]["refused"]))
+        raised = sorted(set(reports[0]["raised"]) | set(reports[1]["raised"]))
+        if not raised:
+            pytest.skip("every worker was SCHED_FIFO already (another real-time process)")
+        first, second = procs
+        assert first.stdin is not None and second.stdin is not None
+        first.stdin.write("\n")
+        first.stdin.flush()
+        assert first.wait(timeout=30) == 0
+        assert all(_fifo_now(raised))  # the raiser left: the second still holds them
+        assert json.loads(Path(holders).read_text())["holders"] == [second.pid]
+        second.stdin.write("\n")
+        second.stdin.flush()
+        assert second.wait(timeout=30) == 0
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert not any(_fifo_now(raised))
+    assert json.loads(Path(holders).read_text()) == {"holders": [], "raised": []}
 
 
 @pytest.mark.parametrize("argv", [["--rt-priority", "0"], ["--rt-priority", "x"],
