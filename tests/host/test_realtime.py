@@ -12,11 +12,14 @@ from pathlib import Path
 
 import pytest
 
+from fo_firmware_host.daemon.config import RealtimeSettings
 from fo_firmware_host.realtime import (
+    OTHER_THREADS_PRIORITY,
     GcGuard,
     RealtimeRequest,
     add_arguments,
     apply_realtime,
+    placement,
     request_from_args,
 )
 
@@ -87,6 +90,60 @@ def test_arguments(argv: list[str], policy: str | None, cpus: tuple[int, ...] | 
     assert request.policy == policy and request.cpus == cpus
     assert request.lock_memory == (policy is not None)
     assert (request.kernel_workers is not None) == (policy is not None)
+    assert (request.other_threads is not None) == (policy is not None)
+    assert (request.switch_interval_s is not None) == (policy is not None)
+
+
+def test_config_threads_key_asks_for_the_other_threads() -> None:
+    assert RealtimeSettings().request().other_threads is None
+    request = RealtimeSettings(policy="fifo", threads=True).request()
+    assert request.other_threads == OTHER_THREADS_PRIORITY
+    assert request.switch_interval_s is not None and request.switch_interval_s < 0.005
+
+
+def test_other_threads_share_the_gil_so_they_go_real_time_too() -> None:
+    """In a child: a thread started before the set-up is SCHED_FIFO 3 after it, the caller
+    keeps its own policy, the switch interval is the one asked for (or one refusal line)."""
+    code = (
+        "import json, os, sys, threading\n"
+        "from fo_firmware_host.realtime import RealtimeRequest, apply_realtime\n"
+        "ev = threading.Event()\n"
+        "t = threading.Thread(target=ev.wait, daemon=True)\n"
+        "t.start()\n"
+        "g = apply_realtime(RealtimeRequest(other_threads=3, switch_interval_s=0.0002))\n"
+        "print(json.dumps({'grant': g.as_dict(), 'me': os.sched_getscheduler(0),"
+        " 'other': os.sched_getscheduler(t.native_id),"
+        " 'other_prio': os.sched_getparam(t.native_id).sched_priority,"
+        " 'switch': sys.getswitchinterval()}))\n"
+        "ev.set()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30, check=True)
+    report = json.loads(out.stdout)
+    grant = report["grant"]
+    assert report["switch"] == pytest.approx(0.0002)
+    assert grant["switch_interval_s"] == pytest.approx(0.0002)
+    assert report["me"] == os.SCHED_OTHER
+    if grant["other_threads"] is None:
+        assert len(grant["refused"]) == 1 and "other threads" in grant["refused"][0]
+        return
+    assert grant["other_threads"] == "fifo:3 (1 threads)"
+    assert report["other"] == os.SCHED_FIFO and report["other_prio"] == 3
+
+
+def test_placement_gives_the_emulator_a_cpu_and_a_priority_above_the_loop() -> None:
+    cpus = sorted(os.sched_getaffinity(0))
+    place = placement(20)
+    assert (place.emulator_priority, place.loop_priority) == (21, 20)
+    if len(cpus) >= 2:
+        assert place.emulator_cpus == (cpus[0],) and place.loop_cpus == (cpus[-1],)
+        assert place.emulator_args() == ["--realtime", "--rt-priority", "21",
+                                         "--cpus", str(cpus[0])]
+    else:
+        assert place.emulator_cpus is None and place.loop_cpus is None
+    loose = placement(20, pin=False)
+    assert loose.loop_cpus is None and loose.loop_args() == ["--realtime", "--rt-priority", "20"]
+    json.dumps(place.as_dict(), allow_nan=False)
 
 
 def test_no_kernel_workers_flag() -> None:
@@ -96,32 +153,84 @@ def test_no_kernel_workers_flag() -> None:
     assert request.policy == "fifo" and request.kernel_workers is None
 
 
-def test_kernel_workers_raised_while_the_process_runs_and_put_back_at_exit() -> None:
+_HOLDER = (
+    "import json, os, sys\n"
+    "from fo_firmware_host.realtime import (KernelWorkers, RealtimeRequest,"
+    " _unbound_workers, apply_realtime)\n"
+    "KernelWorkers.HOLDERS = sys.argv[1]\n"
+    "g = apply_realtime(RealtimeRequest(kernel_workers=1))\n"
+    "tids = _unbound_workers()\n"
+    "print(json.dumps({'grant': g.as_dict(), 'tids': tids,"
+    " 'raised': sorted(KernelWorkers._raised),"
+    " 'fifo': [os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids]}), flush=True)\n"
+    "sys.stdin.readline()\n"
+)
+
+
+def _fifo_now(tids: list[int]) -> list[bool]:
+    out = []
+    for tid in tids:
+        try:
+            out.append(os.sched_getscheduler(tid) == os.SCHED_FIFO)
+        except ProcessLookupError:
+            continue
+    return out
+
+
+def test_kernel_workers_raised_while_the_process_runs_and_put_back_at_exit(tmp_path: Path
+                                                                          ) -> None:
     """A child raises the kernel's kworker/u* threads to SCHED_FIFO 1 and exits; they are
-    SCHED_FIFO while it runs and back to normal scheduling after (or refused, one line)."""
-    code = (
-        "import json, os, sys\n"
-        "from fo_firmware_host.realtime import RealtimeRequest, _unbound_workers, apply_realtime\n"
-        "g = apply_realtime(RealtimeRequest(kernel_workers=1))\n"
-        "tids = _unbound_workers()\n"
-        "print(json.dumps({'grant': g.as_dict(), 'tids': tids,"
-        " 'fifo': [os.sched_getscheduler(t) == os.SCHED_FIFO for t in tids]}))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                         text=True, timeout=30, check=True)
+    SCHED_FIFO while it runs and the ones it raised are back to normal scheduling after (or
+    refused, one line). Workers another real-time process raised are not the child's to
+    put back (a shared machine)."""
+    out = subprocess.run([sys.executable, "-c", _HOLDER, str(tmp_path / "holders.json")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=30, check=True,
+                         input="\n")
     report = json.loads(out.stdout)
     grant = report["grant"]
     if grant["kernel_workers"] is None:
         assert len(grant["refused"]) == 1 and "kernel tty workers" in grant["refused"][0]
         return
     assert report["tids"] and all(report["fifo"])
-    still_there = []
-    for tid in report["tids"]:
-        try:
-            still_there.append(os.sched_getscheduler(tid))
-        except ProcessLookupError:
-            continue
-    assert still_there and all(policy != os.SCHED_FIFO for policy in still_there)
+    assert set(report["raised"]) <= set(report["tids"])
+    assert not any(_fifo_now(report["raised"]))
+
+
+def test_kernel_workers_stay_raised_until_the_last_holder_exits(tmp_path: Path) -> None:
+    """Two real-time processes (the emulator, then the daemon): when the one that raised
+    the workers exits first they stay raised for the other; the last one out puts back
+    every worker either raised."""
+    holders = str(tmp_path / "holders.json")
+    procs = [subprocess.Popen([sys.executable, "-c", _HOLDER, holders], cwd=ROOT,
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    try:
+        reports = []
+        for proc in procs:  # one after the other: the first raises, the second finds them
+            assert proc.stdout is not None
+            reports.append(json.loads(proc.stdout.readline()))
+        if reports[0]["grant"]["kernel_workers"] is None:
+            pytest.skip("kernel workers refused: " + "; ".join(reports[0]["grant"]["refused"]))
+        raised = sorted(set(reports[0]["raised"]) | set(reports[1]["raised"]))
+        if not raised:
+            pytest.skip("every worker was SCHED_FIFO already (another real-time process)")
+        first, second = procs
+        assert first.stdin is not None and second.stdin is not None
+        first.stdin.write("\n")
+        first.stdin.flush()
+        assert first.wait(timeout=30) == 0
+        assert all(_fifo_now(raised))  # the raiser left: the second still holds them
+        assert json.loads(Path(holders).read_text())["holders"] == [second.pid]
+        second.stdin.write("\n")
+        second.stdin.flush()
+        assert second.wait(timeout=30) == 0
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert not any(_fifo_now(raised))
+    assert json.loads(Path(holders).read_text()) == {"holders": [], "raised": []}
 
 
 @pytest.mark.parametrize("argv", [["--rt-priority", "0"], ["--rt-priority", "x"],
