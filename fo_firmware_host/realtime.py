@@ -340,17 +340,29 @@ def _alive(pid: int) -> bool:
 
 
 def _unbound_workers() -> list[int]:
+    """The kernel's ``kworker/u*`` threads; a thread's name is read once (names are cached
+    per thread id, so a rescan reads one file when no worker was started since)."""
     with open(KernelWorkers._KTHREADD_CHILDREN) as f:
-        children = f.read().split()
+        children = [int(pid) for pid in f.read().split()]
+    names = _KTHREAD_NAMES
     out = []
     for pid in children:
-        try:
-            with open(f"/proc/{pid}/comm") as f:
-                if f.read().startswith("kworker/u"):
-                    out.append(int(pid))
-        except OSError:
-            continue
+        name = names.get(pid)
+        if name is None:
+            try:
+                with open(f"/proc/{pid}/comm") as f:
+                    name = names[pid] = f.read()
+            except OSError:
+                continue
+        if name.startswith("kworker/u"):
+            out.append(pid)
+    for gone in names.keys() - set(children):
+        del names[gone]
     return out
+
+
+#: kernel thread id -> its name as last read (a worker keeps its ``kworker/u`` prefix).
+_KTHREAD_NAMES: dict[int, str] = {}
 
 
 @dataclass(frozen=True)
