@@ -102,6 +102,10 @@ _ENCODE_MOTOR = codec.encoder(FeedbackMotor)
 _ENCODE_CURRENT = codec.encoder(FeedbackCurrent)
 _FEEDBACK_LAYOUT = codec.LAYOUTS[Feedback]
 _FEEDBACK_HEAD = _FEEDBACK_LAYOUT.head.pack  # (sync, axis count)
+_COMMAND_LAYOUT = codec.LAYOUTS[Command]
+assert tuple(dict(_COMMAND_LAYOUT.axes_fields)) == ("modes", "setpoints"), "Command changed"
+#: the codec's scaling of a raw setpoint (the same products as ``codec.decode``)
+_SETPOINT_SCALE = float(dict(_COMMAND_LAYOUT.axes_fields)["setpoints"].scale).__mul__
 #: parameters that may change only outside OPERATIONAL.
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider", "store_parameters"})
 #: what ``store_parameters`` keeps across a reset (the board's flash in real firmware).
@@ -178,7 +182,11 @@ class BoardFirmware:
         self.identity = identity
         self.node = identity.node
         self._feedback_id = Feedback.FUNCTION << 7 | identity.node
-        self.n_axes = identity.axis_count
+        self.n_axes = n = identity.axis_count
+        # a Command record for this board: (seq, axis count), modes, setpoints
+        self._command_size = _COMMAND_LAYOUT.size(n)
+        self._command_axes = _COMMAND_LAYOUT.axes_struct(n)
+        self._command_modes = slice(_COMMAND_LAYOUT.head.size, _COMMAND_LAYOUT.head.size + n)
         self.state = BoardState.BOOTING
         self.fault_word = 0
         self.powered = False
@@ -188,7 +196,6 @@ class BoardFirmware:
         self._last_command_at = 0.0
         self._cmd_seq: int | None = None
         self._brown_out = False
-        n = self.n_axes
         #: the currents the power stage drives (A); the module may pass a view of its array.
         self.drive = drive if drive is not None else np.zeros(n)
         self.modes: list[int] = [_OFF] * n
@@ -377,6 +384,20 @@ class BoardFirmware:
         if isinstance(message, ParamWrite):
             return [self._write(message.index, message.axis, message.value)]
         return []
+
+    def command_record(self, data: bytes, now: float) -> list[Message] | None:
+        """``handle`` of this board's ``Command`` record ``data`` in the steady case (the
+        board operational, the record well formed and the modes those in force): the same
+        answers and state without a message object. None when it is not that case: decode
+        the record and ``handle`` it (the module's hot path, once per board and cycle)."""
+        if len(data) != self._command_size or data[self._command_modes] != bytes(self.modes) \
+                or self.state is not _OPERATIONAL or not self.powered:
+            return None
+        seq, count = _COMMAND_LAYOUT.head.unpack_from(data)
+        if count != self.n_axes:
+            return None
+        raw = self._command_axes.unpack_from(data, _COMMAND_LAYOUT.head.size)
+        return self._command(seq, None, tuple(map(_SETPOINT_SCALE, raw[count:])), now)
 
     def _clear_fault(self, now: float) -> list[Message]:
         self.fault_word = 0

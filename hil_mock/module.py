@@ -48,7 +48,7 @@ from hil_mock.plant_params import PlantParams, load_plant
 from protocol import codec
 from protocol.errors import RemoteProtocolError
 from protocol.ids import Record
-from protocol.schema import Message, Sync
+from protocol.schema import Command, Message, Sync
 
 #: a link-level fault hook: given a frame, when it is ready and its direction, return
 #: the (ready time, record) pairs that really go on the wire (none = dropped).
@@ -149,6 +149,7 @@ class MotorModule:
         self._sync_k = 1
         self._next_sync = self._sync_period if self._sync_period else _NEVER
         self._by_node = {board.node: board for board in self.boards}
+        self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
         self._sync_counter = 0
@@ -352,6 +353,13 @@ class MotorModule:
             self._boards_hear(record, when)
 
     def _boards_hear(self, record: Record, now: float) -> None:
+        board = self._by_command_id.get(record.can_id)
+        if board is not None:  # a command: the board's fast path takes the steady case
+            out = board.command_record(record.data, now)
+            if out is not None:
+                if out:
+                    self._emit(out, now + self.config.firmware_latency_s)
+                return
         try:
             message = codec.decode(record)
         except RemoteProtocolError:
