@@ -95,13 +95,14 @@ STUCK_SHARE = 0.8
 STUCK_SWING_A = 0.05
 #: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
 _VALID_WORD = bytes(as5040.is_valid(w) for w in range(0x10000))
+#: the same as a numpy table (index it with an array of words).
+VALID_WORDS = np.frombuffer(_VALID_WORD, dtype=np.uint8).astype(bool)
 #: feedback encoders from field values (no message objects): see ``codec.encoder``.
 _ENCODE_FEEDBACK = codec.encoder(Feedback)
 _ENCODE_ANGLES = codec.encoder(FeedbackAngles)
 _ENCODE_MOTOR = codec.encoder(FeedbackMotor)
 _ENCODE_CURRENT = codec.encoder(FeedbackCurrent)
 _FEEDBACK_LAYOUT = codec.LAYOUTS[Feedback]
-_FEEDBACK_HEAD = _FEEDBACK_LAYOUT.head.pack  # (sync, axis count)
 _COMMAND_LAYOUT = codec.LAYOUTS[Command]
 assert tuple(dict(_COMMAND_LAYOUT.axes_fields)) == ("modes", "setpoints"), "Command changed"
 #: the codec's scaling of a raw setpoint (the same products as ``codec.decode``)
@@ -126,14 +127,14 @@ def _wire_readings(motor_counts: list[int], currents: list[float]
 
 
 class FeedbackBlock:
-    """The per-axis bytes of every board's ``Feedback`` at one SYNC, packed with numpy.
+    """The data of every board's ``Feedback`` record at one SYNC, packed with numpy.
 
-    ``pack(words, motor_counts, currents)`` takes the whole module's readings and
-    returns ``boards * stride`` bytes; board ``k``'s slice ``[k*stride:(k+1)*stride]``
-    is what ``codec.encode(Feedback(...))`` puts after its header (the same wrapping,
-    clamping and rounding as :func:`_wire_readings` and the codec), so the boards
-    need not pack their feedback one by one. Field types and scales come from the
-    schema.
+    ``pack(counter, words, motor_counts, currents)`` takes the whole module's readings
+    and returns ``boards * stride`` bytes; board ``k``'s slice ``[k*stride:(k+1)*stride]``
+    is the data of ``codec.encode(Feedback(sync=counter, ...))`` for it (the header, then
+    the per-axis fields with the same wrapping, clamping and rounding as
+    :func:`_wire_readings` and the codec), so the boards need not pack their feedback one
+    by one. Field types and scales come from the schema.
     """
 
     def __init__(self, boards: int, axes: int) -> None:
@@ -141,20 +142,30 @@ class FeedbackBlock:
         assert tuple(fields) == ("words", "motor_counts", "currents"), "Feedback changed"
         sizes = {np.dtype(WIRE_TYPES[w.kind]).itemsize for w in fields.values()}
         assert sizes == {2}, "Feedback fields are no longer 16-bit"
+        assert _FEEDBACK_LAYOUT.head.format == "<BB", "Feedback header changed"
         self._scale = 1.0 / fields["currents"].scale
         # all three fields as int64 rows; the cast to 16 bits wraps (two's complement)
         self._rows = np.empty((3, boards * axes), dtype=np.int64)
         self._by_board = self._rows.reshape(3, boards, axes).transpose(1, 0, 2)
-        self.stride = 3 * axes * 2
+        # a board's record as little-endian 16-bit words: the header (sync counter in the
+        # low byte, axis count in the high one), then its three fields
+        self._out = np.empty((boards, 1 + 3 * axes), dtype="<u2")
+        self._head = self._out[:, 0]
+        self._body = self._out[:, 1:].reshape(boards, 3, axes)
+        assert np.shares_memory(self._body, self._out)
+        self._axis_count = axes << 8
+        self.stride = self._out.itemsize * self._out.shape[1]
 
-    def pack(self, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
+    def pack(self, counter: int, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
              currents: NDArray[np.float64]) -> bytes:
-        """The per-axis feedback bytes of all boards, board after board."""
+        """The feedback data of all boards at SYNC ``counter``, board after board."""
         rows = self._rows
         rows[0] = words
         rows[1] = motor_counts  # wraps to 16 bits in the cast below, like the firmware's
         rows[2] = np.rint(np.minimum(np.maximum(currents, -32.0), 32.0) * self._scale)
-        return self._by_board.astype("<u2").tobytes()
+        self._head[:] = counter | self._axis_count
+        self._body[...] = self._by_board
+        return self._out.tobytes()
 
 
 @dataclass(frozen=True)
@@ -523,21 +534,20 @@ class BoardFirmware:
         motor_counts: list[int],
         currents: list[float],
         now: float,
-        axes_bytes: bytes | None = None,
+        feedback: bytes | None = None,
     ) -> list[Record]:
         """``sample``, encoded: the records of the messages it returns (the same bytes and
         board state), with the feedback packed straight from the readings instead of
         through message objects (the module calls this once per board and SYNC).
-        ``axes_bytes``: this board's slice of :meth:`FeedbackBlock.pack` (full layout)."""
+        ``feedback``: this board's slice of :meth:`FeedbackBlock.pack` (full layout)."""
         if not self._answers_sync():
             return []
         events = self._supervise(words, motor_counts, currents, now)
         out = [codec.encode(m) for m in events] if events else []
         node = self.node
         if not self.identity.classic:
-            if axes_bytes is not None:
-                out.append(Record(self._feedback_id, _FEEDBACK_HEAD(counter, self.n_axes)
-                                  + axes_bytes))
+            if feedback is not None:
+                out.append(Record(self._feedback_id, feedback))
             else:
                 motor16, amps = _wire_readings(motor_counts, currents)
                 out.append(_ENCODE_FEEDBACK(node, counter, words, motor16, amps))
@@ -554,6 +564,21 @@ class BoardFirmware:
         ``slow_divider``-th, staggered by node so that the boards' slow frames fall on
         different SYNCs: ``protocol.schema.slow_due``)."""
         return slow_due(counter, self.node, int(self.board_params["slow_divider"]))
+
+    def quiet_limit(self) -> float:
+        """The smallest current limit of the axes while a SYNC's readings can change nothing
+        on this board but the feedback they give, else -1. That is while it is operational
+        (full layout), with no invalid encoder run and no supervision timer running and its
+        setpoints where they were: then readings with every word valid, the motor counts
+        those of the last SYNC and no current above ``STUCK_SHARE`` of this limit raise
+        nothing and change no state (``_supervise``'s first return). The module's quiet
+        SYNC (``MotorModule._boards_sample``) checks the readings of all boards at once."""
+        setpoints = self.setpoints
+        if self.state is _OPERATIONAL and self.powered and not self._invalid_any \
+                and not self._supervising and setpoints == self._swing_lo \
+                and setpoints == self._swing_hi and not self.identity.classic:
+            return self._limit_min
+        return -1.0
 
     def _answers_sync(self) -> bool:
         state = self.state

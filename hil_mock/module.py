@@ -42,13 +42,19 @@ from pathlib import Path
 import numpy as np
 
 from hil_mock.bus import Bus, Direction, LinkKind, Timing
-from hil_mock.firmware import BoardFirmware, BoardIdentity, FeedbackBlock
+from hil_mock.firmware import (
+    STUCK_SHARE,
+    VALID_WORDS,
+    BoardFirmware,
+    BoardIdentity,
+    FeedbackBlock,
+)
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
 from protocol import codec
 from protocol.errors import RemoteProtocolError
 from protocol.ids import Record
-from protocol.schema import Command, Message, Sync
+from protocol.schema import Command, Feedback, Message, Sync
 
 #: a link-level fault hook: given a frame, when it is ready and its direction, return
 #: the (ready time, record) pairs that really go on the wire (none = dropped).
@@ -152,6 +158,13 @@ class MotorModule:
         self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
+        #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
+        #: block, and the motor counts of the last SYNC if every board sampled them
+        stride = self._feedback_block.stride if self._feedback_block is not None else 0
+        self._feedback_at = [(Feedback.FUNCTION << 7 | board.node,
+                              slice(k * stride, (k + 1) * stride))
+                             for k, board in enumerate(self.boards)]
+        self._last_counts: bytes | None = None
         self._sync_counter = 0
         self._actions: list[_Action] = []
         self._order = itertools.count()
@@ -318,23 +331,50 @@ class MotorModule:
         self.stats.syncs += 1
         sample = self.plant.sample()
         words_a, motor_a, amps_a = sample.as5040_word, sample.motor_counts, sample.current_A
-        words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
+        counts = motor_a.tobytes()
         block = self._feedback_block
-        packed = block.pack(words_a, motor_a, amps_a) if block is not None else None
-        stride = block.stride if block is not None else 0
         ready = now + self.config.firmware_latency_s
+        packed = None
+        if block is not None:
+            packed = block.pack(counter, words_a, motor_a, amps_a)
+            if counts == self._last_counts and self._quiet(words_a, amps_a):
+                self._emit_records([Record(fid, packed[at]) for fid, at in self._feedback_at],
+                                   ready)
+                return
+        words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
+        stride = block.stride if block is not None else 0
         a = self.config.axes
         lo = 0
         at = 0
         out: list[Record] = []
+        answered = True
         for board in self.boards:  # sample_records: sample() already encoded (no objects)
             hi = lo + a
-            out += board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
-                                        packed[at:at + stride] if packed is not None else None)
+            records = board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
+                                           packed[at:at + stride] if packed is not None else None)
+            if records:
+                out += records
+            else:
+                answered = False  # this board did not sample: its last motor counts are older
             lo = hi
             at += stride
+        self._last_counts = counts if answered else None
         if out:
             self._emit_records(out, ready)
+
+    def _quiet(self, words: np.ndarray, amps: np.ndarray) -> bool:
+        """Whether this SYNC's readings change nothing on any board but its feedback (the
+        motor counts already checked equal to those of the last SYNC, which every board
+        sampled): every board's ``quiet_limit`` holds, every word is valid, no current
+        above the stuck share of the smallest limit (a bound for every board's)."""
+        limit = _NEVER
+        for board in self.boards:
+            board_limit = board.quiet_limit()
+            if board_limit < 0.0:
+                return False
+            if board_limit < limit:
+                limit = board_limit
+        return bool(VALID_WORDS[words].all()) and float(np.abs(amps).max()) <= STUCK_SHARE * limit
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance

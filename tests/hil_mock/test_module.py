@@ -14,13 +14,21 @@ from hil_mock.bus import LinkKind
 from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.server import Lockstep, ScriptedHost
 from protocol import codec
+from protocol.ids import Record
 from protocol.schema import (
+    BOARD_AXIS,
     CLASSIC_SYNC_HZ,
+    PARAMETERS,
+    FaultBit,
+    FaultEvent,
     Feedback,
     FeedbackAngles,
     FeedbackMotor,
     Heartbeat,
     Message,
+    Nmt,
+    NmtCommand,
+    ParamRead,
     Sync,
 )
 
@@ -144,3 +152,66 @@ def test_lockstep_is_bit_for_bit_reproducible_across_processes(link: str) -> Non
     first, again, other = run(7, "1"), run(7, "2"), run(8, "1")
     assert len(first) == 64 and first == again
     assert other != first
+
+
+def _fast_path_run(link: LinkKind, fast: bool, monkeypatch: pytest.MonkeyPatch
+                   ) -> tuple[list[tuple[float, int, bytes]], bytes, int]:
+    """A run through steady stretches and changes: constant setpoints until the motors stall
+    at their joint limits (quiet SYNCs), new setpoints (axis 5's motor seized before, so its
+    swing latches MOTOR_STUCK a second later), a parameter read, a duplicate command, a
+    silent host (watchdog fault), a clear and a restart. ``fast=False`` turns
+    both fast paths off (every SYNC and command through the general path)."""
+    module = MotorModule(ModuleConfig(seed=3, link=link))
+    quiet = 0
+    if fast:
+        general = module._quiet
+
+        def counted(words: object, amps: object) -> bool:
+            nonlocal quiet
+            taken = general(words, amps)  # type: ignore[arg-type]
+            quiet += taken
+            return taken
+
+        monkeypatch.setattr(module, "_quiet", counted)
+    else:
+        monkeypatch.setattr(module, "_quiet", lambda words, amps: False)
+        for board in module.boards:
+            monkeypatch.setattr(board, "command_record", lambda data, now: None)
+    module.at(0.6, lambda m: m.plant.stuck_motor(5))
+    host = ScriptedHost(module, 0.3)
+    step = Lockstep(module)
+    frames = list(step.run_until(0.03))
+    host.start()
+    frames += step.step(0.8)
+    host.set_setpoints([0.02 * a - 0.25 for a in range(24)])
+    frames += step.step(1.3)
+    step.send(ParamRead(node=2, index=PARAMETERS[0].index, axis=BOARD_AXIS))
+    step.send(host._cache[host._seq][0])  # board 1 gets its next command twice
+    frames += step.step(0.2)
+    host.answering = False
+    frames += step.step(0.1)
+    step.send(Nmt(node=0, command=NmtCommand.CLEAR_FAULT, target=0))
+    host.answering = True
+    host.start()
+    frames += step.step(0.5)
+    state = b"".join(a.tobytes() for a in (module.plant.joint_angle, module.plant.motor_angle,
+                                           module.plant.current))
+    state += repr([(b.state, b.fault_word, b.setpoints, b.modes, b._last_motor, b._swing_lo,
+                    b._swing_hi, b._stuck_since, b._over_current, b._supervising)
+                   for b in module.boards]).encode()
+    return [(t, r.can_id, r.data) for t, r in frames], state, quiet
+
+
+@pytest.mark.parametrize("link", [LinkKind.SERIAL, LinkKind.FD])
+def test_fast_paths_give_what_the_general_path_gives(link: LinkKind,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The quiet SYNC (all boards at once) and the boards' command fast path change nothing:
+    every frame, time and the final state are those of the general path."""
+    frames, state, quiet = _fast_path_run(link, True, monkeypatch)
+    slow_frames, slow_state, _ = _fast_path_run(link, False, monkeypatch)
+    assert quiet > 300  # the quiet SYNC was taken for most of the steady stretches
+    faults = {codec.decode(Record(i, d)).bit for _, i, d in frames  # type: ignore[attr-defined]
+              if i >> 7 == FaultEvent.FUNCTION}
+    assert {FaultBit.MOTOR_STUCK, FaultBit.WATCHDOG} <= faults
+    assert frames == slow_frames
+    assert state == slow_state
