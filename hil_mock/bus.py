@@ -111,6 +111,34 @@ class Medium:
         if start < self.next_event:
             self.next_event = start
 
+    def submit_many(self, records: list[Record], ready: float, direction: Direction,
+                    now: float | None = None) -> None:
+        """``submit`` of each of ``records`` in turn, all ready at ``ready`` (one call for
+        the frames a cycle puts on the link at once: the boards' feedback, the host's
+        commands)."""
+        waiting = self._waiting
+        if len(waiting) + len(self._contending) + len(records) > self.QUEUE_LIMIT:
+            for record in records:  # some would find the queue full: one by one
+                self.submit(record, ready, direction, now)
+            return
+        push, times = heapq.heappush, self._times
+        order = self._order
+        start = ready if ready > self._free_at else self._free_at
+        first = _NEVER  # FIFO: the earliest delivery of the new frames
+        for record in records:
+            order += 1
+            push(waiting, (ready, order, record, direction))
+            if not self.arbitrate:
+                duration = times.get(len(record.data))
+                end = start + (self._frame_time(record) if duration is None else duration)
+                if end < first:
+                    first = end
+        self._order = order
+        if self.arbitrate:
+            first = start if records else _NEVER
+        if first < self.next_event:
+            self.next_event = first
+
     def backlog(self) -> int:
         """Frames waiting or on the wire."""
         return len(self._waiting) + len(self._contending) + len(self._in_flight)

@@ -32,6 +32,7 @@ Only commands (``Command`` / ``CommandSetpoints``) feed the watchdog.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -195,9 +196,12 @@ class BoardFirmware:
         self._feedback_id = Feedback.FUNCTION << 7 | identity.node
         self.n_axes = n = identity.axis_count
         # a Command record for this board: (seq, axis count), modes, setpoints
+        head = _COMMAND_LAYOUT.head
         self._command_size = _COMMAND_LAYOUT.size(n)
-        self._command_axes = _COMMAND_LAYOUT.axes_struct(n)
-        self._command_modes = slice(_COMMAND_LAYOUT.head.size, _COMMAND_LAYOUT.head.size + n)
+        axes = _COMMAND_LAYOUT.axes_struct(n).format[1:]  # without its byte order
+        self._command_struct = struct.Struct(head.format + axes)
+        self._command_modes = slice(head.size, head.size + n)
+        self._current_modes = bytes([_CURRENT] * n)  # a command's modes: all axes driven
         self.state = BoardState.BOOTING
         self.fault_word = 0
         self.powered = False
@@ -401,13 +405,16 @@ class BoardFirmware:
         board operational, the record well formed and the modes those in force): the same
         answers and state without a message object. None when it is not that case: decode
         the record and ``handle`` it (the module's hot path, once per board and cycle)."""
-        if len(data) != self._command_size or data[self._command_modes] != bytes(self.modes) \
-                or self.state is not _OPERATIONAL or not self.powered:
+        if len(data) != self._command_size or self.state is not _OPERATIONAL \
+                or not self.powered:
             return None
-        seq, count = _COMMAND_LAYOUT.head.unpack_from(data)
+        modes = data[self._command_modes]
+        if not (modes == self._current_modes and self.modes == self._all_current) \
+                and modes != bytes(self.modes):
+            return None
+        seq, count, *raw = self._command_struct.unpack(data)  # seq, axis count, modes, setpoints
         if count != self.n_axes:
             return None
-        raw = self._command_axes.unpack_from(data, _COMMAND_LAYOUT.head.size)
         return self._command(seq, None, tuple(map(_SETPOINT_SCALE, raw[count:])), now)
 
     def _clear_fault(self, now: float) -> list[Message]:

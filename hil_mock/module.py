@@ -190,6 +190,16 @@ class MotorModule:
         """The host puts ``record`` on the link at time ``t`` (default: now)."""
         self._submit(record, self.t if t is None else max(t, self.t), Direction.TO_MODULE)
 
+    def receive_many(self, records: list[Record], t: float) -> None:
+        """``receive`` of each of ``records`` in turn, all put on the link at ``t``."""
+        ready = max(t, self.t)
+        if self.link_filter is not None:
+            for record in records:
+                self._submit(record, ready, Direction.TO_MODULE)
+            return
+        self.stats.frames_to_module += len(records)
+        self._to_module_medium.submit_many(records, ready, Direction.TO_MODULE, self.t)
+
     def advance(self, t: float) -> list[tuple[float, Record]]:
         """Run every event up to ``t``; return the frames that reached the host, timed."""
         actions = self._actions
@@ -289,9 +299,7 @@ class MotorModule:
     def _emit_records(self, records: list[Record], ready: float) -> None:
         if self.link_filter is None:  # the usual case: straight onto the medium
             self.stats.frames_to_host += len(records)
-            submit, to_host, now = self._to_host_medium.submit, Direction.TO_HOST, self.t
-            for record in records:
-                submit(record, ready, to_host, now)
+            self._to_host_medium.submit_many(records, ready, Direction.TO_HOST, self.t)
             return
         for record in records:
             self._submit(record, ready, Direction.TO_HOST)

@@ -183,10 +183,7 @@ class ScriptedHost:
         if not self.answering:
             return
         self.syncs += 1
-        ready = t + self.latency_s
-        receive = self.module.receive
-        for cmd in self._cache[self._seq]:
-            receive(cmd, ready)
+        self.module.receive_many(self._cache[self._seq], t + self.latency_s)
         self._seq = (self._seq + 1) & 0xFF
 
 
