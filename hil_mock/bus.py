@@ -118,9 +118,14 @@ class Medium:
         commands)."""
         waiting = self._waiting
         if len(waiting) + len(self._contending) + len(records) > self.QUEUE_LIMIT:
-            for record in records:  # some would find the queue full: one by one
-                self.submit(record, ready, direction, now)
-            return
+            if now is not None and not self.arbitrate and ready > now:
+                # what ``submit`` does once the queue is full, done first: the frames whose
+                # start has passed (none of the new ones: they are not ready by now)
+                self._start_until(now)
+            if len(waiting) + len(self._contending) + len(records) > self.QUEUE_LIMIT:
+                for record in records:  # some would find the queue full: one by one
+                    self.submit(record, ready, direction, now)
+                return
         push, times = heapq.heappush, self._times
         order = self._order
         start = ready if ready > self._free_at else self._free_at

@@ -1,0 +1,39 @@
+"""The bus model's batch submission against one frame at a time."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+
+from hil_mock.bus import Direction, LinkKind, Medium, Timing
+from protocol.ids import Record
+
+
+@pytest.mark.parametrize("kind", [LinkKind.SERIAL, LinkKind.FD])
+def test_submit_many_is_submit_in_turn(kind: LinkKind) -> None:
+    """Batches of frames (some ready at once, some later, some overflowing a full queue)
+    give the same deliveries, times, drops and busy time as submitting them one by one."""
+    rng = random.Random(5)
+    timing = Timing(kind)
+    arbitrate = kind is not LinkKind.SERIAL
+    one, many = Medium(timing, arbitrate=arbitrate), Medium(timing, arbitrate=arbitrate)
+    got_one: list[tuple[float, Record, Direction]] = []
+    got_many: list[tuple[float, Record, Direction]] = []
+    now = 0.0
+    for _ in range(400):
+        now += rng.choice([0.0, 20e-6, 100e-6, 1e-3])
+        records = [Record(rng.randrange(1, 0x7FF), bytes(rng.randrange(0, 30)))
+                   for _ in range(rng.randrange(0, 12))]
+        ready = now + rng.choice([0.0, 40e-6, 100e-6])
+        for record in records:
+            one.submit(record, ready, Direction.TO_HOST, now)
+        many.submit_many(records, ready, Direction.TO_HOST, now)
+        if rng.random() < 0.3:  # drained now and then only: the queue fills up
+            got_one += one.advance(now)
+            got_many += many.advance(now)
+    got_one += one.advance(now + 1.0)
+    got_many += many.advance(now + 1.0)
+    assert many.overflows == one.overflows > 0
+    assert got_many == got_one and len(got_one) > 500
+    assert (many.busy_s, many.frames, many.backlog()) == (one.busy_s, one.frames, one.backlog())
