@@ -225,6 +225,7 @@ class BoardFirmware:
         self.board_params: dict[str, float] = {}
         self.axis_params: dict[str, NDArray[np.float64]] = {}
         self._limits: list[float] = []
+        self._watchdog_s = 0.0
         self._limit_min = 0.0
         self._stuck_s: list[float] = []
         self._supervising = False  # some over-current or stuck timer is running
@@ -253,11 +254,15 @@ class BoardFirmware:
                 self.board_params[name] = value
         self.board_params["store_parameters"] = float(self.saved is not None)
         self._refresh_axis_cache()
+        self._refresh_board_cache()
 
     def _refresh_axis_cache(self) -> None:
         self._limits = self.axis_params["current_limit_a"].tolist()
         self._limit_min = min(self._limits)  # setpoints within it need no clamping
         self._stuck_s = [ms / 1000.0 for ms in self.axis_params["stuck_timeout_ms"].tolist()]
+
+    def _refresh_board_cache(self) -> None:
+        self._watchdog_s = self.board_params["watchdog_timeout_ms"] / 1000.0
 
     def _param(self, name: str) -> float:
         return self.board_params[name]
@@ -359,11 +364,9 @@ class BoardFirmware:
                 out += self._raise(FaultBit.BROWN_OUT, now)
             out.append(self._heartbeat(now))
             return out
-        if self.state is _OPERATIONAL:
-            timeout = self.board_params["watchdog_timeout_ms"] / 1000.0
-            if now - self._last_command_at > timeout:
-                late_ms = int((now - self._last_command_at) * 1000)
-                out += self._raise(FaultBit.WATCHDOG, now, detail=late_ms)
+        if self.state is _OPERATIONAL and now - self._last_command_at > self._watchdog_s:
+            late_ms = int((now - self._last_command_at) * 1000)
+            out += self._raise(FaultBit.WATCHDOG, now, detail=late_ms)
         due = self._next_heartbeat
         if now >= due - 1e-9:  # periodic: keep the period, do not slip by a tick each beat
             out.append(self._heartbeat(now))
@@ -497,6 +500,7 @@ class BoardFirmware:
                 self._update_drive()
         else:
             self.board_params[param.name] = value
+            self._refresh_board_cache()
         return self._read(index, axis)
 
     def _store(self, keep: bool) -> None:

@@ -50,6 +50,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -87,8 +88,7 @@ class FaultEvent:
     detail: dict[str, float] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
-class Sample:
+class Sample(NamedTuple):
     """What a board reads on SYNC: per axis AS5040 word, motor counts, motor current."""
 
     as5040_word: NDArray[np.uint16]
