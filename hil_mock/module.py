@@ -25,9 +25,23 @@ towards the host, so nothing they do can change those deliveries).
 
 On a SYNC every board samples its axes from the plant and answers after its
 firmware latency; answers queue on the bus, so an overloaded bus falls
-behind the way a real one would. Nothing here reads a clock: lockstep and
-real time differ only in who calls ``advance`` and with which ``t``
-(``hil_mock.server``).
+behind the way a real one would.
+
+Two fast paths take the steady state, each giving exactly what the general
+path gives (``tests/hil_mock/test_module.py`` runs both through faults and
+changes): a board's ``Command`` record is applied straight from its bytes
+while the board is operational and the modes are those in force
+(``BoardFirmware.command_record``); and the *quiet SYNC*: when the motor
+counts are those of the last SYNC (which every board sampled), every word is
+valid, no current is near a limit and every board is operational with steady
+setpoints and no supervision timer running (``BoardFirmware.quiet_limit``),
+the readings can change nothing on any board, so the module builds all the
+boards' Feedback records from one packed block and skips their supervision.
+Anything else (faults, parameters, lifecycle, classic CAN) takes the general
+path. The frames of a cycle go onto the bus in one call (``submit_many``).
+
+Nothing here reads a clock: lockstep and real time differ only in who calls
+``advance`` and with which ``t`` (``hil_mock.server``).
 """
 
 from __future__ import annotations
