@@ -4,13 +4,16 @@ How it works. The board is driven by three calls, each given the time:
 
 * ``handle(message, now) -> [Message]``: a message from the bus (NMT, SYNC,
   command, parameter read/write); returns what the board sends in answer;
+  ``command_record(data, now)`` is the same for a ``Command`` record in the
+  steady case, from its bytes (None otherwise: decode and ``handle`` it);
 * ``sample(counter, words, motor_counts, currents, now) -> [Message]``: the
   encoder and current readings of its axes at a SYNC (the module calls it
   right after a SYNC reached the board); returns the feedback frames and
   any fault event the readings raise (over-current, stuck motor);
   ``sample_records`` is the same, encoded (the module's hot path, which can
-  hand it the feedback's per-axis bytes packed for all boards at once by
-  :class:`FeedbackBlock`);
+  hand it its Feedback record's data, packed for all boards at once by
+  :class:`FeedbackBlock`); ``quiet_limit()`` tells the module when readings
+  can change nothing on the board, so that it need not be called at all;
 * ``tick(now) -> [Message]``: timers: boot completion, heartbeat, watchdog.
 
 ``currents_out()`` is what the power stage drives into the motors: zero
