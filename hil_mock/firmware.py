@@ -4,13 +4,16 @@ How it works. The board is driven by three calls, each given the time:
 
 * ``handle(message, now) -> [Message]``: a message from the bus (NMT, SYNC,
   command, parameter read/write); returns what the board sends in answer;
+  ``command_record(data, now)`` is the same for a ``Command`` record in the
+  steady case, from its bytes (None otherwise: decode and ``handle`` it);
 * ``sample(counter, words, motor_counts, currents, now) -> [Message]``: the
   encoder and current readings of its axes at a SYNC (the module calls it
   right after a SYNC reached the board); returns the feedback frames and
   any fault event the readings raise (over-current, stuck motor);
   ``sample_records`` is the same, encoded (the module's hot path, which can
-  hand it the feedback's per-axis bytes packed for all boards at once by
-  :class:`FeedbackBlock`);
+  hand it its Feedback record's data, packed for all boards at once by
+  :class:`FeedbackBlock`); ``quiet_limit()`` tells the module when readings
+  can change nothing on the board, so that it need not be called at all;
 * ``tick(now) -> [Message]``: timers: boot completion, heartbeat, watchdog.
 
 ``currents_out()`` is what the power stage drives into the motors: zero
@@ -32,6 +35,7 @@ Only commands (``Command`` / ``CommandSetpoints``) feed the watchdog.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,13 +99,18 @@ STUCK_SHARE = 0.8
 STUCK_SWING_A = 0.05
 #: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
 _VALID_WORD = bytes(as5040.is_valid(w) for w in range(0x10000))
+#: the same as a numpy table (index it with an array of words).
+VALID_WORDS = np.frombuffer(_VALID_WORD, dtype=np.uint8).astype(bool)
 #: feedback encoders from field values (no message objects): see ``codec.encoder``.
 _ENCODE_FEEDBACK = codec.encoder(Feedback)
 _ENCODE_ANGLES = codec.encoder(FeedbackAngles)
 _ENCODE_MOTOR = codec.encoder(FeedbackMotor)
 _ENCODE_CURRENT = codec.encoder(FeedbackCurrent)
 _FEEDBACK_LAYOUT = codec.LAYOUTS[Feedback]
-_FEEDBACK_HEAD = _FEEDBACK_LAYOUT.head.pack  # (sync, axis count)
+_COMMAND_LAYOUT = codec.LAYOUTS[Command]
+assert tuple(dict(_COMMAND_LAYOUT.axes_fields)) == ("modes", "setpoints"), "Command changed"
+#: the codec's scaling of a raw setpoint (the same products as ``codec.decode``)
+_SETPOINT_SCALE = float(dict(_COMMAND_LAYOUT.axes_fields)["setpoints"].scale).__mul__
 #: parameters that may change only outside OPERATIONAL.
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider", "store_parameters"})
 #: what ``store_parameters`` keeps across a reset (the board's flash in real firmware).
@@ -122,14 +131,14 @@ def _wire_readings(motor_counts: list[int], currents: list[float]
 
 
 class FeedbackBlock:
-    """The per-axis bytes of every board's ``Feedback`` at one SYNC, packed with numpy.
+    """The data of every board's ``Feedback`` record at one SYNC, packed with numpy.
 
-    ``pack(words, motor_counts, currents)`` takes the whole module's readings and
-    returns ``boards * stride`` bytes; board ``k``'s slice ``[k*stride:(k+1)*stride]``
-    is what ``codec.encode(Feedback(...))`` puts after its header (the same wrapping,
-    clamping and rounding as :func:`_wire_readings` and the codec), so the boards
-    need not pack their feedback one by one. Field types and scales come from the
-    schema.
+    ``pack(counter, words, motor_counts, currents)`` takes the whole module's readings
+    and returns ``boards * stride`` bytes; board ``k``'s slice ``[k*stride:(k+1)*stride]``
+    is the data of ``codec.encode(Feedback(sync=counter, ...))`` for it (the header, then
+    the per-axis fields with the same wrapping, clamping and rounding as
+    :func:`_wire_readings` and the codec), so the boards need not pack their feedback one
+    by one. Field types and scales come from the schema.
     """
 
     def __init__(self, boards: int, axes: int) -> None:
@@ -137,20 +146,30 @@ class FeedbackBlock:
         assert tuple(fields) == ("words", "motor_counts", "currents"), "Feedback changed"
         sizes = {np.dtype(WIRE_TYPES[w.kind]).itemsize for w in fields.values()}
         assert sizes == {2}, "Feedback fields are no longer 16-bit"
+        assert _FEEDBACK_LAYOUT.head.format == "<BB", "Feedback header changed"
         self._scale = 1.0 / fields["currents"].scale
         # all three fields as int64 rows; the cast to 16 bits wraps (two's complement)
         self._rows = np.empty((3, boards * axes), dtype=np.int64)
         self._by_board = self._rows.reshape(3, boards, axes).transpose(1, 0, 2)
-        self.stride = 3 * axes * 2
+        # a board's record as little-endian 16-bit words: the header (sync counter in the
+        # low byte, axis count in the high one), then its three fields
+        self._out = np.empty((boards, 1 + 3 * axes), dtype="<u2")
+        self._head = self._out[:, 0]
+        self._body = self._out[:, 1:].reshape(boards, 3, axes)
+        assert np.shares_memory(self._body, self._out)
+        self._axis_count = axes << 8
+        self.stride = self._out.itemsize * self._out.shape[1]
 
-    def pack(self, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
+    def pack(self, counter: int, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
              currents: NDArray[np.float64]) -> bytes:
-        """The per-axis feedback bytes of all boards, board after board."""
+        """The feedback data of all boards at SYNC ``counter``, board after board."""
         rows = self._rows
         rows[0] = words
         rows[1] = motor_counts  # wraps to 16 bits in the cast below, like the firmware's
         rows[2] = np.rint(np.minimum(np.maximum(currents, -32.0), 32.0) * self._scale)
-        return self._by_board.astype("<u2").tobytes()
+        self._head[:] = counter | self._axis_count
+        self._body[...] = self._by_board
+        return self._out.tobytes()
 
 
 @dataclass(frozen=True)
@@ -178,7 +197,14 @@ class BoardFirmware:
         self.identity = identity
         self.node = identity.node
         self._feedback_id = Feedback.FUNCTION << 7 | identity.node
-        self.n_axes = identity.axis_count
+        self.n_axes = n = identity.axis_count
+        # a Command record for this board: (seq, axis count), modes, setpoints
+        head = _COMMAND_LAYOUT.head
+        self._command_size = _COMMAND_LAYOUT.size(n)
+        axes = _COMMAND_LAYOUT.axes_struct(n).format[1:]  # without its byte order
+        self._command_struct = struct.Struct(head.format + axes)
+        self._command_modes = slice(head.size, head.size + n)
+        self._current_modes = bytes([_CURRENT] * n)  # a command's modes: all axes driven
         self.state = BoardState.BOOTING
         self.fault_word = 0
         self.powered = False
@@ -188,7 +214,6 @@ class BoardFirmware:
         self._last_command_at = 0.0
         self._cmd_seq: int | None = None
         self._brown_out = False
-        n = self.n_axes
         #: the currents the power stage drives (A); the module may pass a view of its array.
         self.drive = drive if drive is not None else np.zeros(n)
         self.modes: list[int] = [_OFF] * n
@@ -203,6 +228,7 @@ class BoardFirmware:
         self.board_params: dict[str, float] = {}
         self.axis_params: dict[str, NDArray[np.float64]] = {}
         self._limits: list[float] = []
+        self._watchdog_s = 0.0
         self._limit_min = 0.0
         self._stuck_s: list[float] = []
         self._supervising = False  # some over-current or stuck timer is running
@@ -231,11 +257,15 @@ class BoardFirmware:
                 self.board_params[name] = value
         self.board_params["store_parameters"] = float(self.saved is not None)
         self._refresh_axis_cache()
+        self._refresh_board_cache()
 
     def _refresh_axis_cache(self) -> None:
         self._limits = self.axis_params["current_limit_a"].tolist()
         self._limit_min = min(self._limits)  # setpoints within it need no clamping
         self._stuck_s = [ms / 1000.0 for ms in self.axis_params["stuck_timeout_ms"].tolist()]
+
+    def _refresh_board_cache(self) -> None:
+        self._watchdog_s = self.board_params["watchdog_timeout_ms"] / 1000.0
 
     def _param(self, name: str) -> float:
         return self.board_params[name]
@@ -337,11 +367,9 @@ class BoardFirmware:
                 out += self._raise(FaultBit.BROWN_OUT, now)
             out.append(self._heartbeat(now))
             return out
-        if self.state is _OPERATIONAL:
-            timeout = self.board_params["watchdog_timeout_ms"] / 1000.0
-            if now - self._last_command_at > timeout:
-                late_ms = int((now - self._last_command_at) * 1000)
-                out += self._raise(FaultBit.WATCHDOG, now, detail=late_ms)
+        if self.state is _OPERATIONAL and now - self._last_command_at > self._watchdog_s:
+            late_ms = int((now - self._last_command_at) * 1000)
+            out += self._raise(FaultBit.WATCHDOG, now, detail=late_ms)
         due = self._next_heartbeat
         if now >= due - 1e-9:  # periodic: keep the period, do not slip by a tick each beat
             out.append(self._heartbeat(now))
@@ -377,6 +405,23 @@ class BoardFirmware:
         if isinstance(message, ParamWrite):
             return [self._write(message.index, message.axis, message.value)]
         return []
+
+    def command_record(self, data: bytes, now: float) -> list[Message] | None:
+        """``handle`` of this board's ``Command`` record ``data`` in the steady case (the
+        board operational, the record well formed and the modes those in force): the same
+        answers and state without a message object. None when it is not that case: decode
+        the record and ``handle`` it (the module's hot path, once per board and cycle)."""
+        if len(data) != self._command_size or self.state is not _OPERATIONAL \
+                or not self.powered:
+            return None
+        modes = data[self._command_modes]
+        if not (modes == self._current_modes and self.modes == self._all_current) \
+                and modes != bytes(self.modes):
+            return None
+        seq, count, *raw = self._command_struct.unpack(data)  # seq, axis count, modes, setpoints
+        if count != self.n_axes:
+            return None
+        return self._command(seq, None, tuple(map(_SETPOINT_SCALE, raw[count:])), now)
 
     def _clear_fault(self, now: float) -> list[Message]:
         self.fault_word = 0
@@ -458,6 +503,7 @@ class BoardFirmware:
                 self._update_drive()
         else:
             self.board_params[param.name] = value
+            self._refresh_board_cache()
         return self._read(index, axis)
 
     def _store(self, keep: bool) -> None:
@@ -502,21 +548,20 @@ class BoardFirmware:
         motor_counts: list[int],
         currents: list[float],
         now: float,
-        axes_bytes: bytes | None = None,
+        feedback: bytes | None = None,
     ) -> list[Record]:
         """``sample``, encoded: the records of the messages it returns (the same bytes and
         board state), with the feedback packed straight from the readings instead of
         through message objects (the module calls this once per board and SYNC).
-        ``axes_bytes``: this board's slice of :meth:`FeedbackBlock.pack` (full layout)."""
+        ``feedback``: this board's slice of :meth:`FeedbackBlock.pack` (full layout)."""
         if not self._answers_sync():
             return []
         events = self._supervise(words, motor_counts, currents, now)
         out = [codec.encode(m) for m in events] if events else []
         node = self.node
         if not self.identity.classic:
-            if axes_bytes is not None:
-                out.append(Record(self._feedback_id, _FEEDBACK_HEAD(counter, self.n_axes)
-                                  + axes_bytes))
+            if feedback is not None:
+                out.append(Record(self._feedback_id, feedback))
             else:
                 motor16, amps = _wire_readings(motor_counts, currents)
                 out.append(_ENCODE_FEEDBACK(node, counter, words, motor16, amps))
@@ -533,6 +578,21 @@ class BoardFirmware:
         ``slow_divider``-th, staggered by node so that the boards' slow frames fall on
         different SYNCs: ``protocol.schema.slow_due``)."""
         return slow_due(counter, self.node, int(self.board_params["slow_divider"]))
+
+    def quiet_limit(self) -> float:
+        """The smallest current limit of the axes while a SYNC's readings can change nothing
+        on this board but the feedback they give, else -1. That is while it is operational
+        (full layout), with no invalid encoder run and no supervision timer running and its
+        setpoints where they were: then readings with every word valid, the motor counts
+        those of the last SYNC and no current above ``STUCK_SHARE`` of this limit raise
+        nothing and change no state (``_supervise``'s first return). The module's quiet
+        SYNC (``MotorModule._boards_sample``) checks the readings of all boards at once."""
+        setpoints = self.setpoints
+        if self.state is _OPERATIONAL and self.powered and not self._invalid_any \
+                and not self._supervising and setpoints == self._swing_lo \
+                and setpoints == self._swing_hi and not self.identity.classic:
+            return self._limit_min
+        return -1.0
 
     def _answers_sync(self) -> bool:
         state = self.state

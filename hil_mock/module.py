@@ -25,9 +25,23 @@ towards the host, so nothing they do can change those deliveries).
 
 On a SYNC every board samples its axes from the plant and answers after its
 firmware latency; answers queue on the bus, so an overloaded bus falls
-behind the way a real one would. Nothing here reads a clock: lockstep and
-real time differ only in who calls ``advance`` and with which ``t``
-(``hil_mock.server``).
+behind the way a real one would.
+
+Two fast paths take the steady state, each giving exactly what the general
+path gives (``tests/hil_mock/test_module.py`` runs both through faults and
+changes): a board's ``Command`` record is applied straight from its bytes
+while the board is operational and the modes are those in force
+(``BoardFirmware.command_record``); and the *quiet SYNC*: when the motor
+counts are those of the last SYNC (which every board sampled), every word is
+valid, no current is near a limit and every board is operational with steady
+setpoints and no supervision timer running (``BoardFirmware.quiet_limit``),
+the readings can change nothing on any board, so the module builds all the
+boards' Feedback records from one packed block and skips their supervision.
+Anything else (faults, parameters, lifecycle, classic CAN) takes the general
+path. The frames of a cycle go onto the bus in one call (``submit_many``).
+
+Nothing here reads a clock: lockstep and real time differ only in who calls
+``advance`` and with which ``t`` (``hil_mock.server``).
 """
 
 from __future__ import annotations
@@ -42,13 +56,19 @@ from pathlib import Path
 import numpy as np
 
 from hil_mock.bus import Bus, Direction, LinkKind, Timing
-from hil_mock.firmware import BoardFirmware, BoardIdentity, FeedbackBlock
+from hil_mock.firmware import (
+    STUCK_SHARE,
+    VALID_WORDS,
+    BoardFirmware,
+    BoardIdentity,
+    FeedbackBlock,
+)
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
 from protocol import codec
 from protocol.errors import RemoteProtocolError
 from protocol.ids import Record
-from protocol.schema import Message, Sync
+from protocol.schema import Command, Feedback, Message, Sync
 
 #: a link-level fault hook: given a frame, when it is ready and its direction, return
 #: the (ready time, record) pairs that really go on the wire (none = dropped).
@@ -149,8 +169,16 @@ class MotorModule:
         self._sync_k = 1
         self._next_sync = self._sync_period if self._sync_period else _NEVER
         self._by_node = {board.node: board for board in self.boards}
+        self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
+        #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
+        #: block, and the motor counts of the last SYNC if every board sampled them
+        stride = self._feedback_block.stride if self._feedback_block is not None else 0
+        self._feedback_at = [(Feedback.FUNCTION << 7 | board.node,
+                              slice(k * stride, (k + 1) * stride))
+                             for k, board in enumerate(self.boards)]
+        self._last_counts: bytes | None = None
         self._sync_counter = 0
         self._actions: list[_Action] = []
         self._order = itertools.count()
@@ -175,6 +203,16 @@ class MotorModule:
     def receive(self, record: Record, t: float | None = None) -> None:
         """The host puts ``record`` on the link at time ``t`` (default: now)."""
         self._submit(record, self.t if t is None else max(t, self.t), Direction.TO_MODULE)
+
+    def receive_many(self, records: list[Record], t: float) -> None:
+        """``receive`` of each of ``records`` in turn, all put on the link at ``t``."""
+        ready = max(t, self.t)
+        if self.link_filter is not None:
+            for record in records:
+                self._submit(record, ready, Direction.TO_MODULE)
+            return
+        self.stats.frames_to_module += len(records)
+        self._to_module_medium.submit_many(records, ready, Direction.TO_MODULE, self.t)
 
     def advance(self, t: float) -> list[tuple[float, Record]]:
         """Run every event up to ``t``; return the frames that reached the host, timed."""
@@ -275,9 +313,7 @@ class MotorModule:
     def _emit_records(self, records: list[Record], ready: float) -> None:
         if self.link_filter is None:  # the usual case: straight onto the medium
             self.stats.frames_to_host += len(records)
-            submit, to_host, now = self._to_host_medium.submit, Direction.TO_HOST, self.t
-            for record in records:
-                submit(record, ready, to_host, now)
+            self._to_host_medium.submit_many(records, ready, Direction.TO_HOST, self.t)
             return
         for record in records:
             self._submit(record, ready, Direction.TO_HOST)
@@ -317,23 +353,50 @@ class MotorModule:
         self.stats.syncs += 1
         sample = self.plant.sample()
         words_a, motor_a, amps_a = sample.as5040_word, sample.motor_counts, sample.current_A
-        words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
+        counts = motor_a.tobytes()
         block = self._feedback_block
-        packed = block.pack(words_a, motor_a, amps_a) if block is not None else None
-        stride = block.stride if block is not None else 0
         ready = now + self.config.firmware_latency_s
+        packed = None
+        if block is not None:
+            packed = block.pack(counter, words_a, motor_a, amps_a)
+            if counts == self._last_counts and self._quiet(words_a, amps_a):
+                self._emit_records([Record(fid, packed[at]) for fid, at in self._feedback_at],
+                                   ready)
+                return
+        words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
+        stride = block.stride if block is not None else 0
         a = self.config.axes
         lo = 0
         at = 0
         out: list[Record] = []
+        answered = True
         for board in self.boards:  # sample_records: sample() already encoded (no objects)
             hi = lo + a
-            out += board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
-                                        packed[at:at + stride] if packed is not None else None)
+            records = board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
+                                           packed[at:at + stride] if packed is not None else None)
+            if records:
+                out += records
+            else:
+                answered = False  # this board did not sample: its last motor counts are older
             lo = hi
             at += stride
+        self._last_counts = counts if answered else None
         if out:
             self._emit_records(out, ready)
+
+    def _quiet(self, words: np.ndarray, amps: np.ndarray) -> bool:
+        """Whether this SYNC's readings change nothing on any board but its feedback (the
+        motor counts already checked equal to those of the last SYNC, which every board
+        sampled): every board's ``quiet_limit`` holds, every word is valid, no current
+        above the stuck share of the smallest limit (a bound for every board's)."""
+        limit = _NEVER
+        for board in self.boards:
+            board_limit = board.quiet_limit()
+            if board_limit < 0.0:
+                return False
+            if board_limit < limit:
+                limit = board_limit
+        return bool(VALID_WORDS[words].all()) and float(np.abs(amps).max()) <= STUCK_SHARE * limit
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance
@@ -352,6 +415,13 @@ class MotorModule:
             self._boards_hear(record, when)
 
     def _boards_hear(self, record: Record, now: float) -> None:
+        board = self._by_command_id.get(record.can_id)
+        if board is not None:  # a command: the board's fast path takes the steady case
+            out = board.command_record(record.data, now)
+            if out is not None:
+                if out:
+                    self._emit(out, now + self.config.firmware_latency_s)
+                return
         try:
             message = codec.decode(record)
         except RemoteProtocolError:
