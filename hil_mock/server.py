@@ -435,10 +435,8 @@ class RealTimeDriver:
         paced = module.host_paced
         if not paced:
             self._pump(now)
-        receive = module.receive
         records = list(records)
-        for record in records:
-            receive(record, now)
+        module.receive_many(records, now)
         self.stats.frames_in += len(records)
         if not paced:
             self._arm()
