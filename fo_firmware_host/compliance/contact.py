@@ -60,6 +60,13 @@ class ContactSolver:
         out: FloatArray = self._pinv[self.nodes.index(node)] @ torque_nm
         return out
 
+    def residual(self, node: int, torque_nm: FloatArray) -> float:
+        """RMS torque (N m) that ``node``'s best force leaves unexplained."""
+        tau = np.asarray(torque_nm, dtype=np.float64)
+        f = self.node_force(node, tau)
+        return float(np.linalg.norm(self.statics.node_jacobian(node).T @ f - tau)
+                     / np.sqrt(tau.size))
+
     def solve(self, torque_nm: FloatArray) -> Contact:
         """The contact that best explains ``torque_nm`` (N m, axis order)."""
         tau = np.asarray(torque_nm, dtype=np.float64)
@@ -72,9 +79,8 @@ class ContactSolver:
         assert best is not None
         r, n, f = best
         press = -float(f @ self.statics.normals[n])
-        if press < self.threshold_n:
-            return Contact(None, f, press, r / np.sqrt(tau.size))
-        return Contact(n, f, press, r / np.sqrt(tau.size))
+        return Contact(n if press >= self.threshold_n else None, f, press,
+                       r / np.sqrt(tau.size))
 
 
 __all__ = ["NO_CONTACT", "Contact", "ContactSolver"]

@@ -21,7 +21,13 @@ Faults fall back to the rigid shape (``delta`` relaxes to 0, ``fault`` names why
 estimate that is not finite, more than ``max_saturated`` axes on the envelope for
 ``saturated_cycles`` cycles in a row, a force above ``max_force_n``. A fault latches
 until :meth:`CompliantRenderer.clear`. The dent follows the contact solver's node once
-that node has won ``switch_cycles`` cycles in a row (the first contact at once).
+that node has won ``switch_cycles`` cycles in a row by a clear margin (its residual
+under ``switch_ratio`` of the followed node's; the first contact at once): a press on an
+edge node is otherwise taken for its neighbour now and then, and the dent goes there.
+Contact is held with hysteresis: once a node is followed, the object yields to that
+node's own press estimate until it falls below ``release_n`` with no contact detected
+(a 0.4 N press read through the sheath's static band dips under the 0.25 N detection
+threshold now and then; each dip relaxed the object and rendered it stiffer).
 Pure: ``step`` takes one cycle's samples, no clock.
 """
 
@@ -41,6 +47,9 @@ from fo_firmware_host.control.axis_model import AxisCalibration
 
 FloatArray = NDArray[np.float64]
 
+_REST_M = 1e-6
+"""An object this close to rest follows no node any more (its relaxation is exponential)."""
+
 
 @dataclass(frozen=True)
 class RenderConfig:
@@ -48,11 +57,13 @@ class RenderConfig:
 
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     contact_threshold_n: float = 0.25
+    release_n: float = 0.1
     spread_m: float = 0.012
     max_force_n: float = 8.0
     max_saturated: int = 6
     saturated_cycles: int = 50
     switch_cycles: int = 20
+    switch_ratio: float = 0.7
 
 
 def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
@@ -124,13 +135,18 @@ class CompliantRenderer:
             return f"{n_sat} axes on the tension envelope for {self._sat_run} cycles"
         return ""
 
-    def _pick(self, contact: Contact) -> None:
-        """Follow the contact solver's node once it has won ``switch_cycles`` in a row;
-        the dent stays on the last node while it relaxes."""
+    def _pick(self, contact: Contact, tau: FloatArray) -> None:
+        """Follow the contact solver's node once it has won ``switch_cycles`` in a row,
+        each time leaving under ``switch_ratio`` of the followed node's residual; the
+        dent stays on the last node while it relaxes."""
         if contact.node == self.node or contact.node is None:
             self._other = 0
-            if contact.node is None and self.admittance.delta <= 0.0:
+            if contact.node is None and self.admittance.delta <= _REST_M:
                 self.node = None
+            return
+        if self.node is not None and (contact.residual_nm >= self.config.switch_ratio
+                                      * self.solver.residual(self.node, tau)):
+            self._other = 0  # a neighbour that explains the torques about as well: noise
             return
         self._other += 1
         if self.node is None or self._other >= self.config.switch_cycles:
@@ -148,10 +164,12 @@ class CompliantRenderer:
         force = 0.0
         if not fault:
             contact = self.solver.solve(tau)
-            self._pick(contact)
-            if self.node is not None and contact.node is not None:
+            self._pick(contact, tau)
+            if self.node is not None:
                 f = self.solver.node_force(self.node, tau)
-                force = -float(f @ self.solver.statics.normals[self.node])
+                press = -float(f @ self.solver.statics.normals[self.node])
+                held = contact.node is not None or press >= self.config.release_n
+                force = press if held else 0.0
                 if force > self.config.max_force_n:
                     fault = f"force estimate {force:.1f} N above {self.config.max_force_n} N"
             if not fault:

@@ -118,3 +118,38 @@ def test_renderer_falls_back_to_the_rigid_shape_on_a_fault(
     r.clear()
     r.step(current, NO_SAT, 1e-3)
     assert not r.fault and r.admittance.delta > 0.0
+
+
+def test_renderer_holds_a_press_below_the_detection_threshold(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """Once a node is followed, a press that dips under the 0.25 N detection threshold
+    still dents it (each dip used to relax the object: it rendered stiffer)."""
+    _, st = dome
+    r = _renderer(dome)
+    for _ in range(1000):
+        r.step(_press_current(st, 1, 0.6), NO_SAT, 1e-3)
+    weak = _press_current(st, 1, 0.18)  # under the threshold, over the 0.1 N release
+    for _ in range(2000):
+        r.step(weak, NO_SAT, 1e-3)
+    assert r.state.node == 1 and r.state.contact.node is None
+    assert r.admittance.delta == pytest.approx(0.18 / 300.0, rel=0.02)
+    for _ in range(3000):  # let go: the object returns to rest and follows nothing
+        r.step(_press_current(st, 1, 0.0), NO_SAT, 1e-3)
+    assert r.admittance.delta < 1e-6 and r.state.node is None
+
+
+def test_renderer_follows_a_neighbour_only_when_it_clearly_explains_the_press(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    _, st = dome
+    r = _renderer(dome)
+    own, other = _press_current(st, 1, 0.6), _press_current(st, 3, 0.6)
+    for _ in range(200):
+        r.step(own, NO_SAT, 1e-3)
+    assert r.state.node == 1
+    blend = 0.45 * own + 0.55 * other  # the neighbour fits a little better: not enough
+    for _ in range(200):
+        r.step(blend, NO_SAT, 1e-3)
+    assert r.state.contact.node == 3 and r.state.node == 1
+    for _ in range(r.config.switch_cycles + 1):  # the finger has moved over to node 3
+        r.step(other, NO_SAT, 1e-3)
+    assert r.state.node == 3
