@@ -50,9 +50,11 @@ from typing import Any
 import numpy as np
 
 from bench._report import emit, parser, verdict
+from fo_firmware_host.compliance.contact import ContactSolver
 from fo_firmware_host.control.supervision import differential_limit
 from fo_firmware_host.link.emu import EmuAdapter
 from hil_mock.mechanism import Mechanism
+from tools._args import count, finite
 from tools.touch import DT, SAT, Rig, render_run, renderer
 
 TARGETS = {"stiffness_rel_error": 0.2, "force_rms_N": 0.3, "force_rel": 0.15,
@@ -92,21 +94,33 @@ async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str,
     return {"rows": np.array(rows, dtype=float), "wall_s": wall, "cycles": n_cycles}
 
 
-def capacity(rig: Rig) -> dict[str, dict[str, float]]:
-    """Per node: the press (N) at which the first bearing reaches the tension envelope."""
+def capacity(rig: Rig, press: float) -> dict[str, dict[str, float]]:
+    """Per node: the press (N) at which the first bearing reaches the tension envelope,
+    and the press the sheath's static band can hide from the currents (at rest each
+    axis holds up to the plant's breakaway tension with no current at all: uniform in
+    the band, rms, and worst case), over the render press ``press``: the stiffness
+    error the static friction alone makes, whatever the estimator does."""
     limit_nm = differential_limit(rig.cal) * rig.loop.session.link.module.params.joint_radius \
         if isinstance(rig.loop.session.link, EmuAdapter) else differential_limit(rig.cal) * 6e-3
     mech = Mechanism()
     mech.fit(rig.rigid)
     pose = mech.pose(rig.rigid)
     top = np.array([0.0, 0.0, 0.011])
+    band_nm = rig.loop.session.link.module.plant.breakaway_tension() * 6e-3 \
+        if isinstance(rig.loop.session.link, EmuAdapter) else np.full(24, math.nan)
+    solver = ContactSolver(rig.statics)
     out = {}
     for node in range(1, 9):
         n = rig.statics.normals[node]
         emu = np.abs(pose.point_jacobian(node, top).T @ n)
         host = np.abs(rig.statics.node_jacobian(node).T @ n)
+        hide = np.abs(n @ solver.node_force_map(node)) * band_nm  # N per axis's band
+        rms = float(np.sqrt(np.sum(hide**2) / 3.0))
         out[str(node)] = {"emulator_N": float(np.min(limit_nm / np.maximum(emu, 1e-12))),
-                          "host_N": float(np.min(limit_nm / np.maximum(host, 1e-12)))}
+                          "host_N": float(np.min(limit_nm / np.maximum(host, 1e-12))),
+                          "friction_hidden_rms_N": rms,
+                          "friction_hidden_worst_N": float(hide.sum()),
+                          "friction_rel_at_press": rms / press}
     return out
 
 
@@ -115,7 +129,7 @@ def _rms(x: np.ndarray) -> float:
 
 
 async def run(args: Any) -> dict[str, Any]:
-    rig = await Rig.open(args.seed)
+    rig = await Rig.open(args.seed, args.finger_stiffness)
     faults: list[str] = []
 
     async def check(what: str) -> None:
@@ -124,10 +138,10 @@ async def run(args: Any) -> dict[str, Any]:
         if tick is not None and tick.safe:  # a board tripped: report it, start afresh
             faults.append(f"{what}: {sorted(str(b) for b in tick.board_faults.items())}")
             await rig.close()
-            rig = await Rig.open(args.seed)
+            rig = await Rig.open(args.seed, args.finger_stiffness)
 
     try:
-        cap = capacity(rig)
+        cap = capacity(rig, args.press)
         est_rows: list[np.ndarray] = []
         per_node: dict[str, Any] = {}
         for node in args.nodes:
@@ -153,14 +167,16 @@ async def run(args: Any) -> dict[str, Any]:
         m = allr[:, 0] >= 0.5
         rms = _rms(allr[m, 1] - allr[m, 0])
         renders = []
-        rigid_k = {}
+        rigid_k, rigid_osc = {}, {}
         for node in args.nodes:
             base = await render_run(rig, node, None, args.press)
             await check(f"rigid node {node}")
             rigid_k[str(node)] = base["rendered_N_per_m"]
-            for k in args.stiffness:
-                renders.append(await render_run(rig, node, k, args.press))
-                await check(f"render node {node} k {k:g}")
+            rigid_osc[str(node)] = base["oscillation_mm"]
+            for _ in range(args.repeat):
+                for k in args.stiffness:
+                    renders.append(await render_run(rig, node, k, args.press))
+                    await check(f"render node {node} k {k:g}")
         rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in renders]
         return {
             "seed": args.seed, "time": "simulated (lockstep 1 kHz)",
@@ -171,6 +187,8 @@ async def run(args: Any) -> dict[str, Any]:
             "force_estimate_target": "<= 0.3 N rms or 15 %",
             "renders": [{k: v for k, v in x.items() if k != "rows"} for x in renders],
             "rigid_stiffness_N_per_m": rigid_k,
+            "rigid_oscillation_mm": rigid_osc,
+            "finger_stiffness_N_per_m": rig.finger.stiffness,
             "stiffness_rel_error_max": max(rel) if rel else math.nan,
             "stiffness_target_rel": TARGETS["stiffness_rel_error"],
             "oscillation_mm_max": max(x["oscillation_mm"] for x in renders),
@@ -190,6 +208,10 @@ def main() -> None:
     p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
     p.add_argument("--peak", type=float, default=1.0, help="peak press force, N")
     p.add_argument("--press", type=float, default=0.4, help="render press force, N")
+    p.add_argument("--repeat", type=count(1), default=1,
+                   help="renders of each node and stiffness (the friction state differs)")
+    p.add_argument("--finger-stiffness", type=finite(0.0, lo_open=True), default=None,
+                   help="the fingertip's penalty stiffness, N/m (default the emulator's)")
     args = p.parse_args()
     t0 = time.perf_counter()
     fig = asyncio.run(run(args))
@@ -213,7 +235,13 @@ def main() -> None:
                      "+-20 %", verdict(abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1)
                                        <= 0.2)))
     for node, k in fig["rigid_stiffness_N_per_m"].items():
-        rows.append((f"  baseline: rigid shape at node {node}", f"{k:.0f} N/m", "", ""))
+        rows.append((f"  baseline: rigid shape at node {node}",
+                     f"{k:.0f} N/m, osc {fig['rigid_oscillation_mm'][node]:.3f} mm", "", ""))
+    for n, c in fig["capacity_press_N"].items():
+        rows.append((f"static friction hides, node {n}",
+                     f"{c['friction_hidden_rms_N']:.3f} N rms "
+                     f"({100 * c['friction_rel_at_press']:.0f} % of {args.press:g} N), "
+                     f"worst {c['friction_hidden_worst_N']:.2f} N", "", ""))
     rows += [("stiffness_rel_error_max", f"{fig['stiffness_rel_error_max']:.3f}", "<= 0.2",
               verdict(fig["stiffness_rel_error_max"] <= 0.2)),
              ("oscillation after settling (max)", f"{fig['oscillation_mm_max']:.3f} mm",

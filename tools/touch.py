@@ -75,11 +75,13 @@ class Rig:
         self.tick: LoopTick | None = None
 
     @classmethod
-    async def open(cls, seed: int) -> Rig:
+    async def open(cls, seed: int, finger_stiffness: float | None = None) -> Rig:
         session = await ModuleSession.open(f"emu://?seed={seed}", boards=range(1, 7))
         assert isinstance(session.link, EmuAdapter)
         module = session.link.module
         finger = Fingertip.attach(module)
+        if finger_stiffness is not None:
+            finger.stiffness = finger_stiffness
         cal = truth_calibration(module.params)
         loop = ControlLoop(session, AxisController(cal))
         rigid = dome_targets()
@@ -133,7 +135,7 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
     if r is not None:
         for _ in range(100):
             tick = await rig.step(rig.rigid)
-            r.estimator.update(tick.measured_current_a, np.zeros(24), DT)
+            r.untouched(tick.measured_current_a, tick.measured_rad, DT)
         r.tare()
     # down the normal until the sphere touches (the mesh need not sit at its rigid pose:
     # a press before can leave it a few tenths of a mm off, inside the loop's dead band),
@@ -147,7 +149,8 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
     for _ in range(int((8e-3 / speed + HOLD_S) / DT)):
         if r is not None:
             t0 = time.perf_counter()
-            target = r.step(tick.measured_current_a, (tick.status & SAT) != 0, DT)
+            target = r.step(tick.measured_current_a, (tick.status & SAT) != 0, DT,
+                            tick.measured_rad)
             compute.append(time.perf_counter() - t0)
         else:
             target = rig.rigid

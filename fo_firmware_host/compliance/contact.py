@@ -53,11 +53,18 @@ class ContactSolver:
     def set_statics(self, statics: NodeStatics) -> None:
         """A new pose: refresh the per-node pseudo-inverses."""
         self.statics = statics
-        self._pinv = [np.linalg.pinv(statics.node_jacobian(n).T) for n in self.nodes]
+        self._pinv: list[FloatArray] = [
+            np.asarray(np.linalg.pinv(statics.node_jacobian(n).T), dtype=np.float64)
+            for n in self.nodes]
+
+    def node_force_map(self, node: int) -> FloatArray:
+        """(3, 24): the least-squares force (N) on ``node`` per bearing torque (N m)."""
+        out: FloatArray = self._pinv[self.nodes.index(node)]
+        return out
 
     def node_force(self, node: int, torque_nm: FloatArray) -> FloatArray:
         """Least-squares force (N, base frame) on ``node`` explaining ``torque_nm``."""
-        out: FloatArray = self._pinv[self.nodes.index(node)] @ torque_nm
+        out: FloatArray = self.node_force_map(node) @ torque_nm
         return out
 
     def residual(self, node: int, torque_nm: FloatArray) -> float:

@@ -8,8 +8,11 @@ each cycle:
 1. :class:`~.estimator.TorqueEstimator`: measured currents -> external bearing torques;
 2. :class:`~.contact.ContactSolver`: torques -> pressed node and force;
 3. :class:`~.admittance.Admittance`: press force -> indentation ``delta``;
-4. targets ``a = a0 + D_n delta``: ``D_n`` (24 per node, precomputed) is the
-   differential-kinematics step of the dented surface: node ``n`` moves ``delta``
+4. targets ``a = a0 + D_n d``: ``d`` is the object's ``delta`` corrected by
+   :class:`~.indent.IndentLoop` so that the node's indentation the encoders measure
+   (from where it rested at :meth:`CompliantRenderer.tare`) is ``delta``; ``D_n``
+   (24 per node, precomputed) is the
+   differential-kinematics step of the dented surface: node ``n`` moves ``d``
    along its inward normal, its neighbours by a Gaussian share of it (``spread_m``),
    solved in least squares through the closure-consistent Jacobian over the actuated
    motions the loops admit, scaled so the pressed node itself moves ``delta`` (at a
@@ -42,6 +45,7 @@ from numpy.typing import NDArray
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
 from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolver
 from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
+from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
 from fo_firmware_host.compliance.statics import NodeStatics
 from fo_firmware_host.control.axis_model import AxisCalibration
 
@@ -56,6 +60,8 @@ class RenderConfig:
     """How the renderer judges contact and faults."""
 
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    indent: IndentConfig | None = field(default_factory=IndentConfig)
+    """The dent's correction from the encoders (:mod:`.indent`; None: open loop)."""
     contact_threshold_n: float = 0.25
     release_n: float = 0.1
     spread_m: float = 0.012
@@ -110,6 +116,7 @@ class CompliantRenderer:
         self.solver = ContactSolver(statics, config.contact_threshold_n)
         self.dents = dent_steps(statics, config.spread_m, self.solver.nodes)
         self.admittance = Admittance(spec)
+        self.indent = IndentLoop(statics, config.indent or IndentConfig())
         self.node: int | None = None
         self.fault = ""
         self._other = 0
@@ -118,9 +125,15 @@ class CompliantRenderer:
         self._velocity = np.zeros_like(self.rigid)
         self.state = RenderState(NO_CONTACT, None, 0.0, 0.0, "")
 
+    def untouched(self, current_a: FloatArray, measured_rad: FloatArray, dt: float) -> None:
+        """One cycle of the shape at rest with nothing touching, before :meth:`tare`."""
+        self.estimator.update(current_a, np.zeros_like(self.rigid), dt)
+        self.indent.observe(measured_rad, dt)
+
     def tare(self) -> None:
-        """Nothing touches now: the estimator's no-contact bias."""
+        """Nothing touches now: the estimator's no-contact bias, the nodes' rest."""
         self.estimator.tare()
+        self.indent.tare()
 
     def clear(self) -> None:
         """Clear a latched estimation fault (the object renders again)."""
@@ -153,12 +166,17 @@ class CompliantRenderer:
             self._other = 0
             self.node = contact.node
 
-    def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float
-             ) -> FloatArray:
-        """One cycle: measured currents (A), the axes on the tension envelope, ``dt`` (s);
+    def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float,
+             measured_rad: FloatArray | None = None) -> FloatArray:
+        """One cycle: measured currents (A), the axes on the tension envelope, ``dt`` (s),
+        the measured joint angles (rad; None: the dent is not corrected from them);
         the joint targets (rad, axis order). The friction's direction comes from the
         targets' own motion (the last step's change)."""
         tau = self.estimator.update(current_a, self._velocity, dt)
+        closed = measured_rad is not None and self.config.indent is not None
+        if closed:
+            assert measured_rad is not None
+            self.indent.observe(measured_rad, dt)
         fault = self.fault or self._judge(tau, saturated)
         contact = NO_CONTACT
         force = 0.0
@@ -179,8 +197,9 @@ class CompliantRenderer:
             self.admittance.relax(dt)
         node, delta = self.node, self.admittance.delta
         self.state = RenderState(contact, node, force, delta, self.fault)
-        out: FloatArray = self.rigid.copy() if node is None or delta <= 0.0 else (
-            self.rigid + self.dents[node] * delta)
+        dent = self.indent.dent(node, delta, dt) if closed else delta
+        out: FloatArray = self.rigid.copy() if node is None or dent <= 0.0 else (
+            self.rigid + self.dents[node] * dent)
         self._velocity = (out - self.targets) / dt if dt > 0 else self._velocity
         self.targets = out
         return out

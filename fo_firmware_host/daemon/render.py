@@ -99,13 +99,13 @@ class RenderMode:
             return setpoint
         dt = tick.dt_s or 1e-3
         if self.tare_left > 0:
-            r.estimator.update(tick.measured_current_a, np.zeros_like(setpoint), dt)
+            r.untouched(tick.measured_current_a, tick.measured_rad, dt)
             self.tare_left -= 1
             if self.tare_left == 0:
                 r.tare()
             return setpoint
         t0 = time.perf_counter()
-        out = r.step(tick.measured_current_a, (tick.status & _SAT) != 0, dt)
+        out = r.step(tick.measured_current_a, (tick.status & _SAT) != 0, dt, tick.measured_rad)
         self.step_s += time.perf_counter() - t0
         self.steps += 1
         return out  # the loop clamps every setpoint to the joint range

@@ -9,7 +9,8 @@ import pytest
 
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
 from fo_firmware_host.compliance.estimator import JOINT_RADIUS_M, TorqueEstimator
-from fo_firmware_host.compliance.render import CompliantRenderer
+from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
+from fo_firmware_host.compliance.render import CompliantRenderer, dent_steps
 from fo_firmware_host.compliance.statics import NodeStatics
 from fo_firmware_host.control.axis_model import AxisCalibration, tension_to_current
 
@@ -153,3 +154,33 @@ def test_renderer_follows_a_neighbour_only_when_it_clearly_explains_the_press(
     for _ in range(r.config.switch_cycles + 1):  # the finger has moved over to node 3
         r.step(other, NO_SAT, 1e-3)
     assert r.state.node == 3
+
+
+def test_indent_loop_makes_the_measured_dent_the_objects(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """A node that rests 0.1 mm in and sits 0.05 mm deeper than commanded under load
+    (the position loop's dead band) is indented by exactly the object's delta."""
+    rigid, st = dome
+    dents = dent_steps(st, 0.012, tuple(range(1, 9)))
+    loop = IndentLoop(st)
+    rest, sag = 0.1e-3, 0.05e-3
+    loop.observe(rigid + dents[1] * rest, 1e-3)
+    loop.tare()
+    delta = 0.4e-3
+    for _ in range(3000):
+        d = loop.dent(1, delta, 1e-3)
+        loop.observe(rigid + dents[1] * (rest + d + sag), 1e-3)
+    assert loop.indent_m(1) == pytest.approx(delta, abs=1e-7)
+    assert loop.correction_m == pytest.approx(-sag, abs=1e-7)
+    assert loop.dent(None, delta, 1e-3) == delta and loop.correction_m == 0.0  # let go
+
+
+def test_indent_loop_correction_is_bounded(dome: tuple[np.ndarray, NodeStatics]) -> None:
+    rigid, st = dome
+    loop = IndentLoop(st, IndentConfig(max_m=0.2e-3))
+    loop.observe(rigid, 1e-3)
+    loop.tare()
+    for _ in range(3000):  # the node does not move at all (held by the finger)
+        d = loop.dent(1, 1e-3, 1e-3)
+        loop.observe(rigid, 1e-3)
+    assert d == pytest.approx(1.2e-3)
