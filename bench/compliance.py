@@ -10,7 +10,11 @@ rigid targets (``fo_firmware_host.compliance.statics``).
 0. Capacity: per free node, the largest press (along -normal) the tension envelope
    carries, from the emulator's own statics (``hil_mock.mechanism``) and from the host's;
    above it one bearing needs more than the cables can give, the mesh yields and the
-   boards trip OVER_CURRENT (a 5 N press does: measured, docs/compliance.md).
+   boards trip OVER_CURRENT (a 5 N press does: measured, docs/compliance.md). And the
+   press the sheath's static friction can hide from the currents at rest (each axis
+   holds up to the plant's breakaway tension with no current): rms over a band filled
+   uniformly, and worst case, against ``--press``: the stiffness error friction alone
+   makes, whatever the estimator does.
 1. Force estimate: the finger in force mode, ``F (1 - cos 2 pi f t) / 2`` with peak
    ``--peak`` N (default 1 N: inside the capacity) on each free node, f = 0.2 Hz (the
    rising half period, 2.5 s) and 2 Hz (one period); the host's estimate of the force
@@ -23,10 +27,13 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    past the rigid surface less its penetration), oscillation = half the peak-to-peak of
    that indentation over the last 1 s of a 3 s hold (and the force's standard
    deviation there: against a 20 kN/m finger the force shows what the travel hides);
-   baseline: the rigid shape's own stiffness at the node (renderer off), same finger.
+   baseline: the rigid shape's own stiffness and oscillation at the node (renderer
+   off), same finger. ``--repeat`` renders each case again (each starts from the
+   friction state the last one left); ``--finger-stiffness`` softens the finger's
+   penalty (a corner chatters against the 20 kN/m one even with the renderer off).
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
-                               [--peak 1] [--press 0.4]
+                               [--peak 1] [--press 0.4] [--repeat 1] [--finger-stiffness K]
 
 The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
 about 3-5 ms of CPU per simulated ms: node 1 alone takes ~4 min on a loaded machine.
