@@ -27,6 +27,8 @@ until :meth:`CompliantRenderer.clear`. The dent follows the contact solver's nod
 that node has won ``switch_cycles`` cycles in a row by a clear margin (its residual
 under ``switch_ratio`` of the followed node's; the first contact at once): a press on an
 edge node is otherwise taken for its neighbour now and then, and the dent goes there.
+Without the margin it still takes over when the followed node is not pressed itself
+(its own press under ``contact_threshold_n``): a wrong first pick is put right.
 Contact is held with hysteresis: once a node is followed, the object yields to that
 node's own press estimate until it falls below ``release_n`` with no contact detected
 (a 0.4 N press read through the sheath's static band dips under the 0.25 N detection
@@ -150,21 +152,30 @@ class CompliantRenderer:
 
     def _pick(self, contact: Contact, tau: FloatArray) -> None:
         """Follow the contact solver's node once it has won ``switch_cycles`` in a row,
-        each time leaving under ``switch_ratio`` of the followed node's residual; the
-        dent stays on the last node while it relaxes."""
+        each time leaving under ``switch_ratio`` of the followed node's residual or
+        with the followed node not pressed itself; the dent stays on the last node while
+        it relaxes."""
         if contact.node == self.node or contact.node is None:
             self._other = 0
             if contact.node is None and self.admittance.delta <= _REST_M:
                 self.node = None
             return
-        if self.node is not None and (contact.residual_nm >= self.config.switch_ratio
-                                      * self.solver.residual(self.node, tau)):
-            self._other = 0  # a neighbour that explains the torques about as well: noise
+        if self.node is not None and self._pressed(self.node, tau) and (
+                contact.residual_nm >= self.config.switch_ratio
+                * self.solver.residual(self.node, tau)):
+            self._other = 0  # a pressed neighbour that explains it about as well: noise
             return
         self._other += 1
         if self.node is None or self._other >= self.config.switch_cycles:
             self._other = 0
             self.node = contact.node
+
+    def _press(self, node: int, tau: FloatArray) -> float:
+        """The press (N, into the surface) on ``node`` that best explains ``tau``."""
+        return -float(self.solver.node_force(node, tau) @ self.solver.statics.normals[node])
+
+    def _pressed(self, node: int, tau: FloatArray) -> bool:
+        return self._press(node, tau) >= self.config.contact_threshold_n
 
     def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float,
              measured_rad: FloatArray | None = None) -> FloatArray:
@@ -184,8 +195,7 @@ class CompliantRenderer:
             contact = self.solver.solve(tau)
             self._pick(contact, tau)
             if self.node is not None:
-                f = self.solver.node_force(self.node, tau)
-                press = -float(f @ self.solver.statics.normals[self.node])
+                press = self._press(self.node, tau)
                 held = contact.node is not None or press >= self.config.release_n
                 force = press if held else 0.0
                 if force > self.config.max_force_n:

@@ -184,3 +184,24 @@ def test_indent_loop_correction_is_bounded(dome: tuple[np.ndarray, NodeStatics])
         d = loop.dent(1, 1e-3, 1e-3)
         loop.observe(rigid, 1e-3)
     assert d == pytest.approx(1.2e-3)
+
+
+def test_renderer_puts_a_wrong_first_pick_right(dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """A first contact read on the wrong node (a drifting estimate) gives way to the
+    node really pressed once the followed one shows no press of its own, even when
+    the torques are too noisy for the residual margin."""
+    _, st = dome
+    r = _renderer(dome)
+    for _ in range(5):
+        r.step(_press_current(st, 7, 0.3), NO_SAT, 1e-3)
+    assert r.state.node == 7
+    noise = np.random.default_rng(17).normal(0.0, 4e-3, N)  # N m, friction-sized
+    tau = st.torques(1, -0.6 * st.normals[1]) + noise
+    s = r.solver
+    assert s.solve(tau).node == 1 and s.residual(1, tau) > r.config.switch_ratio * s.residual(
+        7, tau)  # the margin alone would keep node 7
+    assert -(s.node_force(7, tau) @ st.normals[7]) < r.config.contact_threshold_n
+    pressed = tension_to_current(-tau / JOINT_RADIUS_M, AxisCalibration())
+    for _ in range(200):
+        r.step(pressed, NO_SAT, 1e-3)
+    assert r.state.node == 1
