@@ -5,7 +5,7 @@ How it works
 ------------
 The position loop holds each axis only to within its integrator's one-count dead band
 (a P spring inside it), so under a press the node sits deeper than the dent commanded
-(0.03-0.08 mm at 0.4 N on an edge node, docs/compliance.md), and before a press it
+(0.03-0.11 mm at 0.3-0.4 N on an edge node, docs/compliance.md), and before a press it
 rests wherever the last motion left it inside that band (0.01-0.15 mm off the rigid
 target). That is not a linear spring in series with the object (its deflection stops
 growing at about one count per axis), so no fixed ``K_struct`` compensates it; it is
@@ -59,7 +59,6 @@ class IndentLoop:
         self.filtered: FloatArray | None = None
         self.rest: FloatArray | None = None
         self.correction_m = 0.0
-        self.measured_m = float("nan")
 
     def observe(self, measured_rad: FloatArray, dt: float) -> None:
         """One cycle's measured angles (rad; NaN where none came: the last value stays)."""
@@ -89,11 +88,11 @@ class IndentLoop:
         """The dent (m) to command on ``node`` so that its measured indentation becomes
         the object's ``delta_m`` (None or no measurement yet: ``delta_m`` itself)."""
         if node is None or delta_m <= 0.0:
-            self.correction_m, self.measured_m = 0.0, float("nan")
+            self.correction_m = 0.0
             return max(delta_m, 0.0)
-        self.measured_m = self.indent_m(node)
-        if np.isfinite(self.measured_m) and dt > 0:
-            c = self.correction_m + (delta_m - self.measured_m) * dt / self.config.ti_s
+        measured = self.indent_m(node)
+        if np.isfinite(measured) and dt > 0:
+            c = self.correction_m + (delta_m - measured) * dt / self.config.ti_s
             self.correction_m = min(max(c, -self.config.max_m), self.config.max_m)
         return max(delta_m + self.correction_m, 0.0)
 

@@ -184,10 +184,9 @@ class CompliantRenderer:
         the joint targets (rad, axis order). The friction's direction comes from the
         targets' own motion (the last step's change)."""
         tau = self.estimator.update(current_a, self._velocity, dt)
-        closed = measured_rad is not None and self.config.indent is not None
-        if closed:
-            assert measured_rad is not None
-            self.indent.observe(measured_rad, dt)
+        measured = measured_rad if self.config.indent is not None else None
+        if measured is not None:
+            self.indent.observe(measured, dt)
         fault = self.fault or self._judge(tau, saturated)
         contact = NO_CONTACT
         force = 0.0
@@ -207,7 +206,7 @@ class CompliantRenderer:
             self.admittance.relax(dt)
         node, delta = self.node, self.admittance.delta
         self.state = RenderState(contact, node, force, delta, self.fault)
-        dent = self.indent.dent(node, delta, dt) if closed else delta
+        dent = self.indent.dent(node, delta, dt) if measured is not None else delta
         out: FloatArray = self.rigid.copy() if node is None or dent <= 0.0 else (
             self.rigid + self.dents[node] * dent)
         self._velocity = (out - self.targets) / dt if dt > 0 else self._velocity
