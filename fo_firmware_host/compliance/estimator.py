@@ -15,7 +15,8 @@ one is one AS5040 count per cycle of noise, 6 rad/s, and would flip the friction
 term at random). At rest the sheath friction is static and lies anywhere in
 ``[-Fc-, Fc+]``: the estimate takes the band's centre, so its error there is bounded
 by the band (docs/compliance.md shows the figure). ``tare()`` removes the no-contact
-bias (the tension the loop holds against stiction at the start pose).
+bias (the tension the loop holds against stiction at the start pose, averaged over
+the cycles since the last tare: the loop hunts at rest).
 
 The measured current is low-passed (``tau_s``) against its ADC noise. Pure:
 ``update`` takes one cycle's samples and ``dt``; no clock, no I/O.
@@ -62,6 +63,8 @@ class TorqueEstimator:
         self.bias_n = np.zeros(n)
         self.torque_nm = np.zeros(n)
         self._started = False
+        self._sum_n = np.zeros(n)
+        self._count = 0
 
     def update(self, current_a: FloatArray, velocity_ref: FloatArray, dt: float) -> FloatArray:
         """Take one cycle's measured currents (A; NaN where none came: the last value
@@ -76,15 +79,22 @@ class TorqueEstimator:
         else:
             k = min(1.0, dt / cfg.tau_s) if dt > 0 else 0.0
             self.tension_n = self.tension_n + k * (tension - self.tension_n)
+        self._sum_n += self.tension_n
+        self._count += 1
         friction = friction_feedforward(np.asarray(velocity_ref, dtype=np.float64), self.cal,
                                         cfg.v_smooth, cfg.friction_scale)
         self.torque_nm = -cfg.joint_radius_m * (self.tension_n - self.bias_n - friction)
         return self.torque_nm
 
     def tare(self) -> None:
-        """Take the present tension as the no-contact bias (call with nothing touching)."""
-        self.bias_n = self.tension_n.copy()
-        self.torque_nm = np.zeros_like(self.torque_nm)
+        """Take the mean tension since the last tare (or the start) as the no-contact
+        bias (call with nothing touching): at rest the loop hunts inside its dead band
+        and the tension moves 0.2-0.4 N rms per axis every 100 ms, so one cycle's value
+        is a poor bias (it read as 0.2 N of false press on a node, seen)."""
+        self.bias_n = self._sum_n / self._count if self._count else self.tension_n.copy()
+        self._sum_n = np.zeros_like(self._sum_n)
+        self._count = 0
+        self.torque_nm = -self.config.joint_radius_m * (self.tension_n - self.bias_n)
 
 
 __all__ = ["JOINT_RADIUS_M", "EstimatorConfig", "TorqueEstimator"]

@@ -205,3 +205,14 @@ def test_renderer_puts_a_wrong_first_pick_right(dome: tuple[np.ndarray, NodeStat
     for _ in range(200):
         r.step(pressed, NO_SAT, 1e-3)
     assert r.state.node == 1
+
+
+def test_estimator_tare_takes_the_mean_tension_of_the_untouched_cycles() -> None:
+    """The loop hunts at rest: the bias is the untouched cycles' mean, not the last."""
+    cal = AxisCalibration()
+    est = TorqueEstimator(cal)
+    hunt = 0.3 * np.sign(np.sin(np.arange(400) * 2 * np.pi / 50))  # N, a 50 ms limit cycle
+    for h in hunt[:-5]:
+        est.update(tension_to_current(np.full(N, 1.0 + h), cal), np.zeros(N), 1e-3)
+    est.tare()
+    assert np.allclose(est.bias_n, 1.0, atol=0.02)
