@@ -53,12 +53,26 @@ class ContactSolver:
     def set_statics(self, statics: NodeStatics) -> None:
         """A new pose: refresh the per-node pseudo-inverses."""
         self.statics = statics
-        self._pinv = [np.linalg.pinv(statics.node_jacobian(n).T) for n in self.nodes]
+        self._pinv: list[FloatArray] = [
+            np.asarray(np.linalg.pinv(statics.node_jacobian(n).T), dtype=np.float64)
+            for n in self.nodes]
+
+    def node_force_map(self, node: int) -> FloatArray:
+        """(3, 24): the least-squares force (N) on ``node`` per bearing torque (N m)."""
+        out: FloatArray = self._pinv[self.nodes.index(node)]
+        return out
 
     def node_force(self, node: int, torque_nm: FloatArray) -> FloatArray:
         """Least-squares force (N, base frame) on ``node`` explaining ``torque_nm``."""
-        out: FloatArray = self._pinv[self.nodes.index(node)] @ torque_nm
+        out: FloatArray = self.node_force_map(node) @ torque_nm
         return out
+
+    def residual(self, node: int, torque_nm: FloatArray) -> float:
+        """RMS torque (N m) that ``node``'s best force leaves unexplained."""
+        tau = np.asarray(torque_nm, dtype=np.float64)
+        f = self.node_force(node, tau)
+        return float(np.linalg.norm(self.statics.node_jacobian(node).T @ f - tau)
+                     / np.sqrt(tau.size))
 
     def solve(self, torque_nm: FloatArray) -> Contact:
         """The contact that best explains ``torque_nm`` (N m, axis order)."""
@@ -72,9 +86,8 @@ class ContactSolver:
         assert best is not None
         r, n, f = best
         press = -float(f @ self.statics.normals[n])
-        if press < self.threshold_n:
-            return Contact(None, f, press, r / np.sqrt(tau.size))
-        return Contact(n, f, press, r / np.sqrt(tau.size))
+        return Contact(n if press >= self.threshold_n else None, f, press,
+                       r / np.sqrt(tau.size))
 
 
 __all__ = ["NO_CONTACT", "Contact", "ContactSolver"]

@@ -8,8 +8,11 @@ each cycle:
 1. :class:`~.estimator.TorqueEstimator`: measured currents -> external bearing torques;
 2. :class:`~.contact.ContactSolver`: torques -> pressed node and force;
 3. :class:`~.admittance.Admittance`: press force -> indentation ``delta``;
-4. targets ``a = a0 + D_n delta``: ``D_n`` (24 per node, precomputed) is the
-   differential-kinematics step of the dented surface: node ``n`` moves ``delta``
+4. targets ``a = a0 + D_n d``: ``d`` is the object's ``delta`` corrected by
+   :class:`~.indent.IndentLoop` so that the node's indentation the encoders measure
+   (from where it rested at :meth:`CompliantRenderer.tare`) is ``delta``; ``D_n``
+   (24 per node, precomputed) is the
+   differential-kinematics step of the dented surface: node ``n`` moves ``d``
    along its inward normal, its neighbours by a Gaussian share of it (``spread_m``),
    solved in least squares through the closure-consistent Jacobian over the actuated
    motions the loops admit, scaled so the pressed node itself moves ``delta`` (at a
@@ -21,7 +24,15 @@ Faults fall back to the rigid shape (``delta`` relaxes to 0, ``fault`` names why
 estimate that is not finite, more than ``max_saturated`` axes on the envelope for
 ``saturated_cycles`` cycles in a row, a force above ``max_force_n``. A fault latches
 until :meth:`CompliantRenderer.clear`. The dent follows the contact solver's node once
-that node has won ``switch_cycles`` cycles in a row (the first contact at once).
+that node has won ``switch_cycles`` cycles in a row by a clear margin (its residual
+under ``switch_ratio`` of the followed node's; the first contact at once): a press on an
+edge node is otherwise taken for its neighbour now and then, and the dent goes there.
+Without the margin it still takes over when the followed node is not pressed itself
+(its own press under ``contact_threshold_n``): a wrong first pick is put right.
+Contact is held with hysteresis: once a node is followed, the object yields to that
+node's own press estimate until it falls below ``release_n`` with no contact detected
+(a 0.4 N press read through the sheath's static band dips under the 0.25 N detection
+threshold now and then; each dip relaxed the object and rendered it stiffer).
 Pure: ``step`` takes one cycle's samples, no clock.
 """
 
@@ -36,10 +47,14 @@ from numpy.typing import NDArray
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
 from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolver
 from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
+from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
 from fo_firmware_host.compliance.statics import NodeStatics
 from fo_firmware_host.control.axis_model import AxisCalibration
 
 FloatArray = NDArray[np.float64]
+
+_REST_M = 1e-6
+"""An object this close to rest follows no node any more (its relaxation is exponential)."""
 
 
 @dataclass(frozen=True)
@@ -47,12 +62,16 @@ class RenderConfig:
     """How the renderer judges contact and faults."""
 
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    indent: IndentConfig | None = field(default_factory=IndentConfig)
+    """The dent's correction from the encoders (:mod:`.indent`; None: open loop)."""
     contact_threshold_n: float = 0.25
+    release_n: float = 0.1
     spread_m: float = 0.012
     max_force_n: float = 8.0
     max_saturated: int = 6
     saturated_cycles: int = 50
     switch_cycles: int = 20
+    switch_ratio: float = 0.7
 
 
 def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
@@ -99,6 +118,7 @@ class CompliantRenderer:
         self.solver = ContactSolver(statics, config.contact_threshold_n)
         self.dents = dent_steps(statics, config.spread_m, self.solver.nodes)
         self.admittance = Admittance(spec)
+        self.indent = IndentLoop(statics, config.indent or IndentConfig())
         self.node: int | None = None
         self.fault = ""
         self._other = 0
@@ -107,9 +127,16 @@ class CompliantRenderer:
         self._velocity = np.zeros_like(self.rigid)
         self.state = RenderState(NO_CONTACT, None, 0.0, 0.0, "")
 
+    def untouched(self, current_a: FloatArray, measured_rad: FloatArray, dt: float) -> None:
+        """One cycle of the shape at rest with nothing touching, before :meth:`tare`."""
+        self.estimator.update(current_a, np.zeros_like(self.rigid), dt)
+        self.indent.observe(measured_rad, dt)
+
     def tare(self, bias_n: FloatArray | None = None) -> None:
-        """Nothing touches now: the estimator's no-contact bias (see its ``tare``)."""
+        """Nothing touches now: the estimator's no-contact bias (see its ``tare``), the
+        nodes' rest."""
         self.estimator.tare(bias_n)
+        self.indent.tare()
 
     def clear(self) -> None:
         """Clear a latched estimation fault (the object renders again)."""
@@ -124,34 +151,53 @@ class CompliantRenderer:
             return f"{n_sat} axes on the tension envelope for {self._sat_run} cycles"
         return ""
 
-    def _pick(self, contact: Contact) -> None:
-        """Follow the contact solver's node once it has won ``switch_cycles`` in a row;
-        the dent stays on the last node while it relaxes."""
+    def _pick(self, contact: Contact, tau: FloatArray) -> None:
+        """Follow the contact solver's node once it has won ``switch_cycles`` in a row,
+        each time leaving under ``switch_ratio`` of the followed node's residual or
+        with the followed node not pressed itself; the dent stays on the last node while
+        it relaxes."""
         if contact.node == self.node or contact.node is None:
             self._other = 0
-            if contact.node is None and self.admittance.delta <= 0.0:
+            if contact.node is None and self.admittance.delta <= _REST_M:
                 self.node = None
+            return
+        if self.node is not None and self._pressed(self.node, tau) and (
+                contact.residual_nm >= self.config.switch_ratio
+                * self.solver.residual(self.node, tau)):
+            self._other = 0  # a pressed neighbour that explains it about as well: noise
             return
         self._other += 1
         if self.node is None or self._other >= self.config.switch_cycles:
             self._other = 0
             self.node = contact.node
 
-    def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float
-             ) -> FloatArray:
-        """One cycle: measured currents (A), the axes on the tension envelope, ``dt`` (s);
+    def _press(self, node: int, tau: FloatArray) -> float:
+        """The press (N, into the surface) on ``node`` that best explains ``tau``."""
+        return -float(self.solver.node_force(node, tau) @ self.solver.statics.normals[node])
+
+    def _pressed(self, node: int, tau: FloatArray) -> bool:
+        return self._press(node, tau) >= self.config.contact_threshold_n
+
+    def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float,
+             measured_rad: FloatArray | None = None) -> FloatArray:
+        """One cycle: measured currents (A), the axes on the tension envelope, ``dt`` (s),
+        the measured joint angles (rad; None: the dent is not corrected from them);
         the joint targets (rad, axis order). The friction's direction comes from the
         targets' own motion (the last step's change)."""
         tau = self.estimator.update(current_a, self._velocity, dt)
+        measured = measured_rad if self.config.indent is not None else None
+        if measured is not None:
+            self.indent.observe(measured, dt)
         fault = self.fault or self._judge(tau, saturated)
         contact = NO_CONTACT
         force = 0.0
         if not fault:
             contact = self.solver.solve(tau)
-            self._pick(contact)
-            if self.node is not None and contact.node is not None:
-                f = self.solver.node_force(self.node, tau)
-                force = -float(f @ self.solver.statics.normals[self.node])
+            self._pick(contact, tau)
+            if self.node is not None:
+                press = self._press(self.node, tau)
+                held = contact.node is not None or press >= self.config.release_n
+                force = press if held else 0.0
                 if force > self.config.max_force_n:
                     fault = f"force estimate {force:.1f} N above {self.config.max_force_n} N"
             if not fault:
@@ -161,8 +207,9 @@ class CompliantRenderer:
             self.admittance.relax(dt)
         node, delta = self.node, self.admittance.delta
         self.state = RenderState(contact, node, force, delta, self.fault)
-        out: FloatArray = self.rigid.copy() if node is None or delta <= 0.0 else (
-            self.rigid + self.dents[node] * delta)
+        dent = self.indent.dent(node, delta, dt) if measured is not None else delta
+        out: FloatArray = self.rigid.copy() if node is None or dent <= 0.0 else (
+            self.rigid + self.dents[node] * dent)
         self._velocity = (out - self.targets) / dt if dt > 0 else self._velocity
         self.targets = out
         return out

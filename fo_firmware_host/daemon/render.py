@@ -111,14 +111,14 @@ class RenderMode:
             return setpoint
         dt = tick.dt_s or 1e-3
         if self.tare is not None:
-            r.estimator.update(tick.measured_current_a, np.zeros_like(setpoint), dt)
+            r.untouched(tick.measured_current_a, tick.measured_rad, dt)
             bias = self.tare.update(r.estimator.tension_n, dt)
             if bias is not None:
                 r.tare(bias)
                 self.rested, self.tare = self.tare.rested, None
             return setpoint
         t0 = time.perf_counter()
-        out = r.step(tick.measured_current_a, (tick.status & _SAT) != 0, dt)
+        out = r.step(tick.measured_current_a, (tick.status & _SAT) != 0, dt, tick.measured_rad)
         self.step_s += time.perf_counter() - t0
         self.steps += 1
         return out  # the loop clamps every setpoint to the joint range

@@ -9,7 +9,8 @@ import pytest
 
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
 from fo_firmware_host.compliance.estimator import JOINT_RADIUS_M, TorqueEstimator
-from fo_firmware_host.compliance.render import CompliantRenderer
+from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
+from fo_firmware_host.compliance.render import CompliantRenderer, dent_steps
 from fo_firmware_host.compliance.statics import NodeStatics
 from fo_firmware_host.compliance.tare import RestTare, TareConfig
 from fo_firmware_host.control.axis_model import AxisCalibration, tension_to_current
@@ -143,3 +144,100 @@ def test_renderer_falls_back_to_the_rigid_shape_on_a_fault(
     r.clear()
     r.step(current, NO_SAT, 1e-3)
     assert not r.fault and r.admittance.delta > 0.0
+
+
+def test_renderer_holds_a_press_below_the_detection_threshold(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """Once a node is followed, a press that dips under the 0.25 N detection threshold
+    still dents it (each dip used to relax the object: it rendered stiffer)."""
+    _, st = dome
+    r = _renderer(dome)
+    for _ in range(1000):
+        r.step(_press_current(st, 1, 0.6), NO_SAT, 1e-3)
+    weak = _press_current(st, 1, 0.18)  # under the threshold, over the 0.1 N release
+    for _ in range(2000):
+        r.step(weak, NO_SAT, 1e-3)
+    assert r.state.node == 1 and r.state.contact.node is None
+    assert r.admittance.delta == pytest.approx(0.18 / 300.0, rel=0.02)
+    for _ in range(3000):  # let go: the object returns to rest and follows nothing
+        r.step(_press_current(st, 1, 0.0), NO_SAT, 1e-3)
+    assert r.admittance.delta < 1e-6 and r.state.node is None
+
+
+def test_renderer_follows_a_neighbour_only_when_it_clearly_explains_the_press(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    _, st = dome
+    r = _renderer(dome)
+    own, other = _press_current(st, 1, 0.6), _press_current(st, 3, 0.6)
+    for _ in range(200):
+        r.step(own, NO_SAT, 1e-3)
+    assert r.state.node == 1
+    blend = 0.45 * own + 0.55 * other  # the neighbour fits a little better: not enough
+    for _ in range(200):
+        r.step(blend, NO_SAT, 1e-3)
+    assert r.state.contact.node == 3 and r.state.node == 1
+    for _ in range(r.config.switch_cycles + 1):  # the finger has moved over to node 3
+        r.step(other, NO_SAT, 1e-3)
+    assert r.state.node == 3
+
+
+def test_indent_loop_makes_the_measured_dent_the_objects(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """A node that rests 0.1 mm in and sits 0.05 mm deeper than commanded under load
+    (the position loop's dead band) is indented by exactly the object's delta."""
+    rigid, st = dome
+    dents = dent_steps(st, 0.012, tuple(range(1, 9)))
+    loop = IndentLoop(st)
+    rest, sag = 0.1e-3, 0.05e-3
+    loop.observe(rigid + dents[1] * rest, 1e-3)
+    loop.tare()
+    delta = 0.4e-3
+    for _ in range(3000):
+        d = loop.dent(1, delta, 1e-3)
+        loop.observe(rigid + dents[1] * (rest + d + sag), 1e-3)
+    assert loop.indent_m(1) == pytest.approx(delta, abs=1e-7)
+    assert loop.correction_m == pytest.approx(-sag, abs=1e-7)
+    assert loop.dent(None, delta, 1e-3) == delta and loop.correction_m == 0.0  # let go
+
+
+def test_indent_loop_correction_is_bounded(dome: tuple[np.ndarray, NodeStatics]) -> None:
+    rigid, st = dome
+    loop = IndentLoop(st, IndentConfig(max_m=0.2e-3))
+    loop.observe(rigid, 1e-3)
+    loop.tare()
+    for _ in range(3000):  # the node does not move at all (held by the finger)
+        d = loop.dent(1, 1e-3, 1e-3)
+        loop.observe(rigid, 1e-3)
+    assert d == pytest.approx(1.2e-3)
+
+
+def test_renderer_puts_a_wrong_first_pick_right(dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """A first contact read on the wrong node (a drifting estimate) gives way to the
+    node really pressed once the followed one shows no press of its own, even when
+    the torques are too noisy for the residual margin."""
+    _, st = dome
+    r = _renderer(dome)
+    for _ in range(5):
+        r.step(_press_current(st, 7, 0.3), NO_SAT, 1e-3)
+    assert r.state.node == 7
+    noise = np.random.default_rng(17).normal(0.0, 4e-3, N)  # N m, friction-sized
+    tau = st.torques(1, -0.6 * st.normals[1]) + noise
+    s = r.solver
+    assert s.solve(tau).node == 1 and s.residual(1, tau) > r.config.switch_ratio * s.residual(
+        7, tau)  # the margin alone would keep node 7
+    assert -(s.node_force(7, tau) @ st.normals[7]) < r.config.contact_threshold_n
+    pressed = tension_to_current(-tau / JOINT_RADIUS_M, AxisCalibration())
+    for _ in range(200):
+        r.step(pressed, NO_SAT, 1e-3)
+    assert r.state.node == 1
+
+
+def test_estimator_tare_takes_the_mean_tension_of_the_untouched_cycles() -> None:
+    """The loop hunts at rest: the bias is the untouched cycles' mean, not the last."""
+    cal = AxisCalibration()
+    est = TorqueEstimator(cal)
+    hunt = 0.3 * np.sign(np.sin(np.arange(400) * 2 * np.pi / 50))  # N, a 50 ms limit cycle
+    for h in hunt[:-5]:
+        est.update(tension_to_current(np.full(N, 1.0 + h), cal), np.zeros(N), 1e-3)
+    est.tare()
+    assert np.allclose(est.bias_n, 1.0, atol=0.02)
