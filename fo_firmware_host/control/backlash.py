@@ -68,6 +68,9 @@ class BacklashCompensator:
         self.s_lag = np.zeros_like(self.half)
         self._dt = -1.0
         self._a: FloatArray | float = 0.0
+        #: a pre-load is set: the reversal pulse's lag is tracked on every cycle (without
+        #: one the pulse adds 0 N, and the motor path does not use it: not computed there)
+        self._preload_on = bool(np.any(params.preload_n))
 
     def update(
         self,
@@ -84,6 +87,8 @@ class BacklashCompensator:
         ``None`` to use the pre-load instead.
         """
         p = self.params
+        if motor_rad is not None and not self._preload_on:
+            return self._take_up(demand_n, joint_rad, motor_rad)
         s = np.tanh(np.asarray(setpoint_vel) / p.v_smooth)
         if dt != self._dt:  # exact for any dt; cached, dt rarely changes
             self._dt = dt
@@ -93,6 +98,12 @@ class BacklashCompensator:
         self.s_lag = self.s_lag + a * pulse
         if motor_rad is None:
             return p.preload_n * pulse
+        return self._take_up(demand_n, joint_rad, motor_rad)
+
+    def _take_up(self, demand_n: FloatArray, joint_rad: FloatArray, motor_rad: FloatArray
+                 ) -> FloatArray:
+        """The inverse dead zone's gap-crossing force (motor encoder available)."""
+        p = self.params
         sigma = np.tanh(np.asarray(demand_n) / p.u_smooth_n)
         delta = motor_rad - joint_rad
         # clip(half - sign(sigma) * delta, 0, 2 half); minimum/maximum: np.clip costs more

@@ -18,13 +18,14 @@ produce. The board takes a motor current; the conversion lives in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntFlag
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host.control.axis_model import (
+    AS5040_COUNTS,
     N_AXES,
     RAD_PER_COUNT,
     AxisCalibration,
@@ -33,12 +34,21 @@ from fo_firmware_host.control.axis_model import (
     motor_counts_to_rad,
 )
 from fo_firmware_host.control.backlash import BacklashCompensator, BacklashParams
-from fo_firmware_host.control.friction import friction_feedforward, stall_compensation
+from fo_firmware_host.control.friction import FrictionFeedforward, stall_compensation
 from fo_firmware_host.control.pid import PID, PIDGains
 from fo_firmware_host.control.supervision import StuckConfig, StuckDetector, TensionSupervisor
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+
+
+_COUNT_MASK = AS5040_COUNTS - 1
+
+
+def _column(cal: AxisCalibration) -> AxisCalibration:
+    """``cal`` with its per-axis fields as columns (broadcast against a row of counts)."""
+    return replace(cal, zero_offset_counts=cal.zero_offset_counts[:, None],
+                   direction=cal.direction[:, None])
 
 
 class AxisStatus(IntFlag):
@@ -194,6 +204,16 @@ class AxisController:
         self._defl: FloatArray | None = None
         self._amp_per_n = 1.0 / self.cal.newton_per_amp
         self._zeros = np.zeros(n)
+        # per cycle, constants of the calibration computed once (the same products: the
+        # same bits): every axis' angle of each of the 1024 counts, looked up by integer
+        # counts (counts_to_rad folds any integer to its count: c & 1023 gives the same)
+        self._rad_of_count = counts_to_rad(
+            np.arange(AS5040_COUNTS)[None, :], _column(self.cal)).ravel()
+        self._count_base = np.arange(n) * AS5040_COUNTS
+        self._friction = FrictionFeedforward(self.cal, self.config.friction_v_smooth,
+                                             self.config.friction_scale)
+        self._inertia_ff = self.config.inertia_scale * self.cal.inertia_n_s2_per_rad
+        self._lo, self._hi = self.supervisor.lo, self.supervisor.hi
         bp = self.config.backlash
         self._backlash_on = bool(np.any(bp.k_gap_n_per_rad) or np.any(bp.preload_n))
         self._slew_inf = not np.isfinite(self.config.max_slew_n_per_s)
@@ -238,14 +258,20 @@ class AxisController:
     ) -> ControlOutput:
         """One control cycle for all axes."""
         cal, cfg = self.cal, self.config
-        q, frozen = self.gate.update(counts_to_rad(measured_counts, cal), valid_mask)
+        counts = np.asarray(measured_counts)
+        if counts.dtype.kind in "iu":
+            whole: NDArray[np.integer] = counts
+            angle = self._rad_of_count[self._count_base + (whole & _COUNT_MASK)]
+        else:  # float counts (degraded mode's stand-ins)
+            angle = counts_to_rad(counts, cal)
+        q, frozen = self.gate.update(angle, valid_mask)
         stuck = self.stuck.stuck
         faulted = self.gate.faulted | stuck if np.count_nonzero(stuck) else self.gate.faulted
         ff = self._zeros
         if cfg.friction_scale != 0.0:
-            ff = friction_feedforward(setpoint_vel, cal, cfg.friction_v_smooth, cfg.friction_scale)
+            ff = self._friction(setpoint_vel)
         if setpoint_acc is not None and cfg.inertia_scale != 0.0:
-            ff = ff + cfg.inertia_scale * cal.inertia_n_s2_per_rad * setpoint_acc
+            ff = ff + self._inertia_ff * setpoint_acc
         if cfg.stall_scale != 0.0:
             lo_e, hi_e = cfg.stall_band_rad
             ff = ff + stall_compensation(
@@ -268,15 +294,16 @@ class AxisController:
         if self._backlash_on:
             bl = self.backlash.update(self._core + ff, q, qm, setpoint_vel, dt)
         sup = self.supervisor
+        held = frozen | faulted
         u = self.pid.update(
             setpoint_rad,
             q_loop,
             dt,
             setpoint_vel=setpoint_vel,
             feedforward=ff + bl,
-            lo=sup.lo,
-            hi=sup.hi,
-            freeze=frozen | faulted,
+            lo=self._lo,
+            hi=self._hi,
+            freeze=held,
             rate_source=qm if cfg.d_on_motor else None,
             max_step=None if self._slew_inf else cfg.max_slew_n_per_s * dt,
         )
@@ -286,7 +313,7 @@ class AxisController:
         u = sup.apply(u, dt)
         self._core = u - bl - ff
         if qm is not None and cfg.stuck is not None:
-            stuck = self.stuck.update(qm, u, setpoint_rad - q, dt, ~(frozen | faulted))
+            stuck = self.stuck.update(qm, u, setpoint_rad - q, dt, ~held)
         # np.count_nonzero: ~0.5 us on 24 booleans, ndarray.any() ~2.5 us (x4 per cycle)
         if (np.count_nonzero(frozen) or any_faulted or np.count_nonzero(sup.saturated)
                 or np.count_nonzero(stuck)):

@@ -29,6 +29,30 @@ def smooth_sign(v: FloatArray, v_smooth: FloatArray | float) -> FloatArray:
     return np.tanh(np.asarray(v) / v_smooth)
 
 
+class FrictionFeedforward:
+    """:func:`friction_feedforward` for one calibration, its per-axis constants computed
+    once (the controller calls it every cycle; the same products, so the same bits)."""
+
+    def __init__(self, cal: AxisCalibration, v_smooth: FloatArray | float = 0.02,
+                 scale: FloatArray | float = 1.0) -> None:
+        self.v_smooth = v_smooth
+        self.scale = scale
+        self._unit = np.isscalar(scale) and scale == 1.0  # 1.0 * x is x: skip the product
+        self._c_sum = cal.coulomb_pos_n + cal.coulomb_neg_n
+        self._c_diff = cal.coulomb_pos_n - cal.coulomb_neg_n
+        self._b_pos = cal.viscous_pos_n_s_per_rad
+        self._b_neg = cal.viscous_neg_n_s_per_rad
+
+    def __call__(self, velocity: FloatArray) -> FloatArray:
+        """Feed-forward (N) cancelling the friction expected at ``velocity`` (rad/s)."""
+        v = np.asarray(velocity, dtype=np.float64)
+        s = smooth_sign(v, self.v_smooth)
+        fc = 0.5 * (self._c_sum + s * self._c_diff)
+        b = np.where(v > 0.0, self._b_pos, self._b_neg)
+        u = fc * s + b * v
+        return u if self._unit else self.scale * u
+
+
 def friction_feedforward(
     velocity: FloatArray,
     cal: AxisCalibration,
@@ -36,13 +60,7 @@ def friction_feedforward(
     scale: FloatArray | float = 1.0,
 ) -> FloatArray:
     """Feed-forward (N) cancelling the friction expected at ``velocity`` (rad/s)."""
-    v = np.asarray(velocity, dtype=np.float64)
-    s = smooth_sign(v, v_smooth)
-    fc = 0.5 * (
-        (cal.coulomb_pos_n + cal.coulomb_neg_n) + s * (cal.coulomb_pos_n - cal.coulomb_neg_n)
-    )
-    b = np.where(v > 0.0, cal.viscous_pos_n_s_per_rad, cal.viscous_neg_n_s_per_rad)
-    return scale * (fc * s + b * v)
+    return FrictionFeedforward(cal, v_smooth, scale)(velocity)
 
 
 def stall_compensation(

@@ -128,7 +128,8 @@ class PID:
         self._all_started = False
         self._all_enabled = True
         self._dt = -1.0  # no interval yet: _a, _b are computed at the first update
-        self._a = self._b = self._zeros
+        self._a = self._a_rate = self._b = self._zeros
+        self._ki_dt: FloatArray | float = self._zeros
 
     # -- configuration ---------------------------------------------------------------
 
@@ -140,7 +141,7 @@ class PID:
         after = new.kp * self._e + new.kd * (new.vel_weight * self._rdot - self.vel_f)
         self.integral = np.where(self.started, self.integral + before - after, self.integral)
         self.gains = new
-        self._dt = -1.0  # the cached factors depend on tf, tt
+        self._dt = -1.0  # the cached factors depend on tf, tt, ki
         self._full_rate_dt_min = float(np.min(new.full_rate_dt))
         self._i_zone_on = bool(np.isfinite(new.i_zone).any())
 
@@ -192,9 +193,11 @@ class PID:
         if dt != self._dt:  # the filter and tracking factors of this interval (cached)
             self._dt = dt
             self._a = np.exp(-dt / g.tf)
+            self._a_rate = (1.0 - self._a) / dt
             self._b = 1.0 - np.exp(-dt / g.tt)
+            self._ki_dt = g.ki * dt
         a = self._a
-        vel_f = a * self.vel_f + ((1.0 - a) / dt) * (y - self.y_prev)
+        vel_f = a * self.vel_f + self._a_rate * (y - self.y_prev)
         frz = np.zeros(self.n, dtype=bool) if freeze is None else freeze
         frozen = bool(np.count_nonzero(frz))
         if frozen:
@@ -203,10 +206,10 @@ class PID:
         self.y_prev = y
         e = setpoint - measurement
         rdot = self._zeros if setpoint_vel is None else setpoint_vel
-        kp, ki, kd = g.kp, g.ki, g.kd
+        kp, kd, ki_dt = g.kp, g.kd, self._ki_dt
         if dt > self._full_rate_dt_min:
             f = np.minimum(1.0, g.full_rate_dt / dt)
-            kp, ki, kd = kp * (1.0 + 2.0 * f) / 3.0, ki * f, kd * f
+            kp, kd, ki_dt = kp * (1.0 + 2.0 * f) / 3.0, kd * f, (g.ki * f) * dt
         pd = kp * e + kd * (g.vel_weight * rdot - vel_f)
         if feedforward is not None:
             pd = pd + feedforward
@@ -221,7 +224,7 @@ class PID:
         grow = abs_e > g.i_deadband
         if self._i_zone_on:  # far out and closing fast: the integrator waits
             grow &= ~((abs_e > g.i_zone) & (np.copysign(vel_f, e) > g.i_zone_speed))
-        di = (ki * dt) * e * grow
+        di = ki_dt * e * grow
         if frozen:
             di = np.where(frz, 0.0, di)
         integral = self.integral + di + self._b * (u - u_star)

@@ -165,6 +165,25 @@ class Inbox:
             self.tap(t, record, True)
         self._wake()
 
+    def put_many(self, t: float, records: Sequence[Record]) -> None:
+        """Queue the records of one read, all arrived at ``t`` (as :meth:`put` each, with
+        one wake-up)."""
+        if not records:
+            return
+        items = self._items
+        items.extend([(t, record) for record in records])
+        over = len(items) - self._limit
+        if over > 0:  # the oldest dropped and counted, as put does
+            for _ in range(over):
+                items.popleft()
+            self._stats.rx_overflows += over
+        self._stats.frames_rx += len(records)
+        tap = self.tap
+        if tap is not None:
+            for record in records:
+                tap(t, record, True)
+        self._wake()
+
     def fail(self, exc: BaseException) -> None:
         """The reader died: later waits raise LinkLost."""
         if self.fault is None:

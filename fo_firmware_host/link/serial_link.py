@@ -113,9 +113,7 @@ class SerialAdapter(Link):
         assert self._loop is not None
         t = self._loop.time()
         self.stats.bytes_rx += len(data)
-        put = self.inbox.put
-        for record in self._deframer.feed(data):
-            put(t, record)
+        self.inbox.put_many(t, self._deframer.feed(data))
 
     # ------------------------------------------------------------ writing
     async def _send(self, records: Sequence[Record]) -> None:

@@ -10,6 +10,7 @@ import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from protocol import as5040
 from protocol.errors import LocalProtocolError
@@ -33,9 +34,9 @@ def decode_faults(word: int) -> frozenset[FaultBit]:
 # ---------------------------------------------------------------- commands
 
 
-@dataclass(frozen=True, slots=True)
-class BoardCommand:
-    """One board's part of a control tick: a mode and a current setpoint (A) per axis."""
+class BoardCommand(NamedTuple):
+    """One board's part of a control tick: a mode and a current setpoint (A) per axis
+    (a named tuple: the loop makes one per board and cycle)."""
 
     node: int
     setpoints: tuple[float, ...]
@@ -60,9 +61,11 @@ def make_off(node: int, n_axes: int) -> BoardCommand:
 # ---------------------------------------------------------------- results
 
 
-@dataclass(frozen=True, slots=True)
-class BoardFeedback:
-    """One board's feedback for one SYNC (classic CAN: counts/currents only on slow cycles)."""
+class BoardFeedback(NamedTuple):
+    """One board's feedback for one SYNC (classic CAN: counts/currents only on slow cycles).
+
+    A named tuple, not a frozen dataclass: the core makes one per board and cycle, and a
+    tuple is built in one call (a frozen dataclass's ``__init__`` sets each field apart)."""
 
     node: int
     sync: int
