@@ -56,6 +56,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -82,9 +83,9 @@ _FAULTED_BIT = np.uint8(_FAULTED)
 _CATCH_UP = 3
 
 
-@dataclass(frozen=True)
-class LoopTick:
-    """What one SYNC brought and what the loop will answer with."""
+class LoopTick(NamedTuple):
+    """What one SYNC brought and what the loop will answer with (a named tuple: one per
+    cycle, built in one call)."""
 
     t: float
     """Time of this cycle's SYNC: the first SYNC's link time plus SYNC periods counted
@@ -203,6 +204,7 @@ class ControlLoop:
         self._unsent = False
         """``_pending`` replaced since the last send (an e-stop): the next tick sends it first."""
         self._zeros = np.zeros(n)
+        self._lim = self._neg_lim = self._zeros  # the joint limit and its negation, cached
         self._off_modes = (AxisMode.OFF,) * k
         self._on_modes = (AxisMode.CURRENT,) * k
         self._cycle = 0
@@ -288,7 +290,9 @@ class ControlLoop:
         one target input (the daemon's player, a stream or a render mode feed it)."""
         if setpoint_rad is not None:
             lim = self.controller.cal.joint_limit_rad
-            self.setpoint_rad = np.minimum(np.maximum(setpoint_rad, -lim), lim)
+            if lim is not self._lim:
+                self._lim, self._neg_lim = lim, -lim
+            self.setpoint_rad = np.minimum(np.maximum(setpoint_rad, self._neg_lim), lim)
             self.setpoint_vel = self._zeros if setpoint_vel is None else np.asarray(
                 setpoint_vel, dtype=np.float64)
         elif setpoint_vel is None:
@@ -485,6 +489,11 @@ class ControlLoop:
         return current, tension
 
     def _measured_currents(self, result: CycleResult) -> FloatArray:
+        fb = result.feedback
+        if self.arrays.contiguous and len(fb) == len(self.nodes):  # every board answered
+            ordered = [fb[n].currents for n in self.nodes]
+            if all(c is not None for c in ordered):
+                return np.array([c for board in ordered for c in board or ()])
         out = np.full(self.n_axes, np.nan)
         for node, sl in zip(self.nodes, self._slices, strict=True):
             f = result.feedback.get(node)

@@ -48,6 +48,7 @@ class MotionControl:
         self.resolver = Resolver()
         self.ramp: tuple[float, asyncio.Future[dict[str, Any]]] | None = None
         """(deadline, answer of the disable request) while ramping down."""
+        self._lim = self._neg_lim = np.zeros(0)  # the joint limit and its negation, cached
         self.set_limits(joint_limit)
 
     def set_limits(self, joint_limit: FloatArray) -> None:
@@ -138,8 +139,15 @@ class MotionControl:
     def setpoint(self, at: float, hold: FloatArray) -> Triple:
         """The player's sample for time ``at``: clamped to the limits, NaN -> ``hold``."""
         p, v, a = self.player.sample(at)
-        p = finite_or_hold(np.clip(p, -self.joint_limit, self.joint_limit), hold)
-        return p, np.where(np.isfinite(v), v, 0.0), np.where(np.isfinite(a), a, 0.0)
+        lim = self.joint_limit
+        if lim is not self._lim:
+            self._lim, self._neg_lim = lim, -lim
+        # minimum/maximum: np.clip's bits for ~4 us less; NaN passes both, as it does clip
+        p = finite_or_hold(np.minimum(np.maximum(p, self._neg_lim), lim), hold)
+        # all finite (every cycle but a faulty one): skip the replacements (~5 us)
+        if np.count_nonzero(np.isfinite(v)) + np.count_nonzero(np.isfinite(a)) < 2 * v.size:
+            v, a = np.where(np.isfinite(v), v, 0.0), np.where(np.isfinite(a), a, 0.0)
+        return p, v, a
 
     def correct(self, now: float) -> None:
         """Retarget the running goto when its online re-solve is done and inside the limits."""

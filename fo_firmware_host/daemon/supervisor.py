@@ -100,12 +100,13 @@ class Supervisor:
                              f"{_label(boards, node)}: fault {', '.join(stopping)}")
         if not enabled:
             return None
-        if encoder_faulted.any():
+        # np.count_nonzero: ~0.5 us on 24 values, ndarray.any() ~2.5 us (every cycle)
+        if np.count_nonzero(encoder_faulted):
             axis = int(np.flatnonzero(encoder_faulted)[0])
             return Fault(FaultFlag.ENCODER_INVALID,
                          f"axis {axis}: {self.max_invalid} invalid AS5040 samples in a row")
         sat = tick.status & _SAT_LONG
-        if sat.any():
+        if np.count_nonzero(sat):
             axis = int(np.flatnonzero(sat)[0])
             return Fault(FaultFlag.OVER_TENSION,
                          f"axis {axis}: tension command on the limit for more than "

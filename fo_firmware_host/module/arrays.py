@@ -63,7 +63,8 @@ class FeedbackArrays:
         self.driven = np.zeros(n_axes, dtype=bool)
         for sl in self.slices:
             self.driven[sl] = True
-        self._contiguous = self.nodes == list(range(1, len(self.nodes) + 1)) and \
+        #: boards 1..n drive every axis, in order: a cycle's values concatenate
+        self.contiguous = self.nodes == list(range(1, len(self.nodes) + 1)) and \
             len(self.nodes) * k == n_axes
         self._currents = currents
         self.t = 0.0
@@ -100,7 +101,7 @@ class FeedbackArrays:
         self.t = result.index * self.period
         fb = result.feedback
         words, stale = self.words, self.stale
-        if self._contiguous and len(fb) == len(self.nodes):
+        if self.contiguous and len(fb) == len(self.nodes):
             ordered = [fb[n] for n in self.nodes]
             words[:] = [w for f in ordered for w in f.words]
             if self._currents:
