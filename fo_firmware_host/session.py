@@ -173,9 +173,9 @@ class ModuleSession:
 
     async def _pump_until(self, done: Callable[[], bool], deadline: float) -> bool:
         """Hand records to the core until ``done()`` or ``deadline`` (link clock)."""
-        link, receive = self.link, self.core.receive
+        link, receive, nowait = self.link, self.core.receive, self.link.recv_nowait
         while not done():
-            item = link.recv_nowait()  # what one read brought, without an await per record
+            item = nowait()  # what one read brought, without an await per record
             if item is None:
                 item = await link.recv(deadline)
                 if item is None:

@@ -99,6 +99,7 @@ _MAX_SLOTS = 8
 _SHORT_GAP_S = 0.1
 
 ParamKey = tuple[int, int, int]
+_NONE: frozenset[int] = frozenset()
 
 
 @dataclass(slots=True)
@@ -596,8 +597,11 @@ class ModuleCore:
                 sync_to_fb = last - slot.t
                 stats.sync_to_feedback.add(sync_to_fb)
         self.check_silence(now)
-        late, self._late = frozenset(self._late), set()
-        rebooted, self._rebooted = frozenset(self._rebooted), set()
+        late = rebooted = _NONE
+        if self._late:
+            late, self._late = frozenset(self._late), set()
+        if self._rebooted:
+            rebooted, self._rebooted = frozenset(self._rebooted), set()
         return CycleResult(
             sync=counter, t_sync=slot.t, feedback=feedback, missing=missing, late=late,
             offline=frozenset(n for n, v in self.boards.items()
