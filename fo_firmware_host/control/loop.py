@@ -56,7 +56,6 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -83,9 +82,9 @@ _FAULTED_BIT = np.uint8(_FAULTED)
 _CATCH_UP = 3
 
 
-class LoopTick(NamedTuple):
-    """What one SYNC brought and what the loop will answer with (a named tuple: one per
-    cycle, built in one call)."""
+@dataclass(frozen=True)
+class LoopTick:
+    """What one SYNC brought and what the loop will answer with."""
 
     t: float
     """Time of this cycle's SYNC: the first SYNC's link time plus SYNC periods counted
