@@ -27,6 +27,15 @@ backlash are *measured* with slow closed-loop ramps, as a technician run would.
     python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
     python bench/control.py --slcan [--seconds 20] [--json] [--seed 0]
     python bench/control.py --jitter [--json] [--seeds 0 1 2]
+    python bench/control.py --delay-sweep [--json] [--seed 0] [--quick]
+    python bench/control.py --link-delay 0.0005 0.001 [--json] [--seed 0]
+
+``--delay-sweep`` / ``--link-delay S``: our law under a link delay of S seconds on every
+frame both ways (``emu://?faults=delay=S``: a sample reaches the host S later, its commands
+reach the boards S later again), without and with the delay schedule
+(``control.delay``), in the same run: sine and step figures, the share of axis-cycles on
+the tension envelope, the command's spread (std over time, mean over axes), and the
+SYNC-to-send time the loop measured (docs/control.md, "Transport delay").
 
 ``--link classic``: the module on classic CAN at 1 Mbit/s (``emu://?link=classic``, the
 classic layout and the bus's bit timing), SYNC at ``protocol.schema.CLASSIC_SYNC_HZ``
@@ -73,7 +82,12 @@ from numpy.typing import NDArray
 
 from fo_firmware_host import strict_json
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
-from fo_firmware_host.control.controller import DEFAULT_GAINS, AxisController, ControllerConfig
+from fo_firmware_host.control.controller import (
+    DEFAULT_GAINS,
+    AxisController,
+    AxisStatus,
+    ControllerConfig,
+)
 from fo_firmware_host.control.loop import ControlLoop
 from fo_firmware_host.control.pacing import Pacing, PacingConfig
 from fo_firmware_host.control.pid import PID, PIDGains
@@ -88,6 +102,7 @@ from protocol.schema import CLASSIC_SYNC_HZ
 
 DT = 0.001
 N = 24
+_SATURATED = int(AxisStatus.SATURATED)
 #: ``--plant FILE``: the emulator's plant file (None: the defaults).
 PLANT_FILE: str | None = None
 #: ``--link``: the emulated module's link (``serial``: the bridge; ``classic``: CAN 2.0).
@@ -168,6 +183,7 @@ class WireLoop:
         self.t = 0.0
         period = loop.session.sync_period or DT
         self.dt = period * loop.pacing.divider  # a fixed divider (the bench's rate cases)
+        self.envelope: dict[str, float] = {}
 
     @classmethod
     async def open(cls, seed: int, ctrl: AxisController, faults: str = "",
@@ -189,6 +205,10 @@ class WireLoop:
         qs = np.empty((steps, N))
         rs = np.empty((steps, N))
         comp = loop.stats.compute
+        link = loop.session.link
+        sat = np.zeros(steps)
+        tension = np.empty((steps, N))
+        delay = np.empty(steps)
         for k in range(steps):
             r, v = ref(self.t)
             n0 = comp.count
@@ -201,6 +221,15 @@ class WireLoop:
             ts[k] = self.t
             qs[k] = plant.joint_angle
             rs[k] = r
+            sat[k] = np.count_nonzero(tick.status & _SATURATED)
+            tension[k] = tick.tension_n
+            delay[k] = link.now() - tick.t  # SYNC -> commands sent (the link's clock)
+        if record:
+            self.envelope = {  # share of axis-cycles on the tension envelope, and its spread
+                "saturated_fraction": float(sat.sum() / sat.size / N),
+                "tension_std_n": float(np.mean(np.std(tension, axis=0))),
+                "sync_to_send_p50_us": float(np.median(delay)) * 1e6,
+            }
         return ts, qs, rs
 
     async def run_jitter(self, ref: Any, seconds: float, skip_s: float, counter_time: bool
@@ -372,11 +401,14 @@ def run_case(
 
 
 async def run_case_wire(
-    params: PlantParams, seed: int, config: ControllerConfig, cal: AxisCalibration, quick: bool
+    params: PlantParams, seed: int, config: ControllerConfig, cal: AxisCalibration, quick: bool,
+    faults: str = "",
 ) -> dict[str, float]:
-    """``run_case`` through the wire: same references, same scoring."""
+    """``run_case`` through the wire: same references, same scoring (``faults``: the
+    emulator's fault string, e.g. a link delay); plus, on the sine, the share of
+    axis-cycles on the tension envelope and the command's spread."""
     periods = 2 if quick else 3
-    loop = await WireLoop.open(seed, AxisController(cal, config))
+    loop = await WireLoop.open(seed, AxisController(cal, config), faults)
     try:
         await loop.run(sine_ref, 2.0, record=False)
         _, q, r = await loop.run(sine_ref, 2.0 * periods)
@@ -386,7 +418,7 @@ async def run_case_wire(
     err = (q - r) * DEG
     zero = np.zeros(N)
     tgt = np.full(N, 0.2)
-    loop2 = await WireLoop.open(seed, AxisController(cal, config))
+    loop2 = await WireLoop.open(seed, AxisController(cal, config), faults)
     try:
         await loop2.run(lambda t: (zero, zero), 0.5)
         ts, q, _ = await loop2.run(lambda t: (tgt, zero), 0.6 + 2.0)
@@ -399,7 +431,34 @@ async def run_case_wire(
         **step_figures(ts, q, loop2.dt),
         "compute_p50_us": float(np.percentile(comp, 50)),
         "compute_p99_us": float(np.percentile(comp, 99)),
+        **loop.envelope,
     }
+
+
+DELAY_SWEEP_S = (0.0, 0.25e-3, 0.5e-3, 0.75e-3, 1.0e-3, 1.5e-3)
+"""``--delay-sweep``: the link delays (s, on every frame both ways: ``faults=delay=S``)."""
+DELAY_KEYS = ("sine_rms_deg", "sine_max_deg", "step_settling_ms", "step_overshoot_pct",
+              "step_hunting_amplitude_counts", "step_unsettled_axes", "saturated_fraction",
+              "tension_std_n", "sync_to_send_p50_us")
+
+
+def run_delay(seeds: list[int], delays: list[float], quick: bool) -> dict[str, Any]:
+    """Our law without and with the delay schedule (``control.delay``) under a link delay
+    on every frame, per seed and delay: the in-run baseline of the delay work."""
+    ours = ours_config()
+    laws = {"no_schedule": replace(ours, delay=None), "ours": ours}
+    out: dict[str, Any] = {}
+    for seed in seeds:
+        params = load_plant(PLANT_FILE, seed=seed)
+        cal = identify(params, seed, ControllerConfig())
+        out[str(seed)] = {
+            f"{d * 1e3:g}ms": {
+                name: {k: v for k, v in asyncio.run(run_case_wire(
+                    params, seed, cfg, cal, quick, f"delay={d:g}" if d else "")).items()
+                    if k in DELAY_KEYS}
+                for name, cfg in laws.items()}
+            for d in delays}
+    return out
 
 
 class _PyPID:
@@ -618,6 +677,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="--slcan: scored seconds")
     ap.add_argument("--realtime", action="store_true",
                     help="--slcan: SCHED_FIFO for the bench and the emulator where granted")
+    ap.add_argument("--delay-sweep", action="store_true",
+                    help="only our law without/with the delay schedule under link delays "
+                    f"{', '.join(f'{d * 1e3:g}' for d in DELAY_SWEEP_S)} ms")
+    ap.add_argument("--link-delay", type=float, nargs="+", metavar="S",
+                    help="the same at these link delays (s, every frame both ways)")
     args = ap.parse_args(argv)
     global PLANT_FILE, LINK, SYNC_HZ, LAW
     PLANT_FILE = args.plant
@@ -642,6 +706,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f"control bench, real time over slcan: seed {seed}, SYNC {SYNC_HZ:.1f} Hz")
             for k, v in out_rt.items():
                 print(f"  {k:24s} {v}")
+        return 0
+    if args.delay_sweep or args.link_delay:
+        t0 = time.perf_counter()
+        sweep = run_delay(seeds, args.link_delay or list(DELAY_SWEEP_S), args.quick)
+        wall = time.perf_counter() - t0
+        if args.json:
+            print(strict_json.dumps({"mode": "through the wire (emu:// lockstep), link delay",
+                                     **rate, "wall_s": round(wall, 1), "targets": TARGETS,
+                                     "load_avg": os.getloadavg(), "seeds": sweep}, indent=1))
+            return 0
+        print(f"control bench, link delay sweep on {LINK}, {wall:.0f} s wall")
+        for seed, rows in sweep.items():
+            print(f"\nseed {seed}  (per delay: no schedule / ours)")
+            print("  " + f"{'delay':>6s} " + " ".join(f"{k[:13]:>13s}" for k in DELAY_KEYS))
+            for d, laws in rows.items():
+                for name, fig in laws.items():
+                    print(f"  {d if name == 'ours' else '':>6s} "
+                          + " ".join(f"{fig[k]:13.3f}" for k in DELAY_KEYS) + f"  {name}")
         return 0
     if args.jitter:
         t0 = time.perf_counter()

@@ -20,7 +20,7 @@ produce. The board takes a motor current; the conversion lives in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import IntFlag
 
 import numpy as np
@@ -36,6 +36,7 @@ from fo_firmware_host.control.axis_model import (
 )
 from fo_firmware_host.control.backlash import BacklashCompensator, BacklashParams
 from fo_firmware_host.control.breakaway import BreakawayConfig, BreakawayRamp
+from fo_firmware_host.control.delay import DelayConfig, DelaySchedule, scheduled_gains
 from fo_firmware_host.control.friction import friction_feedforward, stall_compensation
 from fo_firmware_host.control.pid import PID, PIDGains
 from fo_firmware_host.control.supervision import StuckConfig, StuckDetector, TensionSupervisor
@@ -136,6 +137,8 @@ class ControllerConfig:
     """Setpoint speed (rad/s) at which that push has faded out."""
     breakaway: BreakawayConfig | None = None
     """The breakaway ramp for stalled axes at rest (``control.breakaway``); None: off."""
+    delay: DelayConfig | None = DelayConfig()
+    """Gains scheduled on the measured transport delay (``control.delay``); None: off."""
 
     @classmethod
     def classic(cls) -> ControllerConfig:
@@ -145,7 +148,7 @@ class ControllerConfig:
         rests (kp 30 alone stalls 5..17 counts short: docs/control.md, "Classic CAN"),
         and the breakaway ramp for the last counts at rest (``control.breakaway``)."""
         return cls(gains=CLASSIC_GAINS, backlash=BacklashParams(), stall_scale=1.5,
-                   breakaway=BreakawayConfig())
+                   breakaway=BreakawayConfig(), delay=None)
 
     @classmethod
     def plain(cls, gains: PIDGains = DEFAULT_GAINS) -> ControllerConfig:
@@ -164,6 +167,7 @@ class ControllerConfig:
             use_motor_encoder=False,
             d_on_motor=False,
             fusion_tau_s=0.0,
+            delay=None,
         )
 
 
@@ -199,6 +203,8 @@ class AxisController:
         self.stuck = StuckDetector(n, self.config.stuck)
         bc = self.config.breakaway
         self.breakaway = None if bc is None else BreakawayRamp(n, bc)
+        dc = self.config.delay
+        self.delay = None if dc is None else DelaySchedule(dc)
         self._core = np.zeros(n)
         self._defl: FloatArray | None = None
         self._amp_per_n = 1.0 / self.cal.newton_per_amp
@@ -210,6 +216,18 @@ class AxisController:
     def set_gains(self, gains: PIDGains) -> None:
         """Change gains without a bump in the output."""
         self.pid.set_gains(gains)
+
+    def observe_delay(self, sync_to_send_s: float) -> None:
+        """One tick's SYNC arrival -> commands sent (``control.delay``): reschedules the
+        gains (bumpless) and the gap take-up when the transport delay moved them."""
+        if self.delay is None:
+            return
+        f = self.delay.observe(sync_to_send_s)
+        if f is not None:
+            cfg = self.config
+            self.pid.set_gains(scheduled_gains(cfg.gains, self.delay.cfg, f))
+            bp = cfg.backlash
+            self.backlash.params = replace(bp, k_gap_n_per_rad=bp.k_gap_n_per_rad * f)
 
     def set_enabled(self, enabled: BoolArray) -> None:
         """Enable/disable axes; enabling is bumpless (continues from 0 N)."""

@@ -252,6 +252,14 @@ class ControlLoop:
         commands (sent by the first :meth:`tick`). Raises BoardMissing if a board does not
         answer within a few cycles."""
         session = self.session
+        delay = self.controller.delay
+        if delay is not None:  # the link both ways, which no tick sees (control.delay)
+            link, trips = session.link, []
+            for _ in range(3):
+                t0 = link.now()
+                await session.read_param(self.nodes[0], "watchdog_timeout_ms")
+                trips.append(link.now() - t0)
+            delay.round_trip_s = sorted(trips)[1]
         await session.start(self.nodes)
         self.controller.reset()
         self.arrays.reset()
@@ -315,6 +323,8 @@ class ControlLoop:
             stats.latency.add(latency)
         if not self._restarted:  # the first tick after a (re)start spans the NMT exchange
             self.pacing.observe(late, dt)
+            # docs/control.md, "Transport delay": SYNC arrival -> commands sent
+            self.controller.observe_delay(session.link.now() - result.t_sync)
         self._restarted = False
         return LoopTick(
             t=t, cycle=self._cycle, measured_rad=self.measured_rad,
