@@ -26,6 +26,7 @@ backlash are *measured* with slow closed-loop ramps, as a technician run would.
     python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2]
     python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
     python bench/control.py --slcan [--seconds 20] [--json] [--seed 0]
+    python bench/control.py --serial-rt [--realtime] [--seconds 20] [--json] [--seed 0]
     python bench/control.py --jitter [--json] [--seeds 0 1 2]
     python bench/control.py --delay-sweep [--json] [--seed 0] [--quick]
     python bench/control.py --link-delay 0.0005 0.001 [--json] [--seed 0]
@@ -46,6 +47,11 @@ bus limit. ``--slcan``: the same law in real time over classic CAN behind
 the rate achieved, late and skipped cycles, host latency, and the sine's tracking
 error as the joint encoders measure it (the plant's true angle is in the other
 process; the 10-bit counts add ~0.1 deg RMS of quantisation).
+
+``--serial-rt``: our serial law in real time over ``fo emulate --serial`` (the pty
+bridge, own process), without and with the delay schedule, one after the other: the
+same figures as ``--slcan`` plus the share of axis-cycles on the tension envelope and the
+delay the schedule measured.
 
 ``--law classic`` on ``--link serial --sync-hz 333.3``: the classic law at classic CAN's
 rate without its transport delay (the serial bridge's ~0.3 ms): what an ideal predictor
@@ -560,24 +566,29 @@ def run_jitter(seeds: list[int], quick: bool) -> dict[str, Any]:
     return out
 
 
-async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool
+async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool,
+                         link: str = "slcan", config: ControllerConfig | None = None
                          ) -> dict[str, Any]:
-    """The sine in real time over ``fo emulate --slcan`` (its own process): the rate run,
-    lateness, host latency and the tracking error the joint encoders measure."""
+    """The sine in real time over ``fo emulate --slcan`` (``link="serial"``: ``--serial``,
+    the pty serial bridge) in its own process: the rate run, lateness, host latency, the
+    tracking error the joint encoders measure, the share of axis-cycles on the tension
+    envelope and the schedule's measured delay (``control.delay``)."""
     from fo_firmware_host.emulated import emulator_process
     from fo_firmware_host.realtime import RealtimeRequest, apply_realtime
 
     grant = apply_realtime(RealtimeRequest.full()) if realtime else None
-    with emulator_process(seed, link="slcan", sync_hz=SYNC_HZ, realtime=realtime) as url:
+    with emulator_process(seed, link=link, sync_hz=SYNC_HZ, realtime=realtime) as url:
         session = await ModuleSession.open(url, boards=range(1, 7), sync_hz=SYNC_HZ,
                                            connect_timeout=3.0)
-        loop = ControlLoop(session, AxisController(cal, ours_config()))
+        ctrl = AxisController(cal, config or ours_config())
+        loop = ControlLoop(session, ctrl)
         try:
             await loop.start()
             t0: float | None = None
             tau = 0.0  # the last SYNC's time since the first
             errs: list[FloatArray] = []
-            ticks = late = 0
+            tension: list[FloatArray] = []
+            ticks = late = sat = 0
             wall0 = time.perf_counter()
             stopped = None
             while True:
@@ -601,6 +612,8 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
                 late += tick.late
                 # the measured angle of this SYNC against the setpoint at its time
                 errs.append(tick.measured_rad - sine_ref(tau)[0])
+                sat += np.count_nonzero(tick.status & _SATURATED)
+                tension.append(tick.tension_n)
             wall = time.perf_counter() - wall0
             stats = session.stats.as_dict()
         finally:
@@ -610,13 +623,18 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
     err = np.array(errs) * DEG if errs else np.full(1, np.nan)
     lat = stats["feedback_to_command"]
     return {
-        "link": "can://slcan (fo emulate --slcan, own process)",
+        "link": f"fo emulate --{link} (own process)", "law": law_name(ctrl.config),
         "sync_hz": SYNC_HZ, "loop_hz": ticks / wall, "wall_s": wall,
         "late_fraction": late / max(ticks, 1),
         "skipped_syncs": loop.stats.skipped_syncs, "safe_entries": loop.stats.safe_entries,
         "latency_p50_us": lat["p50_us"], "latency_p99_us": lat["p99_us"],
         "measured_rms_deg": float(np.sqrt(np.mean(err**2))),
         "measured_max_deg": float(np.max(np.abs(err))),
+        "saturated_fraction": sat / max(ticks * N, 1),
+        "tension_std_n": float(np.mean(np.std(tension, axis=0))) if tension else None,
+        "delay_estimate_us": None if ctrl.delay is None else ctrl.delay.delay_s * 1e6,
+        "round_trip_us": None if ctrl.delay is None else ctrl.delay.round_trip_s * 1e6,
+        "delay_factor": None if ctrl.delay is None else ctrl.delay.factor,
         "realtime_granted": None if grant is None else grant.granted,
         "stopped": stopped,
     }
@@ -627,6 +645,11 @@ class Result:
     seed: int
     plain: dict[str, float]
     ours: dict[str, float]
+
+
+def law_name(config: ControllerConfig) -> str:
+    """How the real-time figures name a law."""
+    return "no_schedule" if config.delay is None else "ours"
 
 
 def ours_config() -> ControllerConfig:
@@ -674,7 +697,11 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"SYNC rate (default 1000; {CLASSIC_SYNC_HZ:.4g} on classic CAN)")
     ap.add_argument("--slcan", action="store_true",
                     help="only the sine in real time over `fo emulate --slcan` (classic CAN)")
-    ap.add_argument("--seconds", type=float, default=20.0, help="--slcan: scored seconds")
+    ap.add_argument("--serial-rt", action="store_true",
+                    help="only the sine in real time over `fo emulate --serial` (pty), our "
+                    "law without and with the delay schedule")
+    ap.add_argument("--seconds", type=float, default=20.0,
+                    help="--slcan, --serial-rt: scored seconds")
     ap.add_argument("--realtime", action="store_true",
                     help="--slcan: SCHED_FIFO for the bench and the emulator where granted")
     ap.add_argument("--delay-sweep", action="store_true",
@@ -693,6 +720,24 @@ def main(argv: list[str] | None = None) -> int:
     if LINK == "classic":  # the rate against what the bus can carry for 24 axes
         limit = budget_rows()[1][3]
         rate |= {"classic_limit_hz": limit, "rate_ratio_to_limit": SYNC_HZ / limit}
+    if args.serial_rt:
+        seed = seeds[0]
+        params = load_plant(PLANT_FILE, seed=seed)
+        cal = identify(params, seed, ControllerConfig())
+        ours = ours_config()
+        figs = {law_name(c): asyncio.run(run_slcan_case(
+            seed, cal, args.seconds, args.realtime, "serial", c))
+            for c in (replace(ours, delay=None), ours)}
+        out_s = {**rate, "seed": seed, "load_avg": os.getloadavg(), "laws": figs}
+        if args.json:
+            print(strict_json.dumps(out_s, indent=1))
+        else:
+            print(f"control bench, real time over the pty serial link: seed {seed}")
+            for name, fig in figs.items():
+                print(f"  {name}")
+                for k, v in fig.items():
+                    print(f"    {k:24s} {v}")
+        return 0
     if args.slcan:
         seed = seeds[0]
         params = load_plant(PLANT_FILE, seed=seed)
