@@ -599,7 +599,10 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
                     stopped = str(exc)
                     break
                 if tick.safe:
-                    stopped = f"the loop went safe at t={tick.t - (t0 or tick.t):.3f} s"
+                    faults = {n: sorted(b.name or "" for b in bits)
+                              for n, bits in tick.board_faults.items()}
+                    stopped = (f"the loop went safe at t={tick.t - (t0 or tick.t):.3f} s "
+                               f"(board faults {faults}, loop: {loop.fault})")
                     break
                 t0 = tick.t if t0 is None else t0
                 tau = tick.t - t0

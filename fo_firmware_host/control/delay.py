@@ -36,7 +36,7 @@ class DelayConfig:
 
     tuned_s: float = 0.00027
     """Delay (s, as measured here) at which the base gains were tuned: lockstep emu://."""
-    hold_s: float = 0.0004
+    hold_s: float = 0.0003
     """Fixed lags already in the tuning (s): the held command, the current loop, the
     derivative filter."""
     kp_exp: float = 0.8
