@@ -70,6 +70,7 @@ from fo_firmware_host.link import Histogram
 from fo_firmware_host.module.arrays import FeedbackArrays
 from fo_firmware_host.module.health import board_health
 from fo_firmware_host.session import BoardCommand, CycleResult, ModuleSession
+from protocol.errors import FOError
 from protocol.schema import AxisMode, BoardState, FaultBit
 
 FloatArray = NDArray[np.float64]
@@ -255,11 +256,15 @@ class ControlLoop:
         delay = self.controller.delay
         if delay is not None:  # the link both ways, which no tick sees (control.delay)
             link, trips = session.link, []
-            for _ in range(3):
-                t0 = link.now()
-                await session.read_param(self.nodes[0], "watchdog_timeout_ms")
-                trips.append(link.now() - t0)
-            delay.round_trip_s = sorted(trips)[1]
+            try:
+                for _ in range(3):
+                    t0 = link.now()
+                    await session.read_param(self.nodes[0], "watchdog_timeout_ms",
+                                             timeout=0.05)
+                    trips.append(link.now() - t0)
+                delay.round_trip_s = sorted(trips)[1]
+            except FOError:  # a silent board: the start below names it
+                pass
         await session.start(self.nodes)
         self.controller.reset()
         self.arrays.reset()
