@@ -26,7 +26,17 @@ backlash are *measured* with slow closed-loop ramps, as a technician run would.
     python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2]
     python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
     python bench/control.py --slcan [--seconds 20] [--json] [--seed 0]
+    python bench/control.py --serial-rt [--realtime] [--seconds 20] [--json] [--seed 0]
     python bench/control.py --jitter [--json] [--seeds 0 1 2]
+    python bench/control.py --delay-sweep [--json] [--seed 0] [--quick]
+    python bench/control.py --link-delay 0.0005 0.001 [--json] [--seed 0]
+
+``--delay-sweep`` / ``--link-delay S``: our law under a link delay of S seconds on every
+frame both ways (``emu://?faults=delay=S``: a sample reaches the host S later, its commands
+reach the boards S later again), without and with the delay schedule
+(``control.delay``), in the same run: sine and step figures, the share of axis-cycles on
+the tension envelope, the command's spread (std over time, mean over axes), and the
+SYNC-to-send time the loop measured (docs/control.md, "Transport delay").
 
 ``--link classic``: the module on classic CAN at 1 Mbit/s (``emu://?link=classic``, the
 classic layout and the bus's bit timing), SYNC at ``protocol.schema.CLASSIC_SYNC_HZ``
@@ -37,6 +47,11 @@ bus limit. ``--slcan``: the same law in real time over classic CAN behind
 the rate achieved, late and skipped cycles, host latency, and the sine's tracking
 error as the joint encoders measure it (the plant's true angle is in the other
 process; the 10-bit counts add ~0.1 deg RMS of quantisation).
+
+``--serial-rt``: our serial law in real time over ``fo emulate --serial`` (the pty
+bridge, own process), without and with the delay schedule, one after the other: the
+same figures as ``--slcan`` plus the share of axis-cycles on the tension envelope and the
+delay the schedule measured.
 
 ``--law classic`` on ``--link serial --sync-hz 333.3``: the classic law at classic CAN's
 rate without its transport delay (the serial bridge's ~0.3 ms): what an ideal predictor
@@ -73,7 +88,12 @@ from numpy.typing import NDArray
 
 from fo_firmware_host import strict_json
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
-from fo_firmware_host.control.controller import DEFAULT_GAINS, AxisController, ControllerConfig
+from fo_firmware_host.control.controller import (
+    DEFAULT_GAINS,
+    AxisController,
+    AxisStatus,
+    ControllerConfig,
+)
 from fo_firmware_host.control.loop import ControlLoop
 from fo_firmware_host.control.pacing import Pacing, PacingConfig
 from fo_firmware_host.control.pid import PID, PIDGains
@@ -88,6 +108,7 @@ from protocol.schema import CLASSIC_SYNC_HZ
 
 DT = 0.001
 N = 24
+_SATURATED = int(AxisStatus.SATURATED)
 #: ``--plant FILE``: the emulator's plant file (None: the defaults).
 PLANT_FILE: str | None = None
 #: ``--link``: the emulated module's link (``serial``: the bridge; ``classic``: CAN 2.0).
@@ -168,6 +189,7 @@ class WireLoop:
         self.t = 0.0
         period = loop.session.sync_period or DT
         self.dt = period * loop.pacing.divider  # a fixed divider (the bench's rate cases)
+        self.envelope: dict[str, float] = {}
 
     @classmethod
     async def open(cls, seed: int, ctrl: AxisController, faults: str = "",
@@ -189,6 +211,10 @@ class WireLoop:
         qs = np.empty((steps, N))
         rs = np.empty((steps, N))
         comp = loop.stats.compute
+        link = loop.session.link
+        sat = np.zeros(steps)
+        tension = np.empty((steps, N))
+        delay = np.empty(steps)
         for k in range(steps):
             r, v = ref(self.t)
             n0 = comp.count
@@ -201,6 +227,15 @@ class WireLoop:
             ts[k] = self.t
             qs[k] = plant.joint_angle
             rs[k] = r
+            sat[k] = np.count_nonzero(tick.status & _SATURATED)
+            tension[k] = tick.tension_n
+            delay[k] = link.now() - tick.t  # SYNC -> commands sent (the link's clock)
+        if record:
+            self.envelope = {  # share of axis-cycles on the tension envelope, and its spread
+                "saturated_fraction": float(sat.sum() / sat.size / N),
+                "tension_std_n": float(np.mean(np.std(tension, axis=0))),
+                "sync_to_send_p50_us": float(np.median(delay)) * 1e6,
+            }
         return ts, qs, rs
 
     async def run_jitter(self, ref: Any, seconds: float, skip_s: float, counter_time: bool
@@ -372,11 +407,14 @@ def run_case(
 
 
 async def run_case_wire(
-    params: PlantParams, seed: int, config: ControllerConfig, cal: AxisCalibration, quick: bool
+    params: PlantParams, seed: int, config: ControllerConfig, cal: AxisCalibration, quick: bool,
+    faults: str = "",
 ) -> dict[str, float]:
-    """``run_case`` through the wire: same references, same scoring."""
+    """``run_case`` through the wire: same references, same scoring (``faults``: the
+    emulator's fault string, e.g. a link delay); plus, on the sine, the share of
+    axis-cycles on the tension envelope and the command's spread."""
     periods = 2 if quick else 3
-    loop = await WireLoop.open(seed, AxisController(cal, config))
+    loop = await WireLoop.open(seed, AxisController(cal, config), faults)
     try:
         await loop.run(sine_ref, 2.0, record=False)
         _, q, r = await loop.run(sine_ref, 2.0 * periods)
@@ -386,7 +424,7 @@ async def run_case_wire(
     err = (q - r) * DEG
     zero = np.zeros(N)
     tgt = np.full(N, 0.2)
-    loop2 = await WireLoop.open(seed, AxisController(cal, config))
+    loop2 = await WireLoop.open(seed, AxisController(cal, config), faults)
     try:
         await loop2.run(lambda t: (zero, zero), 0.5)
         ts, q, _ = await loop2.run(lambda t: (tgt, zero), 0.6 + 2.0)
@@ -399,7 +437,34 @@ async def run_case_wire(
         **step_figures(ts, q, loop2.dt),
         "compute_p50_us": float(np.percentile(comp, 50)),
         "compute_p99_us": float(np.percentile(comp, 99)),
+        **loop.envelope,
     }
+
+
+DELAY_SWEEP_S = (0.0, 0.25e-3, 0.5e-3, 0.75e-3, 1.0e-3, 1.5e-3)
+"""``--delay-sweep``: the link delays (s, on every frame both ways: ``faults=delay=S``)."""
+DELAY_KEYS = ("sine_rms_deg", "sine_max_deg", "step_settling_ms", "step_overshoot_pct",
+              "step_hunting_amplitude_counts", "step_unsettled_axes", "saturated_fraction",
+              "tension_std_n", "sync_to_send_p50_us")
+
+
+def run_delay(seeds: list[int], delays: list[float], quick: bool) -> dict[str, Any]:
+    """Our law without and with the delay schedule (``control.delay``) under a link delay
+    on every frame, per seed and delay: the in-run baseline of the delay work."""
+    ours = ours_config()
+    laws = {"no_schedule": replace(ours, delay=None), "ours": ours}
+    out: dict[str, Any] = {}
+    for seed in seeds:
+        params = load_plant(PLANT_FILE, seed=seed)
+        cal = identify(params, seed, ControllerConfig())
+        out[str(seed)] = {
+            f"{d * 1e3:g}ms": {
+                name: {k: v for k, v in asyncio.run(run_case_wire(
+                    params, seed, cfg, cal, quick, f"delay={d:g}" if d else "")).items()
+                    if k in DELAY_KEYS}
+                for name, cfg in laws.items()}
+            for d in delays}
+    return out
 
 
 class _PyPID:
@@ -501,24 +566,29 @@ def run_jitter(seeds: list[int], quick: bool) -> dict[str, Any]:
     return out
 
 
-async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool
+async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool,
+                         link: str = "slcan", config: ControllerConfig | None = None
                          ) -> dict[str, Any]:
-    """The sine in real time over ``fo emulate --slcan`` (its own process): the rate run,
-    lateness, host latency and the tracking error the joint encoders measure."""
+    """The sine in real time over ``fo emulate --slcan`` (``link="serial"``: ``--serial``,
+    the pty serial bridge) in its own process: the rate run, lateness, host latency, the
+    tracking error the joint encoders measure, the share of axis-cycles on the tension
+    envelope and the schedule's measured delay (``control.delay``)."""
     from fo_firmware_host.emulated import emulator_process
     from fo_firmware_host.realtime import RealtimeRequest, apply_realtime
 
     grant = apply_realtime(RealtimeRequest.full()) if realtime else None
-    with emulator_process(seed, link="slcan", sync_hz=SYNC_HZ, realtime=realtime) as url:
+    with emulator_process(seed, link=link, sync_hz=SYNC_HZ, realtime=realtime) as url:
         session = await ModuleSession.open(url, boards=range(1, 7), sync_hz=SYNC_HZ,
                                            connect_timeout=3.0)
-        loop = ControlLoop(session, AxisController(cal, ours_config()))
+        ctrl = AxisController(cal, config or ours_config())
+        loop = ControlLoop(session, ctrl)
         try:
             await loop.start()
             t0: float | None = None
             tau = 0.0  # the last SYNC's time since the first
             errs: list[FloatArray] = []
-            ticks = late = 0
+            tension: list[FloatArray] = []
+            ticks = late = sat = 0
             wall0 = time.perf_counter()
             stopped = None
             while True:
@@ -529,7 +599,10 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
                     stopped = str(exc)
                     break
                 if tick.safe:
-                    stopped = f"the loop went safe at t={tick.t - (t0 or tick.t):.3f} s"
+                    faults = {n: sorted(b.name or "" for b in bits)
+                              for n, bits in tick.board_faults.items()}
+                    stopped = (f"the loop went safe at t={tick.t - (t0 or tick.t):.3f} s "
+                               f"(board faults {faults}, loop: {loop.fault})")
                     break
                 t0 = tick.t if t0 is None else t0
                 tau = tick.t - t0
@@ -542,6 +615,8 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
                 late += tick.late
                 # the measured angle of this SYNC against the setpoint at its time
                 errs.append(tick.measured_rad - sine_ref(tau)[0])
+                sat += np.count_nonzero(tick.status & _SATURATED)
+                tension.append(tick.tension_n)
             wall = time.perf_counter() - wall0
             stats = session.stats.as_dict()
         finally:
@@ -551,13 +626,18 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
     err = np.array(errs) * DEG if errs else np.full(1, np.nan)
     lat = stats["feedback_to_command"]
     return {
-        "link": "can://slcan (fo emulate --slcan, own process)",
+        "link": f"fo emulate --{link} (own process)", "law": law_name(ctrl.config),
         "sync_hz": SYNC_HZ, "loop_hz": ticks / wall, "wall_s": wall,
         "late_fraction": late / max(ticks, 1),
         "skipped_syncs": loop.stats.skipped_syncs, "safe_entries": loop.stats.safe_entries,
         "latency_p50_us": lat["p50_us"], "latency_p99_us": lat["p99_us"],
         "measured_rms_deg": float(np.sqrt(np.mean(err**2))),
         "measured_max_deg": float(np.max(np.abs(err))),
+        "saturated_fraction": sat / max(ticks * N, 1),
+        "tension_std_n": float(np.mean(np.std(tension, axis=0))) if tension else None,
+        "delay_estimate_us": None if ctrl.delay is None else ctrl.delay.delay_s * 1e6,
+        "round_trip_us": None if ctrl.delay is None else ctrl.delay.round_trip_s * 1e6,
+        "delay_factor": None if ctrl.delay is None else ctrl.delay.factor,
         "realtime_granted": None if grant is None else grant.granted,
         "stopped": stopped,
     }
@@ -568,6 +648,11 @@ class Result:
     seed: int
     plain: dict[str, float]
     ours: dict[str, float]
+
+
+def law_name(config: ControllerConfig) -> str:
+    """How the real-time figures name a law."""
+    return "no_schedule" if config.delay is None else "ours"
 
 
 def ours_config() -> ControllerConfig:
@@ -615,9 +700,18 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"SYNC rate (default 1000; {CLASSIC_SYNC_HZ:.4g} on classic CAN)")
     ap.add_argument("--slcan", action="store_true",
                     help="only the sine in real time over `fo emulate --slcan` (classic CAN)")
-    ap.add_argument("--seconds", type=float, default=20.0, help="--slcan: scored seconds")
+    ap.add_argument("--serial-rt", action="store_true",
+                    help="only the sine in real time over `fo emulate --serial` (pty), our "
+                    "law without and with the delay schedule")
+    ap.add_argument("--seconds", type=float, default=20.0,
+                    help="--slcan, --serial-rt: scored seconds")
     ap.add_argument("--realtime", action="store_true",
                     help="--slcan: SCHED_FIFO for the bench and the emulator where granted")
+    ap.add_argument("--delay-sweep", action="store_true",
+                    help="only our law without/with the delay schedule under link delays "
+                    f"{', '.join(f'{d * 1e3:g}' for d in DELAY_SWEEP_S)} ms")
+    ap.add_argument("--link-delay", type=float, nargs="+", metavar="S",
+                    help="the same at these link delays (s, every frame both ways)")
     args = ap.parse_args(argv)
     global PLANT_FILE, LINK, SYNC_HZ, LAW
     PLANT_FILE = args.plant
@@ -629,6 +723,24 @@ def main(argv: list[str] | None = None) -> int:
     if LINK == "classic":  # the rate against what the bus can carry for 24 axes
         limit = budget_rows()[1][3]
         rate |= {"classic_limit_hz": limit, "rate_ratio_to_limit": SYNC_HZ / limit}
+    if args.serial_rt:
+        seed = seeds[0]
+        params = load_plant(PLANT_FILE, seed=seed)
+        cal = identify(params, seed, ControllerConfig())
+        ours = ours_config()
+        figs = {law_name(c): asyncio.run(run_slcan_case(
+            seed, cal, args.seconds, args.realtime, "serial", c))
+            for c in (replace(ours, delay=None), ours)}
+        out_s = {**rate, "seed": seed, "load_avg": os.getloadavg(), "laws": figs}
+        if args.json:
+            print(strict_json.dumps(out_s, indent=1))
+        else:
+            print(f"control bench, real time over the pty serial link: seed {seed}")
+            for name, fig in figs.items():
+                print(f"  {name}")
+                for k, v in fig.items():
+                    print(f"    {k:24s} {v}")
+        return 0
     if args.slcan:
         seed = seeds[0]
         params = load_plant(PLANT_FILE, seed=seed)
@@ -642,6 +754,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f"control bench, real time over slcan: seed {seed}, SYNC {SYNC_HZ:.1f} Hz")
             for k, v in out_rt.items():
                 print(f"  {k:24s} {v}")
+        return 0
+    if args.delay_sweep or args.link_delay:
+        t0 = time.perf_counter()
+        sweep = run_delay(seeds, args.link_delay or list(DELAY_SWEEP_S), args.quick)
+        wall = time.perf_counter() - t0
+        if args.json:
+            print(strict_json.dumps({"mode": "through the wire (emu:// lockstep), link delay",
+                                     **rate, "wall_s": round(wall, 1), "targets": TARGETS,
+                                     "load_avg": os.getloadavg(), "seeds": sweep}, indent=1))
+            return 0
+        print(f"control bench, link delay sweep on {LINK}, {wall:.0f} s wall")
+        for seed, rows in sweep.items():
+            print(f"\nseed {seed}  (per delay: no schedule / ours)")
+            print("  " + f"{'delay':>6s} " + " ".join(f"{k[:13]:>13s}" for k in DELAY_KEYS))
+            for d, laws in rows.items():
+                for name, fig in laws.items():
+                    print(f"  {d if name == 'ours' else '':>6s} "
+                          + " ".join(f"{fig[k]:13.3f}" for k in DELAY_KEYS) + f"  {name}")
         return 0
     if args.jitter:
         t0 = time.perf_counter()
