@@ -23,10 +23,10 @@ NODE = 1
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "the position loop (kd 4 on the motor encoder) limit-cycles on the tension envelope "
-    "once commands reach the boards ~1 ms late (lockstep with a 0.4 ms link delay each "
-    "way: 17 of 24 axes saturated, as in real time over the pty), so the renderer's "
-    "envelope guard trips: docs/compliance.md, 'Real time'"))
+    "the delay schedule (control/delay.py) ended the tension-envelope limit cycle, but a "
+    "SYNC gap of 20 ms or more soon after the press starts still ends 3 of 5 runs on a "
+    "quiet machine in a board WATCHDOG or a loop overrun (which process stalls is not "
+    "known yet): docs/compliance.md, 'Real time'"))
 def test_render_over_a_pty_finds_the_pressed_node_and_its_force(
         tmp_path: Path, dome: tuple[np.ndarray, NodeStatics]) -> None:
     rig = RealtimeRig(tmp_path)
