@@ -52,6 +52,7 @@ the paper's dimensions and the project's conventions (docs/kinematics.md) are co
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -375,13 +376,30 @@ def _axis_angles(actuated: FloatArray) -> FloatArray:
 
 def _converge(x: FloatArray, steps: int, cols: slice | NDArray[np.intp]
               ) -> tuple[FloatArray, bool]:
-    """Up to ``steps`` closure steps over ``cols``: the joints, and whether they close."""
+    """Up to ``steps`` closure steps over ``cols``: the joints, and whether they close.
+
+    Stops early at a least-squares point that does not close (the residual no longer
+    falls): the measured angles of a loaded mesh have no exact closure over the passive
+    joints alone, and the steps after that only creep along the mesh's unheld
+    "breathing" mode (each 0.65 of the last: measured) without closing anything, so the
+    rods stay where they were and the fit costs 2-9 closure steps instead of 20 (19 ms
+    -> ~5 ms, which a real-time emulator spends inside one SYNC period when the finger
+    comes on: a 20-37 ms stall, the host's "no SYNC within 20 ms", before)."""
+    last = math.inf
     for _ in range(steps):
         step = _closure_step(x, cols)
-        if not np.max(np.abs(step[4])) > 1e-12:
+        res = float(np.max(np.abs(step[4])))
+        if not res > 1e-12:
             return x, True
+        if not res < last * (1.0 - _STALLED):
+            return x, False
+        last = res
         x = x + step[6]
     return x, bool(np.max(np.abs(_closure_step(x, cols)[4])) <= 1e-12)
+
+
+#: a closure step that lowers the residual by less than this share has stalled
+_STALLED = 1e-6
 
 
 def _closure_step(x: FloatArray, cols: slice | NDArray[np.intp]) -> tuple[FloatArray, ...]:

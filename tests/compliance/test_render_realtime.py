@@ -23,10 +23,11 @@ NODE = 1
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "the delay schedule (control/delay.py) ended the tension-envelope limit cycle, but a "
-    "SYNC gap of 20 ms or more soon after the press starts still ends 3 of 5 runs on a "
-    "quiet machine in a board WATCHDOG or a loop overrun (which process stalls is not "
-    "known yet): docs/compliance.md, 'Real time'"))
+    "passed 6 of 6 runs on a quiet machine once the delay schedule (control/delay.py) "
+    "ended the tension-envelope limit cycle and the emulator's mechanism fit stopped "
+    "stalling SYNC for 20-37 ms when the finger comes on; half the runs still log one "
+    "20 ms SYNC gap, so it stays non-strict until it holds under load: docs/compliance.md, "
+    "'Real time'"))
 def test_render_over_a_pty_finds_the_pressed_node_and_its_force(
         tmp_path: Path, dome: tuple[np.ndarray, NodeStatics]) -> None:
     rig = RealtimeRig(tmp_path)

@@ -118,3 +118,27 @@ def test_torques_are_virtual_work_along_the_loops(node: int) -> None:
             sides.append(force @ (centre[node] + rot[node] @ point))
         work.append((sides[0] - sides[1]) / (2 * h))
     assert np.allclose(tau, work, rtol=1e-6, atol=1e-9)
+
+
+def test_a_fit_of_angles_that_do_not_close_stops_where_the_residual_stops_falling(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A loaded mesh's angles have no closure over the rods alone: the fit stops once the
+    residual stops falling (a real-time emulator runs it inside one SYNC period), a refit
+    from the last fit too."""
+    act = fk.actuated_of(closed_pose("dome"))
+    rng = np.random.default_rng(0)
+    steps = []
+    real_step = mech._closure_step
+
+    def counted(*args: object) -> tuple[np.ndarray, ...]:
+        steps.append(1)
+        return real_step(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(mech, "_closure_step", counted)
+    mechanism = Mechanism()
+    loaded = act + rng.normal(0.0, 0.002, act.shape)  # a few counts off a closed pose
+    mechanism.fit(loaded)
+    assert len(steps) <= 12  # before: 27 (20 on the rods, then the minimum-norm fit)
+    steps.clear()
+    mechanism.fit(loaded + rng.normal(0.0, 0.0005, act.shape))
+    assert len(steps) <= 12
