@@ -680,6 +680,24 @@ def run(seeds: list[int], quick: bool, direct: bool = False) -> list[Result]:
     return results
 
 
+def _print_realtime(out: dict[str, Any], title: str, as_json: bool) -> None:
+    """A real-time run's figures: JSON, or one line per figure (a nested dict indented)."""
+    if as_json:
+        print(strict_json.dumps(out, indent=1))
+        return
+    print(f"control bench, {title}")
+
+    def lines(d: dict[str, Any], indent: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                print(f"{indent}{k}")
+                lines(v, indent + "  ")
+            else:
+                print(f"{indent}{k:24s} {v}")
+
+    lines(out, "  ")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -731,29 +749,17 @@ def main(argv: list[str] | None = None) -> int:
         figs = {law_name(c): asyncio.run(run_slcan_case(
             seed, cal, args.seconds, args.realtime, "serial", c))
             for c in (replace(ours, delay=None), ours)}
-        out_s = {**rate, "seed": seed, "load_avg": os.getloadavg(), "laws": figs}
-        if args.json:
-            print(strict_json.dumps(out_s, indent=1))
-        else:
-            print(f"control bench, real time over the pty serial link: seed {seed}")
-            for name, fig in figs.items():
-                print(f"  {name}")
-                for k, v in fig.items():
-                    print(f"    {k:24s} {v}")
+        _print_realtime({**rate, "seed": seed, "load_avg": os.getloadavg(), "laws": figs},
+                        f"real time over the pty serial link: seed {seed}", args.json)
         return 0
     if args.slcan:
         seed = seeds[0]
         params = load_plant(PLANT_FILE, seed=seed)
         cal = identify(params, seed, ControllerConfig())
         fig = asyncio.run(run_slcan_case(seed, cal, args.seconds, args.realtime))
-        out_rt = {**rate, "seed": seed, "load_avg": os.getloadavg(), **fig,
-                  "loop_ratio_to_sync": fig["loop_hz"] / SYNC_HZ}
-        if args.json:
-            print(strict_json.dumps(out_rt, indent=1))
-        else:
-            print(f"control bench, real time over slcan: seed {seed}, SYNC {SYNC_HZ:.1f} Hz")
-            for k, v in out_rt.items():
-                print(f"  {k:24s} {v}")
+        _print_realtime({**rate, "seed": seed, "load_avg": os.getloadavg(), **fig,
+                         "loop_ratio_to_sync": fig["loop_hz"] / SYNC_HZ},
+                        f"real time over slcan: seed {seed}, SYNC {SYNC_HZ:.1f} Hz", args.json)
         return 0
     if args.delay_sweep or args.link_delay:
         t0 = time.perf_counter()
