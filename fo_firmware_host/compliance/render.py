@@ -54,6 +54,7 @@ from fo_firmware_host.control.axis_model import AxisCalibration
 FloatArray = NDArray[np.float64]
 
 _REST_M = 1e-6
+_NO_FORCE = np.zeros(3)
 """An object this close to rest follows no node any more (its relaxation is exponential)."""
 
 
@@ -94,9 +95,10 @@ def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) ->
 class RenderState:
     """What one cycle rendered (published in status and telemetry)."""
 
-    contact: Contact
-    node: int | None
+    contact: Contact  # the contact solver's own pick this cycle (it may flicker)
+    node: int | None  # the node the object yields at (the followed pick)
     press_n: float  # the estimated press on ``node`` the object yields to, N
+    force_n: FloatArray  # (3,) the force fitted on ``node``, N, base frame (0: no node)
     indent_m: float
     fault: str
 
@@ -125,7 +127,7 @@ class CompliantRenderer:
         self._sat_run = 0
         self.targets = self.rigid.copy()
         self._velocity = np.zeros_like(self.rigid)
-        self.state = RenderState(NO_CONTACT, None, 0.0, 0.0, "")
+        self.state = RenderState(NO_CONTACT, None, 0.0, _NO_FORCE, 0.0, "")
 
     def untouched(self, current_a: FloatArray, measured_rad: FloatArray, dt: float) -> None:
         """One cycle of the shape at rest with nothing touching, before :meth:`tare`."""
@@ -173,7 +175,10 @@ class CompliantRenderer:
 
     def _press(self, node: int, tau: FloatArray) -> float:
         """The press (N, into the surface) on ``node`` that best explains ``tau``."""
-        return -float(self.solver.node_force(node, tau) @ self.solver.statics.normals[node])
+        return self._press_of(node, self.solver.node_force(node, tau))
+
+    def _press_of(self, node: int, force_n: FloatArray) -> float:
+        return -float(force_n @ self.solver.statics.normals[node])
 
     def _pressed(self, node: int, tau: FloatArray) -> bool:
         return self._press(node, tau) >= self.config.contact_threshold_n
@@ -190,12 +195,13 @@ class CompliantRenderer:
             self.indent.observe(measured, dt)
         fault = self.fault or self._judge(tau, saturated)
         contact = NO_CONTACT
-        force = 0.0
+        force, fitted = 0.0, _NO_FORCE
         if not fault:
             contact = self.solver.solve(tau)
             self._pick(contact, tau)
             if self.node is not None:
-                press = self._press(self.node, tau)
+                fitted = self.solver.node_force(self.node, tau)
+                press = self._press_of(self.node, fitted)
                 held = contact.node is not None or press >= self.config.release_n
                 force = press if held else 0.0
                 if force > self.config.max_force_n:
@@ -206,7 +212,7 @@ class CompliantRenderer:
             self.fault = fault
             self.admittance.relax(dt)
         node, delta = self.node, self.admittance.delta
-        self.state = RenderState(contact, node, force, delta, self.fault)
+        self.state = RenderState(contact, node, force, fitted, delta, self.fault)
         dent = self.indent.dent(node, delta, dt) if measured is not None else delta
         out: FloatArray = self.rigid.copy() if node is None or dent <= 0.0 else (
             self.rigid + self.dents[node] * dent)

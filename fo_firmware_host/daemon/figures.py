@@ -119,8 +119,8 @@ class TickRecorder:
             "board_faults": board_faults,
         }
         if render is not None:
-            rec.update(contact_node=render.contact.node or 0,
-                       contact_force=render.contact.force_n, press=render.press_n,
+            rec.update(contact_node=render.node or 0,
+                       contact_force=render.force_n, press=render.press_n,
                        indent=render.indent_m)
         self._record = rec
         self.rate.add(tick.t, tick.cycle)

@@ -34,9 +34,10 @@ angle (rad), tension (N, commanded), current (A, commanded),
 measured_current (A, NaN when not reported this cycle), encoder (raw AS5040
 word), verdict (:data:`protocol.as5040.VERDICTS` index, 0 = valid) and status
 (``AxisStatus`` bits); the compliant render's sensorless estimate
-(docs/compliance.md), each cycle it renders: contact_node (1..8, 0 = no contact or not
-rendering), contact_force (N, base frame, the force fitted on that node), press (N, the
-press the object yields to) and indent (m); NaN when not rendering.
+(docs/compliance.md), each cycle it renders: contact_node (the node the object yields at,
+1..8, 0 = no contact or not rendering: the renderer's followed pick, not the contact
+solver's flickering one), contact_force (N, base frame, the force fitted on that node),
+press (N, the press the object yields to) and indent (m); NaN when not rendering.
 """
 
 from __future__ import annotations

@@ -176,6 +176,9 @@ def test_renderer_follows_a_neighbour_only_when_it_clearly_explains_the_press(
     for _ in range(200):
         r.step(blend, NO_SAT, 1e-3)
     assert r.state.contact.node == 3 and r.state.node == 1
+    # what telemetry records is the followed node's: the force fitted on node 1, its press
+    assert -float(r.state.force_n @ st.normals[1]) == pytest.approx(r.state.press_n)
+    assert not np.allclose(r.state.force_n, r.state.contact.force_n)
     for _ in range(r.config.switch_cycles + 1):  # the finger has moved over to node 3
         r.step(other, NO_SAT, 1e-3)
     assert r.state.node == 3
