@@ -320,8 +320,9 @@ class ControlLoop:
         current, tension = self._compute(result, setpoint_acc, dt)
         late_before = session.stats.late_commands
         latency = await self._send()
+        # late: past this rate's budget (at half rate the SYNC in between is not a miss)
         late = (periods > divider or session.link.now() - t > divider * self._clock.period_s
-                or session.stats.late_commands > late_before)
+                or (divider == 1 and session.stats.late_commands > late_before))
         stats = self.stats
         stats.cycles += 1
         if late:

@@ -6,7 +6,7 @@ commands went out after the next SYNC, or more SYNCs passed than intended) and
 the command gap the boards saw (SYNC periods between law runs, from the SYNC
 counter). A small state machine decides::
 
-    late share over the last `window` ticks >= degrade_share
+    late ticks among the last `window` >= degrade_share * window
         and divider < max_divider           -> divider *= 2      (degradation)
         and divider == max_divider          -> fault "cannot keep up"
     late share over the last `recover_s` <= recover_share
@@ -33,11 +33,14 @@ class PacingConfig:
     max_divider: int = 2
     """Lowest rate: the law every ``max_divider``-th SYNC (a power of two). The tuned law
     is stable at half rate with its gain schedule, not at a quarter (docs/control.md)."""
-    window: int = 20
-    """Ticks over which the late share is judged."""
+    window: int = 100
+    """Ticks over which the late share is judged (0.1 s at the full rate). A stall makes
+    about one late tick per 1 to 3 ms of it while the loop catches up (a 40 ms one of the
+    emulator process over a pty: 10 of 20 ticks, which halved a 20-tick window's rate):
+    jitter, not overload; an overloaded loop is late on every tick."""
     degrade_share: float = 0.5
-    """Late share of a full window that halves the rate (or faults at the lowest). A
-    3 ms stall makes up to 3 ticks late while the loop catches up: jitter, not overload."""
+    """Share of ``window`` that, once that many ticks of it were late, halves the rate (or
+    faults at the lowest)."""
     recover_s: float = 2.0
     """Span over which a lower rate is judged for recovery."""
     recover_share: float = 0.1
@@ -92,6 +95,7 @@ class Pacing:
         self.fault: str | None = None
         self.min_margin_s = self.config.watchdog_s
         self._late: deque[bool] = deque(maxlen=self.config.window)
+        self._late_n = 0  # late ticks in the window
         self._span_s = 0.0  # recovery: time, ticks and late ticks at this rate
         self._span_ticks = 0
         self._span_late = 0
@@ -109,13 +113,16 @@ class Pacing:
                           f" {margin * 1e3:.1f} ms of the {cfg.watchdog_s * 1e3:.0f} ms watchdog")
             return self.divider
         window = self._late
+        if len(window) == window.maxlen:
+            self._late_n -= window[0]
         window.append(late)
+        self._late_n += late
         self._span_s += gap_s
         self._span_ticks += 1
         self._span_late += late
-        if len(window) == window.maxlen and sum(window) >= cfg.degrade_share * len(window):
+        if self._late_n >= cfg.degrade_share * cfg.window:
             if self.divider >= cfg.max_divider:
-                self.fault = (f"loop overrun: {sum(window)} of {len(window)} ticks late at"
+                self.fault = (f"loop overrun: {self._late_n} of {len(window)} ticks late at"
                               f" 1/{self.divider} of the SYNC rate")
                 return self.divider
             self.divider *= 2
@@ -132,6 +139,7 @@ class Pacing:
 
     def _restart_window(self) -> None:
         self._late.clear()
+        self._late_n = 0
         self._span_s, self._span_ticks, self._span_late = 0.0, 0, 0
 
     def reset(self) -> None:
@@ -145,7 +153,7 @@ class Pacing:
     def status(self) -> PacingStatus:
         """The current decision and counters."""
         window = self._late
-        share = sum(window) / len(window) if window else 0.0
+        share = self._late_n / len(window) if window else 0.0
         return PacingStatus(self.divider, self.degradations, self.recoveries, share,
                             self.min_margin_s, self.fault)
 

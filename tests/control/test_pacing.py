@@ -20,10 +20,18 @@ def test_jitter_does_not_degrade() -> None:
     assert pacing.status.degradations == 0 and pacing.fault is None
 
 
+def test_a_long_stall_does_not_degrade() -> None:
+    pacing = Pacing()
+    pattern = [False] * 200 + [True] * 40 + [False] * 200  # a 40 ms stall's catch-up
+    assert set(_run(pacing, pattern)) == {1}
+    assert pacing.status.degradations == 0 and pacing.fault is None
+
+
 def test_sustained_lateness_halves_the_rate_then_recovers() -> None:
     pacing = Pacing(PacingConfig(recover_s=0.5))
-    divs = _run(pacing, [True] * 20)
-    assert divs[-1] == 2 and divs[:-1] == [1] * 19  # judged on a full window
+    half = pacing.config.window // 2
+    divs = _run(pacing, [True] * half)
+    assert divs[-1] == 2 and divs[:-1] == [1] * (half - 1)  # half a window late
     st = pacing.status
     assert st.degradations == 1 and st.fault is None and st.divider == 2
     # at half rate the loop keeps up: after 0.5 s of clean ticks, back to full rate
@@ -33,14 +41,15 @@ def test_sustained_lateness_halves_the_rate_then_recovers() -> None:
 
 def test_recovery_needs_a_clean_span_not_a_perfect_one() -> None:
     pacing = Pacing(PacingConfig(recover_s=0.5))
-    _run(pacing, [True] * 20)
+    _run(pacing, [True] * (pacing.config.window // 2))
+    assert pacing.divider == 2
     _run(pacing, ([True] + [False] * 19) * 13)  # 5 % late at half rate
     assert pacing.divider == 1
 
 
 def test_late_at_the_lowest_rate_faults() -> None:
     pacing = Pacing(PacingConfig(max_divider=2))
-    _run(pacing, [True] * 60)
+    _run(pacing, [True] * pacing.config.window)
     st = pacing.status
     assert st.fault is not None and "late at 1/2" in st.fault
     assert st.degradations == 1
