@@ -74,6 +74,9 @@ from protocol.schema import (
 )
 
 _OK = ParamError.OK
+#: a parameter request is sent again this many times when no reply comes in its share of
+#: the timeout (a frame lost on the link, a board busy in a reboot)
+_PARAM_RETRIES = 2
 
 
 class ModuleSession:
@@ -415,9 +418,19 @@ class ModuleSession:
                 return reply is not None
 
             try:
-                await self.link.send([codec.encode(message)])
+                # a lost request or reply is sent again (reads and writes are idempotent):
+                # the timeout is the whole wait, split over the attempts as for NMT
+                frame = [codec.encode(message)]
                 deadline = self.link.now() + timeout
-                if not await self._pump_until(answered, deadline):
+                ok = False
+                for attempt in range(_PARAM_RETRIES + 1):
+                    await self.link.send(frame)
+                    step = deadline if attempt == _PARAM_RETRIES else \
+                        self.link.now() + timeout / (_PARAM_RETRIES + 1)
+                    ok = await self._pump_until(answered, step)
+                    if ok:
+                        break
+                if not ok:
                     self.link.stats.timeouts += 1
                     axis = message.axis if message.axis != BOARD_AXIS else None
                     raise BoardTimeout(node, f"no reply to {what} within {timeout * 1000:.0f} ms",

@@ -133,6 +133,7 @@ async def run(session: Any, args: argparse.Namespace) -> list[Reading]:
     params = [parameter(args.name)] if action in ("get", "set") else (
         [PARAMETERS_BY_NAME["store_parameters"]] if action == "save" else list(PARAMETERS))
     value = parse_value(params[0], args.value) if action == "set" else 1.0
+    wait = args.timeout  # for each reply (the session sends a lost request again)
     out: list[Reading] = []
     for node in _boards(session, args.board):
         for param in params:
@@ -140,12 +141,13 @@ async def run(session: Any, args: argparse.Namespace) -> list[Reading]:
             values = []
             for ax in axes if axes is not None else (None,):
                 if action in ("set", "save"):
-                    values.append(await session.write_param(node, param, value, ax))
+                    values.append(await session.write_param(node, param, value, ax,
+                                                            timeout=wait))
                 else:
-                    values.append(await session.read_param(node, param, ax))
+                    values.append(await session.read_param(node, param, ax, timeout=wait))
             out.append(Reading(node, param, axes, tuple(values)))
         if action == "set" and args.save:
-            await session.write_param(node, "store_parameters", 1.0)
+            await session.write_param(node, "store_parameters", 1.0, timeout=wait)
     return out
 
 
@@ -200,6 +202,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                            help="only axis A of a per-axis parameter (default: all)")
         a.add_argument("--timeout", type=finite(0, 3600, lo_open=True), default=2.0,
                        metavar="S",
-                       help="seconds to wait for the boards at connect (default 2)")
+                       help="seconds to wait for the boards at connect, and for each"
+                            " reply (default 2)")
         a.add_argument("--json", action="store_true", help="one strict-JSON object")
         a.set_defaults(func=_command, axis=None, save=False)

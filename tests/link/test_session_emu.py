@@ -19,7 +19,7 @@ from hil_mock.module import ModuleConfig
 from protocol import as5040
 from protocol.errors import LocalProtocolError
 from protocol.schema import PARAMETERS_BY_NAME, AxisMode, BoardState, FaultBit, ParamError
-from tests.link.conftest import emu_session, hold, module
+from tests.link.conftest import adapter, emu_session, hold, module
 
 
 async def test_discovers_boards_and_cycles(session: ModuleSession) -> None:
@@ -159,6 +159,20 @@ async def test_parameter_writes_refused_by_the_board(session: ModuleSession) -> 
     params = await session.list_params(4)
     limit = PARAMETERS_BY_NAME["current_limit_a"].default
     assert params["axis_count"] == 4 and params["current_limit_a"] == [limit] * 4
+
+
+async def test_a_lost_parameter_request_is_sent_again() -> None:
+    s = await emu_session("emu://?faults=drop.down=1@0.5-0.52", boards=range(1, 7))
+    try:
+        while s.link.now() < 0.5:
+            await s.cycle()
+        t0 = s.link.now()
+        assert await s.read_param(2, "heartbeat_period_ms") == 100  # its first request lost
+        assert s.link.now() - t0 > 0.02 and s.stats.timeouts == 0
+        injector = adapter(s).injector
+        assert injector is not None and injector.counts["drop"] >= 1
+    finally:
+        await s.close()
 
 
 async def test_classic_can_layout_slow_frames() -> None:

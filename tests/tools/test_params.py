@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def _args(action: str, name: str = "", value: str = "", board: int | None = None,
           axis: int | None = None, save: bool = False) -> argparse.Namespace:
     return argparse.Namespace(action=action, name=name, value=value, board=board, axis=axis,
-                              save=save)
+                              save=save, timeout=0.2)
 
 
 def test_firmware_keeps_the_saved_set_across_power_on() -> None:
