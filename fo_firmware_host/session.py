@@ -254,15 +254,19 @@ class ModuleSession:
 
     # ------------------------------------------------------------ NMT
     async def _nmt(self, command: NmtCommand, nodes: Iterable[int] | None,
-                   until: Callable[[BoardView], bool] | None, timeout: float) -> None:
+                   until: Callable[[BoardView], bool] | None, timeout: float,
+                   feed: Iterable[BoardCommand] = ()) -> None:
         targets = sorted(nodes) if nodes is not None else self.nodes()
         for n in targets:
             self._usable(n)
         everyone = nodes is None
         records = [codec.encode(Nmt(node=0, command=command, target=0 if everyone else n))
                    for n in ([0] if everyone else targets)]
+        feed = list(feed)
+        for cmd in feed:
+            self._usable(cmd.node)
         async with self._lock:
-            await self.link.send(records)
+            await self.link.send(records + self.core.encode_commands(feed))
             # the view moves when the board's heartbeat confirms the new state, not before
             if until is None:
                 return
@@ -277,7 +281,7 @@ class ModuleSession:
             for attempt in range(retries + 1):
                 step = deadline if attempt == retries else \
                     self.link.now() + timeout / (retries + 1)
-                ok = await self._pump_until(confirmed, step)
+                ok = await self._pump_feeding(confirmed, step, feed)
                 if ok:
                     break
                 if attempt < retries:
@@ -288,11 +292,31 @@ class ModuleSession:
                 raise BoardTimeout(bad.node, f"{command.name} not confirmed within"
                                    f" {timeout * 1000:.0f} ms (state {state})")
 
-    async def start(self, nodes: Iterable[int] | None = None, timeout: float = 0.3) -> None:
-        """NMT START; wait until the boards report OPERATIONAL. The watchdog runs from now:
-        call :meth:`cycle` at once."""
+    async def _pump_feeding(self, done: Callable[[], bool], deadline: float,
+                            feed: list[BoardCommand]) -> bool:
+        """:meth:`_pump_until`, sending ``feed`` once per SYNC period meanwhile (none: one
+        wait)."""
+        if not feed:
+            return await self._pump_until(done, deadline)
+        period = self.core.sync_period or 0.001
+        while True:
+            step = min(deadline, self.link.now() + period)
+            if await self._pump_until(done, step):
+                return True
+            if step >= deadline:
+                return False
+            await self.link.send(self.core.encode_commands(feed))
+
+    async def start(self, nodes: Iterable[int] | None = None, timeout: float = 0.3, *,
+                    feed: Iterable[BoardCommand] = ()) -> None:
+        """NMT START; wait until the boards report OPERATIONAL. A board's watchdog runs
+        from the START it takes, and the confirmation is a round trip (through two loaded
+        processes on one PC: 118 ms measured, the watchdog allows 50): ``feed`` (motors OFF,
+        the boards being started and any other one that runs) goes out with the START and
+        once per SYNC period until every board confirmed; a board not started yet ignores
+        it. Call :meth:`cycle` at once after."""
         await self._nmt(NmtCommand.START, nodes,
-                        lambda v: v.state is BoardState.OPERATIONAL, timeout)
+                        lambda v: v.state is BoardState.OPERATIONAL, timeout, feed)
 
     async def stop(self, nodes: Iterable[int] | None = None, timeout: float = 0.3) -> None:
         """NMT STOP: motors off, no feedback until started again."""
@@ -304,11 +328,13 @@ class ModuleSession:
         await self._nmt(NmtCommand.ENTER_PRE_OPERATIONAL, nodes,
                         lambda v: v.state is BoardState.PRE_OPERATIONAL, timeout)
 
-    async def clear_faults(self, nodes: Iterable[int] | None = None, timeout: float = 0.3
-                           ) -> None:
-        """NMT CLEAR_FAULT (the only way a latched fault is cleared): FAULT -> PRE_OPERATIONAL."""
+    async def clear_faults(self, nodes: Iterable[int] | None = None, timeout: float = 0.3,
+                           *, feed: Iterable[BoardCommand] = ()) -> None:
+        """NMT CLEAR_FAULT (the only way a latched fault is cleared): FAULT -> PRE_OPERATIONAL.
+        ``feed``: as for :meth:`start` (the boards that run meanwhile)."""
         await self._nmt(NmtCommand.CLEAR_FAULT, nodes,
-                        lambda v: v.fault_word == 0 and v.state is not BoardState.FAULT, timeout)
+                        lambda v: v.fault_word == 0 and v.state is not BoardState.FAULT, timeout,
+                        feed)
 
     async def reset(self, nodes: Iterable[int] | None = None, timeout: float = 0.3) -> None:
         """NMT RESET: the boards reboot and announce themselves again (re-initialised)."""

@@ -54,7 +54,7 @@ commands).
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -222,9 +222,12 @@ class ControlLoop:
     # ------------------------------------------------------------ commands
     def safe_commands(self) -> list[BoardCommand]:
         """Every motor off (still a valid command: it feeds the watchdogs)."""
+        return self._off(self._sendable())
+
+    def _off(self, nodes: Iterable[int]) -> list[BoardCommand]:
         k = self.axes_per_board
         off = (AxisMode.OFF,) * k
-        return [BoardCommand(node, (0.0,) * k, off) for node in self._sendable()]
+        return [BoardCommand(node, (0.0,) * k, off) for node in nodes]
 
     def _sendable(self) -> list[int]:
         """Boards that take commands now (OPERATIONAL in the session's view): a FAULT or
@@ -266,7 +269,7 @@ class ControlLoop:
                 delay.round_trip_s = sorted(trips)[1]
             except FOError:  # a silent board: the start below names it
                 pass
-        await session.start(self.nodes)
+        await session.start(self.nodes, feed=self._off(self.nodes))  # fed till confirmed
         self.controller.reset()
         self.arrays.reset()
         self.faulted_boards.clear()
@@ -397,10 +400,10 @@ class ControlLoop:
         faulty = [n for n in nodes if session.boards[n].fault_word
                   or session.boards[n].state is BoardState.FAULT]
         if faulty:
-            await session.clear_faults(faulty)
+            await session.clear_faults(faulty, feed=self._off(nodes))
         idle = [n for n in nodes if session.boards[n].state is not BoardState.OPERATIONAL]
-        if idle:
-            await session.start(idle)
+        if idle:  # the others run meanwhile: every board is fed until the idle ones confirm
+            await session.start(idle, feed=self._off(nodes))
         self.controller.clear_faults()
         self.controller.reset()
         if self.degraded is not None:

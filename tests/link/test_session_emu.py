@@ -15,6 +15,7 @@ from fo_firmware_host.errors import (
 )
 from fo_firmware_host.session import ModuleSession, decode_faults, make_command, make_off
 from hil_mock.bus import LinkKind
+from hil_mock.faults import FaultInjector
 from hil_mock.module import ModuleConfig
 from protocol import as5040
 from protocol.errors import LocalProtocolError
@@ -206,3 +207,23 @@ def test_make_command_is_pure() -> None:
     assert cmd.modes == (AxisMode.CURRENT,) * 2 and cmd.setpoints == (0.1, 0.2)
     with pytest.raises(LocalProtocolError):
         make_command(2, [0.1, 0.2], [AxisMode.OFF])
+
+
+@pytest.mark.parametrize("fed", [True, False])
+async def test_start_feeds_the_watchdog_until_every_board_confirms(fed: bool) -> None:
+    """A START confirmed late (the frames to the host held 80 ms, the watchdog allows 50:
+    a loaded PC's round trip) trips no watchdog when the start is fed, and does unfed."""
+    m = module()
+    s = await emu_session(module=m, boards=range(1, 7))
+    FaultInjector(m, "delay.up=0.08@0-0.01")
+    off = [make_off(n, 4) for n in s.nodes()]
+    t0 = s.link.now()
+    await s.start(feed=off if fed else ())
+    assert s.link.now() - t0 > 0.05  # confirmed after the watchdog's timeout
+    assert all(v.state is BoardState.OPERATIONAL for v in s.boards.values())
+    faults: set[int] = set()
+    for _ in range(100):
+        result = await s.cycle(off)
+        faults |= {n for n, bits in result.faults.items() if FaultBit.WATCHDOG in bits}
+    assert faults == (set() if fed else set(s.nodes()))
+    await s.close()
