@@ -183,8 +183,8 @@ class PlaySamples:
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
                 place: Placement | None) -> dict[str, Any]:
     cfg = daemon_config(tmp, link)
-    request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place \
-        else RealtimeRequest()
+    # without --realtime the daemon's own default (its config's [realtime]: the GC guard)
+    request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place else None
     daemon = Daemon(cfg, shape_hz=25.0, online_correction=False, realtime=request)
     task = asyncio.create_task(daemon.run())
     out: dict[str, Any] = {}

@@ -462,7 +462,10 @@ class GcGuard:
         self.collections += 1
 
     def disarm(self) -> None:
-        """Automatic collection back on (the frozen objects stay frozen)."""
+        """Automatic collection back on, the frozen objects collectable again (a daemon run
+        inside a longer process, such as a test run, leaves nothing frozen behind)."""
+        if self.armed:
+            gc.unfreeze()
         gc.enable()
         self.armed = False
 

@@ -82,12 +82,16 @@ def setup_logging(verbose: bool) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from fo_firmware_host.daemon.service import run_daemon
     from fo_firmware_host.realtime import request_from_args
 
     setup_logging(args.verbose)
     cfg = _config(args)
     realtime = request_from_args(args)
+    if not realtime.empty:  # the flags replace [realtime], but for its GC guard (on by default)
+        realtime = replace(realtime, freeze_gc=realtime.freeze_gc or cfg.realtime.gc)
     return run_daemon(cfg, shape_hz=args.shape_hz, online_correction=not args.no_correction,
                       realtime=None if realtime.empty else realtime)
 

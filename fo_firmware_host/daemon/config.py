@@ -25,8 +25,8 @@ naming the file and the key::
     [telemetry]   enabled = true, directory = "telemetry", chunk_cycles = 60000,
                   max_bytes = 2_000_000_000, queue_cycles = 16384
     [realtime]    policy = "" | "fifo" | "rr", priority = 20, cpus = [],
-                  lock_memory = false, gc = false, kernel_workers = false, threads = false
-                  (opt-in; refusals are warnings)
+                  lock_memory = false, gc = true, kernel_workers = false, threads = false
+                  (opt-in but for gc, which needs no privilege; refusals are warnings)
     [tap]         socket = "" (tap.sock beside the API socket), log = "" | "frames.log" |
                   "frames.blf", log_max_bytes = 50_000_000, queue_frames = 65536
                   (absent: no tap; docs/technician.md)
@@ -218,8 +218,10 @@ class RealtimeSettings:
     cpus: tuple[int, ...] | None = None
     """CPU affinity (None: any CPU)."""
     lock_memory: bool = False
-    gc: bool = False
-    """Keep the garbage collector out of the cycle (frozen after start-up, run in the slack)."""
+    gc: bool = True
+    """Keep the garbage collector out of the cycle (frozen after start-up, run in the slack).
+    On by default: it needs no privilege, and a full collection of the daemon's heap takes
+    ~100 ms on a loaded PC, twice the boards' watchdog."""
     kernel_workers: bool = False
     """Raise the kernel's tty-delivering workers to SCHED_FIFO while the daemon runs."""
     threads: bool = False
@@ -538,7 +540,7 @@ def _realtime(sec: _Section) -> RealtimeSettings:
             raise sec.error("cpus", f"must be a list of CPU numbers like [1], got {raw!r}")
         cpus = tuple(sorted(set(raw))) or None
     out = RealtimeSettings(policy, priority, cpus, sec.boolean("lock_memory", False),
-                           sec.boolean("gc", False), sec.boolean("kernel_workers", False),
+                           sec.boolean("gc", True), sec.boolean("kernel_workers", False),
                            sec.boolean("threads", False))
     sec.done()
     return out

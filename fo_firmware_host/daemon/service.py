@@ -246,8 +246,7 @@ class Daemon:
                 await self.motion.resolver.start()
             if self.cfg.table:
                 await self.motion.load_table(self.cfg.table, None)
-            if not self.realtime.empty:  # a first render must not stall the loop
-                render_warm_up(self.axis_cal)
+            render_warm_up(self.axis_cal)  # a first render must not stall the loop
             self._apply_realtime()
             await self._main()
         finally:

@@ -324,6 +324,18 @@ async def test_stream_stops_with_its_client(tmp_path: Path) -> None:
         assert daemon.sm.state is State.ENABLED  # holding
 
 
+async def test_gc_kept_out_of_the_cycle_by_default(tmp_path: Path) -> None:
+    """No real-time set-up asked for: the GC guard (no privilege needed) still runs, and
+    the daemon leaves nothing frozen when it stops."""
+    import gc
+
+    async with running(tmp_path) as (daemon, _):
+        assert daemon.realtime_grant is not None and daemon.realtime_grant.gc_frozen
+        assert daemon.realtime_grant.scheduler is None and not gc.isenabled()
+        await wait_until(lambda: daemon.gc.collections > 10, what="gc in the slack")
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
 async def test_realtime_grant_and_refusals_in_status(tmp_path: Path,
                                                      caplog: pytest.LogCaptureFixture) -> None:
     import gc

@@ -72,10 +72,10 @@ def test_gc_guard_keeps_collection_out_until_idle() -> None:
         guard.idle()
         guard.idle()
         assert guard.collections == 2
+        assert gc.get_freeze_count() > 0
     finally:
         guard.disarm()
-        gc.unfreeze()
-    assert gc.isenabled()
+    assert gc.isenabled() and gc.get_freeze_count() == 0  # nothing left frozen
 
 
 @pytest.mark.parametrize("argv, policy, cpus", [
