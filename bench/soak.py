@@ -32,9 +32,13 @@ real-time set-up (SCHED_FIFO, memory locked, GC out of the cycle, the other
 threads at SCHED_FIFO 1) for the daemon's loop and for the emulator, placed by
 :func:`fo_firmware_host.realtime.placement` (emulator on the first CPU one
 priority above the loop, the loop on the last; ``--no-pin``: both float); the
-JSON says what was granted (``realtime_granted``, ``placement``). Targets (10-minute soak
-with ``--hog``): missed + late <= 0.1 % with ``--realtime``, <= 1 % without;
-no fault either way.
+JSON says what was granted (``realtime_granted``, ``placement``). Without ``--realtime``
+the emulator (the hardware's stand-in) runs like the daemon: normal scheduling, unpinned,
+beside the hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
+SYNC's frames to the pty) tells its own share of the misses from the host's. A fault
+latched in the idle baseline is ``fault_before_enable`` (``fault_after_s`` is then None).
+Targets (10-minute soak with ``--hog``): missed + late <= 0.1 % with ``--realtime``,
+<= 1 % without; no fault either way.
 
     python bench/soak.py [--json] [--seconds 600] [--seed 1] [--hog] [--realtime]
 
@@ -51,6 +55,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
 import asyncio
+import json
 import os
 import resource
 import subprocess
@@ -103,6 +108,21 @@ def _emulator_has_realtime() -> bool:
     out = subprocess.run(fo_command("emulate", "--help"), capture_output=True, text=True,
                          timeout=60, check=False)
     return "--realtime" in out.stdout
+
+
+def _emulator_stats(log: Path) -> dict[str, Any] | None:
+    """What ``fo emulate --stats`` printed at exit (its last stderr line), or None."""
+    try:
+        lines = log.read_text().splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith('{"stats"'):
+            try:
+                return dict(json.loads(line)["stats"])
+            except (ValueError, KeyError, TypeError):
+                return None
+    return None
 
 
 def _cpu_s() -> float:
@@ -210,6 +230,8 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
         b0 = snap()
         await asyncio.sleep(baseline)
         b1 = snap()
+        if daemon.sm.state is State.FAULT and "fault_before_enable" not in out:
+            out["fault_before_enable"] = daemon.sm.reason  # latched in the idle baseline
         names = daemon.motion.index.table.names()
         try:
             await daemon.handle(CLIENT, api.Enable())
@@ -228,7 +250,8 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
 
         samples.poll(loop, law_runs())
         while time.monotonic() < end:  # the full time even after a fault: the loop goes on
-            if fault_after is None and daemon.sm.state is not State.ENABLED:
+            if fault_after is None and daemon.sm.state is not State.ENABLED \
+                    and "fault_before_enable" not in out:
                 fault_after = time.monotonic() - p0[0]
             await asyncio.sleep(0.2)
             samples.poll(daemon.loop or loop, law_runs())
@@ -277,6 +300,12 @@ def _breakdown(play: dict[str, Any], sections: dict[str, float], compute: dict[s
             "session_and_event_loop": max(main - law - sum(parts.values()), 0.0)}
 
 
+def _late_text(late: dict[str, float] | None) -> str:
+    if not late:
+        return "not reported"
+    return " / ".join(f"{late[k]:.0f}" for k in ("p50_us", "p99_us", "p999_us", "max_us")) + " us"
+
+
 def main() -> int:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=600.0, help="playing time (default 600)")
@@ -301,8 +330,9 @@ def main() -> int:
         with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
             tmp = Path(tmpdir)
             emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
-                                       extra=(place.emulator_args() if place and emu_realtime
-                                              else [])
+                                       extra=["--stats"]
+                                       + (place.emulator_args() if place and emu_realtime
+                                          else [])
                                        + (["--plant", args.plant] if args.plant else []))
             emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if place else None
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
@@ -320,6 +350,7 @@ def main() -> int:
                 emu_cpu = (_proc_cpu_s(emu.pid) or 0.0) - emu_cpu0
                 wall = time.monotonic() - t0
                 stop_process(emu)
+                emu_stats = _emulator_stats(tmp / "emulate.log")
     finally:
         stop_process(hog, timeout=2.0)
     target = TARGET_REALTIME if args.realtime else TARGET_NORMAL
@@ -359,6 +390,7 @@ def main() -> int:
         "loop_compute_safe_state": play_samples["compute_safe"],
         "host_latency": play_samples["latency"],
         "emulator_cpu_share_of_core": emu_cpu / max(wall, 1e-9),
+        "emulator_sync_write_late": (emu_stats or {}).get("sync_write_late"),
         "link_crc_errors": res["link"].get("crc_errors"),
         "link_missing_feedback": res["link"].get("missing_feedback"),
         "telemetry": res.get("telemetry_summary"),
@@ -373,7 +405,8 @@ def main() -> int:
         ("missed + late", f"{play['missed']} + {play['late']} = {frac * 100:.3f} %",
          f"<= {target * 100:g} %", verdict(frac <= target)),
         ("state at end", f"{res['state_at_end']} ({res['reason_at_end']})"
-         + (f", after {res['fault_after_s']:.1f} s" if res.get("fault_after_s") else ""),
+         + (f", after {res['fault_after_s']:.1f} s" if res.get("fault_after_s") else "")
+         + (", latched before enable" if res.get("fault_before_enable") else ""),
          "enabled, no fault", verdict(no_fault)),
         ("loop rate", f"{loop_hz:.1f} Hz ({loop_hz / 1000:.3f} of 1 kHz)", "1 kHz", "-"),
         ("daemon CPU per cycle (playing / idle)",
@@ -394,6 +427,8 @@ def main() -> int:
          verdict(lat.get("p99_us") is not None and lat["p99_us"] <= TARGET_LATENCY_P99_US)),
         ("emulator CPU, share of one core", f"{figures['emulator_cpu_share_of_core'] * 100:.0f} %",
          "-", "-"),
+        ("emulator's SYNC writes late p50 / p99 / p99.9 / max (its own share of the misses)",
+         _late_text(figures["emulator_sync_write_late"]), "-", "-"),
         ("telemetry records / dropped", f"{figures['telemetry']}", "none dropped", "-"),
         ("load average before / after", f"{load0[0]:.2f} / {os.getloadavg()[0]:.2f}", "-", "-"),
         ("hog / realtime (granted)", f"{args.hog} / {args.realtime} ({realtime_granted}"
