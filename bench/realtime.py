@@ -18,9 +18,16 @@ period or more after its deadline; the next deadline is the next period). Cases:
   interval: a running holder keeps the GIL up to 5 ms;
 - ``fifo, helper fifo 1, switch 200 us``: :meth:`RealtimeRequest.full`'s set-up
   (``apply_realtime`` with ``other_threads`` and ``switch_interval_s``);
-- ``normal, no helper``: no real-time scheduling at all (CFS wake-up under the hog).
+- ``normal, no helper``: no real-time scheduling at all (the fair scheduler's wake-up
+  under the hog);
+- ``normal, slice 100 us``: the same, the loop asking the fair scheduler for a 100 us
+  slice (``RealtimeRequest.fair_slice_s``, no privilege needed): an earlier deadline
+  when it wakes, so it preempts the hog sooner;
+- ``normal, helper normal`` and ``normal, helper normal, switch 200 us``: the helper
+  beside an unprivileged loop, with Python's 5 ms GIL switch interval and with 200 us
+  (a normal user may set that too).
 
-    python bench/realtime.py [--json] [--seconds 8] [--hogs 1] [--burst-us 1000]
+    python bench/realtime.py [--json] [--seconds 8] [--hogs 1] [--burst-us 1000] [--only normal]
 
 The machine may be shared: the figures carry the load average.
 """
@@ -56,13 +63,18 @@ from fo_firmware_host.realtime import (
 PERIOD_S = 0.001
 HELPER_PERIOD_S = 0.04
 LOOP_PRIORITY = 20
-#: name -> (loop policy, helper: None / "normal" / "fifo", switch interval s or None)
-CASES: dict[str, tuple[str, str | None, float | None]] = {
-    "fifo, no helper": ("fifo", None, None),
-    "fifo, helper normal": ("fifo", "normal", None),
-    "fifo, helper fifo 1": ("fifo", "fifo", None),
-    "fifo, helper fifo 1, switch 200 us": ("fifo", "fifo", SWITCH_INTERVAL_S),
-    "normal, no helper": ("normal", None, None),
+FAIR_SLICE_S = 100e-6
+#: name -> (loop policy, helper: None / "normal" / "fifo", switch interval s or None,
+#: fair-scheduler slice s or None)
+CASES: dict[str, tuple[str, str | None, float | None, float | None]] = {
+    "fifo, no helper": ("fifo", None, None, None),
+    "fifo, helper normal": ("fifo", "normal", None, None),
+    "fifo, helper fifo 1": ("fifo", "fifo", None, None),
+    "fifo, helper fifo 1, switch 200 us": ("fifo", "fifo", SWITCH_INTERVAL_S, None),
+    "normal, no helper": ("normal", None, None, None),
+    "normal, slice 100 us": ("normal", None, None, FAIR_SLICE_S),
+    "normal, helper normal": ("normal", "normal", None, None),
+    "normal, helper normal, switch 200 us": ("normal", "normal", SWITCH_INTERVAL_S, None),
 }
 
 
@@ -74,7 +86,7 @@ def _spin(seconds: float) -> None:
 
 def _case(name: str, seconds: float, burst_s: float) -> dict[str, Any]:
     """One case in this process: the loop in the main thread; its lateness figures."""
-    policy, helper, switch = CASES[name]
+    policy, helper, switch, fair_slice = CASES[name]
     stop = threading.Event()
 
     def helper_main() -> None:
@@ -86,7 +98,7 @@ def _case(name: str, seconds: float, burst_s: float) -> dict[str, Any]:
     request = RealtimeRequest(
         policy="fifo" if policy == "fifo" else None, priority=LOOP_PRIORITY,
         other_threads=OTHER_THREADS_PRIORITY if helper == "fifo" else None,
-        switch_interval_s=switch)
+        switch_interval_s=switch, fair_slice_s=fair_slice)
     grant = apply_realtime(request)
     late = []
     missed = 0
@@ -120,6 +132,8 @@ def main() -> int:
     p.add_argument("--burst-us", type=float, default=1000.0,
                    help="the helper's Python work per wake-up, us (default 1000)")
     p.add_argument("--case", choices=sorted(CASES), help=argparse.SUPPRESS)
+    p.add_argument("--only", choices=("fifo", "normal"),
+                   help="only the cases of this loop policy (the first one is the baseline)")
     args = p.parse_args()
     if args.case:  # a child: one case, one JSON line
         print(json.dumps(_case(args.case, args.seconds, args.burst_us * 1e-6)))
@@ -128,7 +142,7 @@ def main() -> int:
     hogs = [start_hog() for _ in range(args.hogs)]
     results = []
     try:
-        for name in CASES:
+        for name in (n for n in CASES if args.only is None or CASES[n][0] == args.only):
             out = subprocess.run([sys.executable, __file__, "--case", name, "--seconds",
                                   str(args.seconds), "--burst-us", str(args.burst_us)],
                                  capture_output=True, text=True, timeout=args.seconds + 60,

@@ -48,6 +48,7 @@ import argparse
 import atexit
 import contextlib
 import ctypes
+import errno
 import fcntl
 import gc
 import json
@@ -80,13 +81,19 @@ class RealtimeRequest:
     leave them)."""
     switch_interval_s: float | None = None
     """The interpreter's GIL switch interval (None: leave it)."""
+    fair_slice_s: float | None = None
+    """Under normal scheduling, the slice the calling thread asks the fair scheduler for
+    (``sched_setattr`` ``sched_runtime``, Linux 6.12's EEVDF; no privilege needed): a short
+    slice gives a waking thread an early deadline, so it preempts a CPU-bound program
+    sooner. None: leave it (the kernel's default, ~0.7 ms x (1 + log2 CPUs))."""
 
     @property
     def empty(self) -> bool:
         """True when nothing is asked for."""
         return (self.policy is None and self.cpus is None and not self.lock_memory
                 and not self.freeze_gc and self.kernel_workers is None
-                and self.other_threads is None and self.switch_interval_s is None)
+                and self.other_threads is None and self.switch_interval_s is None
+                and self.fair_slice_s is None)
 
     @classmethod
     def full(cls, priority: int = 20, cpus: tuple[int, ...] | None = None) -> RealtimeRequest:
@@ -119,6 +126,7 @@ class RealtimeGrant:
     other_threads: str | None = None
     switch_interval_s: float | None = None
     refused: tuple[str, ...] = field(default=())
+    fair_slice_s: float | None = None
 
     @property
     def granted(self) -> bool:
@@ -197,8 +205,51 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None
                            f"{request.other_threads} refused: {_reason(exc)}")
     if request.switch_interval_s is not None:
         sys.setswitchinterval(request.switch_interval_s)
+    fair_slice = None
+    if request.fair_slice_s is not None:
+        try:
+            fair_slice = _set_fair_slice(request.fair_slice_s)
+        except (OSError, ValueError) as exc:
+            refused.append(f"fair-scheduler slice {request.fair_slice_s * 1e6:.0f} us "
+                           f"refused: {_reason(exc)}")
     return RealtimeGrant(scheduler, cpus, locked, frozen, workers, threads,
-                         request.switch_interval_s, tuple(refused))
+                         request.switch_interval_s, tuple(refused), fair_slice)
+
+
+class _SchedAttr(ctypes.Structure):
+    """``struct sched_attr`` (SCHED_ATTR_SIZE_VER0, 48 bytes)."""
+
+    _fields_ = [("size", ctypes.c_uint32), ("sched_policy", ctypes.c_uint32),
+                ("sched_flags", ctypes.c_uint64), ("sched_nice", ctypes.c_int32),
+                ("sched_priority", ctypes.c_uint32), ("sched_runtime", ctypes.c_uint64),
+                ("sched_deadline", ctypes.c_uint64), ("sched_period", ctypes.c_uint64)]
+
+
+#: machine -> (sched_setattr, sched_getattr) system call numbers.
+_SCHED_ATTR_CALLS = {"x86_64": (314, 315), "aarch64": (274, 275)}
+
+
+def _set_fair_slice(seconds: float) -> float:
+    """Ask the fair scheduler for a ``seconds`` slice for the calling thread; the slice
+    granted (``OSError`` where the kernel has no such request or keeps its own)."""
+    calls = _SCHED_ATTR_CALLS.get(os.uname().machine)
+    if calls is None:
+        raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
+    policy = os.sched_getscheduler(0)
+    if policy not in (os.SCHED_OTHER, getattr(os, "SCHED_BATCH", 3)):
+        raise ValueError("only under normal scheduling")
+    libc = ctypes.CDLL(None, use_errno=True)
+    attr = _SchedAttr(ctypes.sizeof(_SchedAttr), policy, 0, os.getpriority(os.PRIO_PROCESS, 0),
+                      0, int(seconds * 1e9), 0, 0)
+    if libc.syscall(calls[0], 0, ctypes.byref(attr), 0) != 0:
+        raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+    got = _SchedAttr()
+    if libc.syscall(calls[1], 0, ctypes.byref(got), ctypes.sizeof(got), 0) != 0:
+        raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+    if got.sched_runtime != attr.sched_runtime:
+        raise OSError(errno.EOPNOTSUPP, "this kernel keeps its own slice (Linux >= 6.12 "
+                      "takes one)")
+    return got.sched_runtime / 1e9
 
 
 def _raise_other_threads(priority: int) -> int:

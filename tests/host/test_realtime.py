@@ -16,6 +16,7 @@ from fo_firmware_host.daemon.config import RealtimeSettings
 from fo_firmware_host.realtime import (
     OTHER_THREADS_PRIORITY,
     GcGuard,
+    RealtimeGrant,
     RealtimeRequest,
     add_arguments,
     apply_realtime,
@@ -240,3 +241,23 @@ def test_bad_arguments_are_usage_errors(argv: list[str]) -> None:
     add_arguments(parser)
     with pytest.raises(SystemExit):
         parser.parse_args(argv)
+
+
+def test_fair_slice_is_one_line_when_refused() -> None:
+    """An unprivileged part: granted where the kernel takes a slice request (Linux >= 6.12),
+    else one refusal line and work goes on (asked in a thread of its own: it is per
+    thread)."""
+    import threading
+
+    out: list[RealtimeGrant] = []
+    t = threading.Thread(target=lambda: out.append(
+        apply_realtime(RealtimeRequest(fair_slice_s=100e-6))))
+    t.start()
+    t.join(10)
+    (grant,) = out
+    if grant.refused:
+        assert len(grant.refused) == 1 and "slice 100 us refused" in grant.refused[0]
+        assert grant.fair_slice_s is None
+    else:
+        assert grant.fair_slice_s == pytest.approx(100e-6)
+        assert grant.as_dict()["fair_slice_s"] == pytest.approx(100e-6)
