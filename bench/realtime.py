@@ -54,6 +54,7 @@ from bench._report import emit, parser
 from bench.soak import start_hog
 from fo_firmware_host.emulated import stop_process
 from fo_firmware_host.realtime import (
+    FAIR_SLICE_S,
     OTHER_THREADS_PRIORITY,
     SWITCH_INTERVAL_S,
     RealtimeRequest,
@@ -63,7 +64,6 @@ from fo_firmware_host.realtime import (
 PERIOD_S = 0.001
 HELPER_PERIOD_S = 0.04
 LOOP_PRIORITY = 20
-FAIR_SLICE_S = 100e-6
 #: name -> (loop policy, helper: None / "normal" / "fifo", switch interval s or None,
 #: fair-scheduler slice s or None)
 CASES: dict[str, tuple[str, str | None, float | None, float | None]] = {

@@ -40,7 +40,13 @@ latched in the idle baseline is ``fault_before_enable`` (``fault_after_s`` is th
 Targets (10-minute soak with ``--hog``): missed + late <= 0.1 % with ``--realtime``,
 <= 1 % without; no fault either way.
 
+``--user-tuning`` (without ``--realtime``): the daemon asks for what a normal user may
+have (:meth:`~fo_firmware_host.realtime.RealtimeRequest.unprivileged`: the GC guard,
+the 200 us GIL switch interval, a 100 us fair-scheduler slice for the loop's thread);
+the JSON's ``realtime_grant`` says what it got.
+
     python bench/soak.py [--json] [--seconds 600] [--seed 1] [--hog] [--realtime]
+                         [--user-tuning]
 
 The machine this runs on may be shared: the figures say how loaded it was
 (``loadavg``).
@@ -201,10 +207,11 @@ class PlaySamples:
 
 
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
-                place: Placement | None) -> dict[str, Any]:
+                place: Placement | None, user_tuning: bool = False) -> dict[str, Any]:
     cfg = daemon_config(tmp, link)
     # without --realtime the daemon's own default (its config's [realtime]: the GC guard)
-    request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place else None
+    request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place else \
+        RealtimeRequest.unprivileged() if user_tuning else None
     daemon = Daemon(cfg, shape_hz=25.0, online_correction=False, realtime=request)
     task = asyncio.create_task(daemon.run())
     out: dict[str, Any] = {}
@@ -320,6 +327,9 @@ def main() -> int:
                         "above; default 20)")
     p.add_argument("--no-pin", dest="pin", action="store_false",
                    help="with --realtime: leave the emulator and the daemon unpinned")
+    p.add_argument("--user-tuning", action="store_true",
+                   help="without --realtime: the daemon asks for what a normal user may have "
+                        "(GC guard, 200 us GIL switch interval, 100 us fair-scheduler slice)")
     p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     args = p.parse_args()
     load0 = os.getloadavg()
@@ -338,7 +348,8 @@ def main() -> int:
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
             t0 = time.monotonic()
             try:
-                res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp, place))
+                res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp, place,
+                                        args.user_tuning))
             except RuntimeError as exc:  # never got going (e.g. no boards heard on a busy box)
                 emit("soak: did not start", {"error": str(exc), "hog": args.hog,
                                              "realtime": args.realtime, "no_fault": False,
@@ -373,6 +384,7 @@ def main() -> int:
         "late_cycles": play["late"], "missed_cycles": play["missed"],
         "missed_or_late_fraction": frac, "missed_or_late_target": target,
         "realtime": args.realtime, "realtime_granted": realtime_granted,
+        "user_tuning": args.user_tuning and not args.realtime,
         "realtime_grant": grant, "emulator_realtime": emu_rt, "hog": args.hog,
         "placement": place.as_dict() if place else None,
         "no_fault": no_fault, "state_at_end": res["state_at_end"],

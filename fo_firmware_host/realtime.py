@@ -104,6 +104,13 @@ class RealtimeRequest:
                    freeze_gc=True, kernel_workers=KERNEL_WORKER_PRIORITY,
                    other_threads=OTHER_THREADS_PRIORITY, switch_interval_s=SWITCH_INTERVAL_S)
 
+    @classmethod
+    def unprivileged(cls) -> RealtimeRequest:
+        """What a normal user may have: the GC kept out of the loop, the 200 us switch
+        interval (:data:`SWITCH_INTERVAL_S`) and a short fair-scheduler slice
+        (:data:`FAIR_SLICE_S`); no real-time policy, no memory lock."""
+        return cls(freeze_gc=True, switch_interval_s=SWITCH_INTERVAL_S, fair_slice_s=FAIR_SLICE_S)
+
 
 #: SCHED_FIFO priority given to the kernel's unbound workers: above every normally
 #: scheduled program (the VR program), below the loops they feed.
@@ -112,6 +119,8 @@ KERNEL_WORKER_PRIORITY = 1
 OTHER_THREADS_PRIORITY = 1
 #: GIL switch interval of a real-time process, s (Python's default: 0.005).
 SWITCH_INTERVAL_S = 0.0002
+#: Fair-scheduler slice of :meth:`RealtimeRequest.unprivileged`, s.
+FAIR_SLICE_S = 100e-6
 
 
 @dataclass(frozen=True)
