@@ -17,7 +17,9 @@ background: every record is handed to ``core.receive`` inside an awaited call
 when the host is the clock), waits for the next SYNC (or feedback that proves
 one happened), collects every expected board's feedback until a deadline (the
 next SYNC at the latest) and returns a :class:`CycleResult`. Only these
-commands feed the boards' watchdogs.
+commands feed the boards' watchdogs (and, while an NMT START or CLEAR_FAULT
+waits for its confirmation, the caller's ``feed``: the same OFF commands a
+cycle would send).
 
 Every wait has a deadline on the link's clock (``link.now()``: simulated
 time on a lockstep emulator). A lost link raises

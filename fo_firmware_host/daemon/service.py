@@ -18,7 +18,7 @@ fingerprints, calibration serials -> IDLE), then per cycle (``_cycle``)
    at once; a lost link (LINK_LOST) comes as an exception;
 4. one telemetry record (:mod:`.figures`) and, when due, a telemetry event;
 5. the live shape and online re-solves in worker processes (:mod:`.workers`);
-6. the slack: the garbage collector's turn when ``[realtime] gc`` is on
+6. the slack: the garbage collector's turn when ``[realtime] gc`` is on (the default)
    (never inside the cycle), then, on a lockstep link, the API's turn (a
    real-time link's waits for feedback give the API its turns).
 
