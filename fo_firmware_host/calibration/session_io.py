@@ -364,7 +364,9 @@ class SessionIO:
 
     async def _operate(self) -> None:
         if not self._operational:
-            await self.session.start(self.nodes)
+            # the boards' watchdog runs from the START: fed until every board confirms
+            await self.session.start(self.nodes,
+                                     feed=[make_off(n, self.k) for n in self.nodes])
             self._operational = True
 
     async def _idle(self) -> None:
