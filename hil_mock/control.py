@@ -10,7 +10,8 @@ grammar of ``--faults`` works as it is. The full list is in docs/emulator.md.
   one table (``Control.commands``, name -> handler); a new command is one handler
   added with :meth:`Control.register` (``finger``, the virtual fingertip, is one:
   :func:`parse_finger` is its grammar, ``Control.finger`` the finger it steers).
-  It runs in the server's event loop, so it may touch the module freely.
+  It runs in the server's event loop, so it may touch the module freely; work that
+  takes longer than a SYNC period is sliced (:meth:`Control.prepare`).
 * :func:`serve_control` is the asyncio edge (``asyncio.start_unix_server``):
   lines in, answers out, bounded line length, the socket file removed at the end.
 * :class:`ControlClient` is the blocking client (``fo emulate-ctl``, tests):
@@ -26,7 +27,7 @@ import math
 import os
 import socket
 import stat
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -108,6 +109,21 @@ class Control:
         except (FOError, ValueError) as exc:
             return {"ok": False, "error": str(exc)}
         return {"ok": True, **answer}
+
+    def prepare(self, line: str) -> Iterator[None]:
+        """The work ``line`` needs before :meth:`handle`, in slices of about a
+        millisecond (yields between them): a ``finger`` command that turns the finger
+        on fits the mechanism first (:meth:`Fingertip.fit_steps`). The socket runs the
+        module's SYNCs between the slices; a bad line prepares nothing."""
+        word, _, rest = line.strip().partition(" ")
+        if word != "finger":
+            return
+        try:
+            command = parse_finger(rest.strip())
+        except ControlError:
+            return
+        if command.action != "off" and self.finger.mode is None:
+            yield from self.finger.fit_steps()
 
 
 def _fault(control: Control, spec: str) -> dict[str, Any]:
@@ -275,9 +291,13 @@ async def serve_control(path: str | Path, control: Control) -> asyncio.AbstractS
                 if not line:
                     break
                 try:
-                    answer = control.handle(line.decode("utf-8"))
+                    text = line.decode("utf-8")
                 except UnicodeDecodeError:
                     answer = {"ok": False, "error": "request is not UTF-8 text"}
+                else:
+                    for _ in control.prepare(text):
+                        await asyncio.sleep(0)  # the SYNCs due run in between
+                    answer = control.handle(text)
                 writer.write(json.dumps(answer, allow_nan=False).encode() + b"\n")
                 await writer.drain()
         except (ConnectionError, BrokenPipeError):

@@ -19,10 +19,11 @@ modes, switched by :meth:`Fingertip.press`, :meth:`Fingertip.move`, :meth:`Finge
 The statics come from :class:`hil_mock.mechanism.Mechanism` (the emulator's own
 model): a force ``F`` at a point of node n loads the joints with ``tau = J^T F``,
 handed to the plant through ``Plant.set_external_torque``. The rods' roll and length
-are fitted to the joint angles when the finger comes on (from off) and held while it
-is on; the pose and its Jacobian are refreshed every ``pose_dt`` (20 ms) (every
-200 ms while a moving sphere is over 10 mm from every node); in between, node points
-move linearly with the joint angles (``p = p0 + J (q - q0)``).
+are fitted to the joint angles when the finger comes on (from off; a control command
+fits them first, step by step: :meth:`Fingertip.fit_steps`) and held while it is on;
+the pose and its Jacobian are refreshed every ``pose_dt`` (20 ms) (every 200 ms
+while a moving sphere is over 10 mm from every node); in between, node points move
+linearly with the joint angles (``p = p0 + J (q - q0)``).
 
 The penalty spring is much stiffer than the joints behind a node (a few grams of joint
 inertia reflected to a node): an explicit force held over a 1 ms physics tick would be
@@ -37,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -187,6 +188,7 @@ class Fingertip:
         self._mechanism = Mechanism()
         self._pose: Pose | None = None
         self._pose_t = -math.inf
+        self._fitted_t = -math.inf  # plant time of the last :meth:`fit_steps`
         self._gap = 0.0  # the sphere's distance to the nearest node top at the last tick
         self._touching = np.zeros(N_NODES, dtype=np.bool_)
         self._v_prev = np.zeros(N_NODES)
@@ -222,11 +224,20 @@ class Fingertip:
         if self.recording:
             self._record(now)
 
+    def fit_steps(self) -> Generator[None, None, None]:
+        """Fit the rods to the joint angles now, one closure step at a time
+        (:meth:`Mechanism.fit_steps`); the tick that turns the finger on within
+        ``pose_dt`` of it does not fit again. A real-time emulator runs this before a
+        command turns the finger on (``hil_mock.control``), its SYNCs in between: that
+        tick's fit, 5-8 ms quiet and 20-30 ms under load, held the SYNC back that long."""
+        yield from self._mechanism.fit_steps(self.plant.joint_angle)
+        self._fitted_t = self.plant.t
+
     # ------------------------------------------------------------ physics
     def _current_pose(self, now: float, max_age: float) -> Pose:
         if self._pose is None or now - self._pose_t >= max_age - 1e-12:
-            if self._pose is None:  # just on: the rods fitted to the angles now
-                self._mechanism.fit(self.plant.joint_angle)
+            if self._pose is None and now - self._fitted_t > self.pose_dt:
+                self._mechanism.fit(self.plant.joint_angle)  # just on: rods fitted now
             self._pose = self._mechanism.pose(self.plant.joint_angle)
             self._pose_t = now
         return self._pose

@@ -53,6 +53,7 @@ the paper's dimensions and the project's conventions (docs/kinematics.md) are co
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import dataclass
 
 import numpy as np
@@ -334,14 +335,26 @@ class Mechanism:
         were along the mesh's one unheld "breathing" mode: refitted from the flat pose
         after a press, they could land millimetres away and the fingertip missed the
         node it was sent to."""
+        work = self.fit_steps(actuated, steps)
+        while True:
+            try:
+                next(work)
+            except StopIteration as done:
+                return float(done.value)
+
+    def fit_steps(self, actuated: FloatArray, steps: int = 20) -> Generator[None, None, float]:
+        """:meth:`fit` one closure step at a time: yields after each (a step costs about
+        1 ms, the whole fit 5-30 ms: a real-time emulator runs its SYNCs in between,
+        ``hil_mock.control``), returns the residual left. The rods change at the end."""
         x = np.empty(4 * N_LINKS)
         x[_ACT], x[_PAS] = _axis_angles(actuated), self.passive
-        fit, closed = _converge(x, steps, _PAS)
+        fit, closed = yield from _converge(x, steps, _PAS)
         if not closed:
-            fit, _ = _converge(x, steps, slice(None))
-        self.passive = fit[_PAS].copy()
-        x[_PAS] = self.passive
-        self.passive_follow = _passive_follow(x[_ACT], self.passive)
+            fit, _ = yield from _converge(x, steps, slice(None))
+        x[_PAS] = fit[_PAS]
+        follow = _passive_follow(x[_ACT], x[_PAS])
+        yield
+        self.passive, self.passive_follow = x[_PAS].copy(), follow
         return float(np.max(np.abs(_closure_step(x, _PAS)[4])))
 
     def pose(self, actuated: FloatArray) -> Pose:
@@ -375,8 +388,9 @@ def _axis_angles(actuated: FloatArray) -> FloatArray:
 
 
 def _converge(x: FloatArray, steps: int, cols: slice | NDArray[np.intp]
-              ) -> tuple[FloatArray, bool]:
-    """Up to ``steps`` closure steps over ``cols``: the joints, and whether they close.
+              ) -> Generator[None, None, tuple[FloatArray, bool]]:
+    """Up to ``steps`` closure steps over ``cols`` (yielding after each): the joints, and
+    whether they close.
 
     Stops early at a least-squares point that does not close (the residual no longer
     falls): the measured angles of a loaded mesh have no exact closure over the passive
@@ -395,6 +409,7 @@ def _converge(x: FloatArray, steps: int, cols: slice | NDArray[np.intp]
             return x, False
         last = res
         x = x + step[6]
+        yield
     return x, bool(np.max(np.abs(_closure_step(x, cols)[4])) <= 1e-12)
 
 

@@ -332,3 +332,28 @@ def test_fo_emulate_warns_of_a_scenario_step_that_failed(tmp_path: Path) -> None
     assert done.returncode == 0
     assert done.stderr == ("fo emulate: warning: scenario step t=0.1 'reset=9': fault spec "
                            "item 'reset=9': no board 9 (module has 1..6)\n")
+
+
+def test_a_command_turning_the_finger_on_fits_in_slices_and_the_tick_does_not_refit(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # the fit when the finger comes on (5-30 ms) ran inside one physics tick and held
+    # a real-time emulator's SYNC back that long; the socket now runs it slice by slice
+    import hil_mock.mechanism as mech
+
+    module, control = held_module()
+    tilt = np.random.default_rng(5).normal(0.0, 0.05, 24)  # off the flat pose's closure
+    module.plant.set_state(joint_angle=tilt, drum_angle_at_joint=tilt)
+    steps = []
+    real_step = mech._closure_step
+    monkeypatch.setattr(mech, "_closure_step", lambda *a: steps.append(1) or real_step(*a))
+    slices = list(control.prepare("finger press node=1 force=0.5"))
+    assert len(slices) >= 2 and len(steps) >= 2  # one closure step per slice, or so
+    assert len(steps) <= len(slices) + 2
+    assert list(control.prepare("finger off")) == []
+    assert list(control.prepare("finger press node=99 force=1")) == []  # handle's to refuse
+    assert control.handle("finger press node=1 force=0.5")["ok"]
+    steps.clear()
+    module.advance(module.t + 5e-3)
+    assert steps == []  # the tick that turned it on did not fit again
+    assert control.finger.contact.node == 1
+    assert list(control.prepare("finger move x=0 y=0 z=60")) == []  # on already: no fit
