@@ -35,7 +35,7 @@ rigid targets (``fo_firmware_host.compliance.statics``).
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
                                [--peak 1] [--press 0.4] [--repeat 1] [--finger-stiffness K]
-                               [--realtime]
+                               [--realtime [--approach 5]]
 
 ``--realtime``: parts 1 and 2 in real time, as in the lab (``tools.touch.RealtimeRig``):
 ``fo emulate --serial --control SOCK --realtime`` and ``fo daemon --realtime`` as their own
@@ -44,7 +44,14 @@ render and tare before each press), the finger steered and read through the emul
 control socket (each sample a ``truth`` and a ``status`` a few ms apart; the estimate is
 the contact solver's press when it names the pressed node, else 0), the loop's figures
 (rate, late share, axes on the tension envelope) from the daemon's telemetry. A daemon
-fault is reported and cleared explicitly. Seed 1 only (the shipped calibration).
+fault is reported and cleared explicitly; a render during which the daemon left
+``enabled`` is reported with its reason and no stiffness (the mesh is unpowered then: its
+figures were read as "no force held" before). Each render also reports the renderer's view
+of the untouched mesh before the finger arrives (the press estimate's rms, the share of
+samples the dent sits on some node): the noise a light render press is read against.
+``--approach`` sets the finger's speed into the object (the object's damping floor, 300
+N s/m, asks 1.5 N at the default 5 mm/s: above an edge node's capacity). Seed 1 only
+(the shipped calibration).
 
 The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
 about 3-5 ms of CPU per simulated ms: node 1 alone takes ~4 min on a loaded machine.
@@ -248,48 +255,75 @@ def _press_rt(rig: RealtimeRig, node: int, hz: float, peak: float) -> np.ndarray
 
 
 def _render_rt(rig: RealtimeRig, statics: Any, rigid: np.ndarray, node: int, k: float,
-               press: float) -> dict[str, Any]:
+               press: float, speed_mm_s: float) -> dict[str, Any]:
     """The finger in position mode down ``node``'s normal onto the object rendered with
-    ``k`` (as :func:`tools.touch.render_run`, polled through the control socket)."""
+    ``k`` (as :func:`tools.touch.render_run`, polled through the control socket). A run
+    in which the daemon left ``enabled`` (a fault: the mesh is unpowered, the finger's
+    force means nothing) reports the daemon's reason and no stiffness. Before the finger
+    touches, the renderer's own view of the untouched mesh: the share of samples its
+    dent sits on a node, the rms of the contact solver's press (the estimate's noise)."""
     st = rig.render(rigid, k)
     normal, top = statics.normals[node], statics.points[node]
     depth = press / k + press / STIFFNESS
+    states: set[str] = set()
+    reason = None
+    idle: list[tuple[float, bool]] = []  # untouched: (contact press N, dent on a node)
 
-    def go(p: np.ndarray, speed_mm_s: float) -> None:
+    def go(p: np.ndarray, speed: float) -> None:
         x, y, z = p * 1e3
-        rig.finger(f"move x={x:.4f} y={y:.4f} z={z:.4f} speed={speed_mm_s:g}")
+        rig.finger(f"move x={x:.4f} y={y:.4f} z={z:.4f} speed={speed:g}")
+
+    def sample() -> tuple[dict[str, Any], dict[str, Any]]:
+        nonlocal reason
+        truth, st = rig.sample()
+        states.add(st["state"])
+        if st["state"] != "enabled" and reason is None:
+            reason = str(st.get("reason"))
+        return truth, st
 
     above = top + (RADIUS + 3e-3) * normal
     go(above, 50.0)
     time.sleep(np.linalg.norm(above - PARK) / 50e-3 + 0.3)
-    go(top + (RADIUS - 5e-3) * normal, 5.0)
+    go(top + (RADIUS - 5e-3) * normal, speed_mm_s)
     first = None
-    deadline = time.monotonic() + 3.0
+    deadline = time.monotonic() + 5e-3 / (speed_mm_s * 1e-3) + 1.0
     while first is None and time.monotonic() < deadline:
-        truth = rig.sample()[0]
+        truth, st = sample()
+        render = st.get("render") or {}
         if truth["node"] is not None:
             first = np.array(truth["pos_mm"]) * 1e-3
+        else:
+            idle.append((((render.get("contact") or {}).get("press_N")) or 0.0,
+                         render.get("node") is not None and (render.get("indent_mm") or 0) > 0))
+    untouched = np.array(idle, dtype=float).reshape(-1, 2)
+    base = {"node": node, "wanted_N_per_m": k, "approach_mm_s": speed_mm_s,
+            "untouched_press_rms_N": _rms(untouched[:, 0]),
+            "untouched_dent_share": float(untouched[:, 1].mean()) if len(untouched) else
+            math.nan}
     if first is None:
         rig.finger("off")
-        return {"node": node, "wanted_N_per_m": k, "contact": False}
-    go(first - depth * normal, 5.0)
+        return {**base, "contact": False, "daemon_fault": reason}
+    go(first - depth * normal, speed_mm_s)
     rows = []
     t0 = time.monotonic()
-    while time.monotonic() - t0 < depth / 5e-3 + HOLD_S:
-        truth, st = rig.sample()
+    while time.monotonic() - t0 < depth / (speed_mm_s * 1e-3) + HOLD_S:
+        truth, st = sample()
         pos = np.array(truth["pos_mm"]) * 1e-3
         force = -float(np.array(truth["force_N"]) @ normal)
         indent = float((first - pos) @ normal) - truth["indentation_mm"] * 1e-3
         rows.append((time.monotonic() - t0, force, indent))
     render = st.get("render") or {}
     rig.finger("off")
+    if reason is not None:
+        return {**base, "contact": True, "daemon_fault": reason}
     data = np.array(rows)
     last = data[data[:, 0] >= data[-1, 0] - SETTLED_S]
     f, d = float(last[:, 1].mean()), float(last[:, 2].mean())
-    return {"node": node, "wanted_N_per_m": k, "contact": True, "force_N": f,
+    return {**base, "contact": True, "daemon_fault": None, "force_N": f,
             "indent_mm": d * 1e3, "rendered_N_per_m": f / d if d > 0 else math.inf,
             "oscillation_mm": float(np.ptp(last[:, 2])) * 0.5e3,
-            "force_std_N": float(np.std(last[:, 1])), "samples_settled": len(last),
+            "force_std_N": float(np.std(last[:, 1])), "force_max_N": float(data[:, 1].max()),
+            "samples_settled": len(last),
             "fault": render.get("fault"), "estimate_N": render.get("press_N"),
             "step_us": render.get("step_us"), "tared_at_rest": st["render"]["tared_at_rest"]}
 
@@ -332,6 +366,7 @@ def run_realtime(args: Any) -> dict[str, Any]:
 
             for node in args.nodes:
                 for hz in (0.2, 2.0):
+                    check(f"before press node {node} {hz:g} Hz")
                     st = rig.render(rigid, 1e5)  # an object this stiff barely yields
                     rows = _press_rt(rig, node, hz, args.peak)
                     m = rows[:, 0] >= 0.5
@@ -349,12 +384,14 @@ def run_realtime(args: Any) -> dict[str, Any]:
             renders = []
             for node in args.nodes:
                 for k in args.stiffness:
-                    renders.append(_render_rt(rig, statics, rigid, node, k, args.press))
+                    check(f"before render node {node} k {k:g}")
+                    renders.append(_render_rt(rig, statics, rigid, node, k, args.press,
+                                              args.approach))
                     check(f"render node {node} k {k:g}")
         finally:
             rig.close()
         loop = _loop_figures(tmp)
-    done = [x for x in renders if x["contact"]]
+    done = [x for x in renders if x["contact"] and x["daemon_fault"] is None]
     rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in done]
     return {
         "seed": args.seed, "time": "real time (fo emulate --realtime and fo daemon "
@@ -362,7 +399,9 @@ def run_realtime(args: Any) -> dict[str, Any]:
         "force_estimate_rms_N": _rms(allr[m, 1] - allr[m, 0]),
         "force_estimate_node_found": float(np.mean(allr[m, 2])) if m.any() else math.nan,
         "force_estimate_by_run": per_run, "force_estimate_target": "<= 0.3 N rms or 15 %",
-        "renders": renders,
+        "renders": renders, "renders_measured": len(done),
+        "renders_daemon_faulted": sum(x["daemon_fault"] is not None for x in renders),
+        "untouched_press_rms_N_max": max(x["untouched_press_rms_N"] for x in renders),
         "stiffness_rel_error_max": max(rel) if rel else math.nan,
         "stiffness_target_rel": TARGETS["stiffness_rel_error"],
         "oscillation_mm_max": max((x["oscillation_mm"] for x in done), default=math.nan),
@@ -380,10 +419,18 @@ def _realtime_rows(fig: dict[str, Any]) -> list[tuple[str, str, str, str]]:
         rows.append((f"  press {run}", f"{r['rms_N']:.3f} N, found {100 * r['node_found']:.0f} %"
                      f", fault {r['render_fault'] or 'none'}", "", ""))
     for x in fig["renders"]:
-        text = (f"{x['rendered_N_per_m']:.0f} N/m, {x['force_N']:.2f} N, {x['indent_mm']:.2f} "
-                f"mm, osc {x['oscillation_mm']:.3f} mm, fault {x['fault'] or 'none'}"
-                if x["contact"] else "no contact")
+        if x["daemon_fault"] is not None:
+            text = f"daemon fault, not measured: {x['daemon_fault']}"
+        elif not x["contact"]:
+            text = "no contact"
+        else:
+            text = (f"{x['rendered_N_per_m']:.0f} N/m, {x['force_N']:.2f} N (max "
+                    f"{x['force_max_N']:.2f}), {x['indent_mm']:.2f} mm, osc "
+                    f"{x['oscillation_mm']:.3f} mm, fault {x['fault'] or 'none'}")
         rows.append((f"node {x['node']} k {x['wanted_N_per_m']:g} N/m", text, "+-20 %", ""))
+        rows.append(("  untouched, before contact", f"press estimate "
+                     f"{x['untouched_press_rms_N']:.2f} N rms, dent on a node "
+                     f"{100 * x['untouched_dent_share']:.0f} % of samples", "", ""))
     loop = fig["loop"]
     rows += [("stiffness_rel_error_max", f"{fig['stiffness_rel_error_max']:.3f}", "<= 0.2",
               verdict(fig["stiffness_rel_error_max"] <= 0.2)),
@@ -409,6 +456,8 @@ def main() -> None:
     p.add_argument("--press", type=float, default=0.4, help="render press force, N")
     p.add_argument("--repeat", type=count(1), default=1,
                    help="renders of each node and stiffness (the friction state differs)")
+    p.add_argument("--approach", type=finite(0.0, lo_open=True), default=5.0,
+                   help="the position-mode finger's speed into the object, mm/s (--realtime)")
     p.add_argument("--finger-stiffness", type=finite(0.0, lo_open=True), default=None,
                    help="the fingertip's penalty stiffness, N/m (default the emulator's)")
     p.add_argument("--realtime", action="store_true",
