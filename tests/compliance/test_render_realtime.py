@@ -3,7 +3,9 @@ processes over a pty, the daemon's `render` API, a press through the emulator's 
 socket (tools.touch.RealtimeRig; bench/compliance.py --realtime measures the figures).
 
 Short and tolerant (a loaded 2-core machine runs late): it judges states and a wide force
-band, not timings.
+band, not timings. It judges the node the object yields at (the renderer's followed node),
+not the contact solver's own pick, which flickers between an edge node and its neighbours
+under real-time noise (56-66 % of the held samples on node 1, three runs beside a CPU hog).
 """
 
 from __future__ import annotations
@@ -22,12 +24,6 @@ PRESS_N = 0.6
 NODE = 1
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "passed 6 of 6 runs on a quiet machine once the delay schedule (control/delay.py) "
-    "ended the tension-envelope limit cycle and the emulator's mechanism fit stopped "
-    "stalling SYNC for 20-37 ms when the finger comes on; half the runs still log one "
-    "20 ms SYNC gap, so it stays non-strict until it holds under load: docs/compliance.md, "
-    "'Real time'"))
 def test_render_over_a_pty_finds_the_pressed_node_and_its_force(
         tmp_path: Path, dome: tuple[np.ndarray, NodeStatics]) -> None:
     rig = RealtimeRig(tmp_path)
@@ -36,12 +32,14 @@ def test_render_over_a_pty_finds_the_pressed_node_and_its_force(
         st = rig.render(dome[0], 300.0)
         assert st["render"]["tared_at_rest"], st["render"]
         rig.finger(f"press node={NODE} force={PRESS_N:g} ramp=0.5")
-        rows: list[tuple[float, int | None, float]] = []  # (truth N, estimate's node, N)
+        # (truth N, the node the object yields at, its press N): the renderer's followed
+        # node, not the contact solver's own pick, which flickers between neighbours
+        rows: list[tuple[float, int | None, float]] = []
         held = rows
         while len(rows) < 600 and len(held) < 100:  # bounded: a few ms per pair
             truth, st = rig.sample()
-            contact = (st.get("render") or {}).get("contact") or {}
-            rows.append((truth["force_norm_N"], contact.get("node"), contact.get("press_N", 0.0)))
+            render = st.get("render") or {}
+            rows.append((truth["force_norm_N"], render.get("node"), render.get("press_N", 0.0)))
             held = [r for r in rows if r[0] >= PRESS_N - 1e-9]  # the ramp is over
         st = rig.status()
         assert st["state"] == "enabled", (st["state"], st.get("reason"))
