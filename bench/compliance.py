@@ -83,18 +83,16 @@ from fo_firmware_host.control.supervision import differential_limit
 from fo_firmware_host.emulated import DEMO_SEED
 from fo_firmware_host.kinematics import fk
 from fo_firmware_host.link.emu import EmuAdapter
-from hil_mock.fingertip import PARK, RADIUS, STIFFNESS
 from hil_mock.mechanism import Mechanism
 from tools._args import count, finite
 from tools.touch import (
     DT,
-    HOLD_S,
     SAT,
-    SETTLED_S,
     RealtimeRig,
     Rig,
     dome_targets,
     render_run,
+    render_run_realtime,
     renderer,
 )
 
@@ -206,13 +204,14 @@ async def run(args: Any) -> dict[str, Any]:
         renders = []
         rigid_k, rigid_osc = {}, {}
         for node in args.nodes:
-            base = await render_run(rig, node, None, args.press)
+            base = await render_run(rig, node, None, args.press, args.approach)
             await check(f"rigid node {node}")
             rigid_k[str(node)] = base["rendered_N_per_m"]
             rigid_osc[str(node)] = base["oscillation_mm"]
             for _ in range(args.repeat):
                 for k in args.stiffness:
-                    renders.append(await render_run(rig, node, k, args.press))
+                    renders.append(await render_run(rig, node, k, args.press,
+                                                    args.approach))
                     await check(f"render node {node} k {k:g}")
         rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in renders]
         return {
@@ -252,80 +251,6 @@ def _press_rt(rig: RealtimeRig, node: int, hz: float, peak: float) -> np.ndarray
     rig.finger("off")
     time.sleep(0.5)
     return np.array(rows, dtype=float)
-
-
-def _render_rt(rig: RealtimeRig, statics: Any, rigid: np.ndarray, node: int, k: float,
-               press: float, speed_mm_s: float) -> dict[str, Any]:
-    """The finger in position mode down ``node``'s normal onto the object rendered with
-    ``k`` (as :func:`tools.touch.render_run`, polled through the control socket). A run
-    in which the daemon left ``enabled`` (a fault: the mesh is unpowered, the finger's
-    force means nothing) reports the daemon's reason and no stiffness. Before the finger
-    touches, the renderer's own view of the untouched mesh: the share of samples its
-    dent sits on a node, the rms of the contact solver's press (the estimate's noise)."""
-    st = rig.render(rigid, k)
-    normal, top = statics.normals[node], statics.points[node]
-    depth = press / k + press / STIFFNESS
-    states: set[str] = set()
-    reason = None
-    idle: list[tuple[float, bool]] = []  # untouched: (contact press N, dent on a node)
-
-    def go(p: np.ndarray, speed: float) -> None:
-        x, y, z = p * 1e3
-        rig.finger(f"move x={x:.4f} y={y:.4f} z={z:.4f} speed={speed:g}")
-
-    def sample() -> tuple[dict[str, Any], dict[str, Any]]:
-        nonlocal reason
-        truth, st = rig.sample()
-        states.add(st["state"])
-        if st["state"] != "enabled" and reason is None:
-            reason = str(st.get("reason"))
-        return truth, st
-
-    above = top + (RADIUS + 3e-3) * normal
-    go(above, 50.0)
-    time.sleep(np.linalg.norm(above - PARK) / 50e-3 + 0.3)
-    go(top + (RADIUS - 5e-3) * normal, speed_mm_s)
-    first = None
-    deadline = time.monotonic() + 5e-3 / (speed_mm_s * 1e-3) + 1.0
-    while first is None and time.monotonic() < deadline:
-        truth, st = sample()
-        render = st.get("render") or {}
-        if truth["node"] is not None:
-            first = np.array(truth["pos_mm"]) * 1e-3
-        else:
-            idle.append((((render.get("contact") or {}).get("press_N")) or 0.0,
-                         render.get("node") is not None and (render.get("indent_mm") or 0) > 0))
-    untouched = np.array(idle, dtype=float).reshape(-1, 2)
-    base = {"node": node, "wanted_N_per_m": k, "approach_mm_s": speed_mm_s,
-            "untouched_press_rms_N": _rms(untouched[:, 0]),
-            "untouched_dent_share": float(untouched[:, 1].mean()) if len(untouched) else
-            math.nan}
-    if first is None:
-        rig.finger("off")
-        return {**base, "contact": False, "daemon_fault": reason}
-    go(first - depth * normal, speed_mm_s)
-    rows = []
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < depth / (speed_mm_s * 1e-3) + HOLD_S:
-        truth, st = sample()
-        pos = np.array(truth["pos_mm"]) * 1e-3
-        force = -float(np.array(truth["force_N"]) @ normal)
-        indent = float((first - pos) @ normal) - truth["indentation_mm"] * 1e-3
-        rows.append((time.monotonic() - t0, force, indent))
-    render = st.get("render") or {}
-    rig.finger("off")
-    if reason is not None:
-        return {**base, "contact": True, "daemon_fault": reason}
-    data = np.array(rows)
-    last = data[data[:, 0] >= data[-1, 0] - SETTLED_S]
-    f, d = float(last[:, 1].mean()), float(last[:, 2].mean())
-    return {**base, "contact": True, "daemon_fault": None, "force_N": f,
-            "indent_mm": d * 1e3, "rendered_N_per_m": f / d if d > 0 else math.inf,
-            "oscillation_mm": float(np.ptp(last[:, 2])) * 0.5e3,
-            "force_std_N": float(np.std(last[:, 1])), "force_max_N": float(data[:, 1].max()),
-            "samples_settled": len(last),
-            "fault": render.get("fault"), "estimate_N": render.get("press_N"),
-            "step_us": render.get("step_us"), "tared_at_rest": st["render"]["tared_at_rest"]}
 
 
 def _loop_figures(tmp: Path) -> dict[str, Any]:
@@ -385,8 +310,8 @@ def run_realtime(args: Any) -> dict[str, Any]:
             for node in args.nodes:
                 for k in args.stiffness:
                     check(f"before render node {node} k {k:g}")
-                    renders.append(_render_rt(rig, statics, rigid, node, k, args.press,
-                                              args.approach))
+                    renders.append(render_run_realtime(rig, statics, rigid, node, k,
+                                                       args.press, args.approach))
                     check(f"render node {node} k {k:g}")
         finally:
             rig.close()
@@ -399,7 +324,8 @@ def run_realtime(args: Any) -> dict[str, Any]:
         "force_estimate_rms_N": _rms(allr[m, 1] - allr[m, 0]),
         "force_estimate_node_found": float(np.mean(allr[m, 2])) if m.any() else math.nan,
         "force_estimate_by_run": per_run, "force_estimate_target": "<= 0.3 N rms or 15 %",
-        "renders": renders, "renders_measured": len(done),
+        "renders": [{k: v for k, v in x.items() if k != "rows"} for x in renders],
+        "renders_measured": len(done),
         "renders_daemon_faulted": sum(x["daemon_fault"] is not None for x in renders),
         "untouched_press_rms_N_max": max(x["untouched_press_rms_N"] for x in renders),
         "stiffness_rel_error_max": max(rel) if rel else math.nan,
@@ -457,7 +383,7 @@ def main() -> None:
     p.add_argument("--repeat", type=count(1), default=1,
                    help="renders of each node and stiffness (the friction state differs)")
     p.add_argument("--approach", type=finite(0.0, lo_open=True), default=5.0,
-                   help="the position-mode finger's speed into the object, mm/s (--realtime)")
+                   help="the position-mode finger's speed into the object, mm/s")
     p.add_argument("--finger-stiffness", type=finite(0.0, lo_open=True), default=None,
                    help="the fingertip's penalty stiffness, N/m (default the emulator's)")
     p.add_argument("--realtime", action="store_true",

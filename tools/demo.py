@@ -2,7 +2,7 @@
 
     fo demo [--seed 1] [--out DIR] [--shapes flat,bowl,...] [--shipped-calibration]
             [--link serial|can] [--lockstep] [--faults SPEC] [--json]
-    fo demo --touch [--stiffness 300] [--seed 1] [--out DIR] [--json]   (tools/touch.py)
+    fo demo --touch [--stiffness 300] [--lockstep] [--out DIR] [--json]   (tools/touch.py)
 
 What it does, step by step (each step prints one line):
 
@@ -546,8 +546,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "magnet_loss=5@6")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
     parser.add_argument("--touch", action="store_true",
-                        help="the fingertip presses a compliant dome (simulated time): "
-                             "rendered against wanted stiffness, DIR/touch.png")
+                        help="the fingertip presses a compliant dome (real time; simulated "
+                             "with --lockstep): rendered against wanted stiffness, "
+                             "DIR/touch.png")
     parser.add_argument("--stiffness", type=finite(0, 1e5, lo_open=True), default=300.0,
                         help="--touch: the dome's wanted stiffness, N/m (default 300)")
     parser.add_argument("--make-calibration", type=output_file, metavar="FILE",

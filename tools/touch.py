@@ -1,10 +1,14 @@
 """`fo demo --touch`: the emulator's fingertip presses a soft dome the host renders compliant.
 
-    fo demo --touch [--stiffness 300] [--seed 1] [--out DIR] [--json]
+    fo demo --touch [--stiffness 300] [--lockstep [--seed 1]] [--out DIR] [--json]
 
-Simulated time (lockstep 1 kHz through the wire: ``ControlLoop`` over a
-``ModuleSession`` on ``emu://?seed=S``), the emulator's own virtual fingertip
-(``hil_mock.fingertip``) hooked into the in-process module's physics. The display goes to
+Real time by default, as the demo: ``fo emulate --realtime`` and ``fo daemon --realtime``
+in their own processes over a pty (:class:`RealtimeRig`, seed 1's shipped calibration),
+the daemon's ``render`` API, the finger steered through the emulator's control socket
+(:func:`render_run_realtime`; a press during which the daemon faulted is reported, not
+measured). ``--lockstep``: simulated time (lockstep 1 kHz through the wire:
+``ControlLoop`` over a ``ModuleSession`` on ``emu://?seed=S``), the emulator's own virtual
+fingertip (``hil_mock.fingertip``) hooked into the in-process module's physics. The display goes to
 a dome (sphere rho = -15 1/m, a cold IK solve); the host renders it with the wanted
 stiffness (``fo_firmware_host.compliance``); the finger, in position mode, goes down
 node 1's normal to the depth that gives 0.4 N on the wanted object and holds. It prints
@@ -20,7 +24,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import os
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -42,7 +48,7 @@ from fo_firmware_host.kinematics import fk, ik
 from fo_firmware_host.kinematics.surfaces import Sphere
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
-from hil_mock.fingertip import Fingertip
+from hil_mock.fingertip import PARK, RADIUS, STIFFNESS, Fingertip
 
 DT = 1e-3
 HOLD_S = 3.0  # the finger holds its depth this long
@@ -132,11 +138,12 @@ def renderer(rig: Rig, stiffness: float) -> CompliantRenderer:
     return CompliantRenderer(rig.rigid, rig.statics, ObjectSpec(stiffness), rig.cal)
 
 
-async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
-                     ) -> dict[str, Any]:
-    """Position-mode finger down ``node``'s normal onto the object (None: rigid): from
-    the first contact ``press / k`` deeper (plus the finger's own penalty sink), held
-    ``HOLD_S``; the indentation is the travel since first contact less the sink."""
+async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
+                     speed_mm_s: float = 5.0) -> dict[str, Any]:
+    """Position-mode finger down ``node``'s normal onto the object (None: rigid) at
+    ``speed_mm_s``: from the first contact ``press / k`` deeper (plus the finger's own
+    penalty sink), held ``HOLD_S``; the indentation is the travel since first contact
+    less the sink."""
     r = renderer(rig, stiffness) if stiffness is not None else None
     normal = rig.statics.normals[node]
     top = rig.statics.points[node]
@@ -153,7 +160,7 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float
     # down the normal until the sphere touches (the mesh need not sit at its rigid pose:
     # a press before can leave it a few tenths of a mm off, inside the loop's dead band),
     # then ``depth`` further from that first contact
-    speed = 5e-3
+    speed = speed_mm_s * 1e-3
     finger.move(top + (finger.radius - 5e-3) * normal, speed=speed, now=rig.now)
     first: np.ndarray | None = None
     n_hold = int(HOLD_S / DT)
@@ -300,6 +307,82 @@ class RealtimeRig:
         stop_process(self.emulator, timeout=20)
 
 
+def render_run_realtime(rig: RealtimeRig, statics: NodeStatics, rigid: np.ndarray, node: int,
+                        k: float, press: float, speed_mm_s: float = 5.0) -> dict[str, Any]:
+    """The finger in position mode down ``node``'s normal onto the object rendered with
+    ``k`` (as :func:`render_run`, polled through the control socket). A run
+    in which the daemon left ``enabled`` (a fault: the mesh is unpowered, the finger's
+    force means nothing) reports the daemon's reason and no stiffness. Before the finger
+    touches, the renderer's own view of the untouched mesh: the share of samples its
+    dent sits on a node, the rms of the contact solver's press (the estimate's noise)."""
+    st = rig.render(rigid, k)
+    normal, top = statics.normals[node], statics.points[node]
+    depth = press / k + press / STIFFNESS
+    states: set[str] = set()
+    reason = None
+    idle: list[tuple[float, bool]] = []  # untouched: (contact press N, dent on a node)
+
+    def go(p: np.ndarray, speed: float) -> None:
+        x, y, z = p * 1e3
+        rig.finger(f"move x={x:.4f} y={y:.4f} z={z:.4f} speed={speed:g}")
+
+    def sample() -> tuple[dict[str, Any], dict[str, Any]]:
+        nonlocal reason
+        truth, st = rig.sample()
+        states.add(st["state"])
+        if st["state"] != "enabled" and reason is None:
+            reason = str(st.get("reason"))
+        return truth, st
+
+    above = top + (RADIUS + 3e-3) * normal
+    go(above, 50.0)
+    time.sleep(np.linalg.norm(above - PARK) / 50e-3 + 0.3)
+    go(top + (RADIUS - 5e-3) * normal, speed_mm_s)
+    first = None
+    deadline = time.monotonic() + 5e-3 / (speed_mm_s * 1e-3) + 1.0
+    while first is None and time.monotonic() < deadline:
+        truth, st = sample()
+        render = st.get("render") or {}
+        if truth["node"] is not None:
+            first = np.array(truth["pos_mm"]) * 1e-3
+        else:
+            idle.append((((render.get("contact") or {}).get("press_N")) or 0.0,
+                         render.get("node") is not None and (render.get("indent_mm") or 0) > 0))
+    untouched = np.array(idle, dtype=float).reshape(-1, 2)
+    base = {"node": node, "wanted_N_per_m": k, "approach_mm_s": speed_mm_s,
+            "untouched_press_rms_N": float(np.sqrt(np.mean(untouched[:, 0] ** 2)))
+            if len(untouched) else math.nan,
+            "untouched_dent_share": float(untouched[:, 1].mean()) if len(untouched) else
+            math.nan}
+    if first is None:
+        rig.finger("off")
+        return {**base, "contact": False, "daemon_fault": reason}
+    go(first - depth * normal, speed_mm_s)
+    rows = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < depth / (speed_mm_s * 1e-3) + HOLD_S:
+        truth, st = sample()
+        pos = np.array(truth["pos_mm"]) * 1e-3
+        force = -float(np.array(truth["force_N"]) @ normal)
+        indent = float((first - pos) @ normal) - truth["indentation_mm"] * 1e-3
+        rows.append((force, indent, time.monotonic() - t0))
+    render = st.get("render") or {}
+    rig.finger("off")
+    if reason is not None:
+        return {**base, "contact": True, "daemon_fault": reason}
+    data = np.array(rows)
+    last = data[data[:, 2] >= data[-1, 2] - SETTLED_S]
+    f, d = float(last[:, 0].mean()), float(last[:, 1].mean())
+    return {**base, "contact": True, "daemon_fault": None, "force_N": f,
+            "indent_mm": d * 1e3, "rendered_N_per_m": f / d if d > 0 else math.inf,
+            "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
+            "force_std_N": float(np.std(last[:, 0])), "force_max_N": float(data[:, 0].max()),
+            "samples_settled": len(last),
+            "fault": render.get("fault"), "estimate_N": render.get("press_N"),
+            "step_us": render.get("step_us"), "tared_at_rest": st["render"]["tared_at_rest"],
+            "rows": data}
+
+
 def _plot(run: dict[str, Any], path: Path) -> Path:
     from fo_firmware_host.extras import requires_extra
 
@@ -338,14 +421,50 @@ async def _touch(seed: int, stiffness: float) -> dict[str, Any]:
         await rig.close()
 
 
+def _touch_realtime(stiffness: float) -> dict[str, Any]:
+    """The same press in real time (:class:`RealtimeRig`: ``fo emulate --realtime`` and
+    ``fo daemon --realtime`` over a pty, the daemon's ``render`` API)."""
+    rigid = dome_targets()
+    statics = node_statics(fk.forward(rigid).q)
+    with tempfile.TemporaryDirectory(prefix="fo-touch-rt-") as name:
+        rig = RealtimeRig(Path(name))
+        try:
+            rig.start()
+            return render_run_realtime(rig, statics, rigid, TOUCH_NODE, stiffness,
+                                       TOUCH_PRESS_N)
+        finally:
+            rig.close()
+
+
 def run_touch(args: argparse.Namespace) -> int:
-    """``fo demo --touch``: print rendered against wanted stiffness, write the picture."""
+    """``fo demo --touch``: print rendered against wanted stiffness, write the picture.
+    Real time (separate processes over a pty) unless ``--lockstep``."""
     t0 = time.monotonic()
+    realtime = not args.lockstep
+    if realtime and args.seed != DEMO_SEED:
+        print(f"fo demo --touch: real time runs the shipped calibration's module (seed "
+              f"{DEMO_SEED}), not seed {args.seed}: --lockstep for other seeds",
+              file=sys.stderr)
+        return 2
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fo-touch-"))
     out.mkdir(parents=True, exist_ok=True)
-    result = asyncio.run(_touch(args.seed, args.stiffness))
+    result = (_touch_realtime(args.stiffness) if realtime
+              else asyncio.run(_touch(args.seed, args.stiffness)))
     summary = {k: v for k, v in result.items() if k != "rows"}
-    summary["time"] = "simulated (lockstep 1 kHz)"
+    where = "real time" if realtime else "simulated time"
+    summary["time"] = ("real time (fo emulate and fo daemon --realtime over a pty)"
+                       if realtime else "simulated (lockstep 1 kHz)")
+    if realtime:
+        summary["load_average"] = list(os.getloadavg())
+    measured = "rendered_N_per_m" in result
+    if not measured:  # real time: no contact, or the daemon faulted during the press
+        summary["png"] = None
+        summary["wall_s"] = time.monotonic() - t0
+        why = (f"daemon fault: {result['daemon_fault']}" if result.get("daemon_fault")
+               else "the finger found no contact")
+        print(strict_json.dumps(summary) if args.json else
+              f"touch: node {result['node']} of a dome ({where}): not measured, {why}")
+        return 1
     summary["rel_error"] = result["rendered_N_per_m"] / args.stiffness - 1.0
     try:
         summary["png"] = str(_plot(result, out / "touch.png"))
@@ -357,7 +476,7 @@ def run_touch(args: argparse.Namespace) -> int:
     if args.json:
         print(strict_json.dumps(summary))
     else:
-        print(f"touch: node {summary['node']} of a dome (simulated time), wanted "
+        print(f"touch: node {summary['node']} of a dome ({where}), wanted "
               f"{args.stiffness:g} N/m, rendered {summary['rendered_N_per_m']:.0f} N/m "
               f"({100 * summary['rel_error']:+.0f} %): {summary['force_N']:.2f} N at "
               f"{summary['indent_mm']:.2f} mm, oscillation {summary['oscillation_mm']:.3f} mm")
@@ -366,5 +485,5 @@ def run_touch(args: argparse.Namespace) -> int:
     return 0 if math.isfinite(summary["rendered_N_per_m"]) and not summary["fault"] else 1
 
 
-__all__ = ["DOME_RHO", "DT", "RealtimeRig", "Rig", "render_run", "run_touch",
-           "truth_calibration"]
+__all__ = ["DOME_RHO", "DT", "RealtimeRig", "Rig", "render_run", "render_run_realtime",
+           "run_touch", "truth_calibration"]

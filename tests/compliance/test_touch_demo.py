@@ -14,8 +14,8 @@ pytestmark = pytest.mark.timeout(300)
 
 
 def test_touch_demo_renders_a_soft_dome(tmp_path: Path) -> None:
-    out = subprocess.run(fo_command("demo", "--touch", "--stiffness", "300", "--json",
-                                    "--out", str(tmp_path)),
+    out = subprocess.run(fo_command("demo", "--touch", "--lockstep", "--stiffness", "300",
+                                    "--json", "--out", str(tmp_path)),
                          capture_output=True, text=True, timeout=280, check=False)
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
