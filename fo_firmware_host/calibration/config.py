@@ -86,6 +86,13 @@ class ModuleIO(Protocol):
 #: lags the sliding friction by F / kp (0.2 rad for 3 N): 80 % of the zero step's sliding
 #: force is fed forward in the reference's direction, and the P term holds the rest.
 CLASSIC_SERVO = (15.0, 0.2, 0.8)
+#: The pushes' overspeed gain on classic CAN (N s/rad): the default 2.0 is a velocity loop
+#: of ~900 rad/s on the ~2.2 g motor; with the 9 ms speed window of a 3 ms cycle and a
+#: command acting two SYNCs late (real time over slcan) it banged 0..3 N at ~40 Hz, so a
+#: push never stalled on its stop (no stiffness probe, "joint still moving") and its
+#: sliding force, the sweep's feedforward, read 30-45 % low. 0.3 keeps the loop calm
+#: (a linear model of the motor mass and the delay) and the integrator does the rest.
+CLASSIC_PUSH_OVERSPEED = 0.3
 #: verify's hold per setpoint on classic CAN (s): its law settles in 0.2..0.5 s.
 CLASSIC_VERIFY_HOLD_S = 0.5
 
@@ -106,6 +113,9 @@ class ProcedureConfig:
     """Joint-referred motor speed of the pushes to the stops."""
     push_rate_n_s: float = 40.0
     """How fast a push's force grows while the axis does not move (N/s)."""
+    push_overspeed_n_s_per_rad: float = 2.0
+    """Force a push takes off per rad/s the motor runs above its speed (N s/rad): what
+    keeps a joint that breaks free from racing into the stop."""
     probe_force_n: tuple[float, float] = (1.0, 4.4)
     """Stiffness probe on each stop (zero step): the force is swept between these
     levels (N) with the joint pinned on the stop; both cables stay taut below
@@ -161,7 +171,8 @@ class ProcedureConfig:
         kp, kd, ff = CLASSIC_SERVO
         return replace(self, servo_kp_n_per_rad=kp, servo_kd_n_s_per_rad=kd, servo_friction_ff=ff,
                        verify_gains=(float(g.kp), float(g.kd), float(g.ki)),
-                       verify_hold_s=CLASSIC_VERIFY_HOLD_S, classic_can=True)
+                       verify_hold_s=CLASSIC_VERIFY_HOLD_S, classic_can=True,
+                       push_overspeed_n_s_per_rad=CLASSIC_PUSH_OVERSPEED)
 
     def to_json(self) -> dict[str, Any]:
         """Plain values, for the recording index."""

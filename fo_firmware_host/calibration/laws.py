@@ -53,6 +53,7 @@ class Push:
         self.limit = cfg.current_limit_a * cfg.newton_per_amp
         self.speed = speed if speed is not None else cfg.push_speed_rad_s
         self.rate = cfg.push_rate_n_s
+        self.overspeed = cfg.push_overspeed_n_s_per_rad
         self.r0 = cfg.nominal_counts_per_rad
         self.move = cfg.direction_move_rad
         self.napa = cfg.newton_per_amp
@@ -96,7 +97,7 @@ class Push:
         err = self.speed - speed
         gain = np.clip(err / self.speed, -2.0, 1.0)
         self.m_i = np.clip(self.m_i + self.rate * self.dt * gain, 0.0, self.limit)
-        force = np.clip(self.m_i + 2.0 * np.minimum(err, 0.0), 0.0, self.limit)
+        force = np.clip(self.m_i + self.overspeed * np.minimum(err, 0.0), 0.0, self.limit)
         moved = np.abs(travel) / self.r0
         counts = _counts(row, self.axes)
         if self.c0 is None:
@@ -158,41 +159,6 @@ def sweep_amplitude(
     return float(min(a, cfg.sweep_amplitude_max_rad))
 
 
-def _sweep_profile(
-    cfg: ProcedureConfig, dt: float, amplitude: float | None = None
-) -> tuple[FloatArray, FloatArray]:
-    """Reference (offset from centre, velocity) of the reversal sweeps, smooth corners."""
-    a = cfg.sweep_amplitude_rad if amplitude is None else amplitude
-    pos, vel = [0.0], [0.0]
-    corner = 0.05  # s of velocity blend at each reversal
-    for v in cfg.sweep_speeds_rad_s:
-        for target in (a, -a):
-            p = pos[-1]
-            direction = 1.0 if target > p else -1.0
-            v_now = vel[-1]
-            while (target - p) * direction > 0:
-                v_now += (direction * v - v_now) * min(1.0, dt / corner)
-                step = v_now * dt
-                if (target - p - step) * direction < 0:
-                    step = target - p
-                p += step
-                pos.append(p)
-                vel.append(v_now)
-            vel[-1] = 0.0
-    # back to the centre, slowly
-    p = pos[-1]
-    v0 = min(cfg.sweep_speeds_rad_s)
-    while abs(p) > 1e-9:
-        step = math.copysign(min(abs(p), v0 * dt), -p)
-        p += step
-        pos.append(p)
-        vel.append(step / dt)
-    settle = round(0.1 / dt)
-    pos += [0.0] * settle
-    vel += [0.0] * settle
-    return np.asarray(pos), np.asarray(vel)
-
-
 def velocity_filter_alpha(dt: float) -> float:
     """Per-cycle weight of the sweep servo's motor-speed filter: a time constant of 2.8 ms
     whatever the cycle (0.3 at 1 kHz), so a slower link does not add filter lag."""
@@ -200,15 +166,28 @@ def velocity_filter_alpha(dt: float) -> float:
 
 
 class Sweep:
-    """Motor-side PD servo (joint-referred motor angle) through a precomputed reference.
+    """Motor-side PD servo (joint-referred motor angle) through reversal sweeps.
 
-    First it brings the joint to angle 0 (using the zero found so far), then runs the
-    reversal sweeps around the motor position that put it there. ``slide_force`` and
+    First it brings the joint to angle 0 (using the zero found so far), then sweeps
+    around the motor position that put it there: one leg each way per speed of
+    ``sweep_speeds_rad_s``, then back to the centre. A leg reverses once its motor
+    offset reached the amplitude *and* the joint has travelled
+    ``sweep_joint_travel_rad`` that way (each axis on its own), or at
+    ``sweep_amplitude_max_rad``: a soft, delayed servo (classic CAN in real time, where a
+    command acts two SYNCs after its sample) lags the joint's breakaway by more than
+    the amplitude allows for, and reversing on the motor alone left the joint stuck
+    or slipping once per leg (no sliding phase to fit). ``slide_force`` and
     ``stiffness`` (per axis, from the zero step) size the amplitude
     (:func:`sweep_amplitude`; the group's largest); without them it is
     ``sweep_amplitude_rad``. ``servo_friction_ff`` of ``slide_force`` is fed forward in
     the reference's direction (classic CAN's soft servo, ``config.CLASSIC_SERVO``).
     """
+
+    corner_s = 0.05
+    """Time constant of the reference speed's blend into each leg (s)."""
+    settle_s = 0.1
+    """Held at the centre after the last leg (s)."""
+    approach_timeout_s = 1.5
 
     def __init__(
         self,
@@ -232,24 +211,59 @@ class Sweep:
             ks = list(stiffness) if stiffness is not None else [math.nan] * len(slide_force)
             amp = max(sweep_amplitude(cfg, f, k) for f, k in zip(slide_force, ks, strict=True))
         self.amplitude = amp
+        self.far = max(amp, cfg.sweep_amplitude_max_rad)
         ff = np.asarray(slide_force if slide_force is not None else [math.nan] * len(self.axes),
                         dtype=np.float64)
         self.ff = cfg.servo_friction_ff * np.where(np.isfinite(ff), ff, 0.0)
         self.alpha = velocity_filter_alpha(dt)
-        self.ref, self.vref = _sweep_profile(cfg, dt, amp)
-        self.k = -1
+        speeds = cfg.sweep_speeds_rad_s
+        self.leg_sign = np.array([s for _ in speeds for s in (1.0, -1.0)])
+        self.leg_speed = np.array([v for v in speeds for _ in (1.0, -1.0)])
+        n = len(self.axes)
+        self.leg = np.zeros(n, dtype=np.int64)
+        self.offset = np.zeros(n)
+        self.v_ref = np.zeros(n)
+        self.settle_left = np.full(n, max(1, round(self.settle_s / dt)))
         self.centre: FloatArray | None = None
         self.approach: FloatArray | None = None
-        self.vf = np.zeros(len(self.axes))
+        self.vf = np.zeros(n)
         self.prev: FloatArray | None = None
         self.limit = cfg.current_limit_a * cfg.newton_per_amp
-        self.approach_speed = min(cfg.sweep_speeds_rad_s)
-        self.approach_timeout = 1.5
-        self.settle = np.zeros(len(self.axes))
+        self.approach_speed = min(speeds)
+        self.settle = np.zeros(n)
+
+    @property
+    def max_seconds(self) -> float:
+        """The longest the sweep can take (every leg out to ``sweep_amplitude_max_rad``)."""
+        legs = sum(2.0 * (2.0 * self.far / v + self.corner_s) for v in self.cfg.sweep_speeds_rad_s)
+        back = self.far / self.approach_speed + self.settle_s
+        return self.approach_timeout_s + legs + back
 
     def _qm(self, row: Row) -> FloatArray:
         mc = row.motor_counts[self.axes].astype(np.float64)
         return np.asarray(self.msign * mc / self.cfg.nominal_counts_per_rad)
+
+    def _step(self, q: FloatArray) -> FloatArray | None:
+        """Advance every axis' reference offset one cycle; its speed (None: all done)."""
+        n_legs = self.leg_sign.size
+        legs = self.leg < n_legs
+        i = np.minimum(self.leg, n_legs - 1)
+        sign, speed = self.leg_sign[i], self.leg_speed[i]
+        self.v_ref += (sign * speed - self.v_ref) * min(1.0, self.dt / self.corner_s)
+        out = np.clip(self.offset + self.v_ref * self.dt, -self.far, self.far)
+        reached = (sign * out >= self.amplitude) & (sign * q >= self.cfg.sweep_joint_travel_rad)
+        reached |= sign * out >= self.far
+        # back to the centre, slowly, then held there
+        home = np.clip(-self.offset, -self.approach_speed * self.dt, self.approach_speed * self.dt)
+        at_home = ~legs & (self.offset == 0.0)
+        self.settle_left = np.where(at_home, self.settle_left - 1, self.settle_left)
+        if np.all(self.settle_left < 0):
+            return None
+        v = np.where(legs, (out - self.offset) / self.dt, home / self.dt)
+        self.offset = np.where(legs, out, self.offset + home)
+        self.leg = np.where(legs & reached, self.leg + 1, self.leg)
+        self.v_ref = np.where(legs & reached, 0.0, self.v_ref)
+        return np.asarray(v)
 
     def __call__(self, t: float, row: Row) -> FloatArray | None:
         qm = self._qm(row)
@@ -269,16 +283,15 @@ class Sweep:
             self.approach = self.approach + gap
             ref, vref = self.approach, gap / self.dt
             self.settle = np.where(np.abs(q) < 0.01, self.settle + 1, 0)
-            if np.all(self.settle >= 5) or t > self.approach_timeout:
+            if np.all(self.settle >= 5) or t > self.approach_timeout_s:
                 # the motor where the joint is at 0, not the reference that pulled it there
                 # (ahead of it by the friction over kp: a soft servo's sweep went off-centre)
                 self.centre = qm.copy()
         else:
-            self.k += 1
-            if self.k >= self.ref.size:
+            v = self._step(q)
+            if v is None:
                 return None
-            ref = self.centre + self.ref[self.k]
-            vref = np.full(len(self.axes), self.vref[self.k])
+            ref, vref = self.centre + self.offset, v
         force = self.cfg.servo_kp_n_per_rad * (ref - qm) + self.cfg.servo_kd_n_s_per_rad * (
             vref - self.vf
         )

@@ -438,7 +438,7 @@ class Procedure:
                 [r.zero.slide_force_n for r in res if isinstance(r.zero, ZeroFit)],
                 [r.zero.stiffness_n_per_rad for r in res if isinstance(r.zero, ZeroFit)],
             )
-            seconds = law.ref.size * self.io.dt + 2.0
+            seconds = law.max_seconds + 2.0
             trace = await self._drive(group, law, seconds)
             rec = StepRecord("cable", f"cable_{group[0]:02d}", tuple(group), trace, {})
             self._keep(rec)

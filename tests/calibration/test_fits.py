@@ -97,7 +97,7 @@ def swept(request: pytest.FixtureRequest) -> dict[str, object]:
         [z.slide_force_n for z in ok_zeros],
         [z.stiffness_n_per_rad for z in ok_zeros],
     )
-    sweep = io.run(ok, law, law.ref.size + 2000)
+    sweep = io.run(ok, law, round(law.max_seconds / io.dt) + 2000)
     return {
         "seed": seed,
         "truth": truth_json(p)["axes"],

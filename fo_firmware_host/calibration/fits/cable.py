@@ -318,6 +318,9 @@ def sliding_friction(
         phases[side].append(
             (float(np.mean(np.abs(vj_slow[a2:b]))), float(np.mean(np.abs(model.tension[a2:b]))))
         )
+    for side, pts in phases.items():
+        if not pts:  # stick-slip: no phase as long as the window, the slips themselves
+            pts.extend(_slips(sig, model, side))
     fc: dict[int, float] = {}
     visc: dict[int, float] = {}
     spreads: list[float] = []
@@ -336,6 +339,23 @@ def sliding_friction(
     if spread > lim.max_coulomb_spread * min(fc.values()):
         return InconsistentSweeps(axis, f"Coulomb friction spreads {spread:.2f} N between sweeps")
     return SlidingFriction(fc, visc, spread)
+
+
+def _slips(sig: SweepSignals, model: LoadedCable, side: int) -> list[tuple[float, float]]:
+    """(mean |joint speed|, mean |tension|) of each slip of a joint that stick-slips towards
+    ``side``: over a slip from rest to rest the joint's momentum does not change, so its
+    mean tension is the kinetic friction (plus the viscous share at its mean speed),
+    however high the tension rose to break it free and however low it fell as the
+    spring of the soft servo and cable unloaded (a delayed link's sweeps, whose joint
+    never slides as long as the window of :func:`sliding_friction`)."""
+    vj = derivative(sig.q, sig.dt, 1)
+    moving = model.loaded & (model.s == side) & (side * vj > sig.v_move)
+    out: list[tuple[float, float]] = []
+    for a, b in runs(moving):
+        if b - a >= 3 and side * (sig.q[b - 1] - sig.q[a]) >= 3 * RAD_PER_COUNT:
+            speed, tension = np.abs(vj[a:b]), np.abs(model.tension[a:b])
+            out.append((float(np.mean(speed)), float(np.mean(tension))))
+    return out
 
 
 # ----------------------------------------------------------------------------- 5. breakaway
