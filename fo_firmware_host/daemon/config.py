@@ -16,7 +16,8 @@ naming the file and the key::
     [module]      boards = 6, axes_per_board = 4, first_node = 1
     [limits]      joint_rad = 0.436, velocity_rad_s = 2.0,
                   acceleration_rad_s2 = 20.0, tension_max_n = 10.0, stream_hz = 100.0
-    [control]     rate_hz = 1000, late_fault_cycles = 10, silent_board_cycles = 20,
+    [control]     rate_hz = the link's (1000; 333.3 on classic CAN), late_fault_cycles = 10,
+                  silent_board_cycles = 20 (below the 50 ms watchdog: 15 at 333.3 Hz),
                   degraded = "stop" | "allow"   (a failed joint encoder: fault, or run
                   the axis on its motor encoder: docs/technician.md)
     [api]         socket = default_socket_path(), mode = 0o660, group = "",
@@ -55,7 +56,8 @@ from fo_firmware_host.realtime import (
     RealtimeRequest,
 )
 from protocol.errors import FileFormatError, LinkURLError
-from protocol.link_url import EmuLink, parse_link
+from protocol.link_url import CanLink, EmuLink, parse_link
+from protocol.schema import CLASSIC_SYNC_HZ
 
 CONFIG_VERSION = 1
 N_AXES = 24
@@ -114,15 +116,51 @@ class ControlSettings:
     """The loop: its expected rate and the overrun/silence thresholds that fault it."""
 
     rate_hz: float = 1000.0
-    """SYNC rate the module is asked for (the loop is paced by it)."""
+    """SYNC rate the module is asked for (the loop is paced by it); default the link's own
+    (:func:`link_rate_hz`)."""
     late_fault_cycles: int = 10
     """Consecutive late cycles at a lowered rate that fault (at full rate the loop's pacing
     halves the rate first: docs/control.md, "Pacing")."""
     silent_board_cycles: int = 20
-    """Consecutive cycles without a board's feedback that fault (below its 50 ms watchdog)."""
+    """Consecutive cycles without a board's feedback that fault (below its 50 ms watchdog;
+    default :func:`silent_cycles` of the rate)."""
     degraded: str = "stop"
     """A failed joint encoder: "stop" faults the module, "allow" runs that axis on its motor
     encoder (``control.degraded``) and reports it degraded."""
+    given: tuple[str, ...] = ()
+    """Which of ``rate_hz`` and ``silent_board_cycles`` the file gave; the others follow the
+    link (`fo daemon --link` derives them again)."""
+
+    def for_link(self, url: str) -> ControlSettings:
+        """These settings on ``url``: the rate and silence not given follow its kind."""
+        rate = self.rate_hz if "rate_hz" in self.given else link_rate_hz(url)
+        silent = (self.silent_board_cycles if "silent_board_cycles" in self.given
+                  else silent_cycles(rate))
+        return replace(self, rate_hz=rate, silent_board_cycles=silent)
+
+
+def link_rate_hz(url: str) -> float:
+    """The SYNC rate a link carries by default: ``CLASSIC_SYNC_HZ`` (333.3 Hz) on classic CAN,
+    whose bus holds no more for 24 axes (docs/link.md, "Bus budget"), 1 kHz on CAN FD and
+    serial; an ``emu://`` URL's own ``sync_hz`` when it names one."""
+    spec = parse_link(url)
+    if isinstance(spec, CanLink):
+        return 1000.0 if spec.fd else CLASSIC_SYNC_HZ
+    if isinstance(spec, EmuLink):
+        opts = spec.options
+        if "sync_hz" in opts:
+            return float(opts["sync_hz"])
+        named = opts.get("link")
+        fd = opts.get("fd", "0").lower() in ("1", "true", "yes")
+        classic = named == "classic" or (named is None and not fd and "bitrate" in opts)
+        return CLASSIC_SYNC_HZ if classic else 1000.0
+    return 1000.0
+
+
+def silent_cycles(rate_hz: float) -> int:
+    """The default silence that faults at ``rate_hz``: 20 cycles, at most 45 ms (the boards'
+    watchdog trips at 50 ms: 15 cycles at 333.3 Hz)."""
+    return max(1, min(20, int(0.045 * rate_hz + 1e-9)))
 
 
 @dataclass(frozen=True)
@@ -273,7 +311,7 @@ class DaemonConfig:
     def with_link(self, url: str) -> DaemonConfig:
         """A copy with another link URL (`fo daemon --link`), checked like the file's."""
         _check_link(url, self.module, self.source or "<command line>")
-        return replace(self, link=url)
+        return replace(self, link=url, control=self.control.for_link(url))
 
 
 class _Section:
@@ -463,13 +501,16 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
         )
         sec.done()
 
-    control = ControlSettings()
+    control = ControlSettings().for_link(link)
     if (sec := top.section("control")) is not None:
+        given = tuple(k for k in ("rate_hz", "silent_board_cycles") if k in sec.data)
+        rate = sec.number("rate_hz", control.rate_hz, 10.0, 2000.0)
         control = ControlSettings(
-            sec.number("rate_hz", 1000.0, 10.0, 2000.0),
+            rate,
             sec.number("late_fault_cycles", 10, 1, 10_000, integer=True),
-            sec.number("silent_board_cycles", 20, 1, 10_000, integer=True),
+            sec.number("silent_board_cycles", silent_cycles(rate), 1, 10_000, integer=True),
             sec.string("degraded", "stop"),
+            given,
         )
         if control.degraded not in DEGRADED_POLICIES:
             raise sec.error("degraded", f"must be one of {', '.join(DEGRADED_POLICIES)}, got "

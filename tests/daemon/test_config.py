@@ -12,6 +12,7 @@ from fo_firmware_host.daemon.config import (
     load_config,
 )
 from protocol.errors import FileFormatError
+from protocol.schema import CLASSIC_SYNC_HZ
 
 EXAMPLE = Path(__file__).parents[2] / "fo_firmware_host" / "data" / "daemon.example.toml"
 
@@ -196,3 +197,24 @@ def test_degraded_policy_is_stop_unless_allowed(tmp_path: Path) -> None:
     path.write_text('version = 1\n[control]\ndegraded = "sometimes"\n')
     with pytest.raises(FileFormatError, match=r"control\.degraded: must be one of stop, allow"):
         load_config(path)
+
+
+@pytest.mark.parametrize(("link", "rate", "silent"), [
+    ("emu://", 1000.0, 20),
+    ("emu://?link=classic", CLASSIC_SYNC_HZ, 15),
+    ("emu://?link=fd", 1000.0, 20),
+    ("can://slcan/dev/ttyACM0?bitrate=1000000", CLASSIC_SYNC_HZ, 15),
+    ("can://socketcan/can0?bitrate=1000000&fd=1&data_bitrate=5000000", 1000.0, 20),
+])
+def test_rate_and_silence_follow_the_link_kind(tmp_path: Path, link: str, rate: float,
+                                               silent: int) -> None:
+    """No [control] rate: classic CAN's 333.3 Hz (the bus holds no more for 24 axes), and a
+    silence that stays below the boards' 50 ms watchdog at it; `--link` derives both again,
+    a rate the file gave stays."""
+    cfg = load_config(write(tmp_path, f'link = "{link}"\n'))
+    assert (cfg.control.rate_hz, cfg.control.silent_board_cycles) == (rate, silent)
+    assert cfg.control.silent_board_cycles / cfg.control.rate_hz < 0.05
+    moved = load_config(write(tmp_path, "")).with_link(link).control
+    assert (moved.rate_hz, moved.silent_board_cycles) == (rate, silent)
+    given = load_config(write(tmp_path, "[control]\nrate_hz = 250\n")).with_link(link).control
+    assert (given.rate_hz, given.silent_board_cycles) == (250.0, 11)
