@@ -33,7 +33,7 @@ from fo_firmware_host.emulated import (
 from hil_mock.plant_params import load_plant
 from hil_mock.truth import truth_json
 from protocol.schema import CLASSIC_SYNC_HZ
-from tests.calibration._truth import assert_within_targets, errors
+from tests.calibration._truth import assert_within_targets
 from tests.daemon.test_realtime_pty import _request, _wait
 from tools.dbc import build_database
 
@@ -55,39 +55,42 @@ def last_json(text: str) -> dict[str, Any]:
     return json.loads(lines[-1]) if lines and lines[-1].startswith("{") else {}
 
 
-def test_calibrate_zero_over_slcan_within_targets(tmp_path: Path) -> None:
-    """Encoder check, direction and zero over classic CAN in real time, behind `fo emulate
-    --slcan` in another process, at the module's own SYNC rate (no rate given anywhere):
-    zero within 1 count, directions right. The cable step in real time over slcan is
-    measured by ``bench/calibrate.py --slcan`` (load-dependent: docs/calibration.md) and
-    tested on classic CAN in lockstep below."""
-    out = tmp_path / "cal.json"  # the zero step reports its values; it writes no file
+def test_calibrate_all_over_slcan_within_targets(tmp_path: Path) -> None:
+    """The whole procedure over classic CAN in real time, behind `fo emulate --slcan` in
+    another process, at the module's own SYNC rate (no rate given anywhere), two axes of
+    two boards at once: every target met (zero 1 count, direction, backlash 15 %, Coulomb
+    20 %) and verify passed. Commands land two SYNCs after their sample there (one more
+    than in lockstep); all 24 axes are measured by ``bench/calibrate.py --slcan``."""
+    out = tmp_path / "cal.json"
     with emulator_process(SEED, realtime=True, link="slcan") as link:
         assert link.startswith("can://slcan/")
-        done = fo("calibrate", "zero", "--yes", "--quiet", "--json", "--realtime", "--link",
+        done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--realtime", "--link",
                   link, "--axes", ",".join(map(str, AXES)), "--parallel", "2", "-o", str(out))
     report = last_json(done.stdout)
     verdicts = {v["axis"]: v for v in report.get("axes", [])}
     assert done.returncode == 0, (done.stderr[-2000:], [
         (a, v["failed_step"], v["error"], v["reason"]) for a, v in verdicts.items()])
-    assert [a for a, v in verdicts.items() if v["passed"]] == list(AXES)
     assert report["sync_hz"] == pytest.approx(CLASSIC_SYNC_HZ, rel=0.02)  # read, not assumed
-    truth = truth_json(load_plant(None, SEED, 24))["axes"]
+    cal = read_calibration(out)
+    truth = truth_json(load_plant(None, SEED, len(cal.axes)))["axes"]
     for a in AXES:
-        got = errors(truth[a], verdicts[a]["zero_offset_counts"], verdicts[a]["direction"],
-                     0.0, 0.0)  # this step measures neither backlash nor friction
-        assert abs(got["zero_counts"]) <= 1.0 and got["direction_ok"] == 1.0, (a, got)
+        assert_within_targets(truth[a], cal.axes[a])
 
 
 def test_calibrate_all_on_classic_can_lockstep_within_targets(tmp_path: Path) -> None:
     """The whole procedure on the classic layout and bus timing, simulated time, the SYNC
     rate the link's own (``emu://?link=classic``: 333 Hz, read by the tool). Seed 0's axes
-    0, 6 and 7 failed the cable step when its servo was tuned for 1 kHz."""
-    for seed, axes in ((SEED, AXES), (0, (0, 6, 7))):
-        out = tmp_path / f"cal{seed}.json"
+    0, 6 and 7 failed the cable step when its servo was tuned for 1 kHz. With every
+    command held 3 ms on its way down (it lands after the next SYNC, as over slcan in real
+    time) seed 5's axes 3 and 19 failed ("no sliding phase": the sweeps reversed before
+    the joint broke free, then it stick-slipped), and their pushes never stalled on a
+    stop (no stiffness probe)."""
+    cases = ((SEED, AXES, ""), (0, (0, 6, 7), ""), (SEED, (3, 19), "&faults=delay.down=0.003"))
+    for i, (seed, axes, faults) in enumerate(cases):
+        out = tmp_path / f"cal{i}.json"
         done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--link",
-                  f"emu://?seed={seed}&link=classic", "--axes", ",".join(map(str, axes)),
-                  "--parallel", "3", "-o", str(out))
+                  f"emu://?seed={seed}&link=classic{faults}", "--axes",
+                  ",".join(map(str, axes)), "--parallel", "3", "-o", str(out))
         assert done.returncode == 0, done.stderr[-2000:]
         assert last_json(done.stdout)["sync_hz"] == pytest.approx(CLASSIC_SYNC_HZ, rel=0.01)
         cal = read_calibration(out)

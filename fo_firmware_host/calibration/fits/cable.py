@@ -342,18 +342,23 @@ def sliding_friction(
 
 
 def _slips(sig: SweepSignals, model: LoadedCable, side: int) -> list[tuple[float, float]]:
-    """(mean |joint speed|, mean |tension|) of each slip of a joint that stick-slips towards
-    ``side``: over a slip from rest to rest the joint's momentum does not change, so its
-    mean tension is the kinetic friction (plus the viscous share at its mean speed),
-    however high the tension rose to break it free and however low it fell as the
-    spring of the soft servo and cable unloaded (a delayed link's sweeps, whose joint
-    never slides as long as the window of :func:`sliding_friction`)."""
+    """(mean |joint speed|, mean |tension|) over the slips of each loaded run towards
+    ``side`` of a joint that stick-slips: over a slip from rest to rest the joint's
+    momentum does not change, so the mean tension over its slips is the kinetic friction
+    (plus the viscous share at their mean speed), however high the tension rose to break
+    it free and however low it fell as the spring of the soft servo and cable unloaded
+    (a delayed link's sweeps, whose joint never slides as long as the window of
+    :func:`sliding_friction`). One point per run, its slips pooled: a single slip of a
+    few samples is too short to average on its own."""
     vj = derivative(sig.q, sig.dt, 1)
-    moving = model.loaded & (model.s == side) & (side * vj > sig.v_move)
     out: list[tuple[float, float]] = []
-    for a, b in runs(moving):
-        if b - a >= 3 and side * (sig.q[b - 1] - sig.q[a]) >= 3 * RAD_PER_COUNT:
-            speed, tension = np.abs(vj[a:b]), np.abs(model.tension[a:b])
+    for a, b in runs(model.loaded & (model.s == side)):
+        moving = np.zeros(b - a, dtype=bool)
+        for c, d in runs(side * vj[a:b] > sig.v_move):
+            if d - c >= 3 and side * (sig.q[a + d - 1] - sig.q[a + c]) >= 3 * RAD_PER_COUNT:
+                moving[c:d] = True
+        if moving.sum() >= 3 * sig.win:
+            speed, tension = np.abs(vj[a:b][moving]), np.abs(model.tension[a:b][moving])
             out.append((float(np.mean(speed)), float(np.mean(tension))))
     return out
 
