@@ -139,7 +139,8 @@ def test_monitor_over_a_serial_pty_to_fo_emulate() -> None:
 
 
 def test_daemon_over_slcan_enable_goto_estop_clear(tmp_path: Path) -> None:
-    """`fo daemon` on classic CAN (the classic law, 333 Hz) behind `fo emulate --slcan`."""
+    """`fo daemon` on classic CAN (the classic law, 333 Hz) behind `fo emulate --slcan`: no
+    `[control]` in its file, the rate and silence come from the link's kind."""
     sock = tmp_path / "fo.sock"
     with emulator_process(DAEMON_SEED, realtime=True, link="slcan",
                           sync_hz=CLASSIC_SYNC_HZ) as link:
@@ -150,7 +151,6 @@ def test_daemon_over_slcan_enable_goto_estop_clear(tmp_path: Path) -> None:
             f"calibration = {json.dumps(str(shipped_calibration(DAEMON_SEED)))}\n"
             f"tables = {json.dumps(str(data_dir()))}\n"
             'table = "demo_shapes.fot"\n\n'
-            f"[control]\nrate_hz = {CLASSIC_SYNC_HZ:.6f}\nsilent_board_cycles = 12\n\n"
             f"[api]\nsocket = {json.dumps(str(sock))}\n")
         with (tmp_path / "daemon.log").open("w") as log:
             proc = subprocess.Popen(
