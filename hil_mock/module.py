@@ -63,7 +63,7 @@ from hil_mock.firmware import (
     BoardIdentity,
     FeedbackBlock,
 )
-from hil_mock.plant import Plant
+from hil_mock.plant import Plant, Sample
 from hil_mock.plant_params import PlantParams, load_plant
 from protocol import codec
 from protocol.errors import RemoteProtocolError
@@ -359,7 +359,7 @@ class MotorModule:
         packed = None
         if block is not None:
             packed = block.pack(counter, words_a, motor_a, amps_a)
-            if counts == self._last_counts and self._quiet(words_a, amps_a):
+            if counts == self._last_counts and self._quiet(sample):
                 self._emit_records([Record(fid, packed[at]) for fid, at in self._feedback_at],
                                    ready)
                 return
@@ -384,11 +384,12 @@ class MotorModule:
         if out:
             self._emit_records(out, ready)
 
-    def _quiet(self, words: np.ndarray, amps: np.ndarray) -> bool:
+    def _quiet(self, sample: Sample) -> bool:
         """Whether this SYNC's readings change nothing on any board but its feedback (the
         motor counts already checked equal to those of the last SYNC, which every board
         sampled): every board's ``quiet_limit`` holds, every word is valid, no current
-        above the stuck share of the smallest limit (a bound for every board's)."""
+        above the stuck share of the smallest limit (a bound for every board's). The
+        sample's own summaries are used where it has them."""
         limit = _NEVER
         for board in self.boards:
             board_limit = board.quiet_limit()
@@ -396,7 +397,13 @@ class MotorModule:
                 return False
             if board_limit < limit:
                 limit = board_limit
-        return bool(VALID_WORDS[words].all()) and float(np.abs(amps).max()) <= STUCK_SHARE * limit
+        valid = sample.words_valid
+        if valid is None:
+            valid = bool(VALID_WORDS[sample.as5040_word].all())
+        peak = sample.peak_current_A
+        if peak is None:
+            peak = float(np.abs(sample.current_A).max())
+        return valid and peak <= STUCK_SHARE * limit
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance

@@ -57,7 +57,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from hil_mock import plant_native
 from hil_mock.plant_params import PlantParams
-from protocol.as5040 import encode_words
+from protocol.as5040 import encode_words, valid_of
 
 FloatArray = NDArray[np.float64]
 Axes = int | Sequence[int] | None
@@ -89,11 +89,19 @@ class FaultEvent:
 
 
 class Sample(NamedTuple):
-    """What a board reads on SYNC: per axis AS5040 word, motor counts, motor current."""
+    """What a board reads on SYNC: per axis AS5040 word, motor counts, motor current.
+
+    Two summaries the compiled read-out gives for free (None where it was not used):
+    ``words_valid``, whether every word is a valid AS5040 reading
+    (``protocol.as5040.is_valid``), and ``peak_current_A``, the largest ``|current_A|``
+    (NaN if a reading is).
+    """
 
     as5040_word: NDArray[np.uint16]
     motor_counts: NDArray[np.int64]
     current_A: FloatArray
+    words_valid: bool | None = None
+    peak_current_A: float | None = None
 
 
 class Plant:
@@ -199,9 +207,11 @@ class Plant:
         self._out_words = np.empty(n, dtype=np.uint16)
         self._out_counts = np.empty(n, dtype=np.int64)
         self._out_current = np.empty(n)
+        self._out_peak = np.empty(1)
         self._sample_args = (n, *(int(a.ctypes.data) for a in (
             self._sensors, self._state, self._slip, self._u0, self._status_word, _ANGLE_WORD,
-            self._noise, self._out_words, self._out_counts, self._out_current)))
+            self._noise, self._out_words, self._out_counts, self._out_current,
+            self._out_peak)))
         self._kernel_h: tuple[float, FloatArray, int] | None = None
         #: the bytes of an all-False mask over the axes (masks are tested by bytes)
         self._no_axis = bytes(self.n_axes)
@@ -499,6 +509,9 @@ class Plant:
             zero, ones, self._cof, self._lin, self._mag_inc, self._mag_dec
         )
         self._any_cof = bool(self._cof.any())
+        # a word's validity rests on its status bits alone while its parity is right (the
+        # angle bits come with their own parity: _ANGLE_WORD)
+        self._status_valid = bool(valid_of(self._status_word).all())
 
     def as5040_counts(self, noise: FloatArray | None = None) -> NDArray[np.int64]:
         """AS5040 angle counts 0..1023 now (garbage where the CORDIC overflows)."""
@@ -540,7 +553,8 @@ class Plant:
             self._rng.standard_normal(out=self._noise)
             self._sampler(*self._sample_args)
             return Sample(self._out_words.copy(), self._out_counts.copy(),
-                          self._out_current.copy())
+                          self._out_current.copy(), self._status_valid,
+                          float(self._out_peak[0]))
         noise = self._rng.standard_normal(2 * n)
         words = self._words(self.as5040_counts(noise[:n]))
         current = self._adc(self._i + self._inoise * noise[n:])

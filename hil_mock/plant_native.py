@@ -110,23 +110,33 @@ void fo_plant_step(long n, long n_sub, double h, const double *K, double *S,
    every axis quantised): noise[0..n) the encoders', noise[n..2n) the currents'. */
 void fo_plant_sample(long n, const double *C, const double *S, const double *slip,
                      const double *u0, const uint16_t *status, const uint16_t *angle_word,
-                     const double *noise, uint16_t *words, int64_t *counts, double *current)
+                     const double *noise, uint16_t *words, int64_t *counts, double *current,
+                     double *peak)
 {
+    /* peak[0]: the largest |current| read (NaN if any reading is NaN: numpy's max) */
+    double m = 0.0;
+    int nan_seen = 0;
     for (long a = 0; a < n; a++) {
         const double raw = C[a] + S[3 * n + a] * C[n + a] + C[2 * n + a] * noise[a];
         words[a] = angle_word[(int64_t)floor(raw) & 0x3FF] ^ status[a];
-        current[a] = nearbyint((S[a] + C[3 * n + a] * noise[n + a]) * C[4 * n + a])
+        const double i = nearbyint((S[a] + C[3 * n + a] * noise[n + a]) * C[4 * n + a])
             * C[5 * n + a];
+        current[a] = i;
+        if (isnan(i))
+            nan_seen = 1;
+        else if (fabs(i) > m)
+            m = fabs(i);
         counts[a] = (int64_t)floor((S[n + a] + slip[a] - u0[a]) * C[6 * n + a]);
     }
+    peak[0] = nan_seen ? NAN : m;
 }
 """
 
 #: ``step(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``
 Kernel = Callable[[int, int, float, int, int, int, int, int], None]
 #: ``sample(n, sensors_ptr, state_ptr, slip_ptr, u0_ptr, status_ptr, angle_word_ptr,
-#: noise_ptr, words_ptr, counts_ptr, current_ptr)``
-Sampler = Callable[[int, int, int, int, int, int, int, int, int, int, int], None]
+#: noise_ptr, words_ptr, counts_ptr, current_ptr, peak_ptr)``
+Sampler = Callable[[int, int, int, int, int, int, int, int, int, int, int, int], None]
 
 
 def cache_dir() -> Path:
@@ -183,7 +193,7 @@ def load() -> tuple[Kernel, Sampler] | None:
     step.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, *[ctypes.c_void_p] * 5]
     step.restype = None
     sample = lib.fo_plant_sample
-    sample.argtypes = [ctypes.c_long, *[ctypes.c_void_p] * 10]
+    sample.argtypes = [ctypes.c_long, *[ctypes.c_void_p] * 11]
     sample.restype = None
     functions: tuple[Kernel, Sampler] = (step, sample)
     return functions

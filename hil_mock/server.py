@@ -407,7 +407,7 @@ class RealTimeDriver:
         self.t0 = time.monotonic() - self.module.t
         if self.clock == "timerfd":
             self._timer = TimerFd()
-            loop.add_reader(self._timer.fileno(), self._on_timer)
+            loop.add_reader(self._timer.fileno(), self._wake)
         self._armed = None
         self._arm()
 
@@ -488,12 +488,9 @@ class RealTimeDriver:
         self.stats.frames_out += len(out)
         self._send(out)
 
-    def _on_timer(self) -> None:
-        if self._timer is not None:
-            self._timer.read()
-        self._wake()
-
     def _wake(self) -> None:
+        # the timerfd's expiration count is not read: ``_arm`` below re-arms the timer,
+        # which clears it (and its readiness)
         self._handle = None
         self._armed = None  # a one-shot timer: fired, so disarmed
         self.stats.wakeups += 1

@@ -166,15 +166,15 @@ def _fast_path_run(link: LinkKind, fast: bool, monkeypatch: pytest.MonkeyPatch
     if fast:
         general = module._quiet
 
-        def counted(words: object, amps: object) -> bool:
+        def counted(sample: object) -> bool:
             nonlocal quiet
-            taken = general(words, amps)  # type: ignore[arg-type]
+            taken = general(sample)  # type: ignore[arg-type]
             quiet += taken
             return taken
 
         monkeypatch.setattr(module, "_quiet", counted)
     else:
-        monkeypatch.setattr(module, "_quiet", lambda words, amps: False)
+        monkeypatch.setattr(module, "_quiet", lambda sample: False)
         for board in module.boards:
             monkeypatch.setattr(board, "command_record", lambda data, now: None)
     module.at(0.6, lambda m: m.plant.stuck_motor(5))
