@@ -617,3 +617,26 @@ def test_weak_supply_limits_the_current_at_standstill(native: bool) -> None:
     for _ in range(200):
         plant.step(params.current_limit, DT)
     assert np.allclose(plant.current, params.supply_v / params.resistance, rtol=1e-6)
+
+
+@pytest.mark.parametrize("field_mT", [60.0, 20.0, 150.0])
+def test_compiled_read_out_summaries_agree_with_the_words(field_mT: float) -> None:
+    """The compiled read-out's ``words_valid`` and ``peak_current_A`` (what the module's quiet
+    SYNC relies on) say what the words and currents say: in range, and with one axis's
+    field weak or strong enough that its words are invalid without COF."""
+    from hil_mock import plant_native
+    from protocol.as5040 import valid_of
+
+    if plant_native.load() is None:
+        pytest.skip("no compiled plant kernel here (no gcc, or FO_NO_JIT=1)")
+    plant = Plant(load_plant(None, seed=2, n_axes=24), seed=2)
+    plant.set_field_strength([7], field_mT)
+    amps = np.linspace(-0.9, 0.4, 24)
+    for _ in range(50):
+        plant.step(amps, DT)
+        s = plant.sample()
+        assert s.words_valid is not None and s.peak_current_A is not None
+        assert s.words_valid == bool(valid_of(s.as5040_word).all())
+        assert s.peak_current_A == float(np.abs(s.current_A).max())
+    assert s.words_valid is (field_mT == 60.0)
+    assert Plant(load_plant(None, seed=2, n_axes=24), native=False).sample().words_valid is None
