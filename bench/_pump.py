@@ -15,7 +15,14 @@ often). CPU is ``time.process_time`` (this process alone, so other load on
 the machine barely moves it). The harness's own pty writes and reads are
 measured alone and reported apart. *Stages*: the same bytes through each
 pure stage alone (deframe, decode, core, arrays, command encode), so the
-breakdown does not depend on the event loop.
+breakdown does not depend on the event loop; where the checkout has
+``Deframer.feed_runs``, deframe and core take its runs as the serial link
+does (decode stays the per-record decode, for reference: the run path has none).
+
+*Instructions* (``instructions``): the replay of N and of 2N cycles, each in
+its own process under ``valgrind --tool=callgrind``; their difference over N
+is the user-space instructions per cycle, which other load does not move (the
+kernel's share of the pty reads and writes is not in it).
 
 The replay runs against another checkout too (``--against DIR``: the same
 script in a subprocess with DIR first on the path, on the same recording).
@@ -97,6 +104,13 @@ def _bytes(recording: dict[str, Any]) -> tuple[bytes, list[bytes]]:
 # ---------------------------------------------------------------- the replay
 
 
+def replay_cycles(recording: dict[str, Any], cycles: int) -> None:
+    """The replay of the first ``cycles`` periods after the warm-up, once, without the
+    harness's own measurement (what ``instructions`` counts)."""
+    prefix, periods = _bytes(recording)
+    asyncio.run(_replay(prefix, periods[:WARMUP + cycles], harness=False))
+
+
 def replay(recording: dict[str, Any], repeat: int = 3) -> dict[str, float]:
     """CPU us per cycle through the real read path, and the harness's own share (the
     run of least CPU of ``repeat``)."""
@@ -112,7 +126,8 @@ def _drain(fd: int) -> None:
         pass
 
 
-async def _replay(prefix: bytes, periods: list[bytes]) -> dict[str, float]:
+async def _replay(prefix: bytes, periods: list[bytes], harness: bool = True
+                  ) -> dict[str, float]:
     master, slave, path = open_pty()
     try:
         link = await open_link(f"serial://{path}?baud=2000000")
@@ -142,14 +157,14 @@ async def _replay(prefix: bytes, periods: list[bytes]) -> dict[str, float]:
             framing_stats = session.stats.framing()
         finally:
             await session.close()
-        harness = _harness(master, slave, periods)
+        harness_us = _harness(master, slave, periods) if harness else 0.0
     finally:
         os.close(master)
         os.close(slave)
     n = len(periods) - WARMUP
     if framing_stats.get("crc_errors") or complete < n:
         raise SystemExit(f"replay went wrong: {complete}/{n} complete, {framing_stats}")
-    return {"cycle_us": cpu / n * 1e6, "harness_us": harness}
+    return {"cycle_us": cpu / n * 1e6, "harness_us": harness_us}
 
 
 def _harness(master: int, slave: int, periods: list[bytes]) -> float:
@@ -188,9 +203,11 @@ def _stages_once(prefix: bytes, periods: list[bytes]) -> dict[str, float]:
     deframer.feed(prefix)
     batches: list[list[Any]] = []
     out: dict[str, float] = {}
-    out["deframe"] = _timed(lambda: batches.extend(deframer.feed(p) for p in periods), n)
+    feed = getattr(deframer, "feed_runs", deframer.feed)  # runs where the checkout has them
+    out["deframe"] = _timed(lambda: batches.extend(feed(p) for p in periods), n)
     decode = codec.decode
-    out["decode"] = _timed(lambda: [[decode(r) for r in b] for b in batches], n)
+    records = [framing.Deframer().feed(p) for p in periods]
+    out["decode"] = _timed(lambda: [[decode(r) for r in b] for b in records], n)
 
     session_core = ModuleCore(LinkStats(), expected=range(1, BOARDS + 1),
                               sync_period=PERIOD)
@@ -253,20 +270,54 @@ def least(runs: dict[str, dict[str, dict[str, float]]], name: str,
             old[key] = min(old[key], value)
 
 
-def measure_against(checkout: str, recording: dict[str, Any], tmp: Path) -> dict[str, Any]:
-    """:func:`measure` run in a subprocess with ``checkout`` first on the path."""
+#: this file loaded by its path (every package it imports from the checkout on the path)
+_LOAD = ("import importlib.util, json, sys; "
+         "spec = importlib.util.spec_from_file_location('pump', sys.argv[1]); "
+         "pump = importlib.util.module_from_spec(spec); spec.loader.exec_module(pump); "
+         "recording = json.loads(open(sys.argv[2]).read()); ")
+
+
+def _in_checkout(checkout: str, call: str, recording: dict[str, Any], tmp: Path,
+                 args: tuple[str, ...] = (), prefix: tuple[str, ...] = (),
+                 timeout: float = 300) -> str:
+    """Run ``call`` (Python, with ``pump`` and ``recording`` bound) in a subprocess with
+    ``checkout`` first on the path (``prefix``: a command in front, e.g. valgrind)."""
     rec_file = tmp / "pump_recording.json"
-    rec_file.write_text(json.dumps(recording))
+    if not rec_file.exists():
+        rec_file.write_text(json.dumps(recording))
     checkout = os.path.abspath(checkout)
     env = {**os.environ, "PYTHONPATH": checkout}
-    # this file by its path; every package it imports from ``checkout``
-    code = ("import importlib.util, json, sys; "
-            "spec = importlib.util.spec_from_file_location('pump', sys.argv[1]); "
-            "pump = importlib.util.module_from_spec(spec); spec.loader.exec_module(pump); "
-            "print(json.dumps(pump.measure(json.loads(open(sys.argv[2]).read()))))")
-    out = subprocess.run([sys.executable, "-c", code, __file__, str(rec_file)], env=env,
-                         cwd=checkout, capture_output=True, text=True, check=False,
-                         timeout=300)
+    out = subprocess.run([*prefix, sys.executable, "-c", _LOAD + call, __file__, str(rec_file),
+                          *args], env=env, cwd=checkout, capture_output=True, text=True,
+                         check=False, timeout=timeout)
     if out.returncode:
-        raise SystemExit(f"the run against {checkout} failed:\n{out.stderr[-2000:]}")
-    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+        raise SystemExit(f"the run in {checkout} failed:\n{out.stderr[-2000:]}")
+    return out.stdout
+
+
+def measure_against(checkout: str, recording: dict[str, Any], tmp: Path) -> dict[str, Any]:
+    """:func:`measure` run in a subprocess with ``checkout`` first on the path."""
+    out = _in_checkout(checkout, "print(json.dumps(pump.measure(recording)))", recording, tmp)
+    return dict(json.loads(out.strip().splitlines()[-1]))
+
+
+def instructions(checkout: str, recording: dict[str, Any], tmp: Path, cycles: int) -> float:
+    """User-space instructions per cycle of the replay in ``checkout``, by callgrind: the
+    replay of 2 ``cycles`` less that of ``cycles``, over ``cycles``."""
+    totals = []
+    for n in (cycles, 2 * cycles):
+        out_file = tmp / f"callgrind.{os.getpid()}.{n}"
+        _in_checkout(checkout, "pump.replay_cycles(recording, int(sys.argv[3]))", recording,
+                     tmp, (str(n),), ("valgrind", "--tool=callgrind",
+                                      f"--callgrind-out-file={out_file}"), timeout=1800)
+        totals.append(_callgrind_total(out_file))
+        out_file.unlink()
+    return (totals[1] - totals[0]) / cycles
+
+
+def _callgrind_total(path: Path) -> int:
+    """The instruction total (``summary:`` or ``totals:``) of a callgrind output file."""
+    for line in path.read_text().splitlines():
+        if line.startswith(("summary:", "totals:")):
+            return int(line.split()[1])
+    raise SystemExit(f"{path}: no instruction total")

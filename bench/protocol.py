@@ -17,6 +17,10 @@ less the harness's pty traffic) is a part of the 200 us per cycle the whole
 daemon may spend (issue 12): no verdict is printed for it alone.
 
     python bench/protocol.py --pump [--json] [--against DIR]
+
+``--instructions N``: with ``--pump``, also the replay's user-space instructions
+per cycle by callgrind (2N cycles less N, each its own process under valgrind;
+load-independent; takes minutes), for this checkout and ``--against``.
 """
 
 from __future__ import annotations
@@ -114,16 +118,23 @@ def run_floor(cycles: int) -> tuple[float, int]:
     return time.process_time() - start, records
 
 
-def pump_main(against: str | None, rounds: int, as_json: bool) -> None:
+def pump_main(against: str | None, rounds: int, as_json: bool, instructions: int) -> None:
     """The ``--pump`` case: replay and stage figures (and another checkout's, side by side)."""
     recording = _pump.record(1000)
     runs: dict[str, dict[str, dict[str, float]]] = {}
+    ir: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(rounds):  # interleaved, the least CPU of each: load moves both alike
             _pump.least(runs, "this", _pump.measure(recording))
             if against:
                 _pump.least(runs, "against", _pump.measure_against(against, recording,
                                                                    Path(tmp)))
+        if instructions:
+            checkouts = {"this": str(Path(__file__).resolve().parent.parent)}
+            if against:
+                checkouts["against"] = against
+            ir = {name: _pump.instructions(path, recording, Path(tmp), instructions)
+                  for name, path in checkouts.items()}
     figures: dict[str, object] = {"cycles": len(recording["periods"]) - _pump.WARMUP,
                                   "rounds": rounds,
                                   "daemon_us_target": TARGET_DAEMON_US}
@@ -131,11 +142,12 @@ def pump_main(against: str | None, rounds: int, as_json: bool) -> None:
     for name, run in runs.items():
         replay = run["replay"]
         pump_us = replay["cycle_us"] - replay["harness_us"]
-        figures[name] = {"pump_us_per_cycle": round(pump_us, 1),
-                         "replay_us_per_cycle": round(replay["cycle_us"], 1),
-                         "harness_us_per_cycle": round(replay["harness_us"], 1),
-                         "stages_us_per_cycle": {k: round(v, 1)
-                                                 for k, v in run["stages"].items()}}
+        mine: dict[str, object] = {
+            "pump_us_per_cycle": round(pump_us, 1),
+            "replay_us_per_cycle": round(replay["cycle_us"], 1),
+            "harness_us_per_cycle": round(replay["harness_us"], 1),
+            "stages_us_per_cycle": {k: round(v, 1) for k, v in run["stages"].items()}}
+        figures[name] = mine
         label = "this checkout" if name == "this" else against
         # no verdict: the target is the whole daemon's cycle, of which the pump is a part
         rows.append((f"{label}: pump CPU per cycle (replay - harness)", f"{pump_us:.1f} us",
@@ -143,11 +155,19 @@ def pump_main(against: str | None, rounds: int, as_json: bool) -> None:
         rows.append((f"{label}: harness pty traffic", f"{replay['harness_us']:.1f} us", "", ""))
         rows += [(f"{label}: stage {k} alone", f"{v:.1f} us", "", "")
                  for k, v in run["stages"].items()]
+        if name in ir:
+            mine["instructions_per_cycle"] = round(ir[name])
+            rows.append((f"{label}: instructions per cycle (callgrind)", f"{ir[name]:,.0f}",
+                         "", ""))
     if against:
         this, base = (runs[k]["replay"] for k in ("this", "against"))
         ratio = (this["cycle_us"] - this["harness_us"]) / (base["cycle_us"] - base["harness_us"])
         figures["ratio_to_against"] = round(ratio, 2)
         rows.append(("this / against", f"{ratio:.2f}", "", ""))
+        if "against" in ir:
+            figures["instructions_ratio_to_against"] = round(ir["this"] / ir["against"], 3)
+            rows.append(("this / against, instructions", f"{ir['this'] / ir['against']:.3f}",
+                         "", ""))
     emit("protocol: session pump CPU per 24-axis cycle (recorded wire bytes, real pty)",
          figures, rows, as_json=as_json)
 
@@ -158,9 +178,11 @@ def main() -> None:
     p.add_argument("--pump", action="store_true", help="the session pump case")
     p.add_argument("--against", metavar="DIR", help="--pump: also replay on this checkout")
     p.add_argument("--rounds", type=int, default=3, help="--pump: interleaved rounds")
+    p.add_argument("--instructions", type=int, default=0, metavar="N",
+                   help="--pump: callgrind instruction counts, 2N less N cycles (0: none)")
     args = p.parse_args()
     if args.pump:
-        pump_main(args.against, args.rounds, args.json)
+        pump_main(args.against, args.rounds, args.json, args.instructions)
         return
     run_stack(500)  # warm up
     stack_s, stack_n = run_stack(args.cycles)

@@ -168,16 +168,17 @@ class ModuleSession:
     # ------------------------------------------------------------ pumping
     def _drain(self) -> None:
         link, receive = self.link, self.core.receive
-        while (item := link.recv_nowait()) is not None:
+        while (item := link.recv_item_nowait()) is not None:
             receive(*item)
 
     async def _pump_until(self, done: Callable[[], bool], deadline: float) -> bool:
-        """Hand records to the core until ``done()`` or ``deadline`` (link clock)."""
-        link, receive, nowait = self.link, self.core.receive, self.link.recv_nowait
+        """Hand records (and runs) to the core until ``done()`` or ``deadline`` (link
+        clock)."""
+        link, receive, nowait = self.link, self.core.receive, self.link.recv_item_nowait
         while not done():
             item = nowait()  # what one read brought, without an await per record
             if item is None:
-                item = await link.recv(deadline)
+                item = await link.recv_item(deadline)
                 if item is None:
                     return done()
             receive(*item)

@@ -21,6 +21,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from protocol import schema
 from protocol.errors import LocalProtocolError, RemoteProtocolError
 from protocol.ids import BROADCAST_NODE, MAX_NODE, Record
@@ -320,6 +322,26 @@ def decoder(cls: type[Message]) -> Callable[[Record], tuple[Any, ...]]:
 
     decode_fields.__name__ = f"decode_{cls.__name__}"
     return decode_fields
+
+
+#: the numpy type of each wire type (little-endian, as the struct formats)
+_NUMPY_TYPES = {"u8": "u1", "i8": "i1", "u16": "<u2", "i16": "<i2", "u32": "<u4", "i32": "<i4",
+                "f32": "<f4"}
+
+
+def payload_dtype(cls: type[Message], n_axes: int) -> np.dtype[Any]:
+    """The numpy dtype of the data of a ``cls`` record for ``n_axes`` axes: its wire
+    fields, raw (unscaled), a full layout's axis-count byte as ``n_axes``, per-axis
+    fields as ``(n_axes,)`` arrays. For a reader that takes many records at once
+    (``numpy.frombuffer``); it checks what ``decode`` would (length, count, node)."""
+    layout = LAYOUTS[cls]
+    fields: list[Any] = [(n, _NUMPY_TYPES[w.kind]) for n, w in layout.scalars]
+    if layout.variable_axes:
+        fields.append(("n_axes", "u1"))
+    fields += [(n, _NUMPY_TYPES[w.kind], (n_axes,)) for n, w in layout.axes_fields]
+    dtype = np.dtype(fields)
+    assert dtype.itemsize == layout.size(n_axes)
+    return dtype
 
 
 # ---------------------------------------------------------------- parameters

@@ -24,15 +24,23 @@ At each 0x00 the buffered frame is decoded and checked in order (COBS,
 minimum length, CRC, version, length field); a failure is counted under
 its reason and the frame dropped. It never raises on any input, and it
 resynchronises at the next delimiter.
+
+:meth:`Deframer.feed_runs` returns the same frames, except that consecutive
+valid frames with the same function code and data length (a SYNC period's
+Feedback of every board, the steady state) come as one :class:`FrameRun`: their
+decoded bytes back to back, no object per frame, for a reader that takes them
+whole (``numpy.frombuffer`` on :func:`frame_dtype`; the host's module core).
 """
 
 from __future__ import annotations
 
 import struct
 from collections.abc import Iterable
-from typing import Final
+from dataclasses import dataclass
+from typing import Any, Final, cast
 
 import crcmod.predefined
+import numpy as np
 from cobs import cobs
 
 from protocol.errors import LocalProtocolError
@@ -54,6 +62,8 @@ _CRC = struct.Struct(">H")
 _HEAD_SIZE: Final = _HEAD.size
 _CRC_SIZE: Final = _CRC.size
 _VERSION_BYTE: Final = VERSION << 4
+#: bytes of the header before a frame's data
+HEAD_SIZE: Final = _HEAD.size
 MIN_FRAME: Final = _HEAD.size + _CRC.size  # a record with no data
 MAX_FRAME: Final = MIN_FRAME + MAX_DATA
 #: longest COBS encoding of a valid frame (one overhead byte per 254).
@@ -104,6 +114,32 @@ COUNTERS: Final = (
 )
 
 
+@dataclass(frozen=True, slots=True)
+class FrameRun:
+    """``count`` consecutive valid frames of one read with the same function code and
+    ``length`` data bytes: each frame decoded (header, data, CRC) and all back to back
+    in ``frames``. Exactly the records :meth:`records` returns, as one object."""
+
+    function: int
+    length: int
+    count: int
+    frames: bytes
+
+    def records(self) -> list[Record]:
+        """The run's records, in order (what :meth:`Deframer.feed` returns for them)."""
+        frames, size = self.frames, MIN_FRAME + self.length
+        end = _HEAD_SIZE + self.length
+        return [Record(frames[k + 2] | frames[k + 3] << 8, frames[k + _HEAD_SIZE:k + end])
+                for k in range(0, len(frames), size)]
+
+
+def frame_dtype(payload: np.dtype[Any]) -> np.dtype[Any]:
+    """The numpy dtype of one frame of a :class:`FrameRun` whose data is ``payload``
+    (``protocol.codec.payload_dtype``): header fields, ``data``, ``crc``."""
+    return np.dtype([("version", "u1"), ("seq", "u1"), ("can_id", "<u2"), ("length", "u1"),
+                     ("data", payload), ("crc", ">u2")])
+
+
 class Deframer:
     """Streaming deframer: ``feed(bytes) -> [Record]``, counting and skipping bad frames."""
 
@@ -125,10 +161,20 @@ class Deframer:
 
         One pass over a whole read: split at the delimiters, then per frame the C
         paths of cobs and crcmod and one header unpack (no call per frame)."""
+        return cast(list[Record], self._feed(data, False))
+
+    def feed_runs(self, data: bytes) -> list[Record | FrameRun]:
+        """:meth:`feed`, with every run of two or more consecutive frames of the same
+        function code and data length as one :class:`FrameRun` (same counters)."""
+        return self._feed(data, True)
+
+    def _feed(self, data: bytes, runs: bool) -> list[Record | FrameRun]:
         stats = self.stats
         stats["bytes"] += len(data)
         *complete, rest = data.split(DELIMITER)
-        records: list[Record] = []
+        records: list[Record | FrameRun] = []
+        run: list[bytes] = []  # frames of the run being gathered (runs only)
+        run_key = run_id = -1  # its function << 8 | length, its first frame's CAN id
         if complete:
             buffer = self._buffer
             decode, crc, head = cobs.decode, crc16, _HEAD.unpack_from
@@ -176,7 +222,18 @@ class Deframer:
                 expected = (seq + 1) & 0xFF
                 self.last_seq = seq
                 frames += 1
-                records.append(Record(can_id, frame[_HEAD_SIZE:size]))
+                if not runs:
+                    records.append(Record(can_id, frame[_HEAD_SIZE:size]))
+                    continue
+                key = (can_id >> 7) << 8 | length
+                if key == run_key:
+                    run.append(frame)
+                    continue
+                if run:
+                    records.append(_run_or_record(run, run_key, run_id))
+                run, run_key, run_id = [frame], key, can_id
+            if run:
+                records.append(_run_or_record(run, run_key, run_id))
             self._expected_seq = expected
             stats["frames"] += frames
         if rest and not self._discarding:
@@ -186,3 +243,11 @@ class Deframer:
                 self._buffer.clear()
                 self._discarding = True
         return records
+
+
+def _run_or_record(frames: list[bytes], key: int, can_id: int) -> Record | FrameRun:
+    """One gathered run: a Record if it holds one frame, else a FrameRun."""
+    length = key & 0xFF
+    if len(frames) == 1:
+        return Record(can_id, frames[0][_HEAD_SIZE:_HEAD_SIZE + length])
+    return FrameRun(key >> 8, length, len(frames), b"".join(frames))

@@ -2,7 +2,9 @@
 
 How it works: an adapter turns its transport (a serial port, a python-can bus,
 the in-process emulator) into two things: ``send(records)`` and a bounded
-:class:`Inbox` of ``(t, Record)`` pairs that its reader fills. ``recv(deadline)``
+:class:`Inbox` of ``(t, Record)`` pairs that its reader fills (the serial
+reader queues a run of like frames as one ``(t, FrameRun)``: ``recv`` hands
+out its records one by one, ``recv_item`` the run whole, for the module core). ``recv(deadline)``
 waits on the inbox until ``deadline`` on the link's own clock (``now()``:
 the event loop's clock for real links, simulated time for a lockstep
 emulator) and returns None on timeout: every wait is bounded. A reader that
@@ -28,10 +30,13 @@ from typing import Any
 import numpy as np
 
 from fo_firmware_host.errors import LinkLost
+from protocol.framing import FrameRun
 from protocol.ids import Record
 
 #: a received record and the time it arrived, on the link's clock.
 Received = tuple[float, Record]
+#: what the inbox holds: a received record, or a run of them, and when it arrived.
+Item = tuple[float, Record | FrameRun]
 #: a frame observer: (link time, record, True if received / False if sent); must not block.
 FrameHook = Callable[[float, Record, bool], None]
 
@@ -140,11 +145,16 @@ class LinkStats:
         return out
 
 
+def _frames(item: Item) -> int:
+    record = item[1]
+    return record.count if type(record) is FrameRun else 1
+
+
 class Inbox:
-    """A bounded queue of received records with one waiter and a fault slot."""
+    """A bounded queue of received records (or runs) with one waiter and a fault slot."""
 
     def __init__(self, stats: LinkStats, limit: int = 8192) -> None:
-        self._items: collections.deque[Received] = collections.deque()
+        self._items: collections.deque[Item] = collections.deque()
         self._limit = limit
         self._stats = stats
         self._waiter: asyncio.Future[None] | None = None
@@ -165,23 +175,26 @@ class Inbox:
             self.tap(t, record, True)
         self._wake()
 
-    def put_many(self, t: float, records: Sequence[Record]) -> None:
-        """Queue the records of one read, all arrived at ``t`` (as :meth:`put` each, with
-        one wake-up)."""
+    def put_many(self, t: float, records: Sequence[Record | FrameRun]) -> None:
+        """Queue the records (and runs) of one read, all arrived at ``t`` (as :meth:`put`
+        each, with one wake-up; a run is one entry, its frames counted)."""
         if not records:
             return
         items = self._items
         items.extend([(t, record) for record in records])
         over = len(items) - self._limit
-        if over > 0:  # the oldest dropped and counted, as put does
-            for _ in range(over):
-                items.popleft()
-            self._stats.rx_overflows += over
-        self._stats.frames_rx += len(records)
+        if over > 0:  # the oldest dropped and their frames counted, as put does
+            self._stats.rx_overflows += sum(_frames(items.popleft()) for _ in range(over))
+        frames = len(records)
+        runs = [r for r in records if isinstance(r, FrameRun)]
+        if runs:
+            frames += sum(r.count - 1 for r in runs)
+        self._stats.frames_rx += frames
         tap = self.tap
         if tap is not None:
             for record in records:
-                tap(t, record, True)
+                for each in record.records() if isinstance(record, FrameRun) else (record,):
+                    tap(t, each, True)
         self._wake()
 
     def fail(self, exc: BaseException) -> None:
@@ -199,23 +212,46 @@ class Inbox:
         if waiter is not None and not waiter.done():
             waiter.set_result(None)
 
-    def pop(self) -> Received | None:
-        """The oldest record, None if empty; raises LinkLost when empty after a fault."""
+    def pop_item(self) -> Item | None:
+        """The oldest record or run, None if empty; raises LinkLost when empty after a
+        fault."""
         if self._items:
             return self._items.popleft()
         if self.fault is not None:
             raise LinkLost(f"link lost: {self.fault}") from self.fault
         return None
 
+    def pop(self) -> Received | None:
+        """The oldest record (a run's records one by one), as :meth:`pop_item`."""
+        item = self.pop_item()
+        if item is None or type(item[1]) is not FrameRun:
+            return item  # type: ignore[return-value]
+        t, (first, *rest) = item[0], item[1].records()
+        self._items.extendleft([(t, record) for record in reversed(rest)])
+        return t, first
+
+    async def get_item(self, deadline: float) -> Item | None:
+        """The oldest record or run, waiting until ``deadline`` (event-loop time); None on
+        timeout."""
+        item = self.pop_item()
+        if item is None:
+            await self._wait(deadline)
+            item = self.pop_item()
+        return item
+
     async def get(self, deadline: float) -> Received | None:
-        """The oldest record, waiting until ``deadline`` (event-loop time); None on timeout."""
+        """The oldest record (a run's one by one), as :meth:`get_item`."""
         item = self.pop()
-        if item is not None:
-            return item
+        if item is None:
+            await self._wait(deadline)
+            item = self.pop()
+        return item
+
+    async def _wait(self, deadline: float) -> None:
+        """Until something is queued, the reader fails, or ``deadline`` (event-loop time)."""
         loop = asyncio.get_running_loop()
-        delay = deadline - loop.time()
-        if delay <= 0:
-            return None
+        if deadline - loop.time() <= 0:
+            return
         waiter = self._waiter = loop.create_future()
         handle = loop.call_at(deadline, self._wake)
         try:
@@ -223,7 +259,6 @@ class Inbox:
         finally:
             handle.cancel()
             self._waiter = None
-        return self.pop()
 
 
 class Link(abc.ABC):
@@ -269,6 +304,14 @@ class Link(abc.ABC):
     def recv_nowait(self) -> Received | None:
         """A record already received, or None."""
         return self.inbox.pop()
+
+    async def recv_item(self, deadline: float) -> Item | None:
+        """:meth:`recv`, a run of records whole where the adapter queues them (serial)."""
+        return await self.recv(deadline)
+
+    def recv_item_nowait(self) -> Item | None:
+        """:meth:`recv_nowait`, a run whole where the adapter queues them (serial)."""
+        return self.recv_nowait()
 
     async def reopen(self, timeout: float) -> None:
         """Reopen the transport after a loss (serial ports); LinkLost if it cannot."""

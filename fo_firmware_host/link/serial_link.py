@@ -4,11 +4,13 @@ How it works: pyserial opens and configures the port (raw, non-blocking);
 the event loop watches its file descriptor (``loop.add_reader``) and the
 callback reads whatever is waiting, feeds the pure
 :class:`~protocol.framing.Deframer` and queues the records with their arrival
-time. Nothing blocks: writes go straight to the descriptor, a partial write
-parks the rest behind ``loop.add_writer``. A read error or end of file (the
-port vanished, the pty's other side closed) fails the inbox, which turns
-into :class:`~fo_firmware_host.errors.LinkLost` at the next receive;
-``reopen()`` polls the device path until it is back.
+time (a run of like frames, one read's Feedback of every board, as one
+``FrameRun``: ``recv_item`` hands it to the module core whole). Nothing
+blocks: writes go straight to the descriptor, a partial write parks the
+rest behind ``loop.add_writer``. A read error or end of file (the port
+vanished, the pty's other side closed) fails the inbox, which turns into
+:class:`~fo_firmware_host.errors.LinkLost` at the next receive; ``reopen()``
+polls the device path until it is back.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import os
 from collections.abc import Sequence
 
 from fo_firmware_host.errors import LinkLost, LinkTimeout
-from fo_firmware_host.link.base import Link
+from fo_firmware_host.link.base import Item, Link
 from protocol import framing
 from protocol.ids import Record
 from protocol.link_url import SerialLink
@@ -113,7 +115,13 @@ class SerialAdapter(Link):
         assert self._loop is not None
         t = self._loop.time()
         self.stats.bytes_rx += len(data)
-        self.inbox.put_many(t, self._deframer.feed(data))
+        self.inbox.put_many(t, self._deframer.feed_runs(data))
+
+    async def recv_item(self, deadline: float) -> Item | None:
+        return await self.inbox.get_item(deadline)
+
+    def recv_item_nowait(self) -> Item | None:
+        return self.inbox.pop_item()
 
     # ------------------------------------------------------------ writing
     async def _send(self, records: Sequence[Record]) -> None:

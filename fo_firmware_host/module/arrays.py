@@ -16,6 +16,8 @@ counts the cycles since the last ones and ``motor_rate`` is the counts per cycle
 between the last two, so a consumer can extrapolate. Currents (``currents=True``)
 are held per board between the frames that bring them (classic CAN: every
 ``slow_divider``-th SYNC, staggered by board).
+A cycle whose feedback is one :class:`FeedbackBlock` of every board in order
+(the steady state on a serial link) is copied from its arrays whole.
 The time stamp ``t`` is the module's own: the SYNC index (the 8-bit counter
 unwrapped by the core) times the SYNC period, never the arrival time (one
 read often carries several cycles; docs/link.md).
@@ -28,7 +30,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from fo_firmware_host.module.values import BoardFeedback, CycleResult
+from fo_firmware_host.module.values import BoardFeedback, CycleResult, FeedbackBlock
 from protocol import as5040
 
 FloatArray = NDArray[np.float64]
@@ -66,6 +68,7 @@ class FeedbackArrays:
         #: boards 1..n drive every axis, in order: a cycle's values concatenate
         self.contiguous = self.nodes == list(range(1, len(self.nodes) + 1)) and \
             len(self.nodes) * k == n_axes
+        self._node_order = tuple(self.nodes) if self.contiguous else None
         self._currents = currents
         self.t = 0.0
         self.index = 0
@@ -101,7 +104,13 @@ class FeedbackArrays:
         self.t = result.index * self.period
         fb = result.feedback
         words, stale = self.words, self.stale
-        if self.contiguous and len(fb) == len(self.nodes):
+        if type(fb) is FeedbackBlock and fb.nodes == self._node_order:
+            words[:] = fb.words.reshape(-1)
+            if self._currents:
+                self.current[:] = fb.currents().reshape(-1)
+            self._merge_motor(fb.motor_counts.reshape(-1).astype(np.int64), None)
+            stale[:] = [0] * len(stale)
+        elif self.contiguous and len(fb) == len(self.nodes):
             ordered = [fb[n] for n in self.nodes]
             words[:] = [w for f in ordered for w in f.words]
             if self._currents:

@@ -10,7 +10,12 @@
 How it works (h11's shape: the caller owns the I/O and the clock, the core only
 takes values and returns values; docs/link.md, "Session"):
 
-* **receive** decodes a record and dispatches it by message type. Heartbeats and
+* **receive** decodes a record and dispatches it by message type. A run of Feedback
+  frames (``protocol.framing.FrameRun``: one read's Feedback of every board) that is
+  well-formed, for one open SYNC slot, from distinct online boards (the steady
+  state) is kept whole as a :class:`FeedbackBlock` (one ``numpy.frombuffer``, no
+  object per record); any other run is taken record by record (the same counters,
+  events and errors). Heartbeats and
   BootUps move each :class:`BoardView` along ``protocol.lifecycle`` (the board's
   report wins; a jump the table does not allow is an event). A BootUp or a falling
   uptime from a known board means it rebooted: it is marked for re-initialisation
@@ -37,9 +42,12 @@ takes values and returns values; docs/link.md, "Session"):
 from __future__ import annotations
 
 import collections
+import functools
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 from fo_firmware_host.link import LinkStats
 from fo_firmware_host.module.values import (
@@ -47,11 +55,13 @@ from fo_firmware_host.module.values import (
     BoardFeedback,
     BoardView,
     CycleResult,
+    FeedbackBlock,
     SessionEvent,
     decode_faults,
 )
-from protocol import codec, lifecycle
+from protocol import codec, framing, lifecycle
 from protocol.errors import RemoteProtocolError
+from protocol.framing import FrameRun
 from protocol.ids import Record
 from protocol.lifecycle import Event
 from protocol.schema import (
@@ -100,6 +110,18 @@ _SHORT_GAP_S = 0.1
 
 ParamKey = tuple[int, int, int]
 _NONE: frozenset[int] = frozenset()
+#: a Feedback record: bytes before the per-axis fields (sync, axis count), bytes per axis
+_FEEDBACK_HEAD = codec.LAYOUTS[Feedback].head.size
+_FEEDBACK_AXIS = codec.LAYOUTS[Feedback].axis_bytes
+_CURRENT_SCALE = float(dict(codec.LAYOUTS[Feedback].axes_fields)["currents"].scale)
+#: the node id of a CAN id's low byte
+_NODE_OF_LOW_BYTE = bytes(b & 0x7F for b in range(256))
+
+
+@functools.lru_cache(maxsize=8)
+def _feedback_frame(n_axes: int) -> np.dtype[Any]:
+    """The numpy dtype of one framed Feedback record of ``n_axes`` axes."""
+    return framing.frame_dtype(codec.payload_dtype(Feedback, n_axes))
 
 
 @dataclass(slots=True)
@@ -122,6 +144,14 @@ class _SyncSlot:
     index: int
     inferred: bool = False
     boards: dict[int, _Partial | BoardFeedback] = field(default_factory=dict)
+    #: the feedback of a whole run of Feedback frames (then ``boards`` is empty)
+    block: FeedbackBlock | None = None
+
+    def unblock(self) -> None:
+        """The block's boards into ``boards`` (more feedback came for this SYNC)."""
+        if self.block is not None:
+            self.boards.update(self.block.items())
+            self.block = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,8 +261,14 @@ class ModuleCore:
                             f"{view.label()}: silent for {self.silence_timeout * 1000:.0f} ms")
 
     # ------------------------------------------------------------ receive
-    def receive(self, t: float, record: Record) -> None:
-        """Take one record that arrived at ``t`` (link clock)."""
+    def receive(self, t: float, record: Record | FrameRun) -> None:
+        """Take one record (or a run of them) that arrived at ``t`` (link clock)."""
+        if type(record) is FrameRun:
+            if record.function != Feedback.FUNCTION or not self._feedback_run(t, record):
+                for each in record.records():
+                    self.receive(t, each)
+            return
+        assert isinstance(record, Record)
         fast = self._fast.get(record.can_id >> 7)
         try:
             if fast is not None:  # SYNC and Feedback: field tuples, no message objects
@@ -245,6 +281,39 @@ class ModuleCore:
         handler = self._handlers.get(type(message))
         if handler is not None:
             handler(t, message)
+
+    def _feedback_run(self, t: float, run: FrameRun) -> bool:
+        """Keep ``run`` (Feedback frames) as the block of its SYNC slot if it is the steady
+        state: what each record would do then, at once (False: nothing done). The state:
+        full layout, one axis count that fills the records exactly, one SYNC counter with
+        an open, recent slot holding nothing yet, distinct boards, each online and
+        identified (``_on_feedback``'s common case for every record)."""
+        n_axes, extra = divmod(run.length - _FEEDBACK_HEAD, _FEEDBACK_AXIS)
+        frames, count, size = run.frames, run.count, framing.MIN_FRAME + run.length
+        head = framing.HEAD_SIZE  # the data's first byte in a frame: sync, then axis count
+        sync = frames[head]
+        if (self.classic or extra or n_axes < 1 or frames[head::size].count(sync) != count
+                or frames[head + 1::size].count(n_axes) != count):
+            return False
+        slot = self._slots.get(sync)
+        if slot is None or slot.boards or slot.block is not None or t - slot.t > _SHORT_GAP_S:
+            return False
+        nodes = tuple(frames[2::size].translate(_NODE_OF_LOW_BYTE))
+        boards = self.boards
+        views = [boards.get(node) for node in nodes]
+        for view in views:
+            if (view is None or not view.online or view.fingerprint is None
+                    or view.refused is not None):
+                return False
+        if len(set(nodes)) != count:
+            return False
+        for view in views:
+            assert view is not None
+            view.last_heard = t
+        data = np.frombuffer(frames, _feedback_frame(n_axes))["data"]
+        slot.block = FeedbackBlock(nodes, sync, t, data["words"], data["motor_counts"],
+                                   data["currents"], _CURRENT_SCALE)
+        return True
 
     def _heard(self, t: float, node: int) -> BoardView:
         view = self.view(node)
@@ -356,10 +425,12 @@ class ModuleCore:
                 and view.refused is None and slot is not None and t - slot.t <= _SHORT_GAP_S):
             # the common case, what _slot_of does for it: an online board, an open slot
             view.last_heard = t
+            slot.unblock()
             slot.boards[node] = BoardFeedback(node, sync, t, words, motor_counts, currents)
             return
         found = self._slot_of(t, node, sync)
         if found is not None:
+            found.unblock()
             found.boards[node] = BoardFeedback(node, found.counter, t, words, motor_counts,
                                                currents)
 
@@ -559,6 +630,9 @@ class ModuleCore:
         """Every expected board's feedback is in, or the next SYNC came."""
         if len(self._slots) > 1:
             return True
+        block = cycle.slot.block
+        if block is not None:
+            return all(v.node in block for v in cycle.expected)
         boards, counter, classic = cycle.slot.boards, cycle.slot.counter, self.classic
         if len(boards) < len(cycle.expected):  # some expected board has not answered
             return False
@@ -583,15 +657,19 @@ class ModuleCore:
         counter = slot.counter
         self._slots.pop(counter, None)
         self._behind = bool(self._slots)  # collection ended by the next SYNC
-        feedback = {n: p if isinstance(p, BoardFeedback) else
-                    BoardFeedback(n, counter, p.t, p.words, p.motor_counts, p.currents)
-                    for n, p in slot.boards.items() if p.words is not None}
+        feedback: FeedbackBlock | dict[int, BoardFeedback]
+        if slot.block is not None:
+            feedback, last = slot.block, slot.block.t
+        else:
+            feedback = {n: p if isinstance(p, BoardFeedback) else
+                        BoardFeedback(n, counter, p.t, p.words, p.motor_counts, p.currents)
+                        for n, p in slot.boards.items() if p.words is not None}
+            last = max(f.t for f in feedback.values()) if feedback else 0.0
         missing = frozenset(v.node for v in cycle.expected if v.node not in feedback)
         stats.missing_feedback += len(missing)
         stats.cycles += 1
         sync_to_fb = None
         if feedback:
-            last = max(f.t for f in feedback.values())
             self._last_feedback_t = last
             if not slot.inferred:
                 sync_to_fb = last - slot.t

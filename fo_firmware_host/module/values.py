@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
 
 from protocol import as5040
 from protocol.errors import LocalProtocolError
@@ -81,6 +84,49 @@ class BoardFeedback(NamedTuple):
     def valid(self) -> tuple[bool, ...]:
         """Per axis: whether the AS5040 sample can be trusted."""
         return tuple(as5040.is_valid(w) for w in self.words)
+
+
+class FeedbackBlock(Mapping[int, BoardFeedback]):
+    """The Feedback of several boards for one SYNC, all arrived at ``t``, as arrays (one
+    row per board, in arrival order ``nodes``; raw wire values, ``current_scale`` A per
+    count): what the module core keeps for a run of Feedback frames instead of one
+    :class:`BoardFeedback` each. As a mapping it is the ``{node: BoardFeedback}`` those
+    records would have made, each built when first asked for."""
+
+    __slots__ = ("_made", "_rows", "current_scale", "currents_raw", "motor_counts", "nodes",
+                 "sync", "t", "words")
+
+    def __init__(self, nodes: tuple[int, ...], sync: int, t: float, words: NDArray[np.uint16],
+                 motor_counts: NDArray[np.int16], currents_raw: NDArray[np.int16],
+                 current_scale: float) -> None:
+        self.nodes, self.sync, self.t = nodes, sync, t
+        self.words, self.motor_counts, self.currents_raw = words, motor_counts, currents_raw
+        self.current_scale = current_scale
+        self._rows = {node: i for i, node in enumerate(nodes)}
+        self._made: dict[int, BoardFeedback] = {}
+
+    def currents(self) -> NDArray[np.float64]:
+        """Measured currents (A), one row per board: the same floats as the records'."""
+        return self.currents_raw.astype(np.float64) * self.current_scale
+
+    def __getitem__(self, node: int) -> BoardFeedback:
+        made = self._made.get(node)
+        if made is None:
+            i = self._rows[node]
+            made = self._made[node] = BoardFeedback(
+                node, self.sync, self.t, tuple(self.words[i].tolist()),
+                tuple(self.motor_counts[i].tolist()),
+                tuple(map(self.current_scale.__mul__, self.currents_raw[i].tolist())))
+        return made
+
+    def __contains__(self, node: object) -> bool:
+        return node in self._rows
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.nodes)
+
+    def __len__(self) -> int:
+        return len(self.nodes)
 
 
 @dataclass(frozen=True, slots=True)
