@@ -135,7 +135,7 @@ async def _replay(prefix: bytes, periods: list[bytes], harness: bool = True
                                 host_sync=False, sync_timeout=1.0, feedback_timeout=1.0)
         try:
             os.write(master, prefix)  # after the open: pyserial flushes stale input
-            await session.connect(1.0)
+            await session.connect(30.0)  # returns once every board is known (slow: valgrind)
             await asyncio.sleep(0.2)  # the rest of the prefix read, and all its SYNCs taken:
             while len(link.inbox) or session.core.has_sync():  # from now on one read a period
                 await session.next_feedback()

@@ -340,7 +340,7 @@ class ControlLoop:
             setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
             status=self.status, valid=self.valid, missing_boards=result.missing,
             board_faults=result.faults, late=late, words=self.arrays.words.copy(),
-            latency_s=latency, measured_current_a=self._measured_currents(result),
+            latency_s=latency, measured_current_a=self.arrays.currents_of(result),
             dt_s=dt, divider=divider, degradations=self.pacing.degradations)
 
     async def _send(self, *, sync: bool = True) -> float | None:
@@ -502,19 +502,6 @@ class ControlLoop:
         self.status = status
         self.stats.compute.add((time.perf_counter_ns() - t0) * 1e-9)
         return current, tension
-
-    def _measured_currents(self, result: CycleResult) -> FloatArray:
-        fb = result.feedback
-        if self.arrays.contiguous and len(fb) == len(self.nodes):  # every board answered
-            ordered = [fb[n].currents for n in self.nodes]
-            if all(c is not None for c in ordered):
-                return np.array([c for board in ordered for c in board or ()])
-        out = np.full(self.n_axes, np.nan)
-        for node, sl in zip(self.nodes, self._slices, strict=True):
-            f = result.feedback.get(node)
-            if f is not None and f.currents is not None:
-                out[sl] = f.currents
-        return out
 
     def _stuck_reason(self, tension_n: FloatArray) -> str | None:
         """The first axis the controller found seized, as one line (None: none)."""

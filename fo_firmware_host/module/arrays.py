@@ -140,6 +140,22 @@ class FeedbackArrays:
             self._merge_boards_motor(fb)
         self.valid = _VALID[words] & self.driven
 
+    def currents_of(self, result: CycleResult) -> FloatArray:
+        """The motor currents (A) ``result`` brought, per axis (NaN where none came)."""
+        fb = result.feedback
+        if type(fb) is FeedbackBlock and fb.nodes == self._node_order:
+            return fb.currents().reshape(-1)
+        if self.contiguous and len(fb) == len(self.nodes):  # every board answered
+            ordered = [fb[n].currents for n in self.nodes]
+            if all(c is not None for c in ordered):
+                return np.array([c for board in ordered for c in board or ()])
+        out = np.full(self.n_axes, np.nan)
+        for node, sl in zip(self.nodes, self.slices, strict=True):
+            f = fb.get(node)
+            if f is not None and f.currents is not None:
+                out[sl] = f.currents
+        return out
+
     def _merge_boards_motor(self, fb: Mapping[int, BoardFeedback]) -> None:
         fresh = np.zeros(self.n_axes, dtype=bool)
         raw = self._raw.copy()

@@ -99,7 +99,8 @@ def run_core(reads: list[tuple[float, bytes]], runs: bool) -> dict[str, Any]:
             snapshots.append(([(v.last_heard, v.online, v.state) for v in core.boards.values()],
                               arrays.words.copy(), arrays.motor.copy(),
                               arrays.motor_rate.copy(), arrays.current.copy(),
-                              arrays.valid.copy(), list(arrays.stale)))
+                              arrays.valid.copy(), list(arrays.stale),
+                              arrays.currents_of(result)))
     return {"results": results, "snapshots": snapshots, "blocks": blocks,
             "stats": stats.as_dict(), "framing": deframer.stats,
             "events": [(e.t, e.node, e.kind, e.text) for e in events]}
@@ -137,7 +138,7 @@ def test_runs_give_what_records_give(corrupt_every: int) -> None:
     for a, b in zip(fast["snapshots"], slow["snapshots"], strict=True):
         assert a[0] == b[0]  # the boards' views
         for x, y in zip(a[1:], b[1:], strict=True):
-            assert np.array_equal(x, y)  # bit for bit (NaN-free: the currents are held)
+            np.testing.assert_array_equal(x, y)  # bit for bit
     assert fast["stats"] == slow["stats"]
     assert fast["framing"] == slow["framing"]
     assert fast["events"] == slow["events"]
