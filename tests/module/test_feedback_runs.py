@@ -84,13 +84,21 @@ def run_core(reads: list[tuple[float, bytes]], runs: bool) -> dict[str, Any]:
     deframer = Deframer()
     arrays = FeedbackArrays(list(NODES), AXES, len(NODES) * AXES, 0.001, currents=True)
     results, blocks, snapshots = [], 0, []
+    cycle, waited = None, False
     for t, data in reads:
         items = deframer.feed_runs(data) if runs else deframer.feed(data)
         for item in items:
             core.receive(t, item)
-        while core.has_sync():
-            cycle = core.open_cycle()
+        while True:  # as the session: collect until done, here for one more read at most
+            if cycle is None:
+                if not core.has_sync():
+                    break
+                cycle, waited = core.open_cycle(), False
+            if not core.cycle_done(cycle) and not waited:
+                waited = True
+                break
             result = core.close_cycle(cycle, t)
+            cycle = None
             blocks += type(result.feedback) is FeedbackBlock
             arrays.take(result)
             results.append((result.sync, result.index, dict(result.feedback),
