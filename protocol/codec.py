@@ -333,7 +333,8 @@ def payload_dtype(cls: type[Message], n_axes: int) -> np.dtype[Any]:
     """The numpy dtype of the data of a ``cls`` record for ``n_axes`` axes: its wire
     fields, raw (unscaled), a full layout's axis-count byte as ``n_axes``, per-axis
     fields as ``(n_axes,)`` arrays. For a reader that takes many records at once
-    (``numpy.frombuffer``); it checks what ``decode`` would (length, count, node)."""
+    (``numpy.frombuffer``), which checks itself what ``decode`` would (length, axis
+    count, node)."""
     layout = LAYOUTS[cls]
     fields: list[Any] = [(n, _NUMPY_TYPES[w.kind]) for n, w in layout.scalars]
     if layout.variable_axes:

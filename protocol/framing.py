@@ -59,7 +59,6 @@ _CRC_INIT, _CRC_TABLE, _crc16_c = crc16.__defaults__
 
 _HEAD = struct.Struct("<BBHB")  # version<<4, seq, can_id, len
 _CRC = struct.Struct(">H")
-_HEAD_SIZE: Final = _HEAD.size
 _CRC_SIZE: Final = _CRC.size
 _VERSION_BYTE: Final = VERSION << 4
 #: bytes of the header before a frame's data
@@ -128,8 +127,8 @@ class FrameRun:
     def records(self) -> list[Record]:
         """The run's records, in order (what :meth:`Deframer.feed` returns for them)."""
         frames, size = self.frames, MIN_FRAME + self.length
-        end = _HEAD_SIZE + self.length
-        return [Record(frames[k + 2] | frames[k + 3] << 8, frames[k + _HEAD_SIZE:k + end])
+        end = HEAD_SIZE + self.length
+        return [Record(frames[k + 2] | frames[k + 3] << 8, frames[k + HEAD_SIZE:k + end])
                 for k in range(0, len(frames), size)]
 
 
@@ -200,7 +199,7 @@ class Deframer:
                     stats["cobs_errors"] += 1
                     continue
                 size = len(frame) - _CRC_SIZE
-                if size < _HEAD_SIZE:
+                if size < HEAD_SIZE:
                     stats["truncated"] += 1
                     continue
                 if crc(frame):  # the CRC over a frame ending in its own CRC is 0 (no xor)
@@ -210,8 +209,8 @@ class Deframer:
                 if header >> 4 != VERSION:
                     stats["bad_version"] += 1
                     continue
-                if length > MAX_DATA or can_id > 0x7FF or size != _HEAD_SIZE + length:
-                    stats["truncated" if size < _HEAD_SIZE + length else "bad_length"] += 1
+                if length > MAX_DATA or can_id > 0x7FF or size != HEAD_SIZE + length:
+                    stats["truncated" if size < HEAD_SIZE + length else "bad_length"] += 1
                     continue
                 if expected is not None and seq != expected:
                     jump = (seq - expected) & 0xFF
@@ -223,7 +222,7 @@ class Deframer:
                 self.last_seq = seq
                 frames += 1
                 if not runs:
-                    records.append(Record(can_id, frame[_HEAD_SIZE:size]))
+                    records.append(Record(can_id, frame[HEAD_SIZE:size]))
                     continue
                 key = (can_id >> 7) << 8 | length
                 if key == run_key:
@@ -249,5 +248,5 @@ def _run_or_record(frames: list[bytes], key: int, can_id: int) -> Record | Frame
     """One gathered run: a Record if it holds one frame, else a FrameRun."""
     length = key & 0xFF
     if len(frames) == 1:
-        return Record(can_id, frames[0][_HEAD_SIZE:_HEAD_SIZE + length])
+        return Record(can_id, frames[0][HEAD_SIZE:HEAD_SIZE + length])
     return FrameRun(key >> 8, length, len(frames), b"".join(frames))

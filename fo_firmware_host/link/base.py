@@ -4,8 +4,8 @@ How it works: an adapter turns its transport (a serial port, a python-can bus,
 the in-process emulator) into two things: ``send(records)`` and a bounded
 :class:`Inbox` of ``(t, Record)`` pairs that its reader fills (the serial
 reader queues a run of like frames as one ``(t, FrameRun)``: ``recv`` hands
-out its records one by one, ``recv_item`` the run whole, for the module core). ``recv(deadline)``
-waits on the inbox until ``deadline`` on the link's own clock (``now()``:
+out its records one by one, ``recv_item`` the run whole, for the module
+core). ``recv(deadline)`` waits on the inbox until ``deadline`` on the link's own clock (``now()``:
 the event loop's clock for real links, simulated time for a lockstep
 emulator) and returns None on timeout: every wait is bounded. A reader that
 dies calls :meth:`Inbox.fail`; the next ``recv`` (once the frames already
@@ -224,10 +224,13 @@ class Inbox:
     def pop(self) -> Received | None:
         """The oldest record (a run's records one by one), as :meth:`pop_item`."""
         item = self.pop_item()
-        if item is None or type(item[1]) is not FrameRun:
-            return item  # type: ignore[return-value]
-        t, (first, *rest) = item[0], item[1].records()
-        self._items.extendleft([(t, record) for record in reversed(rest)])
+        if item is None:
+            return None
+        t, record = item
+        if isinstance(record, Record):
+            return t, record
+        first, *rest = record.records()
+        self._items.extendleft([(t, each) for each in reversed(rest)])
         return t, first
 
     async def get_item(self, deadline: float) -> Item | None:
