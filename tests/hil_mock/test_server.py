@@ -13,6 +13,7 @@ import uuid
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import serial
 
@@ -310,21 +311,35 @@ def test_python_can_virtual_fd_sends_fd_frames() -> None:
 
 
 async def test_in_process_link_real_time() -> None:
+    """SYNCs at 1 kHz of module time, never ahead of the wall clock; an NMT is taken.
+
+    Bounded waits, no rate against the wall clock: a loaded machine gives this process a
+    share of a CPU (at load 13 it read 18 SYNCs in 0.2 s, once 84 in 20 s: each ``recv``
+    waits a loop turn that also runs the driver's catch-up). bench/emulator.py measures
+    the rate."""
     module = MotorModule(ModuleConfig(boards=1))
     link = InProcessLink(module)
+    begin = time.monotonic()
     await link.start()
     try:
         got: list[tuple[float, Message]] = []
-        end = time.monotonic() + 0.2
-        while time.monotonic() < end:
+        syncs: list[float] = []
+        deadline = begin + 30.0
+        while len(syncs) < 50 and time.monotonic() < deadline:
             item = await link.recv(0.1)
             if item is not None:
                 got.append((item[0], codec.decode(item[1])))
-        syncs = [t for t, m in got if isinstance(m, Sync)]
-        assert len(syncs) > 50  # generous: 1 kHz for 0.2 s
+                if isinstance(got[-1][1], Sync):
+                    syncs.append(item[0])
+        assert len(syncs) == 50, len(syncs)
+        assert syncs[-1] <= time.monotonic() - begin  # real time: never ahead of the clock
+        assert np.allclose(np.diff(syncs), 0.001)  # none skipped, none doubled
         assert any(isinstance(m, BootUp) for _, m in got)
         link.send(codec.encode(Nmt(node=0, command=NmtCommand.START, target=0)))
-        await asyncio.sleep(0.02)
+        deadline = time.monotonic() + 10.0
+        while module.boards[0].state is not BoardState.OPERATIONAL and \
+                time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
         assert module.boards[0].state is BoardState.OPERATIONAL
     finally:
         link.close()
