@@ -26,7 +26,13 @@ from fo_firmware_host.emulated import (
 )
 from hil_mock.truth import Truth
 from tests.daemon.service_harness import ok, running, sim_sleep, wait_until
-from tests.daemon.test_realtime_pty import _daemon_config, _request, _wait
+from tests.daemon.test_realtime_pty import (
+    _daemon_config,
+    _request,
+    _wait,
+    control_option,
+    inject,
+)
 
 AXIS = 5
 CPR = 3716.0
@@ -143,14 +149,17 @@ async def test_a_stuck_motor_stops_even_when_degraded_is_allowed(tmp_path: Path)
 
 def test_lost_magnet_runs_degraded_in_real_time_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
-    with emulator_process(1, f"magnet_loss={AXIS}@8", realtime=True) as link:
+    ctl, option = control_option(tmp_path)
+    with emulator_process(1, realtime=True, extra=option) as link:
         proc = _daemon_config(tmp_path, link, "[control]\ndegraded = \"allow\"\n")
         try:
             _wait(sock, proc, {"idle"}, 60)
             _request(sock, "enable")
             _wait(sock, proc, {"enabled"}, 20)
             _request(sock, "goto-shape", shape="bowl", duration_s=1.0)
-            deadline = time.monotonic() + 40  # the magnet goes at 8 s of module time
+            time.sleep(0.5)  # moving
+            inject(ctl, f"magnet_loss={AXIS}")  # mid-run, whenever the daemon started
+            deadline = time.monotonic() + 20
             st = _request(sock, "status")
             while time.monotonic() < deadline and not st["degraded"]["axes"]:
                 assert st["state"] == "enabled", st["reason"]

@@ -3,6 +3,10 @@
 The user flows a lab sees: idle, enable, goto, e-stop, clear; and a board that
 reboots mid-run is seen as a fault, and one `clear-fault` brings the module
 back (it once faulted again after every clear over a pty, never in lockstep).
+Faults meant to come mid-run are injected through the emulator's control socket
+(``fo emulate --control``) once the daemon is running, never at a module time: the
+daemon's start-up on a loaded machine once took longer than the 8 s a timed reset
+waited, and the board rebooted before the daemon connected.
 Both processes ask for SCHED_FIFO (`--realtime`, as a lab would run them; refused
 gracefully where not allowed). Waits are bounded and generous: a loaded 2-core
 machine runs late, and these tests judge states, not timings.
@@ -26,6 +30,7 @@ from fo_firmware_host.emulated import (
     shipped_calibration,
     stop_process,
 )
+from hil_mock.control import ControlClient
 
 pytestmark = pytest.mark.timeout(150)
 SEED = 1  # the shipped calibration's module
@@ -89,6 +94,20 @@ def _request(sock: Path, op: str, **params: Any) -> dict[str, Any]:
         return client.request(op, **params)
 
 
+def control_option(tmp_path: Path) -> tuple[Path, list[str]]:
+    """The emulator's control socket in ``tmp_path`` and the option that opens it."""
+    path = tmp_path / "emu.sock"
+    return path, ["--control", str(path)]
+
+
+def inject(path: Path, spec: str) -> None:
+    """A fault now (``reset=3``, ``magnet_loss=5``) through a running emulator's control
+    socket."""
+    with ControlClient(path, timeout=10.0) as client:
+        answer = client.request(spec)
+    assert answer.get("ok") and answer.get("injected"), answer
+
+
 def test_enable_goto_estop_clear_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
     with emulator_process(SEED, realtime=True) as link:
@@ -111,12 +130,16 @@ def test_enable_goto_estop_clear_over_a_pty(tmp_path: Path) -> None:
 
 def test_board_reset_is_a_fault_and_one_clear_recovers_over_a_pty(tmp_path: Path) -> None:
     sock = tmp_path / "fo.sock"
-    with emulator_process(SEED, "reset=3@8", realtime=True) as link:
+    ctl, option = control_option(tmp_path)
+    with emulator_process(SEED, realtime=True, extra=option) as link:
         proc = _daemon(tmp_path, link)
         try:
             _wait(sock, proc, {"idle"}, 60)
             _request(sock, "enable")
-            st = _wait(sock, proc, {"fault"}, 40)  # board 3 reboots at 8 s of module time
+            _wait(sock, proc, {"enabled"}, 20)
+            time.sleep(0.5)  # driving
+            inject(ctl, "reset=3")
+            st = _wait(sock, proc, {"fault"}, 20)
             assert "board 3" in str(st.get("reason")), st.get("reason")
             _request(sock, "clear-fault")
             _wait(sock, proc, {"idle"}, 30)

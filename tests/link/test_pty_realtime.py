@@ -4,7 +4,8 @@ A host that does not read for longer than half the 8-bit SYNC ring (128 ms at 1 
 fits running, a clear-fault waiting for heartbeats) catches up: the queued cycles are
 skipped, the SYNC index keeps increasing, the newest cycles come complete (that a
 SYNC after lost records is taken as new whatever its counter is a core test,
-tests/module/test_core.py). A board reset, then NMT start, brings the board back.
+tests/module/test_core.py). A board reset (injected through the emulator's control
+socket once the session runs), then NMT start, brings the board back.
 Bounded waits; tolerant of a loaded machine (SCHED_FIFO asked for, refused
 gracefully).
 """
@@ -14,11 +15,13 @@ from __future__ import annotations
 import asyncio
 import itertools
 import time
+from pathlib import Path
 
 from fo_firmware_host.emulated import emulator_process
 from fo_firmware_host.realtime import fifo_while
 from fo_firmware_host.session import ModuleSession, make_off
 from protocol.schema import BoardState
+from tests.daemon.test_realtime_pty import control_option, inject
 
 
 async def _cycles(session: ModuleSession, n: int, operational: bool) -> list:
@@ -52,17 +55,23 @@ def test_session_catches_up_after_a_long_pause() -> None:
         asyncio.run(asyncio.wait_for(_pause_then_cycle(), 60))
 
 
-async def _reset_and_clear() -> None:
-    with emulator_process(1, "reset=3@1.5", realtime=True) as url:
+async def _reset_and_clear(tmp_path: Path) -> None:
+    ctl, option = control_option(tmp_path)
+    with emulator_process(1, realtime=True, extra=option) as url:
         session = await ModuleSession.open(url, boards=range(1, 7))
         try:
             await session.start()
+            await _cycles(session, 100, operational=True)
+            # now, through the control socket (a reset at a module time once came while
+            # the session was still opening on a loaded machine); cycles go on meanwhile
+            injected = asyncio.ensure_future(asyncio.to_thread(inject, ctl, "reset=3"))
             rebooted = False
-            for _ in range(4000):  # the reset comes at 1.5 s of module time
+            for _ in range(10000):
                 result = (await _cycles(session, 1, operational=True))[0]
                 if 3 in result.rebooted:
                     rebooted = True
                     break
+            await injected
             assert rebooted and session.boards[3].state is BoardState.PRE_OPERATIONAL
             await session.enter_pre_operational([1, 2, 4, 5, 6])  # the others wait, unfed
             time.sleep(0.3)  # a clear-fault request takes its time: nothing is read
@@ -75,6 +84,6 @@ async def _reset_and_clear() -> None:
             await session.close()
 
 
-def test_board_reset_then_restart_over_a_pty() -> None:
+def test_board_reset_then_restart_over_a_pty(tmp_path: Path) -> None:
     with fifo_while():
-        asyncio.run(asyncio.wait_for(_reset_and_clear(), 60))
+        asyncio.run(asyncio.wait_for(_reset_and_clear(tmp_path), 60))
