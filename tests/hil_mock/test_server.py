@@ -266,8 +266,8 @@ def test_python_can_virtual_classic_answers() -> None:
     channel = f"fo-{uuid.uuid4().hex[:8]}"
     client = _can_bus(channel)
     config = ModuleConfig(boards=2, link=LinkKind.CLASSIC, sync_hz=200.0)
-    try:
-        with EmulatorThread(config, CanLink("virtual", channel)) as emu:
+    try:  # SCHED_FIFO (the emulator thread inherits it): the host here feeds a watchdog
+        with fifo_while(), EmulatorThread(config, CanLink("virtual", channel)) as emu:
             assert emu.url.startswith("can://virtual/")
             got = _can_messages(client, 0.3)
             assert any(isinstance(m, Sync) for m in got)
@@ -278,12 +278,15 @@ def test_python_can_virtual_classic_answers() -> None:
                 client.send(can.Message(arbitration_id=r.can_id, data=r.data,
                                         is_extended_id=False))
             setpoints = codec.encode(CommandSetpoints(node=1, setpoints=(0.3,) * 4))
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end:
+            # until the board drives them (a fixed 0.3 s once ended with 0 A at load 15:
+            # the emulator thread had not run); every 5 ms, inside the 50 ms watchdog
+            end = time.monotonic() + 10.0
+            currents: list[float] = []
+            while time.monotonic() < end and currents != pytest.approx([0.3] * 4):
                 client.send(can.Message(arbitration_id=setpoints.can_id,
                                         data=setpoints.data, is_extended_id=False))
                 time.sleep(0.005)
-            currents = emu.call(lambda m: m.boards[0].currents_out().tolist())
+                currents = emu.call(lambda m: m.boards[0].currents_out().tolist())
             states = emu.call(lambda m: [b.state for b in m.boards])
         assert currents == pytest.approx([0.3] * 4)
         assert states[0] is BoardState.OPERATIONAL
