@@ -41,7 +41,9 @@ if TYPE_CHECKING:
 DEMO_SEED = 1
 """The seed whose shipped calibration (made from the emulator's truth) ships with the package."""
 DEMO_TABLE = "demo_shapes.fot"
-START_TIMEOUT_S = 30.0
+START_TIMEOUT_S = 60.0
+"""How long ``fo emulate`` may take to print its link: ~1 s on a quiet machine; 30 s
+was once not enough at load 18 on 2 cores (the imports alone)."""
 
 
 class EmulatorProcessError(HostError):
@@ -179,8 +181,17 @@ def start_emulator(seed: int, truth: Path, log: Path, *, sync_hz: float | None =
     if info is None:
         stop_process(proc)
         raise EmulatorProcessError(f"fo emulate exited with {proc.returncode} or printed no "
-                                   f"link within {timeout:g} s (see {log})")
+                                   f"link within {timeout:g} s; {log}: {_tail(log)}")
     return proc, info
+
+
+def _tail(log: Path, lines: int = 5) -> str:
+    """The last lines of a log, on one line (it may live in a directory about to go)."""
+    try:
+        text = log.read_text(errors="replace").strip().splitlines()[-lines:]
+    except OSError as exc:
+        return f"unreadable ({exc.strerror or exc})"
+    return " | ".join(text) or "empty"
 
 
 @contextlib.contextmanager

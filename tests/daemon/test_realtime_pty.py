@@ -24,6 +24,7 @@ from typing import Any
 import pytest
 
 from fo_firmware_host.daemon.client import ApiClient
+from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import (
     data_dir,
     emulator_process,
@@ -38,12 +39,12 @@ SEED = 1  # the shipped calibration's module
 
 def _spawn(tmp_path: Path, *args: str) -> subprocess.Popen[bytes]:
     """`fo daemon ARGS` (no live shape or corrections, real-time set-up), logging to
-    ``tmp_path/daemon.log``."""
+    ``tmp_path/daemon.log``; it dies with the test process (a killed run leaves none)."""
     with (tmp_path / "daemon.log").open("w") as log:
         return subprocess.Popen(
             [sys.executable, "-m", "tools.cli", "daemon", *args,
              "--shape-hz", "0", "--no-correction", "--realtime"],
-            stdout=log, stderr=subprocess.STDOUT)
+            stdout=log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent)
 
 
 def _daemon(tmp_path: Path, link: str) -> subprocess.Popen[bytes]:

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @contextmanager
-def emulate(*args: str, timeout: float = 30.0) -> Iterator[dict[str, Any]]:
+def emulate(*args: str, timeout: float = 60.0) -> Iterator[dict[str, Any]]:
     """``fo emulate --serial --json ARGS``; yields its JSON line; SIGTERM must end it with 0."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", *args],

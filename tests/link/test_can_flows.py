@@ -23,6 +23,7 @@ import cantools
 import pytest
 
 from fo_firmware_host.calibration.file import read_calibration
+from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import (
     data_dir,
     emulator_process,
@@ -154,7 +155,7 @@ def test_daemon_over_slcan_enable_goto_estop_clear(tmp_path: Path) -> None:
                 [sys.executable, "-m", "tools.cli", "daemon", "--config", str(cfg),
                  "--no-telemetry", "--shape-hz", "0", "--no-correction", "--realtime"],
                 stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
-                env={**os.environ, "PYTHONPATH": str(ROOT)})
+                env={**os.environ, "PYTHONPATH": str(ROOT)}, preexec_fn=die_with_parent)
         try:
             _wait(sock, proc, {"idle"}, 60)
             _request(sock, "enable")
@@ -189,18 +190,21 @@ def test_calibrate_over_a_bad_adapter_is_one_line_and_stops() -> None:
         truth = Path(tmp) / "truth.json"
         emu, info = start_emulator(SEED, truth, Path(tmp) / "emulate.log", link="slcan",
                                    extra=["--realtime"])
+        run = None
         try:
             run = subprocess.Popen(
                 [sys.executable, "-m", "tools.cli", "calibrate", "all", "--yes", "--quiet",
                  "--realtime", "--link", str(info["link"]), "--axes", "0", "-o",
                  str(Path(tmp) / "cal.json")], cwd=ROOT, stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                preexec_fn=die_with_parent)
             time.sleep(4.0)  # connected and moving (the run takes ~10 s of module time)
             assert run.poll() is None, run.communicate()[1][-2000:]
             emu.kill()  # the adapter is pulled out
             _, err = run.communicate(timeout=30)
         finally:
             stop_process(emu)
+            stop_process(run)  # still running only when the test failed
         assert not (Path(tmp) / "cal.json").exists()  # nothing half-written
     lines = err.strip().splitlines()
     assert run.returncode == 2, err
