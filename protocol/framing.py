@@ -105,11 +105,17 @@ COUNTERS: Final = (
 
 
 class Deframer:
-    """Streaming deframer: ``feed(bytes) -> [Record]``, counting and skipping bad frames."""
+    """Streaming deframer: ``feed(bytes) -> [Record]``, counting and skipping bad frames.
 
-    def __init__(self) -> None:
+    ``joined``: the stream was joined while running (a serial port opened on a live
+    bridge): what comes before the first delimiter may be the tail of a frame sent before
+    anyone listened. It is decoded if it is a whole frame; if not, it is skipped without
+    counting an error (its bytes are counted)."""
+
+    def __init__(self, *, joined: bool = False) -> None:
         self._buffer = bytearray()
         self._discarding = False
+        self._joining = joined
         self._expected_seq: int | None = None
         self.last_seq: int | None = None
         self.stats: dict[str, int] = dict.fromkeys(COUNTERS, 0)
@@ -125,6 +131,8 @@ class Deframer:
 
         One pass over a whole read: split at the delimiters, then per frame the C
         paths of cobs and crcmod and one header unpack (no call per frame)."""
+        if self._joining:
+            return self._join(data)
         stats = self.stats
         stats["bytes"] += len(data)
         *complete, rest = data.split(DELIMITER)
@@ -186,3 +194,20 @@ class Deframer:
                 self._buffer.clear()
                 self._discarding = True
         return records
+
+    def _join(self, data: bytes) -> list[Record]:
+        """Up to the first delimiter of a joined stream: fed with its errors uncounted."""
+        end = data.find(DELIMITER)
+        head, rest = (data, b"") if end < 0 else (data[:end + 1], data[end + 1:])
+        self._joining = False
+        counted, self.stats = self.stats, dict.fromkeys(COUNTERS, 0)
+        try:
+            records = self.feed(head)
+        finally:
+            scratch, self.stats = self.stats, counted
+        counted["bytes"] += scratch["bytes"]
+        counted["frames"] += scratch["frames"]
+        if end < 0:
+            self._joining = True
+            return records
+        return records + self.feed(rest) if rest else records

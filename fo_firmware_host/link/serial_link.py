@@ -37,7 +37,7 @@ class SerialAdapter(Link):
         self.url = spec.url()
         self._port: object | None = None
         self._fd = -1
-        self._deframer = framing.Deframer()
+        self._deframer = framing.Deframer(joined=True)  # the bridge may be mid-frame
         self.stats.deframer.append(self._deframer.stats)
         self._seq = 0
         self._pending = bytearray()
@@ -86,7 +86,8 @@ class SerialAdapter(Link):
                 if loop.time() >= deadline:
                     raise
                 await asyncio.sleep(0.02)
-        self._deframer = framing.Deframer()  # a fresh stream: partial frame and seq forgotten
+        # a fresh stream, joined wherever the bridge is: partial frame and seq forgotten
+        self._deframer = framing.Deframer(joined=True)
         self.stats.deframer.append(self._deframer.stats)
         self.inbox.clear_fault()
         self.stats.reconnects += 1

@@ -190,12 +190,18 @@ class Client:
 @pytest.fixture
 def emulator(tmp_path: Path):
     truth = tmp_path / "truth.json"
-    with emulate("--seed", "5", "--truth", str(truth)) as info:
+    with emulate("--seed", "5", "--truth", str(truth), "--realtime") as info:
         yield info, truth
 
 
 def test_pyserial_client_in_another_process(emulator) -> None:
-    info, truth = emulator
+    """Both sides real-time (the emulator ``--realtime``, this client SCHED_FIFO): at load 18
+    without, no heartbeat said OPERATIONAL within the client's 0.6 s."""
+    with fifo_while():
+        _pyserial_client(*emulator)
+
+
+def _pyserial_client(info: dict, truth: Path) -> None:
     assert info["boards"] == 6 and info["axes"] == 4 and info["seed"] == 5
     assert len(set(info["serials"])) == 6
     link = parse_link(info["link"])

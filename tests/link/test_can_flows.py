@@ -101,7 +101,7 @@ def test_calibrate_all_on_classic_can_lockstep_within_targets(tmp_path: Path) ->
 def test_monitor_over_slcan_writes_logs_python_can_and_cantools_decode(
         tmp_path: Path, suffix: str) -> None:
     log = tmp_path / f"bus{suffix}"
-    with emulator_process(SEED, link="slcan", sync_hz=100.0) as link:
+    with emulator_process(SEED, realtime=True, link="slcan", sync_hz=100.0) as link:
         done = fo("monitor", link, "--json", "--duration", "1.5", "--log", str(log),
                   timeout=120.0)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -123,8 +123,9 @@ def test_monitor_over_slcan_writes_logs_python_can_and_cantools_decode(
 
 
 def test_monitor_over_a_serial_pty_to_fo_emulate() -> None:
-    """Issue 12.7: every frame decoded, none dropped (loose counts: a loaded machine)."""
-    with emulator_process(SEED, sync_hz=200.0) as link:
+    """Issue 12.7: every frame decoded, none dropped (loose counts: a loaded machine; the
+    emulator real-time: at load 18 without, 41 SYNCs came in the 2 s)."""
+    with emulator_process(SEED, realtime=True, sync_hz=200.0) as link:
         done = fo("monitor", link, "--json", "--duration", "2", timeout=120.0)
     assert done.returncode == 0, done.stderr[-2000:]
     summary = last_json(done.stdout)["summary"]

@@ -183,3 +183,30 @@ def test_encode_frames_is_encode_frame_of_each(batch: list[Record], seq: int) ->
     assert data == b"".join(encode_frame(r, (seq + i) & 0xFF) for i, r in enumerate(batch))
     assert after == (seq + len(batch)) & 0xFF
     assert Deframer().feed(data) == batch
+
+
+def test_a_joined_stream_skips_a_partial_first_frame_without_an_error() -> None:
+    """A port opened on a live bridge starts wherever the bridge is: the tail of a frame
+    sent before anyone listened is no error (under load `fo monitor` over a pty counted
+    one CRC error in 5 of 6 runs); a whole first frame is kept; later damage counts."""
+    frames = [encode_frame(Record(0x181 + i, bytes(range(i, i + 8))), i) for i in range(4)]
+    wire = b"".join(frames)
+    errors = ("crc_errors", "cobs_errors", "truncated", "bad_length", "bad_version",
+              "oversize", "seq_gaps")
+    plain_errors = 0
+    for cut in range(len(frames[0])):
+        joined, plain = Deframer(joined=True), Deframer()
+        got = [r for i in range(cut, len(wire), 5) for r in joined.feed(wire[i:i + 5])]
+        plain.feed(wire[cut:])
+        plain_errors += sum(plain.stats[k] for k in errors)
+        assert [r.can_id for r in got] == ([0x181] if cut == 0 else []) + [0x182, 0x183, 0x184]
+        assert all(joined.stats[k] == 0 for k in errors), (cut, joined.stats)
+        assert joined.stats["bytes"] == len(wire) - cut
+        assert joined.stats["frames"] == len(got)
+    # without joined=True every tail counts (not cut 0, the whole frame, nor the lone 0x00)
+    assert plain_errors == len(frames[0]) - 2
+    joined = Deframer(joined=True)
+    joined.feed(wire[3:])
+    bad = bytearray(frames[1])
+    bad[2] ^= 0x40
+    assert joined.feed(bytes(bad)) == [] and joined.stats["crc_errors"] == 1
