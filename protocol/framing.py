@@ -140,11 +140,17 @@ def frame_dtype(payload: np.dtype[Any]) -> np.dtype[Any]:
 
 
 class Deframer:
-    """Streaming deframer: ``feed(bytes) -> [Record]``, counting and skipping bad frames."""
+    """Streaming deframer: ``feed(bytes) -> [Record]``, counting and skipping bad frames.
 
-    def __init__(self) -> None:
+    ``joined``: the stream was joined while running (a serial port opened on a live
+    bridge): what comes before the first delimiter may be the tail of a frame sent before
+    anyone listened. It is decoded if it is a whole frame; if not, it is skipped without
+    counting an error (its bytes are counted)."""
+
+    def __init__(self, *, joined: bool = False) -> None:
         self._buffer = bytearray()
         self._discarding = False
+        self._joining = joined
         self._expected_seq: int | None = None
         self.last_seq: int | None = None
         self.stats: dict[str, int] = dict.fromkeys(COUNTERS, 0)
@@ -168,6 +174,8 @@ class Deframer:
         return self._feed(data, True)
 
     def _feed(self, data: bytes, runs: bool) -> list[Record | FrameRun]:
+        if self._joining:
+            return self._join(data, runs)
         stats = self.stats
         stats["bytes"] += len(data)
         *complete, rest = data.split(DELIMITER)
@@ -242,6 +250,23 @@ class Deframer:
                 self._buffer.clear()
                 self._discarding = True
         return records
+
+    def _join(self, data: bytes, runs: bool) -> list[Record | FrameRun]:
+        """Up to the first delimiter of a joined stream: fed with its errors uncounted."""
+        end = data.find(DELIMITER)
+        head, rest = (data, b"") if end < 0 else (data[:end + 1], data[end + 1:])
+        self._joining = False
+        counted, self.stats = self.stats, dict.fromkeys(COUNTERS, 0)
+        try:
+            records = self._feed(head, runs)
+        finally:
+            scratch, self.stats = self.stats, counted
+        counted["bytes"] += scratch["bytes"]
+        counted["frames"] += scratch["frames"]
+        if end < 0:
+            self._joining = True
+            return records
+        return records + self._feed(rest, runs) if rest else records
 
 
 def _run_or_record(frames: list[bytes], key: int, can_id: int) -> Record | FrameRun:

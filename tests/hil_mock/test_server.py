@@ -13,6 +13,7 @@ import uuid
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import serial
 
@@ -189,12 +190,18 @@ class Client:
 @pytest.fixture
 def emulator(tmp_path: Path):
     truth = tmp_path / "truth.json"
-    with emulate("--seed", "5", "--truth", str(truth)) as info:
+    with emulate("--seed", "5", "--truth", str(truth), "--realtime") as info:
         yield info, truth
 
 
 def test_pyserial_client_in_another_process(emulator) -> None:
-    info, truth = emulator
+    """Both sides real-time (the emulator ``--realtime``, this client SCHED_FIFO): at load 18
+    without, no heartbeat said OPERATIONAL within the client's 0.6 s."""
+    with fifo_while():
+        _pyserial_client(*emulator)
+
+
+def _pyserial_client(info: dict, truth: Path) -> None:
     assert info["boards"] == 6 and info["axes"] == 4 and info["seed"] == 5
     assert len(set(info["serials"])) == 6
     link = parse_link(info["link"])
@@ -265,8 +272,8 @@ def test_python_can_virtual_classic_answers() -> None:
     channel = f"fo-{uuid.uuid4().hex[:8]}"
     client = _can_bus(channel)
     config = ModuleConfig(boards=2, link=LinkKind.CLASSIC, sync_hz=200.0)
-    try:
-        with EmulatorThread(config, CanLink("virtual", channel)) as emu:
+    try:  # SCHED_FIFO (the emulator thread inherits it): the host here feeds a watchdog
+        with fifo_while(), EmulatorThread(config, CanLink("virtual", channel)) as emu:
             assert emu.url.startswith("can://virtual/")
             got = _can_messages(client, 0.3)
             assert any(isinstance(m, Sync) for m in got)
@@ -277,12 +284,15 @@ def test_python_can_virtual_classic_answers() -> None:
                 client.send(can.Message(arbitration_id=r.can_id, data=r.data,
                                         is_extended_id=False))
             setpoints = codec.encode(CommandSetpoints(node=1, setpoints=(0.3,) * 4))
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end:
+            # until the board drives them (a fixed 0.3 s once ended with 0 A at load 15:
+            # the emulator thread had not run); every 5 ms, inside the 50 ms watchdog
+            end = time.monotonic() + 10.0
+            currents: list[float] = []
+            while time.monotonic() < end and currents != pytest.approx([0.3] * 4):
                 client.send(can.Message(arbitration_id=setpoints.can_id,
                                         data=setpoints.data, is_extended_id=False))
                 time.sleep(0.005)
-            currents = emu.call(lambda m: m.boards[0].currents_out().tolist())
+                currents = emu.call(lambda m: m.boards[0].currents_out().tolist())
             states = emu.call(lambda m: [b.state for b in m.boards])
         assert currents == pytest.approx([0.3] * 4)
         assert states[0] is BoardState.OPERATIONAL
@@ -310,21 +320,35 @@ def test_python_can_virtual_fd_sends_fd_frames() -> None:
 
 
 async def test_in_process_link_real_time() -> None:
+    """SYNCs at 1 kHz of module time, never ahead of the wall clock; an NMT is taken.
+
+    Bounded waits, no rate against the wall clock: a loaded machine gives this process a
+    share of a CPU (at load 13 it read 18 SYNCs in 0.2 s, once 84 in 20 s: each ``recv``
+    waits a loop turn that also runs the driver's catch-up). bench/emulator.py measures
+    the rate."""
     module = MotorModule(ModuleConfig(boards=1))
     link = InProcessLink(module)
+    begin = time.monotonic()
     await link.start()
     try:
         got: list[tuple[float, Message]] = []
-        end = time.monotonic() + 0.2
-        while time.monotonic() < end:
+        syncs: list[float] = []
+        deadline = begin + 30.0
+        while len(syncs) < 50 and time.monotonic() < deadline:
             item = await link.recv(0.1)
             if item is not None:
                 got.append((item[0], codec.decode(item[1])))
-        syncs = [t for t, m in got if isinstance(m, Sync)]
-        assert len(syncs) > 50  # generous: 1 kHz for 0.2 s
+                if isinstance(got[-1][1], Sync):
+                    syncs.append(item[0])
+        assert len(syncs) == 50, len(syncs)
+        assert syncs[-1] <= time.monotonic() - begin  # real time: never ahead of the clock
+        assert np.allclose(np.diff(syncs), 0.001)  # none skipped, none doubled
         assert any(isinstance(m, BootUp) for _, m in got)
         link.send(codec.encode(Nmt(node=0, command=NmtCommand.START, target=0)))
-        await asyncio.sleep(0.02)
+        deadline = time.monotonic() + 10.0
+        while module.boards[0].state is not BoardState.OPERATIONAL and \
+                time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
         assert module.boards[0].state is BoardState.OPERATIONAL
     finally:
         link.close()
