@@ -146,9 +146,8 @@ def motor_counts_to_rad(
     motor_counts: NDArray[np.integer] | FloatArray, cal: AxisCalibration
 ) -> FloatArray:
     """Motor encoder counts (unwrapped) -> joint-referred motor angle (rad)."""
-    return (np.asarray(motor_counts, dtype=np.float64) - cal.motor_zero_counts) / (
-        cal.motor_counts_per_rad
-    )
+    # integer counts: the subtraction converts them to float64 itself (no extra pass)
+    return (np.asarray(motor_counts) - cal.motor_zero_counts) / cal.motor_counts_per_rad
 
 
 class SampleGate:
@@ -168,11 +167,18 @@ class SampleGate:
         self.faulted = np.zeros(n_axes, dtype=bool)
         self._any_run = False
         self._all_sampled = False
+        self._none = np.zeros(n_axes, dtype=bool)
+        self._none.flags.writeable = False
+        self.all_valid = False
+        """The last :meth:`update` had every sample valid (its ``frozen`` was all False)."""
 
     def update(self, angle_rad: FloatArray, valid: BoolArray) -> tuple[FloatArray, BoolArray]:
-        """Return ``(angle, frozen)``: the angle to use, and which axes are frozen this cycle."""
+        """Return ``(angle, frozen)``: the angle to use, and which axes are frozen this cycle
+        (a read-only array)."""
         valid = np.asarray(valid, dtype=bool)
-        if valid.all():  # the common case: a handful of numpy calls fewer
+        # the common case: a handful of numpy calls fewer (count_nonzero ~0.5 us, all() ~2.5)
+        self.all_valid = np.count_nonzero(valid) == valid.size
+        if self.all_valid:
             self.held = np.array(angle_rad, dtype=np.float64)
             if self._any_run:
                 self.invalid_run[:] = 0
@@ -180,7 +186,7 @@ class SampleGate:
             if not self._all_sampled:
                 self.has_sample[:] = True
                 self._all_sampled = True
-            return self.held, ~valid
+            return self.held, self._none
         # a new array each cycle (never mutated): what we return stays what it was
         self.held = np.where(valid, angle_rad, self.held)
         self.has_sample |= valid

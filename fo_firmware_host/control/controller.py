@@ -327,7 +327,7 @@ class AxisController:
         if self._backlash_on:
             bl = self.backlash.update(self._core + ff, q, qm, setpoint_vel, dt)
         sup = self.supervisor
-        held = frozen | faulted
+        held = faulted if self.gate.all_valid else frozen | faulted
         u = self.pid.update(
             setpoint_rad,
             q_loop,
@@ -345,8 +345,8 @@ class AxisController:
             u = np.where(faulted, 0.0, u)
         u = sup.apply(u, dt)
         self._core = u - bl - ff
-        if qm is not None and cfg.stuck is not None:
-            stuck = self.stuck.update(qm, u, setpoint_rad - q, dt, ~held)
+        if qm is not None and cfg.stuck is not None and self.stuck.due(dt):
+            stuck = self.stuck.judge(qm, u, setpoint_rad - q, ~held)
         # np.count_nonzero: ~0.5 us on 24 booleans, ndarray.any() ~2.5 us (x4 per cycle)
         if (np.count_nonzero(frozen) or any_faulted or np.count_nonzero(sup.saturated)
                 or np.count_nonzero(stuck)):

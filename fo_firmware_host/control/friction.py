@@ -38,8 +38,10 @@ class FrictionFeedforward:
         self.v_smooth = v_smooth
         self.scale = scale
         self._unit = np.isscalar(scale) and scale == 1.0  # 1.0 * x is x: skip the product
-        self._c_sum = cal.coulomb_pos_n + cal.coulomb_neg_n
-        self._c_diff = cal.coulomb_pos_n - cal.coulomb_neg_n
+        # halves of the Coulomb sum and difference: 0.5 * (a + s b) == 0.5 a + s (0.5 b) bit
+        # for bit (scaling by a power of two is exact), one numpy call fewer per cycle
+        self._c_mean = 0.5 * (cal.coulomb_pos_n + cal.coulomb_neg_n)
+        self._c_half_diff = 0.5 * (cal.coulomb_pos_n - cal.coulomb_neg_n)
         self._b_pos = cal.viscous_pos_n_s_per_rad
         self._b_neg = cal.viscous_neg_n_s_per_rad
 
@@ -47,7 +49,7 @@ class FrictionFeedforward:
         """Feed-forward (N) cancelling the friction expected at ``velocity`` (rad/s)."""
         v = np.asarray(velocity, dtype=np.float64)
         s = smooth_sign(v, self.v_smooth)
-        fc = 0.5 * (self._c_sum + s * self._c_diff)
+        fc = self._c_mean + s * self._c_half_diff
         b = np.where(v > 0.0, self._b_pos, self._b_neg)
         u = fc * s + b * v
         return u if self._unit else self.scale * u

@@ -443,7 +443,7 @@ class ControlLoop:
         if self._cycle:
             self._decode(result)
         arrays = self.arrays
-        n_stale = sum(1 for s in arrays.stale if s)
+        n_stale = len(arrays.stale) - arrays.stale.count(0)
         if n_stale or result.rebooted or result.offline or result.faults:
             self.stats.stale += n_stale
             self._board_check(result)

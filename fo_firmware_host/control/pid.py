@@ -112,8 +112,7 @@ class PID:
     def __init__(self, gains: PIDGains, n_axes: int = 24) -> None:
         self.n = n_axes
         self.gains = gains.broadcast(n_axes)
-        self._full_rate_dt_min = float(np.min(self.gains.full_rate_dt))
-        self._i_zone_on = bool(np.isfinite(self.gains.i_zone).any())
+        self._cache_flags()
         self.integral = np.zeros(n_axes)
         self.vel_f = np.zeros(n_axes)
         self.y_prev = np.zeros(n_axes)
@@ -142,8 +141,14 @@ class PID:
         self.integral = np.where(self.started, self.integral + before - after, self.integral)
         self.gains = new
         self._dt = -1.0  # the cached factors depend on tf, tt, ki
-        self._full_rate_dt_min = float(np.min(new.full_rate_dt))
-        self._i_zone_on = bool(np.isfinite(new.i_zone).any())
+        self._cache_flags()
+
+    def _cache_flags(self) -> None:
+        """What the gains let :meth:`update` skip (the same bits: ``1.0 * x`` is ``x``)."""
+        g = self.gains
+        self._full_rate_dt_min = float(np.min(g.full_rate_dt))
+        self._i_zone_on = bool(np.isfinite(g.i_zone).any())
+        self._unit_weight = bool(np.all(g.vel_weight == 1.0))
 
     def set_enabled(self, enabled: BoolArray, manual: FloatArray | float = 0.0) -> None:
         """Enable/disable axes; disabled axes output ``manual`` and track it bumplessly."""
@@ -210,7 +215,7 @@ class PID:
         if dt > self._full_rate_dt_min:
             f = np.minimum(1.0, g.full_rate_dt / dt)
             kp, kd, ki_dt = kp * (1.0 + 2.0 * f) / 3.0, kd * f, (g.ki * f) * dt
-        pd = kp * e + kd * (g.vel_weight * rdot - vel_f)
+        pd = kp * e + kd * ((rdot if self._unit_weight else g.vel_weight * rdot) - vel_f)
         if feedforward is not None:
             pd = pd + feedforward
         u_star = pd + self.integral

@@ -60,7 +60,9 @@ class TensionSupervisor:
 
     def __init__(self, cal: AxisCalibration, max_saturated_s: float = 0.25) -> None:
         self.limit = differential_limit(cal)
+        self._neg_limit = -self.limit
         self._on_bound = self.limit * (1.0 - 1e-9)
+        self._timing = False  # some saturation timer is running (not all 0)
         self.max_saturated_s = max_saturated_s
         self.saturated_s = np.zeros_like(self.limit)
         self.saturated = np.zeros(self.limit.shape, dtype=bool)
@@ -78,11 +80,17 @@ class TensionSupervisor:
 
     def apply(self, command_n: FloatArray, dt: float) -> FloatArray:
         """Clip ``command_n`` to the envelope and update the saturation timers."""
-        clipped = np.minimum(np.maximum(command_n, -self.limit), self.limit)
+        clipped = np.minimum(np.maximum(command_n, self._neg_limit), self.limit)
         # a command on the bound counts as saturated (the PID clips before us)
-        self.saturated = np.abs(clipped) >= self._on_bound
-        self.saturated_s = np.where(self.saturated, self.saturated_s + dt, 0.0)
-        self.saturated_long = self.saturated_s > self.max_saturated_s
+        self.saturated = saturated = np.abs(clipped) >= self._on_bound
+        if np.count_nonzero(saturated):
+            self.saturated_s = np.where(saturated, self.saturated_s + dt, 0.0)
+            self.saturated_long = self.saturated_s > self.max_saturated_s
+            self._timing = True
+        elif self._timing:  # every timer back to 0 (none runs while nothing saturates)
+            self.saturated_s = np.zeros_like(self.limit)
+            self.saturated_long = saturated
+            self._timing = False
         return clipped
 
 
@@ -122,16 +130,19 @@ class StuckDetector:
         self._skipped = 0
         self._dt = 0.0
 
-    def update(self, motor_rad: FloatArray, command_n: FloatArray, error_rad: FloatArray,
-               dt: float, watch: BoolArray) -> BoolArray:
-        """One sample: joint-referred motor angle, the command applied, setpoint - joint
-        angle, the true interval; ``watch`` marks the axes to judge (driven, not faulted).
-        Returns the latched mask."""
-        cfg = self.config
+    def due(self, dt: float) -> bool:
+        """One sample's true interval: True when this sample is to be judged (every
+        ``every``-th: the caller then calls :meth:`judge`, with the intervals summed)."""
         self._dt += dt
         self._skipped += 1
-        if self._skipped < cfg.every:
-            return self.stuck
+        return self._skipped >= self.config.every
+
+    def judge(self, motor_rad: FloatArray, command_n: FloatArray, error_rad: FloatArray,
+              watch: BoolArray) -> BoolArray:
+        """The sample :meth:`due` picked: joint-referred motor angle, the command applied,
+        setpoint - joint angle; ``watch`` marks the axes to judge (driven, not faulted).
+        Returns the latched mask."""
+        cfg = self.config
         dt, self._dt, self._skipped = self._dt, 0.0, 0
         if self._motor_ref is None:
             self._motor_ref = motor_rad.copy()
@@ -141,7 +152,7 @@ class StuckDetector:
         a = 1.0 - np.exp(-dt / cfg.command_tau_s)
         command_n = self._command_f = self._command_f + a * (command_n - self._command_f)
         moved = (np.abs(motor_rad - self._motor_ref) > cfg.motion_rad) | ~watch
-        if moved.any():
+        if np.count_nonzero(moved):
             self._motor_ref = np.where(moved, motor_rad, self._motor_ref)
         self._lo = np.where(moved, command_n, np.minimum(self._lo, command_n))
         self._hi = np.where(moved, command_n, np.maximum(self._hi, command_n))
