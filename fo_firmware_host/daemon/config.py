@@ -16,7 +16,7 @@ naming the file and the key::
     [module]      boards = 6, axes_per_board = 4, first_node = 1
     [limits]      joint_rad = 0.436, velocity_rad_s = 2.0,
                   acceleration_rad_s2 = 20.0, tension_max_n = 10.0, stream_hz = 100.0
-    [control]     rate_hz = the link's (1000; 333.3 on classic CAN), late_fault_cycles = 10,
+    [control]     rate_hz = the link's (1000; 333.3 on classic CAN), late_fault_cycles = 25,
                   silent_board_cycles = 20 (below the 50 ms watchdog: 15 at 333.3 Hz),
                   degraded = "stop" | "allow"   (a failed joint encoder: fault, or run
                   the axis on its motor encoder: docs/technician.md)
@@ -118,9 +118,11 @@ class ControlSettings:
     rate_hz: float = 1000.0
     """SYNC rate the module is asked for (the loop is paced by it); default the link's own
     (:func:`link_rate_hz`)."""
-    late_fault_cycles: int = 10
+    late_fault_cycles: int = 25
     """Consecutive late cycles at a lowered rate that fault (at full rate the loop's pacing
-    halves the rate first: docs/control.md, "Pacing")."""
+    halves the rate first: docs/control.md, "Pacing"): 25 at half of 1 kHz span the boards'
+    50 ms watchdog. (10 faulted a real-time render at half rate, load 1.7, while the
+    pacing's own rule, 50 late of 100, had not.)"""
     silent_board_cycles: int = 20
     """Consecutive cycles without a board's feedback that fault (below its 50 ms watchdog;
     default :func:`silent_cycles` of the rate)."""
@@ -509,7 +511,8 @@ def parse_config(data: dict[str, Any], path: object = "<config>",
         rate = sec.number("rate_hz", control.rate_hz, 10.0, 2000.0)
         control = ControlSettings(
             rate,
-            sec.number("late_fault_cycles", 10, 1, 10_000, integer=True),
+            sec.number("late_fault_cycles", ControlSettings.late_fault_cycles, 1, 10_000,
+                       integer=True),
             sec.number("silent_board_cycles", silent_cycles(rate), 1, 10_000, integer=True),
             sec.string("degraded", "stop"),
             given,
