@@ -59,6 +59,7 @@ from fo_firmware_host.module.values import (
 )
 from protocol import codec
 from protocol.errors import LocalProtocolError
+from protocol.ids import Record
 from protocol.link_url import LinkSpec
 from protocol.schema import (
     BOARD_AXIS,
@@ -276,27 +277,32 @@ class ModuleSession:
             # the view moves when the board's heartbeat confirms the new state, not before
             if until is None:
                 return
-            deadline = self.link.now() + timeout
             views = [self.boards[n] for n in targets]
 
             def confirmed() -> bool:
                 return all(until(v) for v in views)
 
             retries = 0 if command is NmtCommand.RESET else 3  # a lost NMT is sent again
-            ok = False
-            for attempt in range(retries + 1):
-                step = deadline if attempt == retries else \
-                    self.link.now() + timeout / (retries + 1)
-                ok = await self._pump_feeding(confirmed, step, feed)
-                if ok:
-                    break
-                if attempt < retries:
-                    await self.link.send(records)
-            if not ok:
+            if not await self._await_resending(records, confirmed, timeout, retries, feed):
                 bad = next(v for v in views if not until(v))
                 state = bad.state.name if bad.state is not None else "unknown"
                 raise BoardTimeout(bad.node, f"{command.name} not confirmed within"
                                    f" {timeout * 1000:.0f} ms (state {state})")
+
+    async def _await_resending(self, records: list[Record], done: Callable[[], bool],
+                               timeout: float, retries: int,
+                               feed: list[BoardCommand] | None = None) -> bool:
+        """Wait up to ``timeout`` for ``done``; ``records`` (sent already) go out again
+        after each of the ``retries + 1`` equal shares that ends without it (a lost
+        frame). ``feed``: as for :meth:`_pump_feeding`."""
+        deadline = self.link.now() + timeout
+        for attempt in range(retries + 1):
+            step = deadline if attempt == retries else self.link.now() + timeout / (retries + 1)
+            if await self._pump_feeding(done, step, feed or []):
+                return True
+            if attempt < retries:
+                await self.link.send(records)
+        return False
 
     async def _pump_feeding(self, done: Callable[[], bool], deadline: float,
                             feed: list[BoardCommand]) -> bool:
@@ -447,19 +453,10 @@ class ModuleSession:
                 return reply is not None
 
             try:
-                # a lost request or reply is sent again (reads and writes are idempotent):
-                # the timeout is the whole wait, split over the attempts as for NMT
+                # a lost request or reply is sent again (reads and writes are idempotent)
                 frame = [codec.encode(message)]
-                deadline = self.link.now() + timeout
-                ok = False
-                for attempt in range(_PARAM_RETRIES + 1):
-                    await self.link.send(frame)
-                    step = deadline if attempt == _PARAM_RETRIES else \
-                        self.link.now() + timeout / (_PARAM_RETRIES + 1)
-                    ok = await self._pump_until(answered, step)
-                    if ok:
-                        break
-                if not ok:
+                await self.link.send(frame)
+                if not await self._await_resending(frame, answered, timeout, _PARAM_RETRIES):
                     self.link.stats.timeouts += 1
                     axis = message.axis if message.axis != BOARD_AXIS else None
                     raise BoardTimeout(node, f"no reply to {what} within {timeout * 1000:.0f} ms",
