@@ -168,6 +168,7 @@ class MotorModule:
         self._sync_period = 1.0 / cfg.sync_hz if cfg.sync_hz > 0 else 0.0
         self._sync_k = 1
         self._next_sync = self._sync_period if self._sync_period else _NEVER
+        self._host_paced = cfg.link is LinkKind.SERIAL and self._sync_period > 0
         self._by_node = {board.node: board for board in self.boards}
         self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
@@ -275,7 +276,7 @@ class MotorModule:
     def host_paced(self) -> bool:
         """True on the serial link with the bridge as the clock: only frames reaching the
         host need a real-time server to be on time (see ``next_host_wakeup``)."""
-        return self.config.link is LinkKind.SERIAL and self._sync_period > 0
+        return self._host_paced
 
     def next_host_wakeup(self) -> float:
         """``next_wakeup`` for a real-time server that only must be on time for the host.

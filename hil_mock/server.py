@@ -307,6 +307,8 @@ class DriverStats:
     frames_out: int = 0
     frames_in: int = 0
     max_lateness_s: float = 0.0  # how late advance ran after the event it woke for
+    stalls: int = 0  # wake-ups over ``RealTimeDriver.STALL_S`` late: the clock base moved on
+    stalled_s: float = 0.0  # the time those stalls took out of the module's clock
     sync_late: list[int] = field(default_factory=lambda: [0] * DriverStats.SYNC_LATE_BUCKETS)
     sync_late_max_s: float = 0.0
 
@@ -346,21 +348,24 @@ class RealTimeDriver:
     ``batch_s`` after it: its copy and the boards' answers then go out together
     at a fixed offset, and frames to the boards wait for that wake-up
     (``MotorModule.next_host_wakeup``).
-    ``hold`` (serial over a pty, under a real-time policy) makes that offset exact:
-    the driver wakes at the SYNC itself, advances the module ``batch_s`` ahead of the
-    clock (frames from the host in that window count from then on; none are due
-    there, the host answers a SYNC after it sees it), then sleeps to that instant
+    ``hold`` (serial over a pty, under a real-time policy) makes that offset exact
+    and the SYNC's wake-up the only one: the driver wakes ``READ_LEAD_S`` before the
+    SYNC, first takes what the host sent since the last wake-up (``pull``, set by the
+    edge, which then does not watch the pty: :meth:`receive` counts those frames from
+    the module's clock, the last SYNC's write instant, so a command read then is in time
+    for this SYNC), advances the module ``batch_s`` past the SYNC, sleeps to that instant
     (:class:`Sleeper`) and hands the frames over. The write so no longer depends on
     how late the wake-up ran or how long the advance took, as long as both fit in
-    ``batch_s``; to keep that advance short, the host's frames are taken by the
-    boards when they are read (:meth:`_settle`), not at the SYNC. It costs a second
-    wake-up per SYNC: prompt under SCHED_FIFO, but under a loaded fair scheduler each
-    one can be late by milliseconds, so the tool asks for it only when the real-time
+    ``READ_LEAD_S + batch_s``. Prompt under SCHED_FIFO; under a loaded fair scheduler the sleep
+    can overrun by milliseconds, so the tool asks for it only when the real-time
     policy was granted.
     ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
     even when no SYNC is due (``sync_hz = 0``: the host is the clock). A wake-up
-    that finds the module behind by more than ``MAX_CATCH_UP_S`` catches up that
-    much and wakes again at once, so other callbacks interleave.
+    more than ``STALL_S`` late means this process was stalled (stopped, paging,
+    starved): :meth:`now` moves the clock base on by the lateness instead of
+    replaying the stalled time (a real module's time goes on and the host's frames
+    meanwhile reach it as they come, so its boards never see the host silent for
+    the emulator's stall; counted in ``stats.stalls``).
     ``idle`` (e.g. ``fo_firmware_host.realtime.GcGuard.idle``, passed in by the
     tool: this package imports only ``protocol``) runs after a wake-up that
     leaves at least ``IDLE_SLACK_S`` before the next one, at most every
@@ -369,8 +374,13 @@ class RealTimeDriver:
 
     IDLE_SLACK_S = 0.0002
     IDLE_EVERY_S = 0.005
-    #: most simulated time one wake-up advances (the rest on the next, at once).
-    MAX_CATCH_UP_S = 0.02
+    #: a wake-up this much later than its instant: a stall of this process, not replayed
+    #: (under the boards' 50 ms watchdog: a shorter lateness is caught up, frames late).
+    STALL_S = 0.02
+    #: held: how long before a SYNC its wake-up reads the host's bytes, so that reading them,
+    #: the boards taking them and the SYNC's own advance fit before the write ``batch_s``
+    #: after it (at load 10: write lateness p99 90 us at 0, 30..50 us at 100 us)
+    READ_LEAD_S = 0.0001
 
     def __init__(self, module: MotorModule, send: Callable[[Frames], None], *,
                  clock: str = "timerfd", max_idle_s: float = 0.005,
@@ -389,17 +399,37 @@ class RealTimeDriver:
         self._timer: TimerFd | None = None
         self._handle: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._target = 0.0
+        self._target = float("inf")  # the pending wake-up's simulated time (none yet)
         self._armed: float | None = None  # the deadline the timer is set for, while pending
         self._idle = idle
         self._idle_at = 0.0
         self._sleeper = Sleeper() if hold else None
         self._sync_due: float | None = None  # the wake-up pending is a SYNC's: due then
-        self._frame_times: dict[int, float] = {}  # to the boards, by data length (_settle)
+        #: held on a host-paced link: the edge's read of the host's bytes, run at each
+        #: wake-up (it calls :meth:`receive`) instead of a wake-up of its own
+        self.pull: Callable[[], None] | None = None
+        self._paced = module.host_paced  # fixed for a module's life (its link and SYNC rate)
+        self._held = hold and self._paced
+        # held: the SYNC's wake-up comes READ_LEAD_S before it (less when the period is short)
+        period = 1.0 / module.config.sync_hz if self._paced else 0.0
+        self._lead = max(0.0, min(self.READ_LEAD_S, period - batch_s)) if self._held else 0.0
+
+    @property
+    def reads_at_wakeup(self) -> bool:
+        """Whether the edge should leave the host's bytes to ``pull`` (held, host-paced)."""
+        return self._held
 
     def now(self) -> float:
-        """Simulated time that corresponds to now."""
-        return time.monotonic() - self.t0
+        """Simulated time that corresponds to now; after a stall (a wake-up more than
+        ``STALL_S`` late) the clock base first moves on by the lateness."""
+        t = time.monotonic() - self.t0
+        late = t - self._target
+        if late > self.STALL_S:
+            self.t0 += late
+            self.stats.stalls += 1
+            self.stats.stalled_s += late
+            t -= late
+        return t
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         """Start waking on ``loop``."""
@@ -427,45 +457,20 @@ class RealTimeDriver:
 
         When ``module.host_paced`` they are only queued (at now, the module's clock may be
         behind): a frame to the boards is no reason to wake (``next_host_wakeup``), so the
-        next wake-up handles them in time order, without a re-arm per read; held, the
-        boards take them at once (:meth:`_settle`).
+        next wake-up handles them in time order, without a re-arm per read. Read by
+        ``pull`` (held) they count from the module's clock, the last SYNC's write instant:
+        they came after it and before this wake-up (see docs/emulator.md "Time modes").
         """
         now = self.now()
         module = self.module
-        paced = module.host_paced
+        paced = self._paced
         if not paced:
             self._pump(now)
         records = list(records)
-        module.receive_many(records, now)
+        module.receive_many(records, module.t if self.pull is not None else now)
         self.stats.frames_in += len(records)
         if not paced:
             self._arm()
-        elif self._sleeper is not None:
-            self._settle(now, records)
-
-    def _settle(self, now: float, records: list[Record]) -> None:
-        """Held: advance to when the host's frames have crossed the link, so the boards
-        take them now and the next SYNC's wake-up has less to do before its instant.
-
-        That end is counted from now or the module's clock, whichever is later, so it is
-        never past the true one (the link may still be busy before them): a frame the host
-        sends meanwhile is counted from there, which is when the link would start it anyway.
-        Never up to the next SYNC; frames that reach the host meanwhile go out at once
-        (early by at most that transfer time)."""
-        module = self.module
-        times = self._frame_times
-        end = now if now > module.t else module.t
-        for record in records:
-            duration = times.get(len(record.data))
-            if duration is None:
-                duration = times[len(record.data)] = module.bus.timing.frame_time(record)
-            end += duration
-        if end >= module.next_sync:
-            return
-        out = module.advance(end)
-        if out:
-            self.stats.frames_out += len(out)
-            self._send(out)
 
     def pump(self) -> None:
         """Advance to now, send what reached the host, re-arm."""
@@ -475,13 +480,10 @@ class RealTimeDriver:
     def _pump(self, now: float, due: float | None = None, hold: bool = False) -> None:
         """Advance to ``now`` (simulated) and send; ``due``: the instant a SYNC's frames
         are due at (counted in the stats), slept to first when ``hold``."""
-        # an overloaded machine: catch up in slices, so the loop's other callbacks (the
-        # host's bytes, the control socket) still run between them
-        until = min(now, self.module.t + self.MAX_CATCH_UP_S)
-        out = self.module.advance(until)
+        out = self.module.advance(now)
         if not out:
             return
-        if due is not None and until >= due:
+        if due is not None and now >= due:
             if hold and self._sleeper is not None:
                 self._sleeper.until(self.t0 + due)
             self.stats.add_sync_late(self.now() - due)
@@ -494,6 +496,8 @@ class RealTimeDriver:
         self._handle = None
         self._armed = None  # a one-shot timer: fired, so disarmed
         self.stats.wakeups += 1
+        if self.pull is not None:
+            self.pull()
         now = self.now()
         late = now - self._target
         if late > self.stats.max_lateness_s:
@@ -513,15 +517,17 @@ class RealTimeDriver:
 
     def _arm(self) -> None:
         module = self.module
-        batched = max(module.next_host_wakeup(), self._last_wake + self.batch_s)
+        batched = module.next_host_wakeup()
+        if batched < self._last_wake + self.batch_s:
+            batched = self._last_wake + self.batch_s
         sync_t = module.next_sync
-        held = self._sleeper is not None and module.host_paced
-        if module.host_paced and not held:
+        if self._paced and not self._held:
             sync_t += self.batch_s
-        target = min(batched, sync_t, module.t + self.max_idle_s)
+        wake_sync = sync_t - self._lead
+        target = min(batched, wake_sync, module.t + self.max_idle_s)
         self._sync_due = None
-        if module.host_paced and target == sync_t:
-            self._sync_due = sync_t + self.batch_s if held else sync_t
+        if self._paced and target == wake_sync:
+            self._sync_due = sync_t + self.batch_s if self._held else sync_t
         self._target = target
         deadline = self.t0 + target
         if deadline == self._armed:  # still pending for the same instant (host bytes came)
@@ -576,13 +582,17 @@ class SerialEdge:
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
-        loop.add_reader(self.fd, self._on_readable)
+        if self.driver.reads_at_wakeup:  # read in the SYNC's wake-up, not a wake-up of its own
+            self.driver.pull = self._on_readable
+        else:
+            loop.add_reader(self.fd, self._on_readable)
         self.driver.start(loop)
 
     def stop(self) -> None:
         self.driver.stop()
         if self._loop is not None:
-            self._loop.remove_reader(self.fd)
+            if self.driver.pull is None:
+                self._loop.remove_reader(self.fd)
             if self._writer:
                 self._loop.remove_writer(self.fd)
             self._writer = False

@@ -17,7 +17,8 @@ on; without ``--json`` a second line says what ``--realtime`` got (``real-time
 set-up: granted: scheduler fifo:20, ...``). Under a granted real-time policy
 each SYNC's frames are written at a fixed instant after it
 (``hil_mock.server.RealTimeDriver``, ``hold``); ``--stats`` reports how late they
-went out (``sync_write_late``). Heavy imports happen inside the command so that
+went out (``sync_write_late``) and the stalls of its own process that moved its
+clock on (``stalls``, ``stalled_ms``). Heavy imports happen inside the command so that
 every other `fo` command stays quick to start.
 """
 
@@ -113,7 +114,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.stats:
         figures = {"syncs": module.stats.syncs, "bus_load": module.bus_load(),
                    "faults": dict(injector.counts) if injector else {},
-                   "sync_write_late": driver.sync_lateness(), "sync_hold": hold}
+                   "sync_write_late": driver.sync_lateness(), "sync_hold": hold,
+                   "stalls": driver.stalls, "stalled_ms": driver.stalled_s * 1e3}
         print(strict_json.dumps({"stats": figures}), file=sys.stderr, flush=True)
     return 0
 

@@ -99,7 +99,7 @@ def test_sync_lateness_percentiles_from_the_buckets() -> None:
 
 @pytest.mark.parametrize("hold", [True, False])
 async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None:
-    """Held: the driver wakes at the SYNC, advances the module exactly ``batch_s`` past it
+    """Held: the driver wakes before the SYNC, advances the module exactly ``batch_s`` past it
     and writes then, never before; not held: it advances to whenever it woke."""
     module = MotorModule(ModuleConfig(boards=2))
     period = 1.0 / module.config.sync_hz
@@ -127,28 +127,78 @@ async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None
     assert late is not None and late["n"] >= len(with_sync) - 1
 
 
-@pytest.mark.parametrize("hold", [True, False])
-async def test_held_driver_hands_the_hosts_frames_to_the_boards_at_once(hold: bool) -> None:
-    """Held, a frame from the host reaches its board when it has crossed the link, not at the
-    next SYNC's wake-up (whose advance must fit before its instant); not held it waits."""
+async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() -> None:
+    """Held, the host's bytes are read at the driver's wake-up (``pull``, no wake-up of
+    their own) and count from the module's clock, the last SYNC's write instant: a command
+    read at a SYNC's wake-up was taken before that SYNC and its physics tick (at 1 kHz a
+    command anywhere between two ticks moves the plant alike)."""
     module = MotorModule(ModuleConfig(boards=2))
-    driver = RealTimeDriver(module, lambda frames: None, hold=hold)
-    start = codec.encode(Nmt(node=0, command=NmtCommand.START, target=1))  # board 1 only
+    driver = RealTimeDriver(module, lambda frames: None, hold=True)
+    inbox: list[list[Record]] = []
+    driver.pull = lambda: driver.receive(inbox.pop()) if inbox else None
+    assert driver.reads_at_wakeup
+    checked = 0
     with fifo_while(20):
         driver.start(asyncio.get_running_loop())
         try:
-            await asyncio.sleep(0.05)  # booted: pre-operational
-            assert module.boards[0].state is BoardState.PRE_OPERATIONAL
-            for _ in range(200):  # a moment well clear of the next SYNC
-                if module.next_sync - max(driver.now(), module.t) > 0.0003:
-                    break
-                await asyncio.sleep(0.0001)
-            driver.receive([start])
-            state = module.boards[0].state
+            deadline = time.monotonic() + 20.0
+            while checked < 20 and time.monotonic() < deadline:
+                await asyncio.sleep(0.003)
+                if module.boards[0].state is BoardState.PRE_OPERATIONAL and not inbox:
+                    inbox.append([codec.encode(Nmt(node=0, command=NmtCommand.START, target=0))])
+                if module.boards[0].state is not BoardState.OPERATIONAL or inbox:
+                    continue
+                seq = checked + 1
+                inbox.append([codec.encode(Command(node=1, seq=seq, modes=(AxisMode.CURRENT,) * 4,
+                                                   setpoints=(0.05 * seq,) * 4))])
+                before = module.next_sync  # no wake-up has run since: it reads the command
+                while inbox and time.monotonic() < deadline:
+                    await asyncio.sleep(0.0002)
+                # taken before the SYNC (and the physics tick at it) whose wake-up read it,
+                # and driven once that wake-up is over
+                assert module.boards[0]._last_command_at < before <= module.t
+                assert module.boards[0].drive.tolist() == pytest.approx([0.05 * seq] * 4)
+                checked += 1
         finally:
             driver.stop()
-    assert (state is BoardState.OPERATIONAL) is hold
-    assert module.boards[1].state is BoardState.PRE_OPERATIONAL
+    assert checked == 20
+
+
+async def test_a_stall_of_the_process_moves_the_clock_on_instead_of_replaying_it() -> None:
+    """A real module's time goes on while the emulator's process is stopped, and the host's
+    commands reach it meanwhile: an 80 ms stall of this process (the host's loop and the
+    module's alike) is not replayed, so the boards' 50 ms watchdog does not trip (it did
+    before: the stalled time was advanced with the host's commands all after it)."""
+    module = MotorModule(ModuleConfig(boards=1))
+    link = InProcessLink(module)
+    begin = time.monotonic()
+    await link.start()
+    seq = 0
+    stalled_at = None
+    try:
+        deadline = begin + 30.0
+        while time.monotonic() < deadline and (stalled_at is None or module.t < stalled_at + 0.1):
+            item = await link.recv(0.1)
+            if item is None or item[1].can_id != Sync.FUNCTION << 7:
+                continue
+            if module.boards[0].state is BoardState.PRE_OPERATIONAL:
+                link.send(codec.encode(Nmt(node=0, command=NmtCommand.START, target=0)))
+            link.send(codec.encode(Command(node=1, seq=seq, modes=(AxisMode.CURRENT,) * 4,
+                                           setpoints=(0.0,) * 4)))
+            seq = (seq + 1) & 0xFF
+            if stalled_at is None and module.boards[0].state is BoardState.OPERATIONAL and \
+                    module.t > 0.1:
+                stalled_at = module.t
+                time.sleep(0.08)  # the whole process stops (as SIGSTOP would)
+        wall = time.monotonic() - begin
+    finally:
+        link.close()
+    assert stalled_at is not None
+    assert module.boards[0].fault_word == 0, module.boards[0].fault_word
+    assert module.boards[0].state is BoardState.OPERATIONAL
+    stats = link.driver.stats
+    assert stats.stalls >= 1 and stats.stalled_s >= 0.06
+    assert module.t <= wall - 0.06  # the module's clock moved on: the stall is not in it
 
 
 # ------------------------------------------------------------ pyserial in another process
