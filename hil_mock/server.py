@@ -477,15 +477,15 @@ class RealTimeDriver:
         self._pump(self.now())
         self._arm()
 
-    def _pump(self, now: float, due: float | None = None, hold: bool = False) -> None:
+    def _pump(self, now: float, due: float | None = None) -> None:
         """Advance to ``now`` (simulated) and send; ``due``: the instant a SYNC's frames
-        are due at (counted in the stats), slept to first when ``hold``."""
+        are due at (counted in the stats)."""
         out = self.module.advance(now)
-        if not out:
-            return
-        if due is not None and now >= due:
-            if hold and self._sleeper is not None:
-                self._sleeper.until(self.t0 + due)
+        if out:
+            self._hand_over(out, due if due is not None and now >= due else None)
+
+    def _hand_over(self, out: Frames, due: float | None) -> None:
+        if due is not None:
             self.stats.add_sync_late(self.now() - due)
         self.stats.frames_out += len(out)
         self._send(out)
@@ -505,11 +505,17 @@ class RealTimeDriver:
         due = self._sync_due
         if due is not None and self._sleeper is not None and due > now:
             self._last_wake = due
-            self._pump(due, due, hold=True)
+            out = self.module.advance(due)
+            # re-armed before the write, so the write is the last thing before this wake-up
+            # ends and the pty's kernel worker (below this process's priority) can run
+            self._arm()
+            if out:
+                self._sleeper.until(self.t0 + due)
+                self._hand_over(out, due)
         else:
             self._last_wake = now
             self._pump(now, due)
-        self._arm()
+            self._arm()
         if self._idle is not None and now >= self._idle_at and \
                 self._target - self.now() >= self.IDLE_SLACK_S:
             self._idle_at = now + self.IDLE_EVERY_S
