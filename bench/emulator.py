@@ -234,6 +234,8 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         "emulator_realtime": info.get("realtime"),
         "emulator_sync_write_late": stats.get("sync_write_late"),
         "emulator_sync_hold": stats.get("sync_hold"),
+        "emulator_stalls": stats.get("stalls"),
+        "emulator_stalled_ms": stats.get("stalled_ms"),
     }
 
 
@@ -289,6 +291,8 @@ def main() -> None:
         ("  emulator's share: SYNC write lateness p50/p99/max",
          _late_text(rt["emulator_sync_write_late"]), "-",
          "held to its instant" if rt["emulator_sync_hold"] else "written when advanced"),
+        ("  emulator's own stalls (over 20 ms: clock moved on)",
+         f"{rt['emulator_stalls']}, {rt['emulator_stalled_ms'] or 0:.0f} ms", "-", ""),
     ]
     if base is not None:
         rows += [
