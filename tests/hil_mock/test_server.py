@@ -6,6 +6,7 @@ import asyncio
 import json
 import os
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -472,3 +473,31 @@ def test_emulate_realtime_says_what_it_got_and_holds_the_sync_when_granted() -> 
     stats = json.loads(proc.stderr.strip().splitlines()[-1])["stats"]
     assert stats["sync_hold"] is ("scheduler fifo:20" in setup[0])
     assert stats["sync_write_late"]["n"] > 100
+
+
+def test_a_stopped_fo_emulate_counts_the_stall_and_does_not_replay_it() -> None:
+    """SIGSTOP a real-time `fo emulate` for 150 ms: its --stats count a stall of at least
+    that long, and its module emitted that many SYNCs fewer than the wall clock's run."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--boards", "1",
+         "--realtime", "--duration", "1.5", "--stats"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        assert select.select([proc.stdout], [], [], 60.0)[0], "fo emulate printed nothing"
+        proc.stdout.readline()
+        time.sleep(0.3)
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(0.15)
+        os.kill(proc.pid, signal.SIGCONT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert proc.returncode == 0, err
+    stats = json.loads(err.strip().splitlines()[-1])["stats"]
+    assert stats["stalls"] >= 1 and stats["stalled_ms"] >= 140, stats
+    # served 1.5 s of wall clock: the stalled time is missing from the module's (replayed,
+    # it had 1500 SYNCs less the start-up's)
+    assert stats["syncs"] <= 1500 - 140, stats
