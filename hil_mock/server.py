@@ -13,7 +13,8 @@ Public API (everything else is internal):
   or ``clock="asyncio"``: ``loop.call_at``, the baseline) and hands every
   frame that reached the host to ``send([(t, Record)])``; ``receive(records)``
   is the host's input. ``hold=True``: a SYNC's frames written at a fixed instant
-  after it (under a real-time policy). ``stats``: counters and the SYNC write lateness.
+  after it (under a real-time policy), the host's bytes read in the SYNC's wake-up
+  (``pull``). ``stats``: counters, the SYNC write lateness, the stalls not replayed.
 * ``Sleeper().until(deadline)``: a blocking sleep to an absolute ``time.monotonic()``.
 * ``open_pty() -> (master_fd, slave_fd, path)``: a raw-mode pseudo-terminal;
   pyserial opens ``path`` like a real port.
