@@ -179,14 +179,7 @@ class SampleGate:
         # the common case: a handful of numpy calls fewer (count_nonzero ~0.5 us, all() ~2.5)
         self.all_valid = np.count_nonzero(valid) == valid.size
         if self.all_valid:
-            self.held = np.array(angle_rad, dtype=np.float64)
-            if self._any_run:
-                self.invalid_run[:] = 0
-                self._any_run = False
-            if not self._all_sampled:
-                self.has_sample[:] = True
-                self._all_sampled = True
-            return self.held, self._none
+            return self.take_all(angle_rad), self._none
         # a new array each cycle (never mutated): what we return stays what it was
         self.held = np.where(valid, angle_rad, self.held)
         self.has_sample |= valid
@@ -194,6 +187,18 @@ class SampleGate:
         self._any_run = True
         self.faulted |= self.invalid_run >= self.max_invalid
         return self.held, ~valid
+
+    def take_all(self, angle_rad: FloatArray) -> FloatArray:
+        """:meth:`update` of a cycle whose samples are all valid: the angle (a copy)."""
+        self.all_valid = True
+        self.held = np.array(angle_rad, dtype=np.float64)
+        if self._any_run:
+            self.invalid_run[:] = 0
+            self._any_run = False
+        if not self._all_sampled:
+            self.has_sample[:] = True
+            self._all_sampled = True
+        return self.held
 
     def clear(self, axes: BoolArray | None = None) -> None:
         """Clear latched faults (all axes, or where ``axes`` is True)."""

@@ -39,6 +39,7 @@ from fo_firmware_host.control.backlash import BacklashCompensator, BacklashParam
 from fo_firmware_host.control.breakaway import BreakawayConfig, BreakawayRamp
 from fo_firmware_host.control.delay import DelayConfig, DelaySchedule, scheduled_gains
 from fo_firmware_host.control.friction import FrictionFeedforward, stall_compensation
+from fo_firmware_host.control.kernel import LawKernel, load
 from fo_firmware_host.control.pid import PID, PIDGains
 from fo_firmware_host.control.supervision import StuckConfig, StuckDetector, TensionSupervisor
 
@@ -202,7 +203,10 @@ class AxisController:
         self,
         cal: AxisCalibration | None = None,
         config: ControllerConfig | None = None,
+        *,
+        native: bool = True,
     ) -> None:
+        """``native=False`` runs the numpy law alone (the kernel's reference)."""
         self.cal = (cal or AxisCalibration()).validated()
         self.config = config or ControllerConfig()
         n = self.cal.zero_offset_counts.shape[0]
@@ -232,6 +236,19 @@ class AxisController:
         bp = self.config.backlash
         self._backlash_on = bool(np.any(bp.k_gap_n_per_rad) or np.any(bp.preload_n))
         self._slew_inf = not np.isfinite(self.config.max_slew_n_per_s)
+        self.kernel: LawKernel | None = None
+        """The compiled common path (``control.kernel``); None: numpy only (FO_NO_JIT=1,
+        no gcc, or a configuration it does not cover)."""
+        if native and self._kernel_covers() and (lib := load()) is not None:
+            self.kernel = LawKernel(self, lib)
+
+    def _kernel_covers(self) -> bool:
+        """Whether the configuration's law is the kernel's (per tick it also needs every
+        sample valid, integer counts and a plain PID step: :meth:`update`)."""
+        cfg = self.config
+        return (cfg.stall_scale == 0.0 and self.breakaway is None and cfg.fusion_tau_s == 0.0
+                and self._slew_inf and (cfg.friction_scale == 0.0 or self._friction._unit)
+                and not self.backlash._preload_on and cfg.max_saturated_s >= 0.0)
 
     def set_gains(self, gains: PIDGains) -> None:
         """Change gains without a bump in the output."""
@@ -288,6 +305,12 @@ class AxisController:
         """One control cycle for all axes."""
         cal, cfg = self.cal, self.config
         counts = np.asarray(measured_counts)
+        kernel = self.kernel
+        if kernel is not None and counts.dtype.kind in "iu" and self.pid.plain_step(dt) \
+                and np.count_nonzero(valid_mask) == counts.size \
+                and (motor_counts is not None or not self._backlash_on):
+            return self._update_kernel(kernel, counts, motor_counts, setpoint_rad,
+                                       setpoint_vel, dt, setpoint_acc)
         if counts.dtype.kind in "iu":
             whole: NDArray[np.integer] = counts
             angle = self._rad_of_count[self._count_base + (whole & _COUNT_MASK)]
@@ -361,6 +384,24 @@ class AxisController:
             status = np.zeros(self._core.shape, dtype=np.uint8)
         # == tension_to_current(u, cal), with the constant cached
         return ControlOutput(u * self._amp_per_n, u, status, q)
+
+    def _update_kernel(
+        self, kernel: LawKernel, counts: NDArray[np.integer],
+        motor_counts: NDArray[np.integer] | FloatArray | None, setpoint_rad: FloatArray,
+        setpoint_vel: FloatArray, dt: float, setpoint_acc: FloatArray | None,
+    ) -> ControlOutput:
+        """:meth:`update` on the common path, compiled (the same bits: ``control.kernel``)."""
+        cfg = self.config
+        motor = motor_counts if cfg.use_motor_encoder else None
+        held = self.gate.faulted | self.stuck.stuck  # before this tick's judgement
+        current, tension, status, q = kernel.update(counts, motor, setpoint_rad, setpoint_vel,
+                                                    setpoint_acc, dt)
+        stuck = self.stuck.stuck
+        if motor is not None and cfg.stuck is not None and self.stuck.due(dt):
+            stuck = self.stuck.judge(kernel.buf["qm"], tension, self.pid._e, ~held)
+        if np.count_nonzero(stuck):
+            status |= (stuck * _STUCK).astype(np.uint8)
+        return ControlOutput(current, tension, status, q)
 
 
 __all__ = [

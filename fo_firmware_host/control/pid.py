@@ -166,6 +166,24 @@ class PID:
 
     # -- the law -----------------------------------------------------------------------
 
+    def interval(self, dt: float) -> None:
+        """The derivative filter's and the tracking's factors for the interval ``dt``
+        (computed when it changes, cached)."""
+        if dt != self._dt:
+            g = self.gains
+            self._dt = dt
+            self._a = np.exp(-dt / g.tf)
+            self._a_rate = (1.0 - self._a) / dt
+            self._b = 1.0 - np.exp(-dt / g.tt)
+            self._ki_dt = g.ki * dt
+
+    def plain_step(self, dt: float) -> bool:
+        """Whether a sample of interval ``dt`` takes the plain step: every axis started and
+        enabled, no integrator zone, unit velocity weight, gains not scheduled (what the
+        compiled law computes: ``control.kernel``)."""
+        return (self._all_started and self._all_enabled and not self._i_zone_on
+                and self._unit_weight and dt <= self._full_rate_dt_min)
+
     def update(
         self,
         setpoint: FloatArray,
@@ -195,12 +213,7 @@ class PID:
             self.y_prev = np.where(self.started, self.y_prev, y)
             self.started[:] = True
             self._all_started = True
-        if dt != self._dt:  # the filter and tracking factors of this interval (cached)
-            self._dt = dt
-            self._a = np.exp(-dt / g.tf)
-            self._a_rate = (1.0 - self._a) / dt
-            self._b = 1.0 - np.exp(-dt / g.tt)
-            self._ki_dt = g.ki * dt
+        self.interval(dt)
         a = self._a
         vel_f = a * self.vel_f + self._a_rate * (y - self.y_prev)
         frz = np.zeros(self.n, dtype=bool) if freeze is None else freeze

@@ -5,13 +5,9 @@ How it works
 A library is named by a *key*: a hash of everything its code depends on (the
 package and casadi versions, the source of the kinematics modules that build
 the expressions, and what the caller adds: geometry, mesh, surface family, mode, solver
-options, compiler flags). A stale library simply has another key and is never
-loaded; the new one is built on first use. Building generates the C code
-with casadi into a temporary directory and lets gcc write a temporary file
-*inside the cache directory*, which is then renamed onto its final name
-(``os.replace``, atomic): two processes building at once each write a
-complete library and the last rename wins; no reader ever sees half a file.
-Several libraries build in parallel (one gcc per CPU).
+options, compiler flags). Building generates the C code with casadi into a temporary
+directory; compiling it into the cache (atomic rename, one gcc per CPU, stale keys never
+loaded) is the host's generic part, ``fo_firmware_host.native``.
 
 Loaded libraries are called through ctypes (:class:`NativeFunction`, about
 1 us per call instead of casadi's ~50 us Python call), or handed to casadi
@@ -31,11 +27,6 @@ import hashlib
 import importlib.metadata
 import json
 import os
-import shutil
-import subprocess
-import sys
-import tempfile
-import time
 from collections.abc import Callable, Sequence
 from functools import lru_cache
 from pathlib import Path
@@ -44,6 +35,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
+
+from fo_firmware_host import native
 
 FloatArray = NDArray[np.float64]
 CFLAGS: tuple[str, ...] = ("-fPIC", "-shared", "-O1")
@@ -54,19 +47,13 @@ NATIVE_MAX_NODES = 9
 
 def cache_dir() -> Path:
     """Where compiled libraries live (FO_CACHE_DIR, XDG_CACHE_HOME, ~/.cache)."""
-    root = os.environ.get("FO_CACHE_DIR")
-    if root:
-        return Path(root)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg) if xdg else Path.home() / ".cache"
-    return base / "formable-object" / "casadi"
+    return native.cache_dir()
 
 
 def available(n_nodes: int = 0) -> bool:
     """Whether a C compiler is on the path, compilation is not disabled (FO_NO_JIT=1) and a
     mesh of ``n_nodes`` is small enough to be compiled."""
-    return (shutil.which("gcc") is not None and os.environ.get("FO_NO_JIT", "") != "1"
-            and n_nodes <= NATIVE_MAX_NODES)
+    return native.available() and n_nodes <= NATIVE_MAX_NODES
 
 
 #: The modules whose source determines the generated code (the expressions).
@@ -93,13 +80,8 @@ def key(*parts: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def library_path(stem: str, digest: str) -> Path:
-    """Cache path of the library ``stem`` with key ``digest``."""
-    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in stem)
-    return cache_dir() / f"{safe}_{digest}.so"
-
-
-Writer = Callable[[Path], None]  # writes the C code of one library to the given file
+library_path = native.library_path
+Writer = native.Writer
 
 
 def build(jobs: Sequence[tuple[Path, Writer]], *, what: str = "") -> float:
@@ -108,47 +90,8 @@ def build(jobs: Sequence[tuple[Path, Writer]], *, what: str = "") -> float:
     Says on stderr that it builds and how long it took. Raises ``RuntimeError``
     with gcc's first error line when a compilation fails.
     """
-    todo = [(path, write) for path, write in jobs if not path.exists()]
-    if not todo:
-        return 0.0
-    if os.environ.get("FO_NO_BUILD", "") == "1":
-        raise RuntimeError(f"the compiled solver for {what or 'these functions'} is not built "
-                           "yet (FO_NO_BUILD=1 here; any `fo solve` builds it)")
-    t0 = time.perf_counter()
-    print(f"fo: building the compiled solver for {what or 'casadi functions'}"
-          f" ({len(todo)} libraries) in {cache_dir()} ...", file=sys.stderr, flush=True)
-    cache_dir().mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        cmds: list[tuple[Path, Path, list[str]]] = []
-        for k, (path, write) in enumerate(todo):
-            src = Path(tmp) / f"lib{k}.c"
-            write(src)
-            out = path.with_name(f".{path.name}.{os.getpid()}.{k}.tmp")
-            cmds.append((path, out, ["gcc", *CFLAGS, str(src), "-o", str(out)]))
-        _run_parallel(cmds)
-    took = time.perf_counter() - t0
-    print(f"fo: built in {took:.1f} s (cached for the next run)", file=sys.stderr, flush=True)
-    return took
-
-
-def _run_parallel(cmds: list[tuple[Path, Path, list[str]]]) -> None:
-    width = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
-    pending = list(cmds)
-    running: list[tuple[Path, Path, subprocess.Popen[bytes]]] = []
-    failed = ""
-    while pending or running:
-        while pending and len(running) < width:
-            path, out, cmd = pending.pop(0)
-            running.append((path, out, subprocess.Popen(cmd, stderr=subprocess.PIPE)))
-        path, out, proc = running.pop(0)
-        _, err = proc.communicate()
-        if proc.returncode != 0:
-            failed = failed or (err.decode(errors="replace").strip().splitlines() or ["?"])[0]
-            out.unlink(missing_ok=True)
-        else:
-            os.replace(out, path)  # atomic: a half-written library is never loaded
-    if failed:
-        raise RuntimeError(f"gcc failed building the solver library: {failed}")
+    return native.build(jobs, CFLAGS, what=f"the compiled solver for {what or 'casadi functions'}",
+                        no_build_hint="; any `fo solve` builds it")
 
 
 def write_functions(functions: Sequence[Any]) -> Writer:

@@ -1,0 +1,263 @@
+"""The law's common path compiled: one C twin of ``AxisController.update``, bit for bit.
+
+How it works
+------------
+:data:`SOURCE` computes, per axis in one loop over the 24, what the numpy modules compute
+on the common path (every sample valid, every axis enabled and started, no rate limit,
+fusion, breakaway, stall push, integrator zone or pre-load, the interval within
+``full_rate_dt``; faulted and seized axes are handled): the count lookup, the motor angle,
+friction and inertia feed-forward, the gap take-up, the PID with back-calculation, the
+envelope and its saturation timers, the status bits and the current. The same operations
+in the same order in IEEE double precision, ``-ffp-contract=off`` (no fused multiply-add),
+no fast-math, and ``min``/``max`` written as numpy's ``minimum``/``maximum`` choose (NaN
+propagates, equal operands give the second), so both give the same bits
+(``tests/control/test_kernel.py`` runs them side by side).
+
+The two smooth signs stay numpy's ``tanh`` between the kernel's two halves (``fo_law_a``
+to the friction sign's use and the take-up's argument, ``fo_law_b`` the rest): numpy's
+SIMD ``tanh`` and glibc's differ in the last bit for ~28 % of inputs (and differ again
+with the CPU's vector width), and with numpy's there is one law, not two that drift
+apart in a closed loop (docs/control.md, "Cost of the law").
+
+Arguments: one table of pointers (:data:`SLOTS`, ``void **``) built once, rebuilt only
+when the controller replaced one of the arrays it shares with the kernel (the numpy
+path, a gain change, a reset: :meth:`LawKernel.update` compares their identities). Per
+tick the inputs are copied into the kernel's buffers and the outputs copied out (a
+caller may keep them), two ctypes calls with prebuilt arguments.
+
+The library is built on first use into the host's cache (``fo_firmware_host.native``);
+FO_NO_JIT=1, no gcc or a failed build: :func:`load` is None and the numpy path runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import operator
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fo_firmware_host import native
+
+if TYPE_CHECKING:
+    from fo_firmware_host.control.controller import AxisController
+
+FloatArray = NDArray[np.float64]
+
+CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
+
+# the controller's arrays the kernel shares (reads, or writes in place: WRITTEN), by path
+SHARED = (
+    "_rad_of_count", "cal.motor_zero_counts", "cal.motor_counts_per_rad",
+    "_friction._c_mean", "_friction._c_half_diff", "_friction._b_pos", "_friction._b_neg",
+    "_inertia_ff", "_core", "backlash.half", "backlash.full", "_lo", "_hi",
+    "pid.gains.kp", "pid.gains.kd", "pid.gains.i_deadband", "pid._ki_dt", "pid._a",
+    "pid._a_rate", "pid._b", "pid.integral", "pid.vel_f", "pid.y_prev", "pid.output",
+    "pid.saturated", "pid._e", "supervisor._neg_limit", "supervisor.limit",
+    "supervisor._on_bound", "supervisor.saturated_s", "supervisor.saturated",
+    "supervisor.saturated_long", "gate.faulted", "stuck.stuck", "_amp_per_n",
+)
+WRITTEN = frozenset({
+    "_core", "pid.integral", "pid.vel_f", "pid.y_prev", "pid.output", "pid.saturated",
+    "pid._e", "supervisor.saturated_s", "supervisor.saturated", "supervisor.saturated_long",
+})
+# the kernel's own buffers: inputs, the tanh halves, outputs, broadcast parameters
+OWN = ("counts", "motor", "r", "v", "acc", "s1", "x2", "s2", "q", "qm", "ff", "tension",
+       "current", "status", "k_gap", "u_smooth", "consts")
+SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN
+# what the kernel's identity check watches besides the shared arrays: objects whose
+# replacement changes a broadcast parameter
+WATCHED = ("pid.gains", "backlash.params")
+
+F_FRICTION, F_INERTIA, F_MOTOR, F_D_ON_MOTOR, F_BACKLASH = 1, 2, 4, 8, 16
+
+SOURCE = (
+    "/* The control law's common path: see fo_firmware_host/control/kernel.py. */\n"
+    "#include <stdint.h>\n"
+    "enum { " + ", ".join(f"S_{s}" for s in SLOTS) + " };\n"
+    + "".join(f"#define {n} {v}\n" for n, v in (
+        ("F_FRICTION", F_FRICTION), ("F_INERTIA", F_INERTIA), ("F_MOTOR", F_MOTOR),
+        ("F_D_ON_MOTOR", F_D_ON_MOTOR), ("F_BACKLASH", F_BACKLASH)))
+    + r"""
+/* numpy's maximum/minimum: NaN propagates, equal operands (signed zeros) give b */
+#define MAX(a, b) (((a) > (b) || (a) != (a)) ? (a) : (b))
+#define MIN(a, b) (((a) < (b) || (a) != (a)) ? (a) : (b))
+#define D(slot) ((double *)p[S_##slot])
+#define B(slot) ((uint8_t *)p[S_##slot])
+
+/* Up to the smooth signs: angle, motor angle, feed-forward (s1 = tanh(v / v_smooth)
+   given), the take-up's argument x2 = (core + ff) / u_smooth. */
+void fo_law_a(long n, long flags, void **p)
+{
+    const int64_t *counts = (const int64_t *)p[S_counts];
+    const double *table = D(_rad_of_count), *v = D(v), *s1 = D(s1), *acc = D(acc);
+    double *q = D(q), *qm = D(qm), *ff = D(ff), *x2 = D(x2);
+    const double *us = D(u_smooth);
+    for (long i = 0; i < n; i++) {
+        q[i] = table[i * 1024 + (counts[i] & 1023)];
+        if (flags & F_MOTOR)
+            qm[i] = (D(motor)[i] - D(cal_motor_zero_counts)[i]) / D(cal_motor_counts_per_rad)[i];
+        double f = 0.0;
+        if (flags & F_FRICTION) {
+            double s = s1[i];
+            double fc = D(_friction__c_mean)[i] + s * D(_friction__c_half_diff)[i];
+            double b = v[i] > 0.0 ? D(_friction__b_pos)[i] : D(_friction__b_neg)[i];
+            f = fc * s + b * v[i];
+        }
+        if (flags & F_INERTIA)
+            f = f + D(_inertia_ff)[i] * acc[i];
+        ff[i] = f;
+        if (flags & F_BACKLASH)
+            x2[i] = (D(_core)[i] + f) / us[i];
+    }
+}
+
+/* The rest (s2 = tanh(x2) given): gap take-up, PID, fault hold, envelope, timers,
+   status, current. Returns how many axes are on the envelope. */
+long fo_law_b(long n, long flags, double dt, void **p)
+{
+    const double *r = D(r), *v = D(v), *q = D(q), *qm = D(qm), *ff = D(ff), *s2 = D(s2);
+    const double *lo = D(_lo), *hi = D(_hi);
+    const uint8_t *faulted = B(gate_faulted), *stuck = B(stuck_stuck);
+    double *integral = D(pid_integral), *vel_f = D(pid_vel_f), *y_prev = D(pid_y_prev);
+    double *sat_s = D(supervisor_saturated_s);
+    const double max_sat_s = D(consts)[0];
+    long n_sat = 0;
+    for (long i = 0; i < n; i++) {
+        double bl = 0.0;
+        if (flags & F_BACKLASH) {
+            double sigma = s2[i];
+            double toward = (qm[i] - q[i]) * __builtin_copysign(1.0, sigma);
+            double gap = MIN(MAX(D(backlash_half)[i] - toward, 0.0), D(backlash_full)[i]);
+            bl = D(k_gap)[i] * sigma * gap;
+        }
+        int held = faulted[i] | stuck[i];
+        double y = (flags & F_D_ON_MOTOR) ? qm[i] : q[i];
+        double vf = held ? vel_f[i]
+                         : D(pid__a)[i] * vel_f[i] + D(pid__a_rate)[i] * (y - y_prev[i]);
+        vel_f[i] = vf;
+        y_prev[i] = y;
+        double e = r[i] - q[i];
+        double pd = D(pid_gains_kp)[i] * e + D(pid_gains_kd)[i] * (v[i] - vf);
+        pd = pd + (ff[i] + bl);
+        double u_star = pd + integral[i];
+        double u = MIN(MAX(u_star, lo[i]), hi[i]);
+        double grow = __builtin_fabs(e) > D(pid_gains_i_deadband)[i] ? 1.0 : 0.0;
+        double di = held ? 0.0 : D(pid__ki_dt)[i] * e * grow;
+        double in = integral[i] + di + D(pid__b)[i] * (u - u_star);
+        integral[i] = MIN(MAX(in, lo[i]), hi[i]);
+        B(pid_saturated)[i] = u != u_star;
+        D(pid_output)[i] = u;
+        D(pid__e)[i] = e;
+        double c = held ? 0.0 : u;
+        c = MIN(MAX(c, D(supervisor__neg_limit)[i]), D(supervisor_limit)[i]);
+        int sat = __builtin_fabs(c) >= D(supervisor__on_bound)[i];
+        double t = sat ? sat_s[i] + dt : 0.0;
+        int sat_long = t > max_sat_s;
+        sat_s[i] = t;
+        B(supervisor_saturated)[i] = sat;
+        B(supervisor_saturated_long)[i] = sat_long;
+        n_sat += sat;
+        D(tension)[i] = c;
+        D(current)[i] = c * D(_amp_per_n)[i];
+        D(_core)[i] = c - bl - ff[i];
+        B(status)[i] = (held ? 2 : 0) + (sat ? 4 : 0) + (sat_long ? 8 : 0);
+    }
+    return n_sat;
+}
+""")
+
+
+def load() -> ctypes.CDLL | None:
+    """The compiled law (built into the host's cache on first use), or None."""
+    return native.load_source("fo_law", SOURCE, CFLAGS, "the control law's kernel")
+
+
+class LawKernel:
+    """The compiled common path bound to one :class:`AxisController`."""
+
+    def __init__(self, ctrl: AxisController, lib: ctypes.CDLL) -> None:
+        self.ctrl = ctrl
+        n = self.n = ctrl.cal.zero_offset_counts.shape[0]
+        self._a, self._b = lib.fo_law_a, lib.fo_law_b
+        self._a.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p]
+        self._a.restype = None
+        self._b.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, ctypes.c_void_p]
+        self._b.restype = ctypes.c_long
+        self.buf: dict[str, NDArray[Any]] = {
+            name: np.zeros(n, dtype=np.int64 if name == "counts" else
+                           np.uint8 if name == "status" else np.float64) for name in OWN}
+        self._get = operator.attrgetter(*SHARED, *WATCHED)
+        self._ids: tuple[int, ...] = ()
+        self._kept: tuple[object, ...] = ()
+        self._table = (ctypes.c_void_p * len(SLOTS))()
+        self.ticks = 0
+        """Ticks computed here (the others took the numpy path)."""
+        cfg = ctrl.config
+        self.static_flags = (F_FRICTION if cfg.friction_scale != 0.0 else 0) | (
+            F_BACKLASH if ctrl._backlash_on else 0)
+
+    def _bind(self) -> None:
+        """Point the table at the controller's arrays (after any of them was replaced)."""
+        ctrl, seen = self.ctrl, set()
+        for path in SHARED:
+            owner_path, _, attr = path.rpartition(".")
+            owner = operator.attrgetter(owner_path)(ctrl) if owner_path else ctrl
+            arr = np.asarray(getattr(owner, attr))
+            if path in WRITTEN and (id(arr) in seen or not arr.flags.writeable
+                                    or not arr.flags.c_contiguous):
+                arr = arr.copy()  # never two written slots on one array (an alias)
+                setattr(owner, attr, arr)
+            seen.add(id(arr))
+        bp = ctrl.backlash.params
+        self.buf["k_gap"][:] = bp.k_gap_n_per_rad
+        self.buf["u_smooth"][:] = bp.u_smooth_n
+        self.buf["consts"][0] = ctrl.supervisor.max_saturated_s
+        objs = self._get(ctrl)
+        arrays = [np.ascontiguousarray(a) for a in objs[:len(SHARED)]]
+        for arr, path in zip(arrays, SHARED, strict=True):
+            want = np.bool_ if path in ("pid.saturated", "supervisor.saturated",
+                                        "supervisor.saturated_long", "gate.faulted",
+                                        "stuck.stuck") else np.float64
+            shape = (self.n * 1024,) if path == "_rad_of_count" else (self.n,)
+            if arr.dtype != want or arr.shape != shape:
+                raise ValueError(f"control kernel: {path} is {arr.dtype} {arr.shape}")
+        own = [self.buf[name] for name in OWN]
+        self._table[:] = [a.ctypes.data for a in (*arrays, *own)]
+        self._kept = (objs, arrays)
+        self._ids = tuple(map(id, objs))
+
+    def update(self, counts: NDArray[np.integer], motor: NDArray[np.integer] | FloatArray | None,
+               setpoint_rad: FloatArray, setpoint_vel: FloatArray, acc: FloatArray | None,
+               dt: float) -> tuple[FloatArray, FloatArray, NDArray[np.uint8], FloatArray]:
+        """One tick of the common path: (current, tension, status, angle), fresh arrays.
+        The caller has checked that the tick is on it (``AxisController``); ``motor`` is
+        None where the law does not use the motor encoder."""
+        ctrl, buf = self.ctrl, self.buf
+        ctrl.pid.interval(dt)
+        if tuple(map(id, self._get(ctrl))) != self._ids:
+            self._bind()
+        flags = self.static_flags
+        np.copyto(buf["counts"], counts)
+        if motor is not None:
+            np.copyto(buf["motor"], motor)
+            flags |= F_MOTOR | (F_D_ON_MOTOR if ctrl.config.d_on_motor else 0)
+        np.copyto(buf["r"], setpoint_rad)
+        v = buf["v"]
+        np.copyto(v, setpoint_vel)
+        if acc is not None and ctrl.config.inertia_scale != 0.0:
+            np.copyto(buf["acc"], acc)
+            flags |= F_INERTIA
+        if flags & F_FRICTION:
+            s1 = buf["s1"]
+            np.tanh(np.divide(v, ctrl._friction.v_smooth, out=s1), out=s1)
+        self._a(self.n, flags, self._table)
+        if flags & F_BACKLASH:
+            np.tanh(buf["x2"], out=buf["s2"])
+        ctrl.supervisor._timing = self._b(self.n, flags, dt, self._table) > 0
+        ctrl.pid._rdot = setpoint_vel
+        self.ticks += 1
+        q = ctrl.gate.take_all(buf["q"])
+        return (buf["current"].copy(), buf["tension"].copy(),
+                buf["status"].copy(), q)
