@@ -19,11 +19,11 @@ SIMD ``tanh`` and glibc's differ in the last bit for ~28 % of inputs (and differ
 with the CPU's vector width), and with numpy's there is one law, not two that drift
 apart in a closed loop (docs/control.md, "Cost of the law").
 
-Arguments: one table of pointers (:data:`SLOTS`, ``void **``) built once, rebuilt only
-when the controller replaced one of the arrays it shares with the kernel (the numpy
-path, a gain change, a reset: :meth:`LawKernel.update` compares their identities). Per
-tick the inputs are copied into the kernel's buffers and the outputs copied out (a
-caller may keep them), two ctypes calls with prebuilt arguments.
+Arguments: one table of pointers (:data:`SLOTS`, ``void **``; the sizes, flags and dt
+in two of its buffers) built once, rebuilt only when the controller replaced one of the
+arrays it shares with the kernel (the numpy path, a gain change, a new interval:
+:data:`WATCHED`). Per tick the inputs are copied into the kernel's buffers and the
+outputs copied out (a caller may keep them), two ctypes calls of that one argument.
 
 The library is built on first use into the host's cache (``fo_firmware_host.native``);
 FO_NO_JIT=1, no gcc or a failed build: :func:`load` is None and the numpy path runs.
@@ -64,11 +64,14 @@ WRITTEN = frozenset({
 })
 # the kernel's own buffers: inputs, the tanh halves, outputs, broadcast parameters
 OWN = ("counts", "motor", "r", "v", "acc", "s1", "x2", "s2", "q", "qm", "ff", "tension",
-       "current", "status", "k_gap", "u_smooth", "consts")
+       "current", "status", "k_gap", "u_smooth", "consts", "iconsts")
 SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN
-# what the kernel's identity check watches besides the shared arrays: objects whose
-# replacement changes a broadcast parameter
-WATCHED = ("pid.gains", "backlash.params")
+# One object per place that replaces shared arrays (the rest is updated in place): the
+# numpy path's PID (integral and its state), envelope (saturated and its timers) and
+# composition (_core), a gain change (gains, integral), a new interval (_a and its
+# factors), the delay schedule (backlash.params). Checked every tick, ~1 us.
+WATCHED = ("pid.integral", "pid.gains", "pid._a", "supervisor.saturated", "_core",
+           "backlash.params")
 
 F_FRICTION, F_INERTIA, F_MOTOR, F_D_ON_MOTOR, F_BACKLASH = 1, 2, 4, 8, 16
 
@@ -85,11 +88,13 @@ SOURCE = (
 #define MIN(a, b) (((a) < (b) || (a) != (a)) ? (a) : (b))
 #define D(slot) ((double *)p[S_##slot])
 #define B(slot) ((uint8_t *)p[S_##slot])
+/* iconsts: n, flags; consts: the envelope's time limit, dt */
 
 /* Up to the smooth signs: angle, motor angle, feed-forward (s1 = tanh(v / v_smooth)
    given), the take-up's argument x2 = (core + ff) / u_smooth. */
-void fo_law_a(long n, long flags, void **p)
+void fo_law_a(void **p)
 {
+    const long n = ((const int64_t *)p[S_iconsts])[0], flags = ((const int64_t *)p[S_iconsts])[1];
     const int64_t *counts = (const int64_t *)p[S_counts];
     const double *table = D(_rad_of_count), *v = D(v), *s1 = D(s1), *acc = D(acc);
     double *q = D(q), *qm = D(qm), *ff = D(ff), *x2 = D(x2);
@@ -115,8 +120,10 @@ void fo_law_a(long n, long flags, void **p)
 
 /* The rest (s2 = tanh(x2) given): gap take-up, PID, fault hold, envelope, timers,
    status, current. Returns how many axes are on the envelope. */
-long fo_law_b(long n, long flags, double dt, void **p)
+long fo_law_b(void **p)
 {
+    const long n = ((const int64_t *)p[S_iconsts])[0], flags = ((const int64_t *)p[S_iconsts])[1];
+    const double dt = D(consts)[1];
     const double *r = D(r), *v = D(v), *q = D(q), *qm = D(qm), *ff = D(ff), *s2 = D(s2);
     const double *lo = D(_lo), *hi = D(_hi);
     const uint8_t *faulted = B(gate_faulted), *stuck = B(stuck_stuck);
@@ -181,14 +188,15 @@ class LawKernel:
         self.ctrl = ctrl
         n = self.n = ctrl.cal.zero_offset_counts.shape[0]
         self._a, self._b = lib.fo_law_a, lib.fo_law_b
-        self._a.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_void_p]
-        self._a.restype = None
-        self._b.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, ctypes.c_void_p]
+        self._a.restype = None  # no argtypes: the one argument is a ctypes array already
         self._b.restype = ctypes.c_long
         self.buf: dict[str, NDArray[Any]] = {
-            name: np.zeros(n, dtype=np.int64 if name == "counts" else
+            name: np.zeros(n, dtype=np.int64 if name in ("counts", "iconsts") else
                            np.uint8 if name == "status" else np.float64) for name in OWN}
-        self._get = operator.attrgetter(*SHARED, *WATCHED)
+        self.buf["iconsts"][0] = n
+        self._iconsts, self._consts = self.buf["iconsts"], self.buf["consts"]
+        self._shared = operator.attrgetter(*SHARED)
+        self._watched = operator.attrgetter(*WATCHED)
         self._ids: tuple[int, ...] = ()
         self._kept: tuple[object, ...] = ()
         self._table = (ctypes.c_void_p * len(SLOTS))()
@@ -214,8 +222,7 @@ class LawKernel:
         self.buf["k_gap"][:] = bp.k_gap_n_per_rad
         self.buf["u_smooth"][:] = bp.u_smooth_n
         self.buf["consts"][0] = ctrl.supervisor.max_saturated_s
-        objs = self._get(ctrl)
-        arrays = [np.ascontiguousarray(a) for a in objs[:len(SHARED)]]
+        arrays = [np.ascontiguousarray(a) for a in self._shared(ctrl)]
         for arr, path in zip(arrays, SHARED, strict=True):
             want = np.bool_ if path in ("pid.saturated", "supervisor.saturated",
                                         "supervisor.saturated_long", "gate.faulted",
@@ -225,8 +232,9 @@ class LawKernel:
                 raise ValueError(f"control kernel: {path} is {arr.dtype} {arr.shape}")
         own = [self.buf[name] for name in OWN]
         self._table[:] = [a.ctypes.data for a in (*arrays, *own)]
-        self._kept = (objs, arrays)
-        self._ids = tuple(map(id, objs))
+        watched = self._watched(ctrl)
+        self._kept = (watched, arrays)
+        self._ids = tuple(map(id, watched))
 
     def update(self, counts: NDArray[np.integer], motor: NDArray[np.integer] | FloatArray | None,
                setpoint_rad: FloatArray, setpoint_vel: FloatArray, acc: FloatArray | None,
@@ -236,7 +244,7 @@ class LawKernel:
         None where the law does not use the motor encoder."""
         ctrl, buf = self.ctrl, self.buf
         ctrl.pid.interval(dt)
-        if tuple(map(id, self._get(ctrl))) != self._ids:
+        if tuple(map(id, self._watched(ctrl))) != self._ids:
             self._bind()
         flags = self.static_flags
         np.copyto(buf["counts"], counts)
@@ -252,10 +260,12 @@ class LawKernel:
         if flags & F_FRICTION:
             s1 = buf["s1"]
             np.tanh(np.divide(v, ctrl._friction.v_smooth, out=s1), out=s1)
-        self._a(self.n, flags, self._table)
+        self._iconsts[1] = flags
+        self._consts[1] = dt
+        self._a(self._table)
         if flags & F_BACKLASH:
             np.tanh(buf["x2"], out=buf["s2"])
-        ctrl.supervisor._timing = self._b(self.n, flags, dt, self._table) > 0
+        ctrl.supervisor._timing = self._b(self._table) > 0
         ctrl.pid._rdot = setpoint_vel
         self.ticks += 1
         q = ctrl.gate.take_all(buf["q"])

@@ -4,9 +4,9 @@ One controller (compiled kernel) drives the emulated plant (hil_mock, lockstep);
 built with ``native=False`` gets the very same inputs every tick. Along the run: sine
 references with per-axis phases (reversals), steps that ride the tension envelope
 (limits), invalid samples (a frozen axis, one faulted and cleared), a seized motor (the
-detector latches), float counts (degraded stand-ins),
-a disabled axis, a gain change, half rate (scheduled gains), a reset. Every output and
-the integrators must be identical; the kernel must have taken most ticks.
+detector latches), float counts (degraded stand-ins), a disabled axis, a gain change,
+the delay schedule, half rate (scheduled gains), a reset. Every output and the
+integrators must be identical; the kernel must have taken most ticks.
 """
 
 from __future__ import annotations
@@ -99,6 +99,9 @@ def test_kernel_matches_numpy_bit_for_bit(seed: int) -> None:
             g = DEFAULT_GAINS.with_(kp=250.0, kd=3.5)
             for c in both:
                 c.set_gains(g)
+        if k == 2350:  # the delay schedule lowers the gains and the gap take-up
+            for c in both:
+                c.observe_delay(0.002)
         if 2400 <= k < 2500 and k % 2 == 0:
             dt = 2 * DT  # half rate: gains scheduled (the numpy path)
         if k == 2600:
