@@ -391,16 +391,9 @@ class AxisController:
         setpoint_vel: FloatArray, dt: float, setpoint_acc: FloatArray | None,
     ) -> ControlOutput:
         """:meth:`update` on the common path, compiled (the same bits: ``control.kernel``)."""
-        cfg = self.config
-        motor = motor_counts if cfg.use_motor_encoder else None
-        held = self.gate.faulted | self.stuck.stuck  # before this tick's judgement
+        motor = motor_counts if self.config.use_motor_encoder else None
         current, tension, status, q = kernel.update(counts, motor, setpoint_rad, setpoint_vel,
                                                     setpoint_acc, dt)
-        stuck = self.stuck.stuck
-        if motor is not None and cfg.stuck is not None and self.stuck.due(dt):
-            stuck = self.stuck.judge(kernel.buf["qm"], tension, self.pid._e, ~held)
-        if np.count_nonzero(stuck):
-            status |= (stuck * _STUCK).astype(np.uint8)
         return ControlOutput(current, tension, status, q)
 
 

@@ -7,7 +7,8 @@ on the common path (every sample valid, every axis enabled and started, no rate 
 fusion, breakaway, stall push, integrator zone or pre-load, the interval within
 ``full_rate_dt``; faulted and seized axes are handled): the count lookup, the motor angle,
 friction and inertia feed-forward, the gap take-up, the PID with back-calculation, the
-envelope and its saturation timers, the status bits and the current. The same operations
+envelope and its saturation timers, the seized-motor judgement, the status bits and the
+current. The same operations
 in the same order in IEEE double precision, ``-ffp-contract=off`` (no fused multiply-add),
 no fast-math, and ``min``/``max`` written as numpy's ``minimum``/``maximum`` choose (NaN
 propagates, equal operands give the second), so both give the same bits
@@ -57,10 +58,13 @@ SHARED = (
     "pid.saturated", "pid._e", "supervisor._neg_limit", "supervisor.limit",
     "supervisor._on_bound", "supervisor.saturated_s", "supervisor.saturated",
     "supervisor.saturated_long", "gate.faulted", "stuck.stuck", "_amp_per_n",
+    "stuck._command_f", "stuck._motor_ref", "stuck._lo", "stuck._hi", "stuck.suspect_s",
 )
 WRITTEN = frozenset({
     "_core", "pid.integral", "pid.vel_f", "pid.y_prev", "pid.output", "pid.saturated",
     "pid._e", "supervisor.saturated_s", "supervisor.saturated", "supervisor.saturated_long",
+    "stuck.stuck", "stuck._command_f", "stuck._motor_ref", "stuck._lo", "stuck._hi",
+    "stuck.suspect_s",
 })
 # the kernel's own buffers: inputs, the tanh halves, outputs, broadcast parameters
 OWN = ("counts", "motor", "r", "v", "acc", "s1", "x2", "s2", "q", "qm", "ff", "tension",
@@ -68,12 +72,18 @@ OWN = ("counts", "motor", "r", "v", "acc", "s1", "x2", "s2", "q", "qm", "ff", "t
 SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN
 # One object per place that replaces shared arrays (the rest is updated in place): the
 # numpy path's PID (integral and its state), envelope (saturated and its timers) and
-# composition (_core), a gain change (gains, integral), a new interval (_a and its
-# factors), the delay schedule (backlash.params). Checked every tick, ~1 us.
+# composition (_core) and seized-motor judgement (_lo and the detector's state), a gain
+# change (gains, integral), a new interval (_a and its factors), the delay schedule
+# (backlash.params). Checked every tick, ~1 us.
 WATCHED = ("pid.integral", "pid.gains", "pid._a", "supervisor.saturated", "_core",
-           "backlash.params")
+           "stuck._lo", "backlash.params")
 
-F_FRICTION, F_INERTIA, F_MOTOR, F_D_ON_MOTOR, F_BACKLASH = 1, 2, 4, 8, 16
+F_FRICTION, F_INERTIA, F_MOTOR, F_D_ON_MOTOR, F_BACKLASH, F_JUDGE = 1, 2, 4, 8, 16, 32
+#: ``consts``: the envelope's time limit, dt, then the seized-motor judgement's factor of
+#: the command filter, its interval and its thresholds (``StuckConfig``)
+CONSTS = ("max_saturated_s", "dt", "judge_a", "judge_dt", "motion_rad", "min_error_rad",
+          "min_swing_n", "confirm_s")
+_C_DT, _C_JUDGE_A, _C_JUDGE_DT = (CONSTS.index(c) for c in ("dt", "judge_a", "judge_dt"))
 
 SOURCE = (
     "/* The control law's common path: see fo_firmware_host/control/kernel.py. */\n"
@@ -81,14 +91,15 @@ SOURCE = (
     "enum { " + ", ".join(f"S_{s}" for s in SLOTS) + " };\n"
     + "".join(f"#define {n} {v}\n" for n, v in (
         ("F_FRICTION", F_FRICTION), ("F_INERTIA", F_INERTIA), ("F_MOTOR", F_MOTOR),
-        ("F_D_ON_MOTOR", F_D_ON_MOTOR), ("F_BACKLASH", F_BACKLASH)))
+        ("F_D_ON_MOTOR", F_D_ON_MOTOR), ("F_BACKLASH", F_BACKLASH), ("F_JUDGE", F_JUDGE)))
+    + "enum { " + ", ".join(f"C_{c}" for c in CONSTS) + " };\n"
     + r"""
 /* numpy's maximum/minimum: NaN propagates, equal operands (signed zeros) give b */
 #define MAX(a, b) (((a) > (b) || (a) != (a)) ? (a) : (b))
 #define MIN(a, b) (((a) < (b) || (a) != (a)) ? (a) : (b))
 #define D(slot) ((double *)p[S_##slot])
 #define B(slot) ((uint8_t *)p[S_##slot])
-/* iconsts: n, flags; consts: the envelope's time limit, dt */
+/* iconsts: n, flags; consts: CONSTS */
 
 /* Up to the smooth signs: angle, motor angle, feed-forward (s1 = tanh(v / v_smooth)
    given), the take-up's argument x2 = (core + ff) / u_smooth. */
@@ -123,13 +134,13 @@ void fo_law_a(void **p)
 long fo_law_b(void **p)
 {
     const long n = ((const int64_t *)p[S_iconsts])[0], flags = ((const int64_t *)p[S_iconsts])[1];
-    const double dt = D(consts)[1];
+    const double *k = D(consts);
+    const double dt = k[C_dt];
     const double *r = D(r), *v = D(v), *q = D(q), *qm = D(qm), *ff = D(ff), *s2 = D(s2);
     const double *lo = D(_lo), *hi = D(_hi);
-    const uint8_t *faulted = B(gate_faulted), *stuck = B(stuck_stuck);
+    const uint8_t *faulted = B(gate_faulted);
     double *integral = D(pid_integral), *vel_f = D(pid_vel_f), *y_prev = D(pid_y_prev);
     double *sat_s = D(supervisor_saturated_s);
-    const double max_sat_s = D(consts)[0];
     long n_sat = 0;
     for (long i = 0; i < n; i++) {
         double bl = 0.0;
@@ -139,7 +150,7 @@ long fo_law_b(void **p)
             double gap = MIN(MAX(D(backlash_half)[i] - toward, 0.0), D(backlash_full)[i]);
             bl = D(k_gap)[i] * sigma * gap;
         }
-        int held = faulted[i] | stuck[i];
+        int held = faulted[i] | B(stuck_stuck)[i];
         double y = (flags & F_D_ON_MOTOR) ? qm[i] : q[i];
         double vf = held ? vel_f[i]
                          : D(pid__a)[i] * vel_f[i] + D(pid__a_rate)[i] * (y - y_prev[i]);
@@ -161,7 +172,7 @@ long fo_law_b(void **p)
         c = MIN(MAX(c, D(supervisor__neg_limit)[i]), D(supervisor_limit)[i]);
         int sat = __builtin_fabs(c) >= D(supervisor__on_bound)[i];
         double t = sat ? sat_s[i] + dt : 0.0;
-        int sat_long = t > max_sat_s;
+        int sat_long = t > k[C_max_saturated_s];
         sat_s[i] = t;
         B(supervisor_saturated)[i] = sat;
         B(supervisor_saturated_long)[i] = sat_long;
@@ -169,7 +180,23 @@ long fo_law_b(void **p)
         D(tension)[i] = c;
         D(current)[i] = c * D(_amp_per_n)[i];
         D(_core)[i] = c - bl - ff[i];
-        B(status)[i] = (held ? 2 : 0) + (sat ? 4 : 0) + (sat_long ? 8 : 0);
+        if (flags & F_JUDGE) {  /* the seized-motor detector (supervision.StuckDetector) */
+            double *cf = D(stuck__command_f), *ref = D(stuck__motor_ref);
+            double *jlo = D(stuck__lo), *jhi = D(stuck__hi), *sus = D(stuck_suspect_s);
+            double cmd = cf[i] + k[C_judge_a] * (c - cf[i]);
+            cf[i] = cmd;
+            int moved = __builtin_fabs(qm[i] - ref[i]) > k[C_motion_rad] || held;
+            if (moved)
+                ref[i] = qm[i];
+            jlo[i] = moved ? cmd : MIN(jlo[i], cmd);
+            jhi[i] = moved ? cmd : MAX(jhi[i], cmd);
+            int suspect = !moved && __builtin_fabs(e) > k[C_min_error_rad]
+                          && jhi[i] - jlo[i] >= k[C_min_swing_n];
+            sus[i] = suspect ? sus[i] + k[C_judge_dt] : 0.0;
+            B(stuck_stuck)[i] |= sus[i] >= k[C_confirm_s];
+        }
+        B(status)[i] = (held ? 2 : 0) + (sat ? 4 : 0) + (sat_long ? 8 : 0)
+                       + (B(stuck_stuck)[i] ? 64 : 0);
     }
     return n_sat;
 }
@@ -200,6 +227,7 @@ class LawKernel:
         self._ids: tuple[int, ...] = ()
         self._kept: tuple[object, ...] = ()
         self._table = (ctypes.c_void_p * len(SLOTS))()
+        self._unset = np.zeros(n)  # stands in for an array not there yet (never used)
         self.ticks = 0
         """Ticks computed here (the others took the numpy path)."""
         cfg = ctrl.config
@@ -212,7 +240,10 @@ class LawKernel:
         for path in SHARED:
             owner_path, _, attr = path.rpartition(".")
             owner = operator.attrgetter(owner_path)(ctrl) if owner_path else ctrl
-            arr = np.asarray(getattr(owner, attr))
+            value = getattr(owner, attr)
+            if value is None:  # the detector's references before its first judgement
+                continue
+            arr = np.asarray(value)
             if path in WRITTEN and (id(arr) in seen or not arr.flags.writeable
                                     or not arr.flags.c_contiguous):
                 arr = arr.copy()  # never two written slots on one array (an alias)
@@ -221,8 +252,12 @@ class LawKernel:
         bp = ctrl.backlash.params
         self.buf["k_gap"][:] = bp.k_gap_n_per_rad
         self.buf["u_smooth"][:] = bp.u_smooth_n
-        self.buf["consts"][0] = ctrl.supervisor.max_saturated_s
-        arrays = [np.ascontiguousarray(a) for a in self._shared(ctrl)]
+        sc = ctrl.stuck.config
+        fixed = [i for i in range(len(CONSTS)) if i not in (_C_DT, _C_JUDGE_A, _C_JUDGE_DT)]
+        self.buf["consts"][fixed] = (ctrl.supervisor.max_saturated_s, sc.motion_rad,
+                                     sc.min_error_rad, sc.min_swing_n, sc.confirm_s)
+        arrays = [self._unset if a is None else np.ascontiguousarray(a)
+                  for a in self._shared(ctrl)]
         for arr, path in zip(arrays, SHARED, strict=True):
             want = np.bool_ if path in ("pid.saturated", "supervisor.saturated",
                                         "supervisor.saturated_long", "gate.faulted",
@@ -260,12 +295,21 @@ class LawKernel:
         if flags & F_FRICTION:
             s1 = buf["s1"]
             np.tanh(np.divide(v, ctrl._friction.v_smooth, out=s1), out=s1)
+        stuck, first_judgement = ctrl.stuck, False
+        if motor is not None and ctrl.config.stuck is not None and stuck.due(dt):
+            if stuck.referenced:
+                flags |= F_JUDGE
+                self._consts[_C_JUDGE_DT], self._consts[_C_JUDGE_A] = stuck.take_interval()
+            else:  # the first judged sample only sets the references: numpy's
+                first_judgement = True
         self._iconsts[1] = flags
-        self._consts[1] = dt
+        self._consts[_C_DT] = dt
         self._a(self._table)
         if flags & F_BACKLASH:
             np.tanh(buf["x2"], out=buf["s2"])
         ctrl.supervisor._timing = self._b(self._table) > 0
+        if first_judgement:
+            stuck.judge(buf["qm"], buf["tension"], ctrl.pid._e, ~(ctrl.gate.faulted | stuck.stuck))
         ctrl.pid._rdot = setpoint_vel
         self.ticks += 1
         q = ctrl.gate.take_all(buf["q"])

@@ -143,13 +143,12 @@ class StuckDetector:
         setpoint - joint angle; ``watch`` marks the axes to judge (driven, not faulted).
         Returns the latched mask."""
         cfg = self.config
-        dt, self._dt, self._skipped = self._dt, 0.0, 0
+        dt, a = self.take_interval()
         if self._motor_ref is None:
             self._motor_ref = motor_rad.copy()
             self._lo, self._hi = command_n.copy(), command_n.copy()
             self._command_f = command_n.copy()
             return self.stuck
-        a = 1.0 - np.exp(-dt / cfg.command_tau_s)
         command_n = self._command_f = self._command_f + a * (command_n - self._command_f)
         moved = (np.abs(motor_rad - self._motor_ref) > cfg.motion_rad) | ~watch
         if np.count_nonzero(moved):
@@ -161,6 +160,17 @@ class StuckDetector:
         self.suspect_s = np.where(suspect, self.suspect_s + dt, 0.0)
         self.stuck |= self.suspect_s >= cfg.confirm_s
         return self.stuck
+
+    @property
+    def referenced(self) -> bool:
+        """Whether a first judged sample set the references (else the next one does)."""
+        return self._motor_ref is not None
+
+    def take_interval(self) -> tuple[float, float]:
+        """The judged sample's summed interval and the command filter's factor for it
+        (the counter restarts)."""
+        dt, self._dt, self._skipped = self._dt, 0.0, 0
+        return dt, 1.0 - np.exp(-dt / self.config.command_tau_s)
 
     def reset(self) -> None:
         """Forget the references (a restart), not the latched axes."""
