@@ -42,12 +42,11 @@ sample: SYNC periods counted by the loop, never arrival times)::
 - **Bumpless**: while an axis is disabled its output is the manual value and
   the integrator is back-solved so that enabling continues from it; a gain
   change re-solves the integrator so the output does not jump.
-- **Speed**: one 24-axis update costs ~29 us with numpy; the same law as a
-  Python loop over floats measured 26..48 us on the same (shared, noisy)
-  machine (``python bench/control.py --pid-only``). For the PID alone it is a
-  draw; numpy wins for the whole cycle (friction tanh, gating, status: the
-  per-axis Python cost multiplies, the numpy cost per extra op is ~1 us) and
-  keeps the laws readable as array expressions, so numpy it is.
+- **Speed**: one 24-axis update of this numpy PID costs ~14 us (``python bench/control.py
+  --pid-only``, 2026-12-23, load average ~7; a Python loop over floats: ~28 us). The
+  whole law's common path runs compiled (``control.kernel``, the same bits), so this is
+  its reference and the fallback (FO_NO_JIT=1, no gcc), kept readable as array
+  expressions.
 
 Pure: no I/O, no clock; time comes in as ``dt``.
 """
