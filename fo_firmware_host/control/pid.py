@@ -42,12 +42,11 @@ sample: SYNC periods counted by the loop, never arrival times)::
 - **Bumpless**: while an axis is disabled its output is the manual value and
   the integrator is back-solved so that enabling continues from it; a gain
   change re-solves the integrator so the output does not jump.
-- **Speed**: one 24-axis update costs ~29 us with numpy; the same law as a
-  Python loop over floats measured 26..48 us on the same (shared, noisy)
-  machine (``python bench/control.py --pid-only``). For the PID alone it is a
-  draw; numpy wins for the whole cycle (friction tanh, gating, status: the
-  per-axis Python cost multiplies, the numpy cost per extra op is ~1 us) and
-  keeps the laws readable as array expressions, so numpy it is.
+- **Speed**: one 24-axis update of this numpy PID costs ~14 us (``python bench/control.py
+  --pid-only``, 2026-12-23, load average ~7; a Python loop over floats: ~28 us). The
+  whole law's common path runs compiled (``control.kernel``, the same bits), so this is
+  its reference and the fallback (FO_NO_JIT=1, no gcc), kept readable as array
+  expressions.
 
 Pure: no I/O, no clock; time comes in as ``dt``.
 """
@@ -166,6 +165,24 @@ class PID:
 
     # -- the law -----------------------------------------------------------------------
 
+    def interval(self, dt: float) -> None:
+        """The derivative filter's and the tracking's factors for the interval ``dt``
+        (computed when it changes, cached)."""
+        if dt != self._dt:
+            g = self.gains
+            self._dt = dt
+            self._a = np.exp(-dt / g.tf)
+            self._a_rate = (1.0 - self._a) / dt
+            self._b = 1.0 - np.exp(-dt / g.tt)
+            self._ki_dt = g.ki * dt
+
+    def plain_step(self, dt: float) -> bool:
+        """Whether a sample of interval ``dt`` takes the plain step: every axis started and
+        enabled, no integrator zone, unit velocity weight, gains not scheduled (what the
+        compiled law computes: ``control.kernel``)."""
+        return (self._all_started and self._all_enabled and not self._i_zone_on
+                and self._unit_weight and dt <= self._full_rate_dt_min)
+
     def update(
         self,
         setpoint: FloatArray,
@@ -195,12 +212,7 @@ class PID:
             self.y_prev = np.where(self.started, self.y_prev, y)
             self.started[:] = True
             self._all_started = True
-        if dt != self._dt:  # the filter and tracking factors of this interval (cached)
-            self._dt = dt
-            self._a = np.exp(-dt / g.tf)
-            self._a_rate = (1.0 - self._a) / dt
-            self._b = 1.0 - np.exp(-dt / g.tt)
-            self._ki_dt = g.ki * dt
+        self.interval(dt)
         a = self._a
         vel_f = a * self.vel_f + self._a_rate * (y - self.y_prev)
         frz = np.zeros(self.n, dtype=bool) if freeze is None else freeze
