@@ -180,7 +180,8 @@ class Sweep:
     ``stiffness`` (per axis, from the zero step) size the amplitude
     (:func:`sweep_amplitude`; the group's largest); without them it is
     ``sweep_amplitude_rad``. ``servo_friction_ff`` of ``slide_force`` is fed forward in
-    the reference's direction (classic CAN's soft servo, ``config.CLASSIC_SERVO``).
+    the legs' direction (classic CAN's soft servo, ``config.CLASSIC_SERVO``); the approach
+    to 0 runs on the P term and its walking reference alone.
     """
 
     corner_s = 0.05
@@ -282,6 +283,7 @@ class Sweep:
             gap = np.clip(-q * self.dt / 0.05, -step, step)
             self.approach = self.approach + gap
             ref, vref = self.approach, gap / self.dt
+            ahead = np.zeros_like(vref)
             self.settle = np.where(np.abs(q) < 0.01, self.settle + 1, 0)
             if np.all(self.settle >= 5) or t > self.approach_timeout_s:
                 # the motor where the joint is at 0, not the reference that pulled it there
@@ -292,12 +294,17 @@ class Sweep:
             if v is None:
                 return None
             ref, vref = self.centre + self.offset, v
+            ahead = np.clip(vref / self.approach_speed, -1.0, 1.0)
         force = self.cfg.servo_kp_n_per_rad * (ref - qm) + self.cfg.servo_kd_n_s_per_rad * (
             vref - self.vf
         )
-        # the sliding friction ahead of the motion (faded in and out with the reference's
-        # speed): a soft servo then tracks without the large lag its P term alone would need
-        force += self.ff * np.clip(vref / self.approach_speed, -1.0, 1.0)
+        # the sliding friction ahead of the legs' motion (faded in and out with the
+        # reference's speed): a soft servo then tracks without the large lag its P term
+        # alone would need. Not while it brings the joint to 0: that reference's speed is
+        # the joint's own error (-q / 50 ms), so the feedforward was a joint-angle loop of
+        # ~100 N/rad through the gap and the delay, which limit-cycled across a wide gap
+        # at ~50 Hz until the approach timed out (classic CAN, 3 ms of delay)
+        force += self.ff * ahead
         force = np.clip(force, -self.limit, self.limit)
         return np.asarray(self.msign * force / self.cfg.newton_per_amp)
 

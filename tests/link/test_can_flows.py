@@ -85,8 +85,12 @@ def test_calibrate_all_on_classic_can_lockstep_within_targets(tmp_path: Path) ->
     command held 3 ms on its way down (it lands after the next SYNC, as over slcan in real
     time) seed 5's axes 3 and 19 failed ("no sliding phase": the sweeps reversed before
     the joint broke free, then it stick-slipped), and their pushes never stalled on a
-    stop (no stiffness probe)."""
-    cases = ((SEED, AXES, ""), (0, (0, 6, 7), ""), (SEED, (3, 19), "&faults=delay.down=0.003"))
+    stop (no stiffness probe). Seed 6's axes 9 and 19 at that delay: axis 9 failed verify
+    (its sweep's approach to 0 limit-cycled across its 3.7 deg gap: the friction
+    feedforward ran on the joint's error) and axis 19's 0.57 deg backlash read -17 % (the
+    gearbox friction left in the tension while the motor crept)."""
+    delayed = "&faults=delay.down=0.003"
+    cases = ((SEED, AXES, ""), (0, (0, 6, 7), ""), (SEED, (3, 19), delayed), (6, (9, 19), delayed))
     for i, (seed, axes, faults) in enumerate(cases):
         out = tmp_path / f"cal{i}.json"
         done = fo("calibrate", "all", "--yes", "--quiet", "--json", "--link",

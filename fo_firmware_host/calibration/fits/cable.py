@@ -246,8 +246,12 @@ def loaded_cable(
 
 
 def _tension(sig: SweepSignals, drive_friction: float) -> FloatArray:
-    """The force less the gearbox friction, which opposes the motor's motion."""
-    return np.asarray(sig.force - drive_friction * np.tanh(sig.vm / max(sig.v_move, 1e-6)))
+    """The force less the gearbox friction, which opposes the motor's motion: Coulomb, in
+    full as soon as the motor counts moved over the speed's window. (A band blending it in
+    up to ``v_move`` left it in the tension of a motor creeping while its cable wound up, as
+    the stick-slipping sweeps of a delayed link do a third of the time: the backlash of a
+    0.6 deg gap read ``2 F_g / K`` (~0.2 deg) low.)"""
+    return np.asarray(sig.force - drive_friction * np.sign(sig.vm))
 
 
 def _residual_rad(sig: SweepSignals, model: LoadedCable) -> float:
@@ -318,8 +322,9 @@ def sliding_friction(
         phases[side].append(
             (float(np.mean(np.abs(vj_slow[a2:b]))), float(np.mean(np.abs(model.tension[a2:b]))))
         )
+    slipping = {side: not pts for side, pts in phases.items()}
     for side, pts in phases.items():
-        if not pts:  # stick-slip: no phase as long as the window, the slips themselves
+        if slipping[side]:  # stick-slip: no phase as long as the window, the slips themselves
             pts.extend(_slips(sig, model, side))
     fc: dict[int, float] = {}
     visc: dict[int, float] = {}
@@ -329,7 +334,12 @@ def sliding_friction(
             return NotEnoughData(axis, f"no sliding phase towards {'+' if side > 0 else '-'}")
         v = np.array([p[0] for p in pts])
         f = np.array([p[1] for p in pts])
-        slope, icpt = np.polyfit(v, f, 1) if np.ptp(v) > 0.2 * np.mean(v) else (0.0, np.mean(f))
+        # a line only through phases at the sweeps' own speeds: a slip's speed is the
+        # stick-slip's, not the sweep's, so a slope through slips is noise (seed 6 axis 9
+        # over a delayed link: three slips at 1.9..2.4 rad/s gave 0.78 N s/rad and a
+        # Coulomb of 1.46 N against 3.1) and their mean tension is the Coulomb friction
+        fit_line = not slipping[side] and np.ptp(v) > 0.2 * np.mean(v)
+        slope, icpt = np.polyfit(v, f, 1) if fit_line else (0.0, np.mean(f))
         if slope < 0:
             slope, icpt = 0.0, float(np.mean(f))
         visc[side] = float(slope)
