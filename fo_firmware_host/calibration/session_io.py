@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -117,6 +118,9 @@ class IOStats:
     """Board-SYNCs whose feedback did not arrive."""
     stops: int = 0
     warnings: set[tuple[int, str]] = field(default_factory=set)
+    longest_gap_s: float = 0.0
+    """The host's longest wait between two SYNC cycles while the boards ran (wall clock):
+    what a board's watchdog fault is read against."""
 
 
 class SessionIO:
@@ -153,6 +157,7 @@ class SessionIO:
         self.arrays = FeedbackArrays(nodes, k, self._n, self._sync_dt, currents=True)
         self._fresh: set[int] = set()
         self._operational = False
+        self._last_cycle: float | None = None
         #: (node, parameter, axis, value) to write back on close
         self._restore: list[tuple[int, str, int | None, float]] = []
         self.gc_guard: GcGuard | None = None
@@ -384,6 +389,7 @@ class SessionIO:
                                      "every motor stopped")
         result = await self.session.cycle(commands if self._operational else ())
         self.stats.syncs += 1
+        self._note_gap()
         full = self._take(result)
         problem = self._judge(result)
         if problem is not None:
@@ -392,6 +398,22 @@ class SessionIO:
         if result.missing or (self._operational and not full):
             return None
         return result
+
+    def _note_gap(self) -> None:
+        """The wall-clock gap since the previous cycle of a drive (boards operational)."""
+        now = time.monotonic()
+        if self._operational and self._last_cycle is not None:
+            self.stats.longest_gap_s = max(self.stats.longest_gap_s, now - self._last_cycle)
+        self._last_cycle = now if self._operational else None
+
+    def _fault_said(self, node: int) -> str:
+        """What ``node`` said of its latest fault (its FaultEvent: a WATCHDOG's detail is
+        the ms since its last command) and the host's longest gap between cycles, so a
+        watchdog tells whether the host or the link and module were late."""
+        said = next((e.text.split(": ", 1)[-1] for e in reversed(self.session.events)
+                     if e.node == node and e.kind == "fault"), None)
+        gap = f"the host's longest gap between SYNC cycles {self.stats.longest_gap_s * 1e3:.1f} ms"
+        return f" ({said}; {gap})" if said else f" ({gap})"
 
     def _judge(self, result: CycleResult) -> FOError | None:
         """The named error of a board fault or of too much missing feedback (None: fine)."""
@@ -408,7 +430,8 @@ class SessionIO:
                     view is not None and view.usable:
                 return FeedbackMissing(n, f"{verdict.reason}; every motor stopped")
             label = view.label() if view is not None else f"board {n}"
-            return BoardFaulted(n, f"{label} {verdict.reason}; every motor stopped")
+            return BoardFaulted(n, f"{label} {verdict.reason}{self._fault_said(n)}; "
+                                   "every motor stopped")
         return None
 
     def _take(self, result: CycleResult) -> bool:

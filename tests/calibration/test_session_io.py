@@ -96,6 +96,11 @@ def test_board_faults_and_silence_are_named_errors() -> None:
 
     run(go("emu://?seed=3&faults=stuck=0@0", BoardFaulted, "board 1 .*latched MOTOR_STUCK",
            stuck=True))
+    # commands held 80 ms on their way down: a watchdog, with how late the board saw them
+    # and how long the host itself went between cycles (here none: the link was late)
+    run(go("emu://?seed=3&faults=delay.down=0.08@0.3", BoardFaulted,
+           r"latched WATCHDOG \(WATCHDOG \(detail 5\d\); the host's longest gap "
+           r"between SYNC cycles \d+\.\d ms\)"))
     # a rebooting board first falls silent: missing feedback, named, before its BootUp
     run(go("emu://?seed=3&faults=reset=2@0.4", FeedbackMissing, "board 2: no feedback"))
     run(go("emu://?seed=3&faults=silence=3@0.4-0.6", FeedbackMissing,
