@@ -377,6 +377,7 @@ class SessionIO:
     async def _idle(self) -> None:
         if self._operational:
             self._operational = False
+            self._last_cycle = None
             await self.session.enter_pre_operational(self.nodes)
             if self.gc_guard is not None:
                 self.gc_guard.idle()
