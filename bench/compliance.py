@@ -78,6 +78,7 @@ import numpy as np
 
 from bench._report import emit, parser, verdict
 from fo_firmware_host.compliance.contact import ContactSolver
+from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
 from fo_firmware_host.compliance.statics import node_statics
 from fo_firmware_host.control.supervision import differential_limit
 from fo_firmware_host.emulated import DEMO_SEED
@@ -104,7 +105,7 @@ async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str,
     """One force-mode press; per sample (truth, estimate, baseline estimate)."""
     r = renderer(rig, 1e9)  # an object this stiff does not yield: the rigid shape
     base = renderer(rig, 1e9)
-    base.estimator.config = type(base.estimator.config)(friction_scale=0.0)
+    base.estimator = TorqueEstimator(rig.cal, EstimatorConfig(friction_scale=0.0))
     rested = await rig.tare(r)  # the baseline is never tared
     n_cycles = round((0.5 if hz < 1.0 else 1.0) / hz / DT)
     rig.finger.press(node, peak, hz=hz, now=rig.now)

@@ -24,13 +24,14 @@ The measured current is low-passed (``tau_s``) against its ADC noise. Pure:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fo_firmware_host.control.axis_model import AxisCalibration, current_to_tension
-from fo_firmware_host.control.friction import friction_feedforward
+from fo_firmware_host.control.axis_model import AxisCalibration
+from fo_firmware_host.control.friction import FrictionFeedforward
 
 FloatArray = NDArray[np.float64]
 
@@ -65,14 +66,16 @@ class TorqueEstimator:
         self._started = False
         self._sum_n = np.zeros(n)
         self._count = 0
+        self._friction = FrictionFeedforward(cal, config.v_smooth, config.friction_scale)
+        self._n_per_a = cal.newton_per_amp  # ``current_to_tension``'s factor, once
 
     def update(self, current_a: FloatArray, velocity_ref: FloatArray, dt: float) -> FloatArray:
         """Take one cycle's measured currents (A; NaN where none came: the last value
         stays) and the setpoint velocity (rad/s); the torque estimate (N m)."""
         cfg = self.config
-        cur = np.asarray(current_a, dtype=np.float64)
-        tension = np.where(np.isfinite(cur), current_to_tension(np.nan_to_num(cur), self.cal),
-                           self.tension_n)
+        tension = np.asarray(current_a, dtype=np.float64) * self._n_per_a
+        if not math.isfinite(float(tension.sum())):  # a board's sample missing: keep its last
+            tension = np.where(np.isfinite(tension), tension, self.tension_n)
         if not self._started:
             self.tension_n = tension
             self._started = True
@@ -81,8 +84,7 @@ class TorqueEstimator:
             self.tension_n = self.tension_n + k * (tension - self.tension_n)
         self._sum_n += self.tension_n
         self._count += 1
-        friction = friction_feedforward(np.asarray(velocity_ref, dtype=np.float64), self.cal,
-                                        cfg.v_smooth, cfg.friction_scale)
+        friction = self._friction(velocity_ref)
         self.torque_nm = -cfg.joint_radius_m * (self.tension_n - self.bias_n - friction)
         return self.torque_nm
 

@@ -28,6 +28,7 @@ cycle's measured angles, :meth:`IndentLoop.dent` the object's indentation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +57,10 @@ class IndentLoop:
     def __init__(self, statics: NodeStatics, config: IndentConfig = IndentConfig()) -> None:
         self.statics = statics
         self.config = config
+        # -n_n^T J_n per node: a node's inward motion per actuated angle (one dot a cycle)
+        self._inward: FloatArray = -np.einsum(
+            "nk,nka->na", statics.normals, statics.jacobian.reshape(-1, 3,
+                                                                     statics.jacobian.shape[1]))
         self.filtered: FloatArray | None = None
         self.rest: FloatArray | None = None
         self.correction_m = 0.0
@@ -63,13 +68,14 @@ class IndentLoop:
     def observe(self, measured_rad: FloatArray, dt: float) -> None:
         """One cycle's measured angles (rad; NaN where none came: the last value stays)."""
         a = np.asarray(measured_rad, dtype=np.float64)
+        whole = math.isfinite(float(a.sum()))
         if self.filtered is None:
-            if np.all(np.isfinite(a)):
+            if whole:
                 self.filtered = a.copy()
             return
         k = min(1.0, dt / self.config.tau_s) if dt > 0 else 0.0
-        self.filtered = np.where(np.isfinite(a), self.filtered + k * (a - self.filtered),
-                                 self.filtered)
+        step = self.filtered + k * (a - self.filtered)
+        self.filtered = step if whole else np.where(np.isfinite(a), step, self.filtered)
 
     def tare(self) -> None:
         """Nothing touches now: where the nodes rest is the object's surface."""
@@ -81,8 +87,7 @@ class IndentLoop:
         if self.filtered is None:
             return float("nan")
         rest = self.rest if self.rest is not None else self.filtered
-        move = self.statics.node_jacobian(node) @ (self.filtered - rest)
-        return -float(move @ self.statics.normals[node])
+        return float(self._inward[node] @ (self.filtered - rest))
 
     def dent(self, node: int | None, delta_m: float, dt: float) -> float:
         """The dent (m) to command on ``node`` so that its measured indentation becomes

@@ -38,6 +38,7 @@ Pure: ``step`` takes one cycle's samples, no clock.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
-from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolver
+from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolver, NodeFits
 from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
 from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
 from fo_firmware_host.compliance.statics import NodeStatics
@@ -145,7 +146,7 @@ class CompliantRenderer:
         self.fault = ""
 
     def _judge(self, tau: FloatArray, saturated: NDArray[np.bool_]) -> str:
-        if not np.all(np.isfinite(tau)):
+        if not math.isfinite(float(tau.sum())):  # NaN and inf reach the sum
             return "force estimate not finite"
         n_sat = int(np.count_nonzero(saturated))
         self._sat_run = self._sat_run + 1 if n_sat > self.config.max_saturated else 0
@@ -153,7 +154,7 @@ class CompliantRenderer:
             return f"{n_sat} axes on the tension envelope for {self._sat_run} cycles"
         return ""
 
-    def _pick(self, contact: Contact, tau: FloatArray) -> None:
+    def _pick(self, contact: Contact, fits: NodeFits) -> None:
         """Follow the contact solver's node once it has won ``switch_cycles`` in a row,
         each time leaving under ``switch_ratio`` of the followed node's residual or
         with the followed node not pressed itself; the dent stays on the last node while
@@ -163,25 +164,16 @@ class CompliantRenderer:
             if contact.node is None and self.admittance.delta <= _REST_M:
                 self.node = None
             return
-        if self.node is not None and self._pressed(self.node, tau) and (
-                contact.residual_nm >= self.config.switch_ratio
-                * self.solver.residual(self.node, tau)):
-            self._other = 0  # a pressed neighbour that explains it about as well: noise
-            return
+        if self.node is not None:
+            i = self.solver.index(self.node)
+            if fits.press_n[i] >= self.config.contact_threshold_n and (
+                    contact.residual_nm >= self.config.switch_ratio * fits.residual_nm[i]):
+                self._other = 0  # a pressed neighbour that explains it about as well: noise
+                return
         self._other += 1
         if self.node is None or self._other >= self.config.switch_cycles:
             self._other = 0
             self.node = contact.node
-
-    def _press(self, node: int, tau: FloatArray) -> float:
-        """The press (N, into the surface) on ``node`` that best explains ``tau``."""
-        return self._press_of(node, self.solver.node_force(node, tau))
-
-    def _press_of(self, node: int, force_n: FloatArray) -> float:
-        return -float(force_n @ self.solver.statics.normals[node])
-
-    def _pressed(self, node: int, tau: FloatArray) -> bool:
-        return self._press(node, tau) >= self.config.contact_threshold_n
 
     def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float,
              measured_rad: FloatArray | None = None) -> FloatArray:
@@ -197,11 +189,12 @@ class CompliantRenderer:
         contact = NO_CONTACT
         force, fitted = 0.0, _NO_FORCE
         if not fault:
-            contact = self.solver.solve(tau)
-            self._pick(contact, tau)
+            fits = self.solver.fit(tau)
+            contact = self.solver.pick(fits)
+            self._pick(contact, fits)
             if self.node is not None:
-                fitted = self.solver.node_force(self.node, tau)
-                press = self._press_of(self.node, fitted)
+                i = self.solver.index(self.node)
+                fitted, press = fits.forces_n[i], float(fits.press_n[i])
                 held = contact.node is not None or press >= self.config.release_n
                 force = press if held else 0.0
                 if force > self.config.max_force_n:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
+from fo_firmware_host.compliance.contact import ContactSolver
 from fo_firmware_host.compliance.estimator import JOINT_RADIUS_M, TorqueEstimator
 from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
 from fo_firmware_host.compliance.render import CompliantRenderer, dent_steps
@@ -244,3 +245,23 @@ def test_estimator_tare_takes_the_mean_tension_of_the_untouched_cycles() -> None
         est.update(tension_to_current(np.full(N, 1.0 + h), cal), np.zeros(N), 1e-3)
     est.tare()
     assert np.allclose(est.bias_n, 1.0, atol=0.02)
+
+
+def test_contact_fit_of_all_nodes_is_each_nodes_least_squares(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """The stacked one-product fit gives every node's own least-squares force, press and
+    residual (the renderer's per-cycle path), and the pick is the smallest residual."""
+    _, st = dome
+    s = ContactSolver(st, 0.25)
+    tau = st.torques(3, -0.5 * st.normals[3]) + np.random.default_rng(3).normal(0, 2e-3, N)
+    fits = s.fit(tau)
+    for i, n in enumerate(s.nodes):
+        jt = st.node_jacobian(n).T
+        f, *_ = np.linalg.lstsq(jt, tau, rcond=None)
+        assert np.allclose(fits.forces_n[i], f, atol=1e-9)
+        assert fits.press_n[i] == pytest.approx(-(f @ st.normals[n]), abs=1e-9)
+        assert fits.residual_nm[i] == pytest.approx(np.linalg.norm(jt @ f - tau) / np.sqrt(N),
+                                                    rel=1e-9)
+    c = s.pick(fits)
+    assert c.node == 3 and c.residual_nm == pytest.approx(float(fits.residual_nm.min()))
+    assert s.solve(np.zeros(N)).node is None  # nothing pressed
