@@ -31,7 +31,7 @@ class ObjectSpec:
 
     stiffness_n_per_m: float
     damping_n_s_per_m: float = 0.0
-    min_damping_n_s_per_m: float = 300.0
+    min_damping_n_s_per_m: float = 150.0
     max_indent_m: float = 0.008
     tol_j: float = 2e-4
 

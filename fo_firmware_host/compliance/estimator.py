@@ -49,6 +49,9 @@ class EstimatorConfig:
     """Velocity scale of the friction's smooth sign (rad/s)."""
     friction_scale: float = 1.0
     """Fraction of the calibrated friction taken off (0: none)."""
+    bias_track_s: float = 3.0
+    """Time constant (s) of :meth:`TorqueEstimator.track`, the bias following the tension
+    while nothing touches (0: the tare's bias stays)."""
     joint_radius_m: float = JOINT_RADIUS_M
 
 
@@ -87,6 +90,18 @@ class TorqueEstimator:
         friction = self._friction(velocity_ref)
         self.torque_nm = -cfg.joint_radius_m * (self.tension_n - self.bias_n - friction)
         return self.torque_nm
+
+    def track(self, dt: float) -> None:
+        """Nothing touches this cycle (the caller's judgement: no press over its contact
+        threshold): the bias follows the tension, ``bias_track_s``. At rest the loop's
+        tensions wander inside the sheath's static band for hundreds of ms after the
+        tare (real time: 0.16 N rms of press on some node, 18 % of the cycles over the
+        0.25 N contact threshold, measured); tracked at 3 s, 0.11 N and none over. A
+        press rising slowly to the threshold loses what the bias followed meanwhile
+        (a 0.2 Hz press of 0.6 N: ~0.04 N)."""
+        tb = self.config.bias_track_s
+        if tb > 0 and dt > 0:
+            self.bias_n = self.bias_n + min(1.0, dt / tb) * (self.tension_n - self.bias_n)
 
     def tare(self, bias_n: FloatArray | None = None) -> None:
         """Take ``bias_n`` (N per axis; default: the mean tension since the last tare or

@@ -28,11 +28,17 @@ that node has won ``switch_cycles`` cycles in a row by a clear margin (its resid
 under ``switch_ratio`` of the followed node's; the first contact at once): a press on an
 edge node is otherwise taken for its neighbour now and then, and the dent goes there.
 Without the margin it still takes over when the followed node is not pressed itself
-(its own press under ``contact_threshold_n``): a wrong first pick is put right.
+(its own press under ``contact_threshold_n``): a wrong first pick is put right. Either
+way only while the object is within ``switch_max_m`` of rest: a dent does not jump (a
+4 mm dent that moved to a neighbour while the finger held node 1 down put axis 0 on the
+tension envelope for 0.8 s; docs/compliance.md).
 Contact is held with hysteresis: once a node is followed, the object yields to that
 node's own press estimate until it falls below ``release_n`` with no contact detected
 (a 0.4 N press read through the sheath's static band dips under the 0.25 N detection
 threshold now and then; each dip relaxed the object and rendered it stiffer).
+While nothing touches (no node followed, no press over the threshold) the estimator's
+bias follows the tension slowly (:meth:`~.estimator.TorqueEstimator.track`): the loop's
+tensions wander after the tare and read as a press on some node.
 Pure: ``step`` takes one cycle's samples, no clock.
 """
 
@@ -74,6 +80,9 @@ class RenderConfig:
     saturated_cycles: int = 50
     switch_cycles: int = 20
     switch_ratio: float = 0.7
+    switch_max_m: float = 1e-3
+    """The dent moves to another node only while the object is this close to rest: a
+    deep dent that jumped left the node under the finger to spring back against it."""
 
 
 def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
@@ -171,7 +180,8 @@ class CompliantRenderer:
                 self._other = 0  # a pressed neighbour that explains it about as well: noise
                 return
         self._other += 1
-        if self.node is None or self._other >= self.config.switch_cycles:
+        if self.node is None or (self._other >= self.config.switch_cycles
+                                 and self.admittance.delta <= self.config.switch_max_m):
             self._other = 0
             self.node = contact.node
 
@@ -192,6 +202,8 @@ class CompliantRenderer:
             fits = self.solver.fit(tau)
             contact = self.solver.pick(fits)
             self._pick(contact, fits)
+            if self.node is None and contact.node is None:
+                self.estimator.track(dt)  # untouched: the bias follows the loop's wander
             if self.node is not None:
                 i = self.solver.index(self.node)
                 fitted, press = fits.forces_n[i], float(fits.press_n[i])

@@ -9,7 +9,11 @@ import pytest
 
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
 from fo_firmware_host.compliance.contact import ContactSolver
-from fo_firmware_host.compliance.estimator import JOINT_RADIUS_M, TorqueEstimator
+from fo_firmware_host.compliance.estimator import (
+    JOINT_RADIUS_M,
+    EstimatorConfig,
+    TorqueEstimator,
+)
 from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
 from fo_firmware_host.compliance.render import CompliantRenderer, dent_steps
 from fo_firmware_host.compliance.statics import NodeStatics
@@ -180,9 +184,65 @@ def test_renderer_follows_a_neighbour_only_when_it_clearly_explains_the_press(
     # what telemetry records is the followed node's: the force fitted on node 1, its press
     assert -float(r.state.force_n @ st.normals[1]) == pytest.approx(r.state.press_n)
     assert not np.allclose(r.state.force_n, r.state.contact.force_n)
-    for _ in range(r.config.switch_cycles + 1):  # the finger has moved over to node 3
+    switched_at = None
+    for _ in range(1000):  # the finger has moved over to node 3: once node 1's dent has
+        r.step(other, NO_SAT, 1e-3)  # relaxed near rest, the dent follows it
+        if r.state.node == 3:
+            switched_at = r.admittance.delta
+            break
+    assert switched_at is not None and switched_at <= r.config.switch_max_m
+
+
+def test_renderer_does_not_move_a_deep_dent_to_a_neighbour(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """A 3 mm dent on node 1 under the finger stays there while a neighbour wins the fit
+    and node 1 reads no press for a while (a bounce of the contact): moved, it left node 1
+    springing back against the finger (axis 0 on the tension envelope for 0.8 s)."""
+    _, st = dome
+    r = _renderer(dome, k=100.0)
+    for _ in range(2000):
+        r.step(_press_current(st, 1, 0.3), NO_SAT, 1e-3)
+    assert r.state.node == 1 and r.admittance.delta > 2.5e-3
+    other = _press_current(st, 2, 0.3)
+    for _ in range(5 * r.config.switch_cycles):
         r.step(other, NO_SAT, 1e-3)
-    assert r.state.node == 3
+        assert r.state.node == 1
+    assert r.state.contact.node == 2 and r.admittance.delta > r.config.switch_max_m
+
+
+def test_estimator_bias_tracks_the_tension_only_while_untouched(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """After the tare the loop's tensions wander: the untouched renderer's bias follows
+    them (no contact is read), a followed press freezes it."""
+    _, st = dome
+    r = _renderer(dome)
+    rest = np.full(N, 0.02)  # A
+    for _ in range(200):
+        r.untouched(rest, np.zeros(N), 1e-3)
+    r.tare()
+    wander = rest + _press_current(st, 5, 0.3) * np.linspace(0.0, 1.0, 3000)[:, None]
+    for cur in wander:  # a press-like wander that grows over 3 s, slower than the tracker
+        r.step(cur, NO_SAT, 1e-3)
+        assert r.state.node is None
+    pressed = wander[-1] + _press_current(st, 1, 0.6)
+    for _ in range(50):  # the press comes through the current's 10 ms low-pass
+        r.step(pressed, NO_SAT, 1e-3)
+    assert r.state.node == 1
+    bias = r.estimator.bias_n.copy()
+    for _ in range(500):
+        r.step(pressed, NO_SAT, 1e-3)
+    assert r.state.node == 1 and np.array_equal(r.estimator.bias_n, bias)
+    assert r.state.press_n == pytest.approx(0.6, abs=0.05)  # the wander followed, not the press
+    off = _renderer(dome)
+    off.estimator = TorqueEstimator(AxisCalibration(), EstimatorConfig(bias_track_s=0.0))
+    for _ in range(200):
+        off.untouched(rest, np.zeros(N), 1e-3)
+    off.tare()
+    seen = set()
+    for cur in wander:
+        off.step(cur, NO_SAT, 1e-3)
+        seen.add(off.state.node)
+    assert 5 in seen  # without the tracker the same wander reads as a press on node 5
 
 
 def test_indent_loop_makes_the_measured_dent_the_objects(
