@@ -32,6 +32,8 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    off), same finger. ``--repeat`` renders each case again (each starts from the
    friction state the last one left); ``--finger-stiffness`` softens the finger's
    penalty (a corner chatters against the 20 kN/m one even with the renderer off).
+   And the longest run of cycles with some axis on the tension envelope during the
+   render (``envelope_longest_ms``; the daemon faults a render after 250 ms of it).
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
                                [--peak 1] [--press 0.4] [--repeat 1] [--finger-stiffness K]
@@ -230,6 +232,8 @@ async def run(args: Any) -> dict[str, Any]:
             "stiffness_target_rel": TARGETS["stiffness_rel_error"],
             "oscillation_mm_max": max(x["oscillation_mm"] for x in renders),
             "oscillation_target_mm": TARGETS["oscillation_mm"],
+            "envelope_longest_ms_max": max(x["envelope_longest_ms"] for x in renders),
+            "envelope_limit_ms": 250.0,
             "resolve_hz": 1.0 / DT,
             "render_step_us_p50": float(np.median([x["step_us_p50"] for x in renders])),
         }
@@ -415,7 +419,8 @@ def main() -> None:
     for x in fig["renders"]:
         rows.append((f"node {x['node']} k {x['wanted_N_per_m']:g} N/m",
                      f"{x['rendered_N_per_m']:.0f} N/m, {x['force_N']:.2f} N, "
-                     f"{x['indent_mm']:.2f} mm, osc {x['oscillation_mm']:.3f} mm",
+                     f"{x['indent_mm']:.2f} mm, osc {x['oscillation_mm']:.3f} mm, "
+                     f"envelope {x['envelope_longest_ms']:.0f} ms in a row",
                      "+-20 %", verdict(abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1)
                                        <= 0.2)))
     for node, k in fig["rigid_stiffness_N_per_m"].items():

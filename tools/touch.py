@@ -143,7 +143,8 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     """Position-mode finger down ``node``'s normal onto the object (None: rigid) at
     ``speed_mm_s``: from the first contact ``press / k`` deeper (plus the finger's own
     penalty sink), held ``HOLD_S``; the indentation is the travel since first contact
-    less the sink."""
+    less the sink. ``envelope_longest_ms``: the longest run of cycles with some axis on
+    the tension envelope (a daemon faults a render after 250 ms of it)."""
     r = renderer(rig, stiffness) if stiffness is not None else None
     normal = rig.statics.normals[node]
     top = rig.statics.points[node]
@@ -166,6 +167,7 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     n_hold = int(HOLD_S / DT)
     rows = []
     compute = []
+    run = envelope = 0  # cycles in a row with some axis on the tension envelope, longest
     for _ in range(int((8e-3 / speed + HOLD_S) / DT)):
         if r is not None:
             t0 = time.perf_counter()
@@ -175,6 +177,8 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
         else:
             target = rig.rigid
         tick = await rig.step(target)
+        run = run + 1 if np.any(tick.status & SAT) else 0
+        envelope = max(envelope, run)
         c = finger.contact
         if first is None:
             if c.node is None:
@@ -197,6 +201,7 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
             math.inf, "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
             "force_std_N": float(np.std(last[:, 0])),
             "estimate_N": float(last[:, 3].mean()), "fault": r.fault if r is not None else "",
+            "envelope_longest_ms": envelope * DT * 1e3,
             "step_us_p50": float(np.median(compute)) * 1e6 if compute else 0.0,
             "rows": data}
 
