@@ -28,10 +28,11 @@ that node has won ``switch_cycles`` cycles in a row by a clear margin (its resid
 under ``switch_ratio`` of the followed node's; the first contact at once): a press on an
 edge node is otherwise taken for its neighbour now and then, and the dent goes there.
 Without the margin it still takes over when the followed node is not pressed itself
-(its own press under ``contact_threshold_n``): a wrong first pick is put right. Either
-way only while the object is within ``switch_max_m`` of rest: a dent does not jump (a
-4 mm dent that moved to a neighbour while the finger held node 1 down put axis 0 on the
-tension envelope for 0.8 s; docs/compliance.md).
+(its own press under ``contact_threshold_n``): a wrong first pick is put right. A dent
+never jumps: the node left keeps its indentation, relaxing at the object's own rate
+``k / c`` (no press input), and a node followed again resumes from what it kept (a 4 mm
+dent that moved to a neighbour whole while the finger held node 1 down sprang node 1
+back against the finger: axis 0 on the tension envelope for 0.8 s; docs/compliance.md).
 Contact is held with hysteresis: once a node is followed, the object yields to that
 node's own press estimate until it falls below ``release_n`` with no contact detected
 (a 0.4 N press read through the sheath's static band dips under the 0.25 N detection
@@ -80,9 +81,6 @@ class RenderConfig:
     saturated_cycles: int = 50
     switch_cycles: int = 20
     switch_ratio: float = 0.7
-    switch_max_m: float = 1e-3
-    """The dent moves to another node only while the object is this close to rest: a
-    deep dent that jumped left the node under the finger to spring back against it."""
 
 
 def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
@@ -130,6 +128,9 @@ class CompliantRenderer:
         self.solver = ContactSolver(statics, config.contact_threshold_n)
         self.dents = dent_steps(statics, config.spread_m, self.solver.nodes)
         self.admittance = Admittance(spec)
+        self.kept = np.zeros(self.dents.shape[0])
+        """Per node, the indentation a node no longer followed keeps, relaxing (m)."""
+        self._kept_any = False
         self.indent = IndentLoop(statics, config.indent or IndentConfig())
         self.node: int | None = None
         self.fault = ""
@@ -180,10 +181,20 @@ class CompliantRenderer:
                 self._other = 0  # a pressed neighbour that explains it about as well: noise
                 return
         self._other += 1
-        if self.node is None or (self._other >= self.config.switch_cycles
-                                 and self.admittance.delta <= self.config.switch_max_m):
+        if self.node is None or self._other >= self.config.switch_cycles:
             self._other = 0
-            self.node = contact.node
+            self._follow(contact.node)
+
+    def _follow(self, node: int) -> None:
+        """Yield at ``node`` from the indentation it kept; the node left keeps its own."""
+        adm = self.admittance
+        if self.node is not None:
+            self.kept[self.node] = adm.delta
+        adm.delta, self.kept[node] = float(self.kept[node]), 0.0
+        adm.energy_in_j = adm.stored_j  # what it kept was put in by an earlier press
+        self.indent.correction_m = 0.0  # the correction was the other node's
+        self.node = node
+        self._kept_any = bool(self.kept.max() > _REST_M)
 
     def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float,
              measured_rad: FloatArray | None = None) -> FloatArray:
@@ -221,6 +232,10 @@ class CompliantRenderer:
         dent = self.indent.dent(node, delta, dt) if measured is not None else delta
         out: FloatArray = self.rigid.copy() if node is None or dent <= 0.0 else (
             self.rigid + self.dents[node] * dent)
+        if self._kept_any:
+            self.kept *= math.exp(-self.spec.stiffness_n_per_m * dt / self.spec.damping)
+            self._kept_any = bool(self.kept.max() > _REST_M)
+            out += self.kept @ self.dents
         self._velocity = (out - self.targets) / dt if dt > 0 else self._velocity
         self.targets = out
         return out

@@ -184,30 +184,47 @@ def test_renderer_follows_a_neighbour_only_when_it_clearly_explains_the_press(
     # what telemetry records is the followed node's: the force fitted on node 1, its press
     assert -float(r.state.force_n @ st.normals[1]) == pytest.approx(r.state.press_n)
     assert not np.allclose(r.state.force_n, r.state.contact.force_n)
-    switched_at = None
-    for _ in range(1000):  # the finger has moved over to node 3: once node 1's dent has
-        r.step(other, NO_SAT, 1e-3)  # relaxed near rest, the dent follows it
-        if r.state.node == 3:
-            switched_at = r.admittance.delta
-            break
-    assert switched_at is not None and switched_at <= r.config.switch_max_m
+    for _ in range(r.config.switch_cycles + 1):  # the finger has moved over to node 3
+        r.step(other, NO_SAT, 1e-3)
+    assert r.state.node == 3
 
 
-def test_renderer_does_not_move_a_deep_dent_to_a_neighbour(
+def test_renderer_never_moves_a_dent_to_a_neighbour_whole(
         dome: tuple[np.ndarray, NodeStatics]) -> None:
-    """A 3 mm dent on node 1 under the finger stays there while a neighbour wins the fit
-    and node 1 reads no press for a while (a bounce of the contact): moved, it left node 1
-    springing back against the finger (axis 0 on the tension envelope for 0.8 s)."""
-    _, st = dome
+    """A 3 mm dent on node 1 under the finger, then another node wins the fit while node 1
+    reads no press (a bounce of the contact): node 1 keeps its dent, relaxing at the
+    object's own rate (moved whole, it sprang back against the finger: axis 0 on the
+    tension envelope for 0.8 s), and resumes from it when followed again."""
+    rigid, st = dome
     r = _renderer(dome, k=100.0)
     for _ in range(2000):
         r.step(_press_current(st, 1, 0.3), NO_SAT, 1e-3)
     assert r.state.node == 1 and r.admittance.delta > 2.5e-3
-    other = _press_current(st, 2, 0.3)
-    for _ in range(5 * r.config.switch_cycles):
-        r.step(other, NO_SAT, 1e-3)
-        assert r.state.node == 1
-    assert r.state.contact.node == 2 and r.admittance.delta > r.config.switch_max_m
+
+    def node_in(target: np.ndarray, node: int) -> float:
+        return -float((st.node_jacobian(node) @ (target - rigid)) @ st.normals[node])
+
+    before = r.admittance.delta
+    other = _press_current(st, 5, 0.3)
+    for _ in range(200):
+        target = r.step(other, NO_SAT, 1e-3)
+        if r.state.node == 5:
+            break
+    assert r.state.node == 5
+    assert node_in(target, 1) >= 0.8 * before  # not sprung back
+    kept = float(r.kept[1])
+    for _ in range(100):
+        target = r.step(other, NO_SAT, 1e-3)
+    relaxed = math.exp(-100.0 * 0.1 / r.spec.damping)  # the object's own rate, 100 ms
+    assert r.kept[1] == pytest.approx(kept * relaxed, rel=1e-9)
+    assert node_in(target, 1) == pytest.approx(r.kept[1], rel=0.15)
+    kept = float(r.kept[1])
+    for _ in range(200):
+        r.step(_press_current(st, 1, 0.3), NO_SAT, 1e-3)
+        if r.state.node == 1:
+            break
+    assert r.state.node == 1 and r.admittance.delta >= 0.85 * kept  # resumed, no jump
+    assert r.kept[1] == 0.0 and 0.0 < r.kept[5] < 1e-3  # node 5 keeps its own, small
 
 
 def test_estimator_bias_tracks_the_tension_only_while_untouched(
