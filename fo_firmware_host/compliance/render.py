@@ -28,11 +28,14 @@ that node has won ``switch_cycles`` cycles in a row by a clear margin (its resid
 under ``switch_ratio`` of the followed node's; the first contact at once): a press on an
 edge node is otherwise taken for its neighbour now and then, and the dent goes there.
 Without the margin it still takes over when the followed node is not pressed itself
-(its own press under ``contact_threshold_n``): a wrong first pick is put right. A dent
+(its own press under ``contact_threshold_n``): a wrong first pick is put right. Either
+way only while the followed node's dent is within ``switch_max_m`` of rest, and the dent
 never jumps: the node left keeps its indentation, relaxing at the object's own rate
 ``k / c`` (no press input), and a node followed again resumes from what it kept (a 4 mm
 dent that moved to a neighbour whole while the finger held node 1 down sprang node 1
-back against the finger: axis 0 on the tension envelope for 0.8 s; docs/compliance.md).
+back against the finger: axis 0 on the tension envelope for 0.8 s; a 1.3 mm one that
+stayed on node 1 while a neighbour was followed relaxed out under the finger: 0.9 s;
+docs/compliance.md).
 Contact is held with hysteresis: once a node is followed, the object yields to that
 node's own press estimate until it falls below ``release_n`` with no contact detected
 (a 0.4 N press read through the sheath's static band dips under the 0.25 N detection
@@ -81,6 +84,9 @@ class RenderConfig:
     saturated_cycles: int = 50
     switch_cycles: int = 20
     switch_ratio: float = 0.7
+    switch_max_m: float = 1e-3
+    """The dent moves to another node only while the followed one is this close to rest:
+    a neighbour wins the fit now and then while the finger holds a deep dent."""
 
 
 def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
@@ -181,7 +187,8 @@ class CompliantRenderer:
                 self._other = 0  # a pressed neighbour that explains it about as well: noise
                 return
         self._other += 1
-        if self.node is None or self._other >= self.config.switch_cycles:
+        if self.node is None or (self._other >= self.config.switch_cycles
+                                 and self.admittance.delta <= self.config.switch_max_m):
             self._other = 0
             self._follow(contact.node)
 

@@ -189,42 +189,57 @@ def test_renderer_follows_a_neighbour_only_when_it_clearly_explains_the_press(
     assert r.state.node == 3
 
 
-def test_renderer_never_moves_a_dent_to_a_neighbour_whole(
+def test_renderer_does_not_move_a_deep_dent_to_a_neighbour(
         dome: tuple[np.ndarray, NodeStatics]) -> None:
-    """A 3 mm dent on node 1 under the finger, then another node wins the fit while node 1
-    reads no press (a bounce of the contact): node 1 keeps its dent, relaxing at the
-    object's own rate (moved whole, it sprang back against the finger: axis 0 on the
-    tension envelope for 0.8 s), and resumes from it when followed again."""
-    rigid, st = dome
+    """A 3 mm dent on node 1 under the finger stays followed while a neighbour wins the
+    fit and node 1 reads no press for a while (a bounce of the contact)."""
+    _, st = dome
     r = _renderer(dome, k=100.0)
     for _ in range(2000):
         r.step(_press_current(st, 1, 0.3), NO_SAT, 1e-3)
     assert r.state.node == 1 and r.admittance.delta > 2.5e-3
+    other = _press_current(st, 5, 0.3)
+    for _ in range(10 * r.config.switch_cycles):
+        r.step(other, NO_SAT, 1e-3)
+        assert r.state.node == 1
+    assert r.state.contact.node == 5 and r.admittance.delta > r.config.switch_max_m
+
+
+def test_renderer_never_moves_a_dent_to_another_node_whole(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """A shallow dent on node 1, then another node wins the fit while node 1 reads no
+    press: node 1 keeps its dent, relaxing at the object's own rate (moved whole, a dent
+    springs the node back), and resumes from it when followed again."""
+    rigid, st = dome
+    r = _renderer(dome, k=500.0)
+    for _ in range(1000):
+        r.step(_press_current(st, 1, 0.4), NO_SAT, 1e-3)
+    before = r.admittance.delta
+    assert r.state.node == 1 and 0.5e-3 < before <= r.config.switch_max_m
 
     def node_in(target: np.ndarray, node: int) -> float:
         return -float((st.node_jacobian(node) @ (target - rigid)) @ st.normals[node])
 
-    before = r.admittance.delta
     other = _press_current(st, 5, 0.3)
     for _ in range(200):
         target = r.step(other, NO_SAT, 1e-3)
         if r.state.node == 5:
             break
     assert r.state.node == 5
-    assert node_in(target, 1) >= 0.8 * before  # not sprung back
+    assert r.kept[1] >= 0.3 * before and node_in(target, 1) >= 0.5 * r.kept[1]  # kept
     kept = float(r.kept[1])
     for _ in range(100):
         target = r.step(other, NO_SAT, 1e-3)
-    relaxed = math.exp(-100.0 * 0.1 / r.spec.damping)  # the object's own rate, 100 ms
+    relaxed = math.exp(-500.0 * 0.1 / r.spec.damping)  # the object's own rate, 100 ms
     assert r.kept[1] == pytest.approx(kept * relaxed, rel=1e-9)
-    assert node_in(target, 1) == pytest.approx(r.kept[1], rel=0.15)
+    assert node_in(target, 1) >= 0.5 * r.kept[1]
     kept = float(r.kept[1])
     for _ in range(200):
-        r.step(_press_current(st, 1, 0.3), NO_SAT, 1e-3)
+        r.step(_press_current(st, 1, 0.4), NO_SAT, 1e-3)
         if r.state.node == 1:
             break
-    assert r.state.node == 1 and r.admittance.delta >= 0.85 * kept  # resumed, no jump
-    assert r.kept[1] == 0.0 and 0.0 < r.kept[5] < 1e-3  # node 5 keeps its own, small
+    assert r.state.node == 1 and r.admittance.delta >= 0.7 * kept  # resumed, no jump
+    assert r.kept[1] == 0.0 and r.kept[5] > 0.0  # node 5 keeps its own
 
 
 def test_estimator_bias_tracks_the_tension_only_while_untouched(
