@@ -24,13 +24,14 @@ The measured current is low-passed (``tau_s``) against its ADC noise. Pure:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fo_firmware_host.control.axis_model import AxisCalibration, current_to_tension
-from fo_firmware_host.control.friction import friction_feedforward
+from fo_firmware_host.control.axis_model import AxisCalibration
+from fo_firmware_host.control.friction import FrictionFeedforward
 
 FloatArray = NDArray[np.float64]
 
@@ -48,6 +49,9 @@ class EstimatorConfig:
     """Velocity scale of the friction's smooth sign (rad/s)."""
     friction_scale: float = 1.0
     """Fraction of the calibrated friction taken off (0: none)."""
+    bias_track_s: float = 3.0
+    """Time constant (s) of :meth:`TorqueEstimator.track`, the bias following the tension
+    while nothing touches (0: the tare's bias stays)."""
     joint_radius_m: float = JOINT_RADIUS_M
 
 
@@ -65,14 +69,16 @@ class TorqueEstimator:
         self._started = False
         self._sum_n = np.zeros(n)
         self._count = 0
+        self._friction = FrictionFeedforward(cal, config.v_smooth, config.friction_scale)
+        self._n_per_a = cal.newton_per_amp  # ``current_to_tension``'s factor, once
 
     def update(self, current_a: FloatArray, velocity_ref: FloatArray, dt: float) -> FloatArray:
         """Take one cycle's measured currents (A; NaN where none came: the last value
         stays) and the setpoint velocity (rad/s); the torque estimate (N m)."""
         cfg = self.config
-        cur = np.asarray(current_a, dtype=np.float64)
-        tension = np.where(np.isfinite(cur), current_to_tension(np.nan_to_num(cur), self.cal),
-                           self.tension_n)
+        tension = np.asarray(current_a, dtype=np.float64) * self._n_per_a
+        if not math.isfinite(float(tension.sum())):  # a board's sample missing: keep its last
+            tension = np.where(np.isfinite(tension), tension, self.tension_n)
         if not self._started:
             self.tension_n = tension
             self._started = True
@@ -81,10 +87,21 @@ class TorqueEstimator:
             self.tension_n = self.tension_n + k * (tension - self.tension_n)
         self._sum_n += self.tension_n
         self._count += 1
-        friction = friction_feedforward(np.asarray(velocity_ref, dtype=np.float64), self.cal,
-                                        cfg.v_smooth, cfg.friction_scale)
+        friction = self._friction(velocity_ref)
         self.torque_nm = -cfg.joint_radius_m * (self.tension_n - self.bias_n - friction)
         return self.torque_nm
+
+    def track(self, dt: float) -> None:
+        """Nothing touches this cycle (the caller's judgement: no press over its contact
+        threshold): the bias follows the tension, ``bias_track_s``. At rest the loop's
+        tensions wander inside the sheath's static band for hundreds of ms after the
+        tare (real time: 0.16 N rms of press on some node, 18 % of the cycles over the
+        0.25 N contact threshold, measured); tracked at 3 s, 0.11 N and none over. A
+        press rising slowly to the threshold loses what the bias followed meanwhile
+        (a 0.2 Hz press of 0.6 N: ~0.04 N)."""
+        tb = self.config.bias_track_s
+        if tb > 0 and dt > 0:
+            self.bias_n = self.bias_n + min(1.0, dt / tb) * (self.tension_n - self.bias_n)
 
     def tare(self, bias_n: FloatArray | None = None) -> None:
         """Take ``bias_n`` (N per axis; default: the mean tension since the last tare or

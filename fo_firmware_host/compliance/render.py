@@ -28,16 +28,27 @@ that node has won ``switch_cycles`` cycles in a row by a clear margin (its resid
 under ``switch_ratio`` of the followed node's; the first contact at once): a press on an
 edge node is otherwise taken for its neighbour now and then, and the dent goes there.
 Without the margin it still takes over when the followed node is not pressed itself
-(its own press under ``contact_threshold_n``): a wrong first pick is put right.
+(its own press under ``contact_threshold_n``): a wrong first pick is put right. Either
+way only while the followed node's dent is within ``switch_max_m`` of rest, and the dent
+never jumps: the node left keeps its indentation, relaxing at the object's own rate
+``k / c`` (no press input), and a node followed again resumes from what it kept (a 4 mm
+dent that moved to a neighbour whole while the finger held node 1 down sprang node 1
+back against the finger: axis 0 on the tension envelope for 0.8 s; a 1.3 mm one that
+stayed on node 1 while a neighbour was followed relaxed out under the finger: 0.9 s;
+docs/compliance.md).
 Contact is held with hysteresis: once a node is followed, the object yields to that
 node's own press estimate until it falls below ``release_n`` with no contact detected
 (a 0.4 N press read through the sheath's static band dips under the 0.25 N detection
 threshold now and then; each dip relaxed the object and rendered it stiffer).
+While nothing touches (no node followed, no press over the threshold) the estimator's
+bias follows the tension slowly (:meth:`~.estimator.TorqueEstimator.track`): the loop's
+tensions wander after the tare and read as a press on some node.
 Pure: ``step`` takes one cycle's samples, no clock.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -45,7 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
-from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolver
+from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolver, NodeFits
 from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
 from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
 from fo_firmware_host.compliance.statics import NodeStatics
@@ -73,6 +84,9 @@ class RenderConfig:
     saturated_cycles: int = 50
     switch_cycles: int = 20
     switch_ratio: float = 0.7
+    switch_max_m: float = 1e-3
+    """The dent moves to another node only while the followed one is this close to rest:
+    a neighbour wins the fit now and then while the finger holds a deep dent."""
 
 
 def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
@@ -120,6 +134,9 @@ class CompliantRenderer:
         self.solver = ContactSolver(statics, config.contact_threshold_n)
         self.dents = dent_steps(statics, config.spread_m, self.solver.nodes)
         self.admittance = Admittance(spec)
+        self.kept = np.zeros(self.dents.shape[0])
+        """Per node, the indentation a node no longer followed keeps, relaxing (m)."""
+        self._kept_any = False
         self.indent = IndentLoop(statics, config.indent or IndentConfig())
         self.node: int | None = None
         self.fault = ""
@@ -145,7 +162,7 @@ class CompliantRenderer:
         self.fault = ""
 
     def _judge(self, tau: FloatArray, saturated: NDArray[np.bool_]) -> str:
-        if not np.all(np.isfinite(tau)):
+        if not math.isfinite(float(tau.sum())):  # NaN and inf reach the sum
             return "force estimate not finite"
         n_sat = int(np.count_nonzero(saturated))
         self._sat_run = self._sat_run + 1 if n_sat > self.config.max_saturated else 0
@@ -153,7 +170,7 @@ class CompliantRenderer:
             return f"{n_sat} axes on the tension envelope for {self._sat_run} cycles"
         return ""
 
-    def _pick(self, contact: Contact, tau: FloatArray) -> None:
+    def _pick(self, contact: Contact, fits: NodeFits) -> None:
         """Follow the contact solver's node once it has won ``switch_cycles`` in a row,
         each time leaving under ``switch_ratio`` of the followed node's residual or
         with the followed node not pressed itself; the dent stays on the last node while
@@ -163,25 +180,28 @@ class CompliantRenderer:
             if contact.node is None and self.admittance.delta <= _REST_M:
                 self.node = None
             return
-        if self.node is not None and self._pressed(self.node, tau) and (
-                contact.residual_nm >= self.config.switch_ratio
-                * self.solver.residual(self.node, tau)):
-            self._other = 0  # a pressed neighbour that explains it about as well: noise
-            return
+        if self.node is not None:
+            i = self.solver.index(self.node)
+            if fits.press_n[i] >= self.config.contact_threshold_n and (
+                    contact.residual_nm >= self.config.switch_ratio * fits.residual_nm[i]):
+                self._other = 0  # a pressed neighbour that explains it about as well: noise
+                return
         self._other += 1
-        if self.node is None or self._other >= self.config.switch_cycles:
+        if self.node is None or (self._other >= self.config.switch_cycles
+                                 and self.admittance.delta <= self.config.switch_max_m):
             self._other = 0
-            self.node = contact.node
+            self._follow(contact.node)
 
-    def _press(self, node: int, tau: FloatArray) -> float:
-        """The press (N, into the surface) on ``node`` that best explains ``tau``."""
-        return self._press_of(node, self.solver.node_force(node, tau))
-
-    def _press_of(self, node: int, force_n: FloatArray) -> float:
-        return -float(force_n @ self.solver.statics.normals[node])
-
-    def _pressed(self, node: int, tau: FloatArray) -> bool:
-        return self._press(node, tau) >= self.config.contact_threshold_n
+    def _follow(self, node: int) -> None:
+        """Yield at ``node`` from the indentation it kept; the node left keeps its own."""
+        adm = self.admittance
+        if self.node is not None:
+            self.kept[self.node] = adm.delta
+        adm.delta, self.kept[node] = float(self.kept[node]), 0.0
+        adm.energy_in_j = adm.stored_j  # what it kept was put in by an earlier press
+        self.indent.correction_m = 0.0  # the correction was the other node's
+        self.node = node
+        self._kept_any = bool(self.kept.max() > _REST_M)
 
     def step(self, current_a: FloatArray, saturated: NDArray[np.bool_], dt: float,
              measured_rad: FloatArray | None = None) -> FloatArray:
@@ -197,11 +217,14 @@ class CompliantRenderer:
         contact = NO_CONTACT
         force, fitted = 0.0, _NO_FORCE
         if not fault:
-            contact = self.solver.solve(tau)
-            self._pick(contact, tau)
+            fits = self.solver.fit(tau)
+            contact = self.solver.pick(fits)
+            self._pick(contact, fits)
+            if self.node is None and contact.node is None:
+                self.estimator.track(dt)  # untouched: the bias follows the loop's wander
             if self.node is not None:
-                fitted = self.solver.node_force(self.node, tau)
-                press = self._press_of(self.node, fitted)
+                i = self.solver.index(self.node)
+                fitted, press = fits.forces_n[i], float(fits.press_n[i])
                 held = contact.node is not None or press >= self.config.release_n
                 force = press if held else 0.0
                 if force > self.config.max_force_n:
@@ -216,6 +239,10 @@ class CompliantRenderer:
         dent = self.indent.dent(node, delta, dt) if measured is not None else delta
         out: FloatArray = self.rigid.copy() if node is None or dent <= 0.0 else (
             self.rigid + self.dents[node] * dent)
+        if self._kept_any:
+            self.kept *= math.exp(-self.spec.stiffness_n_per_m * dt / self.spec.damping)
+            self._kept_any = bool(self.kept.max() > _REST_M)
+            out += self.kept @ self.dents
         self._velocity = (out - self.targets) / dt if dt > 0 else self._velocity
         self.targets = out
         return out

@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 
 from fo_firmware_host.compliance.admittance import Admittance, ObjectSpec
-from fo_firmware_host.compliance.estimator import JOINT_RADIUS_M, TorqueEstimator
+from fo_firmware_host.compliance.contact import ContactSolver
+from fo_firmware_host.compliance.estimator import (
+    JOINT_RADIUS_M,
+    EstimatorConfig,
+    TorqueEstimator,
+)
 from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
 from fo_firmware_host.compliance.render import CompliantRenderer, dent_steps
 from fo_firmware_host.compliance.statics import NodeStatics
@@ -184,6 +189,94 @@ def test_renderer_follows_a_neighbour_only_when_it_clearly_explains_the_press(
     assert r.state.node == 3
 
 
+def test_renderer_does_not_move_a_deep_dent_to_a_neighbour(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """A 3 mm dent on node 1 under the finger stays followed while a neighbour wins the
+    fit and node 1 reads no press for a while (a bounce of the contact)."""
+    _, st = dome
+    r = _renderer(dome, k=100.0)
+    for _ in range(2000):
+        r.step(_press_current(st, 1, 0.3), NO_SAT, 1e-3)
+    assert r.state.node == 1 and r.admittance.delta > 2.5e-3
+    other = _press_current(st, 5, 0.3)
+    for _ in range(10 * r.config.switch_cycles):
+        r.step(other, NO_SAT, 1e-3)
+        assert r.state.node == 1
+    assert r.state.contact.node == 5 and r.admittance.delta > r.config.switch_max_m
+
+
+def test_renderer_never_moves_a_dent_to_another_node_whole(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """A shallow dent on node 1, then another node wins the fit while node 1 reads no
+    press: node 1 keeps its dent, relaxing at the object's own rate (moved whole, a dent
+    springs the node back), and resumes from it when followed again."""
+    rigid, st = dome
+    r = _renderer(dome, k=500.0)
+    for _ in range(1000):
+        r.step(_press_current(st, 1, 0.4), NO_SAT, 1e-3)
+    before = r.admittance.delta
+    assert r.state.node == 1 and 0.5e-3 < before <= r.config.switch_max_m
+
+    def node_in(target: np.ndarray, node: int) -> float:
+        return -float((st.node_jacobian(node) @ (target - rigid)) @ st.normals[node])
+
+    other = _press_current(st, 5, 0.3)
+    for _ in range(200):
+        target = r.step(other, NO_SAT, 1e-3)
+        if r.state.node == 5:
+            break
+    assert r.state.node == 5
+    assert r.kept[1] >= 0.3 * before and node_in(target, 1) >= 0.5 * r.kept[1]  # kept
+    kept = float(r.kept[1])
+    for _ in range(100):
+        target = r.step(other, NO_SAT, 1e-3)
+    relaxed = math.exp(-500.0 * 0.1 / r.spec.damping)  # the object's own rate, 100 ms
+    assert r.kept[1] == pytest.approx(kept * relaxed, rel=1e-9)
+    assert node_in(target, 1) >= 0.5 * r.kept[1]
+    kept = float(r.kept[1])
+    for _ in range(200):
+        r.step(_press_current(st, 1, 0.4), NO_SAT, 1e-3)
+        if r.state.node == 1:
+            break
+    assert r.state.node == 1 and r.admittance.delta >= 0.7 * kept  # resumed, no jump
+    assert r.kept[1] == 0.0 and r.kept[5] > 0.0  # node 5 keeps its own
+
+
+def test_estimator_bias_tracks_the_tension_only_while_untouched(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """After the tare the loop's tensions wander: the untouched renderer's bias follows
+    them (no contact is read), a followed press freezes it."""
+    _, st = dome
+    r = _renderer(dome)
+    rest = np.full(N, 0.02)  # A
+    for _ in range(200):
+        r.untouched(rest, np.zeros(N), 1e-3)
+    r.tare()
+    wander = rest + _press_current(st, 5, 0.3) * np.linspace(0.0, 1.0, 3000)[:, None]
+    for cur in wander:  # a press-like wander that grows over 3 s, slower than the tracker
+        r.step(cur, NO_SAT, 1e-3)
+        assert r.state.node is None
+    pressed = wander[-1] + _press_current(st, 1, 0.6)
+    for _ in range(50):  # the press comes through the current's 10 ms low-pass
+        r.step(pressed, NO_SAT, 1e-3)
+    assert r.state.node == 1
+    bias = r.estimator.bias_n.copy()
+    for _ in range(500):
+        r.step(pressed, NO_SAT, 1e-3)
+    assert r.state.node == 1 and np.array_equal(r.estimator.bias_n, bias)
+    assert r.state.press_n == pytest.approx(0.6, abs=0.05)  # the wander followed, not the press
+    off = _renderer(dome)
+    off.estimator = TorqueEstimator(AxisCalibration(), EstimatorConfig(bias_track_s=0.0))
+    for _ in range(200):
+        off.untouched(rest, np.zeros(N), 1e-3)
+    off.tare()
+    seen = set()
+    for cur in wander:
+        off.step(cur, NO_SAT, 1e-3)
+        seen.add(off.state.node)
+    assert 5 in seen  # without the tracker the same wander reads as a press on node 5
+
+
 def test_indent_loop_makes_the_measured_dent_the_objects(
         dome: tuple[np.ndarray, NodeStatics]) -> None:
     """A node that rests 0.1 mm in and sits 0.05 mm deeper than commanded under load
@@ -244,3 +337,23 @@ def test_estimator_tare_takes_the_mean_tension_of_the_untouched_cycles() -> None
         est.update(tension_to_current(np.full(N, 1.0 + h), cal), np.zeros(N), 1e-3)
     est.tare()
     assert np.allclose(est.bias_n, 1.0, atol=0.02)
+
+
+def test_contact_fit_of_all_nodes_is_each_nodes_least_squares(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """The stacked one-product fit gives every node's own least-squares force, press and
+    residual (the renderer's per-cycle path), and the pick is the smallest residual."""
+    _, st = dome
+    s = ContactSolver(st, 0.25)
+    tau = st.torques(3, -0.5 * st.normals[3]) + np.random.default_rng(3).normal(0, 2e-3, N)
+    fits = s.fit(tau)
+    for i, n in enumerate(s.nodes):
+        jt = st.node_jacobian(n).T
+        f, *_ = np.linalg.lstsq(jt, tau, rcond=None)
+        assert np.allclose(fits.forces_n[i], f, atol=1e-9)
+        assert fits.press_n[i] == pytest.approx(-(f @ st.normals[n]), abs=1e-9)
+        assert fits.residual_nm[i] == pytest.approx(np.linalg.norm(jt @ f - tau) / np.sqrt(N),
+                                                    rel=1e-9)
+    c = s.pick(fits)
+    assert c.node == 3 and c.residual_nm == pytest.approx(float(fits.residual_nm.min()))
+    assert s.solve(np.zeros(N)).node is None  # nothing pressed
