@@ -40,8 +40,8 @@ RECENT = 2048
 """Samples the status percentiles look at (the newest ~2 s at 1 kHz)."""
 STATUS_CACHE_S = 0.5
 """The costly parts of a status reply (percentiles, boards, table) are this fresh."""
-LINK_ERRORS = ("crc_errors", "decode_errors", "rx_overflows", "tx_errors", "timeouts",
-               "missing_feedback")
+LINK_ERRORS = ("crc_errors", "decode_errors", "axis_count_errors", "rx_overflows", "tx_errors",
+               "timeouts", "missing_feedback")
 
 
 def link_figures(stats: LinkStats) -> dict[str, Any]:

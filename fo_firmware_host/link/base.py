@@ -94,6 +94,7 @@ class LinkStats:
     bytes_tx: int = 0
     bytes_rx: int = 0
     decode_errors: int = 0  # records that are not valid messages
+    axis_count_errors: int = 0  # feedback of another axis count than the board's BootUp
     rx_overflows: int = 0  # records dropped because the inbox was full
     tx_errors: int = 0
     timeouts: int = 0  # waits that hit their deadline (SYNC, feedback, replies)

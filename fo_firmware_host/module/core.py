@@ -303,13 +303,14 @@ class ModuleCore:
         views = [boards.get(node) for node in nodes]
         for view in views:
             if (view is None or not view.online or view.fingerprint is None
-                    or view.refused is not None):
+                    or view.refused is not None or view.axis_count != n_axes):
                 return False
         if len(set(nodes)) != count:
             return False
         for view in views:
             assert view is not None
             view.last_heard = t
+            view.axes_wrong = False
         data = np.frombuffer(frames, _feedback_frame(n_axes))["data"]
         slot.block = FeedbackBlock(nodes, sync, t, data["words"], data["motor_counts"],
                                    data["currents"], _CURRENT_SCALE)
@@ -422,17 +423,33 @@ class ModuleCore:
         view = self.boards.get(node)
         slot = self._slots.get(sync)
         if (view is not None and view.online and view.fingerprint is not None
-                and view.refused is None and slot is not None and t - slot.t <= _SHORT_GAP_S):
+                and view.refused is None and slot is not None and t - slot.t <= _SHORT_GAP_S
+                and len(words) == view.axis_count):
             # the common case, what _slot_of does for it: an online board, an open slot
             view.last_heard = t
             slot.unblock()
             slot.boards[node] = BoardFeedback(node, sync, t, words, motor_counts, currents)
+            if view.axes_wrong:
+                view.axes_wrong = False
+            return
+        if view is not None and view.axis_count is not None and len(words) != view.axis_count:
+            self._wrong_axes(t, view, len(words))
             return
         found = self._slot_of(t, node, sync)
         if found is not None:
             found.unblock()
             found.boards[node] = BoardFeedback(node, found.counter, t, words, motor_counts,
                                                currents)
+
+    def _wrong_axes(self, t: float, view: BoardView, n_axes: int) -> None:
+        """Feedback of ``n_axes`` axes from a board whose BootUp said otherwise: dropped
+        and counted (the board is missing from the cycle), named once per episode."""
+        self._heard(t, view.node)
+        self.stats.axis_count_errors += 1
+        if not view.axes_wrong:
+            view.axes_wrong = True
+            self._event(t, view.node, "axes", f"{view.label()}: feedback of {n_axes} axes, its"
+                        f" BootUp said {view.axis_count} (dropped)")
 
     def _on_angles(self, t: float, msg: FeedbackAngles) -> None:
         part = self._partial(t, msg.node)

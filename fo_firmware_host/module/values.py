@@ -183,6 +183,8 @@ class BoardView:
     refused: str | None = None
     reboots: int = 0
     slow_divider: int = _SLOW_DEFAULT
+    axes_wrong: bool = False
+    """Its feedback's axis count differs from its BootUp's (named once, until right)."""
 
     @property
     def faults(self) -> frozenset[FaultBit]:

@@ -10,7 +10,7 @@ from fo_firmware_host.module.arrays import FeedbackArrays
 from fo_firmware_host.module.core import ModuleCore
 from fo_firmware_host.module.health import Health, board_health
 from fo_firmware_host.module.values import CycleResult, make_command
-from protocol import as5040, codec
+from protocol import as5040, codec, framing
 from protocol.ids import Record
 from protocol.schema import (
     BOARD_AXIS,
@@ -253,3 +253,47 @@ def test_sync_after_a_pause_is_new_whatever_its_counter() -> None:
     assert result.index == 9 + 200 and result.skipped == 199
     core.receive(0.3002, feedback(1, 9 + 199))  # feedback: the nearest way round, so late
     assert core.stats.late_feedback == 1
+
+
+def _feedback_of(node: int, sync: int, axes: int) -> Record:
+    return rec(Feedback(node=node, sync=sync, words=(GOOD,) * axes, motor_counts=(0,) * axes,
+                        currents=(0.0,) * axes))
+
+
+@pytest.mark.parametrize("as_run", [False, True])
+def test_feedback_with_another_axis_count_than_the_bootup_is_counted_and_dropped(
+        as_run: bool) -> None:
+    """A board whose Feedback carries 3 axes after a BootUp of 4: the frame is dropped,
+    counted and named once (an event); the board is missing from the cycle, and the
+    arrays (which would have raised numpy's ValueError) hold its last sample."""
+    nodes = (1, 2)
+    core = connected(nodes)
+    arrays = FeedbackArrays(list(nodes), 4, 8, 0.001)
+    arrays.take(one_cycle(core, 1, 1.0))
+    for k in (2, 3):
+        t = 1.0 + k * 0.001
+        records = [rec(Sync(node=0, counter=k)), _feedback_of(1, k, 3), _feedback_of(2, k, 3)]
+        if as_run:  # the serial reader's shape: one read's Feedback as one FrameRun
+            data, _ = framing.encode_frames(records, 0)
+            items = framing.Deframer().feed_runs(data)
+            assert any(isinstance(item, framing.FrameRun) for item in items)
+        else:
+            items = list(records)
+        for item in items:
+            core.receive(t, item)
+        cycle = core.open_cycle()
+        result = core.close_cycle(cycle, t + 0.0008)
+        assert result.missing == {1, 2} and not result.feedback
+        arrays.take(result)  # no ValueError: both boards held, stale
+        assert arrays.stale == [k - 1, k - 1]
+    assert core.stats.axis_count_errors == 4
+    named = [e for e in core.events if e.kind == "axes"]
+    assert [e.node for e in named] == [1, 2]  # once per board, not once per frame
+    assert "3 axes" in named[0].text and "BootUp said 4" in named[0].text
+    assert core.boards[1].online  # still heard: the loop's staleness faults it, not silence
+    # the board sends 4 axes again: taken, and a later mismatch is named again
+    result = one_cycle(core, 4, 1.004)
+    assert set(result.feedback) == {1, 2}
+    core.receive(1.005, rec(Sync(node=0, counter=5)))
+    core.receive(1.0052, _feedback_of(1, 5, 3))
+    assert [e.node for e in core.events if e.kind == "axes"] == [1, 2, 1]
