@@ -496,13 +496,17 @@ class GcGuard:
     :meth:`arm` freezes what exists (start-up objects are never scanned
     again) and disables automatic collection; :meth:`idle` collects the
     youngest generation when the loop has slack, and a full collection
-    every ``full_every`` idle calls.
+    every ``full_every`` idle calls. ``young`` > 0: the youngest generation
+    only once it holds that many objects (``gc.get_count()[0]``: containers
+    made and still alive since the last collection): a loop whose objects die
+    within a cycle or two then pays for neither the call nor scanning them.
     """
 
-    def __init__(self, full_every: int = 1000) -> None:
+    def __init__(self, full_every: int = 1000, young: int = 0) -> None:
         self.armed = False
         self.collections = 0
         self._full_every = full_every
+        self._young = young
         self._idle_calls = 0
 
     def arm(self) -> None:
@@ -517,8 +521,12 @@ class GcGuard:
         if not self.armed:
             return
         self._idle_calls += 1
-        generation = 2 if self._idle_calls % self._full_every == 0 else 0
-        gc.collect(generation)
+        if self._idle_calls % self._full_every == 0:
+            gc.collect(2)
+        elif gc.get_count()[0] >= self._young:
+            gc.collect(0)
+        else:
+            return
         self.collections += 1
 
     def disarm(self) -> None:

@@ -63,6 +63,10 @@ class MessageLayout:
         fmt = "<" + "".join(f"{n_axes}{WIRE_TYPES[w.kind]}" for _, w in self.axes_fields)
         return struct.Struct(fmt)
 
+    def record_struct(self, n_axes: int) -> struct.Struct:
+        """The head and the per-axis block of ``n_axes`` axes as one Struct (raw values)."""
+        return struct.Struct(self.head.format + self.axes_struct(n_axes).format[1:])
+
 
 def _compile(cls: type[Message]) -> MessageLayout:
     fields = schema.wire_fields(cls)

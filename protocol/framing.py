@@ -184,7 +184,8 @@ class Deframer:
         run_key = run_id = -1  # its function << 8 | length, its first frame's CAN id
         if complete:
             buffer = self._buffer
-            decode, crc, head = cobs.decode, crc16, _HEAD.unpack_from
+            decode, crc, head = cobs.decode, _crc16_c, _HEAD.unpack_from
+            init, table = _CRC_INIT, _CRC_TABLE
             expected = self._expected_seq
             frames = 0
             for chunk in complete:
@@ -210,7 +211,7 @@ class Deframer:
                 if size < HEAD_SIZE:
                     stats["truncated"] += 1
                     continue
-                if crc(frame):  # the CRC over a frame ending in its own CRC is 0 (no xor)
+                if crc(frame, init, table):  # over a frame ending in its own CRC: 0 (no xor)
                     stats["crc_errors"] += 1
                     continue
                 header, seq, can_id, length = head(frame)

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -62,11 +63,12 @@ from fo_firmware_host.module.values import (
 from protocol import codec, framing, lifecycle
 from protocol.errors import RemoteProtocolError
 from protocol.framing import FrameRun
-from protocol.ids import Record
+from protocol.ids import MAX_NODE, Record
 from protocol.lifecycle import Event
 from protocol.schema import (
     BOARD_AXIS,
     CLASSIC_AXES,
+    MAX_DATA,
     PARAMETERS_BY_INDEX,
     AxisMode,
     AxisModes,
@@ -97,6 +99,12 @@ _OK = ParamError.OK
 #: the per-cycle records, encoded from field values (no message objects: codec.encoder)
 _ENCODE_COMMAND = codec.encoder(Command)
 _ENCODE_SETPOINTS = codec.encoder(CommandSetpoints)
+#: a Command's id of node 0, its setpoints' raw units per A (the generated encoder's factor)
+_COMMAND_ID = Command.FUNCTION << 7
+_RAW_PER_AMP = (1.0 / dict(codec.LAYOUTS[Command].axes_fields)["setpoints"].scale).__mul__
+#: a Command's whole data of k axes as one Struct, by k (those that fit in a record)
+_COMMAND_STRUCTS = {k: codec.LAYOUTS[Command].record_struct(k) for k in range(1, 65)
+                    if codec.LAYOUTS[Command].size(k) <= MAX_DATA}
 #: the per-cycle records the host receives, decoded to field tuples (no message objects)
 _DECODE_SYNC = codec.decoder(Sync)
 _DECODE_FEEDBACK = codec.decoder(Feedback)
@@ -584,7 +592,7 @@ class ModuleCore:
         """The records of one tick's commands (plus restore writes after a reboot); the
         caller checks first that every board was identified."""
         records: list[Record] = []
-        classic = self.classic
+        classic, seqs = self.classic, self._seq
         for cmd in commands:
             node = cmd.node
             if classic:
@@ -593,14 +601,28 @@ class ModuleCore:
                     self._modes_sent[node] = cmd.modes
                 records.append(_ENCODE_SETPOINTS(node, cmd.setpoints))
             else:
-                seq = self._seq.get(node, 0)
-                self._seq[node] = (seq + 1) & 0xFF
-                records.append(_ENCODE_COMMAND(node, seq, cmd.modes, cmd.setpoints))
+                seq = seqs.get(node, 0)
+                seqs[node] = (seq + 1) & 0xFF
+                records.append(self._command(node, seq, cmd.modes, cmd.setpoints))
         if self._restore:
             records += [codec.encode(ParamWrite(node=n, index=i, axis=a, value=raw))
                         for (n, i, a), raw in self._written.items() if n in self._restore]
             self._restore.clear()
         return records
+
+    @staticmethod
+    def _command(node: int, seq: int, modes: tuple[AxisMode, ...],
+                 setpoints: tuple[float, ...]) -> Record:
+        """One Command record: what ``_ENCODE_COMMAND`` returns, in one struct call; any
+        value that does not fit (or a node out of range) goes to it for its error."""
+        packer = _COMMAND_STRUCTS.get(len(setpoints))
+        if packer is not None and 1 <= node <= MAX_NODE and len(modes) == len(setpoints):
+            try:
+                return Record(_COMMAND_ID | node, packer.pack(
+                    seq, len(setpoints), *modes, *map(round, map(_RAW_PER_AMP, setpoints))))
+            except (struct.error, ValueError, OverflowError, TypeError):
+                pass
+        return _ENCODE_COMMAND(node, seq, modes, setpoints)
 
     def host_sync(self, t: float) -> Record:
         """The next SYNC record when the host is the clock (its slot opens at ``t``)."""

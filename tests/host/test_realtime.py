@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import weakref
 from pathlib import Path
 
 import pytest
@@ -77,6 +78,33 @@ def test_gc_guard_keeps_collection_out_until_idle() -> None:
     finally:
         guard.disarm()
     assert gc.isenabled() and gc.get_freeze_count() == 0  # nothing left frozen
+
+
+def test_gc_guard_with_young_collects_once_enough_objects_live() -> None:
+    """``young``: no collection while few objects were made; a cycle of garbage is
+    collected once the youngest generation holds ``young`` objects."""
+    guard = GcGuard(full_every=10**6, young=500)
+    try:
+        guard.arm()
+        for _ in range(20):
+            [(i,) for i in range(50)]  # made and freed within the call: nothing left young
+            guard.idle()
+        assert guard.collections == 0
+        cycle: list[object] = []
+        cycle.append(cycle)
+        probe = weakref.ref(_Node(cycle))
+        del cycle
+        kept = [[i] for i in range(600)]  # live objects: the generation fills
+        guard.idle()
+        assert guard.collections == 1 and probe() is None  # the garbage cycle went
+        del kept
+    finally:
+        guard.disarm()
+
+
+class _Node:
+    def __init__(self, other: object) -> None:
+        self.me, self.other = self, other
 
 
 @pytest.mark.parametrize("argv, policy, cpus", [

@@ -9,14 +9,16 @@ from fo_firmware_host.link import LinkStats
 from fo_firmware_host.module.arrays import FeedbackArrays
 from fo_firmware_host.module.core import ModuleCore
 from fo_firmware_host.module.health import Health, board_health
-from fo_firmware_host.module.values import CycleResult, make_command
+from fo_firmware_host.module.values import BoardCommand, CycleResult, make_command
 from protocol import as5040, codec, framing
+from protocol.errors import LocalProtocolError
 from protocol.ids import Record
 from protocol.schema import (
     BOARD_AXIS,
     PARAMETERS_BY_NAME,
     STOPPING_FAULTS,
     WARNING_FAULTS,
+    AxisMode,
     BoardState,
     BootUp,
     Command,
@@ -182,6 +184,32 @@ def test_commands_numbered_per_board() -> None:
             assert isinstance(msg, Command)
             seqs.append((msg.node, msg.seq))
     assert seqs == [(1, 0), (2, 0), (1, 1), (2, 1), (1, 2), (2, 2)]
+
+
+def test_commands_encode_as_the_generated_encoder_does() -> None:
+    """The core packs a Command in one struct call: the same bytes as ``codec.encode`` for
+    every value (rounding halves to even, the limits of int16, 1 to 20 axes), and the same
+    error where a value does not fit."""
+    rng = np.random.default_rng(3)
+    core = ModuleCore(LinkStats())
+    for k in (1, 4, 20):
+        for _ in range(50):
+            amps = rng.uniform(-32.7, 32.7, k).round(rng.integers(1, 5))  # halves too
+            amps[rng.integers(k)] = rng.choice([0.0005, -0.0015, 32.767, -32.768, -0.0])
+            modes = tuple(rng.choice(list(AxisMode), k))
+            seq = core._seq.get(3, 0)
+            setpoints = tuple(amps.tolist())
+            want = codec.encode(Command(node=3, seq=seq, modes=modes, setpoints=setpoints))
+            assert core.encode_commands([BoardCommand(3, setpoints, modes)]) == [want]
+    off = (AxisMode.OFF,) * 4
+    for bad in ((40.0, 0.0, 0.0, 0.0), (float("nan"),) * 4, (float("inf"),) * 4, (0.0,) * 3):
+        with pytest.raises(LocalProtocolError) as fast:
+            core.encode_commands([BoardCommand(2, bad, off)])
+        with pytest.raises(LocalProtocolError) as generated:
+            codec.encode(Command(node=2, seq=0, modes=off, setpoints=bad))
+        assert str(fast.value) == str(generated.value)
+    with pytest.raises(LocalProtocolError, match="node 0"):
+        core.encode_commands([BoardCommand(0, (0.0,) * 4, off)])
 
 
 def test_silent_board_goes_offline() -> None:
