@@ -507,7 +507,8 @@ class GcGuard:
         self.collections = 0
         self._full_every = full_every
         self._young = young
-        self._idle_calls = 0
+        self.idle_calls = 0
+        """Times :meth:`idle` was called while armed (each may or may not collect)."""
 
     def arm(self) -> None:
         """Freeze the live objects and turn automatic collection off."""
@@ -520,8 +521,8 @@ class GcGuard:
         """Collect a little, where the caller knows it has time to spare."""
         if not self.armed:
             return
-        self._idle_calls += 1
-        if self._idle_calls % self._full_every == 0:
+        self.idle_calls += 1
+        if self.idle_calls % self._full_every == 0:
             gc.collect(2)
         elif gc.get_count()[0] >= self._young:
             gc.collect(0)

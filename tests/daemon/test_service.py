@@ -332,7 +332,7 @@ async def test_gc_kept_out_of_the_cycle_by_default(tmp_path: Path) -> None:
     async with running(tmp_path) as (daemon, _):
         assert daemon.realtime_grant is not None and daemon.realtime_grant.gc_frozen
         assert daemon.realtime_grant.scheduler is None and not gc.isenabled()
-        await wait_until(lambda: daemon.gc.collections > 10, what="gc in the slack")
+        await wait_until(lambda: daemon.gc.idle_calls > 10, what="gc in the slack")
     assert gc.isenabled() and gc.get_freeze_count() == 0
 
 
@@ -363,7 +363,7 @@ async def test_realtime_grant_and_refusals_in_status(tmp_path: Path,
                 assert lines == ["realtime: " + st["refused"][0]]  # one line, and on it goes
             else:
                 assert st["cpus"] == list(cpus) and st["gc_frozen"] and not gc.isenabled()
-                await wait_until(lambda d=daemon: d.gc.collections > 10, what="gc in the slack")
+                await wait_until(lambda d=daemon: d.gc.idle_calls > 10, what="gc in the slack")
         finally:
             daemon.request_stop()
             await asyncio.wait_for(task, 20)
