@@ -161,6 +161,8 @@ class Inbox:
         self._waiter: asyncio.Future[None] | None = None
         self.fault: BaseException | None = None
         self.tap: FrameHook | None = None
+        #: the event loop its reader runs in, when the adapter knows it (else looked up)
+        self.loop: asyncio.AbstractEventLoop | None = None
 
     def __len__(self) -> int:
         return len(self._items)
@@ -253,7 +255,7 @@ class Inbox:
 
     async def _wait(self, deadline: float) -> None:
         """Until something is queued, the reader fails, or ``deadline`` (event-loop time)."""
-        loop = asyncio.get_running_loop()
+        loop = self.loop or asyncio.get_running_loop()
         if deadline - loop.time() <= 0:
             return
         waiter = self._waiter = loop.create_future()

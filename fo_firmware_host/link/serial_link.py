@@ -56,7 +56,7 @@ class SerialAdapter(Link):
         self._port = port
         self._fd = port.fileno()
         os.set_blocking(self._fd, False)
-        self._loop = asyncio.get_running_loop()
+        self._loop = self.inbox.loop = asyncio.get_running_loop()
         self._loop.add_reader(self._fd, self._on_readable)
 
     def _release(self) -> None:
@@ -117,6 +117,12 @@ class SerialAdapter(Link):
         t = self._loop.time()
         self.stats.bytes_rx += len(data)
         self.inbox.put_many(t, self._deframer.feed_runs(data))
+
+    def now(self) -> float:
+        """The event loop's clock: the port's own loop once open (on Python 3.11
+        ``asyncio.get_running_loop()`` is a ``getpid`` system call, ~6 a cycle)."""
+        loop = self._loop
+        return loop.time() if loop is not None else super().now()
 
     async def recv_item(self, deadline: float) -> Item | None:
         return await self.inbox.get_item(deadline)
