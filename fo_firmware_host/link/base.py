@@ -94,6 +94,7 @@ class LinkStats:
     bytes_tx: int = 0
     bytes_rx: int = 0
     decode_errors: int = 0  # records that are not valid messages
+    axis_count_errors: int = 0  # feedback of another axis count than the board's BootUp
     rx_overflows: int = 0  # records dropped because the inbox was full
     tx_errors: int = 0
     timeouts: int = 0  # waits that hit their deadline (SYNC, feedback, replies)
@@ -160,6 +161,8 @@ class Inbox:
         self._waiter: asyncio.Future[None] | None = None
         self.fault: BaseException | None = None
         self.tap: FrameHook | None = None
+        #: the event loop its reader runs in, when the adapter knows it (else looked up)
+        self.loop: asyncio.AbstractEventLoop | None = None
 
     def __len__(self) -> int:
         return len(self._items)
@@ -252,7 +255,7 @@ class Inbox:
 
     async def _wait(self, deadline: float) -> None:
         """Until something is queued, the reader fails, or ``deadline`` (event-loop time)."""
-        loop = asyncio.get_running_loop()
+        loop = self.loop or asyncio.get_running_loop()
         if deadline - loop.time() <= 0:
             return
         waiter = self._waiter = loop.create_future()
