@@ -45,11 +45,6 @@ CFLAGS: tuple[str, ...] = ("-fPIC", "-shared", "-O1")
 NATIVE_MAX_NODES = 9
 
 
-def cache_dir() -> Path:
-    """Where compiled libraries live (FO_CACHE_DIR, XDG_CACHE_HOME, ~/.cache)."""
-    return native.cache_dir()
-
-
 def available(n_nodes: int = 0) -> bool:
     """Whether a C compiler is on the path, compilation is not disabled (FO_NO_JIT=1) and a
     mesh of ``n_nodes`` is small enough to be compiled."""
@@ -80,6 +75,7 @@ def key(*parts: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
+cache_dir = native.cache_dir
 library_path = native.library_path
 Writer = native.Writer
 
