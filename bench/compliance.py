@@ -87,7 +87,7 @@ from fo_firmware_host.emulated import DEMO_SEED
 from fo_firmware_host.kinematics import fk
 from fo_firmware_host.link.emu import EmuAdapter
 from hil_mock.mechanism import Mechanism
-from tools._args import count, finite
+from tools._args import count, finite, output_dir
 from tools.touch import (
     DT,
     SAT,
@@ -281,7 +281,8 @@ def run_realtime(args: Any) -> dict[str, Any]:
     rigid = dome_targets()
     statics = node_statics(fk.forward(rigid).q)
     with tempfile.TemporaryDirectory(prefix="fo-compliance-rt-") as name:
-        tmp = Path(name)
+        tmp = Path(args.keep) if args.keep else Path(name)
+        tmp.mkdir(parents=True, exist_ok=True)
         rig = RealtimeRig(tmp)
         try:
             rig.start()
@@ -321,6 +322,9 @@ def run_realtime(args: Any) -> dict[str, Any]:
         finally:
             rig.close()
         loop = _loop_figures(tmp)
+        if args.keep:
+            np.savez(tmp / "renders.npz", **{f"node{x['node']}_k{x['wanted_N_per_m']:g}":
+                                             x["rows"] for x in renders if "rows" in x})
     done = [x for x in renders if x["contact"] and x["daemon_fault"] is None]
     rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in done]
     return {
@@ -395,6 +399,9 @@ def main() -> None:
                    help="real time: fo emulate and fo daemon as processes over a pty "
                         "(SCHED_FIFO), the daemon's render API, the finger through the "
                         "emulator's control socket")
+    p.add_argument("--keep", type=output_dir, default=None,
+                   help="real time: keep the run's files here (the daemon's telemetry, the "
+                        "emulator's truth, both logs)")
     args = p.parse_args()
     t0 = time.perf_counter()
     if args.realtime:

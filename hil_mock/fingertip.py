@@ -11,10 +11,10 @@ modes, switched by :meth:`Fingertip.press`, :meth:`Fingertip.move`, :meth:`Finge
   where penalty contact with that force would put it (touching the node's top, sunk by
   ``F / k``), so both modes report the same kind of state.
 * **move** (position mode): the sphere's centre goes along a straight line to a point
-  at a speed, then stays. The force follows from penalty contact with the nodes' top
-  faces (squares of the node width at ``h/2`` above the centre, on the node frame):
-  ``f = k d + c d'`` (never pulling) along the normal of the closest face point, for
-  every node the sphere touches.
+  at a speed, then stays (``off`` lifts it back to ``PARK``). The force follows from
+  penalty contact with the nodes' top faces (squares of the node width at ``h/2``
+  above the centre, on the node frame): ``f = k d + c d'`` (never pulling) along the
+  normal of the closest face point, for every node the sphere touches.
 
 The statics come from :class:`hil_mock.mechanism.Mechanism` (the emulator's own
 model): a force ``F`` at a point of node n loads the joints with ``tau = J^T F``,
@@ -216,8 +216,13 @@ class Fingertip:
         self.mode = Move(self.position.copy(), goal, float(speed), now)
 
     def off(self, now: float = 0.0) -> None:
-        """Lift the finger: no force from now on (it stays where it is)."""
+        """Lift the finger: no force from now on, and back to ``PARK``, where the next
+        move starts. Left where it was, under a dent the object gives back once the
+        finger is off, the next move came on inside the node top: a penalty kick of tens
+        of N that threw axis 0 by 0.1-0.2 rad, read by the next render as a press
+        (the "phantom dent" of ``bench/compliance.py --realtime``, measured)."""
         self.mode = None
+        self.position = PARK.copy()
         self.contact = Contact(np.zeros(3), None, 0.0, _NO_TORQUE)
         self.plant.set_external_torque(0.0)
         self._pose = None

@@ -144,7 +144,12 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     ``speed_mm_s``: from the first contact ``press / k`` deeper (plus the finger's own
     penalty sink), held ``HOLD_S``; the indentation is the travel since first contact
     less the sink. ``envelope_longest_ms``: the longest run of cycles with some axis on
-    the tension envelope (a daemon faults a render after 250 ms of it)."""
+    the tension envelope (a daemon faults a render after 250 ms of it). As in real time
+    (:func:`render_run_realtime`) the finger goes from where it waits (``PARK`` after an
+    ``off``) to 3 mm above the node at 50 mm/s once the object is tared; until it
+    touches, the renderer's view of the untouched mesh (``untouched_press_rms_N``,
+    ``untouched_dent_share``) and the largest force the finger put on the way
+    (``travel_force_max_N``: 0 unless it came on inside the mesh)."""
     r = renderer(rig, stiffness) if stiffness is not None else None
     normal = rig.statics.normals[node]
     top = rig.statics.points[node]
@@ -152,12 +157,30 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     k_env = finger.stiffness
     depth = press / (stiffness if stiffness is not None else 1000.0) + press / k_env
     above = top + (finger.radius + 3e-3) * normal
-    finger.position = above.copy()
-    finger.move(above, now=rig.now)
     if r is not None:
         await rig.tare(r)
     tick = rig.tick
     assert tick is not None
+    idle: list[tuple[float, bool]] = []  # untouched: (contact press N, dent on a node)
+    travel_force = 0.0
+    compute: list[float] = []
+
+    def step(tick: LoopTick) -> np.ndarray:
+        if r is None:
+            return rig.rigid
+        t0 = time.perf_counter()
+        target = r.step(tick.measured_current_a, (tick.status & SAT) != 0, DT,
+                        tick.measured_rad)
+        compute.append(time.perf_counter() - t0)
+        return target
+
+    travel_s = float(np.linalg.norm(above - finger.position)) / 50e-3 + 0.3
+    finger.move(above, speed=50e-3, now=rig.now)
+    for _ in range(int(travel_s / DT)):
+        tick = await rig.step(step(tick))
+        travel_force = max(travel_force, float(np.linalg.norm(finger.contact.force)))
+        if r is not None:
+            idle.append((r.state.contact.press_n, r.node is not None and r.admittance.delta > 0))
     # down the normal until the sphere touches (the mesh need not sit at its rigid pose:
     # a press before can leave it a few tenths of a mm off, inside the loop's dead band),
     # then ``depth`` further from that first contact
@@ -166,22 +189,17 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     first: np.ndarray | None = None
     n_hold = int(HOLD_S / DT)
     rows = []
-    compute = []
     run = envelope = 0  # cycles in a row with some axis on the tension envelope, longest
     for _ in range(int((8e-3 / speed + HOLD_S) / DT)):
-        if r is not None:
-            t0 = time.perf_counter()
-            target = r.step(tick.measured_current_a, (tick.status & SAT) != 0, DT,
-                            tick.measured_rad)
-            compute.append(time.perf_counter() - t0)
-        else:
-            target = rig.rigid
-        tick = await rig.step(target)
+        tick = await rig.step(step(tick))
         run = run + 1 if np.any(tick.status & SAT) else 0
         envelope = max(envelope, run)
         c = finger.contact
         if first is None:
             if c.node is None:
+                if r is not None:
+                    idle.append((r.state.contact.press_n,
+                                 r.node is not None and r.admittance.delta > 0))
                 continue
             first = finger.position.copy()
             finger.move(first - depth * normal, speed=speed, now=rig.now)
@@ -196,7 +214,13 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     data = np.array(rows) if rows else np.zeros((1, 4))
     last = data[-int(SETTLED_S / DT):]
     force, indent = float(last[:, 0].mean()), float(last[:, 1].mean())
+    untouched = np.array(idle, dtype=float).reshape(-1, 2)
     return {"node": node, "wanted_N_per_m": stiffness, "force_N": force,
+            "travel_force_max_N": travel_force,
+            "untouched_press_rms_N": float(np.sqrt(np.mean(untouched[:, 0] ** 2)))
+            if len(untouched) else math.nan,
+            "untouched_dent_share": float(untouched[:, 1].mean()) if len(untouched) else
+            math.nan,
             "indent_mm": indent * 1e3, "rendered_N_per_m": force / indent if indent > 0 else
             math.inf, "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
             "force_std_N": float(np.std(last[:, 0])),
@@ -370,7 +394,9 @@ def render_run_realtime(rig: RealtimeRig, statics: NodeStatics, rigid: np.ndarra
         pos = np.array(truth["pos_mm"]) * 1e-3
         force = -float(np.array(truth["force_N"]) @ normal)
         indent = float((first - pos) @ normal) - truth["indentation_mm"] * 1e-3
-        rows.append((force, indent, time.monotonic() - t0))
+        render = st.get("render") or {}
+        rows.append((force, indent, time.monotonic() - t0, render.get("press_N") or 0.0,
+                     (render.get("indent_mm") or 0.0) * 1e-3))
     render = st.get("render") or {}
     rig.finger("off")
     if reason is not None:
