@@ -16,11 +16,14 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    uniformly, and worst case, against ``--press``: the stiffness error friction alone
    makes, whatever the estimator does.
 1. Force estimate: the finger in force mode, ``F (1 - cos 2 pi f t) / 2`` with peak
-   ``--peak`` N (default 1 N: inside the capacity) on each free node, f = 0.2 Hz (the
-   rising half period, 2.5 s) and 2 Hz (one period), tared once the joints rest
-   (``compliance.tare``, as the daemon does); the host's estimate of the force
-   on the pressed node against the
-   finger's truth, RMS over the samples with truth >= 0.5 N, split by force band;
+   ``--peak`` N (default ``PEAK_SHARE`` of the node's capacity, from the host's statics:
+   a 1 N peak on node 1, which carries ~0.8 N, faulted axis 0 on the envelope) on each
+   free node, f = 0.2 Hz (the rising half period, 2.5 s) and 2 Hz (one period), tared
+   once the joints rest (``compliance.tare``, as the daemon does); the host's estimate
+   of the force on the pressed node against the finger's truth, RMS over the samples
+   with truth >= 0.5 N, and over the issue's range band by band (0.5-1, 1-2, 2-5 N: a
+   band above the node's capacity is shown with the net tension its lower end needs
+   against the envelope's: the mechanism caps it);
    baseline in the same run: the estimate without tare and without friction model.
 2. Rendering: the finger in position mode goes down the node's normal to the depth
    that gives ``--press`` N on the wanted object (+ its own penalty sink), holds; after
@@ -36,7 +39,7 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    render (``envelope_longest_ms``; the daemon faults a render after 250 ms of it).
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
-                               [--peak 1] [--press 0.4] [--repeat 1] [--finger-stiffness K]
+                               [--peak F] [--press 0.4] [--repeat 1] [--finger-stiffness K]
                                [--realtime [--approach 5]]
 
 ``--realtime``: parts 1 and 2 in real time, as in the lab (``tools.touch.RealtimeRig``):
@@ -51,8 +54,8 @@ fault is reported and cleared explicitly; a render during which the daemon left
 figures were read as "no force held" before). Each render also reports the renderer's view
 of the untouched mesh before the finger arrives (the press estimate's rms, the share of
 samples the dent sits on some node): the noise a light render press is read against.
-``--approach`` sets the finger's speed into the object (the object's damping floor, 300
-N s/m, asks 1.5 N at the default 5 mm/s: above an edge node's capacity). Seed 1 only
+``--approach`` sets the finger's speed into the object (the object's damping floor, 150
+N s/m, asks 0.75 N at the default 5 mm/s: near an edge node's capacity). Seed 1 only
 (the shipped calibration).
 
 The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
@@ -79,11 +82,17 @@ from typing import Any
 import numpy as np
 
 from bench._report import emit, parser, verdict
+from fo_firmware_host.calibration.file import read_calibration, to_axis_calibration
 from fo_firmware_host.compliance.contact import ContactSolver
-from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
-from fo_firmware_host.compliance.statics import node_statics
+from fo_firmware_host.compliance.estimator import (
+    JOINT_RADIUS_M,
+    EstimatorConfig,
+    TorqueEstimator,
+)
+from fo_firmware_host.compliance.statics import NodeStatics, node_statics
+from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.supervision import differential_limit
-from fo_firmware_host.emulated import DEMO_SEED
+from fo_firmware_host.emulated import DEMO_SEED, shipped_calibration
 from fo_firmware_host.kinematics import fk
 from fo_firmware_host.link.emu import EmuAdapter
 from hil_mock.mechanism import Mechanism
@@ -101,6 +110,54 @@ from tools.touch import (
 
 TARGETS = {"stiffness_rel_error": 0.2, "force_rms_N": 0.3, "force_rel": 0.15,
            "oscillation_mm": 0.1}
+PEAK_SHARE = 0.8
+"""Default press peak: this share of the node's capacity (its most loaded bearing on the
+tension envelope at 1.0; a 1 N peak on node 1, which carries ~0.8 N, faulted axis 0)."""
+ISSUE_BANDS_N = ((0.5, 1.0), (1.0, 2.0), (2.0, 5.01))
+"""The issue's press range (0.5 to 5 N), in bands."""
+
+
+def press_peaks(statics: NodeStatics, cal: AxisCalibration, nodes: list[int],
+                peak: float | None) -> dict[str, dict[str, float]]:
+    """Per node: its capacity (the press at which its most loaded bearing reaches the
+    tension envelope, the host's statics), that axis, and the press peak run on it
+    (``peak``, or ``PEAK_SHARE`` of the capacity)."""
+    limit_nm = differential_limit(cal) * JOINT_RADIUS_M
+    out = {}
+    for node in nodes:
+        cap, axis = statics.press_capacity(node, limit_nm)
+        out[str(node)] = {"capacity_N": cap, "limiting_axis": axis,
+                          "peak_N": peak if peak is not None else PEAK_SHARE * cap}
+    return out
+
+
+def issue_range(rows: np.ndarray, statics: NodeStatics, cal: AxisCalibration,
+                nodes: list[int]) -> dict[str, dict[str, Any]]:
+    """The estimate over the issue's press range, band by band (``rows``: truth N,
+    estimate N, ...): rms and share of the force where measured; where a band starts
+    above every node's capacity, the net tension its lower end needs on the limiting
+    axis against what the envelope gives (the mechanism caps it, no run can measure
+    it: above the capacity the bearing yields and the boards trip)."""
+    limit_n = differential_limit(cal)
+    out: dict[str, dict[str, Any]] = {}
+    for lo, hi in ISSUE_BANDS_N:
+        m = (rows[:, 0] >= lo) & (rows[:, 0] < hi)
+        band: dict[str, Any] = {"samples": int(m.sum())}
+        if m.any():
+            err = _rms(rows[m, 1] - rows[m, 0])
+            band.update(rms_N=err, rel=err / float(np.mean(rows[m, 0])))
+        capped = {}
+        for node in nodes:
+            cap, axis = statics.press_capacity(node, limit_n * JOINT_RADIUS_M)
+            if lo > cap:
+                need = lo * abs(float(statics.torques(node, -statics.normals[node])[axis]))
+                capped[str(node)] = {"capacity_N": cap, "axis": axis,
+                                     "needs_tension_N": need / JOINT_RADIUS_M,
+                                     "envelope_N": float(limit_n[axis])}
+        if capped:
+            band["capped_by_mechanism"] = capped
+        out[f"{lo:g}-{min(hi, 5.0):g}N"] = band
+    return out
 
 
 async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str, Any]:
@@ -150,11 +207,10 @@ def capacity(rig: Rig, press: float) -> dict[str, dict[str, float]]:
     for node in range(1, 9):
         n = rig.statics.normals[node]
         emu = np.abs(pose.point_jacobian(node, top).T @ n)
-        host = np.abs(rig.statics.node_jacobian(node).T @ n)
         hide = np.abs(n @ solver.node_force_map(node)) * band_nm  # N per axis's band
         rms = float(np.sqrt(np.sum(hide**2) / 3.0))
         out[str(node)] = {"emulator_N": float(np.min(limit_nm / np.maximum(emu, 1e-12))),
-                          "host_N": float(np.min(limit_nm / np.maximum(host, 1e-12))),
+                          "host_N": rig.statics.press_capacity(node, limit_nm)[0],
                           "friction_hidden_rms_N": rms,
                           "friction_hidden_worst_N": float(hide.sum()),
                           "friction_rel_at_press": rms / press}
@@ -181,9 +237,10 @@ async def run(args: Any) -> dict[str, Any]:
         cap = capacity(rig, args.press)
         est_rows: list[np.ndarray] = []
         per_node: dict[str, Any] = {}
+        peaks = press_peaks(rig.statics, rig.cal, args.nodes, args.peak)
         for node in args.nodes:
             for hz in (0.2, 2.0):
-                res = await estimate_run(rig, node, hz, args.peak)
+                res = await estimate_run(rig, node, hz, peaks[str(node)]["peak_N"])
                 await check(f"press node {node} {hz:g} Hz")
                 rows = res["rows"]
                 est_rows.append(rows)
@@ -195,13 +252,6 @@ async def run(args: Any) -> dict[str, Any]:
                     "saturated_axes_max": int(rows[:, 3].max()),
                     "tared_at_rest": res["tared_at_rest"]}
         allr = np.concatenate(est_rows)
-        bands = {}
-        for lo, hi in ((0.5, 1.0), (1.0, 2.0), (2.0, 5.01)):
-            m = (allr[:, 0] >= lo) & (allr[:, 0] < hi)
-            err = allr[m, 1] - allr[m, 0]
-            bands[f"{lo:g}-{hi:g}N"] = {"rms_N": _rms(err), "rel": _rms(err) / float(
-                np.mean(allr[m, 0])) if m.any() else math.nan,
-                "saturated_share": float(np.mean(allr[m, 3] > 0)) if m.any() else math.nan}
         m = allr[:, 0] >= 0.5
         rms = _rms(allr[m, 1] - allr[m, 0])
         renders = []
@@ -222,7 +272,9 @@ async def run(args: Any) -> dict[str, Any]:
             "capacity_press_N": cap, "module_faults": faults,
             "force_estimate_rms_N": rms,
             "force_estimate_baseline_rms_N": _rms(allr[m, 2] - allr[m, 0]),
-            "force_estimate_by_band": bands, "force_estimate_by_run": per_node,
+            "press_peaks": peaks,
+            "force_estimate_issue_range": issue_range(allr, rig.statics, rig.cal, args.nodes),
+            "force_estimate_by_run": per_node,
             "force_estimate_target": "<= 0.3 N rms or 15 %",
             "renders": [{k: v for k, v in x.items() if k != "rows"} for x in renders],
             "rigid_stiffness_N_per_m": rigid_k,
@@ -280,6 +332,8 @@ def run_realtime(args: Any) -> dict[str, Any]:
         raise SystemExit(f"--realtime runs the shipped calibration's module: --seed {DEMO_SEED}")
     rigid = dome_targets()
     statics = node_statics(fk.forward(rigid).q)
+    cal = to_axis_calibration(read_calibration(shipped_calibration(DEMO_SEED)))
+    peaks = press_peaks(statics, cal, args.nodes, args.peak)
     with tempfile.TemporaryDirectory(prefix="fo-compliance-rt-") as name:
         tmp = Path(args.keep) if args.keep else Path(name)
         tmp.mkdir(parents=True, exist_ok=True)
@@ -299,7 +353,7 @@ def run_realtime(args: Any) -> dict[str, Any]:
                 for hz in (0.2, 2.0):
                     check(f"before press node {node} {hz:g} Hz")
                     st = rig.render(rigid, 1e5)  # an object this stiff barely yields
-                    rows = _press_rt(rig, node, hz, args.peak)
+                    rows = _press_rt(rig, node, hz, peaks[str(node)]["peak_N"])
                     m = rows[:, 0] >= 0.5
                     est_rows.append(rows)
                     render = rig.status().get("render") or {}
@@ -333,6 +387,8 @@ def run_realtime(args: Any) -> dict[str, Any]:
         "force_estimate_rms_N": _rms(allr[m, 1] - allr[m, 0]),
         "force_estimate_node_found": float(np.mean(allr[m, 2])) if m.any() else math.nan,
         "force_estimate_by_run": per_run, "force_estimate_target": "<= 0.3 N rms or 15 %",
+        "press_peaks": peaks,
+        "force_estimate_issue_range": issue_range(allr, statics, cal, args.nodes),
         "renders": [{k: v for k, v in x.items() if k != "rows"} for x in renders],
         "renders_measured": len(done),
         "renders_daemon_faulted": sum(x["daemon_fault"] is not None for x in renders),
@@ -346,10 +402,26 @@ def run_realtime(args: Any) -> dict[str, Any]:
     }
 
 
+def _range_rows(fig: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """The press peaks run and the estimate over the issue's range (both modes)."""
+    rows = [(f"press peak node {n}", f"{p['peak_N']:.2f} N (capacity {p['capacity_N']:.2f} N, "
+             f"axis {p['limiting_axis']} on the envelope)", "", "")
+            for n, p in fig["press_peaks"].items()]
+    for band, b in fig["force_estimate_issue_range"].items():
+        text = (f"{b['rms_N']:.3f} N ({100 * b['rel']:.0f} %)" if b["samples"]
+                else "no samples")
+        for n, c in (b.get("capped_by_mechanism") or {}).items():
+            text += (f"; node {n} caps it at {c['capacity_N']:.2f} N: needs "
+                     f"{c['needs_tension_N']:.1f} N of tension on axis {c['axis']}, "
+                     f"envelope {c['envelope_N']:.1f} N")
+        rows.append((f"  estimate, band {band}", text, "<= 0.3 N or 15 %", ""))
+    return rows
+
+
 def _realtime_rows(fig: dict[str, Any]) -> list[tuple[str, str, str, str]]:
     rows = [("force estimate rms (>= 0.5 N)", f"{fig['force_estimate_rms_N']:.3f} N, node "
              f"found {100 * fig['force_estimate_node_found']:.0f} %", "<= 0.3 N",
-             verdict(fig["force_estimate_rms_N"] <= 0.3))]
+             verdict(fig["force_estimate_rms_N"] <= 0.3)), *_range_rows(fig)]
     for run, r in fig["force_estimate_by_run"].items():
         rows.append((f"  press {run}", f"{r['rms_N']:.3f} N, found {100 * r['node_found']:.0f} %"
                      f", fault {r['render_fault'] or 'none'}", "", ""))
@@ -387,7 +459,9 @@ def main() -> None:
     p.add_argument("--nodes", type=int, nargs="+", default=[1],
                    help="free nodes 1..8 (each adds ~1.5 min on a loaded machine)")
     p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
-    p.add_argument("--peak", type=float, default=1.0, help="peak press force, N")
+    p.add_argument("--peak", type=finite(0.0, lo_open=True), default=None,
+                   help=f"peak press force, N (default {PEAK_SHARE:g} of the node's capacity: "
+                        "the press that puts its most loaded bearing on the tension envelope)")
     p.add_argument("--press", type=float, default=0.4, help="render press force, N")
     p.add_argument("--repeat", type=count(1), default=1,
                    help="renders of each node and stiffness (the friction state differs)")
@@ -420,9 +494,7 @@ def main() -> None:
         ("  baseline (no tare, no friction)", f"{fig['force_estimate_baseline_rms_N']:.3f} N",
          "", ""),
     ]
-    for band, b in fig["force_estimate_by_band"].items():
-        rows.append((f"  band {band}", f"{b['rms_N']:.3f} N ({100 * b['rel']:.0f} %), "
-                     f"saturated {100 * b['saturated_share']:.0f} %", "", ""))
+    rows += _range_rows(fig)
     for x in fig["renders"]:
         rows.append((f"node {x['node']} k {x['wanted_N_per_m']:g} N/m",
                      f"{x['rendered_N_per_m']:.0f} N/m, {x['force_N']:.2f} N, "

@@ -60,6 +60,15 @@ class NodeStatics:
         out: FloatArray = self.node_jacobian(node).T @ np.asarray(force, dtype=np.float64)
         return out
 
+    def press_capacity(self, node: int, limit_nm: FloatArray) -> tuple[float, int]:
+        """The largest press (N, along -normal) on ``node`` that keeps every bearing's
+        torque within ``limit_nm`` (per axis: the tension envelope times the pulley
+        radius), and the axis that reaches its limit first."""
+        lever = np.abs(self.torques(node, -self.normals[node]))  # N m per N of press
+        per_axis = np.asarray(limit_nm, dtype=np.float64) / np.maximum(lever, 1e-12)
+        axis = int(per_axis.argmin())
+        return float(per_axis[axis]), axis
+
 
 @lru_cache(maxsize=4)
 def _functions(mesh: Mesh, geom: Geometry) -> Any:
