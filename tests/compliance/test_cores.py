@@ -61,6 +61,23 @@ def test_tare_waits_for_the_tensions_to_rest_and_takes_their_mean() -> None:
     assert np.abs(bias - 1.0).max() < 0.35
 
 
+def test_tare_waits_out_a_ramp_whose_windows_each_move_little() -> None:
+    """A joint held off its target by stiction winds its integrator up: its tension
+    ramps at ~2 N/s, 0.2 N per 0.1 s window, under the step check's 0.25 N: a tare in
+    it read the ramp as a press within a second (real time, after a lifted press)."""
+    tare = RestTare(TareConfig(max_wait_s=2.0))
+    rng = np.random.default_rng(1)
+    bias = None
+    t = 0.0
+    while bias is None:
+        tension = np.full(N, 1.0) + 0.05 * rng.standard_normal(N)
+        tension[5] += 2.0 * t  # one axis winding up
+        bias = tare.update(tension, 1e-3)
+        t += 1e-3
+    assert not tare.rested and t >= 2.0  # never at rest: taken at max_wait, and says so
+    assert tare.rate_n_per_s == pytest.approx(2.0, rel=0.1)
+
+
 def test_tare_gives_up_waiting_after_max_wait() -> None:
     tare = RestTare(TareConfig(window_s=0.1, max_wait_s=1.0))
     bias = None
