@@ -29,7 +29,8 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    that gives ``--press`` N on the wanted object (+ its own penalty sink), holds; after
    settling, rendered stiffness = truth force / truth indentation (the finger's travel
    past the rigid surface less its penetration), oscillation = half the peak-to-peak of
-   that indentation over the last 1 s of a 3 s hold (and the force's standard
+   that indentation over the last 1 s of the hold (3 s, longer for a slow object:
+   ``tools.touch.hold_s``) (and the force's standard
    deviation there: against a 20 kN/m finger the force shows what the travel hides);
    baseline: the rigid shape's own stiffness and oscillation at the node (renderer
    off), same finger. ``--repeat`` renders each case again (each starts from the
@@ -40,7 +41,7 @@ rigid targets (``fo_firmware_host.compliance.statics``).
 
     python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
                                [--peak F] [--press 0.4] [--repeat 1] [--finger-stiffness K]
-                               [--realtime [--approach 5]]
+                               [--realtime] [--approach 2]
 
 ``--realtime``: parts 1 and 2 in real time, as in the lab (``tools.touch.RealtimeRig``):
 ``fo emulate --serial --control SOCK --realtime`` and ``fo daemon --realtime`` as their own
@@ -54,8 +55,9 @@ fault is reported and cleared explicitly; a render during which the daemon left
 figures were read as "no force held" before). Each render also reports the renderer's view
 of the untouched mesh before the finger arrives (the press estimate's rms, the share of
 samples the dent sits on some node): the noise a light render press is read against.
-``--approach`` sets the finger's speed into the object (the object's damping floor, 150
-N s/m, asks 0.75 N at the default 5 mm/s: near an edge node's capacity). Seed 1 only
+``--approach`` sets the finger's speed into the object (default ``tools.touch.APPROACH_MM_S``,
+2 mm/s: the object's damping floor, 150 N s/m, asks 0.3 N there on top of the press; 0.75 N
+at 5 mm/s, beyond node 1's 0.8 N capacity with the press). Seed 1 only
 (the shipped calibration).
 
 The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
@@ -98,6 +100,7 @@ from fo_firmware_host.link.emu import EmuAdapter
 from hil_mock.mechanism import Mechanism
 from tools._args import count, finite, output_dir
 from tools.touch import (
+    APPROACH_MM_S,
     DT,
     SAT,
     RealtimeRig,
@@ -465,7 +468,7 @@ def main() -> None:
     p.add_argument("--press", type=float, default=0.4, help="render press force, N")
     p.add_argument("--repeat", type=count(1), default=1,
                    help="renders of each node and stiffness (the friction state differs)")
-    p.add_argument("--approach", type=finite(0.0, lo_open=True), default=5.0,
+    p.add_argument("--approach", type=finite(0.0, lo_open=True), default=APPROACH_MM_S,
                    help="the position-mode finger's speed into the object, mm/s")
     p.add_argument("--finger-stiffness", type=finite(0.0, lo_open=True), default=None,
                    help="the fingertip's penalty stiffness, N/m (default the emulator's)")

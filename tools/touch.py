@@ -51,8 +51,14 @@ from fo_firmware_host.session import ModuleSession
 from hil_mock.fingertip import PARK, RADIUS, STIFFNESS, Fingertip
 
 DT = 1e-3
-HOLD_S = 3.0  # the finger holds its depth this long
+HOLD_S = 3.0  # the finger holds its depth at least this long (see :func:`hold_s`)
 SETTLED_S = 1.0  # the figures are taken over the last second of the hold
+APPROACH_MM_S = 2.0
+"""The position-mode finger's speed into the object: the object's damping (its 150 N s/m
+floor) asks ``c v`` on top of the press, 0.3 N at 2 mm/s (0.4 + 0.3 N, under node 1's
+0.8 N capacity). At 5 mm/s it asked 0.75 N: the approach drove node 1 to 0.9-1.2 N,
+axis 0 onto the tension envelope, and the estimate (blind past the envelope) left the
+1000 N/m object at 2.1-2.2 x its stiffness (real time, measured)."""
 DOME_RHO = -15.0
 SAT = int(AxisStatus.SATURATED)
 TOUCH_NODE = 1
@@ -133,16 +139,27 @@ class Rig:
         await self.loop.session.close()
 
 
+def hold_s(stiffness: float | None) -> float:
+    """How long the finger holds its depth: ``HOLD_S``, or long enough for the object to
+    settle from the approach (4 time constants ``c / k`` before the last ``SETTLED_S``;
+    at 100 N/m ``c / k`` is 1.5 s: after a 3 s hold the 100 N/m object still relaxed
+    from the approach's overshoot, its dent 0.4-1 mm off the press's, read as -6..-27 %
+    of stiffness with the estimate right on the truth)."""
+    if stiffness is None:
+        return HOLD_S
+    return max(HOLD_S, SETTLED_S + 4.0 * ObjectSpec(stiffness).damping / stiffness)
+
+
 def renderer(rig: Rig, stiffness: float) -> CompliantRenderer:
     """A renderer of ``stiffness`` around the rig's dome."""
     return CompliantRenderer(rig.rigid, rig.statics, ObjectSpec(stiffness), rig.cal)
 
 
 async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
-                     speed_mm_s: float = 5.0) -> dict[str, Any]:
+                     speed_mm_s: float = APPROACH_MM_S) -> dict[str, Any]:
     """Position-mode finger down ``node``'s normal onto the object (None: rigid) at
     ``speed_mm_s``: from the first contact ``press / k`` deeper (plus the finger's own
-    penalty sink), held ``HOLD_S``; the indentation is the travel since first contact
+    penalty sink), held :func:`hold_s`; the indentation is the travel since first contact
     less the sink. ``envelope_longest_ms``: the longest run of cycles with some axis on
     the tension envelope (a daemon faults a render after 250 ms of it). As in real time
     (:func:`render_run_realtime`) the finger goes from where it waits (``PARK`` after an
@@ -187,10 +204,10 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     speed = speed_mm_s * 1e-3
     finger.move(top + (finger.radius - 5e-3) * normal, speed=speed, now=rig.now)
     first: np.ndarray | None = None
-    n_hold = int(HOLD_S / DT)
+    n_hold = int(hold_s(stiffness) / DT)
     rows = []
     run = envelope = 0  # cycles in a row with some axis on the tension envelope, longest
-    for _ in range(int((8e-3 / speed + HOLD_S) / DT)):
+    for _ in range(int(8e-3 / speed / DT) + n_hold):
         tick = await rig.step(step(tick))
         run = run + 1 if np.any(tick.status & SAT) else 0
         envelope = max(envelope, run)
@@ -337,13 +354,17 @@ class RealtimeRig:
 
 
 def render_run_realtime(rig: RealtimeRig, statics: NodeStatics, rigid: np.ndarray, node: int,
-                        k: float, press: float, speed_mm_s: float = 5.0) -> dict[str, Any]:
+                        k: float, press: float, speed_mm_s: float = APPROACH_MM_S
+                        ) -> dict[str, Any]:
     """The finger in position mode down ``node``'s normal onto the object rendered with
     ``k`` (as :func:`render_run`, polled through the control socket). A run
     in which the daemon left ``enabled`` (a fault: the mesh is unpowered, the finger's
     force means nothing) reports the daemon's reason and no stiffness. Before the finger
     touches, the renderer's own view of the untouched mesh: the share of samples its
-    dent sits on a node, the rms of the contact solver's press (the estimate's noise)."""
+    dent sits on a node, the rms of the contact solver's press (the estimate's noise).
+    ``rows``: per sample from first contact, the truth force (N) and indentation (m),
+    the time (s), the press the object yields to (N), its dent (m) and the node it
+    yields at (-1: none), the renderer's from ``status``."""
     st = rig.render(rigid, k)
     normal, top = statics.normals[node], statics.points[node]
     depth = press / k + press / STIFFNESS
@@ -389,14 +410,16 @@ def render_run_realtime(rig: RealtimeRig, statics: NodeStatics, rigid: np.ndarra
     go(first - depth * normal, speed_mm_s)
     rows = []
     t0 = time.monotonic()
-    while time.monotonic() - t0 < depth / (speed_mm_s * 1e-3) + HOLD_S:
+    while time.monotonic() - t0 < depth / (speed_mm_s * 1e-3) + hold_s(k):
         truth, st = sample()
         pos = np.array(truth["pos_mm"]) * 1e-3
         force = -float(np.array(truth["force_N"]) @ normal)
         indent = float((first - pos) @ normal) - truth["indentation_mm"] * 1e-3
         render = st.get("render") or {}
+        followed = render.get("node")
         rows.append((force, indent, time.monotonic() - t0, render.get("press_N") or 0.0,
-                     (render.get("indent_mm") or 0.0) * 1e-3))
+                     (render.get("indent_mm") or 0.0) * 1e-3,
+                     -1 if followed is None else followed))
     render = st.get("render") or {}
     rig.finger("off")
     if reason is not None:
@@ -516,5 +539,5 @@ def run_touch(args: argparse.Namespace) -> int:
     return 0 if math.isfinite(summary["rendered_N_per_m"]) and not summary["fault"] else 1
 
 
-__all__ = ["DOME_RHO", "DT", "RealtimeRig", "Rig", "render_run", "render_run_realtime",
-           "run_touch", "truth_calibration"]
+__all__ = ["APPROACH_MM_S", "DOME_RHO", "DT", "RealtimeRig", "Rig", "hold_s", "render_run",
+           "render_run_realtime", "run_touch", "truth_calibration"]

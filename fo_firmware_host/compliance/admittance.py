@@ -11,6 +11,9 @@ coupled loop "admittance -> position loop -> stiff finger -> force estimate" is 
 stable while ``c / (k + k_env)`` stays well above the position loop's lag; the floor is
 that margin, docs/compliance.md). Exact exponential update per step, so any ``dt`` is
 stable. ``delta`` stays within ``[0, max_indent_m]``: the object only yields inwards.
+The force goes into the spring unclipped (a negative estimate is noise: clipped at 0
+each cycle, the object yielded to the noise's positive half, ~15 % too deep at a
+0.4 N press with 0.3-0.5 N of cycle noise); only ``delta`` is clamped.
 
 Energy guard (passivity observer): the port energy ``E = sum f delta' dt`` must cover the
 stored ``k delta^2 / 2``; when the object has given out more than it took
@@ -59,7 +62,7 @@ class Admittance:
 
     def _advance(self, force: float, dt: float) -> float:
         k, c = self.spec.stiffness_n_per_m, self.spec.damping
-        target = max(force, 0.0) / k
+        target = force / k  # unclipped: the clamp of delta keeps it inward (below)
         new = target + (self.delta - target) * math.exp(-k * dt / c)
         return min(max(new, 0.0), self.spec.max_indent_m)
 

@@ -111,6 +111,20 @@ def test_admittance_settles_at_force_over_stiffness() -> None:
     assert adm.delta < 1e-6
 
 
+def test_admittance_is_unbiased_under_a_noisy_press() -> None:
+    """The real-time press estimate is noisy (0.3-0.5 N per cycle around a 0.4 N press);
+    clipping each cycle's force at 0 before the spring made the object yield to the
+    noise's positive half: ~15 % too deep, read as 15-20 % too soft (measured)."""
+    adm = Admittance(ObjectSpec(300.0))  # the 150 N s/m floor: tau 0.5 s
+    rng = np.random.default_rng(3)
+    deltas = []
+    for i in range(20_000):
+        adm.step(0.3 + 0.4 * float(rng.standard_normal()), 1e-3)
+        if i >= 5000:
+            deltas.append(adm.delta)
+    assert float(np.mean(deltas)) == pytest.approx(0.3 / 300.0, rel=0.05)
+
+
 def test_admittance_never_pulls_and_is_bounded() -> None:
     adm = Admittance(ObjectSpec(100.0, max_indent_m=0.005))
     adm.step(-3.0, 0.01)
