@@ -55,10 +55,10 @@ HOLD_S = 3.0  # the finger holds its depth at least this long (see :func:`hold_s
 SETTLED_S = 1.0  # the figures are taken over the last second of the hold
 APPROACH_MM_S = 2.0
 """The position-mode finger's speed into the object: the object's damping (its 150 N s/m
-floor) asks ``c v`` on top of the press, 0.3 N at 2 mm/s (0.4 + 0.3 N, under node 1's
-0.8 N capacity). At 5 mm/s it asked 0.75 N: the approach drove node 1 to 0.9-1.2 N,
-axis 0 onto the tension envelope, and the estimate (blind past the envelope) left the
-1000 N/m object at 2.1-2.2 x its stiffness (real time, measured)."""
+floor) asks ``c v`` on top of the press, 0.3 N at 2 mm/s, 0.75 N at 5 mm/s (with the
+0.4 N press, past node 1's 0.8 N capacity). The approach's peak force in real time is
+set mostly by the estimate's lag at first contact with the rigid mesh: 0.83-1.38 N at
+2 mm/s, 0.84-1.16 N at 5 mm/s (measured, docs/compliance.md round 6)."""
 DOME_RHO = -15.0
 SAT = int(AxisStatus.SATURATED)
 TOUCH_NODE = 1
