@@ -191,13 +191,16 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
         compute.append(time.perf_counter() - t0)
         return target
 
+    def untouched() -> None:
+        if r is not None:
+            idle.append((r.state.contact.press_n, r.node is not None and r.admittance.delta > 0))
+
     travel_s = float(np.linalg.norm(above - finger.position)) / 50e-3 + 0.3
     finger.move(above, speed=50e-3, now=rig.now)
     for _ in range(int(travel_s / DT)):
         tick = await rig.step(step(tick))
         travel_force = max(travel_force, float(np.linalg.norm(finger.contact.force)))
-        if r is not None:
-            idle.append((r.state.contact.press_n, r.node is not None and r.admittance.delta > 0))
+        untouched()
     # down the normal until the sphere touches (the mesh need not sit at its rigid pose:
     # a press before can leave it a few tenths of a mm off, inside the loop's dead band),
     # then ``depth`` further from that first contact
@@ -214,9 +217,7 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
         c = finger.contact
         if first is None:
             if c.node is None:
-                if r is not None:
-                    idle.append((r.state.contact.press_n,
-                                 r.node is not None and r.admittance.delta > 0))
+                untouched()
                 continue
             first = finger.position.copy()
             finger.move(first - depth * normal, speed=speed, now=rig.now)
@@ -231,13 +232,12 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     data = np.array(rows) if rows else np.zeros((1, 4))
     last = data[-int(SETTLED_S / DT):]
     force, indent = float(last[:, 0].mean()), float(last[:, 1].mean())
-    untouched = np.array(idle, dtype=float).reshape(-1, 2)
+    rest = np.array(idle, dtype=float).reshape(-1, 2)
     return {"node": node, "wanted_N_per_m": stiffness, "force_N": force,
             "travel_force_max_N": travel_force,
-            "untouched_press_rms_N": float(np.sqrt(np.mean(untouched[:, 0] ** 2)))
-            if len(untouched) else math.nan,
-            "untouched_dent_share": float(untouched[:, 1].mean()) if len(untouched) else
-            math.nan,
+            "untouched_press_rms_N": float(np.sqrt(np.mean(rest[:, 0] ** 2)))
+            if len(rest) else math.nan,
+            "untouched_dent_share": float(rest[:, 1].mean()) if len(rest) else math.nan,
             "indent_mm": indent * 1e3, "rendered_N_per_m": force / indent if indent > 0 else
             math.inf, "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
             "force_std_N": float(np.std(last[:, 0])),
