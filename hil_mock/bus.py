@@ -82,6 +82,7 @@ class Medium:
         self._in_flight: deque[tuple[float, Record, Direction]] = deque()  # ends in order
         self._free_at = 0.0
         self._order = 0
+        self._max_ready = -_NEVER  # no frame was ready later than this (a bound)
         self._times: dict[int, float] = {}  # frame time by data length
         self.busy_s = 0.0
         self.frames = 0
@@ -104,6 +105,8 @@ class Medium:
                 return
         self._order += 1
         heapq.heappush(self._waiting, (ready, self._order, record, direction))
+        if ready > self._max_ready:
+            self._max_ready = ready
         start = ready if ready > self._free_at else self._free_at
         if not self.arbitrate:  # FIFO: the next event is this frame's delivery at the earliest
             duration = self._times.get(len(record.data))
@@ -126,21 +129,33 @@ class Medium:
                 for record in records:  # some would find the queue full: one by one
                     self.submit(record, ready, direction, now)
                 return
-        push, times = heapq.heappush, self._times
+        times = self._times
         order = self._order
         start = ready if ready > self._free_at else self._free_at
-        first = _NEVER  # FIFO: the earliest delivery of the new frames
-        for record in records:
-            order += 1
-            push(waiting, (ready, order, record, direction))
-            if not self.arbitrate:
-                duration = times.get(len(record.data))
-                end = start + (self._frame_time(record) if duration is None else duration)
-                if end < first:
-                    first = end
+        if not waiting or ready >= self._max_ready:
+            # no frame waiting is ready later: pushed in turn, each new entry would stay where
+            # it lands (no smaller than its parent), so the heap is the list extended
+            waiting += [(ready, order + k, record, direction)
+                        for k, record in enumerate(records, 1)]
+            order += len(records)
+            self._max_ready = ready
+        else:
+            push = heapq.heappush
+            for record in records:
+                order += 1
+                push(waiting, (ready, order, record, direction))
         self._order = order
-        if self.arbitrate:
-            first = start if records else _NEVER
+        if not records:
+            first = _NEVER
+        elif self.arbitrate:
+            first = start
+        else:  # FIFO: the earliest delivery of the new frames (the shortest one's, started now)
+            lengths = [len(record.data) for record in records]
+            shortest = min(lengths)
+            duration = times.get(shortest)
+            if duration is None:
+                duration = self._frame_time(records[lengths.index(shortest)])
+            first = start + duration
         if first < self.next_event:
             self.next_event = first
 
@@ -162,6 +177,7 @@ class Medium:
         times = self._times
         free_at = self._free_at
         busy_s, frames = self.busy_s, self.frames  # counted in locals, stored once
+        arbitrate = self.arbitrate
         while True:
             if contending:
                 start = free_at
@@ -173,7 +189,7 @@ class Medium:
                 break
             if start > t:
                 break
-            if self.arbitrate:  # every frame ready by now contends; the lowest id wins
+            if arbitrate:  # every frame ready by now contends; the lowest id wins
                 while waiting and waiting[0][0] <= start:
                     ready, order, record, direction = pop(waiting)
                     push(contending, (record.can_id, order, ready, record, direction))

@@ -4,8 +4,8 @@ How it works. The board is driven by three calls, each given the time:
 
 * ``handle(message, now) -> [Message]``: a message from the bus (NMT, SYNC,
   command, parameter read/write); returns what the board sends in answer;
-  ``command_record(data, now)`` is the same for a ``Command`` record in the
-  steady case, from its bytes (None otherwise: decode and ``handle`` it);
+  ``take_command(data, now)`` is the same for a ``Command`` record in the
+  steady case, from its bytes (False otherwise: decode and ``handle`` it);
 * ``sample(counter, words, motor_counts, currents, now) -> [Message]``: the
   encoder and current readings of its axes at a SYNC (the module calls it
   right after a SYNC reached the board); returns the feedback frames and
@@ -111,6 +111,7 @@ _COMMAND_LAYOUT = codec.LAYOUTS[Command]
 assert tuple(dict(_COMMAND_LAYOUT.axes_fields)) == ("modes", "setpoints"), "Command changed"
 #: the codec's scaling of a raw setpoint (the same products as ``codec.decode``)
 _SETPOINT_SCALE = float(dict(_COMMAND_LAYOUT.axes_fields)["setpoints"].scale).__mul__
+_SETPOINT_TYPE = WIRE_TYPES[dict(_COMMAND_LAYOUT.axes_fields)["setpoints"].kind]
 #: parameters that may change only outside OPERATIONAL.
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider", "store_parameters"})
 #: what ``store_parameters`` keeps across a reset (the board's flash in real firmware).
@@ -198,11 +199,11 @@ class BoardFirmware:
         self.node = identity.node
         self._feedback_id = Feedback.FUNCTION << 7 | identity.node
         self.n_axes = n = identity.axis_count
-        # a Command record for this board: (seq, axis count), modes, setpoints
+        # a Command record for this board: (seq, axis count), modes, setpoints; unpacked
+        # without its modes (compared as bytes)
         head = _COMMAND_LAYOUT.head
         self._command_size = _COMMAND_LAYOUT.size(n)
-        axes = _COMMAND_LAYOUT.axes_struct(n).format[1:]  # without its byte order
-        self._command_struct = struct.Struct(head.format + axes)
+        self._command_struct = struct.Struct(f"{head.format}{n}x{n}{_SETPOINT_TYPE}")
         self._command_modes = slice(head.size, head.size + n)
         self._current_modes = bytes([_CURRENT] * n)  # a command's modes: all axes driven
         self.state = BoardState.BOOTING
@@ -406,22 +407,29 @@ class BoardFirmware:
             return [self._write(message.index, message.axis, message.value)]
         return []
 
-    def command_record(self, data: bytes, now: float) -> list[Message] | None:
-        """``handle`` of this board's ``Command`` record ``data`` in the steady case (the
-        board operational, the record well formed and the modes those in force): the same
-        answers and state without a message object. None when it is not that case: decode
-        the record and ``handle`` it (the module's hot path, once per board and cycle)."""
+    def take_command(self, data: bytes, now: float) -> bool:
+        """``handle`` of this board's ``Command`` record ``data`` in the steady case, without a
+        message object: the board operational with every axis in CURRENT mode, the record
+        well formed with those modes, its sequence number the next one and its setpoints
+        within every axis's limit. Then the command is applied (there is nothing to answer)
+        and True returned; otherwise nothing changes and False: decode the record and
+        ``handle`` it (the module's hot path, once per board and cycle)."""
         if len(data) != self._command_size or self.state is not _OPERATIONAL \
-                or not self.powered:
-            return None
-        modes = data[self._command_modes]
-        if not (modes == self._current_modes and self.modes == self._all_current) \
-                and modes != bytes(self.modes):
-            return None
-        seq, count, *raw = self._command_struct.unpack(data)  # seq, axis count, modes, setpoints
-        if count != self.n_axes:
-            return None
-        return self._command(seq, None, tuple(map(_SETPOINT_SCALE, raw[count:])), now)
+                or not self.powered or self.modes != self._all_current \
+                or data[self._command_modes] != self._current_modes:
+            return False
+        seq, count, *raw = self._command_struct.unpack(data)  # seq, axis count, setpoints
+        last = self._cmd_seq
+        if count != self.n_axes or (last is not None and seq != (last + 1) & 0xFF):
+            return False  # a duplicate or a jump: the general path answers it
+        setpoints = [*map(_SETPOINT_SCALE, raw)]
+        if max(map(abs, setpoints)) > self._limit_min:
+            return False  # to be clamped
+        self._cmd_seq = seq
+        self._last_command_at = now
+        self.setpoints = setpoints
+        self.drive[:] = setpoints  # what ``_update_drive`` does for these modes
+        return True
 
     def _clear_fault(self, now: float) -> list[Message]:
         self.fault_word = 0

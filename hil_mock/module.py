@@ -31,7 +31,7 @@ Two fast paths take the steady state, each giving exactly what the general
 path gives (``tests/hil_mock/test_module.py`` runs both through faults and
 changes): a board's ``Command`` record is applied straight from its bytes
 while the board is operational and the modes are those in force
-(``BoardFirmware.command_record``); and the *quiet SYNC*: when the motor
+(``BoardFirmware.take_command``); and the *quiet SYNC*: when the motor
 counts are those of the last SYNC (which every board sampled), every word is
 valid, no current is near a limit and every board is operational with steady
 setpoints and no supervision timer running (``BoardFirmware.quiet_limit``),
@@ -408,8 +408,11 @@ class MotorModule:
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance
+            by_id = self._by_command_id  # ``_boards_hear`` inlined: a cycle's commands at once
             for when, record, _ in self._to_module_medium.advance(now):
-                self._boards_hear(record, when)
+                board = by_id.get(record.can_id)
+                if board is None or not board.take_command(record.data, when):
+                    self._boards_handle(record, when)
             return
         to_host = Direction.TO_HOST
         for when, record, direction in self.bus.advance(now):
@@ -424,12 +427,12 @@ class MotorModule:
 
     def _boards_hear(self, record: Record, now: float) -> None:
         board = self._by_command_id.get(record.can_id)
-        if board is not None:  # a command: the board's fast path takes the steady case
-            out = board.command_record(record.data, now)
-            if out is not None:
-                if out:
-                    self._emit(out, now + self.config.firmware_latency_s)
-                return
+        if board is None or not board.take_command(record.data, now):
+            self._boards_handle(record, now)
+
+    def _boards_handle(self, record: Record, now: float) -> None:
+        """The general path of a frame to the boards (``_boards_hear`` without the steady
+        command's fast path): decoded and handled by whom it concerns."""
         try:
             message = codec.decode(record)
         except RemoteProtocolError:

@@ -12,8 +12,9 @@ from protocol.ids import Record
 
 @pytest.mark.parametrize("kind", [LinkKind.SERIAL, LinkKind.FD])
 def test_submit_many_is_submit_in_turn(kind: LinkKind) -> None:
-    """Batches of frames (some ready at once, some later, some overflowing a full queue)
-    give the same deliveries, times, drops and busy time as submitting them one by one."""
+    """Batches of frames (some ready at once, some later, some earlier than frames already
+    waiting, some overflowing a full queue) give the same next event, deliveries, times,
+    drops and busy time as submitting them one by one."""
     rng = random.Random(5)
     timing = Timing(kind)
     arbitrate = kind is not LinkKind.SERIAL
@@ -29,6 +30,7 @@ def test_submit_many_is_submit_in_turn(kind: LinkKind) -> None:
         for record in records:
             one.submit(record, ready, Direction.TO_HOST, now)
         many.submit_many(records, ready, Direction.TO_HOST, now)
+        assert many.next_event == one.next_event  # the module's event loop reads it
         if rng.random() < 0.3:  # drained now and then only: the queue fills up
             got_one += one.advance(now)
             got_many += many.advance(now)

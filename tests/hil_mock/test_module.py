@@ -176,7 +176,7 @@ def _fast_path_run(link: LinkKind, fast: bool, monkeypatch: pytest.MonkeyPatch
     else:
         monkeypatch.setattr(module, "_quiet", lambda sample: False)
         for board in module.boards:
-            monkeypatch.setattr(board, "command_record", lambda data, now: None)
+            monkeypatch.setattr(board, "take_command", lambda data, now: False)
     module.at(0.6, lambda m: m.plant.stuck_motor(5))
     host = ScriptedHost(module, 0.3)
     step = Lockstep(module)
