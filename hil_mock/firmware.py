@@ -36,11 +36,13 @@ Only commands (``Command`` / ``CommandSetpoints``) feed the watchdog.
 from __future__ import annotations
 
 import struct
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from hil_mock import plant_native
 from protocol import as5040, codec, lifecycle
 from protocol.codec import param_from_raw, param_to_raw
 from protocol.errors import LocalProtocolError
@@ -132,17 +134,19 @@ def _wire_readings(motor_counts: list[int], currents: list[float]
 
 
 class FeedbackBlock:
-    """The data of every board's ``Feedback`` record at one SYNC, packed with numpy.
+    """The data of every board's ``Feedback`` record at one SYNC, packed at once.
 
     ``pack(counter, words, motor_counts, currents)`` takes the whole module's readings
     and returns ``boards * stride`` bytes; board ``k``'s slice ``[k*stride:(k+1)*stride]``
     is the data of ``codec.encode(Feedback(sync=counter, ...))`` for it (the header, then
     the per-axis fields with the same wrapping, clamping and rounding as
     :func:`_wire_readings` and the codec), so the boards need not pack their feedback one
-    by one. Field types and scales come from the schema.
+    by one. Field types and scales come from the schema. One call of the compiled
+    ``fo_feedback_pack`` (:mod:`hil_mock.plant_native`, on a little-endian machine) or,
+    without it or with ``native=False``, eight numpy calls: the same bytes.
     """
 
-    def __init__(self, boards: int, axes: int) -> None:
+    def __init__(self, boards: int, axes: int, *, native: bool = True) -> None:
         fields = dict(_FEEDBACK_LAYOUT.axes_fields)
         assert tuple(fields) == ("words", "motor_counts", "currents"), "Feedback changed"
         sizes = {np.dtype(WIRE_TYPES[w.kind]).itemsize for w in fields.values()}
@@ -160,10 +164,27 @@ class FeedbackBlock:
         assert np.shares_memory(self._body, self._out)
         self._axis_count = axes << 8
         self.stride = self._out.itemsize * self._out.shape[1]
+        compiled = plant_native.load() if native and sys.byteorder == "little" else None
+        self._packer = compiled.pack if compiled is not None else None
+        # the compiled packer's inputs: the readings are copied in (an address per call
+        # would cost more than the copies)
+        self._words = np.empty(boards * axes, dtype=np.uint16)
+        self._counts = np.empty(boards * axes, dtype=np.int64)
+        self._currents = np.empty(boards * axes)
+        self._shape = (boards, axes)
+        self._addresses = tuple(int(a.ctypes.data) for a in (self._words, self._counts,
+                                                             self._currents, self._out))
 
     def pack(self, counter: int, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
              currents: NDArray[np.float64]) -> bytes:
         """The feedback data of all boards at SYNC ``counter``, board after board."""
+        if self._packer is not None:
+            np.copyto(self._words, words, casting="unsafe")  # as the int64 row, then 16 bits
+            np.copyto(self._counts, motor_counts)
+            np.copyto(self._currents, currents)
+            self._packer(*self._shape, counter | self._axis_count, self._scale,
+                         *self._addresses)
+            return self._out.tobytes()
         rows = self._rows
         rows[0] = words
         rows[1] = motor_counts  # wraps to 16 bits in the cast below, like the firmware's

@@ -1,4 +1,5 @@
-"""The plant's substep loop compiled with gcc, cached on disk, called through ctypes.
+"""The plant's substep loop (and the SYNC's feedback packing) compiled with gcc, cached on
+disk, called through ctypes.
 
 How it works
 ------------
@@ -8,7 +9,8 @@ the same operations in the same order per axis, in IEEE double precision, with
 written as the comparisons numpy's ``maximum``/``minimum`` make for numbers, so both
 give the same bits (``tests/hil_mock/test_plant.py`` steps them side by side). One
 call steps every axis: about a microsecond instead of ~60 numpy calls on 24-element
-arrays (``docs/emulator.md``, "Measured").
+arrays (``docs/emulator.md``, "Measured"). ``fo_feedback_pack`` is the C twin of
+:meth:`hil_mock.firmware.FeedbackBlock.pack`'s numpy (tested side by side too).
 
 The library is named by a hash of the source and the flags (a changed source is a new
 file, never a stale one). It is built on first use: gcc writes a temporary file inside
@@ -31,6 +33,7 @@ import tempfile
 from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
+from typing import NamedTuple
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
 #: rows of the per-axis constant table the kernel reads (``Plant._kernel_table``).
@@ -130,6 +133,26 @@ void fo_plant_sample(long n, const double *C, const double *S, const double *sli
     }
     peak[0] = nan_seen ? NAN : m;
 }
+
+/* The Feedback records' data of every board at one SYNC (hil_mock.firmware.FeedbackBlock):
+   per board the 16-bit header, then its axes' words, motor counts (wrapped to 16 bits) and
+   currents (clamped to +-32 A, scaled, rounded half to even; a NaN gives 0, as numpy's casts
+   through int64 do on x86-64). */
+void fo_feedback_pack(long boards, long axes, long head, double scale, const uint16_t *words,
+                      const int64_t *counts, const double *current, uint16_t *out)
+{
+    for (long b = 0; b < boards; b++) {
+        uint16_t *o = out + b * (1 + 3 * axes);
+        o[0] = (uint16_t)head;
+        for (long a = 0; a < axes; a++) {
+            const long k = b * axes + a;
+            o[1 + a] = words[k];
+            o[1 + axes + a] = (uint16_t)counts[k];
+            const double c = nearbyint(MIN(MAX(current[k], -32.0), 32.0) * scale);
+            o[1 + 2 * axes + a] = isnan(c) ? 0 : (uint16_t)(int64_t)c;
+        }
+    }
+}
 """
 
 #: ``step(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``
@@ -137,6 +160,16 @@ Kernel = Callable[[int, int, float, int, int, int, int, int], None]
 #: ``sample(n, sensors_ptr, state_ptr, slip_ptr, u0_ptr, status_ptr, angle_word_ptr,
 #: noise_ptr, words_ptr, counts_ptr, current_ptr, peak_ptr)``
 Sampler = Callable[[int, int, int, int, int, int, int, int, int, int, int, int], None]
+#: ``pack(boards, axes, head, scale, words_ptr, counts_ptr, current_ptr, out_ptr)``
+Packer = Callable[[int, int, int, float, int, int, int, int], None]
+
+
+class Compiled(NamedTuple):
+    """The compiled functions: the plant's step and read-out, the feedback packer."""
+
+    step: Kernel
+    sample: Sampler
+    pack: Packer
 
 
 def cache_dir() -> Path:
@@ -172,9 +205,9 @@ def build(path: Path) -> None:
 
 
 @lru_cache(maxsize=1)
-def load() -> tuple[Kernel, Sampler] | None:
-    """The compiled step and sample functions, built on first use; None where they cannot
-    be had (see top)."""
+def load() -> Compiled | None:
+    """The compiled functions, built on first use; None where they cannot be had (see
+    top)."""
     if os.environ.get("FO_NO_JIT", "") == "1":
         return None
     path = library_path()
@@ -195,5 +228,8 @@ def load() -> tuple[Kernel, Sampler] | None:
     sample = lib.fo_plant_sample
     sample.argtypes = [ctypes.c_long, *[ctypes.c_void_p] * 11]
     sample.restype = None
-    functions: tuple[Kernel, Sampler] = (step, sample)
-    return functions
+    pack = lib.fo_feedback_pack
+    pack.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_double,
+                     *[ctypes.c_void_p] * 4]
+    pack.restype = None
+    return Compiled(step, sample, pack)

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import struct
 
+import numpy as np
 import pytest
 
-from hil_mock.firmware import BoardFirmware, BoardIdentity
+from hil_mock import plant_native
+from hil_mock.firmware import BoardFirmware, BoardIdentity, FeedbackBlock
 from protocol import as5040, codec, lifecycle
 from protocol.lifecycle import Event
 from protocol.schema import (
@@ -327,6 +329,41 @@ def test_full_layout_feedback_every_sync(state: BoardState) -> None:
     assert fb.sync == 7 and list(fb.words) == WORDS
     assert fb.motor_counts == (10, -20, 30, 70000 - 65536)  # 16-bit wrap
     assert codec.decode(codec.encode(fb)) == fb
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_feedback_block_packs_what_each_board_encodes(native: bool) -> None:
+    """The block of every board's feedback (compiled or numpy) holds, board by board, the
+    bytes a board's own Feedback encodes: motor counters wrapped to 16 bits, currents
+    clamped to the wire's +-32 A and rounded to its mA; the two packers agree on readings
+    no board encodes too (NaN currents, infinities)."""
+    if native and plant_native.load() is None:
+        pytest.skip("no compiled kernel here (no gcc, or FO_NO_JIT=1)")
+    boards, axes = 6, 4
+    block = FeedbackBlock(boards, axes, native=native)
+    assert (block._packer is not None) == native
+    rng = np.random.default_rng(9)
+    for counter in range(0, 256, 5):
+        words = rng.integers(0, 0x10000, boards * axes).astype(np.uint16)
+        counts = rng.integers(-200_000, 200_000, boards * axes)
+        currents = rng.choice([-40.0, -32.0, -0.0105, 0.0005, 0.0015, 31.9996, 33.0],
+                              boards * axes) + rng.normal(0.0, 0.5, boards * axes)
+        packed = block.pack(counter, words, counts, currents)
+        for b in range(boards):
+            at = slice(b * axes, (b + 1) * axes)
+            motor16 = [((c + 0x8000) & 0xFFFF) - 0x8000 for c in counts[at].tolist()]
+            amps = [min(max(c, -32.0), 32.0) for c in currents[at].tolist()]
+            expected = codec.encode(Feedback(node=b + 1, sync=counter,
+                                             words=tuple(words[at].tolist()),
+                                             motor_counts=tuple(motor16),
+                                             currents=tuple(amps))).data
+            assert packed[b * block.stride:(b + 1) * block.stride] == expected, (counter, b)
+    if native:
+        plain = FeedbackBlock(boards, axes, native=False)
+        odd = np.array([np.nan, np.inf, -np.inf, 1e300, -1e-300, 0.0] * 4)
+        words, counts = np.zeros(24, dtype=np.uint16), np.arange(24) * 0x9000
+        with np.errstate(invalid="ignore"):  # numpy's cast of NaN warns
+            assert block.pack(7, words, counts, odd) == plain.pack(7, words, counts, odd)
 
 
 def test_no_feedback_when_stopped() -> None:
