@@ -24,11 +24,17 @@ paced by asyncio ``call_at`` instead of the timerfd.
 
     python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3] [--realtime]
                              [--rt-priority 20]
+    python bench/emulator.py --digest [--json]
+
+``--digest`` prints only digests of what lockstep runs give (serial, CAN FD, classic, with
+and without faults, two seeds): a change meant to make the emulator faster must leave them
+as they are (compare two trees, and with ``FO_NO_JIT=1``).
 """
 
 from __future__ import annotations
 
 import cProfile
+import hashlib
 import json
 import os
 import pstats
@@ -44,6 +50,8 @@ import numpy as np
 import serial
 
 from bench._report import emit, parser, verdict
+from hil_mock.bus import LinkKind
+from hil_mock.faults import FaultInjector
 from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.server import Lockstep, ScriptedHost
 from protocol import codec
@@ -144,6 +152,44 @@ def lockstep_breakdown(seconds: float) -> dict[str, float]:
             shares[label] += own * w
     total = sum(shares.values()) or 1.0
     return {label: value / total for label, value in shares.items()}
+
+
+# ---------------------------------------------------------------- lockstep digest
+
+#: faults for the digest: every kind the lockstep module runs (stall is serial's only)
+DIGEST_FAULTS = ("drop=0.02,corrupt=0.01,duplicate=0.01,delay=0.002:0.05@0.1,reset=3@0.4,"
+                 "magnet_loss=5@0.3-0.6,stuck=7@0.2-0.5,slip=2:0.05@0.5,"
+                 "stall=0.0002-0.0008:0.05,sync_skip=0.01,silence=2@0.6-0.7,seed=7")
+
+
+def lockstep_digest() -> dict[str, str]:
+    """Digests of what lockstep runs give (every frame to the host with its time, and the
+    final motor counts): serial, CAN FD and classic, with and without faults, two seeds;
+    1 s each, setpoints changed per axis at 0.4 s. A speed-up must leave every one as it
+    was: compare them between two trees (and with ``FO_NO_JIT=1``)."""
+    out = {}
+    for link in (LinkKind.SERIAL, LinkKind.FD, LinkKind.CLASSIC):
+        for faults in (None, DIGEST_FAULTS):
+            for seed in (0, 3):
+                module = MotorModule(ModuleConfig(link=link, seed=seed))
+                if faults is not None:
+                    FaultInjector(module, faults if link is LinkKind.SERIAL
+                                  else faults.replace("stall=0.0002-0.0008:0.05,", "")).install()
+                host = ScriptedHost(module, 0.15)
+                host.start()
+                step = Lockstep(module)
+                digest = hashlib.sha256()
+                for k in range(100):
+                    if k == 40:
+                        host.set_setpoints([0.05 * (a % 5 - 2)
+                                            for a in range(module.config.n_axes)])
+                    for t, record in step.step(0.01):
+                        digest.update(f"{t!r} {record.can_id} ".encode() + record.data)
+                digest.update(module.plant.sample().motor_counts.tobytes())
+                key = f"{link.value} {'faults' if faults else 'clean'} seed={seed}"
+                out[key] = digest.hexdigest()[:16]
+    out["all"] = hashlib.sha256(repr(sorted(out.items())).encode()).hexdigest()[:16]
+    return out
 
 
 # ---------------------------------------------------------------- real time
@@ -249,7 +295,15 @@ def main() -> None:
     p.add_argument("--rt-priority", type=int, default=20,
                    help="SCHED_FIFO priority of the emulator with --realtime (this host runs "
                         "one above; above other real-time jobs on a shared machine)")
+    p.add_argument("--digest", action="store_true",
+                   help="only print the lockstep output digests (to compare two trees)")
     args = p.parse_args()
+    if args.digest:
+        digests = lockstep_digest()
+        emit("hil_mock lockstep digests", {"lockstep_digest": digests},
+             [(key, value, "as before", "-") for key, value in digests.items()],
+             as_json=args.json)
+        return
     speed = lockstep_speed(args.lockstep_seconds)
     breakdown = lockstep_breakdown(min(args.lockstep_seconds, 1.0))
     host_grant = _host_realtime(min(args.rt_priority + 1, 99)) if args.realtime else None

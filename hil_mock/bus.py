@@ -23,6 +23,8 @@ import heapq
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
+from itertools import count, repeat
+from operator import attrgetter
 
 from protocol import bus_timing, framing
 from protocol.ids import Record
@@ -44,6 +46,7 @@ class LinkKind(Enum):
 
 
 _NEVER = float("inf")
+_DATA = attrgetter("data")
 
 
 
@@ -135,8 +138,7 @@ class Medium:
         if not waiting or ready >= self._max_ready:
             # no frame waiting is ready later: pushed in turn, each new entry would stay where
             # it lands (no smaller than its parent), so the heap is the list extended
-            waiting += [(ready, order + k, record, direction)
-                        for k, record in enumerate(records, 1)]
+            waiting += zip(repeat(ready), count(order + 1), records, repeat(direction))
             order += len(records)
             self._max_ready = ready
         else:
@@ -150,7 +152,7 @@ class Medium:
         elif self.arbitrate:
             first = start
         else:  # FIFO: the earliest delivery of the new frames (the shortest one's, started now)
-            lengths = [len(record.data) for record in records]
+            lengths = list(map(len, map(_DATA, records)))
             shortest = min(lengths)
             duration = times.get(shortest)
             if duration is None:
@@ -215,7 +217,10 @@ class Medium:
         waiting, contending, flight = self._waiting, self._contending, self._in_flight
         times = self._times
         free_at = self._free_at
-        if flight and flight[0][0] <= t:
+        if flight and flight[-1][0] <= t:  # all of them (they end in order): at once
+            done = list(flight)
+            flight.clear()
+        elif flight and flight[0][0] <= t:
             done = [flight.popleft()]
             while flight and flight[0][0] <= t:
                 done.append(flight.popleft())

@@ -176,9 +176,9 @@ class MotorModule:
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
         #: block, and the motor counts of the last SYNC if every board sampled them
         stride = self._feedback_block.stride if self._feedback_block is not None else 0
-        self._feedback_at = [(Feedback.FUNCTION << 7 | board.node,
-                              slice(k * stride, (k + 1) * stride))
-                             for k, board in enumerate(self.boards)]
+        self._feedback_ids = [Feedback.FUNCTION << 7 | board.node for board in self.boards]
+        self._feedback_slices = [slice(k * stride, (k + 1) * stride)
+                                 for k in range(len(self.boards))]
         self._last_counts: bytes | None = None
         self._sync_counter = 0
         self._actions: list[_Action] = []
@@ -361,7 +361,8 @@ class MotorModule:
         if block is not None:
             packed = block.pack(counter, words_a, motor_a, amps_a)
             if counts == self._last_counts and self._quiet(sample):
-                self._emit_records([Record(fid, packed[at]) for fid, at in self._feedback_at],
+                self._emit_records(list(map(Record, self._feedback_ids,
+                                            map(packed.__getitem__, self._feedback_slices))),
                                    ready)
                 return
         words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
