@@ -171,9 +171,11 @@ class FeedbackBlock:
         self._words = np.empty(boards * axes, dtype=np.uint16)
         self._counts = np.empty(boards * axes, dtype=np.int64)
         self._currents = np.empty(boards * axes)
-        self._shape = (boards, axes)
-        self._addresses = tuple(int(a.ctypes.data) for a in (self._words, self._counts,
-                                                             self._currents, self._out))
+        # its arguments for each sync counter (the header's low byte), made once
+        self._arguments = [plant_native.arguments(boards, axes, counter | self._axis_count,
+                                                  self._scale, self._words, self._counts,
+                                                  self._currents, self._out)
+                           for counter in range(256)]
 
     def pack(self, counter: int, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
              currents: NDArray[np.float64]) -> bytes:
@@ -182,8 +184,7 @@ class FeedbackBlock:
             np.copyto(self._words, words, casting="unsafe")  # as the int64 row, then 16 bits
             np.copyto(self._counts, motor_counts)
             np.copyto(self._currents, currents)
-            self._packer(*self._shape, counter | self._axis_count, self._scale,
-                         *self._addresses)
+            self._packer(*self._arguments[counter])
             return self._out.tobytes()
         rows = self._rows
         rows[0] = words

@@ -50,7 +50,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -192,9 +192,6 @@ class Plant:
         compiled = plant_native.load() if native else None
         self._kernel: plant_native.Kernel | None = compiled[0] if compiled else None
         self._sampler: plant_native.Sampler | None = compiled[1] if compiled else None
-        #: the kernel's arrays (state, commands, free, external force), never reallocated
-        self._addresses = tuple(int(a.ctypes.data)
-                                for a in (self._state, self._cmd, self._free, self._fext))
         self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
         self._u0 = np.zeros(n)  # incremental motor encoder zero
         self._status_word = np.zeros(n, dtype=np.uint16)  # AS5040 status bits + parity
@@ -208,11 +205,13 @@ class Plant:
         self._out_counts = np.empty(n, dtype=np.int64)
         self._out_current = np.empty(n)
         self._out_peak = np.empty(1)
-        self._sample_args = (n, *(int(a.ctypes.data) for a in (
-            self._sensors, self._state, self._slip, self._u0, self._status_word, _ANGLE_WORD,
-            self._noise, self._out_words, self._out_counts, self._out_current,
-            self._out_peak)))
-        self._kernel_h: tuple[float, FloatArray, int] | None = None
+        self._sample_args = plant_native.arguments(
+            n, self._sensors, self._state, self._slip, self._u0, self._status_word,
+            _ANGLE_WORD, self._noise, self._out_words, self._out_counts, self._out_current,
+            self._out_peak)
+        #: the kernel's constant table for the last step length and its whole argument list
+        #: (the state, command, free and external-force arrays are never reallocated)
+        self._kernel_h: tuple[float, int, FloatArray, tuple[Any, ...]] | None = None
         #: the bytes of an all-False mask over the axes (masks are tested by bytes)
         self._no_axis = bytes(self.n_axes)
         self._h_last = self.h_max
@@ -295,27 +294,33 @@ class Plant:
         h = dt / n_sub
         if self._kernel is not None:
             np.copyto(self._cmd, cmd)
-            self._kernel(self.n_axes, n_sub, h, self._kernel_constants(h), *self._addresses)
+            self._kernel(*self._kernel_arguments(n_sub, h))
         else:
             self._numpy_step(cmd, n_sub, h)
         self._h_last = h
         self.t += dt
 
-    def _kernel_constants(self, h: float) -> int:
-        """Address of the compiled kernel's constant table for step length ``h`` (cached)."""
+    def _kernel_arguments(self, n_sub: int, h: float) -> tuple[Any, ...]:
+        """The compiled kernel's arguments for ``n_sub`` substeps of ``h``: its constant
+        table for ``h`` and the ctypes objects (cached for the last ``h`` and ``n_sub``)."""
         cached = self._kernel_h
         if cached is not None and cached[0] == h:
-            return cached[2]
-        (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, _, g_j, keep_vz, gK, inv_den,
-         kin_a, kin_b, sta_a, sta_b, _) = self._constants(h)
-        rows = (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK,
-                inv_den, kin_a[0], kin_b[0], sta_a[0], sta_b[0], self._hb, self._k,
-                self._T0, self._cc2, self._zlim, self._vfast, self._limit)
-        assert len(rows) == len(plant_native.CONSTANT_ROWS)
-        table = np.ascontiguousarray(np.stack(np.broadcast_arrays(*rows)), dtype=np.float64)
-        address = int(table.ctypes.data)
-        self._kernel_h = (h, table, address)  # the table is kept alive with its address
-        return address
+            if cached[1] == n_sub:
+                return cached[3]
+            table = cached[2]
+        else:
+            (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, _, g_j, keep_vz, gK, inv_den,
+             kin_a, kin_b, sta_a, sta_b, _) = self._constants(h)
+            rows = (keep_i, avg_i, emf_r, vs_r, gkF, g_m, keep_vu, fg, g_j, keep_vz, gK,
+                    inv_den, kin_a[0], kin_b[0], sta_a[0], sta_b[0], self._hb, self._k,
+                    self._T0, self._cc2, self._zlim, self._vfast, self._limit)
+            assert len(rows) == len(plant_native.CONSTANT_ROWS)
+            table = np.ascontiguousarray(np.stack(np.broadcast_arrays(*rows)),
+                                         dtype=np.float64)
+        arguments = plant_native.arguments(self.n_axes, n_sub, h, table, self._state,
+                                           self._cmd, self._free, self._fext)
+        self._kernel_h = (h, n_sub, table, arguments)  # the table is kept alive with them
+        return arguments
 
     def _numpy_step(self, cmd: FloatArray, n_sub: int, h: float) -> None:
         """The substeps in numpy (where the compiled kernel is not available)."""

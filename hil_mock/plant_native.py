@@ -33,7 +33,7 @@ import tempfile
 from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
 #: rows of the per-axis constant table the kernel reads (``Plant._kernel_table``).
@@ -155,13 +155,30 @@ void fo_feedback_pack(long boards, long axes, long head, double scale, const uin
 }
 """
 
-#: ``step(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``
-Kernel = Callable[[int, int, float, int, int, int, int, int], None]
+#: ``step(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``, each a
+#: ctypes object (``arguments``)
+Kernel = Callable[..., None]
 #: ``sample(n, sensors_ptr, state_ptr, slip_ptr, u0_ptr, status_ptr, angle_word_ptr,
-#: noise_ptr, words_ptr, counts_ptr, current_ptr, peak_ptr)``
-Sampler = Callable[[int, int, int, int, int, int, int, int, int, int, int, int], None]
-#: ``pack(boards, axes, head, scale, words_ptr, counts_ptr, current_ptr, out_ptr)``
-Packer = Callable[[int, int, int, float, int, int, int, int], None]
+#: noise_ptr, words_ptr, counts_ptr, current_ptr, peak_ptr)``, each a ctypes object
+#: (``arguments``)
+Sampler = Callable[..., None]
+#: ``pack(boards, axes, head, scale, words_ptr, counts_ptr, current_ptr, out_ptr)``, each a
+#: ctypes object (``arguments``)
+Packer = Callable[..., None]
+
+
+def arguments(*values: Any) -> tuple[Any, ...]:
+    """Ready-made arguments of a compiled function called without ``argtypes``: a Python
+    int as a C long, a float as a double, an array (numpy's) as its data's address."""
+    out: list[Any] = []
+    for value in values:
+        if isinstance(value, float):
+            out.append(ctypes.c_double(value))
+        elif isinstance(value, int):
+            out.append(ctypes.c_long(value))
+        else:
+            out.append(ctypes.c_void_p(int(value.ctypes.data)))
+    return tuple(out)
 
 
 class Compiled(NamedTuple):
@@ -222,14 +239,12 @@ def load() -> Compiled | None:
         lib = ctypes.CDLL(str(path))
     except OSError:
         return None
+    # called every tick or SYNC with fixed buffers: no ``argtypes`` (their conversions cost
+    # more than the C), the callers pass ready-made ctypes objects (``arguments``)
     step = lib.fo_plant_step
-    step.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, *[ctypes.c_void_p] * 5]
     step.restype = None
     sample = lib.fo_plant_sample
-    sample.argtypes = [ctypes.c_long, *[ctypes.c_void_p] * 11]
     sample.restype = None
     pack = lib.fo_feedback_pack
-    pack.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_double,
-                     *[ctypes.c_void_p] * 4]
     pack.restype = None
     return Compiled(step, sample, pack)
