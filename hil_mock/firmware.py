@@ -143,7 +143,7 @@ class FeedbackBlock:
     :func:`_wire_readings` and the codec), so the boards need not pack their feedback one
     by one. Field types and scales come from the schema. One call of the compiled
     ``fo_feedback_pack`` (:mod:`hil_mock.plant_native`, on a little-endian machine) or,
-    without it or with ``native=False``, eight numpy calls: the same bytes.
+    without it or with ``native=False``, about ten numpy calls: the same bytes.
     """
 
     def __init__(self, boards: int, axes: int, *, native: bool = True) -> None:
@@ -166,16 +166,16 @@ class FeedbackBlock:
         self.stride = self._out.itemsize * self._out.shape[1]
         compiled = plant_native.load() if native and sys.byteorder == "little" else None
         self._packer = compiled.pack if compiled is not None else None
-        # the compiled packer's inputs: the readings are copied in (an address per call
-        # would cost more than the copies)
+        # the compiled packer's inputs (the readings are copied in: an address per call
+        # would cost more than the copies) and its arguments for each sync counter (the
+        # header's low byte), made once
         self._words = np.empty(boards * axes, dtype=np.uint16)
         self._counts = np.empty(boards * axes, dtype=np.int64)
         self._currents = np.empty(boards * axes)
-        # its arguments for each sync counter (the header's low byte), made once
         self._arguments = [plant_native.arguments(boards, axes, counter | self._axis_count,
                                                   self._scale, self._words, self._counts,
                                                   self._currents, self._out)
-                           for counter in range(256)]
+                           for counter in range(256)] if self._packer is not None else []
 
     def pack(self, counter: int, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
              currents: NDArray[np.float64]) -> bytes:
