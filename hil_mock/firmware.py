@@ -4,8 +4,8 @@ How it works. The board is driven by three calls, each given the time:
 
 * ``handle(message, now) -> [Message]``: a message from the bus (NMT, SYNC,
   command, parameter read/write); returns what the board sends in answer;
-  ``command_record(data, now)`` is the same for a ``Command`` record in the
-  steady case, from its bytes (None otherwise: decode and ``handle`` it);
+  ``take_command(data, now)`` is the same for a ``Command`` record in the
+  steady case, from its bytes (False otherwise: decode and ``handle`` it);
 * ``sample(counter, words, motor_counts, currents, now) -> [Message]``: the
   encoder and current readings of its axes at a SYNC (the module calls it
   right after a SYNC reached the board); returns the feedback frames and
@@ -36,11 +36,13 @@ Only commands (``Command`` / ``CommandSetpoints``) feed the watchdog.
 from __future__ import annotations
 
 import struct
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from hil_mock import plant_native
 from protocol import as5040, codec, lifecycle
 from protocol.codec import param_from_raw, param_to_raw
 from protocol.errors import LocalProtocolError
@@ -111,6 +113,7 @@ _COMMAND_LAYOUT = codec.LAYOUTS[Command]
 assert tuple(dict(_COMMAND_LAYOUT.axes_fields)) == ("modes", "setpoints"), "Command changed"
 #: the codec's scaling of a raw setpoint (the same products as ``codec.decode``)
 _SETPOINT_SCALE = float(dict(_COMMAND_LAYOUT.axes_fields)["setpoints"].scale).__mul__
+_SETPOINT_TYPE = WIRE_TYPES[dict(_COMMAND_LAYOUT.axes_fields)["setpoints"].kind]
 #: parameters that may change only outside OPERATIONAL.
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider", "store_parameters"})
 #: what ``store_parameters`` keeps across a reset (the board's flash in real firmware).
@@ -131,17 +134,19 @@ def _wire_readings(motor_counts: list[int], currents: list[float]
 
 
 class FeedbackBlock:
-    """The data of every board's ``Feedback`` record at one SYNC, packed with numpy.
+    """The data of every board's ``Feedback`` record at one SYNC, packed at once.
 
     ``pack(counter, words, motor_counts, currents)`` takes the whole module's readings
     and returns ``boards * stride`` bytes; board ``k``'s slice ``[k*stride:(k+1)*stride]``
     is the data of ``codec.encode(Feedback(sync=counter, ...))`` for it (the header, then
     the per-axis fields with the same wrapping, clamping and rounding as
     :func:`_wire_readings` and the codec), so the boards need not pack their feedback one
-    by one. Field types and scales come from the schema.
+    by one. Field types and scales come from the schema. One call of the compiled
+    ``fo_feedback_pack`` (:mod:`hil_mock.plant_native`, on a little-endian machine) or,
+    without it or with ``native=False``, about ten numpy calls: the same bytes.
     """
 
-    def __init__(self, boards: int, axes: int) -> None:
+    def __init__(self, boards: int, axes: int, *, native: bool = True) -> None:
         fields = dict(_FEEDBACK_LAYOUT.axes_fields)
         assert tuple(fields) == ("words", "motor_counts", "currents"), "Feedback changed"
         sizes = {np.dtype(WIRE_TYPES[w.kind]).itemsize for w in fields.values()}
@@ -159,10 +164,28 @@ class FeedbackBlock:
         assert np.shares_memory(self._body, self._out)
         self._axis_count = axes << 8
         self.stride = self._out.itemsize * self._out.shape[1]
+        compiled = plant_native.load() if native and sys.byteorder == "little" else None
+        self._packer = compiled.pack if compiled is not None else None
+        # the compiled packer's inputs (the readings are copied in: an address per call
+        # would cost more than the copies) and its arguments for each sync counter (the
+        # header's low byte), made once
+        self._words = np.empty(boards * axes, dtype=np.uint16)
+        self._counts = np.empty(boards * axes, dtype=np.int64)
+        self._currents = np.empty(boards * axes)
+        self._arguments = [plant_native.arguments(boards, axes, counter | self._axis_count,
+                                                  self._scale, self._words, self._counts,
+                                                  self._currents, self._out)
+                           for counter in range(256)] if self._packer is not None else []
 
     def pack(self, counter: int, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
              currents: NDArray[np.float64]) -> bytes:
         """The feedback data of all boards at SYNC ``counter``, board after board."""
+        if self._packer is not None:
+            np.copyto(self._words, words, casting="unsafe")  # as the int64 row, then 16 bits
+            np.copyto(self._counts, motor_counts)
+            np.copyto(self._currents, currents)
+            self._packer(*self._arguments[counter])
+            return self._out.tobytes()
         rows = self._rows
         rows[0] = words
         rows[1] = motor_counts  # wraps to 16 bits in the cast below, like the firmware's
@@ -198,11 +221,11 @@ class BoardFirmware:
         self.node = identity.node
         self._feedback_id = Feedback.FUNCTION << 7 | identity.node
         self.n_axes = n = identity.axis_count
-        # a Command record for this board: (seq, axis count), modes, setpoints
+        # a Command record for this board: (seq, axis count), modes, setpoints; unpacked
+        # without its modes (compared as bytes)
         head = _COMMAND_LAYOUT.head
         self._command_size = _COMMAND_LAYOUT.size(n)
-        axes = _COMMAND_LAYOUT.axes_struct(n).format[1:]  # without its byte order
-        self._command_struct = struct.Struct(head.format + axes)
+        self._command_struct = struct.Struct(f"{head.format}{n}x{n}{_SETPOINT_TYPE}")
         self._command_modes = slice(head.size, head.size + n)
         self._current_modes = bytes([_CURRENT] * n)  # a command's modes: all axes driven
         self.state = BoardState.BOOTING
@@ -406,22 +429,29 @@ class BoardFirmware:
             return [self._write(message.index, message.axis, message.value)]
         return []
 
-    def command_record(self, data: bytes, now: float) -> list[Message] | None:
-        """``handle`` of this board's ``Command`` record ``data`` in the steady case (the
-        board operational, the record well formed and the modes those in force): the same
-        answers and state without a message object. None when it is not that case: decode
-        the record and ``handle`` it (the module's hot path, once per board and cycle)."""
+    def take_command(self, data: bytes, now: float) -> bool:
+        """``handle`` of this board's ``Command`` record ``data`` in the steady case, without a
+        message object: the board operational with every axis in CURRENT mode, the record
+        well formed with those modes, its sequence number the next one and its setpoints
+        within every axis's limit. Then the command is applied (there is nothing to answer)
+        and True returned; otherwise nothing changes and False: decode the record and
+        ``handle`` it (the module's hot path, once per board and cycle)."""
         if len(data) != self._command_size or self.state is not _OPERATIONAL \
-                or not self.powered:
-            return None
-        modes = data[self._command_modes]
-        if not (modes == self._current_modes and self.modes == self._all_current) \
-                and modes != bytes(self.modes):
-            return None
-        seq, count, *raw = self._command_struct.unpack(data)  # seq, axis count, modes, setpoints
-        if count != self.n_axes:
-            return None
-        return self._command(seq, None, tuple(map(_SETPOINT_SCALE, raw[count:])), now)
+                or not self.powered or self.modes != self._all_current \
+                or data[self._command_modes] != self._current_modes:
+            return False
+        seq, count, *raw = self._command_struct.unpack(data)  # seq, axis count, setpoints
+        last = self._cmd_seq
+        if count != self.n_axes or (last is not None and seq != (last + 1) & 0xFF):
+            return False  # a duplicate or a jump: the general path answers it
+        setpoints = [*map(_SETPOINT_SCALE, raw)]
+        if max(map(abs, setpoints)) > self._limit_min:
+            return False  # to be clamped
+        self._cmd_seq = seq
+        self._last_command_at = now
+        self.setpoints = setpoints
+        self.drive[:] = setpoints  # what ``_update_drive`` does for these modes
+        return True
 
     def _clear_fault(self, now: float) -> list[Message]:
         self.fault_word = 0

@@ -31,7 +31,7 @@ Two fast paths take the steady state, each giving exactly what the general
 path gives (``tests/hil_mock/test_module.py`` runs both through faults and
 changes): a board's ``Command`` record is applied straight from its bytes
 while the board is operational and the modes are those in force
-(``BoardFirmware.command_record``); and the *quiet SYNC*: when the motor
+(``BoardFirmware.take_command``); and the *quiet SYNC*: when the motor
 counts are those of the last SYNC (which every board sampled), every word is
 valid, no current is near a limit and every board is operational with steady
 setpoints and no supervision timer running (``BoardFirmware.quiet_limit``),
@@ -176,9 +176,9 @@ class MotorModule:
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
         #: block, and the motor counts of the last SYNC if every board sampled them
         stride = self._feedback_block.stride if self._feedback_block is not None else 0
-        self._feedback_at = [(Feedback.FUNCTION << 7 | board.node,
-                              slice(k * stride, (k + 1) * stride))
-                             for k, board in enumerate(self.boards)]
+        self._feedback_ids = [Feedback.FUNCTION << 7 | board.node for board in self.boards]
+        self._feedback_slices = [slice(k * stride, (k + 1) * stride)
+                                 for k in range(len(self.boards))]
         self._last_counts: bytes | None = None
         self._sync_counter = 0
         self._actions: list[_Action] = []
@@ -361,7 +361,8 @@ class MotorModule:
         if block is not None:
             packed = block.pack(counter, words_a, motor_a, amps_a)
             if counts == self._last_counts and self._quiet(sample):
-                self._emit_records([Record(fid, packed[at]) for fid, at in self._feedback_at],
+                self._emit_records(list(map(Record, self._feedback_ids,
+                                            map(packed.__getitem__, self._feedback_slices))),
                                    ready)
                 return
         words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
@@ -408,8 +409,11 @@ class MotorModule:
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance
+            by_id = self._by_command_id  # ``_boards_hear`` inlined: a cycle's commands at once
             for when, record, _ in self._to_module_medium.advance(now):
-                self._boards_hear(record, when)
+                board = by_id.get(record.can_id)
+                if board is None or not board.take_command(record.data, when):
+                    self._boards_handle(record, when)
             return
         to_host = Direction.TO_HOST
         for when, record, direction in self.bus.advance(now):
@@ -424,12 +428,12 @@ class MotorModule:
 
     def _boards_hear(self, record: Record, now: float) -> None:
         board = self._by_command_id.get(record.can_id)
-        if board is not None:  # a command: the board's fast path takes the steady case
-            out = board.command_record(record.data, now)
-            if out is not None:
-                if out:
-                    self._emit(out, now + self.config.firmware_latency_s)
-                return
+        if board is None or not board.take_command(record.data, now):
+            self._boards_handle(record, now)
+
+    def _boards_handle(self, record: Record, now: float) -> None:
+        """The general path of a frame to the boards (``_boards_hear`` without the steady
+        command's fast path): decoded and handled by whom it concerns."""
         try:
             message = codec.decode(record)
         except RemoteProtocolError:
