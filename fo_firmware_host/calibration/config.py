@@ -95,6 +95,13 @@ CLASSIC_SERVO = (15.0, 0.2, 0.8)
 CLASSIC_PUSH_OVERSPEED = 0.3
 #: verify's hold per setpoint on classic CAN (s): its law settles in 0.2..0.5 s.
 CLASSIC_VERIFY_HOLD_S = 0.5
+#: (kp N/rad, kd N s/rad, ki N/(rad s)) of verify's hold on classic CAN: the classic law's
+#: gains (30, 0.4, 400) are tuned for commands acting ~2 ms after the sample; behind an
+#: adapter that adds a few ms (lockstep ``faults=delay.down=0.0035``: the commands land two
+#: and three SYNCs after their sample) they and the stall push limit-cycled at ~12 Hz
+#: +-2..7 deg on 9 of 24 axes (seeds 5, 6). Softer gains keep ``kd * delay`` near the
+#: tuning's, and verify's law has no stall push (``Hold``): 1 or 0 axes failed per seed.
+CLASSIC_VERIFY_GAINS = (20.0, 0.3, 300.0)
 
 
 @dataclass(frozen=True)
@@ -157,20 +164,17 @@ class ProcedureConfig:
     """(kp N/rad, kd N s/rad, ki N/(rad s)) of the control core during verify: softer
     than its defaults, which limit-cycle with one cycle of transport delay."""
     classic_can: bool = False
-    """The link is classic CAN: verify runs ``ControllerConfig.classic()`` (set by
-    :meth:`for_classic_can`)."""
+    """The link is classic CAN: verify runs ``ControllerConfig.classic()`` without its stall
+    push (set by :meth:`for_classic_can`)."""
     newton_per_amp: float = NOMINAL_NEWTON_PER_AMP
     nominal_counts_per_rad: float = NOMINAL_COUNTS_PER_RAD
 
     def for_classic_can(self) -> ProcedureConfig:
         """The servo and verify gains for classic CAN's 3 ms cycle, whose commands act ~2 ms
         after the sample (docs/control.md, "Classic CAN"): the defaults limit-cycle there."""
-        from fo_firmware_host.control.controller import CLASSIC_GAINS
-
-        g = CLASSIC_GAINS
         kp, kd, ff = CLASSIC_SERVO
         return replace(self, servo_kp_n_per_rad=kp, servo_kd_n_s_per_rad=kd, servo_friction_ff=ff,
-                       verify_gains=(float(g.kp), float(g.kd), float(g.ki)),
+                       verify_gains=CLASSIC_VERIFY_GAINS,
                        verify_hold_s=CLASSIC_VERIFY_HOLD_S, classic_can=True,
                        push_overspeed_n_s_per_rad=CLASSIC_PUSH_OVERSPEED)
 

@@ -325,7 +325,12 @@ class Hold:
         self.axes = list(axes)
         self.dt = dt
         kp, kd, ki = cfg.verify_gains
-        base = ControllerConfig.classic() if cfg.classic_can else ControllerConfig()
+        # classic CAN: no stall push. Inside 1.5..4 counts it tops kp e up to 1.5 Coulomb
+        # forces, a stiffness of ~100 N/rad (3x kp) there, which a few ms more of command
+        # delay than the law's tuning turns into a limit cycle (CLASSIC_VERIFY_GAINS);
+        # verify checks gross errors (2 deg), the breakaway ramp does the last counts
+        base = (replace(ControllerConfig.classic(), stall_scale=0.0) if cfg.classic_can
+                else ControllerConfig())
         law = replace(base, gains=base.gains.with_(kp=kp, kd=kd, ki=ki))
         self.ctl = AxisController(cal, law)
         mask = np.zeros(n_axes, dtype=bool)
