@@ -105,6 +105,12 @@ joint + motor mass); gains scheduled past the 3 ms SYNC period (pacing); outside
 integrator waits while the axis closes the error itself (a step's transient would wind it
 up into overshoot), and integrates once friction stalls it."""
 
+CLASSIC_DELAY = DelayConfig(tuned_s=0.0026, hold_s=0.0015)
+"""The classic law's gains follow the measured delay past classic CAN's own (lockstep:
+~2.5 ms from SYNC to the commands landing, a param read's round trip included) with the
+3 ms cycle's held command as the fixed lag; its stall push follows ``f`` too
+(docs/control.md, "Classic CAN": 2 ms more limit-cycled at 6..12 deg)."""
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -157,9 +163,10 @@ class ControllerConfig:
         (its kick at reversal is what a delayed, low-gain loop cannot absorb), and 1.5x
         the Coulomb force pushed towards errors past 1.5..4 counts while the setpoint
         rests (kp 30 alone stalls 5..17 counts short: docs/control.md, "Classic CAN"),
-        and the breakaway ramp for the last counts at rest (``control.breakaway``)."""
+        and the breakaway ramp for the last counts at rest (``control.breakaway``); gains
+        and stall push scheduled on the measured transport delay (:data:`CLASSIC_DELAY`)."""
         return cls(gains=CLASSIC_GAINS, backlash=BacklashParams(), stall_scale=1.5,
-                   breakaway=BreakawayConfig(), delay=None)
+                   breakaway=BreakawayConfig(), delay=CLASSIC_DELAY)
 
     @classmethod
     def plain(cls, gains: PIDGains = DEFAULT_GAINS) -> ControllerConfig:
@@ -219,6 +226,7 @@ class AxisController:
         self.breakaway = None if bc is None else BreakawayRamp(n, bc)
         dc = self.config.delay
         self.delay = None if dc is None else DelaySchedule(dc)
+        self._stall_scale = self.config.stall_scale
         self._core = np.zeros(n)
         self._defl: FloatArray | None = None
         self._amp_per_n = 1.0 / self.cal.newton_per_amp
@@ -265,6 +273,7 @@ class AxisController:
             self.pid.set_gains(scheduled_gains(cfg.gains, self.delay.cfg, f))
             bp = cfg.backlash
             self.backlash.params = replace(bp, k_gap_n_per_rad=bp.k_gap_n_per_rad * f)
+            self._stall_scale = cfg.stall_scale * f  # a stiffness too (classic CAN)
 
     def set_enabled(self, enabled: BoolArray) -> None:
         """Enable/disable axes; enabling is bumpless (continues from 0 N)."""
@@ -324,11 +333,11 @@ class AxisController:
             ff = self._friction(setpoint_vel)
         if setpoint_acc is not None and cfg.inertia_scale != 0.0:
             ff = ff + self._inertia_ff * setpoint_acc
-        if cfg.stall_scale != 0.0:
+        if self._stall_scale != 0.0:
             lo_e, hi_e = cfg.stall_band_rad
             ff = ff + stall_compensation(
                 setpoint_rad - q, setpoint_vel, cal, cfg.gains.kp, e_lo=lo_e, e_hi=hi_e,
-                v_rest=cfg.stall_v_rest, scale=cfg.stall_scale,
+                v_rest=cfg.stall_v_rest, scale=self._stall_scale,
             )
         qm = None
         if cfg.use_motor_encoder and motor_counts is not None:

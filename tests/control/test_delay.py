@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from fo_firmware_host.calibration.file import to_axis_calibration
 from fo_firmware_host.control.controller import (
     DEFAULT_GAINS,
     AxisController,
@@ -24,9 +25,11 @@ from fo_firmware_host.control.delay import (
     scheduled_gains,
 )
 from fo_firmware_host.control.loop import ControlLoop
-from fo_firmware_host.emulated import base_calibration
+from fo_firmware_host.emulated import base_calibration, calibration_from_truth
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
+from hil_mock.module import serial_numbers
+from hil_mock.truth import truth_json
 
 CFG = DelayConfig()
 SAT = int(AxisStatus.SATURATED)
@@ -97,4 +100,46 @@ async def test_link_delay_limit_cycle_is_gone_with_the_schedule() -> None:
     assert ours < 0.02
     assert 0.15 < f < 0.4  # the round trip (2 ms) was measured, not assumed
     _, f0 = await _sine_saturation(0.0, ControllerConfig())
+    assert f0 == 1.0
+
+
+async def _classic_sine(down_s: float, config: ControllerConfig) -> tuple[float, float]:
+    """(largest joint error, deg, of the bench's sine over 2 s after 2 s, true angles;
+    the schedule's factor at the end) on classic CAN with every command held ``down_s``
+    more on its way down (lockstep)."""
+    faults = f"&faults=delay.down={down_s:g}" if down_s else ""
+    session = await ModuleSession.open(f"emu://?seed=0&link=classic{faults}",
+                                       boards=range(1, 7))
+    try:
+        assert isinstance(session.link, EmuAdapter)
+        module = session.link.module
+        cal = to_axis_calibration(calibration_from_truth(truth_json(module.params),
+                                                         serial_numbers(0, 6)))
+        ctrl = AxisController(cal, config)
+        loop = ControlLoop(session, ctrl)
+        await loop.start()
+        w, worst, t = 2 * np.pi * 0.5, 0.0, 0.0
+        while t < 4.0:
+            tick = await loop.tick(np.full(24, 0.3 * np.sin(w * t)),
+                                   np.full(24, 0.3 * w * np.cos(w * t)))
+            t += tick.dt_s
+            if t >= 2.0:
+                err = module.plant.joint_angle - 0.3 * np.sin(w * t)
+                worst = max(worst, float(np.max(np.abs(err))))
+        await loop.stop()
+        return np.degrees(worst), 1.0 if ctrl.delay is None else ctrl.delay.factor
+    finally:
+        await session.close()
+
+
+async def test_classic_law_keeps_its_margin_at_a_longer_delay() -> None:
+    """Classic CAN with 2 ms more on the way down (about what slcan adds in real time):
+    the classic law's fixed gains and stall push limit-cycle (6..12 deg), the scheduled
+    ones follow the measured delay; at classic CAN's own delay the schedule stays off."""
+    fixed, _ = await _classic_sine(0.002, replace(ControllerConfig.classic(), delay=None))
+    ours, f = await _classic_sine(0.002, ControllerConfig.classic())
+    assert fixed > 4.0
+    assert ours < 0.6 * fixed
+    assert 0.5 < f < 0.85  # the round trip (+2 ms) was measured, not assumed
+    _, f0 = await _classic_sine(0.0, ControllerConfig.classic())
     assert f0 == 1.0
