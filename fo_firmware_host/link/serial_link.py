@@ -2,10 +2,10 @@
 
 How it works: pyserial opens and configures the port (raw, non-blocking);
 the event loop watches its file descriptor (``loop.add_reader``) and the
-callback reads whatever is waiting, feeds the pure
-:class:`~protocol.framing.Deframer` and queues the records with their arrival
-time (a run of like frames, one read's Feedback of every board, as one
-``FrameRun``: ``recv_item`` hands it to the module core whole). Nothing
+callback reads whatever is waiting, feeds the deframer (``link/cframing.py``: the
+compiled twin of :class:`~protocol.framing.Deframer`, or that pure one) and queues
+the records with their arrival time (a run of like frames, one read's Feedback of
+every board, as one ``FrameRun``: ``recv_item`` hands it to the module core whole). Nothing
 blocks: writes go straight to the descriptor, a partial write parks the
 rest behind ``loop.add_writer``. A read error or end of file (the port
 vanished, the pty's other side closed) fails the inbox, which turns into
@@ -22,6 +22,7 @@ from collections.abc import Sequence
 
 from fo_firmware_host.errors import LinkLost, LinkTimeout
 from fo_firmware_host.link.base import Item, Link
+from fo_firmware_host.link.cframing import make_deframer
 from protocol import framing
 from protocol.ids import Record
 from protocol.link_url import SerialLink
@@ -39,7 +40,7 @@ class SerialAdapter(Link):
         self.url = spec.url()
         self._port: object | None = None
         self._fd = -1
-        self._deframer = framing.Deframer(joined=True)  # the bridge may be mid-frame
+        self._deframer = make_deframer(joined=True)  # the bridge may be mid-frame
         self.stats.deframer.append(self._deframer.stats)
         self._seq = 0
         self._pending = bytearray()
@@ -89,7 +90,7 @@ class SerialAdapter(Link):
                     raise
                 await asyncio.sleep(0.02)
         # a fresh stream, joined wherever the bridge is: partial frame and seq forgotten
-        self._deframer = framing.Deframer(joined=True)
+        self._deframer = make_deframer(joined=True)
         self.stats.deframer.append(self._deframer.stats)
         self.inbox.clear_fault()
         self.stats.reconnects += 1

@@ -1,0 +1,293 @@
+"""The serial deframer compiled: a C twin of ``protocol.framing.Deframer``, frame for frame.
+
+How it works
+------------
+:data:`SOURCE` is ``Deframer._feed`` in one C loop over a whole read: split at the 0x00
+delimiters, COBS decode, CRC-16/CCITT-FALSE (table-driven, the check over the frame and
+its own CRC is 0), the header checks in the same order, the sequence gaps and repeats, the
+counters (:data:`protocol.framing.COUNTERS`, same order), the bounded buffer of a partial
+frame and the *discarding* state after an overflow, and the *joined* start (errors up to
+the first delimiter uncounted, their bytes and frames counted). The state lives in one C
+struct owned by the Python object.
+
+One call per read: every valid frame is written, decoded (header, data, CRC), into one
+output buffer, and a table of *groups* (offset, frames, CAN id of the first, data length)
+says how they are grouped: one group per frame for :meth:`CDeframer.feed`, consecutive
+frames of one function code and length as one group for :meth:`CDeframer.feed_runs`.
+Python then makes a ``Record`` of each single frame and a ``FrameRun`` of each longer
+group: the same list ``Deframer`` returns, with the same counters and ``last_seq``
+(``tests/link/test_cframing.py`` runs both side by side on fuzzed streams).
+
+:func:`make_deframer` gives this one when the library loads (built on first use into the
+host's cache by ``fo_firmware_host.native``), else the Python ``Deframer`` (FO_NO_JIT=1, no
+gcc, a failed build): the same results, slower. ``protocol/`` stays pure Python: it is
+also the emulator's.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from typing import Final
+
+from fo_firmware_host import native
+from protocol import framing
+from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, MIN_FRAME, FrameRun
+from protocol.ids import Record
+
+CFLAGS = ("-O2", "-fPIC", "-shared")
+_N = len(COUNTERS)
+_IDX = {name: k for k, name in enumerate(COUNTERS)}
+
+SOURCE: Final = f"""
+#include <stdint.h>
+#include <string.h>
+
+enum {{ N_COUNTERS = {_N}, MAX_ENC = {MAX_ENCODED}, HEAD = {HEAD_SIZE}, MAX_DATA = {MAX_DATA},
+       VERSION = {framing.VERSION} }};
+enum {{ FRAMES = {_IDX["frames"]}, BYTES = {_IDX["bytes"]}, CRC_ERR = {_IDX["crc_errors"]},
+       COBS_ERR = {_IDX["cobs_errors"]}, TRUNC = {_IDX["truncated"]},
+       OVERSIZE = {_IDX["oversize"]}, BAD_VERSION = {_IDX["bad_version"]},
+       BAD_LENGTH = {_IDX["bad_length"]}, SEQ_GAPS = {_IDX["seq_gaps"]},
+       SEQ_REPEATS = {_IDX["seq_repeats"]} }};
+
+typedef struct {{
+    int64_t counters[N_COUNTERS];
+    int64_t buf_len;
+    int64_t discarding;
+    int64_t joining;
+    int64_t expected;   /* -1: none yet */
+    int64_t last_seq;   /* -1: none yet */
+    uint8_t buf[MAX_ENC + 8];
+}} state_t;
+
+static uint16_t table[256];
+static int table_ready = 0;
+
+static void make_table(void) {{
+    for (int b = 0; b < 256; b++) {{
+        uint16_t c = (uint16_t)(b << 8);
+        for (int k = 0; k < 8; k++)
+            c = (c & 0x8000) ? (uint16_t)((c << 1) ^ 0x1021) : (uint16_t)(c << 1);
+        table[b] = c;
+    }}
+    table_ready = 1;
+}}
+
+int64_t fo_state_size(void) {{ return (int64_t)sizeof(state_t); }}
+
+/* COBS decode of src[0..n) into dst; the decoded length, or -1 (cobs.decode's errors). */
+static int64_t cobs_decode(const uint8_t *src, int64_t n, uint8_t *dst) {{
+    int64_t i = 0, o = 0;
+    while (1) {{
+        int64_t code = src[i];
+        if (code == 0) return -1;
+        i++;
+        int64_t end = i + code - 1;
+        if (end > n) return -1;
+        for (int64_t k = i; k < end; k++) {{ if (!src[k]) return -1; dst[o++] = src[k]; }}
+        i = end;
+        if (i < n) {{ if (code < 0xFF) dst[o++] = 0; }}
+        else break;
+    }}
+    return o;
+}}
+
+/* One delimited chunk (the buffer's partial frame prepended by the caller): checked and,
+   if valid, left decoded at out[*used..]; returns its CAN id << 8 | length, or -1. */
+static int64_t one_frame(state_t *s, const uint8_t *chunk, int64_t n, int64_t *cnt,
+                         uint8_t *out, int64_t *used) {{
+    if (n > MAX_ENC) {{ cnt[OVERSIZE]++; return -1; }}
+    if (!n) return -1;
+    uint8_t *frame = out + *used;
+    int64_t len = cobs_decode(chunk, n, frame);
+    if (len < 0) {{ cnt[COBS_ERR]++; return -1; }}
+    int64_t size = len - 2;
+    if (size < HEAD) {{ cnt[TRUNC]++; return -1; }}
+    uint16_t crc = 0xFFFF;
+    for (int64_t k = 0; k < len; k++)
+        crc = (uint16_t)((crc << 8) ^ table[((crc >> 8) ^ frame[k]) & 0xFF]);
+    if (crc) {{ cnt[CRC_ERR]++; return -1; }}
+    int64_t seq = frame[1], can_id = frame[2] | (frame[3] << 8), length = frame[4];
+    if ((frame[0] >> 4) != VERSION) {{ cnt[BAD_VERSION]++; return -1; }}
+    if (length > MAX_DATA || can_id > 0x7FF || size != HEAD + length) {{
+        cnt[size < HEAD + length ? TRUNC : BAD_LENGTH]++;
+        return -1;
+    }}
+    if (s->expected >= 0 && seq != s->expected) {{
+        int64_t jump = (seq - s->expected) & 0xFF;
+        if (jump < 0x80) cnt[SEQ_GAPS] += jump; else cnt[SEQ_REPEATS]++;
+    }}
+    s->expected = (seq + 1) & 0xFF;
+    s->last_seq = seq;
+    *used += len;
+    return can_id << 8 | length;
+}}
+
+/* Feed data[0..n): valid frames decoded into out (capacity >= n + MAX_ENC), groups of
+   4 int64 (offset, frames, can id, length) into groups (capacity >= n + 1 groups); runs:
+   consecutive frames of one function code and length form one group. Returns the number
+   of groups; errors[0] is set when an error counter moved. */
+int64_t fo_deframe(state_t *s, const uint8_t *data, int64_t n, int64_t runs, uint8_t *out,
+                   int64_t *groups, int64_t *errors) {{
+    if (!table_ready) make_table();
+    int64_t scratch[N_COUNTERS] = {{0}};
+    int64_t *cnt = s->joining ? scratch : s->counters;
+    int64_t before = 0, after = 0;
+    for (int k = CRC_ERR; k < N_COUNTERS; k++) before += s->counters[k];
+    int64_t used = 0, n_groups = 0, frames = 0, run_key = -1;
+    int64_t start = 0;
+    s->counters[BYTES] += n;
+    for (int64_t i = 0; i < n; i++) {{
+        if (data[i]) continue;
+        const uint8_t *chunk = data + start;
+        int64_t len = i - start;
+        start = i + 1;
+        if (s->discarding) {{
+            s->discarding = 0;
+        }} else {{
+            if (s->buf_len) {{
+                /* the partial frame and this chunk; over MAX_ENC is oversize whatever it holds */
+                if (s->buf_len + len <= MAX_ENC) {{
+                    memcpy(s->buf + s->buf_len, chunk, (size_t)len);
+                    chunk = s->buf;
+                }} else {{
+                    chunk = 0;
+                }}
+                len += s->buf_len;
+                s->buf_len = 0;
+            }}
+            int64_t at = used, key;
+            if (!chunk) {{ cnt[OVERSIZE]++; key = -1; }}
+            else key = one_frame(s, chunk, len, cnt, out, &used);
+            if (key >= 0) {{
+                frames++;
+                int64_t length = key & 0xFF, can_id = key >> 8;
+                int64_t rkey = ((can_id >> 7) << 8) | length;
+                if (runs && rkey == run_key) {{
+                    groups[4 * (n_groups - 1) + 1]++;
+                }} else {{
+                    int64_t *g = groups + 4 * n_groups++;
+                    g[0] = at; g[1] = 1; g[2] = can_id; g[3] = length;
+                    run_key = runs ? rkey : -1;
+                }}
+            }}
+        }}
+        if (s->joining) {{  /* the joined head is a read of its own: no run spans it */
+            s->joining = 0; cnt = s->counters; run_key = -1;
+        }}
+    }}
+    int64_t rest = n - start;
+    if (rest && !s->discarding) {{
+        if (s->buf_len + rest > MAX_ENC) {{
+            cnt[OVERSIZE]++;
+            s->buf_len = 0;
+            s->discarding = 1;
+        }} else {{
+            memcpy(s->buf + s->buf_len, data + start, (size_t)rest);
+            s->buf_len += rest;
+        }}
+    }}
+    s->counters[FRAMES] += frames;
+    for (int k = CRC_ERR; k < N_COUNTERS; k++) after += s->counters[k];
+    errors[0] = after != before;
+    return n_groups;
+}}
+"""
+
+_ERRORS: Final = COUNTERS[2:]
+
+
+def load() -> ctypes.CDLL | None:
+    """The compiled deframer (built on first use), or None: run the Python one."""
+    lib = native.load_source("fo_deframe", SOURCE, CFLAGS, "the serial deframer")
+    if lib is not None:
+        lib.fo_deframe.restype = ctypes.c_int64
+        lib.fo_deframe.argtypes = (ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int64,
+                                   ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
+                                   ctypes.c_void_p)
+        lib.fo_state_size.restype = ctypes.c_int64
+    return lib
+
+
+class CDeframer:
+    """``protocol.framing.Deframer`` in C: the same records, runs, counters and
+    ``last_seq`` (``stats`` is the same dict of :data:`~protocol.framing.COUNTERS`)."""
+
+    def __init__(self, lib: ctypes.CDLL, *, joined: bool = False) -> None:
+        self._deframe = lib.fo_deframe
+        self._state = ctypes.create_string_buffer(lib.fo_state_size())
+        self._counters = (ctypes.c_int64 * (_N + 5)).from_buffer(self._state)
+        self._counters[_N + 2] = int(joined)
+        self._counters[_N + 3] = -1
+        self._counters[_N + 4] = -1
+        self._errors = (ctypes.c_int64 * 1)()
+        self._capacity = 0
+        self._grow(65536)
+        self.stats: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+
+    def _grow(self, n: int) -> None:
+        self._capacity = n
+        self._out = ctypes.create_string_buffer(n + MAX_ENCODED)
+        self._out_at = ctypes.addressof(self._out)
+        self._groups = (ctypes.c_int64 * (4 * (n + 1)))()
+        self._args = (self._state, None, None, None, self._out, self._groups, self._errors)
+
+    @property
+    def last_seq(self) -> int | None:
+        """Sequence number of the newest valid frame (None before any)."""
+        seq = self._counters[_N + 4]
+        return None if seq < 0 else seq
+
+    def reset(self) -> None:
+        """Forget any partial frame and the sequence (e.g. after the port reopened)."""
+        counters = self._counters
+        counters[_N] = counters[_N + 1] = 0
+        counters[_N + 3] = -1
+
+    def feed(self, data: bytes) -> list[Record]:
+        """Consume ``data``; return the valid records completed by it, in order."""
+        return self._feed(data, 0)  # type: ignore[return-value]
+
+    def feed_runs(self, data: bytes) -> list[Record | FrameRun]:
+        """:meth:`feed`, with every run of two or more consecutive frames of the same
+        function code and data length as one :class:`~protocol.framing.FrameRun`."""
+        return self._feed(data, 1)
+
+    def _feed(self, data: bytes, runs: int) -> list[Record | FrameRun]:
+        n = len(data)
+        if n > self._capacity:
+            self._grow(n)
+        state, _, _, _, out, groups, errors = self._args
+        count = self._deframe(state, data if type(data) is bytes else bytes(data), n, runs,
+                              out, groups, errors)
+        stats, counters = self.stats, self._counters
+        stats["bytes"] = counters[1]
+        stats["frames"] = counters[0]
+        if errors[0]:
+            for k, name in enumerate(_ERRORS, 2):
+                stats[name] = counters[k]
+        if not count:
+            return []
+        at, string_at = self._out_at, ctypes.string_at
+        g = groups[:4 * count]
+        records: list[Record | FrameRun] = []
+        for k in range(0, 4 * count, 4):
+            offset, frames, can_id, length = g[k:k + 4]
+            if frames == 1:
+                records.append(Record(can_id, string_at(at + offset + HEAD_SIZE, length)))
+            else:
+                records.append(FrameRun(can_id >> 7, length, frames,
+                                        string_at(at + offset, frames * (MIN_FRAME + length))))
+        return records
+
+
+Deframer = framing.Deframer | CDeframer
+
+
+def make_deframer(*, joined: bool = False) -> Deframer:
+    """The compiled deframer if it loads, else ``protocol.framing.Deframer``."""
+    lib = load()
+    return framing.Deframer(joined=joined) if lib is None else CDeframer(lib, joined=joined)
+
+
+__all__ = ["CDeframer", "Deframer", "load", "make_deframer"]

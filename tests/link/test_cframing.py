@@ -1,0 +1,195 @@
+"""The compiled deframer gives exactly the Python Deframer's records, runs, counters and
+sequence state, on golden frames and on fuzzed, corrupt and split streams."""
+
+from __future__ import annotations
+
+import json
+import random
+import struct
+from pathlib import Path
+
+import pytest
+from cobs import cobs
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fo_firmware_host import native
+from fo_firmware_host.link import cframing
+from protocol import framing
+from protocol.framing import Deframer, FrameRun, encode_frames
+from protocol.ids import Record
+
+GOLDEN = Path(__file__).parent.parent / "data" / "golden_frames.json"
+LIB = cframing.load()
+needs_lib = pytest.mark.skipif(LIB is None, reason="no compiled deframer (FO_NO_JIT or no gcc)")
+
+
+def compiled(*, joined: bool = False) -> cframing.CDeframer:
+    assert LIB is not None
+    return cframing.CDeframer(LIB, joined=joined)
+
+
+def raw_frame(version: int, seq: int, can_id: int, length: int, data: bytes) -> bytes:
+    """A frame with any header (CRC right): wrong versions, lengths and ids."""
+    body = struct.pack("<BBHB", version, seq, can_id, length) + data
+    return cobs.encode(body + framing.crc16(body).to_bytes(2, "big")) + b"\x00"
+
+
+def hostile_stream(rng: random.Random, frames: int) -> bytes:
+    """Valid frames (runs of like Feedback, singles) mixed with every kind of bad one."""
+    parts: list[bytes] = []
+    seq = rng.randrange(256)
+    for _ in range(frames):
+        kind = rng.random()
+        if kind < 0.5:  # a run of like frames (a SYNC period's Feedback)
+            n = rng.randint(1, 7)
+            length = rng.choice((0, 3, 26, 64))
+            func = rng.choice((1, 3, 0xF))
+            recs = [Record(func << 7 | rng.randint(1, 6), rng.randbytes(length))
+                    for _ in range(n)]
+            wire, seq = encode_frames(recs, seq)
+            parts.append(wire)
+        elif kind < 0.6:
+            seq = (seq + rng.choice((1, 2, 5, 0x7F, 0x80, 0x81, 200, 255))) & 0xFF  # gap, repeat
+        elif kind < 0.7:  # flipped bits in a valid frame
+            wire = bytearray(framing.encode_frame(Record(rng.randrange(0x800),
+                                                         rng.randbytes(rng.randint(0, 64))), seq))
+            for _ in range(rng.randint(1, 3)):
+                wire[rng.randrange(len(wire))] ^= 1 << rng.randrange(8)
+            parts.append(bytes(wire))
+        elif kind < 0.75:  # truncated
+            wire = framing.encode_frame(Record(0x181, rng.randbytes(26)), seq)
+            parts.append(wire[:rng.randint(0, len(wire) - 1)] + b"\x00")
+        elif kind < 0.8:  # oversize, with or without its delimiter
+            parts.append(bytes(rng.randint(1, 255) for _ in range(rng.randint(200, 400))))
+            if rng.random() < 0.5:
+                parts.append(b"\x00")
+        elif kind < 0.85:  # wrong version, bad length field, id over 11 bits
+            data = rng.randbytes(rng.randint(0, 70))
+            version = rng.choice((0x00, 0x20, 0x1F, 0xF0))
+            length = rng.choice((len(data), len(data) + 1, max(0, len(data) - 1), 65, 255))
+            parts.append(raw_frame(version if rng.random() < 0.5 else 0x10, seq,
+                                   rng.choice((0x181, 0x800, 0xFFFF)), length, data))
+        elif kind < 0.87:  # shorter than a header, CRC right
+            body = rng.randbytes(rng.randint(0, 5))
+            parts.append(cobs.encode(body + framing.crc16(body).to_bytes(2, "big")) + b"\x00")
+        elif kind < 0.9:  # garbage
+            parts.append(rng.randbytes(rng.randint(1, 40)))
+        elif kind < 0.95:  # empty frames and delimiters
+            parts.append(b"\x00" * rng.randint(1, 3))
+        else:  # a COBS code pointing past the end
+            parts.append(bytes((rng.randint(10, 255), 1, 2)) + b"\x00")
+    return b"".join(parts)
+
+
+def cuts(rng: random.Random, wire: bytes) -> list[bytes]:
+    """``wire`` in reads of random length (one byte to a whole stream)."""
+    out, k = [], 0
+    while k < len(wire):
+        n = rng.choice((1, 2, rng.randint(1, 40), rng.randint(1, 400), len(wire)))
+        out.append(wire[k:k + n])
+        k += n
+    return out
+
+
+def assert_same(py: Deframer, c: cframing.CDeframer) -> None:
+    assert c.stats == py.stats
+    assert c.last_seq == py.last_seq
+
+
+@needs_lib
+def test_golden_frames() -> None:
+    golden = json.loads(GOLDEN.read_text())
+    for wire in golden.values():
+        data = bytes.fromhex(wire)
+        py, c = Deframer(), compiled()
+        got = c.feed(data)
+        assert got == py.feed(data) and len(got) == 1
+        assert_same(py, c)
+
+
+@needs_lib
+@pytest.mark.parametrize("seed", range(40))
+def test_fuzzed_streams_give_the_same_records_and_counters(seed: int) -> None:
+    rng = random.Random(seed)
+    joined, runs = seed % 2 == 1, seed % 4 >= 2
+    py, c = Deframer(joined=joined), compiled(joined=joined)
+    wire = rng.randbytes(rng.randint(0, 30)) + hostile_stream(rng, 300)
+    for k, chunk in enumerate(cuts(rng, wire)):
+        if runs:
+            assert c.feed_runs(chunk) == py.feed_runs(chunk), k
+        else:
+            assert c.feed(chunk) == py.feed(chunk), k
+        assert_same(py, c)
+        if rng.random() < 0.01:
+            py.reset()
+            c.reset()
+    bad = sum(v for k, v in py.stats.items() if k not in ("frames", "bytes"))
+    assert py.stats["frames"] > 100 and bad > 20  # the stream exercised both
+
+
+@needs_lib
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=600), st.integers(0, 600), st.booleans())
+def test_random_bytes_give_the_same(noise: bytes, cut: int, joined: bool) -> None:
+    py, c = Deframer(joined=joined), compiled(joined=joined)
+    for part in (noise[:cut], noise[cut:]):
+        assert c.feed_runs(part) == py.feed_runs(part)
+        assert_same(py, c)
+
+
+@needs_lib
+def test_every_single_bit_flip_gives_the_same() -> None:
+    good = framing.encode_frame(Record(0x181, bytes(range(26))), 7)
+    for bit in range(8 * (len(good) - 1)):
+        wire = bytearray(good)
+        wire[bit // 8] ^= 1 << (bit % 8)
+        py, c = Deframer(), compiled()
+        assert c.feed(bytes(wire) + good) == py.feed(bytes(wire) + good)
+        assert_same(py, c)
+
+
+@needs_lib
+def test_a_steady_read_is_one_run() -> None:
+    """A SYNC and six Feedbacks: a Record and one FrameRun, the run's frames decoded."""
+    feedback = [Record(0x180 | n, bytes(26)) for n in range(1, 7)]
+    wire, _ = encode_frames([Record(0x080, b"\x05"), *feedback], 0)
+    out = compiled().feed_runs(wire)
+    assert out[0] == Record(0x080, b"\x05")
+    run = out[1]
+    assert isinstance(run, FrameRun) and run.count == 6 and run.records() == feedback
+
+
+@needs_lib
+def test_a_read_longer_than_the_buffer_grows_it() -> None:
+    recs = [Record(0x181, bytes([k % 256]) * 64) for k in range(1500)]  # ~110 kB
+    wire, _ = encode_frames(recs, 0)
+    c = compiled()
+    assert c.feed(wire) == recs and c.stats["frames"] == 1500
+
+
+def test_without_jit_the_python_deframer_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FO_NO_JIT", "1")
+    native.load_source.cache_clear()
+    try:
+        assert cframing.load() is None
+        assert type(cframing.make_deframer(joined=True)) is Deframer
+    finally:
+        monkeypatch.delenv("FO_NO_JIT")
+        native.load_source.cache_clear()
+    if LIB is not None:
+        assert type(cframing.make_deframer()) is cframing.CDeframer
+
+
+@needs_lib
+@pytest.mark.parametrize("split", [0, 1, framing.MAX_ENCODED // 2])
+def test_the_buffer_bound_is_the_same(split: int) -> None:
+    """Partial frames right at the buffer's bound, in one read or two, then a good one."""
+    good = framing.encode_frame(Record(0x181, bytes(26)), 3)
+    for n in range(framing.MAX_ENCODED - 2, framing.MAX_ENCODED + 3):
+        for end in (b"", b"\x00"):
+            junk = bytes([7]) * n + end
+            py, c = Deframer(), compiled()
+            for part in (junk[:split], junk[split:], good):
+                assert c.feed(part) == py.feed(part)
+                assert_same(py, c)
