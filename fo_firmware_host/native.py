@@ -143,3 +143,11 @@ def load_source(stem: str, source: str, flags: tuple[str, ...], what: str) -> ct
         print(f"fo: {what}: cannot load {path}: {exc}; running without it", file=sys.stderr,
               flush=True)
         return None
+
+
+def holding_gil(lib: ctypes.CDLL) -> ctypes.PyDLL:
+    """``lib`` again, its functions called without releasing the GIL: for calls of
+    microseconds on a hot path, where a release would let another thread (an emulator in
+    a thread, say) take the GIL and hold it up to the switch interval (5 ms) before the
+    caller gets it back."""
+    return ctypes.PyDLL(lib._name, handle=lib._handle)

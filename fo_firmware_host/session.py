@@ -376,6 +376,9 @@ class ModuleSession:
             view = boards.get(cmd.node)
             if view is None or not view.identified:
                 self._usable(cmd.node)
+        seqs = None if self.host_sync and sync else core.wire_seqs()
+        if seqs is not None and commands and await self.link.send_commands(commands, seqs):
+            return core.sent(self.link.now())
         records = core.encode_commands(commands)
         if self.host_sync and sync:
             records.append(core.host_sync(self.link.now()))

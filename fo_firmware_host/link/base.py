@@ -25,13 +25,16 @@ import asyncio
 import collections
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from fo_firmware_host.errors import LinkLost
 from protocol.framing import FrameRun
 from protocol.ids import Record
+
+if TYPE_CHECKING:
+    from fo_firmware_host.module.values import BoardCommand
 
 #: a received record and the time it arrived, on the link's clock.
 Received = tuple[float, Record]
@@ -302,6 +305,14 @@ class Link(abc.ABC):
     @abc.abstractmethod
     async def _send(self, records: Sequence[Record]) -> None:
         """The adapter's send (see :meth:`send`)."""
+
+    async def send_commands(self, commands: Sequence[BoardCommand], seqs: dict[int, int]
+                            ) -> bool:
+        """Put one tick of Commands on the link straight from their values (Command
+        sequence numbers from ``seqs``, advanced in place), the bytes :meth:`send` would
+        put for the records ``ModuleCore.encode_commands`` makes; False where this link
+        cannot (nothing sent: the caller encodes the records and calls :meth:`send`)."""
+        return False
 
     async def recv(self, deadline: float) -> Received | None:
         """The next record and its arrival time, or None once ``deadline`` (``now()``) passed."""

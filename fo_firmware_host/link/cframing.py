@@ -27,23 +27,27 @@ also the emulator's.
 from __future__ import annotations
 
 import ctypes
-from typing import Final
+from collections.abc import Sequence
+from typing import Any, Final
 
 from fo_firmware_host import native
-from protocol import framing
+from fo_firmware_host.module.values import BoardCommand
+from protocol import codec, framing
 from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, MIN_FRAME, FrameRun
 from protocol.ids import Record
+from protocol.schema import Command
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
 _N = len(COUNTERS)
 _IDX = {name: k for k, name in enumerate(COUNTERS)}
 
 SOURCE: Final = f"""
+#include <math.h>
 #include <stdint.h>
 #include <string.h>
 
 enum {{ N_COUNTERS = {_N}, MAX_ENC = {MAX_ENCODED}, HEAD = {HEAD_SIZE}, MAX_DATA = {MAX_DATA},
-       VERSION = {framing.VERSION} }};
+       VERSION = {framing.VERSION}, COMMAND_ID = {Command.FUNCTION << 7} }};
 enum {{ FRAMES = {_IDX["frames"]}, BYTES = {_IDX["bytes"]}, CRC_ERR = {_IDX["crc_errors"]},
        COBS_ERR = {_IDX["cobs_errors"]}, TRUNC = {_IDX["truncated"]},
        OVERSIZE = {_IDX["oversize"]}, BAD_VERSION = {_IDX["bad_version"]},
@@ -123,13 +127,14 @@ static int64_t one_frame(state_t *s, const uint8_t *chunk, int64_t n, int64_t *c
     return can_id << 8 | length;
 }}
 
-/* Feed data[0..n): valid frames decoded into out (capacity >= n + MAX_ENC), groups of
-   4 int64 (offset, frames, can id, length) into groups (capacity >= n + 1 groups); runs:
-   consecutive frames of one function code and length form one group. Returns the number
-   of groups; errors[0] is set when an error counter moved. */
-int64_t fo_deframe(state_t *s, const uint8_t *data, int64_t n, int64_t runs, uint8_t *out,
-                   int64_t *groups, int64_t *errors) {{
+/* Feed data[0..io[0]): valid frames decoded into out (capacity >= n + MAX_ENC), groups
+   of 4 int64 (offset, frames, can id, length) into groups (capacity >= n + 1 groups);
+   io[1] set: consecutive frames of one function code and length form one group. Returns
+   the number of groups; io[2] is set when an error counter moved. */
+int64_t fo_deframe(state_t *s, const uint8_t *data, int64_t *io, uint8_t *out,
+                   int64_t *groups) {{
     if (!table_ready) make_table();
+    int64_t n = io[0], runs = io[1];
     int64_t scratch[N_COUNTERS] = {{0}};
     int64_t *cnt = s->joining ? scratch : s->counters;
     int64_t before = 0, after = 0;
@@ -189,22 +194,84 @@ int64_t fo_deframe(state_t *s, const uint8_t *data, int64_t n, int64_t runs, uin
     }}
     s->counters[FRAMES] += frames;
     for (int k = CRC_ERR; k < N_COUNTERS; k++) after += s->counters[k];
-    errors[0] = after != before;
+    io[2] = after != before;
     return n_groups;
+}}
+
+/* COBS encode of src[0..n) and the delimiter into dst (what cobs.encode gives, then 0x00);
+   the bytes written. */
+static int64_t cobs_encode(const uint8_t *src, int64_t n, uint8_t *dst) {{
+    int64_t code_at = 0, o = 1;
+    uint8_t code = 1;
+    for (int64_t i = 0; i < n; i++) {{
+        if (src[i] == 0) {{
+            dst[code_at] = code; code_at = o++; code = 1;
+        }} else {{
+            dst[o++] = src[i];
+            if (++code == 0xFF && i + 1 < n) {{ dst[code_at] = code; code_at = o++; code = 1; }}
+        }}
+    }}
+    dst[code_at] = code;
+    dst[o++] = 0;
+    return o;
+}}
+
+/* One tick's Commands framed: board b has node nodes[b], sequence seqs[b], modes
+   modes[b*k..] and setpoints sp[b*k..] (A, times raw_per_amp[0] and rounded half to
+   even as Python's round); frames numbered from io[2]. io[0] boards, io[1] axes each.
+   Returns the bytes written to out, or -1 when a value does not fit (nothing is sent:
+   the caller's Python path names it). */
+int64_t fo_frame_commands(const int64_t *io, const int64_t *nodes, const int64_t *seqs,
+                          const int64_t *modes, const double *sp, const double *raw_per_amp,
+                          uint8_t *out) {{
+    if (!table_ready) make_table();
+    int64_t boards = io[0], k = io[1], fseq = io[2], o = 0;
+    int64_t len = 2 + 3 * k;
+    uint8_t body[HEAD + MAX_DATA + 2];
+    if (k < 1 || len > MAX_DATA) return -1;
+    for (int64_t b = 0; b < boards; b++) {{
+        int64_t node = nodes[b], can_id = COMMAND_ID | node;
+        if (node < 1 || node > 127 || seqs[b] < 0 || seqs[b] > 255) return -1;
+        body[0] = VERSION << 4; body[1] = (uint8_t)fseq;
+        body[2] = (uint8_t)(can_id & 0xFF); body[3] = (uint8_t)(can_id >> 8);
+        body[4] = (uint8_t)len; body[5] = (uint8_t)seqs[b]; body[6] = (uint8_t)k;
+        for (int64_t a = 0; a < k; a++) {{
+            int64_t m = modes[b * k + a];
+            if (m < 0 || m > 255) return -1;
+            body[7 + a] = (uint8_t)m;
+            double raw = nearbyint(sp[b * k + a] * raw_per_amp[0]);
+            if (!(raw >= -32768.0 && raw <= 32767.0)) return -1;  /* NaN too */
+            uint16_t v = (uint16_t)(int16_t)raw;
+            body[7 + k + 2 * a] = (uint8_t)(v & 0xFF);
+            body[8 + k + 2 * a] = (uint8_t)(v >> 8);
+        }}
+        int64_t n = HEAD + len;
+        uint16_t crc = 0xFFFF;
+        for (int64_t i = 0; i < n; i++)
+            crc = (uint16_t)((crc << 8) ^ table[((crc >> 8) ^ body[i]) & 0xFF]);
+        body[n] = (uint8_t)(crc >> 8); body[n + 1] = (uint8_t)(crc & 0xFF);
+        o += cobs_encode(body, n + 2, out + o);
+        fseq = (fseq + 1) & 0xFF;
+    }}
+    return o;
 }}
 """
 
 _ERRORS: Final = COUNTERS[2:]
+#: boards one tick may command (node ids 1..127)
+_MAX_BOARDS: Final = 127
+#: a Command's raw setpoint units per A (what the record path multiplies by, then rounds)
+_RAW_PER_AMP: Final = 1.0 / dict(codec.LAYOUTS[Command].axes_fields)["setpoints"].scale
 
 
 def load() -> ctypes.CDLL | None:
-    """The compiled deframer (built on first use), or None: run the Python one."""
-    lib = native.load_source("fo_deframe", SOURCE, CFLAGS, "the serial deframer")
+    """The compiled deframer (built on first use), or None: run the Python one. Its
+    calls keep the GIL (``native.holding_gil``: each is a microsecond or two)."""
+    built = native.load_source("fo_deframe", SOURCE, CFLAGS, "the serial deframer")
+    lib = None if built is None else native.holding_gil(built)
     if lib is not None:
         lib.fo_deframe.restype = ctypes.c_int64
-        lib.fo_deframe.argtypes = (ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int64,
-                                   ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
-                                   ctypes.c_void_p)
+        # no argtypes: every argument is a ctypes object or bytes (no conversion per call)
         lib.fo_state_size.restype = ctypes.c_int64
     return lib
 
@@ -220,17 +287,17 @@ class CDeframer:
         self._counters[_N + 2] = int(joined)
         self._counters[_N + 3] = -1
         self._counters[_N + 4] = -1
-        self._errors = (ctypes.c_int64 * 1)()
+        self._io = (ctypes.c_int64 * 3)()  # bytes fed, runs wanted; error counters moved
         self._capacity = 0
         self._grow(65536)
         self.stats: dict[str, int] = dict.fromkeys(COUNTERS, 0)
 
     def _grow(self, n: int) -> None:
         self._capacity = n
-        self._out = ctypes.create_string_buffer(n + MAX_ENCODED)
-        self._out_at = ctypes.addressof(self._out)
+        out = bytearray(n + MAX_ENCODED)
+        self._out = (ctypes.c_char * len(out)).from_buffer(out)
+        self._view = memoryview(out)  # slices copied out by bytes(): no ctypes call each
         self._groups = (ctypes.c_int64 * (4 * (n + 1)))()
-        self._args = (self._state, None, None, None, self._out, self._groups, self._errors)
 
     @property
     def last_seq(self) -> int | None:
@@ -257,28 +324,87 @@ class CDeframer:
         n = len(data)
         if n > self._capacity:
             self._grow(n)
-        state, _, _, _, out, groups, errors = self._args
-        count = self._deframe(state, data if type(data) is bytes else bytes(data), n, runs,
-                              out, groups, errors)
-        stats, counters = self.stats, self._counters
-        stats["bytes"] = counters[1]
-        stats["frames"] = counters[0]
-        if errors[0]:
+        io, groups = self._io, self._groups
+        io[0] = n
+        io[1] = runs
+        count = self._deframe(self._state, data if type(data) is bytes else bytes(data), io,
+                              self._out, groups)
+        stats = self.stats
+        stats["bytes"] += n
+        if io[2]:
+            counters = self._counters
             for k, name in enumerate(_ERRORS, 2):
                 stats[name] = counters[k]
         if not count:
             return []
-        at, string_at = self._out_at, ctypes.string_at
+        view = self._view
         g = groups[:4 * count]
         records: list[Record | FrameRun] = []
+        total = 0
         for k in range(0, 4 * count, 4):
             offset, frames, can_id, length = g[k:k + 4]
+            total += frames
             if frames == 1:
-                records.append(Record(can_id, string_at(at + offset + HEAD_SIZE, length)))
+                start = offset + HEAD_SIZE
+                records.append(Record(can_id, bytes(view[start:start + length])))
             else:
-                records.append(FrameRun(can_id >> 7, length, frames,
-                                        string_at(at + offset, frames * (MIN_FRAME + length))))
+                end = offset + frames * (MIN_FRAME + length)
+                records.append(FrameRun(can_id >> 7, length, frames, bytes(view[offset:end])))
+        stats["frames"] += total
         return records
+
+
+class CommandFramer:
+    """One tick's Commands (``BoardCommand``: node, setpoints, modes) straight to the bytes
+    ``protocol.framing.encode_frames`` gives for the records ``ModuleCore.encode_commands``
+    makes of them: the command encode (sequence, modes, setpoints rounded to raw units),
+    header, CRC, COBS and delimiters in one C call, for one write."""
+
+    def __init__(self, lib: ctypes.CDLL) -> None:
+        self._frame = lib.fo_frame_commands
+        self._frame.restype = ctypes.c_int64
+        self._io = (ctypes.c_int64 * 3)()
+        self._raw_per_amp = (ctypes.c_double * 1)(_RAW_PER_AMP)
+        self._nodes = (ctypes.c_int64 * _MAX_BOARDS)()
+        self._seqs = (ctypes.c_int64 * _MAX_BOARDS)()
+        self._modes = (ctypes.c_int64 * (_MAX_BOARDS * MAX_DATA))()
+        self._setpoints = (ctypes.c_double * (_MAX_BOARDS * MAX_DATA))()
+        out = bytearray(_MAX_BOARDS * 2 * MAX_ENCODED)
+        self._out = (ctypes.c_char * len(out)).from_buffer(out)
+        self._view = memoryview(out)
+
+    def frame(self, commands: Sequence[BoardCommand], seqs: dict[int, int],
+              frame_seq: int) -> bytes | None:
+        """The wire bytes of ``commands`` (Command sequence numbers from ``seqs`` by node,
+        advanced in place; frames numbered from ``frame_seq``), or None (nothing changed)
+        where the record path must run: axis counts that differ or do not fit a record, a
+        node, mode or setpoint out of range (that path raises its error)."""
+        boards = len(commands)
+        if not 0 < boards <= _MAX_BOARDS:
+            return None
+        k = len(commands[0].setpoints)
+        nodes: list[Any] = [c.node for c in commands]
+        if len(set(nodes)) != boards or not all(
+                len(c.setpoints) == k and len(c.modes) == k for c in commands):
+            return None
+        flat: list[Any] = [x for c in commands for x in c.setpoints]
+        modes: list[Any] = [m for c in commands for m in c.modes]
+        try:
+            self._setpoints[:boards * k] = flat
+            self._modes[:boards * k] = modes
+            self._nodes[:boards] = nodes
+        except TypeError:
+            return None
+        self._seqs[:boards] = [seqs.get(node, 0) for node in nodes]
+        io = self._io
+        io[0], io[1], io[2] = boards, k, frame_seq
+        n = self._frame(io, self._nodes, self._seqs, self._modes, self._setpoints,
+                        self._raw_per_amp, self._out)
+        if n < 0:
+            return None
+        for node in nodes:
+            seqs[node] = (seqs.get(node, 0) + 1) & 0xFF
+        return bytes(self._view[:n])
 
 
 Deframer = framing.Deframer | CDeframer
@@ -290,4 +416,10 @@ def make_deframer(*, joined: bool = False) -> Deframer:
     return framing.Deframer(joined=joined) if lib is None else CDeframer(lib, joined=joined)
 
 
-__all__ = ["CDeframer", "Deframer", "load", "make_deframer"]
+def command_framer() -> CommandFramer | None:
+    """The compiled command framer, or None (FO_NO_JIT=1, no gcc: the record path)."""
+    lib = load()
+    return None if lib is None else CommandFramer(lib)
+
+
+__all__ = ["CDeframer", "CommandFramer", "Deframer", "command_framer", "load", "make_deframer"]

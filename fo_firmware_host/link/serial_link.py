@@ -22,7 +22,8 @@ from collections.abc import Sequence
 
 from fo_firmware_host.errors import LinkLost, LinkTimeout
 from fo_firmware_host.link.base import Item, Link
-from fo_firmware_host.link.cframing import make_deframer
+from fo_firmware_host.link.cframing import command_framer, make_deframer
+from fo_firmware_host.module.values import BoardCommand
 from protocol import framing
 from protocol.ids import Record
 from protocol.link_url import SerialLink
@@ -43,6 +44,7 @@ class SerialAdapter(Link):
         self._deframer = make_deframer(joined=True)  # the bridge may be mid-frame
         self.stats.deframer.append(self._deframer.stats)
         self._seq = 0
+        self._framer = command_framer()
         self._pending = bytearray()
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -137,7 +139,27 @@ class SerialAdapter(Link):
             fault = self.inbox.fault
             raise LinkLost(f"{self.url}: port not open" + (f" ({fault})" if fault else ""))
         data, self._seq = framing.encode_frames(records, self._seq)
-        self.stats.frames_tx += len(records)
+        self._put(data, len(records))
+
+    async def send_commands(self, commands: Sequence[BoardCommand], seqs: dict[int, int]
+                            ) -> bool:
+        """One tick of Commands framed in one C call (``cframing.CommandFramer``), the bytes
+        :meth:`send` writes for their records; False without the compiled framer, with a
+        tap set (it observes records), with the port closed, or for values the record path
+        must judge."""
+        framer = self._framer
+        if framer is None or self.tap is not None or self._fd < 0:
+            return False
+        data = framer.frame(commands, seqs, self._seq)
+        if data is None:
+            return False
+        self._seq = (self._seq + len(commands)) & 0xFF
+        self._put(data, len(commands))
+        return True
+
+    def _put(self, data: bytes, frames: int) -> None:
+        """Write ``data`` (``frames`` frames), or queue it behind a partial write."""
+        self.stats.frames_tx += frames
         self.stats.bytes_tx += len(data)
         if self._pending:
             self._pending += data

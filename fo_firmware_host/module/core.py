@@ -610,6 +610,12 @@ class ModuleCore:
             self._restore.clear()
         return records
 
+    def wire_seqs(self) -> dict[int, int] | None:
+        """The Command sequence numbers by node, for a link that frames a tick's Commands
+        straight from their values (``Link.send_commands``), when the tick is only those
+        Commands (not classic CAN, no restore writes due); None: :meth:`encode_commands`."""
+        return None if self.classic or self._restore else self._seq
+
     @staticmethod
     def _command(node: int, seq: int, modes: tuple[AxisMode, ...],
                  setpoints: tuple[float, ...]) -> Record:

@@ -1,11 +1,16 @@
-"""The compiled deframer gives exactly the Python Deframer's records, runs, counters and
-sequence state, on golden frames and on fuzzed, corrupt and split streams."""
+"""The compiled serial framing is the Python path's, byte for byte: the deframer gives
+exactly ``Deframer``'s records, runs, counters and sequence state (golden frames, fuzzed,
+corrupt and split streams), the command framer exactly the bytes of
+``encode_frames(ModuleCore.encode_commands(...))``."""
 
 from __future__ import annotations
 
 import json
+import math
+import os
 import random
 import struct
+import tty
 from pathlib import Path
 
 import pytest
@@ -14,10 +19,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fo_firmware_host import native
-from fo_firmware_host.link import cframing
+from fo_firmware_host.link import LinkStats, cframing
+from fo_firmware_host.link.serial_link import SerialAdapter
+from fo_firmware_host.module.core import ModuleCore
+from fo_firmware_host.module.values import BoardCommand
 from protocol import framing
+from protocol.errors import LocalProtocolError
 from protocol.framing import Deframer, FrameRun, encode_frames
 from protocol.ids import Record
+from protocol.link_url import SerialLink
+from protocol.schema import AxisMode
 
 GOLDEN = Path(__file__).parent.parent / "data" / "golden_frames.json"
 LIB = cframing.load()
@@ -193,3 +204,100 @@ def test_the_buffer_bound_is_the_same(split: int) -> None:
             for part in (junk[:split], junk[split:], good):
                 assert c.feed(part) == py.feed(part)
                 assert_same(py, c)
+
+
+# ---------------------------------------------------------------- the command framer
+def tick(rng: random.Random) -> list[BoardCommand]:
+    """One tick's commands: a few boards, values at rounding halves, limits and beyond."""
+    k = rng.choice((1, 4, 4, 4, 7, 20))
+    nodes = rng.sample(range(1, 128), rng.randint(1, 8))
+    special = (0.0005, 0.0015, -0.0025, 32.767, -32.768, 32.7675, -32.7685, 1e-9, -0.0)
+    out = []
+    for node in nodes:
+        sp = tuple(rng.choice(special) if rng.random() < 0.3 else rng.uniform(-5, 5)
+                   for _ in range(k))
+        out.append(BoardCommand(node, sp, tuple(rng.choice(list(AxisMode)) for _ in range(k))))
+    return out
+
+
+def bad(commands: list[BoardCommand], rng: random.Random) -> list[BoardCommand]:
+    """One setpoint that no record holds (over the i16 range, NaN, infinite)."""
+    b = rng.randrange(len(commands))
+    sp = list(commands[b].setpoints)
+    sp[rng.randrange(len(sp))] = rng.choice((33.0, -40.0, math.nan, math.inf))
+    return [*commands[:b], commands[b]._replace(setpoints=tuple(sp)), *commands[b + 1:]]
+
+
+@needs_lib
+@pytest.mark.parametrize("seed", range(10))
+def test_framed_commands_are_the_record_paths_bytes(seed: int) -> None:
+    rng = random.Random(seed)
+    framer = cframing.command_framer()
+    assert framer is not None
+    py_core, c_core = ModuleCore(LinkStats()), ModuleCore(LinkStats())
+    seq = rng.randrange(256)
+    for _ in range(200):
+        commands = tick(rng)
+        if rng.random() < 0.1:
+            commands = bad(commands, rng)
+        seqs = c_core.wire_seqs()
+        assert seqs is not None
+        before = dict(seqs)
+        wire = framer.frame(commands, seqs, seq)
+        try:
+            expected, next_seq = encode_frames(py_core.encode_commands(commands), seq)
+        except LocalProtocolError:
+            assert wire is None and seqs == before
+            with pytest.raises(LocalProtocolError):  # the session's record path names it
+                c_core.encode_commands(commands)
+            continue
+        assert wire == expected
+        assert seqs == py_core.wire_seqs()
+        seq = next_seq
+
+
+@needs_lib
+def test_ticks_the_framer_leaves_to_the_record_path() -> None:
+    framer = cframing.command_framer()
+    assert framer is not None
+    one = BoardCommand(1, (0.1, 0.2), (AxisMode.CURRENT,) * 2)
+    for commands in ([], [one, one], [one, BoardCommand(2, (0.1,), (AxisMode.CURRENT,))],
+                     [BoardCommand(1, (0.1, 0.2), (AxisMode.CURRENT,))],
+                     [BoardCommand(0, (0.1,), (AxisMode.CURRENT,))],
+                     [BoardCommand(1, (0.1,) * 21, (AxisMode.CURRENT,) * 21)],
+                     [BoardCommand(1, ("x",), (AxisMode.CURRENT,))]):  # type: ignore[arg-type]
+        seqs: dict[int, int] = {}
+        assert framer.frame(commands, seqs, 0) is None and not seqs
+
+
+async def test_the_serial_link_writes_the_same_bytes_either_way() -> None:
+    """``send_commands`` (the C framer, or False without it) and ``send`` of the records:
+    the same bytes on a real pty, the same frame numbering and counters."""
+    commands = [BoardCommand(n, (0.25 * n, -0.0015, 1.0, 0.0005), (AxisMode.CURRENT,) * 4)
+                for n in range(1, 7)]
+    wires = []
+    for fast in (True, False):
+        master, slave = os.openpty()
+        tty.setraw(master)
+        link = SerialAdapter(SerialLink(os.ttyname(slave)))
+        await link.open()
+        try:
+            core = ModuleCore(link.stats)
+            for _ in range(3):
+                seqs = core.wire_seqs()
+                assert seqs is not None
+                if not (fast and await link.send_commands(commands, seqs)):
+                    await link.send(core.encode_commands(commands))
+            got = b""
+            while got.count(b"\x00") < 18:
+                got += os.read(master, 4096)
+            wires.append((got, link.stats.frames_tx, link.stats.bytes_tx))
+        finally:
+            await link.close()
+            os.close(master)
+            os.close(slave)
+    assert wires[0] == wires[1]
+    core = ModuleCore(LinkStats())
+    assert Deframer().feed(wires[0][0]) == [r for _ in range(3)
+                                            for r in core.encode_commands(commands)]
+    assert wires[0][1:] == (18, len(wires[0][0]))
