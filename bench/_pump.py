@@ -17,7 +17,9 @@ measured alone and reported apart. *Stages*: the same bytes through each
 pure stage alone (deframe, decode, core, arrays, command encode), so the
 breakdown does not depend on the event loop; where the checkout has
 ``Deframer.feed_runs``, deframe and core take its runs as the serial link
-does (decode stays the per-record decode, for reference: the run path has none).
+does (decode stays the per-record decode, for reference: the run path has none);
+deframe and command encode use the compiled framing where the checkout has it
+(``link/cframing.py``), as its serial link does.
 
 *Instructions* (``instructions``): the replay of N and of 2N cycles, each in
 its own process under ``valgrind --tool=callgrind``; their difference over N
@@ -197,9 +199,20 @@ def _timed(fn: Callable[[], Any], n: int) -> float:
     return (time.process_time() - t0) / n * 1e6
 
 
+def _host_framing() -> tuple[Callable[[], Any], Any]:
+    """The host's deframer factory and command framer: the compiled ones where the
+    checkout has them (``link/cframing.py``), else the Python deframer and no framer."""
+    try:
+        from fo_firmware_host.link import cframing
+    except ImportError:  # an older checkout
+        return framing.Deframer, None
+    return cframing.make_deframer, cframing.command_framer()
+
+
 def _stages_once(prefix: bytes, periods: list[bytes]) -> dict[str, float]:
     n = len(periods)
-    deframer = framing.Deframer()
+    make_deframer, framer = _host_framing()
+    deframer = make_deframer()
     deframer.feed(prefix)
     batches: list[list[Any]] = []
     out: dict[str, float] = {}
@@ -236,6 +249,10 @@ def _stages_once(prefix: bytes, periods: list[bytes]) -> dict[str, float]:
     def encode() -> None:
         seq = 0
         for _ in range(n):
+            seqs = session_core.wire_seqs() if framer is not None else None
+            if seqs is not None and framer.frame(commands, seqs, seq) is not None:
+                seq = (seq + len(commands)) & 0xFF
+                continue
             records = session_core.encode_commands(commands)
             if batch is not None:
                 seq = batch(records, seq)[1]

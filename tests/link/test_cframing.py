@@ -179,12 +179,17 @@ def test_a_read_longer_than_the_buffer_grows_it() -> None:
     assert c.feed(wire) == recs and c.stats["frames"] == 1500
 
 
-def test_without_jit_the_python_deframer_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+async def test_without_jit_the_python_path_runs(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("FO_NO_JIT", "1")
     native.load_source.cache_clear()
     try:
         assert cframing.load() is None
         assert type(cframing.make_deframer(joined=True)) is Deframer
+        assert cframing.command_framer() is None
+        link = SerialAdapter(SerialLink("/dev/null"))
+        assert type(link._deframer) is Deframer
+        one = [BoardCommand(1, (0.1,), (AxisMode.CURRENT,))]
+        assert not await link.send_commands(one, {})  # the session encodes the records
     finally:
         monkeypatch.delenv("FO_NO_JIT")
         native.load_source.cache_clear()
