@@ -9,7 +9,9 @@ import json
 import math
 import os
 import random
+import select
 import struct
+import time
 import tty
 from pathlib import Path
 
@@ -293,9 +295,10 @@ async def test_the_serial_link_writes_the_same_bytes_either_way() -> None:
                 assert seqs is not None
                 if not (fast and await link.send_commands(commands, seqs)):
                     await link.send(core.encode_commands(commands))
-            got = b""
-            while got.count(b"\x00") < 18:
-                got += os.read(master, 4096)
+            got, deadline = b"", time.monotonic() + 10.0
+            while got.count(b"\x00") < 18 and time.monotonic() < deadline:
+                if select.select([master], [], [], 0.5)[0]:
+                    got += os.read(master, 4096)
             wires.append((got, link.stats.frames_tx, link.stats.bytes_tx))
         finally:
             await link.close()
