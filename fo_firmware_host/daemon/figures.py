@@ -23,10 +23,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from fo_firmware_host.control.loop import LoopStats, LoopTick
-from fo_firmware_host.daemon.telemetry import STATE_CODE, TelemetryWriter, record_dtype
+from fo_firmware_host.daemon.telemetry import STATE_CODE, RecordRing, TelemetryWriter
 from fo_firmware_host.link import LinkStats
 from fo_firmware_host.session import BoardView
-from protocol import as5040
 
 from .config import ModuleLayout
 from .state import FaultFlag, State
@@ -95,50 +94,38 @@ class TickRecorder:
         self.layout = layout
         self.telemetry = telemetry
         self.rate = RateWindow()
-        self._record: dict[str, Any] | None = None
+        self._ring = RecordRing(1, layout.n_axes, layout.boards)
+        self._any = False
+        self._first = layout.first_node
+        self._nodes = tuple(layout.nodes)
 
     def record(self, tick: LoopTick, boards: Mapping[int, BoardView], state: State,
                faults: FaultFlag, render: RenderState | None = None) -> None:
         """One record for ``tick`` (``render``: the compliant render's cycle, if any)."""
         missing = 0
         for node in tick.missing_boards:
-            missing |= 1 << (node - self.layout.first_node)
-        board_faults = np.array([boards[n].fault_word if n in boards else 0
-                                 for n in self.layout.nodes], np.uint16)
-        words = tick.words
+            missing |= 1 << (node - self._first)
         latency = tick.latency_s
-        rec: dict[str, Any] = {
-            "time": time.time(), "cycle": tick.cycle, "setpoint": tick.setpoint_rad,
-            "angle": tick.measured_rad, "tension": tick.tension_n, "current": tick.current_a,
-            "measured_current": tick.measured_current_a, "encoder": words,
-            "verdict": as5040.verdicts_of(words), "status": tick.status,
-            "late": tick.late, "state": STATE_CODE[state], "faults": int(faults),
-            "missing": missing,
-            "latency_us": float("nan") if latency is None else latency * 1e6,
-            "divider": tick.divider, "degradations": tick.degradations,
-            "board_faults": board_faults,
-        }
-        if render is not None:
-            rec.update(contact_node=render.node or 0,
-                       contact_force=render.force_n, press=render.press_n,
-                       indent=render.indent_m)
-        self._record = rec
+        contact: dict[str, Any] = {} if render is None else {
+            "contact_node": render.node or 0, "contact_force": render.force_n,
+            "press": render.press_n, "indent": render.indent_m}
+        put = self._ring.put if self.telemetry is None else self.telemetry.append
+        put(time=time.time(), cycle=tick.cycle, setpoint=tick.setpoint_rad,
+            angle=tick.measured_rad, tension=tick.tension_n, current=tick.current_a,
+            measured_current=tick.measured_current_a, encoder=tick.words,
+            status=tick.status, late=tick.late, state=STATE_CODE[state], faults=int(faults),
+            missing=missing, latency_us=float("nan") if latency is None else latency * 1e6,
+            divider=tick.divider, degradations=tick.degradations,
+            board_faults=[boards[n].fault_word if n in boards else 0 for n in self._nodes],
+            **contact)
+        self._any = True
         self.rate.add(tick.t, tick.cycle)
-        if self.telemetry is not None:
-            self.telemetry.append(**rec)
 
     def last_record(self) -> np.void | None:
         """The newest record as a telemetry row (None before the first tick)."""
         if self.telemetry is not None:
             return self.telemetry.last_record()
-        if self._record is None:
-            return None
-        row = np.zeros(1, record_dtype(self.layout.n_axes, self.layout.boards))
-        for key in ("contact_force", "press", "indent"):  # not rendering: NaN, as on disk
-            row[key] = np.nan
-        for key, value in self._record.items():
-            row[key] = value
-        return row[0]
+        return self._ring.rows(0, 1)[0] if self._any else None
 
 
 class StatusReport:

@@ -1,8 +1,10 @@
 """Per-cycle telemetry: a bounded queue to a writer thread, a rotating set of .npy chunks.
 
 How it works: the control loop calls :meth:`TelemetryWriter.append` once per
-cycle; it copies the record into a preallocated ring of fixed-dtype rows and
-returns at once (never blocks, never allocates). When the ring is full the
+cycle; it copies the values into a preallocated ring (:class:`RecordRing`, kept in
+the loop's own types: no per-field casts in the loop) and returns at once (never
+blocks). The writer thread builds the fixed-dtype rows of what is queued in one go
+(the casts, and the encoder words' verdicts). When the ring is full the
 record is dropped and counted: :attr:`TelemetryWriter.dropped`, the status
 reply, the writer's log and the run's summary file all report it, and the
 ``cycle`` counter in the records shows where the gap is. A writer thread
@@ -57,7 +59,7 @@ import numpy as np
 
 from fo_firmware_host.daemon.state import FaultFlag, State
 from fo_firmware_host.files import atomic_write
-from protocol.as5040 import VERDICTS
+from protocol.as5040 import VERDICTS, verdicts_of
 from protocol.errors import FileFormatError
 
 log = logging.getLogger("fo.daemon.telemetry")
@@ -275,6 +277,69 @@ class _Chunk:
         self.fh.close()
 
 
+_SCALARS: Final = ("time", "cycle", "late", "state", "faults", "missing", "latency_us",
+                   "divider", "degradations", "contact_node", "press", "indent")
+_PER_AXIS: Final = ("setpoint", "angle", "tension", "current", "measured_current")
+
+
+class RecordRing:
+    """A ring of records kept in the producer's own types, rows built when read.
+
+    How it works: :meth:`put` copies one cycle's values into preallocated columns of the
+    types the loop hands over (float64 scalars and per-axis blocks, int64 encoder words,
+    uint8 status, board fault words): a few same-type copies, no per-field casts, no
+    verdict. :meth:`rows` builds the telemetry records of a range of slots in one go
+    (casts to the record dtype, verdicts from the encoder words), for the writer thread
+    or a reader of the newest record. The values are those the record dtype holds
+    either way (the same casts, done per column instead of per record)."""
+
+    def __init__(self, size: int, n_axes: int = 24, n_boards: int = 6) -> None:
+        self.size = size
+        self.dtype = record_dtype(n_axes, n_boards)
+        self._scalars = np.zeros((size, len(_SCALARS)))
+        self._axes = np.zeros((size, len(_PER_AXIS), n_axes))
+        self._encoder = np.zeros((size, n_axes), np.int64)
+        self._status = np.zeros((size, n_axes), np.uint8)
+        self._board_faults = np.zeros((size, n_boards), np.uint16)
+        self._force = np.zeros((size, 3))
+        self._no_current = np.full(n_axes, np.nan)
+        self._no_force = np.full(3, np.nan)
+
+    def put(self, slot: int, *, time: float, cycle: int, setpoint: Any, angle: Any,
+            tension: Any, current: Any, encoder: Any, status: Any, late: bool = False,
+            state: int = 0, faults: int = 0, missing: int = 0,
+            latency_us: float = float("nan"), divider: int = 1, degradations: int = 0,
+            board_faults: Any = 0, measured_current: Any = None, contact_node: int = 0,
+            contact_force: Any = None, press: float = float("nan"),
+            indent: float = float("nan")) -> None:
+        """One cycle's values into ``slot`` (arrays copied; the verdicts are the words')."""
+        self._scalars[slot] = (time, cycle, late, state, faults, missing, latency_us,
+                               divider, degradations, contact_node, press, indent)
+        self._axes[slot] = (setpoint, angle, tension, current,
+                            self._no_current if measured_current is None else measured_current)
+        self._encoder[slot] = encoder
+        self._status[slot] = status
+        self._board_faults[slot] = board_faults
+        self._force[slot] = self._no_force if contact_force is None else contact_force
+
+    def rows(self, start: int, n: int) -> np.ndarray:
+        """The records of slots ``start .. start + n - 1`` (a new array of the record dtype)."""
+        end = start + n
+        out = np.zeros(n, self.dtype)
+        scalars, axes = self._scalars[start:end], self._axes[start:end]
+        for i, name in enumerate(_SCALARS):
+            out[name] = scalars[:, i]
+        for i, name in enumerate(_PER_AXIS):
+            out[name] = axes[:, i]
+        words = self._encoder[start:end]
+        out["encoder"] = words
+        out["verdict"] = verdicts_of(words)
+        out["status"] = self._status[start:end]
+        out["board_faults"] = self._board_faults[start:end]
+        out["contact_force"] = self._force[start:end]
+        return out
+
+
 class TelemetryWriter:
     """Bounded, non-blocking per-cycle recorder writing a rotating .npy chunk set."""
 
@@ -288,14 +353,11 @@ class TelemetryWriter:
         self.n_axes = n_axes
         self.n_boards = n_boards
         self.dtype = record_dtype(n_axes, n_boards)
-        self._no_faults = np.zeros(n_boards, np.uint16)
-        self._no_current = np.full(n_axes, np.nan, np.float32)
-        self._no_force = np.full(3, np.nan, np.float32)
         self.chunk_records = chunk_records
         self.max_bytes = max_bytes
         self.flush_interval_s = flush_interval_s
         self.prefix = prefix
-        self._ring = np.zeros(queue_records, self.dtype)
+        self._ring = RecordRing(queue_records, n_axes, n_boards)
         self._head = 0  # records accepted (producer)
         self._tail = 0  # records written (consumer)
         self._dropped = 0
@@ -329,30 +391,19 @@ class TelemetryWriter:
         log.info("telemetry to %s (run %s)", self.directory, run)
         return self
 
-    def append(self, *, time: float, cycle: int, setpoint: Any, angle: Any, tension: Any,
-               current: Any, encoder: Any, verdict: Any, status: Any, late: bool = False,
-               state: int = 0, faults: int = 0, missing: int = 0,
-               latency_us: float = float("nan"), divider: int = 1, degradations: int = 0,
-               board_faults: Any = None, measured_current: Any = None,
-               contact_node: int = 0, contact_force: Any = None, press: float = float("nan"),
-               indent: float = float("nan")) -> bool:
-        """Queue one cycle's record; False (and counted in :attr:`dropped`) if the queue is full.
+    def append(self, **fields: Any) -> bool:
+        """Queue one cycle's record (the fields of :meth:`RecordRing.put`); False (and
+        counted in :attr:`dropped`) if the queue is full.
 
         Call from one thread (the loop's). Arrays are copied; the caller may reuse them.
         """
+        ring = self._ring
         with self._lock:
-            if self._head - self._tail >= len(self._ring):
+            if self._head - self._tail >= ring.size:
                 self._dropped += 1
                 return False
-            slot = self._head % len(self._ring)
-        self._ring[slot] = (
-            time, cycle, late, state, faults, missing, latency_us, divider, degradations,
-            self._no_faults if board_faults is None else board_faults,
-            setpoint, angle, tension, current,
-            self._no_current if measured_current is None else measured_current,
-            encoder, verdict, status, contact_node,
-            self._no_force if contact_force is None else contact_force, press, indent,
-        )
+            slot = self._head % ring.size
+        ring.put(slot, **fields)
         with self._lock:
             self._head += 1
         return True
@@ -362,7 +413,7 @@ class TelemetryWriter:
         head = self._head
         if head == 0:
             return None
-        return self._ring[(head - 1) % len(self._ring)].copy()
+        return self._ring.rows((head - 1) % self._ring.size, 1)[0]
 
     @property
     def dropped(self) -> int:
@@ -453,13 +504,13 @@ class TelemetryWriter:
     def _drain(self) -> None:
         with self._lock:
             tail, head = self._tail, self._head
-        cap = len(self._ring)
+        cap = self._ring.size
         while tail < head:
             chunk = self._chunk or self._new_chunk()
             room = self.chunk_records - chunk.count
             start = tail % cap
             n = min(head - tail, room, cap - start)
-            chunk.append(self._ring[start:start + n])
+            chunk.append(self._ring.rows(start, n))
             tail += n
             with self._lock:
                 self._tail = tail
@@ -503,6 +554,7 @@ def header_count(path: str | os.PathLike[str]) -> int:
 __all__ = [
     "STATE_CODE",
     "STATE_CODES",
+    "RecordRing",
     "TelemetrySummary",
     "TelemetryWriter",
     "chunks",

@@ -24,7 +24,7 @@ def append(w: tm.TelemetryWriter, i: int) -> bool:
         faults=i & 3, latency_us=100.0 + i % 10,
         setpoint=np.full(N, i * 1e-4), angle=np.full(N, i * 1e-4 - 1e-5),
         tension=np.arange(N, dtype=float), current=np.full(N, 0.1),
-        encoder=np.full(N, as5040.encode(i % 1024), np.uint16), verdict=np.zeros(N, np.uint8),
+        encoder=np.full(N, as5040.encode(i % 1024), np.uint16),
         status=np.zeros(N, np.uint8),
     )
 
