@@ -78,6 +78,14 @@ class SyncTrapezoid:
         self.t1 = np.zeros(self.n)
         self.tc = np.zeros(self.n)
         self.t3 = np.zeros(self.n)
+        self._phases()
+
+    def _phases(self) -> None:
+        """The move's per-axis constants that :meth:`sample` uses (computed once a move)."""
+        self._a1 = np.sign(self.vp - self.v0) * self.amax
+        self._a3 = -np.sign(self.vp) * self.amax
+        self._half_a1, self._half_a3 = 0.5 * self._a1, 0.5 * self._a3
+        self._t12 = self.t1 + self.tc
 
     def move_to(self, target: FloatArray, now: float) -> float:
         """Start a move from the state at ``now`` to ``target``; returns its duration (s)."""
@@ -99,6 +107,7 @@ class SyncTrapezoid:
         _, t1, tc, t3 = _distance(vp, v, a, T)
         self.t0, self.p0, self.v0, self.target = now, p, v, target
         self.vp, self.t1, self.tc, self.t3, self.duration = vp, t1, tc, t3, T
+        self._phases()
         return T
 
     def done(self, now: float) -> bool:
@@ -111,19 +120,18 @@ class SyncTrapezoid:
         if tau >= self.duration:
             z = np.zeros(self.n)
             return self.target.copy(), z, z.copy()
-        a1 = np.sign(self.vp - self.v0) * self.amax
-        a3 = -np.sign(self.vp) * self.amax
-        tau1 = np.minimum(tau, self.t1)
-        tau2 = np.clip(tau - self.t1, 0.0, self.tc)
-        tau3 = np.clip(tau - self.t1 - self.tc, 0.0, self.t3)
-        pos = self.p0 + self.v0 * tau1 + 0.5 * a1 * tau1**2 + self.vp * tau2
-        pos = pos + self.vp * tau3 + 0.5 * a3 * tau3**2
-        vel = np.where(tau < self.t1, self.v0 + a1 * tau1, self.vp + a3 * tau3)
-        acc = np.where(
-            tau < self.t1,
-            a1,
-            np.where(tau < self.t1 + self.tc, 0.0, np.where(tau3 < self.t3, a3, 0.0)),
-        )
+        # the same operations in the same order as the textbook form, the move's constants
+        # hoisted (_phases) and np.clip written as minimum(maximum()): the same bits
+        a1, a3, t1, t3, vp = self._a1, self._a3, self.t1, self.t3, self.vp
+        tau1 = np.minimum(tau, t1)
+        past1 = tau - t1
+        tau2 = np.minimum(np.maximum(past1, 0.0), self.tc)
+        tau3 = np.minimum(np.maximum(past1 - self.tc, 0.0), t3)
+        pos = self.p0 + self.v0 * tau1 + self._half_a1 * tau1**2 + vp * tau2
+        pos = pos + vp * tau3 + self._half_a3 * tau3**2
+        first = tau < t1
+        vel = np.where(first, self.v0 + a1 * tau1, vp + a3 * tau3)
+        acc = np.where(first, a1, np.where(tau < self._t12, 0.0, np.where(tau3 < t3, a3, 0.0)))
         return pos, vel, acc
 
 
