@@ -222,6 +222,11 @@ class LawKernel:
                            np.uint8 if name == "status" else np.float64) for name in OWN}
         self.buf["iconsts"][0] = n
         self._iconsts, self._consts = self.buf["iconsts"], self.buf["consts"]
+        b = self.buf  # per tick: attributes, not dictionary look-ups
+        self._counts, self._motor, self._r, self._v, self._acc = (
+            b["counts"], b["motor"], b["r"], b["v"], b["acc"])
+        self._s1, self._x2, self._s2, self._q = b["s1"], b["x2"], b["s2"], b["q"]
+        self._outputs = (b["current"], b["tension"], b["status"])
         self._shared = operator.attrgetter(*SHARED)
         self._watched = operator.attrgetter(*WATCHED)
         self._ids: tuple[int, ...] = ()
@@ -277,26 +282,27 @@ class LawKernel:
         """One tick of the common path: (current, tension, status, angle), fresh arrays.
         The caller has checked that the tick is on it (``AxisController``); ``motor`` is
         None where the law does not use the motor encoder."""
-        ctrl, buf = self.ctrl, self.buf
-        ctrl.pid.interval(dt)
+        ctrl = self.ctrl
+        pid, cfg, stuck = ctrl.pid, ctrl.config, ctrl.stuck
+        pid.interval(dt)
         if tuple(map(id, self._watched(ctrl))) != self._ids:
             self._bind()
         flags = self.static_flags
-        np.copyto(buf["counts"], counts)
+        np.copyto(self._counts, counts)
         if motor is not None:
-            np.copyto(buf["motor"], motor)
-            flags |= F_MOTOR | (F_D_ON_MOTOR if ctrl.config.d_on_motor else 0)
-        np.copyto(buf["r"], setpoint_rad)
-        v = buf["v"]
+            np.copyto(self._motor, motor)
+            flags |= F_MOTOR | (F_D_ON_MOTOR if cfg.d_on_motor else 0)
+        np.copyto(self._r, setpoint_rad)
+        v = self._v
         np.copyto(v, setpoint_vel)
-        if acc is not None and ctrl.config.inertia_scale != 0.0:
-            np.copyto(buf["acc"], acc)
+        if acc is not None and cfg.inertia_scale != 0.0:
+            np.copyto(self._acc, acc)
             flags |= F_INERTIA
         if flags & F_FRICTION:
-            s1 = buf["s1"]
+            s1 = self._s1
             np.tanh(np.divide(v, ctrl._friction.v_smooth, out=s1), out=s1)
-        stuck, first_judgement = ctrl.stuck, False
-        if motor is not None and ctrl.config.stuck is not None and stuck.due(dt):
+        first_judgement = False
+        if motor is not None and cfg.stuck is not None and stuck.due(dt):
             if stuck.referenced:
                 flags |= F_JUDGE
                 self._consts[_C_JUDGE_DT], self._consts[_C_JUDGE_A] = stuck.take_interval()
@@ -306,12 +312,11 @@ class LawKernel:
         self._consts[_C_DT] = dt
         self._a(self._table)
         if flags & F_BACKLASH:
-            np.tanh(buf["x2"], out=buf["s2"])
+            np.tanh(self._x2, out=self._s2)
         ctrl.supervisor._timing = self._b(self._table) > 0
+        current, tension, status = self._outputs
         if first_judgement:
-            stuck.judge(buf["qm"], buf["tension"], ctrl.pid._e, ~(ctrl.gate.faulted | stuck.stuck))
-        ctrl.pid._rdot = setpoint_vel
+            stuck.judge(self.buf["qm"], tension, pid._e, ~(ctrl.gate.faulted | stuck.stuck))
+        pid._rdot = setpoint_vel
         self.ticks += 1
-        q = ctrl.gate.take_all(buf["q"])
-        return (buf["current"].copy(), buf["tension"].copy(),
-                buf["status"].copy(), q)
+        return current.copy(), tension.copy(), status.copy(), ctrl.gate.take_all(self._q)

@@ -53,9 +53,11 @@ commands).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -83,9 +85,9 @@ _FAULTED_BIT = np.uint8(_FAULTED)
 _CATCH_UP = 3
 
 
-@dataclass(frozen=True)
-class LoopTick:
-    """What one SYNC brought and what the loop will answer with."""
+class LoopTick(NamedTuple):
+    """What one SYNC brought and what the loop will answer with (a named tuple: one per
+    tick, ~2 us to build where a frozen dataclass took ~7)."""
 
     t: float
     """Time of this cycle's SYNC: the first SYNC's link time plus SYNC periods counted
@@ -187,6 +189,7 @@ class ControlLoop:
         self.axes_per_board = k
         self.arrays = FeedbackArrays(nodes, k, n, session.sync_period or 0.001)
         self._slices = self.arrays.slices
+        self._board_slices = tuple(zip(nodes, self._slices, strict=True))
         #: module axes that some board drives (the others stay at 0 A, status OFF).
         self.driven = self.arrays.driven
         self._all_driven = bool(self.driven.all())
@@ -238,16 +241,15 @@ class ControlLoop:
 
     def _commands(self, current_a: FloatArray, off: BoolArray | None) -> list[BoardCommand]:
         amps = current_a.tolist()
-        boards = self.session.boards
+        boards, on, operational = self.session.boards, self._on_modes, BoardState.OPERATIONAL
         out = []
-        for node, sl in zip(self.nodes, self._slices, strict=True):
+        for node, sl in self._board_slices:
             view = boards.get(node)
-            if view is None or not view.identified or view.state is not BoardState.OPERATIONAL:
+            if view is None or view.state is not operational or not view.identified:
                 continue
+            modes = on
             if off is not None and off[sl].any():
                 modes = tuple(AxisMode.OFF if o else AxisMode.CURRENT for o in off[sl])
-            else:
-                modes = self._on_modes
             out.append(BoardCommand(node, tuple(amps[sl]), modes))
         return out
 
@@ -338,13 +340,11 @@ class ControlLoop:
             # docs/control.md, "Transport delay": SYNC arrival -> commands sent
             self.controller.observe_delay(session.link.now() - result.t_sync)
         self._restarted = False
-        return LoopTick(
-            t=t, cycle=self._cycle, measured_rad=self.measured_rad,
-            setpoint_rad=self.setpoint_rad, tension_n=tension, current_a=current,
-            status=self.status, valid=self.valid, missing_boards=result.missing,
-            board_faults=result.faults, late=late, words=self.arrays.words.copy(),
-            latency_s=latency, measured_current_a=self.arrays.currents_of(result),
-            dt_s=dt, divider=divider, degradations=self.pacing.degradations)
+        return LoopTick(  # positional, in the fields' order: half the cost of keywords
+            t, self._cycle, self.measured_rad, self.setpoint_rad, tension, current,
+            self.status, self.valid, result.missing, result.faults, late,
+            self.arrays.words.copy(), latency, self.arrays.currents_of(result), dt, divider,
+            self.pacing.degradations)
 
     async def _send(self, *, sync: bool = True) -> float | None:
         """The commands computed last (or the safe ones) to the boards that take them now;
@@ -478,10 +478,12 @@ class ControlLoop:
             off = None
             if np.count_nonzero(ctrl.gate.faulted):
                 off = ctrl.gate.faulted
-            if np.count_nonzero(np.isfinite(current)) == current.size:
+            # one sum says all finite (every cycle but a faulty one); else look per axis
+            bad = None if math.isfinite(current.sum()) else np.flatnonzero(~np.isfinite(current))
+            if bad is None or not bad.size:
                 self._pending = self._commands(current, off)
             else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
-                self.nonfinite_axes = np.flatnonzero(~np.isfinite(current))
+                self.nonfinite_axes = bad
                 self.enter_safe()
                 self.stats.safe_entries += 1
                 current = tension = self._zeros

@@ -109,7 +109,7 @@ class TickRecorder:
         contact: dict[str, Any] = {} if render is None else {
             "contact_node": render.node or 0, "contact_force": render.force_n,
             "press": render.press_n, "indent": render.indent_m}
-        put = self._ring.put if self.telemetry is None else self.telemetry.append
+        put = self._keep if self.telemetry is None else self.telemetry.append
         put(time=time.time(), cycle=tick.cycle, setpoint=tick.setpoint_rad,
             angle=tick.measured_rad, tension=tick.tension_n, current=tick.current_a,
             measured_current=tick.measured_current_a, encoder=tick.words,
@@ -120,6 +120,10 @@ class TickRecorder:
             **contact)
         self._any = True
         self.rate.add(tick.t, tick.cycle)
+
+    def _keep(self, **fields: Any) -> None:
+        """No writer: the newest record's values, kept for :meth:`last_record`."""
+        self._ring.put(0, **fields)
 
     def last_record(self) -> np.void | None:
         """The newest record as a telemetry row (None before the first tick)."""

@@ -9,7 +9,6 @@ asserted in loop cycles, never in wall time.
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import shutil
 from pathlib import Path
 from typing import Any
@@ -251,7 +250,7 @@ async def test_overrun_faults(tmp_path: Path) -> None:
         orig = loop.tick
 
         async def late_tick(*args: Any, **kw: Any) -> Any:  # missing every SYNC at half rate
-            return dataclasses.replace(await orig(*args, **kw), late=True, divider=2)
+            return (await orig(*args, **kw))._replace(late=True, divider=2)
 
         loop.tick = late_tick  # type: ignore[method-assign]
         st = await _expect_fault(daemon, c, FaultFlag.OVERRUN, "late cycles")
