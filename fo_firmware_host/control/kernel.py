@@ -200,6 +200,29 @@ long fo_law_b(void **p)
     }
     return n_sat;
 }
+
+/* trajectory.SyncTrapezoid.sample inside a move: p = the move's constants (p0, v0, vp,
+   t1, tc, t3, a1, a3, a1 / 2, a3 / 2, t1 + tc) and the output block (pos, vel, acc). */
+void fo_trap_sample(void **p, long n, double tau)
+{
+    const double *p0 = p[0], *v0 = p[1], *vp = p[2], *t1 = p[3], *tc = p[4], *t3 = p[5];
+    const double *a1 = p[6], *a3 = p[7], *h1 = p[8], *h3 = p[9], *t12 = p[10];
+    double *pos = p[11], *vel = pos + n, *acc = pos + 2 * n;
+    for (long i = 0; i < n; i++) {
+        double tau1 = MIN(tau, t1[i]);
+        double past1 = tau - t1[i];
+        double tau2 = MIN(MAX(past1, 0.0), tc[i]);
+        double tau3 = MIN(MAX(past1 - tc[i], 0.0), t3[i]);
+        double x = p0[i] + v0[i] * tau1;
+        x = x + h1[i] * (tau1 * tau1);
+        x = x + vp[i] * tau2;
+        x = x + vp[i] * tau3;
+        pos[i] = x + h3[i] * (tau3 * tau3);
+        int first = tau < t1[i];
+        vel[i] = first ? v0[i] + a1[i] * tau1 : vp[i] + a3[i] * tau3;
+        acc[i] = first ? a1[i] : (tau < t12[i] ? 0.0 : (tau3 < t3[i] ? a3[i] : 0.0));
+    }
+}
 """)
 
 

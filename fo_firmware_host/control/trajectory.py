@@ -14,13 +14,19 @@ player, daemon stream): it passes the position through (clamped to the joint
 range) and supplies the velocity and acceleration the controller's
 feed-forward needs, by differencing when they are not given.
 
-Pure: time comes in as an argument.
+Pure: time comes in as an argument. Inside a move ``SyncTrapezoid.sample`` runs as one C
+loop when the law's library is there (``control.kernel``: the same operations in the
+same order, so the same bits; ``native=False`` or FO_NO_JIT=1: numpy).
 """
 
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
 from numpy.typing import NDArray
+
+from fo_firmware_host.control import kernel
 
 FloatArray = NDArray[np.float64]
 
@@ -63,7 +69,10 @@ class SyncTrapezoid:
         amax: FloatArray | float,
         position: FloatArray,
         limit: FloatArray | float = np.inf,
+        *,
+        native: bool = True,
     ) -> None:
+        """``native=False`` samples with numpy alone (the C loop's reference)."""
         p = np.asarray(position, dtype=np.float64)
         self.n = p.shape[0]
         self.vmax = _arr(vmax, self.n)
@@ -78,6 +87,12 @@ class SyncTrapezoid:
         self.t1 = np.zeros(self.n)
         self.tc = np.zeros(self.n)
         self.t3 = np.zeros(self.n)
+        lib = kernel.load() if native else None
+        self._c = None if lib is None else lib.fo_trap_sample
+        if self._c is not None:
+            self._c.restype = None
+            self._c.argtypes = (ctypes.c_void_p, ctypes.c_long, ctypes.c_double)
+        self._out = np.zeros((3, self.n))
         self._phases()
 
     def _phases(self) -> None:
@@ -86,6 +101,12 @@ class SyncTrapezoid:
         self._a3 = -np.sign(self.vp) * self.amax
         self._half_a1, self._half_a3 = 0.5 * self._a1, 0.5 * self._a3
         self._t12 = self.t1 + self.tc
+        if self._c is not None:  # the C loop's arguments, kept alive with the move
+            self._kept = [np.ascontiguousarray(x, dtype=np.float64) for x in (
+                self.p0, self.v0, self.vp, self.t1, self.tc, self.t3, self._a1, self._a3,
+                self._half_a1, self._half_a3, self._t12)]
+            self._args = (ctypes.c_void_p * 12)(*[x.ctypes.data for x in self._kept],
+                                                self._out.ctypes.data)
 
     def move_to(self, target: FloatArray, now: float) -> float:
         """Start a move from the state at ``now`` to ``target``; returns its duration (s)."""
@@ -120,6 +141,10 @@ class SyncTrapezoid:
         if tau >= self.duration:
             z = np.zeros(self.n)
             return self.target.copy(), z, z.copy()
+        if self._c is not None:
+            self._c(self._args, self.n, tau)
+            pos, vel, acc = self._out.copy()
+            return pos, vel, acc
         # the same operations in the same order as the textbook form, the move's constants
         # hoisted (_phases) and np.clip written as minimum(maximum()): the same bits
         a1, a3, t1, t3, vp = self._a1, self._a3, self.t1, self.t3, self.vp

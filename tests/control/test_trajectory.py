@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from fo_firmware_host.control import kernel
 from fo_firmware_host.control.trajectory import StreamPassThrough, SyncTrapezoid, optimal_duration
 
 N = 24
@@ -80,3 +82,28 @@ def test_pass_through() -> None:
     p, v, _ = st.update(np.full(N, 0.5), 0.001)  # a jump: passed (clamped), velocity clipped
     np.testing.assert_allclose(p, 0.436)
     np.testing.assert_allclose(v, 1.0)
+
+
+@pytest.mark.skipif(kernel.load() is None, reason="no compiled law here (no gcc, or FO_NO_JIT=1)")
+def test_compiled_sample_gives_numpys_bits() -> None:
+    """Inside a move the C loop and numpy give the same bits, re-targeted mid-motion (a
+    start velocity), on every phase; swapping two additions in the C fails this."""
+    rng = np.random.default_rng(7)
+    vmax, amax = rng.uniform(0.5, 3.0, N), rng.uniform(2.0, 30.0, N)
+    start = rng.uniform(-1.0, 1.0, N)
+    fast, ref = SyncTrapezoid(vmax, amax, start, 1.2), SyncTrapezoid(
+        vmax, amax, start, 1.2, native=False)
+    assert fast._c is not None and ref._c is None
+    t, phases = 0.0, set()
+    for k in range(12):
+        target = rng.uniform(-1.5, 1.5, N)
+        duration = fast.move_to(target, t)
+        assert duration == ref.move_to(target, t)
+        steps = int(duration * 1e3) - 1 if k % 2 else int(rng.integers(20, 400))
+        for _ in range(steps):  # every other move to its end, the others cut short
+            t += 0.001
+            for x, y in zip(fast.sample(t), ref.sample(t), strict=True):
+                assert x.tobytes() == y.tobytes(), t
+            tau = t - ref.t0
+            phases.update(np.where(tau < ref.t1, 1, np.where(tau < ref.t1 + ref.tc, 2, 3)))
+    assert phases == {1, 2, 3}
