@@ -101,29 +101,32 @@ class TickRecorder:
 
     def record(self, tick: LoopTick, boards: Mapping[int, BoardView], state: State,
                faults: FaultFlag, render: RenderState | None = None) -> None:
-        """One record for ``tick`` (``render``: the compliant render's cycle, if any)."""
-        missing = 0
-        for node in tick.missing_boards:
-            missing |= 1 << (node - self._first)
-        latency = tick.latency_s
-        contact: dict[str, Any] = {} if render is None else {
-            "contact_node": render.node or 0, "contact_force": render.force_n,
-            "press": render.press_n, "indent": render.indent_m}
-        put = self._keep if self.telemetry is None else self.telemetry.append
-        put(time=time.time(), cycle=tick.cycle, setpoint=tick.setpoint_rad,
-            angle=tick.measured_rad, tension=tick.tension_n, current=tick.current_a,
-            measured_current=tick.measured_current_a, encoder=tick.words,
-            status=tick.status, late=tick.late, state=STATE_CODE[state], faults=int(faults),
-            missing=missing, latency_us=float("nan") if latency is None else latency * 1e6,
-            divider=tick.divider, degradations=tick.degradations,
-            board_faults=[boards[n].fault_word if n in boards else 0 for n in self._nodes],
-            **contact)
+        """One record for ``tick`` (``render``: the compliant render's cycle, if any); with
+        no writer it is kept for :meth:`last_record`."""
+        tel = self.telemetry
+        ring, slot = (self._ring, 0) if tel is None else (tel.ring, tel.reserve())
+        if slot is not None:  # None: the writer's queue is full (it counted the drop)
+            missing = 0
+            for node in tick.missing_boards:
+                missing |= 1 << (node - self._first)
+            latency = tick.latency_s
+            contact: dict[str, Any] = {} if render is None else {
+                "contact_node": render.node or 0, "contact_force": render.force_n,
+                "press": render.press_n, "indent": render.indent_m}
+            ring.put(
+                slot, time=time.time(), cycle=tick.cycle, setpoint=tick.setpoint_rad,
+                angle=tick.measured_rad, tension=tick.tension_n, current=tick.current_a,
+                measured_current=tick.measured_current_a, encoder=tick.words,
+                status=tick.status, late=tick.late, state=STATE_CODE[state],
+                faults=int(faults), missing=missing,
+                latency_us=float("nan") if latency is None else latency * 1e6,
+                divider=tick.divider, degradations=tick.degradations,
+                board_faults=[boards[n].fault_word if n in boards else 0 for n in self._nodes],
+                **contact)
+            if tel is not None:
+                tel.commit()
         self._any = True
         self.rate.add(tick.t, tick.cycle)
-
-    def _keep(self, **fields: Any) -> None:
-        """No writer: the newest record's values, kept for :meth:`last_record`."""
-        self._ring.put(0, **fields)
 
     def last_record(self) -> np.void | None:
         """The newest record as a telemetry row (None before the first tick)."""

@@ -357,7 +357,7 @@ class TelemetryWriter:
         self.max_bytes = max_bytes
         self.flush_interval_s = flush_interval_s
         self.prefix = prefix
-        self._ring = RecordRing(queue_records, n_axes, n_boards)
+        self.ring = RecordRing(queue_records, n_axes, n_boards)
         self._head = 0  # records accepted (producer)
         self._tail = 0  # records written (consumer)
         self._dropped = 0
@@ -397,23 +397,33 @@ class TelemetryWriter:
 
         Call from one thread (the loop's). Arrays are copied; the caller may reuse them.
         """
-        ring = self._ring
+        slot = self.reserve()
+        if slot is None:
+            return False
+        self.ring.put(slot, **fields)
+        self.commit()
+        return True
+
+    def reserve(self) -> int | None:
+        """The :attr:`ring` slot of the next record (fill it, then :meth:`commit`), or None
+        (and counted in :attr:`dropped`) if the queue is full. From the loop's thread."""
         with self._lock:
-            if self._head - self._tail >= ring.size:
+            if self._head - self._tail >= self.ring.size:
                 self._dropped += 1
-                return False
-            slot = self._head % ring.size
-        ring.put(slot, **fields)
+                return None
+            return self._head % self.ring.size
+
+    def commit(self) -> None:
+        """The reserved slot is filled: queue it for the writer."""
         with self._lock:
             self._head += 1
-        return True
 
     def last_record(self) -> np.void | None:
         """A copy of the newest accepted record (for telemetry events), or None."""
         head = self._head
         if head == 0:
             return None
-        return self._ring.rows((head - 1) % self._ring.size, 1)[0]
+        return self.ring.rows((head - 1) % self.ring.size, 1)[0]
 
     @property
     def dropped(self) -> int:
@@ -504,13 +514,13 @@ class TelemetryWriter:
     def _drain(self) -> None:
         with self._lock:
             tail, head = self._tail, self._head
-        cap = self._ring.size
+        cap = self.ring.size
         while tail < head:
             chunk = self._chunk or self._new_chunk()
             room = self.chunk_records - chunk.count
             start = tail % cap
             n = min(head - tail, room, cap - start)
-            chunk.append(self._ring.rows(start, n))
+            chunk.append(self.ring.rows(start, n))
             tail += n
             with self._lock:
                 self._tail = tail
