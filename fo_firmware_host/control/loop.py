@@ -53,7 +53,6 @@ commands).
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
@@ -478,12 +477,10 @@ class ControlLoop:
             off = None
             if np.count_nonzero(ctrl.gate.faulted):
                 off = ctrl.gate.faulted
-            # one sum says all finite (every cycle but a faulty one); else look per axis
-            bad = None if math.isfinite(current.sum()) else np.flatnonzero(~np.isfinite(current))
-            if bad is None or not bad.size:
+            if np.count_nonzero(np.isfinite(current)) == current.size:
                 self._pending = self._commands(current, off)
             else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
-                self.nonfinite_axes = bad
+                self.nonfinite_axes = np.flatnonzero(~np.isfinite(current))
                 self.enter_safe()
                 self.stats.safe_entries += 1
                 current = tension = self._zeros

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
@@ -144,11 +143,9 @@ class MotionControl:
         if lim is not self._lim:
             self._lim, self._neg_lim = lim, -lim
         # minimum/maximum: np.clip's bits for ~4 us less; NaN passes both, as it does clip
-        p = np.minimum(np.maximum(p, self._neg_lim), lim)
-        # all finite (every cycle but a faulty one): skip the replacements; a sum is NaN or
-        # infinite when any term is (or on overflow: the replacements then change nothing)
-        if not math.isfinite(p.sum() + v.sum() + a.sum()):
-            p = finite_or_hold(p, hold)
+        p = finite_or_hold(np.minimum(np.maximum(p, self._neg_lim), lim), hold)
+        # all finite (every cycle but a faulty one): skip the replacements (~5 us)
+        if np.count_nonzero(np.isfinite(v)) + np.count_nonzero(np.isfinite(a)) < 2 * v.size:
             v, a = np.where(np.isfinite(v), v, 0.0), np.where(np.isfinite(a), a, 0.0)
         return p, v, a
 
