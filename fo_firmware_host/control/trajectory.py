@@ -14,13 +14,19 @@ player, daemon stream): it passes the position through (clamped to the joint
 range) and supplies the velocity and acceleration the controller's
 feed-forward needs, by differencing when they are not given.
 
-Pure: time comes in as an argument.
+Pure: time comes in as an argument. Inside a move ``SyncTrapezoid.sample`` runs as one C
+loop when the law's library is there (``control.kernel``: the same operations in the
+same order, so the same bits; ``native=False`` or FO_NO_JIT=1: numpy).
 """
 
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
 from numpy.typing import NDArray
+
+from fo_firmware_host.control import kernel
 
 FloatArray = NDArray[np.float64]
 
@@ -63,7 +69,10 @@ class SyncTrapezoid:
         amax: FloatArray | float,
         position: FloatArray,
         limit: FloatArray | float = np.inf,
+        *,
+        native: bool = True,
     ) -> None:
+        """``native=False`` samples with numpy alone (the C loop's reference)."""
         p = np.asarray(position, dtype=np.float64)
         self.n = p.shape[0]
         self.vmax = _arr(vmax, self.n)
@@ -78,6 +87,26 @@ class SyncTrapezoid:
         self.t1 = np.zeros(self.n)
         self.tc = np.zeros(self.n)
         self.t3 = np.zeros(self.n)
+        lib = kernel.load() if native else None
+        self._c = None if lib is None else lib.fo_trap_sample
+        if self._c is not None:
+            self._c.restype = None
+            self._c.argtypes = (ctypes.c_void_p, ctypes.c_long, ctypes.c_double)
+        self._out = np.zeros((3, self.n))
+        self._phases()
+
+    def _phases(self) -> None:
+        """The move's per-axis constants that :meth:`sample` uses (computed once a move)."""
+        self._a1 = np.sign(self.vp - self.v0) * self.amax
+        self._a3 = -np.sign(self.vp) * self.amax
+        self._half_a1, self._half_a3 = 0.5 * self._a1, 0.5 * self._a3
+        self._t12 = self.t1 + self.tc
+        if self._c is not None:  # the C loop's arguments, kept alive with the move
+            self._kept = [np.ascontiguousarray(x, dtype=np.float64) for x in (
+                self.p0, self.v0, self.vp, self.t1, self.tc, self.t3, self._a1, self._a3,
+                self._half_a1, self._half_a3, self._t12)]
+            self._args = (ctypes.c_void_p * 12)(*[x.ctypes.data for x in self._kept],
+                                                self._out.ctypes.data)
 
     def move_to(self, target: FloatArray, now: float) -> float:
         """Start a move from the state at ``now`` to ``target``; returns its duration (s)."""
@@ -99,6 +128,7 @@ class SyncTrapezoid:
         _, t1, tc, t3 = _distance(vp, v, a, T)
         self.t0, self.p0, self.v0, self.target = now, p, v, target
         self.vp, self.t1, self.tc, self.t3, self.duration = vp, t1, tc, t3, T
+        self._phases()
         return T
 
     def done(self, now: float) -> bool:
@@ -111,19 +141,22 @@ class SyncTrapezoid:
         if tau >= self.duration:
             z = np.zeros(self.n)
             return self.target.copy(), z, z.copy()
-        a1 = np.sign(self.vp - self.v0) * self.amax
-        a3 = -np.sign(self.vp) * self.amax
-        tau1 = np.minimum(tau, self.t1)
-        tau2 = np.clip(tau - self.t1, 0.0, self.tc)
-        tau3 = np.clip(tau - self.t1 - self.tc, 0.0, self.t3)
-        pos = self.p0 + self.v0 * tau1 + 0.5 * a1 * tau1**2 + self.vp * tau2
-        pos = pos + self.vp * tau3 + 0.5 * a3 * tau3**2
-        vel = np.where(tau < self.t1, self.v0 + a1 * tau1, self.vp + a3 * tau3)
-        acc = np.where(
-            tau < self.t1,
-            a1,
-            np.where(tau < self.t1 + self.tc, 0.0, np.where(tau3 < self.t3, a3, 0.0)),
-        )
+        if self._c is not None:
+            self._c(self._args, self.n, tau)
+            pos, vel, acc = self._out.copy()
+            return pos, vel, acc
+        # the same operations in the same order as the textbook form, the move's constants
+        # hoisted (_phases) and np.clip written as minimum(maximum()): the same bits
+        a1, a3, t1, t3, vp = self._a1, self._a3, self.t1, self.t3, self.vp
+        tau1 = np.minimum(tau, t1)
+        past1 = tau - t1
+        tau2 = np.minimum(np.maximum(past1, 0.0), self.tc)
+        tau3 = np.minimum(np.maximum(past1 - self.tc, 0.0), t3)
+        pos = self.p0 + self.v0 * tau1 + self._half_a1 * tau1**2 + vp * tau2
+        pos = pos + vp * tau3 + self._half_a3 * tau3**2
+        first = tau < t1
+        vel = np.where(first, self.v0 + a1 * tau1, vp + a3 * tau3)
+        acc = np.where(first, a1, np.where(tau < self._t12, 0.0, np.where(tau3 < t3, a3, 0.0)))
         return pos, vel, acc
 
 
