@@ -21,6 +21,11 @@ from tests.link.conftest import hold, relax_watchdog
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="no pseudo-terminals")
 
 CFG = ModuleConfig(sync_hz=200)
+#: the session's SYNC timeout here: the emulator shares this process, so a pause of the
+#: process on a loaded machine stops both, and the session's own limit (5 periods, 25 ms)
+#: then fires before the emulator's overdue SYNC is read (a module in its own process
+#: goes on meanwhile).
+SYNC_TIMEOUT = 0.25
 
 
 async def run_cycles(s: ModuleSession, n: int) -> int:
@@ -34,7 +39,7 @@ async def run_cycles(s: ModuleSession, n: int) -> int:
 
 async def test_session_over_a_pty() -> None:
     with EmulatorThread(CFG, "serial") as emu:
-        s = await ModuleSession.open(emu.url, boards=range(1, 7))
+        s = await ModuleSession.open(emu.url, boards=range(1, 7), sync_timeout=SYNC_TIMEOUT)
         try:
             assert s.nodes() == [1, 2, 3, 4, 5, 6]
             await relax_watchdog(s)
@@ -102,7 +107,8 @@ async def test_pty_closed_and_reopened(tmp_path: Path) -> None:
     s: ModuleSession | None = None
     try:
         async with served(module, port):
-            s = await ModuleSession.open(f"serial://{port}", boards=range(1, 7))
+            s = await ModuleSession.open(f"serial://{port}", boards=range(1, 7),
+                                         sync_timeout=SYNC_TIMEOUT)
             await relax_watchdog(s)
             await s.start()
             await s.cycle()
