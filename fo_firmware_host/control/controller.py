@@ -335,8 +335,8 @@ class AxisController:
             ff = ff + self._inertia_ff * setpoint_acc
         if self._stall_scale != 0.0:
             lo_e, hi_e = cfg.stall_band_rad
-            ff = ff + stall_compensation(
-                setpoint_rad - q, setpoint_vel, cal, cfg.gains.kp, e_lo=lo_e, e_hi=hi_e,
+            ff = ff + stall_compensation(  # the kp in force (delay schedule, set_gains)
+                setpoint_rad - q, setpoint_vel, cal, self.pid.gains.kp, e_lo=lo_e, e_hi=hi_e,
                 v_rest=cfg.stall_v_rest, scale=self._stall_scale,
             )
         qm = None

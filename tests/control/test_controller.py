@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fo_firmware_host.control.axis_model import (
     RAD_PER_COUNT,
@@ -123,3 +124,25 @@ def test_classic_law_pushes_a_stalled_axis_past_friction_and_serial_does_not() -
     moving = first_tension(classic, np.full(N, 0.1) * np.sign(target))
     ff = 2.0 * np.tanh(0.1 / classic.friction_v_smooth) + float(classic.gains.kd) * 0.1
     np.testing.assert_allclose(moving - no_push, np.sign(target) * ff, rtol=1e-6)
+
+
+def test_classic_stall_push_tops_up_the_scheduled_p_term_not_the_base_one() -> None:
+    """Past the tuned delay the schedule lowers kp (30 -> 30 f**0.8) and the push's
+    target (1.5 Fc -> 1.5 f Fc): the push tops the P term in force up to that target.
+    Against the base kp (1.5 N at 8 counts) it would add nothing and leave the axis
+    ~0.6 N short of it."""
+    cal = _cal()
+    cal.coulomb_pos_n[:] = cal.coulomb_neg_n[:] = 2.0
+    target = np.zeros(N)
+    target[:12] = 8 * RAD_PER_COUNT
+    target[12:] = -8 * RAD_PER_COUNT
+    zero = np.zeros(N)
+    ctrl = AxisController(cal, ControllerConfig.classic())
+    assert ctrl.delay is not None
+    dc = ctrl.delay.cfg
+    ctrl.delay.round_trip_s = 0.002
+    ctrl.observe_delay(2 * (dc.tuned_s + dc.hold_s) - dc.hold_s - 0.002)  # f = 1/2
+    f = ctrl.delay.factor
+    assert f == pytest.approx(0.5)
+    out = ctrl.update(rad_to_counts(zero, cal), np.ones(N, bool), zero, target, zero, 0.003)
+    np.testing.assert_allclose(out.tension_n, 1.5 * f * 2.0 * np.sign(target), rtol=1e-6)
