@@ -80,3 +80,20 @@ def test_every_motion_is_feasible_where_the_passive_joints_have_full_rank() -> N
     q0[1] += 0.1 * rng.standard_normal(12)
     st = node_statics(fk.close(q0))
     assert np.allclose(st.feasible, np.eye(24), atol=1e-9)
+
+
+def test_press_capacity_is_where_the_first_bearing_reaches_its_limit(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """At the capacity the limiting axis's torque is at its limit and none is past its
+    own (per-axis limits, as the tension envelope gives them); 10 % more overloads it."""
+    _, st = dome
+    n_axes = st.torques(1, -st.normals[1]).shape[0]
+    limit = np.random.default_rng(4).uniform(0.05, 0.2, n_axes)  # N m per axis
+    for node in range(1, 9):
+        cap, axis = st.press_capacity(node, limit)
+        assert 0.0 < cap < np.inf, node
+        load = np.abs(st.torques(node, -cap * st.normals[node])) / limit
+        assert load[axis] == pytest.approx(1.0), node
+        assert load.max() <= 1.0 + 1e-9, node
+        over = np.abs(st.torques(node, -1.1 * cap * st.normals[node])) / limit
+        assert over[axis] > 1.0, node
