@@ -10,8 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fo_firmware_host.control.loop import LoopTick
 from fo_firmware_host.daemon import telemetry as tm
-from fo_firmware_host.daemon.state import State
+from fo_firmware_host.daemon.config import ModuleLayout
+from fo_firmware_host.daemon.figures import TickRecorder
+from fo_firmware_host.daemon.state import FaultFlag, State
+from fo_firmware_host.session import BoardView
 from protocol import as5040
 from protocol.errors import FileFormatError
 
@@ -176,3 +180,33 @@ def test_event_data_and_last_record(tmp_path: Path) -> None:
     assert data["axes"]["verdict"][0] == "ok"
     assert data["axes"]["error"][0] == pytest.approx(1e-5, rel=1e-3)
     assert len(data["axes"]["tension"]) == N
+
+
+def test_tick_recorder_keeps_the_row_the_writer_would_write(tmp_path: Path) -> None:
+    """``TickRecorder`` without a writer keeps the newest tick as the same row a writer
+    holds (missing boards as bits from the first node, board fault words, verdicts of the
+    words, NaN where not rendering or no current was measured)."""
+    layout = ModuleLayout(first_node=3)
+    words = np.full(N, as5040.encode(100), np.int64)
+    words[7] = 0  # not a valid AS5040 word: a verdict other than ok
+    tick = LoopTick(0.5, 42, np.full(N, 0.1), np.full(N, 0.2), np.full(N, 1.5),
+                    np.full(N, 0.05), np.zeros(N, np.uint8), np.ones(N, bool),
+                    frozenset({4, 8}), {}, True, words, 2e-4, np.full(N, math.nan))
+    boards = {5: BoardView(5, fault_word=0x21)}
+    alone = TickRecorder(layout, None)
+    assert alone.last_record() is None
+    writer = tm.TelemetryWriter(tmp_path)
+    written = TickRecorder(layout, writer)
+    for rec in (alone, written):
+        rec.record(tick, boards, State.ENABLED, FaultFlag.OVERRUN)
+    a, b = alone.last_record(), written.last_record()
+    assert a is not None and b is not None
+    for name in tm.record_dtype(N, 6).names or ():
+        if name != "time":
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert int(a["cycle"]) == 42 and bool(a["late"])
+    assert int(a["missing"]) == 0b100010  # nodes 4 and 8 of 3..8
+    assert list(a["board_faults"]) == [0, 0, 0x21, 0, 0, 0]
+    assert a["verdict"][0] == 0 and a["verdict"][7] != 0
+    assert a["latency_us"] == pytest.approx(200.0)
+    assert math.isnan(float(a["press"])) and np.isnan(a["contact_force"]).all()
