@@ -38,6 +38,7 @@ from __future__ import annotations
 import struct
 import sys
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -176,6 +177,19 @@ class FeedbackBlock:
                                                   self._scale, self._words, self._counts,
                                                   self._currents, self._out)
                            for counter in range(256)] if self._packer is not None else []
+        # the packer's arguments after the readings' (``readout_arguments``), by counter
+        self._tails = [(a[0], a[1], a[2], a[3], a[7]) for a in self._arguments]
+
+    def readout_arguments(self, counter: int) -> tuple[Any, ...] | None:
+        """The trailing arguments of the compiled read-out and packing in one call
+        (``Plant.sample_packed``) at SYNC ``counter``, which writes the data ``packed``
+        returns; None without the compiled packer."""
+        return self._tails[counter] if self._tails else None
+
+    def packed(self) -> bytes:
+        """The data of the last packing (``pack``'s return value, or that of the compiled
+        read-out given ``readout_arguments``)."""
+        return self._out.tobytes()
 
     def pack(self, counter: int, words: NDArray[np.uint16], motor_counts: NDArray[np.int64],
              currents: NDArray[np.float64]) -> bytes:

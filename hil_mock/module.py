@@ -352,19 +352,26 @@ class MotorModule:
 
     def _boards_sample(self, counter: int, now: float) -> None:
         self.stats.syncs += 1
-        sample = self.plant.sample()
+        block = self._feedback_block
+        # the read-out and the feedback packing in one compiled call where it can be had
+        tail = block.readout_arguments(counter) if block is not None else None
+        sample = self.plant.sample_packed(tail) if tail is not None else None
+        packed = None
+        if sample is None:
+            sample = self.plant.sample()
+            if block is not None:
+                packed = block.pack(counter, sample.as5040_word, sample.motor_counts,
+                                    sample.current_A)
+        elif block is not None:
+            packed = block.packed()
         words_a, motor_a, amps_a = sample.as5040_word, sample.motor_counts, sample.current_A
         counts = motor_a.tobytes()
-        block = self._feedback_block
         ready = now + self.config.firmware_latency_s
-        packed = None
-        if block is not None:
-            packed = block.pack(counter, words_a, motor_a, amps_a)
-            if counts == self._last_counts and self._quiet(sample):
-                self._emit_records(list(map(Record, self._feedback_ids,
-                                            map(packed.__getitem__, self._feedback_slices))),
-                                   ready)
-                return
+        if packed is not None and counts == self._last_counts and self._quiet(sample):
+            self._emit_records(list(map(Record, self._feedback_ids,
+                                        map(packed.__getitem__, self._feedback_slices))),
+                               ready)
+            return
         words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
         stride = block.stride if block is not None else 0
         a = self.config.axes

@@ -192,6 +192,7 @@ class Plant:
         compiled = plant_native.load() if native else None
         self._kernel: plant_native.Kernel | None = compiled[0] if compiled else None
         self._sampler: plant_native.Sampler | None = compiled[1] if compiled else None
+        self._readout: plant_native.Readout | None = compiled[3] if compiled else None
         self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
         self._u0 = np.zeros(n)  # incremental motor encoder zero
         self._status_word = np.zeros(n, dtype=np.uint16)  # AS5040 status bits + parity
@@ -557,13 +558,27 @@ class Plant:
                                                                 self._any_parity):
             self._rng.standard_normal(out=self._noise)
             self._sampler(*self._sample_args)
-            return Sample(self._out_words.copy(), self._out_counts.copy(),
-                          self._out_current.copy(), self._status_valid,
-                          float(self._out_peak[0]))
+            return self._compiled_sample()
         noise = self._rng.standard_normal(2 * n)
         words = self._words(self.as5040_counts(noise[:n]))
         current = self._adc(self._i + self._inoise * noise[n:])
         return Sample(words, self.motor_counts(), current)
+
+    def sample_packed(self, pack: tuple[Any, ...]) -> Sample | None:
+        """``sample()`` and, in the same compiled call, the feedback packing of its readings
+        (``pack``: the packer's trailing arguments, ``FeedbackBlock.readout_arguments``).
+        None, with nothing sampled (no noise drawn), where the compiled read-out does not
+        serve this SYNC (no compiler, a magnet or parity fault, an unquantised axis): then
+        ``sample()`` is the way."""
+        if self._readout is None or not self._all_lsb or self._any_cof or self._any_parity:
+            return None
+        self._rng.standard_normal(out=self._noise)
+        self._readout(*self._sample_args, *pack)
+        return self._compiled_sample()
+
+    def _compiled_sample(self) -> Sample:
+        return Sample(self._out_words.copy(), self._out_counts.copy(),
+                      self._out_current.copy(), self._status_valid, float(self._out_peak[0]))
 
     # ------------------------------------------------------------------ faults
     def _axes(self, axes: Axes) -> NDArray[np.intp]:

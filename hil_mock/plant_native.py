@@ -10,7 +10,8 @@ written as the comparisons numpy's ``maximum``/``minimum`` make for numbers, so 
 give the same bits (``tests/hil_mock/test_plant.py`` steps them side by side). One
 call steps every axis: about a microsecond instead of ~60 numpy calls on 24-element
 arrays (``docs/emulator.md``, "Measured"). ``fo_feedback_pack`` is the C twin of
-:meth:`hil_mock.firmware.FeedbackBlock.pack`'s numpy (tested side by side too).
+:meth:`hil_mock.firmware.FeedbackBlock.pack`'s numpy (tested side by side too);
+``fo_sync_readout`` is the read-out and the packing in one call (the module's SYNC).
 
 The library is named by a hash of the source and the flags (a changed source is a new
 file, never a stale one). It is built on first use: gcc writes a temporary file inside
@@ -153,6 +154,19 @@ void fo_feedback_pack(long boards, long axes, long head, double scale, const uin
         }
     }
 }
+
+/* One SYNC's read-out and its feedback packing in one call (a ctypes call costs more than
+   either): fo_plant_sample, then fo_feedback_pack of the readings it wrote. */
+void fo_sync_readout(long n, const double *C, const double *S, const double *slip,
+                     const double *u0, const uint16_t *status, const uint16_t *angle_word,
+                     const double *noise, uint16_t *words, int64_t *counts, double *current,
+                     double *peak, long boards, long axes, long head, double scale,
+                     uint16_t *out)
+{
+    fo_plant_sample(n, C, S, slip, u0, status, angle_word, noise, words, counts, current,
+                    peak);
+    fo_feedback_pack(boards, axes, head, scale, words, counts, current, out);
+}
 """
 
 #: ``step(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``, each a
@@ -165,6 +179,9 @@ Sampler = Callable[..., None]
 #: ``pack(boards, axes, head, scale, words_ptr, counts_ptr, current_ptr, out_ptr)``, each a
 #: ctypes object (``arguments``)
 Packer = Callable[..., None]
+#: ``readout(*sample arguments, boards, axes, head, scale, out_ptr)``: ``sample``, then
+#: ``pack`` of the readings it wrote, in one call; each a ctypes object (``arguments``)
+Readout = Callable[..., None]
 
 
 def arguments(*values: Any) -> tuple[Any, ...]:
@@ -182,11 +199,13 @@ def arguments(*values: Any) -> tuple[Any, ...]:
 
 
 class Compiled(NamedTuple):
-    """The compiled functions: the plant's step and read-out, the feedback packer."""
+    """The compiled functions: the plant's step and read-out, the feedback packer, and the
+    read-out and packer in one call."""
 
     step: Kernel
     sample: Sampler
     pack: Packer
+    readout: Readout
 
 
 def cache_dir() -> Path:
@@ -247,4 +266,6 @@ def load() -> Compiled | None:
     sample.restype = None
     pack = lib.fo_feedback_pack
     pack.restype = None
-    return Compiled(step, sample, pack)
+    readout = lib.fo_sync_readout
+    readout.restype = None
+    return Compiled(step, sample, pack, readout)

@@ -640,3 +640,50 @@ def test_compiled_read_out_summaries_agree_with_the_words(field_mT: float) -> No
         assert s.peak_current_A == float(np.abs(s.current_A).max())
     assert s.words_valid is (field_mT == 60.0)
     assert Plant(load_plant(None, seed=2, n_axes=24), native=False).sample().words_valid is None
+
+
+def test_read_out_and_packing_in_one_call_match_them_apart() -> None:
+    """``Plant.sample_packed`` (the compiled read-out and feedback packing in one call, the
+    module's SYNC) gives the readings of numpy's ``sample`` and the bytes of numpy's
+    ``FeedbackBlock.pack``, SYNC counter after counter; under a magnet or parity fault it
+    declines (None) without drawing noise, so the random streams stay in step."""
+    from hil_mock import plant_native
+    from hil_mock.firmware import FeedbackBlock
+
+    if plant_native.load() is None:
+        pytest.skip("no compiled plant kernel here (no gcc, or FO_NO_JIT=1)")
+    params = load_plant(None, seed=5, n_axes=24)
+    fused, plain = Plant(params, seed=4), Plant(params, seed=4, native=False)
+    block, plain_block = FeedbackBlock(6, 4), FeedbackBlock(6, 4, native=False)
+    declined = 0
+    for k in range(600):
+        if k == 200:
+            for p in (fused, plain):
+                p.magnet_loss([3])
+        if k == 260:
+            for p in (fused, plain):
+                p.clear_faults()
+                p.parity_errors([20], 0.5)
+        if k == 320:
+            for p in (fused, plain):
+                p.clear_faults()
+        amps = 2.5 * math.sin(k * 0.02) + np.linspace(-0.3, 0.3, 24)
+        for p in (fused, plain):
+            p.step(amps, DT)
+        counter = k & 0xFF
+        tail = block.readout_arguments(counter)
+        assert tail is not None
+        a = fused.sample_packed(tail)
+        if a is None:
+            declined += 1
+            a = fused.sample()
+            packed = block.pack(counter, a.as5040_word, a.motor_counts, a.current_A)
+        else:
+            packed = block.packed()
+        b = plain.sample()
+        for field in ("as5040_word", "motor_counts", "current_A"):
+            assert getattr(a, field).tobytes() == getattr(b, field).tobytes(), (k, field)
+        assert packed == plain_block.pack(counter, b.as5040_word, b.motor_counts,
+                                          b.current_A), k
+    assert declined == 120  # the magnet loss and the parity errors, and nothing else
+    assert Plant(params, native=False).sample_packed(tail) is None
