@@ -14,7 +14,9 @@ loop asks it in O(1). On CAN that is the next arbitration or delivery; a FIFO
 medium has no arbitration to wait for, so its only events are deliveries: a
 waiting frame is committed at ``advance`` once its start has passed (no frame
 submitted later can be ready before a start that has already passed, so the
-order is the same as if it had been committed at its start).
+order is the same as if it had been committed at its start). A FIFO medium keeps its
+waiting list sorted (sorted again only after a frame went in out of order; a sorted list
+is a heap too) and starts frames by walking it, without heap pops.
 """
 
 from __future__ import annotations
@@ -71,6 +73,18 @@ class Timing:
         return framed / self.serial_bytes_s
 
 
+class _FrameTimes(dict[int, float]):
+    """Frame time by data length, computed on first use."""
+
+    def __init__(self, timing: Timing) -> None:
+        super().__init__()
+        self._timing = timing
+
+    def __missing__(self, length: int) -> float:
+        duration = self[length] = self._timing.frame_time(Record(0, bytes(length)))
+        return duration
+
+
 class Medium:
     """One wire that carries one frame at a time."""
 
@@ -86,7 +100,8 @@ class Medium:
         self._free_at = 0.0
         self._order = 0
         self._max_ready = -_NEVER  # no frame was ready later than this (a bound)
-        self._times: dict[int, float] = {}  # frame time by data length
+        self._times = _FrameTimes(timing)
+        self._sorted = True  # FIFO: the waiting list is in order (not only a heap)
         self.busy_s = 0.0
         self.frames = 0
         self.overflows = 0
@@ -107,13 +122,14 @@ class Medium:
                 self.overflows += 1
                 return
         self._order += 1
+        if ready < self._max_ready and self._waiting:
+            self._sorted = False
         heapq.heappush(self._waiting, (ready, self._order, record, direction))
         if ready > self._max_ready:
             self._max_ready = ready
         start = ready if ready > self._free_at else self._free_at
         if not self.arbitrate:  # FIFO: the next event is this frame's delivery at the earliest
-            duration = self._times.get(len(record.data))
-            start += self._frame_time(record) if duration is None else duration
+            start += self._times[len(record.data)]
         if start < self.next_event:
             self.next_event = start
 
@@ -146,18 +162,14 @@ class Medium:
             for record in records:
                 order += 1
                 push(waiting, (ready, order, record, direction))
+            self._sorted = False
         self._order = order
         if not records:
             first = _NEVER
         elif self.arbitrate:
             first = start
         else:  # FIFO: the earliest delivery of the new frames (the shortest one's, started now)
-            lengths = list(map(len, map(_DATA, records)))
-            shortest = min(lengths)
-            duration = times.get(shortest)
-            if duration is None:
-                duration = self._frame_time(records[lengths.index(shortest)])
-            first = start + duration
+            first = start + times[min(map(len, map(_DATA, records)))]
         if first < self.next_event:
             self.next_event = first
 
@@ -165,21 +177,16 @@ class Medium:
         """Frames waiting or on the wire."""
         return len(self._waiting) + len(self._contending) + len(self._in_flight)
 
-    def _frame_time(self, record: Record) -> float:
-        n = len(record.data)
-        duration = self._times.get(n)
-        if duration is None:
-            duration = self._times[n] = self.timing.frame_time(record)
-        return duration
-
     def _start_until(self, t: float) -> None:
         """Put on the wire, in turn, every frame whose transmission starts by ``t``."""
+        if not self.arbitrate:
+            self._start_fifo_until(t)
+            return
         waiting, contending, flight = self._waiting, self._contending, self._in_flight
         pop, push = heapq.heappop, heapq.heappush
         times = self._times
         free_at = self._free_at
         busy_s, frames = self.busy_s, self.frames  # counted in locals, stored once
-        arbitrate = self.arbitrate
         while True:
             if contending:
                 start = free_at
@@ -191,22 +198,41 @@ class Medium:
                 break
             if start > t:
                 break
-            if arbitrate:  # every frame ready by now contends; the lowest id wins
-                while waiting and waiting[0][0] <= start:
-                    ready, order, record, direction = pop(waiting)
-                    push(contending, (record.can_id, order, ready, record, direction))
-                _, _, _, record, direction = pop(contending)
-            else:  # FIFO by ready time
-                _, _, record, direction = pop(waiting)
-            duration = times.get(len(record.data))
-            if duration is None:
-                duration = self._frame_time(record)
+            # every frame ready by now contends; the lowest id wins
+            while waiting and waiting[0][0] <= start:
+                ready, order, record, direction = pop(waiting)
+                push(contending, (record.can_id, order, ready, record, direction))
+            _, _, _, record, direction = pop(contending)
+            duration = times[len(record.data)]
             free_at = start + duration
             busy_s += duration
             frames += 1
             flight.append((free_at, record, direction))
         self._free_at = free_at
         self.busy_s, self.frames = busy_s, frames
+
+    def _start_fifo_until(self, t: float) -> None:
+        """``_start_until`` of a FIFO medium: the sorted waiting list walked in order (no
+        heap pops), what was started cut off at once."""
+        waiting = self._waiting
+        if not self._sorted:
+            waiting.sort()  # (ready, order) is unique: records are never compared
+            self._sorted = True
+        times, flight = self._times, self._in_flight
+        free_at, busy_s = self._free_at, self.busy_s
+        started = 0
+        for ready, _, record, direction in waiting:
+            start = ready if ready > free_at else free_at
+            if start > t:
+                break
+            duration = times[len(record.data)]
+            free_at = start + duration
+            busy_s += duration
+            flight.append((free_at, record, direction))
+            started += 1
+        del waiting[:started]
+        self._free_at, self.busy_s = free_at, busy_s
+        self.frames += started
 
     def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
         """Frames whose transmission ended by ``t``, in delivery order."""
@@ -235,8 +261,7 @@ class Medium:
             if start < free_at:
                 start = free_at
             if not self.arbitrate:
-                duration = times.get(len(head[2].data))
-                start += self._frame_time(head[2]) if duration is None else duration
+                start += times[len(head[2].data)]
         else:
             start = _NEVER
         end = flight[0][0] if flight else _NEVER

@@ -1,4 +1,5 @@
-"""The bus model's batch submission against one frame at a time."""
+"""The bus model: batch submission against one frame at a time, the serial FIFO against a
+plain model."""
 
 from __future__ import annotations
 
@@ -39,3 +40,32 @@ def test_submit_many_is_submit_in_turn(kind: LinkKind) -> None:
     assert many.overflows == one.overflows > 0
     assert got_many == got_one and len(got_one) > 500
     assert (many.busy_s, many.frames, many.backlog()) == (one.busy_s, one.frames, one.backlog())
+
+
+def test_serial_medium_is_a_fifo_by_ready_time() -> None:
+    """A serial direction delivers every frame in order of ready time (ties: submission
+    order), each started when it is ready and the one before has left, whatever order they
+    were submitted in and however the advances cut the stream: against a plain model."""
+    rng = random.Random(11)
+    timing = Timing(LinkKind.SERIAL)
+    medium = Medium(timing, arbitrate=False)
+    submitted: list[tuple[float, int, Record]] = []
+    got: list[tuple[float, Record, Direction]] = []
+    now = 0.0
+    for k in range(3000):
+        now += rng.choice([0.0, 5e-6, 30e-6, 200e-6])
+        if medium.backlog() < 40:
+            record = Record(rng.randrange(1, 0x7FF), bytes(rng.randrange(0, 40)))
+            ready = now + rng.choice([0.0, 0.0, 10e-6, 50e-6, 300e-6])  # often out of order
+            submitted.append((ready, k, record))
+            medium.submit(record, ready, Direction.TO_HOST, now)
+        if rng.random() < 0.4:
+            got += medium.advance(now)
+    got += medium.advance(now + 1.0)
+    expected: list[tuple[float, Record, Direction]] = []
+    free_at = 0.0
+    for ready, _, record in sorted(submitted, key=lambda s: (s[0], s[1])):
+        free_at = max(ready, free_at) + timing.frame_time(record)
+        expected.append((free_at, record, Direction.TO_HOST))
+    assert medium.overflows == 0 and len(got) > 2000
+    assert got == expected
