@@ -30,12 +30,15 @@ import ctypes
 from collections.abc import Sequence
 from typing import Any, Final
 
+import numpy as np
+from numpy.typing import NDArray
+
 from fo_firmware_host import native
 from fo_firmware_host.module.values import BoardCommand
 from protocol import codec, framing
 from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, MIN_FRAME, FrameRun
 from protocol.ids import Record
-from protocol.schema import Command
+from protocol.schema import Command, Feedback
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
 _N = len(COUNTERS)
@@ -255,6 +258,36 @@ int64_t fo_frame_commands(const int64_t *io, const int64_t *nodes, const int64_t
     }}
     return o;
 }}
+
+/* The steady cycle of a Feedback run into the per-axis arrays (FeedbackArrays.take,
+   counts and currents_of at once): io[0] boards of io[1] axes, frames io[2] bytes apart,
+   the words, motor counts and currents io[3], io[4], io[5] bytes into a frame (<u2, <i2,
+   <i2). Per axis i: words[i]; valid[i] = valid_of[word] & driven[i]; counts[i] =
+   counts_of[word]; the 16-bit motor counter unwrapped against raw[i] (the shortest way
+   round) into motor[i], its step as rate[i]; currents[i] = raw current * scale[0]. */
+static inline int64_t le16(const uint8_t *p) {{ return (int64_t)(p[0] | (p[1] << 8)); }}
+
+void fo_fold_feedback(const int64_t *io, const uint8_t *frames, const uint8_t *valid_of,
+                      const int64_t *counts_of, const uint8_t *driven, int64_t *words,
+                      uint8_t *valid, int64_t *counts, int64_t *raw, int64_t *motor,
+                      double *rate, double *currents, const double *scale) {{
+    int64_t boards = io[0], k = io[1], size = io[2];
+    for (int64_t b = 0; b < boards; b++) {{
+        const uint8_t *f = frames + b * size;
+        for (int64_t a = 0; a < k; a++) {{
+            int64_t i = b * k + a, w = le16(f + io[3] + 2 * a);
+            int64_t r = (int16_t)le16(f + io[4] + 2 * a);
+            int64_t step = ((r - raw[i] + 0x8000) & 0xFFFF) - 0x8000;
+            words[i] = w;
+            valid[i] = valid_of[w] & driven[i];
+            counts[i] = counts_of[w];
+            motor[i] += step;
+            rate[i] = (double)step;
+            raw[i] = r;
+            currents[i] = (double)(int16_t)le16(f + io[5] + 2 * a) * scale[0];
+        }}
+    }}
+}}
 """
 
 _ERRORS: Final = COUNTERS[2:]
@@ -262,6 +295,8 @@ _ERRORS: Final = COUNTERS[2:]
 _MAX_BOARDS: Final = 127
 #: a Command's raw setpoint units per A (what the record path multiplies by, then rounds)
 _RAW_PER_AMP: Final = 1.0 / dict(codec.LAYOUTS[Command].axes_fields)["setpoints"].scale
+#: a Feedback's A per raw current unit (what the record path multiplies by)
+_CURRENT_SCALE: Final = float(dict(codec.LAYOUTS[Feedback].axes_fields)["currents"].scale)
 
 
 def load() -> ctypes.CDLL | None:
@@ -273,6 +308,7 @@ def load() -> ctypes.CDLL | None:
         lib.fo_deframe.restype = ctypes.c_int64
         # no argtypes: every argument is a ctypes object or bytes (no conversion per call)
         lib.fo_state_size.restype = ctypes.c_int64
+        lib.fo_fold_feedback.restype = None
     return lib
 
 
@@ -407,6 +443,48 @@ class CommandFramer:
         return bytes(self._view[:n])
 
 
+class FeedbackFold:
+    """The steady cycle of ``FeedbackArrays``: one Feedback run of ``boards`` boards of
+    ``k`` axes (every board, in node order) into per-axis arrays in one C call. The
+    arrays (numpy views of C buffers, rewritten by each call): ``words``, ``valid``,
+    ``counts``, ``currents`` (A), and the motor counts unwrapped: ``raw`` (the last 16-bit
+    counts, read and written), ``motor`` (advanced in place by each step), ``rate`` (the
+    step). The same integers and floats as the numpy path of ``FeedbackArrays.take``."""
+
+    def __init__(self, lib: ctypes.CDLL, boards: int, k: int, valid_of: NDArray[np.bool_],
+                 counts_of: NDArray[np.int64], driven: NDArray[np.bool_]) -> None:
+        self._fold = lib.fo_fold_feedback
+        frame: Any = framing.frame_dtype(codec.payload_dtype(Feedback, k))
+        payload, data = frame.fields["data"][:2]
+        offsets = [data + payload.fields[name][1]
+                   for name in ("words", "motor_counts", "currents")]
+        self._io = (ctypes.c_int64 * 6)(boards, k, frame.itemsize, *offsets)
+        self._valid_of = (ctypes.c_uint8 * valid_of.size).from_buffer_copy(
+            valid_of.astype(np.uint8).tobytes())
+        self._counts_of = (ctypes.c_int64 * counts_of.size).from_buffer_copy(
+            counts_of.astype(np.int64).tobytes())
+        n = boards * k
+        self._driven = (ctypes.c_uint8 * n).from_buffer_copy(driven.astype(np.uint8).tobytes())
+        self._scale = (ctypes.c_double * 1)(_CURRENT_SCALE)
+        self._words, self._raw, self._motor, self._counts = (
+            (ctypes.c_int64 * n)() for _ in range(4))
+        self._rate, self._currents = ((ctypes.c_double * n)() for _ in range(2))
+        self._valid = (ctypes.c_uint8 * n)()
+        self.words = np.frombuffer(memoryview(self._words), dtype=np.int64)
+        self.valid = np.frombuffer(memoryview(self._valid), dtype=np.bool_)
+        self.counts = np.frombuffer(memoryview(self._counts), dtype=np.int64)
+        self.raw = np.frombuffer(memoryview(self._raw), dtype=np.int64)
+        self.motor = np.frombuffer(memoryview(self._motor), dtype=np.int64)
+        self.rate = np.frombuffer(memoryview(self._rate), dtype=np.float64)
+        self.currents = np.frombuffer(memoryview(self._currents), dtype=np.float64)
+
+    def __call__(self, frames: bytes) -> None:
+        """Fold ``frames`` (a ``FrameRun``'s, ``boards`` Feedback frames of ``k`` axes)."""
+        self._fold(self._io, frames, self._valid_of, self._counts_of, self._driven,
+                   self._words, self._valid, self._counts, self._raw, self._motor,
+                   self._rate, self._currents, self._scale)
+
+
 Deframer = framing.Deframer | CDeframer
 
 
@@ -422,4 +500,12 @@ def command_framer() -> CommandFramer | None:
     return None if lib is None else CommandFramer(lib)
 
 
-__all__ = ["CDeframer", "CommandFramer", "Deframer", "command_framer", "load", "make_deframer"]
+def feedback_fold(boards: int, k: int, valid_of: NDArray[np.bool_],
+                  counts_of: NDArray[np.int64], driven: NDArray[np.bool_]) -> FeedbackFold | None:
+    """The compiled feedback fold, or None (FO_NO_JIT=1, no gcc: the numpy path)."""
+    lib = load()
+    return None if lib is None else FeedbackFold(lib, boards, k, valid_of, counts_of, driven)
+
+
+__all__ = ["CDeframer", "CommandFramer", "Deframer", "FeedbackFold", "command_framer",
+           "feedback_fold", "load", "make_deframer"]

@@ -17,7 +17,11 @@ between the last two, so a consumer can extrapolate. Currents (``currents=True``
 are held per board between the frames that bring them (classic CAN: every
 ``slow_divider``-th SYNC, staggered by board).
 A cycle whose feedback is one :class:`FeedbackBlock` of every board in order
-(the steady state on a serial link) is copied from its arrays whole.
+(the steady state on a serial link) is copied from its arrays whole; once the motor
+counts run (every axis fresh last cycle too) such a block's frames are folded by one C
+call (``link.cframing.FeedbackFold``: words, validity, counts, motor step and rate,
+currents), which :meth:`counts` and :meth:`currents_of` then return as they are
+(FO_NO_JIT=1, no gcc: the numpy path, the same values).
 The time stamp ``t`` is the module's own: the SYNC index (the 8-bit counter
 unwrapped by the core) times the SYNC period, never the arrival time (one
 read often carries several cycles; docs/link.md).
@@ -30,6 +34,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from fo_firmware_host.link import cframing
 from fo_firmware_host.module.values import BoardFeedback, CycleResult, FeedbackBlock
 from protocol import as5040
 
@@ -53,8 +58,9 @@ class FeedbackArrays:
     """Per-axis arrays of the latest feedback, updated in place by :meth:`take`."""
 
     def __init__(self, nodes: Sequence[int], axes_per_board: int, n_axes: int, period: float,
-                 *, currents: bool = False) -> None:
-        """``currents``: also hold the measured currents (calibration records them)."""
+                 *, currents: bool = False, native: bool = True) -> None:
+        """``currents``: also hold the measured currents (calibration records them);
+        ``native`` False: never the C fold (the numpy path it must match)."""
         k = axes_per_board
         self.nodes = list(nodes)
         self.axes_per_board = k
@@ -83,6 +89,16 @@ class FeedbackArrays:
         self.have_motor = False
         self._raw = np.zeros(n_axes, dtype=np.int64)
         self._seen = np.zeros(n_axes, dtype=bool)
+        self._fold = cframing.feedback_fold(len(self.nodes), k, _VALID, _COUNTS, self.driven) \
+            if native and self.contiguous else None
+        if self._fold is not None:
+            self.words = self._fold.words  # rewritten in place by either path
+        self._counts: IntArray | None = None
+        """The counts the fold gave this cycle (None: look them up)"""
+        self._folded: tuple[FeedbackBlock, FloatArray] | None = None
+        """The block the fold took last and its currents"""
+        self.folded = 0
+        """Cycles the C fold took (the steady state; 0 without it)"""
 
     def stamp(self, result: CycleResult) -> float:
         """Module time of ``result`` (s): its SYNC index times the period."""
@@ -90,7 +106,8 @@ class FeedbackArrays:
 
     def counts(self) -> IntArray:
         """Angle counts (0..1023) of the words held."""
-        return _COUNTS[self.words]
+        counts = self._counts
+        return _COUNTS[self.words] if counts is None else counts
 
     def reset(self) -> None:
         """No board stale; the motor unwrapping starts again from the next first samples."""
@@ -104,7 +121,12 @@ class FeedbackArrays:
         self.t = result.index * self.period
         fb = result.feedback
         words, stale = self.words, self.stale
+        self._counts = self._folded = None
+        fold = self._fold
         if type(fb) is FeedbackBlock and fb.nodes == self._node_order:
+            if fold is not None and fb.frames is not None and self.motor_all_fresh:
+                self._take_folded(fold, fb)
+                return
             words[:] = fb.words.reshape(-1)
             if self._currents:
                 self.current[:] = fb.currents().reshape(-1)
@@ -140,9 +162,32 @@ class FeedbackArrays:
             self._merge_boards_motor(fb)
         self.valid = _VALID[words] & self.driven
 
+    def _take_folded(self, fold: cframing.FeedbackFold, block: FeedbackBlock) -> None:
+        """The steady cycle in one C call: every board, in order, every axis fresh last
+        cycle too (the motor step is the rate; ``motor_age`` stays 0)."""
+        if self._raw is not fold.raw:  # the numpy path ran since: start from its counts
+            fold.raw[:] = self._raw
+            fold.motor[:] = self.motor
+        assert block.frames is not None
+        fold(block.frames)
+        self._raw = fold.raw
+        self.motor = fold.motor.copy()  # the arrays handed on stay as they were
+        self.motor_rate = fold.rate.copy()
+        self.valid = fold.valid.copy()
+        self._counts = fold.counts.copy()
+        currents = fold.currents.copy()
+        if self._currents:
+            self.current[:] = currents
+        self._folded = (block, currents)
+        self.folded += 1
+        self.stale[:] = [0] * len(self.stale)
+
     def currents_of(self, result: CycleResult) -> FloatArray:
         """The motor currents (A) ``result`` brought, per axis (NaN where none came)."""
         fb = result.feedback
+        folded = self._folded
+        if folded is not None and folded[0] is fb:
+            return folded[1]
         if type(fb) is FeedbackBlock and fb.nodes == self._node_order:
             return fb.currents().reshape(-1)
         if self.contiguous and len(fb) == len(self.nodes):  # every board answered

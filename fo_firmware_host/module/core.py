@@ -321,7 +321,7 @@ class ModuleCore:
             view.axes_wrong = False
         data = np.frombuffer(frames, _feedback_frame(n_axes))["data"]
         slot.block = FeedbackBlock(nodes, sync, t, data["words"], data["motor_counts"],
-                                   data["currents"], _CURRENT_SCALE)
+                                   data["currents"], _CURRENT_SCALE, frames)
         return True
 
     def _heard(self, t: float, node: int) -> BoardView:

@@ -93,13 +93,15 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
     :class:`BoardFeedback` each. As a mapping it is the ``{node: BoardFeedback}`` those
     records would have made, each built when first asked for."""
 
-    __slots__ = ("_made", "_rows", "current_scale", "currents_raw", "motor_counts", "nodes",
-                 "sync", "t", "words")
+    __slots__ = ("_made", "_rows", "current_scale", "currents_raw", "frames", "motor_counts",
+                 "nodes", "sync", "t", "words")
 
     def __init__(self, nodes: tuple[int, ...], sync: int, t: float, words: NDArray[np.uint16],
                  motor_counts: NDArray[np.int16], currents_raw: NDArray[np.int16],
-                 current_scale: float) -> None:
-        self.nodes, self.sync, self.t = nodes, sync, t
+                 current_scale: float, frames: bytes | None = None) -> None:
+        """``frames``: the decoded Feedback frames the arrays are views of (a run's), which
+        ``FeedbackArrays`` folds in one C call."""
+        self.nodes, self.sync, self.t, self.frames = nodes, sync, t, frames
         self.words, self.motor_counts, self.currents_raw = words, motor_counts, currents_raw
         self.current_scale = current_scale
         self._rows = {node: i for i, node in enumerate(nodes)}

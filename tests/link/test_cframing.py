@@ -15,6 +15,7 @@ import time
 import tty
 from pathlib import Path
 
+import numpy as np
 import pytest
 from cobs import cobs
 from hypothesis import given, settings
@@ -188,6 +189,8 @@ async def test_without_jit_the_python_path_runs(monkeypatch: pytest.MonkeyPatch)
         assert cframing.load() is None
         assert type(cframing.make_deframer(joined=True)) is Deframer
         assert cframing.command_framer() is None
+        no = np.zeros(8, dtype=bool)
+        assert cframing.feedback_fold(2, 4, no, np.zeros(8, dtype=np.int64), no) is None
         link = SerialAdapter(SerialLink("/dev/null"))
         assert type(link._deframer) is Deframer
         one = [BoardCommand(1, (0.1,), (AxisMode.CURRENT,))]

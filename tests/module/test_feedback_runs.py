@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fo_firmware_host.link import LinkStats
+from fo_firmware_host.link import LinkStats, cframing
 from fo_firmware_host.module.arrays import FeedbackArrays
 from fo_firmware_host.module.core import ModuleCore
 from fo_firmware_host.module.values import FeedbackBlock
@@ -76,13 +76,15 @@ def wire(records: list[Record], seq: int) -> tuple[bytes, int]:
     return framing.encode_frames(records, seq)
 
 
-def run_core(reads: list[tuple[float, bytes]], runs: bool) -> dict[str, Any]:
+def run_core(reads: list[tuple[float, bytes]], runs: bool, *, native: bool = True
+             ) -> dict[str, Any]:
     stats = LinkStats()
     core = ModuleCore(stats, expected=NODES, axes_per_board=AXES, sync_period=0.001)
     events: list[Any] = []
     core.on_event = events.append
     deframer = Deframer()
-    arrays = FeedbackArrays(list(NODES), AXES, len(NODES) * AXES, 0.001, currents=True)
+    arrays = FeedbackArrays(list(NODES), AXES, len(NODES) * AXES, 0.001, currents=True,
+                            native=native)
     results, blocks, snapshots = [], 0, []
     cycle, waited = None, False
     for t, data in reads:
@@ -108,8 +110,9 @@ def run_core(reads: list[tuple[float, bytes]], runs: bool) -> dict[str, Any]:
                               arrays.words.copy(), arrays.motor.copy(),
                               arrays.motor_rate.copy(), arrays.current.copy(),
                               arrays.valid.copy(), list(arrays.stale),
-                              arrays.currents_of(result)))
+                              arrays.currents_of(result), arrays.counts()))
     return {"results": results, "snapshots": snapshots, "blocks": blocks,
+            "folded": arrays.folded,
             "stats": stats.as_dict(), "framing": deframer.stats,
             "events": [(e.t, e.node, e.kind, e.text) for e in events]}
 
@@ -134,12 +137,17 @@ def recording(cycles: int, corrupt_every: int = 0) -> list[tuple[float, bytes]]:
     return reads
 
 
+@pytest.mark.parametrize("native", [True, False], ids=["c-fold", "numpy"])
 @pytest.mark.parametrize("corrupt_every", [0, 7])
-def test_runs_give_what_records_give(corrupt_every: int) -> None:
+def test_runs_give_what_records_give(corrupt_every: int, native: bool) -> None:
     reads = recording(300, corrupt_every)
-    slow, fast = run_core(reads, runs=False), run_core(reads, runs=True)
-    assert slow["blocks"] == 0
+    slow, fast = run_core(reads, runs=False), run_core(reads, runs=True, native=native)
+    assert slow["blocks"] == slow["folded"] == 0
     assert fast["blocks"] > 150  # the steady state took the run path
+    if native and cframing.load() is not None:  # and the C fold, off it the numpy path
+        assert 30 < fast["folded"] < fast["blocks"]
+    else:
+        assert fast["folded"] == 0
     assert len(fast["results"]) == len(slow["results"]) > 250
     for a, b in zip(fast["results"], slow["results"], strict=True):
         assert a == b
