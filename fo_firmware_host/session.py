@@ -51,8 +51,10 @@ from fo_firmware_host.module.values import (
     BoardCommand,
     BoardFeedback,
     BoardView,
+    CommandBlock,
     CycleResult,
     SessionEvent,
+    TickCommands,
     decode_faults,
     make_command,
     make_off,
@@ -356,30 +358,32 @@ class ModuleSession:
                         lambda v: v.reboots > before[v.node], timeout)
 
     # ------------------------------------------------------------ cycle
-    async def send_commands(self, commands: Iterable[BoardCommand] = (), *, sync: bool = True
-                            ) -> float | None:
+    async def send_commands(self, commands: Iterable[BoardCommand] | CommandBlock = (), *,
+                            sync: bool = True) -> float | None:
         """Send one tick of commands (and the SYNC when the host is the clock, unless
         ``sync`` is False: an extra send inside a cycle, such as an e-stop's); return the
-        latency from the last feedback to now (None before any feedback)."""
+        latency from the last feedback to now (None before any feedback). A
+        :class:`CommandBlock` goes to the link as arrays where it can frame them."""
         async with self._lock:
             return await self._send_commands(commands, sync=sync)
 
-    async def _send_commands(self, commands: Iterable[BoardCommand], *, sync: bool = True
-                             ) -> float | None:
+    async def _send_commands(self, commands: Iterable[BoardCommand] | CommandBlock, *,
+                             sync: bool = True) -> float | None:
         self._drain()
         core = self.core
         if core.commands_late():
             self.link.stats.late_commands += 1  # the next SYNC came before our commands
-        commands = list(commands)
+        tick: TickCommands = commands if isinstance(commands, CommandBlock) else list(commands)
         boards = core.boards
-        for cmd in commands:
-            view = boards.get(cmd.node)
+        for node in tick.nodes if isinstance(tick, CommandBlock) else (c.node for c in tick):
+            view = boards.get(node)
             if view is None or not view.identified:
-                self._usable(cmd.node)
+                self._usable(node)
         seqs = None if self.host_sync and sync else core.wire_seqs()
-        if seqs is not None and commands and await self.link.send_commands(commands, seqs):
+        if seqs is not None and len(tick) and await self.link.send_commands(tick, seqs):
             return core.sent(self.link.now())
-        records = core.encode_commands(commands)
+        records = core.encode_commands(tick.commands() if isinstance(tick, CommandBlock)
+                                       else tick)
         if self.host_sync and sync:
             records.append(core.host_sync(self.link.now()))
         if not records:
@@ -520,6 +524,7 @@ __all__ = [
     "BoardCommand",
     "BoardFeedback",
     "BoardView",
+    "CommandBlock",
     "CycleResult",
     "LinkLost",
     "ModuleSession",

@@ -70,7 +70,7 @@ from fo_firmware_host.errors import BoardMissing
 from fo_firmware_host.link import Histogram
 from fo_firmware_host.module.arrays import FeedbackArrays
 from fo_firmware_host.module.health import board_health
-from fo_firmware_host.session import BoardCommand, CycleResult, ModuleSession
+from fo_firmware_host.session import BoardCommand, CommandBlock, CycleResult, ModuleSession
 from protocol.errors import FOError
 from protocol.schema import AxisMode, BoardState, FaultBit
 
@@ -188,7 +188,9 @@ class ControlLoop:
         self.axes_per_board = k
         self.arrays = FeedbackArrays(nodes, k, n, session.sync_period or 0.001)
         self._slices = self.arrays.slices
-        self._board_slices = tuple(zip(nodes, self._slices, strict=True))
+        self._node_tuple = tuple(nodes)
+        self._axis_order = None if self.arrays.contiguous else np.concatenate(
+            [np.arange(n)[sl] for sl in self._slices])
         #: module axes that some board drives (the others stay at 0 A, status OFF).
         self.driven = self.arrays.driven
         self._all_driven = bool(self.driven.all())
@@ -202,13 +204,11 @@ class ControlLoop:
         self.nonfinite_axes: NDArray[np.intp] = np.zeros(0, dtype=np.intp)
         """Axes whose computed current was NaN or infinite (the loop went safe for them)."""
         self.faulted_boards: set[int] = set()
-        self._pending: list[BoardCommand] = self.safe_commands()
+        self._pending: CommandBlock | list[BoardCommand] = self.safe_commands()
         self._unsent = False
         """``_pending`` replaced since the last send (an e-stop): the next tick sends it first."""
         self._zeros = np.zeros(n)
         self._lim = self._neg_lim = self._zeros  # the joint limit and its negation, cached
-        self._off_modes = (AxisMode.OFF,) * k
-        self._on_modes = (AxisMode.CURRENT,) * k
         self._cycle = 0
         self._period = session.sync_period or 0.001
         # docs/control.md, "Jitter" and "Pacing": time from the SYNC counter, the law's rate
@@ -238,19 +238,18 @@ class ControlLoop:
         return [n for n in self.nodes if n in boards and boards[n].identified
                 and boards[n].state is BoardState.OPERATIONAL]
 
-    def _commands(self, current_a: FloatArray, off: BoolArray | None) -> list[BoardCommand]:
-        amps = current_a.tolist()
-        boards, on, operational = self.session.boards, self._on_modes, BoardState.OPERATIONAL
-        out = []
-        for node, sl in self._board_slices:
-            view = boards.get(node)
-            if view is None or view.state is not operational or not view.identified:
-                continue
-            modes = on
-            if off is not None and off[sl].any():
-                modes = tuple(AxisMode.OFF if o else AxisMode.CURRENT for o in off[sl])
-            out.append(BoardCommand(node, tuple(amps[sl]), modes))
-        return out
+    def _commands(self, current_a: FloatArray, off: BoolArray | None
+                  ) -> CommandBlock | list[BoardCommand]:
+        """The law's currents (A) and OFF axes as this tick's commands: the arrays whole
+        (a :class:`CommandBlock`) when every board takes commands, else per board."""
+        if self._axis_order is not None:  # boards not 1..n in order: their axes gathered
+            current_a = current_a[self._axis_order]
+            off = None if off is None else off[self._axis_order]
+        block = CommandBlock(self._node_tuple, current_a, off)
+        sendable = self._sendable()
+        if len(sendable) == len(self.nodes):
+            return block
+        return [c for c in block.commands() if c.node in sendable]
 
     # ------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -348,8 +347,14 @@ class ControlLoop:
     async def _send(self, *, sync: bool = True) -> float | None:
         """The commands computed last (or the safe ones) to the boards that take them now;
         the latency from the last feedback (None: none)."""
-        boards = self.session.boards
-        pending = [c for c in self._pending if boards[c.node].state is BoardState.OPERATIONAL]
+        boards, operational = self.session.boards, BoardState.OPERATIONAL
+        pending = self._pending
+        if isinstance(pending, CommandBlock):
+            if all(boards[node].state is operational for node in pending.nodes):
+                self._unsent = False
+                return await self.session.send_commands(pending, sync=sync)
+            pending = pending.commands()
+        pending = [c for c in pending if boards[c.node].state is operational]
         self._unsent = False
         return await self.session.send_commands(pending, sync=sync)
 

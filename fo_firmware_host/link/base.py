@@ -34,7 +34,7 @@ from protocol.framing import FrameRun
 from protocol.ids import Record
 
 if TYPE_CHECKING:
-    from fo_firmware_host.module.values import BoardCommand
+    from fo_firmware_host.module.values import TickCommands
 
 #: a received record and the time it arrived, on the link's clock.
 Received = tuple[float, Record]
@@ -306,8 +306,7 @@ class Link(abc.ABC):
     async def _send(self, records: Sequence[Record]) -> None:
         """The adapter's send (see :meth:`send`)."""
 
-    async def send_commands(self, commands: Sequence[BoardCommand], seqs: dict[int, int]
-                            ) -> bool:
+    async def send_commands(self, commands: TickCommands, seqs: dict[int, int]) -> bool:
         """Put one tick of Commands on the link straight from their values (Command
         sequence numbers from ``seqs``, advanced in place), the bytes :meth:`send` would
         put for the records ``ModuleCore.encode_commands`` makes; False where this link

@@ -27,18 +27,17 @@ also the emulator's.
 from __future__ import annotations
 
 import ctypes
-from collections.abc import Sequence
 from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host import native
-from fo_firmware_host.module.values import BoardCommand
+from fo_firmware_host.module.values import CommandBlock, TickCommands
 from protocol import codec, framing
 from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, MIN_FRAME, FrameRun
 from protocol.ids import Record
-from protocol.schema import Command, Feedback
+from protocol.schema import AxisMode, Command, Feedback
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
 _N = len(COUNTERS)
@@ -295,6 +294,8 @@ _ERRORS: Final = COUNTERS[2:]
 _MAX_BOARDS: Final = 127
 #: a Command's raw setpoint units per A (what the record path multiplies by, then rounds)
 _RAW_PER_AMP: Final = 1.0 / dict(codec.LAYOUTS[Command].axes_fields)["setpoints"].scale
+_CURRENT: Final = int(AxisMode.CURRENT)
+_OFF: Final = int(AxisMode.OFF)
 #: a Feedback's A per raw current unit (what the record path multiplies by)
 _CURRENT_SCALE: Final = float(dict(codec.LAYOUTS[Feedback].axes_fields)["currents"].scale)
 
@@ -408,26 +409,45 @@ class CommandFramer:
         out = bytearray(_MAX_BOARDS * 2 * MAX_ENCODED)
         self._out = (ctypes.c_char * len(out)).from_buffer(out)
         self._view = memoryview(out)
+        self._sp = np.frombuffer(memoryview(self._setpoints), dtype=np.float64)
+        self._md = np.frombuffer(memoryview(self._modes), dtype=np.int64)
 
-    def frame(self, commands: Sequence[BoardCommand], seqs: dict[int, int],
+    def frame(self, commands: TickCommands, seqs: dict[int, int],
               frame_seq: int) -> bytes | None:
         """The wire bytes of ``commands`` (Command sequence numbers from ``seqs`` by node,
         advanced in place; frames numbered from ``frame_seq``), or None (nothing changed)
         where the record path must run: axis counts that differ or do not fit a record, a
-        node, mode or setpoint out of range (that path raises its error)."""
+        node, mode or setpoint out of range (that path raises its error). A
+        :class:`CommandBlock` is copied from its arrays, without tuples."""
         boards = len(commands)
         if not 0 < boards <= _MAX_BOARDS:
             return None
-        k = len(commands[0].setpoints)
-        nodes: list[Any] = [c.node for c in commands]
-        if len(set(nodes)) != boards or not all(
-                len(c.setpoints) == k and len(c.modes) == k for c in commands):
-            return None
-        flat: list[Any] = [x for c in commands for x in c.setpoints]
-        modes: list[Any] = [m for c in commands for m in c.modes]
+        if isinstance(commands, CommandBlock):
+            nodes: Any = commands.nodes
+            n = commands.setpoints.size
+            k = n // boards
+            if k * boards != n or len(set(nodes)) != boards or n > len(self._sp):
+                return None
+            self._sp[:n] = commands.setpoints
+            off = commands.off
+            if off is None:
+                self._md[:n] = _CURRENT
+            else:
+                np.copyto(self._md[:n], np.where(off, _OFF, _CURRENT))
+        else:
+            k = len(commands[0].setpoints)
+            nodes = [c.node for c in commands]
+            if len(set(nodes)) != boards or not all(
+                    len(c.setpoints) == k and len(c.modes) == k for c in commands):
+                return None
+            flat: list[Any] = [x for c in commands for x in c.setpoints]
+            modes: list[Any] = [m for c in commands for m in c.modes]
+            try:
+                self._setpoints[:boards * k] = flat
+                self._modes[:boards * k] = modes
+            except TypeError:
+                return None
         try:
-            self._setpoints[:boards * k] = flat
-            self._modes[:boards * k] = modes
             self._nodes[:boards] = nodes
         except TypeError:
             return None

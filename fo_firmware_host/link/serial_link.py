@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from fo_firmware_host.errors import LinkLost, LinkTimeout
 from fo_firmware_host.link.base import Item, Link
 from fo_firmware_host.link.cframing import command_framer, make_deframer
-from fo_firmware_host.module.values import BoardCommand
+from fo_firmware_host.module.values import TickCommands
 from protocol import framing
 from protocol.ids import Record
 from protocol.link_url import SerialLink
@@ -141,8 +141,7 @@ class SerialAdapter(Link):
         data, self._seq = framing.encode_frames(records, self._seq)
         self._put(data, len(records))
 
-    async def send_commands(self, commands: Sequence[BoardCommand], seqs: dict[int, int]
-                            ) -> bool:
+    async def send_commands(self, commands: TickCommands, seqs: dict[int, int]) -> bool:
         """One tick of Commands framed in one C call (``cframing.CommandFramer``), the bytes
         :meth:`send` writes for their records; False without the compiled framer, with a
         tap set (it observes records), with the port closed, or for values the record path

@@ -46,6 +46,39 @@ class BoardCommand(NamedTuple):
     modes: tuple[AxisMode, ...]
 
 
+@dataclass(frozen=True, slots=True)
+class CommandBlock:
+    """One tick's Commands as the law's arrays (the loop's steady state): boards ``nodes``
+    in order, each of the same number of axes, their setpoints (A) back to back
+    (float64, ``len(nodes)`` times the axes), ``off`` the axes OFF (None: every axis
+    CURRENT). A link frames it straight from the arrays; :meth:`commands` is the same
+    tick as :class:`BoardCommand` tuples (the record path). ``len`` is the boards."""
+
+    nodes: tuple[int, ...]
+    setpoints: NDArray[np.float64]
+    off: NDArray[np.bool_] | None = None
+
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+    def commands(self) -> list[BoardCommand]:
+        """The tick as one :class:`BoardCommand` per board."""
+        k = len(self.setpoints) // max(len(self.nodes), 1)
+        amps, off, on = self.setpoints.tolist(), self.off, (AxisMode.CURRENT,) * k
+        out = []
+        for b, node in enumerate(self.nodes):
+            sl = slice(b * k, (b + 1) * k)
+            modes = on
+            if off is not None and off[sl].any():
+                modes = tuple(AxisMode.OFF if o else AxisMode.CURRENT for o in off[sl])
+            out.append(BoardCommand(node, tuple(amps[sl]), modes))
+        return out
+
+
+#: what a tick sends: one command per board, or the law's arrays
+TickCommands = Sequence[BoardCommand] | CommandBlock
+
+
 def make_command(node: int, setpoints: Sequence[float],
                  modes: Sequence[AxisMode] | AxisMode = AxisMode.CURRENT) -> BoardCommand:
     """A command for board ``node`` (pure: nothing is sent)."""

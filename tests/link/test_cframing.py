@@ -25,7 +25,7 @@ from fo_firmware_host import native
 from fo_firmware_host.link import LinkStats, cframing
 from fo_firmware_host.link.serial_link import SerialAdapter
 from fo_firmware_host.module.core import ModuleCore
-from fo_firmware_host.module.values import BoardCommand
+from fo_firmware_host.module.values import BoardCommand, CommandBlock
 from protocol import framing
 from protocol.errors import LocalProtocolError
 from protocol.framing import Deframer, FrameRun, encode_frames
@@ -266,12 +266,59 @@ def test_framed_commands_are_the_record_paths_bytes(seed: int) -> None:
         seq = next_seq
 
 
+def block_of(commands: list[BoardCommand], rng: random.Random) -> CommandBlock:
+    """``commands``' nodes and setpoints as the loop's arrays, some axes OFF (or none)."""
+    setpoints = np.array([x for c in commands for x in c.setpoints])
+    off = None if rng.random() < 0.5 else np.array([rng.random() < 0.2 for _ in setpoints])
+    return CommandBlock(tuple(c.node for c in commands), setpoints, off)
+
+
+@needs_lib
+@pytest.mark.parametrize("seed", range(10))
+def test_a_command_block_is_framed_as_its_tuples(seed: int) -> None:
+    """The loop's arrays framed without tuples: the bytes (and sequence numbers) of its
+    ``commands()`` framed, which are the record path's; None where those are None."""
+    rng = random.Random(seed)
+    framer = cframing.command_framer()
+    assert framer is not None
+    block_core, tuple_core, py_core = (ModuleCore(LinkStats()) for _ in range(3))
+    seq, framed = rng.randrange(256), 0
+    for _ in range(200):
+        commands = tick(rng)
+        if rng.random() < 0.1:
+            commands = bad(commands, rng)
+        block = block_of(commands, rng)
+        seqs, tuple_seqs = block_core.wire_seqs(), tuple_core.wire_seqs()
+        assert seqs is not None and tuple_seqs is not None
+        wire = framer.frame(block, seqs, seq)
+        assert wire == framer.frame(block.commands(), tuple_seqs, seq)
+        assert seqs == tuple_seqs
+        if wire is None:
+            continue
+        expected, seq = encode_frames(py_core.encode_commands(block.commands()), seq)
+        assert wire == expected and seqs == py_core.wire_seqs()
+        framed += 1
+    assert framed > 50  # the rest: k = 20 (over a record), the bad values
+
+
+def test_a_command_block_is_its_commands() -> None:
+    block = CommandBlock((2, 5), np.array([0.5, -1.0, 0.0, 2.0]), np.array([0, 1, 0, 0], bool))
+    on, off = AxisMode.CURRENT, AxisMode.OFF
+    assert len(block) == 2
+    assert block.commands() == [BoardCommand(2, (0.5, -1.0), (on, off)),
+                                BoardCommand(5, (0.0, 2.0), (on, on))]
+    assert CommandBlock((1,), np.zeros(3)).commands() == [BoardCommand(1, (0.0,) * 3, (on,) * 3)]
+
+
 @needs_lib
 def test_ticks_the_framer_leaves_to_the_record_path() -> None:
     framer = cframing.command_framer()
     assert framer is not None
     one = BoardCommand(1, (0.1, 0.2), (AxisMode.CURRENT,) * 2)
-    for commands in ([], [one, one], [one, BoardCommand(2, (0.1,), (AxisMode.CURRENT,))],
+    uneven = CommandBlock((1, 2), np.zeros(3))  # 3 setpoints for 2 boards
+    twice = CommandBlock((1, 1), np.zeros(2))
+    for commands in ([], [one, one], uneven, twice, CommandBlock((), np.zeros(0)),
+                     [one, BoardCommand(2, (0.1,), (AxisMode.CURRENT,))],
                      [BoardCommand(1, (0.1, 0.2), (AxisMode.CURRENT,))],
                      [BoardCommand(0, (0.1,), (AxisMode.CURRENT,))],
                      [BoardCommand(1, (0.1,) * 21, (AxisMode.CURRENT,) * 21)],

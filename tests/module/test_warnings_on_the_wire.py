@@ -18,7 +18,7 @@ from fo_firmware_host.control.controller import AxisController
 from fo_firmware_host.control.loop import ControlLoop
 from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.link.emu import EmuAdapter
-from fo_firmware_host.session import ModuleSession
+from fo_firmware_host.session import CommandBlock, ModuleSession
 from protocol import codec
 from protocol.ids import Record
 from protocol.schema import AxisMode, BoardState, Command, FaultBit
@@ -38,7 +38,7 @@ def before_cycle(session: ModuleSession, after: int, action: Callable[[], Awaita
     real_cycle, real_send = session.cycle, session.send_commands
     count = 0
 
-    async def due(commands: list[Any]) -> None:
+    async def due(commands: Any) -> None:
         nonlocal count
         count += bool(commands)
         if count == after:
@@ -50,7 +50,8 @@ def before_cycle(session: ModuleSession, after: int, action: Callable[[], Awaita
         return await real_cycle(commands)
 
     async def send(commands: Any = (), *, sync: bool = True) -> Any:
-        commands = list(commands)
+        if not isinstance(commands, CommandBlock):  # the loop's arrays pass whole
+            commands = list(commands)
         await due(commands)
         return await real_send(commands, sync=sync)
 
