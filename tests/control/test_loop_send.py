@@ -4,12 +4,14 @@ is on the wire before the next tick waits for its SYNC."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from fo_firmware_host.control.controller import AxisController
 from fo_firmware_host.control.loop import ControlLoop
 from fo_firmware_host.emulated import base_calibration
-from fo_firmware_host.session import ModuleSession
+from fo_firmware_host.session import CommandBlock, ModuleSession
 from protocol.schema import AxisMode
 from tests.control.test_closed_loop import emulated
 
@@ -39,6 +41,31 @@ async def test_each_tick_sends_its_commands_after_its_feedback_before_returning(
             assert events == ["feedback", "send"]
             assert tick.latency_s is not None
             assert tick.latency_s == session.stats.feedback_to_command.samples()[-1]
+    finally:
+        await session.close()
+
+
+async def test_a_steady_tick_sends_the_laws_arrays_whole() -> None:
+    """Every board takes commands: the tick's currents and OFF mask go to the session as
+    one CommandBlock (no tuple per board), the currents the tick reports."""
+    session = await ModuleSession.open("emu://?seed=1", boards=range(1, 7))
+    try:
+        loop = ControlLoop(session, AxisController(base_calibration(emulated(session).params)))
+        await loop.start()
+        sent: list[Any] = []
+        orig = session.send_commands
+
+        async def send(commands: Any = (), *, sync: bool = True) -> Any:
+            sent.append(commands)
+            return await orig(commands, sync=sync)
+
+        session.send_commands = send  # type: ignore[method-assign]
+        for _ in range(5):
+            tick = await loop.tick(np.full(24, 0.05))
+            block = sent.pop()
+            assert isinstance(block, CommandBlock) and block.nodes == (1, 2, 3, 4, 5, 6)
+            np.testing.assert_array_equal(block.setpoints, tick.current_a)
+            assert block.off is None and np.count_nonzero(tick.current_a) == 24
     finally:
         await session.close()
 

@@ -195,6 +195,7 @@ async def test_without_jit_the_python_path_runs(monkeypatch: pytest.MonkeyPatch)
         assert type(link._deframer) is Deframer
         one = [BoardCommand(1, (0.1,), (AxisMode.CURRENT,))]
         assert not await link.send_commands(one, {})  # the session encodes the records
+        assert not await link.send_commands(CommandBlock((1,), np.array([0.1])), {})
     finally:
         monkeypatch.delenv("FO_NO_JIT")
         native.load_source.cache_clear()
