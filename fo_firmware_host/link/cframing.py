@@ -33,11 +33,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host import native
-from fo_firmware_host.module.values import CommandBlock, TickCommands
+from fo_firmware_host.module.values import (
+    FEEDBACK_CURRENT_SCALE,
+    CommandBlock,
+    TickCommands,
+    feedback_frame_dtype,
+)
 from protocol import codec, framing
 from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, MIN_FRAME, FrameRun
 from protocol.ids import Record
-from protocol.schema import AxisMode, Command, Feedback
+from protocol.schema import AxisMode, Command
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
 _N = len(COUNTERS)
@@ -296,8 +301,6 @@ _MAX_BOARDS: Final = 127
 _RAW_PER_AMP: Final = 1.0 / dict(codec.LAYOUTS[Command].axes_fields)["setpoints"].scale
 _CURRENT: Final = int(AxisMode.CURRENT)
 _OFF: Final = int(AxisMode.OFF)
-#: a Feedback's A per raw current unit (what the record path multiplies by)
-_CURRENT_SCALE: Final = float(dict(codec.LAYOUTS[Feedback].axes_fields)["currents"].scale)
 
 
 def load() -> ctypes.CDLL | None:
@@ -474,7 +477,7 @@ class FeedbackFold:
     def __init__(self, lib: ctypes.CDLL, boards: int, k: int, valid_of: NDArray[np.bool_],
                  counts_of: NDArray[np.int64], driven: NDArray[np.bool_]) -> None:
         self._fold = lib.fo_fold_feedback
-        frame: Any = framing.frame_dtype(codec.payload_dtype(Feedback, k))
+        frame: Any = feedback_frame_dtype(k)
         payload, data = frame.fields["data"][:2]
         offsets = [data + payload.fields[name][1]
                    for name in ("words", "motor_counts", "currents")]
@@ -485,7 +488,7 @@ class FeedbackFold:
             counts_of.astype(np.int64).tobytes())
         n = boards * k
         self._driven = (ctypes.c_uint8 * n).from_buffer_copy(driven.astype(np.uint8).tobytes())
-        self._scale = (ctypes.c_double * 1)(_CURRENT_SCALE)
+        self._scale = (ctypes.c_double * 1)(FEEDBACK_CURRENT_SCALE)
         self._words, self._raw, self._motor, self._counts = (
             (ctypes.c_int64 * n)() for _ in range(4))
         self._rate, self._currents = ((ctypes.c_double * n)() for _ in range(2))

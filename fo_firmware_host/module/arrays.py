@@ -124,7 +124,7 @@ class FeedbackArrays:
         self._counts = self._folded = None
         fold = self._fold
         if type(fb) is FeedbackBlock and fb.nodes == self._node_order:
-            if fold is not None and fb.frames is not None and self.motor_all_fresh:
+            if fold is not None and self.motor_all_fresh:
                 self._take_folded(fold, fb)
                 return
             words[:] = fb.words.reshape(-1)
@@ -168,7 +168,6 @@ class FeedbackArrays:
         if self._raw is not fold.raw:  # the numpy path ran since: start from its counts
             fold.raw[:] = self._raw
             fold.motor[:] = self.motor
-        assert block.frames is not None
         fold(block.frames)
         self._raw = fold.raw
         self.motor = fold.motor.copy()  # the arrays handed on stay as they were

@@ -42,13 +42,10 @@ takes values and returns values; docs/link.md, "Session"):
 from __future__ import annotations
 
 import collections
-import functools
 import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
-
-import numpy as np
 
 from fo_firmware_host.link import LinkStats
 from fo_firmware_host.module.values import (
@@ -121,15 +118,8 @@ _NONE: frozenset[int] = frozenset()
 #: a Feedback record: bytes before the per-axis fields (sync, axis count), bytes per axis
 _FEEDBACK_HEAD = codec.LAYOUTS[Feedback].head.size
 _FEEDBACK_AXIS = codec.LAYOUTS[Feedback].axis_bytes
-_CURRENT_SCALE = float(dict(codec.LAYOUTS[Feedback].axes_fields)["currents"].scale)
 #: the node id of a CAN id's low byte
 _NODE_OF_LOW_BYTE = bytes(b & 0x7F for b in range(256))
-
-
-@functools.lru_cache(maxsize=8)
-def _feedback_frame(n_axes: int) -> np.dtype[Any]:
-    """The numpy dtype of one framed Feedback record of ``n_axes`` axes."""
-    return framing.frame_dtype(codec.payload_dtype(Feedback, n_axes))
 
 
 @dataclass(slots=True)
@@ -319,9 +309,7 @@ class ModuleCore:
             assert view is not None
             view.last_heard = t
             view.axes_wrong = False
-        data = np.frombuffer(frames, _feedback_frame(n_axes))["data"]
-        slot.block = FeedbackBlock(nodes, sync, t, data["words"], data["motor_counts"],
-                                   data["currents"], _CURRENT_SCALE, frames)
+        slot.block = FeedbackBlock(nodes, sync, t, frames, n_axes)
         return True
 
     def _heard(self, t: float, node: int) -> BoardView:

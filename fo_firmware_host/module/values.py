@@ -10,14 +10,14 @@ import functools
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol import as5040
+from protocol import as5040, codec, framing
 from protocol.errors import LocalProtocolError
-from protocol.schema import PARAMETERS_BY_NAME, AxisMode, BoardState, FaultBit
+from protocol.schema import PARAMETERS_BY_NAME, AxisMode, BoardState, FaultBit, Feedback
 
 _SLOW_DEFAULT = int(PARAMETERS_BY_NAME["slow_divider"].default)
 _NAMED_BITS = sum(1 << int(b) for b in FaultBit)
@@ -119,26 +119,55 @@ class BoardFeedback(NamedTuple):
         return tuple(as5040.is_valid(w) for w in self.words)
 
 
+#: a Feedback's A per raw current unit (what the record path multiplies by)
+FEEDBACK_CURRENT_SCALE = float(dict(codec.LAYOUTS[Feedback].axes_fields)["currents"].scale)
+
+
+@functools.lru_cache(maxsize=8)
+def feedback_frame_dtype(n_axes: int) -> np.dtype[Any]:
+    """The numpy dtype of one framed Feedback record of ``n_axes`` axes."""
+    return framing.frame_dtype(codec.payload_dtype(Feedback, n_axes))
+
+
 class FeedbackBlock(Mapping[int, BoardFeedback]):
-    """The Feedback of several boards for one SYNC, all arrived at ``t``, as arrays (one
-    row per board, in arrival order ``nodes``; raw wire values, ``current_scale`` A per
-    count): what the module core keeps for a run of Feedback frames instead of one
-    :class:`BoardFeedback` each. As a mapping it is the ``{node: BoardFeedback}`` those
-    records would have made, each built when first asked for."""
+    """The Feedback of several boards for one SYNC, all arrived at ``t``: a run's decoded
+    ``frames`` (one per board, in arrival order ``nodes``, ``n_axes`` each), what the
+    module core keeps instead of one :class:`BoardFeedback` each. ``words``,
+    ``motor_counts``, ``currents_raw`` (raw wire values, ``current_scale`` A per count)
+    are array views of them (one row per board), made when first asked for (the steady
+    cycle folds the frames in C instead). As a mapping it is the ``{node: BoardFeedback}``
+    those records would have made, each built when first asked for."""
 
-    __slots__ = ("_made", "_rows", "current_scale", "currents_raw", "frames", "motor_counts",
-                 "nodes", "sync", "t", "words")
+    __slots__ = ("_data", "_made", "_rows", "frames", "n_axes", "nodes", "sync", "t")
 
-    def __init__(self, nodes: tuple[int, ...], sync: int, t: float, words: NDArray[np.uint16],
-                 motor_counts: NDArray[np.int16], currents_raw: NDArray[np.int16],
-                 current_scale: float, frames: bytes | None = None) -> None:
-        """``frames``: the decoded Feedback frames the arrays are views of (a run's), which
-        ``FeedbackArrays`` folds in one C call."""
-        self.nodes, self.sync, self.t, self.frames = nodes, sync, t, frames
-        self.words, self.motor_counts, self.currents_raw = words, motor_counts, currents_raw
-        self.current_scale = current_scale
+    current_scale = FEEDBACK_CURRENT_SCALE
+
+    def __init__(self, nodes: tuple[int, ...], sync: int, t: float, frames: bytes,
+                 n_axes: int) -> None:
+        self.nodes, self.sync, self.t, self.frames, self.n_axes = nodes, sync, t, frames, n_axes
         self._rows = {node: i for i, node in enumerate(nodes)}
         self._made: dict[int, BoardFeedback] = {}
+        self._data: Any = None
+
+    def _field(self, name: str) -> Any:
+        if self._data is None:
+            self._data = np.frombuffer(self.frames, feedback_frame_dtype(self.n_axes))["data"]
+        return self._data[name]
+
+    @property
+    def words(self) -> NDArray[np.uint16]:
+        """Encoder words, one row per board."""
+        return cast(NDArray[np.uint16], self._field("words"))
+
+    @property
+    def motor_counts(self) -> NDArray[np.int16]:
+        """Motor counters (16-bit), one row per board."""
+        return cast(NDArray[np.int16], self._field("motor_counts"))
+
+    @property
+    def currents_raw(self) -> NDArray[np.int16]:
+        """Measured currents in raw units, one row per board."""
+        return cast(NDArray[np.int16], self._field("currents"))
 
     def currents(self) -> NDArray[np.float64]:
         """Measured currents (A), one row per board: the same floats as the records'."""
