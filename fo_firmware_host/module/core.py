@@ -13,8 +13,8 @@ takes values and returns values; docs/link.md, "Session"):
 * **receive** decodes a record and dispatches it by message type. A run of Feedback
   frames (``protocol.framing.FrameRun``: one read's Feedback of every board) that is
   well-formed, for one open SYNC slot, from distinct online boards (the steady
-  state) is kept whole as a :class:`FeedbackBlock` (one ``numpy.frombuffer``, no
-  object per record); any other run is taken record by record (the same counters,
+  state) is kept whole as a :class:`FeedbackBlock` (its frames, no object per record);
+  any other run is taken record by record (the same counters,
   events and errors). Heartbeats and
   BootUps move each :class:`BoardView` along ``protocol.lifecycle`` (the board's
   report wins; a jump the table does not allow is an event). A BootUp or a falling
