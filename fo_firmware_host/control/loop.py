@@ -21,12 +21,12 @@ latch (the intended failure mode).
 Axis order is the module's: board ``n`` (node id, 1-based) drives axes
 ``(n - 1) * k .. (n - 1) * k + k - 1`` with ``k`` axes per board. Units:
 setpoints in joint rad (velocity rad/s, acceleration rad/s^2), commands in A.
-Classic CAN carries the motor counts only every ``slow_divider``-th SYNC;
-in between the loop extrapolates the motor angle from the joint angle
-(the loop bears, so the motor moves with the joint), keeping the D term on
-one signal. Decoding, validity, 16-bit unwrapping and staleness are the
-module core's stages (``fo_firmware_host.module.arrays``), the board verdict
-its ``health`` (docs/link.md).
+Motor counts come every SYNC (on classic CAN too: only the measured currents
+come every ``slow_divider``-th); when a board's motor frame is late the loop
+extrapolates its motor angle at the last rate. Decoding, validity, 16-bit
+unwrapping and staleness are the module core's stages
+(``fo_firmware_host.module.arrays``), the board verdict its ``health``
+(docs/link.md).
 
 Missing feedback. A board whose feedback did not arrive for a SYNC has its
 last sample reused (``AxisStatus.STALE``) for at most ``max_stale_cycles``

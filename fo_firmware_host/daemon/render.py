@@ -4,13 +4,14 @@ How it works: a ``render`` request resolves its target like ``goto-shape`` (tabl
 surface or angles), starts the goto and builds, in a worker thread (forward kinematics
 and the statics take a few ms), a
 :class:`~fo_firmware_host.compliance.render.CompliantRenderer` around the target's
-angles. Each cycle :meth:`RenderMode.setpoint` passes the player's setpoint through until
-the goto has arrived, then tares the estimator once the joints rest
-(:class:`~fo_firmware_host.compliance.tare.RestTare`: the tensions stop drifting and stop
-ramping, about a second after arrival, longer after a deep press) and from then on replaces the setpoint by the renderer's targets
-(clamped to the joint limits; the loop clamps again and keeps the tension envelope). Any
-other motion (its serial changes), disable, e-stop or fault ends the mode. The renderer's
-state (contact node, estimated force, indentation, fault) is in ``status.render``.
+angles. Each cycle :meth:`RenderMode.setpoint` passes the player's setpoint through
+until the goto has arrived, then tares the estimator once the joints rest
+(:class:`~fo_firmware_host.compliance.tare.RestTare`: the tensions stop drifting and
+stop ramping, about a second after arrival, longer after a deep press) and from then on
+replaces the setpoint by the renderer's targets (clamped to the joint limits; the loop
+clamps again and keeps the tension envelope). Any other motion (its serial changes),
+disable, e-stop or fault ends the mode. The renderer's state (contact node, estimated
+force, indentation, fault) is in ``status.render``.
 """
 
 from __future__ import annotations
