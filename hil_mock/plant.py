@@ -190,9 +190,9 @@ class Plant:
         self._fext = np.zeros(n)
         self._free = np.ones(n)  # 0.0 where the motor is stuck
         compiled = plant_native.load() if native else None
-        self._kernel: plant_native.Kernel | None = compiled[0] if compiled else None
-        self._sampler: plant_native.Sampler | None = compiled[1] if compiled else None
-        self._readout: plant_native.Readout | None = compiled[3] if compiled else None
+        self._kernel: plant_native.Kernel | None = compiled.step if compiled else None
+        self._sampler: plant_native.Sampler | None = compiled.sample if compiled else None
+        self._readout: plant_native.Readout | None = compiled.readout if compiled else None
         self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
         self._u0 = np.zeros(n)  # incremental motor encoder zero
         self._status_word = np.zeros(n, dtype=np.uint16)  # AS5040 status bits + parity

@@ -65,6 +65,15 @@ TOUCH_NODE = 1
 TOUCH_PRESS_N = 0.4
 
 
+
+def _untouched_figures(idle: list[tuple[float, bool]]) -> dict[str, float]:
+    """Press (N rms) and dent share over the cycles nothing touched (press, dent) pairs."""
+    rest = np.array(idle, dtype=float).reshape(-1, 2)
+    if not len(rest):
+        return {"untouched_press_rms_N": math.nan, "untouched_dent_share": math.nan}
+    return {"untouched_press_rms_N": float(np.sqrt(np.mean(rest[:, 0] ** 2))),
+            "untouched_dent_share": float(rest[:, 1].mean())}
+
 def truth_calibration(params: Any) -> AxisCalibration:
     """Drive constants and the sliding friction from the plant's truth (a perfect
     ``fo calibrate``: the same values ``emulated.calibration_from_truth`` writes)."""
@@ -125,7 +134,7 @@ class Rig:
 
     async def tare(self, r: CompliantRenderer) -> bool:
         """Hold the rigid shape until the joints rest (``RestTare``, as the daemon does),
-        then tare ``r`` with that bias; whether they rested (else 3 s passed)."""
+        then tare ``r`` with that bias; whether they rested (else ``max_wait_s`` passed)."""
         tare = RestTare()
         while True:
             tick = await self.step(self.rigid)
@@ -232,12 +241,8 @@ async def render_run(rig: Rig, node: int, stiffness: float | None, press: float,
     data = np.array(rows) if rows else np.zeros((1, 4))
     last = data[-int(SETTLED_S / DT):]
     force, indent = float(last[:, 0].mean()), float(last[:, 1].mean())
-    rest = np.array(idle, dtype=float).reshape(-1, 2)
     return {"node": node, "wanted_N_per_m": stiffness, "force_N": force,
-            "travel_force_max_N": travel_force,
-            "untouched_press_rms_N": float(np.sqrt(np.mean(rest[:, 0] ** 2)))
-            if len(rest) else math.nan,
-            "untouched_dent_share": float(rest[:, 1].mean()) if len(rest) else math.nan,
+            "travel_force_max_N": travel_force, **_untouched_figures(idle),
             "indent_mm": indent * 1e3, "rendered_N_per_m": force / indent if indent > 0 else
             math.inf, "oscillation_mm": float(np.ptp(last[:, 1])) * 0.5e3,
             "force_std_N": float(np.std(last[:, 0])),
@@ -398,12 +403,8 @@ def render_run_realtime(rig: RealtimeRig, statics: NodeStatics, rigid: np.ndarra
         else:
             idle.append((((render.get("contact") or {}).get("press_N")) or 0.0,
                          render.get("node") is not None and (render.get("indent_mm") or 0) > 0))
-    untouched = np.array(idle, dtype=float).reshape(-1, 2)
     base = {"node": node, "wanted_N_per_m": k, "approach_mm_s": speed_mm_s,
-            "untouched_press_rms_N": float(np.sqrt(np.mean(untouched[:, 0] ** 2)))
-            if len(untouched) else math.nan,
-            "untouched_dent_share": float(untouched[:, 1].mean()) if len(untouched) else
-            math.nan}
+            **_untouched_figures(idle)}
     if first is None:
         rig.finger("off")
         return {**base, "contact": False, "daemon_fault": reason}
