@@ -34,14 +34,15 @@ from numpy.typing import NDArray
 
 from fo_firmware_host import native
 from fo_firmware_host.module.values import (
+    COMMAND_RAW_PER_AMP,
     FEEDBACK_CURRENT_SCALE,
     CommandBlock,
     TickCommands,
     feedback_frame_dtype,
 )
-from protocol import codec, framing
+from protocol import framing
 from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, MIN_FRAME, FrameRun
-from protocol.ids import Record
+from protocol.ids import MAX_NODE, Record
 from protocol.schema import AxisMode, Command
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
@@ -296,9 +297,7 @@ void fo_fold_feedback(const int64_t *io, const uint8_t *frames, const uint8_t *v
 
 _ERRORS: Final = COUNTERS[2:]
 #: boards one tick may command (node ids 1..127)
-_MAX_BOARDS: Final = 127
-#: a Command's raw setpoint units per A (what the record path multiplies by, then rounds)
-_RAW_PER_AMP: Final = 1.0 / dict(codec.LAYOUTS[Command].axes_fields)["setpoints"].scale
+_MAX_BOARDS: Final = MAX_NODE
 _CURRENT: Final = int(AxisMode.CURRENT)
 _OFF: Final = int(AxisMode.OFF)
 
@@ -404,7 +403,7 @@ class CommandFramer:
         self._frame = lib.fo_frame_commands
         self._frame.restype = ctypes.c_int64
         self._io = (ctypes.c_int64 * 3)()
-        self._raw_per_amp = (ctypes.c_double * 1)(_RAW_PER_AMP)
+        self._raw_per_amp = (ctypes.c_double * 1)(COMMAND_RAW_PER_AMP)
         self._nodes = (ctypes.c_int64 * _MAX_BOARDS)()
         self._seqs = (ctypes.c_int64 * _MAX_BOARDS)()
         self._modes = (ctypes.c_int64 * (_MAX_BOARDS * MAX_DATA))()

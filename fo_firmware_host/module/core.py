@@ -49,6 +49,7 @@ from typing import Any
 
 from fo_firmware_host.link import LinkStats
 from fo_firmware_host.module.values import (
+    COMMAND_RAW_PER_AMP,
     BoardCommand,
     BoardFeedback,
     BoardView,
@@ -98,7 +99,7 @@ _ENCODE_COMMAND = codec.encoder(Command)
 _ENCODE_SETPOINTS = codec.encoder(CommandSetpoints)
 #: a Command's id of node 0, its setpoints' raw units per A (the generated encoder's factor)
 _COMMAND_ID = Command.FUNCTION << 7
-_RAW_PER_AMP = (1.0 / dict(codec.LAYOUTS[Command].axes_fields)["setpoints"].scale).__mul__
+_RAW_PER_AMP = COMMAND_RAW_PER_AMP.__mul__
 #: a Command's whole data of k axes as one Struct, by k (those that fit in a record)
 _COMMAND_STRUCTS = {k: codec.LAYOUTS[Command].record_struct(k) for k in range(1, 65)
                     if codec.LAYOUTS[Command].size(k) <= MAX_DATA}

@@ -17,7 +17,14 @@ from numpy.typing import NDArray
 
 from protocol import as5040, codec, framing
 from protocol.errors import LocalProtocolError
-from protocol.schema import PARAMETERS_BY_NAME, AxisMode, BoardState, FaultBit, Feedback
+from protocol.schema import (
+    PARAMETERS_BY_NAME,
+    AxisMode,
+    BoardState,
+    Command,
+    FaultBit,
+    Feedback,
+)
 
 _SLOW_DEFAULT = int(PARAMETERS_BY_NAME["slow_divider"].default)
 _NAMED_BITS = sum(1 << int(b) for b in FaultBit)
@@ -121,6 +128,8 @@ class BoardFeedback(NamedTuple):
 
 #: a Feedback's A per raw current unit (what the record path multiplies by)
 FEEDBACK_CURRENT_SCALE = float(dict(codec.LAYOUTS[Feedback].axes_fields)["currents"].scale)
+#: a Command's raw setpoint units per A (what the record path multiplies by, then rounds)
+COMMAND_RAW_PER_AMP = 1.0 / dict(codec.LAYOUTS[Command].axes_fields)["setpoints"].scale
 
 
 @functools.lru_cache(maxsize=8)
