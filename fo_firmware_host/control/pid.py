@@ -127,7 +127,7 @@ class PID:
         self._all_enabled = True
         self._dt = -1.0  # no interval yet: _a, _b are computed at the first update
         self._a = self._a_rate = self._b = self._zeros
-        self._ki_dt: FloatArray | float = self._zeros
+        self._ki_dt: FloatArray = self._zeros
 
     # -- configuration ---------------------------------------------------------------
 
@@ -170,11 +170,16 @@ class PID:
         (computed when it changes, cached)."""
         if dt != self._dt:
             g = self.gains
+            a = np.exp(-dt / g.tf)
+            factors = (a, (1.0 - a) / dt, 1.0 - np.exp(-dt / g.tt), np.asarray(g.ki * dt))
+            if self._dt > 0.0:  # the same gains: in place (the compiled law holds the arrays;
+                # the SYNC clock refines the period every 32 SYNCs, and a rebind costs ~300 us)
+                for kept, value in zip((self._a, self._a_rate, self._b, self._ki_dt), factors,
+                                       strict=True):
+                    np.copyto(kept, value)
+            else:
+                self._a, self._a_rate, self._b, self._ki_dt = factors
             self._dt = dt
-            self._a = np.exp(-dt / g.tf)
-            self._a_rate = (1.0 - self._a) / dt
-            self._b = 1.0 - np.exp(-dt / g.tt)
-            self._ki_dt = g.ki * dt
 
     def plain_step(self, dt: float) -> bool:
         """Whether a sample of interval ``dt`` takes the plain step: every axis started and

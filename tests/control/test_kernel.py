@@ -5,7 +5,7 @@ built with ``native=False`` gets the very same inputs every tick. Along the run:
 references with per-axis phases (reversals), steps that ride the tension envelope
 (limits), invalid samples (a frozen axis, one faulted and cleared), a seized motor (the
 detector latches), float counts (degraded stand-ins), a disabled axis, a gain change,
-the delay schedule, half rate (scheduled gains), a reset. Every output and the
+the delay schedule, half rate (scheduled gains), a reset, a period refined in small steps. Every output and the
 integrators must be identical; the kernel must have taken most ticks.
 """
 
@@ -107,6 +107,8 @@ def test_kernel_matches_numpy_bit_for_bit(seed: int) -> None:
         if k == 2600:
             for c in both:
                 c.reset()
+        if k >= 2700:  # the SYNC clock refines the period every 32 SYNCs (factors in place)
+            dt = DT * (1.0 + 1e-6 * (k // 32 % 3))
         acc = None if k % 3 == 0 else a
         out = fast.update(c_in, valid, motor, r, v, dt, acc)
         want = ref.update(c_in, valid, motor, r, v, dt, acc)

@@ -174,3 +174,19 @@ def test_integrator_zone_waits_while_the_axis_closes_the_error() -> None:
         y = y + 1.0 * DT
         near.update(target, y, DT)
     assert np.all(near.integral > 0.0)
+
+
+def test_a_new_interval_updates_the_factors_in_place() -> None:
+    # the compiled law (control/kernel.py) holds these arrays: the SYNC clock refines the
+    # period every 32 SYNCs, and a new array each time made it rebind (~300 us a tick)
+    pid = _pid()
+    pid.interval(0.001)
+    held = (pid._a, pid._a_rate, pid._b, pid._ki_dt)
+    pid.interval(0.0010001)
+    assert all(x is y for x, y in zip((pid._a, pid._a_rate, pid._b, pid._ki_dt), held,
+                                      strict=True))
+    fresh = _pid()
+    fresh.interval(0.0010001)
+    for name in ("_a", "_a_rate", "_b", "_ki_dt"):
+        assert getattr(pid, name).tobytes() == getattr(fresh, name).tobytes(), name
+    assert not pid._zeros.any()  # the first interval made its own arrays
