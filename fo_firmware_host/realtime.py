@@ -119,6 +119,10 @@ KERNEL_WORKER_PRIORITY = 1
 OTHER_THREADS_PRIORITY = 1
 #: GIL switch interval of a real-time process, s (Python's default: 0.005).
 SWITCH_INTERVAL_S = 0.0002
+#: :class:`GcGuard`'s youngest generation is collected once it holds this many objects
+#: (CPython's own threshold): a cycle's objects mostly die within a cycle or two, so a
+#: collection every cycle cost ~10 us to scan the few that were still alive.
+GC_YOUNG = 700
 #: Fair-scheduler slice of :meth:`RealtimeRequest.unprivileged`, s.
 FAIR_SLICE_S = 100e-6
 
@@ -494,18 +498,25 @@ class GcGuard:
     """Keeps the cyclic garbage collector out of a periodic loop.
 
     :meth:`arm` freezes what exists (start-up objects are never scanned
-    again) and disables automatic collection; :meth:`idle` collects the
-    youngest generation when the loop has slack, and a full collection
-    every ``full_every`` idle calls. ``young`` > 0: the youngest generation
-    only once it holds that many objects (``gc.get_count()[0]``: containers
-    made and still alive since the last collection): a loop whose objects die
-    within a cycle or two then pays for neither the call nor scanning them.
+    again) and disables automatic collection; :meth:`idle` collects when the
+    loop has slack: the youngest generation once it holds ``young`` objects
+    (``gc.get_count()[0]``: containers made and still alive since the last
+    collection; a loop whose objects die within a cycle or two then pays for
+    neither the call nor scanning them), the middle one every
+    ``middle_every`` idle calls, and everything every ``full_every``. A full
+    collection is kept rare because it also empties the interpreter's free
+    lists (tuples, floats, lists, dicts): a loop that churns tuples then pays
+    ~0.4-1 ms for it (the daemon at 1 kHz: 400-700 us, once a second, when it
+    was the only periodic collection), against ~10 us for the middle one,
+    which takes what outlived a young collection.
     """
 
-    def __init__(self, full_every: int = 1000, young: int = 0) -> None:
+    def __init__(self, full_every: int = 600_000, young: int = GC_YOUNG,
+                 middle_every: int = 1000) -> None:
         self.armed = False
         self.collections = 0
         self._full_every = full_every
+        self._middle_every = middle_every
         self._young = young
         self.idle_calls = 0
         """Times :meth:`idle` was called while armed (each may or may not collect)."""
@@ -524,6 +535,8 @@ class GcGuard:
         self.idle_calls += 1
         if self.idle_calls % self._full_every == 0:
             gc.collect(2)
+        elif self.idle_calls % self._middle_every == 0:
+            gc.collect(1)
         elif gc.get_count()[0] >= self._young:
             gc.collect(0)
         else:

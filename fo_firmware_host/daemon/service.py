@@ -98,10 +98,6 @@ SHAPE_HZ = 25.0
 RECONNECT_S = 0.5
 LINK_TIMEOUTS = 3
 """Consecutive SYNC timeouts (each 5 SYNC periods, >= 20 ms) that mean the link is lost."""
-GC_YOUNG = 700
-"""The cycle's slack collects the youngest generation once it holds this many objects
-(CPython's own threshold): a cycle's objects mostly die within a cycle or two, so a
-collection every cycle cost ~10 us to scan the few that were still alive."""
 _SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGUSR1)
 
 
@@ -129,7 +125,7 @@ class Daemon:
         self.online_correction = online_correction
         self.realtime = realtime if realtime is not None else cfg.realtime.request()
         self.realtime_grant: RealtimeGrant | None = None
-        self.gc = GcGuard(young=GC_YOUNG)
+        self.gc = GcGuard()
         self.calibration_file: Any = None
         self.calibration_source = "given" if calibration is not None else "nominal"
         self._given_cal = calibration

@@ -5,8 +5,9 @@ built with ``native=False`` gets the very same inputs every tick. Along the run:
 references with per-axis phases (reversals), steps that ride the tension envelope
 (limits), invalid samples (a frozen axis, one faulted and cleared), a seized motor (the
 detector latches), float counts (degraded stand-ins), a disabled axis, a gain change,
-the delay schedule, half rate (scheduled gains), a reset, a period refined in small steps. Every output and the
-integrators must be identical; the kernel must have taken most ticks.
+the delay schedule, half rate (scheduled gains), a reset, a period refined in small
+steps. Every output and the integrators must be identical; the kernel must have taken
+most ticks.
 """
 
 from __future__ import annotations

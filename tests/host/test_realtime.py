@@ -67,7 +67,7 @@ def test_full_request_in_a_child_process() -> None:
 
 
 def test_gc_guard_keeps_collection_out_until_idle() -> None:
-    guard = GcGuard(full_every=2)
+    guard = GcGuard(full_every=2, young=0)
     try:
         guard.arm()
         assert not gc.isenabled()
@@ -99,6 +99,40 @@ def test_gc_guard_with_young_collects_once_enough_objects_live() -> None:
         assert guard.collections == 1 and probe() is None  # the garbage cycle went
         del kept
     finally:
+        guard.disarm()
+
+
+def test_gc_guard_collects_the_older_generations_on_their_own_schedule() -> None:
+    """The middle generation every ``middle_every`` idle calls (a garbage cycle that
+    outlived a young collection goes there), everything every ``full_every`` (rarely: a
+    full collection also empties the interpreter's free lists)."""
+    seen: list[int] = []
+
+    def watch(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            seen.append(info["generation"])
+
+    guard = GcGuard(full_every=6, young=10**9, middle_every=3)
+    gc.callbacks.append(watch)
+    try:
+        guard.arm()
+        cycle: list[object] = []
+        cycle.append(cycle)
+        node = _Node(cycle)
+        probe = weakref.ref(node)
+        gc.collect(0)  # alive at a young collection: now in the middle generation
+        del cycle, node  # garbage there
+        seen.clear()
+        guard.idle()
+        guard.idle()
+        assert seen == [] and probe() is not None
+        guard.idle()
+        assert seen == [1] and probe() is None
+        for _ in range(3):
+            guard.idle()
+        assert seen == [1, 2] and guard.collections == 2
+    finally:
+        gc.callbacks.remove(watch)
         guard.disarm()
 
 
