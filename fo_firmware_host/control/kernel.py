@@ -23,8 +23,10 @@ apart in a closed loop (docs/control.md, "Cost of the law").
 Arguments: one table of pointers (:data:`SLOTS`, ``void **``; the sizes, flags and dt
 in two of its buffers) built once, rebuilt only when the controller replaced one of the
 arrays it shares with the kernel (the numpy path, a gain change, a new interval:
-:data:`WATCHED`). Per tick the inputs are copied into the kernel's buffers and the
-outputs copied out (a caller may keep them), two ctypes calls of that one argument.
+:data:`WATCHED`: a late tick's dt, say); a rebind looks up only the addresses of arrays
+it has not bound before (``ndarray.ctypes.data`` takes microseconds). Per tick the inputs
+are copied into the kernel's buffers and the outputs copied out (a caller may keep them),
+two ctypes calls of that one argument, which keep the GIL.
 
 The library is built on first use into the host's cache (``fo_firmware_host.native``);
 FO_NO_JIT=1, no gcc or a failed build: :func:`load` is None and the numpy path runs.
@@ -70,6 +72,8 @@ WRITTEN = frozenset({
 OWN = ("counts", "motor", "r", "v", "acc", "s1", "x2", "s2", "q", "qm", "ff", "tension",
        "current", "status", "k_gap", "u_smooth", "consts", "iconsts")
 SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN
+_BOOL_SLOTS = frozenset({"pid.saturated", "supervisor.saturated", "supervisor.saturated_long",
+                         "gate.faulted", "stuck.stuck"})
 # One object per place that replaces shared arrays (the rest is updated in place): the
 # numpy path's PID (integral and its state), envelope (saturated and its timers) and
 # composition (_core) and seized-motor judgement (_lo and the detector's state), a gain
@@ -260,6 +264,19 @@ class LawKernel:
         self._kept: tuple[object, ...] = ()
         self._table = (ctypes.c_void_p * len(SLOTS))()
         self._unset = np.zeros(n)  # stands in for an array not there yet (never used)
+        self._own_ptrs: list[ctypes.c_void_p | int | None] = [
+            self.buf[name].ctypes.data for name in OWN]
+        self._ptrs: dict[int, tuple[NDArray[Any], int]] = {}
+        """The bound arrays' addresses by identity: ``ndarray.ctypes.data`` takes
+        microseconds, and a rebind after a numpy tick replaced a few arrays looks up
+        only those."""
+        # per shared array: how to reach its owner, its name there, whether the kernel
+        # writes it, the dtype and shape it must have
+        self._slots = [(operator.attrgetter(owner) if owner else None, attr, path,
+                        path in WRITTEN,
+                        np.dtype(np.bool_ if path in _BOOL_SLOTS else np.float64),
+                        (n * 1024,) if path == "_rad_of_count" else (n,))
+                       for path in SHARED for owner, _, attr in [path.rpartition(".")]]
         self.ticks = 0
         """Ticks computed here (the others took the numpy path)."""
         cfg = ctrl.config
@@ -268,19 +285,23 @@ class LawKernel:
 
     def _bind(self) -> None:
         """Point the table at the controller's arrays (after any of them was replaced)."""
-        ctrl, seen = self.ctrl, set()
-        for path in SHARED:
-            owner_path, _, attr = path.rpartition(".")
-            owner = operator.attrgetter(owner_path)(ctrl) if owner_path else ctrl
+        ctrl, seen, arrays = self.ctrl, set(), []
+        for owner_of, attr, path, written, want, shape in self._slots:
+            owner = ctrl if owner_of is None else owner_of(ctrl)
             value = getattr(owner, attr)
             if value is None:  # the detector's references before its first judgement
+                arrays.append(self._unset)
                 continue
             arr = np.asarray(value)
-            if path in WRITTEN and (id(arr) in seen or not arr.flags.writeable
-                                    or not arr.flags.c_contiguous):
+            if written and (id(arr) in seen or not arr.flags.writeable
+                            or not arr.flags.c_contiguous):
                 arr = arr.copy()  # never two written slots on one array (an alias)
                 setattr(owner, attr, arr)
             seen.add(id(arr))
+            arr = np.ascontiguousarray(arr)
+            if arr.dtype != want or arr.shape != shape:
+                raise ValueError(f"control kernel: {path} is {arr.dtype} {arr.shape}")
+            arrays.append(arr)
         bp = ctrl.backlash.params
         self.buf["k_gap"][:] = bp.k_gap_n_per_rad
         self.buf["u_smooth"][:] = bp.u_smooth_n
@@ -288,17 +309,13 @@ class LawKernel:
         fixed = [i for i in range(len(CONSTS)) if i not in (_C_DT, _C_JUDGE_A, _C_JUDGE_DT)]
         self.buf["consts"][fixed] = (ctrl.supervisor.max_saturated_s, sc.motion_rad,
                                      sc.min_error_rad, sc.min_swing_n, sc.confirm_s)
-        arrays = [self._unset if a is None else np.ascontiguousarray(a)
-                  for a in self._shared(ctrl)]
-        for arr, path in zip(arrays, SHARED, strict=True):
-            want = np.bool_ if path in ("pid.saturated", "supervisor.saturated",
-                                        "supervisor.saturated_long", "gate.faulted",
-                                        "stuck.stuck") else np.float64
-            shape = (self.n * 1024,) if path == "_rad_of_count" else (self.n,)
-            if arr.dtype != want or arr.shape != shape:
-                raise ValueError(f"control kernel: {path} is {arr.dtype} {arr.shape}")
-        own = [self.buf[name] for name in OWN]
-        self._table[:] = [a.ctypes.data for a in (*arrays, *own)]
+        known, ptrs = self._ptrs, {}
+        for arr in arrays:
+            hit = known.get(id(arr))
+            ptrs[id(arr)] = hit if hit is not None and hit[0] is arr else (arr, arr.ctypes.data)
+        self._ptrs = ptrs
+        table: list[ctypes.c_void_p | int | None] = [ptrs[id(a)][1] for a in arrays]
+        self._table[:] = table + self._own_ptrs
         watched = self._watched(ctrl)
         self._kept = (watched, arrays)
         self._ids = tuple(map(id, watched))
