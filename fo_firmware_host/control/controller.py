@@ -258,6 +258,15 @@ class AxisController:
                 and self._slew_inf and (cfg.friction_scale == 0.0 or self._friction._unit)
                 and not self.backlash._preload_on and cfg.max_saturated_s >= 0.0)
 
+    def angle_of(self, counts: NDArray[np.integer] | FloatArray) -> FloatArray:
+        """``counts_to_rad(counts, cal)``: integer counts looked up in the calibration's
+        table (the same bits, ~2 us less), float ones (degraded mode's stand-ins) computed."""
+        c = np.asarray(counts)
+        if c.dtype.kind in "iu":
+            whole: NDArray[np.integer] = c
+            return self._rad_of_count[self._count_base + (whole & _COUNT_MASK)]
+        return counts_to_rad(c, self.cal)
+
     def set_gains(self, gains: PIDGains) -> None:
         """Change gains without a bump in the output."""
         self.pid.set_gains(gains)
@@ -320,12 +329,7 @@ class AxisController:
                 and (motor_counts is not None or not self._backlash_on):
             return self._update_kernel(kernel, counts, motor_counts, setpoint_rad,
                                        setpoint_vel, dt, setpoint_acc)
-        if counts.dtype.kind in "iu":
-            whole: NDArray[np.integer] = counts
-            angle = self._rad_of_count[self._count_base + (whole & _COUNT_MASK)]
-        else:  # float counts (degraded mode's stand-ins)
-            angle = counts_to_rad(counts, cal)
-        q, frozen = self.gate.update(angle, valid_mask)
+        q, frozen = self.gate.update(self.angle_of(counts), valid_mask)
         stuck = self.stuck.stuck
         faulted = self.gate.faulted | stuck if np.count_nonzero(stuck) else self.gate.faulted
         ff = self._zeros

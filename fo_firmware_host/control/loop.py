@@ -194,6 +194,8 @@ class ControlLoop:
         #: module axes that some board drives (the others stay at 0 A, status OFF).
         self.driven = self.arrays.driven
         self._all_driven = bool(self.driven.all())
+        self._off_of = {node: BoardCommand(node, (0.0,) * k, (AxisMode.OFF,) * k)
+                        for node in nodes}
         self.stats = LoopStats()
         self.measured_rad = np.zeros(n)
         self.setpoint_rad = np.zeros(n)
@@ -227,9 +229,8 @@ class ControlLoop:
         return self._off(self._sendable())
 
     def _off(self, nodes: Iterable[int]) -> list[BoardCommand]:
-        k = self.axes_per_board
-        off = (AxisMode.OFF,) * k
-        return [BoardCommand(node, (0.0,) * k, off) for node in nodes]
+        off = self._off_of  # made once (named tuples of tuples: immutable)
+        return [off[node] for node in nodes]
 
     def _sendable(self) -> list[int]:
         """Boards that take commands now (OPERATIONAL in the session's view): a FAULT or
@@ -457,8 +458,7 @@ class ControlLoop:
         ctrl = self.controller
         counts: NDArray[np.int64] | FloatArray = arrays.counts()
         if self.safe:
-            q = counts_to_rad(counts, ctrl.cal)
-            self.measured_rad = np.where(self.valid, q, self.measured_rad)
+            self.measured_rad = np.where(self.valid, ctrl.angle_of(counts), self.measured_rad)
             status = np.full(self.n_axes, _OFF, dtype=np.uint8)
             current = tension = self._zeros
             self._pending = self.safe_commands()
