@@ -259,8 +259,9 @@ class AxisController:
                 and not self.backlash._preload_on and cfg.max_saturated_s >= 0.0)
 
     def angle_of(self, counts: NDArray[np.integer] | FloatArray) -> FloatArray:
-        """``counts_to_rad(counts, cal)``: integer counts looked up in the calibration's
-        table (the same bits, ~2 us less), float ones (degraded mode's stand-ins) computed."""
+        """``counts_to_rad(counts, cal)``: integer counts (0..1023, an AS5040 word's) looked
+        up in the calibration's table (the same bits, ~2 us less), float ones (degraded
+        mode's stand-ins) computed."""
         c = np.asarray(counts)
         if c.dtype.kind in "iu":
             whole: NDArray[np.integer] = c

@@ -8,6 +8,7 @@ import pytest
 from fo_firmware_host.control.axis_model import (
     RAD_PER_COUNT,
     AxisCalibration,
+    counts_to_rad,
     current_to_tension,
     rad_to_counts,
 )
@@ -146,3 +147,15 @@ def test_classic_stall_push_tops_up_the_scheduled_p_term_not_the_base_one() -> N
     assert f == pytest.approx(0.5)
     out = ctrl.update(rad_to_counts(zero, cal), np.ones(N, bool), zero, target, zero, 0.003)
     np.testing.assert_allclose(out.tension_n, 1.5 * f * 2.0 * np.sign(target), rtol=1e-6)
+
+
+def test_angle_of_gives_counts_to_rad_bits() -> None:
+    """The count table's lookup (the safe cycle's, the numpy law's) is counts_to_rad on
+    every count an AS5040 word holds; float stand-ins are computed."""
+    cal = AxisCalibration()
+    cal.zero_offset_counts[:] = np.linspace(3.0, 1000.3, cal.zero_offset_counts.size)
+    cal.direction[::3] = -1.0
+    ctrl = AxisController(cal)
+    every = (np.arange(1024)[:, None] + np.arange(24)[None, :] * 37) % 1024
+    for counts in (*every, every[5].astype(np.float64) + 0.25):
+        assert ctrl.angle_of(counts).tobytes() == counts_to_rad(counts, ctrl.cal).tobytes()

@@ -11,6 +11,8 @@ integrators must be identical; the kernel must have taken most ticks.
 
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
 import pytest
 
@@ -122,6 +124,14 @@ def test_kernel_matches_numpy_bit_for_bit(seed: int) -> None:
     # the run went where it should: every branch was exercised, most ticks compiled
     assert saturated and frozen and faulted and stuck_seen
     assert fast.kernel.ticks > 2000
+    # every numpy tick above replaced arrays (a rebind each): the addresses kept are only
+    # those of the arrays bound now, not one per rebind
+    assert len(fast.kernel._ptrs) <= len(kernel.SHARED)
+
+
+def test_law_calls_keep_the_gil() -> None:
+    """A release per call let a busy thread hold the loop up to the switch interval."""
+    assert isinstance(kernel.load(), ctypes.PyDLL)
 
 
 def test_numpy_only_when_disabled(monkeypatch: pytest.MonkeyPatch) -> None:
