@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import math
 from pathlib import Path
 from typing import Any
 
@@ -144,14 +143,11 @@ class MotionControl:
         if lim is not self._lim:
             self._lim, self._neg_lim = lim, -lim
         # minimum/maximum: np.clip's bits for ~4 us less; NaN passes both, as it does clip
-        p = np.minimum(np.maximum(p, self._neg_lim), lim)
-        # every cycle but a faulty one is all finite: two dot products say so (a NaN or an
-        # inf makes its product and the sum NaN or inf) and the replacements are skipped;
-        # an overflow to inf of finite values only takes the exact path
-        if math.isfinite(p @ p) and math.isfinite(v @ a):
-            return p, v, a
-        p = finite_or_hold(p, hold)
-        return p, np.where(np.isfinite(v), v, 0.0), np.where(np.isfinite(a), a, 0.0)
+        p = finite_or_hold(np.minimum(np.maximum(p, self._neg_lim), lim), hold)
+        # all finite (every cycle but a faulty one): skip the replacements (~5 us)
+        if np.count_nonzero(np.isfinite(v)) + np.count_nonzero(np.isfinite(a)) < 2 * v.size:
+            v, a = np.where(np.isfinite(v), v, 0.0), np.where(np.isfinite(a), a, 0.0)
+        return p, v, a
 
     def correct(self, now: float) -> None:
         """Retarget the running goto when its online re-solve is done and inside the limits."""
