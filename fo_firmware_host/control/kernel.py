@@ -22,11 +22,12 @@ apart in a closed loop (docs/control.md, "Cost of the law").
 
 Arguments: one table of pointers (:data:`SLOTS`, ``void **``; the sizes, flags and dt
 in two of its buffers) built once, rebuilt only when the controller replaced one of the
-arrays it shares with the kernel (the numpy path, a gain change, a new interval:
-:data:`WATCHED`: a late tick's dt, say); a rebind looks up only the addresses of arrays
-it has not bound before (``ndarray.ctypes.data`` takes microseconds). Per tick the inputs
-are copied into the kernel's buffers and the outputs copied out (a caller may keep them),
-two ctypes calls of that one argument, which keep the GIL.
+arrays it shares with the kernel (the numpy path, a late tick's included; a gain change:
+:data:`WATCHED`; a new interval updates the PID's factors in place); a rebind looks up
+only the addresses of arrays it has not bound before (``ndarray.ctypes.data`` takes
+microseconds). Per tick the inputs are copied into the kernel's buffers and the outputs
+copied out (a caller may keep them), two ctypes calls of that one argument, which keep
+the GIL.
 
 The library is built on first use into the host's cache (``fo_firmware_host.native``);
 FO_NO_JIT=1, no gcc or a failed build: :func:`load` is None and the numpy path runs.
@@ -77,8 +78,9 @@ _BOOL_SLOTS = frozenset({"pid.saturated", "supervisor.saturated", "supervisor.sa
 # One object per place that replaces shared arrays (the rest is updated in place): the
 # numpy path's PID (integral and its state), envelope (saturated and its timers) and
 # composition (_core) and seized-motor judgement (_lo and the detector's state), a gain
-# change (gains, integral), a new interval (_a and its factors), the delay schedule
-# (backlash.params). Checked every tick, ~1 us.
+# change (gains, integral), the first interval after one (_a and its factors; a later
+# interval updates them in place), the delay schedule (backlash.params). Checked every
+# tick, ~1 us.
 WATCHED = ("pid.integral", "pid.gains", "pid._a", "supervisor.saturated", "_core",
            "stuck._lo", "backlash.params")
 
