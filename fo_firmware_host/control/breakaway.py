@@ -106,6 +106,22 @@ class BreakawayRamp:
         self._quiet = np.zeros(n)
         self._started = False
 
+    @property
+    def started(self) -> bool:
+        """Whether the averages are running (the first update after a reset starts them)."""
+        return self._started
+
+    def interval(self, dt: float) -> tuple[float, float, float]:
+        """The averages' and the release's factors for the interval ``dt`` (cached):
+        ``(k_avg, k_slow, keep)``."""
+        if dt != self._dt:
+            c = self.config
+            self._dt = dt
+            self._k_avg = -math.expm1(-dt / c.tau_avg)
+            self._k_slow = -math.expm1(-dt / c.tau_start)
+            self._keep = math.exp(-dt / c.tau_release)
+        return self._k_avg, self._k_slow, self._keep
+
     def update(self, error: FloatArray, velocity: FloatArray, core: FloatArray,
                setpoint_vel: FloatArray, frozen: BoolArray, cal: AxisCalibration,
                dt: float) -> FloatArray:
@@ -114,11 +130,7 @@ class BreakawayRamp:
         force of the last cycle (N: PID without feed-forward); ``frozen`` axes (invalid
         sample) keep their push."""
         c = self.config
-        if dt != self._dt:  # the averages' and the release's factors (cached)
-            self._dt = dt
-            self._k_avg = -math.expm1(-dt / c.tau_avg)
-            self._k_slow = -math.expm1(-dt / c.tau_start)
-            self._keep = math.exp(-dt / c.tau_release)
+        self.interval(dt)
         if not self._started:
             self.e_avg = np.array(error, dtype=np.float64)
             self.e_slow = self.e_avg.copy()

@@ -254,8 +254,8 @@ class AxisController:
         """Whether the configuration's law is the kernel's (per tick it also needs every
         sample valid, integer counts and a plain PID step: :meth:`update`)."""
         cfg = self.config
-        return (cfg.stall_scale == 0.0 and self.breakaway is None and cfg.fusion_tau_s == 0.0
-                and self._slew_inf and (cfg.friction_scale == 0.0 or self._friction._unit)
+        return (cfg.fusion_tau_s == 0.0 and self._slew_inf
+                and (cfg.friction_scale == 0.0 or self._friction._unit)
                 and not self.backlash._preload_on and cfg.max_saturated_s >= 0.0)
 
     def set_gains(self, gains: PIDGains) -> None:
@@ -317,7 +317,8 @@ class AxisController:
         kernel = self.kernel
         if kernel is not None and counts.dtype.kind in "iu" and self.pid.plain_step(dt) \
                 and np.count_nonzero(valid_mask) == counts.size \
-                and (motor_counts is not None or not self._backlash_on):
+                and (motor_counts is not None or not self._backlash_on) \
+                and (self.breakaway is None or self.breakaway.started):
             return self._update_kernel(kernel, counts, motor_counts, setpoint_rad,
                                        setpoint_vel, dt, setpoint_acc)
         if counts.dtype.kind in "iu":

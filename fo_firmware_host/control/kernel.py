@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fo_firmware_host import native
+from fo_firmware_host.control.breakaway import BreakawayConfig
 
 if TYPE_CHECKING:
     from fo_firmware_host.control.controller import AxisController
@@ -59,7 +60,12 @@ SHARED = (
     "supervisor._on_bound", "supervisor.saturated_s", "supervisor.saturated",
     "supervisor.saturated_long", "gate.faulted", "stuck.stuck", "_amp_per_n",
     "stuck._command_f", "stuck._motor_ref", "stuck._lo", "stuck._hi", "stuck.suspect_s",
+    "cal.coulomb_pos_n", "cal.coulomb_neg_n", "pid.gains.i_zone", "pid.gains.i_zone_speed",
 )
+#: the breakaway ramp's state (``control.breakaway``, classic CAN), all written in place;
+#: slots ``ba_<name>``, bound only where the controller has the ramp
+BREAKAWAY = ("push", "e_avg", "e_slow", "active", "hold", "_best", "_quiet")
+BREAKAWAY_BOOL = frozenset({"active", "hold"})
 WRITTEN = frozenset({
     "_core", "pid.integral", "pid.vel_f", "pid.y_prev", "pid.output", "pid.saturated",
     "pid._e", "supervisor.saturated_s", "supervisor.saturated", "supervisor.saturated_long",
@@ -68,8 +74,8 @@ WRITTEN = frozenset({
 })
 # the kernel's own buffers: inputs, the tanh halves, outputs, broadcast parameters
 OWN = ("counts", "motor", "r", "v", "acc", "s1", "x2", "s2", "q", "qm", "ff", "tension",
-       "current", "status", "k_gap", "u_smooth", "consts", "iconsts")
-SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN
+       "current", "status", "k_gap", "u_smooth", "consts", "iconsts", "ql")
+SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN + tuple(f"ba_{b}" for b in BREAKAWAY)
 # One object per place that replaces shared arrays (the rest is updated in place): the
 # numpy path's PID (integral and its state), envelope (saturated and its timers) and
 # composition (_core) and seized-motor judgement (_lo and the detector's state), a gain
@@ -77,13 +83,23 @@ SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN
 # (backlash.params). Checked every tick, ~1 us.
 WATCHED = ("pid.integral", "pid.gains", "pid._a", "supervisor.saturated", "_core",
            "stuck._lo", "backlash.params")
+# and, with the breakaway ramp, its arrays (the numpy path and a reset replace them)
 
 F_FRICTION, F_INERTIA, F_MOTOR, F_D_ON_MOTOR, F_BACKLASH, F_JUDGE = 1, 2, 4, 8, 16, 32
+F_STALL, F_BREAKAWAY = 64, 128
 #: ``consts``: the envelope's time limit, dt, then the seized-motor judgement's factor of
-#: the command filter, its interval and its thresholds (``StuckConfig``)
+#: the command filter, its interval and its thresholds (``StuckConfig``); the stall
+#: push's scale in force and its band (``friction.stall_compensation``); the breakaway
+#: ramp's factors for dt and its parameters (``BreakawayConfig``)
 CONSTS = ("max_saturated_s", "dt", "judge_a", "judge_dt", "motion_rad", "min_error_rad",
-          "min_swing_n", "confirm_s")
+          "min_swing_n", "confirm_s", "stall_scale", "stall_e_lo", "stall_width",
+          "stall_v_rest", "ba_k_avg", "ba_k_slow", "ba_keep", "ba_e_on", "ba_e_start",
+          "ba_rate", "ba_start", "ba_cap", "ba_progress", "ba_t_quiet", "ba_v_move",
+          "ba_t_lead", "ba_v_rest")
 _C_DT, _C_JUDGE_A, _C_JUDGE_DT = (CONSTS.index(c) for c in ("dt", "judge_a", "judge_dt"))
+_C_STALL_SCALE, _C_BA_K_AVG = CONSTS.index("stall_scale"), CONSTS.index("ba_k_avg")
+_PER_TICK = (_C_DT, _C_JUDGE_A, _C_JUDGE_DT, _C_STALL_SCALE, _C_BA_K_AVG, _C_BA_K_AVG + 1,
+             _C_BA_K_AVG + 2)
 
 SOURCE = (
     "/* The control law's common path: see fo_firmware_host/control/kernel.py. */\n"
@@ -91,24 +107,29 @@ SOURCE = (
     "enum { " + ", ".join(f"S_{s}" for s in SLOTS) + " };\n"
     + "".join(f"#define {n} {v}\n" for n, v in (
         ("F_FRICTION", F_FRICTION), ("F_INERTIA", F_INERTIA), ("F_MOTOR", F_MOTOR),
-        ("F_D_ON_MOTOR", F_D_ON_MOTOR), ("F_BACKLASH", F_BACKLASH), ("F_JUDGE", F_JUDGE)))
+        ("F_D_ON_MOTOR", F_D_ON_MOTOR), ("F_BACKLASH", F_BACKLASH), ("F_JUDGE", F_JUDGE),
+        ("F_STALL", F_STALL), ("F_BREAKAWAY", F_BREAKAWAY)))
     + "enum { " + ", ".join(f"C_{c}" for c in CONSTS) + " };\n"
     + r"""
 /* numpy's maximum/minimum: NaN propagates, equal operands (signed zeros) give b */
 #define MAX(a, b) (((a) > (b) || (a) != (a)) ? (a) : (b))
 #define MIN(a, b) (((a) < (b) || (a) != (a)) ? (a) : (b))
+/* numpy's sign: 0 for either zero, NaN propagates */
+#define SIGN(x) ((x) > 0.0 ? 1.0 : (x) < 0.0 ? -1.0 : (x) == 0.0 ? 0.0 : (x))
 #define D(slot) ((double *)p[S_##slot])
 #define B(slot) ((uint8_t *)p[S_##slot])
 /* iconsts: n, flags; consts: CONSTS */
 
 /* Up to the smooth signs: angle, motor angle, feed-forward (s1 = tanh(v / v_smooth)
-   given), the take-up's argument x2 = (core + ff) / u_smooth. */
+   given; classic CAN: the stall push and the breakaway ramp, which also gives the loop's
+   angle ql), the take-up's argument x2 = (core + ff) / u_smooth. */
 void fo_law_a(void **p)
 {
     const long n = ((const int64_t *)p[S_iconsts])[0], flags = ((const int64_t *)p[S_iconsts])[1];
     const int64_t *counts = (const int64_t *)p[S_counts];
-    const double *table = D(_rad_of_count), *v = D(v), *s1 = D(s1), *acc = D(acc);
-    double *q = D(q), *qm = D(qm), *ff = D(ff), *x2 = D(x2);
+    const double *table = D(_rad_of_count), *v = D(v), *s1 = D(s1), *acc = D(acc), *r = D(r);
+    const double *k = D(consts), *c_pos = D(cal_coulomb_pos_n), *c_neg = D(cal_coulomb_neg_n);
+    double *q = D(q), *qm = D(qm), *ff = D(ff), *x2 = D(x2), *ql = D(ql);
     const double *us = D(u_smooth);
     for (long i = 0; i < n; i++) {
         q[i] = table[i * 1024 + (counts[i] & 1023)];
@@ -123,6 +144,54 @@ void fo_law_a(void **p)
         }
         if (flags & F_INERTIA)
             f = f + D(_inertia_ff)[i] * acc[i];
+        double err = r[i] - q[i];
+        if (flags & F_STALL) {  /* friction.stall_compensation */
+            double fc = err > 0.0 ? c_pos[i] : c_neg[i];
+            double ramp = MIN(MAX((__builtin_fabs(err) - k[C_stall_e_lo]) / k[C_stall_width],
+                                  0.0), 1.0);
+            double rest = MAX(0.0, 1.0 - __builtin_fabs(v[i]) / k[C_stall_v_rest]);
+            double push = MAX(0.0, k[C_stall_scale] * fc * ramp
+                                   - __builtin_fabs(D(pid_gains_kp)[i] * err));
+            f = f + SIGN(err) * push * rest;
+        }
+        ql[i] = q[i];
+        if (flags & F_BREAKAWAY) {  /* breakaway.BreakawayRamp.update, then loop_angle */
+            double *e_avg = D(ba_e_avg), *e_slow = D(ba_e_slow), *best = D(ba__best);
+            uint8_t *active = B(ba_active), *hold = B(ba_hold);
+            double ea = e_avg[i] + k[C_ba_k_avg] * (err - e_avg[i]);
+            e_avg[i] = ea;
+            e_slow[i] = e_slow[i] + k[C_ba_k_slow] * (err - e_slow[i]);
+            double ae = __builtin_fabs(err), aea = __builtin_fabs(ea), sgn = SIGN(ea);
+            double vel = D(pid_vel_f)[i], towards = err * sgn, closing = vel * sgn;
+            int rest = __builtin_fabs(v[i]) < k[C_ba_v_rest];
+            int sliding = closing > k[C_ba_v_move];
+            double slow = __builtin_fabs(e_slow[i]);
+            int shrt = active[i] ? aea > k[C_ba_e_on]
+                                 : aea > k[C_ba_e_start] && slow > k[C_ba_e_start];
+            int need = shrt && towards > k[C_ba_e_on] && rest
+                       && !(sliding && towards - k[C_ba_t_lead] * closing < k[C_ba_e_on]);
+            active[i] = need;
+            hold[i] = rest && !need && aea < k[C_ba_e_start];
+            int progress = ae < best[i] - k[C_ba_progress];
+            best[i] = need && !progress ? best[i] : ae;
+            double quiet = progress || !need ? 0.0 : D(ba__quiet)[i] + k[C_dt];
+            D(ba__quiet)[i] = quiet;
+            double push = D(ba_push)[i];
+            if (!need) {
+                push = push * k[C_ba_keep];
+            } else if (quiet >= k[C_ba_t_quiet] && __builtin_fabs(vel) < k[C_ba_v_move]) {
+                double fc = sgn > 0.0 ? c_pos[i] : c_neg[i], core = D(_core)[i];
+                if ((push + core) * sgn < k[C_ba_start] * fc)  /* fresh: top the loop up */
+                    push = sgn * MAX(k[C_ba_start] * fc - core * sgn, 0.0);
+                else
+                    push = sgn * MIN(__builtin_fabs(push) + k[C_ba_rate] * fc * k[C_dt],
+                                     k[C_ba_cap] * fc);
+            }
+            D(ba_push)[i] = push;
+            f = f + push;
+            if (hold[i])
+                ql[i] = r[i] - ea;
+        }
         ff[i] = f;
         if (flags & F_BACKLASH)
             x2[i] = (D(_core)[i] + f) / us[i];
@@ -137,6 +206,7 @@ long fo_law_b(void **p)
     const double *k = D(consts);
     const double dt = k[C_dt];
     const double *r = D(r), *v = D(v), *q = D(q), *qm = D(qm), *ff = D(ff), *s2 = D(s2);
+    const double *ql = D(ql);
     const double *lo = D(_lo), *hi = D(_hi);
     const uint8_t *faulted = B(gate_faulted);
     double *integral = D(pid_integral), *vel_f = D(pid_vel_f), *y_prev = D(pid_y_prev);
@@ -151,17 +221,21 @@ long fo_law_b(void **p)
             bl = D(k_gap)[i] * sigma * gap;
         }
         int held = faulted[i] | B(stuck_stuck)[i];
-        double y = (flags & F_D_ON_MOTOR) ? qm[i] : q[i];
+        double y = (flags & F_D_ON_MOTOR) ? qm[i] : ql[i];
         double vf = held ? vel_f[i]
                          : D(pid__a)[i] * vel_f[i] + D(pid__a_rate)[i] * (y - y_prev[i]);
         vel_f[i] = vf;
         y_prev[i] = y;
-        double e = r[i] - q[i];
+        double e = r[i] - ql[i];
         double pd = D(pid_gains_kp)[i] * e + D(pid_gains_kd)[i] * (v[i] - vf);
         pd = pd + (ff[i] + bl);
         double u_star = pd + integral[i];
         double u = MIN(MAX(u_star, lo[i]), hi[i]);
-        double grow = __builtin_fabs(e) > D(pid_gains_i_deadband)[i] ? 1.0 : 0.0;
+        double ae = __builtin_fabs(e);
+        double grow = ae > D(pid_gains_i_deadband)[i] ? 1.0 : 0.0;
+        if (ae > D(pid_gains_i_zone)[i]
+                && __builtin_copysign(vf, e) > D(pid_gains_i_zone_speed)[i])
+            grow = 0.0;  /* far out and closing fast: the integrator waits */
         double di = held ? 0.0 : D(pid__ki_dt)[i] * e * grow;
         double in = integral[i] + di + D(pid__b)[i] * (u - u_star);
         integral[i] = MIN(MAX(in, lo[i]), hi[i]);
@@ -190,7 +264,7 @@ long fo_law_b(void **p)
                 ref[i] = qm[i];
             jlo[i] = moved ? cmd : MIN(jlo[i], cmd);
             jhi[i] = moved ? cmd : MAX(jhi[i], cmd);
-            int suspect = !moved && __builtin_fabs(e) > k[C_min_error_rad]
+            int suspect = !moved && __builtin_fabs(r[i] - q[i]) > k[C_min_error_rad]
                           && jhi[i] - jlo[i] >= k[C_min_swing_n];
             sus[i] = suspect ? sus[i] + k[C_judge_dt] : 0.0;
             B(stuck_stuck)[i] |= sus[i] >= k[C_confirm_s];
@@ -241,7 +315,8 @@ class LawKernel:
         self._a.restype = None  # no argtypes: the one argument is a ctypes array already
         self._b.restype = ctypes.c_long
         self.buf: dict[str, NDArray[Any]] = {
-            name: np.zeros(n, dtype=np.int64 if name in ("counts", "iconsts") else
+            name: np.zeros(max(n, len(CONSTS)) if name == "consts" else n,
+                           dtype=np.int64 if name in ("counts", "iconsts") else
                            np.uint8 if name == "status" else np.float64) for name in OWN}
         self.buf["iconsts"][0] = n
         self._iconsts, self._consts = self.buf["iconsts"], self.buf["consts"]
@@ -251,7 +326,9 @@ class LawKernel:
         self._s1, self._x2, self._s2, self._q = b["s1"], b["x2"], b["s2"], b["q"]
         self._outputs = (b["current"], b["tension"], b["status"])
         self._shared = operator.attrgetter(*SHARED)
-        self._watched = operator.attrgetter(*WATCHED)
+        self._breakaway = ctrl.breakaway
+        self._watched = operator.attrgetter(*WATCHED, *(
+            () if ctrl.breakaway is None else (f"breakaway.{b}" for b in BREAKAWAY)))
         self._ids: tuple[int, ...] = ()
         self._kept: tuple[object, ...] = ()
         self._table = (ctypes.c_void_p * len(SLOTS))()
@@ -281,9 +358,14 @@ class LawKernel:
         self.buf["k_gap"][:] = bp.k_gap_n_per_rad
         self.buf["u_smooth"][:] = bp.u_smooth_n
         sc = ctrl.stuck.config
-        fixed = [i for i in range(len(CONSTS)) if i not in (_C_DT, _C_JUDGE_A, _C_JUDGE_DT)]
-        self.buf["consts"][fixed] = (ctrl.supervisor.max_saturated_s, sc.motion_rad,
-                                     sc.min_error_rad, sc.min_swing_n, sc.confirm_s)
+        cfg = ctrl.config
+        e_lo, e_hi = cfg.stall_band_rad
+        bc = cfg.breakaway or BreakawayConfig()
+        fixed = [i for i in range(len(CONSTS)) if i not in _PER_TICK]
+        self.buf["consts"][fixed] = (
+            ctrl.supervisor.max_saturated_s, sc.motion_rad, sc.min_error_rad, sc.min_swing_n,
+            sc.confirm_s, e_lo, e_hi - e_lo, cfg.stall_v_rest, bc.e_on, bc.e_start, bc.rate,
+            bc.start, bc.cap, bc.progress, bc.t_quiet, bc.v_move, bc.t_lead, bc.v_rest)
         arrays = [self._unset if a is None else np.ascontiguousarray(a)
                   for a in self._shared(ctrl)]
         for arr, path in zip(arrays, SHARED, strict=True):
@@ -293,11 +375,30 @@ class LawKernel:
             shape = (self.n * 1024,) if path == "_rad_of_count" else (self.n,)
             if arr.dtype != want or arr.shape != shape:
                 raise ValueError(f"control kernel: {path} is {arr.dtype} {arr.shape}")
+        ramp = self._breakaway_arrays(seen)
         own = [self.buf[name] for name in OWN]
-        self._table[:] = [a.ctypes.data for a in (*arrays, *own)]
+        self._table[:] = [a.ctypes.data for a in (*arrays, *own, *ramp)]
         watched = self._watched(ctrl)
-        self._kept = (watched, arrays)
+        self._kept = (watched, arrays, ramp)
         self._ids = tuple(map(id, watched))
+
+    def _breakaway_arrays(self, seen: set[int]) -> list[NDArray[Any]]:
+        """The breakaway ramp's arrays for its slots, each its own writable buffer (the
+        numpy path may leave two names on one array); stand-ins without the ramp."""
+        ramp = self._breakaway
+        if ramp is None:
+            return [self._unset] * len(BREAKAWAY)
+        arrays = []
+        for name in BREAKAWAY:
+            arr = getattr(ramp, name)
+            want = np.bool_ if name in BREAKAWAY_BOOL else np.float64
+            if (id(arr) in seen or arr.dtype != want or arr.shape != (self.n,)
+                    or not arr.flags.writeable or not arr.flags.c_contiguous):
+                arr = np.ascontiguousarray(arr, dtype=want).copy()
+                setattr(ramp, name, arr)
+            seen.add(id(arr))
+            arrays.append(arr)
+        return arrays
 
     def update(self, counts: NDArray[np.integer], motor: NDArray[np.integer] | FloatArray | None,
                setpoint_rad: FloatArray, setpoint_vel: FloatArray, acc: FloatArray | None,
@@ -311,6 +412,13 @@ class LawKernel:
         if tuple(map(id, self._watched(ctrl))) != self._ids:
             self._bind()
         flags = self.static_flags
+        consts = self._consts
+        if ctrl._stall_scale != 0.0:  # classic CAN: the stall push (scaled by the delay)
+            flags |= F_STALL
+            consts[_C_STALL_SCALE] = ctrl._stall_scale
+        if self._breakaway is not None:
+            flags |= F_BREAKAWAY
+            consts[_C_BA_K_AVG:_C_BA_K_AVG + 3] = self._breakaway.interval(dt)
         np.copyto(self._counts, counts)
         if motor is not None:
             np.copyto(self._motor, motor)
@@ -332,7 +440,7 @@ class LawKernel:
             else:  # the first judged sample only sets the references: numpy's
                 first_judgement = True
         self._iconsts[1] = flags
-        self._consts[_C_DT] = dt
+        consts[_C_DT] = dt
         self._a(self._table)
         if flags & F_BACKLASH:
             np.tanh(self._x2, out=self._s2)

@@ -178,10 +178,10 @@ class PID:
 
     def plain_step(self, dt: float) -> bool:
         """Whether a sample of interval ``dt`` takes the plain step: every axis started and
-        enabled, no integrator zone, unit velocity weight, gains not scheduled (what the
-        compiled law computes: ``control.kernel``)."""
-        return (self._all_started and self._all_enabled and not self._i_zone_on
-                and self._unit_weight and dt <= self._full_rate_dt_min)
+        enabled, unit velocity weight, gains not scheduled (what the compiled law
+        computes: ``control.kernel``)."""
+        return (self._all_started and self._all_enabled and self._unit_weight
+                and dt <= self._full_rate_dt_min)
 
     def update(
         self,

@@ -17,7 +17,13 @@ import pytest
 from fo_firmware_host import native
 from fo_firmware_host.control import kernel
 from fo_firmware_host.control.axis_model import AxisCalibration
-from fo_firmware_host.control.controller import DEFAULT_GAINS, AxisController, ControlOutput
+from fo_firmware_host.control.controller import (
+    DEFAULT_GAINS,
+    AxisController,
+    ControllerConfig,
+    ControlOutput,
+)
+from fo_firmware_host.control.friction import stall_compensation
 from fo_firmware_host.emulated import base_calibration
 from hil_mock.plant import Plant
 from hil_mock.plant_params import load_plant
@@ -133,3 +139,120 @@ def test_numpy_only_when_disabled(monkeypatch: pytest.MonkeyPatch) -> None:
         assert AxisController(_cal(0)).kernel is None
     finally:
         native.load_source.cache_clear()
+
+
+CLASSIC_DT = 0.003  # classic CAN's SYNC period
+
+
+def _classic_pair(cal: AxisCalibration) -> tuple[AxisController, AxisController]:
+    cfg = ControllerConfig.classic()
+    fast, ref = AxisController(cal, cfg), AxisController(cal, cfg, native=False)
+    assert fast.kernel is not None and ref.kernel is None
+    return fast, ref
+
+
+def _classic_branches(ref: AxisController, seen: dict[str, int], r: np.ndarray,
+                      v: np.ndarray, q: np.ndarray) -> None:
+    """Counts the classic terms the numpy twin took this tick (the kernel must match them)."""
+    ba, pid, cfg = ref.breakaway, ref.pid, ref.config
+    assert ba is not None
+    lo, hi = cfg.stall_band_rad
+    stall = stall_compensation(r - q, v, ref.cal, pid.gains.kp, e_lo=lo, e_hi=hi,
+                               v_rest=cfg.stall_v_rest, scale=ref._stall_scale)
+    zone = (np.abs(pid._e) > pid.gains.i_zone) & (
+        np.copysign(pid.vel_f, pid._e) > pid.gains.i_zone_speed)
+    for name, mask in (("stall", stall != 0.0), ("ramp", ba.active), ("hold", ba.hold),
+                       ("push", ba.push != 0.0), ("zone", zone)):
+        seen[name] += int(np.count_nonzero(mask))
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_classic_kernel_matches_numpy_in_closed_loop(seed: int) -> None:
+    """The classic CAN law (stall push, breakaway ramp and hold, integrator zone, delay
+    schedule) compiled against numpy, driving the plant at 3 ms: steps that rest (the
+    ramp and the hold), sines (the zone), invalid samples, the schedule, a reset."""
+    cal = _cal(seed)
+    fast, ref = _classic_pair(cal)
+    plant = Plant(load_plant(seed=seed), seed=seed)
+    seen = dict.fromkeys(("stall", "ramp", "hold", "push", "zone"), 0)
+    phase = np.linspace(0.0, np.pi, N)
+    for k in range(1500):
+        s = plant.sample()
+        counts, valid = as5040.counts_of(s.as5040_word), as5040.valid_of(s.as5040_word)
+        t, dt = k * CLASSIC_DT, CLASSIC_DT
+        if (k // 150) % 2 == 0:  # a step, then rest: the stall push, the ramp, the hold
+            level = 0.15 * ((k // 300) % 3 - 1)
+            r = np.where(np.arange(N) % 2 == 0, level, -level)
+            v, a = np.zeros(N), np.zeros(N)
+        else:
+            x = 2 * np.pi * t + phase
+            r, v, a = 0.2 * np.sin(x), 0.4 * np.pi * np.cos(x), -0.8 * np.pi**2 * np.sin(x)
+        if k % 89 == 7:
+            valid[k % N] = False  # frozen: the numpy path, then the kernel again
+        if k == 500:  # the delay schedule lowers the gains and the stall push
+            for c in (fast, ref):
+                c.observe_delay(0.004)
+        if k in (640, 641):
+            dt = 2 * CLASSIC_DT  # a missed SYNC: gains scheduled (the numpy path)
+        if k == 1000:
+            for c in (fast, ref):
+                c.reset()
+        out = fast.update(counts, valid, s.motor_counts, r, v, dt, a)
+        want = ref.update(counts, valid, s.motor_counts, r, v, dt, a)
+        _same(out, want, k)
+        _classic_branches(ref, seen, r, v, want.angle_rad)
+        plant.step(out.current_a, CLASSIC_DT)
+    for name in ("integral", "vel_f", "y_prev", "output"):
+        assert getattr(fast.pid, name).tobytes() == getattr(ref.pid, name).tobytes(), name
+    assert fast.breakaway is not None and ref.breakaway is not None
+    for name in ("push", "e_avg", "e_slow", "active", "hold", "_best", "_quiet"):
+        assert (getattr(fast.breakaway, name).tobytes()
+                == getattr(ref.breakaway, name).tobytes()), name
+    assert all(seen.values()), seen  # every classic term acted somewhere
+    assert fast.kernel is not None and fast.kernel.ticks > 1300
+
+
+def test_classic_kernel_matches_numpy_on_random_inputs() -> None:
+    """Random ticks (open loop): readings a few counts either side of a setpoint at rest
+    or moving, random motor angles and speeds, the interval on and past the scheduling
+    edge, invalid samples, delay changes and resets; the same bits every tick."""
+    rng = np.random.default_rng(14)
+    cal = _cal(1)
+    fast, ref = _classic_pair(cal)
+    per_count = 2 * np.pi / 1024
+    seen = dict.fromkeys(("stall", "ramp", "hold", "push", "zone"), 0)
+    base = rng.integers(0, 1024, N)
+    motor_base = rng.uniform(-3000.0, 3000.0, N)
+    for k in range(4000):
+        counts = (base + rng.integers(-2, 3, N)) % 1024
+        if k % 50 == 0:  # a new spot: errors up to a few counts, or far
+            base = rng.integers(0, 1024, N)
+            motor_base = rng.uniform(-3000.0, 3000.0, N)
+        q = ref._rad_of_count[ref._count_base + counts]
+        err = rng.choice([0.0, 0.6, 1.2, 2.5, 6.0, 40.0], N) * rng.choice([-1, 1], N)
+        r = q + (err + rng.uniform(-0.5, 0.5, N)) * per_count
+        v = np.where(rng.random(N) < 0.6, 0.0, rng.normal(0.0, 0.3, N))
+        v[rng.random(N) < 0.1] = rng.uniform(-0.002, 0.002)  # just at/past the ramp's rest
+        a = rng.normal(0.0, 2.0, N)
+        motor = motor_base + rng.normal(0.0, 30.0, N)
+        if k % 7 == 0:
+            motor = np.rint(motor).astype(np.int64)
+        valid = rng.random(N) > 0.005
+        dt = float(rng.choice([CLASSIC_DT, CLASSIC_DT, CLASSIC_DT, 0.0034, 0.0029, 0.006]))
+        if k % 400 == 399:
+            delay = float(rng.uniform(0.0, 0.008))
+            for c in (fast, ref):
+                c.observe_delay(delay)
+        if k % 1300 == 1299:
+            for c in (fast, ref):
+                c.reset()
+        if k % 333 == 0:
+            for c in (fast, ref):
+                c.clear_faults()
+        acc = None if k % 5 == 0 else a
+        out = fast.update(counts, valid, motor, r, v, dt, acc)
+        want = ref.update(counts, valid, motor, r, v, dt, acc)
+        _same(out, want, k)
+        _classic_branches(ref, seen, r, v, want.angle_rad)
+    assert all(seen.values()), seen
+    assert fast.kernel is not None and fast.kernel.ticks > 2000
