@@ -4,11 +4,12 @@ How it works
 ------------
 :data:`SOURCE` computes, per axis in one loop over the 24, what the numpy modules compute
 on the common path (every sample valid, every axis enabled and started, no rate limit,
-fusion, breakaway, stall push, integrator zone or pre-load, the interval within
-``full_rate_dt``; faulted and seized axes are handled): the count lookup, the motor angle,
-friction and inertia feed-forward, the gap take-up, the PID with back-calculation, the
-envelope and its saturation timers, the seized-motor judgement, the status bits and the
-current. The same operations
+fusion or pre-load, the interval within ``full_rate_dt``; faulted and seized axes are
+handled): the count lookup, the motor angle, friction and inertia feed-forward, classic
+CAN's stall push and breakaway ramp (its averages, start and release, and the averaged
+angle it hands the PID at rest: ``ql``), the gap take-up, the PID with back-calculation
+and its integrator zone, the envelope and its saturation timers, the seized-motor
+judgement, the status bits and the current. The same operations
 in the same order in IEEE double precision, ``-ffp-contract=off`` (no fused multiply-add),
 no fast-math, and ``min``/``max`` written as numpy's ``minimum``/``maximum`` choose (NaN
 propagates, equal operands give the second), so both give the same bits
