@@ -218,42 +218,53 @@ def cache_dir() -> Path:
     return base / "formable-object" / "hil_mock"
 
 
-def library_path() -> Path:
-    """The library's file: named by a hash of the source and the flags."""
-    key = hashlib.sha256((SOURCE + " ".join(CFLAGS)).encode()).hexdigest()[:16]
-    return cache_dir() / f"plant_{key}.so"
+def library_path(stem: str = "plant", source: str = SOURCE,
+                 flags: tuple[str, ...] = CFLAGS) -> Path:
+    """A library's file: ``stem`` and a hash of its source and flags."""
+    key = hashlib.sha256((source + " ".join(flags)).encode()).hexdigest()[:16]
+    return cache_dir() / f"{stem}_{key}.so"
 
 
-def build(path: Path) -> None:
-    """Compile the kernel to ``path`` (atomically); OSError or CalledProcessError on failure."""
+def build(path: Path, source: str = SOURCE, flags: tuple[str, ...] = CFLAGS) -> None:
+    """Compile ``source`` to ``path`` (atomically); OSError or CalledProcessError on
+    failure."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        src = Path(tmp) / "plant.c"
-        src.write_text(SOURCE)
+        src = Path(tmp) / "source.c"
+        src.write_text(source)
         fd, out = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
         os.close(fd)
         try:
-            subprocess.run(["gcc", *CFLAGS, str(src), "-o", out, "-lm"], check=True,
+            subprocess.run(["gcc", *flags, str(src), "-o", out, "-lm"], check=True,
                            capture_output=True, timeout=120)
             os.replace(out, path)
         finally:
             Path(out).unlink(missing_ok=True)
 
 
-@lru_cache(maxsize=1)
-def load() -> Compiled | None:
-    """The compiled functions, built on first use; None where they cannot be had (see
-    top)."""
+def built(stem: str, source: str, flags: tuple[str, ...]) -> Path | None:
+    """The cached library of ``source`` (built on first use), or None: ``FO_NO_JIT=1``, or
+    not cached and ``FO_NO_BUILD=1``, no gcc or a failed build (see top)."""
     if os.environ.get("FO_NO_JIT", "") == "1":
         return None
-    path = library_path()
+    path = library_path(stem, source, flags)
     if not path.exists():
         if os.environ.get("FO_NO_BUILD", "") == "1" or shutil.which("gcc") is None:
             return None
         try:
-            build(path)
+            build(path, source, flags)
         except (OSError, subprocess.SubprocessError):
             return None
+    return path
+
+
+@lru_cache(maxsize=1)
+def load() -> Compiled | None:
+    """The compiled functions, built on first use; None where they cannot be had (see
+    top)."""
+    path = built("plant", SOURCE, CFLAGS)
+    if path is None:
+        return None
     try:
         lib = ctypes.CDLL(str(path))
     except OSError:

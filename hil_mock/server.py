@@ -53,11 +53,12 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
+from hil_mock import framing_native
 from hil_mock.bus import Direction, LinkKind
 from hil_mock.module import SYNC_RECORDS, ModuleConfig, MotorModule
 from protocol import bus_timing, codec
 from protocol.errors import FOError
-from protocol.framing import Deframer, encode_frame, encode_frames
+from protocol.framing import encode_frame
 from protocol.ids import Record
 from protocol.link_url import CanLink
 from protocol.schema import (
@@ -569,7 +570,8 @@ def open_pty() -> tuple[int, int, str]:
 
 
 class SerialEdge:
-    """Bytes of a pty master <-> a real-time driver, COBS-framed both ways."""
+    """Bytes of a pty master <-> a real-time driver, COBS-framed both ways (the compiled
+    twins of ``protocol.framing``'s, ``hil_mock.framing_native``, where they load)."""
 
     #: bytes buffered for a slow reader before new output is dropped.
     PENDING_LIMIT = 256 * 1024
@@ -578,7 +580,8 @@ class SerialEdge:
                                                                 RealTimeDriver],
                  byte_hook: ByteHook | None = None) -> None:
         self.fd = master_fd
-        self.deframer = Deframer()
+        self.deframer = framing_native.make_deframer()
+        self._encode = framing_native.encoder()
         self.byte_hook = byte_hook
         self._seq = 0
         self._pending = bytearray()
@@ -630,7 +633,7 @@ class SerialEdge:
         hook = self.byte_hook
         seq = self._seq
         if hook is None:
-            data, seq = encode_frames([record for _, record in frames], seq)
+            data, seq = self._encode(frames, seq)
         else:  # the byte-level faults see each frame
             chunks = []
             for _, record in frames:
