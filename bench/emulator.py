@@ -282,7 +282,15 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         "emulator_sync_hold": stats.get("sync_hold"),
         "emulator_stalls": stats.get("stalls"),
         "emulator_stalled_ms": stats.get("stalled_ms"),
+        "emulator_wakeups_per_sync": _per_sync(stats, "wakeups"),
+        "emulator_timer_sets_per_sync": _per_sync(stats, "timer_sets"),
     }
+
+
+def _per_sync(stats: dict[str, Any], name: str) -> float | None:
+    """``stats[name]`` per SYNC the emulator emitted (its whole run), or None."""
+    syncs = stats.get("syncs")
+    return stats[name] / syncs if syncs and name in stats else None
 
 
 def main() -> None:
@@ -347,6 +355,9 @@ def main() -> None:
          "held to its instant" if rt["emulator_sync_hold"] else "written when advanced"),
         ("  emulator's own stalls (over 20 ms: clock moved on)",
          f"{rt['emulator_stalls']}, {rt['emulator_stalled_ms'] or 0:.0f} ms", "-", ""),
+        ("  emulator's wake-ups / timer sets per SYNC",
+         f"{rt['emulator_wakeups_per_sync'] or 0:.2f} / "
+         f"{rt['emulator_timer_sets_per_sync'] or 0:.2f}", "-", ""),
     ]
     if base is not None:
         rows += [

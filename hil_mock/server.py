@@ -7,7 +7,8 @@ Public API (everything else is internal):
   ``run_until(t)`` advance simulated time and return ``[(t, Record)]`` that
   reached the host, ``messages(dt)`` the same decoded. Deterministic for a seed.
 * ``TimerFd``: a Linux timerfd on CLOCK_MONOTONIC (ctypes), armed with
-  absolute ``time.monotonic()`` deadlines; ``fileno()`` for ``loop.add_reader``.
+  absolute ``time.monotonic()`` deadlines, once or periodic; ``fileno()`` for
+  ``loop.add_reader``.
 * ``RealTimeDriver(module, send)``: maps simulated time to CLOCK_MONOTONIC
   (``t_sim = monotonic() - t0``), wakes at ``module.next_wakeup()`` (timerfd,
   or ``clock="asyncio"``: ``loop.call_at``, the baseline) and hands every
@@ -228,7 +229,9 @@ def _lib() -> ctypes.CDLL:
 
 
 class TimerFd:
-    """A one-shot Linux timerfd on CLOCK_MONOTONIC, armed with absolute deadlines."""
+    """A Linux timerfd on CLOCK_MONOTONIC, armed with absolute deadlines: once, or from
+    then on every ``interval`` (periodic: its expirations must be :meth:`read`, which
+    clears its readiness; re-arming clears it too)."""
 
     def __init__(self) -> None:
         try:
@@ -242,16 +245,23 @@ class TimerFd:
         self._spec = _Itimerspec()
         self._settime = lib.timerfd_settime
         self._ref = ctypes.byref(self._spec)
+        self._interval = 0.0
 
     def fileno(self) -> int:
         return self._fd
 
-    def arm(self, deadline: float) -> None:
-        """Fire once at ``deadline`` (``time.monotonic()`` seconds; past = at once)."""
+    def arm(self, deadline: float, interval: float = 0.0) -> None:
+        """Fire at ``deadline`` (``time.monotonic()`` seconds; past = at once), once, or
+        every ``interval`` seconds from then on (rounded to the nanosecond)."""
         sec = int(deadline)
         nsec = int((deadline - sec) * 1e9)
         if sec <= 0 and nsec <= 0:
             sec, nsec = 0, 1  # zero would disarm
+        if interval != self._interval:
+            self._interval = interval
+            whole = int(interval)
+            period = self._spec.it_interval
+            period.tv_sec, period.tv_nsec = whole, round((interval - whole) * 1e9)
         value = self._spec.it_value
         value.tv_sec, value.tv_nsec = sec, nsec
         if self._settime(self._fd, _TIMER_ABSTIME, self._ref, None) != 0:
@@ -311,6 +321,7 @@ class DriverStats:
     max_lateness_s: float = 0.0  # how late advance ran after the event it woke for
     stalls: int = 0  # wake-ups over ``RealTimeDriver.STALL_S`` late: the clock base moved on
     stalled_s: float = 0.0  # the time those stalls took out of the module's clock
+    timer_sets: int = 0  # timerfd (re)armed: held and steady, only when the schedule changes
     sync_late: list[int] = field(default_factory=lambda: [0] * DriverStats.SYNC_LATE_BUCKETS)
     sync_late_max_s: float = 0.0
 
@@ -383,6 +394,9 @@ class RealTimeDriver:
     #: the boards taking them and the SYNC's own advance fit before the write ``batch_s``
     #: after it (at load 10: write lateness p99 90 us at 0, 30..50 us at 100 us)
     READ_LEAD_S = 0.0001
+    #: two deadlines this close are the same wake-up (a periodic timer's next expiry is
+    #: kept in nanoseconds; a discrete-event module does not mind when it wakes)
+    _SAME_S = 1e-6
 
     def __init__(self, module: MotorModule, send: Callable[[Frames], None], *,
                  clock: str = "timerfd", max_idle_s: float = 0.005,
@@ -403,6 +417,7 @@ class RealTimeDriver:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._target = float("inf")  # the pending wake-up's simulated time (none yet)
         self._armed: float | None = None  # the deadline the timer is set for, while pending
+        self._expiry: float | None = None  # the periodic timer's next expiry (None: one-shot)
         self._idle = idle
         self._idle_at = 0.0
         self._sleeper = Sleeper() if hold else None
@@ -415,6 +430,9 @@ class RealTimeDriver:
         # held: the SYNC's wake-up comes READ_LEAD_S before it (less when the period is short)
         period = 1.0 / module.config.sync_hz if self._paced else 0.0
         self._lead = max(0.0, min(self.READ_LEAD_S, period - batch_s)) if self._held else 0.0
+        # held, the SYNC's wake-ups come one period apart: a periodic timer, re-armed only
+        # when the next wake-up is another one (a stall, an action, a frame to the host)
+        self._period = period if self._held else 0.0
 
     @property
     def reads_at_wakeup(self) -> bool:
@@ -449,6 +467,7 @@ class RealTimeDriver:
             self._loop.remove_reader(self._timer.fileno())
             self._timer.close()
             self._timer = None
+        self._expiry = None
         if self._handle is not None:
             self._handle.cancel()
             self._handle = None
@@ -493,10 +512,13 @@ class RealTimeDriver:
         self._send(out)
 
     def _wake(self) -> None:
-        # the timerfd's expiration count is not read: ``_arm`` below re-arms the timer,
-        # which clears it (and its readiness)
+        # one-shot, the timerfd's expiration count is not read: ``_arm`` below re-arms the
+        # timer, which clears it (and its readiness); periodic, the read clears it and the
+        # timer is pending for its next expiry
         self._handle = None
-        self._armed = None  # a one-shot timer: fired, so disarmed
+        if self._expiry is not None and self._timer is not None:
+            self._expiry += self._timer.read() * self._period
+        self._armed = self._expiry
         self.stats.wakeups += 1
         if self.pull is not None:
             self.pull()
@@ -538,11 +560,17 @@ class RealTimeDriver:
             self._sync_due = sync_t + self.batch_s if self._held else sync_t
         self._target = target
         deadline = self.t0 + target
-        if deadline == self._armed:  # still pending for the same instant (host bytes came)
+        armed = self._armed
+        # still pending for that instant (host bytes came; the periodic timer's next
+        # expiry, which the kernel keeps in whole nanoseconds)
+        if armed is not None and -self._SAME_S < deadline - armed < self._SAME_S:
             return
         self._armed = deadline
         if self._timer is not None:
-            self._timer.arm(deadline)
+            periodic = self._period if self._sync_due is not None else 0.0
+            self._timer.arm(deadline, periodic)
+            self._expiry = deadline if periodic else None
+            self.stats.timer_sets += 1
         elif self._loop is not None:
             if self._handle is not None:
                 self._handle.cancel()

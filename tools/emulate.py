@@ -18,7 +18,9 @@ set-up: granted: scheduler fifo:20, ...``). Under a granted real-time policy
 each SYNC's frames are written at a fixed instant after it
 (``hil_mock.server.RealTimeDriver``, ``hold``); ``--stats`` reports how late they
 went out (``sync_write_late``) and the stalls of its own process that moved its
-clock on (``stalls``, ``stalled_ms``). Heavy imports happen inside the command so that
+clock on (``stalls``, ``stalled_ms``), its wake-ups and how often it set its timer
+(``wakeups``, ``timer_sets``: held and steady, a periodic timer is set only when the
+schedule changes). Heavy imports happen inside the command so that
 every other `fo` command stays quick to start.
 """
 
@@ -115,7 +117,8 @@ def _run(args: argparse.Namespace) -> int:
         figures = {"syncs": module.stats.syncs, "bus_load": module.bus_load(),
                    "faults": dict(injector.counts) if injector else {},
                    "sync_write_late": driver.sync_lateness(), "sync_hold": hold,
-                   "stalls": driver.stalls, "stalled_ms": driver.stalled_s * 1e3}
+                   "stalls": driver.stalls, "stalled_ms": driver.stalled_s * 1e3,
+                   "wakeups": driver.wakeups, "timer_sets": driver.timer_sets}
         print(strict_json.dumps({"stats": figures}), file=sys.stderr, flush=True)
     return 0
 

@@ -73,6 +73,25 @@ def test_timerfd_fires_at_an_absolute_deadline() -> None:
         timer.close()
 
 
+def test_a_periodic_timerfd_fires_every_interval_until_armed_once() -> None:
+    timer = TimerFd()
+    try:
+        timer.arm(time.monotonic() + 0.01, 0.5)
+        assert select.select([timer.fileno()], [], [], 2.0)[0]
+        assert timer.read() == 1
+        assert not select.select([timer.fileno()], [], [], 0)[0]  # the read cleared it
+        start = time.monotonic()
+        assert select.select([timer.fileno()], [], [], 5.0)[0]  # and it fires again
+        assert time.monotonic() - start > 0.3
+        assert timer.read() >= 1
+        timer.arm(time.monotonic() + 0.01)  # once again: no interval left over
+        assert select.select([timer.fileno()], [], [], 2.0)[0]
+        assert timer.read() == 1
+        assert not select.select([timer.fileno()], [], [], 0.8)[0]
+    finally:
+        timer.close()
+
+
 def test_sleeper_returns_at_an_absolute_deadline_not_before() -> None:
     sleeper = Sleeper()
     for _ in range(20):
@@ -101,7 +120,8 @@ def test_sync_lateness_percentiles_from_the_buckets() -> None:
 @pytest.mark.parametrize("hold", [True, False])
 async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None:
     """Held: the driver wakes before the SYNC, advances the module exactly ``batch_s`` past it
-    and writes then, never before; not held: it advances to whenever it woke."""
+    and writes then, never before, its timer periodic; not held: it advances to whenever it
+    woke, its timer set once per wake-up."""
     module = MotorModule(ModuleConfig(boards=2))
     period = 1.0 / module.config.sync_hz
     sent: list[tuple[float, float, Frames]] = []  # (wall clock, module.t, frames)
@@ -126,6 +146,11 @@ async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None
     assert (exact > 0) is hold
     late = driver.stats.sync_lateness()
     assert late is not None and late["n"] >= len(with_sync) - 1
+    stats = driver.stats
+    if hold:  # one periodic timer: set again only when a wake-up left the period's schedule
+        assert stats.timer_sets < stats.wakeups / 2, (stats.timer_sets, stats.wakeups)
+    else:  # a one-shot timer set after every wake-up
+        assert stats.timer_sets >= stats.wakeups
 
 
 async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() -> None:
