@@ -16,7 +16,8 @@ Public API (everything else is internal):
   is the host's input. ``hold=True``: a SYNC's frames written at a fixed instant
   after it (under a real-time policy), the host's bytes read in the SYNC's wake-up
   (``pull``). ``stats``: counters, the SYNC write lateness, the stalls not replayed.
-* ``Sleeper().until(deadline)``: a blocking sleep to an absolute ``time.monotonic()``.
+* ``Sleeper().until(deadline)``: a blocking sleep to an absolute ``time.monotonic()``
+  instant (never before it).
 * ``open_pty() -> (master_fd, slave_fd, path)``: a raw-mode pseudo-terminal;
   pyserial opens ``path`` like a real port.
 * ``async serve_serial(module, *, stop, injector=None, on_ready=None, clock="timerfd",
@@ -198,7 +199,7 @@ class ScriptedHost:
 _CLOCK_MONOTONIC = 1
 _TFD_NONBLOCK = os.O_NONBLOCK
 _TFD_CLOEXEC = os.O_CLOEXEC
-_TIMER_ABSTIME = 1  # the same flag for timerfd_settime and clock_nanosleep
+_TIMER_ABSTIME = 1
 
 
 class _Timespec(ctypes.Structure):
@@ -221,9 +222,6 @@ def _lib() -> ctypes.CDLL:
         lib.timerfd_settime.argtypes = [ctypes.c_int, ctypes.c_int,
                                         ctypes.POINTER(_Itimerspec), ctypes.c_void_p]
         lib.timerfd_settime.restype = ctypes.c_int
-        lib.clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int,
-                                        ctypes.POINTER(_Timespec), ctypes.c_void_p]
-        lib.clock_nanosleep.restype = ctypes.c_int
         _libc = lib
     return _libc
 
@@ -281,21 +279,17 @@ class TimerFd:
 
 
 class Sleeper:
-    """Blocking sleeps to absolute ``time.monotonic()`` instants (``clock_nanosleep``,
-    TIMER_ABSTIME): no event-loop turn between the wake-up and the caller's next line."""
-
-    def __init__(self) -> None:
-        lib = _lib()
-        self._sleep = lib.clock_nanosleep
-        self._spec = _Timespec()
-        self._ref = ctypes.byref(self._spec)
+    """Blocking sleeps to absolute ``time.monotonic()`` instants: no event-loop turn between
+    the wake-up and the caller's next line. ``time.sleep`` is CPython's ``clock_nanosleep``
+    on CLOCK_MONOTONIC to an absolute deadline (its own clock read plus the time left,
+    rounded up: never before ``deadline``, a fraction of a microsecond after it), at a
+    fifth of the instructions of that call through ctypes."""
 
     def until(self, deadline: float) -> None:
         """Return at ``deadline`` (at once when it has passed)."""
-        sec = int(deadline)
-        self._spec.tv_sec, self._spec.tv_nsec = sec, int((deadline - sec) * 1e9)
-        while self._sleep(_CLOCK_MONOTONIC, _TIMER_ABSTIME, self._ref, None) == errno.EINTR:
-            pass
+        left = deadline - time.monotonic()
+        if left > 0:
+            time.sleep(left)
 
 
 # ---------------------------------------------------------------- real time
