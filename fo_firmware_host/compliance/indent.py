@@ -22,7 +22,16 @@ a count). The commanded dent is corrected by an integrator towards the object's 
 
     corr += (delta - x) dt / ti,   |corr| <= max_m,   dent sent = delta + corr
 
-reset to 0 whenever no node is followed. Pure: :meth:`IndentLoop.observe` takes one
+reset to 0 whenever no node is followed. The integrator is no faster than the object
+itself: ``ti`` is at least ``object_ratio`` times the object's time constant ``c / k``.
+Against a finger that holds the node where it is (the measured ``x`` cannot follow) the
+correction is a second integrator in the force loop "object -> dent -> position loop
+(PI) -> press", and with the object's lag it is stable only while ``ti > c / k - Kp /
+Ki`` (Routh, ``Kp``, ``Ki`` the position loop's stiffness at the node and its integral
+rate): for any loop gain once ``ti > c / k``. At the fixed 100 ms it held in lockstep,
+but the serial law's delay schedule lowers ``kp`` (0.44x at the real-time link's ~1 ms)
+and the coupled loop limit-cycled at 1-2 Hz (the press 0.06-0.9 N, the dent +-0.3 mm;
+docs/compliance.md, round 7). Pure: :meth:`IndentLoop.observe` takes one
 cycle's measured angles, :meth:`IndentLoop.dent` the object's indentation.
 """
 
@@ -46,7 +55,9 @@ class IndentConfig:
     tau_s: float = 0.02
     """Low-pass time constant of the measured angles (s)."""
     ti_s: float = 0.1
-    """Integrator time constant of the dent correction (s)."""
+    """Shortest integrator time constant of the dent correction (s)."""
+    object_ratio: float = 2.0
+    """The integrator time constant is at least this many of the object's ``c / k``."""
     max_m: float = 0.3e-3
     """Largest correction (m): about one count on each axis of an edge node's dent."""
 
@@ -54,9 +65,12 @@ class IndentConfig:
 class IndentLoop:
     """The measured indentation of the followed node and the dent to command for it."""
 
-    def __init__(self, statics: NodeStatics, config: IndentConfig = IndentConfig()) -> None:
+    def __init__(self, statics: NodeStatics, config: IndentConfig = IndentConfig(),
+                 object_tau_s: float = 0.0) -> None:
         self.statics = statics
         self.config = config
+        self.ti_s = max(config.ti_s, config.object_ratio * object_tau_s)
+        """The correction's integrator time constant (s): see the module's docstring."""
         # -n_n^T J_n per node: a node's inward motion per actuated angle (one dot a cycle)
         self._inward: FloatArray = -np.einsum(
             "nk,nka->na", statics.normals, statics.jacobian.reshape(-1, 3,
@@ -97,7 +111,7 @@ class IndentLoop:
             return max(delta_m, 0.0)
         measured = self.indent_m(node)
         if np.isfinite(measured) and dt > 0:
-            c = self.correction_m + (delta_m - measured) * dt / self.config.ti_s
+            c = self.correction_m + (delta_m - measured) * dt / self.ti_s
             self.correction_m = min(max(c, -self.config.max_m), self.config.max_m)
         return max(delta_m + self.correction_m, 0.0)
 

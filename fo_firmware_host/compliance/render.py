@@ -137,7 +137,8 @@ class CompliantRenderer:
         self.kept = np.zeros(self.dents.shape[0])
         """Per node, the indentation a node no longer followed keeps, relaxing (m)."""
         self._kept_any = False
-        self.indent = IndentLoop(statics, config.indent or IndentConfig())
+        self.indent = IndentLoop(statics, config.indent or IndentConfig(),
+                                 spec.damping / spec.stiffness_n_per_m)
         self.node: int | None = None
         self.fault = ""
         self._other = 0

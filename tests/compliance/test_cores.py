@@ -15,7 +15,7 @@ from fo_firmware_host.compliance.estimator import (
     TorqueEstimator,
 )
 from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
-from fo_firmware_host.compliance.render import CompliantRenderer, dent_steps
+from fo_firmware_host.compliance.render import CompliantRenderer, RenderConfig, dent_steps
 from fo_firmware_host.compliance.statics import NodeStatics
 from fo_firmware_host.compliance.tare import RestTare, TareConfig
 from fo_firmware_host.control.axis_model import AxisCalibration, tension_to_current
@@ -336,6 +336,51 @@ def test_indent_loop_correction_is_bounded(dome: tuple[np.ndarray, NodeStatics])
         d = loop.dent(1, 1e-3, 1e-3)
         loop.observe(rigid, 1e-3)
     assert d == pytest.approx(1.2e-3)
+
+
+def _pinned_press(dome: tuple[np.ndarray, NodeStatics], k: float, config: IndentConfig
+                  ) -> np.ndarray:
+    """The press a finger that holds node 1 still (at ``0.4 / k`` in) feels, cycle by cycle
+    over 6 s, from a PI position loop at the node (``KP_NODE``, ``KI_NODE``: the
+    stiffness and integral rate node 1 sees from the serial law's gains scheduled for
+    the real-time link's ~1 ms delay, kp 0.44x) driven by the renderer's targets one
+    cycle late."""
+    rigid, st = dome
+    r = CompliantRenderer(rigid, st, ObjectSpec(k), AxisCalibration(),
+                          RenderConfig(indent=config))
+    for _ in range(200):
+        r.untouched(_press_current(st, 1, 0.0), rigid, 1e-3)
+    r.tare()
+    held = 0.4 / k
+    pinned = rigid + r.dents[1] * held  # what the encoders read: the finger holds it
+    sent, integral, press = rigid, 0.0, []
+    for _ in range(6000):
+        error = held - float(-(st.node_jacobian(1) @ (sent - rigid)) @ st.normals[1])
+        integral += KI_NODE * error * 1e-3
+        force = max(KP_NODE * error + integral, 0.0)
+        sent = r.step(_press_current(st, 1, force), NO_SAT, 1e-3, pinned)
+        press.append(force)
+    return np.array(press[-2000:])
+
+
+KP_NODE, KI_NODE = 785.0, 10100.0
+"""N/m and N/(m s) at node 1: the rigid mesh's ~1770 N/m at kp 300, kp 133 and ki 1718
+(of 2000) once the delay schedule acts (docs/compliance.md, round 7)."""
+
+
+@pytest.mark.parametrize("k", [100.0, 300.0])
+def test_indent_correction_does_not_limit_cycle_against_a_holding_finger(
+        dome: tuple[np.ndarray, NodeStatics], k: float) -> None:
+    """The finger holds the node: the dent correction cannot make the measured dent the
+    object's, and integrating faster than the object settles (the old fixed 100 ms)
+    limit-cycled with the position loop's integrator (this model: the press swung
+    0.4 / 0.2 N std at 100 / 300 N/m; real time: 0.06-0.9 N at 1-2 Hz). Integrating
+    at twice the object's ``c / k`` it settles on the object's press."""
+    press = _pinned_press(dome, k, IndentConfig())
+    assert float(np.std(press)) < 0.01
+    assert float(np.mean(press)) == pytest.approx(0.4, abs=0.01)
+    fast = _pinned_press(dome, k, IndentConfig(object_ratio=0.0))  # 100 ms whatever k
+    assert float(np.std(fast)) > 0.1  # the model does show the old limit cycle
 
 
 def test_renderer_puts_a_wrong_first_pick_right(dome: tuple[np.ndarray, NodeStatics]) -> None:
