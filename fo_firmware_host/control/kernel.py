@@ -336,7 +336,6 @@ class LawKernel:
             b["counts"], b["motor"], b["r"], b["v"], b["acc"])
         self._s1, self._x2, self._s2, self._q = b["s1"], b["x2"], b["s2"], b["q"]
         self._outputs = (b["current"], b["tension"], b["status"])
-        self._shared = operator.attrgetter(*SHARED)
         self._breakaway = ctrl.breakaway
         self._watched = operator.attrgetter(*WATCHED, *(
             () if ctrl.breakaway is None else (f"breakaway.{b}" for b in BREAKAWAY)))
