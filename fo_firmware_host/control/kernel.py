@@ -415,7 +415,9 @@ class LawKernel:
         for name in BREAKAWAY:
             arr = getattr(ramp, name)
             want = np.bool_ if name in BREAKAWAY_BOOL else np.float64
-            if (id(arr) in seen or arr.dtype != want or arr.shape != (self.n,)
+            if np.shape(arr) != (self.n,):  # the C loop indexes it up to n
+                raise ValueError(f"control kernel: breakaway.{name} is {np.shape(arr)}")
+            if (id(arr) in seen or arr.dtype != want
                     or not arr.flags.writeable or not arr.flags.c_contiguous):
                 arr = np.ascontiguousarray(arr, dtype=want).copy()
                 setattr(ramp, name, arr)

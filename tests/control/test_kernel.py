@@ -269,3 +269,13 @@ def test_classic_kernel_matches_numpy_on_random_inputs() -> None:
         _classic_branches(ref, seen, r, v, want.angle_rad)
     assert all(seen.values()), seen
     assert fast.kernel is not None and fast.kernel.ticks > 2000
+
+
+def test_a_breakaway_array_of_another_length_is_refused() -> None:
+    """The C loop indexes every bound array up to n: a ramp array of another length is
+    an error at the rebind, not a read past its end."""
+    fast, _ = _classic_pair(_cal(0))
+    assert fast.breakaway is not None and fast.kernel is not None
+    fast.breakaway.e_slow = np.zeros(N - 1)
+    with pytest.raises(ValueError, match=r"breakaway\.e_slow"):
+        fast.kernel._bind()
