@@ -165,8 +165,12 @@ def _classic_pair(cal: AxisCalibration) -> tuple[AxisController, AxisController]
 
 
 def _classic_branches(ref: AxisController, seen: dict[str, int], r: np.ndarray,
-                      v: np.ndarray, q: np.ndarray) -> None:
-    """Counts the classic terms the numpy twin took this tick (the kernel must match them)."""
+                      v: np.ndarray, q: np.ndarray, compiled: bool) -> None:
+    """Counts the classic terms the numpy twin took this tick (the kernel must match them),
+    on ticks the kernel computed (``compiled``): a term acting only on the numpy path's
+    ticks would leave the kernel's twin of it untested."""
+    if not compiled:
+        return
     ba, pid, cfg = ref.breakaway, ref.pid, ref.config
     assert ba is not None
     lo, hi = cfg.stall_band_rad
@@ -186,6 +190,8 @@ def test_classic_kernel_matches_numpy_in_closed_loop(seed: int) -> None:
     ramp and the hold), sines (the zone), invalid samples, the schedule, a reset."""
     cal = _cal(seed)
     fast, ref = _classic_pair(cal)
+    law = fast.kernel
+    assert law is not None
     plant = Plant(load_plant(seed=seed), seed=seed)
     seen = dict.fromkeys(("stall", "ramp", "hold", "push", "zone"), 0)
     phase = np.linspace(0.0, np.pi, N)
@@ -210,10 +216,11 @@ def test_classic_kernel_matches_numpy_in_closed_loop(seed: int) -> None:
         if k == 1000:
             for c in (fast, ref):
                 c.reset()
+        ticks = law.ticks
         out = fast.update(counts, valid, s.motor_counts, r, v, dt, a)
         want = ref.update(counts, valid, s.motor_counts, r, v, dt, a)
         _same(out, want, k)
-        _classic_branches(ref, seen, r, v, want.angle_rad)
+        _classic_branches(ref, seen, r, v, want.angle_rad, law.ticks > ticks)
         plant.step(out.current_a, CLASSIC_DT)
     for name in ("integral", "vel_f", "y_prev", "output"):
         assert getattr(fast.pid, name).tobytes() == getattr(ref.pid, name).tobytes(), name
@@ -232,6 +239,8 @@ def test_classic_kernel_matches_numpy_on_random_inputs() -> None:
     rng = np.random.default_rng(14)
     cal = _cal(1)
     fast, ref = _classic_pair(cal)
+    law = fast.kernel
+    assert law is not None
     per_count = 2 * np.pi / 1024
     seen = dict.fromkeys(("stall", "ramp", "hold", "push", "zone"), 0)
     base = rng.integers(0, 1024, N)
@@ -263,10 +272,11 @@ def test_classic_kernel_matches_numpy_on_random_inputs() -> None:
             for c in (fast, ref):
                 c.clear_faults()
         acc = None if k % 5 == 0 else a
+        ticks = law.ticks
         out = fast.update(counts, valid, motor, r, v, dt, acc)
         want = ref.update(counts, valid, motor, r, v, dt, acc)
         _same(out, want, k)
-        _classic_branches(ref, seen, r, v, want.angle_rad)
+        _classic_branches(ref, seen, r, v, want.angle_rad, law.ticks > ticks)
     assert all(seen.values()), seen
     assert fast.kernel is not None and fast.kernel.ticks > 2000
 
