@@ -3,17 +3,18 @@
 How it works
 ------------
 :data:`SOURCE` computes, per axis in one loop over the 24, what the numpy modules compute
-on the common path (every sample valid, every axis enabled and started, no rate limit,
-fusion or pre-load, the interval within ``full_rate_dt``; faulted and seized axes are
-handled): the count lookup, the motor angle, friction and inertia feed-forward, classic
-CAN's stall push and breakaway ramp (its averages, start and release, and the averaged
-angle it hands the PID at rest: ``ql``), the gap take-up, the PID with back-calculation
-and its integrator zone, the envelope and its saturation timers, the seized-motor
-judgement, the status bits and the current. The same operations
-in the same order in IEEE double precision, ``-ffp-contract=off`` (no fused multiply-add),
-no fast-math, and ``min``/``max`` written as numpy's ``minimum``/``maximum`` choose (NaN
-propagates, equal operands give the second), so both give the same bits
-(``tests/control/test_kernel.py`` runs them side by side).
+on the common path (every sample valid, every axis enabled and started, unit velocity
+weight, no rate limit, fusion or pre-load, the interval within ``full_rate_dt``, the
+breakaway ramp's averages started; faulted and seized axes are handled): the count
+lookup, the motor angle, friction and inertia feed-forward, classic CAN's stall push and
+breakaway ramp (its averages, start and release, and the averaged angle it hands the PID
+at rest: ``ql``), the gap take-up, the PID with back-calculation and its integrator
+zone, the envelope and its saturation timers, the seized-motor judgement, the status
+bits and the current. The same operations in the same order in IEEE double precision,
+``-ffp-contract=off`` (no fused multiply-add), no fast-math, and ``min``/``max`` written
+as numpy's ``minimum``/``maximum`` choose (NaN propagates, equal operands give the
+second), so both give the same bits (``tests/control/test_kernel.py`` runs them side by
+side).
 
 The two smooth signs stay numpy's ``tanh`` between the kernel's two halves (``fo_law_a``
 to the friction sign's use and the take-up's argument, ``fo_law_b`` the rest): numpy's
@@ -23,12 +24,12 @@ apart in a closed loop (docs/control.md, "Cost of the law").
 
 Arguments: one table of pointers (:data:`SLOTS`, ``void **``; the sizes, flags and dt
 in two of its buffers) built once, rebuilt only when the controller replaced one of the
-arrays it shares with the kernel (the numpy path, a late tick's included; a gain change:
-:data:`WATCHED`; a new interval updates the PID's factors in place); a rebind looks up
-only the addresses of arrays it has not bound before (``ndarray.ctypes.data`` takes
-microseconds). Per tick the inputs are copied into the kernel's buffers and the outputs
-copied out (a caller may keep them), two ctypes calls of that one argument, which keep
-the GIL.
+arrays it shares with the kernel (the numpy path, a late tick's included; a gain change;
+a reset: :data:`WATCHED`, and :data:`BREAKAWAY` with the ramp; a new interval updates the
+PID's factors in place); a rebind looks up only the addresses of arrays it has not bound
+before (``ndarray.ctypes.data`` takes microseconds). Per tick the inputs are copied into
+the kernel's buffers and the outputs copied out (a caller may keep them), two ctypes
+calls of that one argument, which keep the GIL.
 
 The library is built on first use into the host's cache (``fo_firmware_host.native``);
 FO_NO_JIT=1, no gcc or a failed build: :func:`load` is None and the numpy path runs.
