@@ -252,7 +252,8 @@ class AxisController:
 
     def _kernel_covers(self) -> bool:
         """Whether the configuration's law is the kernel's (per tick it also needs every
-        sample valid, integer counts and a plain PID step: :meth:`update`)."""
+        sample valid, integer counts, a plain PID step and, with the breakaway ramp, its
+        averages started: :meth:`update`)."""
         cfg = self.config
         return (cfg.fusion_tau_s == 0.0 and self._slew_inf
                 and (cfg.friction_scale == 0.0 or self._friction._unit)
