@@ -473,7 +473,8 @@ class LawKernel:
         ctrl.supervisor._timing = self._b(self._table) > 0
         current, tension, status = self._outputs
         if first_judgement:
-            stuck.judge(self.buf["qm"], tension, pid._e, ~(ctrl.gate.faulted | stuck.stuck))
+            stuck.judge(self.buf["qm"], tension, self._r - self._q,  # the joint error, as numpy
+                        ~(ctrl.gate.faulted | stuck.stuck))
         pid._rdot = setpoint_vel
         self.ticks += 1
         return current.copy(), tension.copy(), status.copy(), ctrl.gate.take_all(self._q)
