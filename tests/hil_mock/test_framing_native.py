@@ -6,7 +6,6 @@ bytes and sequence number, and where a record does not fit, its error."""
 from __future__ import annotations
 
 import random
-import struct
 
 import pytest
 from cobs import cobs
@@ -16,15 +15,10 @@ from protocol import framing
 from protocol.errors import LocalProtocolError
 from protocol.framing import MAX_ENCODED, Deframer, encode_frames
 from protocol.ids import Record
+from tests.wire_frames import raw_frame
 
 WIRE = framing_native.load()
 needs_wire = pytest.mark.skipif(WIRE is None, reason="no compiled framing (FO_NO_JIT or no gcc)")
-
-
-def raw_frame(version: int, seq: int, can_id: int, length: int, data: bytes) -> bytes:
-    """A frame with any header (its CRC right): wrong versions, lengths and ids."""
-    body = struct.pack("<BBHB", version, seq, can_id, length) + data
-    return cobs.encode(body + framing.crc16(body).to_bytes(2, "big")) + b"\x00"
 
 
 def hostile_stream(rng: random.Random, frames: int) -> bytes:

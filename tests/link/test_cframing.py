@@ -10,7 +10,6 @@ import math
 import os
 import random
 import select
-import struct
 import time
 import tty
 from pathlib import Path
@@ -32,6 +31,7 @@ from protocol.framing import Deframer, FrameRun, encode_frames
 from protocol.ids import Record
 from protocol.link_url import SerialLink
 from protocol.schema import AxisMode
+from tests.wire_frames import raw_frame
 
 GOLDEN = Path(__file__).parent.parent / "data" / "golden_frames.json"
 LIB = cframing.load()
@@ -41,12 +41,6 @@ needs_lib = pytest.mark.skipif(LIB is None, reason="no compiled deframer (FO_NO_
 def compiled(*, joined: bool = False) -> cframing.CDeframer:
     assert LIB is not None
     return cframing.CDeframer(LIB, joined=joined)
-
-
-def raw_frame(version: int, seq: int, can_id: int, length: int, data: bytes) -> bytes:
-    """A frame with any header (CRC right): wrong versions, lengths and ids."""
-    body = struct.pack("<BBHB", version, seq, can_id, length) + data
-    return cobs.encode(body + framing.crc16(body).to_bytes(2, "big")) + b"\x00"
 
 
 def hostile_stream(rng: random.Random, frames: int) -> bytes:
