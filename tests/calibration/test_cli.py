@@ -118,7 +118,10 @@ def test_refuses_without_confirmation(tmp_path: Path, monkeypatch: pytest.Monkey
 
 
 def test_sigint_stops_motors_and_exits_with_one_line(tmp_path: Path) -> None:
-    """A real SIGINT during the run: every motor stopped, exit 2, one line."""
+    """A real SIGINT during the run: every motor stopped, exit 2, one line; the handler
+    found before the run is back after it (Python's, or SIG_IGN where the test run was
+    started in the background of a shell without job control)."""
+    before = signal.getsignal(signal.SIGINT)
     timer = threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
     try:
@@ -130,7 +133,7 @@ def test_sigint_stops_motors_and_exits_with_one_line(tmp_path: Path) -> None:
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "interrupted (SIGINT): every motor stopped" in lines[0], err
     assert not (tmp_path / "cal.json").exists()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_parse_axes() -> None:
