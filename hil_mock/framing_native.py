@@ -22,8 +22,9 @@ seven frames in Python costs). Two functions:
   ``state`` (a ``bytearray`` holding the C struct), and the ones a call moved are written
   into ``stats`` under ``names`` (:data:`protocol.framing.COUNTERS`, same order).
 
-``protocol/`` stays pure Python and is the fallback: :func:`encoder` and
-:func:`make_deframer` give the compiled twins when the module loads, else
+The frame checks, CRC and COBS are ``protocol.framing_c.CORE`` (the host's compiled
+deframer builds the same C). ``protocol/`` stays pure Python and is the fallback:
+:func:`encoder` and :func:`make_deframer` give the compiled twins when the module loads, else
 ``encode_frames`` and ``Deframer`` (``FO_NO_JIT=1``, no gcc or no Python headers, a failed
 build): the same bytes, records and counters (``tests/hil_mock/test_framing_native.py``
 runs both side by side on hostile streams).
@@ -40,87 +41,29 @@ from types import ModuleType
 from typing import Final
 
 from hil_mock import plant_native
-from protocol import framing
-from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, Deframer
+from protocol import framing, framing_c
+from protocol.framing import COUNTERS, Deframer
 from protocol.ids import Record
 
 _N: Final = len(COUNTERS)
-_IDX: Final = {name: k for k, name in enumerate(COUNTERS)}
 #: the state struct's int64 fields after the counters: buffered bytes, discarding,
 #: expected sequence number, last sequence number (-1: none yet)
 _BUF_LEN, _DISCARDING, _EXPECTED, _LAST_SEQ = range(_N, _N + 4)
 
-SOURCE: Final = f"""
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
-#include <stdint.h>
-#include <string.h>
-
-enum {{ N_COUNTERS = {_N}, MAX_ENC = {MAX_ENCODED}, HEAD = {HEAD_SIZE}, MAX_DATA = {MAX_DATA},
-       VERSION = {framing.VERSION} }};
-enum {{ FRAMES = {_IDX["frames"]}, BYTES = {_IDX["bytes"]}, CRC_ERR = {_IDX["crc_errors"]},
-       COBS_ERR = {_IDX["cobs_errors"]}, TRUNC = {_IDX["truncated"]},
-       OVERSIZE = {_IDX["oversize"]}, BAD_VERSION = {_IDX["bad_version"]},
-       BAD_LENGTH = {_IDX["bad_length"]}, SEQ_GAPS = {_IDX["seq_gaps"]},
-       SEQ_REPEATS = {_IDX["seq_repeats"]} }};
-
-typedef struct {{
+SOURCE: Final = "#define PY_SSIZE_T_CLEAN\n#include <Python.h>\n" + framing_c.CORE + """
+typedef struct {
     int64_t counters[N_COUNTERS];
     int64_t buf_len;
     int64_t discarding;
     int64_t expected;   /* -1: none yet */
     int64_t last_seq;   /* -1: none yet */
     uint8_t buf[MAX_ENC + 8];
-}} state_t;
+} state_t;
 
-static uint16_t table[256];
 static PyObject *s_can_id, *s_data;
 
-static uint16_t crc16(const uint8_t *p, Py_ssize_t n) {{
-    uint16_t crc = 0xFFFF;
-    for (Py_ssize_t k = 0; k < n; k++)
-        crc = (uint16_t)((crc << 8) ^ table[((crc >> 8) ^ p[k]) & 0xFF]);
-    return crc;
-}}
-
-/* COBS encode of src[0..n) and the delimiter into dst (cobs.encode, then 0x00); the bytes
-   written. */
-static Py_ssize_t cobs_encode(const uint8_t *src, Py_ssize_t n, uint8_t *dst) {{
-    Py_ssize_t code_at = 0, o = 1;
-    uint8_t code = 1;
-    for (Py_ssize_t i = 0; i < n; i++) {{
-        if (src[i] == 0) {{
-            dst[code_at] = code; code_at = o++; code = 1;
-        }} else {{
-            dst[o++] = src[i];
-            if (++code == 0xFF && i + 1 < n) {{ dst[code_at] = code; code_at = o++; code = 1; }}
-        }}
-    }}
-    dst[code_at] = code;
-    dst[o++] = 0;
-    return o;
-}}
-
-/* COBS decode of src[0..n) (n >= 1) into dst; the decoded length, or -1 (cobs.decode's
-   errors). */
-static Py_ssize_t cobs_decode(const uint8_t *src, Py_ssize_t n, uint8_t *dst) {{
-    Py_ssize_t i = 0, o = 0;
-    while (1) {{
-        Py_ssize_t code = src[i];
-        if (code == 0) return -1;
-        i++;
-        Py_ssize_t end = i + code - 1;
-        if (end > n) return -1;
-        for (Py_ssize_t k = i; k < end; k++) {{ if (!src[k]) return -1; dst[o++] = src[k]; }}
-        i = end;
-        if (i < n) {{ if (code < 0xFF) dst[o++] = 0; }}
-        else break;
-    }}
-    return o;
-}}
-
-static PyObject *encode(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {{
-    if (nargs != 2) {{ PyErr_SetString(PyExc_TypeError, "encode(frames, seq)"); return NULL; }}
+static PyObject *encode(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) { PyErr_SetString(PyExc_TypeError, "encode(frames, seq)"); return NULL; }
     PyObject *frames = args[0];
     long seq = PyLong_AsLong(args[1]);
     if (seq == -1 && PyErr_Occurred()) return NULL;
@@ -131,7 +74,7 @@ static PyObject *encode(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     uint8_t *o = (uint8_t *)PyBytes_AS_STRING(out);
     uint8_t body[HEAD + MAX_DATA + 2];
     Py_ssize_t used = 0;
-    for (Py_ssize_t f = 0; f < count; f++) {{
+    for (Py_ssize_t f = 0; f < count; f++) {
         PyObject *item = PyList_GET_ITEM(frames, f);
         if (!PyTuple_Check(item) || PyTuple_GET_SIZE(item) != 2) goto python;
         PyObject *record = PyTuple_GET_ITEM(item, 1);
@@ -142,10 +85,10 @@ static PyObject *encode(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         if (can_id < 0 || can_id > 0x7FF) goto python;
         PyObject *data = PyObject_GetAttr(record, s_data);
         if (!data) goto python;
-        if (!PyBytes_CheckExact(data) || PyBytes_GET_SIZE(data) > MAX_DATA) {{
+        if (!PyBytes_CheckExact(data) || PyBytes_GET_SIZE(data) > MAX_DATA) {
             Py_DECREF(data);
             goto python;
-        }}
+        }
         Py_ssize_t n = PyBytes_GET_SIZE(data);
         body[0] = VERSION << 4; body[1] = (uint8_t)seq;
         body[2] = (uint8_t)(can_id & 0xFF); body[3] = (uint8_t)(can_id >> 8);
@@ -156,14 +99,14 @@ static PyObject *encode(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
         body[HEAD + n] = (uint8_t)(crc >> 8); body[HEAD + n + 1] = (uint8_t)(crc & 0xFF);
         used += cobs_encode(body, HEAD + n + 2, o + used);
         seq = (seq + 1) & 0xFF;
-    }}
+    }
     if (_PyBytes_Resize(&out, used) < 0) return NULL;
     return Py_BuildValue("(Nl)", out, seq);
 python:  /* anything not as given: encode_frames decides (and names the error) */
     PyErr_Clear();
     Py_DECREF(out);
     Py_RETURN_NONE;
-}}
+}
 
 /* Record(can_id, data): a frozen slots dataclass without __post_init__ is made as its
    __init__ makes it (object.__new__, then each slot set past its frozen __setattr__),
@@ -171,75 +114,58 @@ python:  /* anything not as given: encode_frames decides (and names the error) *
 static PyTypeObject *r_type;
 static PyObject *r_can_id, *r_data;
 
-static PyObject *make_record(PyObject *type, PyObject *id, PyObject *data) {{
-    if ((PyTypeObject *)type != r_type) {{
+static PyObject *make_record(PyObject *type, PyObject *id, PyObject *data) {
+    if ((PyTypeObject *)type != r_type) {
         Py_CLEAR(r_can_id); Py_CLEAR(r_data); r_type = NULL;
         PyObject *a = PyObject_GetAttr(type, s_can_id), *b = PyObject_GetAttr(type, s_data);
         PyObject *post = PyObject_GetAttrString(type, "__post_init__");
         if (!post) PyErr_Clear();
         if (a && b && !post && PyType_Check(type) && Py_IS_TYPE(a, &PyMemberDescr_Type) &&
                 Py_IS_TYPE(b, &PyMemberDescr_Type) &&
-                ((PyTypeObject *)type)->tp_new == PyBaseObject_Type.tp_new) {{
+                ((PyTypeObject *)type)->tp_new == PyBaseObject_Type.tp_new) {
             r_can_id = a; r_data = b; r_type = (PyTypeObject *)type;
-        }} else {{
+        } else {
             Py_XDECREF(a); Py_XDECREF(b); Py_XDECREF(post);
             PyErr_Clear();
             return PyObject_CallFunctionObjArgs(type, id, data, NULL);
-        }}
-    }}
+        }
+    }
     PyObject *record = r_type->tp_alloc(r_type, 0);
     if (!record) return NULL;
     if (Py_TYPE(r_can_id)->tp_descr_set(r_can_id, record, id) < 0 ||
-            Py_TYPE(r_data)->tp_descr_set(r_data, record, data) < 0) {{
+            Py_TYPE(r_data)->tp_descr_set(r_data, record, data) < 0) {
         Py_DECREF(record);
         return NULL;
-    }}
+    }
     return record;
-}}
+}
 
 /* One delimited chunk (a partial frame prepended by the caller), checked as
    Deframer._feed does; a new Record, Py_None (counted and skipped) or NULL (an error). */
 static PyObject *one_frame(state_t *s, const uint8_t *chunk, Py_ssize_t n,
-                           PyObject *record_type) {{
-    int64_t *cnt = s->counters;
+                           PyObject *record_type) {
     uint8_t frame[MAX_ENC];
-    if (n > MAX_ENC) {{ cnt[OVERSIZE]++; Py_RETURN_NONE; }}
-    if (!n) Py_RETURN_NONE;
-    Py_ssize_t len = cobs_decode(chunk, n, frame);
-    if (len < 0) {{ cnt[COBS_ERR]++; Py_RETURN_NONE; }}
-    Py_ssize_t size = len - 2;
-    if (size < HEAD) {{ cnt[TRUNC]++; Py_RETURN_NONE; }}
-    if (crc16(frame, len)) {{ cnt[CRC_ERR]++; Py_RETURN_NONE; }}
-    int64_t seq = frame[1], can_id = frame[2] | (frame[3] << 8), length = frame[4];
-    if ((frame[0] >> 4) != VERSION) {{ cnt[BAD_VERSION]++; Py_RETURN_NONE; }}
-    if (length > MAX_DATA || can_id > 0x7FF || size != HEAD + length) {{
-        cnt[size < HEAD + length ? TRUNC : BAD_LENGTH]++;
+    if (check_frame(chunk, n, frame, s->counters, &s->expected, &s->last_seq) < 0)
         Py_RETURN_NONE;
-    }}
-    if (s->expected >= 0 && seq != s->expected) {{
-        int64_t jump = (seq - s->expected) & 0xFF;
-        if (jump < 0x80) cnt[SEQ_GAPS] += jump; else cnt[SEQ_REPEATS]++;
-    }}
-    s->expected = (seq + 1) & 0xFF;
-    s->last_seq = seq;
-    cnt[FRAMES]++;
+    int64_t can_id = frame[2] | (frame[3] << 8), length = frame[4];
+    s->counters[FRAMES]++;
     PyObject *id = PyLong_FromLongLong(can_id);
     if (!id) return NULL;
     PyObject *data = PyBytes_FromStringAndSize((const char *)frame + HEAD, length);
-    if (!data) {{ Py_DECREF(id); return NULL; }}
+    if (!data) { Py_DECREF(id); return NULL; }
     PyObject *record = make_record(record_type, id, data);
     Py_DECREF(id);
     Py_DECREF(data);
     return record;
-}}
+}
 
-static PyObject *deframe(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {{
+static PyObject *deframe(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (nargs != 5 || !PyByteArray_Check(args[0]) || !PyDict_Check(args[3]) ||
             !PyTuple_Check(args[4]) || PyTuple_GET_SIZE(args[4]) != N_COUNTERS ||
-            PyByteArray_GET_SIZE(args[0]) != (Py_ssize_t)sizeof(state_t)) {{
+            PyByteArray_GET_SIZE(args[0]) != (Py_ssize_t)sizeof(state_t)) {
         PyErr_SetString(PyExc_TypeError, "deframe(state, data, record_type, stats, names)");
         return NULL;
-    }}
+    }
     state_t *s = (state_t *)PyByteArray_AS_STRING(args[0]);
     PyObject *record_type = args[2], *stats = args[3], *names = args[4];
     Py_buffer view;
@@ -251,87 +177,82 @@ static PyObject *deframe(PyObject *self, PyObject *const *args, Py_ssize_t nargs
     PyObject *records = PyList_New(0);
     if (!records) goto fail;
     s->counters[BYTES] += n;
-    for (Py_ssize_t i = 0; i < n; i++) {{
+    for (Py_ssize_t i = 0; i < n; i++) {
         if (data[i]) continue;
         const uint8_t *chunk = data + start;
         Py_ssize_t len = i - start;
         start = i + 1;
-        if (s->discarding) {{ s->discarding = 0; continue; }}
-        if (s->buf_len) {{
+        if (s->discarding) { s->discarding = 0; continue; }
+        if (s->buf_len) {
             /* the partial frame and this chunk; over MAX_ENC is oversize whatever it holds */
-            if (s->buf_len + len <= MAX_ENC) {{
+            if (s->buf_len + len <= MAX_ENC) {
                 memcpy(s->buf + s->buf_len, chunk, (size_t)len);
                 chunk = s->buf;
-            }} else {{
+            } else {
                 chunk = NULL;
-            }}
+            }
             len += s->buf_len;
             s->buf_len = 0;
-        }}
-        if (!chunk) {{ s->counters[OVERSIZE]++; continue; }}
+        }
+        if (!chunk) { s->counters[OVERSIZE]++; continue; }
         PyObject *record = one_frame(s, chunk, len, record_type);
         if (!record) goto fail;
-        if (record != Py_None && PyList_Append(records, record) < 0) {{
+        if (record != Py_None && PyList_Append(records, record) < 0) {
             Py_DECREF(record);
             goto fail;
-        }}
+        }
         Py_DECREF(record);
-    }}
+    }
     Py_ssize_t rest = n - start;
-    if (rest && !s->discarding) {{
-        if (s->buf_len + rest > MAX_ENC) {{
+    if (rest && !s->discarding) {
+        if (s->buf_len + rest > MAX_ENC) {
             s->counters[OVERSIZE]++;
             s->buf_len = 0;
             s->discarding = 1;
-        }} else {{
+        } else {
             memcpy(s->buf + s->buf_len, data + start, (size_t)rest);
             s->buf_len += rest;
-        }}
-    }}
+        }
+    }
     PyBuffer_Release(&view);
-    for (int k = 0; k < N_COUNTERS; k++) {{
+    for (int k = 0; k < N_COUNTERS; k++) {
         if (s->counters[k] == before[k]) continue;
         PyObject *value = PyLong_FromLongLong(s->counters[k]);
-        if (!value || PyDict_SetItem(stats, PyTuple_GET_ITEM(names, k), value) < 0) {{
+        if (!value || PyDict_SetItem(stats, PyTuple_GET_ITEM(names, k), value) < 0) {
             Py_XDECREF(value);
             Py_DECREF(records);
             return NULL;
-        }}
+        }
         Py_DECREF(value);
-    }}
+    }
     return records;
 fail:
     PyBuffer_Release(&view);
     Py_XDECREF(records);
     return NULL;
-}}
+}
 
-static PyObject *state_size(PyObject *self, PyObject *unused) {{
+static PyObject *state_size(PyObject *self, PyObject *unused) {
     return PyLong_FromSsize_t((Py_ssize_t)sizeof(state_t));
-}}
+}
 
-static PyMethodDef methods[] = {{
-    {{"encode", (PyCFunction)(void (*)(void))encode, METH_FASTCALL, "encode(frames, seq)"}},
-    {{"deframe", (PyCFunction)(void (*)(void))deframe, METH_FASTCALL,
-     "deframe(state, data, record_type, stats, names)"}},
-    {{"state_size", state_size, METH_NOARGS, "bytes of a deframer's state"}},
-    {{NULL, NULL, 0, NULL}}
-}};
+static PyMethodDef methods[] = {
+    {"encode", (PyCFunction)(void (*)(void))encode, METH_FASTCALL, "encode(frames, seq)"},
+    {"deframe", (PyCFunction)(void (*)(void))deframe, METH_FASTCALL,
+     "deframe(state, data, record_type, stats, names)"},
+    {"state_size", state_size, METH_NOARGS, "bytes of a deframer's state"},
+    {NULL, NULL, 0, NULL}
+};
 
-static struct PyModuleDef module = {{PyModuleDef_HEAD_INIT, "_fo_wire", NULL, -1, methods}};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fo_wire", NULL, -1, methods};
 
-PyMODINIT_FUNC PyInit__fo_wire(void) {{
-    for (int b = 0; b < 256; b++) {{
-        uint16_t c = (uint16_t)(b << 8);
-        for (int k = 0; k < 8; k++)
-            c = (c & 0x8000) ? (uint16_t)((c << 1) ^ 0x1021) : (uint16_t)(c << 1);
-        table[b] = c;
-    }}
+PyMODINIT_FUNC PyInit__fo_wire(void) {
+    make_table();
     s_can_id = PyUnicode_InternFromString("can_id");
     s_data = PyUnicode_InternFromString("data");
     if (!s_can_id || !s_data) return NULL;
     return PyModule_Create(&module);
-}}
+}
 """
 
 #: an extension is built for one interpreter: its ABI and headers go into the flags (and

@@ -21,7 +21,8 @@ group: the same list ``Deframer`` returns, with the same counters and ``last_seq
 :func:`make_deframer` gives this one when the library loads (built on first use into the
 host's cache by ``fo_firmware_host.native``), else the Python ``Deframer`` (FO_NO_JIT=1, no
 gcc, a failed build): the same results, slower. ``protocol/`` stays pure Python: it is
-also the emulator's.
+also the emulator's. The frame checks, CRC and COBS are ``protocol.framing_c.CORE``, the C
+the emulator's edge (``hil_mock/framing_native.py``) builds too.
 """
 
 from __future__ import annotations
@@ -40,27 +41,16 @@ from fo_firmware_host.module.values import (
     TickCommands,
     feedback_frame_dtype,
 )
-from protocol import framing
+from protocol import framing, framing_c
 from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, MIN_FRAME, FrameRun
 from protocol.ids import MAX_NODE, Record
 from protocol.schema import AxisMode, Command
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
 _N = len(COUNTERS)
-_IDX = {name: k for k, name in enumerate(COUNTERS)}
 
-SOURCE: Final = f"""
-#include <math.h>
-#include <stdint.h>
-#include <string.h>
-
-enum {{ N_COUNTERS = {_N}, MAX_ENC = {MAX_ENCODED}, HEAD = {HEAD_SIZE}, MAX_DATA = {MAX_DATA},
-       VERSION = {framing.VERSION}, COMMAND_ID = {Command.FUNCTION << 7} }};
-enum {{ FRAMES = {_IDX["frames"]}, BYTES = {_IDX["bytes"]}, CRC_ERR = {_IDX["crc_errors"]},
-       COBS_ERR = {_IDX["cobs_errors"]}, TRUNC = {_IDX["truncated"]},
-       OVERSIZE = {_IDX["oversize"]}, BAD_VERSION = {_IDX["bad_version"]},
-       BAD_LENGTH = {_IDX["bad_length"]}, SEQ_GAPS = {_IDX["seq_gaps"]},
-       SEQ_REPEATS = {_IDX["seq_repeats"]} }};
+SOURCE: Final = "#include <math.h>\n" + framing_c.CORE + f"""
+enum {{ COMMAND_ID = {Command.FUNCTION << 7} }};
 
 typedef struct {{
     int64_t counters[N_COUNTERS];
@@ -72,67 +62,17 @@ typedef struct {{
     uint8_t buf[MAX_ENC + 8];
 }} state_t;
 
-static uint16_t table[256];
-static int table_ready = 0;
-
-static void make_table(void) {{
-    for (int b = 0; b < 256; b++) {{
-        uint16_t c = (uint16_t)(b << 8);
-        for (int k = 0; k < 8; k++)
-            c = (c & 0x8000) ? (uint16_t)((c << 1) ^ 0x1021) : (uint16_t)(c << 1);
-        table[b] = c;
-    }}
-    table_ready = 1;
-}}
-
 int64_t fo_state_size(void) {{ return (int64_t)sizeof(state_t); }}
-
-/* COBS decode of src[0..n) into dst; the decoded length, or -1 (cobs.decode's errors). */
-static int64_t cobs_decode(const uint8_t *src, int64_t n, uint8_t *dst) {{
-    int64_t i = 0, o = 0;
-    while (1) {{
-        int64_t code = src[i];
-        if (code == 0) return -1;
-        i++;
-        int64_t end = i + code - 1;
-        if (end > n) return -1;
-        for (int64_t k = i; k < end; k++) {{ if (!src[k]) return -1; dst[o++] = src[k]; }}
-        i = end;
-        if (i < n) {{ if (code < 0xFF) dst[o++] = 0; }}
-        else break;
-    }}
-    return o;
-}}
 
 /* One delimited chunk (the buffer's partial frame prepended by the caller): checked and,
    if valid, left decoded at out[*used..]; returns its CAN id << 8 | length, or -1. */
 static int64_t one_frame(state_t *s, const uint8_t *chunk, int64_t n, int64_t *cnt,
                          uint8_t *out, int64_t *used) {{
-    if (n > MAX_ENC) {{ cnt[OVERSIZE]++; return -1; }}
-    if (!n) return -1;
     uint8_t *frame = out + *used;
-    int64_t len = cobs_decode(chunk, n, frame);
-    if (len < 0) {{ cnt[COBS_ERR]++; return -1; }}
-    int64_t size = len - 2;
-    if (size < HEAD) {{ cnt[TRUNC]++; return -1; }}
-    uint16_t crc = 0xFFFF;
-    for (int64_t k = 0; k < len; k++)
-        crc = (uint16_t)((crc << 8) ^ table[((crc >> 8) ^ frame[k]) & 0xFF]);
-    if (crc) {{ cnt[CRC_ERR]++; return -1; }}
-    int64_t seq = frame[1], can_id = frame[2] | (frame[3] << 8), length = frame[4];
-    if ((frame[0] >> 4) != VERSION) {{ cnt[BAD_VERSION]++; return -1; }}
-    if (length > MAX_DATA || can_id > 0x7FF || size != HEAD + length) {{
-        cnt[size < HEAD + length ? TRUNC : BAD_LENGTH]++;
-        return -1;
-    }}
-    if (s->expected >= 0 && seq != s->expected) {{
-        int64_t jump = (seq - s->expected) & 0xFF;
-        if (jump < 0x80) cnt[SEQ_GAPS] += jump; else cnt[SEQ_REPEATS]++;
-    }}
-    s->expected = (seq + 1) & 0xFF;
-    s->last_seq = seq;
+    int64_t len = check_frame(chunk, n, frame, cnt, &s->expected, &s->last_seq);
+    if (len < 0) return -1;
     *used += len;
-    return can_id << 8 | length;
+    return (int64_t)(frame[2] | (frame[3] << 8)) << 8 | frame[4];
 }}
 
 /* Feed data[0..io[0]): valid frames decoded into out (capacity >= n + MAX_ENC), groups
@@ -206,24 +146,6 @@ int64_t fo_deframe(state_t *s, const uint8_t *data, int64_t *io, uint8_t *out,
     return n_groups;
 }}
 
-/* COBS encode of src[0..n) and the delimiter into dst (what cobs.encode gives, then 0x00);
-   the bytes written. */
-static int64_t cobs_encode(const uint8_t *src, int64_t n, uint8_t *dst) {{
-    int64_t code_at = 0, o = 1;
-    uint8_t code = 1;
-    for (int64_t i = 0; i < n; i++) {{
-        if (src[i] == 0) {{
-            dst[code_at] = code; code_at = o++; code = 1;
-        }} else {{
-            dst[o++] = src[i];
-            if (++code == 0xFF && i + 1 < n) {{ dst[code_at] = code; code_at = o++; code = 1; }}
-        }}
-    }}
-    dst[code_at] = code;
-    dst[o++] = 0;
-    return o;
-}}
-
 /* One tick's Commands framed: board b has node nodes[b], sequence seqs[b], modes
    modes[b*k..] and setpoints sp[b*k..] (A, times raw_per_amp[0] and rounded half to
    even as Python's round); frames numbered from io[2]. io[0] boards, io[1] axes each.
@@ -254,9 +176,7 @@ int64_t fo_frame_commands(const int64_t *io, const int64_t *nodes, const int64_t
             body[8 + k + 2 * a] = (uint8_t)(v >> 8);
         }}
         int64_t n = HEAD + len;
-        uint16_t crc = 0xFFFF;
-        for (int64_t i = 0; i < n; i++)
-            crc = (uint16_t)((crc << 8) ^ table[((crc >> 8) ^ body[i]) & 0xFF]);
+        uint16_t crc = crc16(body, n);
         body[n] = (uint8_t)(crc >> 8); body[n + 1] = (uint8_t)(crc & 0xFF);
         o += cobs_encode(body, n + 2, out + o);
         fseq = (fseq + 1) & 0xFF;
