@@ -382,9 +382,9 @@ def test_python_can_virtual_fd_sends_fd_frames() -> None:
     config = ModuleConfig(boards=2, link=LinkKind.FD, sync_hz=200.0)
     try:
         with EmulatorThread(config, CanLink("virtual", channel, fd=True)):
-            end = time.monotonic() + 0.3
+            end = time.monotonic() + 30.0  # bounded: a loaded machine gives the thread less
             fd_frames = 0
-            while time.monotonic() < end:
+            while time.monotonic() < end and fd_frames <= 10:
                 msg = client.recv(timeout=0.1)
                 if msg is not None and msg.is_fd:
                     fd_frames += 1
