@@ -23,7 +23,7 @@ friction per direction, viscous friction, the motor-side gap centre and the
 backlash are *measured* with slow closed-loop ramps, as a technician run would.
 
     python bench/control.py [--json] [--seeds 0 1 2] [--quick] [--direct]
-    python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2]
+    python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2] [--per-axis]
     python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
     python bench/control.py --slcan [--seconds 20] [--json] [--seed 0]
     python bench/control.py --serial-rt [--realtime] [--seconds 20] [--json] [--seed 0]
@@ -52,6 +52,10 @@ process; the 10-bit counts add ~0.1 deg RMS of quantisation).
 bridge, own process), without and with the delay schedule, one after the other: the
 same figures as ``--slcan`` plus the share of axis-cycles on the tension envelope and the
 delay the schedule measured.
+
+``--per-axis`` (through the wire): our law's figures per axis too (``<figure>_axes``,
+axis 0 first): sine max, step settling (None: unsettled), overshoot, hunting and the
+step's final true error in counts; the worst axis decides the settling figure.
 
 ``--law classic`` on ``--link serial --sync-hz 333.3``: the classic law at classic CAN's
 rate without its transport delay (the serial bridge's ~0.3 ms): what an ideal predictor
@@ -117,6 +121,9 @@ LINK = "serial"
 LAW = "auto"
 #: ``--sync-hz``: the module's SYNC rate, the loop's rate through the wire.
 SYNC_HZ = 1000.0
+#: ``--per-axis``: each axis' figures too (lists ``<figure>_axes``; the worst axis decides
+#: the settling).
+PER_AXIS = False
 DEG = 180.0 / np.pi
 TARGETS = {
     "sine_rms_deg": 0.5,
@@ -348,9 +355,11 @@ def sine_ref(t: float) -> tuple[FloatArray, FloatArray]:
     return np.full(N, 0.3 * np.sin(w * t)), np.full(N, 0.3 * w * np.cos(w * t))
 
 
-def step_figures(ts: FloatArray, q: FloatArray, dt: float = DT) -> dict[str, float]:
+def step_figures(ts: FloatArray, q: FloatArray, dt: float = DT, per_axis: bool = False
+                 ) -> dict[str, Any]:
     """Settling to +-1 count (worst and median axis), overshoot, hunting over 2 s after
-    (samples ``dt`` apart)."""
+    (samples ``dt`` apart); ``per_axis``: also each axis' settling (ms, None: unsettled),
+    overshoot, hunting and final true error (counts), as lists ``<figure>_axes``."""
     band = RAD_PER_COUNT
     hold = round(2.0 / dt)
     outside = np.abs(q - 0.2) > band
@@ -360,7 +369,14 @@ def step_figures(ts: FloatArray, q: FloatArray, dt: float = DT) -> dict[str, flo
     idx = np.minimum(last_out, len(ts) - hold)
     hunt = np.array([np.ptp(q[i : i + hold, a]) / RAD_PER_COUNT for a, i in enumerate(idx)])
     settled = last_out <= len(ts) - hold
-    return {
+    axes: dict[str, Any] = {} if not per_axis else {
+        "step_settling_ms_axes": [round(float(m), 1) if ok else None
+                                  for m, ok in zip(settle_ms, settled, strict=True)],
+        "step_overshoot_pct_axes": np.round(overshoot, 2).tolist(),
+        "step_hunting_amplitude_counts_axes": np.round(hunt / 2.0, 3).tolist(),
+        "step_final_error_counts_axes": np.round((q[-1] - 0.2) / band, 3).tolist(),
+    }
+    return axes | {
         "step_settling_ms": float(np.max(np.where(settled, settle_ms, np.inf))),
         "step_settling_ms_median": float(np.median(settle_ms)),
         "step_overshoot_pct": float(np.max(np.maximum(overshoot, 0.0))),
@@ -409,7 +425,7 @@ def run_case(
 async def run_case_wire(
     params: PlantParams, seed: int, config: ControllerConfig, cal: AxisCalibration, quick: bool,
     faults: str = "",
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """``run_case`` through the wire: same references, same scoring (``faults``: the
     emulator's fault string, e.g. a link delay); plus, on the sine, the share of
     axis-cycles on the tension envelope and the command's spread."""
@@ -431,10 +447,11 @@ async def run_case_wire(
         comp += list(loop2.compute_us())
     finally:
         await loop2.close()
-    return {
+    sine_axes = {"sine_max_deg_axes": np.round(np.max(np.abs(err), axis=0), 3).tolist()}
+    return (sine_axes if PER_AXIS else {}) | {
         "sine_rms_deg": float(np.sqrt(np.mean(err**2))),
         "sine_max_deg": float(np.max(np.abs(err))),
-        **step_figures(ts, q, loop2.dt),
+        **step_figures(ts, q, loop2.dt, PER_AXIS),
         "compute_p50_us": float(np.percentile(comp, 50)),
         "compute_p99_us": float(np.percentile(comp, 99)),
         **loop.envelope,
@@ -646,8 +663,8 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
 @dataclass
 class Result:
     seed: int
-    plain: dict[str, float]
-    ours: dict[str, float]
+    plain: dict[str, Any]
+    ours: dict[str, Any]
 
 
 def law_name(config: ControllerConfig) -> str:
@@ -721,6 +738,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--serial-rt", action="store_true",
                     help="only the sine in real time over `fo emulate --serial` (pty), our "
                     "law without and with the delay schedule")
+    ap.add_argument("--per-axis", action="store_true",
+                    help="through the wire: each axis' sine max and step figures too")
     ap.add_argument("--seconds", type=float, default=20.0,
                     help="--slcan, --serial-rt: scored seconds")
     ap.add_argument("--realtime", action="store_true",
@@ -731,8 +750,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--link-delay", type=float, nargs="+", metavar="S",
                     help="the same at these link delays (s, every frame both ways)")
     args = ap.parse_args(argv)
-    global PLANT_FILE, LINK, SYNC_HZ, LAW
+    global PLANT_FILE, LINK, SYNC_HZ, LAW, PER_AXIS
     PLANT_FILE = args.plant
+    PER_AXIS = args.per_axis
     LINK = "classic" if args.slcan else args.link
     LAW = args.law
     SYNC_HZ = args.sync_hz or (CLASSIC_SYNC_HZ if LINK == "classic" else 1000.0)
@@ -826,7 +846,7 @@ def main(argv: list[str] | None = None) -> int:
             }
         print(strict_json.dumps(out, indent=1))
         return 0
-    keys = list(results[0].ours)
+    keys = [k for k, v in results[0].ours.items() if not isinstance(v, list)]
     ratio = f" ({rate['rate_ratio_to_limit']:.2f} of the bus limit " \
         f"{rate['classic_limit_hz']:.0f} Hz)" if LINK == "classic" else ""
     print(f"control bench: lockstep {SYNC_HZ:.1f} Hz{ratio} on {LINK}, {N} axes, {mode}, "
@@ -843,6 +863,9 @@ def main(argv: list[str] | None = None) -> int:
         ratio = r.plain["sine_rms_deg"] / max(r.ours["sine_rms_deg"], 1e-12)
         ok = "ok" if ratio >= 3.0 else "MISSED"
         print(f"  {'sine rms ratio plain/ours':28s} {'':12s} {ratio:12.2f}   >= 3       {ok}")
+        for k, v in r.ours.items():
+            if isinstance(v, list):  # --per-axis: ours, axis 0 first
+                print(f"  {k}: " + " ".join("-" if x is None else f"{x:g}" for x in v))
     return 0
 
 
