@@ -29,6 +29,9 @@ takes values and returns values; docs/link.md, "Session"):
   host, nearest-way-round would call it older and drop it), feedback the nearest
   way round. A cycle takes the newest slot; the caller collects until
   :meth:`cycle_done` or its deadline; the slot becomes a :class:`CycleResult`.
+  Feedback from a board heard but not identified yet is held in its slot until the
+  board's BootUp admits it: a board that boots answers the SYNC due with its BootUp,
+  and on the boards' bus that feedback wins arbitration (0x181.. before 0x681..).
 * **SYNC period**: configured, or measured as arrival time elapsed over SYNCs
   counted, summed over every gap too short to hide a counter wrap (a long
   baseline: bursts of records that share one read average out).
@@ -145,6 +148,8 @@ class _SyncSlot:
     boards: dict[int, _Partial | BoardFeedback] = field(default_factory=dict)
     #: the feedback of a whole run of Feedback frames (then ``boards`` is empty)
     block: FeedbackBlock | None = None
+    #: feedback of boards heard but not identified yet, until their BootUp admits it
+    held: dict[int, _Partial | BoardFeedback] | None = None
 
     def unblock(self) -> None:
         """The block's boards into ``boards`` (more feedback came for this SYNC)."""
@@ -390,28 +395,54 @@ class ModuleCore:
         if self._period_sum[0] >= 4 and self._period_sum[1] > 0:
             self.sync_period = self._period_sum[1] / self._period_sum[0]
 
-    def _slot_of(self, t: float, node: int, counter: int | None) -> _SyncSlot | None:
-        """The slot a board's feedback naming ``counter`` (classic: None) belongs to;
-        None if the board is not identified or the slot's cycle is over (late)."""
+    def _store_of(self, t: float, node: int, counter: int | None
+                  ) -> dict[int, _Partial | BoardFeedback] | None:
+        """Where a board's feedback naming ``counter`` (classic: None, the newest SYNC)
+        goes: its slot's boards; for a board heard but not identified yet, the open slot's
+        held feedback (its BootUp may come next: on the boards' bus a SYNC's feedback wins
+        arbitration over the BootUps due with it; :meth:`_admit` takes it in). None:
+        dropped (a refused board, no open slot, or the slot's cycle is over: late)."""
         view = self._heard(t, node)
+        slots = self._slots
         if not view.identified:
-            return None
+            slot = (next(reversed(slots.values())) if slots else None) if counter is None \
+                else slots.get(counter)
+            if view.refused is not None or slot is None or t - slot.t > _SHORT_GAP_S:
+                return None
+            if slot.held is None:
+                slot.held = {}
+            return slot.held
         if counter is None:  # classic: belongs to the newest SYNC seen
-            found = next(reversed(self._slots.values())) if self._slots else None
+            found = next(reversed(slots.values())) if slots else None
         else:
             found = self._slot(counter, t, inferred=True)
         if found is None:  # its cycle is over
             self._late.add(node)
             self.stats.late_feedback += 1
-        return found
+            return None
+        found.unblock()
+        return found.boards
+
+    def _admit(self, t: float, view: BoardView) -> None:
+        """``view`` was just identified: its feedback held in the open slots joins them
+        (of another axis count than its BootUp's: dropped and counted)."""
+        for slot in self._slots.values():
+            part = slot.held.pop(view.node, None) if slot.held else None
+            if part is None:
+                continue
+            if part.words is not None and len(part.words) != view.axis_count:
+                self._wrong_axes(t, view, len(part.words))
+                continue
+            slot.unblock()
+            slot.boards[view.node] = part
 
     def _partial(self, t: float, node: int) -> _Partial | None:
-        found = self._slot_of(t, node, None)
-        if found is None:
+        store = self._store_of(t, node, None)
+        if store is None:
             return None
-        part = found.boards.get(node)
+        part = store.get(node)
         if not isinstance(part, _Partial):
-            part = found.boards[node] = _Partial(t)
+            part = store[node] = _Partial(t)
         part.t = t
         return part
 
@@ -422,7 +453,7 @@ class ModuleCore:
         if (view is not None and view.online and view.fingerprint is not None
                 and view.refused is None and slot is not None and t - slot.t <= _SHORT_GAP_S
                 and len(words) == view.axis_count):
-            # the common case, what _slot_of does for it: an online board, an open slot
+            # the common case, what _store_of does for it: an online board, an open slot
             view.last_heard = t
             slot.unblock()
             slot.boards[node] = BoardFeedback(node, sync, t, words, motor_counts, currents)
@@ -432,11 +463,9 @@ class ModuleCore:
         if view is not None and view.axis_count is not None and len(words) != view.axis_count:
             self._wrong_axes(t, view, len(words))
             return
-        found = self._slot_of(t, node, sync)
-        if found is not None:
-            found.unblock()
-            found.boards[node] = BoardFeedback(node, found.counter, t, words, motor_counts,
-                                               currents)
+        store = self._store_of(t, node, sync)
+        if store is not None:
+            store[node] = BoardFeedback(node, sync, t, words, motor_counts, currents)
 
     def _wrong_axes(self, t: float, view: BoardView, n_axes: int) -> None:
         """Feedback of ``n_axes`` axes from a board whose BootUp said otherwise: dropped
@@ -490,6 +519,7 @@ class ModuleCore:
             self._event(t, msg.node, "found",
                         f"{view.label()}: firmware {msg.firmware_version >> 4}."
                         f"{msg.firmware_version & 0xF}, {msg.axis_count} axes")
+            self._admit(t, view)
 
     def _refusal(self, view: BoardView) -> str | None:
         """Why this host cannot drive the board (naming its serial number), or None."""

@@ -325,3 +325,39 @@ def test_feedback_with_another_axis_count_than_the_bootup_is_counted_and_dropped
     core.receive(1.005, rec(Sync(node=0, counter=5)))
     core.receive(1.0052, _feedback_of(1, 5, 3))
     assert [e.node for e in core.events if e.kind == "axes"] == [1, 2, 1]
+
+
+@pytest.mark.parametrize("as_run", [False, True])
+def test_feedback_before_its_boards_bootup_waits_for_the_bootup(as_run: bool) -> None:
+    """Boards that boot answer the SYNC due with their BootUps, and on the boards' bus that
+    feedback wins arbitration (0x181.. before 0x681..): it is kept until the BootUp
+    identifies its board, then it is in that SYNC's cycle. Never taken in: a refused
+    board's, one of another axis count than its BootUp's (counted), one for a SYNC
+    whose cycle is over."""
+    core = ModuleCore(LinkStats(), expected=(1, 2, 3, 4))
+    records = [rec(Sync(node=0, counter=7)), feedback(1, 7), feedback(2, 7),
+               _feedback_of(3, 7, 3), feedback(4, 7)]
+    if as_run:  # the serial reader's shape: one read's Feedback as one FrameRun
+        data, _ = framing.encode_frames(records, 0)
+        items: list[Record | framing.FrameRun] = list(framing.Deframer().feed_runs(data))
+        assert any(isinstance(item, framing.FrameRun) for item in items)
+    else:
+        items = list(records)
+    for item in items:
+        core.receive(0.0201, item)
+    core.receive(0.0202, boot(1))
+    core.receive(0.0202, boot(2, fingerprint=0x1234))  # refused
+    core.receive(0.0202, boot(3))  # 4 axes: its 3-axis feedback is dropped
+    for n in (1, 2, 3):
+        core.receive(0.0203, beat(n, BoardState.PRE_OPERATIONAL))
+    cycle = core.open_cycle()
+    assert [v.node for v in cycle.expected] == [1, 3]  # 4 not identified yet
+    assert not core.cycle_done(cycle)  # 3 owes its feedback
+    result = core.close_cycle(cycle, 0.0208)
+    assert result.sync == 7 and set(result.feedback) == {1} and result.missing == {3}
+    assert result.feedback[1].words == (GOOD,) * 4 and result.feedback[1].t == 0.0201
+    assert core.stats.axis_count_errors == 1 and core.stats.late_feedback == 0
+    core.receive(0.0209, boot(4))  # its SYNC's cycle is over: its feedback is not taken
+    core.receive(0.021, rec(Sync(node=0, counter=8)))
+    cycle = core.open_cycle()
+    assert not cycle.slot.boards and cycle.slot.block is None
