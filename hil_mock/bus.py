@@ -4,7 +4,9 @@ How it works. A :class:`Medium` sends one frame at a time. Frames are
 submitted with the time they are ready; when the medium is free, the next
 frame starts: on CAN the ready frame with the lowest id wins arbitration
 (one shared medium for both directions), on the serial bridge each
-direction is its own FIFO medium (USB is full duplex). A frame is delivered
+direction is its own FIFO medium (USB is full duplex; towards the host, frames
+ready at the same instant leave in id order, as they come off the boards' bus
+behind the bridge: a SYNC's feedback before the heartbeats due with it). A frame is delivered
 when its last bit has left. ``advance(t)`` returns every frame delivered by
 time ``t``; frames whose arbitration happened before ``t`` are committed
 (a later, higher-priority frame cannot overtake one already on the wire).
@@ -25,7 +27,7 @@ import heapq
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
-from itertools import count, repeat
+from itertools import pairwise, repeat
 from operator import attrgetter
 
 from protocol import bus_timing, framing
@@ -48,6 +50,7 @@ class LinkKind(Enum):
 
 
 _NEVER = float("inf")
+_ID_SHIFT = 40  # ties_by_id: the id above any submission count
 _DATA = attrgetter("data")
 
 
@@ -91,9 +94,13 @@ class Medium:
     #: frames a sender may queue before new ones are dropped (a CAN controller's TX queue).
     QUEUE_LIMIT = 64
 
-    def __init__(self, timing: Timing, *, arbitrate: bool) -> None:
+    def __init__(self, timing: Timing, *, arbitrate: bool, ties_by_id: bool = False) -> None:
         self.timing = timing
         self.arbitrate = arbitrate
+        #: FIFO: frames ready at the same instant go in CAN id order (the order key is the
+        #: id above the submission count)
+        self.ties_by_id = ties_by_id
+        self._last_key = (-_NEVER, 0)  # ties_by_id: no waiting frame sorts after this
         self._waiting: list[tuple[float, int, Record, Direction]] = []  # by ready time
         self._contending: list[tuple[int, int, float, Record, Direction]] = []  # ready now
         self._in_flight: deque[tuple[float, Record, Direction]] = deque()  # ends in order
@@ -122,9 +129,16 @@ class Medium:
                 self.overflows += 1
                 return
         self._order += 1
-        if ready < self._max_ready and self._waiting:
+        order = self._order
+        if self.ties_by_id:
+            order += record.can_id << _ID_SHIFT
+            if (ready, order) < self._last_key:
+                self._sorted = False
+            else:
+                self._last_key = (ready, order)
+        elif ready < self._max_ready and self._waiting:
             self._sorted = False
-        heapq.heappush(self._waiting, (ready, self._order, record, direction))
+        heapq.heappush(self._waiting, (ready, order, record, direction))
         if ready > self._max_ready:
             self._max_ready = ready
         start = ready if ready > self._free_at else self._free_at
@@ -151,19 +165,27 @@ class Medium:
         times = self._times
         order = self._order
         start = ready if ready > self._free_at else self._free_at
-        if not waiting or ready >= self._max_ready:
-            # no frame waiting is ready later: pushed in turn, each new entry would stay where
+        if self.ties_by_id:
+            keys = [order + i + (r.can_id << _ID_SHIFT) for i, r in enumerate(records, 1)]
+            last = (ready, max(keys, default=0))
+            in_order = not records or ((ready, keys[0]) > self._last_key
+                                       and all(a < b for a, b in pairwise(keys)))
+            if last > self._last_key:
+                self._last_key = last
+        else:
+            keys = list(range(order + 1, order + 1 + len(records)))
+            in_order = not waiting or ready >= self._max_ready
+        if in_order:
+            # no frame waiting sorts later: pushed in turn, each new entry would stay where
             # it lands (no smaller than its parent), so the heap is the list extended
-            waiting += zip(repeat(ready), count(order + 1), records, repeat(direction))
-            order += len(records)
+            waiting += zip(repeat(ready), keys, records, repeat(direction))
             self._max_ready = ready
         else:
             push = heapq.heappush
-            for record in records:
-                order += 1
-                push(waiting, (ready, order, record, direction))
+            for key, record in zip(keys, records, strict=True):
+                push(waiting, (ready, key, record, direction))
             self._sorted = False
-        self._order = order
+        self._order = order + len(records)
         if not records:
             first = _NEVER
         elif self.arbitrate:
@@ -284,7 +306,7 @@ class Bus:
         self.timing = timing
         if timing.kind is LinkKind.SERIAL:
             self._to_module = Medium(timing, arbitrate=False)
-            self._to_host = Medium(timing, arbitrate=False)
+            self._to_host = Medium(timing, arbitrate=False, ties_by_id=True)
         else:
             self._to_module = self._to_host = Medium(timing, arbitrate=True)
         self._media = {Direction.TO_MODULE: self._to_module, Direction.TO_HOST: self._to_host}

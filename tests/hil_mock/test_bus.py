@@ -11,15 +11,16 @@ from hil_mock.bus import Direction, LinkKind, Medium, Timing
 from protocol.ids import Record
 
 
-@pytest.mark.parametrize("kind", [LinkKind.SERIAL, LinkKind.FD])
-def test_submit_many_is_submit_in_turn(kind: LinkKind) -> None:
+@pytest.mark.parametrize("kind, ties_by_id", [(LinkKind.SERIAL, False), (LinkKind.SERIAL, True),
+                                              (LinkKind.FD, False)])
+def test_submit_many_is_submit_in_turn(kind: LinkKind, ties_by_id: bool) -> None:
     """Batches of frames (some ready at once, some later, some earlier than frames already
     waiting, some overflowing a full queue) give the same next event, deliveries, times,
     drops and busy time as submitting them one by one."""
     rng = random.Random(5)
     timing = Timing(kind)
     arbitrate = kind is not LinkKind.SERIAL
-    one, many = Medium(timing, arbitrate=arbitrate), Medium(timing, arbitrate=arbitrate)
+    one, many = (Medium(timing, arbitrate=arbitrate, ties_by_id=ties_by_id) for _ in range(2))
     got_one: list[tuple[float, Record, Direction]] = []
     got_many: list[tuple[float, Record, Direction]] = []
     now = 0.0
@@ -27,6 +28,8 @@ def test_submit_many_is_submit_in_turn(kind: LinkKind) -> None:
         now += rng.choice([0.0, 20e-6, 100e-6, 1e-3])
         records = [Record(rng.randrange(1, 0x7FF), bytes(rng.randrange(0, 30)))
                    for _ in range(rng.randrange(0, 12))]
+        if rng.random() < 0.5:  # a tick's feedback: ids in order (a batch kept whole)
+            records.sort(key=lambda r: r.can_id)
         ready = now + rng.choice([0.0, 40e-6, 100e-6])
         for record in records:
             one.submit(record, ready, Direction.TO_HOST, now)
@@ -42,13 +45,16 @@ def test_submit_many_is_submit_in_turn(kind: LinkKind) -> None:
     assert (many.busy_s, many.frames, many.backlog()) == (one.busy_s, one.frames, one.backlog())
 
 
-def test_serial_medium_is_a_fifo_by_ready_time() -> None:
+@pytest.mark.parametrize("ties_by_id", [False, True])
+def test_serial_medium_is_a_fifo_by_ready_time(ties_by_id: bool) -> None:
     """A serial direction delivers every frame in order of ready time (ties: submission
-    order), each started when it is ready and the one before has left, whatever order they
-    were submitted in and however the advances cut the stream: against a plain model."""
+    order, or the id first with ``ties_by_id``: the host-bound side, where a SYNC's
+    feedback leaves before the heartbeats due with it), each started when it is ready and
+    the one before has left, whatever order they were submitted in and however the
+    advances cut the stream: against a plain model."""
     rng = random.Random(11)
     timing = Timing(LinkKind.SERIAL)
-    medium = Medium(timing, arbitrate=False)
+    medium = Medium(timing, arbitrate=False, ties_by_id=ties_by_id)
     submitted: list[tuple[float, int, Record]] = []
     got: list[tuple[float, Record, Direction]] = []
     now = 0.0
@@ -56,7 +62,10 @@ def test_serial_medium_is_a_fifo_by_ready_time() -> None:
         now += rng.choice([0.0, 5e-6, 30e-6, 200e-6])
         if medium.backlog() < 40:
             record = Record(rng.randrange(1, 0x7FF), bytes(rng.randrange(0, 40)))
-            ready = now + rng.choice([0.0, 0.0, 10e-6, 50e-6, 300e-6])  # often out of order
+            # often out of order; with ties_by_id never ready by now: a frame already on the
+            # wire is not overtaken by a later one of a lower id ready at the same instant
+            soon = 1e-6 if ties_by_id else 0.0
+            ready = now + rng.choice([soon, soon, 10e-6, 50e-6, 300e-6])
             submitted.append((ready, k, record))
             medium.submit(record, ready, Direction.TO_HOST, now)
         if rng.random() < 0.4:
@@ -64,7 +73,10 @@ def test_serial_medium_is_a_fifo_by_ready_time() -> None:
     got += medium.advance(now + 1.0)
     expected: list[tuple[float, Record, Direction]] = []
     free_at = 0.0
-    for ready, _, record in sorted(submitted, key=lambda s: (s[0], s[1])):
+    def key(s: tuple[float, int, Record]) -> tuple[float, int, int]:
+        return (s[0], s[2].can_id if ties_by_id else 0, s[1])
+
+    for ready, _, record in sorted(submitted, key=key):
         free_at = max(ready, free_at) + timing.frame_time(record)
         expected.append((free_at, record, Direction.TO_HOST))
     assert medium.overflows == 0 and len(got) > 2000

@@ -19,7 +19,15 @@ from hil_mock.faults import FaultInjector
 from hil_mock.module import ModuleConfig
 from protocol import as5040
 from protocol.errors import LocalProtocolError
-from protocol.schema import PARAMETERS_BY_NAME, AxisMode, BoardState, FaultBit, ParamError
+from protocol.schema import (
+    PARAMETERS_BY_NAME,
+    AxisMode,
+    BoardState,
+    BootUp,
+    FaultBit,
+    Feedback,
+    ParamError,
+)
 from tests.link.conftest import adapter, emu_session, hold, module
 
 
@@ -204,9 +212,33 @@ async def test_host_is_the_clock_when_the_module_sends_no_sync() -> None:
         assert result.complete
 
 
+async def test_feedback_ahead_of_the_bootups_is_in_the_first_cycle() -> None:
+    """The boards boot together while the host listens and answer the SYNC due with their
+    BootUps; that feedback reaches the host ahead of the BootUps (as on the boards' bus,
+    where it wins arbitration): the first cycle after connect has every board's feedback
+    for that SYNC, without waiting to its deadline."""
+    s = await emu_session(connect=False, boards=range(1, 7))
+    wire: list[tuple[int, bytes]] = []
+    s.link.set_tap(lambda t, record, rx: wire.append((record.can_id, record.data)))
+    try:
+        await s.connect(1.0)
+        ids = [can_id for can_id, _ in wire]
+        first = [ids.index(Feedback.FUNCTION << 7 | n) for n in range(1, 7)]
+        assert max(first) < min(ids.index(BootUp.FUNCTION << 7 | n) for n in range(1, 7))
+        sync = wire[first[0]][1][0]  # the SYNC counter those feedback frames name
+        result = await s.cycle()
+        assert result.sync == sync and result.complete and set(result.feedback) == set(range(1, 7))
+        assert s.stats.timeouts == 0 and s.stats.missing_feedback == 0
+    finally:
+        await s.close()
+
+
 async def test_closed_link_raises_link_lost(session: ModuleSession) -> None:
+    await session.cycle()  # what connect's listening already brought
     await session.close()
-    with pytest.raises(LinkLost):
+    with pytest.raises(LinkLost):  # sending
+        await session.cycle(hold(session))
+    with pytest.raises(LinkLost):  # waiting for the next SYNC
         await session.cycle()
 
 
