@@ -23,6 +23,13 @@ enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
   (loop compute p50), the session pump and event loop (the main thread's CPU
   beyond those) and the other threads (telemetry writer).
 
+Per tick while playing (``ticks``): the loop's ticks are logged (SYNC index from the
+tick's SYNC time, late, host latency, whether a board's heartbeat came in since the tick
+before) and summed up by the SYNC's phase against the boards' 100 ms heartbeats (they
+boot together, so their heartbeats share one SYNC in 100): ``heartbeat_ticks`` gives the
+late ticks at that phase and the next (where a heartbeat's frames are read), their
+share of all late ticks, and the host latency there against the other ticks.
+
 Baseline in the same run: the first ``--baseline`` seconds idle (motors off,
 the same loop), so the ratio of CPU per cycle playing/idle is printed.
 
@@ -206,6 +213,74 @@ class PlaySamples:
                 "latency": self.summary(self.latency)}
 
 
+class TickLog:
+    """Every tick of one loop while playing: SYNC time, late, host latency, and the first
+    board's heartbeat uptime after it (it changes on the tick that read a heartbeat).
+    Installed around the loop's ``tick`` (the daemon looks it up on each cycle)."""
+
+    def __init__(self, loop: Any, capacity: int) -> None:
+        self.t = np.zeros(capacity)
+        self.late = np.zeros(capacity, dtype=bool)
+        self.latency = np.full(capacity, np.nan)
+        self.uptime = np.zeros(capacity, dtype=np.int64)
+        self.n = 0
+        self.period = loop.session.sync_period or 0.001
+        view = loop.session.boards[loop.nodes[0]]
+        inner = loop.tick
+
+        async def tick(*args: Any) -> Any:
+            result = await inner(*args)
+            i = self.n
+            if i < capacity:
+                self.t[i], self.late[i] = result.t, result.late
+                if result.latency_s is not None:
+                    self.latency[i] = result.latency_s
+                self.uptime[i] = view.uptime_ms or 0
+                self.n = i + 1
+            return result
+
+        loop.tick = tick
+
+    def figures(self) -> dict[str, Any]:
+        """The ticks by phase against the heartbeats (see :func:`heartbeat_figures`)."""
+        n = self.n
+        return heartbeat_figures(self.t[:n], self.late[:n], self.latency[:n],
+                                 self.uptime[:n], self.period)
+
+
+def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
+                      uptime: np.ndarray, period: float) -> dict[str, Any]:
+    """Late ticks and host latency by the SYNC's phase mod 100 against the heartbeats:
+    the phase where the heartbeat uptime changes most often is the heartbeat tick's,
+    ``at`` counts it and the next phase. ``period``: the SYNC period (s)."""
+    if len(t) < 200:
+        return {"ticks": len(t)}
+    phase = np.rint((t - t[0]) / period).astype(np.int64) % 100
+    beat = np.flatnonzero(np.diff(uptime) != 0) + 1
+    if not len(beat):
+        return {"ticks": len(t), "heartbeats_seen": 0}
+    hb = int(np.bincount(phase[beat], minlength=100).argmax())
+    at = ((phase - hb) % 100) <= 1
+    lat_us = latency * 1e6
+
+    def pct(x: np.ndarray, q: float) -> float | None:
+        x = x[np.isfinite(x)]
+        return round(float(np.percentile(x, q)), 1) if len(x) else None
+
+    n_late = int(late.sum())
+    return {
+        "ticks": len(t), "heartbeats_seen": len(beat),
+        "late": n_late, "late_at_heartbeat": int(late[at].sum()),
+        "late_share_at_heartbeat": float(late[at].sum() / n_late) if n_late else None,
+        "share_of_ticks_at_heartbeat": float(at.mean()),
+        "latency_p50_us_at_heartbeat": pct(lat_us[at], 50),
+        "latency_p50_us_elsewhere": pct(lat_us[~at], 50),
+        "latency_p99_us_elsewhere": pct(lat_us[~at], 99),
+        "late_by_phase_top": sorted(((int(c), int((p - hb) % 100)) for p, c in enumerate(
+            np.bincount(phase[late], minlength=100)) if c), reverse=True)[:5],
+    }
+
+
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
                 place: Placement | None, user_tuning: bool = False) -> dict[str, Any]:
     cfg = daemon_config(tmp, link)
@@ -250,6 +325,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
         end = time.monotonic() + seconds
         fault_after = None
         samples = PlaySamples(loop)
+        ticks = TickLog(loop, int(seconds * 1100) + 1000)
 
         def law_runs() -> bool:
             return daemon.sm.state is State.ENABLED and daemon.loop is not None \
@@ -264,6 +340,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
             samples.poll(daemon.loop or loop, law_runs())
         p1 = snap()
         out["play_samples"] = samples.figures()
+        out["ticks"] = ticks.figures()
         out["sections_us"] = daemon.sections.as_dict()
         out["sections_cycles"] = daemon.sections.cycles
         out["fault_after_s"] = fault_after
@@ -311,6 +388,17 @@ def _late_text(late: dict[str, float] | None) -> str:
     if not late:
         return "not reported"
     return " / ".join(f"{late[k]:.0f}" for k in ("p50_us", "p99_us", "p999_us", "max_us")) + " us"
+
+
+def _heartbeat_text(beat: dict[str, Any]) -> str:
+    if "late" not in beat:
+        return f"not measured ({beat})"
+    share = beat["late_share_at_heartbeat"]
+    return (f"{beat['late_at_heartbeat']} / {beat['late']}"
+            + (f" = {share * 100:.0f} %" if share is not None else "")
+            + f" ({beat['share_of_ticks_at_heartbeat'] * 100:.0f} % of ticks); latency p50"
+            f" there {beat['latency_p50_us_at_heartbeat']} us, elsewhere"
+            f" {beat['latency_p50_us_elsewhere']} us")
 
 
 def main() -> int:
@@ -401,6 +489,7 @@ def main() -> int:
         "loop_compute": play_samples["compute_law"],
         "loop_compute_safe_state": play_samples["compute_safe"],
         "host_latency": play_samples["latency"],
+        "heartbeat_ticks": res["ticks"],
         "emulator_cpu_share_of_core": emu_cpu / max(wall, 1e-9),
         "emulator_sync_write_late": (emu_stats or {}).get("sync_write_late"),
         "link_crc_errors": res["link"].get("crc_errors"),
@@ -437,6 +526,8 @@ def main() -> int:
          f"{lat.get('p50_us')} / {lat.get('p99_us')} / {lat.get('p99_9_us')} us",
          f"p99 <= {TARGET_LATENCY_P99_US:g} us",
          verdict(lat.get("p99_us") is not None and lat["p99_us"] <= TARGET_LATENCY_P99_US)),
+        ("late ticks at the heartbeat tick and the next / all (their share of the ticks)",
+         _heartbeat_text(res["ticks"]), "-", "-"),
         ("emulator CPU, share of one core", f"{figures['emulator_cpu_share_of_core'] * 100:.0f} %",
          "-", "-"),
         ("emulator's SYNC writes late p50 / p99 / p99.9 / max (its own share of the misses)",
