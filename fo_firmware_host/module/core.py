@@ -109,6 +109,7 @@ _COMMAND_STRUCTS = {k: codec.LAYOUTS[Command].record_struct(k) for k in range(1,
 #: the per-cycle records the host receives, decoded to field tuples (no message objects)
 _DECODE_SYNC = codec.decoder(Sync)
 _DECODE_FEEDBACK = codec.decoder(Feedback)
+_DECODE_HEARTBEAT = codec.decoder(Heartbeat)
 #: the host's SYNC record of each counter value, encoded once (records are immutable)
 _SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
 #: SYNC slots kept open at most (older ones are dropped: their cycle is over)
@@ -206,12 +207,12 @@ class ModuleCore:
                                     Callable[..., None]]] = {
             Sync.FUNCTION: (_DECODE_SYNC, self._on_sync),
             Feedback.FUNCTION: (_DECODE_FEEDBACK, self._on_feedback),
+            Heartbeat.FUNCTION: (_DECODE_HEARTBEAT, self._on_beat),
         }
         self._handlers: dict[type[Message], Callable[[float, Any], None]] = {
             FeedbackAngles: self._on_angles,
             FeedbackMotor: self._on_motor,
             FeedbackCurrent: self._on_current,
-            Heartbeat: self._on_heartbeat,
             BootUp: self._on_bootup,
             FaultEvent: self._on_fault_event,
             ParamReply: self._on_param_reply,
@@ -537,6 +538,22 @@ class ModuleCore:
         if self.classic and view.axis_count != CLASSIC_AXES:
             return f"{label}: {view.axis_count} axes cannot use the classic CAN layout"
         return None
+
+    def _on_beat(self, t: float, node: int, state: BoardState, fault_word: int,
+                 uptime_ms: int, cmd_seq: int) -> None:
+        """A heartbeat as field values (the six boards' come on one SYNC in 100, just
+        before that tick's commands go out): the steady case, an online identified board
+        reporting the state and fault word it had and an uptime gone on, at once (what
+        :meth:`_on_heartbeat` does for it); any other through :meth:`_on_heartbeat`."""
+        view = self.boards.get(node)
+        if (view is not None and view.online and state is view.state
+                and fault_word == view.fault_word and view.identified
+                and view.uptime_ms is not None and uptime_ms + 50 >= view.uptime_ms):
+            view.last_heard = t
+            view.uptime_ms = uptime_ms
+            return
+        self._on_heartbeat(t, Heartbeat(node=node, state=state, fault_word=fault_word,
+                                        uptime_ms=uptime_ms, cmd_seq=cmd_seq))
 
     def _on_heartbeat(self, t: float, msg: Heartbeat) -> None:
         view = self._heard(t, msg.node)

@@ -361,3 +361,29 @@ def test_feedback_before_its_boards_bootup_waits_for_the_bootup(as_run: bool) ->
     core.receive(0.021, rec(Sync(node=0, counter=8)))
     cycle = core.open_cycle()
     assert not cycle.slot.boards and cycle.slot.block is None
+
+
+def test_heartbeats_as_field_values_move_the_view_as_the_message_path() -> None:
+    """The heartbeat's steady case is taken from its field values at once: over random
+    heartbeats (states, fault words, uptimes that go on or fall, boards gone silent and
+    back, a board never identified) the views and events are those of the message path."""
+    rng = np.random.default_rng(3)
+    fast, slow = connected((1, 2, 3)), connected((1, 2, 3))
+    states = [BoardState.PRE_OPERATIONAL, BoardState.OPERATIONAL, BoardState.FAULT]
+    uptime = {n: 1000 for n in (1, 2, 3, 4)}
+    for k in range(1500):
+        t = k * 0.01
+        node = int(rng.integers(1, 5))
+        uptime[node] = int(uptime[node] + 100 if rng.random() < 0.95 else rng.integers(0, 500))
+        state = states[0] if rng.random() < 0.8 else states[int(rng.integers(0, 3))]
+        fault = 0 if rng.random() < 0.9 else int(rng.integers(0, 1 << 16))
+        record = beat(node, state, fault, uptime[node])
+        fast.receive(t, record)
+        slow._on_heartbeat(t, codec.decode(record))  # the message path, as before
+        if k % 300 == 299:  # silence: boards go offline, then come back
+            fast.check_silence(t + 1.0)
+            slow.check_silence(t + 1.0)
+    assert fast.boards == slow.boards
+    assert [(e.t, e.node, e.kind, e.text) for e in fast.events] == \
+        [(e.t, e.node, e.kind, e.text) for e in slow.events]
+    assert {e.kind for e in fast.events} >= {"fault", "rebooted", "lost", "back"}
