@@ -283,13 +283,25 @@ class Sleeper:
     the wake-up and the caller's next line. ``time.sleep`` is CPython's ``clock_nanosleep``
     on CLOCK_MONOTONIC to an absolute deadline (its own clock read plus the time left,
     rounded up: never before ``deadline``, a fraction of a microsecond after it), at a
-    fifth of the instructions of that call through ctypes."""
+    fifth of the instructions of that call through ctypes.
+
+    ``spin_s``: the sleep ends that long before ``deadline`` and the rest is spun (the clock
+    read in a loop). A wake-up from ``clock_nanosleep`` comes p50 ~14 / p99 ~32 us late on
+    these machines even under SCHED_FIFO (a C loop); one within ``spin_s`` then returns at
+    ``deadline`` itself, a later one as it comes (``spin_s`` less late), for about
+    ``spin_s`` minus the typical wake-up lateness of CPU each."""
+
+    def __init__(self, spin_s: float = 0.0) -> None:
+        self.spin_s = spin_s
 
     def until(self, deadline: float) -> None:
         """Return at ``deadline`` (at once when it has passed)."""
-        left = deadline - time.monotonic()
+        monotonic = time.monotonic
+        left = deadline - monotonic() - self.spin_s
         if left > 0:
             time.sleep(left)
+        while monotonic() < deadline:
+            pass
 
 
 # ---------------------------------------------------------------- real time
@@ -388,6 +400,8 @@ class RealTimeDriver:
     #: the boards taking them and the SYNC's own advance fit before the write ``batch_s``
     #: after it (at load 10: write lateness p99 90 us at 0, 30..50 us at 100 us)
     READ_LEAD_S = 0.0001
+    #: held: the last stretch before a SYNC's write instant spun, not slept (:class:`Sleeper`)
+    SPIN_S = 30e-6
     #: two deadlines this close are the same wake-up (a periodic timer's next expiry is
     #: kept in nanoseconds; a discrete-event module does not mind when it wakes)
     _SAME_S = 1e-6
@@ -414,7 +428,7 @@ class RealTimeDriver:
         self._expiry: float | None = None  # the periodic timer's next expiry (None: one-shot)
         self._idle = idle
         self._idle_at = 0.0
-        self._sleeper = Sleeper() if hold else None
+        self._sleeper = Sleeper(self.SPIN_S) if hold else None
         self._sync_due: float | None = None  # the wake-up pending is a SYNC's: due then
         #: held on a host-paced link: the edge's read of the host's bytes, run at each
         #: wake-up (it calls :meth:`receive`) instead of a wake-up of its own
@@ -476,14 +490,17 @@ class RealTimeDriver:
         ``pull`` (held) they count from the module's clock, the last SYNC's write instant:
         they came after it and before this wake-up (see docs/emulator.md "Time modes").
         """
-        now = self.now()
         module = self.module
+        records = list(records)
+        self.stats.frames_in += len(records)
+        if self.pull is not None:  # the wake-up reading them looks at the clock itself
+            module.receive_many(records, module.t)
+            return
+        now = self.now()
         paced = self._paced
         if not paced:
             self._pump(now)
-        records = list(records)
-        module.receive_many(records, module.t if self.pull is not None else now)
-        self.stats.frames_in += len(records)
+        module.receive_many(records, now)
         if not paced:
             self._arm()
 

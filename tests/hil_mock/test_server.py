@@ -92,8 +92,9 @@ def test_a_periodic_timerfd_fires_every_interval_until_armed_once() -> None:
         timer.close()
 
 
-def test_sleeper_returns_at_an_absolute_deadline_not_before() -> None:
-    sleeper = Sleeper()
+@pytest.mark.parametrize("spin_s", [0.0, 5e-5, 0.01])
+def test_sleeper_returns_at_an_absolute_deadline_not_before(spin_s: float) -> None:
+    sleeper = Sleeper(spin_s)  # a spun tail (longer than the sleep, too) changes nothing
     for _ in range(20):
         deadline = time.monotonic() + 0.002
         sleeper.until(deadline)
