@@ -7,7 +7,7 @@ How it works
 ``hil_mock.plant_native``'s helper (gcc, cached by a hash of the source, the flags and the
 interpreter's ABI, written atomically) and loaded as an extension, so a call costs what a
 built-in's does (a ctypes call costs ~7 k instructions, about what the framing of a SYNC's
-seven frames in Python costs). Two functions:
+seven frames in Python costs). Three functions:
 
 * ``encode(frames, seq)``: the ``(t, Record)`` list a wake-up hands to the link, framed
   as ``encode_frames`` does (header, CRC-16/CCITT-FALSE table-driven, COBS, delimiters)
@@ -21,6 +21,8 @@ seven frames in Python costs). Two functions:
   frame (made as its ``__init__`` makes it, without the call). The counters live in
   ``state`` (a ``bytearray`` holding the C struct), and the ones a call moved are written
   into ``stats`` under ``names`` (:data:`protocol.framing.COUNTERS`, same order).
+* ``split(record_type, ids, data, stride)``: the records of one packed block, one per id
+  (the quiet SYNC's feedback, ``MotorModule._boards_sample``), made as ``deframe``'s are.
 
 The frame checks, CRC and COBS are ``protocol.framing_c.CORE`` (the host's compiled
 deframer builds the same C). ``protocol/`` stays pure Python and is the fallback:
@@ -232,6 +234,34 @@ fail:
     return NULL;
 }
 
+/* split(record_type, ids, data, stride): Record(ids[k], data[k * stride:(k + 1) * stride])
+   for each k, as a list (the boards' feedback records of a SYNC from one packed block). */
+static PyObject *split(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4 || !PyTuple_Check(args[1]) || !PyBytes_Check(args[2]) ||
+            !PyLong_Check(args[3])) {
+        PyErr_SetString(PyExc_TypeError, "split(record_type, ids, data, stride)");
+        return NULL;
+    }
+    Py_ssize_t n = PyTuple_GET_SIZE(args[1]), stride = PyLong_AsSsize_t(args[3]);
+    if (stride < 0 || n * stride != PyBytes_GET_SIZE(args[2])) {
+        if (!PyErr_Occurred())
+            PyErr_SetString(PyExc_ValueError, "split: data is not len(ids) * stride bytes");
+        return NULL;
+    }
+    const char *data = PyBytes_AS_STRING(args[2]);
+    PyObject *records = PyList_New(n);
+    if (!records) return NULL;
+    for (Py_ssize_t k = 0; k < n; k++) {
+        PyObject *chunk = PyBytes_FromStringAndSize(data + k * stride, stride);
+        if (!chunk) { Py_DECREF(records); return NULL; }
+        PyObject *record = make_record(args[0], PyTuple_GET_ITEM(args[1], k), chunk);
+        Py_DECREF(chunk);
+        if (!record) { Py_DECREF(records); return NULL; }
+        PyList_SET_ITEM(records, k, record);
+    }
+    return records;
+}
+
 static PyObject *state_size(PyObject *self, PyObject *unused) {
     return PyLong_FromSsize_t((Py_ssize_t)sizeof(state_t));
 }
@@ -240,6 +270,8 @@ static PyMethodDef methods[] = {
     {"encode", (PyCFunction)(void (*)(void))encode, METH_FASTCALL, "encode(frames, seq)"},
     {"deframe", (PyCFunction)(void (*)(void))deframe, METH_FASTCALL,
      "deframe(state, data, record_type, stats, names)"},
+    {"split", (PyCFunction)(void (*)(void))split, METH_FASTCALL,
+     "split(record_type, ids, data, stride)"},
     {"state_size", state_size, METH_NOARGS, "bytes of a deframer's state"},
     {NULL, NULL, 0, NULL}
 };
@@ -336,4 +368,15 @@ def encoder() -> Encoder:
     return encode
 
 
-__all__ = ["CDeframer", "Encoder", "encoder", "load", "make_deframer"]
+def splitter(ids: tuple[int, ...], stride: int) -> Callable[[bytes], list[Record]]:
+    """``split(data)``: ``Record(ids[k], data[k * stride:(k + 1) * stride])`` for each k
+    (the boards' records of one packed feedback block), made in C where the module loads."""
+    wire = load()
+    if wire is None:
+        slices = [slice(k * stride, (k + 1) * stride) for k in range(len(ids))]
+        return lambda data: list(map(Record, ids, map(data.__getitem__, slices)))
+    compiled = wire.split
+    return lambda data: compiled(Record, ids, data, stride)
+
+
+__all__ = ["CDeframer", "Encoder", "encoder", "load", "make_deframer", "splitter"]

@@ -55,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil_mock import framing_native
 from hil_mock.bus import Bus, Direction, LinkKind, Timing
 from hil_mock.firmware import (
     STUCK_SHARE,
@@ -176,9 +177,8 @@ class MotorModule:
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
         #: block, and the motor counts of the last SYNC if every board sampled them
         stride = self._feedback_block.stride if self._feedback_block is not None else 0
-        self._feedback_ids = [Feedback.FUNCTION << 7 | board.node for board in self.boards]
-        self._feedback_slices = [slice(k * stride, (k + 1) * stride)
-                                 for k in range(len(self.boards))]
+        self._feedback_records = framing_native.splitter(
+            tuple(Feedback.FUNCTION << 7 | board.node for board in self.boards), stride)
         self._last_counts: bytes | None = None
         self._sync_counter = 0
         self._actions: list[_Action] = []
@@ -368,9 +368,7 @@ class MotorModule:
         counts = motor_a.tobytes()
         ready = now + self.config.firmware_latency_s
         if packed is not None and counts == self._last_counts and self._quiet(sample):
-            self._emit_records(list(map(Record, self._feedback_ids,
-                                        map(packed.__getitem__, self._feedback_slices))),
-                               ready)
+            self._emit_records(self._feedback_records(packed), ready)
             return
         words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
         stride = block.stride if block is not None else 0

@@ -157,6 +157,22 @@ def test_the_compiled_encoder_gives_the_protocols_bytes_or_its_error() -> None:
     assert encode(odd, 0) == encode_frames([r for _, r in odd], 0)
 
 
+@needs_wire
+def test_the_compiled_splitter_gives_one_record_per_id_or_refuses() -> None:
+    rng = random.Random(5)
+    for boards, stride in ((6, 26), (1, 14), (3, 0), (0, 26)):
+        ids = tuple(rng.randrange(0x800) for _ in range(boards))
+        data = rng.randbytes(boards * stride)
+        got = framing_native.splitter(ids, stride)(data)
+        assert got == [Record(i, data[k * stride:(k + 1) * stride]) for k, i in enumerate(ids)]
+        assert all(type(r) is Record and type(r.data) is bytes for r in got)
+    split = framing_native.splitter((0x181, 0x182), 26)
+    with pytest.raises(ValueError, match="len\\(ids\\) \\* stride"):
+        split(bytes(51))  # a block of the wrong size: nothing half-split
+    with pytest.raises(TypeError):
+        split(bytearray(52))  # type: ignore[arg-type]
+
+
 def test_without_the_compiled_module_the_protocols_framing_runs(
         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("FO_NO_JIT", "1")
@@ -167,5 +183,7 @@ def test_without_the_compiled_module_the_protocols_framing_runs(
         records = [Record(0x80, b"\x01"), Record(0x181, bytes(26))]
         assert framing_native.encoder()([(0.0, r) for r in records], 4) == \
             encode_frames(records, 4)
+        assert framing_native.splitter((0x181, 0x182), 2)(b"abcd") == \
+            [Record(0x181, b"ab"), Record(0x182, b"cd")]
     finally:
         framing_native.load.cache_clear()
