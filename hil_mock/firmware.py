@@ -173,10 +173,10 @@ class FeedbackBlock:
         self._words = np.empty(boards * axes, dtype=np.uint16)
         self._counts = np.empty(boards * axes, dtype=np.int64)
         self._currents = np.empty(boards * axes)
-        self._arguments = [plant_native.arguments(boards, axes, counter | self._axis_count,
-                                                  self._scale, self._words, self._counts,
-                                                  self._currents, self._out)
-                           for counter in range(256)] if self._packer is not None else []
+        self._arguments = [compiled.arguments(boards, axes, counter | self._axis_count,
+                                              self._scale, self._words, self._counts,
+                                              self._currents, self._out)
+                           for counter in range(256)] if compiled is not None else []
         # the packer's arguments after the readings' (``readout_arguments``), by counter
         self._tails = [(a[0], a[1], a[2], a[3], a[7]) for a in self._arguments]
 
@@ -253,6 +253,10 @@ class BoardFirmware:
         self._brown_out = False
         #: the currents the power stage drives (A); the module may pass a view of its array.
         self.drive = drive if drive is not None else np.zeros(n)
+        #: ``take_command``'s write of the drive: the setpoints packed into its memory
+        #: (~0.7 k instructions fewer a call than numpy's assignment from a list)
+        self._pack_drive = struct.Struct(f"={n}d").pack_into
+        self._drive_memory = memoryview(self.drive.data).cast("B")
         self.modes: list[int] = [_OFF] * n
         self._all_current = [_CURRENT] * n
         self.setpoints: list[float] = [0.0] * n
@@ -464,7 +468,7 @@ class BoardFirmware:
         self._cmd_seq = seq
         self._last_command_at = now
         self.setpoints = setpoints
-        self.drive[:] = setpoints  # what ``_update_drive`` does for these modes
+        self._pack_drive(self._drive_memory, 0, *setpoints)  # ``_update_drive``'s, these modes
         return True
 
     def _clear_fault(self, now: float) -> list[Message]:

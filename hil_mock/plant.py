@@ -193,6 +193,8 @@ class Plant:
         self._kernel: plant_native.Kernel | None = compiled.step if compiled else None
         self._sampler: plant_native.Sampler | None = compiled.sample if compiled else None
         self._readout: plant_native.Readout | None = compiled.readout if compiled else None
+        arguments = compiled.arguments if compiled else plant_native.extension_arguments
+        self._arguments = arguments
         self._slip = np.zeros(n)  # cable slipped on the drum [m]: drum = u + slip
         self._u0 = np.zeros(n)  # incremental motor encoder zero
         self._status_word = np.zeros(n, dtype=np.uint16)  # AS5040 status bits + parity
@@ -206,7 +208,7 @@ class Plant:
         self._out_counts = np.empty(n, dtype=np.int64)
         self._out_current = np.empty(n)
         self._out_peak = np.empty(1)
-        self._sample_args = plant_native.arguments(
+        self._sample_args = arguments(
             n, self._sensors, self._state, self._slip, self._u0, self._status_word,
             _ANGLE_WORD, self._noise, self._out_words, self._out_counts, self._out_current,
             self._out_peak)
@@ -318,7 +320,7 @@ class Plant:
             assert len(rows) == len(plant_native.CONSTANT_ROWS)
             table = np.ascontiguousarray(np.stack(np.broadcast_arrays(*rows)),
                                          dtype=np.float64)
-        arguments = plant_native.arguments(self.n_axes, n_sub, h, table, self._state,
+        arguments = self._arguments(self.n_axes, n_sub, h, table, self._state,
                                            self._cmd, self._free, self._fext)
         self._kernel_h = (h, n_sub, table, arguments)  # the table is kept alive with them
         return arguments

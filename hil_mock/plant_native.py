@@ -1,5 +1,5 @@
 """The plant's substep loop (and the SYNC's feedback packing) compiled with gcc, cached on
-disk, called through ctypes.
+disk, called as a CPython extension (through ctypes where it cannot be built).
 
 How it works
 ------------
@@ -21,15 +21,27 @@ building at once each write a whole library, the last rename wins). Cache direct
 ``~/.cache/formable-object/hil_mock``. ``FO_NO_JIT=1``, no gcc, or a failed build:
 :func:`load` returns None and the plant steps with numpy (same results, slower).
 ``FO_NO_BUILD=1``: the cached library is used when it is there, never built.
+
+The same C is built twice over: as the extension ``_fo_plant`` (:data:`EXT_SOURCE`: the
+functions and a ``METH_FASTCALL`` wrapper each, the interpreter's headers and ABI in the
+flags), whose calls cost what a built-in's does, and as a plain library for ctypes, the
+fallback where the extension cannot be built (no Python headers): a ctypes call costs
+~12 k instructions, so the module's two a SYNC (the step and the read-out) were ~6 % of a
+held real-time SYNC. Both take the arguments :attr:`Compiled.arguments` made once
+(Python ints and floats for the extension, ctypes objects for the library): the same
+functions, flags and bits either way.
 """
 
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import importlib.machinery
+import importlib.util
 import os
 import shutil
 import subprocess
+import sysconfig
 import tempfile
 from collections.abc import Callable
 from functools import lru_cache
@@ -169,24 +181,101 @@ void fo_sync_readout(long n, const double *C, const double *S, const double *sli
 }
 """
 
-#: ``step(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``, each a
-#: ctypes object (``arguments``)
+#: the extension: the C above with a wrapper per function taking its arguments as Python
+#: ints (``l``: a C long; ``p``: an address) and floats (``d``), checked by type and count
+EXT_SOURCE = "#define PY_SSIZE_T_CLEAN\n#include <Python.h>\n" + SOURCE + r"""
+typedef union { long l; double d; void *p; } arg_t;
+
+static int parse(PyObject *const *args, Py_ssize_t nargs, const char *sig, arg_t *out) {
+    Py_ssize_t n = (Py_ssize_t)strlen(sig);
+    if (nargs != n) {
+        PyErr_Format(PyExc_TypeError, "%zd arguments given, %zd taken", nargs, n);
+        return -1;
+    }
+    for (Py_ssize_t k = 0; k < n; k++) {
+        PyObject *v = args[k];
+        if (sig[k] == 'd') {
+            if (!PyFloat_CheckExact(v)) goto bad;
+            out[k].d = PyFloat_AS_DOUBLE(v);
+        } else {
+            if (!PyLong_CheckExact(v)) goto bad;
+            if (sig[k] == 'l') out[k].l = PyLong_AsLong(v);
+            else out[k].p = PyLong_AsVoidPtr(v);
+            if (PyErr_Occurred()) return -1;
+        }
+        continue;
+    bad:
+        PyErr_Format(PyExc_TypeError, "argument %zd: %s expected", k,
+                     sig[k] == 'd' ? "float" : "int");
+        return -1;
+    }
+    return 0;
+}
+
+static PyObject *step(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    arg_t a[8];
+    if (parse(args, nargs, "lldppppp", a) < 0) return NULL;
+    fo_plant_step(a[0].l, a[1].l, a[2].d, a[3].p, a[4].p, a[5].p, a[6].p, a[7].p);
+    Py_RETURN_NONE;
+}
+
+static PyObject *sample(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    arg_t a[12];
+    if (parse(args, nargs, "lppppppppppp", a) < 0) return NULL;
+    fo_plant_sample(a[0].l, a[1].p, a[2].p, a[3].p, a[4].p, a[5].p, a[6].p, a[7].p, a[8].p,
+                    a[9].p, a[10].p, a[11].p);
+    Py_RETURN_NONE;
+}
+
+static PyObject *pack(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    arg_t a[8];
+    if (parse(args, nargs, "llldpppp", a) < 0) return NULL;
+    fo_feedback_pack(a[0].l, a[1].l, a[2].l, a[3].d, a[4].p, a[5].p, a[6].p, a[7].p);
+    Py_RETURN_NONE;
+}
+
+static PyObject *readout(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    arg_t a[17];
+    if (parse(args, nargs, "lpppppppppppllldp", a) < 0) return NULL;
+    fo_sync_readout(a[0].l, a[1].p, a[2].p, a[3].p, a[4].p, a[5].p, a[6].p, a[7].p, a[8].p,
+                    a[9].p, a[10].p, a[11].p, a[12].l, a[13].l, a[14].l, a[15].d, a[16].p);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"step", (PyCFunction)(void (*)(void))step, METH_FASTCALL, "fo_plant_step"},
+    {"sample", (PyCFunction)(void (*)(void))sample, METH_FASTCALL, "fo_plant_sample"},
+    {"pack", (PyCFunction)(void (*)(void))pack, METH_FASTCALL, "fo_feedback_pack"},
+    {"readout", (PyCFunction)(void (*)(void))readout, METH_FASTCALL, "fo_sync_readout"},
+    {NULL, NULL, 0, NULL}
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fo_plant", NULL, -1, methods};
+
+PyMODINIT_FUNC PyInit__fo_plant(void) { return PyModule_Create(&module); }
+"""
+#: the extension's flags: the library's, and the interpreter's headers and ABI (so also
+#: its name: an extension is built for one interpreter)
+EXT_CFLAGS = (*CFLAGS, f"-I{sysconfig.get_paths()['include']}",
+              f"-DFO_ABI={sysconfig.get_config_var('SOABI')}")
+
+#: ``step(n, n_sub, h, constants_ptr, state_ptr, cmd_ptr, free_ptr, fext_ptr)``, each as
+#: :attr:`Compiled.arguments` makes it
 Kernel = Callable[..., None]
 #: ``sample(n, sensors_ptr, state_ptr, slip_ptr, u0_ptr, status_ptr, angle_word_ptr,
-#: noise_ptr, words_ptr, counts_ptr, current_ptr, peak_ptr)``, each a ctypes object
-#: (``arguments``)
+#: noise_ptr, words_ptr, counts_ptr, current_ptr, peak_ptr)``
 Sampler = Callable[..., None]
-#: ``pack(boards, axes, head, scale, words_ptr, counts_ptr, current_ptr, out_ptr)``, each a
-#: ctypes object (``arguments``)
+#: ``pack(boards, axes, head, scale, words_ptr, counts_ptr, current_ptr, out_ptr)``
 Packer = Callable[..., None]
 #: ``readout(*sample arguments, boards, axes, head, scale, out_ptr)``: ``sample``, then
-#: ``pack`` of the readings it wrote, in one call; each a ctypes object (``arguments``)
+#: ``pack`` of the readings it wrote, in one call
 Readout = Callable[..., None]
 
 
-def arguments(*values: Any) -> tuple[Any, ...]:
-    """Ready-made arguments of a compiled function called without ``argtypes``: a Python
-    int as a C long, a float as a double, an array (numpy's) as its data's address."""
+def ctypes_arguments(*values: Any) -> tuple[Any, ...]:
+    """Ready-made arguments of a library function called through ctypes without
+    ``argtypes``: a Python int as a C long, a float as a double, an array (numpy's) as its
+    data's address."""
     out: list[Any] = []
     for value in values:
         if isinstance(value, float):
@@ -198,14 +287,23 @@ def arguments(*values: Any) -> tuple[Any, ...]:
     return tuple(out)
 
 
+def extension_arguments(*values: Any) -> tuple[Any, ...]:
+    """Ready-made arguments of an extension function: ints and floats as they are, an
+    array (numpy's) as its data's address (an int)."""
+    return tuple(value if isinstance(value, int | float) else int(value.ctypes.data)
+                 for value in values)
+
+
 class Compiled(NamedTuple):
     """The compiled functions: the plant's step and read-out, the feedback packer, and the
-    read-out and packer in one call."""
+    read-out and packer in one call; ``arguments(*values)`` makes their arguments (ints,
+    floats and numpy arrays, whose memory must outlive them)."""
 
     step: Kernel
     sample: Sampler
     pack: Packer
     readout: Readout
+    arguments: Callable[..., tuple[Any, ...]]
 
 
 def cache_dir() -> Path:
@@ -258,10 +356,21 @@ def built(stem: str, source: str, flags: tuple[str, ...]) -> Path | None:
     return path
 
 
-@lru_cache(maxsize=1)
-def load() -> Compiled | None:
-    """The compiled functions, built on first use; None where they cannot be had (see
-    top)."""
+@lru_cache(maxsize=2)
+def load(extension: bool = True) -> Compiled | None:
+    """The compiled functions, built on first use: the extension (unless not ``extension``),
+    else the library through ctypes; None where neither can be had (see top)."""
+    path = built("plantx", EXT_SOURCE, EXT_CFLAGS) if extension else None
+    if path is not None:
+        try:
+            loader = importlib.machinery.ExtensionFileLoader("_fo_plant", str(path))
+            spec = importlib.util.spec_from_file_location("_fo_plant", path, loader=loader)
+            assert spec is not None
+            ext = importlib.util.module_from_spec(spec)
+            loader.exec_module(ext)
+            return Compiled(ext.step, ext.sample, ext.pack, ext.readout, extension_arguments)
+        except ImportError:
+            pass
     path = built("plant", SOURCE, CFLAGS)
     if path is None:
         return None
@@ -279,4 +388,4 @@ def load() -> Compiled | None:
     pack.restype = None
     readout = lib.fo_sync_readout
     readout.restype = None
-    return Compiled(step, sample, pack, readout)
+    return Compiled(step, sample, pack, readout, ctypes_arguments)

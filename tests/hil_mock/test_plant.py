@@ -619,6 +619,41 @@ def test_weak_supply_limits_the_current_at_standstill(native: bool) -> None:
     assert np.allclose(plant.current, params.supply_v / params.resistance, rtol=1e-6)
 
 
+def test_the_extension_and_the_ctypes_library_give_the_same_module(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The plant's C built as an extension (the usual way) and as a library called through
+    ctypes (its fallback) are the same functions: a module on each, a host changing its
+    setpoints, every frame to the host and the final state alike; the extension refuses
+    arguments of the wrong count or type in one line."""
+    from hil_mock import plant_native
+    from hil_mock.module import ModuleConfig, MotorModule
+    from hil_mock.server import Lockstep, ScriptedHost
+
+    real = plant_native.load
+    ext, lib = real(), real(extension=False)
+    if ext is None or lib is None or ext.arguments is not plant_native.extension_arguments:
+        pytest.skip("no compiled plant extension and library here")
+
+    def run() -> tuple[list[tuple[float, bytes]], bytes]:
+        module = MotorModule(ModuleConfig(seed=2))
+        host = ScriptedHost(module, 0.1)
+        host.start()
+        step = Lockstep(module)
+        frames = [(t, r.data) for t, r in step.step(0.2)]
+        host.set_setpoints([0.06 * (a % 7 - 3) for a in range(24)])
+        frames += [(t, r.data) for t, r in step.step(0.2)]
+        return frames, module.plant._state.tobytes()
+
+    with_ext = run()
+    monkeypatch.setattr(plant_native, "load", lambda extension=True: lib)
+    assert MotorModule(ModuleConfig()).plant._arguments is plant_native.ctypes_arguments
+    assert run() == with_ext and len(with_ext[0]) > 2000
+    with pytest.raises(TypeError, match="7 arguments given, 8 taken"):
+        ext.step(1, 1, 1e-3, 0, 0, 0, 0)
+    with pytest.raises(TypeError, match="argument 2: float expected"):
+        ext.step(1, 1, 1, 0, 0, 0, 0, 0)
+
+
 @pytest.mark.parametrize("field_mT", [60.0, 20.0, 150.0])
 def test_compiled_read_out_summaries_agree_with_the_words(field_mT: float) -> None:
     """The compiled read-out's ``words_valid`` and ``peak_current_A`` (what the module's quiet
