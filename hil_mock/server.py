@@ -401,7 +401,7 @@ class RealTimeDriver:
     #: after it (at load 10: write lateness p99 90 us at 0, 30..50 us at 100 us)
     READ_LEAD_S = 0.0001
     #: held: the last stretch before a SYNC's write instant spun, not slept (:class:`Sleeper`)
-    SPIN_S = 30e-6
+    SPIN_S = 15e-6
     #: two deadlines this close are the same wake-up (a periodic timer's next expiry is
     #: kept in nanoseconds; a discrete-event module does not mind when it wakes)
     _SAME_S = 1e-6
