@@ -16,8 +16,8 @@ Public API (everything else is internal):
   is the host's input. ``hold=True``: a SYNC's frames written at a fixed instant
   after it (under a real-time policy), the host's bytes read in the SYNC's wake-up
   (``pull``). ``stats``: counters, the SYNC write lateness, the stalls not replayed.
-* ``Sleeper().until(deadline)``: a blocking sleep to an absolute ``time.monotonic()``
-  instant (never before it).
+* ``Sleeper(spin_s=0.0).until(deadline)``: a blocking sleep to an absolute
+  ``time.monotonic()`` instant (never before it; its last ``spin_s`` spun).
 * ``open_pty() -> (master_fd, slave_fd, path)``: a raw-mode pseudo-terminal;
   pyserial opens ``path`` like a real port.
 * ``async serve_serial(module, *, stop, injector=None, on_ready=None, clock="timerfd",
