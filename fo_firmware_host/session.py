@@ -374,10 +374,9 @@ class ModuleSession:
         if core.commands_late():
             self.link.stats.late_commands += 1  # the next SYNC came before our commands
         tick: TickCommands = commands if isinstance(commands, CommandBlock) else list(commands)
-        boards = core.boards
+        identified = core.board_sets().identified
         for node in tick.nodes if isinstance(tick, CommandBlock) else (c.node for c in tick):
-            view = boards.get(node)
-            if view is None or not view.identified:
+            if node not in identified:
                 self._usable(node)
         seqs = None if self.host_sync and sync else core.wire_seqs()
         if seqs is not None and len(tick) and await self.link.send_commands(tick, seqs):

@@ -235,9 +235,8 @@ class ControlLoop:
     def _sendable(self) -> list[int]:
         """Boards that take commands now (OPERATIONAL in the session's view): a FAULT or
         PRE_OPERATIONAL board ignores them, and would see a gap in the sequence numbers."""
-        boards = self.session.boards
-        return [n for n in self.nodes if n in boards and boards[n].identified
-                and boards[n].state is BoardState.OPERATIONAL]
+        operational = self.session.core.board_sets().operational
+        return [n for n in self.nodes if n in operational]
 
     def _commands(self, current_a: FloatArray, off: BoolArray | None
                   ) -> CommandBlock | list[BoardCommand]:
@@ -351,7 +350,7 @@ class ControlLoop:
         boards, operational = self.session.boards, BoardState.OPERATIONAL
         pending = self._pending
         if isinstance(pending, CommandBlock):
-            if all(boards[node].state is operational for node in pending.nodes):
+            if self.session.core.board_sets().operational.issuperset(pending.nodes):
                 self._unsent = False
                 return await self.session.send_commands(pending, sync=sync)
             pending = pending.commands()

@@ -45,7 +45,7 @@ import collections
 import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from fo_firmware_host.link import LinkStats
 from fo_firmware_host.module.values import (
@@ -153,6 +153,20 @@ class _SyncSlot:
             self.block = None
 
 
+class _BoardSets(NamedTuple):
+    """The boards by what a cycle asks of them (:meth:`ModuleCore.board_sets`)."""
+
+    expected: tuple[BoardView, ...]
+    """Usable, reporting and expected: the boards a cycle waits for, in the core's order."""
+    identified: frozenset[int]
+    offline: frozenset[int]
+    """Identified boards gone silent."""
+    faulty: tuple[BoardView, ...]
+    """Boards with a latched fault word."""
+    operational: frozenset[int]
+    """Identified and OPERATIONAL: the boards that take commands."""
+
+
 @dataclass(frozen=True, slots=True)
 class OpenCycle:
     """A cycle being collected: its SYNC slot, the boards expected, the SYNCs skipped."""
@@ -196,6 +210,8 @@ class ModuleCore:
         self._restore: set[int] = set()
         self._last_feedback_t: float | None = None
         self._last_latency: float | None = None
+        self._sets_key: tuple[int, frozenset[int] | None, int] | None = None
+        self._sets = _BoardSets((), frozenset(), frozenset(), (), frozenset())
         #: by function code, the records decoded to field tuples: (decoder, handler)
         self._fast: dict[int, tuple[Callable[[Record], tuple[Any, ...]],
                                     Callable[..., None]]] = {
@@ -640,6 +656,26 @@ class ModuleCore:
         """A tick without records (no latency to report for the next result)."""
         self._last_latency = None
 
+    # ------------------------------------------------------------ board sets
+    def board_sets(self) -> _BoardSets:
+        """The boards by what a cycle asks of them, made again only after a board's
+        state changed (``BoardView.changes``), a board was added or ``expected`` set."""
+        boards, expected = self.boards, self.expected
+        key = (BoardView.changes, expected, len(boards))
+        if key != self._sets_key:
+            views = boards.values()
+            self._sets = _BoardSets(
+                expected=tuple(v for v in views if v.usable and v.state in REPORTING
+                               and (expected is None or v.node in expected)),
+                identified=frozenset(n for n, v in boards.items() if v.identified),
+                offline=frozenset(n for n, v in boards.items()
+                                  if not v.online and v.identified),
+                faulty=tuple(v for v in views if v.fault_word),
+                operational=frozenset(n for n, v in boards.items() if v.identified
+                                      and v.state is BoardState.OPERATIONAL))
+            self._sets_key = key
+        return self._sets
+
     # ------------------------------------------------------------ cycles
     def has_sync(self) -> bool:
         """A SYNC slot is open (a cycle can begin)."""
@@ -655,10 +691,7 @@ class ModuleCore:
         self.stats.sync_missed += skipped
         self._consumed = slot.index
         self._slots[counter] = slot  # keep collecting into it
-        expected = self.expected
-        views = tuple(v for v in self.boards.values() if v.usable and v.state in REPORTING
-                      and (expected is None or v.node in expected))
-        return OpenCycle(slot, views, skipped)
+        return OpenCycle(slot, self.board_sets().expected, skipped)
 
     def cycle_done(self, cycle: OpenCycle) -> bool:
         """Every expected board's feedback is in, or the next SYNC came."""
@@ -714,12 +747,11 @@ class ModuleCore:
             late, self._late = frozenset(self._late), set()
         if self._rebooted:
             rebooted, self._rebooted = frozenset(self._rebooted), set()
+        sets = self.board_sets()
         return CycleResult(
             sync=counter, t_sync=slot.t, feedback=feedback, missing=missing, late=late,
-            offline=frozenset(n for n, v in self.boards.items()
-                              if not v.online and v.identified),
-            rebooted=rebooted,
-            faults={n: v.faults for n, v in self.boards.items() if v.fault_word},
+            offline=sets.offline, rebooted=rebooted,
+            faults={v.node: v.faults for v in sets.faulty} if sets.faulty else {},
             sync_inferred=slot.inferred, skipped=cycle.skipped, latency_s=self._last_latency,
             sync_to_feedback_s=sync_to_fb, index=slot.index)
 

@@ -10,7 +10,7 @@ import functools
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple, cast
+from typing import Any, ClassVar, NamedTuple, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -239,9 +239,22 @@ class CycleResult:
         return not self.missing
 
 
+#: the :class:`BoardView` fields the per-cycle board sets are made from (usable, reporting,
+#: operational, faulty): a write that changes one of them counts a change (``BoardView.changes``).
+_STATE_FIELDS = frozenset({"axis_count", "fingerprint", "state", "fault_word", "online",
+                           "refused"})
+_UNSET = object()
+
+
 @dataclass
 class BoardView:
-    """The host's view of one board."""
+    """The host's view of one board.
+
+    ``BoardView.changes`` (class-wide) counts the writes that change a field of
+    ``_STATE_FIELDS`` on any view: the module core and the control loop keep the
+    per-cycle board sets (expected, sendable, offline, faulty) until it moves, instead of
+    testing every board every cycle; a board's ``last_heard`` (written every cycle) is
+    not counted."""
 
     node: int
     serial_number: int | None = None
@@ -273,6 +286,13 @@ class BoardView:
     def usable(self) -> bool:
         """Online, identified and not refused: the session drives it."""
         return self.online and self.identified
+
+    changes: ClassVar[int] = 0
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name in _STATE_FIELDS and self.__dict__.get(name, _UNSET) != value:
+            BoardView.changes += 1  # (a heartbeat rewrites the same state ten times a second)
+        object.__setattr__(self, name, value)
 
     def label(self) -> str:
         """``board 3 (serial 4711)``."""

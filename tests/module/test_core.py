@@ -7,7 +7,7 @@ import pytest
 
 from fo_firmware_host.link import LinkStats
 from fo_firmware_host.module.arrays import FeedbackArrays
-from fo_firmware_host.module.core import ModuleCore
+from fo_firmware_host.module.core import REPORTING, ModuleCore
 from fo_firmware_host.module.health import Health, board_health
 from fo_firmware_host.module.values import BoardCommand, CycleResult, make_command
 from protocol import as5040, codec, framing
@@ -325,3 +325,47 @@ def test_feedback_with_another_axis_count_than_the_bootup_is_counted_and_dropped
     core.receive(1.005, rec(Sync(node=0, counter=5)))
     core.receive(1.0052, _feedback_of(1, 5, 3))
     assert [e.node for e in core.events if e.kind == "axes"] == [1, 2, 1]
+
+
+def _sets_by_hand(core: ModuleCore) -> tuple[object, ...]:
+    """What ``board_sets`` holds, made from the views as the cycle made it before."""
+    boards, expected = core.boards, core.expected
+    return (tuple(v for v in boards.values() if v.usable and v.state in REPORTING
+                  and (expected is None or v.node in expected)),
+            frozenset(n for n, v in boards.items() if v.identified),
+            frozenset(n for n, v in boards.items() if not v.online and v.identified),
+            tuple(v for v in boards.values() if v.fault_word),
+            frozenset(n for n, v in boards.items()
+                      if v.identified and v.state is BoardState.OPERATIONAL))
+
+
+def test_board_sets_follow_every_change_of_a_board_between_cycles() -> None:
+    """The per-cycle board sets are kept until a view changes: after each change (a new
+    board, a state, a fault, going silent, a reboot, a refusal, the connect's own write)
+    they are what the views say at that moment, and a cycle's result uses them."""
+    core = connected((1, 2, 3))
+    watchdog = 1 << FaultBit.WATCHDOG
+    changes: list[tuple[str, object]] = [
+        ("operational", lambda: [core.receive(0.01, beat(n, BoardState.OPERATIONAL))
+                                 for n in (1, 2, 3)]),
+        ("fault", lambda: core.receive(0.02, beat(2, BoardState.FAULT, watchdog))),
+        ("same beat", lambda: core.receive(0.03, beat(2, BoardState.FAULT, watchdog))),
+        ("cleared", lambda: core.receive(0.04, beat(2, BoardState.OPERATIONAL))),
+        ("written", lambda: setattr(core.view(3), "state", BoardState.BOOTING)),
+        ("new board", lambda: core.receive(0.05, boot(4))),
+        ("refused", lambda: core.receive(0.06, boot(5, fingerprint=0x1234))),
+        ("silent", lambda: core.check_silence(10.0)),
+        ("heard again", lambda: core.receive(10.01, beat(1, BoardState.OPERATIONAL))),
+        ("rebooted", lambda: core.receive(10.02, boot(1))),
+    ]
+    assert core.board_sets() == _sets_by_hand(core)
+    for name, change in changes:
+        before = core.board_sets()
+        change()  # type: ignore[operator]
+        assert core.board_sets() == _sets_by_hand(core), name
+        if name == "same beat":
+            assert core.board_sets() is before  # nothing changed: nothing made again
+    result = one_cycle(core, 9, 10.1, nodes=(1,))
+    assert result.offline == {2, 3, 4} and result.faults == {}
+    core.receive(10.2, beat(1, BoardState.OPERATIONAL, 1 << FaultBit.SEQUENCE))
+    assert one_cycle(core, 10, 10.3, nodes=(1,)).faults == {1: {FaultBit.SEQUENCE}}
