@@ -196,6 +196,9 @@ class ControlLoop:
         self._all_driven = bool(self.driven.all())
         self._off_of = {node: BoardCommand(node, (0.0,) * k, (AxisMode.OFF,) * k)
                         for node in nodes}
+        # the same OFF commands of every board as arrays (framed whole, as the law's)
+        self._off_block = CommandBlock(self._node_tuple, np.zeros(k * len(nodes)),
+                                       np.ones(k * len(nodes), dtype=bool))
         self.stats = LoopStats()
         self.measured_rad = np.zeros(n)
         self.setpoint_rad = np.zeros(n)
@@ -227,6 +230,13 @@ class ControlLoop:
     def safe_commands(self) -> list[BoardCommand]:
         """Every motor off (still a valid command: it feeds the watchdogs)."""
         return self._off(self._sendable())
+
+    def _safe_tick(self) -> CommandBlock | list[BoardCommand]:
+        """The safe state's commands for a tick: :meth:`safe_commands`, as one block when
+        every board takes commands."""
+        if len(self._sendable()) == len(self.nodes):
+            return self._off_block
+        return self.safe_commands()
 
     def _off(self, nodes: Iterable[int]) -> list[BoardCommand]:
         off = self._off_of  # made once (named tuples of tuples: immutable)
@@ -460,7 +470,7 @@ class ControlLoop:
             self.measured_rad = np.where(self.valid, ctrl.angle_of(counts), self.measured_rad)
             status = np.full(self.n_axes, _OFF, dtype=np.uint8)
             current = tension = self._zeros
-            self._pending = self.safe_commands()
+            self._pending = self._safe_tick()
         else:
             motor: NDArray[np.int64] | FloatArray | None = None
             if arrays.have_motor:

@@ -158,6 +158,8 @@ class _BoardSets(NamedTuple):
 
     expected: tuple[BoardView, ...]
     """Usable, reporting and expected: the boards a cycle waits for, in the core's order."""
+    expected_nodes: frozenset[int]
+    """Their node ids."""
     identified: frozenset[int]
     offline: frozenset[int]
     """Identified boards gone silent."""
@@ -174,6 +176,8 @@ class OpenCycle:
     slot: _SyncSlot
     expected: tuple[BoardView, ...]
     skipped: int
+    nodes: frozenset[int]
+    """The expected boards' node ids."""
 
 
 class ModuleCore:
@@ -211,7 +215,7 @@ class ModuleCore:
         self._last_feedback_t: float | None = None
         self._last_latency: float | None = None
         self._sets_key: tuple[int, frozenset[int] | None, int] | None = None
-        self._sets = _BoardSets((), frozenset(), frozenset(), (), frozenset())
+        self._sets = _BoardSets((), frozenset(), frozenset(), frozenset(), (), frozenset())
         #: by function code, the records decoded to field tuples: (decoder, handler)
         self._fast: dict[int, tuple[Callable[[Record], tuple[Any, ...]],
                                     Callable[..., None]]] = {
@@ -664,9 +668,10 @@ class ModuleCore:
         key = (BoardView.changes, expected, len(boards))
         if key != self._sets_key:
             views = boards.values()
+            waited = tuple(v for v in views if v.usable and v.state in REPORTING
+                           and (expected is None or v.node in expected))
             self._sets = _BoardSets(
-                expected=tuple(v for v in views if v.usable and v.state in REPORTING
-                               and (expected is None or v.node in expected)),
+                expected=waited, expected_nodes=frozenset(v.node for v in waited),
                 identified=frozenset(n for n, v in boards.items() if v.identified),
                 offline=frozenset(n for n, v in boards.items()
                                   if not v.online and v.identified),
@@ -691,7 +696,8 @@ class ModuleCore:
         self.stats.sync_missed += skipped
         self._consumed = slot.index
         self._slots[counter] = slot  # keep collecting into it
-        return OpenCycle(slot, self.board_sets().expected, skipped)
+        sets = self.board_sets()
+        return OpenCycle(slot, sets.expected, skipped, sets.expected_nodes)
 
     def cycle_done(self, cycle: OpenCycle) -> bool:
         """Every expected board's feedback is in, or the next SYNC came."""
@@ -699,7 +705,7 @@ class ModuleCore:
             return True
         block = cycle.slot.block
         if block is not None:
-            return all(v.node in block for v in cycle.expected)
+            return cycle.nodes.issubset(block.nodes)
         boards, counter, classic = cycle.slot.boards, cycle.slot.counter, self.classic
         if len(boards) < len(cycle.expected):  # some expected board has not answered
             return False
@@ -732,7 +738,7 @@ class ModuleCore:
                         BoardFeedback(n, counter, p.t, p.words, p.motor_counts, p.currents)
                         for n, p in slot.boards.items() if p.words is not None}
             last = max(f.t for f in feedback.values()) if feedback else 0.0
-        missing = frozenset(v.node for v in cycle.expected if v.node not in feedback)
+        missing = cycle.nodes.difference(feedback)
         stats.missing_feedback += len(missing)
         stats.cycles += 1
         sync_to_fb = None

@@ -81,7 +81,7 @@ async def test_estop_between_ticks_goes_out_before_the_next_sync() -> None:
         orig = session.send_commands
 
         async def send(commands=(), *, sync=True):  # type: ignore[no-untyped-def]
-            cmds = list(commands)
+            cmds = commands.commands() if isinstance(commands, CommandBlock) else list(commands)
             sent.append((session.stats.cycles,
                          all(m is AxisMode.OFF for c in cmds for m in c.modes)))
             return await orig(cmds, sync=sync)

@@ -330,8 +330,9 @@ def test_feedback_with_another_axis_count_than_the_bootup_is_counted_and_dropped
 def _sets_by_hand(core: ModuleCore) -> tuple[object, ...]:
     """What ``board_sets`` holds, made from the views as the cycle made it before."""
     boards, expected = core.boards, core.expected
-    return (tuple(v for v in boards.values() if v.usable and v.state in REPORTING
-                  and (expected is None or v.node in expected)),
+    waited = tuple(v for v in boards.values() if v.usable and v.state in REPORTING
+                   and (expected is None or v.node in expected))
+    return (waited, frozenset(v.node for v in waited),
             frozenset(n for n, v in boards.items() if v.identified),
             frozenset(n for n, v in boards.items() if not v.online and v.identified),
             tuple(v for v in boards.values() if v.fault_word),
