@@ -329,7 +329,8 @@ class ModuleCore:
         for view in views:
             assert view is not None
             view.last_heard = t
-            view.axes_wrong = False
+            if view.axes_wrong:  # (a view's every write is a call: BoardView.changes)
+                view.axes_wrong = False
         slot.block = FeedbackBlock(nodes, sync, t, frames, n_axes)
         return True
 
