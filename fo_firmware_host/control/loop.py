@@ -198,7 +198,8 @@ class ControlLoop:
                         for node in nodes}
         # the same OFF commands of every board as arrays (framed whole, as the law's)
         self._off_block = CommandBlock(self._node_tuple, np.zeros(k * len(nodes)),
-                                       np.ones(k * len(nodes), dtype=bool))
+                                       np.ones(k * len(nodes), dtype=bool),
+                                       tuple(self._off_of.values()))
         self.stats = LoopStats()
         self.measured_rad = np.zeros(n)
         self.setpoint_rad = np.zeros(n)

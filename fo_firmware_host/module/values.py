@@ -59,17 +59,21 @@ class CommandBlock:
     in order, each of the same number of axes, their setpoints (A) back to back
     (float64, ``len(nodes)`` times the axes), ``off`` the axes OFF (None: every axis
     CURRENT). A link frames it straight from the arrays; :meth:`commands` is the same
-    tick as :class:`BoardCommand` tuples (the record path). ``len`` is the boards."""
+    tick as :class:`BoardCommand` tuples (the record path), ``made`` when the caller
+    holds them already (the loop's OFF commands). ``len`` is the boards."""
 
     nodes: tuple[int, ...]
     setpoints: NDArray[np.float64]
     off: NDArray[np.bool_] | None = None
+    made: tuple[BoardCommand, ...] | None = None
 
     def __len__(self) -> int:
         return len(self.nodes)
 
     def commands(self) -> list[BoardCommand]:
         """The tick as one :class:`BoardCommand` per board."""
+        if self.made is not None:
+            return list(self.made)
         k = len(self.setpoints) // max(len(self.nodes), 1)
         amps, off, on = self.setpoints.tolist(), self.off, (AxisMode.CURRENT,) * k
         out = []

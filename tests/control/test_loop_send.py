@@ -4,6 +4,7 @@ is on the wire before the next tick waits for its SYNC."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -11,6 +12,7 @@ import numpy as np
 from fo_firmware_host.control.controller import AxisController
 from fo_firmware_host.control.loop import ControlLoop
 from fo_firmware_host.emulated import base_calibration
+from fo_firmware_host.link.cframing import command_framer
 from fo_firmware_host.session import CommandBlock, ModuleSession
 from protocol.schema import AxisMode
 from tests.control.test_closed_loop import emulated
@@ -66,6 +68,38 @@ async def test_a_steady_tick_sends_the_laws_arrays_whole() -> None:
             assert isinstance(block, CommandBlock) and block.nodes == (1, 2, 3, 4, 5, 6)
             np.testing.assert_array_equal(block.setpoints, tick.current_a)
             assert block.off is None and np.count_nonzero(tick.current_a) == 24
+    finally:
+        await session.close()
+
+
+async def test_a_safe_tick_sends_the_off_commands_as_one_block() -> None:
+    """In the safe state with every board taking commands, a tick sends one CommandBlock:
+    its tuples (made once) are the safe commands, the ones its arrays make, and a link
+    frames the same bytes from its arrays as from those tuples."""
+    session = await ModuleSession.open("emu://?seed=1", boards=range(1, 7))
+    try:
+        loop = ControlLoop(session, AxisController(base_calibration(emulated(session).params)))
+        await loop.start()
+        loop.enter_safe()
+        sent: list[Any] = []
+        orig = session.send_commands
+
+        async def send(commands: Any = (), *, sync: bool = True) -> Any:
+            sent.append(commands)
+            return await orig(commands, sync=sync)
+
+        session.send_commands = send  # type: ignore[method-assign]
+        for _ in range(3):
+            tick = await loop.tick()
+            assert tick.safe
+        block = sent[-1]
+        assert isinstance(block, CommandBlock) and block.made is not None
+        assert block.commands() == loop.safe_commands() == replace(block, made=None).commands()
+        framer = command_framer()
+        if framer is not None:
+            seqs = {n: 7 for n in block.nodes}
+            by_arrays = framer.frame(replace(block, made=None), dict(seqs), 3)
+            assert by_arrays is not None and by_arrays == framer.frame(block.commands(), seqs, 3)
     finally:
         await session.close()
 
