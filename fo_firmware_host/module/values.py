@@ -294,9 +294,10 @@ class BoardView:
     changes: ClassVar[int] = 0
 
     def __setattr__(self, name: str, value: Any) -> None:
-        if name in _STATE_FIELDS and self.__dict__.get(name, _UNSET) != value:
+        attrs = self.__dict__
+        if name in _STATE_FIELDS and attrs.get(name, _UNSET) != value:
             BoardView.changes += 1  # (a heartbeat rewrites the same state ten times a second)
-        object.__setattr__(self, name, value)
+        attrs[name] = value
 
     def label(self) -> str:
         """``board 3 (serial 4711)``."""
