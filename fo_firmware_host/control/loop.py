@@ -196,6 +196,10 @@ class ControlLoop:
         self._all_driven = bool(self.driven.all())
         self._off_of = {node: BoardCommand(node, (0.0,) * k, (AxisMode.OFF,) * k)
                         for node in nodes}
+        # the same OFF commands of every board as arrays (framed whole, as the law's)
+        self._off_block = CommandBlock(self._node_tuple, np.zeros(k * len(nodes)),
+                                       np.ones(k * len(nodes), dtype=bool),
+                                       tuple(self._off_of.values()))
         self.stats = LoopStats()
         self.measured_rad = np.zeros(n)
         self.setpoint_rad = np.zeros(n)
@@ -228,6 +232,13 @@ class ControlLoop:
         """Every motor off (still a valid command: it feeds the watchdogs)."""
         return self._off(self._sendable())
 
+    def _safe_tick(self) -> CommandBlock | list[BoardCommand]:
+        """The safe state's commands for a tick: :meth:`safe_commands`, as one block when
+        every board takes commands."""
+        if len(self._sendable()) == len(self.nodes):
+            return self._off_block
+        return self.safe_commands()
+
     def _off(self, nodes: Iterable[int]) -> list[BoardCommand]:
         off = self._off_of  # made once (named tuples of tuples: immutable)
         return [off[node] for node in nodes]
@@ -235,9 +246,8 @@ class ControlLoop:
     def _sendable(self) -> list[int]:
         """Boards that take commands now (OPERATIONAL in the session's view): a FAULT or
         PRE_OPERATIONAL board ignores them, and would see a gap in the sequence numbers."""
-        boards = self.session.boards
-        return [n for n in self.nodes if n in boards and boards[n].identified
-                and boards[n].state is BoardState.OPERATIONAL]
+        operational = self.session.core.board_sets().operational
+        return [n for n in self.nodes if n in operational]
 
     def _commands(self, current_a: FloatArray, off: BoolArray | None
                   ) -> CommandBlock | list[BoardCommand]:
@@ -351,7 +361,7 @@ class ControlLoop:
         boards, operational = self.session.boards, BoardState.OPERATIONAL
         pending = self._pending
         if isinstance(pending, CommandBlock):
-            if all(boards[node].state is operational for node in pending.nodes):
+            if self.session.core.board_sets().operational.issuperset(pending.nodes):
                 self._unsent = False
                 return await self.session.send_commands(pending, sync=sync)
             pending = pending.commands()
@@ -461,7 +471,7 @@ class ControlLoop:
             self.measured_rad = np.where(self.valid, ctrl.angle_of(counts), self.measured_rad)
             status = np.full(self.n_axes, _OFF, dtype=np.uint8)
             current = tension = self._zeros
-            self._pending = self.safe_commands()
+            self._pending = self._safe_tick()
         else:
             motor: NDArray[np.int64] | FloatArray | None = None
             if arrays.have_motor:

@@ -48,7 +48,7 @@ import collections
 import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from fo_firmware_host.link import LinkStats
 from fo_firmware_host.module.values import (
@@ -159,6 +159,22 @@ class _SyncSlot:
             self.block = None
 
 
+class _BoardSets(NamedTuple):
+    """The boards by what a cycle asks of them (:meth:`ModuleCore.board_sets`)."""
+
+    expected: tuple[BoardView, ...]
+    """Usable, reporting and expected: the boards a cycle waits for, in the core's order."""
+    expected_nodes: frozenset[int]
+    """Their node ids."""
+    identified: frozenset[int]
+    offline: frozenset[int]
+    """Identified boards gone silent."""
+    faulty: tuple[BoardView, ...]
+    """Boards with a latched fault word."""
+    operational: frozenset[int]
+    """Identified and OPERATIONAL: the boards that take commands."""
+
+
 @dataclass(frozen=True, slots=True)
 class OpenCycle:
     """A cycle being collected: its SYNC slot, the boards expected, the SYNCs skipped."""
@@ -166,6 +182,8 @@ class OpenCycle:
     slot: _SyncSlot
     expected: tuple[BoardView, ...]
     skipped: int
+    nodes: frozenset[int]
+    """The expected boards' node ids."""
 
 
 class ModuleCore:
@@ -202,6 +220,8 @@ class ModuleCore:
         self._restore: set[int] = set()
         self._last_feedback_t: float | None = None
         self._last_latency: float | None = None
+        self._sets_key: tuple[int, frozenset[int] | None, int] | None = None
+        self._sets = _BoardSets((), frozenset(), frozenset(), frozenset(), (), frozenset())
         #: by function code, the records decoded to field tuples: (decoder, handler)
         self._fast: dict[int, tuple[Callable[[Record], tuple[Any, ...]],
                                     Callable[..., None]]] = {
@@ -315,7 +335,8 @@ class ModuleCore:
         for view in views:
             assert view is not None
             view.last_heard = t
-            view.axes_wrong = False
+            if view.axes_wrong:  # (a view's every write is a call: BoardView.changes)
+                view.axes_wrong = False
         slot.block = FeedbackBlock(nodes, sync, t, frames, n_axes)
         return True
 
@@ -687,6 +708,27 @@ class ModuleCore:
         """A tick without records (no latency to report for the next result)."""
         self._last_latency = None
 
+    # ------------------------------------------------------------ board sets
+    def board_sets(self) -> _BoardSets:
+        """The boards by what a cycle asks of them, made again only after a board's
+        state changed (``BoardView.changes``), a board was added or ``expected`` set."""
+        boards, expected = self.boards, self.expected
+        key = (BoardView.changes, expected, len(boards))
+        if key != self._sets_key:
+            views = boards.values()
+            waited = tuple(v for v in views if v.usable and v.state in REPORTING
+                           and (expected is None or v.node in expected))
+            self._sets = _BoardSets(
+                expected=waited, expected_nodes=frozenset(v.node for v in waited),
+                identified=frozenset(n for n, v in boards.items() if v.identified),
+                offline=frozenset(n for n, v in boards.items()
+                                  if not v.online and v.identified),
+                faulty=tuple(v for v in views if v.fault_word),
+                operational=frozenset(n for n, v in boards.items() if v.identified
+                                      and v.state is BoardState.OPERATIONAL))
+            self._sets_key = key
+        return self._sets
+
     # ------------------------------------------------------------ cycles
     def has_sync(self) -> bool:
         """A SYNC slot is open (a cycle can begin)."""
@@ -702,10 +744,8 @@ class ModuleCore:
         self.stats.sync_missed += skipped
         self._consumed = slot.index
         self._slots[counter] = slot  # keep collecting into it
-        expected = self.expected
-        views = tuple(v for v in self.boards.values() if v.usable and v.state in REPORTING
-                      and (expected is None or v.node in expected))
-        return OpenCycle(slot, views, skipped)
+        sets = self.board_sets()
+        return OpenCycle(slot, sets.expected, skipped, sets.expected_nodes)
 
     def cycle_done(self, cycle: OpenCycle) -> bool:
         """Every expected board's feedback is in, or the next SYNC came."""
@@ -713,7 +753,7 @@ class ModuleCore:
             return True
         block = cycle.slot.block
         if block is not None:
-            return all(v.node in block for v in cycle.expected)
+            return cycle.nodes.issubset(block.nodes)
         boards, counter, classic = cycle.slot.boards, cycle.slot.counter, self.classic
         if len(boards) < len(cycle.expected):  # some expected board has not answered
             return False
@@ -746,7 +786,7 @@ class ModuleCore:
                         BoardFeedback(n, counter, p.t, p.words, p.motor_counts, p.currents)
                         for n, p in slot.boards.items() if p.words is not None}
             last = max(f.t for f in feedback.values()) if feedback else 0.0
-        missing = frozenset(v.node for v in cycle.expected if v.node not in feedback)
+        missing = cycle.nodes.difference(feedback)
         stats.missing_feedback += len(missing)
         stats.cycles += 1
         sync_to_fb = None
@@ -761,12 +801,11 @@ class ModuleCore:
             late, self._late = frozenset(self._late), set()
         if self._rebooted:
             rebooted, self._rebooted = frozenset(self._rebooted), set()
+        sets = self.board_sets()
         return CycleResult(
             sync=counter, t_sync=slot.t, feedback=feedback, missing=missing, late=late,
-            offline=frozenset(n for n, v in self.boards.items()
-                              if not v.online and v.identified),
-            rebooted=rebooted,
-            faults={n: v.faults for n, v in self.boards.items() if v.fault_word},
+            offline=sets.offline, rebooted=rebooted,
+            faults={v.node: v.faults for v in sets.faulty} if sets.faulty else {},
             sync_inferred=slot.inferred, skipped=cycle.skipped, latency_s=self._last_latency,
             sync_to_feedback_s=sync_to_fb, index=slot.index)
 
