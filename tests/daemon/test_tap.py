@@ -70,7 +70,7 @@ async def test_daemon_keeps_a_rotating_log_python_can_reads(tmp_path: Path, suff
     cfg = daemon_config(tmp_path, tap=tap)
     async with running(tmp_path, cfg=cfg) as (daemon, c):
         await ok(c, op="enable")
-        await sim_sleep(daemon, 1.0)
+        await sim_sleep(daemon, 1.0, timeout=90.0)  # python-can's writer: slow at load ~10
         st = await ok(c, op="status")
     assert st["tap"]["frames"] > 10_000 and st["tap"]["dropped"] == 0
     files = sorted((tmp_path / "logs").iterdir())
