@@ -39,9 +39,15 @@ rigid targets (``fo_firmware_host.compliance.statics``).
    And the longest run of cycles with some axis on the tension envelope during the
    render (``envelope_longest_ms``; the daemon faults a render after 250 ms of it).
 
-    python bench/compliance.py [--json] [--seed 1] [--nodes 1 2] [--stiffness 100 300 1000]
-                               [--peak F] [--press 0.4] [--repeat 1] [--finger-stiffness K]
-                               [--realtime] [--approach 2]
+    python bench/compliance.py [--json] [--seed 1] [--nodes 1 2 | all] [--jobs N]
+                               [--stiffness 100 300 1000] [--peak F] [--press 0.4]
+                               [--repeat 1] [--finger-stiffness K] [--realtime] [--approach 2]
+
+Each node runs on a module of its own (a fresh ``Rig``: its figures do not depend on
+the nodes before it), ``--jobs`` of them at once in worker processes (default the CPU
+count); ``--nodes all`` is every free node (1..8, the mesh's nodes but the base) and the
+run ends with the all-node summary: per node, the rendered stiffness and its error for
+each wanted one, the force estimate's rms, the largest oscillation (``by_node``).
 
 ``--realtime``: parts 1 and 2 in real time, as in the lab (``tools.touch.RealtimeRig``):
 ``fo emulate --serial --control SOCK --realtime`` and ``fo daemon --realtime`` as their own
@@ -61,7 +67,7 @@ at 5 mm/s, beyond node 1's 0.8 N capacity with the press). Seed 1 only
 (the shipped calibration).
 
 The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
-about 3-5 ms of CPU per simulated ms: node 1 alone takes ~4 min on a loaded machine.
+about 3-5 ms of CPU per simulated ms: a node takes about a minute of CPU.
 
 This bench may import hil_mock; fo_firmware_host never does.
 """
@@ -76,9 +82,11 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import asyncio
 import math
+import multiprocessing
 import os
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -116,6 +124,9 @@ TARGETS = {"stiffness_rel_error": 0.2, "force_rms_N": 0.3, "force_rel": 0.15,
 PEAK_SHARE = 0.8
 """Default press peak: this share of the node's capacity (its most loaded bearing on the
 tension envelope at 1.0; a 1 N peak on node 1, which carries ~0.8 N, faulted axis 0)."""
+FREE_NODES = tuple(range(1, 9))
+"""The nodes a finger can press: every node of the mesh but the base (node 0 here, the
+paper's node 1, fixed to the frame)."""
 ISSUE_BANDS_N = ((0.5, 1.0), (1.0, 2.0), (2.0, 5.01))
 """The issue's press range (0.5 to 5 N), in bands."""
 
@@ -191,23 +202,23 @@ async def estimate_run(rig: Rig, node: int, hz: float, peak: float) -> dict[str,
             "tared_at_rest": rested}
 
 
-def capacity(rig: Rig, press: float) -> dict[str, dict[str, float]]:
+def capacity(rig: Rig, press: float, nodes: list[int]) -> dict[str, dict[str, float]]:
     """Per node: the press (N) at which the first bearing reaches the tension envelope,
     and the press the sheath's static band can hide from the currents (at rest each
     axis holds up to the plant's breakaway tension with no current at all: uniform in
     the band, rms, and worst case), over the render press ``press``: the stiffness
     error the static friction alone makes, whatever the estimator does."""
-    limit_nm = differential_limit(rig.cal) * rig.loop.session.link.module.params.joint_radius \
-        if isinstance(rig.loop.session.link, EmuAdapter) else differential_limit(rig.cal) * 6e-3
+    link = rig.loop.session.link
+    assert isinstance(link, EmuAdapter)
+    limit_nm = differential_limit(rig.cal) * link.module.params.joint_radius
     mech = Mechanism()
     mech.fit(rig.rigid)
     pose = mech.pose(rig.rigid)
     top = np.array([0.0, 0.0, 0.011])
-    band_nm = rig.loop.session.link.module.plant.breakaway_tension() * 6e-3 \
-        if isinstance(rig.loop.session.link, EmuAdapter) else np.full(24, math.nan)
+    band_nm = link.module.plant.breakaway_tension() * JOINT_RADIUS_M
     solver = ContactSolver(rig.statics)
     out = {}
-    for node in range(1, 9):
+    for node in nodes:
         n = rig.statics.normals[node]
         emu = np.abs(pose.point_jacobian(node, top).T @ n)
         hide = np.abs(n @ solver.node_force_map(node)) * band_nm  # N per axis's band
@@ -224,7 +235,9 @@ def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x**2))) if x.size else math.nan
 
 
-async def run(args: Any) -> dict[str, Any]:
+async def node_run(args: Any, node: int) -> dict[str, Any]:
+    """Everything the bench measures at ``node``, on a module of its own (a fresh
+    ``Rig``: the figures of a node do not depend on which nodes ran before it)."""
     rig = await Rig.open(args.seed, args.finger_stiffness)
     faults: list[str] = []
 
@@ -237,63 +250,127 @@ async def run(args: Any) -> dict[str, Any]:
             rig = await Rig.open(args.seed, args.finger_stiffness)
 
     try:
-        cap = capacity(rig, args.press)
+        cap = capacity(rig, args.press, [node])
+        peak = press_peaks(rig.statics, rig.cal, [node], args.peak)
         est_rows: list[np.ndarray] = []
-        per_node: dict[str, Any] = {}
-        peaks = press_peaks(rig.statics, rig.cal, args.nodes, args.peak)
-        for node in args.nodes:
-            for hz in (0.2, 2.0):
-                res = await estimate_run(rig, node, hz, peaks[str(node)]["peak_N"])
-                await check(f"press node {node} {hz:g} Hz")
-                rows = res["rows"]
-                est_rows.append(rows)
-                m = rows[:, 0] >= 0.5
-                per_node[f"{node}@{hz:g}Hz"] = {
-                    "rms_N": _rms(rows[m, 1] - rows[m, 0]),
-                    "baseline_rms_N": _rms(rows[m, 2] - rows[m, 0]),
-                    "node_found": float(np.mean(rows[m, 4])) if m.any() else math.nan,
-                    "saturated_axes_max": int(rows[:, 3].max()),
-                    "tared_at_rest": res["tared_at_rest"]}
-        allr = np.concatenate(est_rows)
-        m = allr[:, 0] >= 0.5
-        rms = _rms(allr[m, 1] - allr[m, 0])
+        per_run: dict[str, Any] = {}
+        for hz in (0.2, 2.0):
+            res = await estimate_run(rig, node, hz, peak[str(node)]["peak_N"])
+            await check(f"press node {node} {hz:g} Hz")
+            rows = res["rows"]
+            est_rows.append(rows)
+            m = rows[:, 0] >= 0.5
+            per_run[f"{node}@{hz:g}Hz"] = {
+                "rms_N": _rms(rows[m, 1] - rows[m, 0]),
+                "baseline_rms_N": _rms(rows[m, 2] - rows[m, 0]),
+                "node_found": float(np.mean(rows[m, 4])) if m.any() else math.nan,
+                "saturated_axes_max": int(rows[:, 3].max()),
+                "tared_at_rest": res["tared_at_rest"]}
+        base = await render_run(rig, node, None, args.press, args.approach)
+        await check(f"rigid node {node}")
         renders = []
-        rigid_k, rigid_osc = {}, {}
-        for node in args.nodes:
-            base = await render_run(rig, node, None, args.press, args.approach)
-            await check(f"rigid node {node}")
-            rigid_k[str(node)] = base["rendered_N_per_m"]
-            rigid_osc[str(node)] = base["oscillation_mm"]
-            for _ in range(args.repeat):
-                for k in args.stiffness:
-                    renders.append(await render_run(rig, node, k, args.press,
-                                                    args.approach))
-                    await check(f"render node {node} k {k:g}")
-        rel = [abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0) for x in renders]
-        return {
-            "seed": args.seed, "time": "simulated (lockstep 1 kHz)",
-            "capacity_press_N": cap, "module_faults": faults,
-            "force_estimate_rms_N": rms,
-            "force_estimate_baseline_rms_N": _rms(allr[m, 2] - allr[m, 0]),
-            "press_peaks": peaks,
-            "force_estimate_issue_range": issue_range(allr, rig.statics, rig.cal, args.nodes),
-            "force_estimate_by_run": per_node,
-            "force_estimate_target": "<= 0.3 N rms or 15 %",
-            "renders": [{k: v for k, v in x.items() if k != "rows"} for x in renders],
-            "rigid_stiffness_N_per_m": rigid_k,
-            "rigid_oscillation_mm": rigid_osc,
-            "finger_stiffness_N_per_m": rig.finger.stiffness,
-            "stiffness_rel_error_max": max(rel) if rel else math.nan,
-            "stiffness_target_rel": TARGETS["stiffness_rel_error"],
-            "oscillation_mm_max": max(x["oscillation_mm"] for x in renders),
-            "oscillation_target_mm": TARGETS["oscillation_mm"],
-            "envelope_longest_ms_max": max(x["envelope_longest_ms"] for x in renders),
-            "envelope_limit_ms": 250.0,
-            "resolve_hz": 1.0 / DT,
-            "render_step_us_p50": float(np.median([x["step_us_p50"] for x in renders])),
-        }
+        for _ in range(args.repeat):
+            for k in args.stiffness:
+                x = await render_run(rig, node, k, args.press, args.approach)
+                renders.append({key: v for key, v in x.items() if key != "rows"})
+                await check(f"render node {node} k {k:g}")
+        return {"node": node, "capacity": cap, "peak": peak, "faults": faults,
+                "est_rows": np.concatenate(est_rows), "per_run": per_run,
+                "renders": renders, "rigid_N_per_m": base["rendered_N_per_m"],
+                "rigid_oscillation_mm": base["oscillation_mm"],
+                "finger_stiffness_N_per_m": rig.finger.stiffness, "cal": rig.cal}
     finally:
         await rig.close()
+
+
+def _node_job(args: Any, node: int) -> dict[str, Any]:
+    """:func:`node_run` in a worker process."""
+    return asyncio.run(node_run(args, node))
+
+
+def _rel(x: dict[str, Any]) -> float:
+    return abs(x["rendered_N_per_m"] / x["wanted_N_per_m"] - 1.0)
+
+
+def node_summary(renders: list[dict[str, Any]], est: dict[int, np.ndarray],
+                 nodes: list[int]) -> dict[str, dict[str, Any]]:
+    """Per node: rendered stiffness and its error per wanted stiffness (one entry per
+    repeat; None where a render measured nothing), the largest error, the force
+    estimate's rms (samples >= 0.5 N: truth in column 0, estimate in 1) and the largest
+    oscillation after settling."""
+    out: dict[str, dict[str, Any]] = {}
+    for node in nodes:
+        mine = [x for x in renders if x["node"] == node]
+        done = [x for x in mine if "rendered_N_per_m" in x]
+        by_k: dict[str, list[float | None]] = {}
+        err_k: dict[str, list[float | None]] = {}
+        for x in mine:
+            k = f"{x['wanted_N_per_m']:g}"
+            got = x.get("rendered_N_per_m")
+            by_k.setdefault(k, []).append(got)
+            err_k.setdefault(k, []).append(None if got is None else got / x["wanted_N_per_m"] - 1)
+        rows = est.get(node, np.zeros((0, 2)))
+        m = rows[:, 0] >= 0.5
+        out[str(node)] = {
+            "rendered_N_per_m": by_k, "rel_error": err_k,
+            "rel_error_max": max((_rel(x) for x in done), default=math.nan),
+            "within_target": sum(_rel(x) <= TARGETS["stiffness_rel_error"] for x in done),
+            "measured": len(done),
+            "force_estimate_rms_N": _rms(rows[m, 1] - rows[m, 0]),
+            "force_estimate_rel": _rms(rows[m, 1] - rows[m, 0]) / float(np.mean(rows[m, 0]))
+            if m.any() else math.nan,
+            "oscillation_mm_max": max((x["oscillation_mm"] for x in done), default=math.nan)}
+    return out
+
+
+async def _sequential(args: Any) -> list[dict[str, Any]]:
+    return [await node_run(args, node) for node in args.nodes]
+
+
+def run(args: Any) -> dict[str, Any]:
+    """Parts 0-2 in simulated time, each node on its own module; ``args.jobs`` nodes at
+    once in worker processes (the run's figures do not depend on it)."""
+    jobs = min(args.jobs, len(args.nodes))
+    if jobs > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+            results = list(pool.map(_node_job, [args] * len(args.nodes), args.nodes))
+    else:
+        results = asyncio.run(_sequential(args))
+    est = {r["node"]: r["est_rows"] for r in results}
+    allr = np.concatenate(list(est.values()))
+    m = allr[:, 0] >= 0.5
+    renders = [x for r in results for x in r["renders"]]
+    rel = [_rel(x) for x in renders]
+    statics = node_statics(fk.forward(dome_targets()).q)
+    return {
+        "seed": args.seed, "time": "simulated (lockstep 1 kHz)", "nodes": args.nodes,
+        "jobs": jobs,
+        "capacity_press_N": {k: v for r in results for k, v in r["capacity"].items()},
+        "module_faults": [f for r in results for f in r["faults"]],
+        "force_estimate_rms_N": _rms(allr[m, 1] - allr[m, 0]),
+        "force_estimate_baseline_rms_N": _rms(allr[m, 2] - allr[m, 0]),
+        "press_peaks": {k: v for r in results for k, v in r["peak"].items()},
+        "force_estimate_issue_range": issue_range(allr, statics, results[0]["cal"],
+                                                  args.nodes),
+        "force_estimate_by_run": {k: v for r in results for k, v in r["per_run"].items()},
+        "force_estimate_target": "<= 0.3 N rms or 15 %",
+        "by_node": node_summary(renders, est, args.nodes),
+        "renders": renders,
+        "rigid_stiffness_N_per_m": {str(r["node"]): r["rigid_N_per_m"] for r in results},
+        "rigid_oscillation_mm": {str(r["node"]): r["rigid_oscillation_mm"] for r in results},
+        "finger_stiffness_N_per_m": results[0]["finger_stiffness_N_per_m"],
+        "stiffness_rel_error_max": max(rel) if rel else math.nan,
+        "renders_within_target": sum(e <= TARGETS["stiffness_rel_error"] for e in rel),
+        "renders_measured": len(rel),
+        "stiffness_target_rel": TARGETS["stiffness_rel_error"],
+        "oscillation_mm_max": max(x["oscillation_mm"] for x in renders),
+        "oscillation_target_mm": TARGETS["oscillation_mm"],
+        "envelope_longest_ms_max": max(x["envelope_longest_ms"] for x in renders),
+        "envelope_limit_ms": 250.0,
+        "resolve_hz": 1.0 / DT,
+        "render_step_us_p50": float(np.median([x["step_us_p50"] for x in renders])),
+    }
 
 
 def _press_rt(rig: RealtimeRig, node: int, hz: float, peak: float) -> np.ndarray:
@@ -344,7 +421,7 @@ def run_realtime(args: Any) -> dict[str, Any]:
         try:
             rig.start()
             per_run: dict[str, Any] = {}
-            est_rows = []
+            est_rows: dict[int, list[np.ndarray]] = {}
             faults: list[str] = []
 
             def check(what: str) -> None:  # a fault is reported, cleared explicitly
@@ -358,7 +435,7 @@ def run_realtime(args: Any) -> dict[str, Any]:
                     st = rig.render(rigid, 1e5)  # an object this stiff barely yields
                     rows = _press_rt(rig, node, hz, peaks[str(node)]["peak_N"])
                     m = rows[:, 0] >= 0.5
-                    est_rows.append(rows)
+                    est_rows.setdefault(node, []).append(rows)
                     render = rig.status().get("render") or {}
                     per_run[f"{node}@{hz:g}Hz"] = {
                         "rms_N": _rms(rows[m, 1] - rows[m, 0]),
@@ -367,7 +444,8 @@ def run_realtime(args: Any) -> dict[str, Any]:
                         "tared_at_rest": st["render"]["tared_at_rest"],
                         "render_fault": render.get("fault")}
                     check(f"press node {node} {hz:g} Hz")
-            allr = np.concatenate(est_rows)
+            est = {n: np.concatenate(r) for n, r in est_rows.items()}
+            allr = np.concatenate(list(est.values()))
             m = allr[:, 0] >= 0.5
             renders = []
             for node in args.nodes:
@@ -392,8 +470,10 @@ def run_realtime(args: Any) -> dict[str, Any]:
         "force_estimate_by_run": per_run, "force_estimate_target": "<= 0.3 N rms or 15 %",
         "press_peaks": peaks,
         "force_estimate_issue_range": issue_range(allr, statics, cal, args.nodes),
+        "by_node": node_summary(renders, est, args.nodes),
         "renders": [{k: v for k, v in x.items() if k != "rows"} for x in renders],
         "renders_measured": len(done),
+        "renders_within_target": sum(e <= TARGETS["stiffness_rel_error"] for e in rel),
         "renders_daemon_faulted": sum(x["daemon_fault"] is not None for x in renders),
         "untouched_press_rms_N_max": max(x["untouched_press_rms_N"] for x in renders),
         "stiffness_rel_error_max": max(rel) if rel else math.nan,
@@ -456,11 +536,48 @@ def _realtime_rows(fig: dict[str, Any]) -> list[tuple[str, str, str, str]]:
     return rows
 
 
+def free_nodes(given: list[str]) -> list[int]:
+    """``--nodes``: free node numbers 1..8 (the mesh's nodes but the base), or ``all``."""
+    if "all" in given:
+        return list(FREE_NODES)
+    out = []
+    for text in given:
+        if not text.isdigit() or int(text) not in FREE_NODES:
+            raise ValueError(f"{text!r} is not a free node (1..8) or all")
+        out.append(int(text))
+    return out
+
+
+def _summary_rows(fig: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """The all-node summary: per node, rendered stiffness (error) per wanted one, the
+    force estimate's rms, the largest oscillation after settling."""
+    rows = [("summary", f"{fig['renders_within_target']} of {fig['renders_measured']} "
+             "renders within 20 %", "all", verdict(
+                 fig["renders_within_target"] == fig["renders_measured"] > 0))]
+    for node, n in fig["by_node"].items():
+        cells = []
+        for k, got in n["rendered_N_per_m"].items():
+            vals = ", ".join("-" if g is None else f"{g:.0f} ({100 * (g / float(k) - 1):+.0f} %)"
+                             for g in got)
+            cells.append(f"{k}: {vals}")
+        rows.append((f"node {node}: N/m", "; ".join(cells), "+-20 %",
+                     verdict(n["within_target"] == n["measured"] > 0)))
+        rows.append((f"node {node}: estimate, oscillation",
+                     f"{n['force_estimate_rms_N']:.3f} N rms "
+                     f"({100 * n['force_estimate_rel']:.0f} %), osc max "
+                     f"{n['oscillation_mm_max']:.3f} mm", "0.3 N or 15 %; < 0.1 mm", ""))
+    return rows
+
+
 def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--nodes", type=int, nargs="+", default=[1],
-                   help="free nodes 1..8 (each adds ~1.5 min on a loaded machine)")
+    p.add_argument("--nodes", nargs="+", default=["1"],
+                   help="free nodes 1..8, or all (each node adds ~1 min of CPU in simulated "
+                        "time, ~1 min of wall in real time)")
+    p.add_argument("--jobs", type=count(1), default=os.cpu_count() or 1,
+                   help="simulated time: nodes run at once, each in its own process "
+                        "(default: the CPU count)")
     p.add_argument("--stiffness", type=float, nargs="+", default=[100.0, 300.0, 1000.0])
     p.add_argument("--peak", type=finite(0.0, lo_open=True), default=None,
                    help=f"peak press force, N (default {PEAK_SHARE:g} of the node's capacity: "
@@ -480,13 +597,18 @@ def main() -> None:
                    help="real time: keep the run's files here (the daemon's telemetry, the "
                         "emulator's truth, both logs)")
     args = p.parse_args()
+    try:
+        args.nodes = free_nodes(args.nodes)
+    except ValueError as exc:
+        p.error(f"--nodes: {exc}")
     t0 = time.perf_counter()
     if args.realtime:
         fig = run_realtime(args)
         fig["wall_s"] = time.perf_counter() - t0
-        emit("compliance (real time)", fig, _realtime_rows(fig), as_json=args.json)
+        emit("compliance (real time)", fig, _realtime_rows(fig) + _summary_rows(fig),
+             as_json=args.json)
         return
-    fig = asyncio.run(run(args))
+    fig = run(args)
     fig["wall_s"] = time.perf_counter() - t0
     rows = [(f"capacity node {n}", f"{c['emulator_N']:.2f} N (host model {c['host_N']:.2f} N)",
              ">= 5 N", verdict(c["emulator_N"] >= 5.0))
@@ -521,7 +643,7 @@ def main() -> None:
               f"{fig['render_step_us_p50']:.0f} us/step", ">= 200 Hz", verdict(True))]
     rows += [("module faults", "; ".join(fig["module_faults"]) or "none", "none",
               verdict(not fig["module_faults"]))]
-    emit("compliance (simulated time)", fig, rows, as_json=args.json)
+    emit("compliance (simulated time)", fig, rows + _summary_rows(fig), as_json=args.json)
 
 
 if __name__ == "__main__":
