@@ -433,3 +433,43 @@ def test_contact_fit_of_all_nodes_is_each_nodes_least_squares(
     c = s.pick(fits)
     assert c.node == 3 and c.residual_nm == pytest.approx(float(fits.residual_nm.min()))
     assert s.solve(np.zeros(N)).node is None  # nothing pressed
+
+
+def test_renderer_drops_the_tare_bias_of_an_axis_that_slid(
+        dome: tuple[np.ndarray, NodeStatics]) -> None:
+    """At rest each axis holds some static friction (the tare's bias); a press slides
+    the pressed node's axes and their sheaths let go of it, the others keep it. With the
+    bias kept on the axes that slid the press read 0.4 N as 0.4 N plus that friction's
+    share (the lockstep render's over-read, docs/compliance.md round 8)."""
+    rigid, st = dome
+    k, press, node = 300.0, 0.4, 1
+    r = _renderer(dome, k)
+    threshold = r.config.release_rad
+    assert threshold is not None
+    step = np.abs(r.dents[node]) * press / k  # each axis's travel in the settled dent
+    slides, stays = step > 2.0 * threshold, step < 0.5 * threshold
+    held = np.where(slides | stays, 1.5 * np.random.default_rng(3).choice([-1.0, 1.0], N),
+                    0.0)  # the static friction at rest, N of tension
+    tension_press = -st.torques(node, -press * st.normals[node]) / JOINT_RADIUS_M
+    rest_current = tension_to_current(held, AxisCalibration())
+    for _ in range(300):
+        r.untouched(rest_current, rigid, 1e-3)
+    r.tare()
+    pressed = tension_to_current(tension_press + np.where(slides, 0.0, held),
+                                 AxisCalibration())
+    measured = rigid.copy()
+    for _ in range(4000):  # a perfect position loop: the joints follow the targets
+        measured = r.step(pressed, NO_SAT, 1e-3, measured)
+    assert r.state.node == node
+    assert r.state.press_n == pytest.approx(press, rel=0.02)
+    assert r.admittance.delta == pytest.approx(press / k, rel=0.02)
+    assert np.array_equal(r.estimator.bias_n == 0.0, slides | ~stays)  # kept where it stays
+    kept = CompliantRenderer(rigid, st, r.spec, AxisCalibration(),  # the bias kept on all
+                             RenderConfig(release_rad=None))
+    for _ in range(300):
+        kept.untouched(rest_current, rigid, 1e-3)
+    kept.tare()
+    measured = rigid.copy()
+    for _ in range(4000):
+        measured = kept.step(pressed, NO_SAT, 1e-3, measured)
+    assert abs(kept.state.press_n - press) > 0.05  # what the released bias puts right
