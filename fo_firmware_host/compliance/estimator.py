@@ -16,8 +16,7 @@ term at random). At rest the sheath friction is static and lies anywhere in
 ``[-Fc-, Fc+]``: the estimate takes the band's centre, so its error there is bounded
 by the band (docs/compliance.md shows the figure). ``tare()`` removes the no-contact
 bias (the tension the loop holds against stiction at the start pose, averaged over
-the cycles since the last tare: the loop hunts at rest); ``release()`` drops it again
-on an axis that slid since (its stiction let go).
+the cycles since the last tare: the loop hunts at rest).
 
 The measured current is low-passed (``tau_s``) against its ADC noise. Pure:
 ``update`` takes one cycle's samples and ``dt``; no clock, no I/O.
@@ -103,15 +102,6 @@ class TorqueEstimator:
         tb = self.config.bias_track_s
         if tb > 0 and dt > 0:
             self.bias_n = self.bias_n + min(1.0, dt / tb) * (self.tension_n - self.bias_n)
-
-    def release(self, axes: NDArray[np.bool_]) -> None:
-        """``axes`` slid since the tare: their bias returns to 0. At rest each axis's
-        tension is the sheath's static friction the loop holds (nothing else loads an
-        untouched joint), and the tare takes it as the bias; a joint that then slides
-        lets go of it (the friction is the model's kinetic term while it moves, the
-        band's centre once it stops), so kept, that bias is an error of its own: half
-        of a 1000 N/m render's 0.14 N over-read on node 1 (docs/compliance.md, round 8)."""
-        self.bias_n[axes] = 0.0
 
     def tare(self, bias_n: FloatArray | None = None) -> None:
         """Take ``bias_n`` (N per axis; default: the mean tension since the last tare or

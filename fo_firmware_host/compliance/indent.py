@@ -103,14 +103,6 @@ class IndentLoop:
         rest = self.rest if self.rest is not None else self.filtered
         return float(self._inward[node] @ (self.filtered - rest))
 
-    def moved(self, threshold_rad: float) -> NDArray[np.bool_]:
-        """The axes whose filtered angle is more than ``threshold_rad`` from their rest
-        (none before a measurement and a tare)."""
-        if self.filtered is None or self.rest is None:
-            return np.zeros(self._inward.shape[1], dtype=bool)
-        out: NDArray[np.bool_] = np.abs(self.filtered - self.rest) > threshold_rad
-        return out
-
     def dent(self, node: int | None, delta_m: float, dt: float) -> float:
         """The dent (m) to command on ``node`` so that its measured indentation becomes
         the object's ``delta_m`` (None or no measurement yet: ``delta_m`` itself)."""

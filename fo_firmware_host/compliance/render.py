@@ -42,9 +42,7 @@ node's own press estimate until it falls below ``release_n`` with no contact det
 threshold now and then; each dip relaxed the object and rendered it stiffer).
 While nothing touches (no node followed, no press over the threshold) the estimator's
 bias follows the tension slowly (:meth:`~.estimator.TorqueEstimator.track`): the loop's
-tensions wander after the tare and read as a press on some node. While a node is
-followed, an axis that slid (``release_rad`` from its rest) drops its tare bias: that
-bias was the static friction the axis held at rest, and the slide let go of it.
+tensions wander after the tare and read as a press on some node.
 Pure: ``step`` takes one cycle's samples, no clock.
 """
 
@@ -62,7 +60,7 @@ from fo_firmware_host.compliance.contact import NO_CONTACT, Contact, ContactSolv
 from fo_firmware_host.compliance.estimator import EstimatorConfig, TorqueEstimator
 from fo_firmware_host.compliance.indent import IndentConfig, IndentLoop
 from fo_firmware_host.compliance.statics import NodeStatics
-from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration
+from fo_firmware_host.control.axis_model import AxisCalibration
 
 FloatArray = NDArray[np.float64]
 
@@ -89,10 +87,6 @@ class RenderConfig:
     switch_max_m: float = 1e-3
     """The dent moves to another node only while the followed one is this close to rest:
     a neighbour wins the fit now and then while the finger holds a deep dent."""
-    release_rad: float | None = 1.5 * RAD_PER_COUNT
-    """While a node is followed, an axis measured this far from its rest (filtered) has
-    slid and its tare bias, the static friction it held, is dropped
-    (:meth:`~.estimator.TorqueEstimator.release`; None: the bias stays)."""
 
 
 def dent_steps(statics: NodeStatics, spread_m: float, nodes: tuple[int, ...]) -> FloatArray:
@@ -216,12 +210,10 @@ class CompliantRenderer:
         the measured joint angles (rad; None: the dent is not corrected from them);
         the joint targets (rad, axis order). The friction's direction comes from the
         targets' own motion (the last step's change)."""
+        tau = self.estimator.update(current_a, self._velocity, dt)
         measured = measured_rad if self.config.indent is not None else None
         if measured is not None:
             self.indent.observe(measured, dt)
-            if self.node is not None and self.config.release_rad is not None:
-                self.estimator.release(self.indent.moved(self.config.release_rad))
-        tau = self.estimator.update(current_a, self._velocity, dt)
         fault = self.fault or self._judge(tau, saturated)
         contact = NO_CONTACT
         force, fitted = 0.0, _NO_FORCE
