@@ -67,7 +67,8 @@ at 5 mm/s, beyond node 1's 0.8 N capacity with the press). Seed 1 only
 (the shipped calibration).
 
 The finger's penalty contact substeps the plant (up to 32 per ms), so a run costs
-about 3-5 ms of CPU per simulated ms: a node takes about a minute of CPU.
+about 3-5 ms of CPU per simulated ms: node 1 takes about a minute of CPU, a chattering
+corner more.
 
 This bench may import hil_mock; fo_firmware_host never does.
 """
@@ -573,8 +574,8 @@ def main() -> None:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--nodes", nargs="+", default=["1"],
-                   help="free nodes 1..8, or all (each node adds ~1 min of CPU in simulated "
-                        "time, ~1 min of wall in real time)")
+                   help="free nodes 1..8, or all (a node costs a minute or more of CPU in "
+                        "simulated time, about 45 s of wall in real time)")
     p.add_argument("--jobs", type=count(1), default=os.cpu_count() or 1,
                    help="simulated time: nodes run at once, each in its own process "
                         "(default: the CPU count)")
