@@ -288,10 +288,11 @@ def ctypes_arguments(*values: Any) -> tuple[Any, ...]:
 
 
 def extension_arguments(*values: Any) -> tuple[Any, ...]:
-    """Ready-made arguments of an extension function: ints and floats as they are, an
-    array (numpy's) as its data's address (an int)."""
-    return tuple(value if isinstance(value, int | float) else int(value.ctypes.data)
-                 for value in values)
+    """Ready-made arguments of an extension function: a float (a subclass too, numpy's
+    float64: the extension takes exact floats and ints) as a Python float, an int (or bool)
+    as a Python int, an array (numpy's) as its data's address (an int)."""
+    return tuple(float(value) if isinstance(value, float) else int(value)
+                 if isinstance(value, int) else int(value.ctypes.data) for value in values)
 
 
 class Compiled(NamedTuple):

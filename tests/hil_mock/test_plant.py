@@ -654,6 +654,30 @@ def test_the_extension_and_the_ctypes_library_give_the_same_module(
         ext.step(1, 1, 1, 0, 0, 0, 0, 0)
 
 
+@pytest.mark.parametrize("path", ["extension", "library", "numpy"])
+def test_every_plant_path_takes_a_time_step_of_a_float_subclass(
+        path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A time step given as a numpy float (a float subclass, as ``ctypes`` and numpy take
+    it) steps the plant as the same Python float does, on each of the plant's paths: the
+    extension's arguments are made Python floats and ints, not refused at the call."""
+    from hil_mock import plant_native
+
+    compiled = {"extension": plant_native.load(), "library": plant_native.load(False),
+                "numpy": None}[path]
+    wanted = {"extension": plant_native.extension_arguments,
+              "library": plant_native.ctypes_arguments, "numpy": None}[path]
+    if path != "numpy" and (compiled is None or compiled.arguments is not wanted):
+        pytest.skip(f"no compiled plant {path} here")
+    monkeypatch.setattr(plant_native, "load", lambda extension=True: compiled)
+    states = []
+    for dt in (DT, np.float64(DT)):
+        plant = Plant(nominal(), seed=1, native=compiled is not None)
+        for k in range(50):
+            plant.step(0.3 * math.sin(0.2 * k), dt)
+        states.append(plant._state.tobytes())
+    assert states[0] == states[1]
+
+
 @pytest.mark.parametrize("field_mT", [60.0, 20.0, 150.0])
 def test_compiled_read_out_summaries_agree_with_the_words(field_mT: float) -> None:
     """The compiled read-out's ``words_valid`` and ``peak_current_A`` (what the module's quiet
