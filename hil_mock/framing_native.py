@@ -370,11 +370,22 @@ def encoder() -> Encoder:
 
 def splitter(ids: tuple[int, ...], stride: int) -> Callable[[bytes], list[Record]]:
     """``split(data)``: ``Record(ids[k], data[k * stride:(k + 1) * stride])`` for each k
-    (the boards' records of one packed feedback block), made in C where the module loads."""
+    (the boards' records of one packed feedback block), made in C where the module loads;
+    ``data`` not ``bytes`` (TypeError) or not ``len(ids) * stride`` of them (ValueError):
+    refused, either way."""
     wire = load()
     if wire is None:
         slices = [slice(k * stride, (k + 1) * stride) for k in range(len(ids))]
-        return lambda data: list(map(Record, ids, map(data.__getitem__, slices)))
+        size = len(ids) * stride
+
+        def split(data: bytes) -> list[Record]:
+            if type(data) is not bytes:
+                raise TypeError("split: data is not bytes")
+            if len(data) != size:
+                raise ValueError("split: data is not len(ids) * stride bytes")
+            return list(map(Record, ids, map(data.__getitem__, slices)))
+
+        return split
     compiled = wire.split
     return lambda data: compiled(Record, ids, data, stride)
 

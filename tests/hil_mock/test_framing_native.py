@@ -183,7 +183,11 @@ def test_without_the_compiled_module_the_protocols_framing_runs(
         records = [Record(0x80, b"\x01"), Record(0x181, bytes(26))]
         assert framing_native.encoder()([(0.0, r) for r in records], 4) == \
             encode_frames(records, 4)
-        assert framing_native.splitter((0x181, 0x182), 2)(b"abcd") == \
-            [Record(0x181, b"ab"), Record(0x182, b"cd")]
+        split = framing_native.splitter((0x181, 0x182), 2)
+        assert split(b"abcd") == [Record(0x181, b"ab"), Record(0x182, b"cd")]
+        with pytest.raises(ValueError, match="len\\(ids\\) \\* stride"):
+            split(b"abc")  # refused as the compiled splitter refuses it: nothing half-split
+        with pytest.raises(TypeError):
+            split(bytearray(4))  # type: ignore[arg-type]
     finally:
         framing_native.load.cache_clear()
