@@ -662,7 +662,7 @@ def test_every_plant_path_takes_a_time_step_of_a_float_subclass(
     extension's arguments are made Python floats and ints, not refused at the call."""
     from hil_mock import plant_native
 
-    compiled = {"extension": plant_native.load(), "library": plant_native.load(False),
+    compiled = {"extension": plant_native.load(), "library": plant_native.load(extension=False),
                 "numpy": None}[path]
     wanted = {"extension": plant_native.extension_arguments,
               "library": plant_native.ctypes_arguments, "numpy": None}[path]
