@@ -296,7 +296,7 @@ class ModuleCore:
         assert isinstance(record, Record)
         fast = self._fast.get(record.can_id >> 7)
         try:
-            if fast is not None:  # SYNC and Feedback: field tuples, no message objects
+            if fast is not None:  # SYNC, Feedback, Heartbeat: field tuples, no message objects
                 fast[1](t, *fast[0](record))
                 return
             message = codec.decode(record)
