@@ -23,6 +23,7 @@ from protocol.schema import (
     BootUp,
     Command,
     FaultBit,
+    FaultEvent,
     Feedback,
     Heartbeat,
     Message,
@@ -432,3 +433,70 @@ def test_board_sets_follow_every_change_of_a_board_between_cycles() -> None:
     assert result.offline == {2, 3, 4} and result.faults == {}
     core.receive(10.2, beat(1, BoardState.OPERATIONAL, 1 << FaultBit.SEQUENCE))
     assert one_cycle(core, 10, 10.3, nodes=(1,)).faults == {1: {FaultBit.SEQUENCE}}
+
+
+def test_board_sets_and_held_feedback_over_random_record_streams() -> None:
+    """Random streams (BootUps accepted or refused, of 4 or 3 axes; heartbeats of any
+    state and fault word; fault events; SYNCs with feedback of right and wrong axis counts,
+    for the newest SYNC or an older one, record by record or as one run; cycles; silence;
+    forget; ``expected`` set again): after every step the cached board sets are what the
+    views say, and a cycle's feedback is from a board identified when it came, or held
+    and then admitted by the board's next BootUp (accepted, of its axis count)."""
+    rng = np.random.default_rng(8)
+    for _ in range(40):
+        core = ModuleCore(LinkStats(), expected=(1, 2, 3) if rng.random() < 0.5 else None,
+                          axes_per_board=4 if rng.random() < 0.5 else None)
+        boots: dict[int, list[tuple[float, bool, int]]] = {}  # node: (t, accepted, axes)
+        t, counter = 0.0, 0
+        for _ in range(300):
+            t += float(rng.choice([0.0002, 0.001, 0.01, 0.15]))
+            node, r = int(rng.integers(1, 7)), rng.random()
+            if r < 0.12:
+                axes = 4 if rng.random() < 0.7 else 3
+                core.receive(t, rec(BootUp(
+                    node=node, serial_number=int(rng.integers(1, 3)), firmware_version=0x10,
+                    fingerprint=codec.FINGERPRINT if rng.random() < 0.7 else 0x1234,
+                    axis_count=axes)))
+                boots.setdefault(node, []).append((t, core.boards[node].identified, axes))
+            elif r < 0.3:
+                core.receive(t, beat(node, BoardState(int(rng.integers(0, 5))),
+                                     0 if rng.random() < 0.7 else int(rng.integers(1 << 16)),
+                                     int(rng.integers(0, 9000))))
+            elif r < 0.34:
+                core.receive(t, rec(FaultEvent(node=node, fault_word=int(rng.integers(1 << 16)),
+                                               axis=BOARD_AXIS, bit=FaultBit.WATCHDOG,
+                                               detail=0)))
+            elif r < 0.64:
+                if rng.random() < 0.6:
+                    counter = (counter + int(rng.choice([1, 1, 2, 100]))) & 0xFF
+                    core.receive(t, rec(Sync(node=0, counter=counter)))
+                sync = counter if rng.random() < 0.8 else (counter - 2) & 0xFF
+                records = [feedback(n, sync) if rng.random() < 0.8 else _feedback_of(n, sync, 3)
+                           for n in range(1, 7) if rng.random() < 0.7]
+                items: list[Record | framing.FrameRun] = list(records)
+                if records and rng.random() < 0.5:
+                    items = list(framing.Deframer().feed_runs(framing.encode_frames(records,
+                                                                                    0)[0]))
+                for item in items:
+                    core.receive(t + 1e-4, item)
+            elif r < 0.84 and core.has_sync():
+                cycle = core.open_cycle()
+                core.cycle_done(cycle)
+                result = core.close_cycle(cycle, t)
+                for n, fb in result.feedback.items():
+                    before = [b for b in boots.get(n, []) if b[0] <= fb.t]
+                    after = [b for b in boots.get(n, []) if b[0] > fb.t]
+                    if before and before[-1][1]:  # identified when it came
+                        assert len(fb.words) == before[-1][2]
+                    else:  # held until its BootUp
+                        assert after and after[0][1] and after[0][2] == len(fb.words)
+                    assert fb.sync == result.sync
+            elif r < 0.9:
+                core.check_silence(t)
+            elif r < 0.91:
+                core.forget()
+                boots.clear()
+            elif r < 0.93:
+                core.expected = frozenset(int(n) for n in rng.choice(6, 2) + 1) \
+                    if rng.random() < 0.7 else None
+            assert core.board_sets() == _sets_by_hand(core)
