@@ -426,18 +426,16 @@ class ModuleCore:
         dropped (a refused board, no open slot, or the slot's cycle is over: late)."""
         view = self._heard(t, node)
         slots = self._slots
+        # classic: belongs to the newest SYNC seen
+        newest = next(reversed(slots.values())) if counter is None and slots else None
         if not view.identified:
-            slot = (next(reversed(slots.values())) if slots else None) if counter is None \
-                else slots.get(counter)
+            slot = newest if counter is None else slots.get(counter)
             if view.refused is not None or slot is None or t - slot.t > _SHORT_GAP_S:
                 return None
             if slot.held is None:
                 slot.held = {}
             return slot.held
-        if counter is None:  # classic: belongs to the newest SYNC seen
-            found = next(reversed(slots.values())) if slots else None
-        else:
-            found = self._slot(counter, t, inferred=True)
+        found = newest if counter is None else self._slot(counter, t, inferred=True)
         if found is None:  # its cycle is over
             self._late.add(node)
             self.stats.late_feedback += 1
