@@ -5,6 +5,7 @@ module interface (:class:`ModuleIO`) the steps are written against
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields, replace
 from typing import Any, Protocol
@@ -102,6 +103,14 @@ CLASSIC_VERIFY_HOLD_S = 0.5
 #: +-2..7 deg on 9 of 24 axes (seeds 5, 6). Softer gains keep ``kd * delay`` near the
 #: tuning's, and verify's law has no stall push (``Hold``): 1 or 0 axes failed per seed.
 CLASSIC_VERIFY_GAINS = (20.0, 0.3, 300.0)
+#: verify's gross-error tolerance on classic CAN (rad, 3 deg; 2 deg elsewhere). Over slcan
+#: in real time that law hunts +-1..2 deg about a hold on the axes of 2.5..3 N Coulomb
+#: friction (stick-slip: the quarter-hold means of one run's five such axes swung -2.6..+1.7
+#: deg inside the judged half), so the judged mean fell anywhere in 1.1..2.6 deg run to run
+#: (`fo demo --link can`, seed 1: 1 and 3 of 24 axes over 2 deg in two runs of three, on
+#: b1d99a5 too). The check is for a wrong sign, a runaway or a limit cycle of several deg,
+#: not the law's accuracy (docs/control.md, "Classic CAN").
+CLASSIC_VERIFY_TOLERANCE_RAD = math.radians(3.0)
 
 
 @dataclass(frozen=True)
@@ -175,6 +184,7 @@ class ProcedureConfig:
         kp, kd, ff = CLASSIC_SERVO
         return replace(self, servo_kp_n_per_rad=kp, servo_kd_n_s_per_rad=kd, servo_friction_ff=ff,
                        verify_gains=CLASSIC_VERIFY_GAINS,
+                       verify_tolerance_rad=CLASSIC_VERIFY_TOLERANCE_RAD,
                        verify_hold_s=CLASSIC_VERIFY_HOLD_S, classic_can=True,
                        push_overspeed_n_s_per_rad=CLASSIC_PUSH_OVERSPEED)
 
