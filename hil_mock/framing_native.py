@@ -34,8 +34,6 @@ runs both side by side on hostile streams).
 
 from __future__ import annotations
 
-import importlib.machinery
-import importlib.util
 import sysconfig
 from collections.abc import Callable
 from functools import lru_cache
@@ -301,17 +299,7 @@ Encoder = Callable[[Frames, int], tuple[bytes, int]]
 def load() -> ModuleType | None:
     """The compiled module (built on first use), or None: run ``protocol.framing``."""
     path = plant_native.built("wire", SOURCE, CFLAGS)
-    if path is None:
-        return None
-    try:
-        loader = importlib.machinery.ExtensionFileLoader("_fo_wire", str(path))
-        spec = importlib.util.spec_from_file_location("_fo_wire", path, loader=loader)
-        assert spec is not None
-        module = importlib.util.module_from_spec(spec)
-        loader.exec_module(module)
-    except ImportError:
-        return None
-    return module
+    return None if path is None else plant_native.extension_module("_fo_wire", path)
 
 
 class CDeframer:

@@ -46,6 +46,7 @@ import tempfile
 from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
+from types import ModuleType
 from typing import Any, NamedTuple
 
 CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
@@ -341,6 +342,19 @@ def build(path: Path, source: str = SOURCE, flags: tuple[str, ...] = CFLAGS) -> 
             Path(out).unlink(missing_ok=True)
 
 
+def extension_module(name: str, path: Path) -> ModuleType | None:
+    """The CPython extension ``name`` built at ``path``, imported; None if it will not load."""
+    try:
+        loader = importlib.machinery.ExtensionFileLoader(name, str(path))
+        spec = importlib.util.spec_from_file_location(name, path, loader=loader)
+        assert spec is not None
+        module = importlib.util.module_from_spec(spec)
+        loader.exec_module(module)
+    except ImportError:
+        return None
+    return module
+
+
 def built(stem: str, source: str, flags: tuple[str, ...]) -> Path | None:
     """The cached library of ``source`` (built on first use), or None: ``FO_NO_JIT=1``, or
     not cached and ``FO_NO_BUILD=1``, no gcc or a failed build (see top)."""
@@ -362,16 +376,9 @@ def load(extension: bool = True) -> Compiled | None:
     """The compiled functions, built on first use: the extension (unless not ``extension``),
     else the library through ctypes; None where neither can be had (see top)."""
     path = built("plantx", EXT_SOURCE, EXT_CFLAGS) if extension else None
-    if path is not None:
-        try:
-            loader = importlib.machinery.ExtensionFileLoader("_fo_plant", str(path))
-            spec = importlib.util.spec_from_file_location("_fo_plant", path, loader=loader)
-            assert spec is not None
-            ext = importlib.util.module_from_spec(spec)
-            loader.exec_module(ext)
-            return Compiled(ext.step, ext.sample, ext.pack, ext.readout, extension_arguments)
-        except ImportError:
-            pass
+    ext = None if path is None else extension_module("_fo_plant", path)
+    if ext is not None:
+        return Compiled(ext.step, ext.sample, ext.pack, ext.readout, extension_arguments)
     path = built("plant", SOURCE, CFLAGS)
     if path is None:
         return None

@@ -47,6 +47,19 @@ async def test_each_tick_sends_its_commands_after_its_feedback_before_returning(
         await session.close()
 
 
+def _recording_sends(session: ModuleSession) -> list[Any]:
+    """What the loop hands ``session.send_commands`` from now on (still sent)."""
+    sent: list[Any] = []
+    orig = session.send_commands
+
+    async def send(commands: Any = (), *, sync: bool = True) -> Any:
+        sent.append(commands)
+        return await orig(commands, sync=sync)
+
+    session.send_commands = send  # type: ignore[method-assign]
+    return sent
+
+
 async def test_a_steady_tick_sends_the_laws_arrays_whole() -> None:
     """Every board takes commands: the tick's currents and OFF mask go to the session as
     one CommandBlock (no tuple per board), the currents the tick reports."""
@@ -54,14 +67,7 @@ async def test_a_steady_tick_sends_the_laws_arrays_whole() -> None:
     try:
         loop = ControlLoop(session, AxisController(base_calibration(emulated(session).params)))
         await loop.start()
-        sent: list[Any] = []
-        orig = session.send_commands
-
-        async def send(commands: Any = (), *, sync: bool = True) -> Any:
-            sent.append(commands)
-            return await orig(commands, sync=sync)
-
-        session.send_commands = send  # type: ignore[method-assign]
+        sent = _recording_sends(session)
         for _ in range(5):
             tick = await loop.tick(np.full(24, 0.05))
             block = sent.pop()
@@ -81,14 +87,7 @@ async def test_a_safe_tick_sends_the_off_commands_as_one_block() -> None:
         loop = ControlLoop(session, AxisController(base_calibration(emulated(session).params)))
         await loop.start()
         loop.enter_safe()
-        sent: list[Any] = []
-        orig = session.send_commands
-
-        async def send(commands: Any = (), *, sync: bool = True) -> Any:
-            sent.append(commands)
-            return await orig(commands, sync=sync)
-
-        session.send_commands = send  # type: ignore[method-assign]
+        sent = _recording_sends(session)
         for _ in range(3):
             tick = await loop.tick()
             assert tick.safe
