@@ -358,14 +358,14 @@ class ControlLoop:
     async def _send(self, *, sync: bool = True) -> float | None:
         """The commands computed last (or the safe ones) to the boards that take them now;
         the latency from the last feedback (None: none)."""
-        boards, operational = self.session.boards, BoardState.OPERATIONAL
+        operational = self.session.core.board_sets().operational
         pending = self._pending
         if isinstance(pending, CommandBlock):
-            if self.session.core.board_sets().operational.issuperset(pending.nodes):
+            if operational.issuperset(pending.nodes):
                 self._unsent = False
                 return await self.session.send_commands(pending, sync=sync)
             pending = pending.commands()
-        pending = [c for c in pending if boards[c.node].state is operational]
+        pending = [c for c in pending if c.node in operational]
         self._unsent = False
         return await self.session.send_commands(pending, sync=sync)
 
