@@ -25,6 +25,7 @@ backlash are *measured* with slow closed-loop ramps, as a technician run would.
     python bench/control.py [--json] [--seeds 0 1 2] [--quick] [--direct]
     python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2] [--per-axis]
     python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
+    python bench/control.py --link serial --sync-hz 333.3 --law classic --board-delay MS x6
     python bench/control.py --slcan [--seconds 20] [--json] [--seed 0]
     python bench/control.py --serial-rt [--realtime] [--seconds 20] [--json] [--seed 0]
     python bench/control.py --jitter [--json] [--seeds 0 1 2]
@@ -60,6 +61,13 @@ step's final true error in counts; the worst axis decides the settling figure.
 ``--law classic`` on ``--link serial --sync-hz 333.3``: the classic law at classic CAN's
 rate without its transport delay (the serial bridge's ~0.3 ms): what an ideal predictor
 over that delay could give the same law at best (docs/control.md, "Classic CAN").
+
+``--board-delay MS1 .. MS6`` (with ``--link serial``): board n's commands held so that
+they land MS_n ms after the SYNC they answer: a bus's per-board schedule (classic CAN's
+today, or early per-board commands) on its own, without its layout (docs/control.md,
+"The bus schedule's delay"). Through the wire every run reports, per board, the median
+time from its SYNC (as the host got it: on CAN when every board samples) to its commands
+applied (``command_landing_ms_by_board``).
 
 ``--jitter``: the sine through the wire under timing faults (``JITTER_FAULTS``: 1..3 ms
 host stalls on 5 % of SYNCs, 1 % skipped SYNCs), scored on the plant's true angle; the
@@ -104,14 +112,19 @@ from fo_firmware_host.control.pid import PID, PIDGains
 from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
+from hil_mock.bus import Direction as BusDirection
+from hil_mock.bus import LinkKind
+from hil_mock.module import MotorModule
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
 from protocol.errors import FOError
+from protocol.ids import Record, make_id
 from protocol.reference import budget_rows
-from protocol.schema import CLASSIC_SYNC_HZ
+from protocol.schema import CLASSIC_SYNC_HZ, Command, Sync
 
 DT = 0.001
 N = 24
+SYNC_ID = make_id(Sync.FUNCTION, 0)
 _SATURATED = int(AxisStatus.SATURATED)
 #: ``--plant FILE``: the emulator's plant file (None: the defaults).
 PLANT_FILE: str | None = None
@@ -121,6 +134,9 @@ LINK = "serial"
 LAW = "auto"
 #: ``--sync-hz``: the module's SYNC rate, the loop's rate through the wire.
 SYNC_HZ = 1000.0
+#: ``--board-delay``: board n's commands held to land ``BOARD_DELAY_S[n - 1]`` after the
+#: sample they answer (serial link only; None: as the link delivers them).
+BOARD_DELAY_S: tuple[float, ...] | None = None
 #: ``--per-axis``: each axis' figures too (lists ``<figure>_axes``; the worst axis decides
 #: the settling).
 PER_AXIS = False
@@ -205,6 +221,10 @@ class WireLoop:
             f"&faults={faults}" if faults else "") + (
             f"&plant={quote(PLANT_FILE)}" if PLANT_FILE else "")
         session = await ModuleSession.open(url, boards=range(1, 7))
+        if BOARD_DELAY_S is not None:
+            link = session.link
+            assert isinstance(link, EmuAdapter)
+            hold_commands(link.module, BOARD_DELAY_S)
         loop = ControlLoop(session, ctrl, pacing=pacing)
         await loop.start()
         return cls(loop)
@@ -222,6 +242,10 @@ class WireLoop:
         sat = np.zeros(steps)
         tension = np.empty((steps, N))
         delay = np.empty(steps)
+        assert isinstance(link, EmuAdapter)
+        boards = link.module.boards
+        landed: list[list[float]] = [[] for _ in boards]
+        sync_t = np.inf
         for k in range(steps):
             r, v = ref(self.t)
             n0 = comp.count
@@ -237,11 +261,18 @@ class WireLoop:
             sat[k] = np.count_nonzero(tick.status & _SATURATED)
             tension[k] = tick.tension_n
             delay[k] = link.now() - tick.t  # SYNC -> commands sent (the link's clock)
+            for board, times in zip(boards, landed, strict=True):  # the last tick's commands
+                if board.last_command_at > sync_t:
+                    times.append(board.last_command_at - sync_t)
+            sync_t = tick.t
         if record:
             self.envelope = {  # share of axis-cycles on the tension envelope, and its spread
                 "saturated_fraction": float(sat.sum() / sat.size / N),
                 "tension_std_n": float(np.mean(np.std(tension, axis=0))),
                 "sync_to_send_p50_us": float(np.median(delay)) * 1e6,
+                # per board: its SYNC at the host -> its commands applied (on receipt)
+                "command_landing_ms_by_board": [round(float(np.median(t)) * 1e3, 3) if t
+                                                else None for t in landed],
             }
         return ts, qs, rs
 
@@ -290,6 +321,31 @@ class WireLoop:
     async def close(self) -> None:
         await self.loop.stop()
         await self.loop.session.close()
+
+
+def hold_commands(module: MotorModule, delays_s: tuple[float, ...]) -> None:
+    """``--board-delay`` on the serial link: board n's ``Command`` records held so that they
+    land ``delays_s[n - 1]`` after the SYNC they answer reached the host (never earlier than
+    the host sent them): the per-board schedule of a bus, without its layout (issue 14.2).
+    On CAN every node hears the SYNC, and samples, as the host does; the bridge's boards
+    sample as it sends the SYNC, one serial frame (~8 us) before."""
+    if module.config.link is not LinkKind.SERIAL or module.link_filter is not None:
+        raise ValueError("--board-delay needs the serial link and no faults")
+    timing = module.bus.medium(BusDirection.TO_MODULE).timing
+    synced = [0.0]  # the last SYNC's arrival at the host
+
+    def hold(record: Record, ready: float, direction: BusDirection
+             ) -> list[tuple[float, Record]]:
+        node = record.can_id & 0x7F
+        if direction is BusDirection.TO_HOST:
+            if record.can_id == SYNC_ID:
+                synced[0] = ready + timing.frame_time(record)
+        elif record.can_id >> 7 == Command.FUNCTION and 1 <= node <= len(delays_s):
+            land = synced[0] + delays_s[node - 1] - timing.frame_time(record)
+            ready = max(ready, land)
+        return [(ready, record)]
+
+    module.link_filter = hold
 
 
 def identify(params: PlantParams, seed: int, config: ControllerConfig) -> AxisCalibration:
@@ -740,6 +796,9 @@ def main(argv: list[str] | None = None) -> int:
                     "law without and with the delay schedule")
     ap.add_argument("--per-axis", action="store_true",
                     help="through the wire: each axis' sine max and step figures too")
+    ap.add_argument("--board-delay", type=float, nargs=6, metavar="MS",
+                    help="--link serial: board n's commands land MS_n ms after the SYNC "
+                    "they answer (a bus's per-board schedule without its layout)")
     ap.add_argument("--seconds", type=float, default=20.0,
                     help="--slcan, --serial-rt: scored seconds")
     ap.add_argument("--realtime", action="store_true",
@@ -750,14 +809,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--link-delay", type=float, nargs="+", metavar="S",
                     help="the same at these link delays (s, every frame both ways)")
     args = ap.parse_args(argv)
-    global PLANT_FILE, LINK, SYNC_HZ, LAW, PER_AXIS
+    global PLANT_FILE, LINK, SYNC_HZ, LAW, PER_AXIS, BOARD_DELAY_S
     PLANT_FILE = args.plant
+    if args.board_delay is not None:
+        if args.slcan or args.link != "serial" or args.direct:
+            ap.error("--board-delay is for the lockstep serial link (--link serial)")
+        BOARD_DELAY_S = tuple(ms * 1e-3 for ms in args.board_delay)
     PER_AXIS = args.per_axis
     LINK = "classic" if args.slcan else args.link
     LAW = args.law
     SYNC_HZ = args.sync_hz or (CLASSIC_SYNC_HZ if LINK == "classic" else 1000.0)
     seeds = [args.seed] if args.seed is not None else args.seeds
-    rate = {"link": LINK, "sync_hz": SYNC_HZ, "law": LAW}
+    rate: dict[str, Any] = {"link": LINK, "sync_hz": SYNC_HZ, "law": LAW}
+    if BOARD_DELAY_S is not None:
+        rate["board_delay_ms"] = args.board_delay
     if LINK == "classic":  # the rate against what the bus can carry for 24 axes
         limit = budget_rows()[1][3]
         rate |= {"classic_limit_hz": limit, "rate_ratio_to_limit": SYNC_HZ / limit}

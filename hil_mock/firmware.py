@@ -706,6 +706,12 @@ class BoardFirmware:
         return out
 
     # ------------------------------------------------------------ outputs
+    @property
+    def last_command_at(self) -> float:
+        """When the last command that fed the watchdog was applied (the module's clock; or
+        when the board entered OPERATIONAL, if later): commands are applied on receipt."""
+        return self._last_command_at
+
     def currents_out(self) -> NDArray[np.float64]:
         """Motor currents the power stage drives now (A)."""
         return self.drive.copy()
