@@ -212,7 +212,7 @@ class WireLoop:
         self.t = 0.0
         period = loop.session.sync_period or DT
         self.dt = period * loop.pacing.divider  # a fixed divider (the bench's rate cases)
-        self.envelope: dict[str, float] = {}
+        self.envelope: dict[str, Any] = {}
 
     @classmethod
     async def open(cls, seed: int, ctrl: AxisController, faults: str = "",
