@@ -26,6 +26,7 @@ backlash are *measured* with slow closed-loop ramps, as a technician run would.
     python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2] [--per-axis]
     python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
     python bench/control.py --link serial --sync-hz 333.3 --law classic --board-delay MS x6
+    python bench/control.py ... [--gains KP KD KI]
     python bench/control.py --slcan [--seconds 20] [--json] [--seed 0]
     python bench/control.py --serial-rt [--realtime] [--seconds 20] [--json] [--seed 0]
     python bench/control.py --jitter [--json] [--seeds 0 1 2]
@@ -137,6 +138,8 @@ SYNC_HZ = 1000.0
 #: ``--board-delay``: board n's commands held to land ``BOARD_DELAY_S[n - 1]`` after the
 #: sample they answer (serial link only; None: as the link delivers them).
 BOARD_DELAY_S: tuple[float, ...] | None = None
+#: ``--gains KP KD KI``: our law's kp, kd and ki replaced (None: as the law has them).
+GAINS: tuple[float, float, float] | None = None
 #: ``--per-axis``: each axis' figures too (lists ``<figure>_axes``; the worst axis decides
 #: the settling).
 PER_AXIS = False
@@ -732,7 +735,11 @@ def ours_config() -> ControllerConfig:
     """Our law for the bench's link: the classic CAN one on ``--link classic`` (or with
     ``--law classic`` on any link: the law without classic CAN's transport delay)."""
     classic = LAW == "classic" or (LAW == "auto" and LINK == "classic")
-    return ControllerConfig.classic() if classic else ControllerConfig()
+    config = ControllerConfig.classic() if classic else ControllerConfig()
+    if GAINS is None:
+        return config
+    kp, kd, ki = GAINS
+    return replace(config, gains=config.gains.with_(kp=kp, kd=kd, ki=ki))
 
 
 def run(seeds: list[int], quick: bool, direct: bool = False) -> list[Result]:
@@ -799,6 +806,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--board-delay", type=float, nargs=6, metavar="MS",
                     help="--link serial: board n's commands land MS_n ms after the SYNC "
                     "they answer (a bus's per-board schedule without its layout)")
+    ap.add_argument("--gains", type=float, nargs=3, metavar=("KP", "KD", "KI"),
+                    help="our law's kp, kd and ki replaced (the rest of the law as it is)")
     ap.add_argument("--seconds", type=float, default=20.0,
                     help="--slcan, --serial-rt: scored seconds")
     ap.add_argument("--realtime", action="store_true",
@@ -809,8 +818,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--link-delay", type=float, nargs="+", metavar="S",
                     help="the same at these link delays (s, every frame both ways)")
     args = ap.parse_args(argv)
-    global PLANT_FILE, LINK, SYNC_HZ, LAW, PER_AXIS, BOARD_DELAY_S
+    global PLANT_FILE, LINK, SYNC_HZ, LAW, PER_AXIS, BOARD_DELAY_S, GAINS
     PLANT_FILE = args.plant
+    GAINS = None if args.gains is None else tuple(args.gains)
     if args.board_delay is not None:
         if args.slcan or args.link != "serial" or args.direct:
             ap.error("--board-delay is for the lockstep serial link (--link serial)")
@@ -823,6 +833,8 @@ def main(argv: list[str] | None = None) -> int:
     rate: dict[str, Any] = {"link": LINK, "sync_hz": SYNC_HZ, "law": LAW}
     if BOARD_DELAY_S is not None:
         rate["board_delay_ms"] = args.board_delay
+    if GAINS is not None:
+        rate["gains_kp_kd_ki"] = args.gains
     if LINK == "classic":  # the rate against what the bus can carry for 24 axes
         limit = budget_rows()[1][3]
         rate |= {"classic_limit_hz": limit, "rate_ratio_to_limit": SYNC_HZ / limit}
