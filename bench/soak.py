@@ -52,8 +52,13 @@ have (:meth:`~fo_firmware_host.realtime.RealtimeRequest.unprivileged`: the GC gu
 the 200 us GIL switch interval, a 100 us fair-scheduler slice for the loop's thread);
 the JSON's ``realtime_grant`` says what it got.
 
+``--trace DIR`` (root: the kernel's tracing) records a kernel trace of the run into DIR with
+every playing tick, and classifies the late ticks and the top 1 % of host latencies by cause
+(:mod:`bench.soak_trace`; ``tail_causes`` in the JSON). Keep such a run under a minute: the
+trace keeps the newest ~50 s.
+
     python bench/soak.py [--json] [--seconds 600] [--seed 1] [--hog] [--realtime]
-                         [--user-tuning]
+                         [--user-tuning] [--trace DIR]
 
 The machine this runs on may be shared: the figures say how loaded it was
 (``loadavg``).
@@ -68,17 +73,20 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
 import asyncio
+import contextlib
 import json
 import os
 import resource
 import subprocess
 import tempfile
+import threading
 import time
 from typing import Any
 
 import numpy as np
 
 from bench._report import emit, parser, verdict
+from bench.soak_trace import Ftrace, analyse
 from fo_firmware_host.daemon import api
 from fo_firmware_host.daemon.server import ClientInfo
 from fo_firmware_host.daemon.service import Daemon
@@ -86,6 +94,7 @@ from fo_firmware_host.daemon.state import State
 from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import daemon_config, fo_command, start_emulator, stop_process
 from fo_firmware_host.realtime import Placement, RealtimeRequest, placement
+from fo_firmware_host.strict_json import dumps
 from protocol.errors import FOError
 
 CLIENT = ClientInfo(1, "bench", "bench")
@@ -223,6 +232,8 @@ class TickLog:
         self.late = np.zeros(capacity, dtype=bool)
         self.latency = np.full(capacity, np.nan)
         self.uptime = np.zeros(capacity, dtype=np.int64)
+        self.end = np.zeros(capacity)
+        self.compute = np.zeros(capacity)
         self.n = 0
         self.period = loop.session.sync_period or 0.001
         view = loop.session.boards[loop.nodes[0]]
@@ -232,6 +243,10 @@ class TickLog:
             result = await inner(*args)
             i = self.n
             if i < capacity:
+                self.end[i] = time.monotonic()
+                ring = loop.stats.compute.samples()
+                if len(ring):
+                    self.compute[i] = ring[(loop.stats.compute.count - 1) % len(ring)]
                 self.t[i], self.late[i] = result.t, result.late
                 if result.latency_s is not None:
                     self.latency[i] = result.latency_s
@@ -240,6 +255,14 @@ class TickLog:
             return result
 
         loop.tick = tick
+
+    def save(self, path: Path) -> None:
+        """The ticks (``.npz``: SYNC time, tick end, late, latency, the law's compute;
+        CLOCK_MONOTONIC s), for
+        :mod:`bench.soak_trace`."""
+        n = self.n
+        np.savez(path, t=self.t[:n], end=self.end[:n], late=self.late[:n],
+                 latency=self.latency[:n], compute=self.compute[:n])
 
     def figures(self) -> dict[str, Any]:
         """The ticks by phase against the heartbeats (see :func:`heartbeat_figures`)."""
@@ -282,7 +305,8 @@ def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
 
 
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
-                place: Placement | None, user_tuning: bool = False) -> dict[str, Any]:
+                place: Placement | None, user_tuning: bool = False,
+                trace: Path | None = None) -> dict[str, Any]:
     cfg = daemon_config(tmp, link)
     # without --realtime the daemon's own default (its config's [realtime]: the GC guard)
     request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place else \
@@ -341,6 +365,9 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
         p1 = snap()
         out["play_samples"] = samples.figures()
         out["ticks"] = ticks.figures()
+        if trace is not None:
+            ticks.save(trace / "ticks.npz")
+            out["threads"] = {t.native_id: t.name for t in threading.enumerate() if t.native_id}
         out["sections_us"] = daemon.sections.as_dict()
         out["sections_cycles"] = daemon.sections.cycles
         out["fault_after_s"] = fault_after
@@ -419,13 +446,19 @@ def main() -> int:
                    help="without --realtime: the daemon asks for what a normal user may have "
                         "(GC guard, 200 us GIL switch interval, 100 us fair-scheduler slice)")
     p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
+    p.add_argument("--trace", type=Path, metavar="DIR",
+                   help="record a kernel trace of the run into DIR (root) and classify the "
+                        "late ticks and the latency tail by cause (bench/soak_trace.py)")
     args = p.parse_args()
     load0 = os.getloadavg()
     place = placement(args.rt_priority, pin=args.pin) if args.realtime else None
     emu_realtime = place is not None and _emulator_has_realtime()
     hog = start_hog() if args.hog else None
+    if args.trace is not None:
+        args.trace.mkdir(parents=True, exist_ok=True)
     try:
-        with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir:
+        with tempfile.TemporaryDirectory(prefix="fo-soak-") as tmpdir, \
+                (Ftrace() if args.trace else contextlib.nullcontext()) as tracer:
             tmp = Path(tmpdir)
             emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
                                        extra=["--stats"]
@@ -436,8 +469,10 @@ def main() -> int:
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
             t0 = time.monotonic()
             try:
+                if tracer is not None:
+                    tracer.follow([os.getpid(), emu.pid])
                 res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp, place,
-                                        args.user_tuning))
+                                        args.user_tuning, args.trace))
             except RuntimeError as exc:  # never got going (e.g. no boards heard on a busy box)
                 emit("soak: did not start", {"error": str(exc), "hog": args.hog,
                                              "realtime": args.realtime, "no_fault": False,
@@ -446,12 +481,22 @@ def main() -> int:
                      [("error", str(exc), "-", "MISSED")], as_json=args.json)
                 return 1
             finally:
+                emu_tasks = sorted(int(t) for t in os.listdir(f"/proc/{emu.pid}/task")) \
+                    if emu.poll() is None else []
+                if tracer is not None and args.trace is not None:
+                    tracer.save(args.trace / "trace.txt")
                 emu_cpu = (_proc_cpu_s(emu.pid) or 0.0) - emu_cpu0
                 wall = time.monotonic() - t0
                 stop_process(emu)
                 emu_stats = _emulator_stats(tmp / "emulate.log")
     finally:
         stop_process(hog, timeout=2.0)
+    causes = None
+    if args.trace is not None:
+        (args.trace / "run.json").write_text(dumps({
+            "daemon": os.getpid(), "threads": res.get("threads", {}), "emulator": emu.pid,
+            "emulator_tasks": emu_tasks}))
+        causes = analyse(args.trace)
     target = TARGET_REALTIME if args.realtime else TARGET_NORMAL
     grant = res.get("realtime")
     realtime_granted = bool(grant and grant["granted"]) if args.realtime else None
@@ -497,6 +542,7 @@ def main() -> int:
         "telemetry": res.get("telemetry_summary"),
         "live_shape": res.get("shape"),
         "loadavg_before": load0, "loadavg_after": os.getloadavg(),
+        "tail_causes": causes,
     }
     ok = frac <= target and no_fault
     comp = figures["loop_compute"] or {}
@@ -538,6 +584,12 @@ def main() -> int:
          + ("" if not grant or not grant["refused"] else "; " + "; ".join(grant["refused"]))
          + f"), emulator realtime: {emu_rt}", "-", "-"),
     ]
+    for what in ("late", "latency_top"):
+        if causes is None:
+            break
+        rows.append((f"causes of {what.replace('_', ' ')} ({causes[what]['count']} ticks)",
+                     "; ".join(f"{c} {label}" for label, c in causes[what]["causes"].items())
+                     or "-", "-", "-"))
     emit(f"soak: {play['wall_s']:.0f} s real time over {info['link']} at 1 kHz", figures, rows,
          as_json=args.json)
     return 0 if ok else 1
