@@ -8,7 +8,14 @@ asks Linux for ``PR_SET_PDEATHSIG`` = SIGKILL (and exits at once if the
 daemon is already gone), so a SIGKILL of the daemon leaves no process
 behind; the multiprocessing resource tracker exits once its last writer is
 gone. The loop never waits for a worker: :class:`LiveShape` submits a job
-when one is due and takes the answer on a later cycle. Workers run at
+when one is due and takes the answer on a later cycle. The live shape's
+worker (:class:`PipeWorker`) is a process on a pipe, with no thread in the
+daemon: a process pool moves each job through two threads of its own (its
+manager and its queue's feeder), which took the loop's GIL 25 times a second
+at any phase of the cycle (a soak's kernel trace, docs/daemon.md "Where the
+late ticks come from": up to the 200 us switch interval each time, 6 % of the
+top 1 % host latencies); a pipe's job is pickled and its answer read by the
+loop itself, after its commands went out. Workers run at
 :data:`WORKER_NICE` (what any user may ask for): without real-time scheduling
 the loop shares the CPUs with them by weight, and a live shape takes 10-30 ms
 of CPU 25 times a second (a quarter to three quarters of a core), so at the
@@ -25,6 +32,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -83,16 +91,77 @@ def _resolve_online(seed: Any, shape: Any) -> Any:
     return ik.resolve(seed, shape.surface())
 
 
+class PipeWorker:
+    """One worker process on a pipe: :meth:`submit` a call, :meth:`result` takes its answer
+    when there is one (never waits); no thread in this process (see the module's doc)."""
+
+    def __init__(self) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_serve, args=(child, os.getpid()), daemon=True,
+                                   name="fo-worker")
+        self.process.start()
+        child.close()
+        self.busy = False
+
+    def submit(self, fn: Any, *args: Any) -> None:
+        """Send ``fn(*args)`` to the worker (one call at a time)."""
+        self._conn.send((fn, args))
+        self.busy = True
+
+    def result(self) -> tuple[bool, Any] | None:
+        """(True, the value) or (False, the exception) of the call sent, or None while it
+        runs. ``OSError`` / ``EOFError`` when the worker is gone."""
+        if not self.busy or not self._conn.poll():
+            return None
+        self.busy = False
+        answer: tuple[bool, Any] = self._conn.recv()
+        return answer
+
+    async def call(self, fn: Any, *args: Any, timeout: float = 120.0) -> Any:
+        """``fn(*args)`` in the worker, awaited (start-up only: polls every 10 ms)."""
+        self.submit(fn, *args)
+        deadline = time.monotonic() + timeout
+        while (answer := self.result()) is None:
+            if time.monotonic() > deadline or not self.process.is_alive():
+                raise RuntimeError("the worker process did not answer")
+            await asyncio.sleep(0.01)
+        ok, value = answer
+        if not ok:
+            raise value
+        return value
+
+    def close(self) -> None:
+        """Stop the worker (it is killed with this process anyway)."""
+        self._conn.close()
+        self.process.kill()
+        self.process.join(5.0)
+
+
+def _serve(conn: Any, parent: int) -> None:
+    """The worker's loop: calls in, answers out, until the pipe closes."""
+    _init_worker(parent)
+    while True:
+        try:
+            fn, args = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            answer: tuple[bool, Any] = (True, fn(*args))
+        except Exception as exc:
+            answer = (False, exc)
+        conn.send(answer)
+
+
 class LiveShape:
     """The measured pose every ``1/shape_hz`` s of loop time, and the settle time of a goto."""
 
     def __init__(self, shape_hz: float) -> None:
         self.shape_hz = shape_hz
-        self.pool: concurrent.futures.Executor | None = None
+        self.worker: PipeWorker | None = None
         self.report: ShapeReport | None = None
         """The newest measurement."""
         self.settle = SettleTracker()
-        self._future: concurrent.futures.Future[ShapeReport] | None = None
         self._target: Target | None = None
         self._serial = 0
         self._due = 0.0
@@ -100,34 +169,42 @@ class LiveShape:
 
     async def start(self) -> None:
         if self.shape_hz > 0:
-            self.pool = await started_pool()
+            self.worker = PipeWorker()
+            await self.worker.call(warm_up)
 
     def step(self, t: float, measured: FloatArray, target: Target | None, serial: int) -> None:
-        """Take a finished measurement; submit the next one when due (never waits)."""
-        fut = self._future
-        if fut is not None and fut.done():
-            self._future = None
-            try:
-                report = fut.result()
-            except Exception as exc:
-                log.warning("live shape failed: %s", exc)
-            else:
-                self.report = report
-                self._warm = report.q if report.ok else None
-                self.settle.update(report, self._serial)
-        if self.pool is None or self._future is not None or t < self._due:
+        """Take a finished measurement; submit the next one when due (never waits; looks
+        for the answer from when the next is due on, one poll a cycle until it came)."""
+        worker = self.worker
+        if worker is None or t < self._due:
             return
+        if worker.busy:
+            try:
+                answer = worker.result()
+            except (OSError, EOFError) as exc:
+                log.warning("live shape worker gone: %s", exc)
+                self.close()
+                return
+            if answer is None:
+                return
+            ok, value = answer
+            if not ok:
+                log.warning("live shape failed: %s", value)
+            else:
+                self.report = value
+                self._warm = value.q if value.ok else None
+                self.settle.update(value, self._serial)
         self._due = t + 1.0 / self.shape_hz
         if target is not self._target:
             self._target = target
             self._warm = None
         self._serial = serial
-        self._future = self.pool.submit(measure, t, measured.copy(), target, self._warm)
+        worker.submit(measure, t, measured.copy(), target, self._warm)
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=False, cancel_futures=True)
-            self.pool = None
+        if self.worker is not None:
+            self.worker.close()
+            self.worker = None
 
 
 class Resolver:
@@ -167,5 +244,5 @@ class Resolver:
             self.pool = None
 
 
-__all__ = ["WORKER_NICE", "LiveShape", "Resolver", "die_with_parent", "start_pool",
-           "started_pool"]
+__all__ = ["WORKER_NICE", "LiveShape", "PipeWorker", "Resolver", "die_with_parent",
+           "start_pool", "started_pool"]
