@@ -30,6 +30,7 @@ import ctypes
 import logging
 import multiprocessing
 import os
+import select
 import signal
 import sys
 import time
@@ -102,6 +103,10 @@ class PipeWorker:
                                    name="fo-worker")
         self.process.start()
         child.close()
+        # the answer's readiness, one system call (Connection.poll builds a selector each
+        # time: ~20-40 us of Python, polled every cycle while a slow answer is due)
+        self._ready = select.poll()
+        self._ready.register(self._conn.fileno(), select.POLLIN)
         self.busy = False
 
     def submit(self, fn: Any, *args: Any) -> None:
@@ -112,7 +117,7 @@ class PipeWorker:
     def result(self) -> tuple[bool, Any] | None:
         """(True, the value) or (False, the exception) of the call sent, or None while it
         runs. ``OSError`` / ``EOFError`` when the worker is gone."""
-        if not self.busy or not self._conn.poll():
+        if not self.busy or not self._ready.poll(0):
             return None
         self.busy = False
         answer: tuple[bool, Any] = self._conn.recv()
