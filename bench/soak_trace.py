@@ -345,7 +345,7 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     base = {name: float(np.nanmedian(x)) for name, x in
             (("emulator", emu_part), ("delivery", delivery), ("host", lat))}
     compute = run.compute[keep]
-    base_compute = float(np.nanmedian(compute)) if len(compute) else 0.0
+    base_compute = float(np.nanmedian(compute)) if np.isfinite(compute).any() else 0.0
     daemon_own = set(run.threads)
     emu_own = {run.emulator, *run.emulator_tasks}
 
@@ -388,6 +388,8 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
                 label = f"host: {kind} "
             elif faults:
                 label, who = "host: page faults", {"faults": len(faults)}
+            elif not np.isfinite(compute[k]):
+                label = "host: CPU"
             elif compute[k] - base_compute > 0.5 * excess[part]:
                 label = "host: CPU, the law"
             else:
@@ -440,7 +442,8 @@ def load_run(directory: Path) -> Run:
     """The run saved by ``bench/soak.py --trace`` in ``directory``."""
     d = np.load(directory / "ticks.npz")
     meta = json.loads((directory / "run.json").read_text())
-    return Run(d["t"], d["end"], d["late"], d["latency"], d["compute"], int(meta["daemon"]),
+    compute = d["compute"] if "compute" in d else np.full(len(d["t"]), np.nan)
+    return Run(d["t"], d["end"], d["late"], d["latency"], compute, int(meta["daemon"]),
                {int(k): v for k, v in meta["threads"].items()}, int(meta["emulator"]),
                [int(x) for x in meta["emulator_tasks"]])
 
