@@ -1,0 +1,107 @@
+"""bench/soak_trace.py: a late tick is blamed on what the kernel trace shows kept the loop
+from running (a thread of its own holding the GIL, another real-time job, the work)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from bench import soak_trace as st
+
+LOOP, WRITER, EMU, OTHER, HOG = 100, 101, 200, 300, 400
+PRIO = {LOOP: 79, WRITER: 98, EMU: 78, OTHER: 79, HOG: 120}
+COMM = {LOOP: "python", WRITER: "python", EMU: "python", OTHER: "python", HOG: "python"}
+N = 200
+US = 1e-6
+GIL_TICK, PREEMPTED_TICK, LAW_TICK = 50, 100, 150
+
+
+def _run_and_trace() -> tuple[st.Run, st.Trace]:
+    """200 ticks 1 ms apart: the emulator writes 50 us before each SYNC time, the loop reads
+    30 us after it and sends 200 us later; three ticks take 600 us, each for a reason."""
+    tr = st.Trace()
+    tr.comm.update(COMM)
+    tr.prio.update(PRIO)
+    cpu_segments: dict[int, list[tuple[float, float, int, str]]] = {0: [], 1: []}
+    t = 1.0 + np.arange(N) * 1e-3
+    latency = np.full(N, 200 * US)
+    compute = np.full(N, 60 * US)
+    for k, tk in enumerate(t):
+        cpu_segments[0].append((tk - 100 * US, tk - 50 * US, EMU, "S"))
+        tr.writes[EMU].append(tk - 50 * US)
+        tr.wakeups[EMU].append(tk - 100 * US)
+        tr.reads[LOOP].append(tk + 30 * US)
+        loop = cpu_segments[1]
+        if k == GIL_TICK:  # asleep on the GIL while the telemetry writer runs
+            loop.append((tk + 20 * US, tk + 100 * US, LOOP, "S"))
+            cpu_segments[0].append((tk + 100 * US, tk + 400 * US, WRITER, "S"))
+            loop.append((tk + 400 * US, tk + 630 * US, LOOP, "S"))
+            tr.wakeups[LOOP] += [tk + 20 * US, tk + 400 * US]
+            latency[k] = 600 * US
+        elif k == PREEMPTED_TICK:  # runnable while another job's real-time thread runs
+            loop.append((tk + 20 * US, tk + 100 * US, LOOP, "R"))
+            loop.append((tk + 100 * US, tk + 400 * US, OTHER, "S"))
+            loop.append((tk + 400 * US, tk + 630 * US, LOOP, "S"))
+            tr.wakeups[LOOP].append(tk + 20 * US)
+            latency[k] = 600 * US
+        else:
+            end = tk + (630 if k == LAW_TICK else 230) * US
+            loop.append((tk + 20 * US, end, LOOP, "S"))
+            tr.wakeups[LOOP].append(tk + 20 * US)
+            if k == LAW_TICK:  # the law itself took 400 us more
+                latency[k], compute[k] = 600 * US, 460 * US
+    for cpu, segments in cpu_segments.items():
+        segments.sort()
+        prev, prev_state, last_end = HOG, "R", 0.0
+        for start, end, tid, leaves in segments:
+            if start > last_end and prev != HOG:  # the hog fills every gap
+                tr.switches.append((last_end, cpu, prev, prev_state, HOG))
+                prev, prev_state = HOG, "R"
+            tr.switches.append((start, cpu, prev, prev_state, tid))
+            prev, prev_state, last_end = tid, leaves, end
+        tr.switches.append((last_end, cpu, prev, prev_state, HOG))
+    tr.switches.sort()
+    for times in (*tr.writes.values(), *tr.reads.values(), *tr.wakeups.values()):
+        times.sort()
+    tr.start = 0.5
+    end = t + 30 * US + latency
+    late = np.zeros(N, dtype=bool)
+    late[[GIL_TICK, PREEMPTED_TICK, LAW_TICK]] = True
+    run = st.Run(t, end, late, latency, compute, LOOP,
+                 {LOOP: "MainThread", WRITER: "fo-telemetry"}, EMU, [EMU])
+    return run, tr
+
+
+def test_each_late_tick_is_blamed_on_what_kept_the_loop_from_running() -> None:
+    run, tr = _run_and_trace()
+    out = st.classify(tr, run)
+    assert out["late"]["causes"] == {"host: GIL held by daemon fo-telemetry": 1,
+                                     "host: preempted by python (rt20)": 1,
+                                     "host: CPU, the law": 1}
+    example = out["late"]["example"]["host: GIL held by daemon fo-telemetry"]
+    assert example["tick"] == GIL_TICK and example["who_us"] == {"daemon fo-telemetry": 300}
+    assert out["baseline_us"]["host"] == 200.0
+
+
+def test_parse_reads_the_kernels_text(tmp_path: Path) -> None:
+    text = (
+        "  python-7203  [000] d..2. 70919.754329: sched_switch: prev_comm=python "
+        "prev_pid=7203 prev_prio=78 prev_state=S ==> next_comm=kworker/u8:2 next_pid=6888 "
+        "next_prio=98\n"
+        "  python-6888  [000] dNh6. 70919.754952: sched_wakeup: comm=python pid=7203 "
+        "prio=78 target_cpu=000\n"
+        "  kworker/u8:2-6888  [000] ..... 70919.754960: workqueue_execute_start: work "
+        "struct 000000003c5f2f4b: function flush_to_ldisc\n"
+        "  python-7203  [000] ..... 70919.754992: sys_read -> 0x8\n"
+        "  python-7203  [000] ..... 70919.755001: sys_write(fd: 5, buf: 7f00, count: 120)\n"
+        "  python-7203  [000] d.... 70919.755101: page_fault_user: address=0x7f39 ip=0x7f3 "
+        "error_code=0x7\n")
+    (tmp_path / "trace.txt").write_text(text)
+    tr = st.parse(tmp_path / "trace.txt")
+    assert tr.switches == [(70919.754329, 0, 7203, "S", 6888)]
+    assert tr.prio[6888] == 98 and tr.comm[6888] == "kworker/u8:2"
+    assert tr.wakeups[7203] == [70919.754952]
+    assert tr.ldisc == [(70919.75496, 6888)]
+    assert tr.reads[7203] == [70919.754992] and tr.writes[7203] == [70919.755001]
+    assert tr.faults[7203] == [70919.755101] and tr.start == 70919.754329
