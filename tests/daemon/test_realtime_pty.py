@@ -23,7 +23,7 @@ from typing import Any
 
 import pytest
 
-from fo_firmware_host.daemon.client import ApiClient
+from fo_firmware_host.daemon.client import ApiClient, ClientError
 from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import (
     data_dir,
@@ -70,7 +70,7 @@ def _status(sock: Path) -> dict[str, Any] | None:
     try:
         with ApiClient(sock, timeout=10.0).connect() as client:
             return client.request("status")
-    except OSError:
+    except (OSError, ClientError):  # not listening yet (ClientError: connection refused)
         return None
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from fo_firmware_host.control.controller import AxisStatus
-from fo_firmware_host.daemon.client import ApiClient
+from fo_firmware_host.daemon.client import ApiClient, ClientError
 from fo_firmware_host.daemon.state import State
 from fo_firmware_host.daemon.telemetry import STATE_CODE, load_telemetry
 from fo_firmware_host.emulated import data_dir, shipped_calibration
@@ -34,7 +34,7 @@ def _wait_state(sock: Path, proc: subprocess.Popen[bytes], want: str, timeout: f
                 if client.request("status")["state"] == want:
                     return client
                 client.close()
-            except OSError:
+            except (OSError, ClientError):  # not listening yet (ClientError: connection refused)
                 pass
         time.sleep(0.1)
     raise AssertionError(f"daemon not {want} within {timeout} s")
