@@ -33,12 +33,14 @@ as they are (compare two trees, and with ``FO_NO_JIT=1``).
 
 from __future__ import annotations
 
+import contextlib
 import cProfile
 import hashlib
 import json
 import os
 import pstats
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -63,6 +65,7 @@ TARGET_SPEED = 10.0
 TARGET_CPU = 0.20
 TARGET_P99_US = 200.0
 TARGET_P99_RT_US = 50.0
+PERF_EVENTS = "task-clock,context-switches,cpu-migrations"
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -201,13 +204,45 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _perf_stat(pid: int) -> subprocess.Popen[str] | None:
+    """``perf stat`` of ``pid``'s task clock, context switches and migrations until SIGINT
+    (None where perf is not installed)."""
+    try:
+        return subprocess.Popen(["perf", "stat", "-x", ",", "-e", PERF_EVENTS, "-p", str(pid)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    except OSError:
+        return None
+
+
+def _perf_result(perf: subprocess.Popen[str] | None, syncs: int) -> dict[str, float]:
+    """Stop ``perf stat`` and give its counts per SYNC (task clock in us)."""
+    if perf is None or syncs == 0:
+        return {}
+    perf.send_signal(signal.SIGINT)
+    _, err = perf.communicate(timeout=10)
+    out = {}
+    for line in err.splitlines():
+        fields = line.split(",")
+        if len(fields) > 2 and fields[2] in PERF_EVENTS.split(","):
+            with contextlib.suppress(ValueError):
+                value = float(fields[0]) * (1e3 if fields[2] == "task-clock" else 1.0)
+                out[f"{fields[2].replace('-', '_')}_per_sync"] = value / syncs
+    if "task_clock_per_sync" in out:  # perf counts task clock in ms
+        out["task_clock_us_per_sync"] = out.pop("task_clock_per_sync")
+    return out
+
+
 def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = False,
-              priority: int = 20) -> dict[str, Any]:
-    """Serve over a pty in a subprocess; a simple host measures SYNC jitter; CPU share."""
+              priority: int = 20, perf: bool = False, extra: list[str] | None = None,
+              tree: str = ROOT) -> dict[str, Any]:
+    """Serve over a pty in a subprocess; a simple host measures SYNC jitter; CPU share;
+    ``perf``: the emulator's task clock and context switches per SYNC over the window;
+    ``extra``: more ``fo emulate`` options; ``tree``: the checkout whose emulator runs."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--stats",
          "--clock", clock, "--sync-hz", "1000",
-         *(["--realtime", "--rt-priority", str(priority)] if realtime else [])], cwd=ROOT,
+         *(["--realtime", "--rt-priority", str(priority)] if realtime else []), *(extra or [])],
+        cwd=tree, env={**os.environ, "PYTHONPATH": tree},
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stats: dict[str, Any] = {}
     try:
@@ -230,10 +265,12 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         begin = time.monotonic()
         measure_from = begin + warmup
         cpu0 = None
+        perf_run = None
         end = measure_from + seconds
         while (now := time.monotonic()) < end:
             if cpu0 is None and now >= measure_from:
                 cpu0, wall0 = _cpu_s(proc.pid), now
+                perf_run = _perf_stat(proc.pid) if perf else None
             if not select.select([fd], [], [], 0.1)[0]:
                 continue
             stamp = time.monotonic()
@@ -254,6 +291,7 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
                     write_drops += 1
         assert cpu0 is not None
         cpu = (_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0)
+        per_sync = _perf_result(perf_run, len(arrivals))
         port.close()
     finally:
         proc.terminate()
@@ -284,6 +322,7 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         "emulator_stalled_ms": stats.get("stalled_ms"),
         "emulator_wakeups_per_sync": _per_sync(stats, "wakeups"),
         "emulator_timer_sets_per_sync": _per_sync(stats, "timer_sets"),
+        **{f"perf_{k}": v for k, v in per_sync.items()},
     }
 
 
@@ -305,6 +344,14 @@ def main() -> None:
                         "one above; above other real-time jobs on a shared machine)")
     p.add_argument("--digest", action="store_true",
                    help="only print the lockstep output digests (to compare two trees)")
+    p.add_argument("--perf", action="store_true",
+                   help="also the emulator's task clock and context switches per SYNC (perf stat)")
+    p.add_argument("--hog", action="store_true",
+                   help="a CPU-bound process at normal priority beside the real-time runs")
+    p.add_argument("--tree", default=ROOT,
+                   help="serve the emulator of this checkout (compare two trees in one sitting)")
+    p.add_argument("--spin-us", type=float, default=None,
+                   help="the held SYNC write's spun tail (fo emulate --spin-us; default its own)")
     args = p.parse_args()
     if args.digest:
         digests = lockstep_digest()
@@ -315,16 +362,28 @@ def main() -> None:
     speed = lockstep_speed(args.lockstep_seconds)
     breakdown = lockstep_breakdown(min(args.lockstep_seconds, 1.0))
     host_grant = _host_realtime(min(args.rt_priority + 1, 99)) if args.realtime else None
-    rt = real_time(args.seconds, "timerfd", realtime=args.realtime, priority=args.rt_priority)
-    base = None if args.no_baseline else real_time(args.seconds, "asyncio",
-                                                   realtime=args.realtime,
-                                                   priority=args.rt_priority)
+    extra = [] if args.spin_us is None else ["--spin-us", f"{args.spin_us:g}"]
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.hog else None
+    try:
+        rt = real_time(args.seconds, "timerfd", realtime=args.realtime,
+                       priority=args.rt_priority, perf=args.perf, extra=extra,
+                       tree=args.tree)
+        base = None if args.no_baseline else real_time(args.seconds, "asyncio",
+                                                       realtime=args.realtime,
+                                                       priority=args.rt_priority,
+                                                       perf=args.perf, extra=extra,
+                                                       tree=args.tree)
+    finally:
+        if hog is not None:
+            hog.kill()
+            hog.wait()
     p99_target = TARGET_P99_RT_US if args.realtime else TARGET_P99_US
     figures: dict[str, Any] = {
         **speed, "lockstep_target_x": TARGET_SPEED,
         **{f"rt_{k}": v for k, v in rt.items()},
         "rt_cpu_target": TARGET_CPU, "rt_jitter_p99_target_us": p99_target,
-        "rt_seconds": args.seconds, "realtime_requested": args.realtime,
+        "rt_seconds": args.seconds, "realtime_requested": args.realtime, "hog": args.hog,
+        "spin_us": args.spin_us, "tree": args.tree,
         "host_realtime": host_grant, "load_average_1m": os.getloadavg()[0],
         "lockstep_breakdown_share": breakdown,
     }
@@ -359,6 +418,10 @@ def main() -> None:
          f"{rt['emulator_wakeups_per_sync'] or 0:.2f} / "
          f"{rt['emulator_timer_sets_per_sync'] or 0:.2f}", "-", ""),
     ]
+    if "perf_task_clock_us_per_sync" in rt:
+        rows.append(("  emulator's task clock / context switches per SYNC (perf)",
+                     f"{rt['perf_task_clock_us_per_sync']:.0f} us / "
+                     f"{rt.get('perf_context_switches_per_sync', 0):.2f}", "-", ""))
     if base is not None:
         rows += [
             ("baseline asyncio clock: p50/p99/max",

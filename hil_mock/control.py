@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import math
 import os
 import socket
 import stat
-from collections.abc import Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,8 @@ from hil_mock.fingertip import DEFAULT_SPEED, Fingertip, check_press, check_spee
 from hil_mock.module import MotorModule
 from protocol.errors import FOError
 
+#: what an exhausted slice iterator gives :func:`serve_control`
+_DONE = object()
 #: longest request line accepted (bytes).
 MAX_LINE = 64 * 1024
 
@@ -270,10 +273,20 @@ def _claim_socket_path(path: Path) -> None:
     raise ControlError(f"control socket {path}: another emulator is listening there")
 
 
-async def serve_control(path: str | Path, control: Control) -> asyncio.AbstractServer:
+async def _in_loop(fn: Callable[[], Any]) -> Any:
+    await asyncio.sleep(0)  # what is due on the loop (the module's SYNCs) runs first
+    return fn()
+
+
+async def serve_control(path: str | Path, control: Control, *,
+                        call: Callable[[Callable[[], Any]], Awaitable[Any]] = _in_loop
+                        ) -> asyncio.AbstractServer:
     """Listen on the Unix socket ``path``; each line gets ``control.handle``'s answer.
 
-    Close the returned server and call :func:`remove_socket` when done.
+    ``call(fn)`` runs each piece of work that touches the module where the module runs,
+    between two of its wake-ups (the server's real-time driver: ``RealTimeDriver.call``;
+    by default in this event loop). Close the returned server and call
+    :func:`remove_socket` when done.
     """
     target = Path(path)
     _claim_socket_path(target)
@@ -295,9 +308,11 @@ async def serve_control(path: str | Path, control: Control) -> asyncio.AbstractS
                 except UnicodeDecodeError:
                     answer = {"ok": False, "error": "request is not UTF-8 text"}
                 else:
-                    for _ in control.prepare(text):
-                        await asyncio.sleep(0)  # the SYNCs due run in between
-                    answer = control.handle(text)
+                    slices = control.prepare(text)
+                    step = functools.partial(next, slices, _DONE)
+                    while await call(step) is not _DONE:
+                        pass  # the SYNCs due run in between
+                    answer = await call(functools.partial(control.handle, text))
                 writer.write(json.dumps(answer, allow_nan=False).encode() + b"\n")
                 await writer.drain()
         except (ConnectionError, BrokenPipeError):

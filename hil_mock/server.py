@@ -6,16 +6,16 @@ Public API (everything else is internal):
   ``send(*msgs_or_records)`` puts frames on the link now, ``step(dt)`` /
   ``run_until(t)`` advance simulated time and return ``[(t, Record)]`` that
   reached the host, ``messages(dt)`` the same decoded. Deterministic for a seed.
-* ``TimerFd``: a Linux timerfd on CLOCK_MONOTONIC (ctypes), armed with
-  absolute ``time.monotonic()`` deadlines, once or periodic; ``fileno()`` for
-  ``loop.add_reader``.
+* ``TimerFd``: a one-shot Linux timerfd on CLOCK_MONOTONIC (ctypes), armed with
+  absolute ``time.monotonic()`` deadlines; ``fileno()`` for ``loop.add_reader``.
 * ``RealTimeDriver(module, send)``: maps simulated time to CLOCK_MONOTONIC
   (``t_sim = monotonic() - t0``), wakes at ``module.next_wakeup()`` (timerfd,
   or ``clock="asyncio"``: ``loop.call_at``, the baseline) and hands every
   frame that reached the host to ``send([(t, Record)])``; ``receive(records)``
-  is the host's input. ``hold=True``: a SYNC's frames written at a fixed instant
-  after it (under a real-time policy), the host's bytes read in the SYNC's wake-up
-  (``pull``). ``stats``: counters, the SYNC write lateness, the stalls not replayed.
+  is the host's input. ``hold=True``: the tick in a thread of its own, one wake-up per
+  SYNC, its frames written at a fixed instant after it (under a real-time policy), the
+  host's bytes read in that wake-up (``pull``); ``await call(fn)`` runs ``fn`` where the
+  module runs. ``stats``: counters, the SYNC write lateness, the stalls not replayed.
 * ``Sleeper(spin_s=0.0).until(deadline)``: a blocking sleep to an absolute
   ``time.monotonic()`` instant (never before it; its last ``spin_s`` spun).
 * ``open_pty() -> (master_fd, slave_fd, path)``: a raw-mode pseudo-terminal;
@@ -50,6 +50,7 @@ import struct
 import threading
 import time
 import tty
+from collections import deque
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -227,9 +228,8 @@ def _lib() -> ctypes.CDLL:
 
 
 class TimerFd:
-    """A Linux timerfd on CLOCK_MONOTONIC, armed with absolute deadlines: once, or from
-    then on every ``interval`` (periodic: its expirations must be :meth:`read`, which
-    clears its readiness; re-arming clears it too)."""
+    """A one-shot Linux timerfd on CLOCK_MONOTONIC, armed with absolute deadlines (re-arming
+    it clears its readiness, as :meth:`read` does)."""
 
     def __init__(self) -> None:
         try:
@@ -243,23 +243,16 @@ class TimerFd:
         self._spec = _Itimerspec()
         self._settime = lib.timerfd_settime
         self._ref = ctypes.byref(self._spec)
-        self._interval = 0.0
 
     def fileno(self) -> int:
         return self._fd
 
-    def arm(self, deadline: float, interval: float = 0.0) -> None:
-        """Fire at ``deadline`` (``time.monotonic()`` seconds; past = at once), once, or
-        every ``interval`` seconds from then on (rounded to the nanosecond)."""
+    def arm(self, deadline: float) -> None:
+        """Fire once at ``deadline`` (``time.monotonic()`` seconds; past = at once)."""
         sec = int(deadline)
         nsec = int((deadline - sec) * 1e9)
         if sec <= 0 and nsec <= 0:
             sec, nsec = 0, 1  # zero would disarm
-        if interval != self._interval:
-            self._interval = interval
-            whole = int(interval)
-            period = self._spec.it_interval
-            period.tv_sec, period.tv_nsec = whole, round((interval - whole) * 1e9)
         value = self._spec.it_value
         value.tv_sec, value.tv_nsec = sec, nsec
         if self._settime(self._fd, _TIMER_ABSTIME, self._ref, None) != 0:
@@ -367,17 +360,22 @@ class RealTimeDriver:
     ``batch_s`` after it: its copy and the boards' answers then go out together
     at a fixed offset, and frames to the boards wait for that wake-up
     (``MotorModule.next_host_wakeup``).
-    ``hold`` (serial over a pty, under a real-time policy) makes that offset exact
-    and the SYNC's wake-up the only one: the driver wakes ``READ_LEAD_S`` before the
-    SYNC, first takes what the host sent since the last wake-up (``pull``, set by the
-    edge, which then does not watch the pty: :meth:`receive` counts those frames from
-    the module's clock, the last SYNC's write instant, so a command read then is in time
-    for this SYNC), advances the module ``batch_s`` past the SYNC, sleeps to that instant
-    (:class:`Sleeper`) and hands the frames over. The write so no longer depends on
-    how late the wake-up ran or how long the advance took, as long as both fit in
-    ``READ_LEAD_S + batch_s``. Prompt under SCHED_FIFO; under a loaded fair scheduler the sleep
-    can overrun by milliseconds, so the tool asks for it only when the real-time
-    policy was granted.
+
+    ``hold`` (serial over a pty, under a real-time policy) makes that offset exact and
+    takes the tick off the event loop: a thread of its own (:meth:`start`; it inherits
+    the process's real-time policy) sleeps to each wake-up's instant (:class:`Sleeper`,
+    its last ``SPIN_S`` spun) and there, in this order, hands over the frames the module
+    made for that instant at the last wake-up, reads what the host sent since
+    (``pull``, set by the edge, which then does not watch the pty: :meth:`receive`
+    counts those frames from now, the module's clock), runs the requests queued by
+    :meth:`call` (a SYNC boundary, as the event loop's turn was) and advances the module
+    to the next wake-up's instant: one wake-up per SYNC, and the write depends on
+    nothing but that wake-up's lateness. A command the host sent in answer to a SYNC is
+    so read ``batch_s`` after the next SYNC and in force from the physics tick after
+    that (see docs/emulator.md, "Time modes"). Prompt under SCHED_FIFO; under a loaded
+    fair scheduler a sleep can overrun by milliseconds, so the tool asks for it only
+    when the real-time policy was granted.
+
     ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
     even when no SYNC is due (``sync_hz = 0``: the host is the clock). A wake-up
     more than ``STALL_S`` late means this process was stalled (stopped, paging,
@@ -396,20 +394,16 @@ class RealTimeDriver:
     #: a wake-up this much later than its instant: a stall of this process, not replayed
     #: (under the boards' 50 ms watchdog: a shorter lateness is caught up, frames late).
     STALL_S = 0.02
-    #: held: how long before a SYNC its wake-up reads the host's bytes, so that reading them,
-    #: the boards taking them and the SYNC's own advance fit before the write ``batch_s``
-    #: after it (at load 10: write lateness p99 90 us at 0, 30..50 us at 100 us)
-    READ_LEAD_S = 0.0001
-    #: held: the last stretch before a SYNC's write instant spun, not slept (:class:`Sleeper`)
+    #: held: the last stretch before a wake-up's instant spun, not slept (:class:`Sleeper`)
     SPIN_S = 15e-6
-    #: two deadlines this close are the same wake-up (a periodic timer's next expiry is
-    #: kept in nanoseconds; a discrete-event module does not mind when it wakes)
+    #: two deadlines this close are the same wake-up (a discrete-event module does not mind
+    #: when it wakes)
     _SAME_S = 1e-6
 
     def __init__(self, module: MotorModule, send: Callable[[Frames], None], *,
                  clock: str = "timerfd", max_idle_s: float = 0.005,
                  batch_s: float = 0.00025, idle: Callable[[], None] | None = None,
-                 hold: bool = False) -> None:
+                 hold: bool = False, spin_s: float | None = None) -> None:
         if clock not in ("timerfd", "asyncio"):
             raise EmulatorError(f"unknown clock {clock!r} (timerfd or asyncio)")
         self.module = module
@@ -425,22 +419,21 @@ class RealTimeDriver:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._target = float("inf")  # the pending wake-up's simulated time (none yet)
         self._armed: float | None = None  # the deadline the timer is set for, while pending
-        self._expiry: float | None = None  # the periodic timer's next expiry (None: one-shot)
         self._idle = idle
         self._idle_at = 0.0
-        self._sleeper = Sleeper(self.SPIN_S) if hold else None
         self._sync_due: float | None = None  # the wake-up pending is a SYNC's: due then
         #: held on a host-paced link: the edge's read of the host's bytes, run at each
         #: wake-up (it calls :meth:`receive`) instead of a wake-up of its own
         self.pull: Callable[[], None] | None = None
         self._paced = module.host_paced  # fixed for a module's life (its link and SYNC rate)
         self._held = hold and self._paced
-        # held: the SYNC's wake-up comes READ_LEAD_S before it (less when the period is short)
-        period = 1.0 / module.config.sync_hz if self._paced else 0.0
-        self._lead = max(0.0, min(self.READ_LEAD_S, period - batch_s)) if self._held else 0.0
-        # held, the SYNC's wake-ups come one period apart: a periodic timer, re-armed only
-        # when the next wake-up is another one (a stall, an action, a frame to the host)
-        self._period = period if self._held else 0.0
+        self._sleeper = Sleeper(self.SPIN_S if spin_s is None else spin_s)
+        self._thread: threading.Thread | None = None
+        self._halt = threading.Event()
+        self._calls: deque[Callable[[], None]] = deque()  # for the tick thread, in order
+        self._out: Frames = []  # held: the frames made for the pending wake-up's instant
+        #: what ended the tick thread (re-raised by :meth:`check`)
+        self.error: BaseException | None = None
 
     @property
     def reads_at_wakeup(self) -> bool:
@@ -460,26 +453,62 @@ class RealTimeDriver:
         return t
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
-        """Start waking on ``loop``."""
+        """Start waking on ``loop`` (held: in a thread of its own)."""
         self._loop = loop
         self.t0 = time.monotonic() - self.module.t
+        self._armed = None
+        if self._held:  # the first wake-up's frames made here, before the thread runs; the
+            start = self.module.t  # clock starts once they are (their cold run is not lateness)
+            self._plan()
+            self._out = self.module.advance(self._target)
+            self.t0 = time.monotonic() - start
+            self._halt.clear()
+            self._thread = threading.Thread(target=self._tick_loop, name="hil_mock-tick",
+                                            daemon=True)
+            self._thread.start()
+            return
         if self.clock == "timerfd":
             self._timer = TimerFd()
             loop.add_reader(self._timer.fileno(), self._wake)
-        self._armed = None
         self._arm()
 
     def stop(self) -> None:
         """Stop waking (idempotent)."""
+        if self._thread is not None:
+            self._halt.set()
+            self._thread.join(5.0)
+            self._thread = None
         if self._timer is not None and self._loop is not None:
             self._loop.remove_reader(self._timer.fileno())
             self._timer.close()
             self._timer = None
-        self._expiry = None
         if self._handle is not None:
             self._handle.cancel()
             self._handle = None
         self._armed = None
+
+    def check(self) -> None:
+        """Raise if the tick thread failed."""
+        if self.error is not None:
+            raise EmulatorError(f"the emulator's tick failed: {self.error!r}") from self.error
+
+    async def call(self, fn: Callable[[], T]) -> T:
+        """``fn()`` where the module may be touched: held, in the tick thread at its next
+        wake-up (after the write and the read, before the advance); else in this event loop,
+        after what is due on it."""
+        if self._thread is None:
+            await asyncio.sleep(0)
+            return fn()
+        future: Future[T] = Future()
+
+        def run() -> None:
+            try:
+                future.set_result(fn())
+            except BaseException as exc:
+                future.set_exception(exc)
+
+        self._calls.append(run)
+        return await asyncio.wrap_future(future)
 
     def receive(self, records: Iterable[Record]) -> None:
         """Frames from the host, arriving now.
@@ -487,8 +516,7 @@ class RealTimeDriver:
         When ``module.host_paced`` they are only queued (at now, the module's clock may be
         behind): a frame to the boards is no reason to wake (``next_host_wakeup``), so the
         next wake-up handles them in time order, without a re-arm per read. Read by
-        ``pull`` (held) they count from the module's clock, the last SYNC's write instant:
-        they came after it and before this wake-up (see docs/emulator.md "Time modes").
+        ``pull`` (held) they count from the module's clock: the wake-up's instant.
         """
         module = self.module
         records = list(records)
@@ -522,65 +550,82 @@ class RealTimeDriver:
         self.stats.frames_out += len(out)
         self._send(out)
 
-    def _wake(self) -> None:
-        # one-shot, the timerfd's expiration count is not read: ``_arm`` below re-arms the
-        # timer, which clears it (and its readiness); periodic, the read clears it and the
-        # timer is pending for its next expiry
-        self._handle = None
-        if self._expiry is not None and self._timer is not None:
-            self._expiry += self._timer.read() * self._period
-        self._armed = self._expiry
-        self.stats.wakeups += 1
-        if self.pull is not None:
-            self.pull()
+    # ------------------------------------------------------------ held: the tick thread
+
+    def _tick_loop(self) -> None:
+        try:
+            while not self._halt.is_set():
+                self._sleeper.until(self.t0 + self._target)
+                self._tick()
+        except BaseException as exc:  # re-raised in the event loop's thread by check()
+            self.error = exc
+
+    def _tick(self) -> None:
+        """One held wake-up, at its instant: write, read, queued requests, advance."""
+        stats = self.stats
+        stats.wakeups += 1
         now = self.now()
         late = now - self._target
-        if late > self.stats.max_lateness_s:
-            self.stats.max_lateness_s = late
-        due = self._sync_due
-        if due is not None and self._sleeper is not None and due > now:
-            self._last_wake = due
-            out = self.module.advance(due)
-            # re-armed before the write, so the write is the last thing before this wake-up
-            # ends and the pty's kernel worker (below this process's priority) can run
-            self._arm()
-            if out:
-                self._sleeper.until(self.t0 + due)
-                self._hand_over(out, due)
-        else:
-            self._last_wake = now
-            self._pump(now, due)
-            self._arm()
+        if late > stats.max_lateness_s:
+            stats.max_lateness_s = late
+        out, self._out = self._out, []
+        if out:
+            self._hand_over(out, self._sync_due)
+        self._last_wake = self.module.t
+        if self.pull is not None:
+            self.pull()
+        calls = self._calls
+        while calls:
+            calls.popleft()()
+        self._plan()
+        self._out = self.module.advance(self._target)
         if self._idle is not None and now >= self._idle_at and \
                 self._target - self.now() >= self.IDLE_SLACK_S:
             self._idle_at = now + self.IDLE_EVERY_S
             self._idle()
 
-    def _arm(self) -> None:
+    # ------------------------------------------------------------ not held: the event loop
+
+    def _wake(self) -> None:
+        # the timerfd's expiration count is not read: ``_arm`` below re-arms the timer,
+        # which clears it (and its readiness)
+        self._handle = None
+        self._armed = None
+        self.stats.wakeups += 1
+        now = self.now()
+        late = now - self._target
+        if late > self.stats.max_lateness_s:
+            self.stats.max_lateness_s = late
+        self._last_wake = now
+        self._pump(now, self._sync_due)
+        self._arm()
+        if self._idle is not None and now >= self._idle_at and \
+                self._target - self.now() >= self.IDLE_SLACK_S:
+            self._idle_at = now + self.IDLE_EVERY_S
+            self._idle()
+
+    def _plan(self) -> None:
+        """The next wake-up's simulated time (``_target``) and whether a SYNC is due then."""
         module = self.module
         batched = module.next_host_wakeup()
         if batched < self._last_wake + self.batch_s:
             batched = self._last_wake + self.batch_s
         sync_t = module.next_sync
-        if self._paced and not self._held:
+        if self._paced:
             sync_t += self.batch_s
-        wake_sync = sync_t - self._lead
-        target = min(batched, wake_sync, module.t + self.max_idle_s)
-        self._sync_due = None
-        if self._paced and target == wake_sync:
-            self._sync_due = sync_t + self.batch_s if self._held else sync_t
+        target = min(batched, sync_t, module.t + self.max_idle_s)
+        self._sync_due = sync_t if self._paced and target == sync_t else None
         self._target = target
-        deadline = self.t0 + target
+
+    def _arm(self) -> None:
+        self._plan()
+        deadline = self.t0 + self._target
         armed = self._armed
-        # still pending for that instant (host bytes came; the periodic timer's next
-        # expiry, which the kernel keeps in whole nanoseconds)
         if armed is not None and -self._SAME_S < deadline - armed < self._SAME_S:
-            return
+            return  # still pending for that instant (host bytes came)
         self._armed = deadline
         if self._timer is not None:
-            periodic = self._period if self._sync_due is not None else 0.0
-            self._timer.arm(deadline, periodic)
-            self._expiry = deadline if periodic else None
+            self._timer.arm(deadline)
             self.stats.timer_sets += 1
         elif self._loop is not None:
             if self._handle is not None:
@@ -682,6 +727,8 @@ class SerialEdge:
         self._seq = seq
         if self._pending:
             self._queue(data)
+            if self.driver.reads_at_wakeup:  # the tick thread writes: no writer on the loop
+                self._flush()
             return
         try:
             n = os.write(self.fd, data)
@@ -699,7 +746,7 @@ class SerialEdge:
             self.dropped_bytes += len(data)
             return
         self._pending += data
-        if not self._writer and self._loop is not None:
+        if not self._writer and self._loop is not None and not self.driver.reads_at_wakeup:
             self._loop.add_writer(self.fd, self._flush)
             self._writer = True
 
@@ -709,7 +756,7 @@ class SerialEdge:
         except BlockingIOError:
             return
         del self._pending[:n]
-        if not self._pending and self._loop is not None:
+        if not self._pending and self._writer and self._loop is not None:
             self._loop.remove_writer(self.fd)
             self._writer = False
 
@@ -736,20 +783,25 @@ async def serve_serial(module: MotorModule, *, stop: asyncio.Event,
                        on_ready: Callable[[str], None] | None = None,
                        clock: str = "timerfd", duration: float | None = None,
                        pty: tuple[int, int, str] | None = None,
-                       idle: Callable[[], None] | None = None, hold: bool = False
+                       idle: Callable[[], None] | None = None, hold: bool = False,
+                       spin_s: float | None = None,
+                       on_driver: Callable[[RealTimeDriver], None] | None = None
                        ) -> SerialEdge:
     """Serve ``module`` on a pseudo-terminal until ``stop`` is set (or ``duration`` ends);
-    ``hold``: each SYNC's frames written at their instant (see :class:`RealTimeDriver`)."""
+    ``hold``, ``spin_s``: each SYNC's frames written at their instant, from a tick thread
+    (see :class:`RealTimeDriver`); ``on_driver`` gets the driver once it runs."""
     master, slave, path = pty or open_pty()
     loop = asyncio.get_running_loop()
     edge = SerialEdge(master, lambda send: RealTimeDriver(module, send, clock=clock, idle=idle,
-                                                          hold=hold),
+                                                          hold=hold, spin_s=spin_s),
                       _byte_hook(injector))
     edge.start(loop)
     try:
+        if on_driver is not None:
+            on_driver(edge.driver)
         if on_ready is not None:
             on_ready(f"serial://{path}")
-        await _wait(stop, duration, lambda: None)
+        await _wait(stop, duration, edge.driver.check)
     finally:
         edge.stop()
         if pty is None:
@@ -829,13 +881,16 @@ def open_can(interface: str, channel: str, *, fd: bool = False, bitrate: int = 1
 async def serve_can(module: MotorModule, *, interface: str, channel: str, stop: asyncio.Event,
                     fd: bool = False, bitrate: int = 1_000_000, data_bitrate: int = 5_000_000,
                     on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
-                    duration: float | None = None, idle: Callable[[], None] | None = None
-                    ) -> CanEdge:
-    """Serve ``module`` on a python-can bus until ``stop`` is set (or ``duration`` ends)."""
+                    duration: float | None = None, idle: Callable[[], None] | None = None,
+                    on_driver: Callable[[RealTimeDriver], None] | None = None) -> CanEdge:
+    """Serve ``module`` on a python-can bus until ``stop`` is set (or ``duration`` ends);
+    ``on_driver`` gets the driver once it runs."""
     bus = open_can(interface, channel, fd=fd, bitrate=bitrate, data_bitrate=data_bitrate)
     edge = CanEdge(bus, module, fd=fd, clock=clock, idle=idle)
     try:
         edge.start(asyncio.get_running_loop())
+        if on_driver is not None:
+            on_driver(edge.driver)
         if on_ready is not None:
             on_ready(CanLink(interface, channel, bitrate, fd, data_bitrate).url())
         await _wait(stop, duration, edge.check)
@@ -852,9 +907,11 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
                 injector: FaultInjector | None = None,
                 on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
                 duration: float | None = None, idle: Callable[[], None] | None = None,
-                hold: bool = False) -> DriverStats:
+                hold: bool = False, spin_s: float | None = None,
+                on_driver: Callable[[RealTimeDriver], None] | None = None) -> DriverStats:
     """Serve on ``"serial"``, ``"slcan"`` (a new pty each) or a :class:`CanLink`, until ``stop``;
-    the driver's counters at the end. ``hold``: see :func:`serve_serial` (serial only)."""
+    the driver's counters at the end. ``hold``, ``spin_s``: see :func:`serve_serial` (serial
+    only); ``on_driver`` gets the driver once it runs."""
     edge: SerialEdge | CanEdge
     if isinstance(link, CanLink):
         if injector is not None:
@@ -862,19 +919,20 @@ async def serve(module: MotorModule, link: str | CanLink, *, stop: asyncio.Event
         edge = await serve_can(module, interface=link.interface, channel=link.channel,
                                stop=stop, fd=link.fd, bitrate=link.bitrate,
                                data_bitrate=link.data_bitrate, on_ready=on_ready, clock=clock,
-                               duration=duration, idle=idle)
+                               duration=duration, idle=idle, on_driver=on_driver)
     elif link == "serial":
         if injector is not None:
             injector.install()
         edge = await serve_serial(module, stop=stop, injector=injector, on_ready=on_ready,
-                                  clock=clock, duration=duration, idle=idle, hold=hold)
+                                  clock=clock, duration=duration, idle=idle, hold=hold,
+                                  spin_s=spin_s, on_driver=on_driver)
     elif link == "slcan":  # the CAN bus behind an SLCAN adapter on a pty (hil_mock/slcan.py)
         from hil_mock.slcan import serve_slcan
 
         if injector is not None:
             injector.install()
         edge = await serve_slcan(module, stop=stop, on_ready=on_ready, clock=clock,
-                                 duration=duration, idle=idle)
+                                 duration=duration, idle=idle, on_driver=on_driver)
     else:
         raise EmulatorError(f"unknown link {link!r} (serial or a CanLink)")
     return edge.driver.stats
@@ -884,14 +942,15 @@ def run_server(module: MotorModule, link: str | CanLink, *,
                injector: FaultInjector | None = None,
                on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
                duration: float | None = None, idle: Callable[[], None] | None = None,
-               hold: bool = False, control_path: str | None = None,
-               control: Control | None = None) -> DriverStats:
+               hold: bool = False, spin_s: float | None = None,
+               control_path: str | None = None, control: Control | None = None) -> DriverStats:
     """Run ``serve`` in a new event loop until SIGTERM/SIGINT (or ``duration``); the
     driver's counters at the end.
 
-    ``idle``, ``hold``: see :class:`RealTimeDriver`. ``control_path``: also listen for control
-    requests there (``hil_mock.control``; ``control`` or a new one with ``injector``),
-    from before ``on_ready`` until the end; the socket file is removed at exit.
+    ``idle``, ``hold``, ``spin_s``: see :class:`RealTimeDriver`. ``control_path``: also listen
+    for control requests there (``hil_mock.control``; ``control`` or a new one with
+    ``injector``), from before ``on_ready`` until the end, each run where the module runs
+    (``RealTimeDriver.call``); the socket file is removed at exit.
     """
     if control_path is not None and control is None:
         from hil_mock.control import Control
@@ -908,13 +967,19 @@ def run_server(module: MotorModule, link: str | CanLink, *,
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)
         listener = None
+        drivers: list[RealTimeDriver] = []  # the one serving, once it runs
+
+        async def call(fn: Callable[[], Any]) -> Any:
+            return await drivers[0].call(fn) if drivers else fn()
+
         try:
             if control_path is not None and control is not None:
                 from hil_mock.control import serve_control
 
-                listener = await serve_control(control_path, control)
+                listener = await serve_control(control_path, control, call=call)
             return await serve(module, link, stop=stop, injector=injector, on_ready=on_ready,
-                               clock=clock, duration=duration, idle=idle, hold=hold)
+                               clock=clock, duration=duration, idle=idle, hold=hold,
+                               spin_s=spin_s, on_driver=drivers.append)
         finally:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)

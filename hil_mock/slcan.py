@@ -393,8 +393,10 @@ async def serve_slcan(module: MotorModule, *, stop: asyncio.Event,
                       on_ready: Callable[[str], None] | None = None, clock: str = "timerfd",
                       duration: float | None = None,
                       pty: tuple[int, int, str] | None = None,
-                      idle: Callable[[], None] | None = None) -> SlcanEdge:
-    """Serve ``module``'s CAN bus as an SLCAN adapter on a new pty until ``stop`` is set."""
+                      idle: Callable[[], None] | None = None,
+                      on_driver: Callable[[RealTimeDriver], None] | None = None) -> SlcanEdge:
+    """Serve ``module``'s CAN bus as an SLCAN adapter on a new pty until ``stop`` is set;
+    ``on_driver`` gets the driver once it runs."""
     if module.config.link is LinkKind.SERIAL:  # a caller's mistake: fo emulate never does it
         raise ValueError("an SLCAN adapter needs a CAN module (link classic or fd)")
     master, slave, path = pty or open_pty()
@@ -402,6 +404,8 @@ async def serve_slcan(module: MotorModule, *, stop: asyncio.Event,
                      idle=idle)
     edge.start(asyncio.get_running_loop())
     try:
+        if on_driver is not None:
+            on_driver(edge.driver)
         if on_ready is not None:
             on_ready(slcan_url(path, module))
         await _wait(stop, duration, lambda: None)

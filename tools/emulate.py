@@ -102,10 +102,11 @@ def _run(args: argparse.Namespace) -> int:
             if grant is not None:
                 print(f"real-time set-up: {grant_text(grant.as_dict())}", flush=True)
 
-    # a SYNC's frames at a fixed instant costs a second wake-up: only when it is prompt
+    # a SYNC's frames at a fixed instant (a tick thread sleeping to it): only when it is prompt
     hold = grant is not None and grant.scheduler is not None
     driver = run_server(module, link, injector=injector, on_ready=ready, clock=args.clock,
                         duration=args.duration, idle=guard.idle if guard else None, hold=hold,
+                        spin_s=None if args.spin_us is None else args.spin_us * 1e-6,
                         control_path=args.control, control=control)
     for failed in scenario.failures if scenario is not None else ():
         print(f"fo emulate: warning: scenario step t={failed['t']:g} {failed['command']!r}: "
@@ -199,6 +200,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="write the plant ground truth JSON at start")
     p.add_argument("--clock", choices=("timerfd", "asyncio"), default="timerfd",
                    help=argparse.SUPPRESS)  # asyncio: the benchmark's baseline
+    p.add_argument("--spin-us", type=finite(0, 1000), default=None,
+                   help=argparse.SUPPRESS)  # the held write's spun tail (bench/emulator.py)
     p.add_argument("--duration", type=finite(0, MAX_SECONDS, lo_open=True), default=None,
                    help="stop after SECONDS")
     p.add_argument("--stats", action="store_true", help="print counters on stderr at exit")

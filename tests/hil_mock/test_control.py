@@ -122,10 +122,13 @@ def test_a_new_command_is_one_handler() -> None:
 # ------------------------------------------------------------ another process
 
 
-@pytest.fixture
-def controlled(tmp_path: Path):
+@pytest.fixture(params=["asyncio tick", "tick thread"])
+def controlled(tmp_path: Path, request: pytest.FixtureRequest):
+    """A controlled `fo emulate`; "tick thread": `--realtime`, its SYNCs held in a thread of
+    their own, which then runs every request (``RealTimeDriver.call``)."""
     sock = tmp_path / "emu.sock"
-    with emulate("--boards", "3", "--control", str(sock)) as info:
+    realtime = ("--realtime",) if request.param == "tick thread" else ()
+    with emulate("--boards", "3", "--control", str(sock), *realtime) as info:
         yield info, sock
     assert not sock.exists()  # removed at exit
 

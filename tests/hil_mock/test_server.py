@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import os
 import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections import Counter
@@ -73,25 +75,6 @@ def test_timerfd_fires_at_an_absolute_deadline() -> None:
         timer.close()
 
 
-def test_a_periodic_timerfd_fires_every_interval_until_armed_once() -> None:
-    timer = TimerFd()
-    try:
-        timer.arm(time.monotonic() + 0.01, 0.5)
-        assert select.select([timer.fileno()], [], [], 2.0)[0]
-        assert timer.read() == 1
-        assert not select.select([timer.fileno()], [], [], 0)[0]  # the read cleared it
-        start = time.monotonic()
-        assert select.select([timer.fileno()], [], [], 5.0)[0]  # and it fires again
-        assert time.monotonic() - start > 0.3
-        assert timer.read() >= 1
-        timer.arm(time.monotonic() + 0.01)  # once again: no interval left over
-        assert select.select([timer.fileno()], [], [], 2.0)[0]
-        assert timer.read() == 1
-        assert not select.select([timer.fileno()], [], [], 0.8)[0]
-    finally:
-        timer.close()
-
-
 @pytest.mark.parametrize("spin_s", [0.0, 5e-5, 0.01])
 def test_sleeper_returns_at_an_absolute_deadline_not_before(spin_s: float) -> None:
     sleeper = Sleeper(spin_s)  # a spun tail (longer than the sleep, too) changes nothing
@@ -120,75 +103,91 @@ def test_sync_lateness_percentiles_from_the_buckets() -> None:
 
 @pytest.mark.parametrize("hold", [True, False])
 async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None:
-    """Held: the driver wakes before the SYNC, advances the module exactly ``batch_s`` past it
-    and writes then, never before, its timer periodic; not held: it advances to whenever it
-    woke, its timer set once per wake-up."""
+    """Held: a thread of its own wakes once per SYNC, at ``batch_s`` past it, and writes the
+    frames the module made for that instant, never before it, no timer set; not held: the
+    event loop advances to whenever it woke, its timer set once per wake-up."""
     module = MotorModule(ModuleConfig(boards=2))
     period = 1.0 / module.config.sync_hz
-    sent: list[tuple[float, float, Frames]] = []  # (wall clock, module.t, frames)
+    sent: list[tuple[float, float, Frames, str]] = []  # (wall clock, module.t, frames, thread)
     driver = RealTimeDriver(module, lambda frames: sent.append(
-        (time.monotonic(), module.t, frames)), hold=hold)
+        (time.monotonic(), module.t, frames, threading.current_thread().name)), hold=hold)
     with fifo_while(20):  # as `fo emulate --realtime` runs it (or the wake-ups lag under load)
         driver.start(asyncio.get_running_loop())
         try:
             await asyncio.sleep(0.2)
         finally:
             driver.stop()
-    with_sync = [(wall, t, frames) for wall, t, frames in sent
+    with_sync = [(wall, t, frames) for wall, t, frames, _ in sent
                  if any(record.can_id == Sync.FUNCTION << 7 for _, record in frames)]
     assert len(with_sync) > 50  # generous: 1 kHz for 0.2 s
+    assert {thread for *_, thread in sent} == {"hil_mock-tick" if hold else "MainThread"}
     exact = 0
     for wall, t, frames in with_sync:
         sync_t = next(when for when, record in frames if record.can_id == Sync.FUNCTION << 7)
         due = round(sync_t / period) * period + driver.batch_s  # the SYNC, then batch_s
         assert t >= due - 1e-9 and wall >= driver.t0 + due - 1e-9  # never before its instant
         exact += t == pytest.approx(due, abs=1e-9)
-    # held: advanced to the instant itself (unless the wake-up came later than it)
-    assert (exact > 0) is hold
+    # held: the module made them for the instant itself, every one (late or not)
+    assert exact == len(with_sync) if hold else exact == 0
     late = driver.stats.sync_lateness()
     assert late is not None and late["n"] >= len(with_sync) - 1
     stats = driver.stats
-    if hold:  # one periodic timer: set again only when a wake-up left the period's schedule
-        assert stats.timer_sets < stats.wakeups / 2, (stats.timer_sets, stats.wakeups)
+    if hold:  # one wake-up per SYNC (the first write's SYNC and the last advance's aside)
+        assert stats.timer_sets == 0
+        assert abs(stats.wakeups - module.stats.syncs) <= 2, (stats.wakeups, module.stats.syncs)
     else:  # a one-shot timer set after every wake-up
         assert stats.timer_sets >= stats.wakeups
 
 
-async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() -> None:
-    """Held, the host's bytes are read at the driver's wake-up (``pull``, no wake-up of
-    their own) and count from the module's clock, the last SYNC's write instant: a command
-    read at a SYNC's wake-up was taken before that SYNC and its physics tick (at 1 kHz a
-    command anywhere between two ticks moves the plant alike)."""
+async def test_held_driver_reads_the_host_at_a_syncs_write_in_time_for_the_next() -> None:
+    """Held, the host's bytes are read in the tick thread's wake-up (``pull``, no wake-up of
+    their own), right after that wake-up's SYNC went out, and count from its instant: a
+    command is in force from the next SYNC (its physics tick) on. ``call`` runs in the tick
+    thread between the read and the advance, and its exception reaches the caller."""
     module = MotorModule(ModuleConfig(boards=2))
     driver = RealTimeDriver(module, lambda frames: None, hold=True)
+    period = 1.0 / module.config.sync_hz
     inbox: list[list[Record]] = []
     driver.pull = lambda: driver.receive(inbox.pop()) if inbox else None
     assert driver.reads_at_wakeup
     checked = 0
+
+    def post(record: Record) -> float:
+        assert threading.current_thread().name == "hil_mock-tick"
+        inbox.append([record])
+        return module.t  # this wake-up's instant: read at the next one
+
     with fifo_while(20):
         driver.start(asyncio.get_running_loop())
         try:
+            with pytest.raises(ZeroDivisionError):
+                await driver.call(lambda: 1 / 0)
+            start = codec.encode(Nmt(node=0, command=NmtCommand.START, target=0))
             deadline = time.monotonic() + 20.0
             while checked < 20 and time.monotonic() < deadline:
-                await asyncio.sleep(0.003)
-                if module.boards[0].state is BoardState.PRE_OPERATIONAL and not inbox:
-                    inbox.append([codec.encode(Nmt(node=0, command=NmtCommand.START, target=0))])
-                if module.boards[0].state is not BoardState.OPERATIONAL or inbox:
+                state = await driver.call(lambda: module.boards[0].state)
+                if state is BoardState.PRE_OPERATIONAL:
+                    await driver.call(lambda: post(start))
+                if state is not BoardState.OPERATIONAL:
+                    await asyncio.sleep(0.003)
                     continue
                 seq = checked + 1
-                inbox.append([codec.encode(Command(node=1, seq=seq, modes=(AxisMode.CURRENT,) * 4,
-                                                   setpoints=(0.05 * seq,) * 4))])
-                before = module.next_sync  # no wake-up has run since: it reads the command
-                while inbox and time.monotonic() < deadline:
-                    await asyncio.sleep(0.0002)
-                # taken before the SYNC (and the physics tick at it) whose wake-up read it,
-                # and driven once that wake-up is over
-                assert module.boards[0]._last_command_at < before <= module.t
-                assert module.boards[0].drive.tolist() == pytest.approx([0.05 * seq] * 4)
+                command = codec.encode(Command(node=1, seq=seq, modes=(AxisMode.CURRENT,) * 4,
+                                               setpoints=(0.05 * seq,) * 4))
+                read_at = await driver.call(functools.partial(post, command)) + period
+                await driver.call(lambda: None)  # a wake-up at read_at or later, then one more
+                taken, drive, now = await driver.call(lambda: (
+                    module.boards[0]._last_command_at, module.boards[0].drive.tolist(),
+                    module.t))
+                assert not inbox and now >= read_at + period - 1e-9
+                # counted from the instant of the wake-up that read it, before the next SYNC
+                assert read_at - 1e-9 <= taken < read_at + period - driver.batch_s
+                assert drive == pytest.approx([0.05 * seq] * 4)
                 checked += 1
         finally:
             driver.stop()
     assert checked == 20
+    assert driver.error is None
 
 
 async def test_a_stall_of_the_process_moves_the_clock_on_instead_of_replaying_it() -> None:
@@ -524,6 +523,6 @@ def test_a_stopped_fo_emulate_counts_the_stall_and_does_not_replay_it() -> None:
     assert proc.returncode == 0, err
     stats = json.loads(err.strip().splitlines()[-1])["stats"]
     assert stats["stalls"] >= 1 and stats["stalled_ms"] >= 140, stats
-    # served 1.5 s of wall clock: the stalled time is missing from the module's (replayed,
-    # it had 1500 SYNCs less the start-up's)
-    assert stats["syncs"] <= 1500 - 140, stats
+    # served 1.5 s of wall clock: the stalled time is missing from the module's (~1350 SYNCs
+    # and the start-up's few; replayed, it had 1500 less the start-up's)
+    assert stats["syncs"] <= 1500 - 100, stats
