@@ -12,10 +12,10 @@ Public API (everything else is internal):
   (``t_sim = monotonic() - t0``), wakes at ``module.next_wakeup()`` (timerfd,
   or ``clock="asyncio"``: ``loop.call_at``, the baseline) and hands every
   frame that reached the host to ``send([(t, Record)])``; ``receive(records)``
-  is the host's input. ``hold=True``: the tick in a thread of its own, one wake-up per
-  SYNC, its frames written at a fixed instant after it (under a real-time policy), the
-  host's bytes read in that wake-up (``pull``); ``await call(fn)`` runs ``fn`` where the
-  module runs. ``stats``: counters, the SYNC write lateness, the stalls not replayed.
+  is the host's input. ``hold=True``: the tick in a thread of its own, a SYNC's frames
+  written at a fixed instant after it (under a real-time policy), the host's bytes read
+  in the SYNC's wake-up (``pull``); ``await call(fn)`` runs ``fn`` where the module runs.
+  ``stats``: counters, the SYNC write lateness, the stalls not replayed.
 * ``Sleeper(spin_s=0.0).until(deadline)``: a blocking sleep to an absolute
   ``time.monotonic()`` instant (never before it; its last ``spin_s`` spun).
 * ``open_pty() -> (master_fd, slave_fd, path)``: a raw-mode pseudo-terminal;
@@ -363,18 +363,17 @@ class RealTimeDriver:
 
     ``hold`` (serial over a pty, under a real-time policy) makes that offset exact and
     takes the tick off the event loop: a thread of its own (:meth:`start`; it inherits
-    the process's real-time policy) sleeps to each wake-up's instant (:class:`Sleeper`,
-    its last ``SPIN_S`` spun) and there, in this order, hands over the frames the module
-    made for that instant at the last wake-up, reads what the host sent since
-    (``pull``, set by the edge, which then does not watch the pty: :meth:`receive`
-    counts those frames from now, the module's clock), runs the requests queued by
-    :meth:`call` (a SYNC boundary, as the event loop's turn was) and advances the module
-    to the next wake-up's instant: one wake-up per SYNC, and the write depends on
-    nothing but that wake-up's lateness. A command the host sent in answer to a SYNC is
-    so read ``batch_s`` after the next SYNC and in force from the physics tick after
-    that (see docs/emulator.md, "Time modes"). Prompt under SCHED_FIFO; under a loaded
-    fair scheduler a sleep can overrun by milliseconds, so the tool asks for it only
-    when the real-time policy was granted.
+    the process's real-time policy) sleeps to ``READ_LEAD_S`` before each SYNC, takes
+    what the host sent since the last wake-up (``pull``, set by the edge, which then does
+    not watch the pty: :meth:`receive` counts those frames from the module's clock, the
+    last SYNC's write instant, so a command read then is in time for this SYNC), runs the
+    requests queued by :meth:`call` (a SYNC boundary, as the event loop's turn was),
+    advances the module ``batch_s`` past the SYNC, sleeps to that instant
+    (:class:`Sleeper`, its last ``SPIN_S`` spun) and hands the frames over. The write so
+    no longer depends on how late the wake-up ran or how long the advance took, as long
+    as both fit in ``READ_LEAD_S + batch_s``. Prompt under SCHED_FIFO; under a loaded fair
+    scheduler a sleep can overrun by milliseconds, so the tool asks for it only when the
+    real-time policy was granted.
 
     ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
     even when no SYNC is due (``sync_hz = 0``: the host is the clock). A wake-up
@@ -394,7 +393,11 @@ class RealTimeDriver:
     #: a wake-up this much later than its instant: a stall of this process, not replayed
     #: (under the boards' 50 ms watchdog: a shorter lateness is caught up, frames late).
     STALL_S = 0.02
-    #: held: the last stretch before a wake-up's instant spun, not slept (:class:`Sleeper`)
+    #: held: how long before a SYNC its wake-up reads the host's bytes, so that reading them,
+    #: the boards taking them and the SYNC's own advance fit before the write ``batch_s``
+    #: after it (at load 10: write lateness p99 90 us at 0, 30..50 us at 100 us)
+    READ_LEAD_S = 0.0001
+    #: held: the last stretch before a SYNC's write instant spun, not slept (:class:`Sleeper`)
     SPIN_S = 15e-6
     #: two deadlines this close are the same wake-up (a discrete-event module does not mind
     #: when it wakes)
@@ -427,11 +430,13 @@ class RealTimeDriver:
         self.pull: Callable[[], None] | None = None
         self._paced = module.host_paced  # fixed for a module's life (its link and SYNC rate)
         self._held = hold and self._paced
+        # held: the SYNC's wake-up comes READ_LEAD_S before it (less when the period is short)
+        period = 1.0 / module.config.sync_hz if self._paced else 0.0
+        self._lead = max(0.0, min(self.READ_LEAD_S, period - batch_s)) if self._held else 0.0
         self._sleeper = Sleeper(self.SPIN_S if spin_s is None else spin_s)
         self._thread: threading.Thread | None = None
         self._halt = threading.Event()
         self._calls: deque[Callable[[], None]] = deque()  # for the tick thread, in order
-        self._out: Frames = []  # held: the frames made for the pending wake-up's instant
         #: what ended the tick thread (re-raised by :meth:`check`)
         self.error: BaseException | None = None
 
@@ -457,11 +462,8 @@ class RealTimeDriver:
         self._loop = loop
         self.t0 = time.monotonic() - self.module.t
         self._armed = None
-        if self._held:  # the first wake-up's frames made here, before the thread runs; the
-            start = self.module.t  # clock starts once they are (their cold run is not lateness)
+        if self._held:
             self._plan()
-            self._out = self.module.advance(self._target)
-            self.t0 = time.monotonic() - start
             self._halt.clear()
             self._thread = threading.Thread(target=self._tick_loop, name="hil_mock-tick",
                                             daemon=True)
@@ -494,8 +496,8 @@ class RealTimeDriver:
 
     async def call(self, fn: Callable[[], T]) -> T:
         """``fn()`` where the module may be touched: held, in the tick thread at its next
-        wake-up (after the write and the read, before the advance); else in this event loop,
-        after what is due on it."""
+        wake-up (after the read, before the advance); else in this event loop, after what
+        is due on it."""
         if self._thread is None:
             await asyncio.sleep(0)
             return fn()
@@ -516,7 +518,8 @@ class RealTimeDriver:
         When ``module.host_paced`` they are only queued (at now, the module's clock may be
         behind): a frame to the boards is no reason to wake (``next_host_wakeup``), so the
         next wake-up handles them in time order, without a re-arm per read. Read by
-        ``pull`` (held) they count from the module's clock: the wake-up's instant.
+        ``pull`` (held) they count from the module's clock, the last SYNC's write instant:
+        they came after it and before this wake-up (see docs/emulator.md "Time modes").
         """
         module = self.module
         records = list(records)
@@ -555,30 +558,39 @@ class RealTimeDriver:
     def _tick_loop(self) -> None:
         try:
             while not self._halt.is_set():
-                self._sleeper.until(self.t0 + self._target)
+                left = self.t0 + self._target - time.monotonic()
+                if left > 0:
+                    time.sleep(left)
                 self._tick()
         except BaseException as exc:  # re-raised in the event loop's thread by check()
             self.error = exc
 
     def _tick(self) -> None:
-        """One held wake-up, at its instant: write, read, queued requests, advance."""
+        """One held wake-up, ``READ_LEAD_S`` before a SYNC: read, queued requests, advance to
+        the SYNC's write instant, sleep to it, write."""
         stats = self.stats
         stats.wakeups += 1
-        now = self.now()
-        late = now - self._target
-        if late > stats.max_lateness_s:
-            stats.max_lateness_s = late
-        out, self._out = self._out, []
-        if out:
-            self._hand_over(out, self._sync_due)
-        self._last_wake = self.module.t
         if self.pull is not None:
             self.pull()
         calls = self._calls
         while calls:
             calls.popleft()()
-        self._plan()
-        self._out = self.module.advance(self._target)
+        now = self.now()
+        late = now - self._target
+        if late > stats.max_lateness_s:
+            stats.max_lateness_s = late
+        due = self._sync_due
+        if due is not None and due > now:
+            self._last_wake = due
+            out = self.module.advance(due)
+            self._plan()
+            if out:
+                self._sleeper.until(self.t0 + due)
+                self._hand_over(out, due)
+        else:
+            self._last_wake = now
+            self._pump(now, due)
+            self._plan()
         if self._idle is not None and now >= self._idle_at and \
                 self._target - self.now() >= self.IDLE_SLACK_S:
             self._idle_at = now + self.IDLE_EVERY_S
@@ -605,16 +617,20 @@ class RealTimeDriver:
             self._idle()
 
     def _plan(self) -> None:
-        """The next wake-up's simulated time (``_target``) and whether a SYNC is due then."""
+        """The next wake-up's simulated time (``_target``) and the instant a SYNC's frames
+        are due at when it is that SYNC's (``_sync_due``)."""
         module = self.module
         batched = module.next_host_wakeup()
         if batched < self._last_wake + self.batch_s:
             batched = self._last_wake + self.batch_s
         sync_t = module.next_sync
-        if self._paced:
+        if self._paced and not self._held:
             sync_t += self.batch_s
-        target = min(batched, sync_t, module.t + self.max_idle_s)
-        self._sync_due = sync_t if self._paced and target == sync_t else None
+        wake_sync = sync_t - self._lead
+        target = min(batched, wake_sync, module.t + self.max_idle_s)
+        self._sync_due = None
+        if self._paced and target == wake_sync:
+            self._sync_due = sync_t + self.batch_s if self._held else sync_t
         self._target = target
 
     def _arm(self) -> None:

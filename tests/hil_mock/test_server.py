@@ -103,9 +103,9 @@ def test_sync_lateness_percentiles_from_the_buckets() -> None:
 
 @pytest.mark.parametrize("hold", [True, False])
 async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None:
-    """Held: a thread of its own wakes once per SYNC, at ``batch_s`` past it, and writes the
-    frames the module made for that instant, never before it, no timer set; not held: the
-    event loop advances to whenever it woke, its timer set once per wake-up."""
+    """Held: a thread of its own wakes once per SYNC, before it, advances the module exactly
+    ``batch_s`` past it and writes then, never before, no timer set; not held: the event
+    loop advances to whenever it woke, its timer set once per wake-up."""
     module = MotorModule(ModuleConfig(boards=2))
     period = 1.0 / module.config.sync_hz
     sent: list[tuple[float, float, Frames, str]] = []  # (wall clock, module.t, frames, thread)
@@ -127,8 +127,8 @@ async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None
         due = round(sync_t / period) * period + driver.batch_s  # the SYNC, then batch_s
         assert t >= due - 1e-9 and wall >= driver.t0 + due - 1e-9  # never before its instant
         exact += t == pytest.approx(due, abs=1e-9)
-    # held: the module made them for the instant itself, every one (late or not)
-    assert exact == len(with_sync) if hold else exact == 0
+    # held: advanced to the instant itself (unless the wake-up came later than it)
+    assert (exact > 0) is hold
     late = driver.stats.sync_lateness()
     assert late is not None and late["n"] >= len(with_sync) - 1
     stats = driver.stats
@@ -139,14 +139,15 @@ async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None
         assert stats.timer_sets >= stats.wakeups
 
 
-async def test_held_driver_reads_the_host_at_a_syncs_write_in_time_for_the_next() -> None:
-    """Held, the host's bytes are read in the tick thread's wake-up (``pull``, no wake-up of
-    their own), right after that wake-up's SYNC went out, and count from its instant: a
-    command is in force from the next SYNC (its physics tick) on. ``call`` runs in the tick
-    thread between the read and the advance, and its exception reaches the caller."""
+async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() -> None:
+    """Held, the host's bytes are read at the tick thread's wake-up (``pull``, no wake-up of
+    their own) and count from the module's clock, the last SYNC's write instant: a command
+    read at a SYNC's wake-up was taken before that SYNC and its physics tick (at 1 kHz a
+    command anywhere between two ticks moves the plant alike). ``call`` runs in the tick
+    thread at a wake-up, after its read and before its advance (where the next wake-up
+    reads what it queued), and its exception reaches the caller."""
     module = MotorModule(ModuleConfig(boards=2))
     driver = RealTimeDriver(module, lambda frames: None, hold=True)
-    period = 1.0 / module.config.sync_hz
     inbox: list[list[Record]] = []
     driver.pull = lambda: driver.receive(inbox.pop()) if inbox else None
     assert driver.reads_at_wakeup
@@ -154,8 +155,8 @@ async def test_held_driver_reads_the_host_at_a_syncs_write_in_time_for_the_next(
 
     def post(record: Record) -> float:
         assert threading.current_thread().name == "hil_mock-tick"
-        inbox.append([record])
-        return module.t  # this wake-up's instant: read at the next one
+        inbox.append([record])  # read by the next wake-up, before the SYNC after this one's
+        return module.next_sync + 1.0 / module.config.sync_hz
 
     with fifo_while(20):
         driver.start(asyncio.get_running_loop())
@@ -167,21 +168,21 @@ async def test_held_driver_reads_the_host_at_a_syncs_write_in_time_for_the_next(
             while checked < 20 and time.monotonic() < deadline:
                 state = await driver.call(lambda: module.boards[0].state)
                 if state is BoardState.PRE_OPERATIONAL:
-                    await driver.call(lambda: post(start))
+                    await driver.call(functools.partial(post, start))
                 if state is not BoardState.OPERATIONAL:
                     await asyncio.sleep(0.003)
                     continue
                 seq = checked + 1
                 command = codec.encode(Command(node=1, seq=seq, modes=(AxisMode.CURRENT,) * 4,
                                                setpoints=(0.05 * seq,) * 4))
-                read_at = await driver.call(functools.partial(post, command)) + period
-                await driver.call(lambda: None)  # a wake-up at read_at or later, then one more
+                before = await driver.call(functools.partial(post, command))
+                await driver.call(lambda: None)  # a wake-up that read it or later, one more
                 taken, drive, now = await driver.call(lambda: (
                     module.boards[0]._last_command_at, module.boards[0].drive.tolist(),
                     module.t))
-                assert not inbox and now >= read_at + period - 1e-9
-                # counted from the instant of the wake-up that read it, before the next SYNC
-                assert read_at - 1e-9 <= taken < read_at + period - driver.batch_s
+                # taken before the SYNC (and the physics tick at it) whose wake-up read it,
+                # and driven once that wake-up is over
+                assert not inbox and taken < before <= now
                 assert drive == pytest.approx([0.05 * seq] * 4)
                 checked += 1
         finally:
