@@ -320,7 +320,8 @@ class DriverStats:
     max_lateness_s: float = 0.0  # how late advance ran after the event it woke for
     stalls: int = 0  # wake-ups over ``RealTimeDriver.STALL_S`` late: the clock base moved on
     stalled_s: float = 0.0  # the time those stalls took out of the module's clock
-    timer_sets: int = 0  # timerfd (re)armed: held and steady, only when the schedule changes
+    timer_sets: int = 0  # timerfd (re)armed: once per wake-up on the event loop, never held
+    held: bool = False  # the SYNC's frames held to their instant by the tick thread
     sync_late: list[int] = field(default_factory=lambda: [0] * DriverStats.SYNC_LATE_BUCKETS)
     sync_late_max_s: float = 0.0
 
@@ -429,7 +430,9 @@ class RealTimeDriver:
         #: wake-up (it calls :meth:`receive`) instead of a wake-up of its own
         self.pull: Callable[[], None] | None = None
         self._paced = module.host_paced  # fixed for a module's life (its link and SYNC rate)
-        self._held = hold and self._paced
+        # held: a tick thread's sleeps; ``clock="asyncio"`` (the benchmark's baseline) never
+        self._held = hold and self._paced and clock == "timerfd"
+        self.stats.held = self._held
         # held: the SYNC's wake-up comes READ_LEAD_S before it (less when the period is short)
         period = 1.0 / module.config.sync_hz if self._paced else 0.0
         self._lead = max(0.0, min(self.READ_LEAD_S, period - batch_s)) if self._held else 0.0
@@ -573,7 +576,7 @@ class RealTimeDriver:
         if self.pull is not None:
             self.pull()
         calls = self._calls
-        while calls:
+        for _ in range(len(calls)):  # those queued before it: one boundary per wake-up
             calls.popleft()()
         now = self.now()
         late = now - self._target
@@ -583,6 +586,8 @@ class RealTimeDriver:
         if due is not None and due > now:
             self._last_wake = due
             out = self.module.advance(due)
+            # planned before the write, so the write is the last thing before this wake-up
+            # ends and the pty's kernel worker (below this process's priority) can run
             self._plan()
             if out:
                 self._sleeper.until(self.t0 + due)

@@ -117,7 +117,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.stats:
         figures = {"syncs": module.stats.syncs, "bus_load": module.bus_load(),
                    "faults": dict(injector.counts) if injector else {},
-                   "sync_write_late": driver.sync_lateness(), "sync_hold": hold,
+                   "sync_write_late": driver.sync_lateness(), "sync_hold": driver.held,
                    "stalls": driver.stalls, "stalled_ms": driver.stalled_s * 1e3,
                    "wakeups": driver.wakeups, "timer_sets": driver.timer_sets}
         print(strict_json.dumps({"stats": figures}), file=sys.stderr, flush=True)

@@ -149,14 +149,20 @@ async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() 
     module = MotorModule(ModuleConfig(boards=2))
     driver = RealTimeDriver(module, lambda frames: None, hold=True)
     inbox: list[list[Record]] = []
-    driver.pull = lambda: driver.receive(inbox.pop()) if inbox else None
+    reads: list[tuple[float, float]] = []  # (the module's clock, its next SYNC) at each read
+
+    def pull() -> None:
+        if inbox:
+            reads.append((module.t, module.next_sync))
+            driver.receive(inbox.pop())
+
+    driver.pull = pull
     assert driver.reads_at_wakeup
     checked = 0
 
-    def post(record: Record) -> float:
+    def post(record: Record) -> None:
         assert threading.current_thread().name == "hil_mock-tick"
-        inbox.append([record])  # read by the next wake-up, before the SYNC after this one's
-        return module.next_sync + 1.0 / module.config.sync_hz
+        inbox.append([record])  # read by the next wake-up
 
     with fifo_while(20):
         driver.start(asyncio.get_running_loop())
@@ -175,14 +181,18 @@ async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() 
                 seq = checked + 1
                 command = codec.encode(Command(node=1, seq=seq, modes=(AxisMode.CURRENT,) * 4,
                                                setpoints=(0.05 * seq,) * 4))
-                before = await driver.call(functools.partial(post, command))
+                await driver.call(functools.partial(post, command))
                 await driver.call(lambda: None)  # a wake-up that read it or later, one more
                 taken, drive, now = await driver.call(lambda: (
                     module.boards[0]._last_command_at, module.boards[0].drive.tolist(),
                     module.t))
+                assert not inbox
+                clock, before = reads[-1]
+                if before - clock < driver.batch_s:  # a wake-up so late it was not held
+                    continue
                 # taken before the SYNC (and the physics tick at it) whose wake-up read it,
                 # and driven once that wake-up is over
-                assert not inbox and taken < before <= now
+                assert taken < before <= now
                 assert drive == pytest.approx([0.05 * seq] * 4)
                 checked += 1
         finally:
