@@ -23,8 +23,12 @@ got is printed. The baseline, measured in the same run, is the same server
 paced by asyncio ``call_at`` instead of the timerfd.
 
     python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3] [--realtime]
-                             [--rt-priority 20]
+                             [--rt-priority 20] [--perf] [--hog] [--spin-us N] [--tree DIR]
     python bench/emulator.py --digest [--json]
+
+``--perf``: the emulator's task clock, context switches and migrations per SYNC (``perf
+stat``); ``--hog``: a CPU-bound process beside the real-time runs; ``--spin-us``: the held
+write's spun tail; ``--tree``: serve the emulator of another checkout (two trees, one sitting).
 
 ``--digest`` prints only digests of what lockstep runs give (serial, CAN FD, classic, with
 and without faults, two seeds): a change meant to make the emulator faster must leave them
