@@ -73,6 +73,7 @@ CASES: list[Case] = [
     *_cases("--boards", "emulate --serial", "0", "128", "nan"),
     *_cases("--axes", "emulate --serial", "0", "11"),
     *_cases("--seed", "emulate --serial", "-1", "1e3"),
+    *_cases("--spin-us", "emulate --serial", "-1", "nan", "1e6"),
     *_cases("--truth", "emulate --serial --duration 1", "{dir}", "{missing}", "{fifo}"),
     *_cases("--plant", "emulate --serial --duration 1", "{missing}", "{dir}"),
     *_cases("--scenario", "emulate --serial --duration 1", "{missing}", "{dir}"),
