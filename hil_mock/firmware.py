@@ -115,6 +115,7 @@ assert tuple(dict(_COMMAND_LAYOUT.axes_fields)) == ("modes", "setpoints"), "Comm
 #: the codec's scaling of a raw setpoint (the same products as ``codec.decode``)
 _SETPOINT_SCALE = float(dict(_COMMAND_LAYOUT.axes_fields)["setpoints"].scale).__mul__
 _SETPOINT_TYPE = WIRE_TYPES[dict(_COMMAND_LAYOUT.axes_fields)["setpoints"].kind]
+_NO_LIMIT = float("inf")
 #: parameters that may change only outside OPERATIONAL.
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider", "store_parameters"})
 #: what ``store_parameters`` keeps across a reset (the board's flash in real firmware).
@@ -253,8 +254,7 @@ class BoardFirmware:
         self._brown_out = False
         #: the currents the power stage drives (A); the module may pass a view of its array.
         self.drive = drive if drive is not None else np.zeros(n)
-        #: ``take_command``'s write of the drive: the setpoints packed into its memory
-        #: (~0.7 k instructions fewer a call than numpy's assignment from a list)
+        #: ``_update_drive``'s write of the drive: the setpoints packed into its memory
         self._pack_drive = struct.Struct(f"={n}d").pack_into
         self._drive_memory = memoryview(self.drive.data).cast("B")
         self.modes: list[int] = [_OFF] * n
@@ -348,7 +348,8 @@ class BoardFirmware:
     def _update_drive(self) -> None:
         if self.powered and self.state is _OPERATIONAL:
             if self.modes == self._all_current:  # the usual case: every axis driven
-                self.drive[:] = self.setpoints
+                # packed into its memory: ~0.7 k instructions fewer than numpy's assignment
+                self._pack_drive(self._drive_memory, 0, *self.setpoints)
             else:
                 self.drive[:] = [sp if m == _CURRENT else 0.0
                                  for m, sp in zip(self.modes, self.setpoints, strict=True)]
@@ -447,28 +448,35 @@ class BoardFirmware:
             return [self._write(message.index, message.axis, message.value)]
         return []
 
-    def take_command(self, data: bytes, now: float) -> bool:
-        """``handle`` of this board's ``Command`` record ``data`` in the steady case, without a
-        message object: the board operational with every axis in CURRENT mode, the record
-        well formed with those modes, its sequence number the next one and its setpoints
-        within every axis's limit. Then the command is applied (there is nothing to answer)
-        and True returned; otherwise nothing changes and False: decode the record and
-        ``handle`` it (the module's hot path, once per board and cycle)."""
+    def steady_command(self, data: bytes) -> tuple[int, ...] | None:
+        """This board's ``Command`` record ``data`` as (seq, axis count, raw setpoints...) when
+        it is steady: the board operational with every axis in CURRENT mode, the record well
+        formed with those modes and its sequence number the next one; else None (a duplicate,
+        a jump, a mode change or a bad record: the general path answers it). The setpoints'
+        limits are the caller's check (``take_command``, ``SteadyCommands``)."""
         if len(data) != self._command_size or self.state is not _OPERATIONAL \
                 or not self.powered or self.modes != self._all_current \
                 or data[self._command_modes] != self._current_modes:
-            return False
-        seq, count, *raw = self._command_struct.unpack(data)  # seq, axis count, setpoints
+            return None
+        fields = self._command_struct.unpack(data)  # seq, axis count, setpoints
         last = self._cmd_seq
-        if count != self.n_axes or (last is not None and seq != (last + 1) & 0xFF):
-            return False  # a duplicate or a jump: the general path answers it
-        setpoints = [*map(_SETPOINT_SCALE, raw)]
+        if fields[1] != self.n_axes or (last is not None and fields[0] != (last + 1) & 0xFF):
+            return None
+        return fields
+
+    def take_command(self, data: bytes, now: float) -> bool:
+        """``handle`` of this board's ``Command`` record ``data`` in the steady case, without a
+        message object: ``steady_command`` and its setpoints within every axis's limit. Then
+        the command is applied (there is nothing to answer) and True returned; otherwise
+        nothing changes and False: decode the record and ``handle`` it (the module's path for
+        a command outside a cycle's ``SteadyCommands``)."""
+        fields = self.steady_command(data)
+        if fields is None:
+            return False
+        setpoints = [*map(_SETPOINT_SCALE, fields[2:])]
         if max(map(abs, setpoints)) > self._limit_min:
             return False  # to be clamped
-        self._cmd_seq = seq
-        self._last_command_at = now
-        self.setpoints = setpoints
-        self._pack_drive(self._drive_memory, 0, *setpoints)  # ``_update_drive``'s, these modes
+        self._take(fields[0], setpoints, now)
         return True
 
     def _clear_fault(self, now: float) -> list[Message]:
@@ -485,22 +493,29 @@ class BoardFirmware:
         if len(setpoints) != self.n_axes:
             return self._raise(FaultBit.COMMAND_INVALID, now, detail=len(setpoints))
         out: list[Message] = []
+        last = self._cmd_seq
         if seq is not None:
-            if seq == self._cmd_seq:
+            if seq == last:
                 return []  # a duplicate: already applied
-            if self._cmd_seq is not None and seq != (self._cmd_seq + 1) & 0xFF:
-                out += self._raise(FaultBit.SEQUENCE, now, detail=(seq - self._cmd_seq) & 0xFF)
-            self._cmd_seq = seq
-        self._last_command_at = now
+            if last is not None and seq != (last + 1) & 0xFF:
+                out += self._raise(FaultBit.SEQUENCE, now, detail=(seq - last) & 0xFF)
+            last = seq
         if modes is not None and list(modes) != self.modes:
             out += self._set_modes(modes, now)
         if max(map(abs, setpoints)) <= self._limit_min:  # nothing to clamp (the usual case)
-            self.setpoints = list(setpoints)
+            self._take(last, list(setpoints), now)
         else:
-            self.setpoints = [min(max(sp, -lim), lim)
-                              for sp, lim in zip(setpoints, self._limits, strict=True)]
-        self._update_drive()
+            self._take(last, [min(max(sp, -lim), lim)
+                              for sp, lim in zip(setpoints, self._limits, strict=True)], now)
         return out
+
+    def _take(self, seq: int | None, setpoints: list[float], now: float) -> None:
+        """A command's setpoints in force (both paths: ``take_command``, ``_command``), its
+        sequence number the last one and the watchdog fed."""
+        self._cmd_seq = seq
+        self._last_command_at = now
+        self.setpoints = setpoints
+        self._update_drive()
 
     def _set_modes(self, modes: tuple[AxisMode, ...], now: float) -> list[Message]:
         if len(modes) != self.n_axes:
@@ -709,3 +724,60 @@ class BoardFirmware:
     def currents_out(self) -> NDArray[np.float64]:
         """Motor currents the power stage drives now (A)."""
         return self.drive.copy()
+
+
+class SteadyCommands:
+    """A cycle's ``Command`` records, one for each board in node order, taken at once.
+
+    How it works. ``take(frames)`` is ``take_command`` of each board's record at its
+    delivery time, with the per-record work done once for all: every board's
+    ``steady_command`` first (nothing changes if one declines), then the setpoints of all
+    boards scaled in one pass and checked against the smallest limit of any axis, and the
+    drive of every board written by one pack into the module's array (board ``k`` drives
+    its slice ``k * axes ..``). False, with nothing changed, where any record is not its
+    board's steady command or a setpoint would be clamped: then each frame takes its own
+    path (``take_command``, else decode and ``handle``), with the same result.
+    """
+
+    def __init__(self, boards: list[BoardFirmware], drive: NDArray[np.float64]) -> None:
+        axes = {board.n_axes for board in boards}
+        assert len(axes) == 1 and drive.size == len(boards) * boards[0].n_axes
+        assert all(np.shares_memory(board.drive, drive) for board in boards)
+        self._boards = boards
+        self._ids = tuple(Command.FUNCTION << 7 | board.node for board in boards)
+        self._axes = boards[0].n_axes
+        self._pack = struct.Struct(f"={drive.size}d").pack_into
+        self._memory = memoryview(drive.data).cast("B")
+
+    def take(self, frames: list[tuple[float, Record, Any]]) -> bool:
+        """Apply the frames (``(delivery time, record, _)``, as a medium delivers them) if they
+        are every board's steady command, in node order; else change nothing: False."""
+        boards = self._boards
+        if len(frames) != len(boards):
+            return False
+        raw: list[int] = []
+        seqs: list[int] = []
+        limit = _NO_LIMIT
+        for board, can_id, (_, record, _) in zip(boards, self._ids, frames, strict=True):
+            if record.can_id != can_id:
+                return False
+            fields = board.steady_command(record.data)
+            if fields is None:
+                return False
+            seqs.append(fields[0])
+            raw += fields[2:]
+            if board._limit_min < limit:
+                limit = board._limit_min
+        setpoints = [*map(_SETPOINT_SCALE, raw)]
+        if max(map(abs, setpoints)) > limit:
+            return False  # some board clamps: each on its own
+        a = self._axes
+        lo = 0
+        for board, seq, (when, _, _) in zip(boards, seqs, frames, strict=True):
+            board._cmd_seq = seq  # ``BoardFirmware._take``, the drive written below
+            board._last_command_at = when
+            board.setpoints = setpoints[lo:lo + a]
+            lo += a
+        self._pack(self._memory, 0, *setpoints)
+        return True
+

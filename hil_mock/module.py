@@ -63,6 +63,7 @@ from hil_mock.firmware import (
     BoardFirmware,
     BoardIdentity,
     FeedbackBlock,
+    SteadyCommands,
 )
 from hil_mock.plant import Plant, Sample
 from hil_mock.plant_params import PlantParams, load_plant
@@ -172,6 +173,8 @@ class MotorModule:
         self._host_paced = cfg.link is LinkKind.SERIAL and self._sync_period > 0
         self._by_node = {board.node: board for board in self.boards}
         self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
+        #: a cycle's commands taken at once (``_deliver``; a hook the tests turn off)
+        self._steady_commands = SteadyCommands(self.boards, self._currents).take
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
@@ -414,8 +417,11 @@ class MotorModule:
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance
-            by_id = self._by_command_id  # ``_boards_hear`` inlined: a cycle's commands at once
-            for when, record, _ in self._to_module_medium.advance(now):
+            frames = self._to_module_medium.advance(now)
+            if self._steady_commands(frames):
+                return  # a cycle's commands, one for each board: taken at once
+            by_id = self._by_command_id  # ``_boards_hear`` inlined
+            for when, record, _ in frames:
                 board = by_id.get(record.can_id)
                 if board is None or not board.take_command(record.data, when):
                     self._boards_handle(record, when)

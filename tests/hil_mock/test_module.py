@@ -155,14 +155,14 @@ def test_lockstep_is_bit_for_bit_reproducible_across_processes(link: str) -> Non
 
 
 def _fast_path_run(link: LinkKind, fast: bool, monkeypatch: pytest.MonkeyPatch
-                   ) -> tuple[list[tuple[float, int, bytes]], bytes, int]:
+                   ) -> tuple[list[tuple[float, int, bytes]], bytes, int, int]:
     """A run through steady stretches and changes: constant setpoints until the motors stall
     at their joint limits (quiet SYNCs), new setpoints (axis 5's motor seized before, so its
     swing latches MOTOR_STUCK a second later), a parameter read, a duplicate command, a
     silent host (watchdog fault), a clear and a restart. ``fast=False`` turns
     both fast paths off (every SYNC and command through the general path)."""
     module = MotorModule(ModuleConfig(seed=3, link=link))
-    quiet = 0
+    quiet = batches = 0
     if fast:
         general = module._quiet
 
@@ -173,8 +173,18 @@ def _fast_path_run(link: LinkKind, fast: bool, monkeypatch: pytest.MonkeyPatch
             return taken
 
         monkeypatch.setattr(module, "_quiet", counted)
+        batch = module._steady_commands
+
+        def counted_batch(frames: list[tuple[float, Record, object]]) -> bool:
+            nonlocal batches
+            taken = batch(frames)
+            batches += taken
+            return taken
+
+        monkeypatch.setattr(module, "_steady_commands", counted_batch)
     else:
         monkeypatch.setattr(module, "_quiet", lambda sample: False)
+        monkeypatch.setattr(module, "_steady_commands", lambda frames: False)
         for board in module.boards:
             monkeypatch.setattr(board, "take_command", lambda data, now: False)
     module.at(0.6, lambda m: m.plant.stuck_motor(5))
@@ -197,9 +207,10 @@ def _fast_path_run(link: LinkKind, fast: bool, monkeypatch: pytest.MonkeyPatch
     state = b"".join(a.tobytes() for a in (module.plant.joint_angle, module.plant.motor_angle,
                                            module.plant.current))
     state += repr([(b.state, b.fault_word, b.setpoints, b.modes, b._last_motor, b._swing_lo,
-                    b._swing_hi, b._stuck_since, b._over_current, b._supervising)
+                    b._swing_hi, b._stuck_since, b._over_current, b._supervising, b._cmd_seq,
+                    b._last_command_at, b.drive.tolist())
                    for b in module.boards]).encode()
-    return [(t, r.can_id, r.data) for t, r in frames], state, quiet
+    return [(t, r.can_id, r.data) for t, r in frames], state, quiet, batches
 
 
 @pytest.mark.parametrize("link", [LinkKind.SERIAL, LinkKind.FD])
@@ -207,9 +218,11 @@ def test_fast_paths_give_what_the_general_path_gives(link: LinkKind,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """The quiet SYNC (all boards at once) and the boards' command fast path change nothing:
     every frame, time and the final state are those of the general path."""
-    frames, state, quiet = _fast_path_run(link, True, monkeypatch)
-    slow_frames, slow_state, _ = _fast_path_run(link, False, monkeypatch)
+    frames, state, quiet, batches = _fast_path_run(link, True, monkeypatch)
+    slow_frames, slow_state, _, _ = _fast_path_run(link, False, monkeypatch)
     assert quiet > 300  # the quiet SYNC was taken for most of the steady stretches
+    if link is LinkKind.SERIAL:  # a cycle's six commands taken at once (the lazy delivery)
+        assert batches > 1000
     faults = {codec.decode(Record(i, d)).bit for _, i, d in frames  # type: ignore[attr-defined]
               if i >> 7 == FaultEvent.FUNCTION}
     assert {FaultBit.MOTOR_STUCK, FaultBit.WATCHDOG} <= faults
