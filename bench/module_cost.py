@@ -126,8 +126,9 @@ def part(name: str, traffic: str) -> Callable[[int], None]:
             if name == "to_module":
                 medium.submit_many(commands[k & 0xFF], t, Direction.TO_MODULE, t)
             else:
-                medium.submit(SYNC_RECORDS[k & 0xFF], t, Direction.TO_HOST, t)
+                # as the module's SYNC: the feedback, then the SYNC's copy ahead of it
                 medium.submit_many(last_feedback, t + 40e-6, Direction.TO_HOST, t)
+                medium.submit(SYNC_RECORDS[k & 0xFF], t, Direction.TO_HOST, t)
             medium.advance(t + 0.9e-3)
         last_feedback = sample_feedback(module)
         return media
@@ -188,7 +189,7 @@ def instructions(checkout: str, names: list[str], n: int, traffic: str,
            "OPENBLAS_NUM_THREADS": "1"}
     out = tmp / "cg"
     subprocess.run(["valgrind", "--tool=callgrind", "--collect-atstart=no",
-                    "--toggle-collect=*functools_reduce*", "--dump-after=*functools_reduce*",
+                    "--toggle-collect=functools_reduce", "--dump-after=functools_reduce",
                     f"--callgrind-out-file={out}", sys.executable, script, "--run",
                     ",".join(names), str(n), traffic],
                    env=env, cwd=checkout, check=True, stdout=subprocess.DEVNULL,

@@ -17,13 +17,15 @@ medium has no arbitration to wait for, so its only events are deliveries: a
 waiting frame is committed at ``advance`` once its start has passed (no frame
 submitted later can be ready before a start that has already passed, so the
 order is the same as if it had been committed at its start). A FIFO medium keeps its
-waiting list sorted (sorted again only after a frame went in out of order; a sorted list
-is a heap too) and starts frames by walking it, without heap pops.
+waiting list sorted (a frame ready ahead of one waiting, the serial bridge's SYNC copy
+each ms, is inserted at its place; a sorted list is a heap too) and starts frames by
+walking it, without heap pops.
 """
 
 from __future__ import annotations
 
 import heapq
+from bisect import insort
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
@@ -108,7 +110,6 @@ class Medium:
         self._order = 0
         self._max_ready = -_NEVER  # no frame was ready later than this (a bound)
         self._times = _FrameTimes(timing)
-        self._sorted = True  # FIFO: the waiting list is in order (not only a heap)
         self.busy_s = 0.0
         self.frames = 0
         self.overflows = 0
@@ -130,15 +131,20 @@ class Medium:
                 return
         self._order += 1
         order = self._order
-        if self.ties_by_id:
-            order += record.can_id << _ID_SHIFT
-            if (ready, order) < self._last_key:
-                self._sorted = False
+        waiting = self._waiting
+        if self.arbitrate:
+            heapq.heappush(waiting, (ready, order, record, direction))
+        else:  # FIFO: the list kept sorted (an entry ahead of one waiting goes in at its place)
+            in_order = ready >= self._max_ready or not waiting
+            if self.ties_by_id:
+                order += record.can_id << _ID_SHIFT
+                in_order = (ready, order) >= self._last_key
+                if in_order:
+                    self._last_key = (ready, order)
+            if in_order:
+                waiting.append((ready, order, record, direction))
             else:
-                self._last_key = (ready, order)
-        elif ready < self._max_ready and self._waiting:
-            self._sorted = False
-        heapq.heappush(self._waiting, (ready, order, record, direction))
+                insort(waiting, (ready, order, record, direction))
         if ready > self._max_ready:
             self._max_ready = ready
         start = ready if ready > self._free_at else self._free_at
@@ -177,14 +183,17 @@ class Medium:
             in_order = not waiting or ready >= self._max_ready
         if in_order:
             # no frame waiting sorts later: pushed in turn, each new entry would stay where
-            # it lands (no smaller than its parent), so the heap is the list extended
+            # it lands (no smaller than its parent), so the heap (FIFO: the sorted list) is the
+            # list extended
             waiting += zip(repeat(ready), keys, records, repeat(direction))
             self._max_ready = ready
-        else:
+        elif self.arbitrate:
             push = heapq.heappush
             for key, record in zip(keys, records, strict=True):
                 push(waiting, (ready, key, record, direction))
-            self._sorted = False
+        else:
+            waiting += zip(repeat(ready), keys, records, repeat(direction))
+            waiting.sort()  # (ready, order) is unique: records are never compared
         self._order = order + len(records)
         if not records:
             first = _NEVER
@@ -237,9 +246,6 @@ class Medium:
         """``_start_until`` of a FIFO medium: the sorted waiting list walked in order (no
         heap pops), what was started cut off at once."""
         waiting = self._waiting
-        if not self._sorted:
-            waiting.sort()  # (ready, order) is unique: records are never compared
-            self._sorted = True
         times, flight = self._times, self._in_flight
         free_at, busy_s = self._free_at, self.busy_s
         started = 0
