@@ -31,7 +31,9 @@ Two fast paths take the steady state, each giving exactly what the general
 path gives (``tests/hil_mock/test_module.py`` runs both through faults and
 changes): a board's ``Command`` record is applied straight from its bytes
 while the board is operational and the modes are those in force
-(``BoardFirmware.take_command``); and the *quiet SYNC*: when the motor
+(``BoardFirmware.take_command``; on serial, a delivery of one such record for
+each board in node order is taken at once, ``firmware.SteadyCommands``); and the
+*quiet SYNC*: when the motor
 counts are those of the last SYNC (which every board sampled), every word is
 valid, no current is near a limit and every board is operational with steady
 setpoints and no supervision timer running (``BoardFirmware.quiet_limit``),

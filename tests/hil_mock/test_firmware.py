@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hil_mock import plant_native
-from hil_mock.firmware import BoardFirmware, BoardIdentity, FeedbackBlock
+from hil_mock.firmware import BoardFirmware, BoardIdentity, FeedbackBlock, SteadyCommands
 from protocol import as5040, codec, lifecycle
 from protocol.lifecycle import Event
 from protocol.schema import (
@@ -424,3 +424,60 @@ def test_powered_off_board_is_silent() -> None:
     assert fw.tick(now + 1.0) == []
     assert fw.handle(nmt(NmtCommand.STOP), now) == []
     assert _sample(fw, 0, now) == []
+
+
+# ------------------------------------------------------------ a cycle's commands at once
+
+
+def _six_boards() -> tuple[list[BoardFirmware], np.ndarray]:
+    """Six operational boards driving slices of one array, each given a first command."""
+    drive = np.zeros(24)
+    boards = [BoardFirmware(BoardIdentity(node=n, serial_number=n), drive=drive[4 * n - 4:4 * n])
+              for n in range(1, 7)]
+    for fw in boards:
+        fw.power_on(0.0)
+        fw.tick(BOOT)
+        fw.handle(nmt(NmtCommand.START), BOOT)
+        fw.handle(Command(node=fw.node, seq=0, modes=CURRENT, setpoints=(0.1,) * 4), BOOT)
+    return boards, drive
+
+
+def _state(boards: list[BoardFirmware], drive: np.ndarray) -> list[object]:
+    return [drive.tolist()] + [(fw.setpoints, fw._cmd_seq, fw._last_command_at, fw.fault_word,
+                                fw.state) for fw in boards]
+
+
+@pytest.mark.parametrize("odd", ["none", "jump", "duplicate", "clamped", "mode", "order"])
+def test_steady_commands_are_each_boards_command_or_nothing(odd: str) -> None:
+    """``SteadyCommands.take`` of one command per board leaves every board as handling each
+    command does; where one record is not its board's steady command (a sequence jump, a
+    duplicate, a setpoint over the limit, another mode, boards out of order) it declines and
+    changes nothing, and each record's own path gives the general result."""
+    fast, fast_drive = _six_boards()
+    slow, slow_drive = _six_boards()
+    messages = [Command(node=n, seq=1, modes=CURRENT, setpoints=(0.01 * n, -0.2, 0.3, 0.0))
+                for n in range(1, 7)]
+    if odd == "jump":
+        messages[2] = Command(node=3, seq=5, modes=CURRENT, setpoints=(0.2,) * 4)
+    if odd == "duplicate":
+        messages[4] = Command(node=5, seq=0, modes=CURRENT, setpoints=(0.2,) * 4)
+    if odd == "clamped":
+        messages[1] = Command(node=2, seq=1, modes=CURRENT, setpoints=(9.0, 0.0, 0.0, 0.0))
+    if odd == "mode":
+        messages[0] = Command(node=1, seq=1, modes=(AxisMode.OFF, *CURRENT[1:]),
+                              setpoints=(0.2,) * 4)
+    if odd == "order":
+        messages[0], messages[1] = messages[1], messages[0]
+    frames = [(BOOT + 0.001 + 1e-5 * k, codec.encode(m), None) for k, m in enumerate(messages)]
+    before = _state(fast, fast_drive)
+    taken = SteadyCommands(fast, fast_drive).take(frames)
+    assert taken is (odd == "none")
+    if not taken:
+        assert _state(fast, fast_drive) == before
+        for when, record, _ in frames:
+            fw = fast[(record.can_id & 0x7F) - 1]
+            if not fw.take_command(record.data, when):
+                fw.handle(codec.decode(record), when)
+    for (when, _, _), message in zip(frames, messages, strict=True):
+        slow[message.node - 1].handle(message, when)
+    assert _state(fast, fast_drive) == _state(slow, slow_drive)
