@@ -558,7 +558,7 @@ class Plant:
         n = self.n_axes
         if self._sampler is not None and self._all_lsb and not (self._any_cof or
                                                                 self._any_parity):
-            self._rng.standard_normal(None, np.float64, self._noise)  # positional: cheaper
+            self._rng.standard_normal(out=self._noise)
             self._sampler(*self._sample_args)
             return self._compiled_sample()
         noise = self._rng.standard_normal(2 * n)
@@ -574,7 +574,7 @@ class Plant:
         ``sample()`` is the way."""
         if self._readout is None or not self._all_lsb or self._any_cof or self._any_parity:
             return None
-        self._rng.standard_normal(None, np.float64, self._noise)  # positional: cheaper
+        self._rng.standard_normal(out=self._noise)
         self._readout(*self._sample_args, *pack)
         return self._compiled_sample()
 
