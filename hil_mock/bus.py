@@ -173,9 +173,10 @@ class Medium:
         start = ready if ready > self._free_at else self._free_at
         if self.ties_by_id:
             keys = [order + i + (r.can_id << _ID_SHIFT) for i, r in enumerate(records, 1)]
-            last = (ready, max(keys, default=0))
             in_order = not records or ((ready, keys[0]) > self._last_key
                                        and all(a < b for a, b in pairwise(keys)))
+            # in order, the last key is the largest
+            last = (ready, keys[-1] if records and in_order else max(keys, default=0))
             if last > self._last_key:
                 self._last_key = last
         else:
