@@ -31,7 +31,9 @@ Two fast paths take the steady state, each giving exactly what the general
 path gives (``tests/hil_mock/test_module.py`` runs both through faults and
 changes): a board's ``Command`` record is applied straight from its bytes
 while the board is operational and the modes are those in force
-(``BoardFirmware.take_command``); and the *quiet SYNC*: when the motor
+(``BoardFirmware.take_command``; on serial, a delivery of one such record for
+each board in node order is taken at once, ``firmware.SteadyCommands``); and the
+*quiet SYNC*: when the motor
 counts are those of the last SYNC (which every board sampled), every word is
 valid, no current is near a limit and every board is operational with steady
 setpoints and no supervision timer running (``BoardFirmware.quiet_limit``),
@@ -63,6 +65,7 @@ from hil_mock.firmware import (
     BoardFirmware,
     BoardIdentity,
     FeedbackBlock,
+    SteadyCommands,
 )
 from hil_mock.plant import Plant, Sample
 from hil_mock.plant_params import PlantParams, load_plant
@@ -172,6 +175,8 @@ class MotorModule:
         self._host_paced = cfg.link is LinkKind.SERIAL and self._sync_period > 0
         self._by_node = {board.node: board for board in self.boards}
         self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
+        #: a cycle's commands taken at once (``_deliver``; a hook the tests turn off)
+        self._steady_commands = SteadyCommands(self.boards, self._currents).take
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
@@ -414,8 +419,11 @@ class MotorModule:
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance
-            by_id = self._by_command_id  # ``_boards_hear`` inlined: a cycle's commands at once
-            for when, record, _ in self._to_module_medium.advance(now):
+            frames = self._to_module_medium.advance(now)
+            if self._steady_commands(frames):
+                return  # a cycle's commands, one for each board: taken at once
+            by_id = self._by_command_id  # ``_boards_hear`` inlined
+            for when, record, _ in frames:
                 board = by_id.get(record.can_id)
                 if board is None or not board.take_command(record.data, when):
                     self._boards_handle(record, when)
