@@ -11,6 +11,18 @@ rest behind ``loop.add_writer``. A read error or end of file (the port
 vanished, the pty's other side closed) fails the inbox, which turns into
 :class:`~fo_firmware_host.errors.LinkLost` at the next receive; ``reopen()``
 polls the device path until it is back.
+
+The steady wait (``recv_item`` with nothing queued, issue 12.3): while the event
+loop has nothing else to do before the deadline (no callback ready, no timer due
+sooner), the wait is a ``select`` on the port and on the loop's own selector, then
+the read callback's work inline: no read callback, future, timer or loop turn per
+SYNC (a prototype, ``bench/thread_loop.py``, measured this and a loop thread).
+Anything for the event loop (a socket, a signal, a thread's ``call_soon_threadsafe``:
+its selector turns readable; a timer: the select ends when it is due; a callback made
+ready) ends the blocking part and the rest of the wait is the usual await, so the
+event loop runs exactly what it ran before, at the same moments. Event loops other
+than asyncio's selector loop (no ``_selector``, ``_ready``, ``_scheduled``) always
+await.
 """
 
 from __future__ import annotations
@@ -18,7 +30,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import select
 from collections.abc import Sequence
+from typing import Any, Literal
 
 from fo_firmware_host.errors import LinkLost, LinkTimeout
 from fo_firmware_host.link.base import Item, Link
@@ -30,6 +44,19 @@ from protocol.link_url import SerialLink
 
 #: bytes we let pile up unwritten before calling the port stalled.
 TX_LIMIT = 256 * 1024
+
+
+def _loop_parts(loop: asyncio.AbstractEventLoop) -> tuple[int, Any, Any] | None:
+    """The selector's descriptor, the ready callbacks and the timer heap of an asyncio
+    selector loop (None for any other loop: the steady wait then always awaits)."""
+    selector = getattr(loop, "_selector", None)
+    ready, scheduled = getattr(loop, "_ready", None), getattr(loop, "_scheduled", None)
+    if selector is None or ready is None or scheduled is None:
+        return None
+    try:
+        return selector.fileno(), ready, scheduled
+    except (AttributeError, OSError, ValueError):
+        return None
 
 
 class SerialAdapter(Link):
@@ -47,6 +74,10 @@ class SerialAdapter(Link):
         self._framer = command_framer()
         self._pending = bytearray()
         self._loop: asyncio.AbstractEventLoop | None = None
+        #: the steady wait blocks in ``select`` while the event loop is idle (module
+        #: docstring); False: every wait awaits the inbox
+        self.blocking_wait = True
+        self._loop_parts: tuple[int, Any, Any] | None = None
 
     # ------------------------------------------------------------ open / close
     def _open(self) -> None:
@@ -61,12 +92,14 @@ class SerialAdapter(Link):
         os.set_blocking(self._fd, False)
         self._loop = self.inbox.loop = asyncio.get_running_loop()
         self._loop.add_reader(self._fd, self._on_readable)
+        self._loop_parts = _loop_parts(self._loop)
 
     def _release(self) -> None:
         if self._fd >= 0 and self._loop is not None:
             self._loop.remove_reader(self._fd)
             self._loop.remove_writer(self._fd)
         self._fd = -1
+        self._loop_parts = None
         self._pending.clear()
         port, self._port = self._port, None
         if port is not None:
@@ -128,7 +161,36 @@ class SerialAdapter(Link):
         return loop.time() if loop is not None else super().now()
 
     async def recv_item(self, deadline: float) -> Item | None:
+        item = self.inbox.pop_item()
+        if item is not None:
+            return item
+        if self.blocking_wait and self._loop_parts is not None:
+            got = self._steady_wait(deadline)
+            if got is not False:
+                return got
         return await self.inbox.get_item(deadline)
+
+    def _steady_wait(self, deadline: float) -> Item | Literal[False] | None:
+        """The wait in ``select`` while the event loop is idle (module docstring): an item,
+        None at ``deadline``, or False when the event loop has work (the caller awaits)."""
+        assert self._loop_parts is not None and self._loop is not None
+        selector_fd, ready, scheduled = self._loop_parts
+        fds, clock, inbox = (self._fd, selector_fd), self._loop.time, self.inbox
+        while True:
+            if ready:
+                return False
+            until = min(deadline, scheduled[0].when()) if scheduled else deadline
+            timeout = until - clock()
+            if timeout <= 0:
+                return None if until >= deadline else False
+            readable = select.select(fds, (), (), timeout)[0]
+            if self._fd in readable:
+                self._on_readable()  # the reader's work, here (a loss fails the inbox)
+                item = inbox.pop_item()  # LinkLost if that read found the port gone
+                if item is not None:
+                    return item
+            elif readable:
+                return False
 
     def recv_item_nowait(self) -> Item | None:
         return self.inbox.pop_item()

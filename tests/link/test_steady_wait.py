@@ -1,0 +1,150 @@
+"""The serial link's steady wait (a ``select`` while the event loop is idle): cycles run
+either way, and the event loop's timers, threads' callbacks and sockets still run."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import socket
+import threading
+from collections.abc import Callable
+
+import pytest
+
+from fo_firmware_host.link.serial_link import SerialAdapter
+from fo_firmware_host.session import ModuleSession
+from hil_mock.module import ModuleConfig
+from hil_mock.server import EmulatorThread
+from tests.link.conftest import hold, relax_watchdog
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="no pseudo-terminals")
+
+CFG = ModuleConfig(sync_hz=200)
+SYNC_TIMEOUT = 0.25  # the emulator shares this process (tests/link/test_pty.py)
+
+
+async def _started(url: str) -> ModuleSession:
+    s = await ModuleSession.open(url, boards=range(1, 7), sync_timeout=SYNC_TIMEOUT)
+    await relax_watchdog(s)
+    await s.start()
+    await s.cycle()
+    return s
+
+
+@pytest.mark.parametrize("steady", [True, False])
+async def test_cycles_run_with_the_steady_wait_on_and_off(steady: bool) -> None:
+    with EmulatorThread(CFG, "serial") as emu:
+        s = await _started(emu.url)
+        try:
+            link = s.link
+            assert isinstance(link, SerialAdapter)
+            assert link._loop_parts is not None  # asyncio's selector loop: the wait can block
+            link.blocking_wait = steady
+            complete = 0
+            for _ in range(100):
+                complete += (await s.cycle(hold(s))).complete
+            assert complete >= 50  # real time on a shared machine
+            assert s.stats.crc_errors == 0
+        finally:
+            await s.close()
+
+
+#: cycles a callback may wait once due: it runs at the next wake-up (a SYNC at the latest)
+PROMPT = 3
+
+
+class Cycles:
+    """The session's cycle count, and when (in cycles) things were due and ran."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.due: dict[str, int] = {}
+        self.ran: dict[str, int] = {}
+
+    def mark_due(self, what: str) -> None:
+        self.due[what] = self.count
+
+    def mark_ran(self, what: str) -> None:
+        self.ran.setdefault(what, self.count)
+
+    async def run(self, s: ModuleSession, want: set[str],
+                  at_10: Callable[[], object] | None = None) -> None:
+        """Cycle (nothing else awaits meanwhile) until every one of ``want`` ran (1 s at
+        most; they are due after 50 ms); ``at_10`` is called after the 10th cycle."""
+        while self.count < 200 and not set(self.ran) >= want:
+            await s.cycle(hold(s))
+            self.count += 1
+            if self.count == 10 and at_10 is not None:
+                at_10()
+
+    def waited(self, what: str) -> int:
+        """Cycles between ``what`` being due and running."""
+        return self.ran[what] - self.due[what]
+
+
+async def test_a_timer_runs_during_steady_waits() -> None:
+    """A timer due mid-wait ends the blocking part: it runs at once while the session
+    cycles (a thread notes the cycle when it is due)."""
+    loop = asyncio.get_running_loop()
+    c = Cycles()
+    with EmulatorThread(CFG, "serial") as emu:
+        s = await _started(emu.url)
+        try:
+            loop.call_later(0.05, c.mark_ran, "timer")
+            threading.Timer(0.05, c.mark_due, ("timer",)).start()
+            await c.run(s, {"timer"})
+        finally:
+            await s.close()
+    assert "timer" in c.ran and c.waited("timer") <= PROMPT, (c.due, c.ran)
+
+
+@pytest.mark.parametrize("where", ["thread", "task"])
+async def test_a_callback_made_ready_runs_during_steady_waits(where: str) -> None:
+    """A callback made ready (a thread's ``call_soon_threadsafe``, or ``call_soon`` in the
+    cycling task itself, which wakes no selector) ends the blocking part: it runs at once
+    while the session cycles."""
+    loop = asyncio.get_running_loop()
+    c = Cycles()
+
+    def call() -> None:
+        c.mark_due(where)
+        if where == "thread":
+            loop.call_soon_threadsafe(c.mark_ran, where)
+        else:
+            loop.call_soon(c.mark_ran, where)
+
+    with EmulatorThread(CFG, "serial") as emu:
+        s = await _started(emu.url)
+        try:
+            if where == "thread":
+                threading.Timer(0.05, call).start()
+            await c.run(s, {where}, at_10=call if where == "task" else None)
+        finally:
+            await s.close()
+    assert where in c.ran and c.waited(where) <= PROMPT, (c.due, c.ran)
+
+
+async def test_a_socket_is_served_during_steady_waits() -> None:
+    """A socket turning readable wakes the loop's selector, which ends the blocking part:
+    its reader runs at once while the session cycles."""
+    loop = asyncio.get_running_loop()
+    c = Cycles()
+    a, b = socket.socketpair()
+    a.setblocking(False)
+    loop.add_reader(a, lambda: (a.recv(16), c.mark_ran("socket")))
+
+    def send() -> None:
+        c.mark_due("socket")
+        b.send(b"x")
+
+    with EmulatorThread(CFG, "serial") as emu:
+        s = await _started(emu.url)
+        try:
+            threading.Timer(0.05, send).start()
+            await c.run(s, {"socket"})
+        finally:
+            await s.close()
+            loop.remove_reader(a)
+            a.close()
+            b.close()
+    assert "socket" in c.ran and c.waited("socket") <= PROMPT, (c.due, c.ran)
