@@ -1,7 +1,8 @@
 """Prototype: the control loop's steady cycle on its own thread with blocking reads.
 
 The same ``ControlLoop.tick`` over the same ``ModuleSession`` and serial link, over a
-pty to ``fo emulate --serial --realtime``, run two ways in one process, alternated:
+pty to ``fo emulate --serial --realtime``, run three ways in one process, alternated
+(docs/daemon.md, "The SYNC loop on a thread, and the steady wait"):
 
 - ``asyncio``: awaited on the event loop (the daemon's way: the port's reader
   callback, the inbox's future and timer, two loop iterations per SYNC);
@@ -67,7 +68,9 @@ def drive(coro: Coroutine[Any, Any, Any]) -> Any:
 
 
 class Blocking:
-    """The serial link's waits as blocking ``select`` + read on the calling thread."""
+    """The serial link's waits as blocking ``select`` + read on the calling thread (the
+    ``thread`` way: ``attach`` takes the port from the event loop, ``detach`` gives it
+    back)."""
 
     def __init__(self, link: SerialAdapter) -> None:
         self.link = link

@@ -59,6 +59,16 @@ def _loop_parts(loop: asyncio.AbstractEventLoop) -> tuple[int, Any, Any] | None:
         return None
 
 
+def _next_timer(scheduled: list[asyncio.TimerHandle]) -> float:
+    """When the next live timer of the loop's heap is due (a cancelled one stays in the
+    heap until the loop pops it: an await's own deadline timer, cancelled when the data
+    came, would end the next blocking waits early)."""
+    top = scheduled[0]
+    if not top.cancelled():
+        return top.when()
+    return min((h.when() for h in scheduled if not h.cancelled()), default=float("inf"))
+
+
 class SerialAdapter(Link):
     """A serial port carrying COBS + CRC framed records."""
 
@@ -179,7 +189,7 @@ class SerialAdapter(Link):
         while True:
             if ready:
                 return False
-            until = min(deadline, scheduled[0].when()) if scheduled else deadline
+            until = min(deadline, _next_timer(scheduled)) if scheduled else deadline
             timeout = until - clock()
             if timeout <= 0:
                 return None if until >= deadline else False

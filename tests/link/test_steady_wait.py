@@ -91,10 +91,12 @@ async def test_a_timer_runs_during_steady_waits() -> None:
         s = await _started(emu.url)
         try:
             loop.call_later(0.05, c.mark_ran, "timer")
-            threading.Timer(0.05, c.mark_due, ("timer",)).start()
+            due = threading.Timer(0.05, c.mark_due, ("timer",))
+            due.start()
             await c.run(s, {"timer"})
         finally:
             await s.close()
+    due.join(10)  # a loaded machine may run the thread after the loop's timer
     assert "timer" in c.ran and c.waited("timer") <= PROMPT, (c.due, c.ran)
 
 
