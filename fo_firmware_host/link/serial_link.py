@@ -44,6 +44,8 @@ from protocol.link_url import SerialLink
 
 #: bytes we let pile up unwritten before calling the port stalled.
 TX_LIMIT = 256 * 1024
+#: select(2)'s limit: the steady wait awaits when a descriptor is at or above it
+_FD_SETSIZE = 1024
 
 
 def _loop_parts(loop: asyncio.AbstractEventLoop) -> tuple[int, Any, Any] | None:
@@ -102,7 +104,10 @@ class SerialAdapter(Link):
         os.set_blocking(self._fd, False)
         self._loop = self.inbox.loop = asyncio.get_running_loop()
         self._loop.add_reader(self._fd, self._on_readable)
-        self._loop_parts = _loop_parts(self._loop)
+        parts = _loop_parts(self._loop)
+        # select(2) takes descriptors below FD_SETSIZE only (a busy daemon may open more)
+        self._loop_parts = parts if parts is not None and max(self._fd, parts[0]) < _FD_SETSIZE \
+            else None
 
     def _release(self) -> None:
         if self._fd >= 0 and self._loop is not None:

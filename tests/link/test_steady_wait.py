@@ -150,3 +150,19 @@ async def test_a_socket_is_served_during_steady_waits() -> None:
             a.close()
             b.close()
     assert "socket" in c.ran and c.waited("socket") <= PROMPT, (c.due, c.ran)
+
+
+async def test_descriptors_beyond_select_turn_the_steady_wait_off(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # select(2) refuses descriptors >= FD_SETSIZE: a daemon with that many open would raise
+    # out of every wait; such a link always awaits instead
+    monkeypatch.setattr("fo_firmware_host.link.serial_link._FD_SETSIZE", 3)
+    with EmulatorThread(CFG, "serial") as emu:
+        s = await _started(emu.url)
+        try:
+            assert isinstance(s.link, SerialAdapter)
+            assert s.link._loop_parts is None
+            complete = sum([(await s.cycle(hold(s))).complete for _ in range(20)])
+            assert complete >= 10  # real time on a shared machine
+        finally:
+            await s.close()
