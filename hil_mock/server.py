@@ -500,13 +500,16 @@ class RealTimeDriver:
     async def call(self, fn: Callable[[], T]) -> T:
         """``fn()`` where the module may be touched: held, in the tick thread at its next
         wake-up (after the read, before the advance); else in this event loop, after what
-        is due on it."""
+        is due on it. Cancelled before its wake-up, ``fn`` is not run."""
         if self._thread is None:
             await asyncio.sleep(0)
             return fn()
+        self.check()  # a dead tick thread would never run it
         future: Future[T] = Future()
 
         def run() -> None:
+            if not future.set_running_or_notify_cancel():
+                return  # its caller gave up (cancelled): not run, and nothing to answer
             try:
                 future.set_result(fn())
             except BaseException as exc:

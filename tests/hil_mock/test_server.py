@@ -201,6 +201,41 @@ async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() 
     assert driver.error is None
 
 
+async def test_a_cancelled_call_is_not_run_and_the_tick_thread_goes_on() -> None:
+    """A caller that gives up on ``call`` (cancelled: a control client's task at shutdown,
+    a ``wait_for`` timeout) leaves its request unrun, and the tick thread SYNCing: the
+    thread must not die on the cancelled future."""
+    module = MotorModule(ModuleConfig(boards=2))
+    driver = RealTimeDriver(module, lambda frames: None, hold=True)
+    gate, entered = threading.Event(), threading.Event()
+    ran: list[int] = []
+
+    def block() -> None:  # holds the tick thread in a wake-up while the victim is queued
+        entered.set()
+        gate.wait(10.0)
+
+    driver.start(asyncio.get_running_loop())
+    try:
+        blocker = asyncio.ensure_future(driver.call(block))
+        assert await asyncio.to_thread(entered.wait, 10.0)
+        victim = asyncio.ensure_future(driver.call(lambda: ran.append(1)))
+        await asyncio.sleep(0)  # queued, for the next wake-up
+        victim.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await victim
+        gate.set()
+        await asyncio.wait_for(blocker, 10.0)
+        before = await asyncio.wait_for(driver.call(lambda: module.stats.syncs), 10.0)
+        for _ in range(3):  # later wake-ups still run requests, and SYNCs go on
+            await asyncio.wait_for(driver.call(lambda: None), 10.0)
+        after = await asyncio.wait_for(driver.call(lambda: module.stats.syncs), 10.0)
+    finally:
+        gate.set()
+        driver.stop()
+    assert driver.error is None
+    assert ran == [] and after > before
+
+
 async def test_a_stall_of_the_process_moves_the_clock_on_instead_of_replaying_it() -> None:
     """A real module's time goes on while the emulator's process is stopped, and the host's
     commands reach it meanwhile: an 80 ms stall of this process (the host's loop and the
