@@ -30,6 +30,7 @@ import ctypes
 import logging
 import multiprocessing
 import os
+import pickle
 import select
 import signal
 import sys
@@ -154,8 +155,19 @@ def _serve(conn: Any, parent: int) -> None:
         try:
             answer: tuple[bool, Any] = (True, fn(*args))
         except Exception as exc:
-            answer = (False, exc)
+            answer = (False, _portable(exc))
         conn.send(answer)
+
+
+def _portable(exc: Exception) -> Exception:
+    """``exc`` if pickle rebuilds it, else a RuntimeError naming it (an exception with its
+    own ``__init__`` is rebuilt from its ``args``, which may not fit: unpickling the answer
+    would raise a TypeError in the daemon's loop)."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+    except Exception:
+        return RuntimeError(f"{type(exc).__name__}: {exc}")
+    return exc
 
 
 class LiveShape:
@@ -187,8 +199,7 @@ class LiveShape:
             try:
                 answer = worker.result()
             except (OSError, EOFError) as exc:
-                log.warning("live shape worker gone: %s", exc)
-                self.close()
+                self._gone(exc)
                 return
             if answer is None:
                 return
@@ -204,7 +215,14 @@ class LiveShape:
             self._target = target
             self._warm = None
         self._serial = serial
-        worker.submit(measure, t, measured.copy(), target, self._warm)
+        try:
+            worker.submit(measure, t, measured.copy(), target, self._warm)
+        except OSError as exc:  # gone since its last answer (a broken pipe)
+            self._gone(exc)
+
+    def _gone(self, exc: BaseException) -> None:
+        log.warning("live shape worker gone: %s", exc)
+        self.close()
 
     def close(self) -> None:
         if self.worker is not None:
