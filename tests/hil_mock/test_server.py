@@ -108,24 +108,27 @@ async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None
     loop advances to whenever it woke, its timer set once per wake-up."""
     module = MotorModule(ModuleConfig(boards=2))
     period = 1.0 / module.config.sync_hz
-    sent: list[tuple[float, float, Frames, str]] = []  # (wall clock, module.t, frames, thread)
+    #: (wall clock, the clock base then, module.t, frames, thread): a stall (a wake-up over
+    #: STALL_S late, a loaded machine) moves the base on, so each write is judged by its own
+    sent: list[tuple[float, float, float, Frames, str]] = []
     driver = RealTimeDriver(module, lambda frames: sent.append(
-        (time.monotonic(), module.t, frames, threading.current_thread().name)), hold=hold)
+        (time.monotonic(), driver.t0, module.t, frames, threading.current_thread().name)),
+        hold=hold)
     with fifo_while(20):  # as `fo emulate --realtime` runs it (or the wake-ups lag under load)
         driver.start(asyncio.get_running_loop())
         try:
             await asyncio.sleep(0.2)
         finally:
             driver.stop()
-    with_sync = [(wall, t, frames) for wall, t, frames, _ in sent
+    with_sync = [(wall, t0, t, frames) for wall, t0, t, frames, _ in sent
                  if any(record.can_id == Sync.FUNCTION << 7 for _, record in frames)]
     assert len(with_sync) > 50  # generous: 1 kHz for 0.2 s
     assert {thread for *_, thread in sent} == {"hil_mock-tick" if hold else "MainThread"}
     exact = 0
-    for wall, t, frames in with_sync:
+    for wall, t0, t, frames in with_sync:
         sync_t = next(when for when, record in frames if record.can_id == Sync.FUNCTION << 7)
         due = round(sync_t / period) * period + driver.batch_s  # the SYNC, then batch_s
-        assert t >= due - 1e-9 and wall >= driver.t0 + due - 1e-9  # never before its instant
+        assert t >= due - 1e-9 and wall >= t0 + due - 1e-9  # never before its instant
         exact += t == pytest.approx(due, abs=1e-9)
     # held: advanced to the instant itself (unless the wake-up came later than it)
     assert (exact > 0) is hold
