@@ -32,6 +32,7 @@ from hil_mock.server import (
     RealTimeDriver,
     Sleeper,
     TimerFd,
+    serve_serial,
 )
 from protocol import codec
 from protocol.errors import FOError
@@ -237,6 +238,42 @@ async def test_a_cancelled_call_is_not_run_and_the_tick_thread_goes_on() -> None
         driver.stop()
     assert driver.error is None
     assert ran == [] and after > before
+
+
+def _failing(module: MotorModule, after: int) -> MotorModule:
+    """``module`` whose advance raises from its ``after``-th call on (in the tick thread)."""
+    advance, calls = module.advance, 0
+
+    def failing(t: float) -> Frames:
+        nonlocal calls
+        calls += 1
+        if calls > after:
+            raise RuntimeError("the plant blew up")
+        return advance(t)
+
+    module.advance = failing  # type: ignore[method-assign]
+    return module
+
+
+async def test_a_failed_tick_thread_ends_the_server_with_its_error() -> None:
+    """An exception in the tick thread (here the module's advance) stops the SYNCs: a
+    request made then raises at once instead of waiting for a wake-up that never comes,
+    and ``serve_serial`` ends with the error at its next check (no hang)."""
+    driver = RealTimeDriver(_failing(MotorModule(ModuleConfig(boards=2)), 50), lambda f: None,
+                            hold=True)
+    driver.start(asyncio.get_running_loop())
+    try:
+        deadline = time.monotonic() + 30.0
+        while driver.error is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        with pytest.raises(EmulatorError, match="the plant blew up"):
+            await asyncio.wait_for(driver.call(lambda: None), 5.0)
+    finally:
+        driver.stop()
+    served = serve_serial(_failing(MotorModule(ModuleConfig(boards=2)), 50),
+                          stop=asyncio.Event(), hold=True)
+    with pytest.raises(EmulatorError, match="the plant blew up"):
+        await asyncio.wait_for(served, 30.0)
 
 
 async def test_a_stall_of_the_process_moves_the_clock_on_instead_of_replaying_it() -> None:
