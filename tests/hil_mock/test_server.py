@@ -32,6 +32,7 @@ from hil_mock.server import (
     RealTimeDriver,
     Sleeper,
     TimerFd,
+    serve_serial,
 )
 from protocol import codec
 from protocol.errors import FOError
@@ -108,24 +109,27 @@ async def test_sync_frames_go_out_at_their_instant_when_held(hold: bool) -> None
     loop advances to whenever it woke, its timer set once per wake-up."""
     module = MotorModule(ModuleConfig(boards=2))
     period = 1.0 / module.config.sync_hz
-    sent: list[tuple[float, float, Frames, str]] = []  # (wall clock, module.t, frames, thread)
+    #: (wall clock, the clock base then, module.t, frames, thread): a stall (a wake-up over
+    #: STALL_S late, a loaded machine) moves the base on, so each write is judged by its own
+    sent: list[tuple[float, float, float, Frames, str]] = []
     driver = RealTimeDriver(module, lambda frames: sent.append(
-        (time.monotonic(), module.t, frames, threading.current_thread().name)), hold=hold)
+        (time.monotonic(), driver.t0, module.t, frames, threading.current_thread().name)),
+        hold=hold)
     with fifo_while(20):  # as `fo emulate --realtime` runs it (or the wake-ups lag under load)
         driver.start(asyncio.get_running_loop())
         try:
             await asyncio.sleep(0.2)
         finally:
             driver.stop()
-    with_sync = [(wall, t, frames) for wall, t, frames, _ in sent
+    with_sync = [(wall, t0, t, frames) for wall, t0, t, frames, _ in sent
                  if any(record.can_id == Sync.FUNCTION << 7 for _, record in frames)]
     assert len(with_sync) > 50  # generous: 1 kHz for 0.2 s
     assert {thread for *_, thread in sent} == {"hil_mock-tick" if hold else "MainThread"}
     exact = 0
-    for wall, t, frames in with_sync:
+    for wall, t0, t, frames in with_sync:
         sync_t = next(when for when, record in frames if record.can_id == Sync.FUNCTION << 7)
         due = round(sync_t / period) * period + driver.batch_s  # the SYNC, then batch_s
-        assert t >= due - 1e-9 and wall >= driver.t0 + due - 1e-9  # never before its instant
+        assert t >= due - 1e-9 and wall >= t0 + due - 1e-9  # never before its instant
         exact += t == pytest.approx(due, abs=1e-9)
     # held: advanced to the instant itself (unless the wake-up came later than it)
     assert (exact > 0) is hold
@@ -199,6 +203,77 @@ async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() 
             driver.stop()
     assert checked == 20
     assert driver.error is None
+
+
+async def test_a_cancelled_call_is_not_run_and_the_tick_thread_goes_on() -> None:
+    """A caller that gives up on ``call`` (cancelled: a control client's task at shutdown,
+    a ``wait_for`` timeout) leaves its request unrun, and the tick thread SYNCing: the
+    thread must not die on the cancelled future."""
+    module = MotorModule(ModuleConfig(boards=2))
+    driver = RealTimeDriver(module, lambda frames: None, hold=True)
+    gate, entered = threading.Event(), threading.Event()
+    ran: list[int] = []
+
+    def block() -> None:  # holds the tick thread in a wake-up while the victim is queued
+        entered.set()
+        gate.wait(10.0)
+
+    driver.start(asyncio.get_running_loop())
+    try:
+        blocker = asyncio.ensure_future(driver.call(block))
+        assert await asyncio.to_thread(entered.wait, 10.0)
+        victim = asyncio.ensure_future(driver.call(lambda: ran.append(1)))
+        await asyncio.sleep(0)  # queued, for the next wake-up
+        victim.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await victim
+        gate.set()
+        await asyncio.wait_for(blocker, 10.0)
+        before = await asyncio.wait_for(driver.call(lambda: module.stats.syncs), 10.0)
+        for _ in range(3):  # later wake-ups still run requests, and SYNCs go on
+            await asyncio.wait_for(driver.call(lambda: None), 10.0)
+        after = await asyncio.wait_for(driver.call(lambda: module.stats.syncs), 10.0)
+    finally:
+        gate.set()
+        driver.stop()
+    assert driver.error is None
+    assert ran == [] and after > before
+
+
+def _failing(module: MotorModule, after: int) -> MotorModule:
+    """``module`` whose advance raises from its ``after``-th call on (in the tick thread)."""
+    advance, calls = module.advance, 0
+
+    def failing(t: float) -> Frames:
+        nonlocal calls
+        calls += 1
+        if calls > after:
+            raise RuntimeError("the plant blew up")
+        return advance(t)
+
+    module.advance = failing  # type: ignore[method-assign]
+    return module
+
+
+async def test_a_failed_tick_thread_ends_the_server_with_its_error() -> None:
+    """An exception in the tick thread (here the module's advance) stops the SYNCs: a
+    request made then raises at once instead of waiting for a wake-up that never comes,
+    and ``serve_serial`` ends with the error at its next check (no hang)."""
+    driver = RealTimeDriver(_failing(MotorModule(ModuleConfig(boards=2)), 50), lambda f: None,
+                            hold=True)
+    driver.start(asyncio.get_running_loop())
+    try:
+        deadline = time.monotonic() + 30.0
+        while driver.error is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        with pytest.raises(EmulatorError, match="the plant blew up"):
+            await asyncio.wait_for(driver.call(lambda: None), 5.0)
+    finally:
+        driver.stop()
+    served = serve_serial(_failing(MotorModule(ModuleConfig(boards=2)), 50),
+                          stop=asyncio.Event(), hold=True)
+    with pytest.raises(EmulatorError, match="the plant blew up"):
+        await asyncio.wait_for(served, 30.0)
 
 
 async def test_a_stall_of_the_process_moves_the_clock_on_instead_of_replaying_it() -> None:
