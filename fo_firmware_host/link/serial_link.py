@@ -20,9 +20,12 @@ SYNC (a prototype, ``bench/thread_loop.py``, measured this and a loop thread).
 Anything for the event loop (a socket, a signal, a thread's ``call_soon_threadsafe``:
 its selector turns readable; a timer: the select ends when it is due; a callback made
 ready) ends the blocking part and the rest of the wait is the usual await, so the
-event loop runs exactly what it ran before, at the same moments. Event loops other
-than asyncio's selector loop (no ``_selector``, ``_ready``, ``_scheduled``) always
-await.
+event loop runs exactly what it ran before, at the same moments. The port is one of
+the selector's descriptors: when both are readable, the selector is asked whether it
+holds anything else (a host behind its data finds the port readable at every wait, and
+would otherwise never give the loop a turn: API, signals, e-stop, the port's writes).
+Event loops other than asyncio's selector loop (no ``_selector``, ``_ready``,
+``_scheduled``) always await.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import asyncio
 import contextlib
 import os
 import select
+import selectors
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -46,17 +50,24 @@ from protocol.link_url import SerialLink
 TX_LIMIT = 256 * 1024
 
 
-def _loop_parts(loop: asyncio.AbstractEventLoop) -> tuple[int, Any, Any] | None:
-    """The selector's descriptor, the ready callbacks and the timer heap of an asyncio
+def _loop_parts(loop: asyncio.AbstractEventLoop) -> tuple[Any, int, Any, Any] | None:
+    """The selector, its descriptor, the ready callbacks and the timer heap of an asyncio
     selector loop (None for any other loop: the steady wait then always awaits)."""
     selector = getattr(loop, "_selector", None)
     ready, scheduled = getattr(loop, "_ready", None), getattr(loop, "_scheduled", None)
     if selector is None or ready is None or scheduled is None:
         return None
     try:
-        return selector.fileno(), ready, scheduled
+        return selector, selector.fileno(), ready, scheduled
     except (AttributeError, OSError, ValueError):
         return None
+
+
+def _other_events(selector: selectors.BaseSelector, fd: int) -> bool:
+    """Whether the loop's selector has an event other than ``fd`` readable (the port is
+    one of its descriptors, so its own input makes the selector readable too)."""
+    return any(key.fd != fd or mask & selectors.EVENT_WRITE
+               for key, mask in selector.select(0))
 
 
 def _next_timer(scheduled: list[asyncio.TimerHandle]) -> float:
@@ -87,7 +98,7 @@ class SerialAdapter(Link):
         #: the steady wait blocks in ``select`` while the event loop is idle (module
         #: docstring); False: every wait awaits the inbox
         self.blocking_wait = True
-        self._loop_parts: tuple[int, Any, Any] | None = None
+        self._loop_parts: tuple[Any, int, Any, Any] | None = None
 
     # ------------------------------------------------------------ open / close
     def _open(self) -> None:
@@ -184,8 +195,9 @@ class SerialAdapter(Link):
         """The wait in ``select`` while the event loop is idle (module docstring): an item,
         None at ``deadline``, or False when the event loop has work (the caller awaits)."""
         assert self._loop_parts is not None and self._loop is not None
-        selector_fd, ready, scheduled = self._loop_parts
-        fds, clock, inbox = (self._fd, selector_fd), self._loop.time, self.inbox
+        selector, selector_fd, ready, scheduled = self._loop_parts
+        fd, clock, inbox = self._fd, self._loop.time, self.inbox
+        fds = (fd, selector_fd)
         while True:
             if ready:
                 return False
@@ -194,7 +206,9 @@ class SerialAdapter(Link):
             if timeout <= 0:
                 return None if until >= deadline else False
             readable = select.select(fds, (), (), timeout)[0]
-            if self._fd in readable:
+            if fd in readable:
+                if selector_fd in readable and _other_events(selector, fd):
+                    return False  # the loop's turn: the port's data and the rest
                 self._on_readable()  # the reader's work, here (a loss fails the inbox)
                 item = inbox.pop_item()  # LinkLost if that read found the port gone
                 if item is not None:

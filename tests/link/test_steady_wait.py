@@ -4,17 +4,22 @@ either way, and the event loop's timers, threads' callbacks and sockets still ru
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import socket
 import threading
+import time
 from collections.abc import Callable
 
 import pytest
 
+from fo_firmware_host.link import open_link
 from fo_firmware_host.link.serial_link import SerialAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.module import ModuleConfig
-from hil_mock.server import EmulatorThread
+from hil_mock.server import EmulatorThread, open_pty
+from protocol import framing
+from protocol.ids import Record
 from tests.link.conftest import hold, relax_watchdog
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="no pseudo-terminals")
@@ -150,3 +155,52 @@ async def test_a_socket_is_served_during_steady_waits() -> None:
             a.close()
             b.close()
     assert "socket" in c.ran and c.waited("socket") <= PROMPT, (c.due, c.ran)
+
+
+async def test_a_socket_is_served_while_the_port_is_never_empty() -> None:
+    """A host behind its data (the port readable at every wait, as under a sustained
+    overload): a socket made ready still runs at the next read of the port, as with the
+    await (the loop's selector is readable for the port itself too, so that alone cannot
+    say the loop has nothing else to do)."""
+    loop = asyncio.get_running_loop()
+    master, slave, path = open_pty()
+    link = await open_link(f"serial://{path}")
+    assert isinstance(link, SerialAdapter) and link._loop_parts is not None
+    stop = threading.Event()
+
+    def feed() -> None:  # a record a millisecond, faster than the host below takes them
+        seq = 0
+        while not stop.is_set():
+            data, seq = framing.encode_frames([Record(0x181, bytes(8))], seq)
+            with contextlib.suppress(BlockingIOError):
+                os.write(master, data)
+            time.sleep(0.001)
+
+    a, b = socket.socketpair()
+    a.setblocking(False)
+    ran: list[int] = []
+    reads = 0  # the port's reads so far (a read: the wait found the inbox empty)
+    loop.add_reader(a, lambda: (a.recv(16), ran.append(reads)))
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    due = -1
+    try:
+        bytes_rx, t_end = 0, time.monotonic() + 10
+        while not ran and (due < 0 or reads < due + 6) and time.monotonic() < t_end:
+            assert await link.recv_item(loop.time() + 1.0) is not None
+            if link.stats.bytes_rx != bytes_rx:
+                bytes_rx, reads = link.stats.bytes_rx, reads + 1
+            if reads == 3 and due < 0:
+                due = reads
+                b.send(b"x")
+            time.sleep(0.002)  # the host's work on a record, slower than they come
+    finally:
+        stop.set()
+        feeder.join(10)
+        loop.remove_reader(a)
+        a.close()
+        b.close()
+        await link.close()
+        os.close(master)
+        os.close(slave)
+    assert ran and ran[0] <= due + 1, (due, reads, ran)
