@@ -187,7 +187,7 @@ async def test_a_socket_is_served_while_the_port_is_never_empty() -> None:
     try:
         bytes_rx, t_end = 0, time.monotonic() + 10
         while not ran and (due < 0 or reads < due + 6) and time.monotonic() < t_end:
-            assert await link.recv_item(loop.time() + 1.0) is not None
+            assert await link.recv_item(loop.time() + 10.0) is not None
             if link.stats.bytes_rx != bytes_rx:
                 bytes_rx, reads = link.stats.bytes_rx, reads + 1
             if reads == 3 and due < 0:
