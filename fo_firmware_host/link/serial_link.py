@@ -25,7 +25,8 @@ the selector's descriptors: when both are readable, the selector is asked whethe
 holds anything else (a host behind its data finds the port readable at every wait, and
 would otherwise never give the loop a turn: API, signals, e-stop, the port's writes).
 Event loops other than asyncio's selector loop (no ``_selector``, ``_ready``,
-``_scheduled``) always await.
+``_scheduled``), and a port or selector descriptor past ``select``'s limit (1024),
+always await.
 """
 
 from __future__ import annotations
@@ -50,17 +51,25 @@ from protocol.link_url import SerialLink
 TX_LIMIT = 256 * 1024
 
 
-def _loop_parts(loop: asyncio.AbstractEventLoop) -> tuple[Any, int, Any, Any] | None:
+#: ``select`` refuses a descriptor at or past this (glibc's FD_SETSIZE): ValueError
+_SELECT_LIMIT = 1024
+
+
+def _loop_parts(loop: asyncio.AbstractEventLoop, fd: int) -> tuple[Any, int, Any, Any] | None:
     """The selector, its descriptor, the ready callbacks and the timer heap of an asyncio
-    selector loop (None for any other loop: the steady wait then always awaits)."""
+    selector loop, for a wait on ``fd`` (None for any other loop, or a descriptor past
+    ``select``'s limit: the steady wait then always awaits)."""
     selector = getattr(loop, "_selector", None)
     ready, scheduled = getattr(loop, "_ready", None), getattr(loop, "_scheduled", None)
     if selector is None or ready is None or scheduled is None:
         return None
     try:
-        return selector, selector.fileno(), ready, scheduled
+        selector_fd = selector.fileno()
     except (AttributeError, OSError, ValueError):
         return None
+    if max(fd, selector_fd) >= _SELECT_LIMIT:
+        return None
+    return selector, selector_fd, ready, scheduled
 
 
 def _other_events(selector: selectors.BaseSelector, fd: int) -> bool:
@@ -113,7 +122,7 @@ class SerialAdapter(Link):
         os.set_blocking(self._fd, False)
         self._loop = self.inbox.loop = asyncio.get_running_loop()
         self._loop.add_reader(self._fd, self._on_readable)
-        self._loop_parts = _loop_parts(self._loop)
+        self._loop_parts = _loop_parts(self._loop, self._fd)
 
     def _release(self) -> None:
         if self._fd >= 0 and self._loop is not None:

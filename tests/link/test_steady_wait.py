@@ -204,3 +204,33 @@ async def test_a_socket_is_served_while_the_port_is_never_empty() -> None:
         os.close(master)
         os.close(slave)
     assert ran and ran[0] <= due + 1, (due, reads, ran)
+
+
+async def test_a_port_past_selects_descriptor_limit_still_waits() -> None:
+    """A port whose descriptor is past ``select``'s limit (FD_SETSIZE, 1024: a daemon with
+    many files open, a reopen late in its life) awaits instead of the steady wait, whose
+    ``select`` would raise ValueError out of every receive."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < 1200:
+        pytest.skip(f"a soft limit of {soft} descriptors keeps every one under 1024")
+    null = os.open(os.devnull, os.O_RDONLY)
+    held = [os.dup(null) for _ in range(max(0, 1030 - null))]
+    master, slave, path = open_pty()
+    try:
+        link = await open_link(f"serial://{path}")
+        try:
+            assert isinstance(link, SerialAdapter) and link._fd >= 1024
+            os.write(master, framing.encode_frames([Record(0x181, bytes(8))], 0)[0])
+            item = await link.recv_item(asyncio.get_running_loop().time() + 10.0)
+            assert item is not None and item[1] == Record(0x181, bytes(8))
+            assert await link.recv_item(asyncio.get_running_loop().time() + 0.05) is None
+        finally:
+            await link.close()
+    finally:
+        os.close(master)
+        os.close(slave)
+        for fd in held:
+            os.close(fd)
+        os.close(null)
