@@ -45,11 +45,24 @@ async def test_cycles_run_with_the_steady_wait_on_and_off(steady: bool) -> None:
             assert isinstance(link, SerialAdapter)
             assert link._loop_parts is not None  # asyncio's selector loop: the wait can block
             link.blocking_wait = steady
+            awaited = 0  # waits that went to the inbox's await (the event loop)
+            get_item = link.inbox.get_item
+
+            async def counted(deadline: float) -> object:
+                nonlocal awaited
+                awaited += 1
+                return await get_item(deadline)
+
+            link.inbox.get_item = counted  # type: ignore[method-assign]
             complete = 0
             for _ in range(100):
                 complete += (await s.cycle(hold(s))).complete
             assert complete >= 50  # real time on a shared machine
             assert s.stats.crc_errors == 0
+            # on: the waits are the select's (this loop has no other work: nothing ends
+            # them, 0 seen); off: about one a cycle (100 seen; fewer where a late cycle
+            # found its records read with the last one's)
+            assert awaited < 20 if steady else awaited >= 50, awaited
         finally:
             await s.close()
 
