@@ -20,9 +20,13 @@ SYNC (a prototype, ``bench/thread_loop.py``, measured this and a loop thread).
 Anything for the event loop (a socket, a signal, a thread's ``call_soon_threadsafe``:
 its selector turns readable; a timer: the select ends when it is due; a callback made
 ready) ends the blocking part and the rest of the wait is the usual await, so the
-event loop runs exactly what it ran before, at the same moments. Event loops other
-than asyncio's selector loop (no ``_selector``, ``_ready``, ``_scheduled``) always
-await.
+event loop runs exactly what it ran before, at the same moments. The port is one of
+the selector's descriptors: when both are readable, the selector is asked whether it
+holds anything else (a host behind its data finds the port readable at every wait, and
+would otherwise never give the loop a turn: API, signals, e-stop, the port's writes).
+Event loops other than asyncio's selector loop (no ``_selector``, ``_ready``,
+``_scheduled``), and a port or selector descriptor past ``select``'s limit (1024),
+always await.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import asyncio
 import contextlib
 import os
 import select
+import selectors
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -44,21 +49,34 @@ from protocol.link_url import SerialLink
 
 #: bytes we let pile up unwritten before calling the port stalled.
 TX_LIMIT = 256 * 1024
-#: select(2)'s limit: the steady wait awaits when a descriptor is at or above it
-_FD_SETSIZE = 1024
 
 
-def _loop_parts(loop: asyncio.AbstractEventLoop) -> tuple[int, Any, Any] | None:
-    """The selector's descriptor, the ready callbacks and the timer heap of an asyncio
-    selector loop (None for any other loop: the steady wait then always awaits)."""
+#: ``select`` refuses a descriptor at or past this (glibc's FD_SETSIZE): ValueError
+_SELECT_LIMIT = 1024
+
+
+def _loop_parts(loop: asyncio.AbstractEventLoop, fd: int) -> tuple[Any, int, Any, Any] | None:
+    """The selector, its descriptor, the ready callbacks and the timer heap of an asyncio
+    selector loop, for a wait on ``fd`` (None for any other loop, or a descriptor past
+    ``select``'s limit: the steady wait then always awaits)."""
     selector = getattr(loop, "_selector", None)
     ready, scheduled = getattr(loop, "_ready", None), getattr(loop, "_scheduled", None)
     if selector is None or ready is None or scheduled is None:
         return None
     try:
-        return selector.fileno(), ready, scheduled
+        selector_fd = selector.fileno()
     except (AttributeError, OSError, ValueError):
         return None
+    if max(fd, selector_fd) >= _SELECT_LIMIT:
+        return None
+    return selector, selector_fd, ready, scheduled
+
+
+def _other_events(selector: selectors.BaseSelector, fd: int) -> bool:
+    """Whether the loop's selector has an event other than ``fd`` readable (the port is
+    one of its descriptors, so its own input makes the selector readable too)."""
+    return any(key.fd != fd or mask & selectors.EVENT_WRITE
+               for key, mask in selector.select(0))
 
 
 def _next_timer(scheduled: list[asyncio.TimerHandle]) -> float:
@@ -89,7 +107,7 @@ class SerialAdapter(Link):
         #: the steady wait blocks in ``select`` while the event loop is idle (module
         #: docstring); False: every wait awaits the inbox
         self.blocking_wait = True
-        self._loop_parts: tuple[int, Any, Any] | None = None
+        self._loop_parts: tuple[Any, int, Any, Any] | None = None
 
     # ------------------------------------------------------------ open / close
     def _open(self) -> None:
@@ -104,10 +122,7 @@ class SerialAdapter(Link):
         os.set_blocking(self._fd, False)
         self._loop = self.inbox.loop = asyncio.get_running_loop()
         self._loop.add_reader(self._fd, self._on_readable)
-        parts = _loop_parts(self._loop)
-        # select(2) takes descriptors below FD_SETSIZE only (a busy daemon may open more)
-        self._loop_parts = parts if parts is not None and max(self._fd, parts[0]) < _FD_SETSIZE \
-            else None
+        self._loop_parts = _loop_parts(self._loop, self._fd)
 
     def _release(self) -> None:
         if self._fd >= 0 and self._loop is not None:
@@ -189,8 +204,9 @@ class SerialAdapter(Link):
         """The wait in ``select`` while the event loop is idle (module docstring): an item,
         None at ``deadline``, or False when the event loop has work (the caller awaits)."""
         assert self._loop_parts is not None and self._loop is not None
-        selector_fd, ready, scheduled = self._loop_parts
-        fds, clock, inbox = (self._fd, selector_fd), self._loop.time, self.inbox
+        selector, selector_fd, ready, scheduled = self._loop_parts
+        fd, clock, inbox = self._fd, self._loop.time, self.inbox
+        fds = (fd, selector_fd)
         while True:
             if ready:
                 return False
@@ -199,7 +215,9 @@ class SerialAdapter(Link):
             if timeout <= 0:
                 return None if until >= deadline else False
             readable = select.select(fds, (), (), timeout)[0]
-            if self._fd in readable:
+            if fd in readable:
+                if selector_fd in readable and _other_events(selector, fd):
+                    return False  # the loop's turn: the port's data and the rest
                 self._on_readable()  # the reader's work, here (a loss fails the inbox)
                 item = inbox.pop_item()  # LinkLost if that read found the port gone
                 if item is not None:
