@@ -53,6 +53,9 @@ TX_LIMIT = 256 * 1024
 
 #: ``select`` refuses a descriptor at or past this (glibc's FD_SETSIZE): ValueError
 _SELECT_LIMIT = 1024
+#: a ``select`` back sooner than this found the port's data waiting at once (a blocked
+#: wait takes a wake-up, tens of microseconds at least)
+_WAITING_S = 50e-6
 
 
 def _loop_parts(loop: asyncio.AbstractEventLoop, fd: int) -> tuple[Any, int, Any, Any] | None:
@@ -211,12 +214,17 @@ class SerialAdapter(Link):
             if ready:
                 return False
             until = min(deadline, _next_timer(scheduled)) if scheduled else deadline
-            timeout = until - clock()
+            now = clock()
+            timeout = until - now
             if timeout <= 0:
                 return None if until >= deadline else False
             readable = select.select(fds, (), (), timeout)[0]
             if fd in readable:
-                if selector_fd in readable and _other_events(selector, fd):
+                # the port's data was waiting already (a host behind its data finds it so
+                # at every wait): the selector is asked whether it holds anything else (only
+                # then: its select costs ~50 us a cycle in the soak when asked every time)
+                if selector_fd in readable and clock() - now < _WAITING_S and \
+                        _other_events(selector, fd):
                     return False  # the loop's turn: the port's data and the rest
                 self._on_readable()  # the reader's work, here (a loss fails the inbox)
                 item = inbox.pop_item()  # LinkLost if that read found the port gone
