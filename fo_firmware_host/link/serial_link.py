@@ -21,9 +21,11 @@ Anything for the event loop (a socket, a signal, a thread's ``call_soon_threadsa
 its selector turns readable; a timer: the select ends when it is due; a callback made
 ready) ends the blocking part and the rest of the wait is the usual await, so the
 event loop runs exactly what it ran before, at the same moments. The port is one of
-the selector's descriptors: when both are readable, the selector is asked whether it
-holds anything else (a host behind its data finds the port readable at every wait, and
-would otherwise never give the loop a turn: API, signals, e-stop, the port's writes).
+the selector's descriptors: when both are readable and the port's data was waiting
+already (the select came back at once), the selector is asked whether it holds anything
+else (a host behind its data finds the port readable at every wait, and would otherwise
+never give the loop a turn: API, signals, e-stop, the port's writes). After a blocked
+wait the question is left to the next wait, which finds the other event still ready.
 Event loops other than asyncio's selector loop (no ``_selector``, ``_ready``,
 ``_scheduled``), and a port or selector descriptor past ``select``'s limit (1024),
 always await.
