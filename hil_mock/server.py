@@ -581,10 +581,7 @@ class RealTimeDriver:
         calls = self._calls
         for _ in range(len(calls)):  # those queued before it: one boundary per wake-up
             calls.popleft()()
-        now = self.now()
-        late = now - self._target
-        if late > stats.max_lateness_s:
-            stats.max_lateness_s = late
+        now = self._woken()
         due = self._sync_due
         if due is not None and due > now:
             self._last_wake = due
@@ -599,10 +596,7 @@ class RealTimeDriver:
             self._last_wake = now
             self._pump(now, due)
             self._plan()
-        if self._idle is not None and now >= self._idle_at and \
-                self._target - self.now() >= self.IDLE_SLACK_S:
-            self._idle_at = now + self.IDLE_EVERY_S
-            self._idle()
+        self._idle_turn(now)
 
     # ------------------------------------------------------------ not held: the event loop
 
@@ -612,13 +606,22 @@ class RealTimeDriver:
         self._handle = None
         self._armed = None
         self.stats.wakeups += 1
+        now = self._woken()
+        self._last_wake = now
+        self._pump(now, self._sync_due)
+        self._arm()
+        self._idle_turn(now)
+
+    def _woken(self) -> float:
+        """Now (simulated), the wake-up's lateness counted."""
         now = self.now()
         late = now - self._target
         if late > self.stats.max_lateness_s:
             self.stats.max_lateness_s = late
-        self._last_wake = now
-        self._pump(now, self._sync_due)
-        self._arm()
+        return now
+
+    def _idle_turn(self, now: float) -> None:
+        """The edge's idle work, every ``IDLE_EVERY_S`` when the next wake-up leaves slack."""
         if self._idle is not None and now >= self._idle_at and \
                 self._target - self.now() >= self.IDLE_SLACK_S:
             self._idle_at = now + self.IDLE_EVERY_S
