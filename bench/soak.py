@@ -47,10 +47,11 @@ latched in the idle baseline is ``fault_before_enable`` (``fault_after_s`` is th
 Targets (10-minute soak with ``--hog``): missed + late <= 0.1 % with ``--realtime``,
 <= 1 % without; no fault either way.
 
-``--user-tuning`` (without ``--realtime``): the daemon asks for what a normal user may
-have (:meth:`~fo_firmware_host.realtime.RealtimeRequest.unprivileged`: the GC guard,
-the 200 us GIL switch interval, a 100 us fair-scheduler slice for the loop's thread);
-the JSON's ``realtime_grant`` says what it got.
+Without ``--realtime`` the daemon and the emulator ask for what a normal user may have,
+their default (:meth:`~fo_firmware_host.realtime.RealtimeRequest.unprivileged`: the
+200 us GIL switch interval, a 100 us fair-scheduler slice; the daemon's GC guard);
+``--no-user-tuning`` leaves both at the system's defaults (the GC guard stays), the
+comparison; the JSON's ``user_tuning`` and ``realtime_grant`` say which ran.
 
 ``--trace DIR`` (root: the kernel's tracing) records a kernel trace of the run into DIR with
 every playing tick, and classifies the late ticks and the top 1 % of host latencies by cause
@@ -58,7 +59,7 @@ every playing tick, and classifies the late ticks and the top 1 % of host latenc
 trace keeps the newest ~50 s.
 
     python bench/soak.py [--json] [--seconds 600] [--seed 1] [--hog] [--realtime]
-                         [--user-tuning] [--trace DIR]
+                         [--no-user-tuning] [--trace DIR]
 
 The machine this runs on may be shared: the figures say how loaded it was
 (``loadavg``).
@@ -305,12 +306,13 @@ def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
 
 
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
-                place: Placement | None, user_tuning: bool = False,
+                place: Placement | None, user_tuning: bool = True,
                 trace: Path | None = None) -> dict[str, Any]:
     cfg = daemon_config(tmp, link)
-    # without --realtime the daemon's own default (its config's [realtime]: the GC guard)
+    # without --realtime the daemon's own default (its config's [realtime]: the GC guard
+    # and the user tuning), or the GC guard alone
     request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place else \
-        RealtimeRequest.unprivileged() if user_tuning else None
+        None if user_tuning else RealtimeRequest(freeze_gc=True)
     daemon = Daemon(cfg, shape_hz=25.0, online_correction=False, realtime=request)
     task = asyncio.create_task(daemon.run())
     out: dict[str, Any] = {}
@@ -442,9 +444,10 @@ def main() -> int:
                         "above; default 20)")
     p.add_argument("--no-pin", dest="pin", action="store_false",
                    help="with --realtime: leave the emulator and the daemon unpinned")
-    p.add_argument("--user-tuning", action="store_true",
-                   help="without --realtime: the daemon asks for what a normal user may have "
-                        "(GC guard, 200 us GIL switch interval, 100 us fair-scheduler slice)")
+    p.add_argument("--no-user-tuning", dest="user_tuning", action="store_false",
+                   help="without --realtime: the daemon and the emulator leave the fair "
+                        "scheduler's slice and the GIL switch interval at the system's "
+                        "defaults (their default asks for 100 us and 200 us)")
     p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     p.add_argument("--trace", type=Path, metavar="DIR",
                    help="record a kernel trace of the run into DIR (root) and classify the "
@@ -463,7 +466,8 @@ def main() -> int:
             emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
                                        extra=["--stats"]
                                        + (place.emulator_args() if place and emu_realtime
-                                          else [])
+                                          else [] if args.user_tuning or place
+                                          else ["--no-user-tuning"])
                                        + (["--plant", args.plant] if args.plant else []))
             emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if place else None
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0

@@ -82,10 +82,15 @@ class RealtimeRequest:
     switch_interval_s: float | None = None
     """The interpreter's GIL switch interval (None: leave it)."""
     fair_slice_s: float | None = None
-    """Under normal scheduling, the slice the calling thread asks the fair scheduler for
-    (``sched_setattr`` ``sched_runtime``, Linux 6.12's EEVDF; no privilege needed): a short
-    slice gives a waking thread an early deadline, so it preempts a CPU-bound program
-    sooner. None: leave it (the kernel's default, ~0.7 ms x (1 + log2 CPUs))."""
+    """Under normal scheduling, the slice every thread of the process asks the fair
+    scheduler for (``sched_setattr`` ``sched_runtime``, Linux 6.12's EEVDF; no privilege
+    needed; threads started later inherit it): a short slice gives a waking thread an early
+    deadline, so it preempts a CPU-bound program sooner. None: leave it (the kernel's
+    default, ~0.7 ms x (1 + log2 CPUs))."""
+
+    best_effort: bool = False
+    """The default tuning nobody asked for: a fair-scheduler slice the kernel does not
+    take is left out silently (the grant's ``fair_slice_s`` is None), not a refusal."""
 
     @property
     def empty(self) -> bool:
@@ -105,11 +110,14 @@ class RealtimeRequest:
                    other_threads=OTHER_THREADS_PRIORITY, switch_interval_s=SWITCH_INTERVAL_S)
 
     @classmethod
-    def unprivileged(cls) -> RealtimeRequest:
-        """What a normal user may have: the GC kept out of the loop, the 200 us switch
-        interval (:data:`SWITCH_INTERVAL_S`) and a short fair-scheduler slice
-        (:data:`FAIR_SLICE_S`); no real-time policy, no memory lock."""
-        return cls(freeze_gc=True, switch_interval_s=SWITCH_INTERVAL_S, fair_slice_s=FAIR_SLICE_S)
+    def unprivileged(cls, cpus: tuple[int, ...] | None = None, *, freeze_gc: bool = True,
+                     best_effort: bool = False) -> RealtimeRequest:
+        """What a normal user may have, the default of every command without a real-time
+        policy: the GC kept out of the loop (``freeze_gc``), the 200 us switch interval
+        (:data:`SWITCH_INTERVAL_S`) and a short fair-scheduler slice (:data:`FAIR_SLICE_S`);
+        no real-time policy, no memory lock."""
+        return cls(cpus=cpus, freeze_gc=freeze_gc, switch_interval_s=SWITCH_INTERVAL_S,
+                   fair_slice_s=FAIR_SLICE_S, best_effort=best_effort)
 
 
 #: SCHED_FIFO priority given to the kernel's unbound workers: above every normally
@@ -223,8 +231,9 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None
         try:
             fair_slice = _set_fair_slice(request.fair_slice_s)
         except (OSError, ValueError) as exc:
-            refused.append(f"fair-scheduler slice {request.fair_slice_s * 1e6:.0f} us "
-                           f"refused: {_reason(exc)}")
+            if not request.best_effort:
+                refused.append(f"fair-scheduler slice {request.fair_slice_s * 1e6:.0f} us "
+                               f"refused: {_reason(exc)}")
     return RealtimeGrant(scheduler, cpus, locked, frozen, workers, threads,
                          request.switch_interval_s, tuple(refused), fair_slice)
 
@@ -243,8 +252,9 @@ _SCHED_ATTR_CALLS = {"x86_64": (314, 315), "aarch64": (274, 275)}
 
 
 def _set_fair_slice(seconds: float) -> float:
-    """Ask the fair scheduler for a ``seconds`` slice for the calling thread; the slice
-    granted (``OSError`` where the kernel has no such request or keeps its own)."""
+    """Ask the fair scheduler for a ``seconds`` slice for every thread of the process
+    (the caller first); the slice granted (``OSError`` where the kernel has no such
+    request or keeps its own; a thread that ended meanwhile is skipped)."""
     calls = _SCHED_ATTR_CALLS.get(os.uname().machine)
     if calls is None:
         raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
@@ -254,8 +264,14 @@ def _set_fair_slice(seconds: float) -> float:
     libc = ctypes.CDLL(None, use_errno=True)
     attr = _SchedAttr(ctypes.sizeof(_SchedAttr), policy, 0, os.getpriority(os.PRIO_PROCESS, 0),
                       0, int(seconds * 1e9), 0, 0)
-    if libc.syscall(calls[0], 0, ctypes.byref(attr), 0) != 0:
-        raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+    me = threading.get_native_id()
+    others = [int(t) for t in os.listdir("/proc/self/task") if int(t) != me]
+    for tid in (0, *others):
+        if libc.syscall(calls[0], tid, ctypes.byref(attr), 0) != 0:
+            err = ctypes.get_errno()
+            if tid and err == errno.ESRCH:
+                continue
+            raise OSError(err, os.strerror(err))
     got = _SchedAttr()
     if libc.syscall(calls[1], 0, ctypes.byref(got), ctypes.sizeof(got), 0) != 0:
         raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
@@ -564,6 +580,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="real-time priority 1..99 (default 20)")
     group.add_argument("--cpus", type=_cpu_list, default=None,
                        help="CPU affinity, e.g. 1 or 0,1")
+    group.add_argument("--no-user-tuning", dest="user_tuning", action="store_false",
+                       help="without --realtime: leave the scheduler's slice and the GIL "
+                            "switch interval at the system's defaults (by default the "
+                            "process asks for a 100 us fair-scheduler slice and a 200 us "
+                            "switch interval, which need no privilege)")
     group.add_argument("--no-rt-kernel-workers", dest="rt_kernel_workers",
                        action="store_false",
                        help="with --realtime: leave the kernel's tty workers at normal "
@@ -576,6 +597,8 @@ def request_from_args(args: argparse.Namespace) -> RealtimeRequest:
         full = RealtimeRequest.full(args.rt_priority, args.cpus)
         return replace(full, policy=args.rt_policy or "fifo",
                        kernel_workers=full.kernel_workers if args.rt_kernel_workers else None)
+    if args.user_tuning:
+        return RealtimeRequest.unprivileged(args.cpus, freeze_gc=False, best_effort=True)
     return RealtimeRequest(cpus=args.cpus)
 
 

@@ -26,8 +26,9 @@ naming the file and the key::
     [telemetry]   enabled = true, directory = "telemetry", chunk_cycles = 60000,
                   max_bytes = 2_000_000_000, queue_cycles = 16384
     [realtime]    policy = "" | "fifo" | "rr", priority = 20, cpus = [],
-                  lock_memory = false, gc = true, kernel_workers = false, threads = false
-                  (opt-in but for gc, which needs no privilege; refusals are warnings)
+                  lock_memory = false, gc = true, kernel_workers = false, threads = false,
+                  user_tuning = true (opt-in but for gc and user_tuning, which need no
+                  privilege; refusals are warnings)
     [tap]         socket = "" (tap.sock beside the API socket), log = "" | "frames.log" |
                   "frames.blf", log_max_bytes = 50_000_000, queue_frames = 65536
                   (absent: no tap; docs/technician.md)
@@ -49,6 +50,7 @@ from fo_firmware_host.daemon.paths import default_socket_path
 from fo_firmware_host.daemon.tap import LOG_SUFFIXES
 from fo_firmware_host.kinematics.geometry import DEFAULT_GEOMETRY
 from fo_firmware_host.realtime import (
+    FAIR_SLICE_S,
     KERNEL_WORKER_PRIORITY,
     OTHER_THREADS_PRIORITY,
     SWITCH_INTERVAL_S,
@@ -267,15 +269,23 @@ class RealtimeSettings:
     threads: bool = False
     """The daemon's other threads (they share the loop's GIL) at SCHED_FIFO 1, and a short
     GIL switch interval."""
+    user_tuning: bool = True
+    """Under normal scheduling (no ``policy``), what needs no privilege: the 200 us GIL
+    switch interval and a 100 us fair-scheduler slice (Linux >= 6.12; left out silently
+    where the kernel does not take it). On by default: beside a CPU-bound program it cut
+    the late cycles of a 40 s soak from 7.9 / 3.4 % to 2.9 / 1.6 % (docs/daemon.md)."""
 
     def request(self) -> RealtimeRequest:
         """What to ask the system for."""
+        tuned = self.user_tuning and self.policy is None
         return RealtimeRequest(policy=self.policy, priority=self.priority, cpus=self.cpus,
                                lock_memory=self.lock_memory, freeze_gc=self.gc,
                                kernel_workers=KERNEL_WORKER_PRIORITY
                                if self.kernel_workers else None,
                                other_threads=OTHER_THREADS_PRIORITY if self.threads else None,
-                               switch_interval_s=SWITCH_INTERVAL_S if self.threads else None)
+                               switch_interval_s=SWITCH_INTERVAL_S
+                               if self.threads or tuned else None,
+                               fair_slice_s=FAIR_SLICE_S if tuned else None, best_effort=tuned)
 
 
 @dataclass(frozen=True)
@@ -585,7 +595,7 @@ def _realtime(sec: _Section) -> RealtimeSettings:
         cpus = tuple(sorted(set(raw))) or None
     out = RealtimeSettings(policy, priority, cpus, sec.boolean("lock_memory", False),
                            sec.boolean("gc", True), sec.boolean("kernel_workers", False),
-                           sec.boolean("threads", False))
+                           sec.boolean("threads", False), sec.boolean("user_tuning", True))
     sec.done()
     return out
 

@@ -160,10 +160,12 @@ def test_default_socket_path_env(monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 def test_realtime_section(tmp_path: Path) -> None:
     from fo_firmware_host.realtime import RealtimeRequest
 
-    # opt-in, but for the GC guard (no privilege needed)
-    assert load_config(write(tmp_path, "")).realtime.request() == RealtimeRequest(freeze_gc=True)
-    assert load_config(EXAMPLE).realtime.request() == RealtimeRequest(freeze_gc=True)
-    assert load_config(write(tmp_path, "[realtime]\ngc = false\n")).realtime.request().empty
+    # opt-in, but for the GC guard and the user tuning (no privilege needed)
+    tuned = RealtimeRequest.unprivileged(best_effort=True)
+    assert load_config(write(tmp_path, "")).realtime.request() == tuned
+    assert load_config(EXAMPLE).realtime.request() == tuned
+    assert load_config(write(tmp_path, "[realtime]\ngc = false\nuser_tuning = false\n")
+                       ).realtime.request().empty
     cfg = load_config(write(tmp_path, """
 [realtime]
 policy = "rr"

@@ -15,12 +15,15 @@ import pytest
 
 from fo_firmware_host.daemon.config import RealtimeSettings
 from fo_firmware_host.realtime import (
+    FAIR_SLICE_S,
     OTHER_THREADS_PRIORITY,
+    SWITCH_INTERVAL_S,
     GcGuard,
     RealtimeGrant,
     RealtimeRequest,
     add_arguments,
     apply_realtime,
+    fifo_while,
     placement,
     request_from_args,
 )
@@ -141,12 +144,16 @@ class _Node:
         self.me, self.other = self, other
 
 
-@pytest.mark.parametrize("argv, policy, cpus", [
-    ([], None, None),
-    (["--realtime"], "fifo", None),
-    (["--rt-policy", "rr", "--cpus", "1,0"], "rr", (0, 1)),
+@pytest.mark.parametrize("argv, policy, cpus, tuned", [
+    ([], None, None, True),
+    (["--no-user-tuning"], None, None, False),
+    (["--realtime"], "fifo", None, False),
+    (["--rt-policy", "rr", "--cpus", "1,0"], "rr", (0, 1), False),
 ])
-def test_arguments(argv: list[str], policy: str | None, cpus: tuple[int, ...] | None) -> None:
+def test_arguments(argv: list[str], policy: str | None, cpus: tuple[int, ...] | None,
+                   tuned: bool) -> None:
+    """Without a real-time policy a command asks for the user tuning (best effort) unless
+    told not to; with one, for the whole real-time set-up and no fair slice."""
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     request = request_from_args(parser.parse_args(argv))
@@ -154,7 +161,32 @@ def test_arguments(argv: list[str], policy: str | None, cpus: tuple[int, ...] | 
     assert request.lock_memory == (policy is not None)
     assert (request.kernel_workers is not None) == (policy is not None)
     assert (request.other_threads is not None) == (policy is not None)
-    assert (request.switch_interval_s is not None) == (policy is not None)
+    assert (request.switch_interval_s is not None) == (policy is not None or tuned)
+    assert (request.fair_slice_s is not None) == tuned == request.best_effort
+    assert not request.freeze_gc or policy is not None
+
+
+def test_config_user_tuning_is_the_default_under_normal_scheduling() -> None:
+    """The daemon's [realtime] defaults ask for the slice and the switch interval; a policy
+    or ``user_tuning = false`` leaves them out."""
+    tuned = RealtimeSettings().request()
+    assert tuned.fair_slice_s == FAIR_SLICE_S and tuned.switch_interval_s == SWITCH_INTERVAL_S
+    assert tuned.best_effort and tuned.freeze_gc
+    assert RealtimeSettings(user_tuning=False).request().fair_slice_s is None
+    fifo = RealtimeSettings(policy="fifo").request()
+    assert fifo.fair_slice_s is None and fifo.switch_interval_s is None
+
+
+def test_best_effort_slice_refused_is_not_a_refusal() -> None:
+    """A default slice the kernel does not take (here: under SCHED_FIFO) is left out
+    silently; asked for explicitly it is one refused line."""
+    with fifo_while(5) as granted:
+        if not granted:
+            pytest.skip("SCHED_FIFO not allowed here")
+        quiet = apply_realtime(RealtimeRequest(fair_slice_s=100e-6, best_effort=True))
+        loud = apply_realtime(RealtimeRequest(fair_slice_s=100e-6))
+    assert quiet.granted and quiet.fair_slice_s is None
+    assert not loud.granted and len(loud.refused) == 1 and "slice" in loud.refused[0]
 
 
 def test_config_threads_key_asks_for_the_other_threads() -> None:
