@@ -103,6 +103,7 @@ from fo_firmware_host.compliance.estimator import (
 from fo_firmware_host.compliance.statics import NodeStatics, node_statics
 from fo_firmware_host.control.axis_model import AxisCalibration
 from fo_firmware_host.control.supervision import differential_limit
+from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import DEMO_SEED, shipped_calibration
 from fo_firmware_host.kinematics import fk
 from fo_firmware_host.link.emu import EmuAdapter
@@ -334,7 +335,8 @@ def run(args: Any) -> dict[str, Any]:
     jobs = min(args.jobs, len(args.nodes))
     if jobs > 1:
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+        # the workers die with this process (a killed bench leaves no lockstep run behind)
+        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=die_with_parent) as pool:
             results = list(pool.map(_node_job, [args] * len(args.nodes), args.nodes))
     else:
         results = asyncio.run(_sequential(args))
