@@ -147,7 +147,11 @@ def grant_text(grant: dict[str, Any] | None) -> str:
            "memory locked" if grant["memory_locked"] else None,
            "GC out of the loop" if grant["gc_frozen"] else None,
            f"kernel tty workers {grant['kernel_workers']}" if grant.get("kernel_workers")
-           else None]
+           else None,
+           f"fair-scheduler slice {grant['fair_slice_s'] * 1e6:.0f} us"
+           if grant.get("fair_slice_s") else None,
+           f"GIL switch interval {grant['switch_interval_s'] * 1e6:.0f} us"
+           if grant.get("switch_interval_s") else None]
     text = "granted: " + (", ".join(g for g in got if g) or "nothing")
     return text + "".join(f"; refused: {r}" for r in grant["refused"])
 
