@@ -23,6 +23,11 @@ seven frames in Python costs). Three functions:
   into ``stats`` under ``names`` (:data:`protocol.framing.COUNTERS`, same order).
 * ``split(record_type, ids, data, stride)``: the records of one packed block, one per id
   (the quiet SYNC's feedback, ``MotorModule._boards_sample``), made as ``deframe``'s are.
+* ``write_at(fd, data, deadline, spin)``: the held SYNC's wait and write (:func:`writer`):
+  with the GIL released, ``clock_nanosleep`` (``TIMER_ABSTIME``, CLOCK_MONOTONIC) to
+  ``spin`` s before ``deadline``, the rest spun on the clock, then one ``write``; so no
+  other thread of the process (the event loop, a control answer being encoded) can hold
+  the write back by holding the GIL when the sleep ends.
 
 The frame checks, CRC and COBS are ``protocol.framing_c.CORE`` (the host's compiled
 deframer builds the same C). ``protocol/`` stays pure Python and is the fallback:
@@ -51,6 +56,10 @@ _N: Final = len(COUNTERS)
 _BUF_LEN, _DISCARDING, _EXPECTED, _LAST_SEQ = range(_N, _N + 4)
 
 SOURCE: Final = "#define PY_SSIZE_T_CLEAN\n#include <Python.h>\n" + framing_c.CORE + """
+#include <errno.h>
+#include <time.h>
+#include <unistd.h>
+
 typedef struct {
     int64_t counters[N_COUNTERS];
     int64_t buf_len;
@@ -260,6 +269,49 @@ static PyObject *split(PyObject *self, PyObject *const *args, Py_ssize_t nargs) 
     return records;
 }
 
+static double monotonic(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + (double)ts.tv_nsec * 1e-9;
+}
+
+/* write_at(fd, data, deadline, spin): with the GIL released, sleep (clock_nanosleep,
+   TIMER_ABSTIME, CLOCK_MONOTONIC: time.monotonic's clock) to spin s before deadline, spin
+   to deadline, write(fd, data) once; (bytes written or -1, errno or 0, the clock just
+   before the write). Never writes before deadline. */
+static PyObject *write_at(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "write_at(fd, data, deadline, spin)");
+        return NULL;
+    }
+    long fd = PyLong_AsLong(args[0]);
+    double deadline = PyFloat_AsDouble(args[2]), spin = PyFloat_AsDouble(args[3]);
+    if (PyErr_Occurred()) return NULL;
+    if (fd < 0 || fd > INT_MAX) {
+        PyErr_SetString(PyExc_ValueError, "write_at: not a file descriptor");
+        return NULL;
+    }
+    Py_buffer view;
+    if (PyObject_GetBuffer(args[1], &view, PyBUF_SIMPLE) < 0) return NULL;
+    ssize_t n;
+    int err = 0;
+    double before;
+    Py_BEGIN_ALLOW_THREADS
+    double wake = deadline - spin;
+    if (wake > monotonic()) {
+        struct timespec ts;
+        ts.tv_sec = (time_t)wake;
+        ts.tv_nsec = (long)((wake - (double)ts.tv_sec) * 1e9);
+        while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {}
+    }
+    while ((before = monotonic()) < deadline) {}
+    n = write((int)fd, view.buf, (size_t)view.len);
+    if (n < 0) err = errno;
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&view);
+    return Py_BuildValue("(nid)", (Py_ssize_t)n, err, before);
+}
+
 static PyObject *state_size(PyObject *self, PyObject *unused) {
     return PyLong_FromSsize_t((Py_ssize_t)sizeof(state_t));
 }
@@ -270,6 +322,8 @@ static PyMethodDef methods[] = {
      "deframe(state, data, record_type, stats, names)"},
     {"split", (PyCFunction)(void (*)(void))split, METH_FASTCALL,
      "split(record_type, ids, data, stride)"},
+    {"write_at", (PyCFunction)(void (*)(void))write_at, METH_FASTCALL,
+     "write_at(fd, data, deadline, spin)"},
     {"state_size", state_size, METH_NOARGS, "bytes of a deframer's state"},
     {NULL, NULL, 0, NULL}
 };
@@ -293,6 +347,9 @@ CFLAGS: Final = ("-O2", "-fPIC", "-shared", f"-I{sysconfig.get_paths()['include'
 Frames = list[tuple[float, Record]]
 #: ``(frames, seq) -> (wire bytes, sequence number after them)``
 Encoder = Callable[[Frames, int], tuple[bytes, int]]
+#: ``(fd, data, deadline, spin_s) -> (bytes written or -1, errno or 0, the clock just before
+#: the write)``
+WriteAt = Callable[[int, bytes, float, float], tuple[int, int, float]]
 
 
 @lru_cache(maxsize=1)
@@ -356,6 +413,15 @@ def encoder() -> Encoder:
     return encode
 
 
+def writer() -> WriteAt | None:
+    """``write_at(fd, data, deadline, spin_s)``: sleep to ``deadline`` (``time.monotonic()``
+    s; its last ``spin_s`` spun) and write ``data`` to ``fd`` once, all with the GIL
+    released; None where the module is not compiled (the caller sleeps and writes in
+    Python)."""
+    wire = load()
+    return None if wire is None else wire.write_at
+
+
 def splitter(ids: tuple[int, ...], stride: int) -> Callable[[bytes], list[Record]]:
     """``split(data)``: ``Record(ids[k], data[k * stride:(k + 1) * stride])`` for each k
     (the boards' records of one packed feedback block), made in C where the module loads;
@@ -378,4 +444,5 @@ def splitter(ids: tuple[int, ...], stride: int) -> Callable[[bytes], list[Record
     return lambda data: compiled(Record, ids, data, stride)
 
 
-__all__ = ["CDeframer", "Encoder", "encoder", "load", "make_deframer", "splitter"]
+__all__ = ["CDeframer", "Encoder", "WriteAt", "encoder", "load", "make_deframer", "splitter",
+           "writer"]

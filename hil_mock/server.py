@@ -227,6 +227,12 @@ def _lib() -> ctypes.CDLL:
     return _libc
 
 
+def _name_thread(name: bytes) -> None:
+    """The calling thread's name for the kernel (``prctl(PR_SET_NAME)``; at most 15 bytes)."""
+    with contextlib.suppress(OSError, AttributeError):
+        _lib().prctl(15, ctypes.c_char_p(name[:15]), 0, 0, 0)
+
+
 class TimerFd:
     """A one-shot Linux timerfd on CLOCK_MONOTONIC, armed with absolute deadlines (re-arming
     it clears its readiness, as :meth:`read` does)."""
@@ -367,14 +373,16 @@ class RealTimeDriver:
     the process's real-time policy) sleeps to ``READ_LEAD_S`` before each SYNC, takes
     what the host sent since the last wake-up (``pull``, set by the edge, which then does
     not watch the pty: :meth:`receive` counts those frames from the module's clock, the
-    last SYNC's write instant, so a command read then is in time for this SYNC), runs the
-    requests queued by :meth:`call` (a SYNC boundary, as the event loop's turn was),
-    advances the module ``batch_s`` past the SYNC, sleeps to that instant
-    (:class:`Sleeper`, its last ``SPIN_S`` spun) and hands the frames over. The write so
-    no longer depends on how late the wake-up ran or how long the advance took, as long
-    as both fit in ``READ_LEAD_S + batch_s``. Prompt under SCHED_FIFO; under a loaded fair
-    scheduler a sleep can overrun by milliseconds, so the tool asks for it only when the
-    real-time policy was granted.
+    last SYNC's write instant, so a command read then is in time for this SYNC),
+    advances the module ``batch_s`` past the SYNC, sleeps to that instant (its last
+    ``SPIN_S`` spun) and hands the frames over (the edge's ``send_at``: its wait and write
+    with the GIL released where compiled; else :class:`Sleeper` and ``send``), then runs
+    the requests queued by :meth:`call` by then: at a SYNC boundary (the module's clock
+    is that write instant), after the write, so no request holds a write back. The write
+    so no longer depends on how late the wake-up ran or how long the advance took, as
+    long as both fit in ``READ_LEAD_S + batch_s``. Prompt under SCHED_FIFO; under a
+    loaded fair scheduler a sleep can overrun by milliseconds, so the tool asks for it
+    only when the real-time policy was granted.
 
     ``max_idle_s`` bounds the sleep so board timers (heartbeat, watchdog) run
     even when no SYNC is due (``sync_hz = 0``: the host is the clock). A wake-up
@@ -429,6 +437,9 @@ class RealTimeDriver:
         #: held on a host-paced link: the edge's read of the host's bytes, run at each
         #: wake-up (it calls :meth:`receive`) instead of a wake-up of its own
         self.pull: Callable[[], None] | None = None
+        #: held: the edge's ``send_at(frames, deadline, spin_s) -> the clock at the write``
+        #: (the wait and the write without the GIL); None: :class:`Sleeper`, then ``send``
+        self.send_at: Callable[[Frames, float, float], float] | None = None
         self._paced = module.host_paced  # fixed for a module's life (its link and SYNC rate)
         # held: a tick thread's sleeps; ``clock="asyncio"`` (the benchmark's baseline) never
         self._held = hold and self._paced and clock == "timerfd"
@@ -498,9 +509,10 @@ class RealTimeDriver:
             raise EmulatorError(f"the emulator's tick failed: {self.error!r}") from self.error
 
     async def call(self, fn: Callable[[], T]) -> T:
-        """``fn()`` where the module may be touched: held, in the tick thread at its next
-        wake-up (after the read, before the advance); else in this event loop, after what
-        is due on it. Cancelled before its wake-up, ``fn`` is not run."""
+        """``fn()`` where the module may be touched: held, in the tick thread right after its
+        next SYNC write (the module's clock at that write instant; before the next read);
+        else in this event loop, after what is due on it. Cancelled before it runs, ``fn``
+        is not run."""
         if self._thread is None:
             await asyncio.sleep(0)
             return fn()
@@ -562,6 +574,7 @@ class RealTimeDriver:
     # ------------------------------------------------------------ held: the tick thread
 
     def _tick_loop(self) -> None:
+        _name_thread(b"hil_mock-tick")  # so that ps, perf and ftrace name it
         try:
             while not self._halt.is_set():
                 left = self.t0 + self._target - time.monotonic()
@@ -572,15 +585,12 @@ class RealTimeDriver:
             self.error = exc
 
     def _tick(self) -> None:
-        """One held wake-up, ``READ_LEAD_S`` before a SYNC: read, queued requests, advance to
-        the SYNC's write instant, sleep to it, write."""
+        """One held wake-up, ``READ_LEAD_S`` before a SYNC: read, advance to the SYNC's write
+        instant, sleep to it, write; then the requests queued before the write."""
         stats = self.stats
         stats.wakeups += 1
         if self.pull is not None:
             self.pull()
-        calls = self._calls
-        for _ in range(len(calls)):  # those queued before it: one boundary per wake-up
-            calls.popleft()()
         now = self._woken()
         due = self._sync_due
         if due is not None and due > now:
@@ -590,13 +600,26 @@ class RealTimeDriver:
             # ends and the pty's kernel worker (below this process's priority) can run
             self._plan()
             if out:
-                self._sleeper.until(self.t0 + due)
-                self._hand_over(out, due)
+                self._hand_over_at(out, due)
         else:
             self._last_wake = now
             self._pump(now, due)
             self._plan()
+        calls = self._calls
+        for _ in range(len(calls)):  # those queued before the write: one boundary a wake-up
+            calls.popleft()()
         self._idle_turn(now)
+
+    def _hand_over_at(self, out: Frames, due: float) -> None:
+        """Hand a SYNC's frames over at their instant ``due`` (simulated): through the
+        edge's ``send_at`` (its wait and write without the GIL) where it has one."""
+        deadline = self.t0 + due
+        if self.send_at is None:
+            self._sleeper.until(deadline)
+            self._hand_over(out, due)
+            return
+        self.stats.frames_out += len(out)
+        self.stats.add_sync_late(self.send_at(out, deadline, self._sleeper.spin_s) - deadline)
 
     # ------------------------------------------------------------ not held: the event loop
 
@@ -693,6 +716,7 @@ class SerialEdge:
         self.fd = master_fd
         self.deframer = framing_native.make_deframer()
         self._encode = framing_native.encoder()
+        self._write_at = framing_native.writer()
         self.byte_hook = byte_hook
         self._seq = 0
         self._pending = bytearray()
@@ -705,6 +729,7 @@ class SerialEdge:
         self._loop = loop
         if self.driver.reads_at_wakeup:  # read in the SYNC's wake-up, not a wake-up of its own
             self.driver.pull = self._on_readable
+            self.driver.send_at = self.send_at
         else:
             loop.add_reader(self.fd, self._on_readable)
         self.driver.start(loop)
@@ -741,6 +766,31 @@ class SerialEdge:
 
     def send(self, frames: Frames) -> None:
         """Frame and write what reached the host (all of them in one write)."""
+        self._write(self._frame(frames))
+
+    def send_at(self, frames: Frames, deadline: float, spin_s: float) -> float:
+        """:meth:`send` at ``deadline`` (``time.monotonic()`` s): framed first, then the wait
+        and the write, with the GIL released where compiled (``framing_native.writer``: no
+        other thread of the process can then hold the write back), else :class:`Sleeper`
+        and :meth:`send`'s write; the clock just before the write."""
+        data = self._frame(frames)
+        write_at = self._write_at
+        if write_at is None or self._pending:
+            Sleeper(spin_s).until(deadline)
+            wrote = time.monotonic()
+            self._write(data)
+            return wrote
+        n, err, wrote = write_at(self.fd, data, deadline, spin_s)
+        if n < 0:
+            if err not in (errno.EAGAIN, errno.EINTR, errno.EIO):
+                raise OSError(err, os.strerror(err))
+            n = len(data) if err == errno.EIO else 0  # EIO: nobody listening
+        if n < len(data):
+            self._queue(data[n:])
+        return wrote
+
+    def _frame(self, frames: Frames) -> bytes:
+        """The wire bytes of ``frames``, each with the next sequence number."""
         hook = self.byte_hook
         seq = self._seq
         if hook is None:
@@ -752,6 +802,9 @@ class SerialEdge:
                 seq = (seq + 1) & 0xFF
             data = b"".join(chunks)
         self._seq = seq
+        return data
+
+    def _write(self, data: bytes) -> None:
         if self._pending:
             self._queue(data)
             if self.driver.reads_at_wakeup:  # the tick thread writes: no writer on the loop

@@ -148,8 +148,8 @@ async def test_held_driver_reads_the_host_in_the_syncs_wake_up_in_time_for_it() 
     their own) and count from the module's clock, the last SYNC's write instant: a command
     read at a SYNC's wake-up was taken before that SYNC and its physics tick (at 1 kHz a
     command anywhere between two ticks moves the plant alike). ``call`` runs in the tick
-    thread at a wake-up, after its read and before its advance (where the next wake-up
-    reads what it queued), and its exception reaches the caller."""
+    thread right after a SYNC's write (the next wake-up reads what it queued), and its
+    exception reaches the caller."""
     module = MotorModule(ModuleConfig(boards=2))
     driver = RealTimeDriver(module, lambda frames: None, hold=True)
     inbox: list[list[Record]] = []
