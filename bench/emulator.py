@@ -24,11 +24,16 @@ paced by asyncio ``call_at`` instead of the timerfd.
 
     python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3] [--realtime]
                              [--rt-priority 20] [--perf] [--hog] [--spin-us N] [--tree DIR]
+                             [--trace DIR]
     python bench/emulator.py --digest [--json]
 
 ``--perf``: the emulator's task clock, context switches and migrations per SYNC (``perf
 stat``); ``--hog``: a CPU-bound process beside the real-time runs; ``--spin-us``: the held
-write's spun tail; ``--tree``: serve the emulator of another checkout (two trees, one sitting).
+write's spun tail; ``--tree``: serve the emulator of another checkout (two trees, one sitting);
+``--trace DIR`` (root): a kernel trace of the first real-time run into DIR, and the causes
+of its jitter tail (``bench/emulator_trace.py``; ``rt_trace`` in the JSON); ``--poll-truth
+HZ``: a client (another process) asks the emulator's control socket for ``truth`` that often
+(what tests and benches of separate processes do), ``rt_truth_polls`` answered.
 
 ``--digest`` prints only digests of what lockstep runs give (serial, CAN FD, classic, with
 and without faults, two seeds): a change meant to make the emulator faster must leave them
@@ -48,6 +53,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -56,6 +62,8 @@ import numpy as np
 import serial
 
 from bench._report import emit, parser, verdict
+from bench.emulator_trace import analyse
+from bench.soak_trace import Ftrace
 from hil_mock.bus import LinkKind
 from hil_mock.faults import FaultInjector
 from hil_mock.module import ModuleConfig, MotorModule
@@ -236,24 +244,66 @@ def _perf_result(perf: subprocess.Popen[str] | None, syncs: int) -> dict[str, fl
     return out
 
 
+def _threads(pid: int) -> dict[int, str]:
+    """A process's threads: native id -> name (the kernel's ``comm``)."""
+    out = {}
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError):
+            out[int(task)] = Path(f"/proc/{pid}/task/{task}/comm").read_text().strip()
+    return out
+
+
+#: the ``--poll-truth`` client: ``truth`` requests at a rate until stdin closes, then the
+#: count of answers on stdout
+POLL_TRUTH = """
+import sys, time, threading
+from hil_mock.control import ControlClient
+path, period = sys.argv[1], 1.0 / float(sys.argv[2])
+done = threading.Event()
+threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+answered, next_t = 0, time.monotonic()
+with ControlClient(path) as client:
+    while not done.is_set():
+        answered += client.request("truth")["ok"]
+        next_t += period
+        done.wait(max(next_t - time.monotonic(), 0.0))
+print(answered)
+"""
+
+
 def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = False,
               priority: int = 20, perf: bool = False, extra: list[str] | None = None,
-              tree: str = ROOT) -> dict[str, Any]:
+              tree: str = ROOT, trace: Path | None = None,
+              poll_truth_hz: float | None = None) -> dict[str, Any]:
     """Serve over a pty in a subprocess; a simple host measures SYNC jitter; CPU share;
     ``perf``: the emulator's task clock and context switches per SYNC over the window;
-    ``extra``: more ``fo emulate`` options; ``tree``: the checkout whose emulator runs."""
+    ``extra``: more ``fo emulate`` options; ``tree``: the checkout whose emulator runs;
+    ``trace``: a kernel trace of the window into that directory, and its jitter causes;
+    ``poll_truth_hz``: a control client asking for ``truth`` that often meanwhile."""
+    control = f"/tmp/fo-bench-emulator-{os.getpid()}.sock" if poll_truth_hz else None
     proc = subprocess.Popen(
         [sys.executable, "-m", "tools.cli", "emulate", "--serial", "--json", "--stats",
          "--clock", clock, "--sync-hz", "1000",
-         *(["--realtime", "--rt-priority", str(priority)] if realtime else []), *(extra or [])],
+         *(["--realtime", "--rt-priority", str(priority)] if realtime else []),
+         *(["--control", control] if control else []), *(extra or [])],
         cwd=tree, env={**os.environ, "PYTHONPATH": tree},
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    poller: subprocess.Popen[str] | None = None
+    polls = None
     stats: dict[str, Any] = {}
+    tracing = contextlib.ExitStack()
+    tracer: Ftrace | None = None
+    threads: dict[int, str] = {}
     try:
         assert proc.stdout is not None
         if not select.select([proc.stdout], [], [], 30.0)[0]:
             raise RuntimeError("fo emulate did not start")
         info = json.loads(proc.stdout.readline())
+        if control is not None:
+            poller = subprocess.Popen([sys.executable, "-c", POLL_TRUTH, control,
+                                       f"{poll_truth_hz:g}"], cwd=tree,
+                                      env={**os.environ, "PYTHONPATH": tree},
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         port = serial.Serial(info["link"][len("serial://"):], timeout=0)
         fd = port.fileno()
         deframer = Deframer()
@@ -273,6 +323,11 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         end = measure_from + seconds
         while (now := time.monotonic()) < end:
             if cpu0 is None and now >= measure_from:
+                if trace is not None:
+                    threads = _threads(proc.pid)
+                    tracer = tracing.enter_context(Ftrace("fo-emulator"))
+                    tracer.follow([os.getpid(), *threads])
+                    now = time.monotonic()
                 cpu0, wall0 = _cpu_s(proc.pid), now
                 perf_run = _perf_stat(proc.pid) if perf else None
             if not select.select([fd], [], [], 0.1)[0]:
@@ -296,8 +351,16 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         assert cpu0 is not None
         cpu = (_cpu_s(proc.pid) - cpu0) / (time.monotonic() - wall0)
         per_sync = _perf_result(perf_run, len(arrivals))
+        if trace is not None and tracer is not None:
+            _save_trace(trace, tracer, arrivals, threads)
+        if poller is not None:
+            polls = int(poller.communicate("", timeout=30)[0].strip() or 0)
         port.close()
     finally:
+        tracing.close()
+        if poller is not None and poller.poll() is None:
+            poller.kill()
+            poller.wait()
         proc.terminate()
         try:
             _, err = proc.communicate(timeout=10)
@@ -326,8 +389,21 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         "emulator_stalled_ms": stats.get("stalled_ms"),
         "emulator_wakeups_per_sync": _per_sync(stats, "wakeups"),
         "emulator_timer_sets_per_sync": _per_sync(stats, "timer_sets"),
+        "truth_polls": polls,
         **{f"perf_{k}": v for k, v in per_sync.items()},
     }
+
+
+def _save_trace(directory: Path, tracer: Ftrace, arrivals: list[float],
+                threads: dict[int, str]) -> None:
+    """Stop the trace; save it, the arrivals and the emulator's threads (the tick thread by
+    its name, ``hil_mock-tick``) for ``bench/emulator_trace.py``."""
+    directory.mkdir(parents=True, exist_ok=True)
+    tracer.save(directory / "trace.txt")
+    np.save(directory / "arrivals.npy", np.asarray(arrivals))
+    tick = next((tid for tid, name in threads.items() if name == "hil_mock-tick"), None)
+    (directory / "run.json").write_text(json.dumps(
+        {"host": os.getpid(), "tick": tick, "emulator_threads": threads}))
 
 
 def _per_sync(stats: dict[str, Any], name: str) -> float | None:
@@ -354,6 +430,11 @@ def main() -> None:
                    help="a CPU-bound process at normal priority beside the real-time runs")
     p.add_argument("--tree", default=ROOT,
                    help="serve the emulator of this checkout (compare two trees in one sitting)")
+    p.add_argument("--trace", type=Path, metavar="DIR", default=None,
+                   help="a kernel trace of the real-time run into DIR (root) and the causes of "
+                        "its jitter tail (bench/emulator_trace.py)")
+    p.add_argument("--poll-truth", type=float, default=None, metavar="HZ",
+                   help="a control client asks the emulator for its truth this often")
     p.add_argument("--spin-us", type=float, default=None,
                    help="the held SYNC write's spun tail (fo emulate --spin-us; default its own)")
     args = p.parse_args()
@@ -371,12 +452,13 @@ def main() -> None:
     try:
         rt = real_time(args.seconds, "timerfd", realtime=args.realtime,
                        priority=args.rt_priority, perf=args.perf, extra=extra,
-                       tree=args.tree)
+                       tree=args.tree, trace=args.trace, poll_truth_hz=args.poll_truth)
         base = None if args.no_baseline else real_time(args.seconds, "asyncio",
                                                        realtime=args.realtime,
                                                        priority=args.rt_priority,
                                                        perf=args.perf, extra=extra,
-                                                       tree=args.tree)
+                                                       tree=args.tree,
+                                                       poll_truth_hz=args.poll_truth)
     finally:
         if hog is not None:
             hog.kill()
@@ -387,10 +469,12 @@ def main() -> None:
         **{f"rt_{k}": v for k, v in rt.items()},
         "rt_cpu_target": TARGET_CPU, "rt_jitter_p99_target_us": p99_target,
         "rt_seconds": args.seconds, "realtime_requested": args.realtime, "hog": args.hog,
-        "spin_us": args.spin_us, "tree": args.tree,
+        "spin_us": args.spin_us, "tree": args.tree, "poll_truth_hz": args.poll_truth,
         "host_realtime": host_grant, "load_average_1m": os.getloadavg()[0],
         "lockstep_breakdown_share": breakdown,
     }
+    if args.trace is not None:
+        figures["rt_trace"] = analyse(args.trace)
     if base is not None:
         figures.update({f"baseline_asyncio_{k}": v for k, v in base.items()})
         figures["jitter_p99_ratio_baseline"] = base["jitter_p99_us"] / rt["jitter_p99_us"]
@@ -426,6 +510,10 @@ def main() -> None:
         rows.append(("  emulator's task clock / context switches per SYNC (perf)",
                      f"{rt['perf_task_clock_us_per_sync']:.0f} us / "
                      f"{rt.get('perf_context_switches_per_sync', 0):.2f}", "-", ""))
+    if args.trace is not None:
+        causes = figures["rt_trace"]["jitter_top"]["causes"]
+        rows.append(("  jitter top 1 % by cause (trace)",
+                     ", ".join(f"{n} {label}" for label, n in causes.items()), "-", ""))
     if base is not None:
         rows += [
             ("baseline asyncio clock: p50/p99/max",
