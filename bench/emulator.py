@@ -313,6 +313,10 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         tx_seq = 0
         os.write(fd, encode_frame(codec.encode(Nmt(node=0, command=NmtCommand.START, target=0)),
                                   tx_seq))
+        if trace is not None:  # from the warm-up on: turning the events on stalls the machine
+            threads = _threads(proc.pid)
+            tracer = tracing.enter_context(Ftrace("fo-emulator"))
+            tracer.follow([os.getpid(), *threads])
         arrivals: list[float] = []
         cmd_seq = 0
         write_drops = 0
@@ -323,11 +327,6 @@ def real_time(seconds: float, clock: str, warmup: float = 1.0, realtime: bool = 
         end = measure_from + seconds
         while (now := time.monotonic()) < end:
             if cpu0 is None and now >= measure_from:
-                if trace is not None:
-                    threads = _threads(proc.pid)
-                    tracer = tracing.enter_context(Ftrace("fo-emulator"))
-                    tracer.follow([os.getpid(), *threads])
-                    now = time.monotonic()
                 cpu0, wall0 = _cpu_s(proc.pid), now
                 perf_run = _perf_stat(proc.pid) if perf else None
             if not select.select([fd], [], [], 0.1)[0]:
