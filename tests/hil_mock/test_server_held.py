@@ -153,3 +153,37 @@ def test_write_at_never_writes_before_its_deadline_and_reports_errors() -> None:
     assert n == -1 and err == 9  # EBADF
     with pytest.raises(ValueError):
         write_at(-1, b"x", 0.0, 0.0)
+
+
+async def test_a_host_that_stops_reading_gets_whole_frames_once_it_reads_again() -> None:
+    """Held, a host that does not read for a while fills the pty: the compiled write then
+    takes what fits (EAGAIN: none), the rest waits in the edge's bounded buffer and goes
+    out before newer frames at the next SYNC's instant; the tick thread never fails and,
+    once the host reads again, every frame it gets is whole (no CRC error, no torn
+    frame) and SYNCs keep coming."""
+    module = MotorModule(ModuleConfig(boards=2))
+    master, slave, _ = open_pty()
+    edge = SerialEdge(master, lambda send: RealTimeDriver(module, send, hold=True))
+    deframer = Deframer()
+    try:
+        with fifo_while(20):
+            edge.start(asyncio.get_running_loop())
+            try:
+                deadline = time.monotonic() + 20.0
+                while not edge._pending and time.monotonic() < deadline:
+                    await asyncio.sleep(0.05)  # nobody reads: the pty fills
+                assert edge._pending, "the pty never filled"
+                syncs = module.stats.syncs
+                got: list[int] = []
+                while time.monotonic() < deadline and (
+                        module.stats.syncs < syncs + 200 or _SYNC_ID not in got[-20:]):
+                    data = await asyncio.to_thread(os.read, slave, 65536)
+                    got += [record.can_id for record in deframer.feed(data)]
+            finally:
+                edge.stop()
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert edge.driver.error is None
+    assert deframer.stats["crc_errors"] == 0 and got.count(_SYNC_ID) > 100
+    assert _SYNC_ID in got[-20:]  # still SYNCing after the backlog
