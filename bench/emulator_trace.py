@@ -14,11 +14,11 @@ median offset):
 A jitter period (two arrivals) is blamed on the arrival further off its median, and
 that arrival on the stretch with the largest excess over its median; the emulator's
 part by what its tick thread did from its first wake-up's instant to the write:
-``ran long`` (it ran through the window: the read, the requests and the advance did
-not fit), ``woke late`` (asleep past its wake-up: the timer), ``GIL held by <thread>``
-(asleep while another thread of the emulator ran), ``preempted by <who>``; the others
-by who ran on the CPU while the worker or the host was runnable (``waited for
-<who>``), else ``woke late``.
+``ran long`` (it ran through the window: the read and the advance did not fit),
+``woke late`` (asleep past its first wake-up or past the write instant: the timer),
+``GIL held by <thread>`` (asleep while another thread of the emulator ran),
+``preempted by <who>``; the others by who ran on the CPU while the worker or the host
+was runnable (``waited for <who>``), else ``woke late``.
 
     python bench/emulator.py --seconds 10 --realtime --no-baseline --trace DIR
     python bench/emulator_trace.py DIR [--json]        # again, from DIR
@@ -85,7 +85,7 @@ def _emulator_cause(tr: Trace, tick: int, own: set[int], instant: float, wrote: 
     for s, e, st, _ in states:  # the sleep that covers its first wake-up's instant
         if st == "sleep" and s <= a < e:
             woke = e
-    run = wait = 0.0
+    run = wait = asleep_late = 0.0
     gil: dict[str, float] = collections.defaultdict(float)
     for s, e, st, _ in tr.states(tick, a, wrote):
         if st == "run":
@@ -93,12 +93,14 @@ def _emulator_cause(tr: Trace, tick: int, own: set[int], instant: float, wrote: 
         elif st == "wait":
             wait += e - s
         elif s > woke - 1e-9:  # asleep after the first wake-up: the GIL, or the 2nd sleep
+            asleep_late += max(0.0, e - max(s, instant))  # ... still asleep past the instant
             for cpu in tr.cpus():
                 for other, d in tr.ran(cpu, s, e).items():
                     if other in own and other != tick:
                         gil[_name(tr, other, names)] += d
-    parts = {"woke late": woke - a, "ran long": run - run_median, "preempted": wait,
-             "GIL": sum(gil.values())}
+    held = sum(gil.values())
+    parts = {"woke late": woke - a + max(0.0, asleep_late - held), "ran long": run - run_median,
+             "preempted": wait, "GIL": held}
     cause = max(parts, key=lambda k: parts[k])
     if cause == "preempted" and wait >= BLAME_MIN_S:
         who = _waited(tr, tick, a, wrote, names)
