@@ -10,8 +10,9 @@ enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
   cycles (commands out after the next SYNC), as a fraction of the cycles;
   target: missed + late <= 0.1 %;
 - no fault: the daemon must still be enabled at the end (and its reason);
-- loop CPU: the daemon process's CPU time over the run (loop + telemetry writer
-  thread + API; the live-shape worker process is counted separately), per cycle
+- loop CPU: the daemon process's CPU time over the run (loop + API; the live-shape
+  worker and the telemetry writer are processes, the writer's CPU is
+  ``telemetry_writer_cpu_per_cycle_us``), per cycle
   and as a share of one core; the loop's own compute per tick (p50/p99) and
   host latency (last feedback -> commands sent, p50/p99); the emulator's CPU;
 - achieved loop rate as a ratio to the 1 kHz target (the USB serial budget,
@@ -21,7 +22,7 @@ enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
   the daemon cycle's parts (``daemon.sections``: intents, motion/player,
   supervise, telemetry record, API publish, live shape, API turn), the law
   (loop compute p50), the session pump and event loop (the main thread's CPU
-  beyond those) and the other threads (telemetry writer).
+  beyond those) and the other threads (executors, the tap's writer).
 
 Per tick while playing (``ticks``): the loop's ticks are logged (SYNC index from the
 tick's SYNC time, late, host latency, whether a board's heartbeat came in since the tick
@@ -328,10 +329,12 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
         loop = daemon.loop
         assert loop is not None and daemon.motion.index is not None
 
-        def snap() -> tuple[float, float, int, int, int, float]:
+        writer = getattr(daemon.telemetry, "process", None)  # the telemetry writer process
+
+        def snap() -> tuple[float, float, int, int, int, float, float]:
             s = (daemon.loop or loop).stats  # the first loop's counters if the link dropped
             return (time.monotonic(), _cpu_s(), s.cycles, s.late, s.skipped_syncs,
-                    _main_thread_cpu_s())
+                    _main_thread_cpu_s(), (_proc_cpu_s(writer.pid) or 0.0) if writer else 0.0)
 
         b0 = snap()
         await asyncio.sleep(baseline)
@@ -384,7 +387,8 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
                        "missed": b1[4] - b0[4]}
         out["play"] = {"wall_s": p1[0] - p0[0], "cycles": p1[2] - p0[2],
                        "cpu_s": p1[1] - p0[1], "late": p1[3] - p0[3],
-                       "missed": p1[4] - p0[4], "main_cpu_s": p1[5] - p0[5]}
+                       "missed": p1[4] - p0[4], "main_cpu_s": p1[5] - p0[5],
+                       "writer_cpu_s": p1[6] - p0[6]}
     finally:
         daemon.request_stop()
         await asyncio.wait_for(task, 60)
@@ -400,7 +404,7 @@ def _breakdown(play: dict[str, Any], sections: dict[str, float], compute: dict[s
     """Daemon CPU per law cycle by part (us): the main thread's parts from the cycle's
     sections (wall time; ``tick`` minus the law is the session pump plus the SYNC wait,
     so the session's CPU is what the main thread spent beyond every other part), the
-    law (loop compute p50) and the other threads (telemetry writer, executors)."""
+    law (loop compute p50) and the other threads (executors, the tap's writer)."""
     cycles = max(play["cycles"], 1)
     main = play["main_cpu_s"] / cycles * 1e6
     law = float(compute.get("p50_us") or 0.0)
@@ -526,6 +530,7 @@ def main() -> int:
         "fault_before_enable": res.get("fault_before_enable"),
         "loop_hz": loop_hz, "loop_rate_ratio_to_1khz": loop_hz / 1000.0,
         "daemon_cpu_per_cycle_us": cpu_cycle_us,
+        "telemetry_writer_cpu_per_cycle_us": play["writer_cpu_s"] / cycles * 1e6,
         "daemon_cpu_share_of_core": play["cpu_s"] / max(play["wall_s"], 1e-9),
         "idle_cpu_per_cycle_us": idle_cycle_us,
         "cpu_ratio_play_to_idle": cpu_cycle_us / max(idle_cycle_us, 1e-9),

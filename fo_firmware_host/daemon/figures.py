@@ -5,7 +5,7 @@ How it works: the figures come from the stats classes themselves
 :data:`RECENT` samples, so a status request costs tens of microseconds
 between two cycles instead of the milliseconds a full-ring percentile takes.
 :class:`TickRecorder` turns each loop tick into one telemetry record (to the
-writer thread when telemetry is on, and kept as the newest record for the
+writer process's ring when telemetry is on, and kept as the newest record for the
 telemetry events). :class:`RateWindow` gives the loop rate over the last
 second of ticks. :class:`StatusReport` builds the ``status`` reply and the
 module figures of the telemetry events from the daemon's parts; its costly
@@ -186,7 +186,7 @@ class StatusReport:
         tel = d.telemetry
         if tel is not None:
             out["telemetry"] = {"run": tel.run, "records": tel.written, "queued": tel.queued,
-                                "dropped": tel.dropped}
+                                "dropped": tel.dropped, "writer_alive": tel.alive}
         return out
 
     def _heavy(self) -> dict[str, Any]:

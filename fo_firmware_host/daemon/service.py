@@ -208,7 +208,7 @@ class Daemon:
         """Serve until :meth:`request_stop` (SIGTERM); return the exit code (0)."""
         self._load_calibration()
         aio = asyncio.get_running_loop()
-        # the socket first (it sets the umask while binding), then the writer thread
+        # the socket first (it sets the umask while binding), then the writer process
         self.server = ApiServer(self, self.cfg.api, self.motion.request_limits,
                                 stream_hz=self.cfg.limits.stream_hz)
         await self.server.start()
@@ -453,7 +453,7 @@ class Daemon:
             # let the API in: a lockstep link never waits for real (a real-time one yields
             # to the API in every wait for its feedback, so an extra turn costs ~20 us)
             await asyncio.sleep(0)
-            time.sleep(0)  # and let worker threads take the GIL (table loads, telemetry)
+            time.sleep(0)  # and let worker threads take the GIL (table loads, the tap)
         sections.lap("api")
 
     def _supervise(self, tick: LoopTick) -> None:

@@ -1,20 +1,23 @@
-"""Per-cycle telemetry: a bounded queue to a writer thread, a rotating set of .npy chunks.
+"""Per-cycle telemetry: a ring in shared memory to a writer process, a rotating set of .npy chunks.
 
-How it works: the control loop calls :meth:`TelemetryWriter.append` once per
-cycle; it copies the values into a preallocated ring (:class:`RecordRing`, kept in
-the loop's own types: no per-field casts in the loop) and returns at once (never
-blocks). The writer thread builds the fixed-dtype rows of what is queued in one go
-(the casts, and the encoder words' verdicts). When the ring is full the
-record is dropped and counted: :attr:`TelemetryWriter.dropped`, the status
-reply, the writer's log and the run's summary file all report it, and the
-``cycle`` counter in the records shows where the gap is. A writer thread
-wakes every ``flush_interval_s``, appends the queued rows to the current
-chunk and rewrites that chunk's header with the new row count, so every
-chunk on disk is always a valid ``.npy`` file (a crash loses at most the
-last interval). After ``chunk_records`` rows the chunk is fsynced and a new
-one begins; the oldest chunks are deleted once the set exceeds
-``max_bytes``. :meth:`close` drains everything, fsyncs and writes
-``<prefix>-<run>.json`` (records, dropped, chunks).
+How it works: the control loop calls :meth:`TelemetryWriter.append` (or
+``reserve`` / fill / ``commit``) once per cycle; it copies the values into a
+preallocated ring (:class:`RecordRing`, kept in the loop's own types: no
+per-field casts in the loop) in a mapping shared with a writer process, and
+returns at once (no lock, no system call, never blocks). The writer process
+builds the fixed-dtype rows of what is queued in one go (the casts, and the
+encoder words' verdicts), so none of that work, and no thread, holds the
+loop's GIL. When the ring is full (a slow or dead writer) the record is
+dropped and counted: :attr:`TelemetryWriter.dropped`, the status reply, the
+writer's log and the run's summary file all report it, and the ``cycle``
+counter in the records shows where the gap is. The writer wakes every
+``flush_interval_s``, appends the queued rows to the current chunk and
+rewrites that chunk's header with the new row count, so every chunk on disk
+is always a valid ``.npy`` file. After ``chunk_records`` rows the chunk is
+fsynced and a new one begins; the oldest chunks are deleted once the set
+exceeds ``max_bytes``. :meth:`TelemetryWriter.close` (and the daemon's
+death, even by SIGKILL: the writer sees its pipe close) drains everything,
+fsyncs and writes ``<prefix>-<run>.json`` (records, dropped, chunks).
 
 Why .npy chunks: numpy reads them with no extra dependency, structured
 dtypes keep per-axis fields as (n, 24) blocks, a fixed-size header makes
@@ -46,12 +49,16 @@ from __future__ import annotations
 
 import json
 import logging
+import mmap
+import multiprocessing
 import os
 import re
-import threading
+import signal
 import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from multiprocessing import reduction
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, BinaryIO, Final
 
@@ -289,21 +296,39 @@ class RecordRing:
     types the loop hands over (float64 scalars and per-axis blocks, int64 encoder words,
     uint8 status, board fault words): a few same-type copies, no per-field casts, no
     verdict. :meth:`rows` builds the telemetry records of a range of slots in one go
-    (casts to the record dtype, verdicts from the encoder words), for the writer thread
+    (casts to the record dtype, verdicts from the encoder words), for the writer process
     or a reader of the newest record. The values are those the record dtype holds
-    either way (the same casts, done per column instead of per record)."""
+    either way (the same casts, done per column instead of per record). The columns are
+    views of one buffer (:meth:`nbytes` long; a shared mapping for the writer process)."""
 
-    def __init__(self, size: int, n_axes: int = 24, n_boards: int = 6) -> None:
+    def __init__(self, size: int, n_axes: int = 24, n_boards: int = 6,
+                 buffer: Any = None) -> None:
         self.size = size
         self.dtype = record_dtype(n_axes, n_boards)
-        self._scalars = np.zeros((size, len(_SCALARS)))
-        self._axes = np.zeros((size, len(_PER_AXIS), n_axes))
-        self._encoder = np.zeros((size, n_axes), np.int64)
-        self._status = np.zeros((size, n_axes), np.uint8)
-        self._board_faults = np.zeros((size, n_boards), np.uint16)
-        self._force = np.zeros((size, 3))
+        buf = buffer if buffer is not None else bytearray(self.nbytes(size, n_axes, n_boards))
+        views = []
+        offset = 0
+        for shape, dtype in self._layout(size, n_axes, n_boards):
+            views.append(np.ndarray(shape, dtype, buf, offset))
+            offset += views[-1].nbytes
+        (self._scalars, self._axes, self._force, self._encoder, self._board_faults,
+         self._status) = views
         self._no_current = np.full(n_axes, np.nan)
         self._no_force = np.full(3, np.nan)
+
+    @staticmethod
+    def _layout(size: int, n_axes: int, n_boards: int
+                ) -> tuple[tuple[tuple[int, ...], type[np.generic]], ...]:
+        # widest items first: every column starts aligned to its item size
+        return (((size, len(_SCALARS)), np.float64), ((size, len(_PER_AXIS), n_axes), np.float64),
+                ((size, 3), np.float64), ((size, n_axes), np.int64),
+                ((size, n_boards), np.uint16), ((size, n_axes), np.uint8))
+
+    @classmethod
+    def nbytes(cls, size: int, n_axes: int = 24, n_boards: int = 6) -> int:
+        """The buffer length a ring of ``size`` slots needs."""
+        return sum(int(np.prod(shape)) * np.dtype(dtype).itemsize
+                   for shape, dtype in cls._layout(size, n_axes, n_boards))
 
     def put(self, slot: int, *, time: float, cycle: int, setpoint: Any, angle: Any,
             tension: Any, current: Any, encoder: Any, status: Any, late: bool = False,
@@ -340,8 +365,71 @@ class RecordRing:
         return out
 
 
+# the shared counters (uint64) before the ring: the loop writes HEAD (records accepted)
+# and DROPPED, the writer process TAIL (records written), CHUNKS and DELETED
+_HEAD, _TAIL, _DROPPED, _CHUNKS, _DELETED = range(5)
+_CONTROL_BYTES: Final = 64
+WRITER_NICE: Final = 10
+"""Niceness of the writer process: background work beside the loop (needs ~1 % of a core)."""
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What the writer process needs to know of its run (pickled to it)."""
+
+    directory: Path
+    run: str
+    n_axes: int
+    n_boards: int
+    size: int
+    chunk_records: int
+    max_bytes: int
+    flush_interval_s: float
+    started: float
+
+
+class _SharedFd:
+    """A file descriptor handed to a spawned process (as multiprocessing hands a Pipe's)."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+
+    def __reduce__(self) -> tuple[Any, tuple[Any]]:
+        return _SharedFd._rebuild, (reduction.DupFd(self.fd),)
+
+    @staticmethod
+    def _rebuild(dup: Any) -> _SharedFd:
+        return _SharedFd(dup.detach())
+
+
+def _map(fd: int, size: int) -> mmap.mmap:
+    return mmap.mmap(fd, size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
+
+
+def _control(buf: mmap.mmap) -> np.ndarray:
+    return np.ndarray((5,), "<u8", buf, 0)
+
+
 class TelemetryWriter:
-    """Bounded, non-blocking per-cycle recorder writing a rotating .npy chunk set."""
+    """Bounded, non-blocking per-cycle recorder; a writer process writes the rotating
+    .npy chunk set from a ring in shared memory.
+
+    How it works: the ring (:class:`RecordRing`) and six counters live in one shared
+    mapping (a memfd, handed to a spawned process at :meth:`start`). The loop's side is a
+    single producer: :meth:`reserve` finds the next slot free when fewer than ``size``
+    records are queued (``HEAD - TAIL``; the tail it read last is kept, so a free ring
+    costs no shared read), the caller fills it, :meth:`commit` publishes it by storing
+    ``HEAD``; a full ring drops the record and counts it (``DROPPED``). No lock, no system
+    call, no thread in the loop's process: the writer process reads ``HEAD``, builds the
+    rows of the new slots and appends them, then stores ``TAIL`` (the slots are free once
+    it did). The order of those stores is what makes it safe: x86-64 keeps a core's
+    stores in order and a load is not moved past a later store (TSO); a weakly ordered
+    CPU would need fences. A dead or stalled writer leaves ``TAIL`` where it was: the ring
+    fills and every further record is dropped and counted, nothing blocks or raises in the
+    loop. The pipe to the process carries only ``flush`` and ``stop``; when it closes (the
+    daemon died, even by SIGKILL) or SIGTERM comes, the writer drains the ring, fsyncs and
+    writes the run's summary before it exits, so a crash loses nothing queued.
+    """
 
     def __init__(self, directory: str | os.PathLike[str], *, n_axes: int = 24,
                  n_boards: int = 6, chunk_records: int = 60_000, max_bytes: int = 2_000_000_000,
@@ -357,20 +445,19 @@ class TelemetryWriter:
         self.max_bytes = max_bytes
         self.flush_interval_s = flush_interval_s
         self.prefix = prefix
-        self.ring = RecordRing(queue_records, n_axes, n_boards)
-        self._head = 0  # records accepted (producer)
-        self._tail = 0  # records written (consumer)
+        size = _CONTROL_BYTES + RecordRing.nbytes(queue_records, n_axes, n_boards)
+        self._fd = os.memfd_create("fo-telemetry", os.MFD_CLOEXEC)
+        os.ftruncate(self._fd, size)
+        self._buf = _map(self._fd, size)
+        self._ctrl = _control(self._buf)
+        self.ring = RecordRing(queue_records, n_axes, n_boards,
+                               memoryview(self._buf)[_CONTROL_BYTES:])
+        self._head = 0  # records accepted (the loop's copy of HEAD)
+        self._tail = 0  # TAIL as last read
         self._dropped = 0
-        self._lock = threading.Lock()
-        self._wake = threading.Event()
-        self._progress = threading.Condition()
-        self._stop = False
-        self._thread: threading.Thread | None = None
-        self._chunk: _Chunk | None = None
-        self._seq = 0
-        self._chunks = 0
-        self._deleted = 0
-        self._error: BaseException | None = None
+        self._closed = False
+        self._conn: Connection | None = None
+        self.process: multiprocessing.process.BaseProcess | None = None
         self.started = time.time()
         self.run = ""
         self.summary: TelemetrySummary | None = None
@@ -378,7 +465,7 @@ class TelemetryWriter:
     # ------------------------------------------------------------------ producer side
 
     def start(self) -> TelemetryWriter:
-        """Create the directory, pick the run name and start the writer thread."""
+        """Create the directory, pick the run name and start the writer process."""
         self.directory.mkdir(parents=True, exist_ok=True)
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(self.started))
         run, n = f"{self.prefix}-{stamp}", 1
@@ -386,16 +473,23 @@ class TelemetryWriter:
             n += 1
             run = f"{self.prefix}-{stamp}.{n}"
         self.run = run
-        self._thread = threading.Thread(target=self._main, name="fo-telemetry", daemon=True)
-        self._thread.start()
-        log.info("telemetry to %s (run %s)", self.directory, run)
+        spec = _Run(self.directory, run, self.n_axes, self.n_boards, self.ring.size,
+                    self.chunk_records, self.max_bytes, self.flush_interval_s, self.started)
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self.process = ctx.Process(target=_writer_main, args=(spec, _SharedFd(self._fd), child),
+                                   name="fo-telemetry", daemon=True)
+        self.process.start()
+        child.close()
+        log.info("telemetry to %s (run %s, writer process %d)", self.directory, run,
+                 self.process.pid)
         return self
 
     def append(self, **fields: Any) -> bool:
         """Queue one cycle's record (the fields of :meth:`RecordRing.put`); False (and
         counted in :attr:`dropped`) if the queue is full.
 
-        Call from one thread (the loop's). Arrays are copied; the caller may reuse them.
+        Call from one thread at a time. Arrays are copied; the caller may reuse them.
         """
         slot = self.reserve()
         if slot is None:
@@ -406,17 +500,22 @@ class TelemetryWriter:
 
     def reserve(self) -> int | None:
         """The :attr:`ring` slot of the next record (fill it, then :meth:`commit`), or None
-        (and counted in :attr:`dropped`) if the queue is full. From the loop's thread."""
-        with self._lock:
-            if self._head - self._tail >= self.ring.size:
-                self._dropped += 1
+        (and counted in :attr:`dropped`) if the queue is full."""
+        head, size = self._head, self.ring.size
+        if head - self._tail >= size:
+            self._tail = int(self._ctrl[_TAIL])
+            if self._closed:
                 return None
-            return self._head % self.ring.size
+            if head - self._tail >= size:
+                self._dropped += 1
+                self._ctrl[_DROPPED] = self._dropped
+                return None
+        return head % size
 
     def commit(self) -> None:
         """The reserved slot is filled: queue it for the writer."""
-        with self._lock:
-            self._head += 1
+        self._head += 1
+        self._ctrl[_HEAD] = self._head
 
     def last_record(self) -> np.void | None:
         """A copy of the newest accepted record (for telemetry events), or None."""
@@ -433,49 +532,66 @@ class TelemetryWriter:
     @property
     def written(self) -> int:
         """Records on disk (in the page cache at least)."""
-        return self._tail
+        return int(self._ctrl[_TAIL])
 
     @property
     def queued(self) -> int:
         """Records waiting for the writer."""
-        return self._head - self._tail
+        return self._head - self.written
+
+    @property
+    def alive(self) -> bool:
+        """The writer process runs (False before :meth:`start` and once it is gone)."""
+        return self.process is not None and self.process.is_alive()
 
     def flush(self, timeout: float = 5.0) -> bool:
         """Wait (bounded) until every record accepted so far is written; True if it was."""
         target = self._head
+        if self.written >= target:
+            return True
+        if not self._tell("flush"):
+            return False
         deadline = time.monotonic() + timeout
-        self._wake.set()
-        with self._progress:
-            while self._tail < target and self._error is None:
-                left = deadline - time.monotonic()
-                if left <= 0 or self._thread is None or not self._thread.is_alive():
-                    break
-                self._progress.wait(min(left, 0.1))
-        return self._tail >= target
+        while self.written < target and self.alive and time.monotonic() < deadline:
+            time.sleep(0.002)
+        return self.written >= target
 
     def close(self, timeout: float = 10.0) -> TelemetrySummary:
         """Drain the queue, fsync, write the run summary; safe to call twice."""
         if self.summary is not None:
             return self.summary
-        self._stop = True
-        self._wake.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
+        self._closed = True
+        process = self.process
+        if process is not None:
+            self._tell("stop")
+            process.join(timeout)
+            if process.is_alive():
                 log.error("telemetry writer did not finish within %.1f s", timeout)
-        summary = TelemetrySummary(self.run, self._tail, self._dropped, self._chunks,
-                                   self._deleted, self.n_axes, self.n_boards, self.started,
-                                   time.time())
+                process.kill()
+                process.join(1.0)
+            elif process.exitcode:
+                log.error("telemetry writer failed (exit code %s): %d records written",
+                          process.exitcode, self.written)
+            assert self._conn is not None
+            self._conn.close()
+        summary = _summary(self._ctrl, self.run, self.n_axes, self.n_boards, self.started)
         self.summary = summary
-        if self.run:
-            atomic_write(self.directory / f"{self.run}.json",
-                         (json.dumps(asdict(summary), indent=2) + "\n").encode())
+        if self.run and not (self.directory / f"{self.run}.json").exists():
+            _save_summary(self.directory, summary)  # the writer died before it wrote it
         level = logging.WARNING if summary.dropped else logging.INFO
         log.log(level, "telemetry run %s: %d records, %d dropped, %d chunks", summary.run,
                 summary.records, summary.dropped, summary.chunks)
-        if self._error is not None:
-            log.error("telemetry writer failed: %s", self._error)
         return summary
+
+    def _tell(self, what: str) -> bool:
+        conn = self._conn
+        if conn is None or not self.alive:
+            return False
+        try:
+            conn.send(what)
+        except OSError:
+            return False
+        return True
 
     def __enter__(self) -> TelemetryWriter:
         return self.start()
@@ -483,74 +599,120 @@ class TelemetryWriter:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # ------------------------------------------------------------------ writer thread
 
-    def _main(self) -> None:
-        reported = 0
-        try:
-            while True:
-                self._wake.wait(self.flush_interval_s)
-                self._wake.clear()
-                stop = self._stop
-                self._drain()
-                if self._dropped != reported:
-                    log.warning("telemetry queue full: %d records dropped so far", self._dropped)
-                    reported = self._dropped
-                if stop:
-                    break
-        except BaseException as exc:  # keep the loop running; report at close
-            self._error = exc
-            log.exception("telemetry writer stopped")
-        finally:
-            if self._chunk is not None:
-                try:
-                    self._chunk.close()
-                except OSError as exc:
-                    log.error("telemetry: closing %s: %s", self._chunk.path, exc)
-                self._chunk = None
-            with self._progress:
-                self._progress.notify_all()
+def _summary(ctrl: np.ndarray, run: str, n_axes: int, n_boards: int,
+             started: float) -> TelemetrySummary:
+    return TelemetrySummary(run, int(ctrl[_TAIL]), int(ctrl[_DROPPED]), int(ctrl[_CHUNKS]),
+                            int(ctrl[_DELETED]), n_axes, n_boards, started, time.time())
 
-    def _drain(self) -> None:
-        with self._lock:
-            tail, head = self._tail, self._head
-        cap = self.ring.size
-        while tail < head:
-            chunk = self._chunk or self._new_chunk()
-            room = self.chunk_records - chunk.count
-            start = tail % cap
-            n = min(head - tail, room, cap - start)
-            chunk.append(self.ring.rows(start, n))
-            tail += n
-            with self._lock:
-                self._tail = tail
-            if chunk.count >= self.chunk_records:
+
+def _save_summary(directory: Path, summary: TelemetrySummary) -> None:
+    atomic_write(directory / f"{summary.run}.json",
+                 (json.dumps(asdict(summary), indent=2) + "\n").encode())
+
+
+# ---------------------------------------------------------------------------- writer process
+
+
+class _ChunkSet:
+    """The writer process's files: the current chunk, rotation and retention."""
+
+    def __init__(self, spec: _Run, ctrl: np.ndarray) -> None:
+        self.spec = spec
+        self.ctrl = ctrl
+        self.dtype = record_dtype(spec.n_axes, spec.n_boards)
+        self.chunk: _Chunk | None = None
+        self.seq = 0
+
+    def append(self, rows: np.ndarray) -> None:
+        """Rows into the current chunk (a new one when it is full)."""
+        while len(rows):
+            chunk = self.chunk or self._new_chunk()
+            part, rows = rows[:self.spec.chunk_records - chunk.count], \
+                rows[self.spec.chunk_records - chunk.count:]
+            chunk.append(part)
+            if chunk.count >= self.spec.chunk_records:
                 chunk.close()
-                self._chunk = None
+                self.chunk = None
                 self._retain()
-        with self._progress:
-            self._progress.notify_all()
+
+    def close(self) -> None:
+        if self.chunk is not None:
+            self.chunk.close()
+            self.chunk = None
 
     def _new_chunk(self) -> _Chunk:
-        self._seq += 1
-        self._chunks += 1
-        self._chunk = _Chunk(self.directory / f"{self.run}-{self._seq:06d}{SUFFIX}", self.dtype)
-        return self._chunk
+        self.seq += 1
+        self.ctrl[_CHUNKS] = self.seq
+        name = f"{self.spec.run}-{self.seq:06d}{SUFFIX}"
+        self.chunk = _Chunk(self.spec.directory / name, self.dtype)
+        return self.chunk
 
     def _retain(self) -> None:
-        files = chunks(self.directory)
+        files = chunks(self.spec.directory)
         sizes = {p: p.stat().st_size for p in files}
         total = sum(sizes.values())
-        current = self._chunk.path if self._chunk is not None else None
+        current = self.chunk.path if self.chunk is not None else None
         for p in files:
-            if total <= self.max_bytes:
+            if total <= self.spec.max_bytes:
                 break
             if p == current:
                 continue
             p.unlink(missing_ok=True)
             total -= sizes[p]
-            self._deleted += 1
-            log.info("telemetry: deleted %s (set over %d bytes)", p.name, self.max_bytes)
+            self.ctrl[_DELETED] += 1
+            log.info("telemetry: deleted %s (set over %d bytes)", p.name, self.spec.max_bytes)
+
+
+def _drain(ctrl: np.ndarray, ring: RecordRing, files: _ChunkSet) -> None:
+    """Write every slot the loop committed, then free them (``TAIL``)."""
+    tail, head, cap = int(ctrl[_TAIL]), int(ctrl[_HEAD]), ring.size
+    while tail < head:
+        start = tail % cap
+        n = min(head - tail, cap - start)
+        files.append(ring.rows(start, n))
+        tail += n
+        ctrl[_TAIL] = tail
+
+
+def _writer_main(spec: _Run, shared: _SharedFd, conn: Connection) -> None:
+    """The writer process: drain every ``flush_interval_s`` (or when asked) until ``stop``,
+    the pipe's end (the daemon is gone) or SIGTERM; then drain, fsync, summary, exit."""
+    os.nice(WRITER_NICE)
+    stopping = False
+
+    def on_term(_sig: int, _frame: Any) -> None:
+        nonlocal stopping
+        stopping = True
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's ^C: the daemon stops us
+    size = _CONTROL_BYTES + RecordRing.nbytes(spec.size, spec.n_axes, spec.n_boards)
+    buf = _map(shared.fd, size)
+    os.close(shared.fd)
+    ctrl = _control(buf)
+    ring = RecordRing(spec.size, spec.n_axes, spec.n_boards, memoryview(buf)[_CONTROL_BYTES:])
+    files = _ChunkSet(spec, ctrl)
+    reported = 0
+    try:
+        while not stopping:
+            if conn.poll(spec.flush_interval_s):
+                try:
+                    stopping = conn.recv() == "stop"
+                except EOFError:  # the daemon is gone: keep what it queued
+                    stopping = True
+            _drain(ctrl, ring, files)
+            dropped = int(ctrl[_DROPPED])
+            if dropped != reported:
+                log.warning("telemetry queue full: %d records dropped so far", dropped)
+                reported = dropped
+    finally:
+        try:
+            _drain(ctrl, ring, files)
+        finally:
+            files.close()
+            _save_summary(spec.directory,
+                          _summary(ctrl, spec.run, spec.n_axes, spec.n_boards, spec.started))
 
 
 def header_count(path: str | os.PathLike[str]) -> int:

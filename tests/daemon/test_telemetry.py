@@ -1,4 +1,5 @@
-"""Telemetry: round trip, one-line load, rotation, retention, drops counted, flush on close."""
+"""Telemetry: round trip, one-line load, rotation, retention, drops counted, flush on close,
+a dead writer, a killed daemon."""
 
 from __future__ import annotations
 
@@ -210,3 +211,61 @@ def test_tick_recorder_keeps_the_row_the_writer_would_write(tmp_path: Path) -> N
     assert a["verdict"][0] == 0 and a["verdict"][7] != 0
     assert a["latency_us"] == pytest.approx(200.0)
     assert math.isnan(float(a["press"])) and np.isnan(a["contact_force"]).all()
+
+
+def test_a_dead_writer_drops_and_counts_never_raises(tmp_path: Path) -> None:
+    """The writer process killed mid-run: the loop's side fills the ring, then drops and
+    counts every record without blocking or raising; close still leaves a summary and
+    readable chunks."""
+    w = tm.TelemetryWriter(tmp_path, queue_records=32, flush_interval_s=0.01).start()
+    for i in range(10):
+        assert append(w, i)
+    assert w.flush(timeout=30.0) and w.written == 10
+    assert w.process is not None
+    w.process.kill()
+    w.process.join(10.0)
+    assert not w.alive
+    accepted = [append(w, i) for i in range(10, 100)]
+    assert sum(accepted) == 32 and w.dropped == 58  # the ring's room, then drops
+    assert not w.flush(timeout=0.5)
+    summary = w.close()
+    assert (summary.records, summary.dropped) == (10, 58)
+    meta = json.loads((tmp_path / f"{summary.run}.json").read_text())
+    assert meta["records"] == 10 and meta["dropped"] == 58
+    assert list(tm.load_telemetry(tmp_path)["cycle"]) == list(range(10))
+
+
+_KILLED_PRODUCER = """
+import os, signal, sys, time
+import numpy as np
+from fo_firmware_host.daemon import telemetry as tm
+w = tm.TelemetryWriter(sys.argv[1], chunk_records=700, flush_interval_s=60.0).start()
+for i in range(2000):
+    w.append(time=float(i), cycle=i, setpoint=np.zeros(24), angle=np.zeros(24),
+             tension=np.zeros(24), current=np.zeros(24), encoder=np.zeros(24, np.int64),
+             status=np.zeros(24, np.uint8))
+print(w.run, flush=True)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_the_writer_keeps_what_a_killed_daemon_queued(tmp_path: Path) -> None:
+    """SIGKILL of the producer (no close, no atexit): the writer sees its pipe close,
+    writes every queued record (flush interval far away), fsyncs and leaves the summary."""
+    import subprocess
+    import sys
+    import time
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-c", _KILLED_PRODUCER, str(tmp_path)], cwd=root,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -9, proc.stderr
+    run = proc.stdout.strip()
+    summary = tmp_path / f"{run}.json"
+    deadline = time.monotonic() + 60.0
+    while not summary.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    meta = json.loads(summary.read_text())
+    assert (meta["records"], meta["dropped"], meta["chunks"]) == (2000, 0, 3)
+    t = tm.load_telemetry(tmp_path, run=run)
+    assert np.array_equal(t["cycle"], np.arange(2000))
