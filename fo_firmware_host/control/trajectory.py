@@ -137,14 +137,19 @@ class SyncTrapezoid:
 
     def sample(self, now: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Setpoint ``(position rad, velocity rad/s, acceleration rad/s^2)`` at ``now``."""
+        pos, vel, acc = self.sample_block(now)
+        return pos, vel, acc
+
+    def sample_block(self, now: float) -> FloatArray:
+        """:meth:`sample` as the rows of one new (3, n) array (one check covers all three)."""
         tau = now - self.t0
         if tau >= self.duration:
-            z = np.zeros(self.n)
-            return self.target.copy(), z, z.copy()
+            out = np.zeros((3, self.n))
+            out[0] = self.target
+            return out
         if self._c is not None:
             self._c(self._args, self.n, tau)
-            pos, vel, acc = self._out.copy()
-            return pos, vel, acc
+            return self._out.copy()
         # the same operations in the same order as the textbook form, the move's constants
         # hoisted (_phases) and np.clip written as minimum(maximum()): the same bits
         a1, a3, t1, t3, vp = self._a1, self._a3, self.t1, self.t3, self.vp
@@ -157,7 +162,7 @@ class SyncTrapezoid:
         first = tau < t1
         vel = np.where(first, self.v0 + a1 * tau1, vp + a3 * tau3)
         acc = np.where(first, a1, np.where(tau < self._t12, 0.0, np.where(tau3 < t3, a3, 0.0)))
-        return pos, vel, acc
+        return np.stack((pos, vel, acc))
 
 
 class StreamPassThrough:

@@ -138,16 +138,20 @@ class MotionControl:
     # ------------------------------------------------------------------ per cycle
     def setpoint(self, at: float, hold: FloatArray) -> Triple:
         """The player's sample for time ``at``: clamped to the limits, NaN -> ``hold``."""
-        p, v, a = self.player.sample(at)
+        block = self.player.sample_block(at)  # a new array: clamped in place
+        p = block[0]
         lim = self.joint_limit
         if lim is not self._lim:
             self._lim, self._neg_lim = lim, -lim
         # minimum/maximum: np.clip's bits for ~4 us less; NaN passes both, as it does clip
-        p = finite_or_hold(np.minimum(np.maximum(p, self._neg_lim), lim), hold)
-        # all finite (every cycle but a faulty one): skip the replacements (~5 us)
-        if np.count_nonzero(np.isfinite(v)) + np.count_nonzero(np.isfinite(a)) < 2 * v.size:
-            v, a = np.where(np.isfinite(v), v, 0.0), np.where(np.isfinite(a), a, 0.0)
-        return p, v, a
+        np.minimum(np.maximum(p, self._neg_lim, out=p), lim, out=p)
+        # all finite (every cycle but a faulty one): one check of the three rows, no
+        # replacements (~3 us less than a check and a np.where of each)
+        if np.count_nonzero(np.isfinite(block)) < block.size:
+            v, a = block[1], block[2]
+            return (finite_or_hold(p, hold), np.where(np.isfinite(v), v, 0.0),
+                    np.where(np.isfinite(a), a, 0.0))
+        return p, block[1], block[2]
 
     def correct(self, now: float) -> None:
         """Retarget the running goto when its online re-solve is done and inside the limits."""

@@ -351,6 +351,11 @@ class ShapePlayer:
 
     def sample(self, now: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """This cycle's setpoint (rad, rad/s, rad/s^2); advances a play sequence."""
+        p, v, a = self.sample_block(now)
+        return p, v, a
+
+    def sample_block(self, now: float) -> FloatArray:
+        """:meth:`sample` as the rows of one new (3, n) array."""
         m = self.motion
         if m.kind == "stream" and now - m.last_stream > self.stream_idle_s:
             m.kind = "hold"  # the stream ended: finish the move and hold its target
@@ -371,12 +376,12 @@ class ShapePlayer:
                     m.target = m.sequence[m.index]
                     m.started = now
                     m.duration, m.scale = self._move(m.target, now, m.seq_duration)
-        tp = self._profile_time(now)
-        p, v, a = self.trap.sample(tp)
+        block = self.trap.sample_block(self._profile_time(now))
         s = self.motion.scale
         if s != 1.0:
-            v, a = v * s, a * (s * s)
-        return p, v, a
+            block[1] *= s
+            block[2] *= s * s
+        return block
 
     def describe(self, now: float) -> dict[str, Any]:
         m = self.motion

@@ -54,6 +54,7 @@ import multiprocessing
 import os
 import re
 import signal
+import struct
 import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
@@ -313,6 +314,11 @@ class RecordRing:
             offset += views[-1].nbytes
         (self._scalars, self._axes, self._force, self._encoder, self._board_faults,
          self._status) = views
+        # the scalars packed straight into their row (first in the buffer): ~0.5 us where a
+        # row assigned from a tuple of Python numbers took ~4
+        self._buf = buf
+        self._pack_scalars = struct.Struct(f"={len(_SCALARS)}d").pack_into
+        self._scalar_row = len(_SCALARS) * 8
         self._no_current = np.full(n_axes, np.nan)
         self._no_force = np.full(3, np.nan)
 
@@ -338,8 +344,9 @@ class RecordRing:
             contact_force: Any = None, press: float = float("nan"),
             indent: float = float("nan")) -> None:
         """One cycle's values into ``slot`` (arrays copied; the verdicts are the words')."""
-        self._scalars[slot] = (time, cycle, late, state, faults, missing, latency_us,
-                               divider, degradations, contact_node, press, indent)
+        self._pack_scalars(self._buf, slot * self._scalar_row, time, cycle, late, state,
+                           faults, missing, latency_us, divider, degradations, contact_node,
+                           press, indent)
         self._axes[slot] = (setpoint, angle, tension, current,
                             self._no_current if measured_current is None else measured_current)
         self._encoder[slot] = encoder
