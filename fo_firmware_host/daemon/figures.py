@@ -39,6 +39,7 @@ RECENT = 2048
 """Samples the status percentiles look at (the newest ~2 s at 1 kHz)."""
 STATUS_CACHE_S = 0.5
 """The costly parts of a status reply (percentiles, boards, table) are this fresh."""
+_NAN = float("nan")
 LINK_ERRORS = ("crc_errors", "decode_errors", "axis_count_errors", "rx_overflows", "tx_errors",
                "timeouts", "missing_feedback")
 
@@ -110,19 +111,20 @@ class TickRecorder:
             for node in tick.missing_boards:
                 missing |= 1 << (node - self._first)
             latency = tick.latency_s
-            contact: dict[str, Any] = {} if render is None else {
-                "contact_node": render.node or 0, "contact_force": render.force_n,
-                "press": render.press_n, "indent": render.indent_m}
+            # the render's fields inline (a dict of them, merged into the call, cost ~1 us)
             ring.put(
                 slot, time=time.time(), cycle=tick.cycle, setpoint=tick.setpoint_rad,
                 angle=tick.measured_rad, tension=tick.tension_n, current=tick.current_a,
                 measured_current=tick.measured_current_a, encoder=tick.words,
                 status=tick.status, late=tick.late, state=STATE_CODE[state],
                 faults=int(faults), missing=missing,
-                latency_us=float("nan") if latency is None else latency * 1e6,
+                latency_us=_NAN if latency is None else latency * 1e6,
                 divider=tick.divider, degradations=tick.degradations,
                 board_faults=[boards[n].fault_word if n in boards else 0 for n in self._nodes],
-                **contact)
+                contact_node=(render.node or 0) if render is not None else 0,
+                contact_force=render.force_n if render is not None else None,
+                press=render.press_n if render is not None else _NAN,
+                indent=render.indent_m if render is not None else _NAN)
             if tel is not None:
                 tel.commit()
         self._any = True

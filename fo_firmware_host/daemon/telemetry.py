@@ -50,16 +50,16 @@ from __future__ import annotations
 import json
 import logging
 import mmap
-import multiprocessing
 import os
 import re
+import select
 import signal
 import struct
+import subprocess
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from multiprocessing import reduction
-from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, BinaryIO, Final
 
@@ -382,9 +382,9 @@ WRITER_NICE: Final = 10
 
 @dataclass(frozen=True)
 class _Run:
-    """What the writer process needs to know of its run (pickled to it)."""
+    """What the writer process needs to know of its run (JSON on its command line)."""
 
-    directory: Path
+    directory: str
     run: str
     n_axes: int
     n_boards: int
@@ -393,20 +393,14 @@ class _Run:
     max_bytes: int
     flush_interval_s: float
     started: float
+    fd: int
+    """The shared mapping's memfd (passed to the process at the same number)."""
 
 
-class _SharedFd:
-    """A file descriptor handed to a spawned process (as multiprocessing hands a Pipe's)."""
-
-    def __init__(self, fd: int) -> None:
-        self.fd = fd
-
-    def __reduce__(self) -> tuple[Any, tuple[Any]]:
-        return _SharedFd._rebuild, (reduction.DupFd(self.fd),)
-
-    @staticmethod
-    def _rebuild(dup: Any) -> _SharedFd:
-        return _SharedFd(dup.detach())
+_ROOT: Final = str(Path(__file__).resolve().parents[2])
+"""The directory that holds ``fo_firmware_host`` (the writer process imports it from there)."""
+_BOOT: Final = ("import sys; sys.path.insert(0, sys.argv[1]); "
+                "from fo_firmware_host.daemon.telemetry import _writer_main; _writer_main()")
 
 
 def _map(fd: int, size: int) -> mmap.mmap:
@@ -421,8 +415,8 @@ class TelemetryWriter:
     """Bounded, non-blocking per-cycle recorder; a writer process writes the rotating
     .npy chunk set from a ring in shared memory.
 
-    How it works: the ring (:class:`RecordRing`) and six counters live in one shared
-    mapping (a memfd, handed to a spawned process at :meth:`start`). The loop's side is a
+    How it works: the ring (:class:`RecordRing`) and five counters live in one shared
+    mapping (a memfd, passed to the writer process at :meth:`start`). The loop's side is a
     single producer: :meth:`reserve` finds the next slot free when fewer than ``size``
     records are queued (``HEAD - TAIL``; the tail it read last is kept, so a free ring
     costs no shared read), the caller fills it, :meth:`commit` publishes it by storing
@@ -433,7 +427,7 @@ class TelemetryWriter:
     stores in order and a load is not moved past a later store (TSO); a weakly ordered
     CPU would need fences. A dead or stalled writer leaves ``TAIL`` where it was: the ring
     fills and every further record is dropped and counted, nothing blocks or raises in the
-    loop. The pipe to the process carries only ``flush`` and ``stop``; when it closes (the
+    loop. The process's stdin carries only ``flush`` and ``stop``; when it closes (the
     daemon died, even by SIGKILL) or SIGTERM comes, the writer drains the ring, fsyncs and
     writes the run's summary before it exits, so a crash loses nothing queued.
     """
@@ -463,8 +457,8 @@ class TelemetryWriter:
         self._tail = 0  # TAIL as last read
         self._dropped = 0
         self._closed = False
-        self._conn: Connection | None = None
-        self.process: multiprocessing.process.BaseProcess | None = None
+        self._commands: int | None = None  # the write end of the writer's stdin
+        self.process: subprocess.Popen[bytes] | None = None
         self.started = time.time()
         self.run = ""
         self.summary: TelemetrySummary | None = None
@@ -480,14 +474,18 @@ class TelemetryWriter:
             n += 1
             run = f"{self.prefix}-{stamp}.{n}"
         self.run = run
-        spec = _Run(self.directory, run, self.n_axes, self.n_boards, self.ring.size,
-                    self.chunk_records, self.max_bytes, self.flush_interval_s, self.started)
-        ctx = multiprocessing.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_writer_main, args=(spec, _SharedFd(self._fd), child),
-                                   name="fo-telemetry", daemon=True)
-        self.process.start()
-        child.close()
+        spec = _Run(str(self.directory), run, self.n_axes, self.n_boards, self.ring.size,
+                    self.chunk_records, self.max_bytes, self.flush_interval_s, self.started,
+                    self._fd)
+        # a process of its own, not multiprocessing's spawn: that would run the caller's
+        # __main__ again in the child (every script would need the __main__ guard)
+        read_end, self._commands = os.pipe()  # ours is close-on-exec: EOF when we die
+        try:
+            self.process = subprocess.Popen(
+                [sys.executable, "-c", _BOOT, _ROOT, json.dumps(asdict(spec))],
+                stdin=read_end, pass_fds=(self._fd,))
+        finally:
+            os.close(read_end)
         log.info("telemetry to %s (run %s, writer process %d)", self.directory, run,
                  self.process.pid)
         return self
@@ -549,7 +547,7 @@ class TelemetryWriter:
     @property
     def alive(self) -> bool:
         """The writer process runs (False before :meth:`start` and once it is gone)."""
-        return self.process is not None and self.process.is_alive()
+        return self.process is not None and self.process.poll() is None
 
     def flush(self, timeout: float = 5.0) -> bool:
         """Wait (bounded) until every record accepted so far is written; True if it was."""
@@ -571,16 +569,17 @@ class TelemetryWriter:
         process = self.process
         if process is not None:
             self._tell("stop")
-            process.join(timeout)
-            if process.is_alive():
+            try:
+                process.wait(timeout)
+            except subprocess.TimeoutExpired:
                 log.error("telemetry writer did not finish within %.1f s", timeout)
                 process.kill()
-                process.join(1.0)
-            elif process.exitcode:
+                process.wait()
+            if process.returncode:
                 log.error("telemetry writer failed (exit code %s): %d records written",
-                          process.exitcode, self.written)
-            assert self._conn is not None
-            self._conn.close()
+                          process.returncode, self.written)
+            assert self._commands is not None
+            os.close(self._commands)
         summary = _summary(self._ctrl, self.run, self.n_axes, self.n_boards, self.started)
         self.summary = summary
         if self.run and not (self.directory / f"{self.run}.json").exists():
@@ -591,12 +590,11 @@ class TelemetryWriter:
         return summary
 
     def _tell(self, what: str) -> bool:
-        conn = self._conn
-        if conn is None or not self.alive:
+        if self._commands is None or not self.alive:
             return False
         try:
-            conn.send(what)
-        except OSError:
+            os.write(self._commands, what.encode() + b"\n")
+        except OSError:  # gone since (EPIPE)
             return False
         return True
 
@@ -625,6 +623,7 @@ class _ChunkSet:
     """The writer process's files: the current chunk, rotation and retention."""
 
     def __init__(self, spec: _Run, ctrl: np.ndarray) -> None:
+        self.directory = Path(spec.directory)
         self.spec = spec
         self.ctrl = ctrl
         self.dtype = record_dtype(spec.n_axes, spec.n_boards)
@@ -652,11 +651,11 @@ class _ChunkSet:
         self.seq += 1
         self.ctrl[_CHUNKS] = self.seq
         name = f"{self.spec.run}-{self.seq:06d}{SUFFIX}"
-        self.chunk = _Chunk(self.spec.directory / name, self.dtype)
+        self.chunk = _Chunk(self.directory / name, self.dtype)
         return self.chunk
 
     def _retain(self) -> None:
-        files = chunks(self.spec.directory)
+        files = chunks(self.directory)
         sizes = {p: p.stat().st_size for p in files}
         total = sum(sizes.values())
         current = self.chunk.path if self.chunk is not None else None
@@ -682,9 +681,13 @@ def _drain(ctrl: np.ndarray, ring: RecordRing, files: _ChunkSet) -> None:
         ctrl[_TAIL] = tail
 
 
-def _writer_main(spec: _Run, shared: _SharedFd, conn: Connection) -> None:
-    """The writer process: drain every ``flush_interval_s`` (or when asked) until ``stop``,
-    the pipe's end (the daemon is gone) or SIGTERM; then drain, fsync, summary, exit."""
+def _writer_main() -> None:
+    """The writer process (``sys.argv``: the package's root, the run as JSON; stdin: the
+    daemon's ``flush`` / ``stop`` lines): drain every ``flush_interval_s`` or when asked,
+    until ``stop``, the end of stdin (the daemon is gone) or SIGTERM; then drain, fsync,
+    write the summary, exit."""
+    spec = _Run(**json.loads(sys.argv[2]))
+    logging.basicConfig(level=logging.WARNING, format="fo-telemetry: %(message)s")
     os.nice(WRITER_NICE)
     stopping = False
 
@@ -694,20 +697,20 @@ def _writer_main(spec: _Run, shared: _SharedFd, conn: Connection) -> None:
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's ^C: the daemon stops us
-    size = _CONTROL_BYTES + RecordRing.nbytes(spec.size, spec.n_axes, spec.n_boards)
-    buf = _map(shared.fd, size)
-    os.close(shared.fd)
+    buf = _map(spec.fd, _CONTROL_BYTES + RecordRing.nbytes(spec.size, spec.n_axes,
+                                                            spec.n_boards))
+    os.close(spec.fd)
     ctrl = _control(buf)
     ring = RecordRing(spec.size, spec.n_axes, spec.n_boards, memoryview(buf)[_CONTROL_BYTES:])
     files = _ChunkSet(spec, ctrl)
+    commands = select.poll()
+    commands.register(0, select.POLLIN)
     reported = 0
     try:
         while not stopping:
-            if conn.poll(spec.flush_interval_s):
-                try:
-                    stopping = conn.recv() == "stop"
-                except EOFError:  # the daemon is gone: keep what it queued
-                    stopping = True
+            if commands.poll(spec.flush_interval_s * 1e3):
+                said = os.read(0, 4096)
+                stopping = not said or b"stop" in said  # b"": the daemon is gone
             _drain(ctrl, ring, files)
             dropped = int(ctrl[_DROPPED])
             if dropped != reported:
@@ -718,7 +721,7 @@ def _writer_main(spec: _Run, shared: _SharedFd, conn: Connection) -> None:
             _drain(ctrl, ring, files)
         finally:
             files.close()
-            _save_summary(spec.directory,
+            _save_summary(files.directory,
                           _summary(ctrl, spec.run, spec.n_axes, spec.n_boards, spec.started))
 
 

@@ -223,7 +223,7 @@ def test_a_dead_writer_drops_and_counts_never_raises(tmp_path: Path) -> None:
     assert w.flush(timeout=30.0) and w.written == 10
     assert w.process is not None
     w.process.kill()
-    w.process.join(10.0)
+    w.process.wait(10.0)
     assert not w.alive
     accepted = [append(w, i) for i in range(10, 100)]
     assert sum(accepted) == 32 and w.dropped == 58  # the ring's room, then drops
