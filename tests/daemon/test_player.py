@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -131,3 +132,29 @@ def test_stop_comes_to_rest_within_the_acceleration_limit(table: Table) -> None:
     assert np.max(np.abs(a)) <= AMAX + 1e-6 and np.all(v[-1] == 0)
     assert not player.moving(0.5)
     _ = Target(np.zeros(24), "x")
+
+
+def test_the_motion_setpoint_clamps_and_never_passes_a_non_finite_value(tmp_path: Path) -> None:
+    """``MotionControl.setpoint``, the player's safety line: a sample past the joint limit is
+    clamped; a non-finite position becomes the held angle and a non-finite velocity or
+    acceleration 0, axis by axis (one check covers the three rows)."""
+    from fo_firmware_host.daemon.motion import MotionControl
+    from fo_firmware_host.emulated import daemon_config
+
+    m = MotionControl(daemon_config(tmp_path, "emu://"), LIM)
+    m.player.reset(np.zeros(24), 0.0)
+    hold = np.linspace(-0.1, 0.1, 24)
+    m.player.trap.target[0] = 10.0  # past the limit (the trapezoid clamps its own targets)
+    m.player.trap.target[3] = np.nan
+    p, v, a = m.setpoint(1.0, hold)
+    assert p[0] == pytest.approx(float(m.joint_limit[0])) and p[3] == hold[3]
+    assert np.all(np.isfinite(p)) and not v.any() and not a.any()
+    assert np.array_equal(p[4:], np.zeros(20))
+
+    m.player.reset(np.zeros(24), 1.0)  # a sound start (a NaN there spreads to every axis)
+    m.player.goto(Target(np.full(24, 0.3), "x"), 1.0)
+    p, v, a = m.setpoint(1.05, hold)  # inside the move: all finite, nothing replaced
+    assert np.all(np.isfinite(p)) and v[0] > 0 and np.all(np.abs(p) <= m.joint_limit)
+    m.player.motion.scale = float("nan")  # every row non-finite
+    p, v, a = m.setpoint(1.05, hold)
+    assert np.array_equal(p, hold) and not v.any() and not a.any()
