@@ -486,6 +486,7 @@ class TelemetryWriter:
                 stdin=read_end, pass_fds=(self._fd,))
         finally:
             os.close(read_end)
+        self._close_fd()  # the writer has its own; the mapping stays
         log.info("telemetry to %s (run %s, writer process %d)", self.directory, run,
                  self.process.pid)
         return self
@@ -580,6 +581,7 @@ class TelemetryWriter:
                           process.returncode, self.written)
             assert self._commands is not None
             os.close(self._commands)
+        self._close_fd()
         summary = _summary(self._ctrl, self.run, self.n_axes, self.n_boards, self.started)
         self.summary = summary
         if self.run and not (self.directory / f"{self.run}.json").exists():
@@ -588,6 +590,11 @@ class TelemetryWriter:
         log.log(level, "telemetry run %s: %d records, %d dropped, %d chunks", summary.run,
                 summary.records, summary.dropped, summary.chunks)
         return summary
+
+    def _close_fd(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
 
     def _tell(self, what: str) -> bool:
         if self._commands is None or not self.alive:
