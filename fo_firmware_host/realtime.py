@@ -21,8 +21,8 @@ request) raises them to SCHED_FIFO while the process runs, looks again every
 few seconds for workers the kernel started since, and puts the ones it raised
 back to normal scheduling when the process exits.
 
-The process's other threads (``other_threads``: the telemetry and tap writers,
-executor and process-pool threads, the workers' rescan thread) share the loop's
+The process's other threads (``other_threads``: the tap writer, executor threads,
+the workers' rescan thread; the telemetry writer is a process since session 10) share the loop's
 GIL. One of them at normal priority, preempted by a CPU-bound program while it
 holds the GIL, stalls the real-time loop until the scheduler gives it the CPU
 back (priority inversion: a 1 kHz SCHED_FIFO thread beside a 25 Hz helper doing

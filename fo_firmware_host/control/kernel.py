@@ -311,7 +311,7 @@ void fo_trap_sample(void **p, long n, double tau)
 def load() -> ctypes.CDLL | None:
     """The compiled law (built into the host's cache on first use), or None. Its calls keep
     the GIL (``native.holding_gil``): a release in each of a tick's three calls let another
-    thread (the telemetry writer building its rows, say) take the GIL and hold it up to the
+    thread (the telemetry writer thread of then, say) take the GIL and hold it up to the
     switch interval (5 ms) before the loop got it back."""
     built = native.load_source("fo_law", SOURCE, CFLAGS, "the control law's kernel")
     return None if built is None else native.holding_gil(built)
