@@ -46,6 +46,7 @@ from fo_firmware_host.errors import (
     ParamRefused,
 )
 from fo_firmware_host.link import Link, LinkStats, open_link
+from fo_firmware_host.link.cframing import SteadyReceiver
 from fo_firmware_host.module.core import SUPPORTED_FIRMWARE_MAJOR, ModuleCore
 from fo_firmware_host.module.values import (
     BoardCommand,
@@ -102,6 +103,12 @@ class ModuleSession:
         self._sync_timeout = sync_timeout
         self._feedback_timeout = feedback_timeout
         self._lock = asyncio.Lock()
+        #: the steady cycle in one C call where the link has it (False: always the
+        #: general path, the reference it matches)
+        self.steady = True
+        #: cycles the steady path took
+        self.steady_cycles = 0
+        self._receiver: SteadyReceiver | None = None
 
     # ------------------------------------------------------------ opening
     @classmethod
@@ -401,7 +408,12 @@ class ModuleSession:
         # 1. the next SYNC (or feedback that proves one happened)
         if not core.has_sync():
             sync_timeout = self._sync_timeout or max(5 * (core.sync_period or 0.001), 0.02)
-            if not await self._pump_until(core.has_sync, link.now() + sync_timeout):
+            deadline = link.now() + sync_timeout
+            if self.steady:
+                result = self._steady_cycle(deadline)
+                if result is not None:
+                    return result
+            if not await self._pump_until(core.has_sync, deadline):
                 link.stats.timeouts += 1
                 core.check_silence(link.now())
                 raise LinkTimeout(f"{link.url}: no SYNC from the module within"
@@ -413,6 +425,35 @@ class ModuleSession:
             if not await self._pump_until(functools.partial(core.cycle_done, cycle), deadline):
                 link.stats.timeouts += 1
         return core.close_cycle(cycle, link.now())
+
+    def _steady_cycle(self, deadline: float) -> CycleResult | None:
+        """The steady cycle (docs/link.md, "The steady cycle in C"): the link's next read
+        taken in one C call as one SYNC and the Feedback of every expected board, and the
+        core's bookkeeping of it at once. None: the general path goes on from where this
+        left off (a read not taken is in the inbox; one taken that the core does not
+        see as steady is queued there as its records)."""
+        core, link = self.core, self.link
+        plan = core.steady_plan()
+        if plan is None:
+            return None
+        receiver = self._receiver
+        if receiver is None or (receiver.nodes, receiver.n_axes) != plan:
+            receiver = self._receiver = link.steady_receiver(*plan)
+            if receiver is None:
+                self.steady = False  # this link has no compiled read
+                return None
+        got = link.recv_steady(deadline, receiver)
+        if got is None:
+            return None
+        t, counter = got
+        frames = receiver.frames()
+        result = core.steady_cycle(t, counter, plan[0], plan[1], frames, link.now())
+        if result is None:  # the inbox counts their frames
+            link.inbox.put_many(t, receiver.records(counter, frames))
+        else:
+            link.stats.frames_rx += receiver.frames_per_read
+            self.steady_cycles += 1
+        return result
 
     async def cycle(self, commands: Iterable[BoardCommand] = ()) -> CycleResult:
         """One control tick: send ``commands`` (the answer to the previous result), then wait

@@ -34,6 +34,7 @@ from protocol.framing import FrameRun
 from protocol.ids import Record
 
 if TYPE_CHECKING:
+    from fo_firmware_host.link.cframing import SteadyReceiver
     from fo_firmware_host.module.values import TickCommands
 
 #: a received record and the time it arrived, on the link's clock.
@@ -328,6 +329,19 @@ class Link(abc.ABC):
     def recv_item_nowait(self) -> Item | None:
         """:meth:`recv_nowait`, a run whole where the adapter queues them (serial)."""
         return self.recv_nowait()
+
+    def steady_receiver(self, nodes: tuple[int, ...], n_axes: int) -> SteadyReceiver | None:
+        """The compiled steady read of this link for ``nodes`` of ``n_axes`` axes (the
+        module session's steady cycle: docs/link.md), or None where it has none."""
+        return None
+
+    def recv_steady(self, deadline: float, receiver: SteadyReceiver) -> tuple[float, int] | None:
+        """Wait (without an await) for the next read and take it as the steady cycle's:
+        its arrival time and SYNC counter (``receiver`` holds its frames; the caller counts
+        them in ``stats.frames_rx`` or queues their records). None: nothing
+        taken (the read, if any, is in the inbox; the deadline passed; or the event loop
+        has work): the caller takes the general path."""
+        return None
 
     async def reopen(self, timeout: float) -> None:
         """Reopen the transport after a loss (serial ports); LinkLost if it cannot."""

@@ -41,10 +41,10 @@ from fo_firmware_host.module.values import (
     TickCommands,
     feedback_frame_dtype,
 )
-from protocol import framing, framing_c
+from protocol import codec, framing, framing_c
 from protocol.framing import COUNTERS, HEAD_SIZE, MAX_DATA, MAX_ENCODED, MIN_FRAME, FrameRun
 from protocol.ids import MAX_NODE, Record
-from protocol.schema import AxisMode, Command
+from protocol.schema import AxisMode, Command, Feedback, Sync
 
 CFLAGS = ("-O2", "-fPIC", "-shared")
 _N = len(COUNTERS)
@@ -146,6 +146,50 @@ int64_t fo_deframe(state_t *s, const uint8_t *data, int64_t *io, uint8_t *out,
     return n_groups;
 }}
 
+/* The steady cycle's read: data[0..io[0]) is exactly one SYNC frame (CAN id io[1], one
+   byte: its counter), then io[2] Feedback frames of CAN ids ids[0..io[2]) in that order,
+   io[3] data bytes each, the first two the SYNC's counter and io[4] (the axis count);
+   every frame valid and the next in sequence, no partial frame before or after. Such a
+   read is consumed as fo_deframe consumes it (counters, sequence) and its Feedback
+   frames are left decoded back to back in out (capacity >= n + MAX_ENC: a FrameRun's
+   frames); returns the SYNC counter. Any other read: -1, the state untouched (the
+   caller feeds it to fo_deframe). */
+int64_t fo_steady(state_t *s, const uint8_t *data, const int64_t *io, const int64_t *ids,
+                  uint8_t *out) {{
+    if (!table_ready) make_table();
+    int64_t n = io[0], boards = io[2], length = io[3];
+    if (s->joining || s->discarding || s->buf_len || s->expected < 0 || n < 1 || data[n - 1])
+        return -1;
+    int64_t cnt[N_COUNTERS] = {{0}};
+    int64_t expected = s->expected, last_seq = s->last_seq;
+    int64_t start = 0, f = 0, counter = -1, used = 0;
+    uint8_t sync[MAX_ENC + 8];
+    for (int64_t i = 0; i < n; i++) {{
+        if (data[i]) continue;
+        if (f > boards) return -1;
+        uint8_t *frame = f ? out + used : sync;
+        int64_t len = check_frame(data + start, i - start, frame, cnt, &expected, &last_seq);
+        start = i + 1;
+        if (len < 0 || cnt[SEQ_GAPS] || cnt[SEQ_REPEATS]) return -1;
+        int64_t can_id = frame[2] | (frame[3] << 8), size = frame[4];
+        if (!f) {{
+            if (can_id != io[1] || size != 1) return -1;
+            counter = frame[HEAD];
+        }} else {{
+            if (can_id != ids[f - 1] || size != length || frame[HEAD] != counter
+                    || frame[HEAD + 1] != io[4]) return -1;
+            used += len;
+        }}
+        f++;
+    }}
+    if (f != boards + 1) return -1;
+    s->expected = expected;
+    s->last_seq = last_seq;
+    s->counters[BYTES] += n;
+    s->counters[FRAMES] += f;
+    return counter;
+}}
+
 /* One tick's Commands framed: board b has node nodes[b], sequence seqs[b], modes
    modes[b*k..] and setpoints sp[b*k..] (A, times raw_per_amp[0] and rounded half to
    even as Python's round); frames numbered from io[2]. io[0] boards, io[1] axes each.
@@ -220,6 +264,12 @@ _ERRORS: Final = COUNTERS[2:]
 _MAX_BOARDS: Final = MAX_NODE
 _CURRENT: Final = int(AxisMode.CURRENT)
 _OFF: Final = int(AxisMode.OFF)
+#: the module's SYNC record's CAN id (node 0), a Feedback's data bytes before its axes and
+#: per axis, the most bytes one read may hold to be taken as the steady cycle's
+_SYNC_ID: Final = codec.encode(Sync(node=0, counter=0)).can_id
+_FEEDBACK_HEAD: Final = codec.LAYOUTS[Feedback].head.size
+_FEEDBACK_AXIS: Final = codec.LAYOUTS[Feedback].axis_bytes
+_STEADY_MAX: Final = 8192
 
 
 def load() -> ctypes.CDLL | None:
@@ -232,6 +282,7 @@ def load() -> ctypes.CDLL | None:
         # no argtypes: every argument is a ctypes object or bytes (no conversion per call)
         lib.fo_state_size.restype = ctypes.c_int64
         lib.fo_fold_feedback.restype = None
+        lib.fo_steady.restype = ctypes.c_int64
     return lib
 
 
@@ -241,8 +292,9 @@ class CDeframer:
 
     def __init__(self, lib: ctypes.CDLL, *, joined: bool = False) -> None:
         self._deframe = lib.fo_deframe
-        self._state = ctypes.create_string_buffer(lib.fo_state_size())
-        self._counters = (ctypes.c_int64 * (_N + 5)).from_buffer(self._state)
+        self.state = ctypes.create_string_buffer(lib.fo_state_size())
+        """The C state (its partial frame, sequence and counters)"""
+        self._counters = (ctypes.c_int64 * (_N + 5)).from_buffer(self.state)
         self._counters[_N + 2] = int(joined)
         self._counters[_N + 3] = -1
         self._counters[_N + 4] = -1
@@ -286,7 +338,7 @@ class CDeframer:
         io, groups = self._io, self._groups
         io[0] = n
         io[1] = runs
-        count = self._deframe(self._state, data if type(data) is bytes else bytes(data), io,
+        count = self._deframe(self.state, data if type(data) is bytes else bytes(data), io,
                               self._out, groups)
         stats = self.stats
         stats["bytes"] += n
@@ -427,6 +479,53 @@ class FeedbackFold:
                    self._rate, self._currents, self._scale)
 
 
+class SteadyReceiver:
+    """The steady cycle's read in one C call: one SYNC, then the Feedback of ``nodes`` (in
+    that order, ``n_axes`` axes each) for its counter, every frame valid and in sequence,
+    nothing else. :meth:`take` consumes such a read into a :class:`CDeframer`'s state as
+    its ``feed_runs`` would (the same counters and sequence) and returns the counter; any
+    other read it leaves untouched (-1) for ``feed_runs``. :meth:`records` are the
+    records ``feed_runs`` gives for the read taken (a ``Record`` and a ``FrameRun``)."""
+
+    def __init__(self, lib: ctypes.CDLL, nodes: tuple[int, ...], n_axes: int) -> None:
+        if len(nodes) < 2 or n_axes < 1:
+            raise ValueError("the steady read needs two boards or more, of one axis or more")
+        self._steady = lib.fo_steady
+        self.nodes, self.n_axes = nodes, n_axes
+        self.length = _FEEDBACK_HEAD + n_axes * _FEEDBACK_AXIS
+        self.frames_per_read = len(nodes) + 1
+        self._io = (ctypes.c_int64 * 5)(0, _SYNC_ID, len(nodes), self.length, n_axes)
+        self._ids = (ctypes.c_int64 * len(nodes))(
+            *[Feedback.FUNCTION << 7 | node for node in nodes])
+        out = bytearray(_STEADY_MAX + MAX_ENCODED)
+        self._out = (ctypes.c_char * len(out)).from_buffer(out)
+        self._view = memoryview(out)
+        self._size = len(nodes) * (MIN_FRAME + self.length)
+
+    def take(self, deframer: CDeframer, data: bytes) -> int:
+        """The SYNC counter of ``data`` consumed as the steady cycle's read, or -1 (nothing
+        consumed)."""
+        n = len(data)
+        if n > _STEADY_MAX:
+            return -1
+        self._io[0] = n
+        counter: int = self._steady(deframer.state, data, self._io, self._ids, self._out)
+        if counter >= 0:
+            stats = deframer.stats
+            stats["bytes"] += n
+            stats["frames"] += self.frames_per_read
+        return counter
+
+    def frames(self) -> bytes:
+        """The Feedback frames of the read taken last, decoded back to back."""
+        return bytes(self._view[:self._size])
+
+    def records(self, counter: int, frames: bytes) -> list[Record | FrameRun]:
+        """What ``feed_runs`` returns for the read of SYNC ``counter`` and ``frames``."""
+        return [Record(_SYNC_ID, bytes((counter,))),
+                FrameRun(Feedback.FUNCTION, self.length, len(self.nodes), frames)]
+
+
 Deframer = framing.Deframer | CDeframer
 
 
@@ -442,6 +541,12 @@ def command_framer() -> CommandFramer | None:
     return None if lib is None else CommandFramer(lib)
 
 
+def steady_receiver(nodes: tuple[int, ...], n_axes: int) -> SteadyReceiver | None:
+    """The compiled steady read, or None (FO_NO_JIT=1, no gcc: the deframer's path)."""
+    lib = load()
+    return None if lib is None else SteadyReceiver(lib, nodes, n_axes)
+
+
 def feedback_fold(boards: int, k: int, valid_of: NDArray[np.bool_],
                   counts_of: NDArray[np.int64], driven: NDArray[np.bool_]) -> FeedbackFold | None:
     """The compiled feedback fold, or None (FO_NO_JIT=1, no gcc: the numpy path)."""
@@ -449,5 +554,5 @@ def feedback_fold(boards: int, k: int, valid_of: NDArray[np.bool_],
     return None if lib is None else FeedbackFold(lib, boards, k, valid_of, counts_of, driven)
 
 
-__all__ = ["CDeframer", "CommandFramer", "Deframer", "FeedbackFold", "command_framer",
-           "feedback_fold", "load", "make_deframer"]
+__all__ = ["CDeframer", "CommandFramer", "Deframer", "FeedbackFold", "SteadyReceiver",
+           "command_framer", "feedback_fold", "load", "make_deframer", "steady_receiver"]

@@ -43,7 +43,13 @@ from typing import Any, Literal
 
 from fo_firmware_host.errors import LinkLost, LinkTimeout
 from fo_firmware_host.link.base import Item, Link
-from fo_firmware_host.link.cframing import command_framer, make_deframer
+from fo_firmware_host.link.cframing import (
+    CDeframer,
+    SteadyReceiver,
+    command_framer,
+    make_deframer,
+    steady_receiver,
+)
 from fo_firmware_host.module.values import TickCommands
 from protocol import framing
 from protocol.ids import Record
@@ -173,21 +179,26 @@ class SerialAdapter(Link):
         self._release()
         self.inbox.fail(why)
 
-    def _on_readable(self) -> None:
+    def _read(self) -> bytes | None:
+        """What the port holds (None: nothing, or the port is gone: the inbox failed)."""
         try:
             data = os.read(self._fd, 65536)
         except (BlockingIOError, InterruptedError):
-            return
+            return None
         except OSError as exc:
             self._lost(exc)
-            return
+            return None
         if not data:
             self._lost(EOFError(f"{self.spec.path}: end of file (port closed)"))
-            return
-        assert self._loop is not None
-        t = self._loop.time()
+            return None
         self.stats.bytes_rx += len(data)
-        self.inbox.put_many(t, self._deframer.feed_runs(data))
+        return data
+
+    def _on_readable(self) -> None:
+        data = self._read()
+        if data is not None:
+            assert self._loop is not None
+            self.inbox.put_many(self._loop.time(), self._deframer.feed_runs(data))
 
     def now(self) -> float:
         """The event loop's clock: the port's own loop once open (on Python 3.11
@@ -208,9 +219,23 @@ class SerialAdapter(Link):
     def _steady_wait(self, deadline: float) -> Item | Literal[False] | None:
         """The wait in ``select`` while the event loop is idle (module docstring): an item,
         None at ``deadline``, or False when the event loop has work (the caller awaits)."""
+        inbox = self.inbox
+        while True:
+            ready = self._wait_port(deadline)
+            if ready is not True:
+                return ready
+            self._on_readable()  # the reader's work, here (a loss fails the inbox)
+            item = inbox.pop_item()  # LinkLost if that read found the port gone
+            if item is not None:
+                return item
+
+    def _wait_port(self, deadline: float) -> Literal[True, False] | None:
+        """One blocking wait of the steady wait: True when the port is readable (and the
+        event loop has nothing else), None at ``deadline``, False when the event loop
+        has work."""
         assert self._loop_parts is not None and self._loop is not None
         selector, selector_fd, ready, scheduled = self._loop_parts
-        fd, clock, inbox = self._fd, self._loop.time, self.inbox
+        fd, clock = self._fd, self._loop.time
         fds = (fd, selector_fd)
         while True:
             if ready:
@@ -225,15 +250,40 @@ class SerialAdapter(Link):
                 # the port's data was waiting already (a host behind its data finds it so
                 # at every wait): the selector is asked whether it holds anything else (only
                 # then: its select costs ~50 us a cycle in the soak when asked every time)
-                if selector_fd in readable and clock() - now < _WAITING_S and \
-                        _other_events(selector, fd):
-                    return False  # the loop's turn: the port's data and the rest
-                self._on_readable()  # the reader's work, here (a loss fails the inbox)
-                item = inbox.pop_item()  # LinkLost if that read found the port gone
-                if item is not None:
-                    return item
-            elif readable:
+                # (False: the loop's turn, for the port's data and the rest)
+                return not (selector_fd in readable and clock() - now < _WAITING_S
+                            and _other_events(selector, fd))
+            if readable:
                 return False
+
+    def steady_receiver(self, nodes: tuple[int, ...], n_axes: int) -> SteadyReceiver | None:
+        """The compiled steady read (``cframing.SteadyReceiver``), None without the
+        compiled deframer."""
+        if not isinstance(self._deframer, CDeframer):
+            return None
+        return steady_receiver(nodes, n_axes)
+
+    def recv_steady(self, deadline: float, receiver: SteadyReceiver) -> tuple[float, int] | None:
+        """The steady wait's read taken by ``receiver`` in one C call (``Link.recv_steady``;
+        its frames are not counted in ``stats.frames_rx`` yet: the caller counts them, or
+        queues their records); a read it does not take goes to the deframer and the inbox,
+        as the reader's."""
+        inbox = self.inbox
+        deframer = self._deframer
+        if (not self.blocking_wait or self._loop_parts is None or self.tap is not None
+                or len(inbox) or inbox.fault is not None or not isinstance(deframer, CDeframer)
+                or self._wait_port(deadline) is not True):
+            return None
+        data = self._read()
+        if data is None:
+            return None
+        assert self._loop is not None
+        t = self._loop.time()
+        counter = receiver.take(deframer, data)
+        if counter < 0:
+            inbox.put_many(t, deframer.feed_runs(data))
+            return None
+        return t, counter
 
     def recv_item_nowait(self) -> Item | None:
         return self.inbox.pop_item()

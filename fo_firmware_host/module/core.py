@@ -222,6 +222,8 @@ class ModuleCore:
         self._last_latency: float | None = None
         self._sets_key: tuple[int, frozenset[int] | None, int] | None = None
         self._sets = _BoardSets((), frozenset(), frozenset(), frozenset(), (), frozenset())
+        self._plan_of: _BoardSets | None = None
+        self._plan: tuple[tuple[int, ...], int] | None = None
         #: by function code, the records decoded to field tuples: (decoder, handler)
         self._fast: dict[int, tuple[Callable[[Record], tuple[Any, ...]],
                                     Callable[..., None]]] = {
@@ -763,6 +765,76 @@ class ModuleCore:
                     slow_due(counter, v.node, v.slow_divider) and part.currents is None)):
                 return False
         return True
+
+    def steady_plan(self) -> tuple[tuple[int, ...], int] | None:
+        """The boards and axis count of the steady cycle's read (:meth:`steady_cycle`):
+        every expected board (two or more), in node order, each online and identified
+        with one axis count, not classic CAN; None: no steady cycle (the general path).
+        Kept with the board sets (made again when a board's state changes)."""
+        sets = self.board_sets()
+        if self._plan_of is not sets:
+            self._plan_of, self._plan = sets, None
+            views = sorted(sets.expected, key=lambda v: v.node)
+            counts = {v.axis_count for v in views}
+            if (not self.classic and len(views) >= 2 and len(counts) == 1
+                    and all(v.online and v.identified for v in views)):
+                count = counts.pop()
+                if count is not None and count >= 1:
+                    self._plan = (tuple(v.node for v in views), count)
+        return self._plan
+
+    def steady_cycle(self, t: float, counter: int, nodes: tuple[int, ...], n_axes: int,
+                     frames: bytes, now: float) -> CycleResult | None:
+        """One read of the steady cycle, SYNC ``counter`` and the Feedback ``frames`` of
+        ``nodes`` (:meth:`steady_plan`'s) for it, all arrived at ``t``: what
+        ``receive`` of its SYNC, :meth:`open_cycle`, ``receive`` of its run and
+        :meth:`close_cycle` at ``now`` do for it, at once. None when that would not be
+        the steady cycle (a slot already open, a SYNC already consumed, the plan changed):
+        nothing changed, the caller hands the read's records to :meth:`receive`."""
+        if self._slots or self.steady_plan() != (nodes, n_axes):
+            return None
+        index = self._index(counter, inferred=False)
+        consumed = self._consumed
+        if consumed is not None and index <= consumed:
+            return None
+        # receive(SYNC): its slot (_slot)
+        if self._last is None or index > self._last[1]:
+            self._last = (counter, index, t)
+        self._measure(index, t)
+        # open_cycle
+        skipped = 0 if consumed is None else max(0, index - consumed - 1)
+        stats = self.stats
+        stats.sync_missed += skipped
+        self._consumed = index
+        sets = self.board_sets()
+        # receive(run): _feedback_run's steady state
+        boards = self.boards
+        for node in nodes:
+            view = boards[node]
+            view.last_heard = t
+            if view.axes_wrong:
+                view.axes_wrong = False
+        block = FeedbackBlock(nodes, counter, t, frames, n_axes)
+        # close_cycle
+        self._behind = False
+        missing = sets.expected_nodes.difference(nodes)
+        stats.missing_feedback += len(missing)
+        stats.cycles += 1
+        self._last_feedback_t = t
+        stats.sync_to_feedback.add(0.0)
+        self.check_silence(now)
+        late = rebooted = _NONE
+        if self._late:
+            late, self._late = frozenset(self._late), set()
+        if self._rebooted:
+            rebooted, self._rebooted = frozenset(self._rebooted), set()
+        sets = self.board_sets()
+        return CycleResult(
+            sync=counter, t_sync=t, feedback=block, missing=missing, late=late,
+            offline=sets.offline, rebooted=rebooted,
+            faults={v.node: v.faults for v in sets.faulty} if sets.faulty else {},
+            sync_inferred=False, skipped=skipped, latency_s=self._last_latency,
+            sync_to_feedback_s=0.0, index=index)
 
     def feedback_deadline(self, cycle: OpenCycle, timeout: float | None) -> float:
         """When to stop collecting (0.8 SYNC period after the SYNC, or ``timeout``)."""
