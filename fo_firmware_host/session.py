@@ -109,6 +109,7 @@ class ModuleSession:
         #: cycles the steady path took
         self.steady_cycles = 0
         self._receiver: SteadyReceiver | None = None
+        self._receiver_plan: tuple[tuple[int, ...], int] | None = None
 
     # ------------------------------------------------------------ opening
     @classmethod
@@ -437,11 +438,13 @@ class ModuleSession:
         if plan is None:
             return None
         receiver = self._receiver
-        if receiver is None or (receiver.nodes, receiver.n_axes) != plan:
+        if plan is not self._receiver_plan:  # (the core keeps one plan until boards change)
             receiver = self._receiver = link.steady_receiver(*plan)
+            self._receiver_plan = plan
             if receiver is None:
                 self.steady = False  # this link has no compiled read
                 return None
+        assert receiver is not None
         got = link.recv_steady(deadline, receiver)
         if got is None:
             return None

@@ -791,7 +791,9 @@ class ModuleCore:
         :meth:`close_cycle` at ``now`` do for it, at once. None when that would not be
         the steady cycle (a slot already open, a SYNC already consumed, the plan changed):
         nothing changed, the caller hands the read's records to :meth:`receive`."""
-        if self._slots or self.steady_plan() != (nodes, n_axes):
+        sets = self.board_sets()
+        plan = self._plan if self._plan_of is sets else self.steady_plan()
+        if self._slots or plan is None or plan[0] != nodes or plan[1] != n_axes:
             return None
         index = self._index(counter, inferred=False)
         consumed = self._consumed
@@ -805,13 +807,13 @@ class ModuleCore:
         skipped = 0 if consumed is None else max(0, index - consumed - 1)
         stats = self.stats
         stats.sync_missed += skipped
-        self._consumed = index
-        sets = self.board_sets()
+        self._consumed = index  # (the board sets are those above: no view changed since)
         # receive(run): _feedback_run's steady state
         boards = self.boards
         for node in nodes:
             view = boards[node]
-            view.last_heard = t
+            # not a state field: BoardView.__setattr__ would count nothing (a call saved)
+            view.__dict__["last_heard"] = t
             if view.axes_wrong:
                 view.axes_wrong = False
         block = FeedbackBlock(nodes, counter, t, frames, n_axes)
