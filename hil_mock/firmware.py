@@ -101,9 +101,11 @@ STUCK_SHARE = 0.8
 #: alone never fires in the host's range (<= ~0.25 A).
 STUCK_SWING_A = 0.05
 #: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
-_VALID_WORD = bytes(as5040.is_valid(w) for w in range(0x10000))
+VALID_WORD_TABLE = bytes(as5040.is_valid(w) for w in range(0x10000))
 #: the same as a numpy table (index it with an array of words).
-VALID_WORDS = np.frombuffer(_VALID_WORD, dtype=np.uint8).astype(bool)
+VALID_WORDS = np.frombuffer(VALID_WORD_TABLE, dtype=np.uint8).astype(bool)
+#: the faults ``_supervise`` raises, as a compiled twin names them (``raise_found``).
+SUPERVISED_FAULTS = (FaultBit.ENCODER_INVALID, FaultBit.OVER_CURRENT, FaultBit.MOTOR_STUCK)
 #: feedback encoders from field values (no message objects): see ``codec.encoder``.
 _ENCODE_FEEDBACK = codec.encoder(Feedback)
 _ENCODE_ANGLES = codec.encoder(FeedbackAngles)
@@ -619,7 +621,15 @@ class BoardFirmware:
         ``feedback``: this board's slice of :meth:`FeedbackBlock.pack` (full layout)."""
         if not self._answers_sync():
             return []
-        events = self._supervise(words, motor_counts, currents, now)
+        return self.answer_records(counter, self._supervise(words, motor_counts, currents, now),
+                                   words, motor_counts, currents, feedback)
+
+    def answer_records(self, counter: int, events: list[Message], words: list[int],
+                       motor_counts: list[int], currents: list[float],
+                       feedback: bytes | None = None) -> list[Record]:
+        """The records of this board's answer to SYNC ``counter`` once its readings were
+        supervised: the ``events`` their supervision raised, then the feedback
+        (``sample_records``' tail; the module's after a compiled supervision)."""
         out = [codec.encode(m) for m in events] if events else []
         node = self.node
         if not self.identity.classic:
@@ -657,6 +667,15 @@ class BoardFirmware:
             return self._limit_min
         return -1.0
 
+    def raise_found(self, found: list[tuple[int, int, int]], now: float) -> list[Message]:
+        """The faults a compiled twin of ``_supervise`` found (``(kind, axis, detail)``, kind
+        an index of ``SUPERVISED_FAULTS``, in its order), raised as ``_supervise`` raises
+        them: the messages it returns (``hil_mock.supervision_native``)."""
+        out: list[Message] = []
+        for kind, axis, detail in found:
+            out += self._raise(SUPERVISED_FAULTS[kind], now, axis=axis, detail=detail)
+        return out
+
     def _answers_sync(self) -> bool:
         state = self.state
         return self.powered and state is not _BOOTING and state is not _STOPPED
@@ -665,7 +684,7 @@ class BoardFirmware:
                    now: float) -> list[Message]:
         """Faults the readings raise: invalid encoder words, over-current, stuck motor."""
         out: list[Message] = []
-        valid = _VALID_WORD
+        valid = VALID_WORD_TABLE
         if self._invalid_any or not all(map(valid.__getitem__, words)):
             runs = self._invalid_run
             for a, word in enumerate(words):

@@ -57,7 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_mock import framing_native
+from hil_mock import framing_native, supervision_native
 from hil_mock.bus import Bus, Direction, LinkKind, Timing
 from hil_mock.firmware import (
     STUCK_SHARE,
@@ -185,6 +185,9 @@ class MotorModule:
         self._feedback_records = framing_native.splitter(
             tuple(Feedback.FUNCTION << 7 | board.node for board in self.boards), stride)
         self._last_counts: bytes | None = None
+        #: every board's supervision of a SYNC's readings in one compiled call, where it can
+        #: be had (``_boards_sample``; a hook the tests turn off)
+        self._supervise = supervision_native.supervisor(self.boards)
         self._sync_counter = 0
         self._actions: list[_Action] = []
         self._order = itertools.count()
@@ -369,23 +372,44 @@ class MotorModule:
                                     sample.current_A)
         elif block is not None:
             packed = block.packed()
+        self._boards_answer(counter, now, sample, packed)
+
+    def _boards_answer(self, counter: int, now: float, sample: Sample, packed: bytes | None
+                       ) -> None:
+        """The boards' answers to SYNC ``counter`` at ``now``, given its readings and (full
+        layout) their packed feedback block: the quiet SYNC, else every board's supervision
+        (compiled, else each board's own) and records, onto the link."""
         words_a, motor_a, amps_a = sample.as5040_word, sample.motor_counts, sample.current_A
         counts = motor_a.tobytes()
         ready = now + self.config.firmware_latency_s
         if packed is not None and counts == self._last_counts and self._quiet(sample):
             self._emit_records(self._feedback_records(packed), ready)
             return
+        found = self._supervise(words_a, motor_a, amps_a, now) \
+            if self._supervise is not None else False
+        if found is None and packed is not None:  # every board answered, none raised a fault
+            self._last_counts = counts
+            self._emit_records(self._feedback_records(packed), ready)
+            return
         words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
+        block = self._feedback_block
         stride = block.stride if block is not None else 0
         a = self.config.axes
         lo = 0
         at = 0
         out: list[Record] = []
         answered = True
-        for board in self.boards:  # sample_records: sample() already encoded (no objects)
+        for k, board in enumerate(self.boards):
             hi = lo + a
-            records = board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
-                                           packed[at:at + stride] if packed is not None else None)
+            feedback = packed[at:at + stride] if packed is not None else None
+            if found is False:  # supervised here (sample_records: no message objects)
+                records = board.sample_records(counter, words[lo:hi], motor[lo:hi],
+                                               amps[lo:hi], now, feedback)
+            else:  # supervised by the compiled call: its events raised, then the records
+                events = [] if found is None else found[k]  # None: it does not answer
+                records = [] if events is None else board.answer_records(
+                    counter, board.raise_found(events, now) if events else [], words[lo:hi],
+                    motor[lo:hi], amps[lo:hi], feedback)
             if records:
                 out += records
             else:

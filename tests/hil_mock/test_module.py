@@ -6,19 +6,23 @@ import itertools
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
+from hil_mock import supervision_native
 from hil_mock.bus import LinkKind
 from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.server import Lockstep, ScriptedHost
 from protocol import codec
+from protocol.codec import param_to_raw
 from protocol.ids import Record
 from protocol.schema import (
     BOARD_AXIS,
     CLASSIC_SYNC_HZ,
     PARAMETERS,
+    PARAMETERS_BY_NAME,
     FaultBit,
     FaultEvent,
     Feedback,
@@ -29,6 +33,7 @@ from protocol.schema import (
     Nmt,
     NmtCommand,
     ParamRead,
+    ParamWrite,
     Sync,
 )
 
@@ -114,6 +119,7 @@ def test_commands_move_the_plant() -> None:
 
 _TRACE = """
 import hashlib, sys
+from hil_mock import supervision_native
 from hil_mock.bus import LinkKind
 from hil_mock.faults import FaultInjector
 from hil_mock.module import ModuleConfig, MotorModule
@@ -154,47 +160,62 @@ def test_lockstep_is_bit_for_bit_reproducible_across_processes(link: str) -> Non
     assert other != first
 
 
-def _fast_path_run(link: LinkKind, fast: bool, monkeypatch: pytest.MonkeyPatch
-                   ) -> tuple[list[tuple[float, int, bytes]], bytes, int, int]:
+#: the paths ``_fast_path_run`` takes: every fast path and the compiled supervision, the
+#: fast paths with the boards' own (Python) supervision, the general path alone
+PATHS = ("compiled", "python", "general")
+
+
+def _fast_path_run(link: LinkKind, path: str, monkeypatch: pytest.MonkeyPatch
+                   ) -> tuple[list[tuple[float, int, bytes]], bytes, dict[str, int]]:
     """A run through steady stretches and changes: constant setpoints until the motors stall
     at their joint limits (quiet SYNCs), new setpoints (axis 5's motor seized before, so its
-    swing latches MOTOR_STUCK a second later), a parameter read, a duplicate command, a
-    silent host (watchdog fault), a clear and a restart. ``fast=False`` turns
-    both fast paths off (every SYNC and command through the general path)."""
+    swing latches MOTOR_STUCK a second later), a magnet lost for 30 ms (axis 9), an axis's
+    current limit set to 0 (axis 14: its noise is over-current) and one set just above its
+    setpoint (axis 21), a parameter read, a duplicate command, a silent host (watchdog
+    fault), a clear and a restart. ``path``: one of ``PATHS``. Returns the frames, the final
+    state and how often each fast path was taken."""
     module = MotorModule(ModuleConfig(seed=3, link=link))
-    quiet = batches = 0
-    if fast:
-        general = module._quiet
+    taken = {"quiet": 0, "batches": 0, "compiled": 0, "compiled_events": 0}
 
-        def counted(sample: object) -> bool:
-            nonlocal quiet
-            taken = general(sample)  # type: ignore[arg-type]
-            quiet += taken
-            return taken
+    def counting(name: str, run: Callable[..., object]) -> Callable[..., object]:
+        def counted(*args: object) -> object:
+            result = run(*args)
+            if name == "compiled":
+                taken["compiled"] += result is not False
+                taken["compiled_events"] += isinstance(result, list)
+            else:
+                taken[name] += bool(result)
+            return result
+        return counted
 
-        monkeypatch.setattr(module, "_quiet", counted)
-        batch = module._steady_commands
-
-        def counted_batch(frames: list[tuple[float, Record, object]]) -> bool:
-            nonlocal batches
-            taken = batch(frames)
-            batches += taken
-            return taken
-
-        monkeypatch.setattr(module, "_steady_commands", counted_batch)
+    if path != "general":
+        monkeypatch.setattr(module, "_quiet", counting("quiet", module._quiet))
+        monkeypatch.setattr(module, "_steady_commands",
+                            counting("batches", module._steady_commands))
     else:
         monkeypatch.setattr(module, "_quiet", lambda sample: False)
         monkeypatch.setattr(module, "_steady_commands", lambda frames: False)
         for board in module.boards:
             monkeypatch.setattr(board, "take_command", lambda data, now: False)
+    if path == "compiled":
+        assert module._supervise is not None
+        monkeypatch.setattr(module, "_supervise", counting("compiled", module._supervise))
+    else:
+        monkeypatch.setattr(module, "_supervise", None)
     module.at(0.6, lambda m: m.plant.stuck_motor(5))
+    module.at(1.0, lambda m: m.plant.magnet_loss(9))
+    module.at(1.03, lambda m: m.plant.magnet_loss(9, lost=False))
+    limit = PARAMETERS_BY_NAME["current_limit_a"]
     host = ScriptedHost(module, 0.3)
     step = Lockstep(module)
     frames = list(step.run_until(0.03))
     host.start()
     frames += step.step(0.8)
     host.set_setpoints([0.02 * a - 0.25 for a in range(24)])
-    frames += step.step(1.3)
+    frames += step.step(0.4)
+    step.send(ParamWrite(node=4, index=limit.index, axis=2, value=param_to_raw(limit, 0.0)),
+              ParamWrite(node=6, index=limit.index, axis=1, value=param_to_raw(limit, 0.18)))
+    frames += step.step(0.9)
     step.send(ParamRead(node=2, index=PARAMETERS[0].index, axis=BOARD_AXIS))
     step.send(host._cache[host._seq][0])  # board 1 gets its next command twice
     frames += step.step(0.2)
@@ -207,24 +228,34 @@ def _fast_path_run(link: LinkKind, fast: bool, monkeypatch: pytest.MonkeyPatch
     state = b"".join(a.tobytes() for a in (module.plant.joint_angle, module.plant.motor_angle,
                                            module.plant.current))
     state += repr([(b.state, b.fault_word, b.setpoints, b.modes, b._last_motor, b._swing_lo,
-                    b._swing_hi, b._stuck_since, b._over_current, b._supervising, b._cmd_seq,
-                    b._last_command_at, b.drive.tolist())
+                    b._swing_hi, b._stuck_since, b._over_current, b._invalid_run,
+                    b._invalid_any, b._supervising, b._cmd_seq, b._last_command_at,
+                    b.drive.tolist())
                    for b in module.boards]).encode()
-    return [(t, r.can_id, r.data) for t, r in frames], state, quiet, batches
+    return [(t, r.can_id, r.data) for t, r in frames], state, taken
 
 
 @pytest.mark.parametrize("link", [LinkKind.SERIAL, LinkKind.FD])
 def test_fast_paths_give_what_the_general_path_gives(link: LinkKind,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    """The quiet SYNC (all boards at once) and the boards' command fast path change nothing:
-    every frame, time and the final state are those of the general path."""
-    frames, state, quiet, batches = _fast_path_run(link, True, monkeypatch)
-    slow_frames, slow_state, _, _ = _fast_path_run(link, False, monkeypatch)
-    assert quiet > 300  # the quiet SYNC was taken for most of the steady stretches
+    """The quiet SYNC (all boards at once), the boards' command fast path and the compiled
+    supervision of all boards change nothing: every frame, time and the final state are
+    those of the general path, through stuck motors, a lost magnet, over-current, currents
+    near a limit, the watchdog and restarts."""
+    if supervision_native.load() is None:
+        pytest.skip("no compiled supervision here (no gcc, or FO_NO_JIT=1)")
+    runs = {path: _fast_path_run(link, path, monkeypatch) for path in PATHS}
+    frames, state, taken = runs["compiled"]
+    assert runs["python"][2]["quiet"] > 300  # the quiet SYNC taken in most steady stretches
+    assert taken["quiet"] > 300
+    assert taken["compiled"] > 1000  # the compiled supervision took every other SYNC ...
+    assert taken["compiled_events"] > 3  # ... the faults' too
     if link is LinkKind.SERIAL:  # a cycle's six commands taken at once (the lazy delivery)
-        assert batches > 1000
-    faults = {codec.decode(Record(i, d)).bit for _, i, d in frames  # type: ignore[attr-defined]
-              if i >> 7 == FaultEvent.FUNCTION}
-    assert {FaultBit.MOTOR_STUCK, FaultBit.WATCHDOG} <= faults
-    assert frames == slow_frames
-    assert state == slow_state
+        assert taken["batches"] > 1000
+    decoded = [codec.decode(Record(i, d)) for _, i, d in frames if i >> 7 == FaultEvent.FUNCTION]
+    faults = {(e.bit, e.axis) for e in decoded if isinstance(e, FaultEvent)}
+    assert {(FaultBit.MOTOR_STUCK, 1), (FaultBit.ENCODER_INVALID, 1),
+            (FaultBit.OVER_CURRENT, 2), (FaultBit.WATCHDOG, BOARD_AXIS)} <= faults, faults
+    for path in ("python", "general"):
+        assert runs[path][0] == frames, path
+        assert runs[path][1] == state, path
