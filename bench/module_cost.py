@@ -50,7 +50,7 @@ from protocol import codec
 from protocol.ids import Record
 from protocol.schema import AxisMode, Command, Nmt, NmtCommand
 
-PARTS = ("sync", "commands", "to_module", "to_host", "physics", "readout", "quiet")
+PARTS = ("sync", "commands", "to_module", "to_host", "physics", "readout", "quiet", "boards")
 TRAFFIC = ("steady", "varying")
 BATCH_S = 250e-6
 #: SYNCs run before the counted ones (boot, NMT start, the plant settling)
@@ -149,10 +149,43 @@ def part(name: str, traffic: str) -> Callable[[int], None]:
             else:
                 split(block.packed())
         return readout
+    if name == "boards":
+        return boards_answer(module, run)
     if name == "quiet":
         sample = module.plant.sample()
         return lambda k: module._quiet(sample)
     raise SystemExit(f"module_cost: no part {name!r} (parts: {', '.join(PARTS)})")
+
+
+def boards_answer(module: MotorModule, run: Callable[[int], None]) -> Callable[[int], None]:
+    """The ``boards`` part: the module's answer to recorded readings, setpoints in force."""
+    block = module._feedback_block
+    assert block is not None
+    recorded = []
+    for k in range(256):
+        run(WARMUP + k)
+        sample = module.plant.sample()
+        packed = block.pack(k, sample.as5040_word, sample.motor_counts, sample.current_A)
+        recorded.append((sample, packed, [board.setpoints for board in module.boards]))
+    module._emit_records = lambda records, ready: None  # type: ignore[method-assign]
+    answer = getattr(module, "_boards_answer", None)
+    boards, axes, stride, t0 = module.boards, module.config.axes, block.stride, module.t
+
+    def answer_(k: int) -> None:
+        sample, packed, setpoints = recorded[k & 0xFF]
+        for board, sp in zip(boards, setpoints, strict=True):
+            board.setpoints = sp
+        now = t0 + k * 1e-3
+        if answer is not None:
+            answer(k & 0xFF, now, sample, packed)
+            return
+        words, motor = sample.as5040_word.tolist(), sample.motor_counts.tolist()
+        amps = sample.current_A.tolist()
+        for b, board in enumerate(boards):
+            at = slice(b * axes, (b + 1) * axes)
+            board.sample_records(k & 0xFF, words[at], motor[at], amps[at], now,
+                                 packed[b * stride:(b + 1) * stride])
+    return answer_
 
 
 def sample_feedback(module: MotorModule) -> list[Record]:

@@ -2,34 +2,38 @@
    hil_mock.firmware.BoardFirmware._supervise (a CPython extension, _fo_supervise; built and
    loaded by hil_mock/supervision_native.py).
 
-   How it works. supervise(boards, words, counts, currents, now, setup) reads every board's
-   supervision state where the Python reference keeps it (the board's own attributes: the
-   lists _invalid_run, _last_motor, setpoints, _swing_lo, _swing_hi, modes, _over_current,
-   _stuck_since, _limits, _stuck_s and the scalars state, powered, _invalid_any,
-   _supervising, _limit_min) and the module's readings (numpy buffers: uint16 words, int64
-   motor counts, float64 currents, board after board), and runs _supervise's steps on them
-   in the same order with the same arithmetic (IEEE doubles, no fused multiply-add): the
-   encoder-invalid runs, the new last motor counts, the holding-still return, then per axis
-   the over-current count and the stuck motor's swing window and timer. It writes what
-   _supervise writes (list items set to the very objects Python would store: the setpoint's
-   float, now's float, small ints) and returns the fault events _supervise would raise, as
-   (kind, axis, detail) with kind 0 encoder invalid, 1 over-current, 2 motor stuck, for the
-   caller to raise in order through the board (BoardFirmware.raise_found): the latching,
-   the lifecycle move and its heartbeat stay in Python. Boards are independent, so all
-   boards first, then the raising, gives what each board's _supervise gives in turn.
+   How it works. supervise(dicts, setup, words, counts, currents, now) reads every board's
+   supervision state where the Python reference keeps it, in the board's own instance dict
+   (``dicts``: vars(board) of each board, taken once): the lists _invalid_run, _last_motor,
+   setpoints, _swing_lo, _swing_hi, modes, _over_current, _stuck_since, _limits, _stuck_s
+   and the values state, powered, _invalid_any, _supervising, _limit_min; and the module's
+   readings from their numpy buffers (uint16 words, int64 motor counts, float64 currents,
+   board after board). It runs _supervise's steps on them in the same order with the same
+   arithmetic (IEEE doubles, no fused multiply-add): the encoder-invalid runs, the new last
+   motor counts, the holding-still return, then per axis the over-current count and the
+   stuck motor's swing window and timer. It writes what _supervise writes (list items set
+   to the objects Python would store: the setpoint's float, now's float, ints, None) and
+   returns the fault events _supervise would raise, as (kind, axis, detail), kind 0 encoder
+   invalid, 1 over-current, 2 motor stuck, for the board to raise in order
+   (BoardFirmware.raise_found: the latching, the lifecycle move and its heartbeat stay in
+   Python). Boards are independent, so all boards first, then the raising, gives what each
+   board's _supervise gives in turn.
 
-   Two passes: the first checks every board's state is of the kinds the Python code makes
-   (exact lists of the axis count, floats, ints, None, True / False, no NaN setpoint, finite
-   currents); if anything is not, nothing is touched and False is returned (the caller runs
-   the Python reference). Then the second pass runs. Returns None when every board answered
-   the SYNC and none raised anything (the usual case), else a list per board: None (the
-   board does not answer SYNC: powered off, booting or stopped) or its event tuples. */
+   Two passes. The first copies every board's state into C arrays, checking it is of the
+   kinds the Python code makes (exact lists of the axis count, each its own object; floats,
+   ints, None, True / False; no NaN setpoint; finite currents, a float time); if anything is
+   not, nothing is touched and False is returned: the caller runs the Python reference.
+   The second computes and writes. Returns None when every board answered the SYNC and none
+   raised anything (the usual case), else a list per board: None (the board does not answer
+   SYNC: powered off, booting or stopped) or its event tuples (maybe none). */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
 #include <stdint.h>
+#include <string.h>
 
-#define MAX_AXES 64
+#define MAX_AXES 8
+#define MAX_BOARDS 32
 
 enum { L_RUN, L_LAST, L_SETPOINTS, L_LO, L_HI, L_MODES, L_OVER, L_SINCE, L_LIMITS, L_STUCK_S,
        N_LISTS };
@@ -42,16 +46,22 @@ static PyObject *names[N_ATTRS];
 
 enum { KIND_ENCODER, KIND_OVER_CURRENT, KIND_STUCK };
 
-/* setup: the constants of hil_mock.firmware, passed once per call as one tuple */
+/* the constants of hil_mock.firmware (the setup tuple) */
 typedef struct {
-    const uint8_t *valid;              /* 65536 bytes: 1 where a word is valid */
+    const uint8_t *valid;  /* 65536 bytes: 1 where a word is valid */
     PyObject *operational, *booting, *stopped;
-    long encoder_samples, over_samples, current_mode;
+    long long encoder_samples, over_samples, current_mode;
     double over_margin, stuck_share, swing;
 } setup_t;
 
+/* one board's state, copied in the first pass */
 typedef struct {
+    PyObject *dict;
     PyObject *a[N_ATTRS];  /* new references */
+    long long run[MAX_AXES], last[MAX_AXES], mode[MAX_AXES], over[MAX_AXES];
+    double sp[MAX_AXES], lo[MAX_AXES], hi[MAX_AXES], limit[MAX_AXES], stuck_s[MAX_AXES],
+        since[MAX_AXES];
+    char since_none[MAX_AXES];
 } board_t;
 
 typedef struct {
@@ -60,67 +70,66 @@ typedef struct {
     long long detail;
 } event_t;
 
-static void release(board_t *b, Py_ssize_t count) {
-    for (Py_ssize_t k = 0; k < count; k++)
-        for (int i = 0; i < N_ATTRS; i++) Py_CLEAR(b[k].a[i]);
-}
-
-static int float_list(PyObject *list, Py_ssize_t n, int no_nan) {
-    if (!PyList_CheckExact(list) || PyList_GET_SIZE(list) != n) return 0;
+static int floats(PyObject *list, Py_ssize_t n, double *out, int no_nan) {
     for (Py_ssize_t i = 0; i < n; i++) {
         PyObject *v = PyList_GET_ITEM(list, i);
-        if (!PyFloat_CheckExact(v) || (no_nan && isnan(PyFloat_AS_DOUBLE(v)))) return 0;
+        if (!PyFloat_CheckExact(v)) return 0;
+        out[i] = PyFloat_AS_DOUBLE(v);
+        if (no_nan && isnan(out[i])) return 0;
     }
     return 1;
 }
 
-static int int_list(PyObject *list, Py_ssize_t n) {
-    if (!PyList_CheckExact(list) || PyList_GET_SIZE(list) != n) return 0;
+static int ints(PyObject *list, Py_ssize_t n, long long *out) {
     for (Py_ssize_t i = 0; i < n; i++) {
         PyObject *v = PyList_GET_ITEM(list, i);
-        if (!PyLong_CheckExact(v)) return 0;
         int overflow;
-        PyLong_AsLongLongAndOverflow(v, &overflow);
+        if (!PyLong_CheckExact(v)) return 0;
+        out[i] = PyLong_AsLongLongAndOverflow(v, &overflow);
         if (overflow) return 0;
-    }
-    return 1;
-}
-
-static int since_list(PyObject *list, Py_ssize_t n) {
-    if (!PyList_CheckExact(list) || PyList_GET_SIZE(list) != n) return 0;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        PyObject *v = PyList_GET_ITEM(list, i);
-        if (v != Py_None && !PyFloat_CheckExact(v)) return 0;
     }
     return 1;
 }
 
 static int is_bool(PyObject *v) { return v == Py_True || v == Py_False; }
 
-/* first pass: the board's attributes, checked; 0 where the kernel does not take them */
-static int load_board(PyObject *board, Py_ssize_t n, board_t *b) {
+/* first pass: one board's state copied and checked; 0 where the kernel does not take it */
+static int load_board(PyObject *dict, Py_ssize_t n, board_t *b) {
+    b->dict = dict;
+    if (!PyDict_CheckExact(dict)) return 0;
     for (int i = 0; i < N_ATTRS; i++) {
-        b->a[i] = PyObject_GetAttr(board, names[i]);
-        if (!b->a[i]) { PyErr_Clear(); return 0; }
+        PyObject *v = PyDict_GetItemWithError(dict, names[i]);
+        if (!v) { PyErr_Clear(); return 0; }
+        Py_INCREF(v);
+        b->a[i] = v;
     }
-    return float_list(b->a[L_SETPOINTS], n, 1) && float_list(b->a[L_LO], n, 1)
-        && float_list(b->a[L_HI], n, 1) && float_list(b->a[L_LIMITS], n, 0)
-        && float_list(b->a[L_STUCK_S], n, 0) && int_list(b->a[L_RUN], n)
-        && int_list(b->a[L_LAST], n) && int_list(b->a[L_MODES], n)
-        && int_list(b->a[L_OVER], n) && since_list(b->a[L_SINCE], n)
-        && is_bool(b->a[A_POWERED]) && is_bool(b->a[A_INVALID_ANY])
-        && is_bool(b->a[A_SUPERVISING]) && PyFloat_CheckExact(b->a[A_LIMIT_MIN]);
+    for (int i = 0; i < N_LISTS; i++) {
+        PyObject *list = b->a[i];
+        if (!PyList_CheckExact(list) || PyList_GET_SIZE(list) != n) return 0;
+        for (int j = 0; j < i; j++)
+            if (b->a[j] == list) return 0;  /* each list its own object */
+    }
+    PyObject *since = b->a[L_SINCE];
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *v = PyList_GET_ITEM(since, i);
+        b->since_none[i] = v == Py_None;
+        if (v == Py_None)
+            b->since[i] = 0.0;
+        else if (PyFloat_CheckExact(v))
+            b->since[i] = PyFloat_AS_DOUBLE(v);
+        else
+            return 0;
+    }
+    return floats(b->a[L_SETPOINTS], n, b->sp, 1) && floats(b->a[L_LO], n, b->lo, 1)
+        && floats(b->a[L_HI], n, b->hi, 1) && floats(b->a[L_LIMITS], n, b->limit, 0)
+        && floats(b->a[L_STUCK_S], n, b->stuck_s, 0) && ints(b->a[L_RUN], n, b->run)
+        && ints(b->a[L_LAST], n, b->last) && ints(b->a[L_MODES], n, b->mode)
+        && ints(b->a[L_OVER], n, b->over) && is_bool(b->a[A_POWERED])
+        && is_bool(b->a[A_INVALID_ANY]) && is_bool(b->a[A_SUPERVISING])
+        && PyFloat_CheckExact(b->a[A_LIMIT_MIN]);
 }
 
-static double item_d(PyObject *list, Py_ssize_t i) {
-    return PyFloat_AS_DOUBLE(PyList_GET_ITEM(list, i));
-}
-
-static long long item_ll(PyObject *list, Py_ssize_t i) {
-    return PyLong_AsLongLong(PyList_GET_ITEM(list, i));
-}
-
-/* list[i] = value (a new reference to value is stored, the old item released) */
+/* list[i] = value (a new reference stored, the old item released) */
 static void store(PyObject *list, Py_ssize_t i, PyObject *value) {
     PyObject *old = PyList_GET_ITEM(list, i);
     Py_INCREF(value);
@@ -128,40 +137,31 @@ static void store(PyObject *list, Py_ssize_t i, PyObject *value) {
     Py_DECREF(old);
 }
 
-/* list[i] = an int (new); -1 on failure */
-static int store_int(PyObject *list, Py_ssize_t i, long long value) {
+/* list[i] = value, an int, where it changes; -1 on failure */
+static int store_int(PyObject *list, Py_ssize_t i, long long old, long long value) {
+    if (value == old) return 0;
     PyObject *v = PyLong_FromLongLong(value);
     if (!v) return -1;
-    store(list, i, v);
-    Py_DECREF(v);
+    PyObject *was = PyList_GET_ITEM(list, i);
+    PyList_SET_ITEM(list, i, v);
+    Py_DECREF(was);
     return 0;
 }
 
-/* second pass: BoardFirmware._supervise of one board (it answers SYNC); the events found go
-   to ev, their count is returned (-1 on a Python error) */
-static int supervise_board(PyObject *board, board_t *b, Py_ssize_t n, const uint16_t *words,
-                           const int64_t *counts, const double *currents, PyObject *now,
-                           const setup_t *s, event_t *ev) {
-    int found = 0;
-    PyObject *runs = b->a[L_RUN];
-    int all_valid = 1;
-    for (Py_ssize_t a = 0; a < n; a++) all_valid &= s->valid[words[a]];
-    if (b->a[A_INVALID_ANY] == Py_True || !all_valid) {
-        int any = 0;
-        for (Py_ssize_t a = 0; a < n; a++) {
-            if (s->valid[words[a]]) {
-                if (store_int(runs, a, 0) < 0) return -1;
-                continue;
-            }
-            long long run = item_ll(runs, a) + 1;
-            if (store_int(runs, a, run) < 0) return -1;
-            any |= run != 0;
-            if (run >= s->encoder_samples) ev[found++] = (event_t){KIND_ENCODER, a, 0};
-        }
-        if (PyObject_SetAttr(board, names[A_INVALID_ANY], any ? Py_True : Py_False) < 0)
-            return -1;
+static int set_flag(board_t *b, int attr, int value) {
+    PyObject *flag = value ? Py_True : Py_False;
+    return b->a[attr] == flag ? 0 : PyDict_SetItem(b->dict, names[attr], flag);
+}
+
+/* the board's _last_motor: the SYNC's counts (the list changed in place where only the
+   board holds it, else a new one) */
+static int store_counts(board_t *b, Py_ssize_t n, const int64_t *counts) {
+    PyObject *last = b->a[L_LAST];
+    if (Py_REFCNT(last) == 2) {  /* the dict's reference and ours */
+        for (Py_ssize_t a = 0; a < n; a++)
+            if (store_int(last, a, b->last[a], counts[a]) < 0) return -1;
+        return 0;
     }
-    PyObject *last = b->a[L_LAST];  /* the old list stays alive: b holds a reference */
     PyObject *motor = PyList_New(n);
     if (!motor) return -1;
     for (Py_ssize_t a = 0; a < n; a++) {
@@ -169,16 +169,36 @@ static int supervise_board(PyObject *board, board_t *b, Py_ssize_t n, const uint
         if (!v) { Py_DECREF(motor); return -1; }
         PyList_SET_ITEM(motor, a, v);
     }
-    int stored = PyObject_SetAttr(board, names[L_LAST], motor);
+    int stored = PyDict_SetItem(b->dict, names[L_LAST], motor);
     Py_DECREF(motor);
-    if (stored < 0) return -1;
+    return stored;
+}
+
+/* second pass: BoardFirmware._supervise of one board (it answers SYNC); the events found go
+   to ev, their count is returned (-1 on a Python error) */
+static int supervise_board(board_t *b, Py_ssize_t n, const uint16_t *words,
+                           const int64_t *counts, const double *currents, PyObject *now,
+                           const setup_t *s, event_t *ev) {
+    int found = 0;
+    int all_valid = 1;
+    for (Py_ssize_t a = 0; a < n; a++) all_valid &= s->valid[words[a]];
+    if (b->a[A_INVALID_ANY] == Py_True || !all_valid) {
+        PyObject *runs = b->a[L_RUN];
+        int any = 0;
+        for (Py_ssize_t a = 0; a < n; a++) {
+            const long long run = s->valid[words[a]] ? 0 : b->run[a] + 1;
+            if (store_int(runs, a, b->run[a], run) < 0) return -1;
+            any |= run != 0;
+            if (run >= s->encoder_samples) ev[found++] = (event_t){KIND_ENCODER, a, 0};
+        }
+        if (set_flag(b, A_INVALID_ANY, any) < 0) return -1;
+    }
+    if (store_counts(b, n, counts) < 0) return -1;
     if (b->a[A_STATE] != s->operational) return found;
 
-    PyObject *setpoints = b->a[L_SETPOINTS], *lo = b->a[L_LO], *hi = b->a[L_HI];
     int same = b->a[A_SUPERVISING] == Py_False;
     for (Py_ssize_t a = 0; same && a < n; a++)
-        same = counts[a] == item_ll(last, a) && item_d(setpoints, a) == item_d(lo, a)
-            && item_d(setpoints, a) == item_d(hi, a);
+        same = counts[a] == b->last[a] && b->sp[a] == b->lo[a] && b->sp[a] == b->hi[a];
     if (same) {  /* max(map(abs, currents)) <= STUCK_SHARE * _limit_min (finite currents) */
         double peak = fabs(currents[0]);
         for (Py_ssize_t a = 1; a < n; a++)
@@ -186,59 +206,49 @@ static int supervise_board(PyObject *board, board_t *b, Py_ssize_t n, const uint
         if (peak <= s->stuck_share * PyFloat_AS_DOUBLE(b->a[A_LIMIT_MIN]))
             return found;  /* holding still at a steady setpoint */
     }
-    PyObject *limits = b->a[L_LIMITS], *stuck_s = b->a[L_STUCK_S], *modes = b->a[L_MODES],
+    PyObject *setpoints = b->a[L_SETPOINTS], *lo = b->a[L_LO], *hi = b->a[L_HI],
         *since_all = b->a[L_SINCE], *over = b->a[L_OVER];
     int supervising = 0;
     const double now_s = PyFloat_AS_DOUBLE(now);
     for (Py_ssize_t a = 0; a < n; a++) {
-        const double amps = currents[a], limit = item_d(limits, a);
+        const double amps = currents[a], limit = b->limit[a];
         if (fabs(amps) > limit * s->over_margin) {
             supervising = 1;
-            long long count = item_ll(over, a) + 1;
-            if (store_int(over, a, count) < 0) return -1;
-            if (count >= s->over_samples)
+            if (store_int(over, a, b->over[a], b->over[a] + 1) < 0) return -1;
+            if (b->over[a] + 1 >= s->over_samples)
                 ev[found++] = (event_t){KIND_OVER_CURRENT, a, (long long)(amps * 1000.0)};
-        } else if (store_int(over, a, 0) < 0) {
+        } else if (store_int(over, a, b->over[a], 0) < 0) {
             return -1;
         }
         PyObject *sp_obj = PyList_GET_ITEM(setpoints, a);
-        const double sp = PyFloat_AS_DOUBLE(sp_obj);
-        if (counts[a] != item_ll(last, a) || item_ll(modes, a) != s->current_mode
+        const double sp = b->sp[a];
+        if (counts[a] != b->last[a] || b->mode[a] != s->current_mode
             || (-s->swing < sp && sp < s->swing)) {  /* moved, or not driven: a new window */
             store(lo, a, sp_obj);
             store(hi, a, sp_obj);
             store(since_all, a, Py_None);
             continue;
         }
-        if (sp < item_d(lo, a))
+        double low = b->lo[a], high = b->hi[a];
+        if (sp < low) {
             store(lo, a, sp_obj);
-        else if (sp > item_d(hi, a))
+            low = sp;
+        } else if (sp > high) {
             store(hi, a, sp_obj);
-        if (!(item_d(hi, a) - item_d(lo, a) > s->swing
-              || fabs(amps) > s->stuck_share * limit)) {
+            high = sp;
+        }
+        if (!(high - low > s->swing || fabs(amps) > s->stuck_share * limit)) {
             store(since_all, a, Py_None);
             continue;
         }
         supervising = 1;
-        PyObject *since = PyList_GET_ITEM(since_all, a);
-        if (since == Py_None)
+        if (b->since_none[a])
             store(since_all, a, now);
-        else if (now_s - PyFloat_AS_DOUBLE(since) >= item_d(stuck_s, a))
+        else if (now_s - b->since[a] >= b->stuck_s[a])
             ev[found++] = (event_t){KIND_STUCK, a, 0};
     }
-    if (PyObject_SetAttr(board, names[A_SUPERVISING], supervising ? Py_True : Py_False) < 0)
-        return -1;
+    if (set_flag(b, A_SUPERVISING, supervising) < 0) return -1;
     return found;
-}
-
-static int buffer(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, Py_ssize_t count) {
-    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS) < 0) return -1;
-    if (view->itemsize != itemsize || view->len != itemsize * count) {
-        PyBuffer_Release(view);
-        PyErr_SetString(PyExc_ValueError, "supervise: a reading buffer of the wrong size");
-        return -1;
-    }
-    return 0;
 }
 
 static int parse_setup(PyObject *t, setup_t *s) {
@@ -252,36 +262,46 @@ static int parse_setup(PyObject *t, setup_t *s) {
     s->operational = PyTuple_GET_ITEM(t, 1);
     s->booting = PyTuple_GET_ITEM(t, 2);
     s->stopped = PyTuple_GET_ITEM(t, 3);
-    s->encoder_samples = PyLong_AsLong(PyTuple_GET_ITEM(t, 4));
-    s->over_samples = PyLong_AsLong(PyTuple_GET_ITEM(t, 5));
-    s->current_mode = PyLong_AsLong(PyTuple_GET_ITEM(t, 6));
+    s->encoder_samples = PyLong_AsLongLong(PyTuple_GET_ITEM(t, 4));
+    s->over_samples = PyLong_AsLongLong(PyTuple_GET_ITEM(t, 5));
+    s->current_mode = PyLong_AsLongLong(PyTuple_GET_ITEM(t, 6));
     s->over_margin = PyFloat_AsDouble(PyTuple_GET_ITEM(t, 7));
     s->stuck_share = PyFloat_AsDouble(PyTuple_GET_ITEM(t, 8));
     s->swing = PyFloat_AsDouble(PyTuple_GET_ITEM(t, 9));
     return PyErr_Occurred() ? -1 : 0;
 }
 
+/* a reading buffer of count items of itemsize bytes (C-contiguous) */
+static int reading(PyObject *obj, Py_buffer *view, Py_ssize_t itemsize, Py_ssize_t count) {
+    if (PyObject_GetBuffer(obj, view, PyBUF_C_CONTIGUOUS) < 0) return -1;
+    if (view->itemsize == itemsize && view->len == itemsize * count) return 0;
+    PyBuffer_Release(view);
+    PyErr_SetString(PyExc_ValueError, "supervise: readings are not boards x axes items");
+    return -1;
+}
+
 static PyObject *supervise(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
     if (nargs != 6 || !PyTuple_CheckExact(args[0])) {
         PyErr_SetString(PyExc_TypeError,
-                        "supervise(boards: tuple, words, counts, currents, now: float, setup)");
+                        "supervise(dicts: tuple, setup, words, counts, currents, now)");
         return NULL;
     }
     setup_t s;
-    if (parse_setup(args[5], &s) < 0) return NULL;
-    PyObject *boards = args[0], *now = args[4];
-    const Py_ssize_t count = PyTuple_GET_SIZE(boards);
+    if (parse_setup(args[1], &s) < 0) return NULL;
+    PyObject *dicts = args[0], *now = args[5];
+    const Py_ssize_t count = PyTuple_GET_SIZE(dicts);
     if (count == 0) Py_RETURN_NONE;
     Py_buffer wv, cv, iv;
-    if (PyObject_GetBuffer(args[1], &wv, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    if (PyObject_GetBuffer(args[2], &wv, PyBUF_C_CONTIGUOUS) < 0) return NULL;
     const Py_ssize_t total = wv.len / 2, n = total / count;
-    if (wv.itemsize != 2 || n * count != total || n < 1 || n > MAX_AXES) {
+    if (wv.itemsize != 2 || wv.len != 2 * total || n * count != total || n < 1) {
         PyBuffer_Release(&wv);
-        PyErr_SetString(PyExc_ValueError, "supervise: words are not boards x axes uint16");
+        PyErr_SetString(PyExc_ValueError, "supervise: readings are not boards x axes items");
         return NULL;
     }
-    if (buffer(args[2], &cv, 8, total) < 0) { PyBuffer_Release(&wv); return NULL; }
-    if (buffer(args[3], &iv, 8, total) < 0) {
+    if (reading(args[3], &cv, 8, total) < 0) { PyBuffer_Release(&wv); return NULL; }
+    if (reading(args[4], &iv, 8, total) < 0) {
         PyBuffer_Release(&wv);
         PyBuffer_Release(&cv);
         return NULL;
@@ -290,22 +310,23 @@ static PyObject *supervise(PyObject *self, PyObject *const *args, Py_ssize_t nar
     const int64_t *counts = cv.buf;
     const double *currents = iv.buf;
     PyObject *result = NULL;  /* a new reference once decided; NULL: an error */
-    board_t *b = PyMem_Calloc((size_t)count, sizeof(board_t));
-    event_t *ev = PyMem_Malloc(sizeof(event_t) * 3 * (size_t)n);
-    /* per board: NULL (it answered and raised nothing), None (it does not answer SYNC:
-       powered off, booting or stopped) or the list of its events */
-    PyObject **entries = PyMem_Calloc((size_t)count, sizeof(PyObject *));
+    board_t b[MAX_BOARDS];
+    event_t ev[3 * MAX_AXES];
+    /* per board: NULL (it answered and raised nothing), None (it does not answer SYNC) or
+       the list of its events */
+    PyObject *entries[MAX_BOARDS] = {NULL};
     Py_ssize_t loaded = 0;
     int quiet = 1;  /* every board answered, none raised anything */
-    if (!b || !ev || !entries) { PyErr_NoMemory(); goto done; }
-    if (!PyFloat_CheckExact(now)) goto declined;
+    if (count > MAX_BOARDS || n > MAX_AXES || !PyFloat_CheckExact(now)) goto declined;
     for (Py_ssize_t a = 0; a < total; a++)
         if (!isfinite(currents[a]) || fabs(currents[a]) >= 1e15) goto declined;
-    for (; loaded < count; loaded++)
-        if (!load_board(PyTuple_GET_ITEM(boards, loaded), n, &b[loaded])) {
+    for (; loaded < count; loaded++) {
+        memset(b[loaded].a, 0, sizeof b[loaded].a);
+        if (!load_board(PyTuple_GET_ITEM(dicts, loaded), n, &b[loaded])) {
             loaded++;
             goto declined;
         }
+    }
     for (Py_ssize_t k = 0; k < count; k++) {
         PyObject *state = b[k].a[A_STATE];
         if (b[k].a[A_POWERED] != Py_True || state == s.booting || state == s.stopped) {
@@ -314,8 +335,8 @@ static PyObject *supervise(PyObject *self, PyObject *const *args, Py_ssize_t nar
             quiet = 0;
             continue;
         }
-        int found = supervise_board(PyTuple_GET_ITEM(boards, k), &b[k], n, words + k * n,
-                                    counts + k * n, currents + k * n, now, &s, ev);
+        int found = supervise_board(&b[k], n, words + k * n, counts + k * n, currents + k * n,
+                                    now, &s, ev);
         if (found < 0) goto done;
         if (found == 0) continue;
         quiet = 0;
@@ -345,12 +366,9 @@ declined:
     Py_INCREF(Py_False);
     result = Py_False;
 done:
-    if (entries)
-        for (Py_ssize_t k = 0; k < count; k++) Py_XDECREF(entries[k]);
-    if (b) release(b, loaded);
-    PyMem_Free(b);
-    PyMem_Free(ev);
-    PyMem_Free(entries);
+    for (Py_ssize_t k = 0; k < loaded; k++)
+        for (int i = 0; i < N_ATTRS; i++) Py_XDECREF(b[k].a[i]);
+    for (Py_ssize_t k = 0; k < count && k < MAX_BOARDS; k++) Py_XDECREF(entries[k]);
     PyBuffer_Release(&wv);
     PyBuffer_Release(&cv);
     PyBuffer_Release(&iv);
@@ -363,7 +381,8 @@ static PyMethodDef methods[] = {
     {NULL, NULL, 0, NULL}
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fo_supervise", NULL, -1, methods};
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fo_supervise", NULL, -1, methods,
+                                    NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__fo_supervise(void) {
     for (int i = 0; i < N_ATTRS; i++) {

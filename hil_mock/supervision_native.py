@@ -6,7 +6,8 @@ How it works
 The C (a CPython extension, ``_fo_supervise``, built and cached by
 :mod:`hil_mock.plant_native`'s helper: gcc, a hash of the source, the flags and the
 interpreter's ABI, written atomically) reads each board's supervision state where the
-Python reference keeps it, the board's own lists and flags, and the module's readings
+Python reference keeps it, the lists and flags in the board's instance dict, and the
+module's readings
 straight from their numpy arrays, and writes back what ``_supervise`` writes; the fault
 events it finds come back as ``(kind, axis, detail)`` for the board to raise
 (``BoardFirmware.raise_found``: latching, lifecycle and heartbeat stay in Python). One
@@ -20,8 +21,8 @@ or a failed build: :func:`supervisor` gives None and the module supervises in Py
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from functools import lru_cache
+from collections.abc import Callable, Sequence
+from functools import lru_cache, partial
 from pathlib import Path
 from types import ModuleType
 from typing import Literal
@@ -48,27 +49,21 @@ def load() -> ModuleType | None:
     return None if path is None else plant_native.extension_module("_fo_supervise", path)
 
 
-class Supervisor:
-    """``_supervise`` of ``boards`` (all of one axis count) at one SYNC, in one call."""
-
-    def __init__(self, boards: Sequence[firmware.BoardFirmware], extension: ModuleType) -> None:
-        assert len({board.n_axes for board in boards}) == 1
-        self._boards = tuple(boards)
-        self._run = extension.supervise
-        self._setup = (firmware.VALID_WORD_TABLE, BoardState.OPERATIONAL, BoardState.BOOTING,
-                       BoardState.STOPPED, firmware.ENCODER_INVALID_SAMPLES,
-                       firmware.OVER_CURRENT_SAMPLES, int(AxisMode.CURRENT),
-                       firmware.OVER_CURRENT_MARGIN, firmware.STUCK_SHARE,
-                       firmware.STUCK_SWING_A)
-
-    def __call__(self, words: NDArray[np.uint16], counts: NDArray[np.int64],
-                 currents: NDArray[np.float64], now: float) -> Found:
-        """Supervise the readings (all boards', board after board) at ``now``."""
-        found: Found = self._run(self._boards, words, counts, currents, now, self._setup)
-        return found
+#: ``supervise(words, counts, currents, now) -> Found``: every board's ``_supervise`` of the
+#: SYNC's readings (all boards', board after board) at ``now``
+Supervisor = Callable[[NDArray[np.uint16], NDArray[np.int64], NDArray[np.float64], float], Found]
 
 
 def supervisor(boards: Sequence[firmware.BoardFirmware]) -> Supervisor | None:
-    """The compiled supervision of ``boards``, or None where it cannot be had."""
+    """The compiled supervision of ``boards`` (all of one axis count), or None where it
+    cannot be had. It reads and writes each board's instance dict (``vars``)."""
     extension = load()
-    return None if extension is None else Supervisor(boards, extension)
+    if extension is None:
+        return None
+    assert len({board.n_axes for board in boards}) == 1
+    setup = (firmware.VALID_WORD_TABLE, BoardState.OPERATIONAL, BoardState.BOOTING,
+             BoardState.STOPPED, firmware.ENCODER_INVALID_SAMPLES, firmware.OVER_CURRENT_SAMPLES,
+             int(AxisMode.CURRENT), firmware.OVER_CURRENT_MARGIN, firmware.STUCK_SHARE,
+             firmware.STUCK_SWING_A)
+    run: Supervisor = partial(extension.supervise, tuple(vars(board) for board in boards), setup)
+    return run

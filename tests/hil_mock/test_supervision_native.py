@@ -174,6 +174,10 @@ def test_compiled_supervision_declines_what_it_does_not_take() -> None:
     currents = np.full(BOARDS * AXES, 0.1)
     assert supervise(words, counts, currents, 0.05) is None  # all answered, nothing raised
     assert [b._last_motor for b in module.boards] == counts.reshape(BOARDS, AXES).tolist()
+    held = module.board(1)._last_motor  # a list someone holds is replaced, not changed
+    assert supervise(words, counts + 2, currents, 0.051) is None
+    assert held == counts[:AXES].tolist()
+    assert module.board(1)._last_motor == [c + 2 for c in held]
     before = _state(module)
     odd = currents.copy()
     odd[3] = np.inf
