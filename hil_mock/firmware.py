@@ -100,12 +100,12 @@ STUCK_SHARE = 0.8
 #: motor counts; a holding motor's setpoint wanders by a few mA. The share-of-limit rule
 #: alone never fires in the host's range (<= ~0.25 A).
 STUCK_SWING_A = 0.05
-#: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
-VALID_WORD_TABLE = bytes(as5040.is_valid(w) for w in range(0x10000))
-#: the same as a numpy table (index it with an array of words).
-VALID_WORDS = np.frombuffer(VALID_WORD_TABLE, dtype=np.uint8).astype(bool)
 #: the faults ``_supervise`` raises, as a compiled twin names them (``raise_found``).
 SUPERVISED_FAULTS = (FaultBit.ENCODER_INVALID, FaultBit.OVER_CURRENT, FaultBit.MOTOR_STUCK)
+#: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
+_VALID_WORD = bytes(as5040.is_valid(w) for w in range(0x10000))
+#: the same as a numpy table (index it with an array of words).
+VALID_WORDS = np.frombuffer(_VALID_WORD, dtype=np.uint8).astype(bool)
 #: feedback encoders from field values (no message objects): see ``codec.encoder``.
 _ENCODE_FEEDBACK = codec.encoder(Feedback)
 _ENCODE_ANGLES = codec.encoder(FeedbackAngles)
@@ -684,7 +684,7 @@ class BoardFirmware:
                    now: float) -> list[Message]:
         """Faults the readings raise: invalid encoder words, over-current, stuck motor."""
         out: list[Message] = []
-        valid = VALID_WORD_TABLE
+        valid = _VALID_WORD
         if self._invalid_any or not all(map(valid.__getitem__, words)):
             runs = self._invalid_run
             for a, word in enumerate(words):

@@ -177,6 +177,9 @@ class MotorModule:
         self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
         #: a cycle's commands taken at once (``_deliver``; a hook the tests turn off)
         self._steady_commands = SteadyCommands(self.boards, self._currents).take
+        #: every board's supervision of a SYNC's readings in one compiled call, where it can
+        #: be had (``_boards_sample``; a hook the tests turn off)
+        self._supervise = supervision_native.supervisor(self.boards)
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
@@ -185,9 +188,6 @@ class MotorModule:
         self._feedback_records = framing_native.splitter(
             tuple(Feedback.FUNCTION << 7 | board.node for board in self.boards), stride)
         self._last_counts: bytes | None = None
-        #: every board's supervision of a SYNC's readings in one compiled call, where it can
-        #: be had (``_boards_sample``; a hook the tests turn off)
-        self._supervise = supervision_native.supervisor(self.boards)
         self._sync_counter = 0
         self._actions: list[_Action] = []
         self._order = itertools.count()

@@ -61,7 +61,7 @@ def supervisor(boards: Sequence[firmware.BoardFirmware]) -> Supervisor | None:
     if extension is None:
         return None
     assert len({board.n_axes for board in boards}) == 1
-    setup = (firmware.VALID_WORD_TABLE, BoardState.OPERATIONAL, BoardState.BOOTING,
+    setup = (firmware.VALID_WORDS.tobytes(), BoardState.OPERATIONAL, BoardState.BOOTING,
              BoardState.STOPPED, firmware.ENCODER_INVALID_SAMPLES, firmware.OVER_CURRENT_SAMPLES,
              int(AxisMode.CURRENT), firmware.OVER_CURRENT_MARGIN, firmware.STUCK_SHARE,
              firmware.STUCK_SWING_A)
