@@ -670,7 +670,7 @@ class BoardFirmware:
     def raise_found(self, found: list[tuple[int, int, int]], now: float) -> list[Message]:
         """The faults a compiled twin of ``_supervise`` found (``(kind, axis, detail)``, kind
         an index of ``SUPERVISED_FAULTS``, in its order), raised as ``_supervise`` raises
-        them: the messages it returns (``hil_mock.supervision_native``)."""
+        them: the messages it returns (``hil_mock.boards_native``)."""
         out: list[Message] = []
         for kind, axis, detail in found:
             out += self._raise(SUPERVISED_FAULTS[kind], now, axis=axis, detail=detail)

@@ -57,7 +57,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_mock import framing_native, supervision_native
+from hil_mock import boards_native, framing_native
 from hil_mock.bus import Bus, Direction, LinkKind, Timing
 from hil_mock.firmware import (
     STUCK_SHARE,
@@ -175,11 +175,13 @@ class MotorModule:
         self._host_paced = cfg.link is LinkKind.SERIAL and self._sync_period > 0
         self._by_node = {board.node: board for board in self.boards}
         self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
-        #: a cycle's commands taken at once (``_deliver``; a hook the tests turn off)
-        self._steady_commands = SteadyCommands(self.boards, self._currents).take
+        #: a cycle's commands taken at once (``_deliver``; compiled where it can be had; a
+        #: hook the tests turn off)
+        self._steady_commands = boards_native.steady_commands(self.boards, self._currents) \
+            or SteadyCommands(self.boards, self._currents).take
         #: every board's supervision of a SYNC's readings in one compiled call, where it can
         #: be had (``_boards_sample``; a hook the tests turn off)
-        self._supervise = supervision_native.supervisor(self.boards)
+        self._supervise = boards_native.supervisor(self.boards)
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the

@@ -7,9 +7,10 @@ import struct
 import numpy as np
 import pytest
 
-from hil_mock import plant_native
+from hil_mock import boards_native, plant_native
 from hil_mock.firmware import BoardFirmware, BoardIdentity, FeedbackBlock, SteadyCommands
 from protocol import as5040, codec, lifecycle
+from protocol.ids import Record
 from protocol.lifecycle import Event
 from protocol.schema import (
     BOARD_AXIS,
@@ -447,12 +448,15 @@ def _state(boards: list[BoardFirmware], drive: np.ndarray) -> list[object]:
                                 fw.state) for fw in boards]
 
 
-@pytest.mark.parametrize("odd", ["none", "jump", "duplicate", "clamped", "mode", "order"])
-def test_steady_commands_are_each_boards_command_or_nothing(odd: str) -> None:
-    """``SteadyCommands.take`` of one command per board leaves every board as handling each
-    command does; where one record is not its board's steady command (a sequence jump, a
-    duplicate, a setpoint over the limit, another mode, boards out of order) it declines and
-    changes nothing, and each record's own path gives the general result."""
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("odd", ["none", "jump", "duplicate", "clamped", "mode", "order",
+                                 "stopped", "short"])
+def test_steady_commands_are_each_boards_command_or_nothing(odd: str, compiled: bool) -> None:
+    """``SteadyCommands.take`` (and its compiled twin, ``boards_native.steady_commands``) of
+    one command per board leaves every board as handling each command does; where one
+    record is not its board's steady command (a sequence jump, a duplicate, a setpoint over
+    the limit, another mode, boards out of order, a stopped board, a short record) it
+    declines and changes nothing, and each record's own path gives the general result."""
     fast, fast_drive = _six_boards()
     slow, slow_drive = _six_boards()
     messages = [Command(node=n, seq=1, modes=CURRENT, setpoints=(0.01 * n, -0.2, 0.3, 0.0))
@@ -468,16 +472,28 @@ def test_steady_commands_are_each_boards_command_or_nothing(odd: str) -> None:
                               setpoints=(0.2,) * 4)
     if odd == "order":
         messages[0], messages[1] = messages[1], messages[0]
+    if odd == "stopped":
+        for boards in (fast, slow):
+            boards[3].handle(nmt(NmtCommand.STOP), BOOT)
     frames = [(BOOT + 0.001 + 1e-5 * k, codec.encode(m), None) for k, m in enumerate(messages)]
+    dropped = None
+    if odd == "short":  # does not decode: the module counts it and drops it
+        dropped = Record(frames[5][1].can_id, frames[5][1].data[:-2])
+        frames[5] = (frames[5][0], dropped, None)
+    take = boards_native.steady_commands(fast, fast_drive) if compiled \
+        else SteadyCommands(fast, fast_drive).take
+    if take is None:
+        pytest.skip("no compiled boards' paths here (no gcc, or FO_NO_JIT=1)")
     before = _state(fast, fast_drive)
-    taken = SteadyCommands(fast, fast_drive).take(frames)
+    taken = take(frames)
     assert taken is (odd == "none")
     if not taken:
         assert _state(fast, fast_drive) == before
         for when, record, _ in frames:
             fw = fast[(record.can_id & 0x7F) - 1]
-            if not fw.take_command(record.data, when):
+            if record != dropped and not fw.take_command(record.data, when):
                 fw.handle(codec.decode(record), when)
-    for (when, _, _), message in zip(frames, messages, strict=True):
-        slow[message.node - 1].handle(message, when)
+    for when, record, _ in frames:
+        if record != dropped:
+            slow[(record.can_id & 0x7F) - 1].handle(codec.decode(record), when)
     assert _state(fast, fast_drive) == _state(slow, slow_drive)

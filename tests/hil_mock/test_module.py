@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from hil_mock import supervision_native
+from hil_mock import boards_native
 from hil_mock.bus import LinkKind
+from hil_mock.firmware import SteadyCommands
 from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.server import Lockstep, ScriptedHost
 from protocol import codec
@@ -119,8 +120,9 @@ def test_commands_move_the_plant() -> None:
 
 _TRACE = """
 import hashlib, sys
-from hil_mock import supervision_native
+from hil_mock import boards_native
 from hil_mock.bus import LinkKind
+from hil_mock.firmware import SteadyCommands
 from hil_mock.faults import FaultInjector
 from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.server import Lockstep, ScriptedHost
@@ -160,8 +162,8 @@ def test_lockstep_is_bit_for_bit_reproducible_across_processes(link: str) -> Non
     assert other != first
 
 
-#: the paths ``_fast_path_run`` takes: every fast path and the compiled supervision, the
-#: fast paths with the boards' own (Python) supervision, the general path alone
+#: the paths ``_fast_path_run`` takes: every fast path and the compiled boards' paths
+#: (supervision, steady commands), the fast paths in Python, the general path alone
 PATHS = ("compiled", "python", "general")
 
 
@@ -189,9 +191,10 @@ def _fast_path_run(link: LinkKind, path: str, monkeypatch: pytest.MonkeyPatch
         return counted
 
     if path != "general":
+        steady = module._steady_commands if path == "compiled" else \
+            SteadyCommands(module.boards, module._currents).take
         monkeypatch.setattr(module, "_quiet", counting("quiet", module._quiet))
-        monkeypatch.setattr(module, "_steady_commands",
-                            counting("batches", module._steady_commands))
+        monkeypatch.setattr(module, "_steady_commands", counting("batches", steady))
     else:
         monkeypatch.setattr(module, "_quiet", lambda sample: False)
         monkeypatch.setattr(module, "_steady_commands", lambda frames: False)
@@ -238,11 +241,11 @@ def _fast_path_run(link: LinkKind, path: str, monkeypatch: pytest.MonkeyPatch
 @pytest.mark.parametrize("link", [LinkKind.SERIAL, LinkKind.FD])
 def test_fast_paths_give_what_the_general_path_gives(link: LinkKind,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
-    """The quiet SYNC (all boards at once), the boards' command fast path and the compiled
-    supervision of all boards change nothing: every frame, time and the final state are
-    those of the general path, through stuck motors, a lost magnet, over-current, currents
-    near a limit, the watchdog and restarts."""
-    if supervision_native.load() is None:
+    """The quiet SYNC (all boards at once), the boards' command fast paths and the compiled
+    supervision and steady commands of all boards change nothing: every frame, time and the
+    final state are those of the general path, through stuck motors, a lost magnet,
+    over-current, currents near a limit, the watchdog and restarts."""
+    if boards_native.load() is None:
         pytest.skip("no compiled supervision here (no gcc, or FO_NO_JIT=1)")
     runs = {path: _fast_path_run(link, path, monkeypatch) for path in PATHS}
     frames, state, taken = runs["compiled"]

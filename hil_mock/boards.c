@@ -1,6 +1,7 @@
-/* The boards' supervision of one SYNC's readings, all boards in one call: the C twin of
-   hil_mock.firmware.BoardFirmware._supervise (a CPython extension, _fo_supervise; built and
-   loaded by hil_mock/supervision_native.py).
+/* The boards' hot paths of a SYNC, all boards in one call each (a CPython extension,
+   _fo_boards; built and loaded by hil_mock/boards_native.py): supervise, the C twin of
+   hil_mock.firmware.BoardFirmware._supervise, and take, the C twin of
+   hil_mock.firmware.SteadyCommands.take (described above it, below).
 
    How it works. supervise(dicts, setup, words, counts, currents, now) reads every board's
    supervision state where the Python reference keeps it, in the board's own instance dict
@@ -375,19 +376,178 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------------ a cycle's steady commands
+   take(dicts, setup, ids, drive, frames): hil_mock.firmware.SteadyCommands.take. frames is
+   the medium's delivery ([(when, record, _)]); one Command record per board in node order
+   (ids: each board's Command id), each its board's steady command
+   (BoardFirmware.steady_command: the record well formed, the board operational and powered
+   with every axis in CURRENT mode, the record's modes those, the axis count right, its
+   sequence number the next one) and no setpoint past the smallest limit of any board:
+   then every board's _cmd_seq, _last_command_at (the frame's time object) and setpoints (a
+   new list) are set and the drive (the module's float64 array, board after board) written:
+   True. Else nothing changes: False (each frame takes its own path). setup: (OPERATIONAL,
+   the modes' bytes of an all-CURRENT command, the record's size, the axis count, the
+   setpoints' scale, the CURRENT mode's value). */
+enum { C_STATE, C_POWERED, C_MODES, C_SEQ, C_LIMIT_MIN, N_COMMAND_ATTRS };
+static const char *const COMMAND_NAMES[N_COMMAND_ATTRS] = {
+    "state", "powered", "modes", "_cmd_seq", "_limit_min"};
+static PyObject *command_names[N_COMMAND_ATTRS], *s_can_id, *s_data, *s_last_command_at;
+
+/* one board's steady command: its sequence number and raw setpoints; 0 where it is not */
+static int steady(PyObject *dict, PyObject *frame, long id, PyObject *operational,
+                  PyObject *modes_bytes, Py_ssize_t size, Py_ssize_t n, long current,
+                  long *seq, int16_t *raw, double *limit_min, PyObject **when) {
+    if (!PyDict_CheckExact(dict) || !PyTuple_CheckExact(frame) || PyTuple_GET_SIZE(frame) != 3)
+        return 0;
+    PyObject *a[N_COMMAND_ATTRS];
+    for (int i = 0; i < N_COMMAND_ATTRS; i++)
+        if (!(a[i] = PyDict_GetItemWithError(dict, command_names[i]))) return 0;
+    if (a[C_STATE] != operational || a[C_POWERED] != Py_True || !PyList_CheckExact(a[C_MODES])
+        || PyList_GET_SIZE(a[C_MODES]) != n || !PyFloat_CheckExact(a[C_LIMIT_MIN]))
+        return 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *m = PyList_GET_ITEM(a[C_MODES], i);
+        if (!PyLong_Check(m) || PyLong_AsLong(m) != current) return 0;
+    }
+    PyObject *record = PyTuple_GET_ITEM(frame, 1);
+    PyObject *can_id = PyObject_GetAttr(record, s_can_id);
+    if (!can_id) return 0;
+    const long got = PyLong_Check(can_id) ? PyLong_AsLong(can_id) : -1;
+    Py_DECREF(can_id);
+    if (got != id) return 0;
+    PyObject *data = PyObject_GetAttr(record, s_data);
+    if (!data) return 0;
+    int ok = PyBytes_CheckExact(data) && PyBytes_GET_SIZE(data) == size;
+    if (ok) {
+        const uint8_t *d = (const uint8_t *)PyBytes_AS_STRING(data);
+        const Py_ssize_t head = 2;
+        ok = d[1] == n && memcmp(d + head, PyBytes_AS_STRING(modes_bytes), (size_t)n) == 0;
+        *seq = d[0];
+        for (Py_ssize_t i = 0; ok && i < n; i++)
+            raw[i] = (int16_t)(d[head + n + 2 * i] | d[head + n + 2 * i + 1] << 8);
+    }
+    Py_DECREF(data);
+    if (!ok) return 0;
+    PyObject *last = a[C_SEQ];
+    if (last != Py_None) {
+        if (!PyLong_Check(last)) return 0;
+        const long previous = PyLong_AsLong(last);
+        if (previous == -1 && PyErr_Occurred()) return 0;
+        if (*seq != ((previous + 1) & 0xFF)) return 0;
+    }
+    *limit_min = PyFloat_AS_DOUBLE(a[C_LIMIT_MIN]);
+    *when = PyTuple_GET_ITEM(frame, 0);
+    return 1;
+}
+
+static PyObject *take(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    (void)self;
+    if (nargs != 5 || !PyTuple_CheckExact(args[0]) || !PyTuple_CheckExact(args[1])
+        || PyTuple_GET_SIZE(args[1]) != 6 || !PyTuple_CheckExact(args[2])) {
+        PyErr_SetString(PyExc_TypeError, "take(dicts: tuple, setup: tuple, ids: tuple, drive, "
+                                         "frames)");
+        return NULL;
+    }
+    PyObject *dicts = args[0], *setup = args[1], *ids = args[2], *frames = args[4];
+    PyObject *operational = PyTuple_GET_ITEM(setup, 0), *modes_bytes = PyTuple_GET_ITEM(setup, 1);
+    const Py_ssize_t size = PyLong_AsSsize_t(PyTuple_GET_ITEM(setup, 2));
+    const Py_ssize_t n = PyLong_AsSsize_t(PyTuple_GET_ITEM(setup, 3));
+    const double scale = PyFloat_AsDouble(PyTuple_GET_ITEM(setup, 4));
+    const long current = PyLong_AsLong(PyTuple_GET_ITEM(setup, 5));
+    if (PyErr_Occurred()) return NULL;
+    const Py_ssize_t count = PyTuple_GET_SIZE(dicts);
+    if (!PyBytes_CheckExact(modes_bytes) || PyBytes_GET_SIZE(modes_bytes) != n || n < 1
+        || n > MAX_AXES || count > MAX_BOARDS || PyTuple_GET_SIZE(ids) != count
+        || size != 2 + 3 * n) {
+        PyErr_SetString(PyExc_ValueError, "take: a bad setup");
+        return NULL;
+    }
+    if (!PyList_CheckExact(frames) || PyList_GET_SIZE(frames) != count) Py_RETURN_FALSE;
+    long seqs[MAX_BOARDS];
+    int16_t raw[MAX_BOARDS * MAX_AXES];
+    PyObject *whens[MAX_BOARDS];
+    double limit = INFINITY;
+    for (Py_ssize_t k = 0; k < count; k++) {
+        double limit_min;
+        const long id = PyLong_AsLong(PyTuple_GET_ITEM(ids, k));
+        if (!steady(PyTuple_GET_ITEM(dicts, k), PyList_GET_ITEM(frames, k), id, operational,
+                    modes_bytes, size, n, current, &seqs[k], raw + k * n, &limit_min,
+                    &whens[k])) {
+            PyErr_Clear();
+            Py_RETURN_FALSE;
+        }
+        if (limit_min < limit) limit = limit_min;
+    }
+    double setpoints[MAX_BOARDS * MAX_AXES];
+    double peak = 0.0;
+    for (Py_ssize_t i = 0; i < count * n; i++) {
+        setpoints[i] = scale * (double)raw[i];
+        if (i == 0 || fabs(setpoints[i]) > peak) peak = fabs(setpoints[i]);
+    }
+    if (peak > limit) Py_RETURN_FALSE;  /* some board clamps: each on its own */
+    Py_buffer drive;
+    if (PyObject_GetBuffer(args[3], &drive, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0)
+        return NULL;
+    if (drive.itemsize != 8 || drive.len != 8 * count * n) {
+        PyBuffer_Release(&drive);
+        PyErr_SetString(PyExc_ValueError, "take: the drive is not boards x axes float64");
+        return NULL;
+    }
+    /* the new values first (nothing is set if one cannot be made), then set */
+    PyObject *lists[MAX_BOARDS], *seq_objects[MAX_BOARDS];
+    Py_ssize_t made = 0;
+    for (; made < count; made++) {
+        lists[made] = PyList_New(n);
+        seq_objects[made] = PyLong_FromLong(seqs[made]);
+        if (!lists[made] || !seq_objects[made]) { made++; goto failed; }
+        for (Py_ssize_t a = 0; a < n; a++) {
+            PyObject *v = PyFloat_FromDouble(setpoints[made * n + a]);
+            if (!v) { made++; goto failed; }
+            PyList_SET_ITEM(lists[made], a, v);
+        }
+    }
+    for (Py_ssize_t k = 0; k < count; k++) {
+        PyObject *dict = PyTuple_GET_ITEM(dicts, k);
+        if (PyDict_SetItem(dict, command_names[C_SEQ], seq_objects[k]) < 0
+            || PyDict_SetItem(dict, s_last_command_at, whens[k]) < 0
+            || PyDict_SetItem(dict, names[L_SETPOINTS], lists[k]) < 0)
+            goto failed;
+    }
+    memcpy(drive.buf, setpoints, sizeof(double) * (size_t)(count * n));
+    for (Py_ssize_t k = 0; k < count; k++) {
+        Py_DECREF(lists[k]);
+        Py_DECREF(seq_objects[k]);
+    }
+    PyBuffer_Release(&drive);
+    Py_RETURN_TRUE;
+failed:
+    for (Py_ssize_t k = 0; k < made; k++) {
+        Py_XDECREF(lists[k]);
+        Py_XDECREF(seq_objects[k]);
+    }
+    PyBuffer_Release(&drive);
+    return NULL;
+}
+
 static PyMethodDef methods[] = {
     {"supervise", (PyCFunction)(void (*)(void))supervise, METH_FASTCALL,
      "BoardFirmware._supervise of every board at one SYNC"},
+    {"take", (PyCFunction)(void (*)(void))take, METH_FASTCALL,
+     "SteadyCommands.take: a cycle's steady commands of every board"},
     {NULL, NULL, 0, NULL}
 };
 
-static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fo_supervise", NULL, -1, methods,
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_fo_boards", NULL, -1, methods,
                                     NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit__fo_supervise(void) {
-    for (int i = 0; i < N_ATTRS; i++) {
-        names[i] = PyUnicode_InternFromString(ATTR_NAMES[i]);
-        if (!names[i]) return NULL;
-    }
+PyMODINIT_FUNC PyInit__fo_boards(void) {
+    for (int i = 0; i < N_ATTRS; i++)
+        if (!(names[i] = PyUnicode_InternFromString(ATTR_NAMES[i]))) return NULL;
+    for (int i = 0; i < N_COMMAND_ATTRS; i++)
+        if (!(command_names[i] = PyUnicode_InternFromString(COMMAND_NAMES[i]))) return NULL;
+    if (!(s_can_id = PyUnicode_InternFromString("can_id"))
+        || !(s_data = PyUnicode_InternFromString("data"))
+        || !(s_last_command_at = PyUnicode_InternFromString("_last_command_at")))
+        return NULL;
     return PyModule_Create(&module);
 }

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil_mock import supervision_native
+from hil_mock import boards_native
 from hil_mock.bus import LinkKind
 from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.plant import Sample
@@ -24,7 +24,7 @@ from protocol.schema import (
     ParamWrite,
 )
 
-pytestmark = pytest.mark.skipif(supervision_native.load() is None,
+pytestmark = pytest.mark.skipif(boards_native.load() is None,
                                 reason="no compiled supervision here (no gcc, or FO_NO_JIT=1)")
 
 BOARDS, AXES = 6, 4
@@ -122,7 +122,7 @@ def test_compiled_supervision_answers_as_the_boards_do(link: LinkKind) -> None:
     supervise = compiled._supervise
     assert supervise is not None
 
-    def counted(*args: object) -> supervision_native.Found:
+    def counted(*args: object) -> boards_native.Found:
         found = supervise(*args)  # type: ignore[arg-type]
         results.append(type(found).__name__)
         return found
