@@ -41,6 +41,10 @@ the readings can change nothing on any board, so the module builds all the
 boards' Feedback records from one packed block and skips their supervision.
 Anything else (faults, parameters, lifecycle, classic CAN) takes the general
 path. The frames of a cycle go onto the bus in one call (``submit_many``).
+Where they can be built, the general SYNC's supervision of every board and the
+cycle's steady commands are each one compiled call (``hil_mock.boards_native``,
+C twins of ``BoardFirmware._supervise`` and ``SteadyCommands.take``; the Python
+runs where they decline, or with ``FO_NO_JIT=1``).
 
 Nothing here reads a clock: lockstep and real time differ only in who calls
 ``advance`` and with which ``t`` (``hil_mock.server``).
