@@ -388,15 +388,16 @@ done:
    True. Else nothing changes: False (each frame takes its own path). setup: (OPERATIONAL,
    the modes' bytes of an all-CURRENT command, the record's size, the axis count, the
    setpoints' scale, the CURRENT mode's value). */
-enum { C_STATE, C_POWERED, C_MODES, C_SEQ, C_LIMIT_MIN, N_COMMAND_ATTRS };
+enum { C_STATE, C_POWERED, C_MODES, C_SEQ, C_LIMIT_MIN, C_SETPOINTS, N_COMMAND_ATTRS };
 static const char *const COMMAND_NAMES[N_COMMAND_ATTRS] = {
-    "state", "powered", "modes", "_cmd_seq", "_limit_min"};
+    "state", "powered", "modes", "_cmd_seq", "_limit_min", "setpoints"};
 static PyObject *command_names[N_COMMAND_ATTRS], *s_can_id, *s_data, *s_last_command_at;
 
 /* one board's steady command: its sequence number and raw setpoints; 0 where it is not */
 static int steady(PyObject *dict, PyObject *frame, long id, PyObject *operational,
                   PyObject *modes_bytes, Py_ssize_t size, Py_ssize_t n, long current,
-                  long *seq, int16_t *raw, double *limit_min, PyObject **when) {
+                  long *seq, int16_t *raw, double *limit_min, PyObject **when,
+                  PyObject **setpoints) {
     if (!PyDict_CheckExact(dict) || !PyTuple_CheckExact(frame) || PyTuple_GET_SIZE(frame) != 3)
         return 0;
     PyObject *a[N_COMMAND_ATTRS];
@@ -437,6 +438,7 @@ static int steady(PyObject *dict, PyObject *frame, long id, PyObject *operationa
     }
     *limit_min = PyFloat_AS_DOUBLE(a[C_LIMIT_MIN]);
     *when = PyTuple_GET_ITEM(frame, 0);
+    *setpoints = a[C_SETPOINTS];
     return 1;
 }
 
@@ -465,14 +467,14 @@ static PyObject *take(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
     if (!PyList_CheckExact(frames) || PyList_GET_SIZE(frames) != count) Py_RETURN_FALSE;
     long seqs[MAX_BOARDS];
     int16_t raw[MAX_BOARDS * MAX_AXES];
-    PyObject *whens[MAX_BOARDS];
+    PyObject *whens[MAX_BOARDS], *held[MAX_BOARDS];
     double limit = INFINITY;
     for (Py_ssize_t k = 0; k < count; k++) {
         double limit_min;
         const long id = PyLong_AsLong(PyTuple_GET_ITEM(ids, k));
         if (!steady(PyTuple_GET_ITEM(dicts, k), PyList_GET_ITEM(frames, k), id, operational,
                     modes_bytes, size, n, current, &seqs[k], raw + k * n, &limit_min,
-                    &whens[k])) {
+                    &whens[k], &held[k])) {
             PyErr_Clear();
             Py_RETURN_FALSE;
         }
@@ -493,40 +495,52 @@ static PyObject *take(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
         PyErr_SetString(PyExc_ValueError, "take: the drive is not boards x axes float64");
         return NULL;
     }
-    /* the new values first (nothing is set if one cannot be made), then set */
-    PyObject *lists[MAX_BOARDS], *seq_objects[MAX_BOARDS];
-    Py_ssize_t made = 0;
-    for (; made < count; made++) {
-        lists[made] = PyList_New(n);
-        seq_objects[made] = PyLong_FromLong(seqs[made]);
-        if (!lists[made] || !seq_objects[made]) { made++; goto failed; }
+    /* the new values first (nothing is set if one cannot be made), then set; a board's
+       setpoints list is kept where it holds the new values bit for bit (floats whose
+       identity nothing asks: the swing window's comparisons then meet the same objects) */
+    PyObject *lists[MAX_BOARDS] = {NULL}, *seq_objects[MAX_BOARDS] = {NULL};
+    PyObject *result = NULL;
+    for (Py_ssize_t k = 0; k < count; k++) Py_INCREF(held[k]);
+    for (Py_ssize_t k = 0; k < count; k++) {
+        PyObject *old = held[k];
+        int same = PyList_CheckExact(old) && PyList_GET_SIZE(old) == n;
+        for (Py_ssize_t a = 0; same && a < n; a++) {
+            PyObject *v = PyList_GET_ITEM(old, a);
+            same = PyFloat_CheckExact(v) && memcmp(&((PyFloatObject *)v)->ob_fval,
+                                                   &setpoints[k * n + a], sizeof(double)) == 0;
+        }
+        if (!(seq_objects[k] = PyLong_FromLong(seqs[k]))) goto done;
+        if (same) {
+            Py_INCREF(old);
+            lists[k] = old;
+            continue;
+        }
+        if (!(lists[k] = PyList_New(n))) goto done;
         for (Py_ssize_t a = 0; a < n; a++) {
-            PyObject *v = PyFloat_FromDouble(setpoints[made * n + a]);
-            if (!v) { made++; goto failed; }
-            PyList_SET_ITEM(lists[made], a, v);
+            PyObject *v = PyFloat_FromDouble(setpoints[k * n + a]);
+            if (!v) goto done;
+            PyList_SET_ITEM(lists[k], a, v);
         }
     }
     for (Py_ssize_t k = 0; k < count; k++) {
         PyObject *dict = PyTuple_GET_ITEM(dicts, k);
         if (PyDict_SetItem(dict, command_names[C_SEQ], seq_objects[k]) < 0
             || PyDict_SetItem(dict, s_last_command_at, whens[k]) < 0
-            || PyDict_SetItem(dict, names[L_SETPOINTS], lists[k]) < 0)
-            goto failed;
+            || (lists[k] != held[k]
+                && PyDict_SetItem(dict, names[L_SETPOINTS], lists[k]) < 0))
+            goto done;
     }
     memcpy(drive.buf, setpoints, sizeof(double) * (size_t)(count * n));
+    Py_INCREF(Py_True);
+    result = Py_True;
+done:
     for (Py_ssize_t k = 0; k < count; k++) {
-        Py_DECREF(lists[k]);
-        Py_DECREF(seq_objects[k]);
-    }
-    PyBuffer_Release(&drive);
-    Py_RETURN_TRUE;
-failed:
-    for (Py_ssize_t k = 0; k < made; k++) {
         Py_XDECREF(lists[k]);
         Py_XDECREF(seq_objects[k]);
+        Py_DECREF(held[k]);
     }
     PyBuffer_Release(&drive);
-    return NULL;
+    return result;
 }
 
 static PyMethodDef methods[] = {
