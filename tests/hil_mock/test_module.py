@@ -245,20 +245,21 @@ def test_fast_paths_give_what_the_general_path_gives(link: LinkKind,
     supervision and steady commands of all boards change nothing: every frame, time and the
     final state are those of the general path, through stuck motors, a lost magnet,
     over-current, currents near a limit, the watchdog and restarts."""
-    if boards_native.load() is None:
-        pytest.skip("no compiled supervision here (no gcc, or FO_NO_JIT=1)")
-    runs = {path: _fast_path_run(link, path, monkeypatch) for path in PATHS}
-    frames, state, taken = runs["compiled"]
+    compiled = boards_native.load() is not None  # else (FO_NO_JIT=1, no gcc) Python only
+    runs = {path: _fast_path_run(link, path, monkeypatch)
+            for path in (PATHS if compiled else PATHS[1:])}
+    frames, state, taken = runs["compiled" if compiled else "python"]
     assert runs["python"][2]["quiet"] > 300  # the quiet SYNC taken in most steady stretches
-    assert taken["quiet"] > 300
-    assert taken["compiled"] > 1000  # the compiled supervision took every other SYNC ...
-    assert taken["compiled_events"] > 3  # ... the faults' too
+    if compiled:
+        assert taken["quiet"] > 300
+        assert taken["compiled"] > 1000  # the compiled supervision took every other SYNC ...
+        assert taken["compiled_events"] > 3  # ... the faults' too
     if link is LinkKind.SERIAL:  # a cycle's six commands taken at once (the lazy delivery)
         assert taken["batches"] > 1000
     decoded = [codec.decode(Record(i, d)) for _, i, d in frames if i >> 7 == FaultEvent.FUNCTION]
     faults = {(e.bit, e.axis) for e in decoded if isinstance(e, FaultEvent)}
     assert {(FaultBit.MOTOR_STUCK, 1), (FaultBit.ENCODER_INVALID, 1),
             (FaultBit.OVER_CURRENT, 2), (FaultBit.WATCHDOG, BOARD_AXIS)} <= faults, faults
-    for path in ("python", "general"):
+    for path in runs:
         assert runs[path][0] == frames, path
         assert runs[path][1] == state, path
