@@ -9,7 +9,8 @@ The host's traffic is pre-encoded: ``steady`` (0.2 A on every axis, what
 mA each SYNC, as a control law's do; no quiet SYNC then). A *part* is one piece of that
 SYNC run alone on the module's own objects after the same warm-up, as often as the SYNC
 calls it: ``sync`` (the whole advance), ``commands`` (the six boards' commands as the
-medium delivers them, ``SteadyCommands.take``; a checkout without it: ``take_command``),
+medium delivers them, the module's ``_steady_commands``: ``SteadyCommands.take`` or its
+compiled twin; a checkout without it: ``take_command``),
 ``to_module`` / ``to_host`` (the two serial media: the six commands, the SYNC copy and
 the six feedback records in and out), ``physics`` (``Plant.step``), ``readout`` (the
 plant's read-out and the six feedback records), ``quiet`` (the quiet-SYNC test).
