@@ -41,6 +41,10 @@ the readings can change nothing on any board, so the module builds all the
 boards' Feedback records from one packed block and skips their supervision.
 Anything else (faults, parameters, lifecycle, classic CAN) takes the general
 path. The frames of a cycle go onto the bus in one call (``submit_many``).
+Where they can be built, the general SYNC's supervision of every board and the
+cycle's steady commands are each one compiled call (``hil_mock.boards_native``,
+C twins of ``BoardFirmware._supervise`` and ``SteadyCommands.take``; the Python
+runs where they decline, or with ``FO_NO_JIT=1``).
 
 Nothing here reads a clock: lockstep and real time differ only in who calls
 ``advance`` and with which ``t`` (``hil_mock.server``).
@@ -57,7 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_mock import framing_native
+from hil_mock import boards_native, framing_native
 from hil_mock.bus import Bus, Direction, LinkKind, Timing
 from hil_mock.firmware import (
     STUCK_SHARE,
@@ -175,8 +179,13 @@ class MotorModule:
         self._host_paced = cfg.link is LinkKind.SERIAL and self._sync_period > 0
         self._by_node = {board.node: board for board in self.boards}
         self._by_command_id = {Command.FUNCTION << 7 | board.node: board for board in self.boards}
-        #: a cycle's commands taken at once (``_deliver``; a hook the tests turn off)
-        self._steady_commands = SteadyCommands(self.boards, self._currents).take
+        #: a cycle's commands taken at once (``_deliver``; compiled where it can be had; a
+        #: hook the tests turn off)
+        self._steady_commands = boards_native.steady_commands(self.boards, self._currents) \
+            or SteadyCommands(self.boards, self._currents).take
+        #: every board's supervision of a SYNC's readings in one compiled call, where it can
+        #: be had (``_boards_sample``; a hook the tests turn off)
+        self._supervise = boards_native.supervisor(self.boards)
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
@@ -369,23 +378,44 @@ class MotorModule:
                                     sample.current_A)
         elif block is not None:
             packed = block.packed()
+        self._boards_answer(counter, now, sample, packed)
+
+    def _boards_answer(self, counter: int, now: float, sample: Sample, packed: bytes | None
+                       ) -> None:
+        """The boards' answers to SYNC ``counter`` at ``now``, given its readings and (full
+        layout) their packed feedback block: the quiet SYNC, else every board's supervision
+        (compiled, else each board's own) and records, onto the link."""
         words_a, motor_a, amps_a = sample.as5040_word, sample.motor_counts, sample.current_A
         counts = motor_a.tobytes()
         ready = now + self.config.firmware_latency_s
         if packed is not None and counts == self._last_counts and self._quiet(sample):
             self._emit_records(self._feedback_records(packed), ready)
             return
+        found = self._supervise(words_a, motor_a, amps_a, now) \
+            if self._supervise is not None else False
+        if found is None and packed is not None:  # every board answered, none raised a fault
+            self._last_counts = counts
+            self._emit_records(self._feedback_records(packed), ready)
+            return
         words, motor, amps = words_a.tolist(), motor_a.tolist(), amps_a.tolist()
+        block = self._feedback_block
         stride = block.stride if block is not None else 0
         a = self.config.axes
         lo = 0
         at = 0
         out: list[Record] = []
         answered = True
-        for board in self.boards:  # sample_records: sample() already encoded (no objects)
+        for k, board in enumerate(self.boards):
             hi = lo + a
-            records = board.sample_records(counter, words[lo:hi], motor[lo:hi], amps[lo:hi], now,
-                                           packed[at:at + stride] if packed is not None else None)
+            feedback = packed[at:at + stride] if packed is not None else None
+            if found is False:  # supervised here (sample_records: no message objects)
+                records = board.sample_records(counter, words[lo:hi], motor[lo:hi],
+                                               amps[lo:hi], now, feedback)
+            else:  # supervised by the compiled call: its events raised, then the records
+                events = [] if found is None else found[k]  # None: it does not answer
+                records = [] if events is None else board.answer_records(
+                    counter, board.raise_found(events, now) if events else [], words[lo:hi],
+                    motor[lo:hi], amps[lo:hi], feedback)
             if records:
                 out += records
             else:
