@@ -115,7 +115,7 @@ from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.bus import Direction as BusDirection
 from hil_mock.bus import LinkKind
-from hil_mock.module import MotorModule
+from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
 from protocol.errors import FOError
@@ -732,10 +732,14 @@ def law_name(config: ControllerConfig) -> str:
 
 
 def ours_config() -> ControllerConfig:
-    """Our law for the bench's link: the classic CAN one on ``--link classic`` (or with
-    ``--law classic`` on any link: the law without classic CAN's transport delay)."""
-    classic = LAW == "classic" or (LAW == "auto" and LINK == "classic")
-    config = ControllerConfig.classic() if classic else ControllerConfig()
+    """Our law for the bench's link: the classic CAN one on ``--link classic`` (the board
+    loop); ``--law classic-host`` the host-side classic law before it, on any link (on
+    ``--link serial``: without classic CAN's transport delay; so is ``--law classic``
+    there, the board loop being classic CAN's)."""
+    board_loop = LINK == "classic" and LAW in ("auto", "classic")
+    host = LAW == "classic-host" or (LAW == "classic" and not board_loop)
+    config = ControllerConfig.classic() if board_loop else \
+        ControllerConfig.classic_host() if host else ControllerConfig()
     if GAINS is None:
         return config
     kp, kd, ki = GAINS
@@ -792,8 +796,10 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"only the jitter case: the sine under faults {JITTER_FAULTS}")
     ap.add_argument("--link", choices=("serial", "classic"), default="serial",
                     help="the emulated module's link through the wire (default serial)")
-    ap.add_argument("--law", choices=("auto", "default", "classic"), default="auto",
-                    help="our law: auto (classic CAN's on --link classic), default, classic")
+    ap.add_argument("--law", choices=("auto", "default", "classic", "classic-host"),
+                    default="auto",
+                    help="our law: auto (classic CAN's board loop on --link classic), "
+                         "default, classic, classic-host (the host-side classic law)")
     ap.add_argument("--sync-hz", type=float,
                     help=f"SYNC rate (default 1000; {CLASSIC_SYNC_HZ:.4g} on classic CAN)")
     ap.add_argument("--slcan", action="store_true",
@@ -838,6 +844,8 @@ def main(argv: list[str] | None = None) -> int:
     if LINK == "classic":  # the rate against what the bus can carry for 24 axes
         limit = budget_rows()[1][3]
         rate |= {"classic_limit_hz": limit, "rate_ratio_to_limit": SYNC_HZ / limit}
+        if ours_config().board_loop:  # the P and D terms' rate: the boards' physics tick
+            rate["board_loop_hz"] = 1.0 / ModuleConfig().physics_dt
     if args.serial_rt:
         seed = seeds[0]
         params = load_plant(PLANT_FILE, seed=seed)
@@ -926,8 +934,9 @@ def main(argv: list[str] | None = None) -> int:
     keys = [k for k, v in results[0].ours.items() if not isinstance(v, list)]
     ratio = f" ({rate['rate_ratio_to_limit']:.2f} of the bus limit " \
         f"{rate['classic_limit_hz']:.0f} Hz)" if LINK == "classic" else ""
-    print(f"control bench: lockstep {SYNC_HZ:.1f} Hz{ratio} on {LINK}, {N} axes, {mode}, "
-          f"{wall:.0f} s wall")
+    board = f", board loop {rate['board_loop_hz']:.0f} Hz" if "board_loop_hz" in rate else ""
+    print(f"control bench: lockstep {SYNC_HZ:.1f} Hz{ratio}{board} on {LINK}, {N} axes, "
+          f"{mode}, {wall:.0f} s wall")
     print("PID update alone, p50: " + ", ".join(f"{k} {v:.1f}" for k, v in speed.items()))
     for r in results:
         print(f"\nseed {r.seed}")

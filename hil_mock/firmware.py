@@ -14,10 +14,29 @@ How it works. The board is driven by three calls, each given the time:
   hand it its Feedback record's data, packed for all boards at once by
   :class:`FeedbackBlock`); ``quiet_limit()`` tells the module when readings
   can change nothing on the board, so that it need not be called at all;
-* ``tick(now) -> [Message]``: timers: boot completion, heartbeat, watchdog.
+* ``tick(now) -> [Message]``: timers: boot completion, heartbeat, watchdog;
+* ``position_tick(words, motor_counts, now)``: classic CAN, axes in POSITION mode:
+  the board's own PD loop, once per physics tick (below).
 
 ``currents_out()`` is what the power stage drives into the motors: zero
-unless the board is OPERATIONAL and the axis is in CURRENT mode.
+unless the board is OPERATIONAL and the axis is in CURRENT mode (its setpoint) or
+POSITION mode (its loop's output).
+
+The board loop (POSITION mode, classic CAN: docs/control.md, "Board loop"), per axis and
+physics tick, from the AS5040 word and motor count read at that tick::
+
+    r    = ref + slope * min(now - t_ref, REFERENCE_SLOPE_MAX_AGE_S)    extrapolated
+    v_f  = a v_f + (1 - a) (m - m_prev) / dt,   a = exp(-dt / position_filter_s)
+    e    = wrap(r - (count + 0.5))                 to [-512, 512) counts; held if invalid
+    I    = clip(ff + kp e - kd v_f, +-min(position_current_max_a, current_limit_a))
+
+``ff`` is the axis's last ``CommandSetpoints`` value (the host's slow terms), ``ref`` its
+last ``CommandReference`` value and ``slope`` its change from the one before per second
+(none for a first reference or one after a gap past ``REFERENCE_SLOPE_MAX_AGE_S``).
+Entering POSITION the loop starts bumpless: it holds the current it drove until the
+first reference, and its velocity starts from the first reading (no D kick). A fault or
+OFF mode stops it (the drive is 0 outside OPERATIONAL); either command frame feeds the
+watchdog.
 
 A motor counts as stuck (MOTOR_STUCK after ``stuck_timeout_ms``) while it
 is driven (|setpoint| >= ``STUCK_SWING_A``) and its encoder has not moved
@@ -30,11 +49,13 @@ The lifecycle is ``protocol.lifecycle``'s transition table. Faults in
 board to FAULT with the motors off; the bit stays latched until an explicit
 CLEAR_FAULT. The others (encoder invalid, command invalid, sequence jump)
 are warnings: they set their bit and send a FaultEvent once, motion goes on.
-Only commands (``Command`` / ``CommandSetpoints``) feed the watchdog.
+Only commands (``Command`` / ``CommandSetpoints`` / ``CommandReference``) feed the
+watchdog.
 """
 
 from __future__ import annotations
 
+import math
 import struct
 import sys
 from dataclasses import dataclass
@@ -61,6 +82,7 @@ from protocol.schema import (
     BoardState,
     BootUp,
     Command,
+    CommandReference,
     CommandSetpoints,
     FaultBit,
     FaultEvent,
@@ -81,6 +103,10 @@ from protocol.schema import (
 
 _OFF = int(AxisMode.OFF)
 _CURRENT = int(AxisMode.CURRENT)
+_POSITION = int(AxisMode.POSITION)
+#: the board loop: the longest a reference is extrapolated, and the oldest one before it
+#: that still gives it a slope (s)
+REFERENCE_SLOPE_MAX_AGE_S = 0.02
 _OPERATIONAL = BoardState.OPERATIONAL
 _BOOTING = BoardState.BOOTING
 _STOPPED = BoardState.STOPPED
@@ -266,6 +292,17 @@ class BoardFirmware:
         self._last_motor: list[int] = [0] * n
         self._swing_lo: list[float] = [0.0] * n  # setpoint range since the motor last moved
         self._swing_hi: list[float] = [0.0] * n
+        # the board loop (POSITION mode): reference, its slope and time, the velocity
+        # filter's state, the last reading, the loop's output (A)
+        self._ref: list[float | None] = [None] * n
+        self._ref_slope: list[float] = [0.0] * n
+        self._ref_t: list[float] = [0.0] * n
+        self._vel_f: list[float] = [0.0] * n
+        self._loop_motor: list[int | None] = [None] * n
+        self._loop_count: list[float | None] = [None] * n
+        self._loop_t = 0.0
+        self._loop_out: list[float] = [0.0] * n
+        self.position_axes = False  # some axis is in POSITION mode (the module asks)
         self.board_params: dict[str, float] = {}
         self.axis_params: dict[str, NDArray[np.float64]] = {}
         self._limits: list[float] = []
@@ -301,7 +338,13 @@ class BoardFirmware:
         self._refresh_board_cache()
 
     def _refresh_axis_cache(self) -> None:
-        self._limits = self.axis_params["current_limit_a"].tolist()
+        params = self.axis_params
+        self._limits = params["current_limit_a"].tolist()
+        self._kp = params["position_kp_a_per_count"].tolist()
+        self._kd = params["position_kd_a_s_per_count"].tolist()
+        self._tf = params["position_filter_s"].tolist()
+        self._loop_max = np.minimum(params["position_current_max_a"],
+                                    params["current_limit_a"]).tolist()
         self._limit_min = min(self._limits)  # setpoints within it need no clamping
         self._stuck_s = [ms / 1000.0 for ms in self.axis_params["stuck_timeout_ms"].tolist()]
 
@@ -343,6 +386,7 @@ class BoardFirmware:
     def _motors_off(self) -> None:
         self.modes = [_OFF] * self.n_axes
         self.setpoints = [0.0] * self.n_axes
+        self.position_axes = False
         self.drive[:] = 0.0
 
     def _update_drive(self) -> None:
@@ -351,8 +395,9 @@ class BoardFirmware:
                 # packed into its memory: ~0.7 k instructions fewer than numpy's assignment
                 self._pack_drive(self._drive_memory, 0, *self.setpoints)
             else:
-                self.drive[:] = [sp if m == _CURRENT else 0.0
-                                 for m, sp in zip(self.modes, self.setpoints, strict=True)]
+                self.drive[:] = [sp if m == _CURRENT else out if m == _POSITION else 0.0
+                                 for m, sp, out in zip(self.modes, self.setpoints,
+                                                       self._loop_out, strict=True)]
         else:
             self.drive[:] = 0.0
 
@@ -440,6 +485,8 @@ class BoardFirmware:
             return self._command(message.seq, message.modes, message.setpoints, now)
         if isinstance(message, CommandSetpoints):
             return self._command(None, None, message.setpoints, now)
+        if isinstance(message, CommandReference):
+            return self._reference(message.references, now)
         if isinstance(message, AxisModes):
             return self._set_modes(message.modes, now)
         if isinstance(message, ParamRead):
@@ -522,13 +569,76 @@ class BoardFirmware:
             return self._raise(FaultBit.COMMAND_INVALID, now, detail=len(modes))
         enabled = self.axis_params["axis_enable"].tolist()
         refused = [a for a, (m, on) in enumerate(zip(modes, enabled, strict=True))
-                   if m != _OFF and not on]
+                   if (m != _OFF and not on) or (m == _POSITION and not self.identity.classic)]
         if self.state is _OPERATIONAL:
+            before = self.modes
             self.modes = [_OFF if a in refused else int(m) for a, m in enumerate(modes)]
+            for a, (was, mode) in enumerate(zip(before, self.modes, strict=True)):
+                if mode == _POSITION and was != _POSITION:
+                    self._loop_start(a)
+            self.position_axes = _POSITION in self.modes
         self._update_drive()
         if refused:
             return self._raise(FaultBit.COMMAND_INVALID, now, axis=refused[0])
         return []
+
+    # ------------------------------------------------------------ the board loop
+    def _loop_start(self, a: int) -> None:
+        """Axis ``a`` enters POSITION mode: bumpless, from the current it drives now (no P
+        term until a reference comes, the velocity from the next reading)."""
+        self._loop_out[a] = float(self.drive[a])
+        self._ref[a] = None
+        self._ref_slope[a] = 0.0
+        self._vel_f[a] = 0.0
+        self._loop_motor[a] = None
+        self._loop_count[a] = None
+
+    def _reference(self, references: tuple[float, ...], now: float) -> list[Message]:
+        """A ``CommandReference``: the references (and their slopes) in force; feeds the
+        watchdog like a command."""
+        if self.state is not _OPERATIONAL:
+            return []
+        if len(references) != self.n_axes:
+            return self._raise(FaultBit.COMMAND_INVALID, now, detail=len(references))
+        refs, slopes, times = self._ref, self._ref_slope, self._ref_t
+        for a, ref in enumerate(references):
+            last, age = refs[a], now - times[a]
+            slopes[a] = ((ref - last + 512.0) % 1024.0 - 512.0) / age \
+                if last is not None and 0.0 < age <= REFERENCE_SLOPE_MAX_AGE_S else 0.0
+            refs[a] = ref
+            times[a] = now
+        self._last_command_at = now
+        return []
+
+    def position_tick(self, words: list[int], motor_counts: list[int], now: float) -> None:
+        """One physics tick of the board loop on this tick's readings (the law at the top
+        of the module): the module calls it while ``position_axes``."""
+        dt = now - self._loop_t
+        self._loop_t = now
+        if self.state is not _OPERATIONAL or not self.powered or dt <= 0.0:
+            return
+        valid = _VALID_WORD
+        out, drive, vel_f = self._loop_out, self.drive, self._vel_f
+        for a, mode in enumerate(self.modes):
+            if mode != _POSITION:
+                continue
+            m, last = motor_counts[a], self._loop_motor[a]
+            self._loop_motor[a] = m
+            if last is not None:
+                tf = self._tf[a]
+                k = math.exp(-dt / tf) if tf > 0.0 else 0.0
+                vel_f[a] = k * vel_f[a] + (1.0 - k) * (m - last) / dt
+            word = words[a]
+            if valid[word]:
+                self._loop_count[a] = (word >> 6) + 0.5
+            count, ref = self._loop_count[a], self._ref[a]
+            if ref is None or count is None:
+                continue  # holds the current it drives (bumpless entry)
+            ahead = min(now - self._ref_t[a], REFERENCE_SLOPE_MAX_AGE_S)
+            e = (ref + self._ref_slope[a] * ahead - count + 512.0) % 1024.0 - 512.0
+            u = self.setpoints[a] + self._kp[a] * e - self._kd[a] * vel_f[a]
+            limit = self._loop_max[a]
+            out[a] = drive[a] = u if -limit <= u <= limit else (limit if u > 0 else -limit)
 
     def _read(self, index: int, axis: int) -> ParamReply:
         param = PARAMETERS_BY_INDEX.get(index)

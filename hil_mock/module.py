@@ -6,7 +6,10 @@ Time only moves in ``advance(t)``, which handles every event up to ``t`` in time
 order:
 
 * a **physics tick** every ``physics_dt``: the plant steps with the currents the
-  boards drive, then the board timers run (boot, heartbeat, watchdog);
+  boards drive, then (classic CAN, some axis in POSITION mode) the boards' own loops
+  read their encoders and set the currents of the next step
+  (``BoardFirmware.position_tick``, with a noise stream of their own), then the board
+  timers run (boot, heartbeat, watchdog);
 * a **SYNC** every ``1 / sync_hz`` when the module is the clock (the bridge on
   the serial link, a SYNC-producer node on CAN); with ``sync_hz = 0`` the host
   sends SYNC itself;
@@ -185,6 +188,10 @@ class MotorModule:
         self._feedback_records = framing_native.splitter(
             tuple(Feedback.FUNCTION << 7 | board.node for board in self.boards), stride)
         self._last_counts: bytes | None = None
+        #: the boards' own loops' encoder noise (``_physics``): a stream apart from the
+        #: SYNC samples'
+        self._loop_rng = np.random.default_rng([cfg.seed, 0xB0A2])
+        self._loop_noise = np.empty(cfg.n_axes)
         self._sync_counter = 0
         self._actions: list[_Action] = []
         self._order = itertools.count()
@@ -332,6 +339,13 @@ class MotorModule:
             self.physics_step(self._currents, dt, now - dt)
         self._physics_k += 1
         self._next_physics = self._physics_k * dt
+        if self.config.link is LinkKind.CLASSIC and any(b.position_axes for b in self.boards):
+            self._loop_rng.standard_normal(out=self._loop_noise)
+            words_a, motor_a = self.plant.loop_reading(self._loop_noise)
+            words, motor, a = words_a.tolist(), motor_a.tolist(), self.config.axes
+            for k, board in enumerate(self.boards):
+                if board.position_axes:
+                    board.position_tick(words[k * a:(k + 1) * a], motor[k * a:(k + 1) * a], now)
         for board in self.boards:
             out = board.tick(now)
             if out:

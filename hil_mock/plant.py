@@ -553,6 +553,17 @@ class Plant:
         """Raw 16-bit AS5040 words now (status bits, even parity, parity faults)."""
         return self._words(self.as5040_counts())
 
+    def loop_reading(self, noise: FloatArray) -> tuple[NDArray[np.uint16], NDArray[np.int64]]:
+        """The AS5040 words and motor counts a board's own loop reads at a physics tick
+        (``hil_mock.firmware``'s POSITION mode): the same quantisation and status bits as a
+        SYNC's sample, with ``noise`` (one standard normal per axis) from the caller's
+        generator so that the SYNC samples' random stream stays what it was; no parity
+        fault draws (a word with a bad field reads invalid from its status bits alone)."""
+        raw = self._enc_offset + self._z * self._enc_gain + self._sigma_counts * noise
+        counts = np.floor(raw).astype(np.int64) & 0x3FF
+        words: NDArray[np.uint16] = _ANGLE_WORD[counts] ^ self._status_word
+        return words, self.motor_counts()
+
     def sample(self) -> Sample:
         """Everything a board samples on SYNC, at the current simulated time."""
         n = self.n_axes

@@ -18,7 +18,11 @@ Two layouts share one schema:
   ``CommandSetpoints`` frame per board and cycle, 19 frames for a 24-axis
   cycle with the SYNC (the bus budget: docs/link.md); the measured currents
   (``FeedbackCurrent``) are sent every ``slow_divider``-th SYNC, staggered by
-  node (:func:`slow_due`), and the axis modes (``AxisModes``) on change.
+  node (:func:`slow_due`), and the axis modes (``AxisModes``) on change. Axes in
+  ``AxisMode.POSITION`` run the board's own PD loop at its physics tick: the host
+  sends, in turn, one ``CommandSetpoints`` (the feed-forward currents) or one
+  ``CommandReference`` (the joint-angle references) per board and cycle, so the
+  cycle keeps its 19 frames.
 
 All multi-byte fields are little-endian. Scaled fields are stored as
 integers: physical value = raw * scale.
@@ -148,6 +152,8 @@ class AxisMode(enum.IntEnum):
 
     OFF = 0  # motor unpowered: the safe state
     CURRENT = 1  # setpoint is a motor current, A
+    POSITION = 2  # classic CAN: the board's own PD loop on a reference (CommandReference),
+    #               the setpoint its feed-forward current, A (docs/control.md, "Board loop")
 
 
 class FaultBit(enum.IntEnum):
@@ -319,6 +325,19 @@ class AxisModes(Message):
 
 
 @dataclass(frozen=True)
+class CommandReference(Message):
+    """Classic CAN, axes in POSITION mode: 4 joint-angle references for the board's own
+    loop, in raw AS5040 counts with 1/64-count resolution; feeds the watchdog."""
+
+    FUNCTION = 0xF
+    DIRECTION = Direction.HOST_TO_BOARD
+    LAYOUT = Layout.CLASSIC
+    references: tuple[float, ...] = per_axis(
+        "u16", "joint-angle reference (raw AS5040 angle, 0 <= x < 1024)", scale=1.0 / 64,
+        unit="count")
+
+
+@dataclass(frozen=True)
 class ParamRead(Message):
     """Ask a board for one parameter."""
 
@@ -392,6 +411,7 @@ MESSAGES: tuple[type[Message], ...] = (
     ParamReply,
     BootUp,
     Heartbeat,
+    CommandReference,
 )
 
 
@@ -433,6 +453,18 @@ PARAMETERS: tuple[Parameter, ...] = (
               "a disabled axis refuses commands other than OFF", per_axis=True),
     Parameter(0x12, "stuck_timeout_ms", ParamType.UINT, 1000, 10, 5000, "ms",
               "current above 80 % of the limit with no motor motion this long: MOTOR_STUCK",
+              per_axis=True),
+    Parameter(0x13, "position_kp_a_per_count", ParamType.FLOAT, 0.0, -1.0, 1.0, "A/count",
+              "POSITION mode: current per count of joint error (reference - reading), signed "
+              "by the encoder's direction", per_axis=True),
+    Parameter(0x14, "position_kd_a_s_per_count", ParamType.FLOAT, 0.0, -0.01, 0.01,
+              "A s/count", "POSITION mode: current per motor-encoder count/s, subtracted "
+              "(the D term on the motor's filtered velocity)", per_axis=True),
+    Parameter(0x15, "position_filter_s", ParamType.FLOAT, 0.002, 0.0, 0.1, "s",
+              "POSITION mode: time constant of the motor velocity's first-order filter",
+              per_axis=True),
+    Parameter(0x16, "position_current_max_a", ParamType.FLOAT, 0.5, 0.0, 3.0, "A",
+              "POSITION mode: the loop's output clamp (+-, and never above current_limit_a)",
               per_axis=True),
     Parameter(0x20, "serial_number", ParamType.UINT, 0, 0, 65535, "",
               "board serial number", writable=False),

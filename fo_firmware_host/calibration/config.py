@@ -173,7 +173,7 @@ class ProcedureConfig:
     """(kp N/rad, kd N s/rad, ki N/(rad s)) of the control core during verify: softer
     than its defaults, which limit-cycle with one cycle of transport delay."""
     classic_can: bool = False
-    """The link is classic CAN: verify runs ``ControllerConfig.classic()`` without its stall
+    """The link is classic CAN: verify runs ``ControllerConfig.classic_host()`` without its stall
     push (set by :meth:`for_classic_can`)."""
     newton_per_amp: float = NOMINAL_NEWTON_PER_AMP
     nominal_counts_per_rad: float = NOMINAL_COUNTS_PER_RAD

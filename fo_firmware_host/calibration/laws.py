@@ -329,7 +329,7 @@ class Hold:
         # forces, a stiffness of ~100 N/rad (3x kp) there, which a few ms more of command
         # delay than the law's tuning turns into a limit cycle (CLASSIC_VERIFY_GAINS);
         # verify checks gross errors (2 deg), the breakaway ramp does the last counts
-        base = (replace(ControllerConfig.classic(), stall_scale=0.0) if cfg.classic_can
+        base = (replace(ControllerConfig.classic_host(), stall_scale=0.0) if cfg.classic_can
                 else ControllerConfig())
         law = replace(base, gains=base.gains.with_(kp=kp, kd=kd, ki=ki))
         self.ctl = AxisController(cal, law)

@@ -11,6 +11,10 @@ Per cycle, for all axes at once::
     dT       = PID(r, q; v_ref, u_ff + u_bl)  clipped to the tension envelope
     I        = dT * r_capstan / (kt * gear)   the board's current setpoint (A)
 
+Classic CAN (``ControllerConfig.board_loop``): the boards run the P and D terms at their
+own tick (``control.board_loop``); the law above is the host's estimate of their output,
+and what goes to the boards is the reference and the feed-forward current.
+
 The control effort is the *differential cable tension* ``dT`` (N): it is what
 the tension limits are written in and what the friction and backlash models
 produce. The board takes a motor current; the conversion lives in
@@ -36,6 +40,11 @@ from fo_firmware_host.control.axis_model import (
     motor_counts_to_rad,
 )
 from fo_firmware_host.control.backlash import BacklashCompensator, BacklashParams
+from fo_firmware_host.control.board_loop import (
+    board_parameters,
+    feedforward_n,
+    reference_counts,
+)
 from fo_firmware_host.control.breakaway import BreakawayConfig, BreakawayRamp
 from fo_firmware_host.control.delay import DelayConfig, DelaySchedule, scheduled_gains
 from fo_firmware_host.control.friction import FrictionFeedforward, stall_compensation
@@ -92,13 +101,22 @@ DEFAULT_GAINS = PIDGains(
 DEFAULT_BACKLASH = BacklashParams(k_gap_n_per_rad=30.0, u_smooth_n=0.2)
 """Gap take-up tuned on the default plant (higher gains kick at reversal: docs/control.md)."""
 
+BOARD_LOOP_GAINS = PIDGains(
+    kp=300.0, ki=2000.0, kd=4.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
+    full_rate_dt=0.0034,
+)
+"""Classic CAN's board loop (docs/control.md, "Board loop"): kp, kd and tf are the boards'
+(their 1 ms tick from their own encoders: the serial law's), ki the host's at its 3 ms
+cycle (not scheduled there: ``full_rate_dt`` past the period)."""
+
 CLASSIC_GAINS = PIDGains(
     kp=30.0, ki=400.0, kd=0.4, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
     i_zone=0.03, full_rate_dt=0.0034,
 )
-"""Tuned for classic CAN (docs/control.md, "Classic CAN"): a 3 ms cycle whose commands take
-effect ~2 ms after the sample (12 feedback frames go first), so the D term on the motor
-encoder must stay low (kd * delay / motor mass ~0.5: the motor's own mode rings above it;
+"""The host-side law for classic CAN before the board loop (``classic_host``; calibration's
+verify), tuned (docs/control.md, "Classic CAN"): a 3 ms cycle whose commands take effect
+~2 ms after the sample (12 feedback frames go first), so the D term on the motor encoder
+must stay low (kd * delay / motor mass ~0.5: the motor's own mode rings above it;
 over slcan in real time the pty, the ASCII lines and the host add 1..3 ms, hence kd 0.4,
 not the 0.5 that lockstep alone would take) and kp with it (damping ratio ~0.7 on the
 joint + motor mass); gains scheduled past the 3 ms SYNC period (pacing); outside 0.03 rad the
@@ -156,10 +174,21 @@ class ControllerConfig:
     """The breakaway ramp for stalled axes at rest (``control.breakaway``); None: off."""
     delay: DelayConfig | None = DelayConfig()
     """Gains scheduled on the measured transport delay (``control.delay``); None: off."""
+    board_loop: bool = False
+    """Classic CAN: the boards run the P and D terms (``control.board_loop``): the gains'
+    kp, kd and tf are written to them at enable, the commands carry references."""
 
     @classmethod
     def classic(cls) -> ControllerConfig:
-        """The law for classic CAN's 3 ms cycle: :data:`CLASSIC_GAINS`, no gap take-up
+        """The law for classic CAN: the board loop (:data:`BOARD_LOOP_GAINS`; the host's
+        integrator and feed-forward, no gap take-up, no delay schedule: the P and D terms
+        act 1 ms after the boards' own readings whatever the bus does)."""
+        return cls(gains=BOARD_LOOP_GAINS, backlash=BacklashParams(), delay=None,
+                   board_loop=True)
+
+    @classmethod
+    def classic_host(cls) -> ControllerConfig:
+        """The host-side law for classic CAN's 3 ms cycle: :data:`CLASSIC_GAINS`, no gap take-up
         (its kick at reversal is what a delayed, low-gain loop cannot absorb), and 1.5x
         the Coulomb force pushed towards errors past 1.5..4 counts while the setpoint
         rests (kp 30 alone stalls 5..17 counts short: docs/control.md, "Classic CAN"),
@@ -201,6 +230,9 @@ class ControlOutput:
     """``AxisStatus`` bits per axis."""
     angle_rad: FloatArray
     """The joint angle the loop used (held where frozen)."""
+    reference_counts: FloatArray | None = None
+    """The board loop (``ControllerConfig.board_loop``): the joint-angle references in raw
+    AS5040 counts; ``current_a`` is then the feed-forward, ``tension_n`` the estimate."""
 
 
 class AxisController:
@@ -323,6 +355,45 @@ class AxisController:
         setpoint_acc: FloatArray | None = None,
     ) -> ControlOutput:
         """One control cycle for all axes."""
+        out = self._update(measured_counts, valid_mask, motor_counts, setpoint_rad,
+                           setpoint_vel, dt, setpoint_acc)
+        if not self.config.board_loop:
+            return out
+        return self._board_loop(out, setpoint_rad, setpoint_vel, setpoint_acc)
+
+    def board_parameters(self) -> dict[str, FloatArray]:
+        """The board loop's per-axis parameters (``control.board_loop``), by name."""
+        return board_parameters(self.cal, self.config.gains, self._lo, self._hi)
+
+    def _board_loop(self, out: ControlOutput, setpoint_rad: FloatArray,
+                    setpoint_vel: FloatArray, setpoint_acc: FloatArray | None
+                    ) -> ControlOutput:
+        """``out`` (the law: the estimate) as the board loop's commands."""
+        cfg = self.config
+        u_ff = self._zeros
+        if cfg.friction_scale != 0.0:
+            u_ff = self._friction(setpoint_vel)
+        if setpoint_acc is not None and cfg.inertia_scale != 0.0:
+            u_ff = u_ff + self._inertia_ff * setpoint_acc
+        ff = feedforward_n(self.pid.integral, u_ff, self.pid.gains, setpoint_vel, self._lo,
+                           self._hi)
+        faulted = self.gate.faulted | self.stuck.stuck
+        if np.count_nonzero(faulted):
+            ff = np.where(faulted, 0.0, ff)
+        return ControlOutput(ff * self._amp_per_n, out.tension_n, out.status, out.angle_rad,
+                             reference_counts(setpoint_rad, self.cal))
+
+    def _update(
+        self,
+        measured_counts: NDArray[np.integer] | FloatArray,
+        valid_mask: BoolArray,
+        motor_counts: NDArray[np.integer] | FloatArray | None,
+        setpoint_rad: FloatArray,
+        setpoint_vel: FloatArray,
+        dt: float,
+        setpoint_acc: FloatArray | None = None,
+    ) -> ControlOutput:
+        """The law (the host's own output, or the board loop's estimate)."""
         cal, cfg = self.cal, self.config
         counts = np.asarray(measured_counts)
         kernel = self.kernel
@@ -414,6 +485,7 @@ class AxisController:
 
 
 __all__ = [
+    "BOARD_LOOP_GAINS",
     "CLASSIC_GAINS",
     "DEFAULT_GAINS",
     "N_AXES",

@@ -53,6 +53,7 @@ commands).
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
@@ -167,6 +168,9 @@ class ControlLoop:
                  degraded: DegradedAxes | None = None) -> None:
         if max_stale_cycles < 0:
             raise ValueError("max_stale_cycles must be >= 0")
+        if controller.config.board_loop and not session.classic:
+            raise ValueError("the board loop (ControllerConfig.board_loop) runs on classic CAN "
+                             "only: its boards take references (CommandReference)")
         self.session = session
         self.controller = controller
         self.max_stale_cycles = max_stale_cycles
@@ -249,14 +253,16 @@ class ControlLoop:
         operational = self.session.core.board_sets().operational
         return [n for n in self.nodes if n in operational]
 
-    def _commands(self, current_a: FloatArray, off: BoolArray | None
-                  ) -> CommandBlock | list[BoardCommand]:
-        """The law's currents (A) and OFF axes as this tick's commands: the arrays whole
-        (a :class:`CommandBlock`) when every board takes commands, else per board."""
+    def _commands(self, current_a: FloatArray, off: BoolArray | None,
+                  references: FloatArray | None = None) -> CommandBlock | list[BoardCommand]:
+        """The law's currents (A), OFF axes and (classic CAN's board loop) references as
+        this tick's commands: the arrays whole (a :class:`CommandBlock`) when every board
+        takes commands, else per board."""
         if self._axis_order is not None:  # boards not 1..n in order: their axes gathered
             current_a = current_a[self._axis_order]
             off = None if off is None else off[self._axis_order]
-        block = CommandBlock(self._node_tuple, current_a, off)
+            references = None if references is None else references[self._axis_order]
+        block = CommandBlock(self._node_tuple, current_a, off, references=references)
         sendable = self._sendable()
         if len(sendable) == len(self.nodes):
             return block
@@ -280,6 +286,8 @@ class ControlLoop:
                 delay.round_trip_s = sorted(trips)[1]
             except FOError:  # a silent board: the start below names it
                 pass
+        if self.controller.config.board_loop:
+            await self._write_board_loop()
         await session.start(self.nodes, feed=self._off(self.nodes))  # fed till confirmed
         self.controller.reset()
         self.arrays.reset()
@@ -305,6 +313,19 @@ class ControlLoop:
         self.safe = False
         self._compute(result, None, self._period)
         await self._send()
+
+    async def _write_board_loop(self) -> None:
+        """Classic CAN's board loop: its gains and clamp to every axis (``control.board_loop``),
+        the boards one after the other, all at once across boards."""
+        values = {name: v.tolist() for name, v in self.controller.board_parameters().items()}
+        k = self.axes_per_board
+
+        async def write(node: int) -> None:
+            for axis in range(k):
+                for name, v in values.items():
+                    await self.session.write_param(node, name, v[(node - 1) * k + axis], axis)
+
+        await asyncio.gather(*(write(node) for node in self.nodes))
 
     async def tick(self, setpoint_rad: FloatArray | None = None,
                    setpoint_vel: FloatArray | None = None,
@@ -493,7 +514,7 @@ class ControlLoop:
             if np.count_nonzero(ctrl.gate.faulted):
                 off = ctrl.gate.faulted
             if np.count_nonzero(np.isfinite(current)) == current.size:
-                self._pending = self._commands(current, off)
+                self._pending = self._commands(current, off, out.reference_counts)
             else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
                 self.nonfinite_axes = np.flatnonzero(~np.isfinite(current))
                 self.enter_safe()

@@ -76,6 +76,7 @@ from protocol.schema import (
     BoardState,
     BootUp,
     Command,
+    CommandReference,
     CommandSetpoints,
     FaultBit,
     FaultEvent,
@@ -100,6 +101,12 @@ _OK = ParamError.OK
 #: the per-cycle records, encoded from field values (no message objects: codec.encoder)
 _ENCODE_COMMAND = codec.encoder(Command)
 _ENCODE_SETPOINTS = codec.encoder(CommandSetpoints)
+_ENCODE_REFERENCE = codec.encoder(CommandReference)
+#: a reference's wire steps per count and its 16-bit wrap (a reference 1023.99 counts
+#: rounds to 0, not to 1024, which does not fit)
+_REFERENCE_STEPS = round(1.0 / dict(codec.LAYOUTS[CommandReference].axes_fields)[
+    "references"].scale)
+_REFERENCE_WRAP = 1024 * _REFERENCE_STEPS
 #: a Command's id of node 0, its setpoints' raw units per A (the generated encoder's factor)
 _COMMAND_ID = Command.FUNCTION << 7
 _RAW_PER_AMP = COMMAND_RAW_PER_AMP.__mul__
@@ -213,6 +220,8 @@ class ModuleCore:
         self._after_gap = False
         self._seq: dict[int, int] = {}
         self._modes_sent: dict[int, tuple[AxisMode, ...]] = {}
+        #: classic CAN's board loop: the boards whose next command frame is the references
+        self._reference_turn: set[int] = set()
         self._written: dict[ParamKey, int] = {}
         self._waiting: dict[ParamKey, ParamReply | None] = {}
         self._late: set[int] = set()
@@ -654,7 +663,17 @@ class ModuleCore:
                 if self._modes_sent.get(node) != cmd.modes:
                     records.append(codec.encode(AxisModes(node=node, modes=cmd.modes)))
                     self._modes_sent[node] = cmd.modes
-                records.append(_ENCODE_SETPOINTS(node, cmd.setpoints))
+                    self._reference_turn.discard(node)  # feed-forward first, then references
+                if cmd.references is None:
+                    records.append(_ENCODE_SETPOINTS(node, cmd.setpoints))
+                elif node in self._reference_turn:  # the board loop: one frame a cycle, in turn
+                    self._reference_turn.discard(node)
+                    records.append(_ENCODE_REFERENCE(node, [
+                        round(r * _REFERENCE_STEPS) % _REFERENCE_WRAP / _REFERENCE_STEPS
+                        for r in cmd.references]))
+                else:
+                    self._reference_turn.add(node)
+                    records.append(_ENCODE_SETPOINTS(node, cmd.setpoints))
             else:
                 seq = seqs.get(node, 0)
                 seqs[node] = (seq + 1) & 0xFF

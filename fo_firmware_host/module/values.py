@@ -46,11 +46,14 @@ def decode_faults(word: int) -> frozenset[FaultBit]:
 
 class BoardCommand(NamedTuple):
     """One board's part of a control tick: a mode and a current setpoint (A) per axis
-    (a named tuple: the loop makes one per board and cycle)."""
+    (a named tuple: the loop makes one per board and cycle). ``references``: classic CAN's
+    board loop (axes in POSITION mode), the joint-angle references in raw AS5040 counts;
+    the setpoints are then the loop's feed-forward currents."""
 
     node: int
     setpoints: tuple[float, ...]
     modes: tuple[AxisMode, ...]
+    references: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,12 +63,15 @@ class CommandBlock:
     (float64, ``len(nodes)`` times the axes), ``off`` the axes OFF (None: every axis
     CURRENT). A link frames it straight from the arrays; :meth:`commands` is the same
     tick as :class:`BoardCommand` tuples (the record path), ``made`` when the caller
-    holds them already (the loop's OFF commands). ``len`` is the boards."""
+    holds them already (the loop's OFF commands). ``references`` (raw AS5040 counts):
+    the axes not OFF run the board loop (POSITION mode, classic CAN), the setpoints are
+    its feed-forward. ``len`` is the boards."""
 
     nodes: tuple[int, ...]
     setpoints: NDArray[np.float64]
     off: NDArray[np.bool_] | None = None
     made: tuple[BoardCommand, ...] | None = None
+    references: NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return len(self.nodes)
@@ -75,14 +81,18 @@ class CommandBlock:
         if self.made is not None:
             return list(self.made)
         k = len(self.setpoints) // max(len(self.nodes), 1)
-        amps, off, on = self.setpoints.tolist(), self.off, (AxisMode.CURRENT,) * k
+        amps, off = self.setpoints.tolist(), self.off
+        refs = None if self.references is None else self.references.tolist()
+        mode = AxisMode.CURRENT if refs is None else AxisMode.POSITION
+        on = (mode,) * k
         out = []
         for b, node in enumerate(self.nodes):
             sl = slice(b * k, (b + 1) * k)
             modes = on
             if off is not None and off[sl].any():
-                modes = tuple(AxisMode.OFF if o else AxisMode.CURRENT for o in off[sl])
-            out.append(BoardCommand(node, tuple(amps[sl]), modes))
+                modes = tuple(AxisMode.OFF if o else mode for o in off[sl])
+            out.append(BoardCommand(node, tuple(amps[sl]), modes,
+                                    None if refs is None else tuple(refs[sl])))
         return out
 
 

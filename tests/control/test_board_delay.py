@@ -25,7 +25,7 @@ async def _landing(monkeypatch: pytest.MonkeyPatch, delays: tuple[float, ...] | 
     monkeypatch.setattr(bc, "LINK", link)
     monkeypatch.setattr(bc, "BOARD_DELAY_S", delays)
     cal = base_calibration(load_plant(seed=0))
-    loop = await bc.WireLoop.open(0, AxisController(cal, ControllerConfig.classic()))
+    loop = await bc.WireLoop.open(0, AxisController(cal, ControllerConfig.classic_host()))
     try:
         await loop.run(bc.sine_ref, 0.3)
     finally:

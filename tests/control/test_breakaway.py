@@ -103,4 +103,4 @@ def test_frozen_axes_keep_their_push() -> None:
 def test_only_the_classic_law_runs_it() -> None:
     assert ControllerConfig().breakaway is None  # serial / FD law unchanged
     assert AxisController(_cal(), ControllerConfig()).breakaway is None
-    assert AxisController(_cal(), ControllerConfig.classic()).breakaway is not None
+    assert AxisController(_cal(), ControllerConfig.classic_host()).breakaway is not None

@@ -116,7 +116,7 @@ def test_classic_law_pushes_a_stalled_axis_past_friction_and_serial_does_not() -
         return ctrl.update(counts, np.ones(N, bool), zero, target, setpoint_vel, 0.003).tension_n
 
     assert ControllerConfig().stall_scale == 0.0  # serial / FD law unchanged
-    classic = ControllerConfig.classic()
+    classic = ControllerConfig.classic_host()
     pushed = first_tension(classic)
     np.testing.assert_allclose(pushed, 1.5 * 2.0 * np.sign(target), rtol=1e-6)
     no_push = first_tension(ControllerConfig(gains=classic.gains, backlash=classic.backlash))
@@ -138,7 +138,7 @@ def test_classic_stall_push_tops_up_the_scheduled_p_term_not_the_base_one() -> N
     target[:12] = 8 * RAD_PER_COUNT
     target[12:] = -8 * RAD_PER_COUNT
     zero = np.zeros(N)
-    ctrl = AxisController(cal, ControllerConfig.classic())
+    ctrl = AxisController(cal, ControllerConfig.classic_host())
     assert ctrl.delay is not None
     dc = ctrl.delay.cfg
     ctrl.delay.round_trip_s = 0.002

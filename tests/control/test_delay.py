@@ -136,10 +136,10 @@ async def test_classic_law_keeps_its_margin_at_a_longer_delay() -> None:
     """Classic CAN with 2 ms more on the way down (about what slcan adds in real time):
     the classic law's fixed gains and stall push limit-cycle (6..12 deg), the scheduled
     ones follow the measured delay; at classic CAN's own delay the schedule stays off."""
-    fixed, _ = await _classic_sine(0.002, replace(ControllerConfig.classic(), delay=None))
-    ours, f = await _classic_sine(0.002, ControllerConfig.classic())
+    fixed, _ = await _classic_sine(0.002, replace(ControllerConfig.classic_host(), delay=None))
+    ours, f = await _classic_sine(0.002, ControllerConfig.classic_host())
     assert fixed > 4.0
     assert ours < 0.6 * fixed
     assert 0.5 < f < 0.85  # the round trip (+2 ms) was measured, not assumed
-    _, f0 = await _classic_sine(0.0, ControllerConfig.classic())
+    _, f0 = await _classic_sine(0.0, ControllerConfig.classic_host())
     assert f0 == 1.0

@@ -158,7 +158,7 @@ CLASSIC_DT = 0.003  # classic CAN's SYNC period
 
 
 def _classic_pair(cal: AxisCalibration) -> tuple[AxisController, AxisController]:
-    cfg = ControllerConfig.classic()
+    cfg = ControllerConfig.classic_host()
     fast, ref = AxisController(cal, cfg), AxisController(cal, cfg, native=False)
     assert fast.kernel is not None and ref.kernel is None
     return fast, ref
