@@ -31,8 +31,10 @@ physics tick, from the AS5040 word and motor count read at that tick::
     I    = clip(ff + kp e - kd v_f, +-min(position_current_max_a, current_limit_a))
 
 ``ff`` is the axis's last ``CommandSetpoints`` value (the host's slow terms), ``ref`` its
-last ``CommandReference`` value and ``slope`` its change from the one before per second
-(none for a first reference or one after a gap past ``REFERENCE_SLOPE_MAX_AGE_S``).
+last ``CommandReference`` value and ``slope`` its change from the one before over the mean
+interval between references (``REFERENCE_INTERVAL_WEIGHT``: a real-time host's references
+come late and in bursts, and a burst's short interval would make a steep slope); none for
+a first reference or one after a gap past ``REFERENCE_SLOPE_MAX_AGE_S``.
 Entering POSITION the loop starts bumpless: it holds the current it drove until the
 first reference, and its velocity starts from the first reading (no D kick). A fault or
 OFF mode stops it (the drive is 0 outside OPERATIONAL); either command frame feeds the
@@ -107,6 +109,9 @@ _POSITION = int(AxisMode.POSITION)
 #: the board loop: the longest a reference is extrapolated, and the oldest one before it
 #: that still gives it a slope (s)
 REFERENCE_SLOPE_MAX_AGE_S = 0.02
+#: the board loop: weight of the newest interval in the mean interval between references
+#: (the slope's time base: a real-time host's references come late and in bursts)
+REFERENCE_INTERVAL_WEIGHT = 0.25
 _OPERATIONAL = BoardState.OPERATIONAL
 _BOOTING = BoardState.BOOTING
 _STOPPED = BoardState.STOPPED
@@ -296,7 +301,8 @@ class BoardFirmware:
         # filter's state, the last reading, the loop's output (A)
         self._ref: list[float | None] = [None] * n
         self._ref_slope: list[float] = [0.0] * n
-        self._ref_t: list[float] = [0.0] * n
+        self._ref_t = 0.0
+        self._ref_interval: float | None = None
         self._vel_f: list[float] = [0.0] * n
         self._loop_motor: list[int | None] = [None] * n
         self._loop_count: list[float | None] = [None] * n
@@ -589,6 +595,7 @@ class BoardFirmware:
         self._loop_out[a] = float(self.drive[a])
         self._ref[a] = None
         self._ref_slope[a] = 0.0
+        self._ref_interval = None
         self._vel_f[a] = 0.0
         self._loop_motor[a] = None
         self._loop_count[a] = None
@@ -600,13 +607,19 @@ class BoardFirmware:
             return []
         if len(references) != self.n_axes:
             return self._raise(FaultBit.COMMAND_INVALID, now, detail=len(references))
-        refs, slopes, times = self._ref, self._ref_slope, self._ref_t
+        age, interval = now - self._ref_t, self._ref_interval
+        if age > REFERENCE_SLOPE_MAX_AGE_S:
+            interval = None
+        elif age > 0.0:
+            interval = age if interval is None else \
+                interval + REFERENCE_INTERVAL_WEIGHT * (age - interval)
+        self._ref_interval, self._ref_t = interval, now
+        refs, slopes = self._ref, self._ref_slope
         for a, ref in enumerate(references):
-            last, age = refs[a], now - times[a]
-            slopes[a] = ((ref - last + 512.0) % 1024.0 - 512.0) / age \
-                if last is not None and 0.0 < age <= REFERENCE_SLOPE_MAX_AGE_S else 0.0
+            last = refs[a]
+            slopes[a] = 0.0 if last is None or interval is None else \
+                ((ref - last + 512.0) % 1024.0 - 512.0) / interval
             refs[a] = ref
-            times[a] = now
         self._last_command_at = now
         return []
 
@@ -634,7 +647,7 @@ class BoardFirmware:
             count, ref = self._loop_count[a], self._ref[a]
             if ref is None or count is None:
                 continue  # holds the current it drives (bumpless entry)
-            ahead = min(now - self._ref_t[a], REFERENCE_SLOPE_MAX_AGE_S)
+            ahead = min(now - self._ref_t, REFERENCE_SLOPE_MAX_AGE_S)
             e = (ref + self._ref_slope[a] * ahead - count + 512.0) % 1024.0 - 512.0
             u = self.setpoints[a] + self._kp[a] * e - self._kd[a] * vel_f[a]
             limit = self._loop_max[a]

@@ -109,6 +109,11 @@ BOARD_LOOP_GAINS = PIDGains(
 (their 1 ms tick from their own encoders: the serial law's), ki the host's at its 3 ms
 cycle (not scheduled there: ``full_rate_dt`` past the period)."""
 
+BOARD_LOOP_LEAD_WEIGHT = 0.05
+"""The board loop's references lead the setpoint by the average SYNC -> commands sent (a
+first-order average, this weight for each tick's): they act from when they land, and the
+boards extrapolate them from then (``hil_mock.firmware``)."""
+
 CLASSIC_GAINS = PIDGains(
     kp=30.0, ki=400.0, kd=0.4, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
     i_zone=0.03, full_rate_dt=0.0034,
@@ -259,6 +264,7 @@ class AxisController:
         dc = self.config.delay
         self.delay = None if dc is None else DelaySchedule(dc)
         self._stall_scale = self.config.stall_scale
+        self._lead_s = 0.0  # the board loop: how far its references lead (observe_delay)
         self._core = np.zeros(n)
         self._defl: FloatArray | None = None
         self._amp_per_n = 1.0 / self.cal.newton_per_amp
@@ -307,7 +313,10 @@ class AxisController:
 
     def observe_delay(self, sync_to_send_s: float) -> None:
         """One tick's SYNC arrival -> commands sent (``control.delay``): reschedules the
-        gains (bumpless) and the gap take-up when the transport delay moved them."""
+        gains (bumpless) and the gap take-up when the transport delay moved them; the board
+        loop's references lead by its average (``BOARD_LOOP_LEAD_WEIGHT``)."""
+        if self.config.board_loop:
+            self._lead_s += BOARD_LOOP_LEAD_WEIGHT * (sync_to_send_s - self._lead_s)
         if self.delay is None:
             return
         f = self.delay.observe(sync_to_send_s)
@@ -380,8 +389,10 @@ class AxisController:
         faulted = self.gate.faulted | self.stuck.stuck
         if np.count_nonzero(faulted):
             ff = np.where(faulted, 0.0, ff)
+        # a reference acts from when it lands: it leads by the measured SYNC -> send
+        reference = reference_counts(setpoint_rad + setpoint_vel * self._lead_s, self.cal)
         return ControlOutput(ff * self._amp_per_n, out.tension_n, out.status, out.angle_rad,
-                             reference_counts(setpoint_rad, self.cal))
+                             reference)
 
     def _update(
         self,
