@@ -102,12 +102,13 @@ DEFAULT_BACKLASH = BacklashParams(k_gap_n_per_rad=30.0, u_smooth_n=0.2)
 """Gap take-up tuned on the default plant (higher gains kick at reversal: docs/control.md)."""
 
 BOARD_LOOP_GAINS = PIDGains(
-    kp=300.0, ki=2000.0, kd=4.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
+    kp=400.0, ki=2500.0, kd=5.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
     full_rate_dt=0.0034,
 )
 """Classic CAN's board loop (docs/control.md, "Board loop"): kp, kd and tf are the boards'
-(their 1 ms tick from their own encoders: the serial law's), ki the host's at its 3 ms
-cycle (not scheduled there: ``full_rate_dt`` past the period)."""
+(their 1 ms tick from their own encoders), ki the host's at its 3 ms cycle (not scheduled
+there: ``full_rate_dt`` past the period); tuned on seeds 0..2 (the serial law's 300 / 4 /
+2000 left one axis of seed 2 at 264 ms)."""
 
 BOARD_LOOP_LEAD_WEIGHT = 0.05
 """The board loop's references lead the setpoint by the average SYNC -> commands sent (a
