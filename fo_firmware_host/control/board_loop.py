@@ -57,8 +57,8 @@ def feedforward_n(integral: FloatArray, u_ff: FloatArray, gains: PIDGains,
                   setpoint_vel: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
     """The board's feed-forward (N): the host's integrator, its feed-forward and the D
     term's reference velocity, within the envelope."""
-    out: FloatArray = np.clip(integral + u_ff + gains.kd * gains.vel_weight * setpoint_vel,
-                              lo, hi)
+    out: FloatArray = np.minimum(np.maximum(
+        integral + u_ff + gains.kd * gains.vel_weight * setpoint_vel, lo), hi)
     return out
 
 

@@ -282,6 +282,9 @@ class AxisController:
         self._lo, self._hi = self.supervisor.lo, self.supervisor.hi
         bp = self.config.backlash
         self._backlash_on = bool(np.any(bp.k_gap_n_per_rad) or np.any(bp.preload_n))
+        if self.config.board_loop and self._backlash_on:
+            raise ValueError("the board loop takes no gap take-up (its feed-forward is the "
+                             "law's output less the PID's part)")
         self._slew_inf = not np.isfinite(self.config.max_slew_n_per_s)
         self.kernel: LawKernel | None = None
         """The compiled common path (``control.kernel``); None: numpy only (FO_NO_JIT=1,
@@ -379,14 +382,10 @@ class AxisController:
                     setpoint_vel: FloatArray, setpoint_acc: FloatArray | None
                     ) -> ControlOutput:
         """``out`` (the law: the estimate) as the board loop's commands."""
-        cfg = self.config
-        u_ff = self._zeros
-        if cfg.friction_scale != 0.0:
-            u_ff = self._friction(setpoint_vel)
-        if setpoint_acc is not None and cfg.inertia_scale != 0.0:
-            u_ff = u_ff + self._inertia_ff * setpoint_acc
-        ff = feedforward_n(self.pid.integral, u_ff, self.pid.gains, setpoint_vel, self._lo,
-                           self._hi)
+        # the law's feed-forward (friction, inertia) is its output less the PID's part
+        # (``_core``, kernel and numpy alike; no gap take-up in this configuration)
+        ff = feedforward_n(self.pid.integral, out.tension_n - self._core, self.pid.gains,
+                           setpoint_vel, self._lo, self._hi)
         faulted = self.gate.faulted | self.stuck.stuck
         if np.count_nonzero(faulted):
             ff = np.where(faulted, 0.0, ff)
