@@ -23,7 +23,7 @@ friction per direction, viscous friction, the motor-side gap centre and the
 backlash are *measured* with slow closed-loop ramps, as a technician run would.
 
     python bench/control.py [--json] [--seeds 0 1 2] [--quick] [--direct]
-    python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2] [--per-axis]
+    python bench/control.py --link classic [--law classic-host] [--json] [--seeds 0 1 2]
     python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
     python bench/control.py --link serial --sync-hz 333.3 --law classic --board-delay MS x6
     python bench/control.py ... [--gains KP KD KI]
@@ -43,8 +43,11 @@ SYNC-to-send time the loop measured (docs/control.md, "Transport delay").
 ``--link classic``: the module on classic CAN at 1 Mbit/s (``emu://?link=classic``, the
 classic layout and the bus's bit timing), SYNC at ``protocol.schema.CLASSIC_SYNC_HZ``
 (the highest rate the bus carries for 24 axes: docs/link.md, "Bus budget"), the law
-``ControllerConfig.classic()``; the rate it ran at is printed with its ratio to the
-bus limit. ``--slcan``: the same law in real time over classic CAN behind
+``ControllerConfig.classic()``: the board loop (the P and D terms on the boards at their
+1 ms tick, the host's references and feed-forward: docs/control.md, "Board loop"); the
+host's rate is printed with its ratio to the bus limit, and the board loop's rate
+(``board_loop_hz``). ``--law classic-host``: the host-side classic law before it, on the
+same link (the in-run comparison). ``--slcan``: the same law in real time over classic CAN behind
 ``fo emulate --slcan`` in its own process (python-can's slcan interface over a pty):
 the rate achieved, late and skipped cycles, host latency, and the sine's tracking
 error as the joint encoders measure it (the plant's true angle is in the other
@@ -59,9 +62,10 @@ delay the schedule measured.
 axis 0 first): sine max, step settling (None: unsettled), overshoot, hunting and the
 step's final true error in counts; the worst axis decides the settling figure.
 
-``--law classic`` on ``--link serial --sync-hz 333.3``: the classic law at classic CAN's
-rate without its transport delay (the serial bridge's ~0.3 ms): what an ideal predictor
-over that delay could give the same law at best (docs/control.md, "Classic CAN").
+``--law classic`` (or ``classic-host``) on ``--link serial --sync-hz 333.3``: the host-side
+classic law at classic CAN's rate without its transport delay (the serial bridge's
+~0.3 ms): what an ideal predictor over that delay could give the same law at best
+(docs/control.md, "Classic CAN").
 
 ``--board-delay MS1 .. MS6`` (with ``--link serial``): board n's commands held so that
 they land MS_n ms after the SYNC they answer: a bus's per-board schedule (classic CAN's
