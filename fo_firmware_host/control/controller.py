@@ -389,8 +389,11 @@ class AxisController:
         faulted = self.gate.faulted | self.stuck.stuck
         if np.count_nonzero(faulted):
             ff = np.where(faulted, 0.0, ff)
-        # a reference acts from when it lands: it leads by the measured SYNC -> send
-        reference = reference_counts(setpoint_rad + setpoint_vel * self._lead_s, self.cal)
+        # a reference acts from when it lands: it leads by the measured SYNC -> send (and
+        # stays in the joint range, as the setpoint does)
+        lim = self.cal.joint_limit_rad
+        reference = reference_counts(np.minimum(np.maximum(
+            setpoint_rad + setpoint_vel * self._lead_s, -lim), lim), self.cal)
         return ControlOutput(ff * self._amp_per_n, out.tension_n, out.status, out.angle_rad,
                              reference)
 
