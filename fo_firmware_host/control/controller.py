@@ -102,13 +102,13 @@ DEFAULT_BACKLASH = BacklashParams(k_gap_n_per_rad=30.0, u_smooth_n=0.2)
 """Gap take-up tuned on the default plant (higher gains kick at reversal: docs/control.md)."""
 
 BOARD_LOOP_GAINS = PIDGains(
-    kp=400.0, ki=2500.0, kd=5.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
+    kp=450.0, ki=2500.0, kd=5.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
     full_rate_dt=0.0034,
 )
 """Classic CAN's board loop (docs/control.md, "Board loop"): kp, kd and tf are the boards'
 (their 1 ms tick from their own encoders), ki the host's at its 3 ms cycle (not scheduled
-there: ``full_rate_dt`` past the period); tuned on seeds 0..2 (the serial law's 300 / 4 /
-2000 left one axis of seed 2 at 264 ms)."""
+there: ``full_rate_dt`` past the period); tuned on seeds 0..2 (docs/control.md, "Board
+loop": the serial law's 300 / 4 / 2000 left one axis of seed 2 at 264 ms)."""
 
 BOARD_LOOP_LEAD_WEIGHT = 0.05
 """The board loop's references lead the setpoint by the average SYNC -> commands sent (a
@@ -266,6 +266,9 @@ class AxisController:
         self.delay = None if dc is None else DelaySchedule(dc)
         self._stall_scale = self.config.stall_scale
         self._lead_s = 0.0  # the board loop: how far its references lead (observe_delay)
+        self.round_trip_s = 0.0
+        """The link's round trip (a parameter read's, measured by ``ControlLoop.start``):
+        the board loop's references lead by it too (the way up to the host and down)."""
         self._core = np.zeros(n)
         self._defl: FloatArray | None = None
         self._amp_per_n = 1.0 / self.cal.newton_per_amp
@@ -389,11 +392,12 @@ class AxisController:
         faulted = self.gate.faulted | self.stuck.stuck
         if np.count_nonzero(faulted):
             ff = np.where(faulted, 0.0, ff)
-        # a reference acts from when it lands: it leads by the measured SYNC -> send (and
-        # stays in the joint range, as the setpoint does)
-        lim = self.cal.joint_limit_rad
+        # a reference acts from when it lands, the SYNC's way up, the host's turn and the
+        # way down after its setpoint's time: it leads by that (and stays in the joint
+        # range, as the setpoint does)
+        lim, lead = self.cal.joint_limit_rad, self._lead_s + self.round_trip_s
         reference = reference_counts(np.minimum(np.maximum(
-            setpoint_rad + setpoint_vel * self._lead_s, -lim), lim), self.cal)
+            setpoint_rad + setpoint_vel * lead, -lim), lim), self.cal)
         return ControlOutput(ff * self._amp_per_n, out.tension_n, out.status, out.angle_rad,
                              reference)
 

@@ -274,8 +274,10 @@ class ControlLoop:
         commands (sent by the first :meth:`tick`). Raises BoardMissing if a board does not
         answer within a few cycles."""
         session = self.session
-        delay = self.controller.delay
-        if delay is not None:  # the link both ways, which no tick sees (control.delay)
+        ctrl = self.controller
+        delay = ctrl.delay
+        if delay is not None or ctrl.config.board_loop:
+            # the link both ways, which no tick sees (control.delay; the board loop's lead)
             link, trips = session.link, []
             try:
                 for _ in range(3):
@@ -283,7 +285,9 @@ class ControlLoop:
                     await session.read_param(self.nodes[0], "watchdog_timeout_ms",
                                              timeout=0.05)
                     trips.append(link.now() - t0)
-                delay.round_trip_s = sorted(trips)[1]
+                ctrl.round_trip_s = sorted(trips)[1]
+                if delay is not None:
+                    delay.round_trip_s = ctrl.round_trip_s
             except FOError:  # a silent board: the start below names it
                 pass
         if self.controller.config.board_loop:
