@@ -307,6 +307,8 @@ class BoardFirmware:
         self._loop_motor: list[int | None] = [None] * n
         self._loop_count: list[float | None] = [None] * n
         self._loop_t = 0.0
+        self._loop_dt: float | None = None  # the tick length of ``_loop_k``
+        self._loop_k: list[float] = []
         self._loop_out: list[float] = [0.0] * n
         self.position_axes = False  # some axis is in POSITION mode (the module asks)
         self.board_params: dict[str, float] = {}
@@ -349,6 +351,7 @@ class BoardFirmware:
         self._kp = params["position_kp_a_per_count"].tolist()
         self._kd = params["position_kd_a_s_per_count"].tolist()
         self._tf = params["position_filter_s"].tolist()
+        self._loop_dt = None  # the filters' factors: made again at the next tick
         self._loop_max = np.minimum(params["position_current_max_a"],
                                     params["current_limit_a"]).tolist()
         self._limit_min = min(self._limits)  # setpoints within it need no clamping
@@ -630,28 +633,34 @@ class BoardFirmware:
         self._loop_t = now
         if self.state is not _OPERATIONAL or not self.powered or dt <= 0.0:
             return
-        valid = _VALID_WORD
-        out, drive, vel_f = self._loop_out, self.drive, self._vel_f
+        if dt != self._loop_dt:  # the filters' factors for this tick length
+            self._loop_dt = dt
+            self._loop_k = [math.exp(-dt / tf) if tf > 0.0 else 0.0 for tf in self._tf]
+        ahead = now - self._ref_t
+        if ahead > REFERENCE_SLOPE_MAX_AGE_S:
+            ahead = REFERENCE_SLOPE_MAX_AGE_S
+        valid, inv_dt = _VALID_WORD, 1.0 / dt
+        out, vel_f, motor, held, refs = (self._loop_out, self._vel_f, self._loop_motor,
+                                         self._loop_count, self._ref)
         for a, mode in enumerate(self.modes):
             if mode != _POSITION:
                 continue
-            m, last = motor_counts[a], self._loop_motor[a]
-            self._loop_motor[a] = m
+            m, last = motor_counts[a], motor[a]
+            motor[a] = m
             if last is not None:
-                tf = self._tf[a]
-                k = math.exp(-dt / tf) if tf > 0.0 else 0.0
-                vel_f[a] = k * vel_f[a] + (1.0 - k) * (m - last) / dt
+                k = self._loop_k[a]
+                vel_f[a] = k * vel_f[a] + (1.0 - k) * (m - last) * inv_dt
             word = words[a]
             if valid[word]:
-                self._loop_count[a] = (word >> 6) + 0.5
-            count, ref = self._loop_count[a], self._ref[a]
+                held[a] = (word >> 6) + 0.5
+            count, ref = held[a], refs[a]
             if ref is None or count is None:
                 continue  # holds the current it drives (bumpless entry)
-            ahead = min(now - self._ref_t, REFERENCE_SLOPE_MAX_AGE_S)
             e = (ref + self._ref_slope[a] * ahead - count + 512.0) % 1024.0 - 512.0
             u = self.setpoints[a] + self._kp[a] * e - self._kd[a] * vel_f[a]
             limit = self._loop_max[a]
-            out[a] = drive[a] = u if -limit <= u <= limit else (limit if u > 0 else -limit)
+            out[a] = u if -limit <= u <= limit else (limit if u > 0 else -limit)
+        self._update_drive()
 
     def _read(self, index: int, axis: int) -> ParamReply:
         param = PARAMETERS_BY_INDEX.get(index)
