@@ -23,7 +23,7 @@ friction per direction, viscous friction, the motor-side gap centre and the
 backlash are *measured* with slow closed-loop ramps, as a technician run would.
 
     python bench/control.py [--json] [--seeds 0 1 2] [--quick] [--direct]
-    python bench/control.py --link classic [--sync-hz 333.3] [--json] [--seeds 0 1 2] [--per-axis]
+    python bench/control.py --link classic [--law classic-host] [--json] [--seeds 0 1 2]
     python bench/control.py --link serial --sync-hz 333.3 --law classic [--json]
     python bench/control.py --link serial --sync-hz 333.3 --law classic --board-delay MS x6
     python bench/control.py ... [--gains KP KD KI]
@@ -43,8 +43,11 @@ SYNC-to-send time the loop measured (docs/control.md, "Transport delay").
 ``--link classic``: the module on classic CAN at 1 Mbit/s (``emu://?link=classic``, the
 classic layout and the bus's bit timing), SYNC at ``protocol.schema.CLASSIC_SYNC_HZ``
 (the highest rate the bus carries for 24 axes: docs/link.md, "Bus budget"), the law
-``ControllerConfig.classic()``; the rate it ran at is printed with its ratio to the
-bus limit. ``--slcan``: the same law in real time over classic CAN behind
+``ControllerConfig.classic()``: the board loop (the P and D terms on the boards at their
+1 ms tick, the host's references and feed-forward: docs/control.md, "Board loop"); the
+host's rate is printed with its ratio to the bus limit, and the board loop's rate
+(``board_loop_hz``). ``--law classic-host``: the host-side classic law before it, on the
+same link (the in-run comparison). ``--slcan``: the same law in real time over classic CAN behind
 ``fo emulate --slcan`` in its own process (python-can's slcan interface over a pty):
 the rate achieved, late and skipped cycles, host latency, and the sine's tracking
 error as the joint encoders measure it (the plant's true angle is in the other
@@ -59,9 +62,10 @@ delay the schedule measured.
 axis 0 first): sine max, step settling (None: unsettled), overshoot, hunting and the
 step's final true error in counts; the worst axis decides the settling figure.
 
-``--law classic`` on ``--link serial --sync-hz 333.3``: the classic law at classic CAN's
-rate without its transport delay (the serial bridge's ~0.3 ms): what an ideal predictor
-over that delay could give the same law at best (docs/control.md, "Classic CAN").
+``--law classic`` (or ``classic-host``) on ``--link serial --sync-hz 333.3``: the host-side
+classic law at classic CAN's rate without its transport delay (the serial bridge's
+~0.3 ms): what an ideal predictor over that delay could give the same law at best
+(docs/control.md, "Classic CAN").
 
 ``--board-delay MS1 .. MS6`` (with ``--link serial``): board n's commands held so that
 they land MS_n ms after the SYNC they answer: a bus's per-board schedule (classic CAN's
@@ -115,7 +119,7 @@ from fo_firmware_host.link.emu import EmuAdapter
 from fo_firmware_host.session import ModuleSession
 from hil_mock.bus import Direction as BusDirection
 from hil_mock.bus import LinkKind
-from hil_mock.module import MotorModule
+from hil_mock.module import ModuleConfig, MotorModule
 from hil_mock.plant import Plant
 from hil_mock.plant_params import PlantParams, load_plant
 from protocol.errors import FOError
@@ -732,10 +736,14 @@ def law_name(config: ControllerConfig) -> str:
 
 
 def ours_config() -> ControllerConfig:
-    """Our law for the bench's link: the classic CAN one on ``--link classic`` (or with
-    ``--law classic`` on any link: the law without classic CAN's transport delay)."""
-    classic = LAW == "classic" or (LAW == "auto" and LINK == "classic")
-    config = ControllerConfig.classic() if classic else ControllerConfig()
+    """Our law for the bench's link: the classic CAN one on ``--link classic`` (the board
+    loop); ``--law classic-host`` the host-side classic law before it, on any link (on
+    ``--link serial``: without classic CAN's transport delay; so is ``--law classic``
+    there, the board loop being classic CAN's)."""
+    board_loop = LINK == "classic" and LAW in ("auto", "classic")
+    host = LAW == "classic-host" or (LAW == "classic" and not board_loop)
+    config = ControllerConfig.classic() if board_loop else \
+        ControllerConfig.classic_host() if host else ControllerConfig()
     if GAINS is None:
         return config
     kp, kd, ki = GAINS
@@ -792,8 +800,10 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"only the jitter case: the sine under faults {JITTER_FAULTS}")
     ap.add_argument("--link", choices=("serial", "classic"), default="serial",
                     help="the emulated module's link through the wire (default serial)")
-    ap.add_argument("--law", choices=("auto", "default", "classic"), default="auto",
-                    help="our law: auto (classic CAN's on --link classic), default, classic")
+    ap.add_argument("--law", choices=("auto", "default", "classic", "classic-host"),
+                    default="auto",
+                    help="our law: auto (classic CAN's board loop on --link classic), "
+                         "default, classic, classic-host (the host-side classic law)")
     ap.add_argument("--sync-hz", type=float,
                     help=f"SYNC rate (default 1000; {CLASSIC_SYNC_HZ:.4g} on classic CAN)")
     ap.add_argument("--slcan", action="store_true",
@@ -838,6 +848,8 @@ def main(argv: list[str] | None = None) -> int:
     if LINK == "classic":  # the rate against what the bus can carry for 24 axes
         limit = budget_rows()[1][3]
         rate |= {"classic_limit_hz": limit, "rate_ratio_to_limit": SYNC_HZ / limit}
+        if ours_config().board_loop:  # the P and D terms' rate: the boards' physics tick
+            rate["board_loop_hz"] = 1.0 / ModuleConfig().physics_dt
     if args.serial_rt:
         seed = seeds[0]
         params = load_plant(PLANT_FILE, seed=seed)
@@ -926,8 +938,9 @@ def main(argv: list[str] | None = None) -> int:
     keys = [k for k, v in results[0].ours.items() if not isinstance(v, list)]
     ratio = f" ({rate['rate_ratio_to_limit']:.2f} of the bus limit " \
         f"{rate['classic_limit_hz']:.0f} Hz)" if LINK == "classic" else ""
-    print(f"control bench: lockstep {SYNC_HZ:.1f} Hz{ratio} on {LINK}, {N} axes, {mode}, "
-          f"{wall:.0f} s wall")
+    board = f", board loop {rate['board_loop_hz']:.0f} Hz" if "board_loop_hz" in rate else ""
+    print(f"control bench: lockstep {SYNC_HZ:.1f} Hz{ratio}{board} on {LINK}, {N} axes, "
+          f"{mode}, {wall:.0f} s wall")
     print("PID update alone, p50: " + ", ".join(f"{k} {v:.1f}" for k, v in speed.items()))
     for r in results:
         print(f"\nseed {r.seed}")
