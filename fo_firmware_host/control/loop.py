@@ -212,7 +212,8 @@ class ControlLoop:
         self.valid = np.zeros(n, dtype=bool)
         self.safe = True  # until started
         self.nonfinite_axes: NDArray[np.intp] = np.zeros(0, dtype=np.intp)
-        """Axes whose computed current was NaN or infinite (the loop went safe for them)."""
+        """Axes whose computed current (or board-loop reference) was NaN or infinite (the
+        loop went safe for them)."""
         self.faulted_boards: set[int] = set()
         self._pending: CommandBlock | list[BoardCommand] = self.safe_commands()
         self._unsent = False
@@ -517,10 +518,14 @@ class ControlLoop:
             off = None
             if np.count_nonzero(ctrl.gate.faulted):
                 off = ctrl.gate.faulted
-            if np.count_nonzero(np.isfinite(current)) == current.size:
-                self._pending = self._commands(current, off, out.reference_counts)
+            finite = np.isfinite(current)
+            refs = out.reference_counts  # the board loop's: a NaN there too (an OFF axis's)
+            if refs is not None:
+                finite &= np.isfinite(refs)
+            if np.count_nonzero(finite) == current.size:
+                self._pending = self._commands(current, off, refs)
             else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
-                self.nonfinite_axes = np.flatnonzero(~np.isfinite(current))
+                self.nonfinite_axes = np.flatnonzero(~finite)
                 self.enter_safe()
                 self.stats.safe_entries += 1
                 current = tension = self._zeros

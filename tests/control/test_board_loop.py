@@ -148,3 +148,31 @@ async def test_a_classic_step_settles_with_the_board_loop() -> None:
         await loop.stop()
     finally:
         await session.close()
+
+
+async def test_a_nonfinite_reference_stops_safely_as_a_nonfinite_current_does() -> None:
+    """A NaN setpoint on an axis whose current is 0 (its encoder lost: faulted, OFF) makes a
+    NaN reference while every current is finite: it never reaches the wire (the encoder
+    of a reference cannot take it); the loop goes safe naming the axis, as for a current."""
+    session = await ModuleSession.open("emu://?seed=1&link=classic&faults=magnet_loss=5@0.3",
+                                       boards=range(1, 7))
+    try:
+        assert isinstance(session.link, EmuAdapter)
+        module = session.link.module
+        loop = ControlLoop(session, AxisController(base_calibration(module.params),
+                                                   ControllerConfig.classic()))
+        await loop.start()
+        hold = loop.measured_rad.copy()
+        for _ in range(1000):  # the magnet goes at 0.3 s; the gate faults the axis soon after
+            await loop.tick(hold)
+            if loop.controller.gate.faulted[5]:
+                break
+        assert loop.controller.gate.faulted[5] and not loop.safe
+        setpoint = hold.copy()
+        setpoint[5] = np.nan
+        ticks = [await loop.tick(setpoint) for _ in range(5)]
+        assert loop.safe and list(loop.nonfinite_axes) == [5]
+        assert not ticks[-1].current_a.any()
+        assert all(b.modes == [int(AxisMode.OFF)] * 4 for b in module.boards)
+    finally:
+        await session.close()
