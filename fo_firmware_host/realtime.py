@@ -253,20 +253,29 @@ _SCHED_ATTR_CALLS = {"x86_64": (314, 315), "aarch64": (274, 275)}
 
 def _set_fair_slice(seconds: float) -> float:
     """Ask the fair scheduler for a ``seconds`` slice for every thread of the process
-    (the caller first); the slice granted (``OSError`` where the kernel has no such
-    request or keeps its own; a thread that ended meanwhile is skipped)."""
+    under normal scheduling (the caller first; each keeps its policy and niceness, a
+    thread at a real-time policy is left as it is); the slice granted (``OSError`` where
+    the kernel has no such request or keeps its own; a thread that ended meanwhile is
+    skipped)."""
     calls = _SCHED_ATTR_CALLS.get(os.uname().machine)
     if calls is None:
         raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
-    policy = os.sched_getscheduler(0)
-    if policy not in (os.SCHED_OTHER, getattr(os, "SCHED_BATCH", 3)):
+    normal = (os.SCHED_OTHER, getattr(os, "SCHED_BATCH", 3))
+    if os.sched_getscheduler(0) not in normal:
         raise ValueError("only under normal scheduling")
     libc = ctypes.CDLL(None, use_errno=True)
-    attr = _SchedAttr(ctypes.sizeof(_SchedAttr), policy, 0, os.getpriority(os.PRIO_PROCESS, 0),
-                      0, int(seconds * 1e9), 0, 0)
+    runtime = int(seconds * 1e9)
     me = threading.get_native_id()
     others = [int(t) for t in os.listdir("/proc/self/task") if int(t) != me]
     for tid in (0, *others):
+        try:  # each thread keeps its policy and niceness; a real-time one is left alone
+            policy = os.sched_getscheduler(tid)
+            nice = os.getpriority(os.PRIO_PROCESS, tid)
+        except ProcessLookupError:
+            continue  # a thread that just ended
+        if policy not in normal:
+            continue
+        attr = _SchedAttr(ctypes.sizeof(_SchedAttr), policy, 0, nice, 0, runtime, 0, 0)
         if libc.syscall(calls[0], tid, ctypes.byref(attr), 0) != 0:
             err = ctypes.get_errno()
             if tid and err == errno.ESRCH:
@@ -275,7 +284,7 @@ def _set_fair_slice(seconds: float) -> float:
     got = _SchedAttr()
     if libc.syscall(calls[1], 0, ctypes.byref(got), ctypes.sizeof(got), 0) != 0:
         raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
-    if got.sched_runtime != attr.sched_runtime:
+    if got.sched_runtime != runtime:
         raise OSError(errno.EOPNOTSUPP, "this kernel keeps its own slice (Linux >= 6.12 "
                       "takes one)")
     return got.sched_runtime / 1e9

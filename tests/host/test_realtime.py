@@ -355,3 +355,28 @@ def test_fair_slice_is_one_line_when_refused() -> None:
     else:
         assert grant.fair_slice_s == pytest.approx(100e-6)
         assert grant.as_dict()["fair_slice_s"] == pytest.approx(100e-6)
+
+
+def test_the_fair_slice_leaves_the_other_threads_real_time_policy() -> None:
+    """``[realtime] threads = true`` without a policy (user tuning on, the default): the
+    other threads raised to SCHED_FIFO stay there when the fair-scheduler slice is asked
+    for every thread afterwards (it is a normal-scheduling request: for those alone)."""
+    code = (
+        "import json, os, threading\n"
+        "from fo_firmware_host.daemon.config import RealtimeSettings\n"
+        "from fo_firmware_host.realtime import apply_realtime\n"
+        "ev = threading.Event()\n"
+        "t = threading.Thread(target=ev.wait, daemon=True)\n"
+        "t.start()\n"
+        "r = RealtimeSettings(threads=True).request()\n"
+        "assert r.other_threads is not None and r.fair_slice_s is not None\n"
+        "g = apply_realtime(r)\n"
+        "print(json.dumps({'grant': g.as_dict(), 'other': os.sched_getscheduler(t.native_id)}))\n"
+        "ev.set()\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30, check=True)
+    report = json.loads(out.stdout)
+    if report["grant"]["other_threads"] is None:
+        pytest.skip("SCHED_FIFO refused here")
+    assert report["other"] == os.SCHED_FIFO
