@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fo_firmware_host.control import kernel
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration, counts_to_rad
 from fo_firmware_host.control.board_loop import board_parameters, reference_counts
 from fo_firmware_host.control.controller import AxisController, ControllerConfig
@@ -64,6 +65,8 @@ def test_the_board_parameters_are_the_hosts_p_and_d_terms_in_board_units() -> No
     assert np.allclose(params["position_current_max_a"] * n_per_a, hi)
 
 
+@pytest.mark.skipif(kernel.load() is None,
+                    reason="no compiled law here (no gcc, or FO_NO_JIT=1)")
 @pytest.mark.parametrize("seed", [0, 2])
 def test_the_board_loops_commands_compiled_and_numpy_alike(seed: int) -> None:
     """The classic law's commands (feed-forward currents, references) from the kernel and
