@@ -15,7 +15,10 @@ from protocol.ids import Record
 from protocol.schema import (
     PARAMETERS_BY_NAME,
     AxisMode,
+    AxisModes,
     Command,
+    CommandReference,
+    CommandSetpoints,
     FaultBit,
     FaultEvent,
     Message,
@@ -189,3 +192,70 @@ def test_compiled_supervision_declines_what_it_does_not_take() -> None:
     before = _state(module)
     assert supervise(words, counts + 1, currents, 0.06) is False
     assert _state(module) == before
+
+
+def test_compiled_supervision_treats_position_axes_as_the_boards_do() -> None:
+    """Classic CAN's board loop: axes in POSITION mode (their setpoints the feed-forward,
+    references coming in turn) mixed with CURRENT and OFF axes, motors seized or turning,
+    currents near and over the limits: the C and the Python supervision give the same
+    records and board state (a POSITION axis opens no stuck window: MOTOR_STUCK watches
+    CURRENT axes only) and the faults do happen."""
+    rng = np.random.default_rng(11)
+    compiled, sent_c = _module(LinkKind.CLASSIC, True)
+    python, sent_p = _module(LinkKind.CLASSIC, False)
+    counts = np.zeros(BOARDS * AXES, dtype=np.int64)
+    bits: set[int] = set()
+    in_position = 0
+    choices = (AxisMode.POSITION, AxisMode.POSITION, AxisMode.CURRENT, AxisMode.OFF)
+    supervise = compiled._supervise
+    assert supervise is not None
+    declined = 0
+
+    def counted(*args: object) -> boards_native.Found:
+        nonlocal declined
+        found = supervise(*args)  # type: ignore[arg-type]
+        declined += found is False
+        return found
+
+    compiled._supervise = counted  # type: ignore[assignment]
+    for k in range(2000):
+        now = 0.04 + k * 1e-3
+        messages: list[tuple[int, Message]] = []
+        for node in range(1, BOARDS + 1):
+            if k % 300 == 0 or rng.random() < 0.002:
+                modes = tuple(choices[int(i)] for i in rng.integers(len(choices), size=AXES))
+                messages.append((node, AxisModes(node=node, modes=modes)))
+            if (k + node) % 2:
+                messages.append((node, CommandReference(node=node, references=tuple(
+                    float(r) for r in rng.uniform(0.0, 1023.0, AXES).round(2)))))
+            else:
+                base = [0.2, -0.1, 0.06, 0.3][(k // 97 + node) % 4]
+                sp = [base + (0.0 if (k // 50 + node) % 3 == 0 else rng.normal(0.0, 0.03))
+                      for _ in range(AXES)]
+                messages.append((node, CommandSetpoints(node=node, setpoints=tuple(sp))))
+            if k == 400 and node == 4:  # its noise is over-current from now on
+                messages.append((node, ParamWrite(node=node, index=LIMIT.index, axis=2,
+                                                  value=param_to_raw(LIMIT, 0.0))))
+            if rng.random() < 0.003:
+                messages.append((node, Nmt(node=0, command=NmtCommand.CLEAR_FAULT, target=node)))
+                messages.append((node, Nmt(node=0, command=NmtCommand.START, target=node)))
+        for node, message in messages:
+            assert compiled.board(node).handle(message, now) == \
+                python.board(node).handle(message, now)
+        for module in (compiled, python):
+            for board in module.boards:
+                board.tick(now)
+        in_position += sum(b.modes.count(int(AxisMode.POSITION)) for b in compiled.boards)
+        sample = _readings(rng, k, counts, compiled)
+        counts = sample.motor_counts
+        for module in (compiled, python):
+            module._boards_answer(k & 0xFF, now, sample, None)
+        assert sent_c == sent_p, k
+        bits |= {codec.decode(r).bit for _, r in sent_c  # type: ignore[attr-defined]
+                 if r.can_id >> 7 == FaultEvent.FUNCTION}
+        sent_c.clear()
+        sent_p.clear()
+        assert _state(compiled) == _state(python), k
+    assert in_position > 2000 * BOARDS  # a POSITION axis on most boards most of the time
+    assert declined == 0  # the compiled call took every SYNC
+    assert {FaultBit.ENCODER_INVALID, FaultBit.OVER_CURRENT} <= bits, bits
