@@ -315,7 +315,16 @@ class AxisController:
         return counts_to_rad(c, self.cal)
 
     def set_gains(self, gains: PIDGains) -> None:
-        """Change gains without a bump in the output."""
+        """Change gains without a bump in the output. The board loop
+        (``ControllerConfig.board_loop``): kp, kd and tf are the boards' (written at enable),
+        so a change of them is refused (ValueError, nothing changed); ki is the host's."""
+        if self.config.board_loop:
+            n = self._core.shape[0]
+            now, new = self.pid.gains.broadcast(n), gains.broadcast(n)
+            if not all(np.array_equal(getattr(now, k), getattr(new, k))
+                       for k in ("kp", "kd", "tf")):
+                raise ValueError("the board loop's kp, kd and tf are the boards' (written at "
+                                 "enable): change them in the law's gains, not at run time")
         self.pid.set_gains(gains)
 
     def observe_delay(self, sync_to_send_s: float) -> None:

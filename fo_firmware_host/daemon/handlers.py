@@ -97,7 +97,10 @@ async def set_gains(daemon: Daemon, client: ClientInfo, request: api.SetGains) -
         else:
             arr[:] = value
         changes[name] = arr
-    ctrl.set_gains(gains.with_(**changes))
+    try:
+        ctrl.set_gains(gains.with_(**changes))
+    except ValueError as exc:  # classic CAN's board loop: kp and kd are the boards'
+        raise ApiError(ErrorCode.BAD_STATE, f"set-gains: {exc}", request.id) from None
     g = ctrl.pid.gains
     return {k: np.asarray(getattr(g, k)).tolist() for k in ("kp", "ki", "kd")}
 

@@ -179,3 +179,23 @@ async def test_a_nonfinite_reference_stops_safely_as_a_nonfinite_current_does() 
         assert all(b.modes == [int(AxisMode.OFF)] * 4 for b in module.boards)
     finally:
         await session.close()
+
+
+def test_the_board_loops_p_and_d_gains_are_not_changed_at_run_time() -> None:
+    """The boards run kp, kd and tf (written at enable: ``board_parameters``): a run-time
+    ``set_gains`` that changes them would leave the boards on the old ones and the host's
+    estimate of their output on the new, so it is refused and changes nothing; ki (the
+    host's integrator) is taken."""
+    cal = _cal(1)
+    ctrl = AxisController(cal, ControllerConfig.classic())
+    before = ctrl.pid.gains.broadcast(N)
+    for change in ({"kp": before.kp * 0.5}, {"kd": before.kd + 1.0}, {"tf": before.tf * 2}):
+        with pytest.raises(ValueError, match="board loop"):
+            ctrl.set_gains(before.with_(**change))
+        assert np.array_equal(ctrl.pid.gains.broadcast(N).kp, before.kp)
+        assert np.array_equal(ctrl.pid.gains.broadcast(N).kd, before.kd)
+    ctrl.set_gains(before.with_(ki=before.ki * 0.5))
+    assert np.array_equal(ctrl.pid.gains.broadcast(N).ki, before.ki * 0.5)
+    serial = AxisController(cal, ControllerConfig())  # the host's own law: anything goes
+    serial.set_gains(serial.pid.gains.with_(kp=100.0))
+    assert np.all(serial.pid.gains.broadcast(N).kp == 100.0)
