@@ -97,7 +97,7 @@ async def _replay(steady: bool) -> dict[str, Any]:
         # waits long beside any pty delay on a loaded machine, silence longer than all
         # of them: the two runs' results must not depend on when bytes arrive
         session = ModuleSession(link, boards=range(1, BOARDS + 1), sync_hz=1000.0,
-                                host_sync=False, sync_timeout=0.08, feedback_timeout=0.08,
+                                host_sync=False, sync_timeout=0.25, feedback_timeout=0.25,
                                 silence_timeout=30.0)
         session.steady = steady
         try:
