@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fo_firmware_host.control import kernel
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT, AxisCalibration, counts_to_rad
 from fo_firmware_host.control.board_loop import board_parameters, reference_counts
 from fo_firmware_host.control.controller import AxisController, ControllerConfig
@@ -64,6 +65,8 @@ def test_the_board_parameters_are_the_hosts_p_and_d_terms_in_board_units() -> No
     assert np.allclose(params["position_current_max_a"] * n_per_a, hi)
 
 
+@pytest.mark.skipif(kernel.load() is None,
+                    reason="no compiled law here (no gcc, or FO_NO_JIT=1)")
 @pytest.mark.parametrize("seed", [0, 2])
 def test_the_board_loops_commands_compiled_and_numpy_alike(seed: int) -> None:
     """The classic law's commands (feed-forward currents, references) from the kernel and
@@ -148,3 +151,51 @@ async def test_a_classic_step_settles_with_the_board_loop() -> None:
         await loop.stop()
     finally:
         await session.close()
+
+
+async def test_a_nonfinite_reference_stops_safely_as_a_nonfinite_current_does() -> None:
+    """A NaN setpoint on an axis whose current is 0 (its encoder lost: faulted, OFF) makes a
+    NaN reference while every current is finite: it never reaches the wire (the encoder
+    of a reference cannot take it); the loop goes safe naming the axis, as for a current."""
+    session = await ModuleSession.open("emu://?seed=1&link=classic&faults=magnet_loss=5@0.3",
+                                       boards=range(1, 7))
+    try:
+        assert isinstance(session.link, EmuAdapter)
+        module = session.link.module
+        loop = ControlLoop(session, AxisController(base_calibration(module.params),
+                                                   ControllerConfig.classic()))
+        await loop.start()
+        hold = loop.measured_rad.copy()
+        for _ in range(1000):  # the magnet goes at 0.3 s; the gate faults the axis soon after
+            await loop.tick(hold)
+            if loop.controller.gate.faulted[5]:
+                break
+        assert loop.controller.gate.faulted[5] and not loop.safe
+        setpoint = hold.copy()
+        setpoint[5] = np.nan
+        ticks = [await loop.tick(setpoint) for _ in range(5)]
+        assert loop.safe and list(loop.nonfinite_axes) == [5]
+        assert not ticks[-1].current_a.any()
+        assert all(b.modes == [int(AxisMode.OFF)] * 4 for b in module.boards)
+    finally:
+        await session.close()
+
+
+def test_the_board_loops_p_and_d_gains_are_not_changed_at_run_time() -> None:
+    """The boards run kp, kd and tf (written at enable: ``board_parameters``): a run-time
+    ``set_gains`` that changes them would leave the boards on the old ones and the host's
+    estimate of their output on the new, so it is refused and changes nothing; ki (the
+    host's integrator) is taken."""
+    cal = _cal(1)
+    ctrl = AxisController(cal, ControllerConfig.classic())
+    before = ctrl.pid.gains.broadcast(N)
+    for change in ({"kp": before.kp * 0.5}, {"kd": before.kd + 1.0}, {"tf": before.tf * 2}):
+        with pytest.raises(ValueError, match="board loop"):
+            ctrl.set_gains(before.with_(**change))
+        assert np.array_equal(ctrl.pid.gains.broadcast(N).kp, before.kp)
+        assert np.array_equal(ctrl.pid.gains.broadcast(N).kd, before.kd)
+    ctrl.set_gains(before.with_(ki=before.ki * 0.5))
+    assert np.array_equal(ctrl.pid.gains.broadcast(N).ki, before.ki * 0.5)
+    serial = AxisController(cal, ControllerConfig())  # the host's own law: anything goes
+    serial.set_gains(serial.pid.gains.with_(kp=100.0))
+    assert np.all(serial.pid.gains.broadcast(N).kp == 100.0)
