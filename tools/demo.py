@@ -405,6 +405,10 @@ def _drive(args: argparse.Namespace, out: Path, link: str, cal: Path,
         summary["degraded"] = st.get("degraded")
         client.request("estop")
         st = client.request("status")
+        deadline = time.monotonic() + 1.0  # the OFF commands go out with the next cycle
+        while not st["estop_latency_cycles"] and time.monotonic() < deadline:
+            time.sleep(0.01)
+            st = client.request("status")
         summary["estop"] = {"state": st["state"], "latency_cycles": st["estop_latency_cycles"]}
         _say(args, f"e-stop: {st['state']}; OFF commands sent {st['estop_latency_cycles']} "
                    "cycle(s) after the request")
