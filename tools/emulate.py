@@ -102,8 +102,11 @@ def _run(args: argparse.Namespace) -> int:
             if grant is not None:
                 print(f"real-time set-up: {grant_text(grant.as_dict())}", flush=True)
 
-    # a SYNC's frames at a fixed instant (a tick thread sleeping to it): only when it is prompt
-    hold = grant is not None and grant.scheduler is not None
+    # a SYNC's frames at a fixed instant (a tick thread sleeping to it): under a real-time
+    # policy, or the user tuning (its short GIL switch interval lets the thread in when it
+    # wakes; without --realtime the event loop's timer made the jitter p50 ~0.7-1 ms)
+    hold = grant is not None and (grant.scheduler is not None
+                                  or grant.switch_interval_s is not None)
     driver = run_server(module, link, injector=injector, on_ready=ready, clock=args.clock,
                         duration=args.duration, idle=guard.idle if guard else None, hold=hold,
                         spin_s=None if args.spin_us is None else args.spin_us * 1e-6,
