@@ -51,7 +51,10 @@ same link (the in-run comparison). ``--slcan``: the same law in real time over c
 ``fo emulate --slcan`` in its own process (python-can's slcan interface over a pty):
 the rate achieved, late and skipped cycles, host latency, and the sine's tracking
 error as the joint encoders measure it (the plant's true angle is in the other
-process; the 10-bit counts add ~0.1 deg RMS of quantisation).
+process; the 10-bit counts add ~0.1 deg RMS of quantisation); then the start pose held
+1 s and the lockstep bench's 0.2 rad step, 2.6 s recorded: its figures (``step_*``) from
+the angles the joint encoders measured at each SYNC, held over skipped SYNCs
+(``step_held_syncs``), so quantised to a count, not the plant's truth.
 
 ``--serial-rt``: our serial law in real time over ``fo emulate --serial`` (the pty
 bridge, own process), without and with the delay schedule, one after the other: the
@@ -646,20 +649,40 @@ def run_jitter(seeds: list[int], quick: bool) -> dict[str, Any]:
     return out
 
 
+STEP_HOLD_S = 1.0
+"""``--slcan`` / ``--serial-rt``: the start pose held after the sine, before the step."""
+STEP_RECORD_S = 0.6 + 2.0
+"""... and the step recorded (the lockstep step's length: settling, then 2 s of hunting)."""
+
+
+def hold_on_grid(index: NDArray[np.int64], q: FloatArray, n: int) -> FloatArray:
+    """Samples taken at SYNC ``index`` (increasing, 0 first: the step's SYNC) held onto
+    the SYNCs 1..n (each row the last sample at or before that SYNC): a real-time record,
+    where SYNCs can be skipped, on the lockstep step's uniform grid for ``step_figures``."""
+    return q[np.searchsorted(index, np.arange(1, n + 1), side="right") - 1]
+
+
 async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool,
                          link: str = "slcan", config: ControllerConfig | None = None
                          ) -> dict[str, Any]:
-    """The sine in real time over ``fo emulate --slcan`` (``link="serial"``: ``--serial``,
-    the pty serial bridge) in its own process: the rate run, lateness, host latency, the
-    tracking error the joint encoders measure, the share of axis-cycles on the tension
-    envelope and the schedule's measured delay (``control.delay``)."""
+    """The sine, then the step, in real time over ``fo emulate --slcan`` (``link="serial"``:
+    ``--serial``, the pty serial bridge) in its own process: over the sine the rate run,
+    lateness, host latency, the tracking error the joint encoders measure, the share of
+    axis-cycles on the tension envelope and the schedule's measured delay
+    (``control.delay``); then the start pose held ``STEP_HOLD_S`` and the 0.2 rad step
+    scored by ``step_figures`` on what the joint encoders measure at each SYNC."""
     from fo_firmware_host.emulated import emulator_process
     from fo_firmware_host.realtime import RealtimeRequest, apply_realtime
 
     grant = apply_realtime(RealtimeRequest.full()) if realtime else None
+    zero, pose = np.zeros(N), np.full(N, 0.2)
+    sine_end = seconds + 2.0  # 2 s to settle into the periodic regime, then scored
+    step_at = sine_end + STEP_HOLD_S
     with emulator_process(seed, link=link, sync_hz=SYNC_HZ, realtime=realtime) as url:
         session = await ModuleSession.open(url, boards=range(1, 7), sync_hz=SYNC_HZ,
                                            connect_timeout=3.0)
+        period = session.sync_period or 1.0 / SYNC_HZ
+        step_n = round(STEP_RECORD_S / period)
         ctrl = AxisController(cal, config or ours_config())
         loop = ControlLoop(session, ctrl)
         try:
@@ -670,9 +693,20 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
             tension: list[FloatArray] = []
             ticks = late = sat = 0
             wall0 = time.perf_counter()
+
+            def sine_end_figures() -> tuple[float, dict[str, Any], int]:
+                """The sine's wall time, the link's figures and the skipped SYNCs."""
+                return (time.perf_counter() - wall0, session.stats.as_dict(),
+                        loop.stats.skipped_syncs)
+
+            at_sine_end: tuple[float, dict[str, Any], int] | None = None
+            t_step: float | None = None  # the step's SYNC (its first reference)
+            step_index: list[int] = []
+            step_q: list[FloatArray] = []
             stopped = None
             while True:
-                r, v = sine_ref(tau)
+                stepping = tau >= step_at
+                r, v = sine_ref(tau) if tau < sine_end else (pose if stepping else zero, zero)
                 try:
                     tick = await loop.tick(r, v)
                 except FOError as exc:  # a real-time run can lose the module: report it
@@ -686,8 +720,16 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
                     break
                 t0 = tick.t if t0 is None else t0
                 tau = tick.t - t0
-                if tau >= seconds + 2.0:
-                    break
+                if stepping:  # this SYNC's measured angles (taken before its commands)
+                    t_step = tick.t if t_step is None else t_step
+                    step_index.append(round((tick.t - t_step) / period))
+                    step_q.append(tick.measured_rad.copy())
+                    if step_index[-1] >= step_n:
+                        break
+                    continue
+                if tau >= sine_end:  # the start pose held
+                    at_sine_end = at_sine_end or sine_end_figures()
+                    continue
                 if tau < 2.0:  # settle into the periodic regime
                     wall0 = time.perf_counter()
                     continue
@@ -697,19 +739,25 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
                 errs.append(tick.measured_rad - sine_ref(tau)[0])
                 sat += np.count_nonzero(tick.status & _SATURATED)
                 tension.append(tick.tension_n)
-            wall = time.perf_counter() - wall0
-            stats = session.stats.as_dict()
+            wall, stats, skipped = at_sine_end or sine_end_figures()  # or stopped in it
         finally:
             with contextlib.suppress(FOError):  # the boards' watchdogs stop the rest
                 await loop.stop()
             await session.close()
     err = np.array(errs) * DEG if errs else np.full(1, np.nan)
     lat = stats["feedback_to_command"]
+    step: dict[str, Any] = {}
+    if step_index and step_index[-1] >= step_n:
+        index = np.array(step_index)
+        q = hold_on_grid(index, np.array(step_q), step_n)
+        step = step_figures(np.arange(1, step_n + 1) * period, q, period) | {
+            # SYNCs of the record without a sample of their own (skipped, or paced out)
+            "step_held_syncs": step_n - int(np.count_nonzero(index[1:] <= step_n))}
     return {
         "link": f"fo emulate --{link} (own process)", "law": law_name(ctrl.config),
         "sync_hz": SYNC_HZ, "loop_hz": ticks / wall, "wall_s": wall,
         "late_fraction": late / max(ticks, 1),
-        "skipped_syncs": loop.stats.skipped_syncs, "safe_entries": loop.stats.safe_entries,
+        "skipped_syncs": skipped, "safe_entries": loop.stats.safe_entries,
         "latency_p50_us": lat["p50_us"], "latency_p99_us": lat["p99_us"],
         "measured_rms_deg": float(np.sqrt(np.mean(err**2))),
         "measured_max_deg": float(np.max(np.abs(err))),
@@ -718,6 +766,8 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
         "delay_estimate_us": None if ctrl.delay is None else ctrl.delay.delay_s * 1e6,
         "round_trip_us": None if ctrl.delay is None else ctrl.delay.round_trip_s * 1e6,
         "delay_factor": None if ctrl.delay is None else ctrl.delay.factor,
+        # the step as the joint encoders measure it (a count's quantisation): {} if stopped
+        **step,
         "realtime_granted": None if grant is None else grant.granted,
         "stopped": stopped,
     }
@@ -807,9 +857,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sync-hz", type=float,
                     help=f"SYNC rate (default 1000; {CLASSIC_SYNC_HZ:.4g} on classic CAN)")
     ap.add_argument("--slcan", action="store_true",
-                    help="only the sine in real time over `fo emulate --slcan` (classic CAN)")
+                    help="only the sine and the step in real time over `fo emulate --slcan` "
+                    "(classic CAN)")
     ap.add_argument("--serial-rt", action="store_true",
-                    help="only the sine in real time over `fo emulate --serial` (pty), our "
+                    help="only the sine and the step in real time over `fo emulate --serial` "
+                    "(pty), our "
                     "law without and with the delay schedule")
     ap.add_argument("--per-axis", action="store_true",
                     help="through the wire: each axis' sine max and step figures too")

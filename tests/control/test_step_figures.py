@@ -1,11 +1,12 @@
 """bench/control.py's step scoring per axis (``--per-axis``): the lists agree with the
-worst-axis figures the targets are judged on."""
+worst-axis figures the targets are judged on; a real-time record (skipped SYNCs) held onto
+the lockstep grid scores as the same record taken at every SYNC."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from bench.control import step_figures
+from bench.control import hold_on_grid, step_figures
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT
 
 DT = 0.003
@@ -29,3 +30,22 @@ def test_per_axis_settling_agrees_with_the_worst_axis_and_marks_the_unsettled() 
     alone = step_figures(ts, q[:, :2], DT, per_axis=True)
     assert alone["step_settling_ms"] == max(alone["step_settling_ms_axes"]) == 300.0
     assert "step_settling_ms_axes" not in step_figures(ts, q, DT)  # only when asked
+
+
+def test_a_record_with_skipped_syncs_is_held_onto_every_sync() -> None:
+    n = round(2.6 / DT)
+    full = np.full((n + 1, 2), 0.2)  # SYNC 0 (the step's) .. n
+    full[:38, 0] = 0.2 - 2 * RAD_PER_COUNT  # axis 0 into the band at SYNC 38 (114 ms)
+    full[:20, 1] = 0.0
+    index = np.array([k for k in range(n + 1) if k % 7 not in (3, 4)])  # 2 of 7 skipped
+    held = hold_on_grid(index, full[index], n)
+    assert held.shape == (n, 2)
+    np.testing.assert_array_equal(held[index[1:] - 1], full[index[1:]])  # sampled: as taken
+    np.testing.assert_array_equal(held[2], full[2])  # SYNC 3 skipped: SYNC 2's angle held
+    np.testing.assert_array_equal(held[3], full[2])  # SYNC 4 too
+    np.testing.assert_array_equal(held[4], full[5])
+    ts = np.arange(1, n + 1) * DT
+    # axis 0 enters the band at SYNC 38, skipped as is 39: seen at 40, the last SYNC out
+    # 39 (117 ms) against 37 (111 ms) when every SYNC is sampled
+    assert step_figures(ts, full[1:], DT)["step_settling_ms"] == 37 * DT * 1e3
+    assert step_figures(ts, held, DT)["step_settling_ms"] == 39 * DT * 1e3
