@@ -54,7 +54,8 @@ error as the joint encoders measure it (the plant's true angle is in the other
 process; the 10-bit counts add ~0.1 deg RMS of quantisation); then the start pose held
 1 s and the lockstep bench's 0.2 rad step, 2.6 s recorded: its figures (``step_*``) from
 the angles the joint encoders measured at each SYNC, held over skipped SYNCs
-(``step_held_syncs``), so quantised to a count, not the plant's truth.
+(``step_held_syncs``), so quantised to a count and flickering by one, not the plant's
+truth; and again on their centred mean over ~60 ms (``step_on_N_sync_mean``).
 
 ``--serial-rt``: our serial law in real time over ``fo emulate --serial`` (the pty
 bridge, own process), without and with the delay schedule, one after the other: the
@@ -662,6 +663,19 @@ def hold_on_grid(index: NDArray[np.int64], q: FloatArray, n: int) -> FloatArray:
     return q[np.searchsorted(index, np.arange(1, n + 1), side="right") - 1]
 
 
+STEP_MEAN_S = 0.06
+"""The real-time step's second scoring: the measured angles' centred mean over ~60 ms."""
+
+
+def centred_mean(q: FloatArray, n: int) -> FloatArray:
+    """Each row the mean of the ``n`` rows centred on it (``n`` odd; the ends repeated):
+    the encoders' count flicker averaged out, with no lag."""
+    h = n // 2
+    padded = np.concatenate([np.repeat(q[:1], h, axis=0), q, np.repeat(q[-1:], h, axis=0)])
+    c = np.cumsum(np.concatenate([np.zeros((1, q.shape[1])), padded]), axis=0)
+    return (c[n:] - c[:-n]) / n
+
+
 async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool,
                          link: str = "slcan", config: ControllerConfig | None = None
                          ) -> dict[str, Any]:
@@ -750,9 +764,12 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
     if step_index and step_index[-1] >= step_n:
         index = np.array(step_index)
         q = hold_on_grid(index, np.array(step_q), step_n)
-        step = step_figures(np.arange(1, step_n + 1) * period, q, period) | {
+        ts = np.arange(1, step_n + 1) * period
+        mean_n = 2 * round(STEP_MEAN_S / period / 2) + 1
+        step = step_figures(ts, q, period) | {
             # SYNCs of the record without a sample of their own (skipped, or paced out)
-            "step_held_syncs": step_n - int(np.count_nonzero(index[1:] <= step_n))}
+            "step_held_syncs": step_n - int(np.count_nonzero(index[1:] <= step_n)),
+            f"step_on_{mean_n}_sync_mean": step_figures(ts, centred_mean(q, mean_n), period)}
     return {
         "link": f"fo emulate --{link} (own process)", "law": law_name(ctrl.config),
         "sync_hz": SYNC_HZ, "loop_hz": ticks / wall, "wall_s": wall,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.control import hold_on_grid, step_figures
+from bench.control import centred_mean, hold_on_grid, step_figures
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT
 
 DT = 0.003
@@ -49,3 +49,16 @@ def test_a_record_with_skipped_syncs_is_held_onto_every_sync() -> None:
     # 39 (117 ms) against 37 (111 ms) when every SYNC is sampled
     assert step_figures(ts, full[1:], DT)["step_settling_ms"] == 37 * DT * 1e3
     assert step_figures(ts, held, DT)["step_settling_ms"] == 39 * DT * 1e3
+
+
+def test_the_centred_mean_spreads_a_flicker_without_lag() -> None:
+    q = np.full((50, 2), 0.2)
+    q[20, 0] += 5 * RAD_PER_COUNT  # one sample 5 counts out
+    q[30:, 1] = 0.3  # a step at row 30
+    m = centred_mean(q, 5)
+    assert m.shape == q.shape
+    np.testing.assert_allclose(m[18:23, 0], 0.2 + RAD_PER_COUNT)  # 1 count over 5 rows
+    np.testing.assert_allclose(m[[17, 23], 0], 0.2)
+    np.testing.assert_allclose(m[:, 1][[27, 28, 29, 30, 31, 32]],
+                               [0.2, 0.22, 0.24, 0.26, 0.28, 0.3])  # centred on row 30
+    np.testing.assert_allclose(m[[0, -1], 1], [0.2, 0.3])  # the ends repeated
