@@ -49,8 +49,10 @@ class TareConfig:
     """Largest slope of the tension through the last ``slope_windows`` means (N/s)."""
     slope_windows: int = 6
     """Window means the slope is fitted through (0.6 s at 0.1 s windows)."""
-    max_wait_s: float = 5.0
-    """Tare after this long even if the tensions never settle (s)."""
+    max_wait_s: float = 10.0
+    """Tare after this long even if the tensions never settle (s). 10, not 5: in lockstep
+    the wait after the goto ran 0-4.2 s over eight enable-to-render gaps, and past 5 s once
+    on a loaded CI machine (the daemon's render then started on a drifting bias)."""
 
 
 class RestTare:
