@@ -44,9 +44,13 @@ async def test_render_yields_under_a_press_and_ends_with_the_next_motion(
         assert st["indent_mm"] > 0.5, st  # 0.5 N on 300 N/m would be 1.7 mm
         assert daemon.last_tick is not None
         assert np.abs(daemon.last_tick.setpoint_rad - rigid).max() > 1e-3  # yielded
-        rec = daemon.recorder.last_record()  # the estimate is in the telemetry, each cycle
-        assert rec is not None and rec["contact_node"] == 1, rec
-        assert rec["press"] == pytest.approx(st["press_N"], abs=0.1)
+        # the estimate is in the telemetry, each cycle: the newest record against the
+        # render's state now (no await between: the same cycle; the status reply above is
+        # some cycles older, and the estimate moves ~0.2 N from cycle to cycle)
+        now = daemon.render.as_dict()
+        rec = daemon.recorder.last_record()
+        assert now is not None and rec is not None and rec["contact_node"] == 1, rec
+        assert rec["press"] == pytest.approx(now["press_N"], abs=1e-3)
         assert rec["indent"] > 0.5e-3 and np.isfinite(rec["contact_force"]).all()
         finger.off(daemon.now)
         await ok(c, "goto-shape", shape="flat")
