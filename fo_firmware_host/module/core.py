@@ -843,19 +843,7 @@ class ModuleCore:
         stats.cycles += 1
         self._last_feedback_t = t
         stats.sync_to_feedback.add(0.0)
-        self.check_silence(now)
-        late = rebooted = _NONE
-        if self._late:
-            late, self._late = frozenset(self._late), set()
-        if self._rebooted:
-            rebooted, self._rebooted = frozenset(self._rebooted), set()
-        sets = self.board_sets()
-        return CycleResult(
-            sync=counter, t_sync=t, feedback=block, missing=missing, late=late,
-            offline=sets.offline, rebooted=rebooted,
-            faults={v.node: v.faults for v in sets.faulty} if sets.faulty else {},
-            sync_inferred=False, skipped=skipped, latency_s=self._last_latency,
-            sync_to_feedback_s=0.0, index=index)
+        return self._result(now, counter, t, block, missing, False, skipped, 0.0, index)
 
     def feedback_deadline(self, cycle: OpenCycle, timeout: float | None) -> float:
         """When to stop collecting (0.8 SYNC period after the SYNC, or ``timeout``)."""
@@ -886,6 +874,15 @@ class ModuleCore:
             if not slot.inferred:
                 sync_to_fb = last - slot.t
                 stats.sync_to_feedback.add(sync_to_fb)
+        return self._result(now, counter, slot.t, feedback, missing, slot.inferred,
+                            cycle.skipped, sync_to_fb, slot.index)
+
+    def _result(self, now: float, counter: int, t_sync: float,
+                feedback: FeedbackBlock | dict[int, BoardFeedback], missing: frozenset[int],
+                inferred: bool, skipped: int, sync_to_fb: float | None, index: int
+                ) -> CycleResult:
+        """A closed cycle's result: the silence check at ``now``, then the reboots and late
+        boards seen since the last result, and the board sets as they are."""
         self.check_silence(now)
         late = rebooted = _NONE
         if self._late:
@@ -894,11 +891,11 @@ class ModuleCore:
             rebooted, self._rebooted = frozenset(self._rebooted), set()
         sets = self.board_sets()
         return CycleResult(
-            sync=counter, t_sync=slot.t, feedback=feedback, missing=missing, late=late,
+            sync=counter, t_sync=t_sync, feedback=feedback, missing=missing, late=late,
             offline=sets.offline, rebooted=rebooted,
             faults={v.node: v.faults for v in sets.faulty} if sets.faulty else {},
-            sync_inferred=slot.inferred, skipped=cycle.skipped, latency_s=self._last_latency,
-            sync_to_feedback_s=sync_to_fb, index=slot.index)
+            sync_inferred=inferred, skipped=skipped, latency_s=self._last_latency,
+            sync_to_feedback_s=sync_to_fb, index=index)
 
 
 __all__ = ["REPORTING", "SUPPORTED_FIRMWARE_MAJOR", "ModuleCore", "OpenCycle"]
