@@ -98,7 +98,9 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import argparse
 import asyncio
 import contextlib
+import json
 import os
+import subprocess
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -676,6 +678,60 @@ def centred_mean(q: FloatArray, n: int) -> FloatArray:
     return (c[n:] - c[:-n]) / n
 
 
+STEP_TRUTH_POLL_S = 0.004
+"""``--slcan`` / ``--serial-rt``: the step scored on the plant's truth too, asked for this
+often (``truth`` over the emulator's control socket, from a process of its own)."""
+
+#: the truth poller: waits for a line on stdin, then asks for ``truth`` every period until
+#: stdin closes; prints one JSON list of [sent, answered (monotonic s), module t, angles]
+TRUTH_POLL = """
+import json, sys, threading, time
+from hil_mock.control import ControlClient
+path, period = sys.argv[1], float(sys.argv[2])
+sys.stdin.readline()
+done = threading.Event()
+threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+rows, next_t = [], time.monotonic()
+with ControlClient(path) as client:
+    while not done.is_set():
+        sent = time.monotonic()
+        answer = client.request("truth")
+        rows.append((sent, time.monotonic(), answer["t"], answer["joint_angle_rad"]))
+        next_t += period
+        done.wait(max(next_t - time.monotonic(), 0.0))
+json.dump(rows, sys.stdout)
+"""
+
+
+def truth_rows(poller: subprocess.Popen[str]) -> list[Any]:
+    """The truth poller's answers (its stdin closed: it stops); none if it does not end."""
+    try:
+        out = poller.communicate(timeout=30)[0]
+    except subprocess.TimeoutExpired:
+        poller.kill()
+        poller.communicate()
+        return []
+    rows: list[Any] = json.loads(out or "[]")
+    return rows
+
+
+def truth_on_grid(rows: list[Any], t_first: float, period: float, n: int
+                  ) -> tuple[FloatArray, float]:
+    """The poller's true angles (``TRUTH_POLL``) held onto the SYNCs ``t_first + k period``,
+    k = 1..n (host monotonic s), and the largest gap between two answers (s). The module's
+    clock is put on the host's by the answer with the shortest round trip (the module's
+    time of an answer lies between its sending and its arrival)."""
+    sent, got, t_mod = (np.array([r[i] for r in rows]) for i in range(3))
+    best = int(np.argmin(got - sent))
+    t_host = t_mod + 0.5 * (sent[best] + got[best]) - t_mod[best]
+    q = np.array([r[3] for r in rows])
+    grid = t_first + np.arange(1, n + 1) * period
+    at = np.searchsorted(t_host, grid, side="right") - 1
+    if at[0] < 0:
+        raise RuntimeError("the truth poller started after the step")
+    return q[at], float(np.max(np.diff(t_host[at[0]:at[-1] + 2])))
+
+
 async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool,
                          link: str = "slcan", config: ControllerConfig | None = None
                          ) -> dict[str, Any]:
@@ -692,7 +748,11 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
     zero, pose = np.zeros(N), np.full(N, 0.2)
     sine_end = seconds + 2.0  # 2 s to settle into the periodic regime, then scored
     step_at = sine_end + STEP_HOLD_S
-    with emulator_process(seed, link=link, sync_hz=SYNC_HZ, realtime=realtime) as url:
+    control = f"/tmp/fo-bench-control-{os.getpid()}.sock"
+    root = str(Path(__file__).resolve().parent.parent)
+    poller: subprocess.Popen[str] | None = None
+    with emulator_process(seed, link=link, sync_hz=SYNC_HZ, realtime=realtime,
+                          extra=("--control", control)) as url:
         session = await ModuleSession.open(url, boards=range(1, 7), sync_hz=SYNC_HZ,
                                            connect_timeout=3.0)
         period = session.sync_period or 1.0 / SYNC_HZ
@@ -700,6 +760,12 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
         ctrl = AxisController(cal, config or ours_config())
         loop = ControlLoop(session, ctrl)
         try:
+            # the truth poller (own process, not real-time: SCHED_OTHER), idle until the hold
+            poller = subprocess.Popen(
+                [sys.executable, "-c", TRUTH_POLL, control, f"{STEP_TRUTH_POLL_S:g}"],
+                cwd=root, env={**os.environ, "PYTHONPATH": root}, text=True,
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)))
             await loop.start()
             t0: float | None = None
             tau = 0.0  # the last SYNC's time since the first
@@ -742,7 +808,11 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
                         break
                     continue
                 if tau >= sine_end:  # the start pose held
-                    at_sine_end = at_sine_end or sine_end_figures()
+                    if at_sine_end is None:
+                        at_sine_end = sine_end_figures()
+                        assert poller.stdin is not None
+                        poller.stdin.write("go\n")  # polls from the hold on
+                        poller.stdin.flush()
                     continue
                 if tau < 2.0:  # settle into the periodic regime
                     wall0 = time.perf_counter()
@@ -758,6 +828,7 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
             with contextlib.suppress(FOError):  # the boards' watchdogs stop the rest
                 await loop.stop()
             await session.close()
+            rows = [] if poller is None else truth_rows(poller)
     err = np.array(errs) * DEG if errs else np.full(1, np.nan)
     lat = stats["feedback_to_command"]
     step: dict[str, Any] = {}
@@ -770,6 +841,10 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
             # SYNCs of the record without a sample of their own (skipped, or paced out)
             "step_held_syncs": step_n - int(np.count_nonzero(index[1:] <= step_n)),
             f"step_on_{mean_n}_sync_mean": step_figures(ts, centred_mean(q, mean_n), period)}
+        if rows and t_step is not None:  # the plant's truth, at the SYNCs as in lockstep
+            truth, gap = truth_on_grid(rows, t_step, period, step_n)
+            step["step_on_truth"] = step_figures(ts, truth, period) | {
+                "truth_answers": len(rows), "truth_gap_max_ms": gap * 1e3}
     return {
         "link": f"fo emulate --{link} (own process)", "law": law_name(ctrl.config),
         "sync_hz": SYNC_HZ, "loop_hz": ticks / wall, "wall_s": wall,

@@ -24,6 +24,7 @@ produce. The board takes a motor current; the conversion lives in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from enum import IntFlag
 
@@ -102,13 +103,27 @@ DEFAULT_BACKLASH = BacklashParams(k_gap_n_per_rad=30.0, u_smooth_n=0.2)
 """Gap take-up tuned on the default plant (higher gains kick at reversal: docs/control.md)."""
 
 BOARD_LOOP_GAINS = PIDGains(
-    kp=450.0, ki=2500.0, kd=5.0, tf=0.002, tt=0.01, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
+    kp=450.0, ki=2500.0, kd=5.0, tf=0.002, tt=0.05, vel_weight=1.0, i_deadband=RAD_PER_COUNT,
     full_rate_dt=0.0034,
 )
 """Classic CAN's board loop (docs/control.md, "Board loop"): kp, kd and tf are the boards'
 (their 1 ms tick from their own encoders), ki the host's at its 3 ms cycle (not scheduled
 there: ``full_rate_dt`` past the period); tuned on seeds 0..2 (docs/control.md, "Board
-loop": the serial law's 300 / 4 / 2000 left one axis of seed 2 at 264 ms)."""
+loop": the serial law's 300 / 4 / 2000 left one axis of seed 2 at 264 ms). The
+back-calculation's ``tt`` is 50 ms, not the serial law's 10 ms: the host's estimate of the
+boards' output saturates on single one-count flickers of a reading near the setpoint (kp
+is 2.8 N a count against a 5 N envelope), and at 10 ms each such cycle took ~0.3 N off the
+integrator that was to unstick a stalled joint (issue 14: seeds 3 / 5 at 219 / 234 ms);
+past ~80 ms the step's own saturation unwinds too slowly (overshoot, late slips)."""
+
+BOARD_LOOP_HOLD = BreakawayConfig(e_start=3.0 * RAD_PER_COUNT, start=0.0, rate=0.0, cap=0.0,
+                                  t_quiet=math.inf)
+"""The board loop's use of the breakaway ramp (``control.breakaway``): its hold alone (no
+push: the boards' P term, 2.8 N a count at 1 kHz, is that), so that at rest within 3 counts
+the host's law (its integrator, and its estimate of the boards' output) sees the reading
+averaged over 12 ms, the true error below a count, not the one-count flicker: a joint
+stalled 1.0..1.5 counts short is integrated out at its true error instead of on the
+readings past the 1-count dead band alone (docs/control.md, "Board loop")."""
 
 BOARD_LOOP_LEAD_WEIGHT = 0.05
 """The board loop's references lead the setpoint by the average SYNC -> commands sent (a
@@ -188,9 +203,10 @@ class ControllerConfig:
     def classic(cls) -> ControllerConfig:
         """The law for classic CAN: the board loop (:data:`BOARD_LOOP_GAINS`; the host's
         integrator and feed-forward, no gap take-up, no delay schedule: the P and D terms
-        act 1 ms after the boards' own readings whatever the bus does)."""
+        act 1 ms after the boards' own readings whatever the bus does; at rest near the
+        setpoint the host's law sees the averaged reading, :data:`BOARD_LOOP_HOLD`)."""
         return cls(gains=BOARD_LOOP_GAINS, backlash=BacklashParams(), delay=None,
-                   board_loop=True)
+                   board_loop=True, breakaway=BOARD_LOOP_HOLD)
 
     @classmethod
     def classic_host(cls) -> ControllerConfig:
@@ -513,6 +529,7 @@ class AxisController:
 
 __all__ = [
     "BOARD_LOOP_GAINS",
+    "BOARD_LOOP_HOLD",
     "CLASSIC_GAINS",
     "DEFAULT_GAINS",
     "N_AXES",
