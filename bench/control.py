@@ -703,6 +703,14 @@ json.dump(rows, sys.stdout)
 """
 
 
+def _poller_priority() -> None:
+    """The truth poller's scheduling (in the child, before exec): SCHED_OTHER whatever the
+    bench has, nice -10 where allowed (a loaded machine's hogs delayed answers by 60 ms)."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, -10)
+
+
 def truth_rows(poller: subprocess.Popen[str]) -> list[Any]:
     """The truth poller's answers (its stdin closed: it stops); none if it does not end."""
     try:
@@ -716,9 +724,9 @@ def truth_rows(poller: subprocess.Popen[str]) -> list[Any]:
 
 
 def truth_on_grid(rows: list[Any], t_first: float, period: float, n: int
-                  ) -> tuple[FloatArray, float]:
+                  ) -> tuple[FloatArray, FloatArray]:
     """The poller's true angles (``TRUTH_POLL``) held onto the SYNCs ``t_first + k period``,
-    k = 1..n (host monotonic s), and the largest gap between two answers (s). The module's
+    k = 1..n (host monotonic s), and the gaps between the answers over them (s). The module's
     clock is put on the host's by the answer with the shortest round trip (the module's
     time of an answer lies between its sending and its arrival)."""
     sent, got, t_mod = (np.array([r[i] for r in rows]) for i in range(3))
@@ -729,7 +737,7 @@ def truth_on_grid(rows: list[Any], t_first: float, period: float, n: int
     at = np.searchsorted(t_host, grid, side="right") - 1
     if at[0] < 0:
         raise RuntimeError("the truth poller started after the step")
-    return q[at], float(np.max(np.diff(t_host[at[0]:at[-1] + 2])))
+    return q[at], np.diff(t_host[at[0]:at[-1] + 2])
 
 
 async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realtime: bool,
@@ -760,12 +768,12 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
         ctrl = AxisController(cal, config or ours_config())
         loop = ControlLoop(session, ctrl)
         try:
-            # the truth poller (own process, not real-time: SCHED_OTHER), idle until the hold
+            # the truth poller (own process, idle until the hold): not real-time (SCHED_OTHER,
+            # nice -10 where allowed), so that it cannot hold up the loop or the emulator
             poller = subprocess.Popen(
                 [sys.executable, "-c", TRUTH_POLL, control, f"{STEP_TRUTH_POLL_S:g}"],
                 cwd=root, env={**os.environ, "PYTHONPATH": root}, text=True,
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)))
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, preexec_fn=_poller_priority)
             await loop.start()
             t0: float | None = None
             tau = 0.0  # the last SYNC's time since the first
@@ -844,7 +852,8 @@ async def run_slcan_case(seed: int, cal: AxisCalibration, seconds: float, realti
         if rows and t_step is not None:  # the plant's truth, at the SYNCs as in lockstep
             truth, gap = truth_on_grid(rows, t_step, period, step_n)
             step["step_on_truth"] = step_figures(ts, truth, period) | {
-                "truth_answers": len(rows), "truth_gap_max_ms": gap * 1e3}
+                "truth_answers": len(rows), "truth_gap_max_ms": float(gap.max()) * 1e3,
+                "truth_gaps_over_10_ms": int(np.count_nonzero(gap > 0.01))}
     return {
         "link": f"fo emulate --{link} (own process)", "law": law_name(ctrl.config),
         "sync_hz": SYNC_HZ, "loop_hz": ticks / wall, "wall_s": wall,

@@ -4,6 +4,8 @@ through the wire (emu:// lockstep, classic layout and bus timing)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -199,3 +201,59 @@ def test_the_board_loops_p_and_d_gains_are_not_changed_at_run_time() -> None:
     serial = AxisController(cal, ControllerConfig())  # the host's own law: anything goes
     serial.set_gains(serial.pid.gains.with_(kp=100.0))
     assert np.all(serial.pid.gains.broadcast(N).kp == 100.0)
+
+
+def test_a_joint_stalled_past_the_band_is_integrated_out_through_the_flicker() -> None:
+    """At rest 1.3 counts short (kp: 2.8 N a count against the 5 N envelope), the readings
+    flicker between 1 and 2 counts short: the host's integrator must grow at the true error
+    (the law sees the averaged reading near the setpoint, ``BOARD_LOOP_HOLD``), not lose
+    what it gained whenever a 2-count reading saturates its estimate of the boards' output
+    (the serial law's 10 ms back-calculation on the raw reading: it hardly grows)."""
+    cal = base_calibration(load_plant(seed=0))
+    setpoint = np.full(N, 0.1)
+    short = reference_counts(setpoint, cal) - cal.direction * 1.3  # raw counts, 1.3 short
+    rng = np.random.default_rng(3)
+    readings = [np.floor(short + rng.normal(0.0, 0.35, N)).astype(np.int64) % 1024
+                for _ in range(40)]
+    zero_v, motor = np.zeros(N), np.zeros(N, dtype=np.int64)
+    old = ControllerConfig.classic()
+    old = replace(old, breakaway=None, gains=old.gains.with_(tt=0.01))
+    grown = {}
+    for name, cfg in (("shipped", ControllerConfig.classic()), ("raw, tt 10 ms", old)):
+        ctrl = AxisController(cal, cfg)
+        valid = np.ones(N, dtype=bool)
+        for counts in readings:
+            ctrl.update(counts, valid, motor, setpoint, zero_v, 0.003)
+        grown[name] = ctrl.pid.integral.copy()
+    # 40 cycles of ki e dt at 1.3 counts: ~2.4 N; the raw law keeps well under half of it
+    ideal = 40 * 0.003 * float(old.gains.ki) * 1.3 * RAD_PER_COUNT
+    assert np.all(grown["shipped"] > 0.6 * ideal), np.round(grown["shipped"], 2)
+    assert np.median(grown["raw, tt 10 ms"]) < 0.4 * ideal, np.round(grown["raw, tt 10 ms"], 2)
+
+
+async def test_the_worst_axis_of_a_classic_step_settles_within_150_ms() -> None:
+    """Seed 5 (its worst axis took 234 ms before the hold and the slower back-calculation):
+    from rest, the bench's 0.2 rad step; every joint's true angle within +-1 count of it
+    from 150 ms on, for 1 s."""
+    session = await ModuleSession.open("emu://?seed=5&link=classic", boards=range(1, 7))
+    try:
+        assert isinstance(session.link, EmuAdapter)
+        module = session.link.module
+        loop = ControlLoop(session, AxisController(base_calibration(module.params),
+                                                   ControllerConfig.classic()))
+        await loop.start()
+        zero, target = np.zeros(N), np.full(N, 0.2)
+        for _ in range(167):  # 0.5 s at rest
+            await loop.tick(zero)
+        worst, t = np.zeros(N), 0.0
+        while t < 1.15:
+            tick = await loop.tick(target)
+            t += tick.dt_s
+            assert not tick.safe and not tick.board_faults
+            if t >= 0.15:
+                err = np.abs(module.plant.joint_angle - target) / RAD_PER_COUNT
+                worst = np.maximum(worst, err)
+        assert worst.max() <= 1.0, np.round(worst, 2)
+        await loop.stop()
+    finally:
+        await session.close()
