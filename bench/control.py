@@ -55,7 +55,12 @@ process; the 10-bit counts add ~0.1 deg RMS of quantisation); then the start pos
 1 s and the lockstep bench's 0.2 rad step, 2.6 s recorded: its figures (``step_*``) from
 the angles the joint encoders measured at each SYNC, held over skipped SYNCs
 (``step_held_syncs``), so quantised to a count and flickering by one, not the plant's
-truth; and again on their centred mean over ~60 ms (``step_on_N_sync_mean``).
+truth; again on their centred mean over ~60 ms (``step_on_N_sync_mean``: in lockstep it
+can call a settled axis unsettled: seed 3's axis 15 rests 0.76 count off, its mean
+wanders over 0.54..1.02 counts); and on the plant's truth (``step_on_truth``),
+asked for every ``STEP_TRUTH_POLL_S`` over the emulator's control socket (``fo emulate
+--control``) by a process of its own (``TRUTH_POLL``), held onto the SYNCs as the
+lockstep bench samples it (``truth_gap_max_ms``: the longest wait for an answer).
 
 ``--serial-rt``: our serial law in real time over ``fo emulate --serial`` (the pty
 bridge, own process), without and with the delay schedule, one after the other: the
