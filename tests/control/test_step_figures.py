@@ -1,12 +1,13 @@
 """bench/control.py's step scoring per axis (``--per-axis``): the lists agree with the
 worst-axis figures the targets are judged on; a real-time record (skipped SYNCs) held onto
-the lockstep grid scores as the same record taken at every SYNC."""
+the lockstep grid scores as the same record taken at every SYNC; the emulator's truth, polled
+on its own clock, put onto the host's SYNCs."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from bench.control import centred_mean, hold_on_grid, step_figures
+from bench.control import centred_mean, hold_on_grid, step_figures, truth_on_grid
 from fo_firmware_host.control.axis_model import RAD_PER_COUNT
 
 DT = 0.003
@@ -62,3 +63,24 @@ def test_the_centred_mean_spreads_a_flicker_without_lag() -> None:
     np.testing.assert_allclose(m[:, 1][[27, 28, 29, 30, 31, 32]],
                                [0.2, 0.22, 0.24, 0.26, 0.28, 0.3])  # centred on row 30
     np.testing.assert_allclose(m[[0, -1], 1], [0.2, 0.3])  # the ends repeated
+
+
+def test_polled_truth_lands_on_the_hosts_syncs_by_the_shortest_round_trip() -> None:
+    """Answers stamped with the module's clock (100 s behind the host's), each taken between
+    its request and its arrival: the shortest round trip fixes the offset, so the angles
+    land on the SYNC grid as taken (within that trip), and the gaps are reported."""
+    offset, period, t_step = 100.0, DT, 500.0
+    rows = []
+    for k in range(400):  # every 4 ms from 0.1 s before the step, 30 ms late from the 200th
+        sent = t_step - 0.1 + 0.004 * k + (0.03 if k >= 200 else 0.0)
+        trip = 0.0004 if k == 50 else 0.002 + 0.001 * (k % 3)
+        taken = sent + 0.5 * trip  # the module's time of the answer, on the host's clock
+        angle = 0.0 if taken < t_step + 0.05 else 0.2  # "arrives" 50 ms after the step
+        rows.append((sent, sent + trip, taken - offset, [angle, -angle]))
+    n = round(1.4 / period)
+    q, gaps = truth_on_grid(rows, t_step, period, n)
+    t = t_step + np.arange(1, n + 1) * period
+    first = int(np.argmax(q[:, 0] > 0.1))
+    assert 0.05 <= t[first] - t_step <= 0.05 + 0.004 + 0.0015  # one poll late at most
+    np.testing.assert_array_equal(q[:, 1], -q[:, 0])
+    assert np.count_nonzero(gaps > 0.01) == 1 and gaps.max() >= 0.03
