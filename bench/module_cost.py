@@ -13,7 +13,9 @@ medium delivers them, the module's ``_steady_commands``: ``SteadyCommands.take``
 compiled twin; a checkout without it: ``take_command``),
 ``to_module`` / ``to_host`` (the two serial media: the six commands, the SYNC copy and
 the six feedback records in and out), ``physics`` (``Plant.step``), ``readout`` (the
-plant's read-out and the six feedback records), ``quiet`` (the quiet-SYNC test).
+plant's read-out and the six feedback records), ``quiet`` (the quiet-SYNC test),
+``beat`` (the whole advance of a SYNC on which a heartbeat falls, the earliest board's: the
+SYNCs between two such are run uncounted; ``--beats`` of them).
 
 All parts run in one process under ``valgrind --tool=callgrind``, counting only inside
 each part's loop of N iterations (``--toggle-collect`` on the one ``functools.reduce``
@@ -22,9 +24,9 @@ which other load on the machine does not move (the set-up and warm-up are not co
 ``--against DIR`` runs the same script on another checkout (its modules first on the
 path) for a before / after in one sitting.
 
-    python bench/module_cost.py [--syncs 1000] [--traffic steady|varying]
+    python bench/module_cost.py [--syncs 1000] [--beats 100] [--traffic steady|varying]
                                 [--parts sync,commands,...] [--against DIR] [--json]
-    python bench/module_cost.py --run PARTS N TRAFFIC   (what callgrind executes)
+    python bench/module_cost.py --run PARTS N BEATS TRAFFIC   (what callgrind executes)
 """
 
 from __future__ import annotations
@@ -51,7 +53,8 @@ from protocol import codec
 from protocol.ids import Record
 from protocol.schema import AxisMode, Command, Nmt, NmtCommand
 
-PARTS = ("sync", "commands", "to_module", "to_host", "physics", "readout", "quiet", "boards")
+PARTS = ("sync", "commands", "to_module", "to_host", "physics", "readout", "quiet", "boards",
+         "beat")
 TRAFFIC = ("steady", "varying")
 BATCH_S = 250e-6
 #: SYNCs run before the counted ones (boot, NMT start, the plant settling)
@@ -198,13 +201,32 @@ def sample_feedback(module: MotorModule) -> list[Record]:
                                                sample.current_A))
 
 
-def run_parts(names: list[str], n: int, traffic: str) -> None:
-    """What the callgrind run executes: each part's set-up, then ``n`` iterations of it."""
+def run_parts(names: list[str], n: int, beats: int, traffic: str) -> None:
+    """What the callgrind run executes: each part's set-up, then ``n`` iterations of it
+    (``beat``: ``beats`` heartbeat SYNCs, the SYNCs between them uncounted)."""
     for name in names:
+        if name == "beat":
+            beat_syncs(beats, traffic)
+            continue
         body = part(name, traffic)
         # the counted loop is this part's one call of functools.reduce: callgrind counts
         # inside it only and dumps the counts at its end (one profile part per part)
         functools.reduce(lambda _, k: body(k), range(n), None)
+
+
+def beat_syncs(beats: int, traffic: str) -> None:
+    """The ``beat`` part: ``beats`` held SYNCs on which a board's periodic heartbeat falls,
+    each counted in a reduce (a dump) of its own, the SYNCs between them run uncounted."""
+    module, _, run = warmed(traffic)
+    k = WARMUP
+    for _ in range(beats):
+        # a heartbeat is sent at the physics tick of its instant, just before that SYNC
+        due = min(board._next_heartbeat for board in module.boards)
+        while module.next_sync < due - 1e-9:
+            run(k)
+            k += 1
+        functools.reduce(lambda _, j: run(j), [k], None)
+        k += 1
 
 
 def _total(path: Path) -> int:
@@ -214,10 +236,11 @@ def _total(path: Path) -> int:
     raise SystemExit(f"{path}: no instruction total")
 
 
-def instructions(checkout: str, names: list[str], n: int, traffic: str,
+def instructions(checkout: str, names: list[str], n: int, beats: int, traffic: str,
                  tmp: Path) -> dict[str, float]:
     """Instructions per iteration of each part in ``checkout``: one process under callgrind,
-    counting only inside each part's loop (``run_parts``)."""
+    counting only inside each part's loop (``run_parts``: one dump a part, ``beat`` one a
+    heartbeat SYNC)."""
     script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "module_cost.py")
     env = {**os.environ, "PYTHONPATH": checkout, "FO_COST_CHECKOUT": checkout,
            "OPENBLAS_NUM_THREADS": "1"}
@@ -225,10 +248,16 @@ def instructions(checkout: str, names: list[str], n: int, traffic: str,
     subprocess.run(["valgrind", "--tool=callgrind", "--collect-atstart=no",
                     "--toggle-collect=functools_reduce", "--dump-after=functools_reduce",
                     f"--callgrind-out-file={out}", sys.executable, script, "--run",
-                    ",".join(names), str(n), traffic],
+                    ",".join(names), str(n), str(beats), traffic],
                    env=env, cwd=checkout, check=True, stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL, timeout=3600)
-    figures = {name: _total(Path(f"{out}.{i}")) / n for i, name in enumerate(names, 1)}
+    figures = {}
+    dump = 1
+    for name in names:
+        count = beats if name == "beat" else 1
+        total = sum(_total(Path(f"{out}.{dump + i}")) for i in range(count))
+        figures[name] = total / (beats if name == "beat" else n)
+        dump += count
     for path in tmp.glob("cg*"):
         path.unlink()
     return figures
@@ -240,10 +269,12 @@ def main() -> None:
     p.add_argument("--traffic", choices=TRAFFIC, default="steady")
     p.add_argument("--parts", default=",".join(PARTS), help="comma-separated parts")
     p.add_argument("--against", default=None, help="another checkout, measured alike")
-    p.add_argument("--run", nargs=3, metavar=("PARTS", "N", "TRAFFIC"), help=argparse.SUPPRESS)
+    p.add_argument("--beats", type=int, default=100, help="counted heartbeat SYNCs (beat)")
+    p.add_argument("--run", nargs=4, metavar=("PARTS", "N", "BEATS", "TRAFFIC"),
+                   help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.run:
-        run_parts(args.run[0].split(","), int(args.run[1]), args.run[2])
+        run_parts(args.run[0].split(","), int(args.run[1]), int(args.run[2]), args.run[3])
         return
     names = [s for s in args.parts.split(",") if s]
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -251,11 +282,13 @@ def main() -> None:
     figures: dict[str, dict[str, float]] = {tree: {} for tree in trees}
     with tempfile.TemporaryDirectory() as tmp:
         for tree, checkout in trees.items():
-            figures[tree] = instructions(checkout, names, args.syncs, args.traffic, Path(tmp))
+            figures[tree] = instructions(checkout, names, args.syncs, args.beats, args.traffic,
+                                         Path(tmp))
     rows = [(f"{name} ({tree})", f"{figures[tree][name]:,.0f}", "-", "-")
             for name in names for tree in trees]
     emit(f"module instructions per SYNC ({args.traffic})",
-         {"traffic": args.traffic, "syncs": args.syncs, "instructions": figures}, rows,
+         {"traffic": args.traffic, "syncs": args.syncs, "beats": args.beats,
+          "instructions": figures}, rows,
          as_json=args.json)
 
 

@@ -14,7 +14,9 @@ How it works. The board is driven by three calls, each given the time:
   hand it its Feedback record's data, packed for all boards at once by
   :class:`FeedbackBlock`); ``quiet_limit()`` tells the module when readings
   can change nothing on the board, so that it need not be called at all;
-* ``tick(now) -> [Message]``: timers: boot completion, heartbeat, watchdog;
+* ``tick(now) -> [Message]``: timers: boot completion, heartbeat, watchdog (the periodic
+  heartbeats on a grid from the board's boot, offset by node: ``heartbeat_phase_ms``; a
+  state change's heartbeat is sent at once and leaves the grid as it is);
 * ``position_tick(words, motor_counts, now)``: classic CAN, axes in POSITION mode:
   the board's own PD loop, once per physics tick (below).
 
@@ -131,6 +133,11 @@ STUCK_SHARE = 0.8
 #: motor counts; a holding motor's setpoint wanders by a few mA. The share-of-limit rule
 #: alone never fires in the host's range (<= ~0.25 A).
 STUCK_SWING_A = 0.05
+#: the periodic heartbeats of board n are offset by (n - 1) times this from its boot (modulo
+#: the period): boards that boot together beat on different SYNCs, as unsynchronised real
+#: boards do (``heartbeat_phase_ms``; 7 ms: six boards on 0, 7, ..., 35 ms of the 100 ms
+#: period, distinct SYNCs for any period over 35 ms and for the shortest, 10 ms)
+HEARTBEAT_STAGGER_MS = 7
 #: the faults ``_supervise`` raises, as a compiled twin names them (``raise_found``).
 SUPERVISED_FAULTS = (FaultBit.ENCODER_INVALID, FaultBit.OVER_CURRENT, FaultBit.MOTOR_STUCK)
 #: 1 where a raw AS5040 word is valid (the rule of ``protocol.as5040.is_valid``), by word.
@@ -153,6 +160,12 @@ _NO_LIMIT = float("inf")
 _LOCKED_WHILE_OPERATIONAL = frozenset({"watchdog_timeout_ms", "slow_divider", "store_parameters"})
 #: what ``store_parameters`` keeps across a reset (the board's flash in real firmware).
 _SAVED_PARAMS = tuple(p for p in PARAMETERS if p.writable and p.name != "store_parameters")
+
+
+def heartbeat_phase_ms(node: int, period_ms: float) -> float:
+    """How far board ``node``'s periodic heartbeats are offset from its boot (ms, under
+    ``period_ms``): ``(node - 1) * HEARTBEAT_STAGGER_MS`` modulo the period."""
+    return (node - 1) * HEARTBEAT_STAGGER_MS % period_ms
 
 
 def _wire_readings(motor_counts: list[int], currents: list[float]
@@ -436,7 +449,6 @@ class BoardFirmware:
         return out
 
     def _heartbeat(self, now: float) -> Heartbeat:
-        self._next_heartbeat = now + self._param("heartbeat_period_ms") / 1000.0
         return Heartbeat(
             node=self.node,
             state=self.state,
@@ -464,6 +476,9 @@ class BoardFirmware:
             if self._brown_out:
                 out += self._raise(FaultBit.BROWN_OUT, now)
             out.append(self._heartbeat(now))
+            period_ms = self._param("heartbeat_period_ms")
+            self._next_heartbeat = now + (period_ms + heartbeat_phase_ms(self.node, period_ms)
+                                          ) / 1000.0
             return out
         if self.state is _OPERATIONAL and now - self._last_command_at > self._watchdog_s:
             late_ms = int((now - self._last_command_at) * 1000)
@@ -472,8 +487,7 @@ class BoardFirmware:
         if now >= due - 1e-9:  # periodic: keep the period, do not slip by a tick each beat
             out.append(self._heartbeat(now))
             period = self._param("heartbeat_period_ms") / 1000.0
-            if now - due < period:
-                self._next_heartbeat = due + period
+            self._next_heartbeat = due + period if now - due < period else now + period
         return out
 
     def handle(self, message: Message, now: float) -> list[Message]:

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from hil_mock import boards_native, plant_native
-from hil_mock.firmware import BoardFirmware, BoardIdentity, FeedbackBlock, SteadyCommands
+from hil_mock.firmware import (
+    HEARTBEAT_STAGGER_MS,
+    BoardFirmware,
+    BoardIdentity,
+    FeedbackBlock,
+    SteadyCommands,
+)
 from protocol import as5040, codec, lifecycle
 from protocol.ids import Record
 from protocol.lifecycle import Event
@@ -101,10 +107,27 @@ def test_boot_announces_fingerprint_then_heartbeats() -> None:
     assert isinstance(out[1], Heartbeat) and out[1].state is S.PRE_OPERATIONAL
     beats = [m for k in range(1, 1001) for m in fw.tick(BOOT + k * 0.001)
              if isinstance(m, Heartbeat)]
-    assert len(beats) == 10  # every heartbeat_period_ms = 100 ms
-    assert beats[-1].uptime_ms == pytest.approx(1000, abs=2)
+    # every heartbeat_period_ms = 100 ms, board 2's offset by 7 ms from its boot
+    assert [b.uptime_ms for b in beats] == pytest.approx(
+        [100 * k + HEARTBEAT_STAGGER_MS for k in range(1, 10)], abs=1)
     for msg in [boot, *beats]:
         assert codec.decode(codec.encode(msg)) == msg
+
+
+def test_a_state_changes_heartbeat_leaves_the_periodic_ones_where_they_were() -> None:
+    """The beat that announces a new state comes at once and is extra: the periodic beats
+    keep their grid (else boards started by one broadcast NMT would all beat together)."""
+    fw = board()
+    fw.tick(BOOT)
+    beats: list[tuple[int, BoardState]] = []
+    for k in range(1, 400):
+        now = BOOT + k * 0.001
+        out = fw.handle(nmt(NmtCommand.STOP), now) if k == 150 else []
+        out += fw.tick(now)
+        beats += [(k, m.state) for m in out if isinstance(m, Heartbeat)]
+    grid = [100 * j + HEARTBEAT_STAGGER_MS for j in range(1, 4)]
+    assert beats == [(grid[0], S.PRE_OPERATIONAL), (150, S.STOPPED),
+                     (grid[1], S.STOPPED), (grid[2], S.STOPPED)]
 
 
 # ------------------------------------------------------------ lifecycle table

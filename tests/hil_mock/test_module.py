@@ -86,6 +86,27 @@ def test_serial_at_1khz_keeps_up_with_room() -> None:
     assert max(lags) < 0.0005
 
 
+def test_the_boards_heartbeats_fall_on_different_syncs() -> None:
+    """Six boards booted and started together beat every 100 ms each, each on a SYNC of its
+    own (offset by 7 ms a node), not all six on one SYNC: no SYNC carries two."""
+    _, out = cycle(LinkKind.SERIAL, seconds=0.5)
+    last_sync = 0
+    beats: dict[int, list[int]] = {}
+    for _, m in out:
+        if isinstance(m, Sync):
+            last_sync += 1
+        elif isinstance(m, Heartbeat) and m.state is m.state.OPERATIONAL:
+            beats.setdefault(m.node, []).append(last_sync)
+    assert sorted(beats) == [1, 2, 3, 4, 5, 6]
+    periodic = {node: syncs[1:] for node, syncs in beats.items()}  # after the start's beat
+    on_sync = [k for syncs in periodic.values() for k in syncs]
+    assert len(on_sync) == len(set(on_sync)) >= 18
+    for syncs in periodic.values():
+        assert [b - a for a, b in itertools.pairwise(syncs)] == [100] * (len(syncs) - 1)
+    first = periodic[1][0]
+    assert [(periodic[n][0] - first) % 100 for n in range(1, 7)] == [0, 7, 14, 21, 28, 35]
+
+
 def test_sync_period_is_exact_in_simulated_time() -> None:
     _, out = cycle(LinkKind.SERIAL, seconds=0.1)
     times = [t for t, m in out if isinstance(m, Sync)]
