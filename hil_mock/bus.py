@@ -20,6 +20,12 @@ order is the same as if it had been committed at its start). A FIFO medium keeps
 waiting list sorted (a frame ready ahead of one waiting, the serial bridge's SYNC copy
 each ms, is inserted at its place; a sorted list is a heap too) and starts frames by
 walking it, without heap pops.
+
+The serial link's two FIFO media are compiled where they can be (:func:`fifo_medium`: the
+C twin ``Fifo`` of ``hil_mock/bus.c``, a CPython extension built by ``plant_native``'s
+helper like the boards' and the framing's; ``FO_NO_JIT=1``, no gcc or no Python headers:
+:class:`Medium`, the reference): the same deliveries, times and counts after every call
+(``tests/hil_mock/test_bus.py`` runs both side by side).
 """
 
 from __future__ import annotations
@@ -29,11 +35,21 @@ from bisect import insort
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
+from functools import lru_cache
 from itertools import pairwise, repeat
 from operator import attrgetter
+from pathlib import Path
+from types import ModuleType
+from typing import Protocol
 
+from hil_mock import plant_native
 from protocol import bus_timing, framing
 from protocol.ids import Record
+
+SOURCE = Path(__file__).with_name("bus.c").read_text()
+#: the compiled FIFO's table of frame times by data length (longer ones: asked of the Python
+#: table)
+_TABLE = 256
 
 
 class Direction(Enum):
@@ -88,6 +104,33 @@ class _FrameTimes(dict[int, float]):
     def __missing__(self, length: int) -> float:
         duration = self[length] = self._timing.frame_time(Record(0, bytes(length)))
         return duration
+
+
+Delivered = list[tuple[float, Record, Direction]]
+
+
+class Wire(Protocol):
+    """What the module and the bus use of a medium (:class:`Medium` or its compiled FIFO)."""
+
+    @property
+    def next_event(self) -> float: ...
+    @property
+    def busy_s(self) -> float: ...
+    @property
+    def frames(self) -> int: ...
+    @property
+    def overflows(self) -> int: ...
+    @property
+    def timing(self) -> Timing: ...
+
+    def submit(self, record: Record, ready: float, direction: Direction,
+               now: float | None = None) -> None: ...
+    def submit_many(self, records: list[Record], ready: float, direction: Direction,
+                    now: float | None = None) -> None: ...
+    def advance(self, t: float) -> Delivered: ...
+    def deliveries(self, t: float) -> list[tuple[float, Record]]: ...
+    def backlog(self) -> int: ...
+    def next_delivery(self) -> float | None: ...
 
 
 class Medium:
@@ -297,9 +340,32 @@ class Medium:
         self.next_event = end if end < start else start
         return done
 
+    def deliveries(self, t: float) -> list[tuple[float, Record]]:
+        """``advance(t)`` as ``(delivery time, record)`` pairs (what reaches the host)."""
+        return [(when, record) for when, record, _ in self.advance(t)]
+
     def next_delivery(self) -> float | None:
         """Earliest time something happens on this medium (a delivery or an arbitration)."""
         return None if self.next_event == _NEVER else self.next_event
+
+
+@lru_cache(maxsize=1)
+def _compiled() -> ModuleType | None:
+    """The compiled FIFO medium's extension (built on first use), or None (see top)."""
+    path = plant_native.built("bus", SOURCE, plant_native.EXT_CFLAGS)
+    return None if path is None else plant_native.extension_module("_fo_bus", path)
+
+
+def fifo_medium(timing: Timing, *, ties_by_id: bool = False, compiled: bool = True) -> Wire:
+    """``Medium(timing, arbitrate=False, ties_by_id=ties_by_id)``, compiled where it can be
+    (unless not ``compiled``)."""
+    extension = _compiled() if compiled else None
+    if extension is None:
+        return Medium(timing, arbitrate=False, ties_by_id=ties_by_id)
+    times = _FrameTimes(timing)
+    wire: Wire = extension.Fifo(timing, ties_by_id, tuple(times[n] for n in range(_TABLE)),
+                                times, Medium.QUEUE_LIMIT, Record)
+    return wire
 
 
 def _end_time(item: tuple[float, Record, Direction]) -> float:
@@ -311,18 +377,20 @@ class Bus:
 
     def __init__(self, timing: Timing) -> None:
         self.timing = timing
+        self._to_module: Wire
+        self._to_host: Wire
         if timing.kind is LinkKind.SERIAL:
-            self._to_module = Medium(timing, arbitrate=False)
-            self._to_host = Medium(timing, arbitrate=False, ties_by_id=True)
+            self._to_module = fifo_medium(timing)
+            self._to_host = fifo_medium(timing, ties_by_id=True)
         else:
             self._to_module = self._to_host = Medium(timing, arbitrate=True)
         self._media = {Direction.TO_MODULE: self._to_module, Direction.TO_HOST: self._to_host}
         self._unique = list({id(m): m for m in self._media.values()}.values())
         #: the distinct media (one on CAN; to module, then to host on serial): the module's
         #: event loop reads their ``next_event`` directly.
-        self.media: tuple[Medium, ...] = tuple(self._unique)
+        self.media: tuple[Wire, ...] = tuple(self._unique)
 
-    def medium(self, direction: Direction) -> Medium:
+    def medium(self, direction: Direction) -> Wire:
         """The medium that carries frames travelling ``direction``."""
         return self._to_host if direction is Direction.TO_HOST else self._to_module
 
@@ -333,7 +401,7 @@ class Bus:
         medium = self._to_host if direction is Direction.TO_HOST else self._to_module
         medium.submit(record, ready, direction)
 
-    def advance(self, t: float) -> list[tuple[float, Record, Direction]]:
+    def advance(self, t: float) -> Delivered:
         """Every frame delivered by ``t``, in time order."""
         media = self.media
         first = media[0]

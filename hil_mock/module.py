@@ -278,7 +278,7 @@ class MotorModule:
         if t > self.t:
             self.t = t
         if lazy and media[1].next_event <= t:
-            self._to_host += [(when, record) for when, record, _ in media[1].advance(t)]
+            self._to_host += media[1].deliveries(t)
         out, self._to_host = self._to_host, []
         return out
 
