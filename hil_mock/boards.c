@@ -1,7 +1,8 @@
 /* The boards' hot paths of a SYNC, all boards in one call each (a CPython extension,
    _fo_boards; built and loaded by hil_mock/boards_native.py): supervise, the C twin of
-   hil_mock.firmware.BoardFirmware._supervise, and take, the C twin of
-   hil_mock.firmware.SteadyCommands.take (described above it, below).
+   hil_mock.firmware.BoardFirmware._supervise, take, the C twin of
+   hil_mock.firmware.SteadyCommands.take (described above it, below), and timers_due,
+   whether any board's BoardFirmware.tick would do anything at a physics tick (below).
 
    How it works. supervise(dicts, setup, words, counts, currents, now) reads every board's
    supervision state where the Python reference keeps it, in the board's own instance dict
@@ -543,11 +544,63 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------------------ timers
+   timers_due(dicts, setup, now): whether some board's BoardFirmware.tick(now) would do
+   anything: False when for every board it would return [] and change nothing (powered off;
+   booting with now before _boot_done_at; else no watchdog run out while operational,
+   now - _last_command_at > _watchdog_s, and no heartbeat due, now >= _next_heartbeat -
+   1e-9: the same double arithmetic), True otherwise, and where a value is not of the kinds
+   the Python makes (then the caller runs every board's tick). setup: (OPERATIONAL,
+   BOOTING). */
+enum { T_POWERED, T_STATE, T_BOOT_DONE, T_LAST_COMMAND, T_WATCHDOG, T_NEXT_BEAT,
+       N_TIMER_ATTRS };
+static const char *const TIMER_NAMES[N_TIMER_ATTRS] = {
+    "powered", "state", "_boot_done_at", "_last_command_at", "_watchdog_s",
+    "_next_heartbeat"};
+static PyObject *timer_names[N_TIMER_ATTRS];
+
+static PyObject *timers_due(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 3 || !PyTuple_CheckExact(args[0]) || !PyTuple_CheckExact(args[1])
+        || PyTuple_GET_SIZE(args[1]) != 2) {
+        PyErr_SetString(PyExc_TypeError, "timers_due(dicts, setup, now)");
+        return NULL;
+    }
+    PyObject *operational = PyTuple_GET_ITEM(args[1], 0), *booting = PyTuple_GET_ITEM(args[1], 1);
+    if (!PyFloat_CheckExact(args[2])) Py_RETURN_TRUE;
+    const double now = PyFloat_AS_DOUBLE(args[2]);
+    for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(args[0]); k++) {
+        PyObject *dict = PyTuple_GET_ITEM(args[0], k), *a[N_TIMER_ATTRS];
+        if (!PyDict_CheckExact(dict)) Py_RETURN_TRUE;
+        for (int i = 0; i < N_TIMER_ATTRS; i++)
+            if (!(a[i] = PyDict_GetItemWithError(dict, timer_names[i]))) {
+                PyErr_Clear();
+                Py_RETURN_TRUE;
+            }
+        if (a[T_POWERED] == Py_False) continue;
+        if (a[T_POWERED] != Py_True) Py_RETURN_TRUE;
+        if (a[T_STATE] == booting) {
+            if (!PyFloat_CheckExact(a[T_BOOT_DONE]) || !(now < PyFloat_AS_DOUBLE(a[T_BOOT_DONE])))
+                Py_RETURN_TRUE;
+            continue;
+        }
+        if (!PyFloat_CheckExact(a[T_LAST_COMMAND]) || !PyFloat_CheckExact(a[T_WATCHDOG])
+            || !PyFloat_CheckExact(a[T_NEXT_BEAT]))
+            Py_RETURN_TRUE;
+        if (a[T_STATE] == operational
+            && now - PyFloat_AS_DOUBLE(a[T_LAST_COMMAND]) > PyFloat_AS_DOUBLE(a[T_WATCHDOG]))
+            Py_RETURN_TRUE;
+        if (now >= PyFloat_AS_DOUBLE(a[T_NEXT_BEAT]) - 1e-9) Py_RETURN_TRUE;
+    }
+    Py_RETURN_FALSE;
+}
+
 static PyMethodDef methods[] = {
     {"supervise", (PyCFunction)(void (*)(void))supervise, METH_FASTCALL,
      "BoardFirmware._supervise of every board at one SYNC"},
     {"take", (PyCFunction)(void (*)(void))take, METH_FASTCALL,
      "SteadyCommands.take: a cycle's steady commands of every board"},
+    {"timers_due", (PyCFunction)(void (*)(void))timers_due, METH_FASTCALL,
+     "whether some board's tick(now) would do anything"},
     {NULL, NULL, 0, NULL}
 };
 
@@ -559,6 +612,8 @@ PyMODINIT_FUNC PyInit__fo_boards(void) {
         if (!(names[i] = PyUnicode_InternFromString(ATTR_NAMES[i]))) return NULL;
     for (int i = 0; i < N_COMMAND_ATTRS; i++)
         if (!(command_names[i] = PyUnicode_InternFromString(COMMAND_NAMES[i]))) return NULL;
+    for (int i = 0; i < N_TIMER_ATTRS; i++)
+        if (!(timer_names[i] = PyUnicode_InternFromString(TIMER_NAMES[i]))) return NULL;
     if (!(s_can_id = PyUnicode_InternFromString("can_id"))
         || !(s_data = PyUnicode_InternFromString("data"))
         || !(s_last_command_at = PyUnicode_InternFromString("_last_command_at")))

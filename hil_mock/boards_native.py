@@ -1,7 +1,8 @@
-"""The boards' two hot paths of a SYNC compiled, each a C twin (``hil_mock/boards.c``) of
-the Python it replaces: every board's supervision of the SYNC's readings
-(``BoardFirmware._supervise``, :func:`supervisor`) and a cycle's steady commands
-(``firmware.SteadyCommands.take``, :func:`steady_commands`), each one call for all boards.
+"""The boards' hot paths compiled, each a C twin (``hil_mock/boards.c``) of the Python it
+replaces: every board's supervision of the SYNC's readings (``BoardFirmware._supervise``,
+:func:`supervisor`), a cycle's steady commands (``firmware.SteadyCommands.take``,
+:func:`steady_commands`), each one call for all boards, and whether any board's timers
+(``BoardFirmware.tick``) have anything to do at a physics tick (:func:`timers`).
 
 How it works
 ------------
@@ -72,6 +73,20 @@ def supervisor(boards: Sequence[firmware.BoardFirmware]) -> Supervisor | None:
              firmware.STUCK_SWING_A)
     run: Supervisor = partial(extension.supervise, tuple(vars(board) for board in boards), setup)
     return run
+
+
+def timers(boards: Sequence[firmware.BoardFirmware]) -> Callable[[float], bool] | None:
+    """``due(now)``: whether some board's ``tick(now)`` would do anything (False: every one
+    would return nothing and change nothing; True also where a board's state is not of the
+    kinds the Python makes), compiled; None where it cannot be had. It reads each board's
+    instance dict (``vars``)."""
+    extension = load()
+    if extension is None:
+        return None
+    due: Callable[[float], bool] = partial(extension.timers_due,
+                                           tuple(vars(board) for board in boards),
+                                           (BoardState.OPERATIONAL, BoardState.BOOTING))
+    return due
 
 
 #: ``take(frames) -> bool``: ``firmware.SteadyCommands.take`` of a medium's delivery

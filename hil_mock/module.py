@@ -189,6 +189,9 @@ class MotorModule:
         #: every board's supervision of a SYNC's readings in one compiled call, where it can
         #: be had (``_boards_sample``; a hook the tests turn off)
         self._supervise = boards_native.supervisor(self.boards)
+        #: whether some board's timers act at a physics tick, compiled where it can be had
+        #: (``_physics``: else every board's ``tick`` runs; a hook the tests turn off)
+        self._timers_due = boards_native.timers(self.boards)
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
@@ -355,6 +358,8 @@ class MotorModule:
             for k, board in enumerate(self.boards):
                 if board.position_axes:
                     board.position_tick(words[k * a:(k + 1) * a], motor[k * a:(k + 1) * a], now)
+        if self._timers_due is not None and not self._timers_due(now):
+            return  # no board's tick would do anything
         for board in self.boards:
             out = board.tick(now)
             if out:

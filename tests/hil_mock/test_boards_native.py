@@ -16,6 +16,7 @@ from protocol.schema import (
     PARAMETERS_BY_NAME,
     AxisMode,
     AxisModes,
+    BoardState,
     Command,
     CommandReference,
     CommandSetpoints,
@@ -259,3 +260,44 @@ def test_compiled_supervision_treats_position_axes_as_the_boards_do() -> None:
     assert in_position > 2000 * BOARDS  # a POSITION axis on most boards most of the time
     assert declined == 0  # the compiled call took every SYNC
     assert {FaultBit.ENCODER_INVALID, FaultBit.OVER_CURRENT} <= bits, bits
+
+
+def test_compiled_timers_say_whether_any_boards_tick_would_act() -> None:
+    """``timers(boards)(now)`` is True exactly when some board's ``tick(now)`` returns a
+    message or changes its state, over random boards: unpowered, booting before and at
+    their boot, operational near the watchdog's timeout, heartbeats just before, at and
+    after their instant; True too where a value is not of the kinds the Python makes."""
+    rng = np.random.default_rng(9)
+    module = MotorModule(ModuleConfig(boards=3))
+    due = boards_native.timers(module.boards)
+    assert due is not None
+    seen = {True: 0, False: 0}
+    for _ in range(3000):
+        now = float(rng.uniform(0.0, 2.0))
+        for board in module.boards:
+            board.powered = bool(rng.random() < 0.9)
+            board.state = rng.choice([BoardState.BOOTING, BoardState.PRE_OPERATIONAL,
+                                      BoardState.OPERATIONAL, BoardState.STOPPED,
+                                      BoardState.FAULT])
+            board._boot_done_at = now + float(rng.choice([-1e-3, 0.0, 1e-3, 0.02]))
+            board._last_command_at = now - float(rng.choice([0.0, 0.01, 0.05, 0.0501]))
+            board._next_heartbeat = now + float(rng.choice([-1e-3, -1e-10, 0.0, 1e-10,
+                                                            2e-9, 1e-3]))
+        before = _timer_state(module)
+        expected = [board.tick(now) for board in module.boards]
+        acted = any(expected) or _timer_state(module) != before
+        for board, snapshot in zip(module.boards, before, strict=True):  # undo the ticks
+            (board.state, board.fault_word, board._booted_at, board._next_heartbeat) = snapshot
+        assert due(now) is acted
+        seen[acted] += 1
+    assert min(seen.values()) > 100
+    for board in module.boards:  # nothing due at 0.5 s ...
+        board.powered, board.state = True, BoardState.PRE_OPERATIONAL
+        board._next_heartbeat = 0.6
+    assert due(0.5) is False
+    module.boards[1]._next_heartbeat = 1  # ... an int: not a kind it reads, the Python runs
+    assert due(0.5) is True
+
+
+def _timer_state(module: MotorModule) -> list[tuple[object, ...]]:
+    return [(b.state, b.fault_word, b._booted_at, b._next_heartbeat) for b in module.boards]

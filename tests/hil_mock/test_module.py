@@ -198,7 +198,7 @@ def _fast_path_run(link: LinkKind, path: str, monkeypatch: pytest.MonkeyPatch
     fault), a clear and a restart. ``path``: one of ``PATHS``. Returns the frames, the final
     state and how often each fast path was taken."""
     module = MotorModule(ModuleConfig(seed=3, link=link))
-    taken = {"quiet": 0, "batches": 0, "compiled": 0, "compiled_events": 0}
+    taken = {"quiet": 0, "batches": 0, "compiled": 0, "compiled_events": 0, "idle_ticks": 0}
 
     def counting(name: str, run: Callable[..., object]) -> Callable[..., object]:
         def counted(*args: object) -> object:
@@ -222,10 +222,19 @@ def _fast_path_run(link: LinkKind, path: str, monkeypatch: pytest.MonkeyPatch
         for board in module.boards:
             monkeypatch.setattr(board, "take_command", lambda data, now: False)
     if path == "compiled":
-        assert module._supervise is not None
+        assert module._supervise is not None and module._timers_due is not None
         monkeypatch.setattr(module, "_supervise", counting("compiled", module._supervise))
+        timers = module._timers_due
+
+        def timers_due(now: float) -> bool:
+            due = timers(now)
+            taken["idle_ticks"] += not due
+            return due
+
+        monkeypatch.setattr(module, "_timers_due", timers_due)
     else:
         monkeypatch.setattr(module, "_supervise", None)
+        monkeypatch.setattr(module, "_timers_due", None)
     module.at(0.6, lambda m: m.plant.stuck_motor(5))
     module.at(1.0, lambda m: m.plant.magnet_loss(9))
     module.at(1.03, lambda m: m.plant.magnet_loss(9, lost=False))
@@ -275,6 +284,7 @@ def test_fast_paths_give_what_the_general_path_gives(link: LinkKind,
         assert taken["quiet"] > 300
         assert taken["compiled"] > 1000  # the compiled supervision took every other SYNC ...
         assert taken["compiled_events"] > 3  # ... the faults' too
+        assert taken["idle_ticks"] > 2000  # most physics ticks: no board's timer acts
     if link is LinkKind.SERIAL:  # a cycle's six commands taken at once (the lazy delivery)
         assert taken["batches"] > 1000
     decoded = [codec.decode(Record(i, d)) for _, i, d in frames if i >> 7 == FaultEvent.FUNCTION]
