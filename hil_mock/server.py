@@ -227,10 +227,24 @@ def _lib() -> ctypes.CDLL:
     return _libc
 
 
+_PR_SET_NAME = 15
+_PR_SET_TIMERSLACK = 29
+
+
 def _name_thread(name: bytes) -> None:
     """The calling thread's name for the kernel (``prctl(PR_SET_NAME)``; at most 15 bytes)."""
     with contextlib.suppress(OSError, AttributeError):
-        _lib().prctl(15, ctypes.c_char_p(name[:15]), 0, 0, 0)
+        _lib().prctl(_PR_SET_NAME, ctypes.c_char_p(name[:15]), 0, 0, 0)
+
+
+def _tighten_timer_slack() -> None:
+    """The calling thread's timer slack to 1 ns (``prctl(PR_SET_TIMERSLACK)``; no privilege
+    needed). A thread at a normal priority has 50 us by default: its sleeps may end up to that
+    much after their deadline (the kernel may merge their timers), and each held SYNC's two
+    sleeps would; under a real-time policy the kernel uses none anyway."""
+    with contextlib.suppress(OSError, AttributeError):
+        _lib().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
+
 
 
 class TimerFd:
@@ -575,6 +589,7 @@ class RealTimeDriver:
 
     def _tick_loop(self) -> None:
         _name_thread(b"hil_mock-tick")  # so that ps, perf and ftrace name it
+        _tighten_timer_slack()
         try:
             while not self._halt.is_set():
                 left = self.t0 + self._target - time.monotonic()

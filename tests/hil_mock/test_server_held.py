@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import os
 import threading
 import time
@@ -187,3 +188,21 @@ async def test_a_host_that_stops_reading_gets_whole_frames_once_it_reads_again()
     assert edge.driver.error is None
     assert deframer.stats["crc_errors"] == 0 and got.count(_SYNC_ID) > 100
     assert _SYNC_ID in got[-20:]  # still SYNCing after the backlog
+
+
+async def test_the_tick_threads_sleeps_have_no_timer_slack() -> None:
+    """The tick thread sets its timer slack to 1 ns: at a normal priority (the user tuning,
+    no real-time policy) the kernel's default of 50 us would let each of a SYNC's two
+    sleeps end up to that much late."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    get_slack = 30  # PR_GET_TIMERSLACK
+    assert libc.prctl(get_slack, 0, 0, 0, 0) > 1  # this thread: the default
+    driver = RealTimeDriver(MotorModule(ModuleConfig(boards=1)), lambda frames: None,
+                            hold=True)
+    driver.start(asyncio.get_running_loop())
+    try:
+        slack = await asyncio.wait_for(driver.call(lambda: libc.prctl(get_slack, 0, 0, 0, 0)),
+                                       10.0)
+    finally:
+        driver.stop()
+    assert slack == 1
