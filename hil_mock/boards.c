@@ -1,8 +1,9 @@
 /* The boards' hot paths of a SYNC, all boards in one call each (a CPython extension,
    _fo_boards; built and loaded by hil_mock/boards_native.py): supervise, the C twin of
    hil_mock.firmware.BoardFirmware._supervise, take, the C twin of
-   hil_mock.firmware.SteadyCommands.take (described above it, below), and timers_due,
-   whether any board's BoardFirmware.tick would do anything at a physics tick (below).
+   hil_mock.firmware.SteadyCommands.take (described above it, below), timers_due, whether
+   any board's BoardFirmware.tick would do anything at a physics tick, and quiet_limit, the
+   quiet SYNC's test of every board (below).
 
    How it works. supervise(dicts, setup, words, counts, currents, now) reads every board's
    supervision state where the Python reference keeps it, in the board's own instance dict
@@ -594,6 +595,61 @@ static PyObject *timers_due(PyObject *self, PyObject *const *args, Py_ssize_t na
     Py_RETURN_FALSE;
 }
 
+/* ------------------------------------------------------------------ the quiet SYNC
+   quiet_limit(dicts, operational): MotorModule's smallest BoardFirmware.quiet_limit() of
+   all boards (full layout): -1.0 where some board's is -1 (not operational and powered, an
+   invalid encoder run or a supervision timer on, setpoints not equal to _swing_lo and
+   _swing_hi as Python's list comparison finds them: the same object, or floats of equal
+   value), else the smallest _limit_min; -1.0 also where a value is not of the kinds the
+   Python makes (the module then takes the general path, which gives the same). */
+enum { Q_STATE, Q_POWERED, Q_INVALID_ANY, Q_SUPERVISING, Q_SETPOINTS, Q_LO, Q_HI, Q_LIMIT_MIN,
+       N_QUIET_ATTRS };
+static const char *const QUIET_NAMES[N_QUIET_ATTRS] = {
+    "state", "powered", "_invalid_any", "_supervising", "setpoints", "_swing_lo", "_swing_hi",
+    "_limit_min"};
+static PyObject *quiet_names[N_QUIET_ATTRS];
+
+/* a == b for two lists as Python compares them, where every item is the same object or an
+   exact float; 0 otherwise (also where an item is of another kind) */
+static int same_floats(PyObject *a, PyObject *b) {
+    if (a == b) return 1;
+    if (!PyList_CheckExact(a) || !PyList_CheckExact(b) || PyList_GET_SIZE(a) != PyList_GET_SIZE(b))
+        return 0;
+    for (Py_ssize_t i = 0; i < PyList_GET_SIZE(a); i++) {
+        PyObject *x = PyList_GET_ITEM(a, i), *y = PyList_GET_ITEM(b, i);
+        if (x == y) continue;
+        if (!PyFloat_CheckExact(x) || !PyFloat_CheckExact(y)
+            || !(PyFloat_AS_DOUBLE(x) == PyFloat_AS_DOUBLE(y)))
+            return 0;
+    }
+    return 1;
+}
+
+static PyObject *quiet_limit(PyObject *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2 || !PyTuple_CheckExact(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "quiet_limit(dicts, operational)");
+        return NULL;
+    }
+    double limit = INFINITY;
+    for (Py_ssize_t k = 0; k < PyTuple_GET_SIZE(args[0]); k++) {
+        PyObject *dict = PyTuple_GET_ITEM(args[0], k), *a[N_QUIET_ATTRS];
+        if (!PyDict_CheckExact(dict)) return PyFloat_FromDouble(-1.0);
+        for (int i = 0; i < N_QUIET_ATTRS; i++)
+            if (!(a[i] = PyDict_GetItemWithError(dict, quiet_names[i]))) {
+                PyErr_Clear();
+                return PyFloat_FromDouble(-1.0);
+            }
+        if (a[Q_STATE] != args[1] || a[Q_POWERED] != Py_True || a[Q_INVALID_ANY] != Py_False
+            || a[Q_SUPERVISING] != Py_False || !PyFloat_CheckExact(a[Q_LIMIT_MIN])
+            || !same_floats(a[Q_SETPOINTS], a[Q_LO]) || !same_floats(a[Q_SETPOINTS], a[Q_HI]))
+            return PyFloat_FromDouble(-1.0);
+        const double board = PyFloat_AS_DOUBLE(a[Q_LIMIT_MIN]);
+        if (board < 0.0) return PyFloat_FromDouble(-1.0);
+        if (board < limit) limit = board;
+    }
+    return PyFloat_FromDouble(limit);
+}
+
 static PyMethodDef methods[] = {
     {"supervise", (PyCFunction)(void (*)(void))supervise, METH_FASTCALL,
      "BoardFirmware._supervise of every board at one SYNC"},
@@ -601,6 +657,8 @@ static PyMethodDef methods[] = {
      "SteadyCommands.take: a cycle's steady commands of every board"},
     {"timers_due", (PyCFunction)(void (*)(void))timers_due, METH_FASTCALL,
      "whether some board's tick(now) would do anything"},
+    {"quiet_limit", (PyCFunction)(void (*)(void))quiet_limit, METH_FASTCALL,
+     "the smallest BoardFirmware.quiet_limit() of all boards"},
     {NULL, NULL, 0, NULL}
 };
 
@@ -614,6 +672,8 @@ PyMODINIT_FUNC PyInit__fo_boards(void) {
         if (!(command_names[i] = PyUnicode_InternFromString(COMMAND_NAMES[i]))) return NULL;
     for (int i = 0; i < N_TIMER_ATTRS; i++)
         if (!(timer_names[i] = PyUnicode_InternFromString(TIMER_NAMES[i]))) return NULL;
+    for (int i = 0; i < N_QUIET_ATTRS; i++)
+        if (!(quiet_names[i] = PyUnicode_InternFromString(QUIET_NAMES[i]))) return NULL;
     if (!(s_can_id = PyUnicode_InternFromString("can_id"))
         || !(s_data = PyUnicode_InternFromString("data"))
         || !(s_last_command_at = PyUnicode_InternFromString("_last_command_at")))

@@ -1,8 +1,9 @@
 """The boards' hot paths compiled, each a C twin (``hil_mock/boards.c``) of the Python it
 replaces: every board's supervision of the SYNC's readings (``BoardFirmware._supervise``,
 :func:`supervisor`), a cycle's steady commands (``firmware.SteadyCommands.take``,
-:func:`steady_commands`), each one call for all boards, and whether any board's timers
-(``BoardFirmware.tick``) have anything to do at a physics tick (:func:`timers`).
+:func:`steady_commands`), whether any board's timers (``BoardFirmware.tick``) have
+anything to do at a physics tick (:func:`timers`) and the quiet SYNC's test of every board
+(``BoardFirmware.quiet_limit``, :func:`quiet_limit`), each one call for all boards.
 
 How it works
 ------------
@@ -87,6 +88,20 @@ def timers(boards: Sequence[firmware.BoardFirmware]) -> Callable[[float], bool] 
                                            tuple(vars(board) for board in boards),
                                            (BoardState.OPERATIONAL, BoardState.BOOTING))
     return due
+
+
+def quiet_limit(boards: Sequence[firmware.BoardFirmware]) -> Callable[[], float] | None:
+    """``limit()``: the smallest ``quiet_limit()`` of ``boards`` (-1.0 where one is -1, and
+    where a board's state is not of the kinds the Python makes), compiled; None where it
+    cannot be had or a board has the classic layout (never quiet). It reads each board's
+    instance dict (``vars``)."""
+    extension = load()
+    if extension is None or any(board.identity.classic for board in boards):
+        return None
+    limit: Callable[[], float] = partial(extension.quiet_limit,
+                                         tuple(vars(board) for board in boards),
+                                         BoardState.OPERATIONAL)
+    return limit
 
 
 #: ``take(frames) -> bool``: ``firmware.SteadyCommands.take`` of a medium's delivery

@@ -192,6 +192,9 @@ class MotorModule:
         #: whether some board's timers act at a physics tick, compiled where it can be had
         #: (``_physics``: else every board's ``tick`` runs; a hook the tests turn off)
         self._timers_due = boards_native.timers(self.boards)
+        #: the smallest of every board's ``quiet_limit()`` (``_quiet``), compiled where it
+        #: can be had
+        self._quiet_limit = boards_native.quiet_limit(self.boards) or self._boards_quiet_limit
         self._feedback_block = (FeedbackBlock(cfg.boards, cfg.axes)
                                 if cfg.link is not LinkKind.CLASSIC else None)
         #: the quiet SYNC (``_boards_sample``): each board's feedback id and slice of the
@@ -451,13 +454,9 @@ class MotorModule:
         sampled): every board's ``quiet_limit`` holds, every word is valid, no current
         above the stuck share of the smallest limit (a bound for every board's). The
         sample's own summaries are used where it has them."""
-        limit = _NEVER
-        for board in self.boards:
-            board_limit = board.quiet_limit()
-            if board_limit < 0.0:
-                return False
-            if board_limit < limit:
-                limit = board_limit
+        limit = self._quiet_limit()
+        if limit < 0.0:
+            return False
         valid = sample.words_valid
         if valid is None:
             valid = bool(VALID_WORDS[sample.as5040_word].all())
@@ -465,6 +464,17 @@ class MotorModule:
         if peak is None:
             peak = float(np.abs(sample.current_A).max())
         return valid and peak <= STUCK_SHARE * limit
+
+    def _boards_quiet_limit(self) -> float:
+        """The smallest of every board's ``quiet_limit()``, -1 where one is -1."""
+        limit = _NEVER
+        for board in self.boards:
+            board_limit = board.quiet_limit()
+            if board_limit < 0.0:
+                return -1.0
+            if board_limit < limit:
+                limit = board_limit
+        return limit
 
     def _deliver(self, now: float, lazy: bool) -> None:
         if lazy:  # serial, host-bound frames collected at the end of advance

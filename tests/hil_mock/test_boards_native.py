@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -301,3 +303,43 @@ def test_compiled_timers_say_whether_any_boards_tick_would_act() -> None:
 
 def _timer_state(module: MotorModule) -> list[tuple[object, ...]]:
     return [(b.state, b.fault_word, b._booted_at, b._next_heartbeat) for b in module.boards]
+
+
+def test_compiled_quiet_limit_is_the_boards_smallest() -> None:
+    """``quiet_limit(boards)()`` is the module's smallest ``BoardFirmware.quiet_limit()`` over
+    random boards: states, power, invalid runs, supervision timers, setpoint lists equal to
+    their swing window's or not (the same list, equal floats, a NaN in the same object or
+    not), limits; -1.0 where a value is not of the kinds it reads (the general path then)."""
+    rng = np.random.default_rng(13)
+    module = MotorModule(ModuleConfig(boards=3))
+    limit = boards_native.quiet_limit(module.boards)
+    assert limit is not None
+    seen = {True: 0, False: 0}
+    for _ in range(3000):
+        for board in module.boards:
+            p = rng.random(5)
+            board.state = BoardState.OPERATIONAL if p[0] < 0.9 else BoardState.STOPPED
+            board.powered = bool(p[1] < 0.95)
+            board._invalid_any = bool(p[2] < 0.05)
+            board._supervising = bool(p[3] < 0.05)
+            sp = [float(v) for v in rng.choice([0.1, 0.2, -0.05], board.n_axes)]
+            if rng.random() < 0.05:
+                sp[1] = math.nan
+            board.setpoints = sp
+            r = rng.random()
+            board._swing_lo = sp if r < 0.4 else list(sp) if r < 0.8 else [v + 0.01 for v in sp]
+            board._swing_hi = sp if rng.random() < 0.5 else list(sp)
+            board._limit_min = float(rng.choice([1.0, 0.5, 0.25]))
+        expected = module._boards_quiet_limit()
+        assert limit() == expected
+        seen[expected > 0] += 1
+    assert min(seen.values()) > 300
+    for board in module.boards:
+        board.state, board.powered, board._invalid_any, board._supervising = (
+            BoardState.OPERATIONAL, True, False, False)
+        board._swing_lo = board._swing_hi = board.setpoints = [1.0] * board.n_axes
+        board._limit_min = 1.0
+    module.boards[1]._limit_min = 0.25
+    assert limit() == module._boards_quiet_limit() == 0.25
+    module.boards[2]._swing_lo = [1.0, 1.0, 1.0, 1]  # equal for Python, but an int: not a
+    assert module._boards_quiet_limit() == 0.25 and limit() == -1.0  # kind it reads

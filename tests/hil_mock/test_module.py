@@ -235,6 +235,7 @@ def _fast_path_run(link: LinkKind, path: str, monkeypatch: pytest.MonkeyPatch
     else:
         monkeypatch.setattr(module, "_supervise", None)
         monkeypatch.setattr(module, "_timers_due", None)
+        monkeypatch.setattr(module, "_quiet_limit", module._boards_quiet_limit)
     module.at(0.6, lambda m: m.plant.stuck_motor(5))
     module.at(1.0, lambda m: m.plant.magnet_loss(9))
     module.at(1.03, lambda m: m.plant.magnet_loss(9, lost=False))
