@@ -19,12 +19,15 @@ with ``--realtime``). With ``--realtime`` the emulator asks for SCHED_FIFO at
 workers raised; this host, the instrument, asks for SCHED_FIFO one priority
 above (so it is never the one that waits when both want a CPU), locked memory
 and the GC out of its loop, and its children do not inherit its policy; what each
-got is printed. The baseline, measured in the same run, is the same server
-paced by asyncio ``call_at`` instead of the timerfd.
+got is printed; without ``--realtime`` this host takes the user tuning the stack's
+commands take by default (a 100 us fair-scheduler slice, the 200 us GIL switch interval,
+the GC out of its loop: the daemon's host does; ``--no-host-tuning``: an untuned host, the
+instrument before 2026-12-24 session 11). The baseline, measured in the same run, is the
+same server paced by asyncio ``call_at`` instead of the timerfd.
 
     python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3] [--realtime]
                              [--rt-priority 20] [--perf] [--hog] [--spin-us N] [--tree DIR]
-                             [--trace DIR]
+                             [--trace DIR] [--no-host-tuning]
     python bench/emulator.py --digest [--json]
 
 ``--perf``: the emulator's task clock, context switches and migrations per SYNC (``perf
@@ -434,6 +437,9 @@ def main() -> None:
                         "its jitter tail (bench/emulator_trace.py)")
     p.add_argument("--poll-truth", type=float, default=None, metavar="HZ",
                    help="a control client asks the emulator for its truth this often")
+    p.add_argument("--no-host-tuning", action="store_true",
+                   help="without --realtime: leave this host untuned (by default it takes "
+                        "the user tuning, as the daemon does)")
     p.add_argument("--spin-us", type=float, default=None,
                    help="the held SYNC write's spun tail (fo emulate --spin-us; default its own)")
     args = p.parse_args()
@@ -445,7 +451,8 @@ def main() -> None:
         return
     speed = lockstep_speed(args.lockstep_seconds)
     breakdown = lockstep_breakdown(min(args.lockstep_seconds, 1.0))
-    host_grant = _host_realtime(min(args.rt_priority + 1, 99)) if args.realtime else None
+    host_grant = _host_realtime(min(args.rt_priority + 1, 99)) if args.realtime else \
+        None if args.no_host_tuning else _host_user_tuning()
     extra = [] if args.spin_us is None else ["--spin-us", f"{args.spin_us:g}"]
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.hog else None
     try:
@@ -523,10 +530,22 @@ def main() -> None:
             ("baseline asyncio clock: SYNC write lateness p50/p99/max",
              _late_text(base["emulator_sync_write_late"]), "-", ""),
         ]
-    if args.realtime:
-        rows += [("real-time set-up: emulator", grant_text(rt["emulator_realtime"]), "-", ""),
-                 ("real-time set-up: bench host", grant_text(host_grant), "-", "")]
+    rows += [("real-time set-up: emulator", grant_text(rt["emulator_realtime"]), "-", ""),
+             ("real-time set-up: bench host", grant_text(host_grant), "-", "")]
     emit("hil_mock emulator", figures, rows, as_json=args.json)
+
+
+def _host_user_tuning() -> dict[str, Any]:
+    """This process, the instrument, without ``--realtime``: the user tuning every command
+    of the stack takes by default (the daemon's host among them: a 100 us fair-scheduler
+    slice, the 200 us GIL switch interval, the GC out of its loop; no privilege), so the
+    host's own wake-up is a tuned host's, as the emulator's is."""
+    from fo_firmware_host.realtime import GcGuard, RealtimeRequest, apply_realtime
+
+    grant = apply_realtime(RealtimeRequest.unprivileged(), gc_guard=GcGuard())
+    for line in grant.refused:
+        print(f"bench/emulator.py: warning: {line}", file=sys.stderr)
+    return grant.as_dict()
 
 
 def _host_realtime(priority: int) -> dict[str, Any]:
