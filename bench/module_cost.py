@@ -10,12 +10,12 @@ mA each SYNC, as a control law's do; no quiet SYNC then). A *part* is one piece 
 SYNC run alone on the module's own objects after the same warm-up, as often as the SYNC
 calls it: ``sync`` (the whole advance), ``commands`` (the six boards' commands as the
 medium delivers them, the module's ``_steady_commands``: ``SteadyCommands.take`` or its
-compiled twin; a checkout without it: ``take_command``),
-``to_module`` / ``to_host`` (the two serial media: the six commands, the SYNC copy and
-the six feedback records in and out), ``physics`` (``Plant.step``), ``readout`` (the
-plant's read-out and the six feedback records), ``quiet`` (the quiet-SYNC test),
-``beat`` (the whole advance of a SYNC on which a heartbeat falls, the earliest board's: the
-SYNCs between two such are run uncounted; ``--beats`` of them).
+compiled twin; a checkout without it: ``take_command``), ``to_module`` / ``to_host`` (the
+two serial media as the module has them, compiled where they are: the six commands, the
+SYNC copy and the six feedback records in and out), ``physics`` (``Plant.step``),
+``readout`` (the plant's read-out and the six feedback records), ``quiet`` (the
+quiet-SYNC test), ``beat`` (the whole advance of a SYNC on which a heartbeat falls, the
+earliest board's; the SYNCs between two such run uncounted; ``--beats`` of them).
 
 All parts run in one process under ``valgrind --tool=callgrind``, counting only inside
 each part's loop of N iterations (``--toggle-collect`` on the one ``functools.reduce``
@@ -47,6 +47,7 @@ sys.path.insert(0, os.environ.get("FO_COST_CHECKOUT")
 
 
 from bench._report import emit, parser
+from hil_mock import bus
 from hil_mock.bus import Direction, Medium
 from hil_mock.module import SYNC_RECORDS, ModuleConfig, MotorModule
 from protocol import codec
@@ -122,7 +123,10 @@ def part(name: str, traffic: str) -> Callable[[int], None]:
         return commands_
     if name in ("to_module", "to_host"):
         timing = module.bus.timing
-        medium = Medium(timing, arbitrate=False, ties_by_id=name == "to_host")
+        # the medium the module uses: compiled where it is (a checkout before: the Python)
+        fifo = getattr(bus, "fifo_medium", None)
+        medium = fifo(timing, ties_by_id=name == "to_host") if fifo is not None else \
+            Medium(timing, arbitrate=False, ties_by_id=name == "to_host")
         t0 = module.t
 
         def media(k: int) -> None:
