@@ -356,10 +356,9 @@ def _compiled() -> ModuleType | None:
     return None if path is None else plant_native.extension_module("_fo_bus", path)
 
 
-def fifo_medium(timing: Timing, *, ties_by_id: bool = False, compiled: bool = True) -> Wire:
-    """``Medium(timing, arbitrate=False, ties_by_id=ties_by_id)``, compiled where it can be
-    (unless not ``compiled``)."""
-    extension = _compiled() if compiled else None
+def fifo_medium(timing: Timing, *, ties_by_id: bool = False) -> Wire:
+    """``Medium(timing, arbitrate=False, ties_by_id=ties_by_id)``, compiled where it can be."""
+    extension = _compiled()
     if extension is None:
         return Medium(timing, arbitrate=False, ties_by_id=ties_by_id)
     times = _FrameTimes(timing)

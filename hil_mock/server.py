@@ -246,7 +246,6 @@ def _tighten_timer_slack() -> None:
         _lib().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0)
 
 
-
 class TimerFd:
     """A one-shot Linux timerfd on CLOCK_MONOTONIC, armed with absolute deadlines (re-arming
     it clears its readiness, as :meth:`read` does)."""
