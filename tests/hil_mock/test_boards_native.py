@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -16,6 +18,7 @@ from protocol.schema import (
     PARAMETERS_BY_NAME,
     AxisMode,
     AxisModes,
+    BoardState,
     Command,
     CommandReference,
     CommandSetpoints,
@@ -259,3 +262,84 @@ def test_compiled_supervision_treats_position_axes_as_the_boards_do() -> None:
     assert in_position > 2000 * BOARDS  # a POSITION axis on most boards most of the time
     assert declined == 0  # the compiled call took every SYNC
     assert {FaultBit.ENCODER_INVALID, FaultBit.OVER_CURRENT} <= bits, bits
+
+
+def test_compiled_timers_say_whether_any_boards_tick_would_act() -> None:
+    """``timers(boards)(now)`` is True exactly when some board's ``tick(now)`` returns a
+    message or changes its state, over random boards: unpowered, booting before and at
+    their boot, operational near the watchdog's timeout, heartbeats just before, at and
+    after their instant; True too where a value is not of the kinds the Python makes."""
+    rng = np.random.default_rng(9)
+    module = MotorModule(ModuleConfig(boards=3))
+    due = boards_native.timers(module.boards)
+    assert due is not None
+    seen = {True: 0, False: 0}
+    for _ in range(3000):
+        now = float(rng.uniform(0.0, 2.0))
+        for board in module.boards:
+            board.powered = bool(rng.random() < 0.9)
+            board.state = rng.choice([BoardState.BOOTING, BoardState.PRE_OPERATIONAL,
+                                      BoardState.OPERATIONAL, BoardState.STOPPED,
+                                      BoardState.FAULT])
+            board._boot_done_at = now + float(rng.choice([-1e-3, 0.0, 1e-3, 0.02]))
+            board._last_command_at = now - float(rng.choice([0.0, 0.01, 0.05, 0.0501]))
+            board._next_heartbeat = now + float(rng.choice([-1e-3, -1e-10, 0.0, 1e-10,
+                                                            2e-9, 1e-3]))
+        before = _timer_state(module)
+        expected = [board.tick(now) for board in module.boards]
+        acted = any(expected) or _timer_state(module) != before
+        for board, snapshot in zip(module.boards, before, strict=True):  # undo the ticks
+            (board.state, board.fault_word, board._booted_at, board._next_heartbeat) = snapshot
+        assert due(now) is acted
+        seen[acted] += 1
+    assert min(seen.values()) > 100
+    for board in module.boards:  # nothing due at 0.5 s ...
+        board.powered, board.state = True, BoardState.PRE_OPERATIONAL
+        board._next_heartbeat = 0.6
+    assert due(0.5) is False
+    module.boards[1]._next_heartbeat = 1  # ... an int: not a kind it reads, the Python runs
+    assert due(0.5) is True
+
+
+def _timer_state(module: MotorModule) -> list[tuple[object, ...]]:
+    return [(b.state, b.fault_word, b._booted_at, b._next_heartbeat) for b in module.boards]
+
+
+def test_compiled_quiet_limit_is_the_boards_smallest() -> None:
+    """``quiet_limit(boards)()`` is the module's smallest ``BoardFirmware.quiet_limit()`` over
+    random boards: states, power, invalid runs, supervision timers, setpoint lists equal to
+    their swing window's or not (the same list, equal floats, a NaN in the same object or
+    not), limits; -1.0 where a value is not of the kinds it reads (the general path then)."""
+    rng = np.random.default_rng(13)
+    module = MotorModule(ModuleConfig(boards=3))
+    limit = boards_native.quiet_limit(module.boards)
+    assert limit is not None
+    seen = {True: 0, False: 0}
+    for _ in range(3000):
+        for board in module.boards:
+            p = rng.random(5)
+            board.state = BoardState.OPERATIONAL if p[0] < 0.9 else BoardState.STOPPED
+            board.powered = bool(p[1] < 0.95)
+            board._invalid_any = bool(p[2] < 0.05)
+            board._supervising = bool(p[3] < 0.05)
+            sp = [float(v) for v in rng.choice([0.1, 0.2, -0.05], board.n_axes)]
+            if rng.random() < 0.05:
+                sp[1] = math.nan
+            board.setpoints = sp
+            r = rng.random()
+            board._swing_lo = sp if r < 0.4 else list(sp) if r < 0.8 else [v + 0.01 for v in sp]
+            board._swing_hi = sp if rng.random() < 0.5 else list(sp)
+            board._limit_min = float(rng.choice([1.0, 0.5, 0.25]))
+        expected = module._boards_quiet_limit()
+        assert limit() == expected
+        seen[expected > 0] += 1
+    assert min(seen.values()) > 300
+    for board in module.boards:
+        board.state, board.powered, board._invalid_any, board._supervising = (
+            BoardState.OPERATIONAL, True, False, False)
+        board._swing_lo = board._swing_hi = board.setpoints = [1.0] * board.n_axes
+        board._limit_min = 1.0
+    module.boards[1]._limit_min = 0.25
+    assert limit() == module._boards_quiet_limit() == 0.25
+    module.boards[2]._swing_lo = [1.0, 1.0, 1.0, 1]  # equal for Python, but an int: not a
+    assert module._boards_quiet_limit() == 0.25 and limit() == -1.0  # kind it reads

@@ -86,6 +86,27 @@ def test_serial_at_1khz_keeps_up_with_room() -> None:
     assert max(lags) < 0.0005
 
 
+def test_the_boards_heartbeats_fall_on_different_syncs() -> None:
+    """Six boards booted and started together beat every 100 ms each, each on a SYNC of its
+    own (offset by 7 ms a node), not all six on one SYNC: no SYNC carries two."""
+    _, out = cycle(LinkKind.SERIAL, seconds=0.5)
+    last_sync = 0
+    beats: dict[int, list[int]] = {}
+    for _, m in out:
+        if isinstance(m, Sync):
+            last_sync += 1
+        elif isinstance(m, Heartbeat) and m.state is m.state.OPERATIONAL:
+            beats.setdefault(m.node, []).append(last_sync)
+    assert sorted(beats) == [1, 2, 3, 4, 5, 6]
+    periodic = {node: syncs[1:] for node, syncs in beats.items()}  # after the start's beat
+    on_sync = [k for syncs in periodic.values() for k in syncs]
+    assert len(on_sync) == len(set(on_sync)) >= 18
+    for syncs in periodic.values():
+        assert [b - a for a, b in itertools.pairwise(syncs)] == [100] * (len(syncs) - 1)
+    first = periodic[1][0]
+    assert [(periodic[n][0] - first) % 100 for n in range(1, 7)] == [0, 7, 14, 21, 28, 35]
+
+
 def test_sync_period_is_exact_in_simulated_time() -> None:
     _, out = cycle(LinkKind.SERIAL, seconds=0.1)
     times = [t for t, m in out if isinstance(m, Sync)]
@@ -177,7 +198,7 @@ def _fast_path_run(link: LinkKind, path: str, monkeypatch: pytest.MonkeyPatch
     fault), a clear and a restart. ``path``: one of ``PATHS``. Returns the frames, the final
     state and how often each fast path was taken."""
     module = MotorModule(ModuleConfig(seed=3, link=link))
-    taken = {"quiet": 0, "batches": 0, "compiled": 0, "compiled_events": 0}
+    taken = {"quiet": 0, "batches": 0, "compiled": 0, "compiled_events": 0, "idle_ticks": 0}
 
     def counting(name: str, run: Callable[..., object]) -> Callable[..., object]:
         def counted(*args: object) -> object:
@@ -201,10 +222,20 @@ def _fast_path_run(link: LinkKind, path: str, monkeypatch: pytest.MonkeyPatch
         for board in module.boards:
             monkeypatch.setattr(board, "take_command", lambda data, now: False)
     if path == "compiled":
-        assert module._supervise is not None
+        assert module._supervise is not None and module._timers_due is not None
         monkeypatch.setattr(module, "_supervise", counting("compiled", module._supervise))
+        timers = module._timers_due
+
+        def timers_due(now: float) -> bool:
+            due = timers(now)
+            taken["idle_ticks"] += not due
+            return due
+
+        monkeypatch.setattr(module, "_timers_due", timers_due)
     else:
         monkeypatch.setattr(module, "_supervise", None)
+        monkeypatch.setattr(module, "_timers_due", None)
+        monkeypatch.setattr(module, "_quiet_limit", module._boards_quiet_limit)
     module.at(0.6, lambda m: m.plant.stuck_motor(5))
     module.at(1.0, lambda m: m.plant.magnet_loss(9))
     module.at(1.03, lambda m: m.plant.magnet_loss(9, lost=False))
@@ -254,6 +285,7 @@ def test_fast_paths_give_what_the_general_path_gives(link: LinkKind,
         assert taken["quiet"] > 300
         assert taken["compiled"] > 1000  # the compiled supervision took every other SYNC ...
         assert taken["compiled_events"] > 3  # ... the faults' too
+        assert taken["idle_ticks"] > 2000  # most physics ticks: no board's timer acts
     if link is LinkKind.SERIAL:  # a cycle's six commands taken at once (the lazy delivery)
         assert taken["batches"] > 1000
     decoded = [codec.decode(Record(i, d)) for _, i, d in frames if i >> 7 == FaultEvent.FUNCTION]
