@@ -4,7 +4,11 @@ Setup: ``fo emulate --serial --json --seed S`` in its own process (real time,
 SYNC at 1 kHz, COBS/CRC framing over a pseudo-terminal), the daemon in this
 process (shipped calibration and table, telemetry on, live shape at 25 Hz),
 enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
-``--seconds`` (default 600 = 10 minutes). Figures:
+``--seconds`` (default 600 = 10 minutes). ``--link can``: classic CAN at 1 Mbit/s
+instead, behind an SLCAN adapter on a pty (``fo emulate --slcan``, SYNC at
+``CLASSIC_SYNC_HZ`` = 333.3 Hz; the daemon opens ``can://slcan/dev/pts/N`` with its
+classic board loop, as ``fo demo --link can`` does); the figures are the same, per
+cycle of that SYNC rate. Figures:
 
 - cycles run vs SYNCs expected; **missed** (SYNCs the loop skipped) and **late**
   cycles (commands out after the next SYNC), as a fraction of the cycles;
@@ -15,8 +19,9 @@ enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
   ``telemetry_writer_cpu_per_cycle_us``), per cycle
   and as a share of one core; the loop's own compute per tick (p50/p99) and
   host latency (last feedback -> commands sent, p50/p99); the emulator's CPU;
-- achieved loop rate as a ratio to the 1 kHz target (the USB serial budget,
-  docs/protocol.md, allows > 1 kHz for ~300 bytes each way);
+- achieved loop rate as a ratio to the SYNC rate (``loop_rate_ratio_to_sync``; 1 kHz on
+  serial, where the USB serial budget, docs/protocol.md, allows > 1 kHz for ~300 bytes
+  each way);
 - telemetry: records written vs cycles, dropped;
 - where the daemon's CPU goes (``cpu_breakdown_us_per_cycle``, us per law cycle):
   the daemon cycle's parts (``daemon.sections``: intents, motion/player,
@@ -27,7 +32,7 @@ enabled and playing the table's shapes in a loop (``play``, 0.5 s dwell) for
 Per tick while playing (``ticks``): the loop's ticks are logged (SYNC index from the
 tick's SYNC time, late, host latency, whether a board's heartbeat came in since the tick
 before) and summed up by the SYNC's phase against the boards' 100 ms heartbeats (they
-boot together, so their heartbeats share one SYNC in 100): ``heartbeat_ticks`` gives the
+boot together, so their heartbeats share one SYNC phase in 100 ms): ``heartbeat_ticks`` gives the
 late ticks at that phase and the next (where a heartbeat's frames are read), their
 share of all late ticks, and the host latency there against the other ticks.
 
@@ -59,8 +64,8 @@ every playing tick, and classifies the late ticks and the top 1 % of host latenc
 (:mod:`bench.soak_trace`; ``tail_causes`` in the JSON). Keep such a run under a minute: the
 trace keeps the newest ~50 s.
 
-    python bench/soak.py [--json] [--seconds 600] [--seed 1] [--hog] [--realtime]
-                         [--no-user-tuning] [--trace DIR]
+    python bench/soak.py [--json] [--seconds 600] [--seed 1] [--link serial|can] [--hog]
+                         [--realtime] [--no-user-tuning] [--trace DIR]
 
 The machine this runs on may be shared: the figures say how loaded it was
 (``loadavg``).
@@ -105,6 +110,10 @@ TARGET_NORMAL = 0.01
 TARGET_COMPUTE_P50_US = 100.0
 TARGET_LATENCY_P99_US = 300.0
 HOG = "while True: pass"
+HEARTBEAT_S = 0.1
+"""The boards' heartbeat period (``heartbeat_period_ms``' default)."""
+LINKS = {"serial": "serial", "can": "slcan"}
+"""``--link``: the emulator's (``fo emulate --serial`` / ``--slcan``)."""
 
 
 def start_hog() -> subprocess.Popen[bytes]:
@@ -275,17 +284,19 @@ class TickLog:
 
 def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
                       uptime: np.ndarray, period: float) -> dict[str, Any]:
-    """Late ticks and host latency by the SYNC's phase mod 100 against the heartbeats:
-    the phase where the heartbeat uptime changes most often is the heartbeat tick's,
-    ``at`` counts it and the next phase. ``period``: the SYNC period (s)."""
+    """Late ticks and host latency by the SYNC's phase in the 100 ms heartbeat period
+    (100 phases at 1 kHz, 33 at 333.3 Hz): the phase where the heartbeat uptime changes
+    most often is the heartbeat tick's, ``at`` counts it and the next phase. ``period``:
+    the SYNC period (s)."""
     if len(t) < 200:
         return {"ticks": len(t)}
-    phase = np.rint((t - t[0]) / period).astype(np.int64) % 100
+    phases = max(round(HEARTBEAT_S / period), 1)
+    phase = np.rint(((t - t[0]) % HEARTBEAT_S) / period).astype(np.int64) % phases
     beat = np.flatnonzero(np.diff(uptime) != 0) + 1
     if not len(beat):
         return {"ticks": len(t), "heartbeats_seen": 0}
-    hb = int(np.bincount(phase[beat], minlength=100).argmax())
-    at = ((phase - hb) % 100) <= 1
+    hb = int(np.bincount(phase[beat], minlength=phases).argmax())
+    at = ((phase - hb) % phases) <= 1
     lat_us = latency * 1e6
 
     def pct(x: np.ndarray, q: float) -> float | None:
@@ -301,15 +312,15 @@ def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
         "latency_p50_us_at_heartbeat": pct(lat_us[at], 50),
         "latency_p50_us_elsewhere": pct(lat_us[~at], 50),
         "latency_p99_us_elsewhere": pct(lat_us[~at], 99),
-        "late_by_phase_top": sorted(((int(c), int((p - hb) % 100)) for p, c in enumerate(
-            np.bincount(phase[late], minlength=100)) if c), reverse=True)[:5],
+        "late_by_phase_top": sorted(((int(c), int((p - hb) % phases)) for p, c in enumerate(
+            np.bincount(phase[late], minlength=phases)) if c), reverse=True)[:5],
     }
 
 
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
                 place: Placement | None, user_tuning: bool = True,
                 trace: Path | None = None) -> dict[str, Any]:
-    cfg = daemon_config(tmp, link)
+    cfg = daemon_config(tmp).with_link(link)  # the rate and silence of the link's kind
     # without --realtime the daemon's own default (its config's [realtime]: the GC guard
     # and the user tuning), or the GC guard alone
     request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place else \
@@ -354,7 +365,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
         end = time.monotonic() + seconds
         fault_after = None
         samples = PlaySamples(loop)
-        ticks = TickLog(loop, int(seconds * 1100) + 1000)
+        ticks = TickLog(loop, int(seconds * cfg.control.rate_hz * 1.1) + 1000)
 
         def law_runs() -> bool:
             return daemon.sm.state is State.ENABLED and daemon.loop is not None \
@@ -370,6 +381,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
         p1 = snap()
         out["play_samples"] = samples.figures()
         out["ticks"] = ticks.figures()
+        out["sync_hz"] = 1.0 / ticks.period
         if trace is not None:
             ticks.save(trace / "ticks.npz")
             out["threads"] = {t.native_id: t.name for t in threading.enumerate() if t.native_id}
@@ -439,6 +451,9 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=600.0, help="playing time (default 600)")
     p.add_argument("--baseline", type=float, default=10.0, help="idle seconds first")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--link", choices=tuple(LINKS), default="serial",
+                   help="serial: the USB bridge on a pty at 1 kHz (default); can: classic CAN "
+                        "behind an SLCAN adapter on a pty (`fo emulate --slcan`, 333.3 Hz)")
     p.add_argument("--hog", action="store_true",
                    help="a CPU-bound process at normal priority for the whole soak")
     p.add_argument("--realtime", action="store_true",
@@ -472,7 +487,8 @@ def main() -> int:
                                        + (place.emulator_args() if place and emu_realtime
                                           else [] if args.user_tuning or place
                                           else ["--no-user-tuning"])
-                                       + (["--plant", args.plant] if args.plant else []))
+                                       + (["--plant", args.plant] if args.plant else []),
+                                       link=LINKS[args.link])
             emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if place else None
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
             t0 = time.monotonic()
@@ -503,7 +519,7 @@ def main() -> int:
     if args.trace is not None:
         (args.trace / "run.json").write_text(dumps({
             "daemon": os.getpid(), "threads": res.get("threads", {}), "emulator": emu.pid,
-            "emulator_tasks": emu_tasks}))
+            "emulator_tasks": emu_tasks, "period_s": 1.0 / res["sync_hz"]}))
         causes = analyse(args.trace)
     target = TARGET_REALTIME if args.realtime else TARGET_NORMAL
     grant = res.get("realtime")
@@ -516,6 +532,7 @@ def main() -> int:
     cpu_cycle_us = play["cpu_s"] / cycles * 1e6
     idle_cycle_us = idle["cpu_s"] / max(idle["cycles"], 1) * 1e6
     loop_hz = play["cycles"] / max(play["wall_s"], 1e-9)
+    sync_hz = res["sync_hz"]
     no_fault = res["state_at_end"] == "enabled"
     play_samples = res["play_samples"]
     breakdown = _breakdown(play, res["sections_us"], play_samples["compute_law"])
@@ -532,7 +549,7 @@ def main() -> int:
         "reason_at_end": res["reason_at_end"], "enable_error": res.get("enable_error"),
         "fault_after_s": res.get("fault_after_s"),
         "fault_before_enable": res.get("fault_before_enable"),
-        "loop_hz": loop_hz, "loop_rate_ratio_to_1khz": loop_hz / 1000.0,
+        "loop_hz": loop_hz, "sync_hz": sync_hz, "loop_rate_ratio_to_sync": loop_hz / sync_hz,
         "daemon_cpu_per_cycle_us": cpu_cycle_us,
         "telemetry_writer_cpu_per_cycle_us": play["writer_cpu_s"] / cycles * 1e6,
         "daemon_cpu_share_of_core": play["cpu_s"] / max(play["wall_s"], 1e-9),
@@ -564,7 +581,8 @@ def main() -> int:
          + (f", after {res['fault_after_s']:.1f} s" if res.get("fault_after_s") else "")
          + (", latched before enable" if res.get("fault_before_enable") else ""),
          "enabled, no fault", verdict(no_fault)),
-        ("loop rate", f"{loop_hz:.1f} Hz ({loop_hz / 1000:.3f} of 1 kHz)", "1 kHz", "-"),
+        ("loop rate", f"{loop_hz:.1f} Hz ({loop_hz / sync_hz:.3f} of the SYNC rate)",
+         f"{sync_hz:.1f} Hz", "-"),
         ("daemon CPU per cycle (playing / idle)",
          f"{cpu_cycle_us:.0f} / {idle_cycle_us:.0f} us ({figures['cpu_ratio_play_to_idle']:.2f}x)",
          "-", "-"),
@@ -599,7 +617,8 @@ def main() -> int:
         rows.append((f"causes of {what.replace('_', ' ')} ({causes[what]['count']} ticks)",
                      "; ".join(f"{c} {label}" for label, c in causes[what]["causes"].items())
                      or "-", "-", "-"))
-    emit(f"soak: {play['wall_s']:.0f} s real time over {info['link']} at 1 kHz", figures, rows,
+    emit(f"soak: {play['wall_s']:.0f} s real time over {info['link']} at {sync_hz:.1f} Hz",
+         figures, rows,
          as_json=args.json)
     return 0 if ok else 1
 

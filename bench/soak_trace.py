@@ -249,6 +249,8 @@ class Run:
     """The daemon's threads (native id -> name; the loop's is the process id)."""
     emulator: int
     emulator_tasks: list[int]
+    period_s: float = 1e-3
+    """The SYNC period of the run (1 ms on serial, 3 ms on classic CAN)."""
 
     def name(self, tid: int, tr: Trace) -> str:
         if tid in self.threads:
@@ -279,8 +281,6 @@ def _last_in(times: list[float], a: float, b: float) -> float:
     return t if t is not None and t >= a else np.nan
 
 
-#: the SYNC period the soak runs at, s
-PERIOD_S = 1e-3
 #: a SYNC's write is looked for from this long before its usual instant, s
 SLOT_S = 0.4e-3
 
@@ -337,7 +337,7 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     first = np.array([_after(emu_w, t[k] - SLOT_S) for k in range(n)])
     usual = float(np.nanmedian(first - t)) if n else 0.0
     slot = t + usual - SLOT_S
-    wrote = np.array([_last_in(emu_w, slot[k], min(arrive[k], slot[k] + PERIOD_S))
+    wrote = np.array([_last_in(emu_w, slot[k], min(arrive[k], slot[k] + run.period_s))
                       for k in range(n)])
     read = np.array([_before(host_r, end[k] - 1e-9) or np.nan for k in range(n)])
     emu_part = wrote - t
@@ -445,7 +445,7 @@ def load_run(directory: Path) -> Run:
     compute = d["compute"] if "compute" in d else np.full(len(d["t"]), np.nan)
     return Run(d["t"], d["end"], d["late"], d["latency"], compute, int(meta["daemon"]),
                {int(k): v for k, v in meta["threads"].items()}, int(meta["emulator"]),
-               [int(x) for x in meta["emulator_tasks"]])
+               [int(x) for x in meta["emulator_tasks"]], float(meta.get("period_s", 1e-3)))
 
 
 def analyse(directory: Path) -> dict[str, Any]:
