@@ -25,6 +25,7 @@ from tools._args import finite, input_dir, input_file, link_url, output_dir, soc
 
 if TYPE_CHECKING:
     from fo_firmware_host.daemon.config import DaemonConfig
+    from fo_firmware_host.realtime import RealtimeRequest
 
 
 def _listen(text: str) -> str:
@@ -81,19 +82,27 @@ def setup_logging(verbose: bool) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, handlers=[handler])
 
 
-def _run(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    from fo_firmware_host.daemon.service import run_daemon
+def realtime_request(args: argparse.Namespace, cfg: DaemonConfig) -> RealtimeRequest | None:
+    """The real-time set-up the flags ask for, which replaces the config's ``[realtime]`` but
+    for its GC guard; None without a real-time flag: the config's ``[realtime]`` holds (its
+    defaults: the GC guard and the user tuning). The user tuning being the flags' default
+    too, a config's ``policy = "fifo"`` used to be replaced by it: ``fo demo``'s daemon ran
+    under normal scheduling (issue 14)."""
     from fo_firmware_host.realtime import request_from_args
+
+    if not (args.realtime or args.rt_policy or args.cpus is not None or not args.user_tuning):
+        return None
+    realtime = request_from_args(args)
+    return replace(realtime, freeze_gc=realtime.freeze_gc or cfg.realtime.gc)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from fo_firmware_host.daemon.service import run_daemon
 
     setup_logging(args.verbose)
     cfg = _config(args)
-    realtime = request_from_args(args)
-    if not realtime.empty:  # the flags replace [realtime], but for its GC guard (on by default)
-        realtime = replace(realtime, freeze_gc=realtime.freeze_gc or cfg.realtime.gc)
     return run_daemon(cfg, shape_hz=args.shape_hz, online_correction=not args.no_correction,
-                      realtime=None if realtime.empty else realtime)
+                      realtime=realtime_request(args, cfg))
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -178,6 +178,35 @@ gc = true
                                                      lock_memory=True, freeze_gc=True)
 
 
+@pytest.mark.parametrize(("argv", "policy", "cpus", "tuned"), [
+    ([], "fifo", (1,), False),  # no flag: the config's [realtime] (the demo's daemon)
+    (["--realtime", "--cpus", "0"], "fifo", (0,), False),
+    (["--cpus", "0"], None, (0,), True),
+    (["--no-user-tuning"], None, None, False),
+])
+def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
+        tmp_path: Path, argv: list[str], policy: str | None, cpus: tuple[int, ...] | None,
+        tuned: bool) -> None:
+    """`fo daemon --config` runs the config's SCHED_FIFO set-up unless a real-time flag
+    replaces it (the user tuning, the flags' default, used to replace it: `fo demo`'s daemon
+    ran under normal scheduling); the GC guard stays either way."""
+    import argparse
+
+    from fo_firmware_host.daemon.service import Daemon
+    from tools import daemon as fo_daemon
+
+    cfg = load_config(write(tmp_path, '[realtime]\npolicy = "fifo"\ncpus = [1]\n'
+                                      "lock_memory = true\n"))
+    parser = argparse.ArgumentParser()
+    fo_daemon.register(parser.add_subparsers())
+    args = parser.parse_args(["daemon", *argv])
+    request = Daemon(cfg, realtime=fo_daemon.realtime_request(args, cfg)).realtime
+    assert (request.policy, request.cpus) == (policy, cpus)
+    assert request.lock_memory == (policy is not None)
+    assert (request.fair_slice_s is not None) == tuned
+    assert request.freeze_gc
+
+
 @pytest.mark.parametrize(("text", "words"), [
     ('policy = "idle"', "realtime.policy: 'idle'"),
     ("priority = 0", "realtime.priority: 0 outside [1, 99]"),
