@@ -3,8 +3,10 @@
 How it works: a ``can.Notifier`` bound to the event loop (``loop=``) feeds a
 listener that queues each frame, with its arrival time, in the link's
 bounded inbox (on an fd-capable bus the loop watches the fd; otherwise the
-Notifier's thread hands frames over with ``call_soon_threadsafe``). Frames
-longer than 8 bytes go out as CAN FD (padded to a valid FD length).
+Notifier's thread hands frames over with ``call_soon_threadsafe``). An SLCAN
+adapter's port is read by the event loop itself, every whole line of one read
+parsed and queued at once (``slcan_reader``: no python-can ``Message`` per frame).
+Frames longer than 8 bytes go out as CAN FD (padded to a valid FD length).
 
 python-can's loop mode can lose reader errors: an exception in its fd
 callback is only logged by the loop, and a dying reader thread leaves the
@@ -35,17 +37,10 @@ def _notifier_class() -> Any:
         """A Notifier whose fd-reader errors reach the listeners instead of the loop's log."""
 
         def _on_message_available(self, bus: Any) -> None:
-            buffered = getattr(bus, "has_buffered_line", None)
             if self._stopped:
                 return
             try:
                 super()._on_message_available(bus)
-                for _ in range(64):  # lines a buffered reader holds (the fd does not show them)
-                    if buffered is None or not buffered():
-                        return
-                    super()._on_message_available(bus)
-                if self._loop is not None:  # more lines: after the loop's other work
-                    self._loop.call_soon(self._on_message_available, bus)
             except Exception as exc:  # route to on_error, never swallow
                 self.exception = exc
                 self._on_error(exc)
@@ -102,6 +97,7 @@ class CanAdapter(Link):
         self.error_frames = 0
         self._bus: Any = None
         self._notifier: Any = None
+        self._reader: tuple[asyncio.AbstractEventLoop, int] | None = None  # slcan: loop, fd
         # a serial adapter's write can stall for a scheduling hiccup: allow it more than 5 ms
         self._send_timeout = 0.1 if spec.interface == "slcan" else 0.005
 
@@ -134,14 +130,48 @@ class CanAdapter(Link):
                     bus.shutdown()
             raise LinkLost(f"{self.url}: cannot open the bus: {exc}") from None
         loop = asyncio.get_running_loop()
-        self._notifier = _notifier_class()(self._bus, [_Listener(self, loop)], timeout=0.05,
-                                            loop=loop)
+        if spec.interface == "slcan":
+            fd = self._bus.fileno()
+            loop.add_reader(fd, self._on_lines)
+            self._reader = (loop, fd)
+            self.inbox.loop = loop
+        else:
+            self._notifier = _notifier_class()(self._bus, [_Listener(self, loop)], timeout=0.05,
+                                                loop=loop)
         return self
 
+    def _on_lines(self) -> None:
+        """The SLCAN port is readable: its whole lines, parsed, into the inbox at once (a
+        read that fails stops the reader and fails the inbox: LinkLost)."""
+        import can
+
+        from fo_firmware_host.link.slcan_reader import records_of
+
+        try:
+            lines = self._bus.read_lines()
+        except (can.CanError, OSError) as exc:
+            self._stop_reader()
+            self.inbox.fail(exc)
+            return
+        records, other, bad = records_of(lines)
+        self.error_frames += other
+        self.stats.decode_errors += bad
+        if records:
+            assert self._reader is not None
+            self.stats.bytes_rx += sum(len(r.data) for r in records)
+            self.inbox.put_many(self._reader[0].time(), records)
+
+    def _stop_reader(self) -> None:
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            reader[0].remove_reader(reader[1])
+
     def _check_reader(self) -> None:
-        notifier = self._notifier
-        if notifier is None:
+        if self._bus is None:
             raise LinkLost(f"{self.url}: bus not open")
+        notifier = self._notifier
+        if notifier is None:  # slcan: its reader fails the inbox itself
+            return
         if notifier.exception is not None and self.inbox.fault is None:
             self.inbox.fail(notifier.exception)
         for reader in notifier._readers:
@@ -180,6 +210,7 @@ class CanAdapter(Link):
             raise LinkLost(f"{self.url}: send failed: {exc}") from None
 
     async def close(self) -> None:
+        self._stop_reader()
         notifier, self._notifier = self._notifier, None
         if notifier is not None:
             notifier.stop(timeout=0.5)

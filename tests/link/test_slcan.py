@@ -19,6 +19,7 @@ import pytest
 from fo_firmware_host.errors import LinkLost, LinkTimeout
 from fo_firmware_host.link import open_link
 from fo_firmware_host.link.can_link import serial_channel
+from fo_firmware_host.link.slcan_reader import records_of
 from fo_firmware_host.session import ModuleSession
 from hil_mock.slcan import (
     BELL,
@@ -111,6 +112,51 @@ def test_the_url_channel_is_a_device_path() -> None:
     assert serial_channel(spec.channel) == "/dev/pts/7"  # type: ignore[union-attr]
     assert serial_channel("COM8") == "COM8"
     assert serial_channel("socket://localhost:7") == "socket://localhost:7"
+
+
+# ---------------------------------------------------------------- the host's reader
+
+
+def test_the_hosts_reader_parses_python_cans_line_formats() -> None:
+    """Standard frames (classic and FD, with or without a time stamp) as records; extended
+    and remote frames counted, not passed on; replies skipped; a broken frame counted."""
+    lines = ["t1234DEADBEEF\r", "t18110104D2\r", "z\r", "\r", "\a", "V1013\r",
+             "T123456782AABB\r", "r1230\r", "d2019" + "11" * 12 + "\r",
+             "b181D" + "00" * 32 + "\r", "t12", "t1232ZZ00\r", "t0010\r"]
+    records, other, bad = records_of(lines)
+    assert records == [Record(0x123, bytes.fromhex("DEADBEEF")), Record(0x181, b"\x01"),
+                       Record(0x201, b"\x11" * 12), Record(0x181, bytes(32)), Record(1, b"")]
+    assert (other, bad) == (2, 2)
+
+
+async def test_a_read_of_many_lines_is_queued_at_once(tmp_path: Path) -> None:
+    """What an adapter wrote in one go (here 40 feedback lines and a SYNC) reaches the
+    link's inbox from one read: every frame, in order, with one arrival time."""
+    import pty
+
+    master, slave = pty.openpty()
+    try:
+        link = await open_link(f"can://slcan{os.ttyname(slave)}?bitrate=1000000")
+        try:
+            os.read(master, 1024)  # python-can's set-up commands (C, S8, O)
+            frames = [Record(0x080, b"\x07")] + [Record(0x180 + n % 6 + 1, bytes([n] * 8))
+                                                 for n in range(40)]
+            os.write(master, b"".join(frame_line(f) for f in frames) + b"t18")  # and a part
+            got = []
+            while len(got) < len(frames):
+                item = await link.recv(link.now() + 2.0)
+                assert item is not None, f"{len(got)} of {len(frames)} frames"
+                got.append(item)
+            assert [r for _, r in got] == frames and len({t for t, _ in got}) == 1
+            os.write(master, b"1100\r")  # the rest of the part line
+            item = await link.recv(link.now() + 2.0)
+            assert item is not None and item[1] == Record(0x181, b"\x00")
+            assert link.stats.frames_rx == len(frames) + 1 and link.stats.decode_errors == 0
+        finally:
+            await link.close()
+    finally:
+        os.close(master)
+        os.close(slave)
 
 
 # ---------------------------------------------------------------- across processes
