@@ -117,6 +117,9 @@ _COMMAND_STRUCTS = {k: codec.LAYOUTS[Command].record_struct(k) for k in range(1,
 _DECODE_SYNC = codec.decoder(Sync)
 _DECODE_FEEDBACK = codec.decoder(Feedback)
 _DECODE_HEARTBEAT = codec.decoder(Heartbeat)
+_DECODE_ANGLES = codec.decoder(FeedbackAngles)
+_DECODE_MOTOR = codec.decoder(FeedbackMotor)
+_DECODE_CURRENT = codec.decoder(FeedbackCurrent)
 #: the host's SYNC record of each counter value, encoded once (records are immutable)
 _SYNC_RECORDS = tuple(codec.encode(Sync(node=0, counter=k)) for k in range(256))
 #: SYNC slots kept open at most (older ones are dropped: their cycle is over)
@@ -239,11 +242,12 @@ class ModuleCore:
             Sync.FUNCTION: (_DECODE_SYNC, self._on_sync),
             Feedback.FUNCTION: (_DECODE_FEEDBACK, self._on_feedback),
             Heartbeat.FUNCTION: (_DECODE_HEARTBEAT, self._on_beat),
+            # classic CAN's feedback, two or three frames per board and SYNC
+            FeedbackAngles.FUNCTION: (_DECODE_ANGLES, self._on_angles),
+            FeedbackMotor.FUNCTION: (_DECODE_MOTOR, self._on_motor),
+            FeedbackCurrent.FUNCTION: (_DECODE_CURRENT, self._on_current),
         }
         self._handlers: dict[type[Message], Callable[[float, Any], None]] = {
-            FeedbackAngles: self._on_angles,
-            FeedbackMotor: self._on_motor,
-            FeedbackCurrent: self._on_current,
             BootUp: self._on_bootup,
             FaultEvent: self._on_fault_event,
             ParamReply: self._on_param_reply,
@@ -307,7 +311,7 @@ class ModuleCore:
         assert isinstance(record, Record)
         fast = self._fast.get(record.can_id >> 7)
         try:
-            if fast is not None:  # SYNC, Feedback, Heartbeat: field tuples, no message objects
+            if fast is not None:  # SYNC, feedback, Heartbeat: field tuples, no message objects
                 fast[1](t, *fast[0](record))
                 return
             message = codec.decode(record)
@@ -508,20 +512,20 @@ class ModuleCore:
             self._event(t, view.node, "axes", f"{view.label()}: feedback of {n_axes} axes, its"
                         f" BootUp said {view.axis_count} (dropped)")
 
-    def _on_angles(self, t: float, msg: FeedbackAngles) -> None:
-        part = self._partial(t, msg.node)
+    def _on_angles(self, t: float, node: int, words: tuple[int, ...]) -> None:
+        part = self._partial(t, node)
         if part is not None:
-            part.words = msg.words
+            part.words = words
 
-    def _on_motor(self, t: float, msg: FeedbackMotor) -> None:
-        part = self._partial(t, msg.node)
+    def _on_motor(self, t: float, node: int, motor_counts: tuple[int, ...]) -> None:
+        part = self._partial(t, node)
         if part is not None:
-            part.motor_counts = msg.motor_counts
+            part.motor_counts = motor_counts
 
-    def _on_current(self, t: float, msg: FeedbackCurrent) -> None:
-        part = self._partial(t, msg.node)
+    def _on_current(self, t: float, node: int, currents: tuple[float, ...]) -> None:
+        part = self._partial(t, node)
         if part is not None:
-            part.currents = msg.currents
+            part.currents = currents
 
     def _rebooted_board(self, t: float, view: BoardView, what: str) -> None:
         view.reboots += 1
