@@ -575,8 +575,8 @@ class ModuleCore:
 
     def _on_beat(self, t: float, node: int, state: BoardState, fault_word: int,
                  uptime_ms: int, cmd_seq: int) -> None:
-        """A heartbeat as field values (the six boards' come on one SYNC in 100, just
-        before that tick's commands go out): the steady case, an online identified board
+        """A heartbeat as field values (each board's on a SYNC of its own, once in 100,
+        just before that tick's commands go out): the steady case, an online identified board
         reporting the state and fault word it had and an uptime gone on, at once (what
         :meth:`_on_heartbeat` does for it); any other through :meth:`_on_heartbeat`."""
         view = self.boards.get(node)
