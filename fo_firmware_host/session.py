@@ -110,6 +110,8 @@ class ModuleSession:
         self.steady_cycles = 0
         self._receiver: SteadyReceiver | None = None
         self._receiver_plan: tuple[tuple[int, ...], int] | None = None
+        #: the board sets and node tuple of the last block checked (every board identified)
+        self._checked: tuple[object, tuple[int, ...]] | None = None
 
     # ------------------------------------------------------------ opening
     @classmethod
@@ -372,23 +374,51 @@ class ModuleSession:
         ``sync`` is False: an extra send inside a cycle, such as an e-stop's); return the
         latency from the last feedback to now (None before any feedback). A
         :class:`CommandBlock` goes to the link as arrays where it can frame them."""
+        if self._lock.locked():
+            async with self._lock:
+                return await self._send_commands(commands, sync=sync)
+        # the lock is free: a tick the link frames needs no await, so nothing can come
+        # between (taking the lock is what the record path's await needs)
+        tick = self._tick(commands)
+        if self._framed(tick, sync):
+            return self.core.sent(self.link.now())
         async with self._lock:
-            return await self._send_commands(commands, sync=sync)
+            return await self._send_records(tick, sync)
 
     async def _send_commands(self, commands: Iterable[BoardCommand] | CommandBlock, *,
                              sync: bool = True) -> float | None:
+        tick = self._tick(commands)
+        if self._framed(tick, sync):
+            return self.core.sent(self.link.now())
+        return await self._send_records(tick, sync)
+
+    def _tick(self, commands: Iterable[BoardCommand] | CommandBlock) -> TickCommands:
+        """A tick's commands checked (every board identified), after what the link
+        delivered meanwhile; a late one counted."""
         self._drain()
         core = self.core
         if core.commands_late():
             self.link.stats.late_commands += 1  # the next SYNC came before our commands
         tick: TickCommands = commands if isinstance(commands, CommandBlock) else list(commands)
-        identified = core.board_sets().identified
-        for node in tick.nodes if isinstance(tick, CommandBlock) else (c.node for c in tick):
-            if node not in identified:
-                self._usable(node)
-        seqs = None if self.host_sync and sync else core.wire_seqs()
-        if seqs is not None and len(tick) and await self.link.send_commands(tick, seqs):
-            return core.sent(self.link.now())
+        sets = core.board_sets()
+        nodes = tick.nodes if isinstance(tick, CommandBlock) else None
+        if nodes is None or self._checked != (sets, nodes):
+            identified = sets.identified
+            for node in nodes if nodes is not None else (c.node for c in tick):  # type: ignore[union-attr]
+                if node not in identified:
+                    self._usable(node)
+            if nodes is not None:
+                self._checked = (sets, nodes)
+        return tick
+
+    def _framed(self, tick: TickCommands, sync: bool) -> bool:
+        """``tick`` framed and written by the link itself (``Link.send_commands``)."""
+        seqs = None if self.host_sync and sync else self.core.wire_seqs()
+        return seqs is not None and len(tick) > 0 and self.link.send_commands(tick, seqs)
+
+    async def _send_records(self, tick: TickCommands, sync: bool) -> float | None:
+        """``tick`` as records (plus the SYNC when the host is the clock)."""
+        core = self.core
         records = core.encode_commands(tick.commands() if isinstance(tick, CommandBlock)
                                        else tick)
         if self.host_sync and sync:
@@ -401,24 +431,45 @@ class ModuleSession:
 
     async def next_feedback(self) -> CycleResult:
         """Wait for the next SYNC and collect every expected board's feedback for it."""
+        if self._lock.locked():
+            async with self._lock:
+                return await self._next_feedback()
+        # the lock is free: the steady cycle needs no await, so nothing can come between
+        deadline = self._sync_deadline()
+        if deadline is not None and self.steady:
+            result = self._steady_cycle(deadline)
+            if result is not None:
+                return result
         async with self._lock:
-            return await self._next_feedback()
+            return await self._next_feedback(deadline, steady=False)
 
-    async def _next_feedback(self) -> CycleResult:
+    def _sync_wait_s(self) -> float:
+        """How long a wait for the next SYNC lasts."""
+        return self._sync_timeout or max(5 * (self.core.sync_period or 0.001), 0.02)
+
+    def _sync_deadline(self) -> float | None:
+        """When the wait for the next SYNC ends (None: one is here already)."""
+        if self.core.has_sync():
+            return None
+        return self.link.now() + self._sync_wait_s()
+
+    async def _next_feedback(self, deadline: float | None = None, *, steady: bool = True
+                             ) -> CycleResult:
+        """:meth:`next_feedback` (``deadline``: the SYNC's, taken already; ``steady``
+        False: the steady cycle was tried already)."""
         link, core = self.link, self.core
         # 1. the next SYNC (or feedback that proves one happened)
-        if not core.has_sync():
-            sync_timeout = self._sync_timeout or max(5 * (core.sync_period or 0.001), 0.02)
-            deadline = link.now() + sync_timeout
-            if self.steady:
+        if steady:
+            deadline = self._sync_deadline()
+            if deadline is not None and self.steady:
                 result = self._steady_cycle(deadline)
                 if result is not None:
                     return result
-            if not await self._pump_until(core.has_sync, deadline):
-                link.stats.timeouts += 1
-                core.check_silence(link.now())
-                raise LinkTimeout(f"{link.url}: no SYNC from the module within"
-                                  f" {sync_timeout * 1000:.1f} ms")
+        if deadline is not None and not await self._pump_until(core.has_sync, deadline):
+            link.stats.timeouts += 1
+            core.check_silence(link.now())
+            raise LinkTimeout(f"{link.url}: no SYNC from the module within"
+                              f" {self._sync_wait_s() * 1000:.1f} ms")
         # 2. every expected board's feedback, until the deadline or the next SYNC
         cycle = core.open_cycle()
         if not core.cycle_done(cycle):

@@ -35,7 +35,7 @@ from protocol.ids import Record
 
 if TYPE_CHECKING:
     from fo_firmware_host.link.cframing import SteadyReceiver
-    from fo_firmware_host.module.values import TickCommands
+    from fo_firmware_host.module.values import CommandSeqs, TickCommands
 
 #: a received record and the time it arrived, on the link's clock.
 Received = tuple[float, Record]
@@ -307,11 +307,12 @@ class Link(abc.ABC):
     async def _send(self, records: Sequence[Record]) -> None:
         """The adapter's send (see :meth:`send`)."""
 
-    async def send_commands(self, commands: TickCommands, seqs: dict[int, int]) -> bool:
+    def send_commands(self, commands: TickCommands, seqs: CommandSeqs) -> bool:
         """Put one tick of Commands on the link straight from their values (Command
         sequence numbers from ``seqs``, advanced in place), the bytes :meth:`send` would
-        put for the records ``ModuleCore.encode_commands`` makes; False where this link
-        cannot (nothing sent: the caller encodes the records and calls :meth:`send`)."""
+        put for the records ``ModuleCore.encode_commands`` makes, without an await; False
+        where this link cannot (nothing sent: the caller encodes the records and calls
+        :meth:`send`)."""
         return False
 
     async def recv(self, deadline: float) -> Received | None:

@@ -38,6 +38,7 @@ from fo_firmware_host.module.values import (
     COMMAND_RAW_PER_AMP,
     FEEDBACK_CURRENT_SCALE,
     CommandBlock,
+    CommandSeqs,
     TickCommands,
     feedback_frame_dtype,
 )
@@ -49,7 +50,8 @@ from protocol.schema import AxisMode, Command, Feedback, Sync
 CFLAGS = ("-O2", "-fPIC", "-shared")
 _N = len(COUNTERS)
 
-SOURCE: Final = "#include <math.h>\n" + framing_c.CORE + f"""
+_INCLUDES: Final = "#include <errno.h>\n#include <math.h>\n#include <unistd.h>\n"
+SOURCE: Final = _INCLUDES + framing_c.CORE + f"""
 enum {{ COMMAND_ID = {Command.FUNCTION << 7} }};
 
 typedef struct {{
@@ -190,12 +192,15 @@ int64_t fo_steady(state_t *s, const uint8_t *data, const int64_t *io, const int6
     return counter;
 }}
 
-/* One tick's Commands framed: board b has node nodes[b], sequence seqs[b], modes
-   modes[b*k..] and setpoints sp[b*k..] (A, times raw_per_amp[0] and rounded half to
-   even as Python's round); frames numbered from io[2]. io[0] boards, io[1] axes each.
-   Returns the bytes written to out, or -1 when a value does not fit (nothing is sent:
-   the caller's Python path names it). */
-int64_t fo_frame_commands(const int64_t *io, const int64_t *nodes, const int64_t *seqs,
+/* One tick's Commands framed, and written: board b has node nodes[b], modes modes[b*k..]
+   and setpoints sp[b*k..] (A, times raw_per_amp[0] and rounded half to even as Python's
+   round); its sequence number is seqs[node] (below 0: none yet, 0), advanced once every
+   frame is made; frames numbered from io[2]. io[0] boards, io[1] axes each. Returns the
+   bytes framed into out, or -1 when a value does not fit (nothing framed, written or
+   advanced: the caller's Python path names it). io[3] a descriptor (below 0: frame
+   only): the frames written to it, io[4] the bytes written (-1: the write failed, errno
+   in io[5]). */
+int64_t fo_frame_commands(int64_t *io, const int64_t *nodes, int64_t *seqs,
                           const int64_t *modes, const double *sp, const double *raw_per_amp,
                           uint8_t *out) {{
     if (!table_ready) make_table();
@@ -205,10 +210,11 @@ int64_t fo_frame_commands(const int64_t *io, const int64_t *nodes, const int64_t
     if (k < 1 || len > MAX_DATA) return -1;
     for (int64_t b = 0; b < boards; b++) {{
         int64_t node = nodes[b], can_id = COMMAND_ID | node;
-        if (node < 1 || node > 127 || seqs[b] < 0 || seqs[b] > 255) return -1;
+        if (node < 1 || node > 127) return -1;
+        int64_t seq = seqs[node] < 0 ? 0 : seqs[node];
         body[0] = VERSION << 4; body[1] = (uint8_t)fseq;
         body[2] = (uint8_t)(can_id & 0xFF); body[3] = (uint8_t)(can_id >> 8);
-        body[4] = (uint8_t)len; body[5] = (uint8_t)seqs[b]; body[6] = (uint8_t)k;
+        body[4] = (uint8_t)len; body[5] = (uint8_t)seq; body[6] = (uint8_t)k;
         for (int64_t a = 0; a < k; a++) {{
             int64_t m = modes[b * k + a];
             if (m < 0 || m > 255) return -1;
@@ -224,6 +230,15 @@ int64_t fo_frame_commands(const int64_t *io, const int64_t *nodes, const int64_t
         body[n] = (uint8_t)(crc >> 8); body[n + 1] = (uint8_t)(crc & 0xFF);
         o += cobs_encode(body, n + 2, out + o);
         fseq = (fseq + 1) & 0xFF;
+    }}
+    for (int64_t b = 0; b < boards; b++) {{
+        int64_t node = nodes[b];
+        seqs[node] = ((seqs[node] < 0 ? 0 : seqs[node]) + 1) & 0xFF;
+    }}
+    if (io[3] >= 0) {{
+        ssize_t w = write((int)io[3], out, (size_t)o);
+        io[4] = w;
+        io[5] = w < 0 ? errno : 0;
     }}
     return o;
 }}
@@ -369,15 +384,14 @@ class CommandFramer:
     """One tick's Commands (``BoardCommand``: node, setpoints, modes) straight to the bytes
     ``protocol.framing.encode_frames`` gives for the records ``ModuleCore.encode_commands``
     makes of them: the command encode (sequence, modes, setpoints rounded to raw units),
-    header, CRC, COBS and delimiters in one C call, for one write."""
+    header, CRC, COBS and delimiters in one C call, which also writes them (:meth:`send`)."""
 
     def __init__(self, lib: ctypes.CDLL) -> None:
         self._frame = lib.fo_frame_commands
         self._frame.restype = ctypes.c_int64
-        self._io = (ctypes.c_int64 * 3)()
+        self._io = (ctypes.c_int64 * 6)()
         self._raw_per_amp = (ctypes.c_double * 1)(COMMAND_RAW_PER_AMP)
         self._nodes = (ctypes.c_int64 * _MAX_BOARDS)()
-        self._seqs = (ctypes.c_int64 * _MAX_BOARDS)()
         self._modes = (ctypes.c_int64 * (_MAX_BOARDS * MAX_DATA))()
         self._setpoints = (ctypes.c_double * (_MAX_BOARDS * MAX_DATA))()
         out = bytearray(_MAX_BOARDS * 2 * MAX_ENCODED)
@@ -385,56 +399,96 @@ class CommandFramer:
         self._view = memoryview(out)
         self._sp = np.frombuffer(memoryview(self._setpoints), dtype=np.float64)
         self._md = np.frombuffer(memoryview(self._modes), dtype=np.int64)
+        self._loaded: tuple[int, ...] | None = None
+        """The node tuple in the buffers (a block's, checked when it was loaded)"""
+        self._k = 0
+        self._all_on = 0
+        """Axes whose modes in the buffer are all CURRENT (a block without OFF axes)"""
+        self._seqs: tuple[CommandSeqs, Any] | None = None
 
-    def frame(self, commands: TickCommands, seqs: dict[int, int],
-              frame_seq: int) -> bytes | None:
+    def frame(self, commands: TickCommands, seqs: CommandSeqs, frame_seq: int) -> bytes | None:
         """The wire bytes of ``commands`` (Command sequence numbers from ``seqs`` by node,
         advanced in place; frames numbered from ``frame_seq``), or None (nothing changed)
         where the record path must run: axis counts that differ or do not fit a record, a
         node, mode or setpoint out of range (that path raises its error). A
         :class:`CommandBlock` is copied from its arrays, without tuples."""
-        boards = len(commands)
-        if not 0 < boards <= _MAX_BOARDS:
+        n = self._framed(commands, seqs, frame_seq, -1)
+        return None if n < 0 else bytes(self._view[:n])
+
+    def send(self, commands: TickCommands, seqs: CommandSeqs, frame_seq: int, fd: int
+             ) -> tuple[int, int] | None:
+        """:meth:`frame`, and the bytes written to ``fd`` in the same C call: (bytes
+        framed, bytes written or minus the write's errno), or None (nothing framed or
+        written). :meth:`unsent` is what the write left."""
+        n = self._framed(commands, seqs, frame_seq, fd)
+        if n < 0:
             return None
+        io = self._io
+        return n, io[4] if io[4] >= 0 else -io[5]
+
+    def unsent(self, written: int, framed: int) -> bytes:
+        """The bytes of the frames sent last from ``written`` to ``framed``."""
+        return bytes(self._view[written:framed])
+
+    def _framed(self, commands: TickCommands, seqs: CommandSeqs, frame_seq: int, fd: int) -> int:
+        boards = len(commands)
+        if not 0 < boards <= _MAX_BOARDS or not self._load(commands, boards):
+            return -1
+        cached = self._seqs
+        if cached is None or cached[0] is not seqs:
+            cached = self._seqs = (seqs, (ctypes.c_int64 * len(seqs.array)).from_buffer(
+                seqs.array))
+        io = self._io
+        io[0], io[1], io[2], io[3] = boards, self._k, frame_seq, fd
+        return int(self._frame(io, self._nodes, cached[1], self._modes, self._setpoints,
+                               self._raw_per_amp, self._out))
+
+    def _load(self, commands: TickCommands, boards: int) -> bool:
+        """``commands``' nodes, modes and setpoints into the C buffers (False: the record
+        path's). A block's node tuple is checked once, its modes written only when an axis
+        is OFF or was."""
         if isinstance(commands, CommandBlock):
             nodes: Any = commands.nodes
             n = commands.setpoints.size
-            k = n // boards
-            if k * boards != n or len(set(nodes)) != boards or n > len(self._sp):
-                return None
+            if nodes is not self._loaded:
+                self._loaded = None
+                k = n // boards
+                if k * boards != n or len(set(nodes)) != boards or n > len(self._sp):
+                    return False
+                try:
+                    self._nodes[:boards] = nodes
+                except TypeError:
+                    return False
+                self._loaded, self._k, self._all_on = nodes, k, 0
+            elif n != self._k * boards:
+                self._loaded = None
+                return self._load(commands, boards)
             self._sp[:n] = commands.setpoints
             off = commands.off
             if off is None:
-                self._md[:n] = _CURRENT
+                if self._all_on != n:
+                    self._md[:n] = _CURRENT
+                    self._all_on = n
             else:
                 np.copyto(self._md[:n], np.where(off, _OFF, _CURRENT))
-        else:
-            k = len(commands[0].setpoints)
-            nodes = [c.node for c in commands]
-            if len(set(nodes)) != boards or not all(
-                    len(c.setpoints) == k and len(c.modes) == k for c in commands):
-                return None
-            flat: list[Any] = [x for c in commands for x in c.setpoints]
-            modes: list[Any] = [m for c in commands for m in c.modes]
-            try:
-                self._setpoints[:boards * k] = flat
-                self._modes[:boards * k] = modes
-            except TypeError:
-                return None
+                self._all_on = 0
+            return True
+        self._loaded, self._all_on = None, 0
+        k = len(commands[0].setpoints)
+        nodes = [c.node for c in commands]
+        if len(set(nodes)) != boards or not all(
+                len(c.setpoints) == k and len(c.modes) == k for c in commands):
+            return False
+        flat: list[Any] = [x for c in commands for x in c.setpoints]
+        modes: list[Any] = [m for c in commands for m in c.modes]
         try:
+            self._setpoints[:boards * k] = flat
+            self._modes[:boards * k] = modes
             self._nodes[:boards] = nodes
         except TypeError:
-            return None
-        self._seqs[:boards] = [seqs.get(node, 0) for node in nodes]
-        io = self._io
-        io[0], io[1], io[2] = boards, k, frame_seq
-        n = self._frame(io, self._nodes, self._seqs, self._modes, self._setpoints,
-                        self._raw_per_amp, self._out)
-        if n < 0:
-            return None
-        for node in nodes:
-            seqs[node] = (seqs.get(node, 0) + 1) & 0xFF
-        return bytes(self._view[:n])
+            return False
+        self._k = k
+        return True
 
 
 class FeedbackFold:

@@ -35,11 +35,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import os
 import select
 import selectors
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Any, Literal, NoReturn
 
 from fo_firmware_host.errors import LinkLost, LinkTimeout
 from fo_firmware_host.link.base import Item, Link
@@ -50,13 +51,15 @@ from fo_firmware_host.link.cframing import (
     make_deframer,
     steady_receiver,
 )
-from fo_firmware_host.module.values import TickCommands
+from fo_firmware_host.module.values import CommandSeqs, TickCommands
 from protocol import framing
 from protocol.ids import Record
 from protocol.link_url import SerialLink
 
 #: bytes we let pile up unwritten before calling the port stalled.
 TX_LIMIT = 256 * 1024
+#: a write's errno that means "not now" (the rest waits for the port), not a lost port
+_RETRY = frozenset({errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR})
 
 
 #: ``select`` refuses a descriptor at or past this (glibc's FD_SETSIZE): ValueError
@@ -296,19 +299,37 @@ class SerialAdapter(Link):
         data, self._seq = framing.encode_frames(records, self._seq)
         self._put(data, len(records))
 
-    async def send_commands(self, commands: TickCommands, seqs: dict[int, int]) -> bool:
-        """One tick of Commands framed in one C call (``cframing.CommandFramer``), the bytes
-        :meth:`send` writes for their records; False without the compiled framer, with a
-        tap set (it observes records), with the port closed, or for values the record path
-        must judge."""
+    def send_commands(self, commands: TickCommands, seqs: CommandSeqs) -> bool:
+        """One tick of Commands framed and written in one C call
+        (``cframing.CommandFramer.send``), the bytes :meth:`send` writes for their records;
+        behind a partial write, framed in C and queued. False without the compiled framer,
+        with a tap set (it observes records), with the port closed, or for values the
+        record path must judge."""
         framer = self._framer
         if framer is None or self.tap is not None or self._fd < 0:
             return False
-        data = framer.frame(commands, seqs, self._seq)
-        if data is None:
+        boards = len(commands)
+        if self._pending:
+            data = framer.frame(commands, seqs, self._seq)
+            if data is None:
+                return False
+            self._seq = (self._seq + boards) & 0xFF
+            self._put(data, boards)
+            return True
+        sent = framer.send(commands, seqs, self._seq, self._fd)
+        if sent is None:
             return False
-        self._seq = (self._seq + len(commands)) & 0xFF
-        self._put(data, len(commands))
+        self._seq = (self._seq + boards) & 0xFF
+        framed, written = sent
+        stats = self.stats
+        stats.frames_tx += boards
+        stats.bytes_tx += framed
+        if written < 0:
+            if -written not in _RETRY:
+                self._write_failed(OSError(-written, os.strerror(-written)))
+            written = 0
+        if written < framed:
+            self._park(framer.unsent(written, framed))
         return True
 
     def _put(self, data: bytes, frames: int) -> None:
@@ -329,13 +350,20 @@ class SerialAdapter(Link):
         except (BlockingIOError, InterruptedError):
             n = 0
         except OSError as exc:
-            self.stats.tx_errors += 1
-            self._lost(exc)
-            raise LinkLost(f"{self.url}: write failed: {exc}") from None
+            self._write_failed(exc)
         if n < len(data):
-            self._pending += data[n:]
-            assert self._loop is not None
-            self._loop.add_writer(self._fd, self._on_writable)
+            self._park(data[n:])
+
+    def _write_failed(self, exc: OSError) -> NoReturn:
+        self.stats.tx_errors += 1
+        self._lost(exc)
+        raise LinkLost(f"{self.url}: write failed: {exc}") from None
+
+    def _park(self, rest: bytes) -> None:
+        """The rest of a partial write, written when the port takes more."""
+        self._pending += rest
+        assert self._loop is not None
+        self._loop.add_writer(self._fd, self._on_writable)
 
     def _on_writable(self) -> None:
         data = bytes(self._pending)

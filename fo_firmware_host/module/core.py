@@ -56,6 +56,7 @@ from fo_firmware_host.module.values import (
     BoardCommand,
     BoardFeedback,
     BoardView,
+    CommandSeqs,
     CycleResult,
     FeedbackBlock,
     SessionEvent,
@@ -218,7 +219,7 @@ class ModuleCore:
         self._last_sync: tuple[int, float] | None = None  # (index, t) of the newest SYNC
         self._period_sum = [0, 0.0]  # SYNCs counted, seconds elapsed (short gaps only)
         self._after_gap = False
-        self._seq: dict[int, int] = {}
+        self._seq = CommandSeqs()
         self._modes_sent: dict[int, tuple[AxisMode, ...]] = {}
         #: classic CAN's board loop: the boards whose next command frame is the references
         self._reference_turn: set[int] = set()
@@ -651,7 +652,7 @@ class ModuleCore:
     # ------------------------------------------------------------ commands
     def commands_late(self) -> bool:
         """A SYNC newer than the last cycle's came before the commands answering it."""
-        return self._consumed is not None and not self._behind and any(
+        return bool(self._slots) and self._consumed is not None and not self._behind and any(
             not s.inferred for s in self._slots.values())
 
     def encode_commands(self, commands: Iterable[BoardCommand]) -> list[Record]:
@@ -686,7 +687,7 @@ class ModuleCore:
             self._restore.clear()
         return records
 
-    def wire_seqs(self) -> dict[int, int] | None:
+    def wire_seqs(self) -> CommandSeqs | None:
         """The Command sequence numbers by node, for a link that frames a tick's Commands
         straight from their values (``Link.send_commands``), when the tick is only those
         Commands (not classic CAN, no restore writes due); None: :meth:`encode_commands`."""

@@ -6,9 +6,10 @@ All pure and immutable except :class:`BoardView`, the core's live view of one bo
 
 from __future__ import annotations
 
+import array
 import functools
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple, cast
 
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 
 from protocol import as5040, codec, framing
 from protocol.errors import LocalProtocolError
+from protocol.ids import MAX_NODE
 from protocol.schema import (
     PARAMETERS_BY_NAME,
     AxisMode,
@@ -94,6 +96,57 @@ class CommandBlock:
             out.append(BoardCommand(node, tuple(amps[sl]), modes,
                                     None if refs is None else tuple(refs[sl])))
         return out
+
+
+class CommandSeqs(MutableMapping[int, int]):
+    """The next Command sequence number of each board, by node id (a board absent: none
+    sent yet). Node ids 0..127 live in one flat ``array`` (-1: absent), which a compiled
+    framer reads and advances in place at its address (``cframing.CommandFramer``); any
+    other key (a node the encoder then refuses) in a dict beside it."""
+
+    __slots__ = ("_other", "array")
+
+    def __init__(self) -> None:
+        self.array = array.array("q", [-1]) * (MAX_NODE + 1)
+        self._other: dict[int, int] = {}
+
+    def get(self, node: int, default: Any = None) -> Any:  # type: ignore[override]
+        """The node's number, or ``default`` (the encoders' hot path: no KeyError)."""
+        if type(node) is int and 0 <= node <= MAX_NODE:
+            seq = self.array[node]
+            return default if seq < 0 else seq
+        return self._other.get(node, default)
+
+    def __getitem__(self, node: int) -> int:
+        seq = self.get(node)
+        if seq is None:
+            raise KeyError(node)
+        return int(seq)
+
+    def __setitem__(self, node: int, seq: int) -> None:
+        if type(node) is int and 0 <= node <= MAX_NODE:
+            self.array[node] = seq
+        else:
+            self._other[node] = seq
+
+    def __delitem__(self, node: int) -> None:
+        if self.get(node) is None:
+            raise KeyError(node)
+        if type(node) is int and 0 <= node <= MAX_NODE:
+            self.array[node] = -1
+        else:
+            del self._other[node]
+
+    def __iter__(self) -> Iterator[int]:
+        yield from (node for node, seq in enumerate(self.array) if seq >= 0)
+        yield from self._other
+
+    def __len__(self) -> int:
+        return sum(seq >= 0 for seq in self.array) + len(self._other)
+
+    def clear(self) -> None:
+        self.array[:] = array.array("q", [-1]) * (MAX_NODE + 1)
+        self._other.clear()
 
 
 #: what a tick sends: one command per board, or the law's arrays

@@ -13,6 +13,7 @@ from fo_firmware_host.control.controller import AxisController
 from fo_firmware_host.control.loop import ControlLoop
 from fo_firmware_host.emulated import base_calibration
 from fo_firmware_host.link.cframing import command_framer
+from fo_firmware_host.module.values import CommandSeqs
 from fo_firmware_host.session import CommandBlock, ModuleSession
 from protocol.schema import AxisMode
 from tests.control.test_closed_loop import emulated
@@ -96,9 +97,11 @@ async def test_a_safe_tick_sends_the_off_commands_as_one_block() -> None:
         assert block.commands() == loop.safe_commands() == replace(block, made=None).commands()
         framer = command_framer()
         if framer is not None:
-            seqs = {n: 7 for n in block.nodes}
-            by_arrays = framer.frame(replace(block, made=None), dict(seqs), 3)
-            assert by_arrays is not None and by_arrays == framer.frame(block.commands(), seqs, 3)
+            seqs, again = CommandSeqs(), CommandSeqs()
+            seqs.update({n: 7 for n in block.nodes})
+            again.update(seqs)
+            by_arrays = framer.frame(replace(block, made=None), seqs, 3)
+            assert by_arrays is not None and by_arrays == framer.frame(block.commands(), again, 3)
     finally:
         await session.close()
 

@@ -24,7 +24,7 @@ from fo_firmware_host import native
 from fo_firmware_host.link import LinkStats, cframing
 from fo_firmware_host.link.serial_link import SerialAdapter
 from fo_firmware_host.module.core import ModuleCore
-from fo_firmware_host.module.values import BoardCommand, CommandBlock
+from fo_firmware_host.module.values import BoardCommand, CommandBlock, CommandSeqs
 from protocol import framing
 from protocol.errors import LocalProtocolError
 from protocol.framing import Deframer, FrameRun, encode_frames
@@ -188,8 +188,8 @@ async def test_without_jit_the_python_path_runs(monkeypatch: pytest.MonkeyPatch)
         link = SerialAdapter(SerialLink("/dev/null"))
         assert type(link._deframer) is Deframer
         one = [BoardCommand(1, (0.1,), (AxisMode.CURRENT,))]
-        assert not await link.send_commands(one, {})  # the session encodes the records
-        assert not await link.send_commands(CommandBlock((1,), np.array([0.1])), {})
+        assert not link.send_commands(one, CommandSeqs())  # the session encodes the records
+        assert not link.send_commands(CommandBlock((1,), np.array([0.1])), CommandSeqs())
     finally:
         monkeypatch.delenv("FO_NO_JIT")
         native.load_source.cache_clear()
@@ -318,7 +318,7 @@ def test_ticks_the_framer_leaves_to_the_record_path() -> None:
                      [BoardCommand(0, (0.1,), (AxisMode.CURRENT,))],
                      [BoardCommand(1, (0.1,) * 21, (AxisMode.CURRENT,) * 21)],
                      [BoardCommand(1, ("x",), (AxisMode.CURRENT,))]):  # type: ignore[arg-type]
-        seqs: dict[int, int] = {}
+        seqs = CommandSeqs()
         assert framer.frame(commands, seqs, 0) is None and not seqs
 
 
@@ -338,7 +338,7 @@ async def test_the_serial_link_writes_the_same_bytes_either_way() -> None:
             for _ in range(3):
                 seqs = core.wire_seqs()
                 assert seqs is not None
-                if not (fast and await link.send_commands(commands, seqs)):
+                if not (fast and link.send_commands(commands, seqs)):
                     await link.send(core.encode_commands(commands))
             got, deadline = b"", time.monotonic() + 10.0
             while got.count(b"\x00") < 18 and time.monotonic() < deadline:
