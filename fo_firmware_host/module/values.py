@@ -110,7 +110,7 @@ class CommandSeqs(MutableMapping[int, int]):
         self.array = array.array("q", [-1]) * (MAX_NODE + 1)
         self._other: dict[int, int] = {}
 
-    def get(self, node: int, default: Any = None) -> Any:  # type: ignore[override]
+    def get(self, node: int, default: Any = None) -> Any:
         """The node's number, or ``default`` (the encoders' hot path: no KeyError)."""
         if type(node) is int and 0 <= node <= MAX_NODE:
             seq = self.array[node]
