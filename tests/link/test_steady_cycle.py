@@ -3,23 +3,30 @@ and ``ModuleCore.steady_cycle``) against the general path, the reference: the sa
 module bytes replayed over a real pty both ways give the same results, arrays, counters,
 events and board views, with garbage, a lost frame, a fault, a reboot, a split read, two
 periods in one read and a repeated period in the middle (the steady path hands over to
-the general one at each and takes over again)."""
+the general one at each and takes over again). The host answers every cycle with a
+``CommandBlock`` (some axes OFF, now and then a value no record holds): framed and written
+by one C call (``CommandFramer.send``) or encoded as records and framed in Python, the
+same bytes on the wire, byte for byte, and the same counters."""
 
 from __future__ import annotations
 
 import asyncio
+import math
 import os
+import random
 from typing import Any
 
+import numpy as np
 import pytest
 
 from bench import _pump
 from fo_firmware_host.errors import LinkTimeout
 from fo_firmware_host.link import cframing, open_link
 from fo_firmware_host.module.arrays import FeedbackArrays
-from fo_firmware_host.session import ModuleSession
+from fo_firmware_host.session import CommandBlock, ModuleSession
 from hil_mock.server import open_pty
 from protocol import codec, framing
+from protocol.errors import LocalProtocolError
 from protocol.schema import BoardState, BootUp, FaultBit, Heartbeat
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="no pseudo-terminals")
@@ -89,6 +96,29 @@ def _cycle_summary(result: Any, arrays: FeedbackArrays) -> tuple[Any, ...]:
             [None if c != c else c for c in arrays.currents_of(result).tolist()])  # NaN: None
 
 
+def _blocks(n: int) -> list[CommandBlock]:
+    """One block of commands per cycle: currents within +-2 A, some axes OFF now and then,
+    and a value no record holds (over the 16-bit range, NaN) in a few."""
+    rng = random.Random(3)
+    nodes = tuple(range(1, BOARDS + 1))
+    out = []
+    for k in range(n):
+        sp = np.array([rng.uniform(-2.0, 2.0) for _ in range(BOARDS * AXES)])
+        off = None if rng.random() < 0.7 else np.array([rng.random() < 0.3 for _ in sp])
+        if k % 37 == 5:
+            sp[rng.randrange(sp.size)] = rng.choice((40.0, math.nan))
+        out.append(CommandBlock(nodes, sp, off))
+    return out
+
+
+def _read_all(fd: int, into: bytearray) -> None:
+    try:
+        while chunk := os.read(fd, 65536):
+            into += chunk
+    except BlockingIOError:
+        pass
+
+
 async def _replay(steady: bool) -> dict[str, Any]:
     prefix, _ = _recording()
     master, slave, path = open_pty()
@@ -100,6 +130,10 @@ async def _replay(steady: bool) -> dict[str, Any]:
                                 host_sync=False, sync_timeout=0.25, feedback_timeout=0.25,
                                 silence_timeout=30.0)
         session.steady = steady
+        if not steady:  # the record path, framed in Python
+            link._framer = None  # type: ignore[attr-defined]
+        os.set_blocking(master, False)
+        wire = bytearray()
         try:
             os.write(master, prefix)
             await session.connect(5.0)
@@ -108,7 +142,10 @@ async def _replay(steady: bool) -> dict[str, Any]:
                 await session.next_feedback()
             arrays = FeedbackArrays(session.nodes(), AXES, BOARDS * AXES, 0.001)
             cycles: list[Any] = []
-            for data in _stream():
+            _read_all(master, wire)
+            wire.clear()  # what connect sent
+            stream = _stream()
+            for data, block in zip(stream, _blocks(len(stream)), strict=True):
                 if data is not None:
                     assert os.write(master, data) == len(data)
                 try:
@@ -118,6 +155,11 @@ async def _replay(steady: bool) -> dict[str, Any]:
                     continue
                 arrays.take(result)
                 cycles.append(_cycle_summary(result, arrays))
+                try:
+                    await session.send_commands(block)
+                except LocalProtocolError as exc:
+                    cycles.append(f"refused: {exc}")
+                _read_all(master, wire)
             stats = session.stats.as_dict()
             for name in ("sync_to_feedback", "feedback_to_command"):
                 stats[name] = stats[name]["count"]
@@ -130,6 +172,8 @@ async def _replay(steady: bool) -> dict[str, Any]:
                                v.uptime_ms) for n, v in session.boards.items()},
                 "consumed": core._consumed, "last": core._last and core._last[:2],
                 "steady_cycles": session.steady_cycles, "folded": arrays.folded,
+                "wire": bytes(wire), "seqs": dict(core.wire_seqs() or {}),
+                "frames_tx": link.stats.frames_tx, "bytes_tx": link.stats.bytes_tx,
             }
         finally:
             await session.close()
@@ -151,8 +195,11 @@ async def test_the_steady_cycle_matches_the_general_path_through_every_break() -
     for k, (a, b) in enumerate(zip(general["cycles"], fast["cycles"], strict=True)):
         assert a == b, f"cycle {k}"
     for key in ("stats", "framing", "last_seq", "events", "boards", "consumed", "last",
-                "folded"):
+                "folded", "seqs", "frames_tx", "bytes_tx"):
         assert general[key] == fast[key], key
+    assert general["wire"] == fast["wire"]  # the host's bytes, framed in C or in Python
+    assert len(general["wire"]) == general["bytes_tx"]
+    assert sum(isinstance(c, str) and c.startswith("refused") for c in general["cycles"]) >= 3
     framing_stats = general["framing"]
     assert framing_stats["truncated"] == 1 and framing_stats["seq_gaps"] > 0
     assert general["stats"]["missing_feedback"] >= 1 and general["stats"]["late_feedback"] >= 1
