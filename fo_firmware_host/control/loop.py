@@ -56,7 +56,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -240,7 +240,7 @@ class ControlLoop:
     def _safe_tick(self) -> CommandBlock | list[BoardCommand]:
         """The safe state's commands for a tick: :meth:`safe_commands`, as one block when
         every board takes commands."""
-        if len(self._sendable()) == len(self.nodes):
+        if self.session.core.board_sets().operational.issuperset(self._node_tuple):
             return self._off_block
         return self.safe_commands()
 
@@ -264,10 +264,10 @@ class ControlLoop:
             off = None if off is None else off[self._axis_order]
             references = None if references is None else references[self._axis_order]
         block = CommandBlock(self._node_tuple, current_a, off, references=references)
-        sendable = self._sendable()
-        if len(sendable) == len(self.nodes):
+        operational = self.session.core.board_sets().operational
+        if operational.issuperset(self._node_tuple):
             return block
-        return [c for c in block.commands() if c.node in sendable]
+        return [c for c in block.commands() if c.node in operational]
 
     # ------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -409,8 +409,8 @@ class ControlLoop:
                     - periods * clock.period_s <= clock.period_s):
                 break  # else behind (a stall): catch up, a few SYNCs at most
             nxt = await session.next_feedback()
-            result = replace(nxt, rebooted=result.rebooted | nxt.rebooted,
-                             late=result.late | nxt.late)
+            result = nxt._replace(rebooted=result.rebooted | nxt.rebooted,
+                                  late=result.late | nxt.late)
         periods = (result.sync - self._sync - 1) % 256 + 1
         self._sync = result.sync
         return result, periods

@@ -214,14 +214,13 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
     cycle folds the frames in C instead). As a mapping it is the ``{node: BoardFeedback}``
     those records would have made, each built when first asked for."""
 
-    __slots__ = ("_data", "_made", "_rows", "frames", "n_axes", "nodes", "sync", "t")
+    __slots__ = ("_data", "_made", "frames", "n_axes", "nodes", "sync", "t")
 
     current_scale = FEEDBACK_CURRENT_SCALE
 
     def __init__(self, nodes: tuple[int, ...], sync: int, t: float, frames: bytes,
                  n_axes: int) -> None:
         self.nodes, self.sync, self.t, self.frames, self.n_axes = nodes, sync, t, frames, n_axes
-        self._rows = {node: i for i, node in enumerate(nodes)}
         self._made: dict[int, BoardFeedback] = {}
         self._data: Any = None
 
@@ -252,7 +251,9 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
     def __getitem__(self, node: int) -> BoardFeedback:
         made = self._made.get(node)
         if made is None:
-            i = self._rows[node]
+            if node not in self.nodes:
+                raise KeyError(node)
+            i = self.nodes.index(node)
             made = self._made[node] = BoardFeedback(
                 node, self.sync, self.t, tuple(self.words[i].tolist()),
                 tuple(self.motor_counts[i].tolist()),
@@ -260,7 +261,7 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
         return made
 
     def __contains__(self, node: object) -> bool:
-        return node in self._rows
+        return node in self.nodes
 
     def __iter__(self) -> Iterator[int]:
         return iter(self.nodes)
@@ -269,9 +270,9 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
         return len(self.nodes)
 
 
-@dataclass(frozen=True, slots=True)
-class CycleResult:
-    """What one control tick brought back.
+class CycleResult(NamedTuple):
+    """What one control tick brought back (a named tuple: one per cycle, built in one call
+    where a frozen dataclass set each of its 13 fields apart).
 
     ``feedback`` holds every board that answered this SYNC; ``missing`` the
     expected boards that did not by the deadline; ``late`` boards whose
@@ -298,7 +299,7 @@ class CycleResult:
     skipped: int  # SYNCs between the previous cycle's and this one
     latency_s: float | None
     sync_to_feedback_s: float | None
-    index: int = 0
+    index: int = 0  # type: ignore[assignment]  # (a field: it hides tuple.index)
 
     @property
     def complete(self) -> bool:
