@@ -47,8 +47,6 @@ PHASES = ("idle", "hold", "play")
 #: ticks run before the counted ones (the fold's first cycles, the law's first binds)
 WARMUP = 200
 SEED = 1
-#: how far the loop's clock moves at each reading within a tick
-STEP_S = 60e-6
 
 
 def _checkout() -> str:
@@ -67,7 +65,8 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
     from fo_firmware_host.control.controller import AxisController, ControllerConfig
     from fo_firmware_host.control.loop import ControlLoop
     from fo_firmware_host.emulated import shipped_calibration
-    from fo_firmware_host.link import open_link
+    from fo_firmware_host.errors import BoardTimeout
+    from fo_firmware_host.link import open_link, serial_link
     from fo_firmware_host.session import ModuleSession
     from hil_mock.server import open_pty
 
@@ -77,6 +76,7 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
         raise SystemExit(f"tick_cost: the recording has {len(periods)} periods")
     loop = asyncio.get_running_loop()
     clock = [0.0]
+    calls = [0]
     master, slave, path = open_pty()
     try:
         link = await open_link(f"serial://{path}?baud=2000000")
@@ -89,11 +89,12 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
             while len(link.inbox) or session.core.has_sync():
                 await session.next_feedback()
             # from here the loop's clock is the module's: one period per tick
-            # (each reading moves it on a little: a select that found the bytes waiting
-            # takes longer than the steady wait's 50 us, as one that blocked for them does)
+            # (still within a tick: every arrival on the SYNC's line; the steady wait takes
+            # the bytes as if it had blocked for them, as a host waiting for its SYNC does)
+            serial_link._WAITING_S = 0.0
 
             def now() -> float:
-                clock[0] += STEP_S
+                calls[0] += 1
                 return clock[0]
 
             loop.time = now  # type: ignore[method-assign]
@@ -107,7 +108,12 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
 
             cal = to_axis_calibration(read_calibration(shipped_calibration()))
             control = ControlLoop(session, AxisController(cal, ControllerConfig()))
-            feed()
+
+            async def no_reply(*args: Any, **kwargs: Any) -> float:
+                # the start's round trips (control.delay) have no answer in a recording
+                raise BoardTimeout(1, "a replay does not answer")
+
+            session.read_param = no_reply  # type: ignore[method-assign]
             feed()
             await control.start()
             _drain(master)
@@ -136,8 +142,10 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
             for k in range(WARMUP):
                 tick(k)
             steady0 = session.steady_cycles
+            calls0 = calls[0]
             run(tick, n)
             out = {"steady_ticks": session.steady_cycles - steady0, "safe": control.safe,
+                   "clock_readings_per_tick": (calls[0] - calls0) / n,
                    "late": control.stats.late, "fault": control.fault}
         finally:
             loop.time = type(loop).time.__get__(loop)  # type: ignore[method-assign]
@@ -151,7 +159,10 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
 def run_phase(recording_file: str, phase: str, n: int, mode: str) -> None:
     """What the measured process runs: the phase's ticks under ``mode`` (``count``: inside
     one ``functools.reduce`` for callgrind; ``profile``: under cProfile)."""
+    import faulthandler
+
     recording = json.loads(Path(recording_file).read_text())
+    faulthandler.dump_traceback_later(1800, exit=True)  # a tick that waits never ends
 
     def counted(body: Callable[[int], None], count: int) -> None:
         functools.reduce(lambda _, k: body(k + WARMUP), range(count), None)
