@@ -201,8 +201,9 @@ class ControlLoop:
         self._off_of = {node: BoardCommand(node, (0.0,) * k, (AxisMode.OFF,) * k)
                         for node in nodes}
         # the same OFF commands of every board as arrays (framed whole, as the law's)
-        self._off_block = CommandBlock(self._node_tuple, np.zeros(k * len(nodes)),
-                                       np.ones(k * len(nodes), dtype=bool),
+        every_axis = np.ones(k * len(nodes), dtype=bool)
+        every_axis.setflags(write=False)  # (a framer keeps the modes of a read-only mask)
+        self._off_block = CommandBlock(self._node_tuple, np.zeros(k * len(nodes)), every_axis,
                                        tuple(self._off_of.values()))
         self.stats = LoopStats()
         self.measured_rad = np.zeros(n)

@@ -404,6 +404,8 @@ class CommandFramer:
         self._k = 0
         self._all_on = 0
         """Axes whose modes in the buffer are all CURRENT (a block without OFF axes)"""
+        self._off: NDArray[np.bool_] | None = None
+        """A read-only OFF mask whose modes are in the buffer"""
         self._seqs: tuple[CommandSeqs, Any] | None = None
 
     def frame(self, commands: TickCommands, seqs: CommandSeqs, frame_seq: int) -> bytes | None:
@@ -459,7 +461,7 @@ class CommandFramer:
                     self._nodes[:boards] = nodes
                 except TypeError:
                     return False
-                self._loaded, self._k, self._all_on = nodes, k, 0
+                self._loaded, self._k, self._all_on, self._off = nodes, k, 0, None
             elif n != self._k * boards:
                 self._loaded = None
                 return self._load(commands, boards)
@@ -468,12 +470,12 @@ class CommandFramer:
             if off is None:
                 if self._all_on != n:
                     self._md[:n] = _CURRENT
-                    self._all_on = n
-            else:
+                    self._all_on, self._off = n, None
+            elif off is not self._off:  # (a read-only mask, the loop's OFF block's, is kept)
                 np.copyto(self._md[:n], np.where(off, _OFF, _CURRENT))
-                self._all_on = 0
+                self._all_on, self._off = 0, None if off.flags.writeable else off
             return True
-        self._loaded, self._all_on = None, 0
+        self._loaded, self._all_on, self._off = None, 0, None
         k = len(commands[0].setpoints)
         nodes = [c.node for c in commands]
         if len(set(nodes)) != boards or not all(

@@ -261,10 +261,19 @@ def test_framed_commands_are_the_record_paths_bytes(seed: int) -> None:
         seq = next_seq
 
 
+_KEPT: dict[int, np.ndarray] = {}
+
+
 def block_of(commands: list[BoardCommand], rng: random.Random) -> CommandBlock:
-    """``commands``' nodes and setpoints as the loop's arrays, some axes OFF (or none)."""
+    """``commands``' nodes and setpoints as the loop's arrays, some axes OFF (or none); now
+    and then a read-only mask used again (as the loop's OFF block's, whose modes a framer
+    keeps)."""
     setpoints = np.array([x for c in commands for x in c.setpoints])
     off = None if rng.random() < 0.5 else np.array([rng.random() < 0.2 for _ in setpoints])
+    if off is not None and rng.random() < 0.4:
+        off = _KEPT.get(off.size, off)
+        off.setflags(write=False)
+        _KEPT[off.size] = off
     return CommandBlock(tuple(c.node for c in commands), setpoints, off)
 
 
