@@ -146,7 +146,10 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
             run(tick, n)
             out = {"steady_ticks": session.steady_cycles - steady0, "safe": control.safe,
                    "clock_readings_per_tick": (calls[0] - calls0) / n,
-                   "late": control.stats.late, "fault": control.fault}
+                   "late": control.stats.late, "fault": control.fault,
+                   "safe_entries": control.stats.safe_entries,
+                   "faulted_boards": sorted(control.faulted_boards),
+                   "nonfinite_axes": control.nonfinite_axes.tolist()}
         finally:
             loop.time = type(loop).time.__get__(loop)  # type: ignore[method-assign]
             await session.close()
