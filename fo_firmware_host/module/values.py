@@ -6,9 +6,10 @@ All pure and immutable except :class:`BoardView`, the core's live view of one bo
 
 from __future__ import annotations
 
+import array
 import functools
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple, cast
 
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 
 from protocol import as5040, codec, framing
 from protocol.errors import LocalProtocolError
+from protocol.ids import MAX_NODE
 from protocol.schema import (
     PARAMETERS_BY_NAME,
     AxisMode,
@@ -96,6 +98,57 @@ class CommandBlock:
         return out
 
 
+class CommandSeqs(MutableMapping[int, int]):
+    """The next Command sequence number of each board, by node id (a board absent: none
+    sent yet). Node ids 0..127 live in one flat ``array`` (-1: absent), which a compiled
+    framer reads and advances in place at its address (``cframing.CommandFramer``); any
+    other key (a node the encoder then refuses) in a dict beside it."""
+
+    __slots__ = ("_other", "array")
+
+    def __init__(self) -> None:
+        self.array = array.array("q", [-1]) * (MAX_NODE + 1)
+        self._other: dict[int, int] = {}
+
+    def get(self, node: int, default: Any = None) -> Any:
+        """The node's number, or ``default`` (the encoders' hot path: no KeyError)."""
+        if type(node) is int and 0 <= node <= MAX_NODE:
+            seq = self.array[node]
+            return default if seq < 0 else seq
+        return self._other.get(node, default)
+
+    def __getitem__(self, node: int) -> int:
+        seq = self.get(node)
+        if seq is None:
+            raise KeyError(node)
+        return int(seq)
+
+    def __setitem__(self, node: int, seq: int) -> None:
+        if type(node) is int and 0 <= node <= MAX_NODE:
+            self.array[node] = seq
+        else:
+            self._other[node] = seq
+
+    def __delitem__(self, node: int) -> None:
+        if self.get(node) is None:
+            raise KeyError(node)
+        if type(node) is int and 0 <= node <= MAX_NODE:
+            self.array[node] = -1
+        else:
+            del self._other[node]
+
+    def __iter__(self) -> Iterator[int]:
+        yield from (node for node, seq in enumerate(self.array) if seq >= 0)
+        yield from self._other
+
+    def __len__(self) -> int:
+        return sum(seq >= 0 for seq in self.array) + len(self._other)
+
+    def clear(self) -> None:
+        self.array[:] = array.array("q", [-1]) * (MAX_NODE + 1)
+        self._other.clear()
+
+
 #: what a tick sends: one command per board, or the law's arrays
 TickCommands = Sequence[BoardCommand] | CommandBlock
 
@@ -161,14 +214,13 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
     cycle folds the frames in C instead). As a mapping it is the ``{node: BoardFeedback}``
     those records would have made, each built when first asked for."""
 
-    __slots__ = ("_data", "_made", "_rows", "frames", "n_axes", "nodes", "sync", "t")
+    __slots__ = ("_data", "_made", "frames", "n_axes", "nodes", "sync", "t")
 
     current_scale = FEEDBACK_CURRENT_SCALE
 
     def __init__(self, nodes: tuple[int, ...], sync: int, t: float, frames: bytes,
                  n_axes: int) -> None:
         self.nodes, self.sync, self.t, self.frames, self.n_axes = nodes, sync, t, frames, n_axes
-        self._rows = {node: i for i, node in enumerate(nodes)}
         self._made: dict[int, BoardFeedback] = {}
         self._data: Any = None
 
@@ -199,7 +251,9 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
     def __getitem__(self, node: int) -> BoardFeedback:
         made = self._made.get(node)
         if made is None:
-            i = self._rows[node]
+            if node not in self.nodes:
+                raise KeyError(node)
+            i = self.nodes.index(node)
             made = self._made[node] = BoardFeedback(
                 node, self.sync, self.t, tuple(self.words[i].tolist()),
                 tuple(self.motor_counts[i].tolist()),
@@ -207,7 +261,7 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
         return made
 
     def __contains__(self, node: object) -> bool:
-        return node in self._rows
+        return node in self.nodes
 
     def __iter__(self) -> Iterator[int]:
         return iter(self.nodes)
@@ -216,9 +270,9 @@ class FeedbackBlock(Mapping[int, BoardFeedback]):
         return len(self.nodes)
 
 
-@dataclass(frozen=True, slots=True)
-class CycleResult:
-    """What one control tick brought back.
+class CycleResult(NamedTuple):
+    """What one control tick brought back (a named tuple: one per cycle, built in one call
+    where a frozen dataclass set each of its 13 fields apart).
 
     ``feedback`` holds every board that answered this SYNC; ``missing`` the
     expected boards that did not by the deadline; ``late`` boards whose
@@ -245,7 +299,7 @@ class CycleResult:
     skipped: int  # SYNCs between the previous cycle's and this one
     latency_s: float | None
     sync_to_feedback_s: float | None
-    index: int = 0
+    index: int = 0  # type: ignore[assignment]  # (a field: it hides tuple.index)
 
     @property
     def complete(self) -> bool:
