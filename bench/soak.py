@@ -149,6 +149,11 @@ def _emulator_stats(log: Path) -> dict[str, Any] | None:
     return None
 
 
+def _tasks(pid: int) -> list[int]:
+    """The thread ids of process ``pid``."""
+    return sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+
+
 def _cpu_s() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
@@ -307,13 +312,15 @@ def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
 
 
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
-                place: Placement | None, user_tuning: bool = True,
+                place: Placement, realtime: bool, user_tuning: bool = True,
                 trace: Path | None = None) -> dict[str, Any]:
     cfg = daemon_config(tmp, link)
     # without --realtime the daemon's own default (its config's [realtime]: the GC guard
-    # and the user tuning), or the GC guard alone
-    request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place else \
-        None if user_tuning else RealtimeRequest(freeze_gc=True)
+    # and the user tuning), or the GC guard alone; on the placement's CPU
+    cpus = place.loop_cpus
+    request = RealtimeRequest.full(place.loop_priority, cpus) if realtime else \
+        RealtimeRequest.unprivileged(cpus) if user_tuning else \
+        RealtimeRequest(cpus=cpus, freeze_gc=True, helpers_elsewhere=cpus is not None)
     daemon = Daemon(cfg, shape_hz=25.0, online_correction=False, realtime=request)
     task = asyncio.create_task(daemon.run())
     out: dict[str, Any] = {}
@@ -447,7 +454,8 @@ def main() -> int:
                    help="with --realtime: the loop's SCHED_FIFO priority (the emulator's is one "
                         "above; default 20)")
     p.add_argument("--no-pin", dest="pin", action="store_false",
-                   help="with --realtime: leave the emulator and the daemon unpinned")
+                   help="leave the emulator and the daemon's loop unpinned (by default each "
+                        "on a CPU of its own, the daemon's helper processes off the loop's)")
     p.add_argument("--no-user-tuning", dest="user_tuning", action="store_false",
                    help="without --realtime: the daemon and the emulator leave the fair "
                         "scheduler's slice and the GIL switch interval at the system's "
@@ -458,8 +466,8 @@ def main() -> int:
                         "late ticks and the latency tail by cause (bench/soak_trace.py)")
     args = p.parse_args()
     load0 = os.getloadavg()
-    place = placement(args.rt_priority, pin=args.pin) if args.realtime else None
-    emu_realtime = place is not None and _emulator_has_realtime()
+    place = placement(args.rt_priority, pin=args.pin)
+    emu_realtime = args.realtime and _emulator_has_realtime()
     hog = start_hog() if args.hog else None
     if args.trace is not None:
         args.trace.mkdir(parents=True, exist_ok=True)
@@ -469,18 +477,20 @@ def main() -> int:
             tmp = Path(tmpdir)
             emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
                                        extra=["--stats"]
-                                       + (place.emulator_args() if place and emu_realtime
-                                          else [] if args.user_tuning or place
+                                       + (place.emulator_args() if emu_realtime
+                                          else place.emulator_args(realtime=False))
+                                       + ([] if args.user_tuning or args.realtime
                                           else ["--no-user-tuning"])
                                        + (["--plant", args.plant] if args.plant else []))
-            emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if place else None
+            emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if args.realtime \
+                else None
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
             t0 = time.monotonic()
             try:
-                if tracer is not None:
-                    tracer.follow([os.getpid(), emu.pid])
+                if tracer is not None:  # the emulator's every thread: its tick thread writes
+                    tracer.follow([os.getpid(), *_tasks(emu.pid)])
                 res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp, place,
-                                        args.user_tuning, args.trace))
+                                        args.realtime, args.user_tuning, args.trace))
             except RuntimeError as exc:  # never got going (e.g. no boards heard on a busy box)
                 emit("soak: did not start", {"error": str(exc), "hog": args.hog,
                                              "realtime": args.realtime, "no_fault": False,
@@ -489,8 +499,7 @@ def main() -> int:
                      [("error", str(exc), "-", "MISSED")], as_json=args.json)
                 return 1
             finally:
-                emu_tasks = sorted(int(t) for t in os.listdir(f"/proc/{emu.pid}/task")) \
-                    if emu.poll() is None else []
+                emu_tasks = _tasks(emu.pid) if emu.poll() is None else []
                 if tracer is not None and args.trace is not None:
                     tracer.save(args.trace / "trace.txt")
                 emu_cpu = (_proc_cpu_s(emu.pid) or 0.0) - emu_cpu0
@@ -527,7 +536,7 @@ def main() -> int:
         "realtime": args.realtime, "realtime_granted": realtime_granted,
         "user_tuning": args.user_tuning and not args.realtime,
         "realtime_grant": grant, "emulator_realtime": emu_rt, "hog": args.hog,
-        "placement": place.as_dict() if place else None,
+        "placement": place.as_dict(),
         "no_fault": no_fault, "state_at_end": res["state_at_end"],
         "reason_at_end": res["reason_at_end"], "enable_error": res.get("enable_error"),
         "fault_after_s": res.get("fault_after_s"),

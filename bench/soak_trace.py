@@ -2,7 +2,8 @@
 
 How it works: :class:`Ftrace` records the scheduler (``sched_switch``, ``sched_wakeup``),
 the kernel's work items (``workqueue_execute_*``: the pty's ``flush_to_ldisc``), user page
-faults and the ``write``/``read`` calls of the two processes' main threads, in an ftrace
+faults and the ``write``/``read`` calls of the daemon's loop thread and of the emulator's
+threads (its tick thread writes the SYNCs' frames when it holds them), in an ftrace
 instance of its own (``/sys/kernel/tracing/instances/<name>``: other tracers are not
 disturbed) on the ``mono`` clock, the one the daemon's ticks are stamped with.
 :func:`parse` turns the text into per-thread timelines (running, runnable, asleep) and
@@ -255,8 +256,8 @@ class Run:
             return "daemon " + self.threads[tid]
         if tid == self.emulator:
             return "emulator main"
-        if tid in self.emulator_tasks:
-            return "emulator thread"
+        if tid in self.emulator_tasks:  # by its name: the tick thread is hil_mock-tick
+            return f"emulator thread {tr.comm.get(tid, '?')}"
         comm = tr.comm.get(tid, "?")
         comm = re.sub(r"[-/:]\d+.*$", "", comm) if comm.startswith("kworker") else comm
         prio = tr.prio.get(tid, 120)
@@ -328,7 +329,11 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     t, end, late = run.t[keep], run.end[keep], run.late[keep]
     lat = np.nan_to_num(run.latency[keep])
     arrive = end - lat
-    emu_w = tr.writes.get(run.emulator, [])
+    emu_own = {run.emulator, *run.emulator_tasks}
+    # the emulator's thread that writes the SYNCs' frames: its tick thread when it holds
+    # them, else the main thread (the one with the most writes)
+    writer = max(sorted(emu_own), key=lambda tid: len(tr.writes.get(tid, [])))
+    emu_w = tr.writes.get(writer, [])
     host_r = tr.reads.get(run.daemon, [])
     n = len(t)
     # the emulator's write of SYNC k: the last before the host read it, in SYNC k's slot
@@ -347,7 +352,6 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     compute = run.compute[keep]
     base_compute = float(np.nanmedian(compute)) if np.isfinite(compute).any() else 0.0
     daemon_own = set(run.threads)
-    emu_own = {run.emulator, *run.emulator_tasks}
 
     def cause(k: int) -> tuple[str, dict[str, Any]]:
         excess = {"emulator": emu_part[k] - base["emulator"],
@@ -357,11 +361,11 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
         detail: dict[str, Any] = {"excess_us": {key: round(v * 1e6) for key, v in excess.items()}}
         if part == "emulator":
             a = wrote[k] - max(excess[part], 0.0) - 2e-4
-            kind, _, who = _blame(tr, run, run.emulator, a, wrote[k], emu_own, excess[part])
+            kind, _, who = _blame(tr, run, writer, a, wrote[k], emu_own, excess[part])
             if kind:
                 label = f"emulator: {kind} "
             else:
-                asleep = sum(e - s for s, e, st, _ in tr.states(run.emulator, a, wrote[k])
+                asleep = sum(e - s for s, e, st, _ in tr.states(writer, a, wrote[k])
                              if st == "sleep")
                 label = "emulator: woke late (asleep)" if asleep > 0.5 * excess[part] \
                     else "emulator: ran long"

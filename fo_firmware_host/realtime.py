@@ -56,7 +56,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, ClassVar, Literal
 
@@ -91,6 +91,13 @@ class RealtimeRequest:
     best_effort: bool = False
     """The default tuning nobody asked for: a fair-scheduler slice the kernel does not
     take is left out silently (the grant's ``fair_slice_s`` is None), not a refusal."""
+    helpers_elsewhere: bool = False
+    """With ``cpus``: the helper processes the caller names (``apply_realtime(helpers=)``:
+    the daemon's live-shape and re-solver workers and its telemetry writer, every thread
+    of each) on the CPUs this process may use outside ``cpus``, so their work never lands
+    on the loop's CPU (no privilege needed for one's own processes). The process's own
+    threads stay with the loop: they share its GIL, and one preempted on another CPU while
+    holding it would stall the loop. Nothing when no other CPU is left."""
 
     @property
     def empty(self) -> bool:
@@ -104,10 +111,12 @@ class RealtimeRequest:
     def full(cls, priority: int = 20, cpus: tuple[int, ...] | None = None) -> RealtimeRequest:
         """SCHED_FIFO at ``priority``, memory locked, GC kept out of the loop, the kernel's
         tty workers raised (:data:`KERNEL_WORKER_PRIORITY`), the other threads too
-        (:data:`OTHER_THREADS_PRIORITY`, :data:`SWITCH_INTERVAL_S`)."""
+        (:data:`OTHER_THREADS_PRIORITY`, :data:`SWITCH_INTERVAL_S`); with ``cpus``, the
+        helper processes elsewhere."""
         return cls(policy="fifo", priority=priority, cpus=cpus, lock_memory=True,
                    freeze_gc=True, kernel_workers=KERNEL_WORKER_PRIORITY,
-                   other_threads=OTHER_THREADS_PRIORITY, switch_interval_s=SWITCH_INTERVAL_S)
+                   other_threads=OTHER_THREADS_PRIORITY, switch_interval_s=SWITCH_INTERVAL_S,
+                   helpers_elsewhere=cpus is not None)
 
     @classmethod
     def unprivileged(cls, cpus: tuple[int, ...] | None = None, *, freeze_gc: bool = True,
@@ -115,9 +124,11 @@ class RealtimeRequest:
         """What a normal user may have, the default of every command without a real-time
         policy: the GC kept out of the loop (``freeze_gc``), the 200 us switch interval
         (:data:`SWITCH_INTERVAL_S`) and a short fair-scheduler slice (:data:`FAIR_SLICE_S`);
-        no real-time policy, no memory lock."""
+        with ``cpus``, the helper processes elsewhere; no real-time policy, no memory
+        lock."""
         return cls(cpus=cpus, freeze_gc=freeze_gc, switch_interval_s=SWITCH_INTERVAL_S,
-                   fair_slice_s=FAIR_SLICE_S, best_effort=best_effort)
+                   fair_slice_s=FAIR_SLICE_S, best_effort=best_effort,
+                   helpers_elsewhere=cpus is not None)
 
 
 #: SCHED_FIFO priority given to the kernel's unbound workers: above every normally
@@ -148,6 +159,10 @@ class RealtimeGrant:
     switch_interval_s: float | None = None
     refused: tuple[str, ...] = field(default=())
     fair_slice_s: float | None = None
+    helper_cpus: tuple[int, ...] | None = None
+    """Where the helper processes were put (``helpers_elsewhere``; None: left alone)."""
+    helpers: int = 0
+    """How many helper processes were put there."""
 
     @property
     def granted(self) -> bool:
@@ -158,6 +173,7 @@ class RealtimeGrant:
         """Strict-JSON form for status and ``--json`` reports."""
         out = asdict(self)
         out["cpus"] = _listed(self.cpus)
+        out["helper_cpus"] = _listed(self.helper_cpus)
         out["refused"] = list(self.refused)
         out["granted"] = self.granted
         return out
@@ -178,15 +194,17 @@ def _lock_memory() -> None:
         raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
 
 
-def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None
-                   ) -> RealtimeGrant:
+def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None,
+                   helpers: Iterable[int] = ()) -> RealtimeGrant:
     """Ask for each part of ``request``; never raises for a refusal.
 
     ``freeze_gc`` is granted by arming ``gc_guard`` (a new one when ``None``);
-    call it after start-up, once the long-lived objects exist.
+    call it after start-up, once the long-lived objects exist. ``helpers``: the
+    process ids that ``helpers_elsewhere`` moves off ``cpus``.
     """
     refused: list[str] = []
-    scheduler = cpus = None
+    scheduler = cpus = helper_cpus = None
+    moved = 0
     locked = frozen = False
     if request.policy is not None:
         try:
@@ -196,10 +214,20 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None
                            f"refused: {_reason(exc)}")
     if request.cpus is not None:
         try:
+            usable = os.sched_getaffinity(0)
             os.sched_setaffinity(0, request.cpus)
             cpus = tuple(sorted(os.sched_getaffinity(0)))
         except (OSError, ValueError, AttributeError) as exc:
             refused.append(f"CPU affinity {list(request.cpus)} refused: {_reason(exc)}")
+        else:
+            rest = tuple(sorted(usable - set(cpus)))
+            if request.helpers_elsewhere and rest:
+                try:
+                    moved = _move_processes(helpers, rest)
+                    helper_cpus = rest
+                except (OSError, ValueError) as exc:
+                    refused.append(f"helper processes on CPUs {list(rest)} refused: "
+                                   f"{_reason(exc)}")
     if request.lock_memory:
         try:
             _lock_memory()
@@ -235,7 +263,26 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None
                 refused.append(f"fair-scheduler slice {request.fair_slice_s * 1e6:.0f} us "
                                f"refused: {_reason(exc)}")
     return RealtimeGrant(scheduler, cpus, locked, frozen, workers, threads,
-                         request.switch_interval_s, tuple(refused), fair_slice)
+                         request.switch_interval_s, tuple(refused), fair_slice, helper_cpus,
+                         moved)
+
+
+def _move_processes(pids: Iterable[int], cpus: tuple[int, ...]) -> int:
+    """Every thread of each process in ``pids`` onto ``cpus``; how many processes (one
+    that ended meanwhile is skipped; ``OSError`` when one is refused)."""
+    moved = 0
+    for pid in pids:
+        try:
+            tasks = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        except FileNotFoundError:
+            continue
+        for tid in tasks:
+            try:
+                os.sched_setaffinity(tid, cpus)
+            except ProcessLookupError:
+                continue
+        moved += 1
+    return moved
 
 
 class _SchedAttr(ctypes.Structure):
@@ -463,13 +510,13 @@ class Placement:
     emulator_priority: int
     loop_priority: int
 
-    def emulator_args(self) -> list[str]:
-        """``fo emulate`` options for this placement."""
-        return _args(self.emulator_priority, self.emulator_cpus)
+    def emulator_args(self, realtime: bool = True) -> list[str]:
+        """``fo emulate`` options for this placement (``realtime`` False: the CPUs alone)."""
+        return _args(self.emulator_priority, self.emulator_cpus, realtime)
 
-    def loop_args(self) -> list[str]:
+    def loop_args(self, realtime: bool = True) -> list[str]:
         """``fo daemon`` / ``fo calibrate`` options for this placement."""
-        return _args(self.loop_priority, self.loop_cpus)
+        return _args(self.loop_priority, self.loop_cpus, realtime)
 
     def as_dict(self) -> dict[str, Any]:
         """Strict-JSON form for reports."""
@@ -488,8 +535,8 @@ def placement(priority: int = 20, *, pin: bool = True) -> Placement:
     return Placement((cpus[0],), (cpus[-1],), priority + 1, priority)
 
 
-def _args(priority: int, cpus: tuple[int, ...] | None) -> list[str]:
-    out = ["--realtime", "--rt-priority", str(priority)]
+def _args(priority: int, cpus: tuple[int, ...] | None, realtime: bool) -> list[str]:
+    out = ["--realtime", "--rt-priority", str(priority)] if realtime else []
     return out + (["--cpus", ",".join(map(str, cpus))] if cpus is not None else [])
 
 
@@ -588,7 +635,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--rt-priority", type=_priority, default=20,
                        help="real-time priority 1..99 (default 20)")
     group.add_argument("--cpus", type=_cpu_list, default=None,
-                       help="CPU affinity, e.g. 1 or 0,1")
+                       help="CPU affinity, e.g. 1 or 0,1 (the daemon: its loop's thread; its "
+                            "helper processes then run on the other CPUs)")
     group.add_argument("--no-user-tuning", dest="user_tuning", action="store_false",
                        help="without --realtime: leave the scheduler's slice and the GIL "
                             "switch interval at the system's defaults (by default the "
@@ -608,7 +656,7 @@ def request_from_args(args: argparse.Namespace) -> RealtimeRequest:
                        kernel_workers=full.kernel_workers if args.rt_kernel_workers else None)
     if args.user_tuning:
         return RealtimeRequest.unprivileged(args.cpus, freeze_gc=False, best_effort=True)
-    return RealtimeRequest(cpus=args.cpus)
+    return RealtimeRequest(cpus=args.cpus, helpers_elsewhere=args.cpus is not None)
 
 
 def _priority(text: str) -> int:

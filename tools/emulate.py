@@ -147,6 +147,8 @@ def grant_text(grant: dict[str, Any] | None) -> str:
         return "none reported"
     got = [f"scheduler {grant['scheduler']}" if grant["scheduler"] else None,
            f"CPUs {grant['cpus']}" if grant["cpus"] else None,
+           f"{grant['helpers']} helper processes on CPUs {grant['helper_cpus']}"
+           if grant.get("helper_cpus") else None,
            "memory locked" if grant["memory_locked"] else None,
            "GC out of the loop" if grant["gc_frozen"] else None,
            f"kernel tty workers {grant['kernel_workers']}" if grant.get("kernel_workers")

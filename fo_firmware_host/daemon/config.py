@@ -258,7 +258,8 @@ class RealtimeSettings:
     """None (normal scheduling), "fifo" or "rr"."""
     priority: int = 20
     cpus: tuple[int, ...] | None = None
-    """CPU affinity (None: any CPU)."""
+    """CPU affinity of the loop's thread (None: any CPU); the helper processes (live shape,
+    re-solver, telemetry writer) then run on the other CPUs."""
     lock_memory: bool = False
     gc: bool = True
     """Keep the garbage collector out of the cycle (frozen after start-up, run in the slack).
@@ -285,7 +286,8 @@ class RealtimeSettings:
                                other_threads=OTHER_THREADS_PRIORITY if self.threads else None,
                                switch_interval_s=SWITCH_INTERVAL_S
                                if self.threads or tuned else None,
-                               fair_slice_s=FAIR_SLICE_S if tuned else None, best_effort=tuned)
+                               fair_slice_s=FAIR_SLICE_S if tuned else None, best_effort=tuned,
+                               helpers_elsewhere=self.cpus is not None)
 
 
 @dataclass(frozen=True)

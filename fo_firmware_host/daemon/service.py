@@ -195,13 +195,21 @@ class Daemon:
         """The real-time set-up of the loop's thread, after start-up (refusals: warnings)."""
         if self.realtime.empty:
             return
-        grant = apply_realtime(self.realtime, gc_guard=self.gc)
+        grant = apply_realtime(self.realtime, gc_guard=self.gc, helpers=self._helper_pids())
         for line in grant.refused:
             log.warning("realtime: %s", line)
         log.info("realtime: scheduler %s, cpus %s, memory locked %s, gc frozen %s, other "
-                 "threads %s", grant.scheduler, grant.cpus, grant.memory_locked,
-                 grant.gc_frozen, grant.other_threads)
+                 "threads %s, helper processes on %s", grant.scheduler, grant.cpus,
+                 grant.memory_locked, grant.gc_frozen, grant.other_threads, grant.helper_cpus)
         self.realtime_grant = grant
+
+    def _helper_pids(self) -> list[int]:
+        """The worker processes and the telemetry writer (``[realtime] cpus``: kept off the
+        loop's CPU)."""
+        live = self.live.worker.process.pid if self.live.worker is not None else None
+        writer = self.telemetry.process if self.telemetry is not None else None
+        return [pid for pid in (live, writer.pid if writer is not None else None,
+                                *self.motion.resolver.pids()) if pid is not None]
 
     # ------------------------------------------------------------------ run
     async def run(self) -> int:

@@ -261,6 +261,11 @@ class Resolver:
             log.info("online re-solve of %s failed: %s", job[1].label, exc)
             return None
 
+    def pids(self) -> list[int]:
+        """The pool's worker processes (none before :meth:`start`)."""
+        procs = getattr(self.pool, "_processes", None) or {}  # ProcessPoolExecutor's own
+        return [int(pid) for pid in procs]
+
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=False, cancel_futures=True)

@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 import weakref
 from pathlib import Path
 
@@ -380,3 +381,102 @@ def test_the_fair_slice_leaves_the_other_threads_real_time_policy() -> None:
     if report["grant"]["other_threads"] is None:
         pytest.skip("SCHED_FIFO refused here")
     assert report["other"] == os.SCHED_FIFO
+
+
+def _cpus_allowed(pid: int, tid: int | None = None) -> list[int]:
+    """A thread's CPU affinity as the kernel reports it (``Cpus_allowed_list``)."""
+    path = f"/proc/{pid}/status" if tid is None else f"/proc/{pid}/task/{tid}/status"
+    for line in Path(path).read_text().splitlines():
+        if line.startswith("Cpus_allowed_list:"):
+            out: list[int] = []
+            for part in line.split(":", 1)[1].strip().split(","):
+                lo, _, hi = part.partition("-")
+                out += range(int(lo), int(hi or lo) + 1)
+            return out
+    raise AssertionError(f"no Cpus_allowed_list in {path}")
+
+
+_HELPER = "import threading, sys; threading.Thread(target=sys.stdin.read).start(); sys.stdin.read()"
+
+
+def test_helper_processes_go_off_the_loops_cpu() -> None:
+    """``cpus`` with ``helpers_elsewhere``: the caller on its CPU, every thread of each
+    helper process on the others (read back from /proc), the grant says where."""
+    usable = sorted(os.sched_getaffinity(0))
+    if len(usable) < 2:
+        pytest.skip("one CPU: nowhere else to put the helpers")
+    helper = subprocess.Popen([sys.executable, "-c", _HELPER], stdin=subprocess.PIPE)
+    code = (
+        "import json, sys\n"
+        "from fo_firmware_host.realtime import RealtimeRequest, apply_realtime\n"
+        f"g = apply_realtime(RealtimeRequest.unprivileged(({usable[-1]},)),"
+        f" helpers=[{helper.pid}])\n"
+        "print(json.dumps(g.as_dict()))\n"
+    )
+    try:
+        for _ in range(100):  # its second thread started
+            if len(os.listdir(f"/proc/{helper.pid}/task")) >= 2:
+                break
+            time.sleep(0.05)
+        child = subprocess.Popen([sys.executable, "-c", code + "sys.stdin.read()\n"], cwd=ROOT,
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        try:
+            assert child.stdout is not None
+            grant = json.loads(child.stdout.readline())
+            assert _cpus_allowed(child.pid) == [usable[-1]]
+        finally:
+            child.communicate("", timeout=30)
+        assert grant["granted"] and grant["cpus"] == [usable[-1]]
+        assert grant["helper_cpus"] == usable[:-1] and grant["helpers"] == 1
+        tasks = os.listdir(f"/proc/{helper.pid}/task")
+        assert len(tasks) >= 2
+        assert all(_cpus_allowed(helper.pid, int(t)) == usable[:-1] for t in tasks)
+    finally:
+        helper.communicate(b"", timeout=30)
+
+
+def _per_cpu_kernel_thread() -> int | None:
+    """A kernel thread bound to its CPU (``migration/0``: nobody may move it), or None."""
+    with open("/proc/2/task/2/children") as f:
+        for pid in f.read().split():
+            try:
+                if Path(f"/proc/{pid}/comm").read_text().startswith("migration/"):
+                    return int(pid)
+            except OSError:
+                continue
+    return None
+
+
+def test_helper_processes_refused_is_one_line() -> None:
+    """A helper that may not be moved (a per-CPU kernel thread): one refusal line, the
+    loop's own CPU still granted, the helper left as it was."""
+    usable = sorted(os.sched_getaffinity(0))
+    target = _per_cpu_kernel_thread()
+    if len(usable) < 2 or target is None:
+        pytest.skip("one CPU, or no per-CPU kernel thread to try")
+    before = _cpus_allowed(target)
+    code = (
+        "import json\n"
+        "from fo_firmware_host.realtime import RealtimeRequest, apply_realtime\n"
+        f"g = apply_realtime(RealtimeRequest(cpus=({usable[-1]},), helpers_elsewhere=True),"
+        f" helpers=[{target}])\n"
+        "print(json.dumps(g.as_dict()))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=30, check=True)
+    grant = json.loads(out.stdout)
+    assert grant["cpus"] == [usable[-1]] and grant["helper_cpus"] is None
+    assert len(grant["refused"]) == 1 and "helper processes" in grant["refused"][0]
+    assert "\n" not in grant["refused"][0]
+    assert _cpus_allowed(target) == before
+
+
+def test_cpus_in_the_config_move_the_helpers_too() -> None:
+    assert RealtimeSettings(cpus=(1,)).request().helpers_elsewhere
+    assert not RealtimeSettings().request().helpers_elsewhere
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    for argv in (["--cpus", "1"], ["--realtime", "--cpus", "1"],
+                 ["--no-user-tuning", "--cpus", "1"]):
+        assert request_from_args(parser.parse_args(argv)).helpers_elsewhere
+    assert not request_from_args(parser.parse_args([])).helpers_elsewhere
