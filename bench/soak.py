@@ -37,13 +37,17 @@ the same loop), so the ratio of CPU per cycle playing/idle is printed.
 ``--hog`` runs a CPU-bound process at normal priority for the whole soak (a
 stand-in for the VR program on the lab PC); ``--realtime`` asks for the
 real-time set-up (SCHED_FIFO, memory locked, GC out of the cycle, the other
-threads at SCHED_FIFO 1) for the daemon's loop and for the emulator, placed by
-:func:`fo_firmware_host.realtime.placement` (emulator on the first CPU one
-priority above the loop, the loop on the last; ``--no-pin``: both float); the
-JSON says what was granted (``realtime_granted``, ``placement``). Without ``--realtime``
-the emulator (the hardware's stand-in) runs like the daemon: normal scheduling, unpinned,
-beside the hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
-SYNC's frames to the pty) tells its own share of the misses from the host's. A fault
+threads at SCHED_FIFO 1) for the daemon's loop and for the emulator, one priority above
+the loop. Either way the two are placed by :func:`fo_firmware_host.realtime.placement`:
+the emulator on the first CPU, the daemon's loop on the last, the daemon's helper
+processes (live shape, telemetry writer) off the loop's CPU, the hog free to float
+(``--no-pin``: everything floats, the set-up before session 11); the JSON says what was
+granted (``realtime_granted``, ``realtime_grant``, ``placement``). Without ``--realtime``
+the emulator (the hardware's stand-in) runs like the daemon: normal scheduling, beside the
+hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
+SYNC's frames to the pty) tells its own share of the misses from the host's.
+``late_and_skipped`` takes the loop's counts apart (:func:`skip_figures`: a tick that
+skipped SYNCs is counted late too, however soon its commands went out). A fault
 latched in the idle baseline is ``fault_before_enable`` (``fault_after_s`` is then None).
 Targets (10-minute soak with ``--hog``): missed + late <= 0.1 % with ``--realtime``,
 <= 1 % without; no fault either way.
@@ -277,6 +281,32 @@ class TickLog:
         return heartbeat_figures(self.t[:n], self.late[:n], self.latency[:n],
                                  self.uptime[:n], self.period)
 
+    def skips(self) -> dict[str, int]:
+        """The late ticks against the skipped SYNCs (see :func:`skip_figures`)."""
+        n = self.n
+        return skip_figures(self.t[:n], self.late[:n], self.end[:n], self.period)
+
+
+def skip_figures(t: np.ndarray, late: np.ndarray, end: np.ndarray, period: float
+                 ) -> dict[str, int]:
+    """How the late ticks and the missed SYNCs overlap (``ControlLoop``'s counts, kept as
+    they are: a tick that skipped SYNCs is late however soon its commands went out, so
+    a skip counts once in ``missed`` and once more in ``late``). ``skips``: ticks that
+    skipped SYNCs; ``skipped``: the SYNCs they skipped; ``late_on_time_after_skip``: late
+    ticks whose commands still went out within a period of their own SYNC (late only for
+    the skip before them); ``syncs_without_timely_commands``: the SYNC periods the boards
+    really went without fresh commands (skipped, or commands after the next SYNC)."""
+    if len(t) < 2:
+        return {"ticks": len(t)}
+    step = np.rint(np.diff(t) / period).astype(np.int64)
+    skip = np.concatenate(([False], step > 1))
+    on_time = (end - t) <= period
+    after_skip = int((late & skip & on_time).sum())
+    skipped = int((step[step > 1] - 1).sum())
+    return {"ticks": len(t), "skips": int(skip.sum()), "skipped": skipped,
+            "late": int(late.sum()), "late_on_time_after_skip": after_skip,
+            "syncs_without_timely_commands": skipped + int(late.sum()) - after_skip}
+
 
 def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
                       uptime: np.ndarray, period: float) -> dict[str, Any]:
@@ -377,6 +407,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
         p1 = snap()
         out["play_samples"] = samples.figures()
         out["ticks"] = ticks.figures()
+        out["skips"] = ticks.skips()
         if trace is not None:
             ticks.save(trace / "ticks.npz")
             out["threads"] = {t.native_id: t.name for t in threading.enumerate() if t.native_id}
@@ -553,6 +584,7 @@ def main() -> int:
         "loop_compute_safe_state": play_samples["compute_safe"],
         "host_latency": play_samples["latency"],
         "heartbeat_ticks": res["ticks"],
+        "late_and_skipped": res["skips"],
         "emulator_cpu_share_of_core": emu_cpu / max(wall, 1e-9),
         "emulator_sync_write_late": (emu_stats or {}).get("sync_write_late"),
         "link_crc_errors": res["link"].get("crc_errors"),
@@ -590,6 +622,10 @@ def main() -> int:
          f"{lat.get('p50_us')} / {lat.get('p99_us')} / {lat.get('p99_9_us')} us",
          f"p99 <= {TARGET_LATENCY_P99_US:g} us",
          verdict(lat.get("p99_us") is not None and lat["p99_us"] <= TARGET_LATENCY_P99_US)),
+        ("SYNC periods without timely commands (a skip counts in both missed and late)",
+         f"{res['skips'].get('syncs_without_timely_commands')} "
+         f"({res['skips'].get('late_on_time_after_skip')} late ticks on time after a skip)",
+         "-", "-"),
         ("late ticks at the heartbeat tick and the next / all (their share of the ticks)",
          _heartbeat_text(res["ticks"]), "-", "-"),
         ("emulator CPU, share of one core", f"{figures['emulator_cpu_share_of_core'] * 100:.0f} %",

@@ -17,8 +17,8 @@ real-time reader by milliseconds however high the reader's own priority:
 measured here with three busy processes, pty latency p99.9 3.9 ms and max 6.8 ms,
 against 0.17 ms / 0.48 ms with those workers at SCHED_FIFO (docs/daemon.md,
 "real-time set-up"). :class:`KernelWorkers` (``kernel_workers`` in the
-request) raises them to SCHED_FIFO while the process runs, looks again every
-few seconds for workers the kernel started since, and puts the ones it raised
+request) raises them to SCHED_FIFO while the process runs, looks again four
+times a second for workers the kernel started since, and puts the ones it raised
 back to normal scheduling when the process exits.
 
 The process's other threads (``other_threads``: the tap writer, executor threads,
@@ -369,7 +369,13 @@ class KernelWorkers:
     normal priority.)
     """
 
-    RESCAN_S = 2.0
+    RESCAN_S = 0.25
+    """How often to look for new workers. The kernel starts one when its idle ones are
+    busy, and a new one takes the next work item first (its pool's most recently idle):
+    in a quiet 5-minute soak under ``--realtime`` a worker started at normal priority
+    delivered SYNCs for 0.38 s before the rescan (every 2 s then) raised it, and two of
+    the run's 18 skipped SYNCs were its (one waited 1.0 ms behind a normal program).
+    A rescan reads one ``/proc`` file (70-100 us of kernel time at load 11, GIL released)."""
     HOLDERS = "/dev/shm/fo-kernel-workers.json"
     _KTHREADD_CHILDREN = "/proc/2/task/2/children"
     _lock: ClassVar[threading.Lock] = threading.Lock()
