@@ -25,7 +25,12 @@ apart into its stretches, against each stretch's median over the run:
 The largest excess names the tick's cause; ``who`` is another process's thread named by
 its command and scheduling class (``rt<prio>`` for a real-time one), so another job's
 real-time work on the same CPUs shows as such. A real-time thread left runnable while a
-normally scheduled one ran is ``rt throttled`` (the kernel's fair server, 50 ms a second).
+normally scheduled one ran is ``rt kept waiting``: the kernel did not preempt that one,
+either its fair server (50 ms a second for normal work once real-time work took the rest)
+or, far more often on these machines, a kernel without full preemption (``PREEMPT_NONE``,
+the default of a ``PREEMPT_DYNAMIC`` build without ``preempt=full``): a program inside
+the kernel keeps the CPU until it returns to user space, 1-3 ms in the quiet trace of
+session 11.
 
     python bench/soak.py --seconds 25 --hog --realtime --trace DIR   # records and classifies
     python bench/soak_trace.py DIR [--json]                          # again, from DIR
@@ -289,7 +294,7 @@ SLOT_S = 0.4e-3
 def _blame(tr: Trace, run: Run, tid: int, a: float, b: float, own: set[int], excess: float
            ) -> tuple[str, float, dict[str, float]]:
     """What kept thread ``tid`` from running in [a, b], when it explains at least
-    :data:`BLAME_SHARE` of ``excess``: ("preempted" | "GIL" | "rt throttled", seconds,
+    :data:`BLAME_SHARE` of ``excess``: ("preempted" | "GIL" | "rt kept waiting", seconds,
     who); ("", 0, {}) when it ran (the work itself)."""
     waited: dict[str, float] = collections.defaultdict(float)
     gil: dict[str, float] = collections.defaultdict(float)
@@ -308,8 +313,8 @@ def _blame(tr: Trace, run: Run, tid: int, a: float, b: float, own: set[int], exc
                         gil[run.name(other, tr)] += d
     floor = max(BLAME_SHARE * excess, BLAME_MIN_S)
     w, g, n = sum(waited.values()), sum(gil.values()), sum(normal.values())
-    if n >= floor:  # a real-time thread runnable while a normal one ran: the fair server
-        return "rt throttled", n, dict(normal)
+    if n >= floor:  # a real-time thread runnable while a normal one ran: not preempted
+        return "rt kept waiting", n, dict(normal)
     if w >= g and w >= floor:
         return "preempted", w, dict(waited)
     if g >= floor:
@@ -399,7 +404,7 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
             else:
                 label = "host: CPU, the pump and the send"
         top = max(who, key=lambda key: who[key]) if who else ""
-        if kind in ("preempted", "GIL", "rt throttled") and top:
+        if kind in ("preempted", "GIL", "rt kept waiting") and top:
             label += f"by {top}" if kind != "GIL" else f"held by {top}"
         detail["who_us"] = {key: round(v * 1e6) for key, v in sorted(
             who.items(), key=lambda kv: -kv[1])[:3]}

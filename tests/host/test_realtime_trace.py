@@ -105,3 +105,48 @@ def test_parse_reads_the_kernels_text(tmp_path: Path) -> None:
     assert tr.ldisc == [(70919.75496, 6888)]
     assert tr.reads[7203] == [70919.754992] and tr.writes[7203] == [70919.755001]
     assert tr.faults[7203] == [70919.755101] and tr.start == 70919.754329
+
+
+TICK, EMU_MAIN, STUCK_TICK = 201, 200, 100
+
+
+def test_the_emulators_tick_thread_writes_and_a_cpu_kept_from_it_is_named() -> None:
+    """The emulator's writes come from its tick thread (``fo emulate`` holds the SYNCs'
+    frames there), not its main thread: the writer is found by its writes. Woken but kept
+    waiting 900 us by a normally scheduled program on its CPU (a kernel without full
+    preemption), its write comes late and the tick is blamed on that program."""
+    tr = st.Trace()
+    tr.comm.update({LOOP: "python", TICK: "hil_mock-tick", EMU_MAIN: "python", HOG: "python"})
+    tr.prio.update({LOOP: 79, TICK: 78, EMU_MAIN: 78, HOG: 120})
+    t = 1.0 + np.arange(N) * 1e-3
+    segments: dict[int, list[tuple[float, float, int, str]]] = {0: [], 1: []}
+    end = np.empty(N)
+    for k, tk in enumerate(t):
+        run_at = tk + (800 if k == STUCK_TICK else -100) * US
+        segments[0].append((run_at, run_at + 50 * US, TICK, "S"))
+        tr.wakeups[TICK].append(tk - 100 * US)
+        tr.writes[TICK].append(run_at + 50 * US)
+        read = run_at + 130 * US  # the loop wakes 80 us after the write, reads 10 us later
+        segments[1].append((read - 10 * US, read + 200 * US, LOOP, "S"))
+        tr.wakeups[LOOP].append(read - 10 * US)
+        tr.reads[LOOP].append(read)
+        end[k] = read + 200 * US
+    for cpu, segs in segments.items():
+        prev, prev_state, last_end = HOG, "R", 0.0
+        for start, stop, tid, leaves in sorted(segs):
+            if start > last_end and prev != HOG:
+                tr.switches.append((last_end, cpu, prev, prev_state, HOG))
+                prev, prev_state = HOG, "R"
+            tr.switches.append((start, cpu, prev, prev_state, tid))
+            prev, prev_state, last_end = tid, leaves, stop
+        tr.switches.append((last_end, cpu, prev, prev_state, HOG))
+    tr.switches.sort()
+    tr.start = 0.5
+    late = (end - t) > 1e-3
+    assert late.sum() == 1
+    run = st.Run(t, end, late, np.full(N, 200 * US), np.full(N, 60 * US), LOOP,
+                 {LOOP: "MainThread"}, EMU_MAIN, [EMU_MAIN, TICK])
+    out = st.classify(tr, run)
+    assert out["baseline_us"]["emulator"] == -50.0
+    assert out["late"]["causes"] == {"emulator: rt kept waiting by python": 1}
+    assert out["late"]["example"]["emulator: rt kept waiting by python"]["tick"] == STUCK_TICK
