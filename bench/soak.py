@@ -38,11 +38,12 @@ the same loop), so the ratio of CPU per cycle playing/idle is printed.
 stand-in for the VR program on the lab PC); ``--realtime`` asks for the
 real-time set-up (SCHED_FIFO, memory locked, GC out of the cycle, the other
 threads at SCHED_FIFO 1) for the daemon's loop and for the emulator, one priority above
-the loop. Either way the two are placed by :func:`fo_firmware_host.realtime.placement`:
-the emulator on the first CPU, the daemon's loop on the last, the daemon's helper
-processes (live shape, telemetry writer) off the loop's CPU, the hog free to float
-(``--no-pin``: everything floats, the set-up before session 11); the JSON says what was
-granted (``realtime_granted``, ``realtime_grant``, ``placement``). Without ``--realtime``
+the loop, both placed by :func:`fo_firmware_host.realtime.placement`: the emulator on the
+first CPU, the daemon's loop on the last, the daemon's helper processes (live shape,
+telemetry writer) off the loop's CPU, the hog free to float (``--no-pin``: everything
+floats). Without ``--realtime`` they float unless ``--pin`` places them so (no privilege
+needed). The JSON says what was granted (``realtime_granted``, ``realtime_grant``,
+``placement``). Without ``--realtime``
 the emulator (the hardware's stand-in) runs like the daemon: normal scheduling, beside the
 hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
 SYNC's frames to the pty) tells its own share of the misses from the host's.
@@ -64,7 +65,7 @@ every playing tick, and classifies the late ticks and the top 1 % of host latenc
 trace keeps the newest ~50 s.
 
     python bench/soak.py [--json] [--seconds 600] [--seed 1] [--hog] [--realtime]
-                         [--no-user-tuning] [--trace DIR]
+                         [--no-pin | --pin] [--no-user-tuning] [--trace DIR]
 
 The machine this runs on may be shared: the figures say how loaded it was
 (``loadavg``).
@@ -485,8 +486,11 @@ def main() -> int:
                    help="with --realtime: the loop's SCHED_FIFO priority (the emulator's is one "
                         "above; default 20)")
     p.add_argument("--no-pin", dest="pin", action="store_false",
-                   help="leave the emulator and the daemon's loop unpinned (by default each "
-                        "on a CPU of its own, the daemon's helper processes off the loop's)")
+                   help="with --realtime: leave the emulator and the daemon's loop unpinned "
+                        "(by default each on a CPU of its own, the daemon's helper processes "
+                        "off the loop's)")
+    p.add_argument("--pin", dest="pin_normal", action="store_true",
+                   help="without --realtime: place them so too (by default they float)")
     p.add_argument("--no-user-tuning", dest="user_tuning", action="store_false",
                    help="without --realtime: the daemon and the emulator leave the fair "
                         "scheduler's slice and the GIL switch interval at the system's "
@@ -497,7 +501,7 @@ def main() -> int:
                         "late ticks and the latency tail by cause (bench/soak_trace.py)")
     args = p.parse_args()
     load0 = os.getloadavg()
-    place = placement(args.rt_priority, pin=args.pin)
+    place = placement(args.rt_priority, pin=args.pin if args.realtime else args.pin_normal)
     emu_realtime = args.realtime and _emulator_has_realtime()
     hog = start_hog() if args.hog else None
     if args.trace is not None:
