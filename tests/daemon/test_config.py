@@ -175,7 +175,8 @@ lock_memory = true
 gc = true
 """))
     assert cfg.realtime.request() == RealtimeRequest(policy="rr", priority=30, cpus=(0, 1),
-                                                     lock_memory=True, freeze_gc=True)
+                                                     lock_memory=True, freeze_gc=True,
+                                                     helpers_elsewhere=True)
 
 
 @pytest.mark.parametrize(("text", "words"), [
