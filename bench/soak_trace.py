@@ -347,8 +347,13 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     first = np.array([_after(emu_w, t[k] - SLOT_S) for k in range(n)])
     usual = float(np.nanmedian(first - t)) if n else 0.0
     slot = t + usual - SLOT_S
+    # a write later than its slot (a stalled emulator: it then writes this SYNC's frames
+    # and the next's at once) is the first one after the slot, if before the host's read
     wrote = np.array([_last_in(emu_w, slot[k], min(arrive[k], slot[k] + PERIOD_S))
                       for k in range(n)])
+    for k in np.flatnonzero(~np.isfinite(wrote)):
+        late_write = _after(emu_w, slot[k])
+        wrote[k] = late_write if late_write <= arrive[k] else np.nan
     read = np.array([_before(host_r, end[k] - 1e-9) or np.nan for k in range(n)])
     emu_part = wrote - t
     delivery = arrive - wrote
@@ -364,7 +369,9 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
         excess = {key: (0.0 if not np.isfinite(v) else float(v)) for key, v in excess.items()}
         part = max(excess, key=lambda key: excess[key])
         detail: dict[str, Any] = {"excess_us": {key: round(v * 1e6) for key, v in excess.items()}}
-        if part == "emulator":
+        if part == "emulator" and not np.isfinite(wrote[k]):  # no write of it in the slot
+            kind, who, label = "", {}, "emulator: its write not seen"
+        elif part == "emulator":
             a = wrote[k] - max(excess[part], 0.0) - 2e-4
             kind, _, who = _blame(tr, run, writer, a, wrote[k], emu_own, excess[part])
             if kind:
