@@ -30,7 +30,8 @@ either its fair server (50 ms a second for normal work once real-time work took 
 or, far more often on these machines, a kernel without full preemption (``PREEMPT_NONE``,
 the default of a ``PREEMPT_DYNAMIC`` build without ``preempt=full``): a program inside
 the kernel keeps the CPU until it returns to user space, 1-3 ms in the quiet trace of
-session 11.
+session 11. Runnable while a CPU's idle task ran: ``on an idle CPU slow to wake`` (a
+virtual machine's halted vCPU).
 
     python bench/soak.py --seconds 25 --hog --realtime --trace DIR   # records and classifies
     python bench/soak_trace.py DIR [--json]                          # again, from DIR
@@ -411,7 +412,10 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
             else:
                 label = "host: CPU, the pump and the send"
         top = max(who, key=lambda key: who[key]) if who else ""
-        if kind in ("preempted", "GIL", "rt kept waiting") and top:
+        if kind in ("preempted", "GIL", "rt kept waiting") and top.startswith("swapper"):
+            # runnable beside the idle task: an idle CPU slow to take it (a VM's halted vCPU)
+            label = label.replace(f"{kind} ", "") + "on an idle CPU slow to wake"
+        elif kind in ("preempted", "GIL", "rt kept waiting") and top:
             label += f"by {top}" if kind != "GIL" else f"held by {top}"
         detail["who_us"] = {key: round(v * 1e6) for key, v in sorted(
             who.items(), key=lambda kv: -kv[1])[:3]}
