@@ -150,3 +150,20 @@ def test_the_emulators_tick_thread_writes_and_a_cpu_kept_from_it_is_named() -> N
     assert out["baseline_us"]["emulator"] == -50.0
     assert out["late"]["causes"] == {"emulator: rt kept waiting by python": 1}
     assert out["late"]["example"]["emulator: rt kept waiting by python"]["tick"] == STUCK_TICK
+
+
+def test_a_skip_counts_once_as_a_period_without_commands() -> None:
+    """bench/soak.py's ``skip_figures``: SYNC 5 skipped (the loop's tick for SYNC 6 is late
+    for the skip, its commands on time), tick 8's commands after SYNC 9: three bad counts,
+    two periods without timely commands."""
+    from bench.soak import skip_figures
+
+    t = 1.0 + np.array([0, 1, 2, 3, 4, 6, 7, 8, 9]) * 1e-3
+    end = t + 300 * US
+    end[7] = t[7] + 1.4e-3
+    late = np.zeros(len(t), dtype=bool)
+    late[[5, 7]] = True
+    out = skip_figures(t, late, end, 1e-3)
+    assert out["skips"] == 1 and out["skipped"] == 1 and out["late"] == 2
+    assert out["late_on_time_after_skip"] == 1
+    assert out["syncs_without_timely_commands"] == 2
