@@ -42,7 +42,7 @@ the loop, both placed by :func:`fo_firmware_host.realtime.placement`: the emulat
 first CPU, the daemon's loop on the last, the daemon's helper processes (live shape,
 telemetry writer) off the loop's CPU, the hog free to float (``--no-pin``: everything
 floats). Without ``--realtime`` they float unless ``--pin`` places them so (no privilege
-needed). The JSON says what was granted (``realtime_granted``, ``realtime_grant``,
+needed; it measured worse than floating, docs/daemon.md "Placement without privilege"). The JSON says what was granted (``realtime_granted``, ``realtime_grant``,
 ``placement``). Without ``--realtime``
 the emulator (the hardware's stand-in) runs like the daemon: normal scheduling, beside the
 hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
@@ -490,7 +490,8 @@ def main() -> int:
                         "(by default each on a CPU of its own, the daemon's helper processes "
                         "off the loop's)")
     p.add_argument("--pin", dest="pin_normal", action="store_true",
-                   help="without --realtime: place them so too (by default they float)")
+                   help="without --realtime: place them so too (by default they float; "
+                        "pinned measured worse, docs/daemon.md)")
     p.add_argument("--no-user-tuning", dest="user_tuning", action="store_false",
                    help="without --realtime: the daemon and the emulator leave the fair "
                         "scheduler's slice and the GIL switch interval at the system's "
