@@ -43,9 +43,9 @@ first CPU, the daemon's loop on the last, the daemon's helper processes (live sh
 telemetry writer) off the loop's CPU, the hog free to float (``--no-pin``: everything
 floats). Without ``--realtime`` they float unless ``--pin`` places them so (no privilege
 needed; it measured worse than floating, docs/daemon.md "Placement without privilege").
-The JSON says what was granted (``realtime_granted``, ``realtime_grant``, ``placement``). Without ``--realtime``
-the emulator (the hardware's stand-in) runs like the daemon: normal scheduling, beside the
-hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
+The JSON says what was granted (``realtime_granted``, ``realtime_grant``, ``placement``).
+Without ``--realtime`` the emulator (the hardware's stand-in) runs like the daemon: normal
+scheduling, beside the hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
 SYNC's frames to the pty) tells its own share of the misses from the host's.
 ``late_and_skipped`` takes the loop's counts apart (:func:`skip_figures`: a tick that
 skipped SYNCs is counted late too, however soon its commands went out). A fault
