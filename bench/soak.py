@@ -42,13 +42,18 @@ the same loop), so the ratio of CPU per cycle playing/idle is printed.
 ``--hog`` runs a CPU-bound process at normal priority for the whole soak (a
 stand-in for the VR program on the lab PC); ``--realtime`` asks for the
 real-time set-up (SCHED_FIFO, memory locked, GC out of the cycle, the other
-threads at SCHED_FIFO 1) for the daemon's loop and for the emulator, placed by
-:func:`fo_firmware_host.realtime.placement` (emulator on the first CPU one
-priority above the loop, the loop on the last; ``--no-pin``: both float); the
-JSON says what was granted (``realtime_granted``, ``placement``). Without ``--realtime``
-the emulator (the hardware's stand-in) runs like the daemon: normal scheduling, unpinned,
-beside the hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
-SYNC's frames to the pty) tells its own share of the misses from the host's. A fault
+threads at SCHED_FIFO 1) for the daemon's loop and for the emulator, one priority above
+the loop, both placed by :func:`fo_firmware_host.realtime.placement`: the emulator on the
+first CPU, the daemon's loop on the last, the daemon's helper processes (live shape,
+telemetry writer) off the loop's CPU, the hog free to float (``--no-pin``: everything
+floats). Without ``--realtime`` they float unless ``--pin`` places them so (no privilege
+needed; it measured worse than floating, docs/daemon.md "Placement without privilege").
+The JSON says what was granted (``realtime_granted``, ``realtime_grant``, ``placement``).
+Without ``--realtime`` the emulator (the hardware's stand-in) runs like the daemon: normal
+scheduling, beside the hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
+SYNC's frames to the pty) tells its own share of the misses from the host's.
+``late_and_skipped`` takes the loop's counts apart (:func:`skip_figures`: a tick that
+skipped SYNCs is counted late too, however soon its commands went out). A fault
 latched in the idle baseline is ``fault_before_enable`` (``fault_after_s`` is then None).
 Targets (10-minute soak with ``--hog``): missed + late <= 0.1 % with ``--realtime``,
 <= 1 % without; no fault either way.
@@ -65,7 +70,7 @@ every playing tick, and classifies the late ticks and the top 1 % of host latenc
 trace keeps the newest ~50 s.
 
     python bench/soak.py [--json] [--seconds 600] [--seed 1] [--link serial|can] [--hog]
-                         [--realtime] [--no-user-tuning] [--trace DIR]
+                         [--realtime] [--no-pin | --pin] [--no-user-tuning] [--trace DIR]
 
 The machine this runs on may be shared: the figures say how loaded it was
 (``loadavg``).
@@ -156,6 +161,11 @@ def _emulator_stats(log: Path) -> dict[str, Any] | None:
             except (ValueError, KeyError, TypeError):
                 return None
     return None
+
+
+def _tasks(pid: int) -> list[int]:
+    """The thread ids of process ``pid``."""
+    return sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
 
 
 def _cpu_s() -> float:
@@ -281,6 +291,32 @@ class TickLog:
         return heartbeat_figures(self.t[:n], self.late[:n], self.latency[:n],
                                  self.uptime[:n], self.period)
 
+    def skips(self) -> dict[str, int]:
+        """The late ticks against the skipped SYNCs (see :func:`skip_figures`)."""
+        n = self.n
+        return skip_figures(self.t[:n], self.late[:n], self.end[:n], self.period)
+
+
+def skip_figures(t: np.ndarray, late: np.ndarray, end: np.ndarray, period: float
+                 ) -> dict[str, int]:
+    """How the late ticks and the missed SYNCs overlap (``ControlLoop``'s counts, kept as
+    they are: a tick that skipped SYNCs is late however soon its commands went out, so
+    a skip counts once in ``missed`` and once more in ``late``). ``skips``: ticks that
+    skipped SYNCs; ``skipped``: the SYNCs they skipped; ``late_on_time_after_skip``: late
+    ticks whose commands still went out within a period of their own SYNC (late only for
+    the skip before them); ``syncs_without_timely_commands``: the SYNC periods the boards
+    really went without fresh commands (skipped, or commands after the next SYNC)."""
+    if len(t) < 2:
+        return {"ticks": len(t)}
+    step = np.rint(np.diff(t) / period).astype(np.int64)
+    skip = np.concatenate(([False], step > 1))
+    on_time = (end - t) <= period
+    after_skip = int((late & skip & on_time).sum())
+    skipped = int((step[step > 1] - 1).sum())
+    return {"ticks": len(t), "skips": int(skip.sum()), "skipped": skipped,
+            "late": int(late.sum()), "late_on_time_after_skip": after_skip,
+            "syncs_without_timely_commands": skipped + int(late.sum()) - after_skip}
+
 
 def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
                       uptime: np.ndarray, period: float) -> dict[str, Any]:
@@ -318,13 +354,15 @@ def heartbeat_figures(t: np.ndarray, late: np.ndarray, latency: np.ndarray,
 
 
 async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
-                place: Placement | None, user_tuning: bool = True,
+                place: Placement, realtime: bool, user_tuning: bool = True,
                 trace: Path | None = None) -> dict[str, Any]:
     cfg = daemon_config(tmp).with_link(link)  # the rate and silence of the link's kind
     # without --realtime the daemon's own default (its config's [realtime]: the GC guard
-    # and the user tuning), or the GC guard alone
-    request = RealtimeRequest.full(place.loop_priority, place.loop_cpus) if place else \
-        None if user_tuning else RealtimeRequest(freeze_gc=True)
+    # and the user tuning), or the GC guard alone; on the placement's CPU
+    cpus = place.loop_cpus
+    request = RealtimeRequest.full(place.loop_priority, cpus) if realtime else \
+        RealtimeRequest.unprivileged(cpus) if user_tuning else \
+        RealtimeRequest(cpus=cpus, freeze_gc=True, helpers_elsewhere=cpus is not None)
     daemon = Daemon(cfg, shape_hz=25.0, online_correction=False, realtime=request)
     task = asyncio.create_task(daemon.run())
     out: dict[str, Any] = {}
@@ -382,6 +420,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
         out["play_samples"] = samples.figures()
         out["ticks"] = ticks.figures()
         out["sync_hz"] = 1.0 / ticks.period
+        out["skips"] = ticks.skips()
         if trace is not None:
             ticks.save(trace / "ticks.npz")
             out["threads"] = {t.native_id: t.name for t in threading.enumerate() if t.native_id}
@@ -462,7 +501,12 @@ def main() -> int:
                    help="with --realtime: the loop's SCHED_FIFO priority (the emulator's is one "
                         "above; default 20)")
     p.add_argument("--no-pin", dest="pin", action="store_false",
-                   help="with --realtime: leave the emulator and the daemon unpinned")
+                   help="with --realtime: leave the emulator and the daemon's loop unpinned "
+                        "(by default each on a CPU of its own, the daemon's helper processes "
+                        "off the loop's)")
+    p.add_argument("--pin", dest="pin_normal", action="store_true",
+                   help="without --realtime: place them so too (by default they float; "
+                        "pinned measured worse, docs/daemon.md)")
     p.add_argument("--no-user-tuning", dest="user_tuning", action="store_false",
                    help="without --realtime: the daemon and the emulator leave the fair "
                         "scheduler's slice and the GIL switch interval at the system's "
@@ -473,8 +517,8 @@ def main() -> int:
                         "late ticks and the latency tail by cause (bench/soak_trace.py)")
     args = p.parse_args()
     load0 = os.getloadavg()
-    place = placement(args.rt_priority, pin=args.pin) if args.realtime else None
-    emu_realtime = place is not None and _emulator_has_realtime()
+    place = placement(args.rt_priority, pin=args.pin if args.realtime else args.pin_normal)
+    emu_realtime = args.realtime and _emulator_has_realtime()
     hog = start_hog() if args.hog else None
     if args.trace is not None:
         args.trace.mkdir(parents=True, exist_ok=True)
@@ -484,19 +528,21 @@ def main() -> int:
             tmp = Path(tmpdir)
             emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
                                        extra=["--stats"]
-                                       + (place.emulator_args() if place and emu_realtime
-                                          else [] if args.user_tuning or place
+                                       + (place.emulator_args() if emu_realtime
+                                          else place.emulator_args(realtime=False))
+                                       + ([] if args.user_tuning or args.realtime
                                           else ["--no-user-tuning"])
                                        + (["--plant", args.plant] if args.plant else []),
                                        link=LINKS[args.link])
-            emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if place else None
+            emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if args.realtime \
+                else None
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
             t0 = time.monotonic()
             try:
-                if tracer is not None:
-                    tracer.follow([os.getpid(), emu.pid])
+                if tracer is not None:  # the emulator's every thread: its tick thread writes
+                    tracer.follow([os.getpid(), *_tasks(emu.pid)])
                 res = asyncio.run(_soak(info["link"], args.seconds, args.baseline, tmp, place,
-                                        args.user_tuning, args.trace))
+                                        args.realtime, args.user_tuning, args.trace))
             except RuntimeError as exc:  # never got going (e.g. no boards heard on a busy box)
                 emit("soak: did not start", {"error": str(exc), "hog": args.hog,
                                              "realtime": args.realtime, "no_fault": False,
@@ -505,8 +551,7 @@ def main() -> int:
                      [("error", str(exc), "-", "MISSED")], as_json=args.json)
                 return 1
             finally:
-                emu_tasks = sorted(int(t) for t in os.listdir(f"/proc/{emu.pid}/task")) \
-                    if emu.poll() is None else []
+                emu_tasks = _tasks(emu.pid) if emu.poll() is None else []
                 if tracer is not None and args.trace is not None:
                     tracer.save(args.trace / "trace.txt")
                 emu_cpu = (_proc_cpu_s(emu.pid) or 0.0) - emu_cpu0
@@ -544,7 +589,7 @@ def main() -> int:
         "realtime": args.realtime, "realtime_granted": realtime_granted,
         "user_tuning": args.user_tuning and not args.realtime,
         "realtime_grant": grant, "emulator_realtime": emu_rt, "hog": args.hog,
-        "placement": place.as_dict() if place else None,
+        "placement": place.as_dict(),
         "no_fault": no_fault, "state_at_end": res["state_at_end"],
         "reason_at_end": res["reason_at_end"], "enable_error": res.get("enable_error"),
         "fault_after_s": res.get("fault_after_s"),
@@ -561,6 +606,7 @@ def main() -> int:
         "loop_compute_safe_state": play_samples["compute_safe"],
         "host_latency": play_samples["latency"],
         "heartbeat_ticks": res["ticks"],
+        "late_and_skipped": res["skips"],
         "emulator_cpu_share_of_core": emu_cpu / max(wall, 1e-9),
         "emulator_sync_write_late": (emu_stats or {}).get("sync_write_late"),
         "link_crc_errors": res["link"].get("crc_errors"),
@@ -599,6 +645,10 @@ def main() -> int:
          f"{lat.get('p50_us')} / {lat.get('p99_us')} / {lat.get('p99_9_us')} us",
          f"p99 <= {TARGET_LATENCY_P99_US:g} us",
          verdict(lat.get("p99_us") is not None and lat["p99_us"] <= TARGET_LATENCY_P99_US)),
+        ("SYNC periods without timely commands (a skip counts in both missed and late)",
+         f"{res['skips'].get('syncs_without_timely_commands')} "
+         f"({res['skips'].get('late_on_time_after_skip')} late ticks on time after a skip)",
+         "-", "-"),
         ("late ticks at the heartbeat tick and the next / all (their share of the ticks)",
          _heartbeat_text(res["ticks"]), "-", "-"),
         ("emulator CPU, share of one core", f"{figures['emulator_cpu_share_of_core'] * 100:.0f} %",

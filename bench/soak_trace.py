@@ -2,7 +2,8 @@
 
 How it works: :class:`Ftrace` records the scheduler (``sched_switch``, ``sched_wakeup``),
 the kernel's work items (``workqueue_execute_*``: the pty's ``flush_to_ldisc``), user page
-faults and the ``write``/``read`` calls of the two processes' main threads, in an ftrace
+faults and the ``write``/``read`` calls of the daemon's loop thread and of the emulator's
+threads (its tick thread writes the SYNCs' frames when it holds them), in an ftrace
 instance of its own (``/sys/kernel/tracing/instances/<name>``: other tracers are not
 disturbed) on the ``mono`` clock, the one the daemon's ticks are stamped with.
 :func:`parse` turns the text into per-thread timelines (running, runnable, asleep) and
@@ -24,7 +25,13 @@ apart into its stretches, against each stretch's median over the run:
 The largest excess names the tick's cause; ``who`` is another process's thread named by
 its command and scheduling class (``rt<prio>`` for a real-time one), so another job's
 real-time work on the same CPUs shows as such. A real-time thread left runnable while a
-normally scheduled one ran is ``rt throttled`` (the kernel's fair server, 50 ms a second).
+normally scheduled one ran is ``rt kept waiting``: the kernel did not preempt that one,
+either its fair server (50 ms a second for normal work once real-time work took the rest)
+or, far more often on these machines, a kernel without full preemption (``PREEMPT_NONE``,
+the default of a ``PREEMPT_DYNAMIC`` build without ``preempt=full``): a program inside
+the kernel keeps the CPU until it returns to user space, 1-3 ms in the quiet trace of
+session 11. Runnable while a CPU's idle task ran: ``on an idle CPU slow to wake`` (a
+virtual machine's halted vCPU).
 
     python bench/soak.py --seconds 25 --hog --realtime --trace DIR   # records and classifies
     python bench/soak_trace.py DIR [--json]                          # again, from DIR
@@ -257,8 +264,8 @@ class Run:
             return "daemon " + self.threads[tid]
         if tid == self.emulator:
             return "emulator main"
-        if tid in self.emulator_tasks:
-            return "emulator thread"
+        if tid in self.emulator_tasks:  # by its name: the tick thread is hil_mock-tick
+            return f"emulator thread {tr.comm.get(tid, '?')}"
         comm = tr.comm.get(tid, "?")
         comm = re.sub(r"[-/:]\d+.*$", "", comm) if comm.startswith("kworker") else comm
         prio = tr.prio.get(tid, 120)
@@ -288,7 +295,7 @@ SLOT_S = 0.4e-3
 def _blame(tr: Trace, run: Run, tid: int, a: float, b: float, own: set[int], excess: float
            ) -> tuple[str, float, dict[str, float]]:
     """What kept thread ``tid`` from running in [a, b], when it explains at least
-    :data:`BLAME_SHARE` of ``excess``: ("preempted" | "GIL" | "rt throttled", seconds,
+    :data:`BLAME_SHARE` of ``excess``: ("preempted" | "GIL" | "rt kept waiting", seconds,
     who); ("", 0, {}) when it ran (the work itself)."""
     waited: dict[str, float] = collections.defaultdict(float)
     gil: dict[str, float] = collections.defaultdict(float)
@@ -307,8 +314,8 @@ def _blame(tr: Trace, run: Run, tid: int, a: float, b: float, own: set[int], exc
                         gil[run.name(other, tr)] += d
     floor = max(BLAME_SHARE * excess, BLAME_MIN_S)
     w, g, n = sum(waited.values()), sum(gil.values()), sum(normal.values())
-    if n >= floor:  # a real-time thread runnable while a normal one ran: the fair server
-        return "rt throttled", n, dict(normal)
+    if n >= floor:  # a real-time thread runnable while a normal one ran: not preempted
+        return "rt kept waiting", n, dict(normal)
     if w >= g and w >= floor:
         return "preempted", w, dict(waited)
     if g >= floor:
@@ -328,7 +335,11 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     t, end, late = run.t[keep], run.end[keep], run.late[keep]
     lat = np.nan_to_num(run.latency[keep])
     arrive = end - lat
-    emu_w = tr.writes.get(run.emulator, [])
+    emu_own = {run.emulator, *run.emulator_tasks}
+    # the emulator's thread that writes the SYNCs' frames: its tick thread when it holds
+    # them, else the main thread (the one with the most writes)
+    writer = max(sorted(emu_own), key=lambda tid: len(tr.writes.get(tid, [])))
+    emu_w = tr.writes.get(writer, [])
     host_r = tr.reads.get(run.daemon, [])
     n = len(t)
     # the emulator's write of SYNC k: the last before the host read it, in SYNC k's slot
@@ -337,8 +348,13 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     first = np.array([_after(emu_w, t[k] - SLOT_S) for k in range(n)])
     usual = float(np.nanmedian(first - t)) if n else 0.0
     slot = t + usual - SLOT_S
+    # a write later than its slot (a stalled emulator: it then writes this SYNC's frames
+    # and the next's at once) is the first one after the slot, if before the host's read
     wrote = np.array([_last_in(emu_w, slot[k], min(arrive[k], slot[k] + run.period_s))
                       for k in range(n)])
+    for k in np.flatnonzero(~np.isfinite(wrote)):
+        late_write = _after(emu_w, slot[k])
+        wrote[k] = late_write if late_write <= arrive[k] else np.nan
     read = np.array([_before(host_r, end[k] - 1e-9) or np.nan for k in range(n)])
     emu_part = wrote - t
     delivery = arrive - wrote
@@ -347,7 +363,6 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     compute = run.compute[keep]
     base_compute = float(np.nanmedian(compute)) if np.isfinite(compute).any() else 0.0
     daemon_own = set(run.threads)
-    emu_own = {run.emulator, *run.emulator_tasks}
 
     def cause(k: int) -> tuple[str, dict[str, Any]]:
         excess = {"emulator": emu_part[k] - base["emulator"],
@@ -355,13 +370,15 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
         excess = {key: (0.0 if not np.isfinite(v) else float(v)) for key, v in excess.items()}
         part = max(excess, key=lambda key: excess[key])
         detail: dict[str, Any] = {"excess_us": {key: round(v * 1e6) for key, v in excess.items()}}
-        if part == "emulator":
+        if part == "emulator" and not np.isfinite(wrote[k]):  # no write of it in the slot
+            kind, who, label = "", {}, "emulator: its write not seen"
+        elif part == "emulator":
             a = wrote[k] - max(excess[part], 0.0) - 2e-4
-            kind, _, who = _blame(tr, run, run.emulator, a, wrote[k], emu_own, excess[part])
+            kind, _, who = _blame(tr, run, writer, a, wrote[k], emu_own, excess[part])
             if kind:
                 label = f"emulator: {kind} "
             else:
-                asleep = sum(e - s for s, e, st, _ in tr.states(run.emulator, a, wrote[k])
+                asleep = sum(e - s for s, e, st, _ in tr.states(writer, a, wrote[k])
                              if st == "sleep")
                 label = "emulator: woke late (asleep)" if asleep > 0.5 * excess[part] \
                     else "emulator: ran long"
@@ -395,7 +412,10 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
             else:
                 label = "host: CPU, the pump and the send"
         top = max(who, key=lambda key: who[key]) if who else ""
-        if kind in ("preempted", "GIL", "rt throttled") and top:
+        if kind in ("preempted", "GIL", "rt kept waiting") and top.startswith("swapper"):
+            # runnable beside the idle task: an idle CPU slow to take it (a VM's halted vCPU)
+            label = label.replace(f"{kind} ", "") + "on an idle CPU slow to wake"
+        elif kind in ("preempted", "GIL", "rt kept waiting") and top:
             label += f"by {top}" if kind != "GIL" else f"held by {top}"
         detail["who_us"] = {key: round(v * 1e6) for key, v in sorted(
             who.items(), key=lambda kv: -kv[1])[:3]}
