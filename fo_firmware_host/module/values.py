@@ -9,6 +9,7 @@ from __future__ import annotations
 import array
 import functools
 import math
+import operator
 from collections.abc import Iterator, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple, cast
@@ -102,7 +103,8 @@ class CommandSeqs(MutableMapping[int, int]):
     """The next Command sequence number of each board, by node id (a board absent: none
     sent yet). Node ids 0..127 live in one flat ``array`` (-1: absent), which a compiled
     framer reads and advances in place at its address (``cframing.CommandFramer``); any
-    other key (a node the encoder then refuses) in a dict beside it."""
+    other key (a node the encoder then refuses) in a dict beside it. A node is a key by
+    its value, as in a dict: a numpy integer is the int's slot."""
 
     __slots__ = ("_other", "array")
 
@@ -110,10 +112,25 @@ class CommandSeqs(MutableMapping[int, int]):
         self.array = array.array("q", [-1]) * (MAX_NODE + 1)
         self._other: dict[int, int] = {}
 
+    @staticmethod
+    def _slot(node: object) -> int | None:
+        """The array index of ``node`` (an integer of any type, 0..127), else None."""
+        if type(node) is not int:
+            try:
+                node = operator.index(node)  # type: ignore[arg-type]
+            except TypeError:
+                return None
+        assert isinstance(node, int)
+        return node if 0 <= node <= MAX_NODE else None
+
     def get(self, node: int, default: Any = None) -> Any:
         """The node's number, or ``default`` (the encoders' hot path: no KeyError)."""
         if type(node) is int and 0 <= node <= MAX_NODE:
             seq = self.array[node]
+            return default if seq < 0 else seq
+        slot = self._slot(node)
+        if slot is not None:
+            seq = self.array[slot]
             return default if seq < 0 else seq
         return self._other.get(node, default)
 
@@ -124,16 +141,18 @@ class CommandSeqs(MutableMapping[int, int]):
         return int(seq)
 
     def __setitem__(self, node: int, seq: int) -> None:
-        if type(node) is int and 0 <= node <= MAX_NODE:
-            self.array[node] = seq
+        slot = self._slot(node)
+        if slot is not None:
+            self.array[slot] = seq
         else:
             self._other[node] = seq
 
     def __delitem__(self, node: int) -> None:
         if self.get(node) is None:
             raise KeyError(node)
-        if type(node) is int and 0 <= node <= MAX_NODE:
-            self.array[node] = -1
+        slot = self._slot(node)
+        if slot is not None:
+            self.array[slot] = -1
         else:
             del self._other[node]
 

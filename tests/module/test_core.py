@@ -500,3 +500,21 @@ def test_board_sets_and_held_feedback_over_random_record_streams() -> None:
                 core.expected = frozenset(int(n) for n in rng.choice(6, 2) + 1) \
                     if rng.random() < 0.7 else None
             assert core.board_sets() == _sets_by_hand(core)
+
+
+def test_command_numbers_follow_the_node_by_value_not_by_its_int_type() -> None:
+    """A node given as a numpy integer (or any integer type) is the same board as the int:
+    one run of sequence numbers (the dict they lived in before ``CommandSeqs`` held one key
+    for both; two runs would show the board a gap, a SEQUENCE fault)."""
+    core = connected()
+    got = []
+    for node in (np.int64(1), 1, np.int32(1), 1):
+        (record,) = core.encode_commands([make_command(node, [0.1] * 4)])  # type: ignore[arg-type]
+        msg = codec.decode(record)
+        assert isinstance(msg, Command)
+        got.append(msg.seq)
+    assert got == [0, 1, 2, 3]
+    seqs = core.wire_seqs()
+    assert seqs is not None and dict(seqs) == {1: 4} and seqs[np.int64(1)] == 4
+    del seqs[np.uint8(1)]
+    assert 1 not in seqs and len(seqs) == 0
