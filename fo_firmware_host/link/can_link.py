@@ -5,7 +5,8 @@ listener that queues each frame, with its arrival time, in the link's
 bounded inbox (on an fd-capable bus the loop watches the fd; otherwise the
 Notifier's thread hands frames over with ``call_soon_threadsafe``). An SLCAN
 adapter's port is read by the event loop itself, every whole line of one read
-parsed and queued at once (``slcan_reader``: no python-can ``Message`` per frame).
+parsed and queued at once (``slcan_reader``: no python-can ``Message`` per frame;
+a port without a descriptor, such as pyserial's ``loop://``: the Notifier's thread).
 Frames longer than 8 bytes go out as CAN FD (padded to a valid FD length).
 
 python-can's loop mode can lose reader errors: an exception in its fd
@@ -130,8 +131,13 @@ class CanAdapter(Link):
                     bus.shutdown()
             raise LinkLost(f"{self.url}: cannot open the bus: {exc}") from None
         loop = asyncio.get_running_loop()
+        fd = -1
         if spec.interface == "slcan":
-            fd = self._bus.fileno()
+            try:  # a pyserial URL without a descriptor (loop://): python-can's reader thread
+                fd = self._bus.fileno()
+            except (NotImplementedError, can.CanError):
+                fd = -1
+        if fd >= 0:
             loop.add_reader(fd, self._on_lines)
             self._reader = (loop, fd)
             self.inbox.loop = loop

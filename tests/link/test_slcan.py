@@ -159,6 +159,24 @@ async def test_a_read_of_many_lines_is_queued_at_once(tmp_path: Path) -> None:
         os.close(slave)
 
 
+async def test_a_port_without_a_descriptor_is_read_by_python_cans_reader() -> None:
+    """A pyserial URL whose port has no file descriptor (``loop://``: what is written
+    comes back) cannot be watched by the event loop: the link opens with python-can's
+    own reader thread instead, and a frame sent comes back as a record."""
+    link = await open_link("can://slcan/loop://?bitrate=1000000")
+    try:
+        await link.send([Record(0x181, b"\x01\x02")])
+        got = []
+        end = link.now() + 5.0
+        while not got and link.now() < end:
+            item = await link.recv(link.now() + 0.5)
+            if item is not None:
+                got.append(item[1])
+        assert got == [Record(0x181, b"\x01\x02")]
+    finally:
+        await link.close()
+
+
 # ---------------------------------------------------------------- across processes
 
 
