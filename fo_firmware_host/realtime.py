@@ -96,8 +96,10 @@ class RealtimeRequest:
     the daemon's live-shape and re-solver workers and its telemetry writer, every thread
     of each) on the CPUs this process may use outside ``cpus``, so their work never lands
     on the loop's CPU (no privilege needed for one's own processes). The process's own
-    threads stay with the loop: they share its GIL, and one preempted on another CPU while
-    holding it would stall the loop. Nothing when no other CPU is left."""
+    threads are not moved (they share the loop's GIL, and one preempted on another CPU
+    while holding it would stall the loop): those started after this set-up inherit the
+    loop's ``cpus``, those started before it (the daemon's frame-tap writer, the re-solver
+    pool's manager thread) keep the affinity they had. Nothing when no other CPU is left."""
 
     @property
     def empty(self) -> bool:
