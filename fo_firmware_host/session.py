@@ -374,7 +374,7 @@ class ModuleSession:
         ``sync`` is False: an extra send inside a cycle, such as an e-stop's); return the
         latency from the last feedback to now (None before any feedback). A
         :class:`CommandBlock` goes to the link as arrays where it can frame them."""
-        if self._lock.locked():
+        if not self._lock_free():
             async with self._lock:
                 return await self._send_commands(commands, sync=sync)
         # the lock is free: a tick the link frames needs no await, so nothing can come
@@ -384,6 +384,13 @@ class ModuleSession:
             return self.core.sent(self.link.now())
         async with self._lock:
             return await self._send_records(tick, sync)
+
+    def _lock_free(self) -> bool:
+        """Nobody holds or waits for the session's lock (taking it would not yield): the
+        lock-free paths may run. A task woken by its release, not yet run, still waits
+        (asyncio's ``Lock`` keeps it in ``_waiters`` until then): it goes first."""
+        lock = self._lock
+        return not lock.locked() and not getattr(lock, "_waiters", None)
 
     async def _send_commands(self, commands: Iterable[BoardCommand] | CommandBlock, *,
                              sync: bool = True) -> float | None:
@@ -431,7 +438,7 @@ class ModuleSession:
 
     async def next_feedback(self) -> CycleResult:
         """Wait for the next SYNC and collect every expected board's feedback for it."""
-        if self._lock.locked():
+        if not self._lock_free():
             async with self._lock:
                 return await self._next_feedback()
         # the lock is free: the steady cycle needs no await, so nothing can come between

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 
 import pytest
@@ -273,3 +274,35 @@ async def test_start_feeds_the_watchdog_until_every_board_confirms(fed: bool) ->
         faults |= {n for n, bits in result.faults.items() if FaultBit.WATCHDOG in bits}
     assert faults == (set() if fed else set(s.nodes()))
     await s.close()
+
+
+@pytest.mark.parametrize("call", ["send_commands", "next_feedback"])
+async def test_a_task_waiting_for_the_session_is_not_overtaken(
+        session: ModuleSession, call: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The lock-free paths (a tick framed by the link, the steady cycle) run only when
+    nobody waits for the session: a task woken by the lock's release goes first (else a
+    tick overtakes a queued request, or the SYNC's deadline taken before the wait has run
+    out by the time the lock is had: a spurious LinkTimeout)."""
+    order: list[str] = []
+    monkeypatch.setattr(session, "_framed", lambda tick, sync: order.append("framed") or True)
+    monkeypatch.setattr(session, "steady", True)
+    monkeypatch.setattr(session, "_steady_cycle", lambda deadline: order.append("steady"))
+    while session.core.has_sync():  # (a SYNC already here skips the steady cycle)
+        await session.next_feedback()
+        order.clear()
+    lock = session._lock
+    await lock.acquire()
+
+    async def waiter() -> None:
+        async with lock:
+            order.append("waiter")
+
+    task = asyncio.create_task(waiter())
+    await asyncio.sleep(0)  # it waits for the lock
+    lock.release()  # it is woken, not yet run
+    if call == "send_commands":
+        await session.send_commands([make_off(n, 4) for n in session.nodes()])
+    else:
+        await session.next_feedback()
+    await task
+    assert order[0] == "waiter", order
