@@ -5,6 +5,7 @@ corrupt and split streams), the command framer exactly the bytes of
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import os
@@ -363,3 +364,39 @@ async def test_the_serial_link_writes_the_same_bytes_either_way() -> None:
     assert Deframer().feed(wires[0][0]) == [r for _ in range(3)
                                             for r in core.encode_commands(commands)]
     assert wires[0][1:] == (18, len(wires[0][0]))
+
+
+@needs_lib
+async def test_the_c_send_behind_a_full_port_queues_the_rest_in_order() -> None:
+    """The C call's write cut short by a full port (nobody reads the pty): the rest is
+    queued and the later ticks behind it (framed in C, not written), and once the port is
+    read every byte arrives once, in order: the records of every tick, numbered once."""
+    commands = [BoardCommand(n, (0.25 * n, -0.0015, 1.0, 0.0005), (AxisMode.CURRENT,) * 4)
+                for n in range(1, 7)]
+    master, slave = os.openpty()
+    tty.setraw(master)
+    link = SerialAdapter(SerialLink(os.ttyname(slave)))
+    await link.open()
+    try:
+        core = ModuleCore(link.stats)
+        ticks = 0
+        while len(link._pending) < 20000:  # (the pty takes a few kB, then cuts writes short)
+            seqs = core.wire_seqs()
+            assert seqs is not None and link.send_commands(commands, seqs)
+            ticks += 1
+            assert ticks < 5000, "the port never filled"
+        got, deadline = b"", time.monotonic() + 20.0
+        while (link._pending or select.select([master], [], [], 0.05)[0]) \
+                and time.monotonic() < deadline:
+            while select.select([master], [], [], 0)[0]:
+                got += os.read(master, 65536)
+            await asyncio.sleep(0.001)  # the loop writes what is queued
+        reference = ModuleCore(LinkStats())
+        assert Deframer().feed(got) == [r for _ in range(ticks)
+                                        for r in reference.encode_commands(commands)]
+        assert len(got) == link.stats.bytes_tx and link.stats.frames_tx == 6 * ticks
+        assert link.stats.tx_errors == 0
+    finally:
+        await link.close()
+        os.close(master)
+        os.close(slave)
