@@ -224,12 +224,12 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None,
         else:
             rest = tuple(sorted(usable - set(cpus)))
             if request.helpers_elsewhere and rest:
-                try:
-                    moved = _move_processes(helpers, rest)
+                moved, error = _move_processes(helpers, rest)
+                if moved:
                     helper_cpus = rest
-                except (OSError, ValueError) as exc:
+                if error is not None:
                     refused.append(f"helper processes on CPUs {list(rest)} refused: "
-                                   f"{_reason(exc)}")
+                                   f"{_reason(error)}")
     if request.lock_memory:
         try:
             _lock_memory()
@@ -269,22 +269,26 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None,
                          moved)
 
 
-def _move_processes(pids: Iterable[int], cpus: tuple[int, ...]) -> int:
-    """Every thread of each process in ``pids`` onto ``cpus``; how many processes (one
-    that ended meanwhile is skipped; ``OSError`` when one is refused)."""
-    moved = 0
+def _move_processes(pids: Iterable[int], cpus: tuple[int, ...]
+                    ) -> tuple[int, OSError | ValueError | None]:
+    """Every thread of each process in ``pids`` onto ``cpus``: how many processes were
+    moved, and the first refusal (None: none). One that ended meanwhile is skipped; one
+    refused does not keep the others where they were."""
+    moved, error = 0, None
     for pid in pids:
         try:
             tasks = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
         except FileNotFoundError:
             continue
-        for tid in tasks:
-            try:
-                os.sched_setaffinity(tid, cpus)
-            except ProcessLookupError:
-                continue
+        try:
+            for tid in tasks:
+                with contextlib.suppress(ProcessLookupError):
+                    os.sched_setaffinity(tid, cpus)
+        except (OSError, ValueError) as exc:
+            error = error or exc
+            continue
         moved += 1
-    return moved
+    return moved, error
 
 
 class _SchedAttr(ctypes.Structure):

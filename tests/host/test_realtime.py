@@ -471,6 +471,33 @@ def test_helper_processes_refused_is_one_line() -> None:
     assert _cpus_allowed(target) == before
 
 
+def test_a_helper_refused_leaves_the_others_moved_and_said_so() -> None:
+    """One helper that may not be moved (a per-CPU kernel thread) before one that may: the
+    second is still moved, the grant counts it and says where, and the refusal is one
+    line (the grant used to say none was moved, and stop at the first refusal)."""
+    usable = sorted(os.sched_getaffinity(0))
+    target = _per_cpu_kernel_thread()
+    if len(usable) < 2 or target is None:
+        pytest.skip("one CPU, or no per-CPU kernel thread to try")
+    helper = subprocess.Popen([sys.executable, "-c", _HELPER], stdin=subprocess.PIPE)
+    code = (
+        "import json\n"
+        "from fo_firmware_host.realtime import RealtimeRequest, apply_realtime\n"
+        f"g = apply_realtime(RealtimeRequest(cpus=({usable[-1]},), helpers_elsewhere=True),"
+        f" helpers=[{target}, {helper.pid}])\n"
+        "print(json.dumps(g.as_dict()))\n"
+    )
+    try:
+        out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                             text=True, timeout=30, check=True)
+        grant = json.loads(out.stdout)
+        assert grant["helpers"] == 1 and grant["helper_cpus"] == usable[:-1]
+        assert len(grant["refused"]) == 1 and "helper processes" in grant["refused"][0]
+        assert _cpus_allowed(helper.pid) == usable[:-1]
+    finally:
+        helper.communicate(b"", timeout=30)
+
+
 def test_cpus_in_the_config_move_the_helpers_too() -> None:
     assert RealtimeSettings(cpus=(1,)).request().helpers_elsewhere
     assert not RealtimeSettings().request().helpers_elsewhere
