@@ -385,12 +385,12 @@ async def test_the_c_send_behind_a_full_port_queues_the_rest_in_order() -> None:
             assert seqs is not None and link.send_commands(commands, seqs)
             ticks += 1
             assert ticks < 5000, "the port never filled"
-        got, deadline = b"", time.monotonic() + 20.0
-        while (link._pending or select.select([master], [], [], 0.05)[0]) \
-                and time.monotonic() < deadline:
+        got, deadline = b"", time.monotonic() + 30.0
+        while len(got) < link.stats.bytes_tx and time.monotonic() < deadline:
             while select.select([master], [], [], 0)[0]:
                 got += os.read(master, 65536)
             await asyncio.sleep(0.001)  # the loop writes what is queued
+        assert not link._pending
         reference = ModuleCore(LinkStats())
         assert Deframer().feed(got) == [r for _ in range(ticks)
                                         for r in reference.encode_commands(commands)]
