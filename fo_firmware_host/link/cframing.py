@@ -405,7 +405,7 @@ class CommandFramer:
         self._all_on = 0
         """Axes whose modes in the buffer are all CURRENT (a block without OFF axes)"""
         self._off: NDArray[np.bool_] | None = None
-        """A read-only OFF mask whose modes are in the buffer"""
+        """A read-only OFF mask owning its data whose modes are in the buffer"""
         self._seqs: tuple[CommandSeqs, Any] | None = None
 
     def frame(self, commands: TickCommands, seqs: CommandSeqs, frame_seq: int) -> bytes | None:
@@ -473,7 +473,9 @@ class CommandFramer:
                     self._all_on, self._off = n, None
             elif off is not self._off:  # (a read-only mask, the loop's OFF block's, is kept)
                 np.copyto(self._md[:n], np.where(off, _OFF, _CURRENT))
-                self._all_on, self._off = 0, None if off.flags.writeable else off
+                # kept only where it owns its data: a read-only view's base may still change
+                kept = off.flags.owndata and not off.flags.writeable
+                self._all_on, self._off = 0, off if kept else None
             return True
         self._loaded, self._all_on, self._off = None, 0, None
         k = len(commands[0].setpoints)

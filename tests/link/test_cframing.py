@@ -306,6 +306,32 @@ def test_a_command_block_is_framed_as_its_tuples(seed: int) -> None:
     assert framed > 50  # the rest: k = 20 (over a record), the bad values
 
 
+@needs_lib
+def test_a_read_only_view_of_a_changing_mask_is_framed_as_it_is_now() -> None:
+    """A framer keeps the modes of a read-only mask that owns its data (the loop's OFF
+    block's), not of a read-only view whose base still changes (``np.broadcast_to``, a
+    view made read-only): an axis turned OFF in the base since is framed OFF, not left
+    at CURRENT."""
+    framer = cframing.command_framer()
+    assert framer is not None
+    nodes, setpoints = (1, 2), np.full(8, 0.5)
+    base = np.zeros(8, dtype=bool)
+    view = base.view()
+    view.setflags(write=False)
+    owned = np.ones(8, dtype=bool)
+    owned.setflags(write=False)
+    for off, change in ((view, True), (owned, False)):
+        c_core, py_core = ModuleCore(LinkStats()), ModuleCore(LinkStats())
+        seqs = c_core.wire_seqs()
+        assert seqs is not None
+        for k in range(3):
+            if change and k == 1:
+                base[5] = True  # the same read-only view, now with an axis OFF
+            block = CommandBlock(nodes, setpoints, off)
+            expected, _ = encode_frames(py_core.encode_commands(block.commands()), k)
+            assert framer.frame(block, seqs, k) == expected, (k, change)
+
+
 def test_a_command_block_is_its_commands() -> None:
     block = CommandBlock((2, 5), np.array([0.5, -1.0, 0.0, 2.0]), np.array([0, 1, 0, 0], bool))
     on, off = AxisMode.CURRENT, AxisMode.OFF
