@@ -3,11 +3,14 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import select
+import struct
 import subprocess
 import sys
+import termios
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -129,6 +132,15 @@ def test_the_hosts_reader_parses_python_cans_line_formats() -> None:
     assert (other, bad) == (2, 2)
 
 
+def _wait_queued(fd: int, n: int, timeout: float = 5.0) -> None:
+    """Wait, without yielding to the event loop, until ``n`` bytes are readable on the
+    pty ``fd`` (the kernel's worker delivers a write in pieces)."""
+    end = time.monotonic() + timeout
+    while struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0" * 4))[0] < n:
+        assert time.monotonic() < end, f"fewer than {n} bytes reached the pty"
+        time.sleep(0.001)
+
+
 async def test_a_read_of_many_lines_is_queued_at_once(tmp_path: Path) -> None:
     """What an adapter wrote in one go (here 40 feedback lines and a SYNC) reaches the
     link's inbox from one read: every frame, in order, with one arrival time."""
@@ -141,7 +153,9 @@ async def test_a_read_of_many_lines_is_queued_at_once(tmp_path: Path) -> None:
             os.read(master, 1024)  # python-can's set-up commands (C, S8, O)
             frames = [Record(0x080, b"\x07")] + [Record(0x180 + n % 6 + 1, bytes([n] * 8))
                                                  for n in range(40)]
-            os.write(master, b"".join(frame_line(f) for f in frames) + b"t18")  # and a part
+            data = b"".join(frame_line(f) for f in frames) + b"t18"  # and a part
+            os.write(master, data)
+            _wait_queued(slave, len(data))  # all of it readable before the loop reads
             got = []
             while len(got) < len(frames):
                 item = await link.recv(link.now() + 2.0)
