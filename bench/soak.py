@@ -417,12 +417,7 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
             await asyncio.sleep(0.2)
             samples.poll(daemon.loop or loop, law_runs())
         p1 = snap()
-        out["play_samples"] = samples.figures()
-        out["ticks"] = ticks.figures()
-        out["sync_hz"] = 1.0 / ticks.period
-        out["skips"] = ticks.skips()
         if trace is not None:
-            ticks.save(trace / "ticks.npz")
             out["threads"] = {t.native_id: t.name for t in threading.enumerate() if t.native_id}
         out["sections_us"] = daemon.sections.as_dict()
         out["sections_cycles"] = daemon.sections.cycles
@@ -445,6 +440,14 @@ async def _soak(link: str, seconds: float, baseline: float, tmp: Path,
     finally:
         daemon.request_stop()
         await asyncio.wait_for(task, 60)
+    # the figures once the daemon stopped: computed in its loop's thread they hold the loop
+    # up (~0.1 s after a 10-minute soak: the boards' watchdog latched at its shutdown)
+    out["play_samples"] = samples.figures()
+    out["ticks"] = ticks.figures()
+    out["sync_hz"] = 1.0 / ticks.period
+    out["skips"] = ticks.skips()
+    if trace is not None:
+        ticks.save(trace / "ticks.npz")
     tel = daemon.telemetry
     if tel is not None and tel.summary is not None:
         out["telemetry_summary"] = {"records": tel.summary.records,
