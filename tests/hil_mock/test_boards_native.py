@@ -96,6 +96,20 @@ def _messages(rng: np.random.Generator, k: int) -> list[tuple[int, Message]]:
     return out
 
 
+def _same_answer(compiled: MotorModule, python: MotorModule,
+                 sent_c: list[tuple[float, Record]], sent_p: list[tuple[float, Record]],
+                 k: int) -> set[FaultBit]:
+    """The compiled and the Python module sent the same frames at SYNC ``k`` and are in
+    the same state; the fault bits the frames raised (the sent lists emptied)."""
+    assert sent_c == sent_p, k
+    bits = {codec.decode(r).bit for _, r in sent_c  # type: ignore[attr-defined]
+            if r.can_id >> 7 == FaultEvent.FUNCTION}
+    sent_c.clear()
+    sent_p.clear()
+    assert _state(compiled) == _state(python), k
+    return bits
+
+
 def _readings(rng: np.random.Generator, k: int, counts: np.ndarray,
               module: MotorModule) -> Sample:
     """One SYNC's readings: motors that turn or stand still (seized), magnets lost for a
@@ -155,12 +169,7 @@ def test_compiled_supervision_answers_as_the_boards_do(link: LinkKind) -> None:
             packed = None if block is None else block.pack(
                 k & 0xFF, sample.as5040_word, sample.motor_counts, sample.current_A)
             module._boards_answer(k & 0xFF, now, sample, packed)
-        assert sent_c == sent_p, k
-        bits |= {codec.decode(r).bit for _, r in sent_c  # type: ignore[attr-defined]
-                 if r.can_id >> 7 == FaultEvent.FUNCTION}
-        sent_c.clear()
-        sent_p.clear()
-        assert _state(compiled) == _state(python), k
+        bits |= _same_answer(compiled, python, sent_c, sent_p, k)
     assert {FaultBit.ENCODER_INVALID, FaultBit.OVER_CURRENT, FaultBit.MOTOR_STUCK} <= bits
     # the compiled call took the SYNCs (a quiet SYNC needs none): quiet ones, ones with a
     # fault or a board not answering, and declined none
@@ -253,12 +262,7 @@ def test_compiled_supervision_treats_position_axes_as_the_boards_do() -> None:
         counts = sample.motor_counts
         for module in (compiled, python):
             module._boards_answer(k & 0xFF, now, sample, None)
-        assert sent_c == sent_p, k
-        bits |= {codec.decode(r).bit for _, r in sent_c  # type: ignore[attr-defined]
-                 if r.can_id >> 7 == FaultEvent.FUNCTION}
-        sent_c.clear()
-        sent_p.clear()
-        assert _state(compiled) == _state(python), k
+        bits |= _same_answer(compiled, python, sent_c, sent_p, k)
     assert in_position > 2000 * BOARDS  # a POSITION axis on most boards most of the time
     assert declined == 0  # the compiled call took every SYNC
     assert {FaultBit.ENCODER_INVALID, FaultBit.OVER_CURRENT} <= bits, bits
