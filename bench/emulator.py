@@ -440,6 +440,9 @@ def main() -> None:
     p.add_argument("--no-host-tuning", action="store_true",
                    help="without --realtime: leave this host untuned (by default it takes "
                         "the user tuning, as the daemon does)")
+    p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                   help="the emulator holds the machine's CPU wake-up latency at US "
+                        "(fo emulate --cpu-latency-us; 0: idle CPUs poll)")
     p.add_argument("--spin-us", type=float, default=None,
                    help="the held SYNC write's spun tail (fo emulate --spin-us; default its own)")
     args = p.parse_args()
@@ -453,7 +456,8 @@ def main() -> None:
     breakdown = lockstep_breakdown(min(args.lockstep_seconds, 1.0))
     host_grant = _host_realtime(min(args.rt_priority + 1, 99)) if args.realtime else \
         None if args.no_host_tuning else _host_user_tuning()
-    extra = [] if args.spin_us is None else ["--spin-us", f"{args.spin_us:g}"]
+    extra = ([] if args.spin_us is None else ["--spin-us", f"{args.spin_us:g}"]) + \
+        ([] if args.cpu_latency_us is None else ["--cpu-latency-us", str(args.cpu_latency_us)])
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.hog else None
     try:
         rt = real_time(args.seconds, "timerfd", realtime=args.realtime,

@@ -88,6 +88,14 @@ class RealtimeRequest:
     deadline, so it preempts a CPU-bound program sooner. None: leave it (the kernel's
     default, ~0.7 ms x (1 + log2 CPUs))."""
 
+    cpu_latency_us: int | None = None
+    """The machine's CPU wake-up latency bound held while the process runs (PM QoS:
+    ``/dev/cpu_dma_latency``, root only; the kernel drops it when the process ends). 0 keeps
+    idle CPUs polling instead of halting, so a timer or a frame wakes its thread at once
+    instead of after the halted CPU's wake-up (in this VM: the idle vCPU's exit from HLT,
+    the largest part of the emulator's SYNC jitter under SCHED_FIFO). An idle CPU then
+    burns its power (bare metal) or its host's time (a VM). None: leave it."""
+
     best_effort: bool = False
     """The default tuning nobody asked for: a fair-scheduler slice the kernel does not
     take is left out silently (the grant's ``fair_slice_s`` is None), not a refusal."""
@@ -107,7 +115,7 @@ class RealtimeRequest:
         return (self.policy is None and self.cpus is None and not self.lock_memory
                 and not self.freeze_gc and self.kernel_workers is None
                 and self.other_threads is None and self.switch_interval_s is None
-                and self.fair_slice_s is None)
+                and self.fair_slice_s is None and self.cpu_latency_us is None)
 
     @classmethod
     def full(cls, priority: int = 20, cpus: tuple[int, ...] | None = None) -> RealtimeRequest:
@@ -165,6 +173,8 @@ class RealtimeGrant:
     """Where the helper processes were put (``helpers_elsewhere``; None: left alone)."""
     helpers: int = 0
     """How many helper processes were put there."""
+    cpu_latency_us: int | None = None
+    """The CPU wake-up latency bound held (None: none asked for, or refused)."""
 
     @property
     def granted(self) -> bool:
@@ -264,9 +274,34 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None,
             if not request.best_effort:
                 refused.append(f"fair-scheduler slice {request.fair_slice_s * 1e6:.0f} us "
                                f"refused: {_reason(exc)}")
+    latency = None
+    if request.cpu_latency_us is not None:
+        try:
+            latency = _hold_cpu_latency(request.cpu_latency_us)
+        except OSError as exc:
+            refused.append(f"CPU wake-up latency {request.cpu_latency_us} us "
+                           f"({CPU_LATENCY_FILE}) refused: {_reason(exc)}")
     return RealtimeGrant(scheduler, cpus, locked, frozen, workers, threads,
                          request.switch_interval_s, tuple(refused), fair_slice, helper_cpus,
-                         moved)
+                         moved, latency)
+
+
+#: The PM QoS file of the machine's CPU wake-up latency bound (root only).
+CPU_LATENCY_FILE = "/dev/cpu_dma_latency"
+_cpu_latency_fd: int | None = None
+
+
+def _hold_cpu_latency(us: int) -> int:
+    """Ask for a CPU wake-up latency of at most ``us`` until the process ends (the kernel
+    keeps a request while its file is open); a second call replaces the first. ``us``
+    back."""
+    global _cpu_latency_fd
+    if us < 0:
+        raise OSError(errno.EINVAL, f"{us} us is negative")
+    if _cpu_latency_fd is None:
+        _cpu_latency_fd = os.open(CPU_LATENCY_FILE, os.O_WRONLY | os.O_CLOEXEC)
+    os.write(_cpu_latency_fd, us.to_bytes(4, sys.byteorder, signed=True))
+    return us
 
 
 def _move_processes(pids: Iterable[int], cpus: tuple[int, ...]
@@ -654,6 +689,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "switch interval at the system's defaults (by default the "
                             "process asks for a 100 us fair-scheduler slice and a 200 us "
                             "switch interval, which need no privilege)")
+    group.add_argument("--cpu-latency-us", type=_latency, default=None, metavar="US",
+                       help="hold the machine's CPU wake-up latency at US while running "
+                            f"(PM QoS {CPU_LATENCY_FILE}, root only; 0: idle CPUs poll "
+                            "instead of halting)")
     group.add_argument("--no-rt-kernel-workers", dest="rt_kernel_workers",
                        action="store_false",
                        help="with --realtime: leave the kernel's tty workers at normal "
@@ -664,20 +703,33 @@ def request_from_args(args: argparse.Namespace) -> RealtimeRequest:
     """The request that the options of :func:`add_arguments` describe."""
     if args.realtime or args.rt_policy:
         full = RealtimeRequest.full(args.rt_priority, args.cpus)
-        return replace(full, policy=args.rt_policy or "fifo",
-                       kernel_workers=full.kernel_workers if args.rt_kernel_workers else None)
-    if args.user_tuning:
-        return RealtimeRequest.unprivileged(args.cpus, freeze_gc=False, best_effort=True)
-    return RealtimeRequest(cpus=args.cpus, helpers_elsewhere=args.cpus is not None)
+        request = replace(full, policy=args.rt_policy or "fifo",
+                          kernel_workers=full.kernel_workers if args.rt_kernel_workers else None)
+    elif args.user_tuning:
+        request = RealtimeRequest.unprivileged(args.cpus, freeze_gc=False, best_effort=True)
+    else:
+        request = RealtimeRequest(cpus=args.cpus, helpers_elsewhere=args.cpus is not None)
+    return replace(request, cpu_latency_us=args.cpu_latency_us)
+
+
+def _whole(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
 
 
 def _priority(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    value = _whole(text)
     if not 1 <= value <= 99:
         raise argparse.ArgumentTypeError(f"{value} outside 1..99")
+    return value
+
+
+def _latency(text: str) -> int:
+    value = _whole(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is negative")
     return value
 
 

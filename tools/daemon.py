@@ -91,7 +91,9 @@ def realtime_request(args: argparse.Namespace, cfg: DaemonConfig) -> RealtimeReq
     from fo_firmware_host.realtime import request_from_args
 
     if not (args.realtime or args.rt_policy or args.cpus is not None or not args.user_tuning):
-        return None
+        if args.cpu_latency_us is None:
+            return None
+        return replace(cfg.realtime.request(), cpu_latency_us=args.cpu_latency_us)
     realtime = request_from_args(args)
     return replace(realtime, freeze_gc=realtime.freeze_gc or cfg.realtime.gc)
 

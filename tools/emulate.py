@@ -156,7 +156,9 @@ def grant_text(grant: dict[str, Any] | None) -> str:
            f"fair-scheduler slice {grant['fair_slice_s'] * 1e6:.0f} us"
            if grant.get("fair_slice_s") else None,
            f"GIL switch interval {grant['switch_interval_s'] * 1e6:.0f} us"
-           if grant.get("switch_interval_s") else None]
+           if grant.get("switch_interval_s") else None,
+           f"CPU wake-up latency {grant['cpu_latency_us']} us"
+           if grant.get("cpu_latency_us") is not None else None]
     text = "granted: " + (", ".join(g for g in got if g) or "nothing")
     return text + "".join(f"; refused: {r}" for r in grant["refused"])
 

@@ -27,8 +27,8 @@ naming the file and the key::
                   max_bytes = 2_000_000_000, queue_cycles = 16384
     [realtime]    policy = "" | "fifo" | "rr", priority = 20, cpus = [],
                   lock_memory = false, gc = true, kernel_workers = false, threads = false,
-                  user_tuning = true (opt-in but for gc and user_tuning, which need no
-                  privilege; refusals are warnings)
+                  user_tuning = true, cpu_latency_us = (absent) (opt-in but for gc and
+                  user_tuning, which need no privilege; refusals are warnings)
     [tap]         socket = "" (tap.sock beside the API socket), log = "" | "frames.log" |
                   "frames.blf", log_max_bytes = 50_000_000, queue_frames = 65536
                   (absent: no tap; docs/technician.md)
@@ -275,6 +275,10 @@ class RealtimeSettings:
     switch interval and a 100 us fair-scheduler slice (Linux >= 6.12; left out silently
     where the kernel does not take it). On by default: beside a CPU-bound program it cut
     the late cycles of a 40 s soak from 7.9 / 3.4 % to 2.9 / 1.6 % (docs/daemon.md)."""
+    cpu_latency_us: int | None = None
+    """The machine's CPU wake-up latency bound held while the daemon runs (PM QoS
+    ``/dev/cpu_dma_latency``, root only; 0: idle CPUs poll instead of halting). None:
+    leave it."""
 
     def request(self) -> RealtimeRequest:
         """What to ask the system for."""
@@ -287,7 +291,8 @@ class RealtimeSettings:
                                switch_interval_s=SWITCH_INTERVAL_S
                                if self.threads or tuned else None,
                                fair_slice_s=FAIR_SLICE_S if tuned else None, best_effort=tuned,
-                               helpers_elsewhere=self.cpus is not None)
+                               helpers_elsewhere=self.cpus is not None,
+                               cpu_latency_us=self.cpu_latency_us)
 
 
 @dataclass(frozen=True)
@@ -351,8 +356,8 @@ class _Section:
         raw = self.data.pop(key, None)
         return None if raw is None else _Section(self.path, self.key(key), raw)
 
-    def number(self, key: str, default: float, lo: float, hi: float, *, lo_open: bool = False,
-               integer: bool = False) -> Any:
+    def number(self, key: str, default: float | None, lo: float, hi: float, *,
+               lo_open: bool = False, integer: bool = False) -> Any:
         raw = self.data.pop(key, None)
         if raw is None:
             return default
@@ -597,7 +602,8 @@ def _realtime(sec: _Section) -> RealtimeSettings:
         cpus = tuple(sorted(set(raw))) or None
     out = RealtimeSettings(policy, priority, cpus, sec.boolean("lock_memory", False),
                            sec.boolean("gc", True), sec.boolean("kernel_workers", False),
-                           sec.boolean("threads", False), sec.boolean("user_tuning", True))
+                           sec.boolean("threads", False), sec.boolean("user_tuning", True),
+                           sec.number("cpu_latency_us", None, 0, 2**31 - 1, integer=True))
     sec.done()
     return out
 

@@ -173,10 +173,11 @@ priority = 30
 cpus = [1, 0, 1]
 lock_memory = true
 gc = true
+cpu_latency_us = 0
 """))
     assert cfg.realtime.request() == RealtimeRequest(policy="rr", priority=30, cpus=(0, 1),
                                                      lock_memory=True, freeze_gc=True,
-                                                     helpers_elsewhere=True)
+                                                     helpers_elsewhere=True, cpu_latency_us=0)
 
 
 @pytest.mark.parametrize(("argv", "policy", "cpus", "tuned"), [
@@ -184,6 +185,7 @@ gc = true
     (["--realtime", "--cpus", "0"], "fifo", (0,), False),
     (["--cpus", "0"], None, (0,), True),
     (["--no-user-tuning"], None, None, False),
+    (["--cpu-latency-us", "0"], "fifo", (1,), False),  # alone: added to the config's
 ])
 def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
         tmp_path: Path, argv: list[str], policy: str | None, cpus: tuple[int, ...] | None,
@@ -206,6 +208,7 @@ def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
     assert request.lock_memory == (policy is not None)
     assert (request.fair_slice_s is not None) == tuned
     assert request.freeze_gc
+    assert request.cpu_latency_us == (0 if "--cpu-latency-us" in argv else None)
 
 
 @pytest.mark.parametrize(("text", "words"), [
@@ -214,6 +217,8 @@ def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
     ("cpus = [-1]", "realtime.cpus: must be a list"),
     ('cpus = "1"', "realtime.cpus: must be a list"),
     ("gc = 1", "realtime.gc: must be true or false"),
+    ("cpu_latency_us = -1", "realtime.cpu_latency_us: -1 outside"),
+    ("cpu_latency_us = 0.5", "realtime.cpu_latency_us: must be an integer"),
     ("nice = 5", "realtime.nice: unknown key"),
 ])
 def test_realtime_refusals(tmp_path: Path, text: str, words: str) -> None:

@@ -330,7 +330,8 @@ def test_kernel_workers_stay_raised_until_the_last_holder_exits(tmp_path: Path) 
 
 
 @pytest.mark.parametrize("argv", [["--rt-priority", "0"], ["--rt-priority", "x"],
-                                  ["--cpus", "a"], ["--cpus", "-1"]])
+                                  ["--cpus", "a"], ["--cpus", "-1"],
+                                  ["--cpu-latency-us", "-1"], ["--cpu-latency-us", "x"]])
 def test_bad_arguments_are_usage_errors(argv: list[str]) -> None:
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -507,3 +508,64 @@ def test_cpus_in_the_config_move_the_helpers_too() -> None:
                  ["--no-user-tuning", "--cpus", "1"]):
         assert request_from_args(parser.parse_args(argv)).helpers_elsewhere
     assert not request_from_args(parser.parse_args([])).helpers_elsewhere
+
+
+_READ_LATENCY = ("import os, sys; fd = os.open('/dev/cpu_dma_latency', os.O_RDONLY); "
+                 "print(int.from_bytes(os.read(fd, 4), sys.byteorder, signed=True))")
+
+
+def _machine_cpu_latency() -> int:
+    """The machine's CPU wake-up latency bound now, read in a process of its own."""
+    out = subprocess.run([sys.executable, "-c", _READ_LATENCY], capture_output=True,
+                         text=True, timeout=30, check=True)
+    return int(out.stdout)
+
+
+def test_cpu_latency_is_held_while_the_process_runs_and_dropped_at_exit() -> None:
+    """The PM QoS request is the kernel's: held by the open file, visible machine-wide,
+    gone when the process ends (root only; elsewhere one refusal line naming the file)."""
+    code = (
+        "import json, sys\n"
+        "from fo_firmware_host.realtime import RealtimeRequest, apply_realtime\n"
+        "g = apply_realtime(RealtimeRequest(cpu_latency_us=7))\n"
+        "print(json.dumps(g.as_dict()), flush=True)\n"
+        "sys.stdin.read()\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        grant = json.loads(proc.stdout.readline())
+        if grant["cpu_latency_us"] is None:
+            assert len(grant["refused"]) == 1
+            assert "/dev/cpu_dma_latency" in grant["refused"][0]
+            return
+        assert grant["cpu_latency_us"] == 7 and grant["granted"]
+        assert _machine_cpu_latency() <= 7
+    finally:
+        proc.communicate("", timeout=30)
+    assert _machine_cpu_latency() > 7
+
+
+def test_cpu_latency_refused_is_one_line(monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+                                         ) -> None:
+    import fo_firmware_host.realtime as realtime
+
+    missing = tmp_path / "no-such-dir" / "cpu_dma_latency"
+    monkeypatch.setattr(realtime, "CPU_LATENCY_FILE", str(missing))
+    monkeypatch.setattr(realtime, "_cpu_latency_fd", None)
+    grant = apply_realtime(RealtimeRequest(cpu_latency_us=0))
+    assert grant.cpu_latency_us is None
+    assert len(grant.refused) == 1 and str(missing) in grant.refused[0]
+    assert "\n" not in grant.refused[0]
+
+
+def test_cpu_latency_from_the_flag_and_the_config() -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    for argv in ([], ["--realtime"], ["--no-user-tuning"]):
+        request = request_from_args(parser.parse_args([*argv, "--cpu-latency-us", "0"]))
+        assert request.cpu_latency_us == 0 and not request.empty
+        assert request_from_args(parser.parse_args(argv)).cpu_latency_us is None
+    assert RealtimeSettings(cpu_latency_us=0).request().cpu_latency_us == 0
+    assert RealtimeSettings().request().cpu_latency_us is None
