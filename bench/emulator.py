@@ -27,7 +27,7 @@ same server paced by asyncio ``call_at`` instead of the timerfd.
 
     python bench/emulator.py [--json] [--seconds 60] [--lockstep-seconds 3] [--realtime]
                              [--rt-priority 20] [--perf] [--hog] [--spin-us N] [--tree DIR]
-                             [--trace DIR] [--no-host-tuning]
+                             [--trace DIR] [--no-host-tuning] [--cpu-latency-us US] [--pin]
     python bench/emulator.py --digest [--json]
 
 ``--perf``: the emulator's task clock, context switches and migrations per SYNC (``perf
@@ -36,7 +36,10 @@ write's spun tail; ``--tree``: serve the emulator of another checkout (two trees
 ``--trace DIR`` (root): a kernel trace of the first real-time run into DIR, and the causes
 of its jitter tail (``bench/emulator_trace.py``; ``rt_trace`` in the JSON); ``--poll-truth
 HZ``: a client (another process) asks the emulator's control socket for ``truth`` that often
-(what tests and benches of separate processes do), ``rt_truth_polls`` answered.
+(what tests and benches of separate processes do), ``rt_truth_polls`` answered;
+``--cpu-latency-us 0``: the emulator holds the machine's CPU wake-up latency at 0 (idle
+CPUs poll; root only); ``--pin``: the emulator and this host on CPUs of their own, placed
+as the soak places the emulator and the daemon's loop.
 
 ``--digest`` prints only digests of what lockstep runs give (serial, CAN FD, classic, with
 and without faults, two seeds): a change meant to make the emulator faster must leave them
@@ -67,6 +70,7 @@ import serial
 from bench._report import emit, parser, verdict
 from bench.emulator_trace import analyse
 from bench.soak_trace import Ftrace
+from fo_firmware_host.realtime import placement
 from hil_mock.bus import LinkKind
 from hil_mock.faults import FaultInjector
 from hil_mock.module import ModuleConfig, MotorModule
@@ -443,6 +447,10 @@ def main() -> None:
     p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                    help="the emulator holds the machine's CPU wake-up latency at US "
                         "(fo emulate --cpu-latency-us; 0: idle CPUs poll)")
+    p.add_argument("--pin", action="store_true",
+                   help="the emulator and this host each on a CPU of its own, as the soak and "
+                        "the demo place the emulator and the daemon's loop "
+                        "(fo_firmware_host.realtime.placement)")
     p.add_argument("--spin-us", type=float, default=None,
                    help="the held SYNC write's spun tail (fo emulate --spin-us; default its own)")
     args = p.parse_args()
@@ -459,6 +467,10 @@ def main() -> None:
     extra = ([] if args.spin_us is None else ["--spin-us", f"{args.spin_us:g}"]) + \
         ([] if args.cpu_latency_us is None else ["--cpu-latency-us", str(args.cpu_latency_us)])
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.hog else None
+    place = placement(pin=args.pin)  # after the hog: it floats
+    if place.loop_cpus is not None and place.emulator_cpus is not None:
+        os.sched_setaffinity(0, place.loop_cpus)
+        extra += ["--cpus", ",".join(map(str, place.emulator_cpus))]
     try:
         rt = real_time(args.seconds, "timerfd", realtime=args.realtime,
                        priority=args.rt_priority, perf=args.perf, extra=extra,
@@ -481,6 +493,7 @@ def main() -> None:
         "rt_seconds": args.seconds, "realtime_requested": args.realtime, "hog": args.hog,
         "spin_us": args.spin_us, "tree": args.tree, "poll_truth_hz": args.poll_truth,
         "host_realtime": host_grant, "load_average_1m": os.getloadavg()[0],
+        "placement": place.as_dict() if args.pin else None,
         "lockstep_breakdown_share": breakdown,
     }
     if args.trace is not None:
