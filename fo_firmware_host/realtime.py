@@ -679,7 +679,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "process's other threads at SCHED_FIFO 1")
     group.add_argument("--rt-policy", choices=sorted(_POLICIES), default=None,
                        help="scheduling policy (implies --realtime)")
-    group.add_argument("--rt-priority", type=_priority, default=20,
+    group.add_argument("--rt-priority", type=_priority, default=None,
                        help="real-time priority 1..99 (default 20)")
     group.add_argument("--cpus", type=_cpu_list, default=None,
                        help="CPU affinity, e.g. 1 or 0,1 (the daemon: its loop's thread; its "
@@ -702,7 +702,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def request_from_args(args: argparse.Namespace) -> RealtimeRequest:
     """The request that the options of :func:`add_arguments` describe."""
     if args.realtime or args.rt_policy:
-        full = RealtimeRequest.full(args.rt_priority, args.cpus)
+        full = RealtimeRequest.full(20 if args.rt_priority is None else args.rt_priority,
+                                    args.cpus)
         request = replace(full, policy=args.rt_policy or "fifo",
                           kernel_workers=full.kernel_workers if args.rt_kernel_workers else None)
     elif args.user_tuning:

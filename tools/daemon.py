@@ -19,7 +19,7 @@ import logging
 import sys
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from tools._args import finite, input_dir, input_file, link_url, output_dir, socket_path
 
@@ -87,13 +87,19 @@ def realtime_request(args: argparse.Namespace, cfg: DaemonConfig) -> RealtimeReq
     for its GC guard; None without a real-time flag: the config's ``[realtime]`` holds (its
     defaults: the GC guard and the user tuning). The user tuning being the flags' default
     too, a config's ``policy = "fifo"`` used to be replaced by it: ``fo demo``'s daemon ran
-    under normal scheduling (issue 14)."""
+    under normal scheduling (issue 14). ``--rt-priority``, ``--no-rt-kernel-workers`` and
+    ``--cpu-latency-us`` alone adjust the section (they used to be ignored)."""
     from fo_firmware_host.realtime import request_from_args
 
     if not (args.realtime or args.rt_policy or args.cpus is not None or not args.user_tuning):
-        if args.cpu_latency_us is None:
-            return None
-        return replace(cfg.realtime.request(), cpu_latency_us=args.cpu_latency_us)
+        adjust: dict[str, Any] = {}  # the flags that adjust the section rather than replace it
+        if args.rt_priority is not None:
+            adjust["priority"] = args.rt_priority
+        if not args.rt_kernel_workers:
+            adjust["kernel_workers"] = None
+        if args.cpu_latency_us is not None:
+            adjust["cpu_latency_us"] = args.cpu_latency_us
+        return replace(cfg.realtime.request(), **adjust) if adjust else None
     realtime = request_from_args(args)
     return replace(realtime, freeze_gc=realtime.freeze_gc or cfg.realtime.gc)
 

@@ -186,6 +186,7 @@ cpu_latency_us = 0
     (["--cpus", "0"], None, (0,), True),
     (["--no-user-tuning"], None, None, False),
     (["--cpu-latency-us", "0"], "fifo", (1,), False),  # alone: added to the config's
+    (["--rt-priority", "30", "--no-rt-kernel-workers"], "fifo", (1,), False),  # the same
 ])
 def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
         tmp_path: Path, argv: list[str], policy: str | None, cpus: tuple[int, ...] | None,
@@ -199,7 +200,7 @@ def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
     from tools import daemon as fo_daemon
 
     cfg = load_config(write(tmp_path, '[realtime]\npolicy = "fifo"\ncpus = [1]\n'
-                                      "lock_memory = true\n"))
+                                      "lock_memory = true\nkernel_workers = true\n"))
     parser = argparse.ArgumentParser()
     fo_daemon.register(parser.add_subparsers())
     args = parser.parse_args(["daemon", *argv])
@@ -209,6 +210,9 @@ def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
     assert (request.fair_slice_s is not None) == tuned
     assert request.freeze_gc
     assert request.cpu_latency_us == (0 if "--cpu-latency-us" in argv else None)
+    assert request.priority == (30 if "--rt-priority" in argv else 20)
+    kept = argv in ([], ["--cpu-latency-us", "0"])  # the section's kernel_workers
+    assert (request.kernel_workers is not None) == (kept or "--realtime" in argv)
 
 
 @pytest.mark.parametrize(("text", "words"), [
