@@ -34,6 +34,12 @@ loop, above every normal program) and sets the interpreter's switch interval to
 it asks for the GIL (Python's default, 5 ms, is five cycles). Threads started
 later inherit their creator's policy.
 
+``cpu_latency_us`` holds the kernel's PM QoS CPU wake-up latency request
+(``/dev/cpu_dma_latency``) open for the process's life: 0 keeps idle CPUs polling, so
+a wake-up does not wait for a halted CPU (a VM's vCPU exit from HLT). It is opt-in, not
+part of :meth:`RealtimeRequest.full`: on this VM it cut CPU and the latency tail but
+made the hypervisor's multi-millisecond stalls more frequent (docs/daemon.md).
+
 :func:`placement` says where the emulator (the hardware's stand-in) and the
 daemon's loop run when both share one machine (``bench/soak.py``, ``fo demo``):
 each pinned to a CPU of its own, the emulator one priority above the loop.
