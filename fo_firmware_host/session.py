@@ -487,10 +487,10 @@ class ModuleSession:
 
     def _steady_cycle(self, deadline: float) -> CycleResult | None:
         """The steady cycle (docs/link.md, "The steady cycle in C"): the link's next read
-        taken in one C call as one SYNC and the Feedback of every expected board, and the
-        core's bookkeeping of it at once. None: the general path goes on from where this
-        left off (a read not taken is in the inbox; one taken that the core does not
-        see as steady is queued there as its records)."""
+        taken in one C call as one SYNC and the Feedback of every expected board (what
+        follows them queued), and the core's bookkeeping of it at once. None: the general
+        path goes on from where this left off (a read not taken is in the inbox; one taken
+        that the core does not see as steady is queued there as its records)."""
         core, link = self.core, self.link
         plan = core.steady_plan()
         if plan is None:
@@ -514,6 +514,11 @@ class ModuleSession:
         else:
             link.stats.frames_rx += receiver.frames_per_read
             self.steady_cycles += 1
+            # what came after the Feedback (a heartbeat): queued, as the general path
+            # leaves it once the cycle is complete (the next send's drain takes it)
+            after = receiver.after()
+            if after:
+                link.inbox.put_many(t, after)
         return result
 
     async def cycle(self, commands: Iterable[BoardCommand] = ()) -> CycleResult:

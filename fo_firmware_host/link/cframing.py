@@ -148,27 +148,31 @@ int64_t fo_deframe(state_t *s, const uint8_t *data, int64_t *io, uint8_t *out,
     return n_groups;
 }}
 
-/* The steady cycle's read: data[0..io[0]) is exactly one SYNC frame (CAN id io[1], one
-   byte: its counter), then io[2] Feedback frames of CAN ids ids[0..io[2]) in that order,
-   io[3] data bytes each, the first two the SYNC's counter and io[4] (the axis count);
-   every frame valid and the next in sequence, no partial frame before or after. Such a
-   read is consumed as fo_deframe consumes it (counters, sequence) and its Feedback
-   frames are left decoded back to back in out (capacity >= n + MAX_ENC: a FrameRun's
-   frames); returns the SYNC counter. Any other read: -1, the state untouched (the
-   caller feeds it to fo_deframe). */
-int64_t fo_steady(state_t *s, const uint8_t *data, const int64_t *io, const int64_t *ids,
+/* The steady cycle's read: data[0..io[0]) is one SYNC frame (CAN id io[1], one byte: its
+   counter), then io[2] Feedback frames of CAN ids ids[0..io[2]) in that order, io[3] data
+   bytes each, the first two the SYNC's counter and io[4] (the axis count), then up to
+   io[5] frames of other function codes than Feedback's (a heartbeat due with the SYNC, a
+   BootUp, the next SYNC); every frame valid and the next in sequence, no partial frame
+   before or after. Such a read is consumed as fo_deframe consumes it (counters,
+   sequence); its Feedback frames are left decoded back to back in out (capacity >= n +
+   MAX_ENC: a FrameRun's frames), the frames after them decoded behind, grouped as
+   fo_deframe groups runs: io[6] groups of 4 int64 (offset, frames, can id, length) at
+   io[7..]. Returns the SYNC counter. Any other read: -1, the state untouched (the caller
+   feeds it to fo_deframe). */
+int64_t fo_steady(state_t *s, const uint8_t *data, int64_t *io, const int64_t *ids,
                   uint8_t *out) {{
     if (!table_ready) make_table();
-    int64_t n = io[0], boards = io[2], length = io[3];
+    int64_t n = io[0], boards = io[2], length = io[3], most = boards + io[5];
     if (s->joining || s->discarding || s->buf_len || s->expected < 0 || n < 1 || data[n - 1])
         return -1;
     int64_t cnt[N_COUNTERS] = {{0}};
     int64_t expected = s->expected, last_seq = s->last_seq;
-    int64_t start = 0, f = 0, counter = -1, used = 0;
+    int64_t start = 0, f = 0, counter = -1, used = 0, n_groups = 0, run_key = -1;
+    int64_t *groups = io + 7;
     uint8_t sync[MAX_ENC + 8];
     for (int64_t i = 0; i < n; i++) {{
         if (data[i]) continue;
-        if (f > boards) return -1;
+        if (f > most) return -1;
         uint8_t *frame = f ? out + used : sync;
         int64_t len = check_frame(data + start, i - start, frame, cnt, &expected, &last_seq);
         start = i + 1;
@@ -177,18 +181,30 @@ int64_t fo_steady(state_t *s, const uint8_t *data, const int64_t *io, const int6
         if (!f) {{
             if (can_id != io[1] || size != 1) return -1;
             counter = frame[HEAD];
-        }} else {{
+        }} else if (f <= boards) {{
             if (can_id != ids[f - 1] || size != length || frame[HEAD] != counter
                     || frame[HEAD + 1] != io[4]) return -1;
+            used += len;
+        }} else {{  /* after the run: a record, or a run of its own (not a Feedback's) */
+            int64_t key = ((can_id >> 7) << 8) | size;
+            if ((can_id >> 7) == (ids[0] >> 7)) return -1;
+            if (key == run_key) {{
+                groups[4 * (n_groups - 1) + 1]++;
+            }} else {{
+                int64_t *g = groups + 4 * n_groups++;
+                g[0] = used; g[1] = 1; g[2] = can_id; g[3] = size;
+                run_key = key;
+            }}
             used += len;
         }}
         f++;
     }}
-    if (f != boards + 1) return -1;
+    if (f <= boards) return -1;
     s->expected = expected;
     s->last_seq = last_seq;
     s->counters[BYTES] += n;
     s->counters[FRAMES] += f;
+    io[6] = n_groups;
     return counter;
 }}
 
@@ -285,6 +301,8 @@ _SYNC_ID: Final = codec.encode(Sync(node=0, counter=0)).can_id
 _FEEDBACK_HEAD: Final = codec.LAYOUTS[Feedback].head.size
 _FEEDBACK_AXIS: Final = codec.LAYOUTS[Feedback].axis_bytes
 _STEADY_MAX: Final = 8192
+#: frames after the Feedback one steady read may carry (heartbeats, BootUps, a next SYNC)
+_AFTER: Final = 16
 
 
 def load() -> ctypes.CDLL | None:
@@ -363,21 +381,25 @@ class CDeframer:
                 stats[name] = counters[k]
         if not count:
             return []
-        view = self._view
         g = groups[:4 * count]
-        records: list[Record | FrameRun] = []
-        total = 0
-        for k in range(0, 4 * count, 4):
-            offset, frames, can_id, length = g[k:k + 4]
-            total += frames
-            if frames == 1:
-                start = offset + HEAD_SIZE
-                records.append(Record(can_id, bytes(view[start:start + length])))
-            else:
-                end = offset + frames * (MIN_FRAME + length)
-                records.append(FrameRun(can_id >> 7, length, frames, bytes(view[offset:end])))
-        stats["frames"] += total
-        return records
+        stats["frames"] += sum(g[1::4])
+        return _grouped(self._view, g)
+
+
+def _grouped(view: memoryview, groups: list[int]) -> list[Record | FrameRun]:
+    """The records of decoded frames in ``view`` by their ``groups`` (4 integers each:
+    offset, frames, CAN id, length): a ``Record`` of each single frame, a ``FrameRun``
+    of each longer group."""
+    records: list[Record | FrameRun] = []
+    for k in range(0, len(groups), 4):
+        offset, frames, can_id, length = groups[k:k + 4]
+        if frames == 1:
+            start = offset + HEAD_SIZE
+            records.append(Record(can_id, bytes(view[start:start + length])))
+        else:
+            end = offset + frames * (MIN_FRAME + length)
+            records.append(FrameRun(can_id >> 7, length, frames, bytes(view[offset:end])))
+    return records
 
 
 class CommandFramer:
@@ -539,11 +561,13 @@ class FeedbackFold:
 
 class SteadyReceiver:
     """The steady cycle's read in one C call: one SYNC, then the Feedback of ``nodes`` (in
-    that order, ``n_axes`` axes each) for its counter, every frame valid and in sequence,
-    nothing else. :meth:`take` consumes such a read into a :class:`CDeframer`'s state as
-    its ``feed_runs`` would (the same counters and sequence) and returns the counter; any
-    other read it leaves untouched (-1) for ``feed_runs``. :meth:`records` are the
-    records ``feed_runs`` gives for the read taken (a ``Record`` and a ``FrameRun``)."""
+    that order, ``n_axes`` axes each) for its counter, then up to :data:`_AFTER` frames
+    that are not Feedback (a heartbeat due with this SYNC, say), every frame valid and in
+    sequence, nothing else. :meth:`take` consumes such a read into a :class:`CDeframer`'s
+    state as its ``feed_runs`` would (the same counters and sequence) and returns the
+    counter; any other read it leaves untouched (-1) for ``feed_runs``. :meth:`records`
+    are the records ``feed_runs`` gives for the read taken (a ``Record``, a ``FrameRun``,
+    then :meth:`after`'s)."""
 
     def __init__(self, lib: ctypes.CDLL, nodes: tuple[int, ...], n_axes: int) -> None:
         if len(nodes) < 2 or n_axes < 1:
@@ -552,7 +576,8 @@ class SteadyReceiver:
         self.nodes, self.n_axes = nodes, n_axes
         self.length = _FEEDBACK_HEAD + n_axes * _FEEDBACK_AXIS
         self.frames_per_read = len(nodes) + 1
-        self._io = (ctypes.c_int64 * 5)(0, _SYNC_ID, len(nodes), self.length, n_axes)
+        self._io = (ctypes.c_int64 * (7 + 4 * _AFTER))(
+            0, _SYNC_ID, len(nodes), self.length, n_axes, _AFTER)
         self._ids = (ctypes.c_int64 * len(nodes))(
             *[Feedback.FUNCTION << 7 | node for node in nodes])
         out = bytearray(_STEADY_MAX + MAX_ENCODED)
@@ -566,22 +591,34 @@ class SteadyReceiver:
         n = len(data)
         if n > _STEADY_MAX:
             return -1
-        self._io[0] = n
-        counter: int = self._steady(deframer.state, data, self._io, self._ids, self._out)
+        io = self._io
+        io[0] = n
+        counter: int = self._steady(deframer.state, data, io, self._ids, self._out)
         if counter >= 0:
             stats = deframer.stats
             stats["bytes"] += n
-            stats["frames"] += self.frames_per_read
+            frames = self.frames_per_read
+            if io[6]:
+                frames += sum(io[8:7 + 4 * io[6]:4])
+            stats["frames"] += frames
         return counter
 
     def frames(self) -> bytes:
         """The Feedback frames of the read taken last, decoded back to back."""
         return bytes(self._view[:self._size])
 
+    def after(self) -> list[Record | FrameRun]:
+        """The records ``feed_runs`` gives for the frames after the Feedback in the read
+        taken last (none in most reads)."""
+        count = self._io[6]
+        return _grouped(self._view, self._io[7:7 + 4 * count]) if count else []
+
     def records(self, counter: int, frames: bytes) -> list[Record | FrameRun]:
-        """What ``feed_runs`` returns for the read of SYNC ``counter`` and ``frames``."""
+        """What ``feed_runs`` returns for the read of SYNC ``counter`` and ``frames`` (the
+        read taken last)."""
         return [Record(_SYNC_ID, bytes((counter,))),
-                FrameRun(Feedback.FUNCTION, self.length, len(self.nodes), frames)]
+                FrameRun(Feedback.FUNCTION, self.length, len(self.nodes), frames),
+                *self.after()]
 
 
 Deframer = framing.Deframer | CDeframer

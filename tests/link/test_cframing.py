@@ -169,6 +169,54 @@ def test_a_steady_read_is_one_run() -> None:
     assert isinstance(run, FrameRun) and run.count == 6 and run.records() == feedback
 
 
+def _steady_read(counter: int, after: list[Record], *, axes: int = 4) -> list[Record]:
+    """A SYNC, the six boards' Feedback for it, then ``after``."""
+    data = bytes((counter, axes)) + bytes(range(6 * axes))
+    return [Record(0x080, bytes((counter,))),
+            *[Record(0x180 | n, data) for n in range(1, 7)], *after]
+
+
+@needs_lib
+def test_the_steady_read_takes_what_follows_the_feedback_as_feed_runs_would() -> None:
+    """Frames after the Feedback (heartbeats, a BootUp, the next SYNC) are taken with the
+    read, grouped as ``feed_runs`` groups them; a Feedback among them, an error, a gap,
+    more than the receiver holds, a read cut short: the read is left untouched."""
+    beat = [Record(0x700 | n, bytes((5, 0, 0, n, 0, 0, 0, 9))) for n in range(1, 7)]
+    boot = Record(0x680 | 3, bytes(range(12)))
+    cases = {  # the frames after the Feedback: taken?
+        (): True, (beat[1],): True, (beat[0], beat[4]): True, (beat[2], boot, beat[3]): True,
+        (Record(0x080, b"\x08"),): True, tuple(beat * 2) + tuple(beat[:4]): True,
+        tuple(beat * 3): False, (Record(0x182, bytes(26)),): False,
+        (Record(0x185, bytes(5)),): False,
+    }
+    receiver = cframing.SteadyReceiver(LIB, tuple(range(1, 7)), 4)
+    for k, (after, taken) in enumerate(cases.items()):
+        primer, seq = encode_frames([beat[0]], k)
+        wire, _ = encode_frames(_steady_read(7, list(after)), seq)
+        reads = [wire]
+        if not after:  # a gap, garbage, a bad CRC, a cut: never taken
+            gap, _ = encode_frames(_steady_read(7, []), seq + 1)
+            flipped = bytearray(wire)
+            flipped[-3] ^= 0x40
+            reads += [gap, b"\x03\x55" + wire, bytes(flipped), wire[:-1], wire[:-40]]
+        for read in reads:
+            c, ref = compiled(), compiled()
+            c.feed_runs(primer)
+            ref.feed_runs(primer)
+            before = dict(c.stats)
+            counter = receiver.take(c, read)
+            expected = ref.feed_runs(read)
+            if read is wire and taken:
+                assert counter == 7, after
+                assert receiver.records(counter, receiver.frames()) == expected
+                assert receiver.after() == expected[2:]
+            else:
+                assert counter == -1, after
+                assert c.stats == before
+                assert c.feed_runs(read) == expected
+            assert c.stats == ref.stats and c.last_seq == ref.last_seq
+
+
 @needs_lib
 def test_a_read_longer_than_the_buffer_grows_it() -> None:
     recs = [Record(0x181, bytes([k % 256]) * 64) for k in range(1500)]  # ~110 kB
