@@ -267,10 +267,15 @@ int64_t fo_frame_commands(int64_t *io, const int64_t *nodes, int64_t *seqs,
    round) into motor[i], its step as rate[i]; currents[i] = raw current * scale[0]. */
 static inline int64_t le16(const uint8_t *p) {{ return (int64_t)(p[0] | (p[1] << 8)); }}
 
-void fo_fold_feedback(const int64_t *io, const uint8_t *frames, const uint8_t *valid_of,
-                      const int64_t *counts_of, const uint8_t *driven, int64_t *words,
-                      uint8_t *valid, int64_t *counts, int64_t *raw, int64_t *motor,
-                      double *rate, double *currents, const double *scale) {{
+void fo_fold_feedback(void **p, const uint8_t *frames) {{
+    /* the table: io, valid_of, counts_of, driven, words, valid, counts, raw, motor, rate,
+       currents, scale (one argument: a ctypes call's cost grows with its arguments) */
+    const int64_t *io = p[0], *counts_of = p[2];
+    const uint8_t *valid_of = p[1], *driven = p[3];
+    int64_t *words = p[4], *counts = p[6], *raw = p[7], *motor = p[8];
+    uint8_t *valid = p[5];
+    double *rate = p[9], *currents = p[10];
+    const double *scale = p[11];
     int64_t boards = io[0], k = io[1], size = io[2];
     for (int64_t b = 0; b < boards; b++) {{
         const uint8_t *f = frames + b * size;
@@ -544,6 +549,9 @@ class FeedbackFold:
             (ctypes.c_int64 * n)() for _ in range(4))
         self._rate, self._currents = ((ctypes.c_double * n)() for _ in range(2))
         self._valid = (ctypes.c_uint8 * n)()
+        self._table = (ctypes.c_void_p * 12)(*(ctypes.addressof(a) for a in (
+            self._io, self._valid_of, self._counts_of, self._driven, self._words, self._valid,
+            self._counts, self._raw, self._motor, self._rate, self._currents, self._scale)))
         self.words = np.frombuffer(memoryview(self._words), dtype=np.int64)
         self.valid = np.frombuffer(memoryview(self._valid), dtype=np.bool_)
         self.counts = np.frombuffer(memoryview(self._counts), dtype=np.int64)
@@ -554,9 +562,7 @@ class FeedbackFold:
 
     def __call__(self, frames: bytes) -> None:
         """Fold ``frames`` (a ``FrameRun``'s, ``boards`` Feedback frames of ``k`` axes)."""
-        self._fold(self._io, frames, self._valid_of, self._counts_of, self._driven,
-                   self._words, self._valid, self._counts, self._raw, self._motor,
-                   self._rate, self._currents, self._scale)
+        self._fold(self._table, frames)
 
 
 class SteadyReceiver:
