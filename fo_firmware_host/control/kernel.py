@@ -445,15 +445,17 @@ class LawKernel:
         if self._breakaway is not None:
             flags |= F_BREAKAWAY
             consts[_C_BA_K_AVG:_C_BA_K_AVG + 3] = self._breakaway.interval(dt)
-        np.copyto(self._counts, counts)
+        # the inputs into the kernel's buffers (a slice assignment: np.copyto's dispatch
+        # costs more than the copy of 24 values)
+        self._counts[:] = counts
         if motor is not None:
-            np.copyto(self._motor, motor)
+            self._motor[:] = motor
             flags |= F_MOTOR | (F_D_ON_MOTOR if cfg.d_on_motor else 0)
-        np.copyto(self._r, setpoint_rad)
+        self._r[:] = setpoint_rad
         v = self._v
-        np.copyto(v, setpoint_vel)
+        v[:] = setpoint_vel
         if acc is not None and cfg.inertia_scale != 0.0:
-            np.copyto(self._acc, acc)
+            self._acc[:] = acc
             flags |= F_INERTIA
         if flags & F_FRICTION:
             s1 = self._s1
