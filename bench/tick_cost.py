@@ -11,7 +11,9 @@ player's shape of input). Each tick writes one period's bytes to the pty, then r
 written), then drains the commands. The event loop's clock is the recording's module
 time (so the loop is never late and the pacing never moves: the same path every run);
 the bytes are in the pty before the tick, so the tick never suspends and is driven as
-one coroutine step inside the counted call.
+one coroutine step inside the counted call. ``--record`` adds the daemon's telemetry
+record of each tick (``daemon.figures.TickRecorder.record``, into its own ring: the
+writer's shared ring takes the same ``put``).
 
 Counted: only inside the one ``functools.reduce`` call that runs the ticks (callgrind's
 ``--toggle-collect``, as ``bench/module_cost.py``): user-space instructions per tick,
@@ -22,7 +24,7 @@ modules first on the path) for a before / after in one sitting; ``--profile`` pr
 cProfile of the ticks instead (calls per tick, the top functions).
 
     python bench/tick_cost.py [--ticks 1000] [--phases idle,hold,play] [--against DIR]
-                              [--json] [--profile]
+                              [--record] [--json] [--profile]
 """
 
 from __future__ import annotations
@@ -54,8 +56,10 @@ def _checkout() -> str:
 
 
 async def _ticks(recording: dict[str, Any], phase: str, n: int,
-                 run: Callable[[Callable[[int], None], int], None]) -> dict[str, Any]:
-    """Set up the replay in ``phase`` and hand ``run`` the tick body and its count."""
+                 run: Callable[[Callable[[int], None], int], None], record: bool
+                 ) -> dict[str, Any]:
+    """Set up the replay in ``phase`` and hand ``run`` the tick body and its count
+    (``record``: each tick's telemetry record too)."""
     import base64
 
     import numpy as np
@@ -64,6 +68,9 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
     from fo_firmware_host.calibration.file import read_calibration, to_axis_calibration
     from fo_firmware_host.control.controller import AxisController, ControllerConfig
     from fo_firmware_host.control.loop import ControlLoop
+    from fo_firmware_host.daemon.config import ModuleLayout
+    from fo_firmware_host.daemon.figures import TickRecorder
+    from fo_firmware_host.daemon.state import FaultFlag, State
     from fo_firmware_host.emulated import shipped_calibration
     from fo_firmware_host.errors import BoardTimeout
     from fo_firmware_host.link import open_link, serial_link
@@ -121,6 +128,8 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
             amplitude = 1.5 * 2 * np.pi / 1024  # counts, joint rad
             if phase == "idle":
                 control.enter_safe()
+            recorder = TickRecorder(ModuleLayout(BOARDS, AXES), None) if record else None
+            state = State.IDLE if phase == "idle" else State.ENABLED
 
             def tick(k: int) -> None:
                 feed()
@@ -132,8 +141,9 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
                 coro = control.tick(*args)
                 try:
                     coro.send(None)
-                except StopIteration:
-                    pass
+                except StopIteration as done:
+                    if recorder is not None:
+                        recorder.record(done.value, session.boards, state, FaultFlag.NONE)
                 else:
                     coro.close()
                     raise SystemExit("tick_cost: a tick suspended (its bytes were not read)")
@@ -159,9 +169,10 @@ async def _ticks(recording: dict[str, Any], phase: str, n: int,
     return out
 
 
-def run_phase(recording_file: str, phase: str, n: int, mode: str) -> None:
+def run_phase(recording_file: str, phase: str, n: int, mode: str, record: bool) -> None:
     """What the measured process runs: the phase's ticks under ``mode`` (``count``: inside
-    one ``functools.reduce`` for callgrind; ``profile``: under cProfile)."""
+    one ``functools.reduce`` for callgrind; ``profile``: under cProfile); ``record``: each
+    tick's telemetry record too."""
     import faulthandler
 
     recording = json.loads(Path(recording_file).read_text())
@@ -184,7 +195,8 @@ def run_phase(recording_file: str, phase: str, n: int, mode: str) -> None:
         print(f"{phase}: {calls / count:.1f} Python calls per tick")
         stats.sort_stats("tottime").print_stats(30)
 
-    out = asyncio.run(_ticks(recording, phase, n, counted if mode == "count" else profiled))
+    out = asyncio.run(_ticks(recording, phase, n, counted if mode == "count" else profiled,
+                             record))
     print(json.dumps(out))
 
 
@@ -195,8 +207,8 @@ def _total(path: Path) -> int:
     raise SystemExit(f"{path}: no instruction total")
 
 
-def instructions(checkout: str, recording_file: Path, phase: str, n: int,
-                 tmp: Path) -> tuple[float, dict[str, Any]]:
+def instructions(checkout: str, recording_file: Path, phase: str, n: int, tmp: Path,
+                 record: bool) -> tuple[float, dict[str, Any]]:
     """Instructions per tick of ``phase`` in ``checkout`` (one process under callgrind)."""
     env = {**os.environ, "PYTHONPATH": checkout, "FO_COST_CHECKOUT": checkout,
            "OPENBLAS_NUM_THREADS": "1"}
@@ -205,7 +217,7 @@ def instructions(checkout: str, recording_file: Path, phase: str, n: int,
         ["valgrind", "--tool=callgrind", "--collect-atstart=no",
          "--toggle-collect=functools_reduce", "--dump-after=functools_reduce",
          f"--callgrind-out-file={out}", sys.executable, __file__, "--run", str(recording_file),
-         phase, str(n), "count"],
+         phase, str(n), "count", str(int(record))],
         env=env, cwd=checkout, check=True, capture_output=True, text=True, timeout=3600)
     info = json.loads(proc.stdout.strip().splitlines()[-1])
     dumps = sorted(tmp.glob("cg.*"))
@@ -224,11 +236,14 @@ def main() -> None:
     p.add_argument("--phases", default=",".join(PHASES), help="comma-separated phases")
     p.add_argument("--against", default=None, help="another checkout, measured alike")
     p.add_argument("--profile", action="store_true", help="a cProfile of the ticks instead")
-    p.add_argument("--run", nargs=4, metavar=("REC", "PHASE", "N", "MODE"),
+    p.add_argument("--record", action="store_true",
+                   help="each tick's telemetry record too (the daemon's TickRecorder)")
+    p.add_argument("--run", nargs=5, metavar=("REC", "PHASE", "N", "MODE", "RECORD"),
                    help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.run:
-        run_phase(args.run[0], args.run[1], int(args.run[2]), args.run[3])
+        run_phase(args.run[0], args.run[1], int(args.run[2]), args.run[3],
+                  args.run[4] == "1")
         return
     from bench._pump import record
 
@@ -242,7 +257,7 @@ def main() -> None:
         if args.profile:
             for phase in phases:
                 subprocess.run([sys.executable, __file__, "--run", str(rec), phase,
-                                str(args.ticks), "profile"], check=True,
+                                str(args.ticks), "profile", str(int(args.record))], check=True,
                                env={**os.environ, "PYTHONPATH": here})
             return
         figures: dict[str, dict[str, float]] = {tree: {} for tree in trees}
@@ -250,11 +265,12 @@ def main() -> None:
         for phase in phases:
             for tree, checkout in trees.items():
                 figures[tree][phase], infos[tree][phase] = instructions(
-                    checkout, rec, phase, args.ticks, tmp)
+                    checkout, rec, phase, args.ticks, tmp, args.record)
     rows = [(f"{phase} ({tree})", f"{figures[tree][phase]:,.0f}", "-", "-")
             for phase in phases for tree in trees]
     emit("instructions per control tick (serial steady path, replayed)",
-         {"ticks": args.ticks, "instructions_per_tick": figures, "runs": infos}, rows,
+         {"ticks": args.ticks, "telemetry_record": args.record,
+          "instructions_per_tick": figures, "runs": infos}, rows,
          as_json=args.json)
 
 
