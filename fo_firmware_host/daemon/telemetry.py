@@ -300,20 +300,35 @@ class RecordRing:
     (casts to the record dtype, verdicts from the encoder words), for the writer process
     or a reader of the newest record. The values are those the record dtype holds
     either way (the same casts, done per column instead of per record). The columns are
-    views of one buffer (:meth:`nbytes` long; a shared mapping for the writer process)."""
+    views of one buffer (:meth:`nbytes` long; a shared mapping for the writer process).
+    An input of the column's own type (the loop's arrays: float64, int64 words, uint8
+    status; the board fault words as a list) is copied into the buffer as raw bytes (a
+    memoryview slice, a struct): numpy's assignment of the five per-axis rows as one
+    tuple discovered the sequence first, the record's largest cost (~45k instructions a
+    tick, ``bench/tick_cost.py --record``); any other input (another dtype, a scalar to
+    broadcast, a list of rows) takes numpy's assignment, which converts it."""
 
     def __init__(self, size: int, n_axes: int = 24, n_boards: int = 6,
                  buffer: Any = None) -> None:
         self.size = size
         self.dtype = record_dtype(n_axes, n_boards)
         buf = buffer if buffer is not None else bytearray(self.nbytes(size, n_axes, n_boards))
-        views = []
+        views, raw = [], []
         offset = 0
+        whole = memoryview(buf).cast("B")
         for shape, dtype in self._layout(size, n_axes, n_boards):
             views.append(np.ndarray(shape, dtype, buf, offset))
+            raw.append(whole[offset:offset + views[-1].nbytes].cast(views[-1].data.format))
             offset += views[-1].nbytes
         (self._scalars, self._axes, self._force, self._encoder, self._board_faults,
          self._status) = views
+        # the same columns as flat memoryviews of their own format (raw copies, put)
+        self._raw_axes, self._raw_force, self._raw_encoder, self._raw_status = (
+            raw[1], raw[2], raw[3], raw[5])
+        self._n = n_axes
+        self._faults_at = offset - views[-1].nbytes - views[-2].nbytes
+        self._faults_row = 2 * n_boards
+        self._pack_faults = struct.Struct(f"={n_boards}H").pack_into
         # the scalars packed straight into their row (first in the buffer): ~0.5 us where a
         # row assigned from a tuple of Python numbers took ~4
         self._buf = buf
@@ -344,15 +359,39 @@ class RecordRing:
             contact_force: Any = None, press: float = float("nan"),
             indent: float = float("nan")) -> None:
         """One cycle's values into ``slot`` (arrays copied; the verdicts are the words')."""
-        self._pack_scalars(self._buf, slot * self._scalar_row, time, cycle, late, state,
+        buf = self._buf
+        self._pack_scalars(buf, slot * self._scalar_row, time, cycle, late, state,
                            faults, missing, latency_us, divider, degradations, contact_node,
                            press, indent)
-        self._axes[slot] = (setpoint, angle, tension, current,
-                            self._no_current if measured_current is None else measured_current)
-        self._encoder[slot] = encoder
-        self._status[slot] = status
-        self._board_faults[slot] = board_faults
-        self._force[slot] = self._no_force if contact_force is None else contact_force
+        n = self._n
+        measured = self._no_current if measured_current is None else measured_current
+        force = self._no_force if contact_force is None else contact_force
+        at = slot * n
+        try:  # raw copies where each input is of its column's type (the class docstring)
+            axes, k = self._raw_axes, 5 * at
+            axes[k:k + n] = setpoint
+            axes[k + n:k + 2 * n] = angle
+            axes[k + 2 * n:k + 3 * n] = tension
+            axes[k + 3 * n:k + 4 * n] = current
+            axes[k + 4 * n:k + 5 * n] = measured
+        except (TypeError, ValueError):
+            self._axes[slot] = (setpoint, angle, tension, current, measured)
+        try:
+            self._raw_encoder[at:at + n] = encoder
+        except (TypeError, ValueError):
+            self._encoder[slot] = encoder
+        try:
+            self._raw_status[at:at + n] = status
+        except (TypeError, ValueError):
+            self._status[slot] = status
+        try:
+            self._pack_faults(buf, self._faults_at + slot * self._faults_row, *board_faults)
+        except (TypeError, struct.error):
+            self._board_faults[slot] = board_faults
+        try:
+            self._raw_force[3 * slot:3 * slot + 3] = force
+        except (TypeError, ValueError):
+            self._force[slot] = force
 
     def rows(self, start: int, n: int) -> np.ndarray:
         """The records of slots ``start .. start + n - 1`` (a new array of the record dtype)."""

@@ -213,6 +213,40 @@ def test_tick_recorder_keeps_the_row_the_writer_would_write(tmp_path: Path) -> N
     assert math.isnan(float(a["press"])) and np.isnan(a["contact_force"]).all()
 
 
+def test_the_rings_raw_copies_give_the_rows_numpys_assignment_gives() -> None:
+    """``RecordRing.put`` copies inputs of the columns' own types as raw bytes; any other
+    input goes through numpy's assignment. Both give the same rows, value for value, for
+    the loop's arrays and for lists, other dtypes, scalars and strided views."""
+    rng = np.random.default_rng(4)
+    fast, ref = tm.RecordRing(8, N, 6), tm.RecordRing(8, N, 6)
+    for name in ("_raw_axes", "_raw_force", "_raw_encoder", "_raw_status", "_pack_faults"):
+        setattr(ref, name, None)  # every put of ref takes numpy's assignment
+    wide = rng.normal(size=2 * N)
+    inputs = [
+        {"encoder": rng.integers(0, 65536, N), "status": rng.integers(0, 256, N, np.uint8),
+         "board_faults": [0, 3, 0, 0x8000, 0, 1], "measured_current": rng.normal(size=N),
+         "contact_force": rng.normal(size=3)},  # the loop's types
+        {"encoder": rng.integers(0, 65536, N).astype(np.uint16), "status": [1] * N,
+         "board_faults": np.arange(6, dtype=np.uint16), "contact_force": [1.0, 2.0, 3.0]},
+        {"encoder": list(range(N)), "status": np.ones(N, bool), "board_faults": 7},
+        {"encoder": np.arange(N, dtype=np.int32), "status": np.arange(N, dtype=np.int64),
+         "board_faults": (1, 2, 3, 4, 5, 6), "measured_current": wide[::2]},
+    ]
+    for slot, extra in enumerate(inputs):
+        setpoint = rng.normal(size=N)
+        values = {"time": 1.5 + slot, "cycle": slot, "setpoint": setpoint,
+                  "angle": setpoint.astype(np.float32) if slot == 1 else wide[1::2],
+                  "tension": [0.5] * N if slot == 2 else rng.normal(size=N),
+                  "current": list(rng.normal(size=N)), **extra}
+        for ring in (fast, ref):
+            ring.put(slot, **values)
+    a, b = fast.rows(0, len(inputs)), ref.rows(0, len(inputs))
+    for name in a.dtype.names or ():
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert list(a["board_faults"][0]) == [0, 3, 0, 0x8000, 0, 1]
+    assert np.array_equal(a["angle"][3], wide[1::2].astype(np.float32))
+
+
 def test_a_dead_writer_drops_and_counts_never_raises(tmp_path: Path) -> None:
     """The writer process killed mid-run: the loop's side fills the ring, then drops and
     counts every record without blocking or raising; close still leaves a summary and
