@@ -99,6 +99,9 @@ class TickRecorder:
         self._any = False
         self._first = layout.first_node
         self._nodes = tuple(layout.nodes)
+        self._state: tuple[State, int] | None = None
+        """The last state and its code (an enum's hash is a Python call: ~1.5 k
+        instructions a record)"""
 
     def record(self, tick: LoopTick, boards: Mapping[int, BoardView], state: State,
                faults: FaultFlag, render: RenderState | None = None) -> None:
@@ -111,12 +114,15 @@ class TickRecorder:
             for node in tick.missing_boards:
                 missing |= 1 << (node - self._first)
             latency = tick.latency_s
+            known = self._state
+            if known is None or known[0] is not state:
+                known = self._state = (state, STATE_CODE[state])
             # the render's fields inline (a dict of them, merged into the call, cost ~1 us)
             ring.put(
                 slot, time=time.time(), cycle=tick.cycle, setpoint=tick.setpoint_rad,
                 angle=tick.measured_rad, tension=tick.tension_n, current=tick.current_a,
                 measured_current=tick.measured_current_a, encoder=tick.words,
-                status=tick.status, late=tick.late, state=STATE_CODE[state],
+                status=tick.status, late=tick.late, state=known[1],
                 faults=int(faults), missing=missing,
                 latency_us=_NAN if latency is None else latency * 1e6,
                 divider=tick.divider, degradations=tick.degradations,
