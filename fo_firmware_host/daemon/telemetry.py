@@ -313,12 +313,14 @@ class RecordRing:
         self.size = size
         self.dtype = record_dtype(n_axes, n_boards)
         buf = buffer if buffer is not None else bytearray(self.nbytes(size, n_axes, n_boards))
-        views, raw = [], []
+        views: list[np.ndarray] = []
+        raw: list[memoryview[Any]] = []
         offset = 0
         whole = memoryview(buf).cast("B")
         for shape, dtype in self._layout(size, n_axes, n_boards):
             views.append(np.ndarray(shape, dtype, buf, offset))
-            raw.append(whole[offset:offset + views[-1].nbytes].cast(views[-1].data.format))
+            fmt: Any = views[-1].data.format  # numpy's own (int64: "l" on Linux)
+            raw.append(whole[offset:offset + views[-1].nbytes].cast(fmt))
             offset += views[-1].nbytes
         (self._scalars, self._axes, self._force, self._encoder, self._board_faults,
          self._status) = views
@@ -364,8 +366,8 @@ class RecordRing:
                            faults, missing, latency_us, divider, degradations, contact_node,
                            press, indent)
         n = self._n
-        measured = self._no_current if measured_current is None else measured_current
-        force = self._no_force if contact_force is None else contact_force
+        measured: Any = self._no_current if measured_current is None else measured_current
+        force: Any = self._no_force if contact_force is None else contact_force
         at = slot * n
         try:  # raw copies where each input is of its column's type (the class docstring)
             axes, k = self._raw_axes, 5 * at
