@@ -3,8 +3,10 @@ and ``ModuleCore.steady_cycle``) against the general path, the reference: the sa
 module bytes replayed over a real pty both ways give the same results, arrays, counters,
 events and board views, with garbage, a lost frame, a fault, a reboot, a split read, two
 periods in one read and a repeated period in the middle (the steady path hands over to
-the general one at each and takes over again). The host answers every cycle with a
-``CommandBlock`` (some axes OFF, now and then a value no record holds): framed and written
+the general one at each, or takes the read and queues what came behind the feedback:
+the fault heartbeat, the BootUp, the second period; and takes over again). The host
+answers every cycle with a ``CommandBlock`` (some axes OFF, now and then a value no
+record holds): framed and written
 by one C call (``CommandFramer.send``) or encoded as records and framed in Python, the
 same bytes on the wire, byte for byte, and the same counters."""
 
