@@ -210,6 +210,8 @@ class ControlLoop:
         self.setpoint_rad = np.zeros(n)
         self.setpoint_vel = np.zeros(n)
         self.status = np.zeros(n, dtype=np.uint8)
+        self._safe_status = np.full(n, _OFF, dtype=np.uint8)
+        self._safe_status.setflags(write=False)  # every safe tick's (copied where changed)
         self.valid = np.zeros(n, dtype=bool)
         self.safe = True  # until started
         self.nonfinite_axes: NDArray[np.intp] = np.zeros(0, dtype=np.intp)
@@ -496,7 +498,7 @@ class ControlLoop:
         counts: NDArray[np.int64] | FloatArray = arrays.counts()
         if self.safe:
             self.measured_rad = np.where(self.valid, ctrl.angle_of(counts), self.measured_rad)
-            status = np.full(self.n_axes, _OFF, dtype=np.uint8)
+            status = self._safe_status
             current = tension = self._zeros
             self._pending = self._safe_tick()
         else:
