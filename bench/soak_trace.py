@@ -6,9 +6,13 @@ faults and the ``write``/``read`` calls of the daemon's loop thread and of the e
 threads (its tick thread writes the SYNCs' frames when it holds them), in an ftrace
 instance of its own (``/sys/kernel/tracing/instances/<name>``: other tracers are not
 disturbed) on the ``mono`` clock, the one the daemon's ticks are stamped with.
-:func:`parse` turns the text into per-thread timelines (running, runnable, asleep) and
-:func:`classify` takes each tick of interest (late, or in the top 1 % of host latency)
-apart into its stretches, against each stretch's median over the run:
+:func:`parse` reads the text once, a block at a time (one ``findall`` per kind of event,
+the switches and wake-ups kept as numpy columns), a thread's timeline (running, runnable,
+asleep) is cut from those columns when first asked for, and :func:`classify` takes each
+tick of interest (late, or in the top 1 % of host latency) apart into its stretches,
+against each stretch's median over the run (every look-up a binary search: a 40 s
+no-real-time trace, 930 k events, 1158 late ticks, parses in 3.7 s and classifies in
+0.4 s, where the per-line parse and the per-tick scans took 2.1 + 6.6 s):
 
 - ``emulator``: the emulator's write of this SYNC's frames came late (its main thread
   runnable but not running: ``preempted by <who>``; asleep while one of its own threads
@@ -47,6 +51,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import bisect
 import collections
+import itertools
 import json
 import re
 from collections.abc import Iterable
@@ -103,15 +108,47 @@ class Ftrace:
         self.dir.rmdir()
 
 
-_LINE = re.compile(r"^\s*.+?-(\d+)\s+\[(\d+)\]\s+\S+\s+([\d.]+): (\w+)(?::\s|\(|\s->)(.*)$")
-_SWITCH = re.compile(r"prev_comm=(.*) prev_pid=(\d+) prev_prio=(\d+) prev_state=(\S+) ==> "
-                     r"next_comm=(.*) next_pid=(\d+) next_prio=(\d+)")
-_WAKEUP = re.compile(r"comm=(.*) pid=(\d+) prio=(\d+) target_cpu=(\d+)")
+# One pattern per kind of event, each found in a whole block of the text at once (``findall``
+# in C: no Python per line); each starts with a literal, which the regex engine skips to.
+_SWITCH = re.compile(rb"\[(\d+)\] \S+ +(\d+\.\d+): sched_switch: prev_comm=(.*?) "
+                     rb"prev_pid=(\d+) prev_prio=(\d+) prev_state=(\S+) ==> "
+                     rb"next_comm=(.*?) next_pid=(\d+) next_prio=(\d+)$", re.M)
+_WAKEUP = re.compile(rb"\] \S+ +(\d+\.\d+): sched_wakeup: comm=.*? pid=(\d+) prio=\d+ "
+                     rb"target_cpu=\d+$", re.M)
+_OTHER = re.compile(rb"-(\d+) +\[\d+\] \S+ +(\d+\.\d+): (?:(sys_write)\(|(sys_read) ->|"
+                    rb"(page_fault_user): |workqueue_execute_start: [^\n]*(flush_to_ldisc)$)",
+                    re.M)
+_BLOCK = 32 << 20
+"""Bytes of text parsed at once."""
+
+
+@dataclass
+class Switches:
+    """The ``sched_switch`` events as columns, in time order."""
+
+    t: np.ndarray
+    cpu: np.ndarray
+    prev: np.ndarray
+    runnable: np.ndarray
+    """The thread switched out was still runnable (``prev_state`` R: preempted)."""
+    next: np.ndarray
+
+    @classmethod
+    def of(cls, rows: list[tuple[float, int, int, str, int]]) -> Switches:
+        """From (t, cpu, prev tid, prev state, next tid) rows."""
+        return cls(np.array([r[0] for r in rows], dtype=float),
+                   *(np.array([r[i] for r in rows], dtype=np.int64) for i in (1, 2)),
+                   np.array([r[3].startswith("R") for r in rows], dtype=bool),
+                   np.array([r[4] for r in rows], dtype=np.int64))
 
 
 @dataclass
 class Trace:
-    """A parsed trace: switches per CPU, thread names, per-thread events."""
+    """A parsed trace: switches per CPU, thread names, per-thread events.
+
+    Built by hand (tests) from ``switches`` rows and ``wakeups`` lists; :func:`parse`
+    fills the columns (``switch_columns``, ``wakeup_columns``) instead, which the
+    timelines are cut from."""
 
     switches: list[tuple[float, int, int, str, int]] = field(default_factory=list)
     """(t, cpu, prev tid, prev state, next tid)"""
@@ -125,63 +162,84 @@ class Trace:
     prio: dict[int, int] = field(default_factory=dict)
     start: float = float("inf")
     """The first event's time (an overwritten ring keeps only the newest)."""
+    switch_columns: Switches | None = None
+    """The switches as columns (None: made from ``switches`` when first needed)."""
+    wakeup_columns: tuple[np.ndarray, np.ndarray] | None = None
+    """(t, tid) of every wake-up, in time order (None: ``wakeups`` holds them)."""
 
     def __post_init__(self) -> None:
-        self._cpu: dict[int, tuple[list[float], list[int]]] = {}
+        self._cpu: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._timeline: dict[int, tuple[list[float], list[tuple[float, float, str, int]]]] = {}
 
-    def on_cpu(self, cpu: int) -> tuple[list[float], list[int]]:
+    def _switches(self) -> Switches:
+        if self.switch_columns is None:
+            self.switch_columns = Switches.of(self.switches)
+        return self.switch_columns
+
+    def on_cpu(self, cpu: int) -> tuple[np.ndarray, np.ndarray]:
         """(switch times, tid switched in) of one CPU."""
         if cpu not in self._cpu:
-            ts, tids = [], []
-            for t, c, _, _, nxt in self.switches:
-                if c == cpu:
-                    ts.append(t)
-                    tids.append(nxt)
-            self._cpu[cpu] = (ts, tids)
+            sw = self._switches()
+            mine = sw.cpu == cpu
+            self._cpu[cpu] = (sw.t[mine], sw.next[mine])
         return self._cpu[cpu]
 
     def ran(self, cpu: int, a: float, b: float) -> dict[int, float]:
         """tid -> seconds it ran on ``cpu`` within [a, b]."""
         ts, tids = self.on_cpu(cpu)
         out: dict[int, float] = collections.defaultdict(float)
-        i = max(bisect.bisect_right(ts, a) - 1, 0)
-        while i < len(ts) and ts[i] < b:
-            s, e = max(ts[i], a), min(ts[i + 1] if i + 1 < len(ts) else b, b)
+        i = max(int(np.searchsorted(ts, a, "right")) - 1, 0)
+        j = int(np.searchsorted(ts, b, "left"))
+        if i >= j:
+            return out
+        starts = np.maximum(ts[i:j], a)
+        ends = np.minimum(np.append(ts[i + 1:j + 1], b) if j >= len(ts) else ts[i + 1:j + 1], b)
+        for tid, s, e in zip(tids[i:j].tolist(), starts.tolist(), ends.tolist(), strict=True):
             if e > s:
-                out[tids[i]] += e - s
-            i += 1
+                out[tid] += e - s
         return out
 
     def cpus(self) -> list[int]:
         """The CPUs seen."""
         if not hasattr(self, "_cpus"):
-            self._cpus = sorted({c for _, c, _, _, _ in self.switches})
+            self._cpus = sorted(int(c) for c in np.unique(self._switches().cpu))
         return self._cpus
+
+    def _wakeups_of(self, tid: int) -> np.ndarray:
+        if self.wakeup_columns is None:
+            return np.asarray(self.wakeups.get(tid, []), dtype=float)
+        t, tids = self.wakeup_columns
+        return t[tids == tid]
 
     def timeline(self, tid: int) -> tuple[list[float], list[tuple[float, float, str, int]]]:
         """(ends, [(start, end, "run" | "wait" | "sleep", cpu)]) of one thread."""
         if tid in self._timeline:
             return self._timeline[tid]
-        events: list[tuple[float, int, int, int, str, int]] = [
-            (t, 1, c, prev, st, nxt) for t, c, prev, st, nxt in self.switches
-            if prev == tid or nxt == tid]
-        events += [(t, 0, -1, 0, "", 0) for t in self.wakeups.get(tid, [])]
-        events.sort(key=lambda e: (e[0], e[1]))
+        sw = self._switches()
+        mine = np.flatnonzero((sw.prev == tid) | (sw.next == tid))
+        woke = self._wakeups_of(tid)
+        times = np.concatenate((sw.t[mine], woke))
+        kinds = np.concatenate((np.ones(len(mine), dtype=np.int8),
+                                np.zeros(len(woke), dtype=np.int8)))
+        order = np.lexsort((kinds, times))  # by time, a wake-up before a switch at one instant
+        n = len(mine)
+        cpu = sw.cpu[mine].tolist()
+        switched_in = (sw.next[mine] == tid).tolist()
+        runnable = sw.runnable[mine].tolist()
         out: list[tuple[float, float, str, int]] = []
-        state, since, cpu = "", 0.0, -1
-        for t, kind, c, _prev, st, nxt in events:
-            if kind == 0:
+        state, since, on = "", 0.0, -1
+        for t, i in zip(times[order].tolist(), order.tolist(), strict=True):
+            if i >= n:  # a wake-up
                 if state == "sleep":
-                    out.append((since, t, state, cpu))
+                    out.append((since, t, state, on))
                     state, since = "wait", t
                 continue
             if state:
-                out.append((since, t, state, cpu))
-            if nxt == tid:
-                state, since, cpu = "run", t, c
+                out.append((since, t, state, on))
+            if switched_in[i]:
+                state, since, on = "run", t, cpu[i]
             else:
-                state, since, cpu = ("wait" if st.startswith("R") else "sleep"), t, c
+                state, since, on = ("wait" if runnable[i] else "sleep"), t, cpu[i]
         result = ([e for _, e, _, _ in out], out)
         self._timeline[tid] = result
         return result
@@ -190,7 +248,8 @@ class Trace:
         """The thread's stretches clipped to [a, b]."""
         ends, spans = self.timeline(tid)
         out = []
-        for s, e, st, c in spans[bisect.bisect_left(ends, a):]:
+        for i in range(bisect.bisect_left(ends, a), len(spans)):
+            s, e, st, c = spans[i]
             if s >= b:
                 break
             s, e = max(s, a), min(e, b)
@@ -199,42 +258,82 @@ class Trace:
         return out
 
 
+def _blocks(path: Path) -> Iterable[bytes]:
+    """The file's bytes in blocks of about :data:`_BLOCK`, each ending at a line's end."""
+    with open(path, "rb") as f:
+        rest = b""
+        while chunk := f.read(_BLOCK):
+            chunk = rest + chunk
+            cut = chunk.rfind(b"\n") + 1
+            if cut == 0:
+                rest = chunk
+                continue
+            rest = chunk[cut:]
+            yield chunk[:cut]
+        if rest:
+            yield rest + b"\n"
+
+
+def _pairs(a: Iterable[Any], b: Iterable[Any]) -> Iterable[Any]:
+    """a0, b0, a1, b1, ..."""
+    return itertools.chain.from_iterable(zip(a, b, strict=True))
+
+
+def _twice(flags: list[bool]) -> Iterable[bool]:
+    return itertools.chain.from_iterable(zip(flags, flags, strict=True))
+
+
+def _numbers(column: Iterable[bytes], dtype: type) -> np.ndarray:
+    return np.asarray(list(column), dtype=np.bytes_).astype(dtype)
+
+
 def parse(path: Path, since: float = 0.0) -> Trace:
-    """Read an ftrace text file (events before ``since`` skipped)."""
+    """Read an ftrace text file (events before ``since`` skipped), streamed once."""
     tr = Trace()
-    with open(path, errors="replace") as f:
-        for line in f:
-            m = _LINE.match(line)
-            if m is None:
-                continue
-            tid_s, cpu_s, ts_s, event, rest = m.groups()
-            ts = float(ts_s)
-            if ts < since:
-                continue
-            if ts < tr.start:
-                tr.start = ts
-            tid = int(tid_s)
-            if event == "sched_switch":
-                s = _SWITCH.match(rest)
-                if s is None:
-                    continue
-                prev, nxt = int(s.group(2)), int(s.group(6))
-                tr.comm[prev], tr.comm[nxt] = s.group(1), s.group(5)
-                tr.prio[prev], tr.prio[nxt] = int(s.group(3)), int(s.group(7))
-                tr.switches.append((ts, int(cpu_s), prev, s.group(4), nxt))
-            elif event == "sched_wakeup":
-                w = _WAKEUP.match(rest)
-                if w is not None:
-                    tr.wakeups[int(w.group(2))].append(ts)
-            elif event == "workqueue_execute_start":
-                if rest.endswith("flush_to_ldisc"):
-                    tr.ldisc.append((ts, tid))
-            elif event == "page_fault_user":
-                tr.faults[tid].append(ts)
-            elif event == "sys_write":
-                tr.writes[tid].append(ts)
-            elif event == "sys_read":
-                tr.reads[tid].append(ts)
+    sw_parts: list[tuple[np.ndarray, ...]] = []
+    wk_parts: list[tuple[np.ndarray, np.ndarray]] = []
+    names: dict[bytes, tuple[bytes, bytes]] = {}
+    others: list[tuple[float, int, bytes]] = []
+    for block in _blocks(path):
+        rows = _SWITCH.findall(block)
+        if rows:
+            cpu, ts, pcomm, ppid, pprio, pstate, ncomm, npid, nprio = zip(*rows, strict=True)
+            t = _numbers(ts, float)
+            keep = t >= since
+            # each switch names both threads (tid -> (comm, prio)), the last one seen kept
+            named = zip(_pairs(ppid, npid), _pairs(zip(pcomm, pprio, strict=True),
+                                                   zip(ncomm, nprio, strict=True)), strict=True)
+            names.update(itertools.compress(named, _twice(keep.tolist())))
+            sw_parts.append((t[keep], _numbers(cpu, np.int64)[keep],
+                             _numbers(ppid, np.int64)[keep],
+                             np.array([s.startswith(b"R") for s in pstate], dtype=bool)[keep],
+                             _numbers(npid, np.int64)[keep]))
+        rows = _WAKEUP.findall(block)
+        if rows:
+            ts, pid = zip(*rows, strict=True)
+            t = _numbers(ts, float)
+            keep = t >= since
+            wk_parts.append((t[keep], _numbers(pid, np.int64)[keep]))
+        for tid, ts, write, read, fault, flush in _OTHER.findall(block):
+            t0 = float(ts)
+            if t0 >= since:
+                others.append((t0, int(tid), write or read or fault or flush))
+    tr.switch_columns = Switches(*(np.concatenate(c) for c in zip(*sw_parts, strict=True))) \
+        if sw_parts else Switches.of([])
+    wt = np.concatenate([w[0] for w in wk_parts]) if wk_parts else np.zeros(0)
+    wtid = np.concatenate([w[1] for w in wk_parts]) if wk_parts else np.zeros(0, dtype=np.int64)
+    tr.wakeup_columns = (wt, wtid)
+    for tid_b, (comm_b, prio_b) in names.items():
+        tr.comm[int(tid_b)] = comm_b.decode(errors="replace")
+        tr.prio[int(tid_b)] = int(prio_b)
+    where = {b"sys_write": tr.writes, b"sys_read": tr.reads, b"page_fault_user": tr.faults}
+    for t0, tid, kind in others:
+        if kind == b"flush_to_ldisc":
+            tr.ldisc.append((t0, tid))
+        else:
+            where[kind][tid].append(t0)
+    tr.start = min([float(x.min()) for x in (tr.switch_columns.t, wt) if len(x)]
+                   + [o[0] for o in others], default=tr.start)
     return tr
 
 
@@ -363,6 +462,9 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
     compute = run.compute[keep]
     base_compute = float(np.nanmedian(compute)) if np.isfinite(compute).any() else 0.0
     daemon_own = set(run.threads)
+    flushes = sorted(tr.ldisc, key=lambda x: x[0])  # the pty's deliveries, by time
+    flush_t = np.array([x[0] for x in flushes], dtype=float)
+    faults = np.sort(np.asarray(tr.faults.get(run.daemon, []), dtype=float))
 
     def cause(k: int) -> tuple[str, dict[str, Any]]:
         excess = {"emulator": emu_part[k] - base["emulator"],
@@ -390,9 +492,9 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
             else:
                 kind, _, who = _blame(tr, run, run.daemon, wrote[k], arrive[k], daemon_own,
                                       excess[part])
-                workers = [w for ts, w in tr.ldisc if wrote[k] <= ts <= arrive[k]]
-                if not kind and workers:
-                    kind, _, who = _blame(tr, run, workers[0], wrote[k], arrive[k], set(),
+                i = int(np.searchsorted(flush_t, wrote[k]))  # the first delivery after it
+                if not kind and i < len(flush_t) and flush_t[i] <= arrive[k]:
+                    kind, _, who = _blame(tr, run, flushes[i][1], wrote[k], arrive[k], set(),
                                           excess[part])
                     label = f"delivery: tty worker {kind or 'slow'} "
                 else:
@@ -400,11 +502,12 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
         else:
             kind, _, who = _blame(tr, run, run.daemon, arrive[k], end[k], daemon_own,
                                   excess[part])
-            faults = [x for x in tr.faults.get(run.daemon, []) if arrive[k] <= x <= end[k]]
+            n_faults = int(np.searchsorted(faults, end[k], "right")
+                           - np.searchsorted(faults, arrive[k], "left"))
             if kind:
                 label = f"host: {kind} "
-            elif faults:
-                label, who = "host: page faults", {"faults": len(faults)}
+            elif n_faults > 0:
+                label, who = "host: page faults", {"faults": n_faults}
             elif not np.isfinite(compute[k]):
                 label = "host: CPU"
             elif compute[k] - base_compute > 0.5 * excess[part]:

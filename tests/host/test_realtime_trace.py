@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from bench import soak_trace as st
 
@@ -85,7 +86,13 @@ def test_each_late_tick_is_blamed_on_what_kept_the_loop_from_running() -> None:
 
 
 def test_parse_reads_the_kernels_text(tmp_path: Path) -> None:
+    """Each kind of event lands in its place; a thread's name and priority are the last
+    seen (the emulator names its tick thread after it started); events before ``since``
+    are left out."""
     text = (
+        "  python-7203  [001] d..2. 70919.700000: sched_switch: prev_comm=python "
+        "prev_pid=7203 prev_prio=120 prev_state=S ==> next_comm=swapper/1 next_pid=0 "
+        "next_prio=120\n"
         "  python-7203  [000] d..2. 70919.754329: sched_switch: prev_comm=python "
         "prev_pid=7203 prev_prio=78 prev_state=S ==> next_comm=kworker/u8:2 next_pid=6888 "
         "next_prio=98\n"
@@ -93,18 +100,38 @@ def test_parse_reads_the_kernels_text(tmp_path: Path) -> None:
         "prio=78 target_cpu=000\n"
         "  kworker/u8:2-6888  [000] ..... 70919.754960: workqueue_execute_start: work "
         "struct 000000003c5f2f4b: function flush_to_ldisc\n"
+        "  kworker/u8:2-6888  [000] ..... 70919.754961: workqueue_execute_start: work "
+        "struct 000000003c5f2f4c: function vmstat_update\n"
+        "  Web Content-42  [001] d..2. 70919.754970: sched_switch: prev_comm=Web Content "
+        "prev_pid=42 prev_prio=120 prev_state=R ==> next_comm=hil_mock-tick next_pid=7203 "
+        "next_prio=78\n"
         "  python-7203  [000] ..... 70919.754992: sys_read -> 0x8\n"
+        "  hil_mock-tick-7203  [001] d..2. 70919.755000: sched_switch: prev_comm=hil_mock-tick "
+        "prev_pid=7203 prev_prio=78 prev_state=R+ ==> next_comm=Web Content next_pid=42 "
+        "next_prio=120\n"
         "  python-7203  [000] ..... 70919.755001: sys_write(fd: 5, buf: 7f00, count: 120)\n"
         "  python-7203  [000] d.... 70919.755101: page_fault_user: address=0x7f39 ip=0x7f3 "
         "error_code=0x7\n")
     (tmp_path / "trace.txt").write_text(text)
-    tr = st.parse(tmp_path / "trace.txt")
-    assert tr.switches == [(70919.754329, 0, 7203, "S", 6888)]
+    tr = st.parse(tmp_path / "trace.txt", since=70919.75)
+    sw = tr.switch_columns
+    assert sw is not None
+    assert sw.t.tolist() == [70919.754329, 70919.75497, 70919.755]
+    assert sw.cpu.tolist() == [0, 1, 1] and sw.runnable.tolist() == [False, True, True]
+    assert sw.prev.tolist() == [7203, 42, 7203] and sw.next.tolist() == [6888, 7203, 42]
     assert tr.prio[6888] == 98 and tr.comm[6888] == "kworker/u8:2"
-    assert tr.wakeups[7203] == [70919.754952]
+    assert tr.comm[7203] == "hil_mock-tick" and tr.comm[42] == "Web Content"
+    assert 0 not in tr.comm  # seen only before ``since``
+    assert tr.wakeup_columns is not None
+    assert [a.tolist() for a in tr.wakeup_columns] == [[70919.754952], [7203]]
     assert tr.ldisc == [(70919.75496, 6888)]
     assert tr.reads[7203] == [70919.754992] and tr.writes[7203] == [70919.755001]
     assert tr.faults[7203] == [70919.755101] and tr.start == 70919.754329
+    assert tr.states(7203, 70919.754, 70919.7552) == [
+        (70919.754329, 70919.754952, "sleep", 0), (70919.754952, 70919.75497, "wait", 0),
+        (70919.75497, 70919.755, "run", 1)]
+    ran = tr.ran(1, 70919.75, 70919.7552)
+    assert ran == {7203: pytest.approx(30e-6), 42: pytest.approx(200e-6)}
 
 
 TICK, EMU_MAIN, STUCK_TICK = 201, 200, 100
