@@ -507,7 +507,7 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
             if kind:
                 label = f"host: {kind} "
             elif n_faults > 0:
-                label, who = "host: page faults", {"faults": n_faults}
+                label, detail["faults"] = "host: page faults", n_faults
             elif not np.isfinite(compute[k]):
                 label = "host: CPU"
             elif compute[k] - base_compute > 0.5 * excess[part]:

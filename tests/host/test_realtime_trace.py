@@ -194,3 +194,43 @@ def test_a_skip_counts_once_as_a_period_without_commands() -> None:
     assert out["skips"] == 1 and out["skipped"] == 1 and out["late"] == 2
     assert out["late_on_time_after_skip"] == 1
     assert out["syncs_without_timely_commands"] == 2
+
+
+WORKER, SLOW_TICK, FAULT_TICK = 300, 60, 120
+
+
+def test_a_tty_worker_kept_waiting_and_page_faults_are_named() -> None:
+    """The pty's workers flush each SYNC's frames 10 us after the emulator's write and the
+    loop reads them 20 us later; once the worker waits 500 us behind the hog (woken at the
+    write, switched in late): the delivery is blamed on it. Another tick's host stretch
+    is 400 us longer, with the loop's page faults in it: blamed on those."""
+    tr = st.Trace()
+    tr.comm.update({WORKER: "kworker/u8:2", WORKER + 1: "kworker/u8:3", HOG: "python"})
+    tr.prio.update({WORKER: 120, WORKER + 1: 120, HOG: 120})
+    t = 1.0 + np.arange(N) * 1e-3
+    latency = np.full(N, 200 * US)
+    for k, tk in enumerate(t):
+        wrote = tk - 50 * US
+        flush = wrote + (500 if k == SLOW_TICK else 10) * US
+        worker = WORKER + k % 2  # two workers by turns: the one of this write is blamed
+        tr.writes[EMU].append(wrote)
+        tr.wakeups[worker].append(wrote)
+        tr.switches += [(flush, 0, HOG, "R", worker), (flush + 5 * US, 0, worker, "S", HOG)]
+        tr.ldisc.append((flush, worker))
+        tr.reads[LOOP].append(flush + 20 * US)
+        if k == FAULT_TICK:
+            latency[k] = 600 * US
+            tr.faults[LOOP] += [flush + 100 * US, flush + 300 * US]
+    arrive = np.array(tr.reads[LOOP])
+    end = arrive + latency
+    tr.start = 0.5
+    late = np.zeros(N, dtype=bool)
+    late[[SLOW_TICK, FAULT_TICK]] = True
+    run = st.Run(t, end, late, latency, np.full(N, 60 * US), LOOP, {LOOP: "MainThread"}, EMU,
+                 [EMU])
+    out = st.classify(tr, run)
+    assert out["late"]["causes"] == {"delivery: tty worker preempted by python": 1,
+                                     "host: page faults": 1}
+    example = out["late"]["example"]["delivery: tty worker preempted by python"]
+    assert example["tick"] == SLOW_TICK and example["who_us"] == {"python": 500}
+    assert out["late"]["example"]["host: page faults"]["faults"] == 2
