@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from bench import soak_trace as st
 
@@ -85,7 +86,13 @@ def test_each_late_tick_is_blamed_on_what_kept_the_loop_from_running() -> None:
 
 
 def test_parse_reads_the_kernels_text(tmp_path: Path) -> None:
+    """Each kind of event lands in its place; a thread's name and priority are the last
+    seen (the emulator names its tick thread after it started); events before ``since``
+    are left out."""
     text = (
+        "  python-7203  [001] d..2. 70919.700000: sched_switch: prev_comm=python "
+        "prev_pid=7203 prev_prio=120 prev_state=S ==> next_comm=swapper/1 next_pid=0 "
+        "next_prio=120\n"
         "  python-7203  [000] d..2. 70919.754329: sched_switch: prev_comm=python "
         "prev_pid=7203 prev_prio=78 prev_state=S ==> next_comm=kworker/u8:2 next_pid=6888 "
         "next_prio=98\n"
@@ -93,18 +100,38 @@ def test_parse_reads_the_kernels_text(tmp_path: Path) -> None:
         "prio=78 target_cpu=000\n"
         "  kworker/u8:2-6888  [000] ..... 70919.754960: workqueue_execute_start: work "
         "struct 000000003c5f2f4b: function flush_to_ldisc\n"
+        "  kworker/u8:2-6888  [000] ..... 70919.754961: workqueue_execute_start: work "
+        "struct 000000003c5f2f4c: function vmstat_update\n"
+        "  Web Content-42  [001] d..2. 70919.754970: sched_switch: prev_comm=Web Content "
+        "prev_pid=42 prev_prio=120 prev_state=R ==> next_comm=hil_mock-tick next_pid=7203 "
+        "next_prio=78\n"
         "  python-7203  [000] ..... 70919.754992: sys_read -> 0x8\n"
+        "  hil_mock-tick-7203  [001] d..2. 70919.755000: sched_switch: prev_comm=hil_mock-tick "
+        "prev_pid=7203 prev_prio=78 prev_state=R+ ==> next_comm=Web Content next_pid=42 "
+        "next_prio=120\n"
         "  python-7203  [000] ..... 70919.755001: sys_write(fd: 5, buf: 7f00, count: 120)\n"
         "  python-7203  [000] d.... 70919.755101: page_fault_user: address=0x7f39 ip=0x7f3 "
         "error_code=0x7\n")
     (tmp_path / "trace.txt").write_text(text)
-    tr = st.parse(tmp_path / "trace.txt")
-    assert tr.switches == [(70919.754329, 0, 7203, "S", 6888)]
+    tr = st.parse(tmp_path / "trace.txt", since=70919.75)
+    sw = tr.switch_columns
+    assert sw is not None
+    assert sw.t.tolist() == [70919.754329, 70919.75497, 70919.755]
+    assert sw.cpu.tolist() == [0, 1, 1] and sw.runnable.tolist() == [False, True, True]
+    assert sw.prev.tolist() == [7203, 42, 7203] and sw.next.tolist() == [6888, 7203, 42]
     assert tr.prio[6888] == 98 and tr.comm[6888] == "kworker/u8:2"
-    assert tr.wakeups[7203] == [70919.754952]
+    assert tr.comm[7203] == "hil_mock-tick" and tr.comm[42] == "Web Content"
+    assert 0 not in tr.comm  # seen only before ``since``
+    assert tr.wakeup_columns is not None
+    assert [a.tolist() for a in tr.wakeup_columns] == [[70919.754952], [7203]]
     assert tr.ldisc == [(70919.75496, 6888)]
     assert tr.reads[7203] == [70919.754992] and tr.writes[7203] == [70919.755001]
     assert tr.faults[7203] == [70919.755101] and tr.start == 70919.754329
+    assert tr.states(7203, 70919.754, 70919.7552) == [
+        (70919.754329, 70919.754952, "sleep", 0), (70919.754952, 70919.75497, "wait", 0),
+        (70919.75497, 70919.755, "run", 1)]
+    ran = tr.ran(1, 70919.75, 70919.7552)
+    assert ran == {7203: pytest.approx(30e-6), 42: pytest.approx(200e-6)}
 
 
 TICK, EMU_MAIN, STUCK_TICK = 201, 200, 100
@@ -167,3 +194,43 @@ def test_a_skip_counts_once_as_a_period_without_commands() -> None:
     assert out["skips"] == 1 and out["skipped"] == 1 and out["late"] == 2
     assert out["late_on_time_after_skip"] == 1
     assert out["syncs_without_timely_commands"] == 2
+
+
+WORKER, SLOW_TICK, FAULT_TICK = 300, 60, 120
+
+
+def test_a_tty_worker_kept_waiting_and_page_faults_are_named() -> None:
+    """The pty's workers flush each SYNC's frames 10 us after the emulator's write and the
+    loop reads them 20 us later; once the worker waits 500 us behind the hog (woken at the
+    write, switched in late): the delivery is blamed on it. Another tick's host stretch
+    is 400 us longer, with the loop's page faults in it: blamed on those."""
+    tr = st.Trace()
+    tr.comm.update({WORKER: "kworker/u8:2", WORKER + 1: "kworker/u8:3", HOG: "python"})
+    tr.prio.update({WORKER: 120, WORKER + 1: 120, HOG: 120})
+    t = 1.0 + np.arange(N) * 1e-3
+    latency = np.full(N, 200 * US)
+    for k, tk in enumerate(t):
+        wrote = tk - 50 * US
+        flush = wrote + (500 if k == SLOW_TICK else 10) * US
+        worker = WORKER + k % 2  # two workers by turns: the one of this write is blamed
+        tr.writes[EMU].append(wrote)
+        tr.wakeups[worker].append(wrote)
+        tr.switches += [(flush, 0, HOG, "R", worker), (flush + 5 * US, 0, worker, "S", HOG)]
+        tr.ldisc.append((flush, worker))
+        tr.reads[LOOP].append(flush + 20 * US)
+        if k == FAULT_TICK:
+            latency[k] = 600 * US
+            tr.faults[LOOP] += [flush + 100 * US, flush + 300 * US]
+    arrive = np.array(tr.reads[LOOP])
+    end = arrive + latency
+    tr.start = 0.5
+    late = np.zeros(N, dtype=bool)
+    late[[SLOW_TICK, FAULT_TICK]] = True
+    run = st.Run(t, end, late, latency, np.full(N, 60 * US), LOOP, {LOOP: "MainThread"}, EMU,
+                 [EMU])
+    out = st.classify(tr, run)
+    assert out["late"]["causes"] == {"delivery: tty worker preempted by python": 1,
+                                     "host: page faults": 1}
+    example = out["late"]["example"]["delivery: tty worker preempted by python"]
+    assert example["tick"] == SLOW_TICK and example["who_us"] == {"python": 500}
+    assert out["late"]["example"]["host: page faults"]["faults"] == 2
