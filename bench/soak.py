@@ -71,6 +71,7 @@ trace keeps the newest ~50 s.
 
     python bench/soak.py [--json] [--seconds 600] [--seed 1] [--link serial|can] [--hog]
                          [--realtime] [--no-pin | --pin] [--no-user-tuning] [--trace DIR]
+                         [--cpu-latency-us US]
 
 The machine this runs on may be shared: the figures say how loaded it was
 (``loadavg``).
@@ -514,6 +515,9 @@ def main() -> int:
                    help="without --realtime: the daemon and the emulator leave the fair "
                         "scheduler's slice and the GIL switch interval at the system's "
                         "defaults (their default asks for 100 us and 200 us)")
+    p.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                   help="the emulator holds the machine's CPU wake-up latency at US "
+                        "(fo emulate --cpu-latency-us; 0: idle CPUs poll)")
     p.add_argument("--plant", metavar="FILE", help="plant file (TOML) for the emulator")
     p.add_argument("--trace", type=Path, metavar="DIR",
                    help="record a kernel trace of the run into DIR (root) and classify the "
@@ -535,7 +539,9 @@ def main() -> int:
                                           else place.emulator_args(realtime=False))
                                        + ([] if args.user_tuning or args.realtime
                                           else ["--no-user-tuning"])
-                                       + (["--plant", args.plant] if args.plant else []),
+                                       + (["--plant", args.plant] if args.plant else [])
+                                       + ([] if args.cpu_latency_us is None else
+                                          ["--cpu-latency-us", str(args.cpu_latency_us)]),
                                        link=LINKS[args.link])
             emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if args.realtime \
                 else None
@@ -592,6 +598,7 @@ def main() -> int:
         "realtime": args.realtime, "realtime_granted": realtime_granted,
         "user_tuning": args.user_tuning and not args.realtime,
         "realtime_grant": grant, "emulator_realtime": emu_rt, "hog": args.hog,
+        "cpu_latency_us": args.cpu_latency_us,
         "placement": place.as_dict(),
         "no_fault": no_fault, "state_at_end": res["state_at_end"],
         "reason_at_end": res["reason_at_end"], "enable_error": res.get("enable_error"),
