@@ -295,6 +295,7 @@ def apply_realtime(request: RealtimeRequest, *, gc_guard: GcGuard | None = None,
 #: The PM QoS file of the machine's CPU wake-up latency bound (root only).
 CPU_LATENCY_FILE = "/dev/cpu_dma_latency"
 _cpu_latency_fd: int | None = None
+_CPU_LATENCY_MAX = 2**31 - 1
 
 
 def _hold_cpu_latency(us: int) -> int:
@@ -302,8 +303,8 @@ def _hold_cpu_latency(us: int) -> int:
     keeps a request while its file is open); a second call replaces the first. ``us``
     back."""
     global _cpu_latency_fd
-    if us < 0:
-        raise OSError(errno.EINVAL, f"{us} us is negative")
+    if not 0 <= us <= _CPU_LATENCY_MAX:  # the kernel's request is an s32
+        raise OSError(errno.EINVAL, f"{us} us outside 0..{_CPU_LATENCY_MAX}")
     if _cpu_latency_fd is None:
         _cpu_latency_fd = os.open(CPU_LATENCY_FILE, os.O_WRONLY | os.O_CLOEXEC)
     os.write(_cpu_latency_fd, us.to_bytes(4, sys.byteorder, signed=True))
@@ -735,8 +736,8 @@ def _priority(text: str) -> int:
 
 def _latency(text: str) -> int:
     value = _whole(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{value} is negative")
+    if not 0 <= value <= _CPU_LATENCY_MAX:
+        raise argparse.ArgumentTypeError(f"{value} outside 0..{_CPU_LATENCY_MAX}")
     return value
 
 

@@ -331,7 +331,8 @@ def test_kernel_workers_stay_raised_until_the_last_holder_exits(tmp_path: Path) 
 
 @pytest.mark.parametrize("argv", [["--rt-priority", "0"], ["--rt-priority", "x"],
                                   ["--cpus", "a"], ["--cpus", "-1"],
-                                  ["--cpu-latency-us", "-1"], ["--cpu-latency-us", "x"]])
+                                  ["--cpu-latency-us", "-1"], ["--cpu-latency-us", "x"],
+                                  ["--cpu-latency-us", str(2**31)]])  # the kernel's s32
 def test_bad_arguments_are_usage_errors(argv: list[str]) -> None:
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -523,7 +524,10 @@ def _machine_cpu_latency() -> int:
 
 def test_cpu_latency_is_held_while_the_process_runs_and_dropped_at_exit() -> None:
     """The PM QoS request is the kernel's: held by the open file, visible machine-wide,
-    gone when the process ends (root only; elsewhere one refusal line naming the file)."""
+    gone when the process ends (root only; elsewhere one refusal line naming the file).
+    The machine's bound is the lowest request of any process: another's at 7 us or less
+    (an emulator's ``--cpu-latency-us 0``) hides ours, and its drop then goes unseen."""
+    before = _machine_cpu_latency() if os.access("/dev/cpu_dma_latency", os.R_OK) else None
     code = (
         "import json, sys\n"
         "from fo_firmware_host.realtime import RealtimeRequest, apply_realtime\n"
@@ -544,7 +548,8 @@ def test_cpu_latency_is_held_while_the_process_runs_and_dropped_at_exit() -> Non
         assert _machine_cpu_latency() <= 7
     finally:
         proc.communicate("", timeout=30)
-    assert _machine_cpu_latency() > 7
+    if before is not None and before > 7:
+        assert _machine_cpu_latency() > 7
 
 
 def test_cpu_latency_refused_is_one_line(monkeypatch: pytest.MonkeyPatch, tmp_path: Path
@@ -558,6 +563,25 @@ def test_cpu_latency_refused_is_one_line(monkeypatch: pytest.MonkeyPatch, tmp_pa
     assert grant.cpu_latency_us is None
     assert len(grant.refused) == 1 and str(missing) in grant.refused[0]
     assert "\n" not in grant.refused[0]
+
+
+def test_a_cpu_latency_beyond_the_kernels_range_is_refused_not_raised(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The request is an s32: a larger one is one refusal line (it used to raise
+    ``OverflowError`` out of ``apply_realtime``)."""
+    import fo_firmware_host.realtime as realtime
+
+    file = tmp_path / "cpu_dma_latency"
+    file.write_bytes(b"")
+    monkeypatch.setattr(realtime, "CPU_LATENCY_FILE", str(file))
+    monkeypatch.setattr(realtime, "_cpu_latency_fd", None)
+    grant = apply_realtime(RealtimeRequest(cpu_latency_us=2**31))
+    assert grant.cpu_latency_us is None
+    assert len(grant.refused) == 1 and "CPU wake-up latency" in grant.refused[0]
+    assert file.read_bytes() == b""
+    fd = realtime._cpu_latency_fd
+    if fd is not None:
+        os.close(fd)
 
 
 def test_cpu_latency_from_the_flag_and_the_config() -> None:
