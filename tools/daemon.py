@@ -84,11 +84,12 @@ def setup_logging(verbose: bool) -> None:
 
 def realtime_request(args: argparse.Namespace, cfg: DaemonConfig) -> RealtimeRequest | None:
     """The real-time set-up the flags ask for, which replaces the config's ``[realtime]`` but
-    for its GC guard; None without a real-time flag: the config's ``[realtime]`` holds (its
-    defaults: the GC guard and the user tuning). The user tuning being the flags' default
-    too, a config's ``policy = "fifo"`` used to be replaced by it: ``fo demo``'s daemon ran
-    under normal scheduling (issue 14). ``--rt-priority``, ``--no-rt-kernel-workers`` and
-    ``--cpu-latency-us`` alone adjust the section (they used to be ignored)."""
+    for its GC guard and its CPU wake-up latency; None without a real-time flag: the
+    config's ``[realtime]`` holds (its defaults: the GC guard and the user tuning). The user
+    tuning being the flags' default too, a config's ``policy = "fifo"`` used to be replaced
+    by it: ``fo demo``'s daemon ran under normal scheduling (issue 14). ``--rt-priority``,
+    ``--no-rt-kernel-workers`` and ``--cpu-latency-us`` alone adjust the section (they used
+    to be ignored)."""
     from fo_firmware_host.realtime import request_from_args
 
     if not (args.realtime or args.rt_policy or args.cpus is not None or not args.user_tuning):
@@ -101,7 +102,9 @@ def realtime_request(args: argparse.Namespace, cfg: DaemonConfig) -> RealtimeReq
             adjust["cpu_latency_us"] = args.cpu_latency_us
         return replace(cfg.realtime.request(), **adjust) if adjust else None
     realtime = request_from_args(args)
-    return replace(realtime, freeze_gc=realtime.freeze_gc or cfg.realtime.gc)
+    latency = cfg.realtime.cpu_latency_us if args.cpu_latency_us is None else args.cpu_latency_us
+    return replace(realtime, freeze_gc=realtime.freeze_gc or cfg.realtime.gc,
+                   cpu_latency_us=latency)
 
 
 def _run(args: argparse.Namespace) -> int:

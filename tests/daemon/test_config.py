@@ -200,7 +200,8 @@ def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
     from tools import daemon as fo_daemon
 
     cfg = load_config(write(tmp_path, '[realtime]\npolicy = "fifo"\ncpus = [1]\n'
-                                      "lock_memory = true\nkernel_workers = true\n"))
+                                      "lock_memory = true\nkernel_workers = true\n"
+                                      "cpu_latency_us = 5\n"))
     parser = argparse.ArgumentParser()
     fo_daemon.register(parser.add_subparsers())
     args = parser.parse_args(["daemon", *argv])
@@ -209,7 +210,7 @@ def test_fo_daemon_flags_replace_the_realtime_section_only_when_given(
     assert request.lock_memory == (policy is not None)
     assert (request.fair_slice_s is not None) == tuned
     assert request.freeze_gc
-    assert request.cpu_latency_us == (0 if "--cpu-latency-us" in argv else None)
+    assert request.cpu_latency_us == (0 if "--cpu-latency-us" in argv else 5)  # kept as gc
     assert request.priority == (30 if "--rt-priority" in argv else 20)
     kept = argv in ([], ["--cpu-latency-us", "0"])  # the section's kernel_workers
     assert (request.kernel_workers is not None) == (kept or "--realtime" in argv)
