@@ -28,8 +28,9 @@ arrays it shares with the kernel (the numpy path, a late tick's included; a gain
 a reset: :data:`WATCHED`, and :data:`BREAKAWAY` with the ramp; a new interval updates the
 PID's factors in place); a rebind looks up only the addresses of arrays it has not bound
 before (``ndarray.ctypes.data`` takes microseconds). Per tick the inputs are copied into
-the kernel's buffers and the outputs copied out (a caller may keep them), two ctypes
-calls of that one argument, which keep the GIL.
+the kernel's buffers (one ``fo_firmware_host.fastcopy`` call where it loads, else slice
+assignments) and the outputs copied out (a caller may keep them), two calls of that one
+argument (``fastcopy``'s ``call``, else ctypes), which keep the GIL.
 
 The library is built on first use into the host's cache (``fo_firmware_host.native``);
 FO_NO_JIT=1, no gcc or a failed build: :func:`load` is None and the numpy path runs.
@@ -44,7 +45,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from fo_firmware_host import native
+from fo_firmware_host import fastcopy, native
 from fo_firmware_host.control.breakaway import BreakawayConfig
 
 if TYPE_CHECKING:
@@ -131,7 +132,7 @@ SOURCE = (
 /* Up to the smooth signs: angle, motor angle, feed-forward (s1 = tanh(v / v_smooth)
    given; classic CAN: the stall push and the breakaway ramp, which also gives the loop's
    angle ql), the take-up's argument x2 = (core + ff) / u_smooth. */
-void fo_law_a(void **p)
+int64_t fo_law_a(void **p)
 {
     const long n = ((const int64_t *)p[S_iconsts])[0], flags = ((const int64_t *)p[S_iconsts])[1];
     const int64_t *counts = (const int64_t *)p[S_counts];
@@ -204,11 +205,12 @@ void fo_law_a(void **p)
         if (flags & F_BACKLASH)
             x2[i] = (D(_core)[i] + f) / us[i];
     }
+    return 0;
 }
 
 /* The rest (s2 = tanh(x2) given): gap take-up, PID, fault hold, envelope, timers,
    status, current. Returns how many axes are on the envelope. */
-long fo_law_b(void **p)
+int64_t fo_law_b(void **p)
 {
     const long n = ((const int64_t *)p[S_iconsts])[0], flags = ((const int64_t *)p[S_iconsts])[1];
     const double *k = D(consts);
@@ -219,7 +221,7 @@ long fo_law_b(void **p)
     const uint8_t *faulted = B(gate_faulted);
     double *integral = D(pid_integral), *vel_f = D(pid_vel_f), *y_prev = D(pid_y_prev);
     double *sat_s = D(supervisor_saturated_s);
-    long n_sat = 0;
+    int64_t n_sat = 0;
     for (long i = 0; i < n; i++) {
         double bl = 0.0;
         if (flags & F_BACKLASH) {
@@ -325,7 +327,7 @@ class LawKernel:
         n = self.n = ctrl.cal.zero_offset_counts.shape[0]
         self._a, self._b = lib.fo_law_a, lib.fo_law_b
         self._a.restype = None  # no argtypes: the one argument is a ctypes array already
-        self._b.restype = ctypes.c_long
+        self._b.restype = ctypes.c_int64
         self.buf: dict[str, NDArray[Any]] = {
             name: np.zeros(max(n, len(CONSTS)) if name == "consts" else n,
                            dtype=np.int64 if name in ("counts", "iconsts") else
@@ -343,6 +345,14 @@ class LawKernel:
         self._ids: tuple[int, ...] = ()
         self._kept: tuple[object, ...] = ()
         self._table = (ctypes.c_void_p * len(SLOTS))()
+        self._fast = fastcopy.load()
+        """The inputs' copies and the two calls without ctypes (None: slices, ctypes)"""
+        if self._fast is not None:
+            self._calls = (fastcopy.address(self._a), fastcopy.address(self._b),
+                           fastcopy.address(self._table))
+            # counts, motor, setpoint, velocity, acceleration (an unused one: its own buffer)
+            self._inputs = fastcopy.spec(1, *((self.buf[name], 0) for name in (
+                "counts", "motor", "r", "v", "acc")))
         self._unset = np.zeros(n)  # stands in for an array not there yet (never used)
         self._own_ptrs: list[ctypes.c_void_p | int | None] = [
             self.buf[name].ctypes.data for name in OWN]
@@ -445,18 +455,24 @@ class LawKernel:
         if self._breakaway is not None:
             flags |= F_BREAKAWAY
             consts[_C_BA_K_AVG:_C_BA_K_AVG + 3] = self._breakaway.interval(dt)
-        # the inputs into the kernel's buffers (a slice assignment: np.copyto's dispatch
-        # costs more than the copy of 24 values)
-        self._counts[:] = counts
+        # the inputs into the kernel's buffers: one copy call, else slice assignments
+        # (np.copyto's dispatch costs more than the copy of 24 values)
         if motor is not None:
-            self._motor[:] = motor
             flags |= F_MOTOR | (F_D_ON_MOTOR if cfg.d_on_motor else 0)
-        self._r[:] = setpoint_rad
-        v = self._v
-        v[:] = setpoint_vel
         if acc is not None and cfg.inertia_scale != 0.0:
-            self._acc[:] = acc
             flags |= F_INERTIA
+        v = self._v
+        fast = self._fast
+        if fast is None or not fast.put(
+                self._inputs, 0, counts, self._motor if motor is None else motor,
+                setpoint_rad, setpoint_vel, acc if flags & F_INERTIA else self._acc):
+            self._counts[:] = counts
+            if motor is not None:
+                self._motor[:] = motor
+            self._r[:] = setpoint_rad
+            v[:] = setpoint_vel
+            if acc is not None and flags & F_INERTIA:
+                self._acc[:] = acc
         if flags & F_FRICTION:
             s1 = self._s1
             np.tanh(np.divide(v, ctrl._friction.v_smooth, out=s1), out=s1)
@@ -469,10 +485,17 @@ class LawKernel:
                 first_judgement = True
         self._iconsts[1] = flags
         consts[_C_DT] = dt
-        self._a(self._table)
-        if flags & F_BACKLASH:
-            np.tanh(self._x2, out=self._s2)
-        ctrl.supervisor._timing = self._b(self._table) > 0
+        if fast is not None:
+            law_a, law_b, table = self._calls
+            fast.call(law_a, table)
+            if flags & F_BACKLASH:
+                np.tanh(self._x2, out=self._s2)
+            ctrl.supervisor._timing = fast.call(law_b, table) > 0
+        else:
+            self._a(self._table)
+            if flags & F_BACKLASH:
+                np.tanh(self._x2, out=self._s2)
+            ctrl.supervisor._timing = self._b(self._table) > 0
         current, tension, status = self._outputs
         if first_judgement:
             stuck.judge(self.buf["qm"], tension, self._r - self._q,  # the joint error, as numpy

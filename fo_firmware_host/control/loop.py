@@ -363,8 +363,9 @@ class ControlLoop:
         current, tension = self._compute(result, setpoint_acc, dt)
         late_before = session.stats.late_commands
         latency = await self._send()
+        sent = session.link.now()  # (the commands went out just now)
         # late: past this rate's budget (at half rate the SYNC in between is not a miss)
-        late = (periods > divider or session.link.now() - t > divider * self._clock.period_s
+        late = (periods > divider or sent - t > divider * self._clock.period_s
                 or (divider == 1 and session.stats.late_commands > late_before))
         stats = self.stats
         stats.cycles += 1
@@ -376,7 +377,7 @@ class ControlLoop:
         if not self._restarted:  # the first tick after a (re)start spans the NMT exchange
             self.pacing.observe(late, dt)
             # docs/control.md, "Transport delay": SYNC arrival -> commands sent
-            self.controller.observe_delay(session.link.now() - result.t_sync)
+            self.controller.observe_delay(sent - result.t_sync)
         self._restarted = False
         return LoopTick(  # positional, in the fields' order: half the cost of keywords
             t, self._cycle, self.measured_rad, self.setpoint_rad, tension, current,

@@ -102,6 +102,10 @@ class TickRecorder:
         self._state: tuple[State, int] | None = None
         """The last state and its code (an enum's hash is a Python call: ~1.5 k
         instructions a record)"""
+        self._faults: tuple[tuple[int, int, int], tuple[int, ...]] | None = None
+        """The board fault words and what they were read at: the board views' change
+        count (``BoardView.changes`` counts every write of a fault word), the mapping and
+        its size"""
 
     def record(self, tick: LoopTick, boards: Mapping[int, BoardView], state: State,
                faults: FaultFlag, render: RenderState | None = None) -> None:
@@ -117,20 +121,22 @@ class TickRecorder:
             known = self._state
             if known is None or known[0] is not state:
                 known = self._state = (state, STATE_CODE[state])
-            # the render's fields inline (a dict of them, merged into the call, cost ~1 us)
+            at = (BoardView.changes, id(boards), len(boards))
+            words = self._faults
+            if words is None or words[0] != at:
+                words = self._faults = (at, tuple(
+                    boards[n].fault_word if n in boards else 0 for n in self._nodes))
+            # by position, in put's order (keywords cost a look-up each); the render's
+            # fields inline (a dict of them, merged into the call, cost ~1 us)
             ring.put(
-                slot, time=time.time(), cycle=tick.cycle, setpoint=tick.setpoint_rad,
-                angle=tick.measured_rad, tension=tick.tension_n, current=tick.current_a,
-                measured_current=tick.measured_current_a, encoder=tick.words,
-                status=tick.status, late=tick.late, state=known[1],
-                faults=int(faults), missing=missing,
-                latency_us=_NAN if latency is None else latency * 1e6,
-                divider=tick.divider, degradations=tick.degradations,
-                board_faults=[boards[n].fault_word if n in boards else 0 for n in self._nodes],
-                contact_node=(render.node or 0) if render is not None else 0,
-                contact_force=render.force_n if render is not None else None,
-                press=render.press_n if render is not None else _NAN,
-                indent=render.indent_m if render is not None else _NAN)
+                slot, time.time(), tick.cycle, tick.setpoint_rad, tick.measured_rad,
+                tick.tension_n, tick.current_a, tick.words, tick.status, tick.late, known[1],
+                int(faults), missing, _NAN if latency is None else latency * 1e6,
+                tick.divider, tick.degradations, words[1], tick.measured_current_a,
+                (render.node or 0) if render is not None else 0,
+                render.force_n if render is not None else None,
+                render.press_n if render is not None else _NAN,
+                render.indent_m if render is not None else _NAN)
             if tel is not None:
                 tel.commit()
         self._any = True

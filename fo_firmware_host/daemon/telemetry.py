@@ -65,6 +65,7 @@ from typing import Any, BinaryIO, Final
 
 import numpy as np
 
+from fo_firmware_host import fastcopy
 from fo_firmware_host.daemon.state import FaultFlag, State
 from fo_firmware_host.files import atomic_write
 from protocol.as5040 import VERDICTS, verdicts_of
@@ -306,7 +307,10 @@ class RecordRing:
     memoryview slice, a struct): numpy's assignment of the five per-axis rows as one
     tuple discovered the sequence first, the record's largest cost (~45k instructions a
     tick, ``bench/tick_cost.py --record``); any other input (another dtype, a scalar to
-    broadcast, a list of rows) takes numpy's assignment, which converts it."""
+    broadcast, a list of rows) takes numpy's assignment, which converts it. Where
+    ``fo_firmware_host.fastcopy`` loads, the per-axis rows, the words, the status and the
+    force, all arrays of their columns' types, go in one call of it (a buffer export per
+    array cost ~1-2 k instructions); any other input: the copies above."""
 
     def __init__(self, size: int, n_axes: int = 24, n_boards: int = 6,
                  buffer: Any = None) -> None:
@@ -338,6 +342,13 @@ class RecordRing:
         self._scalar_row = len(_SCALARS) * 8
         self._no_current = np.full(n_axes, np.nan)
         self._no_force = np.full(3, np.nan)
+        writable = not memoryview(buf).readonly
+        self._fast = fastcopy.load() if writable else None
+        if self._fast is not None:
+            rows = views[1]
+            self._arrays = fastcopy.spec(
+                size, *((rows[0, j], rows.strides[0]) for j in range(len(_PER_AXIS))),
+                *((col[0], col.strides[0]) for col in (views[3], views[5], views[2])))
 
     @staticmethod
     def _layout(size: int, n_axes: int, n_boards: int
@@ -353,21 +364,30 @@ class RecordRing:
         return sum(int(np.prod(shape)) * np.dtype(dtype).itemsize
                    for shape, dtype in cls._layout(size, n_axes, n_boards))
 
-    def put(self, slot: int, *, time: float, cycle: int, setpoint: Any, angle: Any,
+    def put(self, slot: int, time: float, cycle: int, setpoint: Any, angle: Any,
             tension: Any, current: Any, encoder: Any, status: Any, late: bool = False,
             state: int = 0, faults: int = 0, missing: int = 0,
             latency_us: float = float("nan"), divider: int = 1, degradations: int = 0,
             board_faults: Any = 0, measured_current: Any = None, contact_node: int = 0,
             contact_force: Any = None, press: float = float("nan"),
             indent: float = float("nan")) -> None:
-        """One cycle's values into ``slot`` (arrays copied; the verdicts are the words')."""
+        """One cycle's values into ``slot`` (arrays copied; the verdicts are the words').
+        The loop passes them by position, in this order (keywords cost a look-up each)."""
         buf = self._buf
         self._pack_scalars(buf, slot * self._scalar_row, time, cycle, late, state,
                            faults, missing, latency_us, divider, degradations, contact_node,
                            press, indent)
-        n = self._n
         measured: Any = self._no_current if measured_current is None else measured_current
         force: Any = self._no_force if contact_force is None else contact_force
+        try:
+            self._pack_faults(buf, self._faults_at + slot * self._faults_row, *board_faults)
+        except (TypeError, struct.error):
+            self._board_faults[slot] = board_faults
+        fast = self._fast
+        if fast is not None and fast.put(self._arrays, slot, setpoint, angle, tension, current,
+                                         measured, encoder, status, force):
+            return
+        n = self._n
         at = slot * n
         try:  # raw copies where each input is of its column's type (the class docstring)
             axes, k = self._raw_axes, 5 * at
@@ -386,10 +406,6 @@ class RecordRing:
             self._raw_status[at:at + n] = status
         except (TypeError, ValueError):
             self._status[slot] = status
-        try:
-            self._pack_faults(buf, self._faults_at + slot * self._faults_row, *board_faults)
-        except (TypeError, struct.error):
-            self._board_faults[slot] = board_faults
         try:
             self._raw_force[3 * slot:3 * slot + 3] = force
         except (TypeError, ValueError):

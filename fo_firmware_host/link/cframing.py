@@ -23,6 +23,11 @@ host's cache by ``fo_firmware_host.native``), else the Python ``Deframer`` (FO_N
 gcc, a failed build): the same results, slower. ``protocol/`` stays pure Python: it is
 also the emulator's. The frame checks, CRC and COBS are ``protocol.framing_c.CORE``, the C
 the emulator's edge (``hil_mock/framing_native.py``) builds too.
+
+The steady cycle's calls (:class:`SteadyReceiver`, :class:`FeedbackFold`,
+:class:`CommandFramer`) go through ``fo_firmware_host.fastcopy``'s ``call`` where it loads
+(their arguments' addresses taken once: ctypes' conversion and call set-up per call cost
+more than a short call's work), else through ctypes; the same C either way.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from fo_firmware_host import native
+from fo_firmware_host import fastcopy, native
 from fo_firmware_host.module.values import (
     COMMAND_RAW_PER_AMP,
     FEEDBACK_CURRENT_SCALE,
@@ -267,7 +272,7 @@ int64_t fo_frame_commands(int64_t *io, const int64_t *nodes, int64_t *seqs,
    round) into motor[i], its step as rate[i]; currents[i] = raw current * scale[0]. */
 static inline int64_t le16(const uint8_t *p) {{ return (int64_t)(p[0] | (p[1] << 8)); }}
 
-void fo_fold_feedback(void **p, const uint8_t *frames) {{
+int64_t fo_fold_feedback(void **p, const uint8_t *frames) {{
     /* the table: io, valid_of, counts_of, driven, words, valid, counts, raw, motor, rate,
        currents, scale (one argument: a ctypes call's cost grows with its arguments) */
     const int64_t *io = p[0], *counts_of = p[2];
@@ -292,6 +297,7 @@ void fo_fold_feedback(void **p, const uint8_t *frames) {{
             currents[i] = (double)(int16_t)le16(f + io[5] + 2 * a) * scale[0];
         }}
     }}
+    return 0;
 }}
 """
 
@@ -319,7 +325,7 @@ def load() -> ctypes.CDLL | None:
         lib.fo_deframe.restype = ctypes.c_int64
         # no argtypes: every argument is a ctypes object or bytes (no conversion per call)
         lib.fo_state_size.restype = ctypes.c_int64
-        lib.fo_fold_feedback.restype = None
+        lib.fo_fold_feedback.restype = ctypes.c_int64
         lib.fo_steady.restype = ctypes.c_int64
     return lib
 
@@ -433,7 +439,13 @@ class CommandFramer:
         """Axes whose modes in the buffer are all CURRENT (a block without OFF axes)"""
         self._off: NDArray[np.bool_] | None = None
         """A read-only OFF mask owning its data whose modes are in the buffer"""
-        self._seqs: tuple[CommandSeqs, Any] | None = None
+        self._seqs: tuple[CommandSeqs, Any, int] | None = None
+        self._fast = fastcopy.load()
+        self._addresses = tuple(fastcopy.address(a) for a in (
+            self._frame, self._io, self._nodes, self._modes, self._setpoints,
+            self._raw_per_amp, self._out))
+        self._sp_specs: dict[int, bytes] = {}
+        """``fastcopy``'s spec of the first n setpoints, by n"""
 
     def frame(self, commands: TickCommands, seqs: CommandSeqs, frame_seq: int) -> bytes | None:
         """The wire bytes of ``commands`` (Command sequence numbers from ``seqs`` by node,
@@ -465,10 +477,16 @@ class CommandFramer:
             return -1
         cached = self._seqs
         if cached is None or cached[0] is not seqs:
-            cached = self._seqs = (seqs, (ctypes.c_int64 * len(seqs.array)).from_buffer(
-                seqs.array))
+            array = (ctypes.c_int64 * len(seqs.array)).from_buffer(seqs.array)
+            cached = self._seqs = (seqs, array, fastcopy.address(array))
         io = self._io
         io[0], io[1], io[2], io[3] = boards, self._k, frame_seq, fd
+        fast = self._fast
+        if fast is not None:
+            frame, io_at, nodes, modes, setpoints, raw_per_amp, out = self._addresses
+            framed: int = fast.call(frame, io_at, nodes, cached[2], modes, setpoints,
+                                    raw_per_amp, out)
+            return framed
         return int(self._frame(io, self._nodes, cached[1], self._modes, self._setpoints,
                                self._raw_per_amp, self._out))
 
@@ -492,7 +510,15 @@ class CommandFramer:
             elif n != self._k * boards:
                 self._loaded = None
                 return self._load(commands, boards)
-            self._sp[:n] = commands.setpoints
+            fast = self._fast
+            if fast is not None:
+                spec = self._sp_specs.get(n)
+                if spec is None:
+                    spec = self._sp_specs[n] = fastcopy.spec(1, (self._sp[:n], 0))
+                if not fast.put(spec, 0, commands.setpoints):
+                    self._sp[:n] = commands.setpoints
+            else:
+                self._sp[:n] = commands.setpoints
             off = commands.off
             if off is None:
                 if self._all_on != n:
@@ -559,10 +585,16 @@ class FeedbackFold:
         self.motor = np.frombuffer(memoryview(self._motor), dtype=np.int64)
         self.rate = np.frombuffer(memoryview(self._rate), dtype=np.float64)
         self.currents = np.frombuffer(memoryview(self._currents), dtype=np.float64)
+        self._fast = fastcopy.load()
+        self._call = (fastcopy.address(self._fold), fastcopy.address(self._table))
 
     def __call__(self, frames: bytes) -> None:
         """Fold ``frames`` (a ``FrameRun``'s, ``boards`` Feedback frames of ``k`` axes)."""
-        self._fold(self._table, frames)
+        fast = self._fast
+        if fast is not None and type(frames) is bytes:
+            fast.call(*self._call, frames)
+        else:
+            self._fold(self._table, frames)
 
 
 class SteadyReceiver:
@@ -590,6 +622,11 @@ class SteadyReceiver:
         self._out = (ctypes.c_char * len(out)).from_buffer(out)
         self._view = memoryview(out)
         self._size = len(nodes) * (MIN_FRAME + self.length)
+        self._fast = fastcopy.load()
+        self._addresses = (fastcopy.address(self._steady), fastcopy.address(self._io),
+                           fastcopy.address(self._ids), fastcopy.address(self._out))
+        self._state: tuple[CDeframer, int] | None = None
+        """The deframer of the last read taken and its state's address"""
 
     def take(self, deframer: CDeframer, data: bytes) -> int:
         """The SYNC counter of ``data`` consumed as the steady cycle's read, or -1 (nothing
@@ -599,7 +636,15 @@ class SteadyReceiver:
             return -1
         io = self._io
         io[0] = n
-        counter: int = self._steady(deframer.state, data, io, self._ids, self._out)
+        fast = self._fast
+        if fast is not None and type(data) is bytes:
+            state = self._state
+            if state is None or state[0] is not deframer:
+                state = self._state = (deframer, fastcopy.address(deframer.state))
+            steady, io_at, ids_at, out_at = self._addresses
+            counter: int = fast.call(steady, state[1], data, io_at, ids_at, out_at)
+        else:
+            counter = self._steady(deframer.state, data, io, self._ids, self._out)
         if counter >= 0:
             stats = deframer.stats
             stats["bytes"] += n

@@ -59,11 +59,15 @@ def _same(a: ControlOutput, b: ControlOutput, k: int) -> None:
             f"tick {k}: {name} differs on axes {np.flatnonzero(x != y).tolist()}")
 
 
-@pytest.mark.parametrize("seed", [0, 3])
-def test_kernel_matches_numpy_bit_for_bit(seed: int) -> None:
+@pytest.mark.parametrize(("seed", "calls"), [(0, "fastcopy"), (3, "fastcopy"), (0, "ctypes")])
+def test_kernel_matches_numpy_bit_for_bit(seed: int, calls: str) -> None:
+    """(``calls``: the kernel's input copies and calls through ``fastcopy``, or slice
+    assignments and ctypes.)"""
     cal = _cal(seed)
     fast, ref = AxisController(cal), AxisController(cal, native=False)
     assert fast.kernel is not None and ref.kernel is None
+    if calls == "ctypes":
+        fast.kernel._fast = None
     both = (fast, ref)
     plant = Plant(load_plant(seed=seed), seed=seed)
     phase = np.linspace(0.0, np.pi, N)

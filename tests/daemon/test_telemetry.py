@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 import math
 import threading
+import types
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from fo_firmware_host import fastcopy
 from fo_firmware_host.control.loop import LoopTick
 from fo_firmware_host.daemon import telemetry as tm
 from fo_firmware_host.daemon.config import ModuleLayout
@@ -214,13 +216,20 @@ def test_tick_recorder_keeps_the_row_the_writer_would_write(tmp_path: Path) -> N
 
 
 def test_the_rings_raw_copies_give_the_rows_numpys_assignment_gives() -> None:
-    """``RecordRing.put`` copies inputs of the columns' own types as raw bytes; any other
-    input goes through numpy's assignment. Both give the same rows, value for value, for
-    the loop's arrays and for lists, other dtypes, scalars and strided views."""
+    """``RecordRing.put`` copies inputs of the columns' own types in one ``fastcopy`` call
+    (where it loads), else as raw bytes; any other input goes through numpy's assignment.
+    All three give the same rows, value for value, for the loop's arrays and for lists,
+    other dtypes, scalars and strided views."""
     rng = np.random.default_rng(4)
-    fast, ref = tm.RecordRing(8, N, 6), tm.RecordRing(8, N, 6)
+    fast, raw, ref = (tm.RecordRing(8, N, 6) for _ in range(3))
+    raw._fast = ref._fast = None
     for name in ("_raw_axes", "_raw_force", "_raw_encoder", "_raw_status", "_pack_faults"):
         setattr(ref, name, None)  # every put of ref takes numpy's assignment
+    taken = []
+    if fast._fast is not None:
+        module = fast._fast
+        fast._fast = types.SimpleNamespace(
+            put=lambda *args: taken.append(module.put(*args)) or taken[-1])
     wide = rng.normal(size=2 * N)
     inputs = [
         {"encoder": rng.integers(0, 65536, N), "status": rng.integers(0, 256, N, np.uint8),
@@ -231,6 +240,9 @@ def test_the_rings_raw_copies_give_the_rows_numpys_assignment_gives() -> None:
         {"encoder": list(range(N)), "status": np.ones(N, bool), "board_faults": 7},
         {"encoder": np.arange(N, dtype=np.int32), "status": np.arange(N, dtype=np.int64),
          "board_faults": (1, 2, 3, 4, 5, 6), "measured_current": wide[::2]},
+        {"encoder": rng.integers(0, 65536, N), "status": rng.integers(0, 256, N, np.uint8),
+         "board_faults": (1, 0, 0, 0, 0, 2), "measured_current": rng.normal(size=N),
+         "angle": rng.normal(size=N), "current": rng.normal(size=N)},  # the loop's, all
     ]
     for slot, extra in enumerate(inputs):
         setpoint = rng.normal(size=N)
@@ -238,11 +250,14 @@ def test_the_rings_raw_copies_give_the_rows_numpys_assignment_gives() -> None:
                   "angle": setpoint.astype(np.float32) if slot == 1 else wide[1::2],
                   "tension": [0.5] * N if slot == 2 else rng.normal(size=N),
                   "current": list(rng.normal(size=N)), **extra}
-        for ring in (fast, ref):
+        for ring in (fast, raw, ref):
             ring.put(slot, **values)
-    a, b = fast.rows(0, len(inputs)), ref.rows(0, len(inputs))
+    a, b, c = (ring.rows(0, len(inputs)) for ring in (fast, raw, ref))
     for name in a.dtype.names or ():
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+        np.testing.assert_array_equal(a[name], c[name], err_msg=name)
+        np.testing.assert_array_equal(b[name], c[name], err_msg=name)
+    if fastcopy.load() is not None:  # the loop's types in one call, the others not
+        assert taken == [False, False, False, False, True]
     assert list(a["board_faults"][0]) == [0, 3, 0, 0x8000, 0, 1]
     assert np.array_equal(a["angle"][3], wide[1::2].astype(np.float32))
 
