@@ -266,7 +266,7 @@ class ControlLoop:
             current_a = current_a[self._axis_order]
             off = None if off is None else off[self._axis_order]
             references = None if references is None else references[self._axis_order]
-        block = CommandBlock(self._node_tuple, current_a, off, references=references)
+        block = CommandBlock(self._node_tuple, current_a, off, None, references)  # (by position)
         operational = self.session.core.board_sets().operational
         if operational.issuperset(self._node_tuple):
             return block

@@ -849,8 +849,9 @@ class ModuleCore:
         self._last_feedback_t = t
         stats.sync_to_feedback.add(0.0)
         # (every board of the read was heard at t: only the others can have gone silent)
+        heard = len(boards) == len(nodes) and now - t <= self.silence_timeout
         return self._result(now, counter, t, block, missing, False, skipped, 0.0, index,
-                            len(boards) == len(nodes) and now - t <= self.silence_timeout)
+                            sets if heard else None)
 
     def feedback_deadline(self, cycle: OpenCycle, timeout: float | None) -> float:
         """When to stop collecting (0.8 SYNC period after the SYNC, or ``timeout``)."""
@@ -887,18 +888,19 @@ class ModuleCore:
     def _result(self, now: float, counter: int, t_sync: float,
                 feedback: FeedbackBlock | dict[int, BoardFeedback], missing: frozenset[int],
                 inferred: bool, skipped: int, sync_to_fb: float | None, index: int,
-                heard: bool = False) -> CycleResult:
+                heard: _BoardSets | None = None) -> CycleResult:
         """A closed cycle's result: the silence check at ``now`` (``heard``: every board was
-        heard within the silence timeout, none to check), then the reboots and late boards
-        seen since the last result, and the board sets as they are."""
-        if not heard:
+        heard within the silence timeout, none to check, and the board sets are these),
+        then the reboots and late boards seen since the last result, and the board sets as
+        they are."""
+        if heard is None:
             self.check_silence(now)
         late = rebooted = _NONE
         if self._late:
             late, self._late = frozenset(self._late), set()
         if self._rebooted:
             rebooted, self._rebooted = frozenset(self._rebooted), set()
-        sets = self.board_sets()
+        sets = self.board_sets() if heard is None else heard
         return CycleResult(  # by position, in the fields' order (keywords cost a look-up each)
             counter, t_sync, feedback, missing, late, sets.offline, rebooted,
             {v.node: v.faults for v in sets.faulty} if sets.faulty else {}, inferred, skipped,
