@@ -59,7 +59,7 @@ class BoardCommand(NamedTuple):
     references: tuple[float, ...] | None = None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # (not frozen: a frozen one's init took ~8.5 k instructions a tick)
 class CommandBlock:
     """One tick's Commands as the law's arrays (the loop's steady state): boards ``nodes``
     in order, each of the same number of axes, their setpoints (A) back to back
@@ -68,7 +68,7 @@ class CommandBlock:
     tick as :class:`BoardCommand` tuples (the record path), ``made`` when the caller
     holds them already (the loop's OFF commands). ``references`` (raw AS5040 counts):
     the axes not OFF run the board loop (POSITION mode, classic CAN), the setpoints are
-    its feed-forward. ``len`` is the boards."""
+    its feed-forward. ``len`` is the boards. A value: made whole, never changed after."""
 
     nodes: tuple[int, ...]
     setpoints: NDArray[np.float64]
