@@ -35,9 +35,6 @@ from __future__ import annotations
 import ctypes
 import importlib.machinery
 import importlib.util
-import os
-import shutil
-import subprocess
 import sys
 import sysconfig
 from functools import cache
@@ -178,25 +175,13 @@ def _flags() -> tuple[str, ...] | None:
 @cache
 def load() -> Any | None:
     """The extension module (built on first use), or None: copy in Python."""
-    if os.environ.get("FO_NO_JIT", "") == "1":
-        return None
     flags = _flags()
     if flags is None:
         return None
-    path = native.library_path(NAME, native.digest(NAME, SOURCE, flags, sys.version,
-                                                   np.__version__))
-    if not path.exists():
-        if os.environ.get("FO_NO_BUILD", "") == "1" or shutil.which("gcc") is None:
-            return None
-
-        def write(p: Path) -> None:
-            p.write_text(SOURCE)
-
-        try:
-            native.build([(path, write)], flags, what="the array copies")
-        except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-            print(f"fo: the array copies: {exc}; copying in Python", file=sys.stderr, flush=True)
-            return None
+    path = native.built_source(NAME, SOURCE, flags, "the array copies", sys.version,
+                               np.__version__)
+    if path is None:
+        return None
     try:
         loader = importlib.machinery.ExtensionFileLoader(NAME, str(path))
         found = importlib.util.spec_from_file_location(NAME, path, loader=loader)

@@ -116,15 +116,15 @@ def _run_parallel(cmds: list[tuple[Path, Path, list[str]]], what: str) -> None:
         raise RuntimeError(f"gcc failed building {what}: {failed}")
 
 
-@cache
-def load_source(stem: str, source: str, flags: tuple[str, ...], what: str) -> ctypes.CDLL | None:
-    """The library compiled from the C ``source`` with ``flags``, built into the cache on
-    first use and loaded with ctypes; None with FO_NO_JIT=1, without gcc, under
-    FO_NO_BUILD=1 with nothing cached, or when the build or the load fails (one line on
-    stderr says why: the caller then runs its fallback)."""
+def built_source(stem: str, source: str, flags: tuple[str, ...], what: str,
+                 *key: Any) -> Path | None:
+    """The cache path of the library compiled from the C ``source`` with ``flags`` (and
+    keyed by ``key`` too), built on first use; None with FO_NO_JIT=1, without gcc, under
+    FO_NO_BUILD=1 with nothing cached, or when the build fails (one line on stderr says
+    why: the caller then runs its fallback)."""
     if os.environ.get("FO_NO_JIT", "") == "1":
         return None
-    path = library_path(stem, digest(stem, source, flags))
+    path = library_path(stem, digest(stem, source, flags, *key))
     if not path.exists():
         if os.environ.get("FO_NO_BUILD", "") == "1" or shutil.which("gcc") is None:
             return None
@@ -137,6 +137,16 @@ def load_source(stem: str, source: str, flags: tuple[str, ...], what: str) -> ct
         except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
             print(f"fo: {what}: {exc}; running without it", file=sys.stderr, flush=True)
             return None
+    return path
+
+
+@cache
+def load_source(stem: str, source: str, flags: tuple[str, ...], what: str) -> ctypes.CDLL | None:
+    """The library of :func:`built_source`, loaded with ctypes; None where it is not built
+    or does not load (one line on stderr says why)."""
+    path = built_source(stem, source, flags, what)
+    if path is None:
+        return None
     try:
         return ctypes.CDLL(str(path))
     except OSError as exc:
