@@ -69,6 +69,7 @@ import serial
 
 from bench._report import emit, parser, verdict
 from bench.emulator_trace import analyse
+from bench.machine import speed_us
 from bench.soak_trace import Ftrace
 from fo_firmware_host.realtime import placement
 from hil_mock.bus import LinkKind
@@ -466,6 +467,7 @@ def main() -> None:
         None if args.no_host_tuning else _host_user_tuning()
     extra = ([] if args.spin_us is None else ["--spin-us", f"{args.spin_us:g}"]) + \
         ([] if args.cpu_latency_us is None else ["--cpu-latency-us", str(args.cpu_latency_us)])
+    machine = [speed_us()]
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.hog else None
     place = placement(pin=args.pin)  # after the hog: it floats
     if place.loop_cpus is not None and place.emulator_cpus is not None:
@@ -485,6 +487,7 @@ def main() -> None:
         if hog is not None:
             hog.kill()
             hog.wait()
+    machine.append(speed_us())
     p99_target = TARGET_P99_RT_US if args.realtime else TARGET_P99_US
     figures: dict[str, Any] = {
         **speed, "lockstep_target_x": TARGET_SPEED,
@@ -493,6 +496,7 @@ def main() -> None:
         "rt_seconds": args.seconds, "realtime_requested": args.realtime, "hog": args.hog,
         "spin_us": args.spin_us, "tree": args.tree, "poll_truth_hz": args.poll_truth,
         "host_realtime": host_grant, "load_average_1m": os.getloadavg()[0],
+        "machine_speed_us": machine,
         "placement": place.as_dict() if args.pin else None,
         "lockstep_breakdown_share": breakdown,
     }
@@ -504,6 +508,8 @@ def main() -> None:
     rows = [
         ("load average (1 min) at the end", f"{figures['load_average_1m']:.2f}", "-",
          f"{os.cpu_count()} cores"),
+        ("machine speed before / after the real-time runs (bench/machine.py)",
+         "{} / {} us".format(*machine), "-", "this VM's drifts ~2x"),
         ("lockstep speed (sim s / wall s)", f"{speed['lockstep_speed_x']:.2f}x",
          f">= {TARGET_SPEED:g}x", verdict(speed["lockstep_speed_x"] >= TARGET_SPEED)),
         ("lockstep speed (sim s / CPU s)", f"{speed['lockstep_cpu_speed_x']:.2f}x",

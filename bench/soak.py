@@ -74,7 +74,8 @@ trace keeps the newest ~50 s.
                          [--cpu-latency-us US]
 
 The machine this runs on may be shared: the figures say how loaded it was
-(``loadavg``).
+(``loadavg``), and how fast it was before and after (``machine_speed_us``:
+:func:`bench.machine.speed_us`; this VM's speed drifts ~2x within minutes).
 """
 
 from __future__ import annotations
@@ -99,6 +100,7 @@ from typing import Any
 import numpy as np
 
 from bench._report import emit, parser, verdict
+from bench.machine import speed_us
 from bench.soak_trace import Ftrace, analyse
 from fo_firmware_host.daemon import api
 from fo_firmware_host.daemon.server import ClientInfo
@@ -524,6 +526,7 @@ def main() -> int:
                         "late ticks and the latency tail by cause (bench/soak_trace.py)")
     args = p.parse_args()
     load0 = os.getloadavg()
+    speed0 = speed_us()
     place = placement(args.rt_priority, pin=args.pin if args.realtime else args.pin_normal)
     emu_realtime = args.realtime and _emulator_has_realtime()
     hog = start_hog() if args.hog else None
@@ -569,6 +572,7 @@ def main() -> int:
                 emu_stats = _emulator_stats(tmp / "emulate.log")
     finally:
         stop_process(hog, timeout=2.0)
+    speed = [speed0, speed_us()]
     causes = None
     if args.trace is not None:
         (args.trace / "run.json").write_text(dumps({
@@ -624,6 +628,7 @@ def main() -> int:
         "telemetry": res.get("telemetry_summary"),
         "live_shape": res.get("shape"),
         "loadavg_before": load0, "loadavg_after": os.getloadavg(),
+        "machine_speed_us": speed,
         "tail_causes": causes,
     }
     ok = frac <= target and no_fault
@@ -667,6 +672,8 @@ def main() -> int:
          _late_text(figures["emulator_sync_write_late"]), "-", "-"),
         ("telemetry records / dropped", f"{figures['telemetry']}", "none dropped", "-"),
         ("load average before / after", f"{load0[0]:.2f} / {os.getloadavg()[0]:.2f}", "-", "-"),
+        ("machine speed before / after (bench/machine.py's fixed workload)",
+         "{} / {} us".format(*speed), "-", "-"),
         ("hog / realtime (granted)", f"{args.hog} / {args.realtime} ({realtime_granted}"
          + ("" if not grant or not grant["refused"] else "; " + "; ".join(grant["refused"]))
          + f"), emulator realtime: {emu_rt}", "-", "-"),

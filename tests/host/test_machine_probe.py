@@ -1,0 +1,50 @@
+"""bench/machine.py: the machine's floor figures (stalls, wake-up lateness, speed)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.machine import PERIOD_S, speed_us, stall_figures, wake_figures
+
+BENCH = Path(__file__).resolve().parents[2] / "bench" / "machine.py"
+
+
+def test_stall_gaps_are_counted_per_second_over_each_threshold() -> None:
+    """Five gaps in 2 s spun: each counted once over every threshold it passes."""
+    out = stall_figures(np.array([25.0, 60.0, 150.0, 250.0, 1500.0]), 2.0)
+    assert [out[f"over_{g}_us_per_s"] for g in (20, 50, 100, 200, 1000)] == [
+        2.5, 2.0, 1.5, 1.0, 0.5]
+    assert out["max_us"] == 1500.0
+    assert out["lost_fraction"] == pytest.approx(1985e-6 / 2.0)
+    assert stall_figures(np.array([]), 1.0)["max_us"] == 0.0
+
+
+def test_wake_lateness_share_over_50_us() -> None:
+    late = np.concatenate([np.full(990, 10.0), np.full(10, 400.0)])
+    out = wake_figures(late)
+    assert out["wakeups"] == 1000
+    assert out["late_p50_us"] == 10.0 and out["late_max_us"] == 400.0
+    assert out["over_50_us_fraction"] == pytest.approx(0.01)
+
+
+def test_speed_is_a_positive_median() -> None:
+    assert speed_us(rounds=3) > 0.0
+
+
+def test_a_wake_case_runs_in_its_own_process_and_says_what_was_refused() -> None:
+    """One child case: at most one wake-up a period (the warm-up's 100 left out), never
+    early, and a refusal (not root) named rather than a failure."""
+    out = subprocess.run([sys.executable, str(BENCH), "--case", "wake", "--cpus", "0",
+                          "--seconds", "0.4"], capture_output=True, text=True, timeout=60,
+                         check=True)
+    figures = json.loads(out.stdout)
+    assert figures["case"] == "wake" and figures["cpu"] == 0
+    assert 0 < figures["wakeups"] <= round(0.4 / PERIOD_S) - 100
+    assert figures["late_p50_us"] >= 0.0
+    assert isinstance(figures["refused"], list)
