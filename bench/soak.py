@@ -51,7 +51,10 @@ needed; it measured worse than floating, docs/daemon.md "Placement without privi
 The JSON says what was granted (``realtime_granted``, ``realtime_grant``, ``placement``).
 Without ``--realtime`` the emulator (the hardware's stand-in) runs like the daemon: normal
 scheduling, beside the hog; ``emulator_sync_write_late`` (its ``--stats``: how late it handed each
-SYNC's frames to the pty) tells its own share of the misses from the host's.
+SYNC's frames to the pty) tells its own share of the misses from the host's;
+``--emulator-realtime`` gives the emulator alone SCHED_FIFO (root), as a real module keeps
+its own time whatever the lab PC runs, while the daemon and the kernel's tty workers keep
+what a normal user has: the daemon's figures without the stand-in's lateness in them.
 ``late_and_skipped`` takes the loop's counts apart (:func:`skip_figures`: a tick that
 skipped SYNCs is counted late too, however soon its commands went out). A fault
 latched in the idle baseline is ``fault_before_enable`` (``fault_after_s`` is then None).
@@ -70,7 +73,8 @@ every playing tick, and classifies the late ticks and the top 1 % of host latenc
 trace keeps the newest ~50 s.
 
     python bench/soak.py [--json] [--seconds 600] [--seed 1] [--link serial|can] [--hog]
-                         [--realtime] [--no-pin | --pin] [--no-user-tuning] [--trace DIR]
+                         [--realtime | --emulator-realtime] [--no-pin | --pin]
+                         [--no-user-tuning] [--trace DIR]
                          [--cpu-latency-us US]
 
 The machine this runs on may be shared: the figures say how loaded it was
@@ -129,14 +133,15 @@ def start_hog() -> subprocess.Popen[bytes]:
     return subprocess.Popen([sys.executable, "-c", HOG], preexec_fn=die_with_parent)
 
 
-def _emulator_realtime(pid: int, has_flag: bool, place: Placement) -> str:
-    """How the emulator got its real-time scheduling: its own flag, or set here from outside.
+def _emulator_realtime(pid: int, flags: list[str] | None, place: Placement) -> str:
+    """How the emulator got its real-time scheduling: its own ``flags``, or set here from
+    outside.
 
-    An emulator without ``--realtime`` (older tree) gets SCHED_FIFO for its
+    An emulator without ``--realtime`` (older tree: ``flags`` None) gets SCHED_FIFO for its
     main thread from this process (it blocks on a timerfd between wakeups).
     """
-    if has_flag:
-        return "fo emulate " + " ".join(place.emulator_args())
+    if flags is not None:
+        return "fo emulate " + " ".join(flags)
     try:
         os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(place.emulator_priority))
     except OSError as exc:
@@ -503,6 +508,10 @@ def main() -> int:
                    help="a CPU-bound process at normal priority for the whole soak")
     p.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO, memory lock and GC set-up for the daemon and the emulator")
+    p.add_argument("--emulator-realtime", action="store_true",
+                   help="without --realtime: the emulator alone at SCHED_FIFO (the module's "
+                        "own punctuality: a real module never waits for the lab PC's CPUs); "
+                        "the daemon and the kernel's tty workers stay as a normal user has them")
     p.add_argument("--rt-priority", type=int, default=20,
                    help="with --realtime: the loop's SCHED_FIFO priority (the emulator's is one "
                         "above; default 20)")
@@ -528,7 +537,10 @@ def main() -> int:
     load0 = os.getloadavg()
     speed0 = speed_us()
     place = placement(args.rt_priority, pin=args.pin if args.realtime else args.pin_normal)
-    emu_realtime = args.realtime and _emulator_has_realtime()
+    emu_fifo = args.realtime or args.emulator_realtime
+    emu_flags = None
+    if emu_fifo and _emulator_has_realtime():
+        emu_flags = [*place.emulator_args(), *([] if args.realtime else ["--no-rt-kernel-workers"])]
     hog = start_hog() if args.hog else None
     if args.trace is not None:
         args.trace.mkdir(parents=True, exist_ok=True)
@@ -538,7 +550,7 @@ def main() -> int:
             tmp = Path(tmpdir)
             emu, info = start_emulator(args.seed, tmp / "truth.json", tmp / "emulate.log",
                                        extra=["--stats"]
-                                       + (place.emulator_args() if emu_realtime
+                                       + (emu_flags if emu_flags is not None
                                           else place.emulator_args(realtime=False))
                                        + ([] if args.user_tuning or args.realtime
                                           else ["--no-user-tuning"])
@@ -546,8 +558,7 @@ def main() -> int:
                                        + ([] if args.cpu_latency_us is None else
                                           ["--cpu-latency-us", str(args.cpu_latency_us)]),
                                        link=LINKS[args.link])
-            emu_rt = _emulator_realtime(emu.pid, emu_realtime, place) if args.realtime \
-                else None
+            emu_rt = _emulator_realtime(emu.pid, emu_flags, place) if emu_fifo else None
             emu_cpu0 = _proc_cpu_s(emu.pid) or 0.0
             t0 = time.monotonic()
             try:
