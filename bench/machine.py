@@ -12,9 +12,12 @@ stack loaded:
   and other tenants). Per second spun: gaps over each of ``GAPS_US``; the longest; the
   share of time lost; the CPU's steal time (``/proc/stat``) across the case.
 - ``wake``: the thread sleeps to absolute deadlines ``PERIOD_S`` apart and does nothing
-  else (cyclictest's measurement): how late it runs again, p50 / p99 / p99.9 / max and
-  the share over 50 us; ``wake, polling``: the same with the CPU wake-up latency held at
-  0 (PM QoS, ``RealtimeRequest.cpu_latency_us``: idle CPUs poll instead of halting).
+  else (cyclictest's measurement): how late it runs again, p50 / p99 / p99.9 / max, the
+  share over 50 us, and the period jitter p99 (``bench/emulator.py``'s SYNC jitter figure
+  for one wake-up; a SYNC that a host sees passes three: the emulator's timer, the pty's
+  kernel worker and the host's read); ``wake, polling``: the same with the CPU wake-up
+  latency held at 0 (PM QoS, ``RealtimeRequest.cpu_latency_us``: idle CPUs poll instead of
+  halting).
 - ``speed``: :func:`speed_us`, a fixed pure-Python workload timed ``SPEED_ROUNDS``
   times in this process (the median), at the start and the end. ``bench/soak.py`` and
   ``bench/emulator.py`` print it before and after their runs (``machine_speed_us``), so
@@ -113,16 +116,19 @@ def _stalls(seconds: float) -> dict[str, Any]:
 
 
 def wake_figures(late_us: np.ndarray) -> dict[str, Any]:
-    """Wake-up lateness p50 / p99 / p99.9 / max and the share over ``WAKE_LATE_US``."""
+    """Wake-up lateness p50 / p99 / p99.9 / max, the share over ``WAKE_LATE_US``, and the
+    period jitter p99 (``|period - PERIOD_S|`` between wake-ups: ``bench/emulator.py``'s
+    SYNC jitter, of one bare wake-up instead of a SYNC's three)."""
     p50, p99, p999 = np.percentile(late_us, [50, 99, 99.9])
     return {"wakeups": int(late_us.size), "late_p50_us": round(float(p50), 1),
             "late_p99_us": round(float(p99), 1), "late_p99_9_us": round(float(p999), 1),
             "late_max_us": round(float(late_us.max()), 1),
-            "over_50_us_fraction": float(np.mean(late_us > WAKE_LATE_US))}
+            "over_50_us_fraction": float(np.mean(late_us > WAKE_LATE_US)),
+            "jitter_p99_us": round(float(np.percentile(np.abs(np.diff(late_us)), 99)), 1)}
 
 
 def _wake(seconds: float) -> dict[str, Any]:
-    late = []
+    late = []  # a wake-up a period late stands in for the one passed over (as a SYNC would)
     start = time.perf_counter()
     deadline = start + PERIOD_S
     while deadline < start + seconds:
@@ -161,7 +167,8 @@ def _row(r: dict[str, Any]) -> tuple[str, str, str, str]:
                  f"{r['lost_fraction'] * 100:.2f} %")
     else:
         value = (f"{r['late_p50_us']:.0f} / {r['late_p99_us']:.0f} / {r['late_p99_9_us']:.0f} / "
-                 f"{r['late_max_us']:.0f} us; over 50 us {r['over_50_us_fraction'] * 100:.2f} %")
+                 f"{r['late_max_us']:.0f} us; over 50 us {r['over_50_us_fraction'] * 100:.2f} %; "
+                 f"period jitter p99 {r['jitter_p99_us']:.0f} us")
     return (name, value + f"; steal {r['steal_ms_per_s']:g} ms/s", "-", "-")
 
 

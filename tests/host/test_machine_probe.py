@@ -48,3 +48,13 @@ def test_a_wake_case_runs_in_its_own_process_and_says_what_was_refused() -> None
     assert 0 < figures["wakeups"] <= round(0.4 / PERIOD_S) - 100
     assert figures["late_p50_us"] >= 0.0
     assert isinstance(figures["refused"], list)
+
+
+def test_period_jitter_is_the_change_of_lateness_between_wake_ups() -> None:
+    """A steady lateness is no jitter; one wake-up 300 us later than the others makes two
+    periods 300 us off (the one into it and the one out of it)."""
+    steady = wake_figures(np.full(1000, 40.0))
+    assert steady["jitter_p99_us"] == 0.0
+    late = np.full(1000, 40.0)
+    late[::50] = 340.0  # 20 wake-ups: 40 of 999 periods off by 300 us
+    assert wake_figures(late)["jitter_p99_us"] == 300.0
