@@ -17,15 +17,15 @@ stack loaded:
   for one wake-up; a SYNC that a host sees passes three: the emulator's timer, the pty's
   kernel worker and the host's read); ``wake, polling``: the same with the CPU wake-up
   latency held at 0 (PM QoS, ``RealtimeRequest.cpu_latency_us``: idle CPUs poll instead of
-  halting).
+  halting); ``wake, C``: the bare wake-up in C (the system's ``cc``), the machine without
+  the interpreter.
 - ``speed``: :func:`speed_us`, a fixed pure-Python workload timed ``SPEED_ROUNDS``
   times in this process (the median), at the start and the end. ``bench/soak.py`` and
   ``bench/emulator.py`` print it before and after their runs (``machine_speed_us``), so
   their figures can be set against the spell of the machine they ran in.
 
-A loop's SYNC period can be no steadier than the wake-up and no freer of stalls than the
-spinner: on a CPU whose timer tick costs 50-100 us, one tick in a period is 5-10 % of
-it. Run it alone (it spins each CPU in turn).
+A loop's SYNC period can be no steadier than the bare wake-up and no freer of stalls than
+the spinner, whatever its code. Run it alone (it spins each CPU in turn).
 
     python bench/machine.py [--json] [--seconds 5] [--cpus 0,1]
 """
@@ -40,7 +40,9 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 
 import json
 import os
+import shutil
 import subprocess
+import tempfile
 import time
 from typing import Any
 
@@ -56,7 +58,32 @@ REST_S = 0.1
 GAPS_US = (20, 50, 100, 200, 1000)
 WAKE_LATE_US = 50.0
 SPEED_ROUNDS = 31
-CASES = ("stalls", "wake", "wake, polling")
+CASES = ("stalls", "wake", "wake, polling", "wake, C")
+#: ``wake, C``: the same bare wake-up in C (built with the system's ``cc``): what the
+#: machine gives without the interpreter; its lateness in ns, one int64 per wake-up, on stdout
+WAKE_C = r"""
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+int main(int argc, char **argv) {
+    long n = atol(argv[1]);
+    int64_t *late = malloc(n * sizeof *late);
+    struct timespec at, now;
+    clock_gettime(CLOCK_MONOTONIC, &at);
+    int64_t behind = 0;  /* whole periods late: passed over, as the Python case does */
+    for (long i = 0; i < n; i++) {
+        at.tv_nsec += 1000000 * (1 + behind);
+        while (at.tv_nsec >= 1000000000) { at.tv_nsec -= 1000000000; at.tv_sec++; }
+        clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &at, NULL);
+        clock_gettime(CLOCK_MONOTONIC, &now);
+        late[i] = (int64_t)(now.tv_sec - at.tv_sec) * 1000000000 + (now.tv_nsec - at.tv_nsec);
+        behind = late[i] / 1000000;
+    }
+    fwrite(late, sizeof *late, n, stdout);
+    return 0;
+}
+"""
 
 
 def _work() -> int:
@@ -141,13 +168,27 @@ def _wake(seconds: float) -> dict[str, Any]:
     return wake_figures(np.array(late[100:]) * 1e6)
 
 
+def _wake_c(seconds: float) -> dict[str, Any]:
+    """:func:`_wake` in C, run as a child of this process (it inherits the set-up)."""
+    with tempfile.TemporaryDirectory(prefix="fo-machine-") as tmp:
+        src, exe = Path(tmp) / "wake.c", Path(tmp) / "wake"
+        src.write_text(WAKE_C)
+        subprocess.run(["cc", "-O2", "-o", str(exe), str(src)], check=True, timeout=60)
+        out = subprocess.run([str(exe), str(round(seconds / PERIOD_S))], capture_output=True,
+                             check=True, timeout=seconds + 30).stdout
+    return wake_figures(np.frombuffer(out, dtype=np.int64)[100:] * 1e-3)
+
+
 def _case(name: str, cpu: int, seconds: float) -> dict[str, Any]:
     """One case in this process on ``cpu``."""
     grant = apply_realtime(RealtimeRequest(
         policy="fifo", priority=PRIORITY, cpus=(cpu,), lock_memory=True, freeze_gc=True,
         cpu_latency_us=0 if name == "wake, polling" else None))
     steal0 = _steal_ms(cpu)
-    figures = _stalls(seconds) if name == "stalls" else _wake(seconds)
+    if name == "wake, C" and shutil.which("cc") is None:
+        return {"case": name, "cpu": cpu, "skipped": "no C compiler (cc)"}
+    figures = {"stalls": _stalls, "wake": _wake, "wake, polling": _wake,
+               "wake, C": _wake_c}[name](seconds)
     return {"case": name, "cpu": cpu, **figures,
             "steal_ms_per_s": round((_steal_ms(cpu) - steal0) / seconds, 2),
             "refused": list(grant.refused)}
@@ -158,8 +199,11 @@ def _cpus(text: str) -> list[int]:
 
 
 def _row(r: dict[str, Any]) -> tuple[str, str, str, str]:
-    name = f"{r['case']}, CPU {r['cpu']}" + (" (refused: " + "; ".join(r["refused"]) + ")"
-                                            if r["refused"] else "")
+    name = f"{r['case']}, CPU {r['cpu']}"
+    if "skipped" in r:
+        return (name, f"skipped: {r['skipped']}", "-", "-")
+    if r["refused"]:
+        name += " (refused: " + "; ".join(r["refused"]) + ")"
     if r["case"] == "stalls":
         value = (f"gaps/s over 20/50/100/200 us: {r['over_20_us_per_s']:g} / "
                  f"{r['over_50_us_per_s']:g} / {r['over_100_us_per_s']:g} / "

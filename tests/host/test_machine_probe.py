@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -58,3 +59,13 @@ def test_period_jitter_is_the_change_of_lateness_between_wake_ups() -> None:
     late = np.full(1000, 40.0)
     late[::50] = 340.0  # 20 wake-ups: 40 of 999 periods off by 300 us
     assert wake_figures(late)["jitter_p99_us"] == 300.0
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+def test_the_c_wake_case_reports_the_same_figures() -> None:
+    out = subprocess.run([sys.executable, str(BENCH), "--case", "wake, C", "--cpus", "0",
+                          "--seconds", "0.4"], capture_output=True, text=True, timeout=60,
+                         check=True)
+    figures = json.loads(out.stdout)
+    assert figures["wakeups"] == round(0.4 / PERIOD_S) - 100
+    assert 0.0 <= figures["late_p50_us"] <= figures["late_max_us"]
