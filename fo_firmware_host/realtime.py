@@ -359,7 +359,7 @@ def _set_fair_slice(seconds: float) -> float:
     if os.sched_getscheduler(0) not in normal:
         raise ValueError("only under normal scheduling")
     libc = ctypes.CDLL(None, use_errno=True)
-    runtime = int(seconds * 1e9)
+    runtime = round(seconds * 1e9)  # int() of 100 * 1e-6 s would ask for 99 999 ns: refused
     me = threading.get_native_id()
     others = [int(t) for t in os.listdir("/proc/self/task") if int(t) != me]
     for tid in (0, *others):

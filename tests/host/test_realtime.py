@@ -6,6 +6,7 @@ import argparse
 import gc
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -340,19 +341,23 @@ def test_bad_arguments_are_usage_errors(argv: list[str]) -> None:
         parser.parse_args(argv)
 
 
-def test_fair_slice_is_one_line_when_refused() -> None:
+@pytest.mark.parametrize("seconds", [100e-6, 100 * 1e-6])  # the second is 99.99...e-6
+def test_fair_slice_is_one_line_when_refused(seconds: float) -> None:
     """An unprivileged part: granted where the kernel takes a slice request (Linux >= 6.12),
     else one refusal line and work goes on (asked in a thread of its own: it is per
-    thread)."""
+    thread). A float a hair under the kernel's 100 us minimum asks for 100 us, not 99 999
+    ns (which the kernel would raise to its minimum: read back unequal, refused)."""
     import threading
 
     out: list[RealtimeGrant] = []
     t = threading.Thread(target=lambda: out.append(
-        apply_realtime(RealtimeRequest(fair_slice_s=100e-6))))
+        apply_realtime(RealtimeRequest(fair_slice_s=seconds))))
     t.start()
     t.join(10)
     (grant,) = out
+    release = tuple(int(n) for n in re.findall(r"\d+", os.uname().release)[:2])
     if grant.refused:
+        assert release < (6, 12)  # a kernel that takes no slice request
         assert len(grant.refused) == 1 and "slice 100 us refused" in grant.refused[0]
         assert grant.fair_slice_s is None
     else:
