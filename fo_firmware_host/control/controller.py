@@ -47,6 +47,7 @@ from fo_firmware_host.control.board_loop import (
     reference_counts,
 )
 from fo_firmware_host.control.breakaway import BreakawayConfig, BreakawayRamp
+from fo_firmware_host.control.counting import count_nonzero
 from fo_firmware_host.control.delay import DelayConfig, DelaySchedule, scheduled_gains
 from fo_firmware_host.control.friction import FrictionFeedforward, stall_compensation
 from fo_firmware_host.control.kernel import LawKernel, load
@@ -415,7 +416,7 @@ class AxisController:
         ff = feedforward_n(self.pid.integral, out.tension_n - self._core, self.pid.gains,
                            setpoint_vel, self._lo, self._hi)
         faulted = self.gate.faulted | self.stuck.stuck
-        if np.count_nonzero(faulted):
+        if count_nonzero(faulted):
             ff = np.where(faulted, 0.0, ff)
         # a reference acts from when it lands, the SYNC's way up, the host's turn and the
         # way down after its setpoint's time: it leads by that (and stays in the joint
@@ -441,14 +442,14 @@ class AxisController:
         counts = np.asarray(measured_counts)
         kernel = self.kernel
         if kernel is not None and counts.dtype.kind in "iu" and self.pid.plain_step(dt) \
-                and np.count_nonzero(valid_mask) == counts.size \
+                and count_nonzero(valid_mask) == counts.size \
                 and (motor_counts is not None or not self._backlash_on) \
                 and (self.breakaway is None or self.breakaway.started):
             return self._update_kernel(kernel, counts, motor_counts, setpoint_rad,
                                        setpoint_vel, dt, setpoint_acc)
         q, frozen = self.gate.update(self.angle_of(counts), valid_mask)
         stuck = self.stuck.stuck
-        faulted = self.gate.faulted | stuck if np.count_nonzero(stuck) else self.gate.faulted
+        faulted = self.gate.faulted | stuck if count_nonzero(stuck) else self.gate.faulted
         ff = self._zeros
         if cfg.friction_scale != 0.0:
             ff = self._friction(setpoint_vel)
@@ -493,16 +494,16 @@ class AxisController:
             rate_source=qm if cfg.d_on_motor else None,
             max_step=None if self._slew_inf else cfg.max_slew_n_per_s * dt,
         )
-        any_faulted = np.count_nonzero(faulted)
+        any_faulted = count_nonzero(faulted)
         if any_faulted:
             u = np.where(faulted, 0.0, u)
         u = sup.apply(u, dt)
         self._core = u - bl - ff
         if qm is not None and cfg.stuck is not None and self.stuck.due(dt):
             stuck = self.stuck.judge(qm, u, setpoint_rad - q, ~held)
-        # np.count_nonzero: ~0.5 us on 24 booleans, ndarray.any() ~2.5 us (x4 per cycle)
-        if (np.count_nonzero(frozen) or any_faulted or np.count_nonzero(sup.saturated)
-                or np.count_nonzero(stuck)):
+        # count_nonzero (numpy's C count, control.counting): ndarray.any() costs ~10 times more
+        if (count_nonzero(frozen) or any_faulted or count_nonzero(sup.saturated)
+                or count_nonzero(stuck)):
             status = (
                 frozen * _FROZEN
                 + faulted * _FAULTED

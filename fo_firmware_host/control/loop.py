@@ -64,6 +64,7 @@ from numpy.typing import NDArray
 
 from fo_firmware_host.control.axis_model import counts_to_rad
 from fo_firmware_host.control.controller import AxisController, AxisStatus
+from fo_firmware_host.control.counting import count_nonzero
 from fo_firmware_host.control.degraded import DegradedAxes
 from fo_firmware_host.control.pacing import Pacing
 from fo_firmware_host.control.sync_clock import SyncClock
@@ -520,13 +521,13 @@ class ControlLoop:
             if self.degraded is not None and self.degraded.any_degraded:
                 status = status | self.degraded.degraded * _DEGRADED
             off = None
-            if np.count_nonzero(ctrl.gate.faulted):
+            if count_nonzero(ctrl.gate.faulted):
                 off = ctrl.gate.faulted
             finite = np.isfinite(current)
             refs = out.reference_counts  # the board loop's: a NaN there too (an OFF axis's)
             if refs is not None:
                 finite &= np.isfinite(refs)
-            if np.count_nonzero(finite) == current.size:
+            if count_nonzero(finite) == current.size:
                 self._pending = self._commands(current, off, refs)
             else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
                 self.nonfinite_axes = np.flatnonzero(~finite)
@@ -557,7 +558,7 @@ class ControlLoop:
     def _stuck_reason(self, tension_n: FloatArray) -> str | None:
         """The first axis the controller found seized, as one line (None: none)."""
         stuck = self.controller.stuck.stuck
-        if not np.count_nonzero(stuck):
+        if not count_nonzero(stuck):
             return None
         axis = int(np.flatnonzero(stuck)[0])
         k = self.axes_per_board
