@@ -499,7 +499,10 @@ class ControlLoop:
         ctrl = self.controller
         counts: NDArray[np.int64] | FloatArray = arrays.counts()
         if self.safe:
-            self.measured_rad = np.where(self.valid, ctrl.angle_of(counts), self.measured_rad)
+            angle = ctrl.angle_of(counts)  # (a new array: the held angles need no copy)
+            valid = self.valid
+            self.measured_rad = angle if count_nonzero(valid) == valid.size else np.where(
+                valid, angle, self.measured_rad)
             status = self._safe_status
             current = tension = self._zeros
             self._pending = self._safe_tick()
