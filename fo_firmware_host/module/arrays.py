@@ -171,7 +171,7 @@ class FeedbackArrays:
         fold(block.frames)
         self._raw = fold.raw
         self.motor = fold.motor.copy()  # the arrays handed on stay as they were
-        self.motor_rate = fold.rate.copy()
+        self.motor_rate = fold.rate  # (only read, and replaced whole, until the next fold)
         self.valid = fold.valid.copy()
         self._counts = fold.counts.copy()
         currents = fold.currents.copy()
