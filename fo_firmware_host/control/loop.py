@@ -380,11 +380,13 @@ class ControlLoop:
             # docs/control.md, "Transport delay": SYNC arrival -> commands sent
             self.controller.observe_delay(sent - result.t_sync)
         self._restarted = False
-        return LoopTick(  # positional, in the fields' order: half the cost of keywords
+        # every field, in order, straight into the tuple: the named tuple's Python
+        # ``__new__`` costs ~2.8 k instructions more (callgrind)
+        return tuple.__new__(LoopTick, (
             t, self._cycle, self.measured_rad, self.setpoint_rad, tension, current,
             self.status, self.valid, result.missing, result.faults, late,
             self.arrays.words.copy(), latency, self.arrays.currents_of(result), dt, divider,
-            self.pacing.degradations)
+            self.pacing.degradations))
 
     async def _send(self, *, sync: bool = True) -> float | None:
         """The commands computed last (or the safe ones) to the boards that take them now;

@@ -901,10 +901,12 @@ class ModuleCore:
         if self._rebooted:
             rebooted, self._rebooted = frozenset(self._rebooted), set()
         sets = self.board_sets() if heard is None else heard
-        return CycleResult(  # by position, in the fields' order (keywords cost a look-up each)
+        # every field, in order, straight into the tuple: the named tuple's Python
+        # ``__new__`` costs ~2.5 k instructions more (callgrind)
+        return tuple.__new__(CycleResult, (
             counter, t_sync, feedback, missing, late, sets.offline, rebooted,
             {v.node: v.faults for v in sets.faulty} if sets.faulty else {}, inferred, skipped,
-            self._last_latency, sync_to_fb, index)
+            self._last_latency, sync_to_fb, index))
 
 
 __all__ = ["REPORTING", "SUPPORTED_FIRMWARE_MAJOR", "ModuleCore", "OpenCycle"]

@@ -44,6 +44,10 @@ async def test_each_tick_sends_its_commands_after_its_feedback_before_returning(
             assert events == ["feedback", "send"]
             assert tick.latency_s is not None
             assert tick.latency_s == session.stats.feedback_to_command.samples()[-1]
+        # both built straight from their values: every field there, in its place
+        assert len(tick) == len(type(tick)._fields) and tick.degradations == 0
+        result = await session.next_feedback()
+        assert len(result) == len(type(result)._fields) and result.index > 0
     finally:
         await session.close()
 
