@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from enum import IntFlag
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -241,9 +242,9 @@ class ControllerConfig:
         )
 
 
-@dataclass
-class ControlOutput:
-    """One cycle's result for all axes."""
+class ControlOutput(NamedTuple):
+    """One cycle's result for all axes (a named tuple: the compiled law's is built
+    straight from its values, ~1.9 k instructions less than a dataclass's init)."""
 
     current_a: FloatArray
     """Motor current setpoints (A): what goes to the boards."""
@@ -445,8 +446,11 @@ class AxisController:
                 and count_nonzero(valid_mask) == counts.size \
                 and (motor_counts is not None or not self._backlash_on) \
                 and (self.breakaway is None or self.breakaway.started):
-            return self._update_kernel(kernel, counts, motor_counts, setpoint_rad,
-                                       setpoint_vel, dt, setpoint_acc)
+            # the common path, compiled (the same bits: ``control.kernel``); its
+            # (current, tension, status, angle) straight into the tuple, no references
+            return tuple.__new__(ControlOutput, (*kernel.update(
+                counts, motor_counts if cfg.use_motor_encoder else None, setpoint_rad,
+                setpoint_vel, setpoint_acc, dt), None))
         q, frozen = self.gate.update(self.angle_of(counts), valid_mask)
         stuck = self.stuck.stuck
         faulted = self.gate.faulted | stuck if count_nonzero(stuck) else self.gate.faulted
@@ -516,16 +520,6 @@ class AxisController:
         # == tension_to_current(u, cal), with the constant cached
         return ControlOutput(u * self._amp_per_n, u, status, q)
 
-    def _update_kernel(
-        self, kernel: LawKernel, counts: NDArray[np.integer],
-        motor_counts: NDArray[np.integer] | FloatArray | None, setpoint_rad: FloatArray,
-        setpoint_vel: FloatArray, dt: float, setpoint_acc: FloatArray | None,
-    ) -> ControlOutput:
-        """:meth:`update` on the common path, compiled (the same bits: ``control.kernel``)."""
-        motor = motor_counts if self.config.use_motor_encoder else None
-        current, tension, status, q = kernel.update(counts, motor, setpoint_rad, setpoint_vel,
-                                                    setpoint_acc, dt)
-        return ControlOutput(current, tension, status, q)
 
 
 __all__ = [
