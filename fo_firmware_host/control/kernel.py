@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import ctypes
 import operator
+from operator import is_not
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -93,6 +94,7 @@ _BOOL_SLOTS = frozenset({"pid.saturated", "supervisor.saturated", "supervisor.sa
 WATCHED = ("pid.integral", "pid.gains", "pid._a", "supervisor.saturated", "_core",
            "stuck._lo", "backlash.params")
 # and, with the breakaway ramp, its arrays (the numpy path and a reset replace them)
+_UNBOUND = object()  # what the watched were before the first bind (nothing is it)
 
 F_FRICTION, F_INERTIA, F_MOTOR, F_D_ON_MOTOR, F_BACKLASH, F_JUDGE = 1, 2, 4, 8, 16, 32
 F_STALL, F_BREAKAWAY = 64, 128
@@ -342,7 +344,11 @@ class LawKernel:
         self._breakaway = ctrl.breakaway
         self._watched = operator.attrgetter(*WATCHED, *(
             () if ctrl.breakaway is None else (f"breakaway.{b}" for b in BREAKAWAY)))
-        self._ids: tuple[int, ...] = ()
+        #: the watched objects at the last bind (none yet: stand-ins that nothing is);
+        #: compared by identity each tick (``map(is_not)``: ~2.7 k instructions less than
+        #: their ids' tuple)
+        self._bound: tuple[object, ...] = (_UNBOUND,) * (len(WATCHED) + (
+            0 if ctrl.breakaway is None else len(BREAKAWAY)))
         self._kept: tuple[object, ...] = ()
         self._table = (ctypes.c_void_p * len(SLOTS))()
         self._fast = fastcopy.load()
@@ -413,8 +419,8 @@ class LawKernel:
         table: list[ctypes.c_void_p | int | None] = [ptrs[id(a)][1] for a in arrays]
         self._table[:] = table + self._own_ptrs + [ptrs[id(a)][1] for a in ramp]
         watched = self._watched(ctrl)
-        self._kept = (watched, arrays, ramp)
-        self._ids = tuple(map(id, watched))
+        self._kept = (arrays, ramp)
+        self._bound = watched
 
     def _breakaway_arrays(self, seen: set[int]) -> list[NDArray[Any]]:
         """The breakaway ramp's arrays for its slots, each its own writable buffer (the
@@ -445,7 +451,7 @@ class LawKernel:
         ctrl = self.ctrl
         pid, cfg, stuck = ctrl.pid, ctrl.config, ctrl.stuck
         pid.interval(dt)
-        if tuple(map(id, self._watched(ctrl))) != self._ids:
+        if any(map(is_not, self._watched(ctrl), self._bound)):
             self._bind()
         flags = self.static_flags
         consts = self._consts
