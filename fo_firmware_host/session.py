@@ -508,7 +508,8 @@ class ModuleSession:
             return None
         t, counter = got
         frames = receiver.frames()
-        result = core.steady_cycle(t, counter, plan[0], plan[1], frames, link.now())
+        # now: the read's time (taken after it, microseconds before the take's end)
+        result = core.steady_cycle(t, counter, plan[0], plan[1], frames, t)
         if result is None:  # the inbox counts their frames
             link.inbox.put_many(t, receiver.records(counter, frames))
         else:
