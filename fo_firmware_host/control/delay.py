@@ -89,7 +89,8 @@ class DelaySchedule:
             a = 1.0 / self.cfg.window
             self.dev += a * (abs(sync_to_send_s - self.mean) - self.dev)
             self.mean += a * (sync_to_send_s - self.mean)
-        f = delay_factor(self.cfg, self.delay_s)
+        # (delay_s, inline: a property is a Python call)
+        f = delay_factor(self.cfg, self.round_trip_s + (self.mean + self.cfg.dev_k * self.dev))
         if abs(f - self.factor) <= self.cfg.step and not (f == 1.0 < self.factor):
             return None
         self.factor = f
