@@ -362,12 +362,13 @@ class ControlLoop:
         dt = self._clock.period_s * periods
         self._cycle += 1
         current, tension = self._compute(result, setpoint_acc, dt)
-        late_before = session.stats.late_commands
+        link = session.link  # (its stats: session.stats, without the property's call)
+        late_before = link.stats.late_commands
         latency = await self._send()
-        sent = session.link.now()  # (the commands went out just now)
+        sent = link.now()  # (the commands went out just now)
         # late: past this rate's budget (at half rate the SYNC in between is not a miss)
         late = (periods > divider or sent - t > divider * self._clock.period_s
-                or (divider == 1 and session.stats.late_commands > late_before))
+                or (divider == 1 and link.stats.late_commands > late_before))
         stats = self.stats
         stats.cycles += 1
         if late:
