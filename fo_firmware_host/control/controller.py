@@ -297,6 +297,7 @@ class AxisController:
         self._rad_of_count = counts_to_rad(
             np.arange(AS5040_COUNTS)[None, :], _column(self.cal)).ravel()
         self._count_base = np.arange(n) * AS5040_COUNTS
+        self._count_mask = np.full(n, _COUNT_MASK)  # (a Python int operand: ~1.8 k more)
         self._friction = FrictionFeedforward(self.cal, self.config.friction_v_smooth,
                                              self.config.friction_scale)
         self._inertia_ff = self.config.inertia_scale * self.cal.inertia_n_s2_per_rad
@@ -329,7 +330,7 @@ class AxisController:
         c = np.asarray(counts)
         if c.dtype.kind in "iu":
             whole: NDArray[np.integer] = c
-            return self._rad_of_count[self._count_base + (whole & _COUNT_MASK)]
+            return self._rad_of_count[self._count_base + (whole & self._count_mask)]
         return counts_to_rad(c, self.cal)
 
     def set_gains(self, gains: PIDGains) -> None:
