@@ -16,11 +16,11 @@ as numpy's ``minimum``/``maximum`` choose (NaN propagates, equal operands give t
 second), so both give the same bits (``tests/control/test_kernel.py`` runs them side by
 side).
 
-The two smooth signs stay numpy's ``tanh`` between the kernel's two halves (``fo_law_a``
-to the friction sign's use and the take-up's argument, ``fo_law_b`` the rest): numpy's
-SIMD ``tanh`` and glibc's differ in the last bit for ~28 % of inputs (and differ again
-with the CPU's vector width), and with numpy's there is one law, not two that drift
-apart in a closed loop (docs/control.md, "Cost of the law").
+The two smooth signs stay numpy's ``tanh`` between the kernel's parts (``fo_law_0`` the
+friction sign's argument, ``fo_law_a`` to that sign's use and the take-up's argument,
+``fo_law_b`` the rest): numpy's SIMD ``tanh`` and glibc's differ in the last bit for
+~28 % of inputs (and differ again with the CPU's vector width), and with numpy's there is
+one law, not two that drift apart in a closed loop (docs/control.md, "Cost of the law").
 
 Arguments: one table of pointers (:data:`SLOTS`, ``void **``; the sizes, flags and dt
 in two of its buffers) built once, rebuilt only when the controller replaced one of the
@@ -81,7 +81,7 @@ WRITTEN = frozenset({
 })
 # the kernel's own buffers: inputs, the tanh halves, outputs, broadcast parameters
 OWN = ("counts", "motor", "r", "v", "acc", "s1", "x2", "s2", "q", "qm", "ff", "tension",
-       "current", "status", "k_gap", "u_smooth", "consts", "iconsts", "ql")
+       "current", "status", "k_gap", "u_smooth", "consts", "iconsts", "ql", "v_smooth")
 SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN + tuple(f"ba_{b}" for b in BREAKAWAY)
 _BOOL_SLOTS = frozenset({"pid.saturated", "supervisor.saturated", "supervisor.saturated_long",
                          "gate.faulted", "stuck.stuck"})
@@ -130,6 +130,18 @@ SOURCE = (
 #define D(slot) ((double *)p[S_##slot])
 #define B(slot) ((uint8_t *)p[S_##slot])
 /* iconsts: n, flags; consts: CONSTS */
+
+/* The friction sign's argument s1 = v / v_smooth (numpy's tanh of it follows; a division
+   gives numpy's bits): one call where numpy's divide took ~3.8 k instructions. */
+int64_t fo_law_0(void **p)
+{
+    const long n = ((const int64_t *)p[S_iconsts])[0];
+    const double *v = D(v), *vs = D(v_smooth);
+    double *s1 = D(s1);
+    for (long i = 0; i < n; i++)
+        s1[i] = v[i] / vs[i];
+    return 0;
+}
 
 /* Up to the smooth signs: angle, motor angle, feed-forward (s1 = tanh(v / v_smooth)
    given; classic CAN: the stall push and the breakaway ramp, which also gives the loop's
@@ -327,9 +339,9 @@ class LawKernel:
     def __init__(self, ctrl: AxisController, lib: ctypes.CDLL) -> None:
         self.ctrl = ctrl
         n = self.n = ctrl.cal.zero_offset_counts.shape[0]
-        self._a, self._b = lib.fo_law_a, lib.fo_law_b
-        self._a.restype = None  # no argtypes: the one argument is a ctypes array already
-        self._b.restype = ctypes.c_int64
+        self._0, self._a, self._b = lib.fo_law_0, lib.fo_law_a, lib.fo_law_b
+        self._0.restype = self._a.restype = None  # no argtypes: the one argument is a
+        self._b.restype = ctypes.c_int64  # ctypes array already
         self.buf: dict[str, NDArray[Any]] = {
             name: np.zeros(max(n, len(CONSTS)) if name == "consts" else n,
                            dtype=np.int64 if name in ("counts", "iconsts") else
@@ -354,7 +366,8 @@ class LawKernel:
         self._fast = fastcopy.load()
         """The inputs' copies and the two calls without ctypes (None: slices, ctypes)"""
         if self._fast is not None:
-            self._calls = (fastcopy.address(self._a), fastcopy.address(self._b),
+            self._calls = (fastcopy.address(self._0), fastcopy.address(self._a),
+                           fastcopy.address(self._b),
                            fastcopy.address(self._table))
             # counts, motor, setpoint, velocity, acceleration (an unused one: its own buffer)
             self._inputs = fastcopy.spec(1, *((self.buf[name], 0) for name in (
@@ -401,6 +414,7 @@ class LawKernel:
         bp = ctrl.backlash.params
         self.buf["k_gap"][:] = bp.k_gap_n_per_rad
         self.buf["u_smooth"][:] = bp.u_smooth_n
+        self.buf["v_smooth"][:] = ctrl._friction.v_smooth  # (made with the controller)
         sc = ctrl.stuck.config
         cfg = ctrl.config
         e_lo, e_hi = cfg.stall_band_rad
@@ -479,9 +493,12 @@ class LawKernel:
             v[:] = setpoint_vel
             if acc is not None and flags & F_INERTIA:
                 self._acc[:] = acc
-        if flags & F_FRICTION:
-            s1 = self._s1
-            np.tanh(np.divide(v, ctrl._friction.v_smooth, out=s1), out=s1)
+        if flags & F_FRICTION:  # s1 = tanh(v / v_smooth): the division in C, numpy's tanh
+            if fast is not None:
+                fast.call(self._calls[0], self._calls[3])
+            else:
+                self._0(self._table)
+            np.tanh(self._s1, out=self._s1)
         first_judgement = False
         if motor is not None and cfg.stuck is not None and stuck.due(dt):
             if stuck.referenced:
@@ -492,7 +509,7 @@ class LawKernel:
         self._iconsts[1] = flags
         consts[_C_DT] = dt
         if fast is not None:
-            law_a, law_b, table = self._calls
+            _, law_a, law_b, table = self._calls
             fast.call(law_a, table)
             if flags & F_BACKLASH:
                 np.tanh(self._x2, out=self._s2)
