@@ -2,7 +2,7 @@
 
 How it works
 ------------
-:data:`SOURCE` is an extension module of two functions. ``put(spec, slot, *arrays)``:
+:data:`SOURCE` is an extension module of three functions. ``put(spec, slot, *arrays)``:
 ``spec`` (:func:`spec`, made once) holds the slots' count, then four int64 per array: the
 destination's address, its step per ``slot`` (bytes), the item count and the
 destination's numpy type number (float64, int64 or uint8). A slot out of range: False.
@@ -16,6 +16,13 @@ array; an array here costs tens (``bench/tick_cost.py``).
 
 The destinations must stay alive and in place while ``put`` may write them: the caller
 keeps the arrays (or buffer) whose addresses it put in its spec.
+
+``copies(*arrays)`` returns a tuple of new copies of ``arrays``, each what its
+``ndarray.copy()`` gives (a new C-contiguous ndarray of its type and shape, its bytes
+copied), when every one is an ndarray (not a subclass), aligned, C-contiguous and in
+native byte order; else None, nothing made, and the caller copies them itself. A
+``copy()`` call costs ~1.9 k instructions on 24 values (the method call, its arguments'
+parsing, numpy's general assignment); one array here, a few hundred.
 
 ``call(function, *args)`` calls a C function of the host's compiled parts (its address:
 :func:`address`) with one to seven pointer arguments, each an address (an int) or a
@@ -100,6 +107,30 @@ static PyObject *put(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_TRUE;
 }
 
+/* copies(*arrays) -> tuple | None: see fo_firmware_host/fastcopy.py */
+static PyObject *copies(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    for (Py_ssize_t i = 0; i < nargs; i++) {
+        if (!PyArray_CheckExact(args[i])) Py_RETURN_NONE;
+        PyArrayObject *a = (PyArrayObject *)args[i];
+        if (!PyArray_ISCARRAY_RO(a) || !PyArray_ISNOTSWAPPED(a)) Py_RETURN_NONE;
+    }
+    PyObject *out = PyTuple_New(nargs);
+    if (out == NULL) return NULL;
+    for (Py_ssize_t i = 0; i < nargs; i++) {
+        PyArrayObject *a = (PyArrayObject *)args[i];
+        PyObject *c = PyArray_NewLikeArray(a, NPY_CORDER, NULL, 0);
+        if (c == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        memcpy(PyArray_DATA((PyArrayObject *)c), PyArray_DATA(a), (size_t)PyArray_NBYTES(a));
+        PyTuple_SET_ITEM(out, i, c);
+    }
+    return out;
+}
+
 /* call(function: int, *args) -> int: see fo_firmware_host/fastcopy.py */
 typedef int64_t (*fn1)(void *);
 typedef int64_t (*fn2)(void *, void *);
@@ -149,6 +180,7 @@ static PyObject *call(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 static PyMethodDef methods[] = {
     {"put", (PyCFunction)(void (*)(void))put, METH_FASTCALL, "arrays into fixed buffers"},
     {"call", (PyCFunction)(void (*)(void))call, METH_FASTCALL, "a C function of addresses"},
+    {"copies", (PyCFunction)(void (*)(void))copies, METH_FASTCALL, "new copies of arrays"},
     {NULL, NULL, 0, NULL},
 };
 

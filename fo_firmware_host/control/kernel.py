@@ -525,4 +525,9 @@ class LawKernel:
                         ~(ctrl.gate.faulted | stuck.stuck))
         pid._rdot = setpoint_vel
         self.ticks += 1
-        return current.copy(), tension.copy(), status.copy(), ctrl.gate.take_all(self._q)
+        copied = None if fast is None else fast.copies(current, tension, status)
+        if copied is not None:
+            current, tension, status = copied
+        else:
+            current, tension, status = current.copy(), tension.copy(), status.copy()
+        return current, tension, status, ctrl.gate.take_all(self._q)

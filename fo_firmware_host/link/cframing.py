@@ -596,6 +596,18 @@ class FeedbackFold:
         else:
             self._fold(self._table, frames)
 
+    def copies(self) -> tuple[NDArray[np.int64], NDArray[np.bool_], NDArray[np.int64],
+                              NDArray[np.float64]]:
+        """New copies of the unwrapped motor counts, the verdicts, the counts and the
+        currents of the last fold (in one ``fastcopy`` call where it loads)."""
+        fast = self._fast
+        got = None if fast is None else fast.copies(self.motor, self.valid, self.counts,
+                                                     self.currents)
+        if got is None:
+            got = (self.motor.copy(), self.valid.copy(), self.counts.copy(),
+                   self.currents.copy())
+        return got
+
 
 class SteadyReceiver:
     """The steady cycle's read in one C call: one SYNC, then the Feedback of ``nodes`` (in

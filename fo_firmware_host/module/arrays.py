@@ -170,11 +170,9 @@ class FeedbackArrays:
             fold.motor[:] = self.motor
         fold(block.frames)
         self._raw = fold.raw
-        self.motor = fold.motor.copy()  # the arrays handed on stay as they were
+        # the arrays handed on stay as they were: copies
+        self.motor, self.valid, self._counts, currents = fold.copies()
         self.motor_rate = fold.rate  # (only read, and replaced whole, until the next fold)
-        self.valid = fold.valid.copy()
-        self._counts = fold.counts.copy()
-        currents = fold.currents.copy()
         if self._currents:
             self.current[:] = currents
         self._folded = (block, currents)

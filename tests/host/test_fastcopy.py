@@ -83,3 +83,30 @@ def test_call_is_the_ctypes_call() -> None:
         fast.call(fastcopy.address(via_call._fold), 1.5)
     buf = (ctypes.c_int64 * 2)()
     assert fastcopy.address(buf) == ctypes.addressof(buf)
+
+
+def test_copies_are_what_ndarray_copy_gives() -> None:
+    assert fast is not None
+    rng = np.random.default_rng(2)
+    frozen = rng.random(24) < 0.5
+    frozen.setflags(write=False)
+    arrays = [rng.normal(size=24), rng.integers(-2**62, 2**62, 24), frozen,
+              rng.integers(0, 256, (4, 6), np.uint8), np.zeros(0), np.array(3.5)]
+    copies = fast.copies(*arrays)
+    assert type(copies) is tuple and len(copies) == len(arrays)
+    for src, got in zip(arrays, copies, strict=True):
+        want = src.copy()
+        assert type(got) is np.ndarray and got is not src and not np.shares_memory(got, src)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert got.tobytes() == want.tobytes()
+        assert got.flags.c_contiguous and got.flags.writeable and got.flags.owndata
+    assert fast.copies() == ()
+
+
+@pytest.mark.parametrize("bad", [
+    np.arange(10.0)[::2], np.zeros((3, 4)).T, np.zeros(4).astype(">f8"), [1.0, 2.0],
+    np.ma.masked_array(np.zeros(3)), 1.0,
+])
+def test_copies_none_for_any_other_input(bad: object) -> None:
+    assert fast is not None
+    assert fast.copies(np.zeros(3), bad) is None
