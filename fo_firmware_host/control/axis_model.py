@@ -179,7 +179,7 @@ class SampleGate:
         # the common case: a handful of numpy calls fewer (count_nonzero ~0.5 us, all() ~2.5)
         self.all_valid = np.count_nonzero(valid) == valid.size
         if self.all_valid:
-            return self.take_all(angle_rad), self._none
+            return self.take_all(np.array(angle_rad, dtype=np.float64)), self._none
         # a new array each cycle (never mutated): what we return stays what it was
         self.held = np.where(valid, angle_rad, self.held)
         self.has_sample |= valid
@@ -189,9 +189,10 @@ class SampleGate:
         return self.held, ~valid
 
     def take_all(self, angle_rad: FloatArray) -> FloatArray:
-        """:meth:`update` of a cycle whose samples are all valid: the angle (a copy)."""
+        """:meth:`update` of a cycle whose samples are all valid: the angle, a new float64
+        array the caller made (kept as the held angle, returned)."""
         self.all_valid = True
-        self.held = np.array(angle_rad, dtype=np.float64)
+        self.held = angle_rad
         if self._any_run:
             self.invalid_run[:] = 0
             self._any_run = False

@@ -525,9 +525,11 @@ class LawKernel:
                         ~(ctrl.gate.faulted | stuck.stuck))
         pid._rdot = setpoint_vel
         self.ticks += 1
-        copied = None if fast is None else fast.copies(current, tension, status)
+        # the outputs and the angle as new arrays (a caller may keep them)
+        q = self._q
+        copied = None if fast is None else fast.copies(current, tension, status, q)
         if copied is not None:
-            current, tension, status = copied
+            current, tension, status, q = copied
         else:
-            current, tension, status = current.copy(), tension.copy(), status.copy()
-        return current, tension, status, ctrl.gate.take_all(self._q)
+            current, tension, status, q = current.copy(), tension.copy(), status.copy(), q.copy()
+        return current, tension, status, ctrl.gate.take_all(q)
