@@ -2,7 +2,7 @@
 
 How it works
 ------------
-:data:`SOURCE` is an extension module of three functions. ``put(spec, slot, *arrays)``:
+:data:`SOURCE` is an extension module of four functions. ``put(spec, slot, *arrays)``:
 ``spec`` (:func:`spec`, made once) holds the slots' count, then four int64 per array: the
 destination's address, its step per ``slot`` (bytes), the item count and the
 destination's numpy type number (float64, int64 or uint8). A slot out of range: False.
@@ -23,6 +23,12 @@ copied), when every one is an ndarray (not a subclass), aligned, C-contiguous an
 native byte order; else None, nothing made, and the caller copies them itself. A
 ``copy()`` call costs ~1.9 k instructions on 24 values (the method call, its arguments'
 parsing, numpy's general assignment); one array here, a few hundred.
+
+``clamp(x, lo, hi)`` returns ``np.minimum(np.maximum(x, lo), hi)`` as a new array, bit
+for bit (numpy's choices: NaN propagates, of two equal operands the second), when all
+three are plain 1-d float64 ndarrays of one size (C-contiguous, aligned, native byte
+order); else None and the caller runs numpy's. Two ufunc calls on 24 values cost ~7.6 k
+instructions; this, about one array's making.
 
 ``call(function, *args)`` calls a C function of the host's compiled parts (its address:
 :func:`address`) with one to seven pointer arguments, each an address (an int) or a
@@ -131,6 +137,44 @@ static PyObject *copies(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     return out;
 }
 
+/* clamp(x, lo, hi) -> ndarray | None: see fo_firmware_host/fastcopy.py */
+/* numpy's maximum/minimum: NaN propagates, equal operands (signed zeros) give b */
+#define MAX(a, b) (((a) > (b) || (a) != (a)) ? (a) : (b))
+#define MIN(a, b) (((a) < (b) || (a) != (a)) ? (a) : (b))
+
+static int plain_doubles(PyObject *o, npy_intp n)
+{
+    if (!PyArray_CheckExact(o)) return 0;
+    PyArrayObject *a = (PyArrayObject *)o;
+    return PyArray_ISCARRAY_RO(a) && PyArray_ISNOTSWAPPED(a) && PyArray_TYPE(a) == NPY_FLOAT64
+        && PyArray_NDIM(a) == 1 && PyArray_SIZE(a) == n;
+}
+
+static PyObject *clamp(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "clamp(x, lo, hi)");
+        return NULL;
+    }
+    if (!PyArray_CheckExact(args[0])) Py_RETURN_NONE;
+    npy_intp n = PyArray_SIZE((PyArrayObject *)args[0]);
+    if (!plain_doubles(args[0], n) || !plain_doubles(args[1], n) || !plain_doubles(args[2], n))
+        Py_RETURN_NONE;
+    PyArrayObject *x = (PyArrayObject *)args[0];
+    PyObject *out = PyArray_NewLikeArray(x, NPY_CORDER, NULL, 0);
+    if (out == NULL) return NULL;
+    const double *v = (const double *)PyArray_DATA(x);
+    const double *lo = (const double *)PyArray_DATA((PyArrayObject *)args[1]);
+    const double *hi = (const double *)PyArray_DATA((PyArrayObject *)args[2]);
+    double *o = (double *)PyArray_DATA((PyArrayObject *)out);
+    for (npy_intp i = 0; i < n; i++) {
+        double m = MAX(v[i], lo[i]);
+        o[i] = MIN(m, hi[i]);
+    }
+    return out;
+}
+
 /* call(function: int, *args) -> int: see fo_firmware_host/fastcopy.py */
 typedef int64_t (*fn1)(void *);
 typedef int64_t (*fn2)(void *, void *);
@@ -181,6 +225,7 @@ static PyMethodDef methods[] = {
     {"put", (PyCFunction)(void (*)(void))put, METH_FASTCALL, "arrays into fixed buffers"},
     {"call", (PyCFunction)(void (*)(void))call, METH_FASTCALL, "a C function of addresses"},
     {"copies", (PyCFunction)(void (*)(void))copies, METH_FASTCALL, "new copies of arrays"},
+    {"clamp", (PyCFunction)(void (*)(void))clamp, METH_FASTCALL, "minimum(maximum(x, lo), hi)"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -62,6 +62,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from fo_firmware_host import fastcopy
 from fo_firmware_host.control.axis_model import counts_to_rad
 from fo_firmware_host.control.controller import AxisController, AxisStatus
 from fo_firmware_host.control.counting import count_nonzero
@@ -224,6 +225,7 @@ class ControlLoop:
         """``_pending`` replaced since the last send (an e-stop): the next tick sends it first."""
         self._zeros = np.zeros(n)
         self._lim = self._neg_lim = self._zeros  # the joint limit and its negation, cached
+        self._fast = fastcopy.load()
         self._cycle = 0
         self._period = session.sync_period or 0.001
         # docs/control.md, "Jitter" and "Pacing": time from the SYNC counter, the law's rate
@@ -348,7 +350,10 @@ class ControlLoop:
             lim = self.controller.cal.joint_limit_rad
             if lim is not self._lim:
                 self._lim, self._neg_lim = lim, -lim
-            self.setpoint_rad = np.minimum(np.maximum(setpoint_rad, self._neg_lim), lim)
+            fast = self._fast  # (numpy's two calls in one, the same bits: fastcopy.clamp)
+            clamped = None if fast is None else fast.clamp(setpoint_rad, self._neg_lim, lim)
+            self.setpoint_rad = np.minimum(np.maximum(setpoint_rad, self._neg_lim), lim) \
+                if clamped is None else clamped
             self.setpoint_vel = self._zeros if setpoint_vel is None else np.asarray(
                 setpoint_vel, dtype=np.float64)
         elif setpoint_vel is None:

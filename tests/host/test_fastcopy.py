@@ -110,3 +110,31 @@ def test_copies_are_what_ndarray_copy_gives() -> None:
 def test_copies_none_for_any_other_input(bad: object) -> None:
     assert fast is not None
     assert fast.copies(np.zeros(3), bad) is None
+
+
+def test_clamp_is_numpys_minimum_of_maximum_bit_for_bit() -> None:
+    assert fast is not None
+    rng = np.random.default_rng(3)
+    special = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1.0, -1.0, 0.5, -0.5])
+    n = special.size ** 2
+    lim = np.concatenate([np.abs(rng.normal(size=n - 4)), [0.0, -0.0, np.inf, np.nan]])
+    for x, lo, hi in [(rng.normal(size=n), -lim, lim),
+                      (np.repeat(special, special.size), np.tile(special, special.size),
+                       np.abs(np.tile(special, special.size))),
+                      (lim.copy(), -lim, lim), (-lim, -lim, lim), (np.zeros(0),) * 3]:
+        got = fast.clamp(x, lo, hi)
+        want = np.minimum(np.maximum(x, lo), hi)
+        assert type(got) is np.ndarray and got is not x and got.dtype == np.float64
+        assert got.tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("bad", [
+    np.arange(10.0)[::2], np.zeros(5, np.float32), np.zeros(5, np.int64), np.zeros((1, 5)),
+    np.zeros(4), np.zeros(5).astype(">f8"), [0.0] * 5, np.ma.masked_array(np.zeros(5)),
+])
+def test_clamp_none_for_any_other_input(bad: object) -> None:
+    assert fast is not None
+    lim = np.ones(5)
+    assert fast.clamp(bad, -lim, lim) is None
+    assert fast.clamp(np.zeros(5), bad, lim) is None
+    assert fast.clamp(np.zeros(5), -lim, bad) is None
