@@ -2,7 +2,7 @@
 
 How it works
 ------------
-:data:`SOURCE` is an extension module of four functions. ``put(spec, slot, *arrays)``:
+:data:`SOURCE` is an extension module of five functions. ``put(spec, slot, *arrays)``:
 ``spec`` (:func:`spec`, made once) holds the slots' count, then four int64 per array: the
 destination's address, its step per ``slot`` (bytes), the item count and the
 destination's numpy type number (float64, int64 or uint8). A slot out of range: False.
@@ -29,6 +29,10 @@ for bit (numpy's choices: NaN propagates, of two equal operands the second), whe
 three are plain 1-d float64 ndarrays of one size (C-contiguous, aligned, native byte
 order); else None and the caller runs numpy's. Two ufunc calls on 24 values cost ~7.6 k
 instructions; this, about one array's making.
+
+``finite(x)`` is True when ``x`` is a plain 1-d float64 ndarray (as ``clamp`` takes)
+whose every value is finite, else False (the caller then asks numpy's ``isfinite``,
+which judges any input): where ``np.isfinite`` and a count took ~4.3 k instructions.
 
 ``call(function, *args)`` calls a C function of the host's compiled parts (its address:
 :func:`address`) with one to seven pointer arguments, each an address (an int) or a
@@ -64,6 +68,7 @@ SOURCE: Final = r"""
 #include <Python.h>
 #define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
 #include <numpy/arrayobject.h>
+#include <math.h>
 #include <string.h>
 
 /* put(spec: bytes, slot: int, *arrays) -> bool: see fo_firmware_host/fastcopy.py */
@@ -175,6 +180,20 @@ static PyObject *clamp(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     return out;
 }
 
+/* finite(x) -> bool: see fo_firmware_host/fastcopy.py */
+static PyObject *finite_all(PyObject *self, PyObject *arg)
+{
+    (void)self;
+    if (!PyArray_CheckExact(arg)) Py_RETURN_FALSE;
+    PyArrayObject *x = (PyArrayObject *)arg;
+    npy_intp n = PyArray_SIZE(x);
+    if (!plain_doubles(arg, n)) Py_RETURN_FALSE;
+    const double *v = (const double *)PyArray_DATA(x);
+    for (npy_intp i = 0; i < n; i++)
+        if (!isfinite(v[i])) Py_RETURN_FALSE;
+    Py_RETURN_TRUE;
+}
+
 /* call(function: int, *args) -> int: see fo_firmware_host/fastcopy.py */
 typedef int64_t (*fn1)(void *);
 typedef int64_t (*fn2)(void *, void *);
@@ -226,6 +245,7 @@ static PyMethodDef methods[] = {
     {"call", (PyCFunction)(void (*)(void))call, METH_FASTCALL, "a C function of addresses"},
     {"copies", (PyCFunction)(void (*)(void))copies, METH_FASTCALL, "new copies of arrays"},
     {"clamp", (PyCFunction)(void (*)(void))clamp, METH_FASTCALL, "minimum(maximum(x, lo), hi)"},
+    {"finite", finite_all, METH_O, "a plain float64 array, every value finite"},
     {NULL, NULL, 0, NULL},
 };
 

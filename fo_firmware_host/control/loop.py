@@ -534,11 +534,17 @@ class ControlLoop:
             off = None
             if count_nonzero(ctrl.gate.faulted):
                 off = ctrl.gate.faulted
-            finite = np.isfinite(current)
             refs = out.reference_counts  # the board loop's: a NaN there too (an OFF axis's)
-            if refs is not None:
-                finite &= np.isfinite(refs)
-            if count_nonzero(finite) == current.size:
+            fast = self._fast
+            if refs is None and fast is not None and fast.finite(current):
+                finite = None  # every current finite (fastcopy.finite: True only then)
+            else:  # numpy's verdict
+                finite = np.isfinite(current)
+                if refs is not None:
+                    finite &= np.isfinite(refs)
+                if count_nonzero(finite) == current.size:
+                    finite = None
+            if finite is None:
                 self._pending = self._commands(current, off, refs)
             else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
                 self.nonfinite_axes = np.flatnonzero(~finite)

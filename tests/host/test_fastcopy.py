@@ -138,3 +138,17 @@ def test_clamp_none_for_any_other_input(bad: object) -> None:
     assert fast.clamp(bad, -lim, lim) is None
     assert fast.clamp(np.zeros(5), bad, lim) is None
     assert fast.clamp(np.zeros(5), -lim, bad) is None
+
+
+def test_finite_is_true_only_for_plain_float64_arrays_of_finite_values() -> None:
+    assert fast is not None
+    x = np.random.default_rng(4).normal(size=24)
+    assert fast.finite(x) is True and fast.finite(np.zeros(0)) is True
+    for bad in (np.nan, np.inf, -np.inf):
+        for i in (0, 11, 23):
+            y = x.copy()
+            y[i] = bad
+            assert fast.finite(y) is False
+    for other in (x[::2], x.astype(np.float32), x.reshape(4, 6), x.astype(">f8"), list(x),
+                  np.ma.masked_array(x), 1.0):
+        assert fast.finite(other) is False
