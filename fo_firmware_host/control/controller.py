@@ -329,6 +329,10 @@ class AxisController:
         mode's stand-ins) computed."""
         c = np.asarray(counts)
         if c.dtype.kind in "iu":
+            kernel = self.kernel  # (compiled: ~6 k instructions less than numpy's three calls)
+            got = None if kernel is None else kernel.angles(c)
+            if got is not None:
+                return got
             whole: NDArray[np.integer] = c
             return self._rad_of_count[self._count_base + (whole & self._count_mask)]
         return counts_to_rad(c, self.cal)

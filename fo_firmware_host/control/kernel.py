@@ -131,6 +131,15 @@ SOURCE = (
 #define B(slot) ((uint8_t *)p[S_##slot])
 /* iconsts: n, flags; consts: CONSTS */
 
+/* The angles of counts alone (the safe state's, no law): out = the calibration's table
+   at each count, as law_a's first line and AxisController.angle_of look them up. */
+int64_t fo_angles(const int64_t *n, const int64_t *counts, const double *table, double *out)
+{
+    for (long i = 0; i < n[0]; i++)
+        out[i] = table[i * 1024 + (counts[i] & 1023)];
+    return 0;
+}
+
 /* The friction sign's argument s1 = v / v_smooth (numpy's tanh of it follows; a division
    gives numpy's bits): one call where numpy's divide took ~3.8 k instructions. */
 int64_t fo_law_0(void **p)
@@ -373,6 +382,17 @@ class LawKernel:
             self._inputs = fastcopy.spec(1, *((self.buf[name], 0) for name in (
                 "counts", "motor", "r", "v", "acc")))
         self._unset = np.zeros(n)  # stands in for an array not there yet (never used)
+        # the safe state's angles (angles): the table (made once with the controller),
+        # the counts into the law's input buffer, the call's addresses
+        self._table_of = ctrl._rad_of_count
+        self._angle = np.zeros(n)
+        if self._fast is not None and self._table_of.flags.c_contiguous:
+            self._counts_in = fastcopy.spec(1, (self._counts, 0))
+            self._angle_call = (fastcopy.address(lib.fo_angles), *(
+                a.ctypes.data for a in (self._iconsts, self._counts, self._table_of,
+                                        self._angle)))
+        else:
+            self._counts_in = b""
         self._own_ptrs: list[ctypes.c_void_p | int | None] = [
             self.buf[name].ctypes.data for name in OWN]
         self._ptrs: dict[int, tuple[NDArray[Any], int]] = {}
@@ -391,6 +411,18 @@ class LawKernel:
         cfg = ctrl.config
         self.static_flags = (F_FRICTION if cfg.friction_scale != 0.0 else 0) | (
             F_BACKLASH if ctrl._backlash_on else 0)
+
+    def angles(self, counts: NDArray[np.integer]) -> FloatArray | None:
+        """``AxisController.angle_of`` of int64 ``counts`` (the table's values, a new
+        array) in two calls; None where those do not run (no ``fastcopy``, another input:
+        the caller's numpy)."""
+        fast = self._fast
+        if (fast is None or not self._counts_in or self.ctrl._rad_of_count is not self._table_of
+                or not fast.put(self._counts_in, 0, counts)):
+            return None
+        fast.call(*self._angle_call)
+        copied: tuple[FloatArray] = fast.copies(self._angle)
+        return copied[0]
 
     def _bind(self) -> None:
         """Point the table at the controller's arrays (after any of them was replaced)."""

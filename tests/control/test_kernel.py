@@ -293,3 +293,21 @@ def test_a_breakaway_array_of_another_length_is_refused() -> None:
     fast.breakaway.e_slow = np.zeros(N - 1)
     with pytest.raises(ValueError, match=r"breakaway\.e_slow"):
         fast.kernel._bind()
+
+
+def test_safe_state_angles_are_numpys_lookup() -> None:
+    """``AxisController.angle_of`` through the kernel (``LawKernel.angles``) and through
+    numpy: the same bits for any int64 counts (beyond 0..1023 and negative: masked alike);
+    other integer types take numpy's path."""
+    cal = _cal(0)
+    fast, ref = AxisController(cal), AxisController(cal, native=False)
+    assert fast.kernel is not None
+    rng = np.random.default_rng(5)
+    for counts in (rng.integers(0, 1024, N), rng.integers(-2**40, 2**40, N),
+                   np.full(N, 1023), np.zeros(N, np.int64)):
+        got = fast.kernel.angles(counts)
+        assert got is not None and got.tobytes() == ref.angle_of(counts).tobytes()
+        assert fast.angle_of(counts).tobytes() == got.tobytes()
+        assert fast.kernel.angles(counts) is not got  # a new array each time
+    assert fast.kernel.angles(rng.integers(0, 1024, N).astype(np.int32)) is None
+    assert fast.kernel.angles(np.zeros(N - 1, np.int64)) is None
