@@ -2,7 +2,7 @@
 
 How it works
 ------------
-:data:`SOURCE` is an extension module of two functions. ``put(spec, slot, *arrays)``:
+:data:`SOURCE` is an extension module of five functions. ``put(spec, slot, *arrays)``:
 ``spec`` (:func:`spec`, made once) holds the slots' count, then four int64 per array: the
 destination's address, its step per ``slot`` (bytes), the item count and the
 destination's numpy type number (float64, int64 or uint8). A slot out of range: False.
@@ -16,6 +16,23 @@ array; an array here costs tens (``bench/tick_cost.py``).
 
 The destinations must stay alive and in place while ``put`` may write them: the caller
 keeps the arrays (or buffer) whose addresses it put in its spec.
+
+``copies(*arrays)`` returns a tuple of new copies of ``arrays``, each what its
+``ndarray.copy()`` gives (a new C-contiguous ndarray of its type and shape, its bytes
+copied), when every one is an ndarray (not a subclass), aligned, C-contiguous and in
+native byte order; else None, nothing made, and the caller copies them itself. A
+``copy()`` call costs ~1.9 k instructions on 24 values (the method call, its arguments'
+parsing, numpy's general assignment); one array here, a few hundred.
+
+``clamp(x, lo, hi)`` returns ``np.minimum(np.maximum(x, lo), hi)`` as a new array, bit
+for bit (numpy's choices: NaN propagates, of two equal operands the second), when all
+three are plain 1-d float64 ndarrays of one size (C-contiguous, aligned, native byte
+order); else None and the caller runs numpy's. Two ufunc calls on 24 values cost ~7.6 k
+instructions; this, about one array's making.
+
+``finite(x)`` is True when ``x`` is a plain 1-d float64 ndarray (as ``clamp`` takes)
+whose every value is finite, else False (the caller then asks numpy's ``isfinite``,
+which judges any input): where ``np.isfinite`` and a count took ~4.3 k instructions.
 
 ``call(function, *args)`` calls a C function of the host's compiled parts (its address:
 :func:`address`) with one to seven pointer arguments, each an address (an int) or a
@@ -51,6 +68,7 @@ SOURCE: Final = r"""
 #include <Python.h>
 #define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
 #include <numpy/arrayobject.h>
+#include <math.h>
 #include <string.h>
 
 /* put(spec: bytes, slot: int, *arrays) -> bool: see fo_firmware_host/fastcopy.py */
@@ -97,6 +115,82 @@ static PyObject *put(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
             for (int64_t k = 0; k < e[2]; k++) out[k] = (double)src[k];
         }
     }
+    Py_RETURN_TRUE;
+}
+
+/* copies(*arrays) -> tuple | None: see fo_firmware_host/fastcopy.py */
+static PyObject *copies(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    for (Py_ssize_t i = 0; i < nargs; i++) {
+        if (!PyArray_CheckExact(args[i])) Py_RETURN_NONE;
+        PyArrayObject *a = (PyArrayObject *)args[i];
+        if (!PyArray_ISCARRAY_RO(a) || !PyArray_ISNOTSWAPPED(a)) Py_RETURN_NONE;
+    }
+    PyObject *out = PyTuple_New(nargs);
+    if (out == NULL) return NULL;
+    for (Py_ssize_t i = 0; i < nargs; i++) {
+        PyArrayObject *a = (PyArrayObject *)args[i];
+        PyObject *c = PyArray_NewLikeArray(a, NPY_CORDER, NULL, 0);
+        if (c == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        memcpy(PyArray_DATA((PyArrayObject *)c), PyArray_DATA(a), (size_t)PyArray_NBYTES(a));
+        PyTuple_SET_ITEM(out, i, c);
+    }
+    return out;
+}
+
+/* clamp(x, lo, hi) -> ndarray | None: see fo_firmware_host/fastcopy.py */
+/* numpy's maximum/minimum: NaN propagates, equal operands (signed zeros) give b */
+#define MAX(a, b) (((a) > (b) || (a) != (a)) ? (a) : (b))
+#define MIN(a, b) (((a) < (b) || (a) != (a)) ? (a) : (b))
+
+static int plain_doubles(PyObject *o, npy_intp n)
+{
+    if (!PyArray_CheckExact(o)) return 0;
+    PyArrayObject *a = (PyArrayObject *)o;
+    return PyArray_ISCARRAY_RO(a) && PyArray_ISNOTSWAPPED(a) && PyArray_TYPE(a) == NPY_FLOAT64
+        && PyArray_NDIM(a) == 1 && PyArray_SIZE(a) == n;
+}
+
+static PyObject *clamp(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "clamp(x, lo, hi)");
+        return NULL;
+    }
+    if (!PyArray_CheckExact(args[0])) Py_RETURN_NONE;
+    npy_intp n = PyArray_SIZE((PyArrayObject *)args[0]);
+    if (!plain_doubles(args[0], n) || !plain_doubles(args[1], n) || !plain_doubles(args[2], n))
+        Py_RETURN_NONE;
+    PyArrayObject *x = (PyArrayObject *)args[0];
+    PyObject *out = PyArray_NewLikeArray(x, NPY_CORDER, NULL, 0);
+    if (out == NULL) return NULL;
+    const double *v = (const double *)PyArray_DATA(x);
+    const double *lo = (const double *)PyArray_DATA((PyArrayObject *)args[1]);
+    const double *hi = (const double *)PyArray_DATA((PyArrayObject *)args[2]);
+    double *o = (double *)PyArray_DATA((PyArrayObject *)out);
+    for (npy_intp i = 0; i < n; i++) {
+        double m = MAX(v[i], lo[i]);
+        o[i] = MIN(m, hi[i]);
+    }
+    return out;
+}
+
+/* finite(x) -> bool: see fo_firmware_host/fastcopy.py */
+static PyObject *finite_all(PyObject *self, PyObject *arg)
+{
+    (void)self;
+    if (!PyArray_CheckExact(arg)) Py_RETURN_FALSE;
+    PyArrayObject *x = (PyArrayObject *)arg;
+    npy_intp n = PyArray_SIZE(x);
+    if (!plain_doubles(arg, n)) Py_RETURN_FALSE;
+    const double *v = (const double *)PyArray_DATA(x);
+    for (npy_intp i = 0; i < n; i++)
+        if (!isfinite(v[i])) Py_RETURN_FALSE;
     Py_RETURN_TRUE;
 }
 
@@ -149,6 +243,9 @@ static PyObject *call(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 static PyMethodDef methods[] = {
     {"put", (PyCFunction)(void (*)(void))put, METH_FASTCALL, "arrays into fixed buffers"},
     {"call", (PyCFunction)(void (*)(void))call, METH_FASTCALL, "a C function of addresses"},
+    {"copies", (PyCFunction)(void (*)(void))copies, METH_FASTCALL, "new copies of arrays"},
+    {"clamp", (PyCFunction)(void (*)(void))clamp, METH_FASTCALL, "minimum(maximum(x, lo), hi)"},
+    {"finite", finite_all, METH_O, "a plain float64 array, every value finite"},
     {NULL, NULL, 0, NULL},
 };
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from enum import IntFlag
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,6 +48,7 @@ from fo_firmware_host.control.board_loop import (
     reference_counts,
 )
 from fo_firmware_host.control.breakaway import BreakawayConfig, BreakawayRamp
+from fo_firmware_host.control.counting import count_nonzero
 from fo_firmware_host.control.delay import DelayConfig, DelaySchedule, scheduled_gains
 from fo_firmware_host.control.friction import FrictionFeedforward, stall_compensation
 from fo_firmware_host.control.kernel import LawKernel, load
@@ -240,9 +242,9 @@ class ControllerConfig:
         )
 
 
-@dataclass
-class ControlOutput:
-    """One cycle's result for all axes."""
+class ControlOutput(NamedTuple):
+    """One cycle's result for all axes (a named tuple: the compiled law's is built
+    straight from its values, ~1.9 k instructions less than a dataclass's init)."""
 
     current_a: FloatArray
     """Motor current setpoints (A): what goes to the boards."""
@@ -295,6 +297,7 @@ class AxisController:
         self._rad_of_count = counts_to_rad(
             np.arange(AS5040_COUNTS)[None, :], _column(self.cal)).ravel()
         self._count_base = np.arange(n) * AS5040_COUNTS
+        self._count_mask = np.full(n, _COUNT_MASK)  # (a Python int operand: ~1.8 k more)
         self._friction = FrictionFeedforward(self.cal, self.config.friction_v_smooth,
                                              self.config.friction_scale)
         self._inertia_ff = self.config.inertia_scale * self.cal.inertia_n_s2_per_rad
@@ -326,8 +329,12 @@ class AxisController:
         mode's stand-ins) computed."""
         c = np.asarray(counts)
         if c.dtype.kind in "iu":
+            kernel = self.kernel  # (compiled: ~6 k instructions less than numpy's three calls)
+            got = None if kernel is None else kernel.angles(c)
+            if got is not None:
+                return got
             whole: NDArray[np.integer] = c
-            return self._rad_of_count[self._count_base + (whole & _COUNT_MASK)]
+            return self._rad_of_count[self._count_base + (whole & self._count_mask)]
         return counts_to_rad(c, self.cal)
 
     def set_gains(self, gains: PIDGains) -> None:
@@ -415,7 +422,7 @@ class AxisController:
         ff = feedforward_n(self.pid.integral, out.tension_n - self._core, self.pid.gains,
                            setpoint_vel, self._lo, self._hi)
         faulted = self.gate.faulted | self.stuck.stuck
-        if np.count_nonzero(faulted):
+        if count_nonzero(faulted):
             ff = np.where(faulted, 0.0, ff)
         # a reference acts from when it lands, the SYNC's way up, the host's turn and the
         # way down after its setpoint's time: it leads by that (and stays in the joint
@@ -441,14 +448,17 @@ class AxisController:
         counts = np.asarray(measured_counts)
         kernel = self.kernel
         if kernel is not None and counts.dtype.kind in "iu" and self.pid.plain_step(dt) \
-                and np.count_nonzero(valid_mask) == counts.size \
+                and count_nonzero(valid_mask) == counts.size \
                 and (motor_counts is not None or not self._backlash_on) \
                 and (self.breakaway is None or self.breakaway.started):
-            return self._update_kernel(kernel, counts, motor_counts, setpoint_rad,
-                                       setpoint_vel, dt, setpoint_acc)
+            # the common path, compiled (the same bits: ``control.kernel``); its
+            # (current, tension, status, angle) straight into the tuple, no references
+            return tuple.__new__(ControlOutput, (*kernel.update(
+                counts, motor_counts if cfg.use_motor_encoder else None, setpoint_rad,
+                setpoint_vel, setpoint_acc, dt), None))
         q, frozen = self.gate.update(self.angle_of(counts), valid_mask)
         stuck = self.stuck.stuck
-        faulted = self.gate.faulted | stuck if np.count_nonzero(stuck) else self.gate.faulted
+        faulted = self.gate.faulted | stuck if count_nonzero(stuck) else self.gate.faulted
         ff = self._zeros
         if cfg.friction_scale != 0.0:
             ff = self._friction(setpoint_vel)
@@ -493,16 +503,16 @@ class AxisController:
             rate_source=qm if cfg.d_on_motor else None,
             max_step=None if self._slew_inf else cfg.max_slew_n_per_s * dt,
         )
-        any_faulted = np.count_nonzero(faulted)
+        any_faulted = count_nonzero(faulted)
         if any_faulted:
             u = np.where(faulted, 0.0, u)
         u = sup.apply(u, dt)
         self._core = u - bl - ff
         if qm is not None and cfg.stuck is not None and self.stuck.due(dt):
             stuck = self.stuck.judge(qm, u, setpoint_rad - q, ~held)
-        # np.count_nonzero: ~0.5 us on 24 booleans, ndarray.any() ~2.5 us (x4 per cycle)
-        if (np.count_nonzero(frozen) or any_faulted or np.count_nonzero(sup.saturated)
-                or np.count_nonzero(stuck)):
+        # count_nonzero (numpy's C count, control.counting): ndarray.any() costs ~10 times more
+        if (count_nonzero(frozen) or any_faulted or count_nonzero(sup.saturated)
+                or count_nonzero(stuck)):
             status = (
                 frozen * _FROZEN
                 + faulted * _FAULTED
@@ -515,16 +525,6 @@ class AxisController:
         # == tension_to_current(u, cal), with the constant cached
         return ControlOutput(u * self._amp_per_n, u, status, q)
 
-    def _update_kernel(
-        self, kernel: LawKernel, counts: NDArray[np.integer],
-        motor_counts: NDArray[np.integer] | FloatArray | None, setpoint_rad: FloatArray,
-        setpoint_vel: FloatArray, dt: float, setpoint_acc: FloatArray | None,
-    ) -> ControlOutput:
-        """:meth:`update` on the common path, compiled (the same bits: ``control.kernel``)."""
-        motor = motor_counts if self.config.use_motor_encoder else None
-        current, tension, status, q = kernel.update(counts, motor, setpoint_rad, setpoint_vel,
-                                                    setpoint_acc, dt)
-        return ControlOutput(current, tension, status, q)
 
 
 __all__ = [

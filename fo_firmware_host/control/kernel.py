@@ -16,11 +16,11 @@ as numpy's ``minimum``/``maximum`` choose (NaN propagates, equal operands give t
 second), so both give the same bits (``tests/control/test_kernel.py`` runs them side by
 side).
 
-The two smooth signs stay numpy's ``tanh`` between the kernel's two halves (``fo_law_a``
-to the friction sign's use and the take-up's argument, ``fo_law_b`` the rest): numpy's
-SIMD ``tanh`` and glibc's differ in the last bit for ~28 % of inputs (and differ again
-with the CPU's vector width), and with numpy's there is one law, not two that drift
-apart in a closed loop (docs/control.md, "Cost of the law").
+The two smooth signs stay numpy's ``tanh`` between the kernel's parts (``fo_law_0`` the
+friction sign's argument, ``fo_law_a`` to that sign's use and the take-up's argument,
+``fo_law_b`` the rest): numpy's SIMD ``tanh`` and glibc's differ in the last bit for
+~28 % of inputs (and differ again with the CPU's vector width), and with numpy's there is
+one law, not two that drift apart in a closed loop (docs/control.md, "Cost of the law").
 
 Arguments: one table of pointers (:data:`SLOTS`, ``void **``; the sizes, flags and dt
 in two of its buffers) built once, rebuilt only when the controller replaced one of the
@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import ctypes
 import operator
+from operator import is_not
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -80,7 +81,7 @@ WRITTEN = frozenset({
 })
 # the kernel's own buffers: inputs, the tanh halves, outputs, broadcast parameters
 OWN = ("counts", "motor", "r", "v", "acc", "s1", "x2", "s2", "q", "qm", "ff", "tension",
-       "current", "status", "k_gap", "u_smooth", "consts", "iconsts", "ql")
+       "current", "status", "k_gap", "u_smooth", "consts", "iconsts", "ql", "v_smooth")
 SLOTS = tuple(s.replace(".", "_") for s in SHARED) + OWN + tuple(f"ba_{b}" for b in BREAKAWAY)
 _BOOL_SLOTS = frozenset({"pid.saturated", "supervisor.saturated", "supervisor.saturated_long",
                          "gate.faulted", "stuck.stuck"})
@@ -93,6 +94,7 @@ _BOOL_SLOTS = frozenset({"pid.saturated", "supervisor.saturated", "supervisor.sa
 WATCHED = ("pid.integral", "pid.gains", "pid._a", "supervisor.saturated", "_core",
            "stuck._lo", "backlash.params")
 # and, with the breakaway ramp, its arrays (the numpy path and a reset replace them)
+_UNBOUND = object()  # what the watched were before the first bind (nothing is it)
 
 F_FRICTION, F_INERTIA, F_MOTOR, F_D_ON_MOTOR, F_BACKLASH, F_JUDGE = 1, 2, 4, 8, 16, 32
 F_STALL, F_BREAKAWAY = 64, 128
@@ -128,6 +130,27 @@ SOURCE = (
 #define D(slot) ((double *)p[S_##slot])
 #define B(slot) ((uint8_t *)p[S_##slot])
 /* iconsts: n, flags; consts: CONSTS */
+
+/* The angles of counts alone (the safe state's, no law): out = the calibration's table
+   at each count, as law_a's first line and AxisController.angle_of look them up. */
+int64_t fo_angles(const int64_t *n, const int64_t *counts, const double *table, double *out)
+{
+    for (long i = 0; i < n[0]; i++)
+        out[i] = table[i * 1024 + (counts[i] & 1023)];
+    return 0;
+}
+
+/* The friction sign's argument s1 = v / v_smooth (numpy's tanh of it follows; a division
+   gives numpy's bits): one call where numpy's divide took ~3.8 k instructions. */
+int64_t fo_law_0(void **p)
+{
+    const long n = ((const int64_t *)p[S_iconsts])[0];
+    const double *v = D(v), *vs = D(v_smooth);
+    double *s1 = D(s1);
+    for (long i = 0; i < n; i++)
+        s1[i] = v[i] / vs[i];
+    return 0;
+}
 
 /* Up to the smooth signs: angle, motor angle, feed-forward (s1 = tanh(v / v_smooth)
    given; classic CAN: the stall push and the breakaway ramp, which also gives the loop's
@@ -325,9 +348,9 @@ class LawKernel:
     def __init__(self, ctrl: AxisController, lib: ctypes.CDLL) -> None:
         self.ctrl = ctrl
         n = self.n = ctrl.cal.zero_offset_counts.shape[0]
-        self._a, self._b = lib.fo_law_a, lib.fo_law_b
-        self._a.restype = None  # no argtypes: the one argument is a ctypes array already
-        self._b.restype = ctypes.c_int64
+        self._0, self._a, self._b = lib.fo_law_0, lib.fo_law_a, lib.fo_law_b
+        self._0.restype = self._a.restype = None  # no argtypes: the one argument is a
+        self._b.restype = ctypes.c_int64  # ctypes array already
         self.buf: dict[str, NDArray[Any]] = {
             name: np.zeros(max(n, len(CONSTS)) if name == "consts" else n,
                            dtype=np.int64 if name in ("counts", "iconsts") else
@@ -342,18 +365,34 @@ class LawKernel:
         self._breakaway = ctrl.breakaway
         self._watched = operator.attrgetter(*WATCHED, *(
             () if ctrl.breakaway is None else (f"breakaway.{b}" for b in BREAKAWAY)))
-        self._ids: tuple[int, ...] = ()
+        #: the watched objects at the last bind (none yet: stand-ins that nothing is);
+        #: compared by identity each tick (``map(is_not)``: ~2.7 k instructions less than
+        #: their ids' tuple)
+        self._bound: tuple[object, ...] = (_UNBOUND,) * (len(WATCHED) + (
+            0 if ctrl.breakaway is None else len(BREAKAWAY)))
         self._kept: tuple[object, ...] = ()
         self._table = (ctypes.c_void_p * len(SLOTS))()
         self._fast = fastcopy.load()
         """The inputs' copies and the two calls without ctypes (None: slices, ctypes)"""
         if self._fast is not None:
-            self._calls = (fastcopy.address(self._a), fastcopy.address(self._b),
+            self._calls = (fastcopy.address(self._0), fastcopy.address(self._a),
+                           fastcopy.address(self._b),
                            fastcopy.address(self._table))
             # counts, motor, setpoint, velocity, acceleration (an unused one: its own buffer)
             self._inputs = fastcopy.spec(1, *((self.buf[name], 0) for name in (
                 "counts", "motor", "r", "v", "acc")))
         self._unset = np.zeros(n)  # stands in for an array not there yet (never used)
+        # the safe state's angles (angles): the table (made once with the controller),
+        # the counts into the law's input buffer, the call's addresses
+        self._table_of = ctrl._rad_of_count
+        self._angle = np.zeros(n)
+        if self._fast is not None and self._table_of.flags.c_contiguous:
+            self._counts_in = fastcopy.spec(1, (self._counts, 0))
+            self._angle_call = (fastcopy.address(lib.fo_angles), *(
+                a.ctypes.data for a in (self._iconsts, self._counts, self._table_of,
+                                        self._angle)))
+        else:
+            self._counts_in = b""
         self._own_ptrs: list[ctypes.c_void_p | int | None] = [
             self.buf[name].ctypes.data for name in OWN]
         self._ptrs: dict[int, tuple[NDArray[Any], int]] = {}
@@ -372,6 +411,18 @@ class LawKernel:
         cfg = ctrl.config
         self.static_flags = (F_FRICTION if cfg.friction_scale != 0.0 else 0) | (
             F_BACKLASH if ctrl._backlash_on else 0)
+
+    def angles(self, counts: NDArray[np.integer]) -> FloatArray | None:
+        """``AxisController.angle_of`` of int64 ``counts`` (the table's values, a new
+        array) in two calls; None where those do not run (no ``fastcopy``, another input:
+        the caller's numpy)."""
+        fast = self._fast
+        if (fast is None or not self._counts_in or self.ctrl._rad_of_count is not self._table_of
+                or not fast.put(self._counts_in, 0, counts)):
+            return None
+        fast.call(*self._angle_call)
+        copied: tuple[FloatArray] = fast.copies(self._angle)
+        return copied[0]
 
     def _bind(self) -> None:
         """Point the table at the controller's arrays (after any of them was replaced)."""
@@ -395,6 +446,7 @@ class LawKernel:
         bp = ctrl.backlash.params
         self.buf["k_gap"][:] = bp.k_gap_n_per_rad
         self.buf["u_smooth"][:] = bp.u_smooth_n
+        self.buf["v_smooth"][:] = ctrl._friction.v_smooth  # (made with the controller)
         sc = ctrl.stuck.config
         cfg = ctrl.config
         e_lo, e_hi = cfg.stall_band_rad
@@ -413,8 +465,8 @@ class LawKernel:
         table: list[ctypes.c_void_p | int | None] = [ptrs[id(a)][1] for a in arrays]
         self._table[:] = table + self._own_ptrs + [ptrs[id(a)][1] for a in ramp]
         watched = self._watched(ctrl)
-        self._kept = (watched, arrays, ramp)
-        self._ids = tuple(map(id, watched))
+        self._kept = (arrays, ramp)
+        self._bound = watched
 
     def _breakaway_arrays(self, seen: set[int]) -> list[NDArray[Any]]:
         """The breakaway ramp's arrays for its slots, each its own writable buffer (the
@@ -445,7 +497,7 @@ class LawKernel:
         ctrl = self.ctrl
         pid, cfg, stuck = ctrl.pid, ctrl.config, ctrl.stuck
         pid.interval(dt)
-        if tuple(map(id, self._watched(ctrl))) != self._ids:
+        if any(map(is_not, self._watched(ctrl), self._bound)):
             self._bind()
         flags = self.static_flags
         consts = self._consts
@@ -473,9 +525,12 @@ class LawKernel:
             v[:] = setpoint_vel
             if acc is not None and flags & F_INERTIA:
                 self._acc[:] = acc
-        if flags & F_FRICTION:
-            s1 = self._s1
-            np.tanh(np.divide(v, ctrl._friction.v_smooth, out=s1), out=s1)
+        if flags & F_FRICTION:  # s1 = tanh(v / v_smooth): the division in C, numpy's tanh
+            if fast is not None:
+                fast.call(self._calls[0], self._calls[3])
+            else:
+                self._0(self._table)
+            np.tanh(self._s1, out=self._s1)
         first_judgement = False
         if motor is not None and cfg.stuck is not None and stuck.due(dt):
             if stuck.referenced:
@@ -486,7 +541,7 @@ class LawKernel:
         self._iconsts[1] = flags
         consts[_C_DT] = dt
         if fast is not None:
-            law_a, law_b, table = self._calls
+            _, law_a, law_b, table = self._calls
             fast.call(law_a, table)
             if flags & F_BACKLASH:
                 np.tanh(self._x2, out=self._s2)
@@ -502,4 +557,11 @@ class LawKernel:
                         ~(ctrl.gate.faulted | stuck.stuck))
         pid._rdot = setpoint_vel
         self.ticks += 1
-        return current.copy(), tension.copy(), status.copy(), ctrl.gate.take_all(self._q)
+        # the outputs and the angle as new arrays (a caller may keep them)
+        q = self._q
+        copied = None if fast is None else fast.copies(current, tension, status, q)
+        if copied is not None:
+            current, tension, status, q = copied
+        else:
+            current, tension, status, q = current.copy(), tension.copy(), status.copy(), q.copy()
+        return current, tension, status, ctrl.gate.take_all(q)

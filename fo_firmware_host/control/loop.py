@@ -62,8 +62,10 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from fo_firmware_host import fastcopy
 from fo_firmware_host.control.axis_model import counts_to_rad
 from fo_firmware_host.control.controller import AxisController, AxisStatus
+from fo_firmware_host.control.counting import count_nonzero
 from fo_firmware_host.control.degraded import DegradedAxes
 from fo_firmware_host.control.pacing import Pacing
 from fo_firmware_host.control.sync_clock import SyncClock
@@ -223,6 +225,7 @@ class ControlLoop:
         """``_pending`` replaced since the last send (an e-stop): the next tick sends it first."""
         self._zeros = np.zeros(n)
         self._lim = self._neg_lim = self._zeros  # the joint limit and its negation, cached
+        self._fast = fastcopy.load()
         self._cycle = 0
         self._period = session.sync_period or 0.001
         # docs/control.md, "Jitter" and "Pacing": time from the SYNC counter, the law's rate
@@ -347,7 +350,10 @@ class ControlLoop:
             lim = self.controller.cal.joint_limit_rad
             if lim is not self._lim:
                 self._lim, self._neg_lim = lim, -lim
-            self.setpoint_rad = np.minimum(np.maximum(setpoint_rad, self._neg_lim), lim)
+            fast = self._fast  # (numpy's two calls in one, the same bits: fastcopy.clamp)
+            clamped = None if fast is None else fast.clamp(setpoint_rad, self._neg_lim, lim)
+            self.setpoint_rad = np.minimum(np.maximum(setpoint_rad, self._neg_lim), lim) \
+                if clamped is None else clamped
             self.setpoint_vel = self._zeros if setpoint_vel is None else np.asarray(
                 setpoint_vel, dtype=np.float64)
         elif setpoint_vel is None:
@@ -361,12 +367,13 @@ class ControlLoop:
         dt = self._clock.period_s * periods
         self._cycle += 1
         current, tension = self._compute(result, setpoint_acc, dt)
-        late_before = session.stats.late_commands
+        link = session.link  # (its stats: session.stats, without the property's call)
+        late_before = link.stats.late_commands
         latency = await self._send()
-        sent = session.link.now()  # (the commands went out just now)
+        sent = link.now()  # (the commands went out just now)
         # late: past this rate's budget (at half rate the SYNC in between is not a miss)
         late = (periods > divider or sent - t > divider * self._clock.period_s
-                or (divider == 1 and session.stats.late_commands > late_before))
+                or (divider == 1 and link.stats.late_commands > late_before))
         stats = self.stats
         stats.cycles += 1
         if late:
@@ -379,11 +386,13 @@ class ControlLoop:
             # docs/control.md, "Transport delay": SYNC arrival -> commands sent
             self.controller.observe_delay(sent - result.t_sync)
         self._restarted = False
-        return LoopTick(  # positional, in the fields' order: half the cost of keywords
+        # every field, in order, straight into the tuple: the named tuple's Python
+        # ``__new__`` costs ~2.8 k instructions more (callgrind)
+        return tuple.__new__(LoopTick, (
             t, self._cycle, self.measured_rad, self.setpoint_rad, tension, current,
             self.status, self.valid, result.missing, result.faults, late,
             self.arrays.words.copy(), latency, self.arrays.currents_of(result), dt, divider,
-            self.pacing.degradations)
+            self.pacing.degradations))
 
     async def _send(self, *, sync: bool = True) -> float | None:
         """The commands computed last (or the safe ones) to the boards that take them now;
@@ -498,7 +507,10 @@ class ControlLoop:
         ctrl = self.controller
         counts: NDArray[np.int64] | FloatArray = arrays.counts()
         if self.safe:
-            self.measured_rad = np.where(self.valid, ctrl.angle_of(counts), self.measured_rad)
+            angle = ctrl.angle_of(counts)  # (a new array: the held angles need no copy)
+            valid = self.valid
+            self.measured_rad = angle if count_nonzero(valid) == valid.size else np.where(
+                valid, angle, self.measured_rad)
             status = self._safe_status
             current = tension = self._zeros
             self._pending = self._safe_tick()
@@ -520,13 +532,19 @@ class ControlLoop:
             if self.degraded is not None and self.degraded.any_degraded:
                 status = status | self.degraded.degraded * _DEGRADED
             off = None
-            if np.count_nonzero(ctrl.gate.faulted):
+            if count_nonzero(ctrl.gate.faulted):
                 off = ctrl.gate.faulted
-            finite = np.isfinite(current)
             refs = out.reference_counts  # the board loop's: a NaN there too (an OFF axis's)
-            if refs is not None:
-                finite &= np.isfinite(refs)
-            if np.count_nonzero(finite) == current.size:
+            fast = self._fast
+            if refs is None and fast is not None and fast.finite(current):
+                finite = None  # every current finite (fastcopy.finite: True only then)
+            else:  # numpy's verdict
+                finite = np.isfinite(current)
+                if refs is not None:
+                    finite &= np.isfinite(refs)
+                if count_nonzero(finite) == current.size:
+                    finite = None
+            if finite is None:
                 self._pending = self._commands(current, off, refs)
             else:  # a NaN/inf never reaches the wire: motors off, latched like an e-stop
                 self.nonfinite_axes = np.flatnonzero(~finite)
@@ -557,7 +575,7 @@ class ControlLoop:
     def _stuck_reason(self, tension_n: FloatArray) -> str | None:
         """The first axis the controller found seized, as one line (None: none)."""
         stuck = self.controller.stuck.stuck
-        if not np.count_nonzero(stuck):
+        if not count_nonzero(stuck):
             return None
         axis = int(np.flatnonzero(stuck)[0])
         k = self.axes_per_board

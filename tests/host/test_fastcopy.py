@@ -83,3 +83,72 @@ def test_call_is_the_ctypes_call() -> None:
         fast.call(fastcopy.address(via_call._fold), 1.5)
     buf = (ctypes.c_int64 * 2)()
     assert fastcopy.address(buf) == ctypes.addressof(buf)
+
+
+def test_copies_are_what_ndarray_copy_gives() -> None:
+    assert fast is not None
+    rng = np.random.default_rng(2)
+    frozen = rng.random(24) < 0.5
+    frozen.setflags(write=False)
+    arrays = [rng.normal(size=24), rng.integers(-2**62, 2**62, 24), frozen,
+              rng.integers(0, 256, (4, 6), np.uint8), np.zeros(0), np.array(3.5)]
+    copies = fast.copies(*arrays)
+    assert type(copies) is tuple and len(copies) == len(arrays)
+    for src, got in zip(arrays, copies, strict=True):
+        want = src.copy()
+        assert type(got) is np.ndarray and got is not src and not np.shares_memory(got, src)
+        assert got.dtype == want.dtype and got.shape == want.shape
+        assert got.tobytes() == want.tobytes()
+        assert got.flags.c_contiguous and got.flags.writeable and got.flags.owndata
+    assert fast.copies() == ()
+
+
+@pytest.mark.parametrize("bad", [
+    np.arange(10.0)[::2], np.zeros((3, 4)).T, np.zeros(4).astype(">f8"), [1.0, 2.0],
+    np.ma.masked_array(np.zeros(3)), 1.0,
+])
+def test_copies_none_for_any_other_input(bad: object) -> None:
+    assert fast is not None
+    assert fast.copies(np.zeros(3), bad) is None
+
+
+def test_clamp_is_numpys_minimum_of_maximum_bit_for_bit() -> None:
+    assert fast is not None
+    rng = np.random.default_rng(3)
+    special = np.array([np.nan, np.inf, -np.inf, 0.0, -0.0, 1.0, -1.0, 0.5, -0.5])
+    n = special.size ** 2
+    lim = np.concatenate([np.abs(rng.normal(size=n - 4)), [0.0, -0.0, np.inf, np.nan]])
+    for x, lo, hi in [(rng.normal(size=n), -lim, lim),
+                      (np.repeat(special, special.size), np.tile(special, special.size),
+                       np.abs(np.tile(special, special.size))),
+                      (lim.copy(), -lim, lim), (-lim, -lim, lim), (np.zeros(0),) * 3]:
+        got = fast.clamp(x, lo, hi)
+        want = np.minimum(np.maximum(x, lo), hi)
+        assert type(got) is np.ndarray and got is not x and got.dtype == np.float64
+        assert got.tobytes() == want.tobytes()
+
+
+@pytest.mark.parametrize("bad", [
+    np.arange(10.0)[::2], np.zeros(5, np.float32), np.zeros(5, np.int64), np.zeros((1, 5)),
+    np.zeros(4), np.zeros(5).astype(">f8"), [0.0] * 5, np.ma.masked_array(np.zeros(5)),
+])
+def test_clamp_none_for_any_other_input(bad: object) -> None:
+    assert fast is not None
+    lim = np.ones(5)
+    assert fast.clamp(bad, -lim, lim) is None
+    assert fast.clamp(np.zeros(5), bad, lim) is None
+    assert fast.clamp(np.zeros(5), -lim, bad) is None
+
+
+def test_finite_is_true_only_for_plain_float64_arrays_of_finite_values() -> None:
+    assert fast is not None
+    x = np.random.default_rng(4).normal(size=24)
+    assert fast.finite(x) is True and fast.finite(np.zeros(0)) is True
+    for bad in (np.nan, np.inf, -np.inf):
+        for i in (0, 11, 23):
+            y = x.copy()
+            y[i] = bad
+            assert fast.finite(y) is False
+    for other in (x[::2], x.astype(np.float32), x.reshape(4, 6), x.astype(">f8"), list(x),
+                  np.ma.masked_array(x), 1.0):
+        assert fast.finite(other) is False
