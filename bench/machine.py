@@ -13,7 +13,8 @@ stack loaded:
   share of time lost; the CPU's steal time (``/proc/stat``) across the case.
 - ``wake``: the thread sleeps to absolute deadlines ``PERIOD_S`` apart and does nothing
   else (cyclictest's measurement): how late it runs again, p50 / p99 / p99.9 / max, the
-  share over 50 us, and the period jitter p99 (``bench/emulator.py``'s SYNC jitter figure
+  share over 50 us, how often a whole period late (a 1 kHz loop would skip a SYNC), and
+  the period jitter p99 (``bench/emulator.py``'s SYNC jitter figure
   for one wake-up; a SYNC that a host sees passes three: the emulator's timer, the pty's
   kernel worker and the host's read); ``wake, polling``: the same with the CPU wake-up
   latency held at 0 (PM QoS, ``RealtimeRequest.cpu_latency_us``: idle CPUs poll instead of
@@ -27,7 +28,7 @@ stack loaded:
 A loop's SYNC period can be no steadier than the bare wake-up and no freer of stalls than
 the spinner, whatever its code. Run it alone (it spins each CPU in turn).
 
-    python bench/machine.py [--json] [--seconds 5] [--cpus 0,1]
+    python bench/machine.py [--json] [--seconds 5] [--cpus 0,1] [--cases 'stalls,wake C']
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from pathlib import Path
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(Path(__file__).resolve().parent.parent)
 
+import argparse
 import json
 import os
 import shutil
@@ -143,14 +145,17 @@ def _stalls(seconds: float) -> dict[str, Any]:
 
 
 def wake_figures(late_us: np.ndarray) -> dict[str, Any]:
-    """Wake-up lateness p50 / p99 / p99.9 / max, the share over ``WAKE_LATE_US``, and the
-    period jitter p99 (``|period - PERIOD_S|`` between wake-ups: ``bench/emulator.py``'s
-    SYNC jitter, of one bare wake-up instead of a SYNC's three)."""
+    """Wake-up lateness p50 / p99 / p99.9 / max, the share over ``WAKE_LATE_US``, how often
+    a whole period late (per minute: a 1 kHz loop's skipped SYNC), and the period jitter
+    p99 (``|period - PERIOD_S|`` between wake-ups: ``bench/emulator.py``'s SYNC jitter, of
+    one bare wake-up instead of a SYNC's three)."""
     p50, p99, p999 = np.percentile(late_us, [50, 99, 99.9])
     return {"wakeups": int(late_us.size), "late_p50_us": round(float(p50), 1),
             "late_p99_us": round(float(p99), 1), "late_p99_9_us": round(float(p999), 1),
             "late_max_us": round(float(late_us.max()), 1),
             "over_50_us_fraction": float(np.mean(late_us > WAKE_LATE_US)),
+            "over_period_per_min": round(float(np.sum(late_us > PERIOD_S * 1e6))
+                                         / (late_us.size * PERIOD_S) * 60.0, 1),
             "jitter_p99_us": round(float(np.percentile(np.abs(np.diff(late_us)), 99)), 1)}
 
 
@@ -194,6 +199,14 @@ def _case(name: str, cpu: int, seconds: float) -> dict[str, Any]:
             "refused": list(grant.refused)}
 
 
+def _cases(text: str) -> tuple[str, ...]:
+    by_key = {name.replace(",", ""): name for name in CASES}
+    try:
+        return tuple(by_key[key.strip()] for key in text.split(","))
+    except KeyError as exc:
+        raise argparse.ArgumentTypeError(f"no case {exc}; cases: {', '.join(by_key)}") from None
+
+
 def _cpus(text: str) -> list[int]:
     return [int(c) for c in text.split(",")]
 
@@ -212,6 +225,7 @@ def _row(r: dict[str, Any]) -> tuple[str, str, str, str]:
     else:
         value = (f"{r['late_p50_us']:.0f} / {r['late_p99_us']:.0f} / {r['late_p99_9_us']:.0f} / "
                  f"{r['late_max_us']:.0f} us; over 50 us {r['over_50_us_fraction'] * 100:.2f} %; "
+                 f"a period late {r['over_period_per_min']:g}/min; "
                  f"period jitter p99 {r['jitter_p99_us']:.0f} us")
     return (name, value + f"; steal {r['steal_ms_per_s']:g} ms/s", "-", "-")
 
@@ -221,6 +235,9 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=5.0, help="per case (default 5)")
     p.add_argument("--cpus", type=_cpus, default=sorted(os.sched_getaffinity(0)),
                    help="CPUs to probe, comma-separated (default: every CPU allowed)")
+    p.add_argument("--cases", type=_cases, default=CASES,
+                   help="cases to run, comma-separated: stalls, wake, wake polling, wake C "
+                        "(default: all)")
     p.add_argument("--case", choices=CASES, help="run one case here (a child)")
     args = p.parse_args()
     if args.case:
@@ -229,7 +246,7 @@ def main() -> int:
     load0 = os.getloadavg()
     speed0 = speed_us()
     results = []
-    for name in CASES:
+    for name in args.cases:
         for cpu in args.cpus:
             out = subprocess.run([sys.executable, __file__, "--case", name, "--cpus", str(cpu),
                                   "--seconds", str(args.seconds)], capture_output=True,

@@ -32,6 +32,9 @@ def test_wake_lateness_share_over_50_us() -> None:
     assert out["wakeups"] == 1000
     assert out["late_p50_us"] == 10.0 and out["late_max_us"] == 400.0
     assert out["over_50_us_fraction"] == pytest.approx(0.01)
+    assert out["over_period_per_min"] == 0.0
+    late[:3] = 1500.0  # three wake-ups a whole period late in 1000 periods (1 s)
+    assert wake_figures(late)["over_period_per_min"] == 180.0
 
 
 def test_speed_is_a_positive_median() -> None:
