@@ -28,7 +28,7 @@ stack loaded:
 A loop's SYNC period can be no steadier than the bare wake-up and no freer of stalls than
 the spinner, whatever its code. Run it alone (it spins each CPU in turn).
 
-    python bench/machine.py [--json] [--seconds 5] [--cpus 0,1] [--cases 'stalls,wake C']
+    python bench/machine.py [--json] [--seconds 5] [--cpus 0,1] [--cases 'stalls,wake C'] [--hog]
 """
 
 from __future__ import annotations
@@ -51,6 +51,8 @@ from typing import Any
 import numpy as np
 
 from bench._report import emit, parser
+from fo_firmware_host.daemon.workers import die_with_parent
+from fo_firmware_host.emulated import stop_process
 from fo_firmware_host.realtime import RealtimeRequest, apply_realtime
 
 PRIORITY = 50
@@ -60,6 +62,7 @@ REST_S = 0.1
 GAPS_US = (20, 50, 100, 200, 1000)
 WAKE_LATE_US = 50.0
 SPEED_ROUNDS = 31
+HOG = "while True: pass"
 CASES = ("stalls", "wake", "wake, polling", "wake, C")
 #: ``wake, C``: the same bare wake-up in C (built with the system's ``cc``): what the
 #: machine gives without the interpreter; its lateness in ns, one int64 per wake-up, on stdout
@@ -104,6 +107,11 @@ def speed_us(rounds: int = SPEED_ROUNDS) -> float:
         _work()
         times.append(time.perf_counter() - t0)
     return round(float(np.median(times)) * 1e6, 1)
+
+
+def start_hog() -> subprocess.Popen[bytes]:
+    """One CPU-bound process at normal priority (dies with this one)."""
+    return subprocess.Popen([sys.executable, "-c", HOG], preexec_fn=die_with_parent)
 
 
 def _steal_ms(cpu: int) -> float:
@@ -238,6 +246,9 @@ def main() -> int:
     p.add_argument("--cases", type=_cases, default=CASES,
                    help="cases to run, comma-separated: stalls, wake, wake polling, wake C "
                         "(default: all)")
+    p.add_argument("--hog", action="store_true",
+                   help="a CPU-bound process at normal priority beside every case (the soak's "
+                        "--hog: the machine busy as a lab PC running a VR program is)")
     p.add_argument("--case", choices=CASES, help="run one case here (a child)")
     args = p.parse_args()
     if args.case:
@@ -246,13 +257,18 @@ def main() -> int:
     load0 = os.getloadavg()
     speed0 = speed_us()
     results = []
-    for name in args.cases:
-        for cpu in args.cpus:
-            out = subprocess.run([sys.executable, __file__, "--case", name, "--cpus", str(cpu),
-                                  "--seconds", str(args.seconds)], capture_output=True,
-                                 text=True, timeout=args.seconds + 60, check=True)
-            results.append(json.loads(out.stdout))
-    figures = {"seconds_per_case": args.seconds, "cases": results,
+    hog = start_hog() if args.hog else None
+    try:
+        for name in args.cases:
+            for cpu in args.cpus:
+                out = subprocess.run([sys.executable, __file__, "--case", name, "--cpus",
+                                      str(cpu), "--seconds", str(args.seconds)],
+                                     capture_output=True, text=True, timeout=args.seconds + 60,
+                                     check=True)
+                results.append(json.loads(out.stdout))
+    finally:
+        stop_process(hog, timeout=2.0)
+    figures = {"seconds_per_case": args.seconds, "hog": args.hog, "cases": results,
                "speed_us": [speed0, speed_us()],
                "loadavg_before": load0, "loadavg_after": os.getloadavg()}
     rows = [_row(r) for r in results]
@@ -260,8 +276,9 @@ def main() -> int:
         *figures["speed_us"]), "-", "-"))
     rows.append(("load average before / after", f"{load0[0]:.2f} / {os.getloadavg()[0]:.2f}",
                  "-", "-"))
-    emit("the machine's floor: stalls of a spinning thread (gaps/s), wake-up lateness "
-         "(p50 / p99 / p99.9 / max), speed", figures, rows, as_json=args.json)
+    emit(f"the machine's floor{', beside a hog' if args.hog else ''}: stalls of a spinning "
+         "thread (gaps/s), wake-up lateness (p50 / p99 / p99.9 / max), speed", figures, rows,
+         as_json=args.json)
     return 0
 
 

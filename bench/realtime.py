@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from bench._report import emit, parser
-from bench.soak import start_hog
+from bench.machine import start_hog
 from fo_firmware_host.emulated import stop_process
 from fo_firmware_host.realtime import (
     FAIR_SLICE_S,

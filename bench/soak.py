@@ -104,13 +104,12 @@ from typing import Any
 import numpy as np
 
 from bench._report import emit, parser, verdict
-from bench.machine import speed_us
+from bench.machine import speed_us, start_hog
 from bench.soak_trace import Ftrace, analyse
 from fo_firmware_host.daemon import api
 from fo_firmware_host.daemon.server import ClientInfo
 from fo_firmware_host.daemon.service import Daemon
 from fo_firmware_host.daemon.state import State
-from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import daemon_config, fo_command, start_emulator, stop_process
 from fo_firmware_host.realtime import Placement, RealtimeRequest, placement
 from fo_firmware_host.strict_json import dumps
@@ -121,16 +120,10 @@ TARGET_REALTIME = 0.001
 TARGET_NORMAL = 0.01
 TARGET_COMPUTE_P50_US = 100.0
 TARGET_LATENCY_P99_US = 300.0
-HOG = "while True: pass"
 HEARTBEAT_S = 0.1
 """The boards' heartbeat period (``heartbeat_period_ms``' default)."""
 LINKS = {"serial": "serial", "can": "slcan"}
 """``--link``: the emulator's (``fo emulate --serial`` / ``--slcan``)."""
-
-
-def start_hog() -> subprocess.Popen[bytes]:
-    """One CPU-bound process at normal priority (dies with this one)."""
-    return subprocess.Popen([sys.executable, "-c", HOG], preexec_fn=die_with_parent)
 
 
 def _emulator_realtime(pid: int, flags: list[str] | None, place: Placement) -> str:
