@@ -682,6 +682,12 @@ def main() -> int:
          + ("" if not grant or not grant["refused"] else "; " + "; ".join(grant["refused"]))
          + f"), emulator realtime: {emu_rt}", "-", "-"),
     ]
+    if causes is not None and causes.get("machine_silences"):
+        quiet = causes["machine_silences"]
+        rows.append(("the machine still over 1 ms / 2 ms (no CPU scheduled anything; trace)",
+                     f"{quiet['over_1_ms']} / {quiet['over_2_ms']}, longest {quiet['max_ms']} ms; "
+                     f"{quiet['late_ticks_held']} of {quiet['late_ticks']} late ticks held one",
+                     "-", "-"))
     for what in ("late", "latency_top"):
         if causes is None:
             break

@@ -422,10 +422,47 @@ def _blame(tr: Trace, run: Run, tid: int, a: float, b: float, own: set[int], exc
     return "", 0.0, {}
 
 
+#: no CPU's switch or wake-up for longer than this, s: the machine stood still
+SILENCE_S = 1e-3
 #: a stretch not running names the cause when it is this share of the excess ...
 BLAME_SHARE = 0.3
 #: ... and at least this long, s (a wake-up's own latency is ~10-30 us)
 BLAME_MIN_S = 40e-6
+
+
+def silences(tr: Trace, a: float, b: float, over_s: float = SILENCE_S) -> np.ndarray:
+    """(start, end) rows of every stretch in [a, b] longer than ``over_s`` in which no CPU
+    recorded a switch or a wake-up: the whole machine stopped (in a VM, the hypervisor ran
+    someone else), for the emulator's tick thread is woken every period. Counted from the
+    latest CPU's first switch on (each CPU's ring keeps its own newest events)."""
+    sw = tr._switches()
+    if not len(sw.t):
+        return np.zeros((0, 2))
+    woke = tr.wakeup_columns[0] if tr.wakeup_columns is not None else np.concatenate(
+        [np.asarray(v, dtype=float) for v in tr.wakeups.values()] or [np.zeros(0)])
+    a = max(a, *(float(sw.t[sw.cpu == c].min()) for c in tr.cpus()))
+    t = np.sort(np.concatenate((sw.t, woke)))
+    t = np.concatenate(([a], t[(t > a) & (t < b)], [b]))
+    gap = np.diff(t)
+    long = np.flatnonzero(gap > over_s)
+    return np.column_stack((t[long], t[long + 1]))
+
+
+def silence_figures(tr: Trace, run: Run) -> dict[str, Any]:
+    """How often the machine stood still over 1 ms in the run, and the late ticks whose SYNC
+    to commands span held such a stretch."""
+    if not len(run.t):
+        return {}
+    quiet = silences(tr, float(run.t[0]), float(run.end[-1]))
+    lengths = quiet[:, 1] - quiet[:, 0]
+    late = np.flatnonzero(run.late)
+    # a late tick [t, end] overlaps a stretch [s, e] when s < end and e > t
+    i = np.searchsorted(quiet[:, 0], run.end[late])
+    held = sum(1 for k, j in zip(late.tolist(), i.tolist(), strict=True)
+               if j and quiet[j - 1, 1] > run.t[k])
+    return {"over_1_ms": len(quiet), "over_2_ms": int(np.sum(lengths > 2e-3)),
+            "max_ms": round(float(lengths.max()) * 1e3, 2) if len(quiet) else 0.0,
+            "late_ticks_held": held, "late_ticks": len(late)}
 
 
 def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
@@ -541,7 +578,8 @@ def classify(tr: Trace, run: Run, top_share: float = 0.01) -> dict[str, Any]:
             "ticks": int(n), "late": tally(np.flatnonzero(late)),
             "latency_top": {"threshold_us": round(float(lat[top].min()) * 1e6, 1)
                             if len(top) else None, **tally(top)},
-            "thread_runs": _thread_runs(tr, run)}
+            "thread_runs": _thread_runs(tr, run),
+            "machine_silences": silence_figures(tr, run)}
 
 
 def _thread_runs(tr: Trace, run: Run) -> dict[str, Any]:
@@ -596,6 +634,7 @@ def main() -> int:
         for label, count in out[what]["causes"].items():
             print(f"  {count:5d}  {label}")
     print("baseline (median) us:", out["baseline_us"])
+    print("the machine still over 1 ms:", out["machine_silences"])
     for name, figures in out["thread_runs"].items():
         print(f"  {name}: {figures}")
     return 0

@@ -234,3 +234,25 @@ def test_a_tty_worker_kept_waiting_and_page_faults_are_named() -> None:
     example = out["late"]["example"]["delivery: tty worker preempted by python"]
     assert example["tick"] == SLOW_TICK and example["who_us"] == {"python": 500}
     assert out["late"]["example"]["host: page faults"]["faults"] == 2
+
+
+def test_a_stretch_with_no_cpu_scheduling_is_a_machine_silence() -> None:
+    """Switches on both CPUs every 0.5 ms but for one 3 ms stretch where neither CPU
+    recorded anything (the hypervisor ran someone else): one silence over 1 ms and over
+    2 ms; the late tick whose SYNC-to-commands span holds it is counted, the other not."""
+    tr = st.Trace()
+    for k in range(40):
+        t0 = 1.0 + k * 0.5e-3
+        if 1.0100 < t0 < 1.0130:
+            continue  # the silence: 1.0100 -> 1.0130 (the next event at 1.0130)
+        tr.switches.append((t0, k % 2, LOOP, "S", HOG))
+    t = np.array([1.0005, 1.0095, 1.0150])
+    end = t + np.array([200e-6, 3.6e-3, 1.2e-3])
+    late = np.array([False, True, True])
+    run = st.Run(t, end, late, end - t, np.full(3, 60e-6), LOOP, {LOOP: "MainThread"}, EMU,
+                 [EMU])
+    quiet = st.silences(tr, float(t[0]), float(end[-1]))
+    assert quiet.shape == (1, 2) and quiet[0] == pytest.approx([1.0100, 1.0130])
+    out = st.silence_figures(tr, run)
+    assert out == {"over_1_ms": 1, "over_2_ms": 1, "max_ms": 3.0, "late_ticks_held": 1,
+                   "late_ticks": 2}
