@@ -35,7 +35,10 @@ or, far more often on these machines, a kernel without full preemption (``PREEMP
 the default of a ``PREEMPT_DYNAMIC`` build without ``preempt=full``): a program inside
 the kernel keeps the CPU until it returns to user space, 1-3 ms in the quiet trace of
 session 11. Runnable while a CPU's idle task ran: ``on an idle CPU slow to wake`` (a
-virtual machine's halted vCPU).
+virtual machine's halted vCPU). Beside the causes, ``machine_silences``
+(:func:`silence_figures`): the stretches over 1 ms in which no CPU switched or woke
+anything, though the emulator's tick thread wakes every period (the whole machine stood
+still: in a VM, the hypervisor ran someone else), and the late ticks that held one.
 
     python bench/soak.py --seconds 25 --hog --realtime --trace DIR   # records and classifies
     python bench/soak_trace.py DIR [--json]                          # again, from DIR
