@@ -19,8 +19,10 @@ keeps the arrays (or buffer) whose addresses it put in its spec.
 
 ``copies(*arrays)`` returns a tuple of new copies of ``arrays``, each what its
 ``ndarray.copy()`` gives (a new C-contiguous ndarray of its type and shape, its bytes
-copied), when every one is an ndarray (not a subclass), aligned, C-contiguous and in
-native byte order; else None, nothing made, and the caller copies them itself. A
+copied), when every one is an ndarray (not a subclass), aligned, C-contiguous, in
+native byte order and of a type whose items hold no references (not an object array's:
+their bytes copied would be references not taken); else None, nothing made, and the
+caller copies them itself. A
 ``copy()`` call costs ~1.9 k instructions on 24 values (the method call, its arguments'
 parsing, numpy's general assignment); one array here, a few hundred.
 
@@ -125,7 +127,10 @@ static PyObject *copies(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     for (Py_ssize_t i = 0; i < nargs; i++) {
         if (!PyArray_CheckExact(args[i])) Py_RETURN_NONE;
         PyArrayObject *a = (PyArrayObject *)args[i];
-        if (!PyArray_ISCARRAY_RO(a) || !PyArray_ISNOTSWAPPED(a)) Py_RETURN_NONE;
+        /* (items holding references, an object array's: memcpy would not take them) */
+        if (!PyArray_ISCARRAY_RO(a) || !PyArray_ISNOTSWAPPED(a)
+                || PyDataType_REFCHK(PyArray_DESCR(a)))
+            Py_RETURN_NONE;
     }
     PyObject *out = PyTuple_New(nargs);
     if (out == NULL) return NULL;

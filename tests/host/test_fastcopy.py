@@ -106,6 +106,9 @@ def test_copies_are_what_ndarray_copy_gives() -> None:
 @pytest.mark.parametrize("bad", [
     np.arange(10.0)[::2], np.zeros((3, 4)).T, np.zeros(4).astype(">f8"), [1.0, 2.0],
     np.ma.masked_array(np.zeros(3)), 1.0,
+    # items that are references: their bytes copied would be references not taken
+    np.full(3, None), np.zeros(2, [("a", "f8"), ("b", "O")]),
+    np.array(["a", "b"], dtype=np.dtypes.StringDType()),
 ])
 def test_copies_none_for_any_other_input(bad: object) -> None:
     assert fast is not None
