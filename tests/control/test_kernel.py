@@ -13,6 +13,7 @@ most ticks.
 from __future__ import annotations
 
 import ctypes
+import os
 
 import numpy as np
 import pytest
@@ -32,7 +33,10 @@ from hil_mock.plant import Plant
 from hil_mock.plant_params import load_plant
 from protocol import as5040
 
-pytestmark = pytest.mark.skipif(kernel.load() is None,
+#: gcc and building allowed: the law must build and load here (a failed build is one line on
+#: stderr and the numpy law, the same bits: a skip would hide it)
+BUILDABLE = native.available() and os.environ.get("FO_NO_BUILD", "") != "1"
+pytestmark = pytest.mark.skipif(kernel.load() is None and not BUILDABLE,
                                 reason="no compiled law here (no gcc, or FO_NO_JIT=1)")
 
 N = 24
@@ -140,6 +144,10 @@ def test_kernel_matches_numpy_bit_for_bit(seed: int, calls: str) -> None:
     # every numpy tick above replaced arrays (a rebind each): the addresses kept are only
     # those of the arrays bound now, not one per rebind
     assert len(fast.kernel._ptrs) <= len(kernel.SHARED)
+
+
+def test_the_law_loads_where_it_can_be_built() -> None:
+    assert kernel.load() is not None, "the law's kernel did not build or load (see stderr)"
 
 
 def test_law_calls_keep_the_gil() -> None:

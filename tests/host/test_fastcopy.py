@@ -5,17 +5,27 @@ other input; ``call`` calls a compiled function as ctypes does."""
 from __future__ import annotations
 
 import ctypes
+import os
 
 import numpy as np
 import pytest
 
-from fo_firmware_host import fastcopy
+from fo_firmware_host import fastcopy, native
 from fo_firmware_host.link import cframing
 from fo_firmware_host.module.arrays import _COUNTS, _VALID
 from fo_firmware_host.module.values import feedback_frame_dtype
 
 fast = fastcopy.load()
-pytestmark = pytest.mark.skipif(fast is None, reason="no extension here (FO_NO_JIT=1, no gcc)")
+#: gcc, the Python and numpy headers and building allowed: the extension must load here (a
+#: failed build is one line on stderr and the callers' numpy paths: a skip would hide it)
+BUILDABLE = (native.available() and fastcopy._flags() is not None
+             and os.environ.get("FO_NO_BUILD", "") != "1")
+pytestmark = pytest.mark.skipif(fast is None and not BUILDABLE,
+                                reason="no extension here (FO_NO_JIT=1, no gcc or headers)")
+
+
+def test_the_extension_loads_where_it_can_be_built() -> None:
+    assert fast is not None, "fastcopy did not build or load (its stderr line says why)"
 
 
 def _ring() -> tuple[np.ndarray, np.ndarray, np.ndarray, bytes]:
