@@ -70,9 +70,11 @@ WAKE_C = r"""
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include <sys/mman.h>
 #include <time.h>
 int main(int argc, char **argv) {
     long n = atol(argv[1]);
+    mlockall(MCL_CURRENT | MCL_FUTURE);  /* as the Python case's process: no page faults */
     int64_t *late = malloc(n * sizeof *late);
     struct timespec at, now;
     clock_gettime(CLOCK_MONOTONIC, &at);
@@ -181,29 +183,36 @@ def _wake(seconds: float) -> dict[str, Any]:
     return wake_figures(np.array(late[100:]) * 1e6)
 
 
-def _wake_c(seconds: float) -> dict[str, Any]:
-    """:func:`_wake` in C, run as a child of this process (it inherits the set-up)."""
-    with tempfile.TemporaryDirectory(prefix="fo-machine-") as tmp:
-        src, exe = Path(tmp) / "wake.c", Path(tmp) / "wake"
-        src.write_text(WAKE_C)
-        subprocess.run(["cc", "-O2", "-o", str(exe), str(src)], check=True, timeout=60)
-        out = subprocess.run([str(exe), str(round(seconds / PERIOD_S))], capture_output=True,
-                             check=True, timeout=seconds + 30).stdout
+def _build_wake_c(directory: Path) -> Path:
+    """:data:`WAKE_C` built with the system's ``cc`` in ``directory``."""
+    src, exe = directory / "wake.c", directory / "wake"
+    src.write_text(WAKE_C)
+    subprocess.run(["cc", "-O2", "-o", str(exe), str(src)], check=True, timeout=60)
+    return exe
+
+
+def _wake_c(exe: Path, seconds: float) -> dict[str, Any]:
+    """:func:`_wake` in C, a child of this process: its scheduling, CPU and wake-up latency
+    request hold for the child; it locks its own memory."""
+    out = subprocess.run([str(exe), str(round(seconds / PERIOD_S))], capture_output=True,
+                         check=True, timeout=seconds + 30).stdout
     return wake_figures(np.frombuffer(out, dtype=np.int64)[100:] * 1e-3)
 
 
 def _case(name: str, cpu: int, seconds: float) -> dict[str, Any]:
     """One case in this process on ``cpu``."""
+    if name == "wake, C" and shutil.which("cc") is None:
+        return {"case": name, "cpu": cpu, "skipped": "no C compiler (cc)"}
     grant = apply_realtime(RealtimeRequest(
         policy="fifo", priority=PRIORITY, cpus=(cpu,), lock_memory=True, freeze_gc=True,
         cpu_latency_us=0 if name == "wake, polling" else None))
-    steal0 = _steal_ms(cpu)
-    if name == "wake, C" and shutil.which("cc") is None:
-        return {"case": name, "cpu": cpu, "skipped": "no C compiler (cc)"}
-    figures = {"stalls": _stalls, "wake": _wake, "wake, polling": _wake,
-               "wake, C": _wake_c}[name](seconds)
-    return {"case": name, "cpu": cpu, **figures,
-            "steal_ms_per_s": round((_steal_ms(cpu) - steal0) / seconds, 2),
+    with tempfile.TemporaryDirectory(prefix="fo-machine-") as tmp:
+        exe = _build_wake_c(Path(tmp)) if name == "wake, C" else None  # before the clock
+        steal0 = _steal_ms(cpu)
+        figures = (_stalls(seconds) if name == "stalls" else
+                   _wake(seconds) if exe is None else _wake_c(exe, seconds))
+        steal = (_steal_ms(cpu) - steal0) / seconds
+    return {"case": name, "cpu": cpu, **figures, "steal_ms_per_s": round(steal, 2),
             "refused": list(grant.refused)}
 
 
