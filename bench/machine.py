@@ -101,8 +101,8 @@ def _work() -> int:
 
 
 def speed_us(rounds: int = SPEED_ROUNDS) -> float:
-    """The median time of a fixed pure-Python workload (~0.3 ms on a fast core), us: the
-    machine's speed now, which on a shared VM drifts within minutes."""
+    """The median time of a fixed pure-Python workload, us (~0.2 ms in this VM's fast spells,
+    ~0.4 ms in its slow ones): the machine's speed now, which on a shared VM drifts."""
     times = []
     for _ in range(rounds):
         t0 = time.perf_counter()
