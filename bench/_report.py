@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import platform
+import subprocess
+import sys
 from typing import Any
 
 from rich.console import Console
@@ -36,3 +40,16 @@ def emit(title: str, figures: dict[str, Any], rows: list[tuple[str, str, str, st
 def verdict(ok: bool) -> str:
     """'met' or 'MISSED'."""
     return "met" if ok else "MISSED"
+
+
+def run_child(script: str, args: list[str], timeout: float) -> dict[str, Any]:
+    """Run ``script`` with ``args`` in a fresh interpreter; the JSON object it printed."""
+    out = subprocess.run([sys.executable, script, *args], capture_output=True, text=True,
+                         timeout=timeout, check=True)
+    return dict(json.loads(out.stdout))
+
+
+def load_row(before: tuple[float, float, float]) -> tuple[str, str, str, str]:
+    """The table row of the 1-minute load average before the run and now."""
+    return ("load average before / after", f"{before[0]:.2f} / {os.getloadavg()[0]:.2f}",
+            "-", "-")

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from bench._report import emit, parser
+from bench._report import emit, load_row, parser, run_child
 from fo_firmware_host.daemon.workers import die_with_parent
 from fo_firmware_host.emulated import stop_process
 from fo_firmware_host.realtime import RealtimeRequest, apply_realtime
@@ -270,11 +270,9 @@ def main() -> int:
     try:
         for name in args.cases:
             for cpu in args.cpus:
-                out = subprocess.run([sys.executable, __file__, "--case", name, "--cpus",
-                                      str(cpu), "--seconds", str(args.seconds)],
-                                     capture_output=True, text=True, timeout=args.seconds + 60,
-                                     check=True)
-                results.append(json.loads(out.stdout))
+                results.append(run_child(__file__, ["--case", name, "--cpus", str(cpu),
+                                                    "--seconds", str(args.seconds)],
+                                         args.seconds + 60))
     finally:
         stop_process(hog, timeout=2.0)
     figures = {"seconds_per_case": args.seconds, "hog": args.hog, "cases": results,
@@ -283,8 +281,7 @@ def main() -> int:
     rows = [_row(r) for r in results]
     rows.append(("speed: a fixed workload before / after", "{} / {} us".format(
         *figures["speed_us"]), "-", "-"))
-    rows.append(("load average before / after", f"{load0[0]:.2f} / {os.getloadavg()[0]:.2f}",
-                 "-", "-"))
+    rows.append(load_row(load0))
     emit(f"the machine's floor{', beside a hog' if args.hog else ''}: stalls of a spinning "
          "thread (gaps/s), wake-up lateness (p50 / p99 / p99.9 / max), speed", figures, rows,
          as_json=args.json)

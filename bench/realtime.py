@@ -43,14 +43,13 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import argparse
 import json
 import os
-import subprocess
 import threading
 import time
 from typing import Any
 
 import numpy as np
 
-from bench._report import emit, parser
+from bench._report import emit, load_row, parser, run_child
 from bench.machine import start_hog
 from fo_firmware_host.emulated import stop_process
 from fo_firmware_host.realtime import (
@@ -143,11 +142,9 @@ def main() -> int:
     results = []
     try:
         for name in (n for n in CASES if args.only is None or CASES[n][0] == args.only):
-            out = subprocess.run([sys.executable, __file__, "--case", name, "--seconds",
-                                  str(args.seconds), "--burst-us", str(args.burst_us)],
-                                 capture_output=True, text=True, timeout=args.seconds + 60,
-                                 check=True)
-            results.append(json.loads(out.stdout))
+            results.append(run_child(__file__, ["--case", name, "--seconds", str(args.seconds),
+                                                "--burst-us", str(args.burst_us)],
+                                     args.seconds + 60))
     finally:
         for hog in hogs:
             stop_process(hog, timeout=2.0)
@@ -160,8 +157,7 @@ def main() -> int:
              f"{r['late_p99_9_us']:.0f} / {r['late_max_us']:.0f} us; over 1 ms "
              f"{r['over_1ms_fraction'] * 100:.2f} %, missed {r['missed_fraction'] * 100:.2f} %",
              "-", f"p99 {r['late_p99_us'] / base:.1f}x") for r in results]
-    rows.append(("load average before / after", f"{load0[0]:.2f} / {os.getloadavg()[0]:.2f}",
-                 "-", "-"))
+    rows.append(load_row(load0))
     emit(f"loop wake-up lateness at 1 kHz beside a GIL-sharing helper, {args.hogs} hog(s) "
          "(p50 / p99 / p99.9 / max; over 1 ms; p99 vs the baseline)", figures, rows,
          as_json=args.json)

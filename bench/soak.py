@@ -103,7 +103,7 @@ from typing import Any
 
 import numpy as np
 
-from bench._report import emit, parser, verdict
+from bench._report import emit, load_row, parser, verdict
 from bench.machine import speed_us, start_hog
 from bench.soak_trace import Ftrace, analyse
 from fo_firmware_host.daemon import api
@@ -675,7 +675,7 @@ def main() -> int:
         ("emulator's SYNC writes late p50 / p99 / p99.9 / max (its own share of the misses)",
          _late_text(figures["emulator_sync_write_late"]), "-", "-"),
         ("telemetry records / dropped", f"{figures['telemetry']}", "none dropped", "-"),
-        ("load average before / after", f"{load0[0]:.2f} / {os.getloadavg()[0]:.2f}", "-", "-"),
+        load_row(load0),
         ("machine speed before / after (bench/machine.py's fixed workload)",
          "{} / {} us".format(*speed), "-", "-"),
         ("hog / realtime (granted)", f"{args.hog} / {args.realtime} ({realtime_granted}"
